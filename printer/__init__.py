@@ -1,0 +1,1 @@
+"""foamslicer's printer package: Marlin protocol, serial transport, jobs, logs."""

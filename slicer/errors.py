@@ -1,0 +1,11 @@
+"""Project errors: a user's mistake raises :class:`UserError`.
+
+The CLI catches it, prints its one-line message and exits with code 2
+(DESIGN.md, "Errors"). Messages name the input and the fix.
+"""
+
+
+class UserError(Exception):
+    """A mistake in the user's input: printed as one line, exit code 2."""
+
+    exit_code = 2
