@@ -1,0 +1,143 @@
+"""Boundary extraction shared by every label foam (seed 002 §4.4, supplemental §3).
+
+A slice of a label foam is a grid of labels (one cell id per label square).
+The deposition paths are the boundaries between squares of different labels:
+
+1. every grid edge between two different labels becomes a directed edge with
+   the smaller label on its left, so that along a boundary between two cells
+   all edges point the same way;
+2. edges are chained through vertices where exactly two edges meet; chains
+   end at junctions (3 or 4 edges) and at the grid's border, and closed loops
+   are cut once (list ranking by pointer jumping, all in numpy);
+3. each chain keeps only the vertices where its ``piece`` changes: the caller
+   gives a piece code per edge, constant along a straight piece of the true
+   boundary (for the cone foam, the facet pair of Proposition 1 that generates
+   the bisector facet), so the jagged staircase becomes its straight pieces,
+   each vertex within one label square of the true boundary.
+
+The result is a flat array of lattice vertices (column, row) with a polyline
+id each: vectorized to the end, so a 1000 x 1000 slice takes milliseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class Edges:
+    """Directed boundary edges of a label grid (H rows, W columns)."""
+
+    tail: np.ndarray      # vertex ids, vertex (row, col) -> row * (W + 1) + col
+    head: np.ndarray
+    left: np.ndarray      # label on the left (the smaller one)
+    right: np.ndarray
+    width: int            # W + 1, for converting vertex ids
+
+    def midpoints(self) -> np.ndarray:
+        """Edge midpoints in lattice units (col, row): label square (i, j) spans [j, j+1] x [i, i+1]."""
+        w = self.width
+        t = np.stack([self.tail % w, self.tail // w], axis=1)
+        h = np.stack([self.head % w, self.head // w], axis=1)
+        return 0.5 * (t + h)
+
+
+def boundary_edges(labels: np.ndarray) -> Edges:
+    """All grid edges between squares of different labels, oriented smaller label on the left."""
+    lab = np.asarray(labels)
+    rows, cols = lab.shape
+    w = cols + 1
+    # Vertical edges between (i, j) and (i, j+1), on column line j + 1.
+    vi, vj = np.nonzero(lab[:, :-1] != lab[:, 1:])
+    a, b = lab[vi, vj], lab[vi, vj + 1]
+    up = a < b
+    lo_v = vi * w + vj + 1
+    hi_v = lo_v + w
+    v_tail = np.where(up, lo_v, hi_v)
+    v_head = np.where(up, hi_v, lo_v)
+    v_left, v_right = np.minimum(a, b), np.maximum(a, b)
+    # Horizontal edges between (i, j) and (i+1, j), on row line i + 1.
+    hi_, hj = np.nonzero(lab[:-1, :] != lab[1:, :])
+    bot, top = lab[hi_, hj], lab[hi_ + 1, hj]
+    east = top < bot
+    west_v = (hi_ + 1) * w + hj
+    east_v = west_v + 1
+    h_tail = np.where(east, west_v, east_v)
+    h_head = np.where(east, east_v, west_v)
+    h_left, h_right = np.minimum(top, bot), np.maximum(top, bot)
+    return Edges(tail=np.concatenate([v_tail, h_tail]), head=np.concatenate([v_head, h_head]),
+                 left=np.concatenate([v_left, h_left]), right=np.concatenate([v_right, h_right]), width=w)
+
+
+def _rank(prev: np.ndarray):
+    """Pointer jumping: (first edge of chain, position in chain, unfinished mask) for each edge."""
+    n = len(prev)
+    jump = prev.copy()
+    dist = (prev >= 0).astype(np.int64)
+    first = np.where(prev >= 0, prev, np.arange(n))
+    active = np.flatnonzero(jump >= 0)
+    for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))) + 1)):
+        if active.size == 0:
+            break
+        j = jump[active]
+        dist[active] += dist[j]
+        first[active] = first[j]
+        jump[active] = jump[j]
+        active = active[jump[active] >= 0]
+    unfinished = np.zeros(n, dtype=bool)
+    unfinished[active] = True
+    return first, dist, unfinished
+
+
+def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None):
+    """Chain edges into polylines; returns (vertex ids (M,), polyline ids (M,)) in path order."""
+    n = len(edges.tail)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    deg = np.bincount(edges.tail, minlength=nvertices) + np.bincount(edges.head, minlength=nvertices)
+    in_edge = np.full(nvertices, -1, dtype=np.int64)
+    in_edge[edges.head] = np.arange(n)
+    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
+    first, rank, loop = _rank(prev)
+    if loop.any():
+        # Closed loops: cut each at its smallest edge id, then rank again.
+        cyc = np.flatnonzero(loop)
+        mn = np.arange(n)
+        jump = prev.copy()
+        for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
+            mn[cyc] = np.minimum(mn[cyc], mn[jump[cyc]])
+            jump[cyc] = jump[jump[cyc]]
+        cut = np.unique(mn[cyc])
+        prev = prev.copy()
+        prev[cut] = -1
+        first, rank, _ = _rank(prev)
+    order = np.lexsort((rank, first))
+    chain_of = first[order]
+    starts = np.r_[True, chain_of[1:] != chain_of[:-1]]
+    ends = np.r_[starts[1:], True]
+    if piece is None:
+        # Without pieces, drop only the vertices between collinear edges.
+        piece = edges.head - edges.tail
+    p = piece[order]
+    keep_head = ends | np.r_[p[1:] != p[:-1], True]
+    pos_first = np.flatnonzero(starts)
+    pos_head = np.flatnonzero(keep_head)
+    key = np.concatenate([2 * pos_first, 2 * pos_head + 1])
+    verts = np.concatenate([edges.tail[order[pos_first]], edges.head[order[pos_head]]])
+    ids = np.concatenate([np.cumsum(starts)[pos_first] - 1, np.cumsum(starts)[pos_head] - 1])
+    srt = np.argsort(key, kind="stable")
+    return verts[srt], ids[srt]
+
+
+def extract(labels: np.ndarray, piece_of: Callable[[Edges], np.ndarray] | None = None):
+    """Polylines of the label boundaries: (points (M, 2) as lattice (col, row), polyline ids (M,))."""
+    lab = np.asarray(labels)
+    edges = boundary_edges(lab)
+    piece = piece_of(edges) if (piece_of is not None and len(edges.tail)) else None
+    verts, ids = chain(edges, (lab.shape[0] + 1) * (lab.shape[1] + 1), piece)
+    w = lab.shape[1] + 1
+    pts = np.stack([verts % w, verts // w], axis=1).astype(np.float64)
+    return pts, ids

@@ -1,0 +1,415 @@
+"""The cone-Voronoi foam: graded polyhedral Voronoi diagrams, sliced on OpenCL.
+
+Seed 002 §4 and supplemental §1-3.  Parameters are constants or fields
+(§4.3): ``density`` (site subdivision, §4.3.1), ``mu`` (§4.3.3), ``sigma``
+with ``zeta`` (§4.3.4), and ``theta`` with ``mu`` in tandem at a constant
+apex height (supplemental §2, eq. 8).  Angles are given in degrees.
+
+Per slice: the sites that can matter (a window of coarse cells from the
+search bound lambda_max^big of supplemental §3.2-3.3) are generated with
+their own cones; the labels grid is computed block by block in
+``kernels/cone.cl`` (per tile, a conservative candidate list; per label, the
+exact nearest site with the tie-break of eq. 4); boundaries are extracted and
+straightened along the facet pairs of Proposition 1 (``slicer.boundaries``)
+and clipped to the region with shapely.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import shapely
+
+from . import boundaries, runtime, sites
+from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
+from .errors import UserError
+from .fabricability import check_polytopes
+
+TILE = 16
+MAXC = 48
+LABEL_UNITS = 1024
+MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
+
+FIELD_NAMES = ("theta", "mu", "sigma", "zeta", "density")
+
+
+@dataclass(frozen=True)
+class ConeSettings:
+    """Constant parameters of the cone foam (angles in degrees, lengths in mm)."""
+
+    k: int = 8
+    theta: float = 45.0
+    mu: float = 0.6
+    sigma: float = 1.0
+    zeta: float = 0.0
+    density: float = 0.0
+    theta_star: float = 45.0
+    cell: float = 2.0
+    levels: int = 3
+    seed: int = 0
+    label: float = 0.05
+
+    def validate(self) -> None:
+        def bad(name, why):
+            raise UserError(f"cone foam: {name} = {getattr(self, name)} {why}")
+        if not (isinstance(self.k, int) and 3 <= self.k <= 32):
+            bad("k", "is out of range (an integer 3..32; the paper uses 8)")
+        if not 0.0 < self.theta_star < 90.0:
+            bad("theta_star", "is out of range (degrees, 0 < theta* < 90; 30..60 suits FFF)")
+        if not self.theta_star <= self.theta < 90.0:
+            bad("theta", f"is out of range (degrees, theta* = {self.theta_star} <= theta < 90)")
+        if not 0.0 < self.mu < 1.0:
+            bad("mu", "is out of range (0 < mu < 1)")
+        if not 0.0 < self.sigma <= 1.0:
+            bad("sigma", "is out of range (0 < sigma <= 1)")
+        if not math.isfinite(self.zeta):
+            bad("zeta", "is not a number (degrees)")
+        if not 0.0 <= self.density <= 1.0:
+            bad("density", "is out of range (0 = one site per cell .. 1 = finest level)")
+        if not 0.0 < self.cell <= 1000.0:
+            bad("cell", "is out of range (mm, > 0)")
+        if not (isinstance(self.levels, int) and 0 <= self.levels <= 4):
+            bad("levels", "is out of range (an integer 0..4)")
+        if not 0.0 < self.label <= self.cell / 4:
+            bad("label", f"is out of range (mm, > 0 and <= cell / 4 = {self.cell / 4:g})")
+
+
+@dataclass
+class SliceSites:
+    """The sites of one slice as the kernel reads them."""
+
+    sites: sites.Sites
+    gauges: np.ndarray          # (N, NF, 3) float64, per mm
+    fixed: np.ndarray           # (N, 4) int32 positions in label/1024 units
+    lam: float
+    reach_xy: float
+    reach_down: float
+
+
+class ConeFoam:
+    """Foam interface (``slicer.foam``) for the cone-Voronoi foam of seed 002."""
+
+    name = "cone"
+
+    def __init__(self, settings: ConeSettings | None = None, fields: dict | None = None):
+        self.settings = settings or ConeSettings()
+        self.settings.validate()
+        self.fields = dict(fields or {})
+        unknown = set(self.fields) - set(FIELD_NAMES)
+        if unknown:
+            raise UserError(f"cone foam: unknown field(s) {', '.join(sorted(unknown))} "
+                            f"(the cone foam reads {', '.join(FIELD_NAMES)})")
+        self._checked_box = None
+
+    # ---- parameters per site -------------------------------------------------
+
+    def _value(self, name, pts):
+        f = self.fields.get(name)
+        base = getattr(self.settings, name)
+        if f is None:
+            return np.full(len(pts), float(base))
+        return np.asarray(f(pts), dtype=np.float64)
+
+    def _ranges(self, box):
+        """(lo, hi) of each parameter over the box (x0, y0, z0, x1, y1, z1)."""
+        out = {}
+        for name in FIELD_NAMES:
+            f = self.fields.get(name)
+            v = float(getattr(self.settings, name))
+            out[name] = tuple(float(x) for x in f.bounds(box)) if f is not None else (v, v)
+        return out
+
+    def _tandem_apex(self):
+        """Apex height kept by the theta-mu tandem: the cone of the constant theta and mu (supplemental §2)."""
+        return float(apex_of(np.radians(self.settings.theta), self.settings.mu))
+
+    def site_params(self, pts: np.ndarray):
+        """theta, mu, sigma, zeta (radians) at the sites."""
+        theta = self._value("theta", pts)
+        sigma = self._value("sigma", pts)
+        zeta = np.radians(self._value("zeta", pts))
+        if "theta" in self.fields:
+            mu = mu_of(np.radians(theta), self._tandem_apex())
+        else:
+            mu = self._value("mu", pts)
+        return np.radians(theta), mu, sigma, zeta
+
+    # ---- fabricability -----------------------------------------------------
+
+    def check(self, box) -> None:
+        """Refuse parameters or fields that leave the fabricable family (§4.3, supplemental §1.3, §2).
+
+        Ranges of every field over ``box`` are checked against the ranges of
+        the parameters, against the families the paper allows to vary
+        together, and numerically: every pair of cones at the corners of the
+        ranges is run through the bisector checks of ``slicer.fabricability``.
+        """
+        s = self.settings
+        r = self._ranges(box)
+        for name, (lo, hi) in r.items():
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise UserError(f"cone foam: field '{name}' has non-finite values in the box")
+        tmp = {"theta": (s.theta_star, 89.999), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
+               "density": (0.0, 1.0)}
+        for name, (lo_ok, hi_ok) in tmp.items():
+            lo, hi = r[name]
+            if name in self.fields and (lo < lo_ok - 1e-12 or hi > hi_ok + 1e-12):
+                raise UserError(f"cone foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
+                                f"outside the fabricable range {lo_ok:g}..{hi_ok:g}")
+        varies = {n for n, (lo, hi) in r.items() if hi - lo > 1e-12 and n != "density"}
+        if "theta" in varies and "mu" in self.fields:
+            raise UserError("cone foam: theta and mu both given as fields; they vary only in tandem "
+                            "(supplemental §2): give theta as a field, and mu as the constant mu at the constant theta")
+        if "mu" in varies and varies & {"sigma", "zeta"}:
+            raise UserError("cone foam: mu varies together with sigma/zeta, which leaves the fabricable family "
+                            "(§4.3.3-4.3.5): vary mu alone, sigma with zeta, or theta (with mu in tandem) with sigma/zeta")
+        thetas = sorted({r["theta"][0], r["theta"][1]})
+        apex = self._tandem_apex() if "theta" in self.fields else None
+        mus = [s.mu] if apex is not None else sorted({r["mu"][0], r["mu"][1]})
+        sigmas = sorted({r["sigma"][0], r["sigma"][1]})
+        zetas = sorted({r["zeta"][0], 0.5 * (r["zeta"][0] + r["zeta"][1]), r["zeta"][1]})
+        cones = []
+        for th in thetas:
+            for m in mus:
+                mu = float(mu_of(np.radians(th), apex)) if apex is not None else m
+                for sg in sigmas:
+                    for zt in zetas:
+                        cones.append((s.k, round(th, 9), round(mu, 9), round(sg, 9), round(zt, 9)))
+        for i, a in enumerate(cones):
+            for b in cones[i:]:
+                problems = _pair_violations(a, b, round(s.theta_star, 9))
+                if problems:
+                    raise UserError(f"cone foam: not fabricable: cones {_fmt(a)} and {_fmt(b)}: {problems[0]}")
+        self._checked_box = tuple(box)
+
+    # ---- sites and labels --------------------------------------------------
+
+    def _bounds(self, box):
+        r = self._ranges(box)
+        s = self.settings
+        th_lo = np.radians(r["theta"][0])
+        if "theta" in self.fields:
+            apex_hi = self._tandem_apex()
+            mus = np.array([float(mu_of(th_lo, apex_hi)), float(mu_of(np.radians(r["theta"][1]), apex_hi))])
+            ths = np.array([th_lo, np.radians(r["theta"][1])])
+        else:
+            mus = np.array(r["mu"])
+            ths = np.array([th_lo, th_lo])
+        lam = lambda_max(s.cell, ths[:, None], mus[None, :], r["sigma"][0])
+        apex = float(np.max(apex_of(ths[:, None], mus[None, :])))
+        radius = (1.0 / np.tan(th_lo)) / np.cos(np.pi / s.k)
+        return lam, lam * radius, lam * apex
+
+    def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
+        """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
+        s = self.settings
+        box = (x0, y0, z, x1, y1, z)
+        if self._checked_box is None:
+            self.check(box)
+        lam, reach_xy, reach_down = self._bounds((x0 - 10 * s.cell, y0 - 10 * s.cell, z - 10 * s.cell,
+                                                  x1 + 10 * s.cell, y1 + 10 * s.cell, z + 10 * s.cell))
+        lo = np.floor(np.array([x0 - reach_xy, y0 - reach_xy, z - reach_down]) / s.cell).astype(np.int64)
+        hi = np.floor(np.array([x1 + reach_xy, y1 + reach_xy, z + lam]) / s.cell).astype(np.int64)
+        grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
+        dens = self.fields.get("density")
+        if dens is None and s.density > 0:
+            dens = _Const(s.density)
+        st = sites.generate(grid, lo, hi, dens)
+        theta, mu, sigma, zeta = self.site_params(st.pos)
+        g, _ = cone_gauges(s.k, theta, mu, sigma, zeta)
+        unit = s.label / LABEL_UNITS
+        fixed = np.zeros((len(st), 4), dtype=np.int64)
+        fixed[:, :3] = np.rint(st.pos / unit)
+        if np.abs(fixed).max(initial=0) > 2**30:
+            raise UserError(f"cone foam: coordinates too far from the origin for label {s.label} mm "
+                            "(keep the part within +/- 1000 label-widths x 1024 of 0, or use a coarser --label)")
+        return SliceSites(sites=st, gauges=g, fixed=fixed.astype(np.int32), lam=lam,
+                          reach_xy=reach_xy, reach_down=reach_down)
+
+    def grid_window(self, x0, y0, x1, y1):
+        """Global label indices (gi0, gj0) and size (nx, ny) covering the rectangle."""
+        h = self.settings.label
+        gi0, gj0 = math.floor(x0 / h), math.floor(y0 / h)
+        nx, ny = math.ceil(x1 / h) - gi0, math.ceil(y1 / h) - gj0
+        if nx <= 0 or ny <= 0:
+            raise UserError(f"cone foam: empty box {x0:g},{y0:g},{x1:g},{y1:g} (give x0 < x1 and y0 < y1)")
+        if nx * ny > MAX_LABELS:
+            raise UserError(f"cone foam: {nx} x {ny} labels at label {h} mm would not fit in memory "
+                            f"(at most {MAX_LABELS:,}): use a larger --label or a smaller box")
+        return gi0, gj0, nx, ny
+
+    def labels(self, z: float, gi0: int, gj0: int, nx: int, ny: int, block: int = 256,
+               order: str = "rows", brute: bool = False, sl: SliceSites | None = None):
+        """Site indices (ny, nx) int32 of the labels grid, and the slice's sites.
+
+        ``block`` (a multiple of the tile size) and ``order`` ("rows",
+        "reverse", or "shuffle") change only how the work is cut, never the
+        result.  ``brute`` scans every site of the table for every label.
+        """
+        s = self.settings
+        h = s.label
+        if sl is None:
+            sl = self.slice_sites(z, gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
+        rt = runtime.get()
+        nf = s.k + 1
+        prg = rt.program("cone", {"NF": nf, "TILE": TILE, "MAXC": MAXC})
+        import pyopencl as cl
+
+        st = sl.sites
+        unit = h / LABEL_UNITS
+        gauge = np.zeros((len(st), nf, 4), dtype=np.float32)
+        gauge[:, :, :3] = sl.gauges * unit
+        pos_b = rt.buffer(sl.fixed)
+        g_b = rt.buffer(gauge)
+        cs_b = rt.buffer(st.cell_start.astype(np.int32))
+        cz = int(np.rint(z / unit))
+        out = np.empty((ny, nx), dtype=np.int32)
+        if brute:
+            lab_b = rt.empty(nx * ny * 4)
+            prg.cone_brute(rt.queue, (_round(nx, TILE), _round(ny, TILE)), (TILE, TILE),
+                           np.int32(gi0), np.int32(gj0), np.int32(nx), np.int32(ny), np.int32(cz),
+                           pos_b, g_b, np.int32(len(st)), lab_b)
+            cl.enqueue_copy(rt.queue, out, lab_b)
+            return out, sl
+        block = max(TILE, (int(block) // TILE) * TILE)
+        ncx, ncy, _ = (int(v) for v in st.shape)
+        iz0 = int(math.floor((z - sl.reach_down) / s.cell)) - int(st.lo[2])
+        iz1 = int(math.floor((z + sl.lam) / s.cell)) - int(st.lo[2])
+        iz0, iz1 = max(iz0, 0), min(iz1, int(st.shape[2]) - 1)
+        blocks = [(bx, by) for by in range(0, ny, block) for bx in range(0, nx, block)]
+        if order == "reverse":
+            blocks.reverse()
+        elif order == "shuffle":
+            rng = np.random.default_rng(len(blocks))
+            blocks = [blocks[i] for i in rng.permutation(len(blocks))]
+        for bx, by in blocks:
+            bw, bh = min(block, nx - bx), min(block, ny - by)
+            tx, ty = -(-bw // TILE), -(-bh // TILE)
+            ntiles = tx * ty
+            # Per tile: coarse cells whose sites can be nearest (supplemental §3.2-3.3).
+            ti = np.arange(tx)
+            tj = np.arange(ty)
+            xa = (gi0 + bx + ti * TILE + 0.5) * h - sl.reach_xy
+            xb = (gi0 + bx + np.minimum(ti * TILE + TILE, bw) - 0.5) * h + sl.reach_xy
+            ya = (gj0 + by + tj * TILE + 0.5) * h - sl.reach_xy
+            yb = (gj0 + by + np.minimum(tj * TILE + TILE, bh) - 0.5) * h + sl.reach_xy
+            rx0 = np.clip(np.floor(xa / s.cell).astype(np.int64) - st.lo[0], 0, ncx - 1)
+            rx1 = np.clip(np.floor(xb / s.cell).astype(np.int64) - st.lo[0], 0, ncx - 1)
+            ry0 = np.clip(np.floor(ya / s.cell).astype(np.int64) - st.lo[1], 0, ncy - 1)
+            ry1 = np.clip(np.floor(yb / s.cell).astype(np.int64) - st.lo[1], 0, ncy - 1)
+            rng4 = np.zeros((ty, tx, 4), dtype=np.int32)
+            rng4[..., 0], rng4[..., 1] = rx0[None, :], rx1[None, :]
+            rng4[..., 2], rng4[..., 3] = ry0[:, None], ry1[:, None]
+            range_b = rt.buffer(rng4.reshape(-1, 4))
+            cand_b = rt.empty(ntiles * MAXC * 4)
+            candn_b = rt.empty(ntiles * 4)
+            common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh), np.int32(tx))
+            prg.cone_candidates(rt.queue, (_round(ntiles, 64),), None, *common, np.int32(ntiles), np.int32(cz),
+                                pos_b, g_b, cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1),
+                                range_b, cand_b, candn_b)
+            lab_b = rt.empty(bw * bh * 4)
+            prg.cone_labels(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common, np.int32(cz),
+                            pos_b, g_b, cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1),
+                            range_b, cand_b, candn_b, lab_b)
+            tmp = np.empty((bh, bw), dtype=np.int32)
+            cl.enqueue_copy(rt.queue, tmp, lab_b)
+            out[by:by + bh, bx:bx + bw] = tmp
+        return out, sl
+
+    # ---- paths -------------------------------------------------------------
+
+    def facet_pieces(self, z: float, gi0: int, gj0: int, sl: SliceSites):
+        """piece_of(edges) for boundaries.extract: the generating facet pair (Proposition 1)."""
+        h = self.settings.label
+        nf = self.settings.k + 1
+
+        def piece_of(edges):
+            mid = edges.midpoints()
+            pts = np.empty((len(mid), 3))
+            pts[:, 0] = (gi0 + mid[:, 0]) * h
+            pts[:, 1] = (gj0 + mid[:, 1]) * h
+            pts[:, 2] = z
+            fa = _argmax_facet(sl.gauges[edges.left], pts - sl.sites.pos[edges.left])
+            fb = _argmax_facet(sl.gauges[edges.right], pts - sl.sites.pos[edges.right])
+            return fa * nf + fb
+        return piece_of
+
+    def slice_paths(self, z: float, box, block: int = 256):
+        """Unclipped boundary polylines of the labels grid over box (x0, y0, x1, y1).
+
+        Returns (points (M, 2) mm, polyline ids (M,), labels, window).
+        """
+        gi0, gj0, nx, ny = self.grid_window(*box)
+        lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block)
+        pts, ids = boundaries.extract(lab, self.facet_pieces(z, gi0, gj0, sl))
+        h = self.settings.label
+        pts[:, 0] = (pts[:, 0] + gi0) * h
+        pts[:, 1] = (pts[:, 1] + gj0) * h
+        return pts, ids, lab, (gi0, gj0, nx, ny)
+
+    def paths(self, z: float, region) -> list[np.ndarray]:
+        """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface)."""
+        if region is None or region.is_empty:
+            raise UserError("cone foam: the region to fill is empty")
+        x0, y0, x1, y1 = region.bounds
+        pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1))
+        return clip_polylines(pts, ids, region)
+
+    def describe(self) -> dict:
+        s = self.settings
+        out = {"foam": self.name, "k": s.k, "theta": s.theta, "mu": s.mu, "sigma": s.sigma, "zeta": s.zeta,
+               "density": s.density, "theta_star": s.theta_star, "cell": s.cell, "levels": s.levels,
+               "seed": s.seed, "label": s.label}
+        for name, f in sorted(self.fields.items()):
+            out[f"field {name}"] = f.describe() if hasattr(f, "describe") else repr(f)
+        return out
+
+
+class _Const:
+    def __init__(self, v):
+        self.v = float(v)
+
+    def __call__(self, p):
+        return np.full(len(p), self.v)
+
+
+def _fmt(c):
+    k, th, mu, sg, zt = c
+    return f"(theta={th:g}, mu={mu:.3g}, sigma={sg:g}, zeta={zt:g})"
+
+
+@lru_cache(maxsize=4096)
+def _pair_violations(a, b, theta_star):
+    pa = ConeParams(a[0], np.radians(a[1]), a[2], a[3], np.radians(a[4])).polytope()
+    pb = ConeParams(b[0], np.radians(b[1]), b[2], b[3], np.radians(b[4])).polytope()
+    return [str(v) for v in check_polytopes(pa, pb, np.radians(theta_star) - 1e-9)]
+
+
+def _argmax_facet(g, d):
+    return np.argmax(np.einsum("nfc,nc->nf", g, d), axis=1)
+
+
+def _round(n, m):
+    return -(-int(n) // m) * m
+
+
+def clip_polylines(pts: np.ndarray, ids: np.ndarray, region) -> list[np.ndarray]:
+    """Polylines given as flat points with ids, clipped to a shapely region, as (N, 2) arrays."""
+    if len(pts) == 0:
+        return []
+    lines = shapely.linestrings(pts, indices=ids)
+    shapely.prepare(region)
+    inside = shapely.contains_properly(region, lines)
+    kept = list(lines[inside])
+    rest = lines[~inside]
+    if len(rest):
+        cut = shapely.intersection(rest, region)
+        kept.extend(g for g in shapely.get_parts(cut) if g.geom_type == "LineString" and not g.is_empty)
+    if not kept:
+        return []
+    coords, idx = shapely.get_coordinates(np.array(kept, dtype=object), return_index=True)
+    split = np.flatnonzero(np.diff(idx)) + 1
+    return [c for c in np.split(coords, split) if len(c) >= 2]

@@ -1,0 +1,153 @@
+"""The OpenCL runtime: one device per process, each program built once.
+
+The device is PoCL's CPU device by default (from the pocl-binary-distribution
+wheel, so no system OpenCL is needed).  ``FOAMSLICER_DEVICE`` or the CLI's
+``--device`` pick another: ``cpu``, ``gpu``, an index ``P:D`` into
+platforms and their devices, or a substring of the device's name.  Kernel
+sources live in the top-level ``kernels`` package and are concatenated with
+the helpers they ``#include``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from importlib import resources
+
+import numpy as np
+
+from .errors import UserError
+
+_INSTALL_HINT = "install an OpenCL driver: pip install pocl-binary-distribution (CPU) or your GPU vendor's OpenCL ICD"
+
+
+@dataclass
+class Runtime:
+    ctx: object
+    queue: object
+    device: object
+    _programs: dict
+
+    @property
+    def name(self) -> str:
+        return f"{self.device.platform.name.strip()} / {self.device.name.strip()}"
+
+    def program(self, source: str, defines: dict | None = None):
+        """The built program of kernels/<source>.cl with -D defines, cached for the process."""
+        import pyopencl as cl
+
+        defs = tuple(sorted((defines or {}).items()))
+        key = (source, defs)
+        prg = self._programs.get(key)
+        if prg is None:
+            text = load_source(source)
+            opts = [f"-D{k}={v}" for k, v in defs]
+            try:
+                prg = cl.Program(self.ctx, text).build(options=opts)
+            except cl.RuntimeError as exc:      # a build failure is a bug, not a user error
+                raise RuntimeError(f"OpenCL build of {source}.cl failed on {self.name}: {exc}") from exc
+            self._programs[key] = prg
+        return prg
+
+    def buffer(self, array: np.ndarray, write: bool = False):
+        import pyopencl as cl
+
+        mf = cl.mem_flags
+        flags = (mf.READ_WRITE if write else mf.READ_ONLY) | mf.COPY_HOST_PTR
+        arr = np.ascontiguousarray(array)
+        if arr.nbytes == 0:
+            arr = np.zeros(1, dtype=arr.dtype)
+        return cl.Buffer(self.ctx, flags, hostbuf=arr)
+
+    def empty(self, nbytes: int):
+        import pyopencl as cl
+
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+
+def load_source(name: str) -> str:
+    """kernels/<name>.cl with its local #include "x.cl" lines inlined (each once)."""
+    seen: set[str] = set()
+
+    def read(n):
+        if n in seen:
+            return ""
+        seen.add(n)
+        text = resources.files("kernels").joinpath(n).read_text()
+        return re.sub(r'^#include "([\w.]+)"\s*$', lambda m: read(m.group(1)), text, flags=re.M)
+
+    return read(f"{name}.cl")
+
+
+_RUNTIME: Runtime | None = None
+_REQUESTED: str | None = None
+
+
+def select_device(spec: str | None) -> None:
+    """Choose the device for this process (before the first kernel runs)."""
+    global _REQUESTED, _RUNTIME
+    if spec != _REQUESTED:
+        _REQUESTED = spec
+        _RUNTIME = None
+
+
+def _pick(spec: str):
+    import pyopencl as cl
+
+    try:
+        platforms = cl.get_platforms()
+    except (cl.LogicError, cl.RuntimeError):
+        platforms = []
+    pairs = [(p, d) for p in platforms for d in p.get_devices()]
+    if not pairs:
+        raise UserError(f"no OpenCL platform found: {_INSTALL_HINT}")
+    spec_l = spec.lower()
+    if spec_l in ("", "cpu", "gpu", "default"):
+        want = cl.device_type.GPU if spec_l == "gpu" else cl.device_type.CPU
+        for p, d in pairs:
+            if d.type & want and (spec_l == "gpu" or "portable" in p.name.lower()):
+                return d
+        for p, d in pairs:
+            if d.type & want:
+                return d
+        if spec_l in ("", "default"):
+            return pairs[0][1]
+        raise UserError(f"no OpenCL {spec_l.upper()} device (have: "
+                        f"{', '.join(d.name.strip() for _, d in pairs)}); use --device with one of those")
+    m = re.fullmatch(r"(\d+):(\d+)", spec)
+    if m:
+        pi, di = int(m.group(1)), int(m.group(2))
+        if pi < len(platforms) and di < len(platforms[pi].get_devices()):
+            return platforms[pi].get_devices()[di]
+        raise UserError(f"--device {spec}: no such platform:device (run 'foamslicer devices' to list them)")
+    for _, d in pairs:
+        if spec_l in d.name.lower():
+            return d
+    raise UserError(f"--device {spec}: no OpenCL device matches (run 'foamslicer devices' to list them)")
+
+
+def get() -> Runtime:
+    """The process's runtime, created on first use."""
+    global _RUNTIME
+    if _RUNTIME is None:
+        try:
+            import pyopencl as cl
+        except ImportError as exc:
+            raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
+        spec = _REQUESTED if _REQUESTED is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
+        dev = _pick(spec)
+        ctx = cl.Context([dev])
+        _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
+    return _RUNTIME
+
+
+def list_devices() -> list[str]:
+    import pyopencl as cl
+
+    try:
+        platforms = cl.get_platforms()
+    except (cl.LogicError, cl.RuntimeError):
+        return []
+    return [f"{pi}:{di}  {p.name.strip()} / {d.name.strip()} ({cl.device_type.to_string(d.type)}, "
+            f"{d.max_compute_units} units)" for pi, p in enumerate(platforms) for di, d in enumerate(p.get_devices())]
