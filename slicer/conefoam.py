@@ -28,8 +28,10 @@ from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
 from .errors import UserError
 from .fabricability import check_polytopes
 
-TILE = 16
-MAXC = 48
+TILE = 16                        # labels per tile side
+SUPER = 4                        # tiles per super tile side
+MAXC = 48                        # candidates kept per tile
+MAXS = 160                       # candidates kept per super tile
 LABEL_UNITS = 1024
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
 
@@ -255,7 +257,7 @@ class ConeFoam:
             sl = self.slice_sites(z, gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
         rt = runtime.get()
         nf = s.k + 1
-        prg = rt.program("cone", {"NF": nf, "TILE": TILE, "MAXC": MAXC})
+        defs = {"NF": nf, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
         import pyopencl as cl
 
         st = sl.sites
@@ -269,7 +271,7 @@ class ConeFoam:
         out = np.empty((ny, nx), dtype=np.int32)
         if brute:
             lab_b = rt.empty(nx * ny * 4)
-            prg.cone_brute(rt.queue, (_round(nx, TILE), _round(ny, TILE)), (TILE, TILE),
+            rt.kernel("cone", "cone_brute", defs)(rt.queue, (_round(nx, TILE), _round(ny, TILE)), (TILE, TILE),
                            np.int32(gi0), np.int32(gj0), np.int32(nx), np.int32(ny), np.int32(cz),
                            pos_b, g_b, np.int32(len(st)), lab_b)
             cl.enqueue_copy(rt.queue, out, lab_b)
@@ -289,35 +291,49 @@ class ConeFoam:
             bw, bh = min(block, nx - bx), min(block, ny - by)
             tx, ty = -(-bw // TILE), -(-bh // TILE)
             ntiles = tx * ty
-            # Per tile: coarse cells whose sites can be nearest (supplemental §3.2-3.3).
-            ti = np.arange(tx)
-            tj = np.arange(ty)
-            xa = (gi0 + bx + ti * TILE + 0.5) * h - sl.reach_xy
-            xb = (gi0 + bx + np.minimum(ti * TILE + TILE, bw) - 0.5) * h + sl.reach_xy
-            ya = (gj0 + by + tj * TILE + 0.5) * h - sl.reach_xy
-            yb = (gj0 + by + np.minimum(tj * TILE + TILE, bh) - 0.5) * h + sl.reach_xy
-            rx0 = np.clip(np.floor(xa / s.cell).astype(np.int64) - st.lo[0], 0, ncx - 1)
-            rx1 = np.clip(np.floor(xb / s.cell).astype(np.int64) - st.lo[0], 0, ncx - 1)
-            ry0 = np.clip(np.floor(ya / s.cell).astype(np.int64) - st.lo[1], 0, ncy - 1)
-            ry1 = np.clip(np.floor(yb / s.cell).astype(np.int64) - st.lo[1], 0, ncy - 1)
-            rng4 = np.zeros((ty, tx, 4), dtype=np.int32)
-            rng4[..., 0], rng4[..., 1] = rx0[None, :], rx1[None, :]
-            rng4[..., 2], rng4[..., 3] = ry0[:, None], ry1[:, None]
-            range_b = rt.buffer(rng4.reshape(-1, 4))
+            # Per tile and per super tile: the coarse cells whose sites can be nearest (supplemental §3.2-3.3).
+            range_b = rt.buffer(self._windows(sl, gi0 + bx, gj0 + by, bw, bh, TILE))
+            srange = self._windows(sl, gi0 + bx, gj0 + by, bw, bh, TILE * SUPER)
+            nst = len(srange)
+            scand_b = rt.empty(nst * MAXS * 4)
+            scandn_b = rt.empty(nst * 4)
             cand_b = rt.empty(ntiles * MAXC * 4)
+            candlo_b = rt.empty(ntiles * MAXC * 4)
             candn_b = rt.empty(ntiles * 4)
-            common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh), np.int32(tx))
-            prg.cone_candidates(rt.queue, (_round(ntiles, 64),), None, *common, np.int32(ntiles), np.int32(cz),
-                                pos_b, g_b, cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1),
-                                range_b, cand_b, candn_b)
+            common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh))
+            cells = (cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1))
+            rt.kernel("cone", "cone_super", defs)(
+                rt.queue, (_round(nst, 8),), None, *common, np.int32(-(-tx // SUPER)), np.int32(nst), np.int32(cz),
+                pos_b, g_b, *cells, rt.buffer(srange), scand_b, scandn_b)
+            rt.kernel("cone", "cone_candidates", defs)(
+                rt.queue, (_round(ntiles, 64),), None, *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
+                pos_b, g_b, *cells, range_b, scand_b, scandn_b, cand_b, candlo_b, candn_b)
+            common = common + (np.int32(tx),)
             lab_b = rt.empty(bw * bh * 4)
-            prg.cone_labels(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common, np.int32(cz),
+            rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common, np.int32(cz),
                             pos_b, g_b, cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1),
-                            range_b, cand_b, candn_b, lab_b)
+                            range_b, cand_b, candlo_b, candn_b, lab_b)
             tmp = np.empty((bh, bw), dtype=np.int32)
             cl.enqueue_copy(rt.queue, tmp, lab_b)
             out[by:by + bh, bx:bx + bw] = tmp
         return out, sl
+
+    def _windows(self, sl: SliceSites, gi0: int, gj0: int, bw: int, bh: int, ext: int) -> np.ndarray:
+        """Local coarse-cell windows (ix0, ix1, iy0, iy1) of the ext x ext label tiles of a block."""
+        h, cell = self.settings.label, self.settings.cell
+        st = sl.sites
+        ncx, ncy = int(st.shape[0]), int(st.shape[1])
+        ti, tj = np.arange(-(-bw // ext)), np.arange(-(-bh // ext))
+        xa = (gi0 + ti * ext + 0.5) * h - sl.reach_xy
+        xb = (gi0 + np.minimum(ti * ext + ext, bw) - 0.5) * h + sl.reach_xy
+        ya = (gj0 + tj * ext + 0.5) * h - sl.reach_xy
+        yb = (gj0 + np.minimum(tj * ext + ext, bh) - 0.5) * h + sl.reach_xy
+        win = np.zeros((len(tj), len(ti), 4), dtype=np.int32)
+        win[..., 0] = np.clip(np.floor(xa / cell).astype(np.int64) - st.lo[0], 0, ncx - 1)[None, :]
+        win[..., 1] = np.clip(np.floor(xb / cell).astype(np.int64) - st.lo[0], 0, ncx - 1)[None, :]
+        win[..., 2] = np.clip(np.floor(ya / cell).astype(np.int64) - st.lo[1], 0, ncy - 1)[:, None]
+        win[..., 3] = np.clip(np.floor(yb / cell).astype(np.int64) - st.lo[1], 0, ncy - 1)[:, None]
+        return win.reshape(-1, 4)
 
     # ---- paths -------------------------------------------------------------
 

@@ -50,6 +50,16 @@ class Runtime:
             self._programs[key] = prg
         return prg
 
+    def kernel(self, source: str, name: str, defines: dict | None = None):
+        """A kernel object of kernels/<source>.cl, retrieved once per process and build options."""
+        import pyopencl as cl
+
+        key = (source, tuple(sorted((defines or {}).items())), name)
+        k = self._programs.get(key)
+        if k is None:
+            k = self._programs[key] = cl.Kernel(self.program(source, defines), name)
+        return k
+
     def buffer(self, array: np.ndarray, write: bool = False):
         import pyopencl as cl
 
