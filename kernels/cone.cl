@@ -198,3 +198,34 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
         consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
     labels[j * bw + i] = best_s;
 }
+
+/* Facet pair generating the bisector at each boundary edge (Proposition 1):
+ * for edge e between sites a = left[e] and b = right[e], at its midpoint
+ * (given in half-label units from the block origin), the facet of each site's
+ * cone that attains its distance.  code = fa * NF + fb. */
+__kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
+                          __global const float4 *gauge, __global const int2 *mid2,
+                          __global const int *left, __global const int *right,
+                          __global int *code, const int n)
+{
+    int e = get_global_id(0);
+    if (e >= n) return;
+    int2 m = mid2[e];
+    int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
+    int f2[2];
+    int sites2[2] = {left[e], right[e]};
+    for (int w = 0; w < 2; ++w) {
+        int s = sites2[w];
+        int4 p = pos[s];
+        float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
+        __global const float4 *g = gauge + s * NF;
+        float best = -INFINITY;
+        int arg = 0;
+        for (int f = 0; f < NF; ++f) {
+            float v = g[f].x * dx + g[f].y * dy + g[f].z * dz;
+            if (v > best) { best = v; arg = f; }
+        }
+        f2[w] = arg;
+    }
+    code[e] = f2[0] * NF + f2[1];
+}

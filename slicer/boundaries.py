@@ -37,12 +37,12 @@ class Edges:
     right: np.ndarray
     width: int            # W + 1, for converting vertex ids
 
-    def midpoints(self) -> np.ndarray:
-        """Edge midpoints in lattice units (col, row): label square (i, j) spans [j, j+1] x [i, i+1]."""
+    def midpoints2(self) -> np.ndarray:
+        """Edge midpoints (col, row) in half-lattice units (int32): square (i, j) spans [2j, 2j+2] x [2i, 2i+2]."""
         w = self.width
-        t = np.stack([self.tail % w, self.tail // w], axis=1)
-        h = np.stack([self.head % w, self.head // w], axis=1)
-        return 0.5 * (t + h)
+        col2 = self.tail % w + self.head % w
+        row2 = self.tail // w + self.head // w
+        return np.stack([col2, row2], axis=1).astype(np.int32)
 
 
 def boundary_edges(labels: np.ndarray) -> Edges:
@@ -110,26 +110,43 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None):
         for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
             mn[cyc] = np.minimum(mn[cyc], mn[jump[cyc]])
             jump[cyc] = jump[jump[cyc]]
-        cut = np.unique(mn[cyc])
-        prev = prev.copy()
-        prev[cut] = -1
-        first, rank, _ = _rank(prev)
-    order = np.lexsort((rank, first))
-    chain_of = first[order]
-    starts = np.r_[True, chain_of[1:] != chain_of[:-1]]
+        # Rank only the loop edges again, in their own compact numbering.
+        local = np.full(n, -1, dtype=np.int64)
+        local[cyc] = np.arange(len(cyc))
+        sub_prev = local[prev[cyc]]
+        sub_prev[mn[cyc] == cyc] = -1
+        sub_first, sub_rank, _ = _rank(sub_prev)
+        first[cyc] = cyc[sub_first]
+        rank[cyc] = sub_rank
+    # Order edges by chain, then by rank, with one scatter (no sort).
+    is_first = first == np.arange(n)
+    heads = np.flatnonzero(is_first)
+    length = np.bincount(first, minlength=n)[heads]
+    offset = np.zeros(n, dtype=np.int64)
+    offset[heads] = np.cumsum(length) - length
+    order = np.empty(n, dtype=np.int64)
+    order[offset[first] + rank] = np.arange(n)
+    starts = is_first[order]
     ends = np.r_[starts[1:], True]
     if piece is None:
         # Without pieces, drop only the vertices between collinear edges.
         piece = edges.head - edges.tail
     p = piece[order]
     keep_head = ends | np.r_[p[1:] != p[:-1], True]
-    pos_first = np.flatnonzero(starts)
-    pos_head = np.flatnonzero(keep_head)
-    key = np.concatenate([2 * pos_first, 2 * pos_head + 1])
-    verts = np.concatenate([edges.tail[order[pos_first]], edges.head[order[pos_head]]])
-    ids = np.concatenate([np.cumsum(starts)[pos_first] - 1, np.cumsum(starts)[pos_head] - 1])
-    srt = np.argsort(key, kind="stable")
-    return verts[srt], ids[srt]
+    # Each position emits its chain's first tail (if it starts a chain) and then its head (if kept).
+    count = starts.astype(np.int64) + keep_head
+    out_at = np.cumsum(count) - count
+    total = int(out_at[-1] + count[-1])
+    verts = np.empty(total, dtype=np.int64)
+    ids = np.empty(total, dtype=np.int64)
+    chain_no = np.cumsum(starts) - 1
+    sp = np.flatnonzero(starts)
+    verts[out_at[sp]] = edges.tail[order[sp]]
+    ids[out_at[sp]] = chain_no[sp]
+    kp = np.flatnonzero(keep_head)
+    verts[out_at[kp] + starts[kp]] = edges.head[order[kp]]
+    ids[out_at[kp] + starts[kp]] = chain_no[kp]
+    return verts, ids
 
 
 def extract(labels: np.ndarray, piece_of: Callable[[Edges], np.ndarray] | None = None):

@@ -89,6 +89,7 @@ class SliceSites:
     lam: float
     reach_xy: float
     reach_down: float
+    buffers: tuple | None = None
 
 
 class ConeFoam:
@@ -256,16 +257,12 @@ class ConeFoam:
         if sl is None:
             sl = self.slice_sites(z, gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
         rt = runtime.get()
-        nf = s.k + 1
-        defs = {"NF": nf, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
+        defs = self._defines()
         import pyopencl as cl
 
         st = sl.sites
         unit = h / LABEL_UNITS
-        gauge = np.zeros((len(st), nf, 4), dtype=np.float32)
-        gauge[:, :, :3] = sl.gauges * unit
-        pos_b = rt.buffer(sl.fixed)
-        g_b = rt.buffer(gauge)
+        pos_b, g_b = self._site_buffers(sl)
         cs_b = rt.buffer(st.cell_start.astype(np.int32))
         cz = int(np.rint(z / unit))
         out = np.empty((ny, nx), dtype=np.int32)
@@ -318,6 +315,18 @@ class ConeFoam:
             out[by:by + bh, bx:bx + bw] = tmp
         return out, sl
 
+    def _defines(self):
+        return {"NF": self.settings.k + 1, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
+
+    def _site_buffers(self, sl: SliceSites):
+        """Device buffers of the slice's fixed-point positions and float32 gauges (label/1024 units)."""
+        if sl.buffers is None:
+            rt = runtime.get()
+            gauge = np.zeros((len(sl.sites), self.settings.k + 1, 4), dtype=np.float32)
+            gauge[:, :, :3] = sl.gauges * (self.settings.label / LABEL_UNITS)
+            sl.buffers = (rt.buffer(sl.fixed), rt.buffer(gauge))
+        return sl.buffers
+
     def _windows(self, sl: SliceSites, gi0: int, gj0: int, bw: int, bh: int, ext: int) -> np.ndarray:
         """Local coarse-cell windows (ix0, ix1, iy0, iy1) of the ext x ext label tiles of a block."""
         h, cell = self.settings.label, self.settings.cell
@@ -338,19 +347,28 @@ class ConeFoam:
     # ---- paths -------------------------------------------------------------
 
     def facet_pieces(self, z: float, gi0: int, gj0: int, sl: SliceSites):
-        """piece_of(edges) for boundaries.extract: the generating facet pair (Proposition 1)."""
-        h = self.settings.label
-        nf = self.settings.k + 1
+        """piece_of(edges) for boundaries.extract: the facet pair generating the bisector (Proposition 1).
+
+        Computed in kernels/cone.cl from the same float32 gauges as the labels.
+        """
+        import pyopencl as cl
+
+        rt = runtime.get()
+        unit = self.settings.label / LABEL_UNITS
+        cz = int(np.rint(z / unit))
+        defs = self._defines()
+        pos_b, g_b = self._site_buffers(sl)
 
         def piece_of(edges):
-            mid = edges.midpoints()
-            pts = np.empty((len(mid), 3))
-            pts[:, 0] = (gi0 + mid[:, 0]) * h
-            pts[:, 1] = (gj0 + mid[:, 1]) * h
-            pts[:, 2] = z
-            fa = _argmax_facet(sl.gauges[edges.left], pts - sl.sites.pos[edges.left])
-            fb = _argmax_facet(sl.gauges[edges.right], pts - sl.sites.pos[edges.right])
-            return fa * nf + fb
+            n = len(edges.tail)
+            code = np.empty(n, dtype=np.int32)
+            code_b = rt.empty(n * 4)
+            rt.kernel("cone", "cone_pieces", defs)(
+                rt.queue, (_round(n, 64),), None, np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
+                rt.buffer(edges.midpoints2()), rt.buffer(edges.left.astype(np.int32)),
+                rt.buffer(edges.right.astype(np.int32)), code_b, np.int32(n))
+            cl.enqueue_copy(rt.queue, code, code_b)
+            return code
         return piece_of
 
     def slice_paths(self, z: float, box, block: int = 256):
@@ -402,10 +420,6 @@ def _pair_violations(a, b, theta_star):
     pa = ConeParams(a[0], np.radians(a[1]), a[2], a[3], np.radians(a[4])).polytope()
     pb = ConeParams(b[0], np.radians(b[1]), b[2], b[3], np.radians(b[4])).polytope()
     return [str(v) for v in check_polytopes(pa, pb, np.radians(theta_star) - 1e-9)]
-
-
-def _argmax_facet(g, d):
-    return np.argmax(np.einsum("nfc,nc->nf", g, d), axis=1)
 
 
 def _round(n, m):
