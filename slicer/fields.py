@@ -68,6 +68,10 @@ _KINDS_TEXT = "constant, linear, radial, image or voxels"
 # region where density is exactly 0 reports exactly 0.
 _EPS = float(np.finfo(np.float64).eps)
 
+# Shortest gradient segment / radius accepted (mm): shorter is a typo, and
+# |to - from|^2 would underflow.
+_MIN_LENGTH = 1e-6
+
 
 def _fmt(x: float) -> str:
     return f"{x:g}"
