@@ -374,7 +374,8 @@ class ConeFoam:
     def slice_paths(self, z: float, box, block: int = 256):
         """Unclipped boundary polylines of the labels grid over box (x0, y0, x1, y1).
 
-        Returns (points (M, 2) mm, polyline ids (M,), labels, window).
+        Returns (points (M, 2) mm, polyline ids (M,), site keys of the labels
+        grid (ny, nx) int64, grid box (x0, y0, x1, y1) mm).
         """
         gi0, gj0, nx, ny = self.grid_window(*box)
         lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block)
@@ -382,7 +383,7 @@ class ConeFoam:
         h = self.settings.label
         pts[:, 0] = (pts[:, 0] + gi0) * h
         pts[:, 1] = (pts[:, 1] + gj0) * h
-        return pts, ids, lab, (gi0, gj0, nx, ny)
+        return pts, ids, sl.sites.key[lab], (gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
 
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface)."""

@@ -1,0 +1,230 @@
+"""The ``foamslicer`` command line.
+
+``foamslicer foam paths|preview|check`` write foam without any mesh;
+``foamslicer devices`` lists OpenCL devices.  A user's mistake prints one
+line and exits with code 2 (DESIGN.md, "Errors").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from . import __version__, runtime
+from .errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):          # one line, exit code 2
+        raise UserError(f"{self.prog}: {message} (see --help)")
+
+
+def _floats(text: str, n: tuple[int, ...], what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"{what} '{text}' is not a list of numbers")
+    if len(vals) not in n or not all(math.isfinite(v) for v in vals):
+        raise UserError(f"{what} '{text}' needs {' or '.join(map(str, n))} finite numbers separated by commas")
+    return vals
+
+
+def parse_box(text: str) -> tuple[float, float, float, float]:
+    x0, y0, x1, y1 = _floats(text, (4,), "--box")
+    if not (x0 < x1 and y0 < y1):
+        raise UserError(f"--box {text}: empty box (give x0,y0,x1,y1 with x0 < x1 and y0 < y1)")
+    return x0, y0, x1, y1
+
+
+def parse_z(text: str) -> list[float]:
+    """'10' -> [10]; '0.2:20:0.2' -> 0.2, 0.4, ... 20 (inclusive); '1,2,5' -> that list."""
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise UserError(f"--z {text}: use START:STOP:STEP, e.g. 0.2:20:0.2")
+        a, b, step = _floats(",".join(parts), (3,), "--z")
+        if step <= 0 or b < a:
+            raise UserError(f"--z {text}: needs STEP > 0 and STOP >= START")
+        n = int(math.floor((b - a) / step + 1e-9)) + 1
+        if n > 100000:
+            raise UserError(f"--z {text}: {n} layers is too many (at most 100000)")
+        return [round(a + i * step, 6) for i in range(n)]
+    return _floats(text, tuple(range(1, 100001)), "--z")
+
+
+def _key_values(items: list[str], what: str) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"{what} '{item}': use NAME=VALUE")
+        out[key.strip()] = val.strip()
+    return out
+
+
+def add_foam_options(p: argparse.ArgumentParser) -> None:
+    """The options that describe a foam (shared by every command that makes one)."""
+    g = p.add_argument_group("foam")
+    g.add_argument("--foam", default="cone", help="foam kind (default: cone, seed 002)")
+    g.add_argument("--k", dest="fp_k", metavar="K", help="cone side facets, >= 3 (default 8)")
+    g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45)")
+    g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
+    g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1)")
+    g.add_argument("--zeta", dest="fp_zeta", metavar="DEG", help="anisotropy direction zeta, degrees (default 0)")
+    g.add_argument("--density", dest="fp_density", metavar="D",
+                   help="site density 0..1: 0 one site per cell, 1 the finest level (default 0)")
+    g.add_argument("--theta-star", dest="fp_theta_star", metavar="DEG",
+                   help="printer's overhang limit theta*, degrees (default 45)")
+    g.add_argument("--cell", dest="fp_cell", metavar="MM", help="coarse site cell, mm (default 2)")
+    g.add_argument("--levels", dest="fp_levels", metavar="N", help="density subdivision levels 0..4 (default 3)")
+    g.add_argument("--seed", dest="fp_seed", metavar="N", help="random seed of the site jitter (default 0)")
+    g.add_argument("--label", dest="fp_label", metavar="MM", help="label square size, mm (default 0.05)")
+    g.add_argument("--foam-param", action="append", metavar="NAME=VALUE", default=[],
+                   help="any foam parameter by name (repeatable)")
+    g.add_argument("--fields", metavar="FILE", help="TOML file of parameter fields (docs/fields.md)")
+    g.add_argument("--field", action="append", metavar="SPEC", default=[],
+                   help="one field, e.g. mu=0.6 or 'mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8' (repeatable)")
+    g.add_argument("--device", help="OpenCL device: cpu (default), gpu, P:D, or part of its name "
+                                    "(env FOAMSLICER_DEVICE)")
+
+
+def foam_from_args(args):
+    from . import fields as fields_mod
+    from .foam import make_foam
+
+    params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
+    params.update(_key_values(args.foam_param, "--foam-param"))
+    flds = fields_mod.load_fields(args.fields) if args.fields else {}
+    flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
+    if args.device:
+        runtime.select_device(args.device)
+    return make_foam(args.foam, params, flds)
+
+
+def _layers(foam, box, zs, quiet):
+    """(z, paths) per layer over the box, with a progress bar."""
+    import shapely
+
+    from .progress import Progress
+
+    region = shapely.box(*box)
+    bar = Progress(len(zs), "foam layers", quiet)
+    try:
+        for z in zs:
+            yield z, foam.paths(z, region)
+            bar.step(f"z={z:g}")
+    finally:
+        bar.close()
+
+
+def cmd_foam_paths(args) -> int:
+    from .files import atomic_output
+
+    box = parse_box(args.box)
+    zs = parse_z(args.z)
+    foam = foam_from_args(args)
+    foam.check((box[0], box[1], min(zs), box[2], box[3], max(zs)))
+    nseg = 0
+    with atomic_output(args.out) as fh:
+        head = {"type": "FeatureCollection", "foamslicer": {"version": __version__, **foam.describe(),
+                                                               "box": list(box)}}
+        fh.write(json.dumps(head)[:-1] + ', "features": [\n')
+        for i, (z, paths) in enumerate(_layers(foam, box, zs, args.quiet)):
+            coords = [np.round(p, 4).tolist() for p in paths]
+            nseg += sum(len(p) - 1 for p in paths)
+            feat = {"type": "Feature", "properties": {"layer": i, "z": z, "paths": len(paths)},
+                    "geometry": {"type": "MultiLineString", "coordinates": coords}}
+            fh.write(("" if i == 0 else ",\n") + json.dumps(feat, separators=(",", ":")))
+        fh.write("\n]}\n")
+    if not args.quiet:
+        print(f"wrote {args.out}: {len(zs)} layers, {nseg} segments", file=sys.stderr)
+    return 0
+
+
+def cmd_foam_preview(args) -> int:
+    import shapely
+
+    from .conefoam import clip_polylines
+    from .preview import render_layer
+
+    box = parse_box(args.box)
+    zs = parse_z(args.z)
+    if len(zs) != 1:
+        raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
+    z = zs[0]
+    foam = foam_from_args(args)
+    foam.check((box[0], box[1], z, box[2], box[3], z))
+    region = shapely.box(*box)
+    pts, ids, keys, grid_box = foam.slice_paths(z, box)
+    paths = clip_polylines(pts, ids, region)
+    gb = grid_box
+    # Crop the labels grid to the box for the picture.
+    h = foam.settings.label
+    c0, r0 = int(round((box[0] - gb[0]) / h)), int(round((box[1] - gb[1]) / h))
+    c1, r1 = int(round((box[2] - gb[0]) / h)), int(round((box[3] - gb[1]) / h))
+    render_layer(args.out, keys[r0:r1, c0:c1], (gb[0] + c0 * h, gb[1] + r0 * h, gb[0] + c1 * h, gb[1] + r1 * h),
+                 paths, title=f"{foam.name} z={z:g} mm")
+    if not args.quiet:
+        print(f"wrote {args.out}: {len(paths)} paths at z={z:g}", file=sys.stderr)
+    return 0
+
+
+def cmd_foam_check(args) -> int:
+    box = parse_box(args.box)
+    zs = parse_z(args.z)
+    foam = foam_from_args(args)
+    foam.check((box[0], box[1], min(zs), box[2], box[3], max(zs)))
+    print(f"fabricable: {json.dumps(foam.describe())}")
+    return 0
+
+
+def cmd_devices(args) -> int:
+    devs = runtime.list_devices()
+    if not devs:
+        raise UserError(f"no OpenCL platform found: {runtime._INSTALL_HINT}")
+    print("\n".join(devs))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="foamslicer", description="OpenCL procedural slicer for graded metamaterial foams.")
+    p.add_argument("--version", action="version", version=f"foamslicer {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    foam = sub.add_parser("foam", help="write foam without a mesh (paths, previews, checks)")
+    fsub = foam.add_subparsers(dest="foam_command", required=True, parser_class=_Parser)
+    for name, func, helptext, out_default in (
+            ("paths", cmd_foam_paths, "deposition paths of layers as GeoJSON", "foam-paths.geojson"),
+            ("preview", cmd_foam_preview, "a PNG picture of one layer's cells and paths", "foam-layer.png"),
+            ("check", cmd_foam_check, "check that the foam is fabricable over a box", None)):
+        sp = fsub.add_parser(name, help=helptext, description=helptext)
+        add_foam_options(sp)
+        sp.add_argument("--box", default="0,0,40,40", help="x0,y0,x1,y1 in mm (default 0,0,40,40)")
+        sp.add_argument("--z", default="10" if name == "preview" else "0.2:20:0.2",
+                        help="height(s), mm: Z, Z1,Z2,..., or START:STOP:STEP")
+        if out_default:
+            sp.add_argument("--out", "-o", default=out_default, help=f"output file (default {out_default})")
+        sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
+        sp.set_defaults(func=func)
+    dv = sub.add_parser("devices", help="list OpenCL devices")
+    dv.set_defaults(func=cmd_devices)
+    return p
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except UserError as exc:
+        print(f"foamslicer: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("foamslicer: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""Pictures of foam layers: cells colored by site, deposition paths drawn on top (PNG)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .files import atomic_output
+from .sites import hash_u32
+
+
+def cell_colors(keys: np.ndarray) -> np.ndarray:
+    """A pastel RGB color (uint8) per site key, stable across layers and runs."""
+    k = np.asarray(keys, dtype=np.int64)
+    h = hash_u32(k & 0xFFFFFFFF, k >> 32)
+    rgb = np.stack([(h >> np.uint32(s)) & np.uint32(0xFF) for s in (0, 8, 16)], axis=-1).astype(np.float64)
+    return (150 + rgb * (100 / 255)).astype(np.uint8)
+
+
+def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, max_px: int = 1200,
+                 title: str | None = None) -> None:
+    """Write a PNG of one layer: ``keys_grid`` (rows from y min) colored, ``paths`` in black."""
+    from PIL import Image, ImageDraw
+
+    x0, y0, x1, y1 = box
+    span = max(x1 - x0, y1 - y0)
+    scale = max_px / span                      # px per mm
+    w, h = max(1, int(round((x1 - x0) * scale))), max(1, int(round((y1 - y0) * scale)))
+    if keys_grid is not None:
+        rows, cols = keys_grid.shape
+        ri = np.clip(((np.arange(h)[::-1] + 0.5) / h * rows).astype(int), 0, rows - 1)
+        ci = np.clip(((np.arange(w) + 0.5) / w * cols).astype(int), 0, cols - 1)
+        img = Image.fromarray(cell_colors(keys_grid[np.ix_(ri, ci)]), "RGB")
+    else:
+        img = Image.new("RGB", (w, h), (245, 245, 245))
+    draw = ImageDraw.Draw(img)
+
+    def px(c):
+        return [((x - x0) * scale, (y1 - y) * scale) for x, y in c]
+
+    if region is not None:
+        for poly in getattr(region, "geoms", [region]):
+            for ring in [poly.exterior, *poly.interiors]:
+                draw.line(px(np.asarray(ring.coords)), fill=(200, 30, 30), width=2)
+    width = max(1, int(round(scale * 0.15)))
+    for p in paths:
+        draw.line(px(p), fill=(20, 20, 20), width=width)
+    if title:
+        draw.rectangle([0, 0, 8 * len(title) + 8, 16], fill=(255, 255, 255))
+        draw.text((4, 2), title, fill=(0, 0, 0))
+    with atomic_output(path, "wb") as fh:
+        img.save(fh, format="PNG")
