@@ -123,7 +123,7 @@ class Field(abc.ABC):
         return self._eval(pts).reshape(lead)
 
     @abc.abstractmethod
-    def bounds(self, box) -> tuple[float, float]:
+    def bounds(self, box: Box) -> tuple[float, float]:
         """Conservative (lo, hi) of the values over the box (x0,y0,z0,x1,y1,z1)."""
 
     @abc.abstractmethod

@@ -767,3 +767,31 @@ def test_no_eval_of_user_text(tmp_path):
     path = write_toml(tmp_path, 'mu = "1 + 1"\n')
     with pytest.raises(UserError):
         load_fields(path)
+
+
+# --------------------------------------------------------------------------
+# the examples of docs/fields.md are valid
+
+
+DOCS = __import__("pathlib").Path(__file__).resolve().parent.parent / "docs" / "fields.md"
+
+
+def test_docs_examples_parse(tmp_path, monkeypatch):
+    import re
+
+    text = DOCS.read_text()
+    (tmp_path / "maps").mkdir()
+    PILImage.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / "maps" / "sigma.png")
+    np.save(tmp_path / "theta.npy", np.zeros((2, 2, 2)))
+    monkeypatch.chdir(tmp_path)
+    sh = "".join(re.findall(r"```sh\n(.*?)```", text, re.S))
+    cli = re.findall(r"--field '([^']*)'", sh)
+    assert len(cli) >= 8
+    for token in cli:
+        name, f = parse_field_arg(token)
+        assert isinstance(f, F.Field) and name
+    blocks = re.findall(r"```toml\n(.*?)```", text, re.S)
+    assert len(blocks) >= 6
+    for i, block in enumerate(blocks):
+        path = write_toml(tmp_path, block, f"doc{i}.toml")
+        assert load_fields(path)
