@@ -1,0 +1,96 @@
+"""The labeling kernel (seed 002 §4.4, supplemental §3): exact nearest sites, block-independent."""
+
+import numpy as np
+import pytest
+
+from slicer.conefoam import ConeFoam, ConeSettings
+from slicer.fields import parse_field_arg
+
+CASES = {
+    "uniform": (ConeSettings(cell=1.0, label=0.05), {}),
+    "k3-theta60": (ConeSettings(k=3, theta=60, mu=0.3, cell=1.0, label=0.05, seed=3), {}),
+    "aniso": (ConeSettings(k=8, mu=0.8, sigma=0.4, zeta=30, cell=1.0, label=0.05, seed=5), {}),
+    "graded-mu-density": (ConeSettings(cell=1.0, label=0.05, seed=9, levels=2), {
+        "mu": "mu=linear from=0,0,0 to=8,0,0 values=0.2,0.9",
+        "density": "density=radial center=4,4,0 radius=4 values=1,0"}),
+    "graded-sigma-zeta": (ConeSettings(cell=1.0, label=0.05, seed=11), {
+        "sigma": "sigma=linear from=0,0,0 to=0,8,0 values=0.3,1",
+        "zeta": "zeta=radial center=4,4,2 radius=6 values=0,120"}),
+    "tandem-theta": (ConeSettings(theta=50, mu=0.5, cell=1.0, label=0.05, seed=13), {
+        "theta": "theta=linear from=0,0,0 to=8,8,0 values=50,75"}),
+}
+
+
+def foam_for(name):
+    s, f = CASES[name]
+    foam = ConeFoam(s, {k: parse_field_arg(v)[1] for k, v in f.items()})
+    foam.check((-1, -1, -1, 9, 9, 9))
+    return foam
+
+
+def window(foam):
+    return foam.grid_window(0.0, 0.0, 8.0, 8.0)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_every_label_equals_brute_force_over_all_sites(name):
+    foam = foam_for(name)
+    gi0, gj0, nx, ny = window(foam)
+    for z in (2.0, 3.37):
+        lab, sl = foam.labels(z, gi0, gj0, nx, ny, block=64)
+        brute, _ = foam.labels(z, gi0, gj0, nx, ny, brute=True, sl=sl)
+        assert np.array_equal(lab, brute)
+        assert len(np.unique(lab)) > 20
+
+
+@pytest.mark.parametrize("name", ["uniform", "graded-mu-density", "graded-sigma-zeta"])
+def test_labels_agree_with_float64_numpy_except_at_near_ties(name):
+    foam = foam_for(name)
+    gi0, gj0, nx, ny = foam.grid_window(1.0, 1.0, 5.0, 5.0)
+    z = 2.5
+    lab, sl = foam.labels(z, gi0, gj0, nx, ny)
+    h = foam.settings.label
+    xs = (gi0 + np.arange(nx) + 0.5) * h
+    ys = (gj0 + np.arange(ny) + 0.5) * h
+    cx, cy = np.meshgrid(xs, ys)
+    c = np.stack([cx.ravel(), cy.ravel(), np.full(cx.size, z)], axis=1)
+    best = np.full(len(c), np.inf)
+    second = np.full(len(c), np.inf)
+    arg = np.zeros(len(c), dtype=np.int64)
+    for s0 in range(0, len(sl.sites), 256):
+        pos, g = sl.sites.pos[s0:s0 + 256], sl.gauges[s0:s0 + 256]
+        d = np.max(np.einsum("snc,pc->psn", g, c) - np.einsum("snc,sc->sn", g, pos)[None], axis=2)
+        order = np.argsort(d, axis=1)[:, :2]
+        d1 = np.take_along_axis(d, order, axis=1)
+        for cand, dist in ((s0 + order[:, 0], d1[:, 0]), (s0 + order[:, 1], d1[:, 1])):
+            better = dist < best
+            second = np.where(better, best, np.minimum(second, dist))
+            arg = np.where(better, cand, arg)
+            best = np.where(better, dist, best)
+    differ = arg != lab.ravel()
+    assert np.all(second[differ] - best[differ] < 1e-4)      # only near-ties may differ (float32 vs 64)
+    assert differ.mean() < 1e-3
+
+
+@pytest.mark.parametrize("name", ["uniform", "graded-mu-density"])
+def test_block_size_and_order_do_not_change_labels(name):
+    foam = foam_for(name)
+    gi0, gj0, nx, ny = window(foam)
+    ref, sl = foam.labels(2.2, gi0, gj0, nx, ny, block=1024)
+    keys = sl.sites.key[ref]
+    for block, order in ((16, "rows"), (48, "reverse"), (80, "shuffle"), (160, "shuffle")):
+        lab, _ = foam.labels(2.2, gi0, gj0, nx, ny, block=block, order=order, sl=sl)
+        assert np.array_equal(lab, ref)
+    # A window of the grid computed on its own (its own site table) gives the same sites.
+    sub, sl2 = foam.labels(2.2, gi0 + 37, gj0 + 21, 50, 90, block=32)
+    assert np.array_equal(sl2.sites.key[sub], keys[21:111, 37:87])
+
+
+def test_paths_are_deterministic():
+    import shapely
+
+    foam = foam_for("graded-mu-density")
+    region = shapely.Point(4, 4).buffer(3.5)
+    a = foam.paths(3.0, region)
+    b = foam_for("graded-mu-density").paths(3.0, region)
+    assert len(a) == len(b) and all(np.array_equal(p, q) for p, q in zip(a, b))

@@ -1,0 +1,73 @@
+"""Jittered multi-resolution sites (seed 002 §4.3.1) and their search bound (supplemental §3.2)."""
+
+import numpy as np
+import pyopencl as cl
+from hypothesis import given, settings, strategies as st
+
+from slicer import runtime, sites
+from slicer.cone import cone_gauges, lambda_max
+
+
+def test_hash_and_jitter_are_identical_in_numpy_and_opencl():
+    rng = np.random.default_rng(1)
+    cells = rng.integers(-40000, 40000, size=(5000, 4)).astype(np.int32)
+    cells[:, 3] = rng.integers(0, 5, size=5000)
+    seed = 12345
+    rt = runtime.get()
+    out = np.empty((len(cells), 4), dtype=np.float32)
+    buf = rt.empty(out.nbytes)
+    rt.kernel("hash", "fs_jitter")(rt.queue, (len(cells),), None, rt.buffer(cells), np.int32(seed), buf,
+                                   np.int32(len(cells)))
+    cl.enqueue_copy(rt.queue, out, buf)
+    host = sites.jitter(cells[:, 0], cells[:, 1], cells[:, 2], cells[:, 3], seed)
+    assert np.array_equal(out[:, :3].astype(np.float64), host)      # bit for bit
+    assert np.all((host >= 0) & (host < 1))
+
+
+def test_jitter_is_spread_and_depends_on_the_seed():
+    i = np.arange(20000)
+    a = sites.jitter(i, 0, 0, 0, 1)
+    b = sites.jitter(i, 0, 0, 0, 2)
+    assert abs(a.mean() - 0.5) < 0.01 and not np.allclose(a, b)
+
+
+def density_x(p):
+    return np.clip(p[:, 0] / 20.0, 0, 1)
+
+
+def test_sites_do_not_depend_on_the_window():
+    grid = sites.SiteGrid(cell=2.0, levels=2, seed=7)
+    big = sites.generate(grid, (-3, -3, -2), (8, 8, 4), density_x)
+    small = sites.generate(grid, (1, 2, 0), (5, 6, 2), density_x)
+    where = {k: i for i, k in enumerate(big.key)}
+    idx = np.array([where[k] for k in small.key])
+    assert np.array_equal(big.pos[idx], small.pos)
+    assert np.all(np.diff(idx) > 0)                  # same global order in both windows
+
+
+def test_subdivision_follows_density_and_keeps_a_site_per_cell():
+    grid = sites.SiteGrid(cell=2.0, levels=2, seed=0)
+    uni = sites.generate(grid, (0, 0, 0), (4, 4, 4), lambda p: np.ones(len(p)))
+    assert len(uni) == 125 * 64
+    graded = sites.generate(grid, (0, 0, 0), (9, 4, 4), density_x)
+    counts = np.diff(graded.cell_start).reshape(5, 5, 10)          # (iz, iy, ix)
+    assert counts.min() >= 1
+    assert counts[..., 0].max() == 1 and counts[..., -1].min() == 64
+    # Every site lies in its own coarse cell.
+    cell_of = np.repeat(np.arange(250), np.diff(graded.cell_start))
+    ix, iy, iz = cell_of % 10, (cell_of // 10) % 5, cell_of // 50
+    assert np.all(np.floor(graded.pos / 2.0).astype(int) == np.stack([ix, iy, iz], axis=1))
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(50, 80), st.floats(0.1, 0.9), st.floats(0.3, 1.0), st.integers(0, 2**31 - 1))
+def test_lambda_max_bounds_the_nearest_site_under_subdivision(theta, mu, sigma, seed):
+    """Supplemental §3.2: no point is farther than lambda_max from its nearest site, graded density included."""
+    grid = sites.SiteGrid(cell=2.0, levels=2, seed=seed)
+    st_ = sites.generate(grid, (-3, -3, -4), (7, 7, 5), density_x)
+    th = np.radians(theta)
+    g, _ = cone_gauges(8, th, mu, sigma, np.radians(30))
+    lam = lambda_max(2.0, th, mu, sigma)
+    pts = np.random.default_rng(seed % 1000).uniform(2, 8, size=(200, 3))
+    d = np.max(np.einsum("fc,pnc->pnf", g[0], pts[:, None, :] - st_.pos[None, :, :]), axis=2)
+    assert np.all(d.min(axis=1) <= lam)
