@@ -1,0 +1,325 @@
+"""The ``print`` and ``printer`` commands of the foamslicer CLI.
+
+``slicer.cli`` calls :func:`add_commands` with its subparsers; each leaf
+parser's ``func(args)`` returns the exit code.  ``python -m printer.cli``
+runs the same commands on their own (:func:`main`).
+
+- ``print FILE --port P [--baud B]``: stream a job with a progress bar;
+  keys ``p`` pause, ``r`` resume, ``c`` cancel (safe end sequence), ``!``
+  emergency stop; Ctrl-C cancels, a second Ctrl-C is an emergency stop.
+- ``print --resume JOB``: go on with an interrupted job.
+- ``printer ports`` / ``printer send CMD...`` / ``printer jobs`` /
+  ``printer job ID``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+
+from slicer.errors import UserError
+
+from .gcodeinfo import RESUME_HOME
+from .joblog import JobLog
+from .protocol import Config, Fatal
+from .session import ConnectFailed, Session
+from .transport import Transport, list_ports
+
+__all__ = ["add_commands", "main"]
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
+    return v
+
+
+def _connection_options(p: argparse.ArgumentParser, port_required: bool) -> None:
+    p.add_argument("--port", required=port_required,
+                   help="serial device (/dev/ttyACM0, COM3) or pyserial URL (socket://host:port)")
+    p.add_argument("--baud", type=_positive_int, default=None,
+                   help="baud rate (default 115200)")
+    p.add_argument("--timeout", type=_positive_float, default=5.0,
+                   help="seconds without an answer before the host asks again (default 5); "
+                        "the printer counts as lost after 3 such tries")
+    p.add_argument("--connect-timeout", type=_positive_float, default=5.0,
+                   help="seconds to wait for 'start' after opening the port (default 5)")
+    p.add_argument("--no-reset", action="store_true",
+                   help="do not pulse DTR to reset the board when opening the port")
+
+
+def add_commands(subparsers) -> None:
+    """Add ``print`` and ``printer`` to the main CLI's subparsers."""
+    p = subparsers.add_parser("print", help="stream a G-code file to a Marlin printer over USB",
+                              description="Stream a G-code file to a Marlin printer.")
+    p.add_argument("file", nargs="?", help="G-code file (optional with --resume)")
+    _connection_options(p, port_required=False)
+    p.add_argument("--db", help="job log database (default $FOAMSLICER_DB or "
+                               "$XDG_DATA_HOME/foamslicer/foamslicer.sqlite)")
+    p.add_argument("--resume", type=_positive_int, metavar="JOB",
+                   help="continue job JOB after the last line the printer confirmed")
+    p.add_argument("--resume-home", choices=RESUME_HOME, default=None,
+                   help="homing before a resume: none (position kept), xy (home X Y, "
+                        "keep Z; default), all (G28: only if Z homes away from the bed)")
+    p.add_argument("--window", type=_positive_int, default=None,
+                   help="lines in flight (default: from the printer's buffer reports)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_print)
+
+    pr = subparsers.add_parser("printer", help="serial ports, one-off commands, the job log")
+    sub = pr.add_subparsers(dest="printer_command", metavar="{ports,send,jobs,job}")
+    sub.required = True
+    ps = sub.add_parser("ports", help="list serial ports")
+    ps.set_defaults(func=cmd_ports)
+    ss = sub.add_parser("send", help="send commands and print the printer's answers")
+    ss.add_argument("commands", nargs="+", metavar="CMD", help='e.g. "M105"')
+    _connection_options(ss, port_required=True)
+    ss.set_defaults(func=cmd_send)
+    js = sub.add_parser("jobs", help="list recent print jobs")
+    js.add_argument("--db", help="job log database")
+    js.add_argument("--limit", type=_positive_int, default=20)
+    js.add_argument("--json", action="store_true", help="JSON lines instead of a table")
+    js.set_defaults(func=cmd_jobs)
+    j1 = sub.add_parser("job", help="show one print job")
+    j1.add_argument("id", type=_positive_int)
+    j1.add_argument("--db", help="job log database")
+    j1.set_defaults(func=cmd_job)
+
+
+def _config(args) -> Config:
+    return Config(connect_timeout=args.connect_timeout, response_timeout=args.timeout,
+                  window=getattr(args, "window", None))
+
+
+# ------------------------------------------------------------------ print
+
+def _fmt_s(s: float | None) -> str:
+    if s is None:
+        return "--"
+    s = int(s)
+    h, m = divmod(s // 60, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s % 60:02d}s"
+
+
+def _render(p, out) -> None:
+    width = 24
+    fill = int(width * p.percent / 100)
+    temps = " ".join(f"{k}:{a:.0f}/{t:.0f}" if t is not None else f"{k}:{a:.0f}"
+                     for k, (a, t) in sorted(p.temperatures.items()))
+    layer = f" layer {p.layer}/{p.layers}" if p.layers else ""
+    line = (f"\r[{'#' * fill}{'.' * (width - fill)}] {p.percent:5.1f}% "
+            f"{p.confirmed}/{p.total}{layer} ETA {_fmt_s(p.eta_s)} {temps} {p.state}")
+    out.write(line[:160].ljust(100))
+    out.flush()
+
+
+class _Keys:
+    """Keys from a terminal (cbreak mode) become job controls."""
+
+    def __init__(self, controls):
+        self.controls = controls
+        self._old = None
+        self._stop = threading.Event()
+
+    def start(self) -> None:
+        if not sys.stdin.isatty():
+            return
+        import termios
+        import tty
+        fd = sys.stdin.fileno()
+        self._old = termios.tcgetattr(fd)
+        tty.setcbreak(fd)
+        threading.Thread(target=self._run, args=(fd,), daemon=True).start()
+
+    def _run(self, fd) -> None:
+        import select
+        while not self._stop.is_set():
+            r, _, _ = select.select([fd], [], [], 0.2)
+            if not r:
+                continue
+            ch = os.read(fd, 1).decode("latin-1", "replace").lower()
+            {"p": self.controls.pause, "r": self.controls.resume,
+             "c": self.controls.cancel, "!": self.controls.emergency_stop}.get(ch, lambda: None)()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._old is not None:
+            import termios
+            termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._old)
+
+
+def cmd_print(args) -> int:
+    from .job import Controls, PrintJob
+    log = JobLog(args.db)
+    try:
+        port, baud = args.port, args.baud
+        if args.resume is not None:
+            prev = log.get(args.resume)
+            port = port or prev["port"]
+            baud = baud or prev["baud"]
+        if not port:
+            raise UserError("no printer port given; pass --port /dev/ttyACM0 "
+                            "('foamslicer printer ports' lists them)")
+        controls = Controls()
+        show = not args.no_progress and sys.stderr.isatty()
+        err = sys.stderr
+
+        def message(text):
+            if show:
+                err.write("\r" + " " * 100 + "\r")
+            err.write(text + "\n")
+            err.flush()
+
+        job = PrintJob(args.file, port, baud or 115200, log=log, config=_config(args),
+                       resume_of=args.resume, resume_home=args.resume_home,
+                       controls=controls, on_message=message,
+                       on_progress=(lambda p: _render(p, err)) if show else None,
+                       dtr_reset=not args.no_reset)
+        interrupts = [0]
+
+        def on_sigint(signum, frame):
+            interrupts[0] += 1
+            (controls.cancel if interrupts[0] == 1 else controls.emergency_stop)()
+
+        keys = _Keys(controls)
+        old = signal.signal(signal.SIGINT, on_sigint) \
+            if threading.current_thread() is threading.main_thread() else None
+        keys.start()
+        if sys.stdin.isatty():
+            message("keys: p pause, r resume, c cancel, ! emergency stop")
+        try:
+            result = job.run()
+        finally:
+            keys.stop()
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+        if show:
+            err.write("\n")
+        print(json.dumps({"job": result.job_id, "outcome": result.outcome,
+                          "message": result.message, "confirmed": result.confirmed,
+                          "last_line": result.last_line}))
+        return 0 if result.outcome == "done" else 1
+    finally:
+        log.close()
+
+
+# ---------------------------------------------------------------- printer
+
+def cmd_ports(args) -> int:
+    ports = list_ports()
+    if not ports:
+        print("no serial ports found")
+    for dev, desc, hwid in ports:
+        print(f"{dev}\t{desc}\t{hwid}")
+    return 0
+
+
+def cmd_send(args) -> int:
+    session = Session(Transport(args.port, args.baud or 115200, dtr_reset=not args.no_reset),
+                      _config(args))
+    try:
+        session.keep_lines = True
+        try:
+            session.connect()
+        except ConnectFailed as e:
+            print(f"printer: {e.message}", file=sys.stderr)
+            return 1
+        session.received.clear()
+        for cmd in args.commands:
+            session.protocol.send(cmd.strip(), ("send", cmd))
+        while not session.protocol.idle:
+            for ev in session.step(0.05):
+                if isinstance(ev, Fatal):
+                    for line in session.received:
+                        print(line)
+                    print(f"printer: {ev.message}", file=sys.stderr)
+                    return 1
+            for line in session.received:
+                print(line)
+            session.received.clear()
+        for line in session.received:
+            print(line)
+        return 0
+    finally:
+        session.close()
+
+
+_COLUMNS = ("id", "outcome", "started", "lines", "resends", "errors", "printer", "file")
+
+
+def _row_view(r: dict) -> dict:
+    return {"id": r["id"], "outcome": r["outcome"],
+            "started": time.strftime("%Y-%m-%d %H:%M", time.localtime(r["started_at"])),
+            "lines": f"{r['lines_confirmed']}/{r['lines_total']}",
+            "resends": r["resends"], "errors": r["errors"],
+            "printer": r["printer"] or "-", "file": os.path.basename(r["file_path"])}
+
+
+def cmd_jobs(args) -> int:
+    log = JobLog(args.db)
+    try:
+        rows = log.recent(args.limit)
+    finally:
+        log.close()
+    if args.json:
+        for r in rows:
+            print(json.dumps(r))
+        return 0
+    if not rows:
+        print(f"no print jobs in {log.path}")
+        return 0
+    views = [_row_view(r) for r in rows]
+    widths = {c: max(len(c), *(len(str(v[c])) for v in views)) for c in _COLUMNS}
+    print("  ".join(c.ljust(widths[c]) for c in _COLUMNS))
+    for v in views:
+        print("  ".join(str(v[c]).ljust(widths[c]) for c in _COLUMNS))
+    return 0
+
+
+def cmd_job(args) -> int:
+    log = JobLog(args.db)
+    try:
+        row = log.get(args.id)
+    finally:
+        log.close()
+    for k, v in row.items():
+        print(f"{k}: {v}")
+    return 0
+
+
+# ------------------------------------------------------------------- main
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="foamslicer", description=__doc__.splitlines()[0])
+    subparsers = parser.add_subparsers(dest="command")
+    subparsers.required = True
+    add_commands(subparsers)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        print(f"foamslicer: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""foamslicer's SQLite database: where it lives, and its schema migrations.
+
+One file holds every table foamslicer keeps (the print job log now; the
+tensile-test lab log later).  The schema is the list :data:`MIGRATIONS`:
+migration ``i`` (1-based) brings ``PRAGMA user_version`` from ``i - 1`` to
+``i``.  To change the schema, append a migration; never edit one that has
+shipped.  :func:`connect` applies the missing ones, each in its own
+transaction.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from pathlib import Path
+
+from slicer.errors import UserError
+
+__all__ = ["MIGRATIONS", "default_db_path", "connect"]
+
+MIGRATIONS: list[str] = [
+    # 1: the print job log
+    """
+    CREATE TABLE print_jobs (
+        id              INTEGER PRIMARY KEY,
+        file_path       TEXT NOT NULL,
+        file_sha256     TEXT NOT NULL,
+        started_at      REAL NOT NULL,          -- unix time
+        ended_at        REAL,
+        outcome         TEXT NOT NULL DEFAULT 'running',
+                        -- running, done, cancelled, failed, lost, reset, halted, emergency
+        message         TEXT,
+        port            TEXT NOT NULL,
+        baud            INTEGER NOT NULL,
+        printer         TEXT,                   -- MACHINE_TYPE from M115
+        firmware        TEXT,                   -- FIRMWARE_NAME from M115
+        capabilities    TEXT,                   -- JSON object
+        foam            TEXT,                   -- JSON: the '; foamslicer:' header
+        lines_total     INTEGER NOT NULL,       -- commands in the file
+        lines_confirmed INTEGER NOT NULL DEFAULT 0,
+        last_line       INTEGER NOT NULL DEFAULT 0,  -- file line of the last confirmed command
+        start_line      INTEGER NOT NULL DEFAULT 0,  -- streaming began after this file line
+        resends         INTEGER NOT NULL DEFAULT 0,
+        errors          INTEGER NOT NULL DEFAULT 0,
+        timeouts        INTEGER NOT NULL DEFAULT 0,
+        resume_of       INTEGER REFERENCES print_jobs(id),
+        transcript      TEXT                    -- path of the serial transcript
+    );
+    CREATE INDEX print_jobs_started ON print_jobs(started_at);
+    """,
+]
+
+
+def default_db_path() -> Path:
+    """``$FOAMSLICER_DB``, else ``$XDG_DATA_HOME/foamslicer/foamslicer.sqlite``."""
+    env = os.environ.get("FOAMSLICER_DB")
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
+    return Path(base) / "foamslicer" / "foamslicer.sqlite"
+
+
+def connect(path: str | os.PathLike | None = None) -> sqlite3.Connection:
+    """Open (creating if needed) the database and bring its schema up to date."""
+    p = Path(path) if path is not None else default_db_path()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        conn = sqlite3.connect(str(p), timeout=10.0, isolation_level=None)
+    except (OSError, sqlite3.Error) as e:
+        raise UserError(f"cannot open the database {p}: {e}; pass a writable --db PATH") from None
+    conn.row_factory = sqlite3.Row
+    try:
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=NORMAL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+    except sqlite3.DatabaseError as e:
+        conn.close()
+        raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
+    if version > len(MIGRATIONS):
+        conn.close()
+        raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
+                        f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
+    for i in range(version, len(MIGRATIONS)):
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for stmt in _statements(MIGRATIONS[i]):
+                conn.execute(stmt)
+            conn.execute(f"PRAGMA user_version = {i + 1}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    return conn
+
+
+def _statements(script: str) -> list[str]:
+    """Split a migration into statements (sqlite3.complete_statement aware)."""
+    out, buf = [], ""
+    for line in script.splitlines(keepends=True):
+        buf += line
+        if sqlite3.complete_statement(buf):
+            if buf.strip():
+                out.append(buf.strip())
+            buf = ""
+    if buf.strip():
+        out.append(buf.strip())
+    return out

@@ -1,0 +1,284 @@
+"""What a G-code file says about itself, and the machine state at any line.
+
+:func:`read_info` makes one pass over a file: its SHA-256, the number of
+commands, the ``; foamslicer: key = value`` header, the time estimate
+(PrusaSlicer's ``; estimated printing time (normal mode) = 1h 2m 3s``, at the
+top or the end, or Cura's ``;TIME:<s>``) and where layers start
+(``;LAYER:<n>`` as Cura and foamslicer write it, else PrusaSlicer's
+``;LAYER_CHANGE`` / ``;Z:``).
+
+:func:`state_at` replays the file up to a line (positions, E, temperatures,
+fan, modes) and :func:`resume_preamble` turns that state into the commands
+that bring a printer back there, so a job can go on from that line.
+"""
+
+from __future__ import annotations
+
+import bisect
+import hashlib
+import re
+from dataclasses import dataclass, field
+from typing import Iterator
+
+from slicer.errors import UserError
+
+from .protocol import clean_command
+
+__all__ = ["GcodeInfo", "read_info", "iter_commands", "parse_duration",
+           "MachineState", "state_at", "resume_preamble", "RESUME_HOME"]
+
+_HEADER = re.compile(r"^;\s*foamslicer:\s*([^=]+?)\s*=\s*(.*?)\s*$")
+_PRUSA_TIME = re.compile(r"^;\s*estimated printing time(?: \(normal mode\))?\s*=\s*(.+?)\s*$")
+_CURA_TIME = re.compile(r"^;TIME:\s*(\d+(?:\.\d+)?)\s*$")
+_CURA_LAYER = re.compile(r"^;LAYER:\s*(-?\d+)")
+_UNIT = re.compile(r"(\d+(?:\.\d+)?)\s*([dhms])")
+
+
+def parse_duration(text: str) -> float | None:
+    """``"1d 2h 3m 4s"`` (any subset) -> seconds; None when it has no unit."""
+    parts = _UNIT.findall(text)
+    if not parts:
+        return None
+    scale = {"d": 86400, "h": 3600, "m": 60, "s": 1}
+    return float(sum(float(v) * scale[u] for v, u in parts))
+
+
+@dataclass
+class GcodeInfo:
+    """One pass worth of facts about a G-code file."""
+    path: str
+    sha256: str
+    commands: int
+    lines: int
+    header: dict[str, str] = field(default_factory=dict)
+    estimate_s: float | None = None
+    layer_lines: list[int] = field(default_factory=list)   # file line of each layer start
+
+    @property
+    def layer_count(self) -> int:
+        return len(self.layer_lines)
+
+    def layer_at(self, file_line: int) -> int:
+        """1-based layer holding ``file_line`` (0 before the first layer)."""
+        return bisect.bisect_right(self.layer_lines, file_line)
+
+
+def _open(path: str):
+    try:
+        return open(path, "r", encoding="utf-8", errors="replace", newline=None)
+    except FileNotFoundError:
+        raise UserError(f"G-code file not found: {path}; check the path") from None
+    except IsADirectoryError:
+        raise UserError(f"{path} is a directory, not a G-code file; name the .gcode file") from None
+    except PermissionError:
+        raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
+
+
+def read_info(path: str) -> GcodeInfo:
+    """Read ``path`` once: hash, command count, header, estimate, layers."""
+    h = hashlib.sha256()
+    header: dict[str, str] = {}
+    commands = lines = 0
+    prusa = cura = None
+    cura_layers: list[int] = []
+    prusa_layers: list[int] = []
+    with _open(path) as f:
+        for lines, raw in enumerate(f, start=1):
+            h.update(raw.encode("utf-8", "replace"))
+            s = raw.lstrip()
+            if s.startswith(";"):
+                m = _HEADER.match(s)
+                if m:
+                    header.setdefault(m.group(1).strip(), m.group(2))
+                    continue
+                if s.startswith(";LAYER_CHANGE"):
+                    prusa_layers.append(lines)
+                elif s.startswith(";LAYER:"):
+                    if _CURA_LAYER.match(s):
+                        cura_layers.append(lines)
+                elif s.startswith(";TIME:"):
+                    m = _CURA_TIME.match(s.strip())
+                    if m and cura is None:
+                        cura = float(m.group(1))
+                elif "estimated printing time" in s:
+                    m = _PRUSA_TIME.match(s.strip())
+                    if m and prusa is None:
+                        prusa = parse_duration(m.group(1))
+                continue
+            if clean_command(raw):
+                commands += 1
+    estimate = prusa if prusa is not None else cura
+    if "estimated_time_s" in header and estimate is None:
+        try:
+            estimate = float(header["estimated_time_s"])
+        except ValueError:
+            pass
+    return GcodeInfo(path=path, sha256=h.hexdigest(), commands=commands, lines=lines,
+                     header=header, estimate_s=estimate,
+                     layer_lines=cura_layers or prusa_layers)
+
+
+def iter_commands(path: str, after_line: int = 0) -> Iterator[tuple[int, str]]:
+    """``(file line, command)`` for each command on a line after ``after_line``."""
+    with _open(path) as f:
+        for no, raw in enumerate(f, start=1):
+            if no <= after_line:
+                continue
+            cmd = clean_command(raw)
+            if cmd:
+                yield no, cmd
+
+
+# ----------------------------------------------------------- machine state
+
+_WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
+
+
+def _words(cmd: str) -> tuple[str, dict[str, float]]:
+    head, _, rest = cmd.partition(" ")
+    code = head.upper()
+    params = {}
+    for letter, value in _WORD.findall(rest):
+        try:
+            params[letter.upper()] = float(value)
+        except ValueError:
+            pass
+    # "G1X10" written without spaces
+    m = re.match(r"^([GMT]\d+(?:\.\d+)?)(.*)$", code)
+    if m and m.group(2):
+        code = m.group(1)
+        for letter, value in _WORD.findall(m.group(2)):
+            params.setdefault(letter.upper(), float(value))
+    return code, params
+
+
+@dataclass
+class MachineState:
+    """The modal state a file has set up by some line."""
+    x: float | None = None
+    y: float | None = None
+    z: float | None = None
+    e: float = 0.0
+    feedrate: float | None = None
+    absolute: bool = True
+    e_absolute: bool = True
+    inches: bool = False
+    tool: int = 0
+    hotend: dict[int, float] = field(default_factory=dict)
+    bed: float | None = None
+    fan: float = 0.0
+
+    def apply(self, cmd: str) -> None:
+        code, p = _words(cmd)
+        if code in ("G0", "G1", "G2", "G3"):
+            for axis in "XYZ":
+                if axis in p:
+                    cur = getattr(self, axis.lower())
+                    if self.absolute or cur is None:
+                        setattr(self, axis.lower(), p[axis])
+                    else:
+                        setattr(self, axis.lower(), cur + p[axis])
+            if "E" in p:
+                self.e = p["E"] if self.e_absolute else self.e + p["E"]
+            if "F" in p:
+                self.feedrate = p["F"]
+        elif code == "G92":
+            for axis in "XYZ":
+                if axis in p:
+                    setattr(self, axis.lower(), p[axis])
+            if "E" in p:
+                self.e = p["E"]
+        elif code == "G28":
+            for axis in "XYZ":
+                if not any(a in p for a in "XYZ") or axis in p:
+                    setattr(self, axis.lower(), 0.0)
+        elif code == "G90":
+            self.absolute = self.e_absolute = True
+        elif code == "G91":
+            self.absolute = self.e_absolute = False
+        elif code == "M82":
+            self.e_absolute = True
+        elif code == "M83":
+            self.e_absolute = False
+        elif code == "G20":
+            self.inches = True
+        elif code == "G21":
+            self.inches = False
+        elif code in ("M104", "M109") and "S" in p:
+            self.hotend[int(p.get("T", self.tool))] = p["S"]
+        elif code in ("M140", "M190") and "S" in p:
+            self.bed = p["S"]
+        elif code == "M106":
+            self.fan = p.get("S", 255.0)
+        elif code == "M107":
+            self.fan = 0.0
+        elif re.fullmatch(r"T\d+", code):
+            self.tool = int(code[1:])
+
+
+def state_at(path: str, upto_line: int) -> MachineState:
+    """The state after every command on file lines ``<= upto_line``."""
+    st = MachineState()
+    for no, cmd in iter_commands(path):
+        if no > upto_line:
+            break
+        st.apply(cmd)
+    return st
+
+
+RESUME_HOME = ("none", "xy", "all")
+
+
+def _f(v: float) -> str:
+    return f"{v:.4f}".rstrip("0").rstrip(".") or "0"
+
+
+def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> list[str]:
+    """Commands that bring a printer back to ``st`` before streaming on.
+
+    ``home``: ``none`` trusts the printer's position (a lost cable, the board
+    kept running); ``xy`` re-homes X and Y only and declares the saved Z
+    (``G92 Z``) so the nozzle never travels down into the print; ``all``
+    runs ``G28`` (only for printers that home Z away from the bed).
+    """
+    if home not in RESUME_HOME:
+        raise UserError(f"unknown resume homing {home!r}; use one of {', '.join(RESUME_HOME)}")
+    out: list[str] = []
+    temps = sorted(st.hotend.items())
+    if st.bed:
+        out.append(f"M140 S{_f(st.bed)}")
+    for tool, t in temps:
+        if t:
+            out.append(f"M104 T{tool} S{_f(t)}")
+    if st.bed:
+        out.append(f"M190 S{_f(st.bed)}")
+    for tool, t in temps:
+        if t:
+            out.append(f"M109 T{tool} S{_f(t)}")
+    out += ["G20" if st.inches else "G21", "G90"]
+    if st.tool:
+        out.append(f"T{st.tool}")
+    z = st.z
+    if home == "all":
+        out.append("G28")
+    elif home == "xy":
+        if z is not None:
+            out.append(f"G92 Z{_f(z)}")
+            out.append(f"G1 Z{_f(z + lift)} F600")
+        out.append("G28 X Y")
+    else:
+        if z is not None:
+            out.append(f"G1 Z{_f(z + lift)} F600")
+    xy = " ".join(f"{a}{_f(v)}" for a, v in (("X", st.x), ("Y", st.y)) if v is not None)
+    if xy:
+        out.append(f"G1 {xy} F3000")
+    if z is not None:
+        out.append(f"G1 Z{_f(z)} F600")
+    out.append(f"M106 S{_f(st.fan)}" if st.fan else "M107")
+    if st.feedrate:
+        out.append(f"G1 F{_f(st.feedrate)}")
+    if not st.absolute:
+        out.append("G91")
+    out.append("M82" if st.e_absolute else "M83")
+    out.append(f"G92 E{_f(st.e)}" if st.e_absolute else "G92 E0")
+    return out

@@ -1,0 +1,335 @@
+"""A print job: stream one G-code file, with progress, controls and a log row.
+
+:class:`PrintJob` reads the file (:mod:`printer.gcodeinfo`), opens a
+:class:`printer.session.Session`, feeds the protocol a few commands ahead of
+the window, follows pause / resume / cancel / emergency stop from the user
+(:class:`Controls`) and from the printer (``//action:``), and keeps the job
+row and transcript (:mod:`printer.joblog`) up to date.  A resumed job
+(``resume_of``) restarts after the last line the printer confirmed, behind
+a preamble that re-heats, re-homes as told and restores position and E.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from slicer.errors import UserError
+
+from .gcodeinfo import RESUME_HOME, iter_commands, read_info, resume_preamble, state_at
+from .joblog import JobLog, Transcript
+from .protocol import Config, Confirmed, Connected, Fatal, HostAction, Notice, Temperatures
+from .session import ConnectFailed, Session
+from .transport import Transport
+
+__all__ = ["PrintJob", "Controls", "Progress", "JobResult", "END_SEQUENCE"]
+
+#: what a cancel sends: heaters off, fan off, lift, park, motors off
+END_SEQUENCE = ["M104 S0", "M140 S0", "M107", "G91", "G1 Z5 F600", "G90",
+                "G28 X Y", "M84"]
+
+
+class Controls:
+    """Thread-safe requests to a running job (from a terminal, a signal...)."""
+
+    def __init__(self):
+        self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
+
+    def pause(self):
+        self._q.put("pause")
+
+    def resume(self):
+        self._q.put("resume")
+
+    def cancel(self):
+        self._q.put("cancel")
+
+    def emergency_stop(self):
+        self._q.put("estop")
+
+    def take(self) -> list[str]:
+        out = []
+        while True:
+            try:
+                out.append(self._q.get_nowait())
+            except queue.Empty:
+                return out
+
+
+@dataclass
+class Progress:
+    """What a progress bar shows."""
+    job_id: int
+    state: str                 # connecting, printing, paused, cancelling, finished
+    confirmed: int             # commands of the file confirmed (all sessions)
+    total: int
+    file_line: int
+    layer: int
+    layers: int
+    elapsed_s: float
+    eta_s: float | None
+    temperatures: dict = field(default_factory=dict)
+    resends: int = 0
+
+    @property
+    def percent(self) -> float:
+        return 100.0 * self.confirmed / self.total if self.total else 100.0
+
+
+@dataclass
+class JobResult:
+    job_id: int
+    outcome: str
+    message: str
+    confirmed: int
+    last_line: int
+
+
+_FATAL_OUTCOME = {"halted": "halted", "reset": "reset", "lost": "lost", "emergency": "emergency"}
+
+
+class PrintJob:
+    """Stream ``file`` to ``port``; :meth:`run` returns a :class:`JobResult`."""
+
+    def __init__(self, file: str | None, port: str, baud: int = 115200, *,
+                 log: JobLog, config: Config | None = None,
+                 resume_of: int | None = None, resume_home: str | None = None,
+                 controls: Controls | None = None,
+                 on_progress: Callable[[Progress], None] | None = None,
+                 on_message: Callable[[str], None] | None = None,
+                 end_sequence: list[str] | None = None,
+                 dtr_reset: bool = True, progress_interval: float = 0.25,
+                 clock: Callable[[], float] = time.monotonic):
+        self.log = log
+        self.port = port
+        self.baud = baud
+        self.config = config or Config()
+        self.controls = controls or Controls()
+        self.on_progress = on_progress
+        self.on_message = on_message or (lambda s: None)
+        self.end_sequence = list(END_SEQUENCE if end_sequence is None else end_sequence)
+        self.dtr_reset = dtr_reset
+        self.progress_interval = progress_interval
+        self.clock = clock
+        self.resume_of = resume_of
+        self.preamble: list[str] = []
+        self.start_line = 0
+        self.confirmed_before = 0
+        self.resume_home = resume_home
+        self._confirmed = 0
+        self._last_line = 0
+        if resume_of is not None:
+            prev = log.get(resume_of)
+            if prev["outcome"] == "done":
+                raise UserError(f"job {resume_of} finished already; nothing to resume")
+            file = file or prev["file_path"]
+            self.info = read_info(file)
+            if self.info.sha256 != prev["file_sha256"]:
+                raise UserError(f"{file} changed since job {resume_of} began "
+                                "(its SHA-256 differs); resume needs the same file")
+            last = max(prev["last_line"], prev["start_line"],
+                       Transcript.last_confirmed(Path(prev["transcript"] or
+                                                      log.transcript_path(resume_of))))
+            self.start_line = last
+            home = resume_home or self.info.header.get("resume_home", "xy")
+            if home not in RESUME_HOME:
+                raise UserError(f"unknown resume homing {home!r}; use --resume-home "
+                                f"{'|'.join(RESUME_HOME)}")
+            self.resume_home = home
+            self.preamble = resume_preamble(state_at(file, last), home)
+            self.confirmed_before = sum(1 for no, _ in iter_commands(file) if no <= last)
+        else:
+            if not file:
+                raise UserError("no G-code file given; name FILE.gcode or pass --resume JOB")
+            self.info = read_info(file)
+        self.file = file
+
+    # ------------------------------------------------------------------ run
+
+    def run(self) -> JobResult:
+        info = self.info
+        transport = Transport(self.port, self.baud, dtr_reset=self.dtr_reset)
+        transport.open()                      # a bad port raises UserError: no row
+        job_id = self.log.start(file_path=str(Path(self.file).resolve()),
+                                file_sha256=info.sha256, port=self.port, baud=self.baud,
+                                lines_total=info.commands, foam=info.header,
+                                start_line=self.start_line, resume_of=self.resume_of)
+        self.job_id = job_id
+        transcript = Transcript(self.log.transcript_path(job_id))
+        transcript.note(f"job {job_id}: {self.file} sha256 {info.sha256} "
+                        f"{info.commands} commands, start after line {self.start_line}")
+        session = Session(transport, self.config, transcript=transcript, clock=self.clock)
+        session.protocol.open(self.clock())
+        try:
+            return self._loop(session, transcript, job_id)
+        except BaseException as e:
+            msg = f"host error: {type(e).__name__}: {e}"
+            self._finish(session, job_id, "failed", msg)
+            raise
+        finally:
+            transcript.close()
+            session.close()
+
+    def _loop(self, session: Session, transcript: Transcript, job_id: int) -> JobResult:
+        info, proto, clock = self.info, session.protocol, self.clock
+        commands = iter_commands(self.file, after_line=self.start_line)
+        ordinal = self.confirmed_before
+        self._last_line = self.start_line
+        self._confirmed = self.confirmed_before
+        state = "connecting"
+        paused = False
+        eof = False
+        t0 = clock()
+        last_progress = last_db = 0.0
+        noted = self._last_line
+        temps: dict = {}
+
+        while True:
+            now = clock()
+            # ---- requests from the user
+            for req in self.controls.take():
+                if req == "estop":
+                    proto.emergency_stop()
+                    session.flush_output()
+                elif req == "pause" and state == "printing":
+                    paused = True
+                    transcript.note("paused by the user")
+                elif req == "resume" and paused:
+                    paused = False
+                    transcript.note("resumed by the user")
+                elif req == "cancel" and state in ("printing", "connecting"):
+                    state = self._cancel(session, transcript, state)
+            # ---- feed the protocol a little ahead of the window
+            if state == "printing" and not paused and not eof:
+                depth = 2 * proto.window + 2
+                while proto.pending < depth:
+                    try:
+                        line_no, cmd = next(commands)
+                    except StopIteration:
+                        eof = True
+                        proto.send("M400")       # the last ok comes after the last move
+                        break
+                    if cmd.upper().startswith("M110"):
+                        transcript.note(f"skipped line {line_no}: M110 would renumber mid-job")
+                        ordinal += 1
+                        continue
+                    ordinal += 1
+                    proto.send(cmd, (ordinal, line_no))
+            # ---- move bytes, handle what came back
+            events = session.step(0.02 if proto.in_flight or proto.pending else 0.1)
+            for ev in events:
+                if isinstance(ev, Confirmed):
+                    pass
+                elif isinstance(ev, Connected):
+                    fw = ev.firmware
+                    self.log.connected(job_id, printer=fw.get("MACHINE_TYPE"),
+                                       firmware=fw.get("FIRMWARE_NAME"),
+                                       capabilities=ev.capabilities)
+                    transcript.note(f"connected: {fw.get('FIRMWARE_NAME', '?')}, "
+                                    f"window {ev.window}")
+                    self.on_message(f"connected to {fw.get('FIRMWARE_NAME') or 'printer'}"
+                                    f" ({fw.get('MACHINE_TYPE') or 'unknown machine'}),"
+                                    f" {ev.window} line(s) in flight")
+                    if state == "connecting":
+                        state = "printing"
+                        for cmd in self.preamble:
+                            proto.send(cmd)
+                elif isinstance(ev, Temperatures):
+                    temps = ev.values
+                elif isinstance(ev, HostAction):
+                    transcript.note(f"host action: {ev.name} {ev.args}")
+                    if ev.name in ("pause", "paused") and state == "printing":
+                        paused = True
+                        self.on_message("paused by the printer")
+                    elif ev.name in ("resume", "resumed") and paused:
+                        paused = False
+                        self.on_message("resumed by the printer")
+                    elif ev.name == "cancel" and state in ("printing", "connecting"):
+                        state = self._cancel(session, transcript, state)
+                elif isinstance(ev, Notice):
+                    transcript.note(f"{ev.kind}: {ev.message}")
+                elif isinstance(ev, Fatal):
+                    self._take_confirmed(proto)
+                    outcome = _FATAL_OUTCOME.get(ev.kind, "failed")
+                    msg = ev.message
+                    if outcome in ("reset", "lost"):
+                        msg += (f"; stopped after file line {self._last_line}; "
+                                f"continue with: foamslicer print --resume {job_id}")
+                    transcript.note(f"fatal: {msg}")
+                    return self._finish(session, job_id, outcome, msg)
+            # ---- confirmed progress
+            self._take_confirmed(proto)
+            if self._last_line != noted:
+                transcript.note(f"confirmed {self._last_line}")
+                transcript.flush()
+                noted = self._last_line
+            now = clock()
+            if now - last_db >= 1.0:
+                last_db = now
+                self.log.progress(job_id, lines_confirmed=self._confirmed,
+                                  last_line=self._last_line, resends=proto.resends,
+                                  errors=proto.errors, timeouts=proto.timeouts)
+            if self.on_progress and now - last_progress >= self.progress_interval:
+                last_progress = now
+                self.on_progress(self._progress(job_id, state if not paused else "paused",
+                                                now - t0, temps, proto))
+            # ---- the end
+            if proto.idle and state == "printing" and eof:
+                return self._finish(session, job_id, "done", "all lines confirmed")
+            if proto.idle and state == "cancelling":
+                return self._finish(session, job_id, "cancelled",
+                                    f"cancelled after file line {self._last_line}; "
+                                    "end sequence sent")
+
+    # ------------------------------------------------------------ helpers
+
+    def _cancel(self, session: Session, transcript: Transcript, state: str) -> str:
+        proto = session.protocol
+        proto.discard_pending()
+        transcript.note("cancel: sending the end sequence")
+        self.on_message("cancelling: heaters off, fan off, park, motors off")
+        if state == "connecting":
+            # nothing streamed yet: the end sequence waits for the handshake
+            pass
+        for cmd in self.end_sequence:
+            proto.send(cmd)
+        return "cancelling"
+
+    def _take_confirmed(self, proto) -> None:
+        tag = proto.confirmed_tag
+        if isinstance(tag, tuple):
+            self._confirmed, self._last_line = tag
+
+    def _progress(self, job_id, state, elapsed, temps, proto) -> Progress:
+        info = self.info
+        total = info.commands
+        done = self._confirmed
+        eta = None
+        frac = done / total if total else 1.0
+        this_run = (done - self.confirmed_before) / total if total else 0.0
+        if info.estimate_s:
+            eta = info.estimate_s * (1.0 - frac)
+            if this_run > 0.02 and elapsed > 5:
+                eta *= elapsed / (info.estimate_s * this_run)
+        elif this_run > 0.01 and elapsed > 5:
+            eta = elapsed / this_run * (1.0 - frac)
+        return Progress(job_id=job_id, state=state, confirmed=done, total=total,
+                        file_line=self._last_line, layer=info.layer_at(self._last_line),
+                        layers=info.layer_count, elapsed_s=elapsed, eta_s=eta,
+                        temperatures=dict(temps), resends=proto.resends)
+
+    def _finish(self, session: Session, job_id: int, outcome: str, message: str) -> JobResult:
+        proto = session.protocol
+        self._take_confirmed(proto)
+        try:
+            self.log.finish(job_id, outcome, message, lines_confirmed=self._confirmed,
+                            last_line=self._last_line, resends=proto.resends,
+                            errors=proto.errors, timeouts=proto.timeouts)
+        except Exception:
+            if outcome != "failed":
+                raise
+        self.on_message(f"job {job_id}: {outcome}: {message}")
+        return JobResult(job_id, outcome, message, self._confirmed, self._last_line)

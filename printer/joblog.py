@@ -1,0 +1,157 @@
+"""The print job log: one row per job in SQLite, one transcript file per job.
+
+Rows live in the ``print_jobs`` table of foamslicer's database
+(:mod:`printer.db`); every write is one transaction.  The serial transcript
+of job ``<id>`` is ``jobs/<id>.log`` next to the database: one line per line
+sent (``>``) or received (``<``) and per host note (``#``), each with seconds
+since the job began.  ``# confirmed <file line>`` notes let a resume after a
+host crash find the last line the printer confirmed even when the row is a
+little behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import time
+from pathlib import Path
+
+from slicer.errors import UserError
+
+from . import db
+
+__all__ = ["JobLog", "Transcript", "OUTCOMES"]
+
+OUTCOMES = ("running", "done", "cancelled", "failed", "lost", "reset", "halted", "emergency")
+
+
+class Transcript:
+    """Append-only, line-buffered transcript of one job's serial traffic."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "a", encoding="utf-8", errors="replace", buffering=1 << 16)
+        self._t0 = time.monotonic()
+
+    def _w(self, mark: str, text: str) -> None:
+        self._f.write(f"{time.monotonic() - self._t0:.4f} {mark} {text}\n")
+
+    def sent(self, data: bytes) -> None:
+        for line in data.decode("latin-1").splitlines():
+            self._w(">", line)
+
+    def received(self, line: str) -> None:
+        self._w("<", line)
+
+    def note(self, text: str) -> None:
+        self._w("#", text)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    @staticmethod
+    def last_confirmed(path: Path) -> int:
+        """The highest ``# confirmed <line>`` in a transcript (0 if none)."""
+        best = 0
+        try:
+            with open(path, "r", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    parts = line.split()
+                    if len(parts) == 4 and parts[1] == "#" and parts[2] == "confirmed":
+                        try:
+                            best = max(best, int(parts[3]))
+                        except ValueError:
+                            pass
+        except FileNotFoundError:
+            pass
+        return best
+
+
+class JobLog:
+    """The job table of one database file."""
+
+    def __init__(self, path: str | os.PathLike | None = None):
+        self.path = Path(path) if path is not None else db.default_db_path()
+        self.conn = db.connect(self.path)
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def transcript_path(self, job_id: int) -> Path:
+        return self.path.parent / "jobs" / f"{job_id}.log"
+
+    def _tx(self, sql: str, args=()) -> sqlite3.Cursor:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = self.conn.execute(sql, args)
+            self.conn.execute("COMMIT")
+            return cur
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def start(self, *, file_path: str, file_sha256: str, port: str, baud: int,
+              lines_total: int, foam: dict, start_line: int = 0,
+              resume_of: int | None = None) -> int:
+        """A new row in state ``running``; returns its id."""
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = self.conn.execute(
+                "INSERT INTO print_jobs (file_path, file_sha256, started_at, port, baud,"
+                " foam, lines_total, start_line, last_line, resume_of)"
+                " VALUES (?,?,?,?,?,?,?,?,?,?)",
+                (str(file_path), file_sha256, time.time(), port, baud,
+                 json.dumps(foam, sort_keys=True), lines_total, start_line, start_line,
+                 resume_of))
+            job_id = cur.lastrowid
+            self.conn.execute("UPDATE print_jobs SET transcript=? WHERE id=?",
+                              (str(self.transcript_path(job_id)), job_id))
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+        return job_id
+
+    def connected(self, job_id: int, *, printer: str | None, firmware: str | None,
+                  capabilities: dict) -> None:
+        self._tx("UPDATE print_jobs SET printer=?, firmware=?, capabilities=? WHERE id=?",
+                 (printer, firmware, json.dumps(capabilities, sort_keys=True), job_id))
+
+    def progress(self, job_id: int, *, lines_confirmed: int, last_line: int,
+                 resends: int, errors: int, timeouts: int) -> None:
+        self._tx("UPDATE print_jobs SET lines_confirmed=?, last_line=?, resends=?,"
+                 " errors=?, timeouts=? WHERE id=?",
+                 (lines_confirmed, last_line, resends, errors, timeouts, job_id))
+
+    def finish(self, job_id: int, outcome: str, message: str, **progress) -> None:
+        if outcome not in OUTCOMES:
+            raise ValueError(outcome)
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            if progress:
+                sets = ", ".join(f"{k}=?" for k in progress)
+                self.conn.execute(f"UPDATE print_jobs SET {sets} WHERE id=?",
+                                  (*progress.values(), job_id))
+            self.conn.execute("UPDATE print_jobs SET outcome=?, message=?, ended_at=? WHERE id=?",
+                              (outcome, message, time.time(), job_id))
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def get(self, job_id: int) -> dict:
+        row = self.conn.execute("SELECT * FROM print_jobs WHERE id=?", (job_id,)).fetchone()
+        if row is None:
+            raise UserError(f"no print job {job_id} in {self.path}; "
+                            "list jobs with 'foamslicer printer jobs'")
+        return dict(row)
+
+    def recent(self, limit: int = 20) -> list[dict]:
+        rows = self.conn.execute("SELECT * FROM print_jobs ORDER BY id DESC LIMIT ?", (limit,))
+        return [dict(r) for r in rows]

@@ -1,0 +1,582 @@
+"""The Marlin host protocol as a pure state machine: no I/O, no threads, no clock.
+
+The caller feeds it what the printer said (:meth:`MarlinProtocol.receive`),
+the passing of time (:meth:`MarlinProtocol.tick`, with ``now`` in seconds from
+any monotonic clock) and commands to send (:meth:`MarlinProtocol.send`); it
+answers with the bytes to write (:meth:`MarlinProtocol.take_output`) and with
+events (:meth:`MarlinProtocol.take_events`).
+
+What it guarantees rests on Marlin's own rule: a numbered line is executed
+only when its number is the last accepted number plus one and its checksum
+matches.  The host keeps one fixed text per line number, so a printer that
+asks for a line again (``Resend: n`` or ``rs n``) can never execute a line
+twice or skip one; the host only has to resend from the asked line, not
+finish before the printer confirmed the last line, and never renumber
+mid-job.  Nothing here relies on the wording of an error message: errors are
+counted, ``Resend:``/``rs`` drive the resends and timeouts drive recovery.
+
+Flow control counts ``ok``: each ``ok`` confirms the oldest line in flight,
+or, with ``ok N<n>`` (Marlin 2 ADVANCED_OK), every line up to ``n``.  The
+window of lines in flight is the printer's command buffer as its
+``ok ... B<free>`` reports show (the largest ``B`` seen, plus the slot of the
+command being acknowledged), capped by :attr:`Config.max_window`; a printer
+that reports nothing gets one line at a time.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import deque
+from dataclasses import dataclass, field
+
+__all__ = [
+    "checksum", "format_line", "clean_command", "parse_temperatures",
+    "Config", "MarlinProtocol",
+    "Connected", "Confirmed", "Temperatures", "HostAction", "Fatal", "Notice",
+]
+
+
+# ----------------------------------------------------------------- lines
+
+def checksum(text: str) -> int:
+    """Marlin's line checksum: the XOR of the bytes before ``*``."""
+    cs = 0
+    for b in text.encode("latin-1", "replace"):
+        cs ^= b
+    return cs
+
+
+def format_line(n: int, command: str) -> bytes:
+    """``N<n> <command>*<checksum>\\n`` as bytes."""
+    body = f"N{n} {command}"
+    return f"{body}*{checksum(body)}\n".encode("latin-1", "replace")
+
+
+_CHECKSUMMED = re.compile(r"^N\d+\s*(.*?)\*\d*\s*$")
+
+
+def clean_command(raw: str) -> str:
+    """A G-code line as it goes on the wire: comment, blanks, number gone.
+
+    Strips ``;`` comments, surrounding whitespace, an existing ``N<n>`` line
+    number and ``*<checksum>``.  Returns ``""`` for a line with nothing to
+    send.
+    """
+    semi = raw.find(";")
+    if semi >= 0:
+        raw = raw[:semi]
+    line = raw.strip()
+    if not line:
+        return ""
+    if line[0] in "Nn" and "*" in line:
+        m = _CHECKSUMMED.match(line)
+        if m:
+            line = m.group(1).strip()
+    return line
+
+
+_TEMP = re.compile(r"(?<![@\w])(T\d*|B|C|P|R|A)\s*:\s*(-?\d+(?:\.\d*)?)(?:\s*/\s*(-?\d+(?:\.\d*)?))?")
+
+
+def parse_temperatures(line: str) -> dict[str, tuple[float, float | None]]:
+    """``T:200.1 /200.0 B:60.0 /60.0 @:127`` -> ``{"T": (200.1, 200.0), ...}``.
+
+    Returns an empty dict for a line without temperatures.
+    """
+    out: dict[str, tuple[float, float | None]] = {}
+    for name, actual, target in _TEMP.findall(line):
+        try:
+            out[name] = (float(actual), float(target) if target else None)
+        except ValueError:
+            continue
+    return out
+
+
+# ---------------------------------------------------------------- events
+
+@dataclass(frozen=True)
+class Connected:
+    """The handshake finished; the printer takes commands."""
+    firmware: dict[str, str]
+    capabilities: dict[str, bool]
+    window: int
+
+
+@dataclass(frozen=True)
+class Confirmed:
+    """The printer acknowledged the command sent with ``tag``."""
+    tag: object
+    n: int
+
+
+@dataclass(frozen=True)
+class Temperatures:
+    """Live temperatures: name -> (actual, target or None)."""
+    values: dict
+
+
+@dataclass(frozen=True)
+class HostAction:
+    """A ``//action:<name> <args>`` host command from the printer."""
+    name: str
+    args: str
+
+
+@dataclass(frozen=True)
+class Fatal:
+    """The session cannot go on: ``kind`` is halted, reset, lost or emergency."""
+    kind: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Something worth a line in a log (an error, a resend, a timeout)."""
+    kind: str
+    message: str
+
+
+# ---------------------------------------------------------------- config
+
+@dataclass
+class Config:
+    """Timings (seconds) and limits of one connection."""
+    connect_timeout: float = 5.0     # wait this long for ``start`` after opening
+    response_timeout: float = 5.0    # silence while lines are in flight -> probe
+    lost_after: int = 3              # this many unanswered probes -> printer lost
+    window: int | None = None        # force the lines in flight (None: from reports)
+    max_window: int = 32
+    history: int = 20000             # sent lines kept for resends
+    autoreport_interval: int = 2     # M155 S<n> when AUTOREPORT_TEMP (0: off)
+    wait_grace: float = 0.25         # ``wait`` only counts this long after a send
+    resend_timeout: float = 1.0      # no answer to a resent line -> probe
+    baud: int | None = None          # wire speed, to know when sent bytes arrived
+    drain_grace: float = 0.002       # extra wait before resending after a request
+
+
+_OK_N = re.compile(r"\bN(\d+)")
+_OK_P = re.compile(r"\bP(\d+)")
+_OK_B = re.compile(r"\bB(\d+)(?!\s*[:/])")
+_RESEND = re.compile(r"^(?:resend|rs)\s*:?\s*N?:?\s*(\d+)", re.IGNORECASE)
+_CAP = re.compile(r"^Cap:([A-Z0-9_]+):([01])")
+_FW_KEY = re.compile(r"([A-Z_]{3,}):")
+
+
+def _parse_firmware(line: str) -> dict[str, str]:
+    keys = list(_FW_KEY.finditer(line))
+    out = {}
+    for i, m in enumerate(keys):
+        end = keys[i + 1].start() if i + 1 < len(keys) else len(line)
+        out[m.group(1)] = line[m.end():end].strip()
+    return out
+
+
+# ---------------------------------------------------------------- machine
+
+class MarlinProtocol:
+    """One connection's protocol state; see the module docstring.
+
+    States: ``closed`` -> ``connecting`` (waiting for ``start``) ->
+    ``syncing`` (``M110 N0`` sent) -> ``identifying`` (``M115`` sent) ->
+    ``ready`` -> ``halted`` (after any :class:`Fatal`).
+    """
+
+    def __init__(self, config: Config | None = None):
+        self.config = config or Config()
+        self.state = "closed"
+        self.firmware: dict[str, str] = {}
+        self.capabilities: dict[str, bool] = {}
+        self.temperatures: dict[str, tuple[float, float | None]] = {}
+        self.window = 1
+        self.b_max: int | None = None
+        self.planner_free: int | None = None
+        # counters for the job log
+        self.resends = 0
+        self.errors = 0
+        self.timeouts = 0
+        self.stray_oks = 0
+        self.lines_sent = 0
+        self.busy = False
+        # line bookkeeping
+        self._next_n = 0
+        self._send_pos = 0
+        self._history: dict[int, tuple[str, object]] = {}
+        self._pending: deque[tuple[str, object]] = deque()
+        self._in_flight: deque[int] = deque()
+        self.acked_through = -1
+        self._confirmed_tag: object = None
+        self._emitted_through = -1           # Confirmed events went out up to here
+        self._n_confirmed = -1               # highest line an ``ok N`` confirmed
+        self._seen_ok_n = False
+        self._recovering: int | None = None  # resending from this line
+        self._hold_until = 0.0
+        self._wire_free = 0.0
+        self._after_resend = False
+        self._probing = False
+        self._unanswered = 0
+        self._last_progress = 0.0
+        self._last_any = 0.0
+        self._last_tx = 0.0
+        self._deadline = 0.0
+        self._handshake_tries = 0
+        self._out: list[bytes] = []
+        self._events: list = []
+        self._now = 0.0                      # the latest time we were given
+
+    # -------------------------------------------------------------- inputs
+
+    def open(self, now: float) -> None:
+        """The port was opened (the board resets): wait for ``start``."""
+        self._now = now
+        self.state = "connecting"
+        self._deadline = now + self.config.connect_timeout
+        self._last_any = self._last_progress = now
+
+    def send(self, command: str, tag: object = None) -> None:
+        """Queue one command (already cleaned); ``tag`` comes back confirmed."""
+        if command:
+            self._pending.append((command, tag))
+            self._pump(self._now)
+
+    def discard_pending(self) -> list[tuple[str, object]]:
+        """Drop the commands not yet sent (a cancel); returns them."""
+        dropped = list(self._pending)
+        self._pending.clear()
+        return dropped
+
+    def emergency_stop(self) -> None:
+        """M112 out of band, ahead of everything; the session ends halted."""
+        self._out.insert(0, b"M112\n")
+        self._pending.clear()
+        how = ("through the emergency parser" if self.capabilities.get("EMERGENCY_PARSER")
+               else "without EMERGENCY_PARSER: it runs after the buffered commands")
+        self._fatal("emergency", f"emergency stop sent (M112 {how})")
+
+    def tick(self, now: float) -> None:
+        """Let time pass: connection timeouts, ok timeouts, lost printer."""
+        cfg = self.config
+        self._now = now
+        if self.state == "connecting":
+            if now >= self._deadline:
+                self._emit(Notice("connect", "no 'start' from the printer: sending M110 N0"))
+                self._sync(now)
+        elif self.state in ("syncing", "identifying", "ready"):
+            waiting = bool(self._in_flight) or self._send_pos < self._next_n
+            limit = cfg.response_timeout
+            if self._recovering is not None:
+                limit = min(limit, cfg.resend_timeout)
+            if waiting and now - max(self._last_progress, self._last_tx, self._hold_until) >= limit:
+                self._on_timeout(now)
+        self._pump(now)
+
+    def receive(self, line: str, now: float) -> None:
+        """One line from the printer, without its line ending."""
+        self._last_any = self._now = now
+        text = line.strip()
+        if not text:
+            return
+        self._unanswered = 0                 # it is there: not lost
+        after_resend, self._after_resend = self._after_resend, False
+        low = text.lower()
+        if low.startswith("ok"):
+            self._progress(now)
+            self._on_ok(text, after_resend, now)
+        elif _RESEND.match(text):
+            self._progress(now)
+            self._on_resend(int(_RESEND.match(text).group(1)), now)
+        elif low.startswith("start"):
+            self._on_start(now)
+        elif low.startswith("error") or text.startswith("!!"):
+            self._progress(now)
+            self.errors += 1
+            if "halted" in low or "kill" in low or text.startswith("!!"):
+                self._fatal("halted", f"printer halted: {text}")
+            else:
+                self._emit(Notice("error", text))
+        elif low.startswith("echo:busy") or low.startswith("busy"):
+            self._progress(now)
+            self.busy = True
+        elif low == "wait":
+            if self._in_flight and now - self._last_tx >= self.config.wait_grace:
+                self._probe(now, "printer waits with lines in flight")
+        elif text.startswith("//action:"):
+            name, _, args = text[len("//action:"):].partition(" ")
+            self._emit(HostAction(name.strip().lower(), args.strip()))
+        elif text.startswith("Cap:"):
+            m = _CAP.match(text)
+            if m:
+                self.capabilities[m.group(1)] = m.group(2) == "1"
+        elif "FIRMWARE_NAME:" in text:
+            self.firmware = _parse_firmware(text[text.find("FIRMWARE_NAME:"):])
+        else:
+            temps = parse_temperatures(text)
+            if temps and ("T" in text[:4] or text.startswith(("B:", "T"))):
+                if " W:" in text:           # M109/M190 waiting: busy heating
+                    self._progress(now)
+                self.temperatures.update(temps)
+                self._emit(Temperatures(dict(self.temperatures)))
+        self._pump(now)
+
+    # ------------------------------------------------------------- outputs
+
+    def take_output(self) -> bytes:
+        """The bytes to write to the printer now (possibly empty)."""
+        out = b"".join(self._out)
+        self._out.clear()
+        return out
+
+    def take_events(self) -> list:
+        """Events since the last call, oldest first."""
+        ev, self._events = self._events, []
+        return ev
+
+    @property
+    def in_flight(self) -> int:
+        """Lines sent and not yet confirmed."""
+        return len(self._in_flight)
+
+    @property
+    def pending(self) -> int:
+        """Commands queued and not yet sent."""
+        return len(self._pending)
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued, nothing in flight, nothing to resend."""
+        return (not self._pending and not self._in_flight
+                and self._send_pos >= self._next_n)
+
+    def next_deadline(self, now: float) -> float | None:
+        """When :meth:`tick` next has something to do (None: only on input)."""
+        if self.state == "connecting":
+            return self._deadline
+        if self.state not in ("syncing", "identifying", "ready"):
+            return None
+        times = []
+        if self._hold_until > now:
+            times.append(self._hold_until)
+        if self._in_flight or self._send_pos < self._next_n:
+            limit = self.config.response_timeout
+            if self._recovering is not None:
+                limit = min(limit, self.config.resend_timeout)
+            times.append(max(self._last_progress, self._last_tx, self._hold_until) + limit)
+        return min(times) if times else None
+
+    @property
+    def confirmed_tag(self) -> object:
+        """Tag of the newest confirmed line that had a tag (None if none)."""
+        return self._confirmed_tag
+
+    # ------------------------------------------------------------ internals
+
+    def _emit(self, ev) -> None:
+        self._events.append(ev)
+
+    def _progress(self, now: float) -> None:
+        self._last_progress = now
+
+    def _fatal(self, kind: str, message: str) -> None:
+        if self.state != "halted":
+            self.state = "halted"
+            self._emit(Fatal(kind, message))
+
+    def _sync(self, now: float) -> None:
+        """Start numbering at 0: ``N0 M110 N0``, then ``M115``."""
+        self.state = "syncing"
+        self._history.clear()
+        self._in_flight.clear()
+        self._next_n = self._send_pos = 0
+        self.acked_through = -1
+        self._after_resend = self._probing = False
+        self._recovering = None
+        self._handshake = deque([("M110 N0", "__sync__"), ("M115", "__identify__")])
+        self._last_progress = now
+        self._pump(now)
+
+    def _on_start(self, now: float) -> None:
+        if self.state in ("connecting", "syncing", "identifying"):
+            self._sync(now)
+        elif self.state == "ready":
+            self._fatal("reset", "the printer restarted ('start' received): "
+                        "its buffers and position are lost")
+
+    def _transmit(self, n: int, now: float) -> None:
+        cmd, _ = self._history[n]
+        data = format_line(n, cmd)
+        self._out.append(data)
+        self._in_flight.append(n)
+        self.lines_sent += 1
+        self._last_tx = now
+        if self.config.baud:
+            self._wire_free = max(self._wire_free, now) + len(data) * 10.0 / self.config.baud
+
+    def _pump(self, now: float) -> None:
+        if self.state in ("syncing", "identifying"):
+            limit = 1
+        elif self.state == "ready":
+            limit = 1 if self._probing else self.window
+        else:
+            return
+        if now < self._hold_until:
+            return
+        while len(self._in_flight) < limit:
+            if self._recovering is not None and self._send_pos > self._recovering:
+                return                    # one resent line until the printer takes it
+            if self._send_pos < self._next_n:
+                n = self._send_pos
+                self._send_pos += 1
+                if n not in self._history:      # pruned: cannot happen in order
+                    continue
+                self._transmit(n, now)
+                continue
+            if self.state != "ready":
+                if self.state == "syncing" and self._handshake and self._next_n == 0:
+                    item = self._handshake.popleft()
+                elif self.state == "identifying" and self._handshake:
+                    item = self._handshake.popleft()
+                else:
+                    return
+            elif self._pending:
+                item = self._pending.popleft()
+            else:
+                return
+            n = self._next_n
+            self._history[n] = item
+            self._next_n = self._send_pos = n + 1
+            old = n - self.config.history
+            if old in self._history:
+                del self._history[old]
+            self._transmit(n, now)
+
+    def _confirm(self, n: int) -> None:
+        if self._recovering is not None and n >= self._recovering:
+            self._recovering = None
+        if n <= self.acked_through:
+            return
+        self.acked_through = n
+        item = self._history.get(n)
+        if item is None:
+            return
+        tag = item[1]
+        if tag == "__sync__":
+            self.state = "identifying"
+        elif tag == "__identify__":
+            self._become_ready()
+        elif tag is not None:
+            self._confirmed_tag = tag
+            if n > self._emitted_through:
+                self._emitted_through = n
+                self._emit(Confirmed(tag, n))
+
+    def _become_ready(self) -> None:
+        self.state = "ready"
+        cfg = self.config
+        if cfg.window:
+            self.window = max(1, cfg.window)
+        elif self.b_max is not None:
+            self.window = max(1, min(cfg.max_window, self.b_max + 1))
+        else:
+            self.window = 1
+        if self.capabilities.get("AUTOREPORT_TEMP") and cfg.autoreport_interval:
+            self._pending.appendleft((f"M155 S{cfg.autoreport_interval}", None))
+        self._emit(Connected(dict(self.firmware), dict(self.capabilities), self.window))
+
+    def _on_ok(self, text: str, after_resend: bool, now: float) -> None:
+        self.busy = False
+        mb = _OK_B.search(text)
+        if mb:
+            b = int(mb.group(1))
+            self.b_max = b if self.b_max is None else max(self.b_max, b)
+        mp = _OK_P.search(text)
+        if mp:
+            self.planner_free = int(mp.group(1))
+        if " T:" in text or "T:" in text[:6]:
+            temps = parse_temperatures(text)
+            if temps:
+                self.temperatures.update(temps)
+                self._emit(Temperatures(dict(self.temperatures)))
+        mn = _OK_N.search(text)
+        self._probing = False
+        if mn:
+            n = int(mn.group(1))
+            if n >= self._next_n:
+                self.errors += 1          # garbled on the way: a line never sent
+                return
+            self._seen_ok_n = True
+            self._n_confirmed = max(self._n_confirmed, n)
+            while self._in_flight and self._in_flight[0] <= n:
+                self._confirm(self._in_flight.popleft())
+            return
+        if after_resend:
+            return                       # the ``ok`` that closes an error
+        if self._seen_ok_n and text.strip().lower() == "ok":
+            # this firmware numbers the oks of executed lines, and all our
+            # lines carry numbers: a bare ok closes an error whose resend
+            # request we could not read
+            return
+        if self._in_flight:
+            self._confirm(self._in_flight.popleft())
+        else:
+            self.stray_oks += 1
+
+    def _on_resend(self, k: int, now: float) -> None:
+        self._after_resend = True
+        self.busy = False
+        low = max(0, self._next_n - self.config.history)
+        if k > self._next_n or k < low:
+            self.errors += 1
+            self._emit(Notice("resend", f"ignored a resend of line {k} "
+                              f"(lines {low}..{self._next_n - 1} known)"))
+            return
+        if self._probing:
+            # the printer answered a probe: it holds every line before k
+            self._probing = False
+            while self._in_flight and self._in_flight[0] < k:
+                self._confirm(self._in_flight.popleft())
+        if k == self._recovering:
+            return                        # an echo: a line sent after k was refused too
+        # Lines from k on were refused or flushed: resend them.  First let
+        # the bytes already on the wire arrive (each refused line flushes
+        # the printer's receive buffer, which would drop a resent line
+        # behind it), then resend line k alone until the printer takes it.
+        self._recovering = k
+        self._hold_until = max(now, self._wire_free) + self.config.drain_grace
+        self._in_flight = deque(n for n in self._in_flight if n < k)
+        self._send_pos = k
+        if k <= self.acked_through:       # we had taken an ok for a line it lacks
+            self.acked_through = k - 1
+            self._confirmed_tag = None
+            for n in range(k - 1, max(low, k - self.config.history) - 1, -1):
+                item = self._history.get(n)
+                if item and item[1] is not None and not str(item[1]).startswith("__"):
+                    self._confirmed_tag = item[1]
+                    break
+        if k < self._next_n:
+            self.resends += 1
+            self._emit(Notice("resend", f"resending from line {k}"))
+
+    def _on_timeout(self, now: float) -> None:
+        self.timeouts += 1
+        self._unanswered += 1
+        silent = now - self._last_any
+        if self._unanswered > self.config.lost_after:
+            self._fatal("lost", f"printer lost: nothing heard for {silent:.1f} s")
+            return
+        if self.state in ("syncing", "identifying"):
+            self._emit(Notice("timeout", "no answer to the handshake: trying again"))
+            self._send_pos = self._in_flight[0] if self._in_flight else self._send_pos
+            self._in_flight.clear()
+            self._last_progress = now
+            return
+        self._probe(now, f"no ok for {self.config.response_timeout:g} s")
+
+    def _probe(self, now: float, why: str) -> None:
+        """Send the oldest unconfirmed line again, alone, to learn where the
+        printer stands: it executes it (``ok``) or names the line it wants."""
+        self._emit(Notice("timeout", f"{why}: asking the printer where it stands"))
+        if self._in_flight:
+            self._send_pos = min(self._send_pos, self._in_flight[0])
+        self._in_flight.clear()
+        self._probing = True
+        self._recovering = None
+        self._last_progress = now

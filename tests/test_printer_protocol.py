@@ -1,0 +1,393 @@
+"""The Marlin protocol state machine, fed by hand and by hypothesis."""
+
+from __future__ import annotations
+
+import re
+
+from hypothesis import given, settings, strategies as st, HealthCheck
+
+from printer.protocol import (Config, Confirmed, Connected, Fatal, HostAction, MarlinProtocol,
+                              Temperatures, checksum, clean_command, format_line,
+                              parse_temperatures)
+
+
+# ----------------------------------------------------------------- helpers
+
+def sent_lines(proto) -> list[str]:
+    return [ln for ln in proto.take_output().decode().splitlines() if ln]
+
+
+def number(line: str) -> int:
+    return int(re.match(r"N(\d+) ", line).group(1))
+
+
+def handshake(proto, now=0.0, ok_suffix="", caps=()):
+    """Drive the handshake: start, M110 ok, M115 answer and ok."""
+    proto.open(now)
+    proto.receive("start", now)
+    out = sent_lines(proto)
+    assert out == [format_line(0, "M110 N0").decode().strip()]
+    proto.receive("ok" + ok_suffix.format(n=0), now)
+    out = sent_lines(proto)
+    assert out == [format_line(1, "M115").decode().strip()]
+    proto.receive("FIRMWARE_NAME:Marlin 2.1.2 MACHINE_TYPE:Foamer EXTRUDER_COUNT:1", now)
+    for cap in caps:
+        proto.receive(f"Cap:{cap}:1", now)
+    proto.receive("ok" + ok_suffix.format(n=1), now)
+    return proto.take_events()
+
+
+# ------------------------------------------------------------------ lines
+
+def test_checksum_and_format_match_marlin():
+    assert checksum("N0 M110 N0") == 125       # the well-known value hosts send
+    assert format_line(0, "M110 N0") == b"N0 M110 N0*125\n"
+    line = format_line(12, "G1 X1 Y2").decode()
+    body, cs = line.strip().split("*")
+    assert int(cs) == checksum(body)
+
+
+def test_clean_command_strips_comments_blanks_and_numbers():
+    assert clean_command("G1 X1 ; move") == "G1 X1"
+    assert clean_command("   ; only a comment") == ""
+    assert clean_command("\t\n") == ""
+    assert clean_command("N42 G28*17") == "G28"
+    assert clean_command("  M104 S200  ") == "M104 S200"
+
+
+def test_parse_temperatures():
+    t = parse_temperatures("ok T:200.1 /200.0 B:60.0 /60.0 @:127 B@:0")
+    assert t == {"T": (200.1, 200.0), "B": (60.0, 60.0)}
+    t = parse_temperatures(" T0:21.5 /0.0 T1:22.0 /0.0 B:20.0 /0.0 @:0 B@:0")
+    assert t["T0"] == (21.5, 0.0) and t["T1"] == (22.0, 0.0)
+    assert parse_temperatures("echo:busy: processing") == {}
+
+
+# -------------------------------------------------------------- handshake
+
+def test_handshake_reads_firmware_caps_and_sizes_window_from_B():
+    p = MarlinProtocol()
+    ev = handshake(p, ok_suffix=" N{n} P15 B7", caps=["ADVANCED_OK", "AUTOREPORT_TEMP",
+                                                      "EMERGENCY_PARSER"])
+    conn = [e for e in ev if isinstance(e, Connected)]
+    assert len(conn) == 1
+    assert conn[0].firmware["MACHINE_TYPE"] == "Foamer"
+    assert conn[0].capabilities["ADVANCED_OK"] and conn[0].capabilities["EMERGENCY_PARSER"]
+    assert p.window == 8                      # B7 free with the acked command in the buffer
+    # auto-report is switched on first thing
+    assert sent_lines(p) == [format_line(2, "M155 S2").decode().strip()]
+
+
+def test_one_line_at_a_time_when_printer_reports_nothing():
+    p = MarlinProtocol()
+    handshake(p)
+    assert p.window == 1
+    for i in range(5):
+        p.send(f"G1 X{i}", i)
+    assert len(sent_lines(p)) == 1
+    p.receive("ok", 0.1)
+    assert len(sent_lines(p)) == 1
+
+
+def test_no_start_means_m110_after_connect_timeout():
+    p = MarlinProtocol(Config(connect_timeout=2.0))
+    p.open(0.0)
+    p.tick(1.9)
+    assert p.take_output() == b""
+    p.tick(2.0)
+    assert p.take_output() == format_line(0, "M110 N0")
+
+
+# --------------------------------------------------------------- streaming
+
+def ready(window=None, **cfg):
+    p = MarlinProtocol(Config(window=window, **cfg))
+    handshake(p)
+    p.take_events()
+    return p
+
+
+def test_window_limits_lines_in_flight_and_ok_n_confirms_through_n():
+    p = ready(window=4)
+    for i in range(10):
+        p.send(f"G1 X{i}", i)
+    out = sent_lines(p)
+    assert [number(x) for x in out] == [2, 3, 4, 5]
+    p.receive("ok N4 P10 B1", 0.1)            # 2, 3 and 4 done (a lost ok for 2, 3)
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == [0, 1, 2]
+    assert [number(x) for x in sent_lines(p)] == [6, 7, 8]
+
+
+def test_resend_resends_from_the_asked_line_without_skipping():
+    p = ready(window=4)
+    for i in range(8):
+        p.send(f"G1 X{i}", i)
+    sent_lines(p)                              # N2..N5
+    p.receive("ok", 0.01)                      # N2 done
+    assert [number(x) for x in sent_lines(p)] == [6]
+    p.receive("Error:checksum mismatch, Last Line: 2", 0.02)
+    p.receive("Resend: 3", 0.02)
+    p.receive("ok", 0.02)                      # the ok that closes the error
+    p.tick(0.05)                               # after the wire drained
+    out = sent_lines(p)
+    assert [number(x) for x in out] == [3]     # line 3 alone until taken
+    assert p.resends == 1
+    p.receive("Error:Line Number is not Last Line Number+1, Last Line: 2", 0.06)
+    p.receive("Resend: 3", 0.06)               # an echo from N4: no second resend
+    p.receive("ok", 0.06)
+    assert sent_lines(p) == [] and p.resends == 1
+    p.receive("ok", 0.07)                      # N3 taken: the window opens again
+    assert [number(x) for x in sent_lines(p)] == [4, 5, 6, 7]
+
+
+def test_rs_dialect_and_unknown_error_text():
+    p = ready()
+    p.send("G1 X1", 0)
+    sent_lines(p)
+    p.receive("Error: whatever the firmware says", 0.01)   # wording we do not know
+    assert p.state == "ready" and p.errors == 1
+    p.receive("rs 2", 0.01)
+    p.tick(0.1)
+    assert [number(x) for x in sent_lines(p)] == [2]
+
+
+def test_busy_keeps_the_line_waiting_without_timeouts():
+    p = ready(response_timeout=1.0)
+    p.send("G28", 0)
+    sent_lines(p)
+    t = 0.0
+    for _ in range(20):                        # 10 s of homing
+        t += 0.5
+        p.receive("echo:busy: processing", t)
+        p.tick(t)
+    assert p.timeouts == 0 and sent_lines(p) == []
+    p.receive("ok", t)
+    assert p.idle
+
+
+def test_heating_reports_with_W_are_progress():
+    p = ready(response_timeout=1.0)
+    p.send("M109 S200", 0)
+    sent_lines(p)
+    for i in range(1, 30):
+        p.receive(f" T:{20 + i:.1f} /200.0 B:20.0 /0.0 @:0 B@:0 W:?", i * 0.5)
+        p.tick(i * 0.5)
+    assert p.timeouts == 0 and p.state == "ready"
+    assert p.temperatures["T"] == (49.0, 200.0)
+
+
+def test_lost_ok_recovered_by_probe():
+    p = ready(response_timeout=1.0)
+    p.send("G1 X1", "a")
+    p.send("G1 X2", "b")
+    assert [number(x) for x in sent_lines(p)] == [2]
+    p.tick(1.0)                               # the ok never came
+    assert [number(x) for x in sent_lines(p)] == [2]
+    # the printer had run it: it refuses the copy and names the next line
+    p.receive("Error:Line Number is not Last Line Number+1, Last Line: 2", 1.1)
+    p.receive("Resend: 3", 1.1)
+    p.receive("ok", 1.1)
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == ["a"]
+    p.tick(1.2)
+    assert [number(x) for x in sent_lines(p)] == [3]
+
+
+def test_wait_probes_at_once():
+    p = ready(response_timeout=100.0)
+    p.send("G1 X1", "a")
+    sent_lines(p)
+    p.receive("wait", 1.0)
+    assert [number(x) for x in sent_lines(p)] == [2]
+
+
+def test_silent_printer_is_lost_within_bounded_time():
+    p = ready(response_timeout=1.0)
+    p.send("G1 X1", "a")
+    sent_lines(p)
+    t = 0.0
+    while p.state != "halted" and t < 60:
+        t += 0.1
+        p.tick(t)
+        p.take_output()
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert fatal and fatal[0].kind == "lost"
+    assert t <= (p.config.lost_after + 1) * p.config.response_timeout + 0.2
+
+
+def test_temperatures_from_ok_and_autoreport():
+    p = ready()
+    p.send("M105", "t")
+    sent_lines(p)
+    p.receive("ok T:199.5 /200.0 B:59.0 /60.0 @:80 B@:30", 0.1)
+    p.receive(" T:200.0 /200.0 B:60.0 /60.0 @:80 B@:30", 1.1)
+    temps = [e for e in p.take_events() if isinstance(e, Temperatures)]
+    assert temps[0].values["T"] == (199.5, 200.0)
+    assert temps[-1].values["B"] == (60.0, 60.0)
+    assert p.idle
+
+
+def test_host_actions():
+    p = ready()
+    for a in ("pause", "resume", "cancel"):
+        p.receive(f"//action:{a}", 0.1)
+    p.receive("//action:notification Printing foam", 0.1)
+    names = [(e.name, e.args) for e in p.take_events() if isinstance(e, HostAction)]
+    assert names == [("pause", ""), ("resume", ""), ("cancel", ""),
+                     ("notification", "Printing foam")]
+
+
+def test_start_mid_job_and_halt_are_fatal():
+    p = ready()
+    p.send("G1 X1", 0)
+    sent_lines(p)
+    p.receive("start", 0.5)
+    f = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert f[0].kind == "reset" and p.state == "halted"
+    p.send("G1 X2", 1)
+    assert sent_lines(p) == []
+    q = ready()
+    q.receive("Error:Printer halted. kill() called!", 0.1)
+    assert [e.kind for e in q.take_events() if isinstance(e, Fatal)] == ["halted"]
+
+
+def test_emergency_stop_goes_out_first_and_unnumbered():
+    p = ready(window=4)
+    for i in range(10):
+        p.send(f"G1 X{i}", i)
+    p.emergency_stop()
+    out = p.take_output()
+    assert out.startswith(b"M112\n")
+    assert p.state == "halted" and p.pending == 0
+
+
+# ------------------------------------------------------- property testing
+
+class TinyMarlin:
+    """Marlin's rules, no I/O: line check, bounded buffer, flush on error."""
+
+    def __init__(self, bufsize: int, advanced: bool):
+        self.last_n = 0
+        self.bufsize = bufsize
+        self.advanced = advanced
+        self.rx: list[str] = []
+        self.queue: list[tuple[int, str]] = []
+        self.executed: list[tuple[int, str]] = []
+        self.seen: dict[int, str] = {}
+
+    def parse(self) -> list[str]:
+        out = []
+        while self.rx and len(self.queue) < self.bufsize:
+            text = self.rx.pop(0).strip()
+            m = re.match(r"N(\d+) (.*)\*(\d+)$", text)
+            if not m or checksum(text[:text.rfind("*")]) != int(m.group(3)):
+                out += self._error()
+                continue
+            n, cmd = int(m.group(1)), m.group(2)
+            if n in self.seen:
+                assert self.seen[n] == cmd, "one line number, two texts"
+            self.seen[n] = cmd
+            if "M110" in cmd:
+                self.last_n = int(re.search(r"M110 N(\d+)", cmd).group(1))
+            elif n != self.last_n + 1:
+                out += self._error()
+                continue
+            else:
+                self.last_n = n
+            self.queue.append((n, cmd))
+        return out
+
+    def _error(self) -> list[str]:
+        self.rx.clear()
+        return [f"Error:bad line, Last Line: {self.last_n}", f"Resend: {self.last_n + 1}", "ok"]
+
+    def execute(self) -> list[str]:
+        if not self.queue:
+            return []
+        n, cmd = self.queue.pop(0)
+        self.executed.append((n, cmd))
+        out = []
+        if cmd == "M115":
+            out.append("FIRMWARE_NAME:Tiny MACHINE_TYPE:Model")
+            if self.advanced:
+                out.append("Cap:ADVANCED_OK:1")
+        if self.advanced:
+            out.append(f"ok N{n} P4 B{self.bufsize - len(self.queue) - 1}")
+        else:
+            out.append("ok")
+        return out
+
+
+ACTIONS = st.sampled_from(["deliver", "deliver", "deliver", "corrupt", "drop_line",
+                           "parse", "execute", "execute", "respond", "respond",
+                           "lose_response", "tick", "tick_long"])
+
+
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(actions=st.lists(ACTIONS, min_size=0, max_size=400),
+       advanced=st.booleans(), bufsize=st.integers(1, 6), n_lines=st.integers(1, 25),
+       lose_oks=st.booleans())
+def test_any_interleaving_executes_every_line_once_in_order(actions, advanced, bufsize,
+                                                            n_lines, lose_oks):
+    cfg = Config(connect_timeout=1.0, response_timeout=1.0, resend_timeout=1.0,
+                 lost_after=10**6, autoreport_interval=0)
+    p = MarlinProtocol(cfg)
+    printer = TinyMarlin(bufsize, advanced)
+    wire: list[str] = []             # host -> printer, in order
+    back: list[str] = []             # printer -> host, in order
+    now = 0.0
+    p.open(now)
+    job = [f"G1 X{i} E{i}" for i in range(n_lines)]
+    for i, cmd in enumerate(job):
+        p.send(cmd, i)
+    confirmed: list[int] = []
+
+    def pump():
+        wire.extend(ln for ln in p.take_output().decode().splitlines() if ln)
+        for ev in p.take_events():
+            if isinstance(ev, Confirmed):
+                confirmed.append(ev.tag)
+            assert not isinstance(ev, Fatal), ev
+
+    def act(a):
+        nonlocal now
+        if a == "deliver" and wire:
+            printer.rx.append(wire.pop(0))
+        elif a == "corrupt" and wire:
+            line = wire.pop(0)
+            printer.rx.append(line.replace("G1", "G7", 1) if "G1" in line else line[:-1] + "#")
+        elif a == "drop_line" and wire:
+            wire.pop(0)
+        elif a == "parse":
+            back.extend(printer.parse())
+        elif a == "execute":
+            back.extend(printer.parse())
+            back.extend(printer.execute())
+        elif a == "respond" and back:
+            p.receive(back.pop(0), now)
+        elif a == "lose_response" and back and (lose_oks or not back[0].startswith("ok")):
+            back.pop(0)
+        elif a == "tick":
+            now += 0.05
+            p.tick(now)
+        elif a == "tick_long":
+            now += 1.5
+            p.tick(now)
+        pump()
+
+    for a in actions:
+        act(a)
+        done = [cmd for _, cmd in printer.executed if cmd.startswith("G1")]
+        assert done == job[:len(done)], "executed out of order or twice"
+    # then a fault-free link until the job is through
+    for _ in range(5000):
+        if (p.idle and not wire and not back and not printer.rx and not printer.queue
+                and p.state == "ready"):
+            break
+        for a in ("deliver", "execute", "respond", "tick"):
+            act(a)
+    done = [cmd for _, cmd in printer.executed if cmd.startswith("G1")]
+    assert done == job
+    assert p.idle
+    # each confirmation once, in order, and only for lines the printer ran
+    assert confirmed == sorted(set(confirmed))
+    assert confirmed[-1] == n_lines - 1
