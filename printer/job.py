@@ -258,6 +258,8 @@ class PrintJob:
                     if outcome in ("reset", "lost"):
                         msg += (f"; stopped after file line {self._last_line}; "
                                 f"continue with: foamslicer print --resume {job_id}")
+                    if outcome == "emergency":
+                        msg += "; " + self._await_halt(session)
                     transcript.note(f"fatal: {msg}")
                     return self._finish(session, job_id, outcome, msg)
             # ---- confirmed progress
@@ -297,6 +299,19 @@ class PrintJob:
         for cmd in self.end_sequence:
             proto.send(cmd)
         return "cancelling"
+
+    def _await_halt(self, session: Session, within: float = 2.0) -> str:
+        """After M112: wait briefly for the printer to say it halted."""
+        session.keep_lines = True
+        end = self.clock() + within
+        while self.clock() < end:
+            session.step(0.05)
+            for line in session.received:
+                low = line.lower()
+                if "halted" in low or "kill" in low:
+                    return f"the printer confirmed: {line.strip()}"
+            session.received.clear()
+        return f"no confirmation from the printer within {within:g} s"
 
     def _take_confirmed(self, proto) -> None:
         tag = proto.confirmed_tag

@@ -17,10 +17,10 @@ counted, ``Resend:``/``rs`` drive the resends and timeouts drive recovery.
 
 Flow control counts ``ok``: each ``ok`` confirms the oldest line in flight,
 or, with ``ok N<n>`` (Marlin 2 ADVANCED_OK), every line up to ``n``.  The
-window of lines in flight is the printer's command buffer as its
-``ok ... B<free>`` reports show (the largest ``B`` seen, plus the slot of the
-command being acknowledged), capped by :attr:`Config.max_window`; a printer
-that reports nothing gets one line at a time.
+window of lines in flight is the free space of the printer's command buffer
+as its ``ok ... B<free>`` reports show it (the largest ``B`` seen), capped by
+:attr:`Config.max_window`; a printer that reports nothing gets one line at a
+time.
 """
 
 from __future__ import annotations
@@ -212,6 +212,7 @@ class MarlinProtocol:
         self._hold_until = 0.0
         self._wire_free = 0.0
         self._after_resend = False
+        self._resent_since = False           # the asked line went out again
         self._probing = False
         self._unanswered = 0
         self._last_progress = 0.0
@@ -407,6 +408,7 @@ class MarlinProtocol:
         self._in_flight.append(n)
         self.lines_sent += 1
         self._last_tx = now
+        self._resent_since = True
         if self.config.baud:
             self._wire_free = max(self._wire_free, now) + len(data) * 10.0 / self.config.baud
 
@@ -474,7 +476,11 @@ class MarlinProtocol:
         if cfg.window:
             self.window = max(1, cfg.window)
         elif self.b_max is not None:
-            self.window = max(1, min(cfg.max_window, self.b_max + 1))
+            # B counts the free command slots.  Keeping one slot free means
+            # the printer always takes what arrives at once, so its small
+            # receive buffer never overflows and lines it refuses are gone
+            # before a resent line gets there.
+            self.window = max(1, min(cfg.max_window, self.b_max))
         else:
             self.window = 1
         if self.capabilities.get("AUTOREPORT_TEMP") and cfg.autoreport_interval:
@@ -507,8 +513,11 @@ class MarlinProtocol:
             while self._in_flight and self._in_flight[0] <= n:
                 self._confirm(self._in_flight.popleft())
             return
-        if after_resend:
-            return                       # the ``ok`` that closes an error
+        if after_resend and not self._resent_since:
+            # Marlin closes an error with ``ok`` at once, before the asked
+            # line went out again; a firmware that does not sends this ok
+            # for the line we resent.
+            return
         if self._seen_ok_n and text.strip().lower() == "ok":
             # this firmware numbers the oks of executed lines, and all our
             # lines carry numbers: a bare ok closes an error whose resend
@@ -521,6 +530,7 @@ class MarlinProtocol:
 
     def _on_resend(self, k: int, now: float) -> None:
         self._after_resend = True
+        self._resent_since = False
         self.busy = False
         low = max(0, self._next_n - self.config.history)
         if k > self._next_n or k < low:

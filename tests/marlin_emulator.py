@@ -77,7 +77,7 @@ class Dialect:
 
 #: a firmware that words errors its own way and sends no ``ok`` after one
 OTHER_DIALECT = Dialect(advanced_ok=False, resend="rs {n}", ok_after_error=False,
-                        err_checksum="!! bad sum on {last}", err_line="Error: expected {n} got other",
+                        err_checksum="Error:bad sum on {last}", err_line="Error: expected {n} got other",
                         err_no_checksum="Error:cs? {last}", err_no_line="Error:n? {last}",
                         autoreport_temp=False, emergency_parser=False)
 
@@ -235,7 +235,10 @@ class MarlinEmulator:
             self.wire_in.append((self.wire_end, line))
 
     def _deliver(self, now: float) -> None:
+        """Lines whose last byte has arrived go to the receive buffer; the
+        main loop keeps up with the wire, so each is parsed as it lands."""
         while self.wire_in and self.wire_in[0][0] <= now:
+            self._parse()
             _, line = self.wire_in.popleft()
             self.last_input = now
             if self.dialect.emergency_parser and line.strip().split(b"*")[0].endswith(b"M112"):
