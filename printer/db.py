@@ -40,6 +40,7 @@ MIGRATIONS: list[str] = [
         lines_confirmed INTEGER NOT NULL DEFAULT 0,
         last_line       INTEGER NOT NULL DEFAULT 0,  -- file line of the last confirmed command
         start_line      INTEGER NOT NULL DEFAULT 0,  -- streaming began after this file line
+        first_n         INTEGER,                -- line number of the first command streamed
         resends         INTEGER NOT NULL DEFAULT 0,
         errors          INTEGER NOT NULL DEFAULT 0,
         timeouts        INTEGER NOT NULL DEFAULT 0,

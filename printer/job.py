@@ -121,8 +121,9 @@ class PrintJob:
         self.resume_home = resume_home
         self._confirmed = 0
         self._last_line = 0
+        self._prev = None
         if resume_of is not None:
-            prev = log.get(resume_of)
+            prev = self._prev = log.get(resume_of)
             if prev["outcome"] == "done":
                 raise UserError(f"job {resume_of} finished already; nothing to resume")
             file = file or prev["file_path"]
@@ -162,7 +163,7 @@ class PrintJob:
         transcript.note(f"job {job_id}: {self.file} sha256 {info.sha256} "
                         f"{info.commands} commands, start after line {self.start_line}")
         session = Session(transport, self.config, transcript=transcript, clock=self.clock)
-        session.protocol.open(self.clock())
+        session.protocol.open(self.clock(), ask_position=self.resume_of is not None)
         try:
             return self._loop(session, transcript, job_id)
         except BaseException as e:
@@ -175,8 +176,9 @@ class PrintJob:
 
     def _loop(self, session: Session, transcript: Transcript, job_id: int) -> JobResult:
         info, proto, clock = self.info, session.protocol, self.clock
-        commands = iter_commands(self.file, after_line=self.start_line)
+        commands = None
         ordinal = self.confirmed_before
+        first_n_saved = False
         self._last_line = self.start_line
         self._confirmed = self.confirmed_before
         state = "connecting"
@@ -204,6 +206,8 @@ class PrintJob:
                     state = self._cancel(session, transcript, state)
             # ---- feed the protocol a little ahead of the window
             if state == "printing" and not paused and not eof:
+                if commands is None:
+                    commands = iter_commands(self.file, after_line=self.start_line)
                 depth = 2 * proto.window + 2
                 while proto.pending < depth:
                     try:
@@ -222,7 +226,9 @@ class PrintJob:
             events = session.step(0.02 if proto.in_flight or proto.pending else 0.1)
             for ev in events:
                 if isinstance(ev, Confirmed):
-                    pass
+                    if not first_n_saved and isinstance(ev.tag, tuple):
+                        first_n_saved = True
+                        self.log.set_first_n(job_id, ev.n - (ev.tag[0] - self.confirmed_before - 1))
                 elif isinstance(ev, Connected):
                     fw = ev.firmware
                     self.log.connected(job_id, printer=fw.get("MACHINE_TYPE"),
@@ -235,6 +241,11 @@ class PrintJob:
                                     f" {ev.window} line(s) in flight")
                     if state == "connecting":
                         state = "printing"
+                        if ev.printer_last_n is not None and self._reattach(ev.printer_last_n,
+                                                                            transcript):
+                            ordinal = self.confirmed_before
+                            self._last_line = noted = self.start_line
+                            self._confirmed = self.confirmed_before
                         for cmd in self.preamble:
                             proto.send(cmd)
                 elif isinstance(ev, Temperatures):
@@ -299,6 +310,35 @@ class PrintJob:
         for cmd in self.end_sequence:
             proto.send(cmd)
         return "cancelling"
+
+    def _reattach(self, printer_last_n: int, transcript: Transcript) -> bool:
+        """The printer kept its numbering: go on right after the last line it
+        took, without a preamble (heaters, position and E are as they were)."""
+        prev = self._prev
+        if not prev or prev["first_n"] is None:
+            transcript.note("the printer kept its numbering, but the old job has no first "
+                            "line number: resuming from its log")
+            return False
+        index = printer_last_n - prev["first_n"]      # 0-based among its streamed lines
+        if index < 0:
+            transcript.note("the printer has no line of the old job yet: resuming from its log")
+            return False
+        line, ordinal = prev["start_line"], 0
+        for i, (no, cmd) in enumerate(c for c in iter_commands(self.file, prev["start_line"])
+                                      if not c[1].upper().startswith("M110")):
+            line = no
+            if i == index:
+                break
+        else:
+            pass                                        # it took the whole file
+        self.start_line = line
+        self.preamble = []
+        self.confirmed_before = sum(1 for no, _ in iter_commands(self.file) if no <= line)
+        self.log.restart_at(self.job_id, start_line=line, lines_confirmed=self.confirmed_before)
+        transcript.note(f"reattached: the printer took line N{printer_last_n}, file line {line}; "
+                        "streaming on from there")
+        self.on_message(f"the printer kept its place: going on after file line {line}")
+        return True
 
     def _await_halt(self, session: Session, within: float = 2.0) -> str:
         """After M112: wait briefly for the printer to say it halted."""

@@ -129,6 +129,14 @@ class JobLog:
                  " errors=?, timeouts=? WHERE id=?",
                  (lines_confirmed, last_line, resends, errors, timeouts, job_id))
 
+    def restart_at(self, job_id: int, *, start_line: int, lines_confirmed: int) -> None:
+        """A resume found the printer further on than the log: start there."""
+        self._tx("UPDATE print_jobs SET start_line=?, last_line=?, lines_confirmed=? WHERE id=?",
+                 (start_line, start_line, lines_confirmed, job_id))
+
+    def set_first_n(self, job_id: int, first_n: int) -> None:
+        self._tx("UPDATE print_jobs SET first_n=? WHERE id=?", (first_n, job_id))
+
     def finish(self, job_id: int, outcome: str, message: str, **progress) -> None:
         if outcome not in OUTCOMES:
             raise ValueError(outcome)

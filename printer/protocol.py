@@ -100,6 +100,7 @@ class Connected:
     firmware: dict[str, str]
     capabilities: dict[str, bool]
     window: int
+    printer_last_n: int | None = None   # set when the printer kept its numbering
 
 
 @dataclass(frozen=True)
@@ -226,12 +227,49 @@ class MarlinProtocol:
 
     # -------------------------------------------------------------- inputs
 
-    def open(self, now: float) -> None:
-        """The port was opened (the board resets): wait for ``start``."""
+    ASK_N = 2_000_000_000                # a line number no printer expects
+
+    def open(self, now: float, ask_position: bool = False) -> None:
+        """The port was opened (the board resets): wait for ``start``.
+
+        With ``ask_position`` (resuming a job), first ask the printer for
+        the last line number it took, by sending a line it must refuse: if
+        it kept its numbering (no reset), the job can go on right after
+        that line; a reset printer says ``start`` or asks for line 1 and
+        gets the usual handshake.
+        """
         self._now = now
-        self.state = "connecting"
-        self._deadline = now + self.config.connect_timeout
         self._last_any = self._last_progress = now
+        self._asks = 0
+        self.printer_last_n = None
+        if ask_position:
+            self.state = "asking"
+            self._ask(now)
+        else:
+            self.state = "connecting"
+            self._deadline = now + self.config.connect_timeout
+
+    def _ask(self, now: float) -> None:
+        self._asks += 1
+        self._out.append(format_line(self.ASK_N, "M105"))
+        self._deadline = now + self.config.response_timeout
+
+    def _on_asked(self, k: int, now: float) -> None:
+        if k <= 1:
+            self._emit(Notice("connect", "the printer starts from line 1: it was reset"))
+            self._sync(now)
+            return
+        self.printer_last_n = k - 1
+        self._emit(Notice("connect", f"the printer kept its numbering: last line {k - 1}"))
+        self.state = "identifying"
+        self._history.clear()
+        self._in_flight.clear()
+        self._next_n = self._send_pos = k
+        self.acked_through = k - 1
+        self._handshake = deque([("M115", "__identify__")])
+        # the ok that closes the refused line comes at once: let it pass
+        self._hold_until = max(now, self._wire_free) + self.config.drain_grace + 0.05
+        self._last_progress = now
 
     def send(self, command: str, tag: object = None) -> None:
         """Queue one command (already cleaned); ``tag`` comes back confirmed."""
@@ -261,6 +299,14 @@ class MarlinProtocol:
             if now >= self._deadline:
                 self._emit(Notice("connect", "no 'start' from the printer: sending M110 N0"))
                 self._sync(now)
+        elif self.state == "asking":
+            if now >= self._deadline:
+                self.timeouts += 1
+                if self._asks > self.config.lost_after:
+                    self._fatal("lost", f"printer lost: nothing heard for "
+                                f"{now - self._last_any:.1f} s")
+                else:
+                    self._ask(now)
         elif self.state in ("syncing", "identifying", "ready"):
             waiting = bool(self._in_flight) or self._send_pos < self._next_n
             limit = cfg.response_timeout
@@ -284,7 +330,12 @@ class MarlinProtocol:
             self._on_ok(text, after_resend, now)
         elif _RESEND.match(text):
             self._progress(now)
-            self._on_resend(int(_RESEND.match(text).group(1)), now)
+            if self.state == "asking":
+                self._after_resend = True
+                self._resent_since = False
+                self._on_asked(int(_RESEND.match(text).group(1)), now)
+            else:
+                self._on_resend(int(_RESEND.match(text).group(1)), now)
         elif low.startswith("start"):
             self._on_start(now)
         elif low.startswith("error") or text.startswith("!!"):
@@ -384,6 +435,7 @@ class MarlinProtocol:
     def _sync(self, now: float) -> None:
         """Start numbering at 0: ``N0 M110 N0``, then ``M115``."""
         self.state = "syncing"
+        self.printer_last_n = None
         self._history.clear()
         self._in_flight.clear()
         self._next_n = self._send_pos = 0
@@ -395,7 +447,7 @@ class MarlinProtocol:
         self._pump(now)
 
     def _on_start(self, now: float) -> None:
-        if self.state in ("connecting", "syncing", "identifying"):
+        if self.state in ("connecting", "asking", "syncing", "identifying"):
             self._sync(now)
         elif self.state == "ready":
             self._fatal("reset", "the printer restarted ('start' received): "
@@ -485,7 +537,8 @@ class MarlinProtocol:
             self.window = 1
         if self.capabilities.get("AUTOREPORT_TEMP") and cfg.autoreport_interval:
             self._pending.appendleft((f"M155 S{cfg.autoreport_interval}", None))
-        self._emit(Connected(dict(self.firmware), dict(self.capabilities), self.window))
+        self._emit(Connected(dict(self.firmware), dict(self.capabilities), self.window,
+                             self.printer_last_n))
 
     def _on_ok(self, text: str, after_resend: bool, now: float) -> None:
         self.busy = False

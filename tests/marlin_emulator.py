@@ -54,6 +54,7 @@ class Faults:
     error_no_ok: float = 0.0       # a line error's closing ``ok`` is never sent
     reset_at: int | None = None    # reset (boot, ``start``) after executing line N
     disconnect_at: int | None = None  # close the port after executing line N
+    replug_after: float | None = None  # then, with its state kept, a new port after this
     halt_at: int | None = None     # ``Error:Printer halted`` after line N
     actions: dict = field(default_factory=dict)  # line N -> ``//action:`` name
     seed: int = 1
@@ -241,6 +242,8 @@ class MarlinEmulator:
             self._parse()
             _, line = self.wire_in.popleft()
             self.last_input = now
+            if self.boot_at < math.inf:
+                continue                    # still in the bootloader: input is lost
             if self.dialect.emergency_parser and line.strip().split(b"*")[0].endswith(b"M112"):
                 self._kill("Error:Printer halted. kill() called!")
                 continue
@@ -454,19 +457,44 @@ class MarlinEmulator:
         self.out += keep_out
 
     def disconnect(self) -> None:
-        """The cable comes out: the pty goes away."""
+        """The cable comes out: the pty goes away.  The board runs on: it
+        executes what it had buffered, its answers go nowhere."""
         self.connected = False
-        if self.out:
+        data = bytes(self.out)          # what was said goes out, then the line dies
+        while data:
             try:
-                os.write(self.master, bytes(self.out))
+                data = data[os.write(self.master, data):]
+            except BlockingIOError:
+                time.sleep(0.001)
             except OSError:
-                pass
-        time.sleep(0.01)
+                break
+        time.sleep(0.1)
         for fd in (self.master, self.slave):
             try:
                 os.close(fd)
             except OSError:
                 pass
+        self.out.clear()
+        self.wire_in.clear()                # bytes on the cable are lost
+        self.partial.clear()
+        if self.faults.replug_after is not None:
+            self.replug_at = time.monotonic() + self.faults.replug_after
+
+    replug_at = math.inf
+    _ctl = None
+
+    def _replug(self) -> None:
+        """The cable goes back in: a new device node, the same board."""
+        self.replug_at = math.inf
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.port = os.ttyname(self.slave)
+        self.out.clear()
+        self.connected = True
+        self.stats["replugs"] = self.stats.get("replugs", 0) + 1
+        if self._ctl is not None:
+            self._ctl.send(("port", self.port))
 
     def _execute(self, now: float) -> None:
         while not self.halted:
@@ -486,8 +514,6 @@ class MarlinEmulator:
                 return
             self.current = None
             self._ack(job, now)
-            if not self.connected:
-                return
             self._parse()
 
     # -------------------------------------------------------------- loop
@@ -503,6 +529,8 @@ class MarlinEmulator:
         return max(0.0, t - now)
 
     def step(self, now: float) -> None:
+        if self.replug_at <= now:
+            self._replug()
         if self.boot_at <= now:
             self.boot_at = math.inf
             self.rx.clear()
@@ -527,6 +555,7 @@ class MarlinEmulator:
 
     def run(self, ctl=None, stop=None) -> None:
         """Serve until ``stop`` (an Event) is set or ``ctl`` (a Connection) says so."""
+        self._ctl = ctl
         fds = []
         while True:
             if stop is not None and stop.is_set():
@@ -573,10 +602,25 @@ class EmulatorProcess:
         conn.send(self.emu.results())
         conn.close()
 
+    _ctl = None
+
+    def next_port(self, timeout: float = 10.0) -> str:
+        """The new device path after a replug (see Faults.replug_after)."""
+        if not self._parent.poll(timeout):
+            raise TimeoutError("the emulator did not come back")
+        kind, port = self._parent.recv()
+        assert kind == "port"
+        self.port = port
+        return port
+
     def stop(self) -> dict:
         if self._results is None:
             self._parent.send("stop")
-            self._results = self._parent.recv()
+            while True:
+                msg = self._parent.recv()
+                if isinstance(msg, dict):
+                    break
+            self._results = msg
             self._proc.join(5)
         return self._results
 

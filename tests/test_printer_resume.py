@@ -1,0 +1,158 @@
+"""A reset, a disconnect or a host crash mid-job, then ``print --resume``."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from marlin_emulator import EmulatorProcess, Faults
+from printer.cli import main
+from printer.job import PrintJob
+from printer.joblog import JobLog
+from printer.protocol import Config
+from slicer.errors import UserError
+from test_printer_stream import job_moves, write_job
+
+CFG = dict(connect_timeout=0.5, response_timeout=0.5)
+
+
+def start_job(db, gcode, port, baud, **kw):
+    log = JobLog(db)
+    try:
+        result = PrintJob(str(gcode) if gcode else None, port, baud, log=log,
+                          config=Config(**CFG), **kw).run()
+        return result, log.get(result.job_id)
+    finally:
+        log.close()
+
+
+def test_reset_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 6000, heat=True)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=2500), heat_rate=5000.0) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "reset" and row1["outcome"] == "reset"
+        assert "restarted" in row1["message"]
+        assert f"foamslicer print --resume {first.job_id}" in row1["message"]
+        assert row1["ended_at"] is not None and 0 < row1["last_line"]
+        second, row2 = start_job(db, None, emu.port, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    assert row2["resume_of"] == first.job_id and row2["start_line"] == row1["last_line"]
+    assert row2["lines_confirmed"] == row2["lines_total"]
+    assert job_moves(res["executed"], moves) == moves          # none twice, none lost
+    after = res["executed"][res["executed"].index("M110 N0", 10):]
+    assert "M109 T0 S200" in after and "M190 S60" in after and "G28 X Y" in after
+    assert any(c.startswith("G92 E") for c in after) and any(c.startswith("G92 Z") for c in after)
+    # the E restored is the file's E at the resume line
+    e_set = [c for c in after if c.startswith("G92 E")][0]
+    confirmed_moves = job_moves(res["executed"][:res["executed"].index("M110 N0", 10)], moves)
+    assert e_set == "G92 E" + confirmed_moves[-1].split("E")[1].rstrip("0").rstrip(".")
+
+
+def test_disconnect_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
+    """The cable comes out; the board runs on through its buffer; plugged in
+    again (a new device node), the resume asks it where it stands."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 2000, heat=False)
+    db = tmp_path / "db.sqlite"
+    # moves take time, so the planner and the command buffer are full
+    with EmulatorProcess(baud=500_000, bufsize=8, move_time_scale=0.0005,
+                         faults=Faults(disconnect_at=1200, replug_after=0.3)) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "lost" and row1["outcome"] == "lost"
+        assert "connection lost" in row1["message"] and "--resume" in row1["message"]
+        port2 = emu.next_port()
+        second, row2 = start_job(db, None, port2, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    assert job_moves(res["executed"], moves) == moves      # none twice, none lost
+    # it went on where the printer was, past what the host had seen confirmed
+    assert row2["start_line"] > row1["last_line"]
+    assert not any(c.startswith(("G92", "G28 X Y", "M110")) for c in
+                   res["executed"][res["executed"].index("M115", 10):])
+
+
+def test_disconnect_then_a_reset_board_resumes_from_the_log(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 3000, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(disconnect_at=1500)) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        res1 = emu.stop()
+    assert first.outcome == "lost"
+    with EmulatorProcess(baud=500_000) as emu2:            # a fresh board
+        second, row2 = start_job(db, None, emu2.port, 500_000, resume_of=first.job_id,
+                                 resume_home="none")
+        res2 = emu2.stop()
+    assert second.outcome == "done", second.message
+    assert row2["start_line"] == row1["last_line"]
+    before, after = job_moves(res1["executed"], moves), job_moves(res2["executed"], moves)
+    # the host resumes after the last line it saw confirmed: nothing is lost
+    # (what the board ran after the cable came out, unseen, runs again)
+    assert after == moves[len(moves) - len(after):]
+    assert before[:len(moves) - len(after)] == moves[:len(moves) - len(after)]
+    assert "G28 X Y" not in res2["executed"] and "M110 N0" in res2["executed"]
+
+
+def test_host_crash_then_resume_loses_no_line(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 8000, heat=False)
+    db = tmp_path / "db.sqlite"
+    env = dict(os.environ, FOAMSLICER_DB=str(db))
+    with EmulatorProcess(baud=500_000) as emu:
+        host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode),
+                                 "--port", emu.port, "--baud", "500000", "--no-progress",
+                                 "--connect-timeout", "0.5"],
+                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            for _ in range(600):                 # until the job is well under way
+                time.sleep(0.05)
+                if db.exists():
+                    try:
+                        con = sqlite3.connect(db)
+                        n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
+                        con.close()
+                    except sqlite3.Error:
+                        n = None
+                    if n and n > 2500:
+                        break
+            host.send_signal(signal.SIGKILL)
+        finally:
+            host.wait(10)
+        log = JobLog(db)
+        row1 = log.recent(1)[0]
+        log.close()
+        assert row1["outcome"] == "running"      # nobody could write the end
+        assert main(["print", "--resume", str(row1["id"]), "--db", str(db), "--no-progress",
+                     "--connect-timeout", "0.5"]) == 0
+        res = emu.stop()
+    # the board was not reset by the reopening: the resume asked it for its
+    # last line and went on from there
+    assert job_moves(res["executed"], moves) == moves
+
+
+def test_resume_refuses_a_changed_file_and_an_unknown_job(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 300, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=100)) as emu:
+        first, _ = start_job(db, gcode, emu.port, 500_000)
+    assert first.outcome == "reset"
+    with open(gcode, "a") as f:
+        f.write("G1 X1 E99\n")
+    log = JobLog(db)
+    try:
+        with pytest.raises(UserError, match="changed since job"):
+            PrintJob(None, "/dev/null", 115200, log=log, resume_of=first.job_id)
+        with pytest.raises(UserError, match="no print job 99"):
+            PrintJob(None, "/dev/null", 115200, log=log, resume_of=99)
+    finally:
+        log.close()
