@@ -1,0 +1,101 @@
+"""The ``print`` and ``printer`` commands, through ``printer.cli.main`` and
+through ``add_commands`` on a parent parser as ``slicer.cli`` uses it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from marlin_emulator import EmulatorProcess, Faults
+from printer import cli
+from test_printer_stream import job_moves, write_job
+
+
+def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 500, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["print", str(gcode), "--port", emu.port, "--baud", "250000",
+                       "--db", str(db), "--no-progress", "--connect-timeout", "1"])
+        res = emu.stop()
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["outcome"] == "done" and out["confirmed"] == 500 + 5 + 1 + 2
+    assert job_moves(res["executed"], moves) == moves
+    assert cli.main(["printer", "jobs", "--db", str(db)]) == 0
+    listing = capsys.readouterr().out
+    assert "done" in listing and "job.gcode" in listing and "508/508" in listing
+    assert cli.main(["printer", "job", str(out["job"]), "--db", str(db)]) == 0
+    assert "outcome: done" in capsys.readouterr().out
+
+
+def test_send_prints_the_answer(capsys):
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["printer", "send", "M105", "M115", "--port", emu.port, "--baud", "250000",
+                       "--connect-timeout", "1"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "ok T:20.00 /0.00 B:20.00 /0.00" in out and "FIRMWARE_NAME:Marlin" in out
+
+
+def test_ports_lists_without_failing(capsys):
+    assert cli.main(["printer", "ports"]) == 0
+    assert capsys.readouterr().out.strip() != ""
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["print", "{tmp}/missing.gcode", "--port", "/dev/null"], "G-code file not found"),
+    (["print", "{gcode}", "--port", "{tmp}/no-such-tty"], "cannot open port"),
+    (["print", "{gcode}"], "no printer port given"),
+    (["print", "--resume", "7", "--port", "/dev/null"], "no print job 7"),
+    (["printer", "job", "3"], "no print job 3"),
+    (["print", "--port", "/dev/null"], "no G-code file given"),
+])
+def test_user_mistakes_exit_2_with_one_line(tmp_path, capsys, argv, message):
+    gcode = tmp_path / "ok.gcode"
+    gcode.write_text("G28\n")
+    argv = [a.format(tmp=tmp_path, gcode=gcode) for a in argv] + ["--db", str(tmp_path / "d.sqlite")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
+
+
+def test_bad_option_values_are_refused_by_the_parser(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["print", "a.gcode", "--port", "/dev/null", "--baud", "fast"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        cli.main(["print", "a.gcode", "--resume-home", "z"])
+
+
+def test_add_commands_on_a_parent_parser(tmp_path):
+    parser = argparse.ArgumentParser(prog="foamslicer")
+    sub = parser.add_subparsers(dest="command")
+    sub.add_parser("slice")
+    cli.add_commands(sub)
+    a = parser.parse_args(["print", "x.gcode", "--port", "/dev/ttyACM0", "--baud", "250000"])
+    assert a.func is cli.cmd_print and a.baud == 250000 and a.file == "x.gcode"
+    for leaf, func in (("ports", cli.cmd_ports), ("jobs", cli.cmd_jobs)):
+        assert parser.parse_args(["printer", leaf]).func is func
+    assert parser.parse_args(["printer", "send", "M105", "--port", "p"]).func is cli.cmd_send
+    a = parser.parse_args(["printer", "job", "4"])
+    assert a.func is cli.cmd_job and a.id == 4
+
+
+def test_resume_from_the_cli_after_a_reset(tmp_path, capsys):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 1500, heat=False)
+    db = str(tmp_path / "db.sqlite")
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=700)) as emu:
+        rc = cli.main(["print", str(gcode), "--port", emu.port, "--baud", "500000", "--db", db,
+                       "--no-progress", "--connect-timeout", "0.5"])
+        first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert rc == 1 and first["outcome"] == "reset"
+        rc = cli.main(["print", "--resume", str(first["job"]), "--db", db, "--no-progress",
+                       "--connect-timeout", "0.5", "--resume-home", "none"])
+        res = emu.stop()
+    assert rc == 0
+    assert job_moves(res["executed"], moves) == moves

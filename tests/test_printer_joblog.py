@@ -1,0 +1,85 @@
+"""The SQLite job log: location, migrations, rows, transcripts."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+
+from printer import db
+from printer.joblog import JobLog, Transcript
+from slicer.errors import UserError
+
+
+def test_default_path_follows_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("FOAMSLICER_DB", str(tmp_path / "x.sqlite"))
+    assert db.default_db_path() == tmp_path / "x.sqlite"
+    monkeypatch.delenv("FOAMSLICER_DB")
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    assert db.default_db_path() == tmp_path / "data" / "foamslicer" / "foamslicer.sqlite"
+    monkeypatch.delenv("XDG_DATA_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert db.default_db_path() == tmp_path / "home" / ".local" / "share" / "foamslicer" / \
+        "foamslicer.sqlite"
+
+
+def test_migrations_set_user_version_once(tmp_path):
+    path = tmp_path / "d" / "f.sqlite"
+    c = db.connect(path)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    c.close()
+    c = db.connect(path)          # again: nothing to do, nothing broken
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    c.close()
+
+
+def test_an_appended_migration_runs_on_an_old_database(tmp_path, monkeypatch):
+    path = tmp_path / "f.sqlite"
+    db.connect(path).close()
+    monkeypatch.setattr(db, "MIGRATIONS", db.MIGRATIONS + [
+        "CREATE TABLE tensile_tests (id INTEGER PRIMARY KEY, job INTEGER REFERENCES print_jobs(id));"])
+    c = db.connect(path)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    c.execute("SELECT * FROM tensile_tests").fetchall()
+    c.close()
+
+
+def test_newer_or_foreign_database_is_a_user_error(tmp_path):
+    path = tmp_path / "new.sqlite"
+    c = sqlite3.connect(path)
+    c.execute("PRAGMA user_version = 999")
+    c.close()
+    with pytest.raises(UserError, match="newer than this foamslicer"):
+        db.connect(path)
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"this is not sqlite at all, not even close" * 100)
+    with pytest.raises(UserError, match="not a foamslicer database"):
+        db.connect(junk)
+
+
+def test_job_rows_and_transcript(tmp_path):
+    log = JobLog(tmp_path / "f.sqlite")
+    jid = log.start(file_path="/x/a.gcode", file_sha256="ab" * 32, port="/dev/ttyACM0",
+                    baud=115200, lines_total=10, foam={"foam": "cone"})
+    assert log.get(jid)["outcome"] == "running"
+    log.connected(jid, printer="P", firmware="Marlin", capabilities={"ADVANCED_OK": True})
+    log.progress(jid, lines_confirmed=4, last_line=7, resends=2, errors=3, timeouts=1)
+    log.finish(jid, "lost", "cable", lines_confirmed=5, last_line=8)
+    row = log.get(jid)
+    assert (row["outcome"], row["message"], row["lines_confirmed"], row["last_line"],
+            row["resends"], row["printer"]) == ("lost", "cable", 5, 8, 2, "P")
+    assert row["transcript"] == str(tmp_path / "jobs" / f"{jid}.log")
+    with pytest.raises(UserError, match="no print job 42"):
+        log.get(42)
+    assert [r["id"] for r in log.recent()] == [jid]
+    log.close()
+    t = Transcript(tmp_path / "jobs" / "1.log")
+    t.sent(b"N1 G1 X1*12\nN2 G1 X2*13\n")
+    t.received("ok")
+    t.note("confirmed 5")
+    t.note("confirmed 9")
+    t.close()
+    text = (tmp_path / "jobs" / "1.log").read_text().splitlines()
+    assert [ln.split(" ", 1)[1] for ln in text] == [
+        "> N1 G1 X1*12", "> N2 G1 X2*13", "< ok", "# confirmed 5", "# confirmed 9"]
+    assert Transcript.last_confirmed(tmp_path / "jobs" / "1.log") == 9
