@@ -37,6 +37,7 @@ class Controls:
 
     def __init__(self):
         self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.urgent = None        # set by a running job: writes M112 to the port now
 
     def pause(self):
         self._q.put("pause")
@@ -48,6 +49,14 @@ class Controls:
         self._q.put("cancel")
 
     def emergency_stop(self):
+        """M112 goes to the port from the caller's thread at once, then the
+        job loop ends the job."""
+        urgent = self.urgent
+        if urgent is not None:
+            try:
+                urgent()
+            except Exception:
+                pass                 # the job loop sends it again in any case
         self._q.put("estop")
 
     def take(self) -> list[str]:
@@ -163,6 +172,7 @@ class PrintJob:
         transcript.note(f"job {job_id}: {self.file} sha256 {info.sha256} "
                         f"{info.commands} commands, start after line {self.start_line}")
         session = Session(transport, self.config, transcript=transcript, clock=self.clock)
+        self.controls.urgent = lambda: transport.write(b"M112\n")
         session.protocol.open(self.clock(), ask_position=self.resume_of is not None)
         try:
             return self._loop(session, transcript, job_id)
@@ -171,6 +181,7 @@ class PrintJob:
             self._finish(session, job_id, "failed", msg)
             raise
         finally:
+            self.controls.urgent = None
             transcript.close()
             session.close()
 
@@ -315,6 +326,10 @@ class PrintJob:
         """The printer kept its numbering: go on right after the last line it
         took, without a preamble (heaters, position and E are as they were)."""
         prev = self._prev
+        if prev and prev["outcome"] == "cancelled":
+            transcript.note("the old job was cancelled (its end sequence followed): "
+                            "resuming from its log")
+            return False
         if not prev or prev["first_n"] is None:
             transcript.note("the printer kept its numbering, but the old job has no first "
                             "line number: resuming from its log")

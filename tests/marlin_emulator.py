@@ -244,7 +244,8 @@ class MarlinEmulator:
             self.last_input = now
             if self.boot_at < math.inf:
                 continue                    # still in the bootloader: input is lost
-            if self.dialect.emergency_parser and line.strip().split(b"*")[0].endswith(b"M112"):
+            if (self.dialect.emergency_parser and not self.halted
+                    and line.strip().split(b"*")[0].endswith(b"M112")):
                 self._kill("Error:Printer halted. kill() called!")
                 continue
             if self.halted:
