@@ -10,8 +10,9 @@
  * scaled to those units.  FP_CONTRACT is off: no FMA, identical rounding
  * everywhere.
  *
- * Compile-time: NF (facets per site), TILE (labels per tile side), SUPER
- * (tiles per super tile side), MAXC / MAXS (candidates kept per tile / super tile).
+ * Compile-time: NF (facets per site), NBIG (facets of the big cone), TILE
+ * (labels per tile side), SUPER (tiles per super tile side), MAXC / MAXS
+ * (candidates kept per tile / super tile).
  */
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -57,47 +58,106 @@ inline float2 site_bounds(__global const float4 *g, int4 s, int cx0, int cx1, in
  * A list that overflows is marked -1 and its users scan the window instead.
  * range: per (super) tile (ix0, ix1, iy0, iy1), local coarse-cell bounds. */
 
-#define FOR_WINDOW_SITES(r, body) \
-    for (int iz = iz0; iz <= iz1; ++iz) \
-        for (int iy = (r).z; iy <= (r).w; ++iy) \
-            for (int ix = (r).x; ix <= (r).y; ++ix) { \
-                int c_ = (iz * ncy + iy) * ncx + ix; \
-                for (int s = cell_start[c_]; s < cell_start[c_ + 1]; ++s) { body } \
-            }
-
 inline float slack(float v) { return 1e-4f * (1.0f + fabs(v)); }
+
+/* Lower bound of d_P(s)(s, c) over the sites s of a coarse cell and the label
+ * centers c of a tile: every site's cone lies inside the big cone (gauges
+ * gbig, supplemental §3.3), whose distance is smaller; its linear facets are
+ * bounded below over the box (tile - cell) at its corners. */
+inline float cell_lower(__constant float4 *gbig, int ix, int iy, int iz, int4 lo, float cf,
+                        int cx0, int cx1, int cy0, int cy1, int cz)
+{
+    float x0 = (float)cx0 - (float)(lo.x + ix + 1) * cf, x1 = (float)cx1 - (float)(lo.x + ix) * cf;
+    float y0 = (float)cy0 - (float)(lo.y + iy + 1) * cf, y1 = (float)cy1 - (float)(lo.y + iy) * cf;
+    float z0 = (float)cz - (float)(lo.z + iz + 1) * cf, z1 = (float)cz - (float)(lo.z + iz) * cf;
+    float best = -INFINITY;
+    for (int f = 0; f < NBIG; ++f) {
+        float4 q = gbig[f];
+        float v = fmin(q.x * x0, q.x * x1) + fmin(q.y * y0, q.y * y1) + fmin(q.z * z0, q.z * z1);
+        best = fmax(best, v);
+    }
+    return best;
+}
+
+/* The sites of a window of coarse cells that can be nearest for some label
+ * center of the rectangle: lower bound <= the smallest upper bound of any
+ * site (supplemental §3.2-3.3, made per tile).  An upper bound is first taken
+ * from the cells around the rectangle's center, so that whole cells can be
+ * skipped by their lower bound.  Writes at most cap sites sorted by lower
+ * bound (already less its slack) and returns their count, or -1 on overflow. */
+inline int collect(__global const int4 *pos, __global const float4 *gauge, __global const int *cell_start,
+                   const int ncx, const int ncy, const int iz0, const int iz1, int4 r,
+                   __constant float4 *gbig, int4 lo, float cf,
+                   int cx0, int cx1, int cy0, int cy1, int cz,
+                   __global int *out, __global float *out_lo, int cap)
+{
+    float best_hi = INFINITY;
+    int hx = clamp((int)floor(0.5f * (float)(cx0 + cx1) / cf) - lo.x, r.x, r.y);
+    int hy = clamp((int)floor(0.5f * (float)(cy0 + cy1) / cf) - lo.y, r.z, r.w);
+    int hz = clamp((int)floor((float)cz / cf) - lo.z, iz0, iz1);
+    for (int iz = max(iz0, hz - 1); iz <= min(iz1, hz + 1); ++iz) {
+        int c = (iz * ncy + hy) * ncx + hx;
+        for (int s = cell_start[c]; s < cell_start[c + 1]; ++s)
+            best_hi = fmin(best_hi, site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz).y);
+    }
+    int n = 0;
+    for (int iz = iz0; iz <= iz1; ++iz)
+        for (int iy = r.z; iy <= r.w; ++iy)
+            for (int ix = r.x; ix <= r.y; ++ix) {
+                float limit = best_hi + slack(best_hi);
+                if (cell_lower(gbig, ix, iy, iz, lo, cf, cx0, cx1, cy0, cy1, cz) - slack(best_hi) > limit)
+                    continue;
+                int c = (iz * ncy + iy) * ncx + ix;
+                for (int s = cell_start[c]; s < cell_start[c + 1]; ++s) {
+                    float2 b = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz);
+                    best_hi = fmin(best_hi, b.y);
+                    float l = b.x - slack(b.x);
+                    if (l <= best_hi + slack(best_hi)) {
+                        if (n >= cap) return -1;
+                        out[n] = s;
+                        out_lo[n] = l;
+                        ++n;
+                    }
+                }
+            }
+    /* Keep those under the final limit, sorted by lower bound (insertion). */
+    float limit = best_hi + slack(best_hi);
+    int m = 0;
+    for (int k = 0; k < n; ++k) {
+        float l = out_lo[k];
+        int s = out[k];
+        if (l > limit) continue;
+        int j = m++;
+        while (j > 0 && out_lo[j - 1] > l) { out_lo[j] = out_lo[j - 1]; out[j] = out[j - 1]; --j; }
+        out_lo[j] = l;
+        out[j] = s;
+    }
+    return m;
+}
+
+#define CELL_ARGS __global const int *cell_start, const int ncx, const int ncy, const int iz0, const int iz1, \
+                  __constant float4 *gbig, const int4 lo, const float cf
 
 __kernel void cone_super(const int gi0, const int gj0, const int bw, const int bh, const int stiles_x,
                          const int nst, const int cz,
-                         __global const int4 *pos, __global const float4 *gauge,
-                         __global const int *cell_start, const int ncx, const int ncy,
-                         const int iz0, const int iz1, __global const int4 *srange,
-                         __global int *scand, __global int *scand_n)
+                         __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
+                         __global const int4 *srange, __global int *scand, __global float *scand_lo,
+                         __global int *scand_n)
 {
     int t = get_global_id(0);
     if (t >= nst) return;
     int ext = SUPER * TILE;
     int i0 = (t % stiles_x) * ext, j0 = (t / stiles_x) * ext;
     int i1 = min(i0 + ext, bw) - 1, j1 = min(j0 + ext, bh) - 1;
-    int cx0 = label_coord(gi0 + i0), cx1 = label_coord(gi0 + i1);
-    int cy0 = label_coord(gj0 + j0), cy1 = label_coord(gj0 + j1);
-    int4 r = srange[t];
-    float best_hi = INFINITY;
-    FOR_WINDOW_SITES(r, best_hi = fmin(best_hi, site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz).y);)
-    float limit = best_hi + slack(best_hi);
-    int n = 0;
-    __global int *out = scand + t * MAXS;
-    FOR_WINDOW_SITES(r,
-        float lo = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz).x;
-        if (lo - slack(lo) <= limit) { if (n < MAXS) out[n] = s; ++n; })
-    scand_n[t] = n <= MAXS ? n : -1;
+    scand_n[t] = collect(pos, gauge, cell_start, ncx, ncy, iz0, iz1, srange[t], gbig, lo, cf,
+                         label_coord(gi0 + i0), label_coord(gi0 + i1), label_coord(gj0 + j0), label_coord(gj0 + j1),
+                         cz, scand + t * MAXS, scand_lo + t * MAXS, MAXS);
 }
 
 __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
                               const int ntiles, const int cz,
-                              __global const int4 *pos, __global const float4 *gauge,
-                              __global const int *cell_start, const int ncx, const int ncy,
-                              const int iz0, const int iz1, __global const int4 *range,
+                              __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
+                              __global const int4 *range,
                               __global const int *scand, __global const int *scand_n,
                               __global int *cand, __global float *cand_lo, __global int *cand_n)
 {
@@ -111,7 +171,13 @@ __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const 
     int cx0 = label_coord(gi0 + i0), cx1 = label_coord(gi0 + i1);
     int cy0 = label_coord(gj0 + j0), cy1 = label_coord(gj0 + j1);
     int sn = scand_n[st];
-    if (sn < 0) { cand_n[t] = -1; return; }     /* the super tile overflowed: labels scan the window */
+    __global int *out = cand + t * MAXC;
+    __global float *out_lo = cand_lo + t * MAXC;
+    if (sn < 0) {          /* the super tile overflowed (dense sites): scan this tile's window itself */
+        cand_n[t] = collect(pos, gauge, cell_start, ncx, ncy, iz0, iz1, range[t], gbig, lo, cf,
+                            cx0, cx1, cy0, cy1, cz, out, out_lo, MAXC);
+        return;
+    }
     __global const int *slist = scand + st * MAXS;
     float lo_of[MAXS];
     float best_hi = INFINITY;
@@ -124,15 +190,13 @@ __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const 
     float limit = best_hi + slack(best_hi);
     /* Keep the survivors sorted by lower bound (insertion), so labels can stop early. */
     int n = 0;
-    __global int *out = cand + t * MAXC;
-    __global float *out_lo = cand_lo + t * MAXC;
     for (int k = 0; k < sn; ++k) {
-        float lo = lo_of[k] - slack(lo_of[k]);
-        if (lo > limit) continue;
+        float l = lo_of[k] - slack(lo_of[k]);
+        if (l > limit) continue;
         if (n == MAXC) { n = MAXC + 1; break; }
         int m = n++;
-        while (m > 0 && out_lo[m - 1] > lo) { out_lo[m] = out_lo[m - 1]; out[m] = out[m - 1]; --m; }
-        out_lo[m] = lo;
+        while (m > 0 && out_lo[m - 1] > l) { out_lo[m] = out_lo[m - 1]; out[m] = out[m - 1]; --m; }
+        out_lo[m] = l;
         out[m] = slist[k];
     }
     cand_n[t] = n <= MAXC ? n : -1;
@@ -151,9 +215,8 @@ inline void consider(__global const int4 *pos, __global const float4 *gauge, int
 }
 
 __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
-                          const int cz, __global const int4 *pos, __global const float4 *gauge,
-                          __global const int *cell_start, const int ncx, const int ncy,
-                          const int iz0, const int iz1, __global const int4 *range,
+                          const int cz, __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
+                          __global const int4 *range,
                           __global const int *cand, __global const float *cand_lo, __global const int *cand_n,
                           __global int *labels)
 {
@@ -171,11 +234,13 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
          * once it exceeds the best distance, no later site can win or tie. */
         for (int k = 0; k < n && lo[k] <= best; ++k)
             consider(pos, gauge, list[k], cx, cy, cz, &best, &best_s);
-    } else {                      /* candidate list overflowed: scan the tile's whole range */
+    } else {                      /* the tile's list overflowed: scan its window, skipping far cells */
         int4 r = range[t];
         for (int iz = iz0; iz <= iz1; ++iz)
             for (int iy = r.z; iy <= r.w; ++iy)
                 for (int ix = r.x; ix <= r.y; ++ix) {
+                    if (cell_lower(gbig, ix, iy, iz, lo, cf, cx, cx, cy, cy, cz) - slack(best) > best)
+                        continue;
                     int c = (iz * ncy + iy) * ncx + ix;
                     for (int s = cell_start[c]; s < cell_start[c + 1]; ++s)
                         consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
@@ -199,33 +264,44 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
     labels[j * bw + i] = best_s;
 }
 
-/* Facet pair generating the bisector at each boundary edge (Proposition 1):
- * for edge e between sites a = left[e] and b = right[e], at its midpoint
- * (given in half-label units from the block origin), the facet of each site's
- * cone that attains its distance.  code = fa * NF + fb. */
+/* Per boundary edge between sites a = left[e] and b = right[e]: the facet
+ * pair generating the bisector there (Proposition 1; code = fa * NF + fb, at
+ * the edge's midpoint), and where the bisector crosses the segment joining
+ * the two label centers: f = d_a - d_b is linear along it while the facets
+ * stay the same, so t = f0 / (f0 - f1) (0..1 from the center at -1/2).
+ * mid2: edge midpoints in half-label units from the block origin; a vertical
+ * edge has an even x. */
+inline float dist_at(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz, int *arg)
+{
+    int4 p = pos[s];
+    float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
+    __global const float4 *g = gauge + s * NF;
+    float best = -INFINITY;
+    for (int f = 0; f < NF; ++f) {
+        float v = g[f].x * dx + g[f].y * dy + g[f].z * dz;
+        if (v > best) { best = v; *arg = f; }
+    }
+    return best;
+}
+
 __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
                           __global const float4 *gauge, __global const int2 *mid2,
                           __global const int *left, __global const int *right,
-                          __global int *code, const int n)
+                          __global int *code, __global float *cross, const int n)
 {
     int e = get_global_id(0);
     if (e >= n) return;
     int2 m = mid2[e];
+    int a = left[e], b = right[e];
     int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
-    int f2[2];
-    int sites2[2] = {left[e], right[e]};
-    for (int w = 0; w < 2; ++w) {
-        int s = sites2[w];
-        int4 p = pos[s];
-        float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
-        __global const float4 *g = gauge + s * NF;
-        float best = -INFINITY;
-        int arg = 0;
-        for (int f = 0; f < NF; ++f) {
-            float v = g[f].x * dx + g[f].y * dy + g[f].z * dz;
-            if (v > best) { best = v; arg = f; }
-        }
-        f2[w] = arg;
-    }
-    code[e] = f2[0] * NF + f2[1];
+    int fa = 0, fb = 0, dummy = 0;
+    dist_at(pos, gauge, a, cx, cy, cz, &fa);
+    dist_at(pos, gauge, b, cx, cy, cz, &fb);
+    code[e] = fa * NF + fb;
+    int vertical = (m.x & 1) == 0;
+    int ox = vertical ? HALF_UNITS : 0, oy = vertical ? 0 : HALF_UNITS;
+    float f0 = dist_at(pos, gauge, a, cx - ox, cy - oy, cz, &dummy) - dist_at(pos, gauge, b, cx - ox, cy - oy, cz, &dummy);
+    float f1 = dist_at(pos, gauge, a, cx + ox, cy + oy, cz, &dummy) - dist_at(pos, gauge, b, cx + ox, cy + oy, cz, &dummy);
+    float t = (f0 == f1) ? 0.5f : clamp(f0 / (f0 - f1), 0.0f, 1.0f);
+    cross[e] = t - 0.5f;
 }

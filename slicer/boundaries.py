@@ -13,7 +13,9 @@ The deposition paths are the boundaries between squares of different labels:
    gives a piece code per edge, constant along a straight piece of the true
    boundary (for the cone foam, the facet pair of Proposition 1 that generates
    the bisector facet), so the jagged staircase becomes its straight pieces,
-   each vertex within one label square of the true boundary.
+   each vertex within one label square of the true boundary; where the caller
+   also gives the boundary's crossing point per edge, the vertex where a
+   piece ends is that crossing point, on the true boundary.
 
 The result is a flat array of lattice vertices (column, row) with a polyline
 id each: vectorized to the end, so a 1000 x 1000 slice takes milliseconds.
@@ -92,25 +94,31 @@ def _rank(prev: np.ndarray):
     return first, dist, unfinished
 
 
-def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None):
-    """Chain edges into polylines; returns (vertex ids (M,), polyline ids (M,)) in path order."""
+def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: np.ndarray | None = None):
+    """Chain edges into polylines: (points (M, 2) lattice (col, row), polyline ids (M,)) in path order.
+
+    A chain runs from its first edge's tail vertex to its last edge's head
+    vertex.  Between them it keeps, where a run of equal ``piece`` ends,
+    either the lattice vertex there (no ``cross``) or the boundary's crossing
+    point ``cross`` (E, 2) at the run's last edge, which lies on the true
+    straight piece.
+    """
     n = len(edges.tail)
     if n == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     deg = np.bincount(edges.tail, minlength=nvertices) + np.bincount(edges.head, minlength=nvertices)
     in_edge = np.full(nvertices, -1, dtype=np.int64)
     in_edge[edges.head] = np.arange(n)
     prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
     first, rank, loop = _rank(prev)
     if loop.any():
-        # Closed loops: cut each at its smallest edge id, then rank again.
+        # Closed loops: cut each at its smallest edge id, then rank them alone.
         cyc = np.flatnonzero(loop)
         mn = np.arange(n)
         jump = prev.copy()
         for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
             mn[cyc] = np.minimum(mn[cyc], mn[jump[cyc]])
             jump[cyc] = jump[jump[cyc]]
-        # Rank only the loop edges again, in their own compact numbering.
         local = np.full(n, -1, dtype=np.int64)
         local[cyc] = np.arange(len(cyc))
         sub_prev = local[prev[cyc]]
@@ -129,32 +137,45 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None):
     starts = is_first[order]
     ends = np.r_[starts[1:], True]
     if piece is None:
-        # Without pieces, drop only the vertices between collinear edges.
-        piece = edges.head - edges.tail
+        piece = edges.head - edges.tail          # only collinear edges merge
     p = piece[order]
-    keep_head = ends | np.r_[p[1:] != p[:-1], True]
-    # Each position emits its chain's first tail (if it starts a chain) and then its head (if kept).
-    count = starts.astype(np.int64) + keep_head
+    change = np.r_[p[1:] != p[:-1], True]
+    run_end = ends | change
+    w = edges.width
+    vx = lambda v: np.stack([v % w, v // w], axis=1).astype(np.float64)  # noqa: E731
+    # Each position emits, in order: the chain's first vertex, then its own points, then the last vertex.
+    if cross is None:
+        mid = [(run_end & ~ends, lambda k: vx(edges.head[order[k]]))]
+    else:
+        c = cross[order]
+        mid = [(run_end & ~ends, lambda k: c[k])]
+    emits = [(starts, lambda k: vx(edges.tail[order[k]]))] + mid + [(ends, lambda k: vx(edges.head[order[k]]))]
+    count = sum(m.astype(np.int64) for m, _ in emits)
     out_at = np.cumsum(count) - count
     total = int(out_at[-1] + count[-1])
-    verts = np.empty(total, dtype=np.int64)
+    pts = np.empty((total, 2))
     ids = np.empty(total, dtype=np.int64)
     chain_no = np.cumsum(starts) - 1
-    sp = np.flatnonzero(starts)
-    verts[out_at[sp]] = edges.tail[order[sp]]
-    ids[out_at[sp]] = chain_no[sp]
-    kp = np.flatnonzero(keep_head)
-    verts[out_at[kp] + starts[kp]] = edges.head[order[kp]]
-    ids[out_at[kp] + starts[kp]] = chain_no[kp]
-    return verts, ids
+    shift = np.zeros(n, dtype=np.int64)
+    for mask, value in emits:
+        k = np.flatnonzero(mask)
+        at = out_at[k] + shift[k]
+        pts[at] = value(k)
+        ids[at] = chain_no[k]
+        shift[k] += 1
+    return pts, ids
 
 
-def extract(labels: np.ndarray, piece_of: Callable[[Edges], np.ndarray] | None = None):
-    """Polylines of the label boundaries: (points (M, 2) as lattice (col, row), polyline ids (M,))."""
+def extract(labels: np.ndarray, piece_of: Callable | None = None):
+    """Polylines of the label boundaries: (points (M, 2) as lattice (col, row), polyline ids (M,)).
+
+    ``piece_of(edges)`` returns a piece code per edge, or (codes, crossing points).
+    """
     lab = np.asarray(labels)
     edges = boundary_edges(lab)
-    piece = piece_of(edges) if (piece_of is not None and len(edges.tail)) else None
-    verts, ids = chain(edges, (lab.shape[0] + 1) * (lab.shape[1] + 1), piece)
-    w = lab.shape[1] + 1
-    pts = np.stack([verts % w, verts // w], axis=1).astype(np.float64)
-    return pts, ids
+    piece = cross = None
+    if piece_of is not None and len(edges.tail):
+        piece = piece_of(edges)
+        if isinstance(piece, tuple):
+            piece, cross = piece
+    return chain(edges, (lab.shape[0] + 1) * (lab.shape[1] + 1), piece, cross)

@@ -30,8 +30,8 @@ from .fabricability import check_polytopes
 
 TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
-MAXC = 48                        # candidates kept per tile
-MAXS = 160                       # candidates kept per super tile
+MAXC = 128                       # candidates kept per tile
+MAXS = 256                       # candidates kept per super tile
 LABEL_UNITS = 1024
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
 
@@ -89,6 +89,7 @@ class SliceSites:
     lam: float
     reach_xy: float
     reach_down: float
+    big: np.ndarray             # (NBIG, 3) gauges of a cone containing every site's cone
     buffers: tuple | None = None
 
 
@@ -204,7 +205,7 @@ class ConeFoam:
         lam = lambda_max(s.cell, ths[:, None], mus[None, :], r["sigma"][0])
         apex = float(np.max(apex_of(ths[:, None], mus[None, :])))
         radius = (1.0 / np.tan(th_lo)) / np.cos(np.pi / s.k)
-        return lam, lam * radius, lam * apex
+        return lam, radius, apex
 
     def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
         """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
@@ -212,8 +213,9 @@ class ConeFoam:
         box = (x0, y0, z, x1, y1, z)
         if self._checked_box is None:
             self.check(box)
-        lam, reach_xy, reach_down = self._bounds((x0 - 10 * s.cell, y0 - 10 * s.cell, z - 10 * s.cell,
-                                                  x1 + 10 * s.cell, y1 + 10 * s.cell, z + 10 * s.cell))
+        lam, radius, apex = self._bounds((x0 - 10 * s.cell, y0 - 10 * s.cell, z - 10 * s.cell,
+                                          x1 + 10 * s.cell, y1 + 10 * s.cell, z + 10 * s.cell))
+        reach_xy, reach_down = lam * radius, lam * apex
         lo = np.floor(np.array([x0 - reach_xy, y0 - reach_xy, z - reach_down]) / s.cell).astype(np.int64)
         hi = np.floor(np.array([x1 + reach_xy, y1 + reach_xy, z + lam]) / s.cell).astype(np.int64)
         grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
@@ -230,7 +232,7 @@ class ConeFoam:
             raise UserError(f"cone foam: coordinates too far from the origin for label {s.label} mm "
                             "(keep the part within +/- 1000 label-widths x 1024 of 0, or use a coarser --label)")
         return SliceSites(sites=st, gauges=g, fixed=fixed.astype(np.int32), lam=lam,
-                          reach_xy=reach_xy, reach_down=reach_down)
+                          reach_xy=reach_xy, reach_down=reach_down, big=big_cone_gauges(radius, apex))
 
     def grid_window(self, x0, y0, x1, y1):
         """Global label indices (gi0, gj0) and size (nx, ny) covering the rectangle."""
@@ -264,6 +266,9 @@ class ConeFoam:
         unit = h / LABEL_UNITS
         pos_b, g_b = self._site_buffers(sl)
         cs_b = rt.buffer(st.cell_start.astype(np.int32))
+        big = np.zeros((NBIG, 4), dtype=np.float32)
+        big[:, :3] = sl.big * unit
+        gbig_b = rt.buffer(big)
         cz = int(np.rint(z / unit))
         out = np.empty((ny, nx), dtype=np.int32)
         if brute:
@@ -293,30 +298,32 @@ class ConeFoam:
             srange = self._windows(sl, gi0 + bx, gj0 + by, bw, bh, TILE * SUPER)
             nst = len(srange)
             scand_b = rt.empty(nst * MAXS * 4)
+            scandlo_b = rt.empty(nst * MAXS * 4)
             scandn_b = rt.empty(nst * 4)
             cand_b = rt.empty(ntiles * MAXC * 4)
             candlo_b = rt.empty(ntiles * MAXC * 4)
             candn_b = rt.empty(ntiles * 4)
             common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh))
-            cells = (cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1))
+            cells = (cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1), gbig_b,
+                     np.array([*st.lo, 0], dtype=np.int32).view(cl.cltypes.int4)[0], np.float32(s.cell / unit))
             rt.kernel("cone", "cone_super", defs)(
                 rt.queue, (_round(nst, 8),), None, *common, np.int32(-(-tx // SUPER)), np.int32(nst), np.int32(cz),
-                pos_b, g_b, *cells, rt.buffer(srange), scand_b, scandn_b)
+                pos_b, g_b, *cells, rt.buffer(srange), scand_b, scandlo_b, scandn_b)
             rt.kernel("cone", "cone_candidates", defs)(
                 rt.queue, (_round(ntiles, 64),), None, *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
                 pos_b, g_b, *cells, range_b, scand_b, scandn_b, cand_b, candlo_b, candn_b)
             common = common + (np.int32(tx),)
             lab_b = rt.empty(bw * bh * 4)
-            rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common, np.int32(cz),
-                            pos_b, g_b, cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1),
-                            range_b, cand_b, candlo_b, candn_b, lab_b)
+            rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common,
+                                                   np.int32(cz), pos_b, g_b, *cells,
+                                                   range_b, cand_b, candlo_b, candn_b, lab_b)
             tmp = np.empty((bh, bw), dtype=np.int32)
             cl.enqueue_copy(rt.queue, tmp, lab_b)
             out[by:by + bh, bx:bx + bw] = tmp
         return out, sl
 
     def _defines(self):
-        return {"NF": self.settings.k + 1, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
+        return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
 
     def _site_buffers(self, sl: SliceSites):
         """Device buffers of the slice's fixed-point positions and float32 gauges (label/1024 units)."""
@@ -347,7 +354,8 @@ class ConeFoam:
     # ---- paths -------------------------------------------------------------
 
     def facet_pieces(self, z: float, gi0: int, gj0: int, sl: SliceSites):
-        """piece_of(edges) for boundaries.extract: the facet pair generating the bisector (Proposition 1).
+        """piece_of(edges) for boundaries.extract: per edge, the facet pair generating the bisector
+        (Proposition 1) and the point where the bisector crosses between the two label centers.
 
         Computed in kernels/cone.cl from the same float32 gauges as the labels.
         """
@@ -361,14 +369,22 @@ class ConeFoam:
 
         def piece_of(edges):
             n = len(edges.tail)
+            mid2 = edges.midpoints2()
             code = np.empty(n, dtype=np.int32)
-            code_b = rt.empty(n * 4)
+            cross = np.empty(n, dtype=np.float32)
+            code_b, cross_b = rt.empty(n * 4), rt.empty(n * 4)
             rt.kernel("cone", "cone_pieces", defs)(
                 rt.queue, (_round(n, 64),), None, np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
-                rt.buffer(edges.midpoints2()), rt.buffer(edges.left.astype(np.int32)),
-                rt.buffer(edges.right.astype(np.int32)), code_b, np.int32(n))
+                rt.buffer(mid2), rt.buffer(edges.left.astype(np.int32)),
+                rt.buffer(edges.right.astype(np.int32)), code_b, cross_b, np.int32(n))
             cl.enqueue_copy(rt.queue, code, code_b)
-            return code
+            cl.enqueue_copy(rt.queue, cross, cross_b)
+            # The crossing point, in lattice units, moves along the line joining the two label centers.
+            pts = 0.5 * mid2.astype(np.float64)
+            vertical = (mid2[:, 0] & 1) == 0
+            pts[vertical, 0] += cross[vertical]
+            pts[~vertical, 1] += cross[~vertical]
+            return code, pts
         return piece_of
 
     def slice_paths(self, z: float, box, block: int = 256):
@@ -409,6 +425,21 @@ class _Const:
 
     def __call__(self, p):
         return np.full(len(p), self.v)
+
+
+NBIG = 9
+
+
+def big_cone_gauges(radius: float, apex: float) -> np.ndarray:
+    """Gauges of an 8-sided cone containing every cone of base radius <= radius and apex <= apex.
+
+    Supplemental §3.3's P^big: all cones share the base plane z = -1, so the
+    cone whose base k-gon has inradius ``radius`` (it contains every rotated or
+    shrunk base) and the highest apex contains them all, by convexity.
+    """
+    theta = np.arctan(1.0 / radius)
+    mu = float(mu_of(theta, apex))
+    return cone_gauges(NBIG - 1, theta, mu)[0][0]
 
 
 def _fmt(c):

@@ -1,0 +1,108 @@
+"""Boundary extraction (seed 002 §4.4): every boundary edge once, chained, straightened."""
+
+import numpy as np
+import shapely
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from slicer import boundaries
+from slicer.conefoam import ConeFoam, ConeSettings, clip_polylines
+
+
+def unit_edges_of(pts, ids):
+    """Set of unit lattice edges covered by axis-aligned polylines."""
+    out = []
+    for k in np.unique(ids):
+        p = pts[ids == k]
+        for a, b in zip(p[:-1], p[1:]):
+            n = int(round(np.abs(b - a).sum()))
+            assert (a[0] == b[0]) or (a[1] == b[1])
+            step = (b - a) / n
+            for t in range(n):
+                u, v = tuple(a + t * step), tuple(a + (t + 1) * step)
+                out.append((min(u, v), max(u, v)))
+    return out
+
+
+def expected_edges(lab):
+    out = []
+    rows, cols = lab.shape
+    for i in range(rows):
+        for j in range(cols - 1):
+            if lab[i, j] != lab[i, j + 1]:
+                out.append(((j + 1.0, float(i)), (j + 1.0, i + 1.0)))
+    for i in range(rows - 1):
+        for j in range(cols):
+            if lab[i, j] != lab[i + 1, j]:
+                out.append(((float(j), i + 1.0), (j + 1.0, i + 1.0)))
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(arrays(np.int32, st.tuples(st.integers(1, 12), st.integers(1, 12)), elements=st.integers(0, 4)))
+def test_every_boundary_edge_is_covered_exactly_once(lab):
+    pts, ids = boundaries.extract(lab)
+    got = unit_edges_of(pts, ids)
+    assert len(got) == len(set(got))
+    assert sorted(got) == sorted(expected_edges(lab))
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(np.int32, st.tuples(st.integers(2, 12), st.integers(2, 12)), elements=st.integers(0, 3)))
+def test_chains_end_only_at_junctions_borders_or_close(lab):
+    pts, ids = boundaries.extract(lab)
+    e = boundaries.boundary_edges(lab)
+    w = lab.shape[1] + 1
+    deg = np.bincount(e.tail, minlength=(lab.shape[0] + 1) * w) + np.bincount(e.head, minlength=(lab.shape[0] + 1) * w)
+    for k in np.unique(ids):
+        p = pts[ids == k]
+        for end in (p[0], p[-1]):
+            v = int(end[1]) * w + int(end[0])
+            closed = np.array_equal(p[0], p[-1])
+            assert closed or deg[v] != 2
+
+
+def test_an_island_is_one_closed_loop():
+    lab = np.zeros((8, 8), dtype=np.int32)
+    lab[2:5, 3:6] = 1
+    pts, ids = boundaries.extract(lab)
+    assert len(np.unique(ids)) == 1
+    assert np.array_equal(pts[0], pts[-1])
+    assert shapely.Polygon(pts).area == 9.0
+
+
+def test_edges_keep_the_smaller_label_on_the_left():
+    lab = np.array([[0, 1], [0, 1]], dtype=np.int32)
+    e = boundaries.boundary_edges(lab)
+    w = 3
+    assert np.all(e.head - e.tail == w)           # upward: label 0 (smaller) on the left
+
+
+def test_cone_paths_stay_within_a_label_square_of_the_staircase():
+    foam = ConeFoam(ConeSettings(cell=1.0, label=0.05, seed=2))
+    box = (0.0, 0.0, 6.0, 6.0)
+    gi0, gj0, nx, ny = foam.grid_window(*box)
+    lab, sl = foam.labels(1.5, gi0, gj0, nx, ny)
+    raw_pts, raw_ids = boundaries.extract(lab)                       # only collinear points merged
+    pts, ids = boundaries.extract(lab, foam.facet_pieces(1.5, gi0, gj0, sl))
+    edges = len(boundaries.boundary_edges(lab).tail)
+    assert len(pts) < 0.6 * len(raw_pts) and len(pts) < 0.4 * edges  # straightening removes most corners
+    assert len(pts) / len(np.unique(ids)) < 4.5                       # few vertices per chain
+    raw = shapely.MultiLineString([raw_pts[raw_ids == k] for k in np.unique(raw_ids)])
+    simp = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
+    assert shapely.hausdorff_distance(raw, simp) <= 1.5             # lattice units: labels
+
+
+def test_clipping_keeps_paths_inside_the_region():
+    foam = ConeFoam(ConeSettings(cell=1.0, label=0.05))
+    region = shapely.Point(3, 3).buffer(2.5).difference(shapely.box(2, 2, 4, 4))
+    paths = foam.paths(2.0, region)
+    assert paths
+    grown = region.buffer(1e-6)
+    for p in paths:
+        assert grown.contains(shapely.LineString(p))
+    total = sum(shapely.LineString(p).length for p in paths)
+    pts, ids, _, _ = foam.slice_paths(2.0, region.bounds)
+    full = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
+    assert total == __import__("pytest").approx(full.intersection(region).length, rel=1e-6)
+    assert clip_polylines(np.zeros((0, 2)), np.zeros(0, dtype=int), region) == []
