@@ -1,7 +1,8 @@
 """The ``foamslicer`` command line.
 
 ``foamslicer foam paths|preview|check`` write foam without any mesh;
-``foamslicer devices`` lists OpenCL devices.  A user's mistake prints one
+``foamslicer devices`` lists OpenCL devices; ``foamslicer print`` and
+``foamslicer printer ...`` (from ``printer.cli``) stream G-code to Marlin.  A user's mistake prints one
 line and exits with code 2 (DESIGN.md, "Errors").
 """
 
@@ -211,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.set_defaults(func=func)
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)
+    from printer import cli as printer_cli
+
+    printer_cli.add_commands(sub)
     return p
 
 

@@ -1,0 +1,110 @@
+"""The foam CLI end to end: real files, real OpenCL, exit codes and one-line errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from slicer.cli import main, parse_z
+
+
+def run(*argv, env=None):
+    return subprocess.run([sys.executable, "-m", "slicer.cli", *argv], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, timeout=300)
+
+
+def test_foam_paths_writes_one_feature_per_layer(tmp_path):
+    out = tmp_path / "paths.geojson"
+    fields = tmp_path / "f.toml"
+    fields.write_text('[mu]\ntype = "linear"\nfrom = [0, 0, 0]\nto = [0, 0, 2]\nvalues = [0.4, 0.8]\n')
+    rc = main(["foam", "paths", "--foam", "cone", "--theta", "45", "--mu", "0.6", "--sigma", "1", "--zeta", "0",
+               "--k", "8", "--cell", "2.0", "--box", "0,0,12,10", "--z", "0.2:2:0.2", "--label", "0.05",
+               "--fields", str(fields), "--out", str(out), "--quiet"])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["type"] == "FeatureCollection"
+    feats = doc["features"]
+    assert [f["properties"]["z"] for f in feats] == pytest.approx([0.2 * i for i in range(1, 11)])
+    for f in feats:
+        assert f["geometry"]["type"] == "MultiLineString"
+        pts = np.vstack([np.array(line) for line in f["geometry"]["coordinates"]])
+        assert pts[:, 0].min() >= -1e-9 and pts[:, 0].max() <= 12 + 1e-9
+        assert pts[:, 1].min() >= -1e-9 and pts[:, 1].max() <= 10 + 1e-9
+        assert len(f["geometry"]["coordinates"]) > 10
+    assert doc["foamslicer"]["foam"] == "cone" and "field mu" in doc["foamslicer"]
+    # Same input, same bytes.
+    out2 = tmp_path / "again.geojson"
+    assert main(["foam", "paths", "--box", "0,0,12,10", "--z", "0.2:2:0.2", "--fields", str(fields),
+                 "--out", str(out2), "-q"]) == 0
+    assert out2.read_bytes() == out.read_bytes()
+
+
+def test_foam_preview_draws_cells_and_paths(tmp_path):
+    out = tmp_path / "layer.png"
+    assert main(["foam", "preview", "--box", "0,0,10,10", "--z", "3", "--out", str(out), "-q"]) == 0
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert img.shape[0] == img.shape[1] > 500
+    colors = np.unique(img.reshape(-1, 3), axis=0)
+    assert len(colors) > 20                                   # cells in many colors
+    assert np.mean(img.max(axis=2) < 60) > 0.02               # and dark paths
+
+
+def test_foam_check_and_devices(capsys):
+    assert main(["foam", "check", "--box", "0,0,10,10", "--z", "0:10:1", "--mu", "0.3"]) == 0
+    assert "fabricable" in capsys.readouterr().out
+    assert main(["devices"]) == 0
+    assert "Portable Computing Language" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--mu", "1.5"], "mu = 1.5 is out of range"),
+    (["--theta", "30"], "theta = 30.0 is out of range"),
+    (["--k", "two"], "not an integer"),
+    (["--foam", "gyroid"], "unknown foam 'gyroid'"),
+    (["--box", "5,5,1,1"], "empty box"),
+    (["--z", "3:1:0.2"], "STOP >= START"),
+    (["--label", "0.0001", "--box", "0,0,400,400", "--cell", "2"], "would not fit in memory"),
+    (["--foam-param", "nope=1"], "unknown foam parameter 'nope'"),
+    (["--field", "mu=linear from=0,0,0 to=10,0,0 values=0.3,1.4"], "outside the fabricable range"),
+    (["--field", "mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8", "--sigma", "0.5",
+      "--field", "zeta=linear from=0,0,0 to=0,10,0 values=0,90"], "leaves the fabricable family"),
+    (["--fields", "missing.toml"], "missing.toml"),
+])
+def test_bad_input_gives_one_line_exit_2_and_no_output(tmp_path, argv, message):
+    out = tmp_path / "out.geojson"
+    res = run("foam", "paths", "--z", "1", "--out", str(out), *argv)
+    assert res.returncode == 2
+    assert message in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_malformed_fields_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mu\ntype = 3\n")
+    res = run("foam", "preview", "--fields", str(bad), "--out", str(tmp_path / "x.png"))
+    assert res.returncode == 2 and "bad.toml" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_no_opencl_platform_names_the_fix(tmp_path):
+    res = run("foam", "paths", "--z", "1", "--out", str(tmp_path / "o.geojson"),
+              env={"OCL_ICD_VENDORS": str(tmp_path / "none"), "OCL_ICD_FILENAMES": ""})
+    assert res.returncode == 2
+    assert "no OpenCL platform" in res.stderr and "pocl-binary-distribution" in res.stderr
+    assert not (tmp_path / "o.geojson").exists()
+
+
+def test_unknown_device(tmp_path):
+    res = run("foam", "paths", "--z", "1", "--device", "quantum", "--out", str(tmp_path / "o.geojson"))
+    assert res.returncode == 2 and "no OpenCL device matches" in res.stderr
+
+
+def test_z_ranges():
+    assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
+    assert parse_z("5") == [5.0]
+    assert parse_z("1,2.5") == [1.0, 2.5]
