@@ -246,7 +246,7 @@ class ConeFoam:
                             f"(at most {MAX_LABELS:,}): use a larger --label or a smaller box")
         return gi0, gj0, nx, ny
 
-    def labels(self, z: float, gi0: int, gj0: int, nx: int, ny: int, block: int = 256,
+    def labels(self, z: float, gi0: int, gj0: int, nx: int, ny: int, block: int = 1024,
                order: str = "rows", brute: bool = False, sl: SliceSites | None = None):
         """Site indices (ny, nx) int32 of the labels grid, and the slice's sites.
 
@@ -387,7 +387,7 @@ class ConeFoam:
             return code, pts
         return piece_of
 
-    def slice_paths(self, z: float, box, block: int = 256):
+    def slice_paths(self, z: float, box, block: int = 1024):
         """Unclipped boundary polylines of the labels grid over box (x0, y0, x1, y1).
 
         Returns (points (M, 2) mm, polyline ids (M,), site keys of the labels
