@@ -64,10 +64,14 @@ def test_subdivision_follows_density_and_keeps_a_site_per_cell():
 def test_lambda_max_bounds_the_nearest_site_under_subdivision(theta, mu, sigma, seed):
     """Supplemental §3.2: no point is farther than lambda_max from its nearest site, graded density included."""
     grid = sites.SiteGrid(cell=2.0, levels=2, seed=seed)
-    st_ = sites.generate(grid, (-3, -3, -4), (7, 7, 5), density_x)
     th = np.radians(theta)
-    g, _ = cone_gauges(8, th, mu, sigma, np.radians(30))
+    g, apex = cone_gauges(8, th, mu, sigma, np.radians(30))
     lam = lambda_max(2.0, th, mu, sigma)
+    # The window that can hold a site within lam of points in [2, 8]^3: s in c - lam P.
+    reach = lam / np.tan(th) / np.cos(np.pi / 8)
+    lo = np.floor(np.array([2 - reach, 2 - reach, 2 - lam * apex[0]]) / 2.0).astype(int)
+    hi = np.floor(np.array([8 + reach, 8 + reach, 8 + lam]) / 2.0).astype(int)
+    st_ = sites.generate(grid, lo, hi, density_x)
     pts = np.random.default_rng(seed % 1000).uniform(2, 8, size=(200, 3))
     d = np.max(np.einsum("fc,pnc->pnf", g[0], pts[:, None, :] - st_.pos[None, :, :]), axis=2)
     assert np.all(d.min(axis=1) <= lam)
