@@ -215,6 +215,7 @@ class PrintJob:
                     transcript.note("resumed by the user")
                 elif req == "cancel" and state in ("printing", "connecting"):
                     state = self._cancel(session, transcript, state)
+            proto.hold = paused and state == "printing"
             # ---- feed the protocol a little ahead of the window
             if state == "printing" and not paused and not eof:
                 if commands is None:

@@ -198,6 +198,7 @@ class MarlinProtocol:
         self.stray_oks = 0
         self.lines_sent = 0
         self.busy = False
+        self.hold = False                    # paused: queued commands wait (resends do not)
         # line bookkeeping
         self._next_n = 0
         self._send_pos = 0
@@ -490,7 +491,7 @@ class MarlinProtocol:
                     item = self._handshake.popleft()
                 else:
                     return
-            elif self._pending:
+            elif self._pending and not self.hold:
                 item = self._pending.popleft()
             else:
                 return

@@ -99,3 +99,16 @@ def test_resume_from_the_cli_after_a_reset(tmp_path, capsys):
         res = emu.stop()
     assert rc == 0
     assert job_moves(res["executed"], moves) == moves
+
+
+def test_progress_line_shows_percent_layer_eta_and_temperatures():
+    import io
+    from printer.job import Progress
+    p = Progress(job_id=1, state="printing", confirmed=250, total=1000, file_line=300,
+                 layer=3, layers=12, elapsed_s=60, eta_s=3725, resends=2,
+                 temperatures={"T": (199.6, 200.0), "B": (60.2, 60.0)})
+    out = io.StringIO()
+    cli._render(p, out)
+    text = out.getvalue()
+    assert text.startswith("\r[######..................]  25.0% 250/1000 layer 3/12 ETA 1h02m")
+    assert "B:60/60" in text and "T:200/200" in text and text.rstrip().endswith("printing")

@@ -231,3 +231,29 @@ def test_job_log_has_transcript_next_to_database(tmp_path):
     assert "> N0 M110 N0*125" in text and "< ok" in text and "# confirmed" in text
     db = sqlite3.connect(tmp_path / "db.sqlite")
     assert db.execute("PRAGMA user_version").fetchone()[0] >= 1
+
+
+def test_user_pause_then_cancel_from_controls(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 3000, heat=False)
+    controls = Controls()
+    seen = []
+
+    def progress(p):
+        seen.append((p.state, p.confirmed))
+        if p.confirmed > 300 and not any(s == "paused" for s, _ in seen[:-1]):
+            controls.pause()
+        paused = [c for s, c in seen if s == "paused"]
+        if len(paused) >= 5:
+            assert len(set(paused[-4:])) == 1          # nothing moves while paused
+            assert paused[-1] - paused[0] <= 3         # what was in flight, no more
+            controls.cancel()
+
+    with EmulatorProcess(baud=500_000) as emu:
+        result, row = run_job(tmp_path, emu, gcode, controls=controls, on_progress=progress,
+                              progress_interval=0.02)
+        res = emu.stop()
+    assert result.outcome == "cancelled"
+    done = job_moves(res["executed"], moves)
+    assert done == moves[:len(done)] and 300 < len(done) < 1000
+    assert res["executed"][-1] == "M84" and "M104 S0" in res["executed"][-8:]
