@@ -52,8 +52,10 @@ def boundary_edges(labels: np.ndarray) -> Edges:
     lab = np.asarray(labels)
     rows, cols = lab.shape
     w = cols + 1
+    if (rows + 1) * w >= 2**31:
+        raise ValueError("label grid too large for 32-bit vertex ids")
     # Vertical edges between (i, j) and (i, j+1), on column line j + 1.
-    vi, vj = np.nonzero(lab[:, :-1] != lab[:, 1:])
+    vi, vj = (x.astype(np.int32) for x in np.nonzero(lab[:, :-1] != lab[:, 1:]))
     a, b = lab[vi, vj], lab[vi, vj + 1]
     up = a < b
     lo_v = vi * w + vj + 1
@@ -62,7 +64,7 @@ def boundary_edges(labels: np.ndarray) -> Edges:
     v_head = np.where(up, hi_v, lo_v)
     v_left, v_right = np.minimum(a, b), np.maximum(a, b)
     # Horizontal edges between (i, j) and (i+1, j), on row line i + 1.
-    hi_, hj = np.nonzero(lab[:-1, :] != lab[1:, :])
+    hi_, hj = (x.astype(np.int32) for x in np.nonzero(lab[:-1, :] != lab[1:, :]))
     bot, top = lab[hi_, hj], lab[hi_ + 1, hj]
     east = top < bot
     west_v = (hi_ + 1) * w + hj
@@ -106,9 +108,9 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: 
     n = len(edges.tail)
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    deg = np.bincount(edges.tail, minlength=nvertices) + np.bincount(edges.head, minlength=nvertices)
-    in_edge = np.full(nvertices, -1, dtype=np.int64)
-    in_edge[edges.head] = np.arange(n)
+    deg = np.bincount(np.concatenate([edges.tail, edges.head]), minlength=nvertices).astype(np.int8)
+    in_edge = np.full(nvertices, -1, dtype=np.int32)
+    in_edge[edges.head] = np.arange(n, dtype=np.int32)
     prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
     first, rank, loop = _rank(prev)
     if loop.any():
@@ -150,7 +152,9 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: 
         c = cross[order]
         mid = [(run_end & ~ends, lambda k: c[k])]
     emits = [(starts, lambda k: vx(edges.tail[order[k]]))] + mid + [(ends, lambda k: vx(edges.head[order[k]]))]
-    count = sum(m.astype(np.int64) for m, _ in emits)
+    count = np.zeros(n, dtype=np.int64)
+    for m, _ in emits:
+        count += m
     out_at = np.cumsum(count) - count
     total = int(out_at[-1] + count[-1])
     pts = np.empty((total, 2))
