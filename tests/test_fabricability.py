@@ -118,3 +118,11 @@ def test_fields_inside_the_family_are_accepted(fields):
 def test_out_of_range_parameters_are_refused(kw, name):
     with pytest.raises(UserError, match=f"{name} = "):
         ConeFoam(ConeSettings(**kw))
+
+
+def test_a_cone_standing_on_its_apex_has_local_minima():
+    """3D: the cone upside down keeps its facet slopes but its apex makes local minima."""
+    v = ConeParams().vertices()
+    v[:, 2] *= -1
+    problems = check_polytopes(Polytope.from_vertices(v), theta_star=45 * DEG - 1e-9)
+    assert problems and {p.kind for p in problems} == {"minimum"}

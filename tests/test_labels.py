@@ -94,3 +94,34 @@ def test_paths_are_deterministic():
     a = foam.paths(3.0, region)
     b = foam_for("graded-mu-density").paths(3.0, region)
     assert len(a) == len(b) and all(np.array_equal(p, q) for p, q in zip(a, b))
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=8, deadline=None)
+@given(family=st.sampled_from(["mu", "sigma-zeta", "theta"]), lo=st.floats(0.0, 0.4), hi=st.floats(0.6, 1.0),
+       direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+       seed=st.integers(0, 2**31 - 1), z=st.floats(0.5, 3.0), dense=st.booleans())
+def test_labels_equal_brute_force_for_random_fields(family, lo, hi, direction, seed, z, dense):
+    d = np.array(direction)
+    if np.linalg.norm(d) < 0.1:
+        d = np.array([1.0, 0.0, 0.0])
+    end = ",".join(f"{v:.4f}" for v in 2.0 + 4.0 * d / np.linalg.norm(d))
+    grad = f"from=2,2,2 to={end}"
+    if family == "mu":
+        fields = {"mu": f"mu=linear {grad} values={0.1 + 0.8 * lo:.3f},{0.1 + 0.8 * hi:.3f}"}
+    elif family == "sigma-zeta":
+        fields = {"sigma": f"sigma=linear {grad} values={0.2 + 0.8 * lo:.3f},{0.2 + 0.8 * hi:.3f}",
+                  "zeta": f"zeta=radial center=2,2,2 radius=3 values=0,{180 * hi:.1f}"}
+    else:
+        fields = {"theta": f"theta=linear {grad} values={45 + 40 * lo:.2f},{45 + 40 * hi:.2f}"}
+    if dense:
+        fields["density"] = f"density=linear {grad} values=0,1"
+    foam = ConeFoam(ConeSettings(cell=1.0, label=0.05, seed=seed, levels=1),
+                    {k: parse_field_arg(v)[1] for k, v in fields.items()})
+    foam.check((-2, -2, -2, 6, 6, 8))
+    gi0, gj0, nx, ny = foam.grid_window(0.5, 0.5, 3.5, 3.5)
+    lab, sl = foam.labels(z, gi0, gj0, nx, ny, block=32, order="shuffle")
+    brute, _ = foam.labels(z, gi0, gj0, nx, ny, brute=True, sl=sl)
+    assert np.array_equal(lab, brute)
