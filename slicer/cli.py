@@ -80,6 +80,10 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                    help="site density 0..1: 0 one site per cell, 1 the finest level (default 0)")
     g.add_argument("--theta-star", dest="fp_theta_star", metavar="DEG",
                    help="printer's overhang limit theta*, degrees (default 45)")
+    g.add_argument("--printer", metavar="PROFILE", help="printer profile (name under profiles/printers or a path):"
+                                                       " its min_wall_slope is theta* unless --theta-star is given")
+    g.add_argument("--material", metavar="PROFILE", help="material profile (profiles/materials); the stricter"
+                                                         " min_wall_slope of printer and material wins")
     g.add_argument("--cell", dest="fp_cell", metavar="MM", help="coarse site cell, mm (default 2)")
     g.add_argument("--levels", dest="fp_levels", metavar="N", help="density subdivision levels 0..4 (default 3)")
     g.add_argument("--seed", dest="fp_seed", metavar="N", help="random seed of the site jitter (default 0)")
@@ -97,7 +101,13 @@ def foam_from_args(args):
     from . import fields as fields_mod
     from .foam import make_foam
 
+    from . import profiles
+
     params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
+    ts = profiles.theta_star(profiles.load_printer(args.printer) if args.printer else None,
+                             profiles.load_material(args.material) if args.material else None)
+    if ts is not None and "theta_star" not in params:
+        params["theta_star"] = str(ts)
     params.update(_key_values(args.foam_param, "--foam-param"))
     flds = fields_mod.load_fields(args.fields) if args.fields else {}
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))

@@ -1,0 +1,51 @@
+"""Printer and material profiles: every bundled one loads; mistakes are one-line errors."""
+
+import pytest
+
+from slicer import profiles
+from slicer.cli import main
+from slicer.errors import UserError
+
+
+def test_bundled_profiles_load():
+    printers = profiles.available("printers")
+    assert {"generic-marlin", "prusa-mk3s", "creality-ender3", "ultimaker2plus"} <= set(printers)
+    for name in printers:
+        p = profiles.load_printer(name)
+        assert p.firmware == "marlin2" and len(p.bed_size) == 3
+    assert profiles.load_printer("ultimaker2plus").filament_diameter == 2.85
+    for name in profiles.available("materials"):
+        assert 0 < profiles.load_material(name).min_wall_slope < 90
+    assert profiles.theta_star(profiles.load_printer("prusa-mk3s"), profiles.load_material("ninjaflex85a")) == 55
+
+
+@pytest.mark.parametrize("text, message", [
+    ('name = "x"\n', "missing key"),
+    ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
+     'min_wall_slope = 45\n', "three positive numbers"),
+    ('name = "x"\nfirmware = "klipper"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
+     'min_wall_slope = 45\n', "not supported"),
+    ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = -1\nfilament_diameter = 1.75\n'
+     'min_wall_slope = 45\n', "positive number"),
+    ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
+     'min_wall_slope = 95\nextra = 1\n', "unknown key"),
+    ("name = [", "not valid TOML"),
+])
+def test_bad_printer_profiles(tmp_path, text, message):
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    with pytest.raises(UserError, match=message) as err:
+        profiles.load_printer(str(path))
+    assert "p.toml" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_unknown_profile_lists_the_bundled_ones():
+    with pytest.raises(UserError, match="prusa-mk3s"):
+        profiles.load_printer("prusa-mk9")
+
+
+def test_material_theta_star_reaches_the_foam(capsys):
+    # NinjaFlex needs walls of 55 deg: the default theta (45) is then refused, theta 60 accepted.
+    assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a"]) == 2
+    assert "theta* = 55.0" in capsys.readouterr().err
+    assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a", "--theta", "60"]) == 0
