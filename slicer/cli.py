@@ -132,13 +132,19 @@ def _layers(foam, box, zs, quiet):
         bar.close()
 
 
-def cmd_foam_paths(args) -> int:
-    from .files import atomic_output
-
+def checked_foam(args):
+    """(foam, box, heights) from the command's options, the foam checked over the whole box first."""
     box = parse_box(args.box)
     zs = parse_z(args.z)
     foam = foam_from_args(args)
     foam.check((box[0], box[1], min(zs), box[2], box[3], max(zs)))
+    return foam, box, zs
+
+
+def cmd_foam_paths(args) -> int:
+    from .files import atomic_output
+
+    foam, box, zs = checked_foam(args)
     nseg = 0
     with atomic_output(args.out) as fh:
         head = {"type": "FeatureCollection", "foamslicer": {"version": __version__, **foam.describe(),
@@ -162,17 +168,11 @@ def cmd_foam_preview(args) -> int:
     from .conefoam import clip_polylines
     from .preview import render_layer
 
-    box = parse_box(args.box)
-    zs = parse_z(args.z)
-    if len(zs) != 1:
+    if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
-    z = zs[0]
-    foam = foam_from_args(args)
-    foam.check((box[0], box[1], z, box[2], box[3], z))
-    region = shapely.box(*box)
-    pts, ids, keys, grid_box = foam.slice_paths(z, box)
-    paths = clip_polylines(pts, ids, region)
-    gb = grid_box
+    foam, box, (z,) = checked_foam(args)
+    pts, ids, keys, gb = foam.slice_paths(z, box)
+    paths = clip_polylines(pts, ids, shapely.box(*box))
     # Crop the labels grid to the box for the picture.
     h = foam.settings.label
     c0, r0 = int(round((box[0] - gb[0]) / h)), int(round((box[1] - gb[1]) / h))
@@ -185,10 +185,7 @@ def cmd_foam_preview(args) -> int:
 
 
 def cmd_foam_check(args) -> int:
-    box = parse_box(args.box)
-    zs = parse_z(args.z)
-    foam = foam_from_args(args)
-    foam.check((box[0], box[1], min(zs), box[2], box[3], max(zs)))
+    foam, _, _ = checked_foam(args)
     print(f"fabricable: {json.dumps(foam.describe())}")
     return 0
 
