@@ -153,6 +153,7 @@ class Config:
     resend_timeout: float = 1.0      # no answer to a resent line -> probe
     baud: int | None = None          # wire speed, to know when sent bytes arrived
     drain_grace: float = 0.002       # extra wait before resending after a request
+    max_resends: int = 25            # one line refused this often -> give up
 
 
 _OK_N = re.compile(r"\bN(\d+)")
@@ -211,6 +212,7 @@ class MarlinProtocol:
         self._n_confirmed = -1               # highest line an ``ok N`` confirmed
         self._seen_ok_n = False
         self._recovering: int | None = None  # resending from this line
+        self._refused: dict[int, int] = {}   # line -> resend requests for it
         self._hold_until = 0.0
         self._wire_free = 0.0
         self._after_resend = False
@@ -599,6 +601,16 @@ class MarlinProtocol:
                 self._confirm(self._in_flight.popleft())
         if k == self._recovering:
             return                        # an echo: a line sent after k was refused too
+        times = self._refused[k] = self._refused.get(k, 0) + 1
+        if times > self.config.max_resends:
+            cmd = self._history.get(k, ("?", None))[0]
+            self._fatal("refused", f"the printer refused line {k} ({cmd!r}) {times - 1} "
+                        "times: a damaged cable, a wrong baud rate, or a line too long "
+                        "for the firmware")
+            return
+        if len(self._refused) > 64:
+            for old in [n for n in self._refused if n < k - 1000]:
+                del self._refused[old]
         # Lines from k on were refused or flushed: resend them.  First let
         # the bytes already on the wire arrive (each refused line flushes
         # the printer's receive buffer, which would drop a resent line

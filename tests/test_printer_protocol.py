@@ -391,3 +391,22 @@ def test_any_interleaving_executes_every_line_once_in_order(actions, advanced, b
     # each confirmation once, in order, and only for lines the printer ran
     assert confirmed == sorted(set(confirmed))
     assert confirmed[-1] == n_lines - 1
+
+
+def test_a_line_refused_again_and_again_ends_the_session():
+    p = ready(max_resends=5)
+    p.send("G1 X1", 0)
+    t = 0.0
+    for _ in range(10):
+        if p.state == "halted":
+            break
+        assert [number(x) for x in sent_lines(p)] == [2]
+        t += 0.1
+        p.receive("Error:checksum mismatch, Last Line: 1", t)
+        p.receive("Resend: 2", t)
+        p.receive("ok", t)
+        t += 1.1                        # the resent line is refused too: no answer for it
+        p.tick(t)
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert fatal and fatal[0].kind == "refused" and "'G1 X1'" in fatal[0].message
+    assert p.resends == 5
