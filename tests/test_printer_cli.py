@@ -112,3 +112,45 @@ def test_progress_line_shows_percent_layer_eta_and_temperatures():
     text = out.getvalue()
     assert text.startswith("\r[######..................]  25.0% 250/1000 layer 3/12 ETA 1h02m")
     assert "B:60/60" in text and "T:200/200" in text and text.rstrip().endswith("printing")
+
+
+def test_socket_url_port(tmp_path, capsys):
+    """``socket://host:port`` (a serial-to-network bridge) works like a tty."""
+    import os
+    import select
+    import socket
+    import threading
+    import tty
+    with EmulatorProcess(baud=250_000) as emu:
+        server = socket.socket()
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        tty_fd = os.open(emu.port, os.O_RDWR | os.O_NOCTTY)
+        tty.setraw(tty_fd)
+        stop = threading.Event()
+
+        def bridge():
+            conn, _ = server.accept()
+            with conn:
+                while not stop.is_set():
+                    r, _, _ = select.select([conn, tty_fd], [], [], 0.05)
+                    if conn in r:
+                        data = conn.recv(4096)
+                        if not data:
+                            return
+                        os.write(tty_fd, data)
+                    if tty_fd in r:
+                        conn.sendall(os.read(tty_fd, 4096))
+
+        t = threading.Thread(target=bridge, daemon=True)
+        t.start()
+        try:
+            rc = cli.main(["printer", "send", "M105", "--port",
+                           f"socket://127.0.0.1:{server.getsockname()[1]}",
+                           "--connect-timeout", "0.5"])
+        finally:
+            stop.set()
+            t.join(2)
+            os.close(tty_fd)
+            server.close()
+    assert rc == 0 and "ok T:20.00" in capsys.readouterr().out
