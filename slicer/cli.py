@@ -28,7 +28,7 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> list[float]:
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise UserError(f"{what} '{text}' is not a list of numbers")
+        raise UserError(f"{what} '{text}' is not a list of numbers") from None
     if len(vals) not in n or not all(math.isfinite(v) for v in vals):
         raise UserError(f"{what} '{text}' needs {' or '.join(map(str, n))} finite numbers separated by commas")
     return vals

@@ -17,7 +17,7 @@ and clipped to the region with shapely.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -106,7 +106,7 @@ class ConeFoam:
         if unknown:
             raise UserError(f"cone foam: unknown field(s) {', '.join(sorted(unknown))} "
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
-        self._checked_box = None
+        self._checked = False
 
     # ---- parameters per site -------------------------------------------------
 
@@ -156,9 +156,9 @@ class ConeFoam:
         for name, (lo, hi) in r.items():
             if not (math.isfinite(lo) and math.isfinite(hi)):
                 raise UserError(f"cone foam: field '{name}' has non-finite values in the box")
-        tmp = {"theta": (s.theta_star, 89.999), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
-               "density": (0.0, 1.0)}
-        for name, (lo_ok, hi_ok) in tmp.items():
+        allowed = {"theta": (s.theta_star, 89.999), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
+                   "density": (0.0, 1.0)}
+        for name, (lo_ok, hi_ok) in allowed.items():
             lo, hi = r[name]
             if name in self.fields and (lo < lo_ok - 1e-12 or hi > hi_ok + 1e-12):
                 raise UserError(f"cone foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
@@ -187,11 +187,12 @@ class ConeFoam:
                 problems = _pair_violations(a, b, round(s.theta_star, 9))
                 if problems:
                     raise UserError(f"cone foam: not fabricable: cones {_fmt(a)} and {_fmt(b)}: {problems[0]}")
-        self._checked_box = tuple(box)
+        self._checked = True
 
     # ---- sites and labels --------------------------------------------------
 
     def _bounds(self, box):
+        """lambda_max^big, base radius and apex height bounding every cone of the sites in box."""
         r = self._ranges(box)
         s = self.settings
         th_lo = np.radians(r["theta"][0])
@@ -210,12 +211,19 @@ class ConeFoam:
     def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
         """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
         s = self.settings
-        box = (x0, y0, z, x1, y1, z)
-        if self._checked_box is None:
-            self.check(box)
-        lam, radius, apex = self._bounds((x0 - 10 * s.cell, y0 - 10 * s.cell, z - 10 * s.cell,
-                                          x1 + 10 * s.cell, y1 + 10 * s.cell, z + 10 * s.cell))
-        reach_xy, reach_down = lam * radius, lam * apex
+        if not self._checked:
+            self.check((x0, y0, z, x1, y1, z))
+        # The window of sites and the bounds of their cones depend on each other: grow the
+        # window until the bounds over it no longer grow (fields are bounded, so this stops).
+        win = (x0 - s.cell, y0 - s.cell, z - s.cell, x1 + s.cell, y1 + s.cell, z + s.cell)
+        for _ in range(20):
+            lam, radius, apex = self._bounds(win)
+            reach_xy, reach_down = lam * radius, lam * apex
+            need = (x0 - reach_xy, y0 - reach_xy, z - reach_down, x1 + reach_xy, y1 + reach_xy, z + lam)
+            if all(n >= w for n, w in zip(need[:3], win[:3])) and all(n <= w for n, w in zip(need[3:], win[3:])):
+                break
+            win = tuple(min(n, w) for n, w in zip(need[:3], win[:3])) + tuple(
+                max(n, w) for n, w in zip(need[3:], win[3:]))
         lo = np.floor(np.array([x0 - reach_xy, y0 - reach_xy, z - reach_down]) / s.cell).astype(np.int64)
         hi = np.floor(np.array([x1 + reach_xy, y1 + reach_xy, z + lam]) / s.cell).astype(np.int64)
         grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
@@ -229,8 +237,8 @@ class ConeFoam:
         fixed = np.zeros((len(st), 4), dtype=np.int64)
         fixed[:, :3] = np.rint(st.pos / unit)
         if np.abs(fixed).max(initial=0) > 2**30:
-            raise UserError(f"cone foam: coordinates too far from the origin for label {s.label} mm "
-                            "(keep the part within +/- 1000 label-widths x 1024 of 0, or use a coarser --label)")
+            raise UserError(f"cone foam: coordinates beyond +/-{2**30 * unit:.0f} mm from the origin at label "
+                            f"{s.label} mm: move the part nearer the origin or use a coarser --label")
         return SliceSites(sites=st, gauges=g, fixed=fixed.astype(np.int32), lam=lam,
                           reach_xy=reach_xy, reach_down=reach_down, big=big_cone_gauges(radius, apex))
 

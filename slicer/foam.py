@@ -51,7 +51,7 @@ def settings_from(cls, params: dict[str, str]):
         try:
             values[key_n] = typ(text) if typ is not int else int(str(text), 10)
         except ValueError:
-            raise UserError(f"foam parameter {key} = {text!r} is not {'an integer' if typ is int else 'a number'}")
+            raise UserError(f"foam parameter {key} = {text!r} is not {'an integer' if typ is int else 'a number'}") from None
     return cls(**values)
 
 

@@ -55,7 +55,7 @@ def _read(kind: str, ref: str, keys: dict) -> tuple[Path, dict]:
     try:
         data = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not valid TOML ({exc})")
+        raise UserError(f"{path}: not valid TOML ({exc})") from None
     unknown = set(data) - set(keys)
     if unknown:
         raise UserError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} (known: {', '.join(keys)})")

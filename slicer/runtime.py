@@ -118,7 +118,7 @@ def _pick(spec: str):
         for p, d in pairs:
             if d.type & want and (spec_l == "gpu" or "portable" in p.name.lower()):
                 return d
-        for p, d in pairs:
+        for _, d in pairs:
             if d.type & want:
                 return d
         if spec_l in ("", "default"):
