@@ -102,6 +102,8 @@ def generate(grid: SiteGrid, lo, hi, density=None) -> Sites:
 
     ``density`` is None (uniform) or a callable (N, 3) mm -> (N,) in [0, 1].
     """
+    if not 0 <= grid.levels <= 4:
+        raise ValueError("site grids have 0 to 4 subdivision levels (the ids pack 3 bits per level)")
     lo = np.asarray(lo, dtype=np.int64)
     hi = np.asarray(hi, dtype=np.int64)
     shape = hi - lo + 1
@@ -134,15 +136,14 @@ def generate(grid: SiteGrid, lo, hi, density=None) -> Sites:
     level = np.concatenate([lf[2] for lf in leaves]).astype(np.int64)
     path = np.concatenate([lf[3] for lf in leaves])
     # Sort by coarse cell, then by the path read as digits from the root (depth-first order).
-    max_l = grid.levels
-    path_full = path << (3 * (max_l - level))
+    path_full = path << (3 * (grid.levels - level))
     order = np.lexsort((level, path_full, cell_idx))
-    cell_idx, ijk, level, path = cell_idx[order], ijk[order], level[order], path[order]
+    cell_idx, ijk, level, path_full = cell_idx[order], ijk[order], level[order], path_full[order]
     jit = jitter(ijk[:, 0], ijk[:, 1], ijk[:, 2], level, grid.seed)
     size = grid.cell / (1 << level)
     pos = (ijk + jit) * size[:, None]
     c = coarse[cell_idx]
-    key = _key(c[:, 0], c[:, 1], c[:, 2], path << (3 * (max_l - level)) if max_l else path, level)
+    key = _key(c[:, 0], c[:, 1], c[:, 2], path_full, level)
     cell_start = np.zeros(ncell + 1, dtype=np.int64)
     np.cumsum(np.bincount(cell_idx, minlength=ncell), out=cell_start[1:])
     return Sites(pos=pos, key=key, level=level, cell_start=cell_start, lo=lo, shape=shape)
