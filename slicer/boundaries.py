@@ -54,20 +54,23 @@ def boundary_edges(labels: np.ndarray) -> Edges:
     w = cols + 1
     if (rows + 1) * w >= 2**31:
         raise ValueError("label grid too large for 32-bit vertex ids")
-    # Vertical edges between (i, j) and (i, j+1), on column line j + 1.
-    vi, vj = (x.astype(np.int32) for x in np.nonzero(lab[:, :-1] != lab[:, 1:]))
-    a, b = lab[vi, vj], lab[vi, vj + 1]
+    flat = lab.ravel()
+    # Vertical edges between (i, j) and (i, j+1), on column line j + 1 (flat index f = i * cols + j).
+    diff = flat[:-1] != flat[1:]
+    diff[cols - 1::cols] = False                        # no edge between a row's end and the next row
+    f = np.flatnonzero(diff).astype(np.int32)
+    a, b = flat[f], flat[f + 1]
     up = a < b
-    lo_v = vi * w + vj + 1
+    lo_v = f + f // cols + 1                            # vertex (i, j + 1)
     hi_v = lo_v + w
     v_tail = np.where(up, lo_v, hi_v)
     v_head = np.where(up, hi_v, lo_v)
     v_left, v_right = np.minimum(a, b), np.maximum(a, b)
     # Horizontal edges between (i, j) and (i+1, j), on row line i + 1.
-    hi_, hj = (x.astype(np.int32) for x in np.nonzero(lab[:-1, :] != lab[1:, :]))
-    bot, top = lab[hi_, hj], lab[hi_ + 1, hj]
+    f = np.flatnonzero(flat[:-cols] != flat[cols:]).astype(np.int32)
+    bot, top = flat[f], flat[f + cols]
     east = top < bot
-    west_v = (hi_ + 1) * w + hj
+    west_v = f + f // cols + w                          # vertex (i + 1, j)
     east_v = west_v + 1
     h_tail = np.where(east, west_v, east_v)
     h_head = np.where(east, east_v, west_v)
@@ -79,7 +82,7 @@ def boundary_edges(labels: np.ndarray) -> Edges:
 def _rank(prev: np.ndarray):
     """Pointer jumping: (first edge of chain, position in chain, unfinished mask) for each edge."""
     n = len(prev)
-    jump = prev.copy()
+    jump = prev.astype(np.int64)
     dist = (prev >= 0).astype(np.int64)
     first = np.where(prev >= 0, prev, np.arange(n))
     active = np.flatnonzero(jump >= 0)
@@ -111,7 +114,7 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: 
     deg = np.bincount(np.concatenate([edges.tail, edges.head]), minlength=nvertices).astype(np.int8)
     in_edge = np.full(nvertices, -1, dtype=np.int32)
     in_edge[edges.head] = np.arange(n, dtype=np.int32)
-    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
+    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1).astype(np.int64)
     first, rank, loop = _rank(prev)
     if loop.any():
         # Closed loops: cut each at its smallest edge id, then rank them alone.
