@@ -268,7 +268,8 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
  * pair generating the bisector there (Proposition 1; code = fa * NF + fb, at
  * the edge's midpoint), and where the bisector crosses the segment joining
  * the two label centers: f = d_a - d_b is linear along it while the facets
- * stay the same, so t = f0 / (f0 - f1) (0..1 from the center at -1/2).
+ * stay the same, so t = f0 / (f0 - f1) (0..1 from the center at -1/2);
+ * cross[e] is that point in label units from the block origin.
  * mid2: edge midpoints in half-label units from the block origin; a vertical
  * edge has an even x. */
 inline float dist_at(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz, int *arg)
@@ -287,7 +288,7 @@ inline float dist_at(__global const int4 *pos, __global const float4 *gauge, int
 __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
                           __global const float4 *gauge, __global const int2 *mid2,
                           __global const int *left, __global const int *right,
-                          __global int *code, __global float *cross, const int n)
+                          __global int *code, __global float2 *cross, const int n)
 {
     int e = get_global_id(0);
     if (e >= n) return;
@@ -303,5 +304,7 @@ __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global c
     float f0 = dist_at(pos, gauge, a, cx - ox, cy - oy, cz, &dummy) - dist_at(pos, gauge, b, cx - ox, cy - oy, cz, &dummy);
     float f1 = dist_at(pos, gauge, a, cx + ox, cy + oy, cz, &dummy) - dist_at(pos, gauge, b, cx + ox, cy + oy, cz, &dummy);
     float t = (f0 == f1) ? 0.5f : clamp(f0 / (f0 - f1), 0.0f, 1.0f);
-    cross[e] = t - 0.5f;
+    float2 at = (float2)(0.5f * (float)m.x, 0.5f * (float)m.y);
+    if (vertical) at.x += t - 0.5f; else at.y += t - 0.5f;
+    cross[e] = at;
 }

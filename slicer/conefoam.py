@@ -377,22 +377,16 @@ class ConeFoam:
 
         def piece_of(edges):
             n = len(edges.tail)
-            mid2 = edges.midpoints2()
             code = np.empty(n, dtype=np.int32)
-            cross = np.empty(n, dtype=np.float32)
-            code_b, cross_b = rt.empty(n * 4), rt.empty(n * 4)
+            cross = np.empty((n, 2), dtype=np.float32)
+            code_b, cross_b = rt.empty(n * 4), rt.empty(n * 8)
             rt.kernel("cone", "cone_pieces", defs)(
                 rt.queue, (_round(n, 64),), None, np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
-                rt.buffer(mid2), rt.buffer(edges.left.astype(np.int32)),
-                rt.buffer(edges.right.astype(np.int32)), code_b, cross_b, np.int32(n))
+                rt.buffer(edges.midpoints2()), rt.buffer(edges.left), rt.buffer(edges.right),
+                code_b, cross_b, np.int32(n))
             cl.enqueue_copy(rt.queue, code, code_b)
             cl.enqueue_copy(rt.queue, cross, cross_b)
-            # The crossing point, in lattice units, moves along the line joining the two label centers.
-            pts = 0.5 * mid2.astype(np.float64)
-            vertical = (mid2[:, 0] & 1) == 0
-            pts[vertical, 0] += cross[vertical]
-            pts[~vertical, 1] += cross[~vertical]
-            return code, pts
+            return code, cross
         return piece_of
 
     def slice_paths(self, z: float, box, block: int = 1024):
