@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -57,13 +58,17 @@ def run(baud: int, mode: str, bufsize: int, seconds: float) -> dict:
         gcode = os.path.join(tmp, "foam.gcode")
         foam_job(gcode, n)
         log = JobLog(os.path.join(tmp, "bench.sqlite"))
-        t_connected = []
+        t_connected, window = [], []
+
+        def message(m):
+            if m.startswith("connected"):
+                t_connected.append(time.monotonic())
+                window.append(int(re.search(r"(\d+) line\(s\) in flight", m).group(1)))
+
         with EmulatorProcess(baud=baud, bufsize=bufsize, boot_delay=0.2) as emu:
             cfg = Config(connect_timeout=2.0, response_timeout=2.0,
                          window=1 if mode == "one-at-a-time" else None)
-            job = PrintJob(gcode, emu.port, baud, log=log, config=cfg,
-                           on_message=lambda m: t_connected.append(time.monotonic())
-                           if m.startswith("connected") else None)
+            job = PrintJob(gcode, emu.port, baud, log=log, config=cfg, on_message=message)
             result = job.run()
             t_end = time.monotonic()
             res = emu.stop()
@@ -74,14 +79,10 @@ def run(baud: int, mode: str, bufsize: int, seconds: float) -> dict:
     elapsed = t_end - t_connected[0]
     lps = n / elapsed
     limit = baud / 10.0 / bytes_per_line
-    return {"baud": baud, "flow": mode, "bufsize": bufsize, "window": job_window(mode, bufsize),
+    return {"baud": baud, "flow": mode, "bufsize": bufsize, "window": window[0],
             "lines": n, "bytes_per_line": round(bytes_per_line, 2),
             "lines_per_s": round(lps, 1), "wire_limit_lines_per_s": round(limit, 1),
             "ratio": round(lps / limit, 3), "resends": res["stats"]["resend_requests"]}
-
-
-def job_window(mode: str, bufsize: int) -> int:
-    return 1 if mode == "one-at-a-time" else bufsize - 1
 
 
 def main(argv=None) -> int:

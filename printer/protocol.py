@@ -17,10 +17,13 @@ counted, ``Resend:``/``rs`` drive the resends and timeouts drive recovery.
 
 Flow control counts ``ok``: each ``ok`` confirms the oldest line in flight,
 or, with ``ok N<n>`` (Marlin 2 ADVANCED_OK), every line up to ``n``.  The
-window of lines in flight is the free space of the printer's command buffer
-as its ``ok ... B<free>`` reports show it (the largest ``B`` seen), capped by
-:attr:`Config.max_window`; a printer that reports nothing gets one line at a
-time.
+window of lines in flight is the printer's command buffer as its
+``ok ... B<free>`` reports show it (the largest ``B`` seen, plus the slot of
+the command being acknowledged), capped by :attr:`Config.max_window`; a
+printer that reports nothing gets one line at a time.  After a resend request
+the host waits until the bytes already sent have arrived (``Config.baud``),
+then resends the asked line alone until the printer takes it, so the
+requests that the lines behind it cause are echoes, not new requests.
 """
 
 from __future__ import annotations
@@ -531,11 +534,12 @@ class MarlinProtocol:
         if cfg.window:
             self.window = max(1, cfg.window)
         elif self.b_max is not None:
-            # B counts the free command slots.  Keeping one slot free means
-            # the printer always takes what arrives at once, so its small
-            # receive buffer never overflows and lines it refuses are gone
-            # before a resent line gets there.
-            self.window = max(1, min(cfg.max_window, self.b_max))
+            # B counts the free command slots while the acknowledged command
+            # still holds its own (Marlin 2): B + 1 lines fill the buffer
+            # exactly.  No line then waits in the small receive buffer, and a
+            # refused line never takes a slot, so the lines behind it are
+            # read (and refused) at once, before a resent line gets there.
+            self.window = max(1, min(cfg.max_window, self.b_max + 1))
         else:
             self.window = 1
         if self.capabilities.get("AUTOREPORT_TEMP") and cfg.autoreport_interval:

@@ -73,7 +73,7 @@ def test_handshake_reads_firmware_caps_and_sizes_window_from_B():
     assert len(conn) == 1
     assert conn[0].firmware["MACHINE_TYPE"] == "Foamer"
     assert conn[0].capabilities["ADVANCED_OK"] and conn[0].capabilities["EMERGENCY_PARSER"]
-    assert p.window == 7                      # B7: seven free command slots
+    assert p.window == 8                      # B7 free while the acked command holds one
     # auto-report is switched on first thing
     assert sent_lines(p) == [format_line(2, "M155 S2").decode().strip()]
 

@@ -67,6 +67,7 @@ def test_100k_lines_with_corruption_and_lost_oks_execute_exactly_once(tmp_path):
     assert job_moves(res["executed"], moves) == moves      # each once, in order
     stats = res["stats"]
     assert stats["corrupted_in"] > 500 and stats["lost_oks"] > 30
+    assert stats["overruns"] == 0                          # the window never overfills
     # every corrupted line costs a resend; echoes of one request are not counted
     assert stats["corrupted_in"] * 0.8 <= row["resends"] <= stats["resend_requests"]
     assert row["lines_confirmed"] == row["lines_total"]
@@ -197,7 +198,7 @@ def test_connect_without_start_sends_m110_after_timeout():
         s = Session(Transport(emu.port, 250_000), Config(connect_timeout=0.3))
         c = s.connect()
         s.close()
-    assert c.capabilities["ADVANCED_OK"] and c.window == 3
+    assert c.capabilities["ADVANCED_OK"] and c.window == 4
 
 
 def test_nothing_answers_is_reported_lost_within_bounded_time(tmp_path):
