@@ -1,0 +1,765 @@
+"""The orthotropic k-nearest foam: graded, oriented beam graphs on OpenCL.
+
+Seed 003 ("Orthotropic k-nearest foams for additive manufacturing").
+
+* §4.1 graph: nodes are the jittered-grid sites of ``slicer.sites`` (one
+  site per coarse cell at least, more where ``density`` asks); each node is
+  joined to its k nearest neighbours under the symmetric anisotropic
+  distance of eqs. (3)-(5), M(p) = E^T U E with E = R(Theta(p)) (clockwise,
+  i.e. the transpose of the frame whose first axis u points at ``angle``
+  degrees from x) and U = diag(H(p)^-2), H = (h_u, 1) in 2D and
+  (h_u, h_v, 1) in 3D.  An edge found from both ends is one edge.
+* §4.1 "Locality": the Euclidean reach of a node's k-nearest search is
+  bounded.  Here the bound is rigorous rather than the paper's empirical
+  2x of the Gauss-circle lower bound: with one site per coarse cell the k-th
+  distance is at most R_bar (the k-th smallest worst-case distance to a
+  whole neighbouring cell), and d(p, q) >= d_p(D) (1 + s) / 2 with
+  s = 1 for a constant metric (else 1 / H_max), so every neighbour lies
+  within L_max = H_max * R_bar * 2 / (1 + s).  ``paper_bound`` gives the
+  paper's value for comparison.
+* §4.2 per-block evaluation: for a block B, sites are generated in
+  B + 2 L_max and the k-nearest lists of every node in B + L_max are
+  computed in ``kernels/knearest.cl`` (fixed-point coordinates, FP_CONTRACT
+  off, ties by global key), which yields every edge with an endpoint in B,
+  identical whatever the block (the kernel also checks, per node, that its
+  exact search box fitted in the window).
+* §4.1 "Connectivity": ``connectivity`` finds the graph components, inside a
+  region, that do not reach the region's boundary (the foam is attached to
+  the part's surface), and can drop them; it catches the density "trap" of
+  Fig. 5.
+* §5.4 FFF printing: a 2D foam extruded vertically (each beam one filament
+  wide).  ``paths`` clips the beams of a layer to the region and chains them
+  into long polylines (Euler trails; at high-degree nodes the straightest
+  unused beam continues), each beam printed exactly once.
+
+2D foams use one layer of coarse cells (iz = 0) and, of subdivided cells,
+only the bottom children (so one level makes 4x more sites, not 8x); the
+sites are projected onto the layer's height, where the fields are read.  The
+graph is therefore the same on every layer unless a field varies with z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from . import runtime, sites
+from .conefoam import clip_polylines
+from .errors import UserError
+
+UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
+MAX_WINDOW_CELLS = 16_000_000    # coarse cells of one block's site window
+FIELD_NAMES = ("density", "stretch", "stretch_v", "angle", "tilt", "roll")
+GRID_NAMES = ("cell", "levels", "seed")
+
+
+@dataclass(frozen=True)
+class KNearestSettings:
+    """Constant parameters of the k-nearest foam (seed 003 §4.1; lengths in mm, angles in degrees).
+
+    ``stretch`` is h_u and ``stretch_v`` h_v (3D only); the smallest axis is 1.
+    ``angle`` turns the frame about z; ``tilt`` lifts u towards z and ``roll``
+    turns about u (3D only; the Euler angles of Theta).  ``drop_islands`` = 1
+    leaves components not attached to the region boundary out of ``paths``.
+    """
+
+    k: int = 6
+    cell: float = 2.0
+    levels: int = 2
+    seed: int = 0
+    density: float = 0.0
+    stretch: float = 1.0
+    stretch_v: float = 1.0
+    angle: float = 0.0
+    tilt: float = 0.0
+    roll: float = 0.0
+    dim: int = 2
+    drop_islands: int = 0
+
+    def validate(self) -> None:
+        """One-line UserError naming the parameter and its valid range (§4.1)."""
+        def bad(name, why):
+            raise UserError(f"knearest foam: {name} = {getattr(self, name)} {why}")
+        if not (isinstance(self.dim, int) and self.dim in (2, 3)):
+            bad("dim", "is out of range (2: extruded 2D foam for FFF, 3: 3D foam)")
+        kmax = 32
+        if not (isinstance(self.k, int) and 2 <= self.k <= kmax):
+            bad("k", f"is out of range (an integer 2..{kmax}; the paper uses 6)")
+        if not (math.isfinite(self.cell) and 0.0 < self.cell <= 1000.0):
+            bad("cell", "is out of range (mm, 0 < cell <= 1000)")
+        if not (isinstance(self.levels, int) and 0 <= self.levels <= 4):
+            bad("levels", "is out of range (an integer 0..4)")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**31):
+            bad("seed", "is out of range (an integer 0..2147483647)")
+        if not 0.0 <= self.density <= 1.0:
+            bad("density", "is out of range (0 = one site per cell .. 1 = finest level)")
+        if not 1.0 <= self.stretch <= MAX_STRETCH:
+            bad("stretch", f"is out of range (h_u, 1 <= h_u <= {MAX_STRETCH:g}; the paper tests up to 80)")
+        if not 1.0 <= self.stretch_v <= self.stretch:
+            bad("stretch_v", f"is out of range (h_v, 1 <= h_v <= h_u = {self.stretch:g})")
+        for name in ("angle", "tilt", "roll"):
+            if not math.isfinite(getattr(self, name)):
+                bad(name, "is not a number (degrees)")
+        if self.dim == 2:
+            for name in ("stretch_v", "tilt", "roll"):
+                if getattr(self, name) != KNearestSettings.__dataclass_fields__[name].default:
+                    bad(name, "is for 3D foams only (dim = 3); a 2D foam has h_v = 1 and turns by angle alone")
+        if self.drop_islands not in (0, 1):
+            bad("drop_islands", "is out of range (0: keep, 1: drop components not attached to the boundary)")
+
+
+MAX_STRETCH = 100.0
+_CLAMP = {"density": (0.0, 1.0), "stretch": (1.0, MAX_STRETCH), "stretch_v": (1.0, MAX_STRETCH)}
+
+
+@dataclass
+class Block:
+    """The sites of one block's window and the k-nearest lists of its query nodes (§4.2)."""
+
+    box: tuple                  # the block (x0, y0, z0, x1, y1, z1), mm
+    reach: float                # L_max used, mm
+    sites: sites.Sites
+    pos: np.ndarray             # (N, 3) float64 mm (2D: z = the layer)
+    fixed: np.ndarray           # (N, 4) int32 units relative to the window's first cell
+    metric: np.ndarray          # (N, 6) float64 (m00, m01, m02, m11, m12, m22)
+    wid: np.ndarray             # (N, 3) float64 sqrt of diag(M^-1)
+    scale: float                # 2 / (1 + s)
+    query: np.ndarray           # (Q,) int32 site indices of the nodes in box + reach
+    nbr: np.ndarray             # (Q, k) int32 site indices
+    pairs: np.ndarray           # (E, 2) int64 site indices, i < j, unique
+
+
+@dataclass
+class Edges:
+    """Graph edges: global site keys (E, 2), key a < key b, sorted; endpoints (E, 3) mm."""
+
+    keys: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+
+    def __len__(self):
+        return len(self.keys)
+
+    def lengths(self) -> np.ndarray:
+        return np.linalg.norm(self.b - self.a, axis=1)
+
+
+@dataclass
+class Connectivity:
+    """Components of the foam graph inside a region (§4.1 "Connectivity")."""
+
+    components: int             # all components of the clipped graph
+    detached: list              # per detached component: its node keys (int64 array)
+    detached_beams: int         # beams (pieces) in detached components
+    beams: int                  # all beams (pieces) inside the region
+
+    @property
+    def ok(self) -> bool:
+        return not self.detached
+
+
+def frames(angle, tilt, roll):
+    """Frame matrices F (N, 3, 3), columns u, v, w, from Euler angles in radians (§4.1, eq. (3)).
+
+    F = Rz(angle) Ry(-tilt) Rx(roll): u points at ``angle`` from x, lifted by
+    ``tilt`` towards z.  E = R(Theta) of eq. (3) is F^T (the clockwise rotation).
+    """
+    ca, sa = np.cos(angle), np.sin(angle)
+    ct, st = np.cos(tilt), np.sin(tilt)
+    cr, sr = np.cos(roll), np.sin(roll)
+    n = len(ca)
+    f = np.empty((n, 3, 3))
+    # Rz(a) @ Ry(-t): columns (ca ct, sa ct, st), (-sa, ca, 0), (-ca st, -sa st, ct); then @ Rx(r).
+    u = np.stack([ca * ct, sa * ct, st], axis=1)
+    v0 = np.stack([-sa, ca, np.zeros(n)], axis=1)
+    w0 = np.stack([-ca * st, -sa * st, ct], axis=1)
+    f[:, :, 0] = u
+    f[:, :, 1] = v0 * cr[:, None] + w0 * sr[:, None]
+    f[:, :, 2] = -v0 * sr[:, None] + w0 * cr[:, None]
+    return f
+
+
+def metric_tensors(h, frame):
+    """M = F diag(h^-2) F^T (eq. (3)) as (N, 6) (m00, m01, m02, m11, m12, m22), and sqrt diag(M^-1) (N, 3).
+
+    ``h`` (N, 3) stretches along the frame axes.  Written as elementwise sums
+    (no BLAS), so every site's tensor has the same bits whatever array it is in.
+    """
+    inv = 1.0 / (h * h)
+    m = np.empty((len(h), 6))
+    for col, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        m[:, col] = (frame[:, a, 0] * frame[:, b, 0] * inv[:, 0] + frame[:, a, 1] * frame[:, b, 1] * inv[:, 1]
+                     + frame[:, a, 2] * frame[:, b, 2] * inv[:, 2])
+    h2 = h * h
+    wid = np.sqrt(np.stack([frame[:, a, 0] ** 2 * h2[:, 0] + frame[:, a, 1] ** 2 * h2[:, 1]
+                            + frame[:, a, 2] ** 2 * h2[:, 2] for a in range(3)], axis=1))
+    return m, wid
+
+
+def quad_form(m, d):
+    """D^T M D for rows of m (N, 6) and d (N, 3), in the kernel's order of operations (eq. (4) squared)."""
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    return (m[:, 0] * dx * dx + m[:, 3] * dy * dy + m[:, 5] * dz * dz
+            + 2.0 * (m[:, 1] * dx * dy + m[:, 2] * dx * dz + m[:, 4] * dy * dz))
+
+
+def quad_form_2d(m, d):
+    dx, dy = d[:, 0], d[:, 1]
+    return m[:, 0] * dx * dx + m[:, 3] * dy * dy + 2.0 * (m[:, 1] * dx * dy)
+
+
+def paper_bound(cell: float, k: int, h, dim: int) -> float:
+    """§4.1 "Locality": the paper's upper bound, 2x the lower bound c h_u (k / (pi prod h))^(1/d)."""
+    h = np.sort(np.asarray(h, dtype=np.float64))[::-1]
+    return 2.0 * cell * h[0] * (k / (math.pi * float(np.prod(h[:dim])))) ** (1.0 / dim)
+
+
+class _Const:
+    def __init__(self, v):
+        self.v = float(v)
+
+    def __call__(self, p):
+        return np.full(len(p), self.v)
+
+
+class _AtLayer:
+    """A density callable read at the layer's height (2D foams)."""
+
+    def __init__(self, f, z):
+        self.f, self.z = f, float(z)
+
+    def __call__(self, p):
+        q = np.array(p, dtype=np.float64, copy=True)
+        q[:, 2] = self.z
+        return self.f(q)
+
+
+class KNearestFoam:
+    """Foam interface (``slicer.foam``) for the orthotropic k-nearest foam of seed 003."""
+
+    name = "knearest"
+
+    def __init__(self, settings: KNearestSettings | None = None, fields: dict | None = None):
+        self.settings = settings or KNearestSettings()
+        self.settings.validate()
+        self.fields = dict(fields or {})
+        grid = set(self.fields) & set(GRID_NAMES)
+        if grid:
+            raise UserError(f"knearest foam: {', '.join(sorted(grid))} cannot be a field (they fix the site grid "
+                            "of §4.1 everywhere); grade the site spacing with a density field instead")
+        unknown = set(self.fields) - set(FIELD_NAMES)
+        if unknown:
+            raise UserError(f"knearest foam: unknown field(s) {', '.join(sorted(unknown))} "
+                            f"(the knearest foam reads {', '.join(FIELD_NAMES)})")
+        if self.settings.dim == 2:
+            only3 = set(self.fields) & {"stretch_v", "tilt", "roll"}
+            if only3:
+                raise UserError(f"knearest foam: field(s) {', '.join(sorted(only3))} are for 3D foams only "
+                                "(dim = 3); a 2D foam has h_v = 1 and turns by angle alone")
+        self._checked = set()
+        self._last = None       # (sites keys, fixed, metric, query, nbr) of the last block, reused when equal
+
+    # ---- parameters ------------------------------------------------------
+
+    def _value(self, name, pts):
+        """The parameter at points; field values clamped to the valid range (``check`` refuses them in the part,
+        padding sites outside it still get a valid metric)."""
+        f = self.fields.get(name)
+        if f is None:
+            return np.full(len(pts), float(getattr(self.settings, name)))
+        v = np.asarray(f(pts), dtype=np.float64)
+        lim = _CLAMP.get(name)
+        return np.clip(v, *lim) if lim else v
+
+    def _ranges(self, box, clamp=True):
+        out = {}
+        for name in FIELD_NAMES:
+            f = self.fields.get(name)
+            v = float(getattr(self.settings, name))
+            lo, hi = (float(x) for x in f.bounds(box)) if f is not None else (v, v)
+            lim = _CLAMP.get(name)
+            if clamp and lim and f is not None:
+                lo, hi = min(max(lo, lim[0]), lim[1]), min(max(hi, lim[0]), lim[1])
+            out[name] = (lo, hi)
+        return out
+
+    def check(self, box) -> None:
+        """Validate the settings and every field's range over box (x0, y0, z0, x1, y1, z1) (§4.1)."""
+        self.settings.validate()
+        r = self._ranges(tuple(float(v) for v in box), clamp=False)
+        allowed = {"density": (0.0, 1.0, "0..1"), "stretch": (1.0, MAX_STRETCH, f"h_u, 1..{MAX_STRETCH:g}"),
+                   "stretch_v": (1.0, MAX_STRETCH, f"h_v, 1..{MAX_STRETCH:g}")}
+        for name, (lo, hi) in r.items():
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise UserError(f"knearest foam: field '{name}' has non-finite values in the part")
+            if name in self.fields and name in allowed:
+                a, b, text = allowed[name]
+                if lo < a - 1e-12 or hi > b + 1e-12:
+                    raise UserError(f"knearest foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
+                                    f"outside the valid range {text}")
+        self._checked.add(tuple(box))
+
+    def _metric(self, pts):
+        """Per site: metric tensors, sqrt diag(M^-1) (eq. (3))."""
+        s = self.settings
+        hu = self._value("stretch", pts)
+        hv = self._value("stretch_v", pts) if s.dim == 3 else np.ones(len(pts))
+        h = np.stack([hu, hv, np.ones(len(pts))], axis=1)
+        if s.dim == 2:
+            z = np.zeros(len(pts))
+            fr = frames(np.radians(self._value("angle", pts)), z, z)
+        else:
+            fr = frames(*(np.radians(self._value(n, pts)) for n in ("angle", "tilt", "roll")))
+        return metric_tensors(h, fr)
+
+    # ---- locality (§4.1) -------------------------------------------------
+
+    def nb_cells(self) -> int:
+        """Cells each side of a node's cell whose sites give the kernel's first bound (>= k sites besides it)."""
+        d, k = self.settings.dim, self.settings.k
+        r = 1
+        while (2 * r + 1) ** d - 1 < k:
+            r += 1
+        return r
+
+    def reach(self, window) -> tuple[float, float]:
+        """(L_max mm, scale = 2 / (1 + s)) for the fields' ranges over window (§4.1 "Locality").
+
+        R_bar: the k-th smallest, over neighbouring coarse cells a != 0, of the
+        largest distance from any point of a cell to any point of cell a
+        (the corners of the box (a +- 1) c) under the least stretched metric
+        of the range (any metric when the frame varies: then d <= |D|).  One
+        site per coarse cell makes the k-th distance <= R_bar, and
+        d(p, q) >= d_p(D) (1 + s) / 2 >= |D| (1 + s) / (2 H_max).
+        """
+        s = self.settings
+        r = self._ranges(window)
+        dim, k, c = s.dim, s.k, s.cell
+        hmax = max(r["stretch"][1], r["stretch_v"][1] if dim == 3 else 1.0)
+        frame_names = ("angle",) if dim == 2 else ("angle", "tilt", "roll")
+        frame_const = all(r[n][1] - r[n][0] <= 0 for n in frame_names)
+        m = k // 2 + 2
+        ax = np.arange(-m, m + 1)
+        grids = np.meshgrid(*([ax] * dim), indexing="ij")
+        off = np.stack([g.ravel() for g in grids], axis=1).astype(np.float64)
+        off = off[np.any(off != 0, axis=1)]
+        corners = np.array(np.meshgrid(*([[-1.0, 1.0]] * dim), indexing="ij")).reshape(dim, -1).T
+        d = (off[:, None, :] + corners[None, :, :]) * c          # (n, 2^dim, dim)
+        flat = d.reshape(-1, dim)
+        if frame_const:
+            hu = r["stretch"][0]
+            hv = r["stretch_v"][0] if dim == 3 else 1.0
+            ang = [np.radians(np.array([r[n][0]])) for n in ("angle", "tilt", "roll")]
+            if dim == 2:
+                ang[1] = ang[2] = np.zeros(1)
+            mt, _ = metric_tensors(np.array([[hu, hv, 1.0]]), frames(*ang))
+            full = np.zeros((len(flat), 3))
+            full[:, :dim] = flat
+            dist = np.sqrt(np.maximum(quad_form(np.repeat(mt, len(flat), axis=0), full), 0.0))
+        else:
+            dist = np.linalg.norm(flat, axis=1)
+        worst = dist.reshape(len(off), -1).max(axis=1)
+        rbar = float(np.sort(worst)[k - 1])
+        if frame_const:     # same frame: d_q / d_p >= min over axes of h_lo / h_hi
+            sfac = min(r["stretch"][0] / r["stretch"][1],
+                       r["stretch_v"][0] / r["stretch_v"][1] if dim == 3 else 1.0)
+        else:               # d_q >= |D| / H_max and d_p <= |D|
+            sfac = 1.0 / hmax
+        scale = 2.0 / (1.0 + sfac)
+        lmax = hmax * rbar * scale * (1.0 + 1e-6) + 0.01 * c
+        lmax = max(lmax, (self.nb_cells() + 1) * c * math.sqrt(dim))
+        return lmax, scale
+
+    def _window(self, box):
+        """L_max and scale, with field ranges over the whole site window box + 2 L_max (grown to a fixed point)."""
+        lmax, scale = self.reach(box)
+        for _ in range(30):
+            win = _dilate(box, 2 * lmax, self.settings.dim)
+            l2, s2 = self.reach(win)
+            if l2 <= lmax and s2 <= scale:
+                break
+            lmax, scale = max(l2, lmax), max(s2, scale)
+        return lmax, scale
+
+    # ---- blocks (§4.2) ---------------------------------------------------
+
+    def block(self, box) -> Block:
+        """Sites in box + 2 L_max and the k-nearest lists of the nodes in box + L_max (§4.2).
+
+        ``box`` (x0, y0, z0, x1, y1, z1) mm; for a 2D foam z0 is the layer's height.
+        """
+        s = self.settings
+        box = tuple(float(v) for v in box)
+        if not all(box[a] <= box[a + 3] for a in range(3)):
+            raise UserError(f"knearest foam: empty block {box} (give x0 <= x1, y0 <= y1, z0 <= z1)")
+        if box not in self._checked:
+            self.check(box)
+        dim = s.dim
+        zl = box[2]
+        if dim == 2:
+            box = (box[0], box[1], zl, box[3], box[4], zl)
+        lmax, scale = self._window(box)
+        win = _dilate(box, 2 * lmax, dim)
+        lo = np.floor(np.array(win[:3]) / s.cell).astype(np.int64)
+        hi = np.floor(np.array(win[3:]) / s.cell).astype(np.int64)
+        if dim == 2:
+            lo[2] = hi[2] = 0
+        ncell = int(np.prod(hi - lo + 1))
+        if ncell > MAX_WINDOW_CELLS:
+            raise UserError(f"knearest foam: a block needs {ncell:,} coarse cells (more than {MAX_WINDOW_CELLS:,}) "
+                            f"at cell {s.cell:g} mm and reach {lmax:.1f} mm: use a larger cell, a smaller stretch "
+                            "or a smaller part")
+        dens = self.fields.get("density")
+        if dens is None and s.density > 0:
+            dens = _Const(s.density)
+        if dens is not None and dim == 2:
+            dens = _AtLayer(dens, zl)
+        grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
+        st = sites.generate(grid, lo, hi, dens)
+        if dim == 2:
+            st = _bottom_layer(st, s.cell)
+        pos = st.pos.copy()
+        if dim == 2:
+            pos[:, 2] = zl
+        fixed = np.zeros((len(st), 4), dtype=np.int64)
+        fixed[:, :3] = np.rint(st.pos / (s.cell / UNITS)).astype(np.int64) - lo * UNITS
+        if dim == 2:
+            fixed[:, 2] = 0
+        if fixed.max(initial=0) >= 2**31 - 2**20:
+            raise UserError("knearest foam: a block spans too many cells for 32-bit coordinates: use a larger cell")
+        fixed = fixed.astype(np.int32)
+        metric, wid = self._metric(pos)
+        qlo, qhi = np.array(_dilate(box, lmax, dim)[:3]), np.array(_dilate(box, lmax, dim)[3:])
+        inq = np.all((pos[:, :dim] >= qlo[:dim]) & (pos[:, :dim] <= qhi[:dim]), axis=1)
+        query = np.flatnonzero(inq).astype(np.int32)
+        nbr = self._knn(st, fixed, metric, wid, scale, query, hi - lo + 1)
+        a = np.repeat(query.astype(np.int64), s.k)
+        b = nbr.ravel().astype(np.int64)
+        pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
+        return Block(box=box, reach=lmax, sites=st, pos=pos, fixed=fixed, metric=metric, wid=wid, scale=scale,
+                     query=query, nbr=nbr, pairs=pairs)
+
+    def _knn(self, st, fixed, metric, wid, scale, query, shape):
+        """k-nearest site indices (Q, k) of the query sites, in kernels/knearest.cl (§4.1, eqs. (4)-(5))."""
+        import pyopencl as cl
+
+        s = self.settings
+        last = self._last
+        if (last is not None and np.array_equal(last[0], st.key) and np.array_equal(last[1], fixed)
+                and np.array_equal(last[2], metric) and np.array_equal(last[3], query) and last[5] == scale):
+            return last[4]          # same sites, same metric: the same graph (e.g. the next layer of a 2D foam)
+        nq = len(query)
+        nbr = np.empty((nq, s.k), dtype=np.int32)
+        if nq:
+            rt = runtime.get()
+            if not rt.device.double_fp_config:
+                raise UserError(f"knearest foam: the OpenCL device {rt.name} has no double precision; "
+                                "pick another with --device")
+            defs = {"DIM": s.dim, "K": s.k, "NB": self.nb_cells()}
+            nbr_b, flag_b = rt.empty(nbr.nbytes), rt.empty(nq * 4)
+            nx, ny, nz = (int(v) for v in shape)
+            rt.kernel("knearest", "knn", defs)(
+                rt.queue, (-(-nq // 64) * 64,), None, rt.buffer(fixed), rt.buffer(metric), rt.buffer(wid),
+                rt.buffer(st.key.astype(np.int64)), rt.buffer(st.cell_start.astype(np.int32)),
+                np.int32(nx), np.int32(ny), np.int32(nz), np.float64(scale),
+                rt.buffer(query), np.int32(nq), nbr_b, flag_b)
+            flag = np.empty(nq, dtype=np.int32)
+            cl.enqueue_copy(rt.queue, nbr, nbr_b)
+            cl.enqueue_copy(rt.queue, flag, flag_b)
+            if flag.any():
+                raise RuntimeError(f"knearest: {int((flag != 0).sum())} nodes' search left the site window "
+                                   "(the locality bound is wrong)")
+        self._last = (st.key, fixed, metric, query, nbr, scale)
+        return nbr
+
+    def edges(self, box) -> Edges:
+        """Every graph edge with an endpoint in the half-open block [x0, x1) x [y0, y1) x [z0, z1) (§4.2).
+
+        For a 2D foam only x and y count and z0 is the layer's height.
+        Identical in any overlapping block: edges are keyed by global site ids.
+        """
+        b = self.block(box)
+        return _edges_touching(b, box, self.settings.dim)
+
+    # ---- FFF paths (§5.4) ------------------------------------------------
+
+    def _pieces(self, z: float, region):
+        """Beams of layer z clipped to region: (segments (P, 2, 2) mm, vertex ids (P, 2), boundary flag per vertex,
+        node keys per vertex (-1 on the boundary))."""
+        if self.settings.dim != 2:
+            raise UserError("knearest foam: FFF layers need a 2D foam (dim = 2, extruded vertically, seed 003 §5.4); "
+                            "3D foams are not sliced into layers yet")
+        if region is None or region.is_empty:
+            raise UserError("knearest foam: the region to fill is empty")
+        x0, y0, x1, y1 = region.bounds
+        b = self.block((x0, y0, z, x1, y1, z))
+        pr = b.pairs
+        pa, pb = b.pos[pr[:, 0], :2], b.pos[pr[:, 1], :2]
+        # Beams entirely outside the region's box cannot meet the region.
+        out = ((np.maximum(pa[:, 0], pb[:, 0]) < x0) | (np.minimum(pa[:, 0], pb[:, 0]) > x1)
+               | (np.maximum(pa[:, 1], pb[:, 1]) < y0) | (np.minimum(pa[:, 1], pb[:, 1]) > y1))
+        pr, pa, pb = pr[~out], pa[~out], pb[~out]
+        pts = np.stack([pa, pb], axis=1).reshape(-1, 2)
+        ids = np.repeat(np.arange(len(pr)), 2)
+        pieces = clip_polylines(pts, ids, region)
+        segs = []
+        for p in pieces:
+            for q in range(len(p) - 1):
+                if np.any(p[q] != p[q + 1]):
+                    segs.append(p[q:q + 2])
+        if not segs:
+            return np.zeros((0, 2, 2)), np.zeros((0, 2), dtype=np.int64), np.zeros(0, bool), np.zeros(0, np.int64)
+        segs = np.array(segs)
+        # Vertices: graph nodes by their exact coordinates, every other end a boundary vertex of its own.
+        node_of = {}
+        used = np.unique(pr.ravel())
+        for i in used:
+            node_of[(b.pos[i, 0], b.pos[i, 1])] = int(i)
+        ends = segs.reshape(-1, 2)
+        vid = np.empty(len(ends), dtype=np.int64)
+        keys, bnd, vkey = {}, [], []
+        for e, (x, y) in enumerate(ends):
+            n = node_of.get((x, y))
+            if n is None:
+                vid[e] = len(bnd)
+                bnd.append(True)
+                vkey.append(-1)
+            else:
+                v = keys.get(n)
+                if v is None:
+                    v = keys[n] = len(bnd)
+                    bnd.append(False)
+                    vkey.append(int(b.sites.key[n]))
+                vid[e] = v
+        vid = vid.reshape(-1, 2)
+        # A node lying on the region's boundary attaches its component too.
+        vk = np.array(vkey, dtype=np.int64)
+        bnd = np.array(bnd)
+        node_v = np.flatnonzero(~bnd)
+        if len(node_v):
+            vx = np.empty((len(bnd), 2))
+            vx[vid[:, 0]] = segs[:, 0]
+            vx[vid[:, 1]] = segs[:, 1]
+            on = shapely.distance(region.boundary, shapely.points(vx[node_v])) <= 1e-9
+            bnd[node_v[on]] = True
+        return segs, vid, bnd, vk
+
+    def connectivity(self, z: float | None = None, region=None, box=None, drop: bool = False):
+        """Components not attached to the region boundary (§4.1 "Connectivity"; per layer for 2D).
+
+        2D: ``z`` and a shapely ``region``; the beams are clipped to it and a
+        component is attached when it reaches the region's boundary.  3D:
+        ``box`` (x0, y0, z0, x1, y1, z1); a component is attached when one of
+        its edges leaves the box.  Returns a :class:`Connectivity`; with
+        ``drop`` (2D) also the layer's paths without the detached components.
+        """
+        if self.settings.dim == 2:
+            segs, vid, bnd, vk = self._pieces(z, region)
+            comp = _components(len(bnd), vid)
+            ncomp = len(np.unique(comp)) if len(comp) else 0
+            attached = np.zeros(ncomp if ncomp else 0, bool)
+            if len(comp):
+                _, comp = np.unique(comp, return_inverse=True)
+                attached = np.zeros(comp.max() + 1, bool)
+                attached[comp[bnd]] = True
+            detached = [np.sort(vk[(comp == c) & (vk >= 0)]) for c in np.flatnonzero(~attached)]
+            bad_seg = ~attached[comp[vid[:, 0]]] if len(vid) else np.zeros(0, bool)
+            rep = Connectivity(components=int(len(attached)), detached=detached,
+                               detached_beams=int(bad_seg.sum()), beams=len(segs))
+            if drop:
+                return rep, _chain(segs[~bad_seg], vid[~bad_seg], len(bnd))
+            return rep
+        if box is None:
+            raise UserError("knearest foam: connectivity of a 3D foam needs a box (x0, y0, z0, x1, y1, z1)")
+        b = self.block(box)
+        inside = _inside(b.pos, box, 3)
+        pr = b.pairs[inside[b.pairs[:, 0]] | inside[b.pairs[:, 1]]]
+        comp = _components(len(b.pos), pr)
+        comp_in = np.unique(comp[np.flatnonzero(inside)])
+        attached_roots = set(comp[pr[~(inside[pr[:, 0]] & inside[pr[:, 1]])].ravel()].tolist())
+        detached = [np.sort(b.sites.key[inside & (comp == c)]) for c in comp_in if c not in attached_roots]
+        inner = inside[pr[:, 0]] & inside[pr[:, 1]]
+        nbad = int(sum(1 for e in pr[inner] if comp[e[0]] not in attached_roots))
+        return Connectivity(components=len(comp_in), detached=detached, detached_beams=nbad, beams=len(pr))
+
+    def paths(self, z: float, region) -> list[np.ndarray]:
+        """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface, §5.4).
+
+        The layer's beams, clipped to the region and chained into Euler trails:
+        each beam exactly once, as few extrusion starts as the odd-degree
+        vertices allow (one per pair, per component), the straightest unused
+        beam continuing at each node.  ``drop_islands`` = 1 leaves out the
+        components not attached to the region's boundary.
+        """
+        if self.settings.drop_islands:
+            return self.connectivity(z, region, drop=True)[1]
+        segs, vid, bnd, _ = self._pieces(z, region)
+        return _chain(segs, vid, len(bnd))
+
+    def describe(self) -> dict:
+        s = self.settings
+        out = {"foam": self.name, "k": s.k, "cell": s.cell, "levels": s.levels, "seed": s.seed,
+               "density": s.density, "stretch": s.stretch, "angle": s.angle, "dim": s.dim,
+               "drop_islands": s.drop_islands}
+        if s.dim == 3:
+            out.update({"stretch_v": s.stretch_v, "tilt": s.tilt, "roll": s.roll})
+        for name, f in sorted(self.fields.items()):
+            out[f"field {name}"] = f.describe() if hasattr(f, "describe") else repr(f)
+        return out
+
+
+# ---- helpers ---------------------------------------------------------------
+
+def _dilate(box, r, dim):
+    x0, y0, z0, x1, y1, z1 = box
+    if dim == 2:
+        return (x0 - r, y0 - r, z0, x1 + r, y1 + r, z1)
+    return (x0 - r, y0 - r, z0 - r, x1 + r, y1 + r, z1 + r)
+
+
+def _bottom_layer(st: sites.Sites, cell: float) -> sites.Sites:
+    """2D sites: of each subdivided coarse cell of the layer iz = 0, only the bottom children (dz = 0)."""
+    size = cell / (2.0 ** st.level)
+    keep = st.pos[:, 2] < size
+    cell_of = np.repeat(np.arange(len(st.cell_start) - 1), np.diff(st.cell_start))
+    cs = np.zeros_like(st.cell_start)
+    np.cumsum(np.bincount(cell_of[keep], minlength=len(st.cell_start) - 1), out=cs[1:])
+    return sites.Sites(pos=st.pos[keep], key=st.key[keep], level=st.level[keep], cell_start=cs,
+                       lo=st.lo, shape=st.shape)
+
+
+def _inside(pos, box, dim):
+    lo, hi = np.array(box[:3]), np.array(box[3:])
+    return np.all((pos[:, :dim] >= lo[:dim]) & (pos[:, :dim] < hi[:dim]), axis=1)
+
+
+def _edges_touching(b: Block, box, dim) -> Edges:
+    inside = _inside(b.pos, box, dim)
+    pr = b.pairs[inside[b.pairs[:, 0]] | inside[b.pairs[:, 1]]]
+    # Every such edge has its other end within L_max, so both ends are query nodes: nothing is missing.
+    keys = b.sites.key[pr]
+    order = np.lexsort((keys[:, 1], keys[:, 0]))
+    pr, keys = pr[order], keys[order]
+    return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
+
+
+def _components(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Component label (a root vertex) of each of n vertices joined by pairs: union-find."""
+    parent = np.arange(n)
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+    for a, b in pairs:
+        ra, rb = find(int(a)), find(int(b))
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    return np.array([find(i) for i in range(n)], dtype=np.int64)
+
+
+def _chain(segs: np.ndarray, vid: np.ndarray, nv: int) -> list[np.ndarray]:
+    """Segments (P, 2, 2) between vertices vid (P, 2) chained into trails, each segment once (§5.4).
+
+    Per component, odd-degree vertices are paired by virtual links; an Euler
+    circuit (Hierholzer) of the even multigraph, cut at the virtual links,
+    gives the fewest trails (max(1, odd / 2)).  The walk leaves each vertex by
+    the unused segment turning least from the way it came in; real segments
+    before virtual links.  Deterministic: vertices and segments are visited in
+    index order.
+    """
+    P = len(segs)
+    if P == 0:
+        return []
+    xy = np.zeros((nv, 2))
+    xy[vid[:, 0]] = segs[:, 0]
+    xy[vid[:, 1]] = segs[:, 1]
+    ends = [vid[:, 0].tolist(), vid[:, 1].tolist()]
+    comp = _components(nv, vid)
+    deg = np.bincount(vid.ravel(), minlength=nv)
+    odd = np.flatnonzero(deg % 2 == 1)
+    # Virtual links: pair the odd vertices of each component, in order along x then y.
+    va, vb = [], []
+    for c in np.unique(comp[odd]):
+        o = odd[comp[odd] == c]
+        o = o[np.lexsort((xy[o, 1], xy[o, 0]))]
+        va.extend(o[0::2].tolist())
+        vb.extend(o[1::2].tolist())
+    ea = ends[0] + va
+    eb = ends[1] + vb
+    ne = len(ea)
+    adj = [[] for _ in range(nv)]
+    for e in range(ne):
+        adj[ea[e]].append(e)
+        adj[eb[e]].append(e)
+    used = [False] * ne
+    ptr = [0] * nv
+    out = []
+    visited_comp = set()
+    for start in range(nv):
+        if deg[start] == 0 or comp[start] in visited_comp:
+            continue
+        visited_comp.add(comp[start])
+        # Start the circuit at a virtual link's end when there is one, so the cut trails are whole.
+        circuit = []          # edges in circuit order (reversed Hierholzer output)
+        stack = [(start, -1)]
+        while stack:
+            v, e_in = stack[-1]
+            best, best_score = -1, None
+            lst = adj[v]
+            while ptr[v] < len(lst) and used[lst[ptr[v]]]:
+                ptr[v] += 1
+            if ptr[v] < len(lst):
+                if e_in >= 0:
+                    u = ea[e_in] if eb[e_in] == v else eb[e_in]
+                    din = xy[v] - xy[u]
+                else:
+                    din = None
+                for e in lst[ptr[v]:]:
+                    if used[e]:
+                        continue
+                    w = eb[e] if ea[e] == v else ea[e]
+                    virtual = e >= P
+                    if din is None:
+                        score = (virtual, 0.0, e)
+                    else:
+                        dout = xy[w] - xy[v]
+                        nn = math.hypot(*din) * math.hypot(*dout)
+                        cosang = float(din @ dout) / nn if nn > 0 else 1.0
+                        score = (virtual, -cosang, e)
+                    if best_score is None or score < best_score:
+                        best, best_score = e, score
+                used[best] = True
+                w = eb[best] if ea[best] == v else ea[best]
+                stack.append((w, best))
+            else:
+                stack.pop()
+                if e_in >= 0:
+                    circuit.append((e_in, v))
+        circuit.reverse()
+        # circuit: list of (edge, vertex reached); the walk starts at `start`.
+        seq_v = [start] + [v for _, v in circuit]
+        seq_e = [e for e, _ in circuit]
+        virt = [i for i, e in enumerate(seq_e) if e >= P]
+        if not virt:
+            out.append(xy[seq_v])
+            continue
+        # Rotate the closed walk to begin right after a virtual link, then cut at every virtual link.
+        r = virt[0] + 1
+        seq_e = seq_e[r:] + seq_e[:r]
+        seq_v = seq_v[r:-1] + seq_v[:r] + [seq_v[r]]
+        cur = [seq_v[0]]
+        for i, e in enumerate(seq_e):
+            if e >= P:
+                if len(cur) >= 2:
+                    out.append(xy[cur])
+                cur = [seq_v[i + 1]]
+            else:
+                cur.append(seq_v[i + 1])
+        if len(cur) >= 2:
+            out.append(xy[cur])
+    return out
