@@ -53,73 +53,74 @@ inline float2 site_bounds(__global const float4 *g, int4 s, int cx0, int cx1, in
 /* Candidate lists, in two levels.  A tile's list holds every site whose lower
  * bound over the tile's label centers is <= the smallest upper bound of any
  * site (supplemental §3.2-3.3, made per tile): no other site can be nearest
- * for a label of the tile.  Super tiles (SUPER x SUPER tiles) scan the
- * coarse cells of their search window; tiles filter their super tile's list.
- * A list that overflows is marked -1 and its users scan the window instead.
- * range: per (super) tile (ix0, ix1, iy0, iy1), local coarse-cell bounds. */
+ * for a label of the tile.  Super tiles (SUPER x SUPER tiles) walk the search
+ * list Σ from their base cell; tiles filter their super tile's list.  A list
+ * that overflows is marked -1 and its users walk Σ themselves. */
 
 inline float slack(float v) { return 1e-4f * (1.0f + fabs(v)); }
 
 /* Lower bound of d_P(s)(s, c) over the sites s of a coarse cell and the label
- * centers c of a tile: every site's cone lies inside the big cone (gauges
+ * centers c of a rectangle: every site's cone lies inside the big cone (gauges
  * gbig, supplemental §3.3), whose distance is smaller; its linear facets are
- * bounded below over the box (tile - cell) at its corners. */
-inline float cell_lower(__constant float4 *gbig, int ix, int iy, int iz, int4 lo, float cf,
+ * bounded below over the box (rectangle - cell) axis by axis. */
+inline float cell_lower(__constant float4 *gbig, int3 c, int4 lo, float cf,
                         int cx0, int cx1, int cy0, int cy1, int cz)
 {
-    float x0 = (float)cx0 - (float)(lo.x + ix + 1) * cf, x1 = (float)cx1 - (float)(lo.x + ix) * cf;
-    float y0 = (float)cy0 - (float)(lo.y + iy + 1) * cf, y1 = (float)cy1 - (float)(lo.y + iy) * cf;
-    float z0 = (float)cz - (float)(lo.z + iz + 1) * cf, z1 = (float)cz - (float)(lo.z + iz) * cf;
+    float x0 = (float)cx0 - (float)(lo.x + c.x + 1) * cf, x1 = (float)cx1 - (float)(lo.x + c.x) * cf;
+    float y0 = (float)cy0 - (float)(lo.y + c.y + 1) * cf, y1 = (float)cy1 - (float)(lo.y + c.y) * cf;
+    float z0 = (float)cz - (float)(lo.z + c.z + 1) * cf, z1 = (float)cz - (float)(lo.z + c.z) * cf;
     float best = -INFINITY;
     for (int f = 0; f < NBIG; ++f) {
         float4 q = gbig[f];
-        float v = fmin(q.x * x0, q.x * x1) + fmin(q.y * y0, q.y * y1) + fmin(q.z * z0, q.z * z1);
-        best = fmax(best, v);
+        best = fmax(best, fmin(q.x * x0, q.x * x1) + fmin(q.y * y0, q.y * y1) + fmin(q.z * z0, q.z * z1));
     }
     return best;
 }
 
-/* The sites of a window of coarse cells that can be nearest for some label
- * center of the rectangle: lower bound <= the smallest upper bound of any
- * site (supplemental §3.2-3.3, made per tile).  An upper bound is first taken
- * from the cells around the rectangle's center, so that whole cells can be
- * skipped by their lower bound.  Writes at most cap sites sorted by lower
- * bound (already less its slack) and returns their count, or -1 on overflow. */
-inline int collect(__global const int4 *pos, __global const float4 *gauge, __global const int *cell_start,
-                   const int ncx, const int ncy, const int iz0, const int iz1, int4 r,
-                   __constant float4 *gbig, int4 lo, float cf,
+/* Table cell of a search-list entry from a rectangle's base cell, or -1 outside the table. */
+inline int sigma_cell(int4 off, int cx0, int cy0, int cz, int4 lo, float cf, int ncx, int ncy, int ncz, int3 *c)
+{
+    c->x = (int)floor((float)cx0 / cf) - lo.x + off.x;
+    c->y = (int)floor((float)cy0 / cf) - lo.y + off.y;
+    c->z = (int)floor((float)cz / cf) - lo.z + off.z;
+    if (c->x < 0 || c->y < 0 || c->z < 0 || c->x >= ncx || c->y >= ncy || c->z >= ncz) return -1;
+    return (c->z * ncy + c->y) * ncx + c->x;
+}
+
+#define CELL_ARGS __global const int *cell_start, const int ncx, const int ncy, const int ncz, \
+                  __constant float4 *gbig, const int4 lo, const float cf
+#define CELL_PASS cell_start, ncx, ncy, ncz, gbig, lo, cf
+
+/* The sites that can be nearest for some label center of the rectangle,
+ * walking the search list Σ (sorted by a lower bound over every rectangle of
+ * its size, so the walk stops once that bound passes the best upper bound).
+ * Writes at most cap sites sorted by lower bound (already less its slack) and
+ * returns their count, or -1 on overflow. */
+inline int collect(__global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
+                   __global const int4 *sig, __global const float *sig_lo, const int nsig,
                    int cx0, int cx1, int cy0, int cy1, int cz,
                    __global int *out, __global float *out_lo, int cap)
 {
     float best_hi = INFINITY;
-    int hx = clamp((int)floor(0.5f * (float)(cx0 + cx1) / cf) - lo.x, r.x, r.y);
-    int hy = clamp((int)floor(0.5f * (float)(cy0 + cy1) / cf) - lo.y, r.z, r.w);
-    int hz = clamp((int)floor((float)cz / cf) - lo.z, iz0, iz1);
-    for (int iz = max(iz0, hz - 1); iz <= min(iz1, hz + 1); ++iz) {
-        int c = (iz * ncy + hy) * ncx + hx;
-        for (int s = cell_start[c]; s < cell_start[c + 1]; ++s)
-            best_hi = fmin(best_hi, site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz).y);
-    }
     int n = 0;
-    for (int iz = iz0; iz <= iz1; ++iz)
-        for (int iy = r.z; iy <= r.w; ++iy)
-            for (int ix = r.x; ix <= r.y; ++ix) {
-                float limit = best_hi + slack(best_hi);
-                if (cell_lower(gbig, ix, iy, iz, lo, cf, cx0, cx1, cy0, cy1, cz) - slack(best_hi) > limit)
-                    continue;
-                int c = (iz * ncy + iy) * ncx + ix;
-                for (int s = cell_start[c]; s < cell_start[c + 1]; ++s) {
-                    float2 b = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz);
-                    best_hi = fmin(best_hi, b.y);
-                    float l = b.x - slack(b.x);
-                    if (l <= best_hi + slack(best_hi)) {
-                        if (n >= cap) return -1;
-                        out[n] = s;
-                        out_lo[n] = l;
-                        ++n;
-                    }
-                }
+    for (int k = 0; k < nsig; ++k) {
+        float limit = best_hi + slack(best_hi);
+        if (sig_lo[k] > limit) break;
+        int3 c;
+        int ci = sigma_cell(sig[k], cx0, cy0, cz, lo, cf, ncx, ncy, ncz, &c);
+        if (ci < 0 || cell_lower(gbig, c, lo, cf, cx0, cx1, cy0, cy1, cz) - slack(limit) > limit) continue;
+        for (int s = cell_start[ci]; s < cell_start[ci + 1]; ++s) {
+            float2 b = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz);
+            best_hi = fmin(best_hi, b.y);
+            float l = b.x - slack(b.x);
+            if (l <= best_hi + slack(best_hi)) {
+                if (n >= cap) return -1;
+                out[n] = s;
+                out_lo[n] = l;
+                ++n;
             }
+        }
+    }
     /* Keep those under the final limit, sorted by lower bound (insertion). */
     float limit = best_hi + slack(best_hi);
     int m = 0;
@@ -135,21 +136,18 @@ inline int collect(__global const int4 *pos, __global const float4 *gauge, __glo
     return m;
 }
 
-#define CELL_ARGS __global const int *cell_start, const int ncx, const int ncy, const int iz0, const int iz1, \
-                  __constant float4 *gbig, const int4 lo, const float cf
-
 __kernel void cone_super(const int gi0, const int gj0, const int bw, const int bh, const int stiles_x,
                          const int nst, const int cz,
                          __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
-                         __global const int4 *srange, __global int *scand, __global float *scand_lo,
-                         __global int *scand_n)
+                         __global const int4 *sig, __global const float *sig_lo, const int nsig,
+                         __global int *scand, __global float *scand_lo, __global int *scand_n)
 {
     int t = get_global_id(0);
     if (t >= nst) return;
     int ext = SUPER * TILE;
     int i0 = (t % stiles_x) * ext, j0 = (t / stiles_x) * ext;
     int i1 = min(i0 + ext, bw) - 1, j1 = min(j0 + ext, bh) - 1;
-    scand_n[t] = collect(pos, gauge, cell_start, ncx, ncy, iz0, iz1, srange[t], gbig, lo, cf,
+    scand_n[t] = collect(pos, gauge, CELL_PASS, sig, sig_lo, nsig,
                          label_coord(gi0 + i0), label_coord(gi0 + i1), label_coord(gj0 + j0), label_coord(gj0 + j1),
                          cz, scand + t * MAXS, scand_lo + t * MAXS, MAXS);
 }
@@ -157,7 +155,7 @@ __kernel void cone_super(const int gi0, const int gj0, const int bw, const int b
 __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
                               const int ntiles, const int cz,
                               __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
-                              __global const int4 *range,
+                              __global const int4 *sig, __global const float *sig_lo, const int nsig,
                               __global const int *scand, __global const int *scand_n,
                               __global int *cand, __global float *cand_lo, __global int *cand_n)
 {
@@ -173,9 +171,8 @@ __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const 
     int sn = scand_n[st];
     __global int *out = cand + t * MAXC;
     __global float *out_lo = cand_lo + t * MAXC;
-    if (sn < 0) {          /* the super tile overflowed (dense sites): scan this tile's window itself */
-        cand_n[t] = collect(pos, gauge, cell_start, ncx, ncy, iz0, iz1, range[t], gbig, lo, cf,
-                            cx0, cx1, cy0, cy1, cz, out, out_lo, MAXC);
+    if (sn < 0) {          /* the super tile overflowed (dense sites): walk Σ for this tile */
+        cand_n[t] = collect(pos, gauge, CELL_PASS, sig, sig_lo, nsig, cx0, cx1, cy0, cy1, cz, out, out_lo, MAXC);
         return;
     }
     __global const int *slist = scand + st * MAXS;
@@ -216,7 +213,7 @@ inline void consider(__global const int4 *pos, __global const float4 *gauge, int
 
 __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
                           const int cz, __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
-                          __global const int4 *range,
+                          __global const int4 *sig, __global const float *sig_lo, const int nsig,
                           __global const int *cand, __global const float *cand_lo, __global const int *cand_n,
                           __global int *labels)
 {
@@ -229,22 +226,21 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
     int n = cand_n[t];
     if (n >= 0) {
         __global const int *list = cand + t * MAXC;
-        __global const float *lo = cand_lo + t * MAXC;
+        __global const float *lo_b = cand_lo + t * MAXC;
         /* Sorted by a lower bound of d over the tile (already less its slack):
          * once it exceeds the best distance, no later site can win or tie. */
-        for (int k = 0; k < n && lo[k] <= best; ++k)
+        for (int k = 0; k < n && lo_b[k] <= best; ++k)
             consider(pos, gauge, list[k], cx, cy, cz, &best, &best_s);
-    } else {                      /* the tile's list overflowed: scan its window, skipping far cells */
-        int4 r = range[t];
-        for (int iz = iz0; iz <= iz1; ++iz)
-            for (int iy = r.z; iy <= r.w; ++iy)
-                for (int ix = r.x; ix <= r.y; ++ix) {
-                    if (cell_lower(gbig, ix, iy, iz, lo, cf, cx, cx, cy, cy, cz) - slack(best) > best)
-                        continue;
-                    int c = (iz * ncy + iy) * ncx + ix;
-                    for (int s = cell_start[c]; s < cell_start[c + 1]; ++s)
-                        consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
-                }
+    } else {
+        /* The tile's list overflowed: walk Σ from the tile's base cell for this label alone. */
+        int cx0 = label_coord(gi0 + (i / TILE) * TILE), cy0 = label_coord(gj0 + (j / TILE) * TILE);
+        for (int k = 0; k < nsig && sig_lo[k] <= best + slack(best); ++k) {
+            int3 c;
+            int ci = sigma_cell(sig[k], cx0, cy0, cz, lo, cf, ncx, ncy, ncz, &c);
+            if (ci < 0 || cell_lower(gbig, c, lo, cf, cx, cx, cy, cy, cz) - slack(best) > best) continue;
+            for (int s = cell_start[ci]; s < cell_start[ci + 1]; ++s)
+                consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
+        }
     }
     labels[j * bw + i] = best_s;
 }

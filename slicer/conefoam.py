@@ -287,10 +287,11 @@ class ConeFoam:
             cl.enqueue_copy(rt.queue, out, lab_b)
             return out, sl
         block = max(TILE, (int(block) // TILE) * TILE)
-        ncx, ncy, _ = (int(v) for v in st.shape)
-        iz0 = int(math.floor((z - sl.reach_down) / s.cell)) - int(st.lo[2])
-        iz1 = int(math.floor((z + sl.lam) / s.cell)) - int(st.lo[2])
-        iz0, iz1 = max(iz0, 0), min(iz1, int(st.shape[2]) - 1)
+        ncx, ncy, ncz = (int(v) for v in st.shape)
+        cells = (cs_b, np.int32(ncx), np.int32(ncy), np.int32(ncz), gbig_b,
+                 np.array([*st.lo, 0], dtype=np.int32).view(cl.cltypes.int4)[0], np.float32(s.cell / unit))
+        sig_t = self._search_list_buffers(sl, TILE)
+        sig_s = self._search_list_buffers(sl, TILE * SUPER)
         blocks = [(bx, by) for by in range(0, ny, block) for bx in range(0, nx, block)]
         if order == "reverse":
             blocks.reverse()
@@ -301,10 +302,8 @@ class ConeFoam:
             bw, bh = min(block, nx - bx), min(block, ny - by)
             tx, ty = -(-bw // TILE), -(-bh // TILE)
             ntiles = tx * ty
-            # Per tile and per super tile: the coarse cells whose sites can be nearest (supplemental §3.2-3.3).
-            range_b = rt.buffer(self._windows(sl, gi0 + bx, gj0 + by, bw, bh, TILE))
-            srange = self._windows(sl, gi0 + bx, gj0 + by, bw, bh, TILE * SUPER)
-            nst = len(srange)
+            stx = -(-tx // SUPER)
+            nst = stx * -(-ty // SUPER)
             scand_b = rt.empty(nst * MAXS * 4)
             scandlo_b = rt.empty(nst * MAXS * 4)
             scandn_b = rt.empty(nst * 4)
@@ -312,19 +311,17 @@ class ConeFoam:
             candlo_b = rt.empty(ntiles * MAXC * 4)
             candn_b = rt.empty(ntiles * 4)
             common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh))
-            cells = (cs_b, np.int32(ncx), np.int32(ncy), np.int32(iz0), np.int32(iz1), gbig_b,
-                     np.array([*st.lo, 0], dtype=np.int32).view(cl.cltypes.int4)[0], np.float32(s.cell / unit))
             rt.kernel("cone", "cone_super", defs)(
-                rt.queue, (_round(nst, 8),), None, *common, np.int32(-(-tx // SUPER)), np.int32(nst), np.int32(cz),
-                pos_b, g_b, *cells, rt.buffer(srange), scand_b, scandlo_b, scandn_b)
+                rt.queue, (_round(nst, 8),), None, *common, np.int32(stx), np.int32(nst), np.int32(cz),
+                pos_b, g_b, *cells, *sig_s, scand_b, scandlo_b, scandn_b)
             rt.kernel("cone", "cone_candidates", defs)(
                 rt.queue, (_round(ntiles, 64),), None, *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
-                pos_b, g_b, *cells, range_b, scand_b, scandn_b, cand_b, candlo_b, candn_b)
+                pos_b, g_b, *cells, *sig_t, scand_b, scandn_b, cand_b, candlo_b, candn_b)
             common = common + (np.int32(tx),)
             lab_b = rt.empty(bw * bh * 4)
             rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common,
-                                                   np.int32(cz), pos_b, g_b, *cells,
-                                                   range_b, cand_b, candlo_b, candn_b, lab_b)
+                                                   np.int32(cz), pos_b, g_b, *cells, *sig_t,
+                                                   cand_b, candlo_b, candn_b, lab_b)
             tmp = np.empty((bh, bw), dtype=np.int32)
             cl.enqueue_copy(rt.queue, tmp, lab_b)
             out[by:by + bh, bx:bx + bw] = tmp
@@ -332,6 +329,40 @@ class ConeFoam:
 
     def _defines(self):
         return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
+
+    def search_list(self, sl: SliceSites, ext_labels: int):
+        """The search list Σ for rectangles of ext_labels x ext_labels labels (supplemental §3.2-3.3).
+
+        Cell offsets (from the cell holding a rectangle's lower corner) whose
+        cells can hold the nearest site of some point of such a rectangle:
+        the big cone's distance from the rectangle's cells (eq. 9-11, on the
+        Minkowski difference of the boxes) is at most lambda_max^big.  Sorted
+        by that lower bound, which every site of the cell exceeds.
+        """
+        s = self.settings
+        a = s.cell
+        ext = math.ceil((ext_labels - 1) * s.label / a)          # extra cells a rectangle can span
+        rx = math.ceil(sl.reach_xy / a) + 1
+        i = np.arange(-rx, ext + rx + 1)
+        k = np.arange(-math.ceil(sl.reach_down / a) - 1, math.ceil(sl.lam / a) + 2)
+        kk, jj, ii = np.meshgrid(k, i, i, indexing="ij")
+        off = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1)
+        # Q - C for the query box Q = [0, ext + 1]^2 x [0, 1] cells and the cell C = off + [0, 1]^3.
+        qhi = np.array([ext + 1, ext + 1, 1])
+        lo_box = (0 - (off + 1)) * a
+        hi_box = (qhi - off) * a
+        g = sl.big                                                # (NBIG, 3) per mm
+        lower = np.max(np.sum(np.minimum(g[None] * lo_box[:, None], g[None] * hi_box[:, None]), axis=2), axis=1)
+        keep = lower <= sl.lam * (1 + 1e-6) + 1e-9
+        order = np.lexsort((off[keep][:, 0], off[keep][:, 1], off[keep][:, 2], lower[keep]))
+        return off[keep][order], lower[keep][order] - 1e-6 * (1.0 + np.abs(lower[keep][order]))
+
+    def _search_list_buffers(self, sl: SliceSites, ext_labels: int):
+        off, lower = self.search_list(sl, ext_labels)
+        rt = runtime.get()
+        o4 = np.zeros((len(off), 4), dtype=np.int32)
+        o4[:, :3] = off
+        return rt.buffer(o4), rt.buffer(lower.astype(np.float32)), np.int32(len(off))
 
     def _site_buffers(self, sl: SliceSites):
         """Device buffers of the slice's fixed-point positions and float32 gauges (label/1024 units)."""
@@ -341,23 +372,6 @@ class ConeFoam:
             gauge[:, :, :3] = sl.gauges * (self.settings.label / LABEL_UNITS)
             sl.buffers = (rt.buffer(sl.fixed), rt.buffer(gauge))
         return sl.buffers
-
-    def _windows(self, sl: SliceSites, gi0: int, gj0: int, bw: int, bh: int, ext: int) -> np.ndarray:
-        """Local coarse-cell windows (ix0, ix1, iy0, iy1) of the ext x ext label tiles of a block."""
-        h, cell = self.settings.label, self.settings.cell
-        st = sl.sites
-        ncx, ncy = int(st.shape[0]), int(st.shape[1])
-        ti, tj = np.arange(-(-bw // ext)), np.arange(-(-bh // ext))
-        xa = (gi0 + ti * ext + 0.5) * h - sl.reach_xy
-        xb = (gi0 + np.minimum(ti * ext + ext, bw) - 0.5) * h + sl.reach_xy
-        ya = (gj0 + tj * ext + 0.5) * h - sl.reach_xy
-        yb = (gj0 + np.minimum(tj * ext + ext, bh) - 0.5) * h + sl.reach_xy
-        win = np.zeros((len(tj), len(ti), 4), dtype=np.int32)
-        win[..., 0] = np.clip(np.floor(xa / cell).astype(np.int64) - st.lo[0], 0, ncx - 1)[None, :]
-        win[..., 1] = np.clip(np.floor(xb / cell).astype(np.int64) - st.lo[0], 0, ncx - 1)[None, :]
-        win[..., 2] = np.clip(np.floor(ya / cell).astype(np.int64) - st.lo[1], 0, ncy - 1)[:, None]
-        win[..., 3] = np.clip(np.floor(yb / cell).astype(np.int64) - st.lo[1], 0, ncy - 1)[:, None]
-        return win.reshape(-1, 4)
 
     # ---- paths -------------------------------------------------------------
 
