@@ -125,3 +125,29 @@ def test_labels_equal_brute_force_for_random_fields(family, lo, hi, direction, s
     lab, sl = foam.labels(z, gi0, gj0, nx, ny, block=32, order="shuffle")
     brute, _ = foam.labels(z, gi0, gj0, nx, ny, brute=True, sl=sl)
     assert np.array_equal(lab, brute)
+
+
+@pytest.mark.parametrize("name", ["uniform", "graded-mu-density", "tandem-theta"])
+def test_search_list_holds_every_cell_within_lambda_max(name):
+    """Supplemental §3.2-3.3: Σ lists every cell with a site at distance <= lambda_max of a rectangle's point."""
+    from slicer.conefoam import TILE
+
+    foam = foam_for(name)
+    z = 2.7
+    sl = foam.slice_sites(z, 0.0, 0.0, 8.0, 8.0)
+    off, lower = foam.search_list(sl, TILE)
+    assert np.all(np.diff(lower) >= 0)
+    listed = {tuple(o) for o in off}
+    a, h = foam.settings.cell, foam.settings.label
+    rng = np.random.default_rng(0)
+    for x0, y0 in rng.uniform(1.0, 6.0, size=(6, 2)):
+        gx, gy = np.floor(x0 / h), np.floor(y0 / h)
+        c = np.stack(np.meshgrid((gx + np.arange(TILE) + 0.5) * h, (gy + np.arange(TILE) + 0.5) * h), -1).reshape(-1, 2)
+        c = np.hstack([c, np.full((len(c), 1), z)])
+        base = np.floor(np.array([c[0, 0], c[0, 1], z]) / a).astype(int)
+        d = np.max(np.einsum("snc,pc->psn", sl.gauges, c) - np.einsum("snc,sc->sn", sl.gauges, sl.sites.pos)[None],
+                   axis=2)
+        near = np.flatnonzero((d <= sl.lam).any(axis=0))
+        cells = np.floor(sl.sites.pos[near] / a).astype(int) - base
+        assert {tuple(v) for v in cells} <= listed
+        assert d.min(axis=1).max() <= sl.lam                       # lambda_max bounds the nearest site
