@@ -157,6 +157,7 @@ class Config:
     baud: int | None = None          # wire speed, to know when sent bytes arrived
     drain_grace: float = 0.002       # extra wait before resending after a request
     max_resends: int = 25            # one line refused this often -> give up
+    error_ok_wait: float = 0.2       # counting oks: wait this long for an error's ok
 
 
 _OK_N = re.compile(r"\bN(\d+)")
@@ -214,12 +215,16 @@ class MarlinProtocol:
         self._emitted_through = -1           # Confirmed events went out up to here
         self._n_confirmed = -1               # highest line an ``ok N`` confirmed
         self._seen_ok_n = False
+        self._trust_ok_n = True              # Marlin 1.x numbers oks by the last line read
         self._recovering: int | None = None  # resending from this line
         self._refused: dict[int, int] = {}   # line -> resend requests for it
         self._hold_until = 0.0
         self._wire_free = 0.0
         self._after_resend = False
         self._resent_since = False           # the asked line went out again
+        self._await_error_ok = False         # holding a resend for the error's ok
+        self._ok_after_error: bool | None = None   # does this firmware send one?
+        self._errors_without_ok = 0
         self._probing = False
         self._unanswered = 0
         self._last_progress = 0.0
@@ -448,6 +453,7 @@ class MarlinProtocol:
         self.acked_through = -1
         self._after_resend = self._probing = False
         self._recovering = None
+        self._await_error_ok = False
         self._handshake = deque([("M110 N0", "__sync__"), ("M115", "__identify__")])
         self._last_progress = now
         self._pump(now)
@@ -479,6 +485,11 @@ class MarlinProtocol:
             return
         if now < self._hold_until:
             return
+        if self._await_error_ok:             # no ok came to close the error
+            self._await_error_ok = False
+            self._errors_without_ok += 1
+            if self._ok_after_error is None and self._errors_without_ok >= 3:
+                self._ok_after_error = False
         while len(self._in_flight) < limit:
             if self._recovering is not None and self._send_pos > self._recovering:
                 return                    # one resent line until the printer takes it
@@ -531,6 +542,11 @@ class MarlinProtocol:
     def _become_ready(self) -> None:
         self.state = "ready"
         cfg = self.config
+        # Marlin 2 puts the acknowledged line's number in ``ok N``; Marlin 1.x
+        # puts the last line it read, which may still wait in its buffer:
+        # there, count oks instead.
+        name = self.firmware.get("FIRMWARE_NAME", "")
+        self._trust_ok_n = not re.match(r"Marlin[ _V]*1\.", name)
         if cfg.window:
             self.window = max(1, cfg.window)
         elif self.b_max is not None:
@@ -561,7 +577,7 @@ class MarlinProtocol:
             if temps:
                 self.temperatures.update(temps)
                 self._emit(Temperatures(dict(self.temperatures)))
-        mn = _OK_N.search(text)
+        mn = _OK_N.search(text) if self._trust_ok_n else None
         self._probing = False
         if mn:
             n = int(mn.group(1))
@@ -572,6 +588,13 @@ class MarlinProtocol:
             self._n_confirmed = max(self._n_confirmed, n)
             while self._in_flight and self._in_flight[0] <= n:
                 self._confirm(self._in_flight.popleft())
+            return
+        if self._await_error_ok:
+            # the ok that closes an error, before the asked line went out
+            # again; now that it is here, resend once the wire is quiet
+            self._await_error_ok = False
+            self._ok_after_error = True
+            self._hold_until = max(now, self._wire_free) + self.config.drain_grace
             return
         if after_resend and not self._resent_since:
             # Marlin closes an error with ``ok`` at once, before the asked
@@ -621,6 +644,11 @@ class MarlinProtocol:
         # behind it), then resend line k alone until the printer takes it.
         self._recovering = k
         self._hold_until = max(now, self._wire_free) + self.config.drain_grace
+        if not self._seen_ok_n and self._ok_after_error is not False:
+            # counting oks: the error's own ok must not count for a line, so
+            # hold the resend until it came (or clearly is not coming)
+            self._await_error_ok = True
+            self._hold_until = max(self._hold_until, now + self.config.error_ok_wait)
         self._in_flight = deque(n for n in self._in_flight if n < k)
         self._send_pos = k
         if k <= self.acked_through:       # we had taken an ok for a line it lacks
@@ -646,6 +674,8 @@ class MarlinProtocol:
             self._emit(Notice("timeout", "no answer to the handshake: trying again"))
             self._send_pos = self._in_flight[0] if self._in_flight else self._send_pos
             self._in_flight.clear()
+            self._probing = True              # a refusal names the line it wants
+            self._await_error_ok = False
             self._last_progress = now
             return
         self._probe(now, f"no ok for {self.config.response_timeout:g} s")
@@ -659,4 +689,5 @@ class MarlinProtocol:
         self._in_flight.clear()
         self._probing = True
         self._recovering = None
+        self._await_error_ok = False
         self._last_progress = now

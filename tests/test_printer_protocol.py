@@ -148,6 +148,8 @@ def test_rs_dialect_and_unknown_error_text():
     assert p.state == "ready" and p.errors == 1
     p.receive("rs 2", 0.01)
     p.tick(0.1)
+    assert sent_lines(p) == []                 # waiting a moment for the error's ok
+    p.tick(0.3)                                # none came: this firmware sends none
     assert [number(x) for x in sent_lines(p)] == [2]
 
 
@@ -322,7 +324,7 @@ ACTIONS = st.sampled_from(["deliver", "deliver", "deliver", "corrupt", "drop_lin
                            "lose_response", "tick", "tick_long"])
 
 
-@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(actions=st.lists(ACTIONS, min_size=0, max_size=400),
        advanced=st.booleans(), bufsize=st.integers(1, 6), n_lines=st.integers(1, 25),
        lose_oks=st.booleans())
@@ -410,3 +412,21 @@ def test_a_line_refused_again_and_again_ends_the_session():
     fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
     assert fatal and fatal[0].kind == "refused" and "'G1 X1'" in fatal[0].message
     assert p.resends == 5
+
+
+def test_marlin_1_oks_are_counted_not_read_by_number():
+    p = MarlinProtocol(Config())
+    p.open(0.0)
+    p.receive("start", 0.0)
+    sent_lines(p)
+    p.receive("ok N0 P15 B3", 0.0)
+    sent_lines(p)
+    p.receive("FIRMWARE_NAME:Marlin 1.1.9 (Github) MACHINE_TYPE:Old", 0.0)
+    p.receive("ok N1 P15 B3", 0.0)
+    assert p.state == "ready" and p.window == 4
+    for i in range(6):
+        p.send(f"G1 X{i}", i)
+    assert [number(x) for x in sent_lines(p)] == [2, 3, 4, 5]
+    p.receive("ok N5 P12 B0", 0.1)          # 1.x: N is the last line read, not the one done
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == [0]
+    assert [number(x) for x in sent_lines(p)] == [6]
