@@ -7,8 +7,9 @@ The deposition paths are the boundaries between squares of different labels:
    the smaller label on its left, so that along a boundary between two cells
    all edges point the same way;
 2. edges are chained through vertices where exactly two edges meet; chains
-   end at junctions (3 or 4 edges) and at the grid's border, and closed loops
-   are cut once (list ranking by pointer jumping, all in numpy);
+   end at junctions (3 or 4 edges) and at the grid's border, each walked by
+   one work-item of ``kernels/chains.cl``; closed loops are cut once at their
+   smallest edge and ranked by pointer jumping in numpy;
 3. each chain keeps only the vertices where its ``piece`` changes: the caller
    gives a piece code per edge, constant along a straight piece of the true
    boundary (for the cone foam, the facet pair of Proposition 1 that generates
@@ -99,6 +100,25 @@ def _rank(prev: np.ndarray):
     return first, dist, unfinished
 
 
+def _walk(nxt: np.ndarray, heads: np.ndarray):
+    """(head, rank) of every edge reached from a chain head, -1 for loop edges (kernels/chains.cl)."""
+    import pyopencl as cl
+
+    from . import runtime
+
+    n = len(nxt)
+    rt = runtime.get()
+    first = np.full(n, -1, dtype=np.int32)
+    rank = np.zeros(n, dtype=np.int32)
+    first_b, rank_b = rt.buffer(first, write=True), rt.empty(n * 4)
+    if len(heads):
+        rt.kernel("chains", "chain_walk")(rt.queue, (-(-len(heads) // 64) * 64,), None, rt.buffer(nxt),
+                                          rt.buffer(heads), np.int32(len(heads)), first_b, rank_b)
+    cl.enqueue_copy(rt.queue, first, first_b)
+    cl.enqueue_copy(rt.queue, rank, rank_b)
+    return first.astype(np.int64), rank.astype(np.int64)
+
+
 def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: np.ndarray | None = None):
     """Chain edges into polylines: (points (M, 2) lattice (col, row), polyline ids (M,)) in path order.
 
@@ -114,20 +134,24 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: 
     deg = np.bincount(np.concatenate([edges.tail, edges.head]), minlength=nvertices).astype(np.int8)
     in_edge = np.full(nvertices, -1, dtype=np.int32)
     in_edge[edges.head] = np.arange(n, dtype=np.int32)
-    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1).astype(np.int64)
-    first, rank, loop = _rank(prev)
+    out_edge = np.full(nvertices, -1, dtype=np.int32)
+    out_edge[edges.tail] = np.arange(n, dtype=np.int32)
+    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
+    nxt = np.where(deg[edges.head] == 2, out_edge[edges.head], -1).astype(np.int32)
+    first, rank = _walk(nxt, np.flatnonzero(prev < 0).astype(np.int32))
+    loop = first < 0
     if loop.any():
-        # Closed loops: cut each at its smallest edge id, then rank them alone.
+        # Closed loops: cut each at its smallest edge id (pointer jumping), then rank them alone.
         cyc = np.flatnonzero(loop)
-        mn = np.arange(n)
-        jump = prev.copy()
-        for _ in range(int(np.ceil(np.log2(max(n, 2)))) + 1):
-            mn[cyc] = np.minimum(mn[cyc], mn[jump[cyc]])
-            jump[cyc] = jump[jump[cyc]]
         local = np.full(n, -1, dtype=np.int64)
         local[cyc] = np.arange(len(cyc))
         sub_prev = local[prev[cyc]]
-        sub_prev[mn[cyc] == cyc] = -1
+        mn = cyc.copy()
+        jump = sub_prev.copy()
+        for _ in range(int(np.ceil(np.log2(max(len(cyc), 2)))) + 1):
+            mn = np.minimum(mn, mn[jump])
+            jump = jump[jump]
+        sub_prev[mn == cyc] = -1
         sub_first, sub_rank, _ = _rank(sub_prev)
         first[cyc] = cyc[sub_first]
         rank[cyc] = sub_rank
