@@ -331,6 +331,10 @@ class PrintJob:
             transcript.note("the old job was cancelled (its end sequence followed): "
                             "resuming from its log")
             return False
+        if self.log.jobs_after(prev["id"], besides=self.job_id):
+            transcript.note("another job ran after the old one: the printer's line numbers "
+                            "are not the old job's; resuming from its log")
+            return False
         if not prev or prev["first_n"] is None:
             transcript.note("the printer kept its numbering, but the old job has no first "
                             "line number: resuming from its log")
@@ -339,14 +343,22 @@ class PrintJob:
         if index < 0:
             transcript.note("the printer has no line of the old job yet: resuming from its log")
             return False
-        line, ordinal = prev["start_line"], 0
-        for i, (no, cmd) in enumerate(c for c in iter_commands(self.file, prev["start_line"])
-                                      if not c[1].upper().startswith("M110")):
-            line = no
+        line, cmd, reached = prev["start_line"], None, False
+        for i, (no, c) in enumerate(c for c in iter_commands(self.file, prev["start_line"])
+                                    if not c[1].upper().startswith("M110")):
+            line, cmd = no, c
             if i == index:
+                reached = True
                 break
-        else:
-            pass                                        # it took the whole file
+        if reached:
+            # the printer's line must be the one the old job sent with that number
+            sent = Transcript.sent_command(Path(prev["transcript"] or
+                                                self.log.transcript_path(prev["id"])),
+                                           printer_last_n)
+            if sent != cmd:
+                transcript.note(f"the printer's line N{printer_last_n} is not the old job's "
+                                f"({sent!r} sent, {cmd!r} expected): resuming from its log")
+                return False
         self.start_line = line
         self.preamble = []
         self.confirmed_before = sum(1 for no, _ in iter_commands(self.file) if no <= line)

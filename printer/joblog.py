@@ -56,6 +56,21 @@ class Transcript:
             self._f.close()
 
     @staticmethod
+    def sent_command(path: Path, n: int) -> str | None:
+        """The command last sent as line ``n`` in a transcript (None if never)."""
+        mark = f" > N{n} "
+        found = None
+        try:
+            with open(path, "r", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    i = line.find(mark)
+                    if i >= 0:
+                        found = line[i + len(mark):].rstrip("\n").rsplit("*", 1)[0].strip()
+        except FileNotFoundError:
+            return None
+        return found
+
+    @staticmethod
     def last_confirmed(path: Path) -> int:
         """The highest ``# confirmed <line>`` in a transcript (0 if none)."""
         best = 0
@@ -159,6 +174,11 @@ class JobLog:
             raise UserError(f"no print job {job_id} in {self.path}; "
                             "list jobs with 'foamslicer printer jobs'")
         return dict(row)
+
+    def jobs_after(self, job_id: int, besides: int | None = None) -> int:
+        """How many jobs began after ``job_id`` (not counting ``besides``)."""
+        return self.conn.execute("SELECT count(*) FROM print_jobs WHERE id > ? AND id != ?",
+                                 (job_id, besides if besides is not None else -1)).fetchone()[0]
 
     def recent(self, limit: int = 20) -> list[dict]:
         rows = self.conn.execute("SELECT * FROM print_jobs ORDER BY id DESC LIMIT ?", (limit,))

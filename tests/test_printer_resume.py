@@ -156,3 +156,35 @@ def test_resume_refuses_a_changed_file_and_an_unknown_job(tmp_path):
             PrintJob(None, "/dev/null", 115200, log=log, resume_of=99)
     finally:
         log.close()
+
+
+def test_resume_after_another_job_ran_does_not_trust_the_printers_numbers(tmp_path):
+    gcode = tmp_path / "a.gcode"
+    moves = write_job(gcode, 2000, heat=False)
+    other = tmp_path / "b.gcode"
+    other.write_text("".join(f"G1 X5 Y5 E{i}.25\n" for i in range(300)))
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=900)) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "reset"
+        between, _ = start_job(db, other, emu.port, 500_000)
+        assert between.outcome == "done"
+        emu.emu.faults.reset_at = None
+        second, row2 = start_job(db, None, emu.port, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    assert row2["start_line"] == row1["last_line"]           # from the log, not the printer
+    text = open(row2["transcript"]).read()
+    assert "another job ran after the old one" in text
+    a_moves = [c for c in res["executed"] if c in set(moves)]
+    assert a_moves == moves
+
+
+def test_transcript_tells_what_was_sent_as_a_line_number(tmp_path):
+    from printer.joblog import Transcript
+    t = Transcript(tmp_path / "t.log")
+    t.sent(b"N7 G1 X1*12\nN8 G1 X2*13\n")
+    t.sent(b"N7 G1 X1*12\n")
+    t.close()
+    assert Transcript.sent_command(tmp_path / "t.log", 8) == "G1 X2"
+    assert Transcript.sent_command(tmp_path / "t.log", 9) is None
