@@ -169,6 +169,8 @@ class _Keys:
 
 def cmd_print(args) -> int:
     from .job import Controls, PrintJob
+    if args.file and not os.path.isfile(args.file):
+        raise UserError(f"G-code file not found: {args.file}; check the path")
     log = JobLog(args.db)
     try:
         port, baud = args.port, args.baud

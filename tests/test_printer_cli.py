@@ -61,6 +61,8 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path, capsys, argv, message):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
+    if "missing" in argv[1]:
+        assert not (tmp_path / "d.sqlite").exists()     # nothing written for a bad file
 
 
 def test_bad_option_values_are_refused_by_the_parser(capsys):
