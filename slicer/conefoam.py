@@ -27,6 +27,7 @@ from . import boundaries, runtime, sites
 from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
 from .errors import UserError
 from .fabricability import check_polytopes
+from .fields import constant as constant_field
 
 TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
@@ -229,7 +230,7 @@ class ConeFoam:
         grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
         dens = self.fields.get("density")
         if dens is None and s.density > 0:
-            dens = _Const(s.density)
+            dens = constant_field(s.density)
         st = sites.generate(grid, lo, hi, dens)
         theta, mu, sigma, zeta = self.site_params(st.pos)
         g, _ = cone_gauges(s.k, theta, mu, sigma, zeta)
@@ -433,14 +434,6 @@ class ConeFoam:
         for name, f in sorted(self.fields.items()):
             out[f"field {name}"] = f.describe() if hasattr(f, "describe") else repr(f)
         return out
-
-
-class _Const:
-    def __init__(self, v):
-        self.v = float(v)
-
-    def __call__(self, p):
-        return np.full(len(p), self.v)
 
 
 NBIG = 9

@@ -95,13 +95,6 @@ class Polytope:
         diff = np.asarray(q, dtype=np.float64) - np.asarray(p, dtype=np.float64)
         return np.max(diff @ self.gauges.T, axis=-1)
 
-    def transformed(self, m) -> "Polytope":
-        """The image M P of the polytope under an invertible linear map M."""
-        minv_t = np.linalg.inv(np.asarray(m, dtype=np.float64)).T
-        g = self.gauges @ minv_t.T
-        norm = np.linalg.norm(g, axis=1)
-        return Polytope(g / norm[:, None], 1.0 / norm)
-
 
 def _enumerate_vertices(normals, alphas):
     dim = normals.shape[1]
