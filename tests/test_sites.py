@@ -75,3 +75,12 @@ def test_lambda_max_bounds_the_nearest_site_under_subdivision(theta, mu, sigma, 
     pts = np.random.default_rng(seed % 1000).uniform(2, 8, size=(200, 3))
     d = np.max(np.einsum("fc,pnc->pnf", g[0], pts[:, None, :] - st_.pos[None, :, :]), axis=2)
     assert np.all(d.min(axis=1) <= lam)
+
+
+def test_constant_density_setting_subdivides_every_cell():
+    from slicer.conefoam import ConeFoam, ConeSettings
+
+    coarse = ConeFoam(ConeSettings(levels=1)).slice_sites(5.0, 0.0, 0.0, 4.0, 4.0)
+    fine = ConeFoam(ConeSettings(levels=1, density=1.0)).slice_sites(5.0, 0.0, 0.0, 4.0, 4.0)
+    assert np.array_equal(coarse.sites.shape, fine.sites.shape)
+    assert len(fine.sites) == 8 * len(coarse.sites)
