@@ -1,0 +1,363 @@
+"""Orthotropic k-nearest foam (seed 003 §4.1-4.2, §5.4) on real OpenCL (PoCL).
+
+The brute force here builds its own sites window, its own metric tensors
+(eq. (3) as E^T U E with numpy matrices) and an all-pairs search, and is
+compared with the kernel's per-block edges.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from slicer import fields, sites
+from slicer.errors import UserError
+from slicer.knearest import KNearestFoam, KNearestSettings, frames, metric_tensors, paper_bound
+
+UNITS = 1024
+
+
+# ---- an independent brute force ---------------------------------------------
+
+def brute_metric(pos, foam):
+    """Per site M = E^T U E (eq. (3)) from explicit rotation matrices."""
+    s = foam.settings
+    val = {n: (foam.fields[n](pos) if n in foam.fields else np.full(len(pos), getattr(s, n)))
+           for n in ("stretch", "stretch_v", "angle", "tilt", "roll")}
+    out = np.empty((len(pos), 3, 3))
+    for i in range(len(pos)):
+        a, t, r = (math.radians(val[n][i]) for n in ("angle", "tilt", "roll"))
+        rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+        ry = np.array([[math.cos(-t), 0, math.sin(-t)], [0, 1, 0], [-math.sin(-t), 0, math.cos(-t)]])
+        rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+        e = (rz @ ry @ rx).T                    # clockwise: world -> frame (u, v, w)
+        hv = val["stretch_v"][i] if s.dim == 3 else 1.0
+        u = np.diag([val["stretch"][i] ** -2.0, hv ** -2.0, 1.0])
+        out[i] = e.T @ u @ e
+    return out
+
+
+def brute_edges(foam, box, pad):
+    """Keys (E, 2) of every edge with an endpoint in the half-open box, by an all-pairs search."""
+    s = foam.settings
+    dim = s.dim
+    z = box[2]
+    lo3, hi3 = np.array(box[:3], float), np.array(box[3:], float)
+    grow = np.array([1, 1, 1 if dim == 3 else 0]) * 2 * pad
+    lo = np.floor((lo3 - grow) / s.cell).astype(int)
+    hi = np.floor((hi3 + grow) / s.cell).astype(int)
+    dens = foam.fields.get("density")
+    if dens is None and s.density > 0:
+        dens = lambda p: np.full(len(p), s.density)  # noqa: E731
+    if dim == 2:
+        lo[2] = hi[2] = 0
+        d0 = dens
+        dens = None if d0 is None else (lambda p: d0(np.column_stack([p[:, 0], p[:, 1], np.full(len(p), z)])))
+    st = sites.generate(sites.SiteGrid(s.cell, s.levels, s.seed), lo, hi, dens)
+    pos, key = st.pos.copy(), st.key
+    if dim == 2:
+        keep = pos[:, 2] < s.cell / 2.0 ** st.level
+        pos, key = pos[keep], key[keep]
+        fixed = np.rint(pos / (s.cell / UNITS))
+        fixed[:, 2] = 0
+        pos[:, 2] = z
+    else:
+        fixed = np.rint(pos / (s.cell / UNITS))
+    m = brute_metric(pos, foam)
+    qlo, qhi = lo3 - grow / 2, hi3 + grow / 2
+    query = np.flatnonzero(np.all((pos[:, :dim] >= qlo[:dim]) & (pos[:, :dim] <= qhi[:dim]), axis=1))
+    pairs = []
+    for i in query:
+        dlt = fixed - fixed[i]
+        qi = np.einsum("na,ab,nb->n", dlt, m[i], dlt)
+        qj = np.einsum("na,nab,nb->n", dlt, m, dlt)
+        d = 0.5 * (np.sqrt(np.maximum(qi, 0)) + np.sqrt(np.maximum(qj, 0)))
+        d[i] = np.inf
+        nb = np.lexsort((key, d))[:s.k]
+        for j in nb:
+            pairs.append((min(key[i], key[j]), max(key[i], key[j])))
+    pairs = np.unique(np.array(pairs, dtype=np.int64), axis=0)
+    where = {k: p for k, p in zip(key, pos)}
+    inside = lambda k: bool(np.all((where[k][:dim] >= lo3[:dim]) & (where[k][:dim] < hi3[:dim])))  # noqa: E731
+    return {(int(a), int(b)) for a, b in pairs if inside(a) or inside(b)}
+
+
+def keyset(e):
+    return {(int(a), int(b)) for a, b in e.keys}
+
+
+# ---- eq. (3) ------------------------------------------------------------------
+
+def test_metric_is_eq3_and_stretches_along_the_frame():
+    rng = np.random.default_rng(3)
+    n = 50
+    h = np.column_stack([rng.uniform(1, 20, n), rng.uniform(1, 5, n), np.ones(n)])
+    ang = rng.uniform(-3, 3, (3, n))
+    m, wid = metric_tensors(h, frames(*ang))
+    for i in range(n):
+        f = frames(*(a[i:i + 1] for a in ang))[0]
+        e = f.T
+        full = e.T @ np.diag(h[i] ** -2.0) @ e
+        mi = m[i][[0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(3, 3)
+        assert np.allclose(mi, full, rtol=1e-13, atol=1e-15)
+        # A step t along u costs t / h_u, along w it costs t (eq. (4)).
+        assert math.isclose(math.sqrt(f[:, 0] @ mi @ f[:, 0]), 1 / h[i, 0], rel_tol=1e-12)
+        assert math.isclose(math.sqrt(f[:, 2] @ mi @ f[:, 2]), 1.0, rel_tol=1e-12)
+        # wid: half-widths of the unit ellipse's bounding box.
+        assert np.allclose(wid[i], np.sqrt(np.diag(np.linalg.inv(mi))), rtol=1e-10)
+    # 2D: angle 30 degrees puts u at 30 degrees from x.
+    m, _ = metric_tensors(np.array([[4.0, 1, 1]]), frames(np.radians([30.0]), np.zeros(1), np.zeros(1)))
+    u = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
+    m2 = np.array([[m[0, 0], m[0, 1]], [m[0, 1], m[0, 3]]])
+    assert math.isclose(math.sqrt(u @ m2 @ u), 0.25, rel_tol=1e-12)
+
+
+# ---- edges vs brute force ------------------------------------------------------
+
+CASES = {
+    "isotropic": (KNearestSettings(), {}),
+    "stretch6_angle30": (KNearestSettings(stretch=6.0, angle=30.0, seed=4), {}),
+    "graded_fields": (KNearestSettings(levels=2, seed=9), {
+        "stretch": fields.Linear((0, 0, 0), (20, 0, 0), [1.0, 5.0]),
+        "angle": fields.Radial((10, 10, 0), 15.0, [0.0, 90.0], axis="z"),
+        "density": fields.Linear((0, 0, 0), (0, 20, 0), [0.0, 1.0])}),
+    "k8_dense": (KNearestSettings(k=8, density=0.5, stretch=2.5, angle=-50.0), {}),
+    "3d_tilted": (KNearestSettings(dim=3, stretch=3.0, stretch_v=2.0, angle=20.0, tilt=35.0, roll=10.0,
+                                   levels=1, seed=5), {}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_edges_equal_a_brute_force_search(case):
+    st, fl = CASES[case]
+    foam = KNearestFoam(st, fl)
+    if st.dim == 2:
+        box = (2.0, 3.0, 0.6, 18.0, 15.0, 0.6)
+    else:
+        box = (1.0, 2.0, 3.0, 9.0, 8.0, 7.0)
+    got = foam.edges(box)
+    pad = foam.block(box).reach * 1.25
+    want = brute_edges(foam, box, pad)
+    assert len(want) > 50
+    assert keyset(got) == want
+    assert len(got) == len(keyset(got))           # each edge once
+    assert np.all(np.diff(got.keys[:, 0]) >= 0)   # sorted
+
+
+def test_kernel_lists_match_numpy_bit_for_bit_on_the_block():
+    """The kernel's k lists equal numpy on the block's own fixed-point sites and tensors (order and ties)."""
+    foam = KNearestFoam(KNearestSettings(stretch=3.0, angle=10.0, levels=1, density=1.0, seed=2))
+    b = foam.block((0, 0, 0, 6, 6, 0))
+    m = b.metric
+    fx = b.fixed[:, :3].astype(np.float64)
+    from slicer.knearest import quad_form_2d
+    for t, i in enumerate(b.query[::7]):
+        d = fx - fx[i]
+        dist = 0.5 * (np.sqrt(quad_form_2d(np.repeat(m[i:i + 1], len(d), 0), d)) + np.sqrt(quad_form_2d(m, d)))
+        dist[i] = np.inf
+        want = np.lexsort((b.sites.key, dist))[:foam.settings.k]
+        assert np.array_equal(b.nbr[np.flatnonzero(b.query == i)[0]], want)
+
+
+# ---- per-block evaluation (§4.2) ------------------------------------------------
+
+def test_blocks_give_the_same_edges_whatever_their_size_order_and_overlap():
+    st = KNearestSettings(seed=11, stretch=4.0)
+    fl = {"angle": fields.Linear((0, 0, 0), (30, 30, 0), [0.0, 120.0]),
+          "density": fields.Radial((15, 15, 0), 15.0, [1.0, 0.0], axis="z")}
+    whole = keyset(KNearestFoam(st, fl).edges((0, 0, 0.3, 30, 30, 0.3)))
+    foam = KNearestFoam(st, fl)
+    blocks = [(x, y, 0.3, x + 10, y + 10, 0.3) for x in (0, 10, 20) for y in (0, 10, 20)]
+    rng = np.random.default_rng(0)
+    union = set()
+    for i in rng.permutation(len(blocks)):
+        union |= keyset(foam.edges(blocks[i]))
+    assert union == whole
+    # Two overlapping blocks agree on every edge with an end in the overlap.
+    a = KNearestFoam(st, fl).edges((0, 0, 0.3, 20, 17, 0.3))
+    b = foam.edges((7, 5, 0.3, 30, 30, 0.3))
+
+    def touching(e, box):
+        ins = lambda p: np.all((p[:, :2] >= box[:2]) & (p[:, :2] < box[2:]), axis=1)  # noqa: E731
+        k = ins(e.a) | ins(e.b)
+        return {(int(x), int(y)) for x, y in e.keys[k]}
+    ov = np.array([7.0, 5.0, 20.0, 17.0])
+    assert touching(a, ov) == touching(b, ov) and len(touching(a, ov)) > 100
+
+
+def test_3d_blocks_tile_the_big_block():
+    st = KNearestSettings(dim=3, stretch=2.0, angle=40.0, tilt=60.0, seed=3, levels=1)
+    fl = {"density": fields.Linear((0, 0, 0), (0, 0, 12), [0.0, 1.0])}
+    whole = keyset(KNearestFoam(st, fl).edges((0, 0, 0, 12, 8, 12)))
+    foam = KNearestFoam(st, fl)
+    union = set()
+    for z0 in (6, 0):
+        for x0 in (6, 0):
+            union |= keyset(foam.edges((x0, 0, z0, x0 + 6, 8, z0 + 6)))
+    assert union == whole and len(whole) > 500
+
+
+# ---- connectivity (§4.1) -------------------------------------------------------
+
+@pytest.mark.parametrize("stretch,angle", [(1.0, 0.0), (1.5, 10.0), (3.0, 45.0), (8.0, 0.0), (8.0, 60.0),
+                                           (20.0, 30.0), (80.0, 0.0)])
+def test_uniform_density_stays_connected_up_to_stretch_80(stretch, angle):
+    """§4.1: a 32 x 32 jittered grid, attached to the boundary, shows no detached component."""
+    foam = KNearestFoam(KNearestSettings(stretch=stretch, angle=angle, levels=0, seed=int(stretch * 7)))
+    region = shapely.box(0, 0, 64, 64)                     # 32 x 32 cells of 2 mm
+    rep = foam.connectivity(0.0, region)
+    assert rep.ok and rep.beams > 2000
+    e = foam.edges((0, 0, 0, 64, 64, 0))
+    longest = e.lengths().max() / 64.0
+    assert longest < 0.75                                  # the paper measured 0.7 at h_u = 80
+    # The locality bound holds every edge and is no smaller than the paper's (§4.1 "Locality").
+    reach = foam.block((0, 0, 0, 64, 64, 0)).reach
+    assert e.lengths().max() <= reach
+    assert reach >= paper_bound(2.0, 6, (stretch, 1.0), 2) * 0.99
+
+
+class SquareRing(fields.Field):
+    """Density 0 in a square ring of coarse cells (x, y in [lo - w, hi + w) minus [lo, hi)), 1 elsewhere."""
+
+    def __init__(self, lo, hi, w):
+        self.lo, self.hi, self.w = lo, hi, w
+
+    def _eval(self, p):
+        x, y = p[:, 0], p[:, 1]
+        inner = (x >= self.lo) & (x < self.hi) & (y >= self.lo) & (y < self.hi)
+        a, b = self.lo - self.w, self.hi + self.w
+        outer = (x >= a) & (x < b) & (y >= a) & (y < b)
+        return np.where(outer & ~inner, 0.0, 1.0)
+
+    def bounds(self, box):
+        return 0.0, 1.0
+
+    def is_constant(self):
+        return False
+
+    def describe(self):
+        return f"square ring {self.lo}..{self.hi} width {self.w}"
+
+
+def test_fig5_density_trap_is_reported_and_can_be_dropped():
+    """Fig. 5: a one-cell band of coarse sites between regions 64x denser (levels 3 in 2D) cuts the graph."""
+    region = shapely.box(0, 0, 32, 32)
+    foam = KNearestFoam(KNearestSettings(levels=3, seed=13), {"density": SquareRing(12, 20, 2)})
+    rep = foam.connectivity(0.0, region)
+    assert not rep.ok and len(rep.detached) == 1
+    island = rep.detached[0]
+    # Independently: a breadth-first search over the edges from the island never leaves the ring.
+    e = foam.edges((0, 0, 0, 32, 32, 0))
+    adj, pos = {}, {}
+    for (ka, kb), pa, pb in zip(e.keys, e.a, e.b):
+        adj.setdefault(int(ka), []).append(int(kb))
+        adj.setdefault(int(kb), []).append(int(ka))
+        pos[int(ka)], pos[int(kb)] = pa, pb
+    seen, todo = {int(island[0])}, [int(island[0])]
+    while todo:
+        for n in adj[todo.pop()]:
+            if n not in seen:
+                seen.add(n)
+                todo.append(n)
+    assert seen == {int(k) for k in island} and len(seen) > 500
+    cheb = np.array([np.abs(pos[k][:2] - 16.0).max() for k in seen])
+    assert cheb.max() < 6.0                                 # inside the ring's outer edge
+    # drop: the paths leave the island out; without drop it is printed.
+    rep2, kept = foam.connectivity(0.0, region, drop=True)
+    printed = sum(len(p) - 1 for p in foam.paths(0.0, region))
+    assert sum(len(p) - 1 for p in kept) == printed - rep2.detached_beams
+    drop = KNearestFoam(KNearestSettings(levels=3, seed=13, drop_islands=1), {"density": SquareRing(12, 20, 2)})
+    inner = [p for p in drop.paths(0.0, region) if np.abs(p - 16.0).max() < 3.0]
+    assert not inner
+    # A band three cells wide does not trap (the paper: "as long as the band is not too narrow").
+    wide = KNearestFoam(KNearestSettings(levels=3, seed=13), {"density": SquareRing(12, 20, 6)})
+    assert wide.connectivity(0.0, region).ok
+
+
+def test_3d_connectivity_in_a_box():
+    foam = KNearestFoam(KNearestSettings(dim=3, stretch=4.0, tilt=90.0, levels=0, seed=1))
+    rep = foam.connectivity(box=(0, 0, 0, 16, 16, 16))
+    assert rep.ok and rep.components == 1 and rep.beams > 1000
+
+
+# ---- FFF paths (§5.4) -----------------------------------------------------------
+
+def _segset(segs):
+    out = []
+    for a, b in segs:
+        a, b = tuple(np.round(a, 6)), tuple(np.round(b, 6))
+        out.append((a, b) if a <= b else (b, a))
+    return sorted(out)
+
+
+def test_paths_print_each_beam_once_inside_the_region():
+    region = shapely.Polygon([(0, 0), (40, 0), (40, 30), (20, 30), (20, 15), (0, 15)]).difference(
+        shapely.Point(30, 12).buffer(5))
+    foam = KNearestFoam(KNearestSettings(stretch=3.0, angle=25.0, seed=8))
+    paths = foam.paths(0.4, region)
+    fat = region.buffer(1e-6)
+    for p in paths:
+        assert p.shape[1] == 2 and len(p) >= 2
+        assert fat.covers(shapely.LineString(p))
+    got = _segset([(p[i], p[i + 1]) for p in paths for i in range(len(p) - 1)])
+    # Independently: every edge that can meet the region, each clipped on its own.
+    reach = foam.block((0, 0, 0.4, 40, 30, 0.4)).reach
+    e = foam.edges((-reach, -reach, 0.4, 40 + reach, 30 + reach, 0.4))
+    want = []
+    for a, b in zip(e.a[:, :2], e.b[:, :2]):
+        cut = shapely.intersection(shapely.LineString([a, b]), region)
+        for g in shapely.get_parts(cut):
+            if g.geom_type == "LineString" and g.length > 0:
+                c = np.asarray(g.coords)
+                want.extend((c[i], c[i + 1]) for i in range(len(c) - 1))
+    want = _segset(want)
+    assert got == want and len(got) > 500                 # every beam, exactly once
+    # Chaining: far fewer extrusion starts than beams; never more than the odd-degree bound.
+    assert len(paths) * 4 < len(want)
+    again = KNearestFoam(KNearestSettings(stretch=3.0, angle=25.0, seed=8)).paths(0.4, region)
+    assert len(again) == len(paths) and all(np.array_equal(a, b) for a, b in zip(paths, again))   # deterministic
+
+
+def test_layers_repeat_the_graph_unless_a_field_varies_with_z():
+    region = shapely.box(0, 0, 20, 20)
+    foam = KNearestFoam(KNearestSettings(stretch=2.0, seed=1))
+    a, b = foam.paths(0.2, region), foam.paths(7.4, region)
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    zf = KNearestFoam(KNearestSettings(seed=1), {"stretch": fields.Linear((0, 0, 0), (0, 0, 10), [1.0, 6.0])})
+    a, b = zf.paths(0.2, region), zf.paths(7.4, region)
+    assert _segset([(p[i], p[i + 1]) for p in a for i in range(len(p) - 1)]) != \
+        _segset([(p[i], p[i + 1]) for p in b for i in range(len(p) - 1)])
+
+
+# ---- parameters ------------------------------------------------------------------
+
+@pytest.mark.parametrize("kw,word", [({"k": 1}, "k"), ({"stretch": 0.5}, "stretch"), ({"density": 1.5}, "density"),
+                                     ({"dim": 4}, "dim"), ({"stretch_v": 2.0, "stretch": 3.0}, "stretch_v"),
+                                     ({"dim": 3, "stretch": 2.0, "stretch_v": 3.0}, "stretch_v"),
+                                     ({"levels": 7}, "levels"), ({"cell": 0.0}, "cell"),
+                                     ({"angle": float("nan")}, "angle"), ({"tilt": 10.0}, "tilt"),
+                                     ({"seed": -1}, "seed"), ({"drop_islands": 2}, "drop_islands")])
+def test_settings_are_validated_with_one_line_messages(kw, word):
+    with pytest.raises(UserError) as exc:
+        KNearestFoam(KNearestSettings(**kw))
+    msg = str(exc.value)
+    assert "\n" not in msg and msg.startswith(f"knearest foam: {word} =")
+
+
+def test_fields_are_checked_over_the_box():
+    name, f = fields.parse_field_arg("stretch=linear from=0,0,0 to=50,0,0 values=0.5,8")
+    foam = KNearestFoam(KNearestSettings(), {name: f})
+    with pytest.raises(UserError, match="field 'stretch' ranges 0.5..8"):
+        foam.check((0, 0, 0, 50, 50, 10))
+    foam.check((30, 0, 0, 50, 50, 10))                    # 4.4..8 there: fine
+    with pytest.raises(UserError, match="cell cannot be a field"):
+        KNearestFoam(KNearestSettings(), {"cell": fields.constant(2.0)})
+    with pytest.raises(UserError, match="unknown field"):
+        KNearestFoam(KNearestSettings(), {"mu": fields.constant(0.5)})
+    with pytest.raises(UserError, match="3D foams only"):
+        KNearestFoam(KNearestSettings(), {"tilt": fields.constant(5.0)})
+    with pytest.raises(UserError, match="dim = 2"):
+        KNearestFoam(KNearestSettings(dim=3)).paths(0.0, shapely.box(0, 0, 5, 5))
+    d = KNearestFoam(KNearestSettings(stretch=3.0), {name: f}).describe()
+    assert d["foam"] == "knearest" and d["k"] == 6 and "field stretch" in d
