@@ -487,8 +487,8 @@ class KNearestFoam:
     # ---- FFF paths (§5.4) ------------------------------------------------
 
     def _pieces(self, z: float, region):
-        """Beams of layer z clipped to region: (segments (P, 2, 2) mm, vertex ids (P, 2), boundary flag per vertex,
-        node keys per vertex (-1 on the boundary))."""
+        """Beams of layer z clipped to region (§5.4): segments (P, 2, 2) mm, vertex ids (P, 2), and per vertex:
+        on the region's boundary, its node's site key (-1 for a cut end), whether it is a graph node."""
         if self.settings.dim != 2:
             raise UserError("knearest foam: FFF layers need a 2D foam (dim = 2, extruded vertically, seed 003 §5.4); "
                             "3D foams are not sliced into layers yet")
@@ -505,39 +505,40 @@ class KNearestFoam:
         pts = np.stack([pa, pb], axis=1).reshape(-1, 2)
         ids = np.repeat(np.arange(len(pr)), 2)
         pieces = clip_polylines(pts, ids, region)
-        segs = []
-        for p in pieces:
-            for q in range(len(p) - 1):
-                if np.any(p[q] != p[q + 1]):
-                    segs.append(p[q:q + 2])
-        if not segs:
-            return np.zeros((0, 2, 2)), np.zeros((0, 2), dtype=np.int64), np.zeros(0, bool), np.zeros(0, np.int64)
-        segs = np.array(segs)
+        if pieces:
+            allc = np.concatenate(pieces)
+            last = np.cumsum([len(p) for p in pieces]) - 1
+            first = np.ones(len(allc) - 1, bool)
+            first[last[:-1]] = False            # no segment from a piece's last point to the next piece
+            i = np.flatnonzero(first & np.any(allc[1:] != allc[:-1], axis=1))
+            segs = np.stack([allc[i], allc[i + 1]], axis=1)
+        else:
+            segs = np.zeros((0, 2, 2))
+        if not len(segs):
+            return (np.zeros((0, 2, 2)), np.zeros((0, 2), dtype=np.int64), np.zeros(0, bool), np.zeros(0, np.int64),
+                    np.zeros(0, bool))
         # Vertices: graph nodes by their exact coordinates, every other end a boundary vertex of its own.
-        node_of = {}
         used = np.unique(pr.ravel())
-        for i in used:
-            node_of[(b.pos[i, 0], b.pos[i, 1])] = int(i)
+        ncx = b.pos[used, 0] + 1j * b.pos[used, 1]
+        order = np.argsort(ncx, kind="stable")
+        ncx, used = ncx[order], used[order]
         ends = segs.reshape(-1, 2)
+        ecx = ends[:, 0] + 1j * ends[:, 1]
+        at = np.clip(np.searchsorted(ncx, ecx), 0, max(len(ncx) - 1, 0))
+        is_node = (ncx[at] == ecx) if len(ncx) else np.zeros(len(ecx), bool)
+        node = np.where(is_node, used[at] if len(used) else 0, -1)
+        # Node vertices first (by site index), then one boundary vertex per other end.
+        uniq, inv = np.unique(node[is_node], return_inverse=True)
         vid = np.empty(len(ends), dtype=np.int64)
-        keys, bnd, vkey = {}, [], []
-        for e, (x, y) in enumerate(ends):
-            n = node_of.get((x, y))
-            if n is None:
-                vid[e] = len(bnd)
-                bnd.append(True)
-                vkey.append(-1)
-            else:
-                v = keys.get(n)
-                if v is None:
-                    v = keys[n] = len(bnd)
-                    bnd.append(False)
-                    vkey.append(int(b.sites.key[n]))
-                vid[e] = v
+        vid[is_node] = inv
+        nb = int((~is_node).sum())
+        vid[~is_node] = len(uniq) + np.arange(nb)
+        bnd = np.concatenate([np.zeros(len(uniq), bool), np.ones(nb, bool)])
+        vkey = np.concatenate([b.sites.key[uniq], -np.ones(nb, np.int64)])
         vid = vid.reshape(-1, 2)
         # A node lying on the region's boundary attaches its component too.
-        vk = np.array(vkey, dtype=np.int64)
-        bnd = np.array(bnd)
+        vk = vkey
+        isnode = np.arange(len(bnd)) < len(uniq)
         node_v = np.flatnonzero(~bnd)
         if len(node_v):
             vx = np.empty((len(bnd), 2))
@@ -545,7 +546,7 @@ class KNearestFoam:
             vx[vid[:, 1]] = segs[:, 1]
             on = shapely.distance(region.boundary, shapely.points(vx[node_v])) <= 1e-9
             bnd[node_v[on]] = True
-        return segs, vid, bnd, vk
+        return segs, vid, bnd, vk, isnode
 
     def connectivity(self, z: float | None = None, region=None, box=None, drop: bool = False):
         """Components not attached to the region boundary (§4.1 "Connectivity"; per layer for 2D).
@@ -557,7 +558,7 @@ class KNearestFoam:
         ``drop`` (2D) also the layer's paths without the detached components.
         """
         if self.settings.dim == 2:
-            segs, vid, bnd, vk = self._pieces(z, region)
+            segs, vid, bnd, vk, isnode = self._pieces(z, region)
             comp = _components(len(bnd), vid)
             ncomp = len(np.unique(comp)) if len(comp) else 0
             attached = np.zeros(ncomp if ncomp else 0, bool)
@@ -565,7 +566,7 @@ class KNearestFoam:
                 _, comp = np.unique(comp, return_inverse=True)
                 attached = np.zeros(comp.max() + 1, bool)
                 attached[comp[bnd]] = True
-            detached = [np.sort(vk[(comp == c) & (vk >= 0)]) for c in np.flatnonzero(~attached)]
+            detached = [np.sort(vk[(comp == c) & isnode]) for c in np.flatnonzero(~attached)]
             bad_seg = ~attached[comp[vid[:, 0]]] if len(vid) else np.zeros(0, bool)
             rep = Connectivity(components=int(len(attached)), detached=detached,
                                detached_beams=int(bad_seg.sum()), beams=len(segs))
@@ -596,7 +597,7 @@ class KNearestFoam:
         """
         if self.settings.drop_islands:
             return self.connectivity(z, region, drop=True)[1]
-        segs, vid, bnd, _ = self._pieces(z, region)
+        segs, vid, bnd, _, _ = self._pieces(z, region)
         return _chain(segs, vid, len(bnd))
 
     def describe(self) -> dict:
@@ -647,19 +648,27 @@ def _edges_touching(b: Block, box, dim) -> Edges:
 
 
 def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    """Component label (a root vertex) of each of n vertices joined by pairs: union-find."""
-    parent = np.arange(n)
+    """Component label (its smallest vertex) of each of n vertices joined by pairs (E, 2).
 
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-    for a, b in pairs:
-        ra, rb = find(int(a)), find(int(b))
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    return np.array([find(i) for i in range(n)], dtype=np.int64)
+    Hooking of roots onto the smaller label along every edge, then pointer
+    jumping, until no edge joins two labels (vectorized union-find).
+    """
+    lab = np.arange(n, dtype=np.int64)
+    if len(pairs) == 0:
+        return lab
+    a, b = np.asarray(pairs[:, 0], np.int64), np.asarray(pairs[:, 1], np.int64)
+    while True:
+        la, lb = lab[a], lab[b]
+        if np.array_equal(la, lb):
+            return lab
+        m = np.minimum(la, lb)
+        np.minimum.at(lab, la, m)
+        np.minimum.at(lab, lb, m)
+        while True:
+            nxt = lab[lab]
+            if np.array_equal(nxt, lab):
+                break
+            lab = nxt
 
 
 def _chain(segs: np.ndarray, vid: np.ndarray, nv: int) -> list[np.ndarray]:

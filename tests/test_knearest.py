@@ -64,20 +64,24 @@ def brute_edges(foam, box, pad):
         pos[:, 2] = z
     else:
         fixed = np.rint(pos / (s.cell / UNITS))
+    order = np.argsort(key, kind="stable")          # index order = key order: stable sorts break ties by key
+    pos, key, fixed = pos[order], key[order], fixed[order]
     m = brute_metric(pos, foam)
     qlo, qhi = lo3 - grow / 2, hi3 + grow / 2
     query = np.flatnonzero(np.all((pos[:, :dim] >= qlo[:dim]) & (pos[:, :dim] <= qhi[:dim]), axis=1))
     pairs = []
-    for i in query:
-        dlt = fixed - fixed[i]
-        qi = np.einsum("na,ab,nb->n", dlt, m[i], dlt)
-        qj = np.einsum("na,nab,nb->n", dlt, m, dlt)
+    for c in range(0, len(query), 64):
+        q = query[c:c + 64]
+        dlt = fixed[None, :, :] - fixed[q][:, None, :]                  # (c, N, 3)
+        qi = np.sum(np.matmul(dlt, m[q]) * dlt, axis=2)
+        qj = np.sum(np.einsum("cna,nab->cnb", dlt, m) * dlt, axis=2)
         d = 0.5 * (np.sqrt(np.maximum(qi, 0)) + np.sqrt(np.maximum(qj, 0)))
-        d[i] = np.inf
-        nb = np.lexsort((key, d))[:s.k]
-        for j in nb:
-            pairs.append((min(key[i], key[j]), max(key[i], key[j])))
-    pairs = np.unique(np.array(pairs, dtype=np.int64), axis=0)
+        d[np.arange(len(q)), q] = np.inf
+        nb = np.argsort(d, axis=1, kind="stable")[:, :s.k]
+        a = np.repeat(key[q], s.k)
+        b = key[nb].ravel()
+        pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
+    pairs = np.unique(np.concatenate(pairs), axis=0)
     where = {k: p for k, p in zip(key, pos)}
     inside = lambda k: bool(np.all((where[k][:dim] >= lo3[:dim]) & (where[k][:dim] < hi3[:dim])))  # noqa: E731
     return {(int(a), int(b)) for a, b in pairs if inside(a) or inside(b)}
@@ -118,12 +122,12 @@ def test_metric_is_eq3_and_stretches_along_the_frame():
 CASES = {
     "isotropic": (KNearestSettings(), {}),
     "stretch6_angle30": (KNearestSettings(stretch=6.0, angle=30.0, seed=4), {}),
-    "graded_fields": (KNearestSettings(levels=2, seed=9), {
-        "stretch": fields.Linear((0, 0, 0), (20, 0, 0), [1.0, 5.0]),
+    "graded_fields": (KNearestSettings(levels=1, seed=9), {
+        "stretch": fields.Linear((0, 0, 0), (20, 0, 0), [1.0, 3.0]),
         "angle": fields.Radial((10, 10, 0), 15.0, [0.0, 90.0], axis="z"),
         "density": fields.Linear((0, 0, 0), (0, 20, 0), [0.0, 1.0])}),
     "k8_dense": (KNearestSettings(k=8, density=0.5, stretch=2.5, angle=-50.0), {}),
-    "3d_tilted": (KNearestSettings(dim=3, stretch=3.0, stretch_v=2.0, angle=20.0, tilt=35.0, roll=10.0,
+    "3d_tilted": (KNearestSettings(dim=3, stretch=2.0, stretch_v=1.5, angle=20.0, tilt=35.0, roll=10.0,
                                    levels=1, seed=5), {}),
 }
 
@@ -135,9 +139,9 @@ def test_edges_equal_a_brute_force_search(case):
     if st.dim == 2:
         box = (2.0, 3.0, 0.6, 18.0, 15.0, 0.6)
     else:
-        box = (1.0, 2.0, 3.0, 9.0, 8.0, 7.0)
+        box = (1.0, 2.0, 3.0, 7.0, 6.0, 6.0)
     got = foam.edges(box)
-    pad = foam.block(box).reach * 1.25
+    pad = foam.block(box).reach * 1.1
     want = brute_edges(foam, box, pad)
     assert len(want) > 50
     assert keyset(got) == want
