@@ -30,9 +30,9 @@ def _block_timing(settings: KNearestSettings, box, repeat: int) -> dict:
         foam = KNearestFoam(settings)
         orig = foam._knn
 
-        def timed(*a, **kw):
+        def timed(*a, _orig=orig, **kw):
             t = time.perf_counter()
-            out = orig(*a, **kw)
+            out = _orig(*a, **kw)
             kern.append(time.perf_counter() - t)
             return out
         foam._knn = timed

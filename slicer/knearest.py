@@ -560,15 +560,14 @@ class KNearestFoam:
         if self.settings.dim == 2:
             segs, vid, bnd, vk, isnode = self._pieces(z, region)
             comp = _components(len(bnd), vid)
-            ncomp = len(np.unique(comp)) if len(comp) else 0
-            attached = np.zeros(ncomp if ncomp else 0, bool)
+            attached = np.zeros(0, bool)
             if len(comp):
-                _, comp = np.unique(comp, return_inverse=True)
+                _, comp = np.unique(comp, return_inverse=True)      # components 0..C-1
                 attached = np.zeros(comp.max() + 1, bool)
-                attached[comp[bnd]] = True
+                attached[comp[bnd]] = True                         # reaches the region's boundary
             detached = [np.sort(vk[(comp == c) & isnode]) for c in np.flatnonzero(~attached)]
             bad_seg = ~attached[comp[vid[:, 0]]] if len(vid) else np.zeros(0, bool)
-            rep = Connectivity(components=int(len(attached)), detached=detached,
+            rep = Connectivity(components=len(attached), detached=detached,
                                detached_beams=int(bad_seg.sum()), beams=len(segs))
             if drop:
                 return rep, _chain(segs[~bad_seg], vid[~bad_seg], len(bnd))
@@ -583,7 +582,7 @@ class KNearestFoam:
         attached_roots = set(comp[pr[~(inside[pr[:, 0]] & inside[pr[:, 1]])].ravel()].tolist())
         detached = [np.sort(b.sites.key[inside & (comp == c)]) for c in comp_in if c not in attached_roots]
         inner = inside[pr[:, 0]] & inside[pr[:, 1]]
-        nbad = int(sum(1 for e in pr[inner] if comp[e[0]] not in attached_roots))
+        nbad = int((~np.isin(comp[pr[inner, 0]], np.array(sorted(attached_roots), dtype=np.int64))).sum())
         return Connectivity(components=len(comp_in), detached=detached, detached_beams=nbad, beams=len(pr))
 
     def paths(self, z: float, region) -> list[np.ndarray]:

@@ -13,7 +13,13 @@ import shapely
 
 from slicer import fields, sites
 from slicer.errors import UserError
-from slicer.knearest import KNearestFoam, KNearestSettings, frames, metric_tensors, paper_bound
+from slicer.knearest import (
+    KNearestFoam,
+    KNearestSettings,
+    frames,
+    metric_tensors,
+    paper_bound,
+)
 
 UNITS = 1024
 
@@ -49,7 +55,7 @@ def brute_edges(foam, box, pad):
     hi = np.floor((hi3 + grow) / s.cell).astype(int)
     dens = foam.fields.get("density")
     if dens is None and s.density > 0:
-        dens = lambda p: np.full(len(p), s.density)  # noqa: E731
+        dens = lambda p: np.full(len(p), s.density)
     if dim == 2:
         lo[2] = hi[2] = 0
         d0 = dens
@@ -83,7 +89,7 @@ def brute_edges(foam, box, pad):
         pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
     pairs = np.unique(np.concatenate(pairs), axis=0)
     where = {k: p for k, p in zip(key, pos)}
-    inside = lambda k: bool(np.all((where[k][:dim] >= lo3[:dim]) & (where[k][:dim] < hi3[:dim])))  # noqa: E731
+    inside = lambda k: bool(np.all((where[k][:dim] >= lo3[:dim]) & (where[k][:dim] < hi3[:dim])))
     return {(int(a), int(b)) for a, b in pairs if inside(a) or inside(b)}
 
 
@@ -183,7 +189,7 @@ def test_blocks_give_the_same_edges_whatever_their_size_order_and_overlap():
     b = foam.edges((7, 5, 0.3, 30, 30, 0.3))
 
     def touching(e, box):
-        ins = lambda p: np.all((p[:, :2] >= box[:2]) & (p[:, :2] < box[2:]), axis=1)  # noqa: E731
+        ins = lambda p: np.all((p[:, :2] >= box[:2]) & (p[:, :2] < box[2:]), axis=1)
         k = ins(e.a) | ins(e.b)
         return {(int(x), int(y)) for x, y in e.keys[k]}
     ov = np.array([7.0, 5.0, 20.0, 17.0])
