@@ -10,6 +10,8 @@ import math
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slicer import fields, sites
 from slicer.errors import UserError
@@ -29,19 +31,22 @@ UNITS = 1024
 def brute_metric(pos, foam):
     """Per site M = E^T U E (eq. (3)) from explicit rotation matrices."""
     s = foam.settings
-    val = {n: (foam.fields[n](pos) if n in foam.fields else np.full(len(pos), getattr(s, n)))
-           for n in ("stretch", "stretch_v", "angle", "tilt", "roll")}
-    out = np.empty((len(pos), 3, 3))
-    for i in range(len(pos)):
-        a, t, r = (math.radians(val[n][i]) for n in ("angle", "tilt", "roll"))
-        rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
-        ry = np.array([[math.cos(-t), 0, math.sin(-t)], [0, 1, 0], [-math.sin(-t), 0, math.cos(-t)]])
-        rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
-        e = (rz @ ry @ rx).T                    # clockwise: world -> frame (u, v, w)
-        hv = val["stretch_v"][i] if s.dim == 3 else 1.0
-        u = np.diag([val["stretch"][i] ** -2.0, hv ** -2.0, 1.0])
-        out[i] = e.T @ u @ e
-    return out
+    n = len(pos)
+    val = {k: (foam.fields[k](pos) if k in foam.fields else np.full(n, float(getattr(s, k))))
+           for k in ("stretch", "stretch_v", "angle", "tilt", "roll")}
+    a, t, r = (np.radians(val[k]) for k in ("angle", "tilt", "roll"))
+    one, zero = np.ones(n), np.zeros(n)
+
+    def mats(rows):
+        return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
+    rz = mats([[np.cos(a), -np.sin(a), zero], [np.sin(a), np.cos(a), zero], [zero, zero, one]])
+    ry = mats([[np.cos(-t), zero, np.sin(-t)], [zero, one, zero], [-np.sin(-t), zero, np.cos(-t)]])
+    rx = mats([[one, zero, zero], [zero, np.cos(r), -np.sin(r)], [zero, np.sin(r), np.cos(r)]])
+    e = np.transpose(rz @ ry @ rx, (0, 2, 1))           # clockwise: world -> frame (u, v, w)
+    hv = val["stretch_v"] if s.dim == 3 else one
+    u = np.zeros((n, 3, 3))
+    u[:, 0, 0], u[:, 1, 1], u[:, 2, 2] = val["stretch"] ** -2.0, hv ** -2.0, 1.0
+    return np.transpose(e, (0, 2, 1)) @ u @ e
 
 
 def brute_edges(foam, box, pad):
@@ -133,6 +138,9 @@ CASES = {
         "angle": fields.Radial((10, 10, 0), 15.0, [0.0, 90.0], axis="z"),
         "density": fields.Linear((0, 0, 0), (0, 20, 0), [0.0, 1.0])}),
     "k8_dense": (KNearestSettings(k=8, density=0.5, stretch=2.5, angle=-50.0), {}),
+    "3d_graded": (KNearestSettings(dim=3, levels=0, seed=6), {
+        "stretch": fields.Linear((0, 0, 0), (0, 0, 8), [1.0, 1.6]),
+        "tilt": fields.Linear((0, 0, 0), (8, 0, 0), [0.0, 90.0])}),
     "3d_tilted": (KNearestSettings(dim=3, stretch=2.0, stretch_v=1.5, angle=20.0, tilt=35.0, roll=10.0,
                                    levels=1, seed=5), {}),
 }
@@ -144,8 +152,10 @@ def test_edges_equal_a_brute_force_search(case):
     foam = KNearestFoam(st, fl)
     if st.dim == 2:
         box = (2.0, 3.0, 0.6, 18.0, 15.0, 0.6)
-    else:
+    elif not fl:
         box = (1.0, 2.0, 3.0, 7.0, 6.0, 6.0)
+    else:
+        box = (0.0, 1.0, 2.0, 8.0, 7.0, 6.0)
     got = foam.edges(box)
     pad = foam.block(box).reach * 1.1
     want = brute_edges(foam, box, pad)
@@ -153,6 +163,19 @@ def test_edges_equal_a_brute_force_search(case):
     assert keyset(got) == want
     assert len(got) == len(keyset(got))           # each edge once
     assert np.all(np.diff(got.keys[:, 0]) >= 0)   # sorted
+
+
+@settings(max_examples=5, deadline=None)
+@given(stretch=st.floats(1.0, 6.0), angle=st.floats(-180.0, 180.0), seed=st.integers(0, 10_000),
+       k=st.integers(3, 9), grade=st.booleans())
+def test_random_foams_equal_the_brute_force(stretch, angle, seed, k, grade):
+    fl = {}
+    if grade:               # a varying frame widens the rigorous reach: keep the brute force's window small
+        fl = {"angle": fields.Linear((0, 0, 0), (10, 10, 0), [angle, angle + 70.0])}
+        stretch = min(stretch, 3.0)
+    foam = KNearestFoam(KNearestSettings(k=k, stretch=stretch, angle=angle, seed=seed, levels=1, density=0.5), fl)
+    box = (0.0, 0.0, 1.0, 8.0, 6.0, 1.0)
+    assert keyset(foam.edges(box)) == brute_edges(foam, box, foam.block(box).reach * 1.1)
 
 
 def test_kernel_lists_match_numpy_bit_for_bit_on_the_block():
