@@ -331,7 +331,8 @@ class KNearestFoam:
         R_bar: the k-th smallest, over neighbouring coarse cells a != 0, of the
         largest distance from any point of a cell to any point of cell a
         (the corners of the box (a +- 1) c) under the least stretched metric
-        of the range (any metric when the frame varies: then d <= |D|).  One
+        of the range (a 2D frame turning over an angle range: the worst angle
+        of the range per corner; a 3D frame that varies: d <= |D|).  One
         site per coarse cell makes the k-th distance <= R_bar, and
         d(p, q) >= d_p(D) (1 + s) / 2 >= |D| (1 + s) / (2 H_max).
         """
@@ -359,7 +360,18 @@ class KNearestFoam:
             full = np.zeros((len(flat), 3))
             full[:, :dim] = flat
             dist = np.sqrt(np.maximum(quad_form(np.repeat(mt, len(flat), axis=0), full), 0.0))
-        else:
+        elif dim == 2 and r["angle"][1] - r["angle"][0] < 180.0:
+            # 2D frame turning over [a0, a1]: d^2 = |D|^2 (1 - (1 - h_u^-2) cos^2(phi - a)), phi = D's direction;
+            # its largest value over the range has the smallest cos^2: 0 if phi - 90 deg (mod 180) is in range,
+            # else at an end of the range.
+            a0, a1 = math.radians(r["angle"][0]), math.radians(r["angle"][1])
+            phi = np.arctan2(flat[:, 1], flat[:, 0])
+            t0 = phi - math.pi / 2
+            hit = t0 + np.ceil((a0 - t0) / math.pi) * math.pi <= a1
+            cmin = np.where(hit, 0.0, np.minimum(np.cos(phi - a0) ** 2, np.cos(phi - a1) ** 2))
+            hu = r["stretch"][0]
+            dist = np.linalg.norm(flat, axis=1) * np.sqrt(1.0 - (1.0 - hu ** -2.0) * cmin) * (1.0 + 1e-9)
+        else:               # any frame: d <= |D| (the smallest axis is 1)
             dist = np.linalg.norm(flat, axis=1)
         worst = dist.reshape(len(off), -1).max(axis=1)
         rbar = float(np.sort(worst)[k - 1])
