@@ -70,7 +70,7 @@ def _key_values(items: list[str], what: str) -> dict[str, str]:
 def add_foam_options(p: argparse.ArgumentParser) -> None:
     """The options that describe a foam (shared by every command that makes one)."""
     g = p.add_argument_group("foam")
-    g.add_argument("--foam", default="cone", help="foam kind (default: cone, seed 002)")
+    g.add_argument("--foam", default="cone", help="foam kind: cone (seed 002, default) or knearest (seed 003)")
     g.add_argument("--k", dest="fp_k", metavar="K", help="cone side facets, >= 3 (default 8)")
     g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45)")
     g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
@@ -106,14 +106,13 @@ def foam_from_args(args):
     params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
     ts = profiles.theta_star(profiles.load_printer(args.printer) if args.printer else None,
                              profiles.load_material(args.material) if args.material else None)
-    if ts is not None and "theta_star" not in params:
-        params["theta_star"] = str(ts)
+    defaults = {"theta_star": str(ts)} if ts is not None else {}
     params.update(_key_values(args.foam_param, "--foam-param"))
     flds = fields_mod.load_fields(args.fields) if args.fields else {}
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
     if args.device:
         runtime.select_device(args.device)
-    return make_foam(args.foam, params, flds)
+    return make_foam(args.foam, params, flds, defaults)
 
 
 def _layers(foam, box, zs, quiet):
@@ -171,14 +170,19 @@ def cmd_foam_preview(args) -> int:
     if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
     foam, box, (z,) = checked_foam(args)
-    pts, ids, keys, gb = foam.slice_paths(z, box)
-    paths = clip_polylines(pts, ids, shapely.box(*box))
-    # Crop the labels grid to the box for the picture.
-    h = foam.settings.label
-    c0, r0 = int(round((box[0] - gb[0]) / h)), int(round((box[1] - gb[1]) / h))
-    c1, r1 = int(round((box[2] - gb[0]) / h)), int(round((box[3] - gb[1]) / h))
-    render_layer(args.out, keys[r0:r1, c0:c1], (gb[0] + c0 * h, gb[1] + r0 * h, gb[0] + c1 * h, gb[1] + r1 * h),
-                 paths, title=f"{foam.name} z={z:g} mm")
+    title = f"{foam.name} z={z:g} mm"
+    if hasattr(foam, "slice_paths"):          # a label foam: draw its cells too
+        pts, ids, keys, gb = foam.slice_paths(z, box)
+        paths = clip_polylines(pts, ids, shapely.box(*box))
+        # Crop the labels grid to the box for the picture.
+        h = foam.settings.label
+        c0, r0 = int(round((box[0] - gb[0]) / h)), int(round((box[1] - gb[1]) / h))
+        c1, r1 = int(round((box[2] - gb[0]) / h)), int(round((box[3] - gb[1]) / h))
+        render_layer(args.out, keys[r0:r1, c0:c1], (gb[0] + c0 * h, gb[1] + r0 * h, gb[0] + c1 * h, gb[1] + r1 * h),
+                     paths, title=title)
+    else:
+        paths = foam.paths(z, shapely.box(*box))
+        render_layer(args.out, None, box, paths, title=title)
     if not args.quiet:
         print(f"wrote {args.out}: {len(paths)} paths at z={z:g}", file=sys.stderr)
     return 0

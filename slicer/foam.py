@@ -32,11 +32,9 @@ class Foam(Protocol):
 
 def _registry():
     from .conefoam import ConeFoam, ConeSettings
+    from .knearest import KNearestFoam, KNearestSettings
 
-    return {"cone": (ConeFoam, ConeSettings)}
-
-
-FOAM_NAMES = ("cone",)
+    return {"cone": (ConeFoam, ConeSettings), "knearest": (KNearestFoam, KNearestSettings)}
 
 
 def settings_from(cls, params: dict[str, str]):
@@ -55,10 +53,18 @@ def settings_from(cls, params: dict[str, str]):
     return cls(**values)
 
 
-def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | None = None) -> Foam:
-    """Build foam ``name`` from parameters (strings or numbers) and fields."""
+def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | None = None,
+              defaults: dict[str, str] | None = None) -> Foam:
+    """Build foam ``name`` from parameters (strings or numbers) and fields.
+
+    ``defaults`` (e.g. theta_star from a printer profile) apply only to foams
+    that have such a parameter and only where ``params`` does not set it.
+    """
     reg = _registry()
     if name not in reg:
         raise UserError(f"unknown foam '{name}' (choose one of: {', '.join(reg)})")
     foam_cls, settings_cls = reg[name]
-    return foam_cls(settings_from(settings_cls, params or {}), fields or {})
+    known = {f.name for f in dataclasses.fields(settings_cls)}
+    merged = {k: v for k, v in (defaults or {}).items() if k in known}
+    merged.update(params or {})
+    return foam_cls(settings_from(settings_cls, merged), fields or {})

@@ -108,3 +108,18 @@ def test_z_ranges():
     assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
     assert parse_z("5") == [5.0]
     assert parse_z("1,2.5") == [1.0, 2.5]
+
+
+def test_knearest_foam_through_the_cli(tmp_path):
+    out, png = tmp_path / "kn.geojson", tmp_path / "kn.png"
+    assert main(["foam", "paths", "--foam", "knearest", "--foam-param", "stretch=4", "--box", "0,0,16,12",
+                 "--field", "angle=linear from=0,0,0 to=16,0,0 values=0,90", "--z", "0.2:0.6:0.2",
+                 "--printer", "prusa-mk3s", "--out", str(out), "-q"]) == 0
+    feats = json.loads(out.read_text())["features"]
+    assert len(feats) == 3 and all(len(f["geometry"]["coordinates"]) > 5 for f in feats)
+    assert feats[0]["geometry"] == feats[2]["geometry"]          # 2D foam extruded: the same on every layer
+    assert main(["foam", "preview", "--foam", "knearest", "--box", "0,0,16,12", "--z", "1", "--out", str(png),
+                 "-q"]) == 0
+    assert Image.open(png).size[0] == 1200
+    res = run("foam", "check", "--foam", "knearest", "--theta", "50")
+    assert res.returncode == 2 and "unknown foam parameter 'theta'" in res.stderr
