@@ -134,7 +134,7 @@ class Block:
 
 @dataclass
 class Edges:
-    """Graph edges: global site keys (E, 2), key a < key b, sorted; endpoints (E, 3) mm."""
+    """Graph edges (§4.1): global site keys (E, 2), key a < key b, sorted; endpoints (E, 3) mm."""
 
     keys: np.ndarray
     a: np.ndarray
@@ -183,7 +183,7 @@ def frames(angle, tilt, roll):
 
 
 def metric_tensors(h, frame):
-    """M = F diag(h^-2) F^T (eq. (3)) as (N, 6) (m00, m01, m02, m11, m12, m22), and sqrt diag(M^-1) (N, 3).
+    """§4.1: M = F diag(h^-2) F^T (eq. (3)) as (N, 6) (m00, m01, m02, m11, m12, m22), and sqrt diag(M^-1) (N, 3).
 
     ``h`` (N, 3) stretches along the frame axes.  Written as elementwise sums
     (no BLAS), so every site's tensor has the same bits whatever array it is in.
@@ -200,13 +200,14 @@ def metric_tensors(h, frame):
 
 
 def quad_form(m, d):
-    """D^T M D for rows of m (N, 6) and d (N, 3), in the kernel's order of operations (eq. (4) squared)."""
+    """§4.1: D^T M D for rows of m (N, 6) and d (N, 3), in the kernel's order of operations (eq. (4) squared)."""
     dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     return (m[:, 0] * dx * dx + m[:, 3] * dy * dy + m[:, 5] * dz * dz
             + 2.0 * (m[:, 1] * dx * dy + m[:, 2] * dx * dz + m[:, 4] * dy * dz))
 
 
 def quad_form_2d(m, d):
+    """§4.1: the 2D D^T M D (eq. (4) squared), in the kernel's order of operations (DIM == 2)."""
     dx, dy = d[:, 0], d[:, 1]
     return m[:, 0] * dx * dx + m[:, 3] * dy * dy + 2.0 * (m[:, 1] * dx * dy)
 
@@ -226,7 +227,7 @@ class _Const:
 
 
 class _AtLayer:
-    """A density callable read at the layer's height (2D foams)."""
+    """A density callable read at the layer's height (2D foams extruded vertically, §5.4)."""
 
     def __init__(self, f, z):
         self.f, self.z = f, float(z)
@@ -238,7 +239,7 @@ class _AtLayer:
 
 
 class KNearestFoam:
-    """Foam interface (``slicer.foam``) for the orthotropic k-nearest foam of seed 003."""
+    """Foam interface (``slicer.foam``) for the orthotropic k-nearest foam of seed 003 (§4, §5.4)."""
 
     name = "knearest"
 
@@ -265,7 +266,7 @@ class KNearestFoam:
     # ---- parameters ------------------------------------------------------
 
     def _value(self, name, pts):
-        """The parameter at points; field values clamped to the valid range (``check`` refuses them in the part,
+        """§4.1 parameters at points; field values clamped to the valid range (``check`` refuses them in the part,
         padding sites outside it still get a valid metric)."""
         f = self.fields.get(name)
         if f is None:
@@ -275,6 +276,7 @@ class KNearestFoam:
         return np.clip(v, *lim) if lim else v
 
     def _ranges(self, box, clamp=True):
+        """(lo, hi) of every parameter over box (fields' bounds, §4.1), clamped to the valid ranges."""
         out = {}
         for name in FIELD_NAMES:
             f = self.fields.get(name)
@@ -303,7 +305,7 @@ class KNearestFoam:
         self._checked.add(tuple(box))
 
     def _metric(self, pts):
-        """Per site: metric tensors, sqrt diag(M^-1) (eq. (3))."""
+        """Per site: metric tensors and sqrt diag(M^-1) (§4.1, eq. (3)); 2D frames turn about z only."""
         s = self.settings
         hu = self._value("stretch", pts)
         hv = self._value("stretch_v", pts) if s.dim == 3 else np.ones(len(pts))
@@ -318,7 +320,7 @@ class KNearestFoam:
     # ---- locality (§4.1) -------------------------------------------------
 
     def nb_cells(self) -> int:
-        """Cells each side of a node's cell whose sites give the kernel's first bound (>= k sites besides it)."""
+        """§4.1 "Locality": cells each side of a node's cell whose sites give the kernel's first bound (>= k sites besides it)."""
         d, k = self.settings.dim, self.settings.k
         r = 1
         while (2 * r + 1) ** d - 1 < k:
@@ -386,7 +388,7 @@ class KNearestFoam:
         return lmax, scale
 
     def _window(self, box):
-        """L_max and scale, with field ranges over the whole site window box + 2 L_max (grown to a fixed point)."""
+        """§4.2: L_max and scale, with field ranges over the whole site window box + 2 L_max (grown to a fixed point)."""
         lmax, scale = self.reach(box)
         for _ in range(30):
             win = _dilate(box, 2 * lmax, self.settings.dim)
@@ -612,6 +614,7 @@ class KNearestFoam:
         return _chain(segs, vid, len(bnd))
 
     def describe(self) -> dict:
+        """Parameters as key/values for headers and logs (Foam interface; §4.1 parameters)."""
         s = self.settings
         out = {"foam": self.name, "k": s.k, "cell": s.cell, "levels": s.levels, "seed": s.seed,
                "density": s.density, "stretch": s.stretch, "angle": s.angle, "dim": s.dim,
@@ -626,6 +629,7 @@ class KNearestFoam:
 # ---- helpers ---------------------------------------------------------------
 
 def _dilate(box, r, dim):
+    """box + r (the morphological dilation of §4.2; in x and y only for 2D foams)."""
     x0, y0, z0, x1, y1, z1 = box
     if dim == 2:
         return (x0 - r, y0 - r, z0, x1 + r, y1 + r, z1)
@@ -633,7 +637,7 @@ def _dilate(box, r, dim):
 
 
 def _bottom_layer(st: sites.Sites, cell: float) -> sites.Sites:
-    """2D sites: of each subdivided coarse cell of the layer iz = 0, only the bottom children (dz = 0)."""
+    """§4.1 point distribution, 2D: of each subdivided coarse cell of the layer iz = 0, only the bottom children (dz = 0)."""
     size = cell / (2.0 ** st.level)
     keep = st.pos[:, 2] < size
     cell_of = np.repeat(np.arange(len(st.cell_start) - 1), np.diff(st.cell_start))
@@ -644,11 +648,13 @@ def _bottom_layer(st: sites.Sites, cell: float) -> sites.Sites:
 
 
 def _inside(pos, box, dim):
+    """Points in the half-open box [x0, x1) x [y0, y1) (x [z0, z1) in 3D): a block's own nodes (§4.2)."""
     lo, hi = np.array(box[:3]), np.array(box[3:])
     return np.all((pos[:, :dim] >= lo[:dim]) & (pos[:, :dim] < hi[:dim]), axis=1)
 
 
 def _edges_touching(b: Block, box, dim) -> Edges:
+    """§4.2: the block's edges with an endpoint in box, keyed and sorted globally."""
     inside = _inside(b.pos, box, dim)
     pr = b.pairs[inside[b.pairs[:, 0]] | inside[b.pairs[:, 1]]]
     # Every such edge has its other end within L_max, so both ends are query nodes: nothing is missing.
@@ -659,7 +665,7 @@ def _edges_touching(b: Block, box, dim) -> Edges:
 
 
 def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    """Component label (its smallest vertex) of each of n vertices joined by pairs (E, 2).
+    """§4.1 "Connectivity": component label (its smallest vertex) of each of n vertices joined by pairs (E, 2).
 
     Hooking of roots onto the smaller label along every edge, then pointer
     jumping, until no edge joins two labels (vectorized union-find).

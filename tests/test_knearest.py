@@ -165,7 +165,7 @@ def test_edges_equal_a_brute_force_search(case):
     assert np.all(np.diff(got.keys[:, 0]) >= 0)   # sorted
 
 
-@settings(max_examples=5, deadline=None)
+@settings(max_examples=5, deadline=None, derandomize=True)
 @given(stretch=st.floats(1.0, 6.0), angle=st.floats(-180.0, 180.0), seed=st.integers(0, 10_000),
        k=st.integers(3, 9), grade=st.booleans())
 def test_random_foams_equal_the_brute_force(stretch, angle, seed, k, grade):
