@@ -262,6 +262,7 @@ class KNearestFoam:
                                 "(dim = 3); a 2D foam has h_v = 1 and turns by angle alone")
         self._checked = set()
         self._last = None       # (sites keys, fixed, metric, query, nbr) of the last block, reused when equal
+        self._last_paths = None  # (nbr of that graph, region WKB, drop, paths) of the last layer
 
     # ---- parameters ------------------------------------------------------
 
@@ -608,10 +609,21 @@ class KNearestFoam:
         beam continuing at each node.  ``drop_islands`` = 1 leaves out the
         components not attached to the region's boundary.
         """
+        if self.settings.dim == 2 and region is not None and not region.is_empty:
+            # The same graph (the k-nearest lists were reused) and the same region: the same paths.
+            x0, y0, x1, y1 = region.bounds
+            nbr = self.block((x0, y0, z, x1, y1, z)).nbr
+            wkb = shapely.to_wkb(region)
+            c = self._last_paths
+            if c is not None and c[0] is nbr and c[1] == wkb and c[2] == self.settings.drop_islands:
+                return [p.copy() for p in c[3]]
         if self.settings.drop_islands:
-            return self.connectivity(z, region, drop=True)[1]
-        segs, vid, bnd, _, _ = self._pieces(z, region)
-        return _chain(segs, vid, len(bnd))
+            out = self.connectivity(z, region, drop=True)[1]
+        else:
+            segs, vid, bnd, _, _ = self._pieces(z, region)
+            out = _chain(segs, vid, len(bnd))
+        self._last_paths = (nbr, wkb, self.settings.drop_islands, [p.copy() for p in out])
+        return out
 
     def describe(self) -> dict:
         """Parameters as key/values for headers and logs (Foam interface; §4.1 parameters)."""

@@ -357,6 +357,10 @@ def test_layers_repeat_the_graph_unless_a_field_varies_with_z():
     foam = KNearestFoam(KNearestSettings(stretch=2.0, seed=1))
     a, b = foam.paths(0.2, region), foam.paths(7.4, region)
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    c = KNearestFoam(KNearestSettings(stretch=2.0, seed=1)).paths(7.4, region)     # no cache: built afresh
+    assert len(a) == len(c) and all(np.array_equal(x, y) for x, y in zip(a, c))
+    b[0][0, 0] += 1.0                                       # callers may change what they get
+    assert not np.array_equal(b[0], foam.paths(9.0, region)[0])
     zf = KNearestFoam(KNearestSettings(seed=1), {"stretch": fields.Linear((0, 0, 0), (0, 0, 10), [1.0, 6.0])})
     a, b = zf.paths(0.2, region), zf.paths(7.4, region)
     assert _segset([(p[i], p[i + 1]) for p in a for i in range(len(p) - 1)]) != \
