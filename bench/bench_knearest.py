@@ -20,7 +20,7 @@ import time
 import shapely
 
 from slicer import runtime
-from slicer.knearest import KNearestFoam, KNearestSettings
+from slicer.knearest import KNearestFoam, KNearestSettings, paper_bound
 
 
 def _block_timing(settings: KNearestSettings, box, repeat: int) -> dict:
@@ -61,6 +61,7 @@ def main() -> None:
             out = {"bench": "knearest_edges", "dim": dim, "stretch": stretch, "box_mm": 50, "cell_mm": 2.0, "k": 6,
                    "device": dev}
             out.update(_block_timing(st, box, args.repeat))
+            out["paper_bound_mm"] = round(paper_bound(2.0, 6, (stretch, 1.0, 1.0), dim), 2)
             print(json.dumps(out), flush=True)
     region = shapely.box(0, 0, 50, 50).difference(shapely.Point(25, 25).buffer(8))
     for stretch in (1.0, 8.0):
