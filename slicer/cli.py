@@ -71,7 +71,8 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
     """The options that describe a foam (shared by every command that makes one)."""
     g = p.add_argument_group("foam")
     g.add_argument("--foam", default="cone", help="foam kind: cone (seed 002, default) or knearest (seed 003)")
-    g.add_argument("--k", dest="fp_k", metavar="K", help="cone side facets, >= 3 (default 8)")
+    g.add_argument("--k", dest="fp_k", metavar="K", help="cone: side facets, >= 3 (default 8); knearest: "
+                                                    "neighbours per node, 2..32 (default 6)")
     g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45)")
     g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
     g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1)")

@@ -49,6 +49,7 @@ import shapely
 from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
+from .fields import constant as constant_field
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
 MAX_WINDOW_CELLS = 16_000_000    # coarse cells of one block's site window
@@ -216,14 +217,6 @@ def paper_bound(cell: float, k: int, h, dim: int) -> float:
     """§4.1 "Locality": the paper's upper bound, 2x the lower bound c h_u (k / (pi prod h))^(1/d)."""
     h = np.sort(np.asarray(h, dtype=np.float64))[::-1]
     return 2.0 * cell * h[0] * (k / (math.pi * float(np.prod(h[:dim])))) ** (1.0 / dim)
-
-
-class _Const:
-    def __init__(self, v):
-        self.v = float(v)
-
-    def __call__(self, p):
-        return np.full(len(p), self.v)
 
 
 class _AtLayer:
@@ -429,7 +422,7 @@ class KNearestFoam:
                             "or a smaller part")
         dens = self.fields.get("density")
         if dens is None and s.density > 0:
-            dens = _Const(s.density)
+            dens = constant_field(s.density)
         if dens is not None and dim == 2:
             dens = _AtLayer(dens, zl)
         grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
