@@ -33,24 +33,21 @@ from .transport import Transport, list_ports
 __all__ = ["add_commands", "main"]
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
-    return v
+def _positive(cast, what: str):
+    """An argparse type: ``cast(text)``, refused unless above 0."""
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
+        return v
+    return parse
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
-    return v
+_positive_float = _positive(float, "a number")
+_positive_int = _positive(int, "a whole number")
 
 
 def _connection_options(p: argparse.ArgumentParser, port_required: bool) -> None:
