@@ -166,7 +166,7 @@ def cmd_foam_preview(args) -> int:
     import shapely
 
     from .conefoam import clip_polylines
-    from .preview import render_layer
+    from .preview import ramp, render_layer
 
     if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
@@ -183,7 +183,17 @@ def cmd_foam_preview(args) -> int:
                      paths, title=title)
     else:
         paths = foam.paths(z, shapely.box(*box))
-        render_layer(args.out, None, box, paths, title=title)
+        colors = None
+        if args.color_by != "none":
+            if not hasattr(foam, "parameter"):
+                raise UserError(f"--color-by {args.color_by}: the {foam.name} foam has no such parameter")
+            mids = [np.c_[0.5 * (p[1:] + p[:-1]), np.full(len(p) - 1, z)] for p in paths]
+            vals = [foam.parameter(args.color_by, m) for m in mids] if paths else []
+            lo = min((v.min() for v in vals), default=0.0)
+            hi = max((v.max() for v in vals), default=1.0)
+            colors = [ramp(v, lo, hi) for v in vals]
+            title += f", {args.color_by} {lo:.3g} (blue) .. {hi:.3g} (red)"
+        render_layer(args.out, None, box, paths, title=title, segment_colors=colors)
     if not args.quiet:
         print(f"wrote {args.out}: {len(paths)} paths at z={z:g}", file=sys.stderr)
     return 0
@@ -192,6 +202,31 @@ def cmd_foam_preview(args) -> int:
 def cmd_foam_check(args) -> int:
     foam, _, _ = checked_foam(args)
     print(f"fabricable: {json.dumps(foam.describe())}")
+    return 0
+
+
+def cmd_foam_connectivity(args) -> int:
+    """Per layer, graph components not attached to the region's boundary (seed 003 §4.1 "Connectivity")."""
+    import shapely
+
+    foam, box, zs = checked_foam(args)
+    if not hasattr(foam, "connectivity"):
+        raise UserError(f"foam connectivity: the {foam.name} foam is not a graph foam (use --foam knearest)")
+    region = shapely.box(*box)
+    worst = 0
+    for z in zs:
+        if getattr(foam.settings, "dim", 2) == 3:
+            rep = foam.connectivity(box=(box[0], box[1], min(zs), box[2], box[3], max(zs)))
+        else:
+            rep = foam.connectivity(z, region)
+        worst = max(worst, len(rep.detached))
+        print(json.dumps({"z": z, "components": rep.components, "detached": len(rep.detached),
+                          "detached_beams": rep.detached_beams, "beams": rep.beams}))
+        if getattr(foam.settings, "dim", 2) == 3:
+            break
+    if worst and not args.quiet:
+        print(f"foamslicer: warning: components not attached to the boundary (up to {worst} per layer); "
+              "--foam-param drop_islands=1 leaves them out of the paths", file=sys.stderr)
     return 0
 
 
@@ -212,7 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name, func, helptext, out_default in (
             ("paths", cmd_foam_paths, "deposition paths of layers as GeoJSON", "foam-paths.geojson"),
             ("preview", cmd_foam_preview, "a PNG picture of one layer's cells and paths", "foam-layer.png"),
-            ("check", cmd_foam_check, "check that the foam is fabricable over a box", None)):
+            ("check", cmd_foam_check, "check that the foam is fabricable over a box", None),
+            ("connectivity", cmd_foam_connectivity,
+             "graph foams: components not attached to the box's boundary, per layer", None)):
         sp = fsub.add_parser(name, help=helptext, description=helptext)
         add_foam_options(sp)
         sp.add_argument("--box", default="0,0,40,40", help="x0,y0,x1,y1 in mm (default 0,0,40,40)")
@@ -220,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="height(s), mm: Z, Z1,Z2,..., or START:STOP:STEP")
         if out_default:
             sp.add_argument("--out", "-o", default=out_default, help=f"output file (default {out_default})")
+        if name == "preview":
+            sp.add_argument("--color-by", default="none",
+                            choices=("none", "stretch", "stretch_v", "angle", "density"),
+                            help="graph foams: color beams by this parameter (default: black)")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
         sp.set_defaults(func=func)
     dv = sub.add_parser("devices", help="list OpenCL devices")

@@ -259,7 +259,7 @@ class KNearestFoam:
 
     # ---- parameters ------------------------------------------------------
 
-    def _value(self, name, pts):
+    def parameter(self, name, pts):
         """§4.1 parameters at points; field values clamped to the valid range (``check`` refuses them in the part,
         padding sites outside it still get a valid metric)."""
         f = self.fields.get(name)
@@ -301,14 +301,14 @@ class KNearestFoam:
     def _metric(self, pts):
         """Per site: metric tensors and sqrt diag(M^-1) (§4.1, eq. (3)); 2D frames turn about z only."""
         s = self.settings
-        hu = self._value("stretch", pts)
-        hv = self._value("stretch_v", pts) if s.dim == 3 else np.ones(len(pts))
+        hu = self.parameter("stretch", pts)
+        hv = self.parameter("stretch_v", pts) if s.dim == 3 else np.ones(len(pts))
         h = np.stack([hu, hv, np.ones(len(pts))], axis=1)
         if s.dim == 2:
             z = np.zeros(len(pts))
-            fr = frames(np.radians(self._value("angle", pts)), z, z)
+            fr = frames(np.radians(self.parameter("angle", pts)), z, z)
         else:
-            fr = frames(*(np.radians(self._value(n, pts)) for n in ("angle", "tilt", "roll")))
+            fr = frames(*(np.radians(self.parameter(n, pts)) for n in ("angle", "tilt", "roll")))
         return metric_tensors(h, fr)
 
     # ---- locality (§4.1) -------------------------------------------------

@@ -16,9 +16,21 @@ def cell_colors(keys: np.ndarray) -> np.ndarray:
     return (150 + rgb * (100 / 255)).astype(np.uint8)
 
 
+def ramp(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """RGB (uint8) from blue (lo) through green to red (hi), for coloring paths by a parameter."""
+    t = np.clip((np.asarray(values, dtype=np.float64) - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
+    r = np.clip(2.0 * t - 0.5, 0, 1)
+    g = 1.0 - np.abs(2.0 * t - 1.0)
+    b = np.clip(1.5 - 2.0 * t, 0, 1)
+    return (np.stack([r, g, b], axis=-1) * 220).astype(np.uint8)
+
+
 def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, max_px: int = 1200,
-                 title: str | None = None) -> None:
-    """Write a PNG of one layer: ``keys_grid`` (rows from y min) colored, ``paths`` in black."""
+                 title: str | None = None, segment_colors: list[np.ndarray] | None = None) -> None:
+    """Write a PNG of one layer: ``keys_grid`` (rows from y min) colored, ``paths`` in black.
+
+    ``segment_colors``: per path, an (N - 1, 3) uint8 array coloring its segments instead.
+    """
     from PIL import Image, ImageDraw
 
     x0, y0, x1, y1 = box
@@ -42,8 +54,13 @@ def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, ma
             for ring in [poly.exterior, *poly.interiors]:
                 draw.line(px(np.asarray(ring.coords)), fill=(200, 30, 30), width=2)
     width = max(1, int(round(scale * 0.15)))
-    for p in paths:
-        draw.line(px(p), fill=(20, 20, 20), width=width)
+    for i, p in enumerate(paths):
+        if segment_colors is None:
+            draw.line(px(p), fill=(20, 20, 20), width=width)
+            continue
+        q = px(p)
+        for a, b, c in zip(q[:-1], q[1:], segment_colors[i]):
+            draw.line([a, b], fill=tuple(int(v) for v in c), width=width)
     if title:
         draw.rectangle([0, 0, 8 * len(title) + 8, 16], fill=(255, 255, 255))
         draw.text((4, 2), title, fill=(0, 0, 0))

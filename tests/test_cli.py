@@ -123,3 +123,24 @@ def test_knearest_foam_through_the_cli(tmp_path):
     assert Image.open(png).size[0] == 1200
     res = run("foam", "check", "--foam", "knearest", "--theta", "50")
     assert res.returncode == 2 and "unknown foam parameter 'theta'" in res.stderr
+
+
+def test_foam_connectivity_reports_per_layer(capsys):
+    assert main(["foam", "connectivity", "--foam", "knearest", "--box", "0,0,20,20", "--z", "0.2,0.4"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["z"] for r in rows] == [0.2, 0.4]
+    assert all(r["detached"] == 0 and r["components"] >= 1 and r["beams"] > 100 for r in rows)
+    assert main(["foam", "connectivity", "--box", "0,0,20,20", "--z", "1"]) == 2
+    assert "not a graph foam" in capsys.readouterr().err
+
+
+def test_preview_colors_beams_by_stretch(tmp_path):
+    png = tmp_path / "kn.png"
+    assert main(["foam", "preview", "--foam", "knearest", "--box", "0,0,20,20", "--z", "1", "--color-by", "stretch",
+                 "--field", "stretch=linear from=0,0,0 to=20,0,0 values=1,6", "--out", str(png), "-q"]) == 0
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    left, right = img[200:1000, :300], img[200:1000, -300:]
+    drawn_l = left[(left.max(axis=2) < 235)]
+    drawn_r = right[(right.max(axis=2) < 235)]
+    assert drawn_l[:, 2].mean() > drawn_l[:, 0].mean()      # low stretch: blue
+    assert drawn_r[:, 0].mean() > drawn_r[:, 2].mean()      # high stretch: red
