@@ -274,11 +274,8 @@ def _row_view(r: dict) -> dict:
 
 
 def cmd_jobs(args) -> int:
-    log = JobLog(args.db)
-    try:
+    with JobLog(args.db) as log:
         rows = log.recent(args.limit)
-    finally:
-        log.close()
     if args.json:
         for r in rows:
             print(json.dumps(r))
@@ -295,11 +292,8 @@ def cmd_jobs(args) -> int:
 
 
 def cmd_job(args) -> int:
-    log = JobLog(args.db)
-    try:
+    with JobLog(args.db) as log:
         row = log.get(args.id)
-    finally:
-        log.close()
     for k, v in row.items():
         print(f"{k}: {v}")
     return 0

@@ -98,6 +98,12 @@ class JobLog:
     def close(self) -> None:
         self.conn.close()
 
+    def __enter__(self) -> "JobLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def transcript_path(self, job_id: int) -> Path:
         return self.path.parent / "jobs" / f"{job_id}.log"
 

@@ -23,13 +23,10 @@ CFG = dict(connect_timeout=0.5, response_timeout=0.5)
 
 
 def start_job(db, gcode, port, baud, **kw):
-    log = JobLog(db)
-    try:
+    with JobLog(db) as log:
         result = PrintJob(str(gcode) if gcode else None, port, baud, log=log,
                           config=Config(**CFG), **kw).run()
         return result, log.get(result.job_id)
-    finally:
-        log.close()
 
 
 def test_reset_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
@@ -148,14 +145,11 @@ def test_resume_refuses_a_changed_file_and_an_unknown_job(tmp_path):
     assert first.outcome == "reset"
     with open(gcode, "a") as f:
         f.write("G1 X1 E99\n")
-    log = JobLog(db)
-    try:
+    with JobLog(db) as log:
         with pytest.raises(UserError, match="changed since job"):
             PrintJob(None, "/dev/null", 115200, log=log, resume_of=first.job_id)
         with pytest.raises(UserError, match="no print job 99"):
             PrintJob(None, "/dev/null", 115200, log=log, resume_of=99)
-    finally:
-        log.close()
 
 
 def test_resume_after_another_job_ran_does_not_trust_the_printers_numbers(tmp_path):
