@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 
 import numpy as np
@@ -70,7 +71,8 @@ def _key_values(items: list[str], what: str) -> dict[str, str]:
 def add_foam_options(p: argparse.ArgumentParser) -> None:
     """The options that describe a foam (shared by every command that makes one)."""
     g = p.add_argument_group("foam")
-    g.add_argument("--foam", default="cone", help="foam kind: cone (seed 002, default) or knearest (seed 003)")
+    g.add_argument("--foam", default="cone", help="foam kind: cone (seed 002, default) or knearest (seed 003); "
+                                                  "slice also takes none (rectilinear infill)")
     g.add_argument("--k", dest="fp_k", metavar="K", help="cone: side facets, >= 3 (default 8); knearest: "
                                                     "neighbours per node, 2..32 (default 6)")
     g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45)")
@@ -230,6 +232,80 @@ def cmd_foam_connectivity(args) -> int:
     return 0
 
 
+def cmd_slice(args) -> int:
+    """``foamslicer slice [MODEL]``: a model (the bundled demo part by default) to Marlin G-code."""
+    from . import mesh as mesh_mod
+    from . import profiles
+    from .slicejob import Slicer, SliceSettings, summary
+
+    printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
+    material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
+    m = mesh_mod.load_mesh(args.model) if args.model else mesh_mod.demo_mesh()
+    scale = _floats(args.scale, (1, 3), "--scale")
+    if any(v <= 0 for v in scale):
+        raise UserError(f"--scale {args.scale}: factors must be positive")
+    m = mesh_mod.transform(m, scale=scale[0] if len(scale) == 1 else tuple(scale),
+                           rotate=tuple(_floats(args.rotate, (3,), "--rotate")))
+    m = mesh_mod.place_on_bed(m, printer.bed_size)
+    settings = SliceSettings(
+        layer_height=args.layer_height, first_layer_height=args.first_layer_height or args.layer_height,
+        extrusion_width=args.extrusion_width, perimeters=args.perimeters, top_layers=args.top_layers,
+        bottom_layers=args.bottom_layers, infill_density=args.infill_density, infill_overlap=args.infill_overlap,
+        skirt_loops=args.skirt_loops, skirt_distance=args.skirt_distance, brim_width=args.brim_width)
+    if args.z_hop is not None:
+        import dataclasses
+
+        printer = dataclasses.replace(printer, z_hop=args.z_hop)
+    foam = None if args.foam == "none" else foam_from_args(args)
+    out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
+    rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet).write(out)
+    if not args.quiet:
+        for note in m.repairs:
+            print(f"foamslicer: repaired: {note}", file=sys.stderr)
+        print(summary(rep, out), file=sys.stderr)
+    return 0
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"'{text}' must be a number >= 0")
+    return v
+
+
+def add_slice_command(sub) -> None:
+    sp = sub.add_parser("slice", help="slice a model (STL/OBJ) into Marlin G-code with foam infill",
+                        description="Slice a model into Marlin G-code whose sparse infill is a graded foam. "
+                                    "Without MODEL, slices the bundled demo part.")
+    sp.add_argument("model", nargs="?", help="STL (binary or ASCII) or OBJ file (default: the demo part)")
+    sp.add_argument("-o", "--out", help="output G-code (default: MODEL's name with .gcode, in this folder)")
+    add_foam_options(sp)
+    g = sp.add_argument_group("slicing")
+    g.add_argument("--layer-height", type=_nonneg_float, default=0.2, metavar="MM", help="layer height (0.2)")
+    g.add_argument("--first-layer-height", type=_nonneg_float, default=0.0, metavar="MM",
+                   help="first layer height (default: the layer height)")
+    g.add_argument("--extrusion-width", type=_nonneg_float, default=0.0, metavar="MM",
+                   help="extrusion width (default 1.125 x nozzle)")
+    g.add_argument("--perimeters", type=int, default=2, metavar="N", help="perimeters (2)")
+    g.add_argument("--top-layers", type=int, default=4, metavar="N", help="solid layers at the top (4)")
+    g.add_argument("--bottom-layers", type=int, default=3, metavar="N", help="solid layers at the bottom (3)")
+    g.add_argument("--infill-density", type=_nonneg_float, default=0.2, metavar="D",
+                   help="rectilinear infill density with --foam none, 0..1 (0.2)")
+    g.add_argument("--infill-overlap", type=_nonneg_float, default=0.15, metavar="F",
+                   help="infill overlap with the perimeters, fraction of the width (0.15)")
+    g.add_argument("--skirt-loops", type=int, default=1, metavar="N", help="skirt loops around the first layer (1)")
+    g.add_argument("--skirt-distance", type=_nonneg_float, default=3.0, metavar="MM", help="skirt distance (3)")
+    g.add_argument("--brim-width", type=_nonneg_float, default=0.0, metavar="MM", help="brim width (0: none)")
+    g.add_argument("--z-hop", type=_nonneg_float, metavar="MM", help="lift on retraction (default: the printer's)")
+    g.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="scale factor(s) (1)")
+    g.add_argument("--rotate", default="0,0,0", metavar="RX,RY,RZ", help="rotation about x, y, z, degrees")
+    sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
+    sp.set_defaults(func=cmd_slice)
+
+
 def cmd_devices(args) -> int:
     devs = runtime.list_devices()
     if not devs:
@@ -263,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="graph foams: color beams by this parameter (default: black)")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
         sp.set_defaults(func=func)
+    add_slice_command(sub)
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)
     from printer import cli as printer_cli

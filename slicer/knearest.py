@@ -50,6 +50,7 @@ from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
 from .fields import constant as constant_field
+from .graph import components, euler_trails
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
 MAX_WINDOW_CELLS = 16_000_000    # coarse cells of one block's site window
@@ -567,7 +568,7 @@ class KNearestFoam:
         """
         if self.settings.dim == 2:
             segs, vid, bnd, vk, isnode = self._pieces(z, region)
-            comp = _components(len(bnd), vid)
+            comp = components(len(bnd), vid)
             attached = np.zeros(0, bool)
             if len(comp):
                 _, comp = np.unique(comp, return_inverse=True)      # components 0..C-1
@@ -578,14 +579,14 @@ class KNearestFoam:
             rep = Connectivity(components=len(attached), detached=detached,
                                detached_beams=int(bad_seg.sum()), beams=len(segs))
             if drop:
-                return rep, _chain(segs[~bad_seg], vid[~bad_seg], len(bnd))
+                return rep, euler_trails(list(segs[~bad_seg]), vid[~bad_seg], len(bnd))
             return rep
         if box is None:
             raise UserError("knearest foam: connectivity of a 3D foam needs a box (x0, y0, z0, x1, y1, z1)")
         b = self.block(box)
         inside = _inside(b.pos, box, 3)
         pr = b.pairs[inside[b.pairs[:, 0]] | inside[b.pairs[:, 1]]]
-        comp = _components(len(b.pos), pr)
+        comp = components(len(b.pos), pr)
         comp_in = np.unique(comp[np.flatnonzero(inside)])
         attached_roots = set(comp[pr[~(inside[pr[:, 0]] & inside[pr[:, 1]])].ravel()].tolist())
         detached = [np.sort(b.sites.key[inside & (comp == c)]) for c in comp_in if c not in attached_roots]
@@ -614,7 +615,7 @@ class KNearestFoam:
             out = self.connectivity(z, region, drop=True)[1]
         else:
             segs, vid, bnd, _, _ = self._pieces(z, region)
-            out = _chain(segs, vid, len(bnd))
+            out = euler_trails(list(segs), vid, len(bnd))
         self._last_paths = (nbr, wkb, self.settings.drop_islands, [p.copy() for p in out])
         return out
 
@@ -669,128 +670,3 @@ def _edges_touching(b: Block, box, dim) -> Edges:
     return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
 
 
-def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    """§4.1 "Connectivity": component label (its smallest vertex) of each of n vertices joined by pairs (E, 2).
-
-    Hooking of roots onto the smaller label along every edge, then pointer
-    jumping, until no edge joins two labels (vectorized union-find).
-    """
-    lab = np.arange(n, dtype=np.int64)
-    if len(pairs) == 0:
-        return lab
-    a, b = np.asarray(pairs[:, 0], np.int64), np.asarray(pairs[:, 1], np.int64)
-    while True:
-        la, lb = lab[a], lab[b]
-        if np.array_equal(la, lb):
-            return lab
-        m = np.minimum(la, lb)
-        np.minimum.at(lab, la, m)
-        np.minimum.at(lab, lb, m)
-        while True:
-            nxt = lab[lab]
-            if np.array_equal(nxt, lab):
-                break
-            lab = nxt
-
-
-def _chain(segs: np.ndarray, vid: np.ndarray, nv: int) -> list[np.ndarray]:
-    """Segments (P, 2, 2) between vertices vid (P, 2) chained into trails, each segment once (§5.4).
-
-    Per component, odd-degree vertices are paired by virtual links; an Euler
-    circuit (Hierholzer) of the even multigraph, cut at the virtual links,
-    gives the fewest trails (max(1, odd / 2)).  The walk leaves each vertex by
-    the unused segment turning least from the way it came in; real segments
-    before virtual links.  Deterministic: vertices and segments are visited in
-    index order.
-    """
-    P = len(segs)
-    if P == 0:
-        return []
-    xy = np.zeros((nv, 2))
-    xy[vid[:, 0]] = segs[:, 0]
-    xy[vid[:, 1]] = segs[:, 1]
-    ends = [vid[:, 0].tolist(), vid[:, 1].tolist()]
-    comp = _components(nv, vid)
-    deg = np.bincount(vid.ravel(), minlength=nv)
-    odd = np.flatnonzero(deg % 2 == 1)
-    # Virtual links: pair the odd vertices of each component, in order along x then y.
-    va, vb = [], []
-    for c in np.unique(comp[odd]):
-        o = odd[comp[odd] == c]
-        o = o[np.lexsort((xy[o, 1], xy[o, 0]))]
-        va.extend(o[0::2].tolist())
-        vb.extend(o[1::2].tolist())
-    ea = ends[0] + va
-    eb = ends[1] + vb
-    ne = len(ea)
-    adj = [[] for _ in range(nv)]
-    for e in range(ne):
-        adj[ea[e]].append(e)
-        adj[eb[e]].append(e)
-    used = [False] * ne
-    ptr = [0] * nv
-    out = []
-    visited_comp = set()
-    for start in range(nv):
-        if deg[start] == 0 or comp[start] in visited_comp:
-            continue
-        visited_comp.add(comp[start])
-        # Start the circuit at a virtual link's end when there is one, so the cut trails are whole.
-        circuit = []          # edges in circuit order (reversed Hierholzer output)
-        stack = [(start, -1)]
-        while stack:
-            v, e_in = stack[-1]
-            best, best_score = -1, None
-            lst = adj[v]
-            while ptr[v] < len(lst) and used[lst[ptr[v]]]:
-                ptr[v] += 1
-            if ptr[v] < len(lst):
-                if e_in >= 0:
-                    u = ea[e_in] if eb[e_in] == v else eb[e_in]
-                    din = xy[v] - xy[u]
-                else:
-                    din = None
-                for e in lst[ptr[v]:]:
-                    if used[e]:
-                        continue
-                    w = eb[e] if ea[e] == v else ea[e]
-                    virtual = e >= P
-                    if din is None:
-                        score = (virtual, 0.0, e)
-                    else:
-                        dout = xy[w] - xy[v]
-                        nn = math.hypot(*din) * math.hypot(*dout)
-                        cosang = float(din @ dout) / nn if nn > 0 else 1.0
-                        score = (virtual, -cosang, e)
-                    if best_score is None or score < best_score:
-                        best, best_score = e, score
-                used[best] = True
-                w = eb[best] if ea[best] == v else ea[best]
-                stack.append((w, best))
-            else:
-                stack.pop()
-                if e_in >= 0:
-                    circuit.append((e_in, v))
-        circuit.reverse()
-        # circuit: list of (edge, vertex reached); the walk starts at `start`.
-        seq_v = [start] + [v for _, v in circuit]
-        seq_e = [e for e, _ in circuit]
-        virt = [i for i, e in enumerate(seq_e) if e >= P]
-        if not virt:
-            out.append(xy[seq_v])
-            continue
-        # Rotate the closed walk to begin right after a virtual link, then cut at every virtual link.
-        r = virt[0] + 1
-        seq_e = seq_e[r:] + seq_e[:r]
-        seq_v = seq_v[r:-1] + seq_v[:r] + [seq_v[r]]
-        cur = [seq_v[0]]
-        for i, e in enumerate(seq_e):
-            if e >= P:
-                if len(cur) >= 2:
-                    out.append(xy[cur])
-                cur = [seq_v[i + 1]]
-            else:
-                cur.append(seq_v[i + 1])
-        if len(cur) >= 2:
-            out.append(xy[cur])
-    return out

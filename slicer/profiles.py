@@ -1,22 +1,118 @@
 """Printer and material profiles: TOML files under profiles/, validated on load.
 
-The foams read the printer's and material's ``min_wall_slope``: theta*, the
-lower bound on facet slopes of seed 002 §4 (angle constraint).  Keys are
-documented in profiles/README.md.
+A profile gives the essentials (required keys) and may override any of the
+rest, whose defaults are Marlin 2's stock values and middle-of-the-road FFF
+settings.  Every key is documented in profiles/README.md; a missing or
+unknown key, a value of the wrong type or out of range, or an unknown
+placeholder in a G-code template is a one-line error naming the file.
+
+The foams read ``min_wall_slope``: theta*, the lower bound on facet slopes of
+seed 002 §4 (angle constraint).  The slicer reads the rest (speeds, machine
+limits, temperatures, retraction, start and end G-code).
 """
 
 from __future__ import annotations
 
 import math
+import string
 import tomllib
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
 from .errors import UserError
 
-_PRINTER_KEYS = {"name": str, "firmware": str, "bed_size": list, "nozzle_diameter": float,
-                 "filament_diameter": float, "min_wall_slope": float}
-_MATERIAL_KEYS = {"name": str, "density": float, "min_wall_slope": float}
+# Placeholders a start or end template may use (filled by slicer.gcode).
+TEMPLATE_KEYS = ("nozzle_temperature", "first_layer_nozzle_temperature", "bed_temperature",
+                 "first_layer_bed_temperature", "bed_x", "bed_y", "bed_z", "nozzle_diameter",
+                 "filament_diameter", "max_z", "printer", "material")
+
+_START = """\
+M140 S{first_layer_bed_temperature} ; bed
+M104 S{first_layer_nozzle_temperature} ; nozzle
+M190 S{first_layer_bed_temperature}
+M109 S{first_layer_nozzle_temperature}
+G28 ; home all axes
+G1 Z5 F3000
+G1 X2 Y10 F6000
+G1 Z0.28 F1200
+G92 E0
+G1 Y100 E9 F1000 ; purge line
+G1 X2.4 F1000
+G1 Y10 E18 F1000
+G92 E0
+"""
+_END = """\
+M104 S0 ; nozzle off
+M140 S0 ; bed off
+M107 ; fan off
+G91
+G1 Z10 F600 ; lift
+G90
+G1 X0 Y{bed_y} F3000 ; present the print
+M84 ; motors off
+"""
+
+
+def _pos(v):
+    return v > 0
+
+
+def _nonneg(v):
+    return v >= 0
+
+
+# key: (kind, check, what the check means); defaults are in the dataclasses below.
+_PRINTER_KEYS = {
+    "name": ("str", None, ""),
+    "firmware": ("str", None, ""),
+    "bed_size": ("vec3", _pos, "three positive numbers [x, y, z]"),
+    "nozzle_diameter": ("float", _pos, "a positive number"),
+    "filament_diameter": ("float", _pos, "a positive number"),
+    "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
+    # Machine limits, as M201/M203/M204/M205 write them (Marlin 2 Configuration.h defaults).
+    "max_feedrate": ("vec4", _pos, "four positive numbers [x, y, z, e] mm/s"),
+    "max_acceleration": ("vec4", _pos,
+                         "four positive numbers [x, y, z, e] mm/s^2"),
+    "print_acceleration": ("float", _pos, "a positive number"),
+    "retract_acceleration": ("float", _pos, "a positive number"),
+    "travel_acceleration": ("float", _pos, "a positive number"),
+    "jerk": ("vec4", _nonneg, "four numbers >= 0 [x, y, z, e] mm/s"),
+    "junction_deviation": ("float", _nonneg, "a number >= 0 (0: classic jerk)"),
+    # Speeds, mm/s.
+    "travel_speed": ("float", _pos, "a positive number"),
+    "perimeter_speed": ("float", _pos, "a positive number"),
+    "external_perimeter_speed": ("float", _pos, "a positive number"),
+    "infill_speed": ("float", _pos, "a positive number"),
+    "solid_infill_speed": ("float", _pos, "a positive number"),
+    "first_layer_speed": ("float", _pos, "a positive number"),
+    "z_speed": ("float", _pos, "a positive number"),
+    # Retraction.
+    "retract_length": ("float", _nonneg, "a number >= 0"),
+    "retract_speed": ("float", _pos, "a positive number"),
+    "retract_min_travel": ("float", _nonneg, "a number >= 0"),
+    "z_hop": ("float", _nonneg, "a number >= 0"),
+    # G-code.
+    "relative_e": ("bool", None, ""),
+    "start_gcode": ("template", None, ""),
+    "end_gcode": ("template", None, ""),
+}
+
+_MATERIAL_KEYS = {
+    "name": ("str", None, ""),
+    "density": ("float", _pos, "a positive number"),
+    "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
+    "nozzle_temperature": ("float", lambda v: 0 <= v <= 450, "between 0 and 450 degrees C"),
+    "first_layer_nozzle_temperature": ("float", lambda v: 0 <= v <= 450,
+                                       "between 0 and 450 degrees C (0: as nozzle_temperature)"),
+    "bed_temperature": ("float", lambda v: 0 <= v <= 150, "between 0 and 150 degrees C"),
+    "first_layer_bed_temperature": ("float", lambda v: 0 <= v <= 150,
+                                    "between 0 and 150 degrees C (0: as bed_temperature)"),
+    "fan_speed": ("float", lambda v: 0 <= v <= 100, "between 0 and 100 percent"),
+    "disable_fan_first_layers": ("int", _nonneg, "an integer >= 0"),
+    "max_volumetric_speed": ("float", _pos, "a positive number (mm^3/s)"),
+    "extrusion_multiplier": ("float", lambda v: 0.5 <= v <= 1.5, "between 0.5 and 1.5"),
+    "retract_length": ("float", lambda v: v == -1 or v >= 0, "a number >= 0 (-1: the printer's)"),
+}
 
 
 @dataclass(frozen=True)
@@ -27,6 +123,27 @@ class Printer:
     nozzle_diameter: float
     filament_diameter: float
     min_wall_slope: float
+    max_feedrate: tuple[float, float, float, float] = (300.0, 300.0, 5.0, 25.0)
+    max_acceleration: tuple[float, float, float, float] = (3000.0, 3000.0, 100.0, 10000.0)
+    print_acceleration: float = 3000.0
+    retract_acceleration: float = 3000.0
+    travel_acceleration: float = 3000.0
+    jerk: tuple[float, float, float, float] = (10.0, 10.0, 0.3, 5.0)
+    junction_deviation: float = 0.013
+    travel_speed: float = 150.0
+    perimeter_speed: float = 45.0
+    external_perimeter_speed: float = 30.0
+    infill_speed: float = 60.0
+    solid_infill_speed: float = 50.0
+    first_layer_speed: float = 20.0
+    z_speed: float = 10.0
+    retract_length: float = 1.0
+    retract_speed: float = 35.0
+    retract_min_travel: float = 2.0
+    z_hop: float = 0.0
+    relative_e: bool = False
+    start_gcode: str = _START
+    end_gcode: str = _END
 
 
 @dataclass(frozen=True)
@@ -34,6 +151,28 @@ class Material:
     name: str
     density: float
     min_wall_slope: float
+    nozzle_temperature: float = 210.0
+    first_layer_nozzle_temperature: float = 0.0
+    bed_temperature: float = 60.0
+    first_layer_bed_temperature: float = 0.0
+    fan_speed: float = 100.0
+    disable_fan_first_layers: int = 1
+    max_volumetric_speed: float = 15.0
+    extrusion_multiplier: float = 1.0
+    retract_length: float = -1.0
+
+    @property
+    def first_layer_nozzle(self) -> float:
+        return self.first_layer_nozzle_temperature or self.nozzle_temperature
+
+    @property
+    def first_layer_bed(self) -> float:
+        return self.first_layer_bed_temperature or self.bed_temperature
+
+
+DEFAULT_MATERIAL = "pla"
+DEFAULT_PRINTER = "generic-marlin"
+
 
 
 def profiles_dir() -> Path:
@@ -45,7 +184,49 @@ def available(kind: str) -> list[str]:
     return sorted(p.stem for p in (profiles_dir() / kind).glob("*.toml"))
 
 
-def _read(kind: str, ref: str, keys: dict) -> tuple[Path, dict]:
+def _number(val) -> bool:
+    return isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
+
+
+def _value(path: Path, key: str, val, kind: str, check, what: str):
+    def bad(need):
+        raise UserError(f"{path}: key '{key}' = {val!r} must be {need}")
+    if kind in ("str", "template"):
+        if not isinstance(val, str):
+            bad("a string")
+        if kind == "template":
+            _check_template(path, key, val)
+        return val
+    if kind == "bool":
+        if not isinstance(val, bool):
+            bad("true or false")
+        return val
+    if kind == "int":
+        if not isinstance(val, int) or isinstance(val, bool) or not check(val):
+            bad(what)
+        return val
+    if kind == "float":
+        if not _number(val) or not check(val):
+            bad(what)
+        return float(val)
+    n = int(kind[-1])
+    if not isinstance(val, list) or len(val) != n or not all(_number(v) and check(v) for v in val):
+        bad(what)
+    return tuple(float(v) for v in val)
+
+
+def _check_template(path: Path, key: str, text: str) -> None:
+    try:
+        names = {name for _, name, _, _ in string.Formatter().parse(text) if name is not None}
+    except ValueError as exc:
+        raise UserError(f"{path}: key '{key}': bad template ({exc}; write literal braces as {{{{ and }}}})") from None
+    unknown = names - set(TEMPLATE_KEYS)
+    if unknown:
+        raise UserError(f"{path}: key '{key}': unknown placeholder(s) {', '.join('{' + n + '}' for n in sorted(unknown))}"
+                        f" (known: {', '.join(TEMPLATE_KEYS)})")
+
+
+def _read(kind: str, ref: str, cls, keys: dict) -> tuple[Path, dict]:
     path = Path(ref)
     if path.suffix != ".toml":
         path = profiles_dir() / kind / f"{ref}.toml"
@@ -58,39 +239,23 @@ def _read(kind: str, ref: str, keys: dict) -> tuple[Path, dict]:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
     unknown = set(data) - set(keys)
     if unknown:
-        raise UserError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} (known: {', '.join(keys)})")
-    missing = set(keys) - set(data)
+        raise UserError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} (see profiles/README.md)")
+    missing = [f.name for f in fields(cls) if f.default is MISSING and f.name not in data]
     if missing:
-        raise UserError(f"{path}: missing key(s) {', '.join(sorted(missing))} (see profiles/README.md)")
-    out = {}
-    for key, typ in keys.items():
-        val = data[key]
-        if typ is float:
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
-                raise UserError(f"{path}: key '{key}' = {val!r} must be a positive number")
-            val = float(val)
-        elif typ is list:
-            if (not isinstance(val, list) or len(val) != 3
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in val)):
-                raise UserError(f"{path}: key '{key}' = {val!r} must be three positive numbers [x, y, z]")
-            val = tuple(float(v) for v in val)
-        elif not isinstance(val, str):
-            raise UserError(f"{path}: key '{key}' = {val!r} must be a string")
-        out[key] = val
-    if not 0 < out["min_wall_slope"] < 90:
-        raise UserError(f"{path}: key 'min_wall_slope' = {out['min_wall_slope']:g} must be between 0 and 90 degrees")
+        raise UserError(f"{path}: missing key(s) {', '.join(missing)} (see profiles/README.md)")
+    out = {k: _value(path, k, v, *keys[k]) for k, v in data.items()}
     return path, out
 
 
 def load_printer(ref: str) -> Printer:
-    path, d = _read("printers", ref, _PRINTER_KEYS)
+    path, d = _read("printers", ref, Printer, _PRINTER_KEYS)
     if d["firmware"] != "marlin2":
         raise UserError(f"{path}: firmware '{d['firmware']}' is not supported (use marlin2)")
     return Printer(**d)
 
 
 def load_material(ref: str) -> Material:
-    return Material(**_read("materials", ref, _MATERIAL_KEYS)[1])
+    return Material(**_read("materials", ref, Material, _MATERIAL_KEYS)[1])
 
 
 def theta_star(printer: Printer | None, material: Material | None) -> float | None:

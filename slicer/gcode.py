@@ -1,0 +1,185 @@
+"""Marlin 2 G-code: flow, moves, retraction, feature comments, templates and the header.
+
+Extrusion per mm of path is the bead's cross-section (``shells.bead_area``)
+over the filament's, times the material's extrusion multiplier.  E is
+absolute (M82, with ``G92 E0`` at every layer) or relative (M83) as the
+printer profile says.  Layers are marked ``;LAYER:n`` (with ``;Z:`` and
+``;HEIGHT:``), features ``;TYPE:`` with Cura's names, which common G-code
+viewers read.  Numbers are written with fixed decimals, so the same moves
+give the same bytes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .profiles import Material, Printer
+
+
+def filament_area(printer: Printer) -> float:
+    return math.pi * printer.filament_diameter ** 2 / 4.0
+
+
+def render_template(text: str, printer: Printer, material: Material, max_z: float) -> str:
+    """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in."""
+    values = {
+        "nozzle_temperature": f"{material.nozzle_temperature:g}",
+        "first_layer_nozzle_temperature": f"{material.first_layer_nozzle:g}",
+        "bed_temperature": f"{material.bed_temperature:g}",
+        "first_layer_bed_temperature": f"{material.first_layer_bed:g}",
+        "bed_x": f"{printer.bed_size[0]:g}", "bed_y": f"{printer.bed_size[1]:g}",
+        "bed_z": f"{printer.bed_size[2]:g}",
+        "nozzle_diameter": f"{printer.nozzle_diameter:g}",
+        "filament_diameter": f"{printer.filament_diameter:g}",
+        "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
+        "printer": printer.name, "material": material.name,
+    }
+    return text.format_map(values).strip("\n")
+
+
+def machine_limits(printer: Printer) -> list[str]:
+    """M201/M203/M204/M205 from the profile, so the firmware and every estimator plan alike."""
+    fx, fy, fz, fe = printer.max_feedrate
+    ax, ay, az, ae = printer.max_acceleration
+    jx, jy, jz, je = printer.jerk
+    out = [f"M201 X{ax:g} Y{ay:g} Z{az:g} E{ae:g} ; max acceleration, mm/s^2",
+           f"M203 X{fx:g} Y{fy:g} Z{fz:g} E{fe:g} ; max feedrate, mm/s",
+           f"M204 P{printer.print_acceleration:g} R{printer.retract_acceleration:g} "
+           f"T{printer.travel_acceleration:g} ; print, retract, travel acceleration"]
+    if printer.junction_deviation > 0:
+        out.append(f"M205 J{printer.junction_deviation:g} ; junction deviation, mm")
+    else:
+        out.append(f"M205 X{jx:g} Y{jy:g} Z{jz:g} E{je:g} ; jerk, mm/s")
+    return out
+
+
+class Writer:
+    """Writes moves to a text stream, keeping position, E and feedrate."""
+
+    def __init__(self, fh, printer: Printer, material: Material):
+        self.fh = fh
+        self.printer = printer
+        self.material = material
+        self.relative = printer.relative_e
+        self.retract_len = printer.retract_length if material.retract_length < 0 else material.retract_length
+        self.x = self.y = None
+        self.z = 0.0
+        self.e = 0.0                   # absolute E since the last G92
+        self.f = None
+        self.retracted = False
+        self.hopped = False
+        self.filament = 0.0            # mm of filament extruded (net), whole print
+        self.layer_filament = 0.0
+        self.layer_length = 0.0        # mm of extruded path in the current layer
+
+    def line(self, text: str) -> None:
+        self.fh.write(text + "\n")
+
+    def _feed(self, mm_s: float) -> str:
+        f = int(round(mm_s * 60))
+        if f == self.f:
+            return ""
+        self.f = f
+        return f" F{f}"
+
+    def _e(self, de: float) -> str:
+        if self.relative:
+            return f" E{de:.5f}"
+        self.e += de
+        return f" E{self.e:.5f}"
+
+    def begin(self, max_z: float) -> None:
+        p, m = self.printer, self.material
+        for ln in machine_limits(p):
+            self.line(ln)
+        self.line("G21 ; millimetres")
+        self.line("G90 ; absolute positions")
+        self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
+        self.line(render_template(p.start_gcode, p, m, max_z))
+        self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
+        self.line("G92 E0")
+        self.e = 0.0
+        self.f = None
+
+    def end(self, max_z: float) -> None:
+        self.retract()
+        self.line(";TYPE:CUSTOM")
+        self.line(render_template(self.printer.end_gcode, self.printer, self.material, max_z))
+
+    def layer(self, index: int, z: float, height: float, first_layer_temps: bool, fan: float) -> None:
+        self.line(f";LAYER:{index}")
+        self.line(f";Z:{z:.3f}")
+        self.line(f";HEIGHT:{height:.3f}")
+        if not self.relative:
+            self.line("G92 E0")
+            self.e = 0.0
+        if first_layer_temps:
+            self.line(f"M104 S{self.material.nozzle_temperature:g}")
+            self.line(f"M140 S{self.material.bed_temperature:g}")
+        if fan is not None:
+            self.line(f"M106 S{int(round(fan * 255 / 100))}" if fan > 0 else "M107")
+        self.z = z
+        self.hopped = False
+        self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_speed)}")
+        self.layer_filament = 0.0
+        self.layer_length = 0.0
+
+    def feature(self, name: str) -> None:
+        self.line(f";TYPE:{name}")
+
+    def retract(self) -> None:
+        if self.retracted or self.retract_len <= 0:
+            return
+        self.line(f"G1{self._e(-self.retract_len)}{self._feed(self.printer.retract_speed)}")
+        self.filament -= self.retract_len
+        self.retracted = True
+        if self.printer.z_hop > 0:
+            self.line(f"G1 Z{self.z + self.printer.z_hop:.3f}{self._feed(self.printer.z_speed)}")
+            self.hopped = True
+
+    def unretract(self) -> None:
+        if self.hopped:
+            self.line(f"G1 Z{self.z:.3f}{self._feed(self.printer.z_speed)}")
+            self.hopped = False
+        if self.retracted:
+            self.line(f"G1{self._e(self.retract_len)}{self._feed(self.printer.retract_speed)}")
+            self.filament += self.retract_len
+            self.retracted = False
+
+    def travel(self, x: float, y: float, retract: bool) -> None:
+        x, y = round(x, 3), round(y, 3)
+        if self.x is not None and abs(x - self.x) < 5e-4 and abs(y - self.y) < 5e-4:
+            return
+        if retract:
+            self.retract()
+        self.line(f"G0 X{x:.3f} Y{y:.3f}{self._feed(self.printer.travel_speed)}")
+        self.x, self.y = x, y
+
+    def extrude(self, pts: np.ndarray, e_per_mm: float, speed: float) -> None:
+        """Extrude along the polyline pts (N, 2), starting where the nozzle is (pts[0])."""
+        self.unretract()
+        q = np.round(np.asarray(pts, float), 3)
+        first = True
+        for x, y in q[1:]:
+            d = math.hypot(x - self.x, y - self.y)
+            if d < 5e-4:
+                continue
+            de = d * e_per_mm
+            self.line(f"G1 X{x:.3f} Y{y:.3f}{self._e(de)}{self._feed(speed) if first else ''}")
+            first = False
+            self.filament += de
+            self.layer_filament += de
+            self.layer_length += d
+            self.x, self.y = x, y
+
+
+def format_duration(seconds: float) -> str:
+    """PrusaSlicer's style: '1h 2m 3s'."""
+    s = int(round(seconds))
+    d, s = divmod(s, 86400)
+    h, s = divmod(s, 3600)
+    m, s = divmod(s, 60)
+    parts = [f"{d}d"] * bool(d) + [f"{h}h"] * bool(d or h) + [f"{m}m"] * bool(d or h or m) + [f"{s}s"]
+    return " ".join(parts)

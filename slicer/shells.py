@@ -1,0 +1,155 @@
+"""Shells of a layer: perimeters, solid skins and the sparse infill region.
+
+Geometry follows the usual FFF bead model: a bead of width w and height h
+has a stadium cross-section, area ``h (w - h) + pi h^2 / 4``, and two
+neighbouring beads are ``w - h (1 - pi / 4)`` apart (their flat sides just
+touch).  Perimeter i of a layer's cross-section runs ``w / 2 + i s`` inside
+its edge; the infill clip region lies ``(1/2 - overlap) w`` inside the inner
+edge of the innermost perimeter, so that infill beads overlap it by
+``overlap * w``.  Solid skins are the parts of a layer that lie within
+``top_layers`` of a surface above or ``bottom_layers`` of one below; the rest
+of the inside is the sparse region that the foam fills.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely import affinity
+
+_EMPTY = shapely.MultiPolygon()
+
+
+def bead_area(width: float, height: float) -> float:
+    """Cross-section of a bead, mm^2: a rectangle with semicircular sides (stadium)."""
+    h = min(height, width)
+    return h * (width - h) + math.pi * h * h / 4.0
+
+
+def bead_spacing(width: float, height: float) -> float:
+    """Centre distance of two touching beads of the same width and height, mm."""
+    return width - min(height, width) * (1.0 - math.pi / 4.0)
+
+
+def as_multipolygon(geom) -> shapely.MultiPolygon:
+    """The polygonal part of any shapely geometry, as a MultiPolygon (slivers and lines dropped)."""
+    if geom is None or geom.is_empty:
+        return _EMPTY
+    polys = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon" and not g.is_empty]
+    if not polys:
+        sub = [as_multipolygon(g) for g in shapely.get_parts(geom) if g.geom_type == "GeometryCollection"]
+        polys = [p for m in sub for p in m.geoms]
+    return shapely.MultiPolygon(polys) if polys else _EMPTY
+
+
+def inset(region, d: float):
+    """The region shrunk by d mm (grown for d < 0), as a MultiPolygon."""
+    if region.is_empty:
+        return _EMPTY
+    return as_multipolygon(shapely.buffer(region, -d, quad_segs=4, join_style="round"))
+
+
+def rings(region) -> list[np.ndarray]:
+    """Every ring of a (Multi)Polygon as a closed (N, 2) array (last point = first), exterior first."""
+    out = []
+    for poly in as_multipolygon(region).geoms:
+        for ring in (poly.exterior, *poly.interiors):
+            c = np.asarray(ring.coords)[:, :2]
+            if len(c) >= 4:
+                out.append(c)
+    return out
+
+
+@dataclass(frozen=True)
+class Island:
+    """One connected part of a layer: its perimeter loops (inner ones first) and infill lines."""
+    outline: shapely.Polygon
+    loops: list[tuple[str, np.ndarray]]       # (feature, closed ring), in print order
+    inner: shapely.MultiPolygon               # inside the innermost perimeter's inner edge
+
+
+def island_perimeters(poly: shapely.Polygon, width: float, height: float, count: int) -> Island:
+    """``count`` perimeters of one island, printed from the inside out (outer wall last)."""
+    s = bead_spacing(width, height)
+    loops: list[tuple[str, np.ndarray]] = []
+    last = 0
+    for i in range(count):
+        ring_region = inset(poly, width / 2 + i * s)
+        if ring_region.is_empty:
+            break
+        feat = "WALL-OUTER" if i == 0 else "WALL-INNER"
+        loops = [(feat, r) for r in rings(ring_region)] + loops
+        last = i + 1
+    inner = inset(poly, width / 2 + (last - 1) * s + width / 2) if last else _EMPTY
+    return Island(outline=poly, loops=loops, inner=inner)
+
+
+def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:
+    """Parallel lines ``spacing`` apart at ``angle_deg``, clipped to region, as (2, 2) segments.
+
+    The lines sit on a fixed global grid (multiples of the spacing in the
+    rotated frame), so that neighbouring islands and layers line up.
+    """
+    region = as_multipolygon(region)
+    if region.is_empty:
+        return []
+    rot = affinity.rotate(region, -angle_deg, origin=(0.0, 0.0))
+    x0, y0, x1, y1 = rot.bounds
+    k = np.arange(math.ceil(y0 / spacing), math.floor(y1 / spacing) + 1)
+    if not len(k):
+        return []
+    ys = k * spacing
+    lines = shapely.linestrings(np.stack([np.stack([np.full_like(ys, x0 - 1), ys], 1),
+                                          np.stack([np.full_like(ys, x1 + 1), ys], 1)], 1))
+    cut = shapely.intersection(lines, rot)
+    segs = []
+    for g in cut:
+        for part in shapely.get_parts(g):
+            if part.geom_type == "LineString" and part.length > 1e-6:
+                c = np.asarray(part.coords)[[0, -1], :2]
+                segs.append(c)
+    if not segs:
+        return []
+    a = math.radians(angle_deg)
+    rotm = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+    return [seg @ rotm for seg in segs]
+
+
+def skin_masks(below: list, here, above: list):
+    """Where layer ``here`` needs solid infill: not covered within the layers above, or below.
+
+    ``below`` and ``above`` hold the cross-sections of the bottom_layers and
+    top_layers neighbours (None past the part's ends, which count as empty).
+    """
+    def covered(sections):
+        cov = None
+        for s in sections:
+            if s is None or s.is_empty:
+                return _EMPTY
+            cov = s if cov is None else shapely.intersection(cov, s)
+        return cov
+    top = shapely.difference(here, covered(above)) if above else _EMPTY
+    bottom = shapely.difference(here, covered(below)) if below else _EMPTY
+    return as_multipolygon(shapely.union(top, bottom))
+
+
+def split_infill(inner, solid_mask, width: float, overlap: float):
+    """(solid clip region, sparse clip region) of an island's inside.
+
+    Solid areas are grown by one bead into the sparse region (so skins are
+    anchored), and sparse leftovers narrower than two beads join the solid.
+    """
+    clip = inset(inner, (0.5 - overlap) * width)
+    if clip.is_empty:
+        return _EMPTY, _EMPTY
+    if solid_mask.is_empty:
+        return _EMPTY, clip
+    solid = as_multipolygon(shapely.intersection(clip, shapely.buffer(solid_mask, width, quad_segs=4)))
+    sparse = as_multipolygon(shapely.difference(clip, solid))
+    sparse = inset(inset(sparse, width), -width)          # opening: drop slivers
+    sparse = as_multipolygon(shapely.intersection(sparse, clip))
+    solid = as_multipolygon(shapely.difference(clip, sparse))
+    return solid, sparse

@@ -1,0 +1,306 @@
+"""Slice a model into Marlin G-code with foam infill, one layer at a time.
+
+model -> placed on the bed -> cross-sections at each layer's mid-height
+(``slicer.layers``) -> per island perimeters, solid skins and the sparse
+region (``slicer.shells``) -> the foam's paths in the sparse region, in the
+part's own coordinates (origin at the corner of its bounding box, so a fields
+file describes the part wherever it sits on the bed) -> order and travel
+(``slicer.planner``) -> moves (``slicer.gcode``).  Cross-sections are kept
+only for the window of layers that the skins look at: memory stays flat as
+the part grows.  The body is written to a temporary file, estimated
+(``slicer.estimate``), and the final file (header + body) replaces the
+output atomically.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import shapely
+from shapely import affinity
+
+from . import __version__, planner, shells
+from .errors import UserError
+from .files import atomic_output
+from .gcode import Writer, filament_area, format_duration
+from .graph import path_length
+from .progress import Progress
+
+
+@dataclass(frozen=True)
+class SliceSettings:
+    """Slicing options (lengths in mm; 0 for extrusion_width: 1.125 x the nozzle)."""
+
+    layer_height: float = 0.2
+    first_layer_height: float = 0.2
+    extrusion_width: float = 0.0
+    perimeters: int = 2
+    top_layers: int = 4
+    bottom_layers: int = 3
+    infill_density: float = 0.2          # rectilinear sparse infill (--foam none)
+    infill_overlap: float = 0.15         # of the extrusion width
+    infill_angle: float = 45.0
+    skirt_loops: int = 1
+    skirt_distance: float = 3.0
+    brim_width: float = 0.0
+    max_unretracted: float = 20.0
+
+    def width(self, nozzle: float) -> float:
+        return self.extrusion_width or round(1.125 * nozzle, 4)
+
+    def validate(self, nozzle: float) -> None:
+        def bad(name, why):
+            raise UserError(f"slice: --{name.replace('_', '-')} {getattr(self, name)} {why}")
+        w = self.width(nozzle)
+        for name in ("layer_height", "first_layer_height"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.05 * nozzle <= v <= 0.8 * nozzle):
+                bad(name, f"is out of range for a {nozzle:g} mm nozzle ({0.05 * nozzle:g}..{0.8 * nozzle:g} mm)")
+        if self.extrusion_width and not (0.6 * nozzle <= self.extrusion_width <= 3 * nozzle):
+            bad("extrusion_width", f"is out of range for a {nozzle:g} mm nozzle ({0.6 * nozzle:g}..{3 * nozzle:g} mm)")
+        if w < max(self.layer_height, self.first_layer_height):
+            bad("extrusion_width", "is thinner than the layer height")
+        for name, hi in (("perimeters", 20), ("top_layers", 100), ("bottom_layers", 100), ("skirt_loops", 20)):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and 0 <= v <= hi):
+                bad(name, f"is out of range (an integer 0..{hi})")
+        if not 0.0 < self.infill_density <= 1.0:
+            bad("infill_density", "is out of range (0 < density <= 1, e.g. 0.2 for 20%)")
+        if not 0.0 <= self.infill_overlap <= 0.5:
+            bad("infill_overlap", "is out of range (a fraction of the extrusion width, 0..0.5)")
+        for name in ("skirt_distance", "brim_width", "max_unretracted"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 1000):
+                bad(name, "is out of range (mm, 0..1000)")
+        if not math.isfinite(self.infill_angle):
+            bad("infill_angle", "is not a number")
+
+
+@dataclass
+class SliceReport:
+    """What a slice produced (also written into the G-code header)."""
+    layers: int = 0
+    estimated_s: float = 0.0
+    filament_mm: float = 0.0
+    filament_g: float = 0.0
+    length_by_feature: dict = field(default_factory=dict)
+    layer_filament: list = field(default_factory=list)     # mm of filament per layer
+    layer_length: list = field(default_factory=list)       # mm of extruded path per layer
+    layer_heights: list = field(default_factory=list)      # (z, thickness) per layer
+    foam_paths: int = 0
+    retractions: int = 0
+
+
+FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
+                 "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed"}
+
+
+def _translate(paths, dx, dy):
+    d = np.array([dx, dy])
+    return [p + d for p in paths]
+
+
+class Slicer:
+    def __init__(self, mesh, printer, material, settings: SliceSettings, foam=None, quiet=False):
+        from .layers import layer_heights
+
+        settings.validate(printer.nozzle_diameter)
+        self.mesh, self.printer, self.material, self.s, self.foam = mesh, printer, material, settings, foam
+        self.quiet = quiet
+        self.width = settings.width(printer.nozzle_diameter)
+        lo, hi = mesh.bounds
+        self.origin = (float(lo[0]), float(lo[1]))          # the part's own frame: its bounding box corner
+        self.size = tuple(float(v) for v in (hi - lo))
+        self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
+        if not self.heights:
+            raise UserError(f"{mesh.name or 'model'}: the part is thinner than the first layer "
+                            f"({settings.first_layer_height:g} mm)")
+        if foam is not None:
+            foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
+
+    # -- per layer ---------------------------------------------------------
+    def e_per_mm(self, h: float) -> float:
+        return (shells.bead_area(self.width, h) / filament_area(self.printer)) * self.material.extrusion_multiplier
+
+    def speed(self, feature: str, index: int, h: float) -> float:
+        v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
+        return min(v, self.material.max_volumetric_speed / shells.bead_area(self.width, h))
+
+    def sparse_paths(self, index: int, z_mid: float, region) -> list[np.ndarray]:
+        if region.is_empty:
+            return []
+        if self.foam is None:
+            spacing = shells.bead_spacing(self.width, self.heights[index][1]) / self.s.infill_density
+            angle = self.s.infill_angle + 90.0 * (index % 2)
+            return shells.hatch(region, spacing, angle)
+        ox, oy = self.origin
+        local = affinity.translate(region, -ox, -oy)
+        return _translate(self.foam.paths(z_mid, local), ox, oy)
+
+    def plan(self, index: int, z: float, h: float, section, solid_mask, pos) -> list[planner.Extrusion]:
+        """The layer's extrusions in print order, starting from nozzle position pos."""
+        s, w = self.s, self.width
+        items: list[planner.Extrusion] = []
+        if index == 0:
+            items += self.skirt_and_brim(section, h, pos)
+            if items:
+                pos = items[-1].points[-1]
+        polys = list(section.geoms)
+        centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
+        z_mid = z - h / 2
+        for k in planner.order_islands(centres, pos):
+            isl = shells.island_perimeters(polys[k], w, h, s.perimeters)
+            for feat, ring in isl.loops:
+                ring = planner.start_loop_near(ring, pos)
+                items.append(planner.Extrusion(ring, feat, closed=True))
+                pos = ring[-1]
+            inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
+            solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
+            spacing = shells.bead_spacing(w, h)
+            angle = s.infill_angle + 90.0 * (index % 2)
+            for feat, paths in (("SKIN", shells.hatch(solid, spacing, angle)),
+                                ("FILL", self.sparse_paths(index, z_mid, sparse))):
+                for p in planner.order_open(paths, pos):
+                    items.append(planner.Extrusion(p, feat))
+                    pos = p[-1]
+        return items
+
+    def skirt_and_brim(self, section, h, pos) -> list[planner.Extrusion]:
+        s, w = self.s, self.width
+        sp = shells.bead_spacing(w, h)
+        out = []
+        if s.brim_width > 0:
+            n = max(1, int(round(s.brim_width / sp)))
+            for i in reversed(range(n)):
+                for ring in shells.rings(shells.inset(section, -(w / 2 + (i + 1) * sp - sp / 2 - w / 2 + sp))):
+                    out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))
+        if s.skirt_loops > 0:
+            base = section.convex_hull
+            reach = s.skirt_distance + (max(0, s.brim_width)) + w / 2
+            for i in reversed(range(s.skirt_loops)):
+                for ring in shells.rings(shells.inset(base, -(reach + i * sp))):
+                    out.insert(0, planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))
+        return out
+
+    # -- the whole part ----------------------------------------------------
+    def sections(self):
+        from .layers import cross_sections
+
+        mids = [z - h / 2 for z, h in self.heights]
+        for sec in cross_sections(self.mesh, mids):
+            yield shells.as_multipolygon(sec)
+
+    def write(self, out_path: str) -> SliceReport:
+        p, m = self.printer, self.material
+        rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights))
+        max_z = self.heights[-1][0]
+        folder = os.path.dirname(os.path.abspath(out_path))
+        if not os.path.isdir(folder):
+            raise UserError(f"{out_path}: folder {folder} does not exist (create it or choose another output path)")
+        with tempfile.TemporaryFile("w+", dir=folder, prefix=".foamslicer-body-") as body:
+            wr = Writer(body, p, m)
+            wr.begin(max_z)
+            bar = Progress(len(self.heights), "slicing", self.quiet)
+            try:
+                self._layers(wr, rep, bar)
+            finally:
+                bar.close()
+            wr.end(max_z)
+            rep.filament_mm = wr.filament
+            rep.filament_g = wr.filament * filament_area(p) * m.density / 1000.0
+            body.flush()
+            body.seek(0)
+            from .estimate import estimate
+
+            rep.estimated_s = estimate(body).total_s
+            body.seek(0)
+            with atomic_output(out_path) as fh:
+                for line in self.header(rep):
+                    fh.write(line + "\n")
+                shutil.copyfileobj(body, fh)
+        return rep
+
+    def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
+        s = self.s
+        B, T = s.bottom_layers, s.top_layers
+        window: deque = deque()                 # sections of layers i - B .. i + T
+        gen = self.sections()
+        n = len(self.heights)
+        first = 0                                # layer index of window[0]
+        pos = np.array([0.0, 0.0])
+        fan_on = None
+        for i in range(n):
+            while len(window) < (i - first) + T + 1 and first + len(window) < n:
+                window.append(next(gen))
+            here = window[i - first]
+            below = [window[j - first] if j >= 0 else None for j in range(i - B, i)]
+            above = [window[j - first] if j - first < len(window) else None for j in range(i + 1, i + 1 + T)]
+            z, h = self.heights[i]
+            items = self.plan(i, z, h, here, shells.skin_masks(below, here, above), pos) if not here.is_empty else []
+            fan = self.material.fan_speed if i >= self.material.disable_fan_first_layers else 0.0
+            wr.layer(i, z, h, first_layer_temps=(i == 1), fan=None if fan == fan_on else fan)
+            fan_on = fan
+            self._write_items(wr, items, here, i, h, rep)
+            if items:
+                pos = items[-1].points[-1]
+            rep.layer_filament.append(wr.layer_filament)
+            rep.layer_length.append(wr.layer_length)
+            bar.step(f"z={z:.2f}")
+            while first < i + 1 - B:
+                window.popleft()
+                first += 1
+
+    def _write_items(self, wr: Writer, items, section, index, h, rep: SliceReport) -> None:
+        if not items:
+            return
+        starts = np.array([it.points[0] for it in items])
+        prev = np.array([[wr.x if wr.x is not None else it.points[0][0], wr.y if wr.y is not None else it.points[0][1]]
+                         for it in items[:1]] + [it.points[-1] for it in items[:-1]])
+        flags = planner.retract_flags(prev, starts, section, self.printer.retract_min_travel, self.s.max_unretracted)
+        rep.retractions += int(flags.sum())
+        e_mm = self.e_per_mm(h)
+        feature = None
+        for it, flag in zip(items, flags):
+            wr.travel(float(it.points[0][0]), float(it.points[0][1]), retract=bool(flag))
+            if it.feature != feature:
+                wr.feature(it.feature)
+                feature = it.feature
+            wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
+            rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + path_length(it.points)
+            if it.feature == "FILL":
+                rep.foam_paths += 1
+
+    def header(self, rep: SliceReport) -> list[str]:
+        p, m = self.printer, self.material
+        vals = {"version": __version__, "model": self.mesh.name or "model", "printer": p.name, "material": m.name,
+                "part_size": "x".join(f"{v:.3f}" for v in self.size),
+                "part_origin": f"{self.origin[0]:.3f},{self.origin[1]:.3f}",
+                "extrusion_width": f"{self.width:g}"}
+        vals.update({k: v for k, v in asdict(self.s).items() if k != "extrusion_width"})
+        if self.foam is None:
+            vals["foam"] = "none"
+        else:
+            vals.update(self.foam.describe())
+        vals.update({"layers": rep.layers, "estimated_time_s": f"{rep.estimated_s:.0f}",
+                     "filament_mm": f"{rep.filament_mm:.1f}", "filament_g": f"{rep.filament_g:.2f}"})
+        out = [f"; generated by foamslicer {__version__}"]
+        out += [f"; foamslicer: {k} = {v}" for k, v in vals.items()]
+        out += [f"; estimated printing time (normal mode) = {format_duration(rep.estimated_s)}",
+                f"; filament used [mm] = {rep.filament_mm:.2f}",
+                f"; filament used [g] = {rep.filament_g:.2f}",
+                f";Filament used: {rep.filament_mm / 1000:.5f}m", ""]
+        return out
+
+
+def summary(rep: SliceReport, out_path: str) -> str:
+    return (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
+            f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
+
+
+

@@ -1,0 +1,108 @@
+"""Planner and graph helpers: Euler trails print every edge once with the fewest starts; ordering shortens travel."""
+
+import numpy as np
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from slicer import planner
+from slicer.graph import euler_trails, path_length, snap_vertices
+
+
+def _edges_of(paths):
+    out = []
+    for p in paths:
+        for a, b in zip(p[:-1], p[1:]):
+            out.append(tuple(sorted((tuple(np.round(a, 6)), tuple(np.round(b, 6))))))
+    return sorted(out)
+
+
+def _grid_graph(n, m, drop, rng):
+    """Edges of an n x m grid (some dropped) as 2-point polylines."""
+    segs = []
+    for i in range(n):
+        for j in range(m):
+            if i + 1 < n:
+                segs.append(np.array([[i, j], [i + 1, j]], float))
+            if j + 1 < m:
+                segs.append(np.array([[i, j], [i, j + 1]], float))
+    keep = rng.random(len(segs)) >= drop
+    return [s for s, k in zip(segs, keep) if k]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 7), st.integers(2, 7), st.floats(0.0, 0.6), st.integers(0, 2**31 - 1))
+def test_euler_trails_cover_every_edge_once_with_fewest_starts(n, m, drop, seed):
+    segs = _grid_graph(n, m, drop, np.random.default_rng(seed))
+    trails = euler_trails(segs)
+    assert _edges_of(trails) == _edges_of(segs)            # every edge exactly once
+    vid, nv = snap_vertices(segs)
+    deg = np.bincount(vid.ravel(), minlength=nv)
+    from slicer.graph import components
+    comp = components(nv, vid)
+    expected = 0
+    for c in np.unique(comp[deg > 0]):
+        odd = int(((deg % 2 == 1) & (comp == c)).sum())
+        expected += max(1, odd // 2)
+    assert len(trails) == expected
+
+
+def test_trails_continue_straight_through_junctions():
+    # A plus sign: two straight trails (or one), never a turn at the centre when straight is possible.
+    arms = [np.array([[0, 0], [1, 0]], float), np.array([[0, 0], [-1, 0]], float),
+            np.array([[0, 0], [0, 1]], float), np.array([[0, 0], [0, -1]], float)]
+    trails = euler_trails(arms)
+    assert len(trails) == 2
+    for t in trails:
+        d = np.diff(t, axis=0)
+        assert np.isclose(d[0, 0] * d[-1, 1] - d[0, 1] * d[-1, 0], 0)   # each trail is straight
+
+
+def test_polylines_keep_their_inner_points():
+    a = np.array([[0, 0], [0.5, 0.2], [1, 0]], float)
+    b = np.array([[1, 0], [1.5, -0.2], [2, 0]], float)
+    (t,) = euler_trails([a, b[::-1]])
+    assert len(t) == 5 and np.isclose(path_length(t), path_length(a) + path_length(b))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(2, 80), st.integers(0, 2**31 - 1))
+def test_ordering_never_lengthens_travel_and_keeps_the_paths(n, seed):
+    rng = np.random.default_rng(seed)
+    paths = [rng.random((2, 2)) * 50 for _ in range(n)]
+
+    def travel(ps, pos):
+        t, p = 0.0, np.asarray(pos)
+        for q in ps:
+            t += float(np.hypot(*(q[0] - p)))
+            p = q[-1]
+        return t
+
+    out = planner.order_open(paths, (0.0, 0.0))
+    assert sorted(map(lambda p: tuple(sorted(map(tuple, p))), out)) == sorted(
+        map(lambda p: tuple(sorted(map(tuple, p))), paths))
+    assert travel(out, (0, 0)) <= travel(paths, (0, 0)) + 1e-9
+
+
+def test_two_opt_untangles_a_crossing():
+    # Lines along x at y = 0, 1, 2, 3 given in a zig-zag that crosses; 2-opt makes it a boustrophedon.
+    lines = [np.array([[0, y], [10, y]], float) for y in (0, 2, 1, 3)]
+    out = planner.order_open(lines, (0.0, 0.0))
+    ys = [p[0, 1] for p in out]
+    assert ys == [0, 1, 2, 3]
+    assert [p[0, 0] for p in out] == [0, 10, 0, 10]
+
+
+def test_loop_starts_near_the_nozzle():
+    ring = np.array([[0, 0], [10, 0], [10, 10], [0, 10], [0, 0]], float)
+    r = planner.start_loop_near(ring, (9, 9))
+    assert tuple(r[0]) == (10, 10) and tuple(r[-1]) == (10, 10) and len(r) == 5
+
+
+def test_retract_only_when_leaving_the_region_or_far():
+    region = shapely.Polygon([(0, 0), (20, 0), (20, 20), (0, 20)], [[(8, 8), (12, 8), (12, 12), (8, 12)]])
+    starts = np.array([[1, 1], [1, 10], [1, 1], [1, 1]], float)
+    ends = np.array([[1.5, 1], [19, 10], [19, 1], [19, 19]], float)
+    flags = planner.retract_flags(starts, ends, region, min_travel=2.0, max_unretracted=20.0)
+    # short hop; crosses the hole; inside and 18 mm; inside but 25 mm long.
+    assert flags.tolist() == [False, True, False, True]
