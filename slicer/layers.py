@@ -1,0 +1,193 @@
+"""Layers: the heights to print at and the part's cross-section at each (mesh -> layers(z) -> regions).
+
+:func:`layer_heights` stacks the layers from the bed to the top of the part. :func:`cross_section`
+cuts a closed, outward-oriented mesh (as :mod:`slicer.mesh` delivers) with a horizontal plane;
+:func:`cross_sections` does so for many heights, streaming, one layer's segments at a time.
+
+The cut is exact in topology, with no matching of floating-point points:
+
+* a vertex counts as above the plane when z >= plane, else below (a symbolic perturbation: the
+  plane sits just under z). Each face with corners on both sides then yields exactly one segment,
+  a face lying in the plane none, and the section at z is the limit of sections just below z: a
+  box's top face still cuts as the full box, its bottom face as nothing;
+* a segment's ends are named by the mesh edges they lie on, and each such edge has exactly two
+  faces, which run it in opposite directions: so each segment has one successor, and the segments
+  chain into closed loops by following edge ids; each edge's point is computed once;
+* loops are nested by containment: a loop inside an even number of others is an outline, one
+  inside an odd number a hole of the loop that directly contains it. Polygons are oriented
+  (outlines counter-clockwise) and checked valid; shapely.make_valid repairs only what touching
+  or overlapping shells leave invalid.
+
+Faces are sorted by their lowest and by their highest z once, so each height looks only at the faces
+that could cross it (the fewer of those starting below it and those ending at or above it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+import shapely
+
+from .errors import UserError
+from .mesh import Mesh
+
+MIN_LAYER_HEIGHT = 0.01   # mm
+MAX_LAYER_HEIGHT = 5.0    # mm
+_POINT_TOL = 1e-9         # mm: consecutive loop points closer than this are one point
+_AREA_TOL = 1e-12         # mm^2: loops of less area (pinched at a vertex on the plane) are dropped
+
+
+def layer_heights(top: float, layer_height: float, first_layer_height: float) -> list[tuple[float, float]]:
+    """(z of the layer's top, thickness) per layer, from the bed (z = 0) up to at most ``top``.
+
+    The first layer is ``first_layer_height`` thick, the others ``layer_height``; what is left under
+    ``top`` becomes a thinner last layer if it is at least half a layer height, and is skipped if less.
+    Heights are rounded to 1e-6 mm.
+    """
+    for what, h in (("layer height", layer_height), ("first layer height", first_layer_height)):
+        if not (math.isfinite(h) and MIN_LAYER_HEIGHT <= h <= MAX_LAYER_HEIGHT):
+            raise UserError(f"{what} {h:g} mm is out of range: choose {MIN_LAYER_HEIGHT:g} to {MAX_LAYER_HEIGHT:g} mm")
+    if not (math.isfinite(top) and top > 0):
+        raise UserError(f"part height {top:g} mm: the part must stand above the bed (check its placement)")
+    if round(top, 6) < round(first_layer_height, 6):
+        raise UserError(f"the part is {top:g} mm tall, less than the first layer height {first_layer_height:g} mm "
+                        "(lower the first layer height or scale the part up)")
+    count = int(math.floor((top - first_layer_height) / layer_height + 1e-6))
+    tops = np.round(first_layer_height + layer_height * np.arange(count + 1), 6)
+    tops = tops[tops <= round(top, 6)]
+    rest = round(top - tops[-1], 6)
+    if rest >= layer_height / 2:
+        tops = np.append(tops, round(top, 6))
+    thick = np.round(np.diff(tops, prepend=0.0), 6)
+    return list(zip(tops.tolist(), thick.tolist()))
+
+
+def cross_section(mesh: Mesh, z: float) -> shapely.MultiPolygon:
+    """The region of the part in the plane at height z: polygons with holes."""
+    return next(cross_sections(mesh, [z]))
+
+
+def cross_sections(mesh: Mesh, zs: Iterable[float]) -> Iterator[shapely.MultiPolygon]:
+    """One :func:`cross_section` per height, in order, computed as they are asked for."""
+    cutter = _Cutter(mesh)
+    for z in zs:
+        yield cutter.cut(float(z))
+
+
+class _Cutter:
+    """A mesh prepared for horizontal cuts: its edges and its faces sorted by z range."""
+
+    def __init__(self, mesh: Mesh):
+        f = mesh.faces
+        self.xy = mesh.vertices[:, :2]
+        self.z = mesh.vertices[:, 2]
+        self.faces = f
+        nv = len(mesh.vertices)
+        tail, head = f.ravel(), f[:, [1, 2, 0]].ravel()
+        keys, inverse = np.unique(np.minimum(tail, head) * nv + np.maximum(tail, head), return_inverse=True)
+        self.face_edges = inverse.reshape(-1, 3)             # edge k of a face runs corner k -> k + 1
+        self.edges = np.stack([keys // nv, keys % nv], axis=1)
+        fz = self.z[f]
+        zmin, zmax = fz.min(axis=1), fz.max(axis=1)
+        self.by_min = np.argsort(zmin, kind="stable")
+        self.by_max = np.argsort(zmax, kind="stable")
+        self.zmin_sorted = zmin[self.by_min]
+        self.zmax_sorted = zmax[self.by_max]
+        self.zmin, self.zmax = zmin, zmax
+
+    def crossing(self, z: float) -> np.ndarray:
+        """Faces with corners below z (< z) and above it (>= z)."""
+        start_below = int(np.searchsorted(self.zmin_sorted, z, side="left"))      # zmin < z
+        end_above = int(np.searchsorted(self.zmax_sorted, z, side="left"))        # zmax >= z from here
+        if start_below <= len(self.zmax_sorted) - end_above:
+            cand = self.by_min[:start_below]
+            return np.sort(cand[self.zmax[cand] >= z])
+        cand = self.by_max[end_above:]
+        return np.sort(cand[self.zmin[cand] < z])
+
+    def cut(self, z: float) -> shapely.MultiPolygon:
+        faces = self.crossing(z)
+        if len(faces) == 0:
+            return shapely.MultiPolygon()
+        above = self.z[self.faces[faces]] >= z
+        after = np.roll(above, -1, axis=1)
+        # Along a face's boundary the plane is crossed once downwards and once upwards; with
+        # outward faces the segment runs from the downward crossing to the upward one, leaving the
+        # solid on its left seen from above.
+        start = self.face_edges[faces, np.argmax(above & ~after, axis=1)]
+        end = self.face_edges[faces, np.argmax(~above & after, axis=1)]
+        nodes, local = np.unique(np.concatenate([start, end]), return_inverse=True)
+        start, end = local[: len(faces)], local[len(faces):]
+        if len(nodes) != len(faces) or np.bincount(start).max() > 1 or np.bincount(end).max() > 1:
+            raise ValueError("cross_section: the mesh is not closed and consistently oriented (load or repair() it)")
+        successor = np.empty(len(nodes), dtype=np.int64)
+        successor[start] = np.arange(len(faces))
+        points = self._points(nodes, z)
+        loops = _walk(successor[end])
+        return _polygons([points[end[loop]] for loop in loops])
+
+    def _points(self, edges: np.ndarray, z: float) -> np.ndarray:
+        """Where the plane cuts each edge, interpolated from its lower end (the same for both faces)."""
+        a, b = self.edges[edges, 0], self.edges[edges, 1]
+        swap = self.z[a] >= z
+        low, high = np.where(swap, b, a), np.where(swap, a, b)
+        t = (z - self.z[low]) / (self.z[high] - self.z[low])
+        return self.xy[low] + t[:, None] * (self.xy[high] - self.xy[low])
+
+
+def _walk(successor: np.ndarray) -> list[np.ndarray]:
+    """The cycles of a permutation, each as the list of its elements in order."""
+    nxt = successor.tolist()
+    seen = [False] * len(nxt)
+    loops = []
+    for s in range(len(nxt)):
+        if seen[s]:
+            continue
+        loop = []
+        i = s
+        while not seen[i]:
+            seen[i] = True
+            loop.append(i)
+            i = nxt[i]
+        loops.append(np.array(loop))
+    return loops
+
+
+def _polygons(loops: list[np.ndarray]) -> shapely.MultiPolygon:
+    """Nest closed loops by containment into a valid MultiPolygon of outlines with holes."""
+    rings = []
+    for pts in loops:
+        step = np.linalg.norm(pts - np.roll(pts, 1, axis=0), axis=1)
+        pts = pts[step > _POINT_TOL]
+        if len(pts) >= 3 and abs(_area(pts)) > _AREA_TOL:
+            rings.append(pts)
+    if not rings:
+        return shapely.MultiPolygon()
+    polys = shapely.polygons(shapely.linearrings(np.vstack(rings),
+                                                 indices=np.repeat(np.arange(len(rings)), [len(r) for r in rings])))
+    depth = np.zeros(len(rings), dtype=np.int64)
+    parent = np.full(len(rings), -1, dtype=np.int64)
+    if len(rings) > 1:
+        inner, outer = shapely.STRtree(polys).query(polys, predicate="within")
+        keep = inner != outer
+        inner, outer = inner[keep], outer[keep]
+        np.add.at(depth, inner, 1)
+        direct = depth[outer] == depth[inner] - 1
+        parent[inner[direct]] = outer[direct]
+    holes: dict[int, list[np.ndarray]] = {}
+    for i in np.flatnonzero(depth % 2 == 1).tolist():
+        holes.setdefault(int(parent[i]), []).append(rings[i])
+    parts = [shapely.Polygon(rings[i], holes.get(i, [])) for i in np.flatnonzero(depth % 2 == 0).tolist()]
+    result = shapely.orient_polygons(shapely.MultiPolygon(parts))
+    if result.is_valid:
+        return result
+    fixed = shapely.make_valid(result)
+    return shapely.MultiPolygon([p for g in shapely.get_parts(fixed) if isinstance(g, shapely.Polygon | shapely.MultiPolygon)
+                                 for p in shapely.get_parts(g)])
+
+
+def _area(pts: np.ndarray) -> float:
+    x, y = pts[:, 0], pts[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -1,0 +1,576 @@
+"""Triangle meshes: the slicer's front end (model.stl -> mesh, DESIGN.md "Data flowing through it").
+
+Loads binary and ASCII STL and Wavefront OBJ, repairs what exporters commonly get wrong, and
+transforms and places the part on the bed; also builds meshes (boxes, extruded polygons) and
+writes STL, atomically.
+
+A :class:`Mesh` leaving this module is closed, 2-manifold and oriented outward: every edge is
+shared by exactly two faces that run it in opposite directions, faces are counter-clockwise seen
+from outside, and the signed volume of each shell is positive (negative for a shell bounding a
+cavity). :mod:`slicer.layers` relies on that to chain cross-sections exactly.
+
+Repair (:func:`repair`), all vectorized except the orientation walk and the hole filling:
+
+* vertices are merged when they fall in the same cell of a grid of pitch 1e-6 of the bounding
+  box diagonal (at least 1e-9 mm): bit-identical copies, as in every STL, always merge; the merged
+  vertex keeps the coordinates of its first copy;
+* faces with a repeated corner (after merging) are dropped; faces over the same three vertices
+  cancel as oriented chains: two copies the same way round become one, a back-to-back pair (an
+  internal wall between two glued shells) disappears. Zero-area faces whose three corners are
+  distinct (needles) are kept: they close the surface, and dropping one would only open a
+  zero-width slit that hole filling would close with the same needle;
+* faces are oriented consistently per connected shell by a walk over shared edges;
+* boundary loops of at most ``hole_edges`` edges are closed by ear clipping in the loop's
+  best-fit plane; larger holes and edges with three or more faces are refused;
+* each shell is turned so that its signed volume is positive, or negative when it lies inside an
+  odd number of other shells (a cavity), nesting found by generalized winding numbers.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from .errors import UserError
+from .files import atomic_output
+
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+assert _STL_RECORD.itemsize == 50
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """An indexed triangle mesh in mm; faces counter-clockwise seen from outside."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    name: str = ""
+    repairs: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        v = np.array(self.vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.array(self.faces, dtype=np.int64).reshape(-1, 3)
+        if f.size and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError("Mesh: face indices out of range")
+        v.setflags(write=False)
+        f.setflags(write=False)
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "faces", f)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    @property
+    def size(self) -> np.ndarray:
+        lo, hi = self.bounds
+        return hi - lo
+
+    def volume(self) -> float:
+        """Signed volume (mm^3) by the divergence theorem: positive for an outward-oriented shell."""
+        return float(_face_volumes(self.vertices, self.faces).sum())
+
+    def label(self) -> str:
+        """The name to put in messages."""
+        return self.name or "the mesh"
+
+
+def _face_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+
+
+# --------------------------------------------------------------------------
+# loading
+
+
+def load_mesh(path: str | os.PathLike) -> Mesh:
+    """Read a binary or ASCII STL or a Wavefront OBJ file and :func:`repair` it."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such file (check the path)") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: is a folder, not a mesh file (give an .stl or .obj file)") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be read ({exc.strerror}); check its permissions") from None
+    if not data:
+        raise UserError(f"{path}: the file is empty (export the mesh again)")
+    vertices, faces = _parse(path, p.suffix.lower(), data)
+    bad = ~np.isfinite(vertices)
+    if bad.any():
+        raise UserError(f"{path}: {int(bad.any(axis=1).sum())} vertices have NaN or infinite coordinates "
+                        "(export the mesh again)")
+    if len(faces) == 0:
+        raise UserError(f"{path}: the file holds no triangles (export the mesh again)")
+    return repair(Mesh(vertices, faces, name=p.name))
+
+
+def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    if len(data) >= 84:
+        n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0])
+        if len(data) == 84 + 50 * n:
+            return _parse_binary_stl(data, n)
+    if data.lstrip()[:5].lower() == b"solid" and b"\0" not in data:
+        return _parse_ascii_stl(path, data)
+    if suffix == ".obj" or (suffix != ".stl" and re.search(rb"^[ \t]*v[ \t]", data[:65536], re.M)):
+        return _parse_obj(path, data)
+    if suffix == ".stl":
+        if len(data) >= 84:
+            raise UserError(f"{path}: truncated or corrupt binary STL: its header announces {n} triangles "
+                            f"({84 + 50 * n} bytes) but the file has {len(data)} bytes (export it again)")
+        raise UserError(f"{path}: only {len(data)} bytes, too short for an STL file (export it again)")
+    raise UserError(f"{path}: unknown mesh format (give a binary or ASCII STL or a Wavefront OBJ file)")
+
+
+def _parse_binary_stl(data: bytes, n: int) -> tuple[np.ndarray, np.ndarray]:
+    records = np.frombuffer(data, _STL_RECORD, count=n, offset=84)
+    vertices = records["v"].reshape(-1, 3).astype(np.float64)
+    return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
+
+
+_ASCII_VERTEX = re.compile(rb"\bvertex\s+(\S+)\s+(\S+)\s+(\S+)", re.I)
+_ASCII_FACET = re.compile(rb"\bfacet\s+normal\b", re.I)
+
+
+def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    if not re.search(rb"\bendsolid\b", data, re.I):
+        raise UserError(f"{path}: truncated ASCII STL (no 'endsolid' line); export it again")
+    found = _ASCII_VERTEX.findall(data)
+    n = len(_ASCII_FACET.findall(data))
+    if len(found) != 3 * n:
+        raise UserError(f"{path}: ASCII STL with {n} facets but {len(found)} vertices "
+                        "(every facet needs exactly 3; export it again)")
+    try:
+        vertices = np.array(found, dtype=np.bytes_).astype(np.float64).reshape(-1, 3)
+    except ValueError:
+        raise UserError(f"{path}: ASCII STL has a vertex coordinate that is not a number (export it again)") from None
+    return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
+
+
+def _parse_obj(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    vertices: list[list[float]] = []
+    faces: list[tuple[int, int, int]] = []
+    for number, raw in enumerate(data.decode("utf-8", errors="replace").splitlines(), start=1):
+        parts = raw.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "v":
+                vertices.append([float(t) for t in parts[1:4]])
+                if len(vertices[-1]) != 3:
+                    raise ValueError
+            elif parts[0] == "f":
+                ids = []
+                for token in parts[1:]:
+                    i = int(token.split("/", 1)[0])      # "7", "7/1", "7//3", "7/1/3"; 0 is out of range
+                    ids.append(i - 1 if i > 0 else len(vertices) + i)
+                if len(ids) < 3 or min(ids) < 0 or max(ids) >= len(vertices):
+                    raise IndexError
+                faces.extend((ids[0], ids[k], ids[k + 1]) for k in range(1, len(ids) - 1))
+        except ValueError:
+            raise UserError(f"{path}, line {number}: cannot read '{raw.strip()[:60]}' "
+                            "(OBJ 'v' needs 3 numbers, 'f' vertex numbers)") from None
+        except IndexError:
+            raise UserError(f"{path}, line {number}: face '{raw.strip()[:60]}' needs at least 3 vertices "
+                            f"among the {len(vertices)} defined before it") from None
+    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------
+# repair
+
+
+def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
+    """A closed, manifold, outward-oriented copy of ``mesh``; each fix is noted in ``.repairs``.
+
+    Raises UserError where the mesh cannot be made so: holes of more than ``hole_edges``
+    edges, edges of three or more faces, surfaces that cannot be oriented.
+    """
+    name = mesh.label()
+    notes: list[str] = []
+    v, f = mesh.vertices, mesh.faces
+    if len(f) == 0:
+        raise UserError(f"{name}: the mesh has no faces (export it again)")
+
+    v, f, merged = _merge_vertices(v, f)
+    if merged:
+        notes.append(f"merged {merged} duplicate vertices")
+    good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    if not good.all():
+        notes.append(f"dropped {int((~good).sum())} degenerate faces")
+        f = f[good]
+    f, dropped = _cancel_duplicate_faces(f)
+    if dropped:
+        notes.append(f"dropped {dropped} duplicate or back-to-back faces")
+    if len(f) == 0:
+        raise UserError(f"{name}: no faces are left after dropping degenerate ones (the mesh is flat)")
+
+    _check_edges(name, f, len(v), closed=False)
+    flip, comp = _orient(name, f, len(v))
+    f = np.where(flip[:, None], f[:, ::-1], f)
+
+    loops = _boundary_loops(f, len(v))
+    small = [(loop, int(comp[face])) for loop, face in loops if len(loop) <= hole_edges]
+    left = sum(len(loop) for loop, _ in loops) - sum(len(loop) for loop, _ in small)
+    if left:
+        raise UserError(f"{name}: the mesh is not closed: {left} open edges remain after repair "
+                        f"(holes too large to fill); repair it in a mesh tool")
+    if small:
+        new = [(tri, c) for loop, c in small for tri in _fill_loop(v, loop)]
+        f = np.vstack([f, np.array([t for t, _ in new], dtype=np.int64)])
+        comp = np.concatenate([comp, np.array([c for _, c in new], dtype=np.int64)])
+        notes.append(f"filled {len(small)} hole{'s' * (len(small) > 1)} with {len(new)} "
+                     f"triangle{'s' * (len(new) > 1)}")
+        _check_edges(name, f, len(v), closed=True)
+        _check_oriented(name, f, len(v))
+
+    turn = _outward(v, f, comp)
+    f = np.where(turn[:, None], f[:, ::-1], f)
+    turned = int(np.count_nonzero(flip ^ turn[: len(flip)]))
+    if turned:
+        notes.append(f"re-oriented {turned} faces")
+
+    used, f = np.unique(f, return_inverse=True)
+    f = f.reshape(-1, 3)
+    if len(used) < len(v):
+        notes.append(f"removed {len(v) - len(used)} unused vertices")
+    return Mesh(v[used], f, name=mesh.name, repairs=mesh.repairs + tuple(notes))
+
+
+def _merge_vertices(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Merge vertices in the same grid cell (pitch 1e-6 of the diagonal); keeps first-seen order."""
+    used = v[np.unique(f)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    pitch = max(float(np.linalg.norm(hi - lo)) * 1e-6, 1e-9)
+    cells = np.clip(np.floor((v - lo) / pitch + 0.5), 0, 2**21 - 1).astype(np.int64)
+    key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return v[first[order]], rank[inverse.ravel()][f], len(v) - len(first)
+
+
+def _cancel_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:
+    """Faces over the same vertex set summed as oriented chains: keep one if the sum is non-zero."""
+    s = np.sort(f, axis=1)
+    order = np.lexsort((s[:, 2], s[:, 1], s[:, 0]))
+    ss = s[order]
+    starts = np.ones(len(f), dtype=bool)
+    starts[1:] = (ss[1:] != ss[:-1]).any(axis=1)
+    if starts.all():
+        return f, 0
+    a, b, c = f[order].T
+    sign = np.where((a < b).astype(int) + (b < c) + (c < a) == 2, 1, -1)
+    group = np.cumsum(starts) - 1
+    net = np.sign(np.bincount(group, weights=sign))
+    candidates = np.flatnonzero(sign == net[group])
+    _, first = np.unique(group[candidates], return_index=True)
+    keep = np.sort(order[candidates[first]])
+    return f[keep], len(f) - len(keep)
+
+
+def _half_edges(f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-edge h runs tail[h] -> head[h] in face h // 3; key is its undirected edge."""
+    tail = f.ravel()
+    head = f[:, [1, 2, 0]].ravel()
+    return tail, head, np.minimum(tail, head) * nv + np.maximum(tail, head)
+
+
+def _check_edges(name: str, f: np.ndarray, nv: int, *, closed: bool) -> None:
+    """Refuse edges of 3+ faces and, where ``closed``, edges of one face."""
+    _, _, key = _half_edges(f, nv)
+    _, counts = np.unique(key, return_counts=True)
+    bad = int(np.count_nonzero(counts > 2))
+    if bad:
+        raise UserError(f"{name}: the mesh is not manifold: {bad} edges are shared by 3 or more faces "
+                        "(touching or overlapping shells); repair it in a mesh tool")
+    left = int(np.count_nonzero(counts == 1)) if closed else 0
+    if left:
+        raise UserError(f"{name}: the mesh is not closed: {left} open edges remain after filling holes "
+                        "(pinched holes); repair it in a mesh tool")
+
+
+def _orientation_error(name: str) -> UserError:
+    return UserError(f"{name}: the faces cannot be oriented consistently (a one-sided or self-overlapping "
+                     "surface); repair it in a mesh tool")
+
+
+def _check_oriented(name: str, f: np.ndarray, nv: int) -> None:
+    tail, head, _ = _half_edges(f, nv)
+    if len(np.unique(tail * nv + head)) < len(tail):
+        raise _orientation_error(name)
+
+
+def _orient(name: str, f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per face: whether to flip it to agree with its shell's first face, and its shell number."""
+    tail, _, key = _half_edges(f, nv)
+    order = np.argsort(key, kind="stable")
+    pair = np.flatnonzero(key[order][1:] == key[order][:-1])
+    h1, h2 = order[pair], order[pair + 1]
+    partner = np.full(len(key), -1, dtype=np.int64)
+    partner[h1], partner[h2] = h2, h1
+    same = np.zeros(len(key), dtype=bool)     # the neighbour runs the shared edge the same way
+    same[h1] = same[h2] = tail[h1] == tail[h2]
+    partner_l, same_l = partner.tolist(), same.tolist()
+    flip = [False] * len(f)
+    comp = [-1] * len(f)
+    shells = 0
+    for seed in range(len(f)):
+        if comp[seed] >= 0:
+            continue
+        comp[seed] = shells
+        stack = [seed]
+        while stack:
+            face = stack.pop()
+            for h in (3 * face, 3 * face + 1, 3 * face + 2):
+                other = partner_l[h]
+                if other < 0:
+                    continue
+                g = other // 3
+                want = flip[face] ^ same_l[h]
+                if comp[g] < 0:
+                    comp[g] = shells
+                    flip[g] = want
+                    stack.append(g)
+                elif flip[g] != want:
+                    raise _orientation_error(name)
+        shells += 1
+    return np.array(flip, dtype=bool), np.array(comp, dtype=np.int64)
+
+
+def _boundary_loops(f: np.ndarray, nv: int) -> list[tuple[list[int], int]]:
+    """Open edges chained into hole loops: vertex lists running against the faces, each with a face on it.
+
+    In an oriented mesh every vertex has as many open edges in as out, so each walk closes.
+    """
+    tail, head, key = _half_edges(f, nv)
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    open_h = np.flatnonzero(counts[inverse.ravel()] == 1).tolist()
+    outgoing: dict[int, list[int]] = {}
+    for h in open_h[::-1]:
+        outgoing.setdefault(int(head[h]), []).append(h)      # the hole runs head -> tail
+    loops = []
+    for h0 in open_h:
+        start = int(head[h0])
+        if h0 not in outgoing[start]:
+            continue
+        outgoing[start].remove(h0)
+        loop, h = [start], h0
+        while int(tail[h]) != start:
+            loop.append(int(tail[h]))
+            h = outgoing[loop[-1]].pop()
+        loops.append((loop, h0 // 3))
+    return loops
+
+
+def _fill_loop(v: np.ndarray, loop: list[int]) -> list[tuple[int, int, int]]:
+    """Ear-clip a hole loop in its best-fit plane; triangles keep the loop's direction."""
+    if len(loop) == 3:
+        return [tuple(loop)]
+    p = v[loop]
+    q = np.roll(p, -1, axis=0)
+    normal = np.array([np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),     # Newell's normal:
+                       np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),     # the loop runs
+                       np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1]))])    # counter-clockwise about it
+    normal /= np.linalg.norm(normal) or 1.0
+    u = np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])
+    u /= np.linalg.norm(u)
+    xy = (p - p[0]) @ np.stack([u, np.cross(normal, u)]).T
+    idx = list(range(len(loop)))
+    tris = []
+    while len(idx) > 3:
+        pts = xy[idx]
+        prev, nxt = np.roll(pts, 1, axis=0), np.roll(pts, -1, axis=0)
+        turn = _cross2(pts - prev, nxt - pts)
+        ear = int(np.argmax(turn))                 # no true ear (a non-simple projection): the most convex
+        for i in np.flatnonzero(turn > 0).tolist():
+            others = np.delete(pts, [(i - 1) % len(idx), i, (i + 1) % len(idx)], axis=0)
+            a, b, c = prev[i], pts[i], nxt[i]
+            inside = (_cross2(b - a, others - a) >= 0) & (_cross2(c - b, others - b) >= 0) & \
+                     (_cross2(a - c, others - c) >= 0)
+            if not inside.any():
+                ear = i
+                break
+        tris.append((idx[ear - 1], idx[ear], idx[(ear + 1) % len(idx)]))
+        del idx[ear]
+    tris.append(tuple(idx))
+    return [t for t in ((loop[a], loop[b], loop[c]) for a, b, c in tris) if len(set(t)) == 3]
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _outward(v: np.ndarray, f: np.ndarray, comp: np.ndarray) -> np.ndarray:
+    """Per face: whether to turn its shell over so the shell's volume is positive, negative in a cavity.
+
+    A shell lies in a cavity when a point on it is inside an odd number of other shells
+    (|generalized winding number| > 1/2 about that shell).
+    """
+    shells = int(comp.max()) + 1
+    vol = np.bincount(comp, weights=_face_volumes(v, f), minlength=shells)
+    depth = np.zeros(shells, dtype=np.int64)
+    if shells > 1:
+        tri = v[f]
+        order = np.argsort(comp, kind="stable")
+        starts = np.searchsorted(comp[order], np.arange(shells + 1))
+        lo = np.full((shells, 3), np.inf)
+        hi = np.full((shells, 3), -np.inf)
+        np.minimum.at(lo, comp, tri.min(axis=1))
+        np.maximum.at(hi, comp, tri.max(axis=1))
+        probe = tri[order[starts[:-1]]].mean(axis=1)          # centroid of each shell's first face
+        for s in range(shells):
+            around = np.flatnonzero(np.all((lo <= probe[s]) & (probe[s] <= hi), axis=1))
+            for t in around[around != s].tolist():
+                w = _winding(probe[s], tri[order[starts[t]:starts[t + 1]]])
+                depth[s] += abs(w) > 0.5
+    want_negative = depth % 2 == 1
+    return ((vol < 0) != want_negative)[comp] & (vol != 0)[comp]
+
+
+def _winding(point: np.ndarray, tri: np.ndarray) -> float:
+    """Generalized winding number of triangles (n, 3, 3) about a point (van Oosterom-Strackee)."""
+    a, b, c = (tri[:, k] - point for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la + \
+        np.einsum("ij,ij->i", c, a) * lb
+    return float(np.arctan2(det, den).sum() / (2 * math.pi))
+
+
+# --------------------------------------------------------------------------
+# placing
+
+
+def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
+              rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Mesh:
+    """Scale (one factor or one per axis), then rotate by degrees about x, then y, then z.
+
+    A mirroring scale (an odd number of negative factors) reverses the faces, so they stay outward.
+    """
+    s = np.asarray(scale, dtype=np.float64).ravel()
+    if s.size not in (1, 3) or not np.all(np.isfinite(s)) or np.any(s == 0):
+        raise UserError(f"{mesh.label()}: scale {scale} must be one or three finite, non-zero factors")
+    r = np.asarray(rotate, dtype=np.float64).ravel()
+    if r.size != 3 or not np.all(np.isfinite(r)):
+        raise UserError(f"{mesh.label()}: rotate {rotate} must be three finite angles in degrees (x, y, z)")
+    cx, cy, cz = np.cos(np.radians(r))
+    sx, sy, sz = np.sin(np.radians(r))
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ (rz @ ry @ rx).T
+    mirrored = np.prod(np.broadcast_to(np.sign(s), (3,))) < 0
+    return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs)
+
+
+def place_on_bed(mesh: Mesh, bed_size: tuple[float, float, float], *,
+                 center: tuple[float, float] | None = None) -> Mesh:
+    """Translate so the part stands on z = 0 with its xy bounding box centred on the bed (or ``center``)."""
+    bed = np.asarray(bed_size, dtype=np.float64)
+    lo, hi = mesh.bounds
+    size = hi - lo
+    mid = bed[:2] / 2 if center is None else np.asarray(center, dtype=np.float64)
+    shift = np.array([mid[0] - (lo[0] + hi[0]) / 2, mid[1] - (lo[1] + hi[1]) / 2, -lo[2]])
+    eps = 1e-9 * max(1.0, float(bed.max()))
+    placed_lo, placed_hi = lo + shift, hi + shift
+    if np.any(placed_lo < -eps) or np.any(placed_hi > bed + eps):
+        where = "" if center is None else f" centred at ({mid[0]:g}, {mid[1]:g})"
+        raise UserError(f"{mesh.label()}: the part ({size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} mm) does not fit "
+                        f"the bed ({bed[0]:g} x {bed[1]:g} x {bed[2]:g} mm){where}; scale or rotate it")
+    return Mesh(mesh.vertices + shift, mesh.faces, name=mesh.name, repairs=mesh.repairs)
+
+
+# --------------------------------------------------------------------------
+# building
+
+
+def extrude_polygon(polygon, height: float, z0: float = 0.0) -> Mesh:
+    """A closed, outward prism over a shapely Polygon or MultiPolygon (holes allowed), z0 to z0 + height.
+
+    Caps are the polygon's constrained Delaunay triangulation; walls are two triangles per ring edge.
+    """
+    if not (math.isfinite(height) and height > 0 and math.isfinite(z0)):
+        raise UserError(f"extrude: height {height:g} mm and base {z0:g} mm must be finite, the height positive")
+    if not isinstance(polygon, shapely.Polygon | shapely.MultiPolygon) or polygon.is_empty or not polygon.is_valid:
+        raise UserError("extrude: the outline must be a non-empty, valid shapely Polygon or MultiPolygon "
+                        "(fix self-intersections, e.g. with shapely.make_valid)")
+    geom = shapely.orient_polygons(polygon)           # exteriors counter-clockwise, holes clockwise
+    index: dict[tuple[float, float], int] = {}
+    walls = []
+    for part in shapely.get_parts(geom):
+        for ring in [part.exterior, *part.interiors]:
+            ids = [index.setdefault(xy, len(index)) for xy in map(tuple, np.asarray(ring.coords)[:-1].tolist())]
+            ids = [i for k, i in enumerate(ids) if i != ids[k - 1]]
+            walls.extend(zip(ids, ids[1:] + ids[:1]))
+    xy = np.array(list(index), dtype=np.float64)
+    tri_xy = shapely.get_coordinates(shapely.get_parts(shapely.constrained_delaunay_triangles(geom))).reshape(-1, 4, 2)
+    caps = np.array([[index[tuple(p)] for p in t[:3].tolist()] for t in tri_xy], dtype=np.int64)
+    a, b, c = (xy[caps[:, k]] for k in range(3))
+    cw = _cross2(b - a, c - a) < 0
+    caps[cw] = caps[cw][:, ::-1]                       # counter-clockwise seen from above
+    n = len(xy)
+    w = np.array(walls, dtype=np.int64)
+    faces = np.vstack([caps + n, caps[:, ::-1],
+                       np.stack([w[:, 0], w[:, 1], w[:, 1] + n], axis=1),
+                       np.stack([w[:, 0], w[:, 1] + n, w[:, 0] + n], axis=1)])
+    vertices = np.vstack([np.column_stack([xy, np.full(n, z0)]), np.column_stack([xy, np.full(n, z0 + height)])])
+    return Mesh(vertices, faces)
+
+
+def box_mesh(size: tuple[float, float, float] = (1.0, 1.0, 1.0),
+             origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Mesh:
+    """An axis-aligned box of 8 vertices and 12 outward triangles."""
+    s = np.asarray(size, dtype=np.float64)
+    if s.shape != (3,) or not np.all(np.isfinite(s) & (s > 0)):
+        raise UserError(f"box: size {size} must be three positive lengths (mm)")
+    corners = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=np.float64)
+    faces = [[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+             [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]]
+    return Mesh(np.asarray(origin, dtype=np.float64) + corners * s, faces)
+
+
+# --------------------------------------------------------------------------
+# writing
+
+
+def write_stl(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True) -> None:
+    """Write an STL file atomically (temporary file renamed at the end); binary keeps float32 coordinates."""
+    tri = mesh.vertices[mesh.faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    name = re.sub(r"\s+", "_", mesh.name).encode("ascii", "replace").decode() or "mesh"
+    if binary:
+        records = np.zeros(len(tri), dtype=_STL_RECORD)
+        records["normal"] = normal
+        records["v"] = tri
+        with atomic_output(path, "wb") as fh:
+            fh.write(f"foamslicer binary STL {name}".encode()[:80].ljust(80, b" "))
+            fh.write(np.uint32(len(tri)).astype("<u4").tobytes())
+            fh.write(records.tobytes())
+        return
+    with atomic_output(path, "w", encoding="ascii", newline="\n") as fh:
+        fh.write(f"solid {name}\n")
+        for nrm, (p, q, r) in zip(normal.tolist(), tri.tolist()):
+            fh.write(f"  facet normal {nrm[0]!r} {nrm[1]!r} {nrm[2]!r}\n    outer loop\n"
+                     f"      vertex {p[0]!r} {p[1]!r} {p[2]!r}\n      vertex {q[0]!r} {q[1]!r} {q[2]!r}\n"
+                     f"      vertex {r[0]!r} {r[1]!r} {r[2]!r}\n    endloop\n  endfacet\n")
+        fh.write(f"endsolid {name}\n")
+
+
+def demo_mesh() -> Mesh:
+    """The bundled demo part (slicer/data/demo-part.stl, described in slicer/data/README.md)."""
+    resource = importlib.resources.files(__package__).joinpath("data", "demo-part.stl")
+    with importlib.resources.as_file(resource) as path:
+        return load_mesh(path)
