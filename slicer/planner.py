@@ -15,12 +15,11 @@ planner orders far fewer, longer paths.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
-
-TWO_OPT_REACH = 150         # 2-opt reverses runs of at most this many paths
 
 
 @dataclass
@@ -30,6 +29,9 @@ class Extrusion:
     closed: bool = False
 
 
+NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt
+
+
 def _tour_cost(starts, ends, order, flip, pos):
     s = np.where(flip[:, None], ends[order], starts[order])
     e = np.where(flip[:, None], starts[order], ends[order])
@@ -37,53 +39,106 @@ def _tour_cost(starts, ends, order, flip, pos):
     return float(np.hypot(*(s - prev).T).sum())
 
 
-def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy order and flips of open paths (start/end points (n, 2)) from position pos."""
+def _knn(pts: np.ndarray, k: int) -> np.ndarray:
+    """Indices (n, k) of each point's k nearest other points (brute force in row chunks)."""
+    n = len(pts)
+    k = min(k, n - 1)
+    out = np.empty((n, k), np.int64)
+    for r0 in range(0, n, 1024):
+        dx = pts[r0:r0 + 1024, None, 0] - pts[None, :, 0]
+        dy = pts[r0:r0 + 1024, None, 1] - pts[None, :, 1]
+        d = dx * dx + dy * dy
+        d[np.arange(len(d)), np.arange(r0, r0 + len(d))] = np.inf
+        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < n else np.argsort(d, axis=1)[:, :k]
+        dd = np.take_along_axis(d, part, 1)
+        out[r0:r0 + 1024] = np.take_along_axis(part, np.argsort(dd, axis=1, kind="stable"), 1)
+    return out
+
+
+def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos, knn: np.ndarray | None = None):
+    """Greedy order and flips of open paths (start/end points (n, 2)) from position pos.
+
+    Endpoint 2i is path i's start, 2i + 1 its end; after a path the next one
+    is sought among its exit's ``knn`` neighbours first (all endpoints when
+    none of them is left).
+    """
     n = len(starts)
+    pts = np.empty((2 * n, 2))
+    pts[0::2], pts[1::2] = starts, ends
     alive = np.ones(n, bool)
     order = np.empty(n, np.int64)
     flip = np.zeros(n, bool)
     p = np.asarray(pos, float)
+    exit_pt = -1
     for i in range(n):
-        ds = np.hypot(starts[:, 0] - p[0], starts[:, 1] - p[1])
-        de = np.hypot(ends[:, 0] - p[0], ends[:, 1] - p[1])
-        d = np.minimum(ds, de)
-        d[~alive] = np.inf
-        j = int(np.argmin(d))
-        order[i] = j
-        flip[i] = de[j] < ds[j]
-        alive[j] = False
-        p = starts[j] if flip[i] else ends[j]
+        j = -1
+        if exit_pt >= 0 and knn is not None:
+            for q in knn[exit_pt]:
+                if alive[q >> 1]:
+                    j = int(q)
+                    break
+        if j < 0:
+            d = np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1])
+            d[np.repeat(~alive, 2)] = np.inf
+            j = int(np.argmin(d))
+        path = j >> 1
+        order[i] = path
+        flip[i] = bool(j & 1)
+        alive[path] = False
+        exit_pt = j ^ 1
+        p = pts[exit_pt]
     return order, flip
 
 
-def two_opt(starts, ends, order, flip, pos, passes: int = 4, reach: int = TWO_OPT_REACH):
-    """2-opt on an open tour of paths: reverse runs i..j (j - i < reach) while it shortens the travel."""
+def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
+    """2-opt on an open tour of paths with neighbour lists (reversing a run reverses each path in it).
+
+    For the travel into the path at position i, from point A (the end of
+    position i - 1, or pos), the candidate runs i..j are those whose last
+    path ends at one of A's ``knn`` neighbours: reversing the run turns the
+    travels A -> s_i and e_j -> s_{j+1} into A -> e_j and s_i -> s_{j+1}.
+    """
     order, flip = order.copy(), flip.copy()
     n = len(order)
     if n < 3:
         return order, flip
+    pts = np.empty((2 * n, 2))
+    pts[0::2], pts[1::2] = starts, ends
+    at = np.empty(n, np.int64)
+    at[order] = np.arange(n)
+    pos = np.asarray(pos, float)
+
+    def sp(i):         # start point index of the path at tour position i
+        return 2 * int(order[i]) + int(flip[i])
+
+    def dist(a, b):
+        return math.hypot(a[0] - b[0], a[1] - b[1])
+
     for _ in range(passes):
         improved = False
-        s = np.where(flip[:, None], ends[order], starts[order])
-        e = np.where(flip[:, None], starts[order], ends[order])
-        prev_end = np.vstack([np.asarray(pos, float)[None], e[:-1]])       # prev_end[i]: the point before path i
         for i in range(n - 1):
-            # Reversing i..j turns travel prev_end[i]->s[i] and e[j]->s[j+1] into prev_end[i]->e[j] and s[i]->s[j+1].
-            j = np.arange(i + 1, min(n, i + reach))
-            old = np.hypot(*(s[i] - prev_end[i])) + np.where(
-                j < n - 1, np.hypot(*(s[np.minimum(j + 1, n - 1)] - e[j]).T), 0.0)
-            new = np.hypot(*(e[j] - prev_end[i]).T) + np.where(
-                j < n - 1, np.hypot(*(s[np.minimum(j + 1, n - 1)] - s[i]).T), 0.0)
-            gain = old - new
-            k = int(np.argmax(gain))
-            if gain[k] > 1e-9:
-                jj = int(j[k])
-                order[i:jj + 1] = order[i:jj + 1][::-1].copy()
-                flip[i:jj + 1] = ~flip[i:jj + 1][::-1]
-                s = np.where(flip[:, None], ends[order], starts[order])
-                e = np.where(flip[:, None], starts[order], ends[order])
-                prev_end = np.vstack([np.asarray(pos, float)[None], e[:-1]])
+            a_idx = sp(i - 1) ^ 1 if i > 0 else -1
+            A = pts[a_idx] if a_idx >= 0 else pos
+            si = pts[sp(i)]
+            cands = knn[a_idx] if a_idx >= 0 else ()
+            best, best_j = 1e-9, -1
+            d_ai = dist(A, si)
+            for q in cands:
+                j = int(at[q >> 1])
+                if j <= i or (sp(j) ^ 1) != q:     # q must be the exit of a path after i
+                    continue
+                ej = pts[q]
+                gain = d_ai - dist(A, ej)
+                if j < n - 1:
+                    sn = pts[sp(j + 1)]
+                    gain += dist(ej, sn) - dist(si, sn)
+                if gain > best:
+                    best, best_j = gain, j
+            if best_j >= 0:
+                seg = slice(i, best_j + 1)
+                order[seg] = order[seg][::-1].copy()
+                flip[seg] = ~flip[seg][::-1]
+                at[order[seg]] = np.arange(i, best_j + 1)
                 improved = True
         if not improved:
             break
@@ -100,13 +155,15 @@ def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
         return []
     starts = np.array([p[0] for p in paths], float)
     ends = np.array([p[-1] for p in paths], float)
-    order, flip = nearest_neighbour(starts, ends, pos)
-    given = np.arange(len(paths))
-    gflip = np.zeros(len(paths), bool)
-    if _tour_cost(starts, ends, given, gflip, np.asarray(pos, float)) < _tour_cost(starts, ends, order, flip,
-                                                                                     np.asarray(pos, float)):
+    pts = np.empty((2 * len(paths), 2))
+    pts[0::2], pts[1::2] = starts, ends
+    knn = _knn(pts, NEIGHBOURS) if len(paths) > 1 else np.zeros((2, 0), np.int64)
+    pos = np.asarray(pos, float)
+    order, flip = nearest_neighbour(starts, ends, pos, knn)
+    given, gflip = np.arange(len(paths)), np.zeros(len(paths), bool)
+    if _tour_cost(starts, ends, given, gflip, pos) < _tour_cost(starts, ends, order, flip, pos):
         order, flip = given, gflip
-    order, flip = two_opt(starts, ends, order, flip, pos)
+    order, flip = two_opt(starts, ends, order, flip, pos, knn)
     return [paths[i][::-1] if f else paths[i] for i, f in zip(order, flip)]
 
 
