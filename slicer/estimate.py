@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 from .gcodeparse import Command, arc_geometry, flatten_arc, read_moves
 
-__all__ = ["MachineLimits", "Estimate", "estimate"]
+__all__ = ["Estimate", "MachineLimits", "estimate"]
 
 MINIMUM_PLANNER_SPEED = 0.05        # mm/s, Configuration_adv.h
 MIN_STEPS_PER_SEGMENT = 6           # Configuration_adv.h
@@ -183,9 +183,10 @@ class _Planner:
         cos = -(prev[0] * unit[0] + prev[1] * unit[1] + prev[2] * unit[2] + prev[3] * unit[3])
         if cos > 0.999999:                               # a full reversal
             return MINIMUM_PLANNER_SPEED ** 2
-        cos = max(cos, -0.999999)
+        if cos < -0.999999:                              # straight on: only the nominal speeds limit
+            return min(vn2, self.prev_vn2)
         jv = [u - p for u, p in zip(unit, prev)]
-        jn = math.sqrt(sum(c * c for c in jv))
+        jn = math.sqrt(sum(c * c for c in jv))         # 0 only straight on: nothing to limit
         ja = accel
         for c, amax in zip(jv, self.lim.max_acceleration):
             c = abs(c) / jn

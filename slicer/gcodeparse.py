@@ -33,8 +33,15 @@ import re
 from collections.abc import Iterable, Iterator
 from typing import NamedTuple
 
-__all__ = ["Move", "Command", "read_moves", "arc_geometry", "flatten_arc", "FEATURE_CLASSES",
-           "feature_class"]
+__all__ = [
+    "FEATURE_CLASSES",
+    "Command",
+    "Move",
+    "arc_geometry",
+    "feature_class",
+    "flatten_arc",
+    "read_moves",
+]
 
 INCH = 25.4
 START_FEEDRATE = 1500.0      # mm/min: Marlin's feedrate_mm_s before any F (motion.cpp, MMM_TO_MMS(1500))

@@ -1,0 +1,148 @@
+"""The G-code move reader: modes, offsets, arcs, markers and the odd spellings Marlin accepts."""
+
+import math
+
+import pytest
+
+from slicer.gcodeparse import (
+    Command,
+    Move,
+    arc_geometry,
+    feature_class,
+    flatten_arc,
+    read_moves,
+)
+
+
+def moves(text, **kw):
+    return [m for m in read_moves(text.strip().splitlines(), **kw) if isinstance(m, Move)]
+
+
+def ends(text):
+    return [(m.x, m.y, m.z, m.e) for m in moves(text)]
+
+
+def test_absolute_relative_and_extruder_modes():
+    g = """
+G90
+M83
+G1 X10 Y5 E1 F600
+G91
+G1 X5 E1
+M82
+G1 X5 E3
+G90
+G1 X0 Y0 E4
+"""
+    # G91 makes E relative too; M82 after it makes E absolute again (E3 = 1 more mm); G90 keeps it so.
+    assert ends(g) == [(10, 5, 0, 1), (15, 5, 0, 2), (20, 5, 0, 3), (0, 0, 0, 4)]
+    # M83 after G91, then G90: G90 makes E absolute again, as Marlin's G90 clears every relative bit.
+    assert ends("G91\nM83\nG1 X1 E1\nG90\nG1 X5 E5") == [(1, 0, 0, 1), (5, 0, 0, 5)]
+
+
+def test_g92_offsets_and_cumulative_e():
+    g = """
+G1 X10 E5 F600
+G92 X0 E0
+G1 X5 E1
+G92 E10
+G1 X6 E9
+G1 X7 E10.5
+"""
+    # Machine coordinates: X0 after G92 is machine 10. E counts the filament fed: 5, +1, -1, +1.5.
+    assert ends(g) == [(10, 0, 0, 5), (15, 0, 0, 6), (16, 0, 0, 5), (17, 0, 0, 6.5)]
+    # G28 puts the homed axes at 0 and drops their offset.
+    assert ends("G1 X10 F600\nG92 X0\nG1 X1\nG28 X\nG1 X1 Y1")[-2:] == [(0, 0, 0, 0), (1, 1, 0, 0)]
+    # G92 with no axis changes nothing.
+    assert ends("G1 X10 F600\nG92\nG1 X11") == [(10, 0, 0, 0), (11, 0, 0, 0)]
+
+
+def test_units_feedrate_and_spellings():
+    g = """
+G21
+G1 X1 F600
+F3000
+G20
+G1 X1 F10
+G21
+N12 G1 X2 Y2 *34
+g1 x3 y3 ; lower case, a comment
+G1 X4 (a comment) Y4
+G1X5Y5E1
+G01 X6
+G1 X
+T1
+M104 S200
+"""
+    ms = moves(g)
+    assert [(m.x, m.y) for m in ms] == [(1, 0), (25.4, 0), (2, 2), (3, 3), (4, 4), (5, 5), (6, 5)]
+    assert ms[0].f == 600 and ms[1].f == pytest.approx(254.0) and ms[2].f == pytest.approx(254.0)
+    assert [m.line for m in ms] == [2, 5, 7, 8, 9, 10, 11]
+    assert moves("F3000\nG1 X1")[0].f == 3000
+    assert moves("G1 X1")[0].f == 1500            # Marlin's feedrate before any F
+
+
+def test_markers_layers_features_widths():
+    prusa = """
+;LAYER_CHANGE
+;Z:0.2
+;TYPE:External perimeter
+;WIDTH:0.45
+G1 X1 E1 F600
+;LAYER_CHANGE
+;TYPE:Internal infill
+G1 X2 E2
+"""
+    a, b = moves(prusa)
+    assert (a.layer, a.feature, a.width) == (0, "External perimeter", 0.45)
+    assert (b.layer, b.feature) == (1, "Internal infill")
+    cura = ";LAYER:0\n;TYPE:WALL-OUTER\nG1 X1\n;LAYER:1\n;LAYER_CHANGE\n;TYPE:FILL\nG1 X2"
+    assert [(m.layer, m.feature) for m in moves(cura)] == [(0, "WALL-OUTER"), (1, "FILL")]
+    assert moves("G1 X1")[0].layer == -1
+
+
+def test_feature_classes():
+    assert feature_class("WALL-OUTER") == feature_class("External perimeter") == feature_class("Outer wall") \
+        == "outer wall"
+    assert feature_class("FILL") == feature_class("Internal infill") == feature_class("Sparse infill") == "infill"
+    assert feature_class("Top solid infill") == feature_class("SKIN") == feature_class("Bottom surface") == "top/bottom"
+    assert feature_class("foam") == feature_class("FOAM") == "foam"
+    assert feature_class("Skirt/Brim") == "skirt/brim" and feature_class("Support material") == "support"
+    assert feature_class("Custom") == feature_class("") == "other"
+
+
+def test_arcs():
+    g3, g2 = moves("G1 X10 F600\nG3 X0 Y10 I-10 J0 E1\nG2 X10 Y0 R10")[1:]
+    r, a0, sweep, length = arc_geometry(g3)
+    assert (r, a0, sweep, length) == pytest.approx((10, 0, math.pi / 2, 5 * math.pi))
+    assert g3.length == pytest.approx(5 * math.pi)
+    # R form, clockwise from (0, 10) to (10, 0): centre (0, 0), a quarter turn clockwise.
+    assert (g2.i, g2.j) == pytest.approx((0, -10))
+    assert arc_geometry(g2)[2] == pytest.approx(-math.pi / 2)
+    # A negative R takes the long way round.
+    big = moves("G1 X10 F600\nG3 X0 Y10 R-10")[1]
+    assert arc_geometry(big)[2] == pytest.approx(1.5 * math.pi)
+    assert (big.i, big.j) == pytest.approx((0, 10))
+    # Start = end is a full turn; Z moves along as a helix.
+    full = moves("G1 X10 F600\nG2 X10 Y0 Z2 I-10 J0")[1]
+    assert arc_geometry(full)[2] == pytest.approx(-2 * math.pi)
+    assert full.length == pytest.approx(math.hypot(20 * math.pi, 2))
+    pts = flatten_arc(g3, 8)
+    assert len(pts) == 8 and pts[-1] == (0, 10, 0, 1)
+    assert all(math.hypot(x, y) == pytest.approx(10) for x, y, _, _ in pts)
+    assert pts[3][3] == pytest.approx(0.5)
+
+
+def test_dwell_home_retract_and_commands():
+    ms = list(read_moves("G1 X5 F600\nG4 P250\nG4 S2 P100\nG10\nG11\nM204 P500 T800\nM220 S50\nG28".splitlines(),
+                         commands={"M204"}))
+    kinds = [m.kind if isinstance(m, Move) else m.code for m in ms]
+    assert kinds == ["G1", "G4", "G4", "G10", "G11", "M204", "G28"]
+    assert ms[1].dwell == 0.25 and ms[2].dwell == 2.0
+    assert all((m.x0, m.x) == (5, 5) for m in ms[1:5])
+    assert isinstance(ms[5], Command) and ms[5].params == {"P": 500.0, "T": 800.0}
+    assert (ms[6].x0, ms[6].x) == (5, 0)
+
+
+def test_zero_length_moves_are_dropped():
+    assert ends("G1 X0 Y0 F600\nG1 F1200\nG1 X1\nG1 X1") == [(1, 0, 0, 0)]
