@@ -15,8 +15,9 @@ The cut is exact in topology, with no matching of floating-point points:
   chain into closed loops by following edge ids; each edge's point is computed once;
 * loops are nested by containment: a loop inside an even number of others is an outline, one
   inside an odd number a hole of the loop that directly contains it. Polygons are oriented
-  (outlines counter-clockwise) and checked valid; shapely.make_valid repairs only what touching
-  or overlapping shells leave invalid.
+  (outlines counter-clockwise) and checked valid. Only shells that touch along a wall or overlap
+  (separate bodies in one file), or a self-intersecting mesh, leave them invalid: then the section
+  is the region of positive winding number of the (oriented) loops, which unites such bodies.
 
 Faces are sorted by their lowest and by their highest z once, so each height looks only at the faces
 that could cross it (the fewer of those starting below it and those ending at or above it).
@@ -54,7 +55,7 @@ def layer_heights(top: float, layer_height: float, first_layer_height: float) ->
     if round(top, 6) < round(first_layer_height, 6):
         raise UserError(f"the part is {top:g} mm tall, less than the first layer height {first_layer_height:g} mm "
                         "(lower the first layer height or scale the part up)")
-    count = int(math.floor((top - first_layer_height) / layer_height + 1e-6))
+    count = math.floor((top - first_layer_height) / layer_height + 1e-6)
     tops = np.round(first_layer_height + layer_height * np.arange(count + 1), 6)
     tops = tops[tops <= round(top, 6)]
     rest = round(top - tops[-1], 6)
@@ -157,12 +158,14 @@ def _walk(successor: np.ndarray) -> list[np.ndarray]:
 
 def _polygons(loops: list[np.ndarray]) -> shapely.MultiPolygon:
     """Nest closed loops by containment into a valid MultiPolygon of outlines with holes."""
-    rings = []
+    rings, signed = [], []
     for pts in loops:
         step = np.linalg.norm(pts - np.roll(pts, 1, axis=0), axis=1)
         pts = pts[step > _POINT_TOL]
-        if len(pts) >= 3 and abs(_area(pts)) > _AREA_TOL:
+        area = _area(pts) if len(pts) >= 3 else 0.0
+        if abs(area) > _AREA_TOL:
             rings.append(pts)
+            signed.append(area)
     if not rings:
         return shapely.MultiPolygon()
     polys = shapely.polygons(shapely.linearrings(np.vstack(rings),
@@ -183,9 +186,23 @@ def _polygons(loops: list[np.ndarray]) -> shapely.MultiPolygon:
     result = shapely.orient_polygons(shapely.MultiPolygon(parts))
     if result.is_valid:
         return result
-    fixed = shapely.make_valid(result)
-    return shapely.MultiPolygon([p for g in shapely.get_parts(fixed) if isinstance(g, shapely.Polygon | shapely.MultiPolygon)
-                                 for p in shapely.get_parts(g)])
+    return _nonzero(polys, np.sign(signed))
+
+
+def _nonzero(polys: np.ndarray, sign: np.ndarray) -> shapely.MultiPolygon:
+    """Where loops cross or touch along a wall: the faces of their arrangement of positive winding number.
+
+    Loops of an outward mesh run counter-clockwise around material, so this is the union of
+    overlapping shells, less their cavities.
+    """
+    lines = shapely.union_all(shapely.get_exterior_ring(polys))          # noded where loops cross
+    faces = shapely.get_parts(shapely.polygonize(shapely.get_parts(lines)))
+    probe = shapely.get_coordinates(shapely.point_on_surface(faces))
+    winding = np.zeros(len(faces), dtype=np.int64)
+    for s, poly in zip(sign.tolist(), polys):
+        winding += int(s) * shapely.contains_xy(poly, probe[:, 0], probe[:, 1])
+    region = shapely.union_all(faces[winding > 0])
+    return shapely.orient_polygons(shapely.MultiPolygon(list(shapely.get_parts(region))))
 
 
 def _area(pts: np.ndarray) -> float:

@@ -41,8 +41,7 @@ import shapely
 from .errors import UserError
 from .files import atomic_output
 
-_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
-assert _STL_RECORD.itemsize == 50
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])    # 50 bytes
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +120,7 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
             return _parse_binary_stl(data, n)
     if data.lstrip()[:5].lower() == b"solid" and b"\0" not in data:
         return _parse_ascii_stl(path, data)
-    if suffix == ".obj" or (suffix != ".stl" and re.search(rb"^[ \t]*v[ \t]", data[:65536], re.M)):
+    if suffix == ".obj" or (suffix != ".stl" and re.search(rb"^[ \t]*v[ \t]", data[:65536], re.MULTILINE)):
         return _parse_obj(path, data)
     if suffix == ".stl":
         if len(data) >= 84:
@@ -137,12 +136,12 @@ def _parse_binary_stl(data: bytes, n: int) -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
 
 
-_ASCII_VERTEX = re.compile(rb"\bvertex\s+(\S+)\s+(\S+)\s+(\S+)", re.I)
-_ASCII_FACET = re.compile(rb"\bfacet\s+normal\b", re.I)
+_ASCII_VERTEX = re.compile(rb"\bvertex\s+(\S+)\s+(\S+)\s+(\S+)", re.IGNORECASE)
+_ASCII_FACET = re.compile(rb"\bfacet\s+normal\b", re.IGNORECASE)
 
 
 def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    if not re.search(rb"\bendsolid\b", data, re.I):
+    if not re.search(rb"\bendsolid\b", data, re.IGNORECASE):
         raise UserError(f"{path}: truncated ASCII STL (no 'endsolid' line); export it again")
     found = _ASCII_VERTEX.findall(data)
     n = len(_ASCII_FACET.findall(data))
@@ -201,6 +200,7 @@ def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
     if len(f) == 0:
         raise UserError(f"{name}: the mesh has no faces (export it again)")
 
+    v, f, unused = _compact(v, f)
     v, f, merged = _merge_vertices(v, f)
     if merged:
         notes.append(f"merged {merged} duplicate vertices")
@@ -239,19 +239,23 @@ def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
     if turned:
         notes.append(f"re-oriented {turned} faces")
 
-    used, f = np.unique(f, return_inverse=True)
-    f = f.reshape(-1, 3)
-    if len(used) < len(v):
-        notes.append(f"removed {len(v) - len(used)} unused vertices")
-    return Mesh(v[used], f, name=mesh.name, repairs=mesh.repairs + tuple(notes))
+    v, f, orphans = _compact(v, f)
+    if unused + orphans:
+        notes.append(f"removed {unused + orphans} unused vertices")
+    return Mesh(v, f, name=mesh.name, repairs=mesh.repairs + tuple(notes))
+
+
+def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Drop vertices no face uses (keeping the others' order)."""
+    used, inverse = np.unique(f, return_inverse=True)
+    return v[used], inverse.reshape(-1, 3), len(v) - len(used)
 
 
 def _merge_vertices(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Merge vertices in the same grid cell (pitch 1e-6 of the diagonal); keeps first-seen order."""
-    used = v[np.unique(f)]
-    lo, hi = used.min(axis=0), used.max(axis=0)
+    lo, hi = v.min(axis=0), v.max(axis=0)
     pitch = max(float(np.linalg.norm(hi - lo)) * 1e-6, 1e-9)
-    cells = np.clip(np.floor((v - lo) / pitch + 0.5), 0, 2**21 - 1).astype(np.int64)
+    cells = np.floor((v - lo) / pitch + 0.5).astype(np.int64)       # < 2**21 on each axis
     key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
     _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     order = np.argsort(first)
@@ -349,9 +353,10 @@ def _orient(name: str, f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _boundary_loops(f: np.ndarray, nv: int) -> list[tuple[list[int], int]]:
-    """Open edges chained into hole loops: vertex lists running against the faces, each with a face on it.
+    """Open edges chained into simple hole loops: vertex lists running against the faces, each with a face on it.
 
-    In an oriented mesh every vertex has as many open edges in as out, so each walk closes.
+    In an oriented mesh every vertex has as many open edges in as out, so each walk closes; a walk
+    through a vertex twice (holes meeting at a corner) is split there into simple loops.
     """
     tail, head, key = _half_edges(f, nv)
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
@@ -365,11 +370,22 @@ def _boundary_loops(f: np.ndarray, nv: int) -> list[tuple[list[int], int]]:
         if h0 not in outgoing[start]:
             continue
         outgoing[start].remove(h0)
-        loop, h = [start], h0
-        while int(tail[h]) != start:
-            loop.append(int(tail[h]))
-            h = outgoing[loop[-1]].pop()
-        loops.append((loop, h0 // 3))
+        walk = [h0]
+        while int(tail[walk[-1]]) != start:
+            walk.append(outgoing[int(tail[walk[-1]])].pop())
+        verts = [int(head[h]) for h in walk] + [start]
+        stack: list[int] = []                 # walk positions; edge walk[s] leaves verts[s]
+        pos: dict[int, int] = {}              # vertex -> its place in the stack
+        for k, x in enumerate(verts):
+            if x in pos:
+                i = pos[x]
+                loops.append(([verts[s] for s in stack[i:]], walk[stack[i]] // 3))
+                for s in stack[i + 1:]:
+                    del pos[verts[s]]
+                stack[i:] = [k]
+            else:
+                pos[x] = len(stack)
+                stack.append(k)
     return loops
 
 
@@ -382,7 +398,8 @@ def _fill_loop(v: np.ndarray, loop: list[int]) -> list[tuple[int, int, int]]:
     normal = np.array([np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),     # Newell's normal:
                        np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),     # the loop runs
                        np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1]))])    # counter-clockwise about it
-    normal /= np.linalg.norm(normal) or 1.0
+    length = np.linalg.norm(normal)
+    normal = normal / length if length > 0 else np.array([0.0, 0.0, 1.0])     # a loop of no area: any plane
     u = np.cross(normal, np.eye(3)[np.argmin(np.abs(normal))])
     u /= np.linalg.norm(u)
     xy = (p - p[0]) @ np.stack([u, np.cross(normal, u)]).T
@@ -464,14 +481,21 @@ def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
     r = np.asarray(rotate, dtype=np.float64).ravel()
     if r.size != 3 or not np.all(np.isfinite(r)):
         raise UserError(f"{mesh.label()}: rotate {rotate} must be three finite angles in degrees (x, y, z)")
-    cx, cy, cz = np.cos(np.radians(r))
-    sx, sy, sz = np.sin(np.radians(r))
+    (cx, sx), (cy, sy), (cz, sz) = (_cos_sin(a) for a in r.tolist())
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ (rz @ ry @ rx).T
     mirrored = np.prod(np.broadcast_to(np.sign(s), (3,))) < 0
     return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs)
+
+
+def _cos_sin(degrees: float) -> tuple[float, float]:
+    """Exact for quarter turns, so faces turned flat stay exactly flat."""
+    quarter, rest = divmod(degrees, 90.0)
+    if rest == 0:
+        return ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[int(quarter) % 4]
+    return math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
 
 
 def place_on_bed(mesh: Mesh, bed_size: tuple[float, float, float], *,

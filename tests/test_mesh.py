@@ -1,0 +1,448 @@
+"""Tests of slicer.mesh: STL/OBJ files on disk, repair, placement, building, the demo part."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from slicer.errors import UserError
+from slicer.mesh import (
+    Mesh,
+    box_mesh,
+    demo_mesh,
+    extrude_polygon,
+    load_mesh,
+    place_on_bed,
+    repair,
+    transform,
+    write_stl,
+)
+
+# --------------------------------------------------------------------------
+# helpers
+
+
+def unindexed(mesh: Mesh) -> Mesh:
+    """Every triangle with its own three vertices, as an STL file holds them."""
+    return Mesh(mesh.vertices[mesh.faces].reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3))
+
+
+def fine_box(n: int, size: float = 10.0, height: float = 10.0) -> Mesh:
+    """A box whose walls are n quads along each side."""
+    return extrude_polygon(shapely.box(0, 0, size, size).segmentize(size / n), height)
+
+
+def edge_counts(mesh: Mesh) -> np.ndarray:
+    f = mesh.faces
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    _, counts = np.unique(np.minimum(a, b) * len(mesh.vertices) + np.maximum(a, b), return_counts=True)
+    return counts
+
+
+def assert_closed_outward(mesh: Mesh) -> None:
+    assert np.all(edge_counts(mesh) == 2)
+    f = mesh.faces
+    directed = f.ravel() * len(mesh.vertices) + f[:, [1, 2, 0]].ravel()
+    assert len(np.unique(directed)) == len(directed)        # neighbours run shared edges opposite ways
+    assert mesh.volume() > 0
+
+
+def user_error(match: str, fn, *args, **kw) -> str:
+    with pytest.raises(UserError, match=match) as info:
+        fn(*args, **kw)
+    message = str(info.value)
+    assert "\n" not in message
+    return message
+
+
+CUBE_OBJ = """# unit cube, quads, mixed index forms
+o cube
+v 0 0 0
+v 1 0 0
+v 1 1 0
+v 0 1 0
+v 0 0 1
+v 1 0 1
+v 1 1 1
+v 0 1 1
+vt 0 0
+vn 0 0 1
+f -8/1/1 -5/1/1 -6/1/1 -7/1/1
+f 5//1 6//1 7//1 8//1
+f 1/1 2/1 6/1 5/1
+f -6 -5 -1 -2
+f 1 5 8 4
+f 2 3 7 6
+"""
+
+TETRA_ASCII = """solid  tetra
+facet normal 0 0 -1
+ outer loop
+  vertex 0 0 0
+  vertex 0 1 0
+  vertex 1 0 0
+ endloop
+endfacet
+FACET NORMAL 0 -1 0
+ OUTER LOOP
+  VERTEX 0 0 0
+  VERTEX 1 0 0
+  VERTEX 0 0 1
+ ENDLOOP
+ENDFACET
+facet normal -1 0 0
+	outer loop
+	vertex 0.0 0.0 0.0   vertex 0e0 0 1.0
+	vertex 0 1 0
+	endloop
+endfacet
+facet normal 0.577 0.577 0.577
+ outer loop
+  vertex 1 0 0
+  vertex 0 1 0
+  vertex 0 0 1
+ endloop
+endfacet
+endsolid tetra
+"""
+
+# --------------------------------------------------------------------------
+# files
+
+
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("make", [lambda: box_mesh((3, 4, 5), (-1, 2, 0.5)),
+                                  lambda: extrude_polygon(shapely.Point(2, 1).buffer(4).difference(
+                                      shapely.box(1, 0, 3, 2)), 2.5, -1.0)])
+def test_stl_round_trip(tmp_path, binary, make):
+    mesh = make()
+    path = tmp_path / "part.stl"
+    write_stl(path, mesh, binary=binary)
+    loaded = load_mesh(path)
+    assert loaded.name == "part.stl"
+    assert loaded.repairs == (f"merged {3 * len(mesh.faces) - len(mesh.vertices)} duplicate vertices",)
+    assert len(loaded.faces) == len(mesh.faces) and len(loaded.vertices) == len(mesh.vertices)
+    tol = 1e-5 if binary else 1e-12                 # binary STL holds float32
+    assert loaded.volume() == pytest.approx(mesh.volume(), rel=tol)
+    np.testing.assert_allclose(loaded.bounds, mesh.bounds, atol=tol)
+    assert_closed_outward(loaded)
+    head = path.read_bytes()[:5]
+    assert (head == b"solid") != binary
+    assert [p.name for p in tmp_path.iterdir()] == ["part.stl"]     # no temporary file left
+
+
+def test_hand_written_ascii_stl(tmp_path):
+    path = tmp_path / "tetra.stl"
+    path.write_text(TETRA_ASCII)
+    mesh = load_mesh(path)
+    assert len(mesh.vertices) == 4 and len(mesh.faces) == 4
+    assert mesh.volume() == pytest.approx(1 / 6)
+    assert_closed_outward(mesh)
+
+
+def test_binary_stl_whose_header_starts_with_solid(tmp_path):
+    path = tmp_path / "solid.stl"
+    write_stl(path, box_mesh((2, 2, 2)))
+    data = bytearray(path.read_bytes())
+    data[:80] = b"solid exported by a CAD tool".ljust(80, b" ")
+    path.write_bytes(bytes(data))
+    assert load_mesh(path).volume() == pytest.approx(8)
+
+
+def test_obj_with_quads_and_negative_indices(tmp_path):
+    path = tmp_path / "cube.obj"
+    path.write_text(CUBE_OBJ)
+    mesh = load_mesh(path)
+    assert len(mesh.vertices) == 8 and len(mesh.faces) == 12
+    assert mesh.volume() == pytest.approx(1)
+    assert_closed_outward(mesh)
+    assert mesh.repairs == ()
+
+
+def test_format_detected_by_content(tmp_path):
+    obj = tmp_path / "cube.mesh"
+    obj.write_text(CUBE_OBJ.replace("# unit cube, quads, mixed index forms\n", ""))
+    assert load_mesh(obj).volume() == pytest.approx(1)
+    stl = tmp_path / "tetra.model"
+    stl.write_text(TETRA_ASCII)
+    assert load_mesh(stl).volume() == pytest.approx(1 / 6)
+
+
+def binary_stl_bytes(triangles: np.ndarray, count: int | None = None) -> bytes:
+    tri = np.asarray(triangles, dtype="<f4").reshape(-1, 9)
+    records = np.zeros((len(tri), 12), dtype="<f4")
+    records[:, 3:] = tri
+    body = b"".join(r.tobytes() + b"\0\0" for r in records)
+    return b"\0" * 80 + np.uint32(len(tri) if count is None else count).tobytes() + body
+
+
+@pytest.mark.parametrize("name, content, match", [
+    ("empty.stl", b"", "the file is empty"),
+    ("garbage.stl", bytes(range(256)) * 3, "truncated or corrupt binary STL"),
+    ("short.stl", b"\x01\x02\x03", "too short for an STL"),
+    ("cut.stl", None, "header announces 12 triangles"),
+    ("nan.stl", binary_stl_bytes([[0, 0, 0, 1, 0, 0, float("nan"), 1, 0]]), "1 vertices have NaN or infinite"),
+    ("inf.stl", binary_stl_bytes([[0, 0, 0, 1, 0, 0, 0, float("inf"), 0]]), "NaN or infinite"),
+    ("none.stl", binary_stl_bytes(np.zeros((0, 9))), "holds no triangles"),
+    ("cut-ascii.stl", TETRA_ASCII[:200].encode(), "truncated ASCII STL"),
+    ("three.stl", TETRA_ASCII.replace("  vertex 0 0 1\n", "", 1).encode(), "4 facets but 11 vertices"),
+    ("word.stl", TETRA_ASCII.replace("vertex 0 1 0", "vertex 0 one 0", 1).encode(), "not a number"),
+    ("points.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", "holds no triangles"),
+    ("bad.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "line 4: face 'f 1 2 4' needs at least 3 vertices"),
+    ("zero.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "line 4"),
+    ("word.obj", b"v 0 0 zero\n", "line 1: cannot read"),
+    ("notes.txt", b"just some notes\n", "unknown mesh format"),
+])
+def test_bad_files_are_refused(tmp_path, name, content, match):
+    path = tmp_path / name
+    if content is None:
+        write_stl(path, box_mesh())
+        content = path.read_bytes()[:-10]
+    path.write_bytes(content)
+    assert str(path) in user_error(match, load_mesh, path)
+
+
+def test_missing_file_and_folder(tmp_path):
+    assert "no such file" in user_error(str(tmp_path), load_mesh, tmp_path / "nope.stl")
+    user_error("is a folder", load_mesh, tmp_path)
+
+
+def test_write_into_missing_folder_leaves_nothing(tmp_path):
+    user_error("does not exist", write_stl, tmp_path / "no" / "part.stl", box_mesh())
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------
+# repair
+
+
+def test_unindexed_cube_merges_to_8_vertices():
+    mesh = repair(unindexed(box_mesh((2, 3, 4))))
+    assert len(mesh.vertices) == 8 and len(mesh.faces) == 12
+    assert mesh.repairs == ("merged 28 duplicate vertices",)
+    assert mesh.volume() == pytest.approx(24)
+
+
+def test_near_duplicates_merge_but_distinct_points_do_not():
+    soup = unindexed(box_mesh((10, 10, 10)))
+    jitter = np.random.default_rng(1).uniform(-1e-12, 1e-12, soup.vertices.shape)
+    mesh = repair(Mesh(soup.vertices + jitter, soup.faces))
+    assert len(mesh.vertices) == 8
+    small = repair(unindexed(box_mesh((1e-4, 1e-4, 1e-4))))       # tolerance follows the part's size
+    assert len(small.vertices) == 8 and small.volume() == pytest.approx(1e-12)
+
+
+def test_clean_mesh_is_unchanged():
+    mesh = extrude_polygon(shapely.Point(0, 0).buffer(5), 3.0)
+    fixed = repair(mesh)
+    assert fixed.repairs == ()
+    np.testing.assert_array_equal(fixed.vertices, mesh.vertices)
+    np.testing.assert_array_equal(fixed.faces, mesh.faces)
+
+
+def test_flipped_faces_are_reoriented():
+    box = box_mesh((2, 3, 4))
+    faces = box.faces.copy()
+    faces[::3] = faces[::3, ::-1]
+    mesh = repair(Mesh(box.vertices, faces))
+    assert mesh.repairs == ("re-oriented 4 faces",)
+    assert mesh.volume() == pytest.approx(24)
+    assert_closed_outward(mesh)
+    inside_out = repair(Mesh(box.vertices, box.faces[:, ::-1]))
+    assert inside_out.repairs == ("re-oriented 12 faces",)
+    assert inside_out.volume() == pytest.approx(24)
+
+
+def test_cavity_keeps_inward_faces():
+    outer = box_mesh((10, 10, 10))
+    inner = box_mesh((4, 4, 4), (3, 3, 3))
+    cavity_in = Mesh(np.vstack([outer.vertices, inner.vertices]),
+                     np.vstack([outer.faces, inner.faces[:, ::-1] + 8]))
+    assert repair(cavity_in).repairs == ()
+    assert repair(cavity_in).volume() == pytest.approx(1000 - 64)
+    cavity_out = Mesh(cavity_in.vertices, np.vstack([outer.faces, inner.faces + 8]))
+    fixed = repair(cavity_out)
+    assert fixed.repairs == ("re-oriented 12 faces",)
+    assert fixed.volume() == pytest.approx(1000 - 64)
+    two_parts = Mesh(np.vstack([outer.vertices, inner.vertices + 20]), np.vstack([outer.faces, inner.faces + 8]))
+    assert repair(two_parts).volume() == pytest.approx(1000 + 64)
+
+
+def test_missing_triangle_is_filled():
+    box = box_mesh((2, 3, 4))
+    mesh = repair(unindexed(Mesh(box.vertices, box.faces[1:])))
+    assert "filled 1 hole with 1 triangle" in mesh.repairs
+    assert len(mesh.faces) == 12
+    assert mesh.volume() == pytest.approx(24)
+    assert_closed_outward(mesh)
+
+
+def test_large_hole_is_refused_unless_allowed():
+    box = fine_box(40)
+    side = np.all(box.vertices[box.faces][:, :, 0] == 0, axis=1)
+    assert np.count_nonzero(side) == 80
+    open_box = Mesh(box.vertices, box.faces[~side], name="open.stl")
+    message = user_error("not closed", repair, open_box)
+    assert message.startswith("open.stl: ") and "82 open edges remain" in message
+    closed = repair(open_box, hole_edges=100)
+    assert closed.repairs == ("filled 1 hole with 80 triangles",)
+    assert closed.volume() == pytest.approx(1000)
+    assert_closed_outward(closed)
+
+
+def test_several_holes_and_a_concave_one():
+    star = shapely.Polygon([(math.cos(a) * r, math.sin(a) * r) for a, r in
+                            zip(np.linspace(0, 2 * math.pi, 16, endpoint=False), [5, 2] * 8)])
+    prism = extrude_polygon(star, 4.0)
+    top = np.all(prism.vertices[prism.faces][:, :, 2] == 4.0, axis=1)
+    assert np.count_nonzero(top) == 14
+    mesh = repair(Mesh(prism.vertices, prism.faces[~top]))
+    assert mesh.repairs == ("filled 1 hole with 14 triangles",)
+    assert mesh.volume() == pytest.approx(star.area * 4.0)
+    box = box_mesh()
+    two = repair(Mesh(box.vertices, box.faces[[0, 1, 2, 3, 4, 6, 7, 8, 9, 10]]))
+    assert two.repairs == ("filled 2 holes with 2 triangles",)
+    assert two.volume() == pytest.approx(1)
+
+
+def test_duplicate_and_back_to_back_faces():
+    box = box_mesh((2, 2, 2))
+    doubled = repair(Mesh(box.vertices, np.vstack([box.faces, box.faces[:3]])))
+    assert doubled.repairs == ("dropped 3 duplicate or back-to-back faces",)
+    assert len(doubled.faces) == 12
+    # two boxes stacked on a shared face: the face's two copies cancel and one solid remains
+    stack = repair(unindexed(Mesh(np.vstack([box.vertices, box.vertices + [0, 0, 2]]),
+                                  np.vstack([box.faces, box.faces + 8]))))
+    assert "dropped 4 duplicate or back-to-back faces" in stack.repairs
+    assert stack.volume() == pytest.approx(16)
+    assert_closed_outward(stack)
+
+
+def test_degenerate_faces_are_dropped():
+    box = box_mesh((2, 2, 2))
+    sliver = Mesh(np.vstack([box.vertices, box.vertices[0] + 1e-13]), np.vstack([box.faces, [[0, 8, 1]]]))
+    fixed = repair(sliver)
+    assert "dropped 1 degenerate faces" in fixed.repairs and "merged 1 duplicate vertices" in fixed.repairs
+    assert len(fixed.faces) == 12 and len(fixed.vertices) == 8
+
+
+def test_non_manifold_edge_is_refused():
+    a, b = box_mesh(), box_mesh(origin=(1, 1, 0))             # two cubes touching along one edge
+    both = unindexed(Mesh(np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + 8])))
+    both = Mesh(both.vertices, both.faces, name="touch.stl")
+    message = user_error("not manifold", repair, both)
+    assert message.startswith("touch.stl: ") and "1 edges are shared by 3 or more faces" in message
+
+
+def test_mobius_strip_cannot_be_oriented():
+    n = 12
+    t = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    verts = []
+    for s in (-1, 1):
+        w = 0.3 * s
+        verts.append(np.column_stack([(1 + w * np.cos(t / 2)) * np.cos(t), (1 + w * np.cos(t / 2)) * np.sin(t),
+                                      w * np.sin(t / 2)]))
+    v = np.vstack(verts)
+    faces = []
+    for i in range(n):
+        j = (i + 1) % n
+        a, b = i, i + n
+        c, d = (j, j + n) if j else (n, 0)                  # the half twist joins the ends swapped
+        faces += [[a, c, b], [b, c, d]]
+    user_error("cannot be oriented", repair, Mesh(v, faces))
+
+
+def test_empty_after_dropping_degenerate_faces():
+    user_error("no faces are left", repair, Mesh([[0, 0, 0], [1, 0, 0]], [[0, 1, 1]]))
+
+
+# --------------------------------------------------------------------------
+# transform and placement
+
+
+def test_transform_scale_rotate_mirror():
+    box = box_mesh((1, 2, 3))
+    assert transform(box, scale=2).volume() == pytest.approx(48)
+    assert transform(box, scale=(1, 1, 2)).volume() == pytest.approx(12)
+    mirrored = transform(box, scale=(-1, 1, 1))
+    assert mirrored.volume() == pytest.approx(6)
+    assert_closed_outward(mirrored)
+    np.testing.assert_allclose(transform(box, rotate=(0, 0, 90)).size, [2, 1, 3], atol=1e-12)
+    np.testing.assert_allclose(transform(box, rotate=(90, 0, 0)).size, [1, 3, 2], atol=1e-12)
+    # x first, then z: the box's y (2) goes to z, then x (1) goes to y
+    np.testing.assert_allclose(transform(box, rotate=(90, 0, 90)).size, [3, 1, 2], atol=1e-12)
+    user_error("scale", transform, box, scale=0)
+    user_error("scale", transform, box, scale=(1, 2))
+    user_error("rotate", transform, box, rotate=(1, 2))
+
+
+def test_place_on_bed_centres_and_drops():
+    mesh = place_on_bed(box_mesh((10, 20, 5), (-50, 7, -3)), (200, 180, 150))
+    lo, hi = mesh.bounds
+    np.testing.assert_allclose(lo, [95, 80, 0])
+    np.testing.assert_allclose(hi, [105, 100, 5])
+    at = place_on_bed(box_mesh((10, 20, 5), (3, 3, 3)), (200, 180, 150), center=(20, 30))
+    np.testing.assert_allclose(at.bounds[0], [15, 20, 0])
+
+
+def test_place_on_bed_refuses_too_big_parts():
+    big = Mesh(box_mesh((250, 20, 5)).vertices, box_mesh().faces, name="big.stl")
+    message = user_error("does not fit", place_on_bed, big, (200, 180, 150))
+    assert message.startswith("big.stl: ") and "250.0 x 20.0 x 5.0 mm" in message and "200 x 180 x 150 mm" in message
+    user_error("does not fit", place_on_bed, box_mesh((10, 10, 200)), (200, 180, 150))
+    user_error(r"centred at \(3, 50\)", place_on_bed, box_mesh((10, 10, 10)), (200, 180, 150), center=(3, 50))
+
+
+# --------------------------------------------------------------------------
+# building
+
+
+def test_extrude_polygon_with_holes_and_parts():
+    ring = shapely.Point(0, 0).buffer(10).difference(shapely.Point(0, 0).buffer(4))
+    parts = shapely.MultiPolygon([ring, shapely.box(20, -2, 30, 2).difference(shapely.box(22, -1, 24, 1))])
+    mesh = extrude_polygon(parts, 3.0, z0=1.0)
+    assert mesh.volume() == pytest.approx(parts.area * 3.0, rel=1e-12)
+    assert repair(mesh).repairs == ()
+    assert_closed_outward(mesh)
+    np.testing.assert_allclose(mesh.bounds[0][2], 1.0)
+    np.testing.assert_allclose(mesh.bounds[1][2], 4.0)
+
+
+def test_extrude_polygon_refuses_bad_input():
+    user_error("valid", extrude_polygon, shapely.Polygon([(0, 0), (1, 1), (1, 0), (0, 1)]), 1.0)
+    user_error("valid", extrude_polygon, shapely.Polygon(), 1.0)
+    user_error("valid", extrude_polygon, shapely.LineString([(0, 0), (1, 1)]), 1.0)
+    user_error("height", extrude_polygon, shapely.box(0, 0, 1, 1), 0.0)
+    user_error("size", box_mesh, (1, 0, 1))
+
+
+def test_demo_part():
+    mesh = demo_mesh()
+    assert mesh.name == "demo-part.stl"
+    np.testing.assert_allclose(mesh.bounds[0], [0, 0, 0])
+    np.testing.assert_allclose(mesh.bounds[1], [40, 30, 15])
+    assert len(mesh.faces) <= 4000
+    assert_closed_outward(mesh)
+    exact = (40 * 30 - (4 - math.pi) * 25 - math.pi * 36) * 15
+    assert mesh.volume() == pytest.approx(exact, rel=2e-3)
+
+
+def test_quarter_turns_are_exact():
+    box = box_mesh((1, 2, 3), (0.5, 0.25, 0.125))
+    x, y, z = box.vertices.T
+    np.testing.assert_array_equal(transform(box, rotate=(90, 0, 0)).vertices, np.column_stack([x, -z, y]))
+    np.testing.assert_array_equal(transform(box, rotate=(0, -270, 0)).vertices, np.column_stack([z, y, -x]))
+    np.testing.assert_array_equal(transform(box, rotate=(0, 0, 180)).vertices, np.column_stack([-x, -y, z]))
+    flat = transform(box, rotate=(90, -270, 180))
+    assert len(np.unique(flat.vertices[:, 2])) == 2
+
+
+def test_unused_vertices_are_removed():
+    box = box_mesh((2, 2, 2))
+    stray = Mesh(np.vstack([[[-100, -100, -100]], box.vertices, [[1e6, 0, 0]]]), box.faces + 1)
+    fixed = repair(stray)
+    assert fixed.repairs == ("removed 2 unused vertices",)
+    np.testing.assert_array_equal(fixed.vertices, box.vertices)
