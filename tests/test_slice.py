@@ -1,0 +1,191 @@
+"""The slicer end to end on real parts: containment, closed perimeters, flow, determinism, errors.
+
+Every check reads the written G-code back with ``slicer.gcodeparse`` and
+recomputes the layers' cross-sections from the mesh, independently of the
+planner.
+"""
+
+import math
+import os
+
+import numpy as np
+import pytest
+import shapely
+
+from slicer import layers, mesh, profiles
+from slicer.cli import main
+from slicer.foam import make_foam
+from slicer.gcodeparse import read_moves
+from slicer.shells import bead_area
+from slicer.slicejob import Slicer, SliceSettings
+
+PRINTER = profiles.load_printer("prusa-mk3s")
+PLA = profiles.load_material("pla")
+
+
+def _slice(m, tmp_path, foam=None, name="part.gcode", **kw):
+    placed = mesh.place_on_bed(m, PRINTER.bed_size)
+    out = tmp_path / name
+    rep = Slicer(placed, PRINTER, PLA, SliceSettings(**kw), foam, quiet=True).write(str(out))
+    return placed, out, rep
+
+
+def _runs(path):
+    """Per layer: list of (feature, polyline (N, 2), filament mm) for each continuous extrusion."""
+    out: dict[int, list] = {}
+    cur = None
+    with open(path) as fh:
+        for mv in read_moves(fh):
+            if not hasattr(mv, "x0"):
+                continue
+            moved = (mv.x, mv.y) != (mv.x0, mv.y0)
+            extruding = mv.kind in ("G1", "G2", "G3") and mv.e > mv.e0 + 1e-9 and moved
+            if extruding and mv.layer >= 0:
+                if cur is None or cur[0] != mv.feature or cur[3] != mv.layer:
+                    cur = [mv.feature, [(mv.x0, mv.y0)], 0.0, mv.layer]
+                    out.setdefault(mv.layer, []).append(cur)
+                cur[1].append((mv.x, mv.y))
+                cur[2] += mv.e - mv.e0
+            elif moved or mv.e < mv.e0:
+                cur = None
+    return {k: [(f, np.array(p), e) for f, p, e, _ in v] for k, v in out.items()}
+
+
+def _check_part(placed, path, rep, width=0.45):
+    runs = _runs(path)
+    assert len(runs) == rep.layers
+    for i, (z, h) in enumerate(rep.layer_heights):
+        sec = layers.cross_section(placed, z - h / 2)
+        allowed = sec.buffer(0.02)                       # 0.001 mm G-code rounding, and a margin
+        shapely.prepare(allowed)
+        length = fil = 0.0
+        for feat, pts, e in runs.get(i, []):
+            seg_len = float(np.hypot(*np.diff(pts, axis=0).T).sum())
+            length += seg_len
+            fil += e
+            if feat == "SKIRT":
+                continue
+            # The bead, not only its centre line, lies inside the cross-section (no extrusion across holes).
+            bead = shapely.LineString(pts).buffer(width / 2 * 0.98, quad_segs=2)
+            assert allowed.covers(bead), (i, feat, pts[:3])
+            if feat.startswith("WALL"):
+                assert np.allclose(pts[0], pts[-1], atol=2e-3), (i, feat)      # perimeters are closed
+        area = bead_area(width, h) / (math.pi * PRINTER.filament_diameter ** 2 / 4)
+        assert fil == pytest.approx(length * area, rel=0.01), i
+    return runs
+
+
+def test_30mm_cube_with_cone_foam(tmp_path):
+    foam = make_foam("cone", {"label": "0.1", "theta_star": "40"})
+    placed, out, rep = _slice(mesh.box_mesh((30, 30, 30)), tmp_path, foam)
+    runs = _check_part(placed, out, rep)
+    assert rep.layers == 150
+    feats = {f for r in runs.values() for f, _, _ in r}
+    assert {"WALL-OUTER", "WALL-INNER", "SKIN", "FILL", "SKIRT"} <= feats
+    # Bottom and top layers are solid, the middle is foam.
+    assert {f for f, _, _ in runs[1]} >= {"SKIN"} and "FILL" not in {f for f, _, _ in runs[1]}
+    assert "FILL" in {f for f, _, _ in runs[75]} and "SKIN" not in {f for f, _, _ in runs[75]}
+    assert "FILL" not in {f for f, _, _ in runs[148]}
+    text = out.read_text()
+    assert "; foamslicer: foam = cone" in text and "; foamslicer: mu = 0.6" in text
+    assert f"; foamslicer: estimated_time_s = {rep.estimated_s:.0f}" in text and rep.estimated_s > 600
+    assert text.count(";LAYER:") == 150
+
+
+def test_seed000_tensile_sheet_slices_with_knearest(tmp_path):
+    # Seed 000 Fig. 23: a 69.8 x 50 x 3 mm sheet.
+    foam = make_foam("knearest", {"cell": "3"})
+    placed, out, rep = _slice(mesh.box_mesh((69.8, 50, 3)), tmp_path, foam, top_layers=2, bottom_layers=2)
+    runs = _check_part(placed, out, rep)
+    assert rep.layers == 15 and any(f == "FILL" for f, _, _ in runs[7])
+
+
+def test_demo_part_hole_and_plain_infill(tmp_path):
+    placed, out, rep = _slice(mesh.demo_mesh(), tmp_path, None, infill_density=0.3)
+    runs = _check_part(placed, out, rep)
+    mid = len(runs) // 2
+    sec = layers.cross_section(placed, rep.layer_heights[mid][0] - 0.1)
+    assert any(len(p.interiors) for p in sec.geoms)          # the demo part has a hole ...
+    walls = [p for f, p, _ in runs[mid] if f.startswith("WALL")]
+    assert len(walls) >= 4                                   # ... with its own perimeters
+
+
+def test_same_input_gives_identical_gcode(tmp_path):
+    foam = make_foam("cone", {"label": "0.1"})
+    m = mesh.box_mesh((12, 10, 3))
+    _, a, _ = _slice(m, tmp_path, foam, name="a.gcode")
+    _, b, _ = _slice(m, tmp_path, make_foam("cone", {"label": "0.1"}), name="b.gcode")
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_fields_are_in_the_parts_own_coordinates(tmp_path):
+    # The same part placed at two bed positions gets the same foam, shifted.
+    from slicer.fields import parse_field_arg
+
+    m = mesh.box_mesh((10, 10, 2))
+    flds = dict([parse_field_arg("mu=linear from=0,0,0 to=10,0,0 values=0.4,0.8")])
+    outs = []
+    for centre in ((60, 60), (100, 80)):
+        placed = mesh.place_on_bed(m, PRINTER.bed_size, center=centre)
+        out = tmp_path / f"{centre[0]}.gcode"
+        Slicer(placed, PRINTER, PLA, SliceSettings(skirt_loops=0, bottom_layers=1, top_layers=1),
+               make_foam("cone", {"label": "0.1"}, flds), quiet=True).write(str(out))
+        fill = [p - np.array(centre) for f, p, _ in _runs(out)[5] if f == "FILL"]
+        outs.append(np.concatenate(fill))
+    a, b = outs
+    assert len(a) > 50 and len(a) == len(b)
+    gap = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]).min(axis=1)
+    assert gap.max() < 0.003                               # G-code rounds to 0.001 mm
+
+
+def test_relative_e_gives_the_same_flow(tmp_path):
+    import dataclasses
+
+    rel = dataclasses.replace(PRINTER, relative_e=True)
+    placed = mesh.place_on_bed(mesh.box_mesh((10, 10, 2)), PRINTER.bed_size)
+    out = tmp_path / "rel.gcode"
+    rep = Slicer(placed, rel, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    text = out.read_text()
+    assert "M83" in text and "G92 E0\n;" not in text.split(";LAYER:1")[1][:50]
+    _check_part(placed, out, rep)
+
+
+def test_cli_slices_the_demo_part(tmp_path, capsys):
+    out = tmp_path / "demo.gcode"
+    assert main(["slice", "-o", str(out), "--foam", "none", "--printer", "creality-ender3", "--material", "petg",
+                 "--layer-height", "0.3"]) == 0
+    text = out.read_text()
+    assert "; foamslicer: printer = Creality Ender-3" in text and "M104 S240" in text
+    assert "estimated" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["missing.stl"], "missing.stl"),
+    (["--layer-height", "5"], "--layer-height"),
+    (["--printer", "nope"], "printer profile 'nope' not found"),
+    (["--scale", "20"], "does not fit the bed"),
+    (["--foam", "bogus"], "unknown foam"),
+    (["--perimeters", "x"], "invalid int value"),
+])
+def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
+    out = tmp_path / "x.gcode"
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert main(["slice", *argv, "-o", str(out)]) == 2
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
+
+
+def test_open_mesh_is_refused(tmp_path, capsys):
+    # A finely tessellated box with one whole side missing: too big a hole to close.
+    sq = shapely.box(0, 0, 20, 20).segmentize(0.5)
+    m = mesh.extrude_polygon(sq, 10)
+    keep = ~np.isclose(m.vertices[m.faces][:, :, 2], 10).all(axis=1)
+    path = tmp_path / "open.stl"
+    mesh.write_stl(path, mesh.Mesh(m.vertices, m.faces[keep]))
+    assert main(["slice", str(path), "-o", str(tmp_path / "o.gcode")]) == 2
+    assert "open edges" in capsys.readouterr().err
