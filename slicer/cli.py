@@ -342,6 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_slice_command(sub)
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)
+    from .gcodeview import add_preview_command
+    add_preview_command(sub)
     from printer import cli as printer_cli
 
     printer_cli.add_commands(sub)

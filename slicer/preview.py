@@ -1,4 +1,5 @@
-"""Pictures of foam layers: cells colored by site, deposition paths drawn on top (PNG)."""
+"""Pictures of foam layers: cells colored by site, deposition paths drawn on top (PNG), and the drawing
+helpers the G-code preview (``gcodeview.py``) shares: mm to pixels, panel titles, atomic PNG output."""
 
 from __future__ import annotations
 
@@ -25,6 +26,27 @@ def ramp(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return (np.stack([r, g, b], axis=-1) * 220).astype(np.uint8)
 
 
+def to_pixels(coords, box, scale: float, origin: tuple[float, float] = (0.0, 0.0)) -> list[tuple[float, float]]:
+    """Pixel positions of (x, y) mm points in a picture of ``box`` (x0, y0, x1, y1) at ``scale`` px/mm
+    whose top-left corner is at ``origin``; y grows upwards in mm, downwards in pixels."""
+    x0, _, _, y1 = box
+    ox, oy = origin
+    return [(ox + (x - x0) * scale, oy + (y1 - y) * scale) for x, y in coords]
+
+
+def draw_title(draw, text: str, origin: tuple[int, int] = (0, 0)) -> None:
+    """``text`` in black on a white box at ``origin`` (the default bitmap font, 8 px a character)."""
+    x, y = origin
+    draw.rectangle([x, y, x + 8 * len(text) + 8, y + 16], fill=(255, 255, 255))
+    draw.text((x + 4, y + 2), text, fill=(0, 0, 0))
+
+
+def save_png(img, path) -> None:
+    """Write a Pillow image as PNG, atomically."""
+    with atomic_output(path, "wb") as fh:
+        img.save(fh, format="PNG")
+
+
 def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, max_px: int = 1200,
                  title: str | None = None, segment_colors: list[np.ndarray] | None = None) -> None:
     """Write a PNG of one layer: ``keys_grid`` (rows from y min) colored, ``paths`` in black.
@@ -47,7 +69,7 @@ def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, ma
     draw = ImageDraw.Draw(img)
 
     def px(c):
-        return [((x - x0) * scale, (y1 - y) * scale) for x, y in c]
+        return to_pixels(c, box, scale)
 
     if region is not None:
         for poly in getattr(region, "geoms", [region]):
@@ -62,7 +84,5 @@ def render_layer(path, keys_grid: np.ndarray | None, box, paths, region=None, ma
         for a, b, c in zip(q[:-1], q[1:], segment_colors[i]):
             draw.line([a, b], fill=tuple(int(v) for v in c), width=width)
     if title:
-        draw.rectangle([0, 0, 8 * len(title) + 8, 16], fill=(255, 255, 255))
-        draw.text((4, 2), title, fill=(0, 0, 0))
-    with atomic_output(path, "wb") as fh:
-        img.save(fh, format="PNG")
+        draw_title(draw, title)
+    save_png(img, path)

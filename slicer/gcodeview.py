@@ -1,0 +1,260 @@
+"""Pictures of G-code layers: ``foamslicer preview part.gcode`` draws chosen layers side by side.
+
+Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come from
+:func:`slicer.gcodeparse.read_moves`, layers from its ``;LAYER`` markers (or, in a file without any,
+a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
+``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
+(0.45 mm where the file does not say). Travel moves are thin grey lines on request. One panel per
+layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
+height, and a legend of every colour below.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+
+from .errors import UserError
+from .gcodeparse import Move, arc_geometry, feature_class, flatten_arc, read_moves
+from .preview import draw_title, save_png, to_pixels
+
+__all__ = [
+    "COLORS",
+    "TRAVEL_COLOR",
+    "Sheet",
+    "add_preview_command",
+    "parse_layers",
+    "read_layers",
+    "render",
+    "survey",
+]
+
+COLORS = {
+    "outer wall": (214, 39, 40),
+    "inner wall": (255, 158, 40),
+    "infill": (31, 119, 180),
+    "solid infill": (148, 103, 189),
+    "top/bottom": (227, 119, 194),
+    "skirt/brim": (23, 190, 207),
+    "support": (188, 189, 34),
+    "foam": (0, 200, 0),
+    "other": (90, 90, 90),
+}
+TRAVEL_COLOR = (175, 175, 175)
+DEFAULT_WIDTH = 0.45            # mm, where no ;WIDTH: says
+MAX_PANELS = 64
+_MOTION = frozenset(("G0", "G1", "G2", "G3"))
+_GAP, _TITLE, _LEGEND_ROW = 12, 20, 22
+
+
+@dataclass
+class LayerPaths:
+    """What one layer draws: polylines in mm with their colour kind (``"travel"`` or a feature kind)
+    and width, in file order."""
+    index: int
+    z: float | None
+    paths: list[tuple[str, float, list[tuple[float, float]]]] = field(default_factory=list)
+
+
+def _open(path: str):
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+    except FileNotFoundError:
+        raise UserError(f"G-code file not found: {path}; check the path") from None
+    except IsADirectoryError:
+        raise UserError(f"{path} is a directory, not a G-code file; name the .gcode file") from None
+    except PermissionError:
+        raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
+    if b"\0" in head:
+        raise UserError(f"{path} is a binary file, not G-code text; give a .gcode file "
+                        "(binary G-code, .bgcode, is not read)")
+    return open(path, encoding="utf-8", errors="replace")
+
+
+def _layered(moves, marked: bool):
+    """``(layer, move)`` for motion moves: by the file's markers, or, when it has none, a new layer
+    at each extrusion that starts at a new height."""
+    if marked:
+        for m in moves:
+            if m.layer >= 0:
+                yield m.layer, m
+        return
+    layer, z = -1, None
+    for m in moves:
+        if m.kind in _MOTION and m.e > m.e0 and m.z != z:
+            layer, z = layer + 1, m.z
+        if layer >= 0:
+            yield layer, m
+
+
+def survey(path: str) -> tuple[bool, list[float | None]]:
+    """``(marked, heights)``: whether the file marks its layers, and each layer's height (that of
+    its first extrusion, None for a layer without one). Raises UserError if ``path`` has no moves."""
+    marked: dict[int, float | None] = {}
+    by_z: list[float] = []
+    any_move = False
+    with _open(path) as fh:
+        for m in read_moves(fh):
+            any_move = True
+            extrudes = m.kind in _MOTION and m.e > m.e0
+            if m.layer >= 0 and marked.get(m.layer) is None:
+                marked[m.layer] = m.z if extrudes else None
+            if extrudes and (not by_z or by_z[-1] != m.z):
+                by_z.append(m.z)
+    if not any_move:
+        raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
+    if marked:
+        return True, [marked.get(i) for i in range(max(marked) + 1)]
+    return False, list(by_z)
+
+
+def parse_layers(text: str | None, count: int, path: str) -> list[int]:
+    """Layer indices from ``--layers``: ``10,50``, ranges ``10:20`` (inclusive), or None for the
+    first, middle and last layer."""
+    if count == 0:
+        raise UserError(f"{path}: no layers with extrusion to draw")
+    if text is None:
+        return sorted({0, count // 2, count - 1})
+    out: list[int] = []
+    for part in text.split(","):
+        try:
+            bounds = [int(v) for v in part.split(":")]
+        except ValueError:
+            raise UserError(f"--layers {text}: use layer indices and ranges, e.g. 10,50 or 10:20") from None
+        if len(bounds) > 2 or (len(bounds) == 2 and bounds[1] < bounds[0]):
+            raise UserError(f"--layers {text}: a range is FIRST:LAST with FIRST <= LAST, e.g. 10:20")
+        for i in bounds:
+            if not 0 <= i < count:
+                raise UserError(f"--layers {text}: layer {i} is out of range; {path} has {count} layers "
+                                f"(0..{count - 1})")
+        out.extend(range(bounds[0], bounds[-1] + 1))
+    out = list(dict.fromkeys(out))
+    if len(out) > MAX_PANELS:
+        raise UserError(f"--layers {text}: {len(out)} layers is too many for one picture (at most {MAX_PANELS})")
+    return out
+
+
+def _points(m: Move) -> list[tuple[float, float]]:
+    if m.kind in ("G2", "G3"):
+        sweep = abs(arc_geometry(m)[2])
+        return [(x, y) for x, y, _, _ in flatten_arc(m, math.ceil(sweep / math.radians(5)))]
+    return [(m.x, m.y)]
+
+
+def read_layers(path: str, wanted: list[int], marked: bool, heights: list[float | None],
+                travel: bool) -> list[LayerPaths]:
+    """The paths of the ``wanted`` layers, consecutive moves of one style joined into polylines."""
+    layers = {i: LayerPaths(i, heights[i]) for i in wanted}
+    with _open(path) as fh:
+        for index, m in _layered(read_moves(fh), marked):
+            lp = layers.get(index)
+            if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
+                continue
+            if m.e > m.e0:
+                style, width = feature_class(m.feature), m.width or DEFAULT_WIDTH
+            elif travel:
+                style, width = "travel", 0.0
+            else:
+                continue
+            last = lp.paths[-1] if lp.paths else None
+            if last and last[0] == style and last[1] == width and last[2][-1] == (m.x0, m.y0):
+                last[2].extend(_points(m))
+            else:
+                lp.paths.append((style, width, [(m.x0, m.y0), *_points(m)]))
+    return [layers[i] for i in wanted]
+
+
+@dataclass(frozen=True)
+class Sheet:
+    """Where things landed in the picture: the mm box every panel shows, px per mm, and each panel's
+    layer and top-left pixel (of its drawing, below its title)."""
+    box: tuple[float, float, float, float]
+    scale: float
+    panels: tuple[tuple[int, int, int], ...]
+    size: tuple[int, int]
+
+    def pixel(self, panel: int, x: float, y: float) -> tuple[int, int]:
+        _, left, top = self.panels[panel]
+        (px, py), = to_pixels([(x, y)], self.box, self.scale, (left, top))
+        return int(px), int(py)
+
+
+def _extent(layers: list[LayerPaths]) -> tuple[float, float, float, float]:
+    xs = [x for lp in layers for _, _, pts in lp.paths for x, _ in pts]
+    ys = [y for lp in layers for _, _, pts in lp.paths for _, y in pts]
+    if not xs:
+        return 0.0, 0.0, 10.0, 10.0
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    pad = 0.03 * max(x1 - x0, y1 - y0, 1.0)
+    return x0 - pad, y0 - pad, x1 + pad, y1 + pad
+
+
+def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = "") -> Sheet:
+    """Draw ``layers`` in a grid of panels with a legend and write the PNG to ``out``."""
+    from PIL import Image, ImageDraw
+
+    box = _extent(layers)
+    scale = panel_px / max(box[2] - box[0], box[3] - box[1])
+    pw, ph = round((box[2] - box[0]) * scale), round((box[3] - box[1]) * scale)
+    cols = math.ceil(math.sqrt(len(layers)))
+    rows = math.ceil(len(layers) / cols)
+    width = max(cols * (pw + _GAP) + _GAP, 360)
+    legend = list(COLORS.items())
+    if any(style == "travel" for lp in layers for style, _, _ in lp.paths):
+        legend.append(("travel", TRAVEL_COLOR))
+    per_row = max(1, (width - _GAP) // 130)
+    legend_rows = math.ceil(len(legend) / per_row)
+    height = rows * (ph + _TITLE + _GAP) + _GAP + legend_rows * _LEGEND_ROW + _GAP
+    img = Image.new("RGB", (width, height), (255, 255, 255))
+    draw = ImageDraw.Draw(img)
+    panels = []
+    for k, lp in enumerate(layers):
+        left = _GAP + (k % cols) * (pw + _GAP)
+        top = _GAP + (k // cols) * (ph + _TITLE + _GAP) + _TITLE
+        panels.append((lp.index, left, top))
+        draw.rectangle([left - 1, top - 1, left + pw, top + ph], fill=(246, 246, 246), outline=(200, 200, 200))
+        z = "?" if lp.z is None else f"{lp.z:g}"
+        draw_title(draw, f"layer {lp.index}  z={z} mm", (left - 1, top - _TITLE))
+        for style, w, pts in lp.paths:
+            if style != "travel":
+                draw.line(to_pixels(pts, box, scale, (left, top)), fill=COLORS[style],
+                          width=max(1, round(w * scale)), joint="curve")
+        for style, _, pts in lp.paths:                   # travel on top, thin
+            if style == "travel":
+                draw.line(to_pixels(pts, box, scale, (left, top)), fill=TRAVEL_COLOR, width=1)
+    y0 = height - _GAP - legend_rows * _LEGEND_ROW
+    for k, (label, color) in enumerate(legend):
+        x, y = _GAP + (k % per_row) * 130, y0 + (k // per_row) * _LEGEND_ROW
+        draw.rectangle([x, y + 3, x + 14, y + 15], fill=color)
+        draw.text((x + 20, y + 4), label, fill=(0, 0, 0))
+    save_png(img, out)
+    return Sheet(box, scale, tuple(panels), (width, height))
+
+
+def cmd_preview(args) -> int:
+    if args.panel < 50 or args.panel > 4000:
+        raise UserError(f"--panel {args.panel}: give a panel size from 50 to 4000 pixels")
+    marked, heights = survey(args.gcode)
+    wanted = parse_layers(args.layers, len(heights), args.gcode)
+    layers = read_layers(args.gcode, wanted, marked, heights, args.travel)
+    render(args.out, layers, args.panel)
+    if not args.quiet:
+        print(f"wrote {args.out}: layers {', '.join(map(str, wanted))} of {len(heights)}", file=sys.stderr)
+    return 0
+
+
+def add_preview_command(sub) -> None:
+    """``foamslicer preview FILE.gcode [--layers ...] [--travel] [--out ...]`` on the CLI's subparsers."""
+    sp = sub.add_parser("preview", help="a PNG of chosen layers of a G-code file, coloured by feature",
+                        description="Draw layers of a G-code file (any slicer's) side by side, extrusions "
+                                    "coloured by feature type.")
+    sp.add_argument("gcode", help="the G-code file")
+    sp.add_argument("--layers", help="layer indices and ranges, e.g. 10,50 or 10:20 (default: the first, "
+                                     "middle and last layer)")
+    sp.add_argument("--travel", action="store_true", help="draw travel moves as thin grey lines")
+    sp.add_argument("--panel", type=int, default=500, help="size of a layer's panel, pixels (default 500)")
+    sp.add_argument("--out", "-o", default="preview.png", help="output PNG (default preview.png)")
+    sp.add_argument("--quiet", "-q", action="store_true", help="no summary line")
+    sp.set_defaults(func=cmd_preview)
