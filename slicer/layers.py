@@ -125,9 +125,8 @@ class _Cutter:
             raise ValueError("cross_section: the mesh is not closed and consistently oriented (load or repair() it)")
         successor = np.empty(len(nodes), dtype=np.int64)
         successor[start] = np.arange(len(faces))
-        points = self._points(nodes, z)
-        loops = _walk(successor[end])
-        return _polygons([points[end[loop]] for loop in loops])
+        order, loop = _walk(successor[end])
+        return _polygons(self._points(nodes, z)[end[order]], loop)
 
     def _points(self, edges: np.ndarray, z: float) -> np.ndarray:
         """Where the plane cuts each edge, interpolated from its lower end (the same for both faces)."""
@@ -138,40 +137,43 @@ class _Cutter:
         return self.xy[low] + t[:, None] * (self.xy[high] - self.xy[low])
 
 
-def _walk(successor: np.ndarray) -> list[np.ndarray]:
-    """The cycles of a permutation, each as the list of its elements in order."""
+def _walk(successor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cycles of a permutation: its elements cycle after cycle, and each one's cycle number."""
     nxt = successor.tolist()
     seen = [False] * len(nxt)
-    loops = []
+    order: list[int] = []
+    loop: list[int] = []
+    count = 0
     for s in range(len(nxt)):
         if seen[s]:
             continue
-        loop = []
         i = s
         while not seen[i]:
             seen[i] = True
-            loop.append(i)
+            order.append(i)
             i = nxt[i]
-        loops.append(np.array(loop))
-    return loops
+        loop.extend([count] * (len(order) - len(loop)))
+        count += 1
+    return np.array(order), np.array(loop)
 
 
-def _polygons(loops: list[np.ndarray]) -> shapely.MultiPolygon:
-    """Nest closed loops by containment into a valid MultiPolygon of outlines with holes."""
-    rings, signed = [], []
-    for pts in loops:
-        step = np.linalg.norm(pts - np.roll(pts, 1, axis=0), axis=1)
-        pts = pts[step > _POINT_TOL]
-        area = _area(pts) if len(pts) >= 3 else 0.0
-        if abs(area) > _AREA_TOL:
-            rings.append(pts)
-            signed.append(area)
-    if not rings:
+def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
+    """Nest closed loops (points, loop number per point, loops contiguous) into a valid MultiPolygon."""
+    keep = np.linalg.norm(pts - pts[_previous(loop)], axis=1) > _POINT_TOL
+    pts, loop = pts[keep], loop[keep]
+    x, y = pts[:, 0], pts[:, 1]
+    prev = _previous(loop)
+    signed = 0.5 * np.bincount(loop, weights=x[prev] * y - x * y[prev])
+    good = (np.bincount(loop, minlength=len(signed)) >= 3) & (np.abs(signed) > _AREA_TOL)
+    if not good.any():
         return shapely.MultiPolygon()
-    polys = shapely.polygons(shapely.linearrings(np.vstack(rings),
-                                                 indices=np.repeat(np.arange(len(rings)), [len(r) for r in rings])))
+    chosen = good[loop]
+    pts, signed = pts[chosen], signed[good]
+    loop = np.cumsum(good)[loop[chosen]] - 1
+    rings = shapely.linearrings(pts, indices=loop)
+    polys = shapely.polygons(rings)
     depth = np.zeros(len(rings), dtype=np.int64)
-    parent = np.full(len(rings), -1, dtype=np.int64)
+    parent = np.arange(len(rings))
     if len(rings) > 1:
         inner, outer = shapely.STRtree(polys).query(polys, predicate="within")
         keep = inner != outer
@@ -179,14 +181,24 @@ def _polygons(loops: list[np.ndarray]) -> shapely.MultiPolygon:
         np.add.at(depth, inner, 1)
         direct = depth[outer] == depth[inner] - 1
         parent[inner[direct]] = outer[direct]
-    holes: dict[int, list[np.ndarray]] = {}
-    for i in np.flatnonzero(depth % 2 == 1).tolist():
-        holes.setdefault(int(parent[i]), []).append(rings[i])
-    parts = [shapely.Polygon(rings[i], holes.get(i, [])) for i in np.flatnonzero(depth % 2 == 0).tolist()]
-    result = shapely.orient_polygons(shapely.MultiPolygon(parts))
+    hole = depth % 2 == 1
+    shell = np.where(hole, parent, np.arange(len(rings)))     # the outline each ring belongs to
+    order = np.lexsort((hole, shell))                         # each outline, then its holes
+    parts = shapely.polygons(rings[order], indices=np.unique(shell[order], return_inverse=True)[1])
+    result = shapely.orient_polygons(shapely.MultiPolygon(list(parts)))
     if result.is_valid:
         return result
     return _nonzero(polys, np.sign(signed))
+
+
+def _previous(loop: np.ndarray) -> np.ndarray:
+    """Index of each point's predecessor in its loop (loops contiguous, closed)."""
+    prev = np.arange(len(loop)) - 1
+    if len(loop):
+        first = np.flatnonzero(np.r_[True, loop[1:] != loop[:-1]])
+        last = np.r_[first[1:], len(loop)] - 1
+        prev[first] = last
+    return prev
 
 
 def _nonzero(polys: np.ndarray, sign: np.ndarray) -> shapely.MultiPolygon:
@@ -203,8 +215,3 @@ def _nonzero(polys: np.ndarray, sign: np.ndarray) -> shapely.MultiPolygon:
         winding += int(s) * shapely.contains_xy(poly, probe[:, 0], probe[:, 1])
     region = shapely.union_all(faces[winding > 0])
     return shapely.orient_polygons(shapely.MultiPolygon(list(shapely.get_parts(region))))
-
-
-def _area(pts: np.ndarray) -> float:
-    x, y = pts[:, 0], pts[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -29,6 +29,7 @@ Repair (:func:`repair`), all vectorized except the orientation walk and the hole
 from __future__ import annotations
 
 import importlib.resources
+import itertools
 import math
 import os
 import re
@@ -155,33 +156,67 @@ def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
 
 
+_OBJ_V = re.compile(rb"^[ \t]*v[ \t]+([^\r\n]*)", re.MULTILINE)
+_OBJ_F = re.compile(rb"^[ \t]*f[ \t]+([^\r\n]*)", re.MULTILINE)
+
+
 def _parse_obj(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    vertices: list[list[float]] = []
-    faces: list[tuple[int, int, int]] = []
-    for number, raw in enumerate(data.decode("utf-8", errors="replace").splitlines(), start=1):
-        parts = raw.split()
-        if not parts:
-            continue
-        try:
-            if parts[0] == "v":
-                vertices.append([float(t) for t in parts[1:4]])
-                if len(vertices[-1]) != 3:
-                    raise ValueError
-            elif parts[0] == "f":
-                ids = []
-                for token in parts[1:]:
-                    i = int(token.split("/", 1)[0])      # "7", "7/1", "7//3", "7/1/3"; 0 is out of range
-                    ids.append(i - 1 if i > 0 else len(vertices) + i)
-                if len(ids) < 3 or min(ids) < 0 or max(ids) >= len(vertices):
-                    raise IndexError
-                faces.extend((ids[0], ids[k], ids[k + 1]) for k in range(1, len(ids) - 1))
-        except ValueError:
-            raise UserError(f"{path}, line {number}: cannot read '{raw.strip()[:60]}' "
-                            "(OBJ 'v' needs 3 numbers, 'f' vertex numbers)") from None
-        except IndexError:
-            raise UserError(f"{path}, line {number}: face '{raw.strip()[:60]}' needs at least 3 vertices "
-                            f"among the {len(vertices)} defined before it") from None
-    return np.array(vertices, dtype=np.float64).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3)
+    """OBJ 'v' and 'f' lines (other lines ignored); polygons fanned into triangles.
+
+    Face corners may read "7", "7/1", "7//3" or "7/1/3"; negative numbers count back from the
+    last vertex defined before the face. Parsed in bulk; lines are located again only for a message.
+    """
+    v_text = _OBJ_V.findall(data)
+    rows = [t.split()[:3] for t in v_text]
+    if any(len(r) < 3 for r in rows):
+        k = next(i for i, r in enumerate(rows) if len(r) < 3)
+        raise UserError(f"{path}, {_nth(data, _OBJ_V, k)}: cannot read it (an OBJ 'v' line needs 3 numbers)")
+    try:
+        vertices = np.array([x for r in rows for x in r], dtype=np.bytes_).astype(np.float64).reshape(-1, 3)
+    except ValueError:
+        k = next(i for i, r in enumerate(rows) if not _all_numbers(r))
+        raise UserError(f"{path}, {_nth(data, _OBJ_V, k)}: cannot read it (an OBJ 'v' line needs 3 numbers)") from None
+    f_text = _OBJ_F.findall(data)
+    if not f_text:
+        return vertices, np.zeros((0, 3), dtype=np.int64)
+    corners = re.sub(rb"/\S*", b"", b"\n".join(f_text)).split(b"\n")
+    sizes = np.array([len(c.split()) for c in corners], dtype=np.int64)
+    try:
+        ids = np.array(b" ".join(corners).split(), dtype=np.bytes_).astype(np.int64)
+    except ValueError:
+        k = next(i for i, c in enumerate(corners) if not all(t.lstrip(b"+-").isdigit() for t in c.split()))
+        raise UserError(f"{path}, {_nth(data, _OBJ_F, k)}: cannot read it (an OBJ 'f' line needs vertex numbers)") \
+            from None
+    line = np.repeat(np.arange(len(corners)), sizes)
+    if np.any(ids < 0):
+        before = np.searchsorted([m.start() for m in _OBJ_V.finditer(data)], [m.start() for m in _OBJ_F.finditer(data)])
+        ids = np.where(ids < 0, before[line] + ids, ids - 1)
+    else:
+        ids = ids - 1
+    wrong = sizes < 3
+    np.logical_or.at(wrong, line, (ids < 0) | (ids >= len(vertices)))
+    if wrong.any():
+        raise UserError(f"{path}, {_nth(data, _OBJ_F, int(np.argmax(wrong)))}: a face needs at least 3 vertices "
+                        f"among the {len(vertices)} the file defines")
+    count = sizes - 2                                       # a polygon of k corners: k - 2 triangles
+    first = np.repeat(np.cumsum(sizes) - sizes, count)
+    step = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count) + 1
+    return vertices, ids[np.stack([first, first + step, first + step + 1], axis=1)]
+
+
+def _all_numbers(tokens: list[bytes]) -> bool:
+    try:
+        [float(t) for t in tokens]
+    except ValueError:
+        return False
+    return True
+
+
+def _nth(data: bytes, pattern: re.Pattern, k: int) -> str:
+    """'line N: 'text'' of the k-th line that ``pattern`` matches, for messages."""
+    match = next(itertools.islice(pattern.finditer(data), k, None))
+    number = data.count(b"\n", 0, match.start()) + 1
+    return f"line {number}: '{match.group(0).strip().decode('utf-8', 'replace')[:60]}'"
 
 
 # --------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 
@@ -60,8 +61,8 @@ def test_box_section_outside(z):
 
 def test_section_exactly_at_vertices_of_a_tessellated_wall():
     # walls of many vertices, sliced through the vertices of a middle row
-    ring = extrude_polygon(shapely.box(0, 0, 10, 10).segmentize(1.0), 2.0)
-    stacked = stl_soup_repaired(combine(ring, Mesh(ring.vertices + [0, 0, 2], ring.faces)))
+    block = extrude_polygon(shapely.box(0, 0, 10, 10).segmentize(1.0), 2.0)
+    stacked = stl_soup_repaired(combine(block, Mesh(block.vertices + [0, 0, 2], block.faces)))
     assert stacked.volume() == pytest.approx(400)
     for z in (2.0, 1.0, 3.0, 4.0):
         assert_section(cross_section(stacked, z), 100, parts=1, holes=0)
@@ -151,10 +152,14 @@ def test_corner_up_cube_areas():
 def test_cross_sections_stream_in_order():
     mesh = demo_mesh()
     zs = [0.1, 5.0, 20.0, 2.0]
-    stream = cross_sections(mesh, iter(zs))
-    assert isinstance(stream, Iterator)
-    for z, section in zip(zs, stream):
+    for z, section in zip(zs, cross_sections(mesh, zs)):
         assert section.equals(cross_section(mesh, z)) or (section.is_empty and cross_section(mesh, z).is_empty)
+    asked = []
+    endless = (asked.append(k) or 0.1 * k for k in itertools.count(1))
+    stream = cross_sections(mesh, endless)
+    assert isinstance(stream, Iterator) and asked == []
+    assert [round(next(stream).area) for _ in range(3)] == [round(mesh.volume() / 15)] * 3
+    assert asked == [1, 2, 3]                           # one height taken per section asked for
 
 
 def test_loaded_stl_slices_like_its_source(tmp_path):

@@ -66,7 +66,7 @@ v 1 1 0
 v 0 1 0
 v 0 0 1
 v 1 0 1
-v 1 1 1
+v 1 1 1 0.5 0.5 0.5
 v 0 1 1
 vt 0 0
 vn 0 0 1
@@ -191,9 +191,12 @@ def binary_stl_bytes(triangles: np.ndarray, count: int | None = None) -> bytes:
     ("three.stl", TETRA_ASCII.replace("  vertex 0 0 1\n", "", 1).encode(), "4 facets but 11 vertices"),
     ("word.stl", TETRA_ASCII.replace("vertex 0 1 0", "vertex 0 one 0", 1).encode(), "not a number"),
     ("points.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", "holds no triangles"),
-    ("bad.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "line 4: face 'f 1 2 4' needs at least 3 vertices"),
+    ("bad.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "line 4: 'f 1 2 4': a face needs at least 3 vertices among the 3"),
     ("zero.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "line 4"),
-    ("word.obj", b"v 0 0 zero\n", "line 1: cannot read"),
+    ("word.obj", b"v 0 0 zero\n", "line 1: 'v 0 0 zero': cannot read it"),
+    ("short.obj", b"v 0 0 0\nv 0 1\n", "line 2: 'v 0 1': cannot read it"),
+    ("two.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2\n", "line 4: 'f 1 2': a face needs at least 3"),
+    ("letters.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n\nf 1 a 2\n", "line 5: 'f 1 a 2': cannot read it"),
     ("notes.txt", b"just some notes\n", "unknown mesh format"),
 ])
 def test_bad_files_are_refused(tmp_path, name, content, match):
