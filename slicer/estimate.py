@@ -103,7 +103,7 @@ class _Planner:
         self.total = 0.0
         self.per_layer: list[float] = []
         self.per_feature: dict[str, float] = {}
-        self.pos = [0.0, 0.0, 0.0, 0.0]          # where the planner thinks the axes are (E scaled by flow)
+        self.pos = (0.0, 0.0, 0.0, 0.0)          # where the planner thinks the axes are (E scaled by flow)
         self._reset()
 
     def _reset(self):
@@ -131,67 +131,74 @@ class _Planner:
         lim = self.lim
         px, py, pz, pe = self.pos
         dx, dy, dz, de = x - px, y - py, z - pz, e - pe
-        sx, sy, sz, se = lim.steps_per_mm
         ax, ay, az, ae = abs(dx), abs(dy), abs(dz), abs(de)
+        sx, sy, sz, se = lim.steps_per_mm
         if (ax * sx < MIN_STEPS_PER_SEGMENT and ay * sy < MIN_STEPS_PER_SEGMENT
                 and az * sz < MIN_STEPS_PER_SEGMENT and ae * se < MIN_STEPS_PER_SEGMENT):
             return                                   # too short: Marlin keeps the old position
-        self.pos = [x, y, z, e]
+        self.pos = (x, y, z, e)
         e_only = dx == 0.0 and dy == 0.0 and dz == 0.0
         length = ae if e_only else math.sqrt(dx * dx + dy * dy + dz * dz)
-        fr = max(fr, lim.minimum_feedrate if de else lim.min_travel_feedrate)
-        inv_secs = fr / length
-        queued = min(self.count, self.window)
+        floor = lim.minimum_feedrate if de else lim.min_travel_feedrate
+        inv_secs = (fr if fr > floor else floor) / length
+        queued = self.count if self.count < self.window else self.window
         if 2 <= queued <= lim.block_buffer_size // 2 - 1:          # SLOWDOWN
             seg = 1.0 / inv_secs
             if seg < lim.min_segment_time:
                 inv_secs = 1.0 / (seg + 2.0 * (lim.min_segment_time - seg) / queued)
+        # The fastest axis relative to its limit sets the speed.
         fx, fy, fz, fe = lim.max_feedrate
-        factor = 1.0
-        for d, fmax in ((ax, fx), (ay, fy), (az, fz), (ae, fe)):
-            if d * inv_secs > fmax:
-                factor = min(factor, fmax / (d * inv_secs))
-        inv_secs *= factor
+        over = max(ax / fx, ay / fy, az / fz, ae / fe) * inv_secs
+        if over > 1.0:
+            inv_secs /= over
         vn2 = (length * inv_secs) ** 2
         if e_only:
             accel = lim.retract_acceleration
         else:
             accel = lim.acceleration if de else lim.travel_acceleration
-            for d, amax in zip((ax, ay, az, ae), lim.max_acceleration):
-                if d and accel * d > amax * length:
-                    accel = amax * length / d
-        speed = (dx * inv_secs, dy * inv_secs, dz * inv_secs, de * inv_secs)
+            mx, my, mz, me = lim.max_acceleration
+            over = max(ax / mx, ay / my, az / mz, ae / me) * accel / length
+            if over > 1.0:
+                accel /= over
         if lim.junction_deviation is not None:
             max_entry2 = self._junction_deviation(dx, dy, dz, de, length, accel, vn2, queued)
         else:
-            max_entry2 = self._classic_jerk(speed, vn2, queued)
+            max_entry2 = self._classic_jerk((dx * inv_secs, dy * inv_secs, dz * inv_secs, de * inv_secs),
+                                            vn2, queued)
         self.prev_vn2 = vn2
-        self._push(length, accel, vn2, max_entry2, layer, feature)
+        # Into the buffer; the oldest block runs first when it is full.
+        if len(self.blocks) >= self.window:
+            self._run_head()
+        s, idx = self.s, self.count
+        self.blocks.append((length, accel, vn2, max_entry2, s, idx, layer, feature))
+        key = max_entry2 + s
+        q = self.minq
+        while q and q[-1][0] >= key:
+            q.pop()
+        q.append((key, idx))
+        self.s = s + 2.0 * accel * length
+        self.count = idx + 1
 
     def _junction_deviation(self, dx, dy, dz, de, length, accel, vn2, queued) -> float:
         """Marlin's junction deviation: v² = a δ sin(θ/2) / (1 − sin(θ/2)) for the angle θ between the
         reversed last direction and the new one, a the acceleration along the junction vector; for a
         segment under 1 mm turning less than 45°, also v² ≤ a L / turn (the arc it approximates)."""
-        if de:
-            n = math.sqrt(dx * dx + dy * dy + dz * dz + de * de)
-            unit = (dx / n, dy / n, dz / n, de / n)
-        else:
-            unit = (dx / length, dy / length, dz / length, 0.0)
-        prev, self.prev_unit = self.prev_unit, unit
+        n = math.sqrt(dx * dx + dy * dy + dz * dz + de * de) if de else length
+        ux, uy, uz, ue = dx / n, dy / n, dz / n, de / n
+        prev, self.prev_unit = self.prev_unit, (ux, uy, uz, ue)
         if not queued or prev is None or self.prev_vn2 < 1e-12:
             return 0.0
-        cos = -(prev[0] * unit[0] + prev[1] * unit[1] + prev[2] * unit[2] + prev[3] * unit[3])
+        qx, qy, qz, qe = prev
+        cos = -(qx * ux + qy * uy + qz * uz + qe * ue)
         if cos > 0.999999:                               # a full reversal
             return MINIMUM_PLANNER_SPEED ** 2
         if cos < -0.999999:                              # straight on: only the nominal speeds limit
             return min(vn2, self.prev_vn2)
-        jv = [u - p for u, p in zip(unit, prev)]
-        jn = math.sqrt(sum(c * c for c in jv))         # 0 only straight on: nothing to limit
-        ja = accel
-        for c, amax in zip(jv, self.lim.max_acceleration):
-            c = abs(c) / jn
-            if c and ja * c > amax:
-                ja = amax / c
+        jx, jy, jz, je = abs(ux - qx), abs(uy - qy), abs(uz - qz), abs(ue - qe)
+        jn = math.sqrt(jx * jx + jy * jy + jz * jz + je * je)
+        mx, my, mz, me = self.lim.max_acceleration
+        over = max(jx / mx, jy / my, jz / mz, je / me) * accel / jn
+        ja = accel / over if over > 1.0 else accel
         sin_half = math.sqrt(0.5 * (1.0 - cos))
         v2 = ja * self.lim.junction_deviation * sin_half / (1.0 - sin_half)
         if length < 1.0 and cos < -0.7071067812:          # JD_HANDLE_SMALL_SEGMENTS
@@ -204,10 +211,8 @@ class _Planner:
         both exceed it; from rest, the safe speed."""
         jerk = self.lim.jerk
         vn = math.sqrt(vn2)
-        safe = vn
-        for v, j in zip(speed, jerk):
-            if abs(v) > j:
-                safe = min(safe, vn * j / abs(v))
+        over = max(abs(v) / j for v, j in zip(speed, jerk))
+        safe = vn / over if over > 1.0 else vn
         prev, self.prev_speed = self.prev_speed, speed
         prev_safe, self.prev_safe = self.prev_safe, safe
         if not queued or prev is None or self.prev_vn2 < 1e-12:
@@ -238,19 +243,6 @@ class _Planner:
         return vmax * vmax
 
     # ------------------------------------------------------------ look-ahead
-    def _push(self, length, accel, vn2, max_entry2, layer, feature) -> None:
-        if len(self.blocks) >= self.window:
-            self._run_head()
-        s, idx = self.s, self.count
-        self.blocks.append((length, accel, vn2, max_entry2, s, idx, layer, feature))
-        key = max_entry2 + s
-        q = self.minq
-        while q and q[-1][0] >= key:
-            q.pop()
-        q.append((key, idx))
-        self.s = s + 2.0 * accel * length
-        self.count += 1
-
     def _run_head(self) -> None:
         """Run the oldest block with the plan of the blocks now behind it: its exit is the least of
         what it can reach accelerating and what the blocks behind can brake from (reverse pass)."""
@@ -258,10 +250,10 @@ class _Planner:
         q = self.minq
         while q and q[0][1] <= idx:
             q.popleft()
-        s_next = s + 2.0 * accel * length
-        back = min(q[0][0] if q else math.inf, MINIMUM_PLANNER_SPEED ** 2 + self.s) - s_next
-        entry2 = min(self.entry2, max_entry2, back + 2.0 * accel * length)
-        exit2 = min(entry2 + 2.0 * accel * length, back)
+        ramp = 2.0 * accel * length
+        back = min(q[0][0] if q else math.inf, MINIMUM_PLANNER_SPEED ** 2 + self.s) - s - ramp
+        entry2 = min(self.entry2, max_entry2, back + ramp)
+        exit2 = min(entry2 + ramp, back)
         self.entry2 = exit2
         self.add_time(_block_time(length, accel, vn2, entry2, exit2), layer, feature)
 
@@ -273,11 +265,12 @@ class _Planner:
 
 
 def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
-    """Change ``lim`` as Marlin's M92/M201/M203/M204/M205/M220/M221 handlers do."""
+    """Change ``lim`` as Marlin's M92/M201/M203/M204/M205/M220/M221 handlers do (a steps/mm, maximum
+    acceleration or feedrate of 0 or less is left out)."""
     p = {k: v for k, v in cmd.params.items() if v is not None}
 
-    def axes(old):
-        return tuple(p.get(a, v) for a, v in zip("XYZE", old))
+    def axes(old, positive=True):
+        return tuple(p[a] if a in p and (p[a] > 0 or not positive) else v for a, v in zip("XYZE", old))
 
     c = cmd.code
     if c == "M92":
@@ -293,7 +286,7 @@ def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
         lim.retract_acceleration = p.get("R", lim.retract_acceleration)
         lim.travel_acceleration = p.get("T", lim.travel_acceleration)
     elif c == "M205":
-        lim.jerk = axes(lim.jerk)
+        lim.jerk = axes(lim.jerk, positive=False)
         lim.minimum_feedrate = p.get("S", lim.minimum_feedrate)
         lim.min_travel_feedrate = p.get("T", lim.min_travel_feedrate)
         if "B" in p:
@@ -355,7 +348,7 @@ def estimate(lines: Iterable[str], limits: MachineLimits | None = None) -> Estim
             plan.add_time(m.dwell, m.layer, m.feature)
         elif kind == "G28":
             plan.sync()
-            plan.pos[:3] = [m.x, m.y, m.z]
+            plan.pos = (m.x, m.y, m.z, plan.pos[3])
         filament = m.e
     plan.sync()
     return Estimate(total_s=plan.total, per_layer_s=plan.per_layer, per_feature_s=plan.per_feature,
