@@ -4,7 +4,8 @@ Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come
 :func:`slicer.gcodeparse.read_moves`, layers from its ``;LAYER`` markers (or, in a file without any,
 a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
 ``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
-(0.45 mm where the file does not say). Travel moves are thin grey lines on request. One panel per
+(0.45 mm where the file does not say). foamslicer writes its foam as Cura's ``FILL`` (which other
+viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam. Travel moves are thin grey lines on request. One panel per
 layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
 height, and a legend of every colour below.
 """
@@ -12,6 +13,7 @@ height, and a legend of every colour below.
 from __future__ import annotations
 
 import math
+import re
 import sys
 from dataclasses import dataclass, field
 
@@ -23,6 +25,7 @@ __all__ = [
     "COLORS",
     "TRAVEL_COLOR",
     "Sheet",
+    "Survey",
     "add_preview_command",
     "parse_layers",
     "read_layers",
@@ -57,7 +60,8 @@ class LayerPaths:
     paths: list[tuple[str, float, list[tuple[float, float]]]] = field(default_factory=list)
 
 
-def _open(path: str):
+def _head(path: str) -> bytes:
+    """The first 64 KiB of ``path``, refused unless it is a readable text file."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(65536)
@@ -70,6 +74,11 @@ def _open(path: str):
     if b"\0" in head:
         raise UserError(f"{path} is a binary file, not G-code text; give a .gcode file "
                         "(binary G-code, .bgcode, is not read)")
+    return head
+
+
+def _open(path: str):
+    _head(path)
     return open(path, encoding="utf-8", errors="replace")
 
 
@@ -89,13 +98,22 @@ def _layered(moves, marked: bool):
             yield layer, m
 
 
-def survey(path: str) -> tuple[bool, list[float | None]]:
-    """``(marked, heights)``: whether the file marks its layers, and each layer's height (that of
-    its first extrusion, None for a layer without one). Raises UserError if ``path`` has no moves."""
+@dataclass(frozen=True)
+class Survey:
+    """What one pass tells of a file: whether it marks its layers, each layer's height (that of its
+    first extrusion, None for a layer without one), and whether its FILL is foam (foamslicer's)."""
+    marked: bool
+    heights: list[float | None]
+    foam_fill: bool
+
+
+def survey(path: str) -> Survey:
+    """Read ``path`` once for its layers; raises UserError if it has no moves."""
+    foam_fill = re.search(rb"^; foamslicer: foam = ", _head(path), re.MULTILINE) is not None
     marked: dict[int, float | None] = {}
     by_z: list[float] = []
     any_move = False
-    with _open(path) as fh:
+    with open(path, encoding="utf-8", errors="replace") as fh:
         for m in read_moves(fh):
             any_move = True
             extrudes = m.kind in _MOTION and m.e > m.e0
@@ -106,8 +124,8 @@ def survey(path: str) -> tuple[bool, list[float | None]]:
     if not any_move:
         raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
     if marked:
-        return True, [marked.get(i) for i in range(max(marked) + 1)]
-    return False, list(by_z)
+        return Survey(True, [marked.get(i) for i in range(max(marked) + 1)], foam_fill)
+    return Survey(False, by_z, foam_fill)
 
 
 def parse_layers(text: str | None, count: int, path: str) -> list[int]:
@@ -143,17 +161,17 @@ def _points(m: Move) -> list[tuple[float, float]]:
     return [(m.x, m.y)]
 
 
-def read_layers(path: str, wanted: list[int], marked: bool, heights: list[float | None],
-                travel: bool) -> list[LayerPaths]:
+def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> list[LayerPaths]:
     """The paths of the ``wanted`` layers, consecutive moves of one style joined into polylines."""
-    layers = {i: LayerPaths(i, heights[i]) for i in wanted}
+    layers = {i: LayerPaths(i, info.heights[i]) for i in wanted}
     with _open(path) as fh:
-        for index, m in _layered(read_moves(fh), marked):
+        for index, m in _layered(read_moves(fh), info.marked):
             lp = layers.get(index)
             if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
                 continue
             if m.e > m.e0:
-                style, width = feature_class(m.feature), m.width or DEFAULT_WIDTH
+                style = "foam" if info.foam_fill and m.feature == "FILL" else feature_class(m.feature)
+                width = m.width or DEFAULT_WIDTH
             elif travel:
                 style, width = "travel", 0.0
             else:
@@ -236,12 +254,11 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
 def cmd_preview(args) -> int:
     if args.panel < 50 or args.panel > 4000:
         raise UserError(f"--panel {args.panel}: give a panel size from 50 to 4000 pixels")
-    marked, heights = survey(args.gcode)
-    wanted = parse_layers(args.layers, len(heights), args.gcode)
-    layers = read_layers(args.gcode, wanted, marked, heights, args.travel)
-    render(args.out, layers, args.panel)
+    info = survey(args.gcode)
+    wanted = parse_layers(args.layers, len(info.heights), args.gcode)
+    render(args.out, read_layers(args.gcode, wanted, info, args.travel), args.panel)
     if not args.quiet:
-        print(f"wrote {args.out}: layers {', '.join(map(str, wanted))} of {len(heights)}", file=sys.stderr)
+        print(f"wrote {args.out}: layers {', '.join(map(str, wanted))} of {len(info.heights)}", file=sys.stderr)
     return 0
 
 
