@@ -164,8 +164,13 @@ def test_relative_and_absolute_e_and_g92_agree():
 
 def test_retract_uses_retract_acceleration():
     # An E-only move: its length is the filament, its acceleration M204 R.
+    # Classic jerk starts it at the E jerk (5 mm/s); E's 25 mm/s limit caps the 50 mm/s asked.
     est = estimate(["M83", "M204 R500", "G1 E-5 F3000"], limits(junction_deviation=None))
-    assert est.total_s == pytest.approx(trapezoid(5, 50 * 25 / 50, 500, 5, MINIMUM_PLANNER_SPEED), rel=1e-9)
+    assert est.total_s == pytest.approx(trapezoid(5, 25, 500, 5, MINIMUM_PLANNER_SPEED), rel=1e-9)
+    # M221 S200 doubles the filament the motor feeds (the file's E stays what it says).
+    flow = estimate(["M83", "M204 R500", "M221 S200", "G1 E-5 F3000"], limits(junction_deviation=None))
+    assert flow.total_s == pytest.approx(trapezoid(10, 25, 500, 5, MINIMUM_PLANNER_SPEED), rel=1e-9)
+    assert flow.filament_mm == -5.0
 
 
 def test_quarter_circle_arc():
