@@ -91,8 +91,8 @@ class Move(NamedTuple):
 class Command(NamedTuple):
     """A non-motion command asked for by ``read_moves(..., commands=...)``: ``M204`` with its words.
 
-    ``params`` maps each letter to its value (already in mm when G20 is on only for motion words;
-    settings are passed as written), or to None for a bare letter.
+    ``params`` maps each letter to its value as written (G20 does not convert it), or to None for a
+    bare letter.
     """
     line: int
     code: str
@@ -161,6 +161,7 @@ _PAREN = re.compile(r"\([^)]*\)")
 _WORD = re.compile(r"([A-Z])\s*([-+]?(?:\d+\.?\d*|\.\d+))?")
 _CODE = re.compile(r"([GMT])0*(\d+(?:\.\d+)?)$")
 _LINENO = re.compile(r"N\d+\s*")
+_SIMPLE = frozenset(("G4", "G10", "G11", "G20", "G21", "G28", "G90", "G91", "G92", "M82", "M83"))
 _MOTION = {"G0": "G0", "G1": "G1", "G00": "G0", "G01": "G1", "G2": "G2", "G3": "G3", "G02": "G2", "G03": "G3"}
 
 
@@ -242,7 +243,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = ()) -> Iterator[M
             kind = _MOTION.get(code)
 
         if kind == "G1" or kind == "G0":
-            for attempt in (0, 1):
+            for _ in (0, 1):                            # the quick split, else the careful one
                 nx, ny, nz, de = x, y, z, 0.0
                 try:
                     for w in args:
@@ -258,8 +259,8 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = ()) -> Iterator[M
                         elif k == "F":
                             f = float(w[1:]) * unit
                     break
-                except ValueError:                       # glued or bare words: the careful split, bare
-                    args = [w for w in _tokens(s)[1] if len(w) > 1]   # letters left out as Marlin does
+                except ValueError:                       # glued or bare words; bare letters left out
+                    args = [w for w in _tokens(s)[1] if len(w) > 1]
             if nx == x and ny == y and nz == z and de == 0.0:
                 continue
             e_axis += de
@@ -326,9 +327,6 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = ()) -> Iterator[M
                 f = p["F"] * unit
         elif code in wanted:
             yield Command(no, code, p)
-
-
-_SIMPLE = frozenset(("G4", "G10", "G11", "G20", "G21", "G28", "G90", "G91", "G92", "M82", "M83"))
 
 
 def _arc_centre(x, y, nx, ny, kind, p, unit) -> tuple[float, float]:

@@ -155,7 +155,7 @@ def parse_layers(text: str | None, count: int, path: str) -> list[int]:
 
 
 def _points(m: Move) -> list[tuple[float, float]]:
-    if m.kind in ("G2", "G3"):
+    if m.is_arc:
         sweep = abs(arc_geometry(m)[2])
         return [(x, y) for x, y, _, _ in flatten_arc(m, math.ceil(sweep / math.radians(5)))]
     return [(m.x, m.y)]
