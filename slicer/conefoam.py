@@ -28,6 +28,7 @@ from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
+from .graph import euler_trails
 
 TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
@@ -419,12 +420,26 @@ class ConeFoam:
         return pts, ids, sl.sites.key[lab], (gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
 
     def paths(self, z: float, region) -> list[np.ndarray]:
-        """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface)."""
+        """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface).
+
+        The cell walls of the slice, clipped to the region, simplified within
+        half a label (the precision of the extraction; Douglas-Peucker keeps
+        each wall's ends, so junctions stay shared) and chained into Euler
+        trails (``graph.euler_trails``): every wall once, continuing through
+        junctions, as few extrusion starts as the junctions allow.
+        """
         if region is None or region.is_empty:
             raise UserError("cone foam: the region to fill is empty")
         x0, y0, x1, y1 = region.bounds
         pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1))
-        return clip_polylines(pts, ids, region)
+        walls = clip_polylines(pts, ids, region)
+        if walls:
+            simple = shapely.simplify(shapely.linestrings(np.concatenate(walls),
+                                                          indices=np.repeat(np.arange(len(walls)),
+                                                                            [len(w) for w in walls])),
+                                      self.settings.label / 2)
+            walls = [np.asarray(g.coords) for g in simple]
+        return euler_trails(walls)
 
     def describe(self) -> dict:
         s = self.settings

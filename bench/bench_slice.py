@@ -1,0 +1,118 @@
+"""Benchmark: slicing a 40 mm cube at 0.2 mm layers with the cone foam (issue 3).
+
+Prints one JSON line per figure:
+
+* wall time and peak memory (max RSS of a child process) of ``foamslicer slice``
+  on the cube with the cone foam (label 0.1 mm), and on a cube twice as tall
+  (peak memory should stay flat: layers stream out);
+* the estimated print time of the foam against ``--foam none`` (rectilinear)
+  at the same extruded infill volume: the rectilinear density is solved for so
+  that its sparse-infill filament matches the foam's within 2%;
+* when ``prusa-slicer`` is on the PATH, its wall time for the same cube with
+  gyroid infill, in the same run.
+
+Goals: slice <= 3x PrusaSlicer's time, foam print time <= 1.05x rectilinear
+at equal volume, flat memory.  Run: python bench/bench_slice.py [--printer P]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _child(args: list[str]) -> tuple[float, float, str]:
+    """(wall s, peak RSS MiB, stderr) of a child process."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(args, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"bench: {' '.join(args)} failed:\n{proc.stderr}")
+    return wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0, proc.stderr
+
+
+def _stl(path: str, size) -> None:
+    from slicer import mesh
+
+    mesh.write_stl(path, mesh.box_mesh(size))
+
+
+def _fill_filament(path: str) -> tuple[float, float, float]:
+    """(sparse-infill filament mm, whole filament mm, estimated s) of a foamslicer G-code."""
+    from slicer.estimate import estimate
+    from slicer.gcodeparse import read_moves
+
+    fill = 0.0
+    with open(path) as fh:
+        for mv in read_moves(fh):
+            if getattr(mv, "feature", "") == "FILL" and mv.e > mv.e0 and (mv.x, mv.y) != (mv.x0, mv.y0):
+                fill += mv.e - mv.e0
+    with open(path) as fh:
+        est = estimate(fh)
+    with open(path) as fh:
+        head = fh.read(4096)
+    total = float(re.search(r"filament_mm = ([\d.]+)", head).group(1))
+    return fill, total, est.total_s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--printer", default="prusa-mk3s")
+    ap.add_argument("--label", default="0.1")
+    args = ap.parse_args()
+    exe = [sys.executable, "-m", "slicer.cli"]
+    with tempfile.TemporaryDirectory() as tmp:
+        cube, tall = os.path.join(tmp, "cube40.stl"), os.path.join(tmp, "cube40x80.stl")
+        _stl(cube, (40, 40, 40))
+        _stl(tall, (40, 40, 80))
+        common = ["--printer", args.printer, "--material", "pla", "-q"]
+        foam_g = os.path.join(tmp, "foam.gcode")
+        wall, rss, _ = _child(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common)
+        print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
+                          "value": round(wall, 2), "peak_rss_mib": round(rss, 1)}))
+        wall2, rss2, _ = _child(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
+                                       "--label", args.label] + common)
+        print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone",
+                          "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1),
+                          "note": "max RSS over this and the earlier children"}))
+        ffill, ftotal, ftime = _fill_filament(foam_g)
+        # Rectilinear at the same sparse volume: fill filament grows linearly with density.
+        dens, rect = 0.3, None
+        for _ in range(4):
+            rect_g = os.path.join(tmp, "rect.gcode")
+            _child(exe + ["slice", cube, "-o", rect_g, "--foam", "none", "--infill-density", f"{dens:.4f}"] + common)
+            rfill, rtotal, rtime = _fill_filament(rect_g)
+            rect = (dens, rfill, rtotal, rtime)
+            if abs(rfill / ffill - 1) < 0.02:
+                break
+            dens = min(1.0, dens * ffill / rfill)
+        print(json.dumps({"figure": "print_time_ratio", "value": round(ftime / rect[3], 4),
+                          "foam_s": round(ftime), "rectilinear_s": round(rect[3]),
+                          "rectilinear_density": round(rect[0], 4), "foam_fill_filament_mm": round(ffill),
+                          "rectilinear_fill_filament_mm": round(rect[1]), "goal": "<= 1.05"}))
+        ps = shutil.which("prusa-slicer")
+        if ps:
+            out = os.path.join(tmp, "ps.gcode")
+            t0 = time.perf_counter()
+            proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
+                                   "--layer-height", "0.2", "-o", out, cube], capture_output=True, text=True)
+            pwall = time.perf_counter() - t0
+            print(json.dumps({"figure": "prusaslicer_wall_s", "part": "cube 40 mm", "infill": "gyroid",
+                              "value": round(pwall, 2), "ok": proc.returncode == 0,
+                              "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3"}))
+        else:
+            print(json.dumps({"figure": "prusaslicer_wall_s", "value": None, "note": "prusa-slicer not installed"}))
+
+
+if __name__ == "__main__":
+    main()
