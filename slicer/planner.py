@@ -40,18 +40,28 @@ def _tour_cost(starts, ends, order, flip, pos):
 
 
 def _knn(pts: np.ndarray, k: int) -> np.ndarray:
-    """Indices (n, k) of each point's k nearest other points (brute force in row chunks)."""
+    """Indices (n, k) of each point's nearest other points, nearest first, -1 past the last found.
+
+    Pairs within a radius (a few times the mean spacing) come from a shapely
+    STRtree query; a point with fewer neighbours in reach gets fewer.
+    """
     n = len(pts)
-    k = min(k, n - 1)
-    out = np.empty((n, k), np.int64)
-    for r0 in range(0, n, 1024):
-        dx = pts[r0:r0 + 1024, None, 0] - pts[None, :, 0]
-        dy = pts[r0:r0 + 1024, None, 1] - pts[None, :, 1]
-        d = dx * dx + dy * dy
-        d[np.arange(len(d)), np.arange(r0, r0 + len(d))] = np.inf
-        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < n else np.argsort(d, axis=1)[:, :k]
-        dd = np.take_along_axis(d, part, 1)
-        out[r0:r0 + 1024] = np.take_along_axis(part, np.argsort(dd, axis=1, kind="stable"), 1)
+    out = np.full((n, k), -1, np.int64)
+    if n < 2:
+        return out
+    span = np.ptp(pts, axis=0)
+    reach = max(3.0 * math.sqrt(max(span[0] * span[1], 1e-6) / n), 1e-3)
+    geoms = shapely.points(pts)
+    a, b = shapely.STRtree(geoms).query(geoms, predicate="dwithin", distance=reach)
+    keep = a != b
+    a, b = a[keep], b[keep]
+    d = np.hypot(*(pts[a] - pts[b]).T)
+    o = np.lexsort((b, d, a))
+    a, b = a[o], b[o]
+    first = np.searchsorted(a, np.arange(n))
+    rank = np.arange(len(a)) - first[a]
+    sel = rank < k
+    out[a[sel], rank[sel]] = b[sel]
     return out
 
 
@@ -74,7 +84,7 @@ def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos, knn: np.ndarray
         j = -1
         if exit_pt >= 0 and knn is not None:
             for q in knn[exit_pt]:
-                if alive[q >> 1]:
+                if q >= 0 and alive[q >> 1]:
                     j = int(q)
                     break
         if j < 0:
@@ -124,6 +134,8 @@ def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
             best, best_j = 1e-9, -1
             d_ai = dist(A, si)
             for q in cands:
+                if q < 0:
+                    break
                 j = int(at[q >> 1])
                 if j <= i or (sp(j) ^ 1) != q:     # q must be the exit of a path after i
                     continue
@@ -157,7 +169,7 @@ def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
     ends = np.array([p[-1] for p in paths], float)
     pts = np.empty((2 * len(paths), 2))
     pts[0::2], pts[1::2] = starts, ends
-    knn = _knn(pts, NEIGHBOURS) if len(paths) > 1 else np.zeros((2, 0), np.int64)
+    knn = _knn(pts, NEIGHBOURS)
     pos = np.asarray(pos, float)
     order, flip = nearest_neighbour(starts, ends, pos, knn)
     given, gflip = np.arange(len(paths)), np.zeros(len(paths), bool)
