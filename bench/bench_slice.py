@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import resource
 import shutil
 import subprocess
 import sys
@@ -31,14 +29,18 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def _child(args: list[str]) -> tuple[float, float, str]:
-    """(wall s, peak RSS MiB, stderr) of a child process."""
+def _child(args: list[str]) -> tuple[float, float]:
+    """(wall s, peak RSS MiB) of one child process (its own rusage, from wait4)."""
     t0 = time.perf_counter()
-    proc = subprocess.run(args, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        sys.exit(f"bench: {' '.join(args)} failed:\n{proc.stderr}")
-    return wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0, proc.stderr
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            err.seek(0)
+            sys.exit(f"bench: {' '.join(args)} failed:\n{err.read()}")
+    return wall, usage.ru_maxrss / 1024.0
 
 
 def _stl(path: str, size) -> None:
@@ -48,7 +50,7 @@ def _stl(path: str, size) -> None:
 
 
 def _fill_filament(path: str) -> tuple[float, float, float]:
-    """(sparse-infill filament mm, whole filament mm, estimated s) of a foamslicer G-code."""
+    """(sparse-infill filament mm, estimated print time s, of which sparse infill s) of a foamslicer G-code."""
     from slicer.estimate import estimate
     from slicer.gcodeparse import read_moves
 
@@ -59,10 +61,7 @@ def _fill_filament(path: str) -> tuple[float, float, float]:
                 fill += mv.e - mv.e0
     with open(path) as fh:
         est = estimate(fh)
-    with open(path) as fh:
-        head = fh.read(4096)
-    total = float(re.search(r"filament_mm = ([\d.]+)", head).group(1))
-    return fill, total, est.total_s
+    return fill, est.total_s, est.per_feature_s.get("FILL", 0.0)
 
 
 def main() -> None:
@@ -77,29 +76,29 @@ def main() -> None:
         _stl(tall, (40, 40, 80))
         common = ["--printer", args.printer, "--material", "pla", "-q"]
         foam_g = os.path.join(tmp, "foam.gcode")
-        wall, rss, _ = _child(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common)
+        wall, rss = _child(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "value": round(wall, 2), "peak_rss_mib": round(rss, 1)}))
-        wall2, rss2, _ = _child(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
+        wall2, rss2 = _child(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
                                        "--label", args.label] + common)
         print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone",
-                          "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1),
-                          "note": "max RSS over this and the earlier children"}))
-        ffill, ftotal, ftime = _fill_filament(foam_g)
+                          "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1)}))
+        ffill, ftime, ffill_s = _fill_filament(foam_g)
         # Rectilinear at the same sparse volume: fill filament grows linearly with density.
         dens, rect = 0.3, None
         for _ in range(4):
             rect_g = os.path.join(tmp, "rect.gcode")
             _child(exe + ["slice", cube, "-o", rect_g, "--foam", "none", "--infill-density", f"{dens:.4f}"] + common)
-            rfill, rtotal, rtime = _fill_filament(rect_g)
-            rect = (dens, rfill, rtotal, rtime)
+            rfill, rtime, rfill_s = _fill_filament(rect_g)
+            rect = (dens, rfill, rtime, rfill_s)
             if abs(rfill / ffill - 1) < 0.02:
                 break
             dens = min(1.0, dens * ffill / rfill)
-        print(json.dumps({"figure": "print_time_ratio", "value": round(ftime / rect[3], 4),
-                          "foam_s": round(ftime), "rectilinear_s": round(rect[3]),
+        print(json.dumps({"figure": "print_time_ratio", "value": round(ftime / rect[2], 4),
+                          "foam_s": round(ftime), "rectilinear_s": round(rect[2]),
                           "rectilinear_density": round(rect[0], 4), "foam_fill_filament_mm": round(ffill),
-                          "rectilinear_fill_filament_mm": round(rect[1]), "goal": "<= 1.05"}))
+                          "rectilinear_fill_filament_mm": round(rect[1]), "goal": "<= 1.05",
+                          "sparse_infill_only_ratio": round(ffill_s / rect[3], 4)}))
         ps = shutil.which("prusa-slicer")
         if ps:
             out = os.path.join(tmp, "ps.gcode")

@@ -260,8 +260,9 @@ def cmd_slice(args) -> int:
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
     rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet).write(out)
     if not args.quiet:
-        for note in m.repairs:
-            print(f"foamslicer: repaired: {note}", file=sys.stderr)
+        for note in m.repairs:             # merging an STL's per-face vertex copies is routine, not a repair
+            if "duplicate vertices" not in note:
+                print(f"foamslicer: {m.label()}: repaired: {note}", file=sys.stderr)
         print(summary(rep, out), file=sys.stderr)
     return 0
 
