@@ -345,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     dv.set_defaults(func=cmd_devices)
     from .gcodeview import add_preview_command
     add_preview_command(sub)
+    from .postprocess import add_postprocess_command
+    add_postprocess_command(sub)
     from printer import cli as printer_cli
 
     printer_cli.add_commands(sub)

@@ -1,0 +1,176 @@
+"""``foamslicer postprocess`` on real PrusaSlicer G-code (prusa-slicer must be installed: CI installs it)."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from prusaslicer import BASE_OPTIONS, slice_mesh
+
+from slicer import cli
+from slicer.gcodeparse import Move, read_moves
+from slicer.mesh import box_mesh, write_stl
+from slicer.postprocess import HEADER, PRUSA, _runs, layer_regions, read_config, scan
+
+FOAM = ("--foam", "cone", "--label", "0.1")
+
+
+def _lines(path):
+    return Path(path).read_bytes().decode().split("\n")
+
+
+@pytest.fixture(scope="module")
+def sliced(tmp_path_factory):
+    """{mode: (original G-code, post-processed G-code)} for absolute and relative E."""
+    folder = tmp_path_factory.mktemp("pp")
+    out = {}
+    for mode, opts in (("abs", ()), ("rel", ("--use-relative-e-distances", "--layer-gcode", "G92 E0"))):
+        src = slice_mesh(box_mesh((20, 20, 6)), folder, f"box-{mode}", "--fill-density", "20%", *opts)
+        dst = folder / f"box-{mode}-foam.gcode"
+        assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM]) == 0
+        out[mode] = (src, dst)
+    return out
+
+
+def _machine_at_block_ends(lines):
+    """Per sparse block: (x, y, z, retracted, E axis, relative, feedrate) at its end."""
+    layers, state_at = scan(lines, PRUSA)
+    moves = sorted((m for lay in layers for m in lay.moves), key=lambda m: m.line)
+    out = []
+    for lay in layers:
+        for b in lay.blocks:
+            before = [m for m in moves if m.line <= b.end]
+            peak = max([0.0] + [max(m.e0, m.e) for m in before])
+            last = before[-1]
+            out.append((last.x, last.y, last.z, peak - last.e, *state_at[b.end]))
+    return out
+
+
+def _outside_blocks(lines):
+    layers, _ = scan(lines, PRUSA)
+    inside = set()
+    for lay in layers:
+        for b in lay.blocks:
+            inside.update(range(b.start, b.end))
+    return [ln for i, ln in enumerate(lines) if i not in inside]
+
+
+@pytest.mark.parametrize("mode", ["abs", "rel"])
+def test_lines_outside_replaced_blocks_unchanged(sliced, mode):
+    src, dst = sliced[mode]
+    a, b = _lines(src), _lines(dst)
+    assert b[1].startswith(HEADER + " foam=cone")
+    assert b[0] == a[0]
+    assert a != b[:1] + b[2:]                   # something was replaced
+    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+    assert sum(ln.startswith(";LAYER_CHANGE") for ln in a) == sum(ln.startswith(";LAYER_CHANGE") for ln in b)
+    assert [ln for ln in a if ln.startswith(";Z:")] == [ln for ln in b if ln.startswith(";Z:")]
+
+
+@pytest.mark.parametrize("mode", ["abs", "rel"])
+def test_machine_state_restored_after_each_block(sliced, mode):
+    src, dst = sliced[mode]
+    ea, eb = _machine_at_block_ends(_lines(src)), _machine_at_block_ends(_lines(dst))
+    assert len(ea) == len(eb) > 0
+    for s, t in zip(ea, eb):
+        assert np.allclose(s[:4], t[:4], atol=1e-4), (s, t)        # position and retraction
+        assert s[5:] == t[5:]                                         # E mode and feedrate
+        if mode == "abs":
+            assert s[4] == pytest.approx(t[4], abs=1e-9)             # the E the next line counts from
+
+
+def test_foam_inside_region_and_perimeters(sliced):
+    src, dst = sliced["abs"]
+    orig, _ = scan(_lines(src), PRUSA)
+    new, _ = scan(_lines(dst), PRUSA)
+    cfg = read_config(_lines(src), PRUSA)
+    assert cfg["infill_overlap"] == "25%"
+    checked = 0
+    for lo, ln in zip(orig, new):
+        segs = [m for b in ln.blocks for m in b.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+        if not lo.blocks:
+            assert not segs
+            continue
+        width = next(m.width for b in lo.blocks for m in b.moves if m.e > m.e0)
+        region = layer_regions(lo, PRUSA, width, 0.25)
+        assert not region.is_empty
+        lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for m in segs])
+        assert shapely.covers(region.buffer(2e-3), lines).all()
+        assert all(abs(m.z - lo.z) < 1e-9 for m in segs)
+        # inside the innermost perimeter loop, overlapping it by at most the overlap
+        walls = _runs(lo.moves, lambda f: f in PRUSA.walls)
+        inner = min((shapely.Polygon(p) for p, _ in walls if len(p) >= 4), key=lambda p: p.area)
+        assert shapely.covers(inner.buffer(-(width / 2 - 0.25 * width) + 2e-3), lines).all()
+        checked += 1
+    assert checked >= 5
+
+
+def test_filament_and_time_change(sliced):
+    src, dst = sliced["abs"]
+    ma = [m for m in read_moves(_lines(src)) if isinstance(m, Move)]
+    mb = [m for m in read_moves(_lines(dst)) if isinstance(m, Move)]
+    assert mb[-1].e != pytest.approx(ma[-1].e)
+    assert (mb[-1].x, mb[-1].y, mb[-1].z) == (ma[-1].x, ma[-1].y, ma[-1].z)
+
+
+def test_through_prusaslicer_post_process_hook(tmp_path):
+    exe = shutil.which("prusa-slicer")
+    assert exe is not None, "prusa-slicer is not on PATH: install it (Debian: apt-get install -y prusa-slicer)"
+    stl = tmp_path / "box.stl"
+    write_stl(stl, box_mesh((20, 20, 6)))
+    plain, hooked = tmp_path / "plain.gcode", tmp_path / "hooked.gcode"
+    base = [exe, *BASE_OPTIONS, "--fill-density", "20%"]
+    subprocess.run([*base, "-o", str(plain), str(stl)], check=True, capture_output=True, timeout=120)
+    cmd = f"{sys.executable} -m slicer.cli postprocess {' '.join(FOAM)}"
+    run = subprocess.run([*base, "--post-process", cmd, "-o", str(hooked), str(stl)], check=False,
+                         capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    a, b = _lines(plain), _lines(hooked)
+    assert b[1].startswith(HEADER)
+    differ = ("; generated by", "; post_process =")          # the date, and the hook itself
+    strip = [ln for ln in a if not ln.startswith(differ)]
+    got = [ln for ln in b[:1] + b[2:] if not ln.startswith(differ)]
+    assert _outside_blocks(strip) == _outside_blocks(got)
+
+
+def test_config_from_environment_toml(sliced, tmp_path, monkeypatch, capsys):
+    src, _ = sliced["abs"]
+    conf = tmp_path / "pp.toml"
+    conf.write_text('foam = "cone"\nmu = 0.5\nlabel = 0.1\n')
+    monkeypatch.setenv("FOAMSLICER_POSTPROCESS_CONFIG", str(conf))
+    work = tmp_path / "in-place.gcode"
+    shutil.copy(src, work)
+    assert cli.main(["postprocess", str(work)]) == 0
+    head = _lines(work)[1]
+    assert "mu=0.5" in head and "label=0.1" in head
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "infill blocks replaced" in err[0] and "filament" in err[0] and "estimated" in err[0]
+
+
+def _garbage(tmp_path, sliced):
+    src, dst = sliced["abs"]
+    real = Path(src).read_bytes()
+    rng = np.random.default_rng(5)
+    return {
+        "random": rng.integers(0, 256, 4096, dtype=np.uint8).tobytes(),
+        "truncated": real[: len(real) // 2],
+        "no-markers": b"G28\nG1 X10 Y10 E1\nG1 X20 Y10 E2\n",
+        "empty": b"",
+        "already-done": Path(dst).read_bytes(),
+        "latin1": b"; generated by PrusaSlicer \xe9\n",
+    }
+
+
+def test_unrecognisable_files_left_untouched(sliced, tmp_path, capsys):
+    for name, data in _garbage(tmp_path, sliced).items():
+        f = tmp_path / f"{name}.gcode"
+        f.write_bytes(data)
+        capsys.readouterr()
+        assert cli.main(["postprocess", str(f), *FOAM]) == 2, name
+        assert f.read_bytes() == data, name
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "left untouched" in err[0], (name, err)
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".foamslicer")] == []
