@@ -174,3 +174,25 @@ def test_unrecognisable_files_left_untouched(sliced, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "left untouched" in err[0], (name, err)
         assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".foamslicer")] == []
+
+
+def test_arcs_do_not_break_the_parser(sliced, tmp_path):
+    """Full-circle G2/G3 travels (no XY: start = end) in a perimeter and in an infill block."""
+    src, _ = sliced["abs"]
+    lines = _lines(src)
+    out, done = [], set()
+    for ln in lines:
+        out.append(ln)
+        for marker, arc in ((";TYPE:Perimeter", "G2 I0.5 J0 F3000"), (";TYPE:Internal infill", "G3 I0 J-0.5")):
+            if ln == marker and marker not in done:
+                out.append(arc)
+                done.add(marker)
+    assert len(done) == 2
+    f, g = tmp_path / "arcs.gcode", tmp_path / "arcs-foam.gcode"
+    f.write_text("\n".join(out))
+    assert cli.main(["postprocess", str(f), "-o", str(g), *FOAM]) == 0
+    b = _lines(g)
+    assert "G2 I0.5 J0 F3000" in b
+    assert _outside_blocks(out) == _outside_blocks(b[:1] + b[2:])
+    ea, eb = _machine_at_block_ends(out), _machine_at_block_ends(b)
+    assert all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
