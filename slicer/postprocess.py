@@ -61,6 +61,7 @@ PRUSA = Dialect(
 )
 DIALECTS = (PRUSA,)
 HEADER = "; foamslicer postprocess:"
+_MOTION_CODES = ("G0", "G1", "G2", "G3", "G00", "G01", "G02", "G03", "G92", "G10", "G11")
 _CONFIG_LINE = re.compile(r"^; ([A-Za-z0-9_]+) = (.*)$")
 
 
@@ -89,6 +90,7 @@ class _EState:
         self.e = 0.0
         self.rel = False
         self.f = 1500.0
+        self.fw = False          # firmware-retracted (G10 without its G11)
 
     def feed(self, raw: str) -> None:
         s = raw.split(";", 1)[0].strip().upper()
@@ -117,6 +119,10 @@ class _EState:
             self.rel = False
         elif code in ("M83", "G91"):
             self.rel = True
+        elif code == "G10":
+            self.fw = True
+        elif code == "G11":
+            self.fw = False
 
 
 # -- reading -------------------------------------------------------------------------------------
@@ -222,9 +228,9 @@ def scan(lines: list[str], dialect: Dialect):
             elif cur is not None and s.startswith(dialect.height):
                 cur.height = _num(s[len(dialect.height):], cur.height)
         if i in want:
-            state_at[i] = (es.e, es.rel, es.f)
+            state_at[i] = (es.e, es.rel, es.f, es.fw)
         es.feed(s)
-    state_at[len(lines)] = (es.e, es.rel, es.f)
+    state_at[len(lines)] = (es.e, es.rel, es.f, es.fw)
     blocks = {}
     for lay in layers:
         for b in lay.blocks:
@@ -327,6 +333,7 @@ class Machine:
     rel: bool
     f: float
     retracted: float         # filament pulled back, mm
+    fw: bool = False         # firmware-retracted (G10)
 
 
 class BlockWriter:
@@ -342,6 +349,7 @@ class BlockWriter:
         self.travel_f = cfg.number("travel_speed", 130.0) * 60
         self.min_travel = cfg.number("retract_before_travel", 2.0)
         self.lifted = False
+        self.firmware = cfg.number("use_firmware_retraction", 0.0) > 0
 
     def _e(self, de: float, f: float | None = None, xy: str = "") -> None:
         s = self.s
@@ -353,17 +361,25 @@ class BlockWriter:
         self.lines.append(f"G1{xy} E{word}" + (f" F{_fmt(f, 0)}" if f else ""))
 
     def retract(self, to: float | None = None) -> None:
+        if self.firmware and to is None:
+            if not self.s.fw:
+                self.lines.append("G10")
+                self.s.fw = True
+            return
         to = self.length if to is None else to
         if to > self.s.retracted + 1e-9:
             self._e(-(to - self.s.retracted), self.rspeed)
             self.s.retracted = to
             self.s.f = self.rspeed
 
-    def unretract(self, to: float = 0.0) -> None:
+    def unretract(self, to: float = 0.0, firmware: bool = True) -> None:
         if self.lifted:
             self.lines.append(f"G1 Z{_fmt(self.s.z)} F{_fmt(self.travel_f, 0)}")
             self.lifted = False
             self.s.f = self.travel_f
+        if self.s.fw and firmware:
+            self.lines.append("G11")
+            self.s.fw = False
         if self.s.retracted > to + 1e-9:
             self._e(self.s.retracted - to, self.dspeed)
             self.s.retracted = to
@@ -403,7 +419,10 @@ class BlockWriter:
         if end.retracted > self.s.retracted + 1e-9:
             self.retract(end.retracted)
         else:
-            self.unretract(end.retracted)
+            self.unretract(end.retracted, firmware=False)
+        if end.fw != self.s.fw:
+            self.lines.append("G10" if end.fw else "G11")
+            self.s.fw = end.fw
         if not self.s.rel:
             self.lines.append(f"G92 E{_fmt(end.e_axis, 5)}")
         self.lines.append(f"G1 F{_fmt(end.f, 0)}")
@@ -428,7 +447,7 @@ def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Ma
     m = moves_before[-1] if moves_before else None
     x, y, z = (m.x, m.y, m.z) if m else default_xyz
     e = m.e if m else 0.0
-    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e))
+    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3])
 
 
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True):
@@ -495,7 +514,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
                 w.lines.append(f";WIDTH:{_fmt(width)}")
                 for ln in lines[b.start:b.end]:           # keep fan, temperature, ... commands
                     c = ln.split(";", 1)[0].strip().upper()
-                    if c and c.split()[0] not in ("G0", "G1", "G2", "G3", "G92", "G00", "G01", "G02", "G03"):
+                    if c and c.split()[0] not in _MOTION_CODES:
                         w.lines.append(ln.rstrip("\r"))
                 if n == 0 and paths:
                     pos = np.array([start.x, start.y])

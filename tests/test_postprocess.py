@@ -27,7 +27,8 @@ def sliced(tmp_path_factory):
     """{mode: (original G-code, post-processed G-code)} for absolute and relative E."""
     folder = tmp_path_factory.mktemp("pp")
     out = {}
-    for mode, opts in (("abs", ()), ("rel", ("--use-relative-e-distances", "--layer-gcode", "G92 E0"))):
+    for mode, opts in (("abs", ()), ("rel", ("--use-relative-e-distances", "--layer-gcode", "G92 E0")),
+                       ("lift", ("--retract-lift", "0.4")), ("fw", ("--use-firmware-retraction",))):
         src = slice_mesh(box_mesh((20, 20, 6)), folder, f"box-{mode}", "--fill-density", "20%", *opts)
         dst = folder / f"box-{mode}-foam.gcode"
         assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM]) == 0
@@ -58,7 +59,7 @@ def _outside_blocks(lines):
     return [ln for i, ln in enumerate(lines) if i not in inside]
 
 
-@pytest.mark.parametrize("mode", ["abs", "rel"])
+@pytest.mark.parametrize("mode", ["abs", "rel", "lift", "fw"])
 def test_lines_outside_replaced_blocks_unchanged(sliced, mode):
     src, dst = sliced[mode]
     a, b = _lines(src), _lines(dst)
@@ -70,7 +71,7 @@ def test_lines_outside_replaced_blocks_unchanged(sliced, mode):
     assert [ln for ln in a if ln.startswith(";Z:")] == [ln for ln in b if ln.startswith(";Z:")]
 
 
-@pytest.mark.parametrize("mode", ["abs", "rel"])
+@pytest.mark.parametrize("mode", ["abs", "rel", "lift", "fw"])
 def test_machine_state_restored_after_each_block(sliced, mode):
     src, dst = sliced[mode]
     ea, eb = _machine_at_block_ends(_lines(src)), _machine_at_block_ends(_lines(dst))
@@ -78,7 +79,7 @@ def test_machine_state_restored_after_each_block(sliced, mode):
     for s, t in zip(ea, eb):
         assert np.allclose(s[:4], t[:4], atol=1e-4), (s, t)        # position and retraction
         assert s[5:] == t[5:]                                         # E mode and feedrate
-        if mode == "abs":
+        if mode != "rel":
             assert s[4] == pytest.approx(t[4], abs=1e-9)             # the E the next line counts from
 
 
