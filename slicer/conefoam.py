@@ -492,8 +492,13 @@ def clip_polylines(pts: np.ndarray, ids: np.ndarray, region) -> list[np.ndarray]
     kept = list(lines[inside])
     rest = lines[~inside]
     if len(rest):
-        cut = shapely.intersection(rest, region)
-        kept.extend(g for g in shapely.get_parts(cut) if g.geom_type == "LineString" and not g.is_empty)
+        cut = [g for g in shapely.get_parts(shapely.get_parts(shapely.intersection(rest, region)))
+               if g.geom_type == "LineString" and not g.is_empty]
+        if cut:        # the overlay can return a stray piece outside a nearly degenerate region: drop it
+            cut = np.array(cut, dtype=object)
+            near = shapely.buffer(region, 1e-6)
+            shapely.prepare(near)
+            kept.extend(cut[shapely.covers(near, cut)])
     if not kept:
         return []
     coords, idx = shapely.get_coordinates(np.array(kept, dtype=object), return_index=True)

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely import affinity
 
 _EMPTY = shapely.MultiPolygon()
 
@@ -90,32 +89,34 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
 def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:
     """Parallel lines ``spacing`` apart at ``angle_deg``, clipped to region, as (2, 2) segments.
 
-    The lines sit on a fixed global grid (multiples of the spacing in the
-    rotated frame), so that neighbouring islands and layers line up.
+    The lines sit on a fixed global grid (multiples of the spacing across the
+    direction of the lines), so that neighbouring islands and layers line up.
+    The lines, not the region, are rotated, and a piece the overlay returns
+    outside the region (GEOS can, on nearly degenerate polygons) is dropped.
     """
     region = as_multipolygon(region)
     if region.is_empty:
         return []
-    rot = affinity.rotate(region, -angle_deg, origin=(0.0, 0.0))
-    x0, y0, x1, y1 = rot.bounds
-    k = np.arange(math.ceil(y0 / spacing), math.floor(y1 / spacing) + 1)
+    a = math.radians(angle_deg)
+    u = np.array([math.cos(a), math.sin(a)])          # along the lines
+    n = np.array([-math.sin(a), math.cos(a)])          # across them
+    corners = np.asarray(shapely.get_coordinates(region.envelope))
+    along, across = corners @ u, corners @ n
+    k = np.arange(math.ceil(across.min() / spacing), math.floor(across.max() / spacing) + 1)
     if not len(k):
         return []
-    ys = k * spacing
-    lines = shapely.linestrings(np.stack([np.stack([np.full_like(ys, x0 - 1), ys], 1),
-                                          np.stack([np.full_like(ys, x1 + 1), ys], 1)], 1))
-    cut = shapely.intersection(lines, rot)
-    segs = []
-    for g in cut:
-        for part in shapely.get_parts(g):
-            if part.geom_type == "LineString" and part.length > 1e-6:
-                c = np.asarray(part.coords)[[0, -1], :2]
-                segs.append(c)
-    if not segs:
+    c = (k * spacing)[:, None] * n
+    a0, a1 = along.min() - 1.0, along.max() + 1.0
+    lines = shapely.linestrings(np.stack([c + a0 * u, c + a1 * u], axis=1))
+    pieces = [g for g in shapely.get_parts(shapely.get_parts(shapely.intersection(lines, region)))
+              if g.geom_type == "LineString" and g.length > 1e-6]
+    if not pieces:
         return []
-    a = math.radians(angle_deg)
-    rotm = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
-    return [seg @ rotm for seg in segs]
+    pieces = np.array(pieces, dtype=object)
+    near = shapely.buffer(region, 1e-6)
+    shapely.prepare(near)
+    pieces = pieces[shapely.covers(near, pieces)]
+    return [np.asarray(g.coords)[[0, -1], :2] for g in pieces]
 
 
 def skin_masks(below: list, here, above: list):
