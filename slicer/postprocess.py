@@ -499,9 +499,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
             if not blocks or first_ext is None or lay.height <= 0:
                 continue
             width = first_ext.width or 0.45
-            overlap = cfg.number("infill_overlap", 0.15, of=1.0)
-            if overlap > 0.5:          # given in mm
-                overlap = overlap / width
+            overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
             region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
             if region.is_empty:
                 continue
@@ -613,7 +611,7 @@ def cmd_postprocess(args) -> int:
     foam = foam_from_args(args)
     t0 = time.perf_counter()
     out, rep = postprocess(lines, foam, Settings(read_config(lines, dialect)), dialect, quiet=args.quiet)
-    with atomic_output(args.out or path, newline="") as fh:
+    with atomic_output(args.out or path, newline="", encoding="utf-8") as fh:
         fh.write("\n".join(out))
     print(f"foamslicer postprocess: {args.out or path}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "

@@ -197,3 +197,15 @@ def test_arcs_do_not_break_the_parser(sliced, tmp_path):
     assert _outside_blocks(out) == _outside_blocks(b[:1] + b[2:])
     ea, eb = _machine_at_block_ends(out), _machine_at_block_ends(b)
     assert all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_settings_environment_wins_and_units():
+    from slicer.postprocess import Settings
+
+    cfg = Settings({"infill_overlap": "25%", "retract_length": "2,3", "extrusion_multiplier": "1"},
+                   env={"SLIC3R_EXTRUSION_MULTIPLIER": "0.9"})
+    assert cfg.number("extrusion_multiplier", 1.0) == 0.9
+    assert cfg.number("retract_length", 0.8) == 2.0
+    assert cfg.number("infill_overlap", 0.0, of=0.4) == pytest.approx(0.1)
+    assert Settings({"infill_overlap": "0.1"}, env={}).number("infill_overlap", 0.0, of=0.4) == 0.1
+    assert Settings({}, env={}).number("travel_speed", 130.0) == 130.0
