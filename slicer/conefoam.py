@@ -438,7 +438,8 @@ class ConeFoam:
                                                           indices=np.repeat(np.arange(len(walls)),
                                                                             [len(w) for w in walls])),
                                       self.settings.label / 2)
-            walls = [np.asarray(g.coords) for g in simple]
+            coords, idx = shapely.get_coordinates(simple, return_index=True)
+            walls = np.split(coords, np.flatnonzero(np.diff(idx)) + 1)
         return euler_trails(walls)
 
     def describe(self) -> dict:

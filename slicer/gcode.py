@@ -157,22 +157,48 @@ class Writer:
         self.line(f"G0 X{x:.3f} Y{y:.3f}{self._feed(self.printer.travel_speed)}")
         self.x, self.y = x, y
 
-    def extrude(self, pts: np.ndarray, e_per_mm: float, speed: float) -> None:
-        """Extrude along the polyline pts (N, 2), starting where the nozzle is (pts[0])."""
+    def extrude(self, pts: np.ndarray, e_per_mm: float, speed: float) -> float:
+        """Extrude along the polyline pts (N, 2), starting where the nozzle is (pts[0]); returns the length.
+
+        Points are rounded to the 0.001 mm that the file carries first, so
+        lengths and E follow the coordinates written, and points closer than
+        that to the previous one are skipped.
+        """
         self.unretract()
         q = np.round(np.asarray(pts, float), 3)
-        first = True
-        for x, y in q[1:]:
-            d = math.hypot(x - self.x, y - self.y)
-            if d < 5e-4:
-                continue
-            de = d * e_per_mm
-            self.line(f"G1 X{x:.3f} Y{y:.3f}{self._e(de)}{self._feed(speed) if first else ''}")
-            first = False
-            self.filament += de
-            self.layer_filament += de
-            self.layer_length += d
-            self.x, self.y = x, y
+        if self.x is not None:
+            q[0] = (self.x, self.y)
+        keep = np.ones(len(q), bool)
+        d = np.hypot(*np.diff(q, axis=0).T)
+        # Skip points within 5e-4 mm of the one before (in order: a skipped point does not move the nozzle).
+        if (d < 5e-4).any():
+            last = 0
+            for i in range(1, len(q)):
+                if math.hypot(q[i, 0] - q[last, 0], q[i, 1] - q[last, 1]) < 5e-4:
+                    keep[i] = False
+                else:
+                    last = i
+            q = q[keep]
+            d = np.hypot(*np.diff(q, axis=0).T)
+        if len(q) < 2:
+            return 0.0
+        de = d * e_per_mm
+        if self.relative:
+            es = de
+        else:
+            es = self.e + np.cumsum(de)
+            self.e = float(es[-1])
+        feed = self._feed(speed)
+        lines = [f"G1 X{x:.3f} Y{y:.3f} E{e:.5f}" for (x, y), e in zip(q[1:].tolist(), es.tolist())]
+        lines[0] += feed
+        self.fh.write("\n".join(lines) + "\n")
+        total_e = float(de.sum())
+        length = float(d.sum())
+        self.filament += total_e
+        self.layer_filament += total_e
+        self.layer_length += length
+        self.x, self.y = float(q[-1, 0]), float(q[-1, 1])
+        return length
 
 
 def format_duration(seconds: float) -> str:

@@ -29,7 +29,6 @@ from . import __version__, planner, shells
 from .errors import UserError
 from .files import atomic_output
 from .gcode import Writer, filament_area, format_duration
-from .graph import path_length
 from .progress import Progress
 
 
@@ -271,8 +270,8 @@ class Slicer:
             if it.feature != feature:
                 wr.feature(it.feature)
                 feature = it.feature
-            wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
-            rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + path_length(it.points)
+            length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
+            rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 rep.foam_paths += 1
 
