@@ -422,24 +422,21 @@ class ConeFoam:
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface).
 
-        The cell walls of the slice, clipped to the region, simplified within
-        half a label (the precision of the extraction; Douglas-Peucker keeps
-        each wall's ends, so junctions stay shared) and chained into Euler
-        trails (``graph.euler_trails``): every wall once, continuing through
-        junctions, as few extrusion starts as the junctions allow.
+        The cell walls of the slice, simplified within half a label (the
+        precision of the extraction; Douglas-Peucker keeps each wall's ends, so
+        junctions stay shared), clipped to the region (after simplifying, so
+        that no chord cuts a concave corner of the region) and chained into
+        Euler trails (``graph.euler_trails``): every wall once, continuing
+        through junctions, as few extrusion starts as the junctions allow.
         """
         if region is None or region.is_empty:
             raise UserError("cone foam: the region to fill is empty")
         x0, y0, x1, y1 = region.bounds
         pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1))
+        if len(pts):
+            simple = shapely.simplify(shapely.linestrings(pts, indices=ids), self.settings.label / 2)
+            pts, ids = shapely.get_coordinates(simple, return_index=True)
         walls = clip_polylines(pts, ids, region)
-        if walls:
-            simple = shapely.simplify(shapely.linestrings(np.concatenate(walls),
-                                                          indices=np.repeat(np.arange(len(walls)),
-                                                                            [len(w) for w in walls])),
-                                      self.settings.label / 2)
-            coords, idx = shapely.get_coordinates(simple, return_index=True)
-            walls = np.split(coords, np.flatnonzero(np.diff(idx)) + 1)
         return euler_trails(walls)
 
     def describe(self) -> dict:

@@ -105,7 +105,8 @@ def test_clipping_keeps_paths_inside_the_region():
     pts, ids, _, _ = foam.slice_paths(2.0, region.bounds)
     full = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
     clipped = full.intersection(region)
-    # Walls are simplified within half a label: the same lines, a little shorter, never farther than that.
-    assert clipped.length * 0.98 <= total <= clipped.length + 1e-9
-    assert shapely.hausdorff_distance(shapely.MultiLineString(paths), clipped) <= foam.settings.label / 2 + 1e-9
+    # Walls are simplified within half a label before clipping: about as long, never farther than that.
+    assert clipped.length * 0.97 <= total <= clipped.length * 1.01
+    dense = shapely.get_coordinates(shapely.MultiLineString(paths).segmentize(0.005))
+    assert shapely.distance(full, shapely.points(dense)).max() <= foam.settings.label / 2 + 1e-9
     assert clip_polylines(np.zeros((0, 2)), np.zeros(0, dtype=int), region) == []
