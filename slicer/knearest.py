@@ -27,6 +27,12 @@ Seed 003 ("Orthotropic k-nearest foams for additive manufacturing").
   region, that do not reach the region's boundary (the foam is attached to
   the part's surface), and can drop them; it catches the density "trap" of
   Fig. 5.
+* §7 unsupported local minima (3D foams for SLA/DLP): ``minima`` counts the
+  nodes with no beam going down, and those with none going down at least
+  as steeply as the overhang limit theta*; it can trim them, once or until
+  none is left.  ``layer_support`` (2D foams whose fields vary with z)
+  finds beams of a layer not within layer height / tan theta* of the
+  layer below.
 * §5.4 FFF printing: a 2D foam extruded vertically (each beam one filament
   wide).  ``paths`` clips the beams of a layer to the region and chains them
   into long polylines (Euler trails; at high-degree nodes the straightest
@@ -66,6 +72,9 @@ class KNearestSettings:
     ``angle`` turns the frame about z; ``tilt`` lifts u towards z and ``roll``
     turns about u (3D only; the Euler angles of Theta).  ``drop_islands`` = 1
     leaves components not attached to the region boundary out of ``paths``.
+    ``theta_star`` is the printer's overhang limit (the slope from horizontal
+    that a beam must keep to support what is above it; README "Foam options"),
+    used by ``minima`` and ``layer_support``.
     """
 
     k: int = 6
@@ -80,6 +89,8 @@ class KNearestSettings:
     roll: float = 0.0
     dim: int = 2
     drop_islands: int = 0
+    theta_star: float = 45.0
+
 
     def validate(self) -> None:
         """One-line UserError naming the parameter and its valid range (§4.1)."""
@@ -109,6 +120,8 @@ class KNearestSettings:
             for name in ("stretch_v", "tilt", "roll"):
                 if getattr(self, name) != KNearestSettings.__dataclass_fields__[name].default:
                     bad(name, "is for 3D foams only (dim = 3); a 2D foam has h_v = 1 and turns by angle alone")
+        if not (math.isfinite(self.theta_star) and 0.0 <= self.theta_star < 90.0):
+            bad("theta_star", "is out of range (the overhang limit theta*, degrees, 0 <= theta* < 90)")
         if self.drop_islands not in (0, 1):
             bad("drop_islands", "is out of range (0: keep, 1: drop components not attached to the boundary)")
 
@@ -161,6 +174,85 @@ class Connectivity:
     @property
     def ok(self) -> bool:
         return not self.detached
+
+
+@dataclass
+class LayerSupport:
+    """Beams of a layer not standing on the layer below within the overhang limit (seed 003 §5.4, issue 4).
+
+    A beam piece of the upper layer is supported when it lies within
+    ``tolerance`` = layer height / tan(theta*) of the lower layer's beams
+    (the offset a wall may step out per layer at the printer's overhang
+    limit theta*, as in ``tests/test_printability.py`` for the cone foam).
+    """
+
+    tolerance: float            # mm
+    beams: int                  # beam pieces (segments) of the upper layer
+    unsupported: np.ndarray     # (U, 2, 2) mm: upper-layer segments not within tolerance of the lower layer
+    unsupported_length: float   # mm of them outside the tolerance band
+
+    @property
+    def ok(self) -> bool:
+        return not len(self.unsupported)
+
+
+def unsupported_beams(lower: list, upper: list, tolerance: float) -> LayerSupport:
+    """Segments of the ``upper`` polylines (each (N, 2) mm) not within ``tolerance`` mm of the ``lower``
+    polylines (:class:`LayerSupport`); a piece counts when more than 1% of the tolerance of it sticks out."""
+    segs = [np.stack([p[:-1], p[1:]], axis=1) for p in upper if len(p) > 1]
+    segs = np.concatenate(segs) if segs else np.zeros((0, 2, 2))
+    n = len(segs)
+    if not n:
+        return LayerSupport(tolerance, 0, segs, 0.0)
+    if len(lower) == len(upper) and all(np.array_equal(p, q) for p, q in zip(lower, upper)):
+        return LayerSupport(tolerance, n, np.zeros((0, 2, 2)), 0.0)
+    lines = [p for p in lower if len(p) > 1]
+    if not lines:
+        return LayerSupport(tolerance, n, segs, float(np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1).sum()))
+    band = shapely.buffer(shapely.MultiLineString([shapely.LineString(p) for p in lines]), tolerance, quad_segs=16)
+    shapely.prepare(band)
+    geoms = shapely.linestrings(segs)
+    out = ~shapely.covered_by(geoms, band)
+    idx = np.flatnonzero(out)
+    stick = shapely.length(shapely.difference(geoms[idx], band)) if len(idx) else np.zeros(0)
+    bad = idx[stick > 0.01 * tolerance]
+    return LayerSupport(tolerance, n, segs[bad], float(stick[stick > 0.01 * tolerance].sum()))
+
+
+@dataclass
+class Minima:
+    """Unsupported local minima of a 3D foam w.r.t. the build direction +z (seed 003 §7).
+
+    A beam *goes down* from node p to q when z_q < z_p.  It *supports* p
+    when it also descends at least as steeply as the overhang limit theta*:
+    z_p - z_q >= tan(theta*) |xy_p - xy_q| (theta* = 0: any descent).
+    ``strict`` holds the keys of the nodes in the box with no beam going down
+    at all (§7's local minima, 0.57% of the nodes in the paper); ``unsupported``
+    those with no supporting beam at theta* (a superset).  Beams leaving the
+    box end on the part's surface (§4.1 "Connectivity": the foam is attached
+    to it), so their far nodes are never trimmed.
+    """
+
+    nodes: int                  # graph nodes inside the box
+    beams: int                  # beams with an endpoint in the box, before trimming
+    theta_star: float
+    strict: np.ndarray          # keys (sorted) of nodes with no beam going down
+    unsupported: np.ndarray     # keys (sorted) of nodes with no beam going down at >= theta*
+    trimmed: np.ndarray         # keys (sorted) of the nodes trimmed (empty unless asked)
+    rounds: int                 # trimming rounds run (0: none asked)
+    edges: Edges                # beams with an endpoint in the box that are kept
+
+    @property
+    def fraction(self) -> float:
+        """Share of the box's nodes that are strict local minima (§7)."""
+        return len(self.strict) / max(self.nodes, 1)
+
+    def summary(self) -> dict:
+        return {"nodes": self.nodes, "beams": self.beams, "local_minima": len(self.strict),
+                "local_minima_pct": round(100.0 * self.fraction, 3), "theta_star": self.theta_star,
+                "unsupported": len(self.unsupported),
+                "unsupported_pct": round(100.0 * len(self.unsupported) / max(self.nodes, 1), 3),
+                "trimmed": len(self.trimmed), "rounds": self.rounds, "beams_kept": len(self.edges)}
 
 
 def frames(angle, tilt, roll):
@@ -594,6 +686,105 @@ class KNearestFoam:
         nbad = int((~np.isin(comp[pr[inner, 0]], np.array(sorted(attached_roots), dtype=np.int64))).sum())
         return Connectivity(components=len(comp_in), detached=detached, detached_beams=nbad, beams=len(pr))
 
+    # ---- build direction (§7) ------------------------------------------------
+
+    def minima(self, box, theta_star: float = 0.0, trim: str = "none") -> Minima:
+        """Unsupported local minima w.r.t. +z among the nodes of the half-open box (§7; :class:`Minima`).
+
+        ``theta_star`` (degrees) sets when a descending beam supports its
+        upper node; the default 0 counts §7's local minima (any descent
+        supports; the resin processes §7 trims them for).  Pass the printer's
+        overhang limit (``settings.theta_star``) to ask for steeper support:
+        at 45 degrees about 29% of an isotropic foam's nodes lack it.  ``trim``: "none";
+        "once" drops the beams of the unsupported nodes; "iterate" repeats
+        that until every node left in the box has a supporting beam (a node
+        whose only support was trimmed is trimmed in turn).
+        """
+        if self.settings.dim != 3:
+            raise UserError("knearest foam: local minima w.r.t. the build direction are for 3D foams (dim = 3); "
+                            "a 2D foam is extruded vertically and every node stands on the layer below")
+        if trim not in ("none", "once", "iterate"):
+            raise UserError(f"knearest foam: trim = {trim!r} is not one of none, once, iterate")
+        ts = float(theta_star)
+        if not (math.isfinite(ts) and 0.0 <= ts < 90.0):
+            raise UserError(f"knearest foam: theta* = {ts:g} is out of range (degrees, 0 <= theta* < 90)")
+        box = tuple(float(v) for v in box)
+        b = self.block(box)
+        inside = _inside(b.pos, box, 3)
+        pr = b.pairs[inside[b.pairs[:, 0]] | inside[b.pairs[:, 1]]]
+        dz = b.pos[pr[:, 0], 2] - b.pos[pr[:, 1], 2]          # > 0: the beam goes down from pr[:, 0]
+        run = np.linalg.norm(b.pos[pr[:, 0], :2] - b.pos[pr[:, 1], :2], axis=1)
+
+        def lacking(tan_t, alive):
+            keep = alive[pr[:, 0]] & alive[pr[:, 1]]
+            steep = np.abs(dz) >= tan_t * run
+            sup = np.zeros(len(b.pos), bool)
+            sup[pr[keep & steep & (dz > 0), 0]] = True
+            sup[pr[keep & steep & (dz < 0), 1]] = True
+            return inside & alive & ~sup
+
+        everyone = np.ones(len(b.pos), bool)
+        strict = lacking(0.0, everyone)
+        tan_t = math.tan(math.radians(ts))
+        bad = lacking(tan_t, everyone)
+        alive, rounds = everyone.copy(), 0
+        if trim != "none":
+            cur = bad
+            while cur.any():
+                alive &= ~cur
+                rounds += 1
+                if trim == "once":
+                    break
+                cur = lacking(tan_t, alive)
+        kept = pr[alive[pr[:, 0]] & alive[pr[:, 1]]]
+        keys = b.sites.key[kept]
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        kept, keys = kept[order], keys[order]
+        return Minima(nodes=int(inside.sum()), beams=len(pr), theta_star=ts,
+                      strict=np.sort(b.sites.key[strict]), unsupported=np.sort(b.sites.key[bad]),
+                      trimmed=np.sort(b.sites.key[inside & ~alive]), rounds=rounds,
+                      edges=Edges(keys=keys, a=b.pos[kept[:, 0]], b=b.pos[kept[:, 1]]))
+
+    def layer_support(self, z_below: float, z_above: float, region, theta_star: float | None = None) -> LayerSupport:
+        """Beams of layer ``z_above`` not within (z_above - z_below) / tan(theta*) of layer ``z_below``'s beams,
+        both clipped to ``region`` (:class:`LayerSupport`).  Only a field that varies with z changes a 2D
+        foam from layer to layer (§5.4: extruded vertically); theta* defaults to the settings'."""
+        if self.settings.dim != 2:
+            raise UserError("knearest foam: layer support is for 2D foams printed on FFF (dim = 2)")
+        ts = self.settings.theta_star if theta_star is None else float(theta_star)
+        dz = float(z_above) - float(z_below)
+        if not dz > 0:
+            raise UserError(f"knearest foam: layer support needs z_above > z_below (got {z_below:g}, {z_above:g})")
+        tol = math.inf if ts <= 0 else dz / math.tan(math.radians(ts))
+        lower = self.paths(z_below, region)
+        upper = self.paths(z_above, region)
+        if math.isinf(tol):
+            return unsupported_beams(upper, upper, 1.0)
+        return unsupported_beams(lower, upper, tol)
+
+    def beams(self, box, pad: float = 0.0, trim: str = "none", theta_star: float = 0.0) -> Edges:
+        """3D beams (graph edges) that may meet the box grown by ``pad`` (e.g. the beam radius), for
+        meshes and cross-sections (§7, processes other than FFF).  Both ends of such a beam lie within
+        L_max of the box, so its pair is in the block.  With ``trim`` the unsupported minima of the box
+        are trimmed first (:meth:`minima`)."""
+        if self.settings.dim != 3:
+            raise UserError("knearest foam: beams of a given radius need a 3D foam (--foam-param dim=3)")
+        box = tuple(float(v) for v in box)
+        b = self.block(box)
+        pr = b.pairs
+        if trim != "none":
+            m = self.minima(box, theta_star=theta_star, trim=trim)
+            gone = np.isin(b.sites.key, m.trimmed)
+            pr = pr[~(gone[pr[:, 0]] | gone[pr[:, 1]])]
+        pa, pb = b.pos[pr[:, 0]], b.pos[pr[:, 1]]
+        lo, hi = np.array(box[:3]) - pad, np.array(box[3:]) + pad
+        meet = np.all((np.maximum(pa, pb) >= lo) & (np.minimum(pa, pb) <= hi), axis=1)
+        pr = pr[meet]
+        keys = b.sites.key[pr]
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        pr, keys = pr[order], keys[order]
+        return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
+
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface, §5.4).
 
@@ -624,7 +815,7 @@ class KNearestFoam:
         s = self.settings
         out = {"foam": self.name, "k": s.k, "cell": s.cell, "levels": s.levels, "seed": s.seed,
                "density": s.density, "stretch": s.stretch, "angle": s.angle, "dim": s.dim,
-               "drop_islands": s.drop_islands}
+               "drop_islands": s.drop_islands, "theta_star": s.theta_star}
         if s.dim == 3:
             out.update({"stretch_v": s.stretch_v, "tilt": s.tilt, "roll": s.roll})
         for name, f in sorted(self.fields.items()):

@@ -398,3 +398,92 @@ def test_fields_are_checked_over_the_box():
         KNearestFoam(KNearestSettings(dim=3)).paths(0.0, shapely.box(0, 0, 5, 5))
     d = KNearestFoam(KNearestSettings(stretch=3.0), {name: f}).describe()
     assert d["foam"] == "knearest" and d["k"] == 6 and "field stretch" in d
+
+
+# ---- unsupported local minima w.r.t. the build direction (§7) --------------------
+
+def _brute_minima(foam, box, theta_star=0.0):
+    """Keys of the box's nodes with no edge descending at >= theta* (from the per-block edges)."""
+    e = foam.edges(box)
+    lo, hi = np.array(box[:3]), np.array(box[3:])
+    tan_t = math.tan(math.radians(theta_star))
+    nodes, supported = set(), set()
+    for (ka, kb), pa, pb in zip(e.keys.tolist(), e.a, e.b):
+        for k, p, q in ((ka, pa, pb), (kb, pb, pa)):
+            if np.all((p >= lo) & (p < hi)):
+                nodes.add(k)
+                dz, run = p[2] - q[2], math.hypot(*(p[:2] - q[:2]))
+                if dz > 0 and dz >= tan_t * run:
+                    supported.add(k)
+    return sorted(nodes - supported), len(nodes)
+
+
+@pytest.mark.parametrize("stretch,tilt", [(1.0, 0.0), (4.0, 0.0), (4.0, 90.0)])
+def test_local_minima_equal_a_brute_count_and_are_rare(stretch, tilt):
+    foam = KNearestFoam(KNearestSettings(dim=3, stretch=stretch, tilt=tilt, levels=0, seed=2))
+    box = (0.0, 0.0, 0.0, 16.0, 16.0, 16.0)
+    m = foam.minima(box)
+    want, nodes = _brute_minima(foam, box)
+    assert m.strict.tolist() == want and m.nodes == nodes == 512
+    assert m.unsupported.tolist() == want                  # theta* = 0: any descent supports
+    assert m.fraction < 0.02                               # §7: 0.57% on average
+    steep = foam.minima(box, theta_star=45.0)
+    want45, _ = _brute_minima(foam, box, 45.0)
+    assert steep.unsupported.tolist() == want45 and set(want) <= set(want45)
+    assert len(steep.edges) == m.beams and not len(steep.trimmed)
+
+
+def test_trimming_minima_once_and_until_none_is_left():
+    foam = KNearestFoam(KNearestSettings(dim=3, stretch=4.0, levels=0, seed=1))
+    box = (0.0, 0.0, 0.0, 30.0, 30.0, 30.0)
+    m0 = foam.minima(box)
+    assert len(m0.strict) > 0
+    once = foam.minima(box, trim="once")
+    assert once.trimmed.tolist() == m0.strict.tolist() and once.rounds == 1
+    assert not np.isin(once.edges.keys, m0.strict).any()
+    full = foam.minima(box, trim="iterate")
+    assert set(m0.strict) <= set(full.trimmed) and full.rounds >= 1
+    # What is kept: every kept node of the box has a kept beam going down (or none at all).
+    lo, hi = np.array(box[:3]), np.array(box[3:])
+    down, seen = set(), set()
+    for (ka, kb), pa, pb in zip(full.edges.keys.tolist(), full.edges.a, full.edges.b):
+        for k, p, q in ((ka, pa, pb), (kb, pb, pa)):
+            if np.all((p >= lo) & (p < hi)):
+                seen.add(k)
+                if p[2] > q[2]:
+                    down.add(k)
+    assert seen == down
+    # Trimming at theta* = 45 degrees removes far more (near-horizontal beams do not support).
+    assert len(foam.minima(box, theta_star=45.0, trim="once").trimmed) > 10 * len(once.trimmed)
+
+
+def test_minima_refuse_2d_foams_and_bad_options():
+    with pytest.raises(UserError, match="3D foams"):
+        KNearestFoam().minima((0, 0, 0, 10, 10, 10))
+    foam = KNearestFoam(KNearestSettings(dim=3, levels=0))
+    with pytest.raises(UserError, match="trim"):
+        foam.minima((0, 0, 0, 4, 4, 4), trim="all")
+    with pytest.raises(UserError, match="theta"):
+        foam.minima((0, 0, 0, 4, 4, 4), theta_star=90.0)
+    with pytest.raises(UserError, match="theta_star"):
+        KNearestFoam(KNearestSettings(theta_star=95.0))
+
+
+# ---- layer to layer support of 2D foams whose fields vary with z (§5.4) ----------
+
+def test_layer_support_flags_beams_of_a_turning_foam_only():
+    region = shapely.box(0, 0, 20, 20)
+    still = KNearestFoam(KNearestSettings(seed=3, stretch=4.0))
+    rep = still.layer_support(0.0, 0.2, region)
+    assert rep.ok and rep.beams > 100
+    assert rep.tolerance == pytest.approx(0.2)             # 0.2 mm / tan 45 degrees
+    turn = fields.parse_field_arg("angle=linear from=0,0,0 to=0,0,2 values=0,90")[1]
+    foam = KNearestFoam(KNearestSettings(seed=3, stretch=4.0), {"angle": turn})
+    rep = foam.layer_support(0.0, 0.2, region)
+    assert not rep.ok and 0 < len(rep.unsupported) < rep.beams
+    lower = shapely.MultiLineString([shapely.LineString(p) for p in foam.paths(0.0, region)])
+    for a, b in rep.unsupported:                            # each flagged piece really sticks out
+        assert shapely.LineString([a, b]).difference(lower.buffer(rep.tolerance)).length > 0
+    # A looser overhang limit (a thinner theta*) tolerates more.
+    loose = foam.layer_support(0.0, 0.2, region, theta_star=10.0)
+    assert len(loose.unsupported) < len(rep.unsupported)
