@@ -340,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="graph foams: color beams by this parameter (default: black)")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
         sp.set_defaults(func=func)
+    from .beamcli import add_commands as add_beam_commands; add_beam_commands(fsub)  # noqa: E702 (seed 003 §6-7)
     add_slice_command(sub)
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)
@@ -350,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     from printer import cli as printer_cli
 
     printer_cli.add_commands(sub)
+    from printer import labcli
+    labcli.add_commands(sub)
     return p
 
 
