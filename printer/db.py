@@ -1,7 +1,7 @@
 """foamslicer's SQLite database: where it lives, and its schema migrations.
 
-One file holds every table foamslicer keeps (the print job log now; the
-tensile-test lab log later).  The schema is the list :data:`MIGRATIONS`:
+One file holds every table foamslicer keeps: the print job log (migration
+1) and the tensile-test lab log (migration 2, :mod:`printer.lab`).  The schema is the list :data:`MIGRATIONS`:
 migration ``i`` (1-based) brings ``PRAGMA user_version`` from ``i - 1`` to
 ``i``.  To change the schema, append a migration; never edit one that has
 shipped.  :func:`connect` applies the missing ones, each in its own
@@ -48,6 +48,75 @@ MIGRATIONS: list[str] = [
         transcript      TEXT                    -- path of the serial transcript
     );
     CREATE INDEX print_jobs_started ON print_jobs(started_at);
+    """,
+    # 2: the tensile-test lab log (printer/lab.py, docs/lab.md)
+    """
+    CREATE TABLE lab_specimens (
+        id              INTEGER PRIMARY KEY,
+        label           TEXT NOT NULL UNIQUE,   -- SERIES/S3
+        short_label     TEXT NOT NULL,          -- S3, engraved on a grip
+        series          TEXT NOT NULL,
+        kind            TEXT NOT NULL,          -- iso527-1a, iso527-1ba, astm-d638-iv, seed000-sheet, ...
+        test_mode       TEXT NOT NULL,          -- tension or compression
+        gauge_length_mm REAL NOT NULL,
+        width_mm        REAL NOT NULL,          -- of the gauge section
+        thickness_mm    REAL NOT NULL,
+        area_mm2        REAL NOT NULL,
+        foam            TEXT,                   -- JSON: the foam's parameters
+        series_param    TEXT,
+        series_value    REAL,
+        gcode_path      TEXT,
+        gcode_sha256    TEXT,
+        stl_path        TEXT,
+        created_at      REAL NOT NULL
+    );
+    CREATE INDEX lab_specimens_series ON lab_specimens(series);
+    CREATE INDEX lab_specimens_sha ON lab_specimens(gcode_sha256);
+    CREATE TABLE lab_prints (
+        id              INTEGER PRIMARY KEY,
+        specimen_id     INTEGER NOT NULL REFERENCES lab_specimens(id),
+        job_id          INTEGER NOT NULL REFERENCES print_jobs(id),
+        linked_at       REAL NOT NULL,
+        UNIQUE (specimen_id, job_id)
+    );
+    CREATE TABLE lab_tests (
+        id              INTEGER PRIMARY KEY,
+        specimen_id     INTEGER NOT NULL REFERENCES lab_specimens(id),
+        source_path     TEXT NOT NULL,
+        source_sha256   TEXT NOT NULL,
+        format          TEXT NOT NULL,          -- bluehill, mts, generic
+        imported_at     REAL NOT NULL,
+        columns         TEXT NOT NULL,          -- JSON: role -> header as read
+        meta            TEXT NOT NULL,          -- JSON: metadata lines of the export
+        n_points        INTEGER NOT NULL,
+        data            TEXT NOT NULL           -- JSON: arrays in s, mm, N (mm/mm, MPa)
+    );
+    CREATE INDEX lab_tests_specimen ON lab_tests(specimen_id);
+    CREATE TABLE lab_fits (
+        id              INTEGER PRIMARY KEY,
+        test_id         INTEGER NOT NULL REFERENCES lab_tests(id),
+        method          TEXT NOT NULL,          -- auto, strain, displacement
+        modulus_mpa     REAL NOT NULL,
+        intercept_mpa   REAL NOT NULL,
+        strain_lo       REAL NOT NULL,
+        strain_hi       REAL NOT NULL,
+        ext_lo          REAL,
+        ext_hi          REAL,
+        n_points        INTEGER NOT NULL,
+        r2              REAL NOT NULL,
+        rms_mpa         REAL NOT NULL,
+        tolerance_mpa   REAL,
+        fitted_at       REAL NOT NULL
+    );
+    CREATE INDEX lab_fits_test ON lab_fits(test_id);
+    CREATE TABLE lab_predictions (
+        id              INTEGER PRIMARY KEY,
+        specimen_id     INTEGER NOT NULL REFERENCES lab_specimens(id),
+        model           TEXT,                   -- the foam's material model; NULL: none yet
+        modulus_mpa     REAL,                   -- NULL until a model predicts it
+        note            TEXT,
+        created_at      REAL NOT NULL
+    );
     """,
 ]
 

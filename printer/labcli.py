@@ -1,0 +1,360 @@
+"""The ``specimen`` and ``lab`` commands of the foamslicer CLI (docs/lab.md).
+
+- ``specimen KIND [foam options] [--series PARAM=V1:V2:N] -o DIR``: STL and G-code of test
+  specimens (``slicer.specimens``), registered in the lab log.
+- ``lab import FILE --specimen LABEL|--job ID|--sha SHA [--format ...]``: a test-machine export
+  (``printer.tensile``), fitted and stored (``printer.lab``).
+- ``lab fit``: fit stored tests again on a window or with another tolerance.
+- ``lab report SERIES -o DIR``: CSV, Markdown and PNG plots of a series.
+- ``lab specimens``: the specimens in the log.
+
+``slicer.cli.build_parser`` calls :func:`add_commands`.  Mistakes print one line and exit 2;
+the database is only written after the whole input has been read and checked, in one
+transaction.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import math
+import os
+import re
+import sys
+from pathlib import Path
+
+from slicer.errors import UserError
+
+__all__ = ["add_commands"]
+
+
+def _db_help():
+    return "lab log database (default $FOAMSLICER_DB or $XDG_DATA_HOME/foamslicer/foamslicer.sqlite)"
+
+
+def _window(text: str | None, what: str):
+    if text is None:
+        return None
+    parts = text.split(":")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise UserError(f"--{what} {text}: use LO:HI, e.g. 0.005:0.02") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise UserError(f"--{what} {text}: needs finite LO < HI")
+    return lo, hi
+
+
+def _existing_log(path):
+    from . import db
+    from .lab import LabLog
+
+    p = Path(path) if path else db.default_db_path()
+    if not p.exists():
+        raise UserError(f"no lab log at {p}: write specimens first ('foamslicer specimen ...') or pass --db PATH")
+    return LabLog(p)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+def _fit_args(p):
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--strain", metavar="LO:HI", help="fit on this strain window (mm/mm)")
+    g.add_argument("--displacement", metavar="LO:HI", help="fit on this displacement window (mm)")
+    p.add_argument("--tolerance", type=float, metavar="MPA",
+                   help="automatic window: RMS residual allowed, MPa (default 1.1 x the data's noise)")
+
+
+def _fit(curve, spec, args):
+    from .tensile import fit_modulus
+
+    if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise UserError(f"--tolerance {args.tolerance}: must be a positive number of MPa")
+    return fit_modulus(curve, spec["gauge_length_mm"], spec["area_mm2"],
+                       strain_window=_window(args.strain, "strain"),
+                       ext_window=_window(args.displacement, "displacement"), tolerance=args.tolerance)
+
+
+# --------------------------------------------------------------------------
+# specimen
+
+def cmd_specimen(args) -> int:
+    from slicer import mesh as mesh_mod
+    from slicer import profiles, specimens
+    from slicer.cli import foam_from_args
+    from slicer.slicejob import SliceSettings, summary
+
+    from .gcodeinfo import read_info
+    from .lab import LabLog
+
+    k = specimens.kind(args.kind)
+    param, values = specimens.series_values(args.series) if args.series else (None, [None])
+    series = args.name or (f"{k.name}-{param}" if param else k.name)
+    if "/" in series or not series.strip():
+        raise UserError(f"--name {series!r}: a series name may not contain '/' (or be empty)")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"-o {out}: not a folder")
+    printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
+    material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
+    settings = SliceSettings(layer_height=args.layer_height, first_layer_height=args.layer_height,
+                             perimeters=args.perimeters, top_layers=args.top_layers,
+                             bottom_layers=args.bottom_layers, skirt_loops=args.skirt_loops)
+    log = None if args.no_log else LabLog(args.db)
+    try:
+        labels = [f"{series}/S{i + 1}" for i in range(len(values))]
+        if log is not None:
+            taken = [lb for lb in labels if log.conn.execute("SELECT 1 FROM lab_specimens WHERE label=?",
+                                                             (lb,)).fetchone()]
+            if taken:
+                raise UserError(f"specimen {taken[0]} is already in the lab log {log.path}; "
+                                "choose another --name for the series")
+        thickness = args.thickness or k.thickness
+        if k.name == "seed002-cube" and args.thickness:
+            raise UserError("--thickness: the seed 002 cube is 30 mm on every side")
+        jobs = []
+        for i, v in enumerate(values):
+            a = copy.copy(args)
+            a.foam_param = list(args.foam_param) + ([f"{param}={v:g}"] if param else [])
+            foam = None if args.foam == "none" else foam_from_args(a)
+            short = f"S{i + 1}"
+            engrave = None if args.no_engrave else specimens.engraving(k, short)
+            m = specimens.specimen_mesh(k, thickness, engrave, depth=2 * args.layer_height,
+                                        name=f"{series}-{short}")
+            placed = mesh_mod.place_on_bed(m, printer.bed_size)
+            width = k.gauge_width
+            area = width * (thickness if k.name != "seed002-cube" else k.thickness)
+            extra = {"specimen": k.name, "specimen_label": labels[i], "series": series,
+                     "series_param": param or "", "series_value": "" if v is None else f"{v:g}",
+                     "test_mode": k.test_mode, "gauge_length_mm": f"{k.gauge_length:g}",
+                     "gauge_width_mm": f"{width:g}", "thickness_mm": f"{thickness:g}", "area_mm2": f"{area:g}",
+                     "engraved": short if engrave is not None else ""}
+            sl = specimens.SpecimenSlicer(placed, printer, material, settings, foam, quiet=args.quiet,
+                                          solid_regions=specimens.grip_regions(k), extra=extra)
+            row = {"label": labels[i], "short_label": short, "series": series, "kind": k.name,
+                   "test_mode": k.test_mode, "gauge_length_mm": k.gauge_length, "width_mm": width,
+                   "thickness_mm": thickness, "area_mm2": area,
+                   "foam": foam.describe() if foam is not None else {"foam": "none"},
+                   "series_param": param, "series_value": v}
+            jobs.append((m, sl, row))
+        out.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for m, sl, row in jobs:
+            base = out / _safe(f"{series}-{row['short_label']}")
+            mesh_mod.write_stl(str(base) + ".stl", m)
+            rep = sl.write(str(base) + ".gcode")
+            info = read_info(str(base) + ".gcode")
+            row.update(gcode_path=os.path.abspath(str(base) + ".gcode"), gcode_sha256=info.sha256,
+                       stl_path=os.path.abspath(str(base) + ".stl"))
+            rows.append(row)
+            if not args.quiet:
+                print(summary(rep, str(base) + ".gcode"), file=sys.stderr)
+        if log is not None:
+            log.add_specimens(rows)
+        for row in rows:
+            print(json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
+                              "series_param": row["series_param"], "series_value": row["series_value"]}))
+    finally:
+        if log is not None:
+            log.close()
+    return 0
+
+
+# --------------------------------------------------------------------------
+# lab
+
+def cmd_import(args) -> int:
+    from .tensile import read_export
+
+    curve = read_export(args.file, args.format)              # every line checked before the log opens
+    with _existing_log(args.db) as log:
+        spec = log.specimen(label=args.specimen, job=args.job, sha=args.sha)
+        fit = None if args.no_fit else _fit(curve, spec, args)
+        tid = log.import_test(spec, curve, fit, job=args.job)
+    print(json.dumps({"test": tid, "specimen": spec["label"], "format": curve.format, "points": len(curve.force),
+                      "modulus_mpa": round(fit.modulus_mpa, 6) if fit else None,
+                      "window_strain": [fit.strain_lo, fit.strain_hi] if fit else None}))
+    return 0
+
+
+def cmd_fit(args) -> int:
+    with _existing_log(args.db) as log:
+        if args.test is not None:
+            t = log.conn.execute("SELECT * FROM lab_tests WHERE id=?", (args.test,)).fetchone()
+            if t is None:
+                raise UserError(f"no test {args.test} in the lab log {log.path}")
+            tests = [dict(t)]
+        elif args.specimen is not None:
+            tests = log.tests(log.specimen(label=args.specimen)["id"])
+        elif args.series is not None:
+            specs = log.specimens(args.series)
+            if not specs:
+                raise UserError(f"no series {args.series} in the lab log {log.path}")
+            tests = [t for s in specs for t in log.tests(s["id"])]
+        else:
+            raise UserError("lab fit: name the tests with --test ID, --specimen LABEL or --series NAME")
+        specs = {s["id"]: s for s in log.specimens()}
+        fits = [(t["id"], _fit(log.curve(t), specs[t["specimen_id"]], args)) for t in tests]   # all, then write
+        log.add_fits(fits)
+    for tid, f in fits:
+        print(json.dumps({"test": tid, "method": f.method, "modulus_mpa": round(f.modulus_mpa, 6),
+                          "window_strain": [f.strain_lo, f.strain_hi], "r2": round(f.r2, 6)}))
+    return 0
+
+
+def _num(v, nd=4):
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}g}"
+
+
+def cmd_report(args) -> int:
+    from slicer.files import atomic_output
+
+    from .labplots import curves_png, ratios_png
+
+    with _existing_log(args.db) as log:
+        rep = log.series_report(args.series)
+        curves = []
+        for item in rep["tests"]:
+            c = log.curve(item["test"])
+            f = item["fit"]
+            x = c.extension if c.extension is not None else c.strain
+            y = c.force if c.force is not None else c.stress
+            win = None
+            if f is not None:
+                win = _window_indices(c, item["specimen"], f)
+            curves.append({"label": f"{item['specimen']['short_label']} #{item['test']['id']}", "x": abs(x),
+                           "y": abs(y), "window": win})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = _safe(args.series)
+    param = next((r["specimen"]["series_param"] for r in rep["rows"] if r["specimen"]["series_param"]), None)
+    spec_cols = ["label", param or "series_value", "tests", "modulus_mpa_mean", "modulus_mpa_sd", "ratio",
+                 "predicted_mpa", "predicted_ratio"]
+    spec_rows = [[r["specimen"]["label"], _num(r["specimen"]["series_value"], 6), r["n"], _num(r["mean"], 6),
+                  _num(r["sd"], 4), _num(r["ratio"], 4), _num(r["predicted"], 6), _num(r["predicted_ratio"], 4)]
+                 for r in rep["rows"]]
+    test_cols = ["test", "label", "source", "format", "method", "strain_lo", "strain_hi", "ext_lo_mm", "ext_hi_mm",
+                 "modulus_mpa", "r2"]
+    test_rows = []
+    for item in rep["tests"]:
+        f = item["fit"] or {}
+        test_rows.append([item["test"]["id"], item["specimen"]["label"], os.path.basename(item["test"]["source_path"]),
+                          item["test"]["format"], f.get("method", ""), _num(f.get("strain_lo")),
+                          _num(f.get("strain_hi")), _num(f.get("ext_lo")), _num(f.get("ext_hi")),
+                          _num(f.get("modulus_mpa"), 6), _num(f.get("r2"), 6)])
+    for fname, cols, rows in ((f"{name}-specimens.csv", spec_cols, spec_rows), (f"{name}-tests.csv", test_cols, test_rows)):
+        with atomic_output(out / fname, newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            w.writerows(rows)
+    md = io.StringIO()
+    md.write(f"# Series {args.series}\n\n")
+    s0 = rep["rows"][0]["specimen"]
+    md.write(f"{s0['kind']}, gauge length {s0['gauge_length_mm']:g} mm, cross-section {s0['area_mm2']:g} mm²"
+             f"{', swept ' + param if param else ''}. Ratio: each specimen's mean modulus over the series mean "
+             "(seed 000 Fig. 23, seed 002 Fig. 16).\n\n")
+    for cols, rows in ((spec_cols, spec_rows), (test_cols, test_rows)):
+        md.write("| " + " | ".join(cols) + " |\n| " + " | ".join("---" for _ in cols) + " |\n")
+        for r in rows:
+            md.write("| " + " | ".join(str(v) for v in r) + " |\n")
+        md.write("\n")
+    if all(r["predicted"] is None for r in rep["rows"]):
+        md.write("No predictions: no foam has a material model yet (lab_predictions rows are NULL).\n\n")
+    md.write(f"![curves]({name}-curves.png)\n\n![ratios]({name}-ratios.png)\n")
+    with atomic_output(out / f"{name}.md") as fh:
+        fh.write(md.getvalue())
+    curves_png(out / f"{name}-curves.png", f"{args.series}: force-displacement", curves)
+    ratios_png(out / f"{name}-ratios.png", f"{args.series}: relative stiffness",
+               [r["specimen"]["short_label"] for r in rep["rows"]],
+               [(r["ratio"], (r["sd"] / r["mean"]) if r["ratio"] is not None and r["mean"] else None)
+                if r["ratio"] is not None else None for r in rep["rows"]],
+               [r["predicted_ratio"] for r in rep["rows"]])
+    print(json.dumps({"series": args.series, "specimens": len(rep["rows"]), "tests": len(rep["tests"]),
+                      "out": str(out)}))
+    return 0
+
+
+def _window_indices(curve, spec, fit: dict):
+    """Sample indices of a stored fit's window (for marking it in the plot)."""
+    import numpy as np
+
+    from .tensile import _strain_stress
+
+    strain, _, _ = _strain_stress(curve, spec["gauge_length_mm"], spec["area_mm2"])
+    idx = np.nonzero((strain >= fit["strain_lo"] - 1e-12) & (strain <= fit["strain_hi"] + 1e-12))[0]
+    return (int(idx[0]), int(idx[-1])) if len(idx) > 1 else None
+
+
+def cmd_specimens(args) -> int:
+    with _existing_log(args.db) as log:
+        for s in log.specimens(args.series):
+            n = len(log.tests(s["id"]))
+            print(f"{s['label']}\t{s['kind']}\t{s['series_param'] or '-'}={_num(s['series_value'], 6) or '-'}"
+                  f"\t{n} tests\t{(s['gcode_sha256'] or '')[:12]}")
+    return 0
+
+
+def add_commands(sub) -> None:
+    """Add ``specimen`` and ``lab`` to the main CLI's subparsers."""
+    from slicer import specimens
+    from slicer.cli import add_foam_options
+
+    sp = sub.add_parser("specimen", help="STL and G-code of foam-filled test specimens (dog-bones, sheets, cubes)",
+                        description="Write test specimens filled with a foam, one per value of a swept parameter.")
+    sp.add_argument("kind", choices=list(specimens.KINDS), help="specimen kind")
+    sp.add_argument("-o", "--out", required=True, help="output folder")
+    sp.add_argument("--series", metavar="PARAM=V1:V2:N", help="sweep foam parameter PARAM over N values")
+    sp.add_argument("--name", help="series name (default KIND-PARAM, or KIND)")
+    sp.add_argument("--thickness", type=float, help="thickness, mm (default: the standard's)")
+    sp.add_argument("--layer-height", type=float, default=0.2, metavar="MM")
+    sp.add_argument("--perimeters", type=int, default=2)
+    sp.add_argument("--top-layers", type=int, default=2)
+    sp.add_argument("--bottom-layers", type=int, default=2)
+    sp.add_argument("--skirt-loops", type=int, default=1)
+    sp.add_argument("--no-engrave", action="store_true", help="no label on the grip")
+    sp.add_argument("--db", help=_db_help())
+    sp.add_argument("--no-log", action="store_true", help="do not register the specimens in the lab log")
+    sp.add_argument("--quiet", "-q", action="store_true")
+    add_foam_options(sp)
+    sp.set_defaults(func=cmd_specimen)
+
+    lab = sub.add_parser("lab", help="tensile-test lab log: import exports, fit moduli, report series")
+    lsub = lab.add_subparsers(dest="lab_command", metavar="{import,fit,report,specimens}")
+    lsub.required = True
+    im = lsub.add_parser("import", help="import a test-machine CSV export for a specimen")
+    im.add_argument("file")
+    who = im.add_mutually_exclusive_group(required=True)
+    who.add_argument("--specimen", metavar="LABEL", help="SERIES/S3, or S3 if unique")
+    who.add_argument("--job", type=int, metavar="ID", help="print job id of the job log")
+    who.add_argument("--sha", metavar="SHA256", help="the specimen G-code's SHA-256 (or 8+ first digits)")
+    from .tensile import FORMATS
+
+    im.add_argument("--format", choices=FORMATS, default="auto")
+    im.add_argument("--no-fit", action="store_true", help="store without fitting")
+    _fit_args(im)
+    im.add_argument("--db", help=_db_help())
+    im.set_defaults(func=cmd_import)
+
+    ft = lsub.add_parser("fit", help="fit stored tests again")
+    g = ft.add_mutually_exclusive_group(required=True)
+    g.add_argument("--test", type=int, metavar="ID")
+    g.add_argument("--specimen", metavar="LABEL")
+    g.add_argument("--series", metavar="NAME")
+    _fit_args(ft)
+    ft.add_argument("--db", help=_db_help())
+    ft.set_defaults(func=cmd_fit)
+
+    rp = lsub.add_parser("report", help="CSV, Markdown and PNG report of a series")
+    rp.add_argument("series")
+    rp.add_argument("-o", "--out", required=True, help="output folder")
+    rp.add_argument("--db", help=_db_help())
+    rp.set_defaults(func=cmd_report)
+
+    ls = lsub.add_parser("specimens", help="list the specimens of the lab log")
+    ls.add_argument("--series")
+    ls.add_argument("--db", help=_db_help())
+    ls.set_defaults(func=cmd_specimens)
