@@ -196,7 +196,7 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
     delim = _delimiter(lines)
     decimal_comma = delim != ","
     rows = list(csv.reader(io.StringIO("\n".join(lines)), delimiter=delim))
-    header_at = None
+    header_at = candidate = None
     meta: dict[str, str] = {}
     for i, row in enumerate(rows):
         cells = [c.strip() for c in row]
@@ -205,10 +205,15 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
             if "force" in roles or "stress" in roles:
                 header_at = i
                 break
+            if roles and candidate is None:
+                candidate = i
         if len(cells) >= 2 and cells[0]:
             meta[cells[0].rstrip(":").strip()] = cells[1]
         elif len(cells) == 1 and cells[0]:
             meta.setdefault("title", cells[0])
+    if header_at is None and candidate is not None:
+        raise UserError(f"{path}:{candidate + 1}: no load or force column in the header "
+                        f"({', '.join(c.strip() for c in rows[candidate] if c.strip())})")
     if header_at is None:
         raise UserError(f"{path}: no header row naming a load or force column "
                         "(expected e.g. \"Time\",\"Extension\",\"Load\")")

@@ -67,7 +67,8 @@ def test_ratios_and_groups():
 @pytest.mark.parametrize("text, where, what", [
     ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,0.1,1\n2,0.2,x2\n3,0.3,3\n4,0.4,4\n',
      ":5:", "not a number"),
-    ('"Time","Extension","Stuff"\n"(s)","(mm)","(N)"\n0,0,0\n', "", "no header row"),
+    ('"Time","Extension","Stuff"\n"(s)","(mm)","(N)"\n0,0,0\n', ":1:", "no load or force column"),
+    ('"Results Table 1"\n"a","b"\n1,2\n', "", "no header row"),
     ('"Time","Load"\n"(s)","(N)"\n0,0\n1,1\n2,2\n3,3\n4,4\n', ":1:", "no extension"),
     ('"Time","Extension","Load"\n"(s)","(mm)","(furlong)"\n0,0,0\n1,1,1\n2,2,2\n3,3,3\n4,4,4\n',
      ":2:", "unit 'furlong'"),
