@@ -126,3 +126,13 @@ def test_astm_iv_thin_passes_the_slicer_checks(tmp_path):
                                           top_layers=1, bottom_layers=1)
     assert g is not None
     _check_part(placed, out, rep)
+
+
+def test_seed002_cube_passes_the_slicer_checks(tmp_path):
+    # the one 30 mm cube of the tests (seed 002 Figs. 16-17), with a coarse fast foam
+    k = specimens.kind("seed002-cube")
+    placed, out, rep, g = _slice_specimen(tmp_path, k, make_foam("knearest", {"cell": "4"}),
+                                          top_layers=2, bottom_layers=2)
+    assert g is None and k.test_mode == "compression" and rep.layers == 150
+    runs = _check_part(placed, out, rep)
+    assert any(f == "FILL" for f, _, _ in runs[75])
