@@ -629,19 +629,26 @@ def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Ma
     return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3])
 
 
+def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
+    """Extrusion width per feature name ("*": the others) for a dialect whose files give none (Cura):
+    from its settings, else Cura's default line width (0.4 mm)."""
+    if dialect.width:
+        return None
+    line_w = cfg.number("line_width", 0.4)
+    widths = {"*": line_w}
+    widths.update({f: cfg.number("infill_line_width", line_w) for f in dialect.sparse})
+    widths.update({f: cfg.number("wall_line_width", line_w) for f in dialect.walls})
+    widths.update({f: cfg.number("outer_wall_line_width", line_w) for f in dialect.outer_walls})
+    return widths
+
+
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True):
     """The new file's lines and a :class:`Report`."""
     from .estimate import estimate
     from .progress import Progress
 
     rep = Report()
-    widths = None
-    if not dialect.width:                        # Cura: widths from its settings, else its defaults
-        line_w = cfg.number("line_width", 0.4)
-        widths = {"*": line_w, "FILL": cfg.number("infill_line_width", line_w)}
-        widths.update({f: cfg.number("wall_line_width", line_w) for f in dialect.walls})
-        widths.update({f: cfg.number("outer_wall_line_width", line_w) for f in dialect.outer_walls})
-    layers, state_at = scan(lines, dialect, widths)
+    layers, state_at = scan(lines, dialect, feature_widths(cfg, dialect))
     rep.layers = len(layers)
     all_moves = [m for lay in layers for m in lay.moves]
     ext = [m for m in all_moves if m.e > m.e0 and feature_is(m, dialect)]

@@ -10,10 +10,13 @@ import pytest
 import shapely
 from prusaslicer import BASE_OPTIONS, slice_mesh
 
+import gcode_samples
+
 from slicer import cli
 from slicer.gcodeparse import Move, read_moves
 from slicer.mesh import box_mesh, write_stl
-from slicer.postprocess import HEADER, PRUSA, _runs, layer_regions, read_config, scan
+from slicer.postprocess import (CURA, HEADER, ORCA, PRUSA, Settings, _e_per_mm, _runs, cura_config, cura_settings,
+                                detect, feature_widths, layer_regions, read_config, scan)
 
 FOAM = ("--foam", "cone", "--label", "0.1")
 
@@ -36,9 +39,9 @@ def sliced(tmp_path_factory):
     return out
 
 
-def _machine_at_block_ends(lines):
+def _machine_at_block_ends(lines, dialect=PRUSA):
     """Per sparse block: (x, y, z, retracted, E axis, relative, feedrate) at its end."""
-    layers, state_at = scan(lines, PRUSA)
+    layers, state_at = scan(lines, dialect)
     moves = sorted((m for lay in layers for m in lay.moves), key=lambda m: m.line)
     out = []
     for lay in layers:
@@ -50,8 +53,8 @@ def _machine_at_block_ends(lines):
     return out
 
 
-def _outside_blocks(lines):
-    layers, _ = scan(lines, PRUSA)
+def _outside_blocks(lines, dialect=PRUSA):
+    layers, _ = scan(lines, dialect)
     inside = set()
     for lay in layers:
         for b in lay.blocks:
@@ -209,3 +212,157 @@ def test_settings_environment_wins_and_units():
     assert cfg.number("infill_overlap", 0.0, of=0.4) == pytest.approx(0.1)
     assert Settings({"infill_overlap": "0.1"}, env={}).number("infill_overlap", 0.0, of=0.4) == 0.1
     assert Settings({}, env={}).number("travel_speed", 130.0) == 130.0
+
+
+# -- OrcaSlicer / Bambu Studio and Cura, on hand-written G-code (tests/gcode_samples.py) ----------
+
+SAMPLES = {
+    "orca-abs": lambda: gcode_samples.orca(rel=False),
+    "orca-rel": lambda: gcode_samples.orca(rel=True),
+    "bambu-rel-hop": lambda: gcode_samples.orca(rel=True, feature_style=True),
+    "bambu-abs-hop": lambda: gcode_samples.orca(rel=False, feature_style=True),
+    "cura-rel-fw": lambda: gcode_samples.cura(rel=True, firmware=True),
+    "cura-abs": lambda: gcode_samples.cura(rel=False),
+    "cura-abs-nosettings": lambda: gcode_samples.cura(rel=False, settings=False),
+}
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory):
+    """{name: (dialect, original lines, post-processed lines)}."""
+    folder = tmp_path_factory.mktemp("samples")
+    out = {}
+    for name, make in SAMPLES.items():
+        src, dst = folder / f"{name}.gcode", folder / f"{name}-foam.gcode"
+        src.write_text(make())
+        assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0, name
+        dialect = CURA if name.startswith("cura") else ORCA
+        out[name] = (dialect, _lines(src), _lines(dst))
+    return out
+
+
+def _without_header(lines):
+    return [ln for ln in lines if not ln.startswith(HEADER)]
+
+
+def _widths(lines, dialect):
+    return feature_widths(Settings(read_config(lines, dialect, env={}), env={}, dialect=dialect), dialect)
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_sample_dialect_and_unchanged_outside_blocks(samples, name):
+    dialect, a, b = samples[name]
+    assert detect(a, name) is dialect
+    k = next(i for i, ln in enumerate(b) if ln.startswith(HEADER))
+    assert b[k - 1].startswith(dialect.signatures)          # the header follows the slicer's own line
+    assert a != _without_header(b)
+    assert _outside_blocks(a, dialect) == _outside_blocks(_without_header(b), dialect)
+    layers_a, _ = scan(a, dialect)
+    layers_b, _ = scan(b, dialect)
+    assert len(layers_a) == len(layers_b) == 8
+    assert [lay.z for lay in layers_a] == pytest.approx([0.2 * (k + 1) for k in range(8)])
+    assert [lay.height for lay in layers_a] == pytest.approx([0.2] * 8)
+    assert sum(len(lay.blocks) for lay in layers_a) == 4
+    assert sum(ln == "M106 S200" for ln in a) == sum(ln == "M106 S200" for ln in b) == 4
+    if dialect is ORCA:
+        arcs = [ln for ln in a if ln.startswith("G3 ")]
+        assert arcs and arcs == [ln for ln in b if ln.startswith("G3 ")]
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_sample_machine_state_restored(samples, name):
+    dialect, a, b = samples[name]
+    ea, eb = _machine_at_block_ends(a, dialect), _machine_at_block_ends(b, dialect)
+    assert len(ea) == len(eb) == 4
+    for s, t in zip(ea, eb):
+        assert np.allclose(s[:4], t[:4], atol=1e-4), (s, t)
+        assert s[5:] == t[5:]
+        if "abs" in name:
+            assert s[4] == pytest.approx(t[4], abs=1e-9)
+    ma = [m for m in read_moves(a) if isinstance(m, Move)]
+    mb = [m for m in read_moves(b) if isinstance(m, Move)]
+    assert (mb[-1].x, mb[-1].y, mb[-1].z) == (ma[-1].x, ma[-1].y, ma[-1].z)
+    assert mb[-1].e > ma[-1].e                          # more filament: the foam is denser than 2 mm lines
+    if "fw" in name:                                    # firmware retraction, and no E retraction added
+        assert sum(ln == "G10" for ln in b) > sum(ln == "G10" for ln in a)
+        assert not any(ln.startswith("G1 E-") for ln in b[:-40] if ln not in a)
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_sample_foam_inside_region(samples, name):
+    dialect, a, b = samples[name]
+    cfg = Settings(read_config(a, dialect, env={}), env={}, dialect=dialect)
+    orig, _ = scan(a, dialect, _widths(a, dialect))
+    new, _ = scan(b, dialect, _widths(a, dialect))
+    checked = 0
+    for lo, ln in zip(orig, new):
+        segs = [m for blk in ln.blocks for m in blk.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+        if not lo.blocks:
+            assert not segs
+            continue
+        width = next(m.width for blk in lo.blocks for m in blk.moves if m.e > m.e0)
+        overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width      # postprocess's default
+        assert overlap == pytest.approx(0.10 if name in ("cura-abs", "cura-rel-fw") else 0.15)
+        region = layer_regions(lo, dialect, width, overlap)
+        lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for m in segs])
+        assert len(segs) > 50
+        assert shapely.covers(region.buffer(2e-3), lines).all()
+        assert all(abs(m.z - lo.z) < 1e-9 for m in segs)
+        # inside the inner wall, overlapping its bead by at most the overlap
+        walls = [p for p, _ in _runs(lo.moves, lambda f: f in dialect.walls) if len(p) >= 4]
+        inner = min((shapely.Polygon(p) for p in walls), key=lambda p: p.area)
+        assert shapely.covers(inner.buffer(-(width / 2 - overlap * width) + 2e-3), lines).all()
+        assert inner.bounds[2] - inner.bounds[0] < 2 * (gcode_samples.HALF - gcode_samples.W)   # the inner wall
+        # clear of the solid patch (layer 4) by half a width
+        solid = [p for p, w in _runs(lo.moves, lambda f: f not in dialect.walls + dialect.sparse)]
+        for p in solid:
+            bead = shapely.buffer(shapely.linestrings(p), width / 2)
+            assert shapely.intersection(bead, shapely.union_all(lines)).length < 1e-6
+        checked += 1
+    assert checked == 4
+
+
+def test_cura_without_settings_keeps_infill_e_per_mm(samples):
+    _, a, b = samples["cura-abs-nosettings"]
+    orig, _ = scan(a, CURA)
+    new, _ = scan(b, CURA)
+    for lo, ln in zip(orig, new):
+        if lo.blocks:
+            assert _e_per_mm(ln.blocks[0].moves) == pytest.approx(_e_per_mm(lo.blocks[0].moves), rel=1e-3)
+
+
+def test_orca_settings_names_and_environment():
+    lines = gcode_samples.orca(rel=True).split("\n")
+    cfg = read_config(lines, ORCA)
+    assert cfg["retraction_length"] == "0.8" and cfg["filament_flow_ratio"] == "0.98"
+    s = Settings(cfg, env={"SLIC3R_RETRACTION_LENGTH": "1.5"}, dialect=ORCA)
+    assert s.number("retract_length", 0.0) == 1.5
+    assert s.number("extrusion_multiplier", 1.0) == 0.98
+    assert s.number("infill_overlap", 0.0, of=0.4) == pytest.approx(0.06)
+    top = read_config(gcode_samples.orca(rel=True, feature_style=True).split("\n"), ORCA)   # block at the start
+    assert top["z_hop"] == "0.4"
+
+
+def test_cura_settings_block():
+    lines = gcode_samples.cura(rel=True).split("\n")
+    raw = cura_settings(lines)
+    assert raw["material_diameter"] == "1.75" and raw["retraction_amount"] == "0.8"
+    assert "infill_sparse_density" not in raw                 # a formula
+    cfg = cura_config(lines, env={"CURA_RETRACTION_AMOUNT": "6.5", "CURA_MATERIAL_FLOW": "95"})
+    assert cfg["retract_length"] == "6.5" and cfg["extrusion_multiplier"] == "0.95"
+    assert cfg["infill_overlap"] == "10%" and cfg["retract_lift"] == "0" and cfg["travel_speed"] == "150"
+    assert cura_config(gcode_samples.cura(rel=True, settings=False).split("\n"), env={}) == {"layer_height": "0.2"}
+
+
+@pytest.mark.parametrize("name", ["orca-rel", "bambu-abs-hop", "cura-abs", "cura-abs-nosettings"])
+def test_sample_truncated_or_done_left_untouched(samples, tmp_path, capsys, name):
+    _, a, b = samples[name]
+    for what, data in (("truncated", "\n".join(a[: len(a) * 2 // 3])), ("done", "\n".join(b)),
+                       ("unknown", "\n".join(ln for ln in a if "generated" not in ln.lower()))):
+        f = tmp_path / f"{what}.gcode"
+        f.write_text(data)
+        capsys.readouterr()
+        assert cli.main(["postprocess", str(f), *FOAM]) == 2, what
+        assert f.read_text() == data
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "left untouched" in err[0], (what, err)
