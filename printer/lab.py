@@ -116,8 +116,8 @@ class LabLog:
             return dict(r)
         if sha is not None:
             s = sha.strip().lower()
-            if len(s) < 8:
-                raise UserError(f"--sha {sha}: give at least 8 hex digits of the G-code's SHA-256")
+            if len(s) < 8 or any(ch not in "0123456789abcdef" for ch in s):
+                raise UserError(f"--sha {sha}: give 8 or more hex digits of the G-code's SHA-256")
             rows = c.execute("SELECT * FROM lab_specimens WHERE gcode_sha256 LIKE ? ORDER BY id DESC",
                              (s + "%",)).fetchall()
             if not rows:

@@ -270,7 +270,7 @@ def cmd_report(args) -> int:
     curves_png(out / f"{name}-curves.png", f"{args.series}: force-displacement", curves)
     ratios_png(out / f"{name}-ratios.png", f"{args.series}: relative stiffness",
                [r["specimen"]["short_label"] for r in rep["rows"]],
-               [(r["ratio"], (r["sd"] / r["mean"]) if r["ratio"] is not None and r["mean"] else None)
+               [(r["ratio"], r["ratio"] * r["sd"] / r["mean"] if r["mean"] else None)
                 if r["ratio"] is not None else None for r in rep["rows"]],
                [r["predicted_ratio"] for r in rep["rows"]])
     print(json.dumps({"series": args.series, "specimens": len(rep["rows"]), "tests": len(rep["tests"]),
