@@ -135,7 +135,7 @@ def _box_layers(g: Writer, n: int, style: dict, arcs: bool) -> None:
             g.emit(style["type"]("sparse"))
             g.emit("M106 S200")            # a fan command inside the block: kept
             g.zigzag(CX - fill, lo, CX + fill, CY + fill, 2.0, W)
-        for ln in style.get("after", lambda: [])():
+        for ln in style.get("after", list)():
             g.emit(ln)
 
 

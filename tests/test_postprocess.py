@@ -5,18 +5,31 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gcode_samples
 import numpy as np
 import pytest
 import shapely
 from prusaslicer import BASE_OPTIONS, slice_mesh
 
-import gcode_samples
-
 from slicer import cli
 from slicer.gcodeparse import Move, read_moves
 from slicer.mesh import box_mesh, write_stl
-from slicer.postprocess import (CURA, HEADER, ORCA, PRUSA, Settings, _e_per_mm, _runs, cura_config, cura_settings,
-                                detect, feature_widths, layer_regions, read_config, scan)
+from slicer.postprocess import (
+    CURA,
+    HEADER,
+    ORCA,
+    PRUSA,
+    Settings,
+    _e_per_mm,
+    _runs,
+    cura_config,
+    cura_settings,
+    detect,
+    feature_widths,
+    layer_regions,
+    read_config,
+    scan,
+)
 
 FOAM = ("--foam", "cone", "--label", "0.1")
 
