@@ -26,7 +26,8 @@ Seed 003 ("Orthotropic k-nearest foams for additive manufacturing").
 * §4.1 "Connectivity": ``connectivity`` finds the graph components, inside a
   region, that do not reach the region's boundary (the foam is attached to
   the part's surface), and can drop them; it catches the density "trap" of
-  Fig. 5.
+  Fig. 5.  ``connectivity_sweep`` does the 3D check slab by slab along z
+  (the paper's "slice in 3D" sweep), one block in memory at a time.
 * §7 unsupported local minima (3D foams for SLA/DLP): ``minima`` counts the
   nodes with no beam going down, and those with none going down at least
   as steeply as the overhang limit theta*; it can trim them, once or until
@@ -784,6 +785,85 @@ class KNearestFoam:
         order = np.lexsort((keys[:, 1], keys[:, 0]))
         pr, keys = pr[order], keys[order]
         return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
+
+    def connectivity_sweep(self, box, slab: float | None = None) -> Connectivity:
+        """3D connectivity by a sweep of slabs along z (§4.1 "Connectivity": "a sweeping scheme (line in 2D,
+        slice in 3D)"), the same report as ``connectivity(box=...)`` with one block per slab in memory.
+
+        Slab [z, z + slab) gives every edge with an endpoint in it (§4.2).
+        Components are merged by a union-find over the nodes still live;
+        after a slab, a component none of whose nodes lies above the slab (an
+        outside node counts L_max higher: a later inside node may still join
+        it) has seen all its edges: it is final, attached when one of its
+        edges left the box, and forgotten.  ``slab`` defaults to 4 cells.
+        """
+        s = self.settings
+        if s.dim != 3:
+            raise UserError("knearest foam: the connectivity sweep is for 3D foams (dim = 3); "
+                            "2D foams are checked per layer")
+        box = tuple(float(v) for v in box)
+        x0, y0, z0, x1, y1, z1 = box
+        step = 4.0 * s.cell if slab is None else float(slab)
+        if not step > 0:
+            raise UserError(f"knearest foam: slab {step:g} must be a positive height (mm)")
+        live_key = np.zeros(0, np.int64)           # nodes of unfinished components (outside nodes too)
+        live_z = np.zeros(0)
+        live_in = np.zeros(0, bool)
+        live_lab = np.zeros(0, np.int64)
+        live_att = np.zeros(0, bool)
+        live_nb = np.zeros(0, np.int64)
+        ncomp, detached, nbad, nbeams = 0, [], 0, 0
+        reach = self._window(box)[0]                # L_max over the whole box: no edge is longer
+        zs = z0
+        while zs < z1:
+            ze = min(zs + step, z1)
+            e = self.edges((x0, y0, zs, x1, y1, ze))
+            ina, inb = _inside(e.a, box, 3), _inside(e.b, box, 3)
+            inner = ina & inb
+            # Count an inner edge in the slab of its lower end (ties: end a); boundary edges are met once.
+            low_z = np.where(e.a[:, 2] <= e.b[:, 2], e.a[:, 2], e.b[:, 2])
+            mine = inner & (low_z >= zs) & (low_z < ze)
+            nbeams += int((~inner).sum()) + int(mine.sum())
+            ne, nl = len(e), len(live_key)
+            keys = np.concatenate([live_key, e.keys[:, 0], e.keys[:, 1]])
+            zall = np.concatenate([live_z, e.a[:, 2], e.b[:, 2]])
+            inall = np.concatenate([live_in, ina, inb])
+            uk, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+            uz, uin = zall[first], inall[first]
+            uz = np.where(uin, uz, uz + reach)      # an outside node may meet inside nodes up to L_max above
+            li, ia, ib = inv[:nl], inv[nl:nl + ne], inv[nl + ne:]
+            pairs = [np.stack([ia, ib], axis=1)]
+            if nl:
+                _, rep_first = np.unique(live_lab, return_index=True)
+                rep = np.empty(int(live_lab.max()) + 1, np.int64)
+                rep[live_lab[rep_first]] = li[rep_first]
+                pairs.append(np.stack([li, rep[live_lab]], axis=1))
+            comp = components(len(uk), np.concatenate(pairs))
+            _, comp = np.unique(comp, return_inverse=True)
+            nc = int(comp.max()) + 1 if len(comp) else 0
+            att = np.zeros(nc, bool)
+            att[comp[~uin]] = True                  # an outside node: one of its edges left the box
+            nb = np.zeros(nc, np.int64)
+            if nl:
+                np.add.at(nb, comp[li[rep_first]], live_nb[live_lab[rep_first]])
+            np.add.at(nb, comp[ia[mine]], 1)
+            zmax = np.full(nc, -np.inf)
+            np.maximum.at(zmax, comp, uz)
+            has_in = np.zeros(nc, bool)
+            has_in[comp[uin]] = True
+            final = zmax < ze if ze < z1 else np.ones(nc, bool)
+            ncomp += int((final & has_in).sum())
+            for c in np.flatnonzero(final & ~att & has_in):
+                detached.append(np.sort(uk[comp == c]))
+                nbad += int(nb[c])
+            keep = ~final[comp]
+            old = np.flatnonzero(~final)
+            relabel = np.full(nc, -1, np.int64)
+            relabel[old] = np.arange(len(old))
+            live_key, live_z, live_in, live_lab = uk[keep], uz[keep], uin[keep], relabel[comp[keep]]
+            live_att, live_nb = att[old], nb[old]
+            zs = ze
+        return Connectivity(components=ncomp, detached=detached, detached_beams=nbad, beams=nbeams)
 
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface, §5.4).

@@ -487,3 +487,23 @@ def test_layer_support_flags_beams_of_a_turning_foam_only():
     # A looser overhang limit (a thinner theta*) tolerates more.
     loose = foam.layer_support(0.0, 0.2, region, theta_star=10.0)
     assert len(loose.unsupported) < len(rep.unsupported)
+
+
+# ---- 3D connectivity by a sweep of slabs (§4.1) -----------------------------------
+
+@pytest.mark.parametrize("k,stretch,slab", [(2, 1.0, 2.0), (2, 6.0, 8.0), (3, 1.0, 2.0), (6, 4.0, 5.0)])
+def test_3d_sweep_finds_the_same_components_as_one_block(k, stretch, slab):
+    """k = 2 leaves small components inside the box: the sweep, one slab at a time, reports the same ones."""
+    foam = KNearestFoam(KNearestSettings(dim=3, k=k, stretch=stretch, tilt=30.0, levels=0, seed=5))
+    box = (0.0, 0.0, 0.0, 24.0, 24.0, 24.0)
+    whole = foam.connectivity(box=box)
+    sweep = foam.connectivity_sweep(box, slab=slab)
+    assert (sweep.components, sweep.detached_beams, sweep.beams) == (whole.components, whole.detached_beams,
+                                                                     whole.beams)
+    assert sorted(d.tolist() for d in sweep.detached) == sorted(d.tolist() for d in whole.detached)
+    if k == 2:
+        assert len(sweep.detached) >= 5
+    else:
+        assert sweep.ok
+    with pytest.raises(UserError, match="3D"):
+        KNearestFoam().connectivity_sweep(box)
