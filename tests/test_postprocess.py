@@ -1,5 +1,6 @@
 """``foamslicer postprocess`` on real PrusaSlicer G-code (prusa-slicer must be installed: CI installs it)."""
 
+import itertools
 import shutil
 import subprocess
 import sys
@@ -379,3 +380,86 @@ def test_sample_truncated_or_done_left_untouched(samples, tmp_path, capsys, name
         assert f.read_text() == data
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "left untouched" in err[0], (what, err)
+
+
+# -- the Cura post-processing script (plugins/cura/FoamslicerFoam.py), Cura's base class stubbed ---
+
+def _cura_layer_list(text):
+    """A Cura-shaped list: the header, the start code, one element per ;LAYER:, the end code."""
+    lines = text.splitlines(keepends=True)
+    gen = next(k for k, ln in enumerate(lines) if ln.startswith(";Generated with"))
+    marks = [k for k, ln in enumerate(lines) if ln.startswith(";LAYER:")]
+    end = max(k for k, ln in enumerate(lines) if ln.startswith(";TIME_ELAPSED:")) + 1
+    cuts = [0, gen + 1, *marks, end, len(lines)]
+    return ["".join(lines[a:b]) for a, b in itertools.pairwise(cuts)]
+
+
+@pytest.fixture
+def cura_script(monkeypatch):
+    import importlib.util
+    import json
+    import types
+
+    class Script:                                    # the part of Cura's Script the plugin uses
+        def __init__(self):
+            self.values = {}
+
+        def getSettingValueByKey(self, key):
+            if key in self.values:
+                return self.values[key]
+            return json.loads(self.getSettingDataString())["settings"][key]["default_value"]
+
+    pkg, scripts, base = (types.ModuleType(n) for n in ("PostProcessingPlugin", "PostProcessingPlugin.scripts",
+                                                         "PostProcessingPlugin.Script"))
+    pkg.__path__, scripts.__path__ = [], []
+    base.Script = Script
+    for m in (pkg, scripts, base):
+        monkeypatch.setitem(sys.modules, m.__name__, m)
+    path = Path(__file__).resolve().parents[1] / "plugins" / "cura" / "FoamslicerFoam.py"
+    spec = importlib.util.spec_from_file_location("PostProcessingPlugin.scripts.FoamslicerFoam", path)
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_cura_script_settings_json(cura_script):
+    import json
+
+    data = json.loads(cura_script.FoamslicerFoam().getSettingDataString())
+    assert data["key"] == "FoamslicerFoam" and data["version"] == 2
+    assert set(data["settings"]) == {"foam", "mu", "theta", "cell", "label", "fields", "executable"}
+    assert data["settings"]["foam"]["type"] == "enum" and data["settings"]["executable"]["default_value"] == "foamslicer"
+    assert all("label" in v and "type" in v and "default_value" in v for v in data["settings"].values())
+
+
+@pytest.mark.parametrize("kind", ["relative-fw", "absolute"])
+def test_cura_script_execute(cura_script, kind):
+    text = gcode_samples.cura(rel=kind != "absolute", firmware=kind != "absolute", settings=False)
+    data = _cura_layer_list(text)
+    assert "".join(data) == text and sum(d.startswith(";LAYER:") for d in data) == 8
+    script = cura_script.FoamslicerFoam()
+    script.values = {"executable": f"{sys.executable} -m slicer.cli", "mu": 0.5, "label": 0.1}
+    out = script.execute(list(data))
+    assert out is not data and len(out) == len(data)
+    assert [d.split("\n", 1)[0] for d in out] == [d.split("\n", 1)[0] for d in data]   # same elements
+    assert out[0].splitlines()[-1].startswith(HEADER + " foam=cone") and "mu=0.5" in out[0]
+    assert out[-1] == data[-1] and out[1] == data[1]
+    changed = [k for k, (a, b) in enumerate(zip(data, out)) if a != b]
+    layers, _ = scan(text.split("\n"), CURA)
+    assert changed == [0] + [2 + lay.index for lay in layers if lay.blocks]
+    joined = "".join(out).split("\n")
+    assert _outside_blocks(text.split("\n"), CURA) == _outside_blocks(_without_header(joined), CURA)
+    ea, eb = _machine_at_block_ends(text.split("\n"), CURA), _machine_at_block_ends(joined, CURA)
+    n = 5 if kind == "absolute" else 4                # the E axis counts only in absolute mode
+    assert len(ea) == len(eb) == 4 and all(np.allclose(s[:n], t[:n], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_cura_script_failure_leaves_data(cura_script, tmp_path):
+    data = _cura_layer_list(gcode_samples.cura(rel=True, settings=False))
+    script = cura_script.FoamslicerFoam()
+    script.values = {"executable": str(tmp_path / "no-such-foamslicer")}
+    assert script.execute(data) is data
+    script.values = {"executable": f"{sys.executable} -m slicer.cli"}
+    broken = data[:3]                                 # truncated: foamslicer refuses it
+    assert script.execute(broken) is broken

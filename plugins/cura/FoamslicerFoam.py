@@ -1,0 +1,177 @@
+"""Cura post-processing script: replace Cura's sparse infill (``;TYPE:FILL``) with a foamslicer foam.
+
+Install: copy this file into Cura's ``scripts`` folder (Help -> Show Configuration Folder, then
+``scripts/``; or the PostProcessingPlugin's own ``scripts`` folder) and restart Cura; then
+Extensions -> Post Processing -> Modify G-Code -> Add a script -> "Foamslicer foam".
+
+The script runs the same engine as ``foamslicer postprocess`` (docs/postprocess.md), as a
+subprocess on a temporary file: the field "foamslicer executable" is its path (default
+``foamslicer``, found on PATH; it may carry arguments, e.g. ``/path/python -m slicer.cli``). Cura's
+own settings (layer height, line widths, filament diameter, flow, retraction, travel speed) are passed
+to it as ``CURA_<SETTING>`` environment variables, read from the active machine when Cura is there.
+When foamslicer cannot edit the G-code it leaves it unchanged and the reason goes to Cura's log.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import tempfile
+
+from ..Script import Script
+
+HEADER = "; foamslicer postprocess:"
+LAYER = ";LAYER:"
+# Cura settings the engine reads (slicer/postprocess.py, cura_config), first extruder's values.
+CURA_KEYS = ("layer_height", "layer_height_0", "line_width", "infill_line_width", "wall_line_width_0",
+             "wall_line_width_x", "material_diameter", "material_flow", "infill_material_flow", "infill_overlap",
+             "infill_overlap_mm", "retraction_amount", "retraction_retract_speed", "retraction_prime_speed",
+             "retraction_min_travel", "retraction_hop_enabled", "retraction_hop", "speed_travel",
+             "machine_firmware_retraction")
+
+
+def _log(message: str) -> None:
+    try:
+        from UM.Logger import Logger
+        Logger.log("w", "FoamslicerFoam: %s", message)
+    except ImportError:
+        import sys
+        print(f"FoamslicerFoam: {message}", file=sys.stderr)
+
+
+def _cura_environment() -> dict[str, str]:
+    """``CURA_<KEY>`` for the active machine's settings, or nothing outside Cura."""
+    try:
+        from cura.CuraApplication import CuraApplication
+    except ImportError:
+        return {}
+    try:
+        stack = CuraApplication.getInstance().getGlobalContainerStack()
+        extruders = stack.extruderList if stack is not None else []
+        source = extruders[0] if extruders else stack
+        out = {}
+        for key in CURA_KEYS:
+            value = source.getProperty(key, "value")
+            if value is not None:
+                out["CURA_" + key.upper()] = str(value)
+        return out
+    except Exception as exc:  # noqa: BLE001  (a settings API change must not break the slice)
+        _log(f"could not read Cura's settings ({exc}); the engine uses its defaults")
+        return {}
+
+
+def split_like(data: list[str], text: str) -> list[str] | None:
+    """``text`` (the edited join of ``data``) cut into a list shaped like ``data``: the elements
+    before the first ``;LAYER:`` element and after the last one by their line counts (they are
+    unchanged), the layers at their ``;LAYER:`` lines; foamslicer's header line goes into the element
+    that holds the line before it. None when the shapes do not match."""
+    lines = text.splitlines(keepends=True)
+    header = next((k for k, ln in enumerate(lines[:200]) if ln.startswith(HEADER)), None)
+    head_line = lines.pop(header) if header is not None else None
+    is_layer = [d.startswith(LAYER) for d in data]
+    if True not in is_layer:
+        return None
+    first = is_layer.index(True)
+    last = len(data) - 1 - is_layer[::-1].index(True)
+    n_pre = sum(len(d.splitlines(keepends=True)) for d in data[:first])
+    n_post = sum(len(d.splitlines(keepends=True)) for d in data[last + 1:])
+    if n_pre + n_post > len(lines):
+        return None
+    pre, mid, post = lines[:n_pre], lines[n_pre:len(lines) - n_post], lines[len(lines) - n_post:]
+    out: list[list[str]] = []
+    for d in data[:first]:
+        k = len(d.splitlines(keepends=True))
+        out.append(pre[:k])
+        pre = pre[k:]
+    layers: list[list[str]] = []
+    for ln in mid:
+        if ln.startswith(LAYER) or not layers:
+            layers.append([])
+        layers[-1].append(ln)
+    if len(layers) != last - first + 1 or not all(c[0].startswith(LAYER) for c in layers):
+        return None
+    out += layers
+    for d in data[last + 1:]:
+        k = len(d.splitlines(keepends=True))
+        out.append(post[:k])
+        post = post[k:]
+    if head_line is not None:
+        seen = 0
+        for chunk in out:                       # after the line that preceded it
+            if seen + len(chunk) >= header:
+                chunk.insert(header - seen, head_line)
+                break
+            seen += len(chunk)
+    return ["".join(c) for c in out]
+
+
+class FoamslicerFoam(Script):
+    """Cura's sparse infill replaced by foam, with foamslicer's engine."""
+
+    def getSettingDataString(self) -> str:
+        return json.dumps({
+            "name": "Foamslicer foam",
+            "key": "FoamslicerFoam",
+            "metadata": {},
+            "version": 2,
+            "settings": {
+                "foam": {"label": "Foam", "description": "cone: cone-Voronoi foam; knearest: k-nearest foam",
+                         "type": "enum", "options": {"cone": "Cone-Voronoi", "knearest": "k-nearest"},
+                         "default_value": "cone"},
+                "mu": {"label": "Stiffness mu", "description": "Cone foam's mu, in (0, 1)", "type": "float",
+                       "default_value": 0.6, "minimum_value": "0.01", "maximum_value": "0.99",
+                       "enabled": "foam == 'cone'"},
+                "theta": {"label": "Slope theta", "description": "Cone foam's wall slope", "unit": "°",
+                          "type": "float", "default_value": 45.0, "minimum_value": "1", "maximum_value": "89",
+                          "enabled": "foam == 'cone'"},
+                "cell": {"label": "Cell size", "description": "Coarse site cell", "unit": "mm", "type": "float",
+                         "default_value": 2.0, "minimum_value": "0.2"},
+                "label": {"label": "Label square", "description": "Cone foam's label square size", "unit": "mm",
+                          "type": "float", "default_value": 0.1, "minimum_value": "0",
+                          "enabled": "foam == 'cone'"},
+                "fields": {"label": "Fields file", "description": "TOML file of parameter fields (optional)",
+                           "type": "str", "default_value": ""},
+                "executable": {"label": "foamslicer executable",
+                               "description": "Path of the foamslicer command (arguments allowed)",
+                               "type": "str", "default_value": "foamslicer"},
+            },
+        })
+
+    def _command(self, src: str, dst: str) -> list[str]:
+        exe = str(self.getSettingValueByKey("executable") or "foamslicer")
+        foam = str(self.getSettingValueByKey("foam") or "cone")
+        cmd = shlex.split(exe, posix=os.name != "nt") + ["postprocess", src, "-o", dst, "--quiet", "--foam", foam,
+                                                         "--cell", str(self.getSettingValueByKey("cell"))]
+        if foam == "cone":
+            cmd += ["--mu", str(self.getSettingValueByKey("mu")), "--theta", str(self.getSettingValueByKey("theta")),
+                    "--label", str(self.getSettingValueByKey("label"))]
+        fields = str(self.getSettingValueByKey("fields") or "").strip()
+        if fields:
+            cmd += ["--fields", fields]
+        return cmd
+
+    def execute(self, data: list[str]) -> list[str]:
+        with tempfile.TemporaryDirectory(prefix="foamslicer-cura-") as tmp:
+            src, dst = os.path.join(tmp, "cura.gcode"), os.path.join(tmp, "foam.gcode")
+            with open(src, "w", encoding="utf-8", newline="") as fh:
+                fh.write("".join(data))
+            env = dict(os.environ)
+            env.update(_cura_environment())
+            try:
+                run = subprocess.run(self._command(src, dst), capture_output=True, text=True, env=env,
+                                     timeout=3600, check=False)
+            except (OSError, subprocess.SubprocessError) as exc:
+                _log(f"could not run foamslicer: {exc}; G-code left unchanged")
+                return data
+            if run.returncode != 0 or not os.path.exists(dst):
+                _log(f"foamslicer exit {run.returncode}: {run.stderr.strip()[-500:]}; G-code left unchanged")
+                return data
+            with open(dst, encoding="utf-8", newline="") as fh:
+                text = fh.read()
+        out = split_like(data, text)
+        if out is None:
+            _log("foamslicer's output does not split into Cura's layers; G-code left unchanged")
+            return data
+        return out
