@@ -161,7 +161,7 @@ def layer_support_warning(args, foam, zs) -> str | None:
         return None
     return (f"foamslicer: warning: {bad} of {total} layers have beams unsupported by the layer below beyond "
             f"theta* = {ts:g} deg (layer height / tan theta*); worst z={worst[0]:g}: {worst[2]} beams "
-            f"({100 * worst[1]:.0f}%): the fields {', '.join(sorted(foam.fields))} vary with z too fast")
+            f"({100 * worst[1]:.0f}%): field(s) {', '.join(sorted(foam.fields))} vary with z too fast")
 
 
 def cmd_foam_paths_checked(args) -> int:
