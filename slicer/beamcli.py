@@ -5,6 +5,7 @@ and the layer-to-layer support warning of ``foam paths`` for 2D foams whose fiel
   nodes in the paper) and, with ``--theta-star``, with none going down at least that steeply; ``--trim``.
 * ``foam mesh``: the beams of ``--radius`` as a watertight STL, in the box or inside ``--model``.
 * ``foam sections``: per height, the beams' cross-section as GeoJSON polygons and a PNG mask per layer.
+* ``foam connectivity`` of a 3D foam runs the slab sweep (``KNearestFoam.connectivity_sweep``) over the box.
 
 Registered by :func:`add_commands` from ``slicer.cli.build_parser``.
 """
@@ -175,10 +176,29 @@ def cmd_foam_paths_checked(args) -> int:
     return rc
 
 
+def cmd_foam_connectivity_swept(args) -> int:
+    """``foam connectivity``; a 3D k-nearest foam is checked by the sweep of slabs (§4.1), one line for the box."""
+    from .cli import cmd_foam_connectivity
+
+    foam, box, zs = checked_foam(args)
+    if not (hasattr(foam, "connectivity_sweep") and foam.settings.dim == 3):
+        return cmd_foam_connectivity(args)
+    rep = foam.connectivity_sweep((box[0], box[1], min(zs), box[2], box[3], max(zs)))
+    print(json.dumps({"z": [min(zs), max(zs)], "components": rep.components, "detached": len(rep.detached),
+                      "detached_beams": rep.detached_beams, "beams": rep.beams}))
+    if rep.detached and not args.quiet:
+        print(f"foamslicer: warning: {len(rep.detached)} components not attached to the box's boundary",
+              file=sys.stderr)
+    return 0
+
+
 def add_commands(fsub) -> None:
-    """Register ``foam minima|mesh|sections`` on the ``foam`` subparsers, and the support check of ``foam paths``."""
+    """Register ``foam minima|mesh|sections`` on the ``foam`` subparsers, the support check of ``foam paths``
+    and the 3D sweep of ``foam connectivity``."""
     if "paths" in fsub.choices:
         fsub.choices["paths"].set_defaults(func=cmd_foam_paths_checked)
+    if "connectivity" in fsub.choices:
+        fsub.choices["connectivity"].set_defaults(func=cmd_foam_connectivity_swept)
     specs = (
         ("minima", cmd_foam_minima, "3D graph foams: nodes with no beam going down (seed 003 §7), counted and "
                                     "trimmed", None),

@@ -188,3 +188,14 @@ def test_foam_paths_warns_when_a_z_varying_field_leaves_beams_unsupported(tmp_pa
     assert out.exists()
     p = subprocess.run(base, capture_output=True, text=True)
     assert p.returncode == 0 and "unsupported" not in p.stderr
+
+
+def test_foam_connectivity_of_a_3d_foam_runs_the_sweep(capsys):
+    argv = ["foam", "connectivity", "--foam", "knearest", "--foam-param", "dim=3", "--k", "2", "--levels", "0",
+            "--foam-param", "seed=5", "--foam-param", "stretch=1", "--box", "0,0,24,24", "--z", "0,24", "-q"]
+    assert main(argv) == 0
+    rep = json.loads(capsys.readouterr().out)
+    whole = KNearestFoam(KNearestSettings(dim=3, k=2, levels=0, seed=5)).connectivity(box=(0, 0, 0, 24, 24, 24))
+    assert rep == {"z": [0.0, 24.0], "components": whole.components, "detached": len(whole.detached),
+                   "detached_beams": whole.detached_beams, "beams": whole.beams}
+    assert rep["detached"] > 0
