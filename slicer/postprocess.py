@@ -513,6 +513,7 @@ class Machine:
     f: float
     retracted: float         # filament pulled back, mm
     fw: bool = False         # firmware-retracted (G10)
+    fed: float = 0.0         # filament fed since the file began (retracts subtract)
 
 
 class BlockWriter:
@@ -528,15 +529,19 @@ class BlockWriter:
         self.travel_f = cfg.number("travel_speed", 130.0) * 60
         self.min_travel = cfg.number("retract_before_travel", 2.0)
         self.lifted = False
+        self.rounding = 0.0
         self.firmware = cfg.number("use_firmware_retraction", 1.0 if firmware else 0.0) > 0
 
     def _e(self, de: float, f: float | None = None, xy: str = "") -> None:
         s = self.s
-        if s.rel:
-            word = _fmt(de, 5)
+        if s.rel:                       # what rounding left out goes into the next word: no drift
+            word = _fmt(de + self.rounding, 5)
+            self.rounding += de - float(word)
+            de = float(word)
         else:
             s.e_axis += de
             word = _fmt(s.e_axis, 5)
+        s.fed += de
         self.lines.append(f"G1{xy} E{word}" + (f" F{_fmt(f, 0)}" if f else ""))
 
     def retract(self, to: float | None = None) -> None:
@@ -626,7 +631,7 @@ def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Ma
     m = moves_before[-1] if moves_before else None
     x, y, z = (m.x, m.y, m.z) if m else default_xyz
     e = m.e if m else 0.0
-    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3])
+    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3], e)
 
 
 def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
@@ -683,6 +688,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
         return _machine_after([prev] if prev else [], pk, state_at[line_index], (0.0, 0.0, 0.0))
 
     replace: dict[int, tuple[int, list[str]]] = {}        # block start -> (block end, new lines)
+    extra = 0.0
     bar = Progress(len(layers), "foam layers", quiet)
     try:
         for lay in layers:
@@ -725,6 +731,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
                         w.extrude(p, lay.z, e_mm, first_ext.f)
                     rep.foam_paths += len(paths)
                 replace[b.start] = (b.end, w.finish(end))
+                extra += w.s.fed - end.fed                # the block's filament, new minus original
                 rep.blocks_replaced += 1
             rep.layers_replaced += 1
     finally:
@@ -743,8 +750,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
             out.append(lines[i])
             i += 1
     rep.filament_before = ordered[-1].e if ordered else 0.0
-    after = [m for m in read_moves(out) if isinstance(m, Move)]
-    rep.filament_after = after[-1].e if after else 0.0
+    rep.filament_after = rep.filament_before + extra
     rep.time_before = estimate(lines).total_s
     rep.time_after = estimate(out).total_s
     return out, rep

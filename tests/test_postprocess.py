@@ -463,3 +463,15 @@ def test_cura_script_failure_leaves_data(cura_script, tmp_path):
     script.values = {"executable": f"{sys.executable} -m slicer.cli"}
     broken = data[:3]                                 # truncated: foamslicer refuses it
     assert script.execute(broken) is broken
+
+
+@pytest.mark.parametrize("name", ["orca-abs", "bambu-rel-hop", "cura-rel-fw", "cura-abs-nosettings"])
+def test_reported_filament_matches_file(samples, name):
+    from slicer.postprocess import postprocess
+
+    dialect, a, _ = samples[name]
+    foam = cli.foam_from_args(cli.build_parser().parse_args(["postprocess", "x", *FOAM]))
+    out, rep = postprocess(a, foam, Settings(read_config(a, dialect, env={}), env={}, dialect=dialect), dialect)
+    moves = [m for m in read_moves(out) if isinstance(m, Move)]
+    assert rep.filament_after == pytest.approx(moves[-1].e, abs=1e-4)
+    assert rep.filament_before == pytest.approx([m for m in read_moves(a) if isinstance(m, Move)][-1].e)
