@@ -22,6 +22,7 @@ import sqlite3
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Self
 
 from slicer.errors import UserError
 
@@ -45,7 +46,7 @@ class LabLog:
     def close(self) -> None:
         self.conn.close()
 
-    def __enter__(self) -> "LabLog":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

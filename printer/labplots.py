@@ -13,7 +13,7 @@ from PIL import Image, ImageDraw
 
 from slicer.preview import draw_title, save_png
 
-__all__ = ["curves_png", "ratios_png", "nice_ticks"]
+__all__ = ["curves_png", "nice_ticks", "ratios_png"]
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]

@@ -41,8 +41,16 @@ import numpy as np
 
 from slicer.errors import UserError
 
-__all__ = ["Curve", "Fit", "FORMATS", "read_export", "parse_export", "fit_modulus", "relative_ratios",
-           "group_stats"]
+__all__ = [
+    "FORMATS",
+    "Curve",
+    "Fit",
+    "fit_modulus",
+    "group_stats",
+    "parse_export",
+    "read_export",
+    "relative_ratios",
+]
 
 FORMATS = ("auto", "bluehill", "mts", "generic")
 

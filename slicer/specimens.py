@@ -38,8 +38,15 @@ from .errors import UserError
 from .mesh import Mesh, box_mesh, extrude_polygon
 from .slicejob import Slicer
 
-__all__ = ["KINDS", "SpecimenKind", "outline", "specimen_mesh", "label_strokes", "series_values",
-           "SpecimenSlicer"]
+__all__ = [
+    "KINDS",
+    "SpecimenKind",
+    "SpecimenSlicer",
+    "label_strokes",
+    "outline",
+    "series_values",
+    "specimen_mesh",
+]
 
 
 @dataclass(frozen=True)

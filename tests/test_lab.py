@@ -5,10 +5,11 @@ import csv
 import hashlib
 import json
 import sqlite3
+from pathlib import Path
 
 import pytest
-
 import synth_exports as sx
+
 from printer.joblog import JobLog
 from printer.lab import LabLog
 from slicer.cli import main
@@ -43,14 +44,14 @@ def _run(capsys, *argv):
 
 
 def test_specimens_are_registered_with_headers_and_null_predictions(series):
-    d, db = series
+    _, db = series
     with LabLog(db) as log:
         specs = log.specimens("sweep")
         assert [s["label"] for s in specs] == ["sweep/S1", "sweep/S2"]
         assert [s["series_value"] for s in specs] == [2.0, 3.0]
         assert specs[0]["gauge_length_mm"] == GAUGE and specs[0]["area_mm2"] == AREA
         for s in specs:
-            text = open(s["gcode_path"]).read()
+            text = Path(s["gcode_path"]).read_text()
             assert f"; foamslicer: specimen_label = {s['label']}" in text
             assert f"; foamslicer: cell = {s['series_value']:g}" in text
             assert "; foamslicer: engraved = S" in text
@@ -60,7 +61,7 @@ def test_specimens_are_registered_with_headers_and_null_predictions(series):
 
 
 def test_imports_fits_and_report(series, capsys, tmp_path):
-    d, db = series
+    _, db = series
     with LabLog(db) as log:
         s1, s2 = log.specimens("sweep")
     # a print job of S2's G-code in the job log: import by job id
@@ -98,7 +99,7 @@ def test_imports_fits_and_report(series, capsys, tmp_path):
     rep = tmp_path / "rep"
     for name in ("sweep-specimens.csv", "sweep-tests.csv", "sweep.md", "sweep-curves.png", "sweep-ratios.png"):
         assert (rep / name).stat().st_size > 0
-    rows = list(csv.DictReader(open(rep / "sweep-specimens.csv")))
+    rows = list(csv.DictReader((rep / "sweep-specimens.csv").read_text().splitlines()))
     assert [r["tests"] for r in rows] == ["3", "2"]                       # repeat tests grouped
     e1, e2 = float(rows[0]["modulus_mpa_mean"]), float(rows[1]["modulus_mpa_mean"])
     assert e1 == pytest.approx(900, rel=0.01) and e2 == pytest.approx(1100, rel=0.01)
@@ -124,7 +125,7 @@ BAD = {
 
 @pytest.mark.parametrize("case", list(BAD) + ["unknown specimen", "unknown job", "unknown sha", "bad window"])
 def test_bad_input_exits_2_and_leaves_the_database_unchanged(series, capsys, tmp_path, case):
-    d, db = series
+    _, db = series
     p = tmp_path / "bad.csv"
     if case in BAD:
         p.write_text(BAD[case][0])
@@ -146,7 +147,7 @@ def test_bad_input_exits_2_and_leaves_the_database_unchanged(series, capsys, tmp
 
 
 def test_unknown_series_and_missing_log(series, capsys, tmp_path):
-    d, db = series
+    _, db = series
     before = _state(db)
     rc, _, err = _run(capsys, "lab", "report", "nope", "-o", str(tmp_path / "r"), "--db", str(db))
     assert rc == 2 and "no series nope" in err and "sweep" in err
@@ -156,7 +157,7 @@ def test_unknown_series_and_missing_log(series, capsys, tmp_path):
 
 
 def test_series_name_taken_refused_before_writing(series, capsys, tmp_path):
-    d, db = series
+    _, db = series
     before = _state(db)
     rc, _, err = _run(capsys, "specimen", "iso527-1ba", "--foam", "knearest", "--name", "sweep", "--series",
                       "cell=2:3:2", "-o", str(tmp_path / "o"), "--db", str(db), "-q")

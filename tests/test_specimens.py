@@ -2,12 +2,12 @@
 
 import pytest
 import shapely
+from test_slice import _check_part
 
 from slicer import mesh, profiles, specimens
 from slicer.errors import UserError
 from slicer.foam import make_foam
 from slicer.slicejob import SliceSettings
-from test_slice import _check_part
 
 PRINTER = profiles.load_printer("prusa-mk3s")
 PLA = profiles.load_material("pla")

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+import synth_exports as sx
 
 from printer import tensile
 from slicer.errors import UserError
-import synth_exports as sx
 
 E, GAUGE, AREA = 1200.0, 50.0, 40.0
 
@@ -52,7 +52,7 @@ def test_user_windows_strain_and_displacement():
 
 
 def test_compression_with_negative_load_and_travel():
-    t, ext, force = sx.curve(E=30.0, gauge=30.0, area=900.0)
+    _, ext, force = sx.curve(E=30.0, gauge=30.0, area=900.0)
     c = tensile.Curve(path="cube", format="generic", force=-force, extension=-ext)
     assert tensile.fit_modulus(c, 30.0, 900.0).modulus_mpa == pytest.approx(30.0, rel=0.01)
 
