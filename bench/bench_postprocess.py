@@ -24,11 +24,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
-from prusaslicer import slice_mesh  # noqa: E402
+from prusaslicer import slice_mesh
 
-from slicer import postprocess as pp  # noqa: E402
-from slicer.cli import build_parser  # noqa: E402
-from slicer.mesh import box_mesh  # noqa: E402
+from slicer import postprocess as pp
+from slicer.cli import build_parser, foam_from_args
+from slicer.mesh import box_mesh
 
 
 def main():
@@ -48,7 +48,6 @@ def main():
             t = time.perf_counter()
             lines = pp._split_lines(gcode.read_bytes(), str(gcode))
             dialect = pp.detect(lines, str(gcode))
-            from slicer.cli import foam_from_args
             foam = foam_from_args(opts)
             new, rep = pp.postprocess(lines, foam, pp.Settings(pp.read_config(lines, dialect), dialect=dialect),
                                       dialect)
