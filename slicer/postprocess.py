@@ -711,6 +711,7 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
             else:                                 # no filament diameter in the file: the infill's own E per mm
                 e_mm = _e_per_mm([m for b in blocks for m in b.moves]) or \
                     shells.bead_area(width, height) / (math.pi * 1.75 ** 2 / 4.0) * mult
+            shares = share_paths(blocks, region, paths, width)
             for n, b in enumerate(blocks):
                 start, end = state_before(b.start), state_before(b.end)
                 w = BlockWriter(start, cfg, firmware)
@@ -720,16 +721,17 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
                     c = ln.split(";", 1)[0].strip().upper()
                     if c and c.split()[0] not in _MOTION_CODES:
                         w.lines.append(ln.rstrip("\r"))
-                if n == 0 and paths:
+                mine = shares[n]
+                if mine:
                     pos = np.array([start.x, start.y])
-                    ordered_paths = planner.order_open(paths, pos)
+                    ordered_paths = planner.order_open(mine, pos)
                     starts = np.array([p[0] for p in ordered_paths])
                     prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
                     flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
                     for p, flag in zip(ordered_paths, flags):
                         w.travel(float(p[0][0]), float(p[0][1]), lay.z, retract=bool(flag))
                         w.extrude(p, lay.z, e_mm, first_ext.f)
-                    rep.foam_paths += len(paths)
+                    rep.foam_paths += len(mine)
                 replace[b.start] = (b.end, w.finish(end))
                 extra += w.s.fed - end.fed                # the block's filament, new minus original
                 rep.blocks_replaced += 1
@@ -754,6 +756,34 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
     rep.time_before = estimate(lines).total_s
     rep.time_after = estimate(out).total_s
     return out, rep
+
+
+def share_paths(blocks: list[Block], region, paths: list[np.ndarray], width: float = 0.45) -> list[list[np.ndarray]]:
+    """The foam paths of a layer split between its infill blocks: each island (polygon) of the region
+    goes to the block with the most extrusion in it (within a width; the nearest block where none has any), and
+    each path to the island it lies in (the nearest one to its first segment's midpoint)."""
+    if len(blocks) == 1 or not paths:
+        return [paths] + [[] for _ in blocks[1:]]
+    polys = np.array(list(shells.as_multipolygon(region).geoms), dtype=object)
+    mid = np.array([(p[0] + p[1]) / 2 for p in paths])
+    home = np.argmin(shapely.distance(polys[:, None], shapely.points(mid)[None, :]), axis=0)
+    have = np.zeros((len(blocks), len(polys)))          # extrusion length per block and island
+    near = np.full((len(blocks), len(polys)), np.inf)    # distance of each block to each island
+    for n, b in enumerate(blocks):
+        seg = [m for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)]
+        if not seg:
+            continue
+        pts = shapely.points([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in seg])
+        length = np.array([m.length for m in seg])
+        d = shapely.distance(polys[:, None], pts[None, :])
+        near[n] = d.min(axis=1)
+        inside = d < width
+        have[n] = (inside * length[None, :]).sum(axis=1)
+    owner = np.where(have.max(axis=0) > 0, have.argmax(axis=0), near.argmin(axis=0))
+    out: list[list[np.ndarray]] = [[] for _ in blocks]
+    for p, h in zip(paths, home):
+        out[int(owner[h])].append(p)
+    return out
 
 
 def _e_per_mm(moves: list[Move]) -> float:

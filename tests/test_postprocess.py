@@ -475,3 +475,51 @@ def test_reported_filament_matches_file(samples, name):
     moves = [m for m in read_moves(out) if isinstance(m, Move)]
     assert rep.filament_after == pytest.approx(moves[-1].e, abs=1e-4)
     assert rep.filament_before == pytest.approx([m for m in read_moves(a) if isinstance(m, Move)][-1].e)
+
+
+def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
+    """Two copies of a box: PrusaSlicer prints each one's infill as its own block; each block's foam
+    stays in the island its own infill was in."""
+    src = slice_mesh(box_mesh((15, 15, 4)), tmp_path, "two", "--fill-density", "20%", "--duplicate", "2")
+    dst = tmp_path / "two-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _lines(dst)
+    orig, _ = scan(a, PRUSA)
+    new, _ = scan(b, PRUSA)
+    checked = 0
+    for lo, ln in zip(orig, new):
+        if len(lo.blocks) < 2:
+            continue
+        assert len(lo.blocks) == len(ln.blocks) == 2
+        width = next(m.width for blk in lo.blocks for m in blk.moves if m.e > m.e0)
+        region = layer_regions(lo, PRUSA, width, 0.25)
+        islands = list(region.geoms)
+        assert len(islands) == 2
+        for bo, bn in zip(lo.blocks, ln.blocks):
+            def island_of(moves):
+                ext = [m for m in moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+                pts = shapely.points([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in ext])
+                return {int(np.argmin([shapely.distance(i, p) for i in islands])) for p in pts}
+            mine = island_of(bo.moves)
+            assert len(mine) == 1 and island_of(bn.moves) == mine
+        checked += 1
+    assert checked >= 3
+    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+    ea, eb = _machine_at_block_ends(a), _machine_at_block_ends(b)
+    assert all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_share_paths_islands_without_infill_go_to_the_nearest_block():
+    from slicer.postprocess import Block, share_paths
+
+    def block(x0, x1, y):
+        return Block(0, 0, 0, [Move(1, x0, y, 0.2, 0.0, x1, y, 0.2, 1.0, 1800, "G1", 0, "Internal infill")])
+
+    region = shapely.MultiPolygon([shapely.box(0, 0, 10, 10), shapely.box(20, 0, 30, 10), shapely.box(40, 0, 45, 10)])
+    paths = [np.array([[1.0, 1.0], [9.0, 9.0]]), np.array([[21.0, 5.0], [29.0, 5.0]]),
+             np.array([[41.0, 2.0], [44.0, 2.0]])]
+    a, b = block(1, 9, 5), block(21, 29, 5)          # nothing of either in the third island: b is nearer
+    got = share_paths([a, b], region, paths)
+    assert [len(g) for g in got] == [1, 2]
+    assert got[0][0] is paths[0] and got[1][0] is paths[1] and got[1][1] is paths[2]
+    assert share_paths([a], region, paths) == [paths]
