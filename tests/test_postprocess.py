@@ -477,6 +477,13 @@ def test_reported_filament_matches_file(samples, name):
     assert rep.filament_before == pytest.approx([m for m in read_moves(a) if isinstance(m, Move)][-1].e)
 
 
+def _island_of(moves, islands):
+    """The indices of the islands the extrusions' midpoints are nearest."""
+    ext = [m for m in moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+    pts = shapely.points([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in ext])
+    return {int(np.argmin([shapely.distance(i, p) for i in islands])) for p in pts}
+
+
 def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
     """Two copies of a box: PrusaSlicer prints each one's infill as its own block; each block's foam
     stays in the island its own infill was in."""
@@ -496,12 +503,8 @@ def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
         islands = list(region.geoms)
         assert len(islands) == 2
         for bo, bn in zip(lo.blocks, ln.blocks):
-            def island_of(moves):
-                ext = [m for m in moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
-                pts = shapely.points([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in ext])
-                return {int(np.argmin([shapely.distance(i, p) for i in islands])) for p in pts}
-            mine = island_of(bo.moves)
-            assert len(mine) == 1 and island_of(bn.moves) == mine
+            mine = _island_of(bo.moves, islands)
+            assert len(mine) == 1 and _island_of(bn.moves, islands) == mine
         checked += 1
     assert checked >= 3
     assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
