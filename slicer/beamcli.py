@@ -12,6 +12,7 @@ Registered by :func:`add_commands` from ``slicer.cli.build_parser``.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -150,7 +151,7 @@ def layer_support_warning(args, foam, zs) -> str | None:
         layers = [(f["properties"]["z"], [np.asarray(c, dtype=np.float64) for c in f["geometry"]["coordinates"]])
                   for f in json.load(fh)["features"]]
     bad, total, worst = 0, 0, None
-    for (z0, lower), (z1, upper) in zip(layers, layers[1:]):
+    for (z0, lower), (z1, upper) in itertools.pairwise(layers):
         rep = unsupported_beams(lower, upper, (z1 - z0) / math.tan(math.radians(ts)))
         n = len(rep.unsupported)
         total += 1
@@ -200,12 +201,12 @@ def add_commands(fsub) -> None:
     if "connectivity" in fsub.choices:
         fsub.choices["connectivity"].set_defaults(func=cmd_foam_connectivity_swept)
     specs = (
-        ("minima", cmd_foam_minima, "3D graph foams: nodes with no beam going down (seed 003 §7), counted and "
-                                    "trimmed", None),
+        ("minima", cmd_foam_minima, ("3D graph foams: nodes with no beam going down (seed 003 §7), counted and "
+                                     "trimmed"), None),
         ("mesh", cmd_foam_mesh, "3D graph foams: beams of a radius as a watertight STL, in a box or a model",
          "foam-beams.stl"),
-        ("sections", cmd_foam_sections, "3D graph foams: per-layer cross-sections of the beams (GeoJSON and PNG "
-                                        "masks, for SLA/DLP)", "foam-sections"))
+        ("sections", cmd_foam_sections, ("3D graph foams: per-layer cross-sections of the beams (GeoJSON and PNG "
+                                         "masks, for SLA/DLP)"), "foam-sections"))
     for name, func, helptext, out_default in specs:
         sp = fsub.add_parser(name, help=helptext, description=helptext)
         add_foam_options(sp)

@@ -50,7 +50,8 @@ def _case_table():
     for case in range(16):
         ins = [i for i in range(4) if case >> i & 1]
         out = [i for i in range(4) if not case >> i & 1]
-        e = lambda i, j: (min(i, j), max(i, j))     # noqa: E731
+        def e(i, j):
+            return (min(i, j), max(i, j))
         if len(ins) in (1, 3):
             a = ins[0] if len(ins) == 1 else out[0]
             o = [i for i in range(4) if i != a]
@@ -339,13 +340,13 @@ def section_png(path, geom, box2d, px_per_mm: float = 20.0) -> tuple[int, int]:
     from .preview import save_png
 
     x0, y0, x1, y1 = box2d
-    w, hgt = max(1, int(round((x1 - x0) * px_per_mm))), max(1, int(round((y1 - y0) * px_per_mm)))
+    w, hgt = max(1, round((x1 - x0) * px_per_mm)), max(1, round((y1 - y0) * px_per_mm))
     mask = np.zeros((hgt, w), dtype=np.uint8)
     if not geom.is_empty:
         shapely.prepare(geom)
         gx0, gy0, gx1, gy1 = geom.bounds
-        c0, c1 = max(int(math.floor((gx0 - x0) * px_per_mm)), 0), min(int(math.ceil((gx1 - x0) * px_per_mm)) + 1, w)
-        r0, r1 = max(int(math.floor((y1 - gy1) * px_per_mm)), 0), min(int(math.ceil((y1 - gy0) * px_per_mm)) + 1, hgt)
+        c0, c1 = max(math.floor((gx0 - x0) * px_per_mm), 0), min(math.ceil((gx1 - x0) * px_per_mm) + 1, w)
+        r0, r1 = max(math.floor((y1 - gy1) * px_per_mm), 0), min(math.ceil((y1 - gy0) * px_per_mm) + 1, hgt)
         if c1 > c0 and r1 > r0:
             cx = x0 + (np.arange(c0, c1) + 0.5) / px_per_mm
             cy = y1 - (np.arange(r0, r1) + 0.5) / px_per_mm

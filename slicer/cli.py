@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="graph foams: color beams by this parameter (default: black)")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
         sp.set_defaults(func=func)
-    from .beamcli import add_commands as add_beam_commands; add_beam_commands(fsub)  # noqa: E702 (seed 003 §6-7)
+    __import__(f"{__package__}.beamcli", fromlist=["add_commands"]).add_commands(fsub)   # minima|mesh|sections
     add_slice_command(sub)
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)

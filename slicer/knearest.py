@@ -810,7 +810,6 @@ class KNearestFoam:
         live_z = np.zeros(0)
         live_in = np.zeros(0, bool)
         live_lab = np.zeros(0, np.int64)
-        live_att = np.zeros(0, bool)
         live_nb = np.zeros(0, np.int64)
         ncomp, detached, nbad, nbeams = 0, [], 0, 0
         reach = self._window(box)[0]                # L_max over the whole box: no edge is longer
@@ -861,7 +860,7 @@ class KNearestFoam:
             relabel = np.full(nc, -1, np.int64)
             relabel[old] = np.arange(len(old))
             live_key, live_z, live_in, live_lab = uk[keep], uz[keep], uin[keep], relabel[comp[keep]]
-            live_att, live_nb = att[old], nb[old]
+            live_nb = nb[old]
             zs = ze
         return Connectivity(components=ncomp, detached=detached, detached_beams=nbad, beams=nbeams)
 

@@ -12,7 +12,13 @@ import shapely
 from PIL import Image
 
 from slicer import beams, mesh
-from slicer.beams import beam_sections, beams_mesh, check_watertight, marching_tetrahedra, sections
+from slicer.beams import (
+    beam_sections,
+    beams_mesh,
+    check_watertight,
+    marching_tetrahedra,
+    sections,
+)
 from slicer.cli import main
 from slicer.knearest import KNearestFoam, KNearestSettings
 
@@ -172,7 +178,7 @@ def test_commands_refuse_2d_foams_and_bad_radius_in_one_line(tmp_path):
              ["foam", "sections", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "1",
               "--radius", "0.3", "--out", str(tmp_path / "missing" / "deeper")]]
     for argv in cases:
-        p = subprocess.run([sys.executable, "-m", "slicer.cli", *argv], capture_output=True, text=True)
+        p = subprocess.run([sys.executable, "-m", "slicer.cli", *argv], capture_output=True, text=True, check=False)
         assert p.returncode == 2, argv
         assert p.stderr.count("\n") == 1 and p.stderr.startswith("foamslicer: error:")
     assert not (tmp_path / "x.stl").exists()
@@ -183,10 +189,10 @@ def test_foam_paths_warns_when_a_z_varying_field_leaves_beams_unsupported(tmp_pa
     base = [sys.executable, "-m", "slicer.cli", "foam", "paths", "--foam", "knearest", "--foam-param", "stretch=4",
             "--box", "0,0,20,20", "--z", "0.2:0.8:0.2", "--out", str(out), "-q"]
     p = subprocess.run(base[:-1] + ["--field", "angle=linear from=0,0,0 to=0,0,2 values=0,90"],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     assert p.returncode == 0 and "unsupported" in p.stderr and "theta*" in p.stderr
     assert out.exists()
-    p = subprocess.run(base, capture_output=True, text=True)
+    p = subprocess.run(base, capture_output=True, text=True, check=False)
     assert p.returncode == 0 and "unsupported" not in p.stderr
 
 
