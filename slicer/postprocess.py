@@ -15,6 +15,7 @@ docs/postprocess.md.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import re
@@ -118,11 +119,17 @@ class Block:
 
 @dataclass
 class Layer:
+    """One layer: lines ``start`` (its marker) .. ``end - 1``; its moves, the peak E after each, and
+    (last move, peak E) before its first line."""
     index: int
     z: float = 0.0
     height: float = 0.0
     moves: list = field(default_factory=list)
     blocks: list = field(default_factory=list)
+    start: int = 0
+    end: int = 0
+    peaks: list = field(default_factory=list)
+    before: tuple = (None, 0.0)
 
 
 class _EState:
@@ -181,8 +188,51 @@ def _split_lines(data: bytes, path: str) -> list[str]:
     return text.split("\n")
 
 
-def detect(lines: list[str], path: str) -> Dialect:
-    """The dialect of a file, or a UserError saying why the file is not one we can edit."""
+_PEEK = 1 << 20
+
+
+def _head_tail(path: str) -> tuple[list[str], list[str]]:
+    """The lines of a file's first and last MiB (all of them in ``head`` for a smaller file, and
+    ``tail`` empty), checked to be text."""
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size <= 2 * _PEEK:
+                return _split_lines(fh.read(), path), []
+            first = fh.read(_PEEK)
+            fh.seek(size - _PEEK)
+            last = fh.read()
+    except OSError as exc:
+        raise UserError(f"{path}: {exc.strerror}") from None
+    head = _split_lines(first[:first.rfind(b"\n")], path)
+    return head, _split_lines(last[last.find(b"\n") + 1:], path)
+
+
+def _file_lines(path: str):
+    """The lines of a file as ``text.split("\n")`` gives them, read as they are needed; a UserError
+    where the file is not UTF-8 text."""
+    try:
+        fh = open(path, "rb")  # noqa: SIM115  (closed below: the generator reads it as it goes)
+    except OSError as exc:
+        raise UserError(f"{path}: {exc.strerror}") from None
+    with fh:
+        raw = b""
+        for raw in fh:
+            text = raw[:-1] if raw.endswith(b"\n") else raw
+            if b"\0" in text:
+                raise UserError(f"{path}: binary data, not a text G-code file; left untouched")
+            try:
+                yield text.decode("utf-8")
+            except UnicodeDecodeError:
+                raise UserError(f"{path}: not UTF-8 text, not a G-code file; left untouched") from None
+        if raw.endswith(b"\n") or not raw:
+            yield ""
+
+
+def detect(lines: list[str], path: str, tail: list[str] | None = None) -> Dialect:
+    """The dialect of a file, or a UserError saying why the file is not one we can edit. ``lines``:
+    the whole file, or its first lines with ``tail`` its last ones (the layer markers are then
+    looked for while it is edited)."""
     head = [ln.strip() for ln in lines[:_HEAD_LINES]]
     for d in DIALECTS:
         if any(h.startswith(sig) for h in head for sig in d.signatures):
@@ -192,10 +242,10 @@ def detect(lines: list[str], path: str) -> Dialect:
                         "or Cura marker (';Generated with Cura_SteamEngine') in its first lines; left untouched")
     if any(h.startswith(HEADER) for h in head):
         raise UserError(f"{path}: already post-processed by foamslicer; left untouched")
-    tail = [ln.strip() for ln in lines[-5:] if ln.strip()]
-    if not tail or not any(tail[-1].startswith(c) for c in d.complete):
+    last = [ln.strip() for ln in (lines if tail is None else tail)[-5:] if ln.strip()]
+    if not last or not any(last[-1].startswith(c) for c in d.complete):
         raise UserError(f"{path}: truncated ({d.name}'s end marker does not end the file); left untouched")
-    if not any(ln.startswith(d.layer_change) for ln in lines):
+    if tail is None and not any(ln.startswith(d.layer_change) for ln in lines):
         raise UserError(f"{path}: no {d.layer_change[0]} markers; left untouched")
     return d
 
@@ -349,86 +399,151 @@ def _rest(s: str, prefixes: tuple[str, ...]) -> str | None:
     return None
 
 
-def scan(lines: list[str], dialect: Dialect, widths: dict[str, float] | None = None):
-    """(layers, E states) : per layer its z, height, moves and sparse blocks; the E state before each
-    block start and after each block end (keyed by line index).
-
-    The moves are read (``read_moves``) from a view of the lines in which the dialect's layer, feature
-    and width comments are written as ``;LAYER:<index>``, ``;TYPE:`` and ``;WIDTH:`` (one line for
-    one, so line numbers hold); ``widths`` gives a feature's width where the file gives none (Cura).
-    Layers without z or height comments take them from their first extrusion's z and the z steps.
-    """
-    layers: list[Layer] = []
-    state_at: dict[int, tuple[float, bool, float]] = {}
-    es = _EState()
-    cur = None
-    block = None
-    want: set[int] = set()
-    view = list(lines)
-    ends = dialect.layer_change + dialect.type + dialect.block_end
-    for i, raw in enumerate(lines):
-        s = raw.rstrip("\r")
-        if s.startswith(";"):
-            if block is not None and s.startswith(ends):
-                block.end = i
-                want.add(i)
-                block = None
-            if s.startswith(dialect.layer_change):
-                view[i] = f";LAYER:{len(layers)}"
-                cur = Layer(len(layers))
-                layers.append(cur)
-            elif (name := _rest(s, dialect.type)) is not None:
-                view[i] = ";TYPE:" + name
-                if cur is not None and name in dialect.sparse:
-                    block = Block(cur.index, i + 1, len(lines))
-                    cur.blocks.append(block)
-                    want.add(i + 1)
-            elif s.startswith(";LAYER:"):
-                view[i] = ";"                    # a layer comment that is not this dialect's marker
-            elif cur is not None and (t := _rest(s, dialect.z)) is not None:
-                cur.z = _num(t, cur.z)
-            elif cur is not None and (t := _rest(s, dialect.height)) is not None:
-                cur.height = _num(t, cur.height)
-            elif (t := _rest(s, dialect.width)) is not None:
-                view[i] = ";WIDTH:" + t
-        if i in want:
-            state_at[i] = (es.e, es.rel, es.f, es.fw)
-        es.feed(s)
-    state_at[len(lines)] = (es.e, es.rel, es.f, es.fw)
-    blocks = {}
-    for lay in layers:
-        for b in lay.blocks:
-            for k in range(b.start, b.end):
-                blocks[k] = b
-    for m in read_moves(view):
-        if 0 <= m.layer < len(layers):
-            if widths and not m.width:
-                w = widths.get(m.feature) or widths.get("*")
-                if w:
-                    m = m._replace(width=w)
-            layers[m.layer].moves.append(m)
-            b = blocks.get(m.line - 1)
-            if b is not None:
-                b.moves.append(m)
-    if not dialect.z or not dialect.height:
-        prev = 0.0
-        for lay in layers:
-            z = next((m.z for m in lay.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
-            if z is None:
-                continue
-            if not dialect.z:
-                lay.z = z
-            if not dialect.height:
-                lay.height = lay.z - prev if lay.z > prev else 0.0
-            prev = lay.z
-    return layers, state_at
-
-
 def _num(text: str, default: float) -> float:
     try:
         return float(text)
     except ValueError:
         return default
+
+
+class _Stream:
+    """One pass over a file's lines (an iterable of lines without their ``\\n``): the dialect's
+    markers, the E state at each block's bounds, and each layer with its moves once it is complete.
+
+    The moves are read (``read_moves``) from a view of the lines in which the dialect's layer, feature
+    and width comments are written as ``;LAYER:<index>``, ``;TYPE:`` and ``;WIDTH:`` (one line for
+    one, so line numbers hold); ``widths`` gives a feature's width where the file gives none (Cura).
+    With ``keep`` the raw lines are kept (in ``lines``, from line ``base``) until the caller drops them.
+    """
+
+    def __init__(self, source, dialect: Dialect, widths: dict[str, float] | None = None, keep: bool = False,
+                 collect: bool = True):
+        self.source, self.d, self.widths, self.keep, self.collect = source, dialect, widths, keep, collect
+        self.count = 0                        # layers started
+        self.cur: Layer | None = None
+        self.block: Block | None = None
+        self.es = _EState()
+        self.want: set[int] = set()
+        self.state_at: dict[int, tuple] = {}
+        self.done: list[Layer] = []
+        self.lines: list[str] = []
+        self.base = 0
+        self.n = 0                            # lines read
+        self.last: Move | None = None         # the last move read, and the peak E so far
+        self.peak = 0.0
+        self.z_marks: list[float] = []
+
+    def _close_block(self, i: int) -> None:
+        self.block.end = i
+        self.want.add(i)
+        self.block = None
+
+    def _view(self):
+        d = self.d
+        ends = d.layer_change + d.type + d.block_end
+        for raw in self.source:
+            i = self.n
+            self.n += 1
+            if self.keep:
+                self.lines.append(raw)
+            s = raw.rstrip("\r")
+            out = raw
+            if s.startswith(";"):
+                if self.block is not None and s.startswith(ends):
+                    self._close_block(i)
+                if s.startswith(d.layer_change):
+                    out = f";LAYER:{self.count}"
+                    if self.cur is not None:
+                        self.cur.end = i
+                        self.done.append(self.cur)
+                    self.cur = Layer(self.count, start=i, before=(self.last, self.peak))
+                    self.count += 1
+                elif (name := _rest(s, d.type)) is not None:
+                    out = ";TYPE:" + name
+                    if self.cur is not None and name in d.sparse:
+                        self.block = Block(self.cur.index, i + 1, -1)
+                        self.cur.blocks.append(self.block)
+                        self.want.add(i + 1)
+                elif s.startswith(";LAYER:"):
+                    out = ";"                        # a layer comment that is not this dialect's marker
+                elif self.cur is not None and (t := _rest(s, d.z)) is not None:
+                    self.cur.z = _num(t, self.cur.z)
+                    self.z_marks.append(self.cur.z)
+                elif self.cur is not None and (t := _rest(s, d.height)) is not None:
+                    self.cur.height = _num(t, self.cur.height)
+                elif (t := _rest(s, d.width)) is not None:
+                    out = ";WIDTH:" + t
+            if i in self.want:
+                self.want.discard(i)
+                self.state_at[i] = (self.es.e, self.es.rel, self.es.f, self.es.fw)
+            self.es.feed(s)
+            yield out
+        if self.block is not None:
+            self._close_block(self.n)
+        self.state_at[self.n] = (self.es.e, self.es.rel, self.es.f, self.es.fw)
+        if self.cur is not None:
+            self.cur.end = self.n
+            self.done.append(self.cur)
+            self.cur = None
+
+    def moves(self):
+        """Every move, in order (each also filed under its layer and block)."""
+        widths = self.widths
+        for m in read_moves(self._view()):
+            if widths and not m.width:
+                w = widths.get(m.feature) or widths.get("*")
+                if w:
+                    m = m._replace(width=w)
+            self.peak = max(self.peak, m.e0, m.e)
+            self.last = m
+            if self.collect and self.cur is not None:
+                self.cur.moves.append(m)
+                self.cur.peaks.append(self.peak)
+                if self.block is not None:
+                    self.block.moves.append(m)
+            yield m
+
+    def layers(self):
+        """Each layer once complete (its moves, blocks and E states known)."""
+        for _ in self.moves():
+            while self.done:
+                yield self.done.pop(0)
+        while self.done:
+            yield self.done.pop(0)
+
+    def state_before(self, lay: Layer, line_index: int) -> Machine:
+        """The machine before 0-based line ``line_index`` (in layer ``lay``) runs."""
+        k = bisect.bisect_left([m.line for m in lay.moves], line_index + 1)  # moves on lines < line_index + 1
+        prev, pk = (lay.moves[k - 1], lay.peaks[k - 1]) if k else lay.before
+        return _machine_after([prev] if prev else [], pk, self.state_at[line_index], (0.0, 0.0, 0.0))
+
+
+def _fill_z(lay: Layer, dialect: Dialect, prev: float) -> float:
+    """A layer's z and height from its first extrusion and the z step, where the dialect has no
+    comments for them; returns the z the next layer steps from."""
+    if dialect.z and dialect.height:
+        return lay.z
+    z = next((m.z for m in lay.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
+    if z is None:
+        return prev
+    if not dialect.z:
+        lay.z = z
+    if not dialect.height:
+        lay.height = lay.z - prev if lay.z > prev else 0.0
+    return lay.z
+
+
+def scan(lines: list[str], dialect: Dialect, widths: dict[str, float] | None = None):
+    """(layers, E states) : per layer its z, height, moves and sparse blocks; the E state before each
+    block start and after each block end (keyed by line index). See :class:`_Stream`.
+    Layers without z or height comments take them from their first extrusion's z and the z steps.
+    """
+    st = _Stream(lines, dialect, widths)
+    layers, prev = [], 0.0
+    for lay in st.layers():
+        prev = _fill_z(lay, dialect, prev)
+        layers.append(lay)
+    return layers, st.state_at
 
 
 # -- regions -------------------------------------------------------------------------------------
@@ -647,113 +762,136 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
     return widths
 
 
-def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True):
-    """The new file's lines and a :class:`Report`."""
+def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True) -> Report:
+    """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
+    their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
+    lines and moves are held. Reads the lines three times: the estimate before, the part's box (the
+    foam's frame), the edit. ``Report.time_after`` is left to the caller (:func:`postprocess`)."""
     from .estimate import estimate
     from .progress import Progress
 
     rep = Report()
-    layers, state_at = scan(lines, dialect, feature_widths(cfg, dialect))
-    rep.layers = len(layers)
-    all_moves = [m for lay in layers for m in lay.moves]
-    ext = [m for m in all_moves if m.e > m.e0 and feature_is(m, dialect)]
-    if not ext:
+    rep.time_before = estimate(open_lines()).total_s
+    widths = feature_widths(cfg, dialect)
+    box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
+    firmware = False                                  # G10 in the file: where the settings do not say
+    first = _Stream(open_lines(), dialect, widths, collect=False)
+    for m in first.moves():
+        if m.kind == "G10":
+            firmware = True
+        if m.e > m.e0 and m.feature in dialect.walls:
+            box[0], box[1] = min(box[0], m.x0, m.x), min(box[1], m.y0, m.y)
+            box[2], box[3], box[4] = max(box[2], m.x0, m.x), max(box[3], m.y0, m.y), max(box[4], m.z)
+    if first.count == 0:
+        raise UserError(f"no {dialect.layer_change[0]} markers; left untouched")
+    if box[0] == math.inf:
         raise UserError("no perimeters in the file; left untouched")
-    ox = min(min(m.x0, m.x) for m in ext)
-    oy = min(min(m.y0, m.y) for m in ext)
-    sx = max(max(m.x0, m.x) for m in ext) - ox
-    sy = max(max(m.y0, m.y) for m in ext) - oy
-    sz = max(lay.z for lay in layers)
-    foam.check((0.0, 0.0, 0.0, sx, sy, sz))
+    ox, oy = box[0], box[1]
+    foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
+    rep.layers = first.count
     fil_d = cfg.number("filament_diameter", 0.0)
     fil_area = math.pi * fil_d * fil_d / 4.0
     mult = cfg.number("extrusion_multiplier", 1.0)
-    firmware = any(m.kind == "G10" for m in all_moves)      # where the settings do not say
     layer_h = cfg.number("layer_height", 0.0)
+    header = HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
+    at = None                                         # the header goes after the slicer's signature line
+    eol = ""
+    st = _Stream(open_lines(), dialect, widths, keep=True)
 
-    # peak cumulative E before each line: the retraction state is peak - e
-    ordered = sorted(all_moves, key=lambda m: m.line)
-    peaks, peak = [], 0.0
-    for m in ordered:
-        peak = max(peak, m.e0, m.e)
-        peaks.append(peak)
-    lines_of = [m.line for m in ordered]
+    def flush(upto: int, replace: dict[int, tuple[int, list[str]]]) -> None:
+        nonlocal at, eol
+        if at is None:
+            head = st.lines[:_HEAD_LINES]
+            eol = "\r" if head and head[0].endswith("\r") else ""
+            at = 1 + next((k for k, ln in enumerate(head) if ln.strip().startswith(dialect.signatures)), 0)
+        i = st.base
+        while i < upto:
+            if i == at:
+                emit(header + eol)
+            if i in replace:
+                end, new = replace[i]
+                for ln in new:
+                    emit(ln + eol)
+                i = end
+            else:
+                emit(st.lines[i - st.base])
+                i += 1
+        del st.lines[:upto - st.base]
+        st.base = upto
 
-    def state_before(line_index: int) -> Machine:
-        """Machine state before 0-based line ``line_index`` runs."""
-        import bisect
-        k = bisect.bisect_left(lines_of, line_index + 1)       # moves on lines < line_index + 1 (1-based)
-        prev = ordered[k - 1] if k else None
-        pk = peaks[k - 1] if k else 0.0
-        return _machine_after([prev] if prev else [], pk, state_at[line_index], (0.0, 0.0, 0.0))
-
-    replace: dict[int, tuple[int, list[str]]] = {}        # block start -> (block end, new lines)
-    extra = 0.0
-    bar = Progress(len(layers), "foam layers", quiet)
+    extra, prev_z = 0.0, 0.0
+    bar = Progress(rep.layers, "foam layers", quiet)
     try:
-        for lay in layers:
+        for lay in st.layers():
             bar.step(f"z={lay.z:g}")
-            blocks = [b for b in lay.blocks if b.end > b.start]
-            first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)),
-                             None)
-            height = lay.height if lay.height > 0 else layer_h
-            if not blocks or first_ext is None or height <= 0:
-                continue
-            width = first_ext.width or 0.45
-            overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
-            region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
-            if region.is_empty:
-                continue
-            local = affinity.translate(region, -ox, -oy)
-            paths = [p + np.array([ox, oy]) for p in foam.paths(lay.z - height / 2, local)]
-            if fil_area > 0:
-                e_mm = shells.bead_area(width, height) / fil_area * mult
-            else:                                 # no filament diameter in the file: the infill's own E per mm
-                e_mm = _e_per_mm([m for b in blocks for m in b.moves]) or \
-                    shells.bead_area(width, height) / (math.pi * 1.75 ** 2 / 4.0) * mult
-            shares = share_paths(blocks, region, paths, width)
-            for n, b in enumerate(blocks):
-                start, end = state_before(b.start), state_before(b.end)
-                w = BlockWriter(start, cfg, firmware)
-                if dialect.width:
-                    w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
-                for ln in lines[b.start:b.end]:           # keep fan, temperature, ... commands
-                    c = ln.split(";", 1)[0].strip().upper()
-                    if c and c.split()[0] not in _MOTION_CODES:
-                        w.lines.append(ln.rstrip("\r"))
-                mine = shares[n]
-                if mine:
-                    pos = np.array([start.x, start.y])
-                    ordered_paths = planner.order_open(mine, pos)
-                    starts = np.array([p[0] for p in ordered_paths])
-                    prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
-                    flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
-                    for p, flag in zip(ordered_paths, flags):
-                        w.travel(float(p[0][0]), float(p[0][1]), lay.z, retract=bool(flag))
-                        w.extrude(p, lay.z, e_mm, first_ext.f)
-                    rep.foam_paths += len(mine)
-                replace[b.start] = (b.end, w.finish(end))
-                extra += w.s.fed - end.fed                # the block's filament, new minus original
-                rep.blocks_replaced += 1
-            rep.layers_replaced += 1
+            prev_z = _fill_z(lay, dialect, prev_z)
+            replace: dict[int, tuple[int, list[str]]] = {}
+            extra += _layer(st, lay, foam, cfg, dialect, (ox, oy), fil_area, mult, layer_h, firmware, rep, replace)
+            flush(lay.end, replace)
+            lay.moves, lay.peaks = [], []
+        flush(st.n, {})
     finally:
         bar.close()
-
-    eol = "\r" if lines and lines[0].endswith("\r") else ""
-    at = 1 + next((k for k, ln in enumerate(lines[:_HEAD_LINES]) if ln.strip().startswith(dialect.signatures)), 0)
-    out = lines[:at] + [HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items()) + eol]
-    i = at
-    while i < len(lines):
-        if i in replace:
-            end, new = replace[i]
-            out += [ln + eol for ln in new]
-            i = end
-        else:
-            out.append(lines[i])
-            i += 1
-    rep.filament_before = ordered[-1].e if ordered else 0.0
+    rep.filament_before = st.last.e if st.last is not None else 0.0
     rep.filament_after = rep.filament_before + extra
-    rep.time_before = estimate(lines).total_s
+    return rep
+
+
+def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origin, fil_area: float, mult: float,
+           layer_h: float, firmware: bool, rep: Report, replace: dict) -> float:
+    """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
+    returns the filament the layer's blocks gain."""
+    ox, oy = origin
+    blocks = [b for b in lay.blocks if b.end > b.start]
+    first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
+    height = lay.height if lay.height > 0 else layer_h
+    if not blocks or first_ext is None or height <= 0:
+        return 0.0
+    width = first_ext.width or 0.45
+    overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
+    region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
+    if region.is_empty:
+        return 0.0
+    local = affinity.translate(region, -ox, -oy)
+    paths = [p + np.array([ox, oy]) for p in foam.paths(lay.z - height / 2, local)]
+    if fil_area > 0:
+        e_mm = shells.bead_area(width, height) / fil_area * mult
+    else:                                 # no filament diameter in the file: the infill's own E per mm
+        e_mm = _e_per_mm([m for b in blocks for m in b.moves]) or \
+            shells.bead_area(width, height) / (math.pi * 1.75 ** 2 / 4.0) * mult
+    extra = 0.0
+    for b, mine in zip(blocks, share_paths(blocks, region, paths, width)):
+        start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
+        w = BlockWriter(start, cfg, firmware)
+        if dialect.width:
+            w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
+        for ln in st.lines[b.start - st.base:b.end - st.base]:      # keep fan, temperature, ... commands
+            c = ln.split(";", 1)[0].strip().upper()
+            if c and c.split()[0] not in _MOTION_CODES:
+                w.lines.append(ln.rstrip("\r"))
+        if mine:
+            pos = np.array([start.x, start.y])
+            ordered_paths = planner.order_open(mine, pos)
+            starts = np.array([p[0] for p in ordered_paths])
+            prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
+            flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
+            for p, flag in zip(ordered_paths, flags):
+                w.travel(float(p[0][0]), float(p[0][1]), lay.z, retract=bool(flag))
+                w.extrude(p, lay.z, e_mm, first_ext.f)
+            rep.foam_paths += len(mine)
+        replace[b.start] = (b.end, w.finish(end))
+        extra += w.s.fed - end.fed                # the block's filament, new minus original
+        rep.blocks_replaced += 1
+    rep.layers_replaced += 1
+    return extra
+
+
+def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True):
+    """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory)."""
+    from .estimate import estimate
+
+    out: list[str] = []
+    rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet)
     rep.time_after = estimate(out).total_s
     return out, rep
 
@@ -842,26 +980,34 @@ def _apply_config(args) -> None:
 
 def cmd_postprocess(args) -> int:
     from .cli import foam_from_args
+    from .estimate import estimate
     from .gcode import format_duration
 
     path = args.gcode
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise UserError(f"{path}: {exc.strerror}") from None
-    lines = _split_lines(data, path)
-    dialect = detect(lines, path)
+    head, tail = _head_tail(path)
+    dialect = detect(head, path, tail) if tail else detect(head, path)
     _apply_config(args)
     if args.foam is None:
         args.foam = "cone"
     foam = foam_from_args(args)
     t0 = time.perf_counter()
-    out, rep = postprocess(lines, foam, Settings(read_config(lines, dialect), dialect=dialect), dialect,
-                           quiet=args.quiet)
-    with atomic_output(args.out or path, newline="", encoding="utf-8") as fh:
-        fh.write("\n".join(out))
-    print(f"foamslicer postprocess: {args.out or path}: {rep.layers_replaced}/{rep.layers} layers, "
+    config = read_config(head + tail, dialect)
+    if not config and tail:                          # a config block longer than the tail: read it all
+        config = read_config(list(_file_lines(path)), dialect)
+    cfg = Settings(config, dialect=dialect)
+    dest = args.out or path
+    with atomic_output(dest, newline="", encoding="utf-8") as fh:
+        started = [False]
+
+        def emit(line: str) -> None:
+            if started[0]:
+                fh.write("\n")
+            started[0] = True
+            fh.write(line)
+
+        rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, emit, quiet=args.quiet)
+    rep.time_after = estimate(_file_lines(dest)).total_s           # the new file, as written
+    print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "
           f"{format_duration(rep.time_before)} -> {format_duration(rep.time_after)} "

@@ -526,3 +526,37 @@ def test_share_paths_islands_without_infill_go_to_the_nearest_block():
     assert [len(g) for g in got] == [1, 2]
     assert got[0][0] is paths[0] and got[1][0] is paths[1] and got[1][1] is paths[2]
     assert share_paths([a], region, paths) == [paths]
+
+
+def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
+    """The edit holds about one layer: lines read minus lines written stays under the longest
+    layer; a file read as head and tail (big files) gives the same output."""
+    from slicer import postprocess as pp
+
+    src, dst = sliced["abs"]
+    lines = _lines(src)
+    layers, _ = scan(lines, PRUSA)
+    longest = max(lay.end - lay.start for lay in layers)
+    read = [0]
+
+    def source():
+        for ln in lines:
+            read[0] += 1
+            yield ln
+
+    lag, out = [], []
+
+    def emit(ln):
+        out.append(ln)
+        lag.append(read[0] - len(out))
+
+    foam = cli.foam_from_args(cli.build_parser().parse_args(["postprocess", "x", *FOAM]))
+    cfg = Settings(read_config(lines, PRUSA), env={}, dialect=PRUSA)
+    pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
+    assert out == _lines(dst)
+    assert 0 < max(lag) <= longest + 2 < len(lines) / 2
+    monkeypatch.setattr(pp, "_PEEK", 12000)          # the config block (8 kB) in the last 12 kB
+    assert Path(src).stat().st_size > 2 * 12000
+    big = tmp_path / "big.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(big), *FOAM, "-q"]) == 0
+    assert _lines(big) == _lines(dst)
