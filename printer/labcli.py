@@ -86,7 +86,7 @@ def cmd_specimen(args) -> int:
     from slicer import mesh as mesh_mod
     from slicer import profiles, specimens
     from slicer.cli import foam_from_args
-    from slicer.slicejob import SliceSettings, summary
+    from slicer.slicejob import Slicer, SliceSettings, summary
 
     from .gcodeinfo import read_info
     from .lab import LabLog
@@ -133,8 +133,8 @@ def cmd_specimen(args) -> int:
                      "test_mode": k.test_mode, "gauge_length_mm": f"{k.gauge_length:g}",
                      "gauge_width_mm": f"{width:g}", "thickness_mm": f"{thickness:g}", "area_mm2": f"{area:g}",
                      "engraved": short if engrave is not None else ""}
-            sl = specimens.SpecimenSlicer(placed, printer, material, settings, foam, quiet=args.quiet,
-                                          solid_regions=specimens.grip_regions(k), extra=extra)
+            sl = Slicer(placed, printer, material, settings, foam, quiet=args.quiet,
+                        solid_regions=specimens.grip_regions(k), header_extra=extra)
             row = {"label": labels[i], "short_label": short, "series": series, "kind": k.name,
                    "test_mode": k.test_mode, "gauge_length_mm": k.gauge_length, "width_mm": width,
                    "thickness_mm": thickness, "area_mm2": area,

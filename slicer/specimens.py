@@ -14,8 +14,8 @@ Kinds (lengths in mm; x is the pulling direction):
 The dog-bones' shoulders are single tangent arcs of the standard's radius (ASTM's outer radius RO
 is left out); the seeds' sheets are clamped over their whole ends, so their gauge length is their
 length (override with the lab log's specimen row if the clamps cover more).  Grip ends are sliced
-solid by :class:`SpecimenSlicer`: the sparse region inside the grips gets solid lines at bead
-spacing instead of foam (written as ``FILL``, the foam elsewhere).
+solid (:func:`grip_regions` passed to the slicer's ``solid_regions``): inside the grips the slicer
+prints solid skin (``SKIN``) on every layer instead of foam.
 
 Series (:func:`series_values`): one foam parameter swept over N values (seed 000 Fig. 23 prints
 four networks, seed 002 Fig. 16 three (μ, σ), seed 003 Fig. 11 nine stretches), one G-code
@@ -36,12 +36,10 @@ from shapely import affinity
 from . import shells
 from .errors import UserError
 from .mesh import Mesh, box_mesh, extrude_polygon
-from .slicejob import Slicer
 
 __all__ = [
     "KINDS",
     "SpecimenKind",
-    "SpecimenSlicer",
     "label_strokes",
     "outline",
     "series_values",
@@ -221,29 +219,3 @@ def series_values(spec: str) -> tuple[str, list[float]]:
     return name.strip(), vals
 
 
-class SpecimenSlicer(Slicer):
-    """A :class:`~slicer.slicejob.Slicer` whose sparse region inside ``solid_regions`` (polygons in
-    the part's own frame, e.g. the grip ends) is filled solid, and whose header carries the
-    specimen's ``extra`` key/values."""
-
-    def __init__(self, mesh, printer, material, settings, foam=None, quiet=False, *,
-                 solid_regions=None, extra: dict | None = None):
-        super().__init__(mesh, printer, material, settings, foam, quiet)
-        self.solid_regions = solid_regions if solid_regions is not None and not solid_regions.is_empty else None
-        if self.solid_regions is not None:
-            self.solid_regions = affinity.translate(self.solid_regions, *self.origin)   # to bed coordinates
-        self.extra = dict(extra or {})
-
-    def sparse_paths(self, index, z_mid, region):
-        if self.solid_regions is None or region.is_empty:
-            return super().sparse_paths(index, z_mid, region)
-        solid = shells.as_multipolygon(shapely.intersection(region, self.solid_regions))
-        rest = shells.as_multipolygon(shapely.difference(region, self.solid_regions))
-        h = self.heights[index][1]
-        lines = shells.hatch(solid, shells.bead_spacing(self.width, h), self.s.infill_angle + 90.0 * (index % 2))
-        return lines + super().sparse_paths(index, z_mid, rest)
-
-    def header(self, rep):
-        lines = super().header(rep)
-        last = max(i for i, ln in enumerate(lines) if ln.startswith("; foamslicer:"))
-        return lines[:last + 1] + [f"; foamslicer: {k} = {v}" for k, v in self.extra.items()] + lines[last + 1:]

@@ -7,7 +7,7 @@ from test_slice import _check_part
 from slicer import mesh, profiles, specimens
 from slicer.errors import UserError
 from slicer.foam import make_foam
-from slicer.slicejob import SliceSettings
+from slicer.slicejob import Slicer, SliceSettings
 
 PRINTER = profiles.load_printer("prusa-mk3s")
 PLA = profiles.load_material("pla")
@@ -79,8 +79,8 @@ def _slice_specimen(tmp_path, k, foam, label="S1", **kw):
     m = specimens.specimen_mesh(k, kw.pop("thickness", None), g)
     placed = mesh.place_on_bed(m, PRINTER.bed_size)
     out = tmp_path / f"{k.name}.gcode"
-    sl = specimens.SpecimenSlicer(placed, PRINTER, PLA, SliceSettings(**kw), foam, quiet=True,
-                                  solid_regions=specimens.grip_regions(k), extra={"specimen": k.name})
+    sl = Slicer(placed, PRINTER, PLA, SliceSettings(**kw), foam, quiet=True,
+                solid_regions=specimens.grip_regions(k), header_extra={"specimen": k.name})
     return placed, out, sl.write(str(out)), g
 
 
@@ -94,9 +94,11 @@ def test_dogbone_gcode_passes_the_slicer_checks_with_solid_grips(tmp_path):
     grips = shapely.affinity.translate(specimens.grip_regions(k), lo[0], lo[1])
     mid = runs[rep.layers // 2]
     fill = [p for f, p, _ in mid if f == "FILL"]
-    assert fill
-    # inside the grips the fill is solid: extruded length x bead spacing ~ the grip's inner area
-    in_grip = sum(shapely.LineString(p).intersection(grips).length for p in fill)
+    skin = [p for f, p, _ in mid if f == "SKIN"]
+    assert fill and skin
+    # inside the grips the layer is solid skin: extruded length x bead spacing ~ the grip's inner area
+    in_grip = sum(shapely.LineString(p).intersection(grips).length for p in skin)
+    assert sum(shapely.LineString(p).intersection(grips).length for p in fill) < 0.02 * in_grip
     inner = grips.intersection(shapely.affinity.translate(specimens.outline(k), lo[0], lo[1]).buffer(-1.0)).area
     assert in_grip * 0.45 == pytest.approx(inner, rel=0.25)
     # and the gauge section is foam, much sparser than solid
