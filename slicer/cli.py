@@ -310,6 +310,7 @@ def add_slice_command(sub) -> None:
 def cmd_devices(args) -> int:
     devs = runtime.list_devices()
     if not devs:
+        runtime.platform_missing = True
         raise UserError(f"no OpenCL platform found: {runtime._INSTALL_HINT}")
     print("\n".join(devs))
     return 0
@@ -362,6 +363,10 @@ def main(argv=None) -> int:
         return args.func(args)
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
+        if argv is None and runtime.platform_missing:     # a real process, not a call from Python
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
         return exc.exit_code
     except KeyboardInterrupt:
         print("foamslicer: interrupted", file=sys.stderr)

@@ -92,6 +92,9 @@ def load_source(name: str) -> str:
 
 _RUNTIME: Runtime | None = None
 _REQUESTED: str | None = None
+# Set when the OpenCL ICD loader found no platform.  The loader can then crash the interpreter at exit
+# (SIGSEGV in about half the runs seen here), so the CLI leaves with os._exit after its one-line error.
+platform_missing = False
 
 
 def select_device(spec: str | None) -> None:
@@ -111,6 +114,8 @@ def _pick(spec: str):
         platforms = []
     pairs = [(p, d) for p in platforms for d in p.get_devices()]
     if not pairs:
+        global platform_missing
+        platform_missing = True
         raise UserError(f"no OpenCL platform found: {_INSTALL_HINT}")
     spec_l = spec.lower()
     if spec_l in ("", "cpu", "gpu", "default"):
