@@ -6,7 +6,8 @@ the layer's own moves, asks the foam for paths there (``Foam.paths``, in the par
 as ``slicejob`` places them) and splices them in place of the sparse-infill blocks. Every line
 outside the replaced blocks stays byte-identical; each replaced block leaves the machine exactly as
 the original block did (position, feedrate, retraction, and the E the next line counts from), so
-the rest of the file runs unchanged.
+the rest of the file runs unchanged. The file is streamed: each layer is edited and written as soon
+as its last line is read (:func:`postprocess_stream`).
 
 A dialect is a small table of marker names (:class:`Dialect`): PrusaSlicer and its forks
 (SuperSlicer, Slic3r), OrcaSlicer and Bambu Studio (both of their comment styles), and Cura. See
@@ -32,7 +33,9 @@ from .errors import UserError
 from .files import atomic_output
 from .gcodeparse import Move, flatten_arc, read_moves
 
-__all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "add_postprocess_command", "layer_regions", "postprocess"]
+__all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
+           "cura_config", "detect", "layer_regions", "postprocess", "postprocess_stream", "read_config", "scan",
+           "share_paths"]
 
 
 @dataclass(frozen=True)
@@ -932,10 +935,6 @@ def _e_per_mm(moves: list[Move]) -> float:
             de += m.e - m.e0
             length += m.length
     return de / length if length > 0 else 0.0
-
-
-def feature_is(m: Move, dialect: Dialect) -> bool:
-    return m.feature in dialect.walls
 
 
 # -- command line --------------------------------------------------------------------------------
