@@ -22,6 +22,7 @@ import os
 import re
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -361,8 +362,8 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
         out["infill_overlap"] = _fmt(num("infill_overlap_mm"), 6)
     elif num("infill_overlap") is not None:
         out["infill_overlap"] = _fmt(num("infill_overlap"), 6) + "%"
-    if num("retraction_hop_enabled") and num("retraction_hop") is not None:
-        out["retract_lift"] = _fmt(num("retraction_hop"), 6)
+    if num("retraction_hop_enabled"):
+        out["retract_lift"] = _fmt(num("retraction_hop") or 0.2, 6)      # Cura's default hop: 0.2 mm
     elif num("retraction_hop_enabled") == 0.0:
         out["retract_lift"] = "0"
     return out
@@ -637,12 +638,16 @@ class Machine:
 class BlockWriter:
     """The lines of one replaced block: foam paths, travels with retraction, the hand-over at its end."""
 
-    def __init__(self, start: Machine, cfg: Settings, firmware: bool = False):
+    def __init__(self, start: Machine, cfg: Settings, firmware: bool = False, seen: dict | None = None):
+        """``seen``: the retraction the file itself does (``retract_length``, ``retract_speed`` in mm
+        and mm/s), the defaults where the settings do not say."""
+        seen = seen or {}
         self.s = Machine(**vars(start))
         self.lines: list[str] = []
-        self.length = cfg.number("retract_length", 0.8)
-        self.rspeed = cfg.number("retract_speed", 35.0) * 60
-        self.dspeed = (cfg.number("deretract_speed", 0.0) or cfg.number("retract_speed", 35.0)) * 60
+        self.length = cfg.number("retract_length", seen.get("retract_length", 0.8))
+        rspeed = cfg.number("retract_speed", seen.get("retract_speed", 35.0))
+        self.rspeed = rspeed * 60
+        self.dspeed = (cfg.number("deretract_speed", 0.0) or rspeed) * 60
         self.lift = cfg.number("retract_lift", 0.0)
         self.travel_f = cfg.number("travel_speed", 130.0) * 60
         self.min_travel = cfg.number("retract_before_travel", 2.0)
@@ -778,10 +783,13 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     widths = feature_widths(cfg, dialect)
     box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
     firmware = False                                  # G10 in the file: where the settings do not say
+    retracts: Counter = Counter()                     # (length, feedrate) of its E-only retractions
     first = _Stream(open_lines(), dialect, widths, collect=False)
     for m in first.moves():
         if m.kind == "G10":
             firmware = True
+        elif m.e < m.e0 - 1e-6 and m.x == m.x0 and m.y == m.y0 and m.kind == "G1":
+            retracts[(round(m.e0 - m.e, 3), round(m.f))] += 1
         if m.e > m.e0 and m.feature in dialect.walls:
             box[0], box[1] = min(box[0], m.x0, m.x), min(box[1], m.y0, m.y)
             box[2], box[3], box[4] = max(box[2], m.x0, m.x), max(box[3], m.y0, m.y), max(box[4], m.z)
@@ -790,6 +798,10 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     if box[0] == math.inf:
         raise UserError("no perimeters in the file; left untouched")
     ox, oy = box[0], box[1]
+    seen = {}
+    if retracts:
+        (length, feed), _ = retracts.most_common(1)[0]
+        seen = {"retract_length": length, "retract_speed": feed / 60.0}
     foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
     rep.layers = first.count
     fil_d = cfg.number("filament_diameter", 0.0)
@@ -829,7 +841,8 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
             bar.step(f"z={lay.z:g}")
             prev_z = _fill_z(lay, dialect, prev_z)
             replace: dict[int, tuple[int, list[str]]] = {}
-            extra += _layer(st, lay, foam, cfg, dialect, (ox, oy), fil_area, mult, layer_h, firmware, rep, replace)
+            extra += _layer(st, lay, foam, cfg, dialect, (ox, oy), fil_area, mult, layer_h, (firmware, seen), rep,
+                            replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
         flush(st.n, {})
@@ -841,7 +854,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
 
 
 def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origin, fil_area: float, mult: float,
-           layer_h: float, firmware: bool, rep: Report, replace: dict) -> float:
+           layer_h: float, retraction: tuple, rep: Report, replace: dict) -> float:
     """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
     returns the filament the layer's blocks gain."""
     ox, oy = origin
@@ -865,7 +878,7 @@ def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origi
     extra = 0.0
     for b, mine in zip(blocks, share_paths(blocks, region, paths, width)):
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
-        w = BlockWriter(start, cfg, firmware)
+        w = BlockWriter(start, cfg, *retraction)
         if dialect.width:
             w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
         for ln in st.lines[b.start - st.base:b.end - st.base]:      # keep fan, temperature, ... commands

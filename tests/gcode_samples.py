@@ -24,9 +24,10 @@ def _f(v: float, nd: int = 3) -> str:
 
 
 class Writer:
-    def __init__(self, rel: bool, firmware: bool = False, hop: float = 0.0, travel: str = "G1"):
+    def __init__(self, rel: bool, firmware: bool = False, hop: float = 0.0, travel: str = "G1",
+                 retract: float = 0.8):
         self.lines: list[str] = []
-        self.rel, self.firmware, self.hop, self.travel_code = rel, firmware, hop, travel
+        self.rel, self.firmware, self.hop, self.travel_code, self.length = rel, firmware, hop, travel, retract
         self.e = 0.0
         self.x = self.y = self.z = 0.0
 
@@ -45,10 +46,10 @@ class Writer:
             self.e = 0.0
 
     def retract(self) -> None:
-        self.emit("G10" if self.firmware else f"G1 {self._eword(-0.8)} F2100")
+        self.emit("G10" if self.firmware else f"G1 {self._eword(-self.length)} F2100")
 
     def unretract(self) -> None:
-        self.emit("G11" if self.firmware else f"G1 {self._eword(0.8)} F2100")
+        self.emit("G11" if self.firmware else f"G1 {self._eword(self.length)} F2100")
 
     def move_to(self, x: float, y: float) -> None:
         """A travel; retracted (and lifted) when longer than 2 mm."""
@@ -197,12 +198,12 @@ def cura_setting_lines(values: dict[str, str]) -> list[str]:
     return [prefix + text[k:k + step] for k in range(0, len(text), step)]
 
 
-def cura(rel: bool, firmware: bool = False, settings: bool = True, layers: int = 8) -> str:
+def cura(rel: bool, firmware: bool = False, settings: bool = True, layers: int = 8, retract: float = 0.8) -> str:
     """Cura G-code (``;FLAVOR:Marlin``): G0 travels, ``;LAYER:n``, ``;MESH:``, ``;TIME_ELAPSED:``,
     relative E by M83 or absolute E with G92 E0 at each layer, E or firmware (G10/G11) retraction; the
     ``;SETTING_3`` block at the end, or none (the file ends at ``;End of Gcode``, as Cura's
     post-processing scripts see it)."""
-    g = Writer(rel, firmware=firmware, travel="G0")
+    g = Writer(rel, firmware=firmware, travel="G0", retract=retract)
     g.lines += [";FLAVOR:Marlin", ";TIME:900", ";Filament used: 1.2m", ";Layer height: 0.2",
                 ";MINX:90", ";MINY:90", ";MINZ:0.2", ";MAXX:110", ";MAXY:110", f";MAXZ:{_f(H * layers)}",
                 ";TARGET_MACHINE.NAME:Creality Ender-3", ";Generated with Cura_SteamEngine 5.4.0",

@@ -560,3 +560,18 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
     big = tmp_path / "big.gcode"
     assert cli.main(["postprocess", str(src), "-o", str(big), *FOAM, "-q"]) == 0
     assert _lines(big) == _lines(dst)
+
+
+def test_retraction_from_the_file_where_settings_are_silent(tmp_path):
+    """A Cura file without its settings block: the foam's travels retract as the file does (5 mm at
+    35 mm/s here), not by the 0.8 mm default."""
+    src, dst = tmp_path / "c.gcode", tmp_path / "c-foam.gcode"
+    src.write_text(gcode_samples.cura(rel=True, settings=False, retract=5.0))
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _lines(dst)
+    layers, _ = scan(b, CURA)
+    new = [ln for lay in layers for blk in lay.blocks for ln in b[blk.start:blk.end]]
+    retracts = {ln for ln in new if ln.startswith("G1 E-")}
+    assert retracts == {"G1 E-5 F2100"}
+    ea, eb = _machine_at_block_ends(a, CURA), _machine_at_block_ends(b, CURA)
+    assert all(np.allclose(s[:4], t[:4], atol=1e-4) for s, t in zip(ea, eb))
