@@ -710,11 +710,25 @@ class BlockWriter:
             self.lines.append(f"G1 Z{_fmt(z)} F{_fmt(self.travel_f, 0)}")
             self.s.z = z
         self.lines.append(f"G1 F{_fmt(f, 0)}")
-        self.s.f = f
-        for x, y in pts[1:]:
-            d = math.hypot(x - self.s.x, y - self.s.y)
-            self._e(d * e_per_mm, None, f" X{_fmt(x)} Y{_fmt(y)}")
-            self.s.x, self.s.y = float(x), float(y)
+        s = self.s
+        s.f = f
+        q = np.asarray(pts[1:], float)
+        if not len(q):
+            return
+        prev = np.vstack([[s.x, s.y], q[:-1]])
+        de = np.hypot(*(q - prev).T) * e_per_mm
+        if s.rel:                       # as _e: rounded words whose running sum follows the exact one
+            c = self.rounding + np.cumsum(de)
+            r = np.round(c, 5)
+            es = np.diff(r, prepend=0.0)
+            self.rounding = float(c[-1] - r[-1])
+            s.fed += float(r[-1])
+        else:
+            es = s.e_axis + np.cumsum(de)
+            s.e_axis = float(es[-1])
+            s.fed += float(de.sum())
+        self.lines += [f"G1 X{x:.3f} Y{y:.3f} E{e:.5f}" for (x, y), e in zip(q.tolist(), es.tolist())]
+        s.x, s.y = float(q[-1, 0]), float(q[-1, 1])
 
     def finish(self, end: Machine) -> list[str]:
         """Go where the original block ended and restore its retraction, E count and feedrate."""
