@@ -46,11 +46,19 @@ class Session:
         self.protocol.open(self.clock())
 
     def flush_output(self) -> None:
+        """Send what the protocol queued, logging it first (write-ahead).
+
+        The transcript reaches the OS before the bytes reach the port, so a
+        host killed mid-job (SIGKILL, power) never leaves lines on the wire
+        that its transcript lacks: a resume can then match the printer's last
+        line number to the command the old job sent with it.
+        """
         out = self.protocol.take_output()
         if out:
-            self.transport.write(out)
             if self.transcript is not None:
                 self.transcript.sent(out)
+                self.transcript.flush()
+            self.transport.write(out)
 
     def step(self, timeout: float = 0.05) -> list:
         """Write, read for up to ``timeout`` s, tick; the events that came.
