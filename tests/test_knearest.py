@@ -507,3 +507,27 @@ def test_3d_sweep_finds_the_same_components_as_one_block(k, stretch, slab):
         assert sweep.ok
     with pytest.raises(UserError, match="3D"):
         KNearestFoam().connectivity_sweep(box)
+
+
+def test_knearest_foam_in_the_post_processor(tmp_path):
+    # --foam knearest through `foamslicer postprocess` on PrusaSlicer's G-code: foam in, each beam once.
+    from prusaslicer import slice_mesh
+
+    from slicer import cli
+    from slicer.gcodeparse import read_moves
+    from slicer.mesh import box_mesh
+
+    src = slice_mesh(box_mesh((20, 20, 4)), tmp_path, "box", "--fill-density", "20%")
+    dst = tmp_path / "box-kn.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), "--foam", "knearest", "--cell", "3", "-q"]) == 0
+    text = dst.read_text()
+    assert "foam=knearest" in text.splitlines()[1]
+    segs: dict[int, list] = {}
+    with open(dst) as fh:
+        for mv in read_moves(fh):
+            if getattr(mv, "feature", "") == "Internal infill" and mv.e > mv.e0 and (mv.x, mv.y) != (mv.x0, mv.y0):
+                key = tuple(sorted(((round(mv.x0, 2), round(mv.y0, 2)), (round(mv.x, 2), round(mv.y, 2)))))
+                segs.setdefault(mv.layer, []).append(key)
+    assert segs
+    for layer, keys in segs.items():
+        assert len(keys) == len(set(keys)), layer             # no beam extruded twice in a layer
