@@ -94,6 +94,8 @@ class SliceReport:
     layer_heights: list = field(default_factory=list)      # (z, thickness) per layer
     foam_paths: int = 0
     retractions: int = 0
+    unsupported_layers: list = field(default_factory=list)  # layers whose foam overhangs the layer below
+    unsupported_mm: float = 0.0                              # length of those beams beyond the limit
 
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
@@ -121,6 +123,7 @@ class Slicer:
         self.solid_regions = (affinity.translate(shells.as_multipolygon(solid_regions), *self.origin)
                               if solid_regions is not None and not solid_regions.is_empty else None)
         self.header_extra = dict(header_extra or {})
+        self.sparse_regions: list = []             # the layer being planned: each island's sparse region
         self.size = tuple(float(v) for v in (hi - lo))
         self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
         if not self.heights:
@@ -167,6 +170,7 @@ class Slicer:
                 pos = ring[-1]
             inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
             solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
+            self.sparse_regions.append(sparse)
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
             for feat, paths in (("SKIN", shells.hatch(solid, spacing, angle)),
@@ -240,6 +244,7 @@ class Slicer:
         first = 0                                # layer index of window[0]
         pos = np.array([0.0, 0.0])
         fan_on = None
+        below_fill = None
         for i in range(n):
             while len(window) < (i - first) + T + 1 and first + len(window) < n:
                 window.append(next(gen))
@@ -247,6 +252,7 @@ class Slicer:
             below = [window[j - first] if j >= 0 else None for j in range(i - B, i)]
             above = [window[j - first] if j - first < len(window) else None for j in range(i + 1, i + 1 + T)]
             z, h = self.heights[i]
+            self.sparse_regions = []
             mask = shells.skin_masks(below, here, above)
             if self.solid_regions is not None:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
@@ -255,6 +261,9 @@ class Slicer:
             wr.layer(i, z, h, first_layer_temps=(i == 1), fan=None if fan == fan_on else fan)
             fan_on = fan
             self._write_items(wr, items, here, i, h, rep)
+            if self.foam is not None and hasattr(self.foam, "layer_support"):
+                below = self._check_support(i, h, items, below_fill, rep)
+                below_fill = below
             if items:
                 pos = items[-1].points[-1]
             rep.layer_filament.append(wr.layer_filament)
@@ -263,6 +272,26 @@ class Slicer:
             while first < i + 1 - B:
                 window.popleft()
                 first += 1
+
+    def _check_support(self, index, h, items, below, rep: SliceReport):
+        """Graph foams printed as 2D layers (seed 003 §5.4): beams of this layer farther than
+        h / tan(theta*) from the foam of the layer below, inside that layer's sparse region, overhang;
+        only a field that varies with z makes them.  Returns this layer's (foam paths, region)."""
+        from .conefoam import clip_polylines
+        from .knearest import unsupported_beams
+
+        fill = [it.points for it in items if it.feature == "FILL"]
+        region = shells.as_multipolygon(shapely.union_all(self.sparse_regions)) if self.sparse_regions else None
+        if below is not None and fill and below[1] is not None and not below[1].is_empty:
+            ts = getattr(self.foam.settings, "theta_star", 45.0)
+            pts = np.concatenate(fill)
+            ids = np.repeat(np.arange(len(fill)), [len(p) for p in fill])
+            upper = clip_polylines(pts, ids, below[1])
+            sup = unsupported_beams(below[0], upper, h / math.tan(math.radians(ts)))
+            if not sup.ok:
+                rep.unsupported_layers.append(index)
+                rep.unsupported_mm += sup.unsupported_length
+        return fill, region
 
     def _write_items(self, wr: Writer, items, section, index, h, rep: SliceReport) -> None:
         if not items:
@@ -308,8 +337,13 @@ class Slicer:
 
 
 def summary(rep: SliceReport, out_path: str) -> str:
-    return (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
-            f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
+    out = (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
+           f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
+    if rep.unsupported_layers:
+        out += (f"\nfoamslicer: warning: in {len(rep.unsupported_layers)} layers (first: layer "
+                f"{rep.unsupported_layers[0]}) foam beams overhang the layer below beyond theta* "
+                f"({rep.unsupported_mm:.1f} mm in all): a field varies too fast with z")
+    return out
 
 
 

@@ -205,3 +205,20 @@ def test_islands_thin_wall_tower_and_a_tilted_cube(tmp_path):
     tilted = mesh.transform(mesh.box_mesh((12, 12, 12)), rotate=(30, 20, 45))
     placed, out, rep = _slice(tilted, tmp_path, None, name="tilted.gcode")
     _check_part(placed, out, rep)
+
+
+def test_knearest_foam_turning_fast_with_z_is_flagged(tmp_path):
+    # seed 003 §5.4: a 2D foam extruded vertically stands on itself; a frame angle that turns 90 deg
+    # over 2 mm leaves beams overhanging the layer below, which the slicer reports.
+    from slicer.fields import parse_field_arg
+    from slicer.slicejob import summary
+
+    m = mesh.box_mesh((16, 16, 2.4))
+    flds = dict([parse_field_arg("angle=linear from=0,0,0 to=0,0,2.4 values=0,90")])
+    turning = make_foam("knearest", {"cell": "3", "stretch": "4"}, flds)
+    _, _, rep = _slice(m, tmp_path, turning, bottom_layers=1, top_layers=1, name="turn.gcode")
+    assert rep.unsupported_layers and rep.unsupported_mm > 0
+    assert "overhang the layer below" in summary(rep, "turn.gcode")
+    _, _, rep = _slice(m, tmp_path, make_foam("knearest", {"cell": "3", "stretch": "4"}), bottom_layers=1,
+                       top_layers=1, name="still.gcode")
+    assert not rep.unsupported_layers
