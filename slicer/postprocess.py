@@ -71,6 +71,7 @@ PRUSA = Dialect(
     complete=("; prusaslicer_config = end", "; superslicer_config = end", "; slic3r_config = end"),
     config_begin=("; prusaslicer_config = begin", "; superslicer_config = begin", "; slic3r_config = begin"),
     config_end=("; prusaslicer_config = end", "; superslicer_config = end", "; slic3r_config = end"),
+    block_end=("; printing object", "; stop printing object"),
 )
 # OrcaSlicer and Bambu Studio: ``;TYPE:``/``;LAYER_CHANGE`` (PrusaSlicer's style, Orca's default) or
 # ``; FEATURE:``/``; CHANGE_LAYER`` (Bambu's style, which Orca writes for some printers and versions).
@@ -85,6 +86,7 @@ ORCA = Dialect(
     outer_walls=("Outer wall",),
     complete=("; CONFIG_BLOCK_END", "; EXECUTABLE_BLOCK_END"),
     config_begin=("; CONFIG_BLOCK_START",), config_end=("; CONFIG_BLOCK_END",),
+    block_end=("; start printing object", "; stop printing object", "; printing object"),
     keys={"extrusion_multiplier": "filament_flow_ratio", "infill_overlap": "infill_wall_overlap",
           "retract_length": "retraction_length", "retract_speed": "retraction_speed",
           "deretract_speed": "deretraction_speed", "retract_lift": "z_hop",
@@ -110,6 +112,8 @@ HEADER = "; foamslicer postprocess:"
 _MOTION_CODES = ("G0", "G1", "G2", "G3", "G00", "G01", "G02", "G03", "G92", "G10", "G11")
 _CONFIG_LINE = re.compile(r"^; ([A-Za-z0-9_]+) = (.*)$")
 _HEAD_LINES = 40
+# Object labels (cancel-object: Marlin M486, Bambu M624/M625, Klipper EXCLUDE_OBJECT_*) end a block too.
+_OBJECT_CODES = ("M486", "M624", "M625", "EXCLUDE_OBJECT")
 
 
 @dataclass
@@ -477,6 +481,8 @@ class _Stream:
                     self.cur.height = _num(t, self.cur.height)
                 elif (t := _rest(s, d.width)) is not None:
                     out = ";WIDTH:" + t
+            elif self.block is not None and s.lstrip().upper().startswith(_OBJECT_CODES):
+                self._close_block(i)
             if i in self.want:
                 self.want.discard(i)
                 self.state_at[i] = (self.es.e, self.es.rel, self.es.f, self.es.fw)

@@ -575,3 +575,29 @@ def test_retraction_from_the_file_where_settings_are_silent(tmp_path):
     assert retracts == {"G1 E-5 F2100"}
     ea, eb = _machine_at_block_ends(a, CURA), _machine_at_block_ends(b, CURA)
     assert all(np.allclose(s[:4], t[:4], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_object_labels_end_a_block(tmp_path):
+    """With --gcode-label-objects an object's infill is followed by '; stop printing object' and the
+    next object's label, in the same feature: those lines stay, where they were."""
+    src = slice_mesh(box_mesh((15, 15, 4)), tmp_path, "lab", "--fill-density", "20%", "--duplicate", "2",
+                     "--gcode-label-objects")
+    dst = tmp_path / "lab-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _lines(dst)
+    labels = [ln for ln in a if "printing object" in ln or ln.startswith("M486")]
+    assert labels and [ln for ln in b if "printing object" in ln or ln.startswith("M486")] == labels
+    layers, _ = scan(a, PRUSA)
+    assert all(not any("printing object" in ln for ln in a[blk.start:blk.end]) for lay in layers for blk in lay.blocks)
+    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+    ea, eb = _machine_at_block_ends(a), _machine_at_block_ends(b)
+    assert len(ea) == len(eb) > 0 and all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_cancel_object_commands_end_a_block():
+    lines = gcode_samples.orca(rel=True).split("\n")
+    k = next(i for i, ln in enumerate(lines) if ln == ";TYPE:Sparse infill")
+    lines[k + 6:k + 6] = ["M625", "EXCLUDE_OBJECT_END NAME=box"]
+    layers, _ = scan(lines, ORCA)
+    blk = next(b for lay in layers for b in lay.blocks)
+    assert (blk.start, blk.end) == (k + 1, k + 6)
