@@ -461,7 +461,7 @@ def test_cura_script_failure_leaves_data(cura_script, tmp_path):
     script.values = {"executable": str(tmp_path / "no-such-foamslicer")}
     assert script.execute(data) is data
     script.values = {"executable": f"{sys.executable} -m slicer.cli"}
-    broken = data[:3]                                 # truncated: foamslicer refuses it
+    broken = [data[0].replace("Cura_SteamEngine", "something")] + data[1:]    # foamslicer refuses it
     assert script.execute(broken) is broken
 
 
@@ -601,3 +601,14 @@ def test_cancel_object_commands_end_a_block():
     layers, _ = scan(lines, ORCA)
     blk = next(b for lay in layers for b in lay.blocks)
     assert (blk.start, blk.end) == (k + 1, k + 6)
+
+
+def test_cura_script_without_end_marker(cura_script):
+    text = gcode_samples.cura(rel=True, settings=False)
+    text = text.replace(";End of Gcode\n", "")
+    data = _cura_layer_list(text)
+    script = cura_script.FoamslicerFoam()
+    script.values = {"executable": f"{sys.executable} -m slicer.cli"}
+    out = script.execute(list(data))
+    assert len(out) == len(data) and out[-1] == data[-1] and HEADER in out[0]
+    assert sum(a != b for a, b in zip(data, out)) == 5

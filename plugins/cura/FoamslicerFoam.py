@@ -24,6 +24,7 @@ from ..Script import Script
 
 HEADER = "; foamslicer postprocess:"
 LAYER = ";LAYER:"
+END = ";End of Gcode"          # CuraEngine's last line; foamslicer takes a file without it as truncated
 # Cura settings the engine reads (slicer/postprocess.py, cura_config), first extruder's values.
 CURA_KEYS = ("layer_height", "layer_height_0", "line_width", "infill_line_width", "wall_line_width_0",
              "wall_line_width_x", "material_diameter", "material_flow", "infill_material_flow", "infill_overlap",
@@ -155,8 +156,13 @@ class FoamslicerFoam(Script):
     def execute(self, data: list[str]) -> list[str]:
         with tempfile.TemporaryDirectory(prefix="foamslicer-cura-") as tmp:
             src, dst = os.path.join(tmp, "cura.gcode"), os.path.join(tmp, "foam.gcode")
+            text = "".join(data)
+            tail = [ln for ln in text[-4096:].splitlines() if ln.strip()]
+            added = not tail or not tail[-1].startswith((END, ";SETTING_3"))
+            if added:                                  # a list that does not end as CuraEngine's does
+                text += ("" if text.endswith("\n") else "\n") + END + "\n"
             with open(src, "w", encoding="utf-8", newline="") as fh:
-                fh.write("".join(data))
+                fh.write(text)
             env = dict(os.environ)
             env.update(_cura_environment())
             try:
@@ -170,6 +176,10 @@ class FoamslicerFoam(Script):
                 return data
             with open(dst, encoding="utf-8", newline="") as fh:
                 text = fh.read()
+        if added:
+            text = text[:text.rindex(END)]
+            if not "".join(data).endswith("\n"):
+                text = text[:-1]
         out = split_like(data, text)
         if out is None:
             _log("foamslicer's output does not split into Cura's layers; G-code left unchanged")
