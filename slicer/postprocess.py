@@ -901,9 +901,12 @@ def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origi
         w = BlockWriter(start, cfg, *retraction)
         if dialect.width:
             w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
-        for ln in st.lines[b.start - st.base:b.end - st.base]:      # keep fan, temperature, ... commands
+        for k, ln in enumerate(st.lines[b.start - st.base:b.end - st.base]):   # keep fan, temperature, ...
             c = ln.split(";", 1)[0].strip().upper()
             if c and c.split()[0] not in _MOTION_CODES:
+                if re.fullmatch(r"T\d+", c.split()[0]):
+                    raise UserError(f"line {b.start + k + 1}: a tool change ({c.split()[0]}) inside a sparse-infill "
+                                    "block: foam for multi-tool infill is not supported; left untouched")
                 w.lines.append(ln.rstrip("\r"))
         if mine:
             pos = np.array([start.x, start.y])
