@@ -100,7 +100,9 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                     "(env FOAMSLICER_DEVICE)")
 
 
-def foam_from_args(args):
+def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
+    """The foam the options describe; ``density``: choose its cell for that infill fraction unless
+    --cell is given (foam.make_foam)."""
     from . import fields as fields_mod
     from .foam import make_foam
 
@@ -115,7 +117,7 @@ def foam_from_args(args):
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
     if args.device:
         runtime.select_device(args.device)
-    return make_foam(args.foam, params, flds, defaults)
+    return make_foam(args.foam, params, flds, defaults, density=density, spacing=spacing)
 
 
 def _layers(foam, box, zs, quiet):
@@ -256,13 +258,24 @@ def cmd_slice(args) -> int:
         import dataclasses
 
         printer = dataclasses.replace(printer, z_hop=args.z_hop)
-    foam = None if args.foam == "none" else foam_from_args(args)
+    from .shells import bead_spacing
+
+    if not 0.0 < args.infill_density <= 1.0:
+        raise UserError(f"--infill-density {args.infill_density:g} is out of range (0 < density <= 1, e.g. 0.2)")
+    settings.validate(printer.nozzle_diameter)
+    spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
+    foam = None if args.foam == "none" else foam_from_args(args, density=args.infill_density, spacing=spacing)
+    cell_note = (foam is not None and args.fp_cell is None
+                 and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
     rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet).write(out)
     if not args.quiet:
         for note in m.repairs:             # merging an STL's per-face vertex copies is routine, not a repair
             if "duplicate vertices" not in note:
                 print(f"foamslicer: {m.label()}: repaired: {note}", file=sys.stderr)
+        if cell_note:
+            print(f"foamslicer: {foam.name} foam cell {foam.settings.cell:g} mm for {args.infill_density:.0%} "
+                  "sparse infill (--cell sets it)", file=sys.stderr)
         print(summary(rep, out), file=sys.stderr)
     return 0
 
@@ -294,7 +307,8 @@ def add_slice_command(sub) -> None:
     g.add_argument("--top-layers", type=int, default=4, metavar="N", help="solid layers at the top (4)")
     g.add_argument("--bottom-layers", type=int, default=3, metavar="N", help="solid layers at the bottom (3)")
     g.add_argument("--infill-density", type=_nonneg_float, default=0.2, metavar="D",
-                   help="rectilinear infill density with --foam none, 0..1 (0.2)")
+                   help="sparse infill density 0..1 (0.2): rectilinear line spacing with --foam none; "
+                        "the foam's cell otherwise, unless --cell is given")
     g.add_argument("--infill-overlap", type=_nonneg_float, default=0.15, metavar="F",
                    help="infill overlap with the perimeters, fraction of the width (0.15)")
     g.add_argument("--skirt-loops", type=int, default=1, metavar="N", help="skirt loops around the first layer (1)")

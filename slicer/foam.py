@@ -53,12 +53,34 @@ def settings_from(cls, params: dict[str, str]):
     return cls(**values)
 
 
+def infill_density(foam, spacing: float) -> float:
+    """The sparse-infill density a foam gives: wall length per area x bead spacing.
+
+    Measured on a probe square of 8 x 8 cells at a height of 4 cells (part
+    coordinates), deterministic like the foam.  Both foams scale with their
+    ``cell``: every length of the pattern is proportional to it, so the
+    density is proportional to 1 / cell.
+    """
+    import shapely
+
+    c = foam.settings.cell
+    side = 8.0 * c
+    paths = foam.paths(4.0 * c, shapely.box(0.0, 0.0, side, side))
+    length = sum(float(np.hypot(*np.diff(p, axis=0).T).sum()) for p in paths)
+    return length * spacing / (side * side)
+
+
 def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | None = None,
-              defaults: dict[str, str] | None = None) -> Foam:
+              defaults: dict[str, str] | None = None, density: float | None = None,
+              spacing: float = 0.4) -> Foam:
     """Build foam ``name`` from parameters (strings or numbers) and fields.
 
     ``defaults`` (e.g. theta_star from a printer profile) apply only to foams
     that have such a parameter and only where ``params`` does not set it.
+    With ``density`` (a fraction, as a slicer's infill density) and no
+    ``cell`` in ``params``, the cell is chosen so that the foam fills that
+    fraction of the sparse region with beads ``spacing`` mm apart
+    (:func:`infill_density`).
     """
     reg = _registry()
     if name not in reg:
@@ -67,4 +89,11 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     known = {f.name for f in dataclasses.fields(settings_cls)}
     merged = {k: v for k, v in (defaults or {}).items() if k in known}
     merged.update(params or {})
-    return foam_cls(settings_from(settings_cls, merged), fields or {})
+    foam = foam_cls(settings_from(settings_cls, merged), fields or {})
+    if density is not None and "cell" not in (params or {}) and "cell" in known:
+        # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell).
+        got = infill_density(foam, spacing)
+        if got > 0:
+            merged["cell"] = f"{foam.settings.cell * got / density:.3f}"
+            foam = foam_cls(settings_from(settings_cls, merged), fields or {})
+    return foam

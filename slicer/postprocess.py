@@ -352,6 +352,7 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
                          ("travel_speed", ("speed_travel",)),
                          ("use_firmware_retraction", ("machine_firmware_retraction",)),
                          ("layer_height", ("layer_height",)), ("first_layer_height", ("layer_height_0",)),
+                         ("fill_density", ("infill_sparse_density",)),
                          ("line_width", ("line_width",)),
                          ("infill_line_width", ("infill_line_width", "line_width")),
                          ("outer_wall_line_width", ("wall_line_width_0", "wall_line_width", "line_width")),
@@ -1013,8 +1014,35 @@ def _apply_config(args) -> None:
             args.foam_param.append(f"{key}={value}")
 
 
-def cmd_postprocess(args) -> int:
+def sparse_density(cfg: Settings) -> float | None:
+    """The slicer's sparse-infill density as a fraction (PrusaSlicer ``fill_density = 20%``, Orca
+    ``sparse_infill_density = 20%``, Cura ``infill_sparse_density = 20``); None when absent or 0."""
+    for key in ("fill_density", "sparse_infill_density", "infill_sparse_density"):
+        t = cfg.text(key)
+        if t is None or not t.strip():
+            continue
+        t = t.split(",")[0].strip().strip('"')
+        try:
+            v = float(t.rstrip("%"))
+        except ValueError:
+            continue
+        v = v / 100.0 if t.endswith("%") or v > 1.0 else v
+        return v if 0.0 < v <= 1.0 else None
+    return None
+
+
+def foam_for(args, cfg: Settings):
+    """The foam of the command's options, filling the sparse region as densely as the slicer's own
+    infill would have (its cell from :func:`sparse_density`, unless --cell is given)."""
     from .cli import foam_from_args
+
+    nozzle = cfg.number("nozzle_diameter", 0.4)
+    width = cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle) or 1.125 * nozzle
+    spacing = shells.bead_spacing(width, cfg.number("layer_height", 0.2))
+    return foam_from_args(args, density=sparse_density(cfg), spacing=spacing)
+
+
+def cmd_postprocess(args) -> int:
     from .estimate import estimate
     from .gcode import format_duration
 
@@ -1024,12 +1052,12 @@ def cmd_postprocess(args) -> int:
     _apply_config(args)
     if args.foam is None:
         args.foam = "cone"
-    foam = foam_from_args(args)
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all
         config = read_config(list(_file_lines(path)), dialect)
     cfg = Settings(config, dialect=dialect)
+    foam = foam_for(args, cfg)
     dest = args.out or path
     with atomic_output(dest, newline="", encoding="utf-8") as fh:
         started = [False]

@@ -552,8 +552,8 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
         out.append(ln)
         lag.append(read[0] - len(out))
 
-    foam = cli.foam_from_args(cli.build_parser().parse_args(["postprocess", "x", *FOAM]))
     cfg = Settings(read_config(lines, PRUSA), env={}, dialect=PRUSA)
+    foam = pp.foam_for(cli.build_parser().parse_args(["postprocess", "x", *FOAM]), cfg)
     pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
     assert out == _lines(dst)
     assert 0 < max(lag) <= longest + 2 < len(lines) / 2

@@ -222,3 +222,20 @@ def test_knearest_foam_turning_fast_with_z_is_flagged(tmp_path):
     _, _, rep = _slice(m, tmp_path, make_foam("knearest", {"cell": "3", "stretch": "4"}), bottom_layers=1,
                        top_layers=1, name="still.gcode")
     assert not rep.unsupported_layers
+
+
+@pytest.mark.parametrize("foam", ["cone", "knearest"])
+def test_infill_density_sets_the_foam_cell(tmp_path, foam, capsys):
+    # --infill-density means the same for the foam as for rectilinear infill: about as much filament.
+    m = mesh.box_mesh((30, 30, 3))
+    path = tmp_path / "box.stl"
+    mesh.write_stl(path, m)
+    fill = {}
+    for name, opts in (("rect", ["--foam", "none"]),
+                       ("foam", ["--foam", foam] + (["--label", "0.1"] if foam == "cone" else []))):
+        out = tmp_path / f"{name}.gcode"
+        assert main(["slice", str(path), "-o", str(out), "--infill-density", "0.25", "--bottom-layers", "1",
+                     "--top-layers", "1", *opts]) == 0
+        fill[name] = sum(e for r in _runs(out).values() for f, _, e in r if f == "FILL")
+    assert fill["foam"] == pytest.approx(fill["rect"], rel=0.2)
+    assert "for 25% sparse infill" in capsys.readouterr().err
