@@ -187,11 +187,11 @@ class Slicer:
         if s.brim_width > 0:
             n = max(1, int(round(s.brim_width / sp)))
             for i in reversed(range(n)):
-                for ring in shells.rings(shells.inset(section, -(w / 2 + (i + 1) * sp - sp / 2 - w / 2 + sp))):
+                for ring in shells.rings(shells.inset(section, -(w / 2 + i * sp))):   # loop 0 touches the part
                     out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))
         if s.skirt_loops > 0:
             base = section.convex_hull
-            reach = s.skirt_distance + (max(0, s.brim_width)) + w / 2
+            reach = s.skirt_distance + s.brim_width + w / 2
             for i in reversed(range(s.skirt_loops)):
                 for ring in shells.rings(shells.inset(base, -(reach + i * sp))):
                     out.insert(0, planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))

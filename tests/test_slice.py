@@ -239,3 +239,13 @@ def test_infill_density_sets_the_foam_cell(tmp_path, foam, capsys):
         fill[name] = sum(e for r in _runs(out).values() for f, _, e in r if f == "FILL")
     assert fill["foam"] == pytest.approx(fill["rect"], rel=0.2)
     assert "for 25% sparse infill" in capsys.readouterr().err
+
+
+def test_brim_touches_the_part_and_the_skirt_keeps_its_distance(tmp_path):
+    placed, out, rep = _slice(mesh.box_mesh((10, 10, 0.6)), tmp_path, None, brim_width=2.0, skirt_distance=3.0)
+    outline = layers.cross_section(placed, 0.1)
+    loops = [p for f, p, _ in _runs(out)[0] if f == "SKIRT"]
+    dist = sorted(round(float(shapely.distance(outline.boundary, shapely.Point(p[0]))), 2) for p in loops)
+    # brim loops at w/2, w/2 + s, ... (s = bead spacing) up to 2 mm; the skirt 3 mm beyond the brim
+    assert dist[0] == pytest.approx(0.225, abs=0.01)
+    assert len(dist) >= 5 and dist[-1] == pytest.approx(2.0 + 3.0 + 0.225, abs=0.05)
