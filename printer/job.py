@@ -21,8 +21,16 @@ from slicer.errors import UserError
 
 from .gcodeinfo import RESUME_HOME, iter_commands, read_info, resume_preamble, state_at
 from .joblog import JobLog, Transcript
-from .protocol import Config, Confirmed, Connected, Fatal, HostAction, Notice, Temperatures
-from .session import ConnectFailed, Session
+from .protocol import (
+    Config,
+    Confirmed,
+    Connected,
+    Fatal,
+    HostAction,
+    Notice,
+    Temperatures,
+)
+from .session import Session
 from .transport import Transport
 
 __all__ = ["PrintJob", "Controls", "Progress", "JobResult", "END_SEQUENCE"]
@@ -186,7 +194,7 @@ class PrintJob:
             session.close()
 
     def _loop(self, session: Session, transcript: Transcript, job_id: int) -> JobResult:
-        info, proto, clock = self.info, session.protocol, self.clock
+        proto, clock = session.protocol, self.clock
         commands = None
         ordinal = self.confirmed_before
         first_n_saved = False

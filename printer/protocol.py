@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import re
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 __all__ = [
     "checksum", "format_line", "clean_command", "parse_temperatures",

@@ -104,9 +104,8 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     """The foam the options describe; ``density``: choose its cell for that infill fraction unless
     --cell is given (foam.make_foam)."""
     from . import fields as fields_mod
-    from .foam import make_foam
-
     from . import profiles
+    from .foam import make_foam
 
     params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
     ts = profiles.theta_star(profiles.load_printer(args.printer) if args.printer else None,

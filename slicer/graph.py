@@ -167,10 +167,3 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
         if cur:
             out.append(np.concatenate(cur))
     return out
-
-
-def path_length(p: np.ndarray) -> float:
-    """Length of a polyline (N, 2), mm."""
-    return float(np.hypot(*np.diff(p, axis=0).T).sum()) if len(p) > 1 else 0.0
-
-

@@ -26,7 +26,6 @@ import shapely
 class Extrusion:
     points: np.ndarray      # (N, 2) mm; a closed loop repeats its first point last
     feature: str            # ;TYPE: name: WALL-OUTER, WALL-INNER, SKIN, FILL, SKIRT
-    closed: bool = False
 
 
 NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt

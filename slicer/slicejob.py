@@ -166,7 +166,7 @@ class Slicer:
             isl = shells.island_perimeters(polys[k], w, h, s.perimeters)
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
-                items.append(planner.Extrusion(ring, feat, closed=True))
+                items.append(planner.Extrusion(ring, feat))
                 pos = ring[-1]
             inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
             solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
@@ -188,13 +188,13 @@ class Slicer:
             n = max(1, int(round(s.brim_width / sp)))
             for i in reversed(range(n)):
                 for ring in shells.rings(shells.inset(section, -(w / 2 + i * sp))):   # loop 0 touches the part
-                    out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))
+                    out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT"))
         if s.skirt_loops > 0:
             base = section.convex_hull
             reach = s.skirt_distance + s.brim_width + w / 2
             for i in reversed(range(s.skirt_loops)):
                 for ring in shells.rings(shells.inset(base, -(reach + i * sp))):
-                    out.insert(0, planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT", closed=True))
+                    out.insert(0, planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT"))
         return out
 
     # -- the whole part ----------------------------------------------------

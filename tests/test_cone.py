@@ -2,9 +2,19 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from slicer.cone import (ConeParams, apex_of, cone_alpha, cone_gauges, cube_side, ell_of, lambda_max, mu_of)
+from slicer.cone import (
+    ConeParams,
+    apex_of,
+    cone_alpha,
+    cone_gauges,
+    cube_side,
+    ell_of,
+    lambda_max,
+    mu_of,
+)
 
 cones = st.builds(ConeParams, k=st.integers(3, 16), theta=st.floats(np.radians(20), np.radians(85)),
                   mu=st.floats(0.05, 0.95), sigma=st.floats(0.2, 1.0), zeta=st.floats(-np.pi, np.pi))

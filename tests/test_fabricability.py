@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slicer.cone import ConeParams, apex_of
 from slicer.conefoam import ConeFoam, ConeSettings

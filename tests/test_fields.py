@@ -478,7 +478,7 @@ def same_field(f, g, box=(-50, -50, -50, 80, 80, 80)):
 def test_cli_and_toml_give_equal_fields(tmp_path):
     gray8(tmp_path)
     make_voxels(tmp_path)
-    path = write_toml(tmp_path, f"""
+    path = write_toml(tmp_path, """
 c = 0.6
 [mu]
 type = "linear"

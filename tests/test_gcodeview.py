@@ -10,7 +10,14 @@ from prusaslicer import slice_mesh
 
 from slicer.cli import main
 from slicer.gcodeparse import Move, read_moves
-from slicer.gcodeview import COLORS, TRAVEL_COLOR, parse_layers, read_layers, render, survey
+from slicer.gcodeview import (
+    COLORS,
+    TRAVEL_COLOR,
+    parse_layers,
+    read_layers,
+    render,
+    survey,
+)
 from slicer.mesh import box_mesh
 
 BACKGROUND = (246, 246, 246)

@@ -96,7 +96,8 @@ def test_paths_are_deterministic():
     assert len(a) == len(b) and all(np.array_equal(p, q) for p, q in zip(a, b))
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st
 
 
 @settings(max_examples=8, deadline=None)

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from slicer import planner
-from slicer.graph import euler_trails, path_length, snap_vertices
+from slicer.graph import euler_trails, snap_vertices
 
 
 def _edges_of(paths):
@@ -58,11 +58,15 @@ def test_trails_continue_straight_through_junctions():
         assert np.isclose(d[0, 0] * d[-1, 1] - d[0, 1] * d[-1, 0], 0)   # each trail is straight
 
 
+def _length(p):
+    return float(np.hypot(*np.diff(p, axis=0).T).sum())
+
+
 def test_polylines_keep_their_inner_points():
     a = np.array([[0, 0], [0.5, 0.2], [1, 0]], float)
     b = np.array([[1, 0], [1.5, -0.2], [2, 0]], float)
     (t,) = euler_trails([a, b[::-1]])
-    assert len(t) == 5 and np.isclose(path_length(t), path_length(a) + path_length(b))
+    assert len(t) == 5 and np.isclose(_length(t), _length(a) + _length(b))
 
 
 @settings(max_examples=30, deadline=None)

@@ -7,10 +7,10 @@ import argparse
 import json
 
 import pytest
-
 from marlin_emulator import EmulatorProcess, Faults
-from printer import cli
 from test_printer_stream import job_moves, write_job
+
+from printer import cli
 
 
 def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
@@ -105,6 +105,7 @@ def test_resume_from_the_cli_after_a_reset(tmp_path, capsys):
 
 def test_progress_line_shows_percent_layer_eta_and_temperatures():
     import io
+
     from printer.job import Progress
     p = Progress(job_id=1, state="printing", confirmed=250, total=1000, file_line=300,
                  layer=3, layers=12, elapsed_s=60, eta_s=3725, resends=2,

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from printer.gcodeinfo import (MachineState, iter_commands, parse_duration, read_info,
-                               resume_preamble, state_at)
+from printer.gcodeinfo import (
+    MachineState,
+    iter_commands,
+    parse_duration,
+    read_info,
+    resume_preamble,
+    state_at,
+)
 from slicer.errors import UserError
 
 

@@ -4,12 +4,22 @@ from __future__ import annotations
 
 import re
 
-from hypothesis import given, settings, strategies as st, HealthCheck
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from printer.protocol import (Config, Confirmed, Connected, Fatal, HostAction, MarlinProtocol,
-                              Temperatures, checksum, clean_command, format_line,
-                              parse_temperatures)
-
+from printer.protocol import (
+    Config,
+    Confirmed,
+    Connected,
+    Fatal,
+    HostAction,
+    MarlinProtocol,
+    Temperatures,
+    checksum,
+    clean_command,
+    format_line,
+    parse_temperatures,
+)
 
 # ----------------------------------------------------------------- helpers
 

@@ -10,14 +10,14 @@ import sys
 import time
 
 import pytest
-
 from marlin_emulator import EmulatorProcess, Faults
+from test_printer_stream import job_moves, write_job
+
 from printer.cli import main
 from printer.job import PrintJob
 from printer.joblog import JobLog
 from printer.protocol import Config
 from slicer.errors import UserError
-from test_printer_stream import job_moves, write_job
 
 CFG = dict(connect_timeout=0.5, response_timeout=0.5)
 

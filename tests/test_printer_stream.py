@@ -6,8 +6,8 @@ import json
 import sqlite3
 
 import pytest
-
 from marlin_emulator import OTHER_DIALECT, Dialect, EmulatorProcess, Faults
+
 from printer.job import Controls, PrintJob
 from printer.joblog import JobLog
 from printer.protocol import Config

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pyopencl as cl
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slicer import runtime, sites
 from slicer.cone import cone_gauges, lambda_max
