@@ -289,7 +289,7 @@ class MarlinEmulator:
                     self._line_error(d.err_line)
                     continue
                 n = int(m.group(1))
-                star = text.find("*")
+                star = text.rfind("*")         # Marlin: strrchr, the checksum follows the last '*'
                 is_m110 = "M110" in text
                 if n != self.last_n + 1 and not is_m110:
                     self._line_error(d.err_line)
