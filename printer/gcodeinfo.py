@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 from slicer.errors import UserError
+from slicer.files import open_input
 
 from .protocol import clean_command
 
@@ -64,14 +65,7 @@ class GcodeInfo:
 
 
 def _open(path: str):
-    try:
-        return open(path, "r", encoding="utf-8", errors="replace", newline=None)
-    except FileNotFoundError:
-        raise UserError(f"G-code file not found: {path}; check the path") from None
-    except IsADirectoryError:
-        raise UserError(f"{path} is a directory, not a G-code file; name the .gcode file") from None
-    except PermissionError:
-        raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
+    return open_input(path, "r", encoding="utf-8", errors="replace", newline=None)
 
 
 def read_info(path: str) -> GcodeInfo:

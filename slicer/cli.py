@@ -87,7 +87,8 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                                        " its min_wall_slope is theta* unless --theta-star is given")
     g.add_argument("--material", metavar="PROFILE", help="material profile (profiles/materials); the stricter"
                                                          " min_wall_slope of printer and material wins")
-    g.add_argument("--cell", dest="fp_cell", metavar="MM", help="coarse site cell, mm (default 2)")
+    g.add_argument("--cell", dest="fp_cell", metavar="MM", help="coarse site cell, mm (default 2; slice and postprocess "
+                                                                "choose it for the infill density)")
     g.add_argument("--levels", dest="fp_levels", metavar="N", help="density subdivision levels 0..4 (default 3)")
     g.add_argument("--seed", dest="fp_seed", metavar="N", help="random seed of the site jitter (default 0)")
     g.add_argument("--label", dest="fp_label", metavar="MM", help="label square size, mm (default 0.05)")

@@ -12,6 +12,18 @@ import tempfile
 from .errors import UserError
 
 
+def open_input(path: str | os.PathLike, mode: str = "r", **kw):
+    """Open a G-code (or other input) file, a missing or unreadable one being a one-line UserError."""
+    try:
+        return open(path, mode, **kw)
+    except FileNotFoundError:
+        raise UserError(f"G-code file not found: {path}; check the path") from None
+    except IsADirectoryError:
+        raise UserError(f"{path} is a directory, not a G-code file; name the .gcode file") from None
+    except PermissionError:
+        raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""

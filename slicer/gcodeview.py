@@ -18,6 +18,7 @@ import sys
 from dataclasses import dataclass, field
 
 from .errors import UserError
+from .files import open_input
 from .gcodeparse import Move, arc_geometry, feature_class, flatten_arc, read_moves
 from .preview import draw_title, save_png, to_pixels
 
@@ -62,15 +63,8 @@ class LayerPaths:
 
 def _head(path: str) -> bytes:
     """The first 64 KiB of ``path``, refused unless it is a readable text file."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(65536)
-    except FileNotFoundError:
-        raise UserError(f"G-code file not found: {path}; check the path") from None
-    except IsADirectoryError:
-        raise UserError(f"{path} is a directory, not a G-code file; name the .gcode file") from None
-    except PermissionError:
-        raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
+    with open_input(path, "rb") as fh:
+        head = fh.read(65536)
     if b"\0" in head:
         raise UserError(f"{path} is a binary file, not G-code text; give a .gcode file "
                         "(binary G-code, .bgcode, is not read)")
