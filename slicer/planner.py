@@ -212,3 +212,61 @@ def retract_flags(starts: np.ndarray, ends: np.ndarray, region, min_travel: floa
         shapely.prepare(region)
         flag[np.flatnonzero(check)] = ~shapely.covers(region, lines)
     return flag
+
+
+def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radians(22.5),
+                  max_turn: float = math.radians(150.0)) -> list[np.ndarray]:
+    """Each interior corner of each path replaced by a circular fillet at most tol mm from it.
+
+    The printer must slow down at a corner (Marlin: junction deviation or
+    classic jerk), and a foam wall turns every millimetre or so (seed 002 §7
+    prints its foam 15% slower than straight infill).  A fillet tangent to
+    both segments, its tangent points at most half of either segment from the
+    corner, passes tol_eff = t tan(turn / 4) from it; it is drawn as chords of
+    at most ``step`` of turn each.  Turns over ``max_turn`` (near reversals)
+    and path ends stay exact; so do closed paths' closing points.
+    """
+    if tol <= 0 or not paths:
+        return paths
+    lens = np.array([len(p) for p in paths])
+    if lens.max() < 3:
+        return paths
+    p = np.concatenate(paths).astype(float)
+    ends = np.cumsum(lens)
+    first = ends - lens
+    d = np.diff(p, axis=0)                              # the segment after each point (across paths too)
+    seg = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.where(seg > 0, seg, 1.0)[:, None]
+    inner = np.ones(len(p), bool)                       # corners: neither a path's first nor last point
+    inner[first] = inner[ends - 1] = False
+    c = np.flatnonzero(inner)
+    a, b = u[c - 1], u[c]
+    turn = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(axis=1))
+    mag = np.abs(turn)
+    ok = (mag > 1e-3) & (mag < max_turn) & (seg[c - 1] > 0) & (seg[c] > 0)
+    m = np.maximum(mag, 1e-3)
+    t = np.minimum(np.minimum(seg[c - 1], seg[c]) / 2, tol / np.tan(m / 4))
+    r = t / np.tan(m / 2)
+    chords = np.where(ok, np.ceil(mag / step), 0).astype(np.int64)
+    count = np.ones(len(p), np.int64)                   # output points per input point
+    count[c] = chords + 1
+    start = p[c] - a * t[:, None]                       # tangent point on the incoming segment
+    centre = start + np.stack([-a[:, 1], a[:, 0]], axis=1) * (np.sign(turn) * r)[:, None]
+    a0 = np.arctan2(start[:, 1] - centre[:, 1], start[:, 0] - centre[:, 0])
+    src_pt = np.repeat(np.arange(len(p)), count)
+    k = np.arange(len(src_pt)) - np.repeat(np.cumsum(count) - count, count)
+    out = p[src_pt]
+    ci = np.full(len(p), -1)
+    ci[c[ok]] = np.flatnonzero(ok)
+    j = ci[src_pt]
+    fil = j >= 0
+    jj = j[fil]
+    ang = a0[jj] + turn[jj] * (k[fil] / chords[jj])
+    out[fil] = centre[jj] + r[jj, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    # Where two fillets meet in the middle of a segment, their tangent points coincide: keep one.
+    pid = np.repeat(np.repeat(np.arange(len(paths)), lens), count)
+    gap = np.hypot(*np.diff(out, axis=0).T)
+    keep = np.concatenate([[True], (gap > 1e-9) | (pid[1:] != pid[:-1])])
+    keep[np.cumsum(np.add.reduceat(count, first)) - 1] = True          # every path keeps its last point
+    out, pid = out[keep], pid[keep]
+    return np.split(out, np.flatnonzero(np.diff(pid)) + 1)

@@ -791,11 +791,13 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
     return widths
 
 
-def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True) -> Report:
+def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
+                       smoothing: float = 0.1) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
     lines and moves are held. Reads the lines three times: the estimate before, the part's box (the
-    foam's frame), the edit. ``Report.time_after`` is left to the caller (:func:`postprocess`)."""
+    foam's frame), the edit. ``Report.time_after`` is left to the caller (:func:`postprocess`).
+    ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``)."""
     from .estimate import estimate
     from .progress import Progress
 
@@ -863,6 +865,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
             prev_z = _fill_z(lay, dialect, prev_z)
             replace: dict[int, tuple[int, list[str]]] = {}
             extra += _layer(st, lay, foam, cfg, dialect, (ox, oy), fil_area, mult, layer_h, (firmware, seen), rep,
+                            smoothing,
                             replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
@@ -875,7 +878,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
 
 
 def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origin, fil_area: float, mult: float,
-           layer_h: float, retraction: tuple, rep: Report, replace: dict) -> float:
+           layer_h: float, retraction: tuple, rep: Report, smoothing: float, replace: dict) -> float:
     """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
     returns the filament the layer's blocks gain."""
     ox, oy = origin
@@ -890,7 +893,8 @@ def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origi
     if region.is_empty:
         return 0.0
     local = affinity.translate(region, -ox, -oy)
-    paths = [p + np.array([ox, oy]) for p in foam.paths(lay.z - height / 2, local)]
+    paths = planner.round_corners([p + np.array([ox, oy]) for p in foam.paths(lay.z - height / 2, local)],
+                                  smoothing)
     if fil_area > 0:
         e_mm = shells.bead_area(width, height) / fil_area * mult
     else:                                 # no filament diameter in the file: the infill's own E per mm
@@ -926,12 +930,13 @@ def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origi
     return extra
 
 
-def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True):
+def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True,
+                smoothing: float = 0.1):
     """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory)."""
     from .estimate import estimate
 
     out: list[str] = []
-    rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet)
+    rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet, smoothing)
     rep.time_after = estimate(out).total_s
     return out, rep
 
@@ -1008,6 +1013,9 @@ def _apply_config(args) -> None:
                 v = str(value)
                 setattr(args, k, os.path.join(base, v) if k in _PATH_KEYS and not os.path.isabs(v)
                         and os.path.exists(os.path.join(base, v)) else v)
+        elif k == "infill_smoothing":
+            if args.infill_smoothing is None:
+                args.infill_smoothing = value
         elif k == "field":
             args.field += [str(v) for v in (value if isinstance(value, list) else [value])]
         else:
@@ -1052,6 +1060,15 @@ def cmd_postprocess(args) -> int:
     _apply_config(args)
     if args.foam is None:
         args.foam = "cone"
+    if args.infill_smoothing is None:
+        args.infill_smoothing = 0.1
+    try:
+        smooth = float(args.infill_smoothing)
+    except (TypeError, ValueError):
+        smooth = math.nan
+    if not 0.0 <= smooth <= 0.5:
+        raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
+    args.infill_smoothing = smooth
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all
@@ -1068,7 +1085,8 @@ def cmd_postprocess(args) -> int:
             started[0] = True
             fh.write(line)
 
-        rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, emit, quiet=args.quiet)
+        rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, emit, quiet=args.quiet,
+                                 smoothing=args.infill_smoothing)
     rep.time_after = estimate(_file_lines(dest)).total_s           # the new file, as written
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
@@ -1090,5 +1108,7 @@ def add_postprocess_command(sub) -> None:
     sp.add_argument("gcode", help="the G-code file")
     sp.add_argument("-o", "--out", help="write here instead of editing the file in place")
     add_foam_options(sp)
+    sp.add_argument("--infill-smoothing", type=float, metavar="MM",
+                    help="round the foam's corners within MM so the printer slows down less (0.1; 0: exact)")
     sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_postprocess, foam=None)

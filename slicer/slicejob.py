@@ -45,6 +45,7 @@ class SliceSettings:
     infill_density: float = 0.2          # rectilinear sparse infill (--foam none)
     infill_overlap: float = 0.15         # of the extrusion width
     infill_angle: float = 45.0
+    infill_smoothing: float = 0.1        # mm: the foam's corners rounded within this (0: exact)
     skirt_loops: int = 1
     skirt_distance: float = 3.0
     brim_width: float = 0.0
@@ -77,6 +78,8 @@ class SliceSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1000):
                 bad(name, "is out of range (mm, 0..1000)")
+        if not (math.isfinite(self.infill_smoothing) and 0.0 <= self.infill_smoothing <= w / 2):
+            bad("infill_smoothing", f"is out of range (mm, 0..{w / 2:g}: half the extrusion width)")
         if not math.isfinite(self.infill_angle):
             bad("infill_angle", "is not a number")
 
@@ -174,7 +177,8 @@ class Slicer:
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
             for feat, paths in (("SKIN", shells.hatch(solid, spacing, angle)),
-                                ("FILL", self.sparse_paths(index, z_mid, sparse))):
+                                ("FILL", planner.round_corners(self.sparse_paths(index, z_mid, sparse),
+                                                               s.infill_smoothing))):
                 for p in planner.order_open(paths, pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]

@@ -1,6 +1,7 @@
 """Planner and graph helpers: Euler trails print every edge once with the fewest starts; ordering shortens travel."""
 
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -110,3 +111,56 @@ def test_retract_only_when_leaving_the_region_or_far():
     flags = planner.retract_flags(starts, ends, region, min_travel=2.0, max_unretracted=20.0)
     # short hop; crosses the hole; inside and 18 mm; inside but 25 mm long.
     assert flags.tolist() == [False, True, False, True]
+
+
+def _turns(p):
+    d = np.diff(p, axis=0)
+    a = np.arctan2(d[:, 1], d[:, 0])
+    return np.abs((np.diff(a) + np.pi) % (2 * np.pi) - np.pi)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(2, 12), min_size=1, max_size=6), st.floats(0.01, 0.3), st.integers(0, 2**31 - 1))
+def test_rounded_corners_stay_within_the_tolerance(lengths, tol, seed):
+    """Fillets: same ends, every new point within tol (plus the chord sagitta) of the original path,
+    the original's turns spread over chords of at most the step, and the path no longer."""
+    rng = np.random.default_rng(seed)
+    paths = [np.cumsum(rng.uniform(-2, 2, size=(n, 2)), axis=0) for n in lengths]
+    step = np.radians(22.5)
+    out = planner.round_corners(paths, tol, step=step)
+    assert len(out) == len(paths)
+    for p, q in zip(paths, out):
+        assert np.array_equal(p[0], q[0]) and np.array_equal(p[-1], q[-1])
+        line = shapely.LineString(p)
+        dev = shapely.distance(line, shapely.points(q)).max()
+        assert dev <= tol + 1e-9
+        length = lambda a: np.hypot(*np.diff(a, axis=0).T).sum()   # noqa: E731
+        assert length(q) <= length(p) + 1e-9
+        tq = _turns(q)
+        # every turn is either kept exact (a near reversal) or split into chords of at most the step
+        exact = _turns(p)[_turns(p) >= np.radians(150)]
+        assert np.sum(tq > step + 1e-6) <= len(exact)
+
+
+def test_rounded_corner_is_a_tangent_arc():
+    """A right angle between 2 mm legs, 0.1 mm: the fillet touches the legs 0.1 / tan(22.5°) from the
+    corner, its points on one circle, its middle 0.1 mm from the corner."""
+    p = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    (q,) = planner.round_corners([p], 0.1)
+    t = 0.1 / np.tan(np.radians(22.5))
+    r = t                                    # tan(45°) = 1
+    assert np.allclose(q[1], [2.0 - t, 0.0]) and np.allclose(q[-2], [2.0, t])
+    centre = np.array([2.0 - r, r])
+    assert np.allclose(np.hypot(*(q[1:-1] - centre).T), r)
+    mid = q[1:-1][len(q[1:-1]) // 2]
+    assert np.hypot(*(mid - [2.0, 0.0])) == pytest.approx(0.1, abs=1e-9)
+    assert planner.round_corners([p], 0.0)[0] is p
+
+
+def test_short_segments_limit_the_fillet():
+    """Tangent points never pass the middle of a segment, so neighbouring fillets never overlap."""
+    p = np.array([[0.0, 0.0], [0.2, 0.0], [0.2, 0.2], [0.4, 0.2]])
+    (q,) = planner.round_corners([p], 0.5)
+    xs = q[:, 0]
+    assert np.all(np.diff(xs) >= -1e-12)                       # still monotone in x
+    assert np.allclose(q[1], [0.1, 0.0])
