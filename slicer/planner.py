@@ -5,7 +5,10 @@ the nozzle's position, each entered at its nearer end, then improved by 2-opt
 on the sequence (reversing a run of paths reverses each of them too).  Closed
 loops (perimeters) start at the vertex nearest the nozzle.  A travel needs a
 retraction when it is longer than ``retract_min_travel`` and either leaves
-the layer's cross-section or is longer than ``max_unretracted``.
+the layer's cross-section or is longer than ``max_unretracted``; one that
+leaves it but can go around inside the part within ``max_unretracted``
+combs instead (:func:`comb`).  Foam corners are rounded within a tolerance
+(:func:`round_corners`).
 
 Seed 002 §5.4 and §7 print the stochastic foam 14-15% slower than straight
 infill with a "go to the next closest path" heuristic; here the foam comes
@@ -270,3 +273,56 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
     keep[np.cumsum(np.add.reduceat(count, first)) - 1] = True          # every path keeps its last point
     out, pid = out[keep], pid[keep]
     return np.split(out, np.flatnonzero(np.diff(pid)) + 1)
+
+
+def _ring_arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float) -> np.ndarray:
+    """The shorter way along a closed ring (N + 1, 2; arc lengths cum) from arc length s0 to s1."""
+    total = cum[-1]
+    fwd = (s1 - s0) % total
+    if fwd <= total / 2:
+        lo, hi, rev = s0, s0 + fwd, False
+    else:
+        lo, hi, rev = s1, s1 + (total - fwd), True
+    ring2 = np.vstack([ring[:-1], ring])
+    cum2 = np.concatenate([cum[:-1], cum + total])
+    pts = ring2[(cum2 > lo) & (cum2 < hi)]
+    return pts[::-1] if rev else pts
+
+
+def comb(a, b, inside, max_len: float) -> np.ndarray | None:
+    """A travel from a to b that stays inside ``inside`` (a polygon or multipolygon), or None.
+
+    Combing: each stretch of the straight line that leaves ``inside`` (across
+    a hole, or outside a concave outline) is replaced by the shorter way
+    around the boundary ring it left through.  Returns the points after a
+    (ending with b), None when the way is longer than max_len or leaves
+    through one ring and comes back through another (another island).
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    seg = shapely.LineString([a, b])
+    if inside.covers(seg):
+        return b[None]
+    out = shapely.get_parts(shapely.difference(seg, inside))
+    out = [g for g in out if g.geom_type == "LineString" and g.length > 1e-9]
+    if not out:
+        return b[None]
+    rings = [np.asarray(r.coords)[:, :2] for poly in shapely.get_parts(inside)
+             for r in (poly.exterior, *poly.interiors)]
+    lines = [shapely.LineString(r) for r in rings]
+    pieces = sorted(out, key=lambda g: seg.project(shapely.Point(g.coords[0])))
+    route = []
+    for g in pieces:
+        p, q = np.asarray(g.coords[0]), np.asarray(g.coords[-1])
+        if seg.project(shapely.Point(p)) > seg.project(shapely.Point(q)):
+            p, q = q, p
+        pp, qq = shapely.Point(p), shapely.Point(q)
+        k = next((i for i, ln in enumerate(lines) if ln.distance(pp) < 1e-6 and ln.distance(qq) < 1e-6), None)
+        if k is None:
+            return None
+        ring = rings[k]
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
+        route += [p, *_ring_arc(ring, cum, lines[k].project(pp), lines[k].project(qq)), q]
+    route.append(b)
+    pts = np.array(route)
+    length = float(np.hypot(*np.diff(np.vstack([a, pts]), axis=0).T).sum())
+    return pts if length <= max_len else None

@@ -97,6 +97,7 @@ class SliceReport:
     layer_heights: list = field(default_factory=list)      # (z, thickness) per layer
     foam_paths: int = 0
     retractions: int = 0
+    combed: int = 0                          # travels routed around holes inside the part, unretracted
     unsupported_layers: list = field(default_factory=list)  # layers whose foam overhangs the layer below
     unsupported_mm: float = 0.0                              # length of those beams beyond the limit
 
@@ -304,10 +305,25 @@ class Slicer:
         prev = np.array([[wr.x if wr.x is not None else it.points[0][0], wr.y if wr.y is not None else it.points[0][1]]
                          for it in items[:1]] + [it.points[-1] for it in items[:-1]])
         flags = planner.retract_flags(prev, starts, section, self.printer.retract_min_travel, self.s.max_unretracted)
+        inside = None
+        routes: list = [None] * len(items)
+        for k in np.flatnonzero(flags):
+            # Comb: a travel that would cross a hole or leave the outline goes around inside the part
+            # (a quarter width in from its edge) instead of retracting, when that stays short.
+            if np.hypot(*(starts[k] - prev[k])) > self.s.max_unretracted:
+                continue
+            if inside is None:
+                inside = shells.as_multipolygon(section.buffer(-self.width / 4))
+            routes[k] = planner.comb(prev[k], starts[k], inside, self.s.max_unretracted)
+            if routes[k] is not None:
+                flags[k] = False
+                rep.combed += 1
         rep.retractions += int(flags.sum())
         e_mm = self.e_per_mm(h)
         feature = None
-        for it, flag in zip(items, flags):
+        for it, flag, route in zip(items, flags, routes):
+            for x, y in (route[:-1] if route is not None else ()):
+                wr.travel(float(x), float(y), retract=False)
             wr.travel(float(it.points[0][0]), float(it.points[0][1]), retract=bool(flag))
             if it.feature != feature:
                 wr.feature(it.feature)

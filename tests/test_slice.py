@@ -249,3 +249,42 @@ def test_brim_touches_the_part_and_the_skirt_keeps_its_distance(tmp_path):
     # brim loops at w/2, w/2 + s, ... (s = bead spacing) up to 2 mm; the skirt 3 mm beyond the brim
     assert dist[0] == pytest.approx(0.225, abs=0.01)
     assert len(dist) >= 5 and dist[-1] == pytest.approx(2.0 + 3.0 + 0.225, abs=0.05)
+
+
+def _travels(path):
+    """Per layer: (from (2,), to (2,), retracted before it) of every travel move."""
+    out: dict[int, list] = {}
+    retracted = False
+    with open(path) as fh:
+        for mv in read_moves(fh):
+            if not hasattr(mv, "x0"):
+                continue
+            moved = (mv.x, mv.y) != (mv.x0, mv.y0)
+            if mv.e < mv.e0 - 1e-9 and not moved:
+                retracted = True
+            elif moved and mv.e <= mv.e0 + 1e-9 and mv.layer >= 0:
+                out.setdefault(mv.layer, []).append((np.array([mv.x0, mv.y0]), np.array([mv.x, mv.y]), retracted))
+            elif mv.e > mv.e0 + 1e-9:
+                retracted = False
+    return out
+
+
+def test_travel_combs_around_the_hole_instead_of_retracting(tmp_path):
+    """The demo part's hole: travels that would cross it go around it inside the part, unretracted
+    (the planner's combing); every unretracted travel between two points of the part longer than a
+    hop stays inside the layer."""
+    placed, out, rep = _slice(mesh.demo_mesh(), tmp_path, None, infill_density=0.3)
+    assert rep.combed > 0
+    hop = PRINTER.retract_min_travel
+    for i, trav in _travels(out).items():
+        z, h = rep.layer_heights[i]
+        sec = layers.cross_section(placed, z - h / 2).buffer(0.01)
+        shapely.prepare(sec)
+        for a, b, retracted in trav:
+            ends_on_part = sec.covers(shapely.points(a)) and sec.covers(shapely.points(b))
+            if ends_on_part and not retracted and np.hypot(*(b - a)) > hop:
+                assert sec.covers(shapely.LineString([a, b])), (i, a, b)
+    # The same part without combing (max_unretracted 0: every travel off the part retracts) retracts more.
+    _, _, plain = _slice(mesh.demo_mesh(), tmp_path, None, name="plain.gcode", infill_density=0.3,
+                         max_unretracted=0.0)
+    assert plain.combed == 0 and plain.retractions > rep.retractions
