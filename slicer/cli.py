@@ -292,10 +292,10 @@ def _nonneg_float(text: str) -> float:
 
 
 def add_slice_command(sub) -> None:
-    sp = sub.add_parser("slice", help="slice a model (STL/OBJ) into Marlin G-code with foam infill",
+    sp = sub.add_parser("slice", help="slice a model (STL/3MF/OBJ) into Marlin G-code with foam infill",
                         description="Slice a model into Marlin G-code whose sparse infill is a graded foam. "
                                     "Without MODEL, slices the bundled demo part.")
-    sp.add_argument("model", nargs="?", help="STL (binary or ASCII) or OBJ file (default: the demo part)")
+    sp.add_argument("model", nargs="?", help="STL (binary or ASCII), 3MF or OBJ file (default: the demo part)")
     sp.add_argument("-o", "--out", help="output G-code (default: MODEL's name with .gcode, in this folder)")
     add_foam_options(sp)
     g = sp.add_argument_group("slicing")

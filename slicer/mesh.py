@@ -1,6 +1,6 @@
 """Triangle meshes: the slicer's front end (model.stl -> mesh, DESIGN.md "Data flowing through it").
 
-Loads binary and ASCII STL and Wavefront OBJ, repairs what exporters commonly get wrong, and
+Loads binary and ASCII STL, 3MF and Wavefront OBJ, repairs what exporters commonly get wrong, and
 transforms and places the part on the bed; also builds meshes (boxes, extruded polygons) and
 writes STL, atomically.
 
@@ -92,14 +92,14 @@ def _face_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def load_mesh(path: str | os.PathLike) -> Mesh:
-    """Read a binary or ASCII STL or a Wavefront OBJ file and :func:`repair` it."""
+    """Read a binary or ASCII STL, a 3MF (``slicer.threemf``) or a Wavefront OBJ file and :func:`repair` it."""
     p = Path(path)
     try:
         data = p.read_bytes()
     except FileNotFoundError:
         raise UserError(f"{path}: no such file (check the path)") from None
     except IsADirectoryError:
-        raise UserError(f"{path}: is a folder, not a mesh file (give an .stl or .obj file)") from None
+        raise UserError(f"{path}: is a folder, not a mesh file (give an .stl, .3mf or .obj file)") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot be read ({exc.strerror}); check its permissions") from None
     if not data:
@@ -115,6 +115,10 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
 
 def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    if suffix == ".3mf" or data[:4] == b"PK\x03\x04":
+        from .threemf import parse_3mf
+
+        return parse_3mf(path, data)
     if len(data) >= 84:
         n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0])
         if len(data) == 84 + 50 * n:
@@ -128,7 +132,7 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
             raise UserError(f"{path}: truncated or corrupt binary STL: its header announces {n} triangles "
                             f"({84 + 50 * n} bytes) but the file has {len(data)} bytes (export it again)")
         raise UserError(f"{path}: only {len(data)} bytes, too short for an STL file (export it again)")
-    raise UserError(f"{path}: unknown mesh format (give a binary or ASCII STL or a Wavefront OBJ file)")
+    raise UserError(f"{path}: unknown mesh format (give a binary or ASCII STL, a 3MF or a Wavefront OBJ file)")
 
 
 def _parse_binary_stl(data: bytes, n: int) -> tuple[np.ndarray, np.ndarray]:
