@@ -112,7 +112,7 @@ def _walk(nxt: np.ndarray, heads: np.ndarray):
     rank = np.zeros(n, dtype=np.int32)
     first_b, rank_b = rt.buffer(first, write=True), rt.empty(n * 4)
     if len(heads):
-        rt.kernel("chains", "chain_walk")(rt.queue, (-(-len(heads) // 64) * 64,), None, rt.buffer(nxt),
+        rt.kernel("chains", "chain_walk")(rt.queue, (-(-len(heads) // 64) * 64,), (64,), rt.buffer(nxt),
                                           rt.buffer(heads), np.int32(len(heads)), first_b, rank_b)
     cl.enqueue_copy(rt.queue, first, first_b)
     cl.enqueue_copy(rt.queue, rank, rank_b)

@@ -109,6 +109,7 @@ class ConeFoam:
             raise UserError(f"cone foam: unknown field(s) {', '.join(sorted(unknown))} "
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
         self._checked = False
+        self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
 
     # ---- parameters per site -------------------------------------------------
 
@@ -314,10 +315,10 @@ class ConeFoam:
             candn_b = rt.empty(ntiles * 4)
             common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh))
             rt.kernel("cone", "cone_super", defs)(
-                rt.queue, (_round(nst, 8),), None, *common, np.int32(stx), np.int32(nst), np.int32(cz),
+                rt.queue, (_round(nst, 8),), (8,), *common, np.int32(stx), np.int32(nst), np.int32(cz),
                 pos_b, g_b, *cells, *sig_s, scand_b, scandlo_b, scandn_b)
             rt.kernel("cone", "cone_candidates", defs)(
-                rt.queue, (_round(ntiles, 64),), None, *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
+                rt.queue, (_round(ntiles, 64),), (64,), *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
                 pos_b, g_b, *cells, *sig_t, scand_b, scandn_b, cand_b, candlo_b, candn_b)
             common = common + (np.int32(tx),)
             lab_b = rt.empty(bw * bh * 4)
@@ -360,11 +361,18 @@ class ConeFoam:
         return off[keep][order], lower[keep][order] - 1e-6 * (1.0 + np.abs(lower[keep][order]))
 
     def _search_list_buffers(self, sl: SliceSites, ext_labels: int):
-        off, lower = self.search_list(sl, ext_labels)
-        rt = runtime.get()
-        o4 = np.zeros((len(off), 4), dtype=np.int32)
-        o4[:, :3] = off
-        return rt.buffer(o4), rt.buffer(lower.astype(np.float32)), np.int32(len(off))
+        key = (ext_labels, sl.reach_xy, sl.reach_down, sl.lam, sl.big.tobytes())
+        hit = self._sigma.get(key)
+        if hit is None:
+            off, lower = self.search_list(sl, ext_labels)
+            rt = runtime.get()
+            o4 = np.zeros((len(off), 4), dtype=np.int32)
+            o4[:, :3] = off
+            hit = (rt.buffer(o4), rt.buffer(lower.astype(np.float32)), np.int32(len(off)))
+            if len(self._sigma) >= 8:                  # fields that change the bounds: keep a few
+                self._sigma.pop(next(iter(self._sigma)))
+            self._sigma[key] = hit
+        return hit
 
     def _site_buffers(self, sl: SliceSites):
         """Device buffers of the slice's fixed-point positions and float32 gauges (label/1024 units)."""
@@ -397,7 +405,7 @@ class ConeFoam:
             cross = np.empty((n, 2), dtype=np.float32)
             code_b, cross_b = rt.empty(n * 4), rt.empty(n * 8)
             rt.kernel("cone", "cone_pieces", defs)(
-                rt.queue, (_round(n, 64),), None, np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
+                rt.queue, (_round(n, 64),), (64,), np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
                 rt.buffer(edges.midpoints2()), rt.buffer(edges.left), rt.buffer(edges.right),
                 code_b, cross_b, np.int32(n))
             cl.enqueue_copy(rt.queue, code, code_b)

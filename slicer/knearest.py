@@ -564,7 +564,7 @@ class KNearestFoam:
             nbr_b, flag_b = rt.empty(nbr.nbytes), rt.empty(nq * 4)
             nx, ny, nz = (int(v) for v in shape)
             rt.kernel("knearest", "knn", defs)(
-                rt.queue, (-(-nq // 64) * 64,), None, rt.buffer(fixed), rt.buffer(metric), rt.buffer(wid),
+                rt.queue, (-(-nq // 64) * 64,), (64,), rt.buffer(fixed), rt.buffer(metric), rt.buffer(wid),
                 rt.buffer(st.key.astype(np.int64)), rt.buffer(st.cell_start.astype(np.int32)),
                 np.int32(nx), np.int32(ny), np.int32(nz), np.float64(scale),
                 rt.buffer(query), np.int32(nq), nbr_b, flag_b)
