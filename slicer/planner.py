@@ -217,17 +217,20 @@ def retract_flags(starts: np.ndarray, ends: np.ndarray, region, min_travel: floa
     return flag
 
 
-def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radians(22.5),
-                  max_turn: float = math.radians(150.0)) -> list[np.ndarray]:
+def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radians(11.25),
+                  max_turn: float = math.radians(150.0), min_chord: float = 0.15) -> list[np.ndarray]:
     """Each interior corner of each path replaced by a circular fillet at most tol mm from it.
 
     The printer must slow down at a corner (Marlin: junction deviation or
     classic jerk), and a foam wall turns every millimetre or so (seed 002 §7
     prints its foam 15% slower than straight infill).  A fillet tangent to
     both segments, its tangent points at most half of either segment from the
-    corner, passes tol_eff = t tan(turn / 4) from it; it is drawn as chords of
-    at most ``step`` of turn each.  Turns over ``max_turn`` (near reversals)
-    and path ends stay exact; so do closed paths' closing points.
+    corner, passes t tan(turn / 4) from it (t = the tangent length, at most
+    tol / tan(turn / 4)); it is drawn as chords of at most ``step`` of turn
+    each and, where the fillet is small, no shorter than ``min_chord`` (Marlin
+    drops moves under 6 steps and plans only 16 blocks ahead, so very short
+    chords slow it down again).  Turns over ``max_turn`` (near reversals) and
+    path ends stay exact; so do closed paths' closing points.
     """
     if tol <= 0 or not paths:
         return paths
@@ -250,7 +253,8 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
     m = np.maximum(mag, 1e-3)
     t = np.minimum(np.minimum(seg[c - 1], seg[c]) / 2, tol / np.tan(m / 4))
     r = t / np.tan(m / 2)
-    chords = np.where(ok, np.ceil(mag / step), 0).astype(np.int64)
+    chords = np.where(ok, np.maximum(1, np.minimum(np.ceil(mag / step), np.floor(r * mag / max(min_chord, 1e-12)))),
+                      0).astype(np.int64)
     count = np.ones(len(p), np.int64)                   # output points per input point
     count[c] = chords + 1
     start = p[c] - a * t[:, None]                       # tangent point on the incoming segment

@@ -122,13 +122,17 @@ def _turns(p):
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(2, 12), min_size=1, max_size=6), st.floats(0.01, 0.3), st.integers(0, 2**31 - 1))
 def test_rounded_corners_stay_within_the_tolerance(lengths, tol, seed):
-    """Fillets: same ends, every new point within tol (plus the chord sagitta) of the original path,
-    the original's turns spread over chords of at most the step, and the path no longer."""
+    """Fillets: same ends, every new point within tol of the original path, the original's turns
+    spread over chords of at most the step (without a minimum chord), and the path no longer."""
     rng = np.random.default_rng(seed)
     paths = [np.cumsum(rng.uniform(-2, 2, size=(n, 2)), axis=0) for n in lengths]
     step = np.radians(22.5)
-    out = planner.round_corners(paths, tol, step=step)
-    assert len(out) == len(paths)
+    out = planner.round_corners(paths, tol, step=step, min_chord=0.0)
+    coarse = planner.round_corners(paths, tol, step=step, min_chord=0.15)
+    assert len(out) == len(paths) == len(coarse)
+    for p, c in zip(paths, coarse):       # fewer, longer chords on small fillets: still within tol
+        assert np.array_equal(p[[0, -1]], c[[0, -1]])
+        assert shapely.distance(shapely.LineString(p), shapely.points(c)).max() <= tol + 1e-9
     for p, q in zip(paths, out):
         assert np.array_equal(p[0], q[0]) and np.array_equal(p[-1], q[-1])
         line = shapely.LineString(p)
