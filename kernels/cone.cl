@@ -224,6 +224,10 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
     float best = INFINITY;
     int best_s = 0x7fffffff;
     int n = cand_n[t];
+    if (n == 1) {          /* only one site can be nearest anywhere in the tile: no distance to compare */
+        labels[j * bw + i] = cand[t * MAXC];
+        return;
+    }
     if (n >= 0) {
         __global const int *list = cand + t * MAXC;
         __global const float *lo_b = cand_lo + t * MAXC;
