@@ -157,8 +157,12 @@ class Writer:
         self.line(f"G0 X{x:.3f} Y{y:.3f}{self._feed(self.printer.travel_speed)}")
         self.x, self.y = x, y
 
-    def extrude(self, pts: np.ndarray, e_per_mm: float, speed: float) -> float:
+    def extrude(self, pts: np.ndarray, e_per_mm, speed: float) -> float:
         """Extrude along the polyline pts (N, 2), starting where the nozzle is (pts[0]); returns the length.
+
+        ``e_per_mm``: one rate, or one per point (N,) for a bead whose width
+        varies (a segment gets the lesser of its ends' rates: never wider
+        than the gap it fills at either end).
 
         Points are rounded to the 0.001 mm that the file carries first, so
         lengths and E follow the coordinates written, and points closer than
@@ -182,7 +186,11 @@ class Writer:
             d = np.hypot(*np.diff(q, axis=0).T)
         if len(q) < 2:
             return 0.0
-        de = d * e_per_mm
+        rate = np.asarray(e_per_mm, float)
+        if rate.ndim:                                   # per point: each segment the lesser of its ends
+            rate = rate[keep]
+            rate = np.minimum(rate[1:], rate[:-1])
+        de = d * rate
         if self.relative:
             es = de
         else:

@@ -28,7 +28,8 @@ import shapely
 @dataclass
 class Extrusion:
     points: np.ndarray      # (N, 2) mm; a closed loop repeats its first point last
-    feature: str            # ;TYPE: name: WALL-OUTER, WALL-INNER, SKIN, FILL, SKIRT
+    feature: str            # ;TYPE: name: WALL-OUTER, WALL-INNER, SKIN, FILL, SKIRT, GAP-FILL
+    widths: np.ndarray | None = None    # bead width at each point (gap fill); None: the extrusion width
 
 
 NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt
@@ -167,6 +168,12 @@ def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
     """
     if not paths:
         return []
+    order, flip = open_order(paths, pos)
+    return [paths[i][::-1] if f else paths[i] for i, f in zip(order, flip)]
+
+
+def open_order(paths: list[np.ndarray], pos) -> tuple[np.ndarray, np.ndarray]:
+    """The order (indices) and flips (reversed or not) that :func:`order_open` applies."""
     starts = np.array([p[0] for p in paths], float)
     ends = np.array([p[-1] for p in paths], float)
     pts = np.empty((2 * len(paths), 2))
@@ -177,8 +184,7 @@ def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
     given, gflip = np.arange(len(paths)), np.zeros(len(paths), bool)
     if _tour_cost(starts, ends, given, gflip, pos) < _tour_cost(starts, ends, order, flip, pos):
         order, flip = given, gflip
-    order, flip = two_opt(starts, ends, order, flip, pos, knn)
-    return [paths[i][::-1] if f else paths[i] for i, f in zip(order, flip)]
+    return two_opt(starts, ends, order, flip, pos, knn)
 
 
 def start_loop_near(loop: np.ndarray, pos) -> np.ndarray:

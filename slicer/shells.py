@@ -68,22 +68,44 @@ class Island:
     outline: shapely.Polygon
     loops: list[tuple[str, np.ndarray]]       # (feature, closed ring), in print order
     inner: shapely.MultiPolygon               # inside the innermost perimeter's inner edge
+    gaps: list = ()                           # gap fill: (points (N, 2), bead widths (N,)) each
 
 
-def island_perimeters(poly: shapely.Polygon, width: float, height: float, count: int) -> Island:
-    """``count`` perimeters of one island, printed from the inside out (outer wall last)."""
+MIN_LOOP_GAP = 0.85       # of the bead spacing: a loop's two sides closer than this would overlap
+
+
+def island_perimeters(poly: shapely.Polygon, width: float, height: float, count: int,
+                      gap_fill: bool = True) -> Island:
+    """``count`` perimeters of one island, printed from the inside out (outer wall last).
+
+    A loop is drawn only where its two sides stay at least ``MIN_LOOP_GAP``
+    bead spacings apart (the inset is opened by half that); with
+    ``gap_fill``, what the loops and the inside leave uncovered, such as a
+    wall thinner than two beads or a strip of the inside narrower than one,
+    gets single beads of its own width along its middle (``slicer.gapfill``).
+    """
     s = bead_spacing(width, height)
     loops: list[tuple[str, np.ndarray]] = []
     last = 0
+    r = MIN_LOOP_GAP * s / 2
     for i in range(count):
-        ring_region = inset(poly, width / 2 + i * s)
+        ring_region = inset(inset(inset(poly, width / 2 + i * s), r), -r)
         if ring_region.is_empty:
             break
         feat = "WALL-OUTER" if i == 0 else "WALL-INNER"
-        loops = [(feat, r) for r in rings(ring_region)] + loops
+        loops = [(feat, ring) for ring in rings(ring_region)] + loops
         last = i + 1
     inner = inset(poly, width / 2 + (last - 1) * s + width / 2) if last else _EMPTY
-    return Island(outline=poly, loops=loops, inner=inner)
+    gaps: list = []
+    if gap_fill and count:
+        # Strips of the inside narrower than a bead get no infill line either: they go to the gap fill.
+        inner = inset(inset(inner, width / 2), -width / 2)
+        from .gapfill import gap_fill as fill
+
+        beads = [shapely.LineString(ring).buffer(width / 2, quad_segs=4) for _, ring in loops]
+        rest = shapely.difference(poly, shapely.union_all(beads + [inner]))
+        gaps = fill(rest, width)
+    return Island(outline=poly, loops=loops, inner=inner, gaps=gaps)
 
 
 def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:

@@ -50,6 +50,7 @@ class SliceSettings:
     skirt_distance: float = 3.0
     brim_width: float = 0.0
     max_unretracted: float = 20.0
+    gap_fill: bool = True                # single beads of their own width where loops do not fit
 
     def width(self, nozzle: float) -> float:
         return self.extrusion_width or round(1.125 * nozzle, 4)
@@ -103,6 +104,7 @@ class SliceReport:
 
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
+                 "GAP-FILL": "perimeter_speed",
                  "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed"}
 
 
@@ -167,11 +169,17 @@ class Slicer:
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
         z_mid = z - h / 2
         for k in planner.order_islands(centres, pos):
-            isl = shells.island_perimeters(polys[k], w, h, s.perimeters)
+            isl = shells.island_perimeters(polys[k], w, h, s.perimeters, gap_fill=s.gap_fill)
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
                 items.append(planner.Extrusion(ring, feat))
                 pos = ring[-1]
+            if isl.gaps:
+                order, flip = planner.open_order([p for p, _ in isl.gaps], pos)
+                for i, f in zip(order, flip):
+                    p, wd = isl.gaps[i]
+                    items.append(planner.Extrusion(p[::-1] if f else p, "GAP-FILL", wd[::-1] if f else wd))
+                pos = items[-1].points[-1]
             inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
             solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
             self.sparse_regions.append(sparse)
@@ -328,7 +336,13 @@ class Slicer:
             if it.feature != feature:
                 wr.feature(it.feature)
                 feature = it.feature
-            length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
+            if it.widths is not None:           # gap fill: E per mm of each point's own bead width
+                rate = np.array([shells.bead_area(float(wd), h) for wd in it.widths])
+                speed = min(self.speed(it.feature, index, h),
+                            self.material.max_volumetric_speed / float(rate.max()))
+                length = wr.extrude(it.points, rate * (e_mm / shells.bead_area(self.width, h)), speed)
+            else:
+                length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
             rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 rep.foam_paths += 1

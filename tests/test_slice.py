@@ -30,8 +30,9 @@ def _slice(m, tmp_path, foam=None, name="part.gcode", **kw):
     return placed, out, rep
 
 
-def _runs(path):
-    """Per layer: list of (feature, polyline (N, 2), filament mm) for each continuous extrusion."""
+def _runs(path, per_segment=False):
+    """Per layer: list of (feature, polyline (N, 2), filament mm) for each continuous extrusion (the
+    filament of each segment (N - 1,) instead, with per_segment)."""
     out: dict[int, list] = {}
     cur = None
     with open(path) as fh:
@@ -42,25 +43,37 @@ def _runs(path):
             extruding = mv.kind in ("G1", "G2", "G3") and mv.e > mv.e0 + 1e-9 and moved
             if extruding and mv.layer >= 0:
                 if cur is None or cur[0] != mv.feature or cur[3] != mv.layer:
-                    cur = [mv.feature, [(mv.x0, mv.y0)], 0.0, mv.layer]
+                    cur = [mv.feature, [(mv.x0, mv.y0)], [], mv.layer]
                     out.setdefault(mv.layer, []).append(cur)
                 cur[1].append((mv.x, mv.y))
-                cur[2] += mv.e - mv.e0
+                cur[2].append(mv.e - mv.e0)
             elif moved or mv.e < mv.e0:
                 cur = None
-    return {k: [(f, np.array(p), e) for f, p, e, _ in v] for k, v in out.items()}
+    return {k: [(f, np.array(p), np.array(e) if per_segment else float(sum(e))) for f, p, e, _ in v]
+            for k, v in out.items()}
 
 
 def _check_part(placed, path, rep, width=0.45):
     runs = _runs(path)
+    segs = _runs(path, per_segment=True)
     assert len(runs) <= rep.layers
     for i, (z, h) in enumerate(rep.layer_heights):
         sec = layers.cross_section(placed, z - h / 2)
         allowed = sec.buffer(0.02)                       # 0.001 mm G-code rounding, and a margin
         shapely.prepare(allowed)
         length = fil = 0.0
-        for feat, pts, e in runs.get(i, []):
+        for (feat, pts, e), (_, _, de) in zip(runs.get(i, []), segs.get(i, [])):
             seg_len = float(np.hypot(*np.diff(pts, axis=0).T).sum())
+            if feat == "GAP-FILL":
+                # Each segment's own width, from its filament per mm (a stadium bead), inside the section.
+                d = np.hypot(*np.diff(pts, axis=0).T)
+                area = de * (math.pi * PRINTER.filament_diameter ** 2 / 4) / d / PLA.extrusion_multiplier
+                ws = (area - math.pi * h * h / 4) / h + h
+                assert np.all((ws >= 0.5 * width - 2e-3) & (ws <= 2 * width + 2e-3)), (i, ws)
+                beads = shapely.buffer(shapely.linestrings(np.stack([pts[:-1], pts[1:]], axis=1)), ws / 2 * 0.95,
+                                       quad_segs=2)
+                assert allowed.covers(shapely.union_all(beads)), (i, feat, pts[:3])
+                continue
             length += seg_len
             fil += e
             if feat == "SKIRT":
@@ -288,3 +301,42 @@ def test_travel_combs_around_the_hole_instead_of_retracting(tmp_path):
     _, _, plain = _slice(mesh.demo_mesh(), tmp_path, None, name="plain.gcode", infill_density=0.3,
                          max_unretracted=0.0)
     assert plain.combed == 0 and plain.retractions > rep.retractions
+
+
+def _gap_runs(path):
+    """Per layer: (polyline, filament) of each GAP-FILL extrusion."""
+    return {k: [(p, e) for f, p, e in v if f == "GAP-FILL"] for k, v in _runs(path).items()}
+
+
+def test_walls_thinner_than_two_beads_get_gap_fill(tmp_path):
+    """A block with a 0.35 mm and a 0.6 mm fin (no room for a perimeter loop) and a 1.2 mm one (a loop):
+    the thin fins are printed as single beads along their middle, as wide as the fin, inside it; the
+    1.2 mm fin's loop leaves a 0.3 mm strip inside, too narrow for infill, which gets one too."""
+    fins = {"thin": shapely.box(10, 4.7, 25, 5.3), "thinner": shapely.box(0, 10, 0.35, 20)}
+    poly = shapely.union_all([shapely.box(0, 0, 10, 10), *fins.values(), shapely.box(5, 10, 6.2, 20)])
+    m = mesh.extrude_polygon(poly, 2.0)
+    placed, out, rep = _slice(m, tmp_path)
+    dx, dy = (placed.bounds[0] - m.bounds[0])[:2]
+    h = rep.layer_heights[5][1]
+    fil_area = math.pi * PRINTER.filament_diameter ** 2 / 4
+    gaps = _gap_runs(out)[5]
+    assert gaps
+    for name, fin in fins.items():
+        fin = shapely.affinity.translate(fin, dx, dy)
+        mine = [(p, e) for p, e in gaps if fin.buffer(0.01).covers(shapely.LineString(p))]
+        assert mine, name
+        length = sum(float(np.hypot(*np.diff(p, axis=0).T).sum()) for p, _ in mine)
+        long_side = max(fin.bounds[2] - fin.bounds[0], fin.bounds[3] - fin.bounds[1])
+        short_side = min(fin.bounds[2] - fin.bounds[0], fin.bounds[3] - fin.bounds[1])
+        # Ends half a fin width in from its tip (and from the block's outer wall at its root).
+        assert length == pytest.approx(long_side - short_side, abs=0.25), name
+        # The bead is as wide as the fin: its filament is the stadium of that width over its length.
+        fil = sum(e for _, e in mine)
+        assert fil == pytest.approx(length * bead_area(short_side, h) / fil_area * PLA.extrusion_multiplier,
+                                    rel=0.05), name
+    loop_fin = shapely.affinity.translate(shapely.box(5, 9.9, 6.2, 20), dx, dy)
+    inside = [p for p, _ in gaps if loop_fin.covers(shapely.LineString(p))]
+    assert inside and all(np.allclose(p[:, 0], 5.6 + dx, atol=0.02) for p in inside)
+    # Without gap fill the thin fins are not printed at all (no room for a loop).
+    _, plain, rep2 = _slice(m, tmp_path, name="nogap.gcode", gap_fill=False)
+    assert not _gap_runs(plain).get(5) and rep2.length_by_feature.get("GAP-FILL", 0) == 0

@@ -1,0 +1,52 @@
+"""Gap fill along the medial axis: widths follow the gap, beads stay inside it, slivers are left out."""
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from slicer.gapfill import gap_fill
+
+W = 0.45
+
+
+@pytest.mark.parametrize("t", [0.25, 0.45, 0.6, 0.85])
+def test_a_strip_is_one_bead_along_its_middle_as_wide_as_the_strip(t):
+    (pts, widths), = gap_fill(shapely.box(0, 0, 10, t), W)
+    assert np.allclose(pts[:, 1], t / 2, atol=1e-6)
+    assert sorted(pts[[0, -1], 0]) == pytest.approx([t / 2, 10 - t / 2], abs=0.02)
+    assert np.allclose(widths, t, atol=0.015)          # the ends: as far as the tip allows
+
+
+def test_slivers_narrower_than_half_a_bead_are_left_empty():
+    assert gap_fill(shapely.box(0, 0, 10, 0.2), W) == []
+    assert gap_fill(shapely.box(0, 0, 0.3, 0.3), W) == []          # shorter than a bead width
+
+
+def test_a_ring_is_one_closed_bead():
+    ring = shapely.Point(0, 0).buffer(5, 64).difference(shapely.Point(0, 0).buffer(4.4, 64))
+    (pts, widths), = gap_fill(ring, W)
+    assert np.allclose(pts[0], pts[-1])
+    assert np.allclose(np.hypot(*pts.T), 4.7, atol=0.02) and np.allclose(widths, 0.6, atol=0.02)
+
+
+def test_widths_are_capped_at_two_beads():
+    for _, widths in gap_fill(shapely.box(0, 0, 10, 1.5), W):
+        assert widths.max() <= 2 * W + 1e-12
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.25, 0.85), st.floats(0.25, 0.85), st.floats(3.0, 12.0), st.floats(0, 180))
+def test_beads_stay_inside_a_tapered_gap(t0, t1, length, angle):
+    """A trapezoid t0 -> t1 wide, any direction: each point's bead disc lies inside it (and the gap is
+    found at all when it is wide enough somewhere)."""
+    gap = shapely.Polygon([(0, -t0 / 2), (length, -t1 / 2), (length, t1 / 2), (0, t0 / 2)])
+    gap = shapely.affinity.rotate(gap, angle, origin=(0, 0))
+    out = gap_fill(gap, W)
+    assert out
+    grown = gap.buffer(1e-6)
+    for pts, widths in out:
+        assert np.all(widths >= 0.5 * W - 1e-9) and np.all(widths <= 2 * W + 1e-9)
+        discs = shapely.buffer(shapely.points(pts), widths / 2 * 0.999)
+        assert grown.covers(shapely.union_all(discs))
