@@ -30,25 +30,29 @@ def _slice(m, tmp_path, foam=None, name="part.gcode", **kw):
     return placed, out, rep
 
 
+def _motions(path):
+    """(move, whether it moves in x/y) for every motion of a G-code file, as the parser reads them."""
+    with open(path) as fh:
+        for mv in read_moves(fh):
+            if hasattr(mv, "x0"):
+                yield mv, (mv.x, mv.y) != (mv.x0, mv.y0)
+
+
 def _runs(path, per_segment=False):
     """Per layer: list of (feature, polyline (N, 2), filament mm) for each continuous extrusion (the
     filament of each segment (N - 1,) instead, with per_segment)."""
     out: dict[int, list] = {}
     cur = None
-    with open(path) as fh:
-        for mv in read_moves(fh):
-            if not hasattr(mv, "x0"):
-                continue
-            moved = (mv.x, mv.y) != (mv.x0, mv.y0)
-            extruding = mv.kind in ("G1", "G2", "G3") and mv.e > mv.e0 + 1e-9 and moved
-            if extruding and mv.layer >= 0:
-                if cur is None or cur[0] != mv.feature or cur[3] != mv.layer:
-                    cur = [mv.feature, [(mv.x0, mv.y0)], [], mv.layer]
-                    out.setdefault(mv.layer, []).append(cur)
-                cur[1].append((mv.x, mv.y))
-                cur[2].append(mv.e - mv.e0)
-            elif moved or mv.e < mv.e0:
-                cur = None
+    for mv, moved in _motions(path):
+        extruding = mv.kind in ("G1", "G2", "G3") and mv.e > mv.e0 + 1e-9 and moved
+        if extruding and mv.layer >= 0:
+            if cur is None or cur[0] != mv.feature or cur[3] != mv.layer:
+                cur = [mv.feature, [(mv.x0, mv.y0)], [], mv.layer]
+                out.setdefault(mv.layer, []).append(cur)
+            cur[1].append((mv.x, mv.y))
+            cur[2].append(mv.e - mv.e0)
+        elif moved or mv.e < mv.e0:
+            cur = None
     return {k: [(f, np.array(p), np.array(e) if per_segment else float(sum(e))) for f, p, e, _ in v]
             for k, v in out.items()}
 
@@ -268,17 +272,13 @@ def _travels(path):
     """Per layer: (from (2,), to (2,), retracted before it) of every travel move."""
     out: dict[int, list] = {}
     retracted = False
-    with open(path) as fh:
-        for mv in read_moves(fh):
-            if not hasattr(mv, "x0"):
-                continue
-            moved = (mv.x, mv.y) != (mv.x0, mv.y0)
-            if mv.e < mv.e0 - 1e-9 and not moved:
-                retracted = True
-            elif moved and mv.e <= mv.e0 + 1e-9 and mv.layer >= 0:
-                out.setdefault(mv.layer, []).append((np.array([mv.x0, mv.y0]), np.array([mv.x, mv.y]), retracted))
-            elif mv.e > mv.e0 + 1e-9:
-                retracted = False
+    for mv, moved in _motions(path):
+        if mv.e < mv.e0 - 1e-9 and not moved:
+            retracted = True
+        elif moved and mv.e <= mv.e0 + 1e-9 and mv.layer >= 0:
+            out.setdefault(mv.layer, []).append((np.array([mv.x0, mv.y0]), np.array([mv.x, mv.y]), retracted))
+        elif mv.e > mv.e0 + 1e-9:
+            retracted = False
     return out
 
 
