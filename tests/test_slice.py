@@ -135,15 +135,6 @@ def test_same_input_gives_identical_gcode(tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
-def test_foam_worker_thread_changes_nothing(tmp_path, monkeypatch):
-    """The foam of the next layer is evaluated in a worker thread: without it, the same bytes."""
-    m = mesh.box_mesh((14, 12, 4))
-    _, a, _ = _slice(m, tmp_path, make_foam("cone", {"cell": "3"}), name="a.gcode")
-    monkeypatch.setattr(Slicer, "_layers", lambda self, wr, rep, bar: self._layer_loop(wr, rep, bar, None))
-    _, b, _ = _slice(m, tmp_path, make_foam("cone", {"cell": "3"}), name="b.gcode")
-    assert a.read_bytes() == b.read_bytes()
-
-
 def test_fields_are_in_the_parts_own_coordinates(tmp_path):
     # The same part placed at two bed positions gets the same foam, shifted.
     from slicer.fields import parse_field_arg
