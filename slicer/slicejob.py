@@ -157,30 +157,9 @@ class Slicer:
         local = affinity.translate(region, -ox, -oy)
         return _translate(self.foam.paths(z_mid, local), ox, oy)
 
-    def prepare(self, index: int, section, solid_mask, foam_worker=None) -> list:
-        """Per island of the layer (in the section's order): (island shells, solid region, sparse
-        region, its sparse paths or a future of them).  With ``foam_worker`` (an executor) the foam
-        is evaluated there, so that it overlaps the ordering and writing of the layer before."""
+    def plan(self, index: int, z: float, h: float, section, solid_mask, pos) -> list[planner.Extrusion]:
+        """The layer's extrusions in print order, starting from nozzle position pos."""
         s, w = self.s, self.width
-        z, h = self.heights[index]
-        out = []
-        for poly in section.geoms:
-            isl = shells.island_perimeters(poly, w, h, s.perimeters, gap_fill=s.gap_fill)
-            inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
-            solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, poly), w, s.infill_overlap)
-            if foam_worker is not None and self.foam is not None and not sparse.is_empty:
-                fill = foam_worker.submit(self.sparse_paths, index, z - h / 2, sparse)
-            else:
-                fill = self.sparse_paths(index, z - h / 2, sparse)
-            out.append((isl, solid, sparse, fill))
-        return out
-
-    def plan(self, index: int, z: float, h: float, section, solid_mask, pos, prepared=None) -> list[planner.Extrusion]:
-        """The layer's extrusions in print order, starting from nozzle position pos (``prepared``:
-        what :meth:`prepare` gave for this layer, computed here when None)."""
-        s, w = self.s, self.width
-        if prepared is None:
-            prepared = self.prepare(index, section, solid_mask)
         items: list[planner.Extrusion] = []
         if index == 0:
             items += self.skirt_and_brim(section, h, pos)
@@ -188,8 +167,9 @@ class Slicer:
                 pos = items[-1].points[-1]
         polys = list(section.geoms)
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
+        z_mid = z - h / 2
         for k in planner.order_islands(centres, pos):
-            isl, solid, sparse, fill = prepared[k]
+            isl = shells.island_perimeters(polys[k], w, h, s.perimeters, gap_fill=s.gap_fill)
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
                 items.append(planner.Extrusion(ring, feat))
@@ -200,12 +180,14 @@ class Slicer:
                     p, wd = isl.gaps[i]
                     items.append(planner.Extrusion(p[::-1] if f else p, "GAP-FILL", wd[::-1] if f else wd))
                 pos = items[-1].points[-1]
+            inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
+            solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
             self.sparse_regions.append(sparse)
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
-            fill = fill.result() if hasattr(fill, "result") else fill
             for feat, paths in (("SKIN", shells.hatch(solid, spacing, angle)),
-                                ("FILL", planner.round_corners(fill, s.infill_smoothing))):
+                                ("FILL", planner.round_corners(self.sparse_paths(index, z_mid, sparse),
+                                                               s.infill_smoothing))):
                 for p in planner.order_open(paths, pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
@@ -267,47 +249,27 @@ class Slicer:
         return rep
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
-        # One thread evaluates the foam of layer i + 1 while layer i is ordered and written (the foam's
-        # OpenCL kernels and much of its numpy and shapely work run outside the GIL); the output is
-        # the same, whatever the timing.
-        from concurrent.futures import ThreadPoolExecutor
-
-        if self.foam is None:
-            self._layer_loop(wr, rep, bar, None)
-            return
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="foamslicer-foam") as pool:
-            self._layer_loop(wr, rep, bar, pool)
-
-    def _layer_loop(self, wr: Writer, rep: SliceReport, bar: Progress, pool) -> None:
         s = self.s
         B, T = s.bottom_layers, s.top_layers
-        window: deque = deque()                 # sections of layers i - B .. i + T (+ 1 ahead)
+        window: deque = deque()                 # sections of layers i - B .. i + T
         gen = self.sections()
         n = len(self.heights)
         first = 0                                # layer index of window[0]
         pos = np.array([0.0, 0.0])
         fan_on = None
         below_fill = None
-
-        def inputs(i):
-            """Layer i's section, solid mask and prepared islands (its foam submitted to the pool)."""
+        for i in range(n):
             while len(window) < (i - first) + T + 1 and first + len(window) < n:
                 window.append(next(gen))
             here = window[i - first]
             below = [window[j - first] if j >= 0 else None for j in range(i - B, i)]
             above = [window[j - first] if j - first < len(window) else None for j in range(i + 1, i + 1 + T)]
+            z, h = self.heights[i]
+            self.sparse_regions = []
             mask = shells.skin_masks(below, here, above)
             if self.solid_regions is not None:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
-            return here, mask, (self.prepare(i, here, mask, pool) if not here.is_empty else [])
-
-        ahead = inputs(0) if n else None
-        for i in range(n):
-            here, mask, prepared = ahead
-            ahead = inputs(i + 1) if i + 1 < n else None
-            z, h = self.heights[i]
-            self.sparse_regions = []
-            items = self.plan(i, z, h, here, mask, pos, prepared) if not here.is_empty else []
+            items = self.plan(i, z, h, here, mask, pos) if not here.is_empty else []
             fan = self.material.fan_speed if i >= self.material.disable_fan_first_layers else 0.0
             wr.layer(i, z, h, first_layer_temps=(i == 1), fan=None if fan == fan_on else fan)
             fan_on = fan
