@@ -3,7 +3,8 @@
 Slices a 40 mm cube (gyroid infill, 20%) with ``prusa-slicer`` (Marlin 2 flavour, machine limits in
 the file), then prints JSON lines:
 
-- ``read_moves``: lines per second and moves per second of ``slicer.gcodeparse.read_moves``;
+- ``read_moves``: lines per second and moves per second of ``slicer.gcodeparse.read_moves``, and
+  ``read_move_batches`` the same for the reader the estimator uses (numpy, plain G0/G1 lines in bulk);
 - ``estimate``: lines per second of ``slicer.estimate.estimate``, for Marlin's default junction
   deviation and for a classic-jerk firmware, with our estimate, PrusaSlicer's ("normal mode") and
   their ratio.
@@ -30,7 +31,7 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 from prusaslicer import prusa_estimate, slice_mesh  # noqa: E402
 
 from slicer.estimate import MachineLimits, estimate  # noqa: E402
-from slicer.gcodeparse import read_moves  # noqa: E402
+from slicer.gcodeparse import MoveBatch, read_move_batches, read_moves  # noqa: E402
 from slicer.mesh import box_mesh  # noqa: E402
 
 
@@ -58,6 +59,10 @@ def main():
     part = {"part": f"{args.size:g} mm cube, gyroid 20%", "lines": len(lines)}
     secs, moves = best(args.repeat, lambda: sum(1 for _ in read_moves(lines)))
     print(json.dumps({"bench": "read_moves", **part, "moves": moves, "seconds": round(secs, 4),
+                      "lines_per_s": round(len(lines) / secs), "moves_per_s": round(moves / secs)}))
+    secs, moves = best(args.repeat, lambda: sum(len(m.x) if type(m) is MoveBatch else 1
+                                                 for m in read_move_batches(lines)))
+    print(json.dumps({"bench": "read_move_batches", **part, "moves": moves, "seconds": round(secs, 4),
                       "lines_per_s": round(len(lines) / secs), "moves_per_s": round(moves / secs)}))
     for mode, limits in (("junction deviation", None), ("classic jerk", MachineLimits(junction_deviation=None))):
         secs, est = best(args.repeat, lambda limits=limits: estimate(lines, limits))

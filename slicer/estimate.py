@@ -1,6 +1,6 @@
 """Print time of a G-code file as Marlin 2's planner would run it.
 
-:func:`estimate` streams the moves of :func:`slicer.gcodeparse.read_moves` through a model of
+:func:`estimate` streams the moves of :func:`slicer.gcodeparse.read_move_batches` through a model of
 Marlin 2's motion planner (``Marlin/src/module/planner.cpp``):
 
 - Each line becomes a block. Its nominal speed is the feedrate (times M220's percentage, at least
@@ -17,24 +17,39 @@ Marlin 2's motion planner (``Marlin/src/module/planner.cpp``):
 - Look-ahead: each block runs with the trapezoid planned when it starts, when the ring buffer holds
   it and the blocks behind it (BLOCK_BUFFER_SIZE − 2 in all: one slot is always free and the slot it
   freed is not yet refilled); the last block of the plan ends at MINIMUM_PLANNER_SPEED. Entry speeds
-  are the optimum of Marlin's reverse and forward passes, found in amortised constant time per block
-  from a sliding-window minimum. Memory is the buffer, whatever the file's length.
+  are the optimum of Marlin's reverse and forward passes (below).
 - G4 dwells, G28 homing, M400 and the heat-and-wait M109/M190 empty the planner (the last block
   stops); dwells add their time, homing and heating count as zero. Arcs are split into chords as
   ``plan_arc`` does (1 mm, at least 72 per turn, none under 0.1 mm). G10/G11 take no time.
 
 The planner is assumed never to starve (the file arrives faster than it prints).
+
+The blocks are worked out with numpy, up to ``BATCH`` at a time, from the file read ``CHUNK`` lines at
+a time, so memory stays bounded whatever the file's length. Squared speeds throughout, J_j the
+junction limit of block j and R_j = 2 a_j L_j what it gains or loses:
+
+- reverse pass: block i may exit at most at back_i = v after v ← min(J_j, v + R_j) for j from the last
+  block of its plan back to i + 1, v starting at MINIMUM_PLANNER_SPEED² (the plan holds W =
+  BLOCK_BUFFER_SIZE − 2 blocks, fewer before a sync): W − 1 steps, each for all the blocks at once;
+- forward pass: entry_i = min(entry_{i−1} + R_{i−1}, back_{i−1}, J_i, back_i + R_i), exit_i =
+  min(entry_i + R_i, back_i): a prefix scan in the (min, +) algebra, by doubling spans;
+- a short segment is measured from the last block kept: after each move that a short one follows,
+  the moves up to the first that leaves the 6-step box around its end are found all at once (one
+  move further each round); a scan of those spans keeps the ones that start at a move kept.
+
+Against the block-by-block planner of the tests, times agree to rounding (1e-13 relative).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from .gcodeparse import Command, arc_geometry, flatten_arc, read_moves
+import numpy as np
+
+from .gcodeparse import Command, MoveBatch, arc_geometry, flatten_arc, read_move_batches
 
 __all__ = ["Estimate", "MachineLimits", "estimate"]
 
@@ -43,6 +58,8 @@ MIN_STEPS_PER_SEGMENT = 6           # Configuration_adv.h
 MAX_ARC_SEGMENT_MM = 1.0            # Configuration_adv.h (ARC_SUPPORT)
 MIN_ARC_SEGMENT_MM = 0.1
 MIN_CIRCLE_SEGMENTS = 72
+CHUNK = 16384                       # lines read at a time
+BATCH = 8192                        # blocks worked out at a time
 _SYNC = frozenset(("M400", "M109", "M190"))
 _SETTINGS = frozenset(("M92", "M201", "M203", "M204", "M205", "M220", "M221"))
 
@@ -81,187 +98,332 @@ class Estimate:
     filament_mm: float = 0.0
 
 
-def _block_time(length: float, accel: float, vn2: float, v02: float, v12: float) -> float:
-    """Seconds of a trapezoidal block: accelerate from v0, cruise at vn, decelerate to v1 (squares
+def _block_times(length, accel, vn2, v02, v12):
+    """Seconds of trapezoidal blocks: accelerate from v0, cruise at vn, decelerate to v1 (squares
     given; an entry or exit above vn runs at vn, as Marlin's stepper clamps it)."""
-    vn = math.sqrt(vn2)
-    v0 = math.sqrt(v02) if v02 < vn2 else vn
-    v1 = math.sqrt(v12) if v12 < vn2 else vn
+    vn = np.sqrt(vn2)
+    v0 = np.where(v02 < vn2, np.sqrt(np.maximum(v02, 0.0)), vn)
+    v1 = np.where(v12 < vn2, np.sqrt(np.maximum(v12, 0.0)), vn)
     cruise = length - (vn2 - v0 * v0 + vn2 - v1 * v1) / (2.0 * accel)
-    if cruise >= 0.0:
-        return (2.0 * vn - v0 - v1) / accel + cruise / vn
-    vp = math.sqrt(max(v0 * v0, v1 * v1, accel * length + 0.5 * (v0 * v0 + v1 * v1)))
-    return (2.0 * vp - v0 - v1) / accel
+    peak = np.sqrt(np.maximum(np.maximum(v0 * v0, v1 * v1), accel * length + 0.5 * (v0 * v0 + v1 * v1)))
+    return np.where(cruise >= 0.0, (2.0 * vn - v0 - v1) / accel + cruise / vn, (2.0 * peak - v0 - v1) / accel)
+
+
+def _min_plus_scan(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``x[0] = b[0]``, ``x[i] = min(b[i], x[i - 1] + a[i - 1])``, as a prefix scan (Hillis-Steele) of
+    the maps x -> min(B, x + A) over spans doubling in length; done when every span's A exceeds all
+    of x. A term from far back wins only when its sum of a is small, so rounding stays that of x."""
+    x = b.copy()
+    span = np.concatenate(([math.inf], a))      # A of the span ending at each i (inf: from the first)
+    d = 1
+    while d < len(x) and span[d:].min() <= x.max():
+        np.minimum(x[d:], x[:-d] + span[d:], out=x[d:])
+        span[d:] = span[:-d] + span[d:]
+        d *= 2
+    return x
+
+
+def _max4(a, b, c, d):
+    return np.maximum(np.maximum(a, b), np.maximum(c, d))
+
+
+# Columns of the settings that a block is planned with (one row per change in the file).
+_STEPS, _FEED, _ACC = slice(0, 4), slice(4, 8), slice(8, 12)
+_PRINT, _RETRACT, _TRAVEL = 12, 13, 14
+_JERK = slice(15, 19)
+_JD, _MIN_FEED, _MIN_TRAVEL, _MIN_SEGMENT = 19, 20, 21, 22
 
 
 class _Planner:
-    """The block buffer: blocks in, block times out (into the totals), Marlin's rules in between."""
+    """The block buffer: points in, block times out (into the totals), Marlin's rules in between."""
 
     def __init__(self, lim: MachineLimits):
         self.lim = lim
         self.window = max(1, lim.block_buffer_size - 2)
         self.total = 0.0
-        self.per_layer: list[float] = []
-        self.per_feature: dict[str, float] = {}
+        self.layer_s = np.zeros(0)
+        self.feature_s = np.zeros(0)
+        self.features: dict[str, int] = {}
+        self.touched: dict[int, None] = {}       # features in the order they first had time
         self.pos = (0.0, 0.0, 0.0, 0.0)          # where the planner thinks the axes are (E scaled by flow)
+        self.pending: list[tuple] = []           # (x, y, z, e, fr, layer, feature, settings row) arrays
+        self.points: list[tuple] = []            # single points, to join ``pending``
+        self.n_pending = 0
+        self.settings: list[tuple] = []          # rows of the settings the pending points are planned with
+        self.settings_changed()
         self._reset()
 
     def _reset(self):
-        self.blocks: deque = deque()             # [length, accel, vn2, max_entry2, S, index, layer, feature]
-        self.minq: deque = deque()               # (max_entry2 + S, index), increasing values
-        self.s = 0.0                             # S of the next block: sum of 2 a L of blocks since the sync
         self.count = 0                           # blocks since the sync
-        self.entry2 = math.inf                   # the locked entry of the head block (inf: none yet)
-        self.prev_unit = None                    # JD: unit vector of the last block
-        self.prev_speed = None                   # classic: per-axis speeds of the last block
-        self.prev_vn2 = 0.0
+        self.exit2 = math.inf                    # exit of the last block run (inf: none yet)
+        self.tail = None                         # blocks not run yet: their window is not complete
+        self.prev_vn2 = 0.0                      # the last block's nominal speed², direction, speeds
+        self.prev_unit = (0.0, 0.0, 0.0, 0.0)
+        self.prev_speed = (0.0, 0.0, 0.0, 0.0)
         self.prev_safe = 0.0
 
-    def add_time(self, secs: float, layer: int, feature: str) -> None:
-        self.total += secs
-        if layer >= 0:
-            while len(self.per_layer) <= layer:
-                self.per_layer.append(0.0)
-            self.per_layer[layer] += secs
-        self.per_feature[feature] = self.per_feature.get(feature, 0.0) + secs
+    def feature_id(self, name: str) -> int:
+        if name not in self.features:
+            self.features[name] = len(self.features)
+        return self.features[name]
 
-    # ------------------------------------------------------------ one block
-    def line(self, x: float, y: float, z: float, e: float, fr: float, layer: int, feature: str) -> None:
-        """Plan a straight move to (x, y, z, e) at ``fr`` mm/s (Marlin's ``_populate_block``)."""
+    def settings_changed(self) -> None:
+        self._join_points()                      # the points so far keep the settings they had
         lim = self.lim
-        px, py, pz, pe = self.pos
-        dx, dy, dz, de = x - px, y - py, z - pz, e - pe
-        ax, ay, az, ae = abs(dx), abs(dy), abs(dz), abs(de)
-        sx, sy, sz, se = lim.steps_per_mm
-        if (ax * sx < MIN_STEPS_PER_SEGMENT and ay * sy < MIN_STEPS_PER_SEGMENT
-                and az * sz < MIN_STEPS_PER_SEGMENT and ae * se < MIN_STEPS_PER_SEGMENT):
-            return                                   # too short: Marlin keeps the old position
-        self.pos = (x, y, z, e)
-        e_only = dx == 0.0 and dy == 0.0 and dz == 0.0
-        length = ae if e_only else math.sqrt(dx * dx + dy * dy + dz * dz)
-        floor = lim.minimum_feedrate if de else lim.min_travel_feedrate
-        inv_secs = (fr if fr > floor else floor) / length
-        queued = self.count if self.count < self.window else self.window
-        if 2 <= queued <= lim.block_buffer_size // 2 - 1:          # SLOWDOWN
-            seg = 1.0 / inv_secs
-            if seg < lim.min_segment_time:
-                inv_secs = 1.0 / (seg + 2.0 * (lim.min_segment_time - seg) / queued)
-        # The fastest axis relative to its limit sets the speed.
-        fx, fy, fz, fe = lim.max_feedrate
-        over = max(ax / fx, ay / fy, az / fz, ae / fe) * inv_secs
-        if over > 1.0:
-            inv_secs /= over
-        vn2 = (length * inv_secs) ** 2
-        if e_only:
-            accel = lim.retract_acceleration
+        row = (*lim.steps_per_mm, *lim.max_feedrate, *lim.max_acceleration, lim.acceleration,
+               lim.retract_acceleration, lim.travel_acceleration, *lim.jerk, lim.junction_deviation or 0.0,
+               lim.minimum_feedrate, lim.min_travel_feedrate, lim.min_segment_time)
+        if self.settings and not self.pending or self.pending and self.pending[-1][7] < len(self.settings) - 1:
+            self.settings[-1] = row              # no point planned with the last row
         else:
-            accel = lim.acceleration if de else lim.travel_acceleration
-            mx, my, mz, me = lim.max_acceleration
-            over = max(ax / mx, ay / my, az / mz, ae / me) * accel / length
-            if over > 1.0:
-                accel /= over
-        if lim.junction_deviation is not None:
-            max_entry2 = self._junction_deviation(dx, dy, dz, de, length, accel, vn2, queued)
-        else:
-            max_entry2 = self._classic_jerk((dx * inv_secs, dy * inv_secs, dz * inv_secs, de * inv_secs),
-                                            vn2, queued)
-        self.prev_vn2 = vn2
-        # Into the buffer; the oldest block runs first when it is full.
-        if len(self.blocks) >= self.window:
-            self._run_head()
-        s, idx = self.s, self.count
-        self.blocks.append((length, accel, vn2, max_entry2, s, idx, layer, feature))
-        key = max_entry2 + s
-        q = self.minq
-        while q and q[-1][0] >= key:
-            q.pop()
-        q.append((key, idx))
-        self.s = s + 2.0 * accel * length
-        self.count = idx + 1
+            self.settings.append(row)
 
-    def _junction_deviation(self, dx, dy, dz, de, length, accel, vn2, queued) -> float:
-        """Marlin's junction deviation: v² = a δ sin(θ/2) / (1 − sin(θ/2)) for the angle θ between the
-        reversed last direction and the new one, a the acceleration along the junction vector; for a
-        segment under 1 mm turning less than 45°, also v² ≤ a L / turn (the arc it approximates)."""
-        n = math.sqrt(dx * dx + dy * dy + dz * dz + de * de) if de else length
-        ux, uy, uz, ue = dx / n, dy / n, dz / n, de / n
-        prev, self.prev_unit = self.prev_unit, (ux, uy, uz, ue)
-        if not queued or prev is None or self.prev_vn2 < 1e-12:
-            return 0.0
-        qx, qy, qz, qe = prev
-        cos = -(qx * ux + qy * uy + qz * uz + qe * ue)
-        if cos > 0.999999:                               # a full reversal
-            return MINIMUM_PLANNER_SPEED ** 2
-        if cos < -0.999999:                              # straight on: only the nominal speeds limit
-            return min(vn2, self.prev_vn2)
-        jx, jy, jz, je = abs(ux - qx), abs(uy - qy), abs(uz - qz), abs(ue - qe)
-        jn = math.sqrt(jx * jx + jy * jy + jz * jz + je * je)
-        mx, my, mz, me = self.lim.max_acceleration
-        over = max(jx / mx, jy / my, jz / mz, je / me) * accel / jn
-        ja = accel / over if over > 1.0 else accel
-        sin_half = math.sqrt(0.5 * (1.0 - cos))
-        v2 = ja * self.lim.junction_deviation * sin_half / (1.0 - sin_half)
-        if length < 1.0 and cos < -0.7071067812:          # JD_HANDLE_SMALL_SEGMENTS
-            v2 = min(v2, length * ja / max(math.acos(-cos), 0.033))
-        return min(v2, vn2, self.prev_vn2)
+    def add_time(self, secs: float, layer: int, feature: int) -> None:
+        self.add_times(np.array([secs]), np.array([layer]), np.array([feature]))
 
-    def _classic_jerk(self, speed, vn2, queued) -> float:
-        """Marlin's CLASSIC_JERK junction: the largest common speed at which no axis changes its speed
-        by more than its jerk (coasting vs reversal told apart), or each block's own safe speed when
-        both exceed it; from rest, the safe speed."""
-        jerk = self.lim.jerk
-        vn = math.sqrt(vn2)
-        over = max(abs(v) / j for v, j in zip(speed, jerk))
-        safe = vn / over if over > 1.0 else vn
-        prev, self.prev_speed = self.prev_speed, speed
-        prev_safe, self.prev_safe = self.prev_safe, safe
-        if not queued or prev is None or self.prev_vn2 < 1e-12:
-            return safe * safe
-        prev_vn = math.sqrt(self.prev_vn2)
-        if vn < prev_vn:
-            vmax, smaller = vn, vn / prev_vn
-        else:
-            vmax, smaller = prev_vn, 1.0
-        v_factor = 1.0
-        limited = False
-        for v_exit, v_entry, j in zip(prev, speed, jerk):
-            v_exit *= smaller
-            if limited:
-                v_exit *= v_factor
-                v_entry *= v_factor
-            if v_exit > v_entry:
-                dv = v_exit - v_entry if (v_entry > 0.0 or v_exit < 0.0) else max(v_exit, -v_entry)
-            else:
-                dv = v_entry - v_exit if (v_entry < 0.0 or v_exit > 0.0) else max(-v_exit, v_entry)
-            if dv > j:
-                v_factor *= j / dv
-                limited = True
-        if limited:
-            vmax *= v_factor
-        if prev_safe > 0.99 * vmax and safe > 0.99 * vmax:
-            vmax = safe
-        return vmax * vmax
+    def add_times(self, secs: np.ndarray, layer: np.ndarray, feature: np.ndarray) -> None:
+        self.total += float(secs.sum())
+        on = layer >= 0
+        if on.any():
+            per = np.bincount(layer[on], weights=secs[on])
+            if len(per) > len(self.layer_s):
+                self.layer_s = np.concatenate((self.layer_s, np.zeros(len(per) - len(self.layer_s))))
+            self.layer_s[:len(per)] += per
+        per = np.bincount(feature, weights=secs, minlength=len(self.features))
+        if len(per) > len(self.feature_s):
+            self.feature_s = np.concatenate((self.feature_s, np.zeros(len(per) - len(self.feature_s))))
+        self.feature_s[:len(per)] += per
+        new = [i for i in np.flatnonzero(np.bincount(feature)).tolist() if i not in self.touched]
+        self.touched.update(dict.fromkeys(sorted(new, key=lambda i: int(np.argmax(feature == i)))))
 
-    # ------------------------------------------------------------ look-ahead
-    def _run_head(self) -> None:
-        """Run the oldest block with the plan of the blocks now behind it: its exit is the least of
-        what it can reach accelerating and what the blocks behind can brake from (reverse pass)."""
-        length, accel, vn2, max_entry2, s, idx, layer, feature = self.blocks.popleft()
-        q = self.minq
-        while q and q[0][1] <= idx:
-            q.popleft()
-        ramp = 2.0 * accel * length
-        back = min(q[0][0] if q else math.inf, MINIMUM_PLANNER_SPEED ** 2 + self.s) - s - ramp
-        entry2 = min(self.entry2, max_entry2, back + ramp)
-        exit2 = min(entry2 + ramp, back)
-        self.entry2 = exit2
-        self.add_time(_block_time(length, accel, vn2, entry2, exit2), layer, feature)
+    # ------------------------------------------------------------ points in
+    def add(self, x, y, z, e, fr, layer, feature) -> None:
+        """Plan straight moves to the points (x, y, z, e) at ``fr`` mm/s (Marlin's ``_populate_block``)."""
+        self._join_points()
+        self.pending.append((x, y, z, e, fr, layer, feature, len(self.settings) - 1))
+        self.n_pending += len(x)
+        if self.n_pending >= BATCH:
+            self.flush(final=False)
+
+    def add_point(self, x, y, z, e, fr, layer, feature) -> None:
+        self.points.append((x, y, z, e, fr, layer, feature))
+        if len(self.points) >= BATCH:
+            self._join_points()
+
+    def _join_points(self) -> None:
+        if self.points:
+            cols = [np.array(c) for c in zip(*self.points)]
+            self.points = []
+            self.add(*cols)
 
     def sync(self) -> None:
         """Empty the buffer (G4, M400, ...): every block runs, the last one stops."""
-        while self.blocks:
-            self._run_head()
+        self.flush(final=True)
         self._reset()
+
+    def flush(self, final: bool) -> None:
+        self._join_points()
+        if self.pending:
+            x, y, z, e, fr, layer, feature = (np.concatenate(c) for c in zip(*(p[:7] for p in self.pending)))
+            rows = [p[7] for p in self.pending]
+            table = np.array(self.settings)
+            if rows[0] == rows[-1]:
+                prm = table[rows[0]].tolist()
+            else:
+                prm = list(table[np.repeat(rows, [len(p[0]) for p in self.pending])].T)
+            self.pending, self.n_pending = [], 0
+            self.settings = self.settings[-1:]
+            with np.errstate(divide="ignore", invalid="ignore"):   # in the branches not taken
+                blocks = self._blocks(x, y, z, e, fr, layer, feature, prm)
+        else:
+            blocks = None
+        self._look_ahead(blocks, final)
+
+    # ------------------------------------------------------------ blocks
+    def _blocks(self, x, y, z, e, fr, layer, feature, prm):
+        """The blocks of moves to the points: length, acceleration, nominal speed², junction limit
+        (entry speed²), 2 a L (the speed² a block gains or loses), layer and feature."""
+        xs, ys, zs, es = (np.concatenate(([p], c)) for p, c in zip(self.pos, (x, y, z, e)))
+        dx, dy, dz, de = np.diff(xs), np.diff(ys), np.diff(zs), np.diff(es)
+        sx, sy, sz, se = prm[_STEPS]
+        short = ((np.abs(dx) * sx < MIN_STEPS_PER_SEGMENT) & (np.abs(dy) * sy < MIN_STEPS_PER_SEGMENT)
+                 & (np.abs(dz) * sz < MIN_STEPS_PER_SEGMENT) & (np.abs(de) * se < MIN_STEPS_PER_SEGMENT))
+        if short.any():                          # too short: Marlin keeps the old position
+            kept, start = _drop_short(xs, ys, zs, es, short, prm[_STEPS])
+            if not len(kept):
+                return None
+            dx, dy, dz, de = xs[kept + 1] - xs[start], ys[kept + 1] - ys[start], zs[kept + 1] - zs[start], \
+                es[kept + 1] - es[start]
+            fr, layer, feature = fr[kept], layer[kept], feature[kept]
+            prm = [c[kept] if isinstance(c, np.ndarray) else c for c in prm]
+            last = kept[-1] + 1
+        else:
+            last = len(x)
+        self.pos = (float(xs[last]), float(ys[last]), float(zs[last]), float(es[last]))
+        n = len(dx)
+        ax, ay, az, ae = np.abs(dx), np.abs(dy), np.abs(dz), np.abs(de)
+        e_only = (dx == 0.0) & (dy == 0.0) & (dz == 0.0)
+        has_e = de != 0.0
+        length = np.where(e_only, ae, np.sqrt(dx * dx + dy * dy + dz * dz))
+        floor = np.where(has_e, prm[_MIN_FEED], prm[_MIN_TRAVEL])
+        inv_secs = np.where(fr > floor, fr, floor) / length
+        count = self.count + np.arange(n)
+        queued = np.minimum(count, self.window)
+        k = min(n, max(0, self.lim.block_buffer_size // 2 - self.count))    # SLOWDOWN: queued <= BBS / 2 - 1
+        if k:
+            seg, mst, q = 1.0 / inv_secs[:k], prm[_MIN_SEGMENT], queued[:k]
+            if isinstance(mst, np.ndarray):
+                mst = mst[:k]
+            slow = (q >= 2) & (seg < mst)
+            inv_secs[:k] = np.where(slow, 1.0 / (seg + 2.0 * (mst - seg) / np.maximum(q, 1)), inv_secs[:k])
+        # The fastest axis relative to its limit sets the speed.
+        fx, fy, fz, fe = prm[_FEED]
+        over = _max4(ax / fx, ay / fy, az / fz, ae / fe) * inv_secs
+        inv_secs = np.where(over > 1.0, inv_secs / over, inv_secs)
+        vn2 = (length * inv_secs) ** 2
+        mx, my, mz, me = prm[_ACC]
+        accel = np.where(has_e, prm[_PRINT], prm[_TRAVEL])
+        over = _max4(ax / mx, ay / my, az / mz, ae / me) * accel / length
+        accel = np.where(e_only, prm[_RETRACT], np.where(over > 1.0, accel / over, accel))
+        prev_vn2 = np.concatenate(([self.prev_vn2], vn2[:-1]))
+        start = (count == 0) | (prev_vn2 < 1e-12)                 # from rest
+        if self.lim.junction_deviation is not None:
+            max_entry2 = self._junction_deviation(dx, dy, dz, de, length, accel, vn2, prev_vn2, prm)
+            max_entry2[start] = 0.0
+        else:
+            max_entry2 = self._classic_jerk([d * inv_secs for d in (dx, dy, dz, de)], vn2, prev_vn2, start, prm)
+        self.prev_vn2 = float(vn2[-1])
+        self.count += n
+        return length, accel, vn2, max_entry2, 2.0 * accel * length, layer, feature
+
+    def _junction_deviation(self, dx, dy, dz, de, length, accel, vn2, prev_vn2, prm):
+        """Marlin's junction deviation: v² = a δ sin(θ/2) / (1 − sin(θ/2)) for the angle θ between the
+        reversed last direction and the new one, a the acceleration along the junction vector; for a
+        segment under 1 mm turning less than 45°, also v² ≤ a L / turn (the arc it approximates)."""
+        norm = np.where(de != 0.0, np.sqrt(dx * dx + dy * dy + dz * dz + de * de), length)
+        unit = [d / norm for d in (dx, dy, dz, de)]
+        prev = [np.concatenate(([p], u[:-1])) for p, u in zip(self.prev_unit, unit)]
+        self.prev_unit = tuple(float(u[-1]) for u in unit)
+        (ux, uy, uz, ue), (qx, qy, qz, qe) = unit, prev
+        cos = -(qx * ux + qy * uy + qz * uz + qe * ue)
+        jx, jy, jz, je = np.abs(ux - qx), np.abs(uy - qy), np.abs(uz - qz), np.abs(ue - qe)
+        jn = np.sqrt(jx * jx + jy * jy + jz * jz + je * je)
+        mx, my, mz, me = prm[_ACC]
+        over = _max4(jx / mx, jy / my, jz / mz, je / me) * accel / jn
+        ja = np.where(over > 1.0, accel / over, accel)
+        sin_half = np.sqrt(0.5 * (1.0 - cos))
+        v2 = ja * prm[_JD] * sin_half / (1.0 - sin_half)
+        small = (length < 1.0) & (cos < -0.7071067812)             # JD_HANDLE_SMALL_SEGMENTS
+        v2 = np.where(small, np.minimum(v2, length * ja / np.maximum(np.arccos(-cos), 0.033)), v2)
+        limit = np.minimum(vn2, prev_vn2)
+        return np.where(cos > 0.999999, MINIMUM_PLANNER_SPEED ** 2,        # a full reversal
+                        np.where(cos < -0.999999, limit, np.minimum(v2, limit)))   # straight on: nominal speeds
+
+    def _classic_jerk(self, speed, vn2, prev_vn2, start, prm):
+        """Marlin's CLASSIC_JERK junction: the largest common speed at which no axis changes its speed
+        by more than its jerk (coasting vs reversal told apart), or each block's own safe speed when
+        both exceed it; from rest, the safe speed."""
+        jerk = prm[_JERK]
+        vn = np.sqrt(vn2)
+        over = _max4(*(np.abs(v) / j for v, j in zip(speed, jerk)))
+        safe = np.where(over > 1.0, vn / over, vn)
+        prev = [np.concatenate(([p], v[:-1])) for p, v in zip(self.prev_speed, speed)]
+        prev_safe = np.concatenate(([self.prev_safe], safe[:-1]))
+        self.prev_speed = tuple(float(v[-1]) for v in speed)
+        self.prev_safe = float(safe[-1])
+        prev_vn = np.sqrt(prev_vn2)
+        slower = vn < prev_vn
+        vmax = np.where(slower, vn, prev_vn)
+        smaller = np.where(slower, vn / prev_vn, 1.0)
+        factor = np.ones(len(vn))
+        for v_exit, v_entry, j in zip(prev, speed, jerk):
+            v_exit = v_exit * smaller * factor                     # factor is 1 until an axis limits
+            v_entry = v_entry * factor
+            coast = np.where((v_entry > 0.0) | (v_exit < 0.0), v_exit - v_entry, np.maximum(v_exit, -v_entry))
+            rise = np.where((v_entry < 0.0) | (v_exit > 0.0), v_entry - v_exit, np.maximum(-v_exit, v_entry))
+            dv = np.where(v_exit > v_entry, coast, rise)
+            factor = np.where(dv > j, factor * (j / dv), factor)
+        vmax = vmax * factor
+        both = (prev_safe > 0.99 * vmax) & (safe > 0.99 * vmax)
+        vmax = np.where(both, safe, vmax)
+        return np.where(start, safe * safe, vmax * vmax)
+
+    # ------------------------------------------------------------ look-ahead
+    def _look_ahead(self, blocks, final: bool) -> None:
+        """Run the blocks whose window is complete (all at a sync), each with the plan of the blocks
+        behind it: its exit is the least of what it can reach accelerating and what the blocks behind
+        can brake from (the module's docstring)."""
+        if self.tail is not None:
+            blocks = self.tail if blocks is None else [np.concatenate(p) for p in zip(self.tail, blocks)]
+        if blocks is None:
+            return
+        length, accel, vn2, max_entry2, ramp, layer, feature = blocks
+        n, w = len(length), self.window
+        run = n if final else n - (w - 1)
+        if run <= 0:
+            self.tail = blocks
+            return
+        # Reverse pass: from the last block of each block's plan (its exit at MINIMUM_PLANNER_SPEED)
+        # back to the block after it, one distance at a time for all the blocks.
+        back = np.full(run, MINIMUM_PLANNER_SPEED ** 2)
+        for d in range(min(w, n) - 1, 0, -1):
+            m = min(run, n - d)                  # the blocks with a block d further in the buffer
+            back[:m] = np.minimum(max_entry2[d:d + m], back[:m] + ramp[d:d + m])
+        # Forward pass: entry_i = min(entry_{i-1} + 2 a L, exit cap of i - 1, junction, back_i + 2 a L).
+        ramp = ramp[:run]
+        cap = np.minimum(max_entry2[:run], back + ramp)
+        cap[1:] = np.minimum(back[:-1], cap[1:])
+        cap[0] = min(self.exit2, cap[0])
+        entry2 = _min_plus_scan(cap, ramp[:-1])
+        exit2 = np.minimum(entry2 + ramp, back)
+        self.exit2 = float(exit2[-1])
+        self.add_times(_block_times(length[:run], accel[:run], vn2[:run], entry2, exit2), layer[:run], feature[:run])
+        self.tail = [b[run:] for b in blocks] if run < n else None
+
+    def result(self, moves: int, filament: float) -> Estimate:
+        names = list(self.features)
+        return Estimate(total_s=self.total, per_layer_s=self.layer_s.tolist(),
+                        per_feature_s={names[i]: float(self.feature_s[i]) for i in self.touched},
+                        moves=moves, filament_mm=filament)
+
+
+def _drop_short(xs, ys, zs, es, short, steps):
+    """The moves kept (indices) and, for each, the point it starts from (an index into xs..es, whose
+    first element is where the planner was). A move under 6 steps on every axis from the last point
+    kept is dropped: after a move that ends in a short one, the moves up to the first that leaves the
+    box of steps around its end would go if it is kept (found for all at once, one move further each
+    round)."""
+    n = len(short)
+    c = np.flatnonzero(short)                # under 6 steps from the point before (xs[c])
+    end = np.full(len(c), n)                 # the first move from c on that leaves xs[c]'s box
+    todo, k = np.arange(len(c)), c + 1
+    while len(todo):
+        inside = k < n
+        todo, k = todo[inside], k[inside]
+        r = c[todo]
+        out = np.zeros(len(k), bool)
+        for ps, st in zip((xs, ys, zs, es), steps):
+            out |= np.abs(ps[k + 1] - ps[r]) * (st[k] if isinstance(st, np.ndarray) else st) >= MIN_STEPS_PER_SEGMENT
+        end[todo[out]] = k[out]
+        todo, k = todo[~out], k[~out] + 1
+    # A move is dropped when a span skipped from a move kept covers it; the spans from moves kept do
+    # not overlap, so a span counts when it starts at or after the end of the last one that did: for
+    # sure when no span before it reaches that far, else as the scan of the others says.
+    src = c - 1
+    counts = src >= np.concatenate(([-1], np.maximum.accumulate(end)[:-1]))
+    others = np.flatnonzero(~counts)
+    if len(others):
+        ends, last, free = end.tolist(), -1, -1
+        for j, f, a in zip(others.tolist(), np.maximum.accumulate(np.where(counts, np.arange(len(c)), -1))[others].tolist(),
+                           src[others].tolist()):
+            if f != free:                        # a span that counts for sure came in between
+                free, last = f, ends[f]
+            if a >= last:
+                counts[j], last = True, ends[j]
+    spans = c[counts], end[counts]
+    skipped = np.cumsum(np.bincount(spans[0], minlength=n + 1) - np.bincount(spans[1], minlength=n + 1))[:n] > 0
+    kept = np.flatnonzero(~skipped)
+    return kept, np.concatenate(([0], kept[:-1] + 1))
 
 
 def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
@@ -320,36 +482,47 @@ def estimate(lines: Iterable[str], limits: MachineLimits | None = None) -> Estim
     plan = _Planner(lim)
     backup: list[float] = []
     moves = 0
-    filament = 0.0
+    filament = 0.0                                   # E of the last move: where the next one starts
     target_e = 0.0                                   # E the planner is sent to: G-code E times M221 flow
-    for m in read_moves(lines, _SETTINGS | _SYNC):
+    names: list[int] = []                            # the reader's feature indices -> the planner's
+    for m in read_move_batches(lines, _SETTINGS | _SYNC, CHUNK):
+        if type(m) is MoveBatch:
+            moves += len(m.x)
+            e = np.cumsum(np.concatenate(([target_e], np.diff(m.e, prepend=filament) * (lim.flow_percent * 0.01))))
+            names += [plan.feature_id(f) for f in m.features[len(names):]]
+            plan.add(m.x, m.y, m.z, e[1:], m.f * lim.feedrate_percent / 6000.0, m.layer,
+                     np.array(names)[m.feature])
+            target_e, filament = float(e[-1]), float(m.e[-1])
+            continue
         if type(m) is Command:
             if m.code in _SYNC:
                 plan.sync()
             else:
                 _apply(lim, m, backup)
+                plan.settings_changed()
             continue
         kind = m.kind
         flow = lim.flow_percent * 0.01
         if kind == "G1" or kind == "G0":
             moves += 1
             target_e += (m.e - m.e0) * flow
-            plan.line(m.x, m.y, m.z, target_e, m.f * lim.feedrate_percent / 6000.0, m.layer, m.feature)
+            plan.add_point(m.x, m.y, m.z, target_e, m.f * lim.feedrate_percent / 6000.0, m.layer,
+                           plan.feature_id(m.feature))
         elif kind == "G2" or kind == "G3":
             moves += 1
             fr = m.f * lim.feedrate_percent / 6000.0
+            feature = plan.feature_id(m.feature)
             e_prev = m.e0
             for x, y, z, e in flatten_arc(m, _arc_segments(m)):
                 target_e += (e - e_prev) * flow
-                plan.line(x, y, z, target_e, fr, m.layer, m.feature)
+                plan.add_point(x, y, z, target_e, fr, m.layer, feature)
                 e_prev = e
         elif kind == "G4":
             plan.sync()
-            plan.add_time(m.dwell, m.layer, m.feature)
+            plan.add_time(m.dwell, m.layer, plan.feature_id(m.feature))
         elif kind == "G28":
             plan.sync()
             plan.pos = (m.x, m.y, m.z, plan.pos[3])
         filament = m.e
     plan.sync()
-    return Estimate(total_s=plan.total, per_layer_s=plan.per_layer, per_feature_s=plan.per_feature,
-                    moves=moves, filament_mm=filament)
+    return plan.result(moves, filament)

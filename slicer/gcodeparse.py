@@ -1,6 +1,7 @@
 """A streaming reader of G-code motion: one :class:`Move` per motion command, in machine coordinates.
 
-Shared by the print-time estimator (``estimate.py``), the G-code preview (``gcodeview.py``) and the
+Shared by the print-time estimator (``estimate.py``, through :func:`read_move_batches`, which hands
+the runs of plain G0/G1 lines over as numpy arrays), the G-code preview (``gcodeview.py``) and the
 post-processor. It applies the modal state the way Marlin 2 documents it
 (https://marlinfw.org/meta/gcode/):
 
@@ -30,16 +31,22 @@ from __future__ import annotations
 
 import math
 import re
+from bisect import bisect_right
 from collections.abc import Iterable, Iterator
+from itertools import islice
 from typing import NamedTuple
+
+import numpy as np
 
 __all__ = [
     "FEATURE_CLASSES",
     "Command",
     "Move",
+    "MoveBatch",
     "arc_geometry",
     "feature_class",
     "flatten_arc",
+    "read_move_batches",
     "read_moves",
 ]
 
@@ -175,44 +182,63 @@ def _tokens(s: str) -> tuple[str, list[str]]:
     return (m.group(1) + m.group(2) if m else words[0]), words[1:]
 
 
-def read_moves(lines: Iterable[str], commands: Iterable[str] = ()) -> Iterator[Move | Command]:
+class _State:
+    """What :func:`read_moves` carries from line to line (its modal state), for a reader that hands it
+    some of the lines (:func:`read_move_batches`)."""
+    __slots__ = ("absolute", "e", "e_axis", "e_rel", "f", "feature", "layer", "layer_marks", "line", "ox",
+                 "oy", "oz", "unit", "width", "x", "y", "z")
+
+    def __init__(self):
+        self.x = self.y = self.z = 0.0      # machine position (Marlin starts at 0 without homing)
+        self.ox = self.oy = self.oz = 0.0   # G92 offsets: machine = G-code coordinate + offset
+        self.e_axis = 0.0                   # the E the G-code counts (G92 resets it)
+        self.e = 0.0                        # filament fed since the start
+        self.f = START_FEEDRATE
+        self.absolute, self.e_rel, self.unit = True, False, 1.0
+        self.layer = -1
+        self.layer_marks = False            # seen a ;LAYER:n, so ;LAYER_CHANGE is not counted
+        self.feature, self.width = "", 0.0
+        self.line = 0                       # lines read
+
+
+def _comment(c: str, layer: int, layer_marks: bool, feature: str, width: float) -> tuple[int, bool, str, float]:
+    """The markers after a comment line whose text after ``;`` is ``c``."""
+    if c.startswith("TYPE:"):
+        feature = c[5:].strip()
+    elif c.startswith("WIDTH:"):
+        try:
+            width = float(c[6:])
+        except ValueError:
+            pass
+    elif c.startswith("LAYER:"):
+        try:
+            layer = int(c[6:])
+            layer_marks = True
+        except ValueError:
+            pass
+    elif c.startswith("LAYER_CHANGE") and not layer_marks:
+        layer += 1
+    return layer, layer_marks, feature, width
+
+
+def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State | None = None
+               ) -> Iterator[Move | Command]:
     """Yield a :class:`Move` per motion command of ``lines`` (text lines of a G-code file).
 
     ``commands``: codes (``"M204"``, ...) also yielded, as :class:`Command`, where they stand.
+    ``state``: start from it, and leave the state at the end in it, once the lines are all read.
     """
     wanted = frozenset(commands)
-    x = y = z = 0.0                     # machine position (Marlin starts at 0 without homing)
-    ox = oy = oz = 0.0                  # G92 offsets: machine = G-code coordinate + offset
-    e_axis = 0.0                        # the E the G-code counts (G92 resets it)
-    e = 0.0                             # filament fed since the start
-    f = START_FEEDRATE
-    absolute = True
-    e_rel = False
-    unit = 1.0
-    layer = -1
-    layer_marks = False                 # seen a ;LAYER:n, so ;LAYER_CHANGE is not counted
-    feature = ""
-    width = 0.0
-    for no, raw in enumerate(lines, start=1):
+    st = _State() if state is None else state
+    x, y, z, ox, oy, oz = st.x, st.y, st.z, st.ox, st.oy, st.oz
+    e_axis, e, f, absolute, e_rel, unit = st.e_axis, st.e, st.f, st.absolute, st.e_rel, st.unit
+    layer, layer_marks, feature, width = st.layer, st.layer_marks, st.feature, st.width
+    no = st.line
+    for no, raw in enumerate(lines, start=st.line + 1):
         semi = raw.find(";")
         if semi >= 0:
             if semi == 0 or not raw[:semi].strip():
-                c = raw[semi + 1:]
-                if c.startswith("TYPE:"):
-                    feature = c[5:].strip()
-                elif c.startswith("WIDTH:"):
-                    try:
-                        width = float(c[6:])
-                    except ValueError:
-                        pass
-                elif c.startswith("LAYER:"):
-                    try:
-                        layer = int(c[6:])
-                        layer_marks = True
-                    except ValueError:
-                        pass
-                elif c.startswith("LAYER_CHANGE") and not layer_marks:
-                    layer += 1
+                layer, layer_marks, feature, width = _comment(raw[semi + 1:], layer, layer_marks, feature, width)
                 continue
             raw = raw[:semi]
         s = raw.strip()
@@ -327,6 +353,10 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = ()) -> Iterator[M
                 f = p["F"] * unit
         elif code in wanted:
             yield Command(no, code, p)
+    if state is not None:
+        state.x, state.y, state.z, state.ox, state.oy, state.oz = x, y, z, ox, oy, oz
+        state.e_axis, state.e, state.f, state.absolute, state.e_rel, state.unit = e_axis, e, f, absolute, e_rel, unit
+        state.layer, state.layer_marks, state.feature, state.width, state.line = layer, layer_marks, feature, width, no
 
 
 def _arc_centre(x, y, nx, ny, kind, p, unit) -> tuple[float, float]:
@@ -343,3 +373,316 @@ def _arc_centre(x, y, nx, ny, kind, p, unit) -> tuple[float, float]:
     h = math.sqrt(h2) if h2 > 0 else 0.0
     side = -1.0 if (kind == "G2") != (r < 0) else 1.0
     return hx - hy / half * side * h, hy + hx / half * side * h
+
+
+# ------------------------------------------------------------------ G0/G1 lines in bulk
+
+class MoveBatch(NamedTuple):
+    """Consecutive G0/G1 moves from :func:`read_move_batches`, one array element per move: the end
+    points ``x``, ``y``, ``z`` (machine coordinates) and ``e`` (filament fed since the start), the
+    feedrate ``f`` (mm/min), the ``layer`` and the ``feature`` (indices into ``features``, the reader's
+    list of ``;TYPE:`` names, which grows as it reads). Each move starts where the one before it ended,
+    in this batch or before it."""
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    e: np.ndarray
+    f: np.ndarray
+    layer: np.ndarray
+    feature: np.ndarray
+    features: list
+
+
+def read_move_batches(lines: Iterable[str], commands: Iterable[str] = (), chunk: int = 16384
+                      ) -> Iterator[MoveBatch | Move | Command]:
+    """What :func:`read_moves` yields, the same moves to the bit, with those of plain lines gathered
+    into :class:`MoveBatch` arrays.
+
+    A plain line is ``G0``/``G1`` at its start, then upper-case words, X/Y/Z/E/F (each at most once)
+    with numbers as slicers write them (a sign, at most 7 digits, a point, at most 7 decimals), and
+    no comment. ``chunk`` lines at a time, numpy reads the plain lines; a Python loop reads comment
+    lines (the markers), M- and T-codes not in ``commands`` (which do nothing), ``G92 E<v>`` (which
+    only restarts E); the rest, rare in a slicer's file, goes through :func:`read_moves` where it
+    stands.
+    """
+    wanted = frozenset(commands)
+    st = _State()
+    names: list[str] = []
+    ids: dict[str, int] = {}
+    it = iter(lines)
+    while block := list(islice(it, chunk)):
+        yield from _read_chunk(block, wanted, st, names, ids)
+
+
+def _table(codes, values=None) -> bytes:
+    t = bytearray(256)
+    for k, c in enumerate(codes):
+        t[c] = 1 if values is None else values[k]
+    return bytes(t)
+
+
+_LETTER_INDEX = np.frombuffer(_table(b"XYZEF", b"\x00\x01\x02\x03\x04"), np.uint8).astype(np.intp)
+_MARKS = np.frombuffer(_table(b"TWL"), np.bool_)     # the letters that start a marker (;TYPE: ...)
+_IS_SEPARATOR = np.frombuffer(_table(b" \t\r"), np.bool_)
+# Bytes that make a G0/G1 line not plain: lower case (read_moves upper-cases), comments, control
+# characters other than tab and CR (some are whitespace to str.split), anything not ASCII.
+_NOT_PLAIN = _table([*range(9), 11, 12, *range(14, 32), *b"();", *range(0x61, 0x7B), *range(0x80, 0x100)])
+_PAD = 24
+
+
+def _read_chunk(block, wanted, st, names, ids):
+    """The moves and commands of ``block`` (lines), from state ``st`` (left at the state after it)."""
+    for sep in ("", "\n") if block[0].endswith("\n") else ("\n",):     # lines with their newline, or not
+        text = sep.join(block)
+        data = b"".join((b"\n", text.encode("utf-8", "surrogatepass"), b"" if text.endswith("\n") else b"\n",
+                         bytes(_PAD)))
+        end = len(data) - _PAD
+        b = np.frombuffer(data, np.uint8)
+        nl = np.flatnonzero(b[:end] == 10)          # line k runs from nl[k] + 1 to nl[k + 1]
+        if len(nl) > len(block):
+            break
+    starts = nl[:-1] + 1
+    n_lines = len(starts)
+
+    # Plain G0/G1 lines, their words and numbers.
+    c1 = b[starts + 1]
+    plain = (b[starts] == 71) & ((c1 == 48) | (c1 == 49)) & _IS_SEPARATOR[b[starts + 2]]
+    bad = np.flatnonzero(np.frombuffer(data.translate(_NOT_PLAIN), np.bool_)[:end])
+    plain &= np.diff(np.searchsorted(bad, nl)) == 0
+    c = b[1:end]
+    p = np.flatnonzero((b[:end - 1] <= 32) & (((c - 88) < 3) | ((c - 69) < 2))) + 1    # X, Y, Z, E, F after a space
+    line = np.repeat(np.arange(n_lines), np.diff(np.searchsorted(p, nl)))
+    inside = plain[line]
+    p, line = p[inside], line[inside]
+    value, ok = _numbers(b, p + 1)
+    letter = _LETTER_INDEX[b[p]]
+    twice = np.flatnonzero(np.bincount(line * 5 + letter, minlength=5 * n_lines) > 1) // 5
+    if len(twice) or not ok.all():              # a letter twice, or a number read_moves has to read
+        plain[line[~ok]] = False
+        plain[twice] = False
+        inside = plain[line]
+        line, letter, value = line[inside], letter[inside], value[inside]
+    fast = np.flatnonzero(plain)
+    words = np.full((5, n_lines), np.nan)
+    words[letter, line] = value
+    words = words[:, fast]
+
+    # The other lines, in order: markers, E restarts, and lines for read_moves.
+    layer, marks, feature, width = st.layer, st.layer_marks, st.feature, st.width
+    mark_at, mark_layer, mark_feature = [], [], []
+    restarts: list[tuple[int, float]] = []
+    slow: list[tuple] = []
+    others = np.flatnonzero(~plain)
+    c0 = b[starts[others]]
+    others = others[(c0 != 10) & ((c0 != 59) | _MARKS[b[starts[others] + 1]])]   # not empty, not a mere comment
+    for k, a, z in zip(others.tolist(), starts[others].tolist(), nl[others + 1].tolist()):
+        raw = data[a:z].decode("utf-8", "surrogatepass")
+        semi = raw.find(";")
+        if semi >= 0:
+            if semi == 0 or not raw[:semi].strip():
+                layer, marks, feature, width = _comment(raw[semi + 1:], layer, marks, feature, width)
+                mark_at.append(k)
+                mark_layer.append(layer)
+                mark_feature.append(feature)
+                continue
+            code = raw[:semi].strip()
+        else:
+            code = raw.strip()
+        if not code:
+            continue
+        kind, v = _no_motion(code.upper(), wanted)
+        if kind == "restart":
+            restarts.append((k, v))
+        elif kind != "nothing":
+            slow.append((k, raw, layer, marks, feature, width))
+
+    def fid(name):
+        if name not in ids:
+            ids[name] = len(names)
+            names.append(name)
+        return ids[name]
+
+    first = np.searchsorted(np.array(mark_at, dtype=np.intp), fast)   # markers before each plain line
+    fast_layer = np.array([st.layer, *mark_layer])[first]
+    fast_feature = np.array([fid(st.feature), *(fid(f) for f in mark_feature)])[first]
+
+    # Runs of plain lines between the lines read_moves reads.
+    line0 = st.line
+    a = r = 0
+    for k, raw, *markers in [*slow, (n_lines, None)]:
+        z = int(np.searchsorted(fast, k))
+        r1 = r
+        while r1 < len(restarts) and restarts[r1][0] < k:
+            r1 += 1
+        batch = _plain_moves(st, words[:, a:z], fast[a:z], restarts[r:r1], fast_layer[a:z],
+                             fast_feature[a:z], names)
+        if batch is not None:
+            yield batch
+        if raw is None:
+            break
+        st.layer, st.layer_marks, st.feature, st.width = markers
+        st.line = line0 + k
+        yield from read_moves((raw,), wanted, st)
+        a, r = z, r1
+    st.layer, st.layer_marks, st.feature, st.width = layer, marks, feature, width
+    st.line = line0 + n_lines
+
+
+def _no_motion(s: str, wanted) -> tuple[str, float]:
+    """What a line that is not a plain G0/G1 (upper case, stripped, its comment cut off) does, when
+    that is sure without reading it as :func:`read_moves` does: ``nothing`` (an M- or T-code not
+    wanted, except M82/M83), ``restart`` (``G92 E<v>``, with v) or ``read`` (the rest)."""
+    if "(" in s or s[0] == "N":
+        return "read", 0.0
+    args = s.split()
+    m = _CODE.match(args[0])
+    if m is None:
+        return "read", 0.0
+    code = m.group(1) + m.group(2)
+    if code[0] != "G":
+        return ("read" if code in wanted or code in ("M82", "M83") else "nothing"), 0.0
+    if code != "G92":
+        return "read", 0.0
+    p = {}
+    for w in args[1:]:
+        try:
+            p[w[0]] = float(w[1:]) if len(w) > 1 else None
+        except ValueError:
+            p[w[0]] = None
+    named = [a for a, v in p.items() if a in "XYZE" and v is not None]
+    if not named:
+        return "nothing", 0.0
+    return ("restart", p["E"]) if named == ["E"] else ("read", 0.0)
+
+
+def _plain_moves(st, words, lines, restarts, layer, feature, names) -> MoveBatch | None:
+    """The moves of a run of plain G0/G1 lines (``words``: their X, Y, Z, E, F, NaN where not given;
+    ``lines``: their indices; ``restarts``: (line, value) of the ``G92 E`` among them), as read_moves
+    makes them from state ``st``, which is moved on to the end of the run."""
+    u = st.unit
+    if not len(lines):
+        if restarts:
+            st.e_axis = restarts[-1][1] * u
+        return None
+    x, y, z, e, f = words
+    if st.absolute:
+        x, y, z = _fill(x * u + st.ox, st.x), _fill(y * u + st.oy, st.y), _fill(z * u + st.oz, st.z)
+    else:
+        x, y, z = _walk(x * u, st.x), _walk(y * u, st.y), _walk(z * u, st.z)
+    has_e = np.flatnonzero(~np.isnan(e))
+    target = e[has_e] * u
+    if st.e_rel:
+        de = target
+        start, k = st.e_axis, 0
+        if restarts:
+            start, k = restarts[-1][1] * u, int(np.searchsorted(lines[has_e], restarts[-1][0]))
+        st.e_axis = float(np.cumsum(np.concatenate(([start], target[k:])))[-1])
+    else:
+        de, st.e_axis = _e_steps(target, lines[has_e], [(k, v * u) for k, v in restarts], st.e_axis)
+    step = np.zeros(len(lines))
+    step[has_e] = de
+    moved = ((x != np.concatenate(([st.x], x[:-1]))) | (y != np.concatenate(([st.y], y[:-1])))
+             | (z != np.concatenate(([st.z], z[:-1]))) | (step != 0.0))
+    e = np.cumsum(np.concatenate(([st.e], step)))[1:]
+    f = _fill(f * u, st.f)
+    st.x, st.y, st.z, st.e, st.f = float(x[-1]), float(y[-1]), float(z[-1]), float(e[-1]), float(f[-1])
+    keep = np.flatnonzero(moved)
+    if not len(keep):
+        return None
+    return MoveBatch(x[keep], y[keep], z[keep], e[keep], f[keep], layer[keep], feature[keep], names)
+
+
+def _e_steps(target, at, restarts, axis):
+    """Absolute E: the steps ``de = E - axis; axis += de`` of read_moves for the lines (indices ``at``)
+    with E words (``target``, times the unit), from ``axis``, with ``G92 E`` setting the axis at the
+    ``restarts`` (line, value); and the axis at the end. The axis lands on E but where ``axis + de``
+    rounds: those few are followed one by one."""
+    n = len(target)
+    prev = np.empty(n)
+    prev[:1] = axis
+    prev[1:] = target[:-1]
+    reset = np.zeros(n, bool)
+    for k, v in restarts:
+        i = int(np.searchsorted(at, k))
+        if i < n:
+            prev[i], reset[i] = v, True
+    de = target - prev
+    after = prev + de
+    bad = np.flatnonzero(after != target).tolist()
+    i = 0
+    while i < len(bad):
+        j = bad[i] + 1
+        while j < n and not reset[j]:
+            prev[j] = after[j - 1]
+            de[j] = target[j] - prev[j]
+            after[j] = prev[j] + de[j]
+            if after[j] == target[j]:
+                break
+            j += 1
+        i = bisect_right(bad, j if j < n and not reset[j] else j - 1)
+    if restarts and (not n or restarts[-1][0] > at[-1]):
+        return de, restarts[-1][1]
+    return de, float(after[-1]) if n else axis
+
+
+def _fill(a: np.ndarray, first: float) -> np.ndarray:
+    """``a`` with each NaN replaced by the number before it (``first`` before any)."""
+    k = np.where(np.isnan(a), 0, np.arange(1, len(a) + 1))
+    np.maximum.accumulate(k, out=k)
+    return np.concatenate(([first], a))[k]
+
+
+def _walk(d: np.ndarray, start: float) -> np.ndarray:
+    """Relative positions: ``start`` plus the steps ``d`` so far (NaN: no step), added one by one."""
+    return np.cumsum(np.concatenate(([start], np.where(np.isnan(d), 0.0, d))))[1:]
+
+
+def _u64(byte: int) -> np.uint64:
+    return np.uint64(int.from_bytes(bytes([byte]) * 8, "little"))
+
+
+_HIGH, _ASCII_0, _PLUS_46, _LOW_NIBBLES = _u64(0x80), _u64(0x30), _u64(0x46), _u64(0x0F)
+_TENS = np.array([10 ** k for k in range(8)], dtype=np.uint64)
+_TENS_F = _TENS.astype(np.float64)
+_1, _3, _7, _8, _16, _32, _56, _64 = (np.uint64(k) for k in (1, 3, 7, 8, 16, 32, 56, 64))
+_BYTE_INDEX = np.uint64(0x0001020304050607)     # times 1 << 8k: k in the top byte
+
+
+def _digit_run(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For 8 bytes of ASCII text in each 64-bit word (the first in the lowest byte): how many digits
+    it starts with (8: all), the byte after them and the integer they write. Eight bytes at once
+    (SWAR): a byte's high bit flags whether it is a digit (borrows and carries only reach the bytes
+    above the first that is not), a multiplication gives the lowest flag's byte, and the digits are
+    summed pairwise by multiplications (as in Lemire's parse_eight_digits_unrolled)."""
+    not_digit = ((w + _PLUS_46) | ~((w | _HIGH) - _ASCII_0)) & _HIGH
+    low = (not_digit & (~not_digit + _1)) >> _7                      # 1 in the first byte not a digit
+    n = np.where(not_digit == 0, _8, (low * _BYTE_INDEX) >> _56)
+    bits = n << _3
+    after = (w >> bits) & np.uint64(0xFF)
+    d = (w & (low - _1) & _LOW_NIBBLES) << (_64 - bits)            # the digits' values, right-aligned
+    d = ((d * np.uint64(10 << 8 | 1)) >> _8) & np.uint64(0x00FF00FF00FF00FF)
+    d = ((d * np.uint64(100 << 16 | 1)) >> _16) & np.uint64(0x0000FFFF0000FFFF)
+    return n, after, (d * np.uint64(10000 << 32 | 1)) >> _32
+
+
+def _numbers(b: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The numbers that start at the byte offsets ``p`` of ``b`` (24 bytes more after the last), each
+    up to a byte at or under a space, and whether each is one :func:`read_move_batches` reads:
+    [+-] digits [. digits], at most 7 digits before the point and 7 after, in a plain line (ASCII).
+    Its value is then the integer of all its digits over a power of ten, rounded once: what
+    ``float`` makes of it."""
+    c = b[p]
+    minus = c == 45
+    p = p + (minus | (c == 43))
+    w = np.ndarray((len(b) - 16,), "V16", b, 0, (1,))[p].view("<u8")   # the 16 bytes from each offset
+    w1, w2 = np.ascontiguousarray(w[0::2]), w[1::2]
+    n1, after, whole = _digit_run(w1)
+    point = after == 46
+    shift = (n1 + _1) << _3                                                # the bytes after the point
+    n2, end, frac = _digit_run((w1 >> shift) | (w2 << (_64 - shift)))
+    n1, n2 = n1.astype(np.intp), n2.astype(np.intp) * point
+    end = np.where(point, end, after)
+    ok = (end <= 32) & (n1 < 8) & (n2 < 8) & (n1 + n2 > 0)
+    n2 = np.minimum(n2, 7)
+    value = (whole * _TENS[n2] + frac * point).astype(np.float64) / _TENS_F[n2]
+    return np.where(minus, -value, value), ok

@@ -1,13 +1,35 @@
-"""The Marlin print-time estimator: against PrusaSlicer's own estimate on its G-code, and exact times
-of hand-written moves worked out from the trapezoid kinematics."""
+"""The Marlin print-time estimator: against PrusaSlicer's own estimate on its G-code, exact times of
+hand-written moves worked out from the trapezoid kinematics, and the numpy planner and reader against
+a block-by-block planner and ``read_moves`` on random programs."""
 
+import dataclasses
 import math
+import tracemalloc
 
 import pytest
 import shapely
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from prusaslicer import prusa_estimate, slice_mesh
 
-from slicer.estimate import MINIMUM_PLANNER_SPEED, MachineLimits, estimate
+import slicer.estimate as estimate_module
+from slicer.estimate import (
+    _SETTINGS,
+    _SYNC,
+    MINIMUM_PLANNER_SPEED,
+    Estimate,
+    MachineLimits,
+    _apply,
+    _arc_segments,
+    estimate,
+)
+from slicer.gcodeparse import (
+    Command,
+    MoveBatch,
+    flatten_arc,
+    read_move_batches,
+    read_moves,
+)
 from slicer.mesh import box_mesh, demo_mesh, extrude_polygon
 
 # ------------------------------------------------------------------ PrusaSlicer
@@ -235,3 +257,293 @@ def test_streams_a_generator():
 
     est = estimate(lines(), limits())
     assert est.moves == 20000 and est.total_s > 20000 * 10 / 100
+
+
+def test_memory_does_not_grow_with_the_file():
+    def peak(n):
+        tracemalloc.start()
+        try:
+            estimate(f"G1 X{(k % 2) * 10} Y{k * 0.001:.3f} E{k * 0.01:.2f} F6000\n" for k in range(1, n + 1))
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    small, large = peak(40_000), peak(200_000)
+    assert large < 1.3 * small + 1e6, (small, large)
+
+
+# ------------------------------------------------------------------ against a straightforward planner
+
+def reference(lines, limits=None):
+    """The estimate worked out block by block in plain Python from ``read_moves``: Marlin's reverse
+    pass over the buffer every time a block starts, then its forward step (what slicer.estimate did
+    before it used numpy, without its sliding-window minimum)."""
+    lim = dataclasses.replace(limits) if limits is not None else MachineLimits()
+    plan = _Reference(lim)
+    backup, moves, filament, target_e = [], 0, 0.0, 0.0
+    for m in read_moves(lines, _SETTINGS | _SYNC):
+        if isinstance(m, Command):
+            if m.code in _SYNC:
+                plan.sync()
+            else:
+                _apply(lim, m, backup)
+            continue
+        flow, fr = lim.flow_percent * 0.01, m.f * lim.feedrate_percent / 6000.0
+        if m.kind in ("G0", "G1"):
+            moves += 1
+            target_e += (m.e - m.e0) * flow
+            plan.line(m.x, m.y, m.z, target_e, fr, m.layer, m.feature)
+        elif m.kind in ("G2", "G3"):
+            moves += 1
+            e_prev = m.e0
+            for x, y, z, e in flatten_arc(m, _arc_segments(m)):
+                target_e += (e - e_prev) * flow
+                plan.line(x, y, z, target_e, fr, m.layer, m.feature)
+                e_prev = e
+        elif m.kind == "G4":
+            plan.sync()
+            plan.add_time(m.dwell, m.layer, m.feature)
+        elif m.kind == "G28":
+            plan.sync()
+            plan.pos = (m.x, m.y, m.z, plan.pos[3])
+        filament = m.e
+    plan.sync()
+    return Estimate(plan.total, plan.per_layer, plan.per_feature, moves, filament)
+
+
+class _Reference:
+    def __init__(self, lim):
+        self.lim, self.window = lim, max(1, lim.block_buffer_size - 2)
+        self.total, self.per_layer, self.per_feature = 0.0, [], {}
+        self.pos = (0.0, 0.0, 0.0, 0.0)
+        self.sync()
+
+    def sync(self):
+        while getattr(self, "blocks", None):
+            self.run_head()
+        self.blocks, self.count, self.exit2 = [], 0, math.inf
+        self.prev_unit = self.prev_speed = None
+        self.prev_vn2 = self.prev_safe = 0.0
+
+    def add_time(self, secs, layer, feature):
+        self.total += secs
+        if layer >= 0:
+            self.per_layer += [0.0] * (layer + 1 - len(self.per_layer))
+            self.per_layer[layer] += secs
+        self.per_feature[feature] = self.per_feature.get(feature, 0.0) + secs
+
+    def line(self, x, y, z, e, fr, layer, feature):
+        lim = self.lim
+        d = [a - b for a, b in zip((x, y, z, e), self.pos)]
+        if all(abs(v) * s < 6 for v, s in zip(d, lim.steps_per_mm)):
+            return                                        # dropped: the distance joins the next block
+        self.pos = (x, y, z, e)
+        e_only = d[0] == d[1] == d[2] == 0.0
+        length = abs(d[3]) if e_only else math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        inv = max(fr, lim.minimum_feedrate if d[3] else lim.min_travel_feedrate) / length
+        queued = min(self.count, self.window)
+        if 2 <= queued <= lim.block_buffer_size // 2 - 1 and 1.0 / inv < lim.min_segment_time:   # SLOWDOWN
+            inv = 1.0 / (1.0 / inv + 2.0 * (lim.min_segment_time - 1.0 / inv) / queued)
+        inv /= max(1.0, max(abs(v) / f for v, f in zip(d, lim.max_feedrate)) * inv)
+        vn2 = (length * inv) ** 2
+        accel = lim.acceleration if d[3] else lim.travel_acceleration
+        if e_only:
+            accel = lim.retract_acceleration
+        else:
+            accel /= max(1.0, max(abs(v) / a for v, a in zip(d, lim.max_acceleration)) * accel / length)
+        start = not queued or self.prev_vn2 < 1e-12
+        if lim.junction_deviation is not None:
+            n = math.sqrt(sum(v * v for v in d)) if d[3] else length
+            unit, prev, self.prev_unit = [v / n for v in d], self.prev_unit, [v / n for v in d]
+            if start:
+                j2 = 0.0
+            else:
+                cos = -sum(a * b for a, b in zip(prev, unit))
+                if cos > 0.999999:
+                    j2 = MINIMUM_PLANNER_SPEED ** 2
+                elif cos < -0.999999:
+                    j2 = min(vn2, self.prev_vn2)
+                else:
+                    jv = [abs(a - b) for a, b in zip(unit, prev)]
+                    ja = accel / max(1.0, max(v / a for v, a in zip(jv, lim.max_acceleration)) * accel
+                                     / math.sqrt(sum(v * v for v in jv)))
+                    sin_half = math.sqrt(0.5 * (1.0 - cos))
+                    j2 = ja * lim.junction_deviation * sin_half / (1.0 - sin_half)
+                    if length < 1.0 and cos < -0.7071067812:
+                        j2 = min(j2, length * ja / max(math.acos(-cos), 0.033))
+                    j2 = min(j2, vn2, self.prev_vn2)
+        else:
+            speed, vn = [v * inv for v in d], math.sqrt(vn2)
+            safe = vn / max(1.0, max(abs(v) / j for v, j in zip(speed, lim.jerk)))
+            prev, prev_safe, self.prev_speed, self.prev_safe = self.prev_speed, self.prev_safe, speed, safe
+            if start:
+                j2 = safe * safe
+            else:
+                prev_vn = math.sqrt(self.prev_vn2)
+                vmax, smaller = (vn, vn / prev_vn) if vn < prev_vn else (prev_vn, 1.0)
+                factor = 1.0
+                for v_exit, v_entry, j in zip(prev, speed, lim.jerk):
+                    v_exit, v_entry = v_exit * smaller * factor, v_entry * factor
+                    if v_exit > v_entry:
+                        dv = v_exit - v_entry if (v_entry > 0.0 or v_exit < 0.0) else max(v_exit, -v_entry)
+                    else:
+                        dv = v_entry - v_exit if (v_entry < 0.0 or v_exit > 0.0) else max(-v_exit, v_entry)
+                    if dv > j:
+                        factor *= j / dv
+                vmax *= factor
+                if prev_safe > 0.99 * vmax and safe > 0.99 * vmax:
+                    vmax = safe
+                j2 = vmax * vmax
+        self.prev_vn2 = vn2
+        if len(self.blocks) >= self.window:
+            self.run_head()
+        self.blocks.append((length, accel, vn2, j2, layer, feature))
+        self.count += 1
+
+    def run_head(self):
+        length, accel, vn2, j2, layer, feature = self.blocks.pop(0)
+        back = MINIMUM_PLANNER_SPEED ** 2                  # the plan's last block ends at this speed
+        for bl, ba, _, bj, _, _ in reversed(self.blocks):   # Marlin's reverse pass
+            back = min(bj, back + 2.0 * ba * bl)
+        entry2 = min(self.exit2, j2, back + 2.0 * accel * length)
+        self.exit2 = min(entry2 + 2.0 * accel * length, back)
+        vn = math.sqrt(vn2)
+        v0, v1 = min(math.sqrt(entry2), vn), min(math.sqrt(self.exit2), vn)
+        cruise = length - (2 * vn2 - v0 * v0 - v1 * v1) / (2.0 * accel)
+        if cruise >= 0.0:
+            secs = (2.0 * vn - v0 - v1) / accel + cruise / vn
+        else:
+            secs = (2.0 * math.sqrt(max(v0 * v0, v1 * v1, accel * length + 0.5 * (v0 * v0 + v1 * v1))) - v0 - v1) / accel
+        self.add_time(secs, layer, feature)
+
+
+def assert_same(ours, ref, rel=1e-11):
+    assert ours.moves == ref.moves and ours.filament_mm == ref.filament_mm
+    assert ours.total_s == pytest.approx(ref.total_s, rel=rel, abs=1e-9)
+    assert ours.per_layer_s == pytest.approx(ref.per_layer_s, rel=rel, abs=1e-9)
+    assert list(ours.per_feature_s) == list(ref.per_feature_s)
+    assert ours.per_feature_s == pytest.approx(ref.per_feature_s, rel=rel, abs=1e-9)
+
+
+@st.composite
+def programs(draw):
+    """Short G-code programs: moves of all lengths (many under 6 steps), feedrates, retracts, layers
+    and features, and now and then G92, M204/M205/M220/M221/M201/M203/M92, G4, G28, M400, G91/M83,
+    arcs, and lines only read_moves reads (lower case, comments after a move, line numbers)."""
+    x = y = 50.0
+    e = 0.0
+    out = [";LAYER:0"]
+    for _ in range(draw(st.integers(1, 80))):
+        k = draw(st.integers(0, 99))
+        if k < 70:
+            step = draw(st.sampled_from([0.0, 0.004, 0.03, 0.07, 0.2, 0.9, 3.0, 25.0]))
+            x += step * draw(st.sampled_from([-1, 1]))
+            y += draw(st.sampled_from([0.0, 0.004, 0.05, 0.5, 4.0, 20.0])) * draw(st.sampled_from([-1, 1]))
+            words = [f"X{x:.3f}", f"Y{y:.3f}"]
+            if draw(st.integers(0, 9)) == 0:
+                words.append(f"Z{draw(st.sampled_from([0.2, 0.4, 0.6, 5.0]))}")
+            if draw(st.booleans()):
+                e += draw(st.sampled_from([0.0, 0.001, 0.02, 0.3, 2.0]))
+                words.append(f"E{e:.5f}")
+            if draw(st.integers(0, 4)) == 0:
+                words.append(f"F{draw(st.sampled_from([300, 1200, 3000, 6000, 12000, 30000]))}")
+            out.append(draw(st.sampled_from(["G1 ", "G0 ", "G1  "])) + " ".join(draw(st.permutations(words))))
+        elif k < 74:
+            e -= 0.8
+            out.append(f"G1 E{e:.5f} F2100")
+        elif k < 77:
+            out.append(draw(st.sampled_from([";TYPE:FILL", ";TYPE:WALL-OUTER", ";TYPE:SKIN", "; a comment", ""])))
+        elif k < 79:
+            out.append(f";LAYER:{draw(st.integers(0, 5))}")
+        elif k < 81:
+            out.append("G92 E0")
+            e = 0.0
+        else:
+            out.append(draw(st.sampled_from([
+                "M204 S500", "M204 P1500 T4000 R800", "M205 X4 Y6 E2", "M205 J0.03", "M205 B5000", "M205 S20 T5",
+                "M220 S50", "M220 S100", "M221 S90", "M203 X80 Y60", "M201 X800 Y500", "M92 X100 E400",
+                "G4 P15", "G28 X", "M400", "M106 S255", "T0", f"G2 X{x + 2:.3f} Y{y:.3f} I1 J0 E{e + 0.1:.5f}",
+                f"g1 x{x:.3f} y{y + 1:.3f}", f"G1 X{x + 0.5:.3f} ; a comment", f"N7 G1 X{x:.3f} Y{y - 1:.3f}*42",
+                "G92 X10 Y10", "G91", "G90", "M83", "M82", "G1 X1e1", "G1 X0.123456789"])))
+    return out
+
+
+@pytest.mark.parametrize("limits", [limits(), limits(junction_deviation=None), MachineLimits(),
+                                    MachineLimits(junction_deviation=None, block_buffer_size=8)],
+                         ids=["jd", "classic", "marlin-jd", "classic-buffer-8"])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(program=programs())
+def test_same_as_a_block_by_block_planner(limits, program):
+    assert_same(estimate(program, limits), reference(program, limits))
+
+
+@settings(max_examples=40, deadline=None)
+@given(program=programs(), chunk=st.integers(1, 40), batch=st.integers(1, 40))
+def test_chunks_and_batches_change_nothing(program, chunk, batch):
+    """Lines read and blocks planned a few at a time: the buffer's state crosses the boundaries."""
+    whole = estimate(program, limits())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(estimate_module, "CHUNK", chunk)
+        mp.setattr(estimate_module, "BATCH", batch)
+        assert_same(estimate(program, limits()), whole)
+
+
+def _moves(items):
+    """read_moves' items, or read_move_batches' with their batches taken apart, as comparable tuples."""
+    out = []
+    for m in items:
+        if isinstance(m, MoveBatch):
+            out += [("G", *t[:6], m.features[t[6]]) for t in zip(m.x.tolist(), m.y.tolist(), m.z.tolist(),
+                                                                   m.e.tolist(), m.f.tolist(), m.layer.tolist(),
+                                                                   m.feature.tolist())]
+        elif isinstance(m, Command):
+            out.append((m.code, sorted(m.params.items())))
+        elif m.kind in ("G0", "G1"):
+            out.append(("G", m.x, m.y, m.z, m.e, m.f, m.layer, m.feature))
+        else:
+            out.append(m[1:])
+    return out
+
+
+WORDS = ["X1", "X-2.5", "X+.5", "Y3.", "Y-0.0", "Z0.2", "E1.23456", "E-0.8", "E12345.6789", "E0.7", "E0.1", "F3000", "F1.5e3",
+         "X1e3", "X12345678", "Y0.123456789", "Xinf", "X", "E.", "X1.2.3", "S255", "X5Y6", "x7", "X1_0"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(lines=st.lists(st.one_of(
+    st.builds(lambda c, w, sep, end: c + sep + sep.join(w) + end,
+              st.sampled_from(["G1", "G0", "G01", "g1", "G1", "G1"]),
+              st.lists(st.sampled_from(WORDS), max_size=5), st.sampled_from([" ", "  ", "\t"]),
+              st.sampled_from(["", " ", "\r", " ; note", " (a) X9"])),
+    st.sampled_from(["G92 E0", "G92 E5 X1", "G92", "G91", "G90", "M82", "M83", "G20", "G21", "F600", "G28 Y",
+                     "G4 S1", "M204 S100", "M106 S1", ";TYPE:FILL", ";LAYER:3", ";LAYER_CHANGE", ";WIDTH:0.4",
+                     "  ;TYPE:SKIN", "", "N3 G1 X4*7", "G2 X5 Y5 I2 J0", "T1", "M400"])), max_size=40),
+       newline=st.booleans(), chunk=st.integers(1, 9))
+def test_batches_are_read_moves(lines, newline, chunk):
+    """The numpy reader gives read_moves' moves to the bit, whatever the lines and the chunks."""
+    if newline:
+        lines = [line + "\n" for line in lines]
+    assert _moves(read_move_batches(lines, ("M204", "M400"), chunk)) == _moves(read_moves(lines, ("M204", "M400")))
+
+
+@pytest.mark.parametrize("lines", [
+    ["G1 X1 E0.7", "G1 X2 E0.1", "G1 X3 E0.2", "G1 X4 E0.3"],        # E axis += (E - axis) rounds off E
+    ["G1 X1 E0.7", "G1 X2 E0.1", "G92 E0.7", "G1 X3 E0.1", "G1 X4 E0.2", "G92 E0", "G92 E0.3"],
+    ["G91", "G1 X1 X2 Y1", "G1 X0.5 E1", "M82", "G1 E3", "G90", "G1 X5", "M83", "G1 E1 E2"],
+    ["G20", "G1 X1 Y1 F10", "G21", "G1 X1", "G92 X10 Y-5 E2", "G1 X1 Y1 E2.5", "G28 X", "G1 X1 Y1"],
+], ids=["e-rounding", "e-rounding-g92", "relative", "inches-offsets"])
+@pytest.mark.parametrize("chunk", [1, 2, 3, 16384])
+def test_batches_are_read_moves_in_corner_cases(lines, chunk):
+    assert _moves(read_move_batches(lines, (), chunk)) == _moves(read_moves(lines))
+
+
+@pytest.mark.parametrize("mode", ["junction-deviation", "classic-jerk"])
+def test_same_as_a_block_by_block_planner_on_prusaslicer_gcode(tmp_path, monkeypatch, mode):
+    gcode = slice_mesh(box_mesh((15, 15, 5)), tmp_path, "cube", "--fill-pattern", "gyroid", "--fill-density", "20%")
+    lines = gcode.read_text().splitlines(keepends=True)
+    lim = MachineLimits(junction_deviation=None) if mode == "classic-jerk" else None
+    ref = reference(lines, lim)
+    assert_same(estimate(lines, lim), ref)
+    monkeypatch.setattr(estimate_module, "CHUNK", 777)
+    monkeypatch.setattr(estimate_module, "BATCH", 333)
+    assert_same(estimate(lines, lim), ref)
