@@ -149,7 +149,7 @@ FEATURE_CLASSES = {
     "inner wall": ("WALL-INNER", "Perimeter", "Inner wall"),
     "infill": ("FILL", "Internal infill", "Sparse infill"),
     "solid infill": ("Solid infill", "Internal solid infill", "Bridge infill", "Bridge", "Internal bridge",
-                     "Gap fill", "Gap infill"),
+                     "Gap fill", "Gap infill", "GAP-FILL"),
     "top/bottom": ("SKIN", "Top solid infill", "Top surface", "Bottom surface"),
     "skirt/brim": ("SKIRT", "Skirt/Brim", "Skirt", "Brim"),
     "support": ("SUPPORT", "SUPPORT-INTERFACE", "Support material", "Support material interface", "Support",

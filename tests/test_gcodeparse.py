@@ -106,6 +106,7 @@ def test_feature_classes():
         == "outer wall"
     assert feature_class("FILL") == feature_class("Internal infill") == feature_class("Sparse infill") == "infill"
     assert feature_class("Top solid infill") == feature_class("SKIN") == feature_class("Bottom surface") == "top/bottom"
+    assert feature_class("GAP-FILL") == feature_class("Gap fill") == "solid infill"          # ours and PrusaSlicer's
     assert feature_class("foam") == feature_class("FOAM") == "foam"
     assert feature_class("Skirt/Brim") == "skirt/brim" and feature_class("Support material") == "support"
     assert feature_class("Custom") == feature_class("") == "other"
