@@ -831,7 +831,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     fil_area = math.pi * fil_d * fil_d / 4.0
     mult = cfg.number("extrusion_multiplier", 1.0)
     layer_h = cfg.number("layer_height", 0.0)
-    header = HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
+    header = HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items()) + f" infill_smoothing={smoothing:g}"
     at = None                                         # the header goes after the slicer's signature line
     eol = ""
     st = _Stream(open_lines(), dialect, widths, keep=True)

@@ -157,7 +157,7 @@ def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     build places them (the items are one part: the slicer places it on the bed as a whole)."""
     pkg = _Package(path, data)
     root = pkg.root_model()
-    scale, objects, items = pkg.model(root)
+    scale, _, items = pkg.model(root)
     if not items:
         raise UserError(f"{path}: the 3MF model has no build items (nothing to print)")
     parts: list = []

@@ -113,6 +113,10 @@ def test_retract_only_when_leaving_the_region_or_far():
     assert flags.tolist() == [False, True, False, True]
 
 
+def _length(p):
+    return np.hypot(*np.diff(p, axis=0).T).sum()
+
+
 def _turns(p):
     d = np.diff(p, axis=0)
     a = np.arctan2(d[:, 1], d[:, 0])
@@ -138,8 +142,7 @@ def test_rounded_corners_stay_within_the_tolerance(lengths, tol, seed):
         line = shapely.LineString(p)
         dev = shapely.distance(line, shapely.points(q)).max()
         assert dev <= tol + 1e-9
-        length = lambda a: np.hypot(*np.diff(a, axis=0).T).sum()   # noqa: E731
-        assert length(q) <= length(p) + 1e-9
+        assert _length(q) <= _length(p) + 1e-9
         tq = _turns(q)
         # every turn is either kept exact (a near reversal) or split into chords of at most the step
         exact = _turns(p)[_turns(p) >= np.radians(150)]

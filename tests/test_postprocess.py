@@ -168,6 +168,31 @@ def test_config_from_environment_toml(sliced, tmp_path, monkeypatch, capsys):
     assert len(err) == 1 and "infill blocks replaced" in err[0] and "filament" in err[0] and "estimated" in err[0]
 
 
+def test_infill_smoothing_rounds_the_foam_and_bad_values_change_nothing(sliced, tmp_path, monkeypatch, capsys):
+    """--infill-smoothing 0 keeps the foam's corners (fewer, longer moves); the TOML key sets it too;
+    an out-of-range value is one line, exit 2, and the file untouched."""
+    src, smooth = sliced["abs"]
+    exact = tmp_path / "exact.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(exact), *FOAM, "--infill-smoothing", "0", "-q"]) == 0
+    n_smooth, n_exact = len(_lines(smooth)), len(_lines(exact))
+    assert n_smooth > 1.5 * n_exact
+    conf = tmp_path / "pp.toml"
+    conf.write_text("infill_smoothing = 0\n")
+    monkeypatch.setenv("FOAMSLICER_POSTPROCESS_CONFIG", str(conf))
+    via_toml = tmp_path / "toml.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(via_toml), *FOAM, "-q"]) == 0
+    assert via_toml.read_bytes() == exact.read_bytes()
+    assert "infill_smoothing=0 " in _lines(exact)[1] + " " and "infill_smoothing=0.1" in _lines(smooth)[1]
+    monkeypatch.delenv("FOAMSLICER_POSTPROCESS_CONFIG")
+    work = tmp_path / "work.gcode"
+    shutil.copy(src, work)
+    before = work.read_bytes()
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(work), *FOAM, "--infill-smoothing", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--infill-smoothing" in err[0] and work.read_bytes() == before
+
+
 def _garbage(tmp_path, sliced):
     src, dst = sliced["abs"]
     real = Path(src).read_bytes()

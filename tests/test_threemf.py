@@ -8,8 +8,8 @@ import zipfile
 
 import numpy as np
 import pytest
-
 from prusaslicer import PRUSA_SLICER, PrusaSlicerMissing
+
 from slicer.errors import UserError
 from slicer.mesh import box_mesh, demo_mesh, load_mesh, write_stl
 
