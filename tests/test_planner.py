@@ -137,12 +137,15 @@ def test_rounded_corners_stay_within_the_tolerance(lengths, tol, seed):
     for p, c in zip(paths, coarse):       # fewer, longer chords on small fillets: still within tol
         assert np.array_equal(p[[0, -1]], c[[0, -1]])
         assert shapely.distance(shapely.LineString(p), shapely.points(c)).max() <= tol + 1e-9
+        assert shapely.distance(shapely.LineString(c), shapely.points(p[1:-1])).max(initial=0.0) <= tol + 1e-9
     for p, q in zip(paths, out):
         assert np.array_equal(p[0], q[0]) and np.array_equal(p[-1], q[-1])
         line = shapely.LineString(p)
         dev = shapely.distance(line, shapely.points(q)).max()
         assert dev <= tol + 1e-9
         assert _length(q) <= _length(p) + 1e-9
+        qline = shapely.LineString(q)             # the corners themselves are cut by at most tol
+        assert shapely.distance(qline, shapely.points(p[1:-1])).max(initial=0.0) <= tol + 1e-9
         tq = _turns(q)
         # every turn is either kept exact (a near reversal) or split into chords of at most the step
         exact = _turns(p)[_turns(p) >= np.radians(150)]
@@ -153,7 +156,7 @@ def test_rounded_corner_is_a_tangent_arc():
     """A right angle between 2 mm legs, 0.1 mm: the fillet touches the legs 0.1 / tan(22.5°) from the
     corner, its points on one circle, its middle 0.1 mm from the corner."""
     p = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
-    (q,) = planner.round_corners([p], 0.1)
+    (q,) = planner.round_corners([p], 0.1, min_chord=0.0)
     t = 0.1 / np.tan(np.radians(22.5))
     r = t                                    # tan(45°) = 1
     assert np.allclose(q[1], [2.0 - t, 0.0]) and np.allclose(q[-2], [2.0, t])
