@@ -66,7 +66,9 @@ def gap_fill(gaps, width: float, step: float = 0.1) -> list[tuple[np.ndarray, np
     than a bead width are dropped.
     """
     min_w, max_w = 0.5 * width, 2.0 * width
-    gaps = shapely.buffer(shapely.buffer(gaps, -min_w / 2, join_style="mitre"), min_w / 2, join_style="mitre")
+    from .shells import opening
+
+    gaps = opening(gaps, min_w / 2)
     out = []
     for poly in shapely.get_parts(gaps):
         if poly.geom_type != "Polygon" or poly.is_empty or poly.area < min_w * width:

@@ -51,6 +51,15 @@ def inset(region, d: float):
     return as_multipolygon(shapely.buffer(region, -d, quad_segs=4, join_style="round"))
 
 
+def opening(region, r: float):
+    """The region without its parts narrower than 2 r (shrunk, then grown back, by r), as a
+    MultiPolygon; mitred joins keep its corners sharp, and the result never leaves the region."""
+    if region.is_empty or r <= 0:
+        return as_multipolygon(region)
+    grown = shapely.buffer(shapely.buffer(region, -r, join_style="mitre"), r, join_style="mitre")
+    return as_multipolygon(shapely.intersection(region, grown))
+
+
 def rings(region) -> list[np.ndarray]:
     """Every ring of a (Multi)Polygon as a closed (N, 2) array (last point = first), exterior first."""
     out = []
@@ -89,7 +98,7 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
     last = 0
     r = MIN_LOOP_GAP * s / 2
     for i in range(count):
-        ring_region = inset(inset(inset(poly, width / 2 + i * s), r), -r)
+        ring_region = opening(inset(poly, width / 2 + i * s), r)
         if ring_region.is_empty:
             break
         feat = "WALL-OUTER" if i == 0 else "WALL-INNER"
@@ -99,7 +108,7 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
     gaps: list = []
     if gap_fill and count:
         # Strips of the inside narrower than a bead get no infill line either: they go to the gap fill.
-        inner = inset(inset(inner, width / 2), -width / 2)
+        inner = opening(inner, width / 2)
         from .gapfill import gap_fill as fill
 
         beads = [shapely.LineString(ring).buffer(width / 2, quad_segs=4) for _, ring in loops]

@@ -50,3 +50,16 @@ def test_beads_stay_inside_a_tapered_gap(t0, t1, length, angle):
         assert np.all(widths >= 0.5 * W - 1e-9) and np.all(widths <= 2 * W + 1e-9)
         discs = shapely.buffer(shapely.points(pts), widths / 2 * 0.999)
         assert grown.covers(shapely.union_all(discs))
+
+
+def test_perimeter_loops_keep_sharp_corners_and_stay_inside():
+    """The loops' inset is opened (parts too thin for a loop removed) with mitred joins, cut back to
+    the inset: a square's loops keep their corners; an acute triangle's loops stay inside it."""
+    from slicer.shells import island_perimeters
+
+    sq = island_perimeters(shapely.box(0, 0, 20, 20), W, 0.2, 2)
+    outer = [r for f, r in sq.loops if f == "WALL-OUTER"][0]
+    assert np.min(np.hypot(*(outer - [W / 2, W / 2]).T)) < 1e-9
+    tri = shapely.Polygon([(0, 0), (30, 0), (30, 4)])
+    for _, ring in island_perimeters(tri, W, 0.2, 3).loops:
+        assert tri.buffer(-W / 2 + 1e-6).covers(shapely.LineString(ring))

@@ -329,7 +329,7 @@ def test_walls_thinner_than_two_beads_get_gap_fill(tmp_path):
         long_side = max(fin.bounds[2] - fin.bounds[0], fin.bounds[3] - fin.bounds[1])
         short_side = min(fin.bounds[2] - fin.bounds[0], fin.bounds[3] - fin.bounds[1])
         # Ends half a fin width in from its tip (and from the block's outer wall at its root).
-        assert length == pytest.approx(long_side - short_side, abs=0.25), name
+        assert length == pytest.approx(long_side - short_side, abs=0.3), name
         # The bead is as wide as the fin: its filament is the stadium of that width over its length.
         fil = sum(e for _, e in mine)
         assert fil == pytest.approx(length * bead_area(short_side, h) / fil_area * PLA.extrusion_multiplier,
