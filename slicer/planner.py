@@ -32,6 +32,7 @@ class Extrusion:
     widths: np.ndarray | None = None    # bead width at each point (gap fill); None: the extrusion width
 
 
+SMOOTHING = 0.1             # mm: the default tolerance of round_corners for foam paths
 NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt
 
 

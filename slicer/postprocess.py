@@ -792,7 +792,7 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
 
 
 def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
-                       smoothing: float = 0.1) -> Report:
+                       smoothing: float = planner.SMOOTHING) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
     lines and moves are held. Reads the lines three times: the estimate before, the part's box (the
@@ -931,7 +931,7 @@ def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origi
 
 
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True,
-                smoothing: float = 0.1):
+                smoothing: float = planner.SMOOTHING):
     """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory)."""
     from .estimate import estimate
 
@@ -1061,7 +1061,7 @@ def cmd_postprocess(args) -> int:
     if args.foam is None:
         args.foam = "cone"
     if args.infill_smoothing is None:
-        args.infill_smoothing = 0.1
+        args.infill_smoothing = planner.SMOOTHING
     try:
         smooth = float(args.infill_smoothing)
     except (TypeError, ValueError):

@@ -45,7 +45,7 @@ class SliceSettings:
     infill_density: float = 0.2          # rectilinear sparse infill (--foam none)
     infill_overlap: float = 0.15         # of the extrusion width
     infill_angle: float = 45.0
-    infill_smoothing: float = 0.1        # mm: the foam's corners rounded within this (0: exact)
+    infill_smoothing: float = planner.SMOOTHING   # mm: the foam's corners rounded within this (0: exact)
     skirt_loops: int = 1
     skirt_distance: float = 3.0
     brim_width: float = 0.0
@@ -139,8 +139,10 @@ class Slicer:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
 
     # -- per layer ---------------------------------------------------------
-    def e_per_mm(self, h: float) -> float:
-        return (shells.bead_area(self.width, h) / filament_area(self.printer)) * self.material.extrusion_multiplier
+    def e_per_mm(self, h: float, width: float | None = None) -> float:
+        """Filament per mm of a bead ``width`` wide (default the extrusion width) and h high."""
+        area = shells.bead_area(self.width if width is None else width, h)
+        return area / filament_area(self.printer) * self.material.extrusion_multiplier
 
     def speed(self, feature: str, index: int, h: float) -> float:
         v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
@@ -337,10 +339,10 @@ class Slicer:
                 wr.feature(it.feature)
                 feature = it.feature
             if it.widths is not None:           # gap fill: E per mm of each point's own bead width
-                rate = np.array([shells.bead_area(float(wd), h) for wd in it.widths])
+                widest = float(it.widths.max())
                 speed = min(self.speed(it.feature, index, h),
-                            self.material.max_volumetric_speed / float(rate.max()))
-                length = wr.extrude(it.points, rate * (e_mm / shells.bead_area(self.width, h)), speed)
+                            self.material.max_volumetric_speed / shells.bead_area(widest, h))
+                length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:
                 length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
             rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + length
