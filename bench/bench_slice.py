@@ -2,9 +2,11 @@
 
 Prints one JSON line per figure:
 
-* wall time and peak memory (max RSS of a child process) of ``foamslicer slice``
-  on the cube with the cone foam (label 0.1 mm), and on a cube twice as tall
-  (peak memory should stay flat: layers stream out);
+* wall time and peak memory (resident memory of the process and its layer
+  workers together) of ``foamslicer slice`` on the cube with the cone foam
+  (label 0.1 mm), in one process (``--threads 1``) and with the default worker
+  per core, and on a cube twice as tall (peak memory should stay flat: layers
+  stream out);
 * the estimated print time of the foam against ``--foam none`` (rectilinear)
   at the same extruded infill volume: the rectilinear density is solved for so
   that its sparse-infill filament matches the foam's within 2%;
@@ -29,18 +31,43 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def _tree_rss_mib(root: int) -> float:
+    """Resident memory of process root and all its descendants (the layer workers), MiB, from /proc."""
+    kids: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{name}/statm") as fh:
+                rss[int(name)] = int(fh.read().split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        kids.setdefault(ppid, []).append(int(name))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0)
+        todo.extend(kids.get(pid, []))
+    return total * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+
 def _child(args: list[str]) -> tuple[float, float]:
-    """(wall s, peak RSS MiB) of one child process (its own rusage, from wait4)."""
+    """(wall s, peak resident MiB of the process and its workers together, sampled every 20 ms)."""
     t0 = time.perf_counter()
+    peak = 0.0
     with tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        while proc.poll() is None:
+            peak = max(peak, _tree_rss_mib(proc.pid))
+            time.sleep(0.02)
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
             err.seek(0)
             sys.exit(f"bench: {' '.join(args)} failed:\n{err.read()}")
-    return wall, usage.ru_maxrss / 1024.0
+    return wall, peak
 
 
 def _stl(path: str, size) -> None:
@@ -64,24 +91,38 @@ def _fill_filament(path: str) -> tuple[float, float, float]:
     return fill, est.total_s, est.per_feature_s.get("FILL", 0.0)
 
 
+def _same(a: str, b: str) -> bool:
+    with open(a, "rb") as fa, open(b, "rb") as fb:
+        return fa.read() == fb.read()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--printer", default="prusa-mk3s")
     ap.add_argument("--label", default="0.1")
     args = ap.parse_args()
     exe = [sys.executable, "-m", "slicer.cli"]
+    from slicer.layerpool import default_threads
+
+    threads = default_threads()
     with tempfile.TemporaryDirectory() as tmp:
         cube, tall = os.path.join(tmp, "cube40.stl"), os.path.join(tmp, "cube40x80.stl")
         _stl(cube, (40, 40, 40))
         _stl(tall, (40, 40, 80))
         common = ["--printer", args.printer, "--material", "pla", "-q"]
         foam_g = os.path.join(tmp, "foam.gcode")
+        one_g = os.path.join(tmp, "foam1.gcode")
+        wall1, rss1 = _child(exe + ["slice", cube, "-o", one_g, "--foam", "cone", "--label", args.label,
+                                    "--threads", "1"] + common)
+        print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
+                          "threads": 1, "value": round(wall1, 2), "peak_rss_mib": round(rss1, 1)}))
         wall, rss = _child(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
-                          "value": round(wall, 2), "peak_rss_mib": round(rss, 1)}))
+                          "threads": threads, "value": round(wall, 2), "peak_rss_mib": round(rss, 1),
+                          "same_gcode_as_1_thread": _same(one_g, foam_g)}))
         wall2, rss2 = _child(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
                                        "--label", args.label] + common)
-        print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone",
+        print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone", "threads": threads,
                           "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1)}))
         ffill, ftime, ffill_s = _fill_filament(foam_g)
         # Rectilinear at the same sparse volume: fill filament grows linearly with density.

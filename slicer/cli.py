@@ -270,7 +270,12 @@ def cmd_slice(args) -> int:
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
-    rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet).write(out)
+    from .layerpool import MAX_THREADS, default_threads
+
+    threads = default_threads() if args.threads is None else args.threads
+    if not 1 <= threads <= 4 * MAX_THREADS:
+        raise UserError(f"--threads {threads} is out of range (1..{4 * MAX_THREADS})")
+    rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet, threads=threads).write(out)
     if not args.quiet:
         for note in m.repairs:             # merging an STL's per-face vertex copies is routine, not a repair
             if "duplicate vertices" not in note:
@@ -323,6 +328,9 @@ def add_slice_command(sub) -> None:
     g.add_argument("--z-hop", type=_nonneg_float, metavar="MM", help="lift on retraction (default: the printer's)")
     g.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="scale factor(s) (1)")
     g.add_argument("--rotate", default="0,0,0", metavar="RX,RY,RZ", help="rotation about x, y, z, degrees")
+    sp.add_argument("--threads", type=int, metavar="N",
+                    help="worker processes planning layers (default: one per core, at most 8; "
+                         "1: all in this process); the G-code is the same for any N")
     sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
     sp.set_defaults(func=cmd_slice)
 

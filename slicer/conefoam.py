@@ -111,6 +111,10 @@ class ConeFoam:
         self._checked = False
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
 
+    def __getstate__(self):
+        """Pickled (for ``slicer.layerpool``'s workers) without the OpenCL buffers of this process."""
+        return {**self.__dict__, "_sigma": {}}
+
     # ---- parameters per site -------------------------------------------------
 
     def _value(self, name, pts):

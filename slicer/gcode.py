@@ -197,9 +197,13 @@ class Writer:
             es = self.e + np.cumsum(de)
             self.e = float(es[-1])
         feed = self._feed(speed)
-        lines = [f"G1 X{x:.3f} Y{y:.3f} E{e:.5f}" for (x, y), e in zip(q[1:].tolist(), es.tolist())]
-        lines[0] += feed
-        self.fh.write("\n".join(lines) + "\n")
+        n = len(q) - 1
+        xye = np.empty((n, 3))
+        xye[:, :2], xye[:, 2] = q[1:], es
+        vals = xye.ravel().tolist()
+        # One %-format for all lines (the same digits as f"{x:.3f}"), the feedrate on the first.
+        self.fh.write((f"G1 X%.3f Y%.3f E%.5f{feed}\n" % tuple(vals[:3]))
+                      + ("G1 X%.3f Y%.3f E%.5f\n" * (n - 1)) % tuple(vals[3:]))
         total_e = float(de.sum())
         length = float(d.sum())
         self.filament += total_e

@@ -351,6 +351,10 @@ class KNearestFoam:
         self._last = None       # (sites keys, fixed, metric, query, nbr) of the last block, reused when equal
         self._last_paths = None  # (nbr of that graph, region WKB, drop, paths) of the last layer
 
+    def __getstate__(self):
+        """Pickled (for ``slicer.layerpool``'s workers) without the caches of the last layer."""
+        return {**self.__dict__, "_last": None, "_last_paths": None}
+
     # ---- parameters ------------------------------------------------------
 
     def parameter(self, name, pts):

@@ -105,6 +105,11 @@ def select_device(spec: str | None) -> None:
         _RUNTIME = None
 
 
+def requested_device() -> str | None:
+    """The device chosen with select_device (None: FOAMSLICER_DEVICE or the CPU), for worker processes."""
+    return _REQUESTED
+
+
 def _pick(spec: str):
     import pyopencl as cl
 

@@ -14,6 +14,7 @@ output atomically.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import shutil
@@ -25,7 +26,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, planner, shells
+from . import __version__, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
 from .gcode import Writer, filament_area, format_duration
@@ -103,6 +104,21 @@ class SliceReport:
     unsupported_mm: float = 0.0                              # length of those beams beyond the limit
 
 
+@dataclass
+class LayerOut:
+    """One layer's G-code and what the report counts of it (``Slicer.layer``)."""
+    text: str
+    filament: float = 0.0            # mm fed, net of this layer's retractions
+    extruded: float = 0.0            # mm of filament in its extrusions
+    length: float = 0.0
+    by_feature: dict = field(default_factory=dict)
+    foam_paths: int = 0
+    retractions: int = 0
+    combed: int = 0
+    fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
+    region: object = None
+
+
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
                  "GAP-FILL": "perimeter_speed",
                  "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed"}
@@ -115,17 +131,22 @@ def _translate(paths, dx, dy):
 
 class Slicer:
     def __init__(self, mesh, printer, material, settings: SliceSettings, foam=None, quiet=False, *,
-                 solid_regions=None, header_extra: dict | None = None):
+                 solid_regions=None, header_extra: dict | None = None, threads: int = 1):
         """``solid_regions``: polygons in the part's own frame printed solid on every layer (e.g. the
-        grips of a tensile specimen); ``header_extra``: more ``; foamslicer:`` key/values."""
+        grips of a tensile specimen); ``header_extra``: more ``; foamslicer:`` key/values; ``threads``:
+        worker processes planning layers (``slicer.layerpool``; 1: all in this process)."""
         from .layers import layer_heights
 
         settings.validate(printer.nozzle_diameter)
         self.mesh, self.printer, self.material, self.s, self.foam = mesh, printer, material, settings, foam
         self.quiet = quiet
+        self.threads = threads
         self.width = settings.width(printer.nozzle_diameter)
         lo, hi = mesh.bounds
         self.origin = (float(lo[0]), float(lo[1]))          # the part's own frame: its bounding box corner
+        # Every layer starts at the rear of the part (the largest y): seams line up there instead of
+        # wandering with wherever the layer below ended, and each layer is planned on its own.
+        self.seam_point = np.array([(float(lo[0]) + float(hi[0])) / 2, float(hi[1])])
         self.solid_regions = (affinity.translate(shells.as_multipolygon(solid_regions), *self.origin)
                               if solid_regions is not None and not solid_regions.is_empty else None)
         self.header_extra = dict(header_extra or {})
@@ -137,6 +158,10 @@ class Slicer:
                             f"({settings.first_layer_height:g} mm)")
         if foam is not None:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
+
+    def __getstate__(self):
+        """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh."""
+        return {**self.__dict__, "mesh": None}
 
     # -- per layer ---------------------------------------------------------
     def e_per_mm(self, h: float, width: float | None = None) -> float:
@@ -250,53 +275,83 @@ class Slicer:
                 shutil.copyfileobj(body, fh)
         return rep
 
-    def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
+    def jobs(self):
+        """(layer index, cross-section, skin mask) of each layer, in order: the input of :meth:`layer`.
+
+        Cross-sections are kept for the window of layers the skins look at.
+        """
         s = self.s
         B, T = s.bottom_layers, s.top_layers
         window: deque = deque()                 # sections of layers i - B .. i + T
         gen = self.sections()
         n = len(self.heights)
         first = 0                                # layer index of window[0]
-        pos = np.array([0.0, 0.0])
-        fan_on = None
-        below_fill = None
         for i in range(n):
             while len(window) < (i - first) + T + 1 and first + len(window) < n:
                 window.append(next(gen))
             here = window[i - first]
             below = [window[j - first] if j >= 0 else None for j in range(i - B, i)]
             above = [window[j - first] if j - first < len(window) else None for j in range(i + 1, i + 1 + T)]
-            z, h = self.heights[i]
-            self.sparse_regions = []
             mask = shells.skin_masks(below, here, above)
             if self.solid_regions is not None:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
-            items = self.plan(i, z, h, here, mask, pos) if not here.is_empty else []
-            fan = self.material.fan_speed if i >= self.material.disable_fan_first_layers else 0.0
-            wr.layer(i, z, h, first_layer_temps=(i == 1), fan=None if fan == fan_on else fan)
-            fan_on = fan
-            self._write_items(wr, items, here, i, h, rep)
-            if self.foam is not None and hasattr(self.foam, "layer_support"):
-                below = self._check_support(i, h, items, below_fill, rep)
-                below_fill = below
-            if items:
-                pos = items[-1].points[-1]
-            rep.layer_filament.append(wr.layer_filament)
-            rep.layer_length.append(wr.layer_length)
-            bar.step(f"z={z:.2f}")
+            yield i, here, mask
             while first < i + 1 - B:
                 window.popleft()
                 first += 1
 
-    def _check_support(self, index, h, items, below, rep: SliceReport):
+    def fan(self, index: int) -> float:
+        return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
+
+    def layer(self, index: int, here, mask) -> LayerOut:
+        """Layer ``index``'s G-code from its cross-section and skin mask alone (``slicer.layerpool``
+        runs these in parallel): it starts from the seam point and ends retracted (a retraction on
+        every layer change), and absolute E restarts at 0 (G92), so layers join in any order of work."""
+        z, h = self.heights[index]
+        buf = io.StringIO()
+        wr = Writer(buf, self.printer, self.material)
+        wr.retracted = index > 0                # the layer below ended retracted
+        self.sparse_regions = []
+        items = self.plan(index, z, h, here, mask, self.seam_point) if not here.is_empty else []
+        fan = self.fan(index)
+        wr.layer(index, z, h, first_layer_temps=(index == 1),
+                 fan=None if index > 0 and self.fan(index - 1) == fan else fan)
+        out = LayerOut("")
+        self._write_items(wr, items, here, index, h, out)
+        wr.retract()
+        out.text, out.filament, out.extruded, out.length = buf.getvalue(), wr.filament, wr.layer_filament, wr.layer_length
+        if self.foam is not None and hasattr(self.foam, "layer_support"):
+            out.fill = [it.points for it in items if it.feature == "FILL"]
+            out.region = (shells.as_multipolygon(shapely.union_all(self.sparse_regions))
+                          if self.sparse_regions else None)
+        return out
+
+    def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
+        below_fill = None
+        for i, out in enumerate(layerpool.map_layers(self, self.jobs(), self.threads)):
+            wr.fh.write(out.text)
+            wr.retracted = True
+            wr.filament += out.filament
+            for k, v in out.by_feature.items():
+                rep.length_by_feature[k] = rep.length_by_feature.get(k, 0.0) + v
+            rep.foam_paths += out.foam_paths
+            rep.retractions += out.retractions
+            rep.combed += out.combed
+            if out.fill is not None:
+                self._check_support(i, self.heights[i][1], out.fill, below_fill, rep)
+                below_fill = out.fill, out.region
+            rep.layer_filament.append(out.extruded)
+            rep.layer_length.append(out.length)
+            bar.step(f"z={self.heights[i][0]:.2f}")
+
+    def _check_support(self, index, h, fill, below, rep: SliceReport):
         """Graph foams printed as 2D layers (seed 003 §5.4): beams of this layer farther than
         h / tan(theta*) from the foam of the layer below, inside that layer's sparse region, overhang;
-        only a field that varies with z makes them.  Returns this layer's (foam paths, region)."""
+        only a field that varies with z makes them.  ``below``: (foam paths, sparse region) of the
+        layer below, or None."""
         from .conefoam import clip_polylines
         from .knearest import unsupported_beams
 
-        fill = [it.points for it in items if it.feature == "FILL"]
-        region = shells.as_multipolygon(shapely.union_all(self.sparse_regions)) if self.sparse_regions else None
         if below is not None and fill and below[1] is not None and not below[1].is_empty:
             ts = getattr(self.foam.settings, "theta_star", 45.0)
             pts = np.concatenate(fill)
@@ -306,9 +361,8 @@ class Slicer:
             if not sup.ok:
                 rep.unsupported_layers.append(index)
                 rep.unsupported_mm += sup.unsupported_length
-        return fill, region
 
-    def _write_items(self, wr: Writer, items, section, index, h, rep: SliceReport) -> None:
+    def _write_items(self, wr: Writer, items, section, index, h, out: LayerOut) -> None:
         if not items:
             return
         starts = np.array([it.points[0] for it in items])
@@ -327,8 +381,8 @@ class Slicer:
             routes[k] = planner.comb(prev[k], starts[k], inside, self.s.max_unretracted)
             if routes[k] is not None:
                 flags[k] = False
-                rep.combed += 1
-        rep.retractions += int(flags.sum())
+                out.combed += 1
+        out.retractions += int(flags.sum())
         e_mm = self.e_per_mm(h)
         feature = None
         for it, flag, route in zip(items, flags, routes):
@@ -345,9 +399,9 @@ class Slicer:
                 length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:
                 length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
-            rep.length_by_feature[it.feature] = rep.length_by_feature.get(it.feature, 0.0) + length
+            out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
-                rep.foam_paths += 1
+                out.foam_paths += 1
 
     def header(self, rep: SliceReport) -> list[str]:
         p, m = self.printer, self.material

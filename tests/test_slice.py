@@ -135,6 +135,53 @@ def test_same_input_gives_identical_gcode(tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
+@pytest.mark.parametrize("foam", ["cone", "knearest"])
+def test_worker_processes_give_the_same_gcode(tmp_path, foam):
+    """Layers planned by two spawned workers (slicer.layerpool) join into the very file that one
+    process writes, report included; the knearest foam's field turns with z, so its overhang check
+    (which compares each layer with the one below) runs on layers planned in different workers."""
+    from slicer.fields import parse_field_arg
+
+    flds = dict([parse_field_arg("angle=linear from=0,0,0 to=0,0,2.4 values=0,90")]) if foam == "knearest" else {}
+    m = mesh.box_mesh((16, 14, 2.4))
+    kw = {"bottom_layers": 1, "top_layers": 1}
+    reps = {}
+    for n in (1, 2):
+        placed = mesh.place_on_bed(m, PRINTER.bed_size)
+        f = make_foam(foam, {"cell": "3", "label": "0.1"} if foam == "cone" else {"cell": "3", "stretch": "4"}, flds)
+        reps[n] = Slicer(placed, PRINTER, PLA, SliceSettings(**kw), f, quiet=True, threads=n).write(
+            str(tmp_path / f"{n}.gcode"))
+    assert (tmp_path / "1.gcode").read_bytes() == (tmp_path / "2.gcode").read_bytes()
+    assert reps[1] == reps[2] and reps[1].foam_paths > 0
+    if foam == "knearest":
+        assert reps[2].unsupported_layers
+
+
+def test_every_layer_starts_at_the_rear_seam(tmp_path):
+    """Each layer's outer wall starts at its point nearest the rear middle of the part (the seams line
+    up), after a retraction on the layer change, whatever the layer below ended with."""
+    placed, out, rep = _slice(mesh.box_mesh((20, 16, 2)), tmp_path, None, skirt_loops=0)
+    lo, hi = placed.bounds
+    starts, retracted_at = {}, {}
+    last_e = None
+    for mv, moved in _motions(out):
+        if mv.layer < 0:
+            continue
+        if mv.feature == "WALL-OUTER" and moved and mv.e > mv.e0 and mv.layer not in starts:
+            starts[mv.layer] = (mv.x0, mv.y0)
+        if not moved and mv.e < mv.e0:
+            last_e = mv.layer
+        if moved and mv.layer not in retracted_at:
+            retracted_at[mv.layer] = last_e
+    assert len(starts) == rep.layers
+    for i, (x, y) in starts.items():
+        # The rear corner nearest (x middle, y max), one wall half-width in.
+        assert y == pytest.approx(hi[1] - 0.225, abs=0.01), i
+        assert x == pytest.approx(lo[0] + 0.225, abs=0.01) or x == pytest.approx(hi[0] - 0.225, abs=0.01)
+        if i > 0:
+            assert retracted_at[i] == i - 1, i          # retracted at the end of the layer below
+
+
 def test_fields_are_in_the_parts_own_coordinates(tmp_path):
     # The same part placed at two bed positions gets the same foam, shifted.
     from slicer.fields import parse_field_arg
@@ -183,6 +230,7 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     (["--scale", "20"], "does not fit the bed"),
     (["--foam", "bogus"], "unknown foam"),
     (["--perimeters", "x"], "invalid int value"),
+    (["--threads", "0"], "--threads 0 is out of range"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
@@ -283,10 +331,11 @@ def _travels(path):
 
 
 def test_travel_combs_around_the_hole_instead_of_retracting(tmp_path):
-    """The demo part's hole: travels that would cross it go around it inside the part, unretracted
-    (the planner's combing); every unretracted travel between two points of the part longer than a
-    hop stays inside the layer."""
-    placed, out, rep = _slice(mesh.demo_mesh(), tmp_path, None, infill_density=0.3)
+    """The demo part's hole, with foam on both sides of it: travels that would cross it go around it
+    inside the part, unretracted (the planner's combing); every unretracted travel between two points
+    of the part longer than a hop stays inside the layer."""
+    foam = make_foam("cone", {"cell": "4", "label": "0.2"})
+    placed, out, rep = _slice(mesh.demo_mesh(), tmp_path, foam, infill_density=0.3)
     assert rep.combed > 0
     hop = PRINTER.retract_min_travel
     for i, trav in _travels(out).items():
@@ -298,7 +347,7 @@ def test_travel_combs_around_the_hole_instead_of_retracting(tmp_path):
             if ends_on_part and not retracted and np.hypot(*(b - a)) > hop:
                 assert sec.covers(shapely.LineString([a, b])), (i, a, b)
     # The same part without combing (max_unretracted 0: every travel off the part retracts) retracts more.
-    _, _, plain = _slice(mesh.demo_mesh(), tmp_path, None, name="plain.gcode", infill_density=0.3,
+    _, _, plain = _slice(mesh.demo_mesh(), tmp_path, foam, name="plain.gcode", infill_density=0.3,
                          max_unretracted=0.0)
     assert plain.combed == 0 and plain.retractions > rep.retractions
 

@@ -1,0 +1,69 @@
+"""Layers planned in parallel worker processes.
+
+Each layer's G-code depends only on its own cross-section and skin mask
+(``Slicer.layer``: it starts from the seam point, ends retracted, and absolute
+E restarts at every layer), so layers can be planned in any order and joined
+in index order: the file is byte-identical for any number of workers.  The
+workers are spawned processes (each with its own OpenCL context: a context
+does not survive a fork), given a copy of the slicer without its mesh; at
+most two layers per worker are in flight, so memory stays flat as the part
+grows.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from collections import deque
+from collections.abc import Iterable, Iterator
+
+MAX_THREADS = 8
+_SLICER = None          # the worker process's slicer
+
+
+def default_threads() -> int:
+    """One worker per core (at most MAX_THREADS); 1 on a single core."""
+    return max(1, min(os.cpu_count() or 1, MAX_THREADS))
+
+
+def _start(state: bytes, device: str | None, cores: int) -> None:
+    global _SLICER
+    from . import runtime
+
+    # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
+    os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
+
+    if device is not None:
+        runtime.select_device(device)
+    _SLICER = pickle.loads(state)
+
+
+def _plan(job):
+    return _SLICER.layer(*job)
+
+
+def map_layers(slicer, jobs: Iterable[tuple], threads: int) -> Iterator:
+    """``slicer.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes."""
+    if threads <= 1:
+        for job in jobs:
+            yield slicer.layer(*job)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from . import runtime
+
+    state = pickle.dumps(slicer)
+    pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start, initargs=(state, runtime.requested_device(),
+                                         max(1, (os.cpu_count() or 1) // threads)))
+    pending: deque = deque()
+    try:
+        for job in jobs:
+            pending.append(pool.submit(_plan, job))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
