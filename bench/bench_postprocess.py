@@ -3,7 +3,8 @@ own slicing time of that cube in the same run.
 
 Slices a 40 mm cube (20% rectilinear infill, Marlin 2 flavour, as tests/prusaslicer.py) with
 ``prusa-slicer``, then runs ``foamslicer postprocess FILE -o OUT`` on it (in this process, through ``slicer.cli.main``;
-the foam: cone, label 0.1 mm) and prints one JSON line: PrusaSlicer's slicing time and the
+the foam: cone, label 0.1 mm), with ``--threads 1`` and with a worker per core, and prints one JSON
+line for each: PrusaSlicer's slicing time and the
 post-processing time (each the best of ``--repeat``), their ratio, the lines in and out, and the
 command's summary (layers and blocks replaced, foam paths, filament and estimated time before and
 after).
@@ -30,6 +31,7 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 from prusaslicer import slice_mesh
 
 from slicer import cli
+from slicer.layerpool import default_threads
 from slicer.mesh import box_mesh
 
 
@@ -44,25 +46,29 @@ def main():
             t = time.perf_counter()
             gcode = slice_mesh(box_mesh((args.size,) * 3), Path(tmp), "cube", "--fill-density", "20%")
             slice_times.append(time.perf_counter() - t)
-        out = Path(tmp) / "cube-foam.gcode"
-        times, summary = [], ""
-        for _ in range(args.repeat):
-            err = io.StringIO()
-            t = time.perf_counter()
-            with contextlib.redirect_stderr(err):
-                rc = cli.main(["postprocess", str(gcode), "-o", str(out), "--foam", "cone", "--label", "0.1", "-q"])
-            times.append(time.perf_counter() - t)
-            if rc != 0:
-                raise SystemExit(f"postprocess failed: {err.getvalue()}")
-            summary = err.getvalue().strip()
+        slice_s = min(slice_times)
         lines = sum(1 for _ in gcode.open())
-        out_lines = sum(1 for _ in out.open())
-    best, slice_s = min(times), min(slice_times)
-    print(json.dumps({"bench": "postprocess", "part": f"{args.size:g} mm cube, rectilinear 20%",
-                      "prusaslicer_slice_s": round(slice_s, 3), "postprocess_s": round(best, 3),
-                      "ratio": round(best / slice_s, 1), "lines_in": lines, "lines_out": out_lines,
-                      "summary": summary}))
-
+        outputs = {}
+        for threads in sorted({1, default_threads()}):
+            out = Path(tmp) / f"cube-foam-{threads}.gcode"
+            times, summary = [], ""
+            for _ in range(args.repeat):
+                err = io.StringIO()
+                t = time.perf_counter()
+                with contextlib.redirect_stderr(err):
+                    rc = cli.main(["postprocess", str(gcode), "-o", str(out), "--foam", "cone", "--label", "0.1",
+                                   "--threads", str(threads), "-q"])
+                times.append(time.perf_counter() - t)
+                if rc != 0:
+                    raise SystemExit(f"postprocess failed: {err.getvalue()}")
+                summary = err.getvalue().strip()
+            outputs[threads] = out.read_bytes()
+            best = min(times)
+            print(json.dumps({"bench": "postprocess", "part": f"{args.size:g} mm cube, rectilinear 20%",
+                              "threads": threads, "prusaslicer_slice_s": round(slice_s, 3),
+                              "postprocess_s": round(best, 3), "ratio": round(best / slice_s, 1),
+                              "lines_in": lines, "lines_out": outputs[threads].count(b"\n") + 1,
+                              "same_output_as_1_thread": outputs[threads] == outputs[1], "summary": summary}))
 
 if __name__ == "__main__":
     main()

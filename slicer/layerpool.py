@@ -1,13 +1,15 @@
-"""Layers planned in parallel worker processes.
+"""Layers worked out in parallel worker processes.
 
-Each layer's G-code depends only on its own cross-section and skin mask
-(``Slicer.layer``: it starts from the seam point, ends retracted, and absolute
-E restarts at every layer), so layers can be planned in any order and joined
-in index order: the file is byte-identical for any number of workers.  The
-workers are spawned processes (each with its own OpenCL context: a context
-does not survive a fork), given a copy of the slicer without its mesh; at
-most two layers per worker are in flight, so memory stays flat as the part
-grows.
+The slicer's layers: each layer's G-code depends only on its own
+cross-section and skin mask (``Slicer.layer``: it starts from the seam point,
+ends retracted, and absolute E restarts at every layer).  The post-processor's:
+the foam's paths of a layer depend only on its height and region
+(``postprocess.FoamLayers``).  So layers can be worked out in any order and
+joined in index order: the output is byte-identical for any number of
+workers.  The workers are spawned processes (each with its own OpenCL
+context: a context does not survive a fork), each given a copy of the work
+object (the slicer without its mesh); at most two layers per worker are in
+flight, so memory stays flat as the part grows.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 
 MAX_THREADS = 8
-_SLICER = None          # the worker process's slicer
+_WORK = None            # the worker process's copy of the work object
 
 
 def default_threads() -> int:
@@ -27,7 +29,7 @@ def default_threads() -> int:
 
 
 def _start(state: bytes, device: str | None, cores: int) -> None:
-    global _SLICER
+    global _WORK
     from . import runtime
 
     # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
@@ -35,25 +37,25 @@ def _start(state: bytes, device: str | None, cores: int) -> None:
 
     if device is not None:
         runtime.select_device(device)
-    _SLICER = pickle.loads(state)
+    _WORK = pickle.loads(state)
 
 
 def _plan(job):
-    return _SLICER.layer(*job)
+    return _WORK.layer(*job)
 
 
-def map_layers(slicer, jobs: Iterable[tuple], threads: int) -> Iterator:
-    """``slicer.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes."""
+def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
+    """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes."""
     if threads <= 1:
         for job in jobs:
-            yield slicer.layer(*job)
+            yield work.layer(*job)
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     from . import runtime
 
-    state = pickle.dumps(slicer)
+    state = pickle.dumps(work)
     pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_start, initargs=(state, runtime.requested_device(),
                                          max(1, (os.cpu_count() or 1) // threads)))

@@ -22,14 +22,14 @@ import os
 import re
 import sys
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
 from shapely import affinity
 
-from . import planner, shells
+from . import layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
 from .gcodeparse import Move, flatten_arc, read_moves
@@ -792,12 +792,14 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
 
 
 def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
-                       smoothing: float = planner.SMOOTHING) -> Report:
+                       smoothing: float = planner.SMOOTHING, threads: int = 1) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
     lines and moves are held. Reads the lines three times: the estimate before, the part's box (the
     foam's frame), the edit. ``Report.time_after`` is left to the caller (:func:`postprocess`).
-    ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``)."""
+    ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``);
+    ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
+    layers each read ahead; the output is the same for any number."""
     from .estimate import estimate
     from .progress import Progress
 
@@ -858,15 +860,24 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         st.base = upto
 
     extra, prev_z = 0.0, 0.0
+    waiting: deque = deque()                          # (layer, plan) of the layers read ahead, in order
+
+    def jobs():
+        nonlocal prev_z
+        for lay in st.layers():
+            prev_z = _fill_z(lay, dialect, prev_z)
+            plan = _plan(lay, cfg, dialect, (ox, oy), layer_h)
+            waiting.append((lay, plan))
+            yield (lay.z - plan.height / 2, plan.local) if plan else (0.0, None)
+
     bar = Progress(rep.layers, "foam layers", quiet)
     try:
-        for lay in st.layers():
+        for paths in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing), jobs(), threads):
+            lay, plan = waiting.popleft()
             bar.step(f"z={lay.z:g}")
-            prev_z = _fill_z(lay, dialect, prev_z)
             replace: dict[int, tuple[int, list[str]]] = {}
-            extra += _layer(st, lay, foam, cfg, dialect, (ox, oy), fil_area, mult, layer_h, (firmware, seen), rep,
-                            smoothing,
-                            replace)
+            if plan is not None:
+                extra += _layer(st, lay, plan, paths, cfg, dialect, fil_area, mult, (firmware, seen), rep, replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
         flush(st.n, {})
@@ -877,24 +888,50 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     return rep
 
 
-def _layer(st: _Stream, lay: Layer, foam, cfg: Settings, dialect: Dialect, origin, fil_area: float, mult: float,
-           layer_h: float, retraction: tuple, rep: Report, smoothing: float, replace: dict) -> float:
-    """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
-    returns the filament the layer's blocks gain."""
-    ox, oy = origin
+@dataclass
+class _Plan:
+    """A layer's sparse-infill blocks and the region the foam fills, waiting for the foam's paths."""
+    blocks: list
+    first_ext: Move
+    width: float
+    height: float
+    region: object
+    local: object                 # the region in the foam's frame (the part's bounding-box corner)
+
+
+def _plan(lay: Layer, cfg: Settings, dialect: Dialect, origin, layer_h: float) -> _Plan | None:
+    """What the foam must fill in this layer, or None where it has no sparse infill."""
     blocks = [b for b in lay.blocks if b.end > b.start]
     first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
     height = lay.height if lay.height > 0 else layer_h
     if not blocks or first_ext is None or height <= 0:
-        return 0.0
+        return None
     width = first_ext.width or 0.45
     overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
     region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
     if region.is_empty:
-        return 0.0
-    local = affinity.translate(region, -ox, -oy)
-    paths = planner.round_corners([p + np.array([ox, oy]) for p in foam.paths(lay.z - height / 2, local)],
-                                  smoothing)
+        return None
+    return _Plan(blocks, first_ext, width, height, region, affinity.translate(region, -origin[0], -origin[1]))
+
+
+class FoamLayers:
+    """The foam's paths for one layer, rounded, in bed coordinates: the work that ``slicer.layerpool``
+    hands to its workers (``layer(z, region)``, region in the foam's frame or None for no foam)."""
+
+    def __init__(self, foam, origin, smoothing: float):
+        self.foam, self.origin, self.smoothing = foam, np.asarray(origin, float), smoothing
+
+    def layer(self, z: float, local) -> list[np.ndarray]:
+        if local is None:
+            return []
+        return planner.round_corners([p + self.origin for p in self.foam.paths(z, local)], self.smoothing)
+
+
+def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: Settings, dialect: Dialect,
+           fil_area: float, mult: float, retraction: tuple, rep: Report, replace: dict) -> float:
+    """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
+    returns the filament the layer's blocks gain."""
+    blocks, first_ext, width, height, region = plan.blocks, plan.first_ext, plan.width, plan.height, plan.region
     if fil_area > 0:
         e_mm = shells.bead_area(width, height) / fil_area * mult
     else:                                 # no filament diameter in the file: the infill's own E per mm
@@ -1069,6 +1106,9 @@ def cmd_postprocess(args) -> int:
     if not 0.0 <= smooth <= 0.5:
         raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
+    threads = layerpool.default_threads() if args.threads is None else args.threads
+    if not 1 <= threads <= 4 * layerpool.MAX_THREADS:
+        raise UserError(f"postprocess: --threads {threads} is out of range (1..{4 * layerpool.MAX_THREADS})")
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all
@@ -1086,7 +1126,7 @@ def cmd_postprocess(args) -> int:
             fh.write(line)
 
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, emit, quiet=args.quiet,
-                                 smoothing=args.infill_smoothing)
+                                 smoothing=args.infill_smoothing, threads=threads)
     rep.time_after = estimate(_file_lines(dest)).total_s           # the new file, as written
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
@@ -1110,5 +1150,8 @@ def add_postprocess_command(sub) -> None:
     add_foam_options(sp)
     sp.add_argument("--infill-smoothing", type=float, metavar="MM",
                     help="round the foam's corners within MM so the printer slows down less (0.1; 0: exact)")
+    sp.add_argument("--threads", type=int, metavar="N",
+                    help="worker processes computing the foam's layers (default: one per core, at most 8; "
+                         "1: all in this process); the output is the same for any N")
     sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_postprocess, foam=None)

@@ -582,6 +582,11 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
     pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
     assert out == _lines(dst)
     assert 0 < max(lag) <= longest + 2 < len(lines) / 2
+    # Two worker processes (slicer.layerpool): the same lines, read at most 2 x 2 layers further ahead.
+    lag, out = [], []
+    pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit, threads=2)
+    assert out == _lines(dst)
+    assert 0 < max(lag) <= 5 * (longest + 2)
     monkeypatch.setattr(pp, "_PEEK", 12000)          # the config block (8 kB) in the last 12 kB
     assert Path(src).stat().st_size > 2 * 12000
     big = tmp_path / "big.gcode"
