@@ -112,53 +112,51 @@ def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
     path ends at one of A's ``knn`` neighbours: reversing the run turns the
     travels A -> s_i and e_j -> s_{j+1} into A -> e_j and s_i -> s_{j+1}.
     """
-    order, flip = order.copy(), flip.copy()
     n = len(order)
     if n < 3:
-        return order, flip
-    pts = np.empty((2 * n, 2))
-    pts[0::2], pts[1::2] = starts, ends
-    at = np.empty(n, np.int64)
-    at[order] = np.arange(n)
-    pos = np.asarray(pos, float)
-
-    def sp(i):         # start point index of the path at tour position i
-        return 2 * int(order[i]) + int(flip[i])
-
-    def dist(a, b):
-        return math.hypot(a[0] - b[0], a[1] - b[1])
+        return order.copy(), flip.copy()
+    # Plain Python lists and floats: this loop reads single elements, which numpy makes slow.
+    xy = np.empty((2 * n, 2))
+    xy[0::2], xy[1::2] = starts, ends
+    pts = xy.tolist()
+    nbr = knn.tolist()
+    order_l, flip_l = [int(v) for v in order], [bool(v) for v in flip]
+    at = [0] * n
+    for k, path in enumerate(order_l):
+        at[path] = k
+    pos = [float(pos[0]), float(pos[1])]
+    hypot = math.hypot
 
     for _ in range(passes):
         improved = False
         for i in range(n - 1):
-            a_idx = sp(i - 1) ^ 1 if i > 0 else -1
-            A = pts[a_idx] if a_idx >= 0 else pos
-            si = pts[sp(i)]
-            cands = knn[a_idx] if a_idx >= 0 else ()
+            a_idx = (2 * order_l[i - 1] + flip_l[i - 1]) ^ 1 if i > 0 else -1
+            ax, ay = pts[a_idx] if a_idx >= 0 else pos
+            sx, sy = pts[2 * order_l[i] + flip_l[i]]
             best, best_j = 1e-9, -1
-            d_ai = dist(A, si)
-            for q in cands:
+            d_ai = hypot(ax - sx, ay - sy)
+            for q in (nbr[a_idx] if a_idx >= 0 else ()):
                 if q < 0:
                     break
-                j = int(at[q >> 1])
-                if j <= i or (sp(j) ^ 1) != q:     # q must be the exit of a path after i
+                j = at[q >> 1]
+                if j <= i or (2 * order_l[j] + flip_l[j]) ^ 1 != q:     # q must be the exit of a path after i
                     continue
-                ej = pts[q]
-                gain = d_ai - dist(A, ej)
+                ex, ey = pts[q]
+                gain = d_ai - hypot(ax - ex, ay - ey)
                 if j < n - 1:
-                    sn = pts[sp(j + 1)]
-                    gain += dist(ej, sn) - dist(si, sn)
+                    nx, ny = pts[2 * order_l[j + 1] + flip_l[j + 1]]
+                    gain += hypot(ex - nx, ey - ny) - hypot(sx - nx, sy - ny)
                 if gain > best:
                     best, best_j = gain, j
             if best_j >= 0:
-                seg = slice(i, best_j + 1)
-                order[seg] = order[seg][::-1].copy()
-                flip[seg] = ~flip[seg][::-1]
-                at[order[seg]] = np.arange(i, best_j + 1)
+                order_l[i:best_j + 1] = order_l[i:best_j + 1][::-1]
+                flip_l[i:best_j + 1] = [not f for f in flip_l[i:best_j + 1][::-1]]
+                for k in range(i, best_j + 1):
+                    at[order_l[k]] = k
                 improved = True
         if not improved:
             break
-    return order, flip
+    return np.array(order_l, np.int64), np.array(flip_l, bool)
 
 
 def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
