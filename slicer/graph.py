@@ -36,11 +36,21 @@ def components(n: int, pairs: np.ndarray) -> np.ndarray:
             lab = nxt
 
 
+def _ends(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each polyline's first, second, second-to-last and last points (P, 2), gathered in one go."""
+    lens = np.array([len(p) for p in polylines])
+    flat = np.concatenate(polylines).astype(np.float64, copy=False)
+    last = np.cumsum(lens) - 1
+    first = last + 1 - lens
+    return flat[first], flat[np.minimum(first + 1, last)], flat[np.maximum(last - 1, first)], flat[last]
+
+
 def snap_vertices(polylines: list[np.ndarray], tol: float = 1e-6) -> tuple[np.ndarray, int]:
     """Vertex ids (P, 2) of each polyline's first and last point; ends closer than ~tol share an id."""
     if not polylines:
         return np.zeros((0, 2), np.int64), 0
-    ends = np.array([(p[0], p[-1]) for p in polylines], dtype=np.float64).reshape(-1, 2)
+    p0, _, _, pl = _ends(polylines)
+    ends = np.stack([p0, pl], axis=1).reshape(-1, 2)
     keys = np.round(ends / tol).astype(np.int64)
     _, inv = np.unique(keys, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
@@ -70,20 +80,20 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     ea = vid[:, 0].tolist()
     eb = vid[:, 1].tolist()
     # Unit direction leaving each end along its polyline.
-    d0 = np.array([p[min(1, len(p) - 1)] - p[0] for p in polylines], float)
-    d1 = np.array([p[max(len(p) - 2, 0)] - p[-1] for p in polylines], float)
+    p0, p1, pl1, pl = _ends(polylines)
+    d0, d1 = p1 - p0, pl1 - pl
     for d in (d0, d1):
         n = np.hypot(d[:, 0], d[:, 1])
         d /= np.where(n > 0, n, 1.0)[:, None]
-    xy[vid[:, 0]] = [p[0] for p in polylines]
-    xy[vid[:, 1]] = [p[-1] for p in polylines]
+    xy[vid[:, 0]] = p0
+    xy[vid[:, 1]] = pl
     comp = components(nv, vid)
     deg = np.bincount(vid.ravel(), minlength=nv)
     odd = np.flatnonzero(deg % 2 == 1)
     # Virtual links between odd vertices: first along real edges (shortest first), so the travel from
     # one trail's end to the next trail's start runs over a wall already printed (the cheap pairing of
     # the Chinese postman); the odd vertices left over are paired nearest first within their component.
-    lengths = np.array([float(np.hypot(*(p[-1] - p[0]))) for p in polylines])
+    lengths = np.hypot(pl[:, 0] - p0[:, 0], pl[:, 1] - p0[:, 1])
     is_odd = (deg % 2 == 1).tolist()
     matched = [False] * nv
     for e in np.argsort(lengths, kind="stable").tolist():
