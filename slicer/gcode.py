@@ -213,6 +213,66 @@ class Writer:
         return length
 
 
+    def extrude_chain(self, paths: list[np.ndarray], e_per_mm: float, speed: float) -> float:
+        """Travel to each path's start, unretracted, and extrude along it, for many paths at once.
+
+        The same lines as ``travel(start, retract=False)`` then ``extrude(path, e_per_mm, speed)``
+        for each path in turn (absolute E summed over the whole chain instead of path by path, which
+        can change its last digit), worked out in one numpy pass: a foam layer has a hundred short
+        paths.  Returns the length extruded.
+        """
+        if not paths:
+            return 0.0
+        self.unretract()
+        lens = np.array([len(p) for p in paths])
+        q = np.round(np.concatenate(paths).astype(float, copy=False), 3)
+        first = np.cumsum(lens) - lens
+        # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there.
+        travel, at, cur = [], [], (self.x, self.y)
+        for p, end in zip(paths, q[first + lens - 1].tolist()):
+            x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)
+            moves = cur[0] is None or abs(x - cur[0]) >= 5e-4 or abs(y - cur[1]) >= 5e-4
+            travel.append(moves)
+            at.append((x, y) if moves else cur)
+            cur = end                                   # where the path leaves the nozzle
+        q[first] = at                                   # each path starts where the nozzle is
+        seg = np.ones(len(q), bool)                     # a segment ends at each point but the first of a path
+        seg[first] = False
+        d = np.hypot(*np.diff(q, axis=0).T)[seg[1:]]
+        if (d < 5e-4).any() or (lens < 2).any():        # points to skip: path by path
+            total = 0.0
+            for p in paths:
+                self.travel(float(p[0][0]), float(p[0][1]), retract=False)
+                total += self.extrude(p, e_per_mm, speed)
+            return total
+        de = d * e_per_mm
+        es = de if self.relative else self.e + np.cumsum(de)
+        # One %-format for the chain: per path an optional G0 (x, y) and its G1 lines (x, y, e).
+        rows = np.empty((len(q), 3))
+        rows[:, :2] = q
+        rows[seg, 2] = es
+        take = np.ones((len(q), 3), bool)
+        take[first, 2] = False                          # a G0 has no E
+        keep_row = seg.copy()
+        keep_row[first[np.array(travel)]] = True
+        vals = rows[keep_row][take[keep_row]].tolist()
+        g0 = f"G0 X%.3f Y%.3f{{}}\n"
+        parts = []
+        for moves, n in zip(travel, lens.tolist()):
+            if moves:
+                parts.append(g0.format(self._feed(self.printer.travel_speed)))
+            parts.append(f"G1 X%.3f Y%.3f E%.5f{self._feed(speed)}\n" + "G1 X%.3f Y%.3f E%.5f\n" * (n - 2))
+        self.fh.write("".join(parts) % tuple(vals))
+        if not self.relative:
+            self.e = float(es[-1])
+        total_e, length = float(de.sum()), float(d.sum())
+        self.filament += total_e
+        self.layer_filament += total_e
+        self.layer_length += length
+        self.x, self.y = float(q[-1, 0]), float(q[-1, 1])
+        return length
+
+
 def format_duration(seconds: float) -> str:
     """PrusaSlicer's style: '1h 2m 3s'."""
     s = int(round(seconds))

@@ -385,23 +385,33 @@ class Slicer:
         out.retractions += int(flags.sum())
         e_mm = self.e_per_mm(h)
         feature = None
-        for it, flag, route in zip(items, flags, routes):
+        k = 0
+        while k < len(items):
+            it, flag, route = items[k], flags[k], routes[k]
             for x, y in (route[:-1] if route is not None else ()):
                 wr.travel(float(x), float(y), retract=False)
             wr.travel(float(it.points[0][0]), float(it.points[0][1]), retract=bool(flag))
             if it.feature != feature:
                 wr.feature(it.feature)
                 feature = it.feature
+            j = k + 1
             if it.widths is not None:           # gap fill: E per mm of each point's own bead width
                 widest = float(it.widths.max())
                 speed = min(self.speed(it.feature, index, h),
                             self.material.max_volumetric_speed / shells.bead_area(widest, h))
                 length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:
-                length = wr.extrude(it.points, e_mm, self.speed(it.feature, index, h))
+                speed = self.speed(it.feature, index, h)
+                length = wr.extrude(it.points, e_mm, speed)
+                # The paths after it of the same feature, reached by a plain travel: in one go.
+                while (j < len(items) and items[j].feature == feature and items[j].widths is None
+                       and routes[j] is None and not flags[j]):
+                    j += 1
+                length += wr.extrude_chain([items[m].points for m in range(k + 1, j)], e_mm, speed)
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
-                out.foam_paths += 1
+                out.foam_paths += j - k
+            k = j
 
     def header(self, rep: SliceReport) -> list[str]:
         p, m = self.printer, self.material
