@@ -256,11 +256,10 @@ class Writer:
         keep_row = seg.copy()
         keep_row[first[np.array(travel)]] = True
         vals = rows[keep_row][take[keep_row]].tolist()
-        g0 = f"G0 X%.3f Y%.3f{{}}\n"
         parts = []
         for moves, n in zip(travel, lens.tolist()):
             if moves:
-                parts.append(g0.format(self._feed(self.printer.travel_speed)))
+                parts.append(f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n")
             parts.append(f"G1 X%.3f Y%.3f E%.5f{self._feed(speed)}\n" + "G1 X%.3f Y%.3f E%.5f\n" * (n - 2))
         self.fh.write("".join(parts) % tuple(vals))
         if not self.relative:

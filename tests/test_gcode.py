@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import itertools
 import re
 
 import numpy as np
@@ -56,7 +57,7 @@ def test_extrude_chain_writes_what_travel_and_extrude_write(paths, relative, sta
     printed digits, but for absolute E summed over the chain (one cumsum) instead of per path."""
     paths = [np.array(p, float) for p in paths]
     if close:                 # each path starts where the one before ended: no travel between them
-        for a, b in zip(paths, paths[1:]):
+        for a, b in itertools.pairwise(paths):
             b[0] = a[-1]
     one, fa = _writer(relative, start)
     for p in paths:
