@@ -9,3 +9,10 @@ class UserError(Exception):
     """A mistake in the user's input: printed as one line, exit code 2."""
 
     exit_code = 2
+
+
+class WorkerLost(UserError):
+    """A worker process died under us (killed, out of memory): not the input's fault, so exit code 1,
+    but still one line that says what to try."""
+
+    exit_code = 1

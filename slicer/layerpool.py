@@ -19,6 +19,8 @@ import pickle
 from collections import deque
 from collections.abc import Iterable, Iterator
 
+from .errors import WorkerLost
+
 MAX_THREADS = 8
 _WORK = None            # the worker process's copy of the work object
 
@@ -52,6 +54,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     from . import runtime
 
@@ -67,5 +70,8 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
+    except BrokenProcessPool:
+        raise WorkerLost(f"a worker process died while planning layers (killed, or out of memory with "
+                         f"{threads} of them?); --threads 1 plans them in this process") from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -157,6 +157,46 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
         assert reps[2].unsupported_layers
 
 
+def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
+    """SIGKILL to one of the layer workers (as the OOM killer would): the slice stops with one line
+    naming the way out (--threads 1), exit code 1, and neither the output nor its temporary body."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    stl = tmp_path / "cube.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 20)))
+    out = tmp_path / "cube.gcode"
+    proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
+                             "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+    def workers():
+        found = []
+        for name in os.listdir("/proc"):
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+                with open(f"/proc/{name}/cmdline") as fh:
+                    spawned = "spawn_main" in fh.read()
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == proc.pid and spawned:
+                found.append(int(name))
+        return found
+
+    deadline = time.monotonic() + 60
+    while not workers() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)                              # the workers are planning layers by now
+    os.kill(workers()[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert len(err.strip().splitlines()) == 1 and "worker process died" in err and "--threads 1" in err
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
+
+
 def test_every_layer_starts_at_the_rear_seam(tmp_path):
     """Each layer's outer wall starts at its point nearest the rear middle of the part (the seams line
     up), after a retraction on the layer change, whatever the layer below ended with."""
