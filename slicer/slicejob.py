@@ -353,6 +353,8 @@ class Slicer:
         from .knearest import unsupported_beams
 
         if below is not None and fill and below[1] is not None and not below[1].is_empty:
+            if len(fill) == len(below[0]) and all(np.array_equal(a, b) for a, b in zip(fill, below[0])):
+                return                  # the very beams of the layer below (a foam that does not vary in z)
             ts = getattr(self.foam.settings, "theta_star", 45.0)
             pts = np.concatenate(fill)
             ids = np.repeat(np.arange(len(fill)), [len(p) for p in fill])
