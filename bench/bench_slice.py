@@ -14,13 +14,17 @@ Prints one JSON line per figure:
   gyroid infill, in the same run.
 
 Goals: slice <= 3x PrusaSlicer's time, foam print time <= 1.05x rectilinear
-at equal volume, flat memory.  Run: python bench/bench_slice.py [--printer P]
+at equal volume, flat memory.  Each timed slice is run ``--repeat`` times
+(3) and the best is reported, ours and PrusaSlicer's alike: the timings of a
+shared machine vary from run to run.
+Run: python bench/bench_slice.py [--printer P] [--repeat N]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -52,6 +56,12 @@ def _tree_rss_mib(root: int) -> float:
         total += rss.get(pid, 0)
         todo.extend(kids.get(pid, []))
     return total * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+
+def _best(args: list[str], repeat: int) -> tuple[float, float]:
+    """(best wall s, the largest peak MiB) over repeat runs of the same command."""
+    runs = [_child(args) for _ in range(max(1, repeat))]
+    return min(w for w, _ in runs), max(m for _, m in runs)
 
 
 def _child(args: list[str]) -> tuple[float, float]:
@@ -100,6 +110,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--printer", default="prusa-mk3s")
     ap.add_argument("--label", default="0.1")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="runs of each timed slice, ours and PrusaSlicer's; the best is reported (3)")
     args = ap.parse_args()
     exe = [sys.executable, "-m", "slicer.cli"]
     from slicer.layerpool import default_threads
@@ -112,16 +124,17 @@ def main() -> None:
         common = ["--printer", args.printer, "--material", "pla", "-q"]
         foam_g = os.path.join(tmp, "foam.gcode")
         one_g = os.path.join(tmp, "foam1.gcode")
-        wall1, rss1 = _child(exe + ["slice", cube, "-o", one_g, "--foam", "cone", "--label", args.label,
-                                    "--threads", "1"] + common)
+        wall1, rss1 = _best(exe + ["slice", cube, "-o", one_g, "--foam", "cone", "--label", args.label,
+                                    "--threads", "1"] + common, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": 1, "value": round(wall1, 2), "peak_rss_mib": round(rss1, 1)}))
-        wall, rss = _child(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common)
+        wall, rss = _best(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common,
+                          args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": threads, "value": round(wall, 2), "peak_rss_mib": round(rss, 1),
                           "same_gcode_as_1_thread": _same(one_g, foam_g)}))
-        wall2, rss2 = _child(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
-                                       "--label", args.label] + common)
+        wall2, rss2 = _best(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
+                                      "--label", args.label] + common, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone", "threads": threads,
                           "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1)}))
         ffill, ftime, ffill_s = _fill_filament(foam_g)
@@ -143,12 +156,15 @@ def main() -> None:
         ps = shutil.which("prusa-slicer")
         if ps:
             out = os.path.join(tmp, "ps.gcode")
-            t0 = time.perf_counter()
-            proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
-                                   "--layer-height", "0.2", "-o", out, cube], capture_output=True, text=True)
-            pwall = time.perf_counter() - t0
+            pwall, ok = math.inf, True
+            for _ in range(max(1, args.repeat)):
+                t0 = time.perf_counter()
+                proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
+                                       "--layer-height", "0.2", "-o", out, cube], capture_output=True, text=True)
+                pwall = min(pwall, time.perf_counter() - t0)
+                ok = ok and proc.returncode == 0
             print(json.dumps({"figure": "prusaslicer_wall_s", "part": "cube 40 mm", "infill": "gyroid",
-                              "value": round(pwall, 2), "ok": proc.returncode == 0,
+                              "value": round(pwall, 2), "ok": ok,
                               "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3"}))
         else:
             print(json.dumps({"figure": "prusaslicer_wall_s", "value": None, "note": "prusa-slicer not installed"}))
