@@ -7,7 +7,10 @@ part's own coordinates (origin at the corner of its bounding box, so a fields
 file describes the part wherever it sits on the bed) -> order and travel
 (``slicer.planner``) -> moves (``slicer.gcode``).  Cross-sections are kept
 only for the window of layers that the skins look at: memory stays flat as
-the part grows.  The body is written to a temporary file, estimated
+the part grows.  Each layer is planned from its own section and skin mask
+alone (it starts at the seam point and ends retracted), so worker processes
+(``slicer.layerpool``) plan layers in parallel and this process joins them in
+order.  The body is written to a temporary file, estimated
 (``slicer.estimate``), and the final file (header + body) replaces the
 output atomically.
 """
