@@ -737,6 +737,50 @@ class BlockWriter:
         self.lines += [f"G1 X{x:.3f} Y{y:.3f} E{e:.5f}" for (x, y), e in zip(q.tolist(), es.tolist())]
         s.x, s.y = float(q[-1, 0]), float(q[-1, 1])
 
+    def extrude_chain(self, paths: list[np.ndarray], z: float, e_per_mm: float, f: float) -> None:
+        """``travel(start, z, retract=False)`` then ``extrude(path, z, e_per_mm, f)`` for each path, the
+        same lines (E summed over the chain at once), worked out in one numpy pass."""
+        if not paths:
+            return
+        self.travel(float(paths[0][0][0]), float(paths[0][0][1]), z, retract=False)
+        self.extrude(paths[0], z, e_per_mm, f)
+        rest = paths[1:]
+        if not rest:
+            return
+        s = self.s
+        lens = np.array([len(p) for p in rest])
+        pts = np.concatenate(rest).astype(float, copy=False)
+        first = np.cumsum(lens) - lens
+        ends = np.concatenate(([[s.x, s.y]], pts[first + lens - 1][:-1]))   # where each travel starts
+        seg = np.ones(len(pts), bool)                   # a segment ends at each point but a path's first
+        seg[first] = False
+        de = np.hypot(*np.diff(pts, axis=0).T)[seg[1:]] * e_per_mm
+        es = de                                         # none: the paths are single points, travels only
+        if len(de) and s.rel:                           # as extrude: rounded words, the rounding carried
+            c = self.rounding + np.cumsum(de)
+            r = np.round(c, 5)
+            es = np.diff(r, prepend=0.0)
+            self.rounding = float(c[-1] - r[-1])
+            s.fed += float(r[-1])
+        elif len(de):
+            es = s.e_axis + np.cumsum(de)
+            s.e_axis = float(es[-1])
+            s.fed += float(de.sum())
+        xye = np.empty((int(seg.sum()), 3))
+        xye[:, :2], xye[:, 2] = pts[seg], es
+        vals = xye.ravel().tolist()
+        travel_f, feed = _fmt(self.travel_f, 0), f"G1 F{_fmt(f, 0)}"
+        parts, k = [], 0
+        for (x, y), (px, py), n in zip(pts[first].tolist(), ends.tolist(), lens.tolist()):
+            if x != px or y != py:
+                parts.append(f"G1 X{_fmt(x)} Y{_fmt(y)} F{travel_f}")
+            parts.append(feed)
+            if n > 1:
+                parts.append(("G1 X%.3f Y%.3f E%.5f\n" * (n - 1))[:-1] % tuple(vals[3 * k:3 * (k + n - 1)]))
+                k += n - 1
+        self.lines += "\n".join(parts).split("\n")
+        s.x, s.y, s.f = float(pts[-1, 0]), float(pts[-1, 1]), f
+
     def finish(self, end: Machine) -> list[str]:
         """Go where the original block ended and restore its retraction, E count and feedrate."""
         far = math.hypot(end.x - self.s.x, end.y - self.s.y) > self.min_travel
@@ -956,9 +1000,12 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: S
             starts = np.array([p[0] for p in ordered_paths])
             prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
             flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
-            for p, flag in zip(ordered_paths, flags):
-                w.travel(float(p[0][0]), float(p[0][1]), lay.z, retract=bool(flag))
-                w.extrude(p, lay.z, e_mm, first_ext.f)
+            # Runs of paths reached without retracting are written in one go.
+            cuts = [0] + [k for k in range(1, len(flags)) if flags[k]] + [len(flags)]
+            for i0, i1 in zip(cuts, cuts[1:]):
+                if flags[i0]:
+                    w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), lay.z, retract=True)
+                w.extrude_chain(ordered_paths[i0:i1], lay.z, e_mm, first_ext.f)
             rep.foam_paths += len(mine)
         replace[b.start] = (b.end, w.finish(end))
         extra += w.s.fed - end.fed                # the block's filament, new minus original

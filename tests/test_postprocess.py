@@ -10,6 +10,8 @@ import gcode_samples
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from prusaslicer import BASE_OPTIONS, slice_mesh
 
 from slicer import cli
@@ -644,3 +646,41 @@ def test_cura_script_without_end_marker(cura_script):
     out = script.execute(list(data))
     assert len(out) == len(data) and out[-1] == data[-1] and HEADER in out[0]
     assert sum(a != b for a, b in zip(data, out)) == 5
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.lists(st.lists(st.tuples(st.floats(0, 60), st.floats(0, 60)), min_size=1, max_size=5), min_size=1,
+                max_size=6),
+       st.booleans(), st.booleans(), st.floats(0, 0.8), st.booleans(), st.booleans())
+def test_block_writer_chain_writes_what_travel_and_extrude_write(paths, rel, fw, retracted, lifted, joined):
+    """BlockWriter.extrude_chain: the lines of travel + extrude path by path (retracted, lifted or
+    firmware-retracted at the start), E equal within the printed digits, the same machine after."""
+    from slicer.postprocess import BlockWriter, Machine
+
+    paths = [np.array(p, float) for p in paths]
+    if joined:                          # each path starts where the one before ended
+        for a, b in itertools.pairwise(paths):
+            b[0] = a[-1]
+    cfg = Settings({"retract_lift": "0.4"}, env={})
+    start = Machine(x=5.0, y=5.0, z=0.4, e_axis=12.5, rel=rel, f=1800.0, retracted=retracted, fw=fw)
+    one, chain = BlockWriter(start, cfg, firmware=fw), BlockWriter(start, cfg, firmware=fw)
+    for w in (one, chain):
+        w.lifted = lifted
+    for p in paths:
+        one.travel(float(p[0][0]), float(p[0][1]), 0.6, retract=False)
+        one.extrude(p, 0.6, 0.0333, 2400.0)
+    chain.extrude_chain(paths, 0.6, 0.0333, 2400.0)
+
+    def split(lines):
+        return [(ln.split()[0], {w[0]: float(w[1:]) for w in ln.split()[1:]}) for ln in lines]
+
+    a, b = split(one.lines), split(chain.lines)
+    assert [(c, sorted(w)) for c, w in a] == [(c, sorted(w)) for c, w in b]
+    for (_, wa), (_, wb) in zip(a, b):
+        for k in wa:
+            assert abs(wa[k] - wb[k]) <= (2e-5 if k == "E" else 0.0), (k, wa, wb)
+    sa, sb = vars(one.s), vars(chain.s)
+    assert {k: v for k, v in sa.items() if k not in ("e_axis", "fed")} == \
+        {k: v for k, v in sb.items() if k not in ("e_axis", "fed")}
+    assert abs(sa["e_axis"] - sb["e_axis"]) < 1e-9 and abs(sa["fed"] - sb["fed"]) < 1e-4
+    assert abs(one.rounding - chain.rounding) < 1e-4
