@@ -17,6 +17,7 @@ docs/postprocess.md.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 import os
 import re
@@ -1002,7 +1003,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: S
             flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
             # Runs of paths reached without retracting are written in one go.
             cuts = [0] + [k for k in range(1, len(flags)) if flags[k]] + [len(flags)]
-            for i0, i1 in zip(cuts, cuts[1:]):
+            for i0, i1 in itertools.pairwise(cuts):
                 if flags[i0]:
                     w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), lay.z, retract=True)
                 w.extrude_chain(ordered_paths[i0:i1], lay.z, e_mm, first_ext.f)
