@@ -36,8 +36,8 @@ from .files import atomic_output
 from .gcodeparse import Move, flatten_arc, read_moves
 
 __all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
-           "cura_config", "detect", "layer_regions", "postprocess", "postprocess_stream", "read_config", "scan",
-           "share_paths"]
+           "block_extrusion", "cura_config", "detect", "layer_regions", "postprocess", "postprocess_stream",
+           "read_config", "scan", "share_paths"]
 
 
 @dataclass(frozen=True)
@@ -911,18 +911,18 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         nonlocal prev_z
         for lay in st.layers():
             prev_z = _fill_z(lay, dialect, prev_z)
-            plan = _plan(lay, cfg, dialect, (ox, oy), layer_h)
+            plan = _plan(st, lay, cfg, dialect, layer_h)
             waiting.append((lay, plan))
-            yield (lay.z - plan.height / 2, plan.local) if plan else (0.0, None)
+            yield plan.job(lay.z - plan.height / 2) if plan else (0.0, None)
 
     bar = Progress(rep.layers, "foam layers", quiet)
     try:
-        for paths in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing), jobs(), threads):
+        for shares in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing), jobs(), threads):
             lay, plan = waiting.popleft()
             bar.step(f"z={lay.z:g}")
             replace: dict[int, tuple[int, list[str]]] = {}
             if plan is not None:
-                extra += _layer(st, lay, plan, paths, cfg, dialect, fil_area, mult, (firmware, seen), rep, replace)
+                extra += _layer(st, lay, plan, shares, cfg, dialect, fil_area, mult, (firmware, seen), rep, replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
         flush(st.n, {})
@@ -941,10 +941,14 @@ class _Plan:
     width: float
     height: float
     region: object
-    local: object                 # the region in the foam's frame (the part's bounding-box corner)
+    starts: list                  # where the nozzle is as each block begins (x, y)
+
+    def job(self, z: float) -> tuple:
+        """The work for ``FoamLayers.layer``: only arrays and the region, as a worker gets them."""
+        return z, self.region, [block_extrusion(b) for b in self.blocks], self.starts, self.width
 
 
-def _plan(lay: Layer, cfg: Settings, dialect: Dialect, origin, layer_h: float) -> _Plan | None:
+def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: float) -> _Plan | None:
     """What the foam must fill in this layer, or None where it has no sparse infill."""
     blocks = [b for b in lay.blocks if b.end > b.start]
     first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
@@ -956,26 +960,31 @@ def _plan(lay: Layer, cfg: Settings, dialect: Dialect, origin, layer_h: float) -
     region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
     if region.is_empty:
         return None
-    return _Plan(blocks, first_ext, width, height, region, affinity.translate(region, -origin[0], -origin[1]))
+    starts = [(m.x, m.y) for m in (st.state_before(lay, b.start) for b in blocks)]
+    return _Plan(blocks, first_ext, width, height, region, starts)
 
 
 class FoamLayers:
-    """The foam's paths for one layer, rounded, in bed coordinates: the work that ``slicer.layerpool``
-    hands to its workers (``layer(z, region)``, region in the foam's frame or None for no foam)."""
+    """The foam of one layer, as ``slicer.layerpool`` hands it to its workers: the paths, rounded,
+    in bed coordinates, shared between the layer's blocks (``share_paths``) and ordered from where
+    each block begins (``layer(*_Plan.job(z))``; region None: no foam)."""
 
     def __init__(self, foam, origin, smoothing: float):
         self.foam, self.origin, self.smoothing = foam, np.asarray(origin, float), smoothing
 
-    def layer(self, z: float, local) -> list[np.ndarray]:
-        if local is None:
+    def layer(self, z: float, region, extrusions=(), starts=(), width: float = 0.45) -> list[list[np.ndarray]]:
+        if region is None:
             return []
-        return planner.round_corners([p + self.origin for p in self.foam.paths(z, local)], self.smoothing)
+        local = affinity.translate(region, -self.origin[0], -self.origin[1])
+        paths = planner.round_corners([p + self.origin for p in self.foam.paths(z, local)], self.smoothing)
+        return [planner.order_open(mine, pos) for mine, pos in zip(share_paths(extrusions, region, paths, width),
+                                                                    starts)]
 
 
-def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: Settings, dialect: Dialect,
+def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]], cfg: Settings, dialect: Dialect,
            fil_area: float, mult: float, retraction: tuple, rep: Report, replace: dict) -> float:
-    """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines));
-    returns the filament the layer's blocks gain."""
+    """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines)),
+    each with its share of the foam in print order; returns the filament the layer's blocks gain."""
     blocks, first_ext, width, height, region = plan.blocks, plan.first_ext, plan.width, plan.height, plan.region
     if fil_area > 0:
         e_mm = shells.bead_area(width, height) / fil_area * mult
@@ -983,7 +992,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: S
         e_mm = _e_per_mm([m for b in blocks for m in b.moves]) or \
             shells.bead_area(width, height) / (math.pi * 1.75 ** 2 / 4.0) * mult
     extra = 0.0
-    for b, mine in zip(blocks, share_paths(blocks, region, paths, width)):
+    for b, ordered_paths in zip(blocks, shares):
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
         w = BlockWriter(start, cfg, *retraction)
         if dialect.width:
@@ -995,9 +1004,8 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: S
                     raise UserError(f"line {b.start + k + 1}: a tool change ({c.split()[0]}) inside a sparse-infill "
                                     "block: foam for multi-tool infill is not supported; left untouched")
                 w.lines.append(ln.rstrip("\r"))
-        if mine:
+        if ordered_paths:
             pos = np.array([start.x, start.y])
-            ordered_paths = planner.order_open(mine, pos)
             starts = np.array([p[0] for p in ordered_paths])
             prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
             flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
@@ -1007,7 +1015,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, paths: list[np.ndarray], cfg: S
                 if flags[i0]:
                     w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), lay.z, retract=True)
                 w.extrude_chain(ordered_paths[i0:i1], lay.z, e_mm, first_ext.f)
-            rep.foam_paths += len(mine)
+            rep.foam_paths += len(ordered_paths)
         replace[b.start] = (b.end, w.finish(end))
         extra += w.s.fed - end.fed                # the block's filament, new minus original
         rep.blocks_replaced += 1
@@ -1026,29 +1034,35 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
     return out, rep
 
 
-def share_paths(blocks: list[Block], region, paths: list[np.ndarray], width: float = 0.45) -> list[list[np.ndarray]]:
-    """The foam paths of a layer split between its infill blocks: each island (polygon) of the region
-    goes to the block with the most extrusion in it (within a width; the nearest block where none has any), and
-    each path to the island it lies in (the nearest one to its first segment's midpoint)."""
-    if len(blocks) == 1 or not paths:
-        return [paths] + [[] for _ in blocks[1:]]
+def block_extrusion(b: Block) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoints (n, 2) and lengths (n,) of a block's extruding moves: what ``share_paths`` weighs."""
+    seg = [m for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)]
+    mid = np.array([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in seg], float).reshape(-1, 2)
+    return mid, np.array([m.length for m in seg], float)
+
+
+def share_paths(extrusions: list[tuple[np.ndarray, np.ndarray]], region, paths: list[np.ndarray],
+                width: float = 0.45) -> list[list[np.ndarray]]:
+    """The foam paths of a layer split between its infill blocks (``block_extrusion`` of each): each
+    island (polygon) of the region goes to the block with the most extrusion in it (within a width; the
+    nearest block where none has any), and each path to the island it lies in (the nearest one to its
+    first segment's midpoint)."""
+    if len(extrusions) == 1 or not paths:
+        return [paths] + [[] for _ in extrusions[1:]]
     polys = np.array(list(shells.as_multipolygon(region).geoms), dtype=object)
     mid = np.array([(p[0] + p[1]) / 2 for p in paths])
     home = np.argmin(shapely.distance(polys[:, None], shapely.points(mid)[None, :]), axis=0)
-    have = np.zeros((len(blocks), len(polys)))          # extrusion length per block and island
-    near = np.full((len(blocks), len(polys)), np.inf)    # distance of each block to each island
-    for n, b in enumerate(blocks):
-        seg = [m for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)]
-        if not seg:
+    have = np.zeros((len(extrusions), len(polys)))          # extrusion length per block and island
+    near = np.full((len(extrusions), len(polys)), np.inf)    # distance of each block to each island
+    for n, (centres, length) in enumerate(extrusions):
+        if not len(length):
             continue
-        pts = shapely.points([((m.x0 + m.x) / 2, (m.y0 + m.y) / 2) for m in seg])
-        length = np.array([m.length for m in seg])
-        d = shapely.distance(polys[:, None], pts[None, :])
+        d = shapely.distance(polys[:, None], shapely.points(centres)[None, :])
         near[n] = d.min(axis=1)
         inside = d < width
         have[n] = (inside * length[None, :]).sum(axis=1)
     owner = np.where(have.max(axis=0) > 0, have.argmax(axis=0), near.argmin(axis=0))
-    out: list[list[np.ndarray]] = [[] for _ in blocks]
+    out: list[list[np.ndarray]] = [[] for _ in extrusions]
     for p, h in zip(paths, home):
         out[int(owner[h])].append(p)
     return out

@@ -542,7 +542,7 @@ def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
 
 
 def test_share_paths_islands_without_infill_go_to_the_nearest_block():
-    from slicer.postprocess import Block, share_paths
+    from slicer.postprocess import Block, block_extrusion, share_paths
 
     def block(x0, x1, y):
         return Block(0, 0, 0, [Move(1, x0, y, 0.2, 0.0, x1, y, 0.2, 1.0, 1800, "G1", 0, "Internal infill")])
@@ -551,10 +551,10 @@ def test_share_paths_islands_without_infill_go_to_the_nearest_block():
     paths = [np.array([[1.0, 1.0], [9.0, 9.0]]), np.array([[21.0, 5.0], [29.0, 5.0]]),
              np.array([[41.0, 2.0], [44.0, 2.0]])]
     a, b = block(1, 9, 5), block(21, 29, 5)          # nothing of either in the third island: b is nearer
-    got = share_paths([a, b], region, paths)
+    got = share_paths([block_extrusion(a), block_extrusion(b)], region, paths)
     assert [len(g) for g in got] == [1, 2]
     assert got[0][0] is paths[0] and got[1][0] is paths[1] and got[1][1] is paths[2]
-    assert share_paths([a], region, paths) == [paths]
+    assert share_paths([block_extrusion(a)], region, paths) == [paths]
 
 
 def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
