@@ -36,6 +36,9 @@ from .gcode import Writer, filament_area, format_duration
 from .progress import Progress
 
 
+SEAMS = ("rear", "random")
+
+
 @dataclass(frozen=True)
 class SliceSettings:
     """Slicing options (lengths in mm; 0 for extrusion_width: 1.125 x the nozzle)."""
@@ -55,6 +58,7 @@ class SliceSettings:
     brim_width: float = 0.0
     max_unretracted: float = 20.0
     gap_fill: bool = True                # single beads of their own width where loops do not fit
+    seam: str = "rear"                   # where each layer starts: "rear" (lined up) or "random" (scattered)
 
     def width(self, nozzle: float) -> float:
         return self.extrusion_width or round(1.125 * nozzle, 4)
@@ -85,6 +89,8 @@ class SliceSettings:
                 bad(name, "is out of range (mm, 0..1000)")
         if not (math.isfinite(self.infill_smoothing) and 0.0 <= self.infill_smoothing <= w / 2):
             bad("infill_smoothing", f"is out of range (mm, 0..{w / 2:g}: half the extrusion width)")
+        if self.seam not in SEAMS:
+            raise UserError(f"slice: --seam {self.seam} is not one of {', '.join(SEAMS)}")
         if not math.isfinite(self.infill_angle):
             bad("infill_angle", "is not a number")
 
@@ -147,9 +153,9 @@ class Slicer:
         self.width = settings.width(printer.nozzle_diameter)
         lo, hi = mesh.bounds
         self.origin = (float(lo[0]), float(lo[1]))          # the part's own frame: its bounding box corner
-        # Every layer starts at the rear of the part (the largest y): seams line up there instead of
-        # wandering with wherever the layer below ended, and each layer is planned on its own.
-        self.seam_point = np.array([(float(lo[0]) + float(hi[0])) / 2, float(hi[1])])
+        self.centre = (np.asarray(lo[:2], float) + np.asarray(hi[:2], float)) / 2.0
+        self.rear = np.array([self.centre[0], float(hi[1])])
+        self.reach = float(np.hypot(*(hi[:2] - lo[:2]))) / 2.0 + 1.0       # beyond the part from its centre
         self.solid_regions = (affinity.translate(shells.as_multipolygon(solid_regions), *self.origin)
                               if solid_regions is not None and not solid_regions.is_empty else None)
         self.header_extra = dict(header_extra or {})
@@ -303,6 +309,19 @@ class Slicer:
                 window.popleft()
                 first += 1
 
+    def seam_point(self, index: int) -> np.ndarray:
+        """Where layer ``index`` starts (its first loop at the vertex nearest this point).
+
+        Each layer starts on its own, not from where the layer below ended, so that layers can be
+        planned apart: with ``rear`` at the middle of the part's back edge (largest y), so the seams
+        line up there (a rear corner, on a box); with ``random`` at a point around the part at an
+        angle drawn from the layer index (the same every run), so the seams scatter.
+        """
+        if self.s.seam == "random":
+            angle = np.random.default_rng(index).uniform(0.0, 2.0 * math.pi)
+            return self.centre + self.reach * np.array([math.cos(angle), math.sin(angle)])
+        return self.rear
+
     def fan(self, index: int) -> float:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
@@ -315,7 +334,7 @@ class Slicer:
         wr = Writer(buf, self.printer, self.material)
         wr.retracted = index > 0                # the layer below ended retracted
         self.sparse_regions = []
-        items = self.plan(index, z, h, here, mask, self.seam_point) if not here.is_empty else []
+        items = self.plan(index, z, h, here, mask, self.seam_point(index)) if not here.is_empty else []
         fan = self.fan(index)
         wr.layer(index, z, h, first_layer_temps=(index == 1),
                  fan=None if index > 0 and self.fan(index - 1) == fan else fan)

@@ -222,6 +222,24 @@ def test_every_layer_starts_at_the_rear_seam(tmp_path):
             assert retracted_at[i] == i - 1, i          # retracted at the end of the layer below
 
 
+def test_random_seams_scatter_around_the_part_the_same_every_run(tmp_path):
+    """--seam random: the outer walls start at many different places round the outline (not at the
+    rear), the same ones on every run and with workers or without."""
+    m = mesh.box_mesh((20, 16, 3))
+    placed, out, rep = _slice(m, tmp_path, None, skirt_loops=0, seam="random")
+    placed2 = mesh.place_on_bed(m, PRINTER.bed_size)
+    again = Slicer(placed2, PRINTER, PLA, SliceSettings(skirt_loops=0, seam="random"), None, quiet=True,
+                   threads=2).write(str(tmp_path / "again.gcode"))
+    assert out.read_bytes() == (tmp_path / "again.gcode").read_bytes() and again == rep
+    starts = {}
+    for mv, moved in _motions(out):
+        if mv.layer >= 0 and mv.feature == "WALL-OUTER" and moved and mv.e > mv.e0 and mv.layer not in starts:
+            starts[mv.layer] = (round(mv.x0, 2), round(mv.y0, 2))
+    assert len(starts) == rep.layers == 15
+    assert len(set(starts.values())) >= 3                     # the 4 corners of a box: scattered
+    assert "; foamslicer: seam = random" in out.read_text()
+
+
 def test_fields_are_in_the_parts_own_coordinates(tmp_path):
     # The same part placed at two bed positions gets the same foam, shifted.
     from slicer.fields import parse_field_arg
@@ -271,6 +289,7 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     (["--foam", "bogus"], "unknown foam"),
     (["--perimeters", "x"], "invalid int value"),
     (["--threads", "0"], "--threads 0 is out of range"),
+    (["--seam", "left"], "--seam left is not one of rear, random"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
