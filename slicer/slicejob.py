@@ -35,7 +35,6 @@ from .files import atomic_output
 from .gcode import Writer, filament_area, format_duration
 from .progress import Progress
 
-
 SEAMS = ("rear", "random")
 
 
