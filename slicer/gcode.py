@@ -223,7 +223,10 @@ class Writer:
         """
         if not paths:
             return 0.0
-        self.unretract()
+        if self.retracted or self.hopped:               # the first travel goes before the unretraction
+            self.travel(float(paths[0][0][0]), float(paths[0][0][1]), retract=False)
+            length = self.extrude(paths[0], e_per_mm, speed)
+            return length + self.extrude_chain(paths[1:], e_per_mm, speed)
         lens = np.array([len(p) for p in paths])
         q = np.round(np.concatenate(paths).astype(float, copy=False), 3)
         first = np.cumsum(lens) - lens

@@ -3,7 +3,8 @@
 The slicer's layers: each layer's G-code depends only on its own
 cross-section and skin mask (``Slicer.layer``: it starts from the seam point,
 ends retracted, and absolute E restarts at every layer).  The post-processor's:
-the foam's paths of a layer depend only on its height and region
+a layer's foam, shared between its blocks and ordered, depends only on its
+height, its region and its blocks' extrusions and start points
 (``postprocess.FoamLayers``).  So layers can be worked out in any order and
 joined in index order: the output is byte-identical for any number of
 workers.  The workers are spawned processes (each with its own OpenCL

@@ -34,12 +34,14 @@ def _path(steps):
 path = st.lists(st.tuples(point, st.booleans()), min_size=1, max_size=6).map(_path)
 
 
-def _writer(relative: bool, start) -> tuple[Writer, io.StringIO]:
+def _writer(relative: bool, start, retracted: bool) -> tuple[Writer, io.StringIO]:
     buf = io.StringIO()
     wr = Writer(buf, dataclasses.replace(PRINTER, relative_e=relative), PLA)
     if start is not None:
         wr.travel(*start, retract=False)
     wr.e = 3.25
+    if retracted:                   # and lifted: the MK3S profile hops on retraction
+        wr.retract()
     buf.seek(0)
     buf.truncate()
     return wr, buf
@@ -51,19 +53,20 @@ def _numbers(text: str) -> list[tuple[str, dict]]:
 
 @settings(max_examples=150, deadline=None)
 @given(st.lists(path, min_size=1, max_size=8), st.booleans(), st.one_of(st.none(), point),
-       st.booleans())
-def test_extrude_chain_writes_what_travel_and_extrude_write(paths, relative, start, close):
-    """Same lines (G0 travels, G1 extrusions, feedrates) as travel + extrude per path; E equal to the
-    printed digits, but for absolute E summed over the chain (one cumsum) instead of per path."""
+       st.booleans(), st.booleans())
+def test_extrude_chain_writes_what_travel_and_extrude_write(paths, relative, start, close, retracted):
+    """Same lines (G0 travels, G1 extrusions, feedrates; from a retracted and lifted nozzle too) as
+    travel + extrude per path; E equal to the printed digits, but for absolute E summed over the chain
+    (one cumsum) instead of per path."""
     paths = [np.array(p, float) for p in paths]
     if close:                 # each path starts where the one before ended: no travel between them
         for a, b in itertools.pairwise(paths):
             b[0] = a[-1]
-    one, fa = _writer(relative, start)
+    one, fa = _writer(relative, start, retracted)
     for p in paths:
         one.travel(float(p[0][0]), float(p[0][1]), retract=False)
         one.extrude(p, 0.0333, 40.0)
-    chain, fb = _writer(relative, start)
+    chain, fb = _writer(relative, start, retracted)
     length = chain.extrude_chain(paths, 0.0333, 40.0)
     a, b = _numbers(fa.getvalue()), _numbers(fb.getvalue())
     assert [(c, sorted(w)) for c, w in a] == [(c, sorted(w)) for c, w in b]
