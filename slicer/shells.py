@@ -57,7 +57,13 @@ def opening(region, r: float):
     if region.is_empty or r <= 0:
         return as_multipolygon(region)
     grown = shapely.buffer(shapely.buffer(region, -r, join_style="mitre"), r, join_style="mitre")
-    return as_multipolygon(shapely.intersection(region, grown))
+    out = as_multipolygon(shapely.intersection(region, grown))
+    if out.area < 0.5 * grown.area:
+        # Where nothing was narrower than 2 r, grown is the region again up to rounding, and GEOS's
+        # overlay of two nearly coincident outlines can collapse (to points: a 0.34 mm strip seen
+        # in a test): the same intersection on a 1e-9 mm grid is robust.
+        out = as_multipolygon(shapely.intersection(region, grown, grid_size=1e-9))
+    return out
 
 
 def rings(region) -> list[np.ndarray]:

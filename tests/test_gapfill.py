@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from slicer.gapfill import gap_fill
@@ -38,6 +38,7 @@ def test_widths_are_capped_at_two_beads():
 
 @settings(max_examples=25, deadline=None)
 @given(st.floats(0.25, 0.85), st.floats(0.25, 0.85), st.floats(3.0, 12.0), st.floats(0, 180))
+@example(0.3385679654599458, 0.40367256016755126, 8.044114533284887, 68.66551789852788)   # GEOS collapsed it
 def test_beads_stay_inside_a_tapered_gap(t0, t1, length, angle):
     """A trapezoid t0 -> t1 wide, any direction: each point's bead disc lies inside it (and the gap is
     found at all when it is wide enough somewhere)."""
