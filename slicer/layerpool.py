@@ -47,6 +47,27 @@ def _plan(job):
     return _WORK.layer(*job)
 
 
+def _ready() -> None:
+    """A first task for each worker: it makes the pool start them all at once."""
+
+
+def _spawn_ignoring_ctrl_c(pool, threads: int) -> None:
+    """Start the pool's workers with SIGINT ignored, which they keep through exec: Ctrl-C reaches the
+    whole process group, and it is this process's to handle (one line, the pool shut down), not a
+    traceback from each worker."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for _ in range(threads):           # each submit with no idle worker spawns one
+            pool.submit(_ready)
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes."""
     if threads <= 1:
@@ -63,6 +84,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_start, initargs=(state, runtime.requested_device(),
                                          max(1, (os.cpu_count() or 1) // threads)))
+    _spawn_ignoring_ctrl_c(pool, threads)
     pending: deque = deque()
     try:
         for job in jobs:

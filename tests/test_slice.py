@@ -197,6 +197,29 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
 
 
+@pytest.mark.parametrize("when", ["starting", "planning"])
+def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
+    """Ctrl-C reaches the whole process group (a terminal sends it so): while the workers start, or
+    while they plan layers, the slice ends with one line and exit code 130, no worker's traceback,
+    and no file."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    stl = tmp_path / "cube.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 20)))
+    out = tmp_path / "cube.gcode"
+    proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
+                             "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(0.6 if when == "starting" else 1.5)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and err.strip() == "foamslicer: interrupted", err
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
+
+
 def test_every_layer_starts_at_the_rear_seam(tmp_path):
     """Each layer's outer wall starts at its point nearest the rear middle of the part (the seams line
     up), after a retraction on the layer change, whatever the layer below ended with."""
