@@ -1115,6 +1115,9 @@ def _apply_config(args) -> None:
         elif k == "infill_smoothing":
             if args.infill_smoothing is None:
                 args.infill_smoothing = value
+        elif k == "threads":
+            if args.threads is None:
+                args.threads = value
         elif k == "field":
             args.field += [str(v) for v in (value if isinstance(value, list) else [value])]
         else:
@@ -1169,8 +1172,8 @@ def cmd_postprocess(args) -> int:
         raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
     threads = layerpool.default_threads() if args.threads is None else args.threads
-    if not 1 <= threads <= 4 * layerpool.MAX_THREADS:
-        raise UserError(f"postprocess: --threads {threads} is out of range (1..{4 * layerpool.MAX_THREADS})")
+    if not (isinstance(threads, int) and not isinstance(threads, bool) and 1 <= threads <= 4 * layerpool.MAX_THREADS):
+        raise UserError(f"postprocess: --threads {threads} is out of range (an integer 1..{4 * layerpool.MAX_THREADS})")
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all

@@ -170,6 +170,25 @@ def test_config_from_environment_toml(sliced, tmp_path, monkeypatch, capsys):
     assert len(err) == 1 and "infill blocks replaced" in err[0] and "filament" in err[0] and "estimated" in err[0]
 
 
+@pytest.mark.parametrize("value, ok", [("1", True), ("2", True), ('"many"', False), ("0", False), ("2.5", False)])
+def test_threads_from_the_toml_config(sliced, tmp_path, monkeypatch, capsys, value, ok):
+    """``threads`` in the FOAMSLICER_POSTPROCESS_CONFIG file sets the workers (PrusaSlicer's hook passes
+    no options); a bad value is one line, exit 2, and the file is left as it was."""
+    src, dst = sliced["abs"]
+    conf = tmp_path / "pp.toml"
+    conf.write_text(f'threads = {value}\n')
+    monkeypatch.setenv("FOAMSLICER_POSTPROCESS_CONFIG", str(conf))
+    work = tmp_path / "in-place.gcode"
+    shutil.copy(src, work)
+    assert cli.main(["postprocess", str(work), *FOAM, "-q"]) == (0 if ok else 2)
+    err = capsys.readouterr().err.strip().splitlines()
+    if ok:
+        assert _lines(work) == _lines(dst)              # the same file for any number of workers
+    else:
+        assert len(err) == 1 and "--threads" in err[0] and "1..32" in err[0]
+        assert work.read_bytes() == Path(src).read_bytes()
+
+
 def test_infill_smoothing_rounds_the_foam_and_bad_values_change_nothing(sliced, tmp_path, monkeypatch, capsys):
     """--infill-smoothing 0 keeps the foam's corners (fewer, longer moves); the TOML key sets it too;
     an out-of-range value is one line, exit 2, and the file untouched."""
