@@ -86,6 +86,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
                                          max(1, (os.cpu_count() or 1) // threads)))
     _spawn_ignoring_ctrl_c(pool, threads)
     pending: deque = deque()
+    done = False
     try:
         for job in jobs:
             pending.append(pool.submit(_plan, job))
@@ -93,8 +94,26 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
+        done = True
     except BrokenProcessPool:
         raise WorkerLost(f"a worker process died while planning layers (killed, or out of memory with "
                          f"{threads} of them?); --threads 1 plans them in this process") from None
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        _stop(pool, kill=not done)
+
+
+def _stop(pool, kill: bool) -> None:
+    """Shut the pool down without waiting on it for ever: a worker killed while it held the pool's
+    result pipe (even as the pool shuts down) can leave the others blocked, so workers that have not
+    left within seconds are killed; with ``kill`` (the work abandoned: an error, Ctrl-C, a worker that
+    died) at once.  They hold nothing that needs saving."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())      # CPython's own table of them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if kill and p.is_alive():
+            p.kill()
+    for p in procs:
+        p.join(timeout=10)
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=5)

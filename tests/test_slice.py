@@ -166,7 +166,7 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     import time
 
     stl = tmp_path / "cube.stl"
-    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 20)))
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 60)))     # 300 layers: still planning when the kill comes
     out = tmp_path / "cube.gcode"
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
                              "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
