@@ -70,5 +70,6 @@ def main():
                               "lines_in": lines, "lines_out": outputs[threads].count(b"\n") + 1,
                               "same_output_as_1_thread": outputs[threads] == outputs[1], "summary": summary}))
 
+
 if __name__ == "__main__":
     main()

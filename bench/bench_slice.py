@@ -36,26 +36,21 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _tree_rss_mib(root: int) -> float:
-    """Resident memory of process root and all its descendants (the layer workers), MiB, from /proc."""
-    kids: dict[int, list[int]] = {}
-    rss: dict[int, int] = {}
-    for name in os.listdir("/proc"):
-        if not name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{name}/stat") as fh:
-                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-            with open(f"/proc/{name}/statm") as fh:
-                rss[int(name)] = int(fh.read().split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        kids.setdefault(ppid, []).append(int(name))
+    """Resident memory of process root and all its descendants (the layer workers), MiB, from /proc
+    (each thread's ``children`` list: a few small reads, not a scan of every process)."""
+    page = os.sysconf("SC_PAGE_SIZE")
     total, todo = 0, [root]
     while todo:
         pid = todo.pop()
-        total += rss.get(pid, 0)
-        todo.extend(kids.get(pid, []))
-    return total * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+        try:
+            with open(f"/proc/{pid}/statm") as fh:
+                total += int(fh.read().split()[1]) * page
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{tid}/children") as fh:
+                    todo.extend(int(c) for c in fh.read().split())
+        except (OSError, IndexError, ValueError):      # gone meanwhile
+            continue
+    return total / 2 ** 20
 
 
 def _best(args: list[str], repeat: int) -> tuple[float, float]:

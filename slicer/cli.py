@@ -270,11 +270,9 @@ def cmd_slice(args) -> int:
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
-    from .layerpool import MAX_THREADS, default_threads
+    from .layerpool import threads_option
 
-    threads = default_threads() if args.threads is None else args.threads
-    if not 1 <= threads <= 4 * MAX_THREADS:
-        raise UserError(f"--threads {threads} is out of range (1..{4 * MAX_THREADS})")
+    threads = threads_option(args.threads, "slice")
     rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet, threads=threads).write(out)
     if not args.quiet:
         for note in m.repairs:             # merging an STL's per-face vertex copies is routine, not a repair

@@ -212,7 +212,6 @@ class Writer:
         self.x, self.y = float(q[-1, 0]), float(q[-1, 1])
         return length
 
-
     def extrude_chain(self, paths: list[np.ndarray], e_per_mm: float, speed: float) -> float:
         """Travel to each path's start, unretracted, and extrude along it, for many paths at once.
 

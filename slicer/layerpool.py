@@ -20,7 +20,7 @@ import pickle
 from collections import deque
 from collections.abc import Iterable, Iterator
 
-from .errors import WorkerLost
+from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 _WORK = None            # the worker process's copy of the work object
@@ -29,6 +29,14 @@ _WORK = None            # the worker process's copy of the work object
 def default_threads() -> int:
     """One worker per core (at most MAX_THREADS); 1 on a single core."""
     return max(1, min(os.cpu_count() or 1, MAX_THREADS))
+
+
+def threads_option(value, command: str) -> int:
+    """A ``--threads`` value (None: :func:`default_threads`), checked: an integer 1..4 x MAX_THREADS."""
+    threads = default_threads() if value is None else value
+    if not (isinstance(threads, int) and not isinstance(threads, bool) and 1 <= threads <= 4 * MAX_THREADS):
+        raise UserError(f"{command}: --threads {threads} is out of range (an integer 1..{4 * MAX_THREADS})")
+    return threads
 
 
 def _start(state: bytes, device: str | None, cores: int) -> None:

@@ -1171,9 +1171,7 @@ def cmd_postprocess(args) -> int:
     if not 0.0 <= smooth <= 0.5:
         raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
-    threads = layerpool.default_threads() if args.threads is None else args.threads
-    if not (isinstance(threads, int) and not isinstance(threads, bool) and 1 <= threads <= 4 * layerpool.MAX_THREADS):
-        raise UserError(f"postprocess: --threads {threads} is out of range (an integer 1..{4 * layerpool.MAX_THREADS})")
+    threads = layerpool.threads_option(args.threads, "postprocess")
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all

@@ -89,7 +89,7 @@ class SliceSettings:
         if not (math.isfinite(self.infill_smoothing) and 0.0 <= self.infill_smoothing <= w / 2):
             bad("infill_smoothing", f"is out of range (mm, 0..{w / 2:g}: half the extrusion width)")
         if self.seam not in SEAMS:
-            raise UserError(f"slice: --seam {self.seam} is not one of {', '.join(SEAMS)}")
+            bad("seam", f"is not one of {', '.join(SEAMS)}")
         if not math.isfinite(self.infill_angle):
             bad("infill_angle", "is not a number")
 
@@ -351,7 +351,6 @@ class Slicer:
         below_fill = None
         for i, out in enumerate(layerpool.map_layers(self, self.jobs(), self.threads)):
             wr.fh.write(out.text)
-            wr.retracted = True
             wr.filament += out.filament
             for k, v in out.by_feature.items():
                 rep.length_by_feature[k] = rep.length_by_feature.get(k, 0.0) + v
@@ -364,6 +363,7 @@ class Slicer:
             rep.layer_filament.append(out.extruded)
             rep.layer_length.append(out.length)
             bar.step(f"z={self.heights[i][0]:.2f}")
+        wr.retracted = True                     # every layer ends retracted
 
     def _check_support(self, index, h, fill, below, rep: SliceReport):
         """Graph foams printed as 2D layers (seed 003 §5.4): beams of this layer farther than
@@ -389,8 +389,8 @@ class Slicer:
         if not items:
             return
         starts = np.array([it.points[0] for it in items])
-        prev = np.array([[wr.x if wr.x is not None else it.points[0][0], wr.y if wr.y is not None else it.points[0][1]]
-                         for it in items[:1]] + [it.points[-1] for it in items[:-1]])
+        # A layer starts from no known position (the layer below ended retracted): its first travel is free.
+        prev = np.array([items[0].points[0]] + [it.points[-1] for it in items[:-1]])
         flags = planner.retract_flags(prev, starts, section, self.printer.retract_min_travel, self.s.max_unretracted)
         inside = None
         routes: list = [None] * len(items)
@@ -424,13 +424,12 @@ class Slicer:
                             self.material.max_volumetric_speed / shells.bead_area(widest, h))
                 length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:
-                speed = self.speed(it.feature, index, h)
-                length = wr.extrude(it.points, e_mm, speed)
-                # The paths after it of the same feature, reached by a plain travel: in one go.
+                # It and the paths after it of the same feature, reached by a plain travel: in one go.
                 while (j < len(items) and items[j].feature == feature and items[j].widths is None
                        and routes[j] is None and not flags[j]):
                     j += 1
-                length += wr.extrude_chain([items[m].points for m in range(k + 1, j)], e_mm, speed)
+                length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm,
+                                          self.speed(it.feature, index, h))
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 out.foam_paths += j - k
