@@ -11,8 +11,9 @@
  * everywhere.
  *
  * Compile-time: NF (facets per site), NBIG (facets of the big cone), TILE
- * (labels per tile side), SUPER (tiles per super tile side), MAXC / MAXS
- * (candidates kept per tile / super tile).
+ * (labels per tile side), SUPER (tiles per super tile side), SUB (labels per
+ * sub-tile side), MAXC / MAXS / MAXB (candidates kept per tile / super tile /
+ * sub-tile).
  */
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -31,21 +32,23 @@ inline float site_dist(__global const float4 *g, float dx, float dy, float dz)
 
 inline int label_coord(int gi) { return gi * LABEL_UNITS + HALF_UNITS; }
 
-/* Bounds of d over the tile's label centers: lo = max_f min_corners, hi = max over corners. */
+/* Bounds of d over the label centers of a rectangle [cx0, cx1] x [cy0, cy1]:
+ * each facet's linear function g . (c - s) ranges over center +- (|g.x| hx +
+ * |g.y| hy); lo = max_f of the facets' minima (d is their maximum), hi = the
+ * largest maximum (d is convex, so at most its largest value at a corner).
+ * Rounding is covered by slack() where the bounds are compared. */
 inline float2 site_bounds(__global const float4 *g, int4 s, int cx0, int cx1, int cy0, int cy1, int cz)
 {
-    float dx0 = (float)(cx0 - s.x), dx1 = (float)(cx1 - s.x);
-    float dy0 = (float)(cy0 - s.y), dy1 = (float)(cy1 - s.y);
+    float mx = 0.5f * (float)((cx0 - s.x) + (cx1 - s.x)), hx = 0.5f * (float)(cx1 - cx0);
+    float my = 0.5f * (float)((cy0 - s.y) + (cy1 - s.y)), hy = 0.5f * (float)(cy1 - cy0);
     float dz = (float)(cz - s.z);
     float lo = -INFINITY, hi = -INFINITY;
     for (int f = 0; f < NF; ++f) {
         float4 q = g[f];
-        float a = q.x * dx0 + q.y * dy0 + q.z * dz;
-        float b = q.x * dx1 + q.y * dy0 + q.z * dz;
-        float c = q.x * dx0 + q.y * dy1 + q.z * dz;
-        float d = q.x * dx1 + q.y * dy1 + q.z * dz;
-        lo = fmax(lo, fmin(fmin(a, b), fmin(c, d)));
-        hi = fmax(hi, fmax(fmax(a, b), fmax(c, d)));
+        float v = q.x * mx + q.y * my + q.z * dz;
+        float r = fabs(q.x) * hx + fabs(q.y) * hy;
+        lo = fmax(lo, v - r);
+        hi = fmax(hi, v + r);
     }
     return (float2)(lo, hi);
 }
@@ -199,6 +202,48 @@ __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const 
     cand_n[t] = n <= MAXC ? n : -1;
 }
 
+/* Sub-tiles (SUB x SUB labels) filter their tile's list the same way, so most
+ * labels away from a cell wall have a single candidate and need no distance at
+ * all.  A sub-tile whose tile overflowed, or whose own list would exceed MAXB,
+ * is marked -1: its labels use the tile's list (or walk Σ). */
+__kernel void cone_subtiles(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
+                            const int subs_x, const int nsubs, const int cz,
+                            __global const int4 *pos, __global const float4 *gauge,
+                            __global const int *cand, __global const int *cand_n,
+                            __global int *sub, __global float *sub_lo, __global int *sub_n)
+{
+    int u = get_global_id(0);
+    if (u >= nsubs) return;
+    int ux = u % subs_x, uy = u / subs_x;
+    int i0 = ux * SUB, j0 = uy * SUB;
+    int t = (j0 / TILE) * tiles_x + i0 / TILE;
+    int n = cand_n[t];
+    if (n < 0 || i0 >= bw || j0 >= bh) { sub_n[u] = -1; return; }
+    if (n == 1) { sub[u * MAXB] = cand[t * MAXC]; sub_n[u] = 1; return; }
+    int i1 = min(i0 + SUB, bw) - 1, j1 = min(j0 + SUB, bh) - 1;
+    int cx0 = label_coord(gi0 + i0), cx1 = label_coord(gi0 + i1);
+    int cy0 = label_coord(gj0 + j0), cy1 = label_coord(gj0 + j1);
+    __global const int *list = cand + t * MAXC;
+    float best_hi = INFINITY;
+    for (int k = 0; k < n; ++k)
+        best_hi = fmin(best_hi, site_bounds(gauge + list[k] * NF, pos[list[k]], cx0, cx1, cy0, cy1, cz).y);
+    float limit = best_hi + slack(best_hi);
+    __global int *out = sub + u * MAXB;
+    __global float *out_lo = sub_lo + u * MAXB;
+    int m = 0;
+    for (int k = 0; k < n; ++k) {      /* the bounds again: cheaper than a private array per work-item */
+        float lo_k = site_bounds(gauge + list[k] * NF, pos[list[k]], cx0, cx1, cy0, cy1, cz).x;
+        float l = lo_k - slack(lo_k);
+        if (l > limit) continue;
+        if (m == MAXB) { sub_n[u] = -1; return; }
+        int j = m++;
+        while (j > 0 && out_lo[j - 1] > l) { out_lo[j] = out_lo[j - 1]; out[j] = out[j - 1]; --j; }
+        out_lo[j] = l;
+        out[j] = list[k];
+    }
+    sub_n[u] = m;
+}
+
 /* Nearest site of one label among a list, eq. (4): smaller distance, then smaller index. */
 inline void consider(__global const int4 *pos, __global const float4 *gauge, int s,
                      int cx, int cy, int cz, float *best, int *best_s)
@@ -215,23 +260,30 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
                           const int cz, __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
                           __global const int4 *sig, __global const float *sig_lo, const int nsig,
                           __global const int *cand, __global const float *cand_lo, __global const int *cand_n,
-                          __global int *labels)
+                          const int subs_x, __global const int *sub, __global const float *sub_lo,
+                          __global const int *sub_n, __global int *labels)
 {
     int i = get_global_id(0), j = get_global_id(1);
     if (i >= bw || j >= bh) return;
     int t = (j / TILE) * tiles_x + i / TILE;
+    int u = (j / SUB) * subs_x + i / SUB;
     int cx = label_coord(gi0 + i), cy = label_coord(gj0 + j);
     float best = INFINITY;
     int best_s = 0x7fffffff;
-    int n = cand_n[t];
-    if (n == 1) {          /* only one site can be nearest anywhere in the tile: no distance to compare */
-        labels[j * bw + i] = cand[t * MAXC];
+    int n = sub_n[u];
+    __global const int *list = sub + u * MAXB;
+    __global const float *lo_b = sub_lo + u * MAXB;
+    if (n < 0) {           /* the sub-tile's list overflowed: the tile's */
+        n = cand_n[t];
+        list = cand + t * MAXC;
+        lo_b = cand_lo + t * MAXC;
+    }
+    if (n == 1) {          /* only one site can be nearest anywhere in the (sub-)tile: no distance to compare */
+        labels[j * bw + i] = list[0];
         return;
     }
     if (n >= 0) {
-        __global const int *list = cand + t * MAXC;
-        __global const float *lo_b = cand_lo + t * MAXC;
-        /* Sorted by a lower bound of d over the tile (already less its slack):
+        /* Sorted by a lower bound of d over the (sub-)tile (already less its slack):
          * once it exceeds the best distance, no later site can win or tie. */
         for (int k = 0; k < n && lo_b[k] <= best; ++k)
             consider(pos, gauge, list[k], cx, cy, cz, &best, &best_s);

@@ -8,8 +8,9 @@ apex height (supplemental §2, eq. 8).  Angles are given in degrees.
 Per slice: the sites that can matter (a window of coarse cells from the
 search bound lambda_max^big of supplemental §3.2-3.3) are generated with
 their own cones; the labels grid is computed block by block in
-``kernels/cone.cl`` (per tile, a conservative candidate list; per label, the
-exact nearest site with the tie-break of eq. 4); boundaries are extracted and
+``kernels/cone.cl`` (per tile, then per 8 x 8 sub-tile, a conservative
+candidate list; per label, the exact nearest site with the tie-break of
+eq. 4, with no distance at all where one candidate is left); boundaries are extracted and
 straightened along the facet pairs of Proposition 1 (``slicer.boundaries``)
 and clipped to the region with shapely.
 """
@@ -34,6 +35,8 @@ TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
 MAXC = 128                       # candidates kept per tile
 MAXS = 256                       # candidates kept per super tile
+SUB = 8                          # labels per sub-tile side
+MAXB = 8                         # candidates kept per sub-tile
 LABEL_UNITS = 1024
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
 
@@ -325,17 +328,25 @@ class ConeFoam:
                 rt.queue, (_round(ntiles, 64),), (64,), *common, np.int32(tx), np.int32(ntiles), np.int32(cz),
                 pos_b, g_b, *cells, *sig_t, scand_b, scandn_b, cand_b, candlo_b, candn_b)
             common = common + (np.int32(tx),)
+            ux = tx * (TILE // SUB)
+            nsubs = ux * ty * (TILE // SUB)
+            sub_b, sublo_b, subn_b = rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * 4)
+            rt.kernel("cone", "cone_subtiles", defs)(
+                rt.queue, (_round(nsubs, 64),), (64,), *common, np.int32(ux), np.int32(nsubs), np.int32(cz),
+                pos_b, g_b, cand_b, candn_b, sub_b, sublo_b, subn_b)
             lab_b = rt.empty(bw * bh * 4)
             rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common,
                                                    np.int32(cz), pos_b, g_b, *cells, *sig_t,
-                                                   cand_b, candlo_b, candn_b, lab_b)
+                                                   cand_b, candlo_b, candn_b, np.int32(ux), sub_b, sublo_b,
+                                                   subn_b, lab_b)
             tmp = np.empty((bh, bw), dtype=np.int32)
             cl.enqueue_copy(rt.queue, tmp, lab_b)
             out[by:by + bh, bx:bx + bw] = tmp
         return out, sl
 
     def _defines(self):
-        return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS}
+        return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS,
+                "SUB": SUB, "MAXB": MAXB}
 
     def search_list(self, sl: SliceSites, ext_labels: int):
         """The search list Σ for rectangles of ext_labels x ext_labels labels (supplemental §3.2-3.3).
