@@ -60,20 +60,20 @@ def _ready() -> None:
 
 
 def _spawn_ignoring_ctrl_c(pool, threads: int) -> None:
-    """Start the pool's workers with SIGINT ignored, which they keep through exec: Ctrl-C reaches the
+    """Start the pool's workers with SIGINT blocked, which they keep through exec: Ctrl-C reaches the
     whole process group, and it is this process's to handle (one line, the pool shut down), not a
-    traceback from each worker."""
+    traceback from each worker.  Here it is only held back while they start, and raised right after."""
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         return
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         for _ in range(threads):           # each submit with no idle worker spawns one
             pool.submit(_ready)
     finally:
-        signal.signal(signal.SIGINT, before)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
@@ -116,6 +116,7 @@ def _stop(pool, kill: bool) -> None:
     left within seconds are killed; with ``kill`` (the work abandoned: an error, Ctrl-C, a worker that
     died) at once.  They hold nothing that needs saving."""
     procs = list((getattr(pool, "_processes", None) or {}).values())      # CPython's own table of them
+    results = getattr(pool, "_result_queue", None)                         # (shutdown forgets both)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         if kill and p.is_alive():
@@ -125,3 +126,13 @@ def _stop(pool, kill: bool) -> None:
         if p.is_alive():
             p.kill()
             p.join(timeout=5)
+    # A worker killed as it wrote a result leaves the pool's manager thread waiting for the rest of
+    # that message, and the interpreter waits for that thread at exit (a hang after the slice had
+    # ended, seen on Ctrl-C).  With every worker gone (left or killed), closing this process's copy
+    # of the result pipe's writing end ends that wait: the thread reads end of file, takes the pool
+    # as broken, and leaves.
+    if results is not None:
+        try:
+            results._writer.close()
+        except OSError:
+            pass
