@@ -19,7 +19,9 @@ The cut is exact in topology, with no matching of floating-point points:
   (separate bodies in one file), or a self-intersecting mesh, leave them invalid: then the section
   is the region of positive winding number of the (oriented) loops, which unites such bodies.
 
-Faces are sorted by their lowest and by their highest z once, so each height looks only at the faces
+Loop points on the straight segment between their neighbours (the cuts of a wall's diagonals) are
+dropped and each section is put in one normal form, so that the layers of a prismatic stretch have
+equal sections. Faces are sorted by their lowest and by their highest z once, so each height looks only at the faces
 that could cross it (the fewer of those starting below it and those ending at or above it).
 """
 
@@ -161,6 +163,7 @@ def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
     """Nest closed loops (points, loop number per point, loops contiguous) into a valid MultiPolygon."""
     keep = np.linalg.norm(pts - pts[_previous(loop)], axis=1) > _POINT_TOL
     pts, loop = pts[keep], loop[keep]
+    pts, loop = _drop_collinear(pts, loop)
     x, y = pts[:, 0], pts[:, 1]
     prev = _previous(loop)
     signed = 0.5 * np.bincount(loop, weights=x[prev] * y - x * y[prev])
@@ -185,10 +188,35 @@ def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
     shell = np.where(hole, parent, np.arange(len(rings)))     # the outline each ring belongs to
     order = np.lexsort((hole, shell))                         # each outline, then its holes
     parts = shapely.polygons(rings[order], indices=np.unique(shell[order], return_inverse=True)[1])
-    result = shapely.orient_polygons(shapely.MultiPolygon(list(parts)))
+    result = _canonical(shapely.MultiPolygon(list(parts)))
     if result.is_valid:
         return result
-    return _nonzero(polys, np.sign(signed))
+    return _canonical(_nonzero(polys, np.sign(signed)))
+
+
+def _drop_collinear(pts: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Loop points that lie on the straight segment between their two neighbours (within
+    _POINT_TOL) dropped: a vertical wall split into triangles is cut at its diagonals too, at
+    points that slide along a straight side from one height to the next."""
+    if len(pts) < 4:
+        return pts, loop
+    prev = _previous(loop)
+    nxt = np.empty_like(prev)
+    nxt[prev] = np.arange(len(prev))
+    a, b = pts[prev], pts[nxt]
+    chord, off = b - a, pts - a
+    length2 = np.einsum("ij,ij->i", chord, chord)
+    along = np.einsum("ij,ij->i", off, chord)
+    cross = chord[:, 0] * off[:, 1] - chord[:, 1] * off[:, 0]
+    flat = (np.abs(cross) <= _POINT_TOL * np.sqrt(length2)) & (along > 0) & (along < length2)
+    return pts[~flat], loop[~flat]
+
+
+def _canonical(region: shapely.MultiPolygon) -> shapely.MultiPolygon:
+    """The region in one normal form (GEOS's order of parts, rings and start points; outlines then
+    counter-clockwise, holes clockwise): sections of the same shape are then equal (``==``)
+    whatever the faces that cut them, which lets the shells of a prismatic stretch be reused."""
+    return shapely.orient_polygons(shapely.normalize(region))
 
 
 def _previous(loop: np.ndarray) -> np.ndarray:

@@ -162,15 +162,24 @@ def skin_masks(below: list, here, above: list):
     ``below`` and ``above`` hold the cross-sections of the bottom_layers and
     top_layers neighbours (None past the part's ends, which count as empty).
     """
+    # Layers of a prismatic stretch have the very same section (the same coordinates, ``==``):
+    # their overlays are skipped, which is most of the layers of most parts.
     def covered(sections):
         cov = None
         for s in sections:
             if s is None or s.is_empty:
                 return _EMPTY
-            cov = s if cov is None else shapely.intersection(cov, s)
+            cov = s if cov is None or s == cov else shapely.intersection(cov, s)
         return cov
-    top = shapely.difference(here, covered(above)) if above else _EMPTY
-    bottom = shapely.difference(here, covered(below)) if below else _EMPTY
+
+    def uncovered(sections):
+        if not sections:
+            return _EMPTY
+        cov = covered(sections)
+        return _EMPTY if cov == here else shapely.difference(here, cov)
+    top, bottom = uncovered(above), uncovered(below)
+    if top.is_empty and bottom.is_empty:
+        return _EMPTY
     return as_multipolygon(shapely.union(top, bottom))
 
 

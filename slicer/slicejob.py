@@ -159,6 +159,7 @@ class Slicer:
                               if solid_regions is not None and not solid_regions.is_empty else None)
         self.header_extra = dict(header_extra or {})
         self.sparse_regions: list = []             # the layer being planned: each island's sparse region
+        self._islands: dict = {}                   # the shells of the last few islands (see island())
         self.size = tuple(float(v) for v in (hi - lo))
         self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
         if not self.heights:
@@ -169,7 +170,7 @@ class Slicer:
 
     def __getstate__(self):
         """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh."""
-        return {**self.__dict__, "mesh": None}
+        return {**self.__dict__, "mesh": None, "_islands": {}}
 
     # -- per layer ---------------------------------------------------------
     def e_per_mm(self, h: float, width: float | None = None) -> float:
@@ -204,7 +205,7 @@ class Slicer:
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
         z_mid = z - h / 2
         for k in planner.order_islands(centres, pos):
-            isl = shells.island_perimeters(polys[k], w, h, s.perimeters, gap_fill=s.gap_fill)
+            isl, solid, sparse = self.island(polys[k], h, shapely.intersection(solid_mask, polys[k]))
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
                 items.append(planner.Extrusion(ring, feat))
@@ -215,8 +216,6 @@ class Slicer:
                     p, wd = isl.gaps[i]
                     items.append(planner.Extrusion(p[::-1] if f else p, "GAP-FILL", wd[::-1] if f else wd))
                 pos = items[-1].points[-1]
-            inner = isl.inner if s.perimeters else shells.as_multipolygon(polys[k])
-            solid, sparse = shells.split_infill(inner, shapely.intersection(solid_mask, polys[k]), w, s.infill_overlap)
             self.sparse_regions.append(sparse)
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
@@ -227,6 +226,22 @@ class Slicer:
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
         return items
+
+    def island(self, poly, h: float, solid_part):
+        """(perimeters, solid region, sparse region) of one island of height h whose skin mask is
+        solid_part.  Most layers of a part repeat the island of the layer below (the same
+        coordinates): the last few are kept, so its insets and overlays are worked out once."""
+        key = (poly, h, solid_part)
+        hit = self._islands.get(key)
+        if hit is None:
+            s = self.s
+            isl = shells.island_perimeters(poly, self.width, h, s.perimeters, gap_fill=s.gap_fill)
+            inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
+            hit = (isl, *shells.split_infill(inner, solid_part, self.width, s.infill_overlap))
+            if len(self._islands) >= 8:
+                self._islands.pop(next(iter(self._islands)))
+            self._islands[key] = hit
+        return hit
 
     def skirt_and_brim(self, section, h, pos) -> list[planner.Extrusion]:
         s, w = self.s, self.width
