@@ -128,8 +128,12 @@ def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:
 
     The lines sit on a fixed global grid (multiples of the spacing across the
     direction of the lines), so that neighbouring islands and layers line up.
-    The lines, not the region, are rotated, and a piece the overlay returns
-    outside the region (GEOS can, on nearly degenerate polygons) is dropped.
+    A scanline fill: each line crosses the region's rings where their edges
+    straddle it (an edge holds its lower end, not its upper one, so a line
+    through a vertex counts it once and an edge along the line not at all),
+    and the crossings, sorted along the line, pair up into the pieces inside
+    (even-odd: outlines and holes alike).  Lines in order across, pieces in
+    order along each.
     """
     region = as_multipolygon(region)
     if region.is_empty:
@@ -137,23 +141,48 @@ def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:
     a = math.radians(angle_deg)
     u = np.array([math.cos(a), math.sin(a)])          # along the lines
     n = np.array([-math.sin(a), math.cos(a)])          # across them
-    corners = np.asarray(shapely.get_coordinates(region.envelope))
-    along, across = corners @ u, corners @ n
-    k = np.arange(math.ceil(across.min() / spacing), math.floor(across.max() / spacing) + 1)
-    if not len(k):
+    p, q = _ring_edges(region)
+    ap, aq = p @ n, q @ n
+    lo, hi = np.minimum(ap, aq), np.maximum(ap, aq)
+    k_lo, k_hi = _first_line_at_or_above(lo, spacing), _first_line_at_or_above(hi, spacing)
+    count = k_hi - k_lo                                # lines with lo <= k spacing < hi
+    if not count.any():
         return []
-    c = (k * spacing)[:, None] * n
-    a0, a1 = along.min() - 1.0, along.max() + 1.0
-    lines = shapely.linestrings(np.stack([c + a0 * u, c + a1 * u], axis=1))
-    pieces = [g for g in shapely.get_parts(shapely.get_parts(shapely.intersection(lines, region)))
-              if g.geom_type == "LineString" and g.length > 1e-6]
-    if not pieces:
-        return []
-    pieces = np.array(pieces, dtype=object)
-    near = shapely.buffer(region, 1e-6)
-    shapely.prepare(near)
-    pieces = pieces[shapely.covers(near, pieces)]
-    return [np.asarray(g.coords)[[0, -1], :2] for g in pieces]
+    e = np.repeat(np.arange(len(p)), count)
+    k = k_lo[e] + (np.arange(len(e)) - np.repeat(np.cumsum(count) - count, count))
+    s = k * spacing
+    t = (s - ap[e]) / (aq[e] - ap[e])
+    lp, lq = p[e] @ u, q[e] @ u
+    along = lp + t * (lq - lp)
+    order = np.lexsort((along, k))
+    k, s, along = k[order], s[order], along[order]
+    # Closed rings cross every line an even number of times: pair them in order.
+    first = np.r_[True, k[1:] != k[:-1]]
+    rank = np.arange(len(k)) - np.maximum.accumulate(np.where(first, np.arange(len(k)), 0))
+    start = rank % 2 == 0
+    keep = start.copy()
+    keep[-1] = False
+    keep[:-1] &= (k[1:] == k[:-1]) & (along[1:] - along[:-1] > 1e-6)
+    i = np.flatnonzero(keep)
+    ends = np.stack([s[i, None] * n + along[i, None] * u, s[i, None] * n + along[i + 1, None] * u], axis=1)
+    return list(ends)
+
+
+def _ring_edges(region) -> tuple[np.ndarray, np.ndarray]:
+    """Every edge of every ring of a MultiPolygon: starts (E, 2) and ends (E, 2)."""
+    rings = [r for poly in region.geoms for r in (poly.exterior, *poly.interiors)]
+    coords, ring = shapely.get_coordinates(np.array(rings, dtype=object), return_index=True)
+    same = ring[1:] == ring[:-1]
+    return coords[:-1][same], coords[1:][same]
+
+
+def _first_line_at_or_above(v: np.ndarray, spacing: float) -> np.ndarray:
+    """The smallest integer k with k * spacing >= v, for each v (exact in the products compared)."""
+    k = np.ceil(v / spacing).astype(np.int64)
+    k[k * spacing < v] += 1
+    down = (k - 1) * spacing >= v
+    k[down] -= 1
+    return k
 
 
 def skin_masks(below: list, here, above: list):

@@ -1,0 +1,98 @@
+"""Shells: hatching by scanlines, and the equal sections of a prismatic stretch that let skins and
+perimeters be worked out once."""
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from slicer import layers, mesh, shells
+
+
+def _geos_hatch_length(region, spacing, angle):
+    """Total length of the same grid lines clipped by GEOS's overlay (an independent reference)."""
+    a = math.radians(angle)
+    u, n = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    corners = shapely.get_coordinates(region.envelope)
+    k = np.arange(math.floor((corners @ n).min() / spacing) - 1, math.ceil((corners @ n).max() / spacing) + 2)
+    a0, a1 = (corners @ u).min() - 1, (corners @ u).max() + 1
+    c = (k * spacing)[:, None] * n
+    lines = shapely.linestrings(np.stack([c + a0 * u, c + a1 * u], axis=1))
+    return float(shapely.length(shapely.intersection(lines, region)).sum())
+
+
+@st.composite
+def regions(draw):
+    """A blob of buffered points with a round hole bitten out: outlines, holes, several parts."""
+    pts = draw(st.lists(st.tuples(st.floats(0, 20), st.floats(0, 20)), min_size=1, max_size=8))
+    blob = shapely.MultiPoint(pts).buffer(draw(st.floats(0.4, 3.0)), quad_segs=draw(st.integers(1, 8)))
+    hole = shapely.Point(draw(st.floats(0, 20)), draw(st.floats(0, 20))).buffer(draw(st.floats(0.3, 4.0)))
+    return shells.as_multipolygon(blob.difference(hole))
+
+
+@settings(max_examples=80, deadline=None)
+@given(regions(), st.floats(0.3, 2.5), st.one_of(st.sampled_from([0.0, 45.0, 90.0, 135.0]), st.floats(0, 180)))
+def test_hatch_lines_lie_inside_on_the_grid_and_cover_what_the_overlay_does(region, spacing, angle):
+    segs = shells.hatch(region, spacing, angle)
+    if region.is_empty:
+        assert segs == []
+        return
+    a = math.radians(angle)
+    n = np.array([-math.sin(a), math.cos(a)])
+    near = shapely.buffer(region, 1e-6)
+    for s in segs:
+        assert s.shape == (2, 2)
+        assert near.covers(shapely.LineString(s))
+        across = s @ n
+        assert abs(across[0] - across[1]) < 1e-9
+        assert abs(across[0] / spacing - round(across[0] / spacing)) < 1e-9       # on the global grid
+    got = sum(float(np.hypot(*(s[1] - s[0]))) for s in segs)
+    want = _geos_hatch_length(region, spacing, angle)
+    # A grid line that runs exactly along an edge is the only difference allowed (GEOS keeps it).
+    assert got <= want + 1e-6 * (1 + want)
+    assert got >= want - 1e-6 * (1 + want) - sum(
+        float(np.hypot(*(q - p))) for p, q in zip(*_edges_on_grid(region, spacing, n)))
+
+
+def _edges_on_grid(region, spacing, n):
+    p, q = shells._ring_edges(region)
+    ap, aq = p @ n, q @ n
+    on = (np.abs(ap - aq) < 1e-9) & (np.abs(ap / spacing - np.round(ap / spacing)) < 1e-9)
+    return p[on], q[on]
+
+
+def test_hatch_of_a_ring_with_a_hole_leaves_the_hole_empty():
+    ring = shells.as_multipolygon(shapely.Point(0, 0).buffer(15, 64).difference(shapely.Point(0, 0).buffer(10, 64)))
+    segs = shells.hatch(ring, 0.5, 30.0)
+    hole = shapely.Point(0, 0).buffer(9.99, 64)
+    assert segs and not any(hole.intersects(shapely.LineString(s)) for s in segs)
+    assert sum(float(np.hypot(*(s[1] - s[0]))) for s in segs) * 0.5 == pytest.approx(ring.area, rel=0.02)
+
+
+def test_sections_of_a_prismatic_stretch_are_equal():
+    """The demo part's side walls are triangles whose diagonals cross every layer's plane at another
+    point; without those points and in normal form, the sections at any two heights are equal."""
+    m = mesh.demo_mesh()
+    secs = [shells.as_multipolygon(s) for s in layers.cross_sections(m, [1.1, 5.3, 9.7, 14.9])]
+    assert all(s == secs[0] for s in secs[1:])
+    assert secs[0].is_valid and all(p.exterior.is_ccw and not any(r.is_ccw for r in p.interiors)
+                                    for p in secs[0].geoms)
+    # No point lies on the straight segment between its neighbours.
+    for p in secs[0].geoms:
+        for r in (p.exterior, *p.interiors):
+            c = np.asarray(r.coords)[:-1]
+            a, b = np.roll(c, 1, axis=0), np.roll(c, -1, axis=0)
+            cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+            assert np.all(np.abs(cross) > 1e-9 * np.hypot(*(b - a).T))
+
+
+def test_skin_masks_of_equal_sections():
+    sq = shells.as_multipolygon(shapely.box(0, 0, 10, 10))
+    small = shells.as_multipolygon(shapely.box(2, 2, 8, 8))
+    assert shells.skin_masks([sq, sq], sq, [sq, sq]).is_empty                   # inside a prism
+    assert shells.skin_masks([None, sq], sq, [sq]).equals(sq)                    # the bottom layer
+    top = shells.skin_masks([sq], sq, [sq, small])                               # a step above
+    assert math.isclose(top.area, 100 - 36)
