@@ -197,19 +197,29 @@ def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
 def _drop_collinear(pts: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Loop points that lie on the straight segment between their two neighbours (within
     _POINT_TOL) dropped: a vertical wall split into triangles is cut at its diagonals too, at
-    points that slide along a straight side from one height to the next."""
-    if len(pts) < 4:
-        return pts, loop
-    prev = _previous(loop)
-    nxt = np.empty_like(prev)
-    nxt[prev] = np.arange(len(prev))
-    a, b = pts[prev], pts[nxt]
-    chord, off = b - a, pts - a
-    length2 = np.einsum("ij,ij->i", chord, chord)
-    along = np.einsum("ij,ij->i", off, chord)
-    cross = chord[:, 0] * off[:, 1] - chord[:, 1] * off[:, 0]
-    flat = (np.abs(cross) <= _POINT_TOL * np.sqrt(length2)) & (along > 0) & (along < length2)
-    return pts[~flat], loop[~flat]
+    points that slide along a straight side from one height to the next.
+
+    Each point is judged against neighbours that stay: of a run of such points only the first goes
+    in a pass (near a vertex a cut can lie so close to it that the vertex itself seems to be on a
+    straight line through that cut and the next).
+    """
+    for _ in range(64):
+        if len(pts) < 4:
+            break
+        prev = _previous(loop)
+        nxt = np.empty_like(prev)
+        nxt[prev] = np.arange(len(prev))
+        a, b = pts[prev], pts[nxt]
+        chord, off = b - a, pts - a
+        length2 = np.einsum("ij,ij->i", chord, chord)
+        along = np.einsum("ij,ij->i", off, chord)
+        cross = chord[:, 0] * off[:, 1] - chord[:, 1] * off[:, 0]
+        flat = (np.abs(cross) <= _POINT_TOL * np.sqrt(length2)) & (along > 0) & (along < length2)
+        drop = flat & ~flat[prev]
+        if not drop.any():
+            break
+        pts, loop = pts[~drop], loop[~drop]
+    return pts, loop
 
 
 def _canonical(region: shapely.MultiPolygon) -> shapely.MultiPolygon:

@@ -212,6 +212,20 @@ def test_prism_section_area_property(prism, fractions, outside):
     assert all(s.is_empty for s in sections[len(fractions):])
 
 
+
+def test_a_nearly_straight_vertex_survives_a_cut_just_above_the_bottom():
+    """A vertex 2e-4 mm off the line of its neighbours, cut 1e-6 of the height above the bottom:
+    the cuts of the side walls' diagonals lie within 1e-6 mm of the vertices, so close that the
+    vertex seems to lie on the line through the two cuts beside it.  Cuts are dropped one at a time
+    against the points that stay, and the vertex stays (hypothesis found this)."""
+    outline = [(1, 0), (0.5, 0.8660254037844386), (-0.665700075432783, 0.2138931273331371),
+               (-0.5146653915, -0.4439534245), (-0.4414062500000004, -0.7645380517784495), (0.5, -0.8660254037844386)]
+    hole = [(-0.075, -0.1299038105676658), (0.15, 0), (-0.075, 0.1299038105676658)]
+    polygon = shapely.Polygon(outline, [hole])
+    section, = cross_sections(extrude_polygon(polygon, 1.0, 0.0), [1e-6])
+    assert_section(section, polygon.area, parts=1, holes=1)
+    assert section.symmetric_difference(polygon).area <= 1e-9 * polygon.area
+
 # --------------------------------------------------------------------------
 # layer heights
 
