@@ -113,10 +113,11 @@ class ConeFoam:
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
         self._checked = False
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
+        self._sites: dict = {}         # the last slices' sites (with their buffers) by their window
 
     def __getstate__(self):
         """Pickled (for ``slicer.layerpool``'s workers) without the OpenCL buffers of this process."""
-        return {**self.__dict__, "_sigma": {}}
+        return {**self.__dict__, "_sigma": {}, "_sites": {}}
 
     # ---- parameters per site -------------------------------------------------
 
@@ -236,6 +237,22 @@ class ConeFoam:
                 max(n, w) for n, w in zip(need[3:], win[3:]))
         lo = np.floor(np.array([x0 - reach_xy, y0 - reach_xy, z - reach_down]) / s.cell).astype(np.int64)
         hi = np.floor(np.array([x1 + reach_xy, y1 + reach_xy, z + lam]) / s.cell).astype(np.int64)
+        # The sites, their cones and the bounds depend on the window of cells and the bounds alone:
+        # the layers of a cell's height (most of them: cells are mm, layers tenths) share them.
+        key = (tuple(lo.tolist()), tuple(hi.tolist()), lam, radius, apex)
+        hit = self._sites.get(key)
+        if hit is None:
+            hit = self._generate_sites(lo, hi, lam, radius, apex)
+            if len(self._sites) >= 2:
+                self._sites.pop(next(iter(self._sites)))
+            self._sites[key] = hit
+        return hit
+
+    def _generate_sites(self, lo, hi, lam: float, radius: float, apex: float) -> SliceSites:
+        """The sites of the table cells lo..hi (inclusive) with their cones, for search bounds lam,
+        radius, apex (``slice_sites``)."""
+        s = self.settings
+        reach_xy, reach_down = lam * radius, lam * apex
         grid = sites.SiteGrid(cell=s.cell, levels=s.levels, seed=s.seed)
         dens = self.fields.get("density")
         if dens is None and s.density > 0:

@@ -96,6 +96,20 @@ def test_paths_are_deterministic():
     assert len(a) == len(b) and all(np.array_equal(p, q) for p, q in zip(a, b))
 
 
+
+@pytest.mark.parametrize("name", ["uniform", "graded-mu-density", "tandem-theta"])
+def test_layers_that_reuse_a_slices_sites_label_as_a_fresh_foam_does(name):
+    """Layers of the same window of cells share one slice's sites (kept by the foam): going up
+    through many layers, each labels grid equals the one a fresh foam computes for that height."""
+    foam = foam_for(name)
+    gi0, gj0, nx, ny = window(foam)
+    for z in np.arange(0.3, 3.0, 0.2):
+        lab, sl = foam.labels(float(z), gi0, gj0, nx, ny)
+        fresh, sl2 = foam_for(name).labels(float(z), gi0, gj0, nx, ny)
+        assert np.array_equal(sl.sites.key[lab], sl2.sites.key[fresh])
+        assert np.array_equal(sl.fixed, sl2.fixed) and np.array_equal(sl.gauges, sl2.gauges)
+    assert len(foam._sites) <= 2
+
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st
 
