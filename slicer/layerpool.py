@@ -59,7 +59,7 @@ def _ready() -> None:
     """A first task for each worker: it makes the pool start them all at once."""
 
 
-def _spawn_ignoring_ctrl_c(pool, threads: int) -> None:
+def _spawn_holding_ctrl_c(pool, threads: int) -> None:
     """Start the pool's workers with SIGINT blocked, which they keep through exec: Ctrl-C reaches the
     whole process group, and it is this process's to handle (one line, the pool shut down), not a
     traceback from each worker.  Here it is only held back while they start, and raised right after."""
@@ -92,7 +92,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_start, initargs=(state, runtime.requested_device(),
                                          max(1, (os.cpu_count() or 1) // threads)))
-    _spawn_ignoring_ctrl_c(pool, threads)
+    _spawn_holding_ctrl_c(pool, threads)
     pending: deque = deque()
     done = False
     try:

@@ -159,13 +159,12 @@ def hatch(region, spacing: float, angle_deg: float) -> list[np.ndarray]:
     # Closed rings cross every line an even number of times: pair them in order.
     first = np.r_[True, k[1:] != k[:-1]]
     rank = np.arange(len(k)) - np.maximum.accumulate(np.where(first, np.arange(len(k)), 0))
-    start = rank % 2 == 0
-    keep = start.copy()
+    keep = rank % 2 == 0                               # a piece starts at each even crossing
     keep[-1] = False
     keep[:-1] &= (k[1:] == k[:-1]) & (along[1:] - along[:-1] > 1e-6)
     i = np.flatnonzero(keep)
-    ends = np.stack([s[i, None] * n + along[i, None] * u, s[i, None] * n + along[i + 1, None] * u], axis=1)
-    return list(ends)
+    base = s[i, None] * n
+    return list(np.stack([base + along[i, None] * u, base + along[i + 1, None] * u], axis=1))
 
 
 def _ring_edges(region) -> tuple[np.ndarray, np.ndarray]:
