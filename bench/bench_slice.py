@@ -81,10 +81,13 @@ def _stl(path: str, size) -> None:
     mesh.write_stl(path, mesh.box_mesh(size))
 
 
-def _fill_filament(path: str) -> tuple[float, float, float]:
-    """(sparse-infill filament mm, estimated print time s, of which sparse infill s) of a foamslicer G-code."""
+def _fill_filament(path: str, printer: str) -> tuple[float, float, float]:
+    """(sparse-infill filament mm, estimated print time s, of which sparse infill s) of a foamslicer G-code,
+    planned as the printer's firmware plans (classic jerk or junction deviation)."""
     from slicer.estimate import estimate
+    from slicer.gcode import planner_limits
     from slicer.gcodeparse import read_moves
+    from slicer.profiles import load_printer
 
     fill = 0.0
     with open(path) as fh:
@@ -92,7 +95,7 @@ def _fill_filament(path: str) -> tuple[float, float, float]:
             if getattr(mv, "feature", "") == "FILL" and mv.e > mv.e0 and (mv.x, mv.y) != (mv.x0, mv.y0):
                 fill += mv.e - mv.e0
     with open(path) as fh:
-        est = estimate(fh)
+        est = estimate(fh, planner_limits(load_printer(printer)))
     return fill, est.total_s, est.per_feature_s.get("FILL", 0.0)
 
 
@@ -132,13 +135,13 @@ def main() -> None:
                                       "--label", args.label] + common, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone", "threads": threads,
                           "value": round(wall2, 2), "peak_rss_mib": round(rss2, 1)}))
-        ffill, ftime, ffill_s = _fill_filament(foam_g)
+        ffill, ftime, ffill_s = _fill_filament(foam_g, args.printer)
         # Rectilinear at the same sparse volume: fill filament grows linearly with density.
         dens, rect = 0.3, None
         for _ in range(4):
             rect_g = os.path.join(tmp, "rect.gcode")
             _child(exe + ["slice", cube, "-o", rect_g, "--foam", "none", "--infill-density", f"{dens:.4f}"] + common)
-            rfill, rtime, rfill_s = _fill_filament(rect_g)
+            rfill, rtime, rfill_s = _fill_filament(rect_g, args.printer)
             rect = (dens, rfill, rtime, rfill_s)
             if abs(rfill / ffill - 1) < 0.02:
                 break

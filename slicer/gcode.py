@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from .estimate import MachineLimits
 from .profiles import Material, Printer
 
 
@@ -53,6 +54,13 @@ def machine_limits(printer: Printer) -> list[str]:
     else:
         out.append(f"M205 X{jx:g} Y{jy:g} Z{jz:g} E{je:g} ; jerk, mm/s")
     return out
+
+
+def planner_limits(printer: Printer) -> MachineLimits:
+    """What :func:`slicer.estimate.estimate` cannot read from the file: whether the firmware plans
+    junctions with classic jerk (``junction_deviation = 0``: M205 J is ignored, X/Y/Z/E apply) or
+    by junction deviation. The rest it reads from :func:`machine_limits`' lines."""
+    return MachineLimits(junction_deviation=printer.junction_deviation if printer.junction_deviation > 0 else None)
 
 
 class Writer:

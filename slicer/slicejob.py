@@ -32,7 +32,7 @@ from shapely import affinity
 from . import __version__, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
-from .gcode import Writer, filament_area, format_duration
+from .gcode import Writer, filament_area, format_duration, planner_limits
 from .progress import Progress
 
 SEAMS = ("rear", "random")
@@ -290,7 +290,7 @@ class Slicer:
             body.seek(0)
             from .estimate import estimate
 
-            rep.estimated_s = estimate(body).total_s
+            rep.estimated_s = estimate(body, planner_limits(p)).total_s
             body.seek(0)
             with atomic_output(out_path) as fh:
                 for line in self.header(rep):

@@ -295,6 +295,26 @@ def test_relative_e_gives_the_same_flow(tmp_path):
     _check_part(placed, out, rep)
 
 
+@pytest.mark.parametrize("printer, classic", [("prusa-mk3s", True), ("generic-marlin", False)])
+def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, classic):
+    """The MK3S's firmware plans with classic jerk (``junction_deviation = 0``): the file's M205 gives
+    X/Y jerk but says nothing of the mode, so the slicer's estimate must be told; a junction-deviation
+    profile writes M205 J and plans by it."""
+    from slicer.estimate import MachineLimits, estimate
+
+    prof = profiles.load_printer(printer)
+    assert (prof.junction_deviation == 0) == classic
+    placed = mesh.place_on_bed(mesh.box_mesh((12, 12, 2)), prof.bed_size)
+    out = tmp_path / "part.gcode"
+    foam = make_foam("cone", {"label": "0.2"})
+    rep = Slicer(placed, prof, PLA, SliceSettings(top_layers=1, bottom_layers=1), foam, quiet=True).write(str(out))
+    body = [ln for ln in out.read_text().splitlines() if not ln.startswith("; ")]
+    jerk = estimate(body, MachineLimits(junction_deviation=None)).total_s
+    jd = estimate(body).total_s
+    assert abs(jerk - jd) > 1.0
+    assert rep.estimated_s == pytest.approx(jerk if classic else jd, abs=1e-6)
+
+
 def test_cli_slices_the_demo_part(tmp_path, capsys):
     out = tmp_path / "demo.gcode"
     assert main(["slice", "-o", str(out), "--foam", "none", "--printer", "creality-ender3", "--material", "petg",
