@@ -43,11 +43,17 @@ def _tour_cost(starts, ends, order, flip, pos):
     return float(np.hypot(*(s - prev).T).sum())
 
 
-def _knn(pts: np.ndarray, k: int) -> np.ndarray:
+BRUTE_KNN = 1024             # up to this many points, _knn compares every pair with numpy
+
+
+def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
     """Indices (n, k) of each point's nearest other points, nearest first, -1 past the last found.
 
-    Pairs within a radius (a few times the mean spacing) come from a shapely
-    STRtree query; a point with fewer neighbours in reach gets fewer.
+    Only points within a radius (a few times the mean spacing) count, ties
+    going to the lower index; a point with fewer neighbours in reach gets
+    fewer.  The pairs in reach come from comparing every pair at once, up to
+    ``BRUTE_KNN`` points (a layer's foam trails: a few hundred), or from a
+    shapely STRtree query beyond (``brute`` chooses); both give the same lists.
     """
     n = len(pts)
     out = np.full((n, k), -1, np.int64)
@@ -55,12 +61,24 @@ def _knn(pts: np.ndarray, k: int) -> np.ndarray:
         return out
     span = np.ptp(pts, axis=0)
     reach = max(3.0 * math.sqrt(max(span[0] * span[1], 1e-6) / n), 1e-3)
-    geoms = shapely.points(pts)
-    a, b = shapely.STRtree(geoms).query(geoms, predicate="dwithin", distance=reach)
-    keep = a != b
-    a, b = a[keep], b[keep]
-    d = np.hypot(*(pts[a] - pts[b]).T)
-    o = np.lexsort((b, d, a))
+    if n <= BRUTE_KNN if brute is None else brute:          # pairs (a, b) in row-major order
+        dx = pts[:, None, 0] - pts[None, :, 0]
+        dy = pts[:, None, 1] - pts[None, :, 1]
+        d2 = dx * dx + dy * dy
+        np.fill_diagonal(d2, np.inf)
+        a, b = np.nonzero(d2 <= reach * reach)
+        d2 = d2[a, b]
+    else:
+        geoms = shapely.points(pts)
+        a, b = shapely.STRtree(geoms).query(geoms, predicate="dwithin", distance=reach * (1.0 + 1e-9))
+        o = np.argsort(a * n + b)
+        a, b = a[o], b[o]
+        dx, dy = (pts[a] - pts[b]).T
+        d2 = dx * dx + dy * dy
+        keep = (a != b) & (d2 <= reach * reach)
+        a, b, d2 = a[keep], b[keep], d2[keep]
+    o = np.argsort(d2, kind="stable")           # by a, then distance, then b (stable sorts, last key first)
+    o = o[np.argsort(a[o], kind="stable")]
     a, b = a[o], b[o]
     first = np.searchsorted(a, np.arange(n))
     rank = np.arange(len(a)) - first[a]

@@ -89,6 +89,26 @@ def test_ordering_never_lengthens_travel_and_keeps_the_paths(n, seed):
     assert travel(out, (0, 0)) <= travel(paths, (0, 0)) + 1e-9
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 60), st.sampled_from([0.0, 0.25, 1.0]), st.integers(1, 10), st.integers(0, 2**31 - 1))
+def test_neighbour_lists_are_the_nearest_in_reach_by_either_search(n, grid, k, seed):
+    """_knn's pairwise numpy search and its STRtree search give the same lists: each point's k nearest
+    others within reach (3 x the mean spacing), nearest first, ties to the lower index (points on a
+    grid of ``grid`` mm tie often, and coincide)."""
+    pts = np.random.default_rng(seed).random((n, 2)) * 20
+    if grid:
+        pts = np.round(pts / grid) * grid
+    pairwise = planner._knn(pts, k)
+    assert n > planner.BRUTE_KNN or np.array_equal(pairwise, planner._knn(pts, k, brute=False))
+    if n >= 2:
+        w, h = np.ptp(pts, axis=0)
+        reach = max(3.0 * np.sqrt(max(w * h, 1e-6) / n), 1e-3)
+        for i in range(n):
+            d2 = ((pts - pts[i]) ** 2).sum(axis=1)
+            want = sorted((d2[j], j) for j in range(n) if j != i and d2[j] <= reach * reach)[:k]
+            assert pairwise[i].tolist() == [j for _, j in want] + [-1] * (k - len(want))
+
+
 def test_two_opt_untangles_a_crossing():
     # Lines along x at y = 0, 1, 2, 3 given in a zig-zag that crosses; 2-opt makes it a boustrophedon.
     lines = [np.array([[0, y], [10, y]], float) for y in (0, 2, 1, 3)]
