@@ -10,6 +10,12 @@ Prints one JSON line per figure:
 * the estimated print time of the foam against ``--foam none`` (rectilinear)
   at the same extruded infill volume: the rectilinear density is solved for so
   that its sparse-infill filament matches the foam's within 2%;
+* the same foam printed as seed 002 §5.4 printed its foams ("go to the next
+  closest path": each wall between junctions on its own, nearest first, no
+  rounded corners: ``--foam-order nearest --infill-smoothing 0``) against
+  ours (Euler trails through the junctions, 2-opt, rounded corners): the
+  seed reports its foam printing 14-15% slower than straight-line infill with
+  that heuristic, and issue 3 asks ours to do clearly better;
 * when ``prusa-slicer`` is on the PATH, its wall time for the same cube with
   gyroid infill, in the same run.
 
@@ -151,6 +157,16 @@ def main() -> None:
                           "rectilinear_density": round(rect[0], 4), "foam_fill_filament_mm": round(ffill),
                           "rectilinear_fill_filament_mm": round(rect[1]), "goal": "<= 1.05",
                           "sparse_infill_only_ratio": round(ffill_s / rect[3], 4)}))
+        near_g = os.path.join(tmp, "nearest.gcode")
+        _child(exe + ["slice", cube, "-o", near_g, "--foam", "cone", "--label", args.label,
+                      "--foam-order", "nearest", "--infill-smoothing", "0"] + common)
+        nfill, ntime, nfill_s = _fill_filament(near_g, args.printer)
+        print(json.dumps({"figure": "planner_vs_next_closest", "value": round(ftime / ntime, 4),
+                          "foam_s": round(ftime), "next_closest_s": round(ntime),
+                          "next_closest_vs_rectilinear": round(ntime / rect[2], 4),
+                          "foam_vs_rectilinear": round(ftime / rect[2], 4),
+                          "sparse_infill_only": round(ffill_s / nfill_s, 4),
+                          "foam_fill_filament_mm": round(ffill), "next_closest_fill_filament_mm": round(nfill)}))
         ps = shutil.which("prusa-slicer")
         if ps:
             out = os.path.join(tmp, "ps.gcode")

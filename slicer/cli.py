@@ -254,7 +254,7 @@ def cmd_slice(args) -> int:
         extrusion_width=args.extrusion_width, perimeters=args.perimeters, top_layers=args.top_layers,
         bottom_layers=args.bottom_layers, infill_density=args.infill_density, infill_overlap=args.infill_overlap,
         infill_smoothing=SliceSettings.infill_smoothing if args.infill_smoothing is None else args.infill_smoothing,
-        gap_fill=not args.no_gap_fill, seam=args.seam,
+        gap_fill=not args.no_gap_fill, seam=args.seam, foam_order=args.foam_order,
         skirt_loops=args.skirt_loops, skirt_distance=args.skirt_distance, brim_width=args.brim_width)
     if args.z_hop is not None:
         import dataclasses
@@ -323,6 +323,10 @@ def add_slice_command(sub) -> None:
     g.add_argument("--seam", default="rear", metavar="rear|random",
                    help="where each layer's walls start: lined up at the rear of the part (rear), or scattered "
                         "around it, the same every run (random)")
+    g.add_argument("--foam-order", default="trails", metavar="trails|nearest",
+                   help="how the foam's walls are printed: chained through junctions into as few paths as the "
+                        "junctions allow, ordered by 2-opt (trails); or, for comparison, each wall on its own, "
+                        "the closest one next, as seed 002 printed its foams (nearest)")
     g.add_argument("--skirt-loops", type=int, default=1, metavar="N", help="skirt loops around the first layer (1)")
     g.add_argument("--skirt-distance", type=_nonneg_float, default=3.0, metavar="MM", help="skirt distance (3)")
     g.add_argument("--brim-width", type=_nonneg_float, default=0.0, metavar="MM", help="brim width (0: none)")

@@ -4,7 +4,8 @@
 "Connectivity"); :func:`euler_trails` chains the edges of a planar graph of
 polylines into the fewest continuous extrusions (seed 003 §5.4: every beam
 printed once; seed 002 §5.4 and §7: fewer restarts than "go to the next
-closest path"); :func:`snap_vertices` gives polylines' ends shared vertex ids.
+closest path"), and :func:`walls_of` cuts trails back into the walls between
+junctions; :func:`snap_vertices` gives polylines' ends shared vertex ids.
 """
 
 from __future__ import annotations
@@ -176,4 +177,30 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
             cur.append(p if not cur else p[1:])
         if cur:
             out.append(np.concatenate(cur))
+    return out
+
+
+def walls_of(trails: list[np.ndarray], tol: float = 1e-6) -> list[np.ndarray]:
+    """The trails cut at every junction: the single walls between vertices where three or more
+    walls meet (or one ends), as seed 002 §5.4's "go to the next closest path" prints them.
+
+    A point where another trail passes or ends, or that a trail visits twice, is a junction
+    (points closer than ~tol are one); a trail's own ends cut nothing more.  The walls cover the
+    trails' segments exactly once, in trail order.
+    """
+    if not trails:
+        return []
+    lens = np.array([len(t) for t in trails])
+    flat = np.concatenate(trails).astype(np.float64, copy=False)
+    _, inv, count = np.unique(np.round(flat / tol).astype(np.int64), axis=0, return_inverse=True,
+                              return_counts=True)
+    cut = count[inv.reshape(-1)] > 1
+    out = []
+    start = 0
+    for n in lens.tolist():
+        inner = np.flatnonzero(cut[start + 1:start + n - 1]) + 1
+        bounds = [0, *inner.tolist(), n - 1]
+        t = flat[start:start + n]
+        out.extend(t[a:b + 1] for a, b in zip(bounds[:-1], bounds[1:]))
+        start += n
     return out

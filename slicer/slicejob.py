@@ -29,13 +29,14 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, layerpool, planner, shells
+from . import __version__, graph, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
 from .gcode import Writer, filament_area, format_duration, planner_limits
 from .progress import Progress
 
 SEAMS = ("rear", "random")
+FOAM_ORDERS = ("trails", "nearest")
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,7 @@ class SliceSettings:
     max_unretracted: float = 20.0
     gap_fill: bool = True                # single beads of their own width where loops do not fit
     seam: str = "rear"                   # where each layer starts: "rear" (lined up) or "random" (scattered)
+    foam_order: str = "trails"           # "trails": Euler trails, 2-opt; "nearest": seed 002's next closest wall
 
     def width(self, nozzle: float) -> float:
         return self.extrusion_width or round(1.125 * nozzle, 4)
@@ -90,6 +92,8 @@ class SliceSettings:
             bad("infill_smoothing", f"is out of range (mm, 0..{w / 2:g}: half the extrusion width)")
         if self.seam not in SEAMS:
             bad("seam", f"is not one of {', '.join(SEAMS)}")
+        if self.foam_order not in FOAM_ORDERS:
+            bad("foam_order", f"is not one of {', '.join(FOAM_ORDERS)}")
         if not math.isfinite(self.infill_angle):
             bad("infill_angle", "is not a number")
 
@@ -219,13 +223,26 @@ class Slicer:
             self.sparse_regions.append(sparse)
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
-            for feat, paths in (("SKIN", shells.hatch(solid, spacing, angle)),
-                                ("FILL", planner.round_corners(self.sparse_paths(index, z_mid, sparse),
-                                                               s.infill_smoothing))):
-                for p in planner.order_open(paths, pos):
-                    items.append(planner.Extrusion(p, feat))
-                    pos = p[-1]
+            for p in planner.order_open(shells.hatch(solid, spacing, angle), pos):
+                items.append(planner.Extrusion(p, "SKIN"))
+                pos = p[-1]
+            for p in self.order_fill(self.sparse_paths(index, z_mid, sparse), pos):
+                items.append(planner.Extrusion(p, "FILL"))
+                pos = p[-1]
         return items
+
+    def order_fill(self, paths: list[np.ndarray], pos) -> list[np.ndarray]:
+        """The sparse infill, its corners rounded (``infill_smoothing``), in print order from pos: as
+        it comes (a foam's Euler trails, or hatch lines) by nearest neighbour and 2-opt; with
+        ``foam_order = "nearest"`` a foam as seed 002 §5.4's baseline printed it, each wall between
+        junctions on its own and the closest one next."""
+        if self.s.foam_order == "nearest" and self.foam is not None and paths:
+            walls = planner.round_corners(graph.walls_of(paths), self.s.infill_smoothing)
+            starts = np.array([w[0] for w in walls], float)
+            ends = np.array([w[-1] for w in walls], float)
+            order, flip = planner.nearest_neighbour(starts, ends, pos)
+            return [walls[i][::-1] if f else walls[i] for i, f in zip(order, flip)]
+        return planner.order_open(planner.round_corners(paths, self.s.infill_smoothing), pos)
 
     def island(self, poly, h: float, solid_part):
         """(perimeters, solid region, sparse region) of one island of height h whose skin mask is

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from slicer import planner
-from slicer.graph import euler_trails, snap_vertices
+from slicer.graph import euler_trails, snap_vertices, walls_of
 
 
 def _edges_of(paths):
@@ -46,6 +46,26 @@ def test_euler_trails_cover_every_edge_once_with_fewest_starts(n, m, drop, seed)
         odd = int(((deg % 2 == 1) & (comp == c)).sum())
         expected += max(1, odd // 2)
     assert len(trails) == expected
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 6), st.integers(2, 6), st.floats(0.0, 0.6), st.integers(0, 2**31 - 1))
+def test_walls_of_trails_are_the_walls_between_junctions(n, m, drop, seed):
+    """Cut back at the junctions, a grid's Euler trails give every edge once, and no wall runs
+    through a vertex where three or more edges meet or one ends; walls only end at such vertices
+    or where a trail ends (each edge has a midpoint, which is never a junction)."""
+    segs = [np.array([a, (a + b) / 2, b]) for a, b in _grid_graph(n, m, drop, np.random.default_rng(seed))]
+    trails = euler_trails(segs)
+    walls = walls_of(trails)
+    assert _edges_of(walls) == _edges_of(segs)
+    vid, nv = snap_vertices(segs)
+    deg = np.bincount(vid.ravel(), minlength=nv)
+    junction = {tuple(np.round(p, 6)) for p, d in zip(np.concatenate([s[[0, -1]] for s in segs]), deg[vid.ravel()])
+                if d != 2}
+    for w in walls:
+        assert not junction & {tuple(np.round(p, 6)) for p in w[1:-1]}
+        ends = {tuple(np.round(w[0], 6)), tuple(np.round(w[-1], 6))}
+        assert ends <= junction | {tuple(np.round(t[i], 6)) for t in trails for i in (0, -1)}
 
 
 def test_trails_continue_straight_through_junctions():

@@ -315,6 +315,41 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
     assert rep.estimated_s == pytest.approx(jerk if classic else jd, abs=1e-6)
 
 
+def test_foam_walls_one_by_one_nearest_first_as_seed_002_printed_them(tmp_path):
+    """``foam_order = "nearest"`` (seed 002 §5.4's baseline) prints the same walls as the trails,
+    cut at every junction: more, shorter paths, the same extruded length (no corners rounded in
+    either), inside the section; each wall is the one with the endpoint nearest the nozzle."""
+    foam = make_foam("cone", {"label": "0.1", "cell": "4"})
+    part = mesh.box_mesh((16, 16, 3))
+    got = {}
+    for order in ("trails", "nearest"):
+        placed, out, rep = _slice(part, tmp_path, foam, name=f"{order}.gcode", foam_order=order,
+                                  infill_smoothing=0.0, top_layers=1, bottom_layers=1)
+        runs = _check_part(placed, out, rep)
+        fill = sum(float(np.hypot(*np.diff(p, axis=0).T).sum()) for lay in runs.values() for f, p, _ in lay
+                   if f == "FILL")
+        got[order] = rep.foam_paths, fill
+        assert f"; foamslicer: foam_order = {order}" in out.read_text()
+    assert got["nearest"][0] > 1.5 * got["trails"][0]
+    assert got["nearest"][1] == pytest.approx(got["trails"][1], rel=2e-3)
+    # The order itself, on one layer's trails.
+    sl = Slicer(mesh.place_on_bed(part, PRINTER.bed_size), PRINTER, PLA,
+                SliceSettings(foam_order="nearest", infill_smoothing=0.0), foam, quiet=True)
+    trails = foam.paths(1.5, shapely.box(0.5, 0.5, 15.5, 15.5))
+    pos = np.array([0.0, 0.0])
+    walls = sl.order_fill(trails, pos)
+    assert len(walls) > len(trails)
+
+    def segments(paths):
+        return sorted(tuple(sorted((tuple(a), tuple(b)))) for p in paths for a, b in zip(p[:-1], p[1:]))
+
+    assert segments(walls) == segments(trails)                 # every segment once
+    for i, w in enumerate(walls):
+        here = pos if i == 0 else walls[i - 1][-1]
+        rest = np.concatenate([[q[0], q[-1]] for q in walls[i:]])
+        assert np.hypot(*(w[0] - here)) <= np.hypot(*(rest - here).T).min() + 1e-9
+
+
 def test_cli_slices_the_demo_part(tmp_path, capsys):
     out = tmp_path / "demo.gcode"
     assert main(["slice", "-o", str(out), "--foam", "none", "--printer", "creality-ender3", "--material", "petg",
@@ -333,6 +368,7 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     (["--perimeters", "x"], "invalid int value"),
     (["--threads", "0"], "--threads 0 is out of range"),
     (["--seam", "left"], "--seam left is not one of rear, random"),
+    (["--foam-order", "random"], "--foam-order random is not one of trails, nearest"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
