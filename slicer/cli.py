@@ -255,6 +255,7 @@ def cmd_slice(args) -> int:
         bottom_layers=args.bottom_layers, infill_density=args.infill_density, infill_overlap=args.infill_overlap,
         infill_smoothing=SliceSettings.infill_smoothing if args.infill_smoothing is None else args.infill_smoothing,
         gap_fill=not args.no_gap_fill, seam=args.seam, foam_order=args.foam_order,
+        resolution=args.resolution,
         skirt_loops=args.skirt_loops, skirt_distance=args.skirt_distance, brim_width=args.brim_width)
     if args.z_hop is not None:
         import dataclasses
@@ -323,6 +324,8 @@ def add_slice_command(sub) -> None:
     g.add_argument("--seam", default="rear", metavar="rear|random",
                    help="where each layer's walls start: lined up at the rear of the part (rear), or scattered "
                         "around it, the same every run (random)")
+    g.add_argument("--resolution", type=_nonneg_float, default=0.0125, metavar="MM",
+                   help="simplify each layer's outline within MM (0.0125; 0: keep every facet's point)")
     g.add_argument("--foam-order", default="trails", metavar="trails|nearest",
                    help="how the foam's walls are printed: chained through junctions into as few paths as the "
                         "junctions allow, ordered by 2-opt (trails); or, for comparison, each wall on its own, "

@@ -60,6 +60,7 @@ class SliceSettings:
     gap_fill: bool = True                # single beads of their own width where loops do not fit
     seam: str = "rear"                   # where each layer starts: "rear" (lined up) or "random" (scattered)
     foam_order: str = "trails"           # "trails": Euler trails, 2-opt; "nearest": seed 002's next closest wall
+    resolution: float = 0.0125           # mm: the sections simplified within this (0: the mesh's own detail)
 
     def width(self, nozzle: float) -> float:
         return self.extrusion_width or round(1.125 * nozzle, 4)
@@ -92,6 +93,8 @@ class SliceSettings:
             bad("infill_smoothing", f"is out of range (mm, 0..{w / 2:g}: half the extrusion width)")
         if self.seam not in SEAMS:
             bad("seam", f"is not one of {', '.join(SEAMS)}")
+        if not (math.isfinite(self.resolution) and 0.0 <= self.resolution <= 0.1):
+            bad("resolution", "is out of range (mm, 0..0.1)")
         if self.foam_order not in FOAM_ORDERS:
             bad("foam_order", f"is not one of {', '.join(FOAM_ORDERS)}")
         if not math.isfinite(self.infill_angle):
@@ -282,8 +285,14 @@ class Slicer:
         from .layers import cross_sections
 
         mids = [z - h / 2 for z, h in self.heights]
+        tol = self.s.resolution
         for sec in cross_sections(self.mesh, mids):
-            yield shells.as_multipolygon(sec)
+            # A curved surface's facets cut each section into points a fraction of a millimetre apart
+            # (two per facet: its edges and its diagonal), more than a printer renders; simplified
+            # within the resolution (Douglas-Peucker, keeping the topology; PrusaSlicer's
+            # gcode_resolution is the same 0.0125 mm), every offset and overlay after is cheaper and
+            # the walls' G-code has chords of a millimetre instead of 0.2 mm.  Equal sections stay equal.
+            yield shells.as_multipolygon(shapely.simplify(sec, tol) if tol > 0 else sec)
 
     def write(self, out_path: str) -> SliceReport:
         p, m = self.printer, self.material

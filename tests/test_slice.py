@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import shapely
 
-from slicer import layers, mesh, profiles
+from slicer import layers, mesh, profiles, shells
 from slicer.cli import main
 from slicer.foam import make_foam
 from slicer.gcodeparse import read_moves
@@ -369,6 +369,7 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     (["--threads", "0"], "--threads 0 is out of range"),
     (["--seam", "left"], "--seam left is not one of rear, random"),
     (["--foam-order", "random"], "--foam-order random is not one of trails, nearest"),
+    (["--resolution", "0.5"], "--resolution 0.5 is out of range"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
@@ -392,6 +393,32 @@ def test_open_mesh_is_refused(tmp_path, capsys):
     mesh.write_stl(path, mesh.Mesh(m.vertices, m.faces[keep]))
     assert main(["slice", str(path), "-o", str(tmp_path / "o.gcode")]) == 2
     assert "open edges" in capsys.readouterr().err
+
+
+def test_sections_are_simplified_within_the_resolution(tmp_path):
+    """A round part's outline, cut from 512 facets, is simplified within ``resolution`` (0.0125 mm by
+    default): a subset of its points, none of the exact outline farther than that from it, far fewer
+    walls' lines in the G-code; resolution 0 keeps the exact section."""
+    disc = shapely.Point(0, 0).buffer(10, quad_segs=128)
+    part = mesh.place_on_bed(mesh.extrude_polygon(disc, 1.0), PRINTER.bed_size)
+    exact = layers.cross_section(part, 0.5)
+    got = {}
+    for res in (0.0125, 0.0):
+        sl = Slicer(part, PRINTER, PLA, SliceSettings(resolution=res), None, quiet=True)
+        (sec, *_) = list(sl.sections())
+        got[res] = sec
+    assert got[0.0].equals_exact(shells.as_multipolygon(exact), 0.0)
+    simple = got[0.0125]
+    pts = shapely.get_coordinates(simple)
+    assert len(pts) < shapely.get_num_coordinates(exact) / 3
+    assert shapely.hausdorff_distance(simple.boundary, exact.boundary) <= 0.0125 + 1e-9
+    assert shapely.distance(shapely.points(pts), exact.boundary).max() < 1e-9   # points of the outline
+    walls = {}
+    for res in (0.0125, 0.0):
+        out = tmp_path / f"r{res}.gcode"
+        Slicer(part, PRINTER, PLA, SliceSettings(resolution=res), None, quiet=True).write(str(out))
+        walls[res] = sum(len(p) - 1 for f, p, _ in _runs(out)[1] if f.startswith("WALL"))
+    assert walls[0.0125] < walls[0.0] / 3
 
 
 def test_islands_thin_wall_tower_and_a_tilted_cube(tmp_path):
