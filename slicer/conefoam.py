@@ -529,6 +529,7 @@ def clip_polylines(pts: np.ndarray, ids: np.ndarray, region) -> list[np.ndarray]
     inside = shapely.contains_properly(region, lines)
     kept = list(lines[inside])
     rest = lines[~inside]
+    rest = rest[shapely.intersects(region, rest)]      # only the lines that cross the boundary: overlays
     if len(rest):
         cut = [g for g in shapely.get_parts(shapely.get_parts(shapely.intersection(rest, region)))
                if g.geom_type == "LineString" and not g.is_empty]

@@ -61,12 +61,15 @@ def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
         return out
     span = np.ptp(pts, axis=0)
     reach = max(3.0 * math.sqrt(max(span[0] * span[1], 1e-6) / n), 1e-3)
-    if n <= BRUTE_KNN if brute is None else brute:          # pairs (a, b) in row-major order
+    if n <= BRUTE_KNN if brute is None else brute:
         dx = pts[:, None, 0] - pts[None, :, 0]
         dy = pts[:, None, 1] - pts[None, :, 1]
         d2 = dx * dx + dy * dy
         np.fill_diagonal(d2, np.inf)
-        a, b = np.nonzero(d2 <= reach * reach)
+        d2[d2 > reach * reach] = np.inf
+        # Only the pairs up to each point's k-th nearest distance (ties at it included) are sorted.
+        kth = np.partition(d2, min(k, n - 1) - 1, axis=1)[:, min(k, n - 1) - 1]
+        a, b = np.nonzero((d2 <= kth[:, None]) & (d2 < np.inf))   # pairs (a, b) in row-major order
         d2 = d2[a, b]
     else:
         geoms = shapely.points(pts)
