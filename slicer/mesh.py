@@ -364,6 +364,13 @@ def _orient(name: str, f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
     partner[h1], partner[h2] = h2, h1
     same = np.zeros(len(key), dtype=bool)     # the neighbour runs the shared edge the same way
     same[h1] = same[h2] = tail[h1] == tail[h2]
+    if not same.any():
+        # Already consistent (most exports): nothing flips, and the shells are the components of
+        # the faces joined across their edges, numbered by their first face as the walk below does.
+        from .graph import components
+
+        first = components(len(f), np.stack([h1 // 3, h2 // 3], axis=1))
+        return np.zeros(len(f), dtype=bool), np.unique(first, return_inverse=True)[1].reshape(-1).astype(np.int64)
     partner_l, same_l = partner.tolist(), same.tolist()
     flip = [False] * len(f)
     comp = [-1] * len(f)

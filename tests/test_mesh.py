@@ -261,6 +261,29 @@ def test_flipped_faces_are_reoriented():
     assert inside_out.volume() == pytest.approx(24)
 
 
+def test_shells_are_numbered_alike_whether_or_not_faces_need_turning():
+    """_orient's shortcut for consistent meshes (no walk) numbers the shells as the walk does, by
+    their first face: three boxes, listed out of order, with and without one face turned."""
+    from slicer.mesh import _orient
+
+    boxes = [box_mesh((1, 1, 1), (5 * i, 0, 0)) for i in range(3)]
+    order = [2, 0, 1]
+    v = np.vstack([b.vertices for b in boxes])
+    f = np.vstack([boxes[i].faces + 8 * i for i in order])
+    f = f[np.random.default_rng(0).permutation(len(f))]
+    flip, comp = _orient("boxes", f, len(v))
+    assert not flip.any() and sorted(set(comp.tolist())) == [0, 1, 2]
+    turned = f.copy()
+    turned[7] = turned[7, ::-1]
+    flip2, comp2 = _orient("boxes", turned, len(v))
+    assert flip2.sum() in (1, 11) and np.array_equal(comp2, comp)
+    # Each shell is one box, numbered in the order of its first face.
+    box_of = (f // 8)[:, 0]
+    assert all(len(set(box_of[comp == c].tolist())) == 1 for c in range(3))
+    firsts = np.sort(np.unique(box_of, return_index=True)[1])     # each box's first face, in file order
+    assert comp[firsts].tolist() == [0, 1, 2]
+
+
 def test_cavity_keeps_inward_faces():
     outer = box_mesh((10, 10, 10))
     inner = box_mesh((4, 4, 4), (3, 3, 3))
