@@ -158,8 +158,27 @@ def get() -> Runtime:
         spec = _REQUESTED if _REQUESTED is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
         dev = _pick(spec)
         ctx = cl.Context([dev])
+        _keep_python_ctrl_c()
         _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
     return _RUNTIME
+
+
+def _keep_python_ctrl_c() -> None:
+    """Put Python's SIGINT handler back in place of LLVM's.
+
+    PoCL starts LLVM with the context, and LLVM installs its own handler for SIGINT (to delete its
+    temporary files, then re-raise).  A Ctrl-C while a kernel compiles then deletes the compiler's
+    source under it ("1 error generated." on stderr), and as LLVM's handler resets SIGINT to the
+    default on entry, a second one can kill the process before Python sees either.  With Python's
+    handler back, Ctrl-C is a KeyboardInterrupt, as everywhere else (only the main thread may set it).
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.getsignal(signal.SIGINT)
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
 
 
 def list_devices() -> list[str]:

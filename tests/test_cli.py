@@ -104,6 +104,36 @@ def test_unknown_device(tmp_path):
     assert res.returncode == 2 and "no OpenCL device matches" in res.stderr
 
 
+def test_ctrl_c_stays_pythons_once_opencl_is_up():
+    """PoCL's LLVM installs its own SIGINT handler with the context; the runtime puts Python's back,
+    so a Ctrl-C during a kernel compile is a KeyboardInterrupt, not a compile error on stderr or a
+    process killed by the signal.  Checked in a fresh interpreter: the C-level handler before and
+    after the context is the same, and a SIGINT after it raises KeyboardInterrupt."""
+    code = """
+import ctypes, os, signal
+libc = ctypes.CDLL(None)
+class Action(ctypes.Structure):       # glibc's struct sigaction
+    _fields_ = [("handler", ctypes.c_void_p), ("mask", ctypes.c_ulong * 16), ("flags", ctypes.c_int),
+                ("restorer", ctypes.c_void_p)]
+def c_handler():
+    a = Action()
+    assert libc.sigaction(signal.SIGINT, None, ctypes.byref(a)) == 0
+    return a.handler
+before = c_handler()
+from slicer import runtime
+runtime.get()
+assert c_handler() == before, (hex(before), hex(c_handler()))
+try:
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(1000):             # Python raises it at its next check
+        pass
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "interrupted", res.stdout + res.stderr
+
+
 def test_z_ranges():
     assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
     assert parse_z("5") == [5.0]
