@@ -17,7 +17,10 @@ Prints one JSON line per figure:
   seed reports its foam printing 14-15% slower than straight-line infill with
   that heuristic, and issue 3 asks ours to do clearly better;
 * when ``prusa-slicer`` is on the PATH, its wall time for the same cube with
-  gyroid infill, in the same run.
+  gyroid infill, in the same run;
+* the same two slices of a curved part with a fine mesh, a torus 70 mm across
+  (360,000 triangles, 20 mm tall): there the outlines' offsets and overlays,
+  not the foam, are most of the work.
 
 Goals: slice <= 3x PrusaSlicer's time, foam print time <= 1.05x rectilinear
 at equal volume, flat memory.  Each timed slice is run ``--repeat`` times
@@ -85,6 +88,35 @@ def _stl(path: str, size) -> None:
     from slicer import mesh
 
     mesh.write_stl(path, mesh.box_mesh(size))
+
+
+def _torus_stl(path: str, n: int = 600, m: int = 300, big: float = 25.0, small: float = 10.0) -> None:
+    """A torus of n x m quads (2 n m triangles), outer diameter 2 (big + small), as binary STL."""
+    import numpy as np
+
+    from slicer import mesh
+
+    u = np.linspace(0, 2 * np.pi, n, endpoint=False)[:, None]
+    v = np.linspace(0, 2 * np.pi, m, endpoint=False)[None, :]
+    ring = big + small * np.cos(v)
+    pts = np.stack(np.broadcast_arrays(ring * np.cos(u), ring * np.sin(u), small * np.sin(v)), -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(m), indexing="ij")
+    a, b = i * m + j, ((i + 1) % n) * m + j
+    c, d = ((i + 1) % n) * m + (j + 1) % m, i * m + (j + 1) % m
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    mesh.write_stl(path, mesh.Mesh(pts, faces))
+
+
+def _prusaslicer_wall(ps: str, stl: str, out: str, repeat: int) -> tuple[float, bool]:
+    """PrusaSlicer's best wall time of repeat slices of stl with gyroid infill, and whether all ran."""
+    pwall, ok = math.inf, True
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
+                               "--layer-height", "0.2", "-o", out, stl], capture_output=True, text=True)
+        pwall = min(pwall, time.perf_counter() - t0)
+        ok = ok and proc.returncode == 0
+    return pwall, ok
 
 
 def _fill_filament(path: str, printer: str) -> tuple[float, float, float]:
@@ -169,19 +201,22 @@ def main() -> None:
                           "foam_fill_filament_mm": round(ffill), "next_closest_fill_filament_mm": round(nfill)}))
         ps = shutil.which("prusa-slicer")
         if ps:
-            out = os.path.join(tmp, "ps.gcode")
-            pwall, ok = math.inf, True
-            for _ in range(max(1, args.repeat)):
-                t0 = time.perf_counter()
-                proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
-                                       "--layer-height", "0.2", "-o", out, cube], capture_output=True, text=True)
-                pwall = min(pwall, time.perf_counter() - t0)
-                ok = ok and proc.returncode == 0
+            pwall, ok = _prusaslicer_wall(ps, cube, os.path.join(tmp, "ps.gcode"), args.repeat)
             print(json.dumps({"figure": "prusaslicer_wall_s", "part": "cube 40 mm", "infill": "gyroid",
                               "value": round(pwall, 2), "ok": ok,
                               "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3"}))
         else:
             print(json.dumps({"figure": "prusaslicer_wall_s", "value": None, "note": "prusa-slicer not installed"}))
+        torus = os.path.join(tmp, "torus.stl")
+        _torus_stl(torus)
+        twall, trss = _best(exe + ["slice", torus, "-o", os.path.join(tmp, "torus.gcode"), "--foam", "cone",
+                                   "--label", args.label] + common, args.repeat)
+        fig = {"figure": "slice_wall_s", "part": "torus 70 mm, 360k triangles", "foam": "cone",
+               "threads": threads, "value": round(twall, 2), "peak_rss_mib": round(trss, 1)}
+        if ps:
+            pwall, ok = _prusaslicer_wall(ps, torus, os.path.join(tmp, "ps-torus.gcode"), args.repeat)
+            fig.update({"prusaslicer_wall_s": round(pwall, 2), "prusaslicer_ok": ok, "ratio_ours": round(twall / pwall, 1)})
+        print(json.dumps(fig))
 
 
 if __name__ == "__main__":

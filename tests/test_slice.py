@@ -208,7 +208,7 @@ def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
     import time
 
     stl = tmp_path / "cube.stl"
-    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 20)))
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 40)))     # 200 layers: about 3.5 s, still planning at 1.5 s
     out = tmp_path / "cube.gcode"
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
                              "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
