@@ -43,7 +43,20 @@ def _tour_cost(starts, ends, order, flip, pos):
     return float(np.hypot(*(s - prev).T).sum())
 
 
-BRUTE_KNN = 1024             # up to this many points, _knn compares every pair with numpy
+BRUTE_KNN = 256              # up to this many points, _knn compares every pair with numpy
+
+
+def _pairs_in_reach(tree, pts: np.ndarray, rows: np.ndarray, reach: float):
+    """(a, b, squared distance) of the points b within reach of each point a of rows, a != b, by
+    (a, b) (an STRtree query of rows' points, then the exact test on the squared distance)."""
+    i, b = tree.query(shapely.points(pts[rows]), predicate="dwithin", distance=reach * (1.0 + 1e-9))
+    a = rows[i]
+    o = np.argsort(a * len(pts) + b)
+    a, b = a[o], b[o]
+    dx, dy = (pts[a] - pts[b]).T
+    d2 = dx * dx + dy * dy
+    keep = (a != b) & (d2 <= reach * reach)
+    return a[keep], b[keep], d2[keep]
 
 
 def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
@@ -52,8 +65,11 @@ def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
     Only points within a radius (a few times the mean spacing) count, ties
     going to the lower index; a point with fewer neighbours in reach gets
     fewer.  The pairs in reach come from comparing every pair at once, up to
-    ``BRUTE_KNN`` points (a layer's foam trails: a few hundred), or from a
-    shapely STRtree query beyond (``brute`` chooses); both give the same lists.
+    ``BRUTE_KNN`` points, or from a shapely STRtree (``brute`` chooses); both
+    give the same lists.  The tree is asked for half the radius first, which
+    holds the k nearest of most points (the radius is reckoned over the
+    points' bounding box, which a ring or an L fills loosely), then for the
+    whole radius around the points with fewer than k in the half.
     """
     n = len(pts)
     out = np.full((n, k), -1, np.int64)
@@ -72,14 +88,14 @@ def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
         a, b = np.nonzero((d2 <= kth[:, None]) & (d2 < np.inf))   # pairs (a, b) in row-major order
         d2 = d2[a, b]
     else:
-        geoms = shapely.points(pts)
-        a, b = shapely.STRtree(geoms).query(geoms, predicate="dwithin", distance=reach * (1.0 + 1e-9))
-        o = np.argsort(a * n + b)
-        a, b = a[o], b[o]
-        dx, dy = (pts[a] - pts[b]).T
-        d2 = dx * dx + dy * dy
-        keep = (a != b) & (d2 <= reach * reach)
-        a, b, d2 = a[keep], b[keep], d2[keep]
+        tree = shapely.STRtree(shapely.points(pts))
+        a, b, d2 = _pairs_in_reach(tree, pts, np.arange(n), reach / 2)
+        # k within half the radius: those are the k nearest within the radius too (ties included).
+        short = np.flatnonzero(np.bincount(a, minlength=n) < k)
+        if len(short):
+            far = _pairs_in_reach(tree, pts, short, reach)
+            keep = np.bincount(a, minlength=n)[a] >= k
+            a, b, d2 = (np.concatenate([x[keep], y]) for x, y in zip((a, b, d2), far))
     o = np.argsort(d2, kind="stable")           # by a, then distance, then b (stable sorts, last key first)
     o = o[np.argsort(a[o], kind="stable")]
     a, b = a[o], b[o]

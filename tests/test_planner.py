@@ -55,6 +55,9 @@ def test_walls_of_trails_are_the_walls_between_junctions(n, m, drop, seed):
     through a vertex where three or more edges meet or one ends; walls only end at such vertices
     or where a trail ends (each edge has a midpoint, which is never a junction)."""
     segs = [np.array([a, (a + b) / 2, b]) for a, b in _grid_graph(n, m, drop, np.random.default_rng(seed))]
+    if not segs:
+        assert walls_of(euler_trails(segs)) == []
+        return
     trails = euler_trails(segs)
     walls = walls_of(trails)
     assert _edges_of(walls) == _edges_of(segs)
