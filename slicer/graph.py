@@ -10,6 +10,8 @@ junctions; :func:`snap_vertices` gives polylines' ends shared vertex ids.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 
@@ -201,6 +203,6 @@ def walls_of(trails: list[np.ndarray], tol: float = 1e-6) -> list[np.ndarray]:
         inner = np.flatnonzero(cut[start + 1:start + n - 1]) + 1
         bounds = [0, *inner.tolist(), n - 1]
         t = flat[start:start + n]
-        out.extend(t[a:b + 1] for a, b in zip(bounds[:-1], bounds[1:]))
+        out.extend(t[a:b + 1] for a, b in itertools.pairwise(bounds))
         start += n
     return out

@@ -130,7 +130,7 @@ try:
 except KeyboardInterrupt:
     print("interrupted")
 """
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 0 and res.stdout.strip() == "interrupted", res.stdout + res.stderr
 
 

@@ -5,6 +5,7 @@ recomputes the layers' cross-sections from the mesh, independently of the
 planner.
 """
 
+import itertools
 import math
 import os
 
@@ -341,7 +342,7 @@ def test_foam_walls_one_by_one_nearest_first_as_seed_002_printed_them(tmp_path):
     assert len(walls) > len(trails)
 
     def segments(paths):
-        return sorted(tuple(sorted((tuple(a), tuple(b)))) for p in paths for a, b in zip(p[:-1], p[1:]))
+        return sorted(tuple(sorted((tuple(a), tuple(b)))) for p in paths for a, b in itertools.pairwise(p))
 
     assert segments(walls) == segments(trails)                 # every segment once
     for i, w in enumerate(walls):
