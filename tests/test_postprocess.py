@@ -144,15 +144,14 @@ def test_through_prusaslicer_post_process_hook(tmp_path):
     assert exe is not None, "prusa-slicer is not on PATH: install it (Debian: apt-get install -y prusa-slicer)"
     stl = tmp_path / "box.stl"
     write_stl(stl, box_mesh((20, 20, 6)))
-    keep = tmp_path / "keep.py"
-    keep.write_text("import shutil, sys\nshutil.copy(sys.argv[1], sys.argv[1] + '.handed')\n")
+    keep, handed = tmp_path / "keep.py", tmp_path / "handed.gcode"
+    keep.write_text(f"import shutil, sys\nshutil.copy(sys.argv[1], {str(handed)!r})\n")   # from wherever it is given
     hooked = tmp_path / "hooked.gcode"
     ours = f"{sys.executable} -m slicer.cli postprocess {' '.join(FOAM)}"
     run = subprocess.run([exe, *BASE_OPTIONS, "--fill-density", "20%", "--post-process", f"{sys.executable} {keep}",
                           "--post-process", ours, "-o", str(hooked), str(stl)], check=False,
                          capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    handed = Path(f"{hooked}.handed")
     a, b = _lines(handed), _lines(hooked)
     assert not a[1].startswith(HEADER) and b[1].startswith(HEADER)
     assert sum(len(lay.blocks) for lay in scan(a, PRUSA)[0]) > 0
