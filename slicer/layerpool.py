@@ -63,17 +63,11 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
     """Start the pool's workers with SIGINT blocked, which they keep through exec: Ctrl-C reaches the
     whole process group, and it is this process's to handle (one line, the pool shut down), not a
     traceback from each worker.  Here it is only held back while they start, and raised right after."""
-    import signal
-    import threading
+    from .interrupts import ctrl_c_held
 
-    if threading.current_thread() is not threading.main_thread():
-        return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
+    with ctrl_c_held():
         for _ in range(threads):           # each submit with no idle worker spawns one
             pool.submit(_ready)
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:

@@ -18,6 +18,7 @@ from importlib import resources
 import numpy as np
 
 from .errors import UserError
+from .interrupts import ctrl_c_held
 
 _INSTALL_HINT = "install an OpenCL driver: pip install pocl-binary-distribution (CPU) or your GPU vendor's OpenCL ICD"
 
@@ -44,7 +45,8 @@ class Runtime:
             text = load_source(source)
             opts = [f"-D{k}={v}" for k, v in defs]
             try:
-                prg = cl.Program(self.ctx, text).build(options=opts)
+                with ctrl_c_held():             # pyopencl's binary cache and its lock, whole or not at all
+                    prg = cl.Program(self.ctx, text).build(options=opts)
             except cl.RuntimeError as exc:      # a build failure is a bug, not a user error
                 raise RuntimeError(f"OpenCL build of {source}.cl failed on {self.name}: {exc}") from exc
             self._programs[key] = prg
@@ -156,10 +158,12 @@ def get() -> Runtime:
         except ImportError as exc:
             raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
         spec = _REQUESTED if _REQUESTED is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
-        dev = _pick(spec)
-        ctx = cl.Context([dev])
-        _keep_python_ctrl_c()
-        _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
+        with ctrl_c_held():         # the driver's threads start with SIGINT blocked, and keep it so
+            dev = _pick(spec)
+            ctx = cl.Context([dev])
+            _keep_python_ctrl_c()
+            import pyopencl.invoker  # noqa: F401  made on the first kernel call otherwise, where a Ctrl-C cuts it
+            _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
     return _RUNTIME
 
 

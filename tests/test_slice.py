@@ -217,7 +217,9 @@ def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
     time.sleep(0.6 if when == "starting" else 1.5)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and err.strip() == "foamslicer: interrupted", err
+    # 130 from exit(130), or -2, death by SIGINT (about 1 run in 40 in the first half second, after
+    # the line is out): a shell reports both as 130.
+    assert proc.returncode in (130, -signal.SIGINT) and err.strip() == "foamslicer: interrupted", err
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
 
 

@@ -1,0 +1,40 @@
+"""Ctrl-C held back while code that must not be cut in half runs.
+
+A KeyboardInterrupt raised in the middle of a library's set-up leaves it half-built: pyopencl's
+kernel-invoker cache, cut in its constructor, prints a traceback from its ``__del__`` at exit.
+:func:`ctrl_c_held` makes a Ctrl-C that arrives during its block wait for the block's end, where
+KeyboardInterrupt is raised as usual.  It also blocks SIGINT in this thread meanwhile, so that the
+processes and threads started in the block (the layer workers, the OpenCL driver's threads) keep it
+blocked for good: Ctrl-C is this process's to handle, always in Python.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+
+@contextlib.contextmanager
+def ctrl_c_held():
+    """Defer Ctrl-C to the end of the ``with`` block (only the main thread handles it).
+
+    Blocking SIGINT in this thread is not enough on its own: threads started earlier (numpy's
+    BLAS, at import) may take the signal, and Python then raises KeyboardInterrupt in this thread
+    anyway.  So the Python handler, too, only records it until the block ends.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+        if caught and previous is signal.default_int_handler:
+            raise KeyboardInterrupt
+        if caught and callable(previous):
+            previous(signal.SIGINT, None)
