@@ -405,8 +405,24 @@ def main(argv=None) -> int:
             os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("foamslicer: interrupted", file=sys.stderr)
-        return 130
+        pass
+    except Exception as exc:
+        if not _cut_by_ctrl_c(exc):
+            raise
+    print("foamslicer: interrupted", file=sys.stderr)
+    return 130
+
+
+def _cut_by_ctrl_c(exc: BaseException) -> bool:
+    """Whether a Ctrl-C caused exc: Python wraps a KeyboardInterrupt raised while a class is made
+    (a dataclass field's ``__set_name__``, in a module imported on first use) in a RuntimeError."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 if __name__ == "__main__":

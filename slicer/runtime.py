@@ -153,36 +153,24 @@ def get() -> Runtime:
     """The process's runtime, created on first use."""
     global _RUNTIME
     if _RUNTIME is None:
-        try:
-            import pyopencl as cl
-        except ImportError as exc:
-            raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
         spec = _REQUESTED if _REQUESTED is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
-        with ctrl_c_held():         # the driver's threads start with SIGINT blocked, and keep it so
+        # Under the hold (interrupts.ctrl_c_held), a Ctrl-C waits until:
+        # - pyopencl is imported, its classes whole;
+        # - the driver's threads have started, with SIGINT blocked for good;
+        # - the SIGINT handler that PoCL's LLVM puts in Python's place with the context is Python's
+        #   again (LLVM's deletes LLVM's temporary files, a compile's source among them: "1 error
+        #   generated.", and resets SIGINT to the default, which can kill the process);
+        # - pyopencl's kernel-invoker cache, made on the first kernel call otherwise, is made.
+        with ctrl_c_held():
+            try:
+                import pyopencl as cl
+            except ImportError as exc:
+                raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
             dev = _pick(spec)
             ctx = cl.Context([dev])
-            _keep_python_ctrl_c()
-            import pyopencl.invoker  # noqa: F401  made on the first kernel call otherwise, where a Ctrl-C cuts it
+            import pyopencl.invoker  # noqa: F401
             _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
     return _RUNTIME
-
-
-def _keep_python_ctrl_c() -> None:
-    """Put Python's SIGINT handler back in place of LLVM's.
-
-    PoCL starts LLVM with the context, and LLVM installs its own handler for SIGINT (to delete its
-    temporary files, then re-raise).  A Ctrl-C while a kernel compiles then deletes the compiler's
-    source under it ("1 error generated." on stderr), and as LLVM's handler resets SIGINT to the
-    default on entry, a second one can kill the process before Python sees either.  With Python's
-    handler back, Ctrl-C is a KeyboardInterrupt, as everywhere else (only the main thread may set it).
-    """
-    import signal
-    import threading
-
-    if threading.current_thread() is threading.main_thread():
-        handler = signal.getsignal(signal.SIGINT)
-        if handler is not None:
-            signal.signal(signal.SIGINT, handler)
 
 
 def list_devices() -> list[str]:

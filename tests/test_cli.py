@@ -134,6 +134,31 @@ except KeyboardInterrupt:
     assert res.returncode == 0 and res.stdout.strip() == "interrupted", res.stdout + res.stderr
 
 
+def test_a_ctrl_c_wrapped_by_python_is_still_an_interrupt():
+    """A KeyboardInterrupt raised while a class is made (a dataclass field's __set_name__, in a
+    module imported on first use) reaches main wrapped in a RuntimeError on Python 3.11: main still
+    takes it for Ctrl-C (one line, 130), and any other error for what it is."""
+    from slicer.cli import _cut_by_ctrl_c
+
+    class Cut:
+        def __set_name__(self, owner, name):
+            raise KeyboardInterrupt
+
+    try:
+        type("Made", (), {"field": Cut()})
+    except BaseException as exc:            # RuntimeError caused by it (3.11), or itself (3.12+)
+        caught = exc
+    assert _cut_by_ctrl_c(caught)
+    assert not _cut_by_ctrl_c(RuntimeError("a bug"))
+    try:
+        try:
+            raise ValueError("first")
+        except ValueError:
+            raise RuntimeError("then") from None
+    except RuntimeError as exc:
+        assert not _cut_by_ctrl_c(exc)
+
+
 def test_z_ranges():
     assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
     assert parse_z("5") == [5.0]
