@@ -33,8 +33,9 @@ def ctrl_c_held():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-        signal.signal(signal.SIGINT, previous)
-        if caught and previous is signal.default_int_handler:
+        # None: a handler set outside Python, which cannot be put back; Python's default instead.
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+        if caught and previous in (None, signal.default_int_handler):
             raise KeyboardInterrupt
         if caught and callable(previous):
-            previous(signal.SIGINT, None)
+            previous(signal.SIGINT, None)          # an outer hold's, or a program's own handler

@@ -31,3 +31,26 @@ def test_ctrl_c_waits_for_the_block_and_threads_started_in_it_keep_it_blocked():
     res = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=60, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "block finished | True | raised after"
+
+
+NESTED = """
+import os, signal
+from slicer.interrupts import ctrl_c_held
+
+steps = []
+try:
+    with ctrl_c_held():
+        with ctrl_c_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            steps.append("inner done")
+        steps.append("outer done")
+except KeyboardInterrupt:
+    steps.append("raised")
+print(" | ".join(steps))
+"""
+
+
+def test_a_hold_inside_a_hold_passes_the_ctrl_c_out_to_the_outer_end():
+    res = subprocess.run([sys.executable, "-c", NESTED], capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "inner done | outer done | raised"
