@@ -43,7 +43,7 @@ def _tour_cost(starts, ends, order, flip, pos):
     return float(np.hypot(*(s - prev).T).sum())
 
 
-BRUTE_KNN = 256              # up to this many points, _knn compares every pair with numpy
+BRUTE_KNN = 320              # up to this many points, _knn compares every pair with numpy
 
 
 def _pairs_in_reach(tree, pts: np.ndarray, rows: np.ndarray, reach: float):
