@@ -48,16 +48,27 @@ def _ends(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return flat[first], flat[np.minimum(first + 1, last)], flat[np.maximum(last - 1, first)], flat[last]
 
 
+def _point_ids(pts: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """(id of each point (N,), count of each id): points on the same tol grid node share an id,
+    ids in the order of (x, y) of the nodes (as ``np.unique(..., axis=0)`` numbers rows)."""
+    keys = np.round(pts / tol).astype(np.int64)
+    lo, hi = keys.min(axis=0), keys.max(axis=0)
+    span = hi - lo + 1
+    if float(span[0]) * float(span[1]) < 2.0 ** 62:       # one integer key per node: a 1-D unique
+        one = (keys[:, 0] - lo[0]) * span[1] + (keys[:, 1] - lo[1])
+        _, inv, count = np.unique(one, return_inverse=True, return_counts=True)
+    else:
+        _, inv, count = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return inv.reshape(-1), count
+
+
 def snap_vertices(polylines: list[np.ndarray], tol: float = 1e-6) -> tuple[np.ndarray, int]:
     """Vertex ids (P, 2) of each polyline's first and last point; ends closer than ~tol share an id."""
     if not polylines:
         return np.zeros((0, 2), np.int64), 0
     p0, _, _, pl = _ends(polylines)
-    ends = np.stack([p0, pl], axis=1).reshape(-1, 2)
-    keys = np.round(ends / tol).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    return inv.reshape(-1, 2).astype(np.int64), int(inv.max()) + 1
+    inv, count = _point_ids(np.stack([p0, pl], axis=1).reshape(-1, 2), tol)
+    return inv.reshape(-1, 2).astype(np.int64), len(count)
 
 
 def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv: int | None = None) -> list[np.ndarray]:
@@ -194,9 +205,8 @@ def walls_of(trails: list[np.ndarray], tol: float = 1e-6) -> list[np.ndarray]:
         return []
     lens = np.array([len(t) for t in trails])
     flat = np.concatenate(trails).astype(np.float64, copy=False)
-    _, inv, count = np.unique(np.round(flat / tol).astype(np.int64), axis=0, return_inverse=True,
-                              return_counts=True)
-    cut = count[inv.reshape(-1)] > 1
+    inv, count = _point_ids(flat, tol)
+    cut = count[inv] > 1
     out = []
     start = 0
     for n in lens.tolist():

@@ -71,6 +71,21 @@ def test_walls_of_trails_are_the_walls_between_junctions(n, m, drop, seed):
         assert ends <= junction | {tuple(np.round(t[i], 6)) for t in trails for i in (0, -1)}
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 80), st.sampled_from([1e-6, 0.5]), st.sampled_from([1.0, 1e13]), st.integers(0, 2**31 - 1))
+def test_point_ids_number_the_grid_nodes_as_unique_rows_would(n, tol, scale, seed):
+    """graph._point_ids, by one integer key per node (or, past 2**62 nodes, by rows), gives the
+    ids and counts of np.unique over the rounded rows: the same vertex numbers as before."""
+    from slicer.graph import _point_ids
+
+    rng = np.random.default_rng(seed)
+    pts = np.round(rng.random((n, 2)) * 4, 1) * scale * tol - scale * tol      # repeats, negatives
+    ids, count = _point_ids(pts, tol)
+    _, inv, want = np.unique(np.round(pts / tol).astype(np.int64), axis=0, return_inverse=True,
+                             return_counts=True)
+    assert np.array_equal(ids, inv.reshape(-1)) and np.array_equal(count, want)
+
+
 def test_trails_continue_straight_through_junctions():
     # A plus sign: two straight trails (or one), never a turn at the centre when straight is possible.
     arms = [np.array([[0, 0], [1, 0]], float), np.array([[0, 0], [-1, 0]], float),
