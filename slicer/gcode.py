@@ -182,14 +182,8 @@ class Writer:
             q[0] = (self.x, self.y)
         keep = np.ones(len(q), bool)
         d = np.hypot(*np.diff(q, axis=0).T)
-        # Skip points within 5e-4 mm of the one before (in order: a skipped point does not move the nozzle).
         if (d < 5e-4).any():
-            last = 0
-            for i in range(1, len(q)):
-                if math.hypot(q[i, 0] - q[last, 0], q[i, 1] - q[last, 1]) < 5e-4:
-                    keep[i] = False
-                else:
-                    last = i
+            keep = _moving_points(q)
             q = q[keep]
             d = np.hypot(*np.diff(q, axis=0).T)
         if len(q) < 2:
@@ -237,24 +231,44 @@ class Writer:
         lens = np.array([len(p) for p in paths])
         q = np.round(np.concatenate(paths).astype(float, copy=False), 3)
         first = np.cumsum(lens) - lens
-        # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there.
-        travel, at, cur = [], [], (self.x, self.y)
-        for p, end in zip(paths, q[first + lens - 1].tolist()):
-            x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)
+        step = np.hypot(*np.diff(q, axis=0).T)
+        step[first[1:] - 1] = np.inf                    # from one path's end to the next path's start
+        short = np.zeros(len(q), bool)                  # a path with a step that would not move the nozzle
+        short[first] = np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0
+        # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there; the
+        # points of a path that would not move it are skipped, as extrude() skips them.
+        keep = np.ones(len(q), bool)
+        last_i = first + lens - 1
+        seconds, ends = q[np.minimum(first + 1, last_i)].tolist(), q[last_i].tolist()
+        flagged = short[first].tolist()
+        travel, cur = [], (self.x, self.y)
+        for k, (p, i, n) in enumerate(zip(paths, first.tolist(), lens.tolist())):
+            x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)      # as travel() rounds it
             moves = cur[0] is None or abs(x - cur[0]) >= 5e-4 or abs(y - cur[1]) >= 5e-4
             travel.append(moves)
-            at.append((x, y) if moves else cur)
-            cur = end                                   # where the path leaves the nozzle
-        q[first] = at                                   # each path starts where the nozzle is
-        seg = np.ones(len(q), bool)                     # a segment ends at each point but the first of a path
-        seg[first] = False
-        d = np.hypot(*np.diff(q, axis=0).T)[seg[1:]]
-        if (d < 5e-4).any() or (lens < 2).any():        # points to skip: path by path
+            if not moves:
+                x, y = cur
+            q[i] = (x, y)                               # the path starts where the nozzle is
+            if flagged[k] or (n > 1 and math.hypot(seconds[k][0] - x, seconds[k][1] - y) < 5e-4):
+                keep[i:i + n] = _moving_points(q[i:i + n])
+                last = i + n - 1 - int(np.argmax(keep[i:i + n][::-1]))
+                cur = tuple(q[last].tolist())          # where the path leaves the nozzle
+            else:
+                cur = tuple(ends[k]) if n > 1 else (x, y)
+        if not keep.all():
+            path_of = np.repeat(np.arange(len(paths)), lens)
+            q = q[keep]
+            lens = np.bincount(path_of[keep], minlength=len(paths))
+            first = np.cumsum(lens) - lens
+        if (lens < 2).any():                            # a path that does not move at all: path by path
             total = 0.0
             for p in paths:
                 self.travel(float(p[0][0]), float(p[0][1]), retract=False)
                 total += self.extrude(p, e_per_mm, speed)
             return total
+        seg = np.ones(len(q), bool)                     # a segment ends at each point but the first of a path
+        seg[first] = False
+        d = np.hypot(*np.diff(q, axis=0).T)[seg[1:]]
         de = d * e_per_mm
         es = de if self.relative else self.e + np.cumsum(de)
         # One %-format for the chain: per path an optional G0 (x, y) and its G1 lines (x, y, e).
@@ -280,6 +294,20 @@ class Writer:
         self.layer_length += length
         self.x, self.y = float(q[-1, 0]), float(q[-1, 1])
         return length
+
+
+def _moving_points(q: np.ndarray) -> np.ndarray:
+    """Which points of the polyline q (N, 2) to keep: each one 5e-4 mm or more from the last one kept
+    (the first always; a skipped point does not move the nozzle, so the next is measured from the
+    point before it)."""
+    keep = np.ones(len(q), bool)
+    last = 0
+    for i in range(1, len(q)):
+        if math.hypot(q[i, 0] - q[last, 0], q[i, 1] - q[last, 1]) < 5e-4:
+            keep[i] = False
+        else:
+            last = i
+    return keep
 
 
 def format_duration(seconds: float) -> str:
