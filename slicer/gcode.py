@@ -233,14 +233,13 @@ class Writer:
         first = np.cumsum(lens) - lens
         step = np.hypot(*np.diff(q, axis=0).T)
         step[first[1:] - 1] = np.inf                    # from one path's end to the next path's start
-        short = np.zeros(len(q), bool)                  # a path with a step that would not move the nozzle
-        short[first] = np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0
+        # Each path with a step that would not move the nozzle.
+        flagged = (np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0).tolist()
         # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there; the
         # points of a path that would not move it are skipped, as extrude() skips them.
         keep = np.ones(len(q), bool)
         last_i = first + lens - 1
         seconds, ends = q[np.minimum(first + 1, last_i)].tolist(), q[last_i].tolist()
-        flagged = short[first].tolist()
         travel, cur = [], (self.x, self.y)
         for k, (p, i, n) in enumerate(zip(paths, first.tolist(), lens.tolist())):
             x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)      # as travel() rounds it

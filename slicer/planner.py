@@ -91,10 +91,11 @@ def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
         tree = shapely.STRtree(shapely.points(pts))
         a, b, d2 = _pairs_in_reach(tree, pts, np.arange(n), reach / 2)
         # k within half the radius: those are the k nearest within the radius too (ties included).
-        short = np.flatnonzero(np.bincount(a, minlength=n) < k)
+        found = np.bincount(a, minlength=n)
+        short = np.flatnonzero(found < k)
         if len(short):
             far = _pairs_in_reach(tree, pts, short, reach)
-            keep = np.bincount(a, minlength=n)[a] >= k
+            keep = found[a] >= k
             a, b, d2 = (np.concatenate([x[keep], y]) for x, y in zip((a, b, d2), far))
     o = np.argsort(d2, kind="stable")           # by a, then distance, then b (stable sorts, last key first)
     o = o[np.argsort(a[o], kind="stable")]

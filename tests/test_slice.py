@@ -405,22 +405,19 @@ def test_sections_are_simplified_within_the_resolution(tmp_path):
     disc = shapely.Point(0, 0).buffer(10, quad_segs=128)
     part = mesh.place_on_bed(mesh.extrude_polygon(disc, 1.0), PRINTER.bed_size)
     exact = layers.cross_section(part, 0.5)
-    got = {}
+    got, walls = {}, {}
     for res in (0.0125, 0.0):
         sl = Slicer(part, PRINTER, PLA, SliceSettings(resolution=res), None, quiet=True)
-        (sec, *_) = list(sl.sections())
-        got[res] = sec
+        got[res] = next(iter(sl.sections()))
+        out = tmp_path / f"r{res}.gcode"
+        sl.write(str(out))
+        walls[res] = sum(len(p) - 1 for f, p, _ in _runs(out)[1] if f.startswith("WALL"))
     assert got[0.0].equals_exact(shells.as_multipolygon(exact), 0.0)
     simple = got[0.0125]
     pts = shapely.get_coordinates(simple)
     assert len(pts) < shapely.get_num_coordinates(exact) / 3
     assert shapely.hausdorff_distance(simple.boundary, exact.boundary) <= 0.0125 + 1e-9
     assert shapely.distance(shapely.points(pts), exact.boundary).max() < 1e-9   # points of the outline
-    walls = {}
-    for res in (0.0125, 0.0):
-        out = tmp_path / f"r{res}.gcode"
-        Slicer(part, PRINTER, PLA, SliceSettings(resolution=res), None, quiet=True).write(str(out))
-        walls[res] = sum(len(p) - 1 for f, p, _ in _runs(out)[1] if f.startswith("WALL"))
     assert walls[0.0125] < walls[0.0] / 3
 
 
