@@ -16,6 +16,12 @@ Prints one JSON line per figure:
   ours (Euler trails through the junctions, 2-opt, rounded corners): the
   seed reports its foam printing 14-15% slower than straight-line infill with
   that heuristic, and issue 3 asks ours to do clearly better;
+* where the foam's sparse-infill time goes (``fill_transitions``): its
+  trails straightened and printed back to back with no travel, each from a
+  stop (what a planner that stops between trails pays without corners or
+  travels), against the rectilinear's sparse infill; and what the 1.05 goal
+  would leave for each travel between two trails: its mean length over that
+  time is the speed the travels would need, turns at both ends included;
 * the foam's rounded corners as G2/G3 arcs against their chords (``--arcs`` /
   ``--no-arcs``: the printer profile's ``arc_fitting`` picks one for the
   default), estimated as the profile's firmware cuts arcs, and the lines of each;
@@ -140,6 +146,62 @@ def _fill_filament(path: str, printer: str) -> tuple[float, float, float]:
     return fill, est.total_s, est.per_feature_s.get("FILL", 0.0)
 
 
+def _fill_trails(path: str) -> tuple[list[str], list[tuple[int, float, float, float]], list[float]]:
+    """The sparse infill of a foamslicer G-code as its trails: (the machine-limit lines before the first
+    layer, (layer, length mm, filament mm, feedrate mm/min) per continuous extrusion, the length of each
+    travel between two of them in a layer)."""
+    from slicer.gcodeparse import Command, read_moves
+
+    limits, trails, links = [], [], []
+    cur, gap, layer = None, None, None       # the trail being read; travel since the last one in its layer
+    with open(path) as fh:
+        for mv in read_moves(fh, commands=("M201", "M203", "M204", "M205")):
+            if isinstance(mv, Command):
+                if not trails and cur is None:
+                    limits.append(f"{mv.code} " + " ".join(f"{k}{v:g}" for k, v in mv.params.items() if v is not None))
+                continue
+            moves = (mv.x, mv.y) != (mv.x0, mv.y0)
+            if mv.feature == "FILL" and mv.e > mv.e0 and moves:
+                if cur is None:
+                    if gap is not None and layer == mv.layer:
+                        links.append(gap)
+                    cur, gap, layer = [mv.layer, 0.0, 0.0, mv.f], None, mv.layer
+                cur[1] += mv.length
+                cur[2] += mv.e - mv.e0
+                continue
+            if cur is not None:
+                trails.append(tuple(cur))
+                cur, gap = None, 0.0
+            if gap is not None and mv.feature == "FILL" and mv.layer == layer:
+                gap += mv.length if moves else 0.0
+            else:
+                gap = None
+    if cur is not None:
+        trails.append(tuple(cur))
+    return limits, trails, links
+
+
+def _straight_trails_s(limits: list[str], trails, printer: str) -> float:
+    """Estimated seconds of the trails straightened, one after another with no travel between them, each
+    turned 90 degrees from the last (as good as a stop: the way into the next trail is not the way out of
+    this one): what a planner that stops between trails would pay with no corners and free travels."""
+    from slicer.estimate import estimate
+    from slicer.gcode import planner_limits
+    from slicer.profiles import load_printer
+
+    out = [*limits, "G21", "G90", "M83", "G92 E0"]
+    x = y = 0.0
+    layer = None
+    for k, (ly, length, e, f) in enumerate(trails):
+        if ly != layer:
+            out += [f";LAYER:{ly}", ";TYPE:FILL"]
+            layer = ly
+        dx, dy = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
+        x, y = x + dx * length, y + dy * length
+        out.append(f"G1 X{x:.4f} Y{y:.4f} E{e:.5f} F{f:g}")
+    return estimate(out, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
+
+
 def _lines(path: str) -> int:
     with open(path, "rb") as fh:
         return sum(chunk.count(b"\n") for chunk in iter(lambda: fh.read(1 << 20), b""))
@@ -197,6 +259,18 @@ def main() -> None:
                           "rectilinear_density": round(rect[0], 4), "foam_fill_filament_mm": round(ffill),
                           "rectilinear_fill_filament_mm": round(rect[1]), "goal": "<= 1.05",
                           "sparse_infill_only_ratio": round(ffill_s / rect[3], 4)}))
+        limits, trails, links = _fill_trails(foam_g)
+        straight_s = _straight_trails_s(limits, trails, args.printer)
+        fill_budget = 1.05 * rect[2] - (ftime - ffill_s)      # the goal's time for the sparse infill
+        per_link = (fill_budget - straight_s) / max(1, len(links))
+        print(json.dumps({"figure": "fill_transitions", "value": round(straight_s / rect[3], 4),
+                          "straight_trails_no_travel_s": round(straight_s), "rectilinear_fill_s": round(rect[3]),
+                          "foam_fill_s": round(ffill_s), "trails": len(trails),
+                          "trails_per_layer": round(len(trails) / max(1, len({t[0] for t in trails})), 1),
+                          "mean_travel_mm": round(sum(links) / max(1, len(links)), 3),
+                          "goal_s_per_travel": round(per_link, 4),
+                          "goal_travel_speed_mm_s": round(sum(links) / max(1, len(links)) / per_link, 1)
+                          if per_link > 0 else None}))
         near_g = os.path.join(tmp, "nearest.gcode")
         _child(exe + ["slice", cube, "-o", near_g, "--foam", "cone", "--label", args.label,
                       "--foam-order", "nearest", "--infill-smoothing", "0"] + common)
