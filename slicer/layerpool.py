@@ -93,15 +93,34 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
         for job in jobs:
             pending.append(pool.submit(_plan, job))
             if len(pending) >= 2 * threads:
-                yield pending.popleft().result()
+                yield _result(pool, pending.popleft())
         while pending:
-            yield pending.popleft().result()
+            yield _result(pool, pending.popleft())
         done = True
     except BrokenProcessPool:
         raise WorkerLost(f"a worker process died while planning layers (killed, or out of memory with "
                          f"{threads} of them?); --threads 1 plans them in this process") from None
     finally:
         _stop(pool, kill=not done)
+
+
+def _result(pool, future, poll: float = 0.5):
+    """The future's result, or BrokenProcessPool as soon as one of the pool's workers is gone.
+
+    The pool finds out by itself when a worker dies, except when it dies while it writes a result:
+    the pool's manager thread then waits for the rest of that message, the other workers for the
+    result pipe's lock the dead one held, and the future would never be done.  So the wait looks at
+    the workers every ``poll`` seconds (a worker of the pool only leaves when the pool shuts down)."""
+    from concurrent.futures import TimeoutError as FutureTimeout
+    from concurrent.futures.process import BrokenProcessPool
+
+    while True:
+        try:
+            return future.result(timeout=poll)
+        except FutureTimeout:
+            procs = list((getattr(pool, "_processes", None) or {}).values())     # CPython's own table
+            if any(p.exitcode is not None for p in procs):
+                raise BrokenProcessPool("a worker process left while a layer was in flight") from None
 
 
 def _stop(pool, kill: bool) -> None:

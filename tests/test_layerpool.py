@@ -1,7 +1,11 @@
 """slicer.layerpool: layers worked out by spawned worker processes, and the pool always let go."""
 
+import os
+import signal
 import subprocess
 import sys
+
+import pytest
 
 # Workers that spend their time writing large results into the pool's result pipe: work abandoned
 # after the first layer kills them, most likely in the middle of writing one.
@@ -31,3 +35,53 @@ def test_abandoned_work_lets_the_process_exit(tmp_path):
     for _ in range(3):
         run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
         assert run.returncode == 0 and run.stdout.strip() == "stopped", run.stderr
+
+
+# A worker that dies in the middle of writing a result: it takes the result pipe's lock, writes the
+# start of a message of 1 MiB and kills itself.  The pool's manager thread then waits for the rest of
+# that message, so the pool itself never notices; the other worker waits for the lock.
+_TORN = '''
+import gc
+import multiprocessing.queues
+import os
+import signal
+
+from slicer import layerpool
+from slicer.errors import WorkerLost
+
+
+class Torn:
+    def layer(self, i):
+        if i == 3:
+            results = next(o for o in gc.get_objects() if type(o) is multiprocessing.queues.SimpleQueue)
+            results._wlock.acquire()
+            os.write(results._writer.fileno(), (1 << 20).to_bytes(4, "big") + b"x" * 100)
+            os.kill(os.getpid(), signal.SIGKILL)
+        return i
+
+
+if __name__ == "__main__":
+    got = []
+    try:
+        for out in layerpool.map_layers(Torn(), ((i,) for i in range(12)), 2):
+            got.append(out)
+    except WorkerLost as e:
+        print("lost after", got, "|", e, flush=True)
+'''
+
+
+def test_a_worker_dying_as_it_writes_a_result_is_a_lost_worker(tmp_path):
+    """The slice stops with WorkerLost (and the process exits) instead of waiting for ever for a
+    layer whose worker died half-way through writing it back (seen once in 17 kills mid-slice)."""
+    script = tmp_path / "torn.py"
+    script.write_text(_TORN)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)         # the script and the worker left waiting for the lock
+        proc.communicate()
+        pytest.fail("map_layers still waited for the layer 60 s after its worker died")
+    assert proc.returncode == 0, err
+    assert out.startswith("lost after [0, 1, 2] |") and "--threads 1" in out, out

@@ -176,7 +176,7 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     out = tmp_path / "cube.gcode"
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
                              "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
 
     def workers():
         found = []
@@ -197,7 +197,12 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
         time.sleep(0.05)
     time.sleep(0.5)                              # the workers are planning layers by now
     os.kill(workers()[0], signal.SIGKILL)
-    _, err = proc.communicate(timeout=120)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)         # the slice and the worker it left behind
+        proc.communicate()
+        pytest.fail("the slice still ran 120 s after one of its workers was killed")
     assert proc.returncode == 1, err
     assert len(err.strip().splitlines()) == 1 and "worker process died" in err and "--threads 1" in err
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
