@@ -28,11 +28,12 @@ def ctrl_c_held():
         return
     caught = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        # The mask as it was: a layer worker, started with SIGINT blocked, keeps it blocked.
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         # None: a handler set outside Python, which cannot be put back; Python's default instead.
         signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
         if caught and previous in (None, signal.default_int_handler):

@@ -54,3 +54,22 @@ def test_a_hold_inside_a_hold_passes_the_ctrl_c_out_to_the_outer_end():
     res = subprocess.run([sys.executable, "-c", NESTED], capture_output=True, text=True, timeout=60, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "inner done | outer done | raised"
+
+
+BLOCKED = """
+import signal
+from slicer.interrupts import ctrl_c_held
+
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})     # as a layer worker starts
+with ctrl_c_held():
+    pass
+print(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
+"""
+
+
+def test_a_hold_leaves_sigint_blocked_where_it_was_blocked_before():
+    """A layer worker starts with SIGINT blocked and makes its OpenCL context under a hold: the hold's
+    end must not open the worker to Ctrl-C (a KeyboardInterrupt traceback from the worker)."""
+    res = subprocess.run([sys.executable, "-c", BLOCKED], capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "True"

@@ -85,3 +85,30 @@ def test_a_worker_dying_as_it_writes_a_result_is_a_lost_worker(tmp_path):
         pytest.fail("map_layers still waited for the layer 60 s after its worker died")
     assert proc.returncode == 0, err
     assert out.startswith("lost after [0, 1, 2] |") and "--threads 1" in out, out
+
+
+_MASK = '''
+import signal
+
+from slicer import layerpool, runtime
+
+
+class Mask:
+    def layer(self, i):
+        runtime.get()                   # the worker's OpenCL context, made under a Ctrl-C hold
+        return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+if __name__ == "__main__":
+    print(sorted(set(layerpool.map_layers(Mask(), ((i,) for i in range(6)), 2))))
+'''
+
+
+def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path):
+    """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
+    traceback under the slice's one line (seen in 2 of 56 Ctrl-Cs mid-slice before)."""
+    script = tmp_path / "mask.py"
+    script.write_text(_MASK)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[True]", run.stdout
