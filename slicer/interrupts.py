@@ -5,7 +5,8 @@ kernel-invoker cache, cut in its constructor, prints a traceback from its ``__de
 :func:`ctrl_c_held` makes a Ctrl-C that arrives during its block wait for the block's end, where
 KeyboardInterrupt is raised as usual.  It also blocks SIGINT in this thread meanwhile, so that the
 processes and threads started in the block (the layer workers, the OpenCL driver's threads) keep it
-blocked for good: Ctrl-C is this process's to handle, always in Python.
+blocked for good: Ctrl-C is this process's to handle, always in Python.  At the block's end the mask
+is put back as it was: a worker, which starts with SIGINT blocked, keeps it blocked.
 """
 
 from __future__ import annotations
