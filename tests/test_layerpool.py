@@ -109,6 +109,6 @@ def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path)
     traceback under the slice's one line (seen in 2 of 56 Ctrl-Cs mid-slice before)."""
     script = tmp_path / "mask.py"
     script.write_text(_MASK)
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[True]", run.stdout
