@@ -106,7 +106,7 @@ if __name__ == "__main__":
 
 def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path):
     """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
-    traceback under the slice's one line (seen in 2 of 56 Ctrl-Cs mid-slice before)."""
+    traceback under the slice's one line (seen in 4 of 136 Ctrl-Cs at random moments before)."""
     script = tmp_path / "mask.py"
     script.write_text(_MASK)
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
