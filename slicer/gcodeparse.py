@@ -476,17 +476,15 @@ def _read_chunk(block, wanted, st, names, ids):
     # X, Y, Z, E, F (and I, J: arcs) after a space
     p = np.flatnonzero(spaced & (((c - 88) < 3) | ((c - 69) < 2) | ((c - 73) < 2))) + 1
     line = np.repeat(np.arange(n_lines), np.diff(np.searchsorted(p, nl)))
+    centre_word = (b[p] == 73) | (b[p] == 74)
     if arc.any():        # an arc's words must all be X Y Z E F I J, with I or J
         letters = np.flatnonzero(spaced & ((c - 65) < 26)) + 1
         per_line = np.diff(np.searchsorted(letters, nl))
         ours = np.bincount(line, minlength=n_lines)
-        centre = np.bincount(line, weights=(b[p] == 73) | (b[p] == 74), minlength=n_lines)
+        centre = np.bincount(line, weights=centre_word, minlength=n_lines)
         arc &= (per_line == ours + 1) & (centre > 0)       # + 1: the G itself
-        keep_p = ~((b[p] == 73) | (b[p] == 74)) | arc[line]
-        p, line = p[keep_p], line[keep_p]
-    else:
-        keep_p = (b[p] != 73) & (b[p] != 74)
-        p, line = p[keep_p], line[keep_p]
+    keep_p = ~centre_word | arc[line]                       # I and J count on arcs only
+    p, line = p[keep_p], line[keep_p]
     plain |= arc
     inside = plain[line]
     p, line = p[inside], line[inside]
