@@ -18,6 +18,7 @@ import numpy as np
 
 from . import __version__, runtime
 from .errors import UserError
+from .files import refuse_overwriting_inputs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -399,6 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        refuse_overwriting_inputs(args)
         return args.func(args)
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)

@@ -24,6 +24,31 @@ def open_input(path: str | os.PathLike, mode: str = "r", **kw):
         raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
 
 
+# A command's arguments that name files it reads, and what to call them in an error.
+INPUT_ARGS = (("model", "model"), ("gcode", "G-code file"), ("fields", "fields file"),
+              ("printer", "printer profile"), ("material", "material profile"))
+
+
+def refuse_overwriting_inputs(args) -> None:
+    """A one-line UserError when a command's output (``args.out``) is one of the files it reads.
+
+    DESIGN.md, "Errors": nothing is lost.  ``foamslicer slice part.stl -o part.stl`` would
+    otherwise replace the model with its G-code, and ``preview part.gcode --out part.gcode`` the
+    G-code with a picture.  Checked before any work; ``args.in_place`` names the inputs a command
+    may write over by design (``postprocess`` edits its G-code in place).
+    """
+    out = getattr(args, "out", None)
+    if not out or not os.path.isfile(out):
+        return
+    for name, what in INPUT_ARGS:
+        ref = getattr(args, name, None)
+        if name in getattr(args, "in_place", ()) or not isinstance(ref, str | os.PathLike):
+            continue
+        if os.path.isfile(ref) and os.path.samefile(ref, out):
+            raise UserError(f"{out} is the {what} this command reads: writing the output there would replace "
+                            "it; choose another output path")
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""

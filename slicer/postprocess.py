@@ -1217,4 +1217,4 @@ def add_postprocess_command(sub) -> None:
                     help="worker processes computing the foam's layers (default: one per core, at most 8; "
                          "1: all in this process); the output is the same for any N")
     sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    sp.set_defaults(func=cmd_postprocess, foam=None)
+    sp.set_defaults(func=cmd_postprocess, foam=None, in_place=("gcode",))

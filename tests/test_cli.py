@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -199,3 +200,30 @@ def test_preview_colors_beams_by_stretch(tmp_path):
     drawn_r = right[(right.max(axis=2) < 235)]
     assert drawn_l[:, 2].mean() > drawn_l[:, 0].mean()      # low stretch: blue
     assert drawn_r[:, 0].mean() > drawn_r[:, 2].mean()      # high stretch: red
+
+
+@pytest.mark.parametrize("command, what", [
+    (lambda d: ["slice", str(d / "part.stl"), "-o", str(d / "part.stl")], "model"),
+    (lambda d: ["slice", str(d / "link.stl"), "-o", str(d / "part.stl")], "model"),     # the same file by a link
+    (lambda d: ["slice", str(d / "part.stl"), "--fields", str(d / "f.toml"), "-o", str(d / "f.toml")], "fields file"),
+    (lambda d: ["slice", str(d / "part.stl"), "--printer", str(d / "p.toml"), "-o", str(d / "p.toml")],
+     "printer profile"),
+    (lambda d: ["preview", str(d / "part.gcode"), "--out", str(d / "part.gcode")], "G-code file"),
+    (lambda d: ["foam", "paths", "--z", "1", "--fields", str(d / "f.toml"), "--out", str(d / "f.toml")],
+     "fields file"),
+], ids=["slice-model", "slice-model-by-link", "slice-fields", "slice-printer", "preview", "foam-paths-fields"])
+def test_an_output_that_names_an_input_is_refused_and_the_input_kept(tmp_path, capsys, command, what):
+    """``slice part.stl -o part.stl`` replaced the model with its G-code: now one line, exit 2, before any
+    work, every file as it was."""
+    from slicer import mesh
+
+    mesh.write_stl(tmp_path / "part.stl", mesh.box_mesh((10, 10, 5)))
+    (tmp_path / "link.stl").symlink_to(tmp_path / "part.stl")
+    (tmp_path / "f.toml").write_text("density = 0.2\n")
+    (tmp_path / "p.toml").write_bytes((Path(__file__).parents[1] / "profiles/printers/generic-marlin.toml").read_bytes())
+    (tmp_path / "part.gcode").write_text(";LAYER:0\nG1 X1 Y1 E1\n")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert main(command(tmp_path)) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"is the {what} this command reads" in err and len(err.splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

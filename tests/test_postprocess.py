@@ -705,3 +705,11 @@ def test_block_writer_chain_writes_what_travel_and_extrude_write(paths, rel, fw,
         {k: v for k, v in sb.items() if k not in ("e_axis", "fed")}
     assert abs(sa["e_axis"] - sb["e_axis"]) < 1e-9 and abs(sa["fed"] - sb["fed"]) < 1e-4
     assert abs(one.rounding - chain.rounding) < 1e-4
+
+
+def test_out_naming_the_input_edits_it_in_place(sliced, tmp_path):
+    """``-o`` naming the input file itself is the in-place edit, not an output over an input."""
+    src = tmp_path / "box.gcode"
+    src.write_bytes(sliced["abs"][0].read_bytes())
+    assert cli.main(["postprocess", str(src), "-o", str(src), *FOAM, "-q"]) == 0
+    assert src.read_bytes() == sliced["abs"][1].read_bytes()
