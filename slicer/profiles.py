@@ -116,6 +116,8 @@ _MATERIAL_KEYS = {
     "max_volumetric_speed": ("float", _pos, "a positive number (mm^3/s)"),
     "extrusion_multiplier": ("float", lambda v: 0.5 <= v <= 1.5, "between 0.5 and 1.5"),
     "retract_length": ("float", lambda v: v == -1 or v >= 0, "a number >= 0 (-1: the printer's)"),
+    "min_layer_time": ("float", lambda v: 0 <= v <= 600, "between 0 and 600 seconds (0: no slowdown)"),
+    "min_print_speed": ("float", _pos, "a positive number (mm/s)"),
 }
 
 
@@ -168,6 +170,8 @@ class Material:
     max_volumetric_speed: float = 15.0
     extrusion_multiplier: float = 1.0
     retract_length: float = -1.0
+    min_layer_time: float = 5.0         # PrusaSlicer's slowdown_below_layer_time (and its default)
+    min_print_speed: float = 10.0       # ... and min_print_speed
 
     @property
     def first_layer_nozzle(self) -> float:

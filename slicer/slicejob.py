@@ -32,7 +32,7 @@ from shapely import affinity
 from . import __version__, graph, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
-from .gcode import Writer, filament_area, format_duration, planner_limits
+from .gcode import Writer, filament_area, format_duration, machine_limits, planner_limits
 from .progress import Progress
 
 SEAMS = ("rear", "random")
@@ -118,6 +118,8 @@ class SliceReport:
     combed: int = 0                          # travels routed around holes inside the part, unretracted
     unsupported_layers: list = field(default_factory=list)  # layers whose foam overhangs the layer below
     unsupported_mm: float = 0.0                              # length of those beams beyond the limit
+    slowed_layers: int = 0                   # layers slowed down for the material's min_layer_time
+    min_layer_time: float = 0.0
 
 
 @dataclass
@@ -133,6 +135,9 @@ class LayerOut:
     combed: int = 0
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
+    cruise_s: float = 0.0            # its extrusions' length / speed: what the layer takes at least
+    runs: list = field(default_factory=list)   # (length, full speed, speed cap) of each run of extrusions
+    slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
 
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
@@ -187,9 +192,16 @@ class Slicer:
         area = shells.bead_area(self.width if width is None else width, h)
         return area / filament_area(self.printer) * self.material.extrusion_multiplier
 
-    def speed(self, feature: str, index: int, h: float) -> float:
+    def speed(self, feature: str, index: int, h: float, slow: float = 1.0) -> float:
+        """mm/s of a feature's extrusions on layer ``index``, h high, ``slow`` times as fast
+        (:meth:`_slower`)."""
         v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
-        return min(v, self.material.max_volumetric_speed / shells.bead_area(self.width, h))
+        return self._slower(min(v, self.material.max_volumetric_speed / shells.bead_area(self.width, h)), slow)
+
+    def _slower(self, v, slow: float):
+        """Speeds v (mm/s; a number or an array) times ``slow`` <= 1 (:meth:`_slowed`), to no less than
+        the material's ``min_print_speed``, nor more than v."""
+        return v if slow >= 1.0 else np.maximum(v * slow, np.minimum(v, self.material.min_print_speed))
 
     def sparse_paths(self, index: int, z_mid: float, region) -> list[np.ndarray]:
         if region.is_empty:
@@ -310,7 +322,8 @@ class Slicer:
 
     def write(self, out_path: str) -> SliceReport:
         p, m = self.printer, self.material
-        rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights))
+        rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
+                          min_layer_time=self.material.min_layer_time)
         max_z = self.heights[-1][0]
         folder = os.path.dirname(os.path.abspath(out_path))
         if not os.path.isdir(folder):
@@ -380,25 +393,87 @@ class Slicer:
     def layer(self, index: int, here, mask) -> LayerOut:
         """Layer ``index``'s G-code from its cross-section and skin mask alone (``slicer.layerpool``
         runs these in parallel): it starts from the seam point and ends retracted (a retraction on
-        every layer change), and absolute E restarts at 0 (G92), so layers join in any order of work."""
+        every layer change), and absolute E restarts at 0 (G92), so layers join in any order of work.
+        A layer quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
-        buf = io.StringIO()
-        wr = Writer(buf, self.printer, self.material)
-        wr.retracted = index > 0                # the layer below ended retracted
         self.sparse_regions = []
         items = self.plan(index, z, h, here, mask, self.seam_point(index)) if not here.is_empty else []
-        fan = self.fan(index)
-        wr.layer(index, z, h, first_layer_temps=(index == 1),
-                 fan=None if index > 0 and self.fan(index - 1) == fan else fan)
-        out = LayerOut("")
-        self._write_items(wr, items, here, index, h, out)
-        wr.retract()
-        out.text, out.filament, out.extruded, out.length = buf.getvalue(), wr.filament, wr.layer_filament, wr.layer_length
+        out = self._slowed(index, here, items, self._write_layer(index, here, items, 1.0))
+        out.runs = []                           # not sent back from a worker
         if self.foam is not None and hasattr(self.foam, "layer_support"):
             out.fill = [it.points for it in items if it.feature == "FILL"]
             out.region = (shells.as_multipolygon(shapely.union_all(self.sparse_regions))
                           if self.sparse_regions else None)
         return out
+
+    def _write_layer(self, index: int, here, items, slow: float) -> LayerOut:
+        """The G-code of the layer's planned ``items``, every extrusion at ``slow`` times its speed
+        (:meth:`speed`)."""
+        z, h = self.heights[index]
+        buf = io.StringIO()
+        wr = Writer(buf, self.printer, self.material)
+        wr.retracted = index > 0                # the layer below ended retracted
+        fan = self.fan(index)
+        wr.layer(index, z, h, first_layer_temps=(index == 1),
+                 fan=None if index > 0 and self.fan(index - 1) == fan else fan)
+        out = LayerOut("", slowed=slow)
+        self._write_items(wr, items, here, index, h, out, slow)
+        wr.retract()
+        out.text, out.filament, out.extruded, out.length = buf.getvalue(), wr.filament, wr.layer_filament, wr.layer_length
+        return out
+
+    def _slowed(self, index: int, here, items, out: LayerOut) -> LayerOut:
+        """The layer written again slower while it takes less than the material's ``min_layer_time``,
+        so that it cools before the next one goes on top (PrusaSlicer's "slow down if layer print time
+        is below", ``slowdown_below_layer_time``): every extrusion's speed times one factor, never
+        below ``min_print_speed`` (nor above its own speed), travels as they were.
+
+        The layer's time t is Marlin's (``slicer.estimate``) from its seam point on; a layer whose
+        extrusions alone, each at its full speed, take ``min_layer_time`` is not estimated.  Each
+        round takes the time beyond the extrusions' length / speed (travels, accelerating) as it was
+        and picks the factor whose extrusions' length / speed makes up the rest (those at their floor
+        speed included), writes the layer at that factor and estimates it again: until it takes 99%
+        of the target, or gets no slower (every extrusion at its floor).
+        """
+        target = self.material.min_layer_time
+        if target <= 0 or not items or out.cruise_s >= target:
+            return out
+        runs = np.array(out.runs, dtype=float).reshape(-1, 3)       # length, full speed, cap of each
+
+        def cruise(slow):
+            return float((runs[:, 0] / np.minimum(self._slower(runs[:, 1], slow), runs[:, 2])).sum())
+
+        t = self._layer_seconds(index, out.text, items[0].points[0])
+        floor = self.material.min_print_speed
+        quick = runs[:, 1] > floor
+        if not quick.any():
+            return out
+        lowest = float((floor / runs[quick, 1]).min())               # every extrusion at its floor
+        for _ in range(4):
+            if t >= 0.99 * target or out.slowed <= lowest:
+                break
+            need = target - (t - cruise(out.slowed))
+            lo, hi = lowest, out.slowed                                 # cruise() falls as the factor rises
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if cruise(mid) > need else (lo, mid)
+            slower = self._write_layer(index, here, items, lo)
+            t_slower = self._layer_seconds(index, slower.text, items[0].points[0])
+            if t_slower <= t * 1.001:
+                break
+            out, t = slower, t_slower
+        return out
+
+    def _layer_seconds(self, index: int, text: str, start) -> float:
+        """Seconds Marlin takes over layer ``index``'s G-code ``text``, from its first point ``start``
+        at the layer's height on (the layer below's end is another layer's)."""
+        from .estimate import Estimator
+
+        p = self.printer
+        est = Estimator(planner_limits(p))
+        head = machine_limits(p) + [f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]
+        est.feed(io.StringIO("\n".join(head) + "\n" + text))
+        return est.result().per_layer_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
         below_fill = None
@@ -413,6 +488,7 @@ class Slicer:
             if out.fill is not None:
                 self._check_support(i, self.heights[i][1], out.fill, below_fill, rep)
                 below_fill = out.fill, out.region
+            rep.slowed_layers += out.slowed < 1.0
             rep.layer_filament.append(out.extruded)
             rep.layer_length.append(out.length)
             bar.step(f"z={self.heights[i][0]:.2f}")
@@ -438,7 +514,7 @@ class Slicer:
                 rep.unsupported_layers.append(index)
                 rep.unsupported_mm += sup.unsupported_length
 
-    def _write_items(self, wr: Writer, items, section, index, h, out: LayerOut) -> None:
+    def _write_items(self, wr: Writer, items, section, index, h, out: LayerOut, slow: float = 1.0) -> None:
         if not items:
             return
         starts = np.array([it.points[0] for it in items])
@@ -471,19 +547,21 @@ class Slicer:
                 wr.feature(it.feature)
                 feature = it.feature
             j = k + 1
+            cap = math.inf
             if it.widths is not None:           # gap fill: E per mm of each point's own bead width
-                widest = float(it.widths.max())
-                speed = min(self.speed(it.feature, index, h),
-                            self.material.max_volumetric_speed / shells.bead_area(widest, h))
+                cap = self.material.max_volumetric_speed / shells.bead_area(float(it.widths.max()), h)
+                speed = min(float(self.speed(it.feature, index, h, slow)), cap)
                 length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:
                 # It and the paths after it of the same feature, reached by a plain travel: in one go.
                 while (j < len(items) and items[j].feature == feature and items[j].widths is None
                        and routes[j] is None and not flags[j]):
                     j += 1
-                length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm,
-                                          self.speed(it.feature, index, h),
+                speed = float(self.speed(it.feature, index, h, slow))
+                length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm, speed,
                                           centres=[items[m].centres for m in range(k, j)])
+            out.cruise_s += length / speed
+            out.runs.append((length, self.speed(it.feature, index, h), cap))
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 out.foam_paths += j - k
@@ -548,6 +626,9 @@ class _EstimatedFile:
 def summary(rep: SliceReport, out_path: str) -> str:
     out = (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
            f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
+    if rep.slowed_layers:
+        out += (f"\nfoamslicer: {rep.slowed_layers} layers slowed down to take at least the material's "
+                f"min_layer_time, {rep.min_layer_time:g} s, to cool")
     if rep.unsupported_layers:
         out += (f"\nfoamslicer: warning: in {len(rep.unsupported_layers)} layers (first: layer "
                 f"{rep.unsupported_layers[0]}) foam beams overhang the layer below beyond theta* "

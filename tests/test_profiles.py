@@ -49,3 +49,13 @@ def test_material_theta_star_reaches_the_foam(capsys):
     assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a"]) == 2
     assert "theta* = 55.0" in capsys.readouterr().err
     assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a", "--theta", "60"]) == 0
+
+
+@pytest.mark.parametrize("line, message", [("min_layer_time = -1", "between 0 and 600 seconds"),
+                                           ("min_print_speed = 0", "positive number")])
+def test_bad_cooling_keys_of_a_material(tmp_path, line, message):
+    path = tmp_path / "m.toml"
+    path.write_text(f'name = "x"\ndensity = 1.2\nmin_wall_slope = 45\n{line}\n')
+    with pytest.raises(UserError, match=message) as err:
+        profiles.load_material(str(path))
+    assert "m.toml" in str(err.value) and "min_" in str(err.value)

@@ -159,6 +159,7 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
             str(tmp_path / f"{n}.gcode"))
     assert (tmp_path / "1.gcode").read_bytes() == (tmp_path / "2.gcode").read_bytes()
     assert reps[1] == reps[2] and reps[1].foam_paths > 0
+    assert reps[1].slowed_layers > 0            # PLA's min_layer_time slows these small layers, alike
     if foam == "knearest":
         assert reps[2].unsupported_layers
 
@@ -313,6 +314,8 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
     """The MK3S's firmware plans with classic jerk (``junction_deviation = 0``): the file's M205 gives
     X/Y jerk but says nothing of the mode, so the slicer's estimate must be told; a junction-deviation
     profile writes M205 J and plans by it."""
+    import dataclasses
+
     from slicer.estimate import MachineLimits, estimate
 
     prof = profiles.load_printer(printer)
@@ -320,8 +323,9 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
     placed = mesh.place_on_bed(mesh.box_mesh((12, 12, 2)), prof.bed_size)
     out = tmp_path / "part.gcode"
     foam = make_foam("cone", {"label": "0.2"})
-    # Chords, not arcs: the arcs' fine segments print about as fast under either mode on this part.
-    rep = Slicer(placed, prof, PLA, SliceSettings(top_layers=1, bottom_layers=1, arcs=False), foam,
+    # Chords, not arcs: the arcs' fine segments print about as fast under either mode on this part;
+    # at full speed: slowed down for PLA's min_layer_time, its junctions would matter less.
+    rep = Slicer(placed, prof, dataclasses.replace(PLA, min_layer_time=0), SliceSettings(top_layers=1, bottom_layers=1, arcs=False), foam,
                  quiet=True).write(str(out))
     body = [ln for ln in out.read_text().splitlines() if not ln.startswith("; ")]
     jerk = estimate(body, MachineLimits(junction_deviation=None)).total_s
@@ -607,3 +611,79 @@ def test_walls_thinner_than_two_beads_get_gap_fill(tmp_path):
     # Without gap fill the thin fins are not printed at all (no room for a loop).
     _, plain, rep2 = _slice(m, tmp_path, name="nogap.gcode", gap_fill=False)
     assert not _gap_runs(plain).get(5) and rep2.length_by_feature.get("GAP-FILL", 0) == 0
+
+
+def _extrusion_feeds(path):
+    """Per layer, the feedrate (mm/min) of each extruding move, and the travels' feedrates."""
+    feeds, travels = {}, []
+    for mv, moved in _motions(path):
+        if mv.layer < 0 or not moved:
+            continue
+        if mv.e > mv.e0 + 1e-9:
+            feeds.setdefault(mv.layer, []).append(mv.f)
+        else:
+            travels.append(mv.f)
+    return feeds, travels
+
+
+def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path):
+    """PLA's min_layer_time (15 s): a 16 mm box's layers (about 11 s at full speed) are slowed until Marlin
+    takes 15 s over each (estimated over the whole file, independently of the slicer's own per-layer
+    estimates); only the extrusions' feedrates change: the same lines otherwise, travels as fast."""
+    import dataclasses
+    import re
+
+    from slicer.estimate import estimate
+
+    placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 2.4)), PRINTER.bed_size)
+    foam = make_foam("cone", {"label": "0.1", "cell": "4"})
+    files = {}
+    for name, mat in (("slow", PLA), ("fast", dataclasses.replace(PLA, min_layer_time=0))):
+        files[name] = tmp_path / f"{name}.gcode"
+        rep = Slicer(placed, PRINTER, mat, SliceSettings(bottom_layers=1, top_layers=1), foam,
+                     quiet=True).write(str(files[name]))
+        assert rep.slowed_layers == (11 if name == "slow" else 0)          # all but the first, of 12
+    assert PLA.min_layer_time == 15 and PLA.min_print_speed == 15
+    with open(files["fast"]) as fh:
+        fast = estimate(fh).per_layer_s
+    with open(files["slow"]) as fh:
+        slow = estimate(fh).per_layer_s
+    assert fast[0] == slow[0] > 15                                      # the first layer is slow enough
+    for a, b in zip(fast[1:-1], slow[1:-1]):    # (the last layer's time has the end G-code's moves too)
+        assert a < 12 and 0.98 * 15 <= b <= 1.06 * 15
+    body = {k: re.sub(r" F\d+", "", f.read_text().split(";LAYER:0", 1)[1]) for k, f in files.items()}
+    assert body["slow"] == body["fast"]
+    (f_fast, t_fast), (f_slow, t_slow) = _extrusion_feeds(files["fast"]), _extrusion_feeds(files["slow"])
+    assert t_slow == t_fast
+    for layer in f_fast:
+        a, b = np.array(f_fast[layer]), np.array(f_slow[layer])
+        assert (b <= a + 0.5).all() and (b >= np.minimum(a, 15 * 60) - 0.5).all()
+        assert (b < a - 0.5).any() == (layer > 0)
+
+
+def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path):
+    """A 6 mm box cannot take 15 s a layer at PLA's 15 mm/s floor: its extrusions go no slower than that
+    (nor faster than their own speed), and the layers stay quicker than the target."""
+    from slicer.estimate import estimate
+
+    _, out, rep = _slice(mesh.box_mesh((6, 6, 1)), tmp_path, make_foam("cone", {"label": "0.1", "cell": "3"}))
+    assert rep.slowed_layers == 5
+    feeds, _ = _extrusion_feeds(out)
+    for layer, f in feeds.items():
+        full = [PRINTER.first_layer_speed * 60] if layer == 0 else [PRINTER.external_perimeter_speed * 60]
+        assert min(f) >= min(15 * 60, *full) - 0.5
+    assert max(f for layer, fs in feeds.items() if layer > 0 for f in fs) == pytest.approx(15 * 60, abs=1)
+    with open(out) as fh:
+        assert all(t < 15 for t in estimate(fh).per_layer_s[1:])
+
+
+def test_layers_slower_than_min_layer_time_are_left_as_they_were(tmp_path):
+    """A 60 mm plate's layers take longer than 15 s: the file is the one written without slowdown."""
+    import dataclasses
+
+    placed = mesh.place_on_bed(mesh.box_mesh((60, 60, 0.6)), PRINTER.bed_size)
+    outs = []
+    for mat in (PLA, dataclasses.replace(PLA, min_layer_time=0)):
+        outs.append(tmp_path / f"{len(outs)}.gcode")
+        assert Slicer(placed, PRINTER, mat, SliceSettings(), None, quiet=True).write(str(outs[-1])).slowed_layers == 0
+    assert outs[0].read_bytes() == outs[1].read_bytes()
