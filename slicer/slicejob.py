@@ -32,7 +32,13 @@ from shapely import affinity
 from . import __version__, graph, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output
-from .gcode import Writer, filament_area, format_duration, machine_limits, planner_limits
+from .gcode import (
+    Writer,
+    filament_area,
+    format_duration,
+    machine_limits,
+    planner_limits,
+)
 from .progress import Progress
 
 SEAMS = ("rear", "random")
