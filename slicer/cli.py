@@ -76,7 +76,7 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                                   "slice also takes none (rectilinear infill)")
     g.add_argument("--k", dest="fp_k", metavar="K", help="cone: side facets, >= 3 (default 8); knearest: "
                                                     "neighbours per node, 2..32 (default 6)")
-    g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45)")
+    g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45, or theta* where that is steeper)")
     g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
     g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1)")
     g.add_argument("--zeta", dest="fp_zeta", metavar="DEG", help="anisotropy direction zeta, degrees (default 0)")
@@ -102,6 +102,20 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                     "(env FOAMSLICER_DEVICE)")
 
 
+def default_theta(theta_star) -> float | None:
+    """The cone slope when none is given, for an overhang limit theta* (degrees) above the default
+    slope's: theta* itself, the shallowest slope that stays self-supporting there (theta >= theta*,
+    seed 002 §4.2.2), so that ``--material ninjaflex85a`` prints the default foam instead of refusing
+    it; None where the default slope stands."""
+    from .conefoam import ConeSettings
+
+    try:
+        ts = float(theta_star)
+    except (TypeError, ValueError):
+        return None                    # none given, or not a number (make_foam says so)
+    return ts if ts > ConeSettings.theta else None
+
+
 def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     """The foam the options describe; ``density``: choose its cell for that infill fraction unless
     --cell is given (foam.make_foam)."""
@@ -114,6 +128,9 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
                              profiles.load_material(args.material) if args.material else None)
     defaults = {"theta_star": str(ts)} if ts is not None else {}
     params.update(_key_values(args.foam_param, "--foam-param"))
+    theta = default_theta(params.get("theta_star", ts))
+    if theta is not None:
+        defaults["theta"] = str(theta)
     flds = fields_mod.load_fields(args.fields) if args.fields else {}
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
     if args.device:
@@ -271,6 +288,9 @@ def cmd_slice(args) -> int:
     foam = None if args.foam == "none" else foam_from_args(args, density=args.infill_density, spacing=spacing)
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
+    theta_note = (foam is not None and foam.name == "cone" and args.fp_theta is None
+                  and not any(kv.strip().startswith("theta=") for kv in args.foam_param)
+                  and default_theta(foam.settings.theta_star) is not None)
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
     from .layerpool import threads_option
 
@@ -283,6 +303,9 @@ def cmd_slice(args) -> int:
         if cell_note:
             print(f"foamslicer: {foam.name} foam cell {foam.settings.cell:g} mm for {args.infill_density:.0%} "
                   "sparse infill (--cell sets it)", file=sys.stderr)
+        if theta_note:
+            print(f"foamslicer: cone foam theta {foam.settings.theta:g} degrees, the profiles' overhang limit "
+                  "theta* (min_wall_slope; --theta sets it)", file=sys.stderr)
         print(summary(rep, out), file=sys.stderr)
     return 0
 

@@ -45,10 +45,16 @@ def test_unknown_profile_lists_the_bundled_ones():
 
 
 def test_material_theta_star_reaches_the_foam(capsys):
-    # NinjaFlex needs walls of 55 deg: the default theta (45) is then refused, theta 60 accepted.
-    assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a"]) == 2
+    # NinjaFlex needs walls of 55 deg: a theta of 45 is then refused, 60 accepted, and with none given
+    # the slope is the material's 55 (the default 45 where the profiles allow it).
+    assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a", "--theta", "45"]) == 2
     assert "theta* = 55.0" in capsys.readouterr().err
     assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a", "--theta", "60"]) == 0
+    assert '"theta": 60.0' in capsys.readouterr().out
+    for argv, theta in ((["--material", "ninjaflex85a"], 55.0), (["--theta-star", "50"], 50.0),
+                        (["--material", "pla"], 45.0), ([], 45.0)):
+        assert main(["foam", "check", "--z", "1", *argv]) == 0
+        assert f'"theta": {theta}' in capsys.readouterr().out, argv
 
 
 @pytest.mark.parametrize("line, message", [("min_layer_time = -1", "between 0 and 600 seconds"),

@@ -419,6 +419,18 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     assert "estimated" in capsys.readouterr().err
 
 
+def test_a_flexible_material_slices_with_the_default_foam(tmp_path, capsys):
+    """TPU 95A needs walls of 50 degrees: with no --theta the cone foam takes that slope (said on stderr)
+    instead of refusing the default 45."""
+    stl = tmp_path / "box.stl"
+    mesh.write_stl(stl, mesh.box_mesh((12, 12, 3)))
+    out = tmp_path / "box.gcode"
+    assert main(["slice", str(stl), "--material", "tpu95a", "-o", str(out)]) == 0
+    text = out.read_text()
+    assert "; foamslicer: theta = 50.0" in text and "; foamslicer: theta_star = 50.0" in text
+    assert "cone foam theta 50 degrees" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, message", [
     (["missing.stl"], "missing.stl"),
     (["--layer-height", "5"], "--layer-height"),
