@@ -76,7 +76,8 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                                   "slice also takes none (rectilinear infill)")
     g.add_argument("--k", dest="fp_k", metavar="K", help="cone: side facets, >= 3 (default 8); knearest: "
                                                     "neighbours per node, 2..32 (default 6)")
-    g.add_argument("--theta", dest="fp_theta", metavar="DEG", help="cone slope theta, degrees (default 45, or theta* where that is steeper)")
+    g.add_argument("--theta", dest="fp_theta", metavar="DEG",
+                   help="cone slope theta, degrees (default 45, or theta* where that is steeper)")
     g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
     g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1)")
     g.add_argument("--zeta", dest="fp_zeta", metavar="DEG", help="anisotropy direction zeta, degrees (default 0)")

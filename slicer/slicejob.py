@@ -633,8 +633,8 @@ def summary(rep: SliceReport, out_path: str) -> str:
     out = (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
            f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
     if rep.slowed_layers:
-        out += (f"\nfoamslicer: {rep.slowed_layers} layers slowed down to take at least the material's "
-                f"min_layer_time, {rep.min_layer_time:g} s, to cool")
+        out += (f"\nfoamslicer: {rep.slowed_layers} layers slowed down to cool, towards the material's "
+                f"min_layer_time of {rep.min_layer_time:g} s (min_print_speed the floor)")
     if rep.unsupported_layers:
         out += (f"\nfoamslicer: warning: in {len(rep.unsupported_layers)} layers (first: layer "
                 f"{rep.unsupported_layers[0]}) foam beams overhang the layer below beyond theta* "
