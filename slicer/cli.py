@@ -276,10 +276,14 @@ def cmd_slice(args) -> int:
         gap_fill=not args.no_gap_fill, seam=args.seam, foam_order=args.foam_order,
         resolution=args.resolution, arcs=args.arcs,
         skirt_loops=args.skirt_loops, skirt_distance=args.skirt_distance, brim_width=args.brim_width)
-    if args.z_hop is not None:
-        import dataclasses
+    import dataclasses
 
+    if args.z_hop is not None:
         printer = dataclasses.replace(printer, z_hop=args.z_hop)
+    if args.min_layer_time is not None:
+        if args.min_layer_time > 600:
+            raise UserError(f"--min-layer-time {args.min_layer_time:g} is out of range (0 to 600 s; 0: no slowdown)")
+        material = dataclasses.replace(material, min_layer_time=args.min_layer_time)
     from .shells import bead_spacing
 
     if not 0.0 < args.infill_density <= 1.0:
@@ -362,6 +366,8 @@ def add_slice_command(sub) -> None:
     g.add_argument("--skirt-distance", type=_nonneg_float, default=3.0, metavar="MM", help="skirt distance (3)")
     g.add_argument("--brim-width", type=_nonneg_float, default=0.0, metavar="MM", help="brim width (0: none)")
     g.add_argument("--z-hop", type=_nonneg_float, metavar="MM", help="lift on retraction (default: the printer's)")
+    g.add_argument("--min-layer-time", type=_nonneg_float, metavar="S",
+                   help="print a quicker layer slower, to cool (default: the material's min_layer_time; 0: never)")
     g.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="scale factor(s) (1)")
     g.add_argument("--rotate", default="0,0,0", metavar="RX,RY,RZ", help="rotation about x, y, z, degrees")
     sp.add_argument("--threads", type=int, metavar="N",

@@ -419,6 +419,27 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
     assert "estimated" in capsys.readouterr().err
 
 
+def test_min_layer_time_option_overrides_the_material(tmp_path, capsys):
+    """``--min-layer-time 0`` prints a small part's solid layers at full speed (under 15 s each); 30 slows
+    them to 30 s, more than PLA's 15."""
+    from slicer.estimate import estimate
+
+    stl = tmp_path / "box.stl"
+    mesh.write_stl(stl, mesh.box_mesh((16, 16, 1)))
+    per_layer = {}
+    for value in ("0", None, "30"):
+        out = tmp_path / f"{value}.gcode"
+        assert main(["slice", str(stl), "--printer", "prusa-mk3s", "--foam", "none", "-o", str(out)]
+                    + ([] if value is None else ["--min-layer-time", value])) == 0
+        err = capsys.readouterr().err
+        assert ("layers slowed down" in err) == (value != "0")
+        with open(out) as fh:
+            per_layer[value] = estimate(fh).per_layer_s[1:-1]
+    assert all(a < 15 for a in per_layer["0"])
+    assert all(a < b < c and 0.98 * 30 <= c <= 1.06 * 30
+               for a, b, c in zip(per_layer["0"], per_layer[None], per_layer["30"]))
+
+
 def test_a_flexible_material_slices_with_the_default_foam(tmp_path, capsys):
     """TPU 95A needs walls of 50 degrees: with no --theta the cone foam takes that slope (said on stderr)
     instead of refusing the default 45."""
@@ -442,6 +463,8 @@ def test_a_flexible_material_slices_with_the_default_foam(tmp_path, capsys):
     (["--seam", "left"], "--seam left is not one of rear, random"),
     (["--foam-order", "random"], "--foam-order random is not one of trails, nearest"),
     (["--resolution", "0.5"], "--resolution 0.5 is out of range"),
+    (["--min-layer-time", "900"], "--min-layer-time 900 is out of range"),
+    (["--min-layer-time", "-1"], "must be a number >= 0"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
