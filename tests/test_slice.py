@@ -686,6 +686,7 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path):
     assert fast[0] == slow[0] > 15                                      # the first layer is slow enough
     for a, b in zip(fast[1:-1], slow[1:-1]):    # (the last layer's time has the end G-code's moves too)
         assert a < 12 and 0.98 * 15 <= b <= 1.06 * 15
+    assert "; foamslicer: slowed_layers = 11\n" in files["slow"].read_text()
     body = {k: re.sub(r" F\d+", "", f.read_text().split(";LAYER:0", 1)[1]) for k, f in files.items()}
     assert body["slow"] == body["fast"]
     (f_fast, t_fast), (f_slow, t_slow) = _extrusion_feeds(files["fast"]), _extrusion_feeds(files["slow"])
@@ -713,7 +714,8 @@ def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path):
 
 
 def test_layers_slower_than_min_layer_time_are_left_as_they_were(tmp_path):
-    """A 60 mm plate's layers take longer than 15 s: the file is the one written without slowdown."""
+    """A 60 mm plate's layers take longer than 15 s: the file is the one written without slowdown (but for
+    the setting in its header)."""
     import dataclasses
 
     placed = mesh.place_on_bed(mesh.box_mesh((60, 60, 0.6)), PRINTER.bed_size)
@@ -721,4 +723,6 @@ def test_layers_slower_than_min_layer_time_are_left_as_they_were(tmp_path):
     for mat in (PLA, dataclasses.replace(PLA, min_layer_time=0)):
         outs.append(tmp_path / f"{len(outs)}.gcode")
         assert Slicer(placed, PRINTER, mat, SliceSettings(), None, quiet=True).write(str(outs[-1])).slowed_layers == 0
-    assert outs[0].read_bytes() == outs[1].read_bytes()
+    texts = [o.read_text() for o in outs]
+    assert "; foamslicer: min_layer_time = 15\n" in texts[0] and "; foamslicer: slowed_layers = 0\n" in texts[0]
+    assert texts[0].replace("min_layer_time = 15", "min_layer_time = 0") == texts[1]
