@@ -445,7 +445,21 @@ def main(argv=None) -> int:
         if not _cut_by_ctrl_c(exc):
             raise
     print("foamslicer: interrupted", file=sys.stderr)
+    _forget_the_interrupt()
     return 130
+
+
+def _forget_the_interrupt() -> None:
+    """Keep ``python -m slicer.cli``'s exit status 130 after a Ctrl-C it handled.
+
+    CPython notes a KeyboardInterrupt that ends a string ``exec``/``eval`` (``run_eval_code_obj``:
+    ``dataclasses`` makes every class's methods so, in modules imported on first use) as unhandled,
+    even once it is caught; for ``-m`` (``Py_RunMain``) that note turns the exit into death by
+    SIGINT (status -2) however the program exits.  Each string eval clears the note as it starts,
+    so one that ends normally forgets it.  A console script (``foamslicer``) exits through
+    ``Py_Exit`` and never reads it.
+    """
+    exec("None")
 
 
 def _cut_by_ctrl_c(exc: BaseException) -> bool:

@@ -160,6 +160,29 @@ def test_a_ctrl_c_wrapped_by_python_is_still_an_interrupt():
         assert not _cut_by_ctrl_c(exc)
 
 
+def test_a_handled_ctrl_c_exits_130_under_python_m(tmp_path):
+    """A Ctrl-C that lands in a string exec (as dataclasses makes every class's methods, in modules
+    imported on first use) is handled by main (one line, 130), but CPython notes it as unhandled, and
+    under ``python -m`` that note made the process die by SIGINT (status -2) after the line, about one
+    Ctrl-C in ten in the first quarter second of a slice.  Here the SIGINT is sent from inside such an
+    exec, run as ``python -m`` does."""
+    (tmp_path / "ctrlc_probe.py").write_text(f"""
+import sys
+from slicer import cli, profiles
+
+def interrupted(*args, **kwargs):
+    exec("import os, signal\\nos.kill(os.getpid(), signal.SIGINT)\\nfor _ in range(10000): pass")
+
+profiles.load_printer = interrupted
+sys.exit(cli.main(["slice", "-o", {str(tmp_path / "x.gcode")!r}]))
+""")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.path.dirname(os.path.dirname(__file__))])}
+    res = subprocess.run([sys.executable, "-m", "ctrlc_probe"], capture_output=True, text=True, env=env,
+                         timeout=120, check=False)
+    assert res.returncode == 130 and res.stderr == "foamslicer: interrupted\n", (res.returncode, res.stderr)
+    assert not list(tmp_path.glob("*.gcode"))
+
+
 def test_z_ranges():
     assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
     assert parse_z("5") == [5.0]
