@@ -14,11 +14,9 @@ import math
 import os
 import sys
 
-import numpy as np
-
-from . import __version__, runtime
+from . import __version__
 from .errors import UserError
-from .files import refuse_overwriting_inputs
+from .files import atomic_output, refuse_overwriting_inputs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -135,6 +133,8 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     flds = fields_mod.load_fields(args.fields) if args.fields else {}
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
     if args.device:
+        from . import runtime
+
         runtime.select_device(args.device)
     return make_foam(args.foam, params, flds, defaults, density=density, spacing=spacing)
 
@@ -165,7 +165,7 @@ def checked_foam(args):
 
 
 def cmd_foam_paths(args) -> int:
-    from .files import atomic_output
+    import numpy as np
 
     foam, box, zs = checked_foam(args)
     nseg = 0
@@ -186,6 +186,7 @@ def cmd_foam_paths(args) -> int:
 
 
 def cmd_foam_preview(args) -> int:
+    import numpy as np
     import shapely
 
     from .conefoam import clip_polylines
@@ -378,6 +379,8 @@ def add_slice_command(sub) -> None:
 
 
 def cmd_devices(args) -> int:
+    from . import runtime
+
     devs = runtime.list_devices()
     if not devs:
         runtime.platform_missing = True
@@ -434,7 +437,8 @@ def main(argv=None) -> int:
         return args.func(args)
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
-        if argv is None and runtime.platform_missing:     # a real process, not a call from Python
+        runtime = sys.modules.get(f"{__package__}.runtime")    # imported once a command needed OpenCL
+        if argv is None and getattr(runtime, "platform_missing", False):   # a real process, not a call from Python
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
