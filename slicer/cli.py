@@ -127,7 +127,7 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
                              profiles.load_material(args.material) if args.material else None)
     defaults = {"theta_star": str(ts)} if ts is not None else {}
     params.update(_key_values(args.foam_param, "--foam-param"))
-    theta = default_theta(params.get("theta_star", ts))
+    theta = default_theta(next((v for k, v in params.items() if k.replace("-", "_") == "theta_star"), ts))
     if theta is not None:
         defaults["theta"] = str(theta)
     flds = fields_mod.load_fields(args.fields) if args.fields else {}

@@ -52,6 +52,7 @@ def test_material_theta_star_reaches_the_foam(capsys):
     assert main(["foam", "check", "--z", "1", "--material", "ninjaflex85a", "--theta", "60"]) == 0
     assert '"theta": 60.0' in capsys.readouterr().out
     for argv, theta in ((["--material", "ninjaflex85a"], 55.0), (["--theta-star", "50"], 50.0),
+                        (["--foam-param", "theta-star=52"], 52.0), (["--material", "ninjaflex85a", "--mu", "0.5"], 55.0),
                         (["--material", "pla"], 45.0), ([], 45.0)):
         assert main(["foam", "check", "--z", "1", *argv]) == 0
         assert f'"theta": {theta}' in capsys.readouterr().out, argv
