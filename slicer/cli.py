@@ -310,8 +310,8 @@ def cmd_slice(args) -> int:
             print(f"foamslicer: {foam.name} foam cell {foam.settings.cell:g} mm for {args.infill_density:.0%} "
                   "sparse infill (--cell sets it)", file=sys.stderr)
         if theta_note:
-            print(f"foamslicer: cone foam theta {foam.settings.theta:g} degrees, the profiles' overhang limit "
-                  "theta* (min_wall_slope; --theta sets it)", file=sys.stderr)
+            print(f"foamslicer: cone foam theta {foam.settings.theta:g} degrees, the overhang limit theta* "
+                  "(the profiles' min_wall_slope or --theta-star; --theta sets it)", file=sys.stderr)
         print(summary(rep, out), file=sys.stderr)
     return 0
 
