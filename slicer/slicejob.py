@@ -477,7 +477,8 @@ class Slicer:
 
         p = self.printer
         est = Estimator(planner_limits(p))
-        head = machine_limits(p) + [f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]
+        head = machine_limits(p) + ["M83" if p.relative_e else "M82",
+                                    f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]
         est.feed(io.StringIO("\n".join(head) + "\n" + text))
         return est.result().per_layer_s[index]
 

@@ -661,21 +661,24 @@ def _extrusion_feeds(path):
     return feeds, travels
 
 
-def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path):
+@pytest.mark.parametrize("relative_e", [False, True])
+def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relative_e):
     """PLA's min_layer_time (15 s): a 16 mm box's layers (about 11 s at full speed) are slowed until Marlin
     takes 15 s over each (estimated over the whole file, independently of the slicer's own per-layer
-    estimates); only the extrusions' feedrates change: the same lines otherwise, travels as fast."""
+    estimates); only the extrusions' feedrates change: the same lines otherwise, travels as fast.
+    With absolute E and with relative E (M83), which the per-layer estimates read as the file does."""
     import dataclasses
     import re
 
     from slicer.estimate import estimate
 
+    printer = dataclasses.replace(PRINTER, relative_e=relative_e)
     placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 2.4)), PRINTER.bed_size)
     foam = make_foam("cone", {"label": "0.1", "cell": "4"})
     files = {}
     for name, mat in (("slow", PLA), ("fast", dataclasses.replace(PLA, min_layer_time=0))):
         files[name] = tmp_path / f"{name}.gcode"
-        rep = Slicer(placed, PRINTER, mat, SliceSettings(bottom_layers=1, top_layers=1), foam,
+        rep = Slicer(placed, printer, mat, SliceSettings(bottom_layers=1, top_layers=1), foam,
                      quiet=True).write(str(files[name]))
         assert rep.slowed_layers == (11 if name == "slow" else 0)          # all but the first, of 12
     assert PLA.min_layer_time == 15 and PLA.min_print_speed == 15
