@@ -141,7 +141,6 @@ class LayerOut:
     combed: int = 0
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
-    cruise_s: float = 0.0            # its extrusions' length / speed: what the layer takes at least
     runs: list = field(default_factory=list)   # (length, full speed, speed cap) of each run of extrusions
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
 
@@ -442,13 +441,14 @@ class Slicer:
         of the target, or gets no slower (every extrusion at its floor).
         """
         target = self.material.min_layer_time
-        if target <= 0 or not items or out.cruise_s >= target:
-            return out
         runs = np.array(out.runs, dtype=float).reshape(-1, 3)       # length, full speed, cap of each
 
         def cruise(slow):
+            """The extrusions' length / speed at ``slow``: what the layer takes at least."""
             return float((runs[:, 0] / np.minimum(self._slower(runs[:, 1], slow), runs[:, 2])).sum())
 
+        if target <= 0 or not items or cruise(1.0) >= target:
+            return out
         t = self._layer_seconds(index, out.text, items[0].points[0])
         floor = self.material.min_print_speed
         quick = runs[:, 1] > floor
@@ -567,7 +567,6 @@ class Slicer:
                 speed = float(self.speed(it.feature, index, h, slow))
                 length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm, speed,
                                           centres=[items[m].centres for m in range(k, j)])
-            out.cruise_s += length / speed
             out.runs.append((length, self.speed(it.feature, index, h), cap))
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":

@@ -325,7 +325,8 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
     foam = make_foam("cone", {"label": "0.2"})
     # Chords, not arcs: the arcs' fine segments print about as fast under either mode on this part;
     # at full speed: slowed down for PLA's min_layer_time, its junctions would matter less.
-    rep = Slicer(placed, prof, dataclasses.replace(PLA, min_layer_time=0), SliceSettings(top_layers=1, bottom_layers=1, arcs=False), foam,
+    rep = Slicer(placed, prof, dataclasses.replace(PLA, min_layer_time=0),
+                 SliceSettings(top_layers=1, bottom_layers=1, arcs=False), foam,
                  quiet=True).write(str(out))
     body = [ln for ln in out.read_text().splitlines() if not ln.startswith("; ")]
     jerk = estimate(body, MachineLimits(junction_deviation=None)).total_s
@@ -708,9 +709,8 @@ def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path):
     _, out, rep = _slice(mesh.box_mesh((6, 6, 1)), tmp_path, make_foam("cone", {"label": "0.1", "cell": "3"}))
     assert rep.slowed_layers == 5
     feeds, _ = _extrusion_feeds(out)
-    for layer, f in feeds.items():
-        full = [PRINTER.first_layer_speed * 60] if layer == 0 else [PRINTER.external_perimeter_speed * 60]
-        assert min(f) >= min(15 * 60, *full) - 0.5
+    assert min(PRINTER.first_layer_speed, PRINTER.external_perimeter_speed) > 15       # every feature above it
+    assert min(f for fs in feeds.values() for f in fs) >= 15 * 60 - 0.5
     assert max(f for layer, fs in feeds.items() if layer > 0 for f in fs) == pytest.approx(15 * 60, abs=1)
     with open(out) as fh:
         assert all(t < 15 for t in estimate(fh).per_layer_s[1:])
