@@ -131,13 +131,22 @@ def chain(edges: Edges, nvertices: int, piece: np.ndarray | None = None, cross: 
     n = len(edges.tail)
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    deg = np.bincount(np.concatenate([edges.tail, edges.head]), minlength=nvertices).astype(np.int8)
-    in_edge = np.full(nvertices, -1, dtype=np.int32)
-    in_edge[edges.head] = np.arange(n, dtype=np.int32)
-    out_edge = np.full(nvertices, -1, dtype=np.int32)
-    out_edge[edges.tail] = np.arange(n, dtype=np.int32)
-    prev = np.where(deg[edges.tail] == 2, in_edge[edges.tail], -1)
-    nxt = np.where(deg[edges.head] == 2, out_edge[edges.head], -1).astype(np.int32)
+    # A vertex where exactly two edges meet has one coming in and one going out (both have the same
+    # smaller label on their left), so a chain goes on through the vertices that are the head of one
+    # edge and the tail of one.  Per vertex: its one incoming (outgoing) edge, -1 for none, -2 for
+    # more; only the entries at edge ends are ever written or read, so no pass over the whole grid.
+    ar = np.arange(n, dtype=np.int32)
+    in_edge = np.empty(nvertices, dtype=np.int32)
+    in_edge[edges.tail] = -1
+    in_edge[edges.head] = ar
+    in_edge[edges.head[in_edge[edges.head] != ar]] = -2
+    out_edge = np.empty(nvertices, dtype=np.int32)
+    out_edge[edges.head] = -1
+    out_edge[edges.tail] = ar
+    out_edge[edges.tail[out_edge[edges.tail] != ar]] = -2
+    t_in, h_out = in_edge[edges.tail], out_edge[edges.head]
+    prev = np.where((t_in >= 0) & (out_edge[edges.tail] >= 0), t_in, -1)
+    nxt = np.where((h_out >= 0) & (in_edge[edges.head] >= 0), h_out, -1).astype(np.int32)
     first, rank = _walk(nxt, np.flatnonzero(prev < 0).astype(np.int32))
     loop = first < 0
     if loop.any():

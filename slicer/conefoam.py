@@ -445,11 +445,12 @@ class ConeFoam:
             return code, cross
         return piece_of
 
-    def slice_paths(self, z: float, box, block: int = 1024):
+    def slice_paths(self, z: float, box, block: int = 1024, keys: bool = True):
         """Unclipped boundary polylines of the labels grid over box (x0, y0, x1, y1).
 
         Returns (points (M, 2) mm, polyline ids (M,), site keys of the labels
-        grid (ny, nx) int64, grid box (x0, y0, x1, y1) mm).
+        grid (ny, nx) int64, or None without ``keys`` (a gather as large as
+        the grid: 40 ms on a 150 mm layer), grid box (x0, y0, x1, y1) mm).
         """
         gi0, gj0, nx, ny = self.grid_window(*box)
         lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block)
@@ -457,7 +458,7 @@ class ConeFoam:
         h = self.settings.label
         pts[:, 0] = (pts[:, 0] + gi0) * h
         pts[:, 1] = (pts[:, 1] + gj0) * h
-        return pts, ids, sl.sites.key[lab], (gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
+        return pts, ids, sl.sites.key[lab] if keys else None, (gi0 * h, gj0 * h, (gi0 + nx) * h, (gj0 + ny) * h)
 
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface).
@@ -472,7 +473,7 @@ class ConeFoam:
         if region is None or region.is_empty:
             raise UserError("cone foam: the region to fill is empty")
         x0, y0, x1, y1 = region.bounds
-        pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1))
+        pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1), keys=False)
         if len(pts):
             simple = shapely.simplify(shapely.linestrings(pts, indices=ids), self.settings.label / 2)
             pts, ids = shapely.get_coordinates(simple, return_index=True)

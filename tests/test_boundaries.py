@@ -103,7 +103,7 @@ def test_clipping_keeps_paths_inside_the_region():
     for p in paths:
         assert grown.contains(shapely.LineString(p))
     total = sum(shapely.LineString(p).length for p in paths)
-    pts, ids, _, _ = foam.slice_paths(2.0, region.bounds)
+    pts, ids, _, _ = foam.slice_paths(2.0, region.bounds, keys=False)
     full = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
     clipped = full.intersection(region)
     # Walls are simplified within half a label before clipping: about as long, never farther than that.

@@ -18,7 +18,7 @@ def stack_ok(foam, z0, n, inner=(2.0, 2.0, 8.0, 8.0), outer=(0.0, 0.0, 10.0, 10.
     worst = 0.0
     for i in range(n):
         z = round(z0 + i * LAYER, 6)
-        pts, ids, _, _ = foam.slice_paths(z, outer)          # layer n over a margin: supports may lie outside
+        pts, ids, _, _ = foam.slice_paths(z, outer, keys=False)          # layer n over a margin: supports may lie outside
         lines = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
         if prev is not None:
             upper = [p for p in foam.paths(z, region)]
