@@ -256,6 +256,14 @@ def cmd_foam_connectivity(args) -> int:
 
 def cmd_slice(args) -> int:
     """``foamslicer slice [MODEL]``: a model (the bundled demo part by default) to Marlin G-code."""
+    from .layerpool import threads_option, warm
+
+    threads = threads_option(args.threads, "slice")
+    with warm(threads, "slicer.slicejob", "slicer.conefoam"):     # workers start while the model loads
+        return _slice(args, threads)
+
+
+def _slice(args, threads: int) -> int:
     from . import mesh as mesh_mod
     from . import profiles
     from .slicejob import Slicer, SliceSettings, summary
@@ -298,9 +306,6 @@ def cmd_slice(args) -> int:
                   and not any(kv.strip().startswith("theta=") for kv in args.foam_param)
                   and default_theta(foam.settings.theta_star) is not None)
     out = args.out or (os.path.splitext(os.path.basename(args.model))[0] if args.model else "demo-part") + ".gcode"
-    from .layerpool import threads_option
-
-    threads = threads_option(args.threads, "slice")
     rep = Slicer(m, printer, material, settings, foam, quiet=args.quiet, threads=threads).write(out)
     if not args.quiet:
         for note in m.repairs:             # merging an STL's per-face vertex copies is routine, not a repair

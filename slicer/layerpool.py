@@ -9,21 +9,29 @@ height, its region and its blocks' extrusions and start points
 joined in index order: the output is byte-identical for any number of
 workers.  The workers are spawned processes (each with its own OpenCL
 context: a context does not survive a fork), each given a copy of the work
-object (the slicer without its mesh); at most two layers per worker are in
-flight, so memory stays flat as the part grows.
+object (the slicer without its mesh) with its first layer; at most two layers
+per worker are in flight, so memory stays flat as the part grows.  A command
+can start them ahead (:func:`warm`), so that they import their modules while
+it reads its model and profiles.
 """
 
 from __future__ import annotations
 
+import importlib
+import itertools
 import os
 import pickle
 from collections import deque
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 _WORK = None            # the worker process's copy of the work object
+_WORK_KEY = None        # ... and which map_layers call it came from
+_KEYS = itertools.count()
+_WARM: dict = {}        # threads -> a pool started ahead by warm(), not yet taken by map_layers
 
 
 def default_threads() -> int:
@@ -39,19 +47,22 @@ def threads_option(value, command: str) -> int:
     return threads
 
 
-def _start(state: bytes, device: str | None, cores: int) -> None:
-    global _WORK
-    from . import runtime
-
+def _start(cores: int, modules: tuple[str, ...]) -> None:
     # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
-
-    if device is not None:
-        runtime.select_device(device)
-    _WORK = pickle.loads(state)
+    for name in (f"{__package__}.runtime", *modules):    # imported before the first layer comes
+        importlib.import_module(name)
 
 
-def _plan(job):
+def _plan(key: int, state: bytes, device: str | None, job):
+    """Layer ``job`` of the work pickled in ``state``, unpickled once per worker and map_layers call."""
+    global _WORK, _WORK_KEY
+    if key != _WORK_KEY:
+        from . import runtime
+
+        if device is not None:
+            runtime.select_device(device)
+        _WORK, _WORK_KEY = pickle.loads(state), key
     return _WORK.layer(*job)
 
 
@@ -70,28 +81,49 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
             pool.submit(_ready)
 
 
+def _new_pool(threads: int, modules: tuple[str, ...]):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
+                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules))
+    _spawn_holding_ctrl_c(pool, threads)
+    return pool
+
+
+@contextmanager
+def warm(threads: int, *modules: str):
+    """Start the workers of a command's :func:`map_layers` call now, importing ``modules``: a worker
+    takes about 0.25 s to start (Python, numpy, shapely, the slicer), and the command meanwhile reads
+    its model and profiles.  Workers that no map_layers call took are stopped at the end."""
+    if threads > 1:
+        _WARM[threads] = _new_pool(threads, modules)
+    try:
+        yield
+    finally:
+        pool = _WARM.pop(threads, None)
+        if pool is not None:
+            _stop(pool, kill=True)
+
+
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
-    """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes."""
+    """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes
+    (those :func:`warm` started, if it did)."""
     if threads <= 1:
         for job in jobs:
             yield work.layer(*job)
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
     from . import runtime
 
-    state = pickle.dumps(work)
-    pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start, initargs=(state, runtime.requested_device(),
-                                         max(1, (os.cpu_count() or 1) // threads)))
-    _spawn_holding_ctrl_c(pool, threads)
+    state, key, device = pickle.dumps(work), next(_KEYS), runtime.requested_device()
+    pool = _WARM.pop(threads, None) or _new_pool(threads, ())
     pending: deque = deque()
     done = False
     try:
         for job in jobs:
-            pending.append(pool.submit(_plan, job))
+            pending.append(pool.submit(_plan, key, state, device, job))
             if len(pending) >= 2 * threads:
                 yield _result(pool, pending.popleft())
         while pending:

@@ -1153,9 +1153,6 @@ def foam_for(args, cfg: Settings):
 
 
 def cmd_postprocess(args) -> int:
-    from .estimate import estimate
-    from .gcode import format_duration
-
     path = args.gcode
     head, tail = _head_tail(path)
     dialect = detect(head, path, tail) if tail else detect(head, path)
@@ -1172,6 +1169,14 @@ def cmd_postprocess(args) -> int:
         raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
     threads = layerpool.threads_option(args.threads, "postprocess")
+    with layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam"):     # workers start meanwhile
+        return _postprocess_file(args, path, head, tail, dialect, threads)
+
+
+def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect: Dialect, threads: int) -> int:
+    from .estimate import estimate
+    from .gcode import format_duration
+
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
     if not config and tail:                          # a config block longer than the tail: read it all

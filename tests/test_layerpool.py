@@ -112,3 +112,46 @@ def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path)
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[True]", run.stdout
+
+
+# Workers started ahead (layerpool.warm): the ones map_layers then uses, with the modules asked for
+# already imported before their first layer; none left once the block ends, used or not.
+_WARM = '''
+import multiprocessing
+import os
+import sys
+import time
+
+from slicer import layerpool
+
+
+class Who:
+    def layer(self, i):
+        return os.getpid(), "colorsys" in sys.modules
+
+
+if __name__ == "__main__":
+    with layerpool.warm(2, "colorsys"):
+        started = {p.pid for p in multiprocessing.active_children()}
+        got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
+    print(len(started), {pid for pid, _ in got} <= started, all(seen for _, seen in got),
+          len(multiprocessing.active_children()))
+    t0 = time.monotonic()
+    try:
+        with layerpool.warm(2, "colorsys"):
+            started = [p for p in multiprocessing.active_children()]
+            raise ValueError("the command failed before its layers")
+    except ValueError:
+        pass
+    print(len(started), len(multiprocessing.active_children()), time.monotonic() - t0 < 5)
+'''
+
+
+def test_workers_started_ahead_are_the_ones_used_and_never_left_behind(tmp_path):
+    """warm() starts the workers while the command reads its model; map_layers takes them, and a
+    command that fails before it gets to its layers stops them at once."""
+    script = tmp_path / "warm.py"
+    script.write_text(_WARM)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("\n")[:2] == ["2 True True 0", "2 0 True"], run.stdout
