@@ -93,6 +93,18 @@ def _child(args: list[str]) -> tuple[float, float]:
     return wall, peak
 
 
+def _compile_bytecode() -> None:
+    """The project's modules compiled to bytecode once, as an installed package has them (pip compiles
+    on install; a first run writes them).  Where PYTHONDONTWRITEBYTECODE is set, each timed process
+    would otherwise compile its 45 modules anew: 0.18 s for the main process and again for each
+    worker, which no user's run pays."""
+    import compileall
+
+    root = os.path.dirname(HERE)
+    for pkg in ("slicer", "printer", "kernels"):
+        compileall.compile_dir(os.path.join(root, pkg), quiet=1)
+
+
 def _stl(path: str, size) -> None:
     from slicer import mesh
 
@@ -220,6 +232,7 @@ def main() -> None:
                     help="runs of each timed slice, ours and PrusaSlicer's; the best is reported (3)")
     args = ap.parse_args()
     exe = [sys.executable, "-m", "slicer.cli"]
+    _compile_bytecode()
     from slicer.layerpool import default_threads
 
     threads = default_threads()

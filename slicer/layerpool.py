@@ -118,7 +118,9 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     from . import runtime
 
     state, key, device = pickle.dumps(work), next(_KEYS), runtime.requested_device()
-    pool = _WARM.pop(threads, None) or _new_pool(threads, ())
+    pool = _WARM.pop(threads, None)
+    if pool is None:
+        pool = _new_pool(threads, ())
     pending: deque = deque()
     done = False
     try:
