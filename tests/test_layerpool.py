@@ -115,7 +115,9 @@ def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path)
 
 
 # Workers started ahead (layerpool.warm): the ones map_layers then uses, with the modules asked for
-# already imported before their first layer; none left once the block ends, used or not.
+# already imported before their first layer; none left once the block ends, used or not.  (Gone
+# from /proc, not multiprocessing's own list: the pool's manager thread may reap a worker as this
+# thread waits on it, and that worker's Process then never learns its exit status.)
 _WARM = '''
 import multiprocessing
 import os
@@ -130,20 +132,23 @@ class Who:
         return os.getpid(), "colorsys" in sys.modules
 
 
+def gone(pids):
+    return not any(os.path.exists(f"/proc/{pid}") for pid in pids)
+
+
 if __name__ == "__main__":
     with layerpool.warm(2, "colorsys"):
         started = {p.pid for p in multiprocessing.active_children()}
         got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
-    print(len(started), {pid for pid, _ in got} <= started, all(seen for _, seen in got),
-          len(multiprocessing.active_children()))
+    print(len(started), {pid for pid, _ in got} <= started, all(seen for _, seen in got), gone(started))
     t0 = time.monotonic()
     try:
         with layerpool.warm(2, "colorsys"):
-            started = [p for p in multiprocessing.active_children()]
+            started = {p.pid for p in multiprocessing.active_children()}
             raise ValueError("the command failed before its layers")
     except ValueError:
         pass
-    print(len(started), len(multiprocessing.active_children()), time.monotonic() - t0 < 5)
+    print(len(started), gone(started), time.monotonic() - t0 < 5)
 '''
 
 
@@ -152,6 +157,7 @@ def test_workers_started_ahead_are_the_ones_used_and_never_left_behind(tmp_path)
     command that fails before it gets to its layers stops them at once."""
     script = tmp_path / "warm.py"
     script.write_text(_WARM)
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
-    assert run.returncode == 0, run.stderr
-    assert run.stdout.split("\n")[:2] == ["2 True True 0", "2 0 True"], run.stdout
+    for _ in range(3):
+        run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.split("\n")[:2] == ["2 True True True", "2 True True"], run.stdout
