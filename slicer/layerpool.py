@@ -9,10 +9,11 @@ height, its region and its blocks' extrusions and start points
 joined in index order: the output is byte-identical for any number of
 workers.  The workers are spawned processes (each with its own OpenCL
 context: a context does not survive a fork), each given a copy of the work
-object (the slicer without its mesh) with its first layer; at most two layers
-per worker are in flight, so memory stays flat as the part grows.  A command
-can start them ahead (:func:`warm`), so that they import their modules while
-it reads its model and profiles.
+object (the slicer without its mesh): a small one with every layer, a large
+one (image or voxel fields) once, as the worker starts; at most two layers per
+worker are in flight, so memory stays flat as the part grows.  A command can
+start them ahead (:func:`warm`), so that they import their modules while it
+reads its model and profiles.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from contextlib import contextmanager
 from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
+INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
 _WORK = None            # the worker process's copy of the work object
 _WORK_KEY = None        # ... and which map_layers call it came from
 _KEYS = itertools.count()
@@ -47,22 +49,30 @@ def threads_option(value, command: str) -> int:
     return threads
 
 
-def _start(cores: int, modules: tuple[str, ...]) -> None:
+def _start(cores: int, modules: tuple[str, ...], work: tuple | None = None) -> None:
     # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
     for name in (f"{__package__}.runtime", *modules):    # imported before the first layer comes
         importlib.import_module(name)
+    if work is not None:
+        _take(*work)
 
 
-def _plan(key: int, state: bytes, device: str | None, job):
-    """Layer ``job`` of the work pickled in ``state``, unpickled once per worker and map_layers call."""
+def _take(key: int, state: bytes, device: str | None) -> None:
+    """This worker's copy of map_layers call ``key``'s work, pickled in ``state``."""
     global _WORK, _WORK_KEY
-    if key != _WORK_KEY:
-        from . import runtime
+    from . import runtime
 
-        if device is not None:
-            runtime.select_device(device)
-        _WORK, _WORK_KEY = pickle.loads(state), key
+    if device is not None:
+        runtime.select_device(device)
+    _WORK, _WORK_KEY = pickle.loads(state), key
+
+
+def _plan(key: int, state: bytes | None, device: str | None, job):
+    """Layer ``job`` of the work of map_layers call ``key``: given as ``state`` (unpickled once per
+    worker), or None where the worker was started with it."""
+    if key != _WORK_KEY:
+        _take(key, state, device)
     return _WORK.layer(*job)
 
 
@@ -81,12 +91,12 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
             pool.submit(_ready)
 
 
-def _new_pool(threads: int, modules: tuple[str, ...]):
+def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
-                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules))
+                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules, work))
     _spawn_holding_ctrl_c(pool, threads)
     return pool
 
@@ -118,14 +128,18 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     from . import runtime
 
     state, key, device = pickle.dumps(work), next(_KEYS), runtime.requested_device()
+    inline = len(state) <= INLINE_STATE
     pool = _WARM.pop(threads, None)
+    if pool is not None and not inline:     # a large work object: workers of its own, given it as they start
+        _stop(pool, kill=True)
+        pool = None
     if pool is None:
-        pool = _new_pool(threads, ())
+        pool = _new_pool(threads, (), None if inline else (key, state, device))
     pending: deque = deque()
     done = False
     try:
         for job in jobs:
-            pending.append(pool.submit(_plan, key, state, device, job))
+            pending.append(pool.submit(_plan, key, state if inline else None, device, job))
             if len(pending) >= 2 * threads:
                 yield _result(pool, pending.popleft())
         while pending:

@@ -128,8 +128,11 @@ from slicer import layerpool
 
 
 class Who:
+    def __init__(self, payload=b""):
+        self.payload = payload
+
     def layer(self, i):
-        return os.getpid(), "colorsys" in sys.modules
+        return os.getpid(), "colorsys" in sys.modules, len(self.payload)
 
 
 def gone(pids):
@@ -140,7 +143,14 @@ if __name__ == "__main__":
     with layerpool.warm(2, "colorsys"):
         started = {p.pid for p in multiprocessing.active_children()}
         got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
-    print(len(started), {pid for pid, _ in got} <= started, all(seen for _, seen in got), gone(started))
+    print(len(started), {pid for pid, _, _ in got} <= started, all(seen for _, seen, _ in got), gone(started))
+    # A work object too large to send with every layer goes to workers of its own as they start.
+    with layerpool.warm(2, "colorsys"):
+        warm = {p.pid for p in multiprocessing.active_children()}
+        got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
+        used = {pid for pid, _, _ in got}
+        print(bool(used), used.isdisjoint(warm), gone(warm), {n for _, _, n in got} == {layerpool.INLINE_STATE + 1})
+    print(gone(used))
     t0 = time.monotonic()
     try:
         with layerpool.warm(2, "colorsys"):
@@ -160,4 +170,5 @@ def test_workers_started_ahead_are_the_ones_used_and_never_left_behind(tmp_path)
     for _ in range(3):
         run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
         assert run.returncode == 0, run.stderr
-        assert run.stdout.split("\n")[:2] == ["2 True True True", "2 True True"], run.stdout
+        assert run.stdout.split("\n")[:4] == ["2 True True True", "True True True True", "True", "2 True True"], \
+            run.stdout
