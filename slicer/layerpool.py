@@ -97,7 +97,11 @@ def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None)
 
     pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), modules, work))
-    _spawn_holding_ctrl_c(pool, threads)
+    try:
+        _spawn_holding_ctrl_c(pool, threads)
+    except BaseException:               # a Ctrl-C held back while they started: none of them is kept
+        _stop(pool, kill=True)
+        raise
     return pool
 
 
