@@ -190,8 +190,9 @@ def cmd_foam_preview(args) -> int:
     import shapely
 
     from .conefoam import clip_polylines
-    from .preview import ramp, render_layer
+    from .preview import png_output, ramp, render_layer
 
+    png_output(args.out)
     if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
     foam, box, (z,) = checked_foam(args)

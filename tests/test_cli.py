@@ -84,6 +84,14 @@ def test_bad_input_gives_one_line_exit_2_and_no_output(tmp_path, argv, message):
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
+def test_foam_preview_refuses_a_picture_not_named_png(tmp_path, capsys):
+    out = tmp_path / "layer.jpg"
+    assert main(["foam", "preview", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--out" in err and "layer.png" in err, err
+    assert not out.exists()
+
+
 def test_malformed_fields_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[mu\ntype = 3\n")

@@ -175,3 +175,17 @@ def test_mistakes_exit_2_with_one_line(tmp_path, capsys, make, argv, words):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and words in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["out.jpg", "out", "out.png.gcode"])
+def test_a_picture_not_named_png_is_refused_before_drawing(tmp_path, capsys, name):
+    """The preview is a PNG: written under another name it would be a .jpg holding PNG data."""
+    g = tmp_path / "in.gcode"
+    g.write_text(HAND)
+    out = tmp_path / name
+    assert main(["preview", str(g), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "name it .png" in err, err
+    assert not out.exists()
+    assert main(["preview", str(g), "--out", str(tmp_path / "OUT.PNG"), "-q"]) == 0
+    assert Image.open(tmp_path / "OUT.PNG").format == "PNG"
