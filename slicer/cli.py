@@ -16,7 +16,7 @@ import sys
 
 from . import __version__
 from .errors import UserError
-from .files import atomic_output, refuse_overwriting_inputs
+from .files import atomic_output, output_named, refuse_overwriting_inputs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -167,6 +167,7 @@ def checked_foam(args):
 def cmd_foam_paths(args) -> int:
     import numpy as np
 
+    output_named(args.out, (".geojson", ".json"), "the paths are written as GeoJSON")
     foam, box, zs = checked_foam(args)
     nseg = 0
     with atomic_output(args.out) as fh:
@@ -190,9 +191,9 @@ def cmd_foam_preview(args) -> int:
     import shapely
 
     from .conefoam import clip_polylines
-    from .preview import png_output, ramp, render_layer
+    from .preview import ramp, render_layer
 
-    png_output(args.out)
+    output_named(args.out, (".png",), "the picture is written as PNG")
     if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
     foam, box, (z,) = checked_foam(args)

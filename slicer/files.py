@@ -49,6 +49,14 @@ def refuse_overwriting_inputs(args) -> None:
                             "it; choose another output path")
 
 
+def output_named(path: str, suffixes: tuple[str, ...], what: str) -> None:
+    """Refuse, before any work, an output whose name ends in none of ``suffixes`` (any case): a
+    picture named .jpg would hold PNG data.  ``what`` says what the file holds."""
+    stem, ext = os.path.splitext(str(path))
+    if ext.lower() not in suffixes:
+        raise UserError(f"--out {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""

@@ -18,9 +18,9 @@ import sys
 from dataclasses import dataclass, field
 
 from .errors import UserError
-from .files import open_input
+from .files import open_input, output_named
 from .gcodeparse import Move, arc_geometry, feature_class, flatten_arc, read_moves
-from .preview import draw_title, png_output, save_png, to_pixels
+from .preview import draw_title, save_png, to_pixels
 
 __all__ = [
     "COLORS",
@@ -246,7 +246,7 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
 
 
 def cmd_preview(args) -> int:
-    png_output(args.out)
+    output_named(args.out, (".png",), "the picture is written as PNG")
     if args.panel < 50 or args.panel > 4000:
         raise UserError(f"--panel {args.panel}: give a panel size from 50 to 4000 pixels")
     info = survey(args.gcode)

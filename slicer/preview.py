@@ -3,22 +3,10 @@ helpers the G-code preview (``gcodeview.py``) shares: mm to pixels, panel titles
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-from .errors import UserError
 from .files import atomic_output
 from .sites import hash_u32
-
-
-def png_output(path: str) -> str:
-    """``path``, checked before any drawing: the pictures are PNG, so it must end in .png (any case);
-    a picture named .jpg would hold PNG data."""
-    stem, ext = os.path.splitext(path)
-    if ext.lower() != ".png":
-        raise UserError(f"--out {path}: the picture is written as PNG; name it .png (e.g. {stem or 'preview'}.png)")
-    return path
 
 
 def cell_colors(keys: np.ndarray) -> np.ndarray:

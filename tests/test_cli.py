@@ -84,11 +84,14 @@ def test_bad_input_gives_one_line_exit_2_and_no_output(tmp_path, argv, message):
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
-def test_foam_preview_refuses_a_picture_not_named_png(tmp_path, capsys):
-    out = tmp_path / "layer.jpg"
-    assert main(["foam", "preview", "--out", str(out)]) == 2
+@pytest.mark.parametrize("command, name, fix", [("preview", "layer.jpg", "layer.png"),
+                                                ("paths", "paths.png", "paths.geojson")])
+def test_foam_outputs_named_for_another_format_are_refused(tmp_path, capsys, command, name, fix):
+    """A picture named .jpg would hold PNG data, paths named .png GeoJSON: refused before any work."""
+    out = tmp_path / name
+    assert main(["foam", command, "--z", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "--out" in err and "layer.png" in err, err
+    assert len(err.splitlines()) == 1 and "--out" in err and fix in err, err
     assert not out.exists()
 
 
