@@ -73,7 +73,9 @@ def cmd_foam_minima(args) -> int:
 def cmd_foam_mesh(args) -> int:
     from . import mesh as mesh_mod
     from .beams import beams_mesh
+    from .files import output_named
 
+    output_named(args.out, (".stl",), "the mesh is written as binary STL")
     r = _radius(args)
     foam, box3, _ = _knearest3d(args)
     if not box3[5] > box3[2]:

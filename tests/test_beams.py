@@ -176,12 +176,14 @@ def test_commands_refuse_2d_foams_and_bad_radius_in_one_line(tmp_path):
              ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5",
               "--radius", "-1", "--out", str(tmp_path / "x.stl")],
              ["foam", "sections", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "1",
-              "--radius", "0.3", "--out", str(tmp_path / "missing" / "deeper")]]
+              "--radius", "0.3", "--out", str(tmp_path / "missing" / "deeper")],
+             ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5",
+              "--out", str(tmp_path / "x.obj")]]
     for argv in cases:
         p = subprocess.run([sys.executable, "-m", "slicer.cli", *argv], capture_output=True, text=True, check=False)
         assert p.returncode == 2, argv
         assert p.stderr.count("\n") == 1 and p.stderr.startswith("foamslicer: error:")
-    assert not (tmp_path / "x.stl").exists()
+    assert not (tmp_path / "x.stl").exists() and not (tmp_path / "x.obj").exists()
 
 
 def test_foam_paths_warns_when_a_z_varying_field_leaves_beams_unsupported(tmp_path):
