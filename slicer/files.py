@@ -1,4 +1,6 @@
-"""Output files written atomically: a temporary file next to the target, renamed on success.
+"""Input and output files: inputs opened with one-line errors, outputs checked before any work (not
+an input, named for what they hold) and written atomically: a temporary file next to the target,
+renamed on success.
 
 DESIGN.md, "Errors": no partial output file is ever left.
 """
