@@ -83,6 +83,14 @@ def _fit(curve, spec, args):
 # specimen
 
 def cmd_specimen(args) -> int:
+    from slicer.layerpool import threads_option, warm
+
+    threads = threads_option(args.threads, "specimen")
+    with warm(threads, "slicer.slicejob", "slicer.conefoam"):     # the first specimen's workers start now
+        return _specimens(args, threads)
+
+
+def _specimens(args, threads: int) -> int:
     from slicer import mesh as mesh_mod
     from slicer import profiles, specimens
     from slicer.cli import foam_from_args
@@ -134,7 +142,7 @@ def cmd_specimen(args) -> int:
                      "gauge_width_mm": f"{width:g}", "thickness_mm": f"{thickness:g}", "area_mm2": f"{area:g}",
                      "engraved": short if engrave is not None else ""}
             sl = Slicer(placed, printer, material, settings, foam, quiet=args.quiet,
-                        solid_regions=specimens.grip_regions(k), header_extra=extra)
+                        solid_regions=specimens.grip_regions(k), header_extra=extra, threads=threads)
             row = {"label": labels[i], "short_label": short, "series": series, "kind": k.name,
                    "test_mode": k.test_mode, "gauge_length_mm": k.gauge_length, "width_mm": width,
                    "thickness_mm": thickness, "area_mm2": area,
@@ -318,6 +326,9 @@ def add_commands(sub) -> None:
     sp.add_argument("--no-engrave", action="store_true", help="no label on the grip")
     sp.add_argument("--db", help=_db_help())
     sp.add_argument("--no-log", action="store_true", help="do not register the specimens in the lab log")
+    sp.add_argument("--threads", type=int, metavar="N",
+                    help="worker processes planning each specimen's layers (default: one per core, at most 8; "
+                         "1: all in this process); the G-code is the same for any N")
     sp.add_argument("--quiet", "-q", action="store_true")
     add_foam_options(sp)
     sp.set_defaults(func=cmd_specimen)

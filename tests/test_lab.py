@@ -180,3 +180,14 @@ def test_migration_2_applies_to_a_version_1_database(tmp_path):
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert {"lab_specimens", "lab_prints", "lab_tests", "lab_fits", "lab_predictions", "print_jobs"} <= tables
     conn.close()
+
+
+def test_specimen_gcode_is_the_same_for_any_threads(tmp_path, capsys):
+    """--threads plans each specimen's layers in worker processes; the files are the same bytes."""
+    digests = []
+    for t in ("1", "2"):
+        rc = main(["specimen", "iso527-1ba", "--series", "mu=0.4:0.8:2", "-o", str(tmp_path / t), "--no-log", "-q",
+                   "--threads", t])
+        assert rc == 0
+        digests.append([json.loads(line)["sha256"] for line in capsys.readouterr().out.splitlines()])
+    assert len(digests[0]) == 2 and digests[0] == digests[1]
