@@ -117,7 +117,8 @@ def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path)
 # Workers started ahead (layerpool.warm): the ones map_layers then uses, with the modules asked for
 # already imported before their first layer; none left once the block ends, used or not.  (Gone
 # from /proc, not multiprocessing's own list: the pool's manager thread may reap a worker as this
-# thread waits on it, and that worker's Process then never learns its exit status.)
+# thread waits on it, and that worker's Process then never learns its exit status and stays listed,
+# so each block counts only the children it added.)
 _WARM = '''
 import multiprocessing
 import os
@@ -139,22 +140,29 @@ def gone(pids):
     return not any(os.path.exists(f"/proc/{pid}") for pid in pids)
 
 
+def kids():
+    return {p.pid for p in multiprocessing.active_children()}
+
+
 if __name__ == "__main__":
+    before = kids()
     with layerpool.warm(2, "colorsys"):
-        started = {p.pid for p in multiprocessing.active_children()}
+        started = kids() - before
         got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
     print(len(started), {pid for pid, _, _ in got} <= started, all(seen for _, seen, _ in got), gone(started))
     # A work object too large to send with every layer goes to workers of its own as they start.
+    before = kids()
     with layerpool.warm(2, "colorsys"):
-        warm = {p.pid for p in multiprocessing.active_children()}
+        warm = kids() - before
         got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
         used = {pid for pid, _, _ in got}
         print(bool(used), used.isdisjoint(warm), gone(warm), {n for _, _, n in got} == {layerpool.INLINE_STATE + 1})
     print(gone(used))
     t0 = time.monotonic()
+    before = kids()
     try:
         with layerpool.warm(2, "colorsys"):
-            started = {p.pid for p in multiprocessing.active_children()}
+            started = kids() - before
             raise ValueError("the command failed before its layers")
     except ValueError:
         pass
