@@ -292,8 +292,9 @@ def _slice(args, threads: int) -> int:
     if args.z_hop is not None:
         printer = dataclasses.replace(printer, z_hop=args.z_hop)
     if args.min_layer_time is not None:
-        if args.min_layer_time > 600:
-            raise UserError(f"--min-layer-time {args.min_layer_time:g} is out of range (0 to 600 s; 0: no slowdown)")
+        if args.min_layer_time > profiles.MAX_MIN_LAYER_TIME:
+            raise UserError(f"--min-layer-time {args.min_layer_time:g} is out of range "
+                            f"(0 to {profiles.MAX_MIN_LAYER_TIME:g} s; 0: no slowdown)")
         material = dataclasses.replace(material, min_layer_time=args.min_layer_time)
     from .shells import bead_spacing
 

@@ -19,7 +19,6 @@ reads its model and profiles.
 from __future__ import annotations
 
 import importlib
-import itertools
 import os
 import pickle
 from collections import deque
@@ -30,9 +29,7 @@ from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
-_WORK = None            # the worker process's copy of the work object
-_WORK_KEY = None        # ... and which map_layers call it came from
-_KEYS = itertools.count()
+_WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
 _WARM: dict = {}        # threads -> a pool started ahead by warm(), not yet taken by map_layers
 
 
@@ -58,21 +55,21 @@ def _start(cores: int, modules: tuple[str, ...], work: tuple | None = None) -> N
         _take(*work)
 
 
-def _take(key: int, state: bytes, device: str | None) -> None:
-    """This worker's copy of map_layers call ``key``'s work, pickled in ``state``."""
-    global _WORK, _WORK_KEY
+def _take(state: bytes, device: str | None) -> None:
+    """This worker's copy of the work, pickled in ``state``."""
+    global _WORK
     from . import runtime
 
     if device is not None:
         runtime.select_device(device)
-    _WORK, _WORK_KEY = pickle.loads(state), key
+    _WORK = pickle.loads(state)
 
 
-def _plan(key: int, state: bytes | None, device: str | None, job):
-    """Layer ``job`` of the work of map_layers call ``key``: given as ``state`` (unpickled once per
-    worker), or None where the worker was started with it."""
-    if key != _WORK_KEY:
-        _take(key, state, device)
+def _plan(state: bytes | None, device: str | None, job):
+    """Layer ``job`` of the work: given as ``state`` (unpickled by a worker's first layer), or None
+    where the worker was started with it."""
+    if _WORK is None:
+        _take(state, device)
     return _WORK.layer(*job)
 
 
@@ -131,19 +128,19 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
     from . import runtime
 
-    state, key, device = pickle.dumps(work), next(_KEYS), runtime.requested_device()
+    state, device = pickle.dumps(work), runtime.requested_device()
     inline = len(state) <= INLINE_STATE
     pool = _WARM.pop(threads, None)
     if pool is not None and not inline:     # a large work object: workers of its own, given it as they start
         _stop(pool, kill=True)
         pool = None
     if pool is None:
-        pool = _new_pool(threads, (), None if inline else (key, state, device))
+        pool = _new_pool(threads, (), None if inline else (state, device))
     pending: deque = deque()
     done = False
     try:
         for job in jobs:
-            pending.append(pool.submit(_plan, key, state if inline else None, device, job))
+            pending.append(pool.submit(_plan, state if inline else None, device, job))
             if len(pending) >= 2 * threads:
                 yield _result(pool, pending.popleft())
         while pending:

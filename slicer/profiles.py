@@ -101,6 +101,8 @@ _PRINTER_KEYS = {
     "end_gcode": ("template", None, ""),
 }
 
+MAX_MIN_LAYER_TIME = 600.0       # s: the longest min_layer_time a material or --min-layer-time may ask
+
 _MATERIAL_KEYS = {
     "name": ("str", None, ""),
     "density": ("float", _pos, "a positive number"),
@@ -116,7 +118,8 @@ _MATERIAL_KEYS = {
     "max_volumetric_speed": ("float", _pos, "a positive number (mm^3/s)"),
     "extrusion_multiplier": ("float", lambda v: 0.5 <= v <= 1.5, "between 0.5 and 1.5"),
     "retract_length": ("float", lambda v: v == -1 or v >= 0, "a number >= 0 (-1: the printer's)"),
-    "min_layer_time": ("float", lambda v: 0 <= v <= 600, "between 0 and 600 seconds (0: no slowdown)"),
+    "min_layer_time": ("float", lambda v: 0 <= v <= MAX_MIN_LAYER_TIME,
+                       f"between 0 and {MAX_MIN_LAYER_TIME:g} seconds (0: no slowdown)"),
     "min_print_speed": ("float", _pos, "a positive number (mm/s)"),
 }
 
