@@ -10,7 +10,7 @@ import re
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from slicer import profiles
@@ -87,6 +87,7 @@ corner = st.tuples(st.floats(0.3, 6.0), st.floats(-2.6, 2.6))     # (leg length,
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.lists(corner, min_size=1, max_size=6), min_size=1, max_size=5), st.booleans(),
        st.floats(0.02, 0.3), st.booleans(), st.one_of(st.none(), point), st.booleans())
+@example([[(1.0, 0.0)], [(1.0, 1.375), (1.0, 1.375)]], False, 0.25, False, None, False)   # one 158° arc
 def test_fillets_are_written_as_arcs_through_their_chords(legs, relative, tol, flip, start, retracted):
     """Each fillet of round_corners written as one G2/G3 arc: the same G0 travels and end points of
     every other line as the chords' writing, each arc about the fillet's centre through every chord
@@ -124,7 +125,9 @@ def test_fillets_are_written_as_arcs_through_their_chords(legs, relative, tol, f
             continue
         r, _, sweep, arc_len = arc_geometry(m)
         total += arc_len
-        assert abs(sweep) < np.radians(150) + 0.01           # never the long way round (0.001 mm rounding)
+        # Never the long way round: one fillet turns at most 150° (max_turn), two that share a centre
+        # (equal turns either side of a short segment) are one arc, which stays under half a turn.
+        assert abs(sweep) < np.pi
         assert (m.e - m.e0) == pytest.approx(arc_len * 0.0333, abs=2e-5)
         # The chord points it stands for (those between its ends) lie on it.
         i0 = np.flatnonzero((np.abs(written - (m.x0, m.y0)) < 6e-4).all(axis=1))
