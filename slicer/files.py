@@ -59,13 +59,20 @@ def output_named(path: str, suffixes: tuple[str, ...], what: str) -> None:
         raise UserError(f"--out {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
 
 
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
-    """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""
+def output_folder(path: str | os.PathLike) -> str:
+    """The folder an output file goes in; a UserError where it does not exist."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise UserError(f"{path}: folder {folder} does not exist (create it or choose another output path)")
+    return folder
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
+    """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""
+    path = os.fspath(path)
+    folder = output_folder(path)
     fd, tmp = tempfile.mkstemp(prefix=".foamslicer-", suffix=".part", dir=folder)
     try:
         with os.fdopen(fd, mode, **kw) as fh:

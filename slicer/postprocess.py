@@ -21,9 +21,12 @@ import itertools
 import math
 import os
 import re
+import shutil
 import sys
+import tempfile
 import time
 from collections import Counter, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +35,7 @@ from shapely import affinity
 
 from . import layerpool, planner, shells
 from .errors import UserError
-from .files import atomic_output
+from .files import atomic_output, output_folder
 from .gcodeparse import Move, flatten_arc, read_moves
 
 __all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
@@ -814,6 +817,7 @@ class Report:
     filament_after: float = 0.0
     time_before: float = 0.0
     time_after: float = 0.0
+    progress_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73 line
 
 
 def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Machine:
@@ -845,11 +849,11 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``);
     ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
     layers each read ahead; the output is the same for any number."""
-    from .estimate import estimate
     from .progress import Progress
+    from .remaining import timeline
 
     rep = Report()
-    rep.time_before = estimate(open_lines()).total_s
+    rep.time_before, rep.progress_before = timeline(open_lines())
     widths = feature_widths(cfg, dialect)
     box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
     firmware = False                                  # G10 in the file: where the settings do not say
@@ -1025,13 +1029,31 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
 
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True,
                 smoothing: float = planner.SMOOTHING):
-    """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory)."""
-    from .estimate import estimate
+    """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory), its
+    M73 progress lines retimed (:func:`retime_progress`)."""
+    from .remaining import timeline
 
     out: list[str] = []
     rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet, smoothing)
-    rep.time_after = estimate(out).total_s
-    return out, rep
+    rep.time_after, after = timeline(out)
+    return list(retime_progress(out, rep, after)), rep
+
+
+def retime_progress(lines, rep: Report, after) -> Iterator[str]:
+    """The new file's ``lines`` with the M73 progress lines the slicer wrote retimed for the foam
+    (``remaining.retimed``: the percent and the minutes left as the new file's estimate has them):
+    ``after`` holds the seconds elapsed at each in the new file (``remaining.timeline``), whose
+    total is ``rep.time_after``. The foam keeps every M73 line, in order (those inside a replaced
+    block go to its start), so the k-th of the new file is the k-th of the old."""
+    from .remaining import is_progress, retimed
+
+    before = rep.progress_before
+    k = 0
+    for ln in lines:
+        if len(after) == len(before) and k < len(after) and is_progress(ln):
+            ln = retimed(ln, (rep.time_before, float(before[k])), (rep.time_after, float(after[k])))
+            k += 1
+        yield ln
 
 
 def block_extrusion(b: Block) -> tuple[np.ndarray, np.ndarray]:
@@ -1174,8 +1196,8 @@ def cmd_postprocess(args) -> int:
 
 
 def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect: Dialect, threads: int) -> int:
-    from .estimate import estimate
     from .gcode import format_duration
+    from .remaining import timeline
 
     t0 = time.perf_counter()
     config = read_config(head + tail, dialect)
@@ -1184,24 +1206,50 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     cfg = Settings(config, dialect=dialect)
     foam = foam_for(args, cfg)
     dest = args.out or path
-    with atomic_output(dest, newline="", encoding="utf-8") as fh:
-        started = [False]
-
-        def emit(line: str) -> None:
-            if started[0]:
-                fh.write("\n")
-            started[0] = True
-            fh.write(line)
-
-        rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, emit, quiet=args.quiet,
+    # The new file goes to a temporary body first: its M73 lines are retimed from its estimate.
+    with tempfile.TemporaryFile("w+", dir=output_folder(dest), newline="\n",
+                                encoding="utf-8", prefix=".foamslicer-body-") as body:
+        rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
                                  smoothing=args.infill_smoothing, threads=threads)
-    rep.time_after = estimate(_file_lines(dest)).total_s           # the new file, as written
+        rep.time_after, after = timeline(_lines_of(body))
+        with atomic_output(dest, newline="", encoding="utf-8") as fh:
+            if len(after):
+                emit = _joined(fh)
+                for line in retime_progress(_lines_of(body), rep, after):
+                    emit(line)
+            else:
+                body.seek(0)
+                shutil.copyfileobj(body, fh)
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "
           f"{format_duration(rep.time_before)} -> {format_duration(rep.time_after)} "
           f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     return 0
+
+
+def _joined(fh):
+    """A function writing the lines it is given to fh, newlines between them (none after the last)."""
+    started = [False]
+
+    def emit(line: str) -> None:
+        if started[0]:
+            fh.write("\n")
+        started[0] = True
+        fh.write(line)
+    return emit
+
+
+def _lines_of(fh):
+    """The lines of text file fh (opened with ``newline="\n"``) from its start, as
+    ``text.split("\n")`` gives them; it seeks to the start when first asked for a line."""
+    fh.flush()
+    fh.seek(0)
+    line = ""
+    for line in fh:
+        yield line[:-1] if line.endswith("\n") else line
+    if line.endswith("\n") or not line:
+        yield ""
 
 
 def add_postprocess_command(sub) -> None:

@@ -97,6 +97,7 @@ _PRINTER_KEYS = {
     "arc_max_segment": ("float", _pos, "a positive number (mm)"),
     "arc_min_segment": ("float", _nonneg, "a number >= 0 (mm; 0: none)"),
     "arc_segments_per_circle": ("int", _nonneg, "an integer >= 0"),
+    "remaining_times": ("bool", None, ""),
     "start_gcode": ("template", None, ""),
     "end_gcode": ("template", None, ""),
 }
@@ -155,6 +156,7 @@ class Printer:
     arc_max_segment: float = 1.0
     arc_min_segment: float = 0.1
     arc_segments_per_circle: int = 72
+    remaining_times: bool = False
     start_gcode: str = _START
     end_gcode: str = _END
 

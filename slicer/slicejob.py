@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
 import shutil
 import tempfile
 from collections import deque
@@ -29,9 +28,9 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, graph, layerpool, planner, shells
+from . import __version__, graph, layerpool, planner, remaining, shells
 from .errors import UserError
-from .files import atomic_output
+from .files import atomic_output, output_folder
 from .gcode import (
     Writer,
     filament_area,
@@ -330,28 +329,31 @@ class Slicer:
         rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
                           min_layer_time=self.material.min_layer_time)
         max_z = self.heights[-1][0]
-        folder = os.path.dirname(os.path.abspath(out_path))
-        if not os.path.isdir(folder):
-            raise UserError(f"{out_path}: folder {folder} does not exist (create it or choose another output path)")
-        with tempfile.TemporaryFile("w+", dir=folder, prefix=".foamslicer-body-") as body:
+        with tempfile.TemporaryFile("w+", dir=output_folder(out_path), prefix=".foamslicer-body-") as body:
             sink = _EstimatedFile(body, planner_limits(p))
             wr = Writer(sink, p, m)
+            sink.mark()                         # the start
             wr.begin(max_z)
             bar = Progress(len(self.heights), "slicing", self.quiet)
             try:
                 self._layers(wr, rep, bar)
             finally:
                 bar.close()
+            sink.mark()                         # the end template
             wr.end(max_z)
             rep.filament_mm = wr.filament
             rep.filament_g = wr.filament * filament_area(p) * m.density / 1000.0
-            rep.estimated_s = sink.estimate().total_s
+            est = sink.estimate()
+            rep.estimated_s = est.total_s
             body.flush()
             body.seek(0)
             with atomic_output(out_path) as fh:
                 for line in self.header(rep):
                     fh.write(line + "\n")
-                shutil.copyfileobj(body, fh)
+                if p.remaining_times:
+                    _copy_with_lines(body, fh, sink.marks, remaining.layer_lines(est, len(self.heights)))
+                else:
+                    shutil.copyfileobj(body, fh)
         return rep
 
     def jobs(self):
@@ -485,6 +487,7 @@ class Slicer:
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
         below_fill = None
         for i, out in enumerate(layerpool.map_layers(self, self.jobs(), self.threads)):
+            wr.fh.mark()                        # where layer i starts
             wr.fh.write(out.text)
             wr.filament += out.filament
             for k, v in out.by_feature.items():
@@ -613,11 +616,14 @@ class _EstimatedFile:
         self.fh, self.est = fh, Estimator(limits)
         self.held: list[str] = []
         self.size = 0
+        self.written = 0                        # characters in all
+        self.marks: list[int] = []              # character offsets marked (:meth:`mark`)
 
     def write(self, text: str) -> None:
         self.fh.write(text)
         self.held.append(text)
         self.size += len(text)
+        self.written += len(text)
         if self.size >= self.FEED:
             self._feed()
 
@@ -626,10 +632,30 @@ class _EstimatedFile:
         self.est.feed(io.StringIO("".join(self.held), newline=None))
         self.held, self.size = [], 0
 
+    def mark(self) -> None:
+        """Remember where the next write starts (the start template, each layer's ``;LAYER:`` line,
+        the end template)."""
+        self.marks.append(self.written)
+
     def estimate(self):
         """The estimate of everything written."""
         self._feed()
         return self.est.result()
+
+
+def _copy_with_lines(src, dst, offsets: list[int], lines: list[str], chunk: int = 1 << 20) -> None:
+    """Copy text file ``src`` to ``dst``, writing ``lines[k]`` and a newline at character
+    ``offsets[k]`` of it (offsets ascending; each at the start of a line)."""
+    pos = 0
+    for off, line in zip(offsets, lines):
+        while pos < off:
+            piece = src.read(min(chunk, off - pos))
+            if not piece:
+                break
+            dst.write(piece)
+            pos += len(piece)
+        dst.write(line + "\n")
+    shutil.copyfileobj(src, dst)
 
 
 def summary(rep: SliceReport, out_path: str) -> str:

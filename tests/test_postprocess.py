@@ -136,6 +136,52 @@ def test_filament_and_time_change(sliced):
     assert (mb[-1].x, mb[-1].y, mb[-1].z) == (ma[-1].x, ma[-1].y, ma[-1].z)
 
 
+def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
+    """PrusaSlicer's ``--remaining-times`` writes ``M73 P R`` (and, with ``--silent-mode``, ``M73 Q S``)
+    every minute of its estimate; the foam prints slower, so each is rewritten: the time an ``M73 P R``
+    says is left is, within half a minute (the rounding), the new file's estimate less the estimate of
+    the new file cut at that line, the percent likewise; Q is that percent and S keeps its ratio to R.
+    The same M73 lines in the same order, and every other line outside the blocks as it was."""
+    import re
+
+    from slicer.estimate import estimate
+
+    src = slice_mesh(box_mesh((30, 30, 8)), tmp_path, "timed", "--fill-density", "20%", "--remaining-times",
+                     "--silent-mode")
+    dst = tmp_path / "timed-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "--quiet"]) == 0
+    a, b = _lines(src), _lines(dst)
+
+    def m73(lines):
+        return [(i, dict((w[0], int(w[1:])) for w in ln.split(";")[0].split()[1:]))
+                for i, ln in enumerate(lines) if ln.startswith("M73")]
+
+    old, new = m73(a), m73(b)
+    assert len(old) == len(new) > 10
+    assert [sorted(w) for _, w in old] == [sorted(w) for _, w in new]
+    total = estimate(b).total_s
+    assert total > estimate(a).total_s + 60                     # the foam takes minutes longer here
+    assert new[0][1] != old[0][1]
+    normal = [(i, w) for i, w in new if "R" in w]
+    silent = {i: w for i, w in new if "S" in w}
+    assert len(normal) > 10 and len(silent) > 10
+    for i, w in normal:
+        done = estimate(b[:i]).total_s
+        assert abs((total - done) / 60.0 - w["R"]) <= 0.5 + 0.02
+        assert w["P"] == 100 if done >= total - 1e-6 else 0 <= 100 * done / total - w["P"] < 1.02
+        q = silent.get(i + 1)                                  # PrusaSlicer writes P R, then Q S
+        if q is not None:
+            assert q["Q"] == w["P"]
+    for (i, w), (_, v) in zip(old, new):
+        if "S" in w and w["S"] >= 10:
+            r_old = next(x["R"] for _, x in reversed(old[:old.index((i, w)) + 1]) if "R" in x)
+            r_new = next(x["R"] for _, x in reversed(new[:old.index((i, w)) + 1]) if "R" in x)
+            assert v["S"] / max(r_new, 1) == pytest.approx(w["S"] / max(r_old, 1), rel=0.15, abs=0.1)
+    drop = re.compile(r"^M73 ")
+    assert ([ln for ln in _outside_blocks(a) if not drop.match(ln)]
+            == [ln for ln in _outside_blocks(b[:1] + b[2:]) if not drop.match(ln)])
+
+
 def test_through_prusaslicer_post_process_hook(tmp_path):
     """PrusaSlicer runs our hook on its output; outside the infill blocks the file is left as PrusaSlicer
     handed it over. A first script keeps a copy of that file: two PrusaSlicer runs may place a square's

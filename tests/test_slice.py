@@ -335,6 +335,44 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
     assert rep.estimated_s == pytest.approx(jerk if classic else jd, abs=1e-6)
 
 
+def test_remaining_time_lines_count_down_as_the_estimate_says(tmp_path):
+    """A printer with ``remaining_times`` (the MK3S) gets ``M73 P<percent> R<minutes left>`` after
+    the header, before each layer and before the end template: the time each says is left, checked against the estimate
+    of the file cut at that line, is within half a minute (the rounding) of the whole file's
+    estimate less it; the lines take no time; a printer without the key gets none."""
+    import dataclasses
+    import re
+
+    from slicer.estimate import estimate
+    from slicer.gcode import planner_limits
+
+    placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 3)), PRINTER.bed_size)
+    foam = make_foam("cone", {"label": "0.2"})
+    out = tmp_path / "part.gcode"
+    rep = Slicer(placed, PRINTER, PLA, SliceSettings(top_layers=2, bottom_layers=2), foam,
+                 quiet=True).write(str(out))
+    lines = out.read_text().splitlines()
+    lim = planner_limits(PRINTER)
+    total = estimate(lines, lim).total_s
+    assert total == pytest.approx(rep.estimated_s, abs=1e-6)
+    assert estimate([ln for ln in lines if not ln.startswith("M73")], lim).total_s == pytest.approx(total)
+    at = [i for i, ln in enumerate(lines) if ln.startswith("M73")]
+    assert [lines[i + 1] for i in at[1:]] == [f";LAYER:{k}" for k in range(rep.layers)] + [";TYPE:CUSTOM"]
+    assert lines[at[0] + 1].startswith("M201") and lines[at[0] - 1] == ""      # after the header
+    got = [tuple(map(int, re.fullmatch(r"M73 P(\d+) R(\d+)", lines[i]).groups())) for i in at]
+    assert got[0][0] == 0 and got[-1] == (100, 0)
+    assert all(a[0] <= b[0] and a[1] >= b[1] for a, b in zip(got, got[1:]))
+    for i, (pct, left) in zip(at, got):
+        done = estimate(lines[:i], lim).total_s
+        assert abs((total - done) / 60.0 - left) <= 0.5 + 0.02
+        assert pct == 100 if i == at[-1] else 0 <= 100 * done / total - pct < 1.0 + 0.02
+
+    plain = dataclasses.replace(PRINTER, remaining_times=False)
+    out2 = tmp_path / "plain.gcode"
+    Slicer(placed, plain, PLA, SliceSettings(top_layers=2, bottom_layers=2), foam, quiet=True).write(str(out2))
+    assert [ln for ln in lines if not ln.startswith("M73")] == out2.read_text().splitlines()
+
+
 def test_foam_walls_one_by_one_nearest_first_as_seed_002_printed_them(tmp_path):
     """``foam_order = "nearest"`` (seed 002 §5.4's baseline) prints the same walls as the trails,
     cut at every junction: more, shorter paths, the same extruded length (no corners rounded in
@@ -691,8 +729,9 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
     for a, b in zip(fast[1:-1], slow[1:-1]):    # (the last layer's time has the end G-code's moves too)
         assert a < 12 and 0.98 * 15 <= b <= 1.06 * 15
     assert "; foamslicer: slowed_layers = 11\n" in files["slow"].read_text()
-    body = {k: re.sub(r" F\d+", "", f.read_text().split(";LAYER:0", 1)[1]) for k, f in files.items()}
-    assert body["slow"] == body["fast"]
+    body = {k: re.sub(r" F\d+|^M73 .*\n", "", f.read_text().split(";LAYER:0", 1)[1], flags=re.M)
+            for k, f in files.items()}
+    assert body["slow"] == body["fast"]                 # (the M73 lines count down the slower layers)
     (f_fast, t_fast), (f_slow, t_slow) = _extrusion_feeds(files["fast"]), _extrusion_feeds(files["slow"])
     assert t_slow == t_fast
     for layer in f_fast:
