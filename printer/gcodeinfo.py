@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 from slicer.errors import UserError
-from slicer.files import open_input
+from slicer.files import not_text_gcode, open_input
 
 from .protocol import clean_command
 
@@ -69,7 +69,12 @@ def _open(path: str):
 
 
 def read_info(path: str) -> GcodeInfo:
-    """Read ``path`` once: hash, command count, header, estimate, layers."""
+    """Read ``path`` once: hash, command count, header, estimate, layers. A binary file (``.bgcode``
+    included) is a UserError, before anything reaches a printer."""
+    with open_input(path, "rb") as fh:
+        why = not_text_gcode(path, fh.read(65536))
+    if why:
+        raise UserError(why)
     h = hashlib.sha256()
     header: dict[str, str] = {}
     commands = lines = 0

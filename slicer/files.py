@@ -26,6 +26,18 @@ def open_input(path: str | os.PathLike, mode: str = "r", **kw):
         raise UserError(f"cannot read {path}: permission denied; check its permissions") from None
 
 
+def not_text_gcode(path: str | os.PathLike, head: bytes) -> str | None:
+    """Why a file whose first bytes are ``head`` (64 KiB or so) is not a text G-code file, or None:
+    binary G-code (``.bgcode``, which PrusaSlicer writes for Prusa's newer printers and which
+    nothing here reads: it would stream to a printer as garbage), or other binary data."""
+    if head.startswith(b"GCDE"):
+        return (f"{path}: binary G-code (.bgcode), not G-code text: have the slicer write text G-code "
+                "(PrusaSlicer: Printer Settings > General > Firmware, untick 'Supports binary G-code')")
+    if b"\0" in head:
+        return f"{path}: binary data, not G-code text: give a .gcode file"
+    return None
+
+
 # A command's arguments that name files it reads, and what to call them in an error.
 INPUT_ARGS = (("model", "model"), ("gcode", "G-code file"), ("fields", "fields file"),
               ("printer", "printer profile"), ("material", "material profile"))

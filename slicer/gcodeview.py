@@ -18,7 +18,7 @@ import sys
 from dataclasses import dataclass, field
 
 from .errors import UserError
-from .files import open_input, output_named
+from .files import not_text_gcode, open_input, output_named
 from .gcodeparse import Move, arc_geometry, feature_class, flatten_arc, read_moves
 from .preview import draw_title, save_png, to_pixels
 
@@ -65,9 +65,9 @@ def _head(path: str) -> bytes:
     """The first 64 KiB of ``path``, refused unless it is a readable text file."""
     with open_input(path, "rb") as fh:
         head = fh.read(65536)
-    if b"\0" in head:
-        raise UserError(f"{path} is a binary file, not G-code text; give a .gcode file "
-                        "(binary G-code, .bgcode, is not read)")
+    why = not_text_gcode(path, head)
+    if why:
+        raise UserError(why)
     return head
 
 

@@ -35,7 +35,7 @@ from shapely import affinity
 
 from . import layerpool, planner, shells
 from .errors import UserError
-from .files import atomic_output, output_folder
+from .files import atomic_output, not_text_gcode, output_folder
 from .gcodeparse import Move, flatten_arc, read_moves
 
 __all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
@@ -191,8 +191,9 @@ class _EState:
 def _split_lines(data: bytes, path: str) -> list[str]:
     if not data:
         raise UserError(f"{path}: empty file; left untouched")
-    if b"\0" in data[:65536]:
-        raise UserError(f"{path}: binary data, not a text G-code file; left untouched")
+    why = not_text_gcode(path, data[:65536])
+    if why:
+        raise UserError(f"{why}; left untouched")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:

@@ -13,6 +13,12 @@ import math
 from slicer.shells import bead_area
 
 CX, CY, HALF = 100.0, 100.0, 10.0
+# The start of a binary G-code file (.bgcode, PrusaSlicer's for Prusa's newer printers): the magic, version 1,
+# CRC32 checksums, then a file-metadata block's header (type 0, uncompressed) and its bytes.
+BGCODE = (b"GCDE" + (1).to_bytes(4, "little") + (1).to_bytes(2, "little") + (0).to_bytes(2, "little")
+          + (0).to_bytes(2, "little") + (26).to_bytes(4, "little") + (0).to_bytes(2, "little")
+          + b"Producer=PrusaSlicer 2.7.1" + bytes(range(256)) * 8)
+
 W = 0.42                   # Orca's widths (Cura's come from its settings: 0.4)
 H = 0.2
 FIL = math.pi * 1.75 ** 2 / 4

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from gcode_samples import BGCODE
 from PIL import Image
 from prusaslicer import slice_mesh
 
@@ -159,7 +160,8 @@ def test_prusaslicer_file_infill_where_its_moves_are(tmp_path):
 
 @pytest.mark.parametrize("make, argv, words", [
     (None, [], "not found"),
-    (lambda p: p.write_bytes(bytes(range(256)) * 40), [], "binary"),
+    (lambda p: p.write_bytes(bytes(range(256)) * 40), [], "binary data"),
+    (lambda p: p.write_bytes(BGCODE), [], "binary G-code (.bgcode)"),
     (lambda p: p.write_text("hello, this is not G-code\n"), [], "no G-code moves"),
     (lambda p: p.write_text(HAND), ["--layers", "7"], "has 2 layers (0..1)"),
     (lambda p: p.write_text(HAND), ["--layers", "1:0"], "FIRST <= LAST"),

@@ -7,6 +7,7 @@ import argparse
 import json
 
 import pytest
+from gcode_samples import BGCODE
 from marlin_emulator import EmulatorProcess, Faults
 from test_printer_stream import job_moves, write_job
 
@@ -49,6 +50,8 @@ def test_ports_lists_without_failing(capsys):
 @pytest.mark.parametrize("argv, message", [
     (["print", "{tmp}/missing.gcode", "--port", "/dev/null"], "G-code file not found"),
     (["print", "{gcode}", "--port", "{tmp}/no-such-tty"], "cannot open port"),
+    (["print", "{bgcode}", "--port", "{tmp}/no-such-tty"], "binary G-code (.bgcode)"),   # before the port
+    (["print", "{tmp}/random.gcode", "--port", "{tmp}/no-such-tty"], "binary data"),
     (["print", "{gcode}"], "no printer port given"),
     (["print", "--resume", "7", "--port", "/dev/null"], "no print job 7"),
     (["printer", "job", "3"], "no print job 3"),
@@ -57,7 +60,10 @@ def test_ports_lists_without_failing(capsys):
 def test_user_mistakes_exit_2_with_one_line(tmp_path, capsys, argv, message):
     gcode = tmp_path / "ok.gcode"
     gcode.write_text("G28\n")
-    argv = [a.format(tmp=tmp_path, gcode=gcode) for a in argv] + ["--db", str(tmp_path / "d.sqlite")]
+    bgcode = tmp_path / "part.bgcode"
+    bgcode.write_bytes(BGCODE)
+    (tmp_path / "random.gcode").write_bytes(bytes(range(256)) * 40)
+    argv = [a.format(tmp=tmp_path, gcode=gcode, bgcode=bgcode) for a in argv] + ["--db", str(tmp_path / "d.sqlite")]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
