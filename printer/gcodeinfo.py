@@ -20,28 +20,19 @@ import re
 from dataclasses import dataclass, field
 from typing import Iterator
 
+from slicer.durations import parse_duration
 from slicer.errors import UserError
 from slicer.files import not_text_gcode, open_input
 
 from .protocol import clean_command
 
-__all__ = ["GcodeInfo", "read_info", "iter_commands", "parse_duration",
+__all__ = ["GcodeInfo", "read_info", "iter_commands",
            "MachineState", "state_at", "resume_preamble", "RESUME_HOME"]
 
 _HEADER = re.compile(r"^;\s*foamslicer:\s*([^=]+?)\s*=\s*(.*?)\s*$")
 _PRUSA_TIME = re.compile(r"^;\s*estimated printing time(?: \(normal mode\))?\s*=\s*(.+?)\s*$")
 _CURA_TIME = re.compile(r"^;TIME:\s*(\d+(?:\.\d+)?)\s*$")
 _CURA_LAYER = re.compile(r"^;LAYER:\s*(-?\d+)")
-_UNIT = re.compile(r"(\d+(?:\.\d+)?)\s*([dhms])")
-
-
-def parse_duration(text: str) -> float | None:
-    """``"1d 2h 3m 4s"`` (any subset) -> seconds; None when it has no unit."""
-    parts = _UNIT.findall(text)
-    if not parts:
-        return None
-    scale = {"d": 86400, "h": 3600, "m": 60, "s": 1}
-    return float(sum(float(v) * scale[u] for v, u in parts))
 
 
 @dataclass

@@ -373,13 +373,3 @@ def _moving_points(q: np.ndarray) -> np.ndarray:
         else:
             last = i
     return keep
-
-
-def format_duration(seconds: float) -> str:
-    """PrusaSlicer's style: '1h 2m 3s'."""
-    s = int(round(seconds))
-    d, s = divmod(s, 86400)
-    h, s = divmod(s, 3600)
-    m, s = divmod(s, 60)
-    parts = [f"{d}d"] * bool(d) + [f"{h}h"] * bool(d or h) + [f"{m}m"] * bool(d or h or m) + [f"{s}s"]
-    return " ".join(parts)

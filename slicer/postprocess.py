@@ -21,7 +21,6 @@ import itertools
 import math
 import os
 import re
-import shutil
 import sys
 import tempfile
 import time
@@ -818,7 +817,7 @@ class Report:
     filament_after: float = 0.0
     time_before: float = 0.0
     time_after: float = 0.0
-    progress_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73 line
+    marks_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73, ;TIME_ELAPSED:
 
 
 def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Machine:
@@ -854,7 +853,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     from .remaining import timeline
 
     rep = Report()
-    rep.time_before, rep.progress_before = timeline(open_lines())
+    rep.time_before, rep.marks_before = timeline(open_lines())
     widths = feature_widths(cfg, dialect)
     box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
     firmware = False                                  # G10 in the file: where the settings do not say
@@ -1031,27 +1030,35 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True,
                 smoothing: float = planner.SMOOTHING):
     """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory), its
-    M73 progress lines retimed (:func:`retime_progress`)."""
+    time and filament made true of it (:func:`retime`)."""
     from .remaining import timeline
 
     out: list[str] = []
     rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet, smoothing)
     rep.time_after, after = timeline(out)
-    return list(retime_progress(out, rep, after)), rep
+    return list(retime(out, rep, after)), rep
 
 
-def retime_progress(lines, rep: Report, after) -> Iterator[str]:
-    """The new file's ``lines`` with the M73 progress lines the slicer wrote retimed for the foam
-    (``remaining.retimed``: the percent and the minutes left as the new file's estimate has them):
-    ``after`` holds the seconds elapsed at each in the new file (``remaining.timeline``), whose
-    total is ``rep.time_after``. The foam keeps every M73 line, in order (those inside a replaced
-    block go to its start), so the k-th of the new file is the k-th of the old."""
-    from .remaining import is_progress, retimed
+def retime(lines, rep: Report, after) -> Iterator[str]:
+    """The new file's ``lines`` with what it says of its own time and filament made true of it:
+    the marks the slicer wrote (M73 progress lines, Cura's ``;TIME_ELAPSED:``) retimed
+    (``remaining.retimed``: the percent and the minutes left as the new file's estimate has them
+    at each), and its summary comments (``remaining.summary_line``: estimated time, filament
+    used) rewritten. ``after`` holds the seconds elapsed at each mark in the new file
+    (``remaining.timeline``), whose total is ``rep.time_after``. The foam keeps every mark, in
+    order (those inside a replaced block go to its start), so the k-th of the new file is the k-th
+    of the old."""
+    from .remaining import is_mark, retimed, summary_line
 
-    before = rep.progress_before
+    before = rep.marks_before
+    times, filament = (rep.time_before, rep.time_after), (rep.filament_before, rep.filament_after)
     k = 0
     for ln in lines:
-        if len(after) == len(before) and k < len(after) and is_progress(ln):
+        if ln.startswith(";"):
+            new = summary_line(ln, times, filament)
+            if new is not None:
+                ln = new
+        if len(after) == len(before) and k < len(after) and is_mark(ln):
             ln = retimed(ln, (rep.time_before, float(before[k])), (rep.time_after, float(after[k])))
             k += 1
         yield ln
@@ -1197,7 +1204,7 @@ def cmd_postprocess(args) -> int:
 
 
 def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect: Dialect, threads: int) -> int:
-    from .gcode import format_duration
+    from .durations import format_duration
     from .remaining import timeline
 
     t0 = time.perf_counter()
@@ -1207,20 +1214,16 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     cfg = Settings(config, dialect=dialect)
     foam = foam_for(args, cfg)
     dest = args.out or path
-    # The new file goes to a temporary body first: its M73 lines are retimed from its estimate.
+    # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.
     with tempfile.TemporaryFile("w+", dir=output_folder(dest), newline="\n",
                                 encoding="utf-8", prefix=".foamslicer-body-") as body:
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
                                  smoothing=args.infill_smoothing, threads=threads)
         rep.time_after, after = timeline(_lines_of(body))
         with atomic_output(dest, newline="", encoding="utf-8") as fh:
-            if len(after):
-                emit = _joined(fh)
-                for line in retime_progress(_lines_of(body), rep, after):
-                    emit(line)
-            else:
-                body.seek(0)
-                shutil.copyfileobj(body, fh)
+            emit = _joined(fh)
+            for line in retime(_lines_of(body), rep, after):
+                emit(line)
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "

@@ -1,10 +1,11 @@
-"""``M73`` progress lines: the percent done and the minutes left, for the printer's display.
+"""What a G-code file says of its own time: ``M73`` progress lines and the summary comments.
 
 A printer streamed a job over USB cannot tell how far it is; one printing from its card can only
 count bytes. Prusa's firmware, Marlin (``LCD_SET_PROGRESS_MANUALLY``, ``USE_M73_REMAINING_TIME``)
 and Klipper show what ``M73 P<percent> R<minutes>`` tells them instead. ``slice`` writes them from
-its own estimate where the printer profile's ``remaining_times`` says so; ``postprocess`` retimes
-those another slicer wrote, since the foam changes how long the print takes.
+its own estimate where the printer profile's ``remaining_times`` says so. ``postprocess`` retimes
+those another slicer wrote (and Cura's ``;TIME_ELAPSED:``), and its summary comments of time and
+filament, which hosts show and plan by, since the foam changes both.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
+from .durations import format_duration, parse_duration
 from .estimate import Estimate, MachineLimits, estimate
 
 
@@ -48,19 +50,27 @@ def layer_lines(est: Estimate, layers: int) -> list[str]:
             + [progress_line(total, total)])
 
 
-def is_progress(line: str) -> bool:
-    return line.lstrip()[:3].upper() == "M73" and not line.lstrip()[3:4].isdigit()
+def is_mark(line: str) -> bool:
+    """An M73 line, or Cura's ``;TIME_ELAPSED:`` (seconds elapsed at a layer's end)."""
+    if line[:1] not in _MARK_STARTS:
+        return False
+    s = line.lstrip()
+    return (s[:3].upper() == "M73" and not s[3:4].isdigit()) or s.startswith(";TIME_ELAPSED:")
+
+
+_MARK_STARTS = frozenset("Mm; \t")
 
 
 def _as_marks(lines: Iterable[str], count: list[int]) -> Iterator[str]:
-    """The lines with each M73 line as a ``;LAYER:<k>`` marker (k counting them) and the file's own
-    layer markers blanked, so that the estimator's per-layer times are the times between M73s."""
+    """The lines with each mark (:func:`is_mark`) as a ``;LAYER:<k>`` marker (k counting them) and the
+    file's own layer markers blanked, so that the estimator's per-layer times are the times between
+    marks."""
     k = 0
     for ln in lines:
         s = ln.lstrip()
         if s.startswith(";LAYER"):
             yield ""
-        elif is_progress(ln):
+        elif is_mark(ln):
             yield f";LAYER:{k}"
             k += 1
         else:
@@ -69,7 +79,8 @@ def _as_marks(lines: Iterable[str], count: list[int]) -> Iterator[str]:
 
 
 def timeline(lines: Iterable[str], limits: MachineLimits | None = None) -> tuple[float, np.ndarray]:
-    """(estimated seconds in all, seconds elapsed at each M73 line in order) of a G-code file."""
+    """(estimated seconds in all, seconds elapsed at each mark (:func:`is_mark`) in order) of a G-code
+    file."""
     count = [0]
     est = estimate(_as_marks(lines, count), limits)
     return est.total_s, elapsed_at(est, count[0])
@@ -79,12 +90,23 @@ _WORD = re.compile(r"([A-Za-z])(-?\d+(?:\.\d*)?)")
 
 
 def retimed(line: str, before: tuple[float, float], after: tuple[float, float]) -> str:
-    """An M73 line another slicer wrote, for the file as changed: ``before`` and ``after`` are (total,
-    elapsed here) estimated on the old file and on the new. P (and Q, the stealth mode's) become the
-    new percent, R the new minutes left; S (stealth minutes left), C and D (minutes to the next
-    filament change, normal and stealth), which the estimator does not replay, are scaled by the
-    new time left over the old. Other words, the spacing and any comment stay."""
+    """A mark (:func:`is_mark`) another slicer wrote, for the file as changed: ``before`` and
+    ``after`` are (total, elapsed here) estimated on the old file and on the new. In an M73 line, P
+    (and Q, the stealth mode's) become the new percent, R the new minutes left; S (stealth minutes
+    left), C and D (minutes to the next filament change, normal and stealth), which the estimator
+    does not replay, are scaled by the new time left over the old; other words, the spacing and
+    any comment stay. ``;TIME_ELAPSED:`` (the slicer's own estimate) is moved by the time the
+    change added before it (new elapsed less old), and left as it was where that is nothing."""
     total, now = after
+    if line.lstrip().startswith(";TIME_ELAPSED:"):
+        shift = now - before[1]
+        try:
+            old = float(line.split(":", 1)[1])
+        except ValueError:
+            return line
+        if abs(shift) < 5e-4:
+            return line
+        return f";TIME_ELAPSED:{old + shift:.6f}" + line[len(line.rstrip("\r")):]
     left_new = max(0.0, total - now)
     left_old = max(0.0, before[0] - before[1])
     scale = left_new / left_old if left_old > 0 else 1.0
@@ -104,3 +126,48 @@ def retimed(line: str, before: tuple[float, float], after: tuple[float, float]) 
         return m.group(0)
 
     return line[:code_end] + _WORD.sub(word, body) + sep + comment
+
+
+_SUMMARY = re.compile(r"^(; *(?:estimated printing time \((normal|silent) mode\)"
+                      r"|(?:total )?filament used \[(?:mm|cm3|g)\]|(?:total )?filament cost) *= *)(.*?)(\r?)$")
+_CURA_TIME = re.compile(r"^(;TIME:)(\d+(?:\.\d*)?)(\r?)$")
+_CURA_FILAMENT = re.compile(r"^(;Filament used: *)(.*?)(\r?)$")
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
+def summary_line(line: str, times: tuple[float, float], filament: tuple[float, float]) -> str | None:
+    """A summary comment of the slicer's (PrusaSlicer's and Orca's ``; estimated printing time
+    (normal mode) = 1h 2m 3s``, ``(silent mode)``, ``; filament used [mm] = ...``, ``[cm3]``, ``[g]``,
+    ``; filament cost = ...`` and their ``total`` forms; Cura's ``;TIME:<s>`` and ``;Filament used:
+    <m>m``) rewritten for the changed file, or None for any other line. ``times``: the estimate of
+    the old file and of the new; ``filament``: the filament of each. The normal-mode time and Cura's
+    (the slicer's own estimates) are moved by new less old, so that they keep the slicer's
+    reckoning; the stealth mode's, which the estimator does not replay, and every filament figure
+    (one per extruder) are scaled by new over old."""
+    if not line.startswith(";"):
+        return None
+    t_scale = times[1] / times[0] if times[0] > 0 else 1.0
+    f_scale = filament[1] / filament[0] if filament[0] > 0 else 1.0
+
+    def scaled(text: str, k: float) -> str:
+        def one(m: re.Match) -> str:
+            digits = len(m.group(0).partition(".")[2])
+            return f"{float(m.group(0)) * k:.{digits}f}"
+        return _NUMBER.sub(one, text)
+
+    m = _SUMMARY.match(line)
+    if m:
+        head, mode, value, eol = m.groups()
+        if mode:
+            old = parse_duration(value)
+            if old is None:
+                return line
+            return head + format_duration(old + times[1] - times[0] if mode == "normal" else old * t_scale) + eol
+        return head + scaled(value, f_scale) + eol
+    m = _CURA_TIME.match(line)
+    if m:
+        return m.group(1) + str(int(round(max(0.0, float(m.group(2)) + times[1] - times[0])))) + m.group(3)
+    m = _CURA_FILAMENT.match(line)
+    if m:
+        return m.group(1) + scaled(m.group(2), f_scale) + m.group(3)
+    return None

@@ -29,12 +29,12 @@ import shapely
 from shapely import affinity
 
 from . import __version__, graph, layerpool, planner, remaining, shells
+from .durations import format_duration
 from .errors import UserError
 from .files import atomic_output, output_folder
 from .gcode import (
     Writer,
     filament_area,
-    format_duration,
     machine_limits,
     planner_limits,
 )

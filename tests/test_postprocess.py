@@ -1,6 +1,7 @@
 """``foamslicer postprocess`` on real PrusaSlicer G-code (prusa-slicer must be installed: CI installs it)."""
 
 import itertools
+import re
 import shutil
 import subprocess
 import sys
@@ -69,13 +70,19 @@ def _machine_at_block_ends(lines, dialect=PRUSA):
     return out
 
 
+# What a file says of its own time and filament, which postprocess makes true of the new file.
+TOLD = re.compile(r"^(M73 |;TIME_ELAPSED:|;TIME:|;Filament used:"
+                  r"|; *(estimated printing time \((normal|silent) mode\)|(total )?filament (used \[|cost)))")
+
+
 def _outside_blocks(lines, dialect=PRUSA):
+    """The lines outside the sparse-infill blocks, but for those of TOLD."""
     layers, _ = scan(lines, dialect)
     inside = set()
     for lay in layers:
         for b in lay.blocks:
             inside.update(range(b.start, b.end))
-    return [ln for i, ln in enumerate(lines) if i not in inside]
+    return [ln for i, ln in enumerate(lines) if i not in inside and not TOLD.match(ln)]
 
 
 @pytest.mark.parametrize("mode", ["abs", "rel", "lift", "fw"])
@@ -142,8 +149,6 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
     says is left is, within half a minute (the rounding), the new file's estimate less the estimate of
     the new file cut at that line, the percent likewise; Q is that percent and S keeps its ratio to R.
     The same M73 lines in the same order, and every other line outside the blocks as it was."""
-    import re
-
     from slicer.estimate import estimate
 
     src = slice_mesh(box_mesh((30, 30, 8)), tmp_path, "timed", "--fill-density", "20%", "--remaining-times",
@@ -177,9 +182,46 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
             r_old = next(x["R"] for _, x in reversed(old[:old.index((i, w)) + 1]) if "R" in x)
             r_new = next(x["R"] for _, x in reversed(new[:old.index((i, w)) + 1]) if "R" in x)
             assert v["S"] / max(r_new, 1) == pytest.approx(w["S"] / max(r_old, 1), rel=0.15, abs=0.1)
-    drop = re.compile(r"^M73 ")
-    assert ([ln for ln in _outside_blocks(a) if not drop.match(ln)]
-            == [ln for ln in _outside_blocks(b[:1] + b[2:]) if not drop.match(ln)])
+    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+
+
+def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced, tmp_path):
+    """PrusaSlicer's ``; estimated printing time (normal mode)`` is moved by what the foam adds to the
+    estimate, the silent mode's scaled by it, the filament figures scaled by the filament of the moves
+    (new over old); the print host plans by the new time. Cura's ``;TIME:`` likewise, and its last
+    ``;TIME_ELAPSED:`` by the whole difference."""
+    from printer.gcodeinfo import read_info
+    from slicer.durations import parse_duration
+    from slicer.estimate import estimate
+
+    src, dst = sliced["abs"]
+    a, b = _lines(src), _lines(dst)
+    ea, eb = estimate(a), estimate(b)
+
+    def told(lines, key):
+        return next(ln.split("=", 1)[1].strip() for ln in lines if ln.startswith(f"; {key} = "))
+
+    normal = [parse_duration(told(x, "estimated printing time (normal mode)")) for x in (a, b)]
+    assert normal[1] == pytest.approx(normal[0] + eb.total_s - ea.total_s, abs=1.0)
+    assert abs(normal[1] - normal[0]) > 20
+    silent = [parse_duration(told(x, "estimated printing time (silent mode)")) for x in (a, b)]
+    assert silent[1] == pytest.approx(silent[0] * eb.total_s / ea.total_s, abs=1.0)
+    ratio = eb.filament_mm / ea.filament_mm
+    assert ratio != pytest.approx(1.0, abs=1e-3)
+    for key in ("filament used [mm]", "filament used [cm3]"):
+        old, new = (float(told(x, key)) for x in (a, b))
+        assert new == pytest.approx(old * ratio, rel=2e-3, abs=0.011)
+    assert read_info(str(dst)).estimate_s == normal[1]
+
+    csrc, cdst = tmp_path / "c.gcode", tmp_path / "c-foam.gcode"
+    csrc.write_text(gcode_samples.cura(rel=True, settings=False))
+    assert cli.main(["postprocess", str(csrc), "-o", str(cdst), *FOAM, "-q"]) == 0
+    ca, cb = _lines(csrc), _lines(cdst)
+    shift = estimate(cb).total_s - estimate(ca).total_s
+    time = [int(next(ln for ln in x if ln.startswith(";TIME:"))[6:]) for x in (ca, cb)]
+    assert time[1] == round(time[0] + shift) and abs(shift) > 1
+    last = [float([ln for ln in x if ln.startswith(";TIME_ELAPSED:")][-1].split(":")[1]) for x in (ca, cb)]
+    assert last[1] - last[0] == pytest.approx(shift, abs=0.5)
 
 
 def test_through_prusaslicer_post_process_hook(tmp_path):
@@ -545,7 +587,10 @@ def test_cura_script_execute(cura_script, kind):
     assert out[-1] == data[-1] and out[1] == data[1]
     changed = [k for k, (a, b) in enumerate(zip(data, out)) if a != b]
     layers, _ = scan(text.split("\n"), CURA)
-    assert changed == [0] + [2 + lay.index for lay in layers if lay.blocks]
+    # The header (;TIME:, ;Filament used:), the layers with foam, and from the first of them on each
+    # layer's ;TIME_ELAPSED:, moved by the time the foam added before it.
+    first = min(lay.index for lay in layers if lay.blocks)
+    assert changed == [0] + [2 + lay.index for lay in layers if lay.index >= first]
     joined = "".join(out).split("\n")
     assert _outside_blocks(text.split("\n"), CURA) == _outside_blocks(_without_header(joined), CURA)
     ea, eb = _machine_at_block_ends(text.split("\n"), CURA), _machine_at_block_ends(joined, CURA)
@@ -630,6 +675,7 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
     """The edit holds about one layer: lines read minus lines written stays under the longest
     layer; a file read as head and tail (big files) gives the same output."""
     from slicer import postprocess as pp
+    from slicer.remaining import timeline
 
     src, dst = sliced["abs"]
     lines = _lines(src)
@@ -650,13 +696,14 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
 
     cfg = Settings(read_config(lines, PRUSA), env={}, dialect=PRUSA)
     foam = pp.foam_for(cli.build_parser().parse_args(["postprocess", "x", *FOAM]), cfg)
-    pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
-    assert out == _lines(dst)
+    rep = pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
+    rep.time_after, after = timeline(out)
+    assert list(pp.retime(out, rep, after)) == _lines(dst)                # as the command writes it
     assert 0 < max(lag) <= longest + 2 < len(lines) / 2
     # Two worker processes (slicer.layerpool): the same lines, read at most 2 x 2 layers further ahead.
     lag, out = [], []
     pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit, threads=2)
-    assert out == _lines(dst)
+    assert list(pp.retime(out, rep, after)) == _lines(dst)
     assert 0 < max(lag) <= 5 * (longest + 2)
     monkeypatch.setattr(pp, "_PEEK", 12000)          # the config block (8 kB) in the last 12 kB
     assert Path(src).stat().st_size > 2 * 12000
@@ -714,7 +761,10 @@ def test_cura_script_without_end_marker(cura_script):
     script.values = {"executable": f"{sys.executable} -m slicer.cli"}
     out = script.execute(list(data))
     assert len(out) == len(data) and out[-1] == data[-1] and HEADER in out[0]
-    assert sum(a != b for a, b in zip(data, out)) == 5
+    layers, _ = scan(text.split("\n"), CURA)
+    first = min(lay.index for lay in layers if lay.blocks)       # the header and the layers from there on
+    assert [k for k, (a, b) in enumerate(zip(data, out)) if a != b] == [0] + [2 + lay.index for lay in layers
+                                                                           if lay.index >= first]
 
 
 @settings(max_examples=120, deadline=None)

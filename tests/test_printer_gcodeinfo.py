@@ -7,11 +7,11 @@ import pytest
 from printer.gcodeinfo import (
     MachineState,
     iter_commands,
-    parse_duration,
     read_info,
     resume_preamble,
     state_at,
 )
+from slicer.durations import parse_duration
 from slicer.errors import UserError
 
 
