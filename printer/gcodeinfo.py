@@ -55,7 +55,9 @@ class GcodeInfo:
         return bisect.bisect_right(self.layer_lines, file_line)
 
 
-def _open(path: str):
+def open_gcode(path: str):
+    """A G-code file for reading as text (undecodable bytes replaced, any line ending), a missing or
+    unreadable one being a one-line UserError."""
     return open_input(path, "r", encoding="utf-8", errors="replace", newline=None)
 
 
@@ -72,7 +74,7 @@ def read_info(path: str) -> GcodeInfo:
     prusa = cura = None
     cura_layers: list[int] = []
     prusa_layers: list[int] = []
-    with _open(path) as f:
+    with open_gcode(path) as f:
         for lines, raw in enumerate(f, start=1):
             h.update(raw.encode("utf-8", "replace"))
             s = raw.lstrip()
@@ -110,7 +112,7 @@ def read_info(path: str) -> GcodeInfo:
 
 def iter_commands(path: str, after_line: int = 0) -> Iterator[tuple[int, str]]:
     """``(file line, command)`` for each command on a line after ``after_line``."""
-    with _open(path) as f:
+    with open_gcode(path) as f:
         for no, raw in enumerate(f, start=1):
             if no <= after_line:
                 continue

@@ -19,6 +19,7 @@ from typing import Callable
 
 from slicer.errors import UserError
 
+from .eta import Eta
 from .gcodeinfo import RESUME_HOME, iter_commands, read_info, resume_preamble, state_at
 from .joblog import JobLog, Transcript
 from .protocol import (
@@ -90,9 +91,13 @@ class Progress:
     eta_s: float | None
     temperatures: dict = field(default_factory=dict)
     resends: int = 0
+    printed: float | None = None   # share of the file's estimated printing time done (printer.eta)
 
     @property
     def percent(self) -> float:
+        """Percent done: of the estimated printing time where known, else of the commands."""
+        if self.printed is not None:
+            return 100.0 * self.printed
         return 100.0 * self.confirmed / self.total if self.total else 100.0
 
 
@@ -164,6 +169,7 @@ class PrintJob:
                 raise UserError("no G-code file given; name FILE.gcode or pass --resume JOB")
             self.info = read_info(file)
         self.file = file
+        self.eta = Eta.for_file(self.info, self.start_line)
 
     # ------------------------------------------------------------------ run
 
@@ -396,21 +402,14 @@ class PrintJob:
 
     def _progress(self, job_id, state, elapsed, temps, proto) -> Progress:
         info = self.info
-        total = info.commands
-        done = self._confirmed
-        eta = None
-        frac = done / total if total else 1.0
-        this_run = (done - self.confirmed_before) / total if total else 0.0
-        if info.estimate_s:
-            eta = info.estimate_s * (1.0 - frac)
-            if this_run > 0.02 and elapsed > 5:
-                eta *= elapsed / (info.estimate_s * this_run)
-        elif this_run > 0.01 and elapsed > 5:
-            eta = elapsed / this_run * (1.0 - frac)
-        return Progress(job_id=job_id, state=state, confirmed=done, total=total,
+        if state == "paused":
+            self.eta.hold()
+        eta = self.eta.left(self.clock(), self._last_line) if state in ("connecting", "printing") else None
+        return Progress(job_id=job_id, state=state, confirmed=self._confirmed, total=info.commands,
                         file_line=self._last_line, layer=info.layer_at(self._last_line),
                         layers=info.layer_count, elapsed_s=elapsed, eta_s=eta,
-                        temperatures=dict(temps), resends=proto.resends)
+                        temperatures=dict(temps), resends=proto.resends,
+                        printed=self.eta.printed(self._last_line))
 
     def _finish(self, session: Session, job_id: int, outcome: str, message: str) -> JobResult:
         proto = session.protocol

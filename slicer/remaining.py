@@ -86,6 +86,30 @@ def timeline(lines: Iterable[str], limits: MachineLimits | None = None) -> tuple
     return est.total_s, elapsed_at(est, count[0])
 
 
+def _every(lines: Iterable[str], every: int, count: list[int]) -> Iterator[str]:
+    """The lines with a ``;LAYER:<k>`` marker before lines 1, 1 + every, 1 + 2 every, ... and the
+    file's own layer markers blanked; ``count``: [markers, lines]."""
+    k = no = 0
+    for no, ln in enumerate(lines, start=1):
+        if no % every == 1 % every:
+            yield f";LAYER:{k}"
+            k += 1
+        yield "" if ln.lstrip().startswith(";LAYER") else ln
+    count[:] = [k, no]
+
+
+def timeline_by_line(lines: Iterable[str], every: int = 100,
+                     limits: MachineLimits | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """(estimated seconds in all, file lines 1, 1 + every, 1 + 2 every, ... and one past the last,
+    the seconds elapsed as each begins) of a G-code file: what a print host needs to tell the time
+    left from the line the printer is at."""
+    every = max(1, every)
+    count = [0, 0]
+    est = estimate(_every(lines, every, count), limits)
+    starts = np.append(1 + every * np.arange(count[0]), count[1] + 1)
+    return est.total_s, starts, np.append(elapsed_at(est, count[0]), est.total_s)
+
+
 _WORD = re.compile(r"([A-Za-z])(-?\d+(?:\.\d*)?)")
 
 

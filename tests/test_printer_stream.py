@@ -135,6 +135,11 @@ def test_long_moves_busy_heating_and_temperatures_without_timeouts(tmp_path):
     temps = [p.temperatures for p in seen if p.temperatures]
     assert temps and any(t.get("T", (0, 0))[1] == 200.0 for t in temps)
     assert seen[-1].layers == 1 and seen[0].total == row["lines_total"]
+    # Time left and the share of the estimated time done follow the confirmed lines (printer.eta).
+    printing = [p for p in seen if p.state == "printing"]
+    assert printing and all(p.eta_s is not None and p.printed is not None for p in printing)
+    assert all(a.printed <= b.printed and a.eta_s >= b.eta_s - 1e-9 for a, b in zip(printing, printing[1:]))
+    assert printing[0].printed < 0.5 < printing[-1].printed
 
 
 def test_host_actions_pause_resume_and_cancel(tmp_path):
