@@ -154,6 +154,8 @@ def retimed(line: str, before: tuple[float, float], after: tuple[float, float]) 
 
 _SUMMARY = re.compile(r"^(; *(?:estimated printing time \((normal|silent) mode\)"
                       r"|(?:total )?filament used \[(?:mm|cm3|g)\]|(?:total )?filament cost) *= *)(.*?)(\r?)$")
+_ORCA_TIMES = re.compile(r"^(; *model printing time: *)(.*?)(; *total estimated time: *)(.*?)(\r?)$")
+_ORCA_FILAMENT = re.compile(r"^(; *total filament (?:length \[mm\]|volume \[cm\^3\]|weight \[g\]) *: *)(.*?)(\r?)$")
 _CURA_TIME = re.compile(r"^(;TIME:)(\d+(?:\.\d*)?)(\r?)$")
 _CURA_FILAMENT = re.compile(r"^(;Filament used: *)(.*?)(\r?)$")
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
@@ -162,8 +164,10 @@ _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 def summary_line(line: str, times: tuple[float, float], filament: tuple[float, float]) -> str | None:
     """A summary comment of the slicer's (PrusaSlicer's and Orca's ``; estimated printing time
     (normal mode) = 1h 2m 3s``, ``(silent mode)``, ``; filament used [mm] = ...``, ``[cm3]``, ``[g]``,
-    ``; filament cost = ...`` and their ``total`` forms; Cura's ``;TIME:<s>`` and ``;Filament used:
-    <m>m``) rewritten for the changed file, or None for any other line. ``times``: the estimate of
+    ``; filament cost = ...`` and their ``total`` forms; the header lines of Orca's and Bambu's
+    ``; model printing time: ...; total estimated time: ...`` and ``; total filament length [mm] :
+    ...``, ``volume [cm^3]``, ``weight [g]``; Cura's ``;TIME:<s>`` and ``;Filament used: <m>m``)
+    rewritten for the changed file, or None for any other line. ``times``: the estimate of
     the old file and of the new; ``filament``: the filament of each. The normal-mode time and Cura's
     (the slicer's own estimates) are moved by new less old, so that they keep the slicer's
     reckoning; the stealth mode's, which the estimator does not replay, and every filament figure
@@ -186,8 +190,20 @@ def summary_line(line: str, times: tuple[float, float], filament: tuple[float, f
             old = parse_duration(value)
             if old is None:
                 return line
-            return head + format_duration(old + times[1] - times[0] if mode == "normal" else old * t_scale) + eol
+            return head + format_duration(max(0.0, old + times[1] - times[0]) if mode == "normal"
+                                          else old * t_scale) + eol
         return head + scaled(value, f_scale) + eol
+    m = _ORCA_TIMES.match(line)
+    if m:
+        parts = list(m.groups())
+        for k in (1, 3):
+            old = parse_duration(parts[k])
+            if old is not None:
+                parts[k] = format_duration(max(0.0, old + times[1] - times[0]))
+        return "".join(parts)
+    m = _ORCA_FILAMENT.match(line)
+    if m:
+        return m.group(1) + scaled(m.group(2), f_scale) + m.group(3)
     m = _CURA_TIME.match(line)
     if m:
         return m.group(1) + str(int(round(max(0.0, float(m.group(2)) + times[1] - times[0])))) + m.group(3)

@@ -71,8 +71,8 @@ def _machine_at_block_ends(lines, dialect=PRUSA):
 
 
 # What a file says of its own time and filament, which postprocess makes true of the new file.
-TOLD = re.compile(r"^(M73 |;TIME_ELAPSED:|;TIME:|;Filament used:"
-                  r"|; *(estimated printing time \((normal|silent) mode\)|(total )?filament (used \[|cost)))")
+TOLD = re.compile(r"^(M73 |;TIME_ELAPSED:|;TIME:|;Filament used:|; model printing time:"
+                  r"|; *(estimated printing time \((normal|silent) mode\)|(total )?filament (used \[|cost|length|weight)))")
 
 
 def _outside_blocks(lines, dialect=PRUSA):
@@ -222,6 +222,21 @@ def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced,
     assert time[1] == round(time[0] + shift) and abs(shift) > 1
     last = [float([ln for ln in x if ln.startswith(";TIME_ELAPSED:")][-1].split(":")[1]) for x in (ca, cb)]
     assert last[1] - last[0] == pytest.approx(shift, abs=0.5)
+
+    osrc, odst = tmp_path / "o.gcode", tmp_path / "o-foam.gcode"         # Orca's header
+    osrc.write_text(gcode_samples.orca(rel=True))
+    assert cli.main(["postprocess", str(osrc), "-o", str(odst), *FOAM, "-q"]) == 0
+    oa, ob = _lines(osrc), _lines(odst)
+    shift = estimate(ob).total_s - estimate(oa).total_s
+    times = [re.match(r"; model printing time: (.*); total estimated time: (.*)$",
+                      next(ln for ln in x if ln.startswith("; model printing"))).groups() for x in (oa, ob)]
+    for k in (0, 1):
+        assert parse_duration(times[1][k]) == pytest.approx(parse_duration(times[0][k]) + shift, abs=1.0)
+    ratio = estimate(ob).filament_mm / estimate(oa).filament_mm
+    length = [float(told(x, "filament used [mm]")) for x in (oa, ob)]
+    assert length[1] == pytest.approx(length[0] * ratio, abs=0.06)
+    header = [float(next(ln for ln in x if ln.startswith("; total filament length")).split(":")[1]) for x in (oa, ob)]
+    assert header[1] == pytest.approx(header[0] * ratio, abs=0.006) and header[1] != header[0]
 
 
 def test_through_prusaslicer_post_process_hook(tmp_path):
