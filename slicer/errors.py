@@ -16,3 +16,10 @@ class WorkerLost(UserError):
     but still one line that says what to try."""
 
     exit_code = 1
+
+
+class OutputFailed(UserError):
+    """Writing an output failed for want of room (disk full, quota): not the input's fault, so exit
+    code 1; one line, and no partial file."""
+
+    exit_code = 1

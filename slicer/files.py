@@ -8,10 +8,11 @@ DESIGN.md, "Errors": no partial output file is ever left.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 
-from .errors import UserError
+from .errors import OutputFailed, UserError
 
 
 def open_input(path: str | os.PathLike, mode: str = "r", **kw):
@@ -80,20 +81,59 @@ def output_folder(path: str | os.PathLike) -> str:
     return folder
 
 
+# Errors of writing that say the disk, not the program, is at fault.
+_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def _unwritable(path: str, folder: str, exc: OSError) -> UserError:
+    return UserError(f"{path}: cannot write in {folder} ({exc.strerror or exc}); choose another output path")
+
+
+@contextlib.contextmanager
+def _disk_full_is_one_line(path: str):
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in _FULL:
+            raise
+        raise OutputFailed(f"{path}: {exc.strerror} while writing; nothing was written (free some space, "
+                           "or choose another output path)") from None
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
-    """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds."""
+    """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds.
+    A folder that cannot be written in, or a disk that fills up, is a one-line error."""
     path = os.fspath(path)
     folder = output_folder(path)
-    fd, tmp = tempfile.mkstemp(prefix=".foamslicer-", suffix=".part", dir=folder)
     try:
-        with os.fdopen(fd, mode, **kw) as fh:
-            yield fh
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
+        fd, tmp = tempfile.mkstemp(prefix=".foamslicer-", suffix=".part", dir=folder)
+    except OSError as exc:
+        raise _unwritable(path, folder, exc) from None
+    try:
+        with _disk_full_is_one_line(path):
+            with os.fdopen(fd, mode, **kw) as fh:
+                yield fh
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+            os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def temporary_beside(path: str | os.PathLike, mode: str = "w+", **kw):
+    """An unnamed temporary file in the folder ``path`` goes in, for a body written before the header
+    that goes above it (``atomic_output`` then writes both); gone when the block ends. The same
+    one-line errors as ``atomic_output``."""
+    path = os.fspath(path)
+    folder = output_folder(path)
+    try:
+        fh = tempfile.TemporaryFile(mode, dir=folder, prefix=".foamslicer-body-", **kw)
+    except OSError as exc:
+        raise _unwritable(path, folder, exc) from None
+    with _disk_full_is_one_line(path), fh:          # (closing flushes: it may find the disk full too)
+        yield fh

@@ -47,12 +47,34 @@ def threads_option(value, command: str) -> int:
 
 
 def _start(cores: int, modules: tuple[str, ...], work: tuple | None = None) -> None:
+    _die_with_the_parent()
     # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
     for name in (f"{__package__}.runtime", *modules):    # imported before the first layer comes
         importlib.import_module(name)
     if work is not None:
         _take(*work)
+
+
+def _die_with_the_parent() -> None:
+    """End this worker as soon as the process that started it is gone. A command that ends on its own
+    stops its workers, but one killed outright (SIGKILL, the OOM killer, an abort in a native library)
+    cannot, and a worker waiting for its next layer would wait forever: its sibling workers hold the
+    task queue's other end open. A daemon thread waits on the parent's sentinel (``multiprocessing``'s
+    handle that is ready once the parent has exited, on every platform) and exits the process."""
+    import multiprocessing
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch():
+        wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _take(state: bytes, device: str | None) -> None:

@@ -22,7 +22,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from collections import Counter, deque
 from collections.abc import Iterator
@@ -34,7 +33,7 @@ from shapely import affinity
 
 from . import layerpool, planner, shells
 from .errors import UserError
-from .files import atomic_output, not_text_gcode, output_folder
+from .files import atomic_output, not_text_gcode, temporary_beside
 from .gcodeparse import Move, flatten_arc, read_moves
 
 __all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
@@ -1215,8 +1214,7 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     foam = foam_for(args, cfg)
     dest = args.out or path
     # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.
-    with tempfile.TemporaryFile("w+", dir=output_folder(dest), newline="\n",
-                                encoding="utf-8", prefix=".foamslicer-body-") as body:
+    with temporary_beside(dest, newline="\n", encoding="utf-8") as body:
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
                                  smoothing=args.infill_smoothing, threads=threads)
         rep.time_after, after = timeline(_lines_of(body))

@@ -20,7 +20,6 @@ from __future__ import annotations
 import io
 import math
 import shutil
-import tempfile
 from collections import deque
 from dataclasses import asdict, dataclass, field
 
@@ -31,7 +30,7 @@ from shapely import affinity
 from . import __version__, graph, layerpool, planner, remaining, shells
 from .durations import format_duration
 from .errors import UserError
-from .files import atomic_output, output_folder
+from .files import atomic_output, temporary_beside
 from .gcode import (
     Writer,
     filament_area,
@@ -329,7 +328,7 @@ class Slicer:
         rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
                           min_layer_time=self.material.min_layer_time)
         max_z = self.heights[-1][0]
-        with tempfile.TemporaryFile("w+", dir=output_folder(out_path), prefix=".foamslicer-body-") as body:
+        with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p))
             wr = Writer(sink, p, m)
             sink.mark()                         # the start

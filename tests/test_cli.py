@@ -261,3 +261,49 @@ def test_an_output_that_names_an_input_is_refused_and_the_input_kept(tmp_path, c
     err = capsys.readouterr().err.strip()
     assert f"is the {what} this command reads" in err and len(err.splitlines()) == 1
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def _write_at_most(limit: int):
+    """For a child process: writing past ``limit`` bytes of a file fails with EFBIG (RLIMIT_FSIZE,
+    SIGXFSZ ignored), as writing to a full disk fails with ENOSPC."""
+    import resource
+    import signal
+
+    def apply():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+def test_an_output_that_cannot_be_written_is_one_line_and_leaves_nothing(tmp_path):
+    """A folder that cannot be written in is the user's choice (exit 2); a disk that fills up while the
+    G-code is written is not (exit 1): one line each, no traceback, no partial file, and a file edited
+    in place keeps its bytes. The limit, 2 MiB, is under the outputs (3.5 and 8 MB) and over what PoCL
+    writes as it builds a program (the preprocessed source, 1.1 MB); each command runs once unlimited
+    first, elsewhere, so that PoCL has its kernels in its cache (a fresh compile writes more)."""
+    from prusaslicer import slice_mesh
+
+    from slicer.mesh import box_mesh
+
+    res = run("slice", "-o", "/proc/demo.gcode", "--quiet")
+    assert res.returncode == 2 and "cannot write in /proc" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    warm = tmp_path.parent / f"{tmp_path.name}-warm"
+    warm.mkdir()
+    assert run("slice", "-o", str(warm / "demo.gcode"), "--quiet").returncode == 0
+    out = tmp_path / "demo.gcode"
+    res = subprocess.run([sys.executable, "-m", "slicer.cli", "slice", "-o", str(out), "--quiet"],
+                         capture_output=True, text=True, timeout=300, preexec_fn=_write_at_most(2 << 20))
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and len(err) == 1, res.stderr[-2000:]
+    assert "demo.gcode: File too large while writing; nothing was written" in err[0]
+    assert list(tmp_path.iterdir()) == []
+    src = slice_mesh(box_mesh((40, 40, 40)), tmp_path, "box", "--fill-density", "20%", "--layer-height", "0.3")
+    before = src.read_bytes()
+    assert len(before) < 1 << 20
+    assert run("postprocess", str(src), "--label", "0.1", "-o", str(warm / "box.gcode"), "--quiet").returncode == 0
+    res = subprocess.run([sys.executable, "-m", "slicer.cli", "postprocess", str(src), "--label", "0.1", "--quiet"],
+                         capture_output=True, text=True, timeout=300, preexec_fn=_write_at_most(2 << 20))
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and len(err) == 1 and "nothing was written" in err[0], res.stderr[-2000:]
+    assert src.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl"]

@@ -164,6 +164,68 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
         assert reps[2].unsupported_layers
 
 
+def _spawned_children(pid):
+    """The multiprocessing workers whose parent is process pid, from /proc."""
+    found = []
+    for name in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{name}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{name}/cmdline") as fh:
+                spawned = "spawn_main" in fh.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid and spawned:
+            found.append(int(name))
+    return found
+
+
+def test_the_slice_killed_outright_leaves_no_worker_behind(tmp_path):
+    """SIGKILL to the slice itself (the OOM killer, or an abort in a native library) while its two
+    workers plan layers: they end within seconds (each waits on its parent's sentinel), instead of
+    waiting for ever for the next layer and holding their memory."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    stl = tmp_path / "cube.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 60)))
+    proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(tmp_path / "c.gcode"),
+                             "--foam", "cone", "--label", "0.1", "-q", "--threads", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_spawned_children(proc.pid)) < 2 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)                                  # planning layers by now
+        workers = _spawned_children(proc.pid)
+        assert len(workers) == 2 and proc.poll() is None
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+        def alive():                                      # (an exited orphan may stay a zombie of init's)
+            out = []
+            for w in workers:
+                try:
+                    with open(f"/proc/{w}/stat") as fh:
+                        if fh.read().rsplit(")", 1)[1].split()[0] != "Z":
+                            out.append(w)
+                except OSError:
+                    pass
+            return out
+
+        deadline = time.monotonic() + 10
+        while alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert alive() == [], "workers outlived the slice"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     """SIGKILL to one of the layer workers (as the OOM killer would): the slice stops with one line
     naming the way out (--threads 1), exit code 1, and neither the output nor its temporary body."""
@@ -180,18 +242,7 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
     def workers():
-        found = []
-        for name in os.listdir("/proc"):
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
-                with open(f"/proc/{name}/cmdline") as fh:
-                    spawned = "spawn_main" in fh.read()
-            except (OSError, ValueError, IndexError):
-                continue
-            if ppid == proc.pid and spawned:
-                found.append(int(name))
-        return found
+        return _spawned_children(proc.pid)
 
     deadline = time.monotonic() + 60
     while not workers() and proc.poll() is None and time.monotonic() < deadline:
