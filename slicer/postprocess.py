@@ -4,7 +4,8 @@ The slicer has done everything else (perimeters, skins, supports, temperatures, 
 code); this module reads its G-code (``slicer.gcodeparse``), rebuilds each layer's sparse region from
 the layer's own moves, asks the foam for paths there (``Foam.paths``, in the part's own coordinates
 as ``slicejob`` places them) and splices them in place of the sparse-infill blocks. Every line
-outside the replaced blocks stays byte-identical; each replaced block leaves the machine exactly as
+outside the replaced blocks stays byte-identical, but for what the file says of its own time and
+filament, which is made true of the new file (:func:`retime`); each replaced block leaves the machine exactly as
 the original block did (position, feedrate, retraction, and the E the next line counts from), so
 the rest of the file runs unchanged. The file is streamed: each layer is edited and written as soon
 as its last line is read (:func:`postprocess_stream`).
@@ -843,8 +844,9 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
                        smoothing: float = planner.SMOOTHING, threads: int = 1) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
-    lines and moves are held. Reads the lines three times: the estimate before, the part's box (the
-    foam's frame), the edit. ``Report.time_after`` is left to the caller (:func:`postprocess`).
+    lines and moves are held. Reads the lines three times: the estimate before (with the time at each
+    progress mark, ``remaining.timeline``), the part's box (the foam's frame), the edit.
+    ``Report.time_after`` and :func:`retime` are left to the caller (:func:`postprocess`).
     ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``);
     ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
     layers each read ahead; the output is the same for any number."""
@@ -1243,7 +1245,7 @@ def _joined(fh):
 
 
 def _lines_of(fh):
-    """The lines of text file fh (opened with ``newline="\n"``) from its start, as
+    r"""The lines of text file fh (opened with ``newline="\n"``) from its start, as
     ``text.split("\n")`` gives them; it seeks to the start when first asked for a line."""
     fh.flush()
     fh.seek(0)
