@@ -73,8 +73,11 @@ def output_named(path: str, suffixes: tuple[str, ...], what: str) -> None:
 
 
 def output_folder(path: str | os.PathLike) -> str:
-    """The folder an output file goes in; a UserError where it does not exist."""
+    """The folder an output file goes in; a UserError where it does not exist, or where ``path`` is a
+    folder itself (the rename at the end would fail on it, after all the work)."""
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise UserError(f"{path} is a folder: give the output a file name (in that folder or elsewhere)")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise UserError(f"{path}: folder {folder} does not exist (create it or choose another output path)")

@@ -569,6 +569,25 @@ def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
 
 
+def test_an_output_that_is_a_folder_is_refused_before_the_layers(tmp_path, capsys):
+    """``-o`` naming a folder: one line, exit 2, the folder as it was (the rename at the end failed on
+    it, with a traceback, after all the layers); ``postprocess`` keeps its G-code."""
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("x")
+    assert main(["slice", "-o", str(folder), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a folder: give the output a file name" in err[0]
+    from prusaslicer import slice_mesh
+
+    gcode = slice_mesh(mesh.box_mesh((10, 10, 2)), tmp_path, "box", "--fill-density", "20%")
+    before = gcode.read_bytes()
+    assert main(["postprocess", str(gcode), "-o", str(folder), "--quiet"]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert gcode.read_bytes() == before and sorted(p.name for p in folder.iterdir()) == ["keep.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl", "out"]
+
+
 def test_open_mesh_is_refused(tmp_path, capsys):
     # A finely tessellated box with one whole side missing: too big a hole to close.
     sq = shapely.box(0, 0, 20, 20).segmentize(0.5)
