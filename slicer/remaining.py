@@ -42,12 +42,23 @@ def elapsed_at(est: Estimate, marks: int) -> np.ndarray:
     return est.total_s - float(np.sum(est.per_layer_s)) + np.cumsum(per) - per
 
 
-def layer_lines(est: Estimate, layers: int) -> list[str]:
-    """The lines ``slice`` writes: one for the start of the file, one for each layer's start and
-    one for the end template, from the estimate of the whole file."""
+def progress_lines(est: Estimate, marks: list[int], at_layer: list[bool], end: int) -> tuple[list[int], list[str]]:
+    """Where ``slice`` writes its M73 lines and what they say: (character offsets in the body,
+    lines). ``est`` is the estimate of the body with each mark (a ``;LAYER:`` or ``;TYPE:`` line, at
+    ``marks``) as a layer marker; ``end`` is where the end template starts. One line at the start,
+    one before every layer, one before a feature wherever the percent or the minutes left have
+    changed since the last (as PrusaSlicer writes them, about once a minute), and ``M73 P100 R0``
+    before the end template."""
     total = est.total_s
-    return ([progress_line(0.0, total)] + [progress_line(float(t), total) for t in elapsed_at(est, layers)]
-            + [progress_line(total, total)])
+    offsets, lines = [0], [progress_line(0.0, total)]
+    for off, layer, t in zip(marks, at_layer, elapsed_at(est, len(marks))):
+        if off >= end:
+            break
+        line = progress_line(float(t), total)
+        if layer or line != lines[-1]:
+            offsets.append(off)
+            lines.append(line)
+    return offsets + [end], lines + [progress_line(total, total)]
 
 
 def is_mark(line: str) -> bool:

@@ -17,8 +17,10 @@ output atomically.
 
 from __future__ import annotations
 
+import bisect
 import io
 import math
+import re
 import shutil
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -331,14 +333,13 @@ class Slicer:
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p))
             wr = Writer(sink, p, m)
-            sink.mark()                         # the start
             wr.begin(max_z)
             bar = Progress(len(self.heights), "slicing", self.quiet)
             try:
                 self._layers(wr, rep, bar)
             finally:
                 bar.close()
-            sink.mark()                         # the end template
+            end = sink.written                  # where the end template starts
             wr.end(max_z)
             rep.filament_mm = wr.filament
             rep.filament_g = wr.filament * filament_area(p) * m.density / 1000.0
@@ -350,7 +351,7 @@ class Slicer:
                 for line in self.header(rep):
                     fh.write(line + "\n")
                 if p.remaining_times:
-                    _copy_with_lines(body, fh, sink.marks, remaining.layer_lines(est, len(self.heights)))
+                    _copy_with_lines(body, fh, *remaining.progress_lines(est, sink.marks, sink.at_layer, end))
                 else:
                     shutil.copyfileobj(body, fh)
         return rep
@@ -486,7 +487,6 @@ class Slicer:
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
         below_fill = None
         for i, out in enumerate(layerpool.map_layers(self, self.jobs(), self.threads)):
-            wr.fh.mark()                        # where layer i starts
             wr.fh.write(out.text)
             wr.filament += out.filament
             for k, v in out.by_feature.items():
@@ -605,9 +605,15 @@ class Slicer:
 class _EstimatedFile:
     """The body's file, estimated as it is written (``slicer.estimate.Estimator``, fed a few layers at
     a time) for the header that goes before it: the estimate runs while the layer workers work,
-    instead of reading the whole file back after them on one core."""
+    instead of reading the whole file back after them on one core.
+
+    Marks, for the M73 lines (``remaining.progress_lines``): each ``;LAYER:`` and ``;TYPE:`` line, and
+    between them a line start every ``EVERY`` characters or so (a long run of one feature takes
+    minutes). The estimator is fed a ``;LAYER:<k>`` line before each (k counting the marks; the file's
+    own ``;LAYER:`` lines hidden from it), so that its per-layer times are the times between marks."""
 
     FEED = 1 << 18                              # characters held before they are estimated
+    EVERY = 1024
 
     def __init__(self, fh, limits):
         from .estimate import Estimator
@@ -616,9 +622,20 @@ class _EstimatedFile:
         self.held: list[str] = []
         self.size = 0
         self.written = 0                        # characters in all
-        self.marks: list[int] = []              # character offsets marked (:meth:`mark`)
+        self.marks: list[int] = []              # character offset of each mark
+        self.at_layer: list[bool] = []          # whether it is a layer's start
+        self.fed = 0                            # characters fed to the estimator
+        self.count = 0                          # marks fed to the estimator
 
     def write(self, text: str) -> None:
+        """Whole lines."""
+        base, last = self.written, self.marks[-1] - self.written if self.marks else -self.EVERY
+        for m in _MARK.finditer(text):
+            last = self._between(text, base, last, m.start())
+            self.marks.append(base + m.start())
+            self.at_layer.append(m.group(1) == "L")
+            last = m.start()
+        self._between(text, base, last, len(text))
         self.fh.write(text)
         self.held.append(text)
         self.size += len(text)
@@ -626,20 +643,38 @@ class _EstimatedFile:
         if self.size >= self.FEED:
             self._feed()
 
-    def _feed(self) -> None:
-        # Lines as the file gives them back (universal newlines); the writes are whole lines.
-        self.est.feed(io.StringIO("".join(self.held), newline=None))
-        self.held, self.size = [], 0
+    def _between(self, text: str, base: int, last: int, stop: int) -> int:
+        """Marks at line starts every EVERY characters after ``last`` and before ``stop`` (offsets in
+        text, which starts at ``base`` in the file); the last mark's offset."""
+        while True:
+            at = text.find("\n", max(0, last + self.EVERY), stop) + 1
+            if at <= 0 or at >= stop:
+                return last
+            self.marks.append(base + at)
+            self.at_layer.append(False)
+            last = at
 
-    def mark(self) -> None:
-        """Remember where the next write starts (the start template, each layer's ``;LAYER:`` line,
-        the end template)."""
-        self.marks.append(self.written)
+    def _feed(self) -> None:
+        text = _LAYER.sub(";layer:", "".join(self.held))      # the same length
+        k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
+        end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
+        pieces, pos = [], 0
+        for off in self.marks[k:end]:
+            pieces += [text[pos:off - self.fed], f";LAYER:{self.count}\n"]
+            pos = off - self.fed
+            self.count += 1
+        pieces.append(text[pos:])
+        # Lines as the file gives them back (universal newlines).
+        self.est.feed(io.StringIO("".join(pieces), newline=None))
+        self.fed += len(text)
+        self.held, self.size = [], 0
 
     def estimate(self):
         """The estimate of everything written."""
         self._feed()
         return self.est.result()
+_MARK = re.compile(r"^;(L|T)(?:AYER|YPE):", re.M)
+_LAYER = re.compile(r"^;LAYER:", re.M)
 
 
 def _copy_with_lines(src, dst, offsets: list[int], lines: list[str], chunk: int = 1 << 20) -> None:

@@ -388,39 +388,46 @@ def test_the_header_estimate_plans_as_the_profiles_firmware(tmp_path, printer, c
 
 def test_remaining_time_lines_count_down_as_the_estimate_says(tmp_path):
     """A printer with ``remaining_times`` (the MK3S) gets ``M73 P<percent> R<minutes left>`` after
-    the header, before each layer and before the end template: the time each says is left, checked against the estimate
-    of the file cut at that line, is within half a minute (the rounding) of the whole file's
-    estimate less it; the lines take no time; a printer without the key gets none."""
+    the header, before each layer, within a layer wherever the figures have changed (the layers of
+    this 60 mm plate take minutes: no more than 75 s of printing between two lines) and before the
+    end template: the time each says is left, checked against the estimate of the file cut at that
+    line, is within half a minute (the rounding) of the whole file's estimate less it; the lines
+    take no time; a printer without the key gets the same file without them."""
     import dataclasses
     import re
 
     from slicer.estimate import estimate
     from slicer.gcode import planner_limits
 
-    placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 3)), PRINTER.bed_size)
+    placed = mesh.place_on_bed(mesh.box_mesh((60, 60, 0.8)), PRINTER.bed_size)
     foam = make_foam("cone", {"label": "0.2"})
+    settings = SliceSettings(top_layers=1, bottom_layers=1)
     out = tmp_path / "part.gcode"
-    rep = Slicer(placed, PRINTER, PLA, SliceSettings(top_layers=2, bottom_layers=2), foam,
-                 quiet=True).write(str(out))
+    rep = Slicer(placed, PRINTER, PLA, settings, foam, quiet=True).write(str(out))
     lines = out.read_text().splitlines()
     lim = planner_limits(PRINTER)
     total = estimate(lines, lim).total_s
-    assert total == pytest.approx(rep.estimated_s, abs=1e-6)
+    assert total == pytest.approx(rep.estimated_s, abs=1e-6) and total / rep.layers > 180
     assert estimate([ln for ln in lines if not ln.startswith("M73")], lim).total_s == pytest.approx(total)
     at = [i for i, ln in enumerate(lines) if ln.startswith("M73")]
-    assert [lines[i + 1] for i in at[1:]] == [f";LAYER:{k}" for k in range(rep.layers)] + [";TYPE:CUSTOM"]
     assert lines[at[0] + 1].startswith("M201") and lines[at[0] - 1] == ""      # after the header
+    assert all(lines[i - 1].startswith("M73") for i, ln in enumerate(lines) if ln.startswith(";LAYER:"))
+    after = [lines[i + 1] for i in at[1:]]
+    assert after[-1] == ";TYPE:CUSTOM" and sum(a.startswith(";LAYER:") for a in after) == rep.layers
     got = [tuple(map(int, re.fullmatch(r"M73 P(\d+) R(\d+)", lines[i]).groups())) for i in at]
     assert got[0][0] == 0 and got[-1] == (100, 0)
     assert all(a[0] <= b[0] and a[1] >= b[1] for a, b in zip(got, got[1:]))
-    for i, (pct, left) in zip(at, got):
-        done = estimate(lines[:i], lim).total_s
-        assert abs((total - done) / 60.0 - left) <= 0.5 + 0.02
-        assert pct == 100 if i == at[-1] else 0 <= 100 * done / total - pct < 1.0 + 0.02
+    assert all(a != b for a, b, nxt in zip(got, got[1:], after) if not nxt.startswith(";LAYER:"))
+    done = [estimate(lines[:i], lim).total_s for i in at]
+    for i, (pct, left), t in zip(at, got, done):
+        assert abs((total - t) / 60.0 - left) <= 0.5 + 0.02
+        assert pct == 100 if i == at[-1] else 0 <= 100 * t / total - pct < 1.0 + 0.02
+    assert max(b - a for a, b in zip(done, done[1:])) <= 75.0
+    assert len(at) - rep.layers - 2 >= total / 60 - 2 * rep.layers                    # within the layers
 
     plain = dataclasses.replace(PRINTER, remaining_times=False)
     out2 = tmp_path / "plain.gcode"
-    Slicer(placed, plain, PLA, SliceSettings(top_layers=2, bottom_layers=2), foam, quiet=True).write(str(out2))
+    Slicer(placed, plain, PLA, settings, foam, quiet=True).write(str(out2))
     assert [ln for ln in lines if not ln.startswith("M73")] == out2.read_text().splitlines()
 
 
