@@ -44,11 +44,11 @@ def elapsed_at(est: Estimate, marks: int) -> np.ndarray:
 
 def progress_lines(est: Estimate, marks: list[int], at_layer: list[bool], end: int) -> tuple[list[int], list[str]]:
     """Where ``slice`` writes its M73 lines and what they say: (character offsets in the body,
-    lines). ``est`` is the estimate of the body with each mark (a ``;LAYER:`` or ``;TYPE:`` line, at
-    ``marks``) as a layer marker; ``end`` is where the end template starts. One line at the start,
-    one before every layer, one before a feature wherever the percent or the minutes left have
-    changed since the last (as PrusaSlicer writes them, about once a minute), and ``M73 P100 R0``
-    before the end template."""
+    lines). ``est`` is the estimate of the body with each mark (a ``;LAYER:`` or ``;TYPE:`` line, or a
+    line start between them, at ``marks``; ``at_layer``: which are layers' starts) as a layer
+    marker; ``end`` is where the end template starts. One line at the start, one before every
+    layer, one at any other mark where the percent or the minutes left have changed since the last
+    (as PrusaSlicer writes them), and ``M73 P100 R0`` before the end template."""
     total = est.total_s
     offsets, lines = [0], [progress_line(0.0, total)]
     for off, layer, t in zip(marks, at_layer, elapsed_at(est, len(marks))):
