@@ -169,6 +169,9 @@ class PrintJob:
                 raise UserError("no G-code file given; name FILE.gcode or pass --resume JOB")
             self.info = read_info(file)
         self.file = file
+        if self.info.commands == 0:
+            raise UserError(f"{file}: no G-code commands in it (only comments or blank lines); "
+                            "is it the file you meant?")
         self.eta = Eta.for_file(self.info, self.start_line)
 
     # ------------------------------------------------------------------ run

@@ -52,6 +52,7 @@ def test_ports_lists_without_failing(capsys):
     (["print", "{gcode}", "--port", "{tmp}/no-such-tty"], "cannot open port"),
     (["print", "{bgcode}", "--port", "{tmp}/no-such-tty"], "binary G-code (.bgcode)"),   # before the port
     (["print", "{tmp}/random.gcode", "--port", "{tmp}/no-such-tty"], "binary data"),
+    (["print", "{tmp}/comments.gcode", "--port", "{tmp}/no-such-tty"], "no G-code commands in it"),
     (["print", "{gcode}"], "no printer port given"),
     (["print", "--resume", "7", "--port", "/dev/null"], "no print job 7"),
     (["printer", "job", "3"], "no print job 3"),
@@ -63,6 +64,7 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path, capsys, argv, message):
     bgcode = tmp_path / "part.bgcode"
     bgcode.write_bytes(BGCODE)
     (tmp_path / "random.gcode").write_bytes(bytes(range(256)) * 40)
+    (tmp_path / "comments.gcode").write_text("; sliced by hand\n\n;LAYER:0\n")
     argv = [a.format(tmp=tmp_path, gcode=gcode, bgcode=bgcode) for a in argv] + ["--db", str(tmp_path / "d.sqlite")]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
