@@ -331,7 +331,7 @@ class Slicer:
                           min_layer_time=self.material.min_layer_time)
         max_z = self.heights[-1][0]
         with temporary_beside(out_path) as body:
-            sink = _EstimatedFile(body, planner_limits(p))
+            sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
             wr.begin(max_z)
             bar = Progress(len(self.heights), "slicing", self.quiet)
@@ -607,18 +607,19 @@ class _EstimatedFile:
     a time) for the header that goes before it: the estimate runs while the layer workers work,
     instead of reading the whole file back after them on one core.
 
-    Marks, for the M73 lines (``remaining.progress_lines``): each ``;LAYER:`` and ``;TYPE:`` line, and
-    between them a line start every ``EVERY`` characters or so (a long run of one feature takes
-    minutes). The estimator is fed a ``;LAYER:<k>`` line before each (k counting the marks; the file's
-    own ``;LAYER:`` lines hidden from it), so that its per-layer times are the times between marks."""
+    With ``marks``, for the M73 lines (``remaining.progress_lines``): each ``;LAYER:`` and ``;TYPE:``
+    line is a mark, and between them a line start every ``EVERY`` characters or so (a long run of one
+    feature takes minutes). The estimator is fed a ``;LAYER:<k>`` line before each (k counting the
+    marks; the file's own ``;LAYER:`` lines hidden from it), so that its per-layer times are the
+    times between marks."""
 
     FEED = 1 << 18                              # characters held before they are estimated
     EVERY = 1024
 
-    def __init__(self, fh, limits):
+    def __init__(self, fh, limits, marks: bool = False):
         from .estimate import Estimator
 
-        self.fh, self.est = fh, Estimator(limits)
+        self.fh, self.est, self.marking = fh, Estimator(limits), marks
         self.held: list[str] = []
         self.size = 0
         self.written = 0                        # characters in all
@@ -629,6 +630,16 @@ class _EstimatedFile:
 
     def write(self, text: str) -> None:
         """Whole lines."""
+        if self.marking:
+            self._mark(text)
+        self.fh.write(text)
+        self.held.append(text)
+        self.size += len(text)
+        self.written += len(text)
+        if self.size >= self.FEED:
+            self._feed()
+
+    def _mark(self, text: str) -> None:
         base, last = self.written, self.marks[-1] - self.written if self.marks else -self.EVERY
         for m in _MARK.finditer(text):
             last = self._between(text, base, last, m.start())
@@ -636,12 +647,6 @@ class _EstimatedFile:
             self.at_layer.append(m.group(1) == "L")
             last = m.start()
         self._between(text, base, last, len(text))
-        self.fh.write(text)
-        self.held.append(text)
-        self.size += len(text)
-        self.written += len(text)
-        if self.size >= self.FEED:
-            self._feed()
 
     def _between(self, text: str, base: int, last: int, stop: int) -> int:
         """Marks at line starts every EVERY characters after ``last`` and before ``stop`` (offsets in
@@ -655,7 +660,9 @@ class _EstimatedFile:
             last = at
 
     def _feed(self) -> None:
-        text = _LAYER.sub(";layer:", "".join(self.held))      # the same length
+        text = "".join(self.held)
+        if self.marking:
+            text = _LAYER.sub(";layer:", text)                 # the same length
         k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
         end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
         pieces, pos = [], 0
@@ -673,6 +680,8 @@ class _EstimatedFile:
         """The estimate of everything written."""
         self._feed()
         return self.est.result()
+
+
 _MARK = re.compile(r"^;(L|T)(?:AYER|YPE):", re.M)
 _LAYER = re.compile(r"^;LAYER:", re.M)
 
