@@ -2,8 +2,9 @@
 
 :func:`read_info` makes one pass over a file: its SHA-256, the number of
 commands, the ``; foamslicer: key = value`` header, the time estimate
-(PrusaSlicer's ``; estimated printing time (normal mode) = 1h 2m 3s``, at the
-top or the end, or Cura's ``;TIME:<s>``) and where layers start
+(``slicer.remaining.stated_time``: PrusaSlicer's ``; estimated printing time
+(normal mode) = 1h 2m 3s``, at the top or the end, Orca's header, or Cura's
+``;TIME:<s>``) and where layers start
 (``;LAYER:<n>`` as Cura and foamslicer write it, else PrusaSlicer's
 ``;LAYER_CHANGE`` / ``;Z:``).
 
@@ -20,9 +21,9 @@ import re
 from dataclasses import dataclass, field
 from typing import Iterator
 
-from slicer.durations import parse_duration
 from slicer.errors import UserError
 from slicer.files import not_text_gcode, open_input
+from slicer.remaining import stated_time
 
 from .protocol import clean_command
 
@@ -30,8 +31,6 @@ __all__ = ["GcodeInfo", "read_info", "iter_commands",
            "MachineState", "state_at", "resume_preamble", "RESUME_HOME"]
 
 _HEADER = re.compile(r"^;\s*foamslicer:\s*([^=]+?)\s*=\s*(.*?)\s*$")
-_PRUSA_TIME = re.compile(r"^;\s*estimated printing time(?: \(normal mode\))?\s*=\s*(.+?)\s*$")
-_CURA_TIME = re.compile(r"^;TIME:\s*(\d+(?:\.\d+)?)\s*$")
 _CURA_LAYER = re.compile(r"^;LAYER:\s*(-?\d+)")
 
 
@@ -71,7 +70,7 @@ def read_info(path: str) -> GcodeInfo:
     h = hashlib.sha256()
     header: dict[str, str] = {}
     commands = lines = 0
-    prusa = cura = None
+    stated = None
     cura_layers: list[int] = []
     prusa_layers: list[int] = []
     with open_gcode(path) as f:
@@ -88,18 +87,12 @@ def read_info(path: str) -> GcodeInfo:
                 elif s.startswith(";LAYER:"):
                     if _CURA_LAYER.match(s):
                         cura_layers.append(lines)
-                elif s.startswith(";TIME:"):
-                    m = _CURA_TIME.match(s.strip())
-                    if m and cura is None:
-                        cura = float(m.group(1))
-                elif "estimated printing time" in s:
-                    m = _PRUSA_TIME.match(s.strip())
-                    if m and prusa is None:
-                        prusa = parse_duration(m.group(1))
+                elif stated is None:
+                    stated = stated_time(s.rstrip())
                 continue
             if clean_command(raw):
                 commands += 1
-    estimate = prusa if prusa is not None else cura
+    estimate = stated
     if "estimated_time_s" in header and estimate is None:
         try:
             estimate = float(header["estimated_time_s"])

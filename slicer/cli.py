@@ -270,6 +270,8 @@ def _slice(args, threads: int) -> int:
     from . import profiles
     from .slicejob import Slicer, SliceSettings, summary
 
+    if args.out is not None and not args.out.strip():
+        raise UserError("-o/--out is empty: name the G-code file to write (e.g. -o part.gcode)")
     printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
     material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
     m = mesh_mod.load_mesh(args.model) if args.model else mesh_mod.demo_mesh()
@@ -430,6 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_preview_command(sub)
     from .postprocess import add_postprocess_command
     add_postprocess_command(sub)
+    from .estimatecli import add_estimate_command
+    add_estimate_command(sub)
     from printer import cli as printer_cli
 
     printer_cli.add_commands(sub)

@@ -92,12 +92,14 @@ class MachineLimits:
 @dataclass(frozen=True)
 class Estimate:
     """Seconds in all, per layer index (``;LAYER`` markers; time before the first is only in the
-    total) and per ``;TYPE:`` feature; motion commands read; filament fed (mm, net of retracts)."""
+    total) and per ``;TYPE:`` feature; motion commands read; filament fed (mm, net of retracts);
+    each feature's seconds per layer."""
     total_s: float
     per_layer_s: list[float] = field(default_factory=list)
     per_feature_s: dict[str, float] = field(default_factory=dict)
     moves: int = 0
     filament_mm: float = 0.0
+    per_layer_feature_s: dict[str, list[float]] = field(default_factory=dict)
 
 
 def _block_times(length, accel, vn2, v02, v12):
@@ -145,6 +147,7 @@ class _Planner:
         self.total = 0.0
         self.layer_s = np.zeros(0)
         self.feature_s = np.zeros(0)
+        self.layer_feature_s: dict[int, np.ndarray] = {}   # feature -> its seconds per layer
         self.features: dict[str, int] = {}
         self.touched: dict[int, None] = {}       # features in the order they first had time
         self.pos = (0.0, 0.0, 0.0, 0.0)          # where the planner thinks the axes are (E scaled by flow)
@@ -191,6 +194,15 @@ class _Planner:
             if len(per) > len(self.layer_s):
                 self.layer_s = np.concatenate((self.layer_s, np.zeros(len(per) - len(self.layer_s))))
             self.layer_s[:len(per)] += per
+            lo, w, fl = layer[on], secs[on], feature[on]
+            one = fl.min() == fl.max()
+            for f in np.unique(fl).tolist():
+                part = per if one else np.bincount(lo[fl == f], weights=w[fl == f])
+                have = self.layer_feature_s.get(f, np.zeros(0))
+                if len(part) > len(have):
+                    have = np.concatenate((have, np.zeros(len(part) - len(have))))
+                have[:len(part)] += part
+                self.layer_feature_s[f] = have
         per = np.bincount(feature, weights=secs, minlength=len(self.features))
         if len(per) > len(self.feature_s):
             self.feature_s = np.concatenate((self.feature_s, np.zeros(len(per) - len(self.feature_s))))
@@ -384,8 +396,12 @@ class _Planner:
 
     def result(self, moves: int, filament: float) -> Estimate:
         names = list(self.features)
+        n = len(self.layer_s)
+        by_layer = {names[i]: np.pad(self.layer_feature_s[i], (0, n - len(self.layer_feature_s[i]))).tolist()
+                    for i in self.touched if i in self.layer_feature_s}
         return Estimate(total_s=self.total, per_layer_s=self.layer_s.tolist(),
                         per_feature_s={names[i]: float(self.feature_s[i]) for i in self.touched},
+                        per_layer_feature_s=by_layer,
                         moves=moves, filament_mm=filament)
 
 

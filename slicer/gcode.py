@@ -57,11 +57,15 @@ def machine_limits(printer: Printer) -> list[str]:
 
 
 def planner_limits(printer: Printer) -> MachineLimits:
-    """What :func:`slicer.estimate.estimate` cannot read from the file: whether the firmware plans
-    junctions with classic jerk (``junction_deviation = 0``: M205 J is ignored, X/Y/Z/E apply) or
-    by junction deviation, and how it cuts arcs into segments. The rest it reads from
-    :func:`machine_limits`' lines."""
-    return MachineLimits(junction_deviation=printer.junction_deviation if printer.junction_deviation > 0 else None,
+    """The firmware's settings as the printer profile gives them, for :func:`slicer.estimate.estimate`:
+    the limits that :func:`machine_limits` writes (which a file's own M201/M203/M204/M205 change from
+    where they stand), whether the firmware plans junctions with classic jerk (``junction_deviation
+    = 0``: M205 J is ignored, X/Y/Z/E apply) or by junction deviation, and how it cuts arcs into
+    segments, which no G-code says."""
+    return MachineLimits(max_feedrate=tuple(printer.max_feedrate), max_acceleration=tuple(printer.max_acceleration),
+                         acceleration=printer.print_acceleration, retract_acceleration=printer.retract_acceleration,
+                         travel_acceleration=printer.travel_acceleration, jerk=tuple(printer.jerk),
+                         junction_deviation=printer.junction_deviation if printer.junction_deviation > 0 else None,
                          arc_max_segment=printer.arc_max_segment, arc_min_segment=printer.arc_min_segment,
                          arc_circle_segments=printer.arc_segments_per_circle)
 

@@ -172,6 +172,25 @@ _CURA_FILAMENT = re.compile(r"^(;Filament used: *)(.*?)(\r?)$")
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
 
 
+_STATED = re.compile(r"^;\s*(?:estimated printing time(?: \(normal mode\))?\s*=|(?:model printing time:.*?;\s*)?"
+                     r"total estimated time:)\s*(.+?)\s*$")
+_CURA_STATED = re.compile(r"^;TIME:\s*(\d+(?:\.\d+)?)\s*$")
+
+
+def stated_time(line: str) -> float | None:
+    """The seconds a summary comment says the whole file takes, or None for any other line: the
+    slicer's own estimate as PrusaSlicer, SuperSlicer, Orca and foamslicer write it (``; estimated
+    printing time (normal mode) = 1h 2m 3s``), Orca's and Bambu's header (``; model printing time:
+    ...; total estimated time: 1h 5m``) and Cura's ``;TIME:<s>``."""
+    if not line.startswith(";"):
+        return None
+    m = _STATED.match(line)
+    if m:
+        return parse_duration(m.group(1))
+    m = _CURA_STATED.match(line.strip())
+    return float(m.group(1)) if m else None
+
+
 def summary_line(line: str, times: tuple[float, float], filament: tuple[float, float]) -> str | None:
     """A summary comment of the slicer's (PrusaSlicer's and Orca's ``; estimated printing time
     (normal mode) = 1h 2m 3s``, ``(silent mode)``, ``; filament used [mm] = ...``, ``[cm3]``, ``[g]``,

@@ -580,6 +580,7 @@ class Slicer:
         vals = {"version": __version__, "model": self.mesh.name or "model", "printer": p.name, "material": m.name,
                 "part_size": "x".join(f"{v:.3f}" for v in self.size),
                 "part_origin": f"{self.origin[0]:.3f},{self.origin[1]:.3f}",
+                "filament_diameter": f"{p.filament_diameter:g}", "filament_density": f"{m.density:g}",
                 "extrusion_width": f"{self.width:g}"}
         vals.update({k: v for k, v in asdict(self.s).items() if k != "extrusion_width"})
         vals["arcs"] = self.arcs                # as written: the printer's arc_fitting unless the settings say

@@ -271,6 +271,22 @@ def test_per_layer_and_feature_times():
     assert sum(est.per_layer_s) == pytest.approx(est.total_s)
     assert set(est.per_feature_s) == {"WALL-OUTER", "FILL"}
     assert est.per_feature_s["FILL"] == pytest.approx(est.per_layer_s[0] + est.per_layer_s[1] - est.per_feature_s["WALL-OUTER"])
+    by = est.per_layer_feature_s
+    assert set(by) == {"WALL-OUTER", "FILL"} and all(len(v) == 2 for v in by.values())
+    assert by["FILL"][0] > 0 and by["FILL"][1] > 0 and by["WALL-OUTER"][0] > 0 and by["WALL-OUTER"][1] > 0
+    assert_layer_features_add_up(est)
+
+
+def assert_layer_features_add_up(est):
+    """Each feature's per-layer seconds: summed over the features, the layer's; over the layers, no
+    more than the feature's (time before the first layer has none)."""
+    by = est.per_layer_feature_s
+    n = len(est.per_layer_s)
+    assert all(len(v) == n for v in by.values()) and set(by) <= set(est.per_feature_s)
+    if by:
+        assert np.sum(list(by.values()), axis=0) == pytest.approx(est.per_layer_s, rel=1e-12, abs=1e-12)
+    for f, secs in by.items():
+        assert sum(secs) <= est.per_feature_s[f] * (1 + 1e-12) + 1e-12
 
 
 def test_streams_a_generator():
@@ -497,7 +513,9 @@ def programs(draw):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(program=programs())
 def test_same_as_a_block_by_block_planner(limits, program):
-    assert_same(estimate(program, limits), reference(program, limits))
+    ours = estimate(program, limits)
+    assert_same(ours, reference(program, limits))
+    assert_layer_features_add_up(ours)
 
 
 @settings(max_examples=40, deadline=None)

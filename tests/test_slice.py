@@ -595,6 +595,15 @@ def test_an_output_that_is_a_folder_is_refused_before_the_layers(tmp_path, capsy
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl", "out"]
 
 
+def test_an_empty_output_name_is_refused(tmp_path, capsys, monkeypatch):
+    """``-o ''`` (an unset variable in a script) is a mistake, not the default name."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["slice", "-o", "", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "-o/--out is empty" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_open_mesh_is_refused(tmp_path, capsys):
     # A finely tessellated box with one whole side missing: too big a hole to close.
     sq = shapely.box(0, 0, 20, 20).segmentize(0.5)

@@ -1,0 +1,175 @@
+"""``foamslicer estimate``: any slicer's real G-code, the report's figures against the estimator, the
+files' own statements and PrusaSlicer's estimate, the picture, and one-line errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from gcode_samples import BGCODE, cura, orca
+from PIL import Image
+from prusaslicer import prusa_estimate, slice_mesh
+
+from slicer.cli import main
+from slicer.estimate import estimate
+from slicer.gcode import planner_limits
+from slicer.gcodeview import COLORS
+from slicer.mesh import box_mesh
+from slicer.profiles import load_material, load_printer
+
+
+def run(*argv):
+    return subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", *argv], capture_output=True, text=True,
+                          timeout=300)
+
+
+def report(path, *options):
+    r = run(str(path), "--json", *options)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.fixture(scope="module")
+def mk3s_gcode(tmp_path_factory):
+    """The demo part sliced by foamslicer for the MK3S (classic jerk), as a user would."""
+    out = tmp_path_factory.mktemp("est") / "demo.gcode"
+    assert main(["slice", "-o", str(out), "--printer", "prusa-mk3s", "--quiet"]) == 0
+    return out
+
+
+def test_foamslicer_file_is_estimated_for_the_printer_it_was_sliced_for(mk3s_gcode):
+    rep = report(mk3s_gcode)
+    header = dict(ln[len("; foamslicer: "):].split(" = ", 1) for ln in mk3s_gcode.read_text().splitlines()[:80]
+                  if ln.startswith("; foamslicer: ") and " = " in ln)
+    assert "Prusa i3 MK3S profile (the file was sliced for it): classic jerk 8/8" in rep["limits"]
+    # The same estimate as the slicer's own header, which the slicer made with the same profile.
+    assert rep["total_s"] == pytest.approx(float(header["estimated_time_s"]), abs=0.6)
+    assert rep["stated_s"] == pytest.approx(float(header["estimated_time_s"]), abs=0.6)
+    assert rep["generator"].startswith("foamslicer ")
+    # All the file's filament: the header's (the part's) and the MK3S start template's intro line (E12.5).
+    assert rep["filament_mm"] == pytest.approx(float(header["filament_mm"]) + 12.5, abs=0.1)
+    assert rep["filament_g"] / rep["filament_mm"] == pytest.approx(
+        float(header["filament_g"]) / float(header["filament_mm"]), rel=2e-3)
+    assert rep["feature_kinds"]["FILL"] == "foam" and rep["feature_kinds"]["WALL-OUTER"] == "outer wall"
+    # Under junction deviation (a generic Marlin 2) the same file is estimated otherwise, as the
+    # estimator itself says for that profile.
+    generic = report(mk3s_gcode, "--printer", "generic-marlin")
+    with open(mk3s_gcode) as fh:
+        assert generic["total_s"] == pytest.approx(estimate(fh, planner_limits(load_printer("generic-marlin"))).total_s)
+    assert generic["total_s"] != pytest.approx(rep["total_s"], rel=0.01)
+
+
+def test_the_parts_add_up_to_the_whole(mk3s_gcode):
+    rep = report(mk3s_gcode)
+    n = int(dict(ln[len("; foamslicer: "):].split(" = ", 1) for ln in mk3s_gcode.read_text().splitlines()[:80]
+                 if ln.startswith("; foamslicer: layers = "))["layers"])
+    assert len(rep["per_layer_s"]) == n
+    assert sum(rep["per_feature_s"].values()) == pytest.approx(rep["total_s"], abs=0.01)
+    # Per layer and feature: summed over the features, each layer's time; over the layers, each
+    # feature's time (what comes before the first layer has no layer); the JSON's figures are rounded
+    # to the millisecond.
+    r = n * 5e-4
+    by = rep["per_layer_feature_s"]
+    assert all(len(v) == n for v in by.values())
+    np.testing.assert_allclose(np.sum(list(by.values()), axis=0), rep["per_layer_s"], atol=len(by) * 5e-4)
+    for f, secs in rep["per_feature_s"].items():
+        assert sum(by.get(f, [0.0])) <= secs + r
+    assert sum(by["FILL"]) == pytest.approx(rep["per_feature_s"]["FILL"], abs=r)
+    # The foam layers are between the bottom and top solid layers: foam time there, none below.
+    assert by["FILL"][0] == 0 and by["FILL"][n // 2] > 5
+    assert by["SKIN"][0] > 5 and by["SKIN"][n // 2] == 0
+
+
+def test_prusaslicer_gcode_against_its_own_estimate(tmp_path):
+    """On PrusaSlicer's G-code (Marlin 2, limits in the file) for a classic-jerk printer, the
+    command's total is within 10% of what the file says (issue 3's bar; the estimator's own tests
+    hold it to 2%), and it names PrusaSlicer as the file's author."""
+    g = slice_mesh(box_mesh((20, 20, 10)), tmp_path, "box", "--fill-density", "20%")
+    rep = report(g, "--printer", "prusa-mk3s", "--material", "pla")
+    theirs = prusa_estimate(g)
+    assert rep["stated_s"] == pytest.approx(theirs)
+    assert rep["total_s"] == pytest.approx(theirs, rel=0.10)
+    assert rep["generator"].startswith("PrusaSlicer ") and "on " not in rep["generator"]
+    assert rep["sets_limits"] and {"infill", "outer wall", "inner wall"} <= set(rep["feature_kinds"].values())
+    cm3 = rep["filament_mm"] * np.pi * 1.75 ** 2 / 4 / 1000
+    assert rep["filament_cm3"] == pytest.approx(cm3, abs=1e-3) and rep["filament_g"] == pytest.approx(cm3 * 1.24, rel=1e-3)
+    text = run(str(g), "--printer", "prusa-mk3s")
+    assert text.returncode == 0
+    lines = text.stdout.splitlines()
+    assert lines[0].startswith("box.gcode: estimated ")
+    assert any(ln.strip().startswith("the file says ") and "(PrusaSlicer " in ln for ln in lines)
+    assert any(ln.strip().startswith("Internal infill") and "infill" in ln for ln in lines)
+
+
+def test_cura_and_orca_statements_are_read(tmp_path):
+    c = tmp_path / "cura.gcode"
+    c.write_text(cura(rel=False))
+    rep = report(c)
+    assert rep["stated_s"] == 900 and rep["generator"].startswith("Cura")
+    assert len(rep["per_layer_s"]) == 8 and not rep["sets_limits"]
+    assert any("sets no machine limits" in n for n in rep["notes"])
+    o = tmp_path / "orca.gcode"
+    o.write_text(orca(rel=True))
+    rep = report(o)
+    assert rep["stated_s"] == 5 * 60 + 31 and rep["generator"].startswith("OrcaSlicer")
+
+
+def test_layers_lines_and_notes(mk3s_gcode, tmp_path):
+    r = run(str(mk3s_gcode), "--layers", "--printer", "generic-marlin")
+    assert r.returncode == 0
+    rows = [ln.split() for ln in r.stdout.splitlines() if ln[:7].strip().isdigit()]
+    assert [int(x[0]) for x in rows] == list(range(len(rows))) and len(rows) > 50
+    assert "the file says" in r.stdout and "this estimate is" in r.stdout
+    # A file that sets jerk, estimated as a junction-deviation Marlin: the note says so.
+    plain = tmp_path / "nohead.gcode"
+    plain.write_text("".join(ln for ln in mk3s_gcode.read_text().splitlines(keepends=True)
+                             if not ln.startswith("; foamslicer: printer")))
+    r = run(str(plain))
+    assert r.returncode == 0 and "Marlin 2.1's defaults" in r.stdout and "CLASSIC_JERK" in r.stdout
+
+
+def test_plot_draws_a_bar_per_layer_by_feature(mk3s_gcode, tmp_path):
+    out = tmp_path / "times.png"
+    r = run(str(mk3s_gcode), "--plot", str(out))
+    assert r.returncode == 0 and f"wrote {out}" in r.stderr
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert img.shape == (420, 900, 3)
+    colours = {tuple(c) for c in img.reshape(-1, 3)}
+    for kind in ("foam", "outer wall", "inner wall", "top/bottom"):
+        assert COLORS[kind] in colours, kind
+    assert COLORS["infill"] not in colours                              # foamslicer's FILL is foam
+    # The first layer is the tallest bar (first-layer speed): its column holds the highest coloured pixel.
+    painted = np.zeros(img.shape[:2], bool)
+    for kind in ("foam", "outer wall", "inner wall", "top/bottom", "skirt/brim"):
+        painted |= (img == COLORS[kind]).all(axis=2)
+    cols = np.flatnonzero(painted.any(axis=0))
+    top_row = {c: np.flatnonzero(painted[:, c])[0] for c in cols}
+    first = cols[cols < cols[0] + 5]
+    assert min(top_row[c] for c in first) == min(top_row.values())
+
+
+@pytest.mark.parametrize("case", ["missing", "folder", "binary", "no moves", "jpg", "printer"])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, case, mk3s_gcode):
+    path, extra = tmp_path / "x.gcode", []
+    if case == "folder":
+        path = tmp_path
+    elif case == "binary":
+        path.write_bytes(BGCODE)
+    elif case == "no moves":
+        path.write_text("; just a comment\nM104 S200\n")
+    elif case in ("jpg", "printer"):
+        path = mk3s_gcode
+        extra = ["--plot", str(tmp_path / "t.jpg")] if case == "jpg" else ["--printer", "no-such-printer"]
+    r = run(str(path), *extra)
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert r.stdout == "" and not os.path.exists(tmp_path / "t.jpg")
+
+
+def test_material_density_gives_the_weight(mk3s_gcode):
+    pla, petg = load_material("pla"), load_material("petg")
+    a = report(mk3s_gcode, "--material", "pla")
+    b = report(mk3s_gcode, "--material", "petg")
+    assert b["filament_g"] / a["filament_g"] == pytest.approx(petg.density / pla.density, rel=1e-3)
