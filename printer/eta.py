@@ -9,7 +9,9 @@ then held to the printer's own pace: once a minute of the estimate has printed s
 began (heating, homing and levelling before it take time the estimate does not know), the time left
 is scaled by the seconds the printer took over the seconds the estimate gave, within 0.5..2. Until
 then it is scaled by the slicer's own total over ours, where the file states one. A pause restarts
-the measurement.
+the measurement; the time the printer says it is busy with one command (``busy: processing``, a
+heating wait's ``W:`` reports: an ``M109`` or a filament change mid-print, homing, levelling), which
+the estimate counts as nothing, is left out of its pace.
 """
 
 from __future__ import annotations
@@ -37,7 +39,9 @@ class Eta:
         self.settled_line = settled_line
         lo, hi = PACE_LIMITS
         self.prior = min(hi, max(lo, stated_s / self.total)) if stated_s and self.total > 0 else 1.0
-        self._ref: tuple[float, float] | None = None
+        self._ref: tuple[float, float, float] | None = None   # (wall clock, estimate, busy seconds) then
+        self._busy_s = 0.0                                    # seconds busy with one command, in all
+        self._busy_since: float | None = None
 
     @classmethod
     def for_file(cls, info: GcodeInfo, start_line: int = 0) -> Eta:
@@ -69,6 +73,17 @@ class Eta:
         """The printer is not printing (paused): measure its pace afresh afterwards."""
         self._ref = None
 
+    def busy(self, now: float, busy: bool) -> None:
+        """Whether the printer says it is busy with one command at wall-clock time ``now``."""
+        if busy and self._busy_since is None:
+            self._busy_since = now
+        elif not busy and self._busy_since is not None:
+            self._busy_s += now - self._busy_since
+            self._busy_since = None
+
+    def _busy_until(self, now: float) -> float:
+        return self._busy_s + (now - self._busy_since if self._busy_since is not None else 0.0)
+
     def left(self, now: float, line: int) -> float | None:
         if self.total <= 0:
             return None
@@ -76,8 +91,9 @@ class Eta:
         pace = self.prior
         if self._ref is None:
             if line >= self.settled_line:
-                self._ref = (now, est)
+                self._ref = (now, est, self._busy_until(now))
         elif est - self._ref[1] >= MIN_MEASURED_S:
             lo, hi = PACE_LIMITS
-            pace = min(hi, max(lo, (now - self._ref[0]) / (est - self._ref[1])))
+            printing = now - self._ref[0] - (self._busy_until(now) - self._ref[2])
+            pace = min(hi, max(lo, printing / (est - self._ref[1])))
         return max(0.0, self.total - est) * pace

@@ -309,6 +309,7 @@ class PrintJob:
                 transcript.flush()
                 noted = self._last_line
             now = clock()
+            self.eta.busy(now, proto.busy)
             if now - last_db >= 1.0:
                 last_db = now
                 self.log.progress(job_id, lines_confirmed=self._confirmed,

@@ -376,6 +376,7 @@ class MarlinProtocol:
             if temps and ("T" in text[:4] or text.startswith(("B:", "T"))):
                 if " W:" in text:           # M109/M190 waiting: busy heating
                     self._progress(now)
+                    self.busy = True
                 self.temperatures.update(temps)
                 self._emit(Temperatures(dict(self.temperatures)))
         self._pump(now)

@@ -120,6 +120,31 @@ def test_a_pause_does_not_count_as_slow_printing(part):
         assert got == pytest.approx(total - elapsed[ln], rel=0.03)
 
 
+@pytest.mark.parametrize("told", [True, False])
+def test_a_wait_mid_print_does_not_count_as_slow_printing(part, told):
+    """A filament change (M600) or a reheat (M109) mid-print: ten minutes on one command, which the
+    estimate counts as nothing. Told that the printer was busy, the time left stays the estimate's
+    (at pace 1) while it waits and after; untold, the ten minutes look like slow printing."""
+    path, info, total, elapsed = part
+    eta = Eta.for_file(info)
+    first = elapsed[info.layer_lines[0] - 1]
+    wait, worst = 600.0, 0.0
+    for share in np.linspace(0.0, 0.8, 41):
+        t = first + share * (total - first)
+        ln = _at(elapsed, t)
+        now = HEAT_S + t + (wait if share > 0.4 else 0.0)
+        if told and share == pytest.approx(0.4):      # the wait: busy from here for ten minutes
+            eta.busy(now, True)
+            for k in range(1, 11):                     # the display refreshes during it
+                mid = eta.left(now + 60 * k, ln)
+                assert mid == pytest.approx(total - elapsed[ln], rel=0.03)
+            eta.busy(now + wait, False)
+        got = eta.left(now, ln)
+        if share > 0.4:
+            worst = max(worst, abs(got - (total - elapsed[ln])) / (total - elapsed[ln]))
+    assert (worst < 0.03) == told, worst
+
+
 def test_a_resumed_job_measures_its_pace_from_where_it_starts(part):
     path, info, total, elapsed = part
     start = info.layer_lines[7] + 20

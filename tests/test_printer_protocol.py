@@ -172,9 +172,10 @@ def test_busy_keeps_the_line_waiting_without_timeouts():
         t += 0.5
         p.receive("echo:busy: processing", t)
         p.tick(t)
+        assert p.busy                          # what the time left leaves out of the printer's pace
     assert p.timeouts == 0 and sent_lines(p) == []
     p.receive("ok", t)
-    assert p.idle
+    assert p.idle and not p.busy
 
 
 def test_heating_reports_with_W_are_progress():
@@ -186,6 +187,11 @@ def test_heating_reports_with_W_are_progress():
         p.tick(i * 0.5)
     assert p.timeouts == 0 and p.state == "ready"
     assert p.temperatures["T"] == (49.0, 200.0)
+    assert p.busy                              # heating: busy with one command
+    p.receive("ok", 15.0)
+    assert not p.busy
+    p.receive(" T:200.0 /200.0 B:20.0 /0.0 @:0 B@:0", 16.0)      # an autoreport: not a wait
+    assert not p.busy
 
 
 def test_lost_ok_recovered_by_probe():
