@@ -44,7 +44,7 @@ class Report:
     per_layer_s: list[float]
     per_feature_s: dict[str, float]
     per_layer_feature_s: dict[str, list[float]]
-    feature_kinds: dict[str, str]               # each feature's kind (feature_class; foamslicer's FILL: foam)
+    feature_kinds: dict[str, str]               # each feature's kind: feature_class, or foam (foam_features)
     filament_mm: float
     filament_cm3: float
     filament_g: float | None
@@ -65,7 +65,6 @@ class _Scan:
         self.stated: float | None = None
         self.sets_limits = False
         self.sets_jerk = False
-        self.foam = False
         self.keys: dict[str, str] = {}
 
     def lines(self, fh, size: int, bar):
@@ -95,8 +94,6 @@ class _Scan:
             if t is not None:
                 self.stated = t
                 return
-        if line.startswith("; foamslicer: foam = "):
-            self.foam = line.split("=", 1)[1].strip() != "none"
         m = _KEY.match(line)
         if m and m.group(1) in ("filament_diameter", "filament_density"):
             self.keys.setdefault(m.group(1), m.group(2))
@@ -124,15 +121,15 @@ def _limits(printer) -> tuple[MachineLimits, str]:
     return lim, f"the {printer.name} profile: {how}, {printer.print_acceleration:g} mm/s² printing"
 
 
-def _sliced_for(head: bytes):
+def _sliced_for(head: str):
     """The bundled printer profile that foamslicer's header names (``; foamslicer: printer = ...``),
     or None."""
     from . import profiles
 
-    m = re.search(rb"^; foamslicer: printer = (.+?)\s*$", head, re.MULTILINE)
+    m = re.search(r"^; foamslicer: printer = (.+?)\s*$", head, re.MULTILINE)
     if m is None:
         return None
-    name = m.group(1).decode("utf-8", "replace")
+    name = m.group(1)
     for ref in profiles.available("printers"):
         try:
             p = profiles.load_printer(ref)
@@ -154,7 +151,11 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     if why:
         raise UserError(why)
     size = os.path.getsize(path)
-    sliced_for = _sliced_for(head) if printer is None else None
+    from .postprocess import foam_features
+
+    text = head.decode("utf-8", "replace")
+    foam = foam_features(text)
+    sliced_for = _sliced_for(text) if printer is None else None
     lim, limits = _limits(printer or sliced_for)
     if sliced_for is not None:
         limits = limits.replace(" profile:", " profile (the file was sliced for it):", 1)
@@ -180,7 +181,7 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     if printer is None and scan.sets_jerk and lim.junction_deviation is not None:
         notes.append("the file sets classic jerk (M205 X/Y), which Marlin 2 ignores unless built with "
                      "CLASSIC_JERK: give --printer with a classic-jerk profile (e.g. prusa-mk3s) for such a printer")
-    kinds = {f: "foam" if scan.foam and f == "FILL" else feature_class(f) for f in e.per_feature_s}
+    kinds = {f: "foam" if f in foam else feature_class(f) for f in e.per_feature_s}
     return Report(path=path, total_s=e.total_s, per_layer_s=e.per_layer_s, per_feature_s=e.per_feature_s,
                   per_layer_feature_s=e.per_layer_feature_s, feature_kinds=kinds, filament_mm=e.filament_mm,
                   filament_cm3=cm3, filament_g=cm3 * density if density else None, moves=e.moves, limits=limits,

@@ -5,7 +5,8 @@ Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come
 a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
 ``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
 (0.45 mm where the file does not say). foamslicer writes its foam as Cura's ``FILL`` (which other
-viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam. Travel moves are thin grey lines on request. One panel per
+viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam, and so is
+the sparse infill of a file ``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. One panel per
 layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
 height, and a legend of every colour below.
 """
@@ -13,7 +14,6 @@ height, and a legend of every colour below.
 from __future__ import annotations
 
 import math
-import re
 import sys
 from dataclasses import dataclass, field
 
@@ -95,15 +95,18 @@ def _layered(moves, marked: bool):
 @dataclass(frozen=True)
 class Survey:
     """What one pass tells of a file: whether it marks its layers, each layer's height (that of its
-    first extrusion, None for a layer without one), and whether its FILL is foam (foamslicer's)."""
+    first extrusion, None for a layer without one), and the feature names that are foam
+    (``postprocess.foam_features``: foamslicer's FILL, or a post-processed file's sparse infill)."""
     marked: bool
     heights: list[float | None]
-    foam_fill: bool
+    foam: frozenset[str]
 
 
 def survey(path: str) -> Survey:
     """Read ``path`` once for its layers; raises UserError if it has no moves."""
-    foam_fill = re.search(rb"^; foamslicer: foam = ", _head(path), re.MULTILINE) is not None
+    from .postprocess import foam_features
+
+    foam = foam_features(_head(path).decode("utf-8", "replace"))
     marked: dict[int, float | None] = {}
     by_z: list[float] = []
     any_move = False
@@ -118,8 +121,8 @@ def survey(path: str) -> Survey:
     if not any_move:
         raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
     if marked:
-        return Survey(True, [marked.get(i) for i in range(max(marked) + 1)], foam_fill)
-    return Survey(False, by_z, foam_fill)
+        return Survey(True, [marked.get(i) for i in range(max(marked) + 1)], foam)
+    return Survey(False, by_z, foam)
 
 
 def parse_layers(text: str | None, count: int, path: str) -> list[int]:
@@ -164,7 +167,7 @@ def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> lis
             if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
                 continue
             if m.e > m.e0:
-                style = "foam" if info.foam_fill and m.feature == "FILL" else feature_class(m.feature)
+                style = "foam" if m.feature in info.foam else feature_class(m.feature)
                 width = m.width or DEFAULT_WIDTH
             elif travel:
                 style, width = "travel", 0.0

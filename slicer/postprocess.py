@@ -241,6 +241,19 @@ def _file_lines(path: str):
             yield ""
 
 
+def foam_features(head: str) -> frozenset[str]:
+    """The ``;TYPE:`` names that are foam in a file whose first lines are ``head``: foamslicer's own
+    ``FILL`` (its header's ``; foamslicer: foam = ...``, unless ``none``), or, in a file this module
+    post-processed (its ``HEADER`` line), the sparse infill of the slicer that wrote it, which the
+    foam replaced under the same name."""
+    own = re.search(r"^; foamslicer: foam = (\S+)", head, re.MULTILINE)
+    if own:
+        return frozenset() if own.group(1) == "none" else frozenset(("FILL",))
+    if re.search(r"^" + re.escape(HEADER) + r" foam=", head, re.MULTILINE):
+        return frozenset(name for d in DIALECTS for name in d.sparse)
+    return frozenset()
+
+
 def detect(lines: list[str], path: str, tail: list[str] | None = None) -> Dialect:
     """The dialect of a file, or a UserError saying why the file is not one we can edit. ``lines``:
     the whole file, or its first lines with ``tail`` its last ones (the layer markers are then

@@ -103,6 +103,17 @@ def test_prusaslicer_gcode_against_its_own_estimate(tmp_path):
     assert any(ln.strip().startswith("Internal infill") and "infill" in ln for ln in lines)
 
 
+def test_a_postprocessed_files_sparse_infill_is_foam(tmp_path):
+    g = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "box", "--fill-density", "20%")
+    before = report(g)
+    assert before["feature_kinds"]["Internal infill"] == "infill"
+    assert main(["postprocess", str(g), "--cell", "3", "--quiet"]) == 0
+    after = report(g)
+    assert after["feature_kinds"]["Internal infill"] == "foam"
+    # postprocess moved the file's own figure by what the foam added (to the second it is written in)
+    assert after["stated_s"] - before["stated_s"] == pytest.approx(after["total_s"] - before["total_s"], abs=1.0)
+
+
 def test_cura_and_orca_statements_are_read(tmp_path):
     c = tmp_path / "cura.gcode"
     c.write_text(cura(rel=False))
