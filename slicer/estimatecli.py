@@ -143,6 +143,7 @@ def _sliced_for(head: str):
 def estimate_file(path: str, printer=None, material=None, quiet: bool = True) -> Report:
     """The :class:`Report` of the G-code file at ``path``; ``printer``/``material``: loaded profiles
     or None. A missing, binary or move-less file is a UserError."""
+    from .postprocess import foam_features
     from .progress import Progress
 
     with open_input(path, "rb") as fh:
@@ -151,8 +152,6 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     if why:
         raise UserError(why)
     size = os.path.getsize(path)
-    from .postprocess import foam_features
-
     text = head.decode("utf-8", "replace")
     foam = foam_features(text)
     sliced_for = _sliced_for(text) if printer is None else None
