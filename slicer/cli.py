@@ -286,7 +286,7 @@ def _slice(args, threads: int) -> int:
         extrusion_width=args.extrusion_width, perimeters=args.perimeters, top_layers=args.top_layers,
         bottom_layers=args.bottom_layers, infill_density=args.infill_density, infill_overlap=args.infill_overlap,
         infill_smoothing=SliceSettings.infill_smoothing if args.infill_smoothing is None else args.infill_smoothing,
-        gap_fill=not args.no_gap_fill, seam=args.seam, foam_order=args.foam_order,
+        gap_fill=not args.no_gap_fill, bridges=not args.no_bridges, seam=args.seam, foam_order=args.foam_order,
         resolution=args.resolution, arcs=args.arcs,
         skirt_loops=args.skirt_loops, skirt_distance=args.skirt_distance, brim_width=args.brim_width)
     import dataclasses
@@ -359,6 +359,9 @@ def add_slice_command(sub) -> None:
                    help="infill overlap with the perimeters, fraction of the width (0.15)")
     g.add_argument("--no-gap-fill", action="store_true",
                    help="leave walls too thin for a perimeter loop empty (default: single beads of their width)")
+    g.add_argument("--no-bridges", action="store_true",
+                   help="print skins over air or over the sparse infill as ordinary skin (default: as bridges: "
+                        "round strands at the printer's bridge_speed, the material's bridge_fan_speed)")
     g.add_argument("--infill-smoothing", type=_nonneg_float, metavar="MM",
                    help="round the foam's corners within MM so the printer slows down less (0.1; 0: exact)")
     g.add_argument("--arcs", action=argparse.BooleanOptionalAction, default=None,

@@ -134,7 +134,7 @@ class Writer:
             self.line(f"M104 S{self.material.nozzle_temperature:g}")
             self.line(f"M140 S{self.material.bed_temperature:g}")
         if fan is not None:
-            self.line(f"M106 S{int(round(fan * 255 / 100))}" if fan > 0 else "M107")
+            self.fan(fan)
         self.z = z
         self.hopped = False
         self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_speed)}")
@@ -143,6 +143,10 @@ class Writer:
 
     def feature(self, name: str) -> None:
         self.line(f";TYPE:{name}")
+
+    def fan(self, percent: float) -> None:
+        """The part-cooling fan at ``percent`` (M106 S0..255; M107 for off)."""
+        self.line(f"M106 S{int(round(percent * 255 / 100))}" if percent > 0 else "M107")
 
     def retract(self) -> None:
         if self.retracted or self.retract_len <= 0:

@@ -39,6 +39,7 @@ COLORS = {
     "inner wall": (255, 158, 40),
     "infill": (31, 119, 180),
     "solid infill": (148, 103, 189),
+    "bridge": (140, 86, 75),
     "top/bottom": (227, 119, 194),
     "skirt/brim": (23, 190, 207),
     "support": (188, 189, 34),

@@ -84,6 +84,7 @@ _PRINTER_KEYS = {
     "external_perimeter_speed": ("float", _pos, "a positive number"),
     "infill_speed": ("float", _pos, "a positive number"),
     "solid_infill_speed": ("float", _pos, "a positive number"),
+    "bridge_speed": ("float", _pos, "a positive number"),
     "first_layer_speed": ("float", _pos, "a positive number"),
     "z_speed": ("float", _pos, "a positive number"),
     # Retraction.
@@ -115,6 +116,7 @@ _MATERIAL_KEYS = {
     "first_layer_bed_temperature": ("float", lambda v: 0 <= v <= 150,
                                     "between 0 and 150 degrees C (0: as bed_temperature)"),
     "fan_speed": ("float", lambda v: 0 <= v <= 100, "between 0 and 100 percent"),
+    "bridge_fan_speed": ("float", lambda v: 0 <= v <= 100, "between 0 and 100 percent"),
     "disable_fan_first_layers": ("int", _nonneg, "an integer >= 0"),
     "max_volumetric_speed": ("float", _pos, "a positive number (mm^3/s)"),
     "extrusion_multiplier": ("float", lambda v: 0.5 <= v <= 1.5, "between 0.5 and 1.5"),
@@ -145,6 +147,7 @@ class Printer:
     external_perimeter_speed: float = 30.0
     infill_speed: float = 60.0
     solid_infill_speed: float = 50.0
+    bridge_speed: float = 25.0
     first_layer_speed: float = 20.0
     z_speed: float = 10.0
     retract_length: float = 1.0
@@ -171,6 +174,7 @@ class Material:
     bed_temperature: float = 60.0
     first_layer_bed_temperature: float = 0.0
     fan_speed: float = 100.0
+    bridge_fan_speed: float = 100.0
     disable_fan_first_layers: int = 1
     max_volumetric_speed: float = 15.0
     extrusion_multiplier: float = 1.0

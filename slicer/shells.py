@@ -9,6 +9,13 @@ edge of the innermost perimeter, so that infill beads overlap it by
 ``overlap * w``.  Solid skins are the parts of a layer that lie within
 ``top_layers`` of a surface above or ``bottom_layers`` of one below; the rest
 of the inside is the sparse region that the foam fills.
+
+Bridges: where a layer's solid skin lies over nothing that the layer below printed solid (air, or
+the sparse infill: the foam's cells are open where its region ends), it is printed as a bridge: round
+beads of the nozzle's diameter (what a strand drawn through the air becomes), anchored two beads
+into what holds them, in the direction in which the largest share of their length lands on that
+support at both ends (over air), or the layer's own skin direction (over the sparse infill, whose walls hold a
+strand anywhere).
 """
 
 from __future__ import annotations
@@ -31,6 +38,59 @@ def bead_area(width: float, height: float) -> float:
 def bead_spacing(width: float, height: float) -> float:
     """Centre distance of two touching beads of the same width and height, mm."""
     return width - min(height, width) * (1.0 - math.pi / 4.0)
+
+
+def round_bead_area(diameter: float) -> float:
+    """Cross-section of a bridge's bead, mm^2: a round strand of that diameter."""
+    return math.pi * diameter * diameter / 4.0
+
+
+BRIDGE_GAP = 0.05                 # mm between two bridge strands (PrusaSlicer's bridge spacing)
+BRIDGE_ANCHOR = 2.0               # bead widths a bridge reaches into what holds it
+
+
+def bridge_regions(solid, over_air, over_sparse, width: float):
+    """(over air, over sparse infill): the parts of a layer's ``solid`` skin region that lie over air
+    (``over_air``: not in the layer below's section) or over its sparse infill (``over_sparse``), each
+    without slivers narrower than a bead, grown ``BRIDGE_ANCHOR`` beads into the rest of the skin so
+    that it is anchored, within the skin; the air's first."""
+    solid = as_multipolygon(solid)
+    out = []
+    for under in (over_air, over_sparse):
+        part = opening(as_multipolygon(shapely.intersection(solid, under)), width / 2) if not solid.is_empty else _EMPTY
+        if part.is_empty or part.area < width * width:
+            out.append(_EMPTY)
+            continue
+        grown = shapely.buffer(part, BRIDGE_ANCHOR * width, quad_segs=4)
+        out.append(as_multipolygon(shapely.intersection(solid, grown)))
+    if not out[0].is_empty and not out[1].is_empty:
+        out[1] = as_multipolygon(shapely.difference(out[1], out[0]))
+    return out[0], out[1]
+
+
+def bridge_angle(region, support, spacing: float, step_deg: float = 10.0) -> float:
+    """The direction, degrees in [0, 180), of a bridge over air across ``region``: of lines every
+    ``step_deg`` and along the axes of the region's smallest enclosing rectangle, the direction with
+    the largest share of its lines' length landing on ``support`` (what the layer below printed) at
+    both ends; on a tie, the one with the shortest lines (the shortest span)."""
+    support = as_multipolygon(support)
+    shapely.prepare(support)
+    box = np.asarray(shapely.oriented_envelope(region).exterior.coords)
+    axis = math.degrees(math.atan2(*(box[1] - box[0])[::-1])) % 90.0     # the region's own axes
+    angles = sorted({round(float(a), 9) for a in (*np.arange(0.0, 180.0, step_deg), axis, axis + 90.0)})
+    best, best_key = 0.0, None
+    for angle in angles:
+        lines = hatch(region, spacing, float(angle))
+        if not lines:
+            continue
+        seg = np.array(lines)                                  # (N, 2, 2)
+        length = np.hypot(*(seg[:, 1] - seg[:, 0]).T)
+        ends = shapely.points(seg.reshape(-1, 2))
+        held = shapely.dwithin(support, ends, spacing).reshape(-1, 2).all(axis=1)
+        key = (-round(float(length[held].sum() / length.sum()), 6), round(float(length.mean()), 6))
+        if best_key is None or key < best_key:
+            best, best_key = float(angle), key
+    return best
 
 
 def as_multipolygon(geom) -> shapely.MultiPolygon:

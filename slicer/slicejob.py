@@ -68,6 +68,7 @@ class SliceSettings:
     foam_order: str = "trails"           # "trails": Euler trails, 2-opt; "nearest": seed 002's next closest wall
     resolution: float = 0.0125           # mm: the sections simplified within this (0: the mesh's own detail)
     arcs: bool | None = None             # the foam's rounded corners as G2/G3 arcs (None: the printer's arc_fitting)
+    bridges: bool = True                 # skins over air or over the sparse infill printed as bridges
 
     def width(self, nozzle: float) -> float:
         return self.extrusion_width or round(1.125 * nozzle, 4)
@@ -147,7 +148,8 @@ class LayerOut:
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
                  "GAP-FILL": "perimeter_speed",
-                 "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed"}
+                 "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed",
+                 "BRIDGE": "bridge_speed"}
 
 
 def _translate(paths, dx, dy):
@@ -192,16 +194,21 @@ class Slicer:
         return {**self.__dict__, "mesh": None, "_islands": {}}
 
     # -- per layer ---------------------------------------------------------
-    def e_per_mm(self, h: float, width: float | None = None) -> float:
-        """Filament per mm of a bead ``width`` wide (default the extrusion width) and h high."""
-        area = shells.bead_area(self.width if width is None else width, h)
-        return area / filament_area(self.printer) * self.material.extrusion_multiplier
+    def e_per_mm(self, h: float, width: float | None = None, feature: str = "") -> float:
+        """Filament per mm of a bead ``width`` wide (default the extrusion width) and h high; of a
+        bridge's round bead of the nozzle's diameter for ``feature`` BRIDGE."""
+        return self._bead(h, width, feature) / filament_area(self.printer) * self.material.extrusion_multiplier
+
+    def _bead(self, h: float, width: float | None = None, feature: str = "") -> float:
+        if feature == "BRIDGE":
+            return shells.round_bead_area(self.printer.nozzle_diameter)
+        return shells.bead_area(self.width if width is None else width, h)
 
     def speed(self, feature: str, index: int, h: float, slow: float = 1.0) -> float:
         """mm/s of a feature's extrusions on layer ``index``, h high, ``slow`` times as fast
         (:meth:`_slower`)."""
         v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
-        return self._slower(min(v, self.material.max_volumetric_speed / shells.bead_area(self.width, h)), slow)
+        return self._slower(min(v, self.material.max_volumetric_speed / self._bead(h, feature=feature)), slow)
 
     def _slower(self, v, slow: float):
         """Speeds v (mm/s; a number or an array) times ``slow`` <= 1 (:meth:`_slowed`), to no less than
@@ -219,10 +226,12 @@ class Slicer:
         local = affinity.translate(region, -ox, -oy)
         return _translate(self.foam.paths(z_mid, local), ox, oy)
 
-    def plan(self, index: int, z: float, h: float, section, solid_mask, pos) -> list[planner.Extrusion]:
-        """The layer's extrusions in print order, starting from nozzle position pos."""
+    def plan(self, index: int, z: float, h: float, section, solid_mask, pos, below=None) -> list[planner.Extrusion]:
+        """The layer's extrusions in print order, starting from nozzle position pos. ``below``: the
+        layer below's (cross-section, skin mask), for a layer with skins whose bridges it decides."""
         s, w = self.s, self.width
         items: list[planner.Extrusion] = []
+        over_air, over_sparse = self._unsupported(section, h, below)
         if index == 0:
             items += self.skirt_and_brim(section, h, pos)
             if items:
@@ -245,6 +254,17 @@ class Slicer:
             self.sparse_regions.append(sparse)
             spacing = shells.bead_spacing(w, h)
             angle = s.infill_angle + 90.0 * (index % 2)
+            if over_air is not None and not solid.is_empty:
+                air, inner = shells.bridge_regions(solid, over_air, over_sparse, w)
+                strands = self.printer.nozzle_diameter + shells.BRIDGE_GAP
+                for region, support in ((air, below[0]), (inner, None)):
+                    if region.is_empty:
+                        continue
+                    solid = shells.as_multipolygon(shapely.difference(solid, region))
+                    at = angle if support is None else shells.bridge_angle(region, support, strands)
+                    for p in planner.order_open(shells.hatch(region, strands, at), pos):
+                        items.append(planner.Extrusion(p, "BRIDGE"))
+                        pos = p[-1]
             for p in planner.order_open(shells.hatch(solid, spacing, angle), pos):
                 items.append(planner.Extrusion(p, "SKIN"))
                 pos = p[-1]
@@ -252,6 +272,20 @@ class Slicer:
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
+
+    def _unsupported(self, section, h: float, below):
+        """(over air, over the sparse infill): where this layer's section lies beyond the layer
+        below's, and over its sparse region (inside its perimeters, away from its skins, as
+        :meth:`island` makes them); (None, None) without bridges or a layer below with skins to
+        tell."""
+        if below is None or not self.s.bridges:
+            return None, None
+        under, mask = below
+        air = shells.as_multipolygon(shapely.difference(section, under) if section != under else None)
+        inner = shells.inset(under, self.s.perimeters * shells.bead_spacing(self.width, h))
+        sparse = shells.as_multipolygon(shapely.difference(inner, shapely.buffer(mask, self.width, quad_segs=4))
+                                        if not mask.is_empty else inner)
+        return air, sparse
 
     def order_fill(self, paths: list[np.ndarray], pos) -> list[tuple[np.ndarray, np.ndarray | None]]:
         """The sparse infill, its corners rounded (``infill_smoothing``), in print order from pos: as
@@ -357,7 +391,9 @@ class Slicer:
         return rep
 
     def jobs(self):
-        """(layer index, cross-section, skin mask) of each layer, in order: the input of :meth:`layer`.
+        """(layer index, cross-section, skin mask, below) of each layer, in order: the input of
+        :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask) where this layer has
+        skins (whose bridges it decides), else None.
 
         Cross-sections are kept for the window of layers the skins look at.
         """
@@ -367,6 +403,7 @@ class Slicer:
         gen = self.sections()
         n = len(self.heights)
         first = 0                                # layer index of window[0]
+        prev = None                              # the layer below's (section, mask)
         for i in range(n):
             while len(window) < (i - first) + T + 1 and first + len(window) < n:
                 window.append(next(gen))
@@ -376,7 +413,8 @@ class Slicer:
             mask = shells.skin_masks(below, here, above)
             if self.solid_regions is not None:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
-            yield i, here, mask
+            yield i, here, mask, (prev if i > 0 and s.bridges and not mask.is_empty else None)
+            prev = (here, mask)
             while first < i + 1 - B:
                 window.popleft()
                 first += 1
@@ -397,14 +435,14 @@ class Slicer:
     def fan(self, index: int) -> float:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
-    def layer(self, index: int, here, mask) -> LayerOut:
+    def layer(self, index: int, here, mask, below=None) -> LayerOut:
         """Layer ``index``'s G-code from its cross-section and skin mask alone (``slicer.layerpool``
         runs these in parallel): it starts from the seam point and ends retracted (a retraction on
         every layer change), and absolute E restarts at 0 (G92), so layers join in any order of work.
         A layer quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
         self.sparse_regions = []
-        items = self.plan(index, z, h, here, mask, self.seam_point(index)) if not here.is_empty else []
+        items = self.plan(index, z, h, here, mask, self.seam_point(index), below) if not here.is_empty else []
         out = self._slowed(index, here, items, self._write_layer(index, here, items, 1.0))
         out.runs = []                           # not sent back from a worker
         if self.foam is not None and hasattr(self.foam, "layer_support"):
@@ -544,7 +582,9 @@ class Slicer:
                 flags[k] = False
                 out.combed += 1
         out.retractions += int(flags.sum())
-        e_mm = self.e_per_mm(h)
+        e_mm = {f: self.e_per_mm(h, feature=f) for f in {it.feature for it in items}}
+        layer_fan = self.fan(index)
+        bridge_fan = self.material.bridge_fan_speed if index >= self.material.disable_fan_first_layers else layer_fan
         feature = None
         k = 0
         while k < len(items):
@@ -553,6 +593,8 @@ class Slicer:
                 wr.travel(float(x), float(y), retract=False)
             wr.travel(float(it.points[0][0]), float(it.points[0][1]), retract=bool(flag))
             if it.feature != feature:
+                if bridge_fan != layer_fan and "BRIDGE" in (feature, it.feature):
+                    wr.fan(bridge_fan if it.feature == "BRIDGE" else layer_fan)
                 wr.feature(it.feature)
                 feature = it.feature
             j = k + 1
@@ -567,13 +609,15 @@ class Slicer:
                        and routes[j] is None and not flags[j]):
                     j += 1
                 speed = float(self.speed(it.feature, index, h, slow))
-                length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm, speed,
+                length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm[feature], speed,
                                           centres=[items[m].centres for m in range(k, j)])
             out.runs.append((length, self.speed(it.feature, index, h), cap))
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 out.foam_paths += j - k
             k = j
+        if feature == "BRIDGE" and bridge_fan != layer_fan:
+            wr.fan(layer_fan)                   # the next layer starts with the layer's own fan
 
     def header(self, rep: SliceReport) -> list[str]:
         p, m = self.printer, self.material

@@ -94,7 +94,8 @@ def test_prusaslicer_gcode_against_its_own_estimate(tmp_path):
     assert rep["generator"].startswith("PrusaSlicer ") and "on " not in rep["generator"]
     assert rep["sets_limits"] and {"infill", "outer wall", "inner wall"} <= set(rep["feature_kinds"].values())
     cm3 = rep["filament_mm"] * np.pi * 1.75 ** 2 / 4 / 1000
-    assert rep["filament_cm3"] == pytest.approx(cm3, abs=1e-3) and rep["filament_g"] == pytest.approx(cm3 * 1.24, rel=1e-3)
+    assert rep["filament_cm3"] == pytest.approx(cm3, abs=1e-3)
+    assert rep["filament_g"] == pytest.approx(cm3 * 1.24, rel=1e-3)
     text = run(str(g), "--printer", "prusa-mk3s")
     assert text.returncode == 0
     lines = text.stdout.splitlines()

@@ -96,3 +96,31 @@ def test_skin_masks_of_equal_sections():
     assert shells.skin_masks([None, sq], sq, [sq]).equals(sq)                    # the bottom layer
     top = shells.skin_masks([sq], sq, [sq, small])                               # a step above
     assert math.isclose(top.area, 100 - 36)
+
+
+@pytest.mark.parametrize("turn", [0.0, 30.0, 90.0, 135.0])
+def test_a_bridge_spans_its_gap(turn):
+    """Two supports with a gap between them, turned by ``turn``: the strands run from one to the
+    other (the direction whose lines land on support at both ends), not along the gap."""
+    from shapely import affinity
+
+    from slicer.shells import bridge_angle
+
+    support = shapely.union(shapely.box(-6, -5, 0, 5), shapely.box(8, -5, 14, 5))
+    region = shapely.box(-1, -5, 9, 5)                        # the 8 mm gap and 1 mm anchors
+    support, region = (affinity.rotate(g, turn, origin=(4, 0)) for g in (support, region))
+    assert bridge_angle(region, support, 0.45) == pytest.approx(turn % 180, abs=1e-9)
+
+
+def test_bridge_regions_are_anchored_within_the_skin():
+    from slicer.shells import BRIDGE_ANCHOR, bridge_regions
+
+    solid = shapely.box(0, 0, 30, 10)
+    air = shapely.box(5, 0, 25, 10)
+    sparse = shapely.box(0, 0, 3, 10)
+    a, s = bridge_regions(solid, air, sparse, 0.45)
+    assert a.bounds == pytest.approx((5 - BRIDGE_ANCHOR * 0.45, 0, 25 + BRIDGE_ANCHOR * 0.45, 10), abs=1e-6)
+    assert s.intersection(a).area < 1e-9 and s.bounds[0] == 0 and s.bounds[2] < a.bounds[0] + 1e-6
+    # Slivers narrower than a bead are not bridges.
+    a, s = bridge_regions(solid, shapely.box(5, 0, 5.3, 10), shapely.box(0, 0, 0.1, 10), 0.45)
+    assert a.is_empty and s.is_empty

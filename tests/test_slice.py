@@ -71,7 +71,7 @@ def _check_part(placed, path, rep, width=0.45):
         sec = layers.cross_section(placed, z - h / 2)
         allowed = sec.buffer(0.02)                       # 0.001 mm G-code rounding, and a margin
         shapely.prepare(allowed)
-        length = fil = 0.0
+        length = fil = bridge_length = bridge_fil = 0.0
         for (feat, pts, e), (_, _, de) in zip(runs.get(i, []), segs.get(i, [])):
             seg_len = float(np.hypot(*np.diff(pts, axis=0).T).sum())
             if feat == "GAP-FILL":
@@ -84,8 +84,12 @@ def _check_part(placed, path, rep, width=0.45):
                                        quad_segs=2)
                 assert allowed.covers(shapely.union_all(beads)), (i, feat, pts[:3])
                 continue
-            length += seg_len
-            fil += e
+            if feat == "BRIDGE":
+                bridge_length += seg_len            # round strands of the nozzle's diameter
+                bridge_fil += e
+            else:
+                length += seg_len
+                fil += e
             if feat == "SKIRT":
                 continue
             # The bead, not only its centre line, lies inside the cross-section (no extrusion across holes).
@@ -95,6 +99,8 @@ def _check_part(placed, path, rep, width=0.45):
                 assert np.allclose(pts[0], pts[-1], atol=2e-3), (i, feat)      # perimeters are closed
         area = bead_area(width, h) / (math.pi * PRINTER.filament_diameter ** 2 / 4)
         assert fil == pytest.approx(length * area, rel=0.01), i
+        strand = (PRINTER.nozzle_diameter / PRINTER.filament_diameter) ** 2
+        assert bridge_fil == pytest.approx(bridge_length * strand, rel=0.01, abs=1e-9), i
     return runs
 
 
@@ -803,7 +809,8 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
     files = {}
     for name, mat in (("slow", PLA), ("fast", dataclasses.replace(PLA, min_layer_time=0))):
         files[name] = tmp_path / f"{name}.gcode"
-        rep = Slicer(placed, printer, mat, SliceSettings(bottom_layers=1, top_layers=1), foam,
+        # (without bridges: the top skin over the foam would be one, slow enough at the bridge speed)
+        rep = Slicer(placed, printer, mat, SliceSettings(bottom_layers=1, top_layers=1, bridges=False), foam,
                      quiet=True).write(str(files[name]))
         assert rep.slowed_layers == (11 if name == "slow" else 0)          # all but the first, of 12
     assert PLA.min_layer_time == 15 and PLA.min_print_speed == 15
@@ -854,3 +861,67 @@ def test_layers_slower_than_min_layer_time_are_left_as_they_were(tmp_path):
     texts = [o.read_text() for o in outs]
     assert "; foamslicer: min_layer_time = 15\n" in texts[0] and "; foamslicer: slowed_layers = 0\n" in texts[0]
     assert texts[0].replace("min_layer_time = 15", "min_layer_time = 0") == texts[1]
+
+
+def _arch():
+    """A 30 x 15 x 10 mm arch: two 5 mm legs, a 20 mm opening 6 mm high under a 4 mm slab."""
+    prof = shapely.Polygon([(0, 0), (5, 0), (5, 6), (25, 6), (25, 0), (30, 0), (30, 10), (0, 10)])
+    return mesh.transform(mesh.extrude_polygon(prof, 15.0), rotate=(90, 0, 0))
+
+
+def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
+    """The first layer over the arch's opening is a bridge: round strands of the nozzle's diameter
+    (filament per mm checked by _check_part), at the printer's bridge_speed, with the material's
+    bridge fan, every strand across the opening from one leg to the other, and together they
+    cover the opening; no layer below has one, and without bridges it is ordinary skin."""
+    import dataclasses
+
+    foam = make_foam("cone", {"label": "0.1", "cell": "4"})
+    mat = dataclasses.replace(PLA, fan_speed=40.0)          # bridge_fan_speed 100
+    placed = mesh.place_on_bed(_arch(), PRINTER.bed_size)
+    out = tmp_path / "arch.gcode"
+    rep = Slicer(placed, PRINTER, mat, SliceSettings(), foam, quiet=True).write(str(out))
+    runs = _check_part(placed, out, rep)
+    first = next(i for i, (z, h) in enumerate(rep.layer_heights) if z - h / 2 > 6.0)
+    with_bridges = sorted(i for i, r in runs.items() if any(f == "BRIDGE" for f, _, _ in r))
+    assert with_bridges[0] == first and first - 1 not in with_bridges
+    z, h = rep.layer_heights[first]
+    sec = layers.cross_section(placed, z - h / 2)
+    legs = layers.cross_section(placed, rep.layer_heights[first - 1][0] - h / 2)
+    opening = sec.difference(legs)
+    assert opening.area == pytest.approx(20 * 15, rel=0.02)
+    strands = [p for f, p, _ in runs[first] if f == "BRIDGE"]
+    held = legs.buffer(0.05)
+    for p in strands:
+        d = p[-1] - p[0]
+        assert abs(d[1]) < 1e-3 * abs(d[0]) + 2e-3                      # along x: straight across the gap
+        assert held.contains(shapely.Point(p[0])) and held.contains(shapely.Point(p[-1]))
+    covered = shapely.union_all([shapely.LineString(p).buffer(0.25, cap_style="flat") for p in strands])
+    inside = opening.intersection(sec.buffer(-2 * 0.45))           # inside the two perimeters
+    assert covered.intersection(inside).area > 0.97 * inside.area
+    text = "".join(ln for ln in out.read_text().splitlines(keepends=True) if not ln.startswith("M73 "))
+    layer = text.split(f";LAYER:{first}\n", 1)[1].split(";LAYER:", 1)[0]
+    before, bridge = layer.split(";TYPE:BRIDGE\n", 1)
+    assert before.rstrip("\n").splitlines()[-1] == "M106 S255"           # the bridge fan, then back
+    assert bridge.split(";TYPE:", 1)[0].rstrip("\n").splitlines()[-1] == "M106 S102"     # 40% after it
+    feeds = {int(w[1:]) for ln in bridge.split(";TYPE:", 1)[0].splitlines() if ln.startswith("G1 X")
+             for w in ln.split() if w.startswith("F")}
+    assert feeds == {int(PRINTER.bridge_speed * 60)}
+    plain = tmp_path / "plain.gcode"
+    Slicer(placed, PRINTER, mat, SliceSettings(bridges=False), foam, quiet=True).write(str(plain))
+    assert ";TYPE:BRIDGE" not in plain.read_text()
+
+
+def test_the_first_skin_over_the_foam_is_a_bridge(tmp_path):
+    """The foam's cells are open where its region ends: the first top layer over it is bridged (in
+    the layer's own skin direction), the top layers above it and the bottom layers are not."""
+    foam = make_foam("cone", {"label": "0.1", "cell": "4"})
+    placed, out, rep = _slice(mesh.box_mesh((20, 20, 5)), tmp_path, foam)
+    runs = _check_part(placed, out, rep)
+    n = rep.layers
+    kinds = {i: {f for f, _, _ in r} for i, r in runs.items()}
+    assert "BRIDGE" in kinds[n - 4] and "FILL" in kinds[n - 5]
+    assert all("BRIDGE" not in kinds[i] for i in range(n) if i != n - 4)
+    strands = [p for f, p, _ in runs[n - 4] if f == "BRIDGE"]
+    angles = {round(math.degrees(math.atan2(*(p[-1] - p[0])[::-1])) % 180) for p in strands}
+    assert angles == {(45 + 90 * ((n - 4) % 2)) % 180}
