@@ -99,6 +99,7 @@ _PRINTER_KEYS = {
     "arc_min_segment": ("float", _nonneg, "a number >= 0 (mm; 0: none)"),
     "arc_segments_per_circle": ("int", _nonneg, "an integer >= 0"),
     "remaining_times": ("bool", None, ""),
+    "thumbnails": ("sizes", None, ""),
     "start_gcode": ("template", None, ""),
     "end_gcode": ("template", None, ""),
 }
@@ -160,6 +161,7 @@ class Printer:
     arc_min_segment: float = 0.1
     arc_segments_per_circle: int = 72
     remaining_times: bool = False
+    thumbnails: tuple[tuple[int, int], ...] = ()
     start_gcode: str = _START
     end_gcode: str = _END
 
@@ -209,6 +211,24 @@ def _number(val) -> bool:
     return isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
 
 
+THUMBNAIL_PX = (16, 640)
+
+
+def thumbnail_sizes(text: str) -> tuple[tuple[int, int], ...] | None:
+    """``"160x120,16x16"`` -> ((160, 120), (16, 16)); "" -> (); None where a size is malformed or out of
+    range (PrusaSlicer's ``thumbnails`` syntax)."""
+    out = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        w, sep, h = part.lower().partition("x")
+        if not (sep and w.isdigit() and h.isdigit()):
+            return None
+        size = (int(w), int(h))
+        if not all(THUMBNAIL_PX[0] <= v <= THUMBNAIL_PX[1] for v in size):
+            return None
+        out.append(size)
+    return tuple(out)
+
+
 def _value(path: Path, key: str, val, kind: str, check, what: str):
     def bad(need):
         raise UserError(f"{path}: key '{key}' = {val!r} must be {need}")
@@ -222,6 +242,12 @@ def _value(path: Path, key: str, val, kind: str, check, what: str):
         if not isinstance(val, bool):
             bad("true or false")
         return val
+    if kind == "sizes":
+        sizes = thumbnail_sizes(val) if isinstance(val, str) else None
+        if sizes is None:
+            bad(f"sizes in pixels, WIDTHxHEIGHT, comma-separated, each {THUMBNAIL_PX[0]} to {THUMBNAIL_PX[1]} "
+                "(e.g. \"160x120\"; \"\": none)")
+        return sizes
     if kind == "int":
         if not isinstance(val, int) or isinstance(val, bool) or not check(val):
             bad(what)

@@ -29,7 +29,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, graph, layerpool, planner, remaining, shells
+from . import __version__, graph, layerpool, planner, remaining, shells, thumbnail
 from .durations import format_duration
 from .errors import UserError
 from .files import atomic_output, temporary_beside
@@ -181,6 +181,7 @@ class Slicer:
         self.header_extra = dict(header_extra or {})
         self.sparse_regions: list = []             # the layer being planned: each island's sparse region
         self._islands: dict = {}                   # the shells of the last few islands (see island())
+        self._outlines = None                      # write(): the sections for the thumbnails
         self.size = tuple(float(v) for v in (hi - lo))
         self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
         if not self.heights:
@@ -191,7 +192,7 @@ class Slicer:
 
     def __getstate__(self):
         """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh."""
-        return {**self.__dict__, "mesh": None, "_islands": {}}
+        return {**self.__dict__, "mesh": None, "_islands": {}, "_outlines": None}
 
     # -- per layer ---------------------------------------------------------
     def e_per_mm(self, h: float, width: float | None = None, feature: str = "") -> float:
@@ -364,6 +365,7 @@ class Slicer:
         rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
                           min_layer_time=self.material.min_layer_time)
         max_z = self.heights[-1][0]
+        self._outlines = thumbnail.Outlines(len(self.heights)) if p.thumbnails else None
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
@@ -381,8 +383,10 @@ class Slicer:
             rep.estimated_s = est.total_s
             body.flush()
             body.seek(0)
+            pictures = [line for size in p.thumbnails
+                        for line in thumbnail.gcode_lines(thumbnail.render(self._outlines, size), size)]
             with atomic_output(out_path) as fh:
-                for line in self.header(rep):
+                for line in self.header(rep, pictures):
                     fh.write(line + "\n")
                 if p.remaining_times:
                     _copy_with_lines(body, fh, *remaining.progress_lines(est, sink.marks, sink.at_layer, end))
@@ -413,6 +417,8 @@ class Slicer:
             mask = shells.skin_masks(below, here, above)
             if self.solid_regions is not None:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
+            if self._outlines is not None:
+                self._outlines.add(i, self.heights[i][0], here)
             yield i, here, mask, (prev if i > 0 and s.bridges and not mask.is_empty else None)
             prev = (here, mask)
             while first < i + 1 - B:
@@ -619,7 +625,9 @@ class Slicer:
         if feature == "BRIDGE" and bridge_fan != layer_fan:
             wr.fan(layer_fan)                   # the next layer starts with the layer's own fan
 
-    def header(self, rep: SliceReport) -> list[str]:
+    def header(self, rep: SliceReport, pictures: list[str] = ()) -> list[str]:
+        """The header's comment lines: foamslicer's settings and figures, the summary other programs
+        read (PrusaSlicer's and Cura's), and ``pictures``, the thumbnail blocks."""
         p, m = self.printer, self.material
         vals = {"version": __version__, "model": self.mesh.name or "model", "printer": p.name, "material": m.name,
                 "part_size": "x".join(f"{v:.3f}" for v in self.size),
@@ -643,7 +651,7 @@ class Slicer:
         out += [f"; estimated printing time (normal mode) = {format_duration(rep.estimated_s)}",
                 f"; filament used [mm] = {rep.filament_mm:.2f}",
                 f"; filament used [g] = {rep.filament_g:.2f}",
-                f";Filament used: {rep.filament_mm / 1000:.5f}m", ""]
+                f";Filament used: {rep.filament_mm / 1000:.5f}m", *pictures, ""]
         return out
 
 

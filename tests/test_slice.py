@@ -12,6 +12,7 @@ import os
 import numpy as np
 import pytest
 import shapely
+from PIL import Image
 
 from slicer import layers, mesh, profiles, shells
 from slicer.cli import main
@@ -925,3 +926,65 @@ def test_the_first_skin_over_the_foam_is_a_bridge(tmp_path):
     strands = [p for f, p, _ in runs[n - 4] if f == "BRIDGE"]
     angles = {round(math.degrees(math.atan2(*(p[-1] - p[0])[::-1])) % 180) for p in strands}
     assert angles == {(45 + 90 * ((n - 4) % 2)) % 180}
+
+
+def _thumbnails(text: str) -> list[tuple[str, str]]:
+    """(``WxH N`` of each ``; thumbnail begin`` line, its base64 text) in a G-code file's text."""
+    out, cur = [], None
+    for ln in text.splitlines():
+        if ln.startswith("; thumbnail begin "):
+            cur = [ln[len("; thumbnail begin "):], []]
+        elif ln.startswith("; thumbnail end"):
+            out.append((cur[0], "".join(cur[1])))
+            cur = None
+        elif cur is not None:
+            assert ln.startswith("; ") and len(ln) <= 80
+            cur[1].append(ln[2:])
+    return out
+
+
+def test_the_header_carries_a_picture_of_the_part(tmp_path):
+    """PrusaSlicer's thumbnail block: its size and base64 length on the begin line, a PNG of that
+    size that shows the part: opaque where it is (filling the picture to within its margin, the top
+    face in the part's colour), transparent around it and through the demo part's hole."""
+    import base64
+    import dataclasses
+    import io
+
+    from slicer import thumbnail
+
+    placed = mesh.place_on_bed(mesh.demo_mesh(), PRINTER.bed_size)
+    out = tmp_path / "demo.gcode"
+    Slicer(placed, PRINTER, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    text = out.read_text()
+    (head, data), = _thumbnails(text)
+    assert head == f"160x120 {len(data)}" and PRINTER.thumbnails == ((160, 120),)
+    assert text.index("; thumbnail begin") < text.index(";LAYER:0")
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("RGBA"))
+    assert img.shape == (120, 160, 4)
+    alpha = img[:, :, 3] > 0
+    rows, cols = np.flatnonzero(alpha.any(axis=1)), np.flatnonzero(alpha.any(axis=0))
+    assert (cols[-1] - cols[0] + 1) >= 0.85 * 160 or (rows[-1] - rows[0] + 1) >= 0.85 * 120
+    assert not alpha[0, 0] and not alpha[-1, -1] and not alpha[0, -1] and not alpha[-1, 0]
+    assert (img[alpha][:, :3] == thumbnail.FACE).all(axis=1).sum() > 0.2 * alpha.sum()     # the top face
+    # The hole goes through: transparent pixels inside the part's silhouette.
+    inside = np.zeros_like(alpha)
+    for r in range(120):
+        c = np.flatnonzero(alpha[r])
+        if len(c):
+            inside[r, c[0]:c[-1] + 1] = True
+    assert (inside & ~alpha).sum() > 50
+    for sizes, count in (((), 0), (((16, 16), (220, 124)), 2)):
+        other = tmp_path / f"t{count}.gcode"
+        Slicer(placed, dataclasses.replace(PRINTER, thumbnails=sizes), PLA, SliceSettings(), None,
+               quiet=True).write(str(other))
+        got = _thumbnails(other.read_text())
+        assert [h.split()[0] for h, _ in got] == [f"{w}x{h}" for w, h in sizes]
+
+
+def test_thumbnail_sizes_are_read_as_prusaslicer_writes_them():
+    assert profiles.thumbnail_sizes("160x120") == ((160, 120),)
+    assert profiles.thumbnail_sizes(" 16x16, 220X124 ") == ((16, 16), (220, 124))
+    assert profiles.thumbnail_sizes("") == ()
+    for bad in ("160", "160x", "x120", "8x8", "1000x100", "160x120x3", "a x b"):
+        assert profiles.thumbnail_sizes(bad) is None, bad
