@@ -277,8 +277,7 @@ class Slicer:
     def _unsupported(self, section, h: float, below):
         """(over air, over the sparse infill): where this layer's section lies beyond the layer
         below's, and over its sparse region (inside its perimeters, away from its skins, as
-        :meth:`island` makes them); (None, None) without bridges or a layer below with skins to
-        tell."""
+        :meth:`island` makes them); (None, None) without bridges, or without the layer below."""
         if below is None or not self.s.bridges:
             return None, None
         under, mask = below
@@ -442,8 +441,8 @@ class Slicer:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
     def layer(self, index: int, here, mask, below=None) -> LayerOut:
-        """Layer ``index``'s G-code from its cross-section and skin mask alone (``slicer.layerpool``
-        runs these in parallel): it starts from the seam point and ends retracted (a retraction on
+        """Layer ``index``'s G-code from its cross-section and skin mask alone, and where it has skins
+        the layer below's (``below``: for its bridges) (``slicer.layerpool`` runs these in parallel): it starts from the seam point and ends retracted (a retraction on
         every layer change), and absolute E restarts at 0 (G92), so layers join in any order of work.
         A layer quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
