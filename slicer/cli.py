@@ -300,11 +300,12 @@ def _slice(args, threads: int) -> int:
         material = dataclasses.replace(material, min_layer_time=args.min_layer_time)
     from .shells import bead_spacing
 
-    if not 0.0 < args.infill_density <= 1.0:
-        raise UserError(f"--infill-density {args.infill_density:g} is out of range (0 < density <= 1, e.g. 0.2)")
+    if args.infill_density > 1.0:
+        raise UserError(f"--infill-density {args.infill_density:g} is out of range (0 to 1, e.g. 0.2; 0: none)")
     settings.validate(printer.nozzle_diameter)
     spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
-    foam = None if args.foam == "none" else foam_from_args(args, density=args.infill_density, spacing=spacing)
+    hollow = args.infill_density == 0
+    foam = None if args.foam == "none" or hollow else foam_from_args(args, density=args.infill_density, spacing=spacing)
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
     theta_note = (foam is not None and foam.name == "cone" and args.fp_theta is None
@@ -319,6 +320,9 @@ def _slice(args, threads: int) -> int:
         if cell_note:
             print(f"foamslicer: {foam.name} foam cell {foam.settings.cell:g} mm for {args.infill_density:.0%} "
                   "sparse infill (--cell sets it)", file=sys.stderr)
+        if hollow:
+            print("foamslicer: 0% infill: no sparse infill, no foam; the top skin bridges the hollow inside",
+                  file=sys.stderr)
         if theta_note:
             print(f"foamslicer: cone foam theta {foam.settings.theta:g} degrees, the overhang limit theta* "
                   "(the profiles' min_wall_slope or --theta-star; --theta sets it)", file=sys.stderr)
@@ -354,7 +358,7 @@ def add_slice_command(sub) -> None:
     g.add_argument("--bottom-layers", type=int, default=3, metavar="N", help="solid layers at the bottom (3)")
     g.add_argument("--infill-density", type=_nonneg_float, default=0.2, metavar="D",
                    help="sparse infill density 0..1 (0.2): rectilinear line spacing with --foam none; "
-                        "the foam's cell otherwise, unless --cell is given")
+                        "the foam's cell otherwise, unless --cell is given; 0: hollow, no sparse infill")
     g.add_argument("--infill-overlap", type=_nonneg_float, default=0.15, metavar="F",
                    help="infill overlap with the perimeters, fraction of the width (0.15)")
     g.add_argument("--no-gap-fill", action="store_true",

@@ -55,7 +55,7 @@ class SliceSettings:
     perimeters: int = 2
     top_layers: int = 4
     bottom_layers: int = 3
-    infill_density: float = 0.2          # rectilinear sparse infill (--foam none)
+    infill_density: float = 0.2          # rectilinear sparse infill (--foam none); 0: none at all
     infill_overlap: float = 0.15         # of the extrusion width
     infill_angle: float = 45.0
     infill_smoothing: float = planner.SMOOTHING   # mm: the foam's corners rounded within this (0: exact)
@@ -89,8 +89,8 @@ class SliceSettings:
             v = getattr(self, name)
             if not (isinstance(v, int) and 0 <= v <= hi):
                 bad(name, f"is out of range (an integer 0..{hi})")
-        if not 0.0 < self.infill_density <= 1.0:
-            bad("infill_density", "is out of range (0 < density <= 1, e.g. 0.2 for 20%)")
+        if not 0.0 <= self.infill_density <= 1.0:
+            bad("infill_density", "is out of range (0 <= density <= 1, e.g. 0.2 for 20%; 0: none)")
         if not 0.0 <= self.infill_overlap <= 0.5:
             bad("infill_overlap", "is out of range (a fraction of the extrusion width, 0..0.5)")
         for name in ("skirt_distance", "brim_width", "max_unretracted"):
@@ -217,7 +217,9 @@ class Slicer:
         return v if slow >= 1.0 else np.maximum(v * slow, np.minimum(v, self.material.min_print_speed))
 
     def sparse_paths(self, index: int, z_mid: float, region) -> list[np.ndarray]:
-        if region.is_empty:
+        """The sparse infill of one island's sparse region: the foam's walls, or rectilinear lines
+        (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged)."""
+        if region.is_empty or self.s.infill_density <= 0:
             return []
         if self.foam is None:
             spacing = shells.bead_spacing(self.width, self.heights[index][1]) / self.s.infill_density
@@ -232,7 +234,7 @@ class Slicer:
         layer below's (cross-section, skin mask), for a layer with skins whose bridges it decides."""
         s, w = self.s, self.width
         items: list[planner.Extrusion] = []
-        over_air, over_sparse = self._unsupported(section, h, below)
+        over_air, over_sparse, support = self._unsupported(section, h, below)
         if index == 0:
             items += self.skirt_and_brim(section, h, pos)
             if items:
@@ -258,11 +260,11 @@ class Slicer:
             if over_air is not None and not solid.is_empty:
                 air, inner = shells.bridge_regions(solid, over_air, over_sparse, w)
                 strands = self.printer.nozzle_diameter + shells.BRIDGE_GAP
-                for region, support in ((air, below[0]), (inner, None)):
+                for region, held in ((air, support), (inner, None)):
                     if region.is_empty:
                         continue
                     solid = shells.as_multipolygon(shapely.difference(solid, region))
-                    at = angle if support is None else shells.bridge_angle(region, support, strands)
+                    at = angle if held is None else shells.bridge_angle(region, held, strands)
                     for p in planner.order_open(shells.hatch(region, strands, at), pos):
                         items.append(planner.Extrusion(p, "BRIDGE"))
                         pos = p[-1]
@@ -275,17 +277,22 @@ class Slicer:
         return items
 
     def _unsupported(self, section, h: float, below):
-        """(over air, over the sparse infill): where this layer's section lies beyond the layer
-        below's, and over its sparse region (inside its perimeters, away from its skins, as
-        :meth:`island` makes them); (None, None) without bridges, or without the layer below."""
+        """(over air, over the sparse infill, support): where this layer's section lies beyond the
+        layer below's, and over its sparse region (inside its perimeters, away from its skins, as
+        :meth:`island` makes them), and what a strand over air can land on (the layer below; without
+        its sparse region in a hollow part, whose inside counts as air); (None, None, None) without
+        bridges, or without the layer below."""
         if below is None or not self.s.bridges:
-            return None, None
+            return None, None, None
         under, mask = below
         air = shells.as_multipolygon(shapely.difference(section, under) if section != under else None)
         inner = shells.inset(under, self.s.perimeters * shells.bead_spacing(self.width, h))
         sparse = shells.as_multipolygon(shapely.difference(inner, shapely.buffer(mask, self.width, quad_segs=4))
                                         if not mask.is_empty else inner)
-        return air, sparse
+        if self.s.infill_density <= 0:         # hollow: nothing below the inside either, and nothing to land on
+            return (shells.as_multipolygon(shapely.union(air, sparse)), shells.as_multipolygon(None),
+                    shells.as_multipolygon(shapely.difference(under, sparse)))
+        return air, sparse, under
 
     def order_fill(self, paths: list[np.ndarray], pos) -> list[tuple[np.ndarray, np.ndarray | None]]:
         """The sparse infill, its corners rounded (``infill_smoothing``), in print order from pos: as

@@ -988,3 +988,30 @@ def test_thumbnail_sizes_are_read_as_prusaslicer_writes_them():
     assert profiles.thumbnail_sizes("") == ()
     for bad in ("160", "160x", "x120", "8x8", "1000x100", "160x120x3", "a x b"):
         assert profiles.thumbnail_sizes(bad) is None, bad
+
+
+@pytest.mark.parametrize("foam", ["cone", "none"])
+def test_zero_infill_is_a_hollow_part_with_a_bridged_top(tmp_path, capsys, foam):
+    """``--infill-density 0`` (PrusaSlicer's 0%): walls and skins only, no sparse infill and no foam;
+    the first top layer bridges the hollow inside; above 1 is refused in one line."""
+    out = tmp_path / "hollow.gcode"
+    assert main(["slice", "-o", str(out), "--foam", foam, "--infill-density", "0", "--printer", "prusa-mk3s"]) == 0
+    err = capsys.readouterr().err
+    assert "0% infill: no sparse infill, no foam" in err
+    text = out.read_text()
+    assert ";TYPE:FILL" not in text and "; foamslicer: foam = none" in text
+    assert "; foamslicer: infill_density = 0.0" in text
+    placed = mesh.place_on_bed(mesh.demo_mesh(), PRINTER.bed_size)
+    n = int(next(ln.split(" = ")[1] for ln in text.splitlines() if ln.startswith("; foamslicer: layers = ")))
+    runs = _runs(out)
+    first_top = n - SliceSettings().top_layers
+    assert "BRIDGE" in {f for f, _, _ in runs[first_top]}
+    assert all("BRIDGE" not in {f for f, _, _ in runs[i]} for i in range(n) if i != first_top)
+    # The bridge spans the inside: its strands cover most of the top layer's skin.
+    z, h = n * 0.2, 0.2
+    sec = layers.cross_section(placed, z - 4 * 0.2 + h / 2)
+    strands = [p for f, p, _ in runs[first_top] if f == "BRIDGE"]
+    covered = shapely.union_all([shapely.LineString(p).buffer(0.25, cap_style="flat") for p in strands])
+    assert covered.area > 0.8 * sec.buffer(-1.0).area
+    assert main(["slice", "-o", str(out), "--infill-density", "1.5", "--quiet"]) == 2
+    assert "--infill-density 1.5 is out of range" in capsys.readouterr().err
