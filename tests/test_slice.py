@@ -12,6 +12,8 @@ import os
 import numpy as np
 import pytest
 import shapely
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from slicer import layers, mesh, profiles, shells
@@ -1015,3 +1017,32 @@ def test_zero_infill_is_a_hollow_part_with_a_bridged_top(tmp_path, capsys, foam)
     assert covered.area > 0.8 * sec.buffer(-1.0).area
     assert main(["slice", "-o", str(out), "--infill-density", "1.5", "--quiet"]) == 2
     assert "--infill-density 1.5 is out of range" in capsys.readouterr().err
+
+
+@settings(max_examples=12, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(base=st.floats(4, 12), left=st.floats(0, 8), right=st.floats(0, 8), depth=st.floats(4, 12),
+       low=st.floats(1.0, 3.0), slab=st.floats(1.2, 2.4), turn=st.floats(0, 90))
+def test_overhangs_of_any_shape_bridge_inside_the_part(tmp_path, base, left, right, depth, low, slab, turn):
+    """A block with a slab on top that overhangs it by ``left`` and ``right`` mm, turned about z:
+    every extrusion stays inside its layer's cross-section with the flow of its kind (_check_part:
+    round strands for bridges); a layer has bridges only where its section reaches beyond the layer
+    below's or its skin lies over the sparse infill; where the slab overhangs by 2 mm or more, its
+    first layer bridges."""
+    prof = shapely.union(shapely.box(0, 0, base, low), shapely.box(-left, low, base + right, low + slab))
+    m = mesh.transform(mesh.extrude_polygon(prof, depth), rotate=(90, 0, turn))
+    placed = mesh.place_on_bed(m, PRINTER.bed_size)
+    out = tmp_path / "overhang.gcode"
+    rep = Slicer(placed, PRINTER, PLA, SliceSettings(top_layers=2, bottom_layers=2), None,
+                 quiet=True).write(str(out))
+    runs = _check_part(placed, out, rep)
+    over = [i for i, (z, h) in enumerate(rep.layer_heights) if i > 0 and z - h / 2 > low
+            and rep.layer_heights[i - 1][0] - rep.layer_heights[i - 1][1] / 2 < low]
+    for i, r in runs.items():
+        if any(f == "BRIDGE" for f, _, _ in r):
+            z, h = rep.layer_heights[i]
+            sec = layers.cross_section(placed, z - h / 2)
+            below = layers.cross_section(placed, rep.layer_heights[i - 1][0] - rep.layer_heights[i - 1][1] / 2)
+            assert i in over or sec.difference(below).area > 0.5 or i >= rep.layers - 2, i
+    if max(left, right) >= 2.0 and over:
+        assert any(f == "BRIDGE" for f, _, _ in runs[over[0]])
