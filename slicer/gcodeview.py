@@ -5,10 +5,10 @@ Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come
 a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
 ``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
 (0.45 mm where the file does not say). foamslicer writes its foam as Cura's ``FILL`` (which other
-viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam, and so is
-the sparse infill of a file ``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. One panel per
-layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
-height, and a legend of every colour below.
+viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam, and
+so is the sparse infill of a file ``foamslicer postprocess`` changed. Travel moves are thin grey
+lines on request. One panel per layer, in a grid, all at one scale over the layers' common extent,
+each titled with its index and height, and a legend of every colour below.
 """
 
 from __future__ import annotations
