@@ -146,7 +146,8 @@ def flatten_arc(m: Move, segments: int) -> list[tuple[float, float, float, float
 
 # Feature names of foamslicer and Cura (upper case), PrusaSlicer and Orca, sorted into kinds.
 FEATURE_CLASSES = {
-    "outer wall": ("WALL-OUTER", "External perimeter", "Overhang perimeter", "Outer wall", "Overhang wall"),
+    "outer wall": ("WALL-OUTER", "External perimeter", "Overhang perimeter", "Outer wall", "Overhang wall",
+                   "OVERHANG"),
     "inner wall": ("WALL-INNER", "Perimeter", "Inner wall"),
     "infill": ("FILL", "Internal infill", "Sparse infill"),
     "solid infill": ("Solid infill", "Internal solid infill", "Gap fill", "Gap infill", "GAP-FILL"),

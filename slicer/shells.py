@@ -93,6 +93,43 @@ def bridge_angle(region, support, spacing: float, step_deg: float = 10.0) -> flo
     return best
 
 
+def overhang_runs(loop: np.ndarray, held, width: float) -> list[tuple[np.ndarray, bool]]:
+    """A closed perimeter loop cut into (run, overhangs) pieces in order from its start, their ends
+    shared: a piece overhangs where its bead's centre lies outside ``held`` (the layer below's
+    section grown by half a bead: less than half the bead rests on it, PrusaSlicer's "overhang
+    perimeter"). Each edge is looked at in steps of at most a bead; a piece keeps the loop's own
+    vertices and the points where it is cut; runs of overhang shorter than two beads stay walls. A
+    loop that rests on ``held`` all along comes back whole."""
+    if held.covers(shapely.LineString(loop)):
+        return [(loop, False)]
+    d = np.diff(loop, axis=0)
+    steps = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / width).astype(int))
+    t = np.concatenate([np.arange(n) / n for n in steps.tolist()])
+    edge = np.repeat(np.arange(len(d)), steps)
+    pts = np.vstack([loop[edge] + d[edge] * t[:, None], loop[-1:]])
+    own = np.r_[t == 0, True]                                  # the loop's own vertices
+    mid = (pts[1:] + pts[:-1]) / 2.0
+    over = ~shapely.contains_xy(held, mid[:, 0], mid[:, 1])
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+
+    def pieces():
+        cuts = np.flatnonzero(np.diff(over.astype(np.int8))) + 1
+        bounds = [0, *cuts.tolist(), len(over)]
+        return list(zip(bounds[:-1], bounds[1:]))
+
+    for a, b in pieces():                                     # short overhangs (a clipped corner): walls
+        if over[a] and seg[a:b].sum() < 2.0 * width:
+            over[a:b] = False
+    if not over.any():
+        return [(loop, False)]
+    out = []
+    for a, b in pieces():
+        keep = own[a:b + 1].copy()
+        keep[0] = keep[-1] = True
+        out.append((pts[a:b + 1][keep], bool(over[a])))
+    return out
+
+
 def as_multipolygon(geom) -> shapely.MultiPolygon:
     """The polygonal part of any shapely geometry, as a MultiPolygon (slivers and lines dropped)."""
     if geom is None or geom.is_empty:

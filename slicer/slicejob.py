@@ -149,7 +149,8 @@ class LayerOut:
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
                  "GAP-FILL": "perimeter_speed",
                  "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed",
-                 "BRIDGE": "bridge_speed"}
+                 "BRIDGE": "bridge_speed", "OVERHANG": "bridge_speed"}
+BRIDGED = ("BRIDGE", "OVERHANG")        # printed through the air: round strands, the bridge fan
 
 
 def _translate(paths, dx, dy):
@@ -197,11 +198,12 @@ class Slicer:
     # -- per layer ---------------------------------------------------------
     def e_per_mm(self, h: float, width: float | None = None, feature: str = "") -> float:
         """Filament per mm of a bead ``width`` wide (default the extrusion width) and h high; of a
-        bridge's round bead of the nozzle's diameter for ``feature`` BRIDGE."""
+        round strand of the nozzle's diameter for a ``feature`` printed through the air (BRIDGE, and
+        OVERHANG: a perimeter over air)."""
         return self._bead(h, width, feature) / filament_area(self.printer) * self.material.extrusion_multiplier
 
     def _bead(self, h: float, width: float | None = None, feature: str = "") -> float:
-        if feature == "BRIDGE":
+        if feature in BRIDGED:
             return shells.round_bead_area(self.printer.nozzle_diameter)
         return shells.bead_area(self.width if width is None else width, h)
 
@@ -235,6 +237,8 @@ class Slicer:
         s, w = self.s, self.width
         items: list[planner.Extrusion] = []
         over_air, over_sparse, support = self._unsupported(section, h, below)
+        held = (shells.as_multipolygon(shapely.buffer(below[0], w / 2, quad_segs=4))
+                if over_air is not None and not over_air.is_empty else None)
         if index == 0:
             items += self.skirt_and_brim(section, h, pos)
             if items:
@@ -246,7 +250,11 @@ class Slicer:
             isl, solid, sparse = self.island(polys[k], h, shapely.intersection(solid_mask, polys[k]))
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
-                items.append(planner.Extrusion(ring, feat))
+                if held is None:
+                    items.append(planner.Extrusion(ring, feat))
+                else:                           # perimeters over air: overhangs, printed as bridges
+                    items += [planner.Extrusion(run, "OVERHANG" if over else feat)
+                              for run, over in shells.overhang_runs(ring, held, w)]
                 pos = ring[-1]
             if isl.gaps:
                 order, flip = planner.open_order([p for p, _ in isl.gaps], pos)
@@ -606,8 +614,8 @@ class Slicer:
                 wr.travel(float(x), float(y), retract=False)
             wr.travel(float(it.points[0][0]), float(it.points[0][1]), retract=bool(flag))
             if it.feature != feature:
-                if bridge_fan != layer_fan and "BRIDGE" in (feature, it.feature):
-                    wr.fan(bridge_fan if it.feature == "BRIDGE" else layer_fan)
+                if bridge_fan != layer_fan and (feature in BRIDGED) != (it.feature in BRIDGED):
+                    wr.fan(bridge_fan if it.feature in BRIDGED else layer_fan)
                 wr.feature(it.feature)
                 feature = it.feature
             j = k + 1
@@ -629,7 +637,7 @@ class Slicer:
             if it.feature == "FILL":
                 out.foam_paths += j - k
             k = j
-        if feature == "BRIDGE" and bridge_fan != layer_fan:
+        if feature in BRIDGED and bridge_fan != layer_fan:
             wr.fan(layer_fan)                   # the next layer starts with the layer's own fan
 
     def header(self, rep: SliceReport, pictures: list[str] = ()) -> list[str]:

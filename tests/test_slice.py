@@ -75,7 +75,19 @@ def _check_part(placed, path, rep, width=0.45):
         allowed = sec.buffer(0.02)                       # 0.001 mm G-code rounding, and a margin
         shapely.prepare(allowed)
         length = fil = bridge_length = bridge_fil = 0.0
+        loop = None                                     # the perimeter being followed: [start, end]
         for (feat, pts, e), (_, _, de) in zip(runs.get(i, []), segs.get(i, [])):
+            # Perimeters are closed: a loop may be cut into walls and overhangs (over air), which
+            # follow each other end to start and come back to where the loop began.
+            if feat.startswith("WALL") or feat == "OVERHANG":
+                if loop is not None and np.allclose(pts[0], loop[1], atol=2e-3):
+                    loop[1] = pts[-1]
+                else:
+                    assert loop is None or np.allclose(loop[0], loop[1], atol=2e-3), (i, feat)
+                    loop = [pts[0], pts[-1]]
+            elif loop is not None:
+                assert np.allclose(loop[0], loop[1], atol=2e-3), (i, feat)
+                loop = None
             seg_len = float(np.hypot(*np.diff(pts, axis=0).T).sum())
             if feat == "GAP-FILL":
                 # Each segment's own width, from its filament per mm (a stadium bead), inside the section.
@@ -87,7 +99,7 @@ def _check_part(placed, path, rep, width=0.45):
                                        quad_segs=2)
                 assert allowed.covers(shapely.union_all(beads)), (i, feat, pts[:3])
                 continue
-            if feat == "BRIDGE":
+            if feat in ("BRIDGE", "OVERHANG"):
                 bridge_length += seg_len            # round strands of the nozzle's diameter
                 bridge_fil += e
             else:
@@ -98,8 +110,7 @@ def _check_part(placed, path, rep, width=0.45):
             # The bead, not only its centre line, lies inside the cross-section (no extrusion across holes).
             bead = shapely.LineString(pts).buffer(width / 2 * 0.98, quad_segs=2)
             assert allowed.covers(bead), (i, feat, pts[:3])
-            if feat.startswith("WALL"):
-                assert np.allclose(pts[0], pts[-1], atol=2e-3), (i, feat)      # perimeters are closed
+        assert loop is None or np.allclose(loop[0], loop[1], atol=2e-3), i
         area = bead_area(width, h) / (math.pi * PRINTER.filament_diameter ** 2 / 4)
         assert fil == pytest.approx(length * area, rel=0.01), i
         strand = (PRINTER.nozzle_diameter / PRINTER.filament_diameter) ** 2
@@ -899,6 +910,13 @@ def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
         d = p[-1] - p[0]
         assert abs(d[1]) < 1e-3 * abs(d[0]) + 2e-3                      # along x: straight across the gap
         assert held.contains(shapely.Point(p[0])) and held.contains(shapely.Point(p[-1]))
+    # The perimeters across the opening (front and back, two loops each) are overhangs: printed the
+    # same way, and only over the opening.
+    over = [p for f, p, _ in runs[first] if f == "OVERHANG"]
+    assert len(over) == 4
+    assert sum(float(np.hypot(*np.diff(p, axis=0).T).sum()) for p in over) == pytest.approx(4 * 20, rel=0.05)
+    assert all(opening.buffer(0.45).contains(shapely.LineString(p)) for p in over)
+    assert all(f != "OVERHANG" for i in runs if i != first for f, _, _ in runs[i])
     covered = shapely.union_all([shapely.LineString(p).buffer(0.25, cap_style="flat") for p in strands])
     inside = opening.intersection(sec.buffer(-2 * 0.45))           # inside the two perimeters
     assert covered.intersection(inside).area > 0.97 * inside.area
