@@ -20,7 +20,7 @@ import shapely
 
 __all__ = ["Outlines", "gcode_lines", "render"]
 
-FACE = (236, 128, 36)          # the part (PrusaSlicer's orange)
+FACE = (236, 128, 36)          # the part: orange, as slicers show parts
 EDGE = (160, 78, 12)           # the layer lines on its sides
 LINE = 78                      # base64 characters a comment line, as PrusaSlicer writes them
 MAX_LAYERS = 160               # sections kept for the picture, at most
