@@ -142,7 +142,7 @@ class LayerOut:
     combed: int = 0
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
-    runs: list = field(default_factory=list)   # (length, full speed, speed cap) of each run of extrusions
+    runs: list = field(default_factory=list)   # (length, full speed, speed cap, 1 if slowed for cooling) of each run
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
 
 
@@ -492,7 +492,8 @@ class Slicer:
         """The layer written again slower while it takes less than the material's ``min_layer_time``,
         so that it cools before the next one goes on top (PrusaSlicer's "slow down if layer print time
         is below", ``slowdown_below_layer_time``): every extrusion's speed times one factor, never
-        below ``min_print_speed`` (nor above its own speed), travels as they were.
+        below ``min_print_speed`` (nor above its own speed), travels as they were, and bridges and
+        overhangs at their own speed (strands in the air, which PrusaSlicer's cooling leaves alone too).
 
         The layer's time t is Marlin's (``slicer.estimate``) from its seam point on; a layer whose
         extrusions alone, each at its full speed, take ``min_layer_time`` is not estimated.  Each
@@ -502,17 +503,19 @@ class Slicer:
         of the target, or gets no slower (every extrusion at its floor).
         """
         target = self.material.min_layer_time
-        runs = np.array(out.runs, dtype=float).reshape(-1, 3)       # length, full speed, cap of each
+        runs = np.array(out.runs, dtype=float).reshape(-1, 4)       # length, full speed, cap, slowed?
+        adjustable = runs[:, 3] > 0
 
         def cruise(slow):
             """The extrusions' length / speed at ``slow``: what the layer takes at least."""
-            return float((runs[:, 0] / np.minimum(self._slower(runs[:, 1], slow), runs[:, 2])).sum())
+            v = np.where(adjustable, self._slower(runs[:, 1], slow), runs[:, 1])
+            return float((runs[:, 0] / np.minimum(v, runs[:, 2])).sum())
 
         if target <= 0 or not items or cruise(1.0) >= target:
             return out
         t = self._layer_seconds(index, out.text, items[0].points[0])
         floor = self.material.min_print_speed
-        quick = runs[:, 1] > floor
+        quick = adjustable & (runs[:, 1] > floor)
         if not quick.any():
             return out
         lowest = float((floor / runs[quick, 1]).min())               # every extrusion at its floor
@@ -629,10 +632,10 @@ class Slicer:
                 while (j < len(items) and items[j].feature == feature and items[j].widths is None
                        and routes[j] is None and not flags[j]):
                     j += 1
-                speed = float(self.speed(it.feature, index, h, slow))
+                speed = float(self.speed(it.feature, index, h, 1.0 if feature in BRIDGED else slow))
                 length = wr.extrude_chain([items[m].points for m in range(k, j)], e_mm[feature], speed,
                                           centres=[items[m].centres for m in range(k, j)])
-            out.runs.append((length, self.speed(it.feature, index, h), cap))
+            out.runs.append((length, self.speed(it.feature, index, h), cap, float(it.feature not in BRIDGED)))
             out.by_feature[it.feature] = out.by_feature.get(it.feature, 0.0) + length
             if it.feature == "FILL":
                 out.foam_paths += j - k

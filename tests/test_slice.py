@@ -1064,3 +1064,37 @@ def test_overhangs_of_any_shape_bridge_inside_the_part(tmp_path, base, left, rig
             assert i in over or sec.difference(below).area > 0.5 or i >= rep.layers - 2, i
     if max(left, right) >= 2.0 and over:
         assert any(f == "BRIDGE" for f, _, _ in runs[over[0]])
+
+
+def test_cooling_slows_a_quick_layer_but_not_its_bridges(tmp_path):
+    """A small arch's layer over its opening is quicker than PLA's 15 s: its walls and skins are
+    slowed, its bridge strands and overhangs keep the bridge speed (strands in the air; PrusaSlicer's
+    cooling leaves them alone too)."""
+    import dataclasses
+
+    from slicer.estimate import estimate
+
+    foam = make_foam("cone", {"label": "0.1", "cell": "3"})
+    placed = mesh.place_on_bed(mesh.transform(_arch(), scale=0.5), PRINTER.bed_size)
+    out = tmp_path / "small-arch.gcode"
+    rep = Slicer(placed, PRINTER, PLA, SliceSettings(), foam, quiet=True).write(str(out))
+    first = next(i for i, (z, h) in enumerate(rep.layer_heights) if z - h / 2 > 3.0)
+    text = "".join(ln for ln in out.read_text().splitlines(keepends=True) if not ln.startswith("M73 "))
+    layer = text.split(f";LAYER:{first}\n", 1)[1].split(";LAYER:", 1)[0]
+    feeds: dict[str, set] = {}
+    feature = None
+    for ln in layer.splitlines():
+        if ln.startswith(";TYPE:"):
+            feature = ln[6:]
+        elif ln.startswith("G1 X") and " E" in ln and " F" in ln:
+            feeds.setdefault(feature, set()).add(int(ln.rsplit(" F", 1)[1]))
+    bridge = int(PRINTER.bridge_speed * 60)
+    assert feeds["BRIDGE"] == {bridge} and feeds["OVERHANG"] == {bridge}
+    # Everything else slowed, here down to PLA's floor (15 mm/s), and the layer no quicker for it.
+    assert {f: max(v) for f, v in feeds.items() if f not in ("BRIDGE", "OVERHANG")} == \
+        {f: int(PLA.min_print_speed * 60) for f in ("WALL-INNER", "WALL-OUTER", "SKIN", "FILL")}
+    fast = tmp_path / "fast.gcode"
+    Slicer(placed, PRINTER, dataclasses.replace(PLA, min_layer_time=0), SliceSettings(), foam,
+           quiet=True).write(str(fast))
+    with open(out) as fh, open(fast) as fh2:
+        assert estimate(fh).per_layer_s[first] > 1.1 * estimate(fh2).per_layer_s[first]
