@@ -6,8 +6,9 @@ classic jerk, look-ahead), with the firmware's limits from ``--printer``'s profi
 defaults without one), which the file's own M201/M203/M204/M205 lines change from where they stand,
 as they do on the printer. The report: the total, what the file says of its own time, the time per
 ``;TYPE:`` feature and per layer, and the filament (length, volume, weight); ``--layers`` adds a line
-per layer, ``--json`` writes it all as one JSON object for scripts, ``--plot`` draws each layer's
-time as a bar coloured by feature (the colours of ``foamslicer preview``).
+per layer, ``--json`` writes it all as one JSON object for scripts (a list of them for several
+files), ``--plot`` draws each layer's time as a bar coloured by feature (the colours of ``foamslicer
+preview``). Several files are each reported, then compared with the first.
 """
 
 from __future__ import annotations
@@ -308,20 +309,38 @@ def _rounded(v):
     return v
 
 
+def comparison(reports: list[Report]) -> str:
+    """Each file's total against the first's, as a person reads it."""
+    base = reports[0]
+    out = [f"against {os.path.basename(base.path)} ({format_duration(base.total_s)}):"]
+    for rep in reports[1:]:
+        diff = rep.total_s - base.total_s
+        ratio = f"{rep.total_s / base.total_s:.3f} x" if base.total_s > 0 else "-"
+        sign = "+" if diff >= 0 else "-"
+        out.append(f"  {os.path.basename(rep.path)}: {format_duration(rep.total_s)}, {ratio} "
+                   f"({sign}{format_duration(abs(diff))})")
+    return "\n".join(out)
+
+
 def cmd_estimate(args) -> int:
     from . import profiles
 
     if args.plot:
+        if len(args.gcode) > 1:
+            raise UserError("--plot draws one file's layers: give one G-code file with it")
         output_named(args.plot, (".png",), "the picture is written as PNG")
     printer = profiles.load_printer(args.printer) if args.printer else None
     material = profiles.load_material(args.material) if args.material else None
-    rep = estimate_file(args.gcode, printer, material, quiet=args.quiet or args.json)
+    reports = [estimate_file(g, printer, material, quiet=args.quiet or args.json) for g in args.gcode]
     if args.plot:
-        render_plot(rep, args.plot)
+        render_plot(reports[0], args.plot)
     if args.json:
-        print(json.dumps(_rounded(asdict(rep))))
+        docs = [_rounded(asdict(rep)) for rep in reports]
+        print(json.dumps(docs[0] if len(docs) == 1 else docs))
     else:
-        print(text_report(rep, layers=args.layers))
+        print("\n\n".join(text_report(rep, layers=args.layers) for rep in reports))
+        if len(reports) > 1:
+            print("\n" + comparison(reports))
     if args.plot and not args.quiet:
         sys.stdout.flush()
         print(f"wrote {args.plot}", file=sys.stderr)
@@ -329,12 +348,14 @@ def cmd_estimate(args) -> int:
 
 
 def add_estimate_command(sub) -> None:
-    """``foamslicer estimate FILE.gcode [--printer P] [--material M] [--layers] [--json] [--plot PNG]``."""
+    """``foamslicer estimate FILE.gcode [FILE.gcode ...] [--printer P] [--material M] [--layers] [--json]
+    [--plot PNG]``."""
     sp = sub.add_parser("estimate", help="estimated print time of any G-code file, by feature and layer",
                         description="Estimate how long a Marlin G-code file (any slicer's) takes to print, as "
                                     "Marlin 2's planner runs it, and where the time goes: by feature, by layer, "
                                     "and the filament it uses.")
-    sp.add_argument("gcode", help="the G-code file")
+    sp.add_argument("gcode", nargs="+", help="the G-code file; several: each one's report, then each total "
+                                             "against the first's (e.g. a foam's file and a rectilinear one)")
     sp.add_argument("--printer", metavar="PROFILE",
                     help="printer profile (name under profiles/printers or a path) whose firmware limits, "
                          "jerk or junction deviation and arc segments the estimate uses, and whose filament "

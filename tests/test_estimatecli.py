@@ -185,3 +185,25 @@ def test_material_density_gives_the_weight(mk3s_gcode):
     a = report(mk3s_gcode, "--material", "pla")
     b = report(mk3s_gcode, "--material", "petg")
     assert b["filament_g"] / a["filament_g"] == pytest.approx(petg.density / pla.density, rel=1e-3)
+
+
+def test_several_files_are_each_reported_then_compared(mk3s_gcode, tmp_path):
+    """A lab's question, foam against rectilinear: each file's report, then each total against the
+    first's; --json gives a list; a missing second file prints nothing and exits 2."""
+    rect = tmp_path / "rect.gcode"
+    assert main(["slice", "-o", str(rect), "--printer", "prusa-mk3s", "--foam", "none", "--quiet"]) == 0
+    both = run(str(rect), str(mk3s_gcode), "--json")
+    assert both.returncode == 0
+    docs = json.loads(both.stdout)
+    assert [os.path.basename(d["path"]) for d in docs] == ["rect.gcode", mk3s_gcode.name]
+    assert docs[1] == report(mk3s_gcode)
+    text = run(str(rect), str(mk3s_gcode))
+    assert text.returncode == 0 and text.stdout.count(": estimated ") == 2
+    last = text.stdout.strip().splitlines()
+    assert last[-2].startswith("against rect.gcode (")
+    ratio = float(last[-1].split(", ")[1].split(" x")[0])
+    assert ratio == pytest.approx(docs[1]["total_s"] / docs[0]["total_s"], abs=1e-3)
+    bad = run(str(rect), str(tmp_path / "missing.gcode"))
+    assert bad.returncode == 2 and bad.stdout == "" and "not found" in bad.stderr
+    plot = run(str(rect), str(mk3s_gcode), "--plot", str(tmp_path / "p.png"))
+    assert plot.returncode == 2 and "give one G-code file" in plot.stderr and not (tmp_path / "p.png").exists()
