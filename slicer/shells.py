@@ -11,11 +11,12 @@ edge of the innermost perimeter, so that infill beads overlap it by
 of the inside is the sparse region that the foam fills.
 
 Bridges: where a layer's solid skin lies over nothing that the layer below printed solid (air, or
-the sparse infill: the foam's cells are open where its region ends), it is printed as a bridge: round
-beads of the nozzle's diameter (what a strand drawn through the air becomes), anchored two beads
-into what holds them, in the direction in which the largest share of their length lands on that
-support at both ends (over air), or the layer's own skin direction (over the sparse infill, whose walls hold a
-strand anywhere).
+the sparse infill: the foam's cells are open where its region ends), it is printed as a bridge:
+round beads of the nozzle's diameter (what a strand drawn through the air becomes), anchored two
+beads into what holds them, in the direction in which the largest share of their length lands on
+that support at both ends (over air), or the layer's own skin direction (over the sparse infill,
+whose walls hold a strand anywhere). A perimeter over air is cut into its overhanging runs, printed
+the same way.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def bridge_regions(solid, over_air, over_sparse, width: float):
     solid = as_multipolygon(solid)
     out = []
     for under in (over_air, over_sparse):
-        part = opening(as_multipolygon(shapely.intersection(solid, under)), width / 2) if not solid.is_empty else _EMPTY
+        part = _EMPTY if solid.is_empty else opening(as_multipolygon(shapely.intersection(solid, under)), width / 2)
         if part.is_empty or part.area < width * width:
             out.append(_EMPTY)
             continue
