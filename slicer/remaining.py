@@ -182,7 +182,7 @@ def stated_time(line: str) -> float | None:
     slicer's own estimate as PrusaSlicer, SuperSlicer, Orca and foamslicer write it (``; estimated
     printing time (normal mode) = 1h 2m 3s``), Orca's and Bambu's header (``; model printing time:
     ...; total estimated time: 1h 5m``) and Cura's ``;TIME:<s>``."""
-    if not line.startswith(";"):
+    if not line.startswith(";") or ("time" not in line and "TIME" not in line):   # most comments, quickly
         return None
     m = _STATED.match(line)
     if m:
