@@ -167,14 +167,11 @@ _SUMMARY = re.compile(r"^(; *(?:estimated printing time \((normal|silent) mode\)
                       r"|(?:total )?filament used \[(?:mm|cm3|g)\]|(?:total )?filament cost) *= *)(.*?)(\r?)$")
 _ORCA_TIMES = re.compile(r"^(; *model printing time: *)(.*?)(; *total estimated time: *)(.*?)(\r?)$")
 _ORCA_FILAMENT = re.compile(r"^(; *total filament (?:length \[mm\]|volume \[cm\^3\]|weight \[g\]) *: *)(.*?)(\r?)$")
-_CURA_TIME = re.compile(r"^(;TIME:)(\d+(?:\.\d*)?)(\r?)$")
+_CURA_TIME = re.compile(r"^(;TIME: *)(\d+(?:\.\d*)?)( *\r?)$")
 _CURA_FILAMENT = re.compile(r"^(;Filament used: *)(.*?)(\r?)$")
 _NUMBER = re.compile(r"\d+(?:\.\d+)?")
-
-
 _STATED = re.compile(r"^;\s*(?:estimated printing time(?: \(normal mode\))?\s*=|(?:model printing time:.*?;\s*)?"
                      r"total estimated time:)\s*(.+?)\s*$")
-_CURA_STATED = re.compile(r"^;TIME:\s*(\d+(?:\.\d+)?)\s*$")
 
 
 def stated_time(line: str) -> float | None:
@@ -187,8 +184,8 @@ def stated_time(line: str) -> float | None:
     m = _STATED.match(line)
     if m:
         return parse_duration(m.group(1))
-    m = _CURA_STATED.match(line.strip())
-    return float(m.group(1)) if m else None
+    m = _CURA_TIME.match(line.strip())
+    return float(m.group(2)) if m else None
 
 
 def summary_line(line: str, times: tuple[float, float], filament: tuple[float, float]) -> str | None:

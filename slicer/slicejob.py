@@ -23,6 +23,7 @@ import math
 import re
 import shutil
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -643,7 +644,7 @@ class Slicer:
         if feature in BRIDGED and bridge_fan != layer_fan:
             wr.fan(layer_fan)                   # the next layer starts with the layer's own fan
 
-    def header(self, rep: SliceReport, pictures: list[str] = ()) -> list[str]:
+    def header(self, rep: SliceReport, pictures: Sequence[str] = ()) -> list[str]:
         """The header's comment lines: foamslicer's settings and figures, the summary other programs
         read (PrusaSlicer's and Cura's), and ``pictures``, the thumbnail blocks."""
         p, m = self.printer, self.material
