@@ -76,22 +76,87 @@ def bridge_angle(region, support, spacing: float, step_deg: float = 10.0) -> flo
     both ends; on a tie, the one with the shortest lines (the shortest span)."""
     support = as_multipolygon(support)
     shapely.prepare(support)
-    box = np.asarray(shapely.oriented_envelope(region).exterior.coords)
-    axis = math.degrees(math.atan2(*(box[1] - box[0])[::-1])) % 90.0     # the region's own axes
+    axis = _axis(region)
     angles = sorted({round(float(a), 9) for a in (*np.arange(0.0, 180.0, step_deg), axis, axis + 90.0)})
     best, best_key = 0.0, None
     for angle in angles:
-        lines = hatch(region, spacing, float(angle))
-        if not lines:
+        held = _held_share(region, support, spacing, float(angle), spacing)
+        if held is None:
             continue
-        seg = np.array(lines)                                  # (N, 2, 2)
-        length = np.hypot(*(seg[:, 1] - seg[:, 0]).T)
-        ends = shapely.points(seg.reshape(-1, 2))
-        held = shapely.dwithin(support, ends, spacing).reshape(-1, 2).all(axis=1)
-        key = (-round(float(length[held].sum() / length.sum()), 6), round(float(length.mean()), 6))
+        key = (-round(held[0], 6), round(held[1], 6))
         if best_key is None or key < best_key:
             best, best_key = float(angle), key
     return best
+
+
+def _axis(region) -> float:
+    """The direction, degrees in [0, 90), of one side of region's smallest enclosing rectangle."""
+    box = np.asarray(shapely.oriented_envelope(region).exterior.coords)
+    return math.degrees(math.atan2(*(box[1] - box[0])[::-1])) % 90.0
+
+
+def _held_share(region, support, spacing: float, angle: float, near: float, clear: float | None = None):
+    """(share of the length of region's lines every ``spacing`` at ``angle`` whose two ends lie within
+    ``near`` of the prepared ``support`` (and, with ``clear``, whose middle lies farther than that from
+    it: a line that spans air, not one along the support's edge), their mean length), or None where
+    no line crosses it."""
+    lines = hatch(region, spacing, angle)
+    if not lines:
+        return None
+    seg = np.array(lines)                                  # (N, 2, 2)
+    length = np.hypot(*(seg[:, 1] - seg[:, 0]).T)
+    held = shapely.dwithin(support, shapely.points(seg.reshape(-1, 2)), near).reshape(-1, 2).all(axis=1)
+    if clear is not None:
+        held &= ~shapely.dwithin(support, shapely.points(seg.mean(axis=1)), clear)
+    return float(length[held].sum() / length.sum()), float(length.mean())
+
+
+ON_EDGE = 1e-3          # mm: a line's end this close to the grown layer below lands on its edge
+
+
+@dataclass(frozen=True)
+class Overhang:
+    """What a layer needs support for (:func:`unsupported`): the area, mm^2, how far it reaches
+    beyond the layer below's section at most, mm, and whether an island of it starts in mid-air."""
+    area: float
+    reach: float
+    floating: bool
+
+
+def unsupported(section, under, step: float, spacing: float) -> Overhang | None:
+    """Where a layer's ``section`` needs support that the slicer does not print, or None.
+
+    The layer may reach ``step`` beyond the layer below's section ``under`` all round (``h /
+    tan(theta*)``: a wall as flat as the printer's min_wall_slope, the theta* of seed 002 §3.1).
+    What lies farther out, in pieces of a bead's area (``spacing`` squared) or more, needs support
+    unless it is a bridge: lines across it every ``spacing``, along either axis of its smallest
+    enclosing rectangle, land on that edge at both ends, crossing air between them, for at least
+    half their length (an opening spanned between two walls). A ledge held on one side only, and an island that does not touch
+    the layer below at all, are not."""
+    section = as_multipolygon(section)
+    if section.is_empty or under is None or section == under:
+        return None
+    under = as_multipolygon(under)
+    grown = as_multipolygon(shapely.buffer(under, step, quad_segs=4))
+    out = as_multipolygon(shapely.difference(section, grown))
+    pieces = [p for p in out.geoms if p.area >= spacing * spacing]
+    if not pieces:
+        return None
+    shapely.prepare(grown)
+    area, reach, floating = 0.0, 0.0, False
+    for piece in pieces:
+        alone = not shapely.dwithin(grown, piece, ON_EDGE)
+        if not alone:
+            axis = _axis(piece)
+            shares = [_held_share(piece, grown, spacing, a, ON_EDGE, 2.0 * ON_EDGE) for a in (axis, axis + 90.0)]
+            if max((sh[0] for sh in shares if sh is not None), default=0.0) >= 0.5:
+                continue
+        floating = floating or alone
+        area += piece.area
+        if not under.is_empty:
+            ring = shapely.points(shapely.get_coordinates(piece.exterior))
+            reach = max(reach, float(shapely.distance(under, ring).max()))
+    return Overhang(area, reach, floating) if area > 0 else None
 
 
 def overhang_runs(loop: np.ndarray, held, width: float) -> list[tuple[np.ndarray, bool]]:

@@ -30,7 +30,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, graph, layerpool, planner, remaining, shells, thumbnail
+from . import __version__, graph, layerpool, planner, profiles, remaining, shells, thumbnail
 from .durations import format_duration
 from .errors import UserError
 from .files import atomic_output, temporary_beside
@@ -126,6 +126,11 @@ class SliceReport:
     combed: int = 0                          # travels routed around holes inside the part, unretracted
     unsupported_layers: list = field(default_factory=list)  # layers whose foam overhangs the layer below
     unsupported_mm: float = 0.0                              # length of those beams beyond the limit
+    overhang_layers: list = field(default_factory=list)     # layers of the part that need support
+    overhang_mm2: float = 0.0                                # their area beyond the limit, in all
+    overhang_reach: float = 0.0                              # mm: the farthest it reaches out
+    floating_layers: list = field(default_factory=list)     # layers where an island starts in mid-air
+    min_wall_slope: float = 45.0                             # degrees: theta* of the profiles, for those
     slowed_layers: int = 0                   # layers slowed down for the material's min_layer_time
     min_layer_time: float = 0.0
 
@@ -145,6 +150,7 @@ class LayerOut:
     region: object = None
     runs: list = field(default_factory=list)   # (length, full speed, speed cap, 1 if slowed for cooling) of each run
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
+    overhang: shells.Overhang | None = None     # what it needs support for (shells.unsupported)
 
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
@@ -378,7 +384,8 @@ class Slicer:
     def write(self, out_path: str) -> SliceReport:
         p, m = self.printer, self.material
         rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
-                          min_layer_time=self.material.min_layer_time)
+                          min_layer_time=self.material.min_layer_time,
+                          min_wall_slope=profiles.theta_star(p, m))
         max_z = self.heights[-1][0]
         self._outlines = thumbnail.Outlines(len(self.heights)) if p.thumbnails else None
         with temporary_beside(out_path) as body:
@@ -411,8 +418,7 @@ class Slicer:
 
     def jobs(self):
         """(layer index, cross-section, skin mask, below) of each layer, in order: the input of
-        :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask) where this layer has
-        skins (whose bridges it decides), else None.
+        :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask), None for the first.
 
         Cross-sections are kept for the window of layers the skins look at.
         """
@@ -434,7 +440,7 @@ class Slicer:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
             if self._outlines is not None:
                 self._outlines.add(i, self.heights[i][0], here)
-            yield i, here, mask, (prev if i > 0 and s.bridges and not mask.is_empty else None)
+            yield i, here, mask, prev
             prev = (here, mask)
             while first < i + 1 - B:
                 window.popleft()
@@ -457,21 +463,34 @@ class Slicer:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
     def layer(self, index: int, here, mask, below=None) -> LayerOut:
-        """Layer ``index``'s G-code from its cross-section and skin mask alone, and, where it has
-        skins, the layer below's (``below``: for its bridges); ``slicer.layerpool`` runs these in
+        """Layer ``index``'s G-code from its cross-section and skin mask alone, and the layer below's
+        (``below``: for the bridges of its skins, and for what it needs support for); ``slicer.layerpool`` runs these in
         parallel. It starts from the seam point and ends retracted (a retraction on every layer
         change), and absolute E restarts at 0 (G92), so layers join in any order of work. A layer
         quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
         self.sparse_regions = []
-        items = self.plan(index, z, h, here, mask, self.seam_point(index), below) if not here.is_empty else []
+        items = (self.plan(index, z, h, here, mask, self.seam_point(index), below if not mask.is_empty else None)
+                 if not here.is_empty else [])
         out = self._slowed(index, here, items, self._write_layer(index, here, items, 1.0))
         out.runs = []                           # not sent back from a worker
+        if below is not None and not here.is_empty:
+            out.overhang = shells.unsupported(here, below[0], self.support_step(index), self.width)
         if self.foam is not None and hasattr(self.foam, "layer_support"):
             out.fill = [it.points for it in items if it.feature == "FILL"]
             out.region = (shells.as_multipolygon(shapely.union_all(self.sparse_regions))
                           if self.sparse_regions else None)
         return out
+
+    def support_step(self, index: int) -> float:
+        """How far layer ``index`` (> 0) may reach beyond the layer below's section unsupported: the
+        rise between their mid-heights over tan(theta*), the stricter of the profiles' min_wall_slope
+        (seed 002 §3.1's theta*: the flattest wall the printer prints without support), and twice the
+        sections' resolution (a wall exactly as flat as that, simplified)."""
+        (z0, h0), (z1, h1) = self.heights[index - 1], self.heights[index]
+        rise = (z1 - h1 / 2) - (z0 - h0 / 2)
+        theta = math.radians(profiles.theta_star(self.printer, self.material))
+        return rise / math.tan(theta) + max(2.0 * self.s.resolution, 0.01)
 
     def _write_layer(self, index: int, here, items, slow: float) -> LayerOut:
         """The G-code of the layer's planned ``items``, every extrusion at ``slow`` times its speed
@@ -561,6 +580,12 @@ class Slicer:
                 self._check_support(i, self.heights[i][1], out.fill, below_fill, rep)
                 below_fill = out.fill, out.region
             rep.slowed_layers += out.slowed < 1.0
+            if out.overhang is not None:
+                rep.overhang_layers.append(i)
+                rep.overhang_mm2 += out.overhang.area
+                rep.overhang_reach = max(rep.overhang_reach, out.overhang.reach)
+                if out.overhang.floating:
+                    rep.floating_layers.append(i)
             rep.layer_filament.append(out.extruded)
             rep.layer_length.append(out.length)
             bar.step(f"z={self.heights[i][0]:.2f}")
@@ -783,6 +808,17 @@ def summary(rep: SliceReport, out_path: str) -> str:
         out += (f"\nfoamslicer: warning: in {len(rep.unsupported_layers)} layers (first: layer "
                 f"{rep.unsupported_layers[0]}) foam beams overhang the layer below beyond theta* "
                 f"({rep.unsupported_mm:.1f} mm in all): a field varies too fast with z")
+    if rep.overhang_layers:
+        n, first = len(rep.overhang_layers), rep.overhang_layers[0]
+        what = (f"first: layer {first}, z {rep.layer_heights[first][0]:.2f} mm; {rep.overhang_mm2:.0f} mm² in all, "
+                f"up to {rep.overhang_reach:.1f} mm beyond the layer below")
+        if rep.floating_layers:
+            f = rep.floating_layers[0]
+            what += f"; an island starts in mid-air at layer {f}, z {rep.layer_heights[f][0]:.2f} mm"
+        out += (f"\nfoamslicer: warning: {n} layer{'s' * (n > 1)} overhang{'s' * (n == 1)} the one below with "
+                f"nothing to bridge to, flatter than min_wall_slope {rep.min_wall_slope:g}° allows ({what}): "
+                "the part needs support, which foamslicer does not print: turn it (--rotate), or slice it "
+                "with supports in another slicer and run `foamslicer postprocess` on that G-code")
     return out
 
 

@@ -12,16 +12,26 @@ from hypothesis import strategies as st
 from slicer import layers, mesh, shells
 
 
-def _geos_hatch_length(region, spacing, angle):
-    """Total length of the same grid lines clipped by GEOS's overlay (an independent reference)."""
+def _geos_hatch_length(region, spacing, angle, skip=()):
+    """Total length of the same grid lines clipped by GEOS's overlay (an independent reference), but
+    for the lines numbered in ``skip`` (line k lies k spacings from the origin)."""
     a = math.radians(angle)
     u, n = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
     corners = shapely.get_coordinates(region.envelope)
     k = np.arange(math.floor((corners @ n).min() / spacing) - 1, math.ceil((corners @ n).max() / spacing) + 2)
+    k = k[~np.isin(k, list(skip))]
     a0, a1 = (corners @ u).min() - 1, (corners @ u).max() + 1
     c = (k * spacing)[:, None] * n
     lines = shapely.linestrings(np.stack([c + a0 * u, c + a1 * u], axis=1))
     return float(shapely.length(shapely.intersection(lines, region)).sum())
+
+
+def _lines_through_vertices(region, spacing, n):
+    """The grid lines (numbers k) that pass through a vertex of region: where GEOS's overlay is not
+    robust (a line through the tip of a spike, one end's coordinate a denormal off it, came back as
+    two points where the spike's inside lies on it)."""
+    at = shapely.get_coordinates(region) @ n / spacing
+    return set(np.round(at[np.abs(at - np.round(at)) < 1e-9]).astype(int).tolist())
 
 
 @st.composite
@@ -49,9 +59,11 @@ def test_hatch_lines_lie_inside_on_the_grid_and_cover_what_the_overlay_does(regi
         across = s @ n
         assert abs(across[0] - across[1]) < 1e-9
         assert abs(across[0] / spacing - round(across[0] / spacing)) < 1e-9       # on the global grid
-    got = sum(float(np.hypot(*(s[1] - s[0]))) for s in segs)
-    want = _geos_hatch_length(region, spacing, angle)
-    # A grid line that runs exactly along an edge is the only difference allowed (GEOS keeps it).
+    skip = _lines_through_vertices(region, spacing, n)
+    got = sum(float(np.hypot(*(s[1] - s[0]))) for s in segs if round(float(s[0] @ n) / spacing) not in skip)
+    want = _geos_hatch_length(region, spacing, angle, skip)
+    # Past the lines through vertices, a grid line that runs exactly along an edge is the only
+    # difference allowed (GEOS keeps it).
     assert got <= want + 1e-6 * (1 + want)
     assert got >= want - 1e-6 * (1 + want) - sum(
         float(np.hypot(*(q - p))) for p, q in zip(*_edges_on_grid(region, spacing, n)))
@@ -124,3 +136,58 @@ def test_bridge_regions_are_anchored_within_the_skin():
     # Slivers narrower than a bead are not bridges.
     a, s = bridge_regions(solid, shapely.box(5, 0, 5.3, 10), shapely.box(0, 0, 0.1, 10), 0.45)
     assert a.is_empty and s.is_empty
+
+
+@settings(max_examples=60, deadline=None)
+@given(ledge=st.floats(0.0, 12.0), turn=st.floats(0.0, 180.0), step=st.floats(0.1, 0.6))
+def test_a_ledge_held_on_one_side_needs_support_by_how_far_it_reaches(ledge, turn, step):
+    """A 10 x 10 layer below, and above it the same with a ledge of ``ledge`` mm on one side, turned
+    about the middle: it needs support exactly where the ledge reaches past ``step`` with a bead's
+    area or more beyond it; then the area and reach are the ledge's beyond that."""
+    from shapely import affinity
+
+    under = shapely.box(0, 0, 10, 10)
+    here = shapely.box(0, 0, 10 + ledge, 10)
+    under, here = (affinity.rotate(g, turn, origin=(5, 5)) for g in (under, here))
+    got = shells.unsupported(here, under, step, 0.45)
+    beyond = (ledge - step) * 10                  # the part of the ledge beyond the step, mm^2
+    if beyond < 0.45 ** 2 - 1e-6:
+        assert got is None
+    elif beyond > 0.45 ** 2 + 1e-6:
+        assert got is not None and not got.floating
+        assert got.area == pytest.approx(beyond, rel=1e-3, abs=1e-3)
+        assert got.reach == pytest.approx(ledge, rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.parametrize("turn", [0.0, 30.0, 90.0, 135.0])
+def test_a_span_between_two_walls_is_a_bridge_and_an_island_in_the_air_is_not(turn):
+    """A slab across a 20 mm gap between two legs needs no support (a bridge, whichever way it lies);
+    the same slab on one leg only does, as does a second island that touches nothing below."""
+    from shapely import affinity
+
+    def turned(*gs):
+        return [affinity.rotate(g, turn, origin=(15, 5)) for g in gs]
+
+    legs, slab = turned(shapely.union(shapely.box(0, 0, 5, 10), shapely.box(25, 0, 30, 10)),
+                        shapely.box(0, 0, 30, 10))
+    assert shells.unsupported(slab, legs, 0.2, 0.45) is None
+    leg, = turned(shapely.box(0, 0, 5, 10))
+    ledge = shells.unsupported(slab, leg, 0.2, 0.45)
+    assert ledge is not None and ledge.area == pytest.approx(24.8 * 10, rel=1e-3) and not ledge.floating
+    assert ledge.reach == pytest.approx(25.0, rel=1e-3)
+    island, = turned(shapely.box(40, 0, 45, 5))
+    both = shells.unsupported(shapely.union(slab, island), legs, 0.2, 0.45)
+    assert both is not None and both.floating and both.area == pytest.approx(25.0, rel=1e-6)
+    assert shells.unsupported(legs, legs, 0.2, 0.45) is None          # the layer below's own section
+    inside, = turned(shapely.box(1, 1, 4, 9))
+    assert shells.unsupported(inside, legs, 0.2, 0.45) is None         # within it
+
+
+def test_a_thin_ledge_needs_support_wherever_the_lines_across_it_fall():
+    """A ledge 0.375 mm beyond the step along a 10 mm edge, the edge swept across a line spacing: a
+    line along the ledge that runs on the edge of the layer below has both ends on it, but spans no
+    air, and the ledge is not taken for a bridge."""
+    for d in np.linspace(0.0, 0.45, 91):
+        under, here = shapely.box(0, 0, 10 + d, 10), shapely.box(0, 0, 10.6 + d, 10)
+        got = shells.unsupported(here, under, 0.225, 0.45)
+        assert got is not None and got.area == pytest.approx(3.75, rel=1e-6), d

@@ -899,6 +899,7 @@ def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
     first = next(i for i, (z, h) in enumerate(rep.layer_heights) if z - h / 2 > 6.0)
     with_bridges = sorted(i for i, r in runs.items() if any(f == "BRIDGE" for f, _, _ in r))
     assert with_bridges[0] == first and first - 1 not in with_bridges
+    assert rep.overhang_layers == []                 # a bridge from leg to leg: no support needed
     z, h = rep.layer_heights[first]
     sec = layers.cross_section(placed, z - h / 2)
     legs = layers.cross_section(placed, rep.layer_heights[first - 1][0] - h / 2)
@@ -931,6 +932,70 @@ def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
     plain = tmp_path / "plain.gcode"
     Slicer(placed, PRINTER, mat, SliceSettings(bridges=False), foam, quiet=True).write(str(plain))
     assert ";TYPE:BRIDGE" not in plain.read_text()
+
+
+def _profile_part(outline, depth=10.0):
+    """A part of a side profile (x, z) drawn in ``outline``, ``depth`` mm deep in y."""
+    return mesh.transform(mesh.extrude_polygon(outline, depth), rotate=(90, 0, 0))
+
+
+@pytest.mark.parametrize("bridges", [True, False])
+def test_a_ledge_held_on_one_side_needs_support_and_the_slice_says_so(tmp_path, capsys, bridges):
+    """A T: a 10 mm stem under a 30 mm slab. The slab's first layer reaches 10 mm beyond the stem on
+    both sides with nothing to bridge to: that layer, and only it, needs support (with bridges or
+    without), and the slice's summary warns of it and goes on; the G-code is written."""
+    tee = shapely.union(shapely.box(10, 0, 20, 10), shapely.box(0, 10, 30, 14))
+    placed, out, rep = _slice(_profile_part(tee), tmp_path, None, bridges=bridges)
+    first = next(i for i, (z, h) in enumerate(rep.layer_heights) if z - h / 2 > 10.0)
+    assert rep.overhang_layers == [first] and rep.floating_layers == []
+    step = rep.layer_heights[first][1] + 0.025           # h / tan 45 degrees, and twice the resolution
+    assert rep.overhang_mm2 == pytest.approx(2 * (10 - step) * 10, rel=0.01)
+    assert rep.overhang_reach == pytest.approx(10.0, abs=0.02)
+    assert out.stat().st_size > 0
+    stl = tmp_path / "tee.stl"
+    mesh.write_stl(stl, _profile_part(tee))
+    assert main(["slice", str(stl), "-o", str(tmp_path / "cli.gcode"), "--foam", "none"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: 1 layer overhangs the one below with nothing to bridge to, flatter than min_wall_slope " \
+           f"45° allows (first: layer {first}, z {rep.layer_heights[first][0]:.2f} mm; " in err
+    assert "needs support, which foamslicer does not print" in err
+    assert main(["slice", str(stl), "-o", str(tmp_path / "q.gcode"), "--foam", "none", "-q"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("slope", [60.0, 35.0, 20.0])
+def test_a_wall_flatter_than_min_wall_slope_needs_support(tmp_path, slope):
+    """A block whose side leans out at ``slope`` degrees from the horizontal for 6 mm: flatter than the
+    profiles' min_wall_slope (45, PLA's), every layer of the leaning side needs support, each by the
+    rise over tan(slope); steeper, none does; a material that prints flatter walls (min_wall_slope 15)
+    takes any of them."""
+    import dataclasses
+
+    lean = 6.0 / math.tan(math.radians(slope))
+    part = mesh.place_on_bed(_profile_part(shapely.Polygon([(0, 0), (10, 0), (10 + lean, 6), (0, 6)])),
+                             PRINTER.bed_size)
+    rep = Slicer(part, PRINTER, PLA, SliceSettings(), None, quiet=True).write(str(tmp_path / "lean.gcode"))
+    if slope > 45:
+        assert rep.overhang_layers == []
+    else:
+        assert rep.overhang_layers == list(range(1, rep.layers))
+        assert rep.overhang_reach == pytest.approx(0.2 / math.tan(math.radians(slope)), rel=0.1)
+    flat = dataclasses.replace(PRINTER, min_wall_slope=15.0)
+    rep = Slicer(part, flat, dataclasses.replace(PLA, min_wall_slope=15.0), SliceSettings(), None,
+                 quiet=True).write(str(tmp_path / "flat.gcode"))
+    assert rep.overhang_layers == []
+
+
+def test_an_island_that_starts_in_mid_air_is_named(tmp_path):
+    """A 10 mm cube and, beside it, a 5 mm block from z = 5 to 8 touching nothing below: the block's
+    first layer needs support and starts in mid-air; the layers above it rest on it."""
+    cube, block = mesh.box_mesh((10, 10, 10)), mesh.box_mesh((5, 5, 3), origin=(20, 0, 5))
+    both = mesh.Mesh(np.vstack([cube.vertices, block.vertices]),
+                     np.vstack([cube.faces, np.asarray(block.faces) + len(cube.vertices)]))
+    placed, out, rep = _slice(both, tmp_path)
+    first = next(i for i, (z, h) in enumerate(rep.layer_heights) if z - h / 2 > 5.0)
+    assert rep.overhang_layers == [first] and rep.floating_layers == [first]
+    assert rep.overhang_mm2 == pytest.approx(25.0, rel=1e-3)
 
 
 def test_the_first_skin_over_the_foam_is_a_bridge(tmp_path):
