@@ -30,7 +30,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, graph, layerpool, planner, profiles, remaining, shells, thumbnail
+from . import __version__, graph, layerpool, planner, remaining, shells, thumbnail
 from .durations import format_duration
 from .errors import UserError
 from .files import atomic_output, temporary_beside
@@ -40,6 +40,7 @@ from .gcode import (
     machine_limits,
     planner_limits,
 )
+from .profiles import theta_star
 from .progress import Progress
 
 SEAMS = ("rear", "random")
@@ -385,7 +386,7 @@ class Slicer:
         p, m = self.printer, self.material
         rep = SliceReport(layers=len(self.heights), layer_heights=list(self.heights),
                           min_layer_time=self.material.min_layer_time,
-                          min_wall_slope=profiles.theta_star(p, m))
+                          min_wall_slope=theta_star(p, m))
         max_z = self.heights[-1][0]
         self._outlines = thumbnail.Outlines(len(self.heights)) if p.thumbnails else None
         with temporary_beside(out_path) as body:
@@ -489,7 +490,7 @@ class Slicer:
         sections' resolution (a wall exactly as flat as that, simplified)."""
         (z0, h0), (z1, h1) = self.heights[index - 1], self.heights[index]
         rise = (z1 - h1 / 2) - (z0 - h0 / 2)
-        theta = math.radians(profiles.theta_star(self.printer, self.material))
+        theta = math.radians(theta_star(self.printer, self.material))
         return rise / math.tan(theta) + max(2.0 * self.s.resolution, 0.01)
 
     def _write_layer(self, index: int, here, items, slow: float) -> LayerOut:
