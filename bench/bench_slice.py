@@ -6,7 +6,9 @@ Prints one JSON line per figure:
   workers together) of ``foamslicer slice`` on the cube with the cone foam
   (label 0.1 mm), in one process (``--threads 1``) and with the default worker
   per core, and on a cube twice as tall (peak memory should stay flat: layers
-  stream out);
+  stream out); and the cube with ``--foam none`` (rectilinear 20%), what the
+  rest of the slicer costs without the foam (against PrusaSlicer's time in
+  ``prusaslicer_wall_s``'s ``ratio_ours_rectilinear``);
 * the estimated print time of the foam against ``--foam none`` (rectilinear)
   at the same extruded infill volume: the rectilinear density is solved for so
   that its sparse-infill filament matches the foam's within 2%;
@@ -252,6 +254,10 @@ def main() -> None:
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": threads, "value": round(wall, 2), "peak_rss_mib": round(rss, 1),
                           "same_gcode_as_1_thread": _same(one_g, foam_g)}))
+        rwall, rrss = _best(exe + ["slice", cube, "-o", os.path.join(tmp, "none.gcode"), "--foam", "none"] + common,
+                            args.repeat)
+        print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "none (rectilinear 20%)",
+                          "threads": threads, "value": round(rwall, 2), "peak_rss_mib": round(rrss, 1)}))
         wall2, rss2 = _best(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
                                       "--label", args.label] + common, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "40 x 40 x 80 mm", "foam": "cone", "threads": threads,
@@ -311,7 +317,8 @@ def main() -> None:
             pwall, ok = _prusaslicer_wall(ps, cube, os.path.join(tmp, "ps.gcode"), args.repeat)
             print(json.dumps({"figure": "prusaslicer_wall_s", "part": "cube 40 mm", "infill": "gyroid",
                               "value": round(pwall, 2), "ok": ok,
-                              "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3"}))
+                              "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3",
+                              "ratio_ours_rectilinear": round(rwall / pwall, 1)}))
         else:
             print(json.dumps({"figure": "prusaslicer_wall_s", "value": None, "note": "prusa-slicer not installed"}))
         torus = os.path.join(tmp, "torus.stl")

@@ -193,6 +193,10 @@ def cmd_print(args) -> int:
                        controls=controls, on_message=message,
                        on_progress=(lambda p: _render(p, err)) if show else None,
                        dtr_reset=not args.no_reset)
+        support = job.info.header.get("needs_support", "no")
+        if support != "no":
+            message(f"warning: {job.file}: its part needs support in {support}, and foamslicer printed none "
+                    "there; watch the print when it gets there")
         interrupts = [0]
 
         def on_sigint(signum, frame):

@@ -688,6 +688,7 @@ class Slicer:
         else:
             vals.update(self.foam.describe())
         vals.update(self.header_extra)
+        vals["needs_support"] = needs_support(rep)
         vals.update({"layers": rep.layers, "slowed_layers": rep.slowed_layers,
                      "estimated_time_s": f"{rep.estimated_s:.0f}",
                      "filament_mm": f"{rep.filament_mm:.1f}", "filament_g": f"{rep.filament_g:.2f}"})
@@ -797,6 +798,16 @@ def _copy_with_lines(src, dst, offsets: list[int], lines: list[str], chunk: int 
             pos += len(piece)
         dst.write(line + "\n")
     shutil.copyfileobj(src, dst)
+
+
+def needs_support(rep: SliceReport) -> str:
+    """The header's ``needs_support``: "no", or how many layers need support the slice did not print,
+    from which height, and how much of them (``shells.unsupported``)."""
+    if not rep.overhang_layers:
+        return "no"
+    n = len(rep.overhang_layers)
+    return (f"{n} layer{'s' * (n > 1)} from z {rep.layer_heights[rep.overhang_layers[0]][0]:.2f} mm, "
+            f"{rep.overhang_mm2:.0f} mm2")
 
 
 def summary(rep: SliceReport, out_path: str) -> str:

@@ -33,6 +33,22 @@ def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
     assert "outcome: done" in capsys.readouterr().out
 
 
+def test_print_warns_of_a_part_sliced_without_the_support_it_needs(tmp_path, capsys):
+    """A file whose foamslicer header says its part needs support it was not given: the print
+    command says so before it streams, then prints it all the same."""
+    gcode = tmp_path / "tee.gcode"
+    write_job(gcode, 20, heat=False)
+    gcode.write_text("; foamslicer: needs_support = 1 layer from z 10.20 mm, 196 mm2\n" + gcode.read_text())
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["print", str(gcode), "--port", emu.port, "--baud", "250000",
+                       "--db", str(tmp_path / "db.sqlite"), "--no-progress", "--connect-timeout", "1"])
+        emu.stop()
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert (f"warning: {gcode}: its part needs support in 1 layer from z 10.20 mm, 196 mm2, and foamslicer "
+            "printed none there") in err
+
+
 def test_send_prints_the_answer(capsys):
     with EmulatorProcess(baud=250_000) as emu:
         rc = cli.main(["printer", "send", "M105", "M115", "--port", emu.port, "--baud", "250000",

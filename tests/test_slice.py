@@ -900,6 +900,7 @@ def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
     with_bridges = sorted(i for i, r in runs.items() if any(f == "BRIDGE" for f, _, _ in r))
     assert with_bridges[0] == first and first - 1 not in with_bridges
     assert rep.overhang_layers == []                 # a bridge from leg to leg: no support needed
+    assert "; foamslicer: needs_support = no\n" in out.read_text()
     z, h = rep.layer_heights[first]
     sec = layers.cross_section(placed, z - h / 2)
     legs = layers.cross_section(placed, rep.layer_heights[first - 1][0] - h / 2)
@@ -951,7 +952,7 @@ def test_a_ledge_held_on_one_side_needs_support_and_the_slice_says_so(tmp_path, 
     step = rep.layer_heights[first][1] + 0.025           # h / tan 45 degrees, and twice the resolution
     assert rep.overhang_mm2 == pytest.approx(2 * (10 - step) * 10, rel=0.01)
     assert rep.overhang_reach == pytest.approx(10.0, abs=0.02)
-    assert out.stat().st_size > 0
+    assert "; foamslicer: needs_support = 1 layer from z 10.20 mm, 196 mm2\n" in out.read_text()
     stl = tmp_path / "tee.stl"
     mesh.write_stl(stl, _profile_part(tee))
     assert main(["slice", str(stl), "-o", str(tmp_path / "cli.gcode"), "--foam", "none"]) == 0
