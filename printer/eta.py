@@ -67,7 +67,7 @@ class Eta:
 
     def printed(self, line: int) -> float | None:
         """The share of the estimated printing time done when file line ``line`` is (None: no moves)."""
-        return min(1.0, self.done(line) / self.total) if self.total > 0 else None
+        return min(1.0, max(0.0, self.done(line) / self.total)) if self.total > 0 else None
 
     def hold(self) -> None:
         """The printer is not printing (paused): measure its pace afresh afterwards."""

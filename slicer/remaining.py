@@ -39,7 +39,10 @@ def elapsed_at(est: Estimate, marks: int) -> np.ndarray:
     per = np.zeros(marks)
     got = est.per_layer_s[:marks]
     per[:len(got)] = got
-    return est.total_s - float(np.sum(est.per_layer_s)) + np.cumsum(per) - per
+    before = est.total_s - float(np.sum(est.per_layer_s))
+    if before < 1e-6:                   # nothing before the first, but for the sums' rounding
+        before = 0.0
+    return before + np.cumsum(per) - per
 
 
 def progress_lines(est: Estimate, marks: list[int], at_layer: list[bool], end: int) -> tuple[list[int], list[str]]:

@@ -165,3 +165,21 @@ def test_the_progress_bar_shows_the_share_of_the_time():
     assert p.percent == 25.0
     assert Progress(job_id=1, state="printing", confirmed=900, total=1000, file_line=950, layer=3, layers=12,
                     elapsed_s=60, eta_s=None).percent == 90.0
+
+
+def test_the_share_done_never_reads_below_nothing(tmp_path):
+    """A file sliced by foamslicer has nothing to print before its first layer (the estimate's time
+    there is its total less its layers', 0 but for rounding): the share done at its first lines is
+    0, not a hair below (the bar read -0.0%), and it only grows from there up to 1."""
+    from slicer import mesh, profiles
+    from slicer.slicejob import Slicer, SliceSettings
+
+    printer = profiles.load_printer("generic-marlin")
+    part = mesh.place_on_bed(mesh.box_mesh((12, 12, 1)), printer.bed_size)
+    path = tmp_path / "box.gcode"
+    Slicer(part, printer, profiles.load_material("pla"), SliceSettings(), None, quiet=True).write(str(path))
+    info = read_info(str(path))
+    eta = Eta.for_file(info, 0)
+    shares = np.array([eta.printed(line) for line in range(info.lines + 1)])
+    assert shares[0] == 0.0 and not np.signbit(shares[0]) and f"{100 * shares[0]:5.1f}" == "  0.0"
+    assert np.all(np.diff(shares) >= 0) and shares.min() >= 0.0 and shares[-1] == 1.0
