@@ -99,6 +99,7 @@ def add_commands(subparsers) -> None:
     j1 = sub.add_parser("job", help="show one print job")
     j1.add_argument("id", type=_positive_int)
     j1.add_argument("--db", help="job log database")
+    j1.add_argument("--json", action="store_true", help="the row as one JSON object (times in epoch seconds)")
     j1.set_defaults(func=cmd_job)
 
 
@@ -296,10 +297,20 @@ def cmd_jobs(args) -> int:
 
 
 def cmd_job(args) -> int:
+    """One job's row, a field a line; its start and end as local times, and how long it ran."""
+    from slicer.durations import format_duration
+
     with JobLog(args.db) as log:
         row = log.get(args.id)
+    if args.json:
+        print(json.dumps(row))
+        return 0
     for k, v in row.items():
+        if k in ("started_at", "ended_at") and v is not None:
+            v = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(v))
         print(f"{k}: {v}")
+        if k == "ended_at" and row["ended_at"] is not None and row["started_at"] is not None:
+            print(f"duration: {format_duration(row['ended_at'] - row['started_at'])}")
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import pytest
 from gcode_samples import BGCODE
@@ -12,6 +13,7 @@ from marlin_emulator import EmulatorProcess, Faults
 from test_printer_stream import job_moves, write_job
 
 from printer import cli
+from slicer.durations import format_duration
 
 
 def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
@@ -30,7 +32,14 @@ def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
     listing = capsys.readouterr().out
     assert "done" in listing and "job.gcode" in listing and "508/508" in listing
     assert cli.main(["printer", "job", str(out["job"]), "--db", str(db)]) == 0
-    assert "outcome: done" in capsys.readouterr().out
+    shown = capsys.readouterr().out
+    assert "outcome: done" in shown
+    assert cli.main(["printer", "job", str(out["job"]), "--db", str(db), "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["outcome"] == "done" and row["ended_at"] >= row["started_at"]
+    when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["started_at"]))
+    assert f"\nstarted_at: {when}\n" in shown           # local time, not epoch seconds
+    assert f"\nduration: {format_duration(row['ended_at'] - row['started_at'])}\n" in shown
 
 
 def test_print_warns_of_a_part_sliced_without_the_support_it_needs(tmp_path, capsys):
