@@ -827,10 +827,10 @@ def summary(rep: SliceReport, out_path: str) -> str:
         if rep.floating_layers:
             f = rep.floating_layers[0]
             what += f"; an island starts in mid-air at layer {f}, z {rep.layer_heights[f][0]:.2f} mm"
-        out += (f"\nfoamslicer: warning: {n} layer{'s' * (n > 1)} overhang{'s' * (n == 1)} the one below with "
-                f"nothing to bridge to, flatter than min_wall_slope {rep.min_wall_slope:g}° allows ({what}): "
-                "the part needs support, which foamslicer does not print: turn it (--rotate), or slice it "
-                "with supports in another slicer and run `foamslicer postprocess` on that G-code")
+        out += (f"\nfoamslicer: warning: {n} layer{'s' * (n > 1)} overhang{'s' * (n == 1)} the layer below "
+                f"flatter than min_wall_slope {rep.min_wall_slope:g}° with nothing to bridge to ({what}): "
+                "the part needs support, which foamslicer does not print; turn it (--rotate), or slice it "
+                "with supports elsewhere and `foamslicer postprocess` that G-code")
     return out
 
 

@@ -957,8 +957,8 @@ def test_a_ledge_held_on_one_side_needs_support_and_the_slice_says_so(tmp_path, 
     mesh.write_stl(stl, _profile_part(tee))
     assert main(["slice", str(stl), "-o", str(tmp_path / "cli.gcode"), "--foam", "none"]) == 0
     err = capsys.readouterr().err
-    assert f"warning: 1 layer overhangs the one below with nothing to bridge to, flatter than min_wall_slope " \
-           f"45° allows (first: layer {first}, z {rep.layer_heights[first][0]:.2f} mm; " in err
+    assert f"warning: 1 layer overhangs the layer below flatter than min_wall_slope 45° " \
+           f"with nothing to bridge to (first: layer {first}, z {rep.layer_heights[first][0]:.2f} mm; " in err
     assert "needs support, which foamslicer does not print" in err
     assert main(["slice", str(stl), "-o", str(tmp_path / "q.gcode"), "--foam", "none", "-q"]) == 0
     assert capsys.readouterr().err == ""
