@@ -1112,7 +1112,8 @@ def test_overhangs_of_any_shape_bridge_inside_the_part(tmp_path, base, left, rig
     every extrusion stays inside its layer's cross-section with the flow of its kind (_check_part:
     round strands for bridges); a layer has bridges only where its section reaches beyond the layer
     below's or its skin lies over the sparse infill; where the slab overhangs by 2 mm or more, its
-    first layer bridges."""
+    first layer bridges; where it overhangs by more than half a millimetre, that layer alone needs
+    support, and by less than the 0.2 mm a layer may step out, none does."""
     prof = shapely.union(shapely.box(0, 0, base, low), shapely.box(-left, low, base + right, low + slab))
     m = mesh.transform(mesh.extrude_polygon(prof, depth), rotate=(90, 0, turn))
     placed = mesh.place_on_bed(m, PRINTER.bed_size)
@@ -1130,6 +1131,13 @@ def test_overhangs_of_any_shape_bridge_inside_the_part(tmp_path, base, left, rig
             assert i in over or sec.difference(below).area > 0.5 or i >= rep.layers - 2, i
     if max(left, right) >= 2.0 and over:
         assert any(f == "BRIDGE" for f, _, _ in runs[over[0]])
+    # A ledge held on one side only: past h / tan(45) it needs support, at the slab's first layer alone.
+    if max(left, right) > 0.5:
+        first = next(i for i, (z, h) in enumerate(rep.layer_heights)
+                     if layers.cross_section(placed, z - h / 2).area > base * depth + 0.25 * depth)
+        assert rep.overhang_layers == [first] and rep.floating_layers == []
+    elif max(left, right) < 0.2:
+        assert rep.overhang_layers == []
 
 
 def test_cooling_slows_a_quick_layer_but_not_its_bridges(tmp_path):
