@@ -126,13 +126,14 @@ class Overhang:
 def unsupported(section, under, step: float, spacing: float) -> Overhang | None:
     """Where a layer's ``section`` needs support that the slicer does not print, or None.
 
-    The layer may reach ``step`` beyond the layer below's section ``under`` all round (``h /
-    tan(theta*)``: a wall as flat as the printer's min_wall_slope, the theta* of seed 002 §3.1).
-    What lies farther out, in pieces of a bead's area (``spacing`` squared) or more, needs support
-    unless it is a bridge: lines across it every ``spacing``, along either axis of its smallest
-    enclosing rectangle, land on that edge at both ends, crossing air between them, for at least
-    half their length (an opening spanned between two walls). A ledge held on one side only, and an island that does not touch
-    the layer below at all, are not."""
+    Seed 002 §4's two fabrication constraints, applied to the part: the angle constraint (no wall
+    flatter than theta*) and the no-local-minimum one (nothing starts in mid-air). The layer may
+    reach ``step`` beyond the layer below's section ``under`` all round (``h / tan(theta*)``: a wall
+    as flat as the profiles' min_wall_slope). What lies farther out, in pieces of ``spacing`` squared
+    (a bead's width) or more, needs support unless it is a bridge: lines across it every
+    ``spacing``, along either axis of its smallest enclosing rectangle, land on that edge at both
+    ends, crossing air between them, for at least half their length (an opening spanned between
+    two walls). A ledge held on one side only is not, nor an island that touches nothing below."""
     section = as_multipolygon(section)
     if section.is_empty or under is None or section == under:
         return None

@@ -465,10 +465,11 @@ class Slicer:
 
     def layer(self, index: int, here, mask, below=None) -> LayerOut:
         """Layer ``index``'s G-code from its cross-section and skin mask alone, and the layer below's
-        (``below``: for the bridges of its skins, and for what it needs support for); ``slicer.layerpool`` runs these in
-        parallel. It starts from the seam point and ends retracted (a retraction on every layer
-        change), and absolute E restarts at 0 (G92), so layers join in any order of work. A layer
-        quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
+        (``below``: for the bridges of its skins, and for what it needs support for);
+        ``slicer.layerpool`` runs these in parallel. It starts from the seam point and ends
+        retracted (a retraction on every layer change), and absolute E restarts at 0 (G92), so
+        layers join in any order of work. A layer quicker than the material's ``min_layer_time`` is
+        slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
         self.sparse_regions = []
         items = (self.plan(index, z, h, here, mask, self.seam_point(index), below if not mask.is_empty else None)
@@ -486,8 +487,8 @@ class Slicer:
     def support_step(self, index: int) -> float:
         """How far layer ``index`` (> 0) may reach beyond the layer below's section unsupported: the
         rise between their mid-heights over tan(theta*), the stricter of the profiles' min_wall_slope
-        (seed 002 §3.1's theta*: the flattest wall the printer prints without support), and twice the
-        sections' resolution (a wall exactly as flat as that, simplified)."""
+        (the angle constraint's theta* of seed 002 §4: the flattest wall the printer prints without
+        support), plus twice the sections' resolution (a wall exactly as flat as that, simplified)."""
         (z0, h0), (z1, h1) = self.heights[index - 1], self.heights[index]
         rise = (z1 - h1 / 2) - (z0 - h0 / 2)
         theta = math.radians(theta_star(self.printer, self.material))
