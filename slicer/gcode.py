@@ -88,6 +88,7 @@ class Writer:
         self.filament = 0.0            # mm of filament extruded (net), whole print
         self.layer_filament = 0.0
         self.layer_length = 0.0        # mm of extruded path in the current layer
+        self.accel = None              # the M204 P written last in this layer (acceleration())
 
     def line(self, text: str) -> None:
         self.fh.write(text + "\n")
@@ -137,12 +138,20 @@ class Writer:
             self.fan(fan)
         self.z = z
         self.hopped = False
+        self.accel = None
         self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_speed)}")
         self.layer_filament = 0.0
         self.layer_length = 0.0
 
     def feature(self, name: str) -> None:
         self.line(f";TYPE:{name}")
+
+    def acceleration(self, mm_s2: float) -> None:
+        """The printing moves' acceleration from here on (``M204 P``), where it changes; a layer
+        starts with none known (:meth:`layer`), so it is written at its first feature."""
+        if mm_s2 != self.accel:
+            self.line(f"M204 P{mm_s2:g}")
+            self.accel = mm_s2
 
     def fan(self, percent: float) -> None:
         """The part-cooling fan at ``percent`` (M106 S0..255; M107 for off)."""

@@ -76,6 +76,11 @@ _PRINTER_KEYS = {
     "print_acceleration": ("float", _pos, "a positive number"),
     "retract_acceleration": ("float", _pos, "a positive number"),
     "travel_acceleration": ("float", _pos, "a positive number"),
+    # Per feature, written as M204 P where the feature starts (PrusaSlicer's keys; 0: print_acceleration).
+    "perimeter_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
+    "infill_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
+    "bridge_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
+    "first_layer_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
     "jerk": ("vec4", _nonneg, "four numbers >= 0 [x, y, z, e] mm/s"),
     "junction_deviation": ("float", _nonneg, "a number >= 0 (0: classic jerk)"),
     # Speeds, mm/s.
@@ -141,6 +146,10 @@ class Printer:
     print_acceleration: float = 3000.0
     retract_acceleration: float = 3000.0
     travel_acceleration: float = 3000.0
+    perimeter_acceleration: float = 0.0
+    infill_acceleration: float = 0.0
+    bridge_acceleration: float = 0.0
+    first_layer_acceleration: float = 0.0
     jerk: tuple[float, float, float, float] = (10.0, 10.0, 0.3, 5.0)
     junction_deviation: float = 0.013
     travel_speed: float = 150.0

@@ -159,6 +159,12 @@ FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perime
                  "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed",
                  "BRIDGE": "bridge_speed", "OVERHANG": "bridge_speed"}
 BRIDGED = ("BRIDGE", "OVERHANG")        # printed through the air: round strands, the bridge fan
+FEATURE_ACCELERATION = {"WALL-OUTER": "perimeter_acceleration", "WALL-INNER": "perimeter_acceleration",
+                        "GAP-FILL": "perimeter_acceleration", "SKIN": "infill_acceleration",
+                        "FILL": "infill_acceleration", "BRIDGE": "bridge_acceleration",
+                        "OVERHANG": "bridge_acceleration"}
+ACCELERATION_KEYS = ("perimeter_acceleration", "infill_acceleration", "bridge_acceleration",
+                     "first_layer_acceleration")
 
 
 def _translate(paths, dx, dy):
@@ -220,6 +226,19 @@ class Slicer:
         (:meth:`_slower`)."""
         v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
         return self._slower(min(v, self.material.max_volumetric_speed / self._bead(h, feature=feature)), slow)
+
+    def acceleration(self, feature: str, index: int) -> float | None:
+        """The acceleration of ``feature``'s moves on layer ``index``: the printer's
+        first_layer_acceleration on the first layer, its perimeter, infill or bridge one, or
+        print_acceleration where that is 0; None where the profile sets none of them (no M204 in
+        the layers)."""
+        p = self.printer
+        if not any(getattr(p, k) for k in ACCELERATION_KEYS):
+            return None
+        if index == 0 and p.first_layer_acceleration:
+            return p.first_layer_acceleration
+        key = FEATURE_ACCELERATION.get(feature)
+        return (getattr(p, key) if key else 0.0) or p.print_acceleration
 
     def _slower(self, v, slow: float):
         """Speeds v (mm/s; a number or an array) times ``slow`` <= 1 (:meth:`_slowed`), to no less than
@@ -648,6 +667,9 @@ class Slicer:
                 if bridge_fan != layer_fan and (feature in BRIDGED) != (it.feature in BRIDGED):
                     wr.fan(bridge_fan if it.feature in BRIDGED else layer_fan)
                 wr.feature(it.feature)
+                accel = self.acceleration(it.feature, index)
+                if accel is not None:
+                    wr.acceleration(accel)
                 feature = it.feature
             j = k + 1
             cap = math.inf

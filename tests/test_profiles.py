@@ -29,6 +29,8 @@ def test_bundled_profiles_load():
      'min_wall_slope = 45\n', "positive number"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
      'min_wall_slope = 95\nextra = 1\n', "unknown key"),
+    ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
+     'min_wall_slope = 45\nperimeter_acceleration = -800\n', r"a number >= 0 \(0: print_acceleration\)"),
     ("name = [", "not valid TOML"),
 ])
 def test_bad_printer_profiles(tmp_path, text, message):

@@ -18,6 +18,7 @@ from PIL import Image
 
 from slicer import layers, mesh, profiles, shells
 from slicer.cli import main
+from slicer.estimate import estimate
 from slicer.foam import make_foam
 from slicer.gcodeparse import arc_geometry, flatten_arc, read_moves
 from slicer.shells import bead_area
@@ -416,7 +417,6 @@ def test_remaining_time_lines_count_down_as_the_estimate_says(tmp_path):
     import dataclasses
     import re
 
-    from slicer.estimate import estimate
     from slicer.gcode import planner_limits
 
     placed = mesh.place_on_bed(mesh.box_mesh((60, 60, 0.8)), PRINTER.bed_size)
@@ -539,10 +539,8 @@ def test_cli_slices_the_demo_part(tmp_path, capsys):
 def test_min_layer_time_option_overrides_the_material(tmp_path, capsys):
     """``--min-layer-time 0`` prints a small part's solid layers at full speed (under 15 s each); 30 slows
     them to 30 s, more than PLA's 15."""
-    from slicer.estimate import estimate
-
     stl = tmp_path / "box.stl"
-    mesh.write_stl(stl, mesh.box_mesh((16, 16, 1)))
+    mesh.write_stl(stl, mesh.box_mesh((15, 15, 1)))
     per_layer = {}
     for value in ("0", None, "30"):
         out = tmp_path / f"{value}.gcode"
@@ -815,8 +813,6 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
     import dataclasses
     import re
 
-    from slicer.estimate import estimate
-
     printer = dataclasses.replace(PRINTER, relative_e=relative_e)
     placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 2.4)), PRINTER.bed_size)
     foam = make_foam("cone", {"label": "0.1", "cell": "4"})
@@ -850,7 +846,6 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
 def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path):
     """A 6 mm box cannot take 15 s a layer at PLA's 15 mm/s floor: its extrusions go no slower than that
     (nor faster than their own speed), and the layers stay quicker than the target."""
-    from slicer.estimate import estimate
 
     _, out, rep = _slice(mesh.box_mesh((6, 6, 1)), tmp_path, make_foam("cone", {"label": "0.1", "cell": "3"}))
     assert rep.slowed_layers == 5
@@ -933,6 +928,47 @@ def test_a_skin_over_air_is_bridged_from_leg_to_leg(tmp_path):
     plain = tmp_path / "plain.gcode"
     Slicer(placed, PRINTER, mat, SliceSettings(bridges=False), foam, quiet=True).write(str(plain))
     assert ";TYPE:BRIDGE" not in plain.read_text()
+
+
+def test_each_feature_prints_at_the_profiles_acceleration(tmp_path):
+    """The MK3S profile's accelerations per feature (PrusaSlicer's 0.20mm QUALITY @MK3): each layer
+    writes M204 P at its first feature and wherever the acceleration changes, so every extrusion
+    runs at 800 mm/s² on the first layer, then at 800 for walls and 1000 for skins, foam and
+    bridges; the estimate takes them (the file without them is quicker). A profile that sets none
+    writes no M204 in its layers."""
+    import dataclasses
+
+    foam = make_foam("cone", {"label": "0.1", "cell": "4"})
+    placed = mesh.place_on_bed(_arch(), PRINTER.bed_size)
+    out = tmp_path / "arch.gcode"
+    Slicer(placed, PRINTER, PLA, SliceSettings(), foam, quiet=True).write(str(out))
+    want = {"WALL-OUTER": 800, "WALL-INNER": 800, "GAP-FILL": 800, "SKIN": 1000, "FILL": 1000,
+            "BRIDGE": 1000, "OVERHANG": 1000}
+    layer, accel, feature, seen = None, None, None, set()
+    body = out.read_text().split(";LAYER:0\n", 1)[1].split(";TYPE:CUSTOM", 1)[0]
+    for ln in (";LAYER:0\n" + body).splitlines():
+        if ln.startswith(";LAYER:"):
+            layer, accel = int(ln[7:]), None
+        elif ln.startswith("M204"):
+            assert ln.startswith("M204 P") and float(ln[6:]) != accel, ln       # only where it changes
+            accel = float(ln[6:])
+        elif ln.startswith(";TYPE:"):
+            feature = ln[6:]
+        elif ln.startswith(("G1 ", "G2 ", "G3 ")) and " E" in ln and (" X" in ln or " Y" in ln):
+            if feature == "SKIRT":
+                assert accel == 800
+                continue
+            assert accel == (800 if layer == 0 else want[feature]), (layer, feature, accel)
+            seen.add(feature)
+    assert {"WALL-OUTER", "WALL-INNER", "SKIN", "FILL", "BRIDGE"} <= seen
+    with open(out) as fh:
+        with_them = estimate(fh).total_s
+    without = [ln for ln in out.read_text().splitlines() if not (ln.startswith("M204 P") and ln.count(" ") == 1)]
+    assert estimate(without).total_s < with_them
+    plain = dataclasses.replace(PRINTER, perimeter_acceleration=0.0, infill_acceleration=0.0,
+                                bridge_acceleration=0.0, first_layer_acceleration=0.0)
+    Slicer(placed, plain, PLA, SliceSettings(), foam, quiet=True).write(str(out))
+    assert out.read_text().count("M204") == 1                          # the machine limits' line alone
 
 
 def _profile_part(outline, depth=10.0):
@@ -1145,8 +1181,6 @@ def test_cooling_slows_a_quick_layer_but_not_its_bridges(tmp_path):
     slowed, its bridge strands and overhangs keep the bridge speed (strands in the air; PrusaSlicer's
     cooling leaves them alone too)."""
     import dataclasses
-
-    from slicer.estimate import estimate
 
     foam = make_foam("cone", {"label": "0.1", "cell": "3"})
     placed = mesh.place_on_bed(mesh.transform(_arch(), scale=0.5), PRINTER.bed_size)
