@@ -97,6 +97,7 @@ _PRINTER_KEYS = {
     "retract_speed": ("float", _pos, "a positive number"),
     "retract_min_travel": ("float", _nonneg, "a number >= 0"),
     "z_hop": ("float", _nonneg, "a number >= 0"),
+    "elephant_foot_compensation": ("float", lambda v: 0 <= v <= 1, "between 0 and 1 mm"),
     # G-code.
     "relative_e": ("bool", None, ""),
     "arc_fitting": ("bool", None, ""),
@@ -164,6 +165,7 @@ class Printer:
     retract_speed: float = 35.0
     retract_min_travel: float = 2.0
     z_hop: float = 0.0
+    elephant_foot_compensation: float = 0.0
     relative_e: bool = False
     arc_fitting: bool = False
     arc_max_segment: float = 1.0

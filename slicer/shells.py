@@ -215,6 +215,20 @@ def inset(region, d: float):
     return as_multipolygon(shapely.buffer(region, -d, quad_segs=4, join_style="round"))
 
 
+def elephant_foot(section, d: float):
+    """The first layer's section shrunk by ``d`` mm against its squish (PrusaSlicer's
+    elefant_foot_compensation; holes grow by as much), island by island: an island that the
+    shrinking would split, or leave with less than half its area, keeps its outline."""
+    section = as_multipolygon(section)
+    if d <= 0 or section.is_empty:
+        return section
+    out = []
+    for poly in section.geoms:
+        small = inset(poly, d)
+        out.extend(small.geoms if len(small.geoms) == 1 and small.area >= 0.5 * poly.area else [poly])
+    return as_multipolygon(shapely.MultiPolygon(out))
+
+
 def opening(region, r: float):
     """The region without its parts narrower than 2 r (shrunk, then grown back, by r), as a
     MultiPolygon; mitred joins keep its corners sharp, and the result never leaves the region."""

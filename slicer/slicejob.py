@@ -439,6 +439,8 @@ class Slicer:
     def jobs(self):
         """(layer index, cross-section, skin mask, below) of each layer, in order: the input of
         :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask), None for the first.
+        The first layer's section is the part's shrunk by the printer's elephant_foot_compensation
+        (:func:`shells.elephant_foot`); the layer above it sees the part's own.
 
         Cross-sections are kept for the window of layers the skins look at.
         """
@@ -460,7 +462,11 @@ class Slicer:
                 mask = shells.as_multipolygon(shapely.union(mask, shapely.intersection(here, self.solid_regions)))
             if self._outlines is not None:
                 self._outlines.add(i, self.heights[i][0], here)
-            yield i, here, mask, prev
+            printed = here
+            if i == 0 and self.printer.elephant_foot_compensation > 0:
+                printed = shells.elephant_foot(here, self.printer.elephant_foot_compensation)
+                mask = shells.as_multipolygon(shapely.intersection(mask, printed))
+            yield i, printed, mask, prev
             prev = (here, mask)
             while first < i + 1 - B:
                 window.popleft()

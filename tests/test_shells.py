@@ -191,3 +191,20 @@ def test_a_thin_ledge_needs_support_wherever_the_lines_across_it_fall():
         under, here = shapely.box(0, 0, 10 + d, 10), shapely.box(0, 0, 10.6 + d, 10)
         got = shells.unsupported(here, under, 0.225, 0.45)
         assert got is not None and got.area == pytest.approx(3.75, rel=1e-6), d
+
+
+def test_the_first_layer_shrinks_against_its_squish_but_keeps_thin_islands():
+    """elephant_foot: a 20 mm square with a 6 mm hole shrinks by 0.2 mm outside and its hole grows
+    by as much; a 0.3 mm strip (which the shrinking would all but erase) and a dumbbell whose 0.3 mm
+    neck it would cut keep their outlines; 0 changes nothing."""
+    plate = shapely.box(0, 0, 20, 20).difference(shapely.box(7, 7, 13, 13))
+    strip = shapely.box(30, 0, 30.3, 20)
+    bell = shapely.union_all([shapely.box(40, 0, 45, 5), shapely.box(44, 2.35, 51, 2.65), shapely.box(50, 0, 55, 5)])
+    got = shells.elephant_foot(shapely.MultiPolygon([plate, strip, bell]), 0.2)
+    assert len(got.geoms) == 3
+    small = next(g for g in got.geoms if g.bounds[0] < 10)
+    assert small.bounds == pytest.approx((0.2, 0.2, 19.8, 19.8), abs=1e-9)
+    assert small.interiors[0].bounds == pytest.approx((6.8, 6.8, 13.2, 13.2), abs=1e-9)
+    assert small.area == pytest.approx(19.6 ** 2 - 6.4 ** 2, rel=1e-2)        # the hole's corners round
+    assert any(g.equals(strip) for g in got.geoms) and any(g.equals(bell) for g in got.geoms)
+    assert shells.elephant_foot(plate, 0.0).equals(plate)

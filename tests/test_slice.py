@@ -324,9 +324,11 @@ def test_every_layer_starts_at_the_rear_seam(tmp_path):
             retracted_at[mv.layer] = last_e
     assert len(starts) == rep.layers
     for i, (x, y) in starts.items():
-        # The rear corner nearest (x middle, y max), one wall half-width in.
-        assert y == pytest.approx(hi[1] - 0.225, abs=0.01), i
-        assert x == pytest.approx(lo[0] + 0.225, abs=0.01) or x == pytest.approx(hi[0] - 0.225, abs=0.01)
+        # The rear corner nearest (x middle, y max), one wall half-width in (and the first layer's
+        # elephant foot compensation).
+        d = 0.225 + (PRINTER.elephant_foot_compensation if i == 0 else 0.0)
+        assert y == pytest.approx(hi[1] - d, abs=0.01), i
+        assert x == pytest.approx(lo[0] + d, abs=0.01) or x == pytest.approx(hi[0] - d, abs=0.01)
         if i > 0:
             assert retracted_at[i] == i - 1, i          # retracted at the end of the layer below
 
@@ -708,7 +710,7 @@ def test_infill_density_sets_the_foam_cell(tmp_path, foam, capsys):
 
 def test_brim_touches_the_part_and_the_skirt_keeps_its_distance(tmp_path):
     placed, out, rep = _slice(mesh.box_mesh((10, 10, 0.6)), tmp_path, None, brim_width=2.0, skirt_distance=3.0)
-    outline = layers.cross_section(placed, 0.1)
+    outline = shells.elephant_foot(layers.cross_section(placed, 0.1), PRINTER.elephant_foot_compensation)
     loops = [p for f, p, _ in _runs(out)[0] if f == "SKIRT"]
     dist = sorted(round(float(shapely.distance(outline.boundary, shapely.Point(p[0]))), 2) for p in loops)
     # brim loops at w/2, w/2 + s, ... (s = bead spacing) up to 2 mm; the skirt 3 mm beyond the brim
@@ -969,6 +971,24 @@ def test_each_feature_prints_at_the_profiles_acceleration(tmp_path):
                                 bridge_acceleration=0.0, first_layer_acceleration=0.0)
     Slicer(placed, plain, PLA, SliceSettings(), foam, quiet=True).write(str(out))
     assert out.read_text().count("M204") == 1                          # the machine limits' line alone
+
+
+def test_the_first_layer_is_shrunk_by_the_elephant_foot_compensation(tmp_path):
+    """The MK3S profile's 0.2 mm (PrusaSlicer's): the first layer's outer wall runs 0.2 mm inside the
+    second's all round, and every extrusion of it inside the shrunk section (_check_part); a
+    printer without it prints the two alike."""
+    import dataclasses
+
+    for printer, d in ((PRINTER, 0.2), (dataclasses.replace(PRINTER, elephant_foot_compensation=0.0), 0.0)):
+        placed = mesh.place_on_bed(mesh.box_mesh((20, 16, 2)), printer.bed_size)
+        out = tmp_path / f"efc{d}.gcode"
+        rep = Slicer(placed, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+        runs = _check_part(placed, out, rep)
+        box = {i: shapely.MultiPoint(np.vstack([p for f, p, _ in runs[i] if f == "WALL-OUTER"])).bounds
+               for i in (0, 1)}
+        lo0, lo1 = np.array(box[0][:2]), np.array(box[1][:2])
+        hi0, hi1 = np.array(box[0][2:]), np.array(box[1][2:])
+        assert lo0 - lo1 == pytest.approx([d, d], abs=1e-3) and hi1 - hi0 == pytest.approx([d, d], abs=1e-3)
 
 
 def _profile_part(outline, depth=10.0):
