@@ -89,6 +89,7 @@ _PRINTER_KEYS = {
     "external_perimeter_speed": ("float", _pos, "a positive number"),
     "infill_speed": ("float", _pos, "a positive number"),
     "solid_infill_speed": ("float", _pos, "a positive number"),
+    "top_solid_infill_speed": ("float", _nonneg, "a number >= 0 (0: solid_infill_speed)"),
     "bridge_speed": ("float", _pos, "a positive number"),
     "first_layer_speed": ("float", _pos, "a positive number"),
     "z_speed": ("float", _pos, "a positive number"),
@@ -158,6 +159,7 @@ class Printer:
     external_perimeter_speed: float = 30.0
     infill_speed: float = 60.0
     solid_infill_speed: float = 50.0
+    top_solid_infill_speed: float = 0.0
     bridge_speed: float = 25.0
     first_layer_speed: float = 20.0
     z_speed: float = 10.0

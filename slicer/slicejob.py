@@ -157,10 +157,12 @@ class LayerOut:
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
                  "GAP-FILL": "perimeter_speed",
                  "SKIN": "solid_infill_speed", "FILL": "infill_speed", "SKIRT": "first_layer_speed",
-                 "BRIDGE": "bridge_speed", "OVERHANG": "bridge_speed"}
+                 "BRIDGE": "bridge_speed", "OVERHANG": "bridge_speed", "SKIN-TOP": "top_solid_infill_speed"}
 BRIDGED = ("BRIDGE", "OVERHANG")        # printed through the air: round strands, the bridge fan
+TYPE_NAMES = {"SKIN-TOP": "SKIN"}        # ;TYPE: as written, for the viewers that read Cura's names
 FEATURE_ACCELERATION = {"WALL-OUTER": "perimeter_acceleration", "WALL-INNER": "perimeter_acceleration",
                         "GAP-FILL": "perimeter_acceleration", "SKIN": "infill_acceleration",
+                        "SKIN-TOP": "infill_acceleration",
                         "FILL": "infill_acceleration", "BRIDGE": "bridge_acceleration",
                         "OVERHANG": "bridge_acceleration"}
 ACCELERATION_KEYS = ("perimeter_acceleration", "infill_acceleration", "bridge_acceleration",
@@ -258,9 +260,11 @@ class Slicer:
         local = affinity.translate(region, -ox, -oy)
         return _translate(self.foam.paths(z_mid, local), ox, oy)
 
-    def plan(self, index: int, z: float, h: float, section, solid_mask, pos, below=None) -> list[planner.Extrusion]:
+    def plan(self, index: int, z: float, h: float, section, solid_mask, pos, below=None,
+             above=None) -> list[planner.Extrusion]:
         """The layer's extrusions in print order, starting from nozzle position pos. ``below``: the
-        layer below's (cross-section, skin mask), for a layer with skins whose bridges it decides."""
+        layer below's (cross-section, skin mask), for a layer with skins whose bridges it decides;
+        ``above``: the layer above's cross-section (None for the last), for its top surface."""
         s, w = self.s, self.width
         items: list[planner.Extrusion] = []
         over_air, over_sparse, support = self._unsupported(section, h, below)
@@ -303,13 +307,26 @@ class Slicer:
                     for p in planner.order_open(shells.hatch(region, strands, at), pos):
                         items.append(planner.Extrusion(p, "BRIDGE"))
                         pos = p[-1]
-            for p in planner.order_open(shells.hatch(solid, spacing, angle), pos):
-                items.append(planner.Extrusion(p, "SKIN"))
-                pos = p[-1]
+            top = self._top_surface(solid, polys[k], above)
+            for region, feat in ((shells.as_multipolygon(shapely.difference(solid, top)), "SKIN"), (top, "SKIN-TOP")):
+                for p in planner.order_open(shells.hatch(region, spacing, angle), pos):
+                    items.append(planner.Extrusion(p, feat))
+                    pos = p[-1]
             for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse), pos):
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
+
+    def _top_surface(self, solid, island, above):
+        """The part of an island's skin ``solid`` that is the top surface (nothing of the layer
+        above, ``above``, over it; None: this is the last layer), without slivers narrower than a
+        bead, printed at the printer's top_solid_infill_speed (PrusaSlicer's "top solid infill");
+        empty where that speed is the solid infill's (0)."""
+        v = self.printer.top_solid_infill_speed
+        if not v or v == self.printer.solid_infill_speed or solid.is_empty:
+            return shells.as_multipolygon(None)
+        exposed = island if above is None else shapely.difference(island, above)
+        return shells.opening(shells.as_multipolygon(shapely.intersection(solid, exposed)), self.width / 2)
 
     def _unsupported(self, section, h: float, below):
         """(over air, over the sparse infill, support): where this layer's section lies beyond the
@@ -437,8 +454,9 @@ class Slicer:
         return rep
 
     def jobs(self):
-        """(layer index, cross-section, skin mask, below) of each layer, in order: the input of
-        :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask), None for the first.
+        """(layer index, cross-section, skin mask, below, above) of each layer, in order: the input of
+        :meth:`layer`; ``below`` is the layer below's (cross-section, skin mask), None for the first;
+        ``above`` the layer above's cross-section, None for the last.
         The first layer's section is the part's shrunk by the printer's elephant_foot_compensation
         (:func:`shells.elephant_foot`); the layer above it sees the part's own.
 
@@ -446,13 +464,13 @@ class Slicer:
         """
         s = self.s
         B, T = s.bottom_layers, s.top_layers
-        window: deque = deque()                 # sections of layers i - B .. i + T
+        window: deque = deque()                 # sections of layers i - B .. i + T (i + 1 at least)
         gen = self.sections()
         n = len(self.heights)
         first = 0                                # layer index of window[0]
         prev = None                              # the layer below's (section, mask)
         for i in range(n):
-            while len(window) < (i - first) + T + 1 and first + len(window) < n:
+            while len(window) < (i - first) + max(T, 1) + 1 and first + len(window) < n:
                 window.append(next(gen))
             here = window[i - first]
             below = [window[j - first] if j >= 0 else None for j in range(i - B, i)]
@@ -466,7 +484,7 @@ class Slicer:
             if i == 0 and self.printer.elephant_foot_compensation > 0:
                 printed = shells.elephant_foot(here, self.printer.elephant_foot_compensation)
                 mask = shells.as_multipolygon(shapely.intersection(mask, printed))
-            yield i, printed, mask, prev
+            yield i, printed, mask, prev, (window[i + 1 - first] if i + 1 < n else None)
             prev = (here, mask)
             while first < i + 1 - B:
                 window.popleft()
@@ -488,7 +506,7 @@ class Slicer:
     def fan(self, index: int) -> float:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
-    def layer(self, index: int, here, mask, below=None) -> LayerOut:
+    def layer(self, index: int, here, mask, below=None, above=None) -> LayerOut:
         """Layer ``index``'s G-code from its cross-section and skin mask alone, and the layer below's
         (``below``: for the bridges of its skins, and for what it needs support for);
         ``slicer.layerpool`` runs these in parallel. It starts from the seam point and ends
@@ -497,8 +515,8 @@ class Slicer:
         slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
         self.sparse_regions = []
-        items = (self.plan(index, z, h, here, mask, self.seam_point(index), below if not mask.is_empty else None)
-                 if not here.is_empty else [])
+        items = (self.plan(index, z, h, here, mask, self.seam_point(index), below if not mask.is_empty else None,
+                           above) if not here.is_empty else [])
         out = self._slowed(index, here, items, self._write_layer(index, here, items, 1.0))
         out.runs = []                           # not sent back from a worker
         if below is not None and not here.is_empty:
@@ -672,7 +690,7 @@ class Slicer:
             if it.feature != feature:
                 if bridge_fan != layer_fan and (feature in BRIDGED) != (it.feature in BRIDGED):
                     wr.fan(bridge_fan if it.feature in BRIDGED else layer_fan)
-                wr.feature(it.feature)
+                wr.feature(TYPE_NAMES.get(it.feature, it.feature))
                 accel = self.acceleration(it.feature, index)
                 if accel is not None:
                     wr.acceleration(accel)

@@ -815,7 +815,8 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
     import dataclasses
     import re
 
-    printer = dataclasses.replace(PRINTER, relative_e=relative_e)
+    # (the top surface at the skins' speed: at the MK3S's top_solid_infill_speed the last layer is slow enough)
+    printer = dataclasses.replace(PRINTER, relative_e=relative_e, top_solid_infill_speed=0.0)
     placed = mesh.place_on_bed(mesh.box_mesh((16, 16, 2.4)), PRINTER.bed_size)
     foam = make_foam("cone", {"label": "0.1", "cell": "4"})
     files = {}
@@ -989,6 +990,34 @@ def test_the_first_layer_is_shrunk_by_the_elephant_foot_compensation(tmp_path):
         lo0, lo1 = np.array(box[0][:2]), np.array(box[1][:2])
         hi0, hi1 = np.array(box[0][2:]), np.array(box[1][2:])
         assert lo0 - lo1 == pytest.approx([d, d], abs=1e-3) and hi1 - hi0 == pytest.approx([d, d], abs=1e-3)
+
+
+def test_the_top_surface_is_printed_at_the_top_solid_infill_speed(tmp_path):
+    """A step (a 20 mm block 2 mm high, a 10 mm block on half of it up to 4 mm), MK3S (top solid
+    infill 40 mm/s, solid 80, PrusaSlicer's): on the layer under the step's surface, the skin over
+    which nothing lies (the free half) runs at 40, the skin under the upper block at 80; the last
+    layer's skin at 40 all over; without the key the skin runs at 80 everywhere. Written ;TYPE:SKIN
+    all the same."""
+    import dataclasses
+
+    mat = dataclasses.replace(PLA, min_layer_time=0.0)
+    step = _profile_part(shapely.Polygon([(0, 0), (20, 0), (20, 2), (10, 2), (10, 4), (0, 4)]))
+    placed = mesh.place_on_bed(step, PRINTER.bed_size)
+    x_step = placed.bounds[0][0] + 10.0
+    for printer, top in ((PRINTER, 40.0), (dataclasses.replace(PRINTER, top_solid_infill_speed=0.0), 80.0)):
+        out = tmp_path / f"step{top:g}.gcode"
+        rep = Slicer(placed, printer, mat, SliceSettings(), None, quiet=True).write(str(out))
+        surface = next(i for i, (z, h) in enumerate(rep.layer_heights) if z > 2.0) - 1
+        last = rep.layers - 1
+        feeds: dict = {}                  # (layer, speed) -> x of the skin's segments' middles
+        for mv, moved in _motions(out):
+            if mv.feature == "SKIN" and moved and mv.e > mv.e0 and mv.layer in (surface, last):
+                feeds.setdefault((mv.layer, round(mv.f / 60)), []).append((mv.x + mv.x0) / 2)
+        assert ";TYPE:SKIN-TOP" not in out.read_text()
+        assert {v for ly, v in feeds if ly == last} == {top}
+        assert {v for ly, v in feeds if ly == surface} == ({40.0, 80.0} if top == 40 else {80.0})
+        if top == 40:
+            assert min(feeds[surface, 40.0]) > x_step - 0.5 and max(feeds[surface, 80.0]) < x_step + 0.5
 
 
 def _profile_part(outline, depth=10.0):
