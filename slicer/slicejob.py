@@ -507,12 +507,12 @@ class Slicer:
         return self.material.fan_speed if index >= self.material.disable_fan_first_layers else 0.0
 
     def layer(self, index: int, here, mask, below=None, above=None) -> LayerOut:
-        """Layer ``index``'s G-code from its cross-section and skin mask alone, and the layer below's
-        (``below``: for the bridges of its skins, and for what it needs support for);
-        ``slicer.layerpool`` runs these in parallel. It starts from the seam point and ends
-        retracted (a retraction on every layer change), and absolute E restarts at 0 (G92), so
-        layers join in any order of work. A layer quicker than the material's ``min_layer_time`` is
-        slowed down (:meth:`_slowed`)."""
+        """Layer ``index``'s G-code from its cross-section and skin mask alone, the layer below's
+        (``below``: for the bridges of its skins, and for what it needs support for) and the layer
+        above's section (``above``: for its top surface); ``slicer.layerpool`` runs these in
+        parallel. It starts from the seam point and ends retracted (a retraction on every layer
+        change), and absolute E restarts at 0 (G92), so layers join in any order of work. A layer
+        quicker than the material's ``min_layer_time`` is slowed down (:meth:`_slowed`)."""
         z, h = self.heights[index]
         self.sparse_regions = []
         items = (self.plan(index, z, h, here, mask, self.seam_point(index), below if not mask.is_empty else None,
