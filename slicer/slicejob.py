@@ -165,8 +165,7 @@ FEATURE_ACCELERATION = {"WALL-OUTER": "perimeter_acceleration", "WALL-INNER": "p
                         "SKIN-TOP": "infill_acceleration",
                         "FILL": "infill_acceleration", "BRIDGE": "bridge_acceleration",
                         "OVERHANG": "bridge_acceleration"}
-ACCELERATION_KEYS = ("perimeter_acceleration", "infill_acceleration", "bridge_acceleration",
-                     "first_layer_acceleration")
+ACCELERATION_KEYS = (*dict.fromkeys(FEATURE_ACCELERATION.values()), "first_layer_acceleration")
 
 
 def _translate(paths, dx, dy):
@@ -267,7 +266,7 @@ class Slicer:
         ``above``: the layer above's cross-section (None for the last), for its top surface."""
         s, w = self.s, self.width
         items: list[planner.Extrusion] = []
-        over_air, over_sparse, support = self._unsupported(section, h, below)
+        over_air, over_sparse, support = self._beneath(section, h, below)
         held = (shells.as_multipolygon(shapely.buffer(below[0], w / 2, quad_segs=4))
                 if over_air is not None and not over_air.is_empty else None)
         if index == 0:
@@ -328,7 +327,7 @@ class Slicer:
         exposed = island if above is None else shapely.difference(island, above)
         return shells.opening(shells.as_multipolygon(shapely.intersection(solid, exposed)), self.width / 2)
 
-    def _unsupported(self, section, h: float, below):
+    def _beneath(self, section, h: float, below):
         """(over air, over the sparse infill, support): where this layer's section lies beyond the
         layer below's, and over its sparse region (inside its perimeters, away from its skins, as
         :meth:`island` makes them), and what a strand over air can land on (the layer below; without
