@@ -285,6 +285,7 @@ def _slice(args, threads: int) -> int:
         layer_height=args.layer_height, first_layer_height=args.first_layer_height or args.layer_height,
         extrusion_width=args.extrusion_width, perimeters=args.perimeters, top_layers=args.top_layers,
         bottom_layers=args.bottom_layers, infill_density=args.infill_density, infill_overlap=args.infill_overlap,
+        infill_anchor_max=args.infill_anchor_max,
         infill_smoothing=SliceSettings.infill_smoothing if args.infill_smoothing is None else args.infill_smoothing,
         gap_fill=not args.no_gap_fill, bridges=not args.no_bridges, seam=args.seam, foam_order=args.foam_order,
         resolution=args.resolution, arcs=args.arcs,
@@ -361,6 +362,10 @@ def add_slice_command(sub) -> None:
                         "the foam's cell otherwise, unless --cell is given; 0: hollow, no sparse infill")
     g.add_argument("--infill-overlap", type=_nonneg_float, default=0.15, metavar="F",
                    help="infill overlap with the perimeters, fraction of the width (0.15)")
+    g.add_argument("--infill-anchor-max", type=_nonneg_float, default=50.0, metavar="MM",
+                   help="join two ends of the sparse infill along the innermost perimeter where the way between "
+                        "them is at most MM, as PrusaSlicer does: the infill is bonded to the perimeter, and "
+                        "prints with fewer stops and travels (50; 0: never)")
     g.add_argument("--no-gap-fill", action="store_true",
                    help="leave walls too thin for a perimeter loop empty (default: single beads of their width)")
     g.add_argument("--no-bridges", action="store_true",

@@ -5,7 +5,8 @@
 polylines into the fewest continuous extrusions (seed 003 §5.4: every beam
 printed once; seed 002 §5.4 and §7: fewer restarts than "go to the next
 closest path"), and :func:`walls_of` cuts trails back into the walls between
-junctions; :func:`snap_vertices` gives polylines' ends shared vertex ids; :func:`split_rows` cuts
+junctions; :func:`path_ends` gathers polylines' end points and
+:func:`snap_vertices` gives them shared vertex ids; :func:`split_rows` cuts
 flat point arrays back into polylines.
 """
 
@@ -47,7 +48,7 @@ def split_rows(a: np.ndarray, cuts: np.ndarray) -> list[np.ndarray]:
     return [a[i:j] for i, j in itertools.pairwise(bounds)]
 
 
-def _ends(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def path_ends(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each polyline's first, second, second-to-last and last points (P, 2), gathered in one go."""
     lens = np.array([len(p) for p in polylines])
     flat = np.concatenate(polylines).astype(np.float64, copy=False)
@@ -74,7 +75,7 @@ def snap_vertices(polylines: list[np.ndarray], tol: float = 1e-6) -> tuple[np.nd
     """Vertex ids (P, 2) of each polyline's first and last point; ends closer than ~tol share an id."""
     if not polylines:
         return np.zeros((0, 2), np.int64), 0
-    p0, _, _, pl = _ends(polylines)
+    p0, _, _, pl = path_ends(polylines)
     inv, count = _point_ids(np.stack([p0, pl], axis=1).reshape(-1, 2), tol)
     return inv.reshape(-1, 2).astype(np.int64), len(count)
 
@@ -102,7 +103,7 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     ea = vid[:, 0].tolist()
     eb = vid[:, 1].tolist()
     # Unit direction leaving each end along its polyline.
-    p0, p1, pl1, pl = _ends(polylines)
+    p0, p1, pl1, pl = path_ends(polylines)
     d0, d1 = p1 - p0, pl1 - pl
     for d in (d0, d1):
         n = np.hypot(d[:, 0], d[:, 1])

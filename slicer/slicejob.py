@@ -30,7 +30,16 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import __version__, graph, layerpool, planner, remaining, shells, thumbnail
+from . import (
+    __version__,
+    anchors,
+    graph,
+    layerpool,
+    planner,
+    remaining,
+    shells,
+    thumbnail,
+)
 from .durations import format_duration
 from .errors import UserError
 from .files import atomic_output, temporary_beside
@@ -59,6 +68,7 @@ class SliceSettings:
     bottom_layers: int = 3
     infill_density: float = 0.2          # rectilinear sparse infill (--foam none); 0: none at all
     infill_overlap: float = 0.15         # of the extrusion width
+    infill_anchor_max: float = 50.0      # mm: infill ends joined along the perimeter up to this (0: never)
     infill_angle: float = 45.0
     infill_smoothing: float = planner.SMOOTHING   # mm: the foam's corners rounded within this (0: exact)
     skirt_loops: int = 1
@@ -95,6 +105,8 @@ class SliceSettings:
             bad("infill_density", "is out of range (0 <= density <= 1, e.g. 0.2 for 20%; 0: none)")
         if not 0.0 <= self.infill_overlap <= 0.5:
             bad("infill_overlap", "is out of range (a fraction of the extrusion width, 0..0.5)")
+        if not (math.isfinite(self.infill_anchor_max) and self.infill_anchor_max >= 0):
+            bad("infill_anchor_max", "must be a length of 0 mm or more")
         for name in ("skirt_distance", "brim_width", "max_unretracted"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1000):
@@ -246,18 +258,22 @@ class Slicer:
         the material's ``min_print_speed``, nor more than v."""
         return v if slow >= 1.0 else np.maximum(v * slow, np.minimum(v, self.material.min_print_speed))
 
-    def sparse_paths(self, index: int, z_mid: float, region) -> list[np.ndarray]:
+    def sparse_paths(self, index: int, z_mid: float, region, rim=None) -> list[np.ndarray]:
         """The sparse infill of one island's sparse region: the foam's walls, or rectilinear lines
-        (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged)."""
+        (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged); ends
+        on the region's boundary joined along it (``anchors.connect``; rim: the part of the
+        boundary along the perimeter, None where that is all of it)."""
         if region.is_empty or self.s.infill_density <= 0:
             return []
         if self.foam is None:
             spacing = shells.bead_spacing(self.width, self.heights[index][1]) / self.s.infill_density
             angle = self.s.infill_angle + 90.0 * (index % 2)
-            return shells.hatch(region, spacing, angle)
-        ox, oy = self.origin
-        local = affinity.translate(region, -ox, -oy)
-        return _translate(self.foam.paths(z_mid, local), ox, oy)
+            paths = shells.hatch(region, spacing, angle)
+        else:
+            ox, oy = self.origin
+            local = affinity.translate(region, -ox, -oy)
+            paths = _translate(self.foam.paths(z_mid, local), ox, oy)
+        return anchors.connect(paths, region, self.s.infill_anchor_max, rim)
 
     def plan(self, index: int, z: float, h: float, section, solid_mask, pos, below=None,
              above=None) -> list[planner.Extrusion]:
@@ -277,7 +293,7 @@ class Slicer:
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
         z_mid = z - h / 2
         for k in planner.order_islands(centres, pos):
-            isl, solid, sparse = self.island(polys[k], h, shapely.intersection(solid_mask, polys[k]))
+            isl, solid, sparse, rim = self.island(polys[k], h, shapely.intersection(solid_mask, polys[k]))
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
                 if held is None:
@@ -311,7 +327,7 @@ class Slicer:
                 for p in planner.order_open(shells.hatch(region, spacing, angle), pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
-            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse), pos):
+            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, rim), pos):
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
@@ -371,16 +387,19 @@ class Slicer:
                 for i, f in zip(order, flip)]
 
     def island(self, poly, h: float, solid_part):
-        """(perimeters, solid region, sparse region) of one island of height h whose skin mask is
-        solid_part.  Most layers of a part repeat the island of the layer below (the same
-        coordinates): the last few are kept, so its insets and overlays are worked out once."""
+        """(perimeters, solid region, sparse region, rim) of one island of height h whose skin mask
+        is solid_part; rim: where the sparse region's boundary runs along the perimeters (lines),
+        None where all of it does.  Most layers of a part repeat the island of the layer below (the
+        same coordinates): the last few are kept, so its insets and overlays are worked out once."""
         key = (poly, h, solid_part)
         hit = self._islands.get(key)
         if hit is None:
             s = self.s
             isl = shells.island_perimeters(poly, self.width, h, s.perimeters, gap_fill=s.gap_fill)
             inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
-            hit = (isl, *shells.split_infill(inner, solid_part, self.width, s.infill_overlap))
+            solid, sparse = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
+            rim = None if solid.is_empty else shapely.boundary(shapely.union(solid, sparse))
+            hit = (isl, solid, sparse, rim)
             if len(self._islands) >= 8:
                 self._islands.pop(next(iter(self._islands)))
             self._islands[key] = hit

@@ -363,8 +363,11 @@ def test_fields_are_in_the_parts_own_coordinates(tmp_path):
         out = tmp_path / f"{centre[0]}.gcode"
         Slicer(placed, PRINTER, PLA, SliceSettings(skirt_loops=0, bottom_layers=1, top_layers=1),
                make_foam("cone", {"label": "0.1"}, flds), quiet=True).write(str(out))
-        fill = [p - np.array(centre) for f, p, _ in _runs(out)[5] if f == "FILL"]
-        outs.append(np.concatenate(fill))
+        # The moves' end points: an arc's chords (``_runs``) depend on its sweep, which the 3 decimals
+        # of its rounded ends change by a hair from one placement to the other.
+        fill = [(mv.x, mv.y) for mv, moved in _motions(out)
+                if mv.layer == 5 and mv.feature == "FILL" and moved and mv.e > mv.e0]
+        outs.append(np.array(fill) - centre)
     a, b = outs
     assert len(a) > 50 and len(a) == len(b)
     gap = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1]).min(axis=1)
@@ -582,6 +585,7 @@ def test_a_flexible_material_slices_with_the_default_foam(tmp_path, capsys):
     (["--resolution", "0.5"], "--resolution 0.5 is out of range"),
     (["--min-layer-time", "900"], "--min-layer-time 900 is out of range"),
     (["--min-layer-time", "-1"], "must be a number >= 0"),
+    (["--infill-anchor-max", "-2"], "--infill-anchor-max: '-2' must be a number >= 0"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"

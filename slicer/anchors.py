@@ -1,0 +1,141 @@
+"""Infill anchors: sparse-infill paths joined end to end along the innermost perimeter.
+
+A foam wall or a rectilinear line that ends on the sparse region's boundary
+ends next to the innermost perimeter.  Two such ends that follow each other
+along the boundary are joined by extruding along it, as PrusaSlicer joins its
+infill lines (its ``infill_anchor_max``): the infill is bonded to the
+perimeter there, and the two paths print as one, with no stop, travel or
+retraction between them.  Rectilinear lines become a zigzag; a foam's Euler
+trails (seed 002 §5.4 and §7: the foam prints slower than straight infill
+for its restarts) lose the restarts at the boundary.
+
+A join runs on the region's boundary, where a bead overlaps the perimeter by
+the infill overlap (``shells.split_infill``), and only where that boundary
+is the perimeter's (``rim``), never along a skin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from .graph import path_ends, snap_vertices
+
+ON_RIM = 1e-5          # mm: how near an end must lie to the boundary, and a join to the rim
+MIN_STEP = 0.01        # mm: a way keeps to the ring within this (PrusaSlicer's gcode_resolution is 0.0125)
+
+
+def _arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float, p0, p1) -> np.ndarray:
+    """The way along a closed ring (N + 1, 2; arc lengths cum) forward from arc length s0 to s1
+    (past the ring's start where s1 < s0), from point p0 to point p1 (the paths' own ends)."""
+    total = cum[-1]
+    if s1 < s0:
+        s1 += total
+    ring2 = np.vstack([ring[:-1], ring])
+    cum2 = np.concatenate([cum[:-1], cum + total])
+    inner = ring2[(cum2 > s0 + ON_RIM) & (cum2 < s1 - ON_RIM)]
+    return np.vstack([p0, inner, p1])
+
+
+def _on_rim(arc: np.ndarray, rim) -> bool:
+    """Whether every point of arc and the middle of every segment lie on rim (within ON_RIM)."""
+    probe = np.vstack([arc, (arc[1:] + arc[:-1]) / 2])
+    return bool(shapely.dwithin(rim, shapely.points(probe), ON_RIM).all())
+
+
+def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[np.ndarray]:
+    """The paths with ends on region's boundary joined along it, where the way is at most max_len mm.
+
+    Candidates are the ways between consecutive path ends around each ring
+    of region (an outline or a hole), where each end is the only path end at
+    its point; with ``rim`` (lines), only ways that lie on it.  Shortest
+    first, a way is taken when neither of its ends is taken yet and it joins
+    two different chains of paths (joining a chain's own two ends would only
+    close it into a loop, no start saved).  Joined chains come back as one
+    polyline each (path, way, path, ...), in the order of their first path;
+    the rest as they were.  Deterministic: ties go by ring, then by place
+    along it.
+    """
+    if max_len <= 0 or len(paths) < 2:
+        return paths
+    region = shapely.get_parts(region)
+    p0, _, _, pl = path_ends(paths)
+    vid, nv = snap_vertices(paths)
+    count = np.bincount(vid.ravel(), minlength=nv)
+    xy = np.empty((nv, 2))
+    xy[vid[:, 0]], xy[vid[:, 1]] = p0, pl
+    free = (count == 1)
+    free[vid[vid[:, 0] == vid[:, 1], 0]] = False           # a closed path's start is no end
+    cand = np.flatnonzero(free)
+    if len(cand) < 2:
+        return paths
+    end_of = np.full(nv, -1, np.int64)                     # the path end (2 path + 0 first / 1 last) at a vertex
+    end_of[vid[:, 0]] = 2 * np.arange(len(paths))
+    end_of[vid[:, 1]] = 2 * np.arange(len(paths)) + 1
+    pts = shapely.points(xy[cand])
+    ways = []                                              # (length, ring, place, vertex a, vertex b, arc)
+    for r_i, ring_geom in enumerate(r for poly in region for r in (poly.exterior, *poly.interiors)):
+        near = cand[shapely.dwithin(ring_geom, pts, ON_RIM)]
+        if len(near) < 2:
+            continue
+        ring = shapely.get_coordinates(ring_geom)
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
+        s = shapely.line_locate_point(ring_geom, shapely.points(xy[near]))
+        o = np.argsort(s, kind="stable")
+        near, s = near[o], s[o]
+        for i in range(len(near)):             # the way from each end to the next one around the ring
+            j = (i + 1) % len(near)
+            length = (s[j] - s[i]) % cum[-1]
+            if 0 < length <= max_len:
+                ways.append((length, r_i, s[i], int(near[i]), int(near[j]), (ring, cum, s[i], s[j])))
+    if not ways:
+        return paths
+    ways.sort(key=lambda w: w[:3])
+    chain = list(range(len(paths)))                        # union-find over paths
+
+    def root(i):
+        while chain[i] != i:
+            chain[i] = chain[chain[i]]
+            i = chain[i]
+        return i
+
+    partner: dict[int, tuple[int, np.ndarray]] = {}       # path end -> (path end joined, way from it)
+    for length, _, _, a, b, (ring, cum, sa, sb) in ways:
+        ea, eb = int(end_of[a]), int(end_of[b])
+        if ea in partner or eb in partner:
+            continue
+        ra, rb = root(ea >> 1), root(eb >> 1)
+        if ra == rb:
+            continue
+        way = _arc(ring, cum, sa, sb, xy[a], xy[b])
+        if rim is not None and not _on_rim(way, rim):
+            continue
+        if len(way) > 2:    # a rounded corner of the region has points micrometres apart (3 decimals merge them)
+            way = shapely.get_coordinates(shapely.simplify(shapely.linestrings(way), MIN_STEP))
+        chain[max(ra, rb)] = min(ra, rb)
+        partner[ea] = (eb, way)
+        partner[eb] = (ea, way[::-1])
+    if not partner:
+        return paths
+    out, done = [], [False] * len(paths)
+    for i in range(len(paths)):
+        if done[i]:
+            continue
+        # Walk to one end of i's chain, then along the whole chain from there.
+        end = 2 * i
+        while end in partner:                               # chains have two ends: joins close no loop
+            end = partner[end][0] ^ 1
+        piece = []
+        while True:
+            k = end >> 1
+            done[k] = True
+            p = paths[k] if end & 1 == 0 else paths[k][::-1]
+            piece.append(p if not piece else p[1:])
+            out_end = end ^ 1
+            if out_end not in partner:
+                break
+            nxt, way = partner[out_end]
+            piece.append(way[1:])
+            end = nxt
+        out.append(np.concatenate(piece) if len(piece) > 1 else piece[0])
+    return out
