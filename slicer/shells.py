@@ -390,19 +390,21 @@ def skin_masks(below: list, here, above: list):
 
 
 def split_infill(inner, solid_mask, width: float, overlap: float):
-    """(solid clip region, sparse clip region) of an island's inside.
+    """(solid clip region, sparse clip region, both together) of an island's inside.
 
-    Solid areas are grown by one bead into the sparse region (so skins are
-    anchored), and sparse leftovers narrower than two beads join the solid.
+    Both together are the inside of the innermost perimeter, shrunk so that
+    a bead on their boundary overlaps it by ``overlap`` widths.  Solid areas
+    are grown by one bead into the sparse region (so skins are anchored), and
+    sparse leftovers narrower than two beads join the solid.
     """
     clip = inset(inner, (0.5 - overlap) * width)
     if clip.is_empty:
-        return _EMPTY, _EMPTY
+        return _EMPTY, _EMPTY, _EMPTY
     if solid_mask.is_empty:
-        return _EMPTY, clip
+        return _EMPTY, clip, clip
     solid = as_multipolygon(shapely.intersection(clip, shapely.buffer(solid_mask, width, quad_segs=4)))
     sparse = as_multipolygon(shapely.difference(clip, solid))
     sparse = inset(inset(sparse, width), -width)          # opening: drop slivers
     sparse = as_multipolygon(shapely.intersection(sparse, clip))
     solid = as_multipolygon(shapely.difference(clip, sparse))
-    return solid, sparse
+    return solid, sparse, clip

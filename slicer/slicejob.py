@@ -261,8 +261,8 @@ class Slicer:
     def sparse_paths(self, index: int, z_mid: float, region, rim=None) -> list[np.ndarray]:
         """The sparse infill of one island's sparse region: the foam's walls, or rectilinear lines
         (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged); ends
-        on the region's boundary joined along it (``anchors.connect``; rim: the part of the
-        boundary along the perimeter, None where that is all of it)."""
+        on the region's boundary joined along it (``anchors.connect``; rim: where the boundary runs
+        along the perimeters, None where all of it does)."""
         if region.is_empty or self.s.infill_density <= 0:
             return []
         if self.foam is None:
@@ -327,7 +327,8 @@ class Slicer:
                 for p in planner.order_open(shells.hatch(region, spacing, angle), pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
-            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, rim), pos):
+            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, None if solid.is_empty else rim),
+                                        pos):
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
@@ -388,8 +389,8 @@ class Slicer:
 
     def island(self, poly, h: float, solid_part):
         """(perimeters, solid region, sparse region, rim) of one island of height h whose skin mask
-        is solid_part; rim: where the sparse region's boundary runs along the perimeters (lines),
-        None where all of it does.  Most layers of a part repeat the island of the layer below (the
+        is solid_part; rim: the boundary of both regions together (lines), which runs along the
+        innermost perimeter (``anchors.connect`` joins the sparse infill there).  Most layers of a part repeat the island of the layer below (the
         same coordinates): the last few are kept, so its insets and overlays are worked out once."""
         key = (poly, h, solid_part)
         hit = self._islands.get(key)
@@ -397,9 +398,8 @@ class Slicer:
             s = self.s
             isl = shells.island_perimeters(poly, self.width, h, s.perimeters, gap_fill=s.gap_fill)
             inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
-            solid, sparse = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
-            rim = None if solid.is_empty else shapely.boundary(shapely.union(solid, sparse))
-            hit = (isl, solid, sparse, rim)
+            solid, sparse, clip = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
+            hit = (isl, solid, sparse, shapely.boundary(clip))
             if len(self._islands) >= 8:
                 self._islands.pop(next(iter(self._islands)))
             self._islands[key] = hit
