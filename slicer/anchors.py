@@ -46,15 +46,18 @@ def _on_rim(arc: np.ndarray, rim) -> bool:
 def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[np.ndarray]:
     """The paths with ends on region's boundary joined along it, where the way is at most max_len mm.
 
-    Candidates are the ways between consecutive path ends around each ring
-    of region (an outline or a hole), where each end is the only path end at
-    its point; with ``rim`` (lines), only ways that lie on it.  Shortest
-    first, a way is taken when neither of its ends is taken yet and it joins
-    two different chains of paths (joining a chain's own two ends would only
-    close it into a loop, no start saved).  Joined chains come back as one
-    polyline each (path, way, path, ...), in the order of their first path;
-    the rest as they were.  Deterministic: ties go by ring, then by place
-    along it.
+    The ends are those where a path ends alone (not a closed path's).  Around
+    each ring of region (an outline or a hole), from the end after the
+    longest gap between two of them, each end is joined to the next one when
+    neither is joined yet, the way between them is no longer than max_len and
+    lies on ``rim`` (lines; None: anywhere on the boundary), and the join
+    links two different chains of paths (joining a chain's own two ends would
+    only close it into a loop, no start saved).  In order around the ring,
+    each end left out leaves its next one free to join (shortest first would
+    strand ends between two shorter ways), and rectilinear lines become one
+    zigzag: a join refused on one side puts the other side back in step.  Joined chains come back as one polyline each (path,
+    way, path, ...), in the order of their first path; the rest as they were.
+    Deterministic: the rings in order, outline before holes.
     """
     if max_len <= 0 or len(paths) < 2:
         return paths
@@ -73,24 +76,6 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
     end_of[vid[:, 0]] = 2 * np.arange(len(paths))
     end_of[vid[:, 1]] = 2 * np.arange(len(paths)) + 1
     pts = shapely.points(xy[cand])
-    ways = []                                              # (length, ring, place, vertex a, vertex b, arc)
-    for r_i, ring_geom in enumerate(r for poly in region for r in (poly.exterior, *poly.interiors)):
-        near = cand[shapely.dwithin(ring_geom, pts, ON_RIM)]
-        if len(near) < 2:
-            continue
-        ring = shapely.get_coordinates(ring_geom)
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
-        s = shapely.line_locate_point(ring_geom, shapely.points(xy[near]))
-        o = np.argsort(s, kind="stable")
-        near, s = near[o], s[o]
-        for i in range(len(near)):             # the way from each end to the next one around the ring
-            j = (i + 1) % len(near)
-            length = (s[j] - s[i]) % cum[-1]
-            if 0 < length <= max_len:
-                ways.append((length, r_i, s[i], int(near[i]), int(near[j]), (ring, cum, s[i], s[j])))
-    if not ways:
-        return paths
-    ways.sort(key=lambda w: w[:3])
     chain = list(range(len(paths)))                        # union-find over paths
 
     def root(i):
@@ -100,21 +85,52 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         return i
 
     partner: dict[int, tuple[int, np.ndarray]] = {}       # path end -> (path end joined, way from it)
-    for length, _, _, a, b, (ring, cum, sa, sb) in ways:
+
+    def usable(w):
+        """The way w = (length, vertex a, vertex b, ring, cum, sa, sb) as points, if it may be taken."""
+        length, a, b, ring, cum, sa, sb = w
+        if not 0 < length <= max_len:
+            return None
         ea, eb = int(end_of[a]), int(end_of[b])
-        if ea in partner or eb in partner:
-            continue
-        ra, rb = root(ea >> 1), root(eb >> 1)
-        if ra == rb:
-            continue
+        if ea in partner or eb in partner or root(ea >> 1) == root(eb >> 1):
+            return None
         way = _arc(ring, cum, sa, sb, xy[a], xy[b])
         if rim is not None and not _on_rim(way, rim):
-            continue
+            return None
+        return way
+
+    def take(w, way):
+        _, a, b = w[:3]
+        ea, eb = int(end_of[a]), int(end_of[b])
+        ra, rb = root(ea >> 1), root(eb >> 1)
         if len(way) > 2:    # a rounded corner of the region has points micrometres apart (3 decimals merge them)
             way = shapely.get_coordinates(shapely.simplify(shapely.linestrings(way), MIN_STEP))
         chain[max(ra, rb)] = min(ra, rb)
         partner[ea] = (eb, way)
         partner[eb] = (ea, way[::-1])
+
+    for ring_geom in (r for poly in region for r in (poly.exterior, *poly.interiors)):
+        near = cand[shapely.dwithin(ring_geom, pts, ON_RIM)]
+        if len(near) < 2:
+            continue
+        ring = shapely.get_coordinates(ring_geom)
+        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
+        s = shapely.line_locate_point(ring_geom, shapely.points(xy[near]))
+        o = np.argsort(s, kind="stable")
+        near, s = near[o], s[o]
+        n = len(near)
+        gap = (np.roll(s, -1) - s) % cum[-1]
+        first = (int(np.argmax(gap)) + 1) % n           # start after the longest gap: the ring's natural break
+        q = [(float(gap[i]), int(near[i]), int(near[(i + 1) % n]), ring, cum, s[i], s[(i + 1) % n])
+             for i in ((first + t) % n for t in range(n))]
+        t = 0
+        while t < len(q):
+            way = usable(q[t])
+            if way is None:
+                t += 1
+                continue
+            take(q[t], way)
+            t += 2
     if not partner:
         return paths
     out, done = [], [False] * len(paths)

@@ -61,6 +61,16 @@ def test_rectilinear_lines_become_one_zigzag():
     assert _length(out[0]) == pytest.approx(sum(map(_length, lines)) + 2.0 * (len(lines) - 1))
 
 
+@pytest.mark.parametrize("region", [shapely.box(0, 0, 20, 20), shapely.Point(0, 0).buffer(10)])
+@pytest.mark.parametrize("angle", [0.0, 30.0, 45.0, 90.0, 135.0])
+def test_a_convex_region_is_one_zigzag_at_any_angle(region, angle):
+    """Around the corners too: the lines cut short there would pair on the wrong side if the
+    joins went shortest first; in order around the outline they keep in step."""
+    lines = shells.hatch(region, 1.5, angle)
+    out = anchors.connect(lines, region, 50.0)
+    assert len(lines) > 10 and len(out) == 1
+
+
 def test_no_join_longer_than_the_limit_and_none_at_0():
     sq = shapely.box(0, 0, 20, 20)
     lines = shells.hatch(sq, 2.0, 0.0)
