@@ -111,7 +111,8 @@ def _specimens(args, threads: int) -> int:
     material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
     settings = SliceSettings(layer_height=args.layer_height, first_layer_height=args.layer_height,
                              perimeters=args.perimeters, top_layers=args.top_layers,
-                             bottom_layers=args.bottom_layers, skirt_loops=args.skirt_loops)
+                             bottom_layers=args.bottom_layers, skirt_loops=args.skirt_loops,
+                             infill_anchor_max=args.infill_anchor_max)
     log = None if args.no_log else LabLog(args.db)
     try:
         labels = [f"{series}/S{i + 1}" for i in range(len(values))]
@@ -323,6 +324,10 @@ def add_commands(sub) -> None:
     sp.add_argument("--top-layers", type=int, default=2)
     sp.add_argument("--bottom-layers", type=int, default=2)
     sp.add_argument("--skirt-loops", type=int, default=1)
+    sp.add_argument("--infill-anchor-max", type=float, default=0.0, metavar="MM",
+                    help="join the foam's ends along the perimeter where the way is at most MM, as "
+                         "`foamslicer slice` does (0, the default: never; how much a join adds depends on "
+                         "where the cells meet the perimeter, so it would vary along a series)")
     sp.add_argument("--no-engrave", action="store_true", help="no label on the grip")
     sp.add_argument("--db", help=_db_help())
     sp.add_argument("--no-log", action="store_true", help="do not register the specimens in the lab log")

@@ -55,6 +55,7 @@ def test_specimens_are_registered_with_headers_and_null_predictions(series):
             assert f"; foamslicer: specimen_label = {s['label']}" in text
             assert f"; foamslicer: cell = {s['series_value']:g}" in text
             assert "; foamslicer: engraved = S" in text
+            assert "; foamslicer: infill_anchor_max = 0.0" in text     # the foam alone, the same along a series
             assert hashlib.sha256(text.encode()).hexdigest() == s["gcode_sha256"]
             p = log.prediction(s["id"])
             assert p["model"] is None and p["modulus_mpa"] is None and "no material model" in p["note"]
