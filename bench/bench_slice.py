@@ -28,7 +28,9 @@ Prints one JSON line per figure:
   ``--no-arcs``: the printer profile's ``arc_fitting`` picks one for the
   default), estimated as the profile's firmware cuts arcs, and the lines of each;
 * when ``prusa-slicer`` is on the PATH, its wall time for the same cube with
-  gyroid infill, in the same run;
+  gyroid infill, in the same run: one of its slices after each of our two-worker
+  slices of the cube (with the foam and without), so that a machine whose speed
+  drifts over the benchmark's minutes slows both alike;
 * the same two slices of a curved part with a fine mesh, a torus 70 mm across
   (360,000 triangles, 20 mm tall): there the outlines' offsets and overlays,
   not the foam, are most of the work.
@@ -130,16 +132,37 @@ def _torus_stl(path: str, n: int = 600, m: int = 300, big: float = 25.0, small: 
     mesh.write_stl(path, mesh.Mesh(pts, faces))
 
 
-def _prusaslicer_wall(ps: str, stl: str, out: str, repeat: int) -> tuple[float, bool]:
-    """PrusaSlicer's best wall time of repeat slices of stl with gyroid infill, and whether all ran."""
-    pwall, ok = math.inf, True
+def _prusaslicer_once(ps: str, stl: str, out: str) -> tuple[float, bool]:
+    """PrusaSlicer's wall time of one slice of stl with gyroid infill, and whether it ran."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
+                           "--layer-height", "0.2", "-o", out, stl], capture_output=True, text=True)
+    return time.perf_counter() - t0, proc.returncode == 0
+
+
+class _Peer:
+    """PrusaSlicer's slices of one part, run one at a time between ours (``_interleaved``): its best
+    wall time over all of them, and whether all ran (None without prusa-slicer)."""
+
+    def __init__(self, ps: str | None, stl: str, out: str):
+        self.ps, self.stl, self.out = ps, stl, out
+        self.best, self.ok = math.inf, True
+
+    def run(self) -> None:
+        if self.ps:
+            wall, ok = _prusaslicer_once(self.ps, self.stl, self.out)
+            self.best, self.ok = min(self.best, wall), self.ok and ok
+
+
+def _interleaved(args: list[str], peer: _Peer, repeat: int) -> tuple[float, float]:
+    """(best wall s, the largest peak MiB) over repeat runs of our command, each followed by one of
+    the peer's: the timings of a shared machine drift over the minutes a benchmark takes, and
+    alternating the two lets the drift weigh on both alike."""
+    runs = []
     for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        proc = subprocess.run([ps, "-g", "--gcode-flavor", "marlin2", "--fill-pattern", "gyroid",
-                               "--layer-height", "0.2", "-o", out, stl], capture_output=True, text=True)
-        pwall = min(pwall, time.perf_counter() - t0)
-        ok = ok and proc.returncode == 0
-    return pwall, ok
+        runs.append(_child(args))
+        peer.run()
+    return min(w for w, _ in runs), max(m for _, m in runs)
 
 
 def _fill_filament(path: str, printer: str) -> tuple[float, float, float]:
@@ -249,13 +272,15 @@ def main() -> None:
                                     "--threads", "1"] + common, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": 1, "value": round(wall1, 2), "peak_rss_mib": round(rss1, 1)}))
-        wall, rss = _best(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label] + common,
-                          args.repeat)
+        ps = shutil.which("prusa-slicer")
+        peer = _Peer(ps, cube, os.path.join(tmp, "ps.gcode"))
+        wall, rss = _interleaved(exe + ["slice", cube, "-o", foam_g, "--foam", "cone", "--label", args.label]
+                                 + common, peer, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": threads, "value": round(wall, 2), "peak_rss_mib": round(rss, 1),
                           "same_gcode_as_1_thread": _same(one_g, foam_g)}))
-        rwall, rrss = _best(exe + ["slice", cube, "-o", os.path.join(tmp, "none.gcode"), "--foam", "none"] + common,
-                            args.repeat)
+        rwall, rrss = _interleaved(exe + ["slice", cube, "-o", os.path.join(tmp, "none.gcode"), "--foam", "none"]
+                                   + common, peer, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "none (rectilinear 20%)",
                           "threads": threads, "value": round(rwall, 2), "peak_rss_mib": round(rrss, 1)}))
         wall2, rss2 = _best(exe + ["slice", tall, "-o", os.path.join(tmp, "tall.gcode"), "--foam", "cone",
@@ -312,24 +337,25 @@ def main() -> None:
         print(json.dumps({"figure": "arcs_vs_chords", "value": round(arcs_s / chords_s, 4),
                           "arcs_s": round(arcs_s), "chords_s": round(chords_s), "profile_arc_fitting": fitting,
                           "arcs_lines": _lines(arcs_g), "chords_lines": _lines(chords_g)}))
-        ps = shutil.which("prusa-slicer")
         if ps:
-            pwall, ok = _prusaslicer_wall(ps, cube, os.path.join(tmp, "ps.gcode"), args.repeat)
+            pwall, ok = peer.best, peer.ok
             print(json.dumps({"figure": "prusaslicer_wall_s", "part": "cube 40 mm", "infill": "gyroid",
-                              "value": round(pwall, 2), "ok": ok,
+                              "value": round(pwall, 2), "ok": ok, "runs": 2 * args.repeat,
+                              "interleaved_with": "the two-worker cube slices, with and without the foam",
                               "ratio_ours": round(wall / pwall, 1), "goal": "ratio <= 3",
                               "ratio_ours_rectilinear": round(rwall / pwall, 1)}))
         else:
             print(json.dumps({"figure": "prusaslicer_wall_s", "value": None, "note": "prusa-slicer not installed"}))
         torus = os.path.join(tmp, "torus.stl")
         _torus_stl(torus)
-        twall, trss = _best(exe + ["slice", torus, "-o", os.path.join(tmp, "torus.gcode"), "--foam", "cone",
-                                   "--label", args.label] + common, args.repeat)
+        tpeer = _Peer(ps, torus, os.path.join(tmp, "ps-torus.gcode"))
+        twall, trss = _interleaved(exe + ["slice", torus, "-o", os.path.join(tmp, "torus.gcode"), "--foam", "cone",
+                                          "--label", args.label] + common, tpeer, args.repeat)
         fig = {"figure": "slice_wall_s", "part": "torus 70 mm, 360k triangles", "foam": "cone",
                "threads": threads, "value": round(twall, 2), "peak_rss_mib": round(trss, 1)}
         if ps:
-            pwall, ok = _prusaslicer_wall(ps, torus, os.path.join(tmp, "ps-torus.gcode"), args.repeat)
-            fig.update({"prusaslicer_wall_s": round(pwall, 2), "prusaslicer_ok": ok, "ratio_ours": round(twall / pwall, 1)})
+            fig.update({"prusaslicer_wall_s": round(tpeer.best, 2), "prusaslicer_ok": tpeer.ok,
+                        "ratio_ours": round(twall / tpeer.best, 1)})
         print(json.dumps(fig))
 
 
