@@ -22,7 +22,7 @@ import shapely
 from .graph import path_ends, snap_vertices
 
 ON_RIM = 1e-5          # mm: how near an end must lie to the boundary, and a join to the rim
-MIN_STEP = 0.01        # mm: a way keeps to the ring within this (PrusaSlicer's gcode_resolution is 0.0125)
+MIN_STEP = 0.001       # mm: a way keeps to the ring within this (a micrometre: beneath the G-code's 3 decimals)
 
 
 def _arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float, p0, p1) -> np.ndarray:

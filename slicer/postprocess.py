@@ -32,7 +32,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from . import layerpool, planner, shells
+from . import anchors, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output, not_text_gcode, temporary_beside
 from .gcodeparse import Move, flatten_arc, read_moves
@@ -387,6 +387,8 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
         out["infill_overlap"] = _fmt(num("infill_overlap_mm"), 6)
     elif num("infill_overlap") is not None:
         out["infill_overlap"] = _fmt(num("infill_overlap"), 6) + "%"
+    if num("zig_zaggify_infill"):              # "Connect Infill Lines": along the wall, however far
+        out["infill_anchor_max"] = "1000"
     if num("retraction_hop_enabled"):
         out["retract_lift"] = _fmt(num("retraction_hop") or 0.2, 6)      # Cura's default hop: 0.2 mm
     elif num("retraction_hop_enabled") == 0.0:
@@ -610,24 +612,28 @@ def _beads(runs) -> shapely.Geometry:
 
 
 def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
-    """The foam's clip region of a layer: inside the innermost perimeters, clear of the other features.
+    """(the foam's clip region of a layer, its rim): inside the innermost perimeters, clear of the
+    other features.
 
     The part's material is the even-odd area of the outer perimeters' closed loops (outlines and
     holes); minus every perimeter bead (buffered by half its width), opened to drop slivers, inset so
     that the foam overlaps the perimeters by ``overlap * width``, and minus the other extrusions of the
     layer (solid, top, bridge infill, gap fill, ...) grown by their half width plus the same margin.
+    The rim is the boundary of the inset before that last step (lines): where the region's boundary
+    runs beside the perimeters, which ``anchors.connect`` may join the foam's ends along.
     """
     walls = _runs(layer.moves, lambda f: f in dialect.walls)
     loops = [p for p, w in _runs(layer.moves, lambda f: f in dialect.outer_walls)
              if len(p) >= 4 and math.hypot(*(p[-1] - p[0])) < 3 * w]
     if not loops:
-        return shells.as_multipolygon(None)
+        return shells.as_multipolygon(None), None
     material = shapely.MultiPolygon()
     for p in loops:
         material = shapely.symmetric_difference(material, shapely.make_valid(shapely.Polygon(p)))
     inside = shapely.difference(material, _beads(walls))
     inside = shells.inset(shells.inset(shells.as_multipolygon(inside), width), -width)     # opening
     clip = shells.inset(inside, (0.5 - overlap) * width)
+    rim = shapely.boundary(clip)
     skip = set(dialect.walls) | set(dialect.sparse)
     others = _runs(layer.moves, lambda f: f not in skip)
     if others and not clip.is_empty:
@@ -636,7 +642,7 @@ def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
                                    for p, w in others])
         clip = shells.as_multipolygon(shapely.difference(clip, grown))
     polys = [p for p in clip.geoms if p.area > width * width]
-    return shapely.MultiPolygon(polys) if polys else shells.as_multipolygon(None)
+    return (shapely.MultiPolygon(polys), rim) if polys else (shells.as_multipolygon(None), None)
 
 
 # -- writing -------------------------------------------------------------------------------------
@@ -857,7 +863,8 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
 
 
 def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
-                       smoothing: float = planner.SMOOTHING, threads: int = 1) -> Report:
+                       smoothing: float = planner.SMOOTHING, threads: int = 1,
+                       anchor_max: float | None = None) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
     lines and moves are held. Reads the lines three times: the estimate before (with the time at each
@@ -865,7 +872,9 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     ``Report.time_after`` and :func:`retime` are left to the caller (:func:`postprocess`).
     ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``);
     ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
-    layers each read ahead; the output is the same for any number."""
+    layers each read ahead; the output is the same for any number; ``anchor_max``: the foam's ends
+    are joined along the perimeters where the way is at most this many mm (None: as the file's own
+    infill was, :func:`infill_anchor_max`)."""
     from .progress import Progress
     from .remaining import timeline
 
@@ -899,7 +908,9 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     fil_area = math.pi * fil_d * fil_d / 4.0
     mult = cfg.number("extrusion_multiplier", 1.0)
     layer_h = cfg.number("layer_height", 0.0)
-    header = HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items()) + f" infill_smoothing={smoothing:g}"
+    anchor = infill_anchor_max(cfg) if anchor_max is None else anchor_max
+    header = (HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
+              + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
     at = None                                         # the header goes after the slicer's signature line
     eol = ""
     st = _Stream(open_lines(), dialect, widths, keep=True)
@@ -938,7 +949,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
 
     bar = Progress(rep.layers, "foam layers", quiet)
     try:
-        for shares in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing), jobs(), threads):
+        for shares in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing, anchor), jobs(), threads):
             lay, plan = waiting.popleft()
             bar.step(f"z={lay.z:g}")
             replace: dict[int, tuple[int, list[str]]] = {}
@@ -963,10 +974,11 @@ class _Plan:
     height: float
     region: object
     starts: list                  # where the nozzle is as each block begins (x, y)
+    rim: object = None            # where the region runs beside the perimeters (layer_regions)
 
     def job(self, z: float) -> tuple:
         """The work for ``FoamLayers.layer``: only arrays and the region, as a worker gets them."""
-        return z, self.region, [block_extrusion(b) for b in self.blocks], self.starts, self.width
+        return z, self.region, [block_extrusion(b) for b in self.blocks], self.starts, self.width, self.rim
 
 
 def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: float) -> _Plan | None:
@@ -978,26 +990,32 @@ def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: flo
         return None
     width = first_ext.width or 0.45
     overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
-    region = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
+    region, rim = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
     if region.is_empty:
         return None
     starts = [(m.x, m.y) for m in (st.state_before(lay, b.start) for b in blocks)]
-    return _Plan(blocks, first_ext, width, height, region, starts)
+    return _Plan(blocks, first_ext, width, height, region, starts, rim)
 
 
 class FoamLayers:
     """The foam of one layer, as ``slicer.layerpool`` hands it to its workers: the paths, rounded,
     in bed coordinates, shared between the layer's blocks (``share_paths``) and ordered from where
-    each block begins (``layer(*_Plan.job(z))``; region None: no foam)."""
+    each block begins (``layer(*_Plan.job(z))``; region None: no foam); with ``anchor_max``, the
+    paths' ends joined along the perimeters (``anchors.connect``, up to that many mm)."""
 
-    def __init__(self, foam, origin, smoothing: float):
+    def __init__(self, foam, origin, smoothing: float, anchor_max: float = 0.0):
         self.foam, self.origin, self.smoothing = foam, np.asarray(origin, float), smoothing
+        self.anchor_max = anchor_max
 
-    def layer(self, z: float, region, extrusions=(), starts=(), width: float = 0.45) -> list[list[np.ndarray]]:
+    def layer(self, z: float, region, extrusions=(), starts=(), width: float = 0.45,
+              rim=None) -> list[list[np.ndarray]]:
         if region is None:
             return []
         local = affinity.translate(region, -self.origin[0], -self.origin[1])
-        paths = planner.round_corners([p + self.origin for p in self.foam.paths(z, local)], self.smoothing)
+        paths = [p + self.origin for p in self.foam.paths(z, local)]
+        if rim is not None:
+            paths = anchors.connect(paths, region, self.anchor_max, rim)
+        paths = planner.round_corners(paths, self.smoothing)
         return [planner.order_open(mine, pos) for mine, pos in zip(share_paths(extrusions, region, paths, width),
                                                                     starts)]
 
@@ -1159,9 +1177,9 @@ def _apply_config(args) -> None:
                 v = str(value)
                 setattr(args, k, os.path.join(base, v) if k in _PATH_KEYS and not os.path.isabs(v)
                         and os.path.exists(os.path.join(base, v)) else v)
-        elif k == "infill_smoothing":
-            if args.infill_smoothing is None:
-                args.infill_smoothing = value
+        elif k in ("infill_smoothing", "infill_anchor_max"):
+            if getattr(args, k) is None:
+                setattr(args, k, value)
         elif k == "threads":
             if args.threads is None:
                 args.threads = value
@@ -1188,14 +1206,25 @@ def sparse_density(cfg: Settings) -> float | None:
     return None
 
 
+def _infill_width(cfg: Settings) -> float:
+    """The slicer's infill extrusion width, mm (1.125 nozzles where it does not say)."""
+    nozzle = cfg.number("nozzle_diameter", 0.4)
+    return cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle) or 1.125 * nozzle
+
+
+def infill_anchor_max(cfg: Settings) -> float:
+    """How far along the perimeters the slicer joined its infill's ends: PrusaSlicer's and Orca's
+    ``infill_anchor_max`` (mm, or % of the infill width), Cura's ``zig_zaggify_infill`` (all along the
+    wall: :func:`cura_config`); 0 where the file does not say."""
+    return max(0.0, cfg.number("infill_anchor_max", 0.0, of=_infill_width(cfg)))
+
+
 def foam_for(args, cfg: Settings):
     """The foam of the command's options, filling the sparse region as densely as the slicer's own
     infill would have (its cell from :func:`sparse_density`, unless --cell is given)."""
     from .cli import foam_from_args
 
-    nozzle = cfg.number("nozzle_diameter", 0.4)
-    width = cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle) or 1.125 * nozzle
-    spacing = shells.bead_spacing(width, cfg.number("layer_height", 0.2))
+    spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2))
     return foam_from_args(args, density=sparse_density(cfg), spacing=spacing)
 
 
@@ -1215,6 +1244,15 @@ def cmd_postprocess(args) -> int:
     if not 0.0 <= smooth <= 0.5:
         raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
+    if args.infill_anchor_max is not None:
+        try:
+            anchor = float(args.infill_anchor_max)
+        except (TypeError, ValueError):
+            anchor = math.nan
+        if not (math.isfinite(anchor) and anchor >= 0):
+            raise UserError(f"postprocess: --infill-anchor-max {args.infill_anchor_max} must be a length of 0 mm "
+                            "or more")
+        args.infill_anchor_max = anchor
     threads = layerpool.threads_option(args.threads, "postprocess")
     with layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam"):     # workers start meanwhile
         return _postprocess_file(args, path, head, tail, dialect, threads)
@@ -1234,7 +1272,8 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.
     with temporary_beside(dest, newline="\n", encoding="utf-8") as body:
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
-                                 smoothing=args.infill_smoothing, threads=threads)
+                                 smoothing=args.infill_smoothing, threads=threads,
+                                 anchor_max=args.infill_anchor_max)
         rep.time_after, after = timeline(_lines_of(body))
         with atomic_output(dest, newline="", encoding="utf-8") as fh:
             emit = _joined(fh)
@@ -1286,6 +1325,10 @@ def add_postprocess_command(sub) -> None:
     add_foam_options(sp)
     sp.add_argument("--infill-smoothing", type=float, metavar="MM",
                     help="round the foam's corners within MM so the printer slows down less (0.1; 0: exact)")
+    sp.add_argument("--infill-anchor-max", metavar="MM",
+                    help="join the foam's ends along the perimeters where the way between two is at most MM "
+                         "(default: as the file's own infill was, its infill_anchor_max, PrusaSlicer's 50 mm; "
+                         "0: never)")
     sp.add_argument("--threads", type=int, metavar="N",
                     help="worker processes computing the foam's layers (default: one per core, at most 8; "
                          "1: all in this process); the output is the same for any N")

@@ -122,8 +122,8 @@ def test_foam_inside_region_and_perimeters(sliced):
             assert not segs
             continue
         width = next(m.width for b in lo.blocks for m in b.moves if m.e > m.e0)
-        region = layer_regions(lo, PRUSA, width, 0.25)
-        assert not region.is_empty
+        region, rim = layer_regions(lo, PRUSA, width, 0.25)
+        assert not region.is_empty and rim is not None
         lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for m in segs])
         assert shapely.covers(region.buffer(2e-3), lines).all()
         assert all(abs(m.z - lo.z) < 1e-9 for m in segs)
@@ -319,6 +319,62 @@ def test_infill_smoothing_rounds_the_foam_and_bad_values_change_nothing(sliced, 
     assert len(err) == 1 and "--infill-smoothing" in err[0] and work.read_bytes() == before
 
 
+def _foam_runs(lines):
+    """The continuous foam extrusions of a post-processed file, per layer (count), and their segments
+    (x0, y0, x1, y1) per layer."""
+    layers, _ = scan(lines, PRUSA)
+    runs, segs = {}, {}
+    for k, lay in enumerate(layers):
+        for b in lay.blocks:
+            cur = False
+            for m in b.moves:
+                if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0):
+                    runs[k] = runs.get(k, 0) + (not cur)
+                    segs.setdefault(k, []).append((m.x0, m.y0, m.x, m.y))
+                    cur = True
+                elif (m.x, m.y) != (m.x0, m.y0) or m.e < m.e0:
+                    cur = False
+    return runs, segs
+
+
+def test_foam_ends_join_along_the_perimeters_as_the_files_own_infill_did(sliced, tmp_path, capsys):
+    """PrusaSlicer's file says infill_anchor_max = 50 (its default): the foam's ends are joined along the
+    innermost perimeter as its own infill's were, fewer separate extrusions than with
+    --infill-anchor-max 0, the joins on the foam's region; the header says which; a bad value is one
+    line, exit 2, the file untouched."""
+    src, anchored = sliced["abs"]
+    assert "; infill_anchor_max = 50" in Path(src).read_text()
+    free = tmp_path / "free.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(free), *FOAM, "--infill-anchor-max", "0", "-q"]) == 0
+    a, b = _lines(anchored), _lines(free)
+    assert "infill_anchor_max=50" in a[1] and "infill_anchor_max=0" in b[1]
+    (ra, sa), (rb, _) = _foam_runs(a), _foam_runs(b)
+    assert sum(ra.values()) < 0.9 * sum(rb.values())
+    orig, _ = scan(_lines(src), PRUSA)
+    cfg = read_config(_lines(src), PRUSA)
+    joined = 0
+    for k, lay in enumerate(orig):
+        if k not in sa:
+            continue
+        width = next(m.width for blk in lay.blocks for m in blk.moves if m.e > m.e0)
+        region, rim = layer_regions(lay, PRUSA, width, 0.25)
+        assert cfg["infill_overlap"] == "25%"
+        lines = shapely.linestrings([[(x0, y0), (x1, y1)] for x0, y0, x1, y1 in sa[k]])
+        assert shapely.covers(region.buffer(2e-3), lines).all()
+        xy = np.array(sa[k])
+        on = [shapely.dwithin(rim, shapely.points(p), 1e-3) for p in (xy[:, :2], xy[:, 2:], (xy[:, :2] + xy[:, 2:]) / 2)]
+        long = np.hypot(*(xy[:, 2:] - xy[:, :2]).T) > 0.05
+        joined += int((on[0] & on[1] & on[2] & long).sum())           # segments along the rim: the joins
+    assert joined > 100
+    work = tmp_path / "work.gcode"
+    shutil.copy(src, work)
+    before = work.read_bytes()
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(work), *FOAM, "--infill-anchor-max", "-3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--infill-anchor-max -3" in err[0] and work.read_bytes() == before
+
+
 def _garbage(tmp_path, sliced):
     src, dst = sliced["abs"]
     real = Path(src).read_bytes()
@@ -474,7 +530,7 @@ def test_sample_foam_inside_region(samples, name):
         width = next(m.width for blk in lo.blocks for m in blk.moves if m.e > m.e0)
         overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width      # postprocess's default
         assert overlap == pytest.approx(0.10 if name in ("cura-abs", "cura-rel-fw") else 0.15)
-        region = layer_regions(lo, dialect, width, overlap)
+        region, _ = layer_regions(lo, dialect, width, overlap)
         lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for m in segs])
         assert len(segs) > 50
         assert shapely.covers(region.buffer(2e-3), lines).all()
@@ -523,6 +579,9 @@ def test_cura_settings_block():
     assert cfg["retract_length"] == "6.5" and cfg["extrusion_multiplier"] == "0.95"
     assert cfg["infill_overlap"] == "10%" and cfg["retract_lift"] == "0" and cfg["travel_speed"] == "150"
     assert cura_config(gcode_samples.cura(rel=True, settings=False).split("\n"), env={}) == {"layer_height": "0.2"}
+    # "Connect Infill Lines": the lines joined all along the wall, which the foam's ends then are too.
+    assert "infill_anchor_max" not in cfg
+    assert cura_config(lines, env={"CURA_ZIG_ZAGGIFY_INFILL": "True"})["infill_anchor_max"] == "1000"
 
 
 @pytest.mark.parametrize("name", ["orca-rel", "bambu-abs-hop", "cura-abs", "cura-abs-nosettings"])
@@ -659,7 +718,7 @@ def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
             continue
         assert len(lo.blocks) == len(ln.blocks) == 2
         width = next(m.width for blk in lo.blocks for m in blk.moves if m.e > m.e0)
-        region = layer_regions(lo, PRUSA, width, 0.25)
+        region, _ = layer_regions(lo, PRUSA, width, 0.25)
         islands = list(region.geoms)
         assert len(islands) == 2
         for bo, bn in zip(lo.blocks, ln.blocks):

@@ -30,7 +30,7 @@ CURA_KEYS = ("layer_height", "layer_height_0", "line_width", "infill_line_width"
              "wall_line_width_x", "material_diameter", "material_flow", "infill_material_flow", "infill_overlap",
              "infill_overlap_mm", "retraction_amount", "retraction_retract_speed", "retraction_prime_speed",
              "retraction_min_travel", "retraction_hop_enabled", "retraction_hop", "speed_travel",
-             "machine_firmware_retraction")
+             "machine_firmware_retraction", "zig_zaggify_infill")
 
 
 def _log(message: str) -> None:
