@@ -23,6 +23,7 @@ from .graph import path_ends, snap_vertices
 
 ON_RIM = 1e-5          # mm: how near an end must lie to the boundary, and a join to the rim
 MIN_STEP = 0.001       # mm: a way keeps to the ring within this (a micrometre: beneath the G-code's 3 decimals)
+MIN_WAY = 0.01         # mm: two ends closer than this along the ring are joined without a way between them
 
 
 def _arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float, p0, p1) -> np.ndarray:
@@ -103,7 +104,9 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         _, a, b = w[:3]
         ea, eb = int(end_of[a]), int(end_of[b])
         ra, rb = root(ea >> 1), root(eb >> 1)
-        if len(way) > 2:    # a rounded corner of the region has points micrometres apart (3 decimals merge them)
+        if w[0] < MIN_WAY:  # two walls meeting the boundary at one point, or nearly: the second goes on from there
+            way = way[:1]
+        elif len(way) > 2:  # a rounded corner of the region has points micrometres apart (3 decimals merge them)
             way = shapely.get_coordinates(shapely.simplify(shapely.linestrings(way), MIN_STEP))
         chain[max(ra, rb)] = min(ra, rb)
         partner[ea] = (eb, way)

@@ -18,25 +18,33 @@ def _length(p):
     return float(np.hypot(*np.diff(p, axis=0).T).sum())
 
 
-def _segments(paths):
-    """Each path's segments as rounded (x0, y0, x1, y1) keys, either way round the same key."""
-    out = []
-    for p in paths:
-        r = np.round(p, 6)
-        for a, b in zip(r[:-1], r[1:]):
-            out.append(tuple(a) + tuple(b) if tuple(a) <= tuple(b) else tuple(b) + tuple(a))
-    return out
+def _segs(paths):
+    """All segments of the paths, (S, 2, 2)."""
+    return np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in paths]) if paths else np.zeros((0, 2, 2))
+
+
+def _given(seg, given):
+    """Per segment of seg (S, 2, 2): the input segment (index into ``_segs(given)``) it prints, either
+    way round, an end moved by less than ``anchors.MIN_WAY`` (where two ends were joined without a
+    way, the second path goes on from the first's end); -1 for none."""
+    ref = _segs(given)
+    if not len(seg) or not len(ref):
+        return np.full(len(seg), -1)
+    fwd = np.abs(seg[:, None] - ref[None]).max(axis=(2, 3))
+    rev = np.abs(seg[:, None] - ref[None, :, ::-1]).max(axis=(2, 3))
+    d = np.minimum(fwd, rev)
+    best = d.argmin(axis=1)
+    return np.where(d[np.arange(len(seg)), best] < anchors.MIN_WAY, best, -1)
 
 
 def _ways(out, given):
-    """The runs of each output path that are no input path's segments: the joins (as polylines)."""
-    own = set(_segments(given))
+    """The runs of each output path that print no input segment: the joins (as polylines)."""
     ways = []
     for p in out:
-        keys = _segments([p])
+        mine = _given(_segs([p]), given) if len(p) > 1 else np.zeros(0, int)
         run = None
-        for i, k in enumerate(keys):
-            if k in own:
+        for i, k in enumerate(mine):
+            if k >= 0:
                 if run is not None:
                     ways.append(p[run:i + 1])
                 run = None
@@ -117,16 +125,21 @@ def test_joins_run_on_the_boundary_and_keep_every_path(region, spacing, angle, m
     out = anchors.connect(lines, region, max_len)
     ways = _ways(out, lines)
     # Every input segment is printed exactly once, and nothing else but the joins.
-    printed = [k for k in _segments(out) if k in set(_segments(lines))]
-    assert sorted(printed) == sorted(_segments(lines))
-    # Each join saves one start, runs along the region's boundary, and is no longer than the limit.
-    assert len(out) == len(lines) - len(ways)
+    printed = _given(_segs(out), lines)
+    assert sorted(printed[printed >= 0].tolist()) == list(range(len(_segs(lines))))
+    # Each join saves one start and runs along the region's boundary (where two ends met, the second
+    # path goes on from the first's end, with no way), no longer than the limit.
+    assert len(ways) <= len(lines) - len(out)
     boundary = region.boundary
     for w in ways:
         assert _length(w) <= max_len + 1e-6
         assert shapely.dwithin(boundary, shapely.points(w), 1e-5).all()
-    # No join closes a path on itself.
-    assert not any(np.array_equal(p[0], p[-1]) for p in out)
+    # No join closes a chain on itself: a path comes back closed only where two given paths ended at
+    # one point (a line through a vertex of the region) and the join went round from their other ends.
+    ends = [tuple(e) for p in lines for e in (p[0], p[-1])]
+    for p in out:
+        if np.array_equal(p[0], p[-1]):
+            assert ends.count(tuple(p[0])) >= 2
 
 
 def _fill_runs(path):
