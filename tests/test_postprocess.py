@@ -310,13 +310,19 @@ def test_infill_smoothing_rounds_the_foam_and_bad_values_change_nothing(sliced, 
     assert via_toml.read_bytes() == exact.read_bytes()
     assert "infill_smoothing=0 " in _lines(exact)[1] + " " and "infill_smoothing=0.1" in _lines(smooth)[1]
     monkeypatch.delenv("FOAMSLICER_POSTPROCESS_CONFIG")
+    _refused_and_untouched(src, tmp_path, capsys, ["--infill-smoothing", "2"], "--infill-smoothing")
+
+
+def _refused_and_untouched(src, tmp_path, capsys, options, message):
+    """Post-processing a copy of src in place with options is one line naming message, exit 2, and
+    the copy as it was."""
     work = tmp_path / "work.gcode"
     shutil.copy(src, work)
     before = work.read_bytes()
     capsys.readouterr()
-    assert cli.main(["postprocess", str(work), *FOAM, "--infill-smoothing", "2"]) == 2
+    assert cli.main(["postprocess", str(work), *FOAM, *options]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--infill-smoothing" in err[0] and work.read_bytes() == before
+    assert len(err) == 1 and message in err[0] and work.read_bytes() == before
 
 
 def _foam_runs(lines):
@@ -366,13 +372,7 @@ def test_foam_ends_join_along_the_perimeters_as_the_files_own_infill_did(sliced,
         long = np.hypot(*(xy[:, 2:] - xy[:, :2]).T) > 0.05
         joined += int((on[0] & on[1] & on[2] & long).sum())           # segments along the rim: the joins
     assert joined > 100
-    work = tmp_path / "work.gcode"
-    shutil.copy(src, work)
-    before = work.read_bytes()
-    capsys.readouterr()
-    assert cli.main(["postprocess", str(work), *FOAM, "--infill-anchor-max", "-3"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--infill-anchor-max -3" in err[0] and work.read_bytes() == before
+    _refused_and_untouched(src, tmp_path, capsys, ["--infill-anchor-max", "-3"], "--infill-anchor-max -3")
 
 
 def _garbage(tmp_path, sliced):
