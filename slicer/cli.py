@@ -365,7 +365,7 @@ def add_slice_command(sub) -> None:
     g.add_argument("--infill-anchor-max", type=_nonneg_float, default=50.0, metavar="MM",
                    help="join two ends of the sparse infill along the innermost perimeter where the way between "
                         "them is at most MM, as PrusaSlicer does: the infill is bonded to the perimeter, and "
-                        "prints with fewer stops and travels (50; 0: never)")
+                        "prints with fewer stops and travels (50; 0: never; never with --perimeters 0)")
     g.add_argument("--no-gap-fill", action="store_true",
                    help="leave walls too thin for a perimeter loop empty (default: single beads of their width)")
     g.add_argument("--no-bridges", action="store_true",

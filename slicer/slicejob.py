@@ -262,7 +262,7 @@ class Slicer:
         """The sparse infill of one island's sparse region: the foam's walls, or rectilinear lines
         (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged); ends
         on the region's boundary joined along it (``anchors.connect``; rim: where the boundary runs
-        along the perimeters, None where all of it does)."""
+        along the perimeters, None where all of it does), unless there are no perimeters."""
         if region.is_empty or self.s.infill_density <= 0:
             return []
         if self.foam is None:
@@ -273,7 +273,8 @@ class Slicer:
             ox, oy = self.origin
             local = affinity.translate(region, -ox, -oy)
             paths = _translate(self.foam.paths(z_mid, local), ox, oy)
-        return anchors.connect(paths, region, self.s.infill_anchor_max, rim)
+        # Without perimeters there is nothing to bond to: a join would be a wall of its own.
+        return anchors.connect(paths, region, self.s.infill_anchor_max if self.s.perimeters else 0.0, rim)
 
     def plan(self, index: int, z: float, h: float, section, solid_mask, pos, below=None,
              above=None) -> list[planner.Extrusion]:

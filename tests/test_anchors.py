@@ -177,6 +177,21 @@ def test_sliced_infill_is_joined_along_the_perimeter(tmp_path, foam):
     assert counts[50.0] < (0.5 if foam is None else 0.9) * counts[0.0]
 
 
+def test_no_joins_without_perimeters(tmp_path):
+    """With --perimeters 0 the sparse region's boundary is the part's surface: a join there would be a
+    wall of its own, so the lines stay as they are."""
+    from slicer.profiles import load_material, load_printer
+
+    m = mesh.place_on_bed(mesh.box_mesh((20, 20, 6)), (220, 220, 250))
+    texts = []
+    for anchor in (0.0, 50.0):
+        out = tmp_path / f"{anchor:g}.gcode"
+        Slicer(m, load_printer("generic-marlin"), load_material("pla"),
+               SliceSettings(perimeters=0, infill_anchor_max=anchor), quiet=True, threads=1).write(str(out))
+        texts.append([ln for ln in out.read_text().splitlines() if not ln.startswith("; foamslicer: infill_anchor")])
+    assert ";TYPE:FILL" in texts[0] and texts[0] == texts[1]
+
+
 def test_sparse_infill_is_not_joined_along_a_skin(tmp_path):
     """A step: the lower block's uncovered half is top skin for its last layers, beside sparse infill
     under the upper block.  The lines join along the perimeters, not along the skin."""
