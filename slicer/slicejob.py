@@ -328,8 +328,7 @@ class Slicer:
                 for p in planner.order_open(shells.hatch(region, spacing, angle), pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
-            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, None if solid.is_empty else rim),
-                                        pos):
+            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, rim), pos):
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
@@ -391,8 +390,10 @@ class Slicer:
     def island(self, poly, h: float, solid_part):
         """(perimeters, solid region, sparse region, rim) of one island of height h whose skin mask
         is solid_part; rim: the boundary of both regions together (lines), which runs along the
-        innermost perimeter (``anchors.connect`` joins the sparse infill there).  Most layers of a part repeat the island of the layer below (the
-        same coordinates): the last few are kept, so its insets and overlays are worked out once."""
+        innermost perimeter (``anchors.connect`` joins the sparse infill there), None without a
+        solid region (the sparse region's whole boundary is the rim).  Most layers of a part repeat
+        the island of the layer below (the same coordinates): the last few are kept, so its insets
+        and overlays are worked out once."""
         key = (poly, h, solid_part)
         hit = self._islands.get(key)
         if hit is None:
@@ -400,7 +401,7 @@ class Slicer:
             isl = shells.island_perimeters(poly, self.width, h, s.perimeters, gap_fill=s.gap_fill)
             inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
             solid, sparse, clip = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
-            hit = (isl, solid, sparse, shapely.boundary(clip))
+            hit = (isl, solid, sparse, None if solid.is_empty else shapely.boundary(clip))
             if len(self._islands) >= 8:
                 self._islands.pop(next(iter(self._islands)))
             self._islands[key] = hit
