@@ -48,12 +48,19 @@ def split_rows(a: np.ndarray, cuts: np.ndarray) -> list[np.ndarray]:
     return [a[i:j] for i, j in itertools.pairwise(bounds)]
 
 
-def path_ends(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Each polyline's first, second, second-to-last and last points (P, 2), gathered in one go."""
+def _gather(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(all points in one array, each polyline's point count, index of its first point, of its last)."""
     lens = np.array([len(p) for p in polylines])
-    flat = np.concatenate(polylines).astype(np.float64, copy=False)
+    flat = np.concatenate(polylines)
     last = np.cumsum(lens) - 1
-    first = last + 1 - lens
+    return flat, lens, last + 1 - lens, last
+
+
+def path_ends(polylines: list[np.ndarray], gathered=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each polyline's first, second, second-to-last and last points (P, 2), gathered in one go
+    (``gathered``: :func:`_gather` of them, where the caller has it)."""
+    flat, _, first, last = gathered or _gather(polylines)
+    flat = flat.astype(np.float64, copy=False)
     return flat[first], flat[np.minimum(first + 1, last)], flat[np.maximum(last - 1, first)], flat[last]
 
 
@@ -76,6 +83,10 @@ def snap_vertices(polylines: list[np.ndarray], tol: float = 1e-6) -> tuple[np.nd
     if not polylines:
         return np.zeros((0, 2), np.int64), 0
     p0, _, _, pl = path_ends(polylines)
+    return _snap(p0, pl, tol)
+
+
+def _snap(p0: np.ndarray, pl: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, int]:
     inv, count = _point_ids(np.stack([p0, pl], axis=1).reshape(-1, 2), tol)
     return inv.reshape(-1, 2).astype(np.int64), len(count)
 
@@ -84,122 +95,67 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     """Polylines (edges between vertices vid (P, 2)) chained into trails, each edge exactly once.
 
     Per component, odd-degree vertices are paired by virtual links (along
-    real edges where possible); an Euler circuit (Hierholzer) of the then
-    even multigraph, cut at the virtual links, gives the fewest trails
-    (max(1, odd / 2)), in circuit order: each trail starts one link away
-    from where the previous one ended.  At each vertex the walk
-    leaves by the unused edge turning least from the way it came in (at a
-    degree-3 junction it continues instead of restarting); real edges before
-    virtual links.  A closed trail comes back as a polyline whose last point
-    equals its first.  Deterministic: vertices and edges are visited in index
-    order.  ``vid`` defaults to :func:`snap_vertices`.
+    real edges where possible, shortest first; the rest nearest first); an
+    Euler circuit (Hierholzer) of the then even multigraph, cut at the virtual
+    links, gives the fewest trails (max(1, odd / 2)), in circuit order: each
+    trail starts one link away from where the previous one ended.  At each
+    vertex the walk leaves by the unused edge turning least from the way it
+    came in (at a degree-3 junction it continues instead of restarting); real
+    edges before virtual links.  A closed trail comes back as a polyline whose
+    last point equals its first.  Deterministic: vertices and edges are
+    visited in index order.  ``vid`` defaults to :func:`snap_vertices`.
+
+    The walk runs in ``kernels/chains.cl`` (one work-item: it is sequential);
+    here the inputs are gathered and the trails' points assembled, vectorized.
     """
+    import pyopencl as cl
+
+    from . import runtime
+
     P = len(polylines)
     if P == 0:
         return []
+    gathered = flat, lens, first, _ = _gather(polylines)
+    p0, p1, pl1, pl = path_ends(polylines, gathered)
     if vid is None:
-        vid, nv = snap_vertices(polylines)
-    xy = np.zeros((nv, 2))
-    ea = vid[:, 0].tolist()
-    eb = vid[:, 1].tolist()
-    # Unit direction leaving each end along its polyline.
-    p0, p1, pl1, pl = path_ends(polylines)
+        vid, nv = _snap(p0, pl)
+    vid = np.ascontiguousarray(vid, dtype=np.int32)
     d0, d1 = p1 - p0, pl1 - pl
     for d in (d0, d1):
         n = np.hypot(d[:, 0], d[:, 1])
         d /= np.where(n > 0, n, 1.0)[:, None]
+    xy = np.zeros((nv, 2))
     xy[vid[:, 0]] = p0
     xy[vid[:, 1]] = pl
     comp = components(nv, vid)
     deg = np.bincount(vid.ravel(), minlength=nv)
-    odd = np.flatnonzero(deg % 2 == 1)
-    # Virtual links between odd vertices: first along real edges (shortest first), so the travel from
-    # one trail's end to the next trail's start runs over a wall already printed (the cheap pairing of
-    # the Chinese postman); the odd vertices left over are paired nearest first within their component.
-    lengths = np.hypot(pl[:, 0] - p0[:, 0], pl[:, 1] - p0[:, 1])
-    is_odd = (deg % 2 == 1).tolist()
-    matched = [False] * nv
-    for e in np.argsort(lengths, kind="stable").tolist():
-        a, b = ea[e], eb[e]
-        if a != b and is_odd[a] and is_odd[b] and not matched[a] and not matched[b]:
-            matched[a] = matched[b] = True
-            ea.append(a)
-            eb.append(b)
-    left = np.array([v for v in odd.tolist() if not matched[v]], np.int64)
-    for c in np.unique(comp[left]):
-        o = left[comp[left] == c].tolist()
-        while len(o) > 1:
-            a = o.pop(0)
-            d = np.hypot(*(xy[o] - xy[a]).T)
-            b = o.pop(int(np.argmin(d)))
-            ea.append(a)
-            eb.append(b)
-    ne = len(ea)
-    dirs = [d0.tolist(), d1.tolist()]
-    adj = [[] for _ in range(nv)]
-    for e in range(ne):
-        adj[ea[e]].append(e)
-        adj[eb[e]].append(e)
-    used = [False] * ne
-    ptr = [0] * nv
-    out = []
-    done = set()
-    for start in range(nv):
-        if deg[start] == 0 or comp[start] in done:
-            continue
-        done.add(comp[start])
-        circuit = []                      # (edge, vertex reached), in reverse Hierholzer order
-        stack = [(start, -1)]
-        while stack:
-            v, e_in = stack[-1]
-            lst = adj[v]
-            while ptr[v] < len(lst) and used[lst[ptr[v]]]:
-                ptr[v] += 1
-            if ptr[v] < len(lst):
-                din = None
-                if 0 <= e_in < P:          # arriving direction: minus the direction leaving v along e_in
-                    dv = dirs[1] if eb[e_in] == v else dirs[0]
-                    din = dv[e_in]
-                best, best_score = -1, None
-                for e in lst[ptr[v]:]:
-                    if used[e]:
-                        continue
-                    if e >= P:
-                        score = (1, 0.0, e)
-                    elif din is None:
-                        score = (0, 0.0, e)
-                    else:
-                        do = dirs[0][e] if ea[e] == v else dirs[1][e]
-                        score = (0, din[0] * do[0] + din[1] * do[1], e)   # = -cos(turn): straightest first
-                    if best_score is None or score < best_score:
-                        best, best_score = e, score
-                used[best] = True
-                stack.append((eb[best] if ea[best] == v else ea[best], best))
-            else:
-                stack.pop()
-                if e_in >= 0:
-                    circuit.append((e_in, v))
-        circuit.reverse()
-        seq_v = [start] + [v for _, v in circuit]
-        seq_e = [e for e, _ in circuit]
-        virt = [i for i, e in enumerate(seq_e) if e >= P]
-        if virt:                           # rotate to begin right after a virtual link
-            r = virt[0] + 1
-            seq_e = seq_e[r:] + seq_e[:r]
-            seq_v = seq_v[r:-1] + seq_v[:r] + [seq_v[r]]
-        cur = []
-        for i, e in enumerate(seq_e):
-            if e >= P:
-                if cur:
-                    out.append(np.concatenate(cur))
-                cur = []
-                continue
-            p = polylines[e]
-            p = p if ea[e] == seq_v[i] else p[::-1]
-            cur.append(p if not cur else p[1:])
-        if cur:
-            out.append(np.concatenate(cur))
-    return out
+    by_len = np.argsort(np.hypot(pl[:, 0] - p0[:, 0], pl[:, 1] - p0[:, 1]), kind="stable")
+    ne = P + nv // 2
+    rt = runtime.get()
+    i32 = lambda a: rt.buffer(np.asarray(a, dtype=np.int32))          # noqa: E731
+    f32 = lambda a: rt.buffer(np.asarray(a, dtype=np.float32))        # noqa: E731
+    ea, eb = np.zeros(ne, np.int32), np.zeros(ne, np.int32)
+    ea[:P], eb[:P] = vid[:, 0], vid[:, 1]
+    out_e, out_f = np.empty(P, np.int32), np.empty(P, np.int32)
+    out_e_b, out_f_b = rt.empty(P * 4), rt.empty(P * 4)
+    rt.kernel("chains", "euler_trails")(
+        rt.queue, (1,), (1,), np.int32(P), np.int32(nv), rt.buffer(ea, write=True), rt.buffer(eb, write=True),
+        f32(d0), f32(d1), f32(xy), i32(comp), i32(deg), i32(by_len),
+        rt.empty((nv + 1) * 4), rt.empty(2 * ne * 4), rt.empty(nv * 4), rt.empty(max(nv, ne)),
+        rt.empty((ne + 1) * 4), rt.empty((ne + 1) * 4), rt.empty(ne * 4), rt.empty(ne * 4), out_e_b, out_f_b)
+    cl.enqueue_copy(rt.queue, out_e, out_e_b)
+    cl.enqueue_copy(rt.queue, out_f, out_f_b)
+    # Points: each walked edge's points, reversed where it is walked backwards, less its first point
+    # where it goes on from the previous edge of its trail.
+    e = out_e.astype(np.int64)
+    rev, fresh = (out_f & 1).astype(bool), (out_f & 2).astype(bool)
+    skip = (~fresh).astype(np.int64)
+    count = lens[e] - skip
+    at = np.cumsum(count) - count
+    q = np.arange(int(count.sum())) - np.repeat(at - skip, count)      # point index within its edge
+    n_e, f_e = np.repeat(lens[e], count), np.repeat(first[e], count)
+    idx = f_e + np.where(np.repeat(rev, count), n_e - 1 - q, q)
+    return split_rows(flat[idx], at[fresh][1:])
 
 
 def walls_of(trails: list[np.ndarray], tol: float = 1e-6) -> list[np.ndarray]:
