@@ -7,8 +7,10 @@ a layer's foam, shared between its blocks and ordered, depends only on its
 height, its region and its blocks' extrusions and start points
 (``postprocess.FoamLayers``).  So layers can be worked out in any order and
 joined in index order: the output is byte-identical for any number of
-workers.  The workers are spawned processes (each with its own OpenCL
-context: a context does not survive a fork), each given a copy of the work
+workers.  The workers are processes forked from a fork server (a fresh
+interpreter, started once per command, that imports the modules the layers
+need and never touches OpenCL: a context does not survive a fork, so each
+worker makes its own), each given a copy of the work
 object (the slicer without its mesh): a small one with every layer, a large
 one (image or voxel fields) once, as the worker starts; at most two layers per
 worker are in flight, so memory stays flat as the part grows.  A command can
@@ -100,9 +102,11 @@ def _ready() -> None:
 
 
 def _spawn_holding_ctrl_c(pool, threads: int) -> None:
-    """Start the pool's workers with SIGINT blocked, which they keep through exec: Ctrl-C reaches the
-    whole process group, and it is this process's to handle (one line, the pool shut down), not a
-    traceback from each worker.  Here it is only held back while they start, and raised right after."""
+    """Start the pool's workers with SIGINT blocked, which they keep: the fork server, started here
+    with the first pool, keeps it through exec, and the workers forked from it inherit it.  Ctrl-C
+    reaches the whole process group, and it is this process's to handle (one line, the pool shut
+    down), not a traceback from each worker.  Here it is only held back while they start, and
+    raised right after."""
     from .interrupts import ctrl_c_held
 
     with ctrl_c_held():
@@ -114,7 +118,13 @@ def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(threads, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
+    # Forked from a server that has imported Python, numpy, shapely, pyopencl and the slicer once,
+    # a worker starts in tens of milliseconds; spawned, each would import them all again (0.25 s).
+    # The server starts with the first pool, inside _spawn_holding_ctrl_c, so it and every worker
+    # forked from it keep SIGINT blocked.
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([f"{__package__}.runtime", "pyopencl", *modules])
+    pool = ProcessPoolExecutor(threads, mp_context=ctx, initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), modules, work))
     try:
         _spawn_holding_ctrl_c(pool, threads)
@@ -126,9 +136,10 @@ def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None)
 
 @contextmanager
 def warm(threads: int, *modules: str):
-    """Start the workers of a command's :func:`map_layers` call now, importing ``modules``: a worker
-    takes about 0.25 s to start (Python, numpy, shapely, the slicer), and the command meanwhile reads
-    its model and profiles.  Workers that no map_layers call took are stopped at the end."""
+    """Start the workers of a command's :func:`map_layers` call now, importing ``modules``: the fork
+    server takes about 0.25 s to start (Python, numpy, shapely, pyopencl, the slicer), and the
+    command meanwhile reads its model and profiles.  Workers that no map_layers call took are
+    stopped at the end."""
     if threads > 1:
         _WARM[threads] = _new_pool(threads, modules)
     try:

@@ -1,4 +1,4 @@
-"""slicer.layerpool: layers worked out by spawned worker processes, and the pool always let go."""
+"""slicer.layerpool: layers worked out by worker processes, and the pool always let go."""
 
 import os
 import signal

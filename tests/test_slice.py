@@ -164,7 +164,7 @@ def test_same_input_gives_identical_gcode(tmp_path):
 
 @pytest.mark.parametrize("foam", ["cone", "knearest"])
 def test_worker_processes_give_the_same_gcode(tmp_path, foam):
-    """Layers planned by two spawned workers (slicer.layerpool) join into the very file that one
+    """Layers planned by two worker processes (slicer.layerpool) join into the very file that one
     process writes, report included; the knearest foam's field turns with z, so its overhang check
     (which compares each layer with the one below) runs on layers planned in different workers."""
     from slicer.fields import parse_field_arg
@@ -186,19 +186,22 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
 
 
 def _spawned_children(pid):
-    """The multiprocessing workers whose parent is process pid, from /proc."""
-    found = []
+    """The layer workers of process pid, from /proc: the children of its multiprocessing fork server
+    (a child of pid whose command line runs ``multiprocessing.forkserver``; the workers are forked
+    from it, so their command line is the same)."""
+    procs = {}
     for name in os.listdir("/proc"):
         try:
             with open(f"/proc/{name}/stat") as fh:
                 ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
             with open(f"/proc/{name}/cmdline") as fh:
-                spawned = "spawn_main" in fh.read()
+                forked = "multiprocessing.forkserver" in fh.read()
         except (OSError, ValueError, IndexError):
             continue
-        if ppid == pid and spawned:
-            found.append(int(name))
-    return found
+        if forked:
+            procs[int(name)] = ppid
+    servers = {p for p, ppid in procs.items() if ppid == pid}
+    return sorted(p for p, ppid in procs.items() if ppid in servers)
 
 
 def test_the_slice_killed_outright_leaves_no_worker_behind(tmp_path):
