@@ -261,8 +261,8 @@ def cmd_slice(args) -> int:
     from .layerpool import threads_option, warm
 
     threads = threads_option(args.threads, "slice")
-    with warm(threads, "slicer.slicejob", "slicer.conefoam"):     # workers start while the model loads
-        return _slice(args, threads)
+    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers' server starts while the model loads
+    return _slice(args, threads)
 
 
 def _slice(args, threads: int) -> int:

@@ -10,11 +10,11 @@ joined in index order: the output is byte-identical for any number of
 workers.  The workers are processes forked from a fork server (a fresh
 interpreter, started once per command, that imports the modules the layers
 need and never touches OpenCL: a context does not survive a fork, so each
-worker makes its own), each given a copy of the work
-object (the slicer without its mesh): a small one with every layer, a large
-one (image or voxel fields) once, as the worker starts; at most two layers per
-worker are in flight, so memory stays flat as the part grows.  A command can
-start them ahead (:func:`warm`), so that they import their modules while it
+worker makes its own), each given a copy of the work object (the slicer
+without its mesh): a small one with every layer, a large one (image or voxel
+fields) once, as the worker starts; at most two layers per worker are in
+flight, so memory stays flat as the part grows.  A command can start the
+server ahead (:func:`warm`), so that it imports the modules while the command
 reads its model and profiles.
 """
 
@@ -25,14 +25,12 @@ import os
 import pickle
 from collections import deque
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
 
 from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
-_WARM: dict = {}        # threads -> a pool started ahead by warm(), not yet taken by map_layers
 
 
 def default_threads() -> int:
@@ -114,17 +112,22 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
             pool.submit(_ready)
 
 
-def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None):
+def _context(modules: tuple[str, ...] = ()):
+    """multiprocessing's fork-server context, its server to preload ``modules`` (where it is not
+    running yet).  Forked from a server that has imported Python, numpy, shapely, pyopencl and the
+    slicer once, a worker starts in tens of milliseconds; spawned, each would import them all again
+    (0.25 s)."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
 
-    # Forked from a server that has imported Python, numpy, shapely, pyopencl and the slicer once,
-    # a worker starts in tens of milliseconds; spawned, each would import them all again (0.25 s).
-    # The server starts with the first pool, inside _spawn_holding_ctrl_c, so it and every worker
-    # forked from it keep SIGINT blocked.
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload([f"{__package__}.runtime", "pyopencl", *modules])
-    pool = ProcessPoolExecutor(threads, mp_context=ctx, initializer=_start,
+    return ctx
+
+
+def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None):
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(threads, mp_context=_context(modules), initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), modules, work))
     try:
         _spawn_holding_ctrl_c(pool, threads)
@@ -134,25 +137,27 @@ def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None)
     return pool
 
 
-@contextmanager
-def warm(threads: int, *modules: str):
-    """Start the workers of a command's :func:`map_layers` call now, importing ``modules``: the fork
-    server takes about 0.25 s to start (Python, numpy, shapely, pyopencl, the slicer), and the
-    command meanwhile reads its model and profiles.  Workers that no map_layers call took are
-    stopped at the end."""
+def warm(threads: int, *modules: str) -> None:
+    """Start the fork server of a command's :func:`map_layers` call now, importing ``modules``: it
+    takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer), and the command meanwhile
+    reads its model and profiles; the workers, forked from it, then start at once.  Started with
+    SIGINT blocked, which the server and every worker keep.  The server leaves with the command."""
     if threads > 1:
-        _WARM[threads] = _new_pool(threads, modules)
-    try:
-        yield
-    finally:
-        pool = _WARM.pop(threads, None)
-        if pool is not None:
-            _stop(pool, kill=True)
+        from multiprocessing import forkserver, resource_tracker
+
+        from .interrupts import ctrl_c_held
+
+        _context(modules)
+        # The fork server starts multiprocessing's resource tracker first, unless it runs, and
+        # unblocks SIGINT once it has: the server would then start, and import, with it unblocked.
+        resource_tracker.ensure_running()
+        with ctrl_c_held():
+            forkserver.ensure_running()
 
 
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes
-    (those :func:`warm` started, if it did)."""
+    (forked from the server :func:`warm` started, if it did)."""
     if threads <= 1:
         for job in jobs:
             yield work.layer(*job)
@@ -162,13 +167,8 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     from . import runtime
 
     state, device = pickle.dumps(work), runtime.requested_device()
-    inline = len(state) <= INLINE_STATE
-    pool = _WARM.pop(threads, None)
-    if pool is not None and not inline:     # a large work object: workers of its own, given it as they start
-        _stop(pool, kill=True)
-        pool = None
-    if pool is None:
-        pool = _new_pool(threads, (), None if inline else (state, device))
+    inline = len(state) <= INLINE_STATE     # else given to each worker once, as it starts
+    pool = _new_pool(threads, (), None if inline else (state, device))
     pending: deque = deque()
     done = False
     try:

@@ -1254,8 +1254,8 @@ def cmd_postprocess(args) -> int:
                             "or more")
         args.infill_anchor_max = anchor
     threads = layerpool.threads_option(args.threads, "postprocess")
-    with layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam"):     # workers start meanwhile
-        return _postprocess_file(args, path, head, tail, dialect, threads)
+    layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam")     # the workers' server starts meanwhile
+    return _postprocess_file(args, path, head, tail, dialect, threads)
 
 
 def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect: Dialect, threads: int) -> int:

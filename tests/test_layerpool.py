@@ -88,7 +88,9 @@ def test_a_worker_dying_as_it_writes_a_result_is_a_lost_worker(tmp_path):
 
 
 _MASK = '''
+import os
 import signal
+import sys
 
 from slicer import layerpool, runtime
 
@@ -96,31 +98,45 @@ from slicer import layerpool, runtime
 class Mask:
     def layer(self, i):
         runtime.get()                   # the worker's OpenCL context, made under a Ctrl-C hold
-        return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+        return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []), os.getppid()
+
+
+def blocked(pid):
+    """Whether process pid has SIGINT blocked (its main thread's mask, from /proc)."""
+    with open(f"/proc/{pid}/status") as fh:
+        mask = int(next(line for line in fh if line.startswith("SigBlk:")).split()[1], 16)
+    return bool(mask >> (signal.SIGINT - 1) & 1)
 
 
 if __name__ == "__main__":
-    print(sorted(set(layerpool.map_layers(Mask(), ((i,) for i in range(6)), 2))))
+    if sys.argv[1:] == ["warm"]:
+        layerpool.warm(2, "colorsys")
+    got = set(layerpool.map_layers(Mask(), ((i,) for i in range(6)), 2))
+    print(sorted({b for b, _ in got}), [blocked(pid) for pid in {ppid for _, ppid in got}],
+          signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
 '''
 
 
-def test_workers_keep_ctrl_c_blocked_after_making_their_opencl_context(tmp_path):
+@pytest.mark.parametrize("warm", [False, True])
+def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, warm):
     """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
-    traceback under the slice's one line (seen in 4 of 136 Ctrl-Cs at random moments before)."""
+    traceback under the slice's one line (seen in 4 of 136 Ctrl-Cs at random moments before), and
+    so would the fork server the workers come from while it imports their modules (seen in about 1
+    of 8 slices interrupted in their first second, before warm() started multiprocessing's resource
+    tracker first: starting it unblocks SIGINT).  The workers keep it blocked after making their
+    OpenCL context, their server keeps it blocked, and this process has it back."""
     script = tmp_path / "mask.py"
     script.write_text(_MASK)
-    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+    run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
+                         timeout=120, check=False)
     assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "[True]", run.stdout
+    assert run.stdout.strip() == "[True] [True] False", run.stdout
 
 
-# Workers started ahead (layerpool.warm): the ones map_layers then uses, with the modules asked for
-# already imported before their first layer; none left once the block ends, used or not.  (Gone
-# from /proc, not multiprocessing's own list: the pool's manager thread may reap a worker as this
-# thread waits on it, and that worker's Process then never learns its exit status and stays listed,
-# so each block counts only the children it added.)
+# The fork server started ahead (layerpool.warm): map_layers' workers are forked from it, with the
+# modules asked for already imported before their first layer (this process never imports them), and
+# none is left once map_layers is done; a command that fails before its layers starts none.
 _WARM = '''
-import multiprocessing
 import os
 import sys
 import time
@@ -133,50 +149,60 @@ class Who:
         self.payload = payload
 
     def layer(self, i):
-        return os.getpid(), "colorsys" in sys.modules, len(self.payload)
+        return os.getpid(), os.getppid(), "colorsys" in sys.modules, len(self.payload)
+
+
+def children(pid):
+    """Child processes of pid that run multiprocessing's fork server (it, or workers forked from it;
+    not the resource tracker that multiprocessing starts beside it)."""
+    out = set()
+    for name in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{name}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{name}/cmdline") as fh:
+                if ppid == pid and "multiprocessing.forkserver" in fh.read():
+                    out.add(int(name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
 
 
 def gone(pids):
+    deadline = time.monotonic() + 5
+    while any(os.path.exists(f"/proc/{pid}") for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.02)
     return not any(os.path.exists(f"/proc/{pid}") for pid in pids)
 
 
-def kids():
-    return {p.pid for p in multiprocessing.active_children()}
-
-
 if __name__ == "__main__":
-    before = kids()
-    with layerpool.warm(2, "colorsys"):
-        started = kids() - before
-        got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
-    print(len(started), {pid for pid, _, _ in got} <= started, all(seen for _, seen, _ in got), gone(started))
-    # A work object too large to send with every layer goes to workers of its own as they start.
-    before = kids()
-    with layerpool.warm(2, "colorsys"):
-        warm = kids() - before
-        got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
-        used = {pid for pid, _, _ in got}
-        print(bool(used), used.isdisjoint(warm), gone(warm), {n for _, _, n in got} == {layerpool.INLINE_STATE + 1})
-    print(gone(used))
-    t0 = time.monotonic()
-    before = kids()
+    layerpool.warm(2, "colorsys")
+    (server,) = children(os.getpid())
+    got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
+    used = {pid for pid, _, _, _ in got}
+    print(len(used) >= 1, {ppid for _, ppid, _, _ in got} == {server}, all(seen for _, _, seen, _ in got),
+          gone(used), "colorsys" not in sys.modules)
+    # A work object too large to send with every layer goes to each worker once, as it starts.
+    got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
+    used = {pid for pid, _, _, _ in got}
+    print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {server},
+          gone(used))
     try:
-        with layerpool.warm(2, "colorsys"):
-            started = kids() - before
-            raise ValueError("the command failed before its layers")
+        layerpool.warm(2, "colorsys")
+        raise ValueError("the command failed before its layers")
     except ValueError:
         pass
-    print(len(started), gone(started), time.monotonic() - t0 < 5)
+    print(children(server) == set(), children(os.getpid()) == {server})
 '''
 
 
-def test_workers_started_ahead_are_the_ones_used_and_never_left_behind(tmp_path):
-    """warm() starts the workers while the command reads its model; map_layers takes them, and a
-    command that fails before it gets to its layers stops them at once."""
+def test_workers_are_forked_from_the_server_started_ahead_and_never_left_behind(tmp_path):
+    """warm() starts the fork server while the command reads its model; map_layers' workers are forked from it with its modules imported, and leave with the call; a
+    command that fails before it gets to its layers has started no worker."""
     script = tmp_path / "warm.py"
     script.write_text(_WARM)
     for _ in range(3):
         run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
         assert run.returncode == 0, run.stderr
-        assert run.stdout.split("\n")[:4] == ["2 True True True", "True True True True", "True", "2 True True"], \
+        assert run.stdout.split("\n")[:3] == ["True True True True True", "True True True", "True True"], \
             run.stdout
