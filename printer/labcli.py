@@ -86,8 +86,8 @@ def cmd_specimen(args) -> int:
     from slicer.layerpool import threads_option, warm
 
     threads = threads_option(args.threads, "specimen")
-    with warm(threads, "slicer.slicejob", "slicer.conefoam"):     # the first specimen's workers start now
-        return _specimens(args, threads)
+    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers' server starts now
+    return _specimens(args, threads)
 
 
 def _specimens(args, threads: int) -> int:
