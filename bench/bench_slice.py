@@ -21,9 +21,12 @@ Prints one JSON line per figure:
 * where the foam's sparse-infill time goes (``fill_transitions``): its
   trails straightened and printed back to back with no travel, each from a
   stop (what a planner that stops between trails pays without corners or
-  travels), against the rectilinear's sparse infill; and what the 1.05 goal
-  would leave for each travel between two trails: its mean length over that
-  time is the speed the travels would need, turns at both ends included;
+  travels), against the rectilinear's sparse infill; the trails as they are,
+  corners and all, printed back to back with no travel (what they cost
+  whatever the order and the travels: ``trails_back_to_back_ratio``, and the
+  whole print's ratio with that sparse infill); and what the 1.05 goal would
+  leave for each travel between two trails: its mean length over that time is
+  the speed the travels would need, turns at both ends included;
 * the foam's rounded corners as G2/G3 arcs against their chords (``--arcs`` /
   ``--no-arcs``: the printer profile's ``arc_fitting`` picks one for the
   default), estimated as the profile's firmware cuts arcs, and the lines of each;
@@ -183,10 +186,10 @@ def _fill_filament(path: str, printer: str) -> tuple[float, float, float]:
     return fill, est.total_s, est.per_feature_s.get("FILL", 0.0)
 
 
-def _fill_trails(path: str) -> tuple[list[str], list[tuple[int, float, float, float]], list[float]]:
+def _fill_trails(path: str) -> tuple[list[str], list[tuple[int, float, float, float, list]], list[float]]:
     """The sparse infill of a foamslicer G-code as its trails: (the machine-limit lines before the first
-    layer, (layer, length mm, filament mm, feedrate mm/min) per continuous extrusion, the length of each
-    travel between two of them in a layer)."""
+    layer, (layer, length mm, filament mm, feedrate mm/min, its moves as relative G-code lines) per
+    continuous extrusion, the length of each travel between two of them in a layer)."""
     from slicer.gcodeparse import Command, read_moves
 
     limits, trails, links = [], [], []
@@ -202,9 +205,12 @@ def _fill_trails(path: str) -> tuple[list[str], list[tuple[int, float, float, fl
                 if cur is None:
                     if gap is not None and layer == mv.layer:
                         links.append(gap)
-                    cur, gap, layer = [mv.layer, 0.0, 0.0, mv.f], None, mv.layer
+                    cur, gap, layer = [mv.layer, 0.0, 0.0, mv.f, []], None, mv.layer
                 cur[1] += mv.length
                 cur[2] += mv.e - mv.e0
+                arc = f" I{mv.i:.4f} J{mv.j:.4f}" if mv.kind in ("G2", "G3") else ""
+                cur[4].append(f"{'G1' if mv.kind in ('G0', 'G1') else mv.kind} X{mv.x - mv.x0:.4f} "
+                              f"Y{mv.y - mv.y0:.4f}{arc} E{mv.e - mv.e0:.5f} F{mv.f:g}")
                 continue
             if cur is not None:
                 trails.append(tuple(cur))
@@ -229,13 +235,31 @@ def _straight_trails_s(limits: list[str], trails, printer: str) -> float:
     out = [*limits, "G21", "G90", "M83", "G92 E0"]
     x = y = 0.0
     layer = None
-    for k, (ly, length, e, f) in enumerate(trails):
+    for k, (ly, length, e, f, _) in enumerate(trails):
         if ly != layer:
             out += [f";LAYER:{ly}", ";TYPE:FILL"]
             layer = ly
         dx, dy = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
         x, y = x + dx * length, y + dy * length
         out.append(f"G1 X{x:.4f} Y{y:.4f} E{e:.5f} F{f:g}")
+    return estimate(out, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
+
+
+def _back_to_back_s(limits: list[str], trails, printer: str) -> float:
+    """Estimated seconds of the trails as they are, corners and all, printed back to back with no
+    travel: each starts where the one before it ended (relative moves), the way into it as it falls.
+    What the trails themselves cost, whatever the order and the travels between them."""
+    from slicer.estimate import estimate
+    from slicer.gcode import planner_limits
+    from slicer.profiles import load_printer
+
+    out = [*limits, "G21", "G91", "M83", "G92 E0"]
+    layer = None
+    for ly, _, _, _, moves in trails:
+        if ly != layer:
+            out += [f";LAYER:{ly}", ";TYPE:FILL"]
+            layer = ly
+        out += moves
     return estimate(out, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
 
 
@@ -305,11 +329,15 @@ def main() -> None:
                           "sparse_infill_only_ratio": round(ffill_s / rect[3], 4)}))
         limits, trails, links = _fill_trails(foam_g)
         straight_s = _straight_trails_s(limits, trails, args.printer)
+        as_is_s = _back_to_back_s(limits, trails, args.printer)
         fill_budget = 1.05 * rect[2] - (ftime - ffill_s)      # the goal's time for the sparse infill
         per_link = (fill_budget - straight_s) / max(1, len(links))
         print(json.dumps({"figure": "fill_transitions", "value": round(straight_s / rect[3], 4),
                           "straight_trails_no_travel_s": round(straight_s), "rectilinear_fill_s": round(rect[3]),
-                          "foam_fill_s": round(ffill_s), "trails": len(trails),
+                          "foam_fill_s": round(ffill_s), "trails_back_to_back_s": round(as_is_s),
+                          "trails_back_to_back_ratio": round(as_is_s / rect[3], 4),
+                          "whole_print_ratio_with_free_travels": round((ftime - ffill_s + as_is_s) / rect[2], 4),
+                          "trails": len(trails),
                           "trails_per_layer": round(len(trails) / max(1, len({t[0] for t in trails})), 1),
                           "mean_travel_mm": round(sum(links) / max(1, len(links)), 3),
                           "goal_s_per_travel": round(per_link, 4),
