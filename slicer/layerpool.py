@@ -116,9 +116,11 @@ def _context(modules: tuple[str, ...] = ()):
     """multiprocessing's fork-server context, its server to preload ``modules`` (where it is not
     running yet).  Forked from a server that has imported Python, numpy, shapely, pyopencl and the
     slicer once, a worker starts in tens of milliseconds; spawned, each would import them all again
-    (0.25 s)."""
+    (0.25 s).  Where there is no fork server (Windows), spawned."""
     import multiprocessing
 
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload([f"{__package__}.runtime", "pyopencl", *modules])
     return ctx
@@ -142,12 +144,11 @@ def warm(threads: int, *modules: str) -> None:
     takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer), and the command meanwhile
     reads its model and profiles; the workers, forked from it, then start at once.  Started with
     SIGINT blocked, which the server and every worker keep.  The server leaves with the command."""
-    if threads > 1:
+    if threads > 1 and _context(modules).get_start_method() == "forkserver":
         from multiprocessing import forkserver, resource_tracker
 
         from .interrupts import ctrl_c_held
 
-        _context(modules)
         # The fork server starts multiprocessing's resource tracker first, unless it runs, and
         # unblocks SIGINT once it has: the server would then start, and import, with it unblocked.
         resource_tracker.ensure_running()

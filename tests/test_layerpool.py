@@ -87,6 +87,37 @@ def test_a_worker_dying_as_it_writes_a_result_is_a_lost_worker(tmp_path):
     assert out.startswith("lost after [0, 1, 2] |") and "--threads 1" in out, out
 
 
+_SPAWNED = '''
+import multiprocessing
+import os
+
+from slicer import layerpool
+
+multiprocessing.get_all_start_methods = lambda: ["spawn"]       # as on Windows: no fork server
+
+
+class Who:
+    def layer(self, i):
+        return os.getppid(), i
+
+
+if __name__ == "__main__":
+    layerpool.warm(2, "colorsys")
+    got = list(layerpool.map_layers(Who(), ((i,) for i in range(6)), 2))
+    print({ppid for ppid, _ in got} == {os.getpid()}, [i for _, i in got] == list(range(6)))
+'''
+
+
+def test_workers_are_spawned_where_there_is_no_fork_server(tmp_path):
+    """Without a fork server (Windows), warm() starts nothing and the workers are spawned by this
+    process itself; the layers come back the same, in order."""
+    script = tmp_path / "spawned.py"
+    script.write_text(_SPAWNED)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "True True", run.stdout
+
+
 _MASK = '''
 import os
 import signal
