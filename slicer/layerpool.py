@@ -100,11 +100,12 @@ def _ready() -> None:
 
 
 def _spawn_holding_ctrl_c(pool, threads: int) -> None:
-    """Start the pool's workers with SIGINT blocked, which they keep: the fork server, started here
-    with the first pool, keeps it through exec, and the workers forked from it inherit it.  Ctrl-C
-    reaches the whole process group, and it is this process's to handle (one line, the pool shut
-    down), not a traceback from each worker.  Here it is only held back while they start, and
-    raised right after."""
+    """Start the pool's workers with SIGINT blocked, which they keep: the fork server, started under
+    the same hold (by :func:`warm`, or here with the first pool), keeps it through exec, and the
+    workers forked from it inherit it (spawned workers, where there is no fork server, keep it
+    through their own exec).  Ctrl-C reaches the whole process group, and it is this process's to
+    handle (one line, the pool shut down), not a traceback from each worker.  Here it is only held
+    back while they start, and raised right after."""
     from .interrupts import ctrl_c_held
 
     with ctrl_c_held():
