@@ -66,7 +66,7 @@ __kernel void euler_trails(const int P, const int nv,
                            __global int *out_e, __global int *out_f)
 {
     if (get_global_id(0) != 0) return;
-    /* flag bits per vertex: 1 matched; per edge (after the pairing): 2 used. */
+    /* flag: per vertex, bit 1 where it is matched (the pairing); then per edge, 1 where it is used (the walk). */
     for (int v = 0; v < nv; ++v) flag[v] = 0;
     int ne = P;
     for (int k = 0; k < P; ++k) {
