@@ -66,14 +66,14 @@ __kernel void euler_trails(const int P, const int nv,
                            __global int *out_e, __global int *out_f)
 {
     if (get_global_id(0) != 0) return;
-    /* flag: per vertex, bit 1 where it is matched (the pairing); then per edge, 1 where it is used (the walk). */
+    /* flag: per vertex, 1 where it is matched (the pairing); then per edge, 1 where it is used (the walk). */
     for (int v = 0; v < nv; ++v) flag[v] = 0;
     int ne = P;
     for (int k = 0; k < P; ++k) {
         int e = by_len[k], a = ea[e], b = eb[e];
-        if (a != b && (deg[a] & 1) && (deg[b] & 1) && !(flag[a] & 1) && !(flag[b] & 1)) {
-            flag[a] |= 1;
-            flag[b] |= 1;
+        if (a != b && (deg[a] & 1) && (deg[b] & 1) && !flag[a] && !flag[b]) {
+            flag[a] = 1;
+            flag[b] = 1;
             ea[ne] = a;
             eb[ne] = b;
             ++ne;
@@ -84,22 +84,22 @@ __kernel void euler_trails(const int P, const int nv,
      * pairs along real edges take two of the same component, so every one finds a partner. */
     int nl = 0;
     for (int v = 0; v < nv; ++v)
-        if ((deg[v] & 1) && !(flag[v] & 1)) stack_v[nl++] = v;
+        if ((deg[v] & 1) && !flag[v]) stack_v[nl++] = v;
     for (int i = 0; i < nl; ++i) {
         int a = stack_v[i];
-        if (flag[a] & 1) continue;
+        if (flag[a]) continue;
         int best = -1;
         float best_d = INFINITY;
         for (int j = i + 1; j < nl; ++j) {
             int b = stack_v[j];
-            if ((flag[b] & 1) || comp[b] != comp[a]) continue;
+            if (flag[b] || comp[b] != comp[a]) continue;
             float2 d = xy[b] - xy[a];
             float dd = d.x * d.x + d.y * d.y;
             if (dd < best_d) { best_d = dd; best = b; }
         }
         if (best >= 0) {
-            flag[a] |= 1;
-            flag[best] |= 1;
+            flag[a] = 1;
+            flag[best] = 1;
             ea[ne] = a;
             eb[ne] = best;
             ++ne;
