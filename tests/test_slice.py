@@ -185,7 +185,7 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
         assert reps[2].unsupported_layers
 
 
-def _spawned_children(pid):
+def _layer_workers(pid):
     """The layer workers of process pid, from /proc: the children of its multiprocessing fork server
     (a child of pid whose command line runs ``multiprocessing.forkserver``; the workers are forked
     from it, so their command line is the same)."""
@@ -220,10 +220,10 @@ def test_the_slice_killed_outright_leaves_no_worker_behind(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        while len(_spawned_children(proc.pid)) < 2 and proc.poll() is None and time.monotonic() < deadline:
+        while len(_layer_workers(proc.pid)) < 2 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(1.0)                                  # planning layers by now
-        workers = _spawned_children(proc.pid)
+        workers = _layer_workers(proc.pid)
         assert len(workers) == 2 and proc.poll() is None
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -266,7 +266,7 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
     def workers():
-        return _spawned_children(proc.pid)
+        return _layer_workers(proc.pid)
 
     deadline = time.monotonic() + 60
     while not workers() and proc.poll() is None and time.monotonic() < deadline:
