@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from .graph import path_ends, snap_vertices
+from .graph import path_ends, snap_ends
 
 ON_RIM = 1e-5          # mm: how near an end must lie to the boundary, and a join to the rim
 MIN_STEP = 0.001       # mm: a way keeps to the ring within this (a micrometre: beneath the G-code's 3 decimals)
@@ -64,7 +64,7 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         return paths
     region = shapely.get_parts(region)
     p0, _, _, pl = path_ends(paths)
-    vid, nv = snap_vertices(paths)
+    vid, nv = snap_ends(p0, pl)
     count = np.bincount(vid.ravel(), minlength=nv)
     xy = np.empty((nv, 2))
     xy[vid[:, 0]], xy[vid[:, 1]] = p0, pl

@@ -6,8 +6,9 @@ polylines into the fewest continuous extrusions (seed 003 §5.4: every beam
 printed once; seed 002 §5.4 and §7: fewer restarts than "go to the next
 closest path"), and :func:`walls_of` cuts trails back into the walls between
 junctions; :func:`path_ends` gathers polylines' end points and
-:func:`snap_vertices` gives them shared vertex ids; :func:`split_rows` cuts
-flat point arrays back into polylines.
+:func:`snap_vertices` (or :func:`snap_ends`, from the gathered ends) gives
+them shared vertex ids; :func:`split_rows` cuts flat point arrays back into
+polylines.
 """
 
 from __future__ import annotations
@@ -83,10 +84,11 @@ def snap_vertices(polylines: list[np.ndarray], tol: float = 1e-6) -> tuple[np.nd
     if not polylines:
         return np.zeros((0, 2), np.int64), 0
     p0, _, _, pl = path_ends(polylines)
-    return _snap(p0, pl, tol)
+    return snap_ends(p0, pl, tol)
 
 
-def _snap(p0: np.ndarray, pl: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, int]:
+def snap_ends(p0: np.ndarray, pl: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, int]:
+    """:func:`snap_vertices` of polylines whose first and last points (P, 2) are already gathered."""
     inv, count = _point_ids(np.stack([p0, pl], axis=1).reshape(-1, 2), tol)
     return inv.reshape(-1, 2).astype(np.int64), len(count)
 
@@ -118,7 +120,7 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     gathered = flat, lens, first, _ = _gather(polylines)
     p0, p1, pl1, pl = path_ends(polylines, gathered)
     if vid is None:
-        vid, nv = _snap(p0, pl)
+        vid, nv = snap_ends(p0, pl)
     vid = np.ascontiguousarray(vid, dtype=np.int32)
     d0, d1 = p1 - p0, pl1 - pl
     for d in (d0, d1):
