@@ -465,7 +465,8 @@ class ConeFoam:
 
         The cell walls of the slice, simplified within half a label (the
         precision of the extraction; Douglas-Peucker keeps each wall's ends, so
-        junctions stay shared), clipped to the region (after simplifying, so
+        junctions stay shared; a closed wall, a cell inside another, keeps at
+        least a triangle), clipped to the region (after simplifying, so
         that no chord cuts a concave corner of the region) and chained into
         Euler trails (``graph.euler_trails``): every wall once, continuing
         through junctions, as few extrusion starts as the junctions allow.
@@ -475,7 +476,12 @@ class ConeFoam:
         x0, y0, x1, y1 = region.bounds
         pts, ids, _, _ = self.slice_paths(z, (x0, y0, x1, y1), keys=False)
         if len(pts):
-            simple = shapely.simplify(shapely.linestrings(pts, indices=ids), self.settings.label / 2)
+            lines = shapely.linestrings(pts, indices=ids)
+            tol = self.settings.label / 2
+            simple = shapely.simplify(lines, tol, preserve_topology=False)      # 5x quicker than GEOS's
+            closed = shapely.is_closed(lines)              # topology-preserving one, the same on open walls
+            if closed.any():
+                simple[closed] = shapely.simplify(lines[closed], tol)
             pts, ids = shapely.get_coordinates(simple, return_index=True)
         walls = clip_polylines(pts, ids, region)
         return euler_trails(walls)
