@@ -1,7 +1,7 @@
 /* Walks along graphs, one work-item per walk:
  *
- * - chain_walk: boundary chains (shared by the label foams' boundary
- *   extractor, slicer/boundaries.py);
+ * - boundary_*: the boundaries of a labels grid, chained (the label foams'
+ *   boundary extractor, slicer/boundaries.py);
  * - euler_trails: a planar graph of polylines chained into Euler trails
  *   (slicer/graph.py euler_trails), the whole graph in one work-item.
  *
@@ -9,23 +9,156 @@
  * and even from pyopencl's binary cache that costs tens of milliseconds. */
 #pragma OPENCL FP_CONTRACT OFF
 
-/* Boundary chains.
+/* Boundary chains of a labels grid (slicer/boundaries.py; seed 002 §4.4).
  *
- * next[e] is the edge that continues edge e through a vertex where exactly two
- * edges meet, or -1.  One work-item per chain head (an edge that continues no
- * other) walks its chain and writes, for every edge, the chain's head and the
- * edge's position in it.  Closed loops have no head: their edges are left at -1. */
-__kernel void chain_walk(__global const int *next, __global const int *heads, const int nheads,
-                         __global int *first, __global int *rank)
+ * The grid is rows x cols labels, row-major.  Lattice vertex (r, c), 0 <= r <=
+ * rows and 0 <= c <= cols, has id r * (cols + 1) + c.  Edges between squares
+ * of different labels are numbered as the host reads them: first the
+ * vertical ones (between (i, j) and (i, j + 1), on column line j + 1) in the
+ * grid's order, then the horizontal ones (between (i, j) and (i + 1, j), on
+ * row line i + 1).  Each points the way that keeps the smaller label on its
+ * left: a vertical edge runs up (to row i + 1) where lab(i, j) < lab(i, j + 1),
+ * a horizontal one east (to column j + 1) where lab(i + 1, j) < lab(i, j).
+ *
+ * Four passes: boundary_count (edges per row, for the host's offsets),
+ * boundary_edges (the edges), boundary_links (the edge before and after each
+ * one through a vertex where exactly one edge comes in and one goes out),
+ * boundary_walk (per chain head, its chain: once to count its points, once to
+ * write them). */
+
+/* Per row r: its vertical edges, and the horizontal ones between it and row r + 1. */
+__kernel void boundary_count(__global const int *lab, const int rows, const int cols,
+                             __global int *nv, __global int *nh)
 {
-    int t = get_global_id(0);
-    if (t >= nheads) return;
-    int h = heads[t];
-    int r = 0;
-    for (int e = h; e >= 0; e = next[e]) {
-        first[e] = h;
-        rank[e] = r++;
+    int r = get_global_id(0);
+    if (r >= rows) return;
+    __global const int *row = lab + r * cols;
+    int v = 0, h = 0;
+    for (int j = 0; j + 1 < cols; ++j) v += row[j] != row[j + 1];
+    if (r + 1 < rows)
+        for (int j = 0; j < cols; ++j) h += row[j] != row[j + cols];
+    nv[r] = v;
+    nh[r] = h;
+}
+
+/* Per row, its edges from offsets voff[r] and hoff[r]: tail and head vertices, the labels on the left
+ * and the right, the midpoint (column, row) in half-lattice units, and each edge's id by its grid
+ * position (eid_v, eid_h: index i * cols + j; only where an edge is). */
+__kernel void boundary_edges(__global const int *lab, const int rows, const int cols,
+                             __global const int *voff, __global const int *hoff,
+                             __global int *tail, __global int *head, __global int *left, __global int *right,
+                             __global int2 *mid2, __global int *eid_v, __global int *eid_h)
+{
+    int r = get_global_id(0);
+    if (r >= rows) return;
+    int w = cols + 1;
+    __global const int *row = lab + r * cols;
+    int e = voff[r];
+    for (int j = 0; j + 1 < cols; ++j) {
+        int a = row[j], b = row[j + 1];
+        if (a == b) continue;
+        int lo = r * w + j + 1, hi = lo + w;
+        tail[e] = a < b ? lo : hi;
+        head[e] = a < b ? hi : lo;
+        left[e] = min(a, b);
+        right[e] = max(a, b);
+        mid2[e] = (int2)(2 * (j + 1), 2 * r + 1);
+        eid_v[r * cols + j] = e++;
     }
+    if (r + 1 >= rows) return;
+    e = hoff[r];
+    for (int j = 0; j < cols; ++j) {
+        int bot = row[j], top = row[j + cols];
+        if (bot == top) continue;
+        int west = (r + 1) * w + j;
+        tail[e] = top < bot ? west : west + 1;
+        head[e] = top < bot ? west + 1 : west;
+        left[e] = min(bot, top);
+        right[e] = max(bot, top);
+        mid2[e] = (int2)(2 * j + 1, 2 * (r + 1));
+        eid_h[r * cols + j] = e++;
+    }
+}
+
+/* The edges at vertex (vr, vc): the one coming in (-1 none, -2 more than one) and the one going out. */
+inline int2 vertex_links(__global const int *lab, int rows, int cols, __global const int *eid_v,
+                         __global const int *eid_h, int vr, int vc)
+{
+    int in_e = -1, out_e = -1;
+    if (vc >= 1 && vc < cols) {                 /* vertical edges on column line vc, below and above */
+        for (int i = vr - 1; i <= vr; ++i) {
+            if (i < 0 || i >= rows) continue;
+            int a = lab[i * cols + vc - 1], b = lab[i * cols + vc];
+            if (a == b) continue;
+            int id = eid_v[i * cols + vc - 1];
+            int comes_in = (a < b) == (i == vr - 1);        /* runs up: into its upper vertex */
+            if (comes_in) in_e = in_e == -1 ? id : -2; else out_e = out_e == -1 ? id : -2;
+        }
+    }
+    if (vr >= 1 && vr < rows) {                 /* horizontal edges on row line vr, west and east */
+        for (int j = vc - 1; j <= vc; ++j) {
+            if (j < 0 || j >= cols) continue;
+            int bot = lab[(vr - 1) * cols + j], top = lab[vr * cols + j];
+            if (bot == top) continue;
+            int id = eid_h[(vr - 1) * cols + j];
+            int comes_in = (top < bot) == (j == vc - 1);    /* runs east: into its eastern vertex */
+            if (comes_in) in_e = in_e == -1 ? id : -2; else out_e = out_e == -1 ? id : -2;
+        }
+    }
+    return (int2)(in_e, out_e);
+}
+
+/* prev[e] / next[e]: the edge continuing e backwards / forwards through a vertex with exactly one edge
+ * in and one out, or -1. */
+__kernel void boundary_links(__global const int *lab, const int rows, const int cols,
+                             __global const int *eid_v, __global const int *eid_h,
+                             __global const int *tail, __global const int *head, const int n,
+                             __global int *prev, __global int *next)
+{
+    int e = get_global_id(0);
+    if (e >= n) return;
+    int w = cols + 1;
+    int2 t = vertex_links(lab, rows, cols, eid_v, eid_h, tail[e] / w, tail[e] % w);
+    int2 h = vertex_links(lab, rows, cols, eid_v, eid_h, head[e] / w, head[e] % w);
+    prev[e] = t.x >= 0 && t.y >= 0 ? t.x : -1;
+    next[e] = h.x >= 0 && h.y >= 0 ? h.y : -1;
+}
+
+/* One work-item per chain head heads[k]: its chain runs along next until -1 or back to the head (a
+ * closed loop, cut at its head).  Its points: the head's tail vertex, then, where a run of equal
+ * piece[] (use_piece 1; else the edge's direction) ends before the chain does, the run's last
+ * edge's head vertex (use_cross 0) or cross[] there (use_cross 1), then the last edge's head vertex.
+ *
+ * at == 0: count[k] = the chain's points, and seen[e] = 1 for its edges.  Otherwise write them from
+ * at[k] on: pts (column, row) in lattice units, chain number k. */
+__kernel void boundary_walk(__global const int *heads, const int nheads, __global const int *next,
+                            __global const int *tail, __global const int *head, const int w,
+                            __global const int *piece, const int use_piece,
+                            __global const float2 *cross, const int use_cross,
+                            __global int *count, __global uchar *seen,
+                            __global const int *at, __global float2 *pts, __global int *ids, const int emit)
+{
+    int k = get_global_id(0);
+    if (k >= nheads) return;
+    int h = heads[k];
+    int o = emit ? at[k] : 0, m = 1;
+    if (emit) { pts[o] = (float2)((float)(tail[h] % w), (float)(tail[h] / w)); ids[o] = k; }
+    int e = h;
+    for (;;) {
+        if (!emit) seen[e] = 1;
+        int nx = next[e];
+        if (nx < 0 || nx == h) break;
+        if (use_piece ? piece[nx] != piece[e] : head[nx] - tail[nx] != head[e] - tail[e]) {
+            if (emit) {
+                pts[o + m] = use_cross ? cross[e] : (float2)((float)(head[e] % w), (float)(head[e] / w));
+                ids[o + m] = k;
+            }
+            ++m;
+        }
+        e = nx;
+    }
+    if (emit) { pts[o + m] = (float2)((float)(head[e] % w), (float)(head[e] / w)); ids[o + m] = k; }
+    else count[k] = m + 1;
 }
 
 /* Euler trails of a planar graph of polylines (slicer/graph.py euler_trails;

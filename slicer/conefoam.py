@@ -421,10 +421,9 @@ class ConeFoam:
         """piece_of(edges) for boundaries.extract: per edge, the facet pair generating the bisector
         (Proposition 1) and the point where the bisector crosses between the two label centers.
 
-        Computed in kernels/cone.cl from the same float32 gauges as the labels.
+        Computed in kernels/cone.cl from the same float32 gauges as the labels, into device buffers
+        that stay on the device for the extraction.
         """
-        import pyopencl as cl
-
         rt = runtime.get()
         unit = self.settings.label / LABEL_UNITS
         cz = int(np.rint(z / unit))
@@ -432,17 +431,12 @@ class ConeFoam:
         pos_b, g_b = self._site_buffers(sl)
 
         def piece_of(edges):
-            n = len(edges.tail)
-            code = np.empty(n, dtype=np.int32)
-            cross = np.empty((n, 2), dtype=np.float32)
+            n = edges.n
             code_b, cross_b = rt.empty(n * 4), rt.empty(n * 8)
             rt.kernel("cone", "cone_pieces", defs)(
                 rt.queue, (_round(n, 64),), (64,), np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
-                rt.buffer(edges.midpoints2()), rt.buffer(edges.left), rt.buffer(edges.right),
-                code_b, cross_b, np.int32(n))
-            cl.enqueue_copy(rt.queue, code, code_b)
-            cl.enqueue_copy(rt.queue, cross, cross_b)
-            return code, cross
+                edges.mid2, edges.left, edges.right, code_b, cross_b, np.int32(n))
+            return code_b, cross_b
         return piece_of
 
     def slice_paths(self, z: float, box, block: int = 1024, keys: bool = True):

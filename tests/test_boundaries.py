@@ -52,15 +52,15 @@ def test_every_boundary_edge_is_covered_exactly_once(lab):
 @given(arrays(np.int32, st.tuples(st.integers(2, 12), st.integers(2, 12)), elements=st.integers(0, 3)))
 def test_chains_end_only_at_junctions_borders_or_close(lab):
     pts, ids = boundaries.extract(lab)
-    e = boundaries.boundary_edges(lab)
-    w = lab.shape[1] + 1
-    deg = np.bincount(e.tail, minlength=(lab.shape[0] + 1) * w) + np.bincount(e.head, minlength=(lab.shape[0] + 1) * w)
+    deg = {}
+    for u, v in expected_edges(lab):
+        deg[u] = deg.get(u, 0) + 1
+        deg[v] = deg.get(v, 0) + 1
     for k in np.unique(ids):
         p = pts[ids == k]
+        closed = np.array_equal(p[0], p[-1])
         for end in (p[0], p[-1]):
-            v = int(end[1]) * w + int(end[0])
-            closed = np.array_equal(p[0], p[-1])
-            assert closed or deg[v] != 2
+            assert closed or deg[tuple(end)] != 2
 
 
 def test_an_island_is_one_closed_loop():
@@ -72,11 +72,26 @@ def test_an_island_is_one_closed_loop():
     assert shapely.Polygon(pts).area == 9.0
 
 
-def test_edges_keep_the_smaller_label_on_the_left():
-    lab = np.array([[0, 1], [0, 1]], dtype=np.int32)
-    e = boundaries.boundary_edges(lab)
-    w = 3
-    assert np.all(e.head - e.tail == w)           # upward: label 0 (smaller) on the left
+@settings(max_examples=100, deadline=None)
+@given(arrays(np.int32, st.tuples(st.integers(1, 10), st.integers(1, 10)), elements=st.integers(0, 3)))
+def test_edges_keep_the_smaller_label_on_the_left(lab):
+    pts, ids = boundaries.extract(lab)
+    rows, cols = lab.shape
+    for k in np.unique(ids):
+        p = pts[ids == k]
+        for a, b in zip(p[:-1], p[1:]):
+            n = int(np.abs(b - a).sum())
+            step = (b - a) / n
+            for t in range(n):
+                mid = a + (t + 0.5) * step                          # each unit edge's midpoint
+                lj, li = np.floor(mid + 0.5 * np.array([-step[1], step[0]])).astype(int)   # (col, row)
+                rj, ri = np.floor(mid + 0.5 * np.array([step[1], -step[0]])).astype(int)
+                assert lab[li, lj] < lab[ri, rj]
+
+
+def test_a_vertical_boundary_runs_up_with_the_smaller_label_left():
+    pts, ids = boundaries.extract(np.array([[0, 1], [0, 1]], dtype=np.int32))
+    assert pts.tolist() == [[1.0, 0.0], [1.0, 2.0]] and ids.tolist() == [0, 0]
 
 
 def test_cone_paths_stay_within_a_label_square_of_the_staircase():
@@ -86,7 +101,7 @@ def test_cone_paths_stay_within_a_label_square_of_the_staircase():
     lab, sl = foam.labels(1.5, gi0, gj0, nx, ny)
     raw_pts, raw_ids = boundaries.extract(lab)                       # only collinear points merged
     pts, ids = boundaries.extract(lab, foam.facet_pieces(1.5, gi0, gj0, sl))
-    edges = len(boundaries.boundary_edges(lab).tail)
+    edges = len(expected_edges(lab))
     assert len(pts) < 0.6 * len(raw_pts) and len(pts) < 0.4 * edges  # straightening removes most corners
     assert len(pts) / len(np.unique(ids)) < 4.5                       # few vertices per chain
     raw = shapely.MultiLineString([raw_pts[raw_ids == k] for k in np.unique(raw_ids)])
