@@ -19,29 +19,47 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from .graph import path_ends, snap_ends
+from .graph import path_ends, snap_ends, split_rows
 
 ON_RIM = 1e-5          # mm: how near an end must lie to the boundary, and a join to the rim
 MIN_STEP = 0.001       # mm: a way keeps to the ring within this (a micrometre: beneath the G-code's 3 decimals)
 MIN_WAY = 0.01         # mm: two ends closer than this along the ring are joined without a way between them
 
 
-def _arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float, p0, p1) -> np.ndarray:
-    """The way along a closed ring (N + 1, 2; arc lengths cum) forward from arc length s0 to s1
-    (past the ring's start where s1 < s0), from point p0 to point p1 (the paths' own ends)."""
+def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray, which: np.ndarray) -> list[np.ndarray]:
+    """The ways along a closed ring (N + 1, 2; arc lengths cum) forward from end i to the next, for
+    each i in ``which``: from ``ends[i]`` (at arc length s[i], s sorted) to ends[i + 1] (the last to
+    the first, past the ring's start), through the ring's vertices strictly between them.  Views of
+    one array, built at once (a layer has a hundred)."""
     total = cum[-1]
-    if s1 < s0:
-        s1 += total
     ring2 = np.vstack([ring[:-1], ring])
     cum2 = np.concatenate([cum[:-1], cum + total])
-    inner = ring2[(cum2 > s0 + ON_RIM) & (cum2 < s1 - ON_RIM)]
-    return np.vstack([p0, inner, p1])
+    s0, s1 = s[which], np.roll(s, -1)[which]
+    s1 = np.where(s1 < s0, s1 + total, s1)
+    lo = np.searchsorted(cum2, s0 + ON_RIM, side="right")       # the first vertex past s0 (and ON_RIM)
+    hi = np.maximum(np.searchsorted(cum2, s1 - ON_RIM, side="left"), lo)
+    count = hi - lo + 2
+    start = np.cumsum(count) - count
+    way_of = np.repeat(np.arange(len(which)), count)
+    at = np.arange(len(way_of)) - start[way_of]                 # a point's place in its way
+    flat = ring2[np.minimum(lo[way_of] + at - 1, len(ring2) - 1)]
+    flat[start] = ends[which]
+    flat[start + count - 1] = np.roll(ends, -1, axis=0)[which]
+    return split_rows(flat, start[1:])
 
 
-def _on_rim(arc: np.ndarray, rim) -> bool:
-    """Whether every point of arc and the middle of every segment lie on rim (within ON_RIM)."""
-    probe = np.vstack([arc, (arc[1:] + arc[:-1]) / 2])
-    return bool(shapely.dwithin(rim, shapely.points(probe), ON_RIM).all())
+def _on_rim(ways: list[np.ndarray], rim) -> np.ndarray:
+    """Per way (views of one array, in order, as :func:`_ways` gives them), whether every point of it
+    and the middle of every segment lie on rim (within ON_RIM)."""
+    count = np.array([len(w) for w in ways])
+    start = np.cumsum(count) - count
+    flat = np.concatenate(ways)
+    mid = (flat[1:] + flat[:-1]) / 2
+    seg = np.ones(len(mid), bool)
+    seg[start[1:] - 1] = False                                  # no segment from one way to the next
+    ok = shapely.dwithin(rim, shapely.points(np.vstack([flat, mid[seg]])), ON_RIM)
+    on_pts, on_mid = ok[:len(flat)], ok[len(flat):]
+    return np.logical_and.reduceat(on_pts, start) & np.logical_and.reduceat(on_mid, start - np.arange(len(ways)))
 
 
 def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[np.ndarray]:
@@ -88,23 +106,18 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
     partner: dict[int, tuple[int, np.ndarray]] = {}       # path end -> (path end joined, way from it)
 
     def usable(w):
-        """The way w = (length, vertex a, vertex b, ring, cum, sa, sb) as points, if it may be taken."""
-        length, a, b, ring, cum, sa, sb = w
-        if not 0 < length <= max_len:
-            return None
+        """Whether the way w = (length, vertex a, vertex b, way's points or None) may be taken."""
+        length, a, b, way = w
+        if way is None:
+            return False
         ea, eb = int(end_of[a]), int(end_of[b])
-        if ea in partner or eb in partner or root(ea >> 1) == root(eb >> 1):
-            return None
-        way = _arc(ring, cum, sa, sb, xy[a], xy[b])
-        if rim is not None and not _on_rim(way, rim):
-            return None
-        return way
+        return not (ea in partner or eb in partner or root(ea >> 1) == root(eb >> 1))
 
-    def take(w, way):
-        _, a, b = w[:3]
+    def take(w):
+        length, a, b, way = w
         ea, eb = int(end_of[a]), int(end_of[b])
         ra, rb = root(ea >> 1), root(eb >> 1)
-        if w[0] < MIN_WAY:  # two walls meeting the boundary at one point, or nearly: the second goes on from there
+        if length < MIN_WAY:  # two walls meeting the boundary at one point, or nearly: the second goes on from there
             way = way[:1]
         elif len(way) > 2:  # a rounded corner of the region has points micrometres apart (3 decimals merge them)
             way = shapely.get_coordinates(shapely.simplify(shapely.linestrings(way), MIN_STEP))
@@ -124,15 +137,21 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         n = len(near)
         gap = (np.roll(s, -1) - s) % cum[-1]
         first = (int(np.argmax(gap)) + 1) % n           # start after the longest gap: the ring's natural break
-        q = [(float(gap[i]), int(near[i]), int(near[(i + 1) % n]), ring, cum, s[i], s[(i + 1) % n])
-             for i in ((first + t) % n for t in range(n))]
+        # The ways' shapes do not depend on the joins made: those short enough, and on the rim, at once.
+        short = np.flatnonzero((gap > 0) & (gap <= max_len))
+        ways: list = [None] * n
+        if len(short):
+            found = _ways(ring, cum, s, xy[near], short)
+            ok = _on_rim(found, rim) if rim is not None else np.ones(len(short), bool)
+            for i, w, good in zip(short.tolist(), found, ok.tolist()):
+                ways[i] = w if good else None
+        q = [(float(gap[i]), int(near[i]), int(near[(i + 1) % n]), ways[i]) for i in ((first + t) % n for t in range(n))]
         t = 0
         while t < len(q):
-            way = usable(q[t])
-            if way is None:
+            if not usable(q[t]):
                 t += 1
                 continue
-            take(q[t], way)
+            take(q[t])
             t += 2
     if not partner:
         return paths

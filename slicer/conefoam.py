@@ -476,9 +476,8 @@ class ConeFoam:
             closed = shapely.is_closed(lines)              # topology-preserving one, the same on open walls
             if closed.any():
                 simple[closed] = shapely.simplify(lines[closed], tol)
-            pts, ids = shapely.get_coordinates(simple, return_index=True)
-        walls = clip_polylines(pts, ids, region)
-        return euler_trails(walls)
+            return euler_trails(clip_lines(simple, region))
+        return []
 
     def describe(self) -> dict:
         s = self.settings
@@ -522,25 +521,31 @@ def _round(n, m):
 
 
 def clip_polylines(pts: np.ndarray, ids: np.ndarray, region) -> list[np.ndarray]:
-    """Polylines given as flat points with ids, clipped to a shapely region, as (N, 2) arrays."""
+    """Polylines given as flat points with ids, clipped to a shapely region, as (N, 2) arrays
+    (:func:`clip_lines`)."""
     if len(pts) == 0:
         return []
-    lines = shapely.linestrings(pts, indices=ids)
+    return clip_lines(shapely.linestrings(pts, indices=ids), region)
+
+
+def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
+    """Shapely LineStrings clipped to a shapely region, as (N, 2) arrays: the lines inside it, in
+    order, then the pieces of those that cross its boundary."""
     shapely.prepare(region)
     inside = shapely.contains_properly(region, lines)
-    kept = list(lines[inside])
+    kept = [lines[inside]]
     rest = lines[~inside]
     rest = rest[shapely.intersects(region, rest)]      # only the lines that cross the boundary: overlays
     if len(rest):
-        cut = [g for g in shapely.get_parts(shapely.get_parts(shapely.intersection(rest, region)))
-               if g.geom_type == "LineString" and not g.is_empty]
-        if cut:        # the overlay can return a stray piece outside a nearly degenerate region: drop it
-            cut = np.array(cut, dtype=object)
+        cut = shapely.get_parts(shapely.get_parts(shapely.intersection(rest, region)))
+        cut = cut[(shapely.get_type_id(cut) == shapely.GeometryType.LINESTRING) & ~shapely.is_empty(cut)]
+        if len(cut):   # the overlay can return a stray piece outside a nearly degenerate region: drop it
             near = shapely.buffer(region, 1e-6)
             shapely.prepare(near)
-            kept.extend(cut[shapely.covers(near, cut)])
-    if not kept:
+            kept.append(cut[shapely.covers(near, cut)])
+    kept = np.concatenate(kept)
+    if not len(kept):
         return []
-    coords, idx = shapely.get_coordinates(np.array(kept, dtype=object), return_index=True)
+    coords, idx = shapely.get_coordinates(kept, return_index=True)
     split = np.flatnonzero(np.diff(idx)) + 1
     return [c for c in split_rows(coords, split) if len(c) >= 2]
