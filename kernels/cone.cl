@@ -20,12 +20,21 @@
 #define LABEL_UNITS 1024
 #define HALF_UNITS 512
 
+/* Maximum, minimum and absolute value by comparison: what fmax, fmin and fabs
+ * give for the values here (never NaN; a zero's sign aside, which no
+ * comparison sees), and inlined, where PoCL calls its builtins (a call per
+ * facet in the innermost loops); floor likewise. */
+inline float max_f(float a, float b) { return a > b ? a : b; }
+inline float min_f(float a, float b) { return a < b ? a : b; }
+inline float abs_f(float a) { return a < 0.0f ? -a : a; }
+inline int floor_i(float v) { int t = (int)v; return t - ((float)t > v); }     /* floor, as an int */
+
 inline float site_dist(__global const float4 *g, float dx, float dy, float dz)
 {
     float m = -INFINITY;
     for (int f = 0; f < NF; ++f) {
         float4 q = g[f];
-        m = fmax(m, q.x * dx + q.y * dy + q.z * dz);
+        m = max_f(m, q.x * dx + q.y * dy + q.z * dz);
     }
     return m;
 }
@@ -46,9 +55,9 @@ inline float2 site_bounds(__global const float4 *g, int4 s, int cx0, int cx1, in
     for (int f = 0; f < NF; ++f) {
         float4 q = g[f];
         float v = q.x * mx + q.y * my + q.z * dz;
-        float r = fabs(q.x) * hx + fabs(q.y) * hy;
-        lo = fmax(lo, v - r);
-        hi = fmax(hi, v + r);
+        float r = abs_f(q.x) * hx + abs_f(q.y) * hy;
+        lo = max_f(lo, v - r);
+        hi = max_f(hi, v + r);
     }
     return (float2)(lo, hi);
 }
@@ -60,7 +69,7 @@ inline float2 site_bounds(__global const float4 *g, int4 s, int cx0, int cx1, in
  * list Σ from their base cell; tiles filter their super tile's list.  A list
  * that overflows is marked -1 and its users walk Σ themselves. */
 
-inline float slack(float v) { return 1e-4f * (1.0f + fabs(v)); }
+inline float slack(float v) { return 1e-4f * (1.0f + abs_f(v)); }
 
 /* Lower bound of d_P(s)(s, c) over the sites s of a coarse cell and the label
  * centers c of a rectangle: every site's cone lies inside the big cone (gauges
@@ -75,7 +84,7 @@ inline float cell_lower(__constant float4 *gbig, int3 c, int4 lo, float cf,
     float best = -INFINITY;
     for (int f = 0; f < NBIG; ++f) {
         float4 q = gbig[f];
-        best = fmax(best, fmin(q.x * x0, q.x * x1) + fmin(q.y * y0, q.y * y1) + fmin(q.z * z0, q.z * z1));
+        best = max_f(best, min_f(q.x * x0, q.x * x1) + min_f(q.y * y0, q.y * y1) + min_f(q.z * z0, q.z * z1));
     }
     return best;
 }
@@ -83,9 +92,9 @@ inline float cell_lower(__constant float4 *gbig, int3 c, int4 lo, float cf,
 /* Table cell of a search-list entry from a rectangle's base cell, or -1 outside the table. */
 inline int sigma_cell(int4 off, int cx0, int cy0, int cz, int4 lo, float cf, int ncx, int ncy, int ncz, int3 *c)
 {
-    c->x = (int)floor((float)cx0 / cf) - lo.x + off.x;
-    c->y = (int)floor((float)cy0 / cf) - lo.y + off.y;
-    c->z = (int)floor((float)cz / cf) - lo.z + off.z;
+    c->x = floor_i((float)cx0 / cf) - lo.x + off.x;
+    c->y = floor_i((float)cy0 / cf) - lo.y + off.y;
+    c->z = floor_i((float)cz / cf) - lo.z + off.z;
     if (c->x < 0 || c->y < 0 || c->z < 0 || c->x >= ncx || c->y >= ncy || c->z >= ncz) return -1;
     return (c->z * ncy + c->y) * ncx + c->x;
 }
@@ -114,7 +123,7 @@ inline int collect(__global const int4 *pos, __global const float4 *gauge, CELL_
         if (ci < 0 || cell_lower(gbig, c, lo, cf, cx0, cx1, cy0, cy1, cz) - slack(limit) > limit) continue;
         for (int s = cell_start[ci]; s < cell_start[ci + 1]; ++s) {
             float2 b = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz);
-            best_hi = fmin(best_hi, b.y);
+            best_hi = min_f(best_hi, b.y);
             float l = b.x - slack(b.x);
             if (l <= best_hi + slack(best_hi)) {
                 if (n >= cap) return -1;
@@ -185,7 +194,7 @@ __kernel void cone_candidates(const int gi0, const int gj0, const int bw, const 
         int s = slist[k];
         float2 b = site_bounds(gauge + s * NF, pos[s], cx0, cx1, cy0, cy1, cz);
         lo_of[k] = b.x;
-        best_hi = fmin(best_hi, b.y);
+        best_hi = min_f(best_hi, b.y);
     }
     float limit = best_hi + slack(best_hi);
     /* Keep the survivors sorted by lower bound (insertion), so labels can stop early. */
@@ -226,7 +235,7 @@ __kernel void cone_subtiles(const int gi0, const int gj0, const int bw, const in
     __global const int *list = cand + t * MAXC;
     float best_hi = INFINITY;
     for (int k = 0; k < n; ++k)
-        best_hi = fmin(best_hi, site_bounds(gauge + list[k] * NF, pos[list[k]], cx0, cx1, cy0, cy1, cz).y);
+        best_hi = min_f(best_hi, site_bounds(gauge + list[k] * NF, pos[list[k]], cx0, cx1, cy0, cy1, cz).y);
     float limit = best_hi + slack(best_hi);
     __global int *out = sub + u * MAXB;
     __global float *out_lo = sub_lo + u * MAXB;
