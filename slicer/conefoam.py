@@ -114,6 +114,7 @@ class ConeFoam:
         self._checked = False
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
         self._sites: dict = {}         # the last slices' sites (with their buffers) by their window
+        self._fixed_bounds = None      # _bounds without fields
 
     def __getstate__(self):
         """Pickled (for ``slicer.layerpool``'s workers) without the OpenCL buffers of this process."""
@@ -203,7 +204,10 @@ class ConeFoam:
     # ---- sites and labels --------------------------------------------------
 
     def _bounds(self, box):
-        """lambda_max^big, base radius and apex height bounding every cone of the sites in box."""
+        """lambda_max^big, base radius and apex height bounding every cone of the sites in box (the
+        same for every box without fields: worked out once)."""
+        if not self.fields and self._fixed_bounds is not None:
+            return self._fixed_bounds
         r = self._ranges(box)
         s = self.settings
         th_lo = np.radians(r["theta"][0])
@@ -217,6 +221,8 @@ class ConeFoam:
         lam = lambda_max(s.cell, ths[:, None], mus[None, :], r["sigma"][0])
         apex = float(np.max(apex_of(ths[:, None], mus[None, :])))
         radius = (1.0 / np.tan(th_lo)) / np.cos(np.pi / s.k)
+        if not self.fields:
+            self._fixed_bounds = (lam, radius, apex)
         return lam, radius, apex
 
     def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
