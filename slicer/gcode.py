@@ -255,7 +255,8 @@ class Writer:
             self.travel(float(paths[0][0][0]), float(paths[0][0][1]), retract=False)
             self.unretract()
         lens = np.array([len(p) for p in paths])
-        q = np.round(np.concatenate(paths).astype(float, copy=False), 3)
+        flat = np.concatenate(paths).astype(float, copy=False)
+        q = np.round(flat, 3)
         cen = None
         if centres is not None and any(c is not None for c in centres):
             cen = np.concatenate([np.full((len(p), 2), np.nan) if c is None else c for p, c in zip(paths, centres)])
@@ -263,26 +264,26 @@ class Writer:
         step = np.hypot(*np.diff(q, axis=0).T)
         step[first[1:] - 1] = np.inf                    # from one path's end to the next path's start
         # Each path with a step that would not move the nozzle.
-        flagged = (np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0).tolist()
+        flagged = np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0
         # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there; the
         # points of a path that would not move it are skipped, as extrude() skips them.
         keep = np.ones(len(q), bool)
         last_i = first + lens - 1
-        seconds, ends = q[np.minimum(first + 1, last_i)].tolist(), q[last_i].tolist()
-        travel, cur = [], (self.x, self.y)
-        for k, (p, i, n) in enumerate(zip(paths, first.tolist(), lens.tolist())):
-            x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)      # as travel() rounds it
-            moves = cur[0] is None or abs(x - cur[0]) >= 5e-4 or abs(y - cur[1]) >= 5e-4
-            travel.append(moves)
-            if not moves:
-                x, y = cur
-            q[i] = (x, y)                               # the path starts where the nozzle is
-            if flagged[k] or (n > 1 and math.hypot(seconds[k][0] - x, seconds[k][1] - y) < 5e-4):
-                keep[i:i + n] = _moving_points(q[i:i + n])
-                last = i + n - 1 - int(np.argmax(keep[i:i + n][::-1]))
-                cur = tuple(q[last].tolist())          # where the path leaves the nozzle
-            else:
-                cur = tuple(ends[k]) if n > 1 else (x, y)
+        # Each path starts from the last one's end, unless a path has a point that would not move
+        # the nozzle: then path by path (below).  As travel() rounds them, with Python's round.
+        start = np.array([round(v, 3) for v in flat[first].ravel().tolist()]).reshape(-1, 2)
+        prev = np.empty_like(start)
+        prev[1:] = q[last_i[:-1]]
+        prev[0] = (self.x, self.y) if self.x is not None else (np.inf, np.inf)
+        moving = (np.abs(start[:, 0] - prev[:, 0]) >= 5e-4) | (np.abs(start[:, 1] - prev[:, 1]) >= 5e-4)
+        at_start = np.where(moving[:, None], start, prev)
+        second = q[np.minimum(first + 1, last_i)]
+        slow = flagged | (lens < 2) | (np.hypot(*(second - at_start).T) < 5e-4 * (1 + 1e-6))
+        if not slow.any():
+            q[first] = at_start                         # each path starts where the nozzle is
+            travel = moving.tolist()
+        else:
+            travel = self._travels(paths, q, keep, first, lens, flagged.tolist())
         if not keep.all():
             path_of = np.repeat(np.arange(len(paths)), lens)
             q = q[keep]
@@ -317,12 +318,18 @@ class Writer:
         vals = rows[write][take[write]].tolist()
         lines = _LINES[kind[write]].tolist()            # the formats, then the feedrates where they change
         at = (np.cumsum(write) - 1)[first].tolist()     # each path's first point's line (or the one before)
-        for moves, i in zip(travel, at):
-            if moves:
-                lines[i] = f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n"
-            feed = self._feed(speed)
-            if feed:
-                lines[i + 1] = lines[i + 1][:-1] + feed + "\n"
+        if travel[0]:
+            lines[at[0]] = f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n"
+        feed = self._feed(speed)
+        if feed:
+            lines[at[0] + 1] = lines[at[0] + 1][:-1] + feed + "\n"
+        # From the second path on the feedrate is the speed's before each travel, the travel's after.
+        g0, back = f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n", self._feed(speed)
+        for k in np.flatnonzero(travel[1:]).tolist():
+            i = at[k + 1]
+            lines[i] = g0
+            if back:
+                lines[i + 1] = lines[i + 1][:-1] + back + "\n"
         self.fh.write("".join(lines) % tuple(vals))
         if not self.relative:
             self.e = float(es[-1])
@@ -332,6 +339,28 @@ class Writer:
         self.layer_length += length
         self.x, self.y = float(q[-1, 0]), float(q[-1, 1])
         return length
+
+    def _travels(self, paths, q, keep, first, lens, flagged) -> list[bool]:
+        """:meth:`extrude_chain`'s travels path by path, where some path has a point that would not
+        move the nozzle: whether each travel moves it, each path's start set (in q) where the nozzle
+        is, and the points that would not move it dropped from keep."""
+        last_i = first + lens - 1
+        seconds, ends = q[np.minimum(first + 1, last_i)].tolist(), q[last_i].tolist()
+        travel, cur = [], (self.x, self.y)
+        for k, (p, i, n) in enumerate(zip(paths, first.tolist(), lens.tolist())):
+            x, y = round(float(p[0][0]), 3), round(float(p[0][1]), 3)      # as travel() rounds it
+            moves = cur[0] is None or abs(x - cur[0]) >= 5e-4 or abs(y - cur[1]) >= 5e-4
+            travel.append(moves)
+            if not moves:
+                x, y = cur
+            q[i] = (x, y)                               # the path starts where the nozzle is
+            if flagged[k] or (n > 1 and math.hypot(seconds[k][0] - x, seconds[k][1] - y) < 5e-4):
+                keep[i:i + n] = _moving_points(q[i:i + n])
+                last = i + n - 1 - int(np.argmax(keep[i:i + n][::-1]))
+                cur = tuple(q[last].tolist())          # where the path leaves the nozzle
+            else:
+                cur = tuple(ends[k]) if n > 1 else (x, y)
+        return travel
 
     @staticmethod
     def _arcs(q, cen, seg, d, kind, write, ij) -> None:

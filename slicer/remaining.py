@@ -35,14 +35,18 @@ def _minutes(seconds: float) -> int:
 
 def elapsed_at(est: Estimate, marks: int) -> np.ndarray:
     """Seconds elapsed at each of ``marks`` ``;LAYER:`` markers 0 .. marks - 1 of an estimated file:
-    what comes before the first is elapsed at it, what comes after the last is the last one's."""
+    what comes before the first is elapsed at it, what comes after the last is the last one's; at
+    a marker with nothing after it, the whole of the estimate (not the sums' rounding short of it:
+    100%, no time left)."""
     per = np.zeros(marks)
     got = est.per_layer_s[:marks]
     per[:len(got)] = got
     before = est.total_s - float(np.sum(est.per_layer_s))
     if before < 1e-6:                   # nothing before the first, but for the sums' rounding
         before = 0.0
-    return before + np.cumsum(per) - per
+    elapsed = before + np.cumsum(per) - per
+    elapsed[np.cumsum(per[::-1])[::-1] == 0.0] = est.total_s
+    return elapsed
 
 
 def progress_lines(est: Estimate, marks: list[int], at_layer: list[bool], end: int) -> tuple[list[int], list[str]]:

@@ -185,6 +185,27 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
     assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(0.01, 500.0), min_size=1, max_size=40), st.integers(0, 5), st.floats(0.0, 30.0))
+def test_a_mark_with_nothing_after_it_is_the_whole_estimate(times, idle, before):
+    """Past the last layer that takes any time, the time elapsed is the whole estimate, not per-layer
+    sums that rounding leaves a hair short of it: M73 P100 R0 there (PrusaSlicer's seams vary from run
+    to run, and one of its files had the retimed end mark at P99)."""
+    import math
+
+    from slicer.estimate import Estimate
+    from slicer.remaining import elapsed_at, progress_line
+
+    per = [*times, *[0.0] * idle]
+    est = Estimate(total_s=before + math.fsum(times), per_layer_s=per)
+    elapsed = elapsed_at(est, len(per))
+    assert (elapsed[len(times):] == est.total_s).all()
+    assert (elapsed[:len(times)] < est.total_s).all()
+    assert all(progress_line(t, est.total_s) == "M73 P100 R0" for t in elapsed[len(times):])
+    ten = Estimate(total_s=1.0, per_layer_s=[0.1] * 10 + [0.0])      # 0.1 ten times sums to 0.9999999999999999
+    assert progress_line(elapsed_at(ten, 11)[-1], 1.0) == "M73 P100 R0"
+
+
 def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced, tmp_path):
     """PrusaSlicer's ``; estimated printing time (normal mode)`` is moved by what the foam adds to the
     estimate, the silent mode's scaled by it, the filament figures scaled by the filament of the moves
