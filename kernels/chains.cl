@@ -20,15 +20,15 @@
  * left: a vertical edge runs up (to row i + 1) where lab(i, j) < lab(i, j + 1),
  * a horizontal one east (to column j + 1) where lab(i + 1, j) < lab(i, j).
  *
- * Four passes: boundary_count (edges per row, for the host's offsets),
+ * Five passes: boundary_count (edges per row, for the host's offsets),
  * boundary_edges (the edges), boundary_links (the edge before and after each
  * one through a vertex where exactly one edge comes in and one goes out),
- * boundary_walk (per chain head, its chain: once to count its points, once to
- * write them). */
+ * boundary_chains (per chain head, its chain's point count) and
+ * boundary_points (per chain, its points). */
 
-/* Per row r: its vertical edges, and the horizontal ones between it and row r + 1. */
-__kernel void boundary_count(__global const int *lab, const int rows, const int cols,
-                             __global int *nv, __global int *nh)
+/* Per row r: its vertical edges (counts[r]), and the horizontal ones between it and row r + 1
+ * (counts[rows + r]): one buffer, one read (each command costs PoCL's CPU device about 0.1 ms). */
+__kernel void boundary_count(__global const int *lab, const int rows, const int cols, __global int *counts)
 {
     int r = get_global_id(0);
     if (r >= rows) return;
@@ -37,8 +37,8 @@ __kernel void boundary_count(__global const int *lab, const int rows, const int 
     for (int j = 0; j + 1 < cols; ++j) v += row[j] != row[j + 1];
     if (r + 1 < rows)
         for (int j = 0; j < cols; ++j) h += row[j] != row[j + cols];
-    nv[r] = v;
-    nh[r] = h;
+    counts[r] = v;
+    counts[rows + r] = h;
 }
 
 /* Per row, its edges from offsets voff[r] and hoff[r]: tail and head vertices, the labels on the left
@@ -124,41 +124,60 @@ __kernel void boundary_links(__global const int *lab, const int rows, const int 
     next[e] = h.x >= 0 && h.y >= 0 ? h.y : -1;
 }
 
-/* One work-item per chain head heads[k]: its chain runs along next until -1 or back to the head (a
- * closed loop, cut at its head).  Its points: the head's tail vertex, then, where a run of equal
- * piece[] (use_piece 1; else the edge's direction) ends before the chain does, the run's last
- * edge's head vertex (use_cross 0) or cross[] there (use_cross 1), then the last edge's head vertex.
- *
- * at == 0: count[k] = the chain's points, and seen[e] = 1 for its edges.  Otherwise write them from
- * at[k] on: pts (column, row) in lattice units, chain number k. */
-__kernel void boundary_walk(__global const int *heads, const int nheads, __global const int *next,
-                            __global const int *tail, __global const int *head, const int w,
-                            __global const int *piece, const int use_piece,
-                            __global const float2 *cross, const int use_cross,
-                            __global int *count, __global uchar *seen,
-                            __global const int *at, __global float2 *pts, __global int *ids, const int emit)
+/* Whether the piece changes from edge e to edge x (use_piece 1: piece[]; else the edges' directions). */
+inline int piece_changes(__global const int *piece, int use_piece, __global const int *tail,
+                         __global const int *head, int e, int x)
+{
+    return use_piece ? piece[x] != piece[e] : head[x] - tail[x] != head[e] - tail[e];
+}
+
+/* One work-item per edge; an edge with no edge before it (prev[e] < 0) heads a chain, which runs
+ * along next until -1.  info[e] becomes the chain's point count (below), and info[x] = 0 for the
+ * chain's other edges; edges of closed loops (no head) keep the -1 they start with. */
+__kernel void boundary_chains(__global const int *prev, __global const int *next, __global const int *tail,
+                              __global const int *head, __global const int *piece, const int use_piece,
+                              const int n, __global int *info)
+{
+    int h = get_global_id(0);
+    if (h >= n || prev[h] >= 0) return;
+    int m = 2;
+    for (int e = h, x = next[h]; x >= 0; e = x, x = next[x]) {
+        info[x] = 0;
+        m += piece_changes(piece, use_piece, tail, head, e, x);
+    }
+    info[h] = m;
+}
+
+/* One work-item per chain head heads[k] (a closed loop's head: its smallest edge, where it is cut),
+ * writing from at[k] on: the head's tail vertex, then, where a run of equal piece ends before the
+ * chain does, the run's last edge's head vertex (use_cross 0) or cross[] there (use_cross 1), then
+ * the last edge's head vertex.  A point is three ints: x and y (float bits, lattice units) and k. */
+__kernel void boundary_points(__global const int *heads, const int nheads, __global const int *at,
+                              __global const int *next, __global const int *tail, __global const int *head,
+                              const int w, __global const int *piece, const int use_piece,
+                              __global const float2 *cross, const int use_cross, __global int *out)
 {
     int k = get_global_id(0);
     if (k >= nheads) return;
     int h = heads[k];
-    int o = emit ? at[k] : 0, m = 1;
-    if (emit) { pts[o] = (float2)((float)(tail[h] % w), (float)(tail[h] / w)); ids[o] = k; }
+    __global int *o = out + 3 * at[k];
+    o[0] = as_int((float)(tail[h] % w));
+    o[1] = as_int((float)(tail[h] / w));
+    o[2] = k;
+    o += 3;
     int e = h;
-    for (;;) {
-        if (!emit) seen[e] = 1;
-        int nx = next[e];
-        if (nx < 0 || nx == h) break;
-        if (use_piece ? piece[nx] != piece[e] : head[nx] - tail[nx] != head[e] - tail[e]) {
-            if (emit) {
-                pts[o + m] = use_cross ? cross[e] : (float2)((float)(head[e] % w), (float)(head[e] / w));
-                ids[o + m] = k;
-            }
-            ++m;
+    for (int x = next[h]; x >= 0 && x != h; e = x, x = next[x]) {
+        if (piece_changes(piece, use_piece, tail, head, e, x)) {
+            float2 p = use_cross ? cross[e] : (float2)((float)(head[e] % w), (float)(head[e] / w));
+            o[0] = as_int(p.x);
+            o[1] = as_int(p.y);
+            o[2] = k;
+            o += 3;
         }
-        e = nx;
     }
-    if (emit) { pts[o + m] = (float2)((float)(head[e] % w), (float)(head[e] / w)); ids[o + m] = k; }
-    else count[k] = m + 1;
+    o[0] = as_int((float)(head[e] % w));
+    o[1] = as_int((float)(head[e] / w));
+    o[2] = k;
 }
 
 /* Euler trails of a planar graph of polylines (slicer/graph.py euler_trails;
@@ -179,8 +198,9 @@ __kernel void boundary_walk(__global const int *heads, const int nheads, __globa
  * virtual links; of equal turns, within TIE, the smaller edge id), is
  * rotated to begin after a virtual link and cut at the virtual links.
  *
- * Output: the real edges in trail order, out_e[k], with out_f[k] bit 0 set
- * where the edge is walked from eb to ea, bit 1 where a trail begins.
+ * Output: the real edges in trail order, out[2k], with out[2k + 1] bit 0 set
+ * where the edge is walked from eb to ea, bit 1 where a trail begins (one
+ * buffer: one read).
  * comp[v] is the smallest vertex of v's component; deg[v] its real degree.
  *
  * Two ways out whose turns differ by less than TIE (in cos) are a tie, which
@@ -196,7 +216,7 @@ __kernel void euler_trails(const int P, const int nv,
                            __global int *adj_start, __global int *adj, __global int *ptr,
                            __global uchar *flag, __global int *stack_v, __global int *stack_e,
                            __global int *circ_e, __global int *circ_v,
-                           __global int *out_e, __global int *out_f)
+                           __global int *out)
 {
     if (get_global_id(0) != 0) return;
     /* flag: per vertex, 1 where it is matched (the pairing); then per edge, 1 where it is used (the walk). */
@@ -297,8 +317,8 @@ __kernel void euler_trails(const int P, const int nv,
             int e = circ_e[m - 1 - j];
             if (e >= P) { fresh = 1; continue; }
             int from = j == 0 ? start : circ_v[m - j];
-            out_e[nout] = e;
-            out_f[nout] = (ea[e] == from ? 0 : 1) | (fresh ? 2 : 0);
+            out[2 * nout] = e;
+            out[2 * nout + 1] = (ea[e] == from ? 0 : 1) | (fresh ? 2 : 0);
             fresh = 0;
             ++nout;
         }

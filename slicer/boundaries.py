@@ -58,14 +58,13 @@ def _device_edges(rt, lab_b, rows: int, cols: int):
 
     k = lambda name: rt.kernel("chains", name)     # noqa: E731
     g = (-(-rows // 64) * 64,)
-    nv_b, nh_b = rt.empty(rows * 4), rt.empty(rows * 4)
-    k("boundary_count")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), nv_b, nh_b)
-    counts = np.empty((2, rows), dtype=np.int32)
-    cl.enqueue_copy(rt.queue, counts[0], nv_b)
-    cl.enqueue_copy(rt.queue, counts[1], nh_b)
-    sums = np.cumsum(counts.ravel())
+    counts_b = rt.empty(2 * rows * 4)
+    k("boundary_count")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), counts_b)
+    counts = np.empty(2 * rows, dtype=np.int32)
+    cl.enqueue_copy(rt.queue, counts, counts_b)
+    sums = np.cumsum(counts)
     n = int(sums[-1])
-    off = (sums - counts.ravel()).astype(np.int32)
+    off = (sums - counts).astype(np.int32)
     bufs = [rt.empty(n * 4) for _ in range(4)]
     mid2_b = rt.empty(n * 8)
     eid_v, eid_h = rt.empty(rows * cols * 4), rt.empty(rows * cols * 4)
@@ -109,35 +108,19 @@ def extract(labels: np.ndarray, piece_of: Callable | None = None):
         piece_b = piece_of(edges)
         if isinstance(piece_b, tuple):
             piece_b, cross_b = piece_b
-    prev = np.empty(n, dtype=np.int32)
-    cl.enqueue_copy(rt.queue, prev, prev_b)
-    heads = np.flatnonzero(prev < 0).astype(np.int32)
-    seen_b = rt.buffer(np.zeros(n, dtype=np.uint8), write=True)
     unused = rt.empty(4)
-    flags = (np.int32(piece_b is not None), unused if cross_b is None else cross_b, np.int32(cross_b is not None))
-
-    def walk(hd, count_b=unused, at=None, pts_b=unused, ids_b=unused):
-        """Count the points of the chains from heads hd (at None), or write them from offsets at."""
-        if len(hd):
-            rt.kernel("chains", "boundary_walk")(
-                rt.queue, (-(-len(hd) // 64) * 64,), (64,), rt.buffer(hd), np.int32(len(hd)), next_b, edges.tail,
-                edges.head, np.int32(edges.width), unused if piece_b is None else piece_b, *flags, count_b, seen_b,
-                unused if at is None else rt.buffer(at.astype(np.int32)), pts_b, ids_b, np.int32(at is not None))
-
-    def counted(hd):
-        count_b = rt.empty(len(hd) * 4)
-        walk(hd, count_b)
-        count = np.empty(len(hd), dtype=np.int32)
-        if len(hd):
-            cl.enqueue_copy(rt.queue, count, count_b)
-        return count
-
-    count = counted(heads)
-    seen = np.empty(n, dtype=np.uint8)
-    cl.enqueue_copy(rt.queue, seen, seen_b)
-    loops = np.flatnonzero(seen == 0)
+    piece = (unused if piece_b is None else piece_b, np.int32(piece_b is not None))
+    info_b = rt.buffer(np.full(n, -1, dtype=np.int32), write=True)
+    rt.kernel("chains", "boundary_chains")(rt.queue, g, (64,), prev_b, next_b, edges.tail, edges.head, *piece,
+                                           np.int32(n), info_b)
+    info = np.empty(n, dtype=np.int32)
+    cl.enqueue_copy(rt.queue, info, info_b)
+    heads = np.flatnonzero(info > 0)                 # chain heads, with their point counts
+    count = info[heads]
+    loops = np.flatnonzero(info < 0)
     if len(loops):
-        # Closed loops: each is cut at its smallest edge id (pointer jumping along next), then walked.
+        # Closed loops: each is cut at its smallest edge id (pointer jumping along next); a loop of L
+        # edges has at most L + 1 points, and the slots it leaves unused are dropped below.
         nxt = np.empty(n, dtype=np.int32)
         cl.enqueue_copy(rt.queue, nxt, next_b)
         local = np.full(n, -1, dtype=np.int64)
@@ -147,17 +130,20 @@ def extract(labels: np.ndarray, piece_of: Callable | None = None):
         for _ in range(int(np.ceil(np.log2(max(len(loops), 2)))) + 1):
             mn = np.minimum(mn, mn[jump])
             jump = jump[jump]
-        cut = loops[mn == loops].astype(np.int32)
+        cut, size = np.unique(mn, return_counts=True)
         heads = np.concatenate([heads, cut])
-        count = np.concatenate([count, counted(cut)])
+        count = np.concatenate([count, size + 1])
         order = np.argsort(heads, kind="stable")
         heads, count = heads[order], count[order]
     at = np.cumsum(count) - count
     total = int(at[-1] + count[-1])
-    pts_b, ids_b = rt.empty(total * 8), rt.empty(total * 4)
-    walk(heads, at=at, pts_b=pts_b, ids_b=ids_b)
-    pts = np.empty((total, 2), dtype=np.float32)
-    ids = np.empty(total, dtype=np.int32)
-    cl.enqueue_copy(rt.queue, pts, pts_b)
-    cl.enqueue_copy(rt.queue, ids, ids_b)
-    return pts.astype(np.float64), ids.astype(np.int64)
+    out_b = rt.buffer(np.full((total, 3), -1, dtype=np.int32), write=True)
+    rt.kernel("chains", "boundary_points")(
+        rt.queue, (-(-len(heads) // 64) * 64,), (64,), rt.buffer(heads.astype(np.int32)), np.int32(len(heads)),
+        rt.buffer(at.astype(np.int32)), next_b, edges.tail, edges.head, np.int32(edges.width), *piece,
+        unused if cross_b is None else cross_b, np.int32(cross_b is not None), out_b)
+    out = np.empty((total, 3), dtype=np.int32)
+    cl.enqueue_copy(rt.queue, out, out_b)
+    if len(loops):
+        out = out[out[:, 2] >= 0]
+    return out[:, :2].view(np.float32).astype(np.float64), out[:, 2].astype(np.int64)

@@ -162,9 +162,9 @@ def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
     pts = xy.tolist()
     nbr = knn.tolist()
     order_l, flip_l = [int(v) for v in order], [bool(v) for v in flip]
-    at = [0] * n
-    for k, path in enumerate(order_l):
-        at[path] = k
+    exit_at = [-1] * (2 * n)             # per endpoint: the tour position of the path it is the exit of, or -1
+    for k, (path, f) in enumerate(zip(order_l, flip_l)):
+        exit_at[(2 * path + f) ^ 1] = k
     pos = [float(pos[0]), float(pos[1])]
     hypot = math.hypot
 
@@ -179,8 +179,8 @@ def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
             for q in (nbr[a_idx] if a_idx >= 0 else ()):
                 if q < 0:
                     break
-                j = at[q >> 1]
-                if j <= i or (2 * order_l[j] + flip_l[j]) ^ 1 != q:     # q must be the exit of a path after i
+                j = exit_at[q]
+                if j <= i:                      # q must be the exit of a path after i
                     continue
                 ex, ey = pts[q]
                 gain = d_ai - hypot(ax - ex, ay - ey)
@@ -193,7 +193,8 @@ def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
                 order_l[i:best_j + 1] = order_l[i:best_j + 1][::-1]
                 flip_l[i:best_j + 1] = [not f for f in flip_l[i:best_j + 1][::-1]]
                 for k in range(i, best_j + 1):
-                    at[order_l[k]] = k
+                    e = (2 * order_l[k] + flip_l[k]) ^ 1
+                    exit_at[e], exit_at[e ^ 1] = k, -1
                 improved = True
         if not improved:
             break
