@@ -74,8 +74,11 @@ def _device_edges(rt, lab_b, rows: int, cols: int):
     return Edges(n, *bufs, mid2_b, cols + 1), eid_v, eid_h
 
 
-def extract(labels: np.ndarray, piece_of: Callable | None = None):
+def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | None = None):
     """Polylines of the label boundaries: (points (M, 2) as lattice (col, row), polyline ids (M,)).
+
+    ``labels``: the grid (H, W) of int labels, or, with its ``shape``, a device buffer of it (int32,
+    row-major).
 
     ``piece_of(edges)`` returns a device buffer of an int32 piece code per
     edge, or (codes, crossing points as float2); without it only collinear
@@ -89,12 +92,12 @@ def extract(labels: np.ndarray, piece_of: Callable | None = None):
 
     from . import runtime
 
-    lab = np.ascontiguousarray(labels, dtype=np.int32)
-    rows, cols = lab.shape
+    rt = runtime.get()
+    lab = np.ascontiguousarray(labels, dtype=np.int32) if shape is None else None
+    rows, cols = lab.shape if shape is None else shape
     if (rows + 1) * (cols + 1) >= 2**31:
         raise ValueError("label grid too large for 32-bit vertex ids")
-    rt = runtime.get()
-    lab_b = rt.buffer(lab)
+    lab_b = rt.buffer(lab) if shape is None else labels
     edges, eid_v, eid_h = _device_edges(rt, lab_b, rows, cols)
     n = edges.n
     if n == 0:

@@ -288,12 +288,14 @@ class ConeFoam:
         return gi0, gj0, nx, ny
 
     def labels(self, z: float, gi0: int, gj0: int, nx: int, ny: int, block: int = 1024,
-               order: str = "rows", brute: bool = False, sl: SliceSites | None = None):
+               order: str = "rows", brute: bool = False, sl: SliceSites | None = None, device: bool = False):
         """Site indices (ny, nx) int32 of the labels grid, and the slice's sites.
 
         ``block`` (a multiple of the tile size) and ``order`` ("rows",
         "reverse", or "shuffle") change only how the work is cut, never the
         result.  ``brute`` scans every site of the table for every label.
+        With ``device`` the grid comes as a device buffer (row-major), not
+        read back where it is one block (a read costs PoCL's CPU device 0.1 ms).
         """
         s = self.settings
         h = s.label
@@ -317,6 +319,8 @@ class ConeFoam:
             rt.kernel("cone", "cone_brute", defs)(rt.queue, (_round(nx, TILE), _round(ny, TILE)), (TILE, TILE),
                            np.int32(gi0), np.int32(gj0), np.int32(nx), np.int32(ny), np.int32(cz),
                            pos_b, g_b, np.int32(len(st)), lab_b)
+            if device:
+                return lab_b, sl
             cl.enqueue_copy(rt.queue, out, lab_b)
             return out, sl
         block = max(TILE, (int(block) // TILE) * TILE)
@@ -362,10 +366,12 @@ class ConeFoam:
                                                    np.int32(cz), pos_b, g_b, *cells, *sig_t,
                                                    cand_b, candlo_b, candn_b, np.int32(ux), sub_b, sublo_b,
                                                    subn_b, lab_b)
+            if device and len(blocks) == 1:
+                return lab_b, sl
             tmp = np.empty((bh, bw), dtype=np.int32)
             cl.enqueue_copy(rt.queue, tmp, lab_b)
             out[by:by + bh, bx:bx + bw] = tmp
-        return out, sl
+        return (rt.buffer(out) if device else out), sl
 
     def _defines(self):
         return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS,
@@ -453,8 +459,8 @@ class ConeFoam:
         the grid: 40 ms on a 150 mm layer), grid box (x0, y0, x1, y1) mm).
         """
         gi0, gj0, nx, ny = self.grid_window(*box)
-        lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block)
-        pts, ids = boundaries.extract(lab, self.facet_pieces(z, gi0, gj0, sl))
+        lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block, device=not keys)
+        pts, ids = boundaries.extract(lab, self.facet_pieces(z, gi0, gj0, sl), shape=None if keys else (ny, nx))
         h = self.settings.label
         pts[:, 0] = (pts[:, 0] + gi0) * h
         pts[:, 1] = (pts[:, 1] + gj0) * h

@@ -181,8 +181,11 @@ ACCELERATION_KEYS = (*dict.fromkeys(FEATURE_ACCELERATION.values()), "first_layer
 
 
 def _translate(paths, dx, dy):
-    d = np.array([dx, dy])
-    return [p + d for p in paths]
+    """The paths moved by (dx, dy), in one array (a foam layer has a hundred)."""
+    if not paths:
+        return []
+    lens = np.array([len(p) for p in paths])
+    return graph.split_rows(np.concatenate(paths) + np.array([dx, dy]), np.cumsum(lens)[:-1])
 
 
 class Slicer:

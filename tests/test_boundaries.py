@@ -126,3 +126,17 @@ def test_clipping_keeps_paths_inside_the_region():
     dense = shapely.get_coordinates(shapely.MultiLineString(paths).segmentize(0.005))
     assert shapely.distance(full, shapely.points(dense)).max() <= foam.settings.label / 2 + 1e-9
     assert clip_polylines(np.zeros((0, 2)), np.zeros(0, dtype=int), region) == []
+
+
+def test_labels_left_on_the_device_give_the_same_boundaries():
+    """``labels(device=True)`` (one block: not read back; several: uploaded) and ``extract`` of the
+    buffer with its shape: the same points and ids as from the grid read back."""
+    foam = ConeFoam(ConeSettings(cell=1.0, label=0.05, seed=3))
+    gi0, gj0, nx, ny = foam.grid_window(0.0, 0.0, 5.0, 4.0)
+    lab, sl = foam.labels(2.5, gi0, gj0, nx, ny)
+    want = boundaries.extract(lab, foam.facet_pieces(2.5, gi0, gj0, sl))
+    for block in (1024, 32):
+        buf, _ = foam.labels(2.5, gi0, gj0, nx, ny, block=block, device=True)
+        assert not isinstance(buf, np.ndarray)
+        got = boundaries.extract(buf, foam.facet_pieces(2.5, gi0, gj0, sl), shape=(ny, nx))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
