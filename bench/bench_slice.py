@@ -224,14 +224,19 @@ def _fill_trails(path: str) -> tuple[list[str], list[tuple[int, float, float, fl
     return limits, trails, links
 
 
-def _straight_trails_s(limits: list[str], trails, printer: str) -> float:
-    """Estimated seconds of the trails straightened, one after another with no travel between them, each
-    turned 90 degrees from the last (as good as a stop: the way into the next trail is not the way out of
-    this one): what a planner that stops between trails would pay with no corners and free travels."""
+def _fill_s(lines: list[str], printer: str) -> float:
+    """Estimated seconds of the sparse infill (``;TYPE:FILL``) of G-code lines on a printer profile."""
     from slicer.estimate import estimate
     from slicer.gcode import planner_limits
     from slicer.profiles import load_printer
 
+    return estimate(lines, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
+
+
+def _straight_trails_s(limits: list[str], trails, printer: str) -> float:
+    """Estimated seconds of the trails straightened, one after another with no travel between them, each
+    turned 90 degrees from the last (as good as a stop: the way into the next trail is not the way out of
+    this one): what a planner that stops between trails would pay with no corners and free travels."""
     out = [*limits, "G21", "G90", "M83", "G92 E0"]
     x = y = 0.0
     layer = None
@@ -242,17 +247,13 @@ def _straight_trails_s(limits: list[str], trails, printer: str) -> float:
         dx, dy = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
         x, y = x + dx * length, y + dy * length
         out.append(f"G1 X{x:.4f} Y{y:.4f} E{e:.5f} F{f:g}")
-    return estimate(out, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
+    return _fill_s(out, printer)
 
 
 def _back_to_back_s(limits: list[str], trails, printer: str) -> float:
     """Estimated seconds of the trails as they are, corners and all, printed back to back with no
     travel: each starts where the one before it ended (relative moves), the way into it as it falls.
     What the trails themselves cost, whatever the order and the travels between them."""
-    from slicer.estimate import estimate
-    from slicer.gcode import planner_limits
-    from slicer.profiles import load_printer
-
     out = [*limits, "G21", "G91", "M83", "G92 E0"]
     layer = None
     for ly, _, _, _, moves in trails:
@@ -260,7 +261,7 @@ def _back_to_back_s(limits: list[str], trails, printer: str) -> float:
             out += [f";LAYER:{ly}", ";TYPE:FILL"]
             layer = ly
         out += moves
-    return estimate(out, planner_limits(load_printer(printer))).per_feature_s.get("FILL", 0.0)
+    return _fill_s(out, printer)
 
 
 def _lines(path: str) -> int:

@@ -26,11 +26,12 @@ MIN_STEP = 0.001       # mm: a way keeps to the ring within this (a micrometre: 
 MIN_WAY = 0.01         # mm: two ends closer than this along the ring are joined without a way between them
 
 
-def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray, which: np.ndarray) -> list[np.ndarray]:
+def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray,
+          which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The ways along a closed ring (N + 1, 2; arc lengths cum) forward from end i to the next, for
     each i in ``which``: from ``ends[i]`` (at arc length s[i], s sorted) to ends[i + 1] (the last to
-    the first, past the ring's start), through the ring's vertices strictly between them.  Views of
-    one array, built at once (a layer has a hundred)."""
+    the first, past the ring's start), through the ring's vertices strictly between them.  All in
+    one array, built at once (a layer has a hundred): (points, index of each way's first point)."""
     total = cum[-1]
     ring2 = np.vstack([ring[:-1], ring])
     cum2 = np.concatenate([cum[:-1], cum + total])
@@ -45,21 +46,18 @@ def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray, wh
     flat = ring2[np.minimum(lo[way_of] + at - 1, len(ring2) - 1)]
     flat[start] = ends[which]
     flat[start + count - 1] = np.roll(ends, -1, axis=0)[which]
-    return split_rows(flat, start[1:])
+    return flat, start
 
 
-def _on_rim(ways: list[np.ndarray], rim) -> np.ndarray:
-    """Per way (views of one array, in order, as :func:`_ways` gives them), whether every point of it
-    and the middle of every segment lie on rim (within ON_RIM)."""
-    count = np.array([len(w) for w in ways])
-    start = np.cumsum(count) - count
-    flat = np.concatenate(ways)
+def _on_rim(flat: np.ndarray, start: np.ndarray, rim) -> np.ndarray:
+    """Per way (:func:`_ways`: points, each way's first index), whether every point of it and the
+    middle of every segment lie on rim (within ON_RIM)."""
     mid = (flat[1:] + flat[:-1]) / 2
     seg = np.ones(len(mid), bool)
     seg[start[1:] - 1] = False                                  # no segment from one way to the next
     ok = shapely.dwithin(rim, shapely.points(np.vstack([flat, mid[seg]])), ON_RIM)
     on_pts, on_mid = ok[:len(flat)], ok[len(flat):]
-    return np.logical_and.reduceat(on_pts, start) & np.logical_and.reduceat(on_mid, start - np.arange(len(ways)))
+    return np.logical_and.reduceat(on_pts, start) & np.logical_and.reduceat(on_mid, start - np.arange(len(start)))
 
 
 def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[np.ndarray]:
@@ -141,9 +139,9 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         short = np.flatnonzero((gap > 0) & (gap <= max_len))
         ways: list = [None] * n
         if len(short):
-            found = _ways(ring, cum, s, xy[near], short)
-            ok = _on_rim(found, rim) if rim is not None else np.ones(len(short), bool)
-            for i, w, good in zip(short.tolist(), found, ok.tolist()):
+            flat, start = _ways(ring, cum, s, xy[near], short)
+            ok = _on_rim(flat, start, rim) if rim is not None else np.ones(len(short), bool)
+            for i, w, good in zip(short.tolist(), split_rows(flat, start[1:]), ok.tolist()):
                 ways[i] = w if good else None
         q = [(float(gap[i]), int(near[i]), int(near[(i + 1) % n]), ways[i]) for i in ((first + t) % n for t in range(n))]
         t = 0

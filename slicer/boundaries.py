@@ -51,13 +51,18 @@ class Edges:
     width: int            # W + 1, for converting vertex ids
 
 
+def _items(n: int) -> tuple[int]:
+    """The global work size for n work-items in groups of 64."""
+    return (-(-n // 64) * 64,)
+
+
 def _device_edges(rt, lab_b, rows: int, cols: int):
     """The edges of the labels grid on the device, and the maps from a grid position to its vertical and
     horizontal edge's id (written only where there is one)."""
     import pyopencl as cl
 
     k = lambda name: rt.kernel("chains", name)     # noqa: E731
-    g = (-(-rows // 64) * 64,)
+    g = _items(rows)
     counts_b = rt.empty(2 * rows * 4)
     k("boundary_count")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), counts_b)
     counts = np.empty(2 * rows, dtype=np.int32)
@@ -102,7 +107,7 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
     n = edges.n
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    g = (-(-n // 64) * 64,)
+    g = _items(n)
     prev_b, next_b = rt.empty(n * 4), rt.empty(n * 4)
     rt.kernel("chains", "boundary_links")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), eid_v, eid_h,
                                           edges.tail, edges.head, np.int32(n), prev_b, next_b)
@@ -142,7 +147,7 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
     total = int(at[-1] + count[-1])
     out_b = rt.buffer(np.full((total, 3), -1, dtype=np.int32), write=True)
     rt.kernel("chains", "boundary_points")(
-        rt.queue, (-(-len(heads) // 64) * 64,), (64,), rt.buffer(heads.astype(np.int32)), np.int32(len(heads)),
+        rt.queue, _items(len(heads)), (64,), rt.buffer(heads.astype(np.int32)), np.int32(len(heads)),
         rt.buffer(at.astype(np.int32)), next_b, edges.tail, edges.head, np.int32(edges.width), *piece,
         unused if cross_b is None else cross_b, np.int32(cross_b is not None), out_b)
     out = np.empty((total, 3), dtype=np.int32)
