@@ -43,7 +43,7 @@ class Runtime:
         prg = self._programs.get(key)
         if prg is None:
             text = load_source(source)
-            opts = [f"-D{k}={v}" for k, v in defs]
+            opts = [f"-D{k}={v}" for k, v in defs] + ["-cl-kernel-arg-info"]
             try:
                 with ctrl_c_held():             # pyopencl's binary cache and its lock, whole or not at all
                     prg = cl.Program(self.ctx, text).build(options=opts)
@@ -53,13 +53,16 @@ class Runtime:
         return prg
 
     def kernel(self, source: str, name: str, defines: dict | None = None):
-        """A kernel object of kernels/<source>.cl, retrieved once per process and build options."""
+        """A kernel object of kernels/<source>.cl, retrieved once per process and build options, its
+        scalar arguments' types set from the kernel's signature (:func:`_scalar_dtypes`)."""
         import pyopencl as cl
 
         key = (source, tuple(sorted((defines or {}).items())), name)
         k = self._programs.get(key)
         if k is None:
-            k = self._programs[key] = cl.Kernel(self.program(source, defines), name)
+            k = cl.Kernel(self.program(source, defines), name)
+            k.set_scalar_arg_dtypes(_scalar_dtypes(k))
+            self._programs[key] = k
         return k
 
     def buffer(self, array: np.ndarray, write: bool = False):
@@ -76,6 +79,28 @@ class Runtime:
         import pyopencl as cl
 
         return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+
+def _scalar_dtypes(kernel) -> list:
+    """The numpy dtype of each scalar argument of ``kernel`` (None for buffers), from its signature.
+
+    Given them, pyopencl packs a call's scalars itself: a numpy scalar passed without them costs
+    about 9 us an argument (a dozen a kernel here), a buffer 0.1 us."""
+    import pyopencl as cl
+    import pyopencl.cltypes as ct
+
+    info = cl.kernel_arg_info
+    out = []
+    for i in range(kernel.num_args):
+        if kernel.get_arg_info(i, info.ADDRESS_QUALIFIER) != cl.kernel_arg_address_qualifier.PRIVATE:
+            out.append(None)
+            continue
+        name = kernel.get_arg_info(i, info.TYPE_NAME).strip()
+        dtype = getattr(ct, name, None)
+        if name.endswith("*") or dtype is None:
+            raise RuntimeError(f"kernel {kernel.function_name}: argument {i} of type {name!r} has no dtype")
+        out.append(dtype)
+    return out
 
 
 def load_source(name: str) -> str:
