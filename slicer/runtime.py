@@ -35,18 +35,35 @@ class Runtime:
         return f"{self.device.platform.name.strip()} / {self.device.name.strip()}"
 
     def program(self, source: str, defines: dict | None = None):
-        """The built program of kernels/<source>.cl with -D defines, cached for the process."""
+        """The built program of kernels/<source>.cl with -D defines, cached for the process.
+
+        Built through pyopencl's binary cache (its user cache folder, keyed by the source, the options
+        and the device and driver) on every device: pyopencl leaves PoCL to its own cache of
+        compiled sources, whose hit costs 35-50 ms a program in each process (the slice's and each
+        worker's), loading the binary 4-6 ms. A cache it cannot use is no error: the program is then
+        built from source."""
+        import warnings
+
         import pyopencl as cl
+        from pyopencl.cache import create_built_program_from_source_cached
 
         defs = tuple(sorted((defines or {}).items()))
         key = (source, defs)
         prg = self._programs.get(key)
         if prg is None:
             text = load_source(source)
-            opts = [f"-D{k}={v}" for k, v in defs] + ["-cl-kernel-arg-info"]
+            opts = " ".join([f"-D{k}={v}" for k, v in defs] + ["-cl-kernel-arg-info"])
             try:
-                with ctrl_c_held():             # pyopencl's binary cache and its lock, whole or not at all
-                    prg = cl.Program(self.ctx, text).build(options=opts)
+                with ctrl_c_held():             # the cache and its lock, whole or not at all
+                    try:
+                        with warnings.catch_warnings():
+                            warnings.simplefilter("ignore")     # its warning that it fell back to a build
+                            built, _ = create_built_program_from_source_cached(self.ctx, text, opts.encode(), None)
+                        prg = cl.Program(built)
+                    except cl.Error:
+                        raise
+                    except Exception:           # a cache folder it cannot make or write (pyopencl 2026.1
+                        prg = cl.Program(self.ctx, text).build(options=opts)    # then fails in its fallback)
             except cl.RuntimeError as exc:      # a build failure is a bug, not a user error
                 raise RuntimeError(f"OpenCL build of {source}.cl failed on {self.name}: {exc}") from exc
             self._programs[key] = prg
