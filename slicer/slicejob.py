@@ -810,7 +810,7 @@ class _EstimatedFile:
 
     def _mark(self, text: str) -> None:
         base, last = self.written, self.marks[-1] - self.written if self.marks else -self.EVERY
-        for m in _MARK.finditer(text):
+        for m in _MARK.finditer("\n" + text):        # "\n;" is searched for as a literal: 6x quicker than ^;
             last = self._between(text, base, last, m.start())
             self.marks.append(base + m.start())
             self.at_layer.append(m.group(1) == "L")
@@ -831,7 +831,9 @@ class _EstimatedFile:
     def _feed(self) -> None:
         text = "".join(self.held)
         if self.marking:
-            text = _LAYER.sub(";layer:", text)                 # the same length
+            text = text.replace("\n;LAYER:", "\n;layer:")      # the same length
+            if text.startswith(";LAYER:"):
+                text = ";layer" + text[6:]
         k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
         end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
         pieces, pos = [], 0
@@ -851,8 +853,7 @@ class _EstimatedFile:
         return self.est.result()
 
 
-_MARK = re.compile(r"^;(L|T)(?:AYER|YPE):", re.M)
-_LAYER = re.compile(r"^;LAYER:", re.M)
+_MARK = re.compile(r"\n;(L|T)(?:AYER|YPE):")       # in "\n" + text: the match's start is the line's in text
 
 
 def _copy_with_lines(src, dst, offsets: list[int], lines: list[str], chunk: int = 1 << 20) -> None:
