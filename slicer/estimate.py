@@ -562,9 +562,17 @@ class Estimator:
         self.names: list[int] = []                       # the reader's feature indices -> the planner's
 
     def feed(self, lines: Iterable[str]) -> None:
+        self._run(self.reader.read(lines))
+
+    def feed_text(self, text: str) -> None:
+        """:meth:`feed` of the lines of ``text`` (whole lines; universal newlines, as a file in text
+        mode reads), without cutting it into a string a line."""
+        self._run(self.reader.read_text(text))
+
+    def _run(self, read) -> None:
         lim, plan, names = self.lim, self.plan, self.names
         moves, filament, target_e = self.moves, self.filament, self.target_e
-        for m in self.reader.read(lines):
+        for m in read:
             if type(m) is MoveBatch:
                 moves += len(m.x)
                 if m.arc is not None:

@@ -432,6 +432,22 @@ class BatchReader:
         while block := list(islice(it, self.chunk)):
             yield from _read_chunk(block, self.wanted, self.st, self.names, self.ids)
 
+    def read_text(self, text: str) -> Iterator[MoveBatch | Move | Command]:
+        """:meth:`read` of the lines of ``text`` as a file opened in text mode gives them (universal
+        newlines), in the same blocks of ``chunk`` lines, without cutting it into a string a line
+        (a slicer's own output, estimated as it is written: 370 000 lines on a 40 mm cube)."""
+        if "\r" in text:
+            text = text.replace("\r\n", "\n").replace("\r", "\n")
+        data = text.encode("utf-8", "surrogatepass")
+        nl = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+        cuts = [0, *(nl[self.chunk - 1::self.chunk] + 1).tolist()]
+        if cuts[-1] < len(data):
+            cuts.append(len(data))
+        for a, z in zip(cuts, cuts[1:]):
+            tail = b"" if data[z - 1] == 10 else b"\n"
+            yield from _read_data(b"".join((b"\n", data[a:z], tail, bytes(_PAD))), self.wanted, self.st,
+                                  self.names, self.ids)
+
 
 def _table(codes, values=None) -> bytes:
     t = bytearray(256)
@@ -455,11 +471,17 @@ def _read_chunk(block, wanted, st, names, ids):
         text = sep.join(block)
         data = b"".join((b"\n", text.encode("utf-8", "surrogatepass"), b"" if text.endswith("\n") else b"\n",
                          bytes(_PAD)))
-        end = len(data) - _PAD
-        b = np.frombuffer(data, np.uint8)
-        nl = np.flatnonzero(b[:end] == 10)          # line k runs from nl[k] + 1 to nl[k + 1]
-        if len(nl) > len(block):
+        if np.count_nonzero(np.frombuffer(data, np.uint8) == 10) > len(block):
             break
+    return _read_data(data, wanted, st, names, ids)
+
+
+def _read_data(data: bytes, wanted, st, names, ids):
+    """The moves and commands of the lines in ``data`` (a newline, the lines each ending with one, _PAD
+    zero bytes), from state ``st`` (left at the state after them)."""
+    end = len(data) - _PAD
+    b = np.frombuffer(data, np.uint8)
+    nl = np.flatnonzero(b[:end] == 10)              # line k runs from nl[k] + 1 to nl[k + 1]
     starts = nl[:-1] + 1
     n_lines = len(starts)
 

@@ -631,7 +631,7 @@ class Slicer:
         est = Estimator(planner_limits(p))
         head = machine_limits(p) + ["M83" if p.relative_e else "M82",
                                     f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]
-        est.feed(io.StringIO("\n".join(head) + "\n" + text))
+        est.feed_text("\n".join(head) + "\n" + text)
         return est.result().per_layer_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
@@ -842,8 +842,7 @@ class _EstimatedFile:
             pos = off - self.fed
             self.count += 1
         pieces.append(text[pos:])
-        # Lines as the file gives them back (universal newlines).
-        self.est.feed(io.StringIO("".join(pieces), newline=None))
+        self.est.feed_text("".join(pieces))                 # lines as the file gives them back
         self.fed += len(text)
         self.held, self.size = [], 0
 

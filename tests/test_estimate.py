@@ -3,6 +3,7 @@ hand-written moves worked out from the trapezoid kinematics, and the numpy plann
 a block-by-block planner and ``read_moves`` on random programs."""
 
 import dataclasses
+import io
 import itertools
 import math
 import tracemalloc
@@ -27,6 +28,7 @@ from slicer.estimate import (
     estimate,
 )
 from slicer.gcodeparse import (
+    BatchReader,
     Command,
     MoveBatch,
     flatten_arc,
@@ -590,6 +592,26 @@ def test_batches_are_read_moves(lines, newline, chunk):
     if newline:
         lines = [line + "\n" for line in lines]
     assert _moves(read_move_batches(lines, ("M204", "M400"), chunk)) == _moves(read_moves(lines, ("M204", "M400")))
+
+
+@settings(max_examples=200, deadline=None)
+@given(lines=st.lists(st.sampled_from(["G1 X1 Y2 E0.5", "G0 X3 F9000", "G1 X1.5 E1.25", ";TYPE:FILL", ";LAYER:2",
+                                       "G92 E0", "M204 S800", "", "G2 X5 Y5 I2 J0 E2", "G1 X2 ; a note", "M400",
+                                       "G1 Y7 E3\r", "G1 X4 E3.5\r\n"]), max_size=40),
+       ending=st.sampled_from(["\n", "\r\n", "\r"]), last=st.booleans(), chunk=st.integers(1, 9),
+       parts=st.lists(st.integers(0, 40), max_size=4))
+def test_text_read_whole_is_its_lines_read(lines, ending, last, chunk, parts):
+    """BatchReader.read_text (the slicer's body, estimated as it is written) reads what read gives for the
+    text's lines as a file in text mode returns them (universal newlines), part after part."""
+    text = ending.join(lines) + (ending if last and lines else "")
+    cuts = sorted({min(c, len(lines)) for c in parts} | {0, len(lines)})
+    pieces = [ending.join(lines[a:b]) + (ending if b < len(lines) or (last and lines) else "")
+              for a, b in itertools.pairwise(cuts)]
+    assert "".join(pieces) == text
+    as_file = io.StringIO(text, newline=None).readlines()
+    want = _moves(BatchReader(("M204", "M400"), chunk).read(as_file))
+    whole = BatchReader(("M204", "M400"), chunk)
+    assert _moves(item for piece in pieces for item in whole.read_text(piece)) == want
 
 
 @pytest.mark.parametrize("lines", [
