@@ -411,10 +411,19 @@ def cmd_devices(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI's parser; with ``command`` (one of :data:`COMMANDS`) only that command's, so that a
+    command's start does not wait on the others' modules (slice's fork server starts 0.1 s sooner)."""
     p = _Parser(prog="foamslicer", description="OpenCL procedural slicer for graded metamaterial foams.")
     p.add_argument("--version", action="version", version=f"foamslicer {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    adders = list(dict.fromkeys(COMMANDS.values()))           # each once, in order
+    for add in [COMMANDS[command]] if command in COMMANDS else adders:
+        add(sub)
+    return p
+
+
+def _add_foam_command(sub) -> None:
     foam = sub.add_parser("foam", help="write foam without a mesh (paths, previews, checks)")
     fsub = foam.add_subparsers(dest="foam_command", required=True, parser_class=_Parser)
     for name, func, helptext, out_default in (
@@ -437,26 +446,49 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bar or summary")
         sp.set_defaults(func=func)
     __import__(f"{__package__}.beamcli", fromlist=["add_commands"]).add_commands(fsub)   # minima|mesh|sections
-    add_slice_command(sub)
+
+
+def _add_devices_command(sub) -> None:
     dv = sub.add_parser("devices", help="list OpenCL devices")
     dv.set_defaults(func=cmd_devices)
+
+
+def _add_preview_command(sub) -> None:
     from .gcodeview import add_preview_command
     add_preview_command(sub)
+
+
+def _add_postprocess_command(sub) -> None:
     from .postprocess import add_postprocess_command
     add_postprocess_command(sub)
+
+
+def _add_estimate_command(sub) -> None:
     from .estimatecli import add_estimate_command
     add_estimate_command(sub)
-    from printer import cli as printer_cli
 
+
+def _add_printer_commands(sub) -> None:            # print, printer
+    from printer import cli as printer_cli
     printer_cli.add_commands(sub)
+
+
+def _add_lab_commands(sub) -> None:                # specimen, lab
     from printer import labcli
     labcli.add_commands(sub)
-    return p
+
+
+# Each top-level command and what adds it to the parser, in the order --help lists them.
+COMMANDS = {"foam": _add_foam_command, "slice": add_slice_command, "devices": _add_devices_command,
+            "preview": _add_preview_command, "postprocess": _add_postprocess_command,
+            "estimate": _add_estimate_command, "print": _add_printer_commands, "printer": _add_printer_commands,
+            "specimen": _add_lab_commands, "lab": _add_lab_commands}
 
 
 def main(argv=None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        words = sys.argv[1:] if argv is None else list(argv)
+        args = build_parser(words[0] if words else None).parse_args(argv)
         refuse_overwriting_inputs(args)
         return args.func(args)
     except UserError as exc:

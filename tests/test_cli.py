@@ -307,3 +307,33 @@ def test_an_output_that_cannot_be_written_is_one_line_and_leaves_nothing(tmp_pat
     assert res.returncode == 1 and len(err) == 1 and "nothing was written" in err[0], res.stderr[-2000:]
     assert src.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl"]
+
+
+def _help(parser, argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        parser.parse_args(argv)
+    assert exit_.value.code == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv", [["slice"], ["foam", "paths"], ["preview"], ["postprocess"], ["estimate"],
+                                  ["print"], ["printer", "send"], ["specimen"], ["lab", "import"], ["devices"]])
+def test_a_commands_own_parser_is_the_whole_ones(argv, capsys):
+    """main builds only the parser of the command it is given (cli.COMMANDS): the same options, help
+    and defaults as the parser of every command."""
+    from slicer import cli
+
+    whole = _help(cli.build_parser(), [*argv, "--help"], capsys)
+    assert _help(cli.build_parser(argv[0]), [*argv, "--help"], capsys) == whole
+    assert set(cli.COMMANDS) == set(cli.build_parser()._subparsers._group_actions[0].choices)
+
+
+def test_slice_starts_without_the_other_commands_modules():
+    """Building slice's parser imports none of the other commands' modules (nor numpy): the fork
+    server of its workers starts before the heavy imports."""
+    code = ("import sys; from slicer import cli; cli.build_parser('slice'); "
+            "print(sorted(m for m in ('numpy', 'slicer.postprocess', 'slicer.gcodeview', 'slicer.estimatecli', "
+            "'printer.cli', 'printer.labcli', 'slicer.beamcli') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
