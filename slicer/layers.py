@@ -99,6 +99,7 @@ class _Cutter:
         self.zmin_sorted = zmin[self.by_min]
         self.zmax_sorted = zmax[self.by_max]
         self.zmin, self.zmax = zmin, zmax
+        self._last = None                           # the last cut: (its loops' points, loop numbers, section)
 
     def crossing(self, z: float) -> np.ndarray:
         """Faces with corners below z (< z) and above it (>= z)."""
@@ -128,7 +129,13 @@ class _Cutter:
         successor = np.empty(len(nodes), dtype=np.int64)
         successor[start] = np.arange(len(faces))
         order, loop = _walk(successor[end])
-        return _polygons(self._points(nodes, z)[end[order]], loop)
+        pts, loop = _loops(self._points(nodes, z)[end[order]], loop)
+        last = self._last
+        if last is not None and np.array_equal(loop, last[1]) and np.array_equal(pts, last[0]):
+            return last[2]              # the same loops as the last cut (a prism's walls): the same section
+        section = _polygons(pts, loop)
+        self._last = (pts, loop, section)
+        return section
 
     def _points(self, edges: np.ndarray, z: float) -> np.ndarray:
         """Where the plane cuts each edge, interpolated from its lower end (the same for both faces)."""
@@ -159,11 +166,16 @@ def _walk(successor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(order), np.array(loop)
 
 
-def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
-    """Nest closed loops (points, loop number per point, loops contiguous) into a valid MultiPolygon."""
+def _loops(pts: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed loops (points, loop number per point, loops contiguous) without repeated points and
+    without points on the straight segment between their neighbours (:func:`_drop_collinear`)."""
     keep = np.linalg.norm(pts - pts[_previous(loop)], axis=1) > _POINT_TOL
-    pts, loop = pts[keep], loop[keep]
-    pts, loop = _drop_collinear(pts, loop)
+    return _drop_collinear(pts[keep], loop[keep])
+
+
+def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
+    """Nest closed loops (points, loop number per point, loops contiguous; :func:`_loops`) into a
+    valid MultiPolygon."""
     x, y = pts[:, 0], pts[:, 1]
     prev = _previous(loop)
     signed = 0.5 * np.bincount(loop, weights=x[prev] * y - x * y[prev])

@@ -433,13 +433,17 @@ class Slicer:
 
         mids = [z - h / 2 for z, h in self.heights]
         tol = self.s.resolution
+        last = simple = None
         for sec in cross_sections(self.mesh, mids):
             # A curved surface's facets cut each section into points a fraction of a millimetre apart
             # (two per facet: its edges and its diagonal), more than a printer renders; simplified
             # within the resolution (Douglas-Peucker, keeping the topology; PrusaSlicer's
             # gcode_resolution is the same 0.0125 mm), every offset and overlay after is cheaper and
-            # the walls' G-code has chords of a millimetre instead of 0.2 mm.  Equal sections stay equal.
-            yield shells.as_multipolygon(shapely.simplify(sec, tol) if tol > 0 else sec)
+            # the walls' G-code has chords of a millimetre instead of 0.2 mm.  Equal sections stay equal
+            # (a prism's repeated section, which cross_sections gives back as it is, simplified once).
+            if sec is not last:
+                last, simple = sec, shells.as_multipolygon(shapely.simplify(sec, tol) if tol > 0 else sec)
+            yield simple
 
     def write(self, out_path: str) -> SliceReport:
         p, m = self.printer, self.material
