@@ -35,17 +35,9 @@ class Runtime:
         return f"{self.device.platform.name.strip()} / {self.device.name.strip()}"
 
     def program(self, source: str, defines: dict | None = None):
-        """The built program of kernels/<source>.cl with -D defines, cached for the process.
-
-        Built through pyopencl's binary cache (its user cache folder, keyed by the source, the options
-        and the device and driver) on every device: pyopencl leaves PoCL to its own cache of
-        compiled sources, whose hit costs 35-50 ms a program in each process (the slice's and each
-        worker's), loading the binary 4-6 ms. A cache it cannot use is no error: the program is then
-        built from source."""
-        import warnings
-
+        """The built program of kernels/<source>.cl with -D defines, cached for the process and, as the
+        device's binary, on disk (:meth:`_build`)."""
         import pyopencl as cl
-        from pyopencl.cache import create_built_program_from_source_cached
 
         defs = tuple(sorted((defines or {}).items()))
         key = (source, defs)
@@ -54,19 +46,49 @@ class Runtime:
             text = load_source(source)
             opts = " ".join([f"-D{k}={v}" for k, v in defs] + ["-cl-kernel-arg-info"])
             try:
-                with ctrl_c_held():             # the cache and its lock, whole or not at all
-                    try:
-                        with warnings.catch_warnings():
-                            warnings.simplefilter("ignore")     # its warning that it fell back to a build
-                            built, _ = create_built_program_from_source_cached(self.ctx, text, opts.encode(), None)
-                        prg = cl.Program(built)
-                    except cl.Error:
-                        raise
-                    except Exception:           # a cache folder it cannot make or write (pyopencl 2026.1
-                        prg = cl.Program(self.ctx, text).build(options=opts)    # then fails in its fallback)
+                with ctrl_c_held():             # a binary file written whole or not at all
+                    prg = self._build(text, opts)
             except cl.RuntimeError as exc:      # a build failure is a bug, not a user error
                 raise RuntimeError(f"OpenCL build of {source}.cl failed on {self.name}: {exc}") from exc
             self._programs[key] = prg
+        return prg
+
+    def _build(self, text: str, opts: str):
+        """The program of source ``text`` built with ``opts``: from the device's binary of it in the user's
+        cache folder (``$XDG_CACHE_HOME/foamslicer/kernels``, keyed by the source, the options, the device,
+        its target and its driver), else from the source, its binary then saved there (written to a
+        temporary file and renamed: processes building at once each write the same file whole, and
+        none waits on a lock that a killed one could leave behind).  A PoCL build from source costs 35-50
+        ms a program even when PoCL finds it compiled in its own cache, loading the binary 4-6 ms; the
+        slice's process and each of its workers build two.  A binary that cannot be read or loaded, or
+        a folder that cannot be written, is no error: the program is then built from source."""
+        import hashlib
+        import tempfile
+
+        import pyopencl as cl
+
+        d = self.device
+        key = hashlib.sha256("\0".join([text, opts, d.platform.name, d.platform.version, d.name, d.version,
+                                        d.driver_version]).encode()).hexdigest()[:40]
+        path = os.path.join(_cache_dir(), f"{key}.bin")
+        try:
+            with open(path, "rb") as fh:
+                return cl.Program(self.ctx, [d], [fh.read()]).build(options=opts)
+        except (OSError, cl.Error):
+            pass
+        prg = cl.Program(self.ctx, text).build(options=opts)
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(prg.get_info(cl.program_info.BINARIES)[0])
+                os.replace(tmp, path)
+            except BaseException:
+                os.unlink(tmp)
+                raise
+        except OSError:
+            pass
         return prg
 
     def kernel(self, source: str, name: str, defines: dict | None = None):
@@ -78,7 +100,10 @@ class Runtime:
         k = self._programs.get(key)
         if k is None:
             k = cl.Kernel(self.program(source, defines), name)
-            k.set_scalar_arg_dtypes(_scalar_dtypes(k))
+            try:
+                k.set_scalar_arg_dtypes(_scalar_dtypes(k))
+            except cl.Error:                    # a driver that keeps no argument info: pyopencl reads the
+                pass                            # numpy scalars of each call itself, as before
             self._programs[key] = k
         return k
 
@@ -96,6 +121,12 @@ class Runtime:
         import pyopencl as cl
 
         return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+
+
+def _cache_dir() -> str:
+    """Where compiled kernels are kept: ``$XDG_CACHE_HOME/foamslicer/kernels`` (``~/.cache`` without it)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "foamslicer", "kernels")
 
 
 def _scalar_dtypes(kernel) -> list:

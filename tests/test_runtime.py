@@ -1,4 +1,4 @@
-"""The OpenCL runtime: kernels' scalar argument types, programs through pyopencl's binary cache."""
+"""The OpenCL runtime: kernels' scalar argument types, programs kept as the device's binaries."""
 
 import os
 import subprocess
@@ -45,21 +45,33 @@ def test_scalar_arguments_get_the_dtypes_of_the_kernels_signature():
     assert dtypes[:4] == [np.int32] * 4 and dtypes.count(None) == 9
 
 
-def test_programs_come_back_from_the_binary_cache_and_run_the_same(tmp_path):
+def test_programs_come_back_from_their_binaries_and_run_the_same(tmp_path):
     first = _run_fresh(tmp_path)
     assert first.returncode == 0, first.stderr
-    cached = [f for _, _, files in os.walk(tmp_path / "pyopencl") for f in files]
-    assert cached, "no binary written to pyopencl's cache"
+    kept = sorted((tmp_path / "foamslicer" / "kernels").iterdir())
+    assert [p.suffix for p in kept] == [".bin"], "the chains program's binary, and nothing half-written"
+    before = kept[0].stat().st_mtime_ns
     second = _run_fresh(tmp_path)
     assert second.returncode == 0, second.stderr
+    assert kept[0].stat().st_mtime_ns == before                  # loaded, not built and written again
     # Rows: vertical edges between differing labels, then horizontal ones: (0|0|1: 1, 0|2|1: 2), (0/0: 0, 0/2: 1,
     # 1/1: 0 -> 1).
     assert first.stdout.split() == second.stdout.split() == ["1", "2", "1", "0"]
 
 
-def test_a_cache_that_cannot_be_written_is_no_error(tmp_path):
-    (tmp_path / "pyopencl").write_text("a file where pyopencl's cache folder would go")
+def test_a_damaged_binary_is_built_again_from_source(tmp_path):
+    assert _run_fresh(tmp_path).returncode == 0
+    (kept,) = (tmp_path / "foamslicer" / "kernels").iterdir()
+    kept.write_bytes(b"not a program binary")
     run = _run_fresh(tmp_path)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["1", "2", "1", "0"]
-    assert "caching failed" not in run.stderr and "Traceback" not in run.stderr
+    assert kept.read_bytes() != b"not a program binary"             # replaced by the new build's
+
+
+def test_a_cache_that_cannot_be_written_is_no_error(tmp_path):
+    (tmp_path / "foamslicer").write_text("a file where the cache folder would go")
+    run = _run_fresh(tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["1", "2", "1", "0"]
+    assert "Traceback" not in run.stderr and "arning" not in run.stderr
