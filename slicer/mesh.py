@@ -286,6 +286,10 @@ def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
 
 def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Drop vertices no face uses (keeping the others' order)."""
+    seen = np.zeros(len(v), bool)
+    seen[f.ravel()] = True
+    if seen.all():                      # as an STL's parse gives them, and after a repair: nothing to drop
+        return v, f, 0
     used, inverse = np.unique(f, return_inverse=True)
     return v[used], inverse.reshape(-1, 3), len(v) - len(used)
 
