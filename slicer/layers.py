@@ -190,8 +190,13 @@ def _polygons(pts: np.ndarray, loop: np.ndarray) -> shapely.MultiPolygon:
     depth = np.zeros(len(rings), dtype=np.int64)
     parent = np.arange(len(rings))
     if len(rings) > 1:
-        inner, outer = shapely.STRtree(polys).query(polys, predicate="within")
+        # Loop i lies within loop j: the pairs whose boxes meet, then j's prepared contains (the same
+        # as the tree's "within", which is not prepared: 2-4 ms a layer on the torus, now 0.05 ms).
+        inner, outer = shapely.STRtree(polys).query(polys)
         keep = inner != outer
+        inner, outer = inner[keep], outer[keep]
+        shapely.prepare(polys)
+        keep = shapely.contains(polys[outer], polys[inner])
         inner, outer = inner[keep], outer[keep]
         np.add.at(depth, inner, 1)
         direct = depth[outer] == depth[inner] - 1
