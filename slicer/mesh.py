@@ -300,11 +300,17 @@ def _merge_vertices(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarra
     pitch = max(float(np.linalg.norm(hi - lo)) * 1e-6, 1e-9)
     cells = np.floor((v - lo) / pitch + 0.5).astype(np.int64)       # < 2**21 on each axis
     key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
-    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    # np.unique(key, return_index=True, return_inverse=True), from an unstable sort (each cell's first
+    # vertex is the least index in its run, whatever the sort): 0.1 s instead of 0.27 s for a million.
+    by_key = np.argsort(key)
+    run = np.r_[True, key[by_key][1:] != key[by_key][:-1]]
+    first = np.minimum.reduceat(by_key, np.flatnonzero(run))
+    inverse = np.empty(len(key), np.int64)
+    inverse[by_key] = np.cumsum(run) - 1
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    return v[first[order]], rank[inverse.ravel()][f], len(v) - len(first)
+    return v[first[order]], rank[inverse][f], len(v) - len(first)
 
 
 def _cancel_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:

@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slicer.errors import UserError
 from slicer.mesh import (
@@ -474,3 +476,20 @@ def test_unused_vertices_are_removed():
     fixed = repair(stray)
     assert fixed.repairs == ("removed 2 unused vertices",)
     np.testing.assert_array_equal(fixed.vertices, box.vertices)
+
+
+@settings(max_examples=60, deadline=None)
+@given(picks=st.lists(st.integers(0, 30), min_size=3, max_size=300), seed=st.integers(0, 2**16))
+def test_merged_vertices_are_the_first_of_each_place_in_the_order_first_seen(picks, seed):
+    """_merge_vertices: one vertex per place (copies of 31 points, as an STL repeats a vertex in each of
+    its faces), in the order the places first appear, each face's corners at the same places."""
+    from slicer.mesh import _merge_vertices
+
+    places = np.random.default_rng(seed).uniform(-50, 50, (31, 3)).round(3)
+    picks = picks[: len(picks) // 3 * 3]
+    v = places[picks]
+    f = np.arange(len(v)).reshape(-1, 3)
+    merged, faces, count = _merge_vertices(v, f)
+    seen = list(dict.fromkeys(picks))
+    assert np.array_equal(merged, places[seen]) and count == len(v) - len(seen)
+    assert np.array_equal(merged[faces], v[f])
