@@ -102,8 +102,8 @@ class Runtime:
             k = cl.Kernel(self.program(source, defines), name)
             try:
                 k.set_scalar_arg_dtypes(_scalar_dtypes(k))
-            except cl.Error:                    # a driver that keeps no argument info: pyopencl reads the
-                pass                            # numpy scalars of each call itself, as before
+            except cl.Error:                    # a driver that keeps no argument info: pyopencl then
+                pass                            # reads each call's numpy scalars itself
             self._programs[key] = k
         return k
 
