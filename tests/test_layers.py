@@ -163,15 +163,16 @@ def test_cross_sections_stream_in_order():
 
 
 def test_a_prisms_repeated_section_is_reused_and_a_slanted_wall_is_cut_again():
-    """cross_sections gives back the last section where the same faces are cut at the same points (a
-    prism's vertical walls), and cuts again where a face slants (the points move with z)."""
+    """cross_sections gives back the last section where the cut's loops, repeated and collinear points
+    dropped, are the last cut's (a prism's walls, whose diagonals move the raw cut points up and down
+    the wall), and nests the loops again where they move (a slanted face)."""
     prism = extrude_polygon(shapely.Polygon([(0, 0), (30, 0), (30, 20), (12, 28), (0, 20)]), 10.0)
     zs = [0.1, 2.3, 7.7]
     sections = list(cross_sections(prism, zs))
     assert sections[0] is sections[1] is sections[2]
     assert all(s.equals(cross_section(prism, z)) for s, z in zip(sections, zs))
     pyramid = place_on_bed(transform(box_mesh((10, 10, 10)), rotate=(45, 0, 0)), (100, 100, 100))
-    zs = [3.0, 3.5, 4.0]                                  # the same two faces' pair of corners, moving
+    zs = [3.0, 3.5, 4.0]                                  # a cube on its edge: the section widens with z
     sections = list(cross_sections(pyramid, zs))
     assert len({round(s.area, 9) for s in sections}) == 3
     assert all(s.equals(cross_section(pyramid, z)) for s, z in zip(sections, zs))

@@ -54,8 +54,8 @@ def test_programs_come_back_from_their_binaries_and_run_the_same(tmp_path):
     second = _run_fresh(tmp_path)
     assert second.returncode == 0, second.stderr
     assert kept[0].stat().st_mtime_ns == before                  # loaded, not built and written again
-    # Rows: vertical edges between differing labels, then horizontal ones: (0|0|1: 1, 0|2|1: 2), (0/0: 0, 0/2: 1,
-    # 1/1: 0 -> 1).
+    # Per row its vertical edges (0|0|1: one, 0|2|1: two), then the horizontal ones below it (between the
+    # rows: one, 0 over 2; below the last row: none).
     assert first.stdout.split() == second.stdout.split() == ["1", "2", "1", "0"]
 
 
