@@ -265,20 +265,24 @@ inline void consider(__global const int4 *pos, __global const float4 *gauge, int
     }
 }
 
+/* One work-item per ITEM x ITEM labels of a sub-tile (ITEM divides SUB): on a CPU device a whole
+ * sub-tile, whose list is then read once for all its labels, and a sub-tile with a single candidate
+ * written without a distance, in one loop; on a GPU one label (work-items by the thousand). */
 __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int bh, const int tiles_x,
                           const int cz, __global const int4 *pos, __global const float4 *gauge, CELL_ARGS,
                           __global const int4 *sig, __global const float *sig_lo, const int nsig,
                           __global const int *cand, __global const float *cand_lo, __global const int *cand_n,
-                          const int subs_x, __global const int *sub, __global const float *sub_lo,
+                          const int subs_x, const int nsubs, __global const int *sub, __global const float *sub_lo,
                           __global const int *sub_n, __global int *labels)
 {
-    int i = get_global_id(0), j = get_global_id(1);
-    if (i >= bw || j >= bh) return;
-    int t = (j / TILE) * tiles_x + i / TILE;
-    int u = (j / SUB) * subs_x + i / SUB;
-    int cx = label_coord(gi0 + i), cy = label_coord(gj0 + j);
-    float best = INFINITY;
-    int best_s = 0x7fffffff;
+    const int side = SUB / ITEM;                    /* work-items per sub-tile side */
+    int g = get_global_id(0);
+    int u = g / (side * side), r = g % (side * side);
+    if (u >= nsubs) return;
+    int i0 = (u % subs_x) * SUB + (r % side) * ITEM, j0 = (u / subs_x) * SUB + (r / side) * ITEM;
+    if (i0 >= bw || j0 >= bh) return;
+    int i1 = min(i0 + ITEM, bw), j1 = min(j0 + ITEM, bh);
+    int t = (j0 / TILE) * tiles_x + i0 / TILE;
     int n = sub_n[u];
     __global const int *list = sub + u * MAXB;
     __global const float *lo_b = sub_lo + u * MAXB;
@@ -288,26 +292,37 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
         lo_b = cand_lo + t * MAXC;
     }
     if (n == 1) {          /* only one site can be nearest anywhere in the (sub-)tile: no distance to compare */
-        labels[j * bw + i] = list[0];
+        int s = list[0];
+        for (int j = j0; j < j1; ++j)
+            for (int i = i0; i < i1; ++i)
+                labels[j * bw + i] = s;
         return;
     }
-    if (n >= 0) {
-        /* Sorted by a lower bound of d over the (sub-)tile (already less its slack):
-         * once it exceeds the best distance, no later site can win or tie. */
-        for (int k = 0; k < n && lo_b[k] <= best; ++k)
-            consider(pos, gauge, list[k], cx, cy, cz, &best, &best_s);
-    } else {
-        /* The tile's list overflowed: walk Σ from the tile's base cell for this label alone. */
-        int cx0 = label_coord(gi0 + (i / TILE) * TILE), cy0 = label_coord(gj0 + (j / TILE) * TILE);
-        for (int k = 0; k < nsig && sig_lo[k] <= best + slack(best); ++k) {
-            int3 c;
-            int ci = sigma_cell(sig[k], cx0, cy0, cz, lo, cf, ncx, ncy, ncz, &c);
-            if (ci < 0 || cell_lower(gbig, c, lo, cf, cx, cx, cy, cy, cz) - slack(best) > best) continue;
-            for (int s = cell_start[ci]; s < cell_start[ci + 1]; ++s)
-                consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
+    for (int j = j0; j < j1; ++j) {
+        int cy = label_coord(gj0 + j);
+        for (int i = i0; i < i1; ++i) {
+            int cx = label_coord(gi0 + i);
+            float best = INFINITY;
+            int best_s = 0x7fffffff;
+            if (n >= 0) {
+                /* Sorted by a lower bound of d over the (sub-)tile (already less its slack):
+                 * once it exceeds the best distance, no later site can win or tie. */
+                for (int k = 0; k < n && lo_b[k] <= best; ++k)
+                    consider(pos, gauge, list[k], cx, cy, cz, &best, &best_s);
+            } else {
+                /* The tile's list overflowed: walk Σ from the tile's base cell for this label alone. */
+                int cx0 = label_coord(gi0 + (i / TILE) * TILE), cy0 = label_coord(gj0 + (j / TILE) * TILE);
+                for (int k = 0; k < nsig && sig_lo[k] <= best + slack(best); ++k) {
+                    int3 c;
+                    int ci = sigma_cell(sig[k], cx0, cy0, cz, lo, cf, ncx, ncy, ncz, &c);
+                    if (ci < 0 || cell_lower(gbig, c, lo, cf, cx, cx, cy, cy, cz) - slack(best) > best) continue;
+                    for (int s = cell_start[ci]; s < cell_start[ci + 1]; ++s)
+                        consider(pos, gauge, s, cx, cy, cz, &best, &best_s);
+                }
+            }
+            labels[j * bw + i] = best_s;
         }
     }
-    labels[j * bw + i] = best_s;
 }
 
 /* Reference: every label against every site of the table. */

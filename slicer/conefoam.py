@@ -362,10 +362,11 @@ class ConeFoam:
                 rt.queue, (_round(nsubs, 64),), (64,), *common, np.int32(ux), np.int32(nsubs), np.int32(cz),
                 pos_b, g_b, cand_b, candn_b, sub_b, sublo_b, subn_b)
             lab_b = rt.empty(bw * bh * 4)
-            rt.kernel("cone", "cone_labels", defs)(rt.queue, (tx * TILE, ty * TILE), (TILE, TILE), *common,
+            items = nsubs * (SUB // defs["ITEM"]) ** 2
+            rt.kernel("cone", "cone_labels", defs)(rt.queue, (_round(items, 64),), (64,), *common,
                                                    np.int32(cz), pos_b, g_b, *cells, *sig_t,
-                                                   cand_b, candlo_b, candn_b, np.int32(ux), sub_b, sublo_b,
-                                                   subn_b, lab_b)
+                                                   cand_b, candlo_b, candn_b, np.int32(ux), np.int32(nsubs),
+                                                   sub_b, sublo_b, subn_b, lab_b)
             if device and len(blocks) == 1:
                 return lab_b, sl
             tmp = np.empty((bh, bw), dtype=np.int32)
@@ -375,7 +376,7 @@ class ConeFoam:
 
     def _defines(self):
         return {"NF": self.settings.k + 1, "NBIG": NBIG, "TILE": TILE, "MAXC": MAXC, "SUPER": SUPER, "MAXS": MAXS,
-                "SUB": SUB, "MAXB": MAXB}
+                "SUB": SUB, "MAXB": MAXB, "ITEM": labels_per_item(runtime.get().device)}
 
     def search_list(self, sl: SliceSites, ext_labels: int):
         """The search list Σ for rectangles of ext_labels x ext_labels labels (supplemental §3.2-3.3).
@@ -502,6 +503,15 @@ class ConeFoam:
 
 
 NBIG = 9
+
+
+def labels_per_item(device) -> int:
+    """Labels per side of a ``cone_labels`` work-item: a whole sub-tile on a CPU device (a work-item
+    there is a loop iteration, and a sub-tile's list is then read once: 30% quicker on PoCL than a
+    work-item per label), one label elsewhere (a GPU wants work-items by the thousand)."""
+    import pyopencl as cl
+
+    return SUB if device.type & cl.device_type.CPU else 1
 
 
 def big_cone_gauges(radius: float, apex: float) -> np.ndarray:

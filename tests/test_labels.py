@@ -110,6 +110,43 @@ def test_layers_that_reuse_a_slices_sites_label_as_a_fresh_foam_does(name):
         assert np.array_equal(sl.fixed, sl2.fixed) and np.array_equal(sl.gauges, sl2.gauges)
     assert len(foam._sites) <= 2
 
+@pytest.mark.parametrize("item", [1, 2, 4])
+def test_labels_are_the_same_whatever_each_work_item_labels(monkeypatch, item):
+    """``cone_labels`` gives a GPU's work-item one label and a CPU's a whole sub-tile: labels by
+    1, 2 or 4 per side equal the sub-tile's (the CPU's), the candidate lists overflowing too."""
+    import slicer.conefoam as cf
+
+    foam = foam_for("graded-sigma-zeta")
+    gi0, gj0, nx, ny = foam.grid_window(1.3, 0.7, 6.1, 5.2)
+    want = [foam.labels(z, gi0, gj0, nx, ny, block=48)[0] for z in (1.1, 2.6)]
+    assert cf.labels_per_item(cf.runtime.get().device) == cf.SUB
+    monkeypatch.setattr(cf, "labels_per_item", lambda device: item)
+    got = [foam.labels(z, gi0, gj0, nx, ny, block=48)[0] for z in (1.1, 2.6)]
+    assert all(np.array_equal(a, b) for a, b in zip(want, got))
+    monkeypatch.setattr(cf, "MAXB", 2)
+    monkeypatch.setattr(cf, "MAXC", 3)
+    got = [foam.labels(z, gi0, gj0, nx, ny, block=48)[0] for z in (1.1, 2.6)]
+    assert all(np.array_equal(a, b) for a, b in zip(want, got))
+
+
+@pytest.mark.parametrize("caps", [(1, 2, 4), (2, 128, 256), (8, 3, 256)],
+                         ids=["every-list-overflows", "sub-tiles-overflow", "tiles-overflow"])
+def test_labels_equal_brute_force_where_candidate_lists_overflow(monkeypatch, caps):
+    """With candidate lists too short to hold their sites, the labels fall back on the tile's list
+    or walk the search list themselves: still the brute-force labels."""
+    import slicer.conefoam as cf
+
+    monkeypatch.setattr(cf, "MAXB", caps[0])
+    monkeypatch.setattr(cf, "MAXC", caps[1])
+    monkeypatch.setattr(cf, "MAXS", caps[2])
+    foam = foam_for("graded-mu-density")
+    gi0, gj0, nx, ny = foam.grid_window(2.0, 2.0, 5.0, 5.0)
+    for z in (0.7, 1.9):
+        lab, sl = foam.labels(z, gi0, gj0, nx, ny, block=32, order="shuffle")
+        brute, _ = foam.labels(z, gi0, gj0, nx, ny, brute=True, sl=sl)
+        assert np.array_equal(lab, brute)
+
+
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st
 
