@@ -3,7 +3,9 @@
  * - boundary_*: the boundaries of a labels grid, chained (the label foams'
  *   boundary extractor, slicer/boundaries.py);
  * - euler_trails: a planar graph of polylines chained into Euler trails
- *   (slicer/graph.py euler_trails), the whole graph in one work-item.
+ *   (slicer/graph.py euler_trails), the whole graph in one work-item;
+ * - path_neighbours, path_order: the print order of open paths (slicer/planner.py
+ *   open_order), the tour in one work-item.
  *
  * In one file, so one program: a process builds each program it uses once,
  * and even from pyopencl's binary cache that costs tens of milliseconds. */
@@ -322,5 +324,163 @@ __kernel void euler_trails(const int P, const int nv,
             fresh = 0;
             ++nout;
         }
+    }
+}
+
+/* The print order of open paths (slicer/planner.py open_order; seed 002 §5.4 and §7: better than
+ * "go to the next closest path").
+ *
+ * Endpoint 2i is path i's start, 2i + 1 its end, in integer micrometres (the G-code's resolution)
+ * from a corner of the layer: squared distances are exact 64-bit integers, the same on every
+ * device; only 2-opt's lengths (their square roots) are rounded. */
+#define MAX_NEIGHBOURS 16
+
+inline long sq_dist(int2 a, int2 b)
+{
+    long dx = (long)a.x - (long)b.x, dy = (long)a.y - (long)b.y;
+    return dx * dx + dy * dy;
+}
+
+inline float dist_um(int2 a, int2 b) { return sqrt((float)sq_dist(a, b)); }
+
+/* Per endpoint i, its k nearest other endpoints within reach (squared distance <= reach2), nearest
+ * first, ties to the smaller index, -1 past the last.  The endpoints are binned on a grid of cells
+ * at least reach wide (cell[i], row-major keys cy * ncx + cx sorted in keys, by_key the endpoints
+ * in that order), so those in reach lie in the 3 x 3 cells around i's: three runs of keys. */
+__kernel void path_neighbours(const int n, const int k, __global const int2 *pts, __global const int2 *cell,
+                              __global const long *keys, __global const int *by_key, const int ncx,
+                              const int ncy, const long reach2, __global int *knn)
+{
+    int i = get_global_id(0);
+    if (i >= n) return;
+    int2 p = pts[i], c = cell[i];
+    long bd[MAX_NEIGHBOURS];
+    int bj[MAX_NEIGHBOURS];
+    int m = 0;
+    for (int row = max(c.y - 1, 0); row <= min(c.y + 1, ncy - 1); ++row) {
+        long k0 = (long)row * ncx + max(c.x - 1, 0), k1 = (long)row * ncx + min(c.x + 1, ncx - 1);
+        int lo = 0, hi = n;
+        while (lo < hi) {                       /* the first key >= k0 */
+            int mid = (lo + hi) >> 1;
+            if (keys[mid] < k0) lo = mid + 1; else hi = mid;
+        }
+        for (int s = lo; s < n && keys[s] <= k1; ++s) {
+            int j = by_key[s];
+            long d = sq_dist(p, pts[j]);
+            if (j == i || d > reach2 || (m == k && (d > bd[k - 1] || (d == bd[k - 1] && j > bj[k - 1]))))
+                continue;
+            int t = m < k ? m++ : k - 1;
+            while (t > 0 && (bd[t - 1] > d || (bd[t - 1] == d && bj[t - 1] > j))) {
+                bd[t] = bd[t - 1];
+                bj[t] = bj[t - 1];
+                --t;
+            }
+            bd[t] = d;
+            bj[t] = j;
+        }
+    }
+    for (int t = 0; t < k; ++t) knn[i * k + t] = t < m ? bj[t] : -1;
+}
+
+/* The travel of a tour: from pos into each path's entry, out of its exit. */
+inline float tour_travel(int n, __global const int2 *pts, int2 pos, __global const int *order,
+                         __global const int *flip)
+{
+    float t = 0.0f;
+    int2 at = pos;
+    for (int i = 0; i < n; ++i) {
+        int entry = 2 * order[i] + flip[i];
+        t += dist_um(at, pts[entry]);
+        at = pts[entry ^ 1];
+    }
+    return t;
+}
+
+/* One work-item: the n paths' order (out[0..n)) and flips (out[n..2n), 1: reversed) from pos.
+ *
+ * Nearest neighbour: after a path, the next is its exit's nearest neighbour (knn) whose path is
+ * left, or, where none is, the nearest endpoint of any path left (the first of equals); the given
+ * order (0, 1, ...; a foam's trails come in their Euler circuit's order) instead where its travel
+ * is shorter.  Then 2-opt, at most `passes` passes: for the travel into position i, from point A
+ * (the exit of position i - 1, or pos), the runs i..j whose last path's exit is one of A's
+ * neighbours, reversed where that shortens the travel by more than a micrometre (reversing a run
+ * of paths reverses each of them).  k = 0: nearest neighbour alone, over every endpoint.
+ * alive (n) and exit_at (2n) are scratch. */
+__kernel void path_order(const int n, const int k, __global const int2 *pts, __global const int *knn,
+                         const int2 pos, const int passes, __global int *alive, __global int *exit_at,
+                         __global int *out)
+{
+    if (get_global_id(0) != 0) return;
+    __global int *order = out, *flip = out + n;
+    for (int i = 0; i < n; ++i) alive[i] = 1;
+    int2 at = pos;
+    int ex = -1;
+    for (int i = 0; i < n; ++i) {
+        int j = -1;
+        if (ex >= 0)
+            for (int t = 0; t < k; ++t) {
+                int q = knn[ex * k + t];
+                if (q < 0) break;
+                if (alive[q >> 1]) { j = q; break; }
+            }
+        if (j < 0) {
+            long best = LONG_MAX;
+            for (int q = 0; q < 2 * n; ++q) {
+                if (!alive[q >> 1]) continue;
+                long d = sq_dist(at, pts[q]);
+                if (d < best) { best = d; j = q; }
+            }
+        }
+        order[i] = j >> 1;
+        flip[i] = j & 1;
+        alive[j >> 1] = 0;
+        ex = j ^ 1;
+        at = pts[ex];
+    }
+    if (k == 0) return;                                 /* plain nearest neighbour */
+    /* The given order where it travels less (alive, all 0 now, holds it: no flips). */
+    for (int i = 0; i < n; ++i) exit_at[i] = i;
+    if (tour_travel(n, pts, pos, exit_at, alive) < tour_travel(n, pts, pos, order, flip))
+        for (int i = 0; i < n; ++i) { order[i] = i; flip[i] = 0; }
+    if (n < 3) return;
+    for (int q = 0; q < 2 * n; ++q) exit_at[q] = -1;     /* per endpoint: the position of the path it is the exit of */
+    for (int i = 0; i < n; ++i) exit_at[(2 * order[i] + flip[i]) ^ 1] = i;
+    for (int pass = 0; pass < passes; ++pass) {
+        int improved = 0;
+        for (int i = 0; i + 1 < n; ++i) {
+            int a = i > 0 ? (2 * order[i - 1] + flip[i - 1]) ^ 1 : -1;
+            int2 pa = a >= 0 ? pts[a] : pos, ps = pts[2 * order[i] + flip[i]];
+            float d_as = dist_um(pa, ps), best = 1.0f;
+            int best_j = -1;
+            for (int t = 0; a >= 0 && t < k; ++t) {
+                int q = knn[a * k + t];
+                if (q < 0) break;
+                int j = exit_at[q];
+                if (j <= i) continue;                   /* q must be the exit of a path after i */
+                int2 pe = pts[q];
+                float gain = d_as - dist_um(pa, pe);
+                if (j + 1 < n) {
+                    int2 pn = pts[2 * order[j + 1] + flip[j + 1]];
+                    gain += dist_um(pe, pn) - dist_um(ps, pn);
+                }
+                if (gain > best) { best = gain; best_j = j; }
+            }
+            if (best_j < 0) continue;
+            for (int lo = i, hi = best_j; lo < hi; ++lo, --hi) {
+                int o = order[lo], f = flip[lo];
+                order[lo] = order[hi];
+                flip[lo] = flip[hi];
+                order[hi] = o;
+                flip[hi] = f;
+            }
+            for (int m = i; m <= best_j; ++m) {
+                flip[m] ^= 1;
+                int e = (2 * order[m] + flip[m]) ^ 1;
+                exit_at[e] = m;
+                exit_at[e ^ 1] = -1;
+            }
+            improved = 1;
+        }
+        if (!improved) break;
     }
 }

@@ -2,7 +2,8 @@
 
 Open paths (infill lines, foam trails) are ordered by nearest neighbour from
 the nozzle's position, each entered at its nearer end, then improved by 2-opt
-on the sequence (reversing a run of paths reverses each of them too).  Closed
+on the sequence (reversing a run of paths reverses each of them too), in
+``kernels/chains.cl`` (the tour is sequential: one work-item).  Closed
 loops (perimeters) start at the vertex nearest the nozzle.  A travel needs a
 retraction when it is longer than ``retract_min_travel`` and either leaves
 the layer's cross-section or is longer than ``max_unretracted``; one that
@@ -36,169 +37,82 @@ class Extrusion:
 
 
 SMOOTHING = 0.1             # mm: the default tolerance of round_corners for foam paths
-NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt
+NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt (<= 16)
+TWO_OPT_PASSES = 3
+MAX_SPAN_UM = 2**31 - 1     # endpoints and the nozzle's position, from their corner, in int32 micrometres
 
 
-def _tour_cost(starts, ends, order, flip, pos):
-    s = np.where(flip[:, None], ends[order], starts[order])
-    e = np.where(flip[:, None], starts[order], ends[order])
-    prev = np.vstack([pos[None], e[:-1]])
-    return float(np.hypot(*(s - prev).T).sum())
+def _tour(starts: np.ndarray, ends: np.ndarray, pos, k: int, passes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, flips) of open paths (start/end points (n, 2) mm) from pos, in ``kernels/chains.cl``:
+    nearest neighbour over each exit's k nearest endpoints in reach (:func:`_neighbours`), then the
+    given order where it travels less, and ``passes`` of 2-opt over the same lists (``path_order``).
+    k = 0: plain nearest neighbour, every endpoint a candidate.
+
+    Points are rounded to the micrometre, from the corner of their box and pos's."""
+    import pyopencl as cl
+
+    from . import runtime
+
+    n = len(starts)
+    pts = np.empty((2 * n + 1, 2))
+    pts[0:-1:2], pts[1:-1:2], pts[-1] = starts, ends, pos
+    um = np.rint(pts * 1000.0)
+    um -= um.min(axis=0)
+    if um.max() > MAX_SPAN_UM:
+        raise ValueError(f"paths span {um.max() / 1e6:.0f} m: more than int32 micrometres hold")
+    um = um.astype(np.int32)
+    rt = runtime.get()
+    pts_b = rt.buffer(um[:-1])
+    knn_b = _neighbours(rt, pts_b, um[:-1], k) if k else rt.empty(4)
+    out = np.empty(2 * n, np.int32)
+    out_b = rt.empty(out.nbytes)
+    rt.kernel("chains", "path_order")(
+        rt.queue, (1,), (1,), np.int32(n), np.int32(k), pts_b, knn_b, um[-1].view(cl.cltypes.int2)[0],
+        np.int32(passes), rt.empty(n * 4), rt.empty(2 * n * 4), out_b)
+    cl.enqueue_copy(rt.queue, out, out_b)
+    return out[:n].astype(np.int64), out[n:].astype(bool)
 
 
-BRUTE_KNN = 320              # up to this many points, _knn compares every pair with numpy
+def _neighbours(rt, pts_b, pts: np.ndarray, k: int):
+    """A device buffer (m, k) of each point's k nearest other points (``pts`` (m, 2) int32, on the
+    device as pts_b), nearest first, ties to the lower index, -1 past the last found: of those
+    within reach, 3 x the mean spacing over their box (``path_neighbours``)."""
+    m = len(pts)
+    lo = pts.min(axis=0)
+    w, h = (pts.max(axis=0) - lo).tolist()
+    reach = max(3.0 * math.sqrt(max(w * h, 1.0) / m), 1.0)
+    cell = (pts - lo) // math.ceil(reach)                   # cells at least reach wide
+    ncx, ncy = (cell.max(axis=0) + 1).tolist()
+    key = cell[:, 1].astype(np.int64) * ncx + cell[:, 0]
+    by_key = np.argsort(key, kind="stable").astype(np.int32)
+    knn_b = rt.empty(m * k * 4)
+    rt.kernel("chains", "path_neighbours")(
+        rt.queue, (-(-m // 64) * 64,), (64,), np.int32(m), np.int32(k), pts_b, rt.buffer(cell.astype(np.int32)),
+        rt.buffer(key[by_key]), rt.buffer(by_key), np.int32(ncx), np.int32(ncy), np.int64(math.floor(reach * reach)),
+        knn_b)
+    return knn_b
 
 
-def _pairs_in_reach(tree, pts: np.ndarray, rows: np.ndarray, reach: float):
-    """(a, b, squared distance) of the points b within reach of each point a of rows, a != b, by
-    (a, b) (an STRtree query of rows' points, then the exact test on the squared distance)."""
-    i, b = tree.query(shapely.points(pts[rows]), predicate="dwithin", distance=reach * (1.0 + 1e-9))
-    a = rows[i]
-    o = np.argsort(a * len(pts) + b)
-    a, b = a[o], b[o]
-    dx, dy = (pts[a] - pts[b]).T
-    d2 = dx * dx + dy * dy
-    keep = (a != b) & (d2 <= reach * reach)
-    return a[keep], b[keep], d2[keep]
+def neighbour_lists(pts: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
+    """:func:`_neighbours` of points (m, 2) int32, read back (m, k)."""
+    import pyopencl as cl
 
+    from . import runtime
 
-def _knn(pts: np.ndarray, k: int, brute: bool | None = None) -> np.ndarray:
-    """Indices (n, k) of each point's nearest other points, nearest first, -1 past the last found.
-
-    Only points within a radius (a few times the mean spacing) count, ties
-    going to the lower index; a point with fewer neighbours in reach gets
-    fewer.  The pairs in reach come from comparing every pair at once, up to
-    ``BRUTE_KNN`` points, or from a shapely STRtree (``brute`` chooses); both
-    give the same lists.  The tree is asked for half the radius first, which
-    holds the k nearest of most points (the radius is reckoned over the
-    points' bounding box, which a ring or an L fills loosely), then for the
-    whole radius around the points with fewer than k in the half.
-    """
-    n = len(pts)
-    out = np.full((n, k), -1, np.int64)
-    if n < 2:
-        return out
-    span = np.ptp(pts, axis=0)
-    reach = max(3.0 * math.sqrt(max(span[0] * span[1], 1e-6) / n), 1e-3)
-    if n <= BRUTE_KNN if brute is None else brute:
-        dx = pts[:, None, 0] - pts[None, :, 0]
-        dy = pts[:, None, 1] - pts[None, :, 1]
-        d2 = dx * dx + dy * dy
-        np.fill_diagonal(d2, np.inf)
-        d2[d2 > reach * reach] = np.inf
-        # Only the pairs up to each point's k-th nearest distance (ties at it included) are sorted.
-        kth = np.partition(d2, min(k, n - 1) - 1, axis=1)[:, min(k, n - 1) - 1]
-        a, b = np.nonzero((d2 <= kth[:, None]) & (d2 < np.inf))   # pairs (a, b) in row-major order
-        d2 = d2[a, b]
-    else:
-        tree = shapely.STRtree(shapely.points(pts))
-        a, b, d2 = _pairs_in_reach(tree, pts, np.arange(n), reach / 2)
-        # k within half the radius: those are the k nearest within the radius too (ties included).
-        found = np.bincount(a, minlength=n)
-        short = np.flatnonzero(found < k)
-        if len(short):
-            far = _pairs_in_reach(tree, pts, short, reach)
-            keep = found[a] >= k
-            a, b, d2 = (np.concatenate([x[keep], y]) for x, y in zip((a, b, d2), far))
-    o = np.argsort(d2, kind="stable")           # by a, then distance, then b (stable sorts, last key first)
-    o = o[np.argsort(a[o], kind="stable")]
-    a, b = a[o], b[o]
-    first = np.searchsorted(a, np.arange(n))
-    rank = np.arange(len(a)) - first[a]
-    sel = rank < k
-    out[a[sel], rank[sel]] = b[sel]
+    rt = runtime.get()
+    pts = np.ascontiguousarray(pts, dtype=np.int32)
+    out = np.empty((len(pts), k), np.int32)
+    cl.enqueue_copy(rt.queue, out, _neighbours(rt, rt.buffer(pts), pts, k))
     return out
 
 
-def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos, knn: np.ndarray | None = None):
-    """Greedy order and flips of open paths (start/end points (n, 2)) from position pos.
-
-    Endpoint 2i is path i's start, 2i + 1 its end; after a path the next one
-    is sought among its exit's ``knn`` neighbours first (all endpoints when
-    none of them is left).
-    """
-    n = len(starts)
-    pts = np.empty((2 * n, 2))
-    pts[0::2], pts[1::2] = starts, ends
-    alive = np.ones(n, bool)
-    order = np.empty(n, np.int64)
-    flip = np.zeros(n, bool)
-    p = np.asarray(pos, float)
-    exit_pt = -1
-    for i in range(n):
-        j = -1
-        if exit_pt >= 0 and knn is not None:
-            for q in knn[exit_pt]:
-                if q >= 0 and alive[q >> 1]:
-                    j = int(q)
-                    break
-        if j < 0:
-            d = np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1])
-            d[np.repeat(~alive, 2)] = np.inf
-            j = int(np.argmin(d))
-        path = j >> 1
-        order[i] = path
-        flip[i] = bool(j & 1)
-        alive[path] = False
-        exit_pt = j ^ 1
-        p = pts[exit_pt]
-    return order, flip
-
-
-def two_opt(starts, ends, order, flip, pos, knn: np.ndarray, passes: int = 3):
-    """2-opt on an open tour of paths with neighbour lists (reversing a run reverses each path in it).
-
-    For the travel into the path at position i, from point A (the end of
-    position i - 1, or pos), the candidate runs i..j are those whose last
-    path ends at one of A's ``knn`` neighbours: reversing the run turns the
-    travels A -> s_i and e_j -> s_{j+1} into A -> e_j and s_i -> s_{j+1}.
-    """
-    n = len(order)
-    if n < 3:
-        return order.copy(), flip.copy()
-    # Plain Python lists and floats: this loop reads single elements, which numpy makes slow.
-    xy = np.empty((2 * n, 2))
-    xy[0::2], xy[1::2] = starts, ends
-    pts = xy.tolist()
-    nbr = knn.tolist()
-    order_l, flip_l = [int(v) for v in order], [bool(v) for v in flip]
-    exit_at = [-1] * (2 * n)             # per endpoint: the tour position of the path it is the exit of, or -1
-    for k, (path, f) in enumerate(zip(order_l, flip_l)):
-        exit_at[(2 * path + f) ^ 1] = k
-    pos = [float(pos[0]), float(pos[1])]
-    hypot = math.hypot
-
-    for _ in range(passes):
-        improved = False
-        for i in range(n - 1):
-            a_idx = (2 * order_l[i - 1] + flip_l[i - 1]) ^ 1 if i > 0 else -1
-            ax, ay = pts[a_idx] if a_idx >= 0 else pos
-            sx, sy = pts[2 * order_l[i] + flip_l[i]]
-            best, best_j = 1e-9, -1
-            d_ai = hypot(ax - sx, ay - sy)
-            for q in (nbr[a_idx] if a_idx >= 0 else ()):
-                if q < 0:
-                    break
-                j = exit_at[q]
-                if j <= i:                      # q must be the exit of a path after i
-                    continue
-                ex, ey = pts[q]
-                gain = d_ai - hypot(ax - ex, ay - ey)
-                if j < n - 1:
-                    nx, ny = pts[2 * order_l[j + 1] + flip_l[j + 1]]
-                    gain += hypot(ex - nx, ey - ny) - hypot(sx - nx, sy - ny)
-                if gain > best:
-                    best, best_j = gain, j
-            if best_j >= 0:
-                order_l[i:best_j + 1] = order_l[i:best_j + 1][::-1]
-                flip_l[i:best_j + 1] = [not f for f in flip_l[i:best_j + 1][::-1]]
-                for k in range(i, best_j + 1):
-                    e = (2 * order_l[k] + flip_l[k]) ^ 1
-                    exit_at[e], exit_at[e ^ 1] = k, -1
-                improved = True
-        if not improved:
-            break
-    return np.array(order_l, np.int64), np.array(flip_l, bool)
+def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy order and flips of open paths (start/end points (n, 2)) from position pos: each next
+    path the one with the nearest endpoint to the last one's exit (seed 002 §5.4's "go to the next
+    closest path"), entered there."""
+    if not len(starts):
+        return np.zeros(0, np.int64), np.zeros(0, bool)
+    return _tour(np.asarray(starts, float), np.asarray(ends, float), pos, 0, 0)
 
 
 def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
@@ -214,18 +128,12 @@ def order_open(paths: list[np.ndarray], pos) -> list[np.ndarray]:
 
 
 def open_order(paths: list[np.ndarray], pos) -> tuple[np.ndarray, np.ndarray]:
-    """The order (indices) and flips (reversed or not) that :func:`order_open` applies."""
+    """The order (indices) and flips (reversed or not) that :func:`order_open` applies (:func:`_tour`)."""
+    if not paths:
+        return np.zeros(0, np.int64), np.zeros(0, bool)
     starts = np.array([p[0] for p in paths], float)
     ends = np.array([p[-1] for p in paths], float)
-    pts = np.empty((2 * len(paths), 2))
-    pts[0::2], pts[1::2] = starts, ends
-    knn = _knn(pts, NEIGHBOURS)
-    pos = np.asarray(pos, float)
-    order, flip = nearest_neighbour(starts, ends, pos, knn)
-    given, gflip = np.arange(len(paths)), np.zeros(len(paths), bool)
-    if _tour_cost(starts, ends, given, gflip, pos) < _tour_cost(starts, ends, order, flip, pos):
-        order, flip = given, gflip
-    return two_opt(starts, ends, order, flip, pos, knn)
+    return _tour(starts, ends, pos, NEIGHBOURS, TWO_OPT_PASSES)
 
 
 def start_loop_near(loop: np.ndarray, pos) -> np.ndarray:
@@ -240,6 +148,8 @@ def order_islands(centres: np.ndarray, pos) -> list[int]:
     """Islands by nearest neighbour from pos (their representative points (n, 2))."""
     if not len(centres):
         return []
+    if len(centres) == 1:
+        return [0]
     order, _ = nearest_neighbour(centres, centres, pos)
     return order.tolist()
 

@@ -108,43 +108,83 @@ def test_polylines_keep_their_inner_points():
     assert len(t) == 5 and np.isclose(_length(t), _length(a) + _length(b))
 
 
+def _travel(ps, pos):
+    t, p = 0.0, np.asarray(pos, float)
+    for q in ps:
+        t += float(np.hypot(*(q[0] - p)))
+        p = q[-1]
+    return t
+
+
 @settings(max_examples=30, deadline=None)
-@given(st.integers(2, 80), st.integers(0, 2**31 - 1))
+@given(st.integers(1, 80), st.integers(0, 2**31 - 1))
 def test_ordering_never_lengthens_travel_and_keeps_the_paths(n, seed):
+    """The tour is never longer than the given order's (within the micrometre the planner rounds
+    each point to: 1.5 um a travel) and holds every path once, either way round."""
     rng = np.random.default_rng(seed)
     paths = [rng.random((2, 2)) * 50 for _ in range(n)]
-
-    def travel(ps, pos):
-        t, p = 0.0, np.asarray(pos)
-        for q in ps:
-            t += float(np.hypot(*(q[0] - p)))
-            p = q[-1]
-        return t
-
     out = planner.order_open(paths, (0.0, 0.0))
     assert sorted(map(lambda p: tuple(sorted(map(tuple, p))), out)) == sorted(
         map(lambda p: tuple(sorted(map(tuple, p))), paths))
-    assert travel(out, (0, 0)) <= travel(paths, (0, 0)) + 1e-9
+    assert _travel(out, (0, 0)) <= _travel(paths, (0, 0)) + 2 * n * 1.5e-3
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.integers(0, 60), st.sampled_from([0.0, 0.25, 1.0]), st.integers(1, 10), st.integers(0, 2**31 - 1))
-def test_neighbour_lists_are_the_nearest_in_reach_by_either_search(n, grid, k, seed):
-    """_knn's pairwise numpy search and its STRtree search give the same lists: each point's k nearest
-    others within reach (3 x the mean spacing), nearest first, ties to the lower index (points on a
-    grid of ``grid`` mm tie often, and coincide)."""
-    pts = np.random.default_rng(seed).random((n, 2)) * 20
+@given(st.integers(1, 400), st.sampled_from([0, 250, 1000]), st.integers(1, 16), st.integers(0, 2**31 - 1))
+def test_neighbour_lists_are_the_nearest_in_reach(n, grid, k, seed):
+    """Each point's k nearest others within reach (3 x the mean spacing over the points' box),
+    nearest first, ties to the lower index (points on a grid of ``grid`` um tie often, and
+    coincide), found through cells of the reach's width."""
+    pts = (np.random.default_rng(seed).random((n, 2)) * 20000).astype(np.int64)
     if grid:
-        pts = np.round(pts / grid) * grid
-    pairwise = planner._knn(pts, k)
-    assert n > planner.BRUTE_KNN or np.array_equal(pairwise, planner._knn(pts, k, brute=False))
-    if n >= 2:
-        w, h = np.ptp(pts, axis=0)
-        reach = max(3.0 * np.sqrt(max(w * h, 1e-6) / n), 1e-3)
-        for i in range(n):
-            d2 = ((pts - pts[i]) ** 2).sum(axis=1)
-            want = sorted((d2[j], j) for j in range(n) if j != i and d2[j] <= reach * reach)[:k]
-            assert pairwise[i].tolist() == [j for _, j in want] + [-1] * (k - len(want))
+        pts = pts // grid * grid
+    got = planner.neighbour_lists(pts.astype(np.int32), k)
+    w, h = np.ptp(pts, axis=0)
+    reach = max(3.0 * np.sqrt(max(float(w) * float(h), 1.0) / n), 1.0)
+    for i in range(n):
+        d2 = ((pts - pts[i]) ** 2).sum(axis=1)
+        want = sorted((d2[j], j) for j in range(n) if j != i and d2[j] <= reach * reach)[:k]
+        assert got[i].tolist() == [j for _, j in want] + [-1] * (k - len(want))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 60), st.sampled_from([0.0, 0.5]), st.integers(0, 2**31 - 1))
+def test_nearest_neighbour_goes_to_the_nearest_endpoint_left(n, grid, seed):
+    """Seed 002 §5.4's baseline: from the nozzle, and then from each path's exit, the path with the
+    nearest endpoint (the first of equals, starts before ends), entered there."""
+    rng = np.random.default_rng(seed)
+    starts, ends = rng.random((n, 2)) * 30, rng.random((n, 2)) * 30
+    if grid:
+        starts, ends = np.round(starts / grid) * grid, np.round(ends / grid) * grid
+    order, flip = planner.nearest_neighbour(starts, ends, (1.0, 2.0))
+    pts = np.empty((2 * n, 2))
+    pts[0::2], pts[1::2] = starts, ends
+    um = np.rint(np.vstack([pts, [1.0, 2.0]]) * 1000).astype(np.int64)
+    left, at, want = set(range(n)), um[-1], []
+    while left:
+        d2 = ((um[:-1] - at) ** 2).sum(axis=1)
+        j = min((d2[q], q) for q in range(2 * n) if q // 2 in left)[1]
+        want.append((j // 2, bool(j & 1)))
+        left.discard(j // 2)
+        at = um[j ^ 1]
+    assert list(zip(order.tolist(), flip.tolist())) == want
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_two_opt_shortens_the_nearest_neighbour_tour(seed):
+    """2-opt never lengthens the tour it starts from, and takes 5-8% off the travel between 200
+    random 2 mm strokes (nearest neighbour's long jumps back, untangled)."""
+    rng = np.random.default_rng(seed)
+    starts = rng.random((200, 2)) * 50
+    d = rng.normal(size=(200, 2))
+    ends = starts + 2 * d / np.hypot(*d.T)[:, None]
+    paths = [np.array([a, b]) for a, b in zip(starts, ends)]
+    travel = []
+    for passes in (0, 1, planner.TWO_OPT_PASSES):
+        order, flip = planner._tour(starts, ends, (0.0, 0.0), planner.NEIGHBOURS, passes)
+        travel.append(_travel([paths[i][::-1] if f else paths[i] for i, f in zip(order, flip)], (0, 0)))
+    assert travel[2] <= travel[1] + 0.01 <= travel[0] + 0.02
+    assert travel[2] < 0.97 * travel[0]
 
 
 def test_two_opt_untangles_a_crossing():
