@@ -39,8 +39,9 @@ def test_scalar_arguments_get_the_dtypes_of_the_kernels_signature():
     rt = runtime.get()
     count = rt.kernel("chains", "boundary_count")
     assert runtime._scalar_dtypes(count) == [None, np.int32, np.int32, None]
-    defs = {"NF": 9, "NBIG": 9, "TILE": 16, "MAXC": 128, "SUPER": 4, "MAXS": 256, "SUB": 8, "MAXB": 8}
-    dtypes = runtime._scalar_dtypes(rt.kernel("cone", "cone_super", defs))
+    from slicer.conefoam import ConeFoam, ConeSettings
+
+    dtypes = runtime._scalar_dtypes(rt.kernel("cone", "cone_super", ConeFoam(ConeSettings())._defines()))
     assert ct.int4 in dtypes and np.float32 in dtypes       # CELL_ARGS: the table's lower corner, the cell
     assert dtypes[:4] == [np.int32] * 4 and dtypes.count(None) == 9
 
