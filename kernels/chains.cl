@@ -114,14 +114,20 @@ inline int2 vertex_links(__global const int *lab, int rows, int cols, __global c
  * in and one out, or -1. */
 __kernel void boundary_links(__global const int *lab, const int rows, const int cols,
                              __global const int *eid_v, __global const int *eid_h,
-                             __global const int *tail, __global const int *head, const int n,
-                             __global int *prev, __global int *next)
+                             __global const int *tail, __global const int *head, __global const int2 *mid2,
+                             const int n, __global int *prev, __global int *next)
 {
     int e = get_global_id(0);
     if (e >= n) return;
-    int w = cols + 1;
-    int2 t = vertex_links(lab, rows, cols, eid_v, eid_h, tail[e] / w, tail[e] % w);
-    int2 h = vertex_links(lab, rows, cols, eid_v, eid_h, head[e] / w, head[e] % w);
+    /* The edge's two vertices from its midpoint (no division: a vertex id's row and column would
+     * take one each): (r, c) and the next one up (a vertical edge) or east (a horizontal one). */
+    int2 m = mid2[e];
+    int vertical = (m.x & 1) == 0;
+    int r = m.y >> 1, c = m.x >> 1;
+    int r1 = r + vertical, c1 = c + !vertical;
+    int first_is_tail = tail[e] == r * (cols + 1) + c;
+    int2 t = vertex_links(lab, rows, cols, eid_v, eid_h, first_is_tail ? r : r1, first_is_tail ? c : c1);
+    int2 h = vertex_links(lab, rows, cols, eid_v, eid_h, first_is_tail ? r1 : r, first_is_tail ? c1 : c);
     prev[e] = t.x >= 0 && t.y >= 0 ? t.x : -1;
     next[e] = h.x >= 0 && h.y >= 0 ? h.y : -1;
 }

@@ -110,7 +110,7 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
     g = _items(n)
     prev_b, next_b = rt.empty(n * 4), rt.empty(n * 4)
     rt.kernel("chains", "boundary_links")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), eid_v, eid_h,
-                                          edges.tail, edges.head, np.int32(n), prev_b, next_b)
+                                          edges.tail, edges.head, edges.mid2, np.int32(n), prev_b, next_b)
     piece_b = cross_b = None
     if piece_of is not None:
         piece_b = piece_of(edges)
