@@ -29,7 +29,6 @@ parameter fields can produce, after the family rules of §4.3.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,14 +56,6 @@ def bisector_slopes(pa: Polytope, pb: Polytope) -> np.ndarray:
     slope = np.arccos(np.clip(cosine, 0.0, 1.0))
     slope[norm < _TOL] = np.pi / 2       # identical facets generate no bisector facet
     return slope
-
-
-def _direction(e, a, n_f, alpha_f):
-    """Direction of the bisector point as a point a walks along e, paired with facet f."""
-    gap = alpha_f - n_f @ a
-    if abs(gap) < _TOL:
-        return None                       # a lies on H_f: the bisector point is at infinity
-    return np.sign(gap) * ((n_f @ e) * a + gap * e)
 
 
 def _feasible_2d(a: np.ndarray, b: np.ndarray, margin: float = 1e-7) -> bool:
@@ -128,73 +119,95 @@ def _vertex_neighbours(p: Polytope):
     return nbrs
 
 
+def _up(d: np.ndarray) -> np.ndarray:
+    """Whether directions d (..., D) go up (beyond the tolerance, relative to their length)."""
+    return d[..., -1] > _TOL * np.maximum(1.0, np.linalg.norm(d, axis=-1))
+
+
 def _vertex_facet_minima(pa: Polytope, pb: Polytope):
-    """Vertex of one polytope paired with a facet of the other (both roles)."""
+    """Vertex of one polytope paired with a facet of the other (both roles).  The directions first,
+    for every pair at once: only a pair whose bisector edges all go up needs the feasibility
+    problem of :func:`_vertex_facet_realizable`."""
     out = []
     for p_v, p_f, tag in ((pa, pb, "a/b"), (pb, pa, "b/a")):
         nbrs = _vertex_neighbours(p_v)
         same = p_v is p_f
         for vi, v in enumerate(p_v.vertices):
-            for fi in range(len(p_f.normals)):
+            if not nbrs[vi]:
+                continue
+            e = p_v.vertices[nbrs[vi]] - v                      # (W, D): along each edge at v
+            gap = p_f.alphas - p_f.normals @ v                  # (F,)
+            d = np.sign(gap)[:, None, None] * ((e @ p_f.normals.T).T[:, :, None] * v + gap[:, None, None] * e)
+            ok = (np.abs(gap) >= _TOL) & _up(d).all(axis=1)     # (F,): every direction defined, and up
+            for fi in np.flatnonzero(ok).tolist():
                 if same and fi in p_v.vertex_facets[vi]:
                     continue
-                if not _vertex_facet_realizable(p_v, vi, p_f, fi):
-                    continue
-                dirs = [_direction(p_v.vertices[w] - v, v, p_f.normals[fi], p_f.alphas[fi]) for w in nbrs[vi]]
-                if any(d is None for d in dirs) or not dirs:
-                    continue
-                if all(d[-1] > _TOL * max(1.0, np.linalg.norm(d)) for d in dirs):
+                if _vertex_facet_realizable(p_v, vi, p_f, fi):
                     out.append(Violation("minimum", f"vertex {np.round(v, 4).tolist()} ({tag}) with facet {fi}"
                                                     " makes a bisector vertex whose edges all go up"))
     return out
 
 
-def _edge_facets(p: Polytope, edge):
-    i, j = edge
-    return sorted(p.vertex_facets[i] & p.vertex_facets[j])
+def _edge_facets(p: Polytope) -> tuple[np.ndarray, np.ndarray]:
+    """The facets at each edge of p (E, M) padded with -1, M the most of any edge (2 but where
+    vertices are degenerate), in facet order."""
+    facets = [sorted(p.vertex_facets[i] & p.vertex_facets[j]) for i, j in p.edges]
+    out = np.full((len(facets), max(map(len, facets), default=0)), -1, np.int64)
+    for k, f in enumerate(facets):
+        out[k, :len(f)] = f
+    return out, out >= 0
+
+
+def _edge_directions(e: np.ndarray, mid: np.ndarray, p: Polytope, facets: np.ndarray):
+    """The direction the bisector point moves in as a point a walks along e, paired with facet f
+    (module docstring: sign(alpha_f - n_f . a) ((n_f . e) a + (alpha_f - n_f . a) e)), for every
+    pair of an edge of one polytope (directions e (Ea, D), midpoints a = mid (Ea, D)) and a facet at
+    an edge of the other (facets (Eb, M) of p): (Ea, Eb, M, D), and where a lies on H_f, the
+    bisector point at infinity (Ea, Eb, M)."""
+    n, alpha = p.normals[facets], p.alphas[facets]                      # (Eb, M, D), (Eb, M)
+    gap = alpha[None] - np.einsum("bmd,ad->abm", n, mid)                # (Ea, Eb, M)
+    ne = np.einsum("bmd,ad->abm", n, e)
+    d = np.sign(gap)[..., None] * (ne[..., None] * mid[:, None, None] + gap[..., None] * e[:, None, None])
+    return d, np.abs(gap) < _TOL
+
+
+def _two_up(up: np.ndarray, up_back: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(Ea, Eb): whether two different facets s0 != s1 of the (padded, ``valid``) facets make the
+    directions up (s0, forwards) and up_back (s1, backwards) both go up."""
+    m = valid.shape[-1]
+    pair = ~np.eye(m, dtype=bool)
+    both = up[..., :, None] & up_back[..., None, :] & pair & valid[..., :, None] & valid[..., None, :]
+    return both.any(axis=(-1, -2))
 
 
 def _edge_edge_minima(pa: Polytope, pb: Polytope):
-    out = []
-    for ea in pa.edges:
-        a0, a1 = pa.vertices[ea[0]], pa.vertices[ea[1]]
-        fa = _edge_facets(pa, ea)
-        for eb in pb.edges:
-            b0, b1 = pb.vertices[eb[0]], pb.vertices[eb[1]]
-            fb = _edge_facets(pb, eb)
-            da, db = a1 - a0, b1 - b0
-            if np.linalg.norm(np.cross(da, db)) < _TOL:
-                continue                  # parallel edges never cross in projection
-            if pa is pb and ea == eb:
-                continue
-            # Leaving directions along +/-da paired with a facet next to eb, and vice versa.
-            mid_a, mid_b = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
-
-            def dirs(e, mid, facets, poly):
-                res = []
-                for f in facets:
-                    d = _direction(e, mid, poly.normals[f], poly.alphas[f])
-                    res.append(d)
-                return res
-
-            plus_a = dirs(da, mid_a, fb, pb)
-            minus_a = dirs(-da, mid_a, fb, pb)
-            plus_b = dirs(db, mid_b, fa, pa)
-            minus_b = dirs(-db, mid_b, fa, pa)
-            if any(d is None for d in plus_a + minus_a + plus_b + minus_b):
-                continue
-            up = lambda d: d[-1] > _TOL * max(1.0, np.linalg.norm(d))  # noqa: E731
-            for sa in itertools.permutations(range(len(fb)), 2):
-                for sb in itertools.permutations(range(len(fa)), 2):
-                    if (up(plus_a[sa[0]]) and up(minus_a[sa[1]]) and up(plus_b[sb[0]]) and up(minus_b[sb[1]])):
-                        out.append(Violation("minimum", f"edges {np.round(a0, 3).tolist()}-{np.round(a1, 3).tolist()}"
-                                                        f" and {np.round(b0, 3).tolist()}-{np.round(b1, 3).tolist()}"
-                                                        " make a bisector vertex whose edges all go up"))
-                        break
-                else:
-                    continue
-                break
-    return out
+    """An edge of each polytope: the bisector vertex they make is a minimum where walking either
+    edge either way goes up, with some assignment of the other edge's two facets to the two
+    directions (conservative; module docstring).  Every pair of edges at once."""
+    if not pa.edges or not pb.edges:
+        return []
+    ia, ib = np.array(pa.edges), np.array(pb.edges)
+    a0, a1 = pa.vertices[ia[:, 0]], pa.vertices[ia[:, 1]]
+    b0, b1 = pb.vertices[ib[:, 0]], pb.vertices[ib[:, 1]]
+    fa, va = _edge_facets(pa)
+    fb, vb = _edge_facets(pb)
+    da, db = a1 - a0, b1 - b0
+    mid_a, mid_b = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    # Leaving directions along +/- da paired with a facet next to eb, and along +/- db with one next to ea.
+    plus_a, inf_a = _edge_directions(da, mid_a, pb, np.maximum(fb, 0))          # (Ea, Eb, Mb, D)
+    minus_a = _edge_directions(-da, mid_a, pb, np.maximum(fb, 0))[0]
+    plus_b, inf_b = _edge_directions(db, mid_b, pa, np.maximum(fa, 0))          # (Eb, Ea, Ma, D)
+    minus_b = _edge_directions(-db, mid_b, pa, np.maximum(fa, 0))[0]
+    crossing = np.linalg.norm(np.cross(da[:, None], db[None]), axis=-1) >= _TOL  # parallel edges never cross
+    if pa is pb:
+        np.fill_diagonal(crossing, False)
+    finite = ~(inf_a & vb[None]).any(axis=-1) & ~(inf_b & va[None]).any(axis=-1).T
+    bad = (crossing & finite & _two_up(_up(plus_a), _up(minus_a), np.broadcast_to(vb[None], inf_a.shape))
+           & _two_up(_up(plus_b), _up(minus_b), np.broadcast_to(va[None], inf_b.shape)).T)
+    return [Violation("minimum", f"edges {np.round(a0[i], 3).tolist()}-{np.round(a1[i], 3).tolist()}"
+                                 f" and {np.round(b0[j], 3).tolist()}-{np.round(b1[j], 3).tolist()}"
+                                 " make a bisector vertex whose edges all go up")
+            for i, j in np.argwhere(bad).tolist()]
 
 
 def check_polytopes(pa: Polytope, pb: Polytope | None = None, theta_star: float = np.pi / 4) -> list[Violation]:
