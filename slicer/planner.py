@@ -37,7 +37,8 @@ class Extrusion:
 
 
 SMOOTHING = 0.1             # mm: the default tolerance of round_corners for foam paths
-NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt (<= 16)
+NEIGHBOURS = 8              # candidate endpoints per endpoint for nearest neighbour and 2-opt
+MAX_NEIGHBOURS = 16         # the most that path_neighbours keeps (MAX_NEIGHBOURS in kernels/chains.cl)
 TWO_OPT_PASSES = 3
 MAX_SPAN_UM = 2**31 - 1     # endpoints and the nozzle's position, from their corner, in int32 micrometres
 
@@ -77,6 +78,8 @@ def _neighbours(rt, pts_b, pts: np.ndarray, k: int):
     """A device buffer (m, k) of each point's k nearest other points (``pts`` (m, 2) int32, on the
     device as pts_b), nearest first, ties to the lower index, -1 past the last found: of those
     within reach, 3 x the mean spacing over their box (``path_neighbours``)."""
+    if not 1 <= k <= MAX_NEIGHBOURS:
+        raise ValueError(f"{k} neighbours: path_neighbours keeps 1 to {MAX_NEIGHBOURS}")
     m = len(pts)
     lo = pts.min(axis=0)
     w, h = (pts.max(axis=0) - lo).tolist()
