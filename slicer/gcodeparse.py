@@ -444,9 +444,7 @@ class BatchReader:
         if cuts[-1] < len(data):
             cuts.append(len(data))
         for a, z in zip(cuts, cuts[1:]):
-            tail = b"" if data[z - 1] == 10 else b"\n"
-            yield from _read_data(b"".join((b"\n", data[a:z], tail, bytes(_PAD))), self.wanted, self.st,
-                                  self.names, self.ids)
+            yield from _read_data(_framed(data[a:z]), self.wanted, self.st, self.names, self.ids)
 
 
 def _table(codes, values=None) -> bytes:
@@ -468,12 +466,16 @@ _PAD = 24
 def _read_chunk(block, wanted, st, names, ids):
     """The moves and commands of ``block`` (lines), from state ``st`` (left at the state after it)."""
     for sep in ("", "\n") if block[0].endswith("\n") else ("\n",):     # lines with their newline, or not
-        text = sep.join(block)
-        data = b"".join((b"\n", text.encode("utf-8", "surrogatepass"), b"" if text.endswith("\n") else b"\n",
-                         bytes(_PAD)))
+        data = _framed(sep.join(block).encode("utf-8", "surrogatepass"))
         if np.count_nonzero(np.frombuffer(data, np.uint8) == 10) > len(block):
             break
     return _read_data(data, wanted, st, names, ids)
+
+
+def _framed(lines: bytes) -> bytes:
+    """Encoded lines as :func:`_read_data` takes them: after a newline, the last one ended by one,
+    then _PAD zero bytes."""
+    return b"".join((b"\n", lines, b"" if lines.endswith(b"\n") else b"\n", bytes(_PAD)))
 
 
 def _read_data(data: bytes, wanted, st, names, ids):

@@ -59,7 +59,7 @@ class Runtime:
         its target and its driver), else from the source, its binary then saved there (written to a
         temporary file and renamed: processes building at once each write the same file whole, and
         none waits on a lock that a killed one could leave behind).  A PoCL build from source costs 35-50
-        ms a program even when PoCL finds it compiled in its own cache, loading the binary 4-6 ms; the
+        ms a program even when PoCL finds it compiled in its own cache, loading the binary 5-15 ms; the
         slice's process and each of its workers build two.  A binary that cannot be read or loaded, or
         a folder that cannot be written, is no error: the program is then built from source."""
         import hashlib

@@ -837,7 +837,7 @@ class _EstimatedFile:
         if self.marking:
             text = text.replace("\n;LAYER:", "\n;layer:")      # the same length
             if text.startswith(";LAYER:"):
-                text = ";layer" + text[6:]
+                text = ";layer:" + text[7:]
         k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
         end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
         pieces, pos = [], 0
