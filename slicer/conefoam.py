@@ -460,8 +460,9 @@ class ConeFoam:
         the grid: 40 ms on a 150 mm layer), grid box (x0, y0, x1, y1) mm).
         """
         gi0, gj0, nx, ny = self.grid_window(*box)
-        lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block, device=not keys)
-        pts, ids = boundaries.extract(lab, self.facet_pieces(z, gi0, gj0, sl), shape=None if keys else (ny, nx))
+        with runtime.get().scratch():           # the device buffers of the last layer's, reused
+            lab, sl = self.labels(z, gi0, gj0, nx, ny, block=block, device=not keys)
+            pts, ids = boundaries.extract(lab, self.facet_pieces(z, gi0, gj0, sl), shape=None if keys else (ny, nx))
         h = self.settings.label
         pts[:, 0] = (pts[:, 0] + gi0) * h
         pts[:, 1] = (pts[:, 1] + gj0) * h

@@ -134,18 +134,19 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     by_len = np.argsort(np.hypot(pl[:, 0] - p0[:, 0], pl[:, 1] - p0[:, 1]), kind="stable")
     ne = P + nv // 2
     rt = runtime.get()
-    i32 = lambda a: rt.buffer(np.asarray(a, dtype=np.int32))          # noqa: E731
-    f32 = lambda a: rt.buffer(np.asarray(a, dtype=np.float32))        # noqa: E731
-    ea, eb = np.zeros(ne, np.int32), np.zeros(ne, np.int32)
-    ea[:P], eb[:P] = vid[:, 0], vid[:, 1]
-    out = np.empty((P, 2), np.int32)
-    out_b = rt.empty(P * 8)
-    rt.kernel("chains", "euler_trails")(
-        rt.queue, (1,), (1,), np.int32(P), np.int32(nv), rt.buffer(ea, write=True), rt.buffer(eb, write=True),
-        f32(d0), f32(d1), f32(xy), i32(comp), i32(deg), i32(by_len),
-        rt.empty((nv + 1) * 4), rt.empty(2 * ne * 4), rt.empty(nv * 4), rt.empty(max(nv, ne)),
-        rt.empty((ne + 1) * 4), rt.empty((ne + 1) * 4), rt.empty(ne * 4), rt.empty(ne * 4), out_b)
-    cl.enqueue_copy(rt.queue, out, out_b)
+    with rt.scratch():
+        i32 = lambda a: rt.buffer(np.asarray(a, dtype=np.int32))          # noqa: E731
+        f32 = lambda a: rt.buffer(np.asarray(a, dtype=np.float32))        # noqa: E731
+        ea, eb = np.zeros(ne, np.int32), np.zeros(ne, np.int32)
+        ea[:P], eb[:P] = vid[:, 0], vid[:, 1]
+        out = np.empty((P, 2), np.int32)
+        out_b = rt.empty(P * 8)
+        rt.kernel("chains", "euler_trails")(
+            rt.queue, (1,), (1,), np.int32(P), np.int32(nv), rt.buffer(ea, write=True), rt.buffer(eb, write=True),
+            f32(d0), f32(d1), f32(xy), i32(comp), i32(deg), i32(by_len),
+            rt.empty((nv + 1) * 4), rt.empty(2 * ne * 4), rt.empty(nv * 4), rt.empty(max(nv, ne)),
+            rt.empty((ne + 1) * 4), rt.empty((ne + 1) * 4), rt.empty(ne * 4), rt.empty(ne * 4), out_b)
+        cl.enqueue_copy(rt.queue, out, out_b)
     out_e, out_f = out[:, 0], out[:, 1]
     # Points: each walked edge's points, reversed where it is walked backwards, less its first point
     # where it goes on from the previous edge of its trail.

@@ -63,14 +63,15 @@ def _tour(starts: np.ndarray, ends: np.ndarray, pos, k: int, passes: int) -> tup
         raise ValueError(f"paths span {um.max() / 1e6:.0f} m: more than int32 micrometres hold")
     um = um.astype(np.int32)
     rt = runtime.get()
-    pts_b = rt.buffer(um[:-1])
-    knn_b = _neighbours(rt, pts_b, um[:-1], k) if k else rt.empty(4)
-    out = np.empty(2 * n, np.int32)
-    out_b = rt.empty(out.nbytes)
-    rt.kernel("chains", "path_order")(
-        rt.queue, (1,), (1,), np.int32(n), np.int32(k), pts_b, knn_b, um[-1].view(cl.cltypes.int2)[0],
-        np.int32(passes), rt.empty(n * 4), rt.empty(2 * n * 4), out_b)
-    cl.enqueue_copy(rt.queue, out, out_b)
+    with rt.scratch():
+        pts_b = rt.buffer(um[:-1])
+        knn_b = _neighbours(rt, pts_b, um[:-1], k) if k else rt.empty(4)
+        out = np.empty(2 * n, np.int32)
+        out_b = rt.empty(out.nbytes)
+        rt.kernel("chains", "path_order")(
+            rt.queue, (1,), (1,), np.int32(n), np.int32(k), pts_b, knn_b, um[-1].view(cl.cltypes.int2)[0],
+            np.int32(passes), rt.empty(n * 4), rt.empty(2 * n * 4), out_b)
+        cl.enqueue_copy(rt.queue, out, out_b)
     return out[:n].astype(np.int64), out[n:].astype(bool)
 
 

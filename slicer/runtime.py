@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from importlib import resources
 
 import numpy as np
@@ -29,6 +30,8 @@ class Runtime:
     queue: object
     device: object
     _programs: dict
+    _free: dict = field(default_factory=dict)       # scratch buffers by size class (log2 of bytes)
+    _taken: list | None = None                      # those handed out in the open scratch scope
 
     @property
     def name(self) -> str:
@@ -118,9 +121,38 @@ class Runtime:
         return cl.Buffer(self.ctx, flags, hostbuf=arr)
 
     def empty(self, nbytes: int):
+        """A device buffer of at least ``nbytes`` (contents undefined): inside :meth:`scratch`, one
+        of the scratch pool's."""
         import pyopencl as cl
 
-        return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+        n = max(int(nbytes), 4)
+        if self._taken is None:
+            return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=n)
+        size_class = max(12, (n - 1).bit_length())
+        free = self._free.get(size_class)
+        buf = free.pop() if free else cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=1 << size_class)
+        self._taken.append((size_class, buf))
+        return buf
+
+    @contextmanager
+    def scratch(self):
+        """A scope whose :meth:`empty` buffers come from a pool and go back to it at its end, for the
+        next scope (a layer's work): a fresh buffer costs PoCL's CPU device its pages' first touch
+        when a kernel writes it (0.2-0.3 ms for a layer's label grid), a reused one does not.  The
+        buffers are powers of two of at least 4 KiB, and the pool holds of each size as many as one
+        scope has taken at once: its memory is that of a layer's work, not of the part.  Reuse is
+        safe on the runtime's in-order queue: a later scope's commands run after the earlier ones.
+        Nothing taken in a scope may be used after it; a scope inside another is the outer one's."""
+        if self._taken is not None:
+            yield
+            return
+        self._taken = []
+        try:
+            yield
+        finally:
+            for size_class, buf in self._taken:
+                self._free.setdefault(size_class, []).append(buf)
+            self._taken = None
 
 
 def _cache_dir() -> str:

@@ -76,3 +76,49 @@ def test_a_cache_that_cannot_be_written_is_no_error(tmp_path):
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["1", "2", "1", "0"]
     assert "Traceback" not in run.stderr and "arning" not in run.stderr
+
+
+def test_scratch_buffers_go_back_to_the_pool_and_come_out_again():
+    rt = runtime.get()
+    rt._free.clear()
+    assert rt.empty(1000) is not rt.empty(1000)                  # outside a scope: fresh buffers
+    with rt.scratch():
+        a, b = rt.empty(5000), rt.empty(1 << 20)
+        with rt.scratch():                                      # inside another: the outer one's
+            c = rt.empty(5000)
+        d = rt.empty(5000)
+        assert d is not a and d is not c                        # c is still the outer scope's
+    assert min(x.size for x in (a, c, d)) >= 5000 and b.size >= 1 << 20
+    with rt.scratch():
+        again = [rt.empty(5000), rt.empty(5000), rt.empty(1 << 20)]
+    assert len({id(x) for x in again}) == 3
+    assert {id(x) for x in again} <= {id(a), id(b), id(c), id(d)}
+    sizes = {k: len(v) for k, v in rt._free.items()}
+    for _ in range(5):                                          # the same work: the pool does not grow
+        with rt.scratch():
+            rt.empty(5000), rt.empty(5000), rt.empty(1 << 20)
+    assert {k: len(v) for k, v in rt._free.items()} == sizes
+
+
+def test_every_size_gets_a_buffer_at_least_that_large():
+    rt = runtime.get()
+    for n in (0, 1, 4, 4095, 4096, 4097, 65536, 65537, 3 << 20):
+        with rt.scratch():
+            assert rt.empty(n).size >= max(n, 4)
+
+
+def test_a_layer_is_the_same_after_other_layers_left_their_data_in_the_pool():
+    """The cone foam's labels, boundaries and pieces take their device buffers from the pool: stale
+    contents from other layers and other boxes change nothing."""
+    from slicer.conefoam import ConeFoam, ConeSettings
+
+    rt = runtime.get()
+    foam = ConeFoam(ConeSettings(label=0.1, cell=5.0))
+    box = (1.0, 1.0, 30.0, 30.0)
+    rt._free.clear()
+    fresh = foam.slice_paths(7.3, box, keys=False)[:2]
+    for z, other in ((3.1, box), (11.7, (0.0, 0.0, 41.0, 23.0)), (5.5, (10.0, 10.0, 14.0, 14.0))):
+        foam.slice_paths(z, other, keys=False)
+        again = foam.slice_paths(7.3, box, keys=False)[:2]
+        for x, y in zip(fresh, again):
+            assert np.array_equal(x, y)
