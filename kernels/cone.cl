@@ -265,6 +265,65 @@ inline void consider(__global const int4 *pos, __global const float4 *gauge, int
     }
 }
 
+#if ITEM == 8
+/* cone_labels on a CPU device (ITEM 8, a whole sub-tile per work-item) for a sub-tile with a list:
+ * candidate by candidate, each row of eight labels at once (float8: PoCL's loop over one work-item
+ * is not vectorized for it), the best distance and site per label kept in private rows.  The same
+ * labels as consider() label by label: the winner is the smallest distance, then the smallest index,
+ * whatever the order; a candidate is taken while its lower bound is at most some label's best, and
+ * a label whose best is under a candidate's lower bound can take nothing from it. */
+inline void label_rows8(__global const int4 *pos, __global const float4 *gauge, __global const int *list,
+                        __global const float *lo_b, int n, int gi0, int gj0, int i0, int j0, int i1, int j1,
+                        int cz, int bw, __global int *labels)
+{
+    float8 best[SUB];
+    int8 best_s[SUB];
+    int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+    int8 cx = (int8)(label_coord(gi0 + i0)) + lane * LABEL_UNITS;
+    float8 unused = select((float8)(INFINITY), (float8)(-INFINITY), lane >= (int8)(i1 - i0));
+    int rows = j1 - j0;
+    for (int r = 0; r < rows; ++r) {
+        best[r] = unused;               /* -inf outside the grid: never taken, no bound */
+        best_s[r] = (int8)(0x7fffffff);
+    }
+    float worst = INFINITY;
+    for (int k = 0; k < n && lo_b[k] <= worst; ++k) {
+        int s = list[k];
+        int4 p = pos[s];
+        __global const float4 *g = gauge + s * NF;
+        float8 dx = convert_float8(cx - (int8)(p.x));
+        float dz = (float)(cz - p.z);
+        float8 top = (float8)(-INFINITY);
+        for (int r = 0; r < rows; ++r) {
+            float dy = (float)(label_coord(gj0 + j0 + r) - p.y);
+            float8 m = (float8)(-INFINITY);
+            for (int f = 0; f < NF; ++f) {
+                float4 q = g[f];
+                float8 v = q.x * dx + (float8)(q.y * dy) + (float8)(q.z * dz);
+                m = select(v, m, m > v);                            /* max_f(m, v) */
+            }
+            int8 take = (m < best[r]) | ((m == best[r]) & ((int8)(s) < best_s[r]));
+            best[r] = select(best[r], m, take);
+            best_s[r] = select(best_s[r], (int8)(s), take);
+            top = select(best[r], top, top > best[r]);
+        }
+        float4 t4 = select(top.hi, top.lo, top.lo > top.hi);
+        float2 t2 = select(t4.hi, t4.lo, t4.lo > t4.hi);
+        worst = t2.x > t2.y ? t2.x : t2.y;
+    }
+    for (int r = 0; r < rows; ++r) {
+        __global int *out = labels + (j0 + r) * bw + i0;
+        if (i1 - i0 == 8) {
+            vstore8(best_s[r], 0, out);
+        } else {
+            int tmp[8];
+            vstore8(best_s[r], 0, tmp);
+            for (int i = 0; i < i1 - i0; ++i) out[i] = tmp[i];
+        }
+    }
+}
+#endif
+
 /* One work-item per ITEM x ITEM labels of a sub-tile (ITEM divides SUB): on a CPU device a whole
  * sub-tile, whose list is then read once for all its labels, and a sub-tile with a single candidate
  * written without a distance, in one loop; on a GPU one label (work-items by the thousand). */
@@ -298,6 +357,12 @@ __kernel void cone_labels(const int gi0, const int gj0, const int bw, const int 
                 labels[j * bw + i] = s;
         return;
     }
+#if ITEM == 8
+    if (n > 0) {
+        label_rows8(pos, gauge, list, lo_b, n, gi0, gj0, i0, j0, i1, j1, cz, bw, labels);
+        return;
+    }
+#endif
     for (int j = j0; j < j1; ++j) {
         int cy = label_coord(gj0 + j);
         for (int i = i0; i < i1; ++i) {

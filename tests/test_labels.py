@@ -203,3 +203,29 @@ def test_search_list_holds_every_cell_within_lambda_max(name):
         cells = np.floor(sl.sites.pos[near] / a).astype(int) - base
         assert {tuple(v) for v in cells} <= listed
         assert d.min(axis=1).max() <= sl.lam                       # lambda_max bounds the nearest site
+
+
+@pytest.mark.parametrize("name,item", [("uniform", 8), ("aniso", 8), ("aniso", 1)])
+def test_exact_ties_go_to_the_smaller_site_index(monkeypatch, name, item):
+    """Eq. (4)'s tie-break: with every site twice (the same cone at the same place, the copy next in
+    the order), every label is a tie, and goes to the smaller index, as in the brute force, whether
+    a work-item labels a sub-tile (a CPU's, eight labels at once) or one label (a GPU's)."""
+    import dataclasses
+
+    import slicer.conefoam as cf
+
+    monkeypatch.setattr(cf, "labels_per_item", lambda device: item)
+    foam = foam_for(name)
+    gi0, gj0, nx, ny = window(foam)
+    _, sl = foam.labels(2.0, gi0, gj0, nx, ny)
+    st = sl.sites
+    twice = lambda a: np.repeat(a, 2, axis=0)          # noqa: E731
+    sites2 = dataclasses.replace(st, pos=twice(st.pos), key=twice(st.key), level=twice(st.level),
+                                 cell_start=st.cell_start * 2)
+    tied = dataclasses.replace(sl, sites=sites2, fixed=twice(sl.fixed), gauges=twice(sl.gauges), buffers=None)
+    lab, _ = foam.labels(2.0, gi0, gj0, nx, ny, sl=tied)
+    brute, _ = foam.labels(2.0, gi0, gj0, nx, ny, brute=True, sl=tied)
+    assert np.array_equal(lab, brute)
+    assert np.all(lab % 2 == 0)                         # never the copy
+    single, _ = foam.labels(2.0, gi0, gj0, nx, ny, sl=sl)
+    assert np.array_equal(lab // 2, single)             # and the labels of the sites once
