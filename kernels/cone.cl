@@ -413,17 +413,26 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
  * cross[e] is that point in label units from the block origin.
  * mid2: edge midpoints in half-label units from the block origin; a vertical
  * edge has an even x. */
-inline float dist_at(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz, int *arg)
+/* d_s at three label points along an edge's normal, c - o, c and c + o (c: the edge's midpoint):
+ * each facet's gauge read once for the three, each value as site_dist() works it out.  Returns
+ * (d(c - o), d(c + o)); *arg: the facet of the maximum at c. */
+inline float2 dists_across(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy,
+                           int cz, int ox, int oy, int *arg)
 {
     int4 p = pos[s];
     float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
+    float dx0 = (float)(cx - ox - p.x), dy0 = (float)(cy - oy - p.y);
+    float dx1 = (float)(cx + ox - p.x), dy1 = (float)(cy + oy - p.y);
     __global const float4 *g = gauge + s * NF;
-    float best = -INFINITY;
+    float best = -INFINITY, m0 = -INFINITY, m1 = -INFINITY;
     for (int f = 0; f < NF; ++f) {
-        float v = g[f].x * dx + g[f].y * dy + g[f].z * dz;
+        float4 q = g[f];
+        float v = q.x * dx + q.y * dy + q.z * dz;
         if (v > best) { best = v; *arg = f; }
+        m0 = max_f(m0, q.x * dx0 + q.y * dy0 + q.z * dz);
+        m1 = max_f(m1, q.x * dx1 + q.y * dy1 + q.z * dz);
     }
-    return best;
+    return (float2)(m0, m1);
 }
 
 __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
@@ -436,14 +445,13 @@ __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global c
     int2 m = mid2[e];
     int a = left[e], b = right[e];
     int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
-    int fa = 0, fb = 0, dummy = 0;
-    dist_at(pos, gauge, a, cx, cy, cz, &fa);
-    dist_at(pos, gauge, b, cx, cy, cz, &fb);
-    code[e] = fa * NF + fb;
     int vertical = (m.x & 1) == 0;
     int ox = vertical ? HALF_UNITS : 0, oy = vertical ? 0 : HALF_UNITS;
-    float f0 = dist_at(pos, gauge, a, cx - ox, cy - oy, cz, &dummy) - dist_at(pos, gauge, b, cx - ox, cy - oy, cz, &dummy);
-    float f1 = dist_at(pos, gauge, a, cx + ox, cy + oy, cz, &dummy) - dist_at(pos, gauge, b, cx + ox, cy + oy, cz, &dummy);
+    int fa = 0, fb = 0;
+    float2 da = dists_across(pos, gauge, a, cx, cy, cz, ox, oy, &fa);
+    float2 db = dists_across(pos, gauge, b, cx, cy, cz, ox, oy, &fb);
+    code[e] = fa * NF + fb;
+    float f0 = da.x - db.x, f1 = da.y - db.y;
     float t = (f0 == f1) ? 0.5f : clamp(f0 / (f0 - f1), 0.0f, 1.0f);
     float2 at = (float2)(0.5f * (float)m.x, 0.5f * (float)m.y);
     if (vertical) at.x += t - 0.5f; else at.y += t - 0.5f;
