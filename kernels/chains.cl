@@ -110,11 +110,12 @@ inline int2 vertex_links(__global const int *lab, int rows, int cols, __global c
     return (int2)(in_e, out_e);
 }
 
-/* prev[e] / next[e]: the edge continuing e backwards / forwards through a vertex with exactly one edge
- * in and one out, or -1. */
+/* next[e]: the edge continuing e through its head vertex where exactly one edge comes in (e) and one
+ * goes out, else -1; prev[] of that edge: e (prev[] is -1 beforehand: the host fills it).  Each
+ * such vertex is looked at once, by the edge coming in. */
 __kernel void boundary_links(__global const int *lab, const int rows, const int cols,
                              __global const int *eid_v, __global const int *eid_h,
-                             __global const int *tail, __global const int *head, __global const int2 *mid2,
+                             __global const int *tail, __global const int2 *mid2,
                              const int n, __global int *prev, __global int *next)
 {
     int e = get_global_id(0);
@@ -124,12 +125,12 @@ __kernel void boundary_links(__global const int *lab, const int rows, const int 
     int2 m = mid2[e];
     int vertical = (m.x & 1) == 0;
     int r = m.y >> 1, c = m.x >> 1;
-    int r1 = r + vertical, c1 = c + !vertical;
     int first_is_tail = tail[e] == r * (cols + 1) + c;
-    int2 t = vertex_links(lab, rows, cols, eid_v, eid_h, first_is_tail ? r : r1, first_is_tail ? c : c1);
-    int2 h = vertex_links(lab, rows, cols, eid_v, eid_h, first_is_tail ? r1 : r, first_is_tail ? c1 : c);
-    prev[e] = t.x >= 0 && t.y >= 0 ? t.x : -1;
-    next[e] = h.x >= 0 && h.y >= 0 ? h.y : -1;
+    int2 h = first_is_tail ? vertex_links(lab, rows, cols, eid_v, eid_h, r + vertical, c + !vertical)
+                           : vertex_links(lab, rows, cols, eid_v, eid_h, r, c);
+    int x = h.x >= 0 && h.y >= 0 ? h.y : -1;
+    next[e] = x;
+    if (x >= 0) prev[x] = e;
 }
 
 /* Whether the piece changes from edge e to edge x (use_piece 1: piece[]; else the edges' directions). */

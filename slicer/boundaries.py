@@ -109,8 +109,9 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     g = _items(n)
     prev_b, next_b = rt.empty(n * 4), rt.empty(n * 4)
+    cl.enqueue_fill_buffer(rt.queue, prev_b, np.int32(-1), 0, n * 4)
     rt.kernel("chains", "boundary_links")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), eid_v, eid_h,
-                                          edges.tail, edges.head, edges.mid2, np.int32(n), prev_b, next_b)
+                                          edges.tail, edges.mid2, np.int32(n), prev_b, next_b)
     piece_b = cross_b = None
     if piece_of is not None:
         piece_b = piece_of(edges)
