@@ -335,18 +335,20 @@ class ConeFoam:
         elif order == "shuffle":
             rng = np.random.default_rng(len(blocks))
             blocks = [blocks[i] for i in rng.permutation(len(blocks))]
+        # The working lists of a whole block, made once and used by each block in turn.
+        tx, ty = -(-min(block, nx) // TILE), -(-min(block, ny) // TILE)
+        nst, ntiles = -(-tx // SUPER) * -(-ty // SUPER), tx * ty
+        nsubs = ntiles * (TILE // SUB) ** 2
+        scand_b, scandlo_b, scandn_b = rt.empty(nst * MAXS * 4), rt.empty(nst * MAXS * 4), rt.empty(nst * 4)
+        cand_b, candlo_b, candn_b = rt.empty(ntiles * MAXC * 4), rt.empty(ntiles * MAXC * 4), rt.empty(ntiles * 4)
+        sub_b, sublo_b, subn_b = rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * 4)
+        lab_b = rt.empty(min(block, nx) * min(block, ny) * 4)
         for bx, by in blocks:
             bw, bh = min(block, nx - bx), min(block, ny - by)
             tx, ty = -(-bw // TILE), -(-bh // TILE)
             ntiles = tx * ty
             stx = -(-tx // SUPER)
             nst = stx * -(-ty // SUPER)
-            scand_b = rt.empty(nst * MAXS * 4)
-            scandlo_b = rt.empty(nst * MAXS * 4)
-            scandn_b = rt.empty(nst * 4)
-            cand_b = rt.empty(ntiles * MAXC * 4)
-            candlo_b = rt.empty(ntiles * MAXC * 4)
-            candn_b = rt.empty(ntiles * 4)
             common = (np.int32(gi0 + bx), np.int32(gj0 + by), np.int32(bw), np.int32(bh))
             rt.kernel("cone", "cone_super", defs)(
                 rt.queue, (_round(nst, 8),), (8,), *common, np.int32(stx), np.int32(nst), np.int32(cz),
@@ -357,11 +359,9 @@ class ConeFoam:
             common = common + (np.int32(tx),)
             ux = tx * (TILE // SUB)
             nsubs = ux * ty * (TILE // SUB)
-            sub_b, sublo_b, subn_b = rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * MAXB * 4), rt.empty(nsubs * 4)
             rt.kernel("cone", "cone_subtiles", defs)(
                 rt.queue, (_round(nsubs, 64),), (64,), *common, np.int32(ux), np.int32(nsubs), np.int32(cz),
                 pos_b, g_b, cand_b, candn_b, sub_b, sublo_b, subn_b)
-            lab_b = rt.empty(bw * bh * 4)
             items = nsubs * (SUB // defs["ITEM"]) ** 2
             rt.kernel("cone", "cone_labels", defs)(rt.queue, (_round(items, 64),), (64,), *common,
                                                    np.int32(cz), pos_b, g_b, *cells, *sig_t,

@@ -229,3 +229,22 @@ def test_exact_ties_go_to_the_smaller_site_index(monkeypatch, name, item):
     assert np.all(lab % 2 == 0)                         # never the copy
     single, _ = foam.labels(2.0, gi0, gj0, nx, ny, sl=sl)
     assert np.array_equal(lab // 2, single)             # and the labels of the sites once
+
+
+def test_a_grid_of_many_blocks_takes_one_blocks_working_lists():
+    """Blocks are labelled in turn with the same device buffers: what a slice takes from the runtime's
+    scratch pool does not grow with the number of blocks (memory bounded by the block size)."""
+    from slicer import runtime
+
+    rt = runtime.get()
+    foam = foam_for("uniform")
+    gi0, gj0, nx, ny = window(foam)
+    taken = []
+    for block in (nx, 64, 32):
+        with rt.scratch():
+            lab, _ = foam.labels(2.0, gi0, gj0, nx, ny, block=block)
+            taken.append(len(rt._taken))
+        if block == nx:
+            ref = lab
+        assert np.array_equal(lab, ref)
+    assert taken[0] == taken[1] == taken[2]
