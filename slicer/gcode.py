@@ -251,6 +251,10 @@ class Writer:
         """
         if not paths:
             return 0.0
+        if len(paths) == 1 and (centres is None or centres[0] is None):
+            # One path (a wall's loop): the same lines, without the chain's 50 numpy steps (0.25 ms).
+            self.travel(float(paths[0][0][0]), float(paths[0][0][1]), retract=False)
+            return self.extrude(paths[0], e_per_mm, speed)
         if self.retracted or self.hopped:               # the first travel goes before the unretraction
             self.travel(float(paths[0][0][0]), float(paths[0][0][1]), retract=False)
             self.unretract()
