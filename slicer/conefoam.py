@@ -562,10 +562,14 @@ def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
     if len(rest):
         cut = shapely.get_parts(shapely.get_parts(shapely.intersection(rest, region)))
         cut = cut[(shapely.get_type_id(cut) == shapely.GeometryType.LINESTRING) & ~shapely.is_empty(cut)]
-        if len(cut):   # the overlay can return a stray piece outside a nearly degenerate region: drop it
+        # The overlay can return a stray piece outside a nearly degenerate region: drop it.  Pieces
+        # the region covers are kept without its buffer (0.13 ms a layer): those of straight edges.
+        covered = shapely.covers(region, cut)
+        if not covered.all():
             near = shapely.buffer(region, 1e-6)
             shapely.prepare(near)
-            kept.append(cut[shapely.covers(near, cut)])
+            covered[~covered] = shapely.covers(near, cut[~covered])
+        kept.append(cut[covered])
     kept = np.concatenate(kept)
     if not len(kept):
         return []

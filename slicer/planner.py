@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from .graph import split_rows
+from .graph import path_ends, split_rows
 
 
 @dataclass
@@ -135,8 +135,7 @@ def open_order(paths: list[np.ndarray], pos) -> tuple[np.ndarray, np.ndarray]:
     """The order (indices) and flips (reversed or not) that :func:`order_open` applies (:func:`_tour`)."""
     if not paths:
         return np.zeros(0, np.int64), np.zeros(0, bool)
-    starts = np.array([p[0] for p in paths], float)
-    ends = np.array([p[-1] for p in paths], float)
+    starts, _, _, ends = path_ends(paths)
     return _tour(starts, ends, pos, NEIGHBOURS, TWO_OPT_PASSES)
 
 
