@@ -70,6 +70,34 @@ def infill_density(foam, spacing: float) -> float:
     return length * spacing / (side * side)
 
 
+def measured_density(foam, spacing: float) -> float:
+    """:func:`infill_density`, kept in the user's cache (``slicer.cache``, kind ``density``) under the
+    foam's name and settings, the spacing, the OpenCL device asked for and the slicer's source
+    digest: a slice repeated with the same foam reads it instead of labelling the probe (0.1 s in
+    the slice's own process, which then makes no OpenCL context at all, its start shorter by as
+    much).  A foam with fields is measured each time: a field can be a file, whose contents the key
+    would not see."""
+    if foam.fields:
+        return infill_density(foam, spacing)
+    import math
+    import os
+
+    from . import cache, runtime
+
+    device = runtime.requested_device() or os.environ.get("FOAMSLICER_DEVICE", "cpu")
+    name = cache.key("density", foam.name, repr(foam.settings), repr(float(spacing)), device) + ".txt"
+    kept = cache.load("density", name)
+    try:
+        value = float(kept) if kept is not None else math.nan
+    except ValueError:
+        value = math.nan
+    if math.isfinite(value) and value >= 0:
+        return value
+    value = infill_density(foam, spacing)
+    cache.store("density", name, repr(value).encode())
+    return value
+
+
 def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | None = None,
               defaults: dict[str, str] | None = None, density: float | None = None,
               spacing: float = 0.4) -> Foam:
@@ -80,7 +108,7 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     With ``density`` (a fraction, as a slicer's infill density) and no
     ``cell`` in ``params``, the cell is chosen so that the foam fills that
     fraction of the sparse region with beads ``spacing`` mm apart
-    (:func:`infill_density`).
+    (:func:`infill_density`, kept from an earlier run: :func:`measured_density`).
     """
     reg = _registry()
     if name not in reg:
@@ -92,7 +120,7 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     foam = foam_cls(settings_from(settings_cls, merged), fields or {})
     if density is not None and "cell" not in (params or {}) and "cell" in known:
         # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell).
-        got = infill_density(foam, spacing)
+        got = measured_density(foam, spacing)
         if got > 0:
             merged["cell"] = f"{foam.settings.cell * got / density:.3f}"
             foam = foam_cls(settings_from(settings_cls, merged), fields or {})

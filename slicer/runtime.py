@@ -18,6 +18,7 @@ from importlib import resources
 
 import numpy as np
 
+from . import cache
 from .errors import UserError
 from .interrupts import ctrl_c_held
 
@@ -58,40 +59,27 @@ class Runtime:
 
     def _build(self, text: str, opts: str):
         """The program of source ``text`` built with ``opts``: from the device's binary of it in the user's
-        cache folder (``$XDG_CACHE_HOME/foamslicer/kernels``, keyed by the source, the options, the device,
-        its target and its driver), else from the source, its binary then saved there (written to a
-        temporary file and renamed: processes building at once each write the same file whole, and
-        none waits on a lock that a killed one could leave behind).  A PoCL build from source costs 35-50
-        ms a program even when PoCL finds it compiled in its own cache, loading the binary 5-15 ms; the
-        slice's process and each of its workers build two.  A binary that cannot be read or loaded, or
-        a folder that cannot be written, is no error: the program is then built from source."""
+        cache (``slicer.cache``, kind ``kernels``; keyed by the source, the options, the device, its
+        target and its driver), else from the source, its binary then kept there.  A PoCL build from
+        source costs 35-50 ms a program even when PoCL finds it compiled in its own cache, loading the
+        binary 5-15 ms; the slice's process and each of its workers build two.  A binary that cannot
+        be read or loaded, or a cache that cannot be written, is no error: the program is then built
+        from source."""
         import hashlib
-        import tempfile
 
         import pyopencl as cl
 
         d = self.device
         key = hashlib.sha256("\0".join([text, opts, d.platform.name, d.platform.version, d.name, d.version,
                                         d.driver_version]).encode()).hexdigest()[:40]
-        path = os.path.join(_cache_dir(), f"{key}.bin")
-        try:
-            with open(path, "rb") as fh:
-                return cl.Program(self.ctx, [d], [fh.read()]).build(options=opts)
-        except (OSError, cl.Error):
-            pass
-        prg = cl.Program(self.ctx, text).build(options=opts)
-        try:
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+        binary = cache.load("kernels", f"{key}.bin")
+        if binary is not None:
             try:
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(prg.get_info(cl.program_info.BINARIES)[0])
-                os.replace(tmp, path)
-            except BaseException:
-                os.unlink(tmp)
-                raise
-        except OSError:
-            pass
+                return cl.Program(self.ctx, [d], [binary]).build(options=opts)
+            except cl.Error:
+                pass
+        prg = cl.Program(self.ctx, text).build(options=opts)
+        cache.store("kernels", f"{key}.bin", prg.get_info(cl.program_info.BINARIES)[0])
         return prg
 
     def kernel(self, source: str, name: str, defines: dict | None = None):
@@ -153,12 +141,6 @@ class Runtime:
             for size_class, buf in self._taken:
                 self._free.setdefault(size_class, []).append(buf)
             self._taken = None
-
-
-def _cache_dir() -> str:
-    """Where compiled kernels are kept: ``$XDG_CACHE_HOME/foamslicer/kernels`` (``~/.cache`` without it)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "foamslicer", "kernels")
 
 
 def _scalar_dtypes(kernel) -> list:

@@ -1,0 +1,91 @@
+"""The user's cache (slicer/cache.py): foams' measured densities kept between runs, safely."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from slicer import cache, foam
+from slicer.mesh import box_mesh, write_stl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture
+def counted(monkeypatch, tmp_path):
+    """A fresh cache folder, and the number of probes really labelled."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    calls = []
+    real = foam.infill_density
+
+    def probe(f, spacing):
+        calls.append(f.settings)
+        return real(f, spacing)
+
+    monkeypatch.setattr(foam, "infill_density", probe)
+    return calls
+
+
+def test_a_foams_density_is_measured_once_and_read_back_after(counted, tmp_path):
+    a = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    b = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    assert len(counted) == 1                                    # the second read it
+    assert a.settings == b.settings
+    (kept,) = (tmp_path / "foamslicer" / "density").iterdir()
+    assert kept.suffix == ".txt" and float(kept.read_text()) > 0
+    foam.make_foam("cone", {"label": "0.2", "mu": "0.4"}, density=0.2)       # another foam: measured
+    foam.make_foam("knearest", {}, density=0.2)
+    assert len(counted) == 3
+    foam.make_foam("cone", {"label": "0.2"}, density=0.3)       # another density, the same probe
+    assert len(counted) == 3
+
+
+def test_a_changed_slicer_does_not_read_an_old_density(counted, monkeypatch):
+    foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    monkeypatch.setattr(cache, "source_digest", lambda: "another version of the slicer")
+    foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    assert len(counted) == 2
+
+
+@pytest.mark.parametrize("damage", [b"", b"not a number", b"nan", b"-1.0", b"inf"])
+def test_a_damaged_density_is_measured_again(counted, tmp_path, damage):
+    want = foam.make_foam("cone", {"label": "0.2"}, density=0.2).settings
+    (kept,) = (tmp_path / "foamslicer" / "density").iterdir()
+    kept.write_bytes(damage)
+    assert foam.make_foam("cone", {"label": "0.2"}, density=0.2).settings == want
+    assert len(counted) == 2
+    assert float(kept.read_text()) > 0                          # and kept again
+
+
+def test_a_cache_that_cannot_be_written_is_no_error(counted, tmp_path):
+    (tmp_path / "foamslicer").write_text("a file where the cache folder would go")
+    a = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    b = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    assert a.settings == b.settings and len(counted) == 2
+
+
+def test_a_foam_with_fields_is_measured_each_time(counted):
+    from slicer.fields import parse_field_arg
+
+    fields = dict([parse_field_arg("mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8")])
+    for _ in range(2):
+        foam.make_foam("cone", {"label": "0.2"}, fields, density=0.2)
+    assert len(counted) == 2
+
+
+def test_a_slice_is_the_same_with_its_density_read_back(tmp_path):
+    """Byte-identical G-code from a cold cache and from the warm one the first run left."""
+    stl = tmp_path / "cube.stl"
+    write_stl(str(stl), box_mesh((8.0, 8.0, 2.0)))
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "PYTHONPATH": ROOT}
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"{k}.gcode"
+        run = subprocess.run([sys.executable, "-m", "slicer.cli", "slice", str(stl), "--foam", "cone", "-q",
+                              "--threads", "1", "-o", str(out)], env=env, capture_output=True, text=True,
+                             timeout=300)
+        assert run.returncode == 0, run.stderr
+        outs.append(out.read_bytes())
+    assert len(list((tmp_path / "cache" / "foamslicer" / "density").iterdir())) == 1
+    assert outs[0] == outs[1]
