@@ -62,9 +62,9 @@ class Runtime:
         cache (``slicer.cache``, kind ``kernels``; keyed by the source, the options, the device, its
         target and its driver), else from the source, its binary then kept there.  A PoCL build from
         source costs 35-50 ms a program even when PoCL finds it compiled in its own cache, loading the
-        binary 5-15 ms; the slice's process and each of its workers build two.  A binary that cannot
-        be read or loaded, or a cache that cannot be written, is no error: the program is then built
-        from source."""
+        binary 5-15 ms; each of a slice's workers builds two (its own process too, where it measures
+        a foam's density).  A binary that cannot be read or loaded, or a cache that cannot be written,
+        is no error: the program is then built from source."""
         import hashlib
 
         import pyopencl as cl
