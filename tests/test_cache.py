@@ -1,15 +1,13 @@
 """The user's cache (slicer/cache.py): foams' measured densities kept between runs, safely."""
 
-import os
 import subprocess
 import sys
 
 import pytest
+from cache_env import cache_env
 
 from slicer import cache, foam
 from slicer.mesh import box_mesh, write_stl
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture
@@ -78,7 +76,7 @@ def test_a_slice_is_the_same_with_its_density_read_back(tmp_path):
     """Byte-identical G-code from a cold cache and from the warm one the first run left."""
     stl = tmp_path / "cube.stl"
     write_stl(str(stl), box_mesh((8.0, 8.0, 2.0)))
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "PYTHONPATH": ROOT}
+    env = cache_env(tmp_path / "cache")
     outs = []
     for k in range(2):
         out = tmp_path / f"{k}.gcode"

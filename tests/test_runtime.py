@@ -1,15 +1,13 @@
 """The OpenCL runtime: kernels' scalar argument types, programs kept as the device's binaries."""
 
-import os
 import subprocess
 import sys
 
 import numpy as np
 import pyopencl.cltypes as ct
+from cache_env import cache_env
 
 from slicer import runtime
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Builds kernels/chains.cl in a fresh process and counts a small grid's boundary edges with it.
 _BUILD_AND_RUN = """
@@ -26,13 +24,9 @@ print(" ".join(map(str, counts)))
 
 
 def _run_fresh(cache_home):
-    """The build in a fresh process whose user cache folder is ``cache_home`` (PoCL's own cache of
-    compiled sources stays where it was: no compile from scratch)."""
-    pocl = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pocl")
-    env = {**os.environ, "XDG_CACHE_HOME": str(cache_home), "POCL_CACHE_DIR": os.environ.get("POCL_CACHE_DIR", pocl),
-           "PYTHONPATH": ROOT}
-    return subprocess.run([sys.executable, "-c", _BUILD_AND_RUN], env=env, capture_output=True, text=True,
-                          timeout=300)
+    """The build in a fresh process whose user cache folder is ``cache_home``."""
+    return subprocess.run([sys.executable, "-c", _BUILD_AND_RUN], env=cache_env(cache_home), capture_output=True,
+                          text=True, timeout=300)
 
 
 def test_scalar_arguments_get_the_dtypes_of_the_kernels_signature():
