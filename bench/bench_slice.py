@@ -5,7 +5,9 @@ Prints one JSON line per figure:
 * wall time and peak memory (resident memory of the process and its layer
   workers together) of ``foamslicer slice`` on the cube with the cone foam
   (label 0.1 mm), in one process (``--threads 1``) and with the default worker
-  per core, and on a cube twice as tall (peak memory should stay flat: layers
+  per core (the user's cache holding the kernels and the foam's density, as
+  after a first slice; that first slice is timed once too, its cache empty),
+  and on a cube twice as tall (peak memory should stay flat: layers
   stream out); and the cube with ``--foam none`` (rectilinear 20%), what the
   rest of the slicer costs without the foam (against PrusaSlicer's time in
   ``prusaslicer_wall_s``'s ``ratio_ours_rectilinear``);
@@ -84,12 +86,12 @@ def _best(args: list[str], repeat: int) -> tuple[float, float]:
     return min(w for w, _ in runs), max(m for _, m in runs)
 
 
-def _child(args: list[str]) -> tuple[float, float]:
+def _child(args: list[str], env: dict | None = None) -> tuple[float, float]:
     """(wall s, peak resident MiB of the process and its workers together, sampled every 20 ms)."""
     t0 = time.perf_counter()
     peak = 0.0
     with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=err, env=env)
         while proc.poll() is None:
             peak = max(peak, _tree_rss_mib(proc.pid))
             time.sleep(0.02)
@@ -304,6 +306,16 @@ def main() -> None:
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
                           "threads": threads, "value": round(wall, 2), "peak_rss_mib": round(rss, 1),
                           "same_gcode_as_1_thread": _same(one_g, foam_g)}))
+        # A first slice of these foam settings: foamslicer's user cache empty (the kernels built from
+        # source, the foam's density measured on its probe), PoCL's own cache of compiles kept.
+        pocl = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "pocl")
+        cold_env = {**os.environ, "XDG_CACHE_HOME": os.path.join(tmp, "cold-cache"),
+                    "POCL_CACHE_DIR": os.environ.get("POCL_CACHE_DIR", pocl)}
+        cwall, _ = _child(exe + ["slice", cube, "-o", os.path.join(tmp, "cold.gcode"), "--foam", "cone",
+                                 "--label", args.label] + common, env=cold_env)
+        print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "cone", "label": float(args.label),
+                          "threads": threads, "user_cache": "empty (the first slice of these settings)",
+                          "value": round(cwall, 2), "with_the_cache_kept": round(wall, 2)}))
         rwall, rrss = _interleaved(exe + ["slice", cube, "-o", os.path.join(tmp, "none.gcode"), "--foam", "none"]
                                    + common, peer, args.repeat)
         print(json.dumps({"figure": "slice_wall_s", "part": "cube 40 mm", "foam": "none (rectilinear 20%)",
