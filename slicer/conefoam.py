@@ -29,7 +29,7 @@ from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
-from .graph import euler_trails, split_rows
+from .graph import euler_trails_of, split_rows
 
 TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
@@ -490,7 +490,7 @@ class ConeFoam:
             closed = shapely.is_closed(lines)              # topology-preserving one, the same on open walls
             if closed.any():
                 simple[closed] = shapely.simplify(lines[closed], tol)
-            return euler_trails(clip_lines(simple, region))
+            return euler_trails_of(clip_lines_gathered(simple, region))
         return []
 
     def describe(self) -> dict:
@@ -554,6 +554,13 @@ def clip_polylines(pts: np.ndarray, ids: np.ndarray, region) -> list[np.ndarray]
 def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
     """Shapely LineStrings clipped to a shapely region, as (N, 2) arrays: the lines inside it, in
     order, then the pieces of those that cross its boundary."""
+    flat, lens, first, _ = clip_lines_gathered(lines, region)
+    return split_rows(flat, first[1:]) if len(lens) else []
+
+
+def clip_lines_gathered(lines: np.ndarray, region):
+    """:func:`clip_lines` as ``graph._gather`` gives polylines: (all points (M, 2), each piece's
+    point count, index of its first point, of its last)."""
     shapely.prepare(region)
     inside = shapely.contains_properly(region, lines)
     kept = [lines[inside]]
@@ -571,8 +578,8 @@ def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
             covered[~covered] = shapely.covers(near, cut[~covered])
         kept.append(cut[covered])
     kept = np.concatenate(kept)
-    if not len(kept):
-        return []
-    coords, idx = shapely.get_coordinates(kept, return_index=True)
-    split = np.flatnonzero(np.diff(idx)) + 1
-    return [c for c in split_rows(coords, split) if len(c) >= 2]
+    kept = kept[shapely.get_num_points(kept) >= 2]
+    coords = shapely.get_coordinates(kept)
+    lens = shapely.get_num_points(kept).astype(np.int64)
+    last = np.cumsum(lens) - 1
+    return coords, lens, last + 1 - lens, last

@@ -4,7 +4,8 @@
 "Connectivity"); :func:`euler_trails` chains the edges of a planar graph of
 polylines into the fewest continuous extrusions (seed 003 §5.4: every beam
 printed once; seed 002 §5.4 and §7: fewer restarts than "go to the next
-closest path"), and :func:`walls_of` cuts trails back into the walls between
+closest path"; :func:`euler_trails_of` the same of polylines already gathered in one
+array, as a clipper gives them), and :func:`walls_of` cuts trails back into the walls between
 junctions; :func:`path_ends` gathers polylines' end points and
 :func:`snap_vertices` (or :func:`snap_ends`, from the gathered ends) gives
 them shared vertex ids; :func:`split_rows` cuts flat point arrays back into
@@ -110,15 +111,23 @@ def euler_trails(polylines: list[np.ndarray], vid: np.ndarray | None = None, nv:
     The walk runs in ``kernels/chains.cl`` (one work-item: it is sequential);
     here the inputs are gathered and the trails' points assembled, vectorized.
     """
+    if not polylines:
+        return []
+    return euler_trails_of(_gather(polylines), vid, nv)
+
+
+def euler_trails_of(gathered, vid: np.ndarray | None = None, nv: int | None = None) -> list[np.ndarray]:
+    """:func:`euler_trails` of polylines given gathered (:func:`_gather`'s (points, counts, first
+    and last indices)), as a clipper's output comes: not cut into arrays only to be joined again."""
     import pyopencl as cl
 
     from . import runtime
 
-    P = len(polylines)
+    flat, lens, first, _ = gathered
+    P = len(lens)
     if P == 0:
         return []
-    gathered = flat, lens, first, _ = _gather(polylines)
-    p0, p1, pl1, pl = path_ends(polylines, gathered)
+    p0, p1, pl1, pl = path_ends(None, gathered)
     if vid is None:
         vid, nv = snap_ends(p0, pl)
     vid = np.ascontiguousarray(vid, dtype=np.int32)

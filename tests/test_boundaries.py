@@ -128,6 +128,27 @@ def test_clipping_keeps_paths_inside_the_region():
     assert clip_polylines(np.zeros((0, 2)), np.zeros(0, dtype=int), region) == []
 
 
+def test_clipped_walls_gathered_chain_as_the_pieces_do():
+    """The foam hands its clipped walls to the Euler trails as one array (``clip_lines_gathered``,
+    ``graph.euler_trails_of``): the same pieces, and the same trails, as cut into arrays."""
+    import shapely
+
+    from slicer.conefoam import clip_lines, clip_lines_gathered
+    from slicer.graph import _gather, euler_trails, euler_trails_of
+
+    foam = ConeFoam(ConeSettings(cell=2.0, label=0.05))
+    for region in (shapely.Point(5, 5).buffer(4.0).difference(shapely.box(4, 4, 6, 6)), shapely.box(1, 1, 9, 9)):
+        pts, ids, _, _ = foam.slice_paths(2.0, region.bounds, keys=False)
+        lines = shapely.linestrings(pts, indices=ids)
+        pieces = clip_lines(lines, region)
+        gathered = clip_lines_gathered(lines, region)
+        assert all(np.array_equal(a, b) for a, b in zip(gathered, _gather(pieces)))
+        a, b = euler_trails(pieces), euler_trails_of(gathered)
+        assert len(a) == len(b) > 10 and all(np.array_equal(x, y) for x, y in zip(a, b))
+    empty = clip_lines_gathered(lines, shapely.box(100, 100, 101, 101))
+    assert clip_lines(lines, shapely.box(100, 100, 101, 101)) == [] == euler_trails_of(empty)
+
+
 def test_labels_left_on_the_device_give_the_same_boundaries():
     """``labels(device=True)`` (one block: not read back; several: uploaded) and ``extract`` of the
     buffer with its shape: the same points and ids as from the grid read back."""
