@@ -124,6 +124,20 @@ def _up(d: np.ndarray) -> np.ndarray:
     return d[..., -1] > _TOL * np.maximum(1.0, np.linalg.norm(d, axis=-1))
 
 
+def _directions(e: np.ndarray, mid: np.ndarray, p: Polytope, facets: np.ndarray):
+    """The direction the bisector point moves in as a point a walks along e, paired with facet f
+    (module docstring: sign(alpha_f - n_f . a) ((n_f . e) a + (alpha_f - n_f . a) e)), for every
+    pair of a walk (directions e (Ea, D) from points a = mid (Ea, D): along an edge of one polytope
+    from its midpoint, or along the edges at a vertex) and a facet of the other (facets (Eb, M) of
+    p: those at each of its edges, or all of them, Eb = 1): (Ea, Eb, M, D), and where a lies on
+    H_f, the bisector point at infinity (Ea, Eb, M)."""
+    n, alpha = p.normals[facets], p.alphas[facets]                      # (Eb, M, D), (Eb, M)
+    gap = alpha[None] - np.einsum("bmd,ad->abm", n, mid)                # (Ea, Eb, M)
+    ne = np.einsum("bmd,ad->abm", n, e)
+    d = np.sign(gap)[..., None] * (ne[..., None] * mid[:, None, None] + gap[..., None] * e[:, None, None])
+    return d, np.abs(gap) < _TOL
+
+
 def _vertex_facet_minima(pa: Polytope, pb: Polytope):
     """Vertex of one polytope paired with a facet of the other (both roles).  The directions first,
     for every pair at once: only a pair whose bisector edges all go up needs the feasibility
@@ -136,9 +150,8 @@ def _vertex_facet_minima(pa: Polytope, pb: Polytope):
             if not nbrs[vi]:
                 continue
             e = p_v.vertices[nbrs[vi]] - v                      # (W, D): along each edge at v
-            gap = p_f.alphas - p_f.normals @ v                  # (F,)
-            d = np.sign(gap)[:, None, None] * ((e @ p_f.normals.T).T[:, :, None] * v + gap[:, None, None] * e)
-            ok = (np.abs(gap) >= _TOL) & _up(d).all(axis=1)     # (F,): every direction defined, and up
+            d, at_inf = _directions(e, np.broadcast_to(v, e.shape), p_f, np.arange(len(p_f.normals))[None])
+            ok = ~at_inf[0, 0] & _up(d[:, 0]).all(axis=0)       # (F,): every direction defined, and up
             for fi in np.flatnonzero(ok).tolist():
                 if same and fi in p_v.vertex_facets[vi]:
                     continue
@@ -156,19 +169,6 @@ def _edge_facets(p: Polytope) -> tuple[np.ndarray, np.ndarray]:
     for k, f in enumerate(facets):
         out[k, :len(f)] = f
     return out, out >= 0
-
-
-def _edge_directions(e: np.ndarray, mid: np.ndarray, p: Polytope, facets: np.ndarray):
-    """The direction the bisector point moves in as a point a walks along e, paired with facet f
-    (module docstring: sign(alpha_f - n_f . a) ((n_f . e) a + (alpha_f - n_f . a) e)), for every
-    pair of an edge of one polytope (directions e (Ea, D), midpoints a = mid (Ea, D)) and a facet at
-    an edge of the other (facets (Eb, M) of p): (Ea, Eb, M, D), and where a lies on H_f, the
-    bisector point at infinity (Ea, Eb, M)."""
-    n, alpha = p.normals[facets], p.alphas[facets]                      # (Eb, M, D), (Eb, M)
-    gap = alpha[None] - np.einsum("bmd,ad->abm", n, mid)                # (Ea, Eb, M)
-    ne = np.einsum("bmd,ad->abm", n, e)
-    d = np.sign(gap)[..., None] * (ne[..., None] * mid[:, None, None] + gap[..., None] * e[:, None, None])
-    return d, np.abs(gap) < _TOL
 
 
 def _two_up(up: np.ndarray, up_back: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -194,10 +194,10 @@ def _edge_edge_minima(pa: Polytope, pb: Polytope):
     da, db = a1 - a0, b1 - b0
     mid_a, mid_b = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
     # Leaving directions along +/- da paired with a facet next to eb, and along +/- db with one next to ea.
-    plus_a, inf_a = _edge_directions(da, mid_a, pb, np.maximum(fb, 0))          # (Ea, Eb, Mb, D)
-    minus_a = _edge_directions(-da, mid_a, pb, np.maximum(fb, 0))[0]
-    plus_b, inf_b = _edge_directions(db, mid_b, pa, np.maximum(fa, 0))          # (Eb, Ea, Ma, D)
-    minus_b = _edge_directions(-db, mid_b, pa, np.maximum(fa, 0))[0]
+    plus_a, inf_a = _directions(da, mid_a, pb, np.maximum(fb, 0))          # (Ea, Eb, Mb, D)
+    minus_a = _directions(-da, mid_a, pb, np.maximum(fb, 0))[0]
+    plus_b, inf_b = _directions(db, mid_b, pa, np.maximum(fa, 0))          # (Eb, Ea, Ma, D)
+    minus_b = _directions(-db, mid_b, pa, np.maximum(fa, 0))[0]
     crossing = np.linalg.norm(np.cross(da[:, None], db[None]), axis=-1) >= _TOL  # parallel edges never cross
     if pa is pb:
         np.fill_diagonal(crossing, False)
