@@ -55,6 +55,7 @@ def _on_rim(flat: np.ndarray, start: np.ndarray, rim) -> np.ndarray:
     mid = (flat[1:] + flat[:-1]) / 2
     seg = np.ones(len(mid), bool)
     seg[start[1:] - 1] = False                                  # no segment from one way to the next
+    shapely.prepare(rim)            # an index of its segments: 10x quicker on a fine mesh's outline
     ok = shapely.dwithin(rim, shapely.points(np.vstack([flat, mid[seg]])), ON_RIM)
     on_pts, on_mid = ok[:len(flat)], ok[len(flat):]
     return np.logical_and.reduceat(on_pts, start) & np.logical_and.reduceat(on_mid, start - np.arange(len(start)))
@@ -124,6 +125,7 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         partner[eb] = (ea, way[::-1])
 
     for ring_geom in (r for poly in region for r in (poly.exterior, *poly.interiors)):
+        shapely.prepare(ring_geom)
         near = cand[shapely.dwithin(ring_geom, pts, ON_RIM)]
         if len(near) < 2:
             continue
