@@ -26,6 +26,7 @@ import shapely
 
 from . import boundaries, runtime, sites
 from .cone import ConeParams, apex_of, cone_gauges, lambda_max, mu_of
+from .convexclip import clip_convex, convex_ring
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
@@ -560,7 +561,18 @@ def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
 
 def clip_lines_gathered(lines: np.ndarray, region):
     """:func:`clip_lines` as ``graph._gather`` gives polylines: (all points (M, 2), each piece's
-    point count, index of its first point, of its last)."""
+    point count, index of its first point, of its last).  A convex region (one polygon without
+    holes: a box's section) in numpy (``convexclip``: 0.35 instead of 0.95 ms a layer of the
+    bench's cube), any other by GEOS's overlay (:func:`clip_lines_geos`)."""
+    ring = convex_ring(region)
+    if ring is not None:
+        return clip_convex(shapely.get_coordinates(lines), shapely.get_num_points(lines), ring)
+    return clip_lines_geos(lines, region)
+
+
+def clip_lines_geos(lines: np.ndarray, region):
+    """:func:`clip_lines_gathered` of any region, by GEOS: the lines its interior contains, then the
+    pieces of its overlay with those that cross its boundary."""
     shapely.prepare(region)
     inside = shapely.contains_properly(region, lines)
     kept = [lines[inside]]
