@@ -562,8 +562,8 @@ def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
 def clip_lines_gathered(lines: np.ndarray, region):
     """:func:`clip_lines` as ``graph._gather`` gives polylines: (all points (M, 2), each piece's
     point count, index of its first point, of its last).  A convex region (one polygon without
-    holes: a box's section) in numpy (``convexclip``: 0.35 instead of 0.95 ms a layer of the
-    bench's cube), any other by GEOS's overlay (:func:`clip_lines_geos`)."""
+    holes: a box's section) in numpy (``convexclip``: 0.5 instead of 1.1 ms a layer of the bench's
+    cube), any other by GEOS's overlay (:func:`clip_lines_geos`)."""
     ring = convex_ring(region)
     if ring is not None:
         return clip_convex(shapely.get_coordinates(lines), shapely.get_num_points(lines), ring)

@@ -64,10 +64,9 @@ def clip_convex(flat: np.ndarray, lens: np.ndarray, ring: np.ndarray):
     first = np.cumsum(lens) - lens
     inside = np.logical_and.reduceat((side > 0).all(axis=1), first) if len(lens) else np.zeros(0, bool)
     point_line = np.repeat(np.arange(len(lens)), lens)
-    kept = inside[point_line]
-    crossing = np.flatnonzero(~inside)
-    if len(crossing) == 0:
+    if inside.all():
         return flat, lens, first, first + lens - 1
+    kept = inside[point_line]
     # The segments of the other polylines: from point i to i + 1 of the same one.
     rest = np.flatnonzero(~kept)                                    # whole polylines: i + 1 follows i
     seg = rest[:-1][point_line[rest[1:]] == point_line[rest[:-1]]]
