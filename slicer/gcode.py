@@ -275,7 +275,7 @@ class Writer:
         last_i = first + lens - 1
         # Each path starts from the last one's end, unless a path has a point that would not move
         # the nozzle: then path by path (below).  As travel() rounds them, with Python's round.
-        start = np.array([round(v, 3) for v in flat[first].ravel().tolist()]).reshape(-1, 2)
+        start = _round3(flat[first])
         prev = np.empty_like(start)
         prev[1:] = q[last_i[:-1]]
         prev[0] = (self.x, self.y) if self.x is not None else (np.inf, np.inf)
@@ -409,6 +409,19 @@ class Writer:
 _COLUMNS = np.array([[1, 1, 0, 0, 0], [1, 1, 0, 0, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]], bool)
 _LINES = np.array(["G0 X%.3f Y%.3f\n", "G1 X%.3f Y%.3f E%.5f\n", "G2 X%.3f Y%.3f I%.3f J%.3f E%.5f\n",
                    "G3 X%.3f Y%.3f I%.3f J%.3f E%.5f\n"], dtype=object)
+
+
+def _round3(v: np.ndarray) -> np.ndarray:
+    """Each number of v rounded to 3 decimals as Python's ``round(x, 3)`` rounds it (on the exact
+    binary value, half to even), in numpy: x * 1000 is rounded once, so a product within rounding
+    of a tie is rounded by Python itself."""
+    s = v * 1000.0
+    r = np.rint(s)
+    out = r / 1000.0
+    near = np.abs(np.abs(s - r) - 0.5) <= np.abs(s) * 4.5e-16
+    if near.any():
+        out[near] = [round(x, 3) for x in v[near].tolist()]
+    return out
 
 
 def _moving_points(q: np.ndarray) -> np.ndarray:

@@ -169,3 +169,15 @@ def test_a_run_of_chords_about_one_centre_past_half_a_turn_stays_chords():
             assert r == pytest.approx(5.0, abs=1e-3) and sweep == pytest.approx(np.radians(turn), abs=1e-3)
             assert m.e - m.e0 == pytest.approx(length * 0.0333, abs=2e-5)
         assert (moves[-1].x, moves[-1].y) == pytest.approx(tuple(np.round(pts[-1], 3)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.integers(-10**9, 10**9).map(lambda k: (k + 0.5) / 1000),
+                          st.integers(0, 4096).map(lambda k: k / 16 + 0.0005)), min_size=1, max_size=20))
+@example([0.0625, 0.0005, 2.0005, 1.0015, -0.0005, 1e6 + 0.0625])
+def test_round3_rounds_as_python_rounds(values):
+    """The travels' targets rounded in numpy as travel() rounds them, ties and near ties too."""
+    from slicer.gcode import _round3
+
+    v = np.array(values, float)
+    assert _round3(v).tolist() == [round(x, 3) for x in values]
