@@ -559,13 +559,17 @@ def clip_lines(lines: np.ndarray, region) -> list[np.ndarray]:
     return split_rows(flat, first[1:]) if len(lens) else []
 
 
+CONVEX_CLIP_VERTICES = 64      # numpy clips a convex region of up to this many vertices quicker than GEOS
+
+
 def clip_lines_gathered(lines: np.ndarray, region):
     """:func:`clip_lines` as ``graph._gather`` gives polylines: (all points (M, 2), each piece's
     point count, index of its first point, of its last).  A convex region (one polygon without
-    holes: a box's section) in numpy (``convexclip``: 0.5 instead of 1.1 ms a layer of the bench's
-    cube), any other by GEOS's overlay (:func:`clip_lines_geos`)."""
+    holes: a box's section) of up to CONVEX_CLIP_VERTICES in numpy (``convexclip``: 0.5 instead of
+    1.1 ms a layer of the bench's cube; its work grows with the vertices, GEOS's hardly: a
+    140-gon's circle is 0.9 against 0.8 ms), any other by GEOS's overlay (:func:`clip_lines_geos`)."""
     ring = convex_ring(region)
-    if ring is not None:
+    if ring is not None and len(ring) <= CONVEX_CLIP_VERTICES:
         return clip_convex(shapely.get_coordinates(lines), shapely.get_num_points(lines), ring)
     return clip_lines_geos(lines, region)
 

@@ -34,7 +34,10 @@ def convex_ring(region) -> np.ndarray | None:
     if len(v) < 3:
         return None
     nxt = np.concatenate([e[1:], e[:1]])
-    turn = e[:, 0] * nxt[:, 1] - e[:, 1] * nxt[:, 0]
+    # The sine of each turn; within rounding of zero (a circle's offset has such nearly straight
+    # vertices, turning either way by 1e-14) the vertex counts as straight.
+    turn = (e[:, 0] * nxt[:, 1] - e[:, 1] * nxt[:, 0]) / (np.hypot(e[:, 0], e[:, 1]) * np.hypot(nxt[:, 0], nxt[:, 1]))
+    turn[np.abs(turn) <= 1e-9] = 0.0
     if (turn <= 0).all():
         v, turn = v[::-1], -turn
     if not (turn >= 0).all() or not (turn > 0).any():

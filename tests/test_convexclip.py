@@ -108,6 +108,10 @@ def test_convex_regions_only():
     assert convex_ring(shapely.MultiPolygon([shapely.box(0, 0, 1, 1), shapely.box(2, 0, 3, 1)])) is None
     assert convex_ring(shapely.MultiPolygon([shapely.box(0, 0, 1, 1)])) is not None
     assert convex_ring(shapely.Polygon()) is None
+    # Nearly straight vertices turning the other way by rounding (1e-14 of a radian, as GEOS's offset
+    # of a circle leaves some) count as straight; a real dent, if a small one, does not.
+    assert convex_ring(shapely.Polygon([(0, 0), (2, 1e-14), (4, 0), (4, 4), (0, 4)])) is not None
+    assert convex_ring(shapely.Polygon([(0, 0), (2, 1e-6), (4, 0), (4, 4), (0, 4)])) is None
 
 
 @pytest.mark.parametrize("region", [shapely.box(0, 0, 10, 10), shapely.Point(5, 5).buffer(5)])
