@@ -30,7 +30,7 @@ from .convexclip import clip_convex, convex_ring
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
-from .graph import euler_trails_of, split_rows
+from .graph import euler_trails_of, gathered, split_rows
 
 TILE = 16                        # labels per tile side
 SUPER = 4                        # tiles per super tile side
@@ -563,7 +563,7 @@ CONVEX_CLIP_VERTICES = 64      # numpy clips a convex region of up to this many 
 
 
 def clip_lines_gathered(lines: np.ndarray, region):
-    """:func:`clip_lines` as ``graph._gather`` gives polylines: (all points (M, 2), each piece's
+    """:func:`clip_lines` as ``graph.gathered`` gives polylines: (all points (M, 2), each piece's
     point count, index of its first point, of its last).  A convex region (one polygon without
     holes: a box's section) of up to CONVEX_CLIP_VERTICES in numpy (``convexclip``: 0.5 instead of
     1.1 ms a layer of the bench's cube; its work grows with the vertices, GEOS's hardly: a
@@ -594,8 +594,6 @@ def clip_lines_geos(lines: np.ndarray, region):
             covered[~covered] = shapely.covers(near, cut[~covered])
         kept.append(cut[covered])
     kept = np.concatenate(kept)
-    kept = kept[shapely.get_num_points(kept) >= 2]
-    coords = shapely.get_coordinates(kept)
     lens = shapely.get_num_points(kept).astype(np.int64)
-    last = np.cumsum(lens) - 1
-    return coords, lens, last + 1 - lens, last
+    kept, lens = kept[lens >= 2], lens[lens >= 2]
+    return gathered(shapely.get_coordinates(kept), lens)

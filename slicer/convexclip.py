@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+from .graph import gathered
+
 
 def convex_ring(region) -> np.ndarray | None:
     """The exterior (K, 2), counter-clockwise and not closed, of ``region`` where it is one convex polygon
@@ -47,7 +49,7 @@ def convex_ring(region) -> np.ndarray | None:
 
 def clip_convex(flat: np.ndarray, lens: np.ndarray, ring: np.ndarray):
     """Polylines (all points (M, 2), each one's point count) clipped to the convex polygon ``ring``
-    (:func:`convex_ring`), as ``graph._gather`` gives polylines: (points, each piece's point count,
+    (:func:`convex_ring`), as ``graph.gathered`` gives polylines: (points, each piece's point count,
     index of its first point, of its last).  The polylines inside the polygon (every point strictly
     inside) come first, as they are, in order; then the pieces of the others, in order along each.
     A piece that only touches the polygon (a point), and a polyline of fewer than two points, is
@@ -68,7 +70,7 @@ def clip_convex(flat: np.ndarray, lens: np.ndarray, ring: np.ndarray):
     inside = np.logical_and.reduceat((side > 0).all(axis=1), first) if len(lens) else np.zeros(0, bool)
     point_line = np.repeat(np.arange(len(lens)), lens)
     if inside.all():
-        return flat, lens, first, first + lens - 1
+        return gathered(flat, lens)
     kept = inside[point_line]
     # The segments of the other polylines: from point i to i + 1 of the same one.
     rest = np.flatnonzero(~kept)                                    # whole polylines: i + 1 follows i
@@ -98,7 +100,4 @@ def clip_convex(flat: np.ndarray, lens: np.ndarray, ring: np.ndarray):
     pieces[at] = np.where((t_in[h] == 0)[:, None], p0[h], p0[h] + t_in[h, None] * (p1[h] - p0[h]))
     end = np.where((t_out[g] == 1)[:, None], p1[g], p0[g] + t_out[g, None] * (p1[g] - p0[g]))
     pieces[at[piece] + 1 + np.arange(len(g)) - np.repeat(np.cumsum(n_seg) - n_seg, n_seg)] = end
-    out = np.concatenate([flat[kept], pieces])
-    out_lens = np.concatenate([lens[inside], count])
-    last = np.cumsum(out_lens) - 1
-    return out, out_lens, last + 1 - out_lens, last
+    return gathered(np.concatenate([flat[kept], pieces]), np.concatenate([lens[inside], count]))

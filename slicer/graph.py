@@ -8,7 +8,8 @@ closest path"; :func:`euler_trails_of` the same of polylines already gathered in
 array, as a clipper gives them), and :func:`walls_of` cuts trails back into the walls between
 junctions; :func:`path_ends` gathers polylines' end points and
 :func:`snap_vertices` (or :func:`snap_ends`, from the gathered ends) gives
-them shared vertex ids; :func:`split_rows` cuts flat point arrays back into
+them shared vertex ids; :func:`gathered` holds polylines as one point array
+and their counts, :func:`split_rows` cuts flat point arrays back into
 polylines.
 """
 
@@ -52,8 +53,11 @@ def split_rows(a: np.ndarray, cuts: np.ndarray) -> list[np.ndarray]:
 
 def _gather(polylines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(all points in one array, each polyline's point count, index of its first point, of its last)."""
-    lens = np.array([len(p) for p in polylines])
-    flat = np.concatenate(polylines)
+    return gathered(np.concatenate(polylines), np.array([len(p) for p in polylines]))
+
+
+def gathered(flat: np.ndarray, lens: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Polylines given as all their points and each one's point count, as :func:`_gather` gives them."""
     last = np.cumsum(lens) - 1
     return flat, lens, last + 1 - lens, last
 
