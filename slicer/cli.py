@@ -486,6 +486,11 @@ COMMANDS = {"foam": _add_foam_command, "slice": add_slice_command, "devices": _a
 
 
 def main(argv=None) -> int:
+    # Parallel work here is one process per core (layerpool), so numpy's OpenBLAS needs no threads of
+    # its own: with them, each process that imports numpy (this one, the workers' server) spends
+    # 0.08-0.1 s of CPU starting a thread pool, and the workers' few small matrix products would
+    # contend with each other for the same cores.  Set before numpy is imported; a user's value wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         words = sys.argv[1:] if argv is None else list(argv)
         args = build_parser(words[0] if words else None).parse_args(argv)

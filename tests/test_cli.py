@@ -337,3 +337,27 @@ def test_slice_starts_without_the_other_commands_modules():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+_BLAS_PROBE = """
+import os, sys
+from slicer.cli import main
+try:
+    main(["--version"])
+except SystemExit:
+    pass
+import numpy
+print("threads:", os.environ.get("OPENBLAS_NUM_THREADS"), len(os.listdir("/proc/self/task")))
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in Linux's /proc")
+def test_the_command_keeps_numpy_to_one_thread_unless_the_user_says():
+    """The layers run one process per core; numpy's OpenBLAS would start a thread pool per process."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", _BLAS_PROBE], capture_output=True, text=True, env=env,
+                         timeout=60, check=True).stdout.split("threads:")[1].split()
+    assert out == ["1", "1"]            # this process's only thread: no BLAS pool
+    out = subprocess.run([sys.executable, "-c", _BLAS_PROBE], capture_output=True, text=True,
+                         env={**env, "OPENBLAS_NUM_THREADS": "2"}, timeout=60, check=True).stdout.split("threads:")[1].split()
+    assert out[0] == "2"
