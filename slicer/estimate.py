@@ -195,9 +195,13 @@ class _Planner:
                 self.layer_s = np.concatenate((self.layer_s, np.zeros(len(per) - len(self.layer_s))))
             self.layer_s[:len(per)] += per
             lo, w, fl = layer[on], secs[on], feature[on]
-            one = fl.min() == fl.max()
-            for f in np.unique(fl).tolist():
-                part = per if one else np.bincount(lo[fl == f], weights=w[fl == f])
+            n = len(per)
+            if fl.min() == fl.max():
+                parts = [(int(fl[0]), per)]
+            else:                              # one bincount over (feature, layer): no sort, no masks
+                grid = np.bincount(fl * n + lo, weights=w)
+                parts = [(f, grid[f * n:(f + 1) * n]) for f in np.flatnonzero(np.bincount(fl)).tolist()]
+            for f, part in parts:
                 have = self.layer_feature_s.get(f, np.zeros(0))
                 if len(part) > len(have):
                     have = np.concatenate((have, np.zeros(len(part) - len(have))))
