@@ -485,6 +485,11 @@ COMMANDS = {"foam": _add_foam_command, "slice": add_slice_command, "devices": _a
             "specimen": _add_lab_commands, "lab": _add_lab_commands}
 
 
+# The commands that plan layers (``slicer.layerpool``): their own process runs its kernels as their
+# workers do, on PoCL's basic driver, and the kernels are built for that one device.
+SLICING = ("slice", "postprocess", "specimen")
+
+
 def main(argv=None) -> int:
     # Parallel work here is one process per core (layerpool), so numpy's OpenBLAS needs no threads of
     # its own: with them, each process that imports numpy (this one, the workers' server) spends
@@ -494,6 +499,10 @@ def main(argv=None) -> int:
     try:
         words = sys.argv[1:] if argv is None else list(argv)
         args = build_parser(words[0] if words else None).parse_args(argv)
+        if argv is None and args.command in SLICING:    # this process, not a call from Python
+            from .layerpool import run_kernels_in_the_calling_thread
+
+            run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
         return args.func(args)
     except UserError as exc:

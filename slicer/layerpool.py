@@ -10,7 +10,8 @@ joined in index order: the output is byte-identical for any number of
 workers.  The workers are processes forked from a fork server (a fresh
 interpreter, started once per command, that imports the modules the layers
 need and never touches OpenCL: a context does not survive a fork, so each
-worker makes its own), each given a copy of the work object (the slicer
+worker makes its own, and runs its kernels in its own thread:
+:func:`run_kernels_in_the_calling_thread`), each given a copy of the work object (the slicer
 without its mesh): a small one with every layer, a large one (image or voxel
 fields) once, as the worker starts; at most two layers per worker are in
 flight, so memory stays flat as the part grows.  A command can start the
@@ -46,14 +47,32 @@ def threads_option(value, command: str) -> int:
     return threads
 
 
-def _start(cores: int, modules: tuple[str, ...], work: tuple | None = None) -> None:
+def run_kernels_in_the_calling_thread(device: str | None) -> None:
+    """PoCL's ``basic`` CPU driver for this process and the ones it starts (before its first OpenCL
+    call): it runs each kernel in the thread that waits for it, where the ``pthread`` driver hands
+    each one to a thread of its own and wakes the waiting thread when it is done, 60-80 us a wait
+    against 4 (a kernel and its read back).  A layer's work is many small kernels (the cone foam
+    waits for them six times a layer, and the handoff's latency holds up the host's work too): the
+    cube's slice takes 15% less time with one process, 5-7% less with two workers, though
+    ``pthread`` would run the kernels on two cores.  Both drivers stay listed, ``basic`` first (PoCL
+    lists its drivers in a fixed order; a build without ``basic`` leaves ``pthread``).  Only for
+    the default CPU device (``device``: the one requested, as ``runtime.select_device`` takes it;
+    None: ``FOAMSLICER_DEVICE``), and where the user has not chosen PoCL's drivers
+    (``POCL_DEVICES``)."""
+    spec = device if device is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
+    if spec.strip().lower() in ("", "cpu", "default"):
+        os.environ.setdefault("POCL_DEVICES", "basic pthread")
+
+
+def _start(cores: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None) -> None:
     _die_with_the_parent()
-    # The workers share the cores: PoCL's CPU device would otherwise start a thread per core in each.
+    # The workers share the cores: PoCL's pthread driver would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
+    run_kernels_in_the_calling_thread(device)
     for name in (f"{__package__}.runtime", *modules):    # imported before the first layer comes
         importlib.import_module(name)
-    if work is not None:
-        _take(*work)
+    if state is not None:
+        _take(state, device)
 
 
 def _die_with_the_parent() -> None:
@@ -127,11 +146,11 @@ def _context(modules: tuple[str, ...] = ()):
     return ctx
 
 
-def _new_pool(threads: int, modules: tuple[str, ...], work: tuple | None = None):
+def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None):
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(threads, mp_context=_context(modules), initializer=_start,
-                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules, work))
+                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules, device, state))
     try:
         _spawn_holding_ctrl_c(pool, threads)
     except BaseException:               # a Ctrl-C held back while they started: none of them is kept
@@ -170,7 +189,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
     state, device = pickle.dumps(work), runtime.requested_device()
     inline = len(state) <= INLINE_STATE     # else given to each worker once, as it starts
-    pool = _new_pool(threads, (), None if inline else (state, device))
+    pool = _new_pool(threads, (), device, None if inline else state)
     pending: deque = deque()
     done = False
     try:

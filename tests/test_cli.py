@@ -361,3 +361,30 @@ def test_the_command_keeps_numpy_to_one_thread_unless_the_user_says():
     out = subprocess.run([sys.executable, "-c", _BLAS_PROBE], capture_output=True, text=True,
                          env={**env, "OPENBLAS_NUM_THREADS": "2"}, timeout=60, check=True).stdout.split("threads:")[1].split()
     assert out[0] == "2"
+
+
+_DRIVER_PROBE = """
+import sys
+from slicer import cli, runtime
+sys.argv = ["foamslicer", *sys.argv[1:]]
+assert cli.main() == 0
+print("driver:", runtime.get().device.name.split("-")[0])
+"""
+
+
+@pytest.mark.parametrize("argv, driver", [
+    (["slice", "{part}", "--threads", "1", "-q", "-o", "{out}.gcode"], "basic"),     # a slicing command
+    (["foam", "paths", "--box", "0,0,5,5", "--z", "1", "-q", "-o", "{out}.geojson"], "pthread"),
+])
+def test_a_slicing_command_runs_its_kernels_as_its_workers_do(tmp_path, argv, driver):
+    """The commands that plan layers run their own kernels on PoCL's basic driver, as their workers
+    do (slicer.layerpool); the others keep PoCL's default, whose threads share a big kernel."""
+    from slicer.mesh import box_mesh, write_stl
+
+    write_stl(tmp_path / "cube.stl", box_mesh((6.0, 6.0, 1.0)))
+    words = [w.format(part=tmp_path / "cube.stl", out=tmp_path / "out") for w in argv]
+    env = {k: v for k, v in os.environ.items() if k not in ("POCL_DEVICES", "FOAMSLICER_DEVICE")}
+    run = subprocess.run([sys.executable, "-c", _DRIVER_PROBE, *words], capture_output=True, text=True, env=env,
+                         timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("driver:")[1].split() == [driver]

@@ -237,3 +237,38 @@ def test_workers_are_forked_from_the_server_started_ahead_and_never_left_behind(
         assert run.returncode == 0, run.stderr
         assert run.stdout.split("\n")[:3] == ["True True True True True", "True True True", "True True"], \
             run.stdout
+
+
+# Each worker reports the OpenCL device it ran its layer on and the PoCL drivers it was given.
+_DEVICE = '''
+import os
+import sys
+
+from slicer import layerpool, runtime
+
+
+class Device:
+    def layer(self, i):
+        return runtime.get().device.name.split("-")[0], os.environ.get("POCL_DEVICES")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1:
+        runtime.select_device(sys.argv[1])
+    print(sorted(set(layerpool.map_layers(Device(), ((i,) for i in range(4)), 2))))
+'''
+
+
+@pytest.mark.parametrize("spec, env, driver, devices", [
+    (None, {}, "basic", "basic pthread"),           # the default CPU device: kernels in the worker's thread
+    ("pthread", {}, "pthread", None),               # a device the user named: PoCL's own list
+    (None, {"POCL_DEVICES": "pthread"}, "pthread", "pthread"),   # PoCL's drivers chosen by the user
+])
+def test_a_worker_runs_its_kernels_in_its_own_thread(tmp_path, spec, env, driver, devices):
+    script = tmp_path / "device.py"
+    script.write_text(_DEVICE)
+    clean = {k: v for k, v in os.environ.items() if k not in ("POCL_DEVICES", "FOAMSLICER_DEVICE")}
+    run = subprocess.run([sys.executable, str(script), *([spec] if spec else [])], capture_output=True, text=True,
+                         env={**clean, **env}, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == repr([(driver, devices)])
