@@ -6,7 +6,9 @@ absolute (M82, with ``G92 E0`` at every layer) or relative (M83) as the
 printer profile says.  Layers are marked ``;LAYER:n`` (with ``;Z:`` and
 ``;HEIGHT:``), features ``;TYPE:`` with Cura's names, which common G-code
 viewers read.  Numbers are written with fixed decimals, so the same moves
-give the same bytes.
+give the same bytes; a chain of paths' lines (most of a foam layer's) are
+written in OpenCL (``kernels/gcode.cl``), byte for byte as Python's ``%``
+writes them (:func:`move_text`).
 """
 
 from __future__ import annotations
@@ -314,27 +316,27 @@ class Writer:
             self._arcs(q, cen, seg, d, kind, write, ij)
         de = d * e_per_mm
         es = de if self.relative else self.e + np.cumsum(de)
-        # One %-format for the chain: per path an optional G0 (x, y), then G1 (x, y, e) and arcs
-        # (x, y, i, j, e).
+        # The chain's lines: per path an optional G0 (x, y), then G1 (x, y, e) and arcs (x, y, i, j,
+        # e); the feedrates where they change, as suffixes of the lines.
         rows = np.empty((len(q), 5))
         rows[:, :2], rows[:, 2:4], rows[:, 4] = q, ij, es
-        take = _COLUMNS[kind]
-        vals = rows[write][take[write]].tolist()
-        lines = _LINES[kind[write]].tolist()            # the formats, then the feedrates where they change
-        at = (np.cumsum(write) - 1)[first].tolist()     # each path's first point's line (or the one before)
-        if travel[0]:
-            lines[at[0]] = f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n"
+        lines = kind[write]
+        sfx = np.zeros(len(lines), np.int8)             # 1: the first travel's feedrate, 2: the first
+        at = (np.cumsum(write) - 1)[first]              # extrusion's, 3: a later travel's, 4: back
+        t0 = self._feed(self.printer.travel_speed) if travel[0] else ""     # each path's first point's
+        if t0:                                                              # line (or the one before)
+            sfx[at[0]] = 1
         feed = self._feed(speed)
         if feed:
-            lines[at[0] + 1] = lines[at[0] + 1][:-1] + feed + "\n"
+            sfx[at[0] + 1] = 2
         # From the second path on the feedrate is the speed's before each travel, the travel's after.
-        g0, back = f"G0 X%.3f Y%.3f{self._feed(self.printer.travel_speed)}\n", self._feed(speed)
-        for k in np.flatnonzero(travel[1:]).tolist():
-            i = at[k + 1]
-            lines[i] = g0
-            if back:
-                lines[i + 1] = lines[i + 1][:-1] + back + "\n"
-        self.fh.write("".join(lines) % tuple(vals))
+        g0, back = self._feed(self.printer.travel_speed), self._feed(speed)
+        later = at[1:][np.asarray(travel[1:], bool)]
+        if g0:
+            sfx[later] = 3
+        if back:
+            sfx[later + 1] = 4
+        self.fh.write(move_text(lines, rows[write], sfx, ("", t0, feed, g0, back)))
         if not self.relative:
             self.e = float(es[-1])
         total_e, length = float(de.sum()), float(d.sum())
@@ -409,6 +411,61 @@ class Writer:
 _COLUMNS = np.array([[1, 1, 0, 0, 0], [1, 1, 0, 0, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]], bool)
 _LINES = np.array(["G0 X%.3f Y%.3f\n", "G1 X%.3f Y%.3f E%.5f\n", "G2 X%.3f Y%.3f I%.3f J%.3f E%.5f\n",
                    "G3 X%.3f Y%.3f I%.3f J%.3f E%.5f\n"], dtype=object)
+_SCALE = np.array([1000.0, 1000.0, 1000.0, 1000.0, 100000.0])      # X Y I J to 3 decimals, E to 5
+MOVE_TEXT_ON_DEVICE = 64        # lines from which move_text writes them in OpenCL (fewer: by %)
+
+
+def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tuple[str, ...]) -> str:
+    """Move lines: per line its kind (0-3: G0 X Y, G1 X Y E, G2/G3 X Y I J E), its numbers (rows
+    (n, 5): X Y I J E, the kind's own written, X Y I J to 3 decimals and E to 5) and a suffix
+    (``suffixes[sfx[i]]``, a feedrate such as " F1800", or ""), exactly as Python's ``%`` writes
+    them (``_LINES``).  From ``MOVE_TEXT_ON_DEVICE`` lines on in ``kernels/gcode.cl``, from numbers
+    rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
+    exact binary value) or is 1e6 mm or more: 0.2-0.3 ms for a layer's 2000 lines on PoCL's basic
+    driver against 1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
+    if len(kind) >= MOVE_TEXT_ON_DEVICE:
+        text = _move_text_on_device(kind, rows, sfx, suffixes)
+        if text is not None:
+            return text
+    lines = _LINES[kind].tolist()
+    for i in np.flatnonzero(sfx).tolist():
+        lines[i] = lines[i][:-1] + suffixes[sfx[i]] + "\n"
+    return "".join(lines) % tuple(rows[_COLUMNS[kind]].tolist())
+
+
+def _move_text_on_device(kind, rows, sfx, suffixes) -> str | None:
+    """:func:`move_text` in OpenCL, or None where ``%`` has to write it.  ``%.3f`` rounds the exact
+    binary value of x to 3 decimals (half to even); x * 1000 is rounded once, by at most half a unit
+    in its last place, so rounding it to an integer gives the same digits unless it lies within two
+    such units (4.5e-16 of it) of a half."""
+    import pyopencl as cl
+
+    from . import runtime
+
+    used = _COLUMNS[kind]
+    scaled = np.abs(rows) * _SCALE
+    whole = np.rint(scaled)
+    with np.errstate(invalid="ignore"):         # inf - inf: NaN, unclear as it should be
+        unclear = (np.abs(np.abs(scaled - whole) - 0.5) <= scaled * 4.5e-16) | ~(scaled < _SCALE * 1e6)
+    if (used & unclear).any() or any(len(s) > 16 or not s.isascii() for s in suffixes):
+        return None
+    num = (np.where(used, whole, 0.0).astype(np.int64) << 1) | np.signbit(rows)
+    table = np.zeros((len(suffixes), 16), np.uint8)
+    for i, s in enumerate(suffixes):
+        table[i, :len(s)] = np.frombuffer(s.encode(), np.uint8)
+    n = len(kind)
+    rt = runtime.get()
+    with rt.scratch():
+        slot, lens, out_b = rt.empty(n * 128), rt.empty(n * 4), rt.empty(n * 128 + 4)
+        rt.kernel("gcode", "move_lines")(rt.queue, (-(-n // 64) * 64,), (64,), np.int32(n), rt.buffer(num),
+                                         rt.buffer(kind.astype(np.uint8)), rt.buffer(sfx.astype(np.uint8)),
+                                         rt.buffer(table), slot, lens)
+        rt.kernel("gcode", "pack_lines")(rt.queue, (1,), (1,), np.int32(n), slot, lens, out_b)
+        total = np.empty(1, np.int32)
+        cl.enqueue_copy(rt.queue, total, out_b)
+        out = np.empty(4 + int(total[0]), np.uint8)
+        cl.enqueue_copy(rt.queue, out, out_b)
+    return out[4:].tobytes().decode("ascii")
 
 
 def _round3(v: np.ndarray) -> np.ndarray:

@@ -181,3 +181,57 @@ def test_round3_rounds_as_python_rounds(values):
 
     v = np.array(values, float)
     assert _round3(v).tolist() == [round(x, 3) for x in values]
+
+
+_FORMATS = {0: "G0 X%.3f Y%.3f", 1: "G1 X%.3f Y%.3f E%.5f", 2: "G2 X%.3f Y%.3f I%.3f J%.3f E%.5f",
+            3: "G3 X%.3f Y%.3f I%.3f J%.3f E%.5f"}
+_OWN = {0: [0, 1], 1: [0, 1, 4], 2: [0, 1, 2, 3, 4], 3: [0, 1, 2, 3, 4]}
+_SUFFIXES = ("", " F1800", " F9000", " F600")
+
+number = st.one_of(st.floats(-1e4, 1e4, allow_nan=False),
+                   st.integers(-10**7, 10**7).map(lambda k: k / 1000),            # already 3 decimals
+                   st.integers(-10**9, 10**9).map(lambda k: (k + 0.5) / 1000),    # near a tie (or on one)
+                   st.integers(0, 4096).map(lambda k: k / 32),                    # exact binary ties
+                   st.sampled_from([0.0, -0.0, -0.0001, -0.0004999, 0.0005, 1e-9, 999999.9999]))
+line = st.tuples(st.integers(0, 3), st.lists(number, min_size=5, max_size=5), st.integers(0, 3))
+
+
+def _percent(lines) -> str:
+    return "".join(_FORMATS[k] % tuple(v[c] for c in _OWN[k]) + _SUFFIXES[s] + "\n" for k, v, s in lines)
+
+
+def _move_text_args(lines):
+    return (np.array([k for k, _, _ in lines], np.int8), np.array([v for _, v, _ in lines], float),
+            np.array([s for _, _, s in lines], np.int8), _SUFFIXES)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(line, min_size=1, max_size=300))
+@example([(1, [1.0625, -0.0005, 0.0, 0.0, 2.000005], 1)] * 70)       # ties of 3 and of 5 decimals
+@example([(2, [-0.0, -0.0001, 0.0004999, -1e-9, 0.0], 3)] * 70)      # "-0.000" where % writes it
+def test_move_lines_are_what_percent_writes(lines):
+    """move_text's lines, in OpenCL from MOVE_TEXT_ON_DEVICE lines on, are the %-formats' to the byte:
+    every kind, feedrate suffixes, negative zero, numbers that round up into the next digit, and
+    numbers on or within rounding of a tie (which % decides on the exact binary value)."""
+    from slicer.gcode import MOVE_TEXT_ON_DEVICE, move_text
+
+    assert move_text(*_move_text_args(lines)) == _percent(lines)
+    if len(lines) < MOVE_TEXT_ON_DEVICE:
+        padded = lines + [(1, [10.5, 20.25, 0.0, 0.0, 1.5], 0)] * MOVE_TEXT_ON_DEVICE
+        assert move_text(*_move_text_args(padded)) == _percent(padded)
+
+
+def test_clear_numbers_are_written_on_the_device_and_ties_by_percent():
+    """The device writes a chain whose numbers are clear of rounding ties; one number on a tie (x 1000
+    exactly half an integer), one too large or not finite leaves the whole chain to %."""
+    from slicer.gcode import _move_text_on_device
+
+    clean = [(k % 4, [1.25 + k, -3.5, 0.125, -0.0, 0.00125 * k], k % 4) for k in range(100)]
+    assert _move_text_on_device(*_move_text_args(clean)) == _percent(clean)
+    for bad in (1.0625, 0.0005, 2e6, float("inf"), float("nan")):
+        lines = [*clean, (1, [bad, 1.0, 0.0, 0.0, 1.0], 0)]
+        assert _move_text_on_device(*_move_text_args(lines)) is None
+    lines = [*clean, (0, [1.0, 1.0, 0.0, 0.0, 1.0625], 0)]        # a G0's E is not written: no matter
+    assert _move_text_on_device(*_move_text_args(lines)) == _percent(lines)
+    lines = [*clean, (1, [1.0, 1.0, 0.0, 0.0, 2.000005], 0)]      # E's tie at 5 decimals
+    assert _move_text_on_device(*_move_text_args(lines)) is None

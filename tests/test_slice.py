@@ -214,7 +214,7 @@ def test_the_slice_killed_outright_leaves_no_worker_behind(tmp_path):
     import time
 
     stl = tmp_path / "cube.stl"
-    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 60)))
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 120)))    # 600 layers: 4-5 s
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(tmp_path / "c.gcode"),
                              "--foam", "cone", "--label", "0.1", "-q", "--threads", "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -259,7 +259,7 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     import time
 
     stl = tmp_path / "cube.stl"
-    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 60)))     # 300 layers: still planning when the kill comes
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 120)))    # 600 layers: still planning when the kill comes
     out = tmp_path / "cube.gcode"
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
                              "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
@@ -295,12 +295,19 @@ def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
     import time
 
     stl = tmp_path / "cube.stl"
-    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 40)))     # 200 layers: about 3.5 s, still planning at 1.5 s
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 120)))    # 600 layers: 4-5 s, still planning after 1 s
     out = tmp_path / "cube.gcode"
     proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
                              "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(0.6 if when == "starting" else 1.5)
+    if when == "starting":
+        time.sleep(0.6)
+    else:                                        # the workers planning layers
+        deadline = time.monotonic() + 60
+        while not _layer_workers(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+    assert proc.poll() is None, "the slice ended before the Ctrl-C"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     # 130 from exit(130), or -2, death by SIGINT (about 1 run in 40 in the first half second, after
