@@ -407,28 +407,43 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
 
 /* Per boundary edge between sites a = left[e] and b = right[e]: the facet
  * pair generating the bisector there (Proposition 1; code = fa * NF + fb, at
- * the edge's midpoint), and where the bisector crosses the segment joining
- * the two label centers: f = d_a - d_b is linear along it while the facets
- * stay the same, so t = f0 / (f0 - f1) (0..1 from the center at -1/2);
- * cross[e] is that point in label units from the block origin.
- * mid2: edge midpoints in half-label units from the block origin; a vertical
- * edge has an even x. */
-/* d_s at three label points along an edge's normal, c - o, c and c + o (c: the edge's midpoint):
- * each facet's gauge read once for the three, each value as site_dist() works it out.  Returns
- * (d(c - o), d(c + o)); *arg: the facet of the maximum at c. */
-inline float2 dists_across(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy,
-                           int cz, int ox, int oy, int *arg)
+ * the edge's midpoint, cone_pieces), and where the bisector crosses the
+ * segment joining the two label centers (cone_crossings): f = d_a - d_b is
+ * linear along it while the facets stay the same, so t = f0 / (f0 - f1) (0..1
+ * from the center at -1/2); cross[e] is that point in label units from the
+ * block origin.  mid2: edge midpoints in half-label units from the block
+ * origin; a vertical edge has an even x. */
+
+/* The facet of d_s's maximum at the label point c (the first of equal ones), as site_dist() works
+ * each facet's value out. */
+inline int facet_at(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz)
 {
     int4 p = pos[s];
     float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
-    float dx0 = (float)(cx - ox - p.x), dy0 = (float)(cy - oy - p.y);
-    float dx1 = (float)(cx + ox - p.x), dy1 = (float)(cy + oy - p.y);
     __global const float4 *g = gauge + s * NF;
-    float best = -INFINITY, m0 = -INFINITY, m1 = -INFINITY;
+    float best = -INFINITY;
+    int arg = 0;
     for (int f = 0; f < NF; ++f) {
         float4 q = g[f];
         float v = q.x * dx + q.y * dy + q.z * dz;
-        if (v > best) { best = v; *arg = f; }
+        if (v > best) { best = v; arg = f; }
+    }
+    return arg;
+}
+
+/* (d_s(c - o), d_s(c + o)) at two label points on either side of an edge's midpoint c, each facet's
+ * gauge read once for the two, each value as site_dist() works it out. */
+inline float2 dists_across(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy,
+                           int cz, int ox, int oy)
+{
+    int4 p = pos[s];
+    float dz = (float)(cz - p.z);
+    float dx0 = (float)(cx - ox - p.x), dy0 = (float)(cy - oy - p.y);
+    float dx1 = (float)(cx + ox - p.x), dy1 = (float)(cy + oy - p.y);
+    __global const float4 *g = gauge + s * NF;
+    float m0 = -INFINITY, m1 = -INFINITY;
+    for (int f = 0; f < NF; ++f) {
+        float4 q = g[f];
         m0 = max_f(m0, q.x * dx0 + q.y * dy0 + q.z * dz);
         m1 = max_f(m1, q.x * dx1 + q.y * dy1 + q.z * dz);
     }
@@ -437,20 +452,33 @@ inline float2 dists_across(__global const int4 *pos, __global const float4 *gaug
 
 __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
                           __global const float4 *gauge, __global const int2 *mid2,
-                          __global const int *left, __global const int *right,
-                          __global int *code, __global float2 *cross, const int n)
+                          __global const int *left, __global const int *right, __global int *code, const int n)
 {
     int e = get_global_id(0);
     if (e >= n) return;
     int2 m = mid2[e];
-    int a = left[e], b = right[e];
+    int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
+    code[e] = facet_at(pos, gauge, left[e], cx, cy, cz) * NF + facet_at(pos, gauge, right[e], cx, cy, cz);
+}
+
+/* cross[e] where the piece changes from edge e to the next one along its chain (next[e]), the only
+ * edges whose crossing boundaries.extract reads (a tenth of them, where a wall's straight piece
+ * ends); the others' are left as they are. */
+__kernel void cone_crossings(const int gi0, const int gj0, const int cz, __global const int4 *pos,
+                             __global const float4 *gauge, __global const int2 *mid2,
+                             __global const int *left, __global const int *right, __global const int *next,
+                             __global const int *code, __global float2 *cross, const int n)
+{
+    int e = get_global_id(0);
+    if (e >= n) return;
+    int x = next[e];
+    if (x < 0 || code[x] == code[e]) return;
+    int2 m = mid2[e];
     int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
     int vertical = (m.x & 1) == 0;
     int ox = vertical ? HALF_UNITS : 0, oy = vertical ? 0 : HALF_UNITS;
-    int fa = 0, fb = 0;
-    float2 da = dists_across(pos, gauge, a, cx, cy, cz, ox, oy, &fa);
-    float2 db = dists_across(pos, gauge, b, cx, cy, cz, ox, oy, &fb);
-    code[e] = fa * NF + fb;
+    float2 da = dists_across(pos, gauge, left[e], cx, cy, cz, ox, oy);
+    float2 db = dists_across(pos, gauge, right[e], cx, cy, cz, ox, oy);
     float f0 = da.x - db.x, f1 = da.y - db.y;
     float t = (f0 == f1) ? 0.5f : clamp(f0 / (f0 - f1), 0.0f, 1.0f);
     float2 at = (float2)(0.5f * (float)m.x, 0.5f * (float)m.y);

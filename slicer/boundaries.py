@@ -49,6 +49,7 @@ class Edges:
     right: object
     mid2: object
     width: int            # W + 1, for converting vertex ids
+    next: object = None   # each edge's successor along its chain (-1: none), set before piece_of sees them
 
 
 def _items(n: int) -> tuple[int]:
@@ -86,7 +87,8 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
     row-major).
 
     ``piece_of(edges)`` returns a device buffer of an int32 piece code per
-    edge, or (codes, crossing points as float2); without it only collinear
+    edge, or (codes, crossing points as float2, read only at an edge whose
+    successor ``edges.next`` has another code); without it only collinear
     edges merge.  A chain runs from its first edge's tail vertex to its last
     edge's head vertex.  Between them it keeps, where a run of equal piece
     ends, either the lattice vertex there (no crossing points) or the
@@ -112,6 +114,7 @@ def extract(labels, piece_of: Callable | None = None, shape: tuple[int, int] | N
     cl.enqueue_fill_buffer(rt.queue, prev_b, np.int32(-1), 0, n * 4)
     rt.kernel("chains", "boundary_links")(rt.queue, g, (64,), lab_b, np.int32(rows), np.int32(cols), eid_v, eid_h,
                                           edges.tail, edges.mid2, np.int32(n), prev_b, next_b)
+    edges.next = next_b
     piece_b = cross_b = None
     if piece_of is not None:
         piece_b = piece_of(edges)

@@ -436,7 +436,8 @@ class ConeFoam:
         (Proposition 1) and the point where the bisector crosses between the two label centers.
 
         Computed in kernels/cone.cl from the same float32 gauges as the labels, into device buffers
-        that stay on the device for the extraction.
+        that stay on the device for the extraction; the crossing only where the extraction reads it,
+        at an edge whose next one along the chain has another facet pair.
         """
         rt = runtime.get()
         unit = self.settings.label / LABEL_UNITS
@@ -447,9 +448,10 @@ class ConeFoam:
         def piece_of(edges):
             n = edges.n
             code_b, cross_b = rt.empty(n * 4), rt.empty(n * 8)
-            rt.kernel("cone", "cone_pieces", defs)(
-                rt.queue, (_round(n, 64),), (64,), np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
-                edges.mid2, edges.left, edges.right, code_b, cross_b, np.int32(n))
+            at = (rt.queue, (_round(n, 64),), (64,), np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
+                  edges.mid2, edges.left, edges.right)
+            rt.kernel("cone", "cone_pieces", defs)(*at, code_b, np.int32(n))
+            rt.kernel("cone", "cone_crossings", defs)(*at, edges.next, code_b, cross_b, np.int32(n))
             return code_b, cross_b
         return piece_of
 
