@@ -421,8 +421,8 @@ def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tup
     (``suffixes[sfx[i]]``, a feedrate such as " F1800", or ""), exactly as Python's ``%`` writes
     them (``_LINES``).  From ``MOVE_TEXT_ON_DEVICE`` lines on in ``kernels/gcode.cl``, from numbers
     rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
-    exact binary value) or is 1e6 mm or more: 0.2-0.3 ms for a layer's 2000 lines on PoCL's basic
-    driver against 1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
+    exact binary value) or is 1e6 mm or more: 0.24 ms for a layer's 2000 lines on PoCL's basic
+    driver against 0.95-1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
     if len(kind) >= MOVE_TEXT_ON_DEVICE:
         text = _move_text_on_device(kind, rows, sfx, suffixes)
         if text is not None:
