@@ -320,11 +320,13 @@ class Writer:
         # e); the feedrates where they change, as suffixes of the lines.
         rows = np.empty((len(q), 5))
         rows[:, :2], rows[:, 2:4], rows[:, 4] = q, ij, es
-        lines = kind[write]
-        sfx = np.zeros(len(lines), np.int8)             # 1: the first travel's feedrate, 2: the first
-        at = (np.cumsum(write) - 1)[first]              # extrusion's, 3: a later travel's, 4: back
-        t0 = self._feed(self.printer.travel_speed) if travel[0] else ""     # each path's first point's
-        if t0:                                                              # line (or the one before)
+        kinds = kind[write]
+        at = (np.cumsum(write) - 1)[first]              # each path's first point's line (or the one before)
+        # Each line's suffix: 1 the first travel's feedrate, 2 the first extrusion's, 3 a later
+        # travel's, 4 the extrusion's after it (0: none).
+        sfx = np.zeros(len(kinds), np.int8)
+        t0 = self._feed(self.printer.travel_speed) if travel[0] else ""
+        if t0:
             sfx[at[0]] = 1
         feed = self._feed(speed)
         if feed:
@@ -336,7 +338,7 @@ class Writer:
             sfx[later] = 3
         if back:
             sfx[later + 1] = 4
-        self.fh.write(move_text(lines, rows[write], sfx, ("", t0, feed, g0, back)))
+        self.fh.write(move_text(kinds, rows[write], sfx, ("", t0, feed, g0, back)))
         if not self.relative:
             self.e = float(es[-1])
         total_e, length = float(de.sum()), float(d.sum())
