@@ -504,7 +504,10 @@ def main(argv=None) -> int:
 
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
-        return args.func(args)
+        rc = args.func(args)
+        if argv is None and args.command in SLICING:
+            _leave(rc)
+        return rc
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
         runtime = sys.modules.get(f"{__package__}.runtime")    # imported once a command needed OpenCL
@@ -521,6 +524,20 @@ def main(argv=None) -> int:
     print("foamslicer: interrupted", file=sys.stderr)
     _forget_the_interrupt()
     return 130
+
+
+def _leave(rc: int) -> None:
+    """End a slicing command's own process now that its work is done and its files are written and
+    closed: the exit handlers run (multiprocessing's remove the workers' server's socket folder), the
+    standard streams are flushed, and the interpreter's teardown, which frees every module's objects
+    one by one (20-25 ms for numpy, shapely, Pillow and the slicer, on the clock of a user or of the
+    slicer that waits for a post-processing script), is skipped."""
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def _forget_the_interrupt() -> None:

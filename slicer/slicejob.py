@@ -452,13 +452,16 @@ class Slicer:
                           min_wall_slope=theta_star(p, m))
         max_z = self.heights[-1][0]
         self._outlines = thumbnail.Outlines(len(self.heights)) if p.thumbnails else None
+        pictures: list[str] = []
+        if p.thumbnails:
+            thumbnail.load_drawing()            # here, while the workers' server still starts
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
             wr.begin(max_z)
             bar = Progress(len(self.heights), "slicing", self.quiet)
             try:
-                self._layers(wr, rep, bar)
+                self._layers(wr, rep, bar, self._jobs_then_pictures(pictures))
             finally:
                 bar.close()
             end = sink.written                  # where the end template starts
@@ -469,8 +472,6 @@ class Slicer:
             rep.estimated_s = est.total_s
             body.flush()
             body.seek(0)
-            pictures = [line for size in p.thumbnails
-                        for line in thumbnail.gcode_lines(thumbnail.render(self._outlines, size), size)]
             with atomic_output(out_path) as fh:
                 for line in self.header(rep, pictures):
                     fh.write(line + "\n")
@@ -479,6 +480,14 @@ class Slicer:
                 else:
                     shutil.copyfileobj(body, fh)
         return rep
+
+    def _jobs_then_pictures(self, pictures: list[str]):
+        """:meth:`jobs`, then the header's thumbnail blocks added to ``pictures``: drawn once the last
+        job is out, when every outline is in, while the workers plan the last layers (30 ms that
+        were the slice's last otherwise)."""
+        yield from self.jobs()
+        for size in self.printer.thumbnails:
+            pictures += thumbnail.gcode_lines(thumbnail.render(self._outlines, size), size)
 
     def jobs(self):
         """(layer index, cross-section, skin mask, below, above) of each layer, in order: the input of
@@ -638,9 +647,9 @@ class Slicer:
         est.feed_text("\n".join(head) + "\n" + text)
         return est.result().per_layer_s[index]
 
-    def _layers(self, wr: Writer, rep: SliceReport, bar: Progress) -> None:
+    def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
         below_fill = None
-        for i, out in enumerate(layerpool.map_layers(self, self.jobs(), self.threads)):
+        for i, out in enumerate(layerpool.map_layers(self, jobs, self.threads)):
             wr.fh.write(out.text)
             wr.filament += out.filament
             for k, v in out.by_feature.items():

@@ -18,7 +18,7 @@ import math
 import numpy as np
 import shapely
 
-__all__ = ["Outlines", "gcode_lines", "render"]
+__all__ = ["Outlines", "gcode_lines", "load_drawing", "render"]
 
 FACE = (236, 128, 36)          # the part: orange, as slicers show parts
 EDGE = (160, 78, 12)           # the layer lines on its sides
@@ -54,6 +54,11 @@ def _project(pts: np.ndarray, z: float) -> np.ndarray:
     """(right, up) on screen of points at height z, seen along (1, 1, -1) (an isometric view)."""
     x, y = pts[:, 0], pts[:, 1]
     return np.stack([(x - y) / math.sqrt(2.0), (x + y + 2.0 * z) / math.sqrt(6.0)], axis=1)
+
+
+def load_drawing() -> None:
+    """Import Pillow now (10-16 ms), where a command has the time, rather than at :func:`render`."""
+    from PIL import Image, ImageDraw  # noqa: F401
 
 
 def render(outlines: Outlines, size: tuple[int, int]) -> bytes:

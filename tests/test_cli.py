@@ -364,11 +364,11 @@ def test_the_command_keeps_numpy_to_one_thread_unless_the_user_says():
 
 
 _DRIVER_PROBE = """
-import sys
+import atexit, sys
 from slicer import cli, runtime
 sys.argv = ["foamslicer", *sys.argv[1:]]
-assert cli.main() == 0
-print("driver:", runtime.get().device.name.split("-")[0])
+atexit.register(lambda: print("driver:", runtime.get().device.name.split("-")[0]))
+sys.exit(cli.main())
 """
 
 
@@ -388,3 +388,50 @@ def test_a_slicing_command_runs_its_kernels_as_its_workers_do(tmp_path, argv, dr
                          timeout=300, check=False)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split("driver:")[1].split() == [driver]
+
+
+_LEAVE_PROBE = """
+import atexit, sys
+from slicer import cli
+class Teardown:
+    def __del__(self):
+        print("torn down", flush=True)
+kept = Teardown()
+atexit.register(lambda: print("exit handlers ran"))
+sys.argv = ["foamslicer", *sys.argv[1:]]
+rc = cli.main()
+print("main returned", rc)
+sys.exit(rc)
+"""
+
+
+@pytest.mark.parametrize("argv, leaves", [
+    (["slice", "{part}", "--threads", "2", "-o", "{out}.gcode"], True),             # a slicing command
+    (["slice", "{part}", "--printer", "no-such-printer", "-o", "{out}.gcode"], False),   # its user error
+    (["foam", "paths", "--box", "0,0,5,5", "--z", "1", "-q", "-o", "{out}.geojson"], False),
+])
+def test_a_slicing_process_skips_the_interpreters_teardown(tmp_path, argv, leaves):
+    """A slicing command's own process ends once its files are written: its exit handlers run (the
+    workers' server's socket folder goes), its output is flushed, the exit status is its own, and the
+    interpreter's teardown is skipped. Other commands, and errors, end as Python ends."""
+    from slicer.mesh import box_mesh, write_stl
+
+    write_stl(tmp_path / "cube.stl", box_mesh((6.0, 6.0, 1.0)))
+    words = [w.format(part=tmp_path / "cube.stl", out=tmp_path / "out") for w in argv]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}     # stdout kept in a buffer
+    env["TMPDIR"] = str(tmp_path)                           # where multiprocessing makes its folder
+    run = subprocess.run([sys.executable, "-c", _LEAVE_PROBE, *words], capture_output=True, text=True,
+                         env=env, timeout=300, check=False)
+    lines = run.stdout.splitlines()
+    assert "exit handlers ran" in lines, run.stderr        # printed to a pipe: flushed before the end
+    if leaves:
+        assert run.returncode == 0, run.stderr
+        assert f"wrote {tmp_path / 'out.gcode'}: 5 layers" in run.stderr
+        assert "main returned 0" not in lines and "torn down" not in lines
+        again = [w.replace("out.gcode", "again.gcode") for w in words]
+        again[again.index("--threads") + 1] = "1"
+        assert main(again) == 0                                                     # the whole file
+        assert (tmp_path / "out.gcode").read_bytes() == (tmp_path / "again.gcode").read_bytes()
+        assert not list(tmp_path.glob("pymp-*"))
+    else:
+        assert lines[-3:] == [f"main returned {run.returncode}", "exit handlers ran", "torn down"]
