@@ -269,14 +269,20 @@ class Writer:
         first = np.cumsum(lens) - lens
         step = np.hypot(*np.diff(q, axis=0).T)
         step[first[1:] - 1] = np.inf                    # from one path's end to the next path's start
-        # Each path with a step that would not move the nozzle.
-        flagged = np.add.reduceat(np.r_[step, np.inf] < 5e-4, first) > 0
-        # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there; the
-        # points of a path that would not move it are skipped, as extrude() skips them.
-        keep = np.ones(len(q), bool)
         last_i = first + lens - 1
-        # Each path starts from the last one's end, unless a path has a point that would not move
-        # the nozzle: then path by path (below).  As travel() rounds them, with Python's round.
+        # The points that would not move the nozzle are skipped, as extrude() skips them.  q carries
+        # the file's 0.001 mm, so two of its points either print as one or lie 0.001 mm apart at least:
+        # a point under 5e-4 mm from the one before is the same point, and dropped here, but where it
+        # comes second in its path (the first goes where the travel leaves the nozzle): then path by path.
+        keep = np.ones(len(q), bool)
+        short = np.r_[step, np.inf] < 5e-4              # the step from each point to the next
+        after_first = np.ones(len(q), bool)
+        after_first[first] = False
+        keep[np.flatnonzero(short & after_first) + 1] = False
+        flagged = np.add.reduceat(short & ~after_first, first) > 0
+        # The travels, in order: each moves the nozzle unless it is already within 5e-4 mm there.
+        # Each path starts from the last one's end, unless its start or its second point would not
+        # move the nozzle: then path by path (below).  As travel() rounds them, with Python's round.
         start = _round3(flat[first])
         prev = np.empty_like(start)
         prev[1:] = q[last_i[:-1]]

@@ -24,16 +24,18 @@ point = st.tuples(coord, coord)
 
 
 def _path(steps):
-    """Points from (point, again) steps: ``again`` puts the point 1e-4 mm from the one before instead
-    (closer than the 5e-4 mm that the writer skips)."""
+    """Points from (point, near) steps: ``near`` (dx, dy), where given, puts the point that far from
+    the one before instead: some closer than the 5e-4 mm that the writer skips, some in runs that
+    come back near a point before, some just far enough."""
     out = []
-    for p, again in steps:
-        out.append((out[-1][0] + 1e-4, out[-1][1]) if again and out else p)
+    for p, near in steps:
+        out.append((out[-1][0] + near[0], out[-1][1] + near[1]) if near is not None and out else p)
     return out
 
 
-# Paths of 1 to 6 points, some of them too close to the point before.
-path = st.lists(st.tuples(point, st.booleans()), min_size=1, max_size=6).map(_path)
+# Paths of 1 to 8 points, some of them too close to the point before.
+small = st.sampled_from([-6e-4, -3e-4, -1e-4, 0.0, 1e-4, 2e-4, 4e-4, 6e-4])
+path = st.lists(st.tuples(point, st.one_of(st.none(), st.tuples(small, small))), min_size=1, max_size=8).map(_path)
 
 
 def _writer(relative: bool, start, retracted: bool) -> tuple[Writer, io.StringIO]:
@@ -53,7 +55,7 @@ def _numbers(text: str) -> list[tuple[str, dict]]:
     return [(ln.split()[0], {w[0]: float(w[1:]) for w in ln.split()[1:]}) for ln in text.splitlines()]
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(path, min_size=1, max_size=8), st.booleans(), st.one_of(st.none(), point),
        st.booleans(), st.booleans())
 def test_extrude_chain_writes_what_travel_and_extrude_write(paths, relative, start, close, retracted):
