@@ -155,9 +155,13 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
             t += 2
     if not partner:
         return paths
-    out, done = [], [False] * len(paths)
+    joined = {end >> 1 for end in partner}
+    out, done = [], set()
     for i in range(len(paths)):
-        if done[i]:
+        if i not in joined:                                 # most paths: no join at either end
+            out.append(paths[i])
+            continue
+        if i in done:
             continue
         # Walk to one end of i's chain, then along the whole chain from there.
         end = 2 * i
@@ -166,7 +170,7 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         piece = []
         while True:
             k = end >> 1
-            done[k] = True
+            done.add(k)
             p = paths[k] if end & 1 == 0 else paths[k][::-1]
             piece.append(p if not piece else p[1:])
             out_end = end ^ 1
