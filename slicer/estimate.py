@@ -568,10 +568,11 @@ class Estimator:
     def feed(self, lines: Iterable[str]) -> None:
         self._run(self.reader.read(lines))
 
-    def feed_text(self, text: str) -> None:
+    def feed_text(self, text: str, known=()) -> None:
         """:meth:`feed` of the lines of ``text`` (whole lines; universal newlines, as a file in text
-        mode reads), without cutting it into a string a line."""
-        self._run(self.reader.read_text(text))
+        mode reads), without cutting it into a string a line; ``known``: runs of its plain lines with
+        their words, not read again (``BatchReader.read_text``)."""
+        self._run(self.reader.read_text(text, known))
 
     def _run(self, read) -> None:
         lim, plan, names = self.lim, self.plan, self.names

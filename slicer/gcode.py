@@ -91,6 +91,7 @@ class Writer:
         self.layer_filament = 0.0
         self.layer_length = 0.0        # mm of extruded path in the current layer
         self.accel = None              # the M204 P written last in this layer (acceleration())
+        self.moves = None              # a list: (first, end character, words) of the lines written in OpenCL
 
     def line(self, text: str) -> None:
         self.fh.write(text + "\n")
@@ -344,7 +345,11 @@ class Writer:
             sfx[later] = 3
         if back:
             sfx[later + 1] = 4
-        self.fh.write(move_text(kinds, rows[write], sfx, ("", t0, feed, g0, back)))
+        text, words = move_lines(kinds, rows[write], sfx, ("", t0, feed, g0, back))
+        if self.moves is not None and words is not None:
+            at = self.fh.tell()
+            self.moves.append((at, at + len(text), words))
+        self.fh.write(text)
         if not self.relative:
             self.e = float(es[-1])
         total_e, length = float(de.sum()), float(d.sum())
@@ -431,21 +436,39 @@ def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tup
     rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
     exact binary value) or is 1e6 mm or more: 0.24 ms for a layer's 2000 lines on PoCL's basic
     driver against 0.95-1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
+    return move_lines(kind, rows, sfx, suffixes)[0]
+
+
+def move_lines(kind, rows, sfx, suffixes) -> tuple[str, np.ndarray | None]:
+    """:func:`move_text`, and where the lines were written in OpenCL the words they carry, as a
+    G-code reader reads them back (``gcodeparse``: (7, lines), X Y Z E F I J, NaN where a line has
+    none): each number is the integer it was written from over its power of ten, the very division
+    the reader makes of its digits; None where ``%`` wrote them."""
     if len(kind) >= MOVE_TEXT_ON_DEVICE:
-        text = _move_text_on_device(kind, rows, sfx, suffixes)
-        if text is not None:
-            return text
+        done = _move_text_on_device(kind, rows, sfx, suffixes)
+        if done is not None:
+            text, whole = done
+            value = whole / _SCALE
+            value = np.where(np.signbit(rows), -value, value)
+            used = _COLUMNS[kind]
+            words = np.full((7, len(kind)), np.nan)
+            for row, col in ((0, 0), (1, 1), (3, 4), (5, 2), (6, 3)):       # X Y E I J from X Y I J E
+                words[row] = np.where(used[:, col], value[:, col], np.nan)
+            feed = np.array([float(f[2:]) if f else np.nan for f in suffixes])    # " F<n>" or ""
+            words[4] = feed[sfx]
+            return text, words
     lines = _LINES[kind].tolist()
     for i in np.flatnonzero(sfx).tolist():
         lines[i] = lines[i][:-1] + suffixes[sfx[i]] + "\n"
-    return "".join(lines) % tuple(rows[_COLUMNS[kind]].tolist())
+    return "".join(lines) % tuple(rows[_COLUMNS[kind]].tolist()), None
 
 
-def _move_text_on_device(kind, rows, sfx, suffixes) -> str | None:
-    """:func:`move_text` in OpenCL, or None where ``%`` has to write it.  ``%.3f`` rounds the exact
-    binary value of x to 3 decimals (half to even); x * 1000 is rounded once, by at most half a unit
-    in its last place, so rounding it to an integer gives the same digits unless it lies within two
-    such units (4.5e-16 of it) of a half."""
+def _move_text_on_device(kind, rows, sfx, suffixes) -> tuple[str, np.ndarray] | None:
+    """:func:`move_text` in OpenCL, with the integers its numbers were written from (rows' absolute
+    values times ``_SCALE``, rounded), or None where ``%`` has to write it.  ``%.3f`` rounds the
+    exact binary value of x to 3 decimals (half to even); x * 1000 is rounded once, by at most half a
+    unit in its last place, so rounding it to an integer gives the same digits unless it lies within
+    two such units (4.5e-16 of it) of a half."""
     import pyopencl as cl
 
     from . import runtime
@@ -473,7 +496,7 @@ def _move_text_on_device(kind, rows, sfx, suffixes) -> str | None:
         cl.enqueue_copy(rt.queue, total, out_b)
         out = np.empty(4 + int(total[0]), np.uint8)
         cl.enqueue_copy(rt.queue, out, out_b)
-    return out[4:].tobytes().decode("ascii")
+    return out[4:].tobytes().decode("ascii"), whole
 
 
 def _round3(v: np.ndarray) -> np.ndarray:

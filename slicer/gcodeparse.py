@@ -432,19 +432,45 @@ class BatchReader:
         while block := list(islice(it, self.chunk)):
             yield from _read_chunk(block, self.wanted, self.st, self.names, self.ids)
 
-    def read_text(self, text: str) -> Iterator[MoveBatch | Move | Command]:
+    def read_text(self, text: str, known=()) -> Iterator[MoveBatch | Move | Command]:
         """:meth:`read` of the lines of ``text`` as a file opened in text mode gives them (universal
-        newlines), in the same blocks of ``chunk`` lines, without cutting it into a string a line
-        (a slicer's own output, estimated as it is written: 370 000 lines on a 40 mm cube)."""
+        newlines), in blocks of ``chunk`` lines, without cutting it into a string a line (a slicer's
+        own output, estimated as it is written: 370 000 lines on a 40 mm cube).
+
+        ``known``: runs of plain lines of text whose words the caller has, as it wrote them, not to be
+        read again: (first character, end character, words (7, lines): X Y Z E F I J, NaN where not
+        given) of each, in order, whole lines; a block is then cut after a run rather than in it.
+        The same moves as text alone gives, where the words are the lines' own (ASCII text only:
+        otherwise the runs are read)."""
         if "\r" in text:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
+            known = ()
         data = text.encode("utf-8", "surrogatepass")
+        if len(data) != len(text):              # characters are not bytes
+            known = ()
         nl = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
-        cuts = [0, *(nl[self.chunk - 1::self.chunk] + 1).tolist()]
+        cut = nl[self.chunk - 1::self.chunk] + 1
+        if known:
+            lo = np.array([k[0] for k in known])
+            hi = np.array([k[1] for k in known])
+            b8 = np.frombuffer(data, np.uint8)
+            if not (lo[0] >= 0 and hi[-1] <= len(data) and (hi > lo).all() and (lo[1:] >= hi[:-1]).all()
+                    and (b8[hi - 1] == 10).all() and ((lo == 0) | (b8[np.maximum(lo - 1, 0)] == 10)).all()
+                    and (np.searchsorted(nl, hi) - np.searchsorted(nl, lo) == [k[2].shape[1] for k in known]).all()):
+                raise ValueError("known runs: not whole lines of the text, in order, a column of words a line")
+            r = np.searchsorted(lo, cut, side="right") - 1
+            inside = (r >= 0) & (cut > lo[np.maximum(r, 0)]) & (cut < hi[np.maximum(r, 0)])
+            cut = np.unique(np.where(inside, hi[np.maximum(r, 0)], cut))
+        cuts = [0, *cut.tolist()]
         if cuts[-1] < len(data):
             cuts.append(len(data))
+        k = 0
         for a, z in zip(cuts, cuts[1:]):
-            yield from _read_data(_framed(data[a:z]), self.wanted, self.st, self.names, self.ids)
+            runs = []
+            while k < len(known) and known[k][0] < z:
+                runs.append((known[k][0] - a + 1, known[k][1] - a + 1, known[k][2]))   # + 1: _framed's newline
+                k += 1
+            yield from _read_data(_framed(data[a:z]), self.wanted, self.st, self.names, self.ids, runs)
 
 
 def _table(codes, values=None) -> bytes:
@@ -478,51 +504,41 @@ def _framed(lines: bytes) -> bytes:
     return b"".join((b"\n", lines, b"" if lines.endswith(b"\n") else b"\n", bytes(_PAD)))
 
 
-def _read_data(data: bytes, wanted, st, names, ids):
+def _read_data(data: bytes, wanted, st, names, ids, known=()):
     """The moves and commands of the lines in ``data`` (a newline, the lines each ending with one, _PAD
-    zero bytes), from state ``st`` (left at the state after them)."""
+    zero bytes), from state ``st`` (left at the state after them).
+
+    ``known``: runs of plain lines whose words the caller has (a slicer's own moves, written from
+    those numbers): (first byte, end byte, words (7, lines): X Y Z E F I J, NaN where not given) of
+    each, in order, whole lines of data; their bytes are not read again."""
     end = len(data) - _PAD
     b = np.frombuffer(data, np.uint8)
     nl = np.flatnonzero(b[:end] == 10)              # line k runs from nl[k] + 1 to nl[k + 1]
     starts = nl[:-1] + 1
     n_lines = len(starts)
-
-    # Plain G0/G1 and G2/G3 lines, their words and numbers.
     c1 = b[starts + 1]
-    g = (b[starts] == 71) & _IS_SEPARATOR[b[starts + 2]]
-    plain = g & ((c1 == 48) | (c1 == 49))
-    arc = g & ((c1 == 50) | (c1 == 51))
-    bad = np.flatnonzero(np.frombuffer(data.translate(_NOT_PLAIN), np.bool_)[:end])
-    clean = np.diff(np.searchsorted(bad, nl)) == 0
-    plain &= clean
-    arc &= clean
-    c = b[1:end]
-    spaced = b[:end - 1] <= 32
-    # X, Y, Z, E, F (and I, J: arcs) after a space
-    p = np.flatnonzero(spaced & (((c - 88) < 3) | ((c - 69) < 2) | ((c - 73) < 2))) + 1
-    line = np.repeat(np.arange(n_lines), np.diff(np.searchsorted(p, nl)))
-    centre_word = (b[p] == 73) | (b[p] == 74)
-    if arc.any():        # an arc's words must all be X Y Z E F I J, with I or J
-        letters = np.flatnonzero(spaced & ((c - 65) < 26)) + 1
-        per_line = np.diff(np.searchsorted(letters, nl))
-        ours = np.bincount(line, minlength=n_lines)
-        centre = np.bincount(line, weights=centre_word, minlength=n_lines)
-        arc &= (per_line == ours + 1) & (centre > 0)       # + 1: the G itself
-    keep_p = ~centre_word | arc[line]                       # I and J count on arcs only
-    p, line = p[keep_p], line[keep_p]
-    plain |= arc
-    inside = plain[line]
-    p, line = p[inside], line[inside]
-    value, ok = _numbers(b, p + 1)
-    letter = _LETTER_INDEX[b[p]]
-    twice = np.flatnonzero(np.bincount(line * 7 + letter, minlength=7 * n_lines) > 1) // 7
-    if len(twice) or not ok.all():              # a letter twice, or a number read_moves has to read
-        plain[line[~ok]] = False
-        plain[twice] = False
-        inside = plain[line]
-        line, letter, value = line[inside], letter[inside], value[inside]
-    words = np.full((7, n_lines), np.nan)
-    words[letter, line] = value
+    if not known:
+        plain, arc, words = _plain_words(data, b, end, nl, starts, c1)
+    else:
+        first = np.searchsorted(starts, [k[0] for k in known])
+        counts = np.array([k[2].shape[1] for k in known])
+        run_lines = np.repeat(first - (np.cumsum(counts) - counts), counts) + np.arange(counts.sum())
+        rest = np.ones(n_lines, bool)
+        rest[run_lines] = False
+        rest = np.flatnonzero(rest)
+        plain, arc = np.zeros(n_lines, bool), np.zeros(n_lines, bool)
+        words = np.full((7, n_lines), np.nan)
+        if len(rest):                               # the other lines' bytes alone, read as they are
+            cuts = [1, *(v for k in known for v in k[:2]), end]
+            sub = _framed(b"".join(data[a:z] for a, z in zip(cuts[::2], cuts[1::2])))
+            sb = np.frombuffer(sub, np.uint8)
+            s_end = len(sub) - _PAD
+            s_nl = np.flatnonzero(sb[:s_end] == 10)
+            plain[rest], arc[rest], words[:, rest] = _plain_words(sub, sb, s_end, s_nl, s_nl[:-1] + 1,
+                                                                  sb[s_nl[:-1] + 2])
+        plain[run_lines] = True
+        arc[run_lines] = (c1[run_lines] == 50) | (c1[run_lines] == 51)
+        words[:, run_lines] = np.concatenate([k[2] for k in known], axis=1)
     if arc.any():                               # no centre: read_moves skips it (F still counts)
         arc &= plain
         plain[arc & (np.nan_to_num(words[5]) == 0.0) & (np.nan_to_num(words[6]) == 0.0)] = False
@@ -590,6 +606,48 @@ def _read_data(data: bytes, wanted, st, names, ids):
         a, r = z, r1
     st.layer, st.layer_marks, st.feature, st.width = layer, marks, feature, width
     st.line = line0 + n_lines
+
+
+def _plain_words(data: bytes, b: np.ndarray, end: int, nl: np.ndarray, starts: np.ndarray, c1: np.ndarray):
+    """Which lines of framed ``data`` (``b`` its bytes as an array; lines ending at ``nl``, starting at
+    ``starts``, their second bytes ``c1``) are plain (G0/G1, and G2/G3: ``arc``) and their words (7, lines): X Y Z E F I J as
+    read_moves reads them, NaN where not given (:func:`_numbers`)."""
+    n_lines = len(starts)
+    g = (b[starts] == 71) & _IS_SEPARATOR[b[starts + 2]]
+    plain = g & ((c1 == 48) | (c1 == 49))
+    arc = g & ((c1 == 50) | (c1 == 51))
+    bad = np.flatnonzero(np.frombuffer(data.translate(_NOT_PLAIN), np.bool_)[:end])
+    clean = np.diff(np.searchsorted(bad, nl)) == 0
+    plain &= clean
+    arc &= clean
+    c = b[1:end]
+    spaced = b[:end - 1] <= 32
+    # X, Y, Z, E, F (and I, J: arcs) after a space
+    p = np.flatnonzero(spaced & (((c - 88) < 3) | ((c - 69) < 2) | ((c - 73) < 2))) + 1
+    line = np.repeat(np.arange(n_lines), np.diff(np.searchsorted(p, nl)))
+    centre_word = (b[p] == 73) | (b[p] == 74)
+    if arc.any():        # an arc's words must all be X Y Z E F I J, with I or J
+        letters = np.flatnonzero(spaced & ((c - 65) < 26)) + 1
+        per_line = np.diff(np.searchsorted(letters, nl))
+        ours = np.bincount(line, minlength=n_lines)
+        centre = np.bincount(line, weights=centre_word, minlength=n_lines)
+        arc &= (per_line == ours + 1) & (centre > 0)       # + 1: the G itself
+    keep_p = ~centre_word | arc[line]                       # I and J count on arcs only
+    p, line = p[keep_p], line[keep_p]
+    plain |= arc
+    inside = plain[line]
+    p, line = p[inside], line[inside]
+    value, ok = _numbers(b, p + 1)
+    letter = _LETTER_INDEX[b[p]]
+    twice = np.flatnonzero(np.bincount(line * 7 + letter, minlength=7 * n_lines) > 1) // 7
+    if len(twice) or not ok.all():              # a letter twice, or a number read_moves has to read
+        plain[line[~ok]] = False
+        plain[twice] = False
+        inside = plain[line]
+        line, letter, value = line[inside], letter[inside], value[inside]
+    words = np.full((7, n_lines), np.nan)
+    words[letter, line] = value
+    return plain, arc, words
 
 
 def _no_motion(s: str, wanted) -> tuple[str, float]:

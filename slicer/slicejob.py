@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import io
+import itertools
 import math
 import re
 import shutil
@@ -162,6 +163,7 @@ class LayerOut:
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
     runs: list = field(default_factory=list)   # (length, full speed, speed cap, 1 if slowed for cooling) of each run
+    moves: list = field(default_factory=list)  # the lines written in OpenCL: (first, end character, words) of each run
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
     overhang: shells.Overhang | None = None     # what it needs support for (shells.unsupported)
 
@@ -579,11 +581,12 @@ class Slicer:
         z, h = self.heights[index]
         buf = io.StringIO()
         wr = Writer(buf, self.printer, self.material)
+        wr.moves = []                           # for the estimate: lines it need not read (_EstimatedFile)
         wr.retracted = index > 0                # the layer below ended retracted
         fan = self.fan(index)
         wr.layer(index, z, h, first_layer_temps=(index == 1),
                  fan=None if index > 0 and self.fan(index - 1) == fan else fan)
-        out = LayerOut("", slowed=slow)
+        out = LayerOut("", slowed=slow, moves=wr.moves)
         self._write_items(wr, items, here, index, h, out, slow)
         wr.retract()
         out.text, out.filament, out.extruded, out.length = buf.getvalue(), wr.filament, wr.layer_filament, wr.layer_length
@@ -650,7 +653,7 @@ class Slicer:
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
         below_fill = None
         for i, out in enumerate(layerpool.map_layers(self, jobs, self.threads)):
-            wr.fh.write(out.text)
+            wr.fh.write(out.text, out.moves)
             wr.filament += out.filament
             for k, v in out.by_feature.items():
                 rep.length_by_feature[k] = rep.length_by_feature.get(k, 0.0) + v
@@ -809,12 +812,16 @@ class _EstimatedFile:
         self.at_layer: list[bool] = []          # whether it is a layer's start
         self.fed = 0                            # characters fed to the estimator
         self.count = 0                          # marks fed to the estimator
+        self.runs: list = []                    # runs of lines held whose words are known: (first, end, words)
 
-    def write(self, text: str) -> None:
-        """Whole lines."""
+    def write(self, text: str, moves=()) -> None:
+        """Whole lines; ``moves``: runs of them written with known words (``Writer.moves``: first and
+        end character in text, words), which the estimator then need not read."""
         if self.marking:
             self._mark(text)
         self.fh.write(text)
+        base = self.written - self.fed
+        self.runs += [(base + a, base + b, words) for a, b, words in moves]
         self.held.append(text)
         self.size += len(text)
         self.written += len(text)
@@ -849,15 +856,35 @@ class _EstimatedFile:
                 text = ";layer:" + text[7:]
         k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
         end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
+        marks = [off - self.fed for off in self.marks[k:end]]
         pieces, pos = [], 0
-        for off in self.marks[k:end]:
-            pieces += [text[pos:off - self.fed], f";LAYER:{self.count}\n"]
-            pos = off - self.fed
+        for at in marks:
+            pieces += [text[pos:at], f";LAYER:{self.count}\n"]
+            pos = at
             self.count += 1
         pieces.append(text[pos:])
-        self.est.feed_text("".join(pieces))                 # lines as the file gives them back
+        known = self._known(text, marks, [len(p) for p in pieces[1::2]])
+        self.est.feed_text("".join(pieces), known)          # lines as the file gives them back
         self.fed += len(text)
-        self.held, self.size = [], 0
+        self.held, self.size, self.runs = [], 0, []
+
+    def _known(self, text: str, marks: list[int], inserted: list[int]) -> list:
+        """The held runs of known words where they land in the text fed (``marks``: where a line of
+        ``inserted`` characters goes in before each), a run cut in two at a mark inside it."""
+        shift = [0, *itertools.accumulate(inserted)]          # characters put in before mark j
+        out = []
+        for a, b, words in self.runs:
+            j = bisect.bisect_right(marks, a)                # marks at or before the run's start
+            inner = marks[j:bisect.bisect_left(marks, b, lo=j)]
+            if not inner:
+                out.append((a + shift[j], b + shift[j], words))
+                continue
+            ends = np.flatnonzero(np.frombuffer(text[a:b].encode("ascii"), np.uint8) == 10) + 1
+            cut = [0, *np.searchsorted(ends, np.array(inner) - a, side="right").tolist(), words.shape[1]]
+            pos = [a, *inner, b]
+            out += [(pos[t] + shift[j + t], pos[t + 1] + shift[j + t], words[:, cut[t]:cut[t + 1]])
+                    for t in range(len(pos) - 1)]
+        return out
 
     def estimate(self):
         """The estimate of everything written."""

@@ -229,11 +229,103 @@ def test_clear_numbers_are_written_on_the_device_and_ties_by_percent():
     from slicer.gcode import _move_text_on_device
 
     clean = [(k % 4, [1.25 + k, -3.5, 0.125, -0.0, 0.00125 * k], k % 4) for k in range(100)]
-    assert _move_text_on_device(*_move_text_args(clean)) == _percent(clean)
+    assert _move_text_on_device(*_move_text_args(clean))[0] == _percent(clean)
     for bad in (1.0625, 0.0005, 2e6, float("inf"), float("nan")):
         lines = [*clean, (1, [bad, 1.0, 0.0, 0.0, 1.0], 0)]
         assert _move_text_on_device(*_move_text_args(lines)) is None
     lines = [*clean, (0, [1.0, 1.0, 0.0, 0.0, 1.0625], 0)]        # a G0's E is not written: no matter
-    assert _move_text_on_device(*_move_text_args(lines)) == _percent(lines)
+    assert _move_text_on_device(*_move_text_args(lines))[0] == _percent(lines)
     lines = [*clean, (1, [1.0, 1.0, 0.0, 0.0, 2.000005], 0)]      # E's tie at 5 decimals
     assert _move_text_on_device(*_move_text_args(lines)) is None
+
+
+def _batches(items) -> list:
+    """A reader's items, its batches taken apart into one tuple a move (however the lines were cut
+    into batches), as comparable tuples."""
+    from slicer.gcodeparse import MoveBatch
+
+    out = []
+    for m in items:
+        if isinstance(m, MoveBatch):
+            n = len(m.x)
+            cols = [m.x, m.y, m.z, m.e, m.f, m.layer, [m.features[k] for k in m.feature]]
+            cols += [np.zeros(n) if c is None else c for c in (m.arc, m.i, m.j)]
+            out += list(zip(*(np.asarray(c).tolist() if isinstance(c, np.ndarray) else c for c in cols)))
+        else:
+            out.append(m)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(line, min_size=1, max_size=150), st.lists(st.sampled_from(
+    [";TYPE:FILL", ";LAYER:3", "G92 E0", "G1 E-0.8 F2100", "M204 P900", "G1 Z0.4 F600", "G91", "G90", "M83",
+     "G0 X5 Y5", "g1 x2 y2 e0.1"]), max_size=4), st.integers(1, 40))
+@example([(2, [10.0, 10.0, 0.0, 0.0, 1.0], 1)] * 70, [], 7)            # arcs without a centre: not plain
+@example([(k % 4, [1.25 + k, -3.5, 0.125, -0.0, 0.00125 * k], k % 4) for k in range(100)], ["G92 E0"], 9)
+def test_the_words_of_lines_written_on_the_device_are_what_a_reader_reads(lines, around, chunk):
+    """move_lines' words are the numbers a G-code reader reads back from its lines, to the bit: the
+    reader given them as known runs (not reading those lines) yields the same moves as from the
+    text alone, with other lines around and between the runs, and blocks cut anywhere."""
+    from slicer.gcode import MOVE_TEXT_ON_DEVICE, move_lines
+    from slicer.gcodeparse import BatchReader
+
+    pad = [(1, [10.5, 20.25, 0.0, 0.0, 1.5], 0)] * MOVE_TEXT_ON_DEVICE
+    cut = len(lines) // 2
+    text, known = "", []
+    for part, extra in ((lines[:cut] + pad, around[:2]), (lines[cut:] + pad, around[2:])):
+        run, words = move_lines(*_move_text_args(part))
+        assert run == _percent(part)
+        text += "".join(f"{ln}\n" for ln in extra) + run
+        if words is not None:
+            known.append((len(text) - len(run), len(text), words))
+    plain = _batches(BatchReader(("M204",), chunk).read_text(text))
+    assert _batches(BatchReader(("M204",), chunk).read_text(text, known)) == plain
+
+
+def test_a_layers_lines_written_on_the_device_are_handed_to_the_estimate():
+    """A slice's layer keeps the runs of its lines written in OpenCL with their words
+    (``LayerOut.moves``), each at its place in the layer's text."""
+    from slicer.gcodeparse import BatchReader
+
+    text, runs = _cube_layer()
+    assert runs and all(text[a:b].endswith("\n") and (a == 0 or text[a - 1] == "\n") for a, b, _ in runs)
+    assert sum(w.shape[1] for _, _, w in runs) > 0.8 * text.count("\nG1 X")       # most of the layer
+    assert _batches(BatchReader().read_text(text, runs)) == _batches(BatchReader().read_text(text))
+
+
+def _cube_layer():
+    from slicer.cli import build_parser, foam_from_args
+    from slicer.mesh import box_mesh, place_on_bed
+    from slicer.slicejob import Slicer, SliceSettings
+
+    args = build_parser("slice").parse_args(["slice", "--foam", "cone"])
+    foam = foam_from_args(args, density=0.2, spacing=0.45)
+    sl = Slicer(place_on_bed(box_mesh((20.0, 20.0, 4.0)), PRINTER.bed_size), PRINTER, PLA, SliceSettings(), foam)
+    jobs = list(sl.jobs())
+    out = sl.layer(*jobs[8])
+    return out.text, out.moves
+
+
+@pytest.mark.parametrize("marks, every", [(False, 1024), (True, 1024), (True, 1 << 20)])
+def test_the_estimate_of_a_body_is_the_same_with_its_known_runs(marks, every):
+    """The slice's running estimate (``_EstimatedFile``) fed layers with their runs of known words
+    estimates what it estimates reading every line: with M73's marks too (a ``;LAYER:`` line put in
+    at each: inside runs, cutting them, or only before them, at the features' starts)."""
+    from slicer.gcode import planner_limits
+    from slicer.slicejob import _EstimatedFile
+
+    text, runs = _cube_layer()
+    results = []
+    for moves in (runs, ()):
+        sink = _EstimatedFile(io.StringIO(), planner_limits(PRINTER), marks=marks)
+        sink.FEED, sink.EVERY = 5000, every     # fed a layer at a time
+        for _ in range(3):
+            sink.write(";LAYER:0\n;TYPE:FILL\n")
+            sink.write(text, moves)
+        results.append((sink.estimate(), list(sink.marks)))
+    (a, marks_a), (b, marks_b) = results
+    assert marks_a == marks_b and (len(marks_a) > 30) == (marks and every == 1024)
+    assert a.moves == b.moves and a.filament_mm == b.filament_mm
+    assert a.total_s == pytest.approx(b.total_s, rel=1e-11)
+    assert a.per_layer_s == pytest.approx(b.per_layer_s, rel=1e-11)
+    assert a.per_feature_s == pytest.approx(b.per_feature_s, rel=1e-11)
