@@ -505,8 +505,8 @@ def main(argv=None) -> int:
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
         rc = args.func(args)
-        if argv is None and args.command in SLICING:
-            _leave(rc)
+        if argv is None and args.command in SLICING and sys.getprofile() is None and sys.gettrace() is None:
+            _leave(rc)                  # (not under a profiler or debugger, which report at the end)
         return rc
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)

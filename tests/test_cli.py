@@ -435,3 +435,15 @@ def test_a_slicing_process_skips_the_interpreters_teardown(tmp_path, argv, leave
         assert not list(tmp_path.glob("pymp-*"))
     else:
         assert lines[-3:] == [f"main returned {run.returncode}", "exit handlers ran", "torn down"]
+
+
+def test_a_slicing_process_under_a_profiler_ends_as_python_ends(tmp_path):
+    """Under cProfile (or a debugger) the slice returns, and the profiler prints its report."""
+    from slicer.mesh import box_mesh, write_stl
+
+    write_stl(tmp_path / "cube.stl", box_mesh((6.0, 6.0, 1.0)))
+    run = subprocess.run([sys.executable, "-m", "cProfile", "-s", "tottime", "-m", "slicer.cli", "slice",
+                          str(tmp_path / "cube.stl"), "-q", "-o", str(tmp_path / "out.gcode")],
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    assert "function calls" in run.stdout and (tmp_path / "out.gcode").exists()
