@@ -617,7 +617,7 @@ class Slicer:
 
         if target <= 0 or not items or cruise(1.0) >= target:
             return out
-        t = self._layer_seconds(index, out.text, items[0].points[0])
+        t = self._layer_seconds(index, out, items[0].points[0])
         floor = self.material.min_print_speed
         quick = adjustable & (runs[:, 1] > floor)
         if not quick.any():
@@ -632,22 +632,22 @@ class Slicer:
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if cruise(mid) > need else (lo, mid)
             slower = self._write_layer(index, here, items, lo)
-            t_slower = self._layer_seconds(index, slower.text, items[0].points[0])
+            t_slower = self._layer_seconds(index, slower, items[0].points[0])
             if t_slower <= t * 1.001:
                 break
             out, t = slower, t_slower
         return out
 
-    def _layer_seconds(self, index: int, text: str, start) -> float:
-        """Seconds Marlin takes over layer ``index``'s G-code ``text``, from its first point ``start``
+    def _layer_seconds(self, index: int, out: LayerOut, start) -> float:
+        """Seconds Marlin takes over layer ``index``'s G-code (``out``), from its first point ``start``
         at the layer's height on (the layer below's end is another layer's)."""
         from .estimate import Estimator
 
         p = self.printer
         est = Estimator(planner_limits(p))
-        head = machine_limits(p) + ["M83" if p.relative_e else "M82",
-                                    f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]
-        est.feed_text("\n".join(head) + "\n" + text)
+        head = "\n".join(machine_limits(p) + ["M83" if p.relative_e else "M82",
+                          f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]) + "\n"
+        est.feed_text(head + out.text, [(a + len(head), b + len(head), words) for a, b, words in out.moves])
         return est.result().per_layer_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
