@@ -436,27 +436,28 @@ def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tup
     rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
     exact binary value) or is 1e6 mm or more: 0.24 ms for a layer's 2000 lines on PoCL's basic
     driver against 0.95-1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
-    return move_lines(kind, rows, sfx, suffixes)[0]
+    return move_lines(kind, rows, sfx, suffixes, words=False)[0]
 
 
-def move_lines(kind, rows, sfx, suffixes) -> tuple[str, np.ndarray | None]:
+_WORD_ROWS, _WORD_COLUMNS = [0, 1, 3, 5, 6], [0, 1, 4, 2, 3]        # a reader's X Y E I J from X Y I J E
+
+
+def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, np.ndarray | None]:
     """:func:`move_text`, and where the lines were written in OpenCL the words they carry, as a
     G-code reader reads them back (``gcodeparse``: (7, lines), X Y Z E F I J, NaN where a line has
     none): each number is the integer it was written from over its power of ten, the very division
-    the reader makes of its digits; None where ``%`` wrote them."""
+    the reader makes of its digits; None where ``%`` wrote them (or without ``words``)."""
     if len(kind) >= MOVE_TEXT_ON_DEVICE:
         done = _move_text_on_device(kind, rows, sfx, suffixes)
         if done is not None:
             text, whole = done
-            value = whole / _SCALE
-            value = np.where(np.signbit(rows), -value, value)
-            used = _COLUMNS[kind]
-            words = np.full((7, len(kind)), np.nan)
-            for row, col in ((0, 0), (1, 1), (3, 4), (5, 2), (6, 3)):       # X Y E I J from X Y I J E
-                words[row] = np.where(used[:, col], value[:, col], np.nan)
-            feed = np.array([float(f[2:]) if f else np.nan for f in suffixes])    # " F<n>" or ""
-            words[4] = feed[sfx]
-            return text, words
+            if not words:
+                return text, None
+            value = np.where(_COLUMNS[kind], np.copysign(whole / _SCALE, rows), np.nan)    # "-0.000" is -0.0
+            out = np.full((7, len(kind)), np.nan)
+            out[_WORD_ROWS] = value[:, _WORD_COLUMNS].T
+            out[4] = np.array([float(f[2:]) if f else np.nan for f in suffixes])[sfx]     # " F<n>" or ""
+            return text, out
     lines = _LINES[kind].tolist()
     for i in np.flatnonzero(sfx).tolist():
         lines[i] = lines[i][:-1] + suffixes[sfx[i]] + "\n"
