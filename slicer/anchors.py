@@ -93,6 +93,7 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
     end_of = np.full(nv, -1, np.int64)                     # the path end (2 path + 0 first / 1 last) at a vertex
     end_of[vid[:, 0]] = 2 * np.arange(len(paths))
     end_of[vid[:, 1]] = 2 * np.arange(len(paths)) + 1
+    end_of = end_of.tolist()                               # read one by one below
     pts = shapely.points(xy[cand])
     chain = list(range(len(paths)))                        # union-find over paths
 
@@ -109,12 +110,12 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         length, a, b, way = w
         if way is None:
             return False
-        ea, eb = int(end_of[a]), int(end_of[b])
+        ea, eb = end_of[a], end_of[b]
         return not (ea in partner or eb in partner or root(ea >> 1) == root(eb >> 1))
 
     def take(w):
         length, a, b, way = w
-        ea, eb = int(end_of[a]), int(end_of[b])
+        ea, eb = end_of[a], end_of[b]
         ra, rb = root(ea >> 1), root(eb >> 1)
         if length < MIN_WAY:  # two walls meeting the boundary at one point, or nearly: the second goes on from there
             way = way[:1]
@@ -145,7 +146,8 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
             ok = _on_rim(flat, start, rim) if rim is not None else np.ones(len(short), bool)
             for i, w, good in zip(short.tolist(), split_rows(flat, start[1:]), ok.tolist()):
                 ways[i] = w if good else None
-        q = [(float(gap[i]), int(near[i]), int(near[(i + 1) % n]), ways[i]) for i in ((first + t) % n for t in range(n))]
+        gaps, ids = gap.tolist(), near.tolist()
+        q = [(gaps[i], ids[i], ids[(i + 1) % n], ways[i]) for i in ((first + t) % n for t in range(n))]
         t = 0
         while t < len(q):
             if not usable(q[t]):
