@@ -14,6 +14,7 @@ writes them (:func:`move_text`).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -91,7 +92,7 @@ class Writer:
         self.layer_filament = 0.0
         self.layer_length = 0.0        # mm of extruded path in the current layer
         self.accel = None              # the M204 P written last in this layer (acceleration())
-        self.moves = None              # a list: (first, end character, words) of the lines written in OpenCL
+        self.moves = None              # a list: (first, end character, MoveWords) of the lines written in OpenCL
 
     def line(self, text: str) -> None:
         self.fh.write(text + "\n")
@@ -439,14 +440,31 @@ def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tup
     return move_lines(kind, rows, sfx, suffixes, words=False)[0]
 
 
-_WORD_ROWS, _WORD_COLUMNS = [0, 1, 3, 5, 6], [0, 1, 4, 2, 3]        # a reader's X Y E I J from X Y I J E
+class MoveWords(NamedTuple):
+    """The numbers of a run of move lines, as a G-code reader reads them back from the lines, kept
+    compact for the way from a layer's worker: X, Y and E (NaN on a G0) (3, lines), I and J (2,
+    lines; None without arcs), each line's feedrate suffix (``sfx``) and each suffix's feedrate (NaN
+    for none)."""
+
+    xye: np.ndarray
+    ij: np.ndarray | None
+    sfx: np.ndarray
+    feeds: np.ndarray
+
+    def words(self) -> np.ndarray:
+        """(7, lines): X Y Z E F I J, NaN where a line has none (``gcodeparse``'s words)."""
+        out = np.full((7, self.xye.shape[1]), np.nan)
+        out[[0, 1, 3]] = self.xye
+        out[4] = self.feeds[self.sfx]
+        if self.ij is not None:
+            out[5:] = self.ij
+        return out
 
 
-def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, np.ndarray | None]:
-    """:func:`move_text`, and where the lines were written in OpenCL the words they carry, as a
-    G-code reader reads them back (``gcodeparse``: (7, lines), X Y Z E F I J, NaN where a line has
-    none): each number is the integer it was written from over its power of ten, the very division
-    the reader makes of its digits; None where ``%`` wrote them (or without ``words``)."""
+def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, MoveWords | None]:
+    """:func:`move_text`, and where the lines were written in OpenCL the numbers they carry
+    (:class:`MoveWords`): each the integer it was written from over its power of ten, the very
+    division a reader makes of its digits; None where ``%`` wrote them (or without ``words``)."""
     if len(kind) >= MOVE_TEXT_ON_DEVICE:
         done = _move_text_on_device(kind, rows, sfx, suffixes)
         if done is not None:
@@ -454,10 +472,9 @@ def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, np.n
             if not words:
                 return text, None
             value = np.where(_COLUMNS[kind], np.copysign(whole / _SCALE, rows), np.nan)    # "-0.000" is -0.0
-            out = np.full((7, len(kind)), np.nan)
-            out[_WORD_ROWS] = value[:, _WORD_COLUMNS].T
-            out[4] = np.array([float(f[2:]) if f else np.nan for f in suffixes])[sfx]     # " F<n>" or ""
-            return text, out
+            feeds = np.array([float(f[2:]) if f else np.nan for f in suffixes])           # " F<n>" or ""
+            ij = np.ascontiguousarray(value[:, 2:4].T) if (kind >= 2).any() else None
+            return text, MoveWords(np.ascontiguousarray(value[:, [0, 1, 4]].T), ij, sfx, feeds)
     lines = _LINES[kind].tolist()
     for i in np.flatnonzero(sfx).tolist():
         lines[i] = lines[i][:-1] + suffixes[sfx[i]] + "\n"

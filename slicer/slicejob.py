@@ -163,7 +163,7 @@ class LayerOut:
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
     runs: list = field(default_factory=list)   # (length, full speed, speed cap, 1 if slowed for cooling) of each run
-    moves: list = field(default_factory=list)  # the lines written in OpenCL: (first, end character, words) of each run
+    moves: list = field(default_factory=list)  # the lines written in OpenCL: (first, end character, MoveWords) of each run
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
     overhang: shells.Overhang | None = None     # what it needs support for (shells.unsupported)
 
@@ -647,7 +647,7 @@ class Slicer:
         est = Estimator(planner_limits(p))
         head = "\n".join(machine_limits(p) + ["M83" if p.relative_e else "M82",
                           f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]) + "\n"
-        est.feed_text(head + out.text, [(a + len(head), b + len(head), words) for a, b, words in out.moves])
+        est.feed_text(head + out.text, [(a + len(head), b + len(head), m.words()) for a, b, m in out.moves])
         return est.result().per_layer_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
@@ -816,7 +816,7 @@ class _EstimatedFile:
 
     def write(self, text: str, moves=()) -> None:
         """Whole lines; ``moves``: runs of them written with known words (``Writer.moves``: first and
-        end character in text, words), which the estimator then need not read."""
+        end character in text, ``gcode.MoveWords``), which the estimator then need not read."""
         if self.marking:
             self._mark(text)
         self.fh.write(text)
@@ -873,7 +873,8 @@ class _EstimatedFile:
         ``inserted`` characters goes in before each), a run cut in two at a mark inside it."""
         shift = [0, *itertools.accumulate(inserted)]          # characters put in before mark j
         out = []
-        for a, b, words in self.runs:
+        for a, b, moves in self.runs:
+            words = moves.words()
             j = bisect.bisect_right(marks, a)                # marks at or before the run's start
             inner = marks[j:bisect.bisect_left(marks, b, lo=j)]
             if not inner:

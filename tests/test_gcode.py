@@ -277,7 +277,7 @@ def test_the_words_of_lines_written_on_the_device_are_what_a_reader_reads(lines,
         assert run == _percent(part)
         text += "".join(f"{ln}\n" for ln in extra) + run
         if words is not None:
-            known.append((len(text) - len(run), len(text), words))
+            known.append((len(text) - len(run), len(text), words.words()))
     plain = _batches(BatchReader(("M204",), chunk).read_text(text))
     assert _batches(BatchReader(("M204",), chunk).read_text(text, known)) == plain
 
@@ -289,8 +289,9 @@ def test_a_layers_lines_written_on_the_device_are_handed_to_the_estimate():
 
     text, runs = _cube_layer()
     assert runs and all(text[a:b].endswith("\n") and (a == 0 or text[a - 1] == "\n") for a, b, _ in runs)
-    assert sum(w.shape[1] for _, _, w in runs) > 0.8 * text.count("\nG1 X")       # most of the layer
-    assert _batches(BatchReader().read_text(text, runs)) == _batches(BatchReader().read_text(text))
+    known = [(a, b, m.words()) for a, b, m in runs]
+    assert sum(w.shape[1] for _, _, w in known) > 0.8 * text.count("\nG1 X")       # most of the layer
+    assert _batches(BatchReader().read_text(text, known)) == _batches(BatchReader().read_text(text))
 
 
 def _cube_layer():
