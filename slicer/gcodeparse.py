@@ -610,8 +610,8 @@ def _read_data(data: bytes, wanted, st, names, ids, known=()):
 
 def _plain_words(data: bytes, b: np.ndarray, end: int, nl: np.ndarray, starts: np.ndarray, c1: np.ndarray):
     """Which lines of framed ``data`` (``b`` its bytes as an array; lines ending at ``nl``, starting at
-    ``starts``, their second bytes ``c1``) are plain (G0/G1, and G2/G3: ``arc``) and their words (7, lines): X Y Z E F I J as
-    read_moves reads them, NaN where not given (:func:`_numbers`)."""
+    ``starts``, their second bytes ``c1``) are plain (G0/G1, and G2/G3: ``arc``), and their words
+    (7, lines): X Y Z E F I J as read_moves reads them, NaN where not given (:func:`_numbers`)."""
     n_lines = len(starts)
     g = (b[starts] == 71) & _IS_SEPARATOR[b[starts + 2]]
     plain = g & ((c1 == 48) | (c1 == 49))

@@ -163,7 +163,7 @@ class LayerOut:
     fill: list | None = None         # the foam's paths and sparse region, for a foam that checks support
     region: object = None
     runs: list = field(default_factory=list)   # (length, full speed, speed cap, 1 if slowed for cooling) of each run
-    moves: list = field(default_factory=list)  # the lines written in OpenCL: (first, end character, MoveWords) of each run
+    moves: list = field(default_factory=list)  # its lines written in OpenCL: (first, end character, MoveWords)
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
     overhang: shells.Overhang | None = None     # what it needs support for (shells.unsupported)
 
@@ -812,7 +812,7 @@ class _EstimatedFile:
         self.at_layer: list[bool] = []          # whether it is a layer's start
         self.fed = 0                            # characters fed to the estimator
         self.count = 0                          # marks fed to the estimator
-        self.runs: list = []                    # runs of lines held whose words are known: (first, end, words)
+        self.runs: list = []                    # runs of the lines held with known words: (first, end, MoveWords)
 
     def write(self, text: str, moves=()) -> None:
         """Whole lines; ``moves``: runs of them written with known words (``Writer.moves``: first and
@@ -821,7 +821,7 @@ class _EstimatedFile:
             self._mark(text)
         self.fh.write(text)
         base = self.written - self.fed
-        self.runs += [(base + a, base + b, words) for a, b, words in moves]
+        self.runs += [(base + a, base + b, m) for a, b, m in moves]
         self.held.append(text)
         self.size += len(text)
         self.written += len(text)
