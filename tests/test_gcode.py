@@ -1,4 +1,6 @@
-"""slicer.gcode.Writer: a chain of paths written in one go matches path-by-path writing."""
+"""slicer.gcode: a chain of paths written in one go matches path-by-path writing; its move lines,
+written in OpenCL, are the bytes of Python's %-formats, and their numbers what a reader reads back
+(the slice's estimate takes them instead of reading those lines)."""
 
 from __future__ import annotations
 
