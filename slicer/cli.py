@@ -486,7 +486,8 @@ COMMANDS = {"foam": _add_foam_command, "slice": add_slice_command, "devices": _a
 
 
 # The commands that plan layers (``slicer.layerpool``): their own process runs its kernels as their
-# workers do, on PoCL's basic driver, and the kernels are built for that one device.
+# workers do, on PoCL's basic driver (the kernels are built for that one device), and ends without
+# the interpreter's teardown once its files are written (``_leave``).
 SLICING = ("slice", "postprocess", "specimen")
 
 
@@ -499,13 +500,14 @@ def main(argv=None) -> int:
     try:
         words = sys.argv[1:] if argv is None else list(argv)
         args = build_parser(words[0] if words else None).parse_args(argv)
-        if argv is None and args.command in SLICING:    # this process, not a call from Python
+        slicing = argv is None and args.command in SLICING  # this process, not a call from Python
+        if slicing:
             from .layerpool import run_kernels_in_the_calling_thread
 
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
         rc = args.func(args)
-        if argv is None and args.command in SLICING and sys.getprofile() is None and sys.gettrace() is None:
+        if slicing and sys.getprofile() is None and sys.gettrace() is None:
             _leave(rc)                  # (not under a profiler or debugger, which report at the end)
         return rc
     except UserError as exc:

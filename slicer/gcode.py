@@ -346,8 +346,8 @@ class Writer:
             sfx[later] = 3
         if back:
             sfx[later + 1] = 4
-        text, words = move_lines(kinds, rows[write], sfx, ("", t0, feed, g0, back))
-        if self.moves is not None and words is not None:
+        text, words = move_lines(kinds, rows[write], sfx, ("", t0, feed, g0, back), words=self.moves is not None)
+        if words is not None:
             at = self.fh.tell()
             self.moves.append((at, at + len(text), words))
         self.fh.write(text)
