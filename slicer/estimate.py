@@ -93,13 +93,15 @@ class MachineLimits:
 class Estimate:
     """Seconds in all, per layer index (``;LAYER`` markers; time before the first is only in the
     total) and per ``;TYPE:`` feature; motion commands read; filament fed (mm, net of retracts);
-    each feature's seconds per layer."""
+    each feature's seconds per layer; of each layer's seconds, those of the moves that lay no filament
+    along a path (travels, retracts and primes) and of dwells."""
     total_s: float
     per_layer_s: list[float] = field(default_factory=list)
     per_feature_s: dict[str, float] = field(default_factory=dict)
     moves: int = 0
     filament_mm: float = 0.0
     per_layer_feature_s: dict[str, list[float]] = field(default_factory=dict)
+    per_layer_travel_s: list[float] = field(default_factory=list)   # of per_layer_s: travels, retracts, dwells
 
 
 def _block_times(length, accel, vn2, v02, v12):
@@ -146,6 +148,7 @@ class _Planner:
         self.window = max(1, lim.block_buffer_size - 2)
         self.total = 0.0
         self.layer_s = np.zeros(0)
+        self.travel_s = np.zeros(0)             # of layer_s: travels, retracts, primes, dwells
         self.feature_s = np.zeros(0)
         self.layer_feature_s: dict[int, np.ndarray] = {}   # feature -> its seconds per layer
         self.features: dict[str, int] = {}
@@ -184,16 +187,22 @@ class _Planner:
             self.settings.append(row)
 
     def add_time(self, secs: float, layer: int, feature: int) -> None:
-        self.add_times(np.array([secs]), np.array([layer]), np.array([feature]))
+        self.add_times(np.array([secs]), np.array([layer]), np.array([feature]), np.array([False]))
 
-    def add_times(self, secs: np.ndarray, layer: np.ndarray, feature: np.ndarray) -> None:
+    def add_times(self, secs: np.ndarray, layer: np.ndarray, feature: np.ndarray, lays: np.ndarray) -> None:
+        """Blocks' seconds into the totals; ``lays``: whether each lays filament along a path (not a
+        travel, a retract or prime, a dwell)."""
         self.total += float(secs.sum())
         on = layer >= 0
         if on.any():
             per = np.bincount(layer[on], weights=secs[on])
+            idle = np.bincount(layer[on], weights=np.where(lays[on], 0.0, secs[on]), minlength=len(per))
             if len(per) > len(self.layer_s):
-                self.layer_s = np.concatenate((self.layer_s, np.zeros(len(per) - len(self.layer_s))))
+                grow = np.zeros(len(per) - len(self.layer_s))
+                self.layer_s = np.concatenate((self.layer_s, grow))
+                self.travel_s = np.concatenate((self.travel_s, grow))
             self.layer_s[:len(per)] += per
+            self.travel_s[:len(per)] += idle
             lo, w, fl = layer[on], secs[on], feature[on]
             n = len(per)
             if fl.min() == fl.max():
@@ -260,7 +269,8 @@ class _Planner:
     # ------------------------------------------------------------ blocks
     def _blocks(self, x, y, z, e, fr, layer, feature, prm):
         """The blocks of moves to the points: length, acceleration, nominal speed², junction limit
-        (entry speed²), 2 a L (the speed² a block gains or loses), layer and feature."""
+        (entry speed²), 2 a L (the speed² a block gains or loses), layer, feature and whether it lays
+        filament (extrudes along a path)."""
         xs, ys, zs, es = (np.concatenate(([p], c)) for p, c in zip(self.pos, (x, y, z, e)))
         dx, dy, dz, de = np.diff(xs), np.diff(ys), np.diff(zs), np.diff(es)
         sx, sy, sz, se = prm[_STEPS]
@@ -312,7 +322,7 @@ class _Planner:
             max_entry2 = self._classic_jerk([d * inv_secs for d in (dx, dy, dz, de)], vn2, prev_vn2, start, prm)
         self.prev_vn2 = float(vn2[-1])
         self.count += n
-        return length, accel, vn2, max_entry2, 2.0 * accel * length, layer, feature
+        return length, accel, vn2, max_entry2, 2.0 * accel * length, layer, feature, has_e & ~e_only
 
     def _junction_deviation(self, dx, dy, dz, de, length, accel, vn2, prev_vn2, prm):
         """Marlin's junction deviation: v² = a δ sin(θ/2) / (1 − sin(θ/2)) for the angle θ between the
@@ -375,7 +385,7 @@ class _Planner:
             blocks = self.tail if blocks is None else [np.concatenate(p) for p in zip(self.tail, blocks)]
         if blocks is None:
             return
-        length, accel, vn2, max_entry2, ramp, layer, feature = blocks
+        length, accel, vn2, max_entry2, ramp, layer, feature, lays = blocks
         n, w = len(length), self.window
         run = n if final else n - (w - 1)
         if run <= 0:
@@ -395,17 +405,18 @@ class _Planner:
         entry2 = _min_plus_scan(cap, ramp[:-1])
         exit2 = np.minimum(entry2 + ramp, back)
         self.exit2 = float(exit2[-1])
-        self.add_times(_block_times(length[:run], accel[:run], vn2[:run], entry2, exit2), layer[:run], feature[:run])
+        self.add_times(_block_times(length[:run], accel[:run], vn2[:run], entry2, exit2), layer[:run], feature[:run],
+                       lays[:run])
         self.tail = [b[run:] for b in blocks] if run < n else None
 
     def result(self, moves: int, filament: float) -> Estimate:
         names = list(self.features)
         n = len(self.layer_s)
-        by_layer = {names[i]: np.pad(self.layer_feature_s[i], (0, n - len(self.layer_feature_s[i]))).tolist()
+        by_layer = {names[i]: self.layer_feature_s[i].tolist() + [0.0] * (n - len(self.layer_feature_s[i]))
                     for i in self.touched if i in self.layer_feature_s}
         return Estimate(total_s=self.total, per_layer_s=self.layer_s.tolist(),
                         per_feature_s={names[i]: float(self.feature_s[i]) for i in self.touched},
-                        per_layer_feature_s=by_layer,
+                        per_layer_feature_s=by_layer, per_layer_travel_s=self.travel_s.tolist(),
                         moves=moves, filament_mm=filament)
 
 
@@ -567,6 +578,14 @@ class Estimator:
 
     def feed(self, lines: Iterable[str]) -> None:
         self._run(self.reader.read(lines))
+
+    def start_at(self, x: float, y: float, z: float) -> None:
+        """Start with the axes at (x, y, z), at rest, as ``G0 X Y Z`` then ``M400`` would leave them,
+        before any line is fed (a layer's estimate from its first point: the layer below is
+        another's), without planning that move."""
+        st = self.reader.st
+        st.x, st.y, st.z = x, y, z
+        self.plan.pos = (x, y, z, self.plan.pos[3])
 
     def feed_text(self, text: str, known=()) -> None:
         """:meth:`feed` of the lines of ``text`` (whole lines; universal newlines, as a file in text

@@ -214,6 +214,7 @@ class Slicer:
         self.header_extra = dict(header_extra or {})
         self.sparse_regions: list = []             # the layer being planned: each island's sparse region
         self._islands: dict = {}                   # the shells of the last few islands (see island())
+        self._layer_limits = None                  # the limits machine_limits sets, for _layer_seconds
         self._outlines = None                      # write(): the sections for the thumbnails
         self.size = tuple(float(v) for v in (hi - lo))
         self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
@@ -601,10 +602,18 @@ class Slicer:
 
         The layer's time t is Marlin's (``slicer.estimate``) from its seam point on; a layer whose
         extrusions alone, each at its full speed, take ``min_layer_time`` is not estimated.  Each
-        round takes the time beyond the extrusions' length / speed (travels, accelerating) as it was
-        and picks the factor whose extrusions' length / speed makes up the rest (those at their floor
-        speed included), writes the layer at that factor and estimates it again: until it takes 99%
-        of the target, or gets no slower (every extrusion at its floor).
+        round splits t into the travels' (with retracts and primes, which keep their speed), the
+        extrusions' length / speed, and the rest, their ramps (speeding up and slowing down at the
+        corners), picks the factor at which the three make up the target (the extrusions at their
+        floor speed included), writes the layer at that factor and estimates it again: until it takes
+        99% of the target, or gets no slower (every extrusion at its floor).  A ramp between corner
+        speeds v_c on a block at speed v costs (v - v_c)² / (a v) beyond L / v: as v where the corners
+        stop, faster where they only slow down, and nothing once v is down to v_c.  The first round
+        takes the ramps as the factor to the power 1.5, between the two: on 20 mm boxes and the tee
+        on the four printers, the layers then land at 99-103% of the target, done in one round, but
+        for half of the tee's on the Ender-3 (98%), which take another; the next rounds take the
+        ramps on the line through the last two rounds.  A layer written with every extrusion at its
+        floor is not estimated again: it can get no slower.
         """
         target = self.material.min_layer_time
         runs = np.array(out.runs, dtype=float).reshape(-1, 4)       # length, full speed, cap, slowed?
@@ -617,38 +626,54 @@ class Slicer:
 
         if target <= 0 or not items or cruise(1.0) >= target:
             return out
-        t = self._layer_seconds(index, out, items[0].points[0])
+        t, travel = self._layer_seconds(index, out, items[0].points[0])
         floor = self.material.min_print_speed
         quick = adjustable & (runs[:, 1] > floor)
         if not quick.any():
             return out
         lowest = float((floor / runs[quick, 1]).min())               # every extrusion at its floor
+        before = None                                   # the round before: (factor, the ramps' seconds)
         for _ in range(4):
             if t >= 0.99 * target or out.slowed <= lowest:
                 break
-            need = target - (t - cruise(out.slowed))
-            lo, hi = lowest, out.slowed                                 # cruise() falls as the factor rises
+            now = (out.slowed, max(t - travel - cruise(out.slowed), 0.0))
+
+            def ramps(slow, now=now, before=before):
+                if before is None:
+                    return now[1] * (slow / now[0]) ** 1.5
+                return now[1] + (slow - now[0]) * (now[1] - before[1]) / (now[0] - before[0])
+
+            lo, hi = lowest, out.slowed                 # cruise() + ramps() fall as the factor rises
             for _ in range(40):
                 mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if cruise(mid) > need else (lo, mid)
+                lo, hi = (mid, hi) if cruise(mid) + ramps(mid) > target - travel else (lo, mid)
+            before = now
             slower = self._write_layer(index, here, items, lo)
-            t_slower = self._layer_seconds(index, slower, items[0].points[0])
+            if lo == lowest and cruise(lo) > 1.001 * t:
+                return slower                   # all at the floor: slower, and it can get no slower
+            t_slower, travel_slower = self._layer_seconds(index, slower, items[0].points[0])
             if t_slower <= t * 1.001:
                 break
-            out, t = slower, t_slower
+            out, t, travel = slower, t_slower, travel_slower
         return out
 
-    def _layer_seconds(self, index: int, out: LayerOut, start) -> float:
+    def _layer_seconds(self, index: int, out: LayerOut, start) -> tuple[float, float]:
         """Seconds Marlin takes over layer ``index``'s G-code (``out``), from its first point ``start``
-        at the layer's height on (the layer below's end is another layer's)."""
+        at the layer's height on (the layer below's end is another layer's), and of those, the
+        travels' (with retracts and primes)."""
         from .estimate import Estimator
 
         p = self.printer
-        est = Estimator(planner_limits(p))
-        head = "\n".join(machine_limits(p) + ["M83" if p.relative_e else "M82",
-                          f"G0 X{start[0]:.3f} Y{start[1]:.3f} Z{self.heights[index][0]:.3f}", "M400"]) + "\n"
+        if self._layer_limits is None:
+            first = Estimator(planner_limits(p))
+            first.feed_text("\n".join(machine_limits(p)) + "\n")
+            self._layer_limits = first.lim
+        est = Estimator(self._layer_limits)
+        est.start_at(*(float(f"{v:.3f}") for v in (start[0], start[1], self.heights[index][0])))
+        head = ("M83" if p.relative_e else "M82") + "\n"
         est.feed_text(head + out.text, [(a + len(head), b + len(head), m.words()) for a, b, m in out.moves])
-        return est.result().per_layer_s[index]
+        res = est.result()
+        return res.per_layer_s[index], res.per_layer_travel_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
         below_fill = None

@@ -265,6 +265,42 @@ def test_dwell_stops_the_planner_and_adds_its_time():
     assert dwell.per_layer_s[1] == pytest.approx(2.0 + stop)
 
 
+def test_travel_seconds_per_layer():
+    """Of each layer's seconds, those of the moves that lay no filament along a path (travels, retracts
+    and primes) and of dwells; each move here from rest to rest (M400), so each takes its trapezoid."""
+    g = [";LAYER:0", "G0 X50 F6000", "M400", "G1 Y50 E2 F3000", "M400", "G1 E0 F1200", "M400",
+         ";LAYER:1", "G0 X0 Y0 Z5 F6000", "M400", "G1 E2 F1200", "M400", "G4 P250", "G1 X50 E4 F3000"]
+    est = estimate(g, limits())
+    end = MINIMUM_PLANNER_SPEED
+    move, draw, retract = trapezoid(50, 100, 1000, 0, end), trapezoid(50, 50, 1000, 0, end), trapezoid(2, 20, 1000, 0, end)
+    diagonal = math.hypot(50, 50, 5)              # Z's 5 mm/s cuts the travel to 5 x diagonal / 5 mm/s
+    assert est.per_layer_travel_s[0] == pytest.approx(move + retract, rel=1e-9)
+    assert est.per_layer_s[0] == pytest.approx(move + retract + draw, rel=1e-9)
+    assert est.per_layer_travel_s[1] == pytest.approx(trapezoid(diagonal, diagonal, 1000, 0, end) + retract + 0.25, rel=1e-9)
+    assert est.per_layer_s[1] == pytest.approx(est.per_layer_travel_s[1] + draw, rel=1e-9)
+
+
+def test_started_at_a_point_as_after_a_move_there_and_m400():
+    """Estimator.start_at: each layer's seconds as after ``G0`` to the point and ``M400``, but that move is
+    not planned."""
+    g = [";LAYER:0", "G1 X60 Y40 E2 F3000", "G1 X20 E4", ";LAYER:1", "G0 X30 Y30", "G1 Y45 E5"]
+    moved = Estimator(limits())
+    moved.feed(["G0 X10.5 Y20.25 Z0.3", "M400"] + g)
+    moved = moved.result()
+    est = Estimator(limits())
+    est.start_at(10.5, 20.25, 0.3)
+    est.feed(g)
+    res = est.result()
+    assert res.per_layer_s == moved.per_layer_s and res.per_layer_travel_s == moved.per_layer_travel_s
+    assert res.moves == moved.moves - 1 and res.total_s == pytest.approx(sum(res.per_layer_s))
+    assert estimate(g, limits()).per_layer_s[0] > res.per_layer_s[0] + 0.1     # from X0 Y0, farther
+    est = Estimator(limits())
+    est.start_at(10.5, 20.25, 0.3)
+    est.feed(["G91", "G1 X1 Y-0.25 E1 F600", "G90"])          # relative to the point
+    assert (est.reader.st.x, est.reader.st.y) == (11.5, 20.0)
+    assert est.result().moves == 1 and est.plan.pos[:3] == (11.5, 20.0, 0.3)     # planned from the point
+
+
 def test_per_layer_and_feature_times():
     g = [";LAYER:0", ";TYPE:WALL-OUTER", "G1 X50 F6000", ";TYPE:FILL", "G1 Y50",
          ";LAYER:1", "G1 X0", ";TYPE:WALL-OUTER", "G1 Y0"]
@@ -349,13 +385,14 @@ def reference(lines, limits=None):
             plan.pos = (m.x, m.y, m.z, plan.pos[3])
         filament = m.e
     plan.sync()
-    return Estimate(plan.total, plan.per_layer, plan.per_feature, moves, filament)
+    return Estimate(plan.total, plan.per_layer, plan.per_feature, moves, filament,
+                    per_layer_travel_s=plan.per_travel + [0.0] * (len(plan.per_layer) - len(plan.per_travel)))
 
 
 class _Reference:
     def __init__(self, lim):
         self.lim, self.window = lim, max(1, lim.block_buffer_size - 2)
-        self.total, self.per_layer, self.per_feature = 0.0, [], {}
+        self.total, self.per_layer, self.per_feature, self.per_travel = 0.0, [], {}, []
         self.pos = (0.0, 0.0, 0.0, 0.0)
         self.sync()
 
@@ -366,11 +403,14 @@ class _Reference:
         self.prev_unit = self.prev_speed = None
         self.prev_vn2 = self.prev_safe = 0.0
 
-    def add_time(self, secs, layer, feature):
+    def add_time(self, secs, layer, feature, lays=False):
         self.total += secs
         if layer >= 0:
             self.per_layer += [0.0] * (layer + 1 - len(self.per_layer))
             self.per_layer[layer] += secs
+            if not lays:
+                self.per_travel += [0.0] * (layer + 1 - len(self.per_travel))
+                self.per_travel[layer] += secs
         self.per_feature[feature] = self.per_feature.get(feature, 0.0) + secs
 
     def line(self, x, y, z, e, fr, layer, feature):
@@ -438,13 +478,13 @@ class _Reference:
         self.prev_vn2 = vn2
         if len(self.blocks) >= self.window:
             self.run_head()
-        self.blocks.append((length, accel, vn2, j2, layer, feature))
+        self.blocks.append((length, accel, vn2, j2, layer, feature, d[3] != 0.0 and not e_only))
         self.count += 1
 
     def run_head(self):
-        length, accel, vn2, j2, layer, feature = self.blocks.pop(0)
+        length, accel, vn2, j2, layer, feature, lays = self.blocks.pop(0)
         back = MINIMUM_PLANNER_SPEED ** 2                  # the plan's last block ends at this speed
-        for bl, ba, _, bj, _, _ in reversed(self.blocks):   # Marlin's reverse pass
+        for bl, ba, _, bj, _, _, _ in reversed(self.blocks):   # Marlin's reverse pass
             back = min(bj, back + 2.0 * ba * bl)
         entry2 = min(self.exit2, j2, back + 2.0 * accel * length)
         self.exit2 = min(entry2 + 2.0 * accel * length, back)
@@ -455,13 +495,14 @@ class _Reference:
             secs = (2.0 * vn - v0 - v1) / accel + cruise / vn
         else:
             secs = (2.0 * math.sqrt(max(v0 * v0, v1 * v1, accel * length + 0.5 * (v0 * v0 + v1 * v1))) - v0 - v1) / accel
-        self.add_time(secs, layer, feature)
+        self.add_time(secs, layer, feature, lays)
 
 
 def assert_same(ours, ref, rel=1e-11):
     assert ours.moves == ref.moves and ours.filament_mm == ref.filament_mm
     assert ours.total_s == pytest.approx(ref.total_s, rel=rel, abs=1e-9)
     assert ours.per_layer_s == pytest.approx(ref.per_layer_s, rel=rel, abs=1e-9)
+    assert ours.per_layer_travel_s == pytest.approx(ref.per_layer_travel_s, rel=rel, abs=1e-9)
     assert list(ours.per_feature_s) == list(ref.per_feature_s)
     assert ours.per_feature_s == pytest.approx(ref.per_feature_s, rel=rel, abs=1e-9)
 

@@ -821,13 +821,19 @@ def _extrusion_feeds(path):
 
 
 @pytest.mark.parametrize("relative_e", [False, True])
-def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relative_e):
+def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relative_e, monkeypatch):
     """PLA's min_layer_time (15 s): a 16 mm box's layers (about 11 s at full speed) are slowed until Marlin
     takes 15 s over each (estimated over the whole file, independently of the slicer's own per-layer
     estimates); only the extrusions' feedrates change: the same lines otherwise, travels as fast.
-    With absolute E and with relative E (M83), which the per-layer estimates read as the file does."""
+    With absolute E and with relative E (M83), which the per-layer estimates read as the file does.
+    Each layer is estimated at full speed and once slowed: one round each."""
     import dataclasses
     import re
+
+    estimated = []
+    layer_seconds = Slicer._layer_seconds
+    monkeypatch.setattr(Slicer, "_layer_seconds", lambda self, index, *a: estimated.append(index)
+                        or layer_seconds(self, index, *a))
 
     # (the top surface at the skins' speed: at the MK3S's top_solid_infill_speed the last layer is slow enough)
     printer = dataclasses.replace(PRINTER, relative_e=relative_e, top_solid_infill_speed=0.0)
@@ -840,6 +846,7 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
         rep = Slicer(placed, printer, mat, SliceSettings(bottom_layers=1, top_layers=1, bridges=False), foam,
                      quiet=True).write(str(files[name]))
         assert rep.slowed_layers == (11 if name == "slow" else 0)          # all but the first, of 12
+    assert sorted(estimated) == sorted(2 * list(range(1, 12)))
     assert PLA.min_layer_time == 15 and PLA.min_print_speed == 15
     with open(files["fast"]) as fh:
         fast = estimate(fh).per_layer_s
@@ -860,12 +867,16 @@ def test_quick_layers_are_slowed_to_the_materials_min_layer_time(tmp_path, relat
         assert (b < a - 0.5).any() == (layer > 0)
 
 
-def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path):
+def test_min_print_speed_is_the_floor_of_the_slowdown(tmp_path, monkeypatch):
     """A 6 mm box cannot take 15 s a layer at PLA's 15 mm/s floor: its extrusions go no slower than that
-    (nor faster than their own speed), and the layers stay quicker than the target."""
-
+    (nor faster than their own speed), and the layers stay quicker than the target.  Written at the
+    floor, a layer is not estimated again (it can get no slower)."""
+    estimated = []
+    layer_seconds = Slicer._layer_seconds
+    monkeypatch.setattr(Slicer, "_layer_seconds", lambda self, index, *a: estimated.append(index)
+                        or layer_seconds(self, index, *a))
     _, out, rep = _slice(mesh.box_mesh((6, 6, 1)), tmp_path, make_foam("cone", {"label": "0.1", "cell": "3"}))
-    assert rep.slowed_layers == 5
+    assert rep.slowed_layers == 5 and estimated == [0, 1, 2, 3, 4]          # once each, of 5
     feeds, _ = _extrusion_feeds(out)
     assert min(PRINTER.first_layer_speed, PRINTER.external_perimeter_speed) > 15       # every feature above it
     assert min(f for fs in feeds.values() for f in fs) >= 15 * 60 - 0.5
