@@ -40,6 +40,7 @@ SUB = 8                          # labels per sub-tile side
 MAXB = 8                         # candidates kept per sub-tile
 LABEL_UNITS = 1024
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
+SITE_CACHE = 1 << 16             # sites kept across slices (their windows last used): about 30 MB
 
 FIELD_NAMES = ("theta", "mu", "sigma", "zeta", "density")
 
@@ -114,7 +115,7 @@ class ConeFoam:
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
         self._checked = False
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
-        self._sites: dict = {}         # the last slices' sites (with their buffers) by their window
+        self._sites: dict = {}         # the sites (with their buffers) of the windows last used
         self._fixed_bounds = None      # _bounds without fields
 
     def __getstate__(self):
@@ -247,12 +248,14 @@ class ConeFoam:
         # The sites, their cones and the bounds depend on the window of cells and the bounds alone:
         # the layers of a cell's height (most of them: cells are mm, layers tenths) share them.
         key = (tuple(lo.tolist()), tuple(hi.tolist()), lam, radius, apex)
-        hit = self._sites.get(key)
+        # A plate of parts has an island, and a window, per part: keep the windows last used, up to
+        # SITE_CACHE sites in all (at least two windows).
+        hit = self._sites.pop(key, None)
         if hit is None:
             hit = self._generate_sites(lo, hi, lam, radius, apex)
-            if len(self._sites) >= 2:
-                self._sites.pop(next(iter(self._sites)))
-            self._sites[key] = hit
+        self._sites[key] = hit
+        while len(self._sites) > 2 and sum(len(v.sites) for v in self._sites.values()) > SITE_CACHE:
+            self._sites.pop(next(iter(self._sites)))
         return hit
 
     def _generate_sites(self, lo, hi, lam: float, radius: float, apex: float) -> SliceSites:

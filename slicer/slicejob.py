@@ -55,6 +55,7 @@ from .progress import Progress
 
 SEAMS = ("rear", "random")
 FOAM_ORDERS = ("trails", "nearest")
+MERGE_SPREAD = 4.0     # Slicer.foam_walls: islands evaluated together where their box is at most this times theirs
 
 
 @dataclass(frozen=True)
@@ -213,7 +214,7 @@ class Slicer:
                               if solid_regions is not None and not solid_regions.is_empty else None)
         self.header_extra = dict(header_extra or {})
         self.sparse_regions: list = []             # the layer being planned: each island's sparse region
-        self._islands: dict = {}                   # the shells of the last few islands (see island())
+        self._islands: dict = {}                   # the shells of the islands last used (see island())
         self._layer_limits = None                  # the limits machine_limits sets, for _layer_seconds
         self._outlines = None                      # write(): the sections for the thumbnails
         self.size = tuple(float(v) for v in (hi - lo))
@@ -264,14 +265,45 @@ class Slicer:
         the material's ``min_print_speed``, nor more than v."""
         return v if slow >= 1.0 else np.maximum(v * slow, np.minimum(v, self.material.min_print_speed))
 
-    def sparse_paths(self, index: int, z_mid: float, region, rim=None) -> list[np.ndarray]:
-        """The sparse infill of one island's sparse region: the foam's walls, or rectilinear lines
-        (no foam), or nothing at ``infill_density`` 0 (a hollow part, its top skin bridged); ends
-        on the region's boundary joined along it (``anchors.connect``; rim: where the boundary runs
-        along the perimeters, None where all of it does), unless there are no perimeters."""
+    def foam_walls(self, z_mid: float, regions) -> list:
+        """The foam's walls at height z_mid in each of the layer's sparse ``regions`` (one per island),
+        from one evaluation over them all where their bounding box is at most ``MERGE_SPREAD`` times
+        their own boxes' area (a plate of parts: each evaluation has a fixed cost, a few ms), each
+        wall given to the island it lies in; None for each where they are worked out one by one."""
+        live = [k for k, r in enumerate(regions) if not r.is_empty]
+        none = [None] * len(regions)
+        if self.foam is None or self.s.infill_density <= 0 or len(live) < 2:
+            return none
+        boxes = np.array([regions[k].bounds for k in live])
+        lo, hi = boxes[:, :2].min(axis=0), boxes[:, 2:].max(axis=0)
+        if np.prod(hi - lo) > MERGE_SPREAD * np.prod(boxes[:, 2:] - boxes[:, :2], axis=1).sum():
+            return none
+        ox, oy = self.origin
+        union = shapely.union_all([regions[k] for k in live])
+        paths = _translate(self.foam.paths(z_mid, affinity.translate(union, -ox, -oy)), ox, oy)
+        out = [[] if k in live else None for k in range(len(regions))]
+        if paths:
+            first = np.array([p[0] for p in paths])
+            owner = np.full(len(paths), -1)
+            for k in live:                              # a wall's first point: in its island's region
+                owner[(owner < 0) & shapely.dwithin(regions[k], shapely.points(first), 1e-6)] = k
+            for p, k in zip(paths, owner.tolist()):
+                if k < 0:                               # (not expected: the nearest region)
+                    k = live[int(np.argmin([regions[j].distance(shapely.Point(p[0])) for j in live]))]
+                out[k].append(p)
+        return out
+
+    def sparse_paths(self, index: int, z_mid: float, region, rim=None, walls=None) -> list[np.ndarray]:
+        """The sparse infill of one island's sparse region: the foam's walls (``walls``, where
+        :meth:`foam_walls` has them), or rectilinear lines (no foam), or nothing at
+        ``infill_density`` 0 (a hollow part, its top skin bridged); ends on the region's boundary
+        joined along it (``anchors.connect``; rim: where the boundary runs along the perimeters, None
+        where all of it does), unless there are no perimeters."""
         if region.is_empty or self.s.infill_density <= 0:
             return []
-        if self.foam is None:
+        if walls is not None:
+            paths = walls
+        elif self.foam is None:
             spacing = shells.bead_spacing(self.width, self.heights[index][1]) / self.s.infill_density
             angle = self.s.infill_angle + 90.0 * (index % 2)
             paths = shells.hatch(region, spacing, angle)
@@ -299,8 +331,10 @@ class Slicer:
         polys = list(section.geoms)
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
         z_mid = z - h / 2
+        shelled = [self.island(p, h, shapely.intersection(solid_mask, p), keep=max(8, 2 * len(polys))) for p in polys]
+        walls = self.foam_walls(z_mid, [sp for _, _, sp, _ in shelled])
         for k in planner.order_islands(centres, pos):
-            isl, solid, sparse, rim = self.island(polys[k], h, shapely.intersection(solid_mask, polys[k]))
+            isl, solid, sparse, rim = shelled[k]
             for feat, ring in isl.loops:
                 ring = planner.start_loop_near(ring, pos)
                 if held is None:
@@ -334,7 +368,7 @@ class Slicer:
                 for p in planner.order_open(shells.hatch(region, spacing, angle), pos):
                     items.append(planner.Extrusion(p, feat))
                     pos = p[-1]
-            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, rim), pos):
+            for p, c in self.order_fill(self.sparse_paths(index, z_mid, sparse, rim, walls[k]), pos):
                 items.append(planner.Extrusion(p, "FILL", centres=c))
                 pos = p[-1]
         return items
@@ -393,24 +427,25 @@ class Slicer:
                  None if centres is None else (planner.reversed_centres(centres[i]) if f else centres[i]))
                 for i, f in zip(order, flip)]
 
-    def island(self, poly, h: float, solid_part):
+    def island(self, poly, h: float, solid_part, keep: int = 8):
         """(perimeters, solid region, sparse region, rim) of one island of height h whose skin mask
         is solid_part; rim: the boundary of both regions together (lines), which runs along the
         innermost perimeter (``anchors.connect`` joins the sparse infill there), None without a
         solid region (the sparse region's whole boundary is the rim).  Most layers of a part repeat
-        the island of the layer below (the same coordinates): the last few are kept, so its insets
-        and overlays are worked out once."""
+        the islands of the layer below (the same coordinates): the ``keep`` last used are kept (the
+        layer's caller: twice its islands, at least 8; a plate of 16 parts has 16 islands a layer),
+        so their insets and overlays are worked out once."""
         key = (poly, h, solid_part)
-        hit = self._islands.get(key)
+        hit = self._islands.pop(key, None)              # put back last: the order is the order of use
         if hit is None:
             s = self.s
             isl = shells.island_perimeters(poly, self.width, h, s.perimeters, gap_fill=s.gap_fill)
             inner = isl.inner if s.perimeters else shells.as_multipolygon(poly)
             solid, sparse, clip = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
             hit = (isl, solid, sparse, None if solid.is_empty else shapely.boundary(clip))
-            if len(self._islands) >= 8:
-                self._islands.pop(next(iter(self._islands)))
-            self._islands[key] = hit
+        self._islands[key] = hit
+        while len(self._islands) > max(keep, 1):
+            self._islands.pop(next(iter(self._islands)))
         return hit
 
     def skirt_and_brim(self, section, h, pos) -> list[planner.Extrusion]:

@@ -98,17 +98,23 @@ def test_paths_are_deterministic():
 
 
 @pytest.mark.parametrize("name", ["uniform", "graded-mu-density", "tandem-theta"])
-def test_layers_that_reuse_a_slices_sites_label_as_a_fresh_foam_does(name):
+def test_layers_that_reuse_a_slices_sites_label_as_a_fresh_foam_does(name, monkeypatch):
     """Layers of the same window of cells share one slice's sites (kept by the foam): going up
-    through many layers, each labels grid equals the one a fresh foam computes for that height."""
-    foam = foam_for(name)
-    gi0, gj0, nx, ny = window(foam)
-    for z in np.arange(0.3, 3.0, 0.2):
-        lab, sl = foam.labels(float(z), gi0, gj0, nx, ny)
-        fresh, sl2 = foam_for(name).labels(float(z), gi0, gj0, nx, ny)
-        assert np.array_equal(sl.sites.key[lab], sl2.sites.key[fresh])
-        assert np.array_equal(sl.fixed, sl2.fixed) and np.array_equal(sl.gauges, sl2.gauges)
-    assert len(foam._sites) <= 2
+    through many layers, each labels grid equals the one a fresh foam computes for that height.
+    The foam keeps the windows last used up to SITE_CACHE sites in all, and two at least."""
+    import slicer.conefoam as cf
+
+    for cache in (cf.SITE_CACHE, 0):
+        monkeypatch.setattr(cf, "SITE_CACHE", cache)
+        foam = foam_for(name)
+        gi0, gj0, nx, ny = window(foam)
+        for z in np.arange(0.3, 3.0, 0.2):
+            lab, sl = foam.labels(float(z), gi0, gj0, nx, ny)
+            fresh, sl2 = foam_for(name).labels(float(z), gi0, gj0, nx, ny)
+            assert np.array_equal(sl.sites.key[lab], sl2.sites.key[fresh])
+            assert np.array_equal(sl.fixed, sl2.fixed) and np.array_equal(sl.gauges, sl2.gauges)
+        kept = [len(v.sites) for v in foam._sites.values()]
+        assert len(kept) == 2 if cache == 0 else (len(kept) > 2 and sum(kept) <= cache)
 
 @pytest.mark.parametrize("item", [1, 2, 4])
 def test_labels_are_the_same_whatever_each_work_item_labels(monkeypatch, item):

@@ -688,6 +688,65 @@ def test_islands_thin_wall_tower_and_a_tilted_cube(tmp_path):
     _check_part(placed, out, rep)
 
 
+def test_a_plate_of_parts_works_out_each_islands_shells_and_sites_as_often_as_one_part(tmp_path, monkeypatch):
+    """Nine boxes on the plate, nine islands a layer. Far apart, each island's perimeters and the foam's
+    sites of its window are worked out as often as those of one box sliced alone (the caches keep
+    every island of a layer, not the last few), and the G-code is the same as with nothing kept.
+    Close together, the foam is evaluated once a layer over all nine (``Slicer.foam_walls``): its sites
+    as often as one box's, and every wall inside its own island's sparse region."""
+    import dataclasses
+
+    from slicer import conefoam
+
+    counts = {}
+    for name, owner in (("island_perimeters", shells), ("_generate_sites", conefoam.ConeFoam)):
+        real = getattr(owner, name)
+        monkeypatch.setattr(owner, name, lambda *a, _f=real, _n=name, **k: counts.__setitem__(_n, counts.get(_n, 0) + 1)
+                            or _f(*a, **k))
+
+    def plate(gap):
+        boxes = [mesh.box_mesh((8, 8, 2), origin=(gap * i, gap * j, 0)) for i in range(3) for j in range(3)]
+        return mesh.Mesh(np.vstack([b.vertices for b in boxes]), np.vstack([b.faces + 8 * k for k, b in enumerate(boxes)]))
+
+    mat = dataclasses.replace(PLA, min_layer_time=0)
+
+    def sliced(part, name):
+        counts.clear()
+        placed = mesh.place_on_bed(part, PRINTER.bed_size)
+        slicer = Slicer(placed, PRINTER, mat, SliceSettings(), make_foam("cone", {"label": "0.1", "cell": "3"}),
+                        quiet=True)
+        regions = []
+        walls = slicer.foam_walls
+        monkeypatch.setattr(slicer, "foam_walls", lambda z, rs: regions.append(rs) or walls(z, rs))
+        slicer.write(str(tmp_path / name))
+        return dict(counts), regions, slicer
+
+    one, _, _ = sliced(mesh.box_mesh((8, 8, 2)), "one.gcode")
+    assert one["island_perimeters"] < 10 and one["_generate_sites"] < 10                  # of 10 layers
+    far, _, _ = sliced(plate(40), "far.gcode")
+    assert far == {k: 9 * v for k, v in one.items()}
+    near, regions, slicer = sliced(plate(12), "near.gcode")
+    assert near == {"island_perimeters": 9 * one["island_perimeters"], "_generate_sites": one["_generate_sites"]}
+    # Each wall inside the sparse region (a bead's slack) of the island whose perimeters came just before.
+    with open(tmp_path / "near.gcode") as fh:
+        moves = [m for m in read_moves(fh) if hasattr(m, "x0") and m.e > m.e0]
+    fills = 0
+    for m in moves:
+        zones = [shapely.buffer(r, slicer.width) for r in regions[m.layer]] if m.layer < len(regions) else []
+        at = [k for k, z in enumerate(zones) if z.covers(shapely.LineString([(m.x0, m.y0), (m.x, m.y)]))]
+        if m.feature.startswith("WALL"):
+            island = [k for k, z in enumerate(zones) if shapely.dwithin(z, shapely.Point(m.x, m.y), 2.0)]
+        elif m.feature == "FILL":
+            assert at == island
+            fills += 1
+    assert fills > 100
+    monkeypatch.setattr(conefoam, "SITE_CACHE", 0)          # nothing kept beyond the last two windows
+    island = Slicer.island
+    monkeypatch.setattr(Slicer, "island", lambda self, *a, keep=8: island(self, *a, keep=1))
+    sliced(plate(40), "forgetful.gcode")
+    assert (tmp_path / "forgetful.gcode").read_bytes() == (tmp_path / "far.gcode").read_bytes()
+
+
 def test_knearest_foam_turning_fast_with_z_is_flagged(tmp_path):
     # seed 003 §5.4: a 2D foam extruded vertically stands on itself; a frame angle that turns 90 deg
     # over 2 mm leaves beams overhanging the layer below, which the slicer reports.
