@@ -104,6 +104,7 @@ class ConeFoam:
     """Foam interface (``slicer.foam``) for the cone-Voronoi foam of seed 002."""
 
     name = "cone"
+    pointwise = True               # the slice's walls depend on the point alone (slicer.foam.Foam)
 
     def __init__(self, settings: ConeSettings | None = None, fields: dict | None = None):
         self.settings = settings or ConeSettings()

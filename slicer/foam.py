@@ -19,6 +19,11 @@ from .errors import UserError
 
 class Foam(Protocol):
     name: str
+    # True where a wall's place depends on the point alone, not on the region (a label foam: the
+    # walls in any region are the slice's walls clipped to it), so that one call may fill several
+    # regions at once (a plate of parts: ``Slicer.foam_walls``); a graph foam's beams join its nodes
+    # inside the region it fills.
+    pointwise: bool
 
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines, each (N, 2) in mm, inside region, deterministic."""

@@ -329,6 +329,7 @@ class KNearestFoam:
     """Foam interface (``slicer.foam``) for the orthotropic k-nearest foam of seed 003 (§4, §5.4)."""
 
     name = "knearest"
+    pointwise = False              # its beams join the nodes of the region it fills (slicer.foam.Foam)
 
     def __init__(self, settings: KNearestSettings | None = None, fields: dict | None = None):
         self.settings = settings or KNearestSettings()

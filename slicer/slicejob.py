@@ -269,10 +269,11 @@ class Slicer:
         """The foam's walls at height z_mid in each of the layer's sparse ``regions`` (one per island),
         from one evaluation over them all where their bounding box is at most ``MERGE_SPREAD`` times
         their own boxes' area (a plate of parts: each evaluation has a fixed cost, a few ms), each
-        wall given to the island it lies in; None for each where they are worked out one by one."""
+        wall given to the island it lies in (a foam whose walls depend on the point alone,
+        ``Foam.pointwise``); None for each where they are worked out one by one."""
         live = [k for k, r in enumerate(regions) if not r.is_empty]
         none = [None] * len(regions)
-        if self.foam is None or self.s.infill_density <= 0 or len(live) < 2:
+        if self.foam is None or not self.foam.pointwise or self.s.infill_density <= 0 or len(live) < 2:
             return none
         boxes = np.array([regions[k].bounds for k in live])
         lo, hi = boxes[:, :2].min(axis=0), boxes[:, 2:].max(axis=0)
@@ -331,7 +332,8 @@ class Slicer:
         polys = list(section.geoms)
         centres = np.array([p.representative_point().coords[0] for p in polys]) if polys else np.zeros((0, 2))
         z_mid = z - h / 2
-        shelled = [self.island(p, h, shapely.intersection(solid_mask, p), keep=max(8, 2 * len(polys))) for p in polys]
+        keep = max(8, 2 * len(polys))
+        shelled = [self.island(p, h, shapely.intersection(solid_mask, p), keep=keep) for p in polys]
         walls = self.foam_walls(z_mid, [sp for _, _, sp, _ in shelled])
         for k in planner.order_islands(centres, pos):
             isl, solid, sparse, rim = shelled[k]

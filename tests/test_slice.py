@@ -740,6 +740,9 @@ def test_a_plate_of_parts_works_out_each_islands_shells_and_sites_as_often_as_on
             assert at == island
             fills += 1
     assert fills > 100
+    knearest = Slicer(mesh.place_on_bed(plate(12), PRINTER.bed_size), PRINTER, mat, SliceSettings(),
+                      make_foam("knearest", {}), quiet=True)
+    assert knearest.foam_walls(1.0, regions[3]) == [None] * 9     # its beams join the nodes of one region
     monkeypatch.setattr(conefoam, "SITE_CACHE", 0)          # nothing kept beyond the last two windows
     island = Slicer.island
     monkeypatch.setattr(Slicer, "island", lambda self, *a, keep=8: island(self, *a, keep=1))
