@@ -282,16 +282,12 @@ class Slicer:
         ox, oy = self.origin
         union = shapely.union_all([regions[k] for k in live])
         paths = _translate(self.foam.paths(z_mid, affinity.translate(union, -ox, -oy)), ox, oy)
-        out = [[] if k in live else None for k in range(len(regions))]
-        if paths:
-            first = np.array([p[0] for p in paths])
-            owner = np.full(len(paths), -1)
-            for k in live:                              # a wall's first point: in its island's region
-                owner[(owner < 0) & shapely.dwithin(regions[k], shapely.points(first), 1e-6)] = k
+        out = [[] if not r.is_empty else None for r in regions]
+        if paths:                                       # a wall's first point: in (or on) its island's region
+            first = shapely.points(np.array([p[0] for p in paths]))
+            owner = np.argmin([shapely.distance(regions[k], first) for k in live], axis=0)
             for p, k in zip(paths, owner.tolist()):
-                if k < 0:                               # (not expected: the nearest region)
-                    k = live[int(np.argmin([regions[j].distance(shapely.Point(p[0])) for j in live]))]
-                out[k].append(p)
+                out[live[k]].append(p)
         return out
 
     def sparse_paths(self, index: int, z_mid: float, region, rim=None, walls=None) -> list[np.ndarray]:
@@ -446,7 +442,7 @@ class Slicer:
             solid, sparse, clip = shells.split_infill(inner, solid_part, self.width, s.infill_overlap)
             hit = (isl, solid, sparse, None if solid.is_empty else shapely.boundary(clip))
         self._islands[key] = hit
-        while len(self._islands) > max(keep, 1):
+        while len(self._islands) > keep:
             self._islands.pop(next(iter(self._islands)))
         return hit
 
