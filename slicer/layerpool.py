@@ -232,7 +232,8 @@ def _stop(pool, kill: bool) -> None:
     left within seconds are killed; with ``kill`` (the work abandoned: an error, Ctrl-C, a worker that
     died) at once.  They hold nothing that needs saving."""
     procs = list((getattr(pool, "_processes", None) or {}).values())      # CPython's own table of them
-    results = getattr(pool, "_result_queue", None)                         # (shutdown forgets both)
+    results = getattr(pool, "_result_queue", None)                         # (shutdown forgets all three)
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         if kill and p.is_alive():
@@ -252,3 +253,9 @@ def _stop(pool, kill: bool) -> None:
             results._writer.close()
         except OSError:
             pass
+    # The manager thread closes its wake-up pipe as it leaves, and CPython 3.11's exit handler for
+    # the pools (concurrent.futures.process._python_exit) writes to that pipe without its lock: an
+    # exit while the thread is leaving wrote into a closed pipe (a traceback after "foamslicer:
+    # interrupted", seen in CI).  Once the thread is gone, the handler sees the pipe closed.
+    if manager is not None:
+        manager.join(timeout=10)

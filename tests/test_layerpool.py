@@ -11,7 +11,21 @@ import pytest
 # after the first layer kills them, most likely in the middle of writing one.
 _ABANDON = '''
 import sys
+from concurrent.futures import process
+
 from slicer import layerpool
+
+_leaving = process._ExecutorManagerThread.join_executor_internals
+
+
+def _slow_leaving(thread):          # a manager thread that takes its time to leave, as under load
+    import time
+
+    time.sleep(0.5)
+    _leaving(thread)
+
+
+process._ExecutorManagerThread.join_executor_internals = _slow_leaving
 
 
 class Big:
@@ -23,13 +37,19 @@ if __name__ == "__main__":
     it = layerpool.map_layers(Big(), ((i,) for i in range(6, 60)), 2)
     assert next(it)[:1] == "6"
     it.close()                      # abandoned: the workers are killed
+    assert list(layerpool.map_layers(Big(), ((i,) for i in range(2)), 2))[1][:1] == "1"    # done
+    # Both pools' manager threads are gone, their wake-up pipes closed: the exit handler that wakes
+    # them would otherwise race with their closing the pipe (a traceback at exit).
+    wakeups = list(process._threads_wakeups.items())
+    assert all(not t.is_alive() and w._closed for t, w in wakeups), wakeups
     print("stopped", flush=True)
 '''
 
 
 def test_abandoned_work_lets_the_process_exit(tmp_path):
     """A worker killed while it writes a result must not leave the interpreter waiting at exit for
-    the pool's manager thread (which would wait for the rest of that result for ever)."""
+    the pool's manager thread (which would wait for the rest of that result for ever); and the pool
+    is let go of only once that thread has left, abandoned or done."""
     script = tmp_path / "abandon.py"
     script.write_text(_ABANDON)
     for _ in range(3):
