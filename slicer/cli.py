@@ -261,7 +261,7 @@ def cmd_slice(args) -> int:
     from .layerpool import threads_option, warm
 
     threads = threads_option(args.threads, "slice")
-    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers' server starts while the model loads
+    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers ready to start (layerpool.warm)
     return _slice(args, threads)
 
 
@@ -413,7 +413,7 @@ def cmd_devices(args) -> int:
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The CLI's parser; with ``command`` (one of :data:`COMMANDS`) only that command's, so that a
-    command's start does not wait on the others' modules (slice's fork server starts 0.1 s sooner)."""
+    command's start does not wait on the others' modules (0.1 s)."""
     p = _Parser(prog="foamslicer", description="OpenCL procedural slicer for graded metamaterial foams.")
     p.add_argument("--version", action="version", version=f"foamslicer {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)

@@ -7,16 +7,17 @@ a layer's foam, shared between its blocks and ordered, depends only on its
 height, its region and its blocks' extrusions and start points
 (``postprocess.FoamLayers``).  So layers can be worked out in any order and
 joined in index order: the output is byte-identical for any number of
-workers.  The workers are processes forked from a fork server (a fresh
-interpreter, started once per command, that imports the modules the layers
-need and never touches OpenCL: a context does not survive a fork, so each
+workers.  The workers are processes forked from the command's own process,
+where it has not loaded OpenCL (a context does not survive a fork, so each
 worker makes its own, and runs its kernels in its own thread:
-:func:`run_kernels_in_the_calling_thread`), each given a copy of the work object (the slicer
-without its mesh): a small one with every layer, a large one (image or voxel
-fields) once, as the worker starts; at most two layers per worker are in
-flight, so memory stays flat as the part grows.  A command can start the
-server ahead (:func:`warm`), so that it imports the modules while the command
-reads its model and profiles.
+:func:`run_kernels_in_the_calling_thread`); else from a fork server (a fresh
+interpreter, started once per command, that imports the modules the layers
+need and never touches OpenCL).  Each is given a copy of the work object (the
+slicer without its mesh): with every layer, a small one sent to a server's
+worker; else once, as the worker starts; at most two layers per worker are in
+flight, so memory stays flat as the part grows.  A command gets its workers
+ready ahead (:func:`warm`): where they will come from a server, it starts it,
+so that it imports the modules while the command reads its model and profiles.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import importlib
 import os
 import pickle
+import sys
 from collections import deque
 from collections.abc import Iterable, Iterator
 
@@ -32,6 +34,7 @@ from .errors import UserError, WorkerLost
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
+_WARMED = None          # the process whose warm() left the fork server to start if it loads OpenCL
 
 
 def default_threads() -> int:
@@ -132,13 +135,28 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
             pool.submit(_ready)
 
 
-def _context(modules: tuple[str, ...] = ()):
-    """multiprocessing's fork-server context, its server to preload ``modules`` (where it is not
-    running yet).  Forked from a server that has imported Python, numpy, shapely, pyopencl and the
-    slicer once, a worker starts in tens of milliseconds; spawned, each would import them all again
-    (0.25 s).  Where there is no fork server (Windows), spawned."""
+def _forkable() -> bool:
+    """Whether this process can fork the workers itself: on Linux (macOS's system libraries do not
+    survive a fork), where it has not loaded OpenCL (pyopencl not imported: a context, or the ICD
+    loader's state, does not survive one) and runs no other thread (a lock one held would stay held
+    in the children).  A slicing command has, at its layers, imported numpy, shapely and the slicer,
+    and not pyopencl: a worker forked from it starts at once, and no fork server imports them again
+    (0.1-0.15 s of CPU, and its start, saved: the 40 mm cube 4% quicker, a 5 mm part 14%)."""
+    import threading
+
+    return sys.platform.startswith("linux") and "pyopencl" not in sys.modules and threading.active_count() == 1
+
+
+def _context(modules: tuple[str, ...] = (), fork: bool = False):
+    """multiprocessing's context for the workers: with ``fork``, forked from this process
+    (:func:`_forkable`); else from a fork server, to preload ``modules`` (where it is not running
+    yet): forked from a server that has imported Python, numpy, shapely, pyopencl and the slicer
+    once, a worker starts in tens of milliseconds; spawned, each would import them all again (0.25
+    s).  Where there is no fork server (Windows), spawned."""
     import multiprocessing
 
+    if fork:
+        return multiprocessing.get_context("fork")
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
@@ -146,10 +164,11 @@ def _context(modules: tuple[str, ...] = ()):
     return ctx
 
 
-def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None):
+def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None,
+              fork: bool = False):
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(threads, mp_context=_context(modules), initializer=_start,
+    pool = ProcessPoolExecutor(threads, mp_context=_context(modules, fork), initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), modules, device, state))
     try:
         _spawn_holding_ctrl_c(pool, threads)
@@ -160,25 +179,51 @@ def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state:
 
 
 def warm(threads: int, *modules: str) -> None:
-    """Start the fork server of a command's :func:`map_layers` call now, importing ``modules``: it
-    takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer), and the command meanwhile
-    reads its model and profiles; the workers, forked from it, then start at once.  Started with
-    SIGINT blocked, which the server and every worker keep.  The server leaves with the command."""
-    if threads > 1 and _context(modules).get_start_method() == "forkserver":
-        from multiprocessing import forkserver, resource_tracker
+    """Get the workers of a command's :func:`map_layers` call ready to start at once.
 
-        from .interrupts import ctrl_c_held
+    A process that can fork them itself (:func:`_forkable`) has nothing to start; should it load
+    OpenCL before its layers after all (the foam's density measured, on a first slice with those
+    parameters), their fork server is started just before it does.  Otherwise the fork server
+    starts now, importing ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the
+    slicer), while the command reads its model and profiles.  The server leaves with the command."""
+    global _WARMED
+    if threads <= 1 or _context(modules).get_start_method() != "forkserver":
+        return
+    if not _forkable():
+        _start_server()
+        return
+    from . import runtime
 
-        # The fork server starts multiprocessing's resource tracker first, unless it runs, and
-        # unblocks SIGINT once it has: the server would then start, and import, with it unblocked.
-        resource_tracker.ensure_running()
-        with ctrl_c_held():
-            forkserver.ensure_running()
+    _WARMED = os.getpid()
+    if _server_before_opencl not in runtime.before_loading:
+        runtime.before_loading.append(_server_before_opencl)
+
+
+def _server_before_opencl() -> None:
+    """The fork server started, in the process that :func:`warm` left it to (not in its workers)."""
+    if os.getpid() == _WARMED:
+        _start_server()
+
+
+def _start_server() -> None:
+    """Start multiprocessing's fork server (its preload set by :func:`_context`) with SIGINT
+    blocked, which the server and every worker keep."""
+    from multiprocessing import forkserver, resource_tracker
+
+    from .interrupts import ctrl_c_held
+
+    # The fork server starts multiprocessing's resource tracker first, unless it runs, and
+    # unblocks SIGINT once it has: the server would then start, and import, with it unblocked.
+    resource_tracker.ensure_running()
+    with ctrl_c_held():
+        forkserver.ensure_running()
 
 
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes
-    (forked from the server :func:`warm` started, if it did)."""
+    (forked from this process, :func:`_forkable`, or else from the fork server)."""
+    global _WARMED
+    _WARMED = None                      # where the workers come from is settled here
     if threads <= 1:
         for job in jobs:
             yield work.layer(*job)
@@ -187,9 +232,9 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
     from . import runtime
 
-    state, device = pickle.dumps(work), runtime.requested_device()
-    inline = len(state) <= INLINE_STATE     # else given to each worker once, as it starts
-    pool = _new_pool(threads, (), device, None if inline else state)
+    state, device, fork = pickle.dumps(work), runtime.requested_device(), _forkable()
+    inline = not fork and len(state) <= INLINE_STATE     # else given to each worker once, as it starts
+    pool = _new_pool(threads, (), device, None if inline else state, fork)
     pending: deque = deque()
     done = False
     try:

@@ -1254,7 +1254,7 @@ def cmd_postprocess(args) -> int:
                             "or more")
         args.infill_anchor_max = anchor
     threads = layerpool.threads_option(args.threads, "postprocess")
-    layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam")     # the workers' server starts meanwhile
+    layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam")     # the workers ready to start
     return _postprocess_file(args, path, head, tail, dialect, threads)
 
 

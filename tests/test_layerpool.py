@@ -138,7 +138,7 @@ def test_workers_are_spawned_where_there_is_no_fork_server(tmp_path):
     assert run.stdout.strip() == "True True", run.stdout
 
 
-_MASK = '''
+_MASK = """
 import os
 import signal
 import sys
@@ -153,46 +153,56 @@ class Mask:
 
 
 def blocked(pid):
-    """Whether process pid has SIGINT blocked (its main thread's mask, from /proc)."""
+    \"\"\"Whether process pid has SIGINT blocked (its main thread's mask, from /proc).\"\"\"
     with open(f"/proc/{pid}/status") as fh:
         mask = int(next(line for line in fh if line.startswith("SigBlk:")).split()[1], 16)
     return bool(mask >> (signal.SIGINT - 1) & 1)
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["warm"]:
+    if sys.argv[1] != "server":
         layerpool.warm(2, "colorsys")
+    if sys.argv[1] != "fork":
+        runtime.get()                   # OpenCL loaded here: the workers come from the fork server
     got = set(layerpool.map_layers(Mask(), ((i,) for i in range(6)), 2))
-    print(sorted({b for b, _ in got}), [blocked(pid) for pid in {ppid for _, ppid in got}],
+    parents = {ppid for _, ppid in got}
+    print(sorted({b for b, _ in got}), parents == {os.getpid()}, [blocked(pid) for pid in parents - {os.getpid()}],
           signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
-'''
+"""
 
 
-@pytest.mark.parametrize("warm", [False, True])
-def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, warm):
+@pytest.mark.parametrize("start, expect", [
+    ("fork", "[True] True [] False"),               # forked from this process: it never loaded OpenCL
+    ("server", "[True] False [True] False"),        # from the fork server started at the first layer
+    ("warm-server", "[True] False [True] False"),   # from the one warm() left to start before OpenCL loads
+])
+def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, start, expect):
     """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
     traceback under the slice's one line (seen in 4 of 136 Ctrl-Cs at random moments before), and
     so would the fork server the workers come from while it imports their modules (seen in about 1
     of 8 slices interrupted in their first second, before warm() started multiprocessing's resource
-    tracker first: starting it unblocks SIGINT).  The workers keep it blocked after making their
-    OpenCL context, their server keeps it blocked, and this process has it back."""
+    tracker first: starting it unblocks SIGINT).  The workers, forked from this process or from the
+    server, keep it blocked after making their OpenCL context, the server keeps it blocked, and
+    this process has it back."""
     script = tmp_path / "mask.py"
     script.write_text(_MASK)
-    run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
-                         timeout=120, check=False)
+    run = subprocess.run([sys.executable, str(script), start], capture_output=True, text=True, timeout=120,
+                         check=False)
     assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "[True] [True] False", run.stdout
+    assert run.stdout.strip() == expect, run.stdout
 
 
-# The fork server started ahead (layerpool.warm): map_layers' workers are forked from it, with the
-# modules asked for already imported before their first layer (this process never imports them), and
-# none is left once map_layers is done; a command that fails before its layers starts none.
-_WARM = '''
+# Where the layer workers come from (layerpool.warm, map_layers): a process that has not loaded OpenCL
+# forks them itself (no fork server: warm() starts none); one that loads it after warm() has the fork
+# server started just before, and its workers are forked from it with warm()'s modules imported (this
+# process never imports them); none is left once map_layers is done; a command that fails before its
+# layers starts none.
+_WARM = """
 import os
 import sys
 import time
 
-from slicer import layerpool
+from slicer import layerpool, runtime
 
 
 class Who:
@@ -203,16 +213,16 @@ class Who:
         return os.getpid(), os.getppid(), "colorsys" in sys.modules, len(self.payload)
 
 
-def children(pid):
-    """Child processes of pid that run multiprocessing's fork server (it, or workers forked from it;
-    not the resource tracker that multiprocessing starts beside it)."""
+def children(pid, server=False):
+    \"\"\"Child processes of pid (only those that run multiprocessing's fork server, with ``server``:
+    it, or workers forked from it; not the resource tracker that multiprocessing starts beside it).\"\"\"
     out = set()
     for name in os.listdir("/proc"):
         try:
             with open(f"/proc/{name}/stat") as fh:
                 ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
             with open(f"/proc/{name}/cmdline") as fh:
-                if ppid == pid and "multiprocessing.forkserver" in fh.read():
+                if ppid == pid and (not server or "multiprocessing.forkserver" in fh.read()):
                     out.add(int(name))
         except (OSError, ValueError, IndexError):
             continue
@@ -227,36 +237,78 @@ def gone(pids):
 
 
 if __name__ == "__main__":
+    me = os.getpid()
     layerpool.warm(2, "colorsys")
-    (server,) = children(os.getpid())
+    started = children(me)
     got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
     used = {pid for pid, _, _, _ in got}
-    print(len(used) >= 1, {ppid for _, ppid, _, _ in got} == {server}, all(seen for _, _, seen, _ in got),
-          gone(used), "colorsys" not in sys.modules)
-    # A work object too large to send with every layer goes to each worker once, as it starts.
+    print(started == set(), len(used) >= 1, {ppid for _, ppid, _, _ in got} == {me}, gone(used))
+    # A work object too large to send with every layer: a forked worker has it from the start.
     got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
+    print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {me},
+          gone({pid for pid, _, _, _ in got}), children(me) == set())
+    layerpool.warm(2, "colorsys")
+    runtime.get()                       # OpenCL loaded after warm(): the server starts first
+    (server,) = children(me, server=True)
+    got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
     used = {pid for pid, _, _, _ in got}
+    print({ppid for _, ppid, _, _ in got} == {server}, all(seen for _, _, seen, _ in got), gone(used),
+          "colorsys" not in sys.modules)
+    got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
     print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {server},
-          gone(used))
+          gone({pid for pid, _, _, _ in got}))
     try:
         layerpool.warm(2, "colorsys")
         raise ValueError("the command failed before its layers")
     except ValueError:
         pass
-    print(children(server) == set(), children(os.getpid()) == {server})
-'''
+    print(children(server) == set(), children(me, server=True) == {server})
+"""
 
 
-def test_workers_are_forked_from_the_server_started_ahead_and_never_left_behind(tmp_path):
-    """warm() starts the fork server while the command reads its model; map_layers' workers are forked from it with its modules imported, and leave with the call; a
-    command that fails before it gets to its layers has started no worker."""
+def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behind(tmp_path):
+    """A process that has not loaded OpenCL forks its workers itself, warm() starting nothing; one
+    that loads it after warm() (the foam's density measured on a first slice) gets the fork server
+    started first, and its workers come from it with warm()'s modules imported.  Either way a
+    large work object reaches every worker, the workers leave with the call, and a command that
+    fails before it gets to its layers has started no worker."""
     script = tmp_path / "warm.py"
     script.write_text(_WARM)
     for _ in range(3):
         run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
         assert run.returncode == 0, run.stderr
-        assert run.stdout.split("\n")[:3] == ["True True True True True", "True True True", "True True"], \
-            run.stdout
+        assert run.stdout.split("\n")[:5] == ["True True True True", "True True True True", "True True True True",
+                                              "True True True", "True True"], run.stdout
+
+
+# Lines this process holds unwritten when it forks its workers (its standard output a pipe, a
+# progress bar's line on standard error): a worker that left with a copy of them would write them
+# again (multiprocessing flushes both streams before it forks).
+_HELD = """
+import sys
+
+from slicer import layerpool
+
+
+class Square:
+    def layer(self, i):
+        return i * i
+
+
+if __name__ == "__main__":
+    print("before the layers")
+    sys.stderr.write("[bar]\\r")
+    print(list(layerpool.map_layers(Square(), ((i,) for i in range(6)), 2)))
+"""
+
+
+def test_what_this_process_holds_unwritten_is_written_once(tmp_path):
+    script = tmp_path / "held.py"
+    script.write_text(_HELD)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, timeout=120, check=False,
+                         env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"})
+    assert run.returncode == 0, run.stderr
+    assert (run.stdout, run.stderr) == (b"before the layers\n[0, 1, 4, 9, 16, 25]\n", b"[bar]\r")
 
 
 # Each worker reports the OpenCL device it ran its layer on and the PoCL drivers it was given.

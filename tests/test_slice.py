@@ -186,22 +186,21 @@ def test_worker_processes_give_the_same_gcode(tmp_path, foam):
 
 
 def _layer_workers(pid):
-    """The layer workers of process pid, from /proc: the children of its multiprocessing fork server
-    (a child of pid whose command line runs ``multiprocessing.forkserver``; the workers are forked
-    from it, so their command line is the same)."""
+    """The layer workers of process pid, from /proc: its children forked from it (their command
+    line is its own), or the children of its multiprocessing fork server (a child of pid whose
+    command line runs ``multiprocessing.forkserver``) where it has one."""
     procs = {}
     for name in os.listdir("/proc"):
         try:
             with open(f"/proc/{name}/stat") as fh:
                 ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
             with open(f"/proc/{name}/cmdline") as fh:
-                forked = "multiprocessing.forkserver" in fh.read()
+                procs[int(name)] = ppid, fh.read()
         except (OSError, ValueError, IndexError):
             continue
-        if forked:
-            procs[int(name)] = ppid
-    servers = {p for p, ppid in procs.items() if ppid == pid}
-    return sorted(p for p, ppid in procs.items() if ppid in servers)
+    own = procs.get(pid, (0, None))[1]
+    servers = {p for p, (ppid, cmd) in procs.items() if ppid == pid and "multiprocessing.forkserver" in cmd}
+    return sorted(p for p, (ppid, cmd) in procs.items() if ppid in servers or (ppid == pid and cmd == own))
 
 
 def test_the_slice_killed_outright_leaves_no_worker_behind(tmp_path):
