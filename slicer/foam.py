@@ -78,12 +78,14 @@ def infill_density(foam, spacing: float) -> float:
 def measured_density(foam, spacing: float) -> float:
     """:func:`infill_density`, kept in the user's cache (``slicer.cache``, kind ``density``) under the
     foam's name and settings, the spacing, the OpenCL device asked for and the slicer's source
-    digest: a slice repeated with the same foam reads it instead of labelling the probe (0.1 s in
-    the slice's own process, which then makes no OpenCL context at all, its start shorter by as
-    much).  A foam with fields is measured each time: a field can be a file, whose contents the key
-    would not see."""
+    digest: a slice repeated with the same foam reads it instead of labelling the probe (0.1 s).  A
+    foam with fields is measured each time: a field can be a file, whose contents the key would not
+    see.  The probe is labelled apart (``layerpool.apart``) where the slice's process forks its
+    layer workers itself, which it no longer could once it had loaded OpenCL."""
+    from . import layerpool
+
     if foam.fields:
-        return infill_density(foam, spacing)
+        return layerpool.apart(infill_density, foam, spacing)
     import math
     import os
 
@@ -98,7 +100,7 @@ def measured_density(foam, spacing: float) -> float:
         value = math.nan
     if math.isfinite(value) and value >= 0:
         return value
-    value = infill_density(foam, spacing)
+    value = layerpool.apart(infill_density, foam, spacing)    # OpenCL kept out of this process
     cache.store("density", name, repr(value).encode())
     return value
 

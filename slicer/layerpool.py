@@ -34,7 +34,8 @@ from .errors import UserError, WorkerLost
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
-_WARMED = None          # the process whose warm() left the fork server to start if it loads OpenCL
+_WARMED = None          # the process that warm() left to fork its workers itself (see apart)
+_PRELOAD: list = []     # the modules warm() named: a fork server imports them before its workers start
 
 
 def default_threads() -> int:
@@ -67,13 +68,12 @@ def run_kernels_in_the_calling_thread(device: str | None) -> None:
         os.environ.setdefault("POCL_DEVICES", "basic pthread")
 
 
-def _start(cores: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None) -> None:
+def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
     _die_with_the_parent()
     # The workers share the cores: PoCL's pthread driver would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
     run_kernels_in_the_calling_thread(device)
-    for name in (f"{__package__}.runtime", *modules):    # imported before the first layer comes
-        importlib.import_module(name)
+    importlib.import_module(f"{__package__}.runtime")     # before the first layer comes
     if state is not None:
         _take(state, device)
 
@@ -147,12 +147,12 @@ def _forkable() -> bool:
     return sys.platform.startswith("linux") and "pyopencl" not in sys.modules and threading.active_count() == 1
 
 
-def _context(modules: tuple[str, ...] = (), fork: bool = False):
+def _context(fork: bool = False):
     """multiprocessing's context for the workers: with ``fork``, forked from this process
-    (:func:`_forkable`); else from a fork server, to preload ``modules`` (where it is not running
-    yet): forked from a server that has imported Python, numpy, shapely, pyopencl and the slicer
-    once, a worker starts in tens of milliseconds; spawned, each would import them all again (0.25
-    s).  Where there is no fork server (Windows), spawned."""
+    (:func:`_forkable`); else from a fork server, to preload the runtime, pyopencl and the modules
+    :func:`warm` named (where it is not running yet): forked from a server that has imported Python,
+    numpy, shapely, pyopencl and the slicer once, a worker starts in tens of milliseconds; spawned,
+    each would import them all again (0.25 s).  Where there is no fork server (Windows), spawned."""
     import multiprocessing
 
     if fork:
@@ -160,16 +160,15 @@ def _context(modules: tuple[str, ...] = (), fork: bool = False):
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([f"{__package__}.runtime", "pyopencl", *modules])
+    ctx.set_forkserver_preload([f"{__package__}.runtime", "pyopencl", *_PRELOAD])
     return ctx
 
 
-def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state: bytes | None = None,
-              fork: bool = False):
+def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork: bool = False):
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(threads, mp_context=_context(modules, fork), initializer=_start,
-                               initargs=(max(1, (os.cpu_count() or 1) // threads), modules, device, state))
+    pool = ProcessPoolExecutor(threads, mp_context=_context(fork), initializer=_start,
+                               initargs=(max(1, (os.cpu_count() or 1) // threads), device, state))
     try:
         _spawn_holding_ctrl_c(pool, threads)
     except BaseException:               # a Ctrl-C held back while they started: none of them is kept
@@ -181,28 +180,43 @@ def _new_pool(threads: int, modules: tuple[str, ...], device: str | None, state:
 def warm(threads: int, *modules: str) -> None:
     """Get the workers of a command's :func:`map_layers` call ready to start at once.
 
-    A process that can fork them itself (:func:`_forkable`) has nothing to start; should it load
-    OpenCL before its layers after all (the foam's density measured, on a first slice with those
-    parameters), their fork server is started just before it does.  Otherwise the fork server
-    starts now, importing ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the
-    slicer), while the command reads its model and profiles.  The server leaves with the command."""
+    A process that can fork them itself (:func:`_forkable`) has nothing to start: it is left to
+    keep clear of OpenCL until its layers (:func:`apart`).  Otherwise the fork server starts now,
+    importing ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer),
+    while the command reads its model and profiles.  The server leaves with the command."""
     global _WARMED
-    if threads <= 1 or _context(modules).get_start_method() != "forkserver":
+    _PRELOAD[:] = modules
+    if threads <= 1 or _context().get_start_method() != "forkserver":
         return
-    if not _forkable():
+    if _forkable():
+        _WARMED = os.getpid()
+    else:
         _start_server()
-        return
+
+
+def apart(fn, *args):
+    """``fn(*args)``, in a process forked for it where :func:`warm` left this one to fork its layer
+    workers itself, else here.  For work before the layers that loads OpenCL (the foam's density
+    measured on a probe: on a first slice of a foam's settings, and on every slice with fields):
+    done apart, it leaves this process free of OpenCL, so that its workers are still forked from it
+    instead of a fork server started late."""
+    if _WARMED != os.getpid() or not _forkable():
+        return fn(*args)
+    from concurrent.futures.process import BrokenProcessPool
+
     from . import runtime
 
-    _WARMED = os.getpid()
-    if _server_before_opencl not in runtime.before_loading:
-        runtime.before_loading.append(_server_before_opencl)
-
-
-def _server_before_opencl() -> None:
-    """The fork server started, in the process that :func:`warm` left it to (not in its workers)."""
-    if os.getpid() == _WARMED:
-        _start_server()
+    pool = _new_pool(1, runtime.requested_device(), None, fork=True)
+    done = False
+    try:
+        out = _result(pool, pool.submit(fn, *args))
+        done = True
+        return out
+    except BrokenProcessPool:
+        raise WorkerLost("a worker process died (killed, or out of memory?); --threads 1 works in this "
+                         "process") from None
+    finally:
+        _stop(pool, kill=not done)
 
 
 def _start_server() -> None:
@@ -234,7 +248,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
     state, device, fork = pickle.dumps(work), runtime.requested_device(), _forkable()
     inline = not fork and len(state) <= INLINE_STATE     # else given to each worker once, as it starts
-    pool = _new_pool(threads, (), device, None if inline else state, fork)
+    pool = _new_pool(threads, device, None if inline else state, fork)
     pending: deque = deque()
     done = False
     try:

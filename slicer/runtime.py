@@ -185,16 +185,6 @@ _REQUESTED: str | None = None
 # (SIGSEGV in about half the runs seen here), so the CLI leaves with os._exit after its one-line error.
 platform_missing = False
 
-# Called once each just before this process first loads OpenCL (``layerpool.warm``'s: a process
-# that has loaded it no longer forks its layer workers itself, so their fork server starts first).
-# A forked child has a copy of the list: each hook sees whether it runs in the process that added it.
-before_loading: list = []
-
-
-def _loading() -> None:
-    while before_loading:
-        before_loading.pop(0)()
-
 
 def select_device(spec: str | None) -> None:
     """Choose the device for this process (before the first kernel runs)."""
@@ -250,7 +240,6 @@ def get() -> Runtime:
     """The process's runtime, created on first use."""
     global _RUNTIME
     if _RUNTIME is None:
-        _loading()
         spec = _REQUESTED if _REQUESTED is not None else os.environ.get("FOAMSLICER_DEVICE", "cpu")
         # Under the hold (interrupts.ctrl_c_held), a Ctrl-C waits until:
         # - pyopencl is imported, its classes whole;
@@ -272,7 +261,6 @@ def get() -> Runtime:
 
 
 def list_devices() -> list[str]:
-    _loading()
     import pyopencl as cl
 
     try:

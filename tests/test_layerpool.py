@@ -174,7 +174,7 @@ if __name__ == "__main__":
 @pytest.mark.parametrize("start, expect", [
     ("fork", "[True] True [] False"),               # forked from this process: it never loaded OpenCL
     ("server", "[True] False [True] False"),        # from the fork server started at the first layer
-    ("warm-server", "[True] False [True] False"),   # from the one warm() left to start before OpenCL loads
+    ("warm-server", "[True] False [True] False"),   # the same where warm() had left this process to fork
 ])
 def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, start, expect):
     """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
@@ -193,10 +193,9 @@ def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, start, expect):
 
 
 # Where the layer workers come from (layerpool.warm, map_layers): a process that has not loaded OpenCL
-# forks them itself (no fork server: warm() starts none); one that loads it after warm() has the fork
-# server started just before, and its workers are forked from it with warm()'s modules imported (this
-# process never imports them); none is left once map_layers is done; a command that fails before its
-# layers starts none.
+# forks them itself (no fork server: warm() starts none); one that loads it after warm() gets them from
+# a fork server, started at its layers, with warm()'s modules imported (this process never imports
+# them); none is left once map_layers is done; a command that fails before its layers starts none.
 _WARM = """
 import os
 import sys
@@ -248,10 +247,10 @@ if __name__ == "__main__":
     print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {me},
           gone({pid for pid, _, _, _ in got}), children(me) == set())
     layerpool.warm(2, "colorsys")
-    runtime.get()                       # OpenCL loaded after warm(): the server starts first
-    (server,) = children(me, server=True)
+    runtime.get()                       # OpenCL loaded after warm(): no longer forkable
     got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
     used = {pid for pid, _, _, _ in got}
+    (server,) = children(me, server=True)
     print({ppid for _, ppid, _, _ in got} == {server}, all(seen for _, _, seen, _ in got), gone(used),
           "colorsys" not in sys.modules)
     got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
@@ -268,10 +267,9 @@ if __name__ == "__main__":
 
 def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behind(tmp_path):
     """A process that has not loaded OpenCL forks its workers itself, warm() starting nothing; one
-    that loads it after warm() (the foam's density measured on a first slice) gets the fork server
-    started first, and its workers come from it with warm()'s modules imported.  Either way a
-    large work object reaches every worker, the workers leave with the call, and a command that
-    fails before it gets to its layers has started no worker."""
+    that has gets them from the fork server, with warm()'s modules imported.  Either way a large
+    work object reaches every worker, the workers leave with the call, and a command that fails
+    before it gets to its layers has started no worker."""
     script = tmp_path / "warm.py"
     script.write_text(_WARM)
     for _ in range(3):
@@ -279,6 +277,62 @@ def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behin
         assert run.returncode == 0, run.stderr
         assert run.stdout.split("\n")[:5] == ["True True True True", "True True True True", "True True True True",
                                               "True True True", "True True"], run.stdout
+
+
+# Work before the layers that loads OpenCL (the foam's density probe) is done apart where warm() left
+# this process to fork its workers: it stays free of OpenCL, and its workers are still forked from it.
+_APART = """
+import os
+import sys
+
+from slicer import layerpool, runtime
+from slicer.errors import UserError
+
+
+def opencl_here():
+    runtime.get()
+    return os.getpid()
+
+
+def refuse():
+    raise UserError("cone foam: the region to fill is empty")
+
+
+class Who:
+    def layer(self, i):
+        return os.getppid()
+
+
+if __name__ == "__main__":
+    me = os.getpid()
+    if sys.argv[1:] == ["warm"]:
+        layerpool.warm(2, "colorsys")
+        there = layerpool.apart(opencl_here)
+        try:
+            layerpool.apart(refuse)
+        except UserError as exc:
+            print("refused:", exc)
+        parents = set(layerpool.map_layers(Who(), ((i,) for i in range(6)), 2))
+        print(there != me, "pyopencl" in sys.modules, parents == {me})
+    print(layerpool.apart(opencl_here) == me, "pyopencl" in sys.modules)   # no warm(), or after the layers: here
+"""
+
+
+@pytest.mark.parametrize("warm, expect", [
+    (True, "refused: cone foam: the region to fill is empty\nTrue False True\nTrue True"),
+    (False, "True True"),
+])
+def test_opencl_work_before_the_layers_is_done_apart_where_the_workers_are_forked(tmp_path, warm, expect):
+    """layerpool.apart: where warm() left this process to fork its workers, a call that loads OpenCL
+    runs in a process forked for it (a user's error comes back as such), this process never
+    imports pyopencl, and its layer workers are forked from it; without warm(), or once the layers
+    are done, the call runs here."""
+    script = tmp_path / "apart.py"
+    script.write_text(_APART)
+    run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == expect, run.stdout
 
 
 # Lines this process holds unwritten when it forks its workers (its standard output a pipe, a
