@@ -213,8 +213,8 @@ def apart(fn, *args):
         done = True
         return out
     except BrokenProcessPool:
-        raise WorkerLost("a worker process died (killed, or out of memory?); --threads 1 works in this "
-                         "process") from None
+        raise WorkerLost("the process forked to measure or load something before the layers died (killed, "
+                         "or out of memory?); --threads 1 does it in this process") from None
     finally:
         _stop(pool, kill=not done)
 

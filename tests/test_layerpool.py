@@ -283,10 +283,11 @@ def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behin
 # this process to fork its workers: it stays free of OpenCL, and its workers are still forked from it.
 _APART = """
 import os
+import signal
 import sys
 
 from slicer import layerpool, runtime
-from slicer.errors import UserError
+from slicer.errors import UserError, WorkerLost
 
 
 def opencl_here():
@@ -296,6 +297,10 @@ def opencl_here():
 
 def refuse():
     raise UserError("cone foam: the region to fill is empty")
+
+
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 class Who:
@@ -312,6 +317,10 @@ if __name__ == "__main__":
             layerpool.apart(refuse)
         except UserError as exc:
             print("refused:", exc)
+        try:
+            layerpool.apart(die)
+        except WorkerLost as exc:
+            print("lost:", "--threads 1" in str(exc))
         parents = set(layerpool.map_layers(Who(), ((i,) for i in range(6)), 2))
         print(there != me, "pyopencl" in sys.modules, parents == {me})
     print(layerpool.apart(opencl_here) == me, "pyopencl" in sys.modules)   # no warm(), or after the layers: here
@@ -319,14 +328,14 @@ if __name__ == "__main__":
 
 
 @pytest.mark.parametrize("warm, expect", [
-    (True, "refused: cone foam: the region to fill is empty\nTrue False True\nTrue True"),
+    (True, "refused: cone foam: the region to fill is empty\nlost: True\nTrue False True\nTrue True"),
     (False, "True True"),
 ])
 def test_opencl_work_before_the_layers_is_done_apart_where_the_workers_are_forked(tmp_path, warm, expect):
     """layerpool.apart: where warm() left this process to fork its workers, a call that loads OpenCL
-    runs in a process forked for it (a user's error comes back as such), this process never
-    imports pyopencl, and its layer workers are forked from it; without warm(), or once the layers
-    are done, the call runs here."""
+    runs in a process forked for it (a user's error comes back as such; that process killed, one
+    line that says what to try), this process never imports pyopencl, and its layer workers are
+    forked from it; without warm(), or once the layers are done, the call runs here."""
     script = tmp_path / "apart.py"
     script.write_text(_APART)
     run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
