@@ -8,7 +8,7 @@ printer profile says.  Layers are marked ``;LAYER:n`` (with ``;Z:`` and
 viewers read.  Numbers are written with fixed decimals, so the same moves
 give the same bytes; a chain of paths' lines (most of a foam layer's) are
 written in OpenCL (``kernels/gcode.cl``), byte for byte as Python's ``%``
-writes them (:func:`move_text`).
+writes them (:func:`move_lines`).
 """
 
 from __future__ import annotations
@@ -426,18 +426,7 @@ _COLUMNS = np.array([[1, 1, 0, 0, 0], [1, 1, 0, 0, 1], [1, 1, 1, 1, 1], [1, 1, 1
 _LINES = np.array(["G0 X%.3f Y%.3f\n", "G1 X%.3f Y%.3f E%.5f\n", "G2 X%.3f Y%.3f I%.3f J%.3f E%.5f\n",
                    "G3 X%.3f Y%.3f I%.3f J%.3f E%.5f\n"], dtype=object)
 _SCALE = np.array([1000.0, 1000.0, 1000.0, 1000.0, 100000.0])      # X Y I J to 3 decimals, E to 5
-MOVE_TEXT_ON_DEVICE = 64        # lines from which move_text writes them in OpenCL (fewer: by %)
-
-
-def move_text(kind: np.ndarray, rows: np.ndarray, sfx: np.ndarray, suffixes: tuple[str, ...]) -> str:
-    """Move lines: per line its kind (0-3: G0 X Y, G1 X Y E, G2/G3 X Y I J E), its numbers (rows
-    (n, 5): X Y I J E, the kind's own written, X Y I J to 3 decimals and E to 5) and a suffix
-    (``suffixes[sfx[i]]``, a feedrate such as " F1800", or ""), exactly as Python's ``%`` writes
-    them (``_LINES``).  From ``MOVE_TEXT_ON_DEVICE`` lines on in ``kernels/gcode.cl``, from numbers
-    rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
-    exact binary value) or is 1e6 mm or more: 0.24 ms for a layer's 2000 lines on PoCL's basic
-    driver against 0.95-1.1 ms by ``%`` (Python formats a float in 150-200 ns)."""
-    return move_lines(kind, rows, sfx, suffixes, words=False)[0]
+MOVE_TEXT_ON_DEVICE = 64        # lines from which move_lines writes them in OpenCL (fewer: by %)
 
 
 class MoveWords(NamedTuple):
@@ -462,7 +451,15 @@ class MoveWords(NamedTuple):
 
 
 def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, MoveWords | None]:
-    """:func:`move_text`, and where the lines were written in OpenCL the numbers they carry
+    """Move lines: per line its kind (0-3: G0 X Y, G1 X Y E, G2/G3 X Y I J E), its numbers (rows
+    (n, 5): X Y I J E, the kind's own written, X Y I J to 3 decimals and E to 5) and a suffix
+    (``suffixes[sfx[i]]``, a feedrate such as " F1800", or ""), exactly as Python's ``%`` writes
+    them (``_LINES``).  From ``MOVE_TEXT_ON_DEVICE`` lines on in ``kernels/gcode.cl``, from numbers
+    rounded here, unless one of them lies within rounding of a tie (then ``%`` decides it on the
+    exact binary value) or is 1e6 mm or more: 0.24 ms for a layer's 2000 lines on PoCL's basic
+    driver against 0.95-1.1 ms by ``%`` (Python formats a float in 150-200 ns).
+
+    With the text, where the lines were written in OpenCL, the numbers they carry
     (:class:`MoveWords`): each the integer it was written from over its power of ten, the very
     division a reader makes of its digits; None where ``%`` wrote them (or without ``words``)."""
     if len(kind) >= MOVE_TEXT_ON_DEVICE:
@@ -482,7 +479,7 @@ def move_lines(kind, rows, sfx, suffixes, words: bool = True) -> tuple[str, Move
 
 
 def _move_text_on_device(kind, rows, sfx, suffixes) -> tuple[str, np.ndarray] | None:
-    """:func:`move_text` in OpenCL, with the integers its numbers were written from (rows' absolute
+    """:func:`move_lines`' text in OpenCL, with the integers its numbers were written from (rows' absolute
     values times ``_SCALE``, rounded), or None where ``%`` has to write it.  ``%.3f`` rounds the
     exact binary value of x to 3 decimals (half to even); x * 1000 is rounded once, by at most half a
     unit in its last place, so rounding it to an integer gives the same digits unless it lies within

@@ -28,6 +28,7 @@ import pickle
 import sys
 from collections import deque
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 from .errors import UserError, WorkerLost
 
@@ -202,21 +203,12 @@ def apart(fn, *args):
     instead of a fork server started late."""
     if _WARMED != os.getpid() or not _forkable():
         return fn(*args)
-    from concurrent.futures.process import BrokenProcessPool
-
     from . import runtime
 
-    pool = _new_pool(1, runtime.requested_device(), None, fork=True)
-    done = False
-    try:
-        out = _result(pool, pool.submit(fn, *args))
-        done = True
-        return out
-    except BrokenProcessPool:
-        raise WorkerLost("the process forked to measure or load something before the layers died (killed, "
-                         "or out of memory?); --threads 1 does it in this process") from None
-    finally:
-        _stop(pool, kill=not done)
+    lost = ("the process forked to measure or load something before the layers died (killed, or out of "
+            "memory?); --threads 1 does it in this process")
+    with _workers(1, runtime.requested_device(), None, True, lost) as pool:
+        return _result(pool, pool.submit(fn, *args))
 
 
 def _start_server() -> None:
@@ -242,28 +234,39 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
         for job in jobs:
             yield work.layer(*job)
         return
-    from concurrent.futures.process import BrokenProcessPool
-
     from . import runtime
 
     state, device, fork = pickle.dumps(work), runtime.requested_device(), _forkable()
     inline = not fork and len(state) <= INLINE_STATE     # else given to each worker once, as it starts
-    pool = _new_pool(threads, device, None if inline else state, fork)
-    pending: deque = deque()
-    done = False
-    try:
+    lost = (f"a worker process died while planning layers (killed, or out of memory with {threads} of "
+            f"them?); --threads 1 plans them in this process")
+    with _workers(threads, device, None if inline else state, fork, lost) as pool:
+        pending: deque = deque()
         for job in jobs:
             pending.append(pool.submit(_plan, state if inline else None, device, job))
             if len(pending) >= 2 * threads:
                 yield _result(pool, pending.popleft())
         while pending:
             yield _result(pool, pending.popleft())
-        done = True
+
+
+@contextmanager
+def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, lost: str):
+    """A pool of ``threads`` workers (:func:`_new_pool`) for the ``with`` block, shut down at its end
+    (:func:`_stop`: killed where the block did not finish, an error, a Ctrl-C or work abandoned); a
+    worker gone meanwhile is :class:`WorkerLost`, its message ``lost``."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = _new_pool(threads, device, state, fork)
+    try:
+        yield pool
     except BrokenProcessPool:
-        raise WorkerLost(f"a worker process died while planning layers (killed, or out of memory with "
-                         f"{threads} of them?); --threads 1 plans them in this process") from None
-    finally:
-        _stop(pool, kill=not done)
+        _stop(pool, kill=True)
+        raise WorkerLost(lost) from None
+    except BaseException:
+        _stop(pool, kill=True)
+        raise
+    _stop(pool, kill=False)
 
 
 def _result(pool, future, poll: float = 0.5):

@@ -214,15 +214,15 @@ def _move_text_args(lines):
 @example([(1, [1.0625, -0.0005, 0.0, 0.0, 2.000005], 1)] * 70)       # ties of 3 and of 5 decimals
 @example([(2, [-0.0, -0.0001, 0.0004999, -1e-9, 0.0], 3)] * 70)      # "-0.000" where % writes it
 def test_move_lines_are_what_percent_writes(lines):
-    """move_text's lines, in OpenCL from MOVE_TEXT_ON_DEVICE lines on, are the %-formats' to the byte:
+    """move_lines' lines, in OpenCL from MOVE_TEXT_ON_DEVICE lines on, are the %-formats' to the byte:
     every kind, feedrate suffixes, negative zero, numbers that round up into the next digit, and
     numbers on or within rounding of a tie (which % decides on the exact binary value)."""
-    from slicer.gcode import MOVE_TEXT_ON_DEVICE, move_text
+    from slicer.gcode import MOVE_TEXT_ON_DEVICE, move_lines
 
-    assert move_text(*_move_text_args(lines)) == _percent(lines)
+    assert move_lines(*_move_text_args(lines), words=False)[0] == _percent(lines)
     if len(lines) < MOVE_TEXT_ON_DEVICE:
         padded = lines + [(1, [10.5, 20.25, 0.0, 0.0, 1.5], 0)] * MOVE_TEXT_ON_DEVICE
-        assert move_text(*_move_text_args(padded)) == _percent(padded)
+        assert move_lines(*_move_text_args(padded), words=False)[0] == _percent(padded)
 
 
 def test_clear_numbers_are_written_on_the_device_and_ties_by_percent():

@@ -116,6 +116,7 @@ def test_layers_that_reuse_a_slices_sites_label_as_a_fresh_foam_does(name, monke
         kept = [len(v.sites) for v in foam._sites.values()]
         assert len(kept) == 2 if cache == 0 else (len(kept) > 2 and sum(kept) <= cache)
 
+
 @pytest.mark.parametrize("item", [1, 2, 4])
 def test_labels_are_the_same_whatever_each_work_item_labels(monkeypatch, item):
     """``cone_labels`` gives a GPU's work-item one label and a CPU's a whole sub-tile: labels by
