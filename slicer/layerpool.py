@@ -14,8 +14,9 @@ worker makes its own, and runs its kernels in its own thread:
 interpreter, started once per command, that imports the modules the layers
 need and never touches OpenCL).  Each is given a copy of the work object (the
 slicer without its mesh): with every layer, a small one sent to a server's
-worker; else once, as the worker starts; at most two layers per worker are in
-flight, so memory stays flat as the part grows.  A command gets its workers
+worker; else once, as the worker starts; at most four layers per worker are in
+flight (``IN_FLIGHT``: with two, a worker done with its layer sometimes had no
+next one while this process was busy), so memory stays flat as the part grows.  A command gets its workers
 ready ahead (:func:`warm`): where they will come from a server, it starts it,
 so that it imports the modules while the command reads its model and profiles.
 """
@@ -34,6 +35,8 @@ from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
+IN_FLIGHT = 4           # layers per worker sent ahead of the one this process waits for
+RESULTS_PIPE = 1 << 20  # bytes the results' pipe holds (Linux; 64 KiB by default)
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
 _WARMED = None          # the process that warm() left to fork its workers itself (see apart)
 _PRELOAD: list = []     # the modules warm() named: a fork server imports them before its workers start
@@ -170,12 +173,27 @@ def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork
 
     pool = ProcessPoolExecutor(threads, mp_context=_context(fork), initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), device, state))
+    _widen_results_pipe(pool)
     try:
         _spawn_holding_ctrl_c(pool, threads)
     except BaseException:               # a Ctrl-C held back while they started: none of them is kept
         _stop(pool, kill=True)
         raise
     return pool
+
+
+def _widen_results_pipe(pool) -> None:
+    """Let the pool's results pipe hold ``RESULTS_PIPE`` bytes, where Linux lets it (``F_SETPIPE_SZ``,
+    up to /proc/sys/fs/pipe-max-size, 1 MiB by default): a layer's G-code and words are about 100
+    KiB, more than the default 64 KiB, so a worker that finished one waited, before it could start
+    the next, until this process's pool thread had read all of it, and that thread waits for the GIL
+    while this process estimates the G-code.  Not widened: the worker waits, as before."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(pool._result_queue._reader.fileno(), fcntl.F_SETPIPE_SZ, RESULTS_PIPE)
+    except (ImportError, AttributeError, OSError):
+        pass
 
 
 def warm(threads: int, *modules: str) -> None:
@@ -244,7 +262,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
         pending: deque = deque()
         for job in jobs:
             pending.append(pool.submit(_plan, state if inline else None, device, job))
-            if len(pending) >= 2 * threads:
+            if len(pending) >= IN_FLIGHT * threads:
                 yield _result(pool, pending.popleft())
         while pending:
             yield _result(pool, pending.popleft())

@@ -489,8 +489,6 @@ class Slicer:
         max_z = self.heights[-1][0]
         self._outlines = thumbnail.Outlines(len(self.heights)) if p.thumbnails else None
         pictures: list[str] = []
-        if p.thumbnails:
-            thumbnail.load_drawing()            # here, while the workers' server still starts
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
@@ -520,8 +518,15 @@ class Slicer:
     def _jobs_then_pictures(self, pictures: list[str]):
         """:meth:`jobs`, then the header's thumbnail blocks added to ``pictures``: drawn once the last
         job is out, when every outline is in, while the workers plan the last layers (30 ms that
-        were the slice's last otherwise)."""
-        yield from self.jobs()
+        were the slice's last otherwise).  Pillow is imported once the first job is out, when the
+        workers have started (forked from this process, they would otherwise each carry it, and
+        start 10-16 ms later)."""
+        jobs = self.jobs()
+        for job in itertools.islice(jobs, 1):
+            yield job
+        if self.printer.thumbnails:
+            thumbnail.load_drawing()
+        yield from jobs
         for size in self.printer.thumbnails:
             pictures += thumbnail.gcode_lines(thumbnail.render(self._outlines, size), size)
 

@@ -407,3 +407,53 @@ def test_a_worker_runs_its_kernels_in_its_own_thread(tmp_path, spec, env, driver
                          env={**clean, **env}, timeout=120, check=False)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == repr([(driver, devices)])
+
+
+# Jobs pulled ahead of the results taken: at most IN_FLIGHT a worker (memory stays flat however many
+# layers), and at least that many (a worker done with its layer finds the next one waiting); the
+# results pipe holds a layer's G-code (100 KiB) without its worker waiting for it to be read.
+_AHEAD = '''
+import fcntl
+import sys
+
+from slicer import layerpool
+
+pulled = []
+
+
+class Echo:
+    def layer(self, i):
+        return i
+
+
+def jobs():
+    for i in range(40):
+        pulled.append(i)
+        yield (i,)
+
+
+if __name__ == "__main__":
+    ahead = []
+    for k, out in enumerate(layerpool.map_layers(Echo(), jobs(), 2)):
+        assert out == k
+        ahead.append(len(pulled) - k)
+    pool = layerpool._new_pool(1, None)
+    try:
+        size = fcntl.fcntl(pool._result_queue._reader.fileno(), fcntl.F_GETPIPE_SZ)
+    finally:
+        layerpool._stop(pool, kill=True)
+    print(max(ahead), size)
+'''
+
+
+def test_layers_in_flight_are_bounded_and_the_results_pipe_holds_a_layer(tmp_path):
+    from slicer import layerpool
+
+    script = tmp_path / "ahead.py"
+    script.write_text(_AHEAD)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    most, size = map(int, run.stdout.split())
+    assert most == layerpool.IN_FLIGHT * 2
+    with open("/proc/sys/fs/pipe-max-size") as fh:
+        assert size == min(layerpool.RESULTS_PIPE, int(fh.read()))
