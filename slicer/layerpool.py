@@ -23,6 +23,7 @@ so that it imports the modules while the command reads its model and profiles.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import pickle
@@ -80,6 +81,7 @@ def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
     importlib.import_module(f"{__package__}.runtime")     # before the first layer comes
     if state is not None:
         _take(state, device)
+    gc.freeze()                         # what the worker starts with lives as long as it does (_new_pool)
 
 
 def _die_with_the_parent() -> None:
@@ -174,11 +176,18 @@ def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork
     pool = ProcessPoolExecutor(threads, mp_context=_context(fork), initializer=_start,
                                initargs=(max(1, (os.cpu_count() or 1) // threads), device, state))
     _widen_results_pipe(pool)
+    # The objects this process has (its modules, the model, the work object) live as long as the
+    # workers do: frozen (gc.freeze) for the fork, and in each worker once it has started (_start),
+    # its garbage collector leaves them alone.  Traversing them all, as a worker's full collection
+    # otherwise did, cost 10-15 ms each time and wrote to every page it shares with this process.
+    gc.freeze()
     try:
         _spawn_holding_ctrl_c(pool, threads)
     except BaseException:               # a Ctrl-C held back while they started: none of them is kept
         _stop(pool, kill=True)
         raise
+    finally:
+        gc.unfreeze()                   # here, collected as before
     return pool
 
 

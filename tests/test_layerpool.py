@@ -73,6 +73,7 @@ from slicer.errors import WorkerLost
 class Torn:
     def layer(self, i):
         if i == 3:
+            gc.unfreeze()               # what the worker started with, its result queue among it
             results = next(o for o in gc.get_objects() if type(o) is multiprocessing.queues.SimpleQueue)
             results._wlock.acquire()
             os.write(results._writer.fileno(), (1 << 20).to_bytes(4, "big") + b"x" * 100)
@@ -457,3 +458,36 @@ def test_layers_in_flight_are_bounded_and_the_results_pipe_holds_a_layer(tmp_pat
     assert most == layerpool.IN_FLIGHT * 2
     with open("/proc/sys/fs/pipe-max-size") as fh:
         assert size == min(layerpool.RESULTS_PIPE, int(fh.read()))
+
+
+# A worker's garbage collector leaves alone what the worker started with (frozen: a full collection
+# traversed all of it, 10-15 ms, writing to every page it shares with this process); this process is
+# not left frozen.
+_FROZEN = '''
+import gc
+
+from slicer import layerpool
+
+
+class Work:
+    def __init__(self):
+        self.rows = [[i] for i in range(1000)]
+
+    def layer(self, i):
+        mine = [i]                      # made in the layer: collected as ever
+        ids = {id(o) for o in gc.get_objects()}
+        return id(self) not in ids, id(self.rows[0]) not in ids, id(mine) in ids
+
+
+if __name__ == "__main__":
+    out = list(layerpool.map_layers(Work(), ((i,) for i in range(4)), 2))
+    print(all(all(r) for r in out), gc.get_freeze_count())
+'''
+
+
+def test_what_a_worker_starts_with_is_frozen_for_its_garbage_collector(tmp_path):
+    script = tmp_path / "frozen.py"
+    script.write_text(_FROZEN)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["True", "0"]
