@@ -16,9 +16,10 @@ need and never touches OpenCL).  Each is given a copy of the work object (the
 slicer without its mesh): with every layer, a small one sent to a server's
 worker; else once, as the worker starts; at most four layers per worker are in
 flight (``IN_FLIGHT``: with two, a worker done with its layer sometimes had no
-next one while this process was busy), so memory stays flat as the part grows.  A command gets its workers
-ready ahead (:func:`warm`): where they will come from a server, it starts it,
-so that it imports the modules while the command reads its model and profiles.
+next one while this process was busy), so memory stays flat as the part grows.
+A command gets its workers ready ahead (:func:`warm`): where they will come
+from a server, it starts it, so that it imports the modules while the command
+reads its model and profiles.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from .errors import UserError, WorkerLost
 
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
-IN_FLIGHT = 4           # layers per worker sent ahead of the one this process waits for
+IN_FLIGHT = 4           # layers per worker in flight: sent to the pool and not yet taken back
 RESULTS_PIPE = 1 << 20  # bytes the results' pipe holds (Linux; 64 KiB by default)
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
 _WARMED = None          # the process that warm() left to fork its workers itself (see apart)
