@@ -512,6 +512,7 @@ def main(argv=None) -> int:
         return rc
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
+        _release_workers()              # (before an os._exit below, where the finally would not run)
         runtime = sys.modules.get(f"{__package__}.runtime")    # imported once a command needed OpenCL
         if argv is None and getattr(runtime, "platform_missing", False):   # a real process, not a call from Python
             sys.stdout.flush()
@@ -523,9 +524,19 @@ def main(argv=None) -> int:
     except Exception as exc:
         if not _cut_by_ctrl_c(exc):
             raise
+    finally:
+        _release_workers()              # a command that never reached its layers (a call from Python too)
     print("foamslicer: interrupted", file=sys.stderr)
     _forget_the_interrupt()
     return 130
+
+
+def _release_workers() -> None:
+    """Stop the layer workers that ``layerpool.warm`` forked for layers this command never reached
+    (it failed, or was interrupted, before them)."""
+    pool = sys.modules.get(f"{__package__}.layerpool")
+    if pool is not None:
+        pool.release()
 
 
 def _leave(rc: int) -> None:
@@ -536,6 +547,7 @@ def _leave(rc: int) -> None:
     slicer that waits for a post-processing script), is skipped."""
     import atexit
 
+    _release_workers()
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()

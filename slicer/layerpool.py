@@ -12,14 +12,15 @@ where it has not loaded OpenCL (a context does not survive a fork, so each
 worker makes its own, and runs its kernels in its own thread:
 :func:`run_kernels_in_the_calling_thread`); else from a fork server (a fresh
 interpreter, started once per command, that imports the modules the layers
-need and never touches OpenCL).  Each is given a copy of the work object (the
-slicer without its mesh): with every layer, a small one sent to a server's
-worker; else once, as the worker starts; at most four layers per worker are in
-flight (``IN_FLIGHT``: with two, a worker done with its layer sometimes had no
-next one while this process was busy), so memory stays flat as the part grows.
-A command gets its workers ready ahead (:func:`warm`): where they will come
-from a server, it starts it, so that it imports the modules while the command
-reads its model and profiles.
+need and never touches OpenCL).  Each makes its OpenCL context as it starts.
+Each is given a copy of the work object (the slicer without its mesh): with
+every layer, a small one sent to a server's worker or to workers forked before
+the work existed; else once, as the worker starts; at most four layers per
+worker are in flight (``IN_FLIGHT``: with two, a worker done with its layer
+sometimes had no next one while this process was busy), so memory stays flat as
+the part grows.  A command gets its workers ready ahead (:func:`warm`), while it
+reads its model and profiles: it forks them then, or where they will come from
+a server, starts it.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ IN_FLIGHT = 4           # layers per worker in flight: sent to the pool and not 
 RESULTS_PIPE = 1 << 20  # bytes the results' pipe holds (Linux; 64 KiB by default)
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
 _WARMED = None          # the process that warm() left to fork its workers itself (see apart)
+_EARLY = None           # (process, threads, device, pool): workers warm() forked, for the next map_layers
 _PRELOAD: list = []     # the modules warm() named: a fork server imports them before its workers start
 
 
@@ -79,10 +81,26 @@ def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
     # The workers share the cores: PoCL's pthread driver would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
     run_kernels_in_the_calling_thread(device)
-    importlib.import_module(f"{__package__}.runtime")     # before the first layer comes
+    runtime = importlib.import_module(f"{__package__}.runtime")     # before the first layer comes
     if state is not None:
         _take(state, device)
+    elif device is not None:
+        runtime.select_device(device)
+    _open_device(runtime)
     gc.freeze()                         # what the worker starts with lives as long as it does (_new_pool)
+
+
+def _open_device(runtime) -> None:
+    """This worker's OpenCL context, and the programs every slice runs, made as it starts rather than
+    in its first layer (pyopencl's import, the platform, the context and two programs: 60-80 ms):
+    where :func:`warm` forked the workers, while the command still reads its model.  A failure is
+    left for the first layer, which reports it as the user's error it is (no OpenCL platform, say)."""
+    try:
+        rt = runtime.get()
+        for source in ("chains", "gcode"):
+            rt.program(source)
+    except Exception:
+        pass
 
 
 def _die_with_the_parent() -> None:
@@ -207,20 +225,56 @@ def _widen_results_pipe(pool) -> None:
 
 
 def warm(threads: int, *modules: str) -> None:
-    """Get the workers of a command's :func:`map_layers` call ready to start at once.
+    """Get the workers of a command's :func:`map_layers` call ready ahead, while the command reads
+    its model and profiles.
 
-    A process that can fork them itself (:func:`_forkable`) has nothing to start: it is left to
-    keep clear of OpenCL until its layers (:func:`apart`).  Otherwise the fork server starts now,
-    importing ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer),
-    while the command reads its model and profiles.  The server leaves with the command."""
-    global _WARMED
+    A process that can fork them itself (:func:`_forkable`) imports ``modules`` and forks them now:
+    each makes its OpenCL context as it starts (:func:`_open_device`), and the next map_layers call
+    takes them, its work object sent with each layer (where it is at most ``INLINE_STATE``; else
+    that call forks workers of its own, as without warm()).  Until then the work before the layers
+    that loads OpenCL runs in one of them (:func:`apart`), so that this process stays clear of it.
+    A first slice of the 40 mm cube's foam settings 9% quicker (its density measured meanwhile), a
+    slice with fields 3%, one with the density cached 1%.  A command that ends before
+    its layers stops them (:func:`release`).  Otherwise the fork server starts now, importing
+    ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer).  The server
+    leaves with the command."""
+    global _WARMED, _EARLY
+    release()                           # workers an earlier warm() left untaken (a caller's, in Python)
     _PRELOAD[:] = modules
     if threads <= 1 or _context().get_start_method() != "forkserver":
         return
     if _forkable():
         _WARMED = os.getpid()
+        for name in modules:            # the workers have them from the start
+            importlib.import_module(name)
+        from . import runtime
+
+        device = runtime.requested_device()
+        _EARLY = (os.getpid(), threads, device, _new_pool(threads, device, None, True))
     else:
         _start_server()
+
+
+def release() -> None:
+    """Stop the workers :func:`warm` forked that no map_layers call took (the command failed, or was
+    interrupted, before its layers): killed, they hold nothing."""
+    global _EARLY
+    early, _EARLY = _EARLY, None
+    if early is not None and early[0] == os.getpid():
+        _stop(early[3], kill=True)
+
+
+def _take_early(threads: int, device: str | None, state: bytes):
+    """The pool :func:`warm` forked, where it suits this call (as many workers, the same device, and
+    a work object small enough to send with each layer); else None, that pool stopped."""
+    global _EARLY
+    early = _EARLY
+    if early is not None and early[0] == os.getpid() and early[1:3] == (threads, device) \
+            and len(state) <= INLINE_STATE:
+        _EARLY = None
+        return early[3]
+    release()
+    return None
 
 
 def apart(fn, *args):
@@ -228,13 +282,22 @@ def apart(fn, *args):
     workers itself, else here.  For work before the layers that loads OpenCL (the foam's density
     measured on a probe: on a first slice of a foam's settings, and on every slice with fields):
     done apart, it leaves this process free of OpenCL, so that its workers are still forked from it
-    instead of a fork server started late."""
+    instead of a fork server started late.  Where warm() forked the layer workers, one of them does it."""
+    lost = ("the process forked to measure or load something before the layers died (killed, or out of "
+            "memory?); --threads 1 does it in this process")
+    if _EARLY is not None and _EARLY[0] == os.getpid():
+        from concurrent.futures.process import BrokenProcessPool
+
+        pool = _EARLY[3]
+        try:
+            return _result(pool, pool.submit(fn, *args))
+        except BrokenProcessPool:
+            release()
+            raise WorkerLost(lost) from None
     if _WARMED != os.getpid() or not _forkable():
         return fn(*args)
     from . import runtime
 
-    lost = ("the process forked to measure or load something before the layers died (killed, or out of "
-            "memory?); --threads 1 does it in this process")
     with _workers(1, runtime.requested_device(), None, True, lost) as pool:
         return _result(pool, pool.submit(fn, *args))
 
@@ -264,11 +327,13 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
         return
     from . import runtime
 
-    state, device, fork = pickle.dumps(work), runtime.requested_device(), _forkable()
-    inline = not fork and len(state) <= INLINE_STATE     # else given to each worker once, as it starts
+    state, device = pickle.dumps(work), runtime.requested_device()
+    early = _take_early(threads, device, state)
+    fork = early is not None or _forkable()
+    inline = early is not None or (not fork and len(state) <= INLINE_STATE)   # else given to each worker once
     lost = (f"a worker process died while planning layers (killed, or out of memory with {threads} of "
             f"them?); --threads 1 plans them in this process")
-    with _workers(threads, device, None if inline else state, fork, lost) as pool:
+    with _workers(threads, device, None if inline else state, fork, lost, early) as pool:
         pending: deque = deque()
         for job in jobs:
             pending.append(pool.submit(_plan, state if inline else None, device, job))
@@ -279,13 +344,14 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
 
 @contextmanager
-def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, lost: str):
-    """A pool of ``threads`` workers (:func:`_new_pool`) for the ``with`` block, shut down at its end
-    (:func:`_stop`: killed where the block did not finish, an error, a Ctrl-C or work abandoned); a
-    worker gone meanwhile is :class:`WorkerLost`, its message ``lost``."""
+def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, lost: str, pool=None):
+    """A pool of ``threads`` workers (:func:`_new_pool`; or ``pool``, started already) for the ``with``
+    block, shut down at its end (:func:`_stop`: killed where the block did not finish, an error, a
+    Ctrl-C or work abandoned); a worker gone meanwhile is :class:`WorkerLost`, its message ``lost``."""
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = _new_pool(threads, device, state, fork)
+    if pool is None:
+        pool = _new_pool(threads, device, state, fork)
     try:
         yield pool
     except BrokenProcessPool:

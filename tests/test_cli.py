@@ -105,7 +105,7 @@ def test_malformed_fields_file(tmp_path):
 
 def test_no_opencl_platform_names_the_fix(tmp_path):
     res = run("foam", "paths", "--z", "1", "--out", str(tmp_path / "o.geojson"),
-              env={"OCL_ICD_VENDORS": str(tmp_path / "none"), "OCL_ICD_FILENAMES": ""})
+              env={"OCL_ICD_VENDORS": str(tmp_path / "none")})
     assert res.returncode == 2
     assert "no OpenCL platform" in res.stderr and "pocl-binary-distribution" in res.stderr
     assert not (tmp_path / "o.geojson").exists()

@@ -161,10 +161,11 @@ def blocked(pid):
 
 
 if __name__ == "__main__":
-    if sys.argv[1] != "server":
-        layerpool.warm(2, "colorsys")
-    if sys.argv[1] != "fork":
-        runtime.get()                   # OpenCL loaded here: the workers come from the fork server
+    for step in sys.argv[1].split("-"):
+        if step == "warm":
+            layerpool.warm(2, "colorsys")
+        elif step == "opencl":
+            runtime.get()               # OpenCL loaded here: workers not forked yet come from the fork server
     got = set(layerpool.map_layers(Mask(), ((i,) for i in range(6)), 2))
     parents = {ppid for _, ppid in got}
     print(sorted({b for b, _ in got}), parents == {os.getpid()}, [blocked(pid) for pid in parents - {os.getpid()}],
@@ -173,9 +174,10 @@ if __name__ == "__main__":
 
 
 @pytest.mark.parametrize("start, expect", [
-    ("fork", "[True] True [] False"),               # forked from this process: it never loaded OpenCL
-    ("server", "[True] False [True] False"),        # from the fork server started at the first layer
-    ("warm-server", "[True] False [True] False"),   # the same where warm() had left this process to fork
+    ("warm", "[True] True [] False"),               # forked from this process: it never loaded OpenCL
+    ("opencl", "[True] False [True] False"),        # from the fork server started at the first layer
+    ("opencl-warm", "[True] False [True] False"),   # from the fork server that warm() started
+    ("warm-opencl", "[True] True [] False"),        # forked by warm(), before this process loaded OpenCL
 ])
 def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, start, expect):
     """Ctrl-C is the main process's to handle: a worker that took it would print a KeyboardInterrupt
@@ -194,9 +196,11 @@ def test_workers_and_their_server_keep_ctrl_c_blocked(tmp_path, start, expect):
 
 
 # Where the layer workers come from (layerpool.warm, map_layers): a process that has not loaded OpenCL
-# forks them itself (no fork server: warm() starts none); one that loads it after warm() gets them from
-# a fork server, started at its layers, with warm()'s modules imported (this process never imports
-# them); none is left once map_layers is done; a command that fails before its layers starts none.
+# forks them itself, warm() forks them at once (its modules imported here first), and its next
+# map_layers takes them; a work object too large to send with each layer gets workers of its own. One
+# that loaded OpenCL before warm() gets them from a fork server, with warm()'s modules imported (this
+# process never imports them). None is left once map_layers is done, nor once a command that failed
+# before its layers has released them.
 _WARM = """
 import os
 import sys
@@ -210,7 +214,8 @@ class Who:
         self.payload = payload
 
     def layer(self, i):
-        return os.getpid(), os.getppid(), "colorsys" in sys.modules, len(self.payload)
+        return (os.getpid(), os.getppid(), tuple(m for m in ("colorsys", "sched") if m in sys.modules),
+                len(self.payload), runtime._RUNTIME is not None)
 
 
 def children(pid, server=False):
@@ -241,43 +246,54 @@ if __name__ == "__main__":
     layerpool.warm(2, "colorsys")
     started = children(me)
     got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
-    used = {pid for pid, _, _, _ in got}
-    print(started == set(), len(used) >= 1, {ppid for _, ppid, _, _ in got} == {me}, gone(used))
-    # A work object too large to send with every layer: a forked worker has it from the start.
-    got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
-    print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {me},
-          gone({pid for pid, _, _, _ in got}), children(me) == set())
+    used = {pid for pid, _, _, _, _ in got}
+    print(len(started) == 2, "colorsys" in sys.modules, used <= started, {ppid for _, ppid, _, _, _ in got} == {me},
+          all(ready for *_, ready in got), gone(started))
+    # A work object too large to send with every layer: workers forked with it, warm()'s let go.
     layerpool.warm(2, "colorsys")
-    runtime.get()                       # OpenCL loaded after warm(): no longer forkable
-    got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
-    used = {pid for pid, _, _, _ in got}
-    (server,) = children(me, server=True)
-    print({ppid for _, ppid, _, _ in got} == {server}, all(seen for _, _, seen, _ in got), gone(used),
-          "colorsys" not in sys.modules)
+    early = children(me)
     got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
-    print({n for _, _, _, n in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _ in got} == {server},
-          gone({pid for pid, _, _, _ in got}))
+    used = {pid for pid, _, _, _, _ in got}
+    print({n for _, _, _, n, _ in got} == {layerpool.INLINE_STATE + 1}, not used & early,
+          {ppid for _, ppid, _, _, _ in got} == {me}, gone(used | early), children(me) == set())
+    # A command that fails before its layers: its workers released, none left.
+    layerpool.warm(2, "colorsys")
+    early = children(me)
+    layerpool.release()
+    print(len(early) == 2, gone(early), children(me) == set())
+    runtime.get()                       # OpenCL loaded before warm(): the workers come from the fork server
+    layerpool.warm(2, "sched")
+    got = set(layerpool.map_layers(Who(), ((i,) for i in range(8)), 2))
+    used = {pid for pid, _, _, _, _ in got}
+    (server,) = children(me, server=True)
+    print({ppid for _, ppid, _, _, _ in got} == {server}, all("sched" in seen for _, _, seen, _, _ in got),
+          gone(used), "sched" not in sys.modules)
+    got = set(layerpool.map_layers(Who(b"x" * (layerpool.INLINE_STATE + 1)), ((i,) for i in range(8)), 2))
+    print({n for _, _, _, n, _ in got} == {layerpool.INLINE_STATE + 1}, {ppid for _, ppid, _, _, _ in got} == {server},
+          gone({pid for pid, _, _, _, _ in got}))
     try:
-        layerpool.warm(2, "colorsys")
+        layerpool.warm(2, "sched")
         raise ValueError("the command failed before its layers")
     except ValueError:
-        pass
+        layerpool.release()
     print(children(server) == set(), children(me, server=True) == {server})
 """
 
 
 def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behind(tmp_path):
-    """A process that has not loaded OpenCL forks its workers itself, warm() starting nothing; one
-    that has gets them from the fork server, with warm()'s modules imported.  Either way a large
-    work object reaches every worker, the workers leave with the call, and a command that fails
-    before it gets to its layers has started no worker."""
+    """A process that has not loaded OpenCL forks its workers itself, at warm(), with warm()'s
+    modules imported and their OpenCL context made as they start, and its next map_layers call takes
+    them; one that has gets them from the fork server, with warm()'s modules imported.  Either way a
+    large work object reaches every worker, the workers leave with the call, and a command that fails
+    before it gets to its layers leaves none once it has released them."""
     script = tmp_path / "warm.py"
     script.write_text(_WARM)
     for _ in range(3):
         run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False)
         assert run.returncode == 0, run.stderr
-        assert run.stdout.split("\n")[:5] == ["True True True True", "True True True True", "True True True True",
-                                              "True True True", "True True"], run.stdout
+        assert run.stdout.split("\n")[:6] == ["True True True True True True", "True True True True True",
+                                              "True True True", "True True True True", "True True True",
+                                              "True True"], run.stdout
 
 
 # Work before the layers that loads OpenCL (the foam's density probe) is done apart where warm() left

@@ -283,6 +283,55 @@ def test_a_worker_killed_mid_slice_is_one_line_exit_1_and_no_file(tmp_path):
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
 
 
+# A slicing command whose workers warm() forked before it read its model, failing or interrupted before
+# its layers: its one line, its exit code, and no worker left (layerpool.release).
+_BEFORE_THE_LAYERS = """
+import os
+import sys
+
+from slicer import cli, mesh
+
+sys.path.insert(0, {tests!r})
+from test_slice import _layer_workers
+
+forked = []
+load = mesh.load_mesh
+
+
+def interrupted(path):
+    forked.append(len(_layer_workers(os.getpid())))
+    raise KeyboardInterrupt
+
+
+def failed(path):
+    forked.append(len(_layer_workers(os.getpid())))
+    return load(path)
+
+
+if __name__ == "__main__":
+    mesh.load_mesh = interrupted if sys.argv[1] == "ctrl-c" else failed
+    sys.argv = ["foamslicer", "slice", {missing!r}, "-q", "-o", {out!r}, "--threads", "2"]
+    rc = cli.main()
+    print(rc, forked, _layer_workers(os.getpid()), flush=True)
+"""
+
+
+@pytest.mark.parametrize("how, rc", [("error", 2), ("ctrl-c", 130)])
+def test_workers_forked_before_the_model_are_stopped_when_the_slice_ends_before_its_layers(tmp_path, how, rc):
+    import subprocess
+    import sys
+
+    script = tmp_path / "before.py"
+    script.write_text(_BEFORE_THE_LAYERS.format(tests=os.path.dirname(__file__), missing=str(tmp_path / "no.stl"),
+                                                out=str(tmp_path / "no.gcode")))
+    run = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("\n")[0] == f"{rc} [2] []", run.stdout
+    assert len(run.stderr.strip().splitlines()) == 1
+    assert ("interrupted" if how == "ctrl-c" else "no such file") in run.stderr
+    assert not (tmp_path / "no.gcode").exists()
+
+
 @pytest.mark.parametrize("when", ["starting", "planning"])
 def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
     """Ctrl-C reaches the whole process group (a terminal sends it so): while the workers start, or
