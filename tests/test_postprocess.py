@@ -177,11 +177,14 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
         q = silent.get(i + 1)                                  # PrusaSlicer writes P R, then Q S
         if q is not None:
             assert q["Q"] == w["P"]
-    for (i, w), (_, v) in zip(old, new):
+    # S (minutes left in stealth mode) scaled by the time left on the new file over the old, each the
+    # estimate less the estimate of the file cut there (not by the R's, rounded to the minute: their
+    # ratio is 15% off where they are 9 or 13 minutes).
+    total_a = estimate(a).total_s
+    for (i, w), (j, v) in zip(old, new):
         if "S" in w and w["S"] >= 10:
-            r_old = next(x["R"] for _, x in reversed(old[:old.index((i, w)) + 1]) if "R" in x)
-            r_new = next(x["R"] for _, x in reversed(new[:old.index((i, w)) + 1]) if "R" in x)
-            assert v["S"] / max(r_new, 1) == pytest.approx(w["S"] / max(r_old, 1), rel=0.15, abs=0.1)
+            scale = (total - estimate(b[:j]).total_s) / (total_a - estimate(a[:i]).total_s)
+            assert abs(v["S"] - w["S"] * scale) <= 0.5 + 0.05, (w, v, scale)
     assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
 
 

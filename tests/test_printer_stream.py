@@ -261,5 +261,7 @@ def test_user_pause_then_cancel_from_controls(tmp_path):
         res = emu.stop()
     assert result.outcome == "cancelled"
     done = job_moves(res["executed"], moves)
-    assert done == moves[:len(done)] and 300 < len(done) < 1000
+    # Paused once over 300 lines were confirmed: 6 of them the job's start (G21 G90 M82 G28 G92, the
+    # first layer's Z), so at least 295 moves (300 exactly, seen once, where the pause came at once).
+    assert done == moves[:len(done)] and 300 - 6 < len(done) < 1000
     assert res["executed"][-1] == "M84" and "M104 S0" in res["executed"][-8:]
