@@ -41,7 +41,6 @@ INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each
 IN_FLIGHT = 4           # layers per worker in flight: sent to the pool and not yet taken back
 RESULTS_PIPE = 1 << 20  # bytes the results' pipe holds (Linux; 64 KiB by default)
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
-_WARMED = None          # the process that warm() left to fork its workers itself (see apart)
 _EARLY = None           # (process, threads, device, pool): workers warm() forked, for the next map_layers
 _PRELOAD: list = []     # the modules warm() named: a fork server imports them before its workers start
 
@@ -238,13 +237,12 @@ def warm(threads: int, *modules: str) -> None:
     its layers stops them (:func:`release`).  Otherwise the fork server starts now, importing
     ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer).  The server
     leaves with the command."""
-    global _WARMED, _EARLY
+    global _EARLY
     release()                           # workers an earlier warm() left untaken (a caller's, in Python)
     _PRELOAD[:] = modules
     if threads <= 1 or _context().get_start_method() != "forkserver":
         return
     if _forkable():
-        _WARMED = os.getpid()
         for name in modules:            # the workers have them from the start
             importlib.import_module(name)
         from . import runtime
@@ -278,28 +276,22 @@ def _take_early(threads: int, device: str | None, state: bytes):
 
 
 def apart(fn, *args):
-    """``fn(*args)``, in a process forked for it where :func:`warm` left this one to fork its layer
-    workers itself, else here.  For work before the layers that loads OpenCL (the foam's density
-    measured on a probe: on a first slice of a foam's settings, and on every slice with fields):
-    done apart, it leaves this process free of OpenCL, so that its workers are still forked from it
-    instead of a fork server started late.  Where warm() forked the layer workers, one of them does it."""
-    lost = ("the process forked to measure or load something before the layers died (killed, or out of "
-            "memory?); --threads 1 does it in this process")
-    if _EARLY is not None and _EARLY[0] == os.getpid():
-        from concurrent.futures.process import BrokenProcessPool
-
-        pool = _EARLY[3]
-        try:
-            return _result(pool, pool.submit(fn, *args))
-        except BrokenProcessPool:
-            release()
-            raise WorkerLost(lost) from None
-    if _WARMED != os.getpid() or not _forkable():
+    """``fn(*args)``, in one of the layer workers :func:`warm` forked, where it did, else here.  For
+    work before the layers that loads OpenCL (the foam's density measured on a probe: on a first
+    slice of a foam's settings, and on every slice with fields): done apart, it leaves this process
+    free of OpenCL, so that workers it forks later (a work object too large to send with each layer)
+    still come from it instead of a fork server started late."""
+    if _EARLY is None or _EARLY[0] != os.getpid():
         return fn(*args)
-    from . import runtime
+    from concurrent.futures.process import BrokenProcessPool
 
-    with _workers(1, runtime.requested_device(), None, True, lost) as pool:
+    pool = _EARLY[3]
+    try:
         return _result(pool, pool.submit(fn, *args))
+    except BrokenProcessPool:
+        release()
+        raise WorkerLost("a worker process died while measuring or loading something before the layers "
+                         "(killed, or out of memory?); --threads 1 does it in this process") from None
 
 
 def _start_server() -> None:
@@ -319,8 +311,6 @@ def _start_server() -> None:
 def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     """``work.layer(*job)`` for each job, in order; with threads > 1 on that many worker processes
     (forked from this process, :func:`_forkable`, or else from the fork server)."""
-    global _WARMED
-    _WARMED = None                      # where the workers come from is settled here
     if threads <= 1:
         for job in jobs:
             yield work.layer(*job)

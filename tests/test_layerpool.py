@@ -296,8 +296,8 @@ def test_workers_are_forked_from_this_process_or_the_server_and_never_left_behin
                                               "True True"], run.stdout
 
 
-# Work before the layers that loads OpenCL (the foam's density probe) is done apart where warm() left
-# this process to fork its workers: it stays free of OpenCL, and its workers are still forked from it.
+# Work before the layers that loads OpenCL (the foam's density probe) is done in one of the workers
+# warm() forked: this process stays free of OpenCL, and workers it forks later still come from it.
 _APART = """
 import os
 import signal
@@ -349,10 +349,10 @@ if __name__ == "__main__":
     (False, "True True"),
 ])
 def test_opencl_work_before_the_layers_is_done_apart_where_the_workers_are_forked(tmp_path, warm, expect):
-    """layerpool.apart: where warm() left this process to fork its workers, a call that loads OpenCL
-    runs in a process forked for it (a user's error comes back as such; that process killed, one
-    line that says what to try), this process never imports pyopencl, and its layer workers are
-    forked from it; without warm(), or once the layers are done, the call runs here."""
+    """layerpool.apart: where warm() forked the layer workers, a call that loads OpenCL runs in one
+    of them (a user's error comes back as such; that worker killed, one line that says what to try),
+    this process never imports pyopencl, and the layer workers forked after it are forked from it;
+    without warm(), or once the layers are done, the call runs here."""
     script = tmp_path / "apart.py"
     script.write_text(_APART)
     run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
