@@ -256,8 +256,11 @@ class _Planner:
             table = np.array(self.settings)
             if rows[0] == rows[-1]:
                 prm = table[rows[0]].tolist()
-            else:
-                prm = list(table[np.repeat(rows, [len(p[0]) for p in self.pending])].T)
+            else:                       # a column for each setting that changes, a number for the rest
+                used = table[rows]
+                varies = (used != used[0]).any(axis=0).tolist()
+                per_move = np.repeat(rows, [len(p[0]) for p in self.pending])
+                prm = [table[per_move, k] if v else float(used[0, k]) for k, v in enumerate(varies)]
             self.pending, self.n_pending = [], 0
             self.settings = self.settings[-1:]
             with np.errstate(divide="ignore", invalid="ignore"):   # in the branches not taken
@@ -439,20 +442,14 @@ def _drop_short(xs, ys, zs, es, short, steps):
             out |= np.abs(ps[k + 1] - ps[r]) * (st[k] if isinstance(st, np.ndarray) else st) >= MIN_STEPS_PER_SEGMENT
         end[todo[out]] = k[out]
         todo, k = todo[~out], k[~out] + 1
-    # A move is dropped when a span skipped from a move kept covers it; the spans from moves kept do
-    # not overlap, so a span counts when it starts at or after the end of the last one that did: for
-    # sure when no span before it reaches that far, else as the scan of the others says.
-    src = c - 1
-    counts = src >= np.concatenate(([-1], np.maximum.accumulate(end)[:-1]))
-    others = np.flatnonzero(~counts)
-    if len(others):
-        ends, last, free = end.tolist(), -1, -1
-        for j, f, a in zip(others.tolist(), np.maximum.accumulate(np.where(counts, np.arange(len(c)), -1))[others].tolist(),
-                           src[others].tolist()):
-            if f != free:                        # a span that counts for sure came in between
-                free, last = f, ends[f]
-            if a >= last:
-                counts[j], last = True, ends[j]
+    # A move is dropped when a span skipped from a move kept covers it. The spans that count are a
+    # chain: the first, then each time the first span to start at or after the last one's end.
+    nxt = np.searchsorted(c - 1, end).tolist()
+    counts = np.zeros(len(c), bool)
+    j, m = 0, len(c)
+    while j < m:
+        counts[j] = True
+        j = nxt[j]
     spans = c[counts], end[counts]
     skipped = np.cumsum(np.bincount(spans[0], minlength=n + 1) - np.bincount(spans[1], minlength=n + 1))[:n] > 0
     kept = np.flatnonzero(~skipped)
