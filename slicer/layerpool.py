@@ -321,9 +321,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     early = _take_early(threads, device, state)
     fork = early is not None or _forkable()
     inline = early is not None or (not fork and len(state) <= INLINE_STATE)   # else given to each worker once
-    lost = (f"a worker process died while planning layers (killed, or out of memory with {threads} of "
-            f"them?); --threads 1 plans them in this process")
-    with _workers(threads, device, None if inline else state, fork, lost, early) as pool:
+    with _workers(threads, device, None if inline else state, fork, early) as pool:
         pending: deque = deque()
         for job in jobs:
             pending.append(pool.submit(_plan, state if inline else None, device, job))
@@ -334,10 +332,10 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
 
 
 @contextmanager
-def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, lost: str, pool=None):
+def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, pool=None):
     """A pool of ``threads`` workers (:func:`_new_pool`; or ``pool``, started already) for the ``with``
-    block, shut down at its end (:func:`_stop`: killed where the block did not finish, an error, a
-    Ctrl-C or work abandoned); a worker gone meanwhile is :class:`WorkerLost`, its message ``lost``."""
+    block of :func:`map_layers`, shut down at its end (:func:`_stop`: killed where the block did not
+    finish, an error, a Ctrl-C or work abandoned); a worker gone meanwhile is :class:`WorkerLost`."""
     from concurrent.futures.process import BrokenProcessPool
 
     if pool is None:
@@ -346,7 +344,8 @@ def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, 
         yield pool
     except BrokenProcessPool:
         _stop(pool, kill=True)
-        raise WorkerLost(lost) from None
+        raise WorkerLost(f"a worker process died while planning layers (killed, or out of memory with {threads} "
+                         f"of them?); --threads 1 plans them in this process") from None
     except BaseException:
         _stop(pool, kill=True)
         raise
