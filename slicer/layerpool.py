@@ -43,6 +43,7 @@ RESULTS_PIPE = 1 << 20  # bytes the results' pipe holds (Linux; 64 KiB by defaul
 _WORK = None            # the worker process's copy of the work object (a pool serves one map_layers call)
 _EARLY = None           # (process, threads, device, pool): workers warm() forked, for the next map_layers
 _PRELOAD: list = []     # the modules warm() named: a fork server imports them before its workers start
+_CL_IMPORTED = False    # whether warm() imported pyopencl here, into a process without it (_forkable)
 
 
 def default_threads() -> int:
@@ -161,14 +162,17 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
 
 def _forkable() -> bool:
     """Whether this process can fork the workers itself: on Linux (macOS's system libraries do not
-    survive a fork), where it has not loaded OpenCL (pyopencl not imported: a context, or the ICD
-    loader's state, does not survive one) and runs no other thread (a lock one held would stay held
-    in the children).  A slicing command has, at its layers, imported numpy, shapely and the slicer,
-    and not pyopencl: a worker forked from it starts at once, and no fork server imports them again
-    (0.1-0.15 s of CPU, and its start, saved: the 40 mm cube 4% quicker, a 5 mm part 14%)."""
+    survive a fork), where it has not loaded OpenCL (a context, or the ICD loader's state, does not
+    survive one: pyopencl not imported, or imported by :func:`warm` and no platform asked for since,
+    ``runtime.platforms_queried``) and runs no other thread (a lock one held would stay held in the
+    children).  A slicing command has, at its layers, imported numpy, shapely and the slicer, and
+    opened no OpenCL platform: a worker forked from it starts at once, and no fork server imports
+    them again (0.1-0.15 s of CPU, and its start, saved: the 40 mm cube 4% quicker, a 5 mm part 14%)."""
     import threading
 
-    return sys.platform.startswith("linux") and "pyopencl" not in sys.modules and threading.active_count() == 1
+    runtime = sys.modules.get(f"{__package__}.runtime")
+    clean = "pyopencl" not in sys.modules or (_CL_IMPORTED and not getattr(runtime, "platforms_queried", False))
+    return sys.platform.startswith("linux") and clean and threading.active_count() == 1
 
 
 def _context(fork: bool = False):
@@ -237,7 +241,7 @@ def warm(threads: int, *modules: str) -> None:
     its layers stops them (:func:`release`).  Otherwise the fork server starts now, importing
     ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer).  The server
     leaves with the command."""
-    global _EARLY
+    global _EARLY, _CL_IMPORTED
     release()                           # workers an earlier warm() left untaken (a caller's, in Python)
     _PRELOAD[:] = modules
     if threads <= 1 or _context().get_start_method() != "forkserver":
@@ -246,7 +250,15 @@ def warm(threads: int, *modules: str) -> None:
         for name in modules:            # the workers have them from the start
             importlib.import_module(name)
         from . import runtime
+        from .interrupts import ctrl_c_held
 
+        # pyopencl too, which opens nothing as it is imported (40-60 ms, and its kernel invoker's
+        # and its device characterization's modules): once here, not in each worker as it starts
+        # (the 40 mm cube: 0.12 s of CPU in all, 2% quicker).  Under the hold, whole (runtime.get).
+        _CL_IMPORTED = _CL_IMPORTED or "pyopencl" not in sys.modules
+        with ctrl_c_held():
+            for name in ("pyopencl", "pyopencl.invoker", "pyopencl.characterize"):
+                importlib.import_module(name)
         device = runtime.requested_device()
         _EARLY = (os.getpid(), threads, device, _new_pool(threads, device, None, True))
     else:

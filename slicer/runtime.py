@@ -181,6 +181,9 @@ def load_source(name: str) -> str:
 
 _RUNTIME: Runtime | None = None
 _REQUESTED: str | None = None
+# Set once this process has asked the ICD loader for its platforms (the loader, and the drivers it
+# loads then, hold state that a fork does not carry: slicer.layerpool forks workers only before).
+platforms_queried = False
 # Set when the OpenCL ICD loader found no platform.  The loader can then crash the interpreter at exit
 # (SIGSEGV in about half the runs seen here), so the CLI leaves with os._exit after its one-line error.
 platform_missing = False
@@ -202,6 +205,8 @@ def requested_device() -> str | None:
 def _pick(spec: str):
     import pyopencl as cl
 
+    global platforms_queried
+    platforms_queried = True
     try:
         platforms = cl.get_platforms()
     except (cl.LogicError, cl.RuntimeError):
@@ -263,6 +268,8 @@ def get() -> Runtime:
 def list_devices() -> list[str]:
     import pyopencl as cl
 
+    global platforms_queried
+    platforms_queried = True
     try:
         platforms = cl.get_platforms()
     except (cl.LogicError, cl.RuntimeError):

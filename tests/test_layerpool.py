@@ -339,8 +339,8 @@ if __name__ == "__main__":
         except WorkerLost as exc:
             print("lost:", "--threads 1" in str(exc))
         parents = set(layerpool.map_layers(Who(), ((i,) for i in range(6)), 2))
-        print(there != me, "pyopencl" in sys.modules, parents == {me})
-    print(layerpool.apart(opencl_here) == me, "pyopencl" in sys.modules)   # no warm(), or after the layers: here
+        print(there != me, runtime.platforms_queried, parents == {me})
+    print(layerpool.apart(opencl_here) == me, runtime.platforms_queried)   # no warm(), or after the layers: here
 """
 
 
@@ -351,8 +351,9 @@ if __name__ == "__main__":
 def test_opencl_work_before_the_layers_is_done_apart_where_the_workers_are_forked(tmp_path, warm, expect):
     """layerpool.apart: where warm() forked the layer workers, a call that loads OpenCL runs in one
     of them (a user's error comes back as such; that worker killed, one line that says what to try),
-    this process never imports pyopencl, and the layer workers forked after it are forked from it;
-    without warm(), or once the layers are done, the call runs here."""
+    this process opens no OpenCL platform (warm() imports pyopencl, which opens none), and the layer
+    workers forked after it are forked from it; without warm(), or once the layers are done, the
+    call runs here."""
     script = tmp_path / "apart.py"
     script.write_text(_APART)
     run = subprocess.run([sys.executable, str(script)] + (["warm"] if warm else []), capture_output=True, text=True,
