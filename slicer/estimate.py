@@ -584,11 +584,12 @@ class Estimator:
         st.x, st.y, st.z = x, y, z
         self.plan.pos = (x, y, z, self.plan.pos[3])
 
-    def feed_text(self, text: str, known=()) -> None:
+    def feed_text(self, text: str, known=(), marks=None, first_mark: int = 0) -> None:
         """:meth:`feed` of the lines of ``text`` (whole lines; universal newlines, as a file in text
         mode reads), without cutting it into a string a line; ``known``: runs of its plain lines with
-        their words, not read again (``BatchReader.read_text``)."""
-        self._run(self.reader.read_text(text, known))
+        their words, not read again; ``marks``: where its layers start instead of its own layer lines,
+        the first numbered ``first_mark`` (``BatchReader.read_text``)."""
+        self._run(self.reader.read_text(text, known, marks, first_mark))
 
     def _run(self, read) -> None:
         lim, plan, names = self.lim, self.plan, self.names

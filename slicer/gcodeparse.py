@@ -432,7 +432,7 @@ class BatchReader:
         while block := list(islice(it, self.chunk)):
             yield from _read_chunk(block, self.wanted, self.st, self.names, self.ids)
 
-    def read_text(self, text: str, known=()) -> Iterator[MoveBatch | Move | Command]:
+    def read_text(self, text: str, known=(), marks=None, first_mark: int = 0) -> Iterator[MoveBatch | Move | Command]:
         """:meth:`read` of the lines of ``text`` as a file opened in text mode gives them (universal
         newlines), in blocks of ``chunk`` lines, without cutting it into a string a line (a slicer's
         own output, estimated as it is written: 370 000 lines on a 40 mm cube).
@@ -441,7 +441,15 @@ class BatchReader:
         read again: (first character, end character, words (7, lines): X Y Z E F I J, NaN where not
         given) of each, in order, whole lines; a block is then cut after a run rather than in it.
         The same moves as text alone gives, where the words are the lines' own (ASCII text only:
-        otherwise the runs are read)."""
+        otherwise the runs are read).
+
+        ``marks`` (None: the text's own layer lines count): the layers come from these instead, the
+        character offsets of line starts, in order, where layer ``first_mark``, ``first_mark + 1``,
+        ... begins; a line before the first is in the layer the last text left off in.  The moves
+        are those of the text with a ``;LAYER:<n>`` line put in at each mark and its own ``;LAYER:``
+        and ``;LAYER_CHANGE`` lines taken out (``slicejob``'s M73 marks: the estimate's layers are
+        the times between them), but for their line numbers, the lines put in not counted."""
+        given = text
         if "\r" in text:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
             known = ()
@@ -449,6 +457,10 @@ class BatchReader:
         if len(data) != len(text):              # characters are not bytes
             known = ()
         nl = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+        mark_lines = None
+        if marks is not None:                   # the line each starts: newlines before it, where text is bytes
+            mark_lines = (np.searchsorted(nl, np.asarray(marks, dtype=np.int64)) if given is text and len(data) == len(text)
+                          else _lines_at(given, marks))
         cut = nl[self.chunk - 1::self.chunk] + 1
         if known:
             lo = np.array([k[0] for k in known])
@@ -465,12 +477,27 @@ class BatchReader:
         if cuts[-1] < len(data):
             cuts.append(len(data))
         k = 0
-        for a, z in zip(cuts, cuts[1:]):
+        if mark_lines is not None:
+            block_lines = np.searchsorted(nl, cuts)             # each block's first line
+            in_block = np.searchsorted(mark_lines, block_lines).tolist()
+        for t, (a, z) in enumerate(zip(cuts, cuts[1:])):
             runs = []
             while k < len(known) and known[k][0] < z:
                 runs.append((known[k][0] - a + 1, known[k][1] - a + 1, known[k][2]))   # + 1: _framed's newline
                 k += 1
-            yield from _read_data(_framed(data[a:z]), self.wanted, self.st, self.names, self.ids, runs)
+            layers = None
+            if mark_lines is not None:
+                lo, hi = in_block[t], in_block[t + 1]
+                layers = (mark_lines[lo:hi] - block_lines[t], first_mark + lo)
+            yield from _read_data(_framed(data[a:z]), self.wanted, self.st, self.names, self.ids, runs, layers)
+
+
+def _lines_at(text: str, offsets) -> np.ndarray:
+    """The line (from 0; universal newlines: a line ends at LF, CR LF or a CR alone) that starts at
+    each character offset of text (line starts, in order), in any text."""
+    c = np.frombuffer(text.encode("utf-32-le", "surrogatepass"), np.uint32)
+    breaks = np.flatnonzero((c == 10) | ((c == 13) & (np.r_[c[1:], 0] != 10)))
+    return np.searchsorted(breaks, np.asarray(offsets, dtype=np.int64))
 
 
 def _table(codes, values=None) -> bytes:
@@ -504,13 +531,15 @@ def _framed(lines: bytes) -> bytes:
     return b"".join((b"\n", lines, b"" if lines.endswith(b"\n") else b"\n", bytes(_PAD)))
 
 
-def _read_data(data: bytes, wanted, st, names, ids, known=()):
+def _read_data(data: bytes, wanted, st, names, ids, known=(), layers=None):
     """The moves and commands of the lines in ``data`` (a newline, the lines each ending with one, _PAD
     zero bytes), from state ``st`` (left at the state after them).
 
     ``known``: runs of plain lines whose words the caller has (a slicer's own moves, written from
     those numbers): (first byte, end byte, words (7, lines): X Y Z E F I J, NaN where not given) of
-    each, in order, whole lines of data; their bytes are not read again."""
+    each, in order, whole lines of data; their bytes are not read again.  ``layers``: (the lines
+    where a layer starts, in order, and the first one's number), the layers instead of the lines'
+    own markers (``BatchReader.read_text``'s marks)."""
     end = len(data) - _PAD
     b = np.frombuffer(data, np.uint8)
     nl = np.flatnonzero(b[:end] == 10)              # line k runs from nl[k] + 1 to nl[k + 1]
@@ -583,7 +612,18 @@ def _read_data(data: bytes, wanted, st, names, ids, known=()):
         return ids[name]
 
     first = np.searchsorted(np.array(mark_at, dtype=np.intp), fast)   # markers before each plain line
-    fast_layer = np.array([st.layer, *mark_layer])[first]
+    if layers is None:
+        fast_layer = np.array([st.layer, *mark_layer])[first]
+    else:                           # each line in the layer of the last start at or before it
+        starts_at, first_layer = layers
+        before = st.layer
+
+        def layer_at(k):
+            return np.where(k >= 0, first_layer + k, before)
+
+        fast_layer = layer_at(np.searchsorted(starts_at, fast, side="right") - 1)
+        layer = first_layer + len(starts_at) - 1 if len(starts_at) else before
+        slow = [(k, raw, int(layer_at(bisect_right(starts_at, k) - 1)), *rest) for k, raw, _, *rest in slow]
     fast_feature = np.array([fid(st.feature), *(fid(f) for f in mark_feature)])[first]
 
     # Runs of plain lines between the lines read_moves reads.

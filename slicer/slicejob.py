@@ -857,9 +857,9 @@ class _EstimatedFile:
 
     With ``marks``, for the M73 lines (``remaining.progress_lines``): each ``;LAYER:`` and ``;TYPE:``
     line is a mark, and between them a line start every ``EVERY`` characters or so (a long run of one
-    feature takes minutes). The estimator is fed a ``;LAYER:<k>`` line before each (k counting the
-    marks; the file's own ``;LAYER:`` lines hidden from it), so that its per-layer times are the
-    times between marks."""
+    feature takes minutes). The estimator's layers are the marks instead of the file's own
+    ``;LAYER:`` lines (``Estimator.feed_text``), so that its per-layer times are the times between
+    marks."""
 
     FEED = 1 << 18                              # characters held before they are estimated
     EVERY = 1024
@@ -913,42 +913,16 @@ class _EstimatedFile:
 
     def _feed(self) -> None:
         text = "".join(self.held)
+        known = [(a, b, moves.words()) for a, b, moves in self.runs]
         if self.marking:
-            text = text.replace("\n;LAYER:", "\n;layer:")      # the same length
-            if text.startswith(";LAYER:"):
-                text = ";layer:" + text[7:]
-        k = bisect.bisect_left(self.marks, self.fed, lo=self.count)
-        end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
-        marks = [off - self.fed for off in self.marks[k:end]]
-        pieces, pos = [], 0
-        for at in marks:
-            pieces += [text[pos:at], f";LAYER:{self.count}\n"]
-            pos = at
-            self.count += 1
-        pieces.append(text[pos:])
-        known = self._known(text, marks, [len(p) for p in pieces[1::2]])
-        self.est.feed_text("".join(pieces), known)          # lines as the file gives them back
+            k = self.count
+            end = bisect.bisect_left(self.marks, self.fed + len(text), lo=k)
+            self.est.feed_text(text, known, [off - self.fed for off in self.marks[k:end]], k)
+            self.count = end
+        else:
+            self.est.feed_text(text, known)
         self.fed += len(text)
         self.held, self.size, self.runs = [], 0, []
-
-    def _known(self, text: str, marks: list[int], inserted: list[int]) -> list:
-        """The held runs of known words where they land in the text fed (``marks``: where a line of
-        ``inserted`` characters goes in before each), a run cut in two at a mark inside it."""
-        shift = [0, *itertools.accumulate(inserted)]          # characters put in before mark j
-        out = []
-        for a, b, moves in self.runs:
-            words = moves.words()
-            j = bisect.bisect_right(marks, a)                # marks at or before the run's start
-            inner = marks[j:bisect.bisect_left(marks, b, lo=j)]
-            if not inner:
-                out.append((a + shift[j], b + shift[j], words))
-                continue
-            ends = np.flatnonzero(np.frombuffer(text[a:b].encode("ascii"), np.uint8) == 10) + 1
-            cut = [0, *np.searchsorted(ends, np.array(inner) - a, side="right").tolist(), words.shape[1]]
-            pos = [a, *inner, b]
-            out += [(pos[t] + shift[j + t], pos[t + 1] + shift[j + t], words[:, cut[t]:cut[t + 1]])
-                    for t in range(len(pos) - 1)]
-        return out
 
     def estimate(self):
         """The estimate of everything written."""

@@ -655,6 +655,31 @@ def test_text_read_whole_is_its_lines_read(lines, ending, last, chunk, parts):
     assert _moves(item for piece in pieces for item in whole.read_text(piece)) == want
 
 
+@settings(max_examples=200, deadline=None)
+@given(lines=st.lists(st.sampled_from(["G1 X1 Y2 E0.5", "G0 X3 F9000", "G1 X1.5 E1.25", ";TYPE:FILL", ";LAYER:2",
+                                       ";LAYER_CHANGE", "G4 S1", "G28 X", "G92 E0", "M204 S800", "", "; 215\u00b0C",
+                                       "G2 X5 Y5 I2 J0 E2", "G1 X2 ; a note", "G1 Y7 E3\r", "G1 X4 E3.5\r\n"]),
+                      max_size=40),
+       ending=st.sampled_from(["\n", "\r\n", "\r"]), chunk=st.integers(1, 9), data=st.data())
+def test_marks_are_the_layers_of_lines_put_in_before_them(lines, ending, chunk, data):
+    """BatchReader.read_text's marks (the slicer's M73 marks, the estimate's layers): the moves of
+    the text with a ``;LAYER:<n>`` line put in at each mark and its own layer lines hidden, part
+    after part, any text (universal newlines, not ASCII)."""
+    marks = sorted(set(data.draw(st.lists(st.integers(0, len(lines)), max_size=8))))
+    parts = sorted(set(data.draw(st.lists(st.integers(0, len(lines)), max_size=3))) | {0, len(lines)})
+    hidden = [";layer" + ln[6:] if ln.startswith(";LAYER") else ln for ln in lines]
+    put_in = "".join((f";LAYER:{marks.index(i)}" + ending if i in marks else "") + hidden[i] + ending
+                     for i in range(len(lines))) + (f";LAYER:{len(marks) - 1}" + ending if len(lines) in marks else "")
+    want = _moves(BatchReader(("M204",), chunk).read_text(put_in))
+    reader, got, count = BatchReader(("M204",), chunk), [], 0
+    for a, b in itertools.pairwise(parts):
+        piece = [ln + ending for ln in lines[a:b]]
+        starts = [sum(map(len, piece[:i - a])) for i in marks if a <= i < b]
+        got += reader.read_text("".join(piece), (), starts, count)
+        count += len(starts)
+    assert _moves(got) == want
+
+
 @pytest.mark.parametrize("lines", [
     ["G1 X1 E0.7", "G1 X2 E0.1", "G1 X3 E0.2", "G1 X4 E0.3"],        # E axis += (E - axis) rounds off E
     ["G1 X1 E0.7", "G1 X2 E0.1", "G92 E0.7", "G1 X3 E0.1", "G1 X4 E0.2", "G92 E0", "G92 E0.3"],
