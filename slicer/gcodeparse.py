@@ -570,7 +570,7 @@ def _read_data(data: bytes, wanted, st, names, ids, known=(), layers=None):
         words[:, run_lines] = np.concatenate([k[2] for k in known], axis=1)
     if arc.any():                               # no centre: read_moves skips it (F still counts)
         arc &= plain
-        plain[arc & (np.nan_to_num(words[5]) == 0.0) & (np.nan_to_num(words[6]) == 0.0)] = False
+        plain[arc & ~(np.abs(words[5]) > 0.0) & ~(np.abs(words[6]) > 0.0)] = False      # 0 or NaN (not given)
         arc &= plain
     fast = np.flatnonzero(plain)
     words = words[:, fast]
@@ -757,8 +757,9 @@ def _plain_moves(st, words, lines, restarts, layer, feature, names, arc=None) ->
         return None
     if arc is None or not arc[keep].any():
         return MoveBatch(x[keep], y[keep], z[keep], e[keep], f[keep], layer[keep], feature[keep], names, begin)
+    ci, cj = ci[keep], cj[keep]             # (finite where given: the numbers of plain lines)
     return MoveBatch(x[keep], y[keep], z[keep], e[keep], f[keep], layer[keep], feature[keep], names, begin,
-                     arc[keep], np.nan_to_num(ci[keep]) * u, np.nan_to_num(cj[keep]) * u)
+                     arc[keep], np.where(np.isnan(ci), 0.0, ci) * u, np.where(np.isnan(cj), 0.0, cj) * u)
 
 
 def _e_steps(target, at, restarts, axis):
