@@ -199,9 +199,9 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
     is a chord of, NaN for a straight segment (and for row 0), so that a
     writer can put a fillet's chords back as one arc (``Writer.extrude_chain``).
     """
-    if tol <= 0 or not paths or max(len(p) for p in paths) < 3:
-        return (paths, [np.full((len(p), 2), np.nan) for p in paths]) if centres else paths
     lens = np.array([len(p) for p in paths])
+    if tol <= 0 or not paths or lens.max() < 3:
+        return (paths, [np.full((len(p), 2), np.nan) for p in paths]) if centres else paths
     p = np.concatenate(paths).astype(float)
     ends = np.cumsum(lens)
     first = ends - lens
@@ -237,12 +237,14 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
     ci = np.full(len(p), -1)
     ci[c[ok]] = np.flatnonzero(ok)
     j = ci[src_pt]
-    fil = j >= 0
-    jj = j[fil]
-    ang = a0[jj] + turn[jj] * (k[fil] / chords[jj])
-    out[fil] = centre[jj] + r[jj, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    fil = np.flatnonzero(j >= 0)                        # the fillets' points
+    jj, kf = j[fil], k[fil]
+    ang = a0[jj] + turn[jj] * (kf / chords[jj])
+    rj = r[jj]
+    out[fil, 0] = centre[jj, 0] + rj * np.cos(ang)
+    out[fil, 1] = centre[jj, 1] + rj * np.sin(ang)
     if centres:                         # the chords after a fillet's first tangent point
-        on = np.flatnonzero(fil)[k[fil] > 0]
+        on = fil[kf > 0]
         arc = np.full((len(out), 2), np.nan)
         arc[on] = centre[j[on]]
     # Where two fillets meet in the middle of a segment, their tangent points coincide: keep one.

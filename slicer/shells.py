@@ -134,8 +134,10 @@ def unsupported(section, under, step: float, spacing: float) -> Overhang | None:
     ``spacing``, along either axis of its smallest enclosing rectangle, land on that edge at both
     ends, crossing air between them, for at least half their length (an opening spanned between
     two walls). A ledge held on one side only is not, nor an island that touches nothing below."""
+    if under is None or section is under:       # (a prism's layers: the very section of the layer below)
+        return None
     section = as_multipolygon(section)
-    if section.is_empty or under is None or section == under:
+    if section.is_empty or section == under:
         return None
     under = as_multipolygon(under)
     grown = as_multipolygon(shapely.buffer(under, step, quad_segs=4))
@@ -201,7 +203,10 @@ def as_multipolygon(geom) -> shapely.MultiPolygon:
     """The polygonal part of any shapely geometry, as a MultiPolygon (slivers and lines dropped)."""
     if geom is None or geom.is_empty:
         return _EMPTY
-    polys = [g for g in shapely.get_parts(geom) if g.geom_type == "Polygon" and not g.is_empty]
+    parts = shapely.get_parts(geom)
+    if geom.geom_type == "MultiPolygon" and not shapely.is_empty(parts).any():
+        return geom                     # one already (a layer's section and regions, mostly): not copied
+    polys = [g for g in parts if g.geom_type == "Polygon" and not g.is_empty]
     if not polys:
         sub = [as_multipolygon(g) for g in shapely.get_parts(geom) if g.geom_type == "GeometryCollection"]
         polys = [p for m in sub for p in m.geoms]
