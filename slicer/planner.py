@@ -136,7 +136,12 @@ def open_order(paths: list[np.ndarray], pos) -> tuple[np.ndarray, np.ndarray]:
     if not paths:
         return np.zeros(0, np.int64), np.zeros(0, bool)
     starts, _, _, ends = path_ends(paths)
-    return _tour(starts, ends, pos, NEIGHBOURS, TWO_OPT_PASSES)
+    return ends_order(starts, ends, pos)
+
+
+def ends_order(starts: np.ndarray, ends: np.ndarray, pos) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`open_order` of paths given by their first and last points (n, 2), n > 0."""
+    return _tour(np.asarray(starts, float), np.asarray(ends, float), pos, NEIGHBOURS, TWO_OPT_PASSES)
 
 
 def start_loop_near(loop: np.ndarray, pos) -> np.ndarray:
@@ -202,7 +207,21 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
     lens = np.array([len(p) for p in paths])
     if tol <= 0 or not paths or lens.max() < 3:
         return (paths, [np.full((len(p), 2), np.nan) for p in paths]) if centres else paths
-    p = np.concatenate(paths).astype(float)
+    out, arc, counts = round_corners_gathered(np.concatenate(paths), lens, tol, step, max_turn, min_chord, centres)
+    cuts = np.cumsum(counts)[:-1]
+    if centres:
+        return split_rows(out, cuts), split_rows(arc, cuts)
+    return split_rows(out, cuts)
+
+
+def round_corners_gathered(flat: np.ndarray, lens: np.ndarray, tol: float, step: float = math.radians(15.0),
+                           max_turn: float = math.radians(150.0), min_chord: float = 0.25, centres: bool = False):
+    """:func:`round_corners` of paths given as all their points (M, 2) and each one's point count:
+    (all the rounded paths' points, their centres (None without ``centres``), each one's count)."""
+    lens = np.asarray(lens, np.int64)
+    p = np.asarray(flat).astype(float)
+    if tol <= 0 or not len(lens) or lens.max() < 3:
+        return p, (np.full((len(p), 2), np.nan) if centres else None), lens
     ends = np.cumsum(lens)
     first = ends - lens
     d = np.diff(p, axis=0)                              # the segment after each point (across paths too)
@@ -248,20 +267,30 @@ def round_corners(paths: list[np.ndarray], tol: float, step: float = math.radian
         arc = np.full((len(out), 2), np.nan)
         arc[on] = centre[j[on]]
     # Where two fillets meet in the middle of a segment, their tangent points coincide: keep one.
-    pid = np.repeat(np.repeat(np.arange(len(paths)), lens), count)
+    pid = np.repeat(np.repeat(np.arange(len(lens)), lens), count)
     gap = np.hypot(*np.diff(out, axis=0).T)
     keep = np.concatenate([[True], (gap > 1e-9) | (pid[1:] != pid[:-1])])
     keep[np.cumsum(np.add.reduceat(count, first)) - 1] = True          # every path keeps its last point
-    out, pid = out[keep], pid[keep]
-    cuts = np.flatnonzero(np.diff(pid)) + 1
-    if centres:
-        return split_rows(out, cuts), split_rows(arc[keep], cuts)
-    return split_rows(out, cuts)
+    counts = np.bincount(pid[keep], minlength=len(lens))             # (its first point too: at least 1)
+    return out[keep], (arc[keep] if centres else None), counts
 
 
-def reversed_centres(centres: np.ndarray) -> np.ndarray:
-    """:func:`round_corners`' centres of a path's segments for the path reversed (``p[::-1]``)."""
-    return np.concatenate((centres[:1], centres[:0:-1]))
+def ordered(flat: np.ndarray, lens: np.ndarray, order: np.ndarray, flip: np.ndarray, centres=None):
+    """Paths given as all their points and each one's count, taken in ``order``, those of ``flip``
+    reversed (``p[::-1]``), as arrays; and with ``centres`` (:func:`round_corners_gathered`'s), each
+    one's centres for the way it goes, else None (a path reversed: row 0 stays, row i > 0 is the
+    centre of the segment that now ends at point i, the one that ended at point n - i): in one pass."""
+    first = np.cumsum(lens) - lens
+    n = lens[order]
+    start = np.cumsum(n) - n
+    q = np.arange(int(n.sum())) - np.repeat(start, n)          # a point's place in its path as taken
+    back = np.repeat(np.asarray(flip, bool), n)
+    a = np.repeat(first[order], n)
+    b = a + np.repeat(n - 1, n)                                 # the path's last point
+    paths = split_rows(flat[np.where(back, b - q, a + q)], start[1:])
+    if centres is None:
+        return paths, None
+    return paths, split_rows(centres[np.where(back, np.where(q == 0, a, b + 1 - q), a + q)], start[1:])
 
 
 def _ring_arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float) -> np.ndarray:

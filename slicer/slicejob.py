@@ -409,21 +409,18 @@ class Slicer:
         nearest = self.s.foam_order == "nearest" and self.foam is not None
         if nearest and paths:
             paths = graph.walls_of(paths)
-        if self.arcs and self.foam is not None:       # hatch lines have no corners to round
-            paths, centres = planner.round_corners(paths, self.s.infill_smoothing, centres=True)
-        else:
-            paths, centres = planner.round_corners(paths, self.s.infill_smoothing), None
         if not paths:
             return []
-        if nearest:
-            starts = np.array([w[0] for w in paths], float)
-            ends = np.array([w[-1] for w in paths], float)
-            order, flip = planner.nearest_neighbour(starts, ends, pos)
-        else:
-            order, flip = planner.open_order(paths, pos)
-        return [(paths[i][::-1] if f else paths[i],
-                 None if centres is None else (planner.reversed_centres(centres[i]) if f else centres[i]))
-                for i, f in zip(order, flip)]
+        # All the paths in one array, from the fillets to the order (a foam layer has a hundred).
+        flat, centres, lens = planner.round_corners_gathered(
+            np.concatenate(paths), [len(p) for p in paths], self.s.infill_smoothing,
+            centres=self.arcs and self.foam is not None)        # hatch lines have no corners to round
+        last = np.cumsum(lens) - 1
+        starts, ends = flat[last + 1 - lens], flat[last]
+        order, flip = (planner.nearest_neighbour(starts, ends, pos) if nearest
+                       else planner.ends_order(starts, ends, pos))
+        paths, centres = planner.ordered(flat, lens, order, flip, centres)
+        return list(zip(paths, centres if centres is not None else [None] * len(paths)))
 
     def island(self, poly, h: float, solid_part, keep: int = 8):
         """(perimeters, solid region, sparse region, rim) of one island of height h whose skin mask

@@ -109,7 +109,9 @@ def test_fillets_are_written_as_arcs_through_their_chords(legs, relative, tol, f
         paths.append(np.array(pts))
     rounded, centres = planner.round_corners(paths, tol, centres=True)
     if flip:
-        rounded, centres = [p[::-1] for p in rounded], [planner.reversed_centres(c) for c in centres]
+        n = len(rounded)
+        rounded, centres = planner.ordered(np.concatenate(rounded), np.array([len(p) for p in rounded]),
+                                           np.arange(n), np.ones(n, bool), np.concatenate(centres))
     chords, fa = _writer(relative, start, retracted)
     chords.extrude_chain(rounded, 0.0333, 40.0)
     arcs, fb = _writer(relative, start, retracted)

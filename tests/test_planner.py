@@ -274,6 +274,25 @@ def test_short_segments_limit_the_fillet():
     assert np.allclose(q[1], [0.1, 0.0])
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.integers(1, 9), min_size=1, max_size=8), st.integers(0, 2**31 - 1))
+def test_paths_taken_in_order_each_its_way(lengths, seed):
+    """planner.ordered: the gathered paths in the order given, each flipped one reversed, and the
+    centres of its segments with it (row 0 its own first row, row i > 0 the centre of the segment
+    that now ends at point i: the one that ended at point n - i)."""
+    rng = np.random.default_rng(seed)
+    paths = [rng.uniform(-5, 5, size=(n, 2)) for n in lengths]
+    cents = [rng.uniform(-5, 5, size=(n, 2)) for n in lengths]
+    order = rng.permutation(len(paths))
+    flip = rng.random(len(paths)) < 0.5
+    got, got_c = planner.ordered(np.concatenate(paths), np.array(lengths), order, flip, np.concatenate(cents))
+    assert planner.ordered(np.concatenate(paths), np.array(lengths), order, flip)[1] is None
+    for k, (i, f) in enumerate(zip(order, flip)):
+        assert np.array_equal(got[k], paths[i][::-1] if f else paths[i])
+        c = cents[i]
+        assert np.array_equal(got_c[k], np.concatenate((c[:1], c[:0:-1])) if f else c)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(2, 12), min_size=1, max_size=6), st.floats(0.01, 0.3), st.integers(0, 2**31 - 1))
 def test_rounded_corners_name_the_centre_of_each_fillet_chord(lengths, tol, seed):
@@ -290,11 +309,12 @@ def test_rounded_corners_name_the_centre_of_each_fillet_chord(lengths, tol, seed
         r0 = np.hypot(*(q[on - 1] - c[on]).T)
         r1 = np.hypot(*(q[on] - c[on]).T)
         assert np.allclose(r0, r1, rtol=1e-9, atol=1e-9)
-        back = planner.reversed_centres(c)
-        rq = q[::-1]
+        (rq,), (back,) = planner.ordered(q, np.array([len(q)]), np.array([0]), np.array([True]), c)
+        assert np.array_equal(rq, q[::-1])
         on = np.flatnonzero(~np.isnan(back[:, 0]))
         assert np.allclose(np.hypot(*(rq[on - 1] - back[on]).T), np.hypot(*(rq[on] - back[on]).T))
-        assert np.array_equal(planner.reversed_centres(back), c, equal_nan=True)
+        (qq,), (cc,) = planner.ordered(rq, np.array([len(q)]), np.array([0]), np.array([True]), back)
+        assert np.array_equal(qq, q) and np.array_equal(cc, c, equal_nan=True)
     # A right angle's fillet: its chords all about the one centre.
     (q,), (c,) = planner.round_corners([np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])], 0.1, min_chord=0.0,
                                        centres=True)
