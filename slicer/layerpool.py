@@ -254,7 +254,8 @@ def warm(threads: int, *modules: str) -> None:
 
         # pyopencl too, which opens nothing as it is imported (40-60 ms, and its kernel invoker's
         # and its device characterization's modules): once here, not in each worker as it starts
-        # (the 40 mm cube: 0.12 s of CPU in all, 2% quicker).  Under the hold, whole (runtime.get).
+        # (the 40 mm cube's workers ready after 20 ms of CPU instead of 63-66).  Under the hold,
+        # whole (runtime.get).
         _CL_IMPORTED = _CL_IMPORTED or "pyopencl" not in sys.modules
         with ctrl_c_held():
             for name in ("pyopencl", "pyopencl.invoker", "pyopencl.characterize"):
