@@ -242,24 +242,20 @@ def warm(threads: int, *modules: str) -> None:
     ``modules``: it takes about 0.25 s (Python, numpy, shapely, pyopencl, the slicer).  The server
     leaves with the command."""
     global _EARLY, _CL_IMPORTED
+    from . import runtime
+
     release()                           # workers an earlier warm() left untaken (a caller's, in Python)
     _PRELOAD[:] = modules
+    # pyopencl, which opens nothing as it is imported (40-60 ms): once here, where workers forked
+    # later have it from the start (the 40 mm cube's are ready after 20 ms of CPU instead of
+    # 63-66), and a missing one is the user's one-line error before any work.
+    _CL_IMPORTED = _CL_IMPORTED or "pyopencl" not in sys.modules
+    runtime.import_pyopencl()
     if threads <= 1 or _context().get_start_method() != "forkserver":
         return
     if _forkable():
         for name in modules:            # the workers have them from the start
             importlib.import_module(name)
-        from . import runtime
-        from .interrupts import ctrl_c_held
-
-        # pyopencl too, which opens nothing as it is imported (40-60 ms, and its kernel invoker's
-        # and its device characterization's modules): once here, not in each worker as it starts
-        # (the 40 mm cube's workers ready after 20 ms of CPU instead of 63-66).  Under the hold,
-        # whole (runtime.get).
-        _CL_IMPORTED = _CL_IMPORTED or "pyopencl" not in sys.modules
-        with ctrl_c_held():
-            for name in ("pyopencl", "pyopencl.invoker", "pyopencl.characterize"):
-                importlib.import_module(name)
         device = runtime.requested_device()
         _EARLY = (os.getpid(), threads, device, _new_pool(threads, device, None, True))
     else:

@@ -254,15 +254,25 @@ def get() -> Runtime:
         #   generated.", and resets SIGINT to the default, which can kill the process);
         # - pyopencl's kernel-invoker cache, made on the first kernel call otherwise, is made.
         with ctrl_c_held():
-            try:
-                import pyopencl as cl
-            except ImportError as exc:
-                raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
+            cl = import_pyopencl()
             dev = _pick(spec)
             ctx = cl.Context([dev])
-            import pyopencl.invoker  # noqa: F401
             _RUNTIME = Runtime(ctx=ctx, queue=cl.CommandQueue(ctx), device=dev, _programs={})
     return _RUNTIME
+
+
+def import_pyopencl():
+    """pyopencl, imported whole under the Ctrl-C hold with the modules its kernel calls and device
+    queries load on first use (pyopencl's invoker and characterization); opens nothing (no platform,
+    no driver). Missing, it is the user's error, in one line."""
+    with ctrl_c_held():
+        try:
+            import pyopencl as cl
+            import pyopencl.characterize  # noqa: F401
+            import pyopencl.invoker  # noqa: F401
+        except ImportError as exc:
+            raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
+    return cl
 
 
 def list_devices() -> list[str]:

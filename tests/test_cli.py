@@ -111,6 +111,20 @@ def test_no_opencl_platform_names_the_fix(tmp_path):
     assert not (tmp_path / "o.geojson").exists()
 
 
+@pytest.mark.parametrize("argv", [[], ["--threads", "1"], ["--foam", "none"], ["--foam", "knearest"]])
+def test_a_slice_without_pyopencl_names_the_fix(tmp_path, argv):
+    """pyopencl that cannot be imported: one line that says what to install, exit code 2, no file,
+    whichever foam and however many workers (the layers' code imports it in many places)."""
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "lib" / "pyopencl.py").write_text('raise ImportError("No module named pyopencl")\n')
+    out = tmp_path / "o.gcode"
+    path = os.pathsep.join([str(tmp_path / "lib"), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    res = run("slice", "-q", "-o", str(out), *argv, env={"PYTHONPATH": path})
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip() == "foamslicer: error: pyopencl is not installed (No module named pyopencl): pip install pyopencl"
+    assert not out.exists() and not any(p.name != "lib" for p in tmp_path.iterdir())
+
+
 def test_unknown_device(tmp_path):
     res = run("foam", "paths", "--z", "1", "--device", "quantum", "--out", str(tmp_path / "o.geojson"))
     assert res.returncode == 2 and "no OpenCL device matches" in res.stderr
