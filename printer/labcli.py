@@ -86,7 +86,7 @@ def cmd_specimen(args) -> int:
     from slicer.layerpool import threads_option, warm
 
     threads = threads_option(args.threads, "specimen")
-    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers' server starts now
+    warm(threads, "slicer.slicejob", "slicer.conefoam")     # the workers ready to start (layerpool.warm)
     return _specimens(args, threads)
 
 
