@@ -35,7 +35,7 @@ def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray,
     total = cum[-1]
     ring2 = np.vstack([ring[:-1], ring])
     cum2 = np.concatenate([cum[:-1], cum + total])
-    s0, s1 = s[which], np.roll(s, -1)[which]
+    s0, s1 = s[which], np.concatenate((s[1:], s[:1]))[which]
     s1 = np.where(s1 < s0, s1 + total, s1)
     lo = np.searchsorted(cum2, s0 + ON_RIM, side="right")       # the first vertex past s0 (and ON_RIM)
     hi = np.maximum(np.searchsorted(cum2, s1 - ON_RIM, side="left"), lo)
@@ -45,7 +45,7 @@ def _ways(ring: np.ndarray, cum: np.ndarray, s: np.ndarray, ends: np.ndarray,
     at = np.arange(len(way_of)) - start[way_of]                 # a point's place in its way
     flat = ring2[np.minimum(lo[way_of] + at - 1, len(ring2) - 1)]
     flat[start] = ends[which]
-    flat[start + count - 1] = np.roll(ends, -1, axis=0)[which]
+    flat[start + count - 1] = ends[(which + 1) % len(ends)]
     return flat, start
 
 
@@ -136,7 +136,7 @@ def connect(paths: list[np.ndarray], region, max_len: float, rim=None) -> list[n
         o = np.argsort(s, kind="stable")
         near, s = near[o], s[o]
         n = len(near)
-        gap = (np.roll(s, -1) - s) % cum[-1]
+        gap = (np.concatenate((s[1:], s[:1])) - s) % cum[-1]
         first = (int(np.argmax(gap)) + 1) % n           # start after the longest gap: the ring's natural break
         # The ways' shapes do not depend on the joins made: those short enough, and on the rim, at once.
         short = np.flatnonzero((gap > 0) & (gap <= max_len))

@@ -277,7 +277,7 @@ class Writer:
         # a point under 5e-4 mm from the one before is the same point, and dropped here, but where it
         # comes second in its path (the first goes where the travel leaves the nozzle): then path by path.
         keep = np.ones(len(q), bool)
-        short = np.r_[step, np.inf] < 5e-4              # the step from each point to the next
+        short = np.concatenate((step, [np.inf])) < 5e-4     # the step from each point to the next
         after_first = np.ones(len(q), bool)
         after_first[first] = False
         keep[np.flatnonzero(short & after_first) + 1] = False
@@ -397,7 +397,7 @@ class Writer:
         heads = on & ~cont
         if not heads.any():
             return
-        last = on & ~np.r_[cont[1:], False]
+        last = on & ~np.concatenate((cont[1:], [False]))
         head, tail = np.flatnonzero(heads), np.flatnonzero(last)
         p0, p1 = q[head - 1], q[tail]
         off = np.round(cen[tail] - p0, 3)

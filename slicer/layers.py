@@ -116,7 +116,7 @@ class _Cutter:
         if len(faces) == 0:
             return shapely.MultiPolygon()
         above = self.z[self.faces[faces]] >= z
-        after = np.roll(above, -1, axis=1)
+        after = above[:, [1, 2, 0]]                  # each corner's next (np.roll: 5 us more a call)
         # Along a face's boundary the plane is crossed once downwards and once upwards; with
         # outward faces the segment runs from the downward crossing to the upward one, leaving the
         # solid on its left seen from above.
@@ -169,7 +169,8 @@ def _walk(successor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _loops(pts: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closed loops (points, loop number per point, loops contiguous) without repeated points and
     without points on the straight segment between their neighbours (:func:`_drop_collinear`)."""
-    keep = np.linalg.norm(pts - pts[_previous(loop)], axis=1) > _POINT_TOL
+    d = pts - pts[_previous(loop)]
+    keep = np.sqrt(np.add.reduce(d * d, axis=1)) > _POINT_TOL     # np.linalg.norm's sum, without its wrapper
     return _drop_collinear(pts[keep], loop[keep])
 
 
@@ -250,8 +251,8 @@ def _previous(loop: np.ndarray) -> np.ndarray:
     """Index of each point's predecessor in its loop (loops contiguous, closed)."""
     prev = np.arange(len(loop)) - 1
     if len(loop):
-        first = np.flatnonzero(np.r_[True, loop[1:] != loop[:-1]])
-        last = np.r_[first[1:], len(loop)] - 1
+        first = np.flatnonzero(np.concatenate(([True], loop[1:] != loop[:-1])))
+        last = np.concatenate((first[1:], [len(loop)])) - 1
         prev[first] = last
     return prev
 
