@@ -92,7 +92,7 @@ def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
 
 def _open_device(runtime) -> None:
     """This worker's OpenCL context, and the programs every slice runs, made as it starts rather than
-    in its first layer (pyopencl's import, the platform, the context and two programs: 60-80 ms):
+    in its first layer (the platform, the context and two programs; pyopencl came with the fork):
     where :func:`warm` forked the workers, while the command still reads its model.  A failure is
     left for the first layer, which reports it as the user's error it is (no OpenCL platform, say)."""
     try:
@@ -229,7 +229,8 @@ def _widen_results_pipe(pool) -> None:
 
 def warm(threads: int, *modules: str) -> None:
     """Get the workers of a command's :func:`map_layers` call ready ahead, while the command reads
-    its model and profiles.
+    its model and profiles.  First, for every command, pyopencl is imported
+    (``runtime.import_pyopencl``: it opens nothing, and a missing one is the user's error now).
 
     A process that can fork them itself (:func:`_forkable`) imports ``modules`` and forks them now:
     each makes its OpenCL context as it starts (:func:`_open_device`), and the next map_layers call

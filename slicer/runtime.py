@@ -262,8 +262,8 @@ def get() -> Runtime:
 
 
 def import_pyopencl():
-    """pyopencl, imported whole under the Ctrl-C hold with the modules its kernel calls and device
-    queries load on first use (pyopencl's invoker and characterization); opens nothing (no platform,
+    """pyopencl, imported whole under the Ctrl-C hold with the modules its program builds and kernel
+    calls load on first use (pyopencl's characterization and invoker); opens nothing (no platform,
     no driver). Missing, it is the user's error, in one line."""
     with ctrl_c_held():
         try:
