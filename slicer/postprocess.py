@@ -1046,7 +1046,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
         if ordered_paths:
             pos = np.array([start.x, start.y])
             starts = np.array([p[0] for p in ordered_paths])
-            prev = np.vstack([pos[None, :], [p[-1] for p in ordered_paths[:-1]]])
+            prev = np.array([pos] + [p[-1] for p in ordered_paths[:-1]])      # where each path is reached from
             flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
             # Runs of paths reached without retracting are written in one go.
             cuts = [0] + [k for k in range(1, len(flags)) if flags[k]] + [len(flags)]

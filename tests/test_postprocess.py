@@ -135,6 +135,29 @@ def test_foam_inside_region_and_perimeters(sliced):
     assert checked >= 5
 
 
+@pytest.mark.parametrize("foam", [("--foam", "knearest"), ("--foam", "cone", "--cell", "22")])
+def test_a_block_of_one_foam_path(sliced, tmp_path, foam):
+    """The k-nearest foam's long chains, or cone cells larger than the part, give a sparse-infill block
+    one path: it is written like any other (it once stopped the command with a traceback), inside the
+    block's region."""
+    src, _ = sliced["abs"]
+    dst = tmp_path / "one.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *foam, "-q"]) == 0
+    orig, _ = scan(_lines(src), PRUSA)
+    new, _ = scan(_lines(dst), PRUSA)
+    singles = 0
+    for lo, ln in zip(orig, new):
+        if not lo.blocks:
+            continue
+        runs = _runs([m for b in ln.blocks for m in b.moves], lambda f: True)
+        singles += len(runs) == 1
+        width = next(m.width for b in lo.blocks for m in b.moves if m.e > m.e0)
+        region, _ = layer_regions(lo, PRUSA, width, 0.25)
+        segs = [m for b in ln.blocks for m in b.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+        assert segs and shapely.covers(region.buffer(2e-3), shapely.linestrings(
+            [[(m.x0, m.y0), (m.x, m.y)] for m in segs])).all()
+    assert singles >= 1
+
 def test_filament_and_time_change(sliced):
     src, dst = sliced["abs"]
     ma = [m for m in read_moves(_lines(src)) if isinstance(m, Move)]
