@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .gcodeparse import BatchReader, Command, MoveBatch, arc_geometry, flatten_arc
+from .gcodeparse import BatchReader, Command, MoveBatch, arc_geometry, arc_sweeps, flatten_arc
 
 __all__ = ["Estimate", "Estimator", "MachineLimits", "estimate"]
 
@@ -526,9 +526,7 @@ def _flatten_arcs(m: MoveBatch, lim: MachineLimits) -> MoveBatch:
     cx, cy = x0[a] + ci, y0[a] + cj
     r = np.hypot(ci, cj)
     a0 = np.arctan2(-cj, -ci)
-    sweep = np.arctan2(m.y[a] - cy, m.x[a] - cx) - a0
-    sweep = np.where(m.arc[a] == 3, np.where(sweep <= 1e-12, sweep + 2.0 * math.pi, sweep),
-                     np.where(sweep >= -1e-12, sweep - 2.0 * math.pi, sweep))
+    sweep = arc_sweeps(-ci, -cj, m.x[a] - cx, m.y[a] - cy, m.arc[a] == 3)
     segs = _segment_counts(r, sweep, lim)
     count = np.ones(n, np.intp)
     count[a] = segs

@@ -116,13 +116,18 @@ def arc_geometry(m: Move) -> tuple[float, float, float, float]:
     cx, cy = m.x0 + m.i, m.y0 + m.j
     r = math.hypot(m.i, m.j)
     a0 = math.atan2(-m.j, -m.i)
-    sweep = math.atan2(m.y - cy, m.x - cx) - a0
-    if m.kind == "G3":
-        if sweep <= 1e-12:
-            sweep += 2.0 * math.pi
-    elif sweep >= -1e-12:
-        sweep -= 2.0 * math.pi
+    sweep = float(arc_sweeps(-m.i, -m.j, m.x - cx, m.y - cy, m.kind == "G3"))
     return r, a0, sweep, math.hypot(r * sweep, m.z - m.z0)
+
+
+def arc_sweeps(sx, sy, ex, ey, ccw):
+    """Signed swept angles (radians, counter-clockwise positive) of arcs from the radius vectors
+    (sx, sy) to (ex, ey), numbers or arrays, as Marlin's ``plan_arc`` measures them: the angle between
+    the two vectors, less a turn if the arc is clockwise; an end on the start (within 1e-12 rad: the
+    centre's rounding) a full turn either way."""
+    raw = np.arctan2(sx * ey - sy * ex, sx * ex + sy * ey)          # (-pi, pi]
+    return np.where(ccw, np.where(raw <= 1e-12, raw + 2.0 * math.pi, raw),
+                    np.where(raw >= -1e-12, raw - 2.0 * math.pi, raw))
 
 
 def flatten_arc(m: Move, segments: int) -> list[tuple[float, float, float, float]]:

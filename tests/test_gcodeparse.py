@@ -2,7 +2,10 @@
 
 import math
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slicer.gcodeparse import (
     Command,
@@ -12,6 +15,7 @@ from slicer.gcodeparse import (
     flatten_arc,
     read_moves,
 )
+from slicer.estimate import MachineLimits
 
 
 def moves(text, **kw):
@@ -132,6 +136,36 @@ def test_arcs():
     assert len(pts) == 8 and pts[-1] == (0, 10, 0, 1)
     assert all(math.hypot(x, y) == pytest.approx(10) for x, y, _, _ in pts)
     assert pts[3][3] == pytest.approx(0.5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(0.5, 40),
+       st.sampled_from([0.0, math.pi / 2, math.pi, -math.pi / 2]) | st.floats(-math.pi, math.pi),
+       st.sampled_from([0.0, math.pi, 2 * math.pi]) | st.floats(0.0, 2 * math.pi), st.booleans())
+def test_an_arcs_sweep_is_the_angle_it_turns_from_any_start(x0, y0, r, start, turn, ccw):
+    """From any start around any centre (a start straight left of it: the angle -pi or pi, which once
+    made a clockwise full turn nothing), the sweep is the turn to the end the way the arc goes, a full
+    turn where the end is the start; the estimator's chords of the arc (its whole-batch sweep) turn as
+    much."""
+    from slicer.estimate import _flatten_arcs
+    from slicer.gcodeparse import MoveBatch
+
+    i, j = (-r * v if abs(v) > 1e-9 else 0.0 for v in (math.cos(start), math.sin(start)))   # I10 J0 as written
+    cx, cy = x0 + i, y0 + j
+    sign = 1 if ccw else -1
+    a1 = start + sign * turn
+    x1, y1 = (x0, y0) if turn < 1e-6 or turn > 2 * math.pi - 1e-6 else (cx + r * math.cos(a1), cy + r * math.sin(a1))
+    want = 2 * math.pi if turn < 1e-6 or turn > 2 * math.pi - 1e-6 else turn
+    text = f"G90\nM83\nG1 X99 Y99 F600\nG1 X{x0!r} Y{y0!r}\n{'G3' if ccw else 'G2'} X{x1!r} Y{y1!r} I{i!r} J{j!r} E1\n"
+    arc = moves(text)[2]
+    assert arc_geometry(arc)[2] == pytest.approx(sign * want, abs=1e-6)
+    one = [np.array([v]) for v in (x1, y1, 0.0, 1.0, 600.0)]
+    batch = MoveBatch(*one, np.array([-1]), np.array([0]), [""], (x0, y0, 0.0, 0.0), np.array([3 if ccw else 2]),
+                      np.array([i]), np.array([j]))
+    chords = _flatten_arcs(batch, MachineLimits(arc_min_segment=0.0))
+    pts = np.column_stack((np.r_[x0, chords.x], np.r_[y0, chords.y]))
+    ang = np.unwrap(np.arctan2(pts[:, 1] - cy, pts[:, 0] - cx))
+    assert ang[-1] - ang[0] == pytest.approx(sign * want, abs=1e-6)
 
 
 def test_dwell_home_retract_and_commands():
