@@ -458,8 +458,13 @@ def _drop_short(xs, ys, zs, es, short, steps):
 
 def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
     """Change ``lim`` as Marlin's M92/M201/M203/M204/M205/M220/M221 handlers do (a steps/mm, maximum
-    acceleration or feedrate of 0 or less is left out)."""
+    acceleration or feedrate, an acceleration or a feedrate percentage of 0 or less, a negative jerk
+    or flow is left out: the firmware would divide by it or run backwards)."""
     p = {k: v for k, v in cmd.params.items() if v is not None}
+    if cmd.code in ("M204", "M220"):
+        p = {k: v for k, v in p.items() if v > 0}
+    elif cmd.code in ("M205", "M221"):
+        p = {k: v for k, v in p.items() if v >= 0}
 
     def axes(old, positive=True):
         return tuple(p[a] if a in p and (p[a] > 0 or not positive) else v for a, v in zip("XYZE", old))

@@ -276,7 +276,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
             kind = _MOTION.get(code)
 
         if kind == "G1" or kind == "G0":
-            for _ in (0, 1):                            # the quick split, else the careful one
+            for _ in (0, 1, 2):                         # the quick split, else the careful one
                 nx, ny, nz, de = x, y, z, 0.0
                 try:
                     for w in args:
@@ -290,10 +290,15 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
                         elif k == "E":
                             de = float(w[1:]) * unit if e_rel else float(w[1:]) * unit - e_axis
                         elif k == "F":
-                            f = float(w[1:]) * unit
-                    break
+                            v = float(w[1:])
+                            if 0.0 < v < math.inf:      # Marlin takes F > 0 only
+                                f = v * unit
                 except ValueError:                       # glued or bare words; bare letters left out
                     args = [w for w in _tokens(s)[1] if len(w) > 1]
+                    continue
+                if math.isfinite(nx + ny + nz + de):
+                    break
+                args = [w for w in args if _finite(w[1:])]   # NAN, INF, 1E400: left out as no number
             if nx == x and ny == y and nz == z and de == 0.0:
                 continue
             e_axis += de
@@ -303,10 +308,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
 
         p = {}
         for w in args:
-            try:
-                p[w[0]] = float(w[1:]) if len(w) > 1 else None
-            except ValueError:
-                p[w[0]] = None
+            p[w[0]] = float(w[1:]) if len(w) > 1 and _finite(w[1:]) else None
         if kind is not None:                             # G2 / G3
             nx = x if p.get("X") is None else (p["X"] * unit + ox if absolute else x + p["X"] * unit)
             ny = y if p.get("Y") is None else (p["Y"] * unit + oy if absolute else y + p["Y"] * unit)
@@ -314,7 +316,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
             de = 0.0
             if p.get("E") is not None:
                 de = p["E"] * unit if e_rel else p["E"] * unit - e_axis
-            if p.get("F") is not None:
+            if (p.get("F") or 0.0) > 0.0:
                 f = p["F"] * unit
             ci, cj = _arc_centre(x, y, nx, ny, kind, p, unit)
             if ci == 0.0 and cj == 0.0:                  # no centre: Marlin refuses the arc
@@ -356,7 +358,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
         elif code == "G10" or code == "G11":
             yield Move(no, x, y, z, e, x, y, z, e, f, code, layer, feature, 0.0, width)
         elif code == "F":
-            if p.get("F") is not None:
+            if (p.get("F") or 0.0) > 0.0:
                 f = p["F"] * unit
         elif code in wanted:
             yield Command(no, code, p)
@@ -364,6 +366,14 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
         state.x, state.y, state.z, state.ox, state.oy, state.oz = x, y, z, ox, oy, oz
         state.e_axis, state.e, state.f, state.absolute, state.e_rel, state.unit = e_axis, e, f, absolute, e_rel, unit
         state.layer, state.layer_marks, state.feature, state.width, state.line = layer, layer_marks, feature, width, no
+
+
+def _finite(text: str) -> bool:
+    """Whether a word's text is a finite number (not NAN, INF or beyond a float's range)."""
+    try:
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
 
 
 def _arc_centre(x, y, nx, ny, kind, p, unit) -> tuple[float, float]:
@@ -754,7 +764,7 @@ def _plain_moves(st, words, lines, restarts, layer, feature, names, arc=None) ->
     if arc is not None:
         moved |= arc > 0                       # an arc back to its start is a full circle
     e = np.cumsum(np.concatenate(([st.e], step)))[1:]
-    f = _fill(f * u, st.f)
+    f = _fill(np.where(f > 0.0, f, np.nan) * u, st.f)          # F 0 or less: Marlin keeps the feedrate
     begin = (st.x, st.y, st.z, st.e)
     st.x, st.y, st.z, st.e, st.f = float(x[-1]), float(y[-1]), float(z[-1]), float(e[-1]), float(f[-1])
     keep = np.flatnonzero(moved)

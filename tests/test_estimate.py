@@ -253,6 +253,25 @@ def test_machine_settings_from_the_file():
     assert lim.max_feedrate[0] == 300.0 and lim.travel_acceleration == 1000.0
 
 
+
+@pytest.mark.parametrize("bad, same", [
+    ("G1 X10 F0", "G1 X10"), ("G1 X10 F-100", "G1 X10"), ("G1 X10 Fnan", "G1 X10"), ("G1 X10 FINF", "G1 X10"),
+    ("G1 X10 E5 F0", "G1 X10 E5"), ("G2 X20 Y20 I5 J5 F0", "G2 X20 Y20 I5 J5"), ("F0", ""), ("G1 Xnan", ""),
+    ("G1 X1E400 Y5", "G1 Y5"), ("G92 Enan", ""), ("G4 Sinf", "G4"), ("M204 S0", ""), ("M204 P-5 T0", ""),
+    ("M220 S0", ""), ("M205 X-1", ""), ("M221 S-50", ""),
+])
+def test_words_marlin_would_not_run_on_are_left_out(bad, same):
+    """A feedrate of 0 or less (Marlin takes F > 0 only), a number that is not finite (NAN, INF, beyond
+    a float), an acceleration or feedrate percentage of 0 or less, a negative jerk or flow: the word
+    is left out, a finite estimate, the one of the file without it (once an infinite or NaN total
+    and a traceback)."""
+    head = ["G28", "G90", "M83", "G1 X5 Y5 F600"]
+    tail = ["G1 X20 Y20 F1200", "G1 X30 E1", "G1 X40 Y5"]
+    for lim in (limits(), limits(junction_deviation=None)):
+        got = estimate(head + [bad] + tail, lim)
+        want = estimate(head + ([same] if same else []) + tail, lim)
+        assert math.isfinite(got.total_s) and got.total_s == want.total_s and got.filament_mm == want.filament_mm
+
 def test_dwell_stops_the_planner_and_adds_its_time():
     moves = ["G1 X50 F6000", "G1 X100"]
     plain = estimate(moves, limits()).total_s
