@@ -404,22 +404,32 @@ class Settings:
         self.config, self.env, self.dialect = config, os.environ if env is None else env, dialect
 
     def text(self, key: str) -> str | None:
-        k = self.dialect.keys.get(key, key)
-        v = self.env.get(self.dialect.env_prefix + k.upper()) if self.dialect.env_prefix else None
-        return v if v is not None else self.config.get(k)
+        return self.source(key)[0]
 
-    def number(self, key: str, default: float, of: float | None = None) -> float:
-        """First value of a per-extruder list; ``N%`` is N/100 of ``of`` (or a fraction without it)."""
-        t = self.text(key)
+    def source(self, key: str) -> tuple[str | None, str]:
+        """The setting's text and where it comes from (the environment variable, or the file)."""
+        k = self.dialect.keys.get(key, key)
+        var = self.dialect.env_prefix + k.upper()
+        v = self.env.get(var) if self.dialect.env_prefix else None
+        return (v, f"the environment's {var}") if v is not None else (self.config.get(k), "the file's settings")
+
+    def number(self, key: str, default: float, of: float | None = None, least: float = -math.inf,
+               above: float | None = None) -> float:
+        """First value of a per-extruder list; ``N%`` is N/100 of ``of`` (or a fraction without it). A
+        value given must be a finite number, at least ``least`` and more than ``above`` (UserError)."""
+        t, where = self.source(key)
         if t is None or not t.strip():
             return default
         t = t.split(",")[0].strip().strip('"')
         try:
-            if t.endswith("%"):
-                return float(t[:-1]) / 100.0 * (1.0 if of is None else of)
-            return float(t)
+            v = float(t[:-1]) / 100.0 * (1.0 if of is None else of) if t.endswith("%") else float(t)
         except ValueError:
-            return default
+            v = math.nan
+        if not (math.isfinite(v) and v >= least and (above is None or v > above)):
+            bound = f"more than {above:g}" if above is not None else f"at least {least:g}"
+            raise UserError(f"slicer setting {self.dialect.keys.get(key, key)} = {t!r} (from {where}) "
+                            + ("is not a number" if math.isnan(v) else f"must be {bound}") + "; left untouched")
+        return v
 
 
 def _rest(s: str, prefixes: tuple[str, ...]) -> str | None:
@@ -677,13 +687,13 @@ class BlockWriter:
         seen = seen or {}
         self.s = Machine(**vars(start))
         self.lines: list[str] = []
-        self.length = cfg.number("retract_length", seen.get("retract_length", 0.8))
-        rspeed = cfg.number("retract_speed", seen.get("retract_speed", 35.0))
+        self.length = cfg.number("retract_length", seen.get("retract_length", 0.8), least=0.0)
+        rspeed = cfg.number("retract_speed", seen.get("retract_speed", 35.0), above=0.0)
         self.rspeed = rspeed * 60
-        self.dspeed = (cfg.number("deretract_speed", 0.0) or rspeed) * 60
-        self.lift = cfg.number("retract_lift", 0.0)
-        self.travel_f = cfg.number("travel_speed", 130.0) * 60
-        self.min_travel = cfg.number("retract_before_travel", 2.0)
+        self.dspeed = (cfg.number("deretract_speed", 0.0, least=0.0) or rspeed) * 60
+        self.lift = cfg.number("retract_lift", 0.0, least=0.0)
+        self.travel_f = cfg.number("travel_speed", 130.0, above=0.0) * 60
+        self.min_travel = cfg.number("retract_before_travel", 2.0, least=0.0)
         self.lifted = False
         self.rounding = 0.0
         self.firmware = cfg.number("use_firmware_retraction", 1.0 if firmware else 0.0) > 0
@@ -854,11 +864,11 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
     from its settings, else Cura's default line width (0.4 mm)."""
     if dialect.width:
         return None
-    line_w = cfg.number("line_width", 0.4)
+    line_w = cfg.number("line_width", 0.4, above=0.0)
     widths = {"*": line_w}
-    widths.update({f: cfg.number("infill_line_width", line_w) for f in dialect.sparse})
-    widths.update({f: cfg.number("wall_line_width", line_w) for f in dialect.walls})
-    widths.update({f: cfg.number("outer_wall_line_width", line_w) for f in dialect.outer_walls})
+    widths.update({f: cfg.number("infill_line_width", line_w, above=0.0) for f in dialect.sparse})
+    widths.update({f: cfg.number("wall_line_width", line_w, above=0.0) for f in dialect.walls})
+    widths.update({f: cfg.number("outer_wall_line_width", line_w, above=0.0) for f in dialect.outer_walls})
     return widths
 
 
@@ -904,10 +914,10 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         seen = {"retract_length": length, "retract_speed": feed / 60.0}
     foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
     rep.layers = first.count
-    fil_d = cfg.number("filament_diameter", 0.0)
+    fil_d = cfg.number("filament_diameter", 0.0, above=0.0)
     fil_area = math.pi * fil_d * fil_d / 4.0
-    mult = cfg.number("extrusion_multiplier", 1.0)
-    layer_h = cfg.number("layer_height", 0.0)
+    mult = cfg.number("extrusion_multiplier", 1.0, above=0.0)
+    layer_h = cfg.number("layer_height", 0.0, above=0.0)
     anchor = infill_anchor_max(cfg) if anchor_max is None else anchor_max
     header = (HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
               + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
@@ -1200,7 +1210,10 @@ def sparse_density(cfg: Settings) -> float | None:
         try:
             v = float(t.rstrip("%"))
         except ValueError:
-            continue
+            v = math.nan
+        if not math.isfinite(v):
+            raise UserError(f"slicer setting {cfg.dialect.keys.get(key, key)} = {t!r} (from {cfg.source(key)[1]}) "
+                            "is not a number; left untouched")
         v = v / 100.0 if t.endswith("%") or v > 1.0 else v
         return v if 0.0 < v <= 1.0 else None
     return None
@@ -1208,8 +1221,8 @@ def sparse_density(cfg: Settings) -> float | None:
 
 def _infill_width(cfg: Settings) -> float:
     """The slicer's infill extrusion width, mm (1.125 nozzles where it does not say)."""
-    nozzle = cfg.number("nozzle_diameter", 0.4)
-    return cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle) or 1.125 * nozzle
+    nozzle = cfg.number("nozzle_diameter", 0.4, above=0.0)
+    return cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle, least=0.0) or 1.125 * nozzle
 
 
 def infill_anchor_max(cfg: Settings) -> float:
@@ -1224,7 +1237,7 @@ def foam_for(args, cfg: Settings):
     infill would have (its cell from :func:`sparse_density`, unless --cell is given)."""
     from .cli import foam_from_args
 
-    spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2))
+    spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2, above=0.0))
     return foam_from_args(args, density=sparse_density(cfg), spacing=spacing)
 
 

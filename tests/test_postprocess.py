@@ -488,6 +488,26 @@ def test_settings_environment_wins_and_units():
     assert Settings({}, env={}).number("travel_speed", 130.0) == 130.0
 
 
+@pytest.mark.parametrize("var, value, message", [
+    ("SLIC3R_FILL_DENSITY", "abc", "fill_density = 'abc' (from the environment's SLIC3R_FILL_DENSITY) is not a number"),
+    ("SLIC3R_EXTRUSION_MULTIPLIER", "0", "extrusion_multiplier = '0' (from the environment's "
+     "SLIC3R_EXTRUSION_MULTIPLIER) must be more than 0"),
+    ("SLIC3R_FILAMENT_DIAMETER", "-1.75", "filament_diameter = '-1.75'"),
+    ("SLIC3R_FILAMENT_DIAMETER", "abc", "filament_diameter = 'abc'"),
+    ("SLIC3R_TRAVEL_SPEED", "0", "travel_speed = '0'"),
+    ("SLIC3R_RETRACT_LENGTH", "nan", "retract_length = 'nan'"),
+    ("SLIC3R_LAYER_HEIGHT", "-0.2", "layer_height = '-0.2'"),
+])
+def test_a_setting_that_is_no_number_or_out_of_range_is_refused(sliced, tmp_path, capsys, monkeypatch, var, value,
+                                                                 message):
+    """A slicer setting the foam is written from (from the environment, as PrusaSlicer passes its
+    settings to a post-processing script, or from the file) that is not a number, or one that would
+    write nothing or travel at F0: one line naming it and where it came from, exit 2, the file as it
+    was (once a silent default, or a file whose foam extruded nothing)."""
+    monkeypatch.setenv(var, value)
+    _refused_and_untouched(sliced["abs"][0], tmp_path, capsys, [], message)
+
+
 # -- OrcaSlicer / Bambu Studio and Cura, on hand-written G-code (tests/gcode_samples.py) ----------
 
 SAMPLES = {
