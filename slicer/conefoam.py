@@ -115,6 +115,7 @@ class ConeFoam:
             raise UserError(f"cone foam: unknown field(s) {', '.join(sorted(unknown))} "
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
         self._checked = False
+        self._domain = None            # the box check() was given: (lo, hi), where the fields are read
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
         self._sites: dict = {}         # the sites (with their buffers) of the windows last used
         self._fixed_bounds = None      # _bounds without fields
@@ -126,14 +127,23 @@ class ConeFoam:
     # ---- parameters per site -------------------------------------------------
 
     def _value(self, name, pts):
+        """The parameter at the points: a field's value at the nearest point of the box that was checked
+        (a site beyond the part, whose cone reaches into it, takes the value at the part's edge: the
+        fields describe the part, and were found fabricable there)."""
         f = self.fields.get(name)
         base = getattr(self.settings, name)
         if f is None:
             return np.full(len(pts), float(base))
+        if self._domain is not None:
+            pts = np.clip(pts, *self._domain)
         return np.asarray(f(pts), dtype=np.float64)
 
     def _ranges(self, box):
-        """(lo, hi) of each parameter over the box (x0, y0, z0, x1, y1, z1)."""
+        """(lo, hi) of each parameter over the box (x0, y0, z0, x1, y1, z1), of its points' nearest
+        points in the box that was checked (``_value``)."""
+        if self._domain is not None:
+            lo, hi = self._domain
+            box = (*np.clip(box[:3], lo, hi).tolist(), *np.clip(box[3:], lo, hi).tolist())
         out = {}
         for name in FIELD_NAMES:
             f = self.fields.get(name)
@@ -158,15 +168,18 @@ class ConeFoam:
 
     # ---- fabricability -----------------------------------------------------
 
-    def check(self, box) -> None:
+    def check(self, box, domain: bool = True) -> None:
         """Refuse parameters or fields that leave the fabricable family (§4.3, supplemental §1.3, §2).
 
         Ranges of every field over ``box`` are checked against the ranges of
         the parameters, against the families the paper allows to vary
         together, and numerically: every pair of cones at the corners of the
         ranges is run through the bisector checks of ``slicer.fabricability``.
+        With ``domain``, the fields are read in that box from then on: a site
+        beyond it takes their values at its nearest point (``_value``).
         """
         s = self.settings
+        self._domain = None
         r = self._ranges(box)
         for name, (lo, hi) in r.items():
             if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -203,6 +216,9 @@ class ConeFoam:
                 if problems:
                     raise UserError(f"cone foam: not fabricable: cones {_fmt(a)} and {_fmt(b)}: {problems[0]}")
         self._checked = True
+        if domain and self.fields:
+            b = np.asarray(box, dtype=np.float64)
+            self._domain = (np.minimum(b[:3], b[3:]), np.maximum(b[:3], b[3:]))
 
     # ---- sites and labels --------------------------------------------------
 
@@ -232,7 +248,7 @@ class ConeFoam:
         """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
         s = self.settings
         if not self._checked:
-            self.check((x0, y0, z, x1, y1, z))
+            self.check((x0, y0, z, x1, y1, z), domain=False)
         # The window of sites and the bounds of their cones depend on each other: grow the
         # window until the bounds over it no longer grow (fields are bounded, so this stops).
         win = (x0 - s.cell, y0 - s.cell, z - s.cell, x1 + s.cell, y1 + s.cell, z + s.cell)

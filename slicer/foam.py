@@ -78,14 +78,14 @@ def infill_density(foam, spacing: float) -> float:
 def measured_density(foam, spacing: float) -> float:
     """:func:`infill_density`, kept in the user's cache (``slicer.cache``, kind ``density``) under the
     foam's name and settings, the spacing, the OpenCL device asked for and the slicer's source
-    digest: a slice repeated with the same foam reads it instead of labelling the probe (0.1 s).  A
-    foam with fields is measured each time: a field can be a file, whose contents the key would not
-    see.  The probe is labelled apart (``layerpool.apart``) where the slice's process forks its
-    layer workers itself, which it no longer could once it had loaded OpenCL."""
+    digest: a slice repeated with the same foam reads it instead of labelling the probe (0.1 s).  The
+    foam is one without fields (``make_foam`` measures its constant parameters). The probe is
+    labelled apart (``layerpool.apart``) where the slice's process forks its layer workers itself,
+    which it no longer could once it had loaded OpenCL."""
     from . import layerpool
 
     if foam.fields:
-        return layerpool.apart(infill_density, foam, spacing)
+        raise ValueError("measured_density: a foam without fields (its constant parameters)")
     import math
     import os
 
@@ -126,8 +126,10 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     merged.update(params or {})
     foam = foam_cls(settings_from(settings_cls, merged), fields or {})
     if density is not None and "cell" not in (params or {}) and "cell" in known:
-        # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell).
-        got = measured_density(foam, spacing)
+        # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell),
+        # measured on the foam of the constant parameters (its fields grade it from there; read on the
+        # probe's square they would describe another place than the part).
+        got = measured_density(foam_cls(foam.settings), spacing)
         if got > 0:
             merged["cell"] = f"{foam.settings.cell * got / density:.3f}"
             foam = foam_cls(settings_from(settings_cls, merged), fields or {})

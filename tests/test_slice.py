@@ -432,6 +432,35 @@ def test_fields_are_in_the_parts_own_coordinates(tmp_path):
     assert gap.max() < 0.003                               # G-code rounds to 0.001 mm
 
 
+def test_a_field_fabricable_in_the_part_is_read_there_only(tmp_path, capsys):
+    """mu rising from 0.4 at the bottom to 1.5 (not fabricable) at z = 20 mm, in a part 6 mm tall: inside
+    the part mu stays under 0.75 and the slice goes on (it once stopped with a traceback: the cones of
+    the sites above the part, which reach into it, were given the field's values up there, NaN). The
+    foam's sites beyond the part take the field's value at its nearest point; the cell for the
+    infill density is the one of the foam without its fields; the same field over a part 18 mm tall
+    is refused with the range it reaches in the part, one line, exit 2."""
+    from slicer.fields import parse_field_arg
+
+    field = "mu=linear from=0,0,0 to=0,0,20 values=0.4,1.5"
+    flds = dict([parse_field_arg(field)])
+    foam = make_foam("cone", {"label": "0.1"}, flds, density=0.2)
+    assert foam.settings.cell == make_foam("cone", {"label": "0.1"}, density=0.2).settings.cell
+    foam.check((0.0, 0.0, 0.0, 10.0, 10.0, 6.0))
+    pts = np.array([[5.0, 5.0, 3.0], [5.0, 5.0, 9.0], [-4.0, 20.0, -2.0]])
+    assert np.allclose(foam.site_params(pts)[1], flds["mu"](np.clip(pts, 0.0, [10.0, 10.0, 6.0])))
+    assert foam.site_params(pts)[1].max() < 0.75
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 6)), PRINTER.bed_size)
+    out = tmp_path / "graded.gcode"
+    rep = Slicer(part, PRINTER, PLA, SliceSettings(), foam, quiet=True).write(str(out))
+    assert rep.foam_paths > 0
+    stl = tmp_path / "tall.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 18)))
+    capsys.readouterr()
+    assert main(["slice", str(stl), "--field", field, "-q", "-o", str(tmp_path / "tall.gcode")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "field 'mu' ranges 0.4..1.39" in err[0] and not (tmp_path / "tall.gcode").exists()
+
+
 def test_relative_e_gives_the_same_flow(tmp_path):
     import dataclasses
 
