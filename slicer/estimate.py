@@ -51,7 +51,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .gcodeparse import BatchReader, Command, MoveBatch, arc_geometry, arc_sweeps, flatten_arc
+from .gcodeparse import (
+    BatchReader,
+    Command,
+    MoveBatch,
+    arc_geometry,
+    arc_sweeps,
+    flatten_arc,
+)
 
 __all__ = ["Estimate", "Estimator", "MachineLimits", "estimate"]
 

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from slicer.estimate import MachineLimits
 from slicer.gcodeparse import (
     Command,
     Move,
@@ -15,7 +16,6 @@ from slicer.gcodeparse import (
     flatten_arc,
     read_moves,
 )
-from slicer.estimate import MachineLimits
 
 
 def moves(text, **kw):
