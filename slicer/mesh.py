@@ -487,8 +487,12 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _outward(v: np.ndarray, f: np.ndarray, comp: np.ndarray) -> np.ndarray:
     """Per face: whether to turn its shell over so the shell's volume is positive, negative in a cavity.
 
-    A shell lies in a cavity when a point on it is inside an odd number of other shells
-    (|generalized winding number| > 1/2 about that shell).
+    A shell lies in a cavity when it lies inside an odd number of other shells. It lies inside
+    another when its bounding box does and no point of it is outside: its extreme vertices along the
+    axes, up to 26 more of its vertices spread over it and its first face's centroid are each inside
+    or on the other (generalized winding number above 1/4), one of them clearly inside (above 3/4).
+    Shells that overlap (a part made of boxes put through one another) are each solid: the sections
+    are their union (``slicer.layers``).
     """
     shells = int(comp.max()) + 1
     vol = np.bincount(comp, weights=_face_volumes(v, f), minlength=shells)
@@ -501,12 +505,19 @@ def _outward(v: np.ndarray, f: np.ndarray, comp: np.ndarray) -> np.ndarray:
         hi = np.full((shells, 3), -np.inf)
         np.minimum.at(lo, comp, tri.min(axis=1))
         np.maximum.at(hi, comp, tri.max(axis=1))
-        probe = tri[order[starts[:-1]]].mean(axis=1)          # centroid of each shell's first face
+        tol = 1e-9 * (1.0 + np.abs(v).max())
         for s in range(shells):
-            around = np.flatnonzero(np.all((lo <= probe[s]) & (probe[s] <= hi), axis=1))
-            for t in around[around != s].tolist():
-                w = _winding(probe[s], tri[order[starts[t]:starts[t + 1]]])
-                depth[s] += abs(w) > 0.5
+            around = np.flatnonzero(np.all((lo <= lo[s] + tol) & (hi[s] <= hi + tol), axis=1))
+            around = around[around != s]
+            if not len(around):
+                continue
+            corners = tri[order[starts[s]:starts[s + 1]]].reshape(-1, 3)
+            spread = corners[np.linspace(0, len(corners) - 1, min(26, len(corners))).astype(np.intp)]
+            probes = np.vstack([corners[np.argmin(corners, axis=0)], corners[np.argmax(corners, axis=0)], spread,
+                                corners[:3].mean(axis=0)])
+            for t in around.tolist():
+                w = np.abs([_winding(p, tri[order[starts[t]:starts[t + 1]]]) for p in probes])
+                depth[s] += bool(w.min() > 0.25 and w.max() > 0.75)
     want_negative = depth % 2 == 1
     return ((vol < 0) != want_negative)[comp] & (vol != 0)[comp]
 

@@ -301,6 +301,27 @@ def test_cavity_keeps_inward_faces():
     assert repair(two_parts).volume() == pytest.approx(1000 + 64)
 
 
+@pytest.mark.parametrize("second", [((10, 6, 6), (-5, 2, 2)), ((10, 10, 10), (5, 0, 0)), ((6, 6, 6), (7, 7, 7)),
+                                    ((10, 4, 4), (-3, 3, 3))])
+@pytest.mark.parametrize("flip", [False, True])
+def test_boxes_put_through_one_another_are_their_union(second, flip):
+    """Two shells that overlap, each outward (or each turned inside out), are two solids whose
+    sections are their union, however the second pokes out of the first; the first face's centroid of
+    the second box lying inside the first once made it a cavity (the part less their overlap). A shell
+    wholly inside another stays a cavity (test_cavity_keeps_inward_faces)."""
+    from slicer.layers import cross_section
+
+    a, b = box_mesh((10, 10, 10)), box_mesh(*second)
+    faces = np.vstack([a.faces, b.faces + 8])
+    fixed = repair(Mesh(np.vstack([a.vertices, b.vertices]), faces[:, ::-1] if flip else faces))
+    union = shapely.union(shapely.box(0, 0, 10, 10), shapely.box(second[1][0], second[1][1],
+                                                                  second[1][0] + second[0][0],
+                                                                  second[1][1] + second[0][1]))
+    z = second[1][2] + second[0][2] / 4
+    section = cross_section(fixed, z)
+    assert section.symmetric_difference(union).area < 1e-9 and section.area == pytest.approx(union.area)
+
+
 def test_missing_triangle_is_filled():
     box = box_mesh((2, 3, 4))
     mesh = repair(unindexed(Mesh(box.vertices, box.faces[1:])))
