@@ -103,12 +103,33 @@ def _disk_full_is_one_line(path: str):
                            "or choose another output path)") from None
 
 
+def _stream(path: str) -> bool:
+    """Whether ``path`` is an existing file that is not a regular one (``/dev/stdout``, ``/dev/null``,
+    a named pipe): written as it is, no temporary file beside it and no rename over it (which would
+    put a regular file in the device's place)."""
+    try:
+        return os.path.exists(path) and not os.path.isfile(path) and not os.path.isdir(path)
+    except OSError:
+        return False
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds.
-    A folder that cannot be written in, or a disk that fills up, is a one-line error."""
+    A folder that cannot be written in, or a disk that fills up, is a one-line error. A symbolic link
+    is followed (its target replaced, the link kept); a device or pipe is written directly."""
     path = os.fspath(path)
+    if os.path.islink(path):
+        path = os.path.realpath(path)
     folder = output_folder(path)
+    if _stream(path):
+        try:
+            fh = open(path, mode, **kw)
+        except OSError as exc:
+            raise _unwritable(path, folder, exc) from None
+        with _disk_full_is_one_line(path), fh:
+            yield fh
+        return
     try:
         fd, tmp = tempfile.mkstemp(prefix=".foamslicer-", suffix=".part", dir=folder)
     except OSError as exc:
@@ -133,7 +154,11 @@ def temporary_beside(path: str | os.PathLike, mode: str = "w+", **kw):
     that goes above it (``atomic_output`` then writes both); gone when the block ends. The same
     one-line errors as ``atomic_output``."""
     path = os.fspath(path)
+    if os.path.islink(path):
+        path = os.path.realpath(path)
     folder = output_folder(path)
+    if _stream(path):
+        folder = tempfile.gettempdir()            # not /dev: the body waits in the system's temporary folder
     try:
         fh = tempfile.TemporaryFile(mode, dir=folder, prefix=".foamslicer-body-", **kw)
     except OSError as exc:

@@ -94,6 +94,8 @@ def _face_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a binary or ASCII STL, a 3MF (``slicer.threemf``) or a Wavefront OBJ file and :func:`repair` it."""
     p = Path(path)
+    if p.exists() and not p.is_file() and not p.is_dir():
+        raise UserError(f"{path}: not a regular file (a device or a pipe); give an .stl, .3mf or .obj file")
     try:
         data = p.read_bytes()
     except FileNotFoundError:
@@ -123,11 +125,20 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
         n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0])
         if len(data) == 84 + 50 * n:
             return _parse_binary_stl(data, n)
-    if data.lstrip()[:5].lower() == b"solid" and b"\0" not in data:
-        return _parse_ascii_stl(path, data)
-    if suffix == ".obj" or (suffix != ".stl" and re.search(rb"^[ \t]*v[ \t]", data[:65536], re.MULTILINE)):
+    text = data[3:] if data.startswith(b"\xef\xbb\xbf") else data          # a UTF-8 byte order mark
+    if text.lstrip()[:5].lower() == b"solid" and b"\0" not in text:
+        return _parse_ascii_stl(path, text)
+    obj = re.search(rb"^[ \t]*v[ \t]", data[:65536], re.MULTILINE) and b"\0" not in data[:65536]
+    if suffix == ".obj" or (suffix != ".stl" and obj):
         return _parse_obj(path, data)
     if suffix == ".stl":
+        if data.startswith(b"\x1f\x8b"):
+            raise UserError(f"{path}: gzip-compressed, not an STL file (decompress it first: gunzip)")
+        if obj:
+            raise UserError(f"{path}: a Wavefront OBJ file named .stl (rename it .obj)")
+        if b"\0" not in data[:512] and len(data) >= 84:
+            raise UserError(f"{path}: text that is not an ASCII STL file (one starts with 'solid'; "
+                            "export the mesh again)")
         if len(data) >= 84:
             raise UserError(f"{path}: truncated or corrupt binary STL: its header announces {n} triangles "
                             f"({84 + 50 * n} bytes) but the file has {len(data)} bytes (export it again)")
@@ -148,6 +159,7 @@ _ASCII_FACET = re.compile(rb"\bfacet\s+normal\b", re.IGNORECASE)
 def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     if not re.search(rb"\bendsolid\b", data, re.IGNORECASE):
         raise UserError(f"{path}: truncated ASCII STL (no 'endsolid' line); export it again")
+    data = _ASCII_NAMES.sub(b"", data)             # a solid's name may hold any words ("vertex 1 2 3")
     found = _ASCII_VERTEX.findall(data)
     n = len(_ASCII_FACET.findall(data))
     if len(found) != 3 * n:
@@ -160,6 +172,7 @@ def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
 
 
+_ASCII_NAMES = re.compile(rb"^[ \t]*(?:end)?solid\b[^\r\n]*", re.MULTILINE | re.IGNORECASE)
 _OBJ_V = re.compile(rb"^[ \t]*v[ \t]+([^\r\n]*)", re.MULTILINE)
 _OBJ_F = re.compile(rb"^[ \t]*f[ \t]+([^\r\n]*)", re.MULTILINE)
 

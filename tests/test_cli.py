@@ -289,6 +289,31 @@ def _write_at_most(limit: int):
     return apply
 
 
+def test_an_output_through_a_link_or_into_a_pipe_keeps_the_link_and_the_pipe(tmp_path):
+    """-o a symbolic link writes the file it points to (the link stays a link); -o a named pipe (or a
+    device: /dev/stdout) writes into it as it is (renaming a temporary file over /dev/full once put a
+    regular file in the device's place), the same bytes as a file gets."""
+    import stat
+    import threading
+
+    plain, target, link, fifo = (tmp_path / n for n in ("plain.gcode", "target.gcode", "link.gcode", "pipe"))
+    args = ("slice", "--foam", "none", "--quiet", "-o")
+    assert run(*args, str(plain)).returncode == 0
+    target.write_text("old")
+    link.symlink_to(target)
+    assert run(*args, str(link)).returncode == 0
+    assert link.is_symlink() and target.read_bytes() == plain.read_bytes()
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    res = run(*args, str(fifo))
+    reader.join(timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and got == [plain.read_bytes()]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.gcode", "pipe", "plain.gcode", "target.gcode"]
+
+
 def test_an_output_that_cannot_be_written_is_one_line_and_leaves_nothing(tmp_path):
     """A folder that cannot be written in is the user's choice (exit 2); a disk that fills up while the
     G-code is written is not (exit 1): one line each, no traceback, no partial file, and a file edited

@@ -145,6 +145,24 @@ def test_hand_written_ascii_stl(tmp_path):
     assert_closed_outward(mesh)
 
 
+def test_ascii_stl_with_a_byte_order_mark_and_any_words_in_its_name(tmp_path):
+    """A UTF-8 byte order mark before 'solid' (some Windows tools write one), and a solid's name
+    that holds STL words ("vertex 1 2 3"), as PrusaSlicer reads them (once a corrupt binary STL, and
+    a count of vertices off by one)."""
+    path = tmp_path / "named.stl"
+    text = TETRA_ASCII.replace("solid", "solid part vertex 1 2 3 facet", 1)
+    text = text[:text.rindex("endsolid")] + "endsolid part vertex 4 5 6\n"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    mesh = load_mesh(path)
+    assert len(mesh.faces) == 4 and mesh.volume() == pytest.approx(1 / 6)
+
+
+def test_a_device_or_pipe_is_not_read_as_a_mesh():
+    """/dev/zero would be read until memory runs out: a file that is not a regular one is refused
+    before it is read (here /dev/null, which would read as an empty file)."""
+    assert "not a regular file" in user_error("/dev/null", load_mesh, "/dev/null")
+
+
 def test_binary_stl_whose_header_starts_with_solid(tmp_path):
     path = tmp_path / "solid.stl"
     write_stl(path, box_mesh((2, 2, 2)))
@@ -202,6 +220,9 @@ def binary_stl_bytes(triangles: np.ndarray, count: int | None = None) -> bytes:
     ("two.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2\n", "line 4: 'f 1 2': a face needs at least 3"),
     ("letters.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n\nf 1 a 2\n", "line 5: 'f 1 a 2': cannot read it"),
     ("notes.txt", b"just some notes\n", "unknown mesh format"),
+    ("notes.stl", b"just some notes, " * 20, "text that is not an ASCII STL file"),
+    ("packed.stl", b"\x1f\x8b\x08" + bytes(200), "gzip-compressed"),
+    ("mesh.stl", b"# obj\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n" * 8, "a Wavefront OBJ file named .stl"),
 ])
 def test_bad_files_are_refused(tmp_path, name, content, match):
     path = tmp_path / name
