@@ -222,8 +222,35 @@ class Slicer:
         if not self.heights:
             raise UserError(f"{mesh.name or 'model'}: the part is thinner than the first layer "
                             f"({settings.first_layer_height:g} mm)")
+        self._skirt_fits()
         if foam is not None:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
+
+    def _skirt_fits(self) -> None:
+        """Refuse (UserError) a skirt or brim that would be printed off the bed: the first layer's
+        section grown by what ``skirt_and_brim`` lays around it, to the beads' outer edges."""
+        from .layers import cross_section
+
+        s, w = self.s, self.width
+        z, h = self.heights[0]
+        sp = shells.bead_spacing(w, h)
+        grow = [w / 2 + max(0, round(s.brim_width / sp) - 1) * sp + w / 2 if s.brim_width > 0 else 0.0]
+        if s.skirt_loops > 0:
+            grow.append(s.skirt_distance + s.brim_width + w / 2 + (s.skirt_loops - 1) * sp + w / 2)
+        if max(grow) <= 0:
+            return
+        section = cross_section(self.mesh, z - h / 2)
+        if section.is_empty:
+            return
+        x0, y0, x1, y1 = section.bounds
+        g = max(grow)
+        bed = self.printer.bed_size
+        over = max(g - x0, g - y0, x1 + g - bed[0], y1 + g - bed[1])
+        if over > 1e-6:
+            what = "brim" if grow[0] >= grow[-1] else "skirt"
+            raise UserError(f"the {what} would reach {over:.1f} mm beyond the bed ({bed[0]:g} x {bed[1]:g} mm) around "
+                            f"the first layer ({x1 - x0:.1f} x {y1 - y0:.1f} mm): lessen --brim-width, --skirt-distance "
+                            "or --skirt-loops (0: none), or scale the part down")
 
     def __getstate__(self):
         """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh."""

@@ -461,6 +461,27 @@ def test_a_field_fabricable_in_the_part_is_read_there_only(tmp_path, capsys):
     assert len(err) == 1 and "field 'mu' ranges 0.4..1.39" in err[0] and not (tmp_path / "tall.gcode").exists()
 
 
+def test_a_skirt_or_brim_off_the_bed_is_refused(tmp_path, capsys):
+    """A part that fits the bed but whose skirt or brim would not (a 218 mm slab on the generic printer's
+    220 mm bed, or a brim 150 mm wide): one line naming what and how far, exit 2, no file (once
+    written off the bed); without the skirt the slab slices, every move on the bed."""
+    stl = tmp_path / "slab.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((218, 30, 0.6)))
+    cube = tmp_path / "cube.stl"
+    mesh.write_stl(str(cube), mesh.box_mesh((10, 10, 2)))
+    out = tmp_path / "x.gcode"
+    for args, what in (([str(stl)], "the skirt would reach 2.5 mm beyond the bed (220 x 220 mm)"),
+                       ([str(cube), "--brim-width", "150", "--skirt-loops", "0"], "the brim would reach")):
+        capsys.readouterr()
+        assert main(["slice", *args, "--printer", "generic-marlin", "-q", "-o", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0] and not out.exists()
+    assert main(["slice", str(stl), "--printer", "generic-marlin", "--skirt-loops", "0", "-q", "-o", str(out)]) == 0
+    bed = profiles.load_printer("generic-marlin").bed_size
+    xy = np.array([(mv.x, mv.y) for mv, moved in _motions(out) if moved])
+    assert (xy >= 0).all() and (xy[:, 0] <= bed[0]).all() and (xy[:, 1] <= bed[1]).all()
+
+
 def test_relative_e_gives_the_same_flow(tmp_path):
     import dataclasses
 
