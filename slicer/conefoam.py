@@ -82,8 +82,10 @@ class ConeSettings:
             bad("cell", "is out of range (mm, > 0)")
         if not (isinstance(self.levels, int) and 0 <= self.levels <= 4):
             bad("levels", "is out of range (an integer 0..4)")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**31):
+            bad("seed", "is out of range (an integer 0..2147483647)")
         if not 0.0 < self.label <= self.cell / 4:
-            bad("label", f"is out of range (mm, > 0 and <= cell / 4 = {self.cell / 4:g})")
+            bad("label", f"is out of range (mm, > 0 and <= cell / 4 = {self.cell / 4:g}: a finer label or a larger cell)")
 
 
 @dataclass

@@ -124,13 +124,19 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     known = {f.name for f in dataclasses.fields(settings_cls)}
     merged = {k: v for k, v in (defaults or {}).items() if k in known}
     merged.update(params or {})
-    foam = foam_cls(settings_from(settings_cls, merged), fields or {})
+    settings = settings_from(settings_cls, merged)
     if density is not None and "cell" not in (params or {}) and "cell" in known:
         # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell),
         # measured on the foam of the constant parameters (its fields grade it from there; read on the
-        # probe's square they would describe another place than the part).
-        got = measured_density(foam_cls(foam.settings), spacing)
+        # probe's square they would describe another place than the part), its cell the default or,
+        # for a label coarser than the default cell allows, the finest that label allows.
+        probe = settings
+        label = getattr(settings, "label", None)
+        if isinstance(label, float) and label > settings.cell / 4:
+            probe = dataclasses.replace(settings, cell=4.0 * label)
+        foam_cls(probe, fields or {})                      # parameters and fields refused before the probe
+        got = measured_density(foam_cls(probe), spacing)
         if got > 0:
-            merged["cell"] = f"{foam.settings.cell * got / density:.3f}"
-            foam = foam_cls(settings_from(settings_cls, merged), fields or {})
-    return foam
+            merged["cell"] = f"{probe.cell * got / density:.3f}"
+            settings = settings_from(settings_cls, merged)
+    return foam_cls(settings, fields or {})

@@ -461,6 +461,18 @@ def test_a_field_fabricable_in_the_part_is_read_there_only(tmp_path, capsys):
     assert len(err) == 1 and "field 'mu' ranges 0.4..1.39" in err[0] and not (tmp_path / "tall.gcode").exists()
 
 
+def test_a_label_too_coarse_for_the_default_cell_is_checked_against_the_cell_chosen():
+    """--label 0.6 with the cell chosen for 20% infill (about 5.8 mm): the label is checked against
+    that cell, not the default 2 mm (once "label <= cell / 4 = 0.5"); the cell is the one the same
+    foam at a finer label gets, within a few percent (the density scales as 1 / cell)."""
+    coarse = make_foam("cone", {"label": "0.6"}, density=0.2)
+    fine = make_foam("cone", {"label": "0.1"}, density=0.2)
+    assert coarse.settings.label == 0.6 and coarse.settings.cell >= 2.4
+    assert coarse.settings.cell == pytest.approx(fine.settings.cell, rel=0.1)
+    with pytest.raises(Exception, match="label = 0.6 is out of range"):
+        make_foam("cone", {"label": "0.6", "cell": "2"}, density=0.2)
+
+
 def test_a_skirt_or_brim_off_the_bed_is_refused(tmp_path, capsys):
     """A part that fits the bed but whose skirt or brim would not (a 218 mm slab on the generic printer's
     220 mm bed, or a brim 150 mm wide): one line naming what and how far, exit 2, no file (once
