@@ -129,9 +129,18 @@ class LabLog:
         raise UserError("name the specimen: --specimen LABEL, --job ID or --sha SHA256")
 
     def specimens(self, series: str | None = None) -> list[dict]:
-        q = "SELECT * FROM lab_specimens" + (" WHERE series=?" if series else "") + \
+        q = "SELECT * FROM lab_specimens" + (" WHERE series=?" if series is not None else "") + \
             " ORDER BY series, series_value, id"
-        return [dict(r) for r in self.conn.execute(q, (series,) if series else ())]
+        return [dict(r) for r in self.conn.execute(q, (series,) if series is not None else ())]
+
+    def series_specimens(self, series: str) -> list[dict]:
+        """The specimens of a series; an unknown series is a UserError naming the known ones."""
+        specs = self.specimens(series)
+        if not specs:
+            known = sorted({s["series"] for s in self.specimens()})
+            raise UserError(f"no series {series} in the lab log {self.path}"
+                            + (f" (series: {', '.join(known)})" if known else ""))
+        return specs
 
     # -- tests and fits ----------------------------------------------------
     def import_test(self, specimen: dict, curve: Curve, fit: Fit | None, job: int | None = None) -> int:
@@ -197,11 +206,7 @@ class LabLog:
     def series_report(self, series: str) -> dict:
         """Per specimen: tests with their latest fit, mean and spread of the modulus, measured and
         predicted ratios over the series mean."""
-        specs = self.specimens(series)
-        if not specs:
-            known = sorted({s["series"] for s in self.specimens()})
-            raise UserError(f"no series {series} in the lab log {self.path}"
-                            + (f" (series: {', '.join(known)})" if known else ""))
+        specs = self.series_specimens(series)
         rows, tests = [], []
         for s in specs:
             ts = []

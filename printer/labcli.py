@@ -101,9 +101,11 @@ def _specimens(args, threads: int) -> int:
 
     k = specimens.kind(args.kind)
     param, values = specimens.series_values(args.series) if args.series else (None, [None])
-    series = args.name or (f"{k.name}-{param}" if param else k.name)
-    if "/" in series or not series.strip():
-        raise UserError(f"--name {series!r}: a series name may not contain '/' (or be empty)")
+    series = args.name if args.name is not None else (f"{k.name}-{param}" if param else k.name)
+    if not series.strip():
+        raise UserError(f"--name {series!r}: a series name may not be empty")
+    if "/" in series:
+        raise UserError(f"--name {series!r}: a series name may not contain '/'")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"-o {out}: not a folder")
@@ -122,8 +124,8 @@ def _specimens(args, threads: int) -> int:
             if taken:
                 raise UserError(f"specimen {taken[0]} is already in the lab log {log.path}; "
                                 "choose another --name for the series")
-        thickness = args.thickness or k.thickness
-        if k.name == "seed002-cube" and args.thickness:
+        thickness = k.thickness if args.thickness is None else args.thickness
+        if k.name == "seed002-cube" and args.thickness is not None:
             raise UserError("--thickness: the seed 002 cube is 30 mm on every side")
         jobs = []
         for i, v in enumerate(values):
@@ -132,6 +134,8 @@ def _specimens(args, threads: int) -> int:
             foam = None if args.foam == "none" else foam_from_args(a)
             short = f"S{i + 1}"
             engrave = None if args.no_engrave else specimens.engraving(k, short)
+            if not specimens.thick_enough_to_engrave(thickness, 2 * args.layer_height):
+                engrave = None                           # specimen_mesh would not cut it: say so in the header
             m = specimens.specimen_mesh(k, thickness, engrave, depth=2 * args.layer_height,
                                         name=f"{series}-{short}")
             placed = mesh_mod.place_on_bed(m, printer.bed_size)
@@ -200,9 +204,7 @@ def cmd_fit(args) -> int:
         elif args.specimen is not None:
             tests = log.tests(log.specimen(label=args.specimen)["id"])
         elif args.series is not None:
-            specs = log.specimens(args.series)
-            if not specs:
-                raise UserError(f"no series {args.series} in the lab log {log.path}")
+            specs = log.series_specimens(args.series)
             tests = [t for s in specs for t in log.tests(s["id"])]
         else:
             raise UserError("lab fit: name the tests with --test ID, --specimen LABEL or --series NAME")
@@ -300,10 +302,11 @@ def _window_indices(curve, spec, fit: dict):
 
 def cmd_specimens(args) -> int:
     with _existing_log(args.db) as log:
-        for s in log.specimens(args.series):
+        specs = log.specimens() if args.series is None else log.series_specimens(args.series)
+        for s in specs:
             n = len(log.tests(s["id"]))
-            print(f"{s['label']}\t{s['kind']}\t{s['series_param'] or '-'}={_num(s['series_value'], 6) or '-'}"
-                  f"\t{n} tests\t{(s['gcode_sha256'] or '')[:12]}")
+            swept = f"{s['series_param']}={_num(s['series_value'], 6)}" if s["series_param"] else "-"
+            print(f"{s['label']}\t{s['kind']}\t{swept}\t{n} tests\t{(s['gcode_sha256'] or '')[:12]}")
     return 0
 
 

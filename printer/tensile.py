@@ -14,8 +14,10 @@ Columns are found by name (time; extension, displacement, crosshead, position, e
 load, force; strain; stress) and converted to s, mm, N, mm/mm and MPa (from N, kN, lbf, mN;
 mm, in, m, cm, um; s, ms, min; %, mm/mm, in/in; MPa, kPa, Pa, GPa, psi, N/mm^2).  The
 delimiter is a comma, a semicolon or a tab; decimal commas (``0,125`` with ``;`` or tab
-delimiters, or inside quotes) are read as decimal points.  Any problem raises a
-:class:`~slicer.errors.UserError` naming the file and the line.
+delimiters, or inside quotes) are read as decimal points.  A forced format must fit the units
+row (in parentheses: Bluehill only; bare: MTS or generic; none: generic).  Any problem (a data
+row with more fields than the header, too) raises a :class:`~slicer.errors.UserError` naming the
+file and the line.
 
 The fit (:func:`fit_modulus`) follows the seeds' practice: seed 003 §7 (Fig. 11) fits the
 linear material parameters on a user-chosen displacement window (0 to 0.5 mm there); seed 000
@@ -246,6 +248,13 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
     elif fmt in ("bluehill", "mts") and units_row is None:
         raise UserError(f"{path}:{header_at + 2}: a {fmt} export has a units row after the header "
                         f"(line {header_at + 1}); this file has none (try --format generic)")
+    elif fmt != detected and (detected == "bluehill" or fmt == "bluehill"):
+        # a units row in parentheses is Bluehill's alone; a bare one may be MTS's or a generic file's
+        shape = "in parentheses" if detected == "bluehill" else "without parentheses"
+        article = "an" if detected == "mts" else "a"
+        raise UserError(f"{path}:{header_at + 2}: --format {fmt}, but the file looks like {article} {detected} "
+                        f"export (units row {', '.join(c for c in units_row if c)} {shape}); "
+                        f"use --format {detected} or auto")
     hline = header_at + 1
     if "extension" not in roles and "strain" not in roles:
         raise UserError(f"{path}:{hline}: no extension, displacement, crosshead or strain column "
@@ -273,7 +282,7 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
         row = rows[i]
         if not any(c.strip() for c in row):
             continue
-        if len(row) <= need[-1]:
+        if len(row) <= need[-1] or any(c.strip() for c in row[len(names):]):
             raise UserError(f"{path}:{i + 1}: {len(row)} fields, the header has {len(names)}")
         for role, col in roles.items():
             try:
@@ -308,17 +317,20 @@ def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):
 
 
 def _window_sse(x, y, lengths):
-    """SSE of the least-squares line over every window of each length, vectorized with prefix sums."""
+    """SSE of the least-squares line over every window of each length, vectorized with prefix sums;
+    infinite for a window whose x never changes (the prefix sums' rounding would fit a line there)."""
     c = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones_like(x), x, y, x * x, x * y, y * y)]
+    moves = np.concatenate([[0], np.cumsum(np.diff(x) != 0)])     # changes of x up to each sample
     out = []
     for L in lengths:
         s = [ci[L:] - ci[:-L] for ci in c]
         n, sx, sy, sxx, sxy, syy = s
+        still = moves[L - 1:] == moves[:len(moves) - L + 1]
         vx = sxx - sx * sx / n
         cxy = sxy - sx * sy / n
         vy = syy - sy * sy / n
         with np.errstate(divide="ignore", invalid="ignore"):
-            sse = np.where(vx > 0, vy - cxy * cxy / vx, np.inf)
+            sse = np.where((vx > 0) & ~still, vy - cxy * cxy / vx, np.inf)
         out.append(np.maximum(sse, 0.0))
     return out
 
@@ -347,12 +359,16 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
     Otherwise the window is the longest run of samples whose least-squares line has an RMS
     residual within ``tolerance`` (MPa; default 1.1 x the noise from second differences, at
     least 1e-4 of the stress range), searched by bisection over the window length; among
-    windows of that length the one with the smallest residual wins.
+    windows of that length the one with the smallest residual wins.  A curve whose strain never
+    changes, a window of one strain, and a modulus that is not positive are refused (UserError).
     """
     if not (gauge_mm > 0 and area_mm2 > 0):
         raise UserError(f"gauge length {gauge_mm:g} mm and cross-section {area_mm2:g} mm^2 must be positive")
     strain, stress, ext = _strain_stress(curve, gauge_mm, area_mm2)
     where = curve.path
+    if not np.ptp(strain) > 0:
+        what = (f"extension is {ext[0]:g} mm" if ext is not None else f"strain is {strain[0]:g}") + " in every row"
+        raise UserError(f"{where}: the {what}; a curve that never stretches has no modulus")
     if strain_window is not None or ext_window is not None:
         if ext_window is not None:
             if ext is None:
@@ -367,6 +383,9 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
         idx = np.nonzero(sel)[0]
         if len(idx) < 3:
             raise UserError(f"{where}: only {len(idx)} samples in the {method} window {lo:g}..{hi:g}; widen it")
+        if not np.ptp(strain[idx]) > 0:
+            raise UserError(f"{where}: the strain does not change over the {method} window {lo:g}..{hi:g} "
+                            f"({len(idx)} samples at {strain[idx[0]]:g}); widen it")
         i0, i1 = int(idx[0]), int(idx[-1])
         m, b, rms, r2 = _line(strain[idx], stress[idx])
         tol = None
@@ -401,6 +420,10 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
         sl = slice(i0, i1 + 1)
         m, b, rms, r2 = _line(strain[sl], stress[sl])
         method = "auto"
+    if not m > 0:
+        raise UserError(f"{where}: the fitted modulus is {m:.6g} MPa, not positive: the load does not grow with "
+                        f"the extension over the window (strain {strain[i0]:.4g}..{strain[i1]:.4g}); check the "
+                        "signs of the columns (a compression test has load and travel both negative)")
     return Fit(modulus_mpa=m, intercept_mpa=b, method=method,
                strain_lo=float(strain[i0]), strain_hi=float(strain[i1]),
                ext_lo=float(ext[i0]) if ext is not None else None,

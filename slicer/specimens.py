@@ -21,7 +21,8 @@ Series (:func:`series_values`): one foam parameter swept over N values (seed 000
 four networks, seed 002 Fig. 16 three (μ, σ), seed 003 Fig. 11 nine stretches), one G-code
 each with the swept value and the specimen's geometry in its ``; foamslicer:`` header, and a
 short label (``S3``) engraved into the top of a grip when the grip has room: the strokes of a
-tiny built-in stroke font (5 x 7 cell) are cut ``2`` layers deep.
+tiny built-in stroke font (5 x 7 cell) are cut ``2`` layers deep, into specimens at least four
+times that thick (the header's ``engraved`` is the label really cut, empty when none is).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ __all__ = [
     "outline",
     "series_values",
     "specimen_mesh",
+    "thick_enough_to_engrave",
 ]
 
 
@@ -170,17 +172,23 @@ def engraving(k: SpecimenKind, text: str, margin: float = 1.2, stroke: float = 0
     return None
 
 
+def thick_enough_to_engrave(thickness: float, depth: float) -> bool:
+    """Whether :func:`specimen_mesh` cuts a label ``depth`` mm deep: only into a specimen at least 4 x as thick."""
+    return thickness >= 4 * depth
+
+
 def specimen_mesh(k: SpecimenKind, thickness: float | None = None, engrave: shapely.MultiPolygon | None = None,
                   depth: float = 0.4, name: str = "") -> Mesh:
-    """A closed, outward mesh of the specimen, with ``engrave`` cut ``depth`` mm into its top."""
+    """A closed, outward mesh of the specimen, with ``engrave`` cut ``depth`` mm into its top
+    (not into one thinner than 4 x ``depth``: :func:`thick_enough_to_engrave`)."""
     if k.name == "seed002-cube":
         b = box_mesh((k.length, k.width, k.thickness))
         return Mesh(b.vertices, b.faces, name=name or k.name)
-    t = thickness or k.thickness
+    t = k.thickness if thickness is None else thickness
     if not (math.isfinite(t) and 0.4 <= t <= 50):
         raise UserError(f"--thickness {t:g}: out of range (0.4..50 mm)")
     shape = outline(k)
-    if engrave is None or engrave.is_empty or t < 4 * depth:
+    if engrave is None or engrave.is_empty or not thick_enough_to_engrave(t, depth):
         m = extrude_polygon(shape, t)
         return Mesh(m.vertices, m.faces, name=name or k.name)
     zc = t - depth

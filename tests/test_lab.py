@@ -121,10 +121,15 @@ BAD = {
                     ":2: unit 'N' of the extension column"),
     "non-numeric": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,0.1,1\n2,0.2,2\n3,0.3,oops\n4,.4,4\n',
                     ":6: 'oops' in the force column is not a number"),
+    "extra field": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,0.1,1\n2,0.2,2,99\n3,0.3,3\n4,.4,4\n',
+                    ":5: 4 fields, the header has 3"),
+    "never stretches": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n' + "".join(f"{i},0.5,10\n" for i in range(50)),
+                        ": the extension is 0.5 mm in every row"),
 }
 
 
-@pytest.mark.parametrize("case", list(BAD) + ["unknown specimen", "unknown job", "unknown sha", "bad window"])
+@pytest.mark.parametrize("case", list(BAD) + ["unknown specimen", "unknown job", "unknown sha", "bad window",
+                                              "negative modulus", "format mismatch"])
 def test_bad_input_exits_2_and_leaves_the_database_unchanged(series, capsys, tmp_path, case):
     _, db = series
     p = tmp_path / "bad.csv"
@@ -133,11 +138,14 @@ def test_bad_input_exits_2_and_leaves_the_database_unchanged(series, capsys, tmp
         who, expect = ["--specimen", "S1"], [str(p), BAD[case][1]]
     else:
         t, ext, force = sx.curve(gauge=GAUGE, area=AREA)
-        sx.bluehill(p, t, ext, force)
+        sx.bluehill(p, t, ext, -force if case == "negative modulus" else force)
         who, expect = {"unknown specimen": (["--specimen", "S9"], ["no specimen S9"]),
                        "unknown job": (["--job", "999"], ["no print job 999"]),
                        "unknown sha": (["--sha", "0123456789abcdef"], ["no specimen whose G-code"]),
-                       "bad window": (["--specimen", "S1", "--strain", "0.5:0.6"], ["only 0 samples"])}[case]
+                       "bad window": (["--specimen", "S1", "--strain", "0.5:0.6"], ["only 0 samples"]),
+                       "negative modulus": (["--specimen", "S1"], ["MPa, not positive"]),
+                       "format mismatch": (["--specimen", "S1", "--format", "mts"],
+                                           [f"{p}:7: --format mts", "looks like a bluehill export"])}[case]
     before = _state(db)
     rc, out, err = _run(capsys, "lab", "import", str(p), *who, "--db", str(db))
     assert rc == 2 and out == ""
@@ -152,9 +160,48 @@ def test_unknown_series_and_missing_log(series, capsys, tmp_path):
     before = _state(db)
     rc, _, err = _run(capsys, "lab", "report", "nope", "-o", str(tmp_path / "r"), "--db", str(db))
     assert rc == 2 and "no series nope" in err and "sweep" in err
+    for argv in (["specimens", "--series", "nope"], ["specimens", "--series", ""], ["fit", "--series", "nope"]):
+        rc, out, err = _run(capsys, "lab", *argv, "--db", str(db))
+        assert rc == 2 and out == "" and err.count("\n") == 1
+        assert f"no series {argv[-1]} in the lab log" in err and "(series: sweep)" in err
     assert _state(db) == before
     rc, _, err = _run(capsys, "lab", "import", "x.csv", "--specimen", "S1", "--db", str(tmp_path / "none.sqlite"))
     assert rc == 2 and not (tmp_path / "none.sqlite").exists()
+
+
+def test_specimens_list_shows_the_swept_value_or_a_dash(series, capsys, tmp_path):
+    _, db = series
+    rc, out, _ = _run(capsys, "lab", "specimens", "--series", "sweep", "--db", str(db))
+    assert rc == 0 and [ln.split("\t")[2] for ln in out.splitlines()] == ["cell=2", "cell=3"]
+    plain = tmp_path / "plain.sqlite"
+    assert main(["specimen", "iso527-1ba", "-o", str(tmp_path / "o"), "--db", str(plain), "-q"]) == 0
+    capsys.readouterr()
+    rc, out, _ = _run(capsys, "lab", "specimens", "--db", str(plain))
+    assert rc == 0 and out.split("\t")[:4] == ["iso527-1ba/S1", "iso527-1ba", "-", "0 tests"]
+
+
+def test_thin_specimen_header_says_nothing_is_engraved(tmp_path, capsys):
+    """Too thin for a cut 2 layers deep: the G-code is the --no-engrave one, header line included."""
+    texts = []
+    for name, extra in (("a", []), ("b", ["--no-engrave"])):
+        assert main(["specimen", "iso527-1ba", "--thickness", "1.0", "-o", str(tmp_path / name), "--no-log", "-q",
+                     *extra]) == 0
+        texts.append((tmp_path / name / "iso527-1ba-S1.gcode").read_text())
+    assert "; foamslicer: engraved = \n" in texts[0] and "thickness_mm = 1\n" in texts[0]
+    assert texts[0] == texts[1]
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--thickness", "0"], "--thickness 0: out of range (0.4..50 mm)"),
+    (["--name", ""], "--name '': a series name may not be empty"),
+    (["--name", "a/b"], "may not contain '/'"),
+])
+def test_bad_specimen_options_refused_before_writing(series, capsys, tmp_path, argv, expect):
+    _, db = series
+    before = _state(db)
+    rc, out, err = _run(capsys, "specimen", "iso527-1ba", *argv, "-o", str(tmp_path / "o"), "--db", str(db), "-q")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and expect in err
+    assert not (tmp_path / "o").exists() and _state(db) == before
 
 
 def test_series_name_taken_refused_before_writing(series, capsys, tmp_path):

@@ -57,6 +57,18 @@ def test_engraved_mesh_is_closed_and_cut_to_depth():
     assert lo[2] == 0
 
 
+def test_thickness_zero_is_out_of_range_and_thin_specimens_are_not_cut():
+    k = specimens.kind("iso527-1ba")
+    for t in (0.0, -1.0, 51.0):
+        with pytest.raises(UserError, match=r"out of range \(0.4..50 mm\)"):
+            specimens.specimen_mesh(k, t)
+    g = specimens.engraving(k, "S1")
+    assert not specimens.thick_enough_to_engrave(1.0, 0.4) and specimens.thick_enough_to_engrave(1.6, 0.4)
+    thin, plain = specimens.specimen_mesh(k, 1.0, g, depth=0.4), specimens.specimen_mesh(k, 1.0, depth=0.4)
+    assert thin.volume() == pytest.approx(plain.volume())
+    assert specimens.specimen_mesh(k, 1.6, g, depth=0.4).volume() < plain.volume() * 1.6
+
+
 def test_label_font_and_room():
     assert specimens.label_strokes("S0123456789R-").is_valid
     with pytest.raises(UserError, match="stroke font"):

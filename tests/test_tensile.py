@@ -76,6 +76,8 @@ def test_ratios_and_groups():
      ":2:", "not a unit of extension"),
     ('time,displacement,force\n0,0,0\n1,1,1\n2,2,2\n3,3,3\n4,4,4\n', ":1:", "has no unit"),
     ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,1\n', ":4:", "fields"),
+    ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,1,1\n2,2,2,9\n3,3,3\n4,4,4\n',
+     ":5:", "4 fields, the header has 3"),
 ])
 def test_bad_exports_name_file_and_line(tmp_path, text, where, what):
     p = tmp_path / "bad.csv"
@@ -92,3 +94,39 @@ def test_explicit_format_must_match(tmp_path):
     with pytest.raises(UserError, match="units row"):
         tensile.read_export(str(p), "mts")
     assert tensile.read_export(str(p), "generic").format == "generic"
+    # a units row in parentheses is Bluehill's; a bare one is MTS's (or a generic file's), never Bluehill's
+    bh = sx.bluehill(tmp_path / "b.csv", t, ext, force)
+    mts = sx.mts(tmp_path / "m.csv", t, ext, force)
+    for path, forced, looks in ((bh, "mts", "a bluehill"), (bh, "generic", "a bluehill"), (mts, "bluehill", "an mts")):
+        with pytest.raises(UserError) as e:
+            tensile.read_export(str(path), forced)
+        msg = str(e.value)
+        assert f"--format {forced}" in msg and f"looks like {looks} export" in msg and "\n" not in msg
+    assert tensile.read_export(str(mts), "generic").format == "generic"
+    assert tensile.read_export(str(bh), "bluehill").format == "bluehill"
+
+
+def test_degenerate_curves_are_refused():
+    _, ext, force = sx.curve(E=E, gauge=GAUGE, area=AREA)
+    still = tensile.Curve(path="still", format="generic", force=force, extension=np.full_like(ext, 0.5))
+    for kw in ({}, {"strain_window": (0.0, 1.0)}):
+        with pytest.raises(UserError, match="extension is 0.5 mm in every row"):
+            tensile.fit_modulus(still, GAUGE, AREA, **kw)
+    # load and extension flat: the prefix sums' rounding must not pass off a point as a line
+    flat = tensile.Curve(path="flat", format="generic", force=np.full(100, 10.0), extension=np.full(100, 0.5))
+    with pytest.raises(UserError, match="every row"):
+        tensile.fit_modulus(flat, GAUGE, AREA)
+    # a line, then a longer hold at one extension where the load has dropped; the automatic window is the line
+    e_hold = np.concatenate([np.linspace(0.0, 1.3, 30), np.full(70, 1.3)])
+    f_hold = np.minimum(e_hold / GAUGE * E * AREA, 0.8 * 1.3 / GAUGE * E * AREA)
+    f_hold[:30] = e_hold[:30] / GAUGE * E * AREA
+    hold = tensile.Curve(path="hold", format="generic", force=f_hold, extension=e_hold)
+    fit = tensile.fit_modulus(hold, GAUGE, AREA)
+    assert fit.modulus_mpa == pytest.approx(E) and (fit.i0, fit.i1) == (0, 29)
+    with pytest.raises(UserError, match="does not change over the displacement window"):
+        tensile.fit_modulus(hold, GAUGE, AREA, ext_window=(1.2999, 1.4))
+    # the load falls as the extension grows: no modulus, however straight
+    neg = tensile.Curve(path="neg", format="generic", force=-force, extension=ext)
+    for kw in ({}, {"strain_window": (0.006, 0.016)}):
+        with pytest.raises(UserError, match="modulus is -1.* MPa, not positive"):
+            tensile.fit_modulus(neg, GAUGE, AREA, **kw)
