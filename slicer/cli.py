@@ -341,6 +341,13 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
+def _z_hop(text: str) -> float:
+    v = _nonneg_float(text)
+    if v > 10:
+        raise argparse.ArgumentTypeError(f"'{text}' is out of range (mm, 0..10, as a printer profile's z_hop)")
+    return v
+
+
 def add_slice_command(sub) -> None:
     sp = sub.add_parser("slice", help="slice a model (STL/3MF/OBJ) into Marlin G-code with foam infill",
                         description="Slice a model into Marlin G-code whose sparse infill is a graded foam. "
@@ -388,7 +395,7 @@ def add_slice_command(sub) -> None:
     g.add_argument("--skirt-loops", type=int, default=1, metavar="N", help="skirt loops around the first layer (1)")
     g.add_argument("--skirt-distance", type=_nonneg_float, default=3.0, metavar="MM", help="skirt distance (3)")
     g.add_argument("--brim-width", type=_nonneg_float, default=0.0, metavar="MM", help="brim width (0: none)")
-    g.add_argument("--z-hop", type=_nonneg_float, metavar="MM", help="lift on retraction (default: the printer's)")
+    g.add_argument("--z-hop", type=_z_hop, metavar="MM", help="lift on retraction (default: the printer's)")
     g.add_argument("--min-layer-time", type=_nonneg_float, metavar="S",
                    help="print a quicker layer slower, to cool (default: the material's min_layer_time; 0: never)")
     g.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="scale factor(s) (1)")

@@ -61,13 +61,22 @@ def _nonneg(v):
     return v >= 0
 
 
+def _within(lo, hi, zero_ok=False):
+    """lo <= v <= hi (or v == 0 with ``zero_ok``): a value a printer can be given, not a typo's
+    (1e-9 mm/s would take forever and write F0; 1e9 mm/s, F60000000000)."""
+    return lambda v: lo <= v <= hi or (zero_ok and v == 0)
+
+
+_SPEED = (_within(1, 1000), "a number between 1 and 1000 (mm/s)")
+
+
 # key: (kind, check, what the check means); defaults are in the dataclasses below.
 _PRINTER_KEYS = {
-    "name": ("str", None, ""),
-    "firmware": ("str", None, ""),
-    "bed_size": ("vec3", _pos, "three positive numbers [x, y, z]"),
-    "nozzle_diameter": ("float", _pos, "a positive number"),
-    "filament_diameter": ("float", _pos, "a positive number"),
+    "name": ("line", None, ""),
+    "firmware": ("line", None, ""),
+    "bed_size": ("vec3", _within(1, 10000), "three numbers [x, y, z] between 1 and 10000 mm"),
+    "nozzle_diameter": ("float", _within(0.05, 3), "a number between 0.05 and 3 mm"),
+    "filament_diameter": ("float", _within(0.5, 5), "a number between 0.5 and 5 mm (1.75, 2.85)"),
     "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
     # Machine limits, as M201/M203/M204/M205 write them (Marlin 2 Configuration.h defaults).
     "max_feedrate": ("vec4", _pos, "four positive numbers [x, y, z, e] mm/s"),
@@ -84,20 +93,21 @@ _PRINTER_KEYS = {
     "jerk": ("vec4", _nonneg, "four numbers >= 0 [x, y, z, e] mm/s"),
     "junction_deviation": ("float", _nonneg, "a number >= 0 (0: classic jerk)"),
     # Speeds, mm/s.
-    "travel_speed": ("float", _pos, "a positive number"),
-    "perimeter_speed": ("float", _pos, "a positive number"),
-    "external_perimeter_speed": ("float", _pos, "a positive number"),
-    "infill_speed": ("float", _pos, "a positive number"),
-    "solid_infill_speed": ("float", _pos, "a positive number"),
-    "top_solid_infill_speed": ("float", _nonneg, "a number >= 0 (0: solid_infill_speed)"),
-    "bridge_speed": ("float", _pos, "a positive number"),
-    "first_layer_speed": ("float", _pos, "a positive number"),
-    "z_speed": ("float", _pos, "a positive number"),
+    "travel_speed": ("float", *_SPEED),
+    "perimeter_speed": ("float", *_SPEED),
+    "external_perimeter_speed": ("float", *_SPEED),
+    "infill_speed": ("float", *_SPEED),
+    "solid_infill_speed": ("float", *_SPEED),
+    "top_solid_infill_speed": ("float", _within(1, 1000, zero_ok=True),
+                               "a number: 0 (solid_infill_speed) or between 1 and 1000 (mm/s)"),
+    "bridge_speed": ("float", *_SPEED),
+    "first_layer_speed": ("float", *_SPEED),
+    "z_speed": ("float", _within(0.1, 1000), "a number between 0.1 and 1000 (mm/s)"),
     # Retraction.
-    "retract_length": ("float", _nonneg, "a number >= 0"),
-    "retract_speed": ("float", _pos, "a positive number"),
+    "retract_length": ("float", _within(0, 50), "a number between 0 and 50 mm"),
+    "retract_speed": ("float", *_SPEED),
     "retract_min_travel": ("float", _nonneg, "a number >= 0"),
-    "z_hop": ("float", _nonneg, "a number >= 0"),
+    "z_hop": ("float", _within(0, 10), "a number between 0 and 10 mm"),
     "elephant_foot_compensation": ("float", lambda v: 0 <= v <= 1, "between 0 and 1 mm"),
     # G-code.
     "relative_e": ("bool", None, ""),
@@ -114,8 +124,8 @@ _PRINTER_KEYS = {
 MAX_MIN_LAYER_TIME = 600.0       # s: the longest min_layer_time a material or --min-layer-time may ask
 
 _MATERIAL_KEYS = {
-    "name": ("str", None, ""),
-    "density": ("float", _pos, "a positive number"),
+    "name": ("line", None, ""),
+    "density": ("float", _within(0.1, 25), "a number between 0.1 and 25 (g/cm^3)"),
     "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
     "nozzle_temperature": ("float", lambda v: 0 <= v <= 450, "between 0 and 450 degrees C"),
     "first_layer_nozzle_temperature": ("float", lambda v: 0 <= v <= 450,
@@ -126,12 +136,12 @@ _MATERIAL_KEYS = {
     "fan_speed": ("float", lambda v: 0 <= v <= 100, "between 0 and 100 percent"),
     "bridge_fan_speed": ("float", lambda v: 0 <= v <= 100, "between 0 and 100 percent"),
     "disable_fan_first_layers": ("int", _nonneg, "an integer >= 0"),
-    "max_volumetric_speed": ("float", _pos, "a positive number (mm^3/s)"),
+    "max_volumetric_speed": ("float", _within(0.1, 500), "a number between 0.1 and 500 (mm^3/s)"),
     "extrusion_multiplier": ("float", lambda v: 0.5 <= v <= 1.5, "between 0.5 and 1.5"),
-    "retract_length": ("float", lambda v: v == -1 or v >= 0, "a number >= 0 (-1: the printer's)"),
+    "retract_length": ("float", lambda v: v == -1 or 0 <= v <= 50, "a number between 0 and 50 mm (-1: the printer's)"),
     "min_layer_time": ("float", lambda v: 0 <= v <= MAX_MIN_LAYER_TIME,
                        f"between 0 and {MAX_MIN_LAYER_TIME:g} seconds (0: no slowdown)"),
-    "min_print_speed": ("float", _pos, "a positive number (mm/s)"),
+    "min_print_speed": ("float", *_SPEED),
 }
 
 
@@ -245,9 +255,11 @@ def thumbnail_sizes(text: str) -> tuple[tuple[int, int], ...] | None:
 def _value(path: Path, key: str, val, kind: str, check, what: str):
     def bad(need):
         raise UserError(f"{path}: key '{key}' = {val!r} must be {need}")
-    if kind in ("str", "template"):
+    if kind in ("str", "line", "template"):
         if not isinstance(val, str):
             bad("a string")
+        if kind == "line" and any(c < " " or c == "\x7f" for c in val):
+            bad("one line of text (it goes into the G-code's header comments)")
         if kind == "template":
             _check_template(path, key, val)
         return val

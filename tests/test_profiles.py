@@ -22,11 +22,11 @@ def test_bundled_profiles_load():
 @pytest.mark.parametrize("text, message", [
     ('name = "x"\n', "missing key"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
-     'min_wall_slope = 45\n', "three positive numbers"),
+     'min_wall_slope = 45\n', r"three numbers \[x, y, z\] between 1 and 10000 mm"),
     ('name = "x"\nfirmware = "klipper"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
      'min_wall_slope = 45\n', "not supported"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = -1\nfilament_diameter = 1.75\n'
-     'min_wall_slope = 45\n', "positive number"),
+     'min_wall_slope = 45\n', "a number between 0.05 and 3 mm"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
      'min_wall_slope = 95\nextra = 1\n', "unknown key"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
@@ -39,6 +39,40 @@ def test_bad_printer_profiles(tmp_path, text, message):
     with pytest.raises(UserError, match=message) as err:
         profiles.load_printer(str(path))
     assert "p.toml" in str(err.value) and "\n" not in str(err.value)
+
+
+GOOD = ('name = "x"\nfirmware = "marlin2"\nbed_size = [220, 220, 250]\nnozzle_diameter = 0.4\n'
+        'filament_diameter = 1.75\nmin_wall_slope = 45\n')
+
+
+@pytest.mark.parametrize("line, message", [
+    ("first_layer_speed = 1e-9", "'first_layer_speed' = 1e-09 must be a number between 1 and 1000"),
+    ("travel_speed = 1e9", "'travel_speed' = 1000000000.0 must be a number between 1 and 1000"),
+    ("z_speed = 0.01", "'z_speed' = 0.01 must be a number between 0.1 and 1000"),
+    ("z_hop = 50", "'z_hop' = 50 must be a number between 0 and 10 mm"),
+    ("retract_length = 500", "between 0 and 50 mm"),
+])
+def test_printer_values_no_printer_takes_are_refused(tmp_path, line, message):
+    """Values a printer cannot be given (a first-layer speed of 1e-9 mm/s wrote an infinite estimate
+    and a traceback; 1e9 mm/s, F60000000000), refused with the file, the key and the range."""
+    path = tmp_path / "p.toml"
+    path.write_text(GOOD.replace('filament_diameter = 1.75\n', 'filament_diameter = 1.75\n' + line + "\n"))
+    with pytest.raises(UserError, match=message.replace("(", r"\(").replace(")", r"\)")) as err:
+        profiles.load_printer(str(path))
+    assert "p.toml" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_name_of_several_lines_is_refused(tmp_path):
+    """A profile's name goes into the header's comments: a newline in it would put a live line
+    (G28) into the G-code."""
+    for kind, text, load in (("printer", GOOD, profiles.load_printer),
+                             ("material", 'name = "x"\ndensity = 1.24\nmin_wall_slope = 45\n', profiles.load_material)):
+        path = tmp_path / f"{kind}.toml"
+        path.write_text(text.replace('name = "x"', 'name = "Evil\\nG28 ; injected"'))
+        with pytest.raises(UserError, match="must be one line of text"):
+            load(str(path))
+        path.write_text(text)
+        assert load(str(path)).name == "x"
 
 
 def test_unknown_profile_lists_the_bundled_ones():
@@ -61,7 +95,7 @@ def test_material_theta_star_reaches_the_foam(capsys):
 
 
 @pytest.mark.parametrize("line, message", [("min_layer_time = -1", "between 0 and 600 seconds"),
-                                           ("min_print_speed = 0", "positive number")])
+                                           ("min_print_speed = 0", "between 1 and 1000")])
 def test_bad_cooling_keys_of_a_material(tmp_path, line, message):
     path = tmp_path / "m.toml"
     path.write_text(f'name = "x"\ndensity = 1.2\nmin_wall_slope = 45\n{line}\n')
