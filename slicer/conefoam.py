@@ -39,6 +39,7 @@ MAXS = 256                       # candidates kept per super tile
 SUB = 8                          # labels per sub-tile side
 MAXB = 8                         # candidates kept per sub-tile
 LABEL_UNITS = 1024
+THETA_MAX = 89.0      # degrees: the steepest cone; the depth of sites searched grows as 1 / cos(theta)
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
 SITE_CACHE = 1 << 16             # sites kept across slices (their windows last used): about 30 MB
 
@@ -66,10 +67,11 @@ class ConeSettings:
             raise UserError(f"cone foam: {name} = {getattr(self, name)} {why}")
         if not (isinstance(self.k, int) and 3 <= self.k <= 32):
             bad("k", "is out of range (an integer 3..32; the paper uses 8)")
-        if not 0.0 < self.theta_star < 90.0:
-            bad("theta_star", "is out of range (degrees, 0 < theta* < 90; 30..60 suits FFF)")
-        if not self.theta_star <= self.theta < 90.0:
-            bad("theta", f"is out of range (degrees, theta* = {self.theta_star} <= theta < 90)")
+        if not 0.0 < self.theta_star <= THETA_MAX:
+            bad("theta_star", f"is out of range (degrees, 0 < theta* <= {THETA_MAX:g}; 30..60 suits FFF)")
+        if not self.theta_star <= self.theta <= THETA_MAX:
+            bad("theta", f"is out of range (degrees, theta* = {self.theta_star} <= theta <= {THETA_MAX:g}: a steeper "
+                "cone reaches further below each slice than its sites can be searched, 2.4 m at 89.9)")
         if not 0.0 < self.mu < 1.0:
             bad("mu", "is out of range (0 < mu < 1)")
         if not 0.0 < self.sigma <= 1.0:
@@ -186,7 +188,7 @@ class ConeFoam:
         for name, (lo, hi) in r.items():
             if not (math.isfinite(lo) and math.isfinite(hi)):
                 raise UserError(f"cone foam: field '{name}' has non-finite values in the box")
-        allowed = {"theta": (s.theta_star, 89.999), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
+        allowed = {"theta": (s.theta_star, THETA_MAX), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
                    "density": (0.0, 1.0)}
         for name, (lo_ok, hi_ok) in allowed.items():
             lo, hi = r[name]

@@ -77,7 +77,7 @@ _PRINTER_KEYS = {
     "bed_size": ("vec3", _within(1, 10000), "three numbers [x, y, z] between 1 and 10000 mm"),
     "nozzle_diameter": ("float", _within(0.05, 3), "a number between 0.05 and 3 mm"),
     "filament_diameter": ("float", _within(0.5, 5), "a number between 0.5 and 5 mm (1.75, 2.85)"),
-    "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
+    "min_wall_slope": ("float", lambda v: 0 < v <= 89, "a number of degrees, more than 0 and at most 89"),
     # Machine limits, as M201/M203/M204/M205 write them (Marlin 2 Configuration.h defaults).
     "max_feedrate": ("vec4", _pos, "four positive numbers [x, y, z, e] mm/s"),
     "max_acceleration": ("vec4", _pos,
@@ -126,7 +126,7 @@ MAX_MIN_LAYER_TIME = 600.0       # s: the longest min_layer_time a material or -
 _MATERIAL_KEYS = {
     "name": ("line", None, ""),
     "density": ("float", _within(0.1, 25), "a number between 0.1 and 25 (g/cm^3)"),
-    "min_wall_slope": ("float", lambda v: 0 < v < 90, "between 0 and 90 degrees"),
+    "min_wall_slope": ("float", lambda v: 0 < v <= 89, "a number of degrees, more than 0 and at most 89"),
     "nozzle_temperature": ("float", lambda v: 0 <= v <= 450, "between 0 and 450 degrees C"),
     "first_layer_nozzle_temperature": ("float", lambda v: 0 <= v <= 450,
                                        "between 0 and 450 degrees C (0: as nozzle_temperature)"),

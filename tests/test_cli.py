@@ -64,6 +64,8 @@ def test_foam_check_and_devices(capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--mu", "1.5"], "mu = 1.5 is out of range"),
     (["--theta", "30"], "theta = 30.0 is out of range"),
+    (["--theta", "89.99"], "theta = 89.99 is out of range (degrees, theta* = 45.0 <= theta <= 89"),
+    (["--theta-star", "89.9"], "theta_star = 89.9 is out of range"),
     (["--k", "two"], "not an integer"),
     (["--foam", "gyroid"], "unknown foam 'gyroid'"),
     (["--box", "5,5,1,1"], "empty box"),
