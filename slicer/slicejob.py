@@ -522,6 +522,10 @@ class Slicer:
                 self._layers(wr, rep, bar, self._jobs_then_pictures(pictures))
             finally:
                 bar.close()
+            if not any(v > 0 for k, v in rep.length_by_feature.items() if k != "SKIRT"):
+                raise UserError(f"{self.mesh.name or 'model'}: nothing to print: no layer has a wall, skin or "
+                                f"infill (the part is narrower than a bead, {self.width:g} mm, everywhere); "
+                                "scale it up, or give a finer nozzle or --extrusion-width")
             end = sink.written                  # where the end template starts
             wr.end(max_z)
             rep.filament_mm = wr.filament

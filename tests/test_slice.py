@@ -473,6 +473,20 @@ def test_a_label_too_coarse_for_the_default_cell_is_checked_against_the_cell_cho
         make_foam("cone", {"label": "0.6", "cell": "2"}, density=0.2)
 
 
+def test_a_part_too_thin_for_a_bead_is_nothing_to_print(tmp_path, capsys):
+    """A wall 0.1 mm thick (or a pin 0.05 mm across) has no wall, skin or infill on any layer: one line
+    saying so, exit 2, no file (once a file of skirts, its filament -0.3 mm)."""
+    for size in ((20, 0.1, 5), (0.05, 0.05, 5)):
+        stl = tmp_path / "thin.stl"
+        mesh.write_stl(str(stl), mesh.box_mesh(size))
+        out = tmp_path / "thin.gcode"
+        capsys.readouterr()
+        assert main(["slice", str(stl), "-q", "-o", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "thin.stl: nothing to print: no layer has a wall, skin or infill" in err[0]
+        assert not out.exists()
+
+
 def test_a_skirt_or_brim_off_the_bed_is_refused(tmp_path, capsys):
     """A part that fits the bed but whose skirt or brim would not (a 218 mm slab on the generic printer's
     220 mm bed, or a brim 150 mm wide): one line naming what and how far, exit 2, no file (once
