@@ -38,6 +38,10 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
         "nozzle_diameter": f"{printer.nozzle_diameter:g}",
         "filament_diameter": f"{printer.filament_diameter:g}",
         "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
+        # The default purge line: along the left edge from y = 10 mm, 90 mm long or to 10 mm short of
+        # the bed's far edge, 0.1 mm of filament a mm (each stroke from G92 E0: either E mode).
+        "purge_y": f"{min(100.0, max(20.0, printer.bed_size[1] - 10.0)):g}",
+        "purge_e": f"{0.1 * (min(100.0, max(20.0, printer.bed_size[1] - 10.0)) - 10.0):.2f}",
         "printer": printer.name, "material": material.name,
     }
     return text.format_map(values).strip("\n")

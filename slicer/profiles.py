@@ -24,7 +24,7 @@ from .errors import UserError
 # Placeholders a start or end template may use (filled by slicer.gcode).
 TEMPLATE_KEYS = ("nozzle_temperature", "first_layer_nozzle_temperature", "bed_temperature",
                  "first_layer_bed_temperature", "bed_x", "bed_y", "bed_z", "nozzle_diameter",
-                 "filament_diameter", "max_z", "printer", "material")
+                 "filament_diameter", "max_z", "purge_y", "purge_e", "printer", "material")
 
 _START = """\
 M140 S{first_layer_bed_temperature} ; bed
@@ -36,18 +36,17 @@ G1 Z5 F3000
 G1 X2 Y10 F6000
 G1 Z0.28 F1200
 G92 E0
-G1 Y100 E9 F1000 ; purge line
+G1 Y{purge_y} E{purge_e} F1000 ; purge line
 G1 X2.4 F1000
-G1 Y10 E18 F1000
+G92 E0
+G1 Y10 E{purge_e} F1000
 G92 E0
 """
 _END = """\
 M104 S0 ; nozzle off
 M140 S0 ; bed off
 M107 ; fan off
-G91
-G1 Z10 F600 ; lift
-G90
+G1 Z{max_z} F600 ; lift
 G1 X0 Y{bed_y} F3000 ; present the print
 M84 ; motors off
 """

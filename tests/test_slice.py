@@ -473,6 +473,26 @@ def test_a_label_too_coarse_for_the_default_cell_is_checked_against_the_cell_cho
         make_foam("cone", {"label": "0.6", "cell": "2"}, density=0.2)
 
 
+@pytest.mark.parametrize("relative_e", [False, True])
+@pytest.mark.parametrize("bed", [(220, 220, 250), (40, 40, 14)])
+def test_the_default_templates_stay_on_the_bed_in_either_e_mode(tmp_path, relative_e, bed):
+    """The generic printer's start template purges 18 mm of filament in two strokes whatever the E mode
+    (its second stroke once meant E18 from E9: 27 mm under M83), along the left edge within a bed of
+    40 mm (once to y = 100); its end template lifts to at most the bed's height (once 10 mm above
+    the print, past the top of a low bed)."""
+    import dataclasses
+
+    printer = dataclasses.replace(profiles.load_printer("generic-marlin"), relative_e=relative_e, bed_size=bed)
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 6)), printer.bed_size)
+    out = tmp_path / "t.gcode"
+    Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    moves = [mv for mv, _ in _motions(out)]
+    start = [mv for mv in moves if mv.layer < 0 and mv.e > mv.e0 and (mv.x, mv.y) != (mv.x0, mv.y0)]
+    assert sum(mv.e - mv.e0 for mv in start) == pytest.approx(18.0 if bed[1] > 110 else 2 * 0.1 * 20)
+    assert all(0 <= v <= b for mv in moves for v, b in ((mv.x, bed[0]), (mv.y, bed[1]), (mv.z, bed[2])))
+    assert max(mv.z for mv in moves) == pytest.approx(min(bed[2], 16.0))
+
+
 def test_a_part_too_thin_for_a_bead_is_nothing_to_print(tmp_path, capsys):
     """A wall 0.1 mm thick (or a pin 0.05 mm across) has no wall, skin or infill on any layer: one line
     saying so, exit 2, no file (once a file of skirts, its filament -0.3 mm)."""
