@@ -64,12 +64,13 @@ def refuse_overwriting_inputs(args) -> None:
                             "it; choose another output path")
 
 
-def output_named(path: str, suffixes: tuple[str, ...], what: str) -> None:
+def output_named(path: str, suffixes: tuple[str, ...], what: str, option: str = "--out") -> None:
     """Refuse, before any work, an output whose name ends in none of ``suffixes`` (any case): a
-    picture named .jpg would hold PNG data.  ``what`` says what the file holds."""
+    picture named .jpg would hold PNG data.  ``what`` says what the file holds, ``option`` the
+    command's option that named it."""
     stem, ext = os.path.splitext(str(path))
     if ext.lower() not in suffixes:
-        raise UserError(f"--out {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
+        raise UserError(f"{option} {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
 
 
 def output_folder(path: str | os.PathLike) -> str:

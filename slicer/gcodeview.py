@@ -4,11 +4,13 @@ Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come
 :func:`slicer.gcodeparse.read_moves`, layers from its ``;LAYER`` markers (or, in a file without any,
 a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
 ``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
-(0.45 mm where the file does not say). foamslicer writes its foam as Cura's ``FILL`` (which other
-viewers know): in a file whose header says ``; foamslicer: foam = ...``, FILL is drawn as foam, and
-so is the sparse infill of a file ``foamslicer postprocess`` changed. Travel moves are thin grey
-lines on request. One panel per layer, in a grid, all at one scale over the layers' common extent,
-each titled with its index and height, and a legend of every colour below.
+(0.45 mm where the file does not say, or says no positive number; at most a panel's width); a
+coordinate beyond 1e12 mm, which no printer reaches (``X1e300``), is drawn at 1e12 mm. foamslicer
+writes its foam as Cura's ``FILL`` (which other viewers know): in a file whose header says
+``; foamslicer: foam = ...``, FILL is drawn as foam, and so is the sparse infill of a file
+``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. One panel per
+layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
+height, and a legend of every colour below.
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ COLORS = {
     "other": (90, 90, 90),
 }
 TRAVEL_COLOR = (175, 175, 175)
-DEFAULT_WIDTH = 0.45            # mm, where no ;WIDTH: says
+DEFAULT_WIDTH = 0.45            # mm, where no ;WIDTH: says (or it says no positive number)
+FAR = 1e12                      # mm: a coordinate beyond this is drawn at it (the picture's arithmetic stays finite)
 MAX_PANELS = 64
 _MOTION = frozenset(("G0", "G1", "G2", "G3"))
 _GAP, _TITLE, _LEGEND_ROW = 12, 20, 22
@@ -152,11 +155,21 @@ def parse_layers(text: str | None, count: int, path: str) -> list[int]:
     return out
 
 
+def _at(x: float, y: float) -> tuple[float, float]:
+    """A point as drawn: each coordinate within +-FAR, however far (1e300) the file sends the nozzle."""
+    return min(max(x, -FAR), FAR), min(max(y, -FAR), FAR)
+
+
 def _points(m: Move) -> list[tuple[float, float]]:
+    """The points a move draws to, after its start: an arc's chords, or its end alone (a line, or an
+    arc whose centre or sweep is no finite number: R1e300)."""
     if m.is_arc:
         sweep = abs(arc_geometry(m)[2])
-        return [(x, y) for x, y, _, _ in flatten_arc(m, math.ceil(sweep / math.radians(5)))]
-    return [(m.x, m.y)]
+        if math.isfinite(sweep):
+            pts = [(x, y) for x, y, _, _ in flatten_arc(m, math.ceil(sweep / math.radians(5)))]
+            if all(math.isfinite(x) and math.isfinite(y) for x, y in pts):
+                return [_at(x, y) for x, y in pts]
+    return [_at(m.x, m.y)]
 
 
 def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> list[LayerPaths]:
@@ -169,16 +182,17 @@ def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> lis
                 continue
             if m.e > m.e0:
                 style = "foam" if m.feature in info.foam else feature_class(m.feature)
-                width = m.width or DEFAULT_WIDTH
+                width = m.width if 0 < m.width < math.inf else DEFAULT_WIDTH        # (not NaN either)
             elif travel:
                 style, width = "travel", 0.0
             else:
                 continue
+            start = _at(m.x0, m.y0)
             last = lp.paths[-1] if lp.paths else None
-            if last and last[0] == style and last[1] == width and last[2][-1] == (m.x0, m.y0):
+            if last and last[0] == style and last[1] == width and last[2][-1] == start:
                 last[2].extend(_points(m))
             else:
-                lp.paths.append((style, width, [(m.x0, m.y0), *_points(m)]))
+                lp.paths.append((style, width, [start, *_points(m)]))
     return [layers[i] for i in wanted]
 
 
@@ -236,7 +250,7 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
         for style, w, pts in lp.paths:
             if style != "travel":
                 draw.line(to_pixels(pts, box, scale, (left, top)), fill=COLORS[style],
-                          width=max(1, round(w * scale)), joint="curve")
+                          width=max(1, round(min(w * scale, panel_px))), joint="curve")
         for style, _, pts in lp.paths:                   # travel on top, thin
             if style == "travel":
                 draw.line(to_pixels(pts, box, scale, (left, top)), fill=TRAVEL_COLOR, width=1)

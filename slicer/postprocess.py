@@ -187,17 +187,18 @@ class _EState:
 
 # -- reading -------------------------------------------------------------------------------------
 
+# A file's bytes that are not UTF-8 (a Latin-1 comment) are read as lone surrogates and written back
+# as the same bytes: the lines outside the replaced blocks stay byte-identical whatever their text.
+_ERRORS = "surrogateescape"
+
+
 def _split_lines(data: bytes, path: str) -> list[str]:
     if not data:
         raise UserError(f"{path}: empty file; left untouched")
     why = not_text_gcode(path, data[:65536])
     if why:
         raise UserError(f"{why}; left untouched")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise UserError(f"{path}: not UTF-8 text, not a G-code file; left untouched") from None
-    return text.split("\n")
+    return data.decode("utf-8", _ERRORS).split("\n")
 
 
 _PEEK = 1 << 20
@@ -221,8 +222,8 @@ def _head_tail(path: str) -> tuple[list[str], list[str]]:
 
 
 def _file_lines(path: str):
-    """The lines of a file as ``text.split("\n")`` gives them, read as they are needed; a UserError
-    where the file is not UTF-8 text."""
+    """The lines of a file as ``text.split("\n")`` gives them, read as they are needed (bytes that are
+    not UTF-8 as lone surrogates, ``_ERRORS``); a UserError where the file holds binary data."""
     try:
         fh = open(path, "rb")  # noqa: SIM115  (closed below: the generator reads it as it goes)
     except OSError as exc:
@@ -233,10 +234,7 @@ def _file_lines(path: str):
             text = raw[:-1] if raw.endswith(b"\n") else raw
             if b"\0" in text:
                 raise UserError(f"{path}: binary data, not a text G-code file; left untouched")
-            try:
-                yield text.decode("utf-8")
-            except UnicodeDecodeError:
-                raise UserError(f"{path}: not UTF-8 text, not a G-code file; left untouched") from None
+            yield text.decode("utf-8", _ERRORS)
         if raw.endswith(b"\n") or not raw:
             yield ""
 
@@ -1283,12 +1281,12 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     foam = foam_for(args, cfg)
     dest = args.out or path
     # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.
-    with temporary_beside(dest, newline="\n", encoding="utf-8") as body:
+    with temporary_beside(dest, newline="\n", encoding="utf-8", errors=_ERRORS) as body:
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
                                  smoothing=args.infill_smoothing, threads=threads,
                                  anchor_max=args.infill_anchor_max)
         rep.time_after, after = timeline(_lines_of(body))
-        with atomic_output(dest, newline="", encoding="utf-8") as fh:
+        with atomic_output(dest, newline="", encoding="utf-8", errors=_ERRORS) as fh:
             emit = _joined(fh)
             for line in retime(_lines_of(body), rep, after):
                 emit(line)

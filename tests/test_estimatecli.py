@@ -1,7 +1,9 @@
 """``foamslicer estimate``: any slicer's real G-code, the report's figures against the estimator, the
 files' own statements and PrusaSlicer's estimate, the picture, and one-line errors."""
 
+import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -14,6 +16,7 @@ from prusaslicer import prusa_estimate, slice_mesh
 
 from slicer.cli import main
 from slicer.estimate import estimate
+from slicer.estimatecli import estimate_file, json_report
 from slicer.gcode import planner_limits
 from slicer.gcodeview import COLORS
 from slicer.mesh import box_mesh
@@ -122,6 +125,7 @@ def test_cura_and_orca_statements_are_read(tmp_path):
     assert rep["stated_s"] == 900 and rep["generator"].startswith("Cura")
     assert len(rep["per_layer_s"]) == 8 and not rep["sets_limits"]
     assert any("sets no machine limits" in n for n in rep["notes"])
+    assert any(n.endswith("give --printer for your printer's own limits") for n in rep["notes"])   # whole
     o = tmp_path / "orca.gcode"
     o.write_text(orca(rel=True))
     rep = report(o)
@@ -178,6 +182,40 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, case, mk3s_gcode):
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert r.stdout == "" and not os.path.exists(tmp_path / "t.jpg")
+    if case == "jpg":                                   # the option the user gave, not another's
+        assert r.stderr.startswith(f"foamslicer: error: --plot {tmp_path / 't.jpg'}: ")
+
+
+@pytest.mark.parametrize("options", [["--layers"], ["--json"]])
+def test_a_reader_that_stops_early_ends_it_quietly(mk3s_gcode, options):
+    """``foamslicer estimate f.gcode | head -3``: the reader gone before the report is written (here
+    before it starts), the command ends as cat does, without a traceback."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        r = subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", str(mk3s_gcode), "-q", *options],
+                           stdout=write, stderr=subprocess.PIPE, text=True, timeout=300)
+    finally:
+        os.close(write)
+    assert r.returncode in (0, 141) and r.stderr == ""
+
+
+def test_json_is_strict(tmp_path):
+    """--json writes strict JSON: no Infinity or NaN, which no JSON reader need take; a report holding
+    one (the estimator's bug) is refused, naming the figure, rather than written."""
+    c = tmp_path / "cura.gcode"
+    c.write_text(cura(rel=False))
+    rep = estimate_file(str(c))
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in the JSON"))
+
+    assert strict(json_report([rep]))["total_s"] == round(rep.total_s, 3)
+    assert len(strict(json_report([rep, rep]))) == 2
+    for bad in (dataclasses.replace(rep, total_s=math.inf),
+                dataclasses.replace(rep, per_layer_s=[*rep.per_layer_s[:-1], math.nan])):
+        with pytest.raises(ValueError, match="cura.gcode.*JSON cannot hold"):
+            json_report([bad])
 
 
 def test_material_density_gives_the_weight(mk3s_gcode):

@@ -174,6 +174,23 @@ def test_prusaslicer_file_infill_where_its_moves_are(tmp_path):
     assert Image.open(tmp_path / "default.png").size == Image.open(out).size      # 3 default panels: 2 x 2
 
 
+@pytest.mark.parametrize("width, stray", [
+    ("0.5", "G1 X1.7e308 Y20 E3\nG1 X-1.7e308 Y30 E4"),    # an extent wider than a float holds
+    ("0.5", "G2 X41 Y40 R1e300 E3"),                         # an arc's centre no float holds
+    ("nan", ""), ("inf", ""), ("1e308", ""),                 # widths no line is drawn as
+])
+def test_numbers_no_printer_runs_still_draw(tmp_path, capsys, width, stray):
+    """Coordinates and widths past any printer's (the reader keeps every finite number) draw a
+    picture, not a traceback: the wall is there, in its colour."""
+    g = tmp_path / "far.gcode"
+    g.write_text(f";LAYER:0\n;TYPE:WALL-OUTER\n;WIDTH:{width}\nG1 X0 Y0\nG1 X40 Y0 E1\nG1 X40 Y40 E2\n{stray}\n")
+    out = tmp_path / "far.png"
+    assert main(["preview", str(g), "--out", str(out), "-q"]) == 0
+    assert capsys.readouterr().err == ""
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert (img == COLORS["outer wall"]).all(axis=2).any()
+
+
 @pytest.mark.parametrize("make, argv, words", [
     (None, [], "not found"),
     (lambda p: p.write_bytes(bytes(range(256)) * 40), [], "binary data"),
