@@ -306,6 +306,13 @@ def _slice(args, threads: int) -> int:
     settings.validate(printer.nozzle_diameter)
     spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
     hollow = args.infill_density == 0
+    if args.foam == "none":
+        given = [f"--{k[3:].replace('_', '-')}" for k, v in vars(args).items() if k.startswith("fp_") and v is not None]
+        given += [opt for opt in ("--foam-param", "--field", "--fields") if getattr(args, opt[2:].replace("-", "_"))]
+        if given:
+            raise UserError(f"{', '.join(given)} describe{'s' if len(given) == 1 else ''} a foam: with --foam none "
+                            f"(rectilinear infill) nothing reads {'it' if len(given) == 1 else 'them'}; leave "
+                            f"{'it' if len(given) == 1 else 'them'} out, or choose --foam cone or knearest")
     foam = None if args.foam == "none" or hollow else foam_from_args(args, density=args.infill_density, spacing=spacing)
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))

@@ -493,6 +493,18 @@ def test_the_default_templates_stay_on_the_bed_in_either_e_mode(tmp_path, relati
     assert max(mv.z for mv in moves) == pytest.approx(min(bed[2], 16.0))
 
 
+@pytest.mark.parametrize("opts, named", [(["--mu", "5"], "--mu describes"), (["--foam-param", "bogus=1"], "--foam-param"),
+                                         (["--theta", "50", "--field", "mu=0.5"], "--theta, --field describe")])
+def test_foam_options_with_no_foam_are_refused(tmp_path, capsys, opts, named):
+    """--foam none (rectilinear infill) with options that describe a foam, which nothing would read
+    (once accepted silently, even --mu 5): one line naming them, exit 2, no file."""
+    out = tmp_path / "x.gcode"
+    capsys.readouterr()
+    assert main(["slice", "--foam", "none", *opts, "-q", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0] and "with --foam none" in err[0] and not out.exists()
+
+
 def test_a_part_too_thin_for_a_bead_is_nothing_to_print(tmp_path, capsys):
     """A wall 0.1 mm thick (or a pin 0.05 mm across) has no wall, skin or infill on any layer: one line
     saying so, exit 2, no file (once a file of skirts, its filament -0.3 mm)."""
