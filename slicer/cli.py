@@ -272,8 +272,10 @@ def _slice(args, threads: int) -> int:
 
     if args.out is not None and not args.out.strip():
         raise UserError("-o/--out is empty: name the G-code file to write (e.g. -o part.gcode)")
-    printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
-    material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
+    printer = profiles.load_printer(profiles.DEFAULT_PRINTER if args.printer is None else args.printer)
+    material = profiles.load_material(profiles.DEFAULT_MATERIAL if args.material is None else args.material)
+    if args.model is not None and not args.model.strip():
+        raise UserError("the model's path is empty: name an .stl, .3mf or .obj file (or none: the demo part)")
     m = mesh_mod.load_mesh(args.model) if args.model else mesh_mod.demo_mesh()
     scale = _floats(args.scale, (1, 3), "--scale")
     if any(v <= 0 for v in scale):
@@ -365,9 +367,9 @@ def add_slice_command(sub) -> None:
     g = sp.add_argument_group("slicing")
     g.add_argument("--layer-height", type=_nonneg_float, default=0.2, metavar="MM", help="layer height (0.2)")
     g.add_argument("--first-layer-height", type=_nonneg_float, default=0.0, metavar="MM",
-                   help="first layer height (default: the layer height)")
+                   help="first layer height (default, or 0: the layer height)")
     g.add_argument("--extrusion-width", type=_nonneg_float, default=0.0, metavar="MM",
-                   help="extrusion width (default 1.125 x nozzle)")
+                   help="extrusion width (default, or 0: 1.125 x nozzle)")
     g.add_argument("--perimeters", type=int, default=2, metavar="N", help="perimeters (2)")
     g.add_argument("--top-layers", type=int, default=4, metavar="N", help="solid layers at the top (4)")
     g.add_argument("--bottom-layers", type=int, default=3, metavar="N", help="solid layers at the bottom (3)")

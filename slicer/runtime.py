@@ -205,6 +205,8 @@ def requested_device() -> str | None:
 def _pick(spec: str):
     import pyopencl as cl
 
+    named = f"--device {spec}" if _REQUESTED is not None else f"FOAMSLICER_DEVICE={spec}"   # what the user gave
+
     global platforms_queried
     platforms_queried = True
     try:
@@ -234,11 +236,11 @@ def _pick(spec: str):
         pi, di = int(m.group(1)), int(m.group(2))
         if pi < len(platforms) and di < len(platforms[pi].get_devices()):
             return platforms[pi].get_devices()[di]
-        raise UserError(f"--device {spec}: no such platform:device (run 'foamslicer devices' to list them)")
+        raise UserError(f"{named}: no such platform:device (run 'foamslicer devices' to list them)")
     for _, d in pairs:
         if spec_l in d.name.lower():
             return d
-    raise UserError(f"--device {spec}: no OpenCL device matches (run 'foamslicer devices' to list them)")
+    raise UserError(f"{named}: no OpenCL device matches (run 'foamslicer devices' to list them)")
 
 
 def get() -> Runtime:

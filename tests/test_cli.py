@@ -100,6 +100,23 @@ def test_foam_outputs_named_for_another_format_are_refused(tmp_path, capsys, com
     assert not out.exists()
 
 
+@pytest.mark.parametrize("argv, env, message", [
+    (["--device", "bogus"], {}, "--device bogus: no OpenCL device matches"),
+    ([], {"FOAMSLICER_DEVICE": "bogus"}, "FOAMSLICER_DEVICE=bogus: no OpenCL device matches"),
+    (["--printer", ""], {}, "printer profile '' not found"),
+    (["--material", ""], {}, "material profile '' not found"),
+    ([""], {}, "the model's path is empty"),
+])
+def test_a_slice_names_the_setting_it_cannot_use(tmp_path, argv, env, message):
+    """An OpenCL device that matches none, named where the user named it (the environment's
+    FOAMSLICER_DEVICE once read as --device); an empty profile or model name (once the defaults,
+    silently): one line, exit 2, no file."""
+    out = tmp_path / "o.gcode"
+    res = run("slice", *argv, "-q", "-o", str(out), env=env)
+    assert res.returncode == 2 and message in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not out.exists()
+
+
 def test_malformed_fields_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[mu\ntype = 3\n")
