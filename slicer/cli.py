@@ -24,13 +24,16 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{self.prog}: {message} (see --help)")
 
 
-def _floats(text: str, n: tuple[int, ...], what: str) -> list[float]:
+def _floats(text: str, n, what: str) -> list[float]:
+    """The comma-separated numbers of ``text``, as many as one of ``n`` (a tuple of counts, or a
+    ``range``), all finite."""
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise UserError(f"{what} '{text}' is not a list of numbers") from None
     if len(vals) not in n or not all(math.isfinite(v) for v in vals):
-        raise UserError(f"{what} '{text}' needs {' or '.join(map(str, n))} finite numbers separated by commas")
+        counts = f"{n.start} to {n.stop - 1}" if isinstance(n, range) else " or ".join(map(str, n))
+        raise UserError(f"{what} '{text}' needs {counts} finite numbers separated by commas")
     return vals
 
 
@@ -47,14 +50,19 @@ def parse_z(text: str) -> list[float]:
         parts = text.split(":")
         if len(parts) != 3:
             raise UserError(f"--z {text}: use START:STOP:STEP, e.g. 0.2:20:0.2")
-        a, b, step = _floats(",".join(parts), (3,), "--z")
+        try:
+            a, b, step = (float(v) for v in parts)
+        except ValueError:
+            a = b = step = math.nan
+        if not all(math.isfinite(v) for v in (a, b, step)):
+            raise UserError(f"--z {text}: START:STOP:STEP are finite numbers, e.g. 0.2:20:0.2")
         if step <= 0 or b < a:
             raise UserError(f"--z {text}: needs STEP > 0 and STOP >= START")
         n = int(math.floor((b - a) / step + 1e-9)) + 1
         if n > 100000:
             raise UserError(f"--z {text}: {n} layers is too many (at most 100000)")
         return [round(a + i * step, 6) for i in range(n)]
-    return _floats(text, tuple(range(1, 100001)), "--z")
+    return _floats(text, range(1, 100001), "--z")
 
 
 def _key_values(items: list[str], what: str) -> dict[str, str]:

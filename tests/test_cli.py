@@ -70,6 +70,8 @@ def test_foam_check_and_devices(capsys):
     (["--foam", "gyroid"], "unknown foam 'gyroid'"),
     (["--box", "5,5,1,1"], "empty box"),
     (["--z", "3:1:0.2"], "STOP >= START"),
+    (["--z", "nan"], "--z 'nan' needs 1 to 100000 finite numbers"),
+    (["--z", "0:inf:1"], "--z 0:inf:1: START:STOP:STEP are finite numbers"),
     (["--label", "0.0001", "--box", "0,0,400,400", "--cell", "2"], "would not fit in memory"),
     (["--foam-param", "nope=1"], "unknown foam parameter 'nope'"),
     (["--seed", "4294967296"], "seed = 4294967296 is out of range (an integer 0..2147483647)"),
