@@ -63,13 +63,17 @@ def test_a_cache_that_cannot_be_written_is_no_error(counted, tmp_path):
     assert a.settings == b.settings and len(counted) == 2
 
 
-def test_a_foam_with_fields_is_measured_each_time(counted):
+def test_a_foam_with_fields_is_measured_as_the_foam_of_its_constant_parameters(counted):
+    """The cell of a foam with fields is chosen on the foam without them (the fields read on the
+    probe's square would describe another place than the part): it shares the kept density with that
+    foam, whatever its fields, and gets the same cell."""
     from slicer.fields import parse_field_arg
 
-    fields = dict([parse_field_arg("mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8")])
-    for _ in range(2):
-        foam.make_foam("cone", {"label": "0.2"}, fields, density=0.2)
-    assert len(counted) == 2
+    plain = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
+    for spec in ("mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8", "mu=0.4"):
+        graded = foam.make_foam("cone", {"label": "0.2"}, dict([parse_field_arg(spec)]), density=0.2)
+        assert graded.settings == plain.settings and graded.fields
+    assert len(counted) == 1
 
 
 def test_a_slice_is_the_same_with_its_density_read_back(tmp_path):
