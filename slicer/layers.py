@@ -79,6 +79,26 @@ def cross_sections(mesh: Mesh, zs: Iterable[float]) -> Iterator[shapely.MultiPol
         yield cutter.cut(float(z))
 
 
+def section_bounds(mesh: Mesh, z: float) -> tuple[float, float, float, float] | None:
+    """The (x0, y0, x1, y1) bounds of :func:`cross_section` at height z, or None where it is empty,
+    without nesting its loops: the points where the faces' edges cross the plane (corners below z on
+    one side, at or above it on the other, as the cut counts them), a few array operations on the
+    faces instead of a cut (0.1 s on a mesh of 360,000 triangles)."""
+    below = mesh.vertices[:, 2] < z
+    n = below[mesh.faces].sum(axis=1)
+    crossing = (n > 0) & (n < 3)
+    if not crossing.any():
+        return None
+    t3 = mesh.vertices[mesh.faces[crossing]]                   # (crossing faces, 3, 3)
+    a, b = t3, t3[:, [1, 2, 0]]
+    cut = (a[:, :, 2] < z) != (b[:, :, 2] < z)                 # the edges that cross
+    a, b = a[cut], b[cut]
+    t = (z - a[:, 2]) / (b[:, 2] - a[:, 2])
+    pts = a[:, :2] + t[:, None] * (b[:, :2] - a[:, :2])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
 class _Cutter:
     """A mesh prepared for horizontal cuts: its edges and its faces sorted by z range."""
 

@@ -229,7 +229,7 @@ class Slicer:
     def _skirt_fits(self) -> None:
         """Refuse (UserError) a skirt or brim that would be printed off the bed: the first layer's
         section grown by what ``skirt_and_brim`` lays around it, to the beads' outer edges."""
-        from .layers import cross_section
+        from .layers import section_bounds
 
         s, w = self.s, self.width
         z, h = self.heights[0]
@@ -239,10 +239,10 @@ class Slicer:
             grow.append(s.skirt_distance + s.brim_width + w / 2 + (s.skirt_loops - 1) * sp + w / 2)
         if max(grow) <= 0:
             return
-        section = cross_section(self.mesh, z - h / 2)
-        if section.is_empty:
+        bounds = section_bounds(self.mesh, z - h / 2)
+        if bounds is None:
             return
-        x0, y0, x1, y1 = section.bounds
+        x0, y0, x1, y1 = bounds
         g = max(grow)
         bed = self.printer.bed_size
         over = max(g - x0, g - y0, x1 + g - bed[0], y1 + g - bed[1])

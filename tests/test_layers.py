@@ -229,6 +229,26 @@ def test_prism_section_area_property(prism, fractions, outside):
 
 
 
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(prisms(), st.floats(0.0, 1.0), st.floats(0, 360))
+def test_section_bounds_are_the_sections_without_cutting(prism, fraction, turn):
+    """section_bounds (the slicer's check that a skirt fits the bed) gives the bounds of the section
+    at any height between a tilted prism's (or the demo part's) bottom and top, and none at its bottom
+    face and above its top (at the top vertex itself the cut's section is a sliver of no area)."""
+    from slicer.layers import section_bounds
+    from slicer.mesh import demo_mesh, transform
+
+    polygon, height, z0 = prism
+    assume(polygon.is_valid)
+    for mesh in (transform(extrude_polygon(polygon, height, z0), rotate=(turn / 9, 0, turn)), demo_mesh()):
+        lo, hi = mesh.bounds
+        assert section_bounds(mesh, lo[2]) is None and section_bounds(mesh, hi[2] + 1) is None
+        z = lo[2] + (0.001 + 0.998 * fraction) * (hi[2] - lo[2])
+        section = cross_section(mesh, z)
+        assume(not section.is_empty)
+        assert np.allclose(section_bounds(mesh, z), section.bounds, atol=1e-9 * (1 + np.abs(lo).max()))
+
+
 def test_a_nearly_straight_vertex_survives_a_cut_just_above_the_bottom():
     """A vertex 2e-4 mm off the line of its neighbours, cut 1e-6 of the height above the bottom:
     the cuts of the side walls' diagonals lie within 1e-6 mm of the vertices, so close that the
