@@ -6,7 +6,8 @@ runs the same commands on their own (:func:`main`).
 
 - ``print FILE --port P [--baud B]``: stream a job with a progress bar;
   keys ``p`` pause, ``r`` resume, ``c`` cancel (safe end sequence), ``!``
-  emergency stop; Ctrl-C cancels, a second Ctrl-C is an emergency stop.
+  emergency stop; Ctrl-C cancels, a second Ctrl-C is an emergency stop;
+  SIGTERM and SIGHUP cancel too.
 - ``print --resume JOB``: go on with an interrupted job.
 - ``printer ports`` / ``printer send CMD...`` / ``printer jobs`` /
   ``printer job ID``.
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -34,12 +36,15 @@ __all__ = ["add_commands", "main"]
 
 
 def _positive(cast, what: str):
-    """An argparse type: ``cast(text)``, refused unless above 0."""
+    """An argparse type: ``cast(text)``, refused unless a finite number above 0
+    (``nan`` and ``inf`` included)."""
     def parse(text: str):
         try:
             v = cast(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
         if v <= 0:
             raise argparse.ArgumentTypeError(f"{text!r} must be above 0")
         return v
@@ -126,8 +131,11 @@ def _render(p, out) -> None:
     layer = f" layer {p.layer}/{p.layers}" if p.layers else ""
     line = (f"\r[{'#' * fill}{'.' * (width - fill)}] {p.percent:5.1f}% "
             f"{p.confirmed}/{p.total}{layer} ETA {_fmt_s(p.eta_s)} {temps} {p.state}")
-    out.write(line[:160].ljust(100))
-    out.flush()
+    try:
+        out.write(line[:160].ljust(100))
+        out.flush()
+    except (OSError, ValueError):
+        pass                    # the terminal went away: the job goes on
 
 
 class _Keys:
@@ -184,10 +192,13 @@ def cmd_print(args) -> int:
         err = sys.stderr
 
         def message(text):
-            if show:
-                err.write("\r" + " " * 100 + "\r")
-            err.write(text + "\n")
-            err.flush()
+            try:
+                if show:
+                    err.write("\r" + " " * 100 + "\r")
+                err.write(text + "\n")
+                err.flush()
+            except (OSError, ValueError):
+                pass            # the terminal went away (SIGHUP): the job log still tells
 
         job = PrintJob(args.file, port, baud or 115200, log=log, config=_config(args),
                        resume_of=args.resume, resume_home=args.resume_home,
@@ -202,11 +213,22 @@ def cmd_print(args) -> int:
 
         def on_sigint(signum, frame):
             interrupts[0] += 1
-            (controls.cancel if interrupts[0] == 1 else controls.emergency_stop)()
+            if interrupts[0] == 1:
+                controls.cancel("Ctrl-C")
+            else:
+                controls.emergency_stop()
+
+        def on_sigterm(signum, frame):
+            # systemd stop, kill, a closed terminal: a cancel, logged as what it was
+            controls.cancel(signal.Signals(signum).name)
 
         keys = _Keys(controls)
-        old = signal.signal(signal.SIGINT, on_sigint) \
-            if threading.current_thread() is threading.main_thread() else None
+        old = {}
+        if threading.current_thread() is threading.main_thread():
+            old[signal.SIGINT] = signal.signal(signal.SIGINT, on_sigint)
+            for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+                if sig is not None:
+                    old[sig] = signal.signal(sig, on_sigterm)
         keys.start()
         if sys.stdin.isatty():
             message("keys: p pause, r resume, c cancel, ! emergency stop")
@@ -214,8 +236,8 @@ def cmd_print(args) -> int:
             result = job.run()
         finally:
             keys.stop()
-            if old is not None:
-                signal.signal(signal.SIGINT, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
         if show:
             err.write("\n")
         print(json.dumps({"job": result.job_id, "outcome": result.outcome,
@@ -238,6 +260,9 @@ def cmd_ports(args) -> int:
 
 
 def cmd_send(args) -> int:
+    from .job import refuse_long_commands
+    refuse_long_commands(((f"command {i}", cmd.strip()) for i, cmd in enumerate(args.commands, 1)),
+                         3 + len(args.commands))
     session = Session(Transport(args.port, args.baud or 115200, dtr_reset=not args.no_reset),
                       _config(args))
     try:

@@ -44,6 +44,7 @@ class GcodeInfo:
     header: dict[str, str] = field(default_factory=dict)
     estimate_s: float | None = None
     layer_lines: list[int] = field(default_factory=list)   # file line of each layer start
+    longest: int = 0               # characters of the longest command (as sent, unnumbered)
 
     @property
     def layer_count(self) -> int:
@@ -61,15 +62,15 @@ def open_gcode(path: str):
 
 
 def read_info(path: str) -> GcodeInfo:
-    """Read ``path`` once: hash, command count, header, estimate, layers. A binary file (``.bgcode``
-    included) is a UserError, before anything reaches a printer."""
+    """Read ``path`` once: hash, command count, longest command, header, estimate, layers. A binary
+    file (``.bgcode`` included) is a UserError, before anything reaches a printer."""
     with open_input(path, "rb") as fh:
         why = not_text_gcode(path, fh.read(65536))
     if why:
         raise UserError(why)
     h = hashlib.sha256()
     header: dict[str, str] = {}
-    commands = lines = 0
+    commands = lines = longest = 0
     stated = None
     cura_layers: list[int] = []
     prusa_layers: list[int] = []
@@ -90,8 +91,10 @@ def read_info(path: str) -> GcodeInfo:
                 elif stated is None:
                     stated = stated_time(s.rstrip())
                 continue
-            if clean_command(raw):
+            cmd = clean_command(raw)
+            if cmd:
                 commands += 1
+                longest = max(longest, len(cmd))
     estimate = stated
     if "estimated_time_s" in header and estimate is None:
         try:
@@ -100,7 +103,7 @@ def read_info(path: str) -> GcodeInfo:
             pass
     return GcodeInfo(path=path, sha256=h.hexdigest(), commands=commands, lines=lines,
                      header=header, estimate_s=estimate,
-                     layer_lines=cura_layers or prusa_layers)
+                     layer_lines=cura_layers or prusa_layers, longest=longest)
 
 
 def iter_commands(path: str, after_line: int = 0) -> Iterator[tuple[int, str]]:

@@ -23,6 +23,7 @@ from .eta import Eta
 from .gcodeinfo import RESUME_HOME, iter_commands, read_info, resume_preamble, state_at
 from .joblog import JobLog, Transcript
 from .protocol import (
+    MAX_CMD_SIZE,
     Config,
     Confirmed,
     Connected,
@@ -30,15 +31,31 @@ from .protocol import (
     HostAction,
     Notice,
     Temperatures,
+    max_command_length,
 )
 from .session import Session
 from .transport import Transport
 
-__all__ = ["PrintJob", "Controls", "Progress", "JobResult", "END_SEQUENCE"]
+__all__ = ["PrintJob", "Controls", "Progress", "JobResult", "END_SEQUENCE", "refuse_long_commands"]
 
 #: what a cancel sends: heaters off, fan off, lift, park, motors off
 END_SEQUENCE = ["M104 S0", "M140 S0", "M107", "G91", "G1 Z5 F600", "G90",
                 "G28 X Y", "M84"]
+
+
+def refuse_long_commands(commands, last_n: int, max_cmd_size: int = MAX_CMD_SIZE) -> None:
+    """A :class:`UserError` naming the first of ``(where, command)`` too long
+    to go out as a numbered line up to ``last_n`` (Marlin's ``MAX_CMD_SIZE``:
+    it would cut the line, checksum and all, and refuse it for ever)."""
+    limit = max_command_length(last_n, max_cmd_size)
+    long = [(where, cmd) for where, cmd in commands if len(cmd) > limit]
+    if long:
+        where, cmd = long[0]
+        more = f" (and {len(long) - 1} more)" if len(long) > 1 else ""
+        raise UserError(f"{where}: the command {cmd[:24]!r}... is {len(cmd)} characters{more}; "
+                        f"with its line number and checksum a line for Marlin holds at most "
+                        f"{max_cmd_size - 1} (MAX_CMD_SIZE {max_cmd_size}), so at most {limit} "
+                        "for the command: shorten it")
 
 
 class Controls:
@@ -47,6 +64,7 @@ class Controls:
     def __init__(self):
         self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
         self.urgent = None        # set by a running job: writes M112 to the port now
+        self.cancelled_by = "the user"   # who asked for the last cancel, for the log
 
     def pause(self):
         self._q.put("pause")
@@ -54,7 +72,9 @@ class Controls:
     def resume(self):
         self._q.put("resume")
 
-    def cancel(self):
+    def cancel(self, by: str = "the user"):
+        """Cancel the job; ``by`` (``the user``, ``SIGTERM``...) goes in its log."""
+        self.cancelled_by = by
         self._q.put("cancel")
 
     def emergency_stop(self):
@@ -144,10 +164,12 @@ class PrintJob:
         self._confirmed = 0
         self._last_line = 0
         self._prev = None
+        self._cancelled_by = "the user"
         if resume_of is not None:
             prev = self._prev = log.get(resume_of)
             if prev["outcome"] == "done":
                 raise UserError(f"job {resume_of} finished already; nothing to resume")
+            self._refuse_resumed(resume_of)
             file = file or prev["file_path"]
             self.info = read_info(file)
             if self.info.sha256 != prev["file_sha256"]:
@@ -172,7 +194,29 @@ class PrintJob:
         if self.info.commands == 0:
             raise UserError(f"{file}: no G-code commands in it (only comments or blank lines); "
                             "is it the file you meant?")
+        # the highest line number this job can use: handshake, M155, preamble, file, M400, end
+        last_n = 3 + len(self.preamble) + self.info.commands + 1 + len(self.end_sequence)
+        if self.info.longest > max_command_length(last_n, self.config.max_cmd_size):
+            refuse_long_commands(((f"{file} line {no}", cmd) for no, cmd in
+                                  iter_commands(file, after_line=self.start_line)),
+                                 last_n, self.config.max_cmd_size)
         self.eta = Eta.for_file(self.info, self.start_line)
+
+    def _refuse_resumed(self, job_id: int) -> None:
+        """A :class:`UserError` if a later job resumed ``job_id`` already: its
+        lines from there on are that job's (and the resumes of it) to go on."""
+        later = self.log.resumed_by(job_id)
+        if later is None:
+            return
+        last = later
+        while (nxt := self.log.resumed_by(last["id"])) is not None:
+            last = nxt
+        by = f"job {later['id']}" + (f" (then job {last['id']})" if last is not later else "")
+        if last["outcome"] == "done":
+            raise UserError(f"job {job_id} was resumed by {by}, which finished it; "
+                            "nothing to resume")
+        raise UserError(f"job {job_id} was resumed already by {by}, {last['outcome']} by the log; "
+                        f"continue with: foamslicer print --resume {last['id']}")
 
     # ------------------------------------------------------------------ run
 
@@ -231,7 +275,9 @@ class PrintJob:
                     paused = False
                     transcript.note("resumed by the user")
                 elif req == "cancel" and state in ("printing", "connecting"):
-                    state = self._cancel(session, transcript, state)
+                    state = self._cancel(session, transcript, state, self.controls.cancelled_by)
+            if state == "cancelled":
+                return self._finish(session, job_id, "cancelled", self._cancelled_connecting())
             proto.hold = paused and state == "printing"
             # ---- feed the protocol a little ahead of the window
             if state == "printing" and not paused and not eof:
@@ -288,14 +334,19 @@ class PrintJob:
                         paused = False
                         self.on_message("resumed by the printer")
                     elif ev.name == "cancel" and state in ("printing", "connecting"):
-                        state = self._cancel(session, transcript, state)
+                        state = self._cancel(session, transcript, state, "the printer")
                 elif isinstance(ev, Notice):
                     transcript.note(f"{ev.kind}: {ev.message}")
                 elif isinstance(ev, Fatal):
                     self._take_confirmed(proto)
                     outcome = _FATAL_OUTCOME.get(ev.kind, "failed")
                     msg = ev.message
-                    if outcome in ("reset", "lost"):
+                    if state == "connecting":
+                        # nothing of the file went out: a resume has nothing to go on from
+                        msg += f" (port {self.port}, {self.baud} baud); no line of the file was sent"
+                        if self.resume_of is not None:
+                            msg += f"; continue with: foamslicer print --resume {job_id}"
+                    elif outcome in ("reset", "lost"):
                         msg += (f"; stopped after file line {self._last_line}; "
                                 f"continue with: foamslicer print --resume {job_id}")
                     if outcome == "emergency":
@@ -320,26 +371,38 @@ class PrintJob:
                 self.on_progress(self._progress(job_id, state if not paused else "paused",
                                                 now - t0, temps, proto))
             # ---- the end
+            if state == "cancelled":
+                return self._finish(session, job_id, "cancelled", self._cancelled_connecting())
             if proto.idle and state == "printing" and eof:
                 return self._finish(session, job_id, "done", "all lines confirmed")
             if proto.idle and state == "cancelling":
                 return self._finish(session, job_id, "cancelled",
-                                    f"cancelled after file line {self._last_line}; "
-                                    "end sequence sent")
+                                    f"cancelled by {self._cancelled_by} after file line "
+                                    f"{self._last_line}; end sequence sent")
 
     # ------------------------------------------------------------ helpers
 
-    def _cancel(self, session: Session, transcript: Transcript, state: str) -> str:
+    def _cancel(self, session: Session, transcript: Transcript, state: str, by: str) -> str:
+        """Drop the unsent lines, break a heating wait (``M108``), queue the
+        end sequence: the new state, ``cancelling``.  While connecting nothing
+        of the file went out and the printer may never answer: ``cancelled``,
+        at once."""
         proto = session.protocol
         proto.discard_pending()
-        transcript.note("cancel: sending the end sequence")
-        self.on_message("cancelling: heaters off, fan off, park, motors off")
+        self._cancelled_by = by
         if state == "connecting":
-            # nothing streamed yet: the end sequence waits for the handshake
-            pass
+            transcript.note(f"cancel by {by}: while connecting, before any line of the file")
+            return "cancelled"
+        transcript.note(f"cancel by {by}: M108, then the end sequence")
+        self.on_message("cancelling: heaters off, fan off, park, motors off")
+        proto.send_now("M108")               # ends an M109/M190 wait (EMERGENCY_PARSER)
         for cmd in self.end_sequence:
             proto.send(cmd)
         return "cancelling"
+
+    def _cancelled_connecting(self) -> str:
+        """The log message of a job cancelled before the handshake finished."""
+        return f"cancelled by {self._cancelled_by} while connecting: no line of the file was sent"
 
     def _reattach(self, printer_last_n: int, transcript: Transcript) -> bool:
         """The printer kept its numbering: go on right after the last line it

@@ -186,6 +186,12 @@ class JobLog:
         return self.conn.execute("SELECT count(*) FROM print_jobs WHERE id > ? AND id != ?",
                                  (job_id, besides if besides is not None else -1)).fetchone()[0]
 
+    def resumed_by(self, job_id: int) -> dict | None:
+        """The newest job that resumed ``job_id`` (None if none did)."""
+        row = self.conn.execute("SELECT * FROM print_jobs WHERE resume_of=? ORDER BY id DESC LIMIT 1",
+                                (job_id,)).fetchone()
+        return dict(row) if row is not None else None
+
     def recent(self, limit: int = 20) -> list[dict]:
         rows = self.conn.execute("SELECT * FROM print_jobs ORDER BY id DESC LIMIT ?", (limit,))
         return [dict(r) for r in rows]

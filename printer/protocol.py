@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "checksum", "format_line", "clean_command", "parse_temperatures",
+    "MAX_CMD_SIZE", "wire_length", "max_command_length",
     "Config", "MarlinProtocol",
     "Connected", "Confirmed", "Temperatures", "HostAction", "Fatal", "Notice",
 ]
@@ -55,7 +56,25 @@ def format_line(n: int, command: str) -> bytes:
     return f"{body}*{checksum(body)}\n".encode("latin-1", "replace")
 
 
-_CHECKSUMMED = re.compile(r"^N\d+\s*(.*?)\*\d*\s*$")
+#: Marlin's default ``MAX_CMD_SIZE``: the buffer of one received line, its
+#: ``N<n>`` and ``*<checksum>`` included, and the byte that ends the string
+MAX_CMD_SIZE = 96
+
+
+def wire_length(n: int, command: str) -> int:
+    """The characters Marlin keeps of ``format_line(n, command)``: all but the
+    newline.  Past ``MAX_CMD_SIZE - 1`` it drops the rest, checksum and all."""
+    return len(format_line(n, command)) - 1
+
+
+def max_command_length(last_n: int, max_cmd_size: int = MAX_CMD_SIZE) -> int:
+    """The longest command that fits in ``max_cmd_size`` under every line
+    number up to ``last_n``, whatever its checksum (up to three digits)."""
+    return max_cmd_size - 1 - len(f"N{last_n} ") - len("*255")
+
+
+_CHECKSUMMED = re.compile(r"^N\d+\s*(.*?)\*\d*\s*$", re.IGNORECASE)
+_NUMBERED = re.compile(r"^N\d+\s*(.*)$", re.IGNORECASE)
 
 
 def clean_command(raw: str) -> str:
@@ -71,8 +90,10 @@ def clean_command(raw: str) -> str:
     line = raw.strip()
     if not line:
         return ""
-    if line[0] in "Nn" and "*" in line:
-        m = _CHECKSUMMED.match(line)
+    if line[0] in "Nn":
+        # with a checksum or without one (``N10 G28``): the host numbers it anew
+        m = _CHECKSUMMED.match(line) if "*" in line else None
+        m = m or _NUMBERED.match(line)
         if m:
             line = m.group(1).strip()
     return line
@@ -157,6 +178,7 @@ class Config:
     baud: int | None = None          # wire speed, to know when sent bytes arrived
     drain_grace: float = 0.002       # extra wait before resending after a request
     max_resends: int = 25            # one line refused this often -> give up
+    max_cmd_size: int = MAX_CMD_SIZE  # a longer line on the wire -> give up before sending it
     error_ok_wait: float = 0.2       # counting oks: wait this long for an error's ok
 
 
@@ -227,6 +249,10 @@ class MarlinProtocol:
         self._errors_without_ok = 0
         self._probing = False
         self._unanswered = 0
+        self.lines_received = 0              # non-blank lines heard since open
+        self.answered = False                # any answer to a line since open (see _progress)
+        self._opened_at = 0.0
+        self._last_answer = 0.0              # the last answer to a line (see _progress)
         self._last_progress = 0.0
         self._last_any = 0.0
         self._last_tx = 0.0
@@ -250,7 +276,7 @@ class MarlinProtocol:
         gets the usual handshake.
         """
         self._now = now
-        self._last_any = self._last_progress = now
+        self._last_any = self._last_progress = self._last_answer = self._opened_at = now
         self._asks = 0
         self.printer_last_n = None
         if ask_position:
@@ -288,6 +314,21 @@ class MarlinProtocol:
             self._pending.append((command, tag))
             self._pump(self._now)
 
+    def send_now(self, command: str) -> None:
+        """One numbered command on the wire at once, past the window (``M108``
+        on a cancel): a printer with ``EMERGENCY_PARSER`` acts on it as it
+        arrives, even behind a full command buffer, and then runs it in its
+        turn like any line.  While a resend is under way it goes first in the
+        queue instead."""
+        if self.state != "ready" or self._recovering is not None or self._send_pos < self._next_n:
+            self._pending.appendleft((command, None))
+            self._pump(self._now)
+            return
+        n = self._next_n
+        self._history[n] = (command, None)
+        self._next_n = self._send_pos = n + 1
+        self._transmit(n, self._now)
+
     def discard_pending(self) -> list[tuple[str, object]]:
         """Drop the commands not yet sent (a cancel); returns them."""
         dropped = list(self._pending)
@@ -314,8 +355,7 @@ class MarlinProtocol:
             if now >= self._deadline:
                 self.timeouts += 1
                 if self._asks > self.config.lost_after:
-                    self._fatal("lost", f"printer lost: nothing heard for "
-                                f"{now - self._last_any:.1f} s")
+                    self._fatal(*self._lost(now))
                 else:
                     self._ask(now)
         elif self.state in ("syncing", "identifying", "ready"):
@@ -333,7 +373,7 @@ class MarlinProtocol:
         text = line.strip()
         if not text:
             return
-        self._unanswered = 0                 # it is there: not lost
+        self.lines_received += 1
         after_resend, self._after_resend = self._after_resend, False
         low = text.lower()
         if low.startswith("ok"):
@@ -360,7 +400,8 @@ class MarlinProtocol:
             self._progress(now)
             self.busy = True
         elif low == "wait":
-            if self._in_flight and now - self._last_tx >= self.config.wait_grace:
+            if (self._in_flight and now - self._last_tx >= self.config.wait_grace
+                    and not self._unanswered_try(now)):
                 self._probe(now, "printer waits with lines in flight")
         elif text.startswith("//action:"):
             name, _, args = text[len("//action:"):].partition(" ")
@@ -437,7 +478,13 @@ class MarlinProtocol:
         self._events.append(ev)
 
     def _progress(self, now: float) -> None:
-        self._last_progress = now
+        """The printer answered a line or said it works on one (``ok``, a
+        resend request, an error, ``busy``, a heating wait's report); other
+        lines (auto-reported temperatures, ``wait``, echoes) prove it is
+        powered, not that it takes our lines."""
+        self._last_progress = self._last_answer = now
+        self._unanswered = 0
+        self.answered = True
 
     def _fatal(self, kind: str, message: str) -> None:
         if self.state != "halted":
@@ -513,6 +560,12 @@ class MarlinProtocol:
             else:
                 return
             n = self._next_n
+            if wire_length(n, item[0]) > self.config.max_cmd_size - 1:
+                self._fatal("too_long", f"line {n} ({item[0][:40]!r}...) is "
+                            f"{wire_length(n, item[0])} characters with its number and "
+                            f"checksum; the firmware keeps {self.config.max_cmd_size - 1} "
+                            f"(MAX_CMD_SIZE {self.config.max_cmd_size}): not sent")
+                return
             self._history[n] = item
             self._next_n = self._send_pos = n + 1
             old = n - self.config.history
@@ -664,12 +717,35 @@ class MarlinProtocol:
             self.resends += 1
             self._emit(Notice("resend", f"resending from line {k}"))
 
+    def _unanswered_try(self, now: float) -> bool:
+        """One more try the printer did not answer; True once that makes it
+        lost (:attr:`Config.lost_after` tries in a row)."""
+        self._unanswered += 1
+        if self._unanswered > self.config.lost_after:
+            self._fatal(*self._lost(now))
+            return True
+        return False
+
+    def _lost(self, now: float) -> tuple[str, str]:
+        """``(kind, message)`` of the Fatal for a printer that stopped answering."""
+        silent = now - self._last_any
+        if not self.answered:
+            heard = (f"{self.lines_received} line(s) heard, none an answer" if self.lines_received
+                     else "nothing heard")
+            return "lost", (f"the printer did not answer: {heard} in {now - self._opened_at:.1f} s; "
+                            "check the port and the baud rate")
+        if silent >= self.config.response_timeout:
+            return "lost", f"printer lost: nothing heard for {silent:.1f} s"
+        n = self.acked_through + 1
+        cmd = self._history.get(n, ("?", None))[0]
+        return "unanswered", (f"the printer stopped answering: no ok for line {n} ({cmd!r}) in "
+                              f"{now - self._last_answer:.1f} s, though it still says other "
+                              "things (temperature reports, wait): a line longer than its "
+                              "receive buffer, or the firmware stuck")
+
     def _on_timeout(self, now: float) -> None:
         self.timeouts += 1
-        self._unanswered += 1
-        silent = now - self._last_any
-        if self._unanswered > self.config.lost_after:
-            self._fatal("lost", f"printer lost: nothing heard for {silent:.1f} s")
+        if self._unanswered_try(now):
             return
         if self.state in ("syncing", "identifying"):
             self._emit(Notice("timeout", "no answer to the handshake: trying again"))

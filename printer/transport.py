@@ -9,6 +9,7 @@ decides what to write.  A vanished device (cable out, board off) raises
 
 from __future__ import annotations
 
+import errno
 import time
 
 import serial
@@ -40,14 +41,26 @@ class Transport:
         self._buf = bytearray()
 
     def open(self) -> None:
+        """Open the port for this program alone (an advisory lock on POSIX,
+        as every pyserial program that asks for one honours; Windows opens
+        serial ports exclusively anyway).  A port that is missing, busy or
+        refuses the baud rate is a :class:`UserError`."""
         if self.baud <= 0:
             raise UserError(f"bad baud rate {self.baud}; use e.g. --baud 115200 or 250000")
         try:
             self._ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0,
-                                              write_timeout=10, do_not_open=True)
+                                              write_timeout=10, exclusive=True,
+                                              do_not_open=True)
             self._ser.open()
+        except OverflowError:
+            self._ser = None
+            raise UserError(f"bad baud rate {self.baud}: port {self.port} cannot be set to it; "
+                            "use e.g. --baud 115200 or 250000") from None
         except (serial.SerialException, ValueError, OSError) as e:
             self._ser = None
+            if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EBUSY):
+                raise UserError(f"port {self.port} is in use by another program "
+                                "(another foamslicer print?); stop it first") from None
             raise UserError(f"cannot open port {self.port}: {e}; check the port "
                             "('foamslicer printer ports' lists them) and that no other "
                             "program holds it") from None

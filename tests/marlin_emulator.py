@@ -15,7 +15,8 @@ host can tell:
   time, and a blocked command says ``echo:busy: processing`` every
   ``busy_interval`` seconds; heating waits report ``T:... W:?``;
 - ``M105`` temperatures, ``M155`` auto-report, ``M115`` firmware and
-  capabilities, ``M112`` through the emergency parser, ``//action:``;
+  capabilities, ``M112`` (halt) and ``M108`` (end a heating wait) through
+  the emergency parser, ``//action:``;
 - bytes in both directions are paced at the configured baud rate (10 bits a
   byte), since a pty itself has no baud limit;
 - faults (:class:`Faults`): corrupted bytes either way, lost ``ok``, an error
@@ -127,7 +128,7 @@ class MarlinEmulator:
         self.executed_n: list[int | None] = []
         self.stats = dict(line_errors=0, resend_requests=0, corrupted_in=0, corrupted_out=0,
                           lost_oks=0, errors_without_ok=0, overruns=0, resets=0, busy=0,
-                          bytes_in=0, bytes_out=0, halted=0, waits=0)
+                          bytes_in=0, bytes_out=0, halted=0, waits=0, heat_breaks=0)
         self.connected = True
         self._boot(time.monotonic(), first=True)
 
@@ -150,7 +151,7 @@ class MarlinEmulator:
         self.next_report = math.inf
         self.halted = False
         self.last_input = now
-        self.next_wait = math.inf
+        self.next_wait = 0.0                # NO_TIMEOUTS: the next ``wait`` when idle
         if first and self.boot_delay is not None:
             self.boot_at = now + self.boot_delay
         elif not first:
@@ -248,6 +249,11 @@ class MarlinEmulator:
                     and line.strip().split(b"*")[0].endswith(b"M112")):
                 self._kill("Error:Printer halted. kill() called!")
                 continue
+            if (self.dialect.emergency_parser and self.current is not None
+                    and self.current["wait"] == "heat"
+                    and line.strip().split(b"*")[0].endswith(b"M108")):
+                self.current["wait"] = None     # wait_for_heatup = false; M108 still queues
+                self.stats["heat_breaks"] += 1
             if self.halted:
                 continue
             space = self.rx_size - len(self.rx)

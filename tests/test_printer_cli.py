@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
+import threading
 import time
 
 import pytest
 from gcode_samples import BGCODE
 from marlin_emulator import EmulatorProcess, Faults
-from test_printer_stream import job_moves, write_job
+from test_printer_stream import job_moves, run_job, write_job
 
 from printer import cli
 from slicer.durations import format_duration
@@ -96,6 +98,80 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path, capsys, argv, message):
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
     if "missing" in argv[1]:
         assert not (tmp_path / "d.sqlite").exists()     # nothing written for a bad file
+
+
+def test_a_port_in_use_is_refused_and_the_running_print_is_untouched(tmp_path, capsys):
+    """A second ``print`` (or ``printer send``) on the port of a running job: one
+    line naming the port, exit 2, no job row, and the running job's lines each
+    run once."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 300, heat=False)
+    other = tmp_path / "other.gcode"
+    other.write_text("G28\nG1 X7 Y7 E1\n")
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000, move_time_scale=0.02) as emu:
+        first = []
+        t = threading.Thread(target=lambda: first.append(run_job(tmp_path, emu, gcode)), daemon=True)
+        t.start()
+        for _ in range(200):                     # until the first job streams
+            time.sleep(0.02)
+            if db.exists() and sqlite3.connect(db).execute(
+                    "SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]:
+                break
+        rc = cli.main(["print", str(other), "--port", emu.port, "--baud", "250000", "--db", str(db),
+                       "--no-progress", "--connect-timeout", "0.5"])
+        err = capsys.readouterr().err.strip().splitlines()
+        rc_send = cli.main(["printer", "send", "M105", "--port", emu.port, "--connect-timeout", "0.5"])
+        err_send = capsys.readouterr().err.strip().splitlines()
+        t.join(60)
+        res = emu.stop()
+    assert rc == 2 and len(err) == 1 and f"port {emu.port} is in use by another program" in err[0]
+    assert rc_send == 2 and len(err_send) == 1 and "in use by another program" in err_send[0]
+    result, _ = first[0]
+    assert result.outcome == "done"
+    assert job_moves(res["executed"], moves) == moves and "G1 X7 Y7 E1" not in res["executed"]
+    assert sqlite3.connect(db).execute("SELECT count(*) FROM print_jobs").fetchone()[0] == 1
+
+
+@pytest.mark.parametrize("option", [["--timeout", "nan"], ["--timeout", "inf"],
+                                    ["--connect-timeout", "nan"], ["--connect-timeout", "inf"]])
+@pytest.mark.parametrize("command", [["print", "a.gcode"], ["printer", "send", "M105"]])
+def test_nan_and_inf_timeouts_are_refused(capsys, command, option):
+    with pytest.raises(SystemExit) as e:
+        cli.main(command + ["--port", "/dev/null"] + option)
+    assert e.value.code == 2 and "is not a finite number" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [["print", "{gcode}", "--db", "{tmp}/d.sqlite"],
+                                     ["printer", "send", "M105"]])
+def test_a_baud_rate_the_port_cannot_take_is_one_line(tmp_path, capsys, command):
+    gcode = tmp_path / "ok.gcode"
+    gcode.write_text("G28\n")
+    with EmulatorProcess(baud=250_000) as emu:
+        argv = [a.format(tmp=tmp_path, gcode=gcode) for a in command]
+        rc = cli.main(argv + ["--port", emu.port, "--baud", "3000000000"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "bad baud rate 3000000000" in err[0]
+
+
+def test_a_command_too_long_for_marlin_is_refused_before_streaming(tmp_path, capsys):
+    """Marlin keeps MAX_CMD_SIZE - 1 = 95 characters of a line, number and checksum
+    included: a longer command is named by its file line before the port opens."""
+    gcode = tmp_path / "job.gcode"
+    gcode.write_text("G28\nG1 X1\nM117 " + "A" * 85 + " ; a long message\nG1 X2\n")
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["print", str(gcode), "--port", emu.port, "--baud", "250000", "--db", str(db),
+                       "--no-progress", "--connect-timeout", "0.5"])
+        err = capsys.readouterr().err.strip().splitlines()
+        rc_send = cli.main(["printer", "send", "M117 " + "A" * 90, "--port", emu.port])
+        err_send = capsys.readouterr().err.strip().splitlines()
+        res = emu.stop()
+    assert rc == 2 and len(err) == 1
+    assert f"{gcode} line 3:" in err[0] and "90 characters" in err[0] and "MAX_CMD_SIZE 96" in err[0]
+    assert rc_send == 2 and len(err_send) == 1 and "command 1:" in err_send[0]
+    assert res["executed"] == [] and res["stats"]["bytes_in"] == 0
+    assert sqlite3.connect(db).execute("SELECT count(*) FROM print_jobs").fetchone()[0] == 0
 
 
 def test_bad_option_values_are_refused_by_the_parser(capsys):

@@ -65,6 +65,14 @@ def test_clean_command_strips_comments_blanks_and_numbers():
     assert clean_command("  M104 S200  ") == "M104 S200"
 
 
+def test_clean_command_strips_a_line_number_without_a_checksum():
+    """``N10 G28`` goes out as ``N<n> G28*..``, not ``N<n> N10 G28*..``."""
+    assert clean_command("N10 G28") == "G28"
+    assert clean_command("n7 G1 X5 ; move") == "G1 X5"
+    assert clean_command("N10G28") == "G28"
+    assert clean_command("M117 N10 left alone") == "M117 N10 left alone"
+
+
 def test_parse_temperatures():
     t = parse_temperatures("ok T:200.1 /200.0 B:60.0 /60.0 @:127 B@:0")
     assert t == {"T": (200.1, 200.0), "B": (60.0, 60.0)}
@@ -230,6 +238,32 @@ def test_silent_printer_is_lost_within_bounded_time():
     fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
     assert fatal and fatal[0].kind == "lost"
     assert t <= (p.config.lost_after + 1) * p.config.response_timeout + 0.2
+
+
+def test_autoreports_do_not_keep_an_unanswered_line_alive():
+    """A printer that reports temperatures (M155) but acknowledges nothing
+    ends the session as unanswered within about (lost_after + 1) timeouts."""
+    p = ready(response_timeout=1.0)
+    p.send("G1 X1", "a")
+    sent_lines(p)
+    t = 0.0
+    while p.state != "halted" and t < 60:
+        t += 0.25
+        p.receive(" T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0", t)
+        p.tick(t)
+        p.take_output()
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert fatal and fatal[0].kind == "unanswered"
+    assert "no ok for line 2 ('G1 X1')" in fatal[0].message
+    assert t <= (p.config.lost_after + 1) * p.config.response_timeout + 0.3
+
+
+def test_a_line_too_long_for_the_firmware_is_never_sent():
+    p = ready()
+    p.send("M117 " + "A" * 100, "a")
+    assert sent_lines(p) == []
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert fatal and fatal[0].kind == "too_long" and "MAX_CMD_SIZE" in fatal[0].message
 
 
 def test_temperatures_from_ok_and_autoreport():

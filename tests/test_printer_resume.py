@@ -11,7 +11,7 @@ import time
 
 import pytest
 from marlin_emulator import EmulatorProcess, Faults
-from test_printer_stream import job_moves, write_job
+from test_printer_stream import job_moves, silent_port, write_job
 
 from printer.cli import main
 from printer.job import PrintJob
@@ -172,6 +172,72 @@ def test_resume_after_another_job_ran_does_not_trust_the_printers_numbers(tmp_pa
     assert "another job ran after the old one" in text
     a_moves = [c for c in res["executed"] if c in set(moves)]
     assert a_moves == moves
+
+
+def test_a_job_resumed_already_is_not_resumed_again(tmp_path, capsys):
+    """Job 1 reset; job 2 resumed it and was lost before the printer answered;
+    resuming 1 again points at 2, whose resume finishes it; then neither 1 nor
+    2 can be resumed (their lines would run twice)."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 1000, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=400)) as emu:
+        first, _ = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "reset"
+        with silent_port() as nowhere:
+            second, row2 = start_job(db, None, nowhere, 500_000, resume_of=first.job_id)
+        assert second.outcome == "lost"
+        assert f"continue with: foamslicer print --resume {second.job_id}" in row2["message"]
+        assert main(["print", "--resume", str(first.job_id), "--db", str(db), "--port", emu.port]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"resumed already by job {second.job_id}, lost" in err[0]
+        assert f"foamslicer print --resume {second.job_id}" in err[0]
+        third, _ = start_job(db, None, emu.port, 500_000, resume_of=second.job_id, resume_home="none")
+        res = emu.stop()
+    assert third.outcome == "done"
+    assert job_moves(res["executed"], moves) == moves
+    for job in (first.job_id, second.job_id):
+        assert main(["print", "--resume", str(job), "--db", str(db), "--port", "/dev/null"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"job {third.job_id}" in err[0] and "which finished it" in err[0]
+
+
+def test_sigterm_cancels_the_job_and_logs_it(tmp_path):
+    """``kill``, ``systemctl stop``: the end sequence runs and the row says
+    cancelled by SIGTERM, not ``running`` for ever."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 20_000, heat=False)
+    db = tmp_path / "db.sqlite"
+    env = dict(os.environ, FOAMSLICER_DB=str(db))
+    with EmulatorProcess(baud=500_000) as emu:
+        host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode),
+                                 "--port", emu.port, "--baud", "500000", "--no-progress",
+                                 "--connect-timeout", "0.5"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            for _ in range(600):                 # until the job is under way
+                time.sleep(0.05)
+                try:
+                    con = sqlite3.connect(db)
+                    n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
+                    con.close()
+                except sqlite3.Error:
+                    n = None
+                if n and n > 1000:
+                    break
+            host.send_signal(signal.SIGTERM)
+            _, err = host.communicate(timeout=20)
+        finally:
+            if host.poll() is None:
+                host.kill()
+        res = emu.stop()
+    assert host.returncode == 1 and b"Traceback" not in err
+    with JobLog(db) as log:
+        row = log.recent(1)[0]
+    assert row["outcome"] == "cancelled" and "cancelled by SIGTERM after file line" in row["message"]
+    done = job_moves(res["executed"], moves)
+    assert done == moves[:len(done)] and len(done) < len(moves)
+    assert res["executed"][-9:][0] == "M108" and res["executed"][-1] == "M84"
 
 
 def test_transcript_tells_what_was_sent_as_a_line_number(tmp_path):

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
+import threading
+import time
+import tty
+from contextlib import contextmanager
 
 import pytest
 from marlin_emulator import OTHER_DIALECT, Dialect, EmulatorProcess, Faults
@@ -52,6 +57,37 @@ def run_job(tmp_path, emu, gcode, *, config=None, controls=None, **kw):
     row = log.get(result.job_id)
     log.close()
     return result, row
+
+
+def run_job_within(seconds, *args, **kw):
+    """:func:`run_job` in a thread: its ``(result, row)``, and a failed test
+    (not a hung one) if it has not ended within ``seconds``."""
+    out = []
+    t = threading.Thread(target=lambda: out.append(run_job(*args, **kw)), daemon=True)
+    t.start()
+    t.join(seconds)
+    assert out, f"the job did not end within {seconds} s"
+    return out[0]
+
+
+@contextmanager
+def silent_port():
+    """A pty with nothing behind it: a printer that never says anything."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        yield os.ttyname(slave)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+class _Silent:
+    """What :func:`run_job` needs of an emulator, for :func:`silent_port`."""
+
+    def __init__(self, port, baud=115200):
+        self.port = port
+        self.emu = type("emu", (), {"baud": baud})()
 
 
 FAULTY = dict(corrupt_in=0.01, lose_ok=0.001, seed=11)
@@ -207,24 +243,103 @@ def test_connect_without_start_sends_m110_after_timeout():
 
 
 def test_nothing_answers_is_reported_lost_within_bounded_time(tmp_path):
-    import os
-    import time
-    import tty
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    try:
-        s = Session(Transport(os.ttyname(slave), 115200),
+    with silent_port() as port:
+        s = Session(Transport(port, 115200),
                     Config(connect_timeout=0.2, response_timeout=0.2, lost_after=2))
         t0 = time.monotonic()
         with pytest.raises(ConnectFailed) as e:
             s.connect()
         took = time.monotonic() - t0
         s.close()
-    finally:
-        os.close(master)
-        os.close(slave)
     assert e.value.kind == "lost" and "nothing heard" in e.value.message
     assert took < 3.0
+
+
+def test_a_printer_that_never_answered_is_not_offered_a_resume(tmp_path):
+    """Nothing on the port: the job ends lost, saying the printer did not
+    answer and what to check, with no resume of a job that never began."""
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 20, heat=False)
+    with silent_port() as port:
+        result, row = run_job(tmp_path, _Silent(port), gcode,
+                              config=Config(connect_timeout=0.2, response_timeout=0.2))
+    assert result.outcome == "lost" and row["outcome"] == "lost"
+    assert "the printer did not answer: nothing heard" in row["message"]
+    assert "check the port and the baud rate" in row["message"] and f"port {port}" in row["message"]
+    assert "no line of the file was sent" in row["message"] and "--resume" not in row["message"]
+
+
+def test_cancel_while_connecting_to_a_silent_printer_is_prompt_and_logged(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 20, heat=False)
+    controls = Controls()
+    with silent_port() as port:
+        threading.Timer(0.3, controls.cancel).start()
+        t0 = time.monotonic()
+        result, row = run_job(tmp_path, _Silent(port), gcode, controls=controls,
+                              config=Config(connect_timeout=2.0, response_timeout=2.0))
+        took = time.monotonic() - t0
+    assert took < 1.5
+    assert result.outcome == "cancelled" and row["outcome"] == "cancelled"
+    assert "while connecting: no line of the file was sent" in row["message"]
+
+
+def test_cancel_breaks_a_heating_wait_with_m108(tmp_path):
+    """Cancelled while M109 waits: M108 goes out past the full buffer, the
+    emergency parser ends the wait, and the end sequence runs at once."""
+    gcode = tmp_path / "job.gcode"
+    gcode.write_text("M104 S250\nM109 S250\n" + "".join(f"G1 X{i} Y1\n" for i in range(50)))
+    controls = Controls()
+    asked = []
+
+    def progress(p):
+        if p.temperatures.get("T", (0, 0))[0] > 30 and not asked:
+            asked.append(time.monotonic())
+            controls.cancel()
+
+    with EmulatorProcess(baud=250_000, heat_rate=10.0, report_interval=0.2) as emu:
+        result, row = run_job_within(40, tmp_path, emu, gcode, controls=controls,
+                                     on_progress=progress, progress_interval=0.05)
+        took = time.monotonic() - asked[0]
+        res = emu.stop()
+    assert result.outcome == "cancelled" and row["outcome"] == "cancelled"
+    assert took < 3.0                                   # not the 22 s of heating to 250
+    assert res["stats"]["heat_breaks"] == 1
+    ex = res["executed"]
+    assert ex[-9:] == ["M108", "M104 S0", "M140 S0", "M107", "G91", "G1 Z5 F600", "G90",
+                       "G28 X Y", "M84"]
+
+
+@pytest.mark.parametrize("wait_after", [None, 0.3], ids=["autoreports", "autoreports-and-wait"])
+def test_a_printer_that_acknowledges_nothing_but_reports_is_given_up(tmp_path, wait_after):
+    """A line the printer never takes (here longer than the emulator's receive
+    buffer), while M155 reports (and NO_TIMEOUTS ``wait``) keep coming: the job
+    fails within about 4 timeouts instead of resending for ever."""
+    gcode = tmp_path / "job.gcode"
+    gcode.write_text("G28\nG1 X1\nM117 " + "B" * 70 + "\nG1 X2\n")
+    with EmulatorProcess(baud=250_000, rx_size=64,
+                         dialect=Dialect(wait_after=wait_after)) as emu:
+        t0 = time.monotonic()
+        result, row = run_job_within(30, tmp_path, emu, gcode,
+                                     config=Config(connect_timeout=0.5, response_timeout=1.5,
+                                                   autoreport_interval=1))
+        took = time.monotonic() - t0
+    assert result.outcome == "failed" and row["outcome"] == "failed"
+    assert "stopped answering: no ok for line 5 ('M117 BBB" in row["message"]
+    assert took < 0.5 + 4 * 1.5 + 2.0
+    with open(row["transcript"]) as f:
+        assert "<  T:20.00 /0.00" in f.read()              # it did report all along
+
+
+def test_a_files_own_line_numbers_are_replaced(tmp_path):
+    """``N10 G28`` without a checksum runs as ``G28`` (sent as ``N<n> G28*..``)."""
+    gcode = tmp_path / "numbered.gcode"
+    gcode.write_text("N10 G28\nN20 G1 X5 Y5\nN30 G1 X10 Y10 ; move\nN40 M84\n")
+    with EmulatorProcess(baud=250_000) as emu:
+        result, _ = run_job(tmp_path, emu, gcode)
+        res = emu.stop()
+    assert result.outcome == "done", result.message
+    assert res["executed"][3:] == ["G28", "G1 X5 Y5", "G1 X10 Y10", "M84", "M400"]
 
 
 def test_job_log_has_transcript_next_to_database(tmp_path):
