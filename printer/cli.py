@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 
 from slicer.errors import UserError
 
@@ -176,6 +177,11 @@ class _Keys:
 def cmd_print(args) -> int:
     from .job import Controls, PrintJob
     if args.file and not os.path.isfile(args.file):
+        if os.path.isdir(args.file):
+            raise UserError(f"{args.file} is a folder, not a G-code file; name the .gcode file")
+        if os.path.exists(args.file):
+            raise UserError(f"{args.file} is not a regular file (a pipe or a device): the host reads the file "
+                            "before it streams it (its lines counted, its hash kept for a resume); save it to a file")
         raise UserError(f"G-code file not found: {args.file}; check the path")
     log = JobLog(args.db)
     try:
@@ -303,8 +309,22 @@ def _row_view(r: dict) -> dict:
             "printer": r["printer"] or "-", "file": os.path.basename(r["file_path"])}
 
 
+def _existing_log(args) -> tuple[Path, JobLog | None]:
+    """The path of the job log of ``--db`` (or the default), and the log, None where there is none
+    yet: the commands that only read it create neither the database nor its folders."""
+    from . import db
+
+    path = db.default_db_path() if args.db is None else Path(args.db)
+    return path, (JobLog(path) if path.exists() else None)
+
+
 def cmd_jobs(args) -> int:
-    with JobLog(args.db) as log:
+    path, log = _existing_log(args)
+    if log is None:
+        if not args.json:
+            print(f"no print jobs yet (no job log at {path})")
+        return 0
+    with log:
         rows = log.recent(args.limit)
     if args.json:
         for r in rows:
@@ -325,7 +345,10 @@ def cmd_job(args) -> int:
     """One job's row, a field a line; its start and end as local times, and how long it ran."""
     from slicer.durations import format_duration
 
-    with JobLog(args.db) as log:
+    path, log = _existing_log(args)
+    if log is None:
+        raise UserError(f"no job {args.id}: no print jobs yet (no job log at {path})")
+    with log:
         row = log.get(args.id)
     if args.json:
         print(json.dumps(row))

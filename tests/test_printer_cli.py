@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -16,6 +17,35 @@ from test_printer_stream import job_moves, run_job, write_job
 
 from printer import cli
 from slicer.durations import format_duration
+
+
+@pytest.mark.parametrize("name, message", [("pipe", "is not a regular file (a pipe or a device)"),
+                                           ("folder", "is a folder, not a G-code file"),
+                                           ("missing.gcode", "G-code file not found")])
+def test_a_file_to_print_that_is_no_file_says_what_it_is(tmp_path, capsys, name, message):
+    """A named pipe (or /dev/stdin), a folder or a missing path as the file to print: one line that says
+    which (a pipe was 'not found'), exit 2, before the port is opened."""
+    path = tmp_path / name
+    if name == "pipe":
+        os.mkfifo(path)
+    elif name == "folder":
+        path.mkdir()
+    assert cli.main(["print", str(path), "--port", str(tmp_path / "no-port"), "--db", str(tmp_path / "j.sqlite")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and not (tmp_path / "j.sqlite").exists()
+
+
+def test_reading_a_job_log_that_is_not_there_creates_nothing(tmp_path, capsys):
+    """printer jobs and printer job only read the log: where there is none, they say so (no job: exit 2,
+    one line) and leave no database or folder behind (they once made both)."""
+    db = tmp_path / "not" / "yet" / "jobs.sqlite"
+    assert cli.main(["printer", "jobs", "--db", str(db)]) == 0
+    assert f"no print jobs yet (no job log at {db})" in capsys.readouterr().out
+    assert cli.main(["printer", "jobs", "--db", str(db), "--json"]) == 0 and capsys.readouterr().out == ""
+    assert cli.main(["printer", "job", "3", "--db", str(db)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no job 3: no print jobs yet" in err[0]
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_print_streams_a_job_and_logs_it(tmp_path, capsys):
