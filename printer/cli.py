@@ -347,7 +347,7 @@ def cmd_job(args) -> int:
 
     path, log = _existing_log(args)
     if log is None:
-        raise UserError(f"no job {args.id}: no print jobs yet (no job log at {path})")
+        raise UserError(f"no print job {args.id}: no print jobs yet (no job log at {path})")
     with log:
         row = log.get(args.id)
     if args.json:

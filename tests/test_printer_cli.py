@@ -44,7 +44,7 @@ def test_reading_a_job_log_that_is_not_there_creates_nothing(tmp_path, capsys):
     assert cli.main(["printer", "jobs", "--db", str(db), "--json"]) == 0 and capsys.readouterr().out == ""
     assert cli.main(["printer", "job", "3", "--db", str(db)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no job 3: no print jobs yet" in err[0]
+    assert len(err) == 1 and "no print job 3: no print jobs yet" in err[0]
     assert list(tmp_path.iterdir()) == []
 
 
