@@ -56,9 +56,10 @@ class GcodeInfo:
 
 
 def open_gcode(path: str):
-    """A G-code file for reading as text (undecodable bytes replaced, any line ending), a missing or
+    """A G-code file for reading as text (any line ending; bytes that are not UTF-8, a Latin-1
+    comment, kept as lone surrogates, which the protocol sends as the same bytes), a missing or
     unreadable one being a one-line UserError."""
-    return open_input(path, "r", encoding="utf-8", errors="replace", newline=None)
+    return open_input(path, "r", encoding="utf-8", errors="surrogateescape", newline=None)
 
 
 def read_info(path: str) -> GcodeInfo:
@@ -76,7 +77,7 @@ def read_info(path: str) -> GcodeInfo:
     prusa_layers: list[int] = []
     with open_gcode(path) as f:
         for lines, raw in enumerate(f, start=1):
-            h.update(raw.encode("utf-8", "replace"))
+            h.update(raw.encode("utf-8", "surrogateescape"))
             s = raw.lstrip()
             if s.startswith(";"):
                 m = _HEADER.match(s)
@@ -94,7 +95,7 @@ def read_info(path: str) -> GcodeInfo:
             cmd = clean_command(raw)
             if cmd:
                 commands += 1
-                longest = max(longest, len(cmd))
+                longest = max(longest, len(cmd.encode("utf-8", "surrogateescape")))     # bytes
     estimate = stated
     if "estimated_time_s" in header and estimate is None:
         try:

@@ -42,10 +42,16 @@ __all__ = [
 
 # ----------------------------------------------------------------- lines
 
+def _bytes(text: str) -> bytes:
+    """A line's bytes on the wire: UTF-8 (Marlin's status messages are), a file's bytes that were no
+    UTF-8 as they were (read as lone surrogates: ``gcodeinfo.open_gcode``)."""
+    return text.encode("utf-8", "surrogateescape")
+
+
 def checksum(text: str) -> int:
     """Marlin's line checksum: the XOR of the bytes before ``*``."""
     cs = 0
-    for b in text.encode("latin-1", "replace"):
+    for b in _bytes(text):
         cs ^= b
     return cs
 
@@ -53,7 +59,7 @@ def checksum(text: str) -> int:
 def format_line(n: int, command: str) -> bytes:
     """``N<n> <command>*<checksum>\\n`` as bytes."""
     body = f"N{n} {command}"
-    return f"{body}*{checksum(body)}\n".encode("latin-1", "replace")
+    return _bytes(f"{body}*{checksum(body)}\n")
 
 
 #: Marlin's default ``MAX_CMD_SIZE``: the buffer of one received line, its

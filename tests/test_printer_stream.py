@@ -342,6 +342,20 @@ def test_a_files_own_line_numbers_are_replaced(tmp_path):
     assert res["executed"][3:] == ["G28", "G1 X5 Y5", "G1 X10 Y10", "M84", "M400"]
 
 
+def test_a_files_bytes_reach_the_printer_as_they_are(tmp_path):
+    """A status message in UTF-8 (``M117 Düse 1 µm``) and one whose byte is Latin-1 reach the
+    printer as the file's bytes, each with the checksum of those bytes (the UTF-8 one was sent as
+    Latin-1 and the other as ``?``)."""
+    gcode = tmp_path / "text.gcode"
+    gcode.write_bytes("G28\nM117 Düse 1 µm\n".encode() + b"M117 D\xfcse\nM84\n")
+    with EmulatorProcess(baud=250_000) as emu:
+        result, _ = run_job(tmp_path, emu, gcode)
+        res = emu.stop()
+    assert result.outcome == "done", result.message
+    sent = [c.encode("latin-1") for c in res["executed"][3:]]       # the emulator keeps a byte a character
+    assert sent == [b"G28", "M117 Düse 1 µm".encode(), b"M117 D\xfcse", b"M84", b"M400"]
+
+
 def test_job_log_has_transcript_next_to_database(tmp_path):
     gcode = tmp_path / "job.gcode"
     write_job(gcode, 200, heat=False)
