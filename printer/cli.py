@@ -278,6 +278,11 @@ def cmd_send(args) -> int:
         except ConnectFailed as e:
             print(f"printer: {e.message}", file=sys.stderr)
             return 1
+        while not session.protocol.idle:            # the host's own lines (M155) answered first
+            for ev in session.step(0.05):
+                if isinstance(ev, Fatal):
+                    print(f"printer: {ev.message}", file=sys.stderr)
+                    return 1
         session.received.clear()
         for cmd in args.commands:
             session.protocol.send(cmd.strip(), ("send", cmd))

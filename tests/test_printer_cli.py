@@ -97,6 +97,8 @@ def test_send_prints_the_answer(capsys):
     out = capsys.readouterr().out
     assert rc == 0
     assert "ok T:20.00 /0.00 B:20.00 /0.00" in out and "FIRMWARE_NAME:Marlin" in out
+    # The answer to the first command comes first: not the ok of the host's own M155 (once the first line).
+    assert out.splitlines()[0].startswith("ok T:"), out
 
 
 def test_ports_lists_without_failing(capsys):
