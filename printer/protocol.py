@@ -254,6 +254,8 @@ class MarlinProtocol:
         self._ok_after_error: bool | None = None   # does this firmware send one?
         self._errors_without_ok = 0
         self._probing = False
+        self._sync_sends = 0                 # times N0 M110 N0 went out in this handshake
+        self._stale_oks = 0                  # oks of its repeats that may still come (see _on_ok)
         self._unanswered = 0
         self.lines_received = 0              # non-blank lines heard since open
         self.answered = False                # any answer to a line since open (see _progress)
@@ -310,6 +312,7 @@ class MarlinProtocol:
         self._next_n = self._send_pos = k
         self.acked_through = k - 1
         self._handshake = deque([("M115", "__identify__")])
+        self._stale_oks = 0
         # the ok that closes the refused line comes at once: let it pass
         self._hold_until = max(now, self._wire_free) + self.config.drain_grace + 0.05
         self._last_progress = now
@@ -418,6 +421,7 @@ class MarlinProtocol:
                 self.capabilities[m.group(1)] = m.group(2) == "1"
         elif "FIRMWARE_NAME:" in text:
             self.firmware = _parse_firmware(text[text.find("FIRMWARE_NAME:"):])
+            self._stale_oks = 0                  # M115's answer: the ok after it is M115's
         else:
             temps = parse_temperatures(text)
             if temps and ("T" in text[:4] or text.startswith(("B:", "T"))):
@@ -509,6 +513,7 @@ class MarlinProtocol:
         self._recovering = None
         self._await_error_ok = False
         self._handshake = deque([("M110 N0", "__sync__"), ("M115", "__identify__")])
+        self._sync_sends = self._stale_oks = 0
         self._last_progress = now
         self._pump(now)
 
@@ -520,7 +525,9 @@ class MarlinProtocol:
                         "its buffers and position are lost")
 
     def _transmit(self, n: int, now: float) -> None:
-        cmd, _ = self._history[n]
+        cmd, tag = self._history[n]
+        if tag == "__sync__":
+            self._sync_sends += 1
         data = format_line(n, cmd)
         self._out.append(data)
         self._in_flight.append(n)
@@ -591,6 +598,9 @@ class MarlinProtocol:
         tag = item[1]
         if tag == "__sync__":
             self.state = "identifying"
+            # Marlin runs an M110 whatever its number, so each repeat of the sync line (after a
+            # timeout) is run and answered: up to that many plain oks more, not M115's
+            self._stale_oks = self._sync_sends - 1
         elif tag == "__identify__":
             self._become_ready()
         elif tag is not None:
@@ -665,6 +675,10 @@ class MarlinProtocol:
             # this firmware numbers the oks of executed lines, and all our
             # lines carry numbers: a bare ok closes an error whose resend
             # request we could not read
+            return
+        if self.state == "identifying" and self._stale_oks > 0:
+            self._stale_oks -= 1                 # a repeated sync line's ok, before M115 answered
+            self.stray_oks += 1
             return
         if self._in_flight:
             self._confirm(self._in_flight.popleft())

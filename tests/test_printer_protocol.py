@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from printer.protocol import (
@@ -375,6 +375,10 @@ ACTIONS = st.sampled_from(["deliver", "deliver", "deliver", "corrupt", "drop_lin
 
 
 @settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# The sync line repeated after a timeout, both copies run (Marlin runs an M110 at any number): the
+# second ok came after M115 went out and was taken for M115's, then the first line's (never run).
+@example(actions=["tick_long", "deliver", "tick_long", "deliver", "execute", "execute", "respond", "deliver",
+                  "respond", "drop_line"], advanced=False, bufsize=1, n_lines=1, lose_oks=False)
 @given(actions=st.lists(ACTIONS, min_size=0, max_size=400),
        advanced=st.booleans(), bufsize=st.integers(1, 6), n_lines=st.integers(1, 25),
        lose_oks=st.booleans())
