@@ -99,28 +99,33 @@ def test_disconnect_then_a_reset_board_resumes_from_the_log(tmp_path):
     assert "G28 X Y" not in res2["executed"] and "M110 N0" in res2["executed"]
 
 
+def _host_under_way(gcode, port, db, lines: int, stdout):
+    """``foamslicer print`` of ``gcode`` in a process of its own (its job log ``db``), once the log says
+    it has more than ``lines`` lines confirmed (or 30 s have gone)."""
+    env = dict(os.environ, FOAMSLICER_DB=str(db))
+    host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode), "--port", port,
+                             "--baud", "500000", "--no-progress", "--connect-timeout", "0.5"],
+                            env=env, stdout=stdout, stderr=subprocess.PIPE)
+    for _ in range(600):
+        time.sleep(0.05)
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+            n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
+            con.close()
+        except sqlite3.Error:
+            n = None
+        if n and n > lines:
+            break
+    return host
+
+
 def test_host_crash_then_resume_loses_no_line(tmp_path):
     gcode = tmp_path / "job.gcode"
     moves = write_job(gcode, 8000, heat=False)
     db = tmp_path / "db.sqlite"
-    env = dict(os.environ, FOAMSLICER_DB=str(db))
     with EmulatorProcess(baud=500_000) as emu:
-        host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode),
-                                 "--port", emu.port, "--baud", "500000", "--no-progress",
-                                 "--connect-timeout", "0.5"],
-                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        host = _host_under_way(gcode, emu.port, db, 2500, stdout=subprocess.DEVNULL)
         try:
-            for _ in range(600):                 # until the job is well under way
-                time.sleep(0.05)
-                if db.exists():
-                    try:
-                        con = sqlite3.connect(db)
-                        n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
-                        con.close()
-                    except sqlite3.Error:
-                        n = None
-                    if n and n > 2500:
-                        break
             host.send_signal(signal.SIGKILL)
         finally:
             host.wait(10)
@@ -208,23 +213,9 @@ def test_sigterm_cancels_the_job_and_logs_it(tmp_path):
     gcode = tmp_path / "job.gcode"
     moves = write_job(gcode, 20_000, heat=False)
     db = tmp_path / "db.sqlite"
-    env = dict(os.environ, FOAMSLICER_DB=str(db))
     with EmulatorProcess(baud=500_000) as emu:
-        host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode),
-                                 "--port", emu.port, "--baud", "500000", "--no-progress",
-                                 "--connect-timeout", "0.5"],
-                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        host = _host_under_way(gcode, emu.port, db, 1000, stdout=subprocess.PIPE)
         try:
-            for _ in range(600):                 # until the job is under way
-                time.sleep(0.05)
-                try:
-                    con = sqlite3.connect(db)
-                    n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
-                    con.close()
-                except sqlite3.Error:
-                    n = None
-                if n and n > 1000:
-                    break
             host.send_signal(signal.SIGTERM)
             _, err = host.communicate(timeout=20)
         finally:
