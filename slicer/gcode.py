@@ -28,6 +28,9 @@ def filament_area(printer: Printer) -> float:
 
 def render_template(text: str, printer: Printer, material: Material, max_z: float) -> str:
     """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in."""
+    # The default purge line: along the left edge from y = 10 mm, 90 mm long or to 10 mm short of the
+    # bed's far edge, 0.1 mm of filament a mm (each stroke from G92 E0: either E mode).
+    purge_y = min(100.0, max(20.0, printer.bed_size[1] - 10.0))
     values = {
         "nozzle_temperature": f"{material.nozzle_temperature:g}",
         "first_layer_nozzle_temperature": f"{material.first_layer_nozzle:g}",
@@ -38,10 +41,7 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
         "nozzle_diameter": f"{printer.nozzle_diameter:g}",
         "filament_diameter": f"{printer.filament_diameter:g}",
         "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
-        # The default purge line: along the left edge from y = 10 mm, 90 mm long or to 10 mm short of
-        # the bed's far edge, 0.1 mm of filament a mm (each stroke from G92 E0: either E mode).
-        "purge_y": f"{min(100.0, max(20.0, printer.bed_size[1] - 10.0)):g}",
-        "purge_e": f"{0.1 * (min(100.0, max(20.0, printer.bed_size[1] - 10.0)) - 10.0):.2f}",
+        "purge_y": f"{purge_y:g}", "purge_e": f"{0.1 * (purge_y - 10.0):.2f}",
         "printer": printer.name, "material": material.name,
     }
     return text.format_map(values).strip("\n")

@@ -415,7 +415,7 @@ class Settings:
                above: float | None = None) -> float:
         """First value of a per-extruder list; ``N%`` is N/100 of ``of`` (or a fraction without it). A
         value given must be a finite number, at least ``least`` and more than ``above`` (UserError)."""
-        t, where = self.source(key)
+        t = self.text(key)
         if t is None or not t.strip():
             return default
         t = t.split(",")[0].strip().strip('"')
@@ -425,9 +425,13 @@ class Settings:
             v = math.nan
         if not (math.isfinite(v) and v >= least and (above is None or v > above)):
             bound = f"more than {above:g}" if above is not None else f"at least {least:g}"
-            raise UserError(f"slicer setting {self.dialect.keys.get(key, key)} = {t!r} (from {where}) "
-                            + ("is not a number" if math.isnan(v) else f"must be {bound}") + "; left untouched")
+            raise self.refused(key, t, "is not a number" if math.isnan(v) else f"must be {bound}")
         return v
+
+    def refused(self, key: str, text: str, why: str) -> UserError:
+        """The one-line error for setting ``key``, given as ``text``: its name, where it came from, why."""
+        return UserError(f"slicer setting {self.dialect.keys.get(key, key)} = {text!r} (from {self.source(key)[1]}) "
+                         f"{why}; left untouched")
 
 
 def _rest(s: str, prefixes: tuple[str, ...]) -> str | None:
@@ -1210,8 +1214,7 @@ def sparse_density(cfg: Settings) -> float | None:
         except ValueError:
             v = math.nan
         if not math.isfinite(v):
-            raise UserError(f"slicer setting {cfg.dialect.keys.get(key, key)} = {t!r} (from {cfg.source(key)[1]}) "
-                            "is not a number; left untouched")
+            raise cfg.refused(key, t, "is not a number")
         v = v / 100.0 if t.endswith("%") or v > 1.0 else v
         return v if 0.0 < v <= 1.0 else None
     return None
