@@ -175,14 +175,22 @@ def _parse_ascii_stl(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 _ASCII_NAMES = re.compile(rb"^[ \t]*(?:end)?solid\b[^\r\n]*", re.MULTILINE | re.IGNORECASE)
 _OBJ_V = re.compile(rb"^[ \t]*v[ \t]+([^\r\n]*)", re.MULTILINE)
 _OBJ_F = re.compile(rb"^[ \t]*f[ \t]+([^\r\n]*)", re.MULTILINE)
+_OBJ_CONTINUED = re.compile(rb"\\\r?\n")
+_OBJ_COMMENT = re.compile(rb"#[^\r\n]*")
 
 
 def _parse_obj(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     """OBJ 'v' and 'f' lines (other lines ignored); polygons fanned into triangles.
 
     Face corners may read "7", "7/1", "7//3" or "7/1/3"; negative numbers count back from the
-    last vertex defined before the face. Parsed in bulk; lines are located again only for a message.
+    last vertex defined before the face. A line ending in a backslash goes on in the next (the
+    format's continuation), and a '#' starts a comment anywhere in a line. Parsed in bulk; lines are
+    located again only for a message.
     """
+    if b"\\\n" in data or b"\\\r\n" in data:
+        data = _OBJ_CONTINUED.sub(b" ", data)
+    if b"#" in data:
+        data = _OBJ_COMMENT.sub(b"", data)
     v_text = _OBJ_V.findall(data)
     rows = [t.split()[:3] for t in v_text]
     if any(len(r) < 3 for r in rows):

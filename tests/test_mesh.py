@@ -182,6 +182,20 @@ def test_obj_with_quads_and_negative_indices(tmp_path):
     assert mesh.repairs == ()
 
 
+def test_obj_line_continuations_and_trailing_comments(tmp_path):
+    """A backslash at a line's end goes on in the next line, and '#' starts a comment anywhere."""
+    lines = CUBE_OBJ.splitlines()
+    faces = [i for i, line in enumerate(lines) if line.startswith("f ")]
+    head, tail = lines[faces[0]].rsplit(" ", 1)
+    lines[faces[0]] = f"{head} \\\n   {tail}   # the first face, continued"
+    lines[faces[1]] += "  # a comment after a face"
+    path = tmp_path / "cube.obj"
+    path.write_text("\n".join(lines).replace("\n", "\r\n", 3) + "\n")
+    mesh = load_mesh(path)
+    assert len(mesh.faces) == 12 and mesh.volume() == pytest.approx(1)
+    assert mesh.repairs == ()
+
+
 def test_format_detected_by_content(tmp_path):
     obj = tmp_path / "cube.mesh"
     obj.write_text(CUBE_OBJ.replace("# unit cube, quads, mixed index forms\n", ""))
