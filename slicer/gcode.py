@@ -26,10 +26,34 @@ def filament_area(printer: Printer) -> float:
     return math.pi * printer.filament_diameter ** 2 / 4.0
 
 
-def render_template(text: str, printer: Printer, material: Material, max_z: float) -> str:
-    """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in."""
-    # The default purge line: along the left edge from y = 10 mm, 90 mm long or to 10 mm short of the
-    # bed's far edge, 0.1 mm of filament a mm (each stroke from G92 E0: either E mode).
+def purge_line(bed: tuple[float, float, float], footprint=None) -> str:
+    """The default start template's purge line (``{purge}``), 0.1 mm of filament a mm, out and back
+    0.4 mm aside, each stroke from G92 E0 (either E mode): along the bed's left edge from y = 10 mm,
+    90 mm long or to 10 mm short of the bed's far edge. Where the first layer's ``footprint`` (x0, y0,
+    x1, y1: its beads, skirt and brim) comes within 2.5 mm of that line, the line stops short of it
+    (20 mm at least), or runs along the front edge from x = 10 mm, or stays where it was when the
+    part leaves no room for either."""
+    far = min(100.0, max(20.0, bed[1] - 10.0))
+    start, end, aside = (2.0, 10.0), (2.0, far), (0.4, 0.0)
+    if footprint is not None:
+        x0, y0, x1, y1 = footprint
+        clear = 2.4 + 0.3 + 2.5                           # the two strokes' beads and 2.5 mm to spare
+        if x0 < clear and y0 < far + clear and y1 > 10.0 - clear:
+            if y0 - clear >= 30.0:
+                end = (2.0, min(far, y0 - clear))
+            elif y0 >= clear:
+                start, end, aside = (10.0, 2.0), (min(100.0, max(20.0, bed[0] - 10.0)), 2.0), (0.0, 0.4)
+    length = abs(end[0] - start[0]) + abs(end[1] - start[1])
+    e = f"{0.1 * length:.2f}"
+    back = (end[0] + aside[0], end[1] + aside[1])
+    return "\n".join([f"G1 X{start[0]:g} Y{start[1]:g} F6000", "G1 Z0.28 F1200", "G92 E0",
+                      f"G1 X{end[0]:g} Y{end[1]:g} E{e} F1000 ; purge line", f"G1 X{back[0]:g} Y{back[1]:g} F1000",
+                      "G92 E0", f"G1 X{start[0] + aside[0]:g} Y{start[1] + aside[1]:g} E{e} F1000", "G92 E0"])
+
+
+def render_template(text: str, printer: Printer, material: Material, max_z: float, footprint=None) -> str:
+    """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in; ``footprint``
+    (the first layer's bounds with its skirt or brim) places the purge line of ``{purge}``."""
     purge_y = min(100.0, max(20.0, printer.bed_size[1] - 10.0))
     values = {
         "nozzle_temperature": f"{material.nozzle_temperature:g}",
@@ -41,6 +65,7 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
         "nozzle_diameter": f"{printer.nozzle_diameter:g}",
         "filament_diameter": f"{printer.filament_diameter:g}",
         "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
+        "purge": purge_line(printer.bed_size, footprint),
         "purge_y": f"{purge_y:g}", "purge_e": f"{0.1 * (purge_y - 10.0):.2f}",
         "printer": printer.name, "material": material.name,
     }
@@ -114,14 +139,14 @@ class Writer:
         self.e += de
         return f" E{self.e:.5f}"
 
-    def begin(self, max_z: float) -> None:
+    def begin(self, max_z: float, footprint=None) -> None:
         p, m = self.printer, self.material
         for ln in machine_limits(p):
             self.line(ln)
         self.line("G21 ; millimetres")
         self.line("G90 ; absolute positions")
         self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
-        self.line(render_template(p.start_gcode, p, m, max_z))
+        self.line(render_template(p.start_gcode, p, m, max_z, footprint))
         self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
         self.line("G92 E0")
         self.e = 0.0

@@ -24,7 +24,7 @@ from .errors import UserError
 # Placeholders a start or end template may use (filled by slicer.gcode).
 TEMPLATE_KEYS = ("nozzle_temperature", "first_layer_nozzle_temperature", "bed_temperature",
                  "first_layer_bed_temperature", "bed_x", "bed_y", "bed_z", "nozzle_diameter",
-                 "filament_diameter", "max_z", "purge_y", "purge_e", "printer", "material")
+                 "filament_diameter", "max_z", "purge", "purge_y", "purge_e", "printer", "material")
 
 _START = """\
 M140 S{first_layer_bed_temperature} ; bed
@@ -33,14 +33,7 @@ M190 S{first_layer_bed_temperature}
 M109 S{first_layer_nozzle_temperature}
 G28 ; home all axes
 G1 Z5 F3000
-G1 X2 Y10 F6000
-G1 Z0.28 F1200
-G92 E0
-G1 Y{purge_y} E{purge_e} F1000 ; purge line
-G1 X2.4 F1000
-G92 E0
-G1 Y10 E{purge_e} F1000
-G92 E0
+{purge}
 """
 _END = """\
 M104 S0 ; nozzle off

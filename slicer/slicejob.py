@@ -222,13 +222,15 @@ class Slicer:
         if not self.heights:
             raise UserError(f"{mesh.name or 'model'}: the part is thinner than the first layer "
                             f"({settings.first_layer_height:g} mm)")
+        self.footprint = None                      # the first layer's beads' bounds, skirt and brim too
         self._skirt_fits()
         if foam is not None:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
 
     def _skirt_fits(self) -> None:
         """Refuse (UserError) a skirt or brim that would be printed off the bed: the first layer's
-        section grown by what ``skirt_and_brim`` lays around it, to the beads' outer edges."""
+        section grown by what ``skirt_and_brim`` lays around it, to the beads' outer edges (kept as
+        ``footprint``, which the default purge line keeps clear of)."""
         from .layers import section_bounds
 
         s, w = self.s, self.width
@@ -237,16 +239,15 @@ class Slicer:
         grow = [w / 2 + max(0, round(s.brim_width / sp) - 1) * sp + w / 2 if s.brim_width > 0 else 0.0]
         if s.skirt_loops > 0:
             grow.append(s.skirt_distance + s.brim_width + w / 2 + (s.skirt_loops - 1) * sp + w / 2)
-        if max(grow) <= 0:
-            return
         bounds = section_bounds(self.mesh, z - h / 2)
         if bounds is None:
             return
         x0, y0, x1, y1 = bounds
         g = max(grow)
+        self.footprint = (x0 - g, y0 - g, x1 + g, y1 + g)
         bed = self.printer.bed_size
         over = max(g - x0, g - y0, x1 + g - bed[0], y1 + g - bed[1])
-        if over > 1e-6:
+        if g > 0 and over > 1e-6:
             what = "brim" if grow[0] >= grow[-1] else "skirt"
             raise UserError(f"the {what} would reach {over:.1f} mm beyond the bed ({bed[0]:g} x {bed[1]:g} mm) around "
                             f"the first layer ({x1 - x0:.1f} x {y1 - y0:.1f} mm): lessen --brim-width, --skirt-distance "
@@ -516,7 +517,7 @@ class Slicer:
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
-            wr.begin(max_z)
+            wr.begin(max_z, self.footprint)
             bar = Progress(len(self.heights), "slicing", self.quiet)
             try:
                 self._layers(wr, rep, bar, self._jobs_then_pictures(pictures))

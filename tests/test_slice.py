@@ -493,6 +493,33 @@ def test_the_default_templates_stay_on_the_bed_in_either_e_mode(tmp_path, relati
     assert max(mv.z for mv in moves) == pytest.approx(min(bed[2], 16.0))
 
 
+@pytest.mark.parametrize("size, line", [((120, 100), "left"), ((212, 100), "short"), ((212, 170), "front"),
+                                        ((212, 212), "left")])
+def test_the_default_purge_line_keeps_clear_of_the_first_layer(tmp_path, size, line):
+    """The generic printer's purge line runs along the bed's left edge (y = 10 to 100 mm); a first
+    layer that comes near it (its beads or skirt within 2.5 mm) has it stop short of the part, or run
+    along the front edge, where there is room (it ran under a bed-wide part's first layer, which was
+    then printed on it); a part that covers both edges leaves it where it was."""
+    printer = profiles.load_printer("generic-marlin")
+    part = mesh.place_on_bed(mesh.box_mesh((*size, 0.6)), printer.bed_size)
+    out = tmp_path / "t.gcode"
+    Slicer(part, printer, PLA, SliceSettings(skirt_loops=0, perimeters=1, top_layers=1, bottom_layers=1),
+           None, quiet=True).write(str(out))
+    moves = [mv for mv, _ in _motions(out)]
+    purge = np.array([(mv.x0, mv.y0, mv.x, mv.y) for mv in moves if mv.layer < 0 and mv.e > mv.e0 + 1e-9])
+    assert len(purge) == 2
+    lo, hi = purge[:, [0, 1, 2, 3]].min(axis=0)[:2], purge[:, [2, 3, 0, 1]].max(axis=0)[:2]
+    length = np.abs(purge[:, 2:] - purge[:, :2]).sum(axis=1)
+    first = np.array([(mv.x, mv.y) for mv in moves if mv.layer == 0 and mv.e > mv.e0 + 1e-9])
+    gap = max(*(first.min(axis=0) - hi), *(lo - first.max(axis=0)))     # between the two boxes
+    kind = "front" if hi[0] - lo[0] > 1 else ("left" if length[0] == pytest.approx(90) else "short")
+    assert kind == line
+    assert length.min() >= 20 and sum(mv.e - mv.e0 for mv in moves if mv.layer < 0 and mv.e > mv.e0) \
+        == pytest.approx(0.2 * length[0], abs=0.02)
+    if size != (212, 212):
+        assert gap > 2.5, f"the purge line comes within {gap:.2f} mm of the first layer"
+
+
 @pytest.mark.parametrize("opts, named", [(["--mu", "5"], "--mu describes"), (["--foam-param", "bogus=1"], "--foam-param"),
                                          (["--theta", "50", "--field", "mu=0.5"], "--theta, --field describe")])
 def test_foam_options_with_no_foam_are_refused(tmp_path, capsys, opts, named):
