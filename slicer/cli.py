@@ -531,9 +531,15 @@ def main(argv=None) -> int:
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
         rc = args.func(args)
+        sys.stdout.flush()              # (a reader gone is found here, not in the interpreter's teardown)
         if slicing and sys.getprofile() is None and sys.gettrace() is None:
             _leave(rc)                  # (not under a profiler or debugger, which report at the end)
         return rc
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise
+        _stdout_to_null()
+        return 141                      # as cat's, killed by SIGPIPE: 128 + 13
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
         _release_workers()              # (before an os._exit below, where the finally would not run)
@@ -553,6 +559,26 @@ def main(argv=None) -> int:
     print("foamslicer: interrupted", file=sys.stderr)
     _forget_the_interrupt()
     return 130
+
+
+def _stdout_gone() -> bool:
+    """Whether standard output is a pipe whose reader has gone (``foamslicer printer jobs | head -1``)."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(event & select.POLLERR for _, event in poll.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _stdout_to_null() -> None:
+    """Point standard output at the null device, so that what is left in its buffer, and the
+    interpreter's own flush at exit, go nowhere instead of failing on the closed pipe again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def _release_workers() -> None:

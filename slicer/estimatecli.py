@@ -323,20 +323,6 @@ def json_report(reports: list[Report]) -> str:
     return json.dumps(docs[0] if len(docs) == 1 else docs, allow_nan=False)
 
 
-def _print_until_closed(text: str) -> bool:
-    """Print ``text`` on stdout; False where its reader has gone (``| head``), with stdout pointed at
-    the null device so that the interpreter's own flush at exit does not fail on it again."""
-    try:
-        print(text)
-        sys.stdout.flush()
-    except BrokenPipeError:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
-        return False
-    return True
-
-
 def comparison(reports: list[Report]) -> str:
     """Each file's total against the first's, as a person reads it."""
     base = reports[0]
@@ -368,8 +354,8 @@ def cmd_estimate(args) -> int:
         text = "\n\n".join(text_report(rep, layers=args.layers) for rep in reports)
         if len(reports) > 1:
             text += "\n\n" + comparison(reports)
-    if not _print_until_closed(text):
-        return 141                                  # as cat's, killed by SIGPIPE: 128 + 13
+    print(text)                                     # (a reader gone, ``| head``: cli.main ends it quietly)
+    sys.stdout.flush()
     if args.plot and not args.quiet:
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0

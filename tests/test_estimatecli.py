@@ -186,18 +186,27 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, case, mk3s_gcode):
         assert r.stderr.startswith(f"foamslicer: error: --plot {tmp_path / 't.jpg'}: ")
 
 
-@pytest.mark.parametrize("options", [["--layers"], ["--json"]])
-def test_a_reader_that_stops_early_ends_it_quietly(mk3s_gcode, options):
+@pytest.mark.parametrize("options", [["estimate", "GCODE", "-q", "--layers"], ["estimate", "GCODE", "-q", "--json"],
+                                     ["lab", "specimens", "--db", "DB"]])
+def test_a_reader_that_stops_early_ends_it_quietly(mk3s_gcode, tmp_path, options):
     """``foamslicer estimate f.gcode | head -3``: the reader gone before the report is written (here
-    before it starts), the command ends as cat does, without a traceback."""
+    before it starts), the command ends as cat does, without a traceback; so does any other command
+    that prints (``foamslicer lab specimens | head -2`` once ended in a BrokenPipeError's traceback)."""
+    from printer.lab import LabLog
+
+    db = tmp_path / "lab.sqlite"
+    with LabLog(db) as log:              # 2000 lines: more than the pipe holds
+        log.add_specimens([{"label": f"s/S{k}", "short_label": f"S{k}", "series": "s", "kind": "sheet",
+                            "test_mode": "tension", "gauge_length_mm": 50, "width_mm": 10, "thickness_mm": 3,
+                            "area_mm2": 30, "foam": {"foam": "cone"}} for k in range(2000)])
     read, write = os.pipe()
     os.close(read)
     try:
-        r = subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", str(mk3s_gcode), "-q", *options],
+        r = subprocess.run([sys.executable, "-m", "slicer.cli", *[{"GCODE": str(mk3s_gcode), "DB": str(db)}.get(o, o) for o in options]],
                            stdout=write, stderr=subprocess.PIPE, text=True, timeout=300)
     finally:
         os.close(write)
-    assert r.returncode in (0, 141) and r.stderr == ""
+    assert r.returncode == 141 and r.stderr == ""
 
 
 def test_json_is_strict(tmp_path):
