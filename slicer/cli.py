@@ -97,7 +97,8 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                                          " min_wall_slope of printer and material wins")
     g.add_argument("--cell", dest="fp_cell", metavar="MM", help="coarse site cell, mm (default 2; slice and postprocess "
                                                                 "choose it for the infill density)")
-    g.add_argument("--levels", dest="fp_levels", metavar="N", help="density subdivision levels 0..4 (default 3)")
+    g.add_argument("--levels", dest="fp_levels", metavar="N", help="density subdivision levels 0..4 (default 3;"
+                                                                    " the k-nearest foam's 2)")
     g.add_argument("--seed", dest="fp_seed", metavar="N", help="random seed of the site jitter (default 0)")
     g.add_argument("--label", dest="fp_label", metavar="MM", help="label square size, mm (default 0.05)")
     g.add_argument("--foam-param", action="append", metavar="NAME=VALUE", default=[],
@@ -131,8 +132,10 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     from .foam import make_foam
 
     params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
-    ts = profiles.theta_star(profiles.load_printer(args.printer) if args.printer else None,
-                             profiles.load_material(args.material) if args.material else None)
+    ts = None                          # given either profile, the other is the default the slice uses
+    if args.printer or args.material:
+        ts = profiles.theta_star(profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER),
+                                 profiles.load_material(args.material or profiles.DEFAULT_MATERIAL))
     defaults = {"theta_star": str(ts)} if ts is not None else {}
     params.update(_key_values(args.foam_param, "--foam-param"))
     theta = default_theta(next((v for k, v in params.items() if k.replace("-", "_") == "theta_star"), ts))
@@ -206,6 +209,9 @@ def cmd_foam_preview(args) -> int:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
     foam, box, (z,) = checked_foam(args)
     title = f"{foam.name} z={z:g} mm"
+    if args.color_by != "none" and not hasattr(foam, "parameter"):
+        raise UserError(f"--color-by {args.color_by}: the {foam.name} foam has no such parameter "
+                        "(--color-by colours a graph foam's beams: --foam knearest)")
     if hasattr(foam, "slice_paths"):          # a label foam: draw its cells too
         pts, ids, keys, gb = foam.slice_paths(z, box)
         paths = clip_polylines(pts, ids, shapely.box(*box))
@@ -219,8 +225,6 @@ def cmd_foam_preview(args) -> int:
         paths = foam.paths(z, shapely.box(*box))
         colors = None
         if args.color_by != "none":
-            if not hasattr(foam, "parameter"):
-                raise UserError(f"--color-by {args.color_by}: the {foam.name} foam has no such parameter")
             mids = [np.c_[0.5 * (p[1:] + p[:-1]), np.full(len(p) - 1, z)] for p in paths]
             vals = [foam.parameter(args.color_by, m) for m in mids] if paths else []
             lo = min((v.min() for v in vals), default=0.0)

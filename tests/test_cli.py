@@ -61,6 +61,20 @@ def test_foam_check_and_devices(capsys):
     assert "Portable Computing Language" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("profiles, fabricable", [(["--printer", "prusa-mk3s"], False),
+                                                 (["--printer", "prusa-mk3s", "--material", "pla"], False),
+                                                 (["--printer", "prusa-mk3s", "--theta-star", "40"], True),
+                                                 (["--material", "ninjaflex85a"], False), ([], False)])
+def test_theta_star_is_the_stricter_of_the_printer_and_the_material_printed(capsys, profiles, fabricable):
+    """θ* is the larger min_wall_slope of the printer and the material, the default one (PLA, 45°)
+    where only the printer is named: the MK3S's 40° alone once let a 42° foam through, whose walls
+    PLA does not print unsupported; --theta-star says otherwise."""
+    rc = main(["foam", "check", "--box", "0,0,10,10", "--z", "0:4:1", "--theta", "42", *profiles])
+    out, err = capsys.readouterr()
+    assert (rc, "fabricable" in out) == ((0, True) if fabricable else (2, False)), err
+    assert fabricable or "theta = 42.0 is out of range" in err
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--mu", "1.5"], "mu = 1.5 is out of range"),
     (["--theta", "30"], "theta = 30.0 is out of range"),
@@ -272,6 +286,10 @@ def test_preview_colors_beams_by_stretch(tmp_path):
     drawn_r = right[(right.max(axis=2) < 235)]
     assert drawn_l[:, 2].mean() > drawn_l[:, 0].mean()      # low stretch: blue
     assert drawn_r[:, 0].mean() > drawn_r[:, 2].mean()      # high stretch: red
+    cone = tmp_path / "cone.png"                           # the cone foam has no beams to colour
+    assert main(["foam", "preview", "--box", "0,0,10,10", "--z", "1", "--color-by", "stretch", "--out", str(cone),
+                 "-q"]) == 2
+    assert not cone.exists()
 
 
 @pytest.mark.parametrize("command, what", [
