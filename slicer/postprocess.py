@@ -370,7 +370,6 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
                          ("travel_speed", ("speed_travel",)),
                          ("use_firmware_retraction", ("machine_firmware_retraction",)),
                          ("layer_height", ("layer_height",)), ("first_layer_height", ("layer_height_0",)),
-                         ("fill_density", ("infill_sparse_density",)),
                          ("line_width", ("line_width",)),
                          ("infill_line_width", ("infill_line_width", "line_width")),
                          ("outer_wall_line_width", ("wall_line_width_0", "wall_line_width", "line_width")),
@@ -378,6 +377,9 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
         v = num(*theirs)
         if v is not None:
             out[ours] = _fmt(v, 6)
+    density = num("infill_sparse_density")   # always a percentage: 1 is 1%, not the whole
+    if density is not None:
+        out["fill_density"] = _fmt(density, 6) + "%"
     flow = num("infill_material_flow", "material_flow")
     if flow is not None:
         out["extrusion_multiplier"] = _fmt(flow / 100.0, 6)

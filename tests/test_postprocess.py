@@ -33,6 +33,7 @@ from slicer.postprocess import (
     layer_regions,
     read_config,
     scan,
+    sparse_density,
 )
 
 FOAM = ("--foam", "cone", "--label", "0.1")
@@ -666,6 +667,10 @@ def test_cura_settings_block():
     # "Connect Infill Lines": the lines joined all along the wall, which the foam's ends then are too.
     assert "infill_anchor_max" not in cfg
     assert cura_config(lines, env={"CURA_ZIG_ZAGGIFY_INFILL": "True"})["infill_anchor_max"] == "1000"
+    # Cura's infill density is a percentage, whatever its value: 1 is 1% (once the whole, the densest foam).
+    for percent, fraction in (("1", 0.01), ("0.5", 0.005), ("20", 0.2), ("100", 1.0)):
+        cfg = cura_config(lines, env={"CURA_INFILL_SPARSE_DENSITY": percent})
+        assert sparse_density(Settings(cfg, env={})) == pytest.approx(fraction), percent
 
 
 @pytest.mark.parametrize("name", ["orca-rel", "bambu-abs-hop", "cura-abs", "cura-abs-nosettings"])
@@ -756,6 +761,33 @@ def test_cura_script_execute(cura_script, kind):
     ea, eb = _machine_at_block_ends(text.split("\n"), CURA), _machine_at_block_ends(joined, CURA)
     n = 5 if kind == "absolute" else 4                # the E axis counts only in absolute mode
     assert len(ea) == len(eb) == 4 and all(np.allclose(s[:n], t[:n], atol=1e-4) for s, t in zip(ea, eb))
+
+
+def test_cura_script_cell_follows_curas_infill_density_and_takes_a_path_with_spaces(cura_script, tmp_path,
+                                                                                   monkeypatch):
+    """Cell size 0 (the default) has the engine choose the cell for Cura's Infill Density, which the
+    script passes on (the cell was 2 mm whatever the density); the executable may be a path with
+    spaces, unquoted (it was split at the space)."""
+    import stat
+
+    tool = tmp_path / "my tools" / "foamslicer"
+    tool.parent.mkdir()
+    tool.write_text(f"#!/bin/sh\nexec '{sys.executable}' -m slicer.cli \"$@\"\n")
+    tool.chmod(tool.stat().st_mode | stat.S_IXUSR)
+    data = _cura_layer_list(gcode_samples.cura(rel=True, settings=False))
+    cells = {}
+    for density in ("10", "40"):
+        monkeypatch.setenv("CURA_INFILL_SPARSE_DENSITY", density)
+        script = cura_script.FoamslicerFoam()
+        script.values = {"executable": str(tool), "label": 0.1}
+        out = script.execute(list(data))
+        assert out is not data
+        header = next(ln for ln in out[0].splitlines() if ln.startswith(HEADER))
+        cells[density] = float(header.split(" cell=")[1].split()[0])
+    assert cells["10"] > 1.5 * cells["40"]
+    monkeypatch.setattr(cura_script.os, "name", "nt")
+    assert cura_script.executable_words('"C:\\Program Files\\Py\\python.exe" -m slicer.cli') == \
+        ["C:\\Program Files\\Py\\python.exe", "-m", "slicer.cli"]
 
 
 def test_cura_script_failure_leaves_data(cura_script, tmp_path):

@@ -6,9 +6,11 @@ Extensions -> Post Processing -> Modify G-Code -> Add a script -> "Foamslicer fo
 
 The script runs the same engine as ``foamslicer postprocess`` (docs/postprocess.md), as a
 subprocess on a temporary file: the field "foamslicer executable" is its path (default
-``foamslicer``, found on PATH; it may carry arguments, e.g. ``/path/python -m slicer.cli``). Cura's
-own settings (layer height, line widths, filament diameter, flow, retraction, travel speed) are passed
-to it as ``CURA_<SETTING>`` environment variables, read from the active machine when Cura is there.
+``foamslicer``, found on PATH; spaces in a path are kept; it may carry arguments, e.g. ``/path/python
+-m slicer.cli``, quoting a path with spaces then). Cura's own settings (layer height, line widths,
+infill density, filament diameter, flow, retraction, travel speed) are passed to it as
+``CURA_<SETTING>`` environment variables, read from the active machine when Cura is there. A cell size
+of 0 (the default) has the engine choose the foam's cell for Cura's infill density.
 When foamslicer cannot edit the G-code it leaves it unchanged and the reason goes to Cura's log.
 """
 
@@ -30,7 +32,7 @@ CURA_KEYS = ("layer_height", "layer_height_0", "line_width", "infill_line_width"
              "wall_line_width_x", "material_diameter", "material_flow", "infill_material_flow", "infill_overlap",
              "infill_overlap_mm", "retraction_amount", "retraction_retract_speed", "retraction_prime_speed",
              "retraction_min_travel", "retraction_hop_enabled", "retraction_hop", "speed_travel",
-             "machine_firmware_retraction", "zig_zaggify_infill")
+             "machine_firmware_retraction", "zig_zaggify_infill", "infill_sparse_density")
 
 
 def _log(message: str) -> None:
@@ -61,6 +63,18 @@ def _cura_environment() -> dict[str, str]:
     except Exception as exc:  # noqa: BLE001  (a settings API change must not break the slice)
         _log(f"could not read Cura's settings ({exc}); the engine uses its defaults")
         return {}
+
+
+def executable_words(text: str) -> list[str]:
+    """The "foamslicer executable" field as a command's words: a path to a file as it is, spaces and
+    all (C:\\Users\\John Doe\\...\\foamslicer.exe); else split as a shell would, a word in double
+    quotes on Windows losing its quotes ("C:\\Program Files\\Python\\python.exe" -m slicer.cli)."""
+    text = text.strip()
+    if os.path.isfile(text):
+        return [text]
+    if os.name != "nt":
+        return shlex.split(text)
+    return [w[1:-1] if len(w) >= 2 and w[0] == w[-1] == '"' else w for w in shlex.split(text, posix=False)]
 
 
 def split_like(data: list[str], text: str) -> list[str] | None:
@@ -127,8 +141,9 @@ class FoamslicerFoam(Script):
                 "theta": {"label": "Slope theta", "description": "Cone foam's wall slope", "unit": "°",
                           "type": "float", "default_value": 45.0, "minimum_value": "1", "maximum_value": "89",
                           "enabled": "foam == 'cone'"},
-                "cell": {"label": "Cell size", "description": "Coarse site cell", "unit": "mm", "type": "float",
-                         "default_value": 2.0, "minimum_value": "0.2"},
+                "cell": {"label": "Cell size", "description": "Coarse site cell; 0: chosen so that the foam"
+                         " uses about as much filament as Cura's Infill Density", "unit": "mm", "type": "float",
+                         "default_value": 0.0, "minimum_value": "0"},
                 "label": {"label": "Label square", "description": "Cone foam's label square size", "unit": "mm",
                           "type": "float", "default_value": 0.1, "minimum_value": "0",
                           "enabled": "foam == 'cone'"},
@@ -141,10 +156,12 @@ class FoamslicerFoam(Script):
         })
 
     def _command(self, src: str, dst: str) -> list[str]:
-        exe = str(self.getSettingValueByKey("executable") or "foamslicer")
         foam = str(self.getSettingValueByKey("foam") or "cone")
-        cmd = shlex.split(exe, posix=os.name != "nt") + ["postprocess", src, "-o", dst, "--quiet", "--foam", foam,
-                                                         "--cell", str(self.getSettingValueByKey("cell"))]
+        cmd = executable_words(str(self.getSettingValueByKey("executable") or "foamslicer"))
+        cmd += ["postprocess", src, "-o", dst, "--quiet", "--foam", foam]
+        cell = float(self.getSettingValueByKey("cell") or 0.0)
+        if cell > 0:                                   # else the engine's choice, for the infill density
+            cmd += ["--cell", str(cell)]
         if foam == "cone":
             cmd += ["--mu", str(self.getSettingValueByKey("mu")), "--theta", str(self.getSettingValueByKey("theta")),
                     "--label", str(self.getSettingValueByKey("label"))]
