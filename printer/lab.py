@@ -29,7 +29,7 @@ from slicer.errors import UserError
 from . import db
 from .tensile import Curve, Fit, group_stats, relative_ratios
 
-__all__ = ["LabLog"]
+__all__ = ["LabLog", "n_points"]
 
 _SPECIMEN_COLS = ("label", "short_label", "series", "kind", "test_mode", "gauge_length_mm", "width_mm",
                   "thickness_mm", "area_mm2", "foam", "series_param", "series_value", "gcode_path",
@@ -143,16 +143,38 @@ class LabLog:
         return specs
 
     # -- tests and fits ----------------------------------------------------
+    def refuse_duplicate(self, specimen: dict, curve: Curve) -> None:
+        """Raise a UserError where an export with the bytes of ``curve`` (its SHA-256) is already a
+        stored test: for ``specimen`` it would count as a second repeat test, for another specimen
+        the lab has mixed up its files (one run of the machine is one test of one specimen)."""
+        if not curve.sha256:
+            return
+        r = self.conn.execute("SELECT t.id, t.source_path, s.label FROM lab_tests t"
+                              " JOIN lab_specimens s ON s.id = t.specimen_id"
+                              " WHERE t.source_sha256=? ORDER BY t.id LIMIT 1", (curve.sha256,)).fetchone()
+        if r is None:
+            return
+        same_file = os.path.abspath(curve.path) == r["source_path"]
+        source = "" if same_file else f" (from {r['source_path']}, the same bytes)"
+        if r["label"] == specimen["label"]:
+            raise UserError(f"{curve.path} is already test {r['id']} of {r['label']}{source}: importing it "
+                            "again would count it as another repeat test; nothing stored")
+        raise UserError(f"{curve.path} is already test {r['id']}, of specimen {r['label']}{source}, not "
+                        f"{specimen['label']}: one export is one test of one specimen (files mixed up?); "
+                        "nothing stored")
+
     def import_test(self, specimen: dict, curve: Curve, fit: Fit | None, job: int | None = None) -> int:
-        """Store one export (and its fit) for a specimen, linking it to the print jobs of its G-code."""
+        """Store one export (and its fit) for a specimen, linking it to the print jobs of its G-code;
+        an export already stored (:meth:`refuse_duplicate`) is a UserError and stores nothing."""
         def body():
+            self.refuse_duplicate(specimen, curve)      # in the transaction: no other import in between
             now = time.time()
             cur = self.conn.execute(
                 "INSERT INTO lab_tests (specimen_id, source_path, source_sha256, format, imported_at,"
                 " columns, meta, n_points, data) VALUES (?,?,?,?,?,?,?,?,?)",
                 (specimen["id"], os.path.abspath(curve.path), curve.sha256, curve.format, now,
                  json.dumps(curve.columns, sort_keys=True), json.dumps(curve.meta, sort_keys=True),
-                 len(curve.force if curve.force is not None else curve.stress), json.dumps(curve.arrays())))
+                 n_points(curve), json.dumps(curve.arrays())))
             tid = cur.lastrowid
             if fit is not None:
                 self._insert_fit(tid, fit, now)
@@ -224,6 +246,12 @@ class LabLog:
         for r, q in zip(rows, relative_ratios([r["predicted"] for r in rows])):
             r["predicted_ratio"] = q
         return {"series": series, "rows": rows, "tests": tests}
+
+
+def n_points(curve: Curve) -> int:
+    """The number of samples of a curve: of its load, or of its stress where the export has only
+    stress and strain."""
+    return len(curve.force if curve.force is not None else curve.stress)
 
 
 def sqlite_error(e: sqlite3.Error, path) -> UserError:

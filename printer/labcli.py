@@ -61,6 +61,40 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
+def _check_out_folder(out: Path) -> None:
+    """Refuse, before any work, an output folder ``-o OUT`` that is a file or lies under one."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"-o {out}: not a folder")
+    for a in out.absolute().parents:
+        if a.exists():
+            if not a.is_dir():
+                raise UserError(f"-o {out}: {a} is a file, not a folder")
+            return
+
+
+def _make_out_folder(out: Path) -> list[Path]:
+    """Create the output folder (and its missing parents); a folder that cannot be made is a one-line
+    UserError. Returns the folders it created, deepest first (for :func:`_remove_folders`)."""
+    _check_out_folder(out)
+    created = [a for a in (out.absolute(), *out.absolute().parents) if not a.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _remove_folders(created)
+        raise UserError(f"-o {out}: cannot create the folder ({exc.strerror or exc}); "
+                        "choose another output folder") from None
+    return created
+
+
+def _remove_folders(folders: list[Path]) -> None:
+    """Remove the folders that are empty of ``folders`` (deepest first), leaving the others."""
+    for f in folders:
+        try:
+            f.rmdir()
+        except OSError:
+            pass
+
+
 def _fit_args(p):
     g = p.add_mutually_exclusive_group()
     g.add_argument("--strain", metavar="LO:HI", help="fit on this strain window (mm/mm)")
@@ -107,8 +141,7 @@ def _specimens(args, threads: int) -> int:
     if "/" in series:
         raise UserError(f"--name {series!r}: a series name may not contain '/'")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"-o {out}: not a folder")
+    _check_out_folder(out)
     printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
     material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
     settings = SliceSettings(layer_height=args.layer_height, first_layer_height=args.layer_height,
@@ -154,7 +187,7 @@ def _specimens(args, threads: int) -> int:
                    "foam": foam.describe() if foam is not None else {"foam": "none"},
                    "series_param": param, "series_value": v}
             jobs.append((m, sl, row))
-        out.mkdir(parents=True, exist_ok=True)
+        _make_out_folder(out)
         rows = []
         for m, sl, row in jobs:
             base = out / _safe(f"{series}-{row['short_label']}")
@@ -166,11 +199,13 @@ def _specimens(args, threads: int) -> int:
             rows.append(row)
             if not args.quiet:
                 print(summary(rep, str(base) + ".gcode"), file=sys.stderr)
+        lines = [json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
+                             "series_param": row["series_param"], "series_value": row["series_value"]})
+                 for row in rows]                             # made before the commit, printed after it
         if log is not None:
             log.add_specimens(rows)
-        for row in rows:
-            print(json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
-                              "series_param": row["series_param"], "series_value": row["series_value"]}))
+        for line in lines:
+            print(line)
     finally:
         if log is not None:
             log.close()
@@ -181,16 +216,23 @@ def _specimens(args, threads: int) -> int:
 # lab
 
 def cmd_import(args) -> int:
+    """Read and check an export, name its specimen, fit it, store it (one transaction) and print one
+    JSON line. Everything that can fail runs before the commit: the line is made, but for the test
+    id, beforehand, so a stored test is always reported as stored."""
+    from .lab import n_points
     from .tensile import read_export
 
     curve = read_export(args.file, args.format)              # every line checked before the log opens
     with _existing_log(args.db) as log:
         spec = log.specimen(label=args.specimen, job=args.job, sha=args.sha)
+        log.refuse_duplicate(spec, curve)                     # before the fit: its message, not a fit's
         fit = None if args.no_fit else _fit(curve, spec, args)
-        tid = log.import_test(spec, curve, fit, job=args.job)
-    print(json.dumps({"test": tid, "specimen": spec["label"], "format": curve.format, "points": len(curve.force),
-                      "modulus_mpa": round(fit.modulus_mpa, 6) if fit else None,
-                      "window_strain": [fit.strain_lo, fit.strain_hi] if fit else None}))
+        res = {"test": None, "specimen": spec["label"], "format": curve.format, "points": n_points(curve),
+               "modulus_mpa": round(float(fit.modulus_mpa), 6) if fit else None,
+               "window_strain": [float(fit.strain_lo), float(fit.strain_hi)] if fit else None}
+        json.dumps(res)                                       # (a value JSON cannot hold fails here)
+        res["test"] = log.import_test(spec, curve, fit, job=args.job)
+    print(json.dumps(res))
     return 0
 
 
@@ -210,10 +252,12 @@ def cmd_fit(args) -> int:
             raise UserError("lab fit: name the tests with --test ID, --specimen LABEL or --series NAME")
         specs = {s["id"]: s for s in log.specimens()}
         fits = [(t["id"], _fit(log.curve(t), specs[t["specimen_id"]], args)) for t in tests]   # all, then write
+        lines = [json.dumps({"test": tid, "method": f.method, "modulus_mpa": round(float(f.modulus_mpa), 6),
+                             "window_strain": [float(f.strain_lo), float(f.strain_hi)], "r2": round(float(f.r2), 6)})
+                 for tid, f in fits]                          # made before the commit, printed after it
         log.add_fits(fits)
-    for tid, f in fits:
-        print(json.dumps({"test": tid, "method": f.method, "modulus_mpa": round(f.modulus_mpa, 6),
-                          "window_strain": [f.strain_lo, f.strain_hi], "r2": round(f.r2, 6)}))
+    for line in lines:
+        print(line)
     return 0
 
 
@@ -222,10 +266,16 @@ def _num(v, nd=4):
 
 
 def cmd_report(args) -> int:
+    """Write a series' report (two CSV tables, Markdown, two PNG plots) into the folder ``-o``: all
+    five files or none. They are written in a temporary folder inside it and moved into place once
+    all are complete; an output that is no folder, or a report file's name taken by a folder, is
+    refused before anything is written."""
     from slicer.files import atomic_output
 
     from .labplots import curves_png, ratios_png
 
+    out = Path(args.out)
+    _check_out_folder(out)
     with _existing_log(args.db) as log:
         rep = log.series_report(args.series)
         curves = []
@@ -239,8 +289,6 @@ def cmd_report(args) -> int:
                 win = _window_indices(c, item["specimen"], f)
             curves.append({"label": f"{item['specimen']['short_label']} #{item['test']['id']}", "x": abs(x),
                            "y": abs(y), "window": win})
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     name = _safe(args.series)
     param = next((r["specimen"]["series_param"] for r in rep["rows"] if r["specimen"]["series_param"]), None)
     spec_cols = ["label", param or "series_value", "tests", "modulus_mpa_mean", "modulus_mpa_sd", "ratio",
@@ -257,11 +305,13 @@ def cmd_report(args) -> int:
                           item["test"]["format"], f.get("method", ""), _num(f.get("strain_lo")),
                           _num(f.get("strain_hi")), _num(f.get("ext_lo")), _num(f.get("ext_hi")),
                           _num(f.get("modulus_mpa"), 6), _num(f.get("r2"), 6)])
+    tables = {}
     for fname, cols, rows in ((f"{name}-specimens.csv", spec_cols, spec_rows), (f"{name}-tests.csv", test_cols, test_rows)):
-        with atomic_output(out / fname, newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(cols)
-            w.writerows(rows)
+        fh = io.StringIO(newline="")
+        w = csv.writer(fh)
+        w.writerow(cols)
+        w.writerows(rows)
+        tables[fname] = fh.getvalue()
     md = io.StringIO()
     md.write(f"# Series {args.series}\n\n")
     s0 = rep["rows"][0]["specimen"]
@@ -276,17 +326,54 @@ def cmd_report(args) -> int:
     if all(r["predicted"] is None for r in rep["rows"]):
         md.write("No predictions: no foam has a material model yet (lab_predictions rows are NULL).\n\n")
     md.write(f"![curves]({name}-curves.png)\n\n![ratios]({name}-ratios.png)\n")
-    with atomic_output(out / f"{name}.md") as fh:
-        fh.write(md.getvalue())
-    curves_png(out / f"{name}-curves.png", f"{args.series}: force-displacement", curves)
-    ratios_png(out / f"{name}-ratios.png", f"{args.series}: relative stiffness",
-               [r["specimen"]["short_label"] for r in rep["rows"]],
-               [(r["ratio"], r["ratio"] * r["sd"] / r["mean"] if r["mean"] else None)
-                if r["ratio"] is not None else None for r in rep["rows"]],
-               [r["predicted_ratio"] for r in rep["rows"]])
+    tables[f"{name}.md"] = md.getvalue()
+    measured = [(r["ratio"], r["ratio"] * r["sd"] / r["mean"] if r["mean"] else None)
+                if r["ratio"] is not None else None for r in rep["rows"]]
+
+    def write(stage: Path) -> None:
+        for fname, text in tables.items():
+            with atomic_output(stage / fname, newline="") as fh:
+                fh.write(text)
+        curves_png(stage / f"{name}-curves.png", f"{args.series}: force-displacement", curves)
+        ratios_png(stage / f"{name}-ratios.png", f"{args.series}: relative stiffness",
+                   [r["specimen"]["short_label"] for r in rep["rows"]], measured,
+                   [r["predicted_ratio"] for r in rep["rows"]])
+
+    _write_all(out, [*tables, f"{name}-curves.png", f"{name}-ratios.png"], write)
     print(json.dumps({"series": args.series, "specimens": len(rep["rows"]), "tests": len(rep["tests"]),
                       "out": str(out)}))
     return 0
+
+
+def _write_all(out: Path, names: list[str], write) -> None:
+    """Write the files ``names`` into the folder ``out`` (made if missing), all or none: ``write(stage)``
+    writes them into a temporary folder inside ``out``, and only once it has written them all are
+    they moved over the old ones. A name taken by a folder, a folder that cannot be made or written
+    in, or a failure while writing (``atomic_output``'s full disk) is a one-line error that leaves
+    ``out`` as it was."""
+    import shutil
+    import tempfile
+
+    taken = [n for n in names if (out / n).is_dir()]
+    if taken:
+        raise UserError(f"-o {out}: {out / taken[0]} is a folder; the report writes a file there "
+                        "(remove it or choose another output folder)")
+    created = _make_out_folder(out)
+    try:
+        stage = Path(tempfile.mkdtemp(prefix=".foamslicer-", suffix=".part", dir=out))
+    except OSError as exc:
+        _remove_folders(created)
+        raise UserError(f"-o {out}: cannot write in the folder ({exc.strerror or exc}); "
+                        "choose another output folder") from None
+    try:
+        write(stage)                # (atomic_output gives each file the modes of any new file)
+        for n in names:
+            os.replace(stage / n, out / n)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        _remove_folders(created)
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
 
 
 def _window_indices(curve, spec, fit: dict):

@@ -239,3 +239,154 @@ def test_specimen_gcode_is_the_same_for_any_threads(tmp_path, capsys):
         assert rc == 0
         digests.append([json.loads(line)["sha256"] for line in capsys.readouterr().out.splitlines()])
     assert len(digests[0]) == 2 and digests[0] == digests[1]
+
+
+# --------------------------------------------------------------------------
+# stress-strain exports, duplicate imports, report folders
+
+@pytest.fixture(scope="module")
+def lab2(tmp_path_factory):
+    """A lab log of its own (two specimens, series 'dup'): these tests add tests to it."""
+    d = tmp_path_factory.mktemp("lab2")
+    db = d / "lab.sqlite"
+    assert main(["specimen", "iso527-1ba", "--series", "mu=0.4:0.6:2", "--name", "dup", "-o", str(d / "out"),
+                 "--db", str(db), "-q"]) == 0
+    return d, db
+
+
+def _stress_strain(path, seed, bluehill=False):
+    """An export with strain (%) and stress (MPa) but no extension or load: generic, or Bluehill's
+    'Tensile strain'/'Tensile stress' columns."""
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=seed)
+    rows = list(zip(t, ext / GAUGE * 100, force / AREA))
+    if bluehill:
+        lines = ['"Results Table 1"', '"Specimen label","S2"', "",
+                 '"Time","Tensile strain (Extension)","Tensile stress"', '"(s)","(%)","(MPa)"']
+        lines += [f'"{a:.5f}","{b:.5f}","{c:.5f}"' for a, b, c in rows]
+    else:
+        lines = ["Time (s),Strain (%),Stress (MPa)"] + [f"{a:.4f},{b:.6f},{c:.6f}" for a, b, c in rows]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path, len(rows)
+
+
+def _n_tests(db, label):
+    with LabLog(db) as log:
+        return len(log.tests(log.specimen(label=label)["id"]))
+
+
+@pytest.mark.parametrize("bluehill", [False, True])
+def test_a_stress_strain_export_imports_once_and_prints_its_points(lab2, capsys, tmp_path, bluehill):
+    """No load column: the JSON line counts the stress samples (it crashed after the commit, so each
+    retry stored another copy)."""
+    _, db = lab2
+    p, n = _stress_strain(tmp_path / "ss.csv", seed=40 + bluehill, bluehill=bluehill)
+    before = _n_tests(db, "dup/S2")
+    rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "dup/S2", "--db", str(db))
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["points"] == n and res["format"] == ("bluehill" if bluehill else "generic")
+    assert res["modulus_mpa"] == pytest.approx(1000.0, rel=0.01)
+    assert _n_tests(db, "dup/S2") == before + 1
+    with LabLog(db) as log:
+        assert log.conn.execute("SELECT n_points FROM lab_tests WHERE id=?", (res["test"],)).fetchone()[0] == n
+
+
+def test_the_same_export_twice_is_refused_for_any_specimen(lab2, capsys, tmp_path):
+    """A second import of the same bytes would be a second 'repeat test' (or, for another specimen,
+    a mixed-up file): one line naming the file and the test it is, exit 2, nothing stored."""
+    _, db = lab2
+    t, ext, force = sx.curve(E=TRUTH["S1"], gauge=GAUGE, area=AREA, seed=50)
+    p = sx.bluehill(tmp_path / "run1.csv", t, ext, force)
+    rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "dup/S1", "--db", str(db))
+    assert rc == 0, err
+    tid = json.loads(out)["test"]
+    copy = tmp_path / "renamed.csv"
+    copy.write_bytes(p.read_bytes())
+    before = _state(db)
+    for path, who, expect in [(p, ["dup/S1"], [f"{p} is already test {tid} of dup/S1", "nothing stored"]),
+                              (p, ["dup/S1", "--no-fit"], [f"{p} is already test {tid} of dup/S1"]),
+                              (p, ["dup/S1", "--strain", "0.5:0.6"], [f"already test {tid}"]),   # before the fit
+                              (copy, ["S1"], [f"{copy} is already test {tid} of dup/S1", f"from {p}"]),
+                              (p, ["dup/S2"], [f"{p} is already test {tid}, of specimen dup/S1", "not dup/S2"])]:
+        rc, out, err = _run(capsys, "lab", "import", str(path), "--specimen", *who, "--db", str(db))
+        assert rc == 2 and out == ""
+        assert err.count("\n") == 1 and err.startswith("foamslicer: error: ")
+        for e in expect:
+            assert e in err
+        assert _state(db) == before
+    # the refusal is in LabLog itself too (inside the import's transaction), not only in the CLI
+    from printer.tensile import read_export
+    from slicer.errors import UserError
+
+    with LabLog(db) as log, pytest.raises(UserError, match=f"already test {tid}"):
+        log.import_test(log.specimen(label="dup/S2"), read_export(str(copy)), None)
+    assert _state(db) == before
+
+
+def _report_files(d):
+    return sorted(p.name for p in Path(d).rglob("*")) if Path(d).is_dir() else []
+
+
+@pytest.mark.parametrize("case", ["a file", "under a file", "unwritable", "name taken by a folder"])
+def test_report_into_no_folder_is_one_line_and_writes_nothing(lab2, capsys, tmp_path, case):
+    _, db = lab2
+    f = tmp_path / "raw.gcode"
+    f.write_text("G28\n")
+    if case == "name taken by a folder":
+        out = tmp_path / "rep"
+        (out / "dup.md").mkdir(parents=True)
+        expect = f"{out / 'dup.md'} is a folder"
+    else:
+        out, expect = {"a file": (f, f"-o {f}: not a folder"),
+                       "under a file": (f / "rep", f"{f} is a file, not a folder"),
+                       "unwritable": (Path("/proc/foamslicer-report"), "cannot create the folder")}[case]
+    if case == "unwritable" and not Path("/proc/self").exists():
+        pytest.skip("needs Linux's /proc")
+    listing = _report_files(tmp_path)
+    rc, stdout, err = _run(capsys, "lab", "report", "dup", "-o", str(out), "--db", str(db))
+    assert rc == 2 and stdout == ""
+    assert err.count("\n") == 1 and err.startswith("foamslicer: error: ") and expect in err
+    assert _report_files(tmp_path) == listing and f.read_text() == "G28\n"
+
+
+def test_a_report_is_written_whole_or_not_at_all(lab2, capsys, tmp_path, monkeypatch):
+    """The disk fills while the last picture is written: the folder keeps the previous report, and
+    a new folder is not left behind."""
+    from printer import labplots
+    from slicer.errors import OutputFailed
+
+    _, db = lab2
+    t, ext, force = sx.curve(E=TRUTH["S2"], gauge=GAUGE, area=AREA, seed=60)
+    p = sx.mts(tmp_path / "run.csv", t, ext, force)
+    assert _run(capsys, "lab", "import", str(p), "--specimen", "dup/S2", "--db", str(db))[0] == 0
+    rep = tmp_path / "rep"
+    assert _run(capsys, "lab", "report", "dup", "-o", str(rep), "--db", str(db))[0] == 0
+    old = {q.name: q.read_bytes() for q in rep.iterdir()}
+    assert len(old) == 5
+    t, ext, force = sx.curve(E=TRUTH["S1"], gauge=GAUGE, area=AREA, seed=61)
+    p = sx.mts(tmp_path / "run2.csv", t, ext, force)
+    assert _run(capsys, "lab", "import", str(p), "--specimen", "dup/S1", "--db", str(db))[0] == 0
+
+    def full(path, *a, **k):
+        Path(path).write_bytes(b"\x89PNG half")
+        raise OutputFailed(f"{path}: No space left on device while writing; nothing was written")
+
+    monkeypatch.setattr(labplots, "ratios_png", full)
+    for out in (rep, tmp_path / "new" / "rep"):
+        rc, stdout, err = _run(capsys, "lab", "report", "dup", "-o", str(out), "--db", str(db))
+        assert rc == 1 and stdout == "" and err.count("\n") == 1 and "No space left" in err
+    assert {q.name: q.read_bytes() for q in rep.iterdir()} == old
+    assert not (tmp_path / "new").exists()
+    monkeypatch.undo()
+    rc, _, err = _run(capsys, "lab", "report", "dup", "-o", str(rep), "--db", str(db))
+    assert rc == 0, err
+    assert sorted(q.name for q in rep.iterdir()) == sorted(old) and (rep / "dup-tests.csv").read_bytes() != old[
+        "dup-tests.csv"]
+
+
+def test_specimens_under_a_file_refused_before_writing(capsys, tmp_path):
+    f = tmp_path / "raw.gcode"
+    f.write_text("G28\n")
+    rc, out, err = _run(capsys, "specimen", "iso527-1ba", "-o", str(f / "o"), "--no-log", "-q")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and f"{f} is a file, not a folder" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.gcode"]
