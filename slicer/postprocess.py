@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import json
 import math
 import os
 import re
@@ -904,9 +905,11 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
             firmware = True
         elif m.e < m.e0 - 1e-6 and m.x == m.x0 and m.y == m.y0 and m.kind == "G1":
             retracts[(round(m.e0 - m.e, 3), round(m.f))] += 1
-        if m.e > m.e0 and m.feature in dialect.walls:
-            box[0], box[1] = min(box[0], m.x0, m.x), min(box[1], m.y0, m.y)
-            box[2], box[3], box[4] = max(box[2], m.x0, m.x), max(box[3], m.y0, m.y), max(box[4], m.z)
+        if m.e > m.e0 and m.feature in dialect.walls:     # the part's box: to the walls' outer edges
+            half = (m.width or 0.45) / 2.0
+            box[0], box[1] = min(box[0], min(m.x0, m.x) - half), min(box[1], min(m.y0, m.y) - half)
+            box[2], box[3] = max(box[2], max(m.x0, m.x) + half), max(box[3], max(m.y0, m.y) + half)
+            box[4] = max(box[4], m.z)
     if first.count == 0:
         raise UserError(f"no {dialect.layer_change[0]} markers; left untouched")
     if box[0] == math.inf:
@@ -1178,6 +1181,7 @@ def _apply_config(args) -> None:
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"FOAMSLICER_POSTPROCESS_CONFIG={path}: not valid TOML ({exc})") from None
     base = os.path.dirname(os.path.abspath(path))
+    args.config_source = {}                          # option -> where its value came from, for messages
     for key, value in data.items():
         k = key.replace("-", "_")
         if k == "foam":
@@ -1191,12 +1195,10 @@ def _apply_config(args) -> None:
                 v = str(value)
                 setattr(args, k, os.path.join(base, v) if k in _PATH_KEYS and not os.path.isabs(v)
                         and os.path.exists(os.path.join(base, v)) else v)
-        elif k in ("infill_smoothing", "infill_anchor_max"):
+        elif k in ("infill_smoothing", "infill_anchor_max", "threads"):
             if getattr(args, k) is None:
                 setattr(args, k, value)
-        elif k == "threads":
-            if args.threads is None:
-                args.threads = value
+                args.config_source[k] = f"FOAMSLICER_POSTPROCESS_CONFIG={path}: {key} = {json.dumps(value)}"
         elif k == "field":
             args.field += [str(v) for v in (value if isinstance(value, list) else [value])]
         else:
@@ -1257,8 +1259,14 @@ def cmd_postprocess(args) -> int:
         smooth = float(args.infill_smoothing)
     except (TypeError, ValueError):
         smooth = math.nan
+    source = getattr(args, "config_source", {})
+
+    def named(key: str) -> str:                      # the option as the user gave it: flag or config key
+        value = getattr(args, key)
+        return source.get(key) or f"--{key.replace('_', '-')} {f'{value:g}' if isinstance(value, float) else value}"
+
     if not 0.0 <= smooth <= 0.5:
-        raise UserError(f"postprocess: --infill-smoothing {args.infill_smoothing} is out of range (mm, 0..0.5)")
+        raise UserError(f"postprocess: {named('infill_smoothing')} is out of range (mm, 0..0.5)")
     args.infill_smoothing = smooth
     if args.infill_anchor_max is not None:
         try:
@@ -1266,12 +1274,21 @@ def cmd_postprocess(args) -> int:
         except (TypeError, ValueError):
             anchor = math.nan
         if not (math.isfinite(anchor) and anchor >= 0):
-            raise UserError(f"postprocess: --infill-anchor-max {args.infill_anchor_max} must be a length of 0 mm "
-                            "or more")
+            raise UserError(f"postprocess: {named('infill_anchor_max')} must be a length of 0 mm or more")
         args.infill_anchor_max = anchor
-    threads = layerpool.threads_option(args.threads, "postprocess")
+    try:
+        threads = layerpool.threads_option(args.threads, "postprocess")
+    except UserError as exc:
+        if "threads" not in source:
+            raise
+        raise UserError(f"postprocess: {source['threads']} is {str(exc).split(' is ', 1)[1]}") from None
     layerpool.warm(threads, "slicer.postprocess", "slicer.conefoam")     # the workers ready to start
-    return _postprocess_file(args, path, head, tail, dialect, threads)
+    try:
+        return _postprocess_file(args, path, head, tail, dialect, threads)
+    except UserError as exc:
+        if str(exc).startswith("line "):            # what a line of the file holds: named with the file
+            raise UserError(f"{path}, {exc}") from None
+        raise
 
 
 def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect: Dialect, threads: int) -> int:

@@ -355,7 +355,7 @@ def test_threads_from_the_toml_config(sliced, tmp_path, monkeypatch, capsys, val
     if ok:
         assert _lines(work) == _lines(dst)              # the same file for any number of workers
     else:
-        assert len(err) == 1 and "--threads" in err[0] and "1..32" in err[0]
+        assert len(err) == 1 and f"FOAMSLICER_POSTPROCESS_CONFIG={conf}: threads = " in err[0] and "1..32" in err[0]
         assert work.read_bytes() == Path(src).read_bytes()
 
 
@@ -374,8 +374,11 @@ def test_infill_smoothing_rounds_the_foam_and_bad_values_change_nothing(sliced, 
     assert cli.main(["postprocess", str(src), "-o", str(via_toml), *FOAM, "-q"]) == 0
     assert via_toml.read_bytes() == exact.read_bytes()
     assert "infill_smoothing=0 " in _lines(exact)[1] + " " and "infill_smoothing=0.1" in _lines(smooth)[1]
+    conf.write_text("infill_smoothing = 2\n")             # a bad value named where it was written
+    _refused_and_untouched(src, tmp_path, capsys, [], f"FOAMSLICER_POSTPROCESS_CONFIG={conf}: infill_smoothing = 2 "
+                                                      "is out of range")
     monkeypatch.delenv("FOAMSLICER_POSTPROCESS_CONFIG")
-    _refused_and_untouched(src, tmp_path, capsys, ["--infill-smoothing", "2"], "--infill-smoothing")
+    _refused_and_untouched(src, tmp_path, capsys, ["--infill-smoothing", "2"], "--infill-smoothing 2 is out of range")
 
 
 def _refused_and_untouched(src, tmp_path, capsys, options, message):
@@ -469,6 +472,7 @@ def test_unrecognisable_files_left_untouched(sliced, tmp_path, capsys):
         assert len(err) == 1 and "left untouched" in err[0], (name, err)
         assert ("binary G-code (.bgcode)" in err[0]) == (name == "bgcode"), (name, err)
         assert ("foamslicer's own G-code" in err[0]) == (name == "foamslicer's"), (name, err)
+        assert err[0].startswith(f"foamslicer: error: {f}"), (name, err)      # which file, the tool change's too
         assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".foamslicer")] == []
 
 
@@ -641,6 +645,17 @@ def test_cura_without_settings_keeps_infill_e_per_mm(samples):
     for lo, ln in zip(orig, new):
         if lo.blocks:
             assert _e_per_mm(ln.blocks[0].moves) == pytest.approx(_e_per_mm(lo.blocks[0].moves), rel=1e-3)
+
+
+def test_fields_are_placed_in_the_parts_own_box(sliced, capsys):
+    """The foam's frame is the part's box, to the walls' outer edges, as ``foamslicer slice`` places
+    it: a field along the 20 mm box takes its values from x = 0 to 20 there (it was put half a bead
+    in, over the walls' centre lines: 0.5..0.989 in the part)."""
+    src, _ = sliced["abs"]
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(Path(src).with_name("x.gcode")), "--foam", "knearest",
+                     "--field", "stretch=linear from=0,0,0 to=20,0,0 values=0.5,1", "-q"]) == 2
+    assert "field 'stretch' ranges 0.5..1 in the part" in capsys.readouterr().err
 
 
 def test_orca_settings_names_and_environment():
