@@ -239,6 +239,10 @@ def cmd_foam_preview(args) -> int:
 
 def cmd_foam_check(args) -> int:
     foam, _, _ = checked_foam(args)
+    if args.device:                    # the check itself needs no device, but one named must be there
+        from . import runtime
+
+        runtime.get()
     print(f"fabricable: {json.dumps(foam.describe())}")
     return 0
 

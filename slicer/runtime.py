@@ -229,8 +229,9 @@ def _pick(spec: str):
                 return d
         if spec_l in ("", "default"):
             return pairs[0][1]
-        raise UserError(f"no OpenCL {spec_l.upper()} device (have: "
-                        f"{', '.join(d.name.strip() for _, d in pairs)}); use --device with one of those")
+        raise UserError(f"{named}: no OpenCL {spec_l.upper()} device (have: "
+                        f"{', '.join(d.name.strip() for _, d in pairs)}); "
+                        f"use {named.split('=')[0].split()[0]} with one of those")
     m = re.fullmatch(r"(\d+):(\d+)", spec)
     if m:
         pi, di = int(m.group(1)), int(m.group(2))

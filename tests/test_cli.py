@@ -166,6 +166,16 @@ def test_a_slice_without_pyopencl_names_the_fix(tmp_path, argv):
 def test_unknown_device(tmp_path):
     res = run("foam", "paths", "--z", "1", "--device", "quantum", "--out", str(tmp_path / "o.geojson"))
     assert res.returncode == 2 and "no OpenCL device matches" in res.stderr
+    # No GPU under PoCL: the message names the setting the user gave, the option or the variable.
+    res = run("foam", "paths", "--z", "1", "--out", str(tmp_path / "o.geojson"), env={"FOAMSLICER_DEVICE": "gpu"})
+    assert res.returncode == 2 and "FOAMSLICER_DEVICE=gpu: no OpenCL GPU device" in res.stderr
+    assert "use FOAMSLICER_DEVICE with one of those" in res.stderr and "--device" not in res.stderr
+    res = run("foam", "paths", "--z", "1", "--out", str(tmp_path / "o.geojson"), "--device", "gpu")
+    assert res.returncode == 2 and "--device gpu: no OpenCL GPU device" in res.stderr
+    # foam check needs no device, but one that is not there is still refused (it reported "fabricable").
+    res = run("foam", "check", "--device", "9:9")
+    assert res.returncode == 2 and "--device 9:9: no such platform:device" in res.stderr
+    assert not (tmp_path / "o.geojson").exists()
 
 
 def test_ctrl_c_stays_pythons_once_opencl_is_up():
