@@ -10,11 +10,14 @@ before any slicing starts; ``describe()`` gives the header's key/values.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Protocol
 
 import numpy as np
 
 from .errors import UserError
+
+MAX_CELL = 1000.0      # mm: the largest cell the foams take (ConeSettings.validate, KNearestSettings.validate)
 
 
 class Foam(Protocol):
@@ -137,6 +140,16 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
         foam_cls(probe, fields or {})                      # parameters and fields refused before the probe
         got = measured_density(foam_cls(probe), spacing)
         if got > 0:
-            merged["cell"] = f"{probe.cell * got / density:.3f}"
+            cell = probe.cell * got / density
+            if f"{cell:.3f}" != f"{min(cell, MAX_CELL):.3f}":
+                # The foam's own check would say "cell = 1162.276 is out of range (mm, > 0)": say which
+                # density is too low, and the least one whose cell a foam takes.
+                least = probe.cell * got / MAX_CELL
+                scale = 10.0 ** (2 - math.floor(math.log10(least)))          # three digits, rounded up
+                least = math.ceil(least * scale) / scale
+                raise UserError(f"--infill-density {density:g} is too low for the {name} foam: its cell would be "
+                                f"{cell:.0f} mm, and a cell is at most {MAX_CELL:g} mm; the least density is "
+                                f"{least:g} (or give the cell: --cell)")
+            merged["cell"] = f"{cell:.3f}"
             settings = settings_from(settings_cls, merged)
     return foam_cls(settings, fields or {})

@@ -14,6 +14,7 @@ writes them (:func:`move_lines`).
 from __future__ import annotations
 
 import math
+import re
 from typing import NamedTuple
 
 import numpy as np
@@ -26,13 +27,13 @@ def filament_area(printer: Printer) -> float:
     return math.pi * printer.filament_diameter ** 2 / 4.0
 
 
-def purge_line(bed: tuple[float, float, float], footprint=None) -> str:
+def purge_line(bed: tuple[float, float, float], footprint=None, z_feed: int = 1200) -> str:
     """The default start template's purge line (``{purge}``), 0.1 mm of filament a mm, out and back
     0.4 mm aside, each stroke from G92 E0 (either E mode): along the bed's left edge from y = 10 mm,
     90 mm long or to 10 mm short of the bed's far edge. Where the first layer's ``footprint`` (x0, y0,
     x1, y1: its beads, skirt and brim) comes within 2.5 mm of that line, the line stops short of it
     (20 mm at least), or runs along the front edge from x = 10 mm, or stays where it was when the
-    part leaves no room for either."""
+    part leaves no room for either. It goes down to the line's height at ``z_feed`` mm/min."""
     far = min(100.0, max(20.0, bed[1] - 10.0))
     start, end, aside = (2.0, 10.0), (2.0, far), (0.4, 0.0)
     if footprint is not None:
@@ -46,7 +47,7 @@ def purge_line(bed: tuple[float, float, float], footprint=None) -> str:
     length = abs(end[0] - start[0]) + abs(end[1] - start[1])
     e = f"{0.1 * length:.2f}"
     back = (end[0] + aside[0], end[1] + aside[1])
-    return "\n".join([f"G1 X{start[0]:g} Y{start[1]:g} F6000", "G1 Z0.28 F1200", "G92 E0",
+    return "\n".join([f"G1 X{start[0]:g} Y{start[1]:g} F6000", f"G1 Z0.28 F{z_feed}", "G92 E0",
                       f"G1 X{end[0]:g} Y{end[1]:g} E{e} F1000 ; purge line", f"G1 X{back[0]:g} Y{back[1]:g} F1000",
                       "G92 E0", f"G1 X{start[0] + aside[0]:g} Y{start[1] + aside[1]:g} E{e} F1000", "G92 E0"])
 
@@ -55,6 +56,7 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
     """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in; ``footprint``
     (the first layer's bounds with its skirt or brim) places the purge line of ``{purge}``."""
     purge_y = min(100.0, max(20.0, printer.bed_size[1] - 10.0))
+    z_feed = int(round(printer.z_move_speed * 60))      # mm/min: z_speed within max_feedrate z
     values = {
         "nozzle_temperature": f"{material.nozzle_temperature:g}",
         "first_layer_nozzle_temperature": f"{material.first_layer_nozzle:g}",
@@ -65,11 +67,65 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
         "nozzle_diameter": f"{printer.nozzle_diameter:g}",
         "filament_diameter": f"{printer.filament_diameter:g}",
         "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
-        "purge": purge_line(printer.bed_size, footprint),
+        "z_feedrate": f"{z_feed}",
+        "purge": purge_line(printer.bed_size, footprint, z_feed),
         "purge_y": f"{purge_y:g}", "purge_e": f"{0.1 * (purge_y - 10.0):.2f}",
         "printer": printer.name, "material": material.name,
     }
     return text.format_map(values).strip("\n")
+
+
+_WORD = re.compile(r"[ \t]*([A-Za-z])[ \t]*(-?\d+)")
+
+
+def _commands(text: str):
+    """(letter, number, the rest) of each line of G-code text that starts with a command word,
+    comments dropped."""
+    for raw in text.splitlines():
+        line = raw.split(";", 1)[0]
+        m = _WORD.match(line)
+        if m:
+            yield m.group(1).upper(), int(m.group(2)), line[m.end():]
+
+
+def sets_temperature(text: str, codes: tuple[int, ...]) -> bool:
+    """Whether a (rendered) template has a line of one of the M ``codes`` (140/190: the bed's,
+    104/109: the nozzle's), as PrusaSlicer's ``custom_gcode_sets_temperature`` reads it: the line
+    counts whatever its S."""
+    return any(letter == "M" and num in codes for letter, num, _ in _commands(text))
+
+
+def extrudes(text: str) -> bool:
+    """Whether a (rendered) template has a move with an E word (a purge line)."""
+    return any(letter == "G" and num in (0, 1, 2, 3) and re.search(r"(?<![A-Za-z])[Ee]", rest)
+               for letter, num, rest in _commands(text))
+
+
+def end_position(text: str) -> tuple[float, float] | None:
+    """Where a (rendered) template leaves the nozzle in x and y, or None where it does not say: each
+    axis from the last move or G92 that names it, unknown after a G28 that homes it (all axes where
+    it names none of X, Y, Z) and before it is named; relative moves (G91) add to it."""
+    pos: list = [None, None]
+    absolute = True
+    for letter, num, rest in _commands(text):
+        if letter != "G":
+            continue
+        words = {k.upper(): float(v) for k, v in re.findall(r"([A-Za-z])[ \t]*(-?\d*\.?\d+)", rest)}
+        if num == 90 or num == 91:
+            absolute = num == 90
+        elif num == 28:
+            named = set(rest.upper())
+            homed = [a for a in "XY" if a in named] if named & set("XYZ") else ["X", "Y"]
+            for a in homed:
+                pos["XY".index(a)] = None
+        elif num in (0, 1, 2, 3, 92):
+            for i, a in enumerate("XY"):
+                if a in words:
+                    if absolute or num == 92:
+                        pos[i] = words[a]
+                    elif pos[i] is not None:
+                        pos[i] += words[a]
+    return None if None in pos else (pos[0], pos[1])
 
 
 def machine_limits(printer: Printer) -> list[str]:
@@ -140,13 +196,30 @@ class Writer:
         return f" E{self.e:.5f}"
 
     def begin(self, max_z: float, footprint=None) -> None:
+        """The machine limits, units and E mode, then the start template, heating first where it
+        does not (PrusaSlicer's ``autoemit_temperature_commands``): a template with no M140/M190
+        line gets ``M190 S<first layer bed>`` before it (none for a bed of 0: no heated bed); one
+        with no M104/M109 line gets ``M104 S<first layer nozzle>`` before it and ``M109`` (wait)
+        after it, as PrusaSlicer writes them, or ``M109`` before it where it extrudes (a purge line
+        would be laid cold); none for a nozzle temperature of 0."""
         p, m = self.printer, self.material
         for ln in machine_limits(p):
             self.line(ln)
         self.line("G21 ; millimetres")
         self.line("G90 ; absolute positions")
         self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
-        self.line(render_template(p.start_gcode, p, m, max_z, footprint))
+        start = render_template(p.start_gcode, p, m, max_z, footprint)
+        bed, nozzle = m.first_layer_bed, m.first_layer_nozzle
+        if bed > 0 and not sets_temperature(start, (140, 190)):
+            self.line(f"M190 S{bed:g} ; bed, and wait for it (the start template sets none)")
+        heat = nozzle > 0 and not sets_temperature(start, (104, 109))
+        if heat and extrudes(start):
+            self.line(f"M109 S{nozzle:g} ; nozzle, and wait for it (the start template sets none)")
+        elif heat:
+            self.line(f"M104 S{nozzle:g} ; nozzle (the start template sets none)")
+        self.line(start)
+        if heat and not extrudes(start):
+            self.line(f"M109 S{nozzle:g} ; wait for the nozzle")
         self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
         self.line("G92 E0")
         self.e = 0.0
@@ -172,7 +245,7 @@ class Writer:
         self.z = z
         self.hopped = False
         self.accel = None
-        self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_speed)}")
+        self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_move_speed)}")
         self.layer_filament = 0.0
         self.layer_length = 0.0
 
@@ -197,12 +270,12 @@ class Writer:
         self.filament -= self.retract_len
         self.retracted = True
         if self.printer.z_hop > 0:
-            self.line(f"G1 Z{self.z + self.printer.z_hop:.3f}{self._feed(self.printer.z_speed)}")
+            self.line(f"G1 Z{self.z + self.printer.z_hop:.3f}{self._feed(self.printer.z_move_speed)}")
             self.hopped = True
 
     def unretract(self) -> None:
         if self.hopped:
-            self.line(f"G1 Z{self.z:.3f}{self._feed(self.printer.z_speed)}")
+            self.line(f"G1 Z{self.z:.3f}{self._feed(self.printer.z_move_speed)}")
             self.hopped = False
         if self.retracted:
             self.line(f"G1{self._e(self.retract_len)}{self._feed(self.printer.retract_speed)}")

@@ -24,7 +24,7 @@ from .errors import UserError
 # Placeholders a start or end template may use (filled by slicer.gcode).
 TEMPLATE_KEYS = ("nozzle_temperature", "first_layer_nozzle_temperature", "bed_temperature",
                  "first_layer_bed_temperature", "bed_x", "bed_y", "bed_z", "nozzle_diameter",
-                 "filament_diameter", "max_z", "purge", "purge_y", "purge_e", "printer", "material")
+                 "filament_diameter", "max_z", "z_feedrate", "purge", "purge_y", "purge_e", "printer", "material")
 
 _START = """\
 M140 S{first_layer_bed_temperature} ; bed
@@ -32,14 +32,14 @@ M104 S{first_layer_nozzle_temperature} ; nozzle
 M190 S{first_layer_bed_temperature}
 M109 S{first_layer_nozzle_temperature}
 G28 ; home all axes
-G1 Z5 F3000
+G1 Z5 F{z_feedrate}
 {purge}
 """
 _END = """\
 M104 S0 ; nozzle off
 M140 S0 ; bed off
 M107 ; fan off
-G1 Z{max_z} F600 ; lift
+G1 Z{max_z} F{z_feedrate} ; lift
 G1 X0 Y{bed_y} F3000 ; present the print
 M84 ; motors off
 """
@@ -179,6 +179,12 @@ class Printer:
     thumbnails: tuple[tuple[int, int], ...] = ()
     start_gcode: str = _START
     end_gcode: str = _END
+
+    @property
+    def z_move_speed(self) -> float:
+        """mm/s of the slicer's own Z moves (layer changes, z-hops, the default templates' lifts):
+        ``z_speed``, at most the firmware's ``max_feedrate`` z, which would cap it anyway."""
+        return min(self.z_speed, self.max_feedrate[2])
 
 
 @dataclass(frozen=True)

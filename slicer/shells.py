@@ -277,10 +277,13 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
     """``count`` perimeters of one island, printed from the inside out (outer wall last).
 
     A loop is drawn only where its two sides stay at least ``MIN_LOOP_GAP``
-    bead spacings apart (the inset is opened by half that); with
-    ``gap_fill``, what the loops and the inside leave uncovered, such as a
-    wall thinner than two beads or a strip of the inside narrower than one,
-    gets single beads of its own width along its middle (``slicer.gapfill``).
+    bead spacings apart (the inset is opened by half that); the inside
+    (``inner``, for the infill) is what all ``count`` loops leave, where they
+    all fit.  With ``gap_fill``, what the loops and the inside leave
+    uncovered, such as a wall too thin for its loops (thinner than two beads,
+    or than 2 ``count`` beads: what the outer loops leave between them) or a
+    strip of the inside narrower than two beads, gets single beads of its own
+    width along its middle (``slicer.gapfill``).
     """
     s = bead_spacing(width, height)
     loops: list[tuple[str, np.ndarray]] = []
@@ -293,11 +296,16 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
         feat = "WALL-OUTER" if i == 0 else "WALL-INNER"
         loops = [(feat, ring) for ring in rings(ring_region)] + loops
         last = i + 1
-    inner = inset(poly, width / 2 + (last - 1) * s + width / 2) if last else _EMPTY
+    # The inside is what the ``count`` loops leave, where all of them fit: where one of them does not
+    # (a wall thinner than 2 count beads), what the loops that fit leave is the gap fill's (a 1.5 mm
+    # wall's 0.6 mm between its outer loops), as PrusaSlicer's classic perimeters leave it.
+    inner = inset(poly, width / 2 + (count - 1) * s + width / 2) if last else _EMPTY
     gaps: list = []
     if gap_fill and count:
-        # Strips of the inside narrower than a bead get no infill line either: they go to the gap fill.
-        inner = opening(inner, width / 2)
+        # Strips of the inside narrower than two beads would get infill lines a fraction of a bead
+        # long once clipped (split_infill), dabs with gaps between them: they go to the gap fill,
+        # whose single bead is up to two beads wide.
+        inner = opening(inner, width)
         from .gapfill import gap_fill as fill
 
         beads = [shapely.LineString(ring).buffer(width / 2, quad_segs=4) for _, ring in loops]

@@ -46,9 +46,11 @@ from .errors import UserError
 from .files import atomic_output, temporary_beside
 from .gcode import (
     Writer,
+    end_position,
     filament_area,
     machine_limits,
     planner_limits,
+    render_template,
 )
 from .profiles import theta_star
 from .progress import Progress
@@ -224,6 +226,9 @@ class Slicer:
                             f"({settings.first_layer_height:g} mm)")
         self.footprint = None                      # the first layer's beads' bounds, skirt and brim too
         self._skirt_fits()
+        # Where the start template leaves the nozzle (None: it does not say), for layer 0's first travel.
+        self.start_xy = end_position(render_template(printer.start_gcode, printer, material, self.heights[-1][0],
+                                                     self.footprint))
         if foam is not None:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
 
@@ -474,18 +479,49 @@ class Slicer:
     def skirt_and_brim(self, section, h, pos) -> list[planner.Extrusion]:
         s, w = self.s, self.width
         sp = shells.bead_spacing(w, h)
-        out = []
-        if s.brim_width > 0:
-            n = max(1, int(round(s.brim_width / sp)))
-            for i in reversed(range(n)):
-                for ring in shells.rings(shells.inset(section, -(w / 2 + i * sp))):   # loop 0 touches the part
-                    out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT"))
+        out = self.brim(section, h, pos) if s.brim_width > 0 else []
         if s.skirt_loops > 0:
             base = section.convex_hull
             reach = s.skirt_distance + s.brim_width + w / 2
             for i in reversed(range(s.skirt_loops)):
                 for ring in shells.rings(shells.inset(base, -(reach + i * sp))):
                     out.insert(0, planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT"))
+        return out
+
+    def brim(self, section, h, pos) -> list[planner.Extrusion]:
+        """The brim's loops on the first layer, outermost first, each started near pos: around the
+        islands' outlines only (PrusaSlicer's ``brim_type = outer_only``), never inside a hole. An
+        island inside another's hole gets its own brim, within the hole, as far as there is room:
+        its loops are cut where their beads would overlap the island around it (pieces shorter than
+        a bead left out). Loops of islands side by side, in the same hole or on the bed, merge where
+        they meet, as the islands' outlines grown together."""
+        s, w = self.s, self.width
+        sp = shells.bead_spacing(w, h)
+        polys = list(shells.as_multipolygon(section).geoms)
+        holes = [(shapely.Polygon(ring), k) for k, p in enumerate(polys) for ring in p.interiors]
+        groups: dict = {}                       # the hole each island lies in (None: none): their outlines
+        for j, p in enumerate(polys):
+            at = p.representative_point()
+            around = [(hole.area, i) for i, (hole, k) in enumerate(holes) if k != j and hole.contains(at)]
+            groups.setdefault(min(around)[1] if around else None, []).append(shapely.Polygon(p.exterior))
+        keys = sorted(groups, key=lambda key: -1 if key is None else key)
+        clips = {key: shells.inset(holes[key][0], w / 2) for key in keys if key is not None}
+        outlines = {key: shapely.union_all(groups[key]) for key in keys}
+        out = []
+        for i in reversed(range(max(1, int(round(s.brim_width / sp))))):      # loop 0 touches the part
+            for key in keys:
+                for ring in shells.rings(shells.inset(outlines[key], -(w / 2 + i * sp))):
+                    if key is None or clips[key].covers(shapely.LineString(ring)):
+                        out.append(planner.Extrusion(planner.start_loop_near(ring, pos), "SKIRT"))
+                        continue
+                    cut = shapely.intersection(shapely.LineString(ring), clips[key])
+                    cut = shapely.line_merge(cut) if cut.geom_type == "MultiLineString" else cut
+                    for piece in shapely.get_parts(cut):
+                        if piece.geom_type != "LineString" or piece.length < w:
+                            continue
+                        c = np.asarray(piece.coords)[:, :2]
+                        flip = np.hypot(*(c[-1] - pos)) < np.hypot(*(c[0] - pos))
+                        out.append(planner.Extrusion(c[::-1] if flip else c, "SKIRT"))
         return out
 
     # -- the whole part ----------------------------------------------------
@@ -529,10 +565,12 @@ class Slicer:
                                 "scale it up, or give a finer nozzle or --extrusion-width")
             end = sink.written                  # where the end template starts
             wr.end(max_z)
-            rep.filament_mm = wr.filament
-            rep.filament_g = wr.filament * filament_area(p) * m.density / 1000.0
             est = sink.estimate()
             rep.estimated_s = est.total_s
+            # Every extrusion of the file, the start and end templates' too (a purge line): the
+            # filament the estimate reads in it, as `foamslicer estimate` of the file reads it.
+            rep.filament_mm = est.filament_mm
+            rep.filament_g = rep.filament_mm * filament_area(p) * m.density / 1000.0
             body.flush()
             body.seek(0)
             with atomic_output(out_path) as fh:
@@ -791,12 +829,21 @@ class Slicer:
         if not items:
             return
         starts = np.array([it.points[0] for it in items])
-        # A layer starts from no known position (the layer below ended retracted): its first travel is free.
+        # A layer starts from no known position (the layer below ended retracted): its first travel is
+        # free. The first layer's comes from where the start template left the nozzle, unretracted
+        # (off the part, a purge line's end): retracted as any travel is that is longer than
+        # retract_min_travel, and where the template does not say where it left it.
         prev = np.array([items[0].points[0]] + [it.points[-1] for it in items[:-1]])
+        if index == 0 and self.start_xy is not None:
+            prev[0] = self.start_xy
         flags = planner.retract_flags(prev, starts, section, self.printer.retract_min_travel, self.s.max_unretracted)
+        if index == 0:
+            flags[0] = self.start_xy is None or bool(np.hypot(*(starts[0] - prev[0])) > self.printer.retract_min_travel)
         inside = None
         routes: list = [None] * len(items)
         for k in np.flatnonzero(flags):
+            if index == 0 and k == 0:
+                continue                        # from the start template, off the part: never combed
             # Comb: a travel that would cross a hole or leave the outline goes around inside the part
             # (a quarter width in from its edge) instead of retracting, when that stays short.
             if np.hypot(*(starts[k] - prev[k])) > self.s.max_unretracted:

@@ -51,8 +51,8 @@ def test_foamslicer_file_is_estimated_for_the_printer_it_was_sliced_for(mk3s_gco
     assert rep["total_s"] == pytest.approx(float(header["estimated_time_s"]), abs=0.6)
     assert rep["stated_s"] == pytest.approx(float(header["estimated_time_s"]), abs=0.6)
     assert rep["generator"].startswith("foamslicer ")
-    # All the file's filament: the header's (the part's) and the MK3S start template's intro line (E12.5).
-    assert rep["filament_mm"] == pytest.approx(float(header["filament_mm"]) + 12.5, abs=0.1)
+    # All the file's filament, the MK3S start template's intro line (E12.5) too, as the header counts it.
+    assert rep["filament_mm"] == pytest.approx(float(header["filament_mm"]), abs=0.06)
     assert rep["filament_g"] / rep["filament_mm"] == pytest.approx(
         float(header["filament_g"]) / float(header["filament_mm"]), rel=2e-3)
     assert rep["feature_kinds"]["FILL"] == "foam" and rep["feature_kinds"]["WALL-OUTER"] == "outer wall"

@@ -334,3 +334,19 @@ def test_the_estimate_of_a_body_is_the_same_with_its_known_runs(marks, every):
     assert a.total_s == pytest.approx(b.total_s, rel=1e-11)
     assert a.per_layer_s == pytest.approx(b.per_layer_s, rel=1e-11)
     assert a.per_feature_s == pytest.approx(b.per_feature_s, rel=1e-11)
+
+
+def test_what_a_start_template_says_of_its_heating_and_where_it_leaves_the_nozzle():
+    """Writer.begin's reading of a rendered start template: whether a line sets the bed's or the
+    nozzle's temperature (M140/M190, M104/M109, whatever their S, as PrusaSlicer reads it; not in a
+    comment, nor M1040), whether it extrudes, and where it leaves the nozzle in x and y (None where
+    a G28 homed it after, or it never said)."""
+    from slicer.gcode import end_position, extrudes, sets_temperature
+
+    assert sets_temperature("G28\n  M190 S60 ; bed", (140, 190)) and sets_temperature("m104", (104, 109))
+    assert not sets_temperature("G28 ; M104 S200\nM1040 S1\nM1090", (104, 109))
+    assert extrudes("G92 E0\nG1 X10 E5 F1000") and not extrudes("G28\nG92 E0\nG1 X10 Y5 ; E5")
+    assert end_position("G28\nG1 X2 Y10 F6000\nG1 X2.4 Y100 E9") == (2.4, 100.0)
+    assert end_position("G1 X5 Y5\nG28\nG1 Z5") is None and end_position("G28 Z\nG1 Z5") is None
+    assert end_position("G1 X5 Y5\nG28 Z\nG91\nG1 X1 Y-2\nG90") == (6.0, 3.0)
+    assert end_position("G28 W\nG1 Y-3.0 F1000\nG1 X60.0 E9.0\nG1 X100.0 E12.5") == (100.0, -3.0)

@@ -208,3 +208,23 @@ def test_the_first_layer_shrinks_against_its_squish_but_keeps_thin_islands():
     assert small.area == pytest.approx(19.6 ** 2 - 6.4 ** 2, rel=1e-2)        # the hole's corners round
     assert any(g.equals(strip) for g in got.geoms) and any(g.equals(bell) for g in got.geoms)
     assert shells.elephant_foot(plate, 0.0).equals(plate)
+
+
+# The gap: the wall less the loops' beads, 2 x (0.45 + 0.407) (a bead, and the spacing of the second).
+@pytest.mark.parametrize("hole, loops, gap", [(6.5, 2, 1.5 - 0.9), (5.8, 4, 2.2 - 2 * 0.857), (5.0, 4, None)])
+def test_an_inside_narrower_than_two_beads_is_gap_fill_not_infill(hole, loops, gap):
+    """Two perimeters of a tube 16 mm across. A 1.5 mm wall has room for the outer loops only: the
+    0.6 mm between their beads was the inside (infill clipped to 0.29 mm, dabs), and is now one gap
+    fill bead along the middle, as wide; a 2.2 mm wall's four loops leave 0.49 mm, the same; a
+    3 mm wall's leave 1.29 mm, wider than two beads: the inside, for infill, with no gap fill."""
+    ring = shapely.Point(0, 0).buffer(8, 64).difference(shapely.Point(0, 0).buffer(hole, 64))
+    isl = shells.island_perimeters(ring, 0.45, 0.2, 2)
+    assert len(isl.loops) == loops
+    if gap is None:
+        assert not isl.gaps and isl.inner.area == pytest.approx(math.pi * ((8 - 0.857) ** 2 - (hole + 0.857) ** 2),
+                                                                 rel=0.01)
+        return
+    assert isl.inner.is_empty
+    (pts, widths), = isl.gaps
+    assert np.allclose(pts[0], pts[-1]) and np.allclose(np.hypot(*pts.T), (8 + hole) / 2, atol=0.01)
+    assert np.allclose(widths, gap, atol=0.01)

@@ -1525,3 +1525,253 @@ def test_cooling_slows_a_quick_layer_but_not_its_bridges(tmp_path):
            quiet=True).write(str(fast))
     with open(out) as fh, open(fast) as fh2:
         assert estimate(fh).per_layer_s[first] > 1.1 * estimate(fh2).per_layer_s[first]
+
+
+def _start_lines(path) -> list[str]:
+    """The lines of a G-code file before its first layer, comments dropped."""
+    text = open(path).read().split(";LAYER:0\n")[0]
+    return [ln.split(";")[0].strip() for ln in text.splitlines() if ln.split(";")[0].strip()]
+
+
+@pytest.mark.parametrize("start, bed, want", [
+    ("G28\nG1 Z5 F600", 60, ["M190 S60", "M104 S215", "G28", "G1 Z5 F600", "M109 S215"]),
+    ("G28\n{purge}", 60, ["M190 S60", "M109 S215", "G28"]),            # it extrudes: hot before it
+    ("M140 S{first_layer_bed_temperature}\nG28", 60, ["M104 S215", "M140 S60", "G28", "M109 S215"]),
+    ("M109 S{first_layer_nozzle_temperature}\nG28", 60, ["M190 S60", "M109 S215", "G28"]),
+    ("G28", 0, ["M104 S215", "G28", "M109 S215"]),                      # no heated bed: no bed line
+])
+def test_a_start_template_that_does_not_heat_gets_the_first_layers_temperatures(tmp_path, start, bed, want):
+    """A printer's own start template without M140/M190 gets M190 S<first layer bed> before it, one
+    without M104/M109 M104 S<first layer nozzle> before it and M109 after it (PrusaSlicer's
+    autoemit_temperature_commands), or M109 before it where it extrudes (its purge line laid hot);
+    a bed of 0 gets none (once: no heating at all, layer 0 printed cold). The default template
+    heats by itself and gets nothing more."""
+    import dataclasses
+
+    printer = dataclasses.replace(profiles.load_printer("generic-marlin"), start_gcode=start)
+    pla = dataclasses.replace(PLA, first_layer_nozzle_temperature=215, bed_temperature=bed)
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 1)), printer.bed_size)
+    out = tmp_path / "t.gcode"
+    Slicer(part, printer, pla, SliceSettings(), None, quiet=True).write(str(out))
+    lines = _start_lines(out)
+    heat = [ln for ln in lines if ln.split()[0] in ("M104", "M109", "M140", "M190")]
+    body = [ln for ln in lines if ln in want]
+    assert body == want and heat == [ln for ln in want if ln.startswith("M")]
+    Slicer(part, profiles.load_printer("generic-marlin"), pla, SliceSettings(), None, quiet=True).write(str(out))
+    heat = [ln for ln in _start_lines(out) if ln.split()[0] in ("M104", "M109", "M140", "M190")]
+    assert heat == (["M140 S60", "M104 S215", "M190 S60", "M109 S215"] if bed else
+                    ["M140 S0", "M104 S215", "M190 S0", "M109 S215"])
+
+
+def _brim_beads(path, width):
+    """The first layer's SKIRT extrusions, each as the bead it lays (a line buffered by width / 2)."""
+    return [shapely.LineString(p).buffer(width / 2, quad_segs=4) for f, p, _ in _runs(path)[0] if f == "SKIRT"]
+
+
+def test_the_brim_goes_around_the_outlines_never_into_a_hole(tmp_path):
+    """A frame (a 20 mm hole) with a 4 mm box in the middle of its hole, a ring with a 4 mm hole, and
+    a frame whose 16 mm box leaves 2 mm all round: the brim fills no hole (once it grew inwards from
+    each hole's edge and filled the small ones: PrusaSlicer's brim_type = outer_only); the box in
+    the big hole gets its own brim all round, the box in the narrow one what fits; no brim bead
+    overlaps any island's first layer; the brim's bounds are the ones the bed check worked out."""
+    w = 0.45
+    frame = shapely.box(0, 0, 30, 30).difference(shapely.box(5, 5, 25, 25))
+    parts = shapely.MultiPolygon([
+        frame, shapely.box(13, 13, 17, 17),
+        shapely.Point(45, 15).buffer(6, 32).difference(shapely.Point(45, 15).buffer(2, 32)),
+        shapely.box(60, 0, 90, 30).difference(shapely.box(65, 5, 85, 25)), shapely.box(67, 7, 83, 23)])
+    m = mesh.extrude_polygon(parts, 0.6)
+    placed = mesh.place_on_bed(m, PRINTER.bed_size)
+    out = tmp_path / "brim.gcode"
+    slicer = Slicer(placed, PRINTER, PLA, SliceSettings(brim_width=3.0, skirt_loops=0), None, quiet=True)
+    slicer.write(str(out))
+    dx, dy = (placed.bounds[0] - m.bounds[0])[:2]
+    section = shells.elephant_foot(layers.cross_section(placed, 0.1), PRINTER.elephant_foot_compensation)
+    beads = _brim_beads(out, w)
+    brim = shapely.union_all(beads)
+    shift = lambda g: shapely.affinity.translate(g, dx, dy)        # noqa: E731
+    # Beside the first layer, not on it (but for the sections' simplification, within 0.0125 mm).
+    assert not brim.intersects(section.buffer(-0.02))
+    # The ring's hole and the big hole away from its box: empty.
+    assert not brim.intersects(shift(shapely.Point(45, 15).buffer(1.9)))
+    big_hole = shift(shapely.box(5, 5, 25, 25))
+    near_box = shift(shapely.box(13, 13, 17, 17).buffer(3.0 + w))
+    assert brim.intersection(big_hole).difference(near_box).area < 1e-6
+    # The box in the big hole: brim all round, 3 mm wide (loops every bead spacing, as on the bed).
+    sp = shells.bead_spacing(w, 0.2)
+    reach = w / 2 + (round(3.0 / sp) - 1) * sp + w / 2               # the outermost loop's outer edge
+    box = next(p for p in section.geoms if p.within(big_hole))
+    assert brim.intersection(near_box).area == pytest.approx(box.buffer(reach).difference(box).area, rel=0.03)
+    # The box in the narrow hole: some brim, in the 2 mm between it and the frame.
+    narrow = shift(shapely.box(65, 5, 85, 25).difference(shapely.box(67, 7, 83, 23)))
+    assert brim.intersection(narrow).area > 0.5 * narrow.area
+    # Outside: 3 mm of brim around each outline, within the footprint the bed check grew.
+    x0, y0, x1, y1 = brim.bounds
+    fx0, fy0, fx1, fy1 = slicer.footprint
+    assert x0 >= fx0 - 1e-6 and y0 >= fy0 - 1e-6 and x1 <= fx1 + 1e-6 and y1 <= fy1 + 1e-6
+    assert (x0, y0, x1, y1) == pytest.approx((fx0, fy0, fx1, fy1), abs=0.25)    # the first layer's shrink
+
+
+def _bead_cover(path, layer, h, shrink=1.0):
+    """Per feature, the area that layer ``layer``'s extrusions of it cover: each segment's bead, its
+    width from its filament per mm (a stadium h high), times ``shrink``; the skirt left out."""
+    fil_area = math.pi * PRINTER.filament_diameter ** 2 / 4
+    beads: dict = {}
+    for feat, pts, de in _runs(path, per_segment=True).get(layer, []):
+        if feat == "SKIRT":
+            continue
+        d = np.hypot(*np.diff(pts, axis=0).T)
+        area = de * fil_area / np.maximum(d, 1e-9) / PLA.extrusion_multiplier
+        ws = (area - math.pi * h * h / 4) / h + h
+        segs = shapely.linestrings(np.stack([pts[:-1], pts[1:]], axis=1))
+        beads.setdefault(feat, []).extend(shapely.buffer(segs, ws / 2 * shrink, quad_segs=4))
+    return {f: shapely.union_all(b) for f, b in beads.items()}
+
+
+@pytest.mark.parametrize("inner", [6.5, 5.8])
+def test_a_wall_too_thin_for_its_loops_and_infill_is_filled_between_them(tmp_path, inner):
+    """A tube 16 mm across with a 1.5 mm wall: the second loop does not fit, and the 0.6 mm between
+    the outer loops' beads got foam on sparse layers and skin dabs clipped to 0.29 mm on the others
+    (40% and 18% of the wall left bare); a 2.2 mm wall, whose two loops a side leave 0.49 mm
+    between them, got the same. Both get one bead of gap fill along the middle, as wide as what
+    is left (PrusaSlicer's classic perimeters with gap fill), no infill nor skin: the wall covered
+    within 1.5% on every layer, the gap fill beside the loops, not on them."""
+    import dataclasses
+
+    ring = shapely.Point(0, 0).buffer(8, 48).difference(shapely.Point(0, 0).buffer(inner, 48))
+    m = mesh.extrude_polygon(ring, 3.0)
+    placed = mesh.place_on_bed(m, PRINTER.bed_size)
+    out = tmp_path / "tube.gcode"
+    # Without the MK3S's elephant foot compensation, which leaves the first layer's wall 1.1 mm thick.
+    rep = Slicer(placed, dataclasses.replace(PRINTER, elephant_foot_compensation=0.0), PLA,
+                 SliceSettings(top_layers=3, bottom_layers=3), make_foam("cone", {"cell": "4", "label": "0.2"}),
+                 quiet=True).write(str(out))
+    _check_part(placed, out, rep)
+    dx, dy = (placed.bounds[0] - m.bounds[0])[:2]
+    for i in (0, 7, rep.layers - 1):
+        z, h = rep.layer_heights[i]
+        section = layers.cross_section(placed, z - h / 2)
+        cover = _bead_cover(out, i, h)
+        assert set(cover) <= {"WALL-OUTER", "WALL-INNER", "GAP-FILL"} and "GAP-FILL" in cover, (i, set(cover))
+        assert section.difference(shapely.union_all(list(cover.values()))).area < 0.015 * section.area, i
+        # Beside the loops, not on them: the beads, shrunk by 5%, do not overlap.
+        thin = _bead_cover(out, i, h, shrink=0.95)
+        walls = shapely.union_all([g for f, g in thin.items() if f != "GAP-FILL"])
+        assert thin["GAP-FILL"].intersection(walls).area < 0.01 * thin["GAP-FILL"].area, i
+        gap = shapely.union_all([shapely.LineString(p).buffer(0.05) for f, p, _ in _runs(out)[i] if f == "GAP-FILL"])
+        mid = shapely.affinity.translate(shapely.Point(0, 0).buffer(8 - (8 - inner) / 2, 48).exterior, dx, dy)
+        assert shapely.LineString(mid.coords).difference(gap).length < 0.05 * mid.length, i    # along the middle
+
+
+def _first_layer_start(path):
+    """Layer 0's moves up to its first extrusion along a path, but those of Z alone: [(kind, moved in
+    x/y, de)], kind "travel", "extrude" or "e" (a retraction or a prime)."""
+    out = []
+    for mv, moved in _motions(path):
+        if mv.layer != 0 or (not moved and mv.e == mv.e0):
+            continue
+        out.append(("travel" if moved and mv.e <= mv.e0 else "extrude" if moved else "e", moved, mv.e - mv.e0))
+        if out[-1][0] == "extrude":
+            return out
+    return out
+
+
+def test_the_first_layer_retracts_before_its_travel_from_the_start_template(tmp_path):
+    """The generic printer's purge line ends at the bed's left edge, 100 mm from the part: the first
+    layer retracts before it travels to the skirt, and primes as much before the skirt (once it went
+    the whole way unretracted, oozing; PrusaSlicer retracts there too); so does a template that
+    leaves the nozzle where it does not say (G28 alone); one that leaves it within
+    retract_min_travel of the layer's first point does not retract, as any travel that short."""
+    import dataclasses
+
+    generic = profiles.load_printer("generic-marlin")
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 1)), generic.bed_size)
+    out = tmp_path / "t.gcode"
+    first = None
+    for start, retracts in (("G28\n{purge}", True), ("G28", True), ("near", False)):
+        if start == "near":
+            start = f"G28\nG1 X{first[0] + 1.0:.3f} Y{first[1]:.3f} F6000"
+        printer = dataclasses.replace(generic, start_gcode=start)
+        Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+        steps = _first_layer_start(out)
+        kinds = [k for k, _, _ in steps]
+        assert kinds.count("travel") == 1 and kinds[-1] == "extrude", kinds
+        if retracts:
+            assert kinds == ["e", "travel", "e", "extrude"], kinds
+            assert steps[0][2] == pytest.approx(-generic.retract_length) and steps[2][2] == pytest.approx(
+                generic.retract_length)
+        else:
+            assert kinds == ["travel", "extrude"], kinds
+        if first is None:
+            first = next((mv.x, mv.y) for mv, moved in _motions(out) if mv.layer == 0 and moved)
+    assert _travels(out)[0][0][2] is False
+
+
+@pytest.mark.parametrize("relative_e", [False, True])
+def test_the_headers_filament_is_every_extrusion_of_the_file(tmp_path, capsys, relative_e):
+    """The header's filament (foamslicer's, PrusaSlicer's and Cura's lines, and its weight) counts the
+    start template's purge line as well as the layers (once 18 mm short of `foamslicer estimate`'s,
+    and of the sum of the file's E), in either E mode."""
+    import dataclasses
+    import json
+
+    printer = dataclasses.replace(profiles.load_printer("generic-marlin"), relative_e=relative_e)
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 2)), printer.bed_size)
+    out = tmp_path / "t.gcode"
+    rep = Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    fed = sum(mv.e - mv.e0 for mv, _ in _motions(out))
+    purge = sum(mv.e - mv.e0 for mv, _ in _motions(out) if mv.layer < 0)
+    assert purge == pytest.approx(18.0)
+    header = {}
+    for ln in out.read_text().splitlines()[:80]:
+        for key in ("; filament used [mm] = ", ";Filament used: ", "; foamslicer: filament_mm = ",
+                    "; filament used [g] = "):
+            if ln.startswith(key):
+                header[key] = float(ln[len(key):].rstrip("m"))
+    capsys.readouterr()
+    assert main(["estimate", str(out), "--json"]) == 0
+    est = json.loads(capsys.readouterr().out)
+    assert rep.filament_mm == pytest.approx(fed, abs=1e-3) == pytest.approx(est["filament_mm"], abs=1e-3)
+    assert header["; filament used [mm] = "] == pytest.approx(est["filament_mm"], abs=0.006)
+    assert header[";Filament used: "] == pytest.approx(est["filament_mm"] / 1000, abs=6e-6)
+    assert header["; foamslicer: filament_mm = "] == pytest.approx(est["filament_mm"], abs=0.06)
+    grams = est["filament_mm"] * math.pi * printer.filament_diameter ** 2 / 4 * PLA.density / 1000
+    assert header["; filament used [g] = "] == pytest.approx(grams, abs=0.006)
+
+
+@pytest.mark.parametrize("name", ["generic-marlin", "creality-ender3", "prusa-mk3s"])
+def test_z_moves_are_no_faster_than_the_printers_max_z_feedrate(tmp_path, name):
+    """The generic printer's z_speed (10 mm/s) is twice its M203 Z (5 mm/s), and its default templates
+    lifted at 50 and 10 mm/s: every move of Z, layer changes, z-hops (the MK3S's) and the default
+    templates' lifts and purge line, is at most max_feedrate z (which the firmware would cap it to
+    anyway, against the estimate)."""
+    import dataclasses
+
+    printer = profiles.load_printer(name)
+    if name == "generic-marlin":
+        printer = dataclasses.replace(printer, z_hop=0.4)
+    part = mesh.place_on_bed(mesh.box_mesh((10, 10, 1)), printer.bed_size)
+    out = tmp_path / "t.gcode"
+    Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    feeds = [mv.f for mv, _ in _motions(out) if mv.kind in ("G0", "G1") and mv.z != mv.z0]
+    assert len(feeds) > 6 and max(feeds) <= printer.max_feedrate[2] * 60
+    assert max(feeds) == min(printer.z_speed, printer.max_feedrate[2]) * 60
+
+
+def test_an_infill_density_too_low_for_any_cell_names_the_least_that_works(tmp_path, capsys):
+    """--infill-density 0.001 asks the cone foam for a cell of 1162 mm, more than the 1000 mm a cell
+    may be: one line saying so, and the least density that works (it said "cell = 1162.276 is out
+    of range (mm, > 0)"), exit 2, no file; that density slices."""
+    import re
+
+    stl = tmp_path / "cube.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 2)))
+    out = tmp_path / "x.gcode"
+    capsys.readouterr()
+    assert main(["slice", str(stl), "--infill-density", "0.001", "-q", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and not out.exists()
+    assert "--infill-density 0.001 is too low for the cone foam" in err[0] and "at most 1000 mm" in err[0]
+    least = re.search(r"the least density is ([0-9.e-]+)", err[0]).group(1)
+    assert main(["slice", str(stl), "--infill-density", least, "-q", "-o", str(out)]) == 0
+    assert float(re.search(r"; foamslicer: cell = ([0-9.]+)", out.read_text()).group(1)) <= 1000
