@@ -180,12 +180,16 @@ def cmd_foam_paths_checked(args) -> int:
 
 
 def cmd_foam_connectivity_swept(args) -> int:
-    """``foam connectivity``; a 3D k-nearest foam is checked by the sweep of slabs (§4.1), one line for the box."""
+    """``foam connectivity``; a 3D k-nearest foam is checked by the sweep of slabs (seed 003 §4.1), one line for
+    the box between the lowest and highest --z (a single height, a box of no height, is refused)."""
     from .cli import cmd_foam_connectivity
 
     foam, box, zs = checked_foam(args)
     if not (hasattr(foam, "connectivity_sweep") and foam.settings.dim == 3):
         return cmd_foam_connectivity(args)
+    if not max(zs) > min(zs):
+        raise UserError("foam connectivity: give a height range, e.g. --z 0,20 (the box's bottom and top); "
+                        "a 3D foam's beams are checked in the box between them")
     rep = foam.connectivity_sweep((box[0], box[1], min(zs), box[2], box[3], max(zs)))
     print(json.dumps({"z": [min(zs), max(zs)], "components": rep.components, "detached": len(rep.detached),
                       "detached_beams": rep.detached_beams, "beams": rep.beams}))

@@ -3,7 +3,9 @@
 Seed 002 §4 and supplemental §1-3.  Parameters are constants or fields
 (§4.3): ``density`` (site subdivision, §4.3.1), ``mu`` (§4.3.3), ``sigma``
 with ``zeta`` (§4.3.4), and ``theta`` with ``mu`` in tandem at a constant
-apex height (supplemental §2, eq. 8).  Angles are given in degrees.
+apex height (supplemental §2, eq. 8) where theta is a field that varies (a
+constant theta field is just theta: ``ConeFoam.tandem``).  Angles are given
+in degrees.
 
 Per slice: the sites that can matter (a window of coarse cells from the
 search bound lambda_max^big of supplemental §3.2-3.3) are generated with
@@ -30,6 +32,7 @@ from .convexclip import clip_convex, convex_ring
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
+from .foam import MAX_CELL
 from .graph import euler_trails_of, gathered, split_rows
 
 TILE = 16                        # labels per tile side
@@ -69,9 +72,17 @@ class ConeSettings:
             bad("k", "is out of range (an integer 3..32; the paper uses 8)")
         if not 0.0 < self.theta_star <= THETA_MAX:
             bad("theta_star", f"is out of range (degrees, 0 < theta* <= {THETA_MAX:g}; 30..60 suits FFF)")
-        if not self.theta_star <= self.theta <= THETA_MAX:
-            bad("theta", f"is out of range (degrees, theta* = {self.theta_star} <= theta <= {THETA_MAX:g}: a steeper "
-                "cone reaches further below each slice than its sites can be searched, 2.4 m at 89.9)")
+        within = f"is out of range (degrees, theta* = {self.theta_star} <= theta <= {THETA_MAX:g}"
+        if not math.isfinite(self.theta):
+            bad("theta", "is not a number (degrees)")
+        if not self.theta >= self.theta_star:
+            # §4.2.2: theta is the slope of the walls that a side facet makes with the base facet, the
+            # flattest of the foam; theta* the angle constraint, the printer's overhang limit.
+            bad("theta", f"{within}: a flatter cone makes walls flatter than theta*, the flattest that the "
+                "printer and material print unsupported)")
+        if not self.theta <= THETA_MAX:
+            bad("theta", f"{within}: a steeper cone reaches further below each slice than its sites can be "
+                "searched, 2.4 m at 89.9)")
         if not 0.0 < self.mu < 1.0:
             bad("mu", "is out of range (0 < mu < 1)")
         if not 0.0 < self.sigma <= 1.0:
@@ -80,8 +91,8 @@ class ConeSettings:
             bad("zeta", "is not a number (degrees)")
         if not 0.0 <= self.density <= 1.0:
             bad("density", "is out of range (0 = one site per cell .. 1 = finest level)")
-        if not 0.0 < self.cell <= 1000.0:
-            bad("cell", "is out of range (mm, > 0)")
+        if not 0.0 < self.cell <= MAX_CELL:
+            bad("cell", f"is out of range (mm, 0 < cell <= {MAX_CELL:g})")
         if not (isinstance(self.levels, int) and 0 <= self.levels <= 4):
             bad("levels", "is out of range (an integer 0..4)")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**31):
@@ -159,12 +170,27 @@ class ConeFoam:
         """Apex height kept by the theta-mu tandem: the cone of the constant theta and mu (supplemental §2)."""
         return float(apex_of(np.radians(self.settings.theta), self.settings.mu))
 
+    def tandem(self) -> bool:
+        """Whether mu follows theta in tandem (supplemental §2, eq. 8): theta is a field that varies.
+
+        §4.3.2 takes theta constant for the families of §4.3.3-4.3.4; a constant theta field is
+        that constant theta (read from the field), and mu, constant or a field, is then mu itself
+        (§4.3.3: mu alone may vary).  Only a theta field that takes more than one value moves the
+        apex, which the tandem keeps in place with mu.  ``site_params``, ``check`` and ``_bounds``
+        all decide by this one test, the same everywhere (not by the values over one box)."""
+        f = self.fields.get("theta")
+        if f is None:
+            return False
+        is_constant = getattr(f, "is_constant", None)
+        return not (is_constant is not None and is_constant())
+
     def site_params(self, pts: np.ndarray):
-        """theta, mu, sigma, zeta (radians) at the sites."""
+        """theta, mu, sigma, zeta (radians) at the sites: each parameter's field or constant (§4.3.2),
+        mu from the tandem of eq. 8 (supplemental §2) where theta varies (:meth:`tandem`)."""
         theta = self._value("theta", pts)
         sigma = self._value("sigma", pts)
         zeta = np.radians(self._value("zeta", pts))
-        if "theta" in self.fields:
+        if self.tandem():
             mu = mu_of(np.radians(theta), self._tandem_apex())
         else:
             mu = self._value("mu", pts)
@@ -196,14 +222,16 @@ class ConeFoam:
                 raise UserError(f"cone foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
                                 f"outside the fabricable range {lo_ok:g}..{hi_ok:g}")
         varies = {n for n, (lo, hi) in r.items() if hi - lo > 1e-12 and n != "density"}
-        if "theta" in varies and "mu" in self.fields:
-            raise UserError("cone foam: theta and mu both given as fields; they vary only in tandem "
-                            "(supplemental §2): give theta as a field, and mu as the constant mu at the constant theta")
+        tandem = self.tandem()
+        if tandem and "mu" in self.fields:
+            raise UserError("cone foam: theta and mu both given as fields, and theta varies; they vary only in "
+                            "tandem (supplemental §2): give theta as a field and mu as the constant mu at the constant "
+                            "theta, or theta as one number (--theta, or a constant field) with the mu field")
         if "mu" in varies and varies & {"sigma", "zeta"}:
             raise UserError("cone foam: mu varies together with sigma/zeta, which leaves the fabricable family "
                             "(§4.3.3-4.3.5): vary mu alone, sigma with zeta, or theta (with mu in tandem) with sigma/zeta")
         thetas = sorted({r["theta"][0], r["theta"][1]})
-        apex = self._tandem_apex() if "theta" in self.fields else None
+        apex = self._tandem_apex() if tandem else None
         mus = [s.mu] if apex is not None else sorted({r["mu"][0], r["mu"][1]})
         sigmas = sorted({r["sigma"][0], r["sigma"][1]})
         zetas = sorted({r["zeta"][0], 0.5 * (r["zeta"][0] + r["zeta"][1]), r["zeta"][1]})
@@ -234,7 +262,7 @@ class ConeFoam:
         r = self._ranges(box)
         s = self.settings
         th_lo = np.radians(r["theta"][0])
-        if "theta" in self.fields:
+        if self.tandem():
             apex_hi = self._tandem_apex()
             mus = np.array([float(mu_of(th_lo, apex_hi)), float(mu_of(np.radians(r["theta"][1]), apex_hi))])
             ths = np.array([th_lo, np.radians(r["theta"][1])])

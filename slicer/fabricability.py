@@ -18,13 +18,18 @@ is steep enough and no bisector vertex is a local minimum:
   inside its polytope's back side, the line along u meeting f's interior), a
   small linear feasibility problem; this matters when sites carry different
   cones (§4.3.4), whose vertices can be extreme where the other cone's facets
-  face.  The edge-edge test is conservative: it reports a minimum when
-  any assignment of the edges' neighbouring facets to the four leaving
-  directions makes all four go up.
+  face.  At an edge-edge vertex the four bisector edges are fixed by the two
+  edges' facets alone: the one along e_a paired with facet g of e_b runs the
+  way along which g, not the other facet of e_b, is the nearer
+  (``_edge_edge_minima``).  (None of them is ever a minimum, in fact: on the
+  plane through the origin and e_a the two distances' difference is concave,
+  on the plane through e_b convex, so with all four edges up it would change
+  sign on the lower half-space, where the bisector would then reach.  The
+  test is kept as the seed's enumeration.)
 
 ``check_polytopes`` returns human-readable violations (empty when
-fabricable); ``check_cone_family`` applies it to the cones that a set of
-parameter fields can produce, after the family rules of §4.3.
+fabricable); ``slicer.conefoam.ConeFoam.check`` applies it to the cones that
+a set of parameter fields can produce, after the family rules of §4.3.
 """
 
 from __future__ import annotations
@@ -171,19 +176,50 @@ def _edge_facets(p: Polytope) -> tuple[np.ndarray, np.ndarray]:
     return out, out >= 0
 
 
-def _two_up(up: np.ndarray, up_back: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(Ea, Eb): whether two different facets s0 != s1 of the (padded, ``valid``) facets make the
-    directions up (s0, forwards) and up_back (s1, backwards) both go up."""
-    m = valid.shape[-1]
-    pair = ~np.eye(m, dtype=bool)
-    both = up[..., :, None] & up_back[..., None, :] & pair & valid[..., :, None] & valid[..., None, :]
-    return both.any(axis=(-1, -2))
+def _rays_up(e: np.ndarray, a0: np.ndarray, p: Polytope, facets: np.ndarray, valid: np.ndarray):
+    """The bisector edges that leave an edge-edge bisector vertex along the first edge: for each
+    edge (direction e (Ea, D) through a0 (Ea, D)) of one polytope and each edge of the other polytope
+    p (its facets (Eb, M), padded, ``valid``), whether every such bisector edge goes up, (Ea, Eb),
+    and whether one is undefined (the first edge's line lies on one of those facets' planes), (Ea, Eb).
+
+    Paired with facet g of the other edge, the bisector edge runs along D = (n_g . e) a0 +
+    (alpha_g - n_g . a0) e (supplemental §1.3: the line from the origin to line(e) ∩ H_g; the same
+    for every point a0 of the line).  Which way it runs is fixed by the facets, not by the sites:
+    the other site's nearest facet along it must be g, so (n_g / alpha_g - n_g' / alpha_g') . D >= 0
+    for its edge's other facets g'.  Where that is a tie (within rounding) either way is counted,
+    so that the test stays conservative: the bisector edge goes up if either way goes up.
+    """
+    n, alpha = p.normals[facets], p.alphas[facets]                       # (Eb, M, D), (Eb, M)
+    ne = np.einsum("bmd,ad->abm", n, e)                                  # (Ea, Eb, M)
+    gap = alpha[None] - np.einsum("bmd,ad->abm", n, a0)
+    d = ne[..., None] * a0[:, None, None] + gap[..., None] * e[:, None, None]   # (Ea, Eb, M, D)
+    size = np.linalg.norm(d, axis=-1)
+    undefined = (size < _TOL * np.maximum(1.0, np.linalg.norm(e, axis=-1))[:, None, None]) & valid[None]
+    reach = np.einsum("abmd,bkd->abmk", d, n / alpha[..., None])         # (n_k / alpha_k) . D_m
+    lead = np.einsum("abmm->abm", reach)[..., None] - reach              # facet m's lead over facet k along D_m
+    tol = 1e-9 * np.maximum(1.0, size)[..., None]
+    others = valid[None, :, None, :] & ~np.eye(valid.shape[-1], dtype=bool)
+    forwards = np.all((lead >= -tol) | ~others, axis=-1)                # D_m itself is a bisector edge
+    backwards = np.all((lead <= tol) | ~others, axis=-1)                # -D_m is
+    up = (forwards & _up(d)) | (backwards & _up(-d)) | ~(forwards | backwards) | ~valid[None]
+    return up.all(axis=-1), undefined.any(axis=-1)
 
 
 def _edge_edge_minima(pa: Polytope, pb: Polytope):
-    """An edge of each polytope: the bisector vertex they make is a minimum where walking either
-    edge either way goes up, with some assignment of the other edge's two facets to the two
-    directions (conservative; module docstring).  Every pair of edges at once."""
+    """An edge of each polytope: the bisector vertex they make (supplemental §1.3) is a minimum where
+    the four bisector edges leaving it all go up: along the first edge paired with each facet of the
+    second, and along the second paired with each facet of the first (:func:`_rays_up`; each one's
+    way fixed by the facets).  Every pair of edges at once.
+
+    Near such a vertex r = p + lambda x_a = q + lambda x_b (x_a on edge e_a of P_a, x_b on e_b of
+    P_b) the bisector is {d : max_h n_h . d / alpha_h = max_g n_g . d / alpha_g} over the facets h
+    at e_a and g at e_b: it depends on the two edges' facets alone, not on where x_a and x_b lie
+    nor on the sites.  Skipped, as they make no minimum: parallel edges (no crossing), edges on
+    lines that meet (the sites then lie in their plane, and the bisector holds the line through r
+    and the lines' meeting point, both ways: one of them does not go up) and an edge whose line
+    lies on a facet's plane of the other (the bisector then holds a half-plane through r, whose
+    edge line goes both ways).
+    """
     if not pa.edges or not pb.edges:
         return []
     ia, ib = np.array(pa.edges), np.array(pb.edges)
@@ -192,18 +228,17 @@ def _edge_edge_minima(pa: Polytope, pb: Polytope):
     fa, va = _edge_facets(pa)
     fb, vb = _edge_facets(pb)
     da, db = a1 - a0, b1 - b0
-    mid_a, mid_b = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
-    # Leaving directions along +/- da paired with a facet next to eb, and along +/- db with one next to ea.
-    plus_a, inf_a = _directions(da, mid_a, pb, np.maximum(fb, 0))          # (Ea, Eb, Mb, D)
-    minus_a = _directions(-da, mid_a, pb, np.maximum(fb, 0))[0]
-    plus_b, inf_b = _directions(db, mid_b, pa, np.maximum(fa, 0))          # (Eb, Ea, Ma, D)
-    minus_b = _directions(-db, mid_b, pa, np.maximum(fa, 0))[0]
-    crossing = np.linalg.norm(np.cross(da[:, None], db[None]), axis=-1) >= _TOL  # parallel edges never cross
+    up_a, undefined_a = _rays_up(da, a0, pb, np.maximum(fb, 0), vb)      # (Ea, Eb)
+    up_b, undefined_b = _rays_up(db, b0, pa, np.maximum(fa, 0), va)      # (Eb, Ea)
+    cross = np.cross(da[:, None], db[None])                              # (Ea, Eb, D)
+    size = np.linalg.norm(cross, axis=-1)
+    crossing = size >= _TOL                                              # parallel edges never cross
+    apart = a0[:, None] - b0[None]
+    skew = np.abs(np.einsum("abd,abd->ab", cross, apart)) > (
+        1e-9 * size * np.maximum(1.0, np.linalg.norm(apart, axis=-1)))   # the edges' lines do not meet
     if pa is pb:
         np.fill_diagonal(crossing, False)
-    finite = ~(inf_a & vb[None]).any(axis=-1) & ~(inf_b & va[None]).any(axis=-1).T
-    bad = (crossing & finite & _two_up(_up(plus_a), _up(minus_a), np.broadcast_to(vb[None], inf_a.shape))
-           & _two_up(_up(plus_b), _up(minus_b), np.broadcast_to(va[None], inf_b.shape)).T)
+    bad = crossing & skew & ~undefined_a & ~undefined_b.T & up_a & up_b.T
     return [Violation("minimum", f"edges {np.round(a0[i], 3).tolist()}-{np.round(a1[i], 3).tolist()}"
                                  f" and {np.round(b0[j], 3).tolist()}-{np.round(b1[j], 3).tolist()}"
                                  " make a bisector vertex whose edges all go up")

@@ -51,6 +51,7 @@ __all__ = [
     "parse_field_arg",
     "load_fields",
     "merge",
+    "referenced_files",
     "KINDS",
 ]
 
@@ -611,11 +612,36 @@ def _read_image(ctx: _Ctx, file: str) -> tuple[np.ndarray, int]:
     return gray, full
 
 
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")          # an NPZ archive (numpy.savez) is a ZIP file
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
 def _read_voxels(ctx: _Ctx, file: str) -> np.ndarray:
     path = _resolve(ctx, file, "voxel file")
     try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as e:
+        raise ctx.error(f"cannot read '{file}' ({e.strerror or e}); check the file", "file") from None
+    # np.load reads anything that is neither NPY nor NPZ as a pickle, and says so in numpy's terms
+    # (allow_pickle): tell what the file is instead.
+    if head.startswith(_PNG_MAGIC):
+        raise ctx.error(f"cannot read '{file}' as voxels: it is a PNG image, not an NPY file; save a 3-D "
+                        "numeric array with numpy.save (a picture on an xy rectangle is an image field)",
+                        "file")
+    if not head.startswith(_NPY_MAGIC) and not head.startswith(_ZIP_MAGIC):
+        raise ctx.error(f"cannot read '{file}': it is not an NPY file; save one numeric array with "
+                        "numpy.save", "file")
+    try:
         data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
+    except ValueError as e:
+        if "pickle" in str(e) or "Object arrays" in str(e):
+            raise ctx.error(f"cannot read '{file}': it holds Python objects, not numbers; save a numeric "
+                            "array with numpy.save", "file") from None
+        raise ctx.error(f"cannot read '{file}' as an NPY array ({e}); save one numeric "
+                        "array with numpy.save", "file") from None
+    except (OSError, EOFError) as e:
         raise ctx.error(f"cannot read '{file}' as an NPY array ({e}); save one numeric "
                         "array with numpy.save", "file") from None
     if not isinstance(data, np.ndarray):
@@ -737,11 +763,26 @@ def _cli_value(ctx: _Ctx, key: str, text: str):
         try:
             out.append(float(item.strip()))
         except ValueError:
+            if key in _SCALAR_KEYS and len(items) == 1:
+                raise ctx.error(f"{item.strip()!r} is not a number; write a number, e.g. "
+                                f"{key}=0.5", key) from None
             raise ctx.error(f"{item.strip()!r} is not a number; write numbers separated "
                             "by commas, e.g. 0,0,30", key) from None
     if key in _SCALAR_KEYS and len(out) == 1:
         return out[0]
     return out
+
+
+def _field_tokens(text: str) -> list[str]:
+    """A ``--field`` token's words, shell-quoted as in :func:`parse_field_arg`."""
+    lex = shlex.shlex(text, posix=True)
+    lex.whitespace_split = True
+    lex.commenters = ""
+    lex.escape = ""  # keep backslashes of Windows paths
+    try:
+        return list(lex)
+    except ValueError as e:
+        raise UserError(f"--field {text!r}: {e}; close the quote") from None
 
 
 def parse_field_arg(text: str) -> tuple[str, Field]:
@@ -753,14 +794,7 @@ def parse_field_arg(text: str) -> tuple[str, Field]:
     current folder.
     """
     source = "--field"
-    lex = shlex.shlex(text, posix=True)
-    lex.whitespace_split = True
-    lex.commenters = ""
-    lex.escape = ""  # keep backslashes of Windows paths
-    try:
-        tokens = list(lex)
-    except ValueError as e:
-        raise UserError(f"{source} {text!r}: {e}; close the quote") from None
+    tokens = _field_tokens(text)
     if not tokens or "=" not in tokens[0] or tokens[0].startswith("="):
         raise UserError(f"{source} {text!r}: expected NAME=VALUE or NAME=KIND key=value "
                         "..., e.g. mu=0.6 or mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8")
@@ -804,6 +838,49 @@ def load_fields(path: str | os.PathLike) -> dict[str, Field]:
                         "check the path") from None
     base = p.resolve().parent
     return {name: _build(_Ctx(source, name, base), spec) for name, spec in doc.items()}
+
+
+def referenced_files(fields_file: str | os.PathLike | None = None,
+                     field_args=()) -> list[tuple[Path, str]]:
+    """The files that fields read (an image field's PNG, a voxels field's NPY), as (path, what), of a
+    TOML fields file and ``--field`` tokens, found as :func:`load_fields` and
+    :func:`parse_field_arg` find them (relative to the TOML file's folder, or to the current
+    folder); ``what`` names the file for a message ("image file of field 'density'").
+
+    Read before any work, so that an output that would write over one is refused
+    (``slicer.files.refuse_overwriting_inputs``): only the ``file`` keys are looked at, and a
+    spec that cannot be read is skipped here (loading it says what is wrong).
+    """
+    found: list[tuple[Path, str]] = []
+
+    def add(base: Path, name, spec):
+        if isinstance(spec, Mapping) and isinstance(spec.get("file"), str) and spec["file"]:
+            path = Path(spec["file"])
+            kind = spec.get("type") if spec.get("type") in ("image", "voxels") else "data"
+            found.append((path if path.is_absolute() else base / path,
+                          f"{'voxel' if kind == 'voxels' else kind} file of field '{name}'"))
+
+    if fields_file:
+        try:
+            with open(fields_file, "rb") as f:
+                doc = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+            doc = {}
+        base = Path(fields_file).resolve().parent
+        for name, spec in doc.items():
+            add(base, name, spec)
+    for text in field_args:
+        try:
+            tokens = _field_tokens(text)
+        except UserError:
+            continue
+        if not tokens or "=" not in tokens[0]:
+            continue
+        name, kind = (t.strip() for t in tokens[0].split("=", 1))
+        spec = dict(tok.split("=", 1) for tok in tokens[1:] if "=" in tok)
+        spec["type"] = kind
+        add(Path.cwd(), name, spec)
+    return found
 
 
 def merge(*dicts: Mapping[str, Field]) -> dict[str, Field]:

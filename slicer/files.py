@@ -45,7 +45,9 @@ INPUT_ARGS = (("model", "model"), ("gcode", "G-code file"), ("fields", "fields f
 
 
 def refuse_overwriting_inputs(args) -> None:
-    """A one-line UserError when a command's output (``args.out``) is one of the files it reads.
+    """A one-line UserError when a command's output (``args.out``) is one of the files it reads: those
+    its arguments name (INPUT_ARGS) and those that its fields read (an image field's PNG, a voxels
+    field's NPY, of ``--fields`` and ``--field``).
 
     DESIGN.md, "Errors": nothing is lost.  ``foamslicer slice part.stl -o part.stl`` would
     otherwise replace the model with its G-code, and ``preview part.gcode --out part.gcode`` the
@@ -55,13 +57,31 @@ def refuse_overwriting_inputs(args) -> None:
     out = getattr(args, "out", None)
     if not out or not os.path.isfile(out):
         return
+    inputs = []
     for name, what in INPUT_ARGS:
         ref = getattr(args, name, None)
         if name in getattr(args, "in_place", ()) or not isinstance(ref, str | os.PathLike):
             continue
+        inputs.append((ref, what))
+    inputs += _field_files(args)
+    for ref, what in inputs:
         if os.path.isfile(ref) and os.path.samefile(ref, out):
             raise UserError(f"{out} is the {what} this command reads: writing the output there would replace "
                             "it; choose another output path")
+
+
+def _field_files(args) -> list:
+    """The files that the fields of ``--fields`` and ``--field`` read (images, voxels), as (path, what)
+    (``slicer.fields.referenced_files``); none for a command without those options."""
+    fields_file = getattr(args, "fields", None)
+    field_args = getattr(args, "field", None) or ()
+    if not isinstance(fields_file, str | os.PathLike):
+        fields_file = None
+    if fields_file is None and not field_args:
+        return []
+    from .fields import referenced_files
+
+    return referenced_files(fields_file, [t for t in field_args if isinstance(t, str)])
 
 
 def output_named(path: str, suffixes: tuple[str, ...], what: str, option: str = "--out") -> None:

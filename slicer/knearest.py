@@ -57,6 +57,7 @@ from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
 from .fields import constant as constant_field
+from .foam import MAX_CELL
 from .graph import components, euler_trails
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
@@ -102,8 +103,8 @@ class KNearestSettings:
         kmax = 32
         if not (isinstance(self.k, int) and 2 <= self.k <= kmax):
             bad("k", f"is out of range (an integer 2..{kmax}; the paper uses 6)")
-        if not (math.isfinite(self.cell) and 0.0 < self.cell <= 1000.0):
-            bad("cell", "is out of range (mm, 0 < cell <= 1000)")
+        if not (math.isfinite(self.cell) and 0.0 < self.cell <= MAX_CELL):
+            bad("cell", f"is out of range (mm, 0 < cell <= {MAX_CELL:g})")
         if not (isinstance(self.levels, int) and 0 <= self.levels <= 4):
             bad("levels", "is out of range (an integer 0..4)")
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2**31):

@@ -207,3 +207,14 @@ def test_foam_connectivity_of_a_3d_foam_runs_the_sweep(capsys):
     assert rep == {"z": [0.0, 24.0], "components": whole.components, "detached": len(whole.detached),
                    "detached_beams": whole.detached_beams, "beams": whole.beams}
     assert rep["detached"] > 0
+
+
+def test_foam_connectivity_of_a_3d_foam_needs_a_height_range(tmp_path):
+    """One height is a box of no height: refused in one line (as foam minima and mesh), not an empty result."""
+    for z in ("5", "5,5"):
+        p = subprocess.run([sys.executable, "-m", "slicer.cli", "foam", "connectivity", "--foam", "knearest",
+                            "--foam-param", "dim=3", "--box", "0,0,10,10", "--z", z],
+                           capture_output=True, text=True, check=False, cwd=tmp_path)
+        assert p.returncode == 2, (z, p.stdout, p.stderr)
+        assert p.stdout == "" and p.stderr.count("\n") == 1
+        assert p.stderr.startswith("foamslicer: error: foam connectivity: give a height range, e.g. --z 0,20")

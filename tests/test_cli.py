@@ -90,6 +90,7 @@ def test_theta_star_is_the_stricter_of_the_printer_and_the_material_printed(caps
     (["--foam-param", "nope=1"], "unknown foam parameter 'nope'"),
     (["--seed", "4294967296"], "seed = 4294967296 is out of range (an integer 0..2147483647)"),
     (["--seed", "-5"], "seed = -5 is out of range"),
+    (["--cell", "1162"], "cell = 1162.0 is out of range (mm, 0 < cell <= 1000)"),      # once "(mm, > 0)"
     (["--seed", "99999999999999999999"], "seed = 99999999999999999999 is out of range"),
     (["--field", "mu=linear from=0,0,0 to=10,0,0 values=0.3,1.4"], "outside the fabricable range"),
     (["--field", "mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8", "--sigma", "0.5",

@@ -127,3 +127,192 @@ def test_a_cone_standing_on_its_apex_has_local_minima():
     v[:, 2] *= -1
     problems = check_polytopes(Polytope.from_vertices(v), theta_star=45 * DEG - 1e-9)
     assert problems and {p.kind for p in problems} == {"minimum"}
+
+
+# ---- a constant theta field is theta: mu alone then varies (§4.3.2-4.3.3) ----------------------
+
+def _walls(path):
+    """The layers' walls of a ``foam paths`` GeoJSON, and its header."""
+    import json
+
+    doc = json.loads(path.read_text())
+    return [f["geometry"] for f in doc["features"]], doc["foamslicer"]
+
+
+MU_FIELD = "mu=linear from=0,0,0 to=10,0,0 values=0.1,0.9"
+
+
+@pytest.mark.parametrize("theta", [45, 50])
+def test_a_constant_theta_field_is_theta_and_the_mu_field_applies(tmp_path, capsys, theta):
+    """--field theta=T with a mu field: the walls of --theta T with that mu field (not the tandem's
+    constant mu), different from those without the mu field; check and the header agree."""
+    from slicer.cli import main
+
+    common = ["foam", "paths", "-q", "--box", "0,0,10,10", "--z", "2,6"]
+    runs = {"field": ["--field", MU_FIELD, "--field", f"theta={theta}"],
+            "option": ["--theta", str(theta), "--field", MU_FIELD],
+            "no mu": ["--theta", str(theta)]}
+    walls = {}
+    for name, extra in runs.items():
+        out = tmp_path / f"{name.replace(' ', '_')}.geojson"
+        assert main([*common, *extra, "--out", str(out)]) == 0
+        walls[name], head = _walls(out)
+        if name == "field":
+            assert head["field mu"] == "linear x 0..10 mm: 0.1..0.9" and head["field theta"] == f"constant {theta}"
+    assert walls["field"] == walls["option"]
+    assert walls["field"] != walls["no mu"]
+    capsys.readouterr()
+    assert main(["foam", "check", "--box", "0,0,10,10", "--z", "1:3:1", "--field", MU_FIELD,
+                 "--field", f"theta={theta}"]) == 0
+    assert "fabricable" in capsys.readouterr().out
+
+
+def test_site_params_and_check_agree_on_a_constant_theta_field():
+    foam = ConeFoam(ConeSettings(), {"mu": field(MU_FIELD), "theta": field("theta=50")})
+    assert not foam.tandem()
+    foam.check((0, 0, 0, 10, 10, 10))
+    pts = np.array([[0.0, 5, 5], [5.0, 5, 5], [10.0, 5, 5]])
+    theta, mu, _, _ = foam.site_params(pts)
+    assert np.allclose(theta, 50 * DEG) and np.allclose(mu, [0.1, 0.5, 0.9])
+
+
+def test_a_theta_field_that_varies_beyond_the_box_keeps_the_tandem_and_refuses_a_mu_field():
+    """theta varies (elsewhere), so mu follows it in tandem everywhere (site_params); a mu field would
+    be dropped there, so check refuses it even where theta is constant over the box."""
+    theta = field("theta=linear from=100,0,0 to=110,0,0 values=50,60")
+    assert ConeFoam(ConeSettings(), {"theta": theta}).tandem()
+    with pytest.raises(UserError, match="tandem"):
+        ConeFoam(ConeSettings(), {"theta": theta, "mu": field(MU_FIELD)}).check((0, 0, 0, 10, 10, 10))
+
+
+# ---- varying mu alone is fabricable for any k >= 3 (§4.3.3); edge-edge vertices --------------------
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(3, 8), st.floats(0.01, 0.99), st.floats(0.01, 0.99), st.floats(30, 85))
+def test_mu_alone_pairs_are_fabricable_for_any_k(k, mu_a, mu_b, theta):
+    a, b = (ConeParams(k, theta * DEG, m).polytope() for m in (mu_a, mu_b))
+    assert check_polytopes(a, b, theta_star=theta * DEG - 1e-7) == []
+    assert check_polytopes(b, a, theta_star=theta * DEG - 1e-7) == []
+
+
+def test_a_mu_field_at_k_3_is_fabricable(capsys):
+    """The tester's case: k = 3, mu 0.2..0.8 was refused for an edge-edge 'minimum' whose bisector
+    goes below the vertex."""
+    from slicer.cli import main
+
+    for k in ("3", "5", "7"):
+        assert main(["foam", "check", "--box", "0,0,10,10", "--z", "1:3:1", "--k", k,
+                     "--field", "mu=linear from=0,0,0 to=10,0,0 values=0.2,0.8"]) == 0, capsys.readouterr().err
+        assert "fabricable" in capsys.readouterr().out
+
+
+def sampled_edge_edge_minimum(pa, i, pb, j, steps=720):
+    """Whether the bisector near the vertex of edge i of pa and edge j of pb lies above it, by
+    sampling: near it the bisector is {d : max_h n_h . d / alpha_h = max_g n_g . d / alpha_g} over
+    the facets at the two edges; each pair (h, g) gives a great circle, kept where h and g are the
+    nearest.  None where a facet of one is a facet of the other (a bisector region, not a vertex)."""
+    (a0, a1), (b0, b1) = pa.edges[i], pb.edges[j]
+    fa = sorted(pa.vertex_facets[a0] & pa.vertex_facets[a1])
+    fb = sorted(pb.vertex_facets[b0] & pb.vertex_facets[b1])
+    na, nb = pa.normals[fa] / pa.alphas[fa, None], pb.normals[fb] / pb.alphas[fb, None]
+    phi = np.linspace(0, 2 * np.pi, steps, endpoint=False)
+    lowest = np.inf
+    for h in range(len(na)):
+        for g in range(len(nb)):
+            c = na[h] - nb[g]
+            if np.linalg.norm(c) < 1e-9:
+                return None
+            e1, e2 = np.linalg.svd(c[None])[2][1:]
+            d = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
+            keep = (np.all(d @ na.T <= (d @ na[h])[:, None] + 1e-12, axis=1)
+                    & np.all(d @ nb.T <= (d @ nb[g])[:, None] + 1e-12, axis=1))
+            if keep.any():
+                lowest = min(lowest, d[keep, 2].min())
+    return lowest > 1e-6
+
+
+def random_polytope(seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        n = int(rng.integers(5, 10))
+        pts = rng.normal(size=(n, 3))
+        pts *= rng.uniform(0.5, 2.0, size=(n, 1)) / np.linalg.norm(pts, axis=1)[:, None]
+        pts[:, 2] += rng.uniform(-0.5, 0.5)
+        try:
+            return Polytope.from_vertices(pts)
+        except ValueError:               # the origin outside the hull: draw again
+            continue
+    raise AssertionError("no polytope around the origin")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1), st.booleans())
+def test_edge_edge_minima_are_those_of_the_sampled_bisector(seed_a, seed_b, same):
+    """Sound and exact: an edge pair is reported where the sampled local bisector lies above the
+    vertex, and only there (the old test took any of the other edge's facets for each leaving
+    direction and reported minima whose bisector goes down)."""
+    from slicer.fabricability import _edge_edge_minima
+
+    pa = random_polytope(seed_a)
+    pb = pa if same else random_polytope(seed_b)
+    reported = {v.detail for v in _edge_edge_minima(pa, pb)}
+    for i, (a0, a1) in enumerate(pa.edges):
+        for j, (b0, b1) in enumerate(pb.edges):
+            if pa is pb and i == j:
+                continue
+            truth = sampled_edge_edge_minimum(pa, i, pb, j)
+            name = (f"edges {np.round(pa.vertices[a0], 3).tolist()}-{np.round(pa.vertices[a1], 3).tolist()}"
+                    f" and {np.round(pb.vertices[b0], 3).tolist()}-{np.round(pb.vertices[b1], 3).tolist()}")
+            found = any(r.startswith(name + " ") for r in reported)
+            if truth is not None:
+                assert found == truth, name
+
+
+def test_the_k3_edge_pair_once_reported_is_no_minimum():
+    from slicer.fabricability import _edge_edge_minima
+
+    a, b = (ConeParams(3, 45 * DEG, m).polytope() for m in (0.2, 0.8))
+    assert _edge_edge_minima(a, b) == [] and _edge_edge_minima(b, a) == []
+    pairs = [(i, j) for i in range(len(a.edges)) for j in range(len(b.edges))]
+    assert not any(sampled_edge_edge_minimum(a, i, b, j) for i, j in pairs)
+
+
+def test_a_cone_on_its_apex_beside_an_upright_one_is_still_refused():
+    """Different cones at the two sites: the upside-down one's apex still makes a minimum."""
+    up = ConeParams(8, 45 * DEG, 0.6).polytope()
+    v = ConeParams(8, 45 * DEG, 0.3).vertices()
+    v[:, 2] *= -1
+    down = Polytope.from_vertices(v)
+    for pa, pb in ((up, down), (down, up)):
+        problems = check_polytopes(pa, pb, theta_star=0.0)
+        assert any(p.kind == "minimum" for p in problems)
+
+
+# ---- messages ------------------------------------------------------------------------------------
+
+def test_theta_below_theta_star_says_why_theta_star_bounds_it():
+    with pytest.raises(UserError) as low:
+        ConeFoam(ConeSettings(theta=42))
+    assert "theta = 42 is out of range" in str(low.value) and "flatter than theta*" in str(low.value)
+    assert "searched" not in str(low.value)
+    with pytest.raises(UserError) as high:
+        ConeFoam(ConeSettings(theta=89.5))
+    assert "searched" in str(high.value) and "flatter" not in str(high.value)
+
+
+def test_the_module_docstring_names_functions_that_exist():
+    import importlib
+    import re
+
+    from slicer import fabricability
+
+    for name in re.findall(r"``([A-Za-z_][\w.]*)``", fabricability.__doc__):
+        module, _, attr = name.rpartition(".")
+        owner = fabricability
+        if module:
+            head, _, cls = module.rpartition(".")
+            try:
+                owner = importlib.import_module(module)
+            except ImportError:
+                owner = getattr(importlib.import_module(head), cls)
+        assert hasattr(owner, attr), name

@@ -795,3 +795,73 @@ def test_docs_examples_parse(tmp_path, monkeypatch):
     for i, block in enumerate(blocks):
         path = write_toml(tmp_path, block, f"doc{i}.toml")
         assert load_fields(path)
+
+
+# --------------------------------------------------------------------------
+# messages that name the user's mistake, not numpy's
+
+
+def test_a_voxel_file_that_is_not_npy_says_so(bad_files):
+    PILImage.fromarray(np.zeros((4, 4), np.uint8)).save(bad_files / "pic.png")
+    for name, part in (("pic.png", "it is a PNG image, not an NPY file"), ("bad.npy", "it is not an NPY file"),
+                       ("obj.npy", "it holds Python objects, not numbers")):
+        with pytest.raises(UserError) as exc:
+            parse_field_arg(f"theta=voxels file={bad_files / name} box=0,0,0,40,40,30")
+        check_error(exc, "--field", "field 'theta'", "key 'file'", f"cannot read '{bad_files / name}'", part,
+                    "numpy.save")
+        assert "pickle" not in str(exc.value)
+
+
+def test_a_scalar_key_that_is_not_a_number_asks_for_a_number():
+    for text, key in (("mu=constant value=abc", "value"), ("d=radial center=0,0,0 radius=x values=1,0", "radius")):
+        with pytest.raises(UserError) as exc:
+            parse_field_arg(text)
+        check_error(exc, "--field", f"key '{key}'", "is not a number; write a number, e.g.")
+        assert "commas" not in str(exc.value)
+    with pytest.raises(UserError) as exc:                  # a list key still asks for a list
+        parse_field_arg("mu=linear from=0,0,x to=0,0,1 values=0.4,0.8")
+    check_error(exc, "key 'from'", "separated by commas")
+
+
+# --------------------------------------------------------------------------
+# the files that fields read are inputs: an output never writes over them
+
+
+def test_referenced_files_of_toml_and_field_tokens(tmp_path, monkeypatch):
+    (tmp_path / "maps").mkdir()
+    toml = write_toml(tmp_path / "maps", '[sigma]\ntype = "image"\nfile = "s.png"\nbox = [0,0,1,1]\n'
+                                         'mu = 0.5\n[theta]\ntype = "voxels"\nfile = "/abs/t.npy"\n'
+                                         'box = [0,0,0,1,1,1]\n')
+    monkeypatch.chdir(tmp_path)
+    got = F.referenced_files(toml, ["density=image file='my map.png' box=0,0,1,1", "mu=0.6",
+                                    "broken='unclosed", "angle=voxels file=v.npy box=0,0,0,1,1,1"])
+    assert got == [(tmp_path / "maps" / "s.png", "image file of field 'sigma'"),
+                   (__import__("pathlib").Path("/abs/t.npy"), "voxel file of field 'theta'"),
+                   (tmp_path / "my map.png", "image file of field 'density'"),
+                   (tmp_path / "v.npy", "voxel file of field 'angle'")]
+    assert F.referenced_files(tmp_path / "missing.toml", []) == []
+
+
+@pytest.mark.parametrize("how", ["field", "fields"])
+def test_an_output_over_a_fields_image_is_refused_and_the_image_kept(tmp_path, monkeypatch, capsys, how):
+    from slicer.cli import main
+
+    img = tmp_path / "tw.png"
+    PILImage.fromarray((np.arange(64).reshape(8, 8) * 4).astype(np.uint8)).save(img)
+    before = img.read_bytes()
+    (tmp_path / "run").mkdir()
+    monkeypatch.chdir(tmp_path / "run")              # relative paths: from the TOML's folder, or from here
+    if how == "field":
+        spec = ["--field", "density=image file=../tw.png box=0,0,5,5"]
+    else:
+        write_toml(tmp_path, '[density]\ntype = "image"\nfile = "tw.png"\nbox = [0,0,5,5]\n', "f.toml")
+        spec = ["--fields", str(tmp_path / "f.toml")]
+    argv = ["foam", "preview", "--foam", "knearest", "--box", "0,0,5,5", "--z", "1", *spec]
+    assert main([*argv, "--out", "../tw.png"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("foamslicer: error: ../tw.png is the image file of field "
+                                                   "'density' this command reads")
+    assert img.read_bytes() == before
+    assert not [p for p in tmp_path.rglob("*") if p.name.startswith(".foamslicer-")]
+    assert main([*argv, "--out", "other.png", "-q"]) == 0 and (tmp_path / "run" / "other.png").exists()
+
