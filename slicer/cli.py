@@ -12,6 +12,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 
 from . import __version__
@@ -538,6 +539,10 @@ def main(argv=None) -> int:
 
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
+        if argv is None:                # a process of its own, not a call from Python
+            from .interrupts import end_on_termination
+
+            end_on_termination()
         rc = args.func(args)
         sys.stdout.flush()              # (a reader gone is found here, not in the interpreter's teardown)
         if slicing and sys.getprofile() is None and sys.gettrace() is None:
@@ -557,13 +562,18 @@ def main(argv=None) -> int:
             sys.stderr.flush()
             os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
         return exc.exit_code
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt as exc:
+        stop = exc
     except Exception as exc:
         if not _cut_by_ctrl_c(exc):
             raise
+        stop = exc
     finally:
         _release_workers()              # a command that never reached its layers (a call from Python too)
+    signum = getattr(_interrupt_of(stop), "signum", None)
+    if signum is not None:              # SIGTERM, SIGHUP: ended as a shell reports a process they killed
+        print(f"foamslicer: terminated ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum
     print("foamslicer: interrupted", file=sys.stderr)
     _forget_the_interrupt()
     return 130
@@ -626,15 +636,21 @@ def _forget_the_interrupt() -> None:
 
 
 def _cut_by_ctrl_c(exc: BaseException) -> bool:
-    """Whether a Ctrl-C caused exc: Python wraps a KeyboardInterrupt raised while a class is made
-    (a dataclass field's ``__set_name__``, in a module imported on first use) in a RuntimeError."""
+    """Whether a Ctrl-C (or a SIGTERM or SIGHUP: ``interrupts.Terminated``) caused exc: Python wraps a
+    KeyboardInterrupt raised while a class is made (a dataclass field's ``__set_name__``, in a module
+    imported on first use) in a RuntimeError."""
+    return _interrupt_of(exc) is not None
+
+
+def _interrupt_of(exc: BaseException | None) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt in exc's chain of causes, if any."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ KeyboardInterrupt is raised as usual.  It also blocks SIGINT in this thread mean
 processes and threads started in the block (the layer workers, the OpenCL driver's threads) keep it
 blocked for good: Ctrl-C is this process's to handle, always in Python.  At the block's end the mask
 is put back as it was: a worker, which starts with SIGINT blocked, keeps it blocked.
+
+:func:`end_on_termination` makes SIGTERM and SIGHUP (``timeout``, systemd, a closed terminal)
+end a command as Ctrl-C does, its temporary files removed and its workers stopped.
 """
 
 from __future__ import annotations
@@ -41,3 +44,35 @@ def ctrl_c_held():
             raise KeyboardInterrupt
         if caught and callable(previous):
             previous(signal.SIGINT, None)          # an outer hold's, or a program's own handler
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where Python handles it, so that everything that cleans up after a
+    Ctrl-C (a half-written output's temporary file, the layer workers) does so for these too."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminate(signum, frame):
+    raise Terminated(signum)
+
+
+def end_on_termination() -> None:
+    """SIGTERM and SIGHUP raise :class:`Terminated` in the main thread (a command that prints
+    replaces them with its own: a cancel). Processes forked afterwards put them back to the
+    default (:func:`default_termination`)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _terminate)
+
+
+def default_termination() -> None:
+    """SIGTERM and SIGHUP kill this process again (a layer worker: the command that started it
+    stops it)."""
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None and signal.getsignal(sig) is _terminate:
+            signal.signal(sig, signal.SIG_DFL)

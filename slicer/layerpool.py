@@ -77,6 +77,9 @@ def run_kernels_in_the_calling_thread(device: str | None) -> None:
 
 
 def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
+    from .interrupts import default_termination
+
+    default_termination()               # a SIGTERM kills a worker; the command's own process cleans up
     _die_with_the_parent()
     # The workers share the cores: PoCL's pthread driver would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))

@@ -364,6 +364,41 @@ def test_ctrl_c_with_workers_is_one_line_exit_130_and_no_file(tmp_path, when):
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
 
 
+@pytest.mark.parametrize("name, group", [("SIGTERM", False), ("SIGHUP", True)])
+def test_sigterm_or_sighup_ends_a_slice_as_ctrl_c_does(tmp_path, name, group):
+    """SIGTERM (``timeout``, systemd, OctoPrint stopping a script: to the command alone) or SIGHUP (a
+    closed terminal: to its process group, the workers too) while the workers plan layers: one line,
+    exit 128 + the signal's number, as a shell reports a process it killed, no file, no temporary
+    file beside it (once left there: the default action killed the process outright) and no worker
+    left running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    sig = getattr(signal, name)
+    stl = tmp_path / "cube.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((40, 40, 120)))
+    out = tmp_path / "cube.gcode"
+    proc = subprocess.Popen([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-o", str(out), "--foam", "cone",
+                             "--label", "0.1", "-q", "--threads", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not _layer_workers(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    workers = _layer_workers(proc.pid)
+    assert proc.poll() is None and workers, "the slice ended before the signal"
+    (os.killpg if group else os.kill)(proc.pid, sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig and err.strip() == f"foamslicer: terminated ({name})", err
+    assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".foamslicer")]
+    deadline = time.monotonic() + 5
+    while any(os.path.exists(f"/proc/{w}") for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(os.path.exists(f"/proc/{w}") for w in workers)
+
+
 def test_every_layer_starts_at_the_rear_seam(tmp_path):
     """Each layer's outer wall starts at its point nearest the rear middle of the part (the seams line
     up), after a retraction on the layer change, whatever the layer below ended with."""
