@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import resources
@@ -267,7 +268,15 @@ def get() -> Runtime:
 def import_pyopencl():
     """pyopencl, imported whole under the Ctrl-C hold with the modules its program builds and kernel
     calls load on first use (pyopencl's characterization and invoker); opens nothing (no platform,
-    no driver). Missing, it is the user's error, in one line."""
+    no driver). Missing, it is the user's error, in one line. Where the user's cache folder cannot
+    be written (``$XDG_CACHE_HOME`` read-only, or a file): pyopencl's caches are left off
+    (``PYOPENCL_NO_CACHE``; its kernel-invoker cache made its folder as it was imported, and failed
+    there with a traceback), and PoCL's compiled kernels go to a temporary folder of this command's
+    (``POCL_CACHE_DIR``; PoCL listed no platform without one), compiled again each run."""
+    if "pyopencl" not in sys.modules and not _cache_writable("pytools"):
+        os.environ.setdefault("PYOPENCL_NO_CACHE", "1")
+    if "POCL_CACHE_DIR" not in os.environ and not _cache_writable("pocl"):
+        _pocl_cache_apart()
     with ctrl_c_held():
         try:
             import pyopencl as cl
@@ -278,8 +287,33 @@ def import_pyopencl():
     return cl
 
 
+def _cache_writable(name: str) -> bool:
+    """Whether the user's cache folder for ``name`` (``$XDG_CACHE_HOME/name``, ``~/.cache/name``)
+    is, or can be made, a folder this process can write in."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = os.path.join(base, name)
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def _pocl_cache_apart() -> None:
+    """``POCL_CACHE_DIR`` a temporary folder, for this process and the workers it starts, removed
+    when it exits."""
+    import atexit
+    import shutil
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="foamslicer-pocl-")
+    os.environ["POCL_CACHE_DIR"] = folder
+    owner = os.getpid()
+    atexit.register(lambda: os.getpid() == owner and shutil.rmtree(folder, ignore_errors=True))
+
+
 def list_devices() -> list[str]:
-    import pyopencl as cl
+    cl = import_pyopencl()
 
     global platforms_queried
     platforms_queried = True

@@ -76,6 +76,33 @@ def test_a_foam_with_fields_is_measured_as_the_foam_of_its_constant_parameters(c
     assert len(counted) == 1
 
 
+@pytest.mark.parametrize("command", [["slice", "STL", "--threads", "1", "-o", "OUT"], ["devices"]])
+def test_commands_run_where_the_users_cache_cannot_be_written(tmp_path, command):
+    """$XDG_CACHE_HOME a file (a read-only home, say): a slice still works, its kernels compiled
+    in a temporary folder of its own, removed at its end (it ended in pyopencl's traceback from
+    making its invoker cache's folder, or in "no OpenCL platform found" from PoCL's), and the same
+    G-code as with a cache."""
+    stl, out, tmp = tmp_path / "cube.stl", tmp_path / "x.gcode", tmp_path / "tmp"
+    write_stl(str(stl), box_mesh((6.0, 6.0, 1.0)))
+    tmp.mkdir()
+    (tmp_path / "home").write_text("a file where the cache folder would go")
+    env = {**cache_env(tmp_path / "home"), "TMPDIR": str(tmp)}
+    env.pop("POCL_CACHE_DIR")
+    argv = [{"STL": str(stl), "OUT": str(out)}.get(a, a) for a in command]
+    run = subprocess.run([sys.executable, "-m", "slicer.cli", *argv, "-q"] if "slice" in argv else
+                         [sys.executable, "-m", "slicer.cli", *argv], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0 and run.stderr == "", run.stderr
+    assert list(tmp.iterdir()) == []
+    if "slice" in argv:
+        again = tmp_path / "again.gcode"
+        assert subprocess.run([sys.executable, "-m", "slicer.cli", *argv[:-1], str(again), "-q"],
+                              env=cache_env(tmp_path / "cache"), timeout=600).returncode == 0
+        assert again.read_bytes() == out.read_bytes()
+    else:
+        assert "Portable Computing Language" in run.stdout
+
+
 def test_a_slice_is_the_same_with_its_density_read_back(tmp_path):
     """Byte-identical G-code from a cold cache and from the warm one the first run left."""
     stl = tmp_path / "cube.stl"
