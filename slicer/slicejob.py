@@ -93,11 +93,15 @@ class SliceSettings:
         def bad(name, why):
             raise UserError(f"slice: --{name.replace('_', '-')} {getattr(self, name)} {why}")
         w = self.width(nozzle)
+
+        def within(v, lo, hi):          # the bounds as the message prints them (0.05 x 0.4 is 0.020000000000000004)
+            return float(f"{lo:g}") <= v <= float(f"{hi:g}")
+
         for name in ("layer_height", "first_layer_height"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and 0.05 * nozzle <= v <= 0.8 * nozzle):
+            if not (math.isfinite(v) and within(v, 0.05 * nozzle, 0.8 * nozzle)):
                 bad(name, f"is out of range for a {nozzle:g} mm nozzle ({0.05 * nozzle:g}..{0.8 * nozzle:g} mm)")
-        if self.extrusion_width and not (0.6 * nozzle <= self.extrusion_width <= 3 * nozzle):
+        if self.extrusion_width and not within(self.extrusion_width, 0.6 * nozzle, 3 * nozzle):
             bad("extrusion_width", f"is out of range for a {nozzle:g} mm nozzle ({0.6 * nozzle:g}..{3 * nozzle:g} mm)")
         if w < max(self.layer_height, self.first_layer_height):
             bad("extrusion_width", "is thinner than the layer height")

@@ -8,6 +8,7 @@ planner.
 import itertools
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from PIL import Image
 
 from slicer import layers, mesh, profiles, shells
 from slicer.cli import main
+from slicer.errors import UserError
 from slicer.estimate import estimate
 from slicer.foam import make_foam
 from slicer.gcodeparse import arc_geometry, flatten_arc, read_moves
@@ -1810,3 +1812,15 @@ def test_an_infill_density_too_low_for_any_cell_names_the_least_that_works(tmp_p
     least = re.search(r"the least density is ([0-9.e-]+)", err[0]).group(1)
     assert main(["slice", str(stl), "--infill-density", least, "-q", "-o", str(out)]) == 0
     assert float(re.search(r"; foamslicer: cell = ([0-9.]+)", out.read_text()).group(1)) <= 1000
+
+
+def test_the_bounds_a_setting_is_refused_with_are_taken():
+    """The layer heights and the extrusion width take the bounds their message names (0.02 mm, 5% of
+    a 0.4 mm nozzle, was refused as below "0.02..0.32 mm": 0.05 x 0.4 is 0.020000000000000004)."""
+    for ok in (dict(layer_height=0.02), dict(layer_height=0.32, first_layer_height=0.02),
+               dict(extrusion_width=0.24), dict(extrusion_width=1.2)):
+        SliceSettings(**ok).validate(0.4)
+    for bad, said in ((dict(layer_height=0.0199), "(0.02..0.32 mm)"), (dict(first_layer_height=0.3201), "0.32 mm"),
+                      (dict(extrusion_width=0.239), "(0.24..1.2 mm)")):
+        with pytest.raises(UserError, match=re.escape(said)):
+            SliceSettings(**bad).validate(0.4)
