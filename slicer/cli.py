@@ -9,6 +9,7 @@ line and exits with code 2 (DESIGN.md, "Errors").
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
@@ -553,6 +554,13 @@ def main(argv=None) -> int:
             raise
         _stdout_to_null()
         return 141                      # as cat's, killed by SIGPIPE: 128 + 13
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or exc.filename is not None:
+            raise
+        _stdout_to_null()               # (what is left in its buffer would fail the same way at exit)
+        print(f"foamslicer: error: cannot write the standard output: {exc.strerror}", file=sys.stderr)
+        _release_workers()
+        return 1
     except UserError as exc:
         print(f"foamslicer: error: {exc}", file=sys.stderr)
         _release_workers()              # (before an os._exit below, where the finally would not run)

@@ -254,3 +254,14 @@ def test_several_files_are_each_reported_then_compared(mk3s_gcode, tmp_path):
     assert bad.returncode == 2 and bad.stdout == "" and "not found" in bad.stderr
     plot = run(str(rect), str(mk3s_gcode), "--plot", str(tmp_path / "p.png"))
     assert plot.returncode == 2 and "give one G-code file" in plot.stderr and not (tmp_path / "p.png").exists()
+
+
+@pytest.mark.parametrize("options", [[], ["--json"]])
+def test_a_full_standard_output_is_one_line_and_exit_1(mk3s_gcode, options):
+    """``foamslicer estimate f.gcode > /dev/full``: the report cannot be written; one line says so, exit
+    code 1 (a traceback of OSError once)."""
+    with open("/dev/full", "w") as full:
+        r = subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", str(mk3s_gcode), "-q", *options],
+                           stdout=full, stderr=subprocess.PIPE, text=True, timeout=300)
+    assert r.returncode == 1 and r.stderr == "foamslicer: error: cannot write the standard output: " \
+        "No space left on device\n", r.stderr
