@@ -224,7 +224,8 @@ class Slicer:
         self._layer_limits = None                  # the limits machine_limits sets, for _layer_seconds
         self._outlines = None                      # write(): the sections for the thumbnails
         self.size = tuple(float(v) for v in (hi - lo))
-        self.heights = layer_heights(float(hi[2]), settings.layer_height, settings.first_layer_height)
+        self._top = float(hi[2])
+        self.heights = layer_heights(self._top, settings.layer_height, settings.first_layer_height)
         if not self.heights:
             raise UserError(f"{mesh.name or 'model'}: the part is thinner than the first layer "
                             f"({settings.first_layer_height:g} mm)")
@@ -263,8 +264,16 @@ class Slicer:
                             "or --skirt-loops (0: none), or scale the part down")
 
     def __getstate__(self):
-        """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh."""
-        return {**self.__dict__, "mesh": None, "_islands": {}, "_outlines": None}
+        """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh, nor
+        the layers' heights, which the worker works out again (20 bytes a layer: a part of 4000
+        layers sent 80 KB with each layer)."""
+        return {**self.__dict__, "mesh": None, "_islands": {}, "_outlines": None, "heights": None}
+
+    def __setstate__(self, state):
+        from .layers import layer_heights
+
+        self.__dict__.update(state)
+        self.heights = layer_heights(self._top, self.s.layer_height, self.s.first_layer_height)
 
     # -- per layer ---------------------------------------------------------
     def e_per_mm(self, h: float, width: float | None = None, feature: str = "") -> float:

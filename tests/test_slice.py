@@ -1824,3 +1824,20 @@ def test_the_bounds_a_setting_is_refused_with_are_taken():
                       (dict(extrusion_width=0.239), "(0.24..1.2 mm)")):
         with pytest.raises(UserError, match=re.escape(said)):
             SliceSettings(**bad).validate(0.4)
+
+
+def test_the_work_sent_with_each_layer_does_not_grow_with_the_layers():
+    """The pickled Slicer that travels with each layer to the workers (``layerpool.INLINE_STATE``)
+    leaves the layers' heights out, which a worker works out again the same: a part of 4000 layers
+    sent 83 KB with each of its layers (over the limit: its warm workers were thrown away), 200
+    layers 7 KB."""
+    import pickle
+
+    sizes = []
+    for height, layer in ((40, 0.2), (200, 0.05)):
+        part = mesh.place_on_bed(mesh.box_mesh((40, 40, height)), PRINTER.bed_size)
+        slicer = Slicer(part, PRINTER, PLA, SliceSettings(layer_height=layer), None, quiet=True)
+        data = pickle.dumps(slicer)
+        assert pickle.loads(data).heights == slicer.heights
+        sizes.append(len(data))
+    assert sizes[1] < sizes[0] + 100 and sizes[1] < 8192
