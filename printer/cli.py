@@ -29,7 +29,7 @@ from slicer.errors import UserError
 
 from .gcodeinfo import RESUME_HOME
 from .joblog import JobLog
-from .protocol import Config, Fatal
+from .protocol import Config, Fatal, clean_command
 from .session import ConnectFailed, Session
 from .transport import Transport, list_ports
 
@@ -265,10 +265,25 @@ def cmd_ports(args) -> int:
     return 0
 
 
-def cmd_send(args) -> int:
+def _send_commands(raw: list[str]) -> list[str]:
+    """The commands of ``printer send`` as they go on the wire (``clean_command``, as ``print``
+    cleans a file's lines: a ``; comment`` would cut the checksum off, Marlin reading a comment to
+    the end of the line); a blank one, or one that is only a comment, or one too long for Marlin's
+    ``MAX_CMD_SIZE`` (in bytes, UTF-8), is a UserError."""
     from .job import refuse_long_commands
-    refuse_long_commands(((f"command {i}", cmd.strip()) for i, cmd in enumerate(args.commands, 1)),
-                         3 + len(args.commands))
+    commands = [clean_command(c) for c in raw]
+    for i, (c, cmd) in enumerate(zip(raw, commands), 1):
+        if not cmd:
+            raise UserError(f"nothing to send: command {i} ({c!r}) is blank or only a comment"
+                            if len(raw) > 1 else f"nothing to send: {c!r} is blank or only a comment")
+    # M110, M115, M155, then these; print's check, which counts bytes ("M117 Düse" is 10)
+    refuse_long_commands([(f"command {i}", cmd) for i, cmd in enumerate(commands, 1)],
+                         3 + len(commands))
+    return commands
+
+
+def cmd_send(args) -> int:
+    commands = _send_commands(args.commands)
     session = Session(Transport(args.port, args.baud or 115200, dtr_reset=not args.no_reset),
                       _config(args))
     try:
@@ -284,8 +299,8 @@ def cmd_send(args) -> int:
                     print(f"printer: {ev.message}", file=sys.stderr)
                     return 1
         session.received.clear()
-        for cmd in args.commands:
-            session.protocol.send(cmd.strip(), ("send", cmd))
+        for raw, cmd in zip(args.commands, commands):
+            session.protocol.send(cmd, ("send", raw))
         while not session.protocol.idle:
             for ev in session.step(0.05):
                 if isinstance(ev, Fatal):

@@ -5,18 +5,24 @@ One file holds every table foamslicer keeps: the print job log (migration
 migration ``i`` (1-based) brings ``PRAGMA user_version`` from ``i - 1`` to
 ``i``.  To change the schema, append a migration; never edit one that has
 shipped.  :func:`connect` applies the missing ones, each in its own
-transaction.
+transaction, reading the version again inside it (several programs may open a
+new database at once).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
+import time
 from pathlib import Path
 
 from slicer.errors import UserError
 
-__all__ = ["MIGRATIONS", "default_db_path", "connect"]
+__all__ = ["LOCK_WAIT_S", "MIGRATIONS", "connect", "default_db_path", "is_locked"]
+
+#: how long a write waits for another program's write lock (SQLite's busy timeout)
+LOCK_WAIT_S = 10.0
 
 MIGRATIONS: list[str] = [
     # 1: the print job log
@@ -135,33 +141,92 @@ def connect(path: str | os.PathLike | None = None) -> sqlite3.Connection:
     p = Path(path) if path is not None else default_db_path()
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
-        conn = sqlite3.connect(str(p), timeout=10.0, isolation_level=None)
+        conn = sqlite3.connect(str(p), timeout=LOCK_WAIT_S, isolation_level=None)
     except (OSError, sqlite3.Error) as e:
         raise UserError(f"cannot open the database {p}: {e}; pass a writable --db PATH") from None
     conn.row_factory = sqlite3.Row
-    try:
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute("PRAGMA synchronous=NORMAL")
-        conn.execute("PRAGMA foreign_keys=ON")
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-    except sqlite3.DatabaseError as e:
-        conn.close()
-        raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while True:
+        try:
+            # a new file's switch to WAL takes a lock that the busy timeout does not wait for:
+            # several programs opening it at once may be told "database is locked"; try again
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=NORMAL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            break
+        except sqlite3.OperationalError as e:
+            if _locked(e) and time.monotonic() < deadline:
+                time.sleep(0.02)
+                continue
+            conn.close()
+            if _locked(e):
+                raise UserError(f"cannot open the database {p} ({e}): another program holds it; "
+                                "try again, or pass another --db PATH") from None
+            raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
+        except sqlite3.DatabaseError as e:
+            conn.close()
+            raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
     if version > len(MIGRATIONS):
         conn.close()
         raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
                         f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
-    for i in range(version, len(MIGRATIONS)):
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            for stmt in _statements(MIGRATIONS[i]):
-                conn.execute(stmt)
-            conn.execute(f"PRAGMA user_version = {i + 1}")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
+    try:
+        while version < len(MIGRATIONS):
+            version = _migrate_one(conn, p)
+    except sqlite3.OperationalError as e:
+        conn.close()
+        raise UserError(f"cannot update the database {p} ({e}): another program holds it; "
+                        "try again, or pass another --db PATH") from None
+    except BaseException:
+        conn.close()
+        raise
     return conn
+
+
+def is_locked(e: BaseException) -> bool:
+    """Whether ``e`` is SQLite saying another connection holds the lock (``database is locked``,
+    ``database is busy``): a write to try again later."""
+    return isinstance(e, sqlite3.OperationalError) and any(
+        w in str(e).lower() for w in ("locked", "busy"))
+
+
+_locked = is_locked
+
+
+def _migrate_one(conn: sqlite3.Connection, p: Path) -> int:
+    """Apply the next missing migration, if any, in a transaction of its own; the version after.
+
+    The version is read again under the write lock (``BEGIN IMMEDIATE``): several programs opening a
+    new database at once each read version 0 before any of them could write, and all but the first
+    then found its tables there (``table print_jobs already exists``).  Under the lock only one of
+    them applies a migration; the others see it done.  Each ``CREATE`` is also made ``IF NOT EXISTS``
+    as it runs, so a migration applied twice would do nothing more."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version > len(MIGRATIONS):
+            raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
+                            f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
+        if version < len(MIGRATIONS):
+            for stmt in _statements(MIGRATIONS[version]):
+                conn.execute(_if_not_exists(stmt))
+            version += 1
+            conn.execute(f"PRAGMA user_version = {version}")
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.execute("ROLLBACK")
+        raise
+    return version
+
+
+_CREATE = re.compile(r"^(\s*CREATE\s+(?:UNIQUE\s+)?(?:TABLE|INDEX|VIEW|TRIGGER))\s+(?!IF\s+NOT\s+EXISTS\b)",
+                     re.IGNORECASE)
+
+
+def _if_not_exists(stmt: str) -> str:
+    """``CREATE TABLE x ...`` as ``CREATE TABLE IF NOT EXISTS x ...`` (indexes, views, triggers too)."""
+    return _CREATE.sub(r"\1 IF NOT EXISTS ", stmt, count=1)
 
 
 def _statements(script: str) -> list[str]:

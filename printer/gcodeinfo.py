@@ -1,6 +1,6 @@
 """What a G-code file says about itself, and the machine state at any line.
 
-:func:`read_info` makes one pass over a file: its SHA-256, the number of
+:func:`read_info` makes one pass over a file: its SHA-256 (of its bytes), the number of
 commands, the ``; foamslicer: key = value`` header, the time estimate
 (``slicer.remaining.stated_time``: PrusaSlicer's ``; estimated printing time
 (normal mode) = 1h 2m 3s``, at the top or the end, Orca's header, or Cura's
@@ -27,7 +27,7 @@ from slicer.remaining import stated_time
 
 from .protocol import clean_command
 
-__all__ = ["GcodeInfo", "read_info", "iter_commands",
+__all__ = ["GcodeInfo", "read_info", "iter_commands", "open_gcode",
            "MachineState", "state_at", "resume_preamble", "RESUME_HOME"]
 
 _HEADER = re.compile(r"^;\s*foamslicer:\s*([^=]+?)\s*=\s*(.*?)\s*$")
@@ -56,10 +56,15 @@ class GcodeInfo:
 
 
 def open_gcode(path: str):
-    """A G-code file for reading as text (any line ending; bytes that are not UTF-8, a Latin-1
-    comment, kept as lone surrogates, which the protocol sends as the same bytes), a missing or
-    unreadable one being a one-line UserError."""
-    return open_input(path, "r", encoding="utf-8", errors="surrogateescape", newline=None)
+    """A G-code file for reading as text, a missing or unreadable one being a one-line UserError.
+
+    Its lines are split at any line ending (LF, CRLF, a lone CR) and keep it, untranslated, and
+    bytes that are not UTF-8 (a Latin-1 comment) are kept as lone surrogates, which the protocol
+    sends as the same bytes: each line, ``.encode("utf-8", "surrogateescape")``, is the file's
+    bytes, so hashing the lines hashes the file (``sha256sum``'s value).  A UTF-8 byte order mark
+    (Notepad writes one) stays at the start of the first line, as ``\ufeff``; ``clean_command``
+    drops it, and so does :func:`read_info` before it looks for the header."""
+    return open_input(path, "r", encoding="utf-8", errors="surrogateescape", newline="")
 
 
 def read_info(path: str) -> GcodeInfo:
@@ -77,8 +82,8 @@ def read_info(path: str) -> GcodeInfo:
     prusa_layers: list[int] = []
     with open_gcode(path) as f:
         for lines, raw in enumerate(f, start=1):
-            h.update(raw.encode("utf-8", "surrogateescape"))
-            s = raw.lstrip()
+            h.update(raw.encode("utf-8", "surrogateescape"))     # the file's bytes (open_gcode)
+            s = raw.lstrip().lstrip("\ufeff").lstrip()           # a byte order mark before a header
             if s.startswith(";"):
                 m = _HEADER.match(s)
                 if m:
@@ -155,7 +160,19 @@ class MachineState:
     tool: int = 0
     hotend: dict[int, float] = field(default_factory=dict)
     bed: float | None = None
-    fan: float = 0.0
+    fan: float = 0.0                # the part-cooling fan (M106 without P, or P0)
+    fans: dict[int, float] = field(default_factory=dict)    # other fans (M106 P1...) the file set
+    hotend_r: dict[int, bool] = field(default_factory=dict)  # its last wait was M109 R (cooling too)
+    bed_r: bool = False             # the bed's last wait was M190 R
+
+    @staticmethod
+    def _target(code: str, p: dict[str, float]) -> float | None:
+        """Marlin's target of M104/M109/M140/M190: ``S``, else (the waits only) ``R``."""
+        if "S" in p:
+            return p["S"]
+        if code in ("M109", "M190") and "R" in p:
+            return p["R"]
+        return None
 
     def apply(self, cmd: str) -> None:
         code, p = _words(cmd)
@@ -193,14 +210,22 @@ class MachineState:
             self.inches = True
         elif code == "G21":
             self.inches = False
-        elif code in ("M104", "M109") and "S" in p:
-            self.hotend[int(p.get("T", self.tool))] = p["S"]
-        elif code in ("M140", "M190") and "S" in p:
-            self.bed = p["S"]
-        elif code == "M106":
-            self.fan = p.get("S", 255.0)
-        elif code == "M107":
-            self.fan = 0.0
+        elif code in ("M104", "M109") and self._target(code, p) is not None:
+            tool = int(p.get("T", self.tool))
+            self.hotend[tool] = self._target(code, p)
+            if code == "M109":                  # S waits for heating only, R for cooling too
+                self.hotend_r[tool] = "S" not in p
+        elif code in ("M140", "M190") and self._target(code, p) is not None:
+            self.bed = self._target(code, p)
+            if code == "M190":
+                self.bed_r = "S" not in p
+        elif code in ("M106", "M107"):
+            speed = p.get("S", 255.0) if code == "M106" else 0.0
+            fan = int(p.get("P", 0))
+            if fan:
+                self.fans[fan] = speed
+            else:
+                self.fan = speed
         elif re.fullmatch(r"T\d+", code):
             self.tool = int(code[1:])
 
@@ -229,6 +254,10 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> li
     kept running); ``xy`` re-homes X and Y only and declares the saved Z
     (``G92 Z``) so the nozzle never travels down into the print; ``all``
     runs ``G28`` (only for printers that home Z away from the bed).
+
+    The heaters wait as the file's own last wait did: ``M109 R``/``M190 R``
+    (cooling down too) where it was an ``R``, else ``S``.  The part fan is
+    ``M106``/``M107`` without ``P``; other fans the file set come after it.
     """
     if home not in RESUME_HOME:
         raise UserError(f"unknown resume homing {home!r}; use one of {', '.join(RESUME_HOME)}")
@@ -240,10 +269,10 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> li
         if t:
             out.append(f"M104 T{tool} S{_f(t)}")
     if st.bed:
-        out.append(f"M190 S{_f(st.bed)}")
+        out.append(f"M190 {'R' if st.bed_r else 'S'}{_f(st.bed)}")
     for tool, t in temps:
         if t:
-            out.append(f"M109 T{tool} S{_f(t)}")
+            out.append(f"M109 T{tool} {'R' if st.hotend_r.get(tool) else 'S'}{_f(t)}")
     out += ["G20" if st.inches else "G21", "G90"]
     if st.tool:
         out.append(f"T{st.tool}")
@@ -264,6 +293,8 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> li
     if z is not None:
         out.append(f"G1 Z{_f(z)} F600")
     out.append(f"M106 S{_f(st.fan)}" if st.fan else "M107")
+    for fan, speed in sorted(st.fans.items()):
+        out.append(f"M106 P{fan} S{_f(speed)}" if speed else f"M107 P{fan}")
     if st.feedrate:
         out.append(f"G1 F{_f(st.feedrate)}")
     if not st.absolute:

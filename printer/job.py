@@ -11,7 +11,10 @@ a preamble that re-heats, re-homes as told and restores position and E.
 
 from __future__ import annotations
 
+import hashlib
+import os
 import queue
+import sqlite3
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,8 +22,17 @@ from typing import Callable
 
 from slicer.errors import UserError
 
+from . import db
 from .eta import Eta
-from .gcodeinfo import RESUME_HOME, iter_commands, read_info, resume_preamble, state_at
+from .gcodeinfo import (
+    RESUME_HOME,
+    _f,
+    iter_commands,
+    open_gcode,
+    read_info,
+    resume_preamble,
+    state_at,
+)
 from .joblog import JobLog, Transcript
 from .protocol import (
     MAX_CMD_SIZE,
@@ -31,31 +43,190 @@ from .protocol import (
     HostAction,
     Notice,
     Temperatures,
+    clean_command,
     max_command_length,
 )
 from .session import Session
 from .transport import Transport
 
-__all__ = ["PrintJob", "Controls", "Progress", "JobResult", "END_SEQUENCE", "refuse_long_commands"]
+__all__ = ["END_SEQUENCE", "Controls", "JobResult", "PrintJob", "Progress", "command_bytes",
+           "refuse_long_commands"]
 
 #: what a cancel sends: heaters off, fan off, lift, park, motors off
 END_SEQUENCE = ["M104 S0", "M140 S0", "M107", "G91", "G1 Z5 F600", "G90",
                 "G28 X Y", "M84"]
 
 
+def command_bytes(cmd: str) -> int:
+    """The bytes ``cmd`` takes on the wire: UTF-8, and a file's bytes that are not UTF-8 as they
+    are (``protocol.format_line``, which Marlin's ``MAX_CMD_SIZE`` counts), not its characters."""
+    return len(cmd.encode("utf-8", "surrogateescape"))
+
+
 def refuse_long_commands(commands, last_n: int, max_cmd_size: int = MAX_CMD_SIZE) -> None:
     """A :class:`UserError` naming the first of ``(where, command)`` too long
-    to go out as a numbered line up to ``last_n`` (Marlin's ``MAX_CMD_SIZE``:
-    it would cut the line, checksum and all, and refuse it for ever)."""
+    to go out as a numbered line up to ``last_n`` (Marlin's ``MAX_CMD_SIZE``
+    bytes: it would cut the line, checksum and all, and refuse it for ever).
+    ``print`` and ``printer send`` both check with it."""
     limit = max_command_length(last_n, max_cmd_size)
-    long = [(where, cmd) for where, cmd in commands if len(cmd) > limit]
+    long = [(where, cmd) for where, cmd in commands if command_bytes(cmd) > limit]
     if long:
         where, cmd = long[0]
+        size = command_bytes(cmd)
+        size = (f"{size} characters" if size == len(cmd) else
+                f"{size} bytes in UTF-8 ({len(cmd)} characters)")
         more = f" (and {len(long) - 1} more)" if len(long) > 1 else ""
-        raise UserError(f"{where}: the command {cmd[:24]!r}... is {len(cmd)} characters{more}; "
+        raise UserError(f"{where}: the command {cmd[:24]!r}... is {size}{more}; "
                         f"with its line number and checksum a line for Marlin holds at most "
-                        f"{max_cmd_size - 1} (MAX_CMD_SIZE {max_cmd_size}), so at most {limit} "
+                        f"{max_cmd_size - 1} bytes (MAX_CMD_SIZE {max_cmd_size}), so at most {limit} "
                         "for the command: shorten it")
+
+
+def _path_key(path) -> tuple | None:
+    """What tells a file changed, cheaply: device, inode, size, modification time (None: no file)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+class _Reader:
+    """The job's one handle on its file, open from before the port opens to the end.
+
+    A file replaced by another (a slicer's export renamed over it) keeps its old content under this
+    handle: the job prints what it hashed.  A file rewritten in place (truncated, written again) is
+    told by its size or modification time (:meth:`changed`, after each batch is read and before any
+    of it is sent), and at the end by its SHA-256 and command count (:meth:`end_check`)."""
+
+    def __init__(self, path: str, info, key: tuple | None):
+        self.path, self.info = path, info
+        self.f = open_gcode(path)
+        self._again = open_gcode(path)     # a second handle on the same file, to hash it again
+        st = os.fstat(self.f.fileno())
+        self.key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        st2 = os.fstat(self._again.fileno())
+        if (key is not None and self.key != key) or (st2.st_dev, st2.st_ino) != self.key[:2]:
+            self.close()
+            raise UserError(f"{path} changed since it was read (a new size or modification time): "
+                            "start the print again once it is written")
+        self._it = None
+        self.eof = False
+        self.commands = 0            # commands read, from the file's start
+        self.last_command_line = 0   # the file line of the last one
+        self._hash = hashlib.sha256()
+
+    def close(self) -> None:
+        self.f.close()
+        self._again.close()
+
+    def _sha256_again(self) -> str:
+        """The file's SHA-256 as ``read_info`` takes it, read now through the second handle."""
+        h = hashlib.sha256()
+        self._again.seek(0)
+        for raw in self._again:
+            h.update(raw.encode("utf-8", "surrogateescape"))
+        return h.hexdigest()
+
+    def scan(self, after_line: int = 0):
+        """``(file line, command)`` after ``after_line``, read from this handle (before streaming)."""
+        self.f.seek(0)
+        for no, raw in enumerate(self.f, start=1):
+            if no > after_line:
+                cmd = clean_command(raw)
+                if cmd:
+                    yield no, cmd
+
+    def start(self, after_line: int) -> None:
+        """Stream from the file's start (every line hashed, as ``read_info`` does), yielding the
+        commands after ``after_line``."""
+        def gen():
+            self.f.seek(0)
+            for no, raw in enumerate(self.f, start=1):
+                self._hash.update(raw.encode("utf-8", "surrogateescape"))
+                cmd = clean_command(raw)
+                if cmd:
+                    self.commands += 1
+                    self.last_command_line = no
+                    if no > after_line:
+                        yield no, cmd
+        self._it = gen()
+
+    def take(self, k: int) -> list[tuple[int, str]]:
+        """Up to ``k`` more commands; :attr:`eof` once there are no more."""
+        out = []
+        while len(out) < k and not self.eof:
+            try:
+                out.append(next(self._it))
+            except StopIteration:
+                self.eof = True
+        return out
+
+    def changed(self) -> str | None:
+        """Why the file changed since it was read (None: it did not)."""
+        st = os.fstat(self.f.fileno())
+        key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        if key == self.key:
+            return None
+        if st.st_size != self.key[2]:
+            return f"it is {st.st_size} bytes now, {self.key[2]} when the job began"
+        # the same size and a new time: touched, or new content of the same length
+        try:
+            same = self._sha256_again() == self.info.sha256
+        except OSError:
+            same = False
+        if same:
+            self.key = key
+            return None
+        return "it has a new modification time and new content"
+
+    def end_check(self) -> str | None:
+        """At the end of the file: why what was read is not the file the job began with (None: it is)."""
+        if self._hash.hexdigest() != self.info.sha256:
+            return (f"its SHA-256 at the end differs from the one it had when the job began "
+                    f"({self.commands} commands read, {self.info.commands} then)")
+        if self.commands != self.info.commands:
+            return f"{self.commands} commands read, {self.info.commands} when the job began"
+        return None
+
+
+def _z_after(z: float | None, absolute: bool, commands: list[str]) -> float | None:
+    """Z after ``commands`` (an end sequence) from ``z``: moves (``G91`` relative or ``G90``
+    absolute), ``G92 Z``, and ``G28`` (``G28 X Y`` homes X and Y only; ``G28`` or ``G28 Z``, Z
+    too: 0).  None where Z is not known."""
+    for cmd in commands:
+        words = cmd.split(";")[0].upper().split()
+        if not words:
+            continue
+        code, args = words[0], words[1:]
+        zs = [a[1:] for a in args if a.startswith("Z")]
+        if code == "G90":
+            absolute = True
+        elif code == "G91":
+            absolute = False
+        elif code == "G28":
+            if not any(a[:1] in "XYZ" for a in args) or zs:
+                z = 0.0
+        elif code in ("G0", "G1", "G92") and zs:
+            try:
+                v = float(zs[0])
+            except ValueError:
+                continue
+            if code == "G92" or absolute:
+                z = v
+            elif z is not None:
+                z += v
+    return z
+
+
+@dataclass(frozen=True)
+class _End:
+    """The tag of line ``i`` of the end sequence: its confirmation goes in the transcript."""
+    i: int
+
+
+#: the transcript's note of each end-sequence line the printer confirmed (a resume replays them)
+END_NOTE = "end sequence confirmed: "
 
 
 class Controls:
@@ -136,6 +307,11 @@ _FATAL_OUTCOME = {"halted": "halted", "reset": "reset", "lost": "lost", "emergen
 class PrintJob:
     """Stream ``file`` to ``port``; :meth:`run` returns a :class:`JobResult`."""
 
+    #: seconds a job's last write to its log (its outcome) is tried for, another program holding the
+    #: database's write lock; the job's writes while it prints wait :attr:`progress_lock_wait` at most
+    final_write_s = 60.0
+    progress_lock_wait = 0.05
+
     def __init__(self, file: str | None, port: str, baud: int = 115200, *,
                  log: JobLog, config: Config | None = None,
                  resume_of: int | None = None, resume_home: str | None = None,
@@ -164,31 +340,45 @@ class PrintJob:
         self._confirmed = 0
         self._last_line = 0
         self._prev = None
+        self._prev_end: list[str] = []     # the old job's end-sequence lines that ran
         self._cancelled_by = "the user"
+        self._reader: _Reader | None = None
+        self._transcript: Transcript | None = None
+        self._printer: str | None = None   # MACHINE_TYPE of the printer this job talks to
+        self._stop_why: str | None = None  # the job stopped itself (its file changed)
+        self._end_queued = False
+        self._db_pending: dict[str, Callable[[], None]] = {}
+        self._db_failing = False
         if resume_of is not None:
             prev = self._prev = log.get(resume_of)
             if prev["outcome"] == "done":
                 raise UserError(f"job {resume_of} finished already; nothing to resume")
             self._refuse_resumed(resume_of)
             file = file or prev["file_path"]
+            key = _path_key(file)
             self.info = read_info(file)
             if self.info.sha256 != prev["file_sha256"]:
                 raise UserError(f"{file} changed since job {resume_of} began "
                                 "(its SHA-256 differs); resume needs the same file")
+            old_transcript = Path(prev["transcript"] or log.transcript_path(resume_of))
             last = max(prev["last_line"], prev["start_line"],
-                       Transcript.last_confirmed(Path(prev["transcript"] or
-                                                      log.transcript_path(resume_of))))
+                       Transcript.last_confirmed(old_transcript))
             self.start_line = last
             home = resume_home or self.info.header.get("resume_home", "xy")
             if home not in RESUME_HOME:
                 raise UserError(f"unknown resume homing {home!r}; use --resume-home "
                                 f"{'|'.join(RESUME_HOME)}")
             self.resume_home = home
-            self.preamble = resume_preamble(state_at(file, last), home)
+            self._prev_end = self._end_sequence_ran(prev, old_transcript)
+            st = state_at(file, last)
+            self.preamble = resume_preamble(st, home)
+            if self._prev_end:
+                self.preamble = self._after_end_sequence(st, self._prev_end, home, resume_of)
             self.confirmed_before = sum(1 for no, _ in iter_commands(file) if no <= last)
         else:
             if not file:
                 raise UserError("no G-code file given; name FILE.gcode or pass --resume JOB")
+            key = _path_key(file)
             self.info = read_info(file)
         self.file = file
         if self.info.commands == 0:
@@ -201,6 +391,11 @@ class PrintJob:
                                   iter_commands(file, after_line=self.start_line)),
                                  last_n, self.config.max_cmd_size)
         self.eta = Eta.for_file(self.info, self.start_line)
+        # what was read above (hash, count, resume state) is the file's as long as it is unchanged
+        self._file_key = _path_key(file)
+        if key is None or key != self._file_key:
+            raise UserError(f"{file} changed while it was being read (a new size or modification "
+                            "time): start the print again once it is written")
 
     def _refuse_resumed(self, job_id: int) -> None:
         """A :class:`UserError` if a later job resumed ``job_id`` already: its
@@ -218,38 +413,95 @@ class PrintJob:
         raise UserError(f"job {job_id} was resumed already by {by}, {last['outcome']} by the log; "
                         f"continue with: foamslicer print --resume {last['id']}")
 
+    @staticmethod
+    def _end_sequence_ran(prev: dict, transcript: Path) -> list[str]:
+        """The end-sequence lines the printer confirmed for job ``prev`` (a cancel's, or one that
+        stopped itself), in order: from its transcript, or, for a log from before those notes, the
+        whole default end sequence where the row says it was sent."""
+        ran = Transcript.notes(transcript, END_NOTE)
+        if not ran and prev["outcome"] == "cancelled" and "end sequence sent" in (prev["message"] or ""):
+            ran = list(END_SEQUENCE)
+        return ran
+
+    def _after_end_sequence(self, st, ran: list[str], home: str, job_id: int) -> list[str]:
+        """The resume preamble of a job whose end sequence ran: the nozzle is where that left it
+        (the default lifts Z 5 mm), the motors may be off (``M84``).  ``xy`` declares the lifted
+        height (``G92 Z``), not the one the file had; ``all`` homes anyway; ``none``, which trusts
+        a position the motors kept, is refused after ``M84``/``M18``."""
+        z_after = _z_after(st.z, st.absolute, ran)
+        if home == "none" and any(c.split()[0].upper() in ("M84", "M18") for c in ran if c.split()):
+            raise UserError(f"job {job_id} ended with its end sequence, which turned the motors off "
+                            "(M84): its position cannot be trusted; resume with --resume-home xy "
+                            "(or all, if Z homes away from the bed)")
+        pre = resume_preamble(st, home)
+        if home != "xy" or st.z is None or z_after is None or z_after == st.z:
+            return pre
+        lift = 2.0                          # resume_preamble's
+        out = []
+        for cmd in pre:
+            if cmd == f"G92 Z{_f(st.z)}":
+                cmd = f"G92 Z{_f(z_after)}"       # where the end sequence left the nozzle
+            elif cmd == f"G1 Z{_f(st.z + lift)} F600" and z_after >= st.z + lift:
+                continue                          # above the print already
+            out.append(cmd)
+        return out
+
     # ------------------------------------------------------------------ run
 
     def run(self) -> JobResult:
         info = self.info
-        transport = Transport(self.port, self.baud, dtr_reset=self.dtr_reset)
-        transport.open()                      # a bad port raises UserError: no row
-        job_id = self.log.start(file_path=str(Path(self.file).resolve()),
-                                file_sha256=info.sha256, port=self.port, baud=self.baud,
-                                lines_total=info.commands, foam=info.header,
-                                start_line=self.start_line, resume_of=self.resume_of)
+        reader = self._reader = _Reader(self.file, info, self._file_key)   # changed: UserError
+        try:
+            transport = Transport(self.port, self.baud, dtr_reset=self.dtr_reset)
+            transport.open()                      # a bad port raises UserError: no row
+        except BaseException:
+            reader.close()
+            raise
+        try:
+            job_id = self.log.start(file_path=str(Path(self.file).resolve()),
+                                    file_sha256=info.sha256, port=self.port, baud=self.baud,
+                                    lines_total=info.commands, foam=info.header,
+                                    start_line=self.start_line, resume_of=self.resume_of)
+        except sqlite3.Error as e:
+            reader.close()
+            transport.close()
+            raise UserError(f"cannot write the job log {self.log.path} ({e}); nothing was sent: "
+                            "try again, or pass another --db PATH") from None
+        except BaseException:
+            reader.close()
+            transport.close()
+            raise
         self.job_id = job_id
-        transcript = Transcript(self.log.transcript_path(job_id))
+        transcript = self._transcript = Transcript(self.log.transcript_path(job_id))
         transcript.note(f"job {job_id}: {self.file} sha256 {info.sha256} "
                         f"{info.commands} commands, start after line {self.start_line}")
         session = Session(transport, self.config, transcript=transcript, clock=self.clock)
         self.controls.urgent = lambda: transport.write(b"M112\n")
-        session.protocol.open(self.clock(), ask_position=self.resume_of is not None)
+        self._set_lock_wait(self.progress_lock_wait)
         try:
+            session.protocol.open(self.clock(), ask_position=self.resume_of is not None)
             return self._loop(session, transcript, job_id)
-        except BaseException as e:
+        except Exception as e:
             msg = f"host error: {type(e).__name__}: {e}"
+            msg += "; " + self._end_after_host_error(session, transcript)
             self._finish(session, job_id, "failed", msg)
+            raise
+        except BaseException as e:
+            self._finish(session, job_id, "failed", f"host error: {type(e).__name__}: {e}")
             raise
         finally:
             self.controls.urgent = None
+            self._set_lock_wait(db.LOCK_WAIT_S)
             transcript.close()
             session.close()
+            reader.close()
 
     def _loop(self, session: Session, transcript: Transcript, job_id: int) -> JobResult:
         proto, clock = session.protocol, self.clock
-        commands = None
-        ordinal = self.confirmed_before
+        reader = self._reader
+        streaming = False
+        ordinal = self.confirmed_before    # commands of the file up to the one sent (M110s too)
+        streamed = 0                       # lines of the file this job sent: the first one's N is first_n
         first_n_saved = False
         self._last_line = self.start_line
         self._confirmed = self.confirmed_before
@@ -279,36 +531,47 @@ class PrintJob:
             if state == "cancelled":
                 return self._finish(session, job_id, "cancelled", self._cancelled_connecting())
             proto.hold = paused and state == "printing"
-            # ---- feed the protocol a little ahead of the window
+            # ---- feed the protocol a little ahead of the window, from the file the job hashed
             if state == "printing" and not paused and not eof:
-                if commands is None:
-                    commands = iter_commands(self.file, after_line=self.start_line)
+                if not streaming:
+                    reader.start(after_line=self.start_line)
+                    streaming = True
                 depth = 2 * proto.window + 2
-                while proto.pending < depth:
-                    try:
-                        line_no, cmd = next(commands)
-                    except StopIteration:
+                while proto.pending < depth and not eof:
+                    batch = reader.take(depth - proto.pending)
+                    # before any line of the batch goes out: is it still the file that was hashed?
+                    why = reader.changed()
+                    if why is None and reader.eof:
+                        why = reader.end_check()
+                    if why is not None:
+                        state = self._stop_changed(session, transcript, why, at_end=reader.eof)
+                        break
+                    for line_no, cmd in batch:
+                        ordinal += 1
+                        if cmd.upper().startswith("M110"):
+                            transcript.note(f"skipped line {line_no}: M110 would renumber mid-job")
+                            continue
+                        proto.send(cmd, (ordinal, line_no, streamed))
+                        streamed += 1
+                    if reader.eof:
                         eof = True
                         proto.send("M400")       # the last ok comes after the last move
-                        break
-                    if cmd.upper().startswith("M110"):
-                        transcript.note(f"skipped line {line_no}: M110 would renumber mid-job")
-                        ordinal += 1
-                        continue
-                    ordinal += 1
-                    proto.send(cmd, (ordinal, line_no))
             # ---- move bytes, handle what came back
             events = session.step(0.02 if proto.in_flight or proto.pending else 0.1)
             for ev in events:
                 if isinstance(ev, Confirmed):
-                    if not first_n_saved and isinstance(ev.tag, tuple):
+                    if isinstance(ev.tag, _End):
+                        transcript.note(END_NOTE + self.end_sequence[ev.tag.i])
+                    elif not first_n_saved and isinstance(ev.tag, tuple):
                         first_n_saved = True
-                        self.log.set_first_n(job_id, ev.n - (ev.tag[0] - self.confirmed_before - 1))
+                        first_n = ev.n - ev.tag[2]      # the line number of this job's first line
+                        self._db_write("first_n", lambda n=first_n: self.log.set_first_n(job_id, n))
                 elif isinstance(ev, Connected):
                     fw = ev.firmware
-                    self.log.connected(job_id, printer=fw.get("MACHINE_TYPE"),
-                                       firmware=fw.get("FIRMWARE_NAME"),
-                                       capabilities=ev.capabilities)
+                    self._printer = fw.get("MACHINE_TYPE")
+                    self._db_write("connected", lambda fw=fw, caps=ev.capabilities: self.log.connected(
+                        job_id, printer=fw.get("MACHINE_TYPE"), firmware=fw.get("FIRMWARE_NAME"),
+                        capabilities=caps))
                     transcript.note(f"connected: {fw.get('FIRMWARE_NAME', '?')}, "
                                     f"window {ev.window}")
                     self.on_message(f"connected to {fw.get('FIRMWARE_NAME') or 'printer'}"
@@ -338,6 +601,9 @@ class PrintJob:
                 elif isinstance(ev, Notice):
                     transcript.note(f"{ev.kind}: {ev.message}")
                 elif isinstance(ev, Fatal):
+                    if ev.kind == "too_long":
+                        # the printer is fine and took the lines before it: their oks come
+                        self._drain(session)
                     self._take_confirmed(proto)
                     outcome = _FATAL_OUTCOME.get(ev.kind, "failed")
                     msg = ev.message
@@ -363,9 +629,11 @@ class PrintJob:
             self.eta.busy(now, proto.busy)
             if now - last_db >= 1.0:
                 last_db = now
-                self.log.progress(job_id, lines_confirmed=self._confirmed,
-                                  last_line=self._last_line, resends=proto.resends,
-                                  errors=proto.errors, timeouts=proto.timeouts)
+                self._db_retry()
+                # a progress write that fails is skipped (the transcript has the confirmations)
+                self._db_write(None, lambda: self.log.progress(
+                    job_id, lines_confirmed=self._confirmed, last_line=self._last_line,
+                    resends=proto.resends, errors=proto.errors, timeouts=proto.timeouts))
             if self.on_progress and now - last_progress >= self.progress_interval:
                 last_progress = now
                 self.on_progress(self._progress(job_id, state if not paused else "paused",
@@ -374,8 +642,18 @@ class PrintJob:
             if state == "cancelled":
                 return self._finish(session, job_id, "cancelled", self._cancelled_connecting())
             if proto.idle and state == "printing" and eof:
+                # every line sent is confirmed: the file's commands, skipped M110s included
+                self._confirmed, self._last_line = ordinal, max(self._last_line,
+                                                                reader.last_command_line)
+                if self._confirmed != self.info.commands:
+                    return self._finish(session, job_id, "failed",
+                                        f"only {self._confirmed} of the file's {self.info.commands} "
+                                        "commands were confirmed")
                 return self._finish(session, job_id, "done", "all lines confirmed")
             if proto.idle and state == "cancelling":
+                if self._stop_why is not None:
+                    return self._finish(session, job_id, "failed",
+                                        self._stop_why.replace("{line}", str(self._last_line)))
                 return self._finish(session, job_id, "cancelled",
                                     f"cancelled by {self._cancelled_by} after file line "
                                     f"{self._last_line}; end sequence sent")
@@ -396,9 +674,52 @@ class PrintJob:
         transcript.note(f"cancel by {by}: M108, then the end sequence")
         self.on_message("cancelling: heaters off, fan off, park, motors off")
         proto.send_now("M108")               # ends an M109/M190 wait (EMERGENCY_PARSER)
-        for cmd in self.end_sequence:
-            proto.send(cmd)
+        self._queue_end(proto)
         return "cancelling"
+
+    def _queue_end(self, proto) -> None:
+        """The end sequence, each line tagged: the transcript notes the ones confirmed."""
+        self._end_queued = True
+        for i, cmd in enumerate(self.end_sequence):
+            proto.send(cmd, _End(i))
+
+    def _stop_changed(self, session: Session, transcript: Transcript, why: str, at_end: bool) -> str:
+        """The file changed under the job: nothing more of it goes out; the end sequence runs, and
+        the job ends ``failed``, saying why (:attr:`_stop_why`).  The new state, ``cancelling``."""
+        proto = session.protocol
+        proto.discard_pending()
+        if at_end:
+            what = "lines of the changed file may have been printed"
+        else:
+            what = "stopped before sending any line of the changed file, after file line {line}"
+        self._stop_why = (f"{self.file} changed while printing ({why}): {what}; end sequence sent; "
+                          "print the file anew")
+        transcript.note(f"stop: {self.file} changed while printing ({why}): the end sequence")
+        self.on_message(f"{self.file} changed while printing ({why}): stopping; "
+                        "heaters off, fan off, park, motors off")
+        self._queue_end(proto)
+        return "cancelling"
+
+    def _end_after_host_error(self, session: Session, transcript: Transcript,
+                              within: float = 10.0) -> str:
+        """The host failed mid-job: try the end sequence (heaters off...) before giving up; what
+        came of it, for the log."""
+        proto = session.protocol
+        try:
+            if proto.state != "ready" or self._end_queued:
+                return "no end sequence sent"
+            proto.discard_pending()
+            proto.hold = False
+            self._queue_end(proto)
+            end = self.clock() + within
+            while not proto.idle and proto.state == "ready" and self.clock() < end:
+                session.step(0.05)
+            if proto.idle:
+                transcript.note("end sequence sent after the host error")
+                return "end sequence sent"
+        except Exception as e:  # noqa: BLE001 - the host error is the one to report
+            return f"the end sequence may not have reached the printer ({type(e).__name__})"
+        return "the end sequence may not have reached the printer"
 
     def _cancelled_connecting(self) -> str:
         """The log message of a job cancelled before the handshake finished."""
@@ -408,15 +729,23 @@ class PrintJob:
         """The printer kept its numbering: go on right after the last line it
         took, without a preamble (heaters, position and E are as they were)."""
         prev = self._prev
-        if prev and prev["outcome"] == "cancelled":
-            transcript.note("the old job was cancelled (its end sequence followed): "
+        if not prev:
+            return False
+        if prev["outcome"] == "cancelled" or self._prev_end:
+            transcript.note("the old job ended with its end sequence (cancelled): "
                             "resuming from its log")
             return False
-        if self.log.jobs_after(prev["id"], besides=self.job_id):
-            transcript.note("another job ran after the old one: the printer's line numbers "
-                            "are not the old job's; resuming from its log")
+        if prev["printer"] and self._printer and prev["printer"] != self._printer:
+            transcript.note(f"the printer is a {self._printer}, the old job's a {prev['printer']}: "
+                            "resuming from its log")
             return False
-        if not prev or prev["first_n"] is None:
+        # a job on another port ran on another printer; one on this port renumbered it
+        if self.log.jobs_after(prev["id"], besides=self.job_id, ports={prev["port"], self.port},
+                               printer=self._printer):
+            transcript.note("another job ran after the old one on its port: the printer's line "
+                            "numbers are not the old job's; resuming from its log")
+            return False
+        if prev["first_n"] is None:
             transcript.note("the printer kept its numbering, but the old job has no first "
                             "line number: resuming from its log")
             return False
@@ -425,7 +754,7 @@ class PrintJob:
             transcript.note("the printer has no line of the old job yet: resuming from its log")
             return False
         line, cmd, reached = prev["start_line"], None, False
-        for i, (no, c) in enumerate(c for c in iter_commands(self.file, prev["start_line"])
+        for i, (no, c) in enumerate(c for c in self._reader.scan(prev["start_line"])
                                     if not c[1].upper().startswith("M110")):
             line, cmd = no, c
             if i == index:
@@ -442,8 +771,9 @@ class PrintJob:
                 return False
         self.start_line = line
         self.preamble = []
-        self.confirmed_before = sum(1 for no, _ in iter_commands(self.file) if no <= line)
-        self.log.restart_at(self.job_id, start_line=line, lines_confirmed=self.confirmed_before)
+        self.confirmed_before = sum(1 for no, _ in self._reader.scan() if no <= line)
+        self._db_write("restart", lambda: self.log.restart_at(
+            self.job_id, start_line=line, lines_confirmed=self.confirmed_before))
         transcript.note(f"reattached: the printer took line N{printer_last_n}, file line {line}; "
                         "streaming on from there")
         self.on_message(f"the printer kept its place: going on after file line {line}")
@@ -462,10 +792,18 @@ class PrintJob:
             session.received.clear()
         return f"no confirmation from the printer within {within:g} s"
 
+    def _drain(self, session: Session) -> None:
+        """The job stops with the printer still taking lines: wait (a response timeout at most)
+        for the oks of the lines in flight, so the log's last line is the last one it took."""
+        proto = session.protocol
+        end = self.clock() + self.config.response_timeout
+        while proto.in_flight and self.clock() < end:
+            session.step(0.05)
+
     def _take_confirmed(self, proto) -> None:
         tag = proto.confirmed_tag
         if isinstance(tag, tuple):
-            self._confirmed, self._last_line = tag
+            self._confirmed, self._last_line = tag[0], tag[1]
 
     def _progress(self, job_id, state, elapsed, temps, proto) -> Progress:
         info = self.info
@@ -478,15 +816,79 @@ class PrintJob:
                         temperatures=dict(temps), resends=proto.resends,
                         printed=self.eta.printed(self._last_line))
 
+    # ------------------------------------------------------------ the job log
+
+    def _set_lock_wait(self, seconds: float) -> None:
+        try:
+            self.log.set_lock_wait(seconds)
+        except sqlite3.Error:
+            pass
+
+    def _db_write(self, key: str | None, write: Callable[[], None]) -> None:
+        """One write to the job log while the job runs.  It never stops the print: where another
+        program holds the database (or it fails otherwise), the write is kept to try again
+        (``key``: the latest of a kind) or, a progress write (``key`` None), skipped: the
+        transcript has every confirmation, and the next progress write the latest."""
+        if key is not None:
+            self._db_pending.pop(key, None)
+        try:
+            write()
+        except sqlite3.Error as e:
+            if key is not None:
+                self._db_pending[key] = write
+            if not self._db_failing:
+                self._db_failing = True
+                if self._transcript is not None:
+                    self._transcript.note(f"job log write failed ({e}): the job goes on")
+                self.on_message(f"warning: cannot write the job log {self.log.path} ({e}): "
+                                "the print goes on; its row is written when it can be")
+        else:
+            if self._db_failing and not self._db_pending:
+                self._db_failing = False
+                if self._transcript is not None:
+                    self._transcript.note("job log written again")
+
+    def _db_retry(self) -> None:
+        for key, write in list(self._db_pending.items()):
+            self._db_write(key, write)
+
     def _finish(self, session: Session, job_id: int, outcome: str, message: str) -> JobResult:
         proto = session.protocol
         self._take_confirmed(proto)
-        try:
-            self.log.finish(job_id, outcome, message, lines_confirmed=self._confirmed,
-                            last_line=self._last_line, resends=proto.resends,
-                            errors=proto.errors, timeouts=proto.timeouts)
-        except Exception:
-            if outcome != "failed":
-                raise
+        progress = {"lines_confirmed": self._confirmed, "last_line": self._last_line,
+                    "resends": proto.resends, "errors": proto.errors, "timeouts": proto.timeouts}
         self.on_message(f"job {job_id}: {outcome}: {message}")
+        error = self._write_final(job_id, outcome, message, progress)
+        if error is not None:
+            if self._transcript is not None:
+                self._transcript.note(f"the job log could not be written: {error}")
+            self.on_message(f"warning: job {job_id} {outcome}, but the job log {self.log.path} "
+                            f"could not be written ({error}): its row still says running; "
+                            f"the transcript {self.log.transcript_path(job_id)} has every line")
         return JobResult(job_id, outcome, message, self._confirmed, self._last_line)
+
+    def _write_final(self, job_id: int, outcome: str, message: str, progress: dict) -> str | None:
+        """The job's outcome in its row (and the writes still pending), another program holding
+        the database tried again, with backoff, for :attr:`final_write_s`; None once written, else
+        why not."""
+        end = time.monotonic() + self.final_write_s
+        pause = 0.1
+        while True:
+            left = end - time.monotonic()
+            self._set_lock_wait(max(0.0, min(db.LOCK_WAIT_S, left)))
+            try:
+                for key, write in list(self._db_pending.items()):
+                    try:
+                        write()
+                    except sqlite3.Error as e:
+                        if db.is_locked(e):
+                            raise
+                        # failed otherwise: the row keeps what it had; the outcome still goes in
+                    del self._db_pending[key]
+                self.log.finish(job_id, outcome, message, **progress)
+                return None
+            except sqlite3.Error as e:
+                if not db.is_locked(e) or time.monotonic() + pause >= end:
+                    return str(e)
+                time.sleep(pause)
+                pause = min(2 * pause, 2.0)

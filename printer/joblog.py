@@ -71,6 +71,21 @@ class Transcript:
         return found
 
     @staticmethod
+    def notes(path: Path, prefix: str) -> list[str]:
+        """The host notes (``#``) of a transcript that begin with ``prefix``, without it, in order."""
+        out = []
+        mark = f" # {prefix}"
+        try:
+            with open(path, "r", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    i = line.find(mark)
+                    if i >= 0 and line[:i].replace(".", "", 1).isdigit():
+                        out.append(line[i + len(mark):].rstrip("\n"))
+        except FileNotFoundError:
+            pass
+        return out
+
+    @staticmethod
     def last_confirmed(path: Path) -> int:
         """The highest ``# confirmed <line>`` in a transcript (0 if none)."""
         best = 0
@@ -97,6 +112,12 @@ class JobLog:
 
     def close(self) -> None:
         self.conn.close()
+
+    def set_lock_wait(self, seconds: float) -> None:
+        """How long a write waits for another program's write lock before it fails with
+        ``database is locked`` (:func:`printer.db.is_locked`); :data:`printer.db.LOCK_WAIT_S` at first.
+        A running job waits briefly (the printer must not starve), then longer for its last write."""
+        self.conn.execute(f"PRAGMA busy_timeout = {max(0, int(seconds * 1000))}")
 
     def __enter__(self) -> "JobLog":
         return self
@@ -181,10 +202,26 @@ class JobLog:
                             "list jobs with 'foamslicer printer jobs'")
         return dict(row)
 
-    def jobs_after(self, job_id: int, besides: int | None = None) -> int:
-        """How many jobs began after ``job_id`` (not counting ``besides``)."""
-        return self.conn.execute("SELECT count(*) FROM print_jobs WHERE id > ? AND id != ?",
-                                 (job_id, besides if besides is not None else -1)).fetchone()[0]
+    def jobs_after(self, job_id: int, besides: int | None = None, *,
+                   ports=None, printer: str | None = None) -> int:
+        """How many jobs began after ``job_id`` (not counting ``besides``).
+
+        With ``ports``, only jobs on one of those ports count: a job on another port ran on another
+        printer (two printers on one host share the log).  With ``printer`` (a ``MACHINE_TYPE``), a
+        job whose row names another printer does not count either: it was another machine on that
+        port (plugged in while this one was out).  A job whose printer is unknown (it never
+        connected) counts.  The same machine type is no proof of the same machine: identical
+        printers report the same name, so on another port it does not count."""
+        sql = "SELECT count(*) FROM print_jobs WHERE id > ? AND id != ?"
+        args: list = [job_id, besides if besides is not None else -1]
+        if ports is not None:
+            ports = sorted(set(ports))
+            sql += f" AND port IN ({','.join('?' * len(ports))})"
+            args += ports
+        if printer:
+            sql += " AND (printer IS NULL OR printer = ?)"
+            args.append(printer)
+        return self.conn.execute(sql, args).fetchone()[0]
 
     def resumed_by(self, job_id: int) -> dict | None:
         """The newest job that resumed ``job_id`` (None if none did)."""

@@ -12,8 +12,18 @@ matches.  The host keeps one fixed text per line number, so a printer that
 asks for a line again (``Resend: n`` or ``rs n``) can never execute a line
 twice or skip one; the host only has to resend from the asked line, not
 finish before the printer confirmed the last line, and never renumber
-mid-job.  Nothing here relies on the wording of an error message: errors are
-counted, ``Resend:``/``rs`` drive the resends and timeouts drive recovery.
+mid-job.  Recovery relies on no error's wording: errors are counted,
+``Resend:``/``rs`` drive the resends and timeouts drive recovery.  Only
+Marlin's own words for a printer that stopped or halted itself
+(:func:`printer_stopped`: ``Printer halted``, ``Printer stopped due to
+errors``, a heater's ``MAXTEMP triggered, system stopped!``) end the session,
+as ``halted``; the ``ok``s after them confirm nothing, since a stopped
+Marlin acknowledges the moves it refuses.
+
+A heating wait (``M109``/``M190``/``M191``, or ``M303`` autotuning) holds its
+``ok`` for minutes; Marlin says ``T:... W:?`` meanwhile, Prusa's firmware
+``T:... E:0 B:...``: any temperature report while such a line is unconfirmed
+counts as the printer working on it.
 
 Flow control counts ``ok``: each ``ok`` confirms the oldest line in flight,
 or, with ``ok N<n>`` (Marlin 2 ADVANCED_OK), every line up to ``n``.  The
@@ -33,7 +43,8 @@ from collections import deque
 from dataclasses import dataclass
 
 __all__ = [
-    "checksum", "format_line", "clean_command", "parse_temperatures",
+    "checksum", "format_line", "clean_command", "parse_temperatures", "printer_stopped",
+    "is_heating_wait",
     "MAX_CMD_SIZE", "wire_length", "max_command_length",
     "Config", "MarlinProtocol",
     "Connected", "Confirmed", "Temperatures", "HostAction", "Fatal", "Notice",
@@ -86,14 +97,15 @@ _NUMBERED = re.compile(r"^N\d+\s*(.*)$", re.IGNORECASE)
 def clean_command(raw: str) -> str:
     """A G-code line as it goes on the wire: comment, blanks, number gone.
 
-    Strips ``;`` comments, surrounding whitespace, an existing ``N<n>`` line
-    number and ``*<checksum>``.  Returns ``""`` for a line with nothing to
-    send.
+    Strips ``;`` comments, surrounding whitespace, a byte order mark
+    (``\ufeff``, which a file read as plain UTF-8 starts with when Notepad wrote
+    it), an existing ``N<n>`` line number and ``*<checksum>``.  Returns ``""``
+    for a line with nothing to send.
     """
     semi = raw.find(";")
     if semi >= 0:
         raw = raw[:semi]
-    line = raw.strip()
+    line = raw.strip().lstrip("\ufeff").strip()
     if not line:
         return ""
     if line[0] in "Nn":
@@ -103,6 +115,35 @@ def clean_command(raw: str) -> str:
         if m:
             line = m.group(1).strip()
     return line
+
+
+#: lines a printer that stopped or halted itself says (lower case), Marlin's ``STR_ERR_STOPPED``,
+#: ``STR_ERR_KILLED``, and what a heater error says before ``kill()`` or ``stop()``
+#: (``Error:MAXTEMP triggered, system stopped! Heater_ID: 0``, Marlin 1.0's ``Extruder switched
+#: off. MINTEMP triggered !``)
+_STOPPED_ANYWHERE = ("printer stopped due to errors",)     # Marlin 2 echoes it bare on each refused move
+_STOPPED_ERRORS = ("halted", "kill", "system stopped", "thermal runaway", "maxtemp", "mintemp",
+                   "heating failed", "heater switched off")
+
+
+def printer_stopped(line: str) -> bool:
+    """True for a line that says the printer stopped or halted itself: it runs no more moves
+    until it is restarted (``M999`` or a reset).  Line errors (``checksum mismatch``, ``Line
+    Number is not Last Line Number+1``), ``Unknown command`` and other errors are not."""
+    text = line.strip()
+    low = text.lower()
+    if any(m in low for m in _STOPPED_ANYWHERE) or text.startswith("!!"):
+        return True
+    return low.startswith("error") and any(m in low for m in _STOPPED_ERRORS)
+
+
+#: commands whose ``ok`` comes only after a heating wait, which reports temperatures meanwhile
+_HEATING_WAIT = re.compile(r"^\s*M(109|190|191|303)(?!\d)", re.IGNORECASE)
+
+
+def is_heating_wait(command: str) -> bool:
+    """``M109``, ``M190``, ``M191`` (wait for a temperature) or ``M303`` (PID autotune)."""
+    return bool(_HEATING_WAIT.match(command))
 
 
 _TEMP = re.compile(r"(?<![@\w])(T\d*|B|C|P|R|A)\s*:\s*(-?\d+(?:\.\d*)?)(?:\s*/\s*(-?\d+(?:\.\d*)?))?")
@@ -232,6 +273,7 @@ class MarlinProtocol:
         self.lines_sent = 0
         self.busy = False
         self.hold = False                    # paused: queued commands wait (resends do not)
+        self._stopped = False                # the printer said it stopped (printer_stopped)
         # line bookkeeping
         self._next_n = 0
         self._send_pos = 0
@@ -386,6 +428,8 @@ class MarlinProtocol:
         after_resend, self._after_resend = self._after_resend, False
         low = text.lower()
         if low.startswith("ok"):
+            if self._stopped:
+                return                        # a stopped printer's ok: the line was refused
             self._progress(now)
             self._on_ok(text, after_resend, now)
         elif _RESEND.match(text):
@@ -398,13 +442,15 @@ class MarlinProtocol:
                 self._on_resend(int(_RESEND.match(text).group(1)), now)
         elif low.startswith("start"):
             self._on_start(now)
-        elif low.startswith("error") or text.startswith("!!"):
+        elif printer_stopped(text):
             self._progress(now)
             self.errors += 1
-            if "halted" in low or "kill" in low or text.startswith("!!"):
-                self._fatal("halted", f"printer halted: {text}")
-            else:
-                self._emit(Notice("error", text))
+            self._stopped = True             # its oks from now on acknowledge refused lines
+            self._fatal("halted", f"printer halted: {text}")
+        elif low.startswith("error"):
+            self._progress(now)
+            self.errors += 1
+            self._emit(Notice("error", text))
         elif low.startswith("echo:busy") or low.startswith("busy"):
             self._progress(now)
             self.busy = True
@@ -425,7 +471,7 @@ class MarlinProtocol:
         else:
             temps = parse_temperatures(text)
             if temps and ("T" in text[:4] or text.startswith(("B:", "T"))):
-                if " W:" in text:           # M109/M190 waiting: busy heating
+                if " W:" in text or self._heating_unconfirmed():    # busy heating
                     self._progress(now)
                     self.busy = True
                 self.temperatures.update(temps)
@@ -495,6 +541,16 @@ class MarlinProtocol:
         self._last_progress = self._last_answer = now
         self._unanswered = 0
         self.answered = True
+
+    def _heating_unconfirmed(self) -> bool:
+        """A heating wait (:func:`is_heating_wait`) is among the lines sent and not confirmed
+        (after a probe too, which puts only the oldest of them back on the wire)."""
+        for n in range(max(self.acked_through + 1, self._next_n - 2 * self.config.max_window - 4),
+                       self._next_n):
+            item = self._history.get(n)
+            if item is not None and is_heating_wait(item[0]):
+                return True
+        return False
 
     def _fatal(self, kind: str, message: str) -> None:
         if self.state != "halted":
@@ -758,6 +814,12 @@ class MarlinProtocol:
             return "lost", f"printer lost: nothing heard for {silent:.1f} s"
         n = self.acked_through + 1
         cmd = self._history.get(n, ("?", None))[0]
+        if is_heating_wait(cmd):
+            return "unanswered", (f"the printer stopped answering: no ok for line {n} ({cmd!r}), a "
+                                  f"heating wait, in {now - self._last_answer:.1f} s, and no "
+                                  "temperature report while it heats, though it still says other "
+                                  "things (wait, echoes): the firmware stuck, or one that reports "
+                                  "nothing while it heats (give it a --timeout longer than the heating)")
         return "unanswered", (f"the printer stopped answering: no ok for line {n} ({cmd!r}) in "
                               f"{now - self._last_answer:.1f} s, though it still says other "
                               "things (temperature reports, wait): a line longer than its "

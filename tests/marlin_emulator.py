@@ -21,7 +21,12 @@ host can tell:
   byte), since a pty itself has no baud limit;
 - faults (:class:`Faults`): corrupted bytes either way, lost ``ok``, an error
   without its ``ok``, a reset (``start``) or a disconnect after a given line,
-  a halt, host actions.
+  a halt, Marlin's ``Stopped`` state (``stop_at``: moves refused, still
+  acknowledged, until ``M999``), host actions;
+- ``heat_report="prusa"``: heating waits report as Prusa's firmware does
+  (``T:... E:0 W:?`` for ``M109``, ``T:... E:0 B:...`` for ``M190``: no ``W:``);
+- ``strip_comments``: Marlin's reader drops a line from ``;`` on, its
+  checksum with it.
 
 :class:`Dialect` words errors and resend requests differently (``rs <n>``,
 no ``ok`` after an error) to check that the host only relies on
@@ -57,6 +62,7 @@ class Faults:
     disconnect_at: int | None = None  # close the port after executing line N
     replug_after: float | None = None  # then, with its state kept, a new port after this
     halt_at: int | None = None     # ``Error:Printer halted`` after line N
+    stop_at: int | None = None     # Marlin's stop() after line N: moves refused until M999
     actions: dict = field(default_factory=dict)  # line N -> ``//action:`` name
     seed: int = 1
 
@@ -84,6 +90,9 @@ OTHER_DIALECT = Dialect(advanced_ok=False, resend="rs {n}", ok_after_error=False
                         autoreport_temp=False, emergency_parser=False)
 
 _WORD = re.compile(r"([A-Z])([-+]?\d*\.?\d+)")
+#: Marlin's STR_ERR_STOPPED
+STR_ERR_STOPPED = ("Printer stopped due to errors. Fix the error and use M999 to restart. "
+                   "(Temperature is reset. Set it after restarting)")
 _PRINTABLE = (string.ascii_letters + string.digits + " .-*:").encode()
 
 
@@ -103,7 +112,8 @@ class MarlinEmulator:
                  boot_delay: float | None = 0.2, busy_interval: float = 2.0,
                  move_time_scale: float = 0.0, dwell_scale: float = 1.0,
                  home_time: float = 0.0, heat_rate: float = 50.0,
-                 report_interval: float = 1.0):
+                 report_interval: float = 1.0, heat_report: str = "marlin",
+                 strip_comments: bool = False):
         self.baud = baud
         self.pace = pace
         self.bt = 10.0 / baud
@@ -119,6 +129,9 @@ class MarlinEmulator:
         self.home_time = home_time
         self.heat_rate = heat_rate
         self.report_interval = report_interval
+        self.heat_report = heat_report
+        self.strip_comments = strip_comments
+        self.refused: list[str] = []       # moves a stopped printer acknowledged, not ran
         self.rng = random.Random(self.faults.seed)
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
@@ -150,6 +163,7 @@ class MarlinEmulator:
         self.autoreport = 0.0
         self.next_report = math.inf
         self.halted = False
+        self.stopped = False                # Marlin's MF_STOPPED: moves refused until M999
         self.last_input = now
         self.next_wait = 0.0                # NO_TIMEOUTS: the next ``wait`` when idle
         if first and self.boot_delay is not None:
@@ -284,6 +298,8 @@ class MarlinEmulator:
                 return
             raw = bytes(self.rx[:i])
             del self.rx[:i + 1]
+            if self.strip_comments and b";" in raw:
+                raw = raw[:raw.find(b";")]      # Marlin: a comment runs to the end of the line
             text = raw.decode("latin-1").strip()
             if not text:
                 continue
@@ -343,7 +359,13 @@ class MarlinEmulator:
         code, p = self._words(cmd)
         job = {"n": n, "cmd": cmd, "code": code, "until": now, "wait": None,
                "next_busy": now + self.busy_interval, "reply": None}
-        if code in ("G0", "G1", "G2", "G3"):
+        if self.stopped and code in ("G0", "G1", "G2", "G3"):
+            # Marlin 2's queue: "Movement commands give an alert when the machine is stopped"
+            self._say(STR_ERR_STOPPED)
+            job["refused"] = True
+        elif code == "M999":
+            self.stopped = False
+        elif code in ("G0", "G1", "G2", "G3"):
             if self.move_time_scale > 0:
                 dist = math.sqrt(sum(p.get(a, 0.0) ** 2 for a in "XYZ")) or 1.0
                 feed = p.get("F", 3000.0) / 60.0
@@ -417,15 +439,23 @@ class MarlinEmulator:
                 return False
             if now >= job.get("next_temp", 0.0):
                 job["next_temp"] = now + self.report_interval
-                self._say(" " + self._temp_text() + " W:?")
+                if self.heat_report == "prusa":
+                    t, b = self.temps["T"], self.temps["B"]
+                    self._say(f"T:{t[0]:.1f} E:0 W:?" if job["heater"] == "T"
+                              else f"T:{t[0]:.1f} E:0 B:{b[0]:.1f}")
+                else:
+                    self._say(" " + self._temp_text() + " W:?")
             job["next_busy"] = now + self.busy_interval
             return True
         return False
 
     def _ack(self, job: dict, now: float) -> None:
         self.queue.popleft()
-        self.executed.append(job["cmd"])
-        self.executed_n.append(job["n"])
+        if job.get("refused"):
+            self.refused.append(job["cmd"])
+        else:
+            self.executed.append(job["cmd"])
+            self.executed_n.append(job["n"])
         if job["reply"]:
             self._say(job["reply"], "ok")
         elif self.dialect.advanced_ok:
@@ -442,12 +472,25 @@ class MarlinEmulator:
             if f.halt_at == n:
                 f.halt_at = None
                 self._kill("Error:Printer halted. kill() called!")
+            if f.stop_at == n:
+                f.stop_at = None
+                self.stop()
             if f.reset_at == n:
                 f.reset_at = None
                 self.reset(now)
             elif f.disconnect_at == n:
                 f.disconnect_at = None
                 self.disconnect()
+
+    def stop(self) -> None:
+        """Marlin's ``stop()`` (a heater error on a build that stops rather than kills): heaters
+        off, ``Error:`` and the message once, then every move refused (and acknowledged)."""
+        if not self.stopped:
+            self.stopped = True
+            self.stats["stopped"] = self.stats.get("stopped", 0) + 1
+            for v in self.temps.values():
+                v[1] = 0.0
+            self._say("Error:" + STR_ERR_STOPPED)
 
     def _kill(self, message: str) -> None:
         self.halted = True
@@ -580,7 +623,7 @@ class MarlinEmulator:
             self.step(time.monotonic())
 
     def results(self) -> dict:
-        return {"executed": self.executed, "executed_n": self.executed_n,
+        return {"executed": self.executed, "executed_n": self.executed_n, "refused": self.refused,
                 "stats": dict(self.stats), "port": self.port}
 
 

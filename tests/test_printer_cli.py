@@ -16,6 +16,7 @@ from marlin_emulator import EmulatorProcess, Faults
 from test_printer_stream import job_moves, run_job, write_job
 
 from printer import cli
+from printer.joblog import JobLog
 from slicer.durations import format_duration
 
 
@@ -147,9 +148,12 @@ def test_a_port_in_use_is_refused_and_the_running_print_is_untouched(tmp_path, c
         t.start()
         for _ in range(200):                     # until the first job streams
             time.sleep(0.02)
-            if db.exists() and sqlite3.connect(db).execute(
-                    "SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]:
-                break
+            try:                                 # (the file may be there before its tables)
+                if db.exists() and sqlite3.connect(db).execute(
+                        "SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]:
+                    break
+            except sqlite3.OperationalError:
+                continue
         rc = cli.main(["print", str(other), "--port", emu.port, "--baud", "250000", "--db", str(db),
                        "--no-progress", "--connect-timeout", "0.5"])
         err = capsys.readouterr().err.strip().splitlines()
@@ -298,3 +302,147 @@ def test_socket_url_port(tmp_path, capsys):
             os.close(tty_fd)
             server.close()
     assert rc == 0 and "ok T:20.00" in capsys.readouterr().out
+
+
+def _print(gcode, emu, db, *more):
+    rc = cli.main(["print", str(gcode), "--port", emu.port, "--baud", str(emu.emu.baud), "--db", str(db),
+                   "--no-progress", "--connect-timeout", "0.5", *more])
+    return rc
+
+
+def test_prusa_style_bed_heating_is_the_printer_at_work(tmp_path, capsys):
+    """Prusa's firmware heats the bed (M190) reporting ``T:.. E:0 B:..``, no ``W:``, and no ok until
+    it is warm: neither ``print`` nor ``printer send "M190 S60"`` gives up on it (both failed
+    after 4 x --timeout, blaming the line's length: an MK3 failed every cold start)."""
+    gcode = tmp_path / "heat.gcode"
+    moves = [f"G1 X{i}.5 Y{i % 7}.5 E{i * 0.01:.2f}" for i in range(20)]
+    gcode.write_text("M140 S60\nM104 S60\nM190 S60\nM109 S60\nG28\nG92 E0\n" + "\n".join(moves) + "\n")
+    db = tmp_path / "db.sqlite"
+    # 40 degrees at 15 a second: 2.7 s of heating, against --timeout 0.3 (lost after about 1.2 s)
+    with EmulatorProcess(baud=250_000, heat_report="prusa", heat_rate=15.0, report_interval=0.1) as emu:
+        rc = _print(gcode, emu, db, "--timeout", "0.3")
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        rc_send = cli.main(["printer", "send", "M140 S80", "M190 S80", "--port", emu.port, "--baud", "250000",
+                            "--connect-timeout", "0.5", "--timeout", "0.3", "--no-reset"])
+        sent = capsys.readouterr()
+        res = emu.stop()
+    assert rc == 0 and out["outcome"] == "done", out
+    assert job_moves(res["executed"], moves) == moves
+    assert rc_send == 0, sent.err
+    assert "E:0 B:" in sent.out and sent.out.strip().splitlines()[-1].startswith("ok")
+    assert res["executed"][-1] == "M190 S80"
+
+
+def test_a_printer_in_its_stopped_state_ends_the_job_halted(tmp_path, capsys):
+    """Marlin's Stopped state (``Error:Printer stopped due to errors...``) acknowledges every move
+    and runs none: the job ends halted with the firmware's words, exit 1, and the log's lines are
+    the ones the printer ran (the job once ended ``done``, 78 moves of 100 refused)."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 100, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000, faults=Faults(stop_at=30)) as emu:
+        rc = _print(gcode, emu, db)
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        res = emu.stop()
+    assert rc == 1 and out["outcome"] == "halted"
+    assert out["message"].startswith("printer halted: Error:Printer stopped due to errors. Fix the error "
+                                     "and use M999 to restart.")
+    ran = job_moves(res["executed"], moves)
+    assert ran == moves[:len(ran)] and len(ran) < len(moves)
+    row = JobLog(db).get(out["job"])
+    assert row["outcome"] == "halted" and row["lines_confirmed"] == out["confirmed"] < row["lines_total"]
+    # the log confirmed what ran, no more: the moves refused (and acknowledged) are not
+    from printer.gcodeinfo import iter_commands
+    assert res["executed"][:3] == ["M110 N0", "M115", "M155 S2"] and res["refused"]
+    assert res["executed"][3:] == [c for _, c in iter_commands(str(gcode))][:out["confirmed"]]
+
+
+def test_send_cleans_its_commands_as_print_does(capsys):
+    """``printer send "M105 ; read temps"``: Marlin reads a comment to the end of the line, the
+    checksum with it, and refused the line 25 times (blaming the cable): the comment never goes out."""
+    with EmulatorProcess(baud=250_000, strip_comments=True) as emu:
+        rc = cli.main(["printer", "send", "M105 ; read temps", "  N7 M115*99 ", "--port", emu.port,
+                       "--baud", "250000", "--connect-timeout", "0.5", "--timeout", "0.5"])
+        captured = capsys.readouterr()
+        res = emu.stop()
+    assert rc == 0, captured.err
+    assert "ok T:20.00" in captured.out and "FIRMWARE_NAME" in captured.out
+    assert res["executed"][-2:] == ["M105", "M115"] and res["stats"]["line_errors"] == 0
+
+
+@pytest.mark.parametrize("commands, message", [
+    ([""], "nothing to send: '' is blank or only a comment"),
+    (["   "], "nothing to send"),
+    (["; only a comment"], "nothing to send"),
+    (["M105", ""], "nothing to send: command 2 ('') is blank or only a comment"),
+])
+def test_send_with_nothing_to_send_is_one_line(capsys, commands, message):
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["printer", "send", *commands, "--port", emu.port, "--connect-timeout", "0.5"])
+        res = emu.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+    assert res["stats"]["bytes_in"] == 0                    # the port was never written
+
+
+def test_send_counts_a_commands_bytes_against_the_buffer(capsys):
+    """``M117`` with 45 ``ü``: 50 characters, 95 bytes on the wire, more than the 88 a command of
+    ``printer send`` can hold: one line before the port opens, not a failure on the printer."""
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["printer", "send", "M117 " + "ü" * 45, "--port", emu.port, "--connect-timeout", "0.5"])
+        err = capsys.readouterr().err.strip().splitlines()
+        ok = cli.main(["printer", "send", "M117 " + "ü" * 41, "--port", emu.port, "--baud", "250000",
+                       "--connect-timeout", "0.5"])
+        res = emu.stop()
+    assert rc == 2 and len(err) == 1 and "command 1:" in err[0] and "95 bytes" in err[0], err
+    assert "MAX_CMD_SIZE 96" in err[0]
+    # 87 bytes fit, and go out as UTF-8 (the emulator reads bytes as Latin-1)
+    assert ok == 0 and res["executed"][-1] == ("M117 " + "ü" * 41).encode().decode("latin-1")
+
+
+def test_a_byte_order_mark_never_reaches_the_printer(tmp_path, capsys):
+    """A file saved by Notepad starts with a UTF-8 BOM: the header behind it is read, the first
+    command goes out without it, and the hash is the file's."""
+    import hashlib
+
+    gcode = tmp_path / "bom.gcode"
+    data = b"\xef\xbb\xbf; foamslicer: foam = cone\nG28\nG1 X1 Y1\n"
+    gcode.write_bytes(data)
+    bare = tmp_path / "bare.gcode"
+    bare.write_bytes(b"\xef\xbb\xbfG28\nG1 X2 Y2\n")
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000) as emu:
+        rcs = [_print(gcode, emu, db), _print(bare, emu, db)]
+        res = emu.stop()
+    jobs = [json.loads(line)["job"] for line in capsys.readouterr().out.strip().splitlines()]
+    assert rcs == [0, 0]
+    assert [c for c in res["executed"] if c.startswith("G")] == ["G28", "G1 X1 Y1", "G28", "G1 X2 Y2"]
+    with JobLog(db) as log:
+        row = log.get(jobs[0])
+    assert json.loads(row["foam"]) == {"foam": "cone"}
+    assert row["file_sha256"] == hashlib.sha256(data).hexdigest()
+
+
+def test_a_crlf_file_logs_its_own_hash_and_resumes(tmp_path, capsys):
+    """The log holds the file's SHA-256 (``sha256sum``'s), CRLF line endings included, and the
+    resume's check that the file is the same agrees with it."""
+    import hashlib
+
+    gcode = tmp_path / "crlf.gcode"
+    moves = write_job(gcode, 300, heat=False)
+    data = gcode.read_bytes().replace(b"\n", b"\r\n")
+    gcode.write_bytes(data)
+    db = str(tmp_path / "db.sqlite")
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=150)) as emu:
+        rc = _print(gcode, emu, db)
+        first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert rc == 1 and first["outcome"] == "reset"
+        rc = cli.main(["print", "--resume", str(first["job"]), "--db", db, "--no-progress",
+                       "--connect-timeout", "0.5", "--resume-home", "none"])
+        second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        res = emu.stop()
+    assert rc == 0 and second["outcome"] == "done"
+    assert job_moves(res["executed"], moves) == moves
+    with JobLog(db) as log:
+        assert {log.get(j)["file_sha256"] for j in (first["job"], second["job"])} == {
+            hashlib.sha256(data).hexdigest()}

@@ -88,3 +88,65 @@ def test_resume_preamble_per_homing_mode():
         c.startswith(("G28", "G92 Z")) for c in resume_preamble(st, "none"))
     with pytest.raises(UserError, match="resume homing"):
         resume_preamble(st, "z")
+
+
+@pytest.mark.parametrize("data", [
+    b"; foamslicer: foam = cone\r\nG28\r\nG1 X1 Y1 ; move\r\n",          # Windows line endings
+    b"\xef\xbb\xbf; foamslicer: foam = cone\nG28\nG1 X1 Y1\n",            # a byte order mark
+    b"; foamslicer: foam = cone\nM117 D\xfcse\rG28\nG1 X1 Y1",           # Latin-1, a lone CR, no last newline
+])
+def test_the_hash_is_the_files_bytes_hash(tmp_path, data):
+    """The log's SHA-256 is ``sha256sum``'s: of the bytes, not of the lines as read (newlines
+    translated, a byte order mark dropped)."""
+    import hashlib
+
+    path = tmp_path / "a.gcode"
+    path.write_bytes(data)
+    info = read_info(str(path))
+    assert info.sha256 == hashlib.sha256(data).hexdigest()
+    assert info.header == {"foam": "cone"}
+
+
+def test_a_byte_order_mark_is_no_part_of_the_first_line(tmp_path):
+    """Notepad's UTF-8 BOM: the header behind it is read, the command behind it goes out without it."""
+    path = tmp_path / "bom.gcode"
+    path.write_bytes(b"\xef\xbb\xbf; foamslicer: foam = cone\nG28\n")
+    info = read_info(str(path))
+    assert info.header == {"foam": "cone"} and info.commands == 1
+    path.write_bytes(b"\xef\xbb\xbfG28\nG1 X1\n")
+    assert list(iter_commands(str(path))) == [(1, "G28"), (2, "G1 X1")]
+    assert read_info(str(path)).longest == 5
+
+
+def test_state_at_reads_R_targets_and_waits_as_the_file_did(tmp_path):
+    """``M109 R``/``M190 R`` set the target as ``S`` does (and wait for cooling too): the preamble
+    heats to it and waits the same way; ``S`` wins over ``R`` as in Marlin; ``M104`` has no ``R``."""
+    path = write(tmp_path, "\n".join([
+        "M190 R60", "M104 S200", "M109 R215", "G28", "G1 Z0.2", "G1 X1 Y1 E1",
+        "M109 S210", "M140 S55 R70", "M190 S50 R65", "M104 R100", "G1 X2 Y2 E2",
+    ]) + "\n")
+    st = state_at(path, 6)
+    assert st.bed == 60.0 and st.hotend == {0: 215.0}
+    pre = resume_preamble(st, "xy")
+    assert pre[:4] == ["M140 S60", "M104 T0 S215", "M190 R60", "M109 T0 R215"]
+    st = state_at(path, 11)
+    assert st.bed == 50.0 and st.hotend == {0: 210.0}
+    assert resume_preamble(st, "xy")[:4] == ["M140 S50", "M104 T0 S210", "M190 S50", "M109 T0 S210"]
+
+
+def test_a_second_fan_is_not_the_part_fan(tmp_path):
+    path = write(tmp_path, "\n".join([
+        "M109 S215", "G28", "G1 Z0.2", "M106 S128", "M106 P1 S255", "G1 X1 Y1 E1",
+        "M107 P2", "M106 P0 S200", "G1 X2 Y2 E2", "M107 P1", "M107",
+    ]) + "\n")
+    st = state_at(path, 6)
+    assert st.fan == 128.0 and st.fans == {1: 255.0}
+    pre = resume_preamble(st, "xy")
+    assert pre[pre.index("M106 S128") + 1] == "M106 P1 S255"
+    st = state_at(path, 9)
+    assert st.fan == 200.0 and st.fans == {1: 255.0, 2: 0.0}
+    assert "M107 P2" in resume_preamble(st, "none") and "M106 S200" in resume_preamble(st, "none")
+    st = state_at(path, 11)
+    assert st.fan == 0.0 and st.fans == {1: 0.0, 2: 0.0}
+    pre = resume_preamble(st, "xy")
+    assert "M107" in pre and not any(c.startswith("M106") for c in pre)

@@ -83,3 +83,77 @@ def test_job_rows_and_transcript(tmp_path):
     assert [ln.split(" ", 1)[1] for ln in text] == [
         "> N1 G1 X1*12", "> N2 G1 X2*13", "< ok", "# confirmed 5", "# confirmed 9"]
     assert Transcript.last_confirmed(tmp_path / "jobs" / "1.log") == 9
+
+
+def test_programs_opening_a_new_database_at_once_each_get_it(tmp_path):
+    """Several ``foamslicer print`` started at once on a new job log: each read the schema version
+    (0) before any could write; all but the first then found ``table print_jobs already exists``.
+    Here they all wait on one write lock, as they would on the first one's migration."""
+    import threading
+    path = tmp_path / "new.sqlite"
+    hold = sqlite3.connect(path, isolation_level=None)
+    hold.execute("PRAGMA journal_mode=WAL")
+    hold.execute("BEGIN IMMEDIATE")
+    results = []
+
+    def open_it():
+        try:
+            c = db.connect(path)
+            c.execute("SELECT count(*) FROM print_jobs").fetchone()
+            c.close()
+            results.append("ok")
+        except Exception as e:           # noqa: BLE001 - the test reports what went wrong
+            results.append(repr(e))
+    threads = [threading.Thread(target=open_it) for _ in range(4)]
+    for t in threads:
+        t.start()
+    import time
+    time.sleep(0.5)                      # each has read the version and waits for the lock
+    hold.execute("ROLLBACK")
+    hold.close()
+    for t in threads:
+        t.join(20)
+    assert results == ["ok"] * 4
+    c = db.connect(path)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    c.close()
+
+
+def test_a_migration_applied_twice_creates_nothing_twice(tmp_path):
+    path = tmp_path / "f.sqlite"
+    c = db.connect(path)
+    c.execute("PRAGMA user_version = 0")          # as if the migrations had not run
+    c.close()
+    c = db.connect(path)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    c.close()
+
+
+def test_jobs_after_counts_the_jobs_on_a_port_of_that_printer(tmp_path):
+    log = JobLog(tmp_path / "f.sqlite")
+
+    def job(port, printer=None):
+        jid = log.start(file_path="/x/a.gcode", file_sha256="ab" * 32, port=port, baud=115200,
+                        lines_total=10, foam={})
+        if printer:
+            log.connected(jid, printer=printer, firmware="Marlin", capabilities={})
+        return jid
+    a = job("/dev/ttyACM0", "Ender")
+    job("/dev/ttyACM1", "Ender")                  # the other printer, the same model
+    job("/dev/ttyACM0", "Prusa")                  # another machine on A's old port
+    assert log.jobs_after(a) == 2
+    assert log.jobs_after(a, ports={"/dev/ttyACM0", "/dev/ttyACM2"}) == 1
+    assert log.jobs_after(a, ports={"/dev/ttyACM0", "/dev/ttyACM2"}, printer="Ender") == 0
+    job("/dev/ttyACM2")                           # never connected: it may have renumbered A
+    assert log.jobs_after(a, ports={"/dev/ttyACM0", "/dev/ttyACM2"}, printer="Ender") == 1
+    log.close()
+
+
+def test_transcript_notes_by_prefix(tmp_path):
+    t = Transcript(tmp_path / "t.log")
+    t.note("end sequence confirmed: M104 S0")
+    t.sent(b"N5 M117 # end sequence confirmed: fake*1\n")
+    t.note("confirmed 4")
+    t.note("end sequence confirmed: G1 Z5 F600")
+    t.close()
+    assert Transcript.notes(tmp_path / "t.log", "end sequence confirmed: ") == ["M104 S0", "G1 Z5 F600"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 
+import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -19,6 +20,7 @@ from printer.protocol import (
     clean_command,
     format_line,
     parse_temperatures,
+    printer_stopped,
 )
 
 # ----------------------------------------------------------------- helpers
@@ -71,6 +73,14 @@ def test_clean_command_strips_a_line_number_without_a_checksum():
     assert clean_command("n7 G1 X5 ; move") == "G1 X5"
     assert clean_command("N10G28") == "G28"
     assert clean_command("M117 N10 left alone") == "M117 N10 left alone"
+
+
+def test_clean_command_drops_a_byte_order_mark():
+    """A file read as plain UTF-8 starts with U+FEFF where Notepad wrote it: never on the wire."""
+    assert clean_command("\ufeffG28\n") == "G28"
+    assert clean_command("\ufeff  N5 G1 X1*12") == "G1 X1"
+    assert clean_command("\ufeff; foamslicer: foam = cone") == ""
+    assert clean_command("\ufeff") == ""
 
 
 def test_parse_temperatures():
@@ -202,6 +212,67 @@ def test_heating_reports_with_W_are_progress():
     assert not p.busy
 
 
+def test_prusa_heating_reports_without_W_are_progress():
+    """Prusa's firmware heats the bed (M190) saying ``T:.. E:0 B:..``, no ``W:``, no ok for
+    minutes: with a heating wait unconfirmed, any temperature report is the printer at work (the
+    host once gave up after 4 timeouts, blaming the line's length)."""
+    p = ready(response_timeout=1.0, window=4)
+    p.send("M140 S60", "a")
+    p.send("M190 S60", "b")
+    p.send("G28", "c")
+    assert [number(x) for x in sent_lines(p)] == [2, 3, 4]
+    p.receive("ok", 0.01)                     # M140
+    t = 0.0
+    for _ in range(240):                      # two minutes of heating, a report every 0.5 s
+        t += 0.5
+        p.receive(f"T:20.1 E:0 B:{min(60.0, 20 + t / 3):.1f}", t)
+        p.tick(t)
+        assert p.busy
+    assert p.timeouts == 0 and p.state == "ready" and sent_lines(p) == []
+    assert p.temperatures["B"] == (60.0, None)
+    p.receive("ok", t + 0.1)
+    p.receive("ok", t + 0.2)
+    assert p.idle and not p.busy
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == ["a", "b", "c"]
+
+
+def test_heating_reports_count_after_a_probe_behind_a_lost_ok():
+    """The ok of the line before the wait was lost: the probe puts that line alone on the wire,
+    and the wait's reports still keep the host waiting."""
+    p = ready(response_timeout=1.0, window=4)
+    p.send("G28", "a")
+    p.send("M109 S200", "b")
+    sent_lines(p)
+    t = 0.0
+    for _ in range(3):
+        t += 0.9                              # no report for a while: a probe
+        p.tick(t)
+    p.take_output()
+    assert p.timeouts == 1
+    for _ in range(60):
+        t += 0.5
+        p.receive("T:150.0 E:0 W:?" if _ % 2 else "T:150.0 E:0", t)
+        p.tick(t)
+    assert p.timeouts == 1 and p.state == "ready"
+
+
+def test_a_silent_heating_wait_is_not_blamed_on_the_line_length():
+    p = ready(response_timeout=1.0)
+    p.send("M190 S60", "a")
+    sent_lines(p)
+    t = 0.0
+    while p.state != "halted" and t < 60:
+        t += 0.25
+        p.receive("echo:Bed heating", t)       # no temperatures in it
+        p.tick(t)
+        p.take_output()
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert fatal and fatal[0].kind == "unanswered"
+    msg = fatal[0].message
+    assert "no ok for line 2 ('M190 S60'), a heating wait" in msg and "receive buffer" not in msg
+    assert "--timeout longer than the heating" in msg
+
+
 def test_lost_ok_recovered_by_probe():
     p = ready(response_timeout=1.0)
     p.send("G1 X1", "a")
@@ -300,6 +371,68 @@ def test_start_mid_job_and_halt_are_fatal():
     q = ready()
     q.receive("Error:Printer halted. kill() called!", 0.1)
     assert [e.kind for e in q.take_events() if isinstance(e, Fatal)] == ["halted"]
+
+
+STOPPED = ("Printer stopped due to errors. Fix the error and use M999 to restart. "
+           "(Temperature is reset. Set it after restarting)")
+
+
+@pytest.mark.parametrize("line, stopped", [
+    ("Error:" + STOPPED, True),                               # Marlin's stop()
+    (STOPPED, True),                                          # Marlin 2, on each refused move
+    ("echo:" + STOPPED, True),
+    ("Error:Printer halted. kill() called!", True),
+    ("!! Printer halted", True),
+    ("Error:Thermal Runaway, system stopped! Heater_ID: 0", True),
+    ("Error:MAXTEMP triggered, system stopped! Heater_ID: bed", True),
+    ("Error:MINTEMP triggered, system stopped! Heater_ID: 0", True),
+    ("Error:Heating failed, system stopped! Heater_ID: 0", True),
+    ("Error: Extruder switched off. MAXTEMP triggered !", True),    # Marlin 1.0
+    ("Error:Heater switched off. Temperature difference between temp sensors is too high !", True),
+    ("Error:checksum mismatch, Last Line: 12", False),
+    ("Error:Line Number is not Last Line Number+1, Last Line: 12", False),
+    ("Error:No Checksum with line number, Last Line: 12", False),
+    ("Error:No Line Number with checksum, Last Line: 12", False),
+    ('echo:Unknown command: "G999"', False),
+    ("Error: whatever the firmware says", False),
+    ("echo: cold extrusion prevented", False),
+    (" T:20.00 /0.00 B:20.00 /0.00 @:0 B@:0", False),
+])
+def test_which_lines_say_the_printer_stopped(line, stopped):
+    assert printer_stopped(line) is stopped
+
+
+@pytest.mark.parametrize("line", ["Error:" + STOPPED, STOPPED,
+                                  "Error:MAXTEMP triggered, system stopped! Heater_ID: 0"])
+def test_a_stopped_printer_ends_the_session_and_its_oks_confirm_nothing(line):
+    """Marlin's Stopped state acknowledges each move it refuses: the session ends halted with the
+    firmware's words, and the oks after them confirm no line (a resume must send them again)."""
+    p = ready(window=4)
+    for i in range(6):
+        p.send(f"G1 X{i}", i)
+    sent_lines(p)
+    p.receive("ok", 0.1)                       # G1 X0 ran
+    assert [number(x) for x in sent_lines(p)] == [6]
+    p.receive(line, 0.2)
+    p.receive("ok", 0.2)                       # G1 X1, refused
+    p.receive(STOPPED, 0.3)
+    p.receive("ok", 0.3)
+    ev = p.take_events()
+    fatal = [e for e in ev if isinstance(e, Fatal)]
+    assert [f.kind for f in fatal] == ["halted"] and fatal[0].message == f"printer halted: {line}"
+    assert [e.tag for e in ev if isinstance(e, Confirmed)] == [0] and p.confirmed_tag == 0
+    assert p.state == "halted" and sent_lines(p) == []
+
+
+def test_line_errors_and_unknown_commands_do_not_end_the_session():
+    p = ready()
+    p.send("G1 X1", 0)
+    sent_lines(p)
+    p.receive('echo:Unknown command: "G999"', 0.05)
+    p.receive("Error:Probing Failed", 0.05)
+    p.receive("ok", 0.1)
+    assert p.state == "ready" and p.idle and p.errors == 1
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == [0]
 
 
 def test_emergency_stop_goes_out_first_and_unnumbered():

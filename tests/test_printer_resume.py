@@ -8,13 +8,14 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
-from marlin_emulator import EmulatorProcess, Faults
+from marlin_emulator import Dialect, EmulatorProcess, Faults
 from test_printer_stream import job_moves, silent_port, write_job
 
 from printer.cli import main
-from printer.job import PrintJob
+from printer.job import END_SEQUENCE, Controls, PrintJob
 from printer.joblog import JobLog
 from printer.protocol import Config
 from slicer.errors import UserError
@@ -239,3 +240,88 @@ def test_transcript_tells_what_was_sent_as_a_line_number(tmp_path):
     t.close()
     assert Transcript.sent_command(tmp_path / "t.log", 8) == "G1 X2"
     assert Transcript.sent_command(tmp_path / "t.log", 9) is None
+
+
+def _disconnect_then_resume(tmp_path, gcode, moves, *, between=None):
+    """Job A on an emulator whose cable comes out at line 1200 (the board runs on, then comes back
+    as a new device); ``between(db)`` runs meanwhile; then ``--resume`` on the new port.  The resumed
+    row, its transcript, and the moves of the file the board ran."""
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, bufsize=8, move_time_scale=0.0005,
+                         faults=Faults(disconnect_at=1200, replug_after=0.3)) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "lost", first.message
+        if between is not None:
+            between(db)
+        second, row2 = start_job(db, None, emu.next_port(), 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    return row1, row2, Path(row2["transcript"]).read_text(), job_moves(res["executed"], moves)
+
+
+def test_a_job_on_another_printer_meanwhile_does_not_stop_the_reattach(tmp_path):
+    """Two printers on one host, one job log: printer B's job ran while A was unplugged.  It ran on
+    another port, so A's line numbers are still A's job's: the resume goes on where A was, and no
+    line runs twice (from the log it would have re-run the lines A ran unseen)."""
+    gcode = tmp_path / "a.gcode"
+    moves = write_job(gcode, 2000, heat=False)
+    other = tmp_path / "b.gcode"
+    other.write_text("".join(f"G1 X5 Y5 E{i}.25\n" for i in range(300)))
+
+    def printer_b(db):
+        with EmulatorProcess(baud=500_000, dialect=Dialect(machine="Printer B")) as b:
+            job_b, _ = start_job(db, other, b.port, 500_000)
+            assert job_b.outcome == "done"
+    row1, row2, text, done = _disconnect_then_resume(tmp_path, gcode, moves, between=printer_b)
+    assert "reattached: the printer took line" in text and "another job ran" not in text
+    assert row2["start_line"] > row1["last_line"]
+    assert done == moves                                    # none twice, none lost
+
+
+def test_a_file_that_starts_with_m110_reattaches_on_the_right_line(tmp_path):
+    """``M110`` (skipped: it would renumber mid-job) as the file's first command: the old job's
+    first line number is its first streamed line's, so the reattach lands on the line after the
+    last one the printer took."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 2000, heat=False)
+    gcode.write_text("M110 N0\n" + gcode.read_text())
+    row1, row2, text, done = _disconnect_then_resume(tmp_path, gcode, moves)
+    assert row1["first_n"] == 3                             # N0 M110, N1 M115, N2 M155, then the file
+    assert "reattached" in text and "skipped line 1" in Path(row1["transcript"]).read_text()
+    assert done == moves                                    # none twice, none lost
+    assert row2["lines_confirmed"] == row2["lines_total"]
+
+
+def test_resuming_a_cancelled_job_declares_the_height_its_end_sequence_lifted_to(tmp_path):
+    """A cancel's end sequence lifts Z 5 mm (and turns the motors off): the resume declares that
+    height (``G92 Z`` 5 mm above the file's), so it goes down to the print, not 5 mm above it;
+    ``--resume-home none``, which trusts a position kept by motors left on, is refused."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 1500, heat=False)
+    db = tmp_path / "db.sqlite"
+    controls = Controls()
+
+    def progress(p):
+        if p.confirmed > 300:
+            controls.cancel()
+    with EmulatorProcess(baud=500_000, move_time_scale=0.001) as emu:
+        with JobLog(db) as log:
+            first = PrintJob(str(gcode), emu.port, 500_000, log=log, config=Config(**CFG),
+                             controls=controls, on_progress=progress, progress_interval=0.02).run()
+            with pytest.raises(UserError, match=r"turned the motors off \(M84\).*--resume-home xy"):
+                PrintJob(None, emu.port, 500_000, log=log, resume_of=first.job_id,
+                         resume_home="none")
+        assert first.outcome == "cancelled"
+        second, _ = start_job(db, None, emu.port, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    ex = res["executed"]
+    cancel = ex.index("M108")
+    assert ex[cancel + 1:cancel + 9] == END_SEQUENCE
+    after = ex[ex.index("M115", cancel):]
+    # write_job's first layer is at Z 0.2: the nozzle stood at 5.2 after the cancel
+    assert "G92 Z5.2" in after and "G92 Z0.2" not in after
+    assert after.index("G92 Z5.2") < after.index("G28 X Y") < after.index("G1 Z0.2 F600")
+    assert "G1 Z2.2 F600" not in after                      # no move down before homing X Y
+    assert job_moves(ex, moves) == moves                    # none twice, none lost
+    assert "end sequence confirmed: G1 Z5 F600" in log.transcript_path(first.job_id).read_text()

@@ -13,11 +13,12 @@ from contextlib import contextmanager
 import pytest
 from marlin_emulator import OTHER_DIALECT, Dialect, EmulatorProcess, Faults
 
-from printer.job import Controls, PrintJob
+from printer.job import END_SEQUENCE, Controls, PrintJob
 from printer.joblog import JobLog
 from printer.protocol import Config
 from printer.session import ConnectFailed, Session
 from printer.transport import Transport
+from slicer.errors import UserError
 
 
 def write_job(path, n, *, layer_every=1000, heat=True):
@@ -394,3 +395,229 @@ def test_user_pause_then_cancel_from_controls(tmp_path):
     # first layer's Z), so at least 295 moves (300 exactly, seen once, where the pause came at once).
     assert done == moves[:len(done)] and 300 - 6 < len(done) < 1000
     assert res["executed"][-1] == "M84" and "M104 S0" in res["executed"][-8:]
+
+
+# ------------------------------------------------ the file under the job, the line length, the log
+
+def _rewrite_when(gcode, confirmed, rewrite):
+    """An ``on_progress`` that calls ``rewrite(gcode)`` once more than ``confirmed`` lines are."""
+    done = []
+
+    def progress(p):
+        if p.confirmed > confirmed and not done:
+            done.append(p.confirmed)
+            rewrite(gcode)
+    return progress, done
+
+
+@pytest.mark.parametrize("how", ["rewritten", "truncated"])
+def test_a_file_changed_in_place_mid_print_stops_the_job_failed(tmp_path, how):
+    """A slicer exporting over the file being printed (truncated, written anew): no line of the new
+    file is sent, the end sequence runs, and the job is ``failed``, saying so, not ``done`` with
+    the new file's lines (or a third of the old one's) as "all lines confirmed"."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 1500, heat=False)
+
+    def rewrite(path):
+        with open(path, "w") as f:
+            if how == "rewritten":
+                f.write("G28\n" + "".join(f"G1 X{i % 50}.5 Y9.25 E{i * 0.01:.2f}\n" for i in range(2000)))
+            else:
+                f.write("G28\nG1 X1 Y1\n")
+    progress, when = _rewrite_when(gcode, 100, rewrite)
+    with EmulatorProcess(baud=250_000, move_time_scale=0.004, planner_size=2) as emu:
+        result, row = run_job_within(60, tmp_path, emu, gcode, on_progress=progress,
+                                     progress_interval=0.02)
+        res = emu.stop()
+    assert when
+    assert result.outcome == "failed" and row["outcome"] == "failed"
+    assert "job.gcode changed while printing" in row["message"]
+    assert "stopped before sending any line of the changed file" in row["message"]
+    assert not any("Y9.25" in c or c == "G1 X1 Y1" for c in res["executed"])
+    done = job_moves(res["executed"], moves)
+    assert done == moves[:len(done)] and len(done) < 300
+    assert row["lines_confirmed"] < row["lines_total"] and row["last_line"] == result.last_line
+    assert res["executed"][-8:] == END_SEQUENCE
+
+
+def test_a_change_that_keeps_size_and_time_fails_at_the_end(tmp_path):
+    """New content of the same length with the old modification time put back: the size and time
+    tell nothing, the SHA-256 at the end does; the job is not ``done``."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 3000, heat=False)
+
+    def rewrite(path):
+        st = os.stat(path)
+        text = path.read_text()
+        i = text.rindex(moves[-1])
+        path.write_text(text[:i] + moves[-1].replace("E29.99", "E29.98") + text[i + len(moves[-1]):])
+        os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert os.stat(path).st_size == st.st_size
+    progress, when = _rewrite_when(gcode, 100, rewrite)
+    with EmulatorProcess(baud=500_000) as emu:
+        result, row = run_job_within(60, tmp_path, emu, gcode, on_progress=progress,
+                                     progress_interval=0.02)
+        res = emu.stop()
+    assert when and result.outcome == "failed" and row["outcome"] == "failed"
+    assert "SHA-256 at the end differs" in row["message"]
+    assert res["executed"][-8:] == END_SEQUENCE
+
+
+def test_a_file_replaced_or_touched_mid_print_prints_the_one_hashed(tmp_path):
+    """An export renamed over the file, or a ``touch``: the job's handle still reads the file it
+    hashed, and it prints all of it."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 800, heat=False)
+
+    def replace(path):
+        os.utime(path)                                  # touched: a new time, the same content
+        new = tmp_path / "new.gcode"
+        new.write_text("G28\n" + "G1 X3 Y3.25\n" * 50)
+        os.replace(new, path)                           # and replaced
+    progress, when = _rewrite_when(gcode, 100, replace)
+    with EmulatorProcess(baud=500_000, move_time_scale=0.001) as emu:
+        result, row = run_job_within(60, tmp_path, emu, gcode, on_progress=progress,
+                                     progress_interval=0.02)
+        res = emu.stop()
+    assert when and result.outcome == "done", result.message
+    assert job_moves(res["executed"], moves) == moves and "G1 X3 Y3.25" not in res["executed"]
+    assert row["lines_confirmed"] == row["lines_total"]
+
+
+def test_a_file_changed_between_reading_and_printing_is_refused(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 50, heat=False)
+    with JobLog(tmp_path / "db.sqlite") as log:
+        job = PrintJob(str(gcode), "/dev/null", 115200, log=log)
+        new = tmp_path / "new.gcode"
+        new.write_text("G28\nG1 X3 Y3.25\n")
+        os.replace(new, gcode)
+        with pytest.raises(UserError, match="changed since it was read"):
+            job.run()
+        assert log.recent() == []
+
+
+def test_a_command_too_long_in_utf8_bytes_is_refused_before_the_port_opens(tmp_path, capsys):
+    """85 characters, 95 bytes: Marlin's MAX_CMD_SIZE counts bytes, and so do ``print`` and
+    ``printer send`` before anything is sent."""
+    from printer.cli import main
+    msg = "M117 " + "ü" * 10 + "x" * 70
+    gcode = tmp_path / "umlaut.gcode"
+    gcode.write_text("G28\n" + "G1 X1 Y1\n" * 3 + msg + "\nG1 X2 Y2\n", encoding="utf-8")
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = main(["print", str(gcode), "--port", emu.port, "--baud", "250000", "--no-progress",
+                   "--db", str(tmp_path / "db.sqlite"), "--connect-timeout", "0.5"])
+        err = capsys.readouterr().err.strip().splitlines()
+        rc_send = main(["printer", "send", msg, "--port", emu.port, "--baud", "250000",
+                        "--connect-timeout", "0.5"])
+        err_send = capsys.readouterr().err.strip().splitlines()
+        res = emu.stop()
+    assert rc == 2 and len(err) == 1 and f"{gcode} line 5:" in err[0]
+    assert "95 bytes in UTF-8 (85 characters)" in err[0]
+    assert rc_send == 2 and len(err_send) == 1 and "command 1:" in err_send[0]
+    assert res["executed"] == [] and res["stats"]["bytes_in"] == 0
+
+
+def test_a_line_too_long_mid_job_logs_the_lines_the_printer_took(tmp_path, monkeypatch):
+    """A line the protocol will not send (past a check that missed it): the lines in flight before
+    it still run, and the row's last line is the last the printer took, not the one before them."""
+    import printer.job as job_mod
+    monkeypatch.setattr(job_mod, "max_command_length", lambda *a, **k: 10 ** 6)   # no check
+    gcode = tmp_path / "long.gcode"
+    gcode.write_text("G28\n" + "G1 X1 Y1\n" * 3 + "M117 " + "x" * 95 + "\nG1 X2 Y2\n")
+    with EmulatorProcess(baud=250_000) as emu:
+        result, row = run_job(tmp_path, emu, gcode)
+        res = emu.stop()
+    assert result.outcome == "failed" and "not sent" in row["message"]
+    assert res["executed"][3:] == ["G28", "G1 X1 Y1", "G1 X1 Y1", "G1 X1 Y1"]
+    assert (row["last_line"], row["lines_confirmed"]) == (4, 4) == (result.last_line, result.confirmed)
+
+
+def _hold_write_lock(db_path, *, until, after=lambda: True):
+    """A thread holding the database's write lock (``BEGIN IMMEDIATE``, as another program would)
+    from when ``after()`` is true until ``until`` is set."""
+    started = threading.Event()
+
+    def hold():
+        while not after():
+            time.sleep(0.01)
+        con = sqlite3.connect(db_path, isolation_level=None)
+        con.execute("BEGIN IMMEDIATE")
+        started.set()
+        until.wait(60)
+        con.execute("ROLLBACK")
+        con.close()
+    t = threading.Thread(target=hold, daemon=True)
+    t.start()
+    return t, started
+
+
+def test_a_locked_job_log_does_not_stop_the_print(tmp_path):
+    """Another program holds the job log's write lock for longer than a write waits: the progress
+    writes fail and are skipped, the print goes on to its end, and the last write, tried again
+    until the lock is gone, records it ``done``."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 1200, heat=False)
+    db = tmp_path / "db.sqlite"
+    release = threading.Event()
+    log = JobLog(db)
+    log.conn.execute("PRAGMA busy_timeout = 200")        # a write gives up after 0.2 s
+    locked = []
+
+    def progress(p):
+        if p.confirmed > 100 and not locked:
+            locked.append(time.monotonic())
+            threading.Timer(3.0, release.set).start()
+    holder, started = _hold_write_lock(db, until=release, after=lambda: bool(locked))
+    with EmulatorProcess(baud=250_000, move_time_scale=0.003, planner_size=2) as emu:
+        job = PrintJob(str(gcode), emu.port, 250_000, log=log, on_progress=progress,
+                       progress_interval=0.02,
+                       config=Config(connect_timeout=1.0, response_timeout=0.5))
+        result = job.run()
+        res = emu.stop()
+    holder.join(10)
+    row = log.get(result.job_id)
+    log.close()
+    assert started.is_set()
+    assert result.outcome == "done", result.message
+    assert job_moves(res["executed"], moves) == moves
+    assert row["outcome"] == "done" and row["lines_confirmed"] == row["lines_total"]
+    assert row["printer"] == "Emulated Foam Printer" and row["first_n"] == 3
+    with open(row["transcript"]) as f:
+        text = f.read()
+    assert "job log write failed (database is locked): the job goes on" in text
+
+
+def test_a_job_log_locked_to_the_end_is_one_line_and_the_prints_exit_code(tmp_path, capsys,
+                                                                          monkeypatch):
+    from printer.cli import main
+    monkeypatch.setattr(PrintJob, "final_write_s", 1.0)
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 300, heat=False)
+    db = tmp_path / "db.sqlite"
+    release = threading.Event()
+
+    def row_exists():
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+            try:
+                return con.execute("SELECT count(*) FROM print_jobs").fetchone()[0] > 0
+            finally:
+                con.close()
+        except sqlite3.Error:
+            return False
+    holder, started = _hold_write_lock(db, until=release, after=row_exists)
+    try:
+        with EmulatorProcess(baud=250_000, move_time_scale=0.003) as emu:
+            rc = main(["print", str(gcode), "--port", emu.port, "--baud", "250000", "--db", str(db),
+                       "--no-progress", "--connect-timeout", "0.5"])
+            res = emu.stop()
+    finally:
+        release.set()
+        holder.join(10)
+    out, err = capsys.readouterr()
+    assert started.is_set()
+    assert rc == 0 and json.loads(out.strip().splitlines()[-1])["outcome"] == "done"
+    assert "Traceback" not in err
+    assert len([ln for ln in err.splitlines() if "could not be written" in ln]) == 1
+    assert job_moves(res["executed"], moves) == moves
