@@ -194,9 +194,10 @@ class MachineState:
                     setattr(self, axis.lower(), p[axis])
             if "E" in p:
                 self.e = p["E"]
-        elif code == "G28":
+        elif code == "G28":                # "G28 X Y": the axes named, with or without a number; none: all
+            named = {a for a in "XYZ" if a in cmd.split(";", 1)[0].upper().lstrip()[len(code):]}
             for axis in "XYZ":
-                if not any(a in p for a in "XYZ") or axis in p:
+                if not named or axis in named:
                     setattr(self, axis.lower(), 0.0)
         elif code == "G90":
             self.absolute = self.e_absolute = True

@@ -11,6 +11,7 @@ a preamble that re-heats, re-homes as told and restores position and E.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 import queue
@@ -188,35 +189,6 @@ class _Reader:
         if self.commands != self.info.commands:
             return f"{self.commands} commands read, {self.info.commands} when the job began"
         return None
-
-
-def _z_after(z: float | None, absolute: bool, commands: list[str]) -> float | None:
-    """Z after ``commands`` (an end sequence) from ``z``: moves (``G91`` relative or ``G90``
-    absolute), ``G92 Z``, and ``G28`` (``G28 X Y`` homes X and Y only; ``G28`` or ``G28 Z``, Z
-    too: 0).  None where Z is not known."""
-    for cmd in commands:
-        words = cmd.split(";")[0].upper().split()
-        if not words:
-            continue
-        code, args = words[0], words[1:]
-        zs = [a[1:] for a in args if a.startswith("Z")]
-        if code == "G90":
-            absolute = True
-        elif code == "G91":
-            absolute = False
-        elif code == "G28":
-            if not any(a[:1] in "XYZ" for a in args) or zs:
-                z = 0.0
-        elif code in ("G0", "G1", "G92") and zs:
-            try:
-                v = float(zs[0])
-            except ValueError:
-                continue
-            if code == "G92" or absolute:
-                z = v
-            elif z is not None:
-                z += v
-    return z
 
 
 @dataclass(frozen=True)
@@ -428,7 +400,10 @@ class PrintJob:
         (the default lifts Z 5 mm), the motors may be off (``M84``).  ``xy`` declares the lifted
         height (``G92 Z``), not the one the file had; ``all`` homes anyway; ``none``, which trusts
         a position the motors kept, is refused after ``M84``/``M18``."""
-        z_after = _z_after(st.z, st.absolute, ran)
+        after = copy.deepcopy(st)           # the end sequence's lines replayed on the state it ran from
+        for cmd in ran:
+            after.apply(cmd)
+        z_after = after.z
         if home == "none" and any(c.split()[0].upper() in ("M84", "M18") for c in ran if c.split()):
             raise UserError(f"job {job_id} ended with its end sequence, which turned the motors off "
                             "(M84): its position cannot be trusted; resume with --resume-home xy "

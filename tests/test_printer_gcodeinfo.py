@@ -75,6 +75,15 @@ def test_state_at_follows_modes_temperatures_and_e(tmp_path):
     assert not st2.e_absolute and st2.e == pytest.approx(0.7)
 
 
+def test_homing_some_axes_keeps_the_others(tmp_path):
+    """``G28 X Y`` (a park mid-file, Prusa's ``G28 W`` aside) homes X and Y only: Z stays where it was
+    (it was taken as a full G28, and a resume after it would have declared Z0)."""
+    path = write(tmp_path, "G28\nG1 X5 Y6 Z4.2 F600\nG28 X Y\nG1 X1\nG28 Z\nG1 Z2\nG28 W\n")
+    assert (lambda s: (s.x, s.y, s.z))(state_at(path, 4)) == (1.0, 0.0, 4.2)
+    assert (lambda s: (s.x, s.y, s.z))(state_at(path, 5)) == (1.0, 0.0, 0.0)
+    assert (lambda s: (s.x, s.y, s.z))(state_at(path, 7)) == (0.0, 0.0, 0.0)
+
+
 def test_resume_preamble_per_homing_mode():
     st = MachineState(x=10, y=20, z=1.2, e=33.5, feedrate=1800, hotend={0: 210}, bed=60, fan=255)
     xy = resume_preamble(st, "xy")
