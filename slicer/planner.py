@@ -8,7 +8,7 @@ loops (perimeters) start at the vertex nearest the nozzle.  A travel needs a
 retraction when it is longer than ``retract_min_travel`` and either leaves
 the layer's cross-section or is longer than ``max_unretracted``; one that
 leaves it but can go around inside the part within ``max_unretracted``
-combs instead (:func:`comb`).  Foam corners are rounded within a tolerance
+combs instead (:class:`Combing`).  Foam corners are rounded within a tolerance
 (:func:`round_corners`).
 
 Seed 002 §5.4 and §7 print the stochastic foam 14-15% slower than straight
@@ -307,40 +307,76 @@ def _ring_arc(ring: np.ndarray, cum: np.ndarray, s0: float, s1: float) -> np.nda
     return pts[::-1] if rev else pts
 
 
-def comb(a, b, inside, max_len: float) -> np.ndarray | None:
-    """A travel from a to b that stays inside ``inside`` (a polygon or multipolygon), or None.
+class Combing:
+    """Travels that stay inside a layer's part (docs/slicing.md, "planner": combing), built once per
+    layer from ``inside`` (a polygon or multipolygon: the part a quarter width in from its edge) for
+    :meth:`route` to call per travel.
 
-    Combing: each stretch of the straight line that leaves ``inside`` (across
-    a hole, or outside a concave outline) is replaced by the shorter way
-    around the boundary ring it left through.  Returns the points after a
-    (ending with b), None when the way is longer than max_len or leaves
-    through one ring and comes back through another (another island).
+    The rings of ``inside`` are made into lines once, in an STRtree, and ``inside`` is prepared: a
+    travel takes from the tree the rings within 0.01 µm of it, overlays only those (with their
+    polygons' outlines) and looks among them for the ring each of its stretches leaves through, so
+    that its work grows with the rings it meets, not with the layer's.  The routes are those of
+    overlaying and scanning every ring: no ring farther away cuts the travel, nor is within the
+    1e-6 mm that picks the ring at a stretch's ends.
     """
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    seg = shapely.LineString([a, b])
-    if inside.covers(seg):
-        return b[None]
-    out = shapely.get_parts(shapely.difference(seg, inside))
-    out = [g for g in out if g.geom_type == "LineString" and g.length > 1e-9]
-    if not out:
-        return b[None]
-    rings = [np.asarray(r.coords)[:, :2] for poly in shapely.get_parts(inside)
-             for r in (poly.exterior, *poly.interiors)]
-    lines = [shapely.LineString(r) for r in rings]
-    pieces = sorted(out, key=lambda g: seg.project(shapely.Point(g.coords[0])))
-    route = []
-    for g in pieces:
-        p, q = np.asarray(g.coords[0]), np.asarray(g.coords[-1])
-        if seg.project(shapely.Point(p)) > seg.project(shapely.Point(q)):
-            p, q = q, p
-        pp, qq = shapely.Point(p), shapely.Point(q)
-        k = next((i for i, ln in enumerate(lines) if ln.distance(pp) < 1e-6 and ln.distance(qq) < 1e-6), None)
-        if k is None:
-            return None
-        ring = rings[k]
-        cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
-        route += [p, *_ring_arc(ring, cum, lines[k].project(pp), lines[k].project(qq)), q]
-    route.append(b)
-    pts = np.array(route)
-    length = float(np.hypot(*np.diff(np.vstack([a, pts]), axis=0).T).sum())
-    return pts if length <= max_len else None
+
+    def __init__(self, inside, max_len: float):
+        self.inside, self.max_len = inside, max_len
+        shapely.prepare(inside)
+        polys = shapely.get_parts(inside)
+        counts = shapely.get_num_interior_rings(polys) + 1
+        self._ring_geoms = [r for poly in polys for r in (poly.exterior, *poly.interiors)]
+        self._rings = [np.asarray(r.coords)[:, :2] for r in self._ring_geoms]
+        self._lines = [shapely.LineString(r) for r in self._rings]
+        self._polygon = np.repeat(np.arange(len(polys)), counts)   # each ring's polygon
+        self._exterior = np.cumsum(counts) - counts                # each polygon's exterior ring
+        self._tree = shapely.STRtree(self._lines)
+        self._cum: dict[int, np.ndarray] = {}
+
+    def route(self, a, b) -> np.ndarray | None:
+        """A travel from a to b that stays inside the part, or None.
+
+        Each stretch of the straight line that leaves the part (across a hole,
+        or outside a concave outline) is replaced by the shorter way around the
+        boundary ring it left through.  Returns the points after a (ending with
+        b), None when the way is longer than ``max_len`` or leaves through one
+        ring and comes back through another (another island).
+        """
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        seg = shapely.LineString([a, b])
+        if self.inside.covers(seg):
+            return b[None]
+        near = np.sort(self._tree.query(seg, predicate="dwithin", distance=1e-5))
+        out = shapely.get_parts(shapely.difference(seg, self._polygons(near)))
+        out = [g for g in out if g.geom_type == "LineString" and g.length > 1e-9]
+        if not out:
+            return b[None]
+        pieces = sorted(out, key=lambda g: seg.project(shapely.Point(g.coords[0])))
+        route = []
+        for g in pieces:
+            p, q = np.asarray(g.coords[0]), np.asarray(g.coords[-1])
+            if seg.project(shapely.Point(p)) > seg.project(shapely.Point(q)):
+                p, q = q, p
+            pp, qq = shapely.Point(p), shapely.Point(q)
+            k = next((int(i) for i in near if self._lines[i].distance(pp) < 1e-6
+                      and self._lines[i].distance(qq) < 1e-6), None)
+            if k is None:
+                return None
+            ring = self._rings[k]
+            if k not in self._cum:
+                self._cum[k] = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ring, axis=0).T))])
+            route += [p, *_ring_arc(ring, self._cum[k], self._lines[k].project(pp), self._lines[k].project(qq)), q]
+        route.append(b)
+        pts = np.array(route)
+        length = float(np.hypot(*np.diff(np.vstack([a, pts]), axis=0).T).sum())
+        return pts if length <= self.max_len else None
+
+    def _polygons(self, near: np.ndarray) -> shapely.MultiPolygon:
+        """The part's polygons that rings ``near`` (indices, in order) belong to, each with its outline
+        and only those of its holes: a travel's overlay with the part needs no ring farther from it."""
+        owner = self._polygon[near]
+        holes = near[near != self._exterior[owner]]
+        return shapely.MultiPolygon([
+            shapely.Polygon(self._ring_geoms[self._exterior[i]],
+                            [self._ring_geoms[h] for h in holes[self._polygon[holes] == i]])
+            for i in np.unique(owner)])

@@ -852,7 +852,7 @@ class Slicer:
         flags = planner.retract_flags(prev, starts, section, self.printer.retract_min_travel, self.s.max_unretracted)
         if index == 0:
             flags[0] = self.start_xy is None or bool(np.hypot(*(starts[0] - prev[0])) > self.printer.retract_min_travel)
-        inside = None
+        combing = None
         routes: list = [None] * len(items)
         for k in np.flatnonzero(flags):
             if index == 0 and k == 0:
@@ -861,9 +861,10 @@ class Slicer:
             # (a quarter width in from its edge) instead of retracting, when that stays short.
             if np.hypot(*(starts[k] - prev[k])) > self.s.max_unretracted:
                 continue
-            if inside is None:
+            if combing is None:
                 inside = shells.as_multipolygon(section.buffer(-self.width / 4))
-            routes[k] = planner.comb(prev[k], starts[k], inside, self.s.max_unretracted)
+                combing = planner.Combing(inside, self.s.max_unretracted)
+            routes[k] = combing.route(prev[k], starts[k])
             if routes[k] is not None:
                 flags[k] = False
                 out.combed += 1

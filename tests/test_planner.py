@@ -329,3 +329,47 @@ def test_split_rows_is_np_split(n, cuts):
     cuts = np.array(sorted(min(c, n) for c in cuts), np.int64)
     got, want = split_rows(a, cuts), np.split(a, cuts)
     assert len(got) == len(want) and all(np.array_equal(g, w) and g.shape == w.shape for g, w in zip(got, want))
+
+
+def test_combing_goes_the_shorter_way_around_the_hole_it_would_cross():
+    """docs/slicing.md, planner: a travel across a hole goes around it inside the part, the shorter
+    way; one that is too long that way, or that reaches another island, gets no route."""
+    hole = [(8, 8), (12, 8), (12, 12), (8, 12)]
+    part = shapely.MultiPolygon([shapely.Polygon([(0, 0), (20, 0), (20, 20), (0, 20)], [hole]), shapely.box(30, 0, 40, 20)])
+    combing = planner.Combing(part, 20.0)
+    route = combing.route((5, 9), (15, 9))
+    way = np.vstack([[5, 9], route])
+    assert way.tolist() == [[5, 9], [8, 9], [8, 8], [12, 8], [12, 9], [15, 9]]     # below the hole: 1 mm from it
+    assert part.covers(shapely.LineString(way))
+    assert combing.route((1, 1), (19, 1)).tolist() == [[19, 1]]                     # inside: straight
+    assert planner.Combing(part, 11.0).route((5, 9), (15, 9)) is None               # 12 mm around
+    assert combing.route((15, 5), (35, 5)) is None                                  # to the other island
+
+
+def _plate(holes):
+    """A 100 mm square with 2 mm square holes at the middles of the 5 mm cells (i, j) of ``holes``."""
+    rings = [shapely.box(5 * i + 1.5, 5 * j + 1.5, 5 * i + 3.5, 5 * j + 3.5).exterior for i, j in holes]
+    return shapely.MultiPolygon([shapely.Polygon([(0, 0), (100, 0), (100, 100), (0, 100)], rings)])
+
+
+def test_combing_a_travel_works_on_the_rings_it_meets_not_on_every_ring(monkeypatch):
+    """A travel across one hole of a plate with 400 of them (the one it crosses listed last) costs
+    what it costs on a plate with only the holes around it: the same route, the same coordinates
+    overlaid, the same distances taken."""
+    few = [(1, 0), (0, 1), (0, 0)]
+    many = [(i, j) for i in range(20) for j in range(20) if (i, j) not in few] + few
+    overlaid, distances = [], []
+    difference, distance = shapely.difference, shapely.geometry.base.BaseGeometry.distance
+    monkeypatch.setattr(shapely, "difference",
+                        lambda a, b: overlaid.append(shapely.get_num_coordinates(b)) or difference(a, b))
+    monkeypatch.setattr(shapely.geometry.base.BaseGeometry, "distance",
+                        lambda self, other: distances.append(1) or distance(self, other))
+    counts = []
+    for holes in (few, many):
+        combing = planner.Combing(_plate(holes), 20.0)
+        overlaid.clear(), distances.clear()
+        route = combing.route((0.5, 2.0), (4.5, 2.0))
+        counts.append((route.tolist(), overlaid[:], len(distances)))
+    assert counts[0] == counts[1]
+    assert counts[0][0] == [[1.5, 2.0], [1.5, 1.5], [3.5, 1.5], [3.5, 2.0], [4.5, 2.0]]
+    assert counts[0][1] == [10] and counts[0][2] == 2           # the outline and the hole crossed; its two ends
