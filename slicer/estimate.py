@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,6 +66,7 @@ MINIMUM_PLANNER_SPEED = 0.05        # mm/s, Configuration_adv.h
 MIN_STEPS_PER_SEGMENT = 6           # Configuration_adv.h
 CHUNK = 16384                       # lines read at a time
 BATCH = 8192                        # blocks worked out at a time
+ARC_POINTS = 1 << 17                # arcs' chords planned at a time
 _SYNC = frozenset(("M400", "M109", "M190"))
 _SETTINGS = frozenset(("M92", "M201", "M203", "M204", "M205", "M220", "M221"))
 
@@ -531,6 +532,13 @@ def _flatten_arcs(m: MoveBatch, lim: MachineLimits) -> MoveBatch:
     :func:`slicer.gcodeparse.flatten_arc` cuts one: Z and E in proportion to the angle, the last
     point the arc's exact end; the sweep as :func:`slicer.gcodeparse.arc_geometry` has it), all at
     once."""
+    return next(_arc_windows(m, lim, None))
+
+
+def _arc_windows(m: MoveBatch, lim: MachineLimits, size: int | None) -> Iterator[MoveBatch]:
+    """:func:`_flatten_arcs` of the batch, ``size`` points at a time (None: all at once): a batch of
+    full circles (16,384 of 100 mm radius are 10 million chords; the reader lets an arc's radius be
+    up to 100 m, 630,000 chords a turn) is planned in pieces, its memory that of a piece."""
     n = len(m.x)
     x0, y0, z0, e0 = (np.concatenate(([s], v[:-1])) for s, v in zip(m.start, (m.x, m.y, m.z, m.e)))
     a = np.flatnonzero(m.arc > 0)
@@ -542,21 +550,26 @@ def _flatten_arcs(m: MoveBatch, lim: MachineLimits) -> MoveBatch:
     segs = _segment_counts(r, sweep, lim)
     count = np.ones(n, np.intp)
     count[a] = segs
-    move = np.repeat(np.arange(n), count)
-    k = np.arange(len(move)) - np.repeat(np.cumsum(count) - count, count) + 1    # 1 .. count per move
-    x, y, z, e = m.x[move], m.y[move], m.z[move], m.e[move]
+    ends = np.cumsum(count)                                     # each move's points end before this
     arc_of = np.full(n, -1)
     arc_of[a] = np.arange(len(a))
-    w = arc_of[move]
-    mid = np.flatnonzero((w >= 0) & (k < count[move]))          # chord ends before the arc's own end
-    wm = w[mid]
-    t = k[mid] / segs[wm]
-    ang = a0[wm] + sweep[wm] * t
-    mm = move[mid]
-    x[mid], y[mid] = cx[wm] + r[wm] * np.cos(ang), cy[wm] + r[wm] * np.sin(ang)
-    z[mid] = z0[mm] + (m.z[mm] - z0[mm]) * t
-    e[mid] = e0[mm] + (m.e[mm] - e0[mm]) * t
-    return MoveBatch(x, y, z, e, m.f[move], m.layer[move], m.feature[move], m.features, m.start)
+    total = int(ends[-1])
+    step = total if size is None else size
+    for lo in range(0, total, step):
+        at = np.arange(lo, min(lo + step, total))
+        move = np.searchsorted(ends, at, side="right")
+        k = at - (ends[move] - count[move]) + 1                  # 1 .. count per move
+        x, y, z, e = m.x[move], m.y[move], m.z[move], m.e[move]
+        w = arc_of[move]
+        mid = np.flatnonzero((w >= 0) & (k < count[move]))      # chord ends before the arc's own end
+        wm = w[mid]
+        t = k[mid] / segs[wm]
+        ang = a0[wm] + sweep[wm] * t
+        mm = move[mid]
+        x[mid], y[mid] = cx[wm] + r[wm] * np.cos(ang), cy[wm] + r[wm] * np.sin(ang)
+        z[mid] = z0[mm] + (m.z[mm] - z0[mm]) * t
+        e[mid] = e0[mm] + (m.e[mm] - e0[mm]) * t
+        yield MoveBatch(x, y, z, e, m.f[move], m.layer[move], m.feature[move], m.features, m.start)
 
 
 def estimate(lines: Iterable[str], limits: MachineLimits | None = None) -> Estimate:
@@ -607,14 +620,13 @@ class Estimator:
         for m in read:
             if type(m) is MoveBatch:
                 moves += len(m.x)
-                if m.arc is not None:
-                    m = _flatten_arcs(m, lim)
-                e = np.cumsum(np.concatenate(([target_e],
-                                              np.diff(m.e, prepend=filament) * (lim.flow_percent * 0.01))))
                 names += [plan.feature_id(f) for f in m.features[len(names):]]
-                plan.add(m.x, m.y, m.z, e[1:], m.f * lim.feedrate_percent / 6000.0, m.layer,
-                         np.array(names)[m.feature])
-                target_e, filament = float(e[-1]), float(m.e[-1])
+                for p in (m,) if m.arc is None else _arc_windows(m, lim, ARC_POINTS):
+                    e = np.cumsum(np.concatenate(([target_e],
+                                                  np.diff(p.e, prepend=filament) * (lim.flow_percent * 0.01))))
+                    plan.add(p.x, p.y, p.z, e[1:], p.f * lim.feedrate_percent / 6000.0, p.layer,
+                             np.array(names)[p.feature])
+                    target_e, filament = float(e[-1]), float(p.e[-1])
                 continue
             if type(m) is Command:
                 if m.code in _SYNC:

@@ -27,7 +27,7 @@ from .durations import format_duration
 from .errors import UserError
 from .estimate import Estimate, Estimator, MachineLimits
 from .files import not_text_gcode, open_input, output_named
-from .gcodeparse import feature_class
+from .gcodeparse import GcodeNumberError, feature_class
 from .remaining import stated_time
 
 __all__ = ["Report", "add_estimate_command", "estimate_file", "json_report", "render_plot"]
@@ -167,7 +167,11 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     est = Estimator(lim)
     bar = Progress(100, "estimate", quiet=quiet or size < _PROGRESS_BYTES)
     with open_input(path, "r", encoding="utf-8", errors="replace", newline=None) as fh:
-        est.feed(scan.lines(fh, max(size, 1), bar if bar.enabled else None))
+        try:
+            est.feed(scan.lines(fh, max(size, 1), bar if bar.enabled else None))
+        except GcodeNumberError as exc:          # a damaged line: named with its file (several compared)
+            bar.close()
+            raise exc.with_path(path) from None
     bar.close()
     e: Estimate = est.result()
     if e.moves == 0:

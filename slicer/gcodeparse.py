@@ -25,6 +25,14 @@ a few kinds.
 
 E in a :class:`Move` is the filament fed since the file began (retracts subtract), whatever the
 extruder mode and however often G92 restarts its count.
+
+A word that is no number (``Xnan``, ``E-inf``, ``X1e309``: past a float) is read past, as a bare
+letter is. A number no printer takes, which only a damaged file holds, raises
+:class:`GcodeNumberError` (a UserError: ``line N: 'text': what it asks for``, which a caller that
+knows the file prefixes with its path): a position beyond :data:`MAX_MM` (100 m, in machine
+coordinates), an arc centre offset or radius beyond it, a move feeding more than :data:`MAX_FEED_MM`
+of filament, a dwell over a day, a feedrate under :data:`MIN_FEEDRATE`. Both readers refuse the
+same line.
 """
 
 from __future__ import annotations
@@ -38,10 +46,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .errors import UserError
+
 __all__ = [
     "FEATURE_CLASSES",
     "BatchReader",
     "Command",
+    "GcodeNumberError",
     "Move",
     "MoveBatch",
     "arc_geometry",
@@ -53,6 +64,54 @@ __all__ = [
 
 INCH = 25.4
 START_FEEDRATE = 1500.0      # mm/min: Marlin's feedrate_mm_s before any F (motion.cpp, MMM_TO_MMS(1500))
+# Numbers no printer takes, which only a damaged file holds (``G1 X1e30``, ``G1 E1e300``, ``G4 P1e20``):
+# refused (GcodeNumberError), where they would overflow the planner's arithmetic, lose the filament
+# count's precision (E 1e300 + 0.2 is 1e300: no later move would extrude) or print estimates of a
+# hundred digits. A position or arc centre offset beyond 100 m (the arcs are cut into 1 mm chords, so
+# this also bounds an arc's chords: 630,000 for a full turn), a move feeding or retracting more
+# than 10 km of filament, a dwell of more than a day, a feedrate of less than 0.001 mm/min.
+MAX_MM = 1e5                 # mm from the origin, machine coordinates (G92 offsets counted), and I/J/R
+MAX_FEED_MM = 1e7            # mm of filament in one move
+MAX_DWELL_S = 86400.0        # s
+MIN_FEEDRATE = 1e-3          # mm/min
+_NEAR = MAX_MM * MAX_MM      # a move whose X² + Y² + Z² + dE² is at most this is within them all
+
+
+class GcodeNumberError(UserError):
+    """A number no printer takes (beyond :data:`MAX_MM`, ...): ``line N: 'text': why``, one line; a
+    caller that knows the file puts its name before it (``with_path``)."""
+
+    def __init__(self, line: int, text: str, why: str):
+        text = " ".join(text.split())
+        super().__init__(f"line {line}: '{text[:60]}{'...' if len(text) > 60 else ''}': {why}")
+        self.line, self.text, self.why = line, text, why
+
+    def with_path(self, path) -> UserError:
+        return UserError(f"{path}, {self}")
+
+
+def _too_far(what: str, value: float) -> str:
+    return f"{what} {value:g} mm is beyond any printer (at most {MAX_MM:g} mm); is the file damaged?"
+
+
+def _check_move(line: int, text: str, x: float, y: float, z: float, de: float, ci: float = 0.0,
+                cj: float = 0.0) -> None:
+    """Refuse a move whose end, arc centre offset or filament fed lies past the limits above."""
+    for name, v in (("X", x), ("Y", y), ("Z", z)):
+        if not -MAX_MM <= v <= MAX_MM:
+            raise GcodeNumberError(line, text, _too_far(name, v))
+    for name, v in (("I", ci), ("J", cj)):
+        if not -MAX_MM <= v <= MAX_MM:
+            raise GcodeNumberError(line, text, _too_far(f"the arc's centre offset {name}", v))
+    if not -MAX_FEED_MM <= de <= MAX_FEED_MM:
+        raise GcodeNumberError(line, text, f"it feeds {de:g} mm of filament in one move, more than any print "
+                                           f"({MAX_FEED_MM:g} mm); is the file damaged?")
+
+
+def _check_feedrate(line: int, text: str, f: float) -> None:
+    if f < MIN_FEEDRATE:
+        raise GcodeNumberError(line, text, f"a feedrate of {f:g} mm/min is slower than any printer moves "
+                                           f"(at least {MIN_FEEDRATE:g} mm/min); is the file damaged?")
 
 
 class Move(NamedTuple):
@@ -293,10 +352,15 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
                             v = float(w[1:])
                             if 0.0 < v < math.inf:      # Marlin takes F > 0 only
                                 f = v * unit
+                                if f < MIN_FEEDRATE:
+                                    _check_feedrate(no, raw, f)
                 except ValueError:                       # glued or bare words; bare letters left out
                     args = [w for w in _tokens(s)[1] if len(w) > 1]
                     continue
+                if nx * nx + ny * ny + nz * nz + de * de <= _NEAR:     # all finite and within the limits
+                    break
                 if math.isfinite(nx + ny + nz + de):
+                    _check_move(no, raw, nx, ny, nz, de)            # refused if past a limit
                     break
                 args = [w for w in args if _finite(w[1:])]   # NAN, INF, 1E400: left out as no number
             if nx == x and ny == y and nz == z and de == 0.0:
@@ -318,7 +382,11 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
                 de = p["E"] * unit if e_rel else p["E"] * unit - e_axis
             if (p.get("F") or 0.0) > 0.0:
                 f = p["F"] * unit
+                _check_feedrate(no, raw, f)
+            if p.get("R") is not None and not abs(p["R"] * unit) <= MAX_MM:
+                raise GcodeNumberError(no, raw.strip(), _too_far("the arc's radius R", p["R"] * unit))
             ci, cj = _arc_centre(x, y, nx, ny, kind, p, unit)
+            _check_move(no, raw.strip(), nx, ny, nz, de, ci, cj)
             if ci == 0.0 and cj == 0.0:                  # no centre: Marlin refuses the arc
                 continue
             e_axis += de
@@ -326,6 +394,9 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
             x, y, z, e = nx, ny, nz, e + de
         elif code == "G4":
             secs = p["S"] if p.get("S") is not None else (p["P"] / 1000.0 if p.get("P") is not None else 0.0)
+            if secs > MAX_DWELL_S:
+                raise GcodeNumberError(no, raw.strip(), f"a dwell of {secs:g} s is more than a day "
+                                                        f"({MAX_DWELL_S:g} s); is the file damaged?")
             yield Move(no, x, y, z, e, x, y, z, e, f, "G4", layer, feature, max(0.0, secs), width)
         elif code == "G28":
             axes = [a for a in "XYZ" if a in p] or list("XYZ")
@@ -335,6 +406,9 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
             x, y, z = nx, ny, nz
         elif code == "G92":
             named = {a: v for a, v in p.items() if a in "XYZE" and v is not None}
+            for a in "XYZ":
+                if a in named and not abs(named[a] * unit) <= MAX_MM:
+                    raise GcodeNumberError(no, raw.strip(), _too_far(f"the position {a}", named[a] * unit))
             if "X" in named:
                 ox = x - named["X"] * unit
             if "Y" in named:
@@ -360,6 +434,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
         elif code == "F":
             if (p.get("F") or 0.0) > 0.0:
                 f = p["F"] * unit
+                _check_feedrate(no, raw.strip(), f)
         elif code in wanted:
             yield Command(no, code, p)
     if state is not None:
@@ -649,8 +724,14 @@ def _read_data(data: bytes, wanted, st, names, ids, known=(), layers=None):
         r1 = r
         while r1 < len(restarts) and restarts[r1][0] < k:
             r1 += 1
-        batch = _plain_moves(st, words[:, a:z], fast[a:z], restarts[r:r1], fast_layer[a:z],
-                             fast_feature[a:z], names, None if arc_kind is None else arc_kind[a:z])
+        try:
+            batch = _plain_moves(st, words[:, a:z], fast[a:z], restarts[r:r1], fast_layer[a:z],
+                                 fast_feature[a:z], names, None if arc_kind is None else arc_kind[a:z])
+        except _Refused as bad:                     # the line and its text, for the message
+            text = data[starts[bad.k]:nl[bad.k + 1]].decode("utf-8", "replace")
+            _check_feedrate(line0 + bad.k + 1, text, bad.f)
+            _check_move(line0 + bad.k + 1, text, bad.x, bad.y, bad.z, bad.de, bad.ci, bad.cj)
+            raise AssertionError("_Refused: no limit passed") from None
         if batch is not None:
             yield batch
         if raw is None:
@@ -732,6 +813,14 @@ def _no_motion(s: str, wanted) -> tuple[str, float]:
     return ("restart", p["E"]) if named == ["E"] else ("read", 0.0)
 
 
+class _Refused(Exception):
+    """A plain line past the limits (:func:`_check_move`): its index in the block and its numbers."""
+
+    def __init__(self, k, x, y, z, de, f, ci, cj):
+        super().__init__(k)
+        self.k, self.x, self.y, self.z, self.de, self.f, self.ci, self.cj = k, x, y, z, de, f, ci, cj
+
+
 def _plain_moves(st, words, lines, restarts, layer, feature, names, arc=None) -> MoveBatch | None:
     """The moves of a run of plain lines (``words``: their X, Y, Z, E, F, I, J, NaN where not given;
     ``lines``: their indices; ``restarts``: (line, value) of the ``G92 E`` among them; ``arc``: None,
@@ -765,6 +854,17 @@ def _plain_moves(st, words, lines, restarts, layer, feature, names, arc=None) ->
         moved |= arc > 0                       # an arc back to its start is a full circle
     e = np.cumsum(np.concatenate(([st.e], step)))[1:]
     f = _fill(np.where(f > 0.0, f, np.nan) * u, st.f)          # F 0 or less: Marlin keeps the feedrate
+    far = max(np.abs(x).max(), np.abs(y).max(), np.abs(z).max())
+    if far > MAX_MM or np.abs(step).max() > MAX_FEED_MM or f.min() < MIN_FEEDRATE or (
+            arc is not None and max(np.nanmax(np.abs(ci), initial=0.0), np.nanmax(np.abs(cj), initial=0.0)) * u > MAX_MM):
+        bad = ((np.abs(x) > MAX_MM) | (np.abs(y) > MAX_MM) | (np.abs(z) > MAX_MM) | (np.abs(step) > MAX_FEED_MM)
+               | (f < MIN_FEEDRATE))
+        if arc is not None:
+            bad |= (np.abs(ci) * u > MAX_MM) | (np.abs(cj) * u > MAX_MM)
+        k = int(np.argmax(bad))
+        raise _Refused(int(lines[k]), float(x[k]), float(y[k]), float(z[k]), float(step[k]), float(f[k]),
+                       0.0 if arc is None or np.isnan(ci[k]) else float(ci[k] * u),
+                       0.0 if arc is None or np.isnan(cj[k]) else float(cj[k] * u))
     begin = (st.x, st.y, st.z, st.e)
     st.x, st.y, st.z, st.e, st.f = float(x[-1]), float(y[-1]), float(z[-1]), float(e[-1]), float(f[-1])
     keep = np.flatnonzero(moved)

@@ -5,12 +5,15 @@ Any slicer's Marlin G-code (foamslicer, PrusaSlicer, Orca, Cura): the moves come
 a new layer wherever extrusion starts at a new height), extrusions are coloured by the kind of their
 ``;TYPE:`` feature (:func:`slicer.gcodeparse.feature_class`) and drawn as wide as ``;WIDTH:`` says
 (0.45 mm where the file does not say, or says no positive number; at most a panel's width); a
-coordinate beyond 1e12 mm, which no printer reaches (``X1e300``), is drawn at 1e12 mm. foamslicer
+number no printer takes (a position beyond 100 m, ``X1e30``: :data:`slicer.gcodeparse.MAX_MM`) is
+refused with the file and line that hold it. foamslicer
 writes its foam as Cura's ``FILL`` (which other viewers know): in a file whose header says
 ``; foamslicer: foam = ...``, FILL is drawn as foam, and so is the sparse infill of a file
 ``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. One panel per
 layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
-height, and a legend of every colour below.
+height, and a legend of every colour below. At most 64 panels, and at most 89 Mpx in all (Pillow's
+decompression-bomb limit, past which viewers refuse the PNG): a bigger ``--panel`` times ``--layers``
+is refused before anything is drawn.
 """
 
 from __future__ import annotations
@@ -21,7 +24,14 @@ from dataclasses import dataclass, field
 
 from .errors import UserError
 from .files import not_text_gcode, open_input, output_named
-from .gcodeparse import Move, arc_geometry, feature_class, flatten_arc, read_moves
+from .gcodeparse import (
+    GcodeNumberError,
+    Move,
+    arc_geometry,
+    feature_class,
+    flatten_arc,
+    read_moves,
+)
 from .preview import draw_title, save_png, to_pixels
 
 __all__ = [
@@ -50,8 +60,11 @@ COLORS = {
 }
 TRAVEL_COLOR = (175, 175, 175)
 DEFAULT_WIDTH = 0.45            # mm, where no ;WIDTH: says (or it says no positive number)
-FAR = 1e12                      # mm: a coordinate beyond this is drawn at it (the picture's arithmetic stays finite)
+FAR = 1e12                      # mm: a coordinate beyond this is drawn at it (the reader refuses past 1e5 mm)
 MAX_PANELS = 64
+# Pillow's own MAX_IMAGE_PIXELS (1024 * 1024 * 1024 // 4 // 3): a bigger picture makes Pillow warn of
+# a decompression bomb, and one twice as big it refuses to open, so the preview stays at most this.
+MAX_PICTURE_PX = 89_478_485
 _MOTION = frozenset(("G0", "G1", "G2", "G3"))
 _GAP, _TITLE, _LEGEND_ROW = 12, 20, 22
 
@@ -78,6 +91,14 @@ def _head(path: str) -> bytes:
 def _open(path: str):
     _head(path)
     return open(path, encoding="utf-8", errors="replace")
+
+
+def _moves(fh, path: str):
+    """read_moves of an open file, a number no printer takes (``G1 X1e30``) refused with the file named."""
+    try:
+        yield from read_moves(fh)
+    except GcodeNumberError as exc:
+        raise exc.with_path(path) from None
 
 
 def _layered(moves, marked: bool):
@@ -115,7 +136,7 @@ def survey(path: str) -> Survey:
     by_z: list[float] = []
     any_move = False
     with open(path, encoding="utf-8", errors="replace") as fh:
-        for m in read_moves(fh):
+        for m in _moves(fh, path):
             any_move = True
             extrudes = m.kind in _MOTION and m.e > m.e0
             if m.layer >= 0 and marked.get(m.layer) is None:
@@ -176,7 +197,7 @@ def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> lis
     """The paths of the ``wanted`` layers, consecutive moves of one style joined into polylines."""
     layers = {i: LayerPaths(i, info.heights[i]) for i in wanted}
     with _open(path) as fh:
-        for index, m in _layered(read_moves(fh), info.marked):
+        for index, m in _layered(_moves(fh, path), info.marked):
             lp = layers.get(index)
             if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
                 continue
@@ -237,6 +258,10 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
     per_row = max(1, (width - _GAP) // 130)
     legend_rows = math.ceil(len(legend) / per_row)
     height = rows * (ph + _TITLE + _GAP) + _GAP + legend_rows * _LEGEND_ROW + _GAP
+    if width * height > MAX_PICTURE_PX:
+        raise UserError(f"--panel {panel_px} with {len(layers)} layers makes a {width}x{height} picture "
+                        f"({width * height / 1e6:.0f} Mpx), more than the {MAX_PICTURE_PX / 1e6:.0f} Mpx "
+                        f"an image viewer opens: give a smaller --panel or fewer --layers")
     img = Image.new("RGB", (width, height), (255, 255, 255))
     draw = ImageDraw.Draw(img)
     panels = []

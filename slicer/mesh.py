@@ -42,6 +42,8 @@ import shapely
 from .errors import UserError
 from .files import atomic_output
 
+MAX_PART_MM = 1e4               # a side of a scaled part: 10 m, more than any printer's bed
+MAX_COORD = 1e12                # a loaded vertex's coordinates, in the file's unit (1 km in nanometres)
 _STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])    # 50 bytes
 
 
@@ -55,14 +57,27 @@ class Mesh:
     repairs: tuple[str, ...] = ()
 
     def __post_init__(self):
-        v = np.array(self.vertices, dtype=np.float64).reshape(-1, 3)
-        f = np.array(self.faces, dtype=np.int64).reshape(-1, 3)
+        self._freeze(np.array(self.vertices, dtype=np.float64).reshape(-1, 3),
+                     np.array(self.faces, dtype=np.int64).reshape(-1, 3))
+
+    def _freeze(self, v: np.ndarray, f: np.ndarray) -> None:
         if f.size and (f.min() < 0 or f.max() >= len(v)):
             raise ValueError("Mesh: face indices out of range")
         v.setflags(write=False)
         f.setflags(write=False)
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "faces", f)
+
+    @classmethod
+    def _adopt(cls, vertices: np.ndarray, faces: np.ndarray, name: str = "", repairs: tuple[str, ...] = ()) -> Mesh:
+        """A Mesh of new float64 (N, 3) and int64 (F, 3) arrays that nothing else holds, taken as they
+        are (made read-only) instead of copied: a big STL's 2 million faces are 190 MB and 0.5 s."""
+        assert vertices.dtype == np.float64 and faces.dtype == np.int64 and vertices.ndim == faces.ndim == 2
+        mesh = cls.__new__(cls)
+        object.__setattr__(mesh, "name", name)
+        object.__setattr__(mesh, "repairs", repairs)
+        mesh._freeze(vertices, faces)
+        return mesh
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -82,9 +97,15 @@ class Mesh:
         return self.name or "the mesh"
 
 
-def _face_volumes(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+def _face_volumes(vertices: np.ndarray, faces: np.ndarray, block: int = 1 << 18) -> np.ndarray:
+    """Each face's signed volume against the origin, ``block`` faces at a time (the corners' copies
+    of 2 million faces at once were 150 MB and their cross products as much again)."""
+    out = np.empty(len(faces))
+    for lo in range(0, len(faces), block):
+        part = faces[lo:lo + block]
+        a, b, c = (vertices[part[:, k]] for k in range(3))
+        out[lo:lo + len(part)] = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    return out
 
 
 # --------------------------------------------------------------------------
@@ -107,13 +128,22 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if not data:
         raise UserError(f"{path}: the file is empty (export the mesh again)")
     vertices, faces = _parse(path, p.suffix.lower(), data)
-    bad = ~np.isfinite(vertices)
-    if bad.any():
-        raise UserError(f"{path}: {int(bad.any(axis=1).sum())} vertices have NaN or infinite coordinates "
-                        "(export the mesh again)")
+    del data                                        # (a big STL's bytes: not held while it is repaired)
+    far = ~(np.abs(vertices) <= MAX_COORD)          # NaN too
+    if far.any():
+        bad = ~np.isfinite(vertices)
+        if bad.any():
+            raise UserError(f"{path}: {int(bad.any(axis=1).sum())} vertices have NaN or infinite coordinates "
+                            "(export the mesh again)")
+        raise UserError(f"{path}: {int(far.any(axis=1).sum())} vertices lie more than {MAX_COORD:g} from the origin "
+                        "(in any unit, more than anything printed; export the mesh again)")
+    del far
     if len(faces) == 0:
         raise UserError(f"{path}: the file holds no triangles (export the mesh again)")
-    return repair(Mesh(vertices, faces, name=p.name))
+    mesh = Mesh._adopt(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64),
+                       name=p.name)            # (the parsers' arrays: new, and no one else's)
+    del vertices, faces
+    return repair(mesh, label=str(path))
 
 
 def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +178,8 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 def _parse_binary_stl(data: bytes, n: int) -> tuple[np.ndarray, np.ndarray]:
     records = np.frombuffer(data, _STL_RECORD, count=n, offset=84)
-    vertices = records["v"].reshape(-1, 3).astype(np.float64)
+    vertices = np.empty((3 * n, 3), dtype=np.float64)
+    vertices.reshape(n, 3, 3)[...] = records["v"]          # float32 to float64 straight from the records
     return vertices, np.arange(3 * n, dtype=np.int64).reshape(-1, 3)
 
 
@@ -248,13 +279,14 @@ def _nth(data: bytes, pattern: re.Pattern, k: int) -> str:
 # repair
 
 
-def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
+def repair(mesh: Mesh, *, hole_edges: int = 64, label: str | None = None) -> Mesh:
     """A closed, manifold, outward-oriented copy of ``mesh``; each fix is noted in ``.repairs``.
 
-    Raises UserError where the mesh cannot be made so: holes of more than ``hole_edges``
-    edges, edges of three or more faces, surfaces that cannot be oriented.
+    Raises UserError where the mesh cannot be made so: a flat mesh (no volume), holes of more than
+    ``hole_edges`` edges, edges of three or more faces, surfaces that cannot be oriented. ``label``
+    names the mesh in those messages (default ``mesh.label()``; load_mesh: the path as given).
     """
-    name = mesh.label()
+    name = label or mesh.label()
     notes: list[str] = []
     v, f = mesh.vertices, mesh.faces
     if len(f) == 0:
@@ -272,13 +304,16 @@ def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
     if dropped:
         notes.append(f"dropped {dropped} duplicate or back-to-back faces")
     if len(f) == 0:
-        raise UserError(f"{name}: no faces are left after dropping degenerate ones (the mesh is flat)")
+        raise UserError(f"{name}: the mesh is flat (no volume): no faces are left after dropping degenerate ones")
+    if _flat(v):        # (its holes would be closed into a pillow of no volume, its edges of 3 and 4 faces)
+        raise UserError(f"{name}: the mesh is flat (no volume): all its faces lie in one plane; export the "
+                        "solid part, not a surface")
 
-    _check_edges(name, f, len(v), closed=False)
+    open_edges = _check_edges(name, f, len(v), closed=False)
     flip, comp = _orient(name, f, len(v))
     f = np.where(flip[:, None], f[:, ::-1], f)
 
-    loops = _boundary_loops(f, len(v))
+    loops = _boundary_loops(f, len(v)) if open_edges else []
     small = [(loop, int(comp[face])) for loop, face in loops if len(loop) <= hole_edges]
     left = sum(len(loop) for loop, _ in loops) - sum(len(loop) for loop, _ in small)
     if left:
@@ -302,7 +337,8 @@ def repair(mesh: Mesh, *, hole_edges: int = 64) -> Mesh:
     v, f, orphans = _compact(v, f)
     if unused + orphans:
         notes.append(f"removed {unused + orphans} unused vertices")
-    return Mesh(v, f, name=mesh.name, repairs=mesh.repairs + tuple(notes))
+    return Mesh._adopt(np.ascontiguousarray(v), np.ascontiguousarray(f), name=mesh.name,
+                       repairs=mesh.repairs + tuple(notes))     # (v and f are new: _merge_vertices' and np.where's)
 
 
 def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -315,23 +351,49 @@ def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]
     return v[used], inverse.reshape(-1, 3), len(v) - len(used)
 
 
+def _flat(v: np.ndarray) -> bool:
+    """Whether the vertices lie in one plane, within the merging pitch (1e-6 of the diagonal)."""
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    pitch = max(float(np.linalg.norm(hi - lo)) * 1e-6, 1e-9)
+    d = v - v.mean(axis=0)
+    w, vec = np.linalg.eigh(d.T @ d)                    # the best-fit plane's normal: the least axis
+    if w[0] > len(v) * pitch * pitch:                  # the sum of squared distances from it: too big
+        return False
+    return float(np.abs(d @ vec[:, 0]).max()) <= pitch
+
+
 def _merge_vertices(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Merge vertices in the same grid cell (pitch 1e-6 of the diagonal); keeps first-seen order."""
     lo, hi = v.min(axis=0), v.max(axis=0)
     pitch = max(float(np.linalg.norm(hi - lo)) * 1e-6, 1e-9)
-    cells = np.floor((v - lo) / pitch + 0.5).astype(np.int64)       # < 2**21 on each axis
-    key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    key = np.zeros(len(v), np.int64)
+    for axis, shift in ((0, 42), (1, 21), (2, 0)):          # a column at a time: floor((v - lo) / pitch + 0.5)
+        c = v[:, axis] - lo[axis]
+        c /= pitch
+        c += 0.5
+        np.floor(c, out=c)
+        key |= c.astype(np.int64) << shift                   # < 2**21 on each axis
+        del c
     # np.unique(key, return_index=True, return_inverse=True), from an unstable sort (each cell's first
     # vertex is the least index in its run, whatever the sort): 0.1 s instead of 0.27 s for a million.
     by_key = np.argsort(key)
-    run = np.r_[True, key[by_key][1:] != key[by_key][:-1]]
+    key = key[by_key]
+    run = np.empty(len(key), bool)
+    run[:1] = True
+    np.not_equal(key[1:], key[:-1], out=run[1:])
+    del key
     first = np.minimum.reduceat(by_key, np.flatnonzero(run))
-    inverse = np.empty(len(key), np.int64)
-    inverse[by_key] = np.cumsum(run) - 1
+    inverse = np.empty(len(by_key), np.int64)
+    runs = np.cumsum(run)
+    del run
+    runs -= 1
+    inverse[by_key] = runs
+    del by_key, runs
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    return v[first[order]], rank[inverse][f], len(v) - len(first)
+    inverse = rank[inverse]
+    return v[first[order]], inverse[f], len(v) - len(first)
 
 
 def _cancel_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:
@@ -357,21 +419,31 @@ def _half_edges(f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     """Half-edge h runs tail[h] -> head[h] in face h // 3; key is its undirected edge."""
     tail = f.ravel()
     head = f[:, [1, 2, 0]].ravel()
-    return tail, head, np.minimum(tail, head) * nv + np.maximum(tail, head)
+    key = np.minimum(tail, head)
+    key *= nv
+    key += np.maximum(tail, head)
+    return tail, head, key
 
 
-def _check_edges(name: str, f: np.ndarray, nv: int, *, closed: bool) -> None:
-    """Refuse edges of 3+ faces and, where ``closed``, edges of one face."""
-    _, _, key = _half_edges(f, nv)
+def _tail_and_key(f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_half_edges`' tail and key (its head not held: 8 bytes a half-edge)."""
+    tail, _, key = _half_edges(f, nv)
+    return tail, key
+
+
+def _check_edges(name: str, f: np.ndarray, nv: int, *, closed: bool) -> int:
+    """Refuse edges of 3+ faces and, where ``closed``, edges of one face; the number of edges of one face."""
+    _, key = _tail_and_key(f, nv)
     _, counts = np.unique(key, return_counts=True)
     bad = int(np.count_nonzero(counts > 2))
     if bad:
         raise UserError(f"{name}: the mesh is not manifold: {bad} edges are shared by 3 or more faces "
                         "(touching or overlapping shells); repair it in a mesh tool")
-    left = int(np.count_nonzero(counts == 1)) if closed else 0
-    if left:
+    left = int(np.count_nonzero(counts == 1))
+    if left and closed:
         raise UserError(f"{name}: the mesh is not closed: {left} open edges remain after filling holes "
                         "(pinched holes); repair it in a mesh tool")
+    return left
 
 
 def _orientation_error(name: str) -> UserError:
@@ -387,21 +459,27 @@ def _check_oriented(name: str, f: np.ndarray, nv: int) -> None:
 
 def _orient(name: str, f: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
     """Per face: whether to flip it to agree with its shell's first face, and its shell number."""
-    tail, _, key = _half_edges(f, nv)
+    tail, key = _tail_and_key(f, nv)
+    n = len(key)
     order = np.argsort(key, kind="stable")
-    pair = np.flatnonzero(key[order][1:] == key[order][:-1])
+    key = key[order]
+    pair = np.flatnonzero(key[1:] == key[:-1])
+    del key
     h1, h2 = order[pair], order[pair + 1]
-    partner = np.full(len(key), -1, dtype=np.int64)
-    partner[h1], partner[h2] = h2, h1
-    same = np.zeros(len(key), dtype=bool)     # the neighbour runs the shared edge the same way
-    same[h1] = same[h2] = tail[h1] == tail[h2]
-    if not same.any():
+    del order, pair
+    same_way = tail[h1] == tail[h2]           # the neighbour runs the shared edge the same way
+    if not same_way.any():
         # Already consistent (most exports): nothing flips, and the shells are the components of
         # the faces joined across their edges, numbered by their first face as the walk below does.
         from .graph import components
 
+        del tail, same_way
         first = components(len(f), np.stack([h1 // 3, h2 // 3], axis=1))
         return np.zeros(len(f), dtype=bool), np.unique(first, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    partner = np.full(n, -1, dtype=np.int64)
+    partner[h1], partner[h2] = h2, h1
+    same = np.zeros(n, dtype=bool)
+    same[h1] = same[h2] = same_way
     partner_l, same_l = partner.tolist(), same.tolist()
     flip = [False] * len(f)
     comp = [-1] * len(f)
@@ -573,9 +651,23 @@ def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    if np.any(s != 1.0) and len(mesh.vertices):
+        with np.errstate(over="ignore", invalid="ignore"):
+            size = mesh.size * np.abs(np.broadcast_to(s, (3,)))
+        if not np.all(size <= MAX_PART_MM):                   # (inf and NaN too: a factor past a float)
+            factors = ",".join(f"{v:g}" for v in s.tolist())
+            what = (f"{_mm(size[0])} x {_mm(size[1])} x {_mm(size[2])} mm, larger than any printer"
+                    if np.all(np.isfinite(size)) else "larger than a number holds")
+            raise UserError(f"{mesh.label()}: scale {factors} makes the part {what} (at most {MAX_PART_MM:g} mm "
+                            "a side): give a smaller factor")
     vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ (rz @ ry @ rx).T
     mirrored = np.prod(np.broadcast_to(np.sign(s), (3,))) < 0
     return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs)
+
+
+def _mm(v: float) -> str:
+    """A length for a message: to 0.1 mm, or in three figures past 100 m (``2e+301``, not 300 digits)."""
+    return f"{v:.1f}" if abs(v) < 1e5 else f"{v:.3g}"
 
 
 def _cos_sin(degrees: float) -> tuple[float, float]:
@@ -598,7 +690,7 @@ def place_on_bed(mesh: Mesh, bed_size: tuple[float, float, float], *,
     placed_lo, placed_hi = lo + shift, hi + shift
     if np.any(placed_lo < -eps) or np.any(placed_hi > bed + eps):
         where = "" if center is None else f" centred at ({mid[0]:g}, {mid[1]:g})"
-        raise UserError(f"{mesh.label()}: the part ({size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} mm) does not fit "
+        raise UserError(f"{mesh.label()}: the part ({_mm(size[0])} x {_mm(size[1])} x {_mm(size[2])} mm) does not fit "
                         f"the bed ({bed[0]:g} x {bed[1]:g} x {bed[2]:g} mm){where}; scale or rotate it")
     return Mesh(mesh.vertices + shift, mesh.faces, name=mesh.name, repairs=mesh.repairs)
 

@@ -8,14 +8,24 @@ the plate.  A transform is twelve numbers ``m00 m01 m02 m10 m11 m12 m20 m21 m22 
 applied to row vectors, ``[x y z 1] M``.  The model's ``unit`` scales to millimetres.  Components
 may point into other model parts with the Production extension's ``p:path`` (as OrcaSlicer and
 Bambu Studio write).  PrusaSlicer's own project settings (``Metadata/*.config``) are not read.
+
+The model parts are parsed as they unpack (expat, a MiB at a time), keeping only the objects'
+vertices and triangles (packed arrays), their components and the build's items: memory follows the
+mesh, not its XML. A package past what any slicer writes is refused with one line (a ZIP bomb packs
+1.5 GB of XML comment into 1.5 MB): more than :data:`MAX_MODEL_XML` bytes of XML as it really
+unpacks, more than :data:`MAX_TOKEN` in one tag or comment, entity declarations, more than
+:data:`MAX_PLACED` triangles or :data:`MAX_INSTANCES` objects placed (components nested many times
+over), or parts that do not unpack (a bad CRC).
 """
 
 from __future__ import annotations
 
+import array
 import io
 import posixpath
-import xml.etree.ElementTree as ET
 import zipfile
+import zlib
+from xml.parsers import expat
 
 import numpy as np
 
@@ -24,12 +34,18 @@ from .errors import UserError
 MODEL_REL = "http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"
 PROD_NS = "http://schemas.microsoft.com/3dmanufacturing/production/2015/06"
 UNITS = {"micron": 0.001, "millimeter": 1.0, "centimeter": 10.0, "inch": 25.4, "foot": 304.8, "meter": 1000.0}
-MAX_UNPACKED = 2 << 30          # bytes: refuse packages that would unpack to more (a ZIP bomb)
+# A model part's XML, in all the parts one package has read: a 10-million-triangle mesh as PrusaSlicer
+# writes it (5 M vertices of ~61 bytes, 10 M triangles of ~55) is ~860 MB, so 1 GiB is that with a
+# margin of a quarter; more is not a model file a slicer would write (a ZIP bomb: 1.5 GB of XML comment
+# packs into 1.5 MB). Counted as the bytes really unpack, whatever sizes the ZIP declares.
+MAX_MODEL_XML = 1 << 30
+# Bytes of XML between two tags (one comment, text or tag): far more than any 3MF holds (its longest,
+# a painted triangle's attribute, is a few kB), and what bounds the XML parser's buffer.
+MAX_TOKEN = 16 << 20
+MAX_PLACED = 20_000_000         # triangles the build may place in all (instances counted), twice a big model
+MAX_INSTANCES = 100_000         # objects the build may place in all: components nested 32 deep, 2 each, are 4e9
 MAX_DEPTH = 32                  # components nested deeper than this are a cycle
-
-
-def _local(tag: str) -> str:
-    return tag.rsplit("}", 1)[-1]
+_CHUNK = 1 << 20                # bytes unpacked and parsed at a time
 
 
 def _transform(text: str | None, where: str) -> np.ndarray:
@@ -45,6 +61,15 @@ def _transform(text: str | None, where: str) -> np.ndarray:
     return m.reshape(4, 3)
 
 
+class _Object:
+    """One ``<object>`` of a model part: its meshes and component lists, in the order it lists them."""
+    __slots__ = ("children",)
+
+    def __init__(self):
+        self.children: list = []         # ["mesh", vertices array('d') | None, triangles array('q') | None, bad]
+        #                                    or ["components", [attribute dicts]]
+
+
 class _Package:
     def __init__(self, path, data: bytes):
         self.path = path
@@ -52,53 +77,147 @@ class _Package:
             self.zip = zipfile.ZipFile(io.BytesIO(data))
         except zipfile.BadZipFile:
             raise UserError(f"{path}: not a 3MF file (a 3MF is a ZIP package; export it again)") from None
-        if sum(i.file_size for i in self.zip.infolist()) > MAX_UNPACKED:
-            raise UserError(f"{path}: the 3MF package would unpack to more than {MAX_UNPACKED >> 30} GiB")
         self.names = {n.lstrip("/"): n for n in self.zip.namelist()}
-        self.models: dict[str, tuple[float, dict]] = {}
+        self.models: dict[str, tuple[float, dict, list]] = {}
+        self.unpacked = 0                # bytes of XML unpacked so far, in all parts
+        self.placed = self.instances = 0
 
-    def read(self, name: str) -> bytes:
+    def _too_big(self, key: str) -> UserError:
+        return UserError(f"{self.path}: /{key} unpacks to more than {MAX_MODEL_XML >> 20} MiB of XML: not a model "
+                         f"file a slicer would write (a 10-million-triangle mesh takes ~860 MB)")
+
+    def parse(self, name: str, start, end=None) -> None:
+        """Feed part ``name`` to an expat parser with these element handlers (names ``uri}local``),
+        unpacking at most a MiB at a time; raises UserError past MAX_MODEL_XML bytes in all or when
+        the parser holds back more than MAX_TOKEN bytes (one tag or comment that long), and ExpatError
+        where it is not XML."""
         key = name.lstrip("/")
         if key not in self.names:
             raise UserError(f"{self.path}: the 3MF package has no part '/{key}'")
-        return self.zip.read(self.names[key])
+        if self.unpacked + self.zip.getinfo(self.names[key]).file_size > MAX_MODEL_XML:
+            raise self._too_big(key)                 # as the ZIP declares it: refused before unpacking
+        parser = expat.ParserCreate(namespace_separator="}")
+
+        def no_entities(*_):
+            raise UserError(f"{self.path}: /{key} declares XML entities, which no 3MF model has")
+
+        parser.StartElementHandler = start
+        if end is not None:
+            parser.EndElementHandler = end
+        parser.EntityDeclHandler = no_entities
+        fed = 0
+        try:
+            with self.zip.open(self.names[key]) as fh:
+                while chunk := fh.read(_CHUNK):
+                    self.unpacked += len(chunk)
+                    if self.unpacked > MAX_MODEL_XML:
+                        raise self._too_big(key)
+                    parser.Parse(chunk, False)
+                    fed += len(chunk)
+                    # Between calls, CurrentByteIndex is where the token the parser holds back begins.
+                    if fed - max(parser.CurrentByteIndex, 0) > MAX_TOKEN:
+                        raise UserError(f"{self.path}: /{key} holds more than {MAX_TOKEN >> 20} MiB of XML in one "
+                                        f"tag or comment: not a model file a slicer would write")
+            parser.Parse(b"", True)
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError) as exc:
+            raise UserError(f"{self.path}: the 3MF package is damaged: /{key} cannot be unpacked ({exc}); "
+                            "export it again") from None
 
     def root_model(self) -> str:
-        try:
-            rels = ET.fromstring(self.read("_rels/.rels"))
-        except (UserError, ET.ParseError):
-            rels = None
-        if rels is not None:
-            for rel in rels:
-                if rel.get("Type") == MODEL_REL and rel.get("Target"):
-                    return rel.get("Target").lstrip("/")
+        if "_rels/.rels" in self.names:
+            found: list[str] = []
+            depth = [0]
+
+            def start(tag, attrs):
+                depth[0] += 1
+                if depth[0] == 2 and not found and attrs.get("Type") == MODEL_REL and attrs.get("Target"):
+                    found.append(attrs["Target"].lstrip("/"))
+
+            def end(tag):
+                depth[0] -= 1
+
+            try:
+                self.parse("_rels/.rels", start, end)
+            except expat.ExpatError:
+                found.clear()
+            if found:
+                return found[0]
         if "3D/3dmodel.model" in self.names:
             return "3D/3dmodel.model"
         raise UserError(f"{self.path}: no 3D model in the 3MF package (no 3dmodel relationship in _rels/.rels)")
 
     def model(self, name: str) -> tuple[float, dict, list]:
-        """(unit scale, objects by id, build items) of one model part."""
+        """(unit scale, objects by id, build items' attributes) of one model part, read as it unpacks:
+        nothing is kept of the XML but the objects' vertices and triangles (as packed arrays), their
+        components and the build's items."""
         if name in self.models:
             return self.models[name]
         where = f"{self.path}: /{name}"
+        path: list[str] = []                         # local names of the open elements
+        unit = ["millimeter"]
+        objects: dict = {}
+        items: list = []
+        obj: list = [None]                           # the open <object> (or None), its open mesh / components
+        mesh: list = [None]
+        comps: list = [None]
+
+        def start(tag, attrs):
+            local = tag.rsplit("}", 1)[-1]
+            path.append(local)
+            depth = len(path)
+            if depth == 1:
+                if local != "model":
+                    raise UserError(f"{where}: not a 3MF model (its root is <{local}>)")
+                unit[0] = attrs.get("unit", "millimeter")
+                if unit[0] not in UNITS:
+                    raise UserError(f"{where}: unknown unit '{unit[0]}' (one of {', '.join(UNITS)})")
+            elif depth == 6 and local == "vertex" and mesh[0] is not None and path[4] == "vertices":
+                try:
+                    mesh[0][1].extend((float(attrs["x"]), float(attrs["y"]), float(attrs["z"])))
+                except (KeyError, ValueError):
+                    mesh[0][3] = True
+            elif depth == 6 and local == "triangle" and mesh[0] is not None and path[4] == "triangles":
+                try:
+                    corners = (int(attrs["v1"]), int(attrs["v2"]), int(attrs["v3"]))
+                except (KeyError, ValueError):
+                    mesh[0][3] = True
+                    return
+                tris = mesh[0][2]
+                try:
+                    tris.extend(corners)
+                except OverflowError:                # past any index: a vertex it does not have
+                    del tris[len(tris) - len(tris) % 3:]
+                    tris.extend((-1, -1, -1))
+            elif depth == 3 and local == "object" and path[1] == "resources":
+                obj[0] = objects[attrs.get("id")] = _Object()
+            elif depth == 4 and obj[0] is not None and local == "mesh":
+                mesh[0] = ["mesh", None, None, False]
+                obj[0].children.append(mesh[0])
+            elif depth == 5 and mesh[0] is not None and local in ("vertices", "triangles"):
+                mesh[0][1 if local == "vertices" else 2] = array.array("d" if local == "vertices" else "q")
+            elif depth == 4 and obj[0] is not None and local == "components":
+                comps[0] = []
+                obj[0].children.append(["components", comps[0]])
+            elif depth == 5 and comps[0] is not None and local == "component":
+                comps[0].append(attrs)
+            elif depth == 2 and local == "build":
+                items.clear()
+            elif depth == 3 and local == "item" and path[1] == "build":
+                items.append(attrs)
+
+        def end(tag):
+            depth = len(path)
+            path.pop()
+            if depth == 3:
+                obj[0] = None
+            elif depth == 4:
+                mesh[0] = comps[0] = None
+
         try:
-            root = ET.fromstring(self.read(name))
-        except ET.ParseError as exc:
+            self.parse(name, start, end)
+        except expat.ExpatError as exc:
             raise UserError(f"{where}: not valid XML ({exc})") from None
-        if _local(root.tag) != "model":
-            raise UserError(f"{where}: not a 3MF model (its root is <{_local(root.tag)}>)")
-        unit = root.get("unit", "millimeter")
-        if unit not in UNITS:
-            raise UserError(f"{where}: unknown unit '{unit}' (one of {', '.join(UNITS)})")
-        objects, items = {}, []
-        for el in root:
-            if _local(el.tag) == "resources":
-                for obj in el:
-                    if _local(obj.tag) == "object":
-                        objects[obj.get("id")] = obj
-            elif _local(el.tag) == "build":
-                items = [it for it in el if _local(it.tag) == "item"]
-        out = (UNITS[unit], objects, items)
+        out = (UNITS[unit[0]], objects, items)
         self.models[name] = out
         return out
 
@@ -107,38 +226,35 @@ class _Package:
         where = f"{self.path}: /{name}"
         if depth > MAX_DEPTH:
             raise UserError(f"{where}: components nested more than {MAX_DEPTH} deep (a cycle?)")
+        self.instances += 1
+        if self.instances > MAX_INSTANCES:
+            raise UserError(f"{self.path}: the build places more than {MAX_INSTANCES:,} objects and components "
+                            "(components nested many times over): not a plate a slicer would write")
         scale, objects, _ = self.model(name)
         obj = objects.get(oid)
         if obj is None:
             raise UserError(f"{where}: the build refers to object {oid}, which the model does not define")
-        for child in obj:
-            tag = _local(child.tag)
-            if tag == "mesh":
-                verts = tris = None
-                for sub in child:
-                    if _local(sub.tag) == "vertices":
-                        verts = sub
-                    elif _local(sub.tag) == "triangles":
-                        tris = sub
+        for child in obj.children:
+            if child[0] == "mesh":
+                _, verts, tris, bad = child
                 if verts is None or tris is None:
                     raise UserError(f"{where}: object {oid} has a mesh without vertices or triangles")
-                try:
-                    v = np.array([(float(e.get("x")), float(e.get("y")), float(e.get("z"))) for e in verts],
-                                 dtype=np.float64).reshape(-1, 3)
-                    f = np.array([(int(e.get("v1")), int(e.get("v2")), int(e.get("v3"))) for e in tris],
-                                 dtype=np.int64).reshape(-1, 3)
-                except (TypeError, ValueError):
-                    raise UserError(f"{where}: object {oid} has a vertex or triangle that is not numbers") from None
+                if bad:
+                    raise UserError(f"{where}: object {oid} has a vertex or triangle that is not numbers")
+                v = np.frombuffer(verts, dtype=np.float64).reshape(-1, 3)
+                f = np.frombuffer(tris, dtype=np.int64).reshape(-1, 3)
                 if len(f) and (f.min() < 0 or f.max() >= len(v)):
                     raise UserError(f"{where}: object {oid} has a triangle naming a vertex it does not have "
                                     f"(it has {len(v)})")
+                self.placed += len(f)
+                if self.placed > MAX_PLACED:
+                    raise UserError(f"{self.path}: the build places more than {MAX_PLACED:,} triangles "
+                                    "(instances counted): more than a printer's part has")
                 v = v * scale
                 parts.append((np.hstack([v, np.ones((len(v), 1))]) @ m, f))
-            elif tag == "components":
-                for comp in child:
-                    if _local(comp.tag) != "component":
-                        continue
-                    target = comp.get(f"{{{PROD_NS}}}path")
+            else:
+                for comp in child[1]:
+                    target = comp.get(f"{PROD_NS}}}path")
                     target = posixpath.normpath(target).lstrip("/") if target else name
                     t = _transform(comp.get("transform"), where)
                     t[3] *= scale           # the translation is in the unit of the part that holds it
@@ -164,7 +280,7 @@ def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     for it in items:
         m = _transform(it.get("transform"), f"{path}: /{root}")
         m[3] *= scale                             # the build's translation is in the root model's unit
-        target = it.get(f"{{{PROD_NS}}}path")
+        target = it.get(f"{PROD_NS}}}path")
         target = posixpath.normpath(target).lstrip("/") if target else root
         pkg.triangles(target, it.get("objectid"), m, 0, parts)
     if not parts:

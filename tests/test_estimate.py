@@ -30,6 +30,7 @@ from slicer.estimate import (
 from slicer.gcodeparse import (
     BatchReader,
     Command,
+    GcodeNumberError,
     MoveBatch,
     flatten_arc,
     read_move_batches,
@@ -648,10 +649,19 @@ WORDS = ["X1", "X-2.5", "X+.5", "Y3.", "Y-0.0", "Z0.2", "E1.23456", "E-0.8", "E1
                      "  ;TYPE:SKIN", "", "N3 G1 X4*7", "G2 X5 Y5 I2 J0", "T1", "M400"])), max_size=40),
        newline=st.booleans(), chunk=st.integers(1, 9))
 def test_batches_are_read_moves(lines, newline, chunk):
-    """The numpy reader gives read_moves' moves to the bit, whatever the lines and the chunks."""
+    """The numpy reader gives read_moves' moves to the bit, whatever the lines and the chunks; a
+    number no printer takes (X12345678: beyond 100 m) is refused by both, at the same line."""
     if newline:
         lines = [line + "\n" for line in lines]
-    assert _moves(read_move_batches(lines, ("M204", "M400"), chunk)) == _moves(read_moves(lines, ("M204", "M400")))
+    assert (_moves_or_refusal(read_move_batches(lines, ("M204", "M400"), chunk))
+            == _moves_or_refusal(read_moves(lines, ("M204", "M400"))))
+
+
+def _moves_or_refusal(items):
+    try:
+        return _moves(items)
+    except GcodeNumberError as exc:
+        return str(exc)
 
 
 @settings(max_examples=200, deadline=None)
@@ -720,3 +730,60 @@ def test_same_as_a_block_by_block_planner_on_prusaslicer_gcode(tmp_path, monkeyp
     monkeypatch.setattr(estimate_module, "CHUNK", 777)
     monkeypatch.setattr(estimate_module, "BATCH", 333)
     assert_same(estimate(lines, lim), ref)
+
+
+@pytest.fixture(scope="module")
+def prusa_box(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("absurd")
+    return slice_mesh(box_mesh((15, 15, 5)), folder, "box", "--fill-density", "20%")
+
+
+@pytest.mark.parametrize("bad, words", [
+    ("G1 E1e300 F100", "it feeds 1e+300 mm of filament in one move"),
+    ("G4 P1e20", "a dwell of 1e+17 s is more than a day"),
+    ("G1 X1e30 Y100", "X 1e+30 mm is beyond any printer"),
+    ("G1 X123456.7 Y100", "X 123457 mm is beyond any printer"),          # a plain line: the numpy reader's
+    ("G1 X90 F1e-300", "a feedrate of 1e-300 mm/min"),
+    ("G2 X90 Y90 R1e300 E0.5", "the arc's radius R 1e+300 mm"),
+])
+def test_a_real_file_with_a_number_no_printer_takes_is_refused(prusa_box, tmp_path, capsys, bad, words):
+    """PrusaSlicer's G-code with one damaged line in its middle layer: `foamslicer estimate` says
+    which line and what it asks for, in one line, exit code 2, without numpy's overflow warnings
+    (once: "RuntimeWarning: overflow" and an estimate of 300 digits, "1157407407407d 9h")."""
+    import warnings
+
+    from slicer.cli import main
+
+    lines = prusa_box.read_text().splitlines()
+    changes = [k for k, ln in enumerate(lines) if ln.startswith(";LAYER_CHANGE")]
+    at = changes[len(changes) // 2] + 1
+    lines.insert(at, bad)
+    g = tmp_path / "damaged.gcode"
+    g.write_text("\n".join(lines) + "\n")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert main(["estimate", str(g)]) == 2
+    assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
+    out = capsys.readouterr()
+    err = out.err.strip()
+    assert out.out == "" and len(err.splitlines()) == 1, err
+    assert f"foamslicer: error: {g}, line {at + 1}: '{bad}': {words}" in err, err   # the file named too
+
+
+def test_arcs_are_planned_in_pieces(monkeypatch):
+    """A batch of full circles (1,000 of 100 mm radius: 628,000 chords) is cut into chords and
+    planned ARC_POINTS at a time: memory that of a piece (16,384 of them once took 5 GB), the same
+    estimate as all at once."""
+    lines = ["G28", "G1 X5 Y5 F6000", *(f"G2 X5 Y5 I100 J0 E{k + 1}" for k in range(1000)), "G1 X30 Y30"]
+    tracemalloc.start()
+    try:
+        pieces = estimate(lines, limits())
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 150 << 20, peak
+    assert estimate_module.ARC_POINTS == 1 << 17
+    monkeypatch.setattr(estimate_module, "ARC_POINTS", 10 ** 9)
+    assert_same(pieces, estimate(lines, limits()))
+    monkeypatch.setattr(estimate_module, "ARC_POINTS", 1000)
+    assert_same(pieces, estimate(lines, limits()))

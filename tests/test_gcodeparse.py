@@ -9,11 +9,18 @@ from hypothesis import strategies as st
 
 from slicer.estimate import MachineLimits
 from slicer.gcodeparse import (
+    MAX_DWELL_S,
+    MAX_FEED_MM,
+    MAX_MM,
+    MIN_FEEDRATE,
     Command,
+    GcodeNumberError,
     Move,
+    MoveBatch,
     arc_geometry,
     feature_class,
     flatten_arc,
+    read_move_batches,
     read_moves,
 )
 
@@ -181,3 +188,65 @@ def test_dwell_home_retract_and_commands():
 
 def test_zero_length_moves_are_dropped():
     assert ends("G1 X0 Y0 F600\nG1 F1200\nG1 X1\nG1 X1") == [(1, 0, 0, 0)]
+
+
+# A number no printer takes, and the same number just within the limit: (line, refused, words).
+LIMITS = [
+    ("G1 X100000 Y5", None), ("G1 X100000.1 Y5", "X 100000 mm is beyond any printer"),
+    ("G1 Y-100001", "Y -100001 mm is beyond any printer"), ("G1 Z1e30", "Z 1e+30 mm"),
+    ("G1 X1.7e308", "X 1.7e+308 mm"),                          # (X1e309, no float, is read past)
+    ("G20\nG1 X3937", None), ("G20\nG1 X3938", "X 100025 mm"),   # inches
+    ("G91\nG1 X60000\nG1 X50000", "X 110001 mm"),                # where the moves add up to (from X1)
+    ("G92 X-99999\nG1 X0", None), ("G92 X-99999\nG1 X0.1", "X 100000 mm"),      # machine coordinates ("G92 X-100001", "the position X -100001 mm"),
+    ("M83\nG1 E10000000", None), ("M83\nG1 E-10000001", "it feeds -1e+07 mm of filament"),
+    ("G1 E1e300 F100", "it feeds 1e+300 mm of filament in one move"),
+    ("G92 E1e300\nG1 E5", "it feeds -1e+300 mm"),
+    ("G2 X10 Y0 I100000 J0", None), ("G2 X10 Y0 I100001 J0", "the arc's centre offset I 100001 mm"),
+    ("G3 X10 Y10 R1e300", "the arc's radius R 1e+300 mm"), ("G3 X10 Y10 J-2e5 I1", "offset J -200000 mm"),
+    ("G4 S86400", None), ("G4 P86400001", "a dwell of 86400 s is more than a day"), ("G4 P1e20", "1e+17 s"),
+    ("G1 X5 F0.001", None), ("G1 X5 F0.0009", "a feedrate of 0.0009 mm/min"), ("G1 F1e-300", "1e-300 mm/min"),
+    ("G2 X5 Y5 I1 J0 F0.0000001", "a feedrate of 1e-07 mm/min"),
+]
+
+
+def _all(read):
+    return [(m.x.tolist(), m.e.tolist()) if isinstance(m, MoveBatch) else m for m in read]
+
+
+@pytest.mark.parametrize("text, refused", LIMITS)
+def test_numbers_no_printer_takes_are_refused_with_their_line(text, refused):
+    """Past MAX_MM (100 m: a position in machine coordinates, an arc's centre offset or radius),
+    MAX_FEED_MM (10 km of filament in one move), MAX_DWELL_S (a day) or under MIN_FEEDRATE: a
+    damaged file, refused with one line naming the line and its text, by read_moves and by the numpy
+    reader alike (the plain lines' numbers, up to 7 digits, are its own). Up to the limit: read."""
+    assert (MAX_MM, MAX_FEED_MM, MAX_DWELL_S, MIN_FEEDRATE) == (1e5, 1e7, 86400.0, 1e-3)
+    lines = ["G28", "G1 X1 Y1 F600", *text.split("\n"), "G1 Y2"]
+    if refused is None:
+        assert len(_all(read_moves(lines))) >= 2
+        assert len(_all(read_move_batches(lines))) >= 1
+        return
+    for read in (read_moves, read_move_batches):
+        with pytest.raises(GcodeNumberError) as err:
+            _all(read(lines))
+        msg = str(err.value)
+        last = text.split("\n")[-1]
+        assert msg.startswith(f"line {len(lines) - 1}: '{last}': ") and refused in msg, (read, msg)
+        assert "\n" not in msg and "damaged" in msg
+        assert err.value.with_path("a.gcode").args[0] == f"a.gcode, {msg}"
+
+
+def test_words_that_are_no_number_are_still_read_past():
+    """NAN, INF and numbers past a float (1E400) are no number: left out, as a bare letter is (the
+    estimate's test_words_marlin_would_not_run_on_are_left_out); only numbers are refused."""
+    lines = ["G1 X5 Y5", "G1 X1e309 Y7", "G1 Xnan Y8 E-inf", "G4 Sinf", "G1 X9"]
+    assert [(m.x, m.y, m.e) for m in moves("\n".join(lines)) if m.kind == "G1"] == [
+        (5, 5, 0), (5, 7, 0), (5, 8, 0), (9, 8, 0)]
+
+
+def test_absolute_e_past_any_print_would_have_lost_every_later_extrusion():
+    """E1e300 (a tester's damaged Orca file): the filament count became 1e300, to which a later
+    move's 0.2 mm adds nothing, so no later move extruded and postprocess found the sparse infill of
+    only the layers before it (23 of 50). Refused now, at its line."""
+    text = "M82\nG1 X1 E1\nG1 E1e300 F100\nG92 E0\nG1 X2 E0.2"
+    with pytest.raises(GcodeNumberError, match="line 3: 'G1 E1e300 F100'"):
+        moves(text)

@@ -175,12 +175,12 @@ def test_prusaslicer_file_infill_where_its_moves_are(tmp_path):
 
 
 @pytest.mark.parametrize("width, stray", [
-    ("0.5", "G1 X1.7e308 Y20 E3\nG1 X-1.7e308 Y30 E4"),    # an extent wider than a float holds
-    ("0.5", "G2 X41 Y40 R1e300 E3"),                         # an arc's centre no float holds
+    ("0.5", "G1 X1e309 Y20 E3"),                             # no number (beyond a float): read past
+    ("0.5", "G2 X41 Y40 Rnan E3"),
     ("nan", ""), ("inf", ""), ("1e308", ""),                 # widths no line is drawn as
 ])
 def test_numbers_no_printer_runs_still_draw(tmp_path, capsys, width, stray):
-    """Coordinates and widths past any printer's (the reader keeps every finite number) draw a
+    """Widths past any printer's, and words that are no number (the reader reads past them), draw a
     picture, not a traceback: the wall is there, in its colour."""
     g = tmp_path / "far.gcode"
     g.write_text(f";LAYER:0\n;TYPE:WALL-OUTER\n;WIDTH:{width}\nG1 X0 Y0\nG1 X40 Y0 E1\nG1 X40 Y40 E2\n{stray}\n")
@@ -189,6 +189,23 @@ def test_numbers_no_printer_runs_still_draw(tmp_path, capsys, width, stray):
     assert capsys.readouterr().err == ""
     img = np.asarray(Image.open(out).convert("RGB"))
     assert (img == COLORS["outer wall"]).all(axis=2).any()
+
+
+@pytest.mark.parametrize("stray, line, words", [
+    ("G1 X1.7e308 Y20 E3", 7, "X 1.7e+308 mm is beyond any printer"),     # an extent wider than a float holds
+    ("G1 X40 Y40 E2\nG2 X41 Y40 R1e300 E3", 8, "the arc's radius R 1e+300 mm"),   # a centre no float holds
+    ("G4 P1e20", 7, "a dwell of 1e+17 s is more than a day"),
+])
+def test_numbers_no_printer_takes_are_refused_with_the_line(tmp_path, capsys, stray, line, words):
+    """A number beyond any printer (gcodeparse.MAX_MM: 100 m; a dwell of more than a day) is a
+    damaged file: refused with one line naming the file, the line and what it asks for."""
+    g = tmp_path / "far.gcode"
+    g.write_text(f";LAYER:0\n;TYPE:WALL-OUTER\n;WIDTH:0.5\nG1 X0 Y0\nG1 X40 Y0 E1\nG1 X40 Y40 E2\n{stray}\n")
+    out = tmp_path / "far.png"
+    assert main(["preview", str(g), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{g}, line {line}: " in err and words in err, err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("make, argv, words", [
@@ -224,3 +241,25 @@ def test_a_picture_not_named_png_is_refused_before_drawing(tmp_path, capsys, nam
     assert not out.exists()
     assert main(["preview", str(g), "--out", str(tmp_path / "OUT.PNG"), "-q"]) == 0
     assert Image.open(tmp_path / "OUT.PNG").format == "PNG"
+
+
+def test_a_picture_past_pillows_bomb_limit_is_refused(tmp_path, capsys):
+    """--panel and --layers are capped one by one (4000 px, 64 panels), but not their product: 64
+    panels of 4000 px would be a 1 Gpx PNG that took 4 GB to draw and that Pillow refuses to open.
+    The picture is refused, with one line naming both options, before anything is drawn."""
+    from PIL import Image as PILImage
+
+    from slicer.gcodeview import MAX_PICTURE_PX
+
+    assert MAX_PICTURE_PX == PILImage.MAX_IMAGE_PIXELS            # Pillow's default, as documented
+    g = tmp_path / "tall.gcode"
+    g.write_text("".join(f";LAYER:{i}\n;TYPE:WALL-OUTER\nG1 X0 Y0 Z{0.2 * (i + 1):.1f}\nG1 X40 Y0 E1\n"
+                         f"G1 X40 Y40 E2\n" for i in range(9)))
+    out = tmp_path / "big.png"
+    assert main(["preview", str(g), "--layers", "0:8", "--panel", "4000", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--panel" in err and "--layers" in err and "Mpx" in err, err
+    assert not out.exists()
+    assert main(["preview", str(g), "--layers", "0:8", "--panel", "900", "--out", str(out), "-q"]) == 0
+    w, h = PILImage.open(out).size
+    assert w * h <= MAX_PICTURE_PX

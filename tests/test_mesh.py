@@ -442,7 +442,36 @@ def test_mobius_strip_cannot_be_oriented():
 
 
 def test_empty_after_dropping_degenerate_faces():
-    user_error("no faces are left", repair, Mesh([[0, 0, 0], [1, 0, 0]], [[0, 1, 1]]))
+    user_error(r"the mesh is flat \(no volume\): no faces are left", repair, Mesh([[0, 0, 0], [1, 0, 0]], [[0, 1, 1]]))
+
+
+def test_a_flat_mesh_is_flat_not_non_manifold(tmp_path, monkeypatch):
+    """Two triangles making a square (a surface, no solid): flat, as a box of no height is, not "not
+    manifold" (hole filling once closed the open square into a pillow of no volume, its diagonal an
+    edge of 4 faces); named by its path as given, as the parse errors name it. A square tilted in
+    space, and one with a hole, are flat too; a box 0.01 mm thick is not."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m").mkdir()
+    square = np.array([[[0, 0, 0], [10, 0, 0], [10, 10, 0]], [[0, 0, 0], [10, 10, 0], [0, 10, 0]]], dtype=float)
+    write_stl("m/flat.stl", Mesh(square.reshape(-1, 3), np.arange(6).reshape(-1, 3)))
+    message = user_error(r"the mesh is flat \(no volume\)", load_mesh, "m/flat.stl")
+    assert message.startswith("m/flat.stl: "), message
+    tilted = transform(box_mesh((10, 10, 10)), rotate=(30, 40, 10)).vertices[[0, 1, 3, 2]]     # a face of it
+    user_error("the mesh is flat", repair, Mesh(tilted, [[0, 1, 2], [0, 2, 3]]))
+    frame = extrude_polygon(shapely.box(0, 0, 10, 10).difference(shapely.box(3, 3, 6, 6)), 1.0)
+    bottom = frame.faces[np.all(frame.vertices[frame.faces][:, :, 2] == 0, axis=1)]
+    user_error("the mesh is flat", repair, Mesh(frame.vertices, bottom))
+    assert repair(box_mesh((10, 10, 0.01))).volume() == pytest.approx(1.0)
+
+
+def test_repair_errors_name_the_path_as_given(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m").mkdir()
+    write_stl("m/ok.stl", box_mesh())
+    a, b = box_mesh(), box_mesh(origin=(1, 1, 0))             # two cubes touching along one edge
+    write_stl("m/touch.stl", unindexed(Mesh(np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + 8]))))
+    assert user_error("not manifold", load_mesh, "m/touch.stl").startswith("m/touch.stl: ")
+    assert load_mesh("m/ok.stl").name == "ok.stl"                 # the mesh's own name: its file's
 
 
 # --------------------------------------------------------------------------
@@ -472,6 +501,36 @@ def test_place_on_bed_centres_and_drops():
     np.testing.assert_allclose(hi, [105, 100, 5])
     at = place_on_bed(box_mesh((10, 20, 5), (3, 3, 3)), (200, 180, 150), center=(20, 30))
     np.testing.assert_allclose(at.bounds[0], [15, 20, 0])
+
+
+@pytest.mark.parametrize("scale, words", [
+    (1e308, "scale 1e+308 makes the part larger than a number holds (at most 10000 mm a side)"),
+    ((1e308, 1, 1), "scale 1e+308,1,1 makes the part larger than a number holds"),
+    (1e300, "scale 1e+300 makes the part 2e+301 x 2e+301 x 2e+301 mm, larger than any printer"),
+    (600, "scale 600 makes the part 12000.0 x 12000.0 x 12000.0 mm, larger than any printer"),
+])
+def test_a_scale_past_any_printer_is_refused(scale, words):
+    """A part scaled past 10 m a side (MAX_PART_MM; no printer's bed) or past a float: one short
+    line, no numpy overflow warning, no size of 300 digits (once "part height nan mm", or the bed's
+    message with every digit of 2e301)."""
+    import warnings
+
+    from slicer.mesh import MAX_PART_MM
+
+    assert MAX_PART_MM == 1e4
+    box = Mesh(box_mesh((20, 20, 20)).vertices, box_mesh().faces, name="box20.stl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        message = user_error("give a smaller factor", transform, box, scale=scale)
+    assert message.startswith(f"box20.stl: {words}") and len(message) < 200, message
+    assert transform(box, scale=500).size[0] == pytest.approx(10000)       # 10 m: the bed says no
+    assert transform(Mesh(box.vertices * 1000, box.faces), scale=1).size[0] == 20000   # not scaled: the bed's
+
+
+def test_place_on_bed_names_huge_sizes_in_a_few_figures():
+    huge = Mesh(box_mesh((2e301, 2e301, 2e301)).vertices, box_mesh().faces, name="huge.stl")
+    message = user_error("does not fit", place_on_bed, huge, (200, 180, 150))
+    assert "(2e+301 x 2e+301 x 2e+301 mm)" in message and len(message) < 200, message
 
 
 def test_place_on_bed_refuses_too_big_parts():
@@ -549,3 +608,64 @@ def test_merged_vertices_are_the_first_of_each_place_in_the_order_first_seen(pic
     seen = list(dict.fromkeys(picks))
     assert np.array_equal(merged, places[seen]) and count == len(v) - len(seen)
     assert np.array_equal(merged[faces], v[f])
+
+
+def test_coordinates_past_any_unit_are_refused_as_loaded(tmp_path):
+    """An OBJ whose vertices lie 1e300 from the origin: refused as loaded, one line, not a numpy
+    overflow warning and "the mesh is flat" (repair's pitch overflowed to infinity)."""
+    import warnings
+
+    from slicer.mesh import MAX_COORD
+
+    assert MAX_COORD == 1e12
+    box = box_mesh((1e300, 1e300, 1e300))
+    path = tmp_path / "huge.obj"
+    path.write_text("".join(f"v {float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in box.vertices)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in box.faces))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        message = user_error("7 vertices lie more than 1e[+]12 from the origin", load_mesh, path)
+    assert message.startswith(f"{path}: ")
+    assert load_mesh(_obj(tmp_path, box_mesh((1e9, 1e9, 1e9)))).size[0] == 1e9      # a km in microns: read
+
+
+def _obj(folder, mesh):
+    path = folder / "ok.obj"
+    path.write_text("".join(f"v {float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in mesh.vertices)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces))
+    return path
+
+
+def test_a_big_binary_stl_loads_in_some_six_times_its_size(tmp_path):
+    """A binary STL of 200,000 faces (10 MB): load_mesh's peak is about 6 times the file (its bytes
+    dropped once parsed, float32 corners made float64 without a float32 copy, the parsed arrays
+    taken into the Mesh instead of copied, the repair's temporaries a column or a block at a time;
+    10.5 times before), and the mesh the same: the torus closed, 100,000 vertices, read-only."""
+    import os
+    import tracemalloc
+
+    n, m = 400, 250
+    i, j = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(m), indexing="ij"))
+    u, w = 2 * np.pi * i / n, 2 * np.pi * j / m
+    v = np.stack([(30 + 10 * np.cos(w)) * np.cos(u), (30 + 10 * np.cos(w)) * np.sin(u), 10 * np.sin(w)], axis=1)
+
+    def at(a, b):
+        return (a % n) * m + (b % m)
+
+    f = np.concatenate([np.stack([at(i, j), at(i + 1, j), at(i + 1, j + 1)], axis=1),
+                        np.stack([at(i, j), at(i + 1, j + 1), at(i, j + 1)], axis=1)])
+    path = tmp_path / "torus.stl"
+    write_stl(path, Mesh(v, f))
+    tracemalloc.start()
+    try:
+        mesh = load_mesh(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    size = os.path.getsize(path)
+    assert peak < 8 * size, peak / size
+    assert len(mesh.faces) == 200_000 and len(mesh.vertices) == 100_000
+    assert mesh.repairs == ("merged 500000 duplicate vertices",)
+    assert mesh.volume() == pytest.approx(2 * np.pi ** 2 * 30 * 10 ** 2, rel=2e-3)
+    assert not mesh.vertices.flags.writeable and not mesh.faces.flags.writeable
+    assert_closed_outward(mesh)

@@ -1018,3 +1018,27 @@ def test_out_naming_the_input_edits_it_in_place(sliced, tmp_path):
     src.write_bytes(sliced["abs"][0].read_bytes())
     assert cli.main(["postprocess", str(src), "-o", str(src), *FOAM, "-q"]) == 0
     assert src.read_bytes() == sliced["abs"][1].read_bytes()
+
+
+@pytest.mark.parametrize("bad, words", [
+    ("G1 E1e300 F100", "it feeds 1e+300 mm of filament in one move"),
+    ("G4 P1e20", "a dwell of 1e+17 s is more than a day"),
+    ("G1 X1e30 Y100", "X 1e+30 mm is beyond any printer"),
+])
+def test_a_number_no_printer_takes_leaves_the_file_untouched(sliced, tmp_path, capsys, bad, words):
+    """A damaged line in PrusaSlicer's file (in its middle layer): refused with the file and the line,
+    the file left as it was. (E1e300 once made the filament count 1e300, to which no later move's
+    filament added anything: only the layers before it had their infill replaced, 23 of 50.)"""
+    src, _ = sliced["abs"]
+    lines = _lines(src)
+    changes = [k for k, ln in enumerate(lines) if ln.startswith(";LAYER_CHANGE")]
+    at = changes[len(changes) // 2] + 1
+    lines.insert(at, bad)
+    f = tmp_path / "damaged.gcode"
+    data = "\n".join(lines).encode()
+    f.write_bytes(data)
+    assert cli.main(["postprocess", str(f), *FOAM]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"foamslicer: error: {f}, line {at + 1}: '{bad}': {words}"), err
+    assert f.read_bytes() == data
+    assert [p.name for p in tmp_path.iterdir()] == ["damaged.gcode"]
