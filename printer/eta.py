@@ -49,13 +49,20 @@ class Eta:
         of up to 50,000 lines, every k-th of a longer one; its pace is measured from the first
         layer's line or the line a resumed job starts after, whichever is later; the file's own
         estimate (``info.estimate_s``) is the prior."""
+        from slicer.gcodeparse import GcodeNumberError
         from slicer.remaining import timeline_by_line
 
         from .gcodeinfo import open_gcode
 
-        with open_gcode(info.path) as fh:
-            total, lines, elapsed = timeline_by_line((line.rstrip("\n") for line in fh),
-                                                     every=max(1, info.lines // MAX_POINTS))
+        try:
+            with open_gcode(info.path) as fh:
+                total, lines, elapsed = timeline_by_line((line.rstrip("\n") for line in fh),
+                                                         every=max(1, info.lines // MAX_POINTS))
+        except GcodeNumberError as exc:            # a damaged line: named by its file and its line there
+            with open_gcode(info.path) as fh:      # (the timeline's reader counts the marks it puts in)
+                at = next((no for no, line in enumerate(fh, start=1) if " ".join(line.split()) == exc.text),
+                          exc.line)
+            raise GcodeNumberError(at, exc.text, exc.why).with_path(info.path) from None
         first = info.layer_lines[0] if info.layer_lines else 0
         return cls(total, lines, elapsed, settled_line=max(first, start_line + 1), stated_s=info.estimate_s)
 

@@ -446,3 +446,15 @@ def test_a_crlf_file_logs_its_own_hash_and_resumes(tmp_path, capsys):
     with JobLog(db) as log:
         assert {log.get(j)["file_sha256"] for j in (first["job"], second["job"])} == {
             hashlib.sha256(data).hexdigest()}
+
+
+def test_a_file_with_a_number_no_printer_takes_is_refused_before_the_port(tmp_path, capsys):
+    """``foamslicer print`` of a damaged file (``X1e30``): one line naming the file and its line
+    there (the time estimate's reader once named a line of its own count, without the file), exit 2,
+    before any port is opened."""
+    gcode = tmp_path / "damaged.gcode"
+    gcode.write_text("G28\nG1 X10 Y10 F3000\nG1 X1e30 Y100\nG1 X20 E1\n")
+    rc = cli.main(["print", str(gcode), "--port", str(tmp_path / "no-such-port"), "--db", str(tmp_path / "d.sqlite")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert f"{gcode}, line 3: 'G1 X1e30 Y100': X 1e+30 mm is beyond any printer" in err[0]
