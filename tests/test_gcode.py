@@ -194,11 +194,12 @@ _FORMATS = {0: "G0 X%.3f Y%.3f", 1: "G1 X%.3f Y%.3f E%.5f", 2: "G2 X%.3f Y%.3f I
 _OWN = {0: [0, 1], 1: [0, 1, 4], 2: [0, 1, 2, 3, 4], 3: [0, 1, 2, 3, 4]}
 _SUFFIXES = ("", " F1800", " F9000", " F600")
 
+# Within what a reader takes (gcodeparse.MAX_MM: 100 m, beyond any printer; a line past it is refused).
 number = st.one_of(st.floats(-1e4, 1e4, allow_nan=False),
                    st.integers(-10**7, 10**7).map(lambda k: k / 1000),            # already 3 decimals
-                   st.integers(-10**9, 10**9).map(lambda k: (k + 0.5) / 1000),    # near a tie (or on one)
+                   st.integers(-99 * 10**6, 99 * 10**6).map(lambda k: (k + 0.5) / 1000),  # near a tie (or on one)
                    st.integers(0, 4096).map(lambda k: k / 32),                    # exact binary ties
-                   st.sampled_from([0.0, -0.0, -0.0001, -0.0004999, 0.0005, 1e-9, 999999.9999]))
+                   st.sampled_from([0.0, -0.0, -0.0001, -0.0004999, 0.0005, 1e-9, 99999.9999]))
 line = st.tuples(st.integers(0, 3), st.lists(number, min_size=5, max_size=5), st.integers(0, 3))
 
 
@@ -269,9 +270,10 @@ def _batches(items) -> list:
 def test_the_words_of_lines_written_on_the_device_are_what_a_reader_reads(lines, around, chunk):
     """move_lines' words are the numbers a G-code reader reads back from its lines, to the bit: the
     reader given them as known runs (not reading those lines) yields the same moves as from the
-    text alone, with other lines around and between the runs, and blocks cut anywhere."""
+    text alone, with other lines around and between the runs, and blocks cut anywhere (or the same
+    refusal, where relative moves add up past what a printer takes)."""
     from slicer.gcode import MOVE_TEXT_ON_DEVICE, move_lines
-    from slicer.gcodeparse import BatchReader
+    from slicer.gcodeparse import BatchReader, GcodeNumberError
 
     pad = [(1, [10.5, 20.25, 0.0, 0.0, 1.5], 0)] * MOVE_TEXT_ON_DEVICE
     cut = len(lines) // 2
@@ -282,8 +284,13 @@ def test_the_words_of_lines_written_on_the_device_are_what_a_reader_reads(lines,
         text += "".join(f"{ln}\n" for ln in extra) + run
         if words is not None:
             known.append((len(text) - len(run), len(text), words.words()))
-    plain = _batches(BatchReader(("M204",), chunk).read_text(text))
-    assert _batches(BatchReader(("M204",), chunk).read_text(text, known)) == plain
+    def read(runs=()):                  # the moves, or the refusal of a position past MAX_MM (under G91
+        try:                            # the moves add up), which both ways must give alike
+            return _batches(BatchReader(("M204",), chunk).read_text(text, runs))
+        except GcodeNumberError as exc:
+            return str(exc)
+
+    assert read(known) == read()
 
 
 def test_a_layers_lines_written_on_the_device_are_handed_to_the_estimate():
