@@ -30,6 +30,16 @@ is steep enough and no bisector vertex is a local minimum:
 ``check_polytopes`` returns human-readable violations (empty when
 fabricable); ``slicer.conefoam.ConeFoam.check`` applies it to the cones that
 a set of parameter fields can produce, after the family rules of §4.3.
+
+Open question: the vertex-facet realizability filter above follows
+supplemental §1.1, whose argument takes both sites to carry the same cone.
+For pairs of different sigma/zeta cones, a sampled local bisector (the
+directions d around the vertex where the vertex's own facets tie with the
+other cone's facet f, lowest z) finds vertex-facet pairs whose bisector goes
+up every way but which the filter skips (102 on 60 random pairs; none for
+mu-alone pairs).  Whether such a pair can occur between two real sites is not
+settled here: seed 002 §4.3.4 states sigma with zeta fabricable, and the
+check follows it.
 """
 
 from __future__ import annotations
