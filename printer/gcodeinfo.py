@@ -248,13 +248,17 @@ def _f(v: float) -> str:
     return f"{v:.4f}".rstrip("0").rstrip(".") or "0"
 
 
-def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> list[str]:
+def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0,
+                    now_z: float | None = None) -> list[str]:
     """Commands that bring a printer back to ``st`` before streaming on.
 
     ``home``: ``none`` trusts the printer's position (a lost cable, the board
     kept running); ``xy`` re-homes X and Y only and declares the saved Z
     (``G92 Z``) so the nozzle never travels down into the print; ``all``
     runs ``G28`` (only for printers that home Z away from the bed).
+    ``now_z``: with ``xy``, the height the nozzle is really at where it left
+    the file's (a cancel's end sequence lifted it): declared instead, and the
+    lift before homing left out where it is that high already.
 
     The heaters wait as the file's own last wait did: ``M109 R``/``M190 R``
     (cooling down too) where it was an ``R``, else ``S``.  The part fan is
@@ -282,8 +286,10 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0) -> li
         out.append("G28")
     elif home == "xy":
         if z is not None:
-            out.append(f"G92 Z{_f(z)}")
-            out.append(f"G1 Z{_f(z + lift)} F600")
+            at = z if now_z is None else now_z
+            out.append(f"G92 Z{_f(at)}")
+            if at < z + lift:
+                out.append(f"G1 Z{_f(z + lift)} F600")
         out.append("G28 X Y")
     else:
         if z is not None:

@@ -27,7 +27,6 @@ from . import db
 from .eta import Eta
 from .gcodeinfo import (
     RESUME_HOME,
-    _f,
     iter_commands,
     open_gcode,
     read_info,
@@ -343,9 +342,8 @@ class PrintJob:
             self.resume_home = home
             self._prev_end = self._end_sequence_ran(prev, old_transcript)
             st = state_at(file, last)
-            self.preamble = resume_preamble(st, home)
-            if self._prev_end:
-                self.preamble = self._after_end_sequence(st, self._prev_end, home, resume_of)
+            self.preamble = (self._after_end_sequence(st, self._prev_end, home, resume_of) if self._prev_end
+                             else resume_preamble(st, home))
             self.confirmed_before = sum(1 for no, _ in iter_commands(file) if no <= last)
         else:
             if not file:
@@ -408,18 +406,7 @@ class PrintJob:
             raise UserError(f"job {job_id} ended with its end sequence, which turned the motors off "
                             "(M84): its position cannot be trusted; resume with --resume-home xy "
                             "(or all, if Z homes away from the bed)")
-        pre = resume_preamble(st, home)
-        if home != "xy" or st.z is None or z_after is None or z_after == st.z:
-            return pre
-        lift = 2.0                          # resume_preamble's
-        out = []
-        for cmd in pre:
-            if cmd == f"G92 Z{_f(st.z)}":
-                cmd = f"G92 Z{_f(z_after)}"       # where the end sequence left the nozzle
-            elif cmd == f"G1 Z{_f(st.z + lift)} F600" and z_after >= st.z + lift:
-                continue                          # above the print already
-            out.append(cmd)
-        return out
+        return resume_preamble(st, home, now_z=z_after)
 
     # ------------------------------------------------------------------ run
 
