@@ -195,8 +195,9 @@ class Writer:
         self.e += de
         return f" E{self.e:.5f}"
 
-    def begin(self, max_z: float, footprint=None) -> None:
-        """The machine limits, units and E mode, then the start template, heating first where it
+    def begin(self, start: str) -> None:
+        """The machine limits, units and E mode, then ``start`` (the start template as
+        ``render_template`` filled it in), heating first where it
         does not (PrusaSlicer's ``autoemit_temperature_commands``): a template with no M140/M190
         line gets ``M190 S<first layer bed>`` before it (none for a bed of 0: no heated bed); one
         with no M104/M109 line gets ``M104 S<first layer nozzle>`` before it and ``M109`` (wait)
@@ -208,7 +209,6 @@ class Writer:
         self.line("G21 ; millimetres")
         self.line("G90 ; absolute positions")
         self.line("M83 ; relative E" if self.relative else "M82 ; absolute E")
-        start = render_template(p.start_gcode, p, m, max_z, footprint)
         bed, nozzle = m.first_layer_bed, m.first_layer_nozzle
         if bed > 0 and not sets_temperature(start, (140, 190)):
             self.line(f"M190 S{bed:g} ; bed, and wait for it (the start template sets none)")

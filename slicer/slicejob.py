@@ -231,9 +231,9 @@ class Slicer:
                             f"({settings.first_layer_height:g} mm)")
         self.footprint = None                      # the first layer's beads' bounds, skirt and brim too
         self._skirt_fits()
+        self._start = render_template(printer.start_gcode, printer, material, self.heights[-1][0], self.footprint)
         # Where the start template leaves the nozzle (None: it does not say), for layer 0's first travel.
-        self.start_xy = end_position(render_template(printer.start_gcode, printer, material, self.heights[-1][0],
-                                                     self.footprint))
+        self.start_xy = end_position(self._start)
         if foam is not None:
             foam.check((0.0, 0.0, 0.0, self.size[0], self.size[1], self.size[2]))
 
@@ -264,10 +264,11 @@ class Slicer:
                             "or --skirt-loops (0: none), or scale the part down")
 
     def __getstate__(self):
-        """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh, nor
-        the layers' heights, which the worker works out again (20 bytes a layer: a part of 4000
-        layers sent 80 KB with each layer)."""
-        return {**self.__dict__, "mesh": None, "_islands": {}, "_outlines": None, "heights": None}
+        """Pickled for ``slicer.layerpool``'s workers: everything a layer needs, not the mesh nor the
+        start template (this process writes it), nor the layers' heights, which the worker works
+        out again (20 bytes a layer: a part of 4000 layers sent 80 KB with each layer)."""
+        return {**self.__dict__, "mesh": None, "_islands": {}, "_outlines": None, "heights": None,
+                "_start": None}
 
     def __setstate__(self, state):
         from .layers import layer_heights
@@ -566,7 +567,7 @@ class Slicer:
         with temporary_beside(out_path) as body:
             sink = _EstimatedFile(body, planner_limits(p), marks=p.remaining_times)
             wr = Writer(sink, p, m)
-            wr.begin(max_z, self.footprint)
+            wr.begin(self._start)
             bar = Progress(len(self.heights), "slicing", self.quiet)
             try:
                 self._layers(wr, rep, bar, self._jobs_then_pictures(pictures))
