@@ -563,12 +563,16 @@ class PrintJob:
                 elif isinstance(ev, Notice):
                     transcript.note(f"{ev.kind}: {ev.message}")
                 elif isinstance(ev, Fatal):
+                    ended = None
                     if ev.kind == "too_long":
-                        # the printer is fine and took the lines before it: their oks come
+                        # the printer is fine and took the lines before it: their oks come, then
+                        # the end sequence (heaters off), as after a host error
                         self._drain(session)
+                        self._take_confirmed(proto)
+                        ended = self._end_after_host_error(session, transcript)
                     self._take_confirmed(proto)
                     outcome = _FATAL_OUTCOME.get(ev.kind, "failed")
-                    msg = ev.message
+                    msg = ev.message if ended is None else f"{ev.message}; {ended}"
                     if state == "connecting":
                         # nothing of the file went out: a resume has nothing to go on from
                         msg += f" (port {self.port}, {self.baud} baud); no line of the file was sent"

@@ -196,7 +196,9 @@ class HostAction:
 
 @dataclass(frozen=True)
 class Fatal:
-    """The session cannot go on: ``kind`` is halted, reset, lost or emergency."""
+    """The job cannot go on: ``kind`` is halted, reset, lost or emergency (the session is over),
+    or too_long (a line the firmware would cut: not sent, the queue held, the session still
+    ready for an end sequence)."""
     kind: str
     message: str
 
@@ -630,10 +632,13 @@ class MarlinProtocol:
                 return
             n = self._next_n
             if wire_length(n, item[0]) > self.config.max_cmd_size - 1:
-                self._fatal("too_long", f"line {n} ({item[0][:40]!r}...) is "
-                            f"{wire_length(n, item[0])} characters with its number and "
-                            f"checksum; the firmware keeps {self.config.max_cmd_size - 1} "
-                            f"(MAX_CMD_SIZE {self.config.max_cmd_size}): not sent")
+                # the printer is fine: the line is dropped and the queue held, so that the host can
+                # still send its end sequence (heaters off) after the lines in flight
+                self.hold = True
+                self._emit(Fatal("too_long", f"line {n} ({item[0][:40]!r}...) is "
+                                 f"{wire_length(n, item[0])} characters with its number and "
+                                 f"checksum; the firmware keeps {self.config.max_cmd_size - 1} "
+                                 f"(MAX_CMD_SIZE {self.config.max_cmd_size}): not sent"))
                 return
             self._history[n] = item
             self._next_n = self._send_pos = n + 1

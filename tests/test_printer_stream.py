@@ -520,7 +520,8 @@ def test_a_command_too_long_in_utf8_bytes_is_refused_before_the_port_opens(tmp_p
 
 def test_a_line_too_long_mid_job_logs_the_lines_the_printer_took(tmp_path, monkeypatch):
     """A line the protocol will not send (past a check that missed it): the lines in flight before
-    it still run, and the row's last line is the last the printer took, not the one before them."""
+    it still run, the row's last line is the last the printer took, not the one before them, and
+    the end sequence follows them (the printer is fine: its heaters go off, not left on)."""
     import printer.job as job_mod
     monkeypatch.setattr(job_mod, "max_command_length", lambda *a, **k: 10 ** 6)   # no check
     gcode = tmp_path / "long.gcode"
@@ -529,7 +530,8 @@ def test_a_line_too_long_mid_job_logs_the_lines_the_printer_took(tmp_path, monke
         result, row = run_job(tmp_path, emu, gcode)
         res = emu.stop()
     assert result.outcome == "failed" and "not sent" in row["message"]
-    assert res["executed"][3:] == ["G28", "G1 X1 Y1", "G1 X1 Y1", "G1 X1 Y1"]
+    assert res["executed"][3:] == ["G28", "G1 X1 Y1", "G1 X1 Y1", "G1 X1 Y1"] + END_SEQUENCE
+    assert "end sequence sent" in row["message"]
     assert (row["last_line"], row["lines_confirmed"]) == (4, 4) == (result.last_line, result.confirmed)
 
 
