@@ -164,6 +164,11 @@ class MachineState:
     fans: dict[int, float] = field(default_factory=dict)    # other fans (M106 P1...) the file set
     hotend_r: dict[int, bool] = field(default_factory=dict)  # its last wait was M109 R (cooling too)
     bed_r: bool = False             # the bed's last wait was M190 R
+    #: the motion and extrusion settings the file set, which a reset puts back to the firmware's
+    #: (``SETTINGS``): each command's last value of each word, per tool for ``M221``
+    settings: dict[str, dict[str, float]] = field(default_factory=dict)
+    leveling: bool | None = None    # bed levelling the file turned on (G29, M420 S1) or off (M420 S0)
+    fade: float | None = None       # its levelling fade height (M420 Z)
 
     @staticmethod
     def _target(code: str, p: dict[str, float]) -> float | None:
@@ -227,6 +232,18 @@ class MachineState:
                 self.fans[fan] = speed
             else:
                 self.fan = speed
+        elif code in SETTINGS:
+            tool = code == "M221" and "T" in p      # M221's T is the tool, M204's travel
+            key = f"{code} T{int(p['T'])}" if tool else code
+            self.settings.setdefault(key, {}).update(
+                (k, v) for k, v in p.items() if not (tool and k == "T"))
+        elif code == "G29":
+            self.leveling = True
+        elif code == "M420":
+            if "S" in p:
+                self.leveling = bool(p["S"])
+            if "Z" in p:
+                self.fade = p["Z"]
         elif re.fullmatch(r"T\d+", code):
             self.tool = int(code[1:])
 
@@ -242,6 +259,11 @@ def state_at(path: str, upto_line: int) -> MachineState:
 
 
 RESUME_HOME = ("none", "xy", "all")
+
+#: settings a file may set that a printer's reset puts back to its own (EEPROM) values, restored by
+#: :func:`resume_preamble`: maximum accelerations and feed rates, accelerations, jerk or junction
+#: deviation, speed and flow factors, linear advance
+SETTINGS = ("M201", "M203", "M204", "M205", "M220", "M221", "M900")
 
 
 def _f(v: float) -> str:
@@ -263,6 +285,10 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0,
     The heaters wait as the file's own last wait did: ``M109 R``/``M190 R``
     (cooling down too) where it was an ``R``, else ``S``.  The part fan is
     ``M106``/``M107`` without ``P``; other fans the file set come after it.
+    The motion and extrusion settings the file set (:data:`SETTINGS`: ``M204 P800``, ``M221 S95``,
+    ``M900 K0.05``...) are sent again, as the file last left each word; bed levelling the file
+    turned on (``G29``, ``M420 S1``) is turned on again (``M420 S1``, with its fade height) after
+    the homing, which turns it off.
     """
     if home not in RESUME_HOME:
         raise UserError(f"unknown resume homing {home!r}; use one of {', '.join(RESUME_HOME)}")
@@ -281,6 +307,9 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0,
     out += ["G20" if st.inches else "G21", "G90"]
     if st.tool:
         out.append(f"T{st.tool}")
+    for key, words in st.settings.items():
+        if words:
+            out.append(" ".join([key, *(f"{k}{_f(v)}" for k, v in words.items())]))
     z = st.z
     if home == "all":
         out.append("G28")
@@ -294,6 +323,8 @@ def resume_preamble(st: MachineState, home: str = "xy", lift: float = 2.0,
     else:
         if z is not None:
             out.append(f"G1 Z{_f(z + lift)} F600")
+    if st.leveling:
+        out.append("M420 S1" + (f" Z{_f(st.fade)}" if st.fade is not None else ""))
     xy = " ".join(f"{a}{_f(v)}" for a, v in (("X", st.x), ("Y", st.y)) if v is not None)
     if xy:
         out.append(f"G1 {xy} F3000")

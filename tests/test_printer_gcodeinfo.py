@@ -159,3 +159,30 @@ def test_a_second_fan_is_not_the_part_fan(tmp_path):
     assert st.fan == 0.0 and st.fans == {1: 0.0, 2: 0.0}
     pre = resume_preamble(st, "xy")
     assert "M107" in pre and not any(c.startswith("M106") for c in pre)
+
+
+def test_the_preamble_restores_the_settings_a_reset_loses(tmp_path):
+    """Accelerations, jerk, flow and linear advance the file set (each word as it last left it,
+    flow per tool), and levelling it turned on, which a reset would put back to the firmware's:
+    sent again, the levelling after the homing (which turns it off)."""
+    path = write(tmp_path, "\n".join([
+        "M201 X1000 Y1000", "M204 P800 T1250", "M205 X8 Y8", "G28", "G29", "M420 Z10",
+        "M900 K0.05", "M221 S95", "M221 T1 S90", "G1 Z0.2 F600", "M204 P1000", "M221 S97",
+        "G1 X1 Y1 E1", "M220 S110",
+    ]) + "\n")
+    st = state_at(path, 13)
+    for home in ("xy", "all", "none"):
+        pre = resume_preamble(st, home)
+        for cmd in ("M201 X1000 Y1000", "M204 P1000 T1250", "M205 X8 Y8", "M900 K0.05",
+                    "M221 S97", "M221 T1 S90"):
+            assert pre.count(cmd) == 1, (home, cmd, pre)
+        assert not any(c.startswith("M220") for c in pre)          # set after line 13
+        level = pre.index("M420 S1 Z10")
+        assert level < pre.index("G1 X1 Y1 F3000")
+        if home != "none":
+            assert level > max(i for i, c in enumerate(pre) if c.startswith("G28"))
+    off = write(tmp_path, "G28\nG29\nM420 S0\nG1 X1 Y1 E1\n", name="off.gcode")
+    assert not any(c.startswith("M420") for c in resume_preamble(state_at(off, 4), "xy"))
+    plain = resume_preamble(MachineState(x=1, y=1, z=1, hotend={0: 200}), "xy")
+    assert not any(c.split()[0] in ("M201", "M204", "M205", "M220", "M221", "M420", "M900")
+                   for c in plain)
