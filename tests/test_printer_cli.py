@@ -385,6 +385,19 @@ def test_send_with_nothing_to_send_is_one_line(capsys, commands, message):
     assert res["stats"]["bytes_in"] == 0                    # the port was never written
 
 
+@pytest.mark.parametrize("command", ["M110 N5", "m110", "M0110 N9 ; renumber"])
+def test_send_refuses_a_renumbering_M110(capsys, command):
+    """``printer send "M110 N5"``: the printer would expect N6 next while the host sends its own
+    numbers, and refuse every later line; refused before the port is written."""
+    with EmulatorProcess(baud=250_000) as emu:
+        rc = cli.main(["printer", "send", "M105", command, "--port", emu.port,
+                       "--connect-timeout", "0.5"])
+        res = emu.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "command 2" in err[0] and "M110" in err[0], err
+    assert res["stats"]["bytes_in"] == 0
+
+
 def test_send_counts_a_commands_bytes_against_the_buffer(capsys):
     """``M117`` with 45 ``ü``: 50 characters, 95 bytes on the wire, more than the 88 a command of
     ``printer send`` can hold: one line before the port opens, not a failure on the printer."""
