@@ -6,8 +6,8 @@ along the boundary are joined by extruding along it, as PrusaSlicer joins its
 infill lines (its ``infill_anchor_max``): the infill is bonded to the
 perimeter there, and the two paths print as one, with no stop, travel or
 retraction between them.  Rectilinear lines become a zigzag; a foam's Euler
-trails (seed 002 §5.4 and §7: the foam prints slower than straight infill
-for its restarts) lose the restarts at the boundary.
+trails (seed 002 §7: the foam prints slower than straight-line infill;
+§5.4: than rhombic infill) lose the restarts at the boundary.
 
 A join runs on the region's boundary, where a bead overlaps the perimeter by
 the infill overlap (``shells.split_infill``), and only where that boundary

@@ -3,7 +3,7 @@
 :func:`components` labels connected components (seed 003 §4.1
 "Connectivity"); :func:`euler_trails` chains the edges of a planar graph of
 polylines into the fewest continuous extrusions (seed 003 §5.4: every beam
-printed once; seed 002 §5.4 and §7: fewer restarts than "go to the next
+printed once; seed 002 §7: fewer restarts than "go to next
 closest path"; :func:`euler_trails_of` the same of polylines already gathered in one
 array, as a clipper gives them), and :func:`walls_of` cuts trails back into the walls between
 junctions; :func:`path_ends` gathers polylines' end points and
@@ -176,7 +176,7 @@ def euler_trails_of(gathered, vid: np.ndarray | None = None, nv: int | None = No
 
 def walls_of(trails: list[np.ndarray], tol: float = 1e-6) -> list[np.ndarray]:
     """The trails cut at every junction: the single walls between vertices where three or more
-    walls meet (or one ends), as seed 002 §5.4's "go to the next closest path" prints them.
+    walls meet (or one ends), as seed 002 §7's "go to next closest path" prints them.
 
     A point where another trail passes or ends, or that a trail visits twice, is a junction
     (points closer than ~tol are one); a trail's own ends cut nothing more.  The walls cover the

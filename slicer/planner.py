@@ -11,8 +11,9 @@ leaves it but can go around inside the part within ``max_unretracted``
 combs instead (:class:`Combing`).  Foam corners are rounded within a tolerance
 (:func:`round_corners`).
 
-Seed 002 §5.4 and §7 print the stochastic foam 14-15% slower than straight
-infill with a "go to the next closest path" heuristic; here the foam comes
+Seed 002 §7 prints the stochastic foam about 15% slower than straight-line
+infill with a "go to next closest path" heuristic (§5.4: 14% slower than rhombic
+infill of straight lines); here the foam comes
 already chained into Euler trails (``slicer.graph.euler_trails``), so the
 planner orders far fewer, longer paths.
 """
@@ -112,7 +113,7 @@ def neighbour_lists(pts: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
 
 def nearest_neighbour(starts: np.ndarray, ends: np.ndarray, pos) -> tuple[np.ndarray, np.ndarray]:
     """Greedy order and flips of open paths (start/end points (n, 2)) from position pos: each next
-    path the one with the nearest endpoint to the last one's exit (seed 002 §5.4's "go to the next
+    path the one with the nearest endpoint to the last one's exit (seed 002 §7's "go to next
     closest path"), entered there."""
     if not len(starts):
         return np.zeros(0, np.int64), np.zeros(0, bool)

@@ -450,7 +450,7 @@ class Slicer:
     def order_fill(self, paths: list[np.ndarray], pos) -> list[tuple[np.ndarray, np.ndarray | None]]:
         """The sparse infill, its corners rounded (``infill_smoothing``), in print order from pos: as
         it comes (a foam's Euler trails, or hatch lines) by nearest neighbour and 2-opt; with
-        ``foam_order = "nearest"`` a foam as seed 002 §5.4's baseline printed it, each wall between
+        ``foam_order = "nearest"`` a foam as seed 002 §7's baseline printed it, each wall between
         junctions on its own and the closest one next.  Each path comes with the centres of its
         fillets' chords (``planner.round_corners``) when they are to be written as arcs, else None."""
         nearest = self.s.foam_order == "nearest" and self.foam is not None

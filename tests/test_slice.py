@@ -687,7 +687,7 @@ def test_remaining_time_lines_count_down_as_the_estimate_says(tmp_path):
 
 
 def test_foam_walls_one_by_one_nearest_first_as_seed_002_printed_them(tmp_path):
-    """``foam_order = "nearest"`` (seed 002 §5.4's baseline) prints the same walls as the trails,
+    """``foam_order = "nearest"`` (seed 002 §7's baseline) prints the same walls as the trails,
     cut at every junction: more, shorter paths, the same extruded length (no corners rounded in
     either), inside the section; each wall is the one with the endpoint nearest the nozzle."""
     foam = make_foam("cone", {"label": "0.1", "cell": "4"})
