@@ -292,7 +292,13 @@ class Slicer:
         """mm/s of a feature's extrusions on layer ``index``, h high, ``slow`` times as fast
         (:meth:`_slower`)."""
         v = self.printer.first_layer_speed if index == 0 else getattr(self.printer, FEATURE_SPEED[feature])
-        return self._slower(min(v, self.material.max_volumetric_speed / self._bead(h, feature=feature)), slow)
+        return self._slower(min(v, self._volumetric_cap(self._bead(h, feature=feature))), slow)
+
+    def _volumetric_cap(self, bead: float) -> float:
+        """The fastest mm/s at which a bead of cross-section ``bead`` (mm²) keeps the filament fed,
+        the extrusion multiplier counted (what the hotend melts), within ``max_volumetric_speed``.
+        PrusaSlicer divides by the bead alone, so a material with a multiplier of 1.05 went 5% over."""
+        return self.material.max_volumetric_speed / (bead * self.material.extrusion_multiplier)
 
     def acceleration(self, feature: str, index: int) -> float | None:
         """The acceleration of ``feature``'s moves on layer ``index``: the printer's
@@ -891,7 +897,7 @@ class Slicer:
             j = k + 1
             cap = math.inf
             if it.widths is not None:           # gap fill: E per mm of each point's own bead width
-                cap = self.material.max_volumetric_speed / shells.bead_area(float(it.widths.max()), h)
+                cap = self._volumetric_cap(shells.bead_area(float(it.widths.max()), h))
                 speed = min(float(self.speed(it.feature, index, h, slow)), cap)
                 length = wr.extrude(it.points, [self.e_per_mm(h, float(wd)) for wd in it.widths], speed)
             else:

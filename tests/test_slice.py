@@ -1841,3 +1841,26 @@ def test_the_work_sent_with_each_layer_does_not_grow_with_the_layers():
         assert pickle.loads(data).heights == slicer.heights
         sizes.append(len(data))
     assert sizes[1] < sizes[0] + 100 and sizes[1] < 8192
+
+
+@pytest.mark.parametrize("material", ["ninjaflex85a", "pla"])
+def test_no_extrusion_feeds_more_than_the_materials_volumetric_speed(tmp_path, material):
+    """NinjaFlex's cap is 1.5 mm³/s and its extrusion multiplier 1.05: the filament fed (E over the
+    move's time, times the filament's cross-section), which the hotend has to melt, stays within the
+    cap; its speed was set by the bead alone, 5% over. Every extrusion of the layers, of every
+    feature, counted (the start template's purge line is the printer profile's own)."""
+    mat = profiles.load_material(material)
+    part = mesh.place_on_bed(mesh.box_mesh((14, 14, 2)), PRINTER.bed_size)
+    out = tmp_path / "v.gcode"
+    Slicer(part, PRINTER, mat, SliceSettings(), None, quiet=True).write(str(out))
+    area = math.pi * PRINTER.filament_diameter ** 2 / 4
+    rates = []
+    for mv, moved in _motions(out):
+        if moved and mv.e > mv.e0 and mv.kind == "G1" and mv.layer >= 0:
+            length = math.hypot(mv.x - mv.x0, mv.y - mv.y0)
+            if length > 0.3:                   # numbers rounded to 3 and 5 decimals
+                rates.append((mv.e - mv.e0) * area / length * mv.f / 60)
+    assert len(rates) > 100
+    assert max(rates) <= mat.max_volumetric_speed * 1.005
+    if material == "ninjaflex85a":             # the cap binds: some extrusions run at it
+        assert max(rates) >= mat.max_volumetric_speed * 0.99
