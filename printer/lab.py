@@ -200,6 +200,24 @@ class LabLog:
     def add_fits(self, fits: list[tuple[int, Fit]]) -> None:
         self._run(lambda: [self._insert_fit(t, f, time.time()) for t, f in fits])
 
+    def delete_tests(self, test_ids: list[int]) -> list[dict]:
+        """Remove tests and their fits (one transaction): each is checked first, so an unknown id
+        is a UserError that removes nothing. Returns, per test, its id, specimen label, source
+        and number of fits removed."""
+        def body():
+            out = []
+            for tid in dict.fromkeys(test_ids):
+                r = self.conn.execute("SELECT t.id, t.source_path, s.label FROM lab_tests t JOIN lab_specimens s"
+                                      " ON s.id = t.specimen_id WHERE t.id=?", (tid,)).fetchone()
+                if r is None:
+                    raise UserError(f"no test {tid} in the lab log {self.path}; nothing deleted "
+                                    "('foamslicer lab report SERIES' lists the tests)")
+                fits = self.conn.execute("DELETE FROM lab_fits WHERE test_id=?", (tid,)).rowcount
+                self.conn.execute("DELETE FROM lab_tests WHERE id=?", (tid,))
+                out.append({"deleted": tid, "specimen": r["label"], "source": r["source_path"], "fits": fits})
+            return out
+        return self._run(body)
+
     def tests(self, specimen_id: int) -> list[dict]:
         return [dict(r) for r in self.conn.execute("SELECT * FROM lab_tests WHERE specimen_id=? ORDER BY id",
                                                    (specimen_id,))]
@@ -226,8 +244,9 @@ class LabLog:
 
     # -- reports -----------------------------------------------------------
     def series_report(self, series: str) -> dict:
-        """Per specimen: tests with their latest fit, mean and spread of the modulus, measured and
-        predicted ratios over the series mean."""
+        """Per specimen: tests with their latest fit (``tests``: all of them, fitted or not; ``n``:
+        those with a fit), mean and sample standard deviation of the fitted moduli (None for no
+        fit, the deviation None for one), measured and predicted ratios over the series mean."""
         specs = self.series_specimens(series)
         rows, tests = [], []
         for s in specs:
@@ -238,7 +257,7 @@ class LabLog:
                 tests.append({"specimen": s, "test": t, "fit": f})
             mean, sd, n = group_stats([x["fit"]["modulus_mpa"] for x in ts if x["fit"]])
             pred = self.prediction(s["id"])
-            rows.append({"specimen": s, "tests": ts, "n": n, "mean": mean if n else None, "sd": sd if n else None,
+            rows.append({"specimen": s, "tests": ts, "n": n, "mean": mean if n else None, "sd": sd if n > 1 else None,
                          "predicted": pred["modulus_mpa"] if pred else None,
                          "model": pred["model"] if pred else None})
         for r, q in zip(rows, relative_ratios([r["mean"] for r in rows])):

@@ -7,6 +7,7 @@
 - ``lab fit``: fit stored tests again on a window or with another tolerance.
 - ``lab report SERIES -o DIR``: CSV, Markdown and PNG plots of a series.
 - ``lab specimens``: the specimens in the log.
+- ``lab delete TEST...``: remove tests (a file imported onto the wrong specimen) and their fits.
 
 ``slicer.cli.build_parser`` calls :func:`add_commands`.  Mistakes print one line and exit 2;
 the database is only written after the whole input has been read and checked, in one
@@ -220,7 +221,7 @@ def cmd_import(args) -> int:
     JSON line. Everything that can fail runs before the commit: the line is made, but for the test
     id, beforehand, so a stored test is always reported as stored."""
     from .lab import n_points
-    from .tensile import read_export
+    from .tensile import read_export, strain_source
 
     curve = read_export(args.file, args.format)              # every line checked before the log opens
     with _existing_log(args.db) as log:
@@ -228,7 +229,7 @@ def cmd_import(args) -> int:
         log.refuse_duplicate(spec, curve)                     # before the fit: its message, not a fit's
         fit = None if args.no_fit else _fit(curve, spec, args)
         res = {"test": None, "specimen": spec["label"], "format": curve.format, "points": n_points(curve),
-               "modulus_mpa": round(float(fit.modulus_mpa), 6) if fit else None,
+               "strain_from": strain_source(curve), "modulus_mpa": round(float(fit.modulus_mpa), 6) if fit else None,
                "window_strain": [float(fit.strain_lo), float(fit.strain_hi)] if fit else None}
         json.dumps(res)                                       # (a value JSON cannot hold fails here)
         res["test"] = log.import_test(spec, curve, fit, job=args.job)
@@ -237,6 +238,8 @@ def cmd_import(args) -> int:
 
 
 def cmd_fit(args) -> int:
+    from .tensile import strain_source
+
     with _existing_log(args.db) as log:
         if args.test is not None:
             t = log.conn.execute("SELECT * FROM lab_tests WHERE id=?", (args.test,)).fetchone()
@@ -251,10 +254,12 @@ def cmd_fit(args) -> int:
         else:
             raise UserError("lab fit: name the tests with --test ID, --specimen LABEL or --series NAME")
         specs = {s["id"]: s for s in log.specimens()}
-        fits = [(t["id"], _fit(log.curve(t), specs[t["specimen_id"]], args)) for t in tests]   # all, then write
-        lines = [json.dumps({"test": tid, "method": f.method, "modulus_mpa": round(float(f.modulus_mpa), 6),
+        curves = [(t["id"], log.curve(t), specs[t["specimen_id"]]) for t in tests]
+        fits = [(tid, _fit(c, spec, args)) for tid, c, spec in curves]          # all, then write
+        lines = [json.dumps({"test": tid, "method": f.method, "strain_from": strain_source(c),
+                             "modulus_mpa": round(float(f.modulus_mpa), 6),
                              "window_strain": [float(f.strain_lo), float(f.strain_hi)], "r2": round(float(f.r2), 6)})
-                 for tid, f in fits]                          # made before the commit, printed after it
+                 for (tid, c, _), (_, f) in zip(curves, fits)]    # made before the commit, printed after it
         log.add_fits(fits)
     for line in lines:
         print(line)
@@ -278,31 +283,22 @@ def cmd_report(args) -> int:
     _check_out_folder(out)
     with _existing_log(args.db) as log:
         rep = log.series_report(args.series)
-        curves = []
-        for item in rep["tests"]:
-            c = log.curve(item["test"])
-            f = item["fit"]
-            x = c.extension if c.extension is not None else c.strain
-            y = c.force if c.force is not None else c.stress
-            win = None
-            if f is not None:
-                win = _window_indices(c, item["specimen"], f)
-            curves.append({"label": f"{item['specimen']['short_label']} #{item['test']['id']}", "x": abs(x),
-                           "y": abs(y), "window": win})
+        curves = _report_curves(log, rep)
     name = _safe(args.series)
     param = next((r["specimen"]["series_param"] for r in rep["rows"] if r["specimen"]["series_param"]), None)
-    spec_cols = ["label", param or "series_value", "tests", "modulus_mpa_mean", "modulus_mpa_sd", "ratio",
+    spec_cols = ["label", param or "series_value", "tests", "fitted", "modulus_mpa_mean", "modulus_mpa_sd", "ratio",
                  "predicted_mpa", "predicted_ratio"]
-    spec_rows = [[r["specimen"]["label"], _num(r["specimen"]["series_value"], 6), r["n"], _num(r["mean"], 6),
+    spec_rows = [[r["specimen"]["label"], _num(r["specimen"]["series_value"], 6), len(r["tests"]), r["n"],
+                  _num(r["mean"], 6),
                   _num(r["sd"], 4), _num(r["ratio"], 4), _num(r["predicted"], 6), _num(r["predicted_ratio"], 4)]
                  for r in rep["rows"]]
-    test_cols = ["test", "label", "source", "format", "method", "strain_lo", "strain_hi", "ext_lo_mm", "ext_hi_mm",
-                 "modulus_mpa", "r2"]
+    test_cols = ["test", "label", "source", "format", "strain_from", "method", "strain_lo", "strain_hi", "ext_lo_mm",
+                 "ext_hi_mm", "modulus_mpa", "r2"]
     test_rows = []
     for item in rep["tests"]:
         f = item["fit"] or {}
         test_rows.append([item["test"]["id"], item["specimen"]["label"], os.path.basename(item["test"]["source_path"]),
-                          item["test"]["format"], f.get("method", ""), _num(f.get("strain_lo")),
+                          item["test"]["format"], item["strain_from"], f.get("method", ""), _num(f.get("strain_lo")),
                           _num(f.get("strain_hi")), _num(f.get("ext_lo")), _num(f.get("ext_hi")),
                           _num(f.get("modulus_mpa"), 6), _num(f.get("r2"), 6)])
     tables = {}
@@ -327,14 +323,14 @@ def cmd_report(args) -> int:
         md.write("No predictions: no foam has a material model yet (lab_predictions rows are NULL).\n\n")
     md.write(f"![curves]({name}-curves.png)\n\n![ratios]({name}-ratios.png)\n")
     tables[f"{name}.md"] = md.getvalue()
-    measured = [(r["ratio"], r["ratio"] * r["sd"] / r["mean"] if r["mean"] else None)
+    measured = [(r["ratio"], r["ratio"] * r["sd"] / r["mean"] if r["mean"] and r["sd"] is not None else None)
                 if r["ratio"] is not None else None for r in rep["rows"]]
 
     def write(stage: Path) -> None:
         for fname, text in tables.items():
             with atomic_output(stage / fname, newline="") as fh:
                 fh.write(text)
-        curves_png(stage / f"{name}-curves.png", f"{args.series}: force-displacement", curves)
+        curves_png(stage / f"{name}-curves.png", f"{args.series}: stress-strain", curves)
         ratios_png(stage / f"{name}-ratios.png", f"{args.series}: relative stiffness",
                    [r["specimen"]["short_label"] for r in rep["rows"]], measured,
                    [r["predicted_ratio"] for r in rep["rows"]])
@@ -376,15 +372,40 @@ def _write_all(out: Path, names: list[str], write) -> None:
     shutil.rmtree(stage, ignore_errors=True)
 
 
-def _window_indices(curve, spec, fit: dict):
-    """Sample indices of a stored fit's window (for marking it in the plot)."""
+def _report_curves(log, rep: dict) -> list[dict]:
+    """The curves of a series report, all in stress (MPa) on strain (mm/mm) as the fit sees them
+    (``tensile._strain_stress``: the specimen's gauge length and cross-section turn extension and
+    load into strain and stress), whatever columns each export had; sets each test item's
+    ``strain_from``."""
+    from .tensile import _strain_stress, strain_source
+
+    curves = []
+    for item in rep["tests"]:
+        c = log.curve(item["test"])
+        item["strain_from"] = strain_source(c)
+        strain, stress, _ = _strain_stress(c, item["specimen"]["gauge_length_mm"], item["specimen"]["area_mm2"])
+        curves.append({"label": f"{item['specimen']['short_label']} #{item['test']['id']}", "x": strain,
+                       "y": stress, "window": _window_indices(strain, item["fit"])})
+    return curves
+
+
+def _window_indices(strain, fit: dict | None):
+    """Sample indices of a stored fit's window (for marking it in the plot); None without a fit."""
     import numpy as np
 
-    from .tensile import _strain_stress
-
-    strain, _, _ = _strain_stress(curve, spec["gauge_length_mm"], spec["area_mm2"])
+    if fit is None:
+        return None
     idx = np.nonzero((strain >= fit["strain_lo"] - 1e-12) & (strain <= fit["strain_hi"] + 1e-12))[0]
     return (int(idx[0]), int(idx[-1])) if len(idx) > 1 else None
+
+
+def cmd_delete(args) -> int:
+    """Remove tests and their fits; print one JSON line per test removed (after the commit)."""
+    with _existing_log(args.db) as log:
+        removed = log.delete_tests(args.tests)
+    for r in removed:
+        print(json.dumps(r))
+    return 0
 
 
 def cmd_specimens(args) -> int:
@@ -429,7 +450,7 @@ def add_commands(sub) -> None:
     sp.set_defaults(func=cmd_specimen)
 
     lab = sub.add_parser("lab", help="tensile-test lab log: import exports, fit moduli, report series")
-    lsub = lab.add_subparsers(dest="lab_command", metavar="{import,fit,report,specimens}")
+    lsub = lab.add_subparsers(dest="lab_command", metavar="{import,fit,report,specimens,delete}")
     lsub.required = True
     im = lsub.add_parser("import", help="import a test-machine CSV export for a specimen")
     im.add_argument("file")
@@ -464,3 +485,9 @@ def add_commands(sub) -> None:
     ls.add_argument("--series")
     ls.add_argument("--db", help=_db_help())
     ls.set_defaults(func=cmd_specimens)
+
+    dl = lsub.add_parser("delete", help="remove tests (and their fits) from the lab log, e.g. one imported "
+                                        "onto the wrong specimen")
+    dl.add_argument("tests", type=int, nargs="+", metavar="TEST", help="test id (the report's tests.csv lists them)")
+    dl.add_argument("--db", help=_db_help())
+    dl.set_defaults(func=cmd_delete)

@@ -64,9 +64,9 @@ class _Axes:
         return LEFT + (x - self.x0) * sx, H - BOTTOM - (y - self.y0) * sy
 
 
-def curves_png(path, title: str, curves: list[dict], xlabel="displacement (mm)", ylabel="force (N)") -> None:
-    """Force-displacement curves; each dict has label, x, y and optionally window (i0, i1), drawn
-    thick with its ends marked."""
+def curves_png(path, title: str, curves: list[dict], xlabel="strain (mm/mm)", ylabel="stress (MPa)") -> None:
+    """Curves in one pair of units (the report's: stress on strain); each dict has label, x, y and
+    optionally window (i0, i1), drawn thick with its ends marked."""
     img = Image.new("RGB", (W, H), (255, 255, 255))
     d = ImageDraw.Draw(img)
     xs = [np.asarray(c["x"]) for c in curves] or [np.array([0.0, 1.0])]

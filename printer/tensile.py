@@ -10,24 +10,36 @@ Readers (:func:`read_export`) take the CSV shapes that test machines write:
 * **generic**: a header row, optionally with units in the names (``Force [kN]``,
   ``Displacement (in)``), and an optional units row.
 
-Columns are found by name (time; extension, displacement, crosshead, position, elongation;
-load, force; strain; stress) and converted to s, mm, N, mm/mm and MPa (from N, kN, lbf, mN;
-mm, in, m, cm, um; s, ms, min; %, mm/mm, in/in; MPa, kPa, Pa, GPa, psi, N/mm^2).  The
-delimiter is a comma, a semicolon or a tab; decimal commas (``0,125`` with ``;`` or tab
-delimiters, or inside quotes) are read as decimal points.  A forced format must fit the units
+Columns are found by name (time; extension, displacement, crosshead, position, elongation,
+deflection, travel (ZwickRoell's "Standard travel"); load, force; strain; stress) and converted to
+s, mm, N, mm/mm and MPa (from N, kN, lbf, mN; mm, in, m, cm, um; s, ms, min; %, mm/mm, in/in;
+MPa, kPa, Pa, GPa, psi, N/mm^2).  The header is the first row naming a load (or stress) and an
+extension, strain or time column that is followed by numeric data (past a units row), so a
+metadata line such as ``"Load cell","2530-5kN"`` is not taken for it; a results table (one row per
+specimen, columns such as "Maximum Load") is refused.  The text is UTF-16 where a byte-order mark
+or every other byte being NUL says so, else UTF-8, cp1252 or Latin-1.  The delimiter is a tab, a
+semicolon or a comma, whichever most data rows hold outside quotes; decimal commas (``0,125``
+with ``;`` or tab delimiters, or inside quotes) are read as decimal points, and thousands
+separators in either style (``1,018.888``, ``1.018,888``).  A forced format must fit the units
 row (in parentheses: Bluehill only; bare: MTS or generic; none: generic).  Any problem (a data
 row with more fields than the header, too) raises a :class:`~slicer.errors.UserError` naming the
 file and the line.
 
 The fit (:func:`fit_modulus`) follows the seeds' practice: seed 003 §7 (Fig. 11) fits the
 linear material parameters on a user-chosen displacement window (0 to 0.5 mm there); seed 000
-Fig. 23 and seed 002 Fig. 16 use the linear regime of each curve.  Given no window, the linear
-region is found as the longest window of points on which a least-squares line fits within a
-tolerance (RMS residual of the stress; by default 1.1 x the noise estimated from the
-data's second differences: a window counts as linear while its residual is the noise and
-little more), using the specimen's gauge length and cross-section to turn
-extension and load into strain and stress.  :func:`relative_ratios` gives the seeds'
-relative stiffness (each sample over the series mean, seed 000 Fig. 23, seed 002 Fig. 16).
+Fig. 23 and seed 002 Fig. 16 use the linear regime of each curve.  Strain is the export's strain
+column where there is one (an extensometer's, as ISO 527-1 measures the modulus), else extension
+over the specimen's gauge length; stress is load over its cross-section.  Given no window, the
+linear region is the linear elastic region before the maximum stress: the steepest window that a
+line fits within a tolerance (RMS residual of the stress; by default 1.1 x the noise estimated
+from the data's second differences, at least half the data's resolution) and that carries a
+meaningful part of the load, grown into the longest window around it that still fits
+(:func:`_auto_window`).  Slack, plateaus and the data after a break are thus passed over, and a
+modulus whose line is ~flat is refused rather than stored.  ISO 527-1's fixed strain interval
+(0.05 % to 0.25 %) is not the default: crosshead strain and the toe of printed specimens often
+reach past it; give it as a strain window where an extensometer measured the strain.
+:func:`relative_ratios` gives the seeds' relative stiffness (each sample over the series mean,
+seed 000 Fig. 23, seed 002 Fig. 16).
 """
 
 from __future__ import annotations
@@ -52,6 +64,7 @@ __all__ = [
     "parse_export",
     "read_export",
     "relative_ratios",
+    "strain_source",
 ]
 
 FORMATS = ("auto", "bluehill", "mts", "generic")
@@ -59,7 +72,7 @@ FORMATS = ("auto", "bluehill", "mts", "generic")
 # role -> words that name it in a header (first match of a role wins, left to right)
 _ROLE_WORDS = {
     "time": ("time",),
-    "extension": ("extension", "displacement", "crosshead", "position", "elongation", "deflection"),
+    "extension": ("extension", "displacement", "crosshead", "position", "elongation", "deflection", "travel"),
     "force": ("load", "force"),
     "strain": ("strain",),
     "stress": ("stress",),
@@ -76,6 +89,7 @@ _UNITS = {
     "stress": {"mpa": 1.0, "n/mm^2": 1.0, "n/mm2": 1.0, "n/mm²": 1.0, "kpa": 1e-3, "pa": 1e-6,
                "gpa": 1000.0, "psi": 0.00689475729, "ksi": 6.89475729},
 }
+_RESULT_WORDS = {"maximum", "max", "peak", "break", "yield", "modulus"}   # columns of a results table
 _BASE = {"force": "N", "extension": "mm", "time": "s", "strain": "mm/mm", "stress": "MPa"}
 _UNIT_IN_NAME = re.compile(r"^(.*?)[\s_]*[\(\[]\s*([^\)\]]*?)\s*[\)\]]\s*$")
 
@@ -121,11 +135,19 @@ class Fit:
 # reading
 
 def _number(text: str, decimal_comma: bool) -> float:
+    """A number as test machines write it: '0.125'; '0,125' (a decimal comma: in a ';' or tab file,
+    or a lone comma); with thousands separators, the rightmost of ',' and '.' being the decimal mark
+    ('1,018.888' or '1.018,888', groups of three digits)."""
     s = text.strip().strip('"').strip()
-    if decimal_comma or ("," in s and "." not in s):
+    if "," in s and "." in s:
+        point = "." if s.rfind(".") > s.rfind(",") else ","
+        sep = "," if point == "." else "."
+        whole, frac = s.rsplit(point, 1)
+        if not re.fullmatch(r"[+-]?\d{1,3}(?:" + re.escape(sep) + r"\d{3})+", whole):
+            raise ValueError(text)
+        s = whole.replace(sep, "") + "." + frac
+    elif decimal_comma or "," in s:
         s = s.replace(",", ".")
-    elif "," in s and "." in s:                       # 1,234.5 (thousands) or 1.234,5
-        s = s.replace(",", "") if s.rfind(".") > s.rfind(",") else s.replace(".", "").replace(",", ".")
     v = float(s)                                       # ValueError for text
     if not math.isfinite(v):
         raise ValueError(text)
@@ -161,11 +183,12 @@ def _roles(names: list[str]) -> dict[str, int]:
 
 
 def _delimiter(lines: list[str]) -> str:
-    for line in lines[:200]:
-        if "\t" in line:
-            return "\t"
-        if ";" in line:
-            return ";"
+    """Tab, ';' or ',': the first of these that most of the last 50 non-empty lines (the data rows)
+    hold outside quotes, so a ';' inside a quoted metadata value does not count."""
+    tail = [re.sub(r'"[^"]*"', "", ln) for ln in [ln for ln in lines if ln.strip()][-50:]]
+    for d in ("\t", ";"):
+        if 2 * sum(d in ln for ln in tail) > len(tail):
+            return d
     return ","
 
 
@@ -179,6 +202,31 @@ def _unit_factor(role: str, unit: str, where: str) -> float:
     return table[u]
 
 
+def _decode(raw: bytes, path: str) -> str:
+    """The export's text: UTF-16 where it starts with a UTF-16 byte-order mark or (without one) has a
+    NUL in every other byte, as ASCII text in UTF-16 does; else UTF-8 (BOM or not), cp1252 or
+    Latin-1.  Other bytes with NULs are no text export (UserError)."""
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        encodings = ["utf-16"]
+    elif b"\0" in raw:
+        head = raw[:4096]
+        odd, even, half = head[1::2].count(0), head[0::2].count(0), len(head) // 2
+        if odd > 0.9 * half and even < 0.05 * half:
+            encodings = ["utf-16-le"]
+        elif even > 0.9 * half and odd < 0.05 * half:
+            encodings = ["utf-16-be"]
+        else:
+            raise UserError(f"{path}: binary data (NUL bytes), not a CSV or text export of a test machine")
+    else:
+        encodings = ["utf-8-sig", "cp1252", "latin-1"]
+    for enc in encodings:
+        try:
+            return raw.decode(enc)
+        except UnicodeDecodeError:
+            continue
+    raise UserError(f"{path}: not valid {encodings[0].upper()} text; export it again")
+
+
 def read_export(path: str, fmt: str = "auto") -> Curve:
     """Read a test-machine CSV export (see the module docstring) into base units."""
     try:
@@ -188,15 +236,40 @@ def read_export(path: str, fmt: str = "auto") -> Curve:
         raise UserError(f"test export not found: {path}; check the path") from None
     except (IsADirectoryError, PermissionError) as e:
         raise UserError(f"cannot read the test export {path}: {e.strerror}") from None
-    for enc in ("utf-8-sig", "cp1252", "latin-1"):
-        try:
-            text = raw.decode(enc)
-            break
-        except UnicodeDecodeError:
-            continue
+    text = _decode(raw, path)
     curve = parse_export(text, path, fmt)
     curve.sha256 = hashlib.sha256(raw).hexdigest()
     return curve
+
+
+def _header_roles(row: list[str]) -> dict[str, int]:
+    """The roles a row names if it can be a header (two or more cells, none a number), else {}."""
+    cells = [c.strip() for c in row]
+    if sum(1 for c in cells if c) < 2 or any(_is_number(c) for c in cells if c):
+        return {}
+    return _roles([_split_name(c)[0] for c in cells])
+
+
+def _followed_by_data(rows: list[list[str]], i: int) -> bool:
+    """Whether the next non-empty row after ``i``, or the one after it (a units row between), holds a number."""
+    nxt = [r for r in rows[i + 1:i + 4] if any(c.strip() for c in r)][:2]
+    return any(any(_is_number(c) for c in r if c.strip()) for r in nxt)
+
+
+def _find_header(rows: list[list[str]]) -> tuple[int | None, int | None]:
+    """(the header row, a row naming some columns but not the header): the header names a load or
+    stress and an extension, strain or time column, and the first such row followed by numeric data
+    (past a units row) wins, so a metadata line like "Load cell","5 kN" is passed over."""
+    first = candidate = None
+    for i, row in enumerate(rows):
+        roles = _header_roles(row)
+        if ("force" in roles or "stress" in roles) and roles.keys() & {"extension", "strain", "time"}:
+            if _followed_by_data(rows, i):
+                return i, candidate
+            first = i if first is None else first
+        elif roles and candidate is None:
+            candidate = i
+    return first, candidate
 
 
 def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
@@ -206,30 +279,31 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
     delim = _delimiter(lines)
     decimal_comma = delim != ","
     rows = list(csv.reader(io.StringIO("\n".join(lines)), delimiter=delim))
-    header_at = candidate = None
-    meta: dict[str, str] = {}
-    for i, row in enumerate(rows):
-        cells = [c.strip() for c in row]
-        if sum(1 for c in cells if c) >= 2 and not any(_is_number(c) for c in cells if c):
-            roles = _roles([_split_name(c)[0] for c in cells])
-            if "force" in roles or "stress" in roles:
-                header_at = i
-                break
-            if roles and candidate is None:
-                candidate = i
-        if len(cells) >= 2 and cells[0]:
-            meta[cells[0].rstrip(":").strip()] = cells[1]
-        elif len(cells) == 1 and cells[0]:
-            meta.setdefault("title", cells[0])
+    header_at, candidate = _find_header(rows)
     if header_at is None and candidate is not None:
-        raise UserError(f"{path}:{candidate + 1}: no load or force column in the header "
+        roles = _header_roles(rows[candidate])
+        missing = "load or force" if "force" not in roles and "stress" not in roles else \
+            "extension, displacement, crosshead or strain"
+        raise UserError(f"{path}:{candidate + 1}: no {missing} column in the header "
                         f"({', '.join(c.strip() for c in rows[candidate] if c.strip())})")
     if header_at is None:
         raise UserError(f"{path}: no header row naming a load or force column "
                         "(expected e.g. \"Time\",\"Extension\",\"Load\")")
+    meta: dict[str, str] = {}
+    for row in rows[:header_at]:
+        cells = [c.strip() for c in row]
+        if len(cells) >= 2 and cells[0]:
+            meta[cells[0].rstrip(":").strip()] = cells[1]
+        elif len(cells) == 1 and cells[0]:
+            meta.setdefault("title", cells[0])
     names, units = zip(*[_split_name(c) for c in rows[header_at]]) if rows[header_at] else ((), ())
     names, units = list(names), list(units)
     roles = _roles(names)
+    results = [c.strip() for c, n in zip(rows[header_at], names) if _RESULT_WORDS & set(re.split(r"[^a-z]+", n))]
+    if results:
+        raise UserError(f"{path}:{header_at + 1}: a results table (one row per specimen: "
+                        f"{', '.join(results)}), not a test's curve; export the raw data "
+                        "(one row per sample: time, extension, load)")
     data_at = header_at + 1
     units_row = None
     if data_at < len(rows):
@@ -302,12 +376,18 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
 # --------------------------------------------------------------------------
 # fitting
 
+def strain_source(curve: Curve) -> str:
+    """Where a fit's strain comes from: ``"strain"``, the export's strain column (an extensometer's,
+    which ISO 527-1 measures the modulus with) wherever there is one, else ``"extension"``
+    (extension / gauge length)."""
+    return "strain" if curve.strain is not None else "extension"
+
+
 def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):
-    if curve.extension is not None:
-        ext = curve.extension
-        strain = ext / gauge_mm
-    else:
-        strain, ext = curve.strain, None
+    """(strain, stress, extension or None) of a curve: strain from :func:`strain_source`, stress =
+    load / cross-section (the stress column without a load column)."""
+    ext = curve.extension
+    strain = curve.strain if strain_source(curve) == "strain" else ext / gauge_mm
     stress = curve.force / area_mm2 if curve.force is not None else curve.stress
     # compression tests: load and travel both negative -> flip to positive
     if np.median(stress) < 0 and np.median(strain) < 0:
@@ -316,31 +396,37 @@ def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):
     return strain, stress, ext
 
 
-def _window_sse(x, y, lengths):
-    """SSE of the least-squares line over every window of each length, vectorized with prefix sums;
-    infinite for a window whose x never changes (the prefix sums' rounding would fit a line there)."""
-    c = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones_like(x), x, y, x * x, x * y, y * y)]
-    moves = np.concatenate([[0], np.cumsum(np.diff(x) != 0)])     # changes of x up to each sample
-    out = []
-    for L in lengths:
-        s = [ci[L:] - ci[:-L] for ci in c]
-        n, sx, sy, sxx, sxy, syy = s
-        still = moves[L - 1:] == moves[:len(moves) - L + 1]
-        vx = sxx - sx * sx / n
-        cxy = sxy - sx * sy / n
-        vy = syy - sy * sy / n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sse = np.where((vx > 0) & ~still, vy - cxy * cxy / vx, np.inf)
-        out.append(np.maximum(sse, 0.0))
-    return out
+def _prefix_sums(x, y):
+    """Running sums for :func:`_windows`: of 1, x, y, x², xy, y², and the count of changes of x."""
+    sums = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones_like(x), x, y, x * x, x * y, y * y)]
+    return sums, np.concatenate([[0], np.cumsum(np.diff(x) != 0)])
+
+
+def _windows(pre, L):
+    """Slope and RMS residual of the least-squares line over every window of L samples, from
+    :func:`_prefix_sums`; the RMS is infinite for a window whose x never changes (the sums'
+    rounding would fit a line there)."""
+    sums, moves = pre
+    n, sx, sy, sxx, sxy, syy = (c[L:] - c[:-L] for c in sums)
+    still = moves[L - 1:] == moves[:len(moves) - L + 1]
+    vx = sxx - sx * sx / n
+    cxy = sxy - sx * sy / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (vx > 0) & ~still
+        slope = np.where(ok, cxy / vx, 0.0)
+        sse = np.where(ok, np.maximum(syy - sy * sy / n - cxy * slope, 0.0), np.inf)
+    return slope, np.sqrt(sse / L)
 
 
 def noise_estimate(y: np.ndarray) -> float:
-    """Standard deviation of white noise on a smooth curve, from the MAD of second differences."""
+    """Standard deviation of white noise on a smooth curve: the MAD of the second differences
+    (1.4826 MAD is sigma for Gaussian noise; a second difference has variance 6 sigma²), at least
+    half the data's resolution (the smallest step between its values), so a load cell's coarse
+    steps, whose second differences are mostly 0, count as the noise they are."""
     d2 = np.diff(y, 2)
-    if len(d2) < 3:
-        return 0.0
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
+    mad = float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0)) if len(d2) >= 3 else 0.0
+    steps = np.diff(np.unique(y))
+    return max(mad, float(steps.min()) / 2 if len(steps) else 0.0)
 
 
 def _line(x, y):
@@ -351,16 +437,65 @@ def _line(x, y):
     return float(m), float(b), float(np.sqrt((r * r).mean())), (1.0 - float((r * r).sum()) / ss) if ss > 0 else 1.0
 
 
+MIN_RISE = 0.05     # the automatic seed window rises at least this part of the stress range before the peak
+FLAT = 0.01         # a modulus whose line rises less than this part of the stress range over the test is ~0
+
+
+def _auto_window(strain, stress, tol, min_points, where) -> tuple[int, int]:
+    """The automatic window (first and last sample): the linear elastic region before the peak.
+
+    Only samples up to the maximum stress count (the data after it, falling away or breaking,
+    is no elastic region).  The seed is the steepest window of ``min_points`` or more samples
+    whose line fits within ``tol`` (RMS) and rises at least ``MIN_RISE`` of the stress range up
+    to the peak (so neither slack nor a plateau nor a short noisy stretch); it grows into the
+    longest window around it that still fits within ``tol``, found by bisection over the length
+    (of the windows of that length the one with the smallest residual wins)."""
+    x, y = strain[:int(np.argmax(stress)) + 1], stress[:int(np.argmax(stress)) + 1]
+    n = len(x)
+    if n < min_points:
+        raise UserError(f"{where}: {n} samples up to the maximum load are too few for an automatic fit "
+                        f"(need {min_points}); give a window")
+    pre = _prefix_sums(x, y)
+    need = MIN_RISE * float(y.max() - y.min())
+    seed = None                                       # (slope, first sample, length)
+    for L in sorted({int(min_points * 1.2 ** k) for k in range(200) if min_points * 1.2 ** k <= n}):
+        slope, rms = _windows(pre, L)
+        rise = slope * (x[L - 1:] - x[:n - L + 1])
+        score = np.where((rms <= tol) & (rise >= need), slope, -np.inf)
+        k = int(np.argmax(score))
+        if np.isfinite(score[k]) and (seed is None or score[k] > seed[0]):
+            seed = (float(score[k]), k, L)
+    if seed is None:
+        raise UserError(f"{where}: no {min_points} or more consecutive samples up to the maximum load lie on a "
+                        f"line within {tol:.4g} MPa and rise {MIN_RISE:.0%} of the load; give a window or a "
+                        "larger --tolerance")
+    _, s0, lo_len = seed
+    s1 = s0 + lo_len - 1
+    found, hi_len = (s0, lo_len), n
+    while lo_len < hi_len:                            # the longest window holding the seed that fits
+        mid = (lo_len + hi_len + 1) // 2
+        first, last = max(0, s1 - mid + 1), min(s0, n - mid)      # starts of windows that hold the seed
+        rms = _windows(pre, mid)[1][first:last + 1]
+        k = int(np.argmin(rms))
+        if rms[k] <= tol:
+            lo_len, found = mid, (first + k, mid)
+        else:
+            hi_len = mid - 1
+    return found[0], found[0] + found[1] - 1
+
+
 def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window=None, ext_window=None,
                 tolerance: float | None = None, min_points: int = 10) -> Fit:
-    """Young's modulus (MPa) of a test.
+    """Young's modulus (MPa) of a test: the slope of a least-squares line, stress on strain (the
+    strain column where the export has one, :func:`strain_source`).
 
-    ``strain_window`` (lo, hi, mm/mm) or ``ext_window`` (lo, hi, mm) fit a line on that window.
-    Otherwise the window is the longest run of samples whose least-squares line has an RMS
-    residual within ``tolerance`` (MPa; default 1.1 x the noise from second differences, at
-    least 1e-4 of the stress range), searched by bisection over the window length; among
-    windows of that length the one with the smallest residual wins.  A curve whose strain never
-    changes, a window of one strain, and a modulus that is not positive are refused (UserError).
+    ``strain_window`` (lo, hi, mm/mm) or ``ext_window`` (lo, hi, mm) fit a line on that window
+    (seed 003 §7 fits 0 to 0.5 mm; ``(0.0005, 0.0025)`` is ISO 527-1's strain interval).
+    Otherwise the window is the linear elastic region (:func:`_auto_window`) with ``tolerance``
+    the RMS residual allowed (MPa; default 1.1 x :func:`noise_estimate`, at least 1e-4 of the
+    stress range).  A curve whose strain never changes, a window of one strain, a modulus that is
+    not positive and one that is ~0 (its line rising less than ``FLAT`` of the stress range over
+    the test: slack, a plateau, the data after a break) are refused (UserError).
     """
     if not (gauge_mm > 0 and area_mm2 > 0):
         raise UserError(f"gauge length {gauge_mm:g} mm and cross-section {area_mm2:g} mm^2 must be positive")
@@ -390,39 +525,26 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
         m, b, rms, r2 = _line(strain[idx], stress[idx])
         tol = None
     else:
-        n = len(strain)
-        if n < min_points:
-            raise UserError(f"{where}: {n} samples are too few for an automatic fit (need {min_points})")
+        if len(strain) < min_points:
+            raise UserError(f"{where}: {len(strain)} samples are too few for an automatic fit (need {min_points})")
         rng = float(stress.max() - stress.min()) or 1.0
         tol = tolerance if tolerance is not None else max(1.1 * noise_estimate(stress), 1e-4 * rng)
-
-        def best(L):
-            sse = _window_sse(strain, stress, [L])[0]
-            rms = np.sqrt(sse / L)
-            k = int(np.argmin(rms))
-            return k, float(rms[k])
-
-        lo_len, hi_len = min_points, n
-        k, r = best(lo_len)
-        if r > tol:
-            raise UserError(f"{where}: no {min_points} consecutive samples lie on a line within "
-                            f"{tol:.4g} MPa; give a window or a larger --tolerance")
-        found = (k, lo_len)
-        while lo_len < hi_len:                           # largest L with a window fitting
-            mid = (lo_len + hi_len + 1) // 2
-            k, r = best(mid)
-            if r <= tol:
-                lo_len, found = mid, (k, mid)
-            else:
-                hi_len = mid - 1
-        k, L = found
-        i0, i1 = k, k + L - 1
+        # the window is sought on the load's magnitude, so a load of the wrong sign gets the message below
+        flip = stress[int(np.argmax(np.abs(stress)))] < 0
+        i0, i1 = _auto_window(strain, -stress if flip else stress, tol, min_points, where)
         sl = slice(i0, i1 + 1)
         m, b, rms, r2 = _line(strain[sl], stress[sl])
         method = "auto"
+    window = f"strain {strain[i0]:.4g}..{strain[i1]:.4g}"
+    rise, span = abs(m) * float(np.ptp(strain)), float(np.ptp(stress))
+    if rise <= FLAT * span:
+        raise UserError(f"{where}: the fitted modulus {m:.4g} MPa is ~0 (its line would rise "
+                        f"{rise / span if span else 0.0:.2%} of the stress range over the test): the "
+                        f"window ({window}) is flat (slack, a plateau, or after the break); give a window on the "
+                        "linear region")
     if not m > 0:
         raise UserError(f"{where}: the fitted modulus is {m:.6g} MPa, not positive: the load does not grow with "
-                        f"the extension over the window (strain {strain[i0]:.4g}..{strain[i1]:.4g}); check the "
+                        f"the extension over the window ({window}); check the "
                         "signs of the columns (a compression test has load and travel both negative)")
     return Fit(modulus_mpa=m, intercept_mpa=b, method=method,
                strain_lo=float(strain[i0]), strain_hi=float(strain[i1]),
@@ -435,11 +557,11 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
 # series
 
 def group_stats(values) -> tuple[float, float, int]:
-    """(mean, sample standard deviation (0 for one value), count) of repeat tests."""
+    """(mean, sample standard deviation, count) of repeat tests; NaN where undefined (the mean of
+    none, the spread of fewer than two)."""
     v = np.asarray([x for x in values if x is not None], dtype=np.float64)
-    if not len(v):
-        return float("nan"), float("nan"), 0
-    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)
+    mean = float(v.mean()) if len(v) else float("nan")
+    return mean, float(v.std(ddof=1)) if len(v) > 1 else float("nan"), len(v)
 
 
 def relative_ratios(values) -> list[float | None]:

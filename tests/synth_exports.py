@@ -2,8 +2,10 @@
 
 The curve in stress/strain: a quadratic toe up to ``toe`` (tangent to the line where it ends),
 the line ``E (eps - toe/2)`` up to ``lin_end``, then an exponential softening whose slope starts
-at E; Gaussian noise of ``noise`` times the peak stress.  Writers produce the file shapes of
-printer/tensile.py: Instron Bluehill, MTS TestSuite and generic CSV.
+at E; Gaussian noise of ``noise`` times the peak stress.  :func:`recorded` adds what a machine
+records around it (slack, a post-break tail, a coarse load cell), :func:`ductile` is a linear
+region and a long plateau.  Writers produce the file shapes of printer/tensile.py: Instron
+Bluehill, MTS TestSuite and generic CSV.
 """
 
 from __future__ import annotations
@@ -60,3 +62,31 @@ def generic(path, t, ext, force, *, imperial=False, decimal_comma=False):
         sep = "\n"
     path.write_text(head + sep + sep.join(rows) + sep, encoding="utf-8")
     return path
+
+
+def recorded(E=1200.0, gauge=50.0, area=40.0, n=1200, slack=0.0, tail=0, step=None, noise=0.002, seed=0,
+             toe=0.004):
+    """(time s, extension mm, force N) of :func:`curve` as a machine records a real run: ``slack``
+    (strain) of unloaded travel before the specimen takes load, ``tail`` samples of ~zero load
+    after it breaks at the end of the curve, and the load rounded to a load cell's ``step`` (N)."""
+    _, ext, force = curve(E=E, gauge=gauge, area=area, n=n, noise=noise, seed=seed, toe=toe)
+    dx = ext[1] - ext[0]
+    rng = np.random.default_rng(seed + 1)
+    sigma = noise * force.max()
+    n_slack = round(float(slack * gauge / dx))
+    ext = np.concatenate([np.arange(n_slack) * dx, ext + n_slack * dx])
+    ext = np.concatenate([ext, ext[-1] + dx * np.arange(1, tail + 1)])
+    force = np.concatenate([rng.normal(0.0, sigma, n_slack), force, rng.normal(0.0, sigma, tail)])
+    if step:
+        force = np.round(force / step) * step
+    return ext / 0.05, ext, force
+
+
+def ductile(E=1200.0, gauge=25.0, area=10.0, n=1000, yield_strain=0.01, hardening=5.0, strain_max=0.2,
+            noise_n=0.5, seed=3):
+    """(time, extension, force): linear to ``yield_strain``, then a long plateau of slope
+    ``hardening`` MPa (a ductile foam), with Gaussian noise of ``noise_n`` N."""
+    eps = np.linspace(0.0, strain_max, n)
+    sig = np.where(eps < yield_strain, E * eps, E * yield_strain + hardening * (eps - yield_strain))
+    force = sig * area + np.random.default_rng(seed).normal(0.0, noise_n, n)
+    return eps * gauge / 0.05, eps * gauge, force

@@ -7,6 +7,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 import synth_exports as sx
 
@@ -123,6 +124,8 @@ BAD = {
                     ":6: 'oops' in the force column is not a number"),
     "extra field": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n0,0,0\n1,0.1,1\n2,0.2,2,99\n3,0.3,3\n4,.4,4\n',
                     ":5: 4 fields, the header has 3"),
+    "results table": ('"Specimen label","Modulus","Maximum Load","Tensile strain at Break"\n"","(MPa)","(N)","(%)"\n'
+                      + "".join(f'"S{k}","1200","150","3"\n' for k in range(12)), ":1: a results table"),
     "never stretches": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n' + "".join(f"{i},0.5,10\n" for i in range(50)),
                         ": the extension is 0.5 mm in every row"),
 }
@@ -390,3 +393,107 @@ def test_specimens_under_a_file_refused_before_writing(capsys, tmp_path):
     rc, out, err = _run(capsys, "specimen", "iso527-1ba", "-o", str(f / "o"), "--no-log", "-q")
     assert rc == 2 and out == "" and err.count("\n") == 1 and f"{f} is a file, not a folder" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.gcode"]
+
+
+# --------------------------------------------------------------------------
+# deleting tests, counts and spreads, curves in one unit
+
+@pytest.fixture(scope="module")
+def fix_template(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lab3")
+    db = d / "lab.sqlite"
+    assert main(["specimen", "iso527-1ba", "--series", "mu=0.4:0.6:2", "--name", "fix", "-o", str(d / "out"),
+                 "--db", str(db), "-q"]) == 0
+    return db
+
+
+@pytest.fixture
+def fix_db(fix_template, tmp_path):
+    """A fresh copy (SQLite's backup) of a lab log with the specimens fix/S1 and fix/S2 and no tests."""
+    db = tmp_path / "lab.sqlite"
+    src, dst = sqlite3.connect(fix_template), sqlite3.connect(db)
+    src.backup(dst)
+    src.close()
+    dst.close()
+    return db
+
+
+def _count(db, table):
+    c = sqlite3.connect(db)
+    try:
+        return c.execute(f"SELECT count(*) FROM {table}").fetchone()[0]
+    finally:
+        c.close()
+
+
+def test_a_test_on_the_wrong_specimen_is_deleted_and_imported_again(fix_db, capsys, tmp_path):
+    db = fix_db
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=70)
+    p = sx.bluehill(tmp_path / "run.csv", t, ext, force)
+    rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "fix/S1", "--db", str(db))   # wrong one
+    assert rc == 0, err
+    tid = json.loads(out)["test"]
+    assert _run(capsys, "lab", "fit", "--test", str(tid), "--strain", "0.006:0.016", "--db", str(db))[0] == 0
+    rc, _, err = _run(capsys, "lab", "import", str(p), "--specimen", "fix/S2", "--db", str(db))
+    assert rc == 2 and f"already test {tid}, of specimen fix/S1" in err
+    before = _state(db)
+    for ids in (["999"], [str(tid), "999"]):                  # an unknown id: one line, nothing deleted
+        rc, out, err = _run(capsys, "lab", "delete", *ids, "--db", str(db))
+        assert rc == 2 and out == "" and err.count("\n") == 1 and "no test 999 in the lab log" in err
+        assert "nothing deleted" in err and _state(db) == before
+    rc, out, err = _run(capsys, "lab", "delete", str(tid), "--db", str(db))
+    assert rc == 0, err
+    assert json.loads(out) == {"deleted": tid, "specimen": "fix/S1", "source": str(p.resolve()), "fits": 2}
+    assert _count(db, "lab_tests") == 0 and _count(db, "lab_fits") == 0
+    rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "fix/S2", "--db", str(db))
+    assert rc == 0, err
+    assert json.loads(out)["specimen"] == "fix/S2"
+
+
+def test_report_counts_unfitted_tests_and_leaves_one_tests_spread_empty(fix_db, capsys, tmp_path):
+    """S1: two tests, one stored with --no-fit; S2: one test. The report says 2 and 1 tests, as
+    'lab specimens' does, 1 fitted each, and no spread (sd) for a single fitted test."""
+    db = fix_db
+    for i, (label, extra) in enumerate([("fix/S1", ["--no-fit"]), ("fix/S1", []), ("fix/S2", [])]):
+        t, ext, force = sx.curve(E=TRUTH["S1"], gauge=GAUGE, area=AREA, seed=80 + i)
+        p = sx.mts(tmp_path / f"r{i}.csv", t, ext, force)
+        assert _run(capsys, "lab", "import", str(p), "--specimen", label, *extra, "--db", str(db))[0] == 0
+    rc, out, _ = _run(capsys, "lab", "specimens", "--db", str(db))
+    assert [ln.split("\t")[3] for ln in out.splitlines()] == ["2 tests", "1 tests"]
+    rc, _, err = _run(capsys, "lab", "report", "fix", "-o", str(tmp_path / "rep"), "--db", str(db))
+    assert rc == 0, err
+    rows = list(csv.DictReader((tmp_path / "rep" / "fix-specimens.csv").read_text().splitlines()))
+    assert [(r["tests"], r["fitted"], r["modulus_mpa_sd"]) for r in rows] == [("2", "1", ""), ("1", "1", "")]
+
+
+def test_report_curves_are_all_stress_on_strain(fix_db, capsys, tmp_path):
+    """The same run exported as load-extension and as strain-stress (with a crosshead column and
+    an extensometer strain, too) plots as one curve: stress (MPa) on strain (mm/mm), not strain on a
+    displacement axis and MPa on a force axis."""
+    db = fix_db
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=90)
+    a = sx.bluehill(tmp_path / "a.csv", t, ext, force)
+    b, _ = _stress_strain(tmp_path / "b.csv", seed=90)
+    c = tmp_path / "c.csv"
+    c.write_text('"Time","Extension","Load","Tensile strain (Extensometer)"\n"(s)","(mm)","(N)","(%)"\n'
+                 + "".join(f'"{x:.5f}","{1.3 * e:.6f}","{f:.5f}","{100 * e / GAUGE:.6f}"\n'
+                           for x, e, f in zip(t, ext, force)))
+    froms = []
+    for p in (a, b, c):
+        rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "fix/S1", "--db", str(db))
+        assert rc == 0, err
+        froms.append(json.loads(out)["strain_from"])
+    assert froms == ["extension", "strain", "strain"]
+    from printer.labcli import _report_curves
+
+    with LabLog(db) as log:
+        curves = _report_curves(log, log.series_report("fix"))
+    assert len(curves) == 3
+    for cv in curves:
+        np.testing.assert_allclose(cv["x"], ext / GAUGE, atol=2e-6)
+        np.testing.assert_allclose(cv["y"], force / AREA, atol=2e-4)
+        assert cv["window"] is not None
+    rc, _, err = _run(capsys, "lab", "report", "fix", "-o", str(tmp_path / "rep"), "--db", str(db))
+    assert rc == 0, err
+    tests = list(csv.DictReader((tmp_path / "rep" / "fix-tests.csv").read_text().splitlines()))
+    assert [r["strain_from"] for r in tests] == froms

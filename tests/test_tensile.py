@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import synth_exports as sx
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from printer import tensile
 from slicer.errors import UserError
@@ -130,3 +132,171 @@ def test_degenerate_curves_are_refused():
     for kw in ({}, {"strain_window": (0.006, 0.016)}):
         with pytest.raises(UserError, match="modulus is -1.* MPa, not positive"):
             tensile.fit_modulus(neg, GAUGE, AREA, **kw)
+
+
+# --------------------------------------------------------------------------
+# the linear elastic region, whatever the machine recorded around it
+
+def _fit_recorded(**kw):
+    _, ext, force = sx.recorded(E=E, gauge=GAUGE, area=AREA, **kw)
+    return tensile.fit_modulus(tensile.Curve(path="run", format="generic", force=force, extension=ext), GAUGE, AREA)
+
+
+@pytest.mark.parametrize("kw", [{"slack": 0.02}, {"tail": 2400}, {"slack": 0.01, "tail": 3000}])
+def test_auto_fit_skips_slack_and_the_post_break_tail(kw):
+    """Slack and a long tail after the break are longer than the linear region, and flat: the fit
+    is the linear region's slope (it was the longest flat stretch: 0.9 MPa, or -0.2 MPa refused)."""
+    fit = _fit_recorded(**kw)
+    assert fit.modulus_mpa == pytest.approx(E, rel=0.01)
+    lin_lo = kw.get("slack", 0.0) + 0.004
+    assert lin_lo - 0.003 < fit.strain_lo and fit.strain_hi < lin_lo + 0.02
+
+
+def test_auto_fit_ignores_the_data_after_the_maximum():
+    """After the peak the load drops (a crack, a grip slipping) and climbs again, steeper than the
+    elastic region (the crack closing, the grip catching), but stays below the peak: the elastic
+    region is the one before the maximum."""
+    eps = np.linspace(0.0, 0.03, 900)
+    peak = E * 0.01
+    sig = np.where(eps <= 0.01, E * eps, np.minimum(0.4 * peak + 1.3 * E * (eps - 0.01), 0.95 * peak))
+    force = sig * AREA + np.random.default_rng(5).normal(0.0, 0.002 * peak * AREA, eps.size)
+    c = tensile.Curve(path="slip", format="generic", force=force, extension=eps * GAUGE)
+    fit = tensile.fit_modulus(c, GAUGE, AREA)
+    assert fit.modulus_mpa == pytest.approx(E, rel=0.01) and fit.strain_hi <= 0.0101
+
+
+def test_auto_fit_skips_a_ductile_plateau():
+    _, ext, force = sx.ductile(E=E, gauge=25.0, area=10.0)
+    fit = tensile.fit_modulus(tensile.Curve(path="d", format="generic", force=force, extension=ext), 25.0, 10.0)
+    assert fit.modulus_mpa == pytest.approx(E, rel=0.01) and fit.strain_hi < 0.0105
+
+
+@settings(max_examples=30, deadline=None)
+@given(e=st.floats(1.0, 3000.0), noise=st.floats(0.0, 0.004), slack=st.floats(0.0, 0.02),
+       tail=st.integers(0, 2400), toe=st.floats(0.001, 0.006), seed=st.integers(0, 10 ** 6))
+def test_auto_fit_is_the_modulus_for_any_slack_toe_tail_and_noise(e, noise, slack, tail, toe, seed):
+    """The contract: a curve with a linear region of E is fitted to E (within 3 %), whatever slack,
+    toe, noise and post-break tail surround it."""
+    _, ext, force = sx.recorded(E=e, gauge=GAUGE, area=AREA, slack=slack, tail=tail, noise=noise, seed=seed, toe=toe)
+    fit = tensile.fit_modulus(tensile.Curve(path="p", format="generic", force=force, extension=ext), GAUGE, AREA)
+    assert fit.modulus_mpa == pytest.approx(e, rel=0.03)
+
+
+@pytest.mark.parametrize("step, rel", [(0.05, 0.04), (0.01, 0.01)])
+def test_a_coarse_load_cell_is_fitted(step, rel):
+    """A soft foam (E 12 MPa, peak ~3.3 N) on a load cell of 0.05 N or 0.01 N resolution: the
+    second differences are mostly 0, so the noise is at least half a step (it was 0: modulus 0.0
+    stored, or -6e-14 refused)."""
+    _, ext, force = sx.recorded(E=12.0, gauge=25.0, area=10.0, n=2000, noise=0.0005, seed=2, step=step)
+    assert tensile.noise_estimate(force / 10.0) == pytest.approx(step / 10.0 / 2)
+    c = tensile.Curve(path="q", format="generic", force=force, extension=ext)
+    assert tensile.fit_modulus(c, 25.0, 10.0).modulus_mpa == pytest.approx(12.0, rel=rel)
+
+
+def test_a_flat_window_is_refused_not_stored():
+    """A modulus ~0 (a window on the slack) is refused as flat, not stored, nor blamed on the signs."""
+    _, ext, force = sx.recorded(E=E, gauge=GAUGE, area=AREA, slack=0.02, step=0.5, noise=0.0)
+    c = tensile.Curve(path="slack", format="generic", force=force, extension=ext)
+    with pytest.raises(UserError) as e:
+        tensile.fit_modulus(c, GAUGE, AREA, strain_window=(0.0, 0.015))
+    assert "~0" in str(e.value) and "flat" in str(e.value) and "signs" not in str(e.value)
+
+
+def test_the_extensometer_strain_is_preferred_to_the_crosshead(tmp_path):
+    """An export with crosshead extension (here 1.3 x the gauge's, from grip compliance) and an
+    extensometer strain column: the modulus is the extensometer's, as ISO 527-1 measures it."""
+    t, ext, force = sx.curve(E=E, gauge=GAUGE, area=AREA)
+    p = tmp_path / "ex.csv"
+    p.write_text('"Time","Extension","Load","Tensile strain (Extensometer)"\n"(s)","(mm)","(N)","(%)"\n'
+                 + "".join(f'"{a:.4f}","{1.3 * b:.6f}","{c:.4f}","{100 * b / GAUGE:.6f}"\n'
+                           for a, b, c in zip(t, ext, force)))
+    c = tensile.read_export(str(p))
+    assert tensile.strain_source(c) == "strain"
+    assert tensile.fit_modulus(c, GAUGE, AREA).modulus_mpa == pytest.approx(E, rel=0.01)
+    assert tensile.strain_source(tensile.Curve(path="x", format="generic", force=force, extension=ext)) == "extension"
+
+
+# --------------------------------------------------------------------------
+# export shapes
+
+def _bluehill_lines(meta, t, ext, force):
+    return meta + ["", '"Time","Extension","Load"', '"(s)","(mm)","(N)"'] + \
+        [f'"{a:.5f}","{b:.6f}","{c:.5f}"' for a, b, c in zip(t, ext, force)]
+
+
+@pytest.mark.parametrize("meta", [['"Load cell","2530-5kN"', '"Operator","J. Doe"'],
+                                  ['"Test Run Name:","Specimen 3"', '"Load Cell:","100 N"'],
+                                  ['"Note","pre-dried; 24 h at 50 C"', '"Sample","a;b;c"']])
+def test_metadata_naming_a_load_or_holding_semicolons_is_not_the_header(tmp_path, meta):
+    t, ext, force = sx.curve()
+    p = tmp_path / "m.csv"
+    p.write_text("\n".join(['"Results Table 1"', *_bluehill_lines(meta, t, ext, force)]) + "\n")
+    c = tensile.read_export(str(p))
+    assert c.columns == {"time": "time (s)", "extension": "extension (mm)", "force": "load (N)"}
+    np.testing.assert_allclose(c.force, force, atol=1e-4)
+    key = meta[1].split(",")[0].strip('"').rstrip(":")
+    assert c.meta[key] == meta[1].split(",", 1)[1].strip('"')
+
+
+@pytest.mark.parametrize("encoding, bom", [("utf-16", True), ("utf-16-le", False), ("utf-16-be", False)])
+def test_utf16_exports_are_read(tmp_path, encoding, bom):
+    t, ext, force = sx.curve()
+    text = "\r\n".join(_bluehill_lines(['"Results Table 1"', '"Specimen label","S1 µ"'], t, ext, force)) + "\r\n"
+    p = tmp_path / "u16.csv"
+    p.write_bytes(text.encode(encoding))
+    assert p.read_bytes()[:2] in ((b"\xff\xfe", b"\xfe\xff") if bom else (b'"\x00', b'\x00"'))
+    c = tensile.read_export(str(p))
+    assert c.format == "bluehill" and c.meta["Specimen label"] == "S1 µ"
+    np.testing.assert_allclose(c.force, force, atol=1e-4)
+
+
+def test_binary_file_is_refused_in_one_line(tmp_path):
+    p = tmp_path / "x.csv"
+    p.write_bytes(b"\x7fELF\x02\x01\x01\x00" + bytes(range(256)) * 8)
+    with pytest.raises(UserError, match=r"x.csv: binary data \(NUL bytes\)"):
+        tensile.read_export(str(p))
+
+
+def test_a_results_table_is_refused(tmp_path):
+    p = tmp_path / "results.csv"
+    p.write_text('"Results Table 1"\n"Specimen label","Modulus","Maximum Load","Tensile strain at Break"\n'
+                 '"","(MPa)","(N)","(%)"\n' + "".join(f'"S{k}","1200.{k}","15{k}.5","3.{k}"\n' for k in range(12)))
+    with pytest.raises(UserError) as e:
+        tensile.read_export(str(p))
+    msg = str(e.value)
+    assert f"{p}:2: a results table" in msg and "Maximum Load" in msg and "\n" not in msg
+
+
+def test_zwick_standard_travel_is_the_extension(tmp_path):
+    t, ext, force = sx.curve()
+    p = tmp_path / "z.csv"
+    p.write_text("Test time;Standard travel;Standard force\ns;mm;N\n"
+                 + "".join(f"{a:.4f};{b:.6f};{c:.4f}\n".replace(".", ",") for a, b, c in zip(t, ext, force)))
+    c = tensile.read_export(str(p))
+    assert c.columns["extension"] == "standard travel (mm)"
+    np.testing.assert_allclose(c.extension, ext, atol=1e-6)
+
+
+@given(v=st.floats(-1e7, 1e7, allow_nan=False), decimals=st.integers(1, 4))
+def test_thousands_separators_in_both_styles(v, decimals):
+    """'1,018.888' and '1.018,888' are 1018.888 (in a comma, or a decimal-comma file); a lone
+    decimal comma stays one; a grouping that is no thousands grouping is refused."""
+    us = f"{v:,.{decimals}f}"
+    eu = us.replace(",", "X").replace(".", ",").replace("X", ".")
+    want = float(f"{v:.{decimals}f}")
+    assert tensile._number(us, False) == want and tensile._number(f'"{us}"', False) == want
+    assert tensile._number(eu, True) == want
+    if abs(v) < 1000:
+        assert tensile._number(eu, True) == tensile._number(eu, False) == want
+
+
+@pytest.mark.parametrize("text", ["1.2.3,4", "12,34.5", "1,0000.5", "1.018,8,8"])
+def test_bad_groupings_are_not_numbers(text):
+    for dc in (True, False):
+        with pytest.raises(ValueError):
+            tensile._number(text, dc)
+
+
+def test_one_test_has_no_spread():
+    mean, sd, n = tensile.group_stats([1200.0])
+    assert (mean, n) == (1200.0, 1) and np.isnan(sd)
