@@ -243,9 +243,12 @@ class Writer:
         if fan is not None:
             self.fan(fan)
         self.z = z
-        self.hopped = False
+        # retracted at the layer change (and so hopped, with a z-hop): the travel to the layer's
+        # first point goes over the new layer's height plus the hop too, lowered as it unretracts
+        self.hopped = self.retracted and self.printer.z_hop > 0
         self.accel = None
-        self.line(f"G1 Z{z:.3f}{self._feed(self.printer.z_move_speed)}")
+        lift = self.printer.z_hop if self.hopped else 0.0
+        self.line(f"G1 Z{z + lift:.3f}{self._feed(self.printer.z_move_speed)}")
         self.layer_filament = 0.0
         self.layer_length = 0.0
 

@@ -1864,3 +1864,31 @@ def test_no_extrusion_feeds_more_than_the_materials_volumetric_speed(tmp_path, m
     assert max(rates) <= mat.max_volumetric_speed * 1.005
     if material == "ninjaflex85a":             # the cap binds: some extrusions run at it
         assert max(rates) >= mat.max_volumetric_speed * 0.99
+
+
+@pytest.mark.parametrize("name, hop", [("generic-marlin", 0.4), ("prusa-mk3s", None)])
+def test_every_retracted_travel_is_lifted_by_the_z_hop_the_layer_changes_too(tmp_path, name, hop):
+    """With a z-hop, a travel made while retracted goes at the layer's height plus the hop: the one
+    from a layer's end to the next layer's seam too, which went at the new layer's bare height (the
+    MK3S's 0.2 mm hop no higher than the next layer), dragging over the part just printed."""
+    import dataclasses
+
+    printer = profiles.load_printer(name)
+    if hop is not None:
+        printer = dataclasses.replace(printer, z_hop=hop)
+    part = mesh.place_on_bed(mesh.box_mesh((12, 12, 1.6)), printer.bed_size)
+    out = tmp_path / "h.gcode"
+    Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    moves = [(mv, moved) for mv, moved in _motions(out) if mv.layer >= 0]
+    layer_z = {}                                        # the height each layer prints at
+    for mv, moved in moves:
+        if moved and mv.e > mv.e0:
+            assert mv.z == pytest.approx(layer_z.setdefault(mv.layer, mv.z))
+    retracted, checked = False, 0
+    for mv, moved in moves:
+        if not moved and mv.e != mv.e0:
+            retracted = mv.e < mv.e0
+        if moved and mv.kind == "G0" and retracted:
+            assert mv.z == pytest.approx(layer_z[mv.layer] + printer.z_hop, abs=1e-6), (mv.layer, mv.x, mv.y)
+            checked += 1
+    assert checked > len(layer_z)                      # the layer changes' travels among them
