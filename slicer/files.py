@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import stat
 import tempfile
 
 from .errors import OutputFailed, UserError
@@ -134,11 +135,24 @@ def _stream(path: str) -> bool:
         return False
 
 
+def _mode_for(path: str) -> int:
+    """The permissions a file written over ``path`` gets: those of the file there now (a file edited in
+    place stays as private, or as executable, as it was), else what ``open`` gives a new file (0o666
+    less the umask)."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds.
     A folder that cannot be written in, or a disk that fills up, is a one-line error. A symbolic link
-    is followed (its target replaced, the link kept); a device or pipe is written directly."""
+    is followed (its target replaced, the link kept); a device or pipe is written directly. The new
+    file keeps the permissions of the one it replaces (:func:`_mode_for`)."""
     path = os.fspath(path)
     if os.path.islink(path):
         path = os.path.realpath(path)
@@ -159,9 +173,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
         with _disk_full_is_one_line(path):
             with os.fdopen(fd, mode, **kw) as fh:
                 yield fh
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
+            os.chmod(tmp, _mode_for(path))
             os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -118,6 +118,7 @@ _CONFIG_LINE = re.compile(r"^; ([A-Za-z0-9_]+) = (.*)$")
 _HEAD_LINES = 40
 # Object labels (cancel-object: Marlin M486, Bambu M624/M625, Klipper EXCLUDE_OBJECT_*) end a block too.
 _OBJECT_CODES = ("M486", "M624", "M625", "EXCLUDE_OBJECT")
+_TOOL = re.compile(r"T\d+")             # a tool change: T<extruder index>
 
 
 @dataclass
@@ -145,20 +146,24 @@ class Layer:
 
 
 class _EState:
-    """The E axis as the file counts it, its mode (M82/M83/G90/G91) and the feedrate, line by line."""
+    """The E axis as the file counts it, its mode (M82/M83/G90/G91), the feedrate and the tool, line by
+    line."""
 
     def __init__(self):
         self.e = 0.0
         self.rel = False
         self.f = 1500.0
         self.fw = False          # firmware-retracted (G10 without its G11)
+        self.tool = 0            # the extruder of the last T<n> (T0 before any)
 
     def feed(self, raw: str) -> None:
         s = raw.split(";", 1)[0].strip().upper()
-        if not s or s[0] not in "GM":
+        if not s or s[0] not in "GMT":
             return
         words = s.split()
         code = words[0]
+        if _TOOL.fullmatch(code):
+            self.tool = int(code[1:])
         if code in ("G0", "G1", "G2", "G3", "G00", "G01", "G02", "G03"):
             for w in words[1:]:
                 try:
@@ -414,14 +419,23 @@ class Settings:
         v = self.env.get(var) if self.dialect.env_prefix else None
         return (v, f"the environment's {var}") if v is not None else (self.config.get(k), "the file's settings")
 
-    def number(self, key: str, default: float, of: float | None = None, least: float = -math.inf,
-               above: float | None = None) -> float:
-        """First value of a per-extruder list; ``N%`` is N/100 of ``of`` (or a fraction without it). A
-        value given must be a finite number, at least ``least`` and more than ``above`` (UserError)."""
+    def item(self, key: str, index: int = 0) -> str | None:
+        """Extruder ``index``'s value of a per-extruder list (``0.8,1.5``), the first where the list is
+        shorter (as PrusaSlicer reads it), unquoted; None where the setting is absent or blank."""
         t = self.text(key)
         if t is None or not t.strip():
+            return None
+        values = t.split(",")
+        return values[index if 0 <= index < len(values) else 0].strip().strip('"')
+
+    def number(self, key: str, default: float, of: float | None = None, least: float = -math.inf,
+               above: float | None = None, index: int = 0) -> float:
+        """Extruder ``index``'s value of a per-extruder list (:meth:`item`); ``N%`` is N/100 of ``of``
+        (or a fraction without it). A value given must be a finite number, at least ``least`` and more
+        than ``above`` (UserError)."""
+        t = self.item(key, index)
+        if t is None:
             return default
-        t = t.split(",")[0].strip().strip('"')
         try:
             v = float(t[:-1]) / 100.0 * (1.0 if of is None else of) if t.endswith("%") else float(t)
         except ValueError:
@@ -478,6 +492,7 @@ class _Stream:
         self.last: Move | None = None         # the last move read, and the peak E so far
         self.peak = 0.0
         self.z_marks: list[float] = []
+        self.cut: tuple[int, str] | None = None   # (line, T<n>) of a tool change that closed the block
 
     def _close_block(self, i: int) -> None:
         self.block.end = i
@@ -495,8 +510,10 @@ class _Stream:
             s = raw.rstrip("\r")
             out = raw
             if s.startswith(";"):
-                if self.block is not None and s.startswith(ends):
-                    self._close_block(i)
+                if s.startswith(ends):
+                    self.cut = None
+                    if self.block is not None:
+                        self._close_block(i)
                 if s.startswith(d.layer_change):
                     out = f";LAYER:{self.count}"
                     if self.cur is not None:
@@ -519,16 +536,21 @@ class _Stream:
                     self.cur.height = _num(t, self.cur.height)
                 elif (t := _rest(s, d.width)) is not None:
                     out = ";WIDTH:" + t
-            elif self.block is not None and s.lstrip().upper().startswith(_OBJECT_CODES):
+            elif s.lstrip().upper().startswith(_OBJECT_CODES):
+                self.cut = None
+                if self.block is not None:
+                    self._close_block(i)
+            elif self.block is not None and _TOOL.fullmatch(word := (s.split(";", 1)[0].split() or [""])[0].upper()):
+                self.cut = (i, word)                 # the next feature's tool change: the block ends here
                 self._close_block(i)
             if i in self.want:
                 self.want.discard(i)
-                self.state_at[i] = (self.es.e, self.es.rel, self.es.f, self.es.fw)
+                self.state_at[i] = (self.es.e, self.es.rel, self.es.f, self.es.fw, self.es.tool)
             self.es.feed(s)
             yield out
         if self.block is not None:
             self._close_block(self.n)
-        self.state_at[self.n] = (self.es.e, self.es.rel, self.es.f, self.es.fw)
+        self.state_at[self.n] = (self.es.e, self.es.rel, self.es.f, self.es.fw, self.es.tool)
         if self.cur is not None:
             self.cur.end = self.n
             self.done.append(self.cur)
@@ -542,6 +564,10 @@ class _Stream:
                 w = widths.get(m.feature) or widths.get("*")
                 if w:
                     m = m._replace(width=w)
+            if self.cut is not None and m.e > m.e0 and (m.x != m.x0 or m.y != m.y0):
+                raise UserError(f"line {self.cut[0] + 1}: a tool change ({self.cut[1]}) between the extrusions of a "
+                                "sparse-infill block: foam for infill printed by two tools is not supported; "
+                                "left untouched")
             self.peak = max(self.peak, m.e0, m.e)
             self.last = m
             if self.collect and self.cur is not None:
@@ -681,27 +707,43 @@ class Machine:
     retracted: float         # filament pulled back, mm
     fw: bool = False         # firmware-retracted (G10)
     fed: float = 0.0         # filament fed since the file began (retracts subtract)
+    tool: int = 0            # the extruder (T<n>)
 
 
 class BlockWriter:
     """The lines of one replaced block: foam paths, travels with retraction, the hand-over at its end."""
 
-    def __init__(self, start: Machine, cfg: Settings, firmware: bool = False, seen: dict | None = None):
-        """``seen``: the retraction the file itself does (``retract_length``, ``retract_speed`` in mm
-        and mm/s), the defaults where the settings do not say."""
-        seen = seen or {}
+    def __init__(self, start: Machine, cfg: Settings, firmware: bool = False, seen: dict | None = None,
+                 first_layer: bool = False):
+        """With the settings of the start's tool (its column of the per-extruder lists). ``seen``: the
+        retraction the file itself does (``retract_length``, ``retract_speed`` in mm and mm/s), the
+        defaults where the settings do not say. Lifts as PrusaSlicer and Orca do (:meth:`lifts_at`):
+        ``retract_lift`` (Orca's ``z_hop``), unless Orca's ``retract_lift_enforce`` is other than All
+        Surfaces (the foam is no top surface: Bottom Only and Top and Bottom lift on the first layer,
+        ``first_layer``, only)."""
+        seen, tool = seen or {}, start.tool
         self.s = Machine(**vars(start))
         self.lines: list[str] = []
-        self.length = cfg.number("retract_length", seen.get("retract_length", 0.8), least=0.0)
-        rspeed = cfg.number("retract_speed", seen.get("retract_speed", 35.0), above=0.0)
+        self.length = cfg.number("retract_length", seen.get("retract_length", 0.8), least=0.0, index=tool)
+        rspeed = cfg.number("retract_speed", seen.get("retract_speed", 35.0), above=0.0, index=tool)
         self.rspeed = rspeed * 60
-        self.dspeed = (cfg.number("deretract_speed", 0.0, least=0.0) or rspeed) * 60
-        self.lift = cfg.number("retract_lift", 0.0, least=0.0)
+        self.dspeed = (cfg.number("deretract_speed", 0.0, least=0.0, index=tool) or rspeed) * 60
+        enforce = cfg.item("retract_lift_enforce", tool) or "All Surfaces"
+        lifts = enforce == "All Surfaces" or (first_layer and enforce in ("Bottom Only", "Top and Bottom"))
+        self.lift = cfg.number("retract_lift", 0.0, least=0.0, index=tool) if lifts else 0.0
+        self.lift_above = cfg.number("retract_lift_above", 0.0, least=0.0, index=tool)
+        self.lift_below = cfg.number("retract_lift_below", 0.0, least=0.0, index=tool)
         self.travel_f = cfg.number("travel_speed", 130.0, above=0.0) * 60
-        self.min_travel = cfg.number("retract_before_travel", 2.0, least=0.0)
+        self.min_travel = cfg.number("retract_before_travel", 2.0, least=0.0, index=tool)
         self.lifted = False
         self.rounding = 0.0
         self.firmware = cfg.number("use_firmware_retraction", 1.0 if firmware else 0.0) > 0
+
+    def lifts_at(self, z: float) -> bool:
+        """Whether a retraction with the nozzle at height ``z`` lifts: where ``retract_lift_above <= z``
+        and, where ``retract_lift_below`` is more than 0, ``z <= retract_lift_below`` (PrusaSlicer's
+        and Orca's ``GCodeWriter::lift``; the file's z is rounded to the micron)."""
+        return self.lift > 0 and self.lift_above <= z + 1e-6 and (self.lift_below <= 0 or z <= self.lift_below + 1e-6)
 
     def _e(self, de: float, f: float | None = None, xy: str = "") -> None:
         s = self.s
@@ -743,8 +785,8 @@ class BlockWriter:
     def travel(self, x: float, y: float, z: float, retract: bool) -> None:
         if retract:
             self.retract()
-            if self.lift > 0 and not self.lifted:
-                self.lines.append(f"G1 Z{_fmt(z + self.lift)} F{_fmt(self.travel_f, 0)}")
+            if not self.lifted and self.lifts_at(self.s.z):      # from where the nozzle is, as PrusaSlicer lifts
+                self.lines.append(f"G1 Z{_fmt(self.s.z + self.lift)} F{_fmt(self.travel_f, 0)}")
                 self.lifted = True
         zword = "" if (z == self.s.z or self.lifted) else f" Z{_fmt(z)}"
         if x != self.s.x or y != self.s.y or zword:
@@ -861,7 +903,7 @@ def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Ma
     m = moves_before[-1] if moves_before else None
     x, y, z = (m.x, m.y, m.z) if m else default_xyz
     e = m.e if m else 0.0
-    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3], e)
+    return Machine(x, y, z, st[0], st[1], st[2], max(0.0, peak - e), st[3], e, st[4])
 
 
 def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
@@ -921,9 +963,6 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         seen = {"retract_length": length, "retract_speed": feed / 60.0}
     foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
     rep.layers = first.count
-    fil_d = cfg.number("filament_diameter", 0.0, above=0.0)
-    fil_area = math.pi * fil_d * fil_d / 4.0
-    mult = cfg.number("extrusion_multiplier", 1.0, above=0.0)
     layer_h = cfg.number("layer_height", 0.0, above=0.0)
     anchor = infill_anchor_max(cfg) if anchor_max is None else anchor_max
     header = (HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
@@ -971,7 +1010,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
             bar.step(f"z={lay.z:g}")
             replace: dict[int, tuple[int, list[str]]] = {}
             if plan is not None:
-                extra += _layer(st, lay, plan, shares, cfg, dialect, fil_area, mult, (firmware, seen), rep, replace)
+                extra += _layer(st, lay, plan, shares, cfg, dialect, (firmware, seen), rep, replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
         flush(st.n, {})
@@ -1037,29 +1076,39 @@ class FoamLayers:
                                                                     starts)]
 
 
+def _foam_e_per_mm(cfg: Settings, tool: int, width: float, height: float, blocks: list[Block]) -> float:
+    """Filament per mm of foam for extruder ``tool``: ``bead_area(width, height)`` over the area of its
+    ``filament_diameter`` times its ``extrusion_multiplier``; without a filament diameter in the file,
+    the E per mm of the infill it replaces (the layer's ``blocks``)."""
+    fil_d = cfg.number("filament_diameter", 0.0, above=0.0, index=tool)
+    mult = cfg.number("extrusion_multiplier", 1.0, above=0.0, index=tool)
+    area = shells.bead_area(width, height)
+    if fil_d > 0:
+        return area / (math.pi * fil_d * fil_d / 4.0) * mult
+    return _e_per_mm([m for b in blocks for m in b.moves]) or area / (math.pi * 1.75 ** 2 / 4.0) * mult
+
+
 def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]], cfg: Settings, dialect: Dialect,
-           fil_area: float, mult: float, retraction: tuple, rep: Report, replace: dict) -> float:
+           retraction: tuple, rep: Report, replace: dict) -> float:
     """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines)),
-    each with its share of the foam in print order; returns the filament the layer's blocks gain."""
+    each with its share of the foam in print order, printed with the block's tool; returns the
+    filament the layer's blocks gain. The block's non-motion lines (fan, temperature, M73, ...) stay
+    in order: those before its last extrusion at its start, those after it after the hand-over."""
     blocks, first_ext, width, height, region = plan.blocks, plan.first_ext, plan.width, plan.height, plan.region
-    if fil_area > 0:
-        e_mm = shells.bead_area(width, height) / fil_area * mult
-    else:                                 # no filament diameter in the file: the infill's own E per mm
-        e_mm = _e_per_mm([m for b in blocks for m in b.moves]) or \
-            shells.bead_area(width, height) / (math.pi * 1.75 ** 2 / 4.0) * mult
     extra = 0.0
     for b, ordered_paths in zip(blocks, shares):
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
-        w = BlockWriter(start, cfg, *retraction)
+        e_mm = _foam_e_per_mm(cfg, start.tool, width, height, blocks)
+        w = BlockWriter(start, cfg, *retraction, first_layer=lay.index == 0)
         if dialect.width:
             w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
-        for k, ln in enumerate(st.lines[b.start - st.base:b.end - st.base]):   # keep fan, temperature, ...
+        last = max((m.line for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), default=b.start)
+        kept: tuple[list, list] = ([], [])          # before and after the last extrusion: ``last`` is 1-based
+        for k, ln in enumerate(st.lines[b.start - st.base:b.end - st.base], start=b.start):
             c = ln.split(";", 1)[0].strip().upper()
             if c and c.split()[0] not in _MOTION_CODES:
-                if re.fullmatch(r"T\d+", c.split()[0]):
-                    raise UserError(f"line {b.start + k + 1}: a tool change ({c.split()[0]}) inside a sparse-infill "
-                                    "block: foam for multi-tool infill is not supported; left untouched")
-                w.lines.append(ln.rstrip("\r"))
+                kept[k >= last].append(ln.rstrip("\r"))
+        w.lines += kept[0]
         if ordered_paths:
             pos = np.array([start.x, start.y])
             starts = np.array([p[0] for p in ordered_paths])
@@ -1072,7 +1121,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
                     w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), lay.z, retract=True)
                 w.extrude_chain(ordered_paths[i0:i1], lay.z, e_mm, first_ext.f)
             rep.foam_paths += len(ordered_paths)
-        replace[b.start] = (b.end, w.finish(end))
+        replace[b.start] = (b.end, w.finish(end) + kept[1])
         extra += w.s.fed - end.fed                # the block's filament, new minus original
         rep.blocks_replaced += 1
     rep.layers_replaced += 1
@@ -1098,7 +1147,7 @@ def retime(lines, rep: Report, after) -> Iterator[str]:
     at each), and its summary comments (``remaining.summary_line``: estimated time, filament
     used) rewritten. ``after`` holds the seconds elapsed at each mark in the new file
     (``remaining.timeline``), whose total is ``rep.time_after``. The foam keeps every mark, in
-    order (those inside a replaced block go to its start), so the k-th of the new file is the k-th
+    order (those inside a replaced block go to its start or end), so the k-th of the new file is the k-th
     of the old."""
     from .remaining import is_mark, retimed, summary_line
 

@@ -3,6 +3,7 @@
 import itertools
 import re
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -505,6 +506,7 @@ def test_settings_environment_wins_and_units():
                    env={"SLIC3R_EXTRUSION_MULTIPLIER": "0.9"})
     assert cfg.number("extrusion_multiplier", 1.0) == 0.9
     assert cfg.number("retract_length", 0.8) == 2.0
+    assert cfg.number("retract_length", 0.8, index=1) == 3.0 and cfg.number("retract_length", 0.8, index=4) == 2.0
     assert cfg.number("infill_overlap", 0.0, of=0.4) == pytest.approx(0.1)
     assert Settings({"infill_overlap": "0.1"}, env={}).number("infill_overlap", 0.0, of=0.4) == 0.1
     assert Settings({}, env={}).number("travel_speed", 130.0) == 130.0
@@ -783,8 +785,6 @@ def test_cura_script_cell_follows_curas_infill_density_and_takes_a_path_with_spa
     """Cell size 0 (the default) has the engine choose the cell for Cura's Infill Density, which the
     script passes on (the cell was 2 mm whatever the density); the executable may be a path with
     spaces, unquoted (it was split at the space)."""
-    import stat
-
     tool = tmp_path / "my tools" / "foamslicer"
     tool.parent.mkdir()
     tool.write_text(f"#!/bin/sh\nexec '{sys.executable}' -m slicer.cli \"$@\"\n")
@@ -951,6 +951,120 @@ def test_object_labels_end_a_block(tmp_path):
     assert len(ea) == len(eb) > 0 and all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
 
 
+def _block_lifts(lines, dialect=PRUSA):
+    """(z, height) of each lift inside the sparse-infill blocks: a move up in Z alone."""
+    layers, _ = scan(lines, dialect)
+    return [(round(m.z0, 3), round(m.z - m.z0, 3)) for lay in layers for blk in lay.blocks for m in blk.moves
+            if m.z > m.z0 + 1e-9 and (m.x, m.y) == (m.x0, m.y0)]
+
+
+@pytest.mark.parametrize("option, env, allowed", [
+    (("--retract-lift-below", "2"), {}, lambda z: z <= 2),
+    (("--retract-lift-above", "3"), {}, lambda z: z >= 3),
+    (("--retract-lift-below", "2"), {"SLIC3R_RETRACT_LIFT_BELOW": "1.3"}, lambda z: z <= 1.3),
+])
+def test_the_foam_lifts_only_where_prusaslicer_does(tmp_path, monkeypatch, option, env, allowed):
+    """PrusaSlicer lifts on retraction only where ``retract_lift_above <= z`` and, where
+    ``retract_lift_below`` is more than 0, ``z <= retract_lift_below`` (the environment's SLIC3R_
+    variable winning, as for every setting). The foam once lifted at every height: up to z 7.25 with
+    lifts below 2 mm only, from z 1.25 with lifts above 5 mm only."""
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "lift", "--fill-density", "20%", "--retract-lift", "0.4",
+                     *option)
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    dst = tmp_path / "lift-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    old, new = _block_lifts(_lines(src)), _block_lifts(_lines(dst))
+    if not env:
+        assert old and all(allowed(z) for z, _ in old)          # PrusaSlicer's own, for the record
+    assert new and all(allowed(z) and h == 0.4 for z, h in new), new
+
+
+@pytest.mark.parametrize("extra, lifts", [
+    ((), True),
+    (("; retract_lift_enforce = Top Only",), False),             # the foam is no top surface
+    (("; retract_lift_enforce = Bottom Only",), False),          # nor on the first layer (here)
+    (("; retract_lift_below = 0.9",), True),                    # of the foam's 0.6 .. 1.2
+    (("; retract_lift_above = 5",), False),
+])
+def test_orcas_lift_limits(tmp_path, extra, lifts):
+    """Orca's z_hop is limited by the same ``retract_lift_above``/``retract_lift_below`` and, with
+    ``retract_lift_enforce``, to top or bottom surfaces."""
+    text = gcode_samples.orca(rel=True, feature_style=True)
+    text = text.replace("; z_hop = 0.4", "\n".join(("; z_hop = 0.4", *extra)))
+    src, dst = tmp_path / "o.gcode", tmp_path / "o-foam.gcode"
+    src.write_text(text)
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    new = _block_lifts(_lines(dst), ORCA)
+    assert bool(new) == lifts and all(z <= 0.9 for z, _ in new if "below" in "".join(extra)), new
+
+
+TWO_TOOLS = ("--fill-density", "20%", "--nozzle-diameter", "0.4,0.4", "--filament-diameter", "1.75,2.85",
+             "--infill-extruder", "2", "--retract-length", "0.8,1.5", "--extrusion-multiplier", "1,0.9",
+             "--temperature", "210,215", "--first-layer-temperature", "210,215",
+             "--retract-length-toolchange", "2,3", "--retract-lift", "0.4,0.3")
+
+
+def test_infill_of_its_own_extruder(tmp_path, capsys):
+    """Infill printed by a second extruder (--infill-extruder 2): PrusaSlicer writes the next
+    feature's tool change (T0, after its retraction and lift) after the infill's last move, before
+    the next ``;TYPE:``. That ends the block there (once refused: 'a tool change (T0) inside a
+    sparse-infill block'): the foam is printed by T1 with T1's settings (its 2.85 mm filament and
+    extrusion multiplier 0.9, its 1.5 mm retraction and 0.3 mm lift), the machine at the tool change
+    as the file left it, the tool change and the lines after it as they were. A tool change between
+    a block's extrusions is still refused."""
+    from slicer import shells
+
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "tools", *TWO_TOOLS)
+    dst = tmp_path / "tools-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _lines(dst)
+    tools = [ln for ln in a if re.fullmatch(r"T\d+", ln)]
+    assert len(tools) > 4 and [ln for ln in b if re.fullmatch(r"T\d+", ln)] == tools
+    layers_a, _ = scan(a, PRUSA)
+    layers, state_at = scan(b, PRUSA)
+    blocks = [blk for lay in layers for blk in lay.blocks]
+    assert any(a[blk.end] == "T0" for lay in layers_a for blk in lay.blocks)
+    assert blocks and all(state_at[blk.start][4] == 1 for blk in blocks)
+    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+    ea, eb = _machine_at_block_ends(a), _machine_at_block_ends(b)
+    assert len(ea) == len(eb) and all(np.allclose(s[:5], t[:5], atol=1e-4) and s[5:] == t[5:]
+                                      for s, t in zip(ea, eb))
+    flow = shells.bead_area(0.45, 0.3) / (np.pi * 2.85 ** 2 / 4) * 0.9
+    assert [_e_per_mm(blk.moves) for blk in blocks] == pytest.approx([flow] * len(blocks), rel=1e-3)
+    moves = [m for blk in blocks for m in blk.moves]
+    assert 1.5 in {round(m.e0 - m.e, 3) for m in moves if m.e < m.e0 and (m.x, m.y, m.z) == (m.x0, m.y0, m.z0)}
+    assert {h for _, h in _block_lifts(b)} == {0.3}
+
+    blk = layers_a[len(layers_a) // 2].blocks[0]
+    k = next(m.line for m in blk.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0))
+    mid = tmp_path / "mid.gcode"
+    mid.write_text("\n".join(a[:k] + ["T0"] + a[k:]))
+    _refused_and_untouched(mid, tmp_path, capsys, [], f"line {k + 1}: a tool change (T0) between the extrusions")
+
+
+def test_commands_after_the_last_extrusion_stay_after_the_foam(sliced, tmp_path):
+    """A block's non-motion commands keep their order around its extrusions: those before its last
+    extrusion go to the foam's start, those after it (the next feature's fan, temperature, ...) after
+    the foam and its hand-over (they all went to the start)."""
+    src, _ = sliced["abs"]
+    a = _lines(src)
+    layers, _ = scan(a, PRUSA)
+    blk = next(blk for lay in layers for blk in lay.blocks)
+    ext = [m.line for m in blk.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+    a[ext[-1]:ext[-1]] = ["M106 S77"]             # after the last extrusion (line numbers are 1-based)
+    a[ext[1]:ext[1]] = ["M106 S66"]               # between the extrusions
+    work, dst = tmp_path / "cmd.gcode", tmp_path / "cmd-foam.gcode"
+    work.write_text("\n".join(a))
+    assert cli.main(["postprocess", str(work), "-o", str(dst), *FOAM, "-q"]) == 0
+    b = _lines(dst)
+    new = next(blk for lay in scan(b, PRUSA)[0] for blk in lay.blocks)
+    lines = b[new.start:new.end]
+    extruding = [m.line - 1 - new.start for m in new.moves if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+    assert lines.index("M106 S66") < extruding[0] and lines.index("M106 S77") > extruding[-1]
+    assert lines[-1] == "M106 S77" and _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+
+
 def test_cancel_object_commands_end_a_block():
     lines = gcode_samples.orca(rel=True).split("\n")
     k = next(i for i, ln in enumerate(lines) if ln == ";TYPE:Sparse infill")
@@ -1018,6 +1132,15 @@ def test_out_naming_the_input_edits_it_in_place(sliced, tmp_path):
     src.write_bytes(sliced["abs"][0].read_bytes())
     assert cli.main(["postprocess", str(src), "-o", str(src), *FOAM, "-q"]) == 0
     assert src.read_bytes() == sliced["abs"][1].read_bytes()
+
+
+def test_editing_in_place_keeps_the_files_permissions(sliced, tmp_path):
+    """A private G-code (0600) stays private when edited in place: the new file takes the old one's mode."""
+    src = tmp_path / "box.gcode"
+    src.write_bytes(sliced["abs"][0].read_bytes())
+    src.chmod(0o600)
+    assert cli.main(["postprocess", str(src), *FOAM, "-q"]) == 0
+    assert stat.S_IMODE(src.stat().st_mode) == 0o600 and src.read_bytes() == sliced["abs"][1].read_bytes()
 
 
 @pytest.mark.parametrize("bad, words", [

@@ -1,0 +1,40 @@
+"""``slicer.files.atomic_output``: the file it writes over keeps its permissions."""
+
+import os
+import stat
+
+from slicer.files import atomic_output
+
+
+def _mode(path):
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_a_file_written_over_keeps_its_permissions(tmp_path):
+    for mode in (0o600, 0o755, 0o640):
+        target = tmp_path / f"out-{mode:o}.gcode"
+        target.write_text("old")
+        target.chmod(mode)
+        with atomic_output(target) as fh:
+            fh.write("new")
+        assert target.read_text() == "new" and _mode(target) == mode
+
+
+def test_a_link_keeps_its_targets_permissions(tmp_path):
+    target, link = tmp_path / "real.gcode", tmp_path / "link.gcode"
+    target.write_text("old")
+    target.chmod(0o600)
+    link.symlink_to(target)
+    with atomic_output(link) as fh:
+        fh.write("new")
+    assert link.is_symlink() and target.read_text() == "new" and _mode(target) == 0o600
+
+
+def test_a_new_file_gets_the_umasks_permissions(tmp_path):
+    old = os.umask(0o027)
+    try:
+        with atomic_output(tmp_path / "new.gcode") as fh:
+            fh.write("new")
+    finally:
+        os.umask(old)
+    assert _mode(tmp_path / "new.gcode") == 0o640
