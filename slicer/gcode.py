@@ -158,6 +158,11 @@ def planner_limits(printer: Printer) -> MachineLimits:
                          arc_circle_segments=printer.arc_segments_per_circle)
 
 
+def retract_length(printer: Printer, material: Material) -> float:
+    """The retraction of a slice (mm): the material's, or the printer's where the material says -1."""
+    return printer.retract_length if material.retract_length < 0 else material.retract_length
+
+
 class Writer:
     """Writes moves to a text stream, keeping position, E and feedrate."""
 
@@ -166,7 +171,7 @@ class Writer:
         self.printer = printer
         self.material = material
         self.relative = printer.relative_e
-        self.retract_len = printer.retract_length if material.retract_length < 0 else material.retract_length
+        self.retract_len = retract_length(printer, material)
         self.x = self.y = None
         self.z = 0.0
         self.e = 0.0                   # absolute E since the last G92

@@ -51,6 +51,7 @@ from .gcode import (
     machine_limits,
     planner_limits,
     render_template,
+    retract_length,
 )
 from .profiles import theta_star
 from .progress import Progress
@@ -861,16 +862,19 @@ class Slicer:
             flags[0] = self.start_xy is None or bool(np.hypot(*(starts[0] - prev[0])) > self.printer.retract_min_travel)
         combing = None
         routes: list = [None] * len(items)
+        # A material that is never retracted (soft TPU) would string across a hole on any travel that
+        # is not combed: its travels comb however long the way around.
+        comb_max = self.s.max_unretracted if retract_length(self.printer, self.material) > 0 else math.inf
         for k in np.flatnonzero(flags):
             if index == 0 and k == 0:
                 continue                        # from the start template, off the part: never combed
             # Comb: a travel that would cross a hole or leave the outline goes around inside the part
             # (a quarter width in from its edge) instead of retracting, when that stays short.
-            if np.hypot(*(starts[k] - prev[k])) > self.s.max_unretracted:
+            if np.hypot(*(starts[k] - prev[k])) > comb_max:
                 continue
             if combing is None:
                 inside = shells.as_multipolygon(section.buffer(-self.width / 4))
-                combing = planner.Combing(inside, self.s.max_unretracted)
+                combing = planner.Combing(inside, comb_max)
             routes[k] = combing.route(prev[k], starts[k])
             if routes[k] is not None:
                 flags[k] = False

@@ -1892,3 +1892,32 @@ def test_every_retracted_travel_is_lifted_by_the_z_hop_the_layer_changes_too(tmp
             assert mv.z == pytest.approx(layer_z[mv.layer] + printer.z_hop, abs=1e-6), (mv.layer, mv.x, mv.y)
             checked += 1
     assert checked > len(layer_z)                      # the layer changes' travels among them
+
+
+def test_a_material_never_retracted_combs_every_travel_that_would_cross_a_hole(tmp_path):
+    """NinjaFlex is never retracted: a travel across a foam-filled frame's 8 mm hole would string
+    over it, so every travel within a layer stays inside the layer's cross-section (combed however long the way
+    around: past the 20 mm after which PLA's retract instead). The layer change's travel, from where
+    the layer below ended, is the one left straight."""
+    nf = profiles.load_material("ninjaflex85a")
+    printer = profiles.load_printer("generic-marlin")
+    frame = shapely.box(0, 0, 25, 20).difference(shapely.box(8.5, 6, 16.5, 14))
+    placed = mesh.place_on_bed(mesh.extrude_polygon(frame, 8.0), printer.bed_size)
+    out = tmp_path / "nf.gcode"
+    foam = make_foam("cone", {"theta_star": "55", "theta": "55"}, density=0.2, spacing=0.45)
+    rep = Slicer(placed, printer, nf, SliceSettings(), foam, quiet=True).write(str(out))
+    sections = {i: layers.cross_section(placed, z - h / 2).buffer(0.05)
+                for i, (z, h) in enumerate(rep.layer_heights)}
+    first, checked = None, 0
+    for mv, moved in _motions(out):
+        if mv.layer < 0 or not moved:
+            continue
+        if mv.layer != first:                           # the layer's first travel: from the layer below
+            first = mv.layer
+            continue
+        ends = shapely.points([(mv.x0, mv.y0), (mv.x, mv.y)])
+        if mv.kind == "G0" and sections[mv.layer].covers(ends).all():     # not from the skirt
+            seg = shapely.LineString([(mv.x0, mv.y0), (mv.x, mv.y)])
+            assert sections[mv.layer].covers(seg), (mv.layer, seg.wkt)
+            checked += 1
+    assert checked > 100
