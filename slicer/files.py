@@ -95,9 +95,12 @@ def output_named(path: str, suffixes: tuple[str, ...], what: str, option: str = 
 
 
 def output_folder(path: str | os.PathLike) -> str:
-    """The folder an output file goes in; a UserError where it does not exist, or where ``path`` is a
-    folder itself (the rename at the end would fail on it, after all the work)."""
+    """The folder an output file goes in; a UserError where it does not exist, where ``path`` is a
+    folder itself (the rename at the end would fail on it, after all the work), or where it is ``-``,
+    which would be a file named ``-`` in the current folder to one who meant standard output."""
     path = os.fspath(path)
+    if path == "-":
+        raise UserError("-o -: standard output is not supported; give a file name")
     if os.path.isdir(path):
         raise UserError(f"{path} is a folder: give the output a file name (in that folder or elsewhere)")
     folder = os.path.dirname(os.path.abspath(path))

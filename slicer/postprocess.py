@@ -1092,7 +1092,10 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
            retraction: tuple, rep: Report, replace: dict) -> float:
     """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines)),
     each with its share of the foam in print order, printed with the block's tool; returns the
-    filament the layer's blocks gain. The block's non-motion lines (fan, temperature, M73, ...) stay
+    filament the layer's blocks gain. The foam prints at the height the file's own infill does (the
+    z of its first extrusion, ``_Plan.first_ext``): PrusaSlicer and Orca add ``z_offset`` to every Z
+    they write but not to the ``;Z:`` comment (``Layer.z``), which is where the foam's geometry is
+    taken (the part's own height). The block's non-motion lines (fan, temperature, M73, ...) stay
     in order: those before its last extrusion at its start, those after it after the hand-over."""
     blocks, first_ext, width, height, region = plan.blocks, plan.first_ext, plan.width, plan.height, plan.region
     extra = 0.0
@@ -1118,8 +1121,8 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
             cuts = [0] + [k for k in range(1, len(flags)) if flags[k]] + [len(flags)]
             for i0, i1 in itertools.pairwise(cuts):
                 if flags[i0]:
-                    w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), lay.z, retract=True)
-                w.extrude_chain(ordered_paths[i0:i1], lay.z, e_mm, first_ext.f)
+                    w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), first_ext.z, retract=True)
+                w.extrude_chain(ordered_paths[i0:i1], first_ext.z, e_mm, first_ext.f)
             rep.foam_paths += len(ordered_paths)
         replace[b.start] = (b.end, w.finish(end) + kept[1])
         extra += w.s.fed - end.fed                # the block's filament, new minus original

@@ -1,9 +1,13 @@
-"""``slicer.files.atomic_output``: the file it writes over keeps its permissions."""
+"""``slicer.files``: the file ``atomic_output`` writes over keeps its permissions; no output is named ``-``."""
 
 import os
 import stat
 
-from slicer.files import atomic_output
+import pytest
+
+from slicer import cli
+from slicer.errors import UserError
+from slicer.files import atomic_output, temporary_beside
 
 
 def _mode(path):
@@ -38,3 +42,17 @@ def test_a_new_file_gets_the_umasks_permissions(tmp_path):
     finally:
         os.umask(old)
     assert _mode(tmp_path / "new.gcode") == 0o640
+
+
+def test_a_dash_is_no_output_file(tmp_path, monkeypatch, capsys):
+    """``-o -`` means standard output to many tools; written here it was a file named ``-`` in the
+    current folder (``slice -o -`` exited 0 and left one): refused by the check every output goes
+    through, one line, exit 2, nothing written."""
+    monkeypatch.chdir(tmp_path)
+    for opener in (atomic_output, temporary_beside):
+        with pytest.raises(UserError, match="standard output is not supported"), opener("-") as fh:
+            fh.write("never")
+    assert cli.main(["slice", "-q", "--threads", "1", "-o", "-"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["foamslicer: error: -o -: standard output is not supported; give a file name"], err
+    assert list(tmp_path.iterdir()) == []
