@@ -138,6 +138,16 @@ def _stream(path: str) -> bool:
         return False
 
 
+def _followed(path: str | os.PathLike) -> str:
+    """``path``, a symbolic link to a file followed to it (the file is replaced, the link kept); one
+    to a device or pipe kept as it is (``/dev/stdout`` links to ``/proc/self/fd/1``, and that, where
+    standard output is a pipe, to ``pipe:[...]``, which is no path to open)."""
+    path = os.fspath(path)
+    if os.path.islink(path) and not _stream(path):
+        path = os.path.realpath(path)
+    return path
+
+
 def _mode_for(path: str) -> int:
     """The permissions a file written over ``path`` gets: those of the file there now (a file edited in
     place stays as private, or as executable, as it was), else what ``open`` gives a new file (0o666
@@ -156,9 +166,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     A folder that cannot be written in, or a disk that fills up, is a one-line error. A symbolic link
     is followed (its target replaced, the link kept); a device or pipe is written directly. The new
     file keeps the permissions of the one it replaces (:func:`_mode_for`)."""
-    path = os.fspath(path)
-    if os.path.islink(path):
-        path = os.path.realpath(path)
+    path = _followed(path)
     folder = output_folder(path)
     if _stream(path):
         try:
@@ -189,9 +197,7 @@ def temporary_beside(path: str | os.PathLike, mode: str = "w+", **kw):
     """An unnamed temporary file in the folder ``path`` goes in, for a body written before the header
     that goes above it (``atomic_output`` then writes both); gone when the block ends. The same
     one-line errors as ``atomic_output``."""
-    path = os.fspath(path)
-    if os.path.islink(path):
-        path = os.path.realpath(path)
+    path = _followed(path)
     folder = output_folder(path)
     if _stream(path):
         folder = tempfile.gettempdir()            # not /dev: the body waits in the system's temporary folder

@@ -56,3 +56,21 @@ def test_a_dash_is_no_output_file(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["foamslicer: error: -o -: standard output is not supported; give a file name"], err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_dev_stdout_is_written_where_standard_output_is_a_pipe(tmp_path):
+    """``-o /dev/stdout | ...``: the link leads through /proc/self/fd/1 to ``pipe:[...]``, no path to
+    open, which was refused as a folder that cannot be written in; the pipe gets the bytes, for both
+    kinds of output, and no temporary file is left."""
+    import subprocess
+    import sys
+
+    code = ("from slicer.files import atomic_output, temporary_beside\n"
+            "with temporary_beside('/dev/stdout') as body:\n"
+            "    body.write('body\\n'); body.seek(0)\n"
+            "    with atomic_output('/dev/stdout') as fh:\n"
+            "        fh.write('head\\n' + body.read())\n")
+    res = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == "head\nbody\n" and not list(tmp_path.iterdir())
