@@ -767,8 +767,17 @@ class PrintJob:
             session.step(0.05)
 
     def _take_confirmed(self, proto) -> None:
-        tag = proto.confirmed_tag
-        if isinstance(tag, tuple):
+        """The newest line of the file the printer confirmed: its ordinal and file line.
+
+        Looked up among the file's own lines (tagged ``(ordinal, file line, streamed)``), not as
+        the newest tag of all: after a cancel the end sequence's lines (tagged :class:`_End`) are
+        confirmed too, and the oks of the file's last lines in flight often come in the same step
+        as the first end-sequence line's (M108 and ``M104 S0`` are acknowledged at once, right
+        after the last move).  Reading the newest tag only then skipped those file lines: the log
+        and the transcript said an earlier last line than the printer ran, and a resume ran the
+        lines between twice."""
+        tag = proto.confirmed_tag_where(lambda t: isinstance(t, tuple))
+        if tag is not None:
             self._confirmed, self._last_line = tag[0], tag[1]
 
     def _progress(self, job_id, state, elapsed, temps, proto) -> Progress:

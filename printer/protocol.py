@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import re
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 __all__ = [
@@ -527,8 +528,26 @@ class MarlinProtocol:
 
     @property
     def confirmed_tag(self) -> object:
-        """Tag of the newest confirmed line that had a tag (None if none)."""
+        """Tag of the newest confirmed line that had a tag (None if none), of whatever kind."""
         return self._confirmed_tag
+
+    def confirmed_tag_where(self, match: Callable[[object], bool]) -> object:
+        """Tag of the newest confirmed line whose tag ``match`` accepts (None if none is kept).
+
+        :attr:`confirmed_tag` is the newest of all: a caller that tags two kinds of lines (a job:
+        the file's lines, then a cancel's end sequence) and reads it between steps misses the last
+        lines of the first kind whenever their oks and the first ok of the second kind came in one
+        step.  This looks back from the newest confirmed line; a resend that takes back an ok
+        (:meth:`_on_resend`) takes it back here too."""
+        low = max(0, self._next_n - self.config.history)
+        for n in range(self.acked_through, low - 1, -1):
+            item = self._history.get(n)
+            if item is None:
+                continue
+            tag = item[1]
+            if tag is not None and not (isinstance(tag, str) and tag.startswith("__")) and match(tag):
+                return tag
+        return None
 
     # ------------------------------------------------------------ internals
 

@@ -61,6 +61,10 @@ class Faults:
     reset_at: int | None = None    # reset (boot, ``start``) after executing line N
     disconnect_at: int | None = None  # close the port after executing line N
     replug_after: float | None = None  # then, with its state kept, a new port after this
+    # the disconnect waits (past line N) until the command buffer holds this many lines more, so
+    # that the board surely runs on through lines whose oks the host never saw: a loaded machine
+    # that reads the host's lines late has an empty buffer at line N
+    disconnect_buffered: int = 0
     halt_at: int | None = None     # ``Error:Printer halted`` after line N
     stop_at: int | None = None     # Marlin's stop() after line N: moves refused until M999
     actions: dict = field(default_factory=dict)  # line N -> ``//action:`` name
@@ -478,7 +482,8 @@ class MarlinEmulator:
             if f.reset_at == n:
                 f.reset_at = None
                 self.reset(now)
-            elif f.disconnect_at == n:
+            elif (f.disconnect_at is not None and n >= f.disconnect_at
+                  and len(self.queue) >= f.disconnect_buffered):
                 f.disconnect_at = None
                 self.disconnect()
 

@@ -617,3 +617,54 @@ def test_marlin_1_oks_are_counted_not_read_by_number():
     p.receive("ok N5 P12 B0", 0.1)          # 1.x: N is the last line read, not the one done
     assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == [0]
     assert [number(x) for x in sent_lines(p)] == [6]
+
+
+def test_the_newest_confirmed_tag_of_a_kind_survives_oks_of_other_tags_in_one_step():
+    """A job tags its file's lines ``(ordinal, file line, streamed)`` and a cancel's end sequence
+    otherwise; the oks of the last moves, M108 and the first end-sequence lines often come in one
+    read.  :attr:`confirmed_tag` is then an end-sequence tag; :meth:`confirmed_tag_where` still
+    names the last file line confirmed (a job that took only the newest tag logged an earlier last
+    line than the printer ran, and its resume ran the lines between twice)."""
+    p = ready(window=4)
+    for i in range(8):
+        p.send(f"G1 X{i}", (i + 1, 10 + i, i))
+    assert [number(x) for x in sent_lines(p)] == [2, 3, 4, 5]
+    p.receive("ok N2 P0 B0", 0.1)
+    assert [number(x) for x in sent_lines(p)] == [6]
+    p.discard_pending()                        # the cancel: M108 past the window, the end sequence
+    p.send_now("M108")
+    for i, cmd in enumerate(["M104 S0", "M140 S0", "M107"]):
+        p.send(cmd, ("end", i))
+    assert sent_lines(p) == [format_line(7, "M108").decode().strip()]
+    p.receive("ok N3 P0 B0", 0.2)
+    p.receive("ok N4 P0 B0", 0.3)
+    assert [number(x) for x in sent_lines(p)] == [8]          # M104 S0, behind N5, N6 and M108
+    def is_file(t):
+        return isinstance(t, tuple) and t[0] != "end"
+    assert p.confirmed_tag_where(is_file) == (3, 12, 2)
+    for n in (5, 6, 7, 8):                     # one read: the last moves, M108, M104 S0
+        p.receive(f"ok N{n} P0 B1", 0.4)
+    assert p.confirmed_tag == ("end", 0)
+    assert p.confirmed_tag_where(is_file) == (5, 14, 4)
+    assert p.confirmed_tag_where(lambda t: t == "nothing") is None
+
+
+def test_a_resend_takes_back_the_confirmed_tag_of_a_kind_too():
+    """Counting oks, a resend of a line already counted as confirmed takes its ok back: the
+    newest confirmed tag of a kind is then the one before it."""
+    p = ready(window=4)
+    for i in range(3):
+        p.send(f"G1 X{i}", (i + 1, 10 + i, i))
+    p.send("M104 S0", "end")
+    sent_lines(p)
+    for t in (0.1, 0.2, 0.3):
+        p.receive("ok", t)
+    assert p.confirmed_tag_where(lambda t: isinstance(t, tuple)) == (3, 12, 2)
+    p.receive("Resend: 4", 0.4)                # it lacks N4 (G1 X2): that ok was not its
+    assert p.confirmed_tag_where(lambda t: isinstance(t, tuple)) == (2, 11, 1)
+    p.receive("ok", 0.5)                       # the error's ok
+    p.tick(0.7)
+    assert [number(x) for x in sent_lines(p)] == [4]
+    p.receive("ok", 0.8)
+    p.tick(0.9)
+    assert p.confirmed_tag_where(lambda t: isinstance(t, tuple)) == (3, 12, 2)

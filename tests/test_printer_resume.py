@@ -63,7 +63,8 @@ def test_disconnect_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     db = tmp_path / "db.sqlite"
     # moves take time, so the planner and the command buffer are full
     with EmulatorProcess(baud=500_000, bufsize=8, move_time_scale=0.0005,
-                         faults=Faults(disconnect_at=1200, replug_after=0.3)) as emu:
+                         faults=Faults(disconnect_at=1200, replug_after=0.3,
+                                       disconnect_buffered=3)) as emu:
         first, row1 = start_job(db, gcode, emu.port, 500_000)
         assert first.outcome == "lost" and row1["outcome"] == "lost"
         assert "connection lost" in row1["message"] and "--resume" in row1["message"]
@@ -248,7 +249,8 @@ def _disconnect_then_resume(tmp_path, gcode, moves, *, between=None):
     row, its transcript, and the moves of the file the board ran."""
     db = tmp_path / "db.sqlite"
     with EmulatorProcess(baud=500_000, bufsize=8, move_time_scale=0.0005,
-                         faults=Faults(disconnect_at=1200, replug_after=0.3)) as emu:
+                         faults=Faults(disconnect_at=1200, replug_after=0.3,
+                                       disconnect_buffered=3)) as emu:
         first, row1 = start_job(db, gcode, emu.port, 500_000)
         assert first.outcome == "lost", first.message
         if between is not None:
@@ -325,3 +327,58 @@ def test_resuming_a_cancelled_job_declares_the_height_its_end_sequence_lifted_to
     assert "G1 Z2.2 F600" not in after                      # no move down before homing X Y
     assert job_moves(ex, moves) == moves                    # none twice, none lost
     assert "end sequence confirmed: G1 Z5 F600" in log.transcript_path(first.job_id).read_text()
+
+
+def test_a_cancel_logs_the_last_file_line_whose_ok_came_with_the_end_sequences(tmp_path, monkeypatch):
+    """After a cancel the printer acknowledges the last move in flight (once the planner takes it),
+    then at once M108 and the end sequence's first lines, which went out as the earlier moves' oks
+    freed the window: a host that reads them all in one step (a loaded machine; here it waits
+    0.1 s after the first bytes of each read) must still count that last move as confirmed.  It
+    used to take the newest tag only, an end-sequence line's, and leave the log's last line one
+    move short: the resume ran that move twice."""
+    from printer.joblog import Transcript
+    from printer.transport import Transport
+    gcode = tmp_path / "job.gcode"
+    # ~141 mm at 50 mm/s, times 0.07: 0.2 s a move, so with the planner full the moves' oks
+    # come one by one, further apart than the host's late reads
+    moves = [f"G1 X100.{i % 10} Y100.{i // 10} E{0.01 * (i + 1):.2f}" for i in range(24)]
+    gcode.write_text("G21\nG90\nM82\nG28\nG92 E0\nG1 Z0.2 F600\n" + "".join(m + "\n" for m in moves))
+    db = tmp_path / "db.sqlite"
+    controls = Controls()
+    late = []
+    read_lines = Transport.read_lines
+
+    def late_read(self, timeout):
+        lines = read_lines(self, timeout)
+        if lines and late:
+            time.sleep(0.1)                   # descheduled: what came meanwhile joins this step
+            lines += read_lines(self, 0)
+        return lines
+    monkeypatch.setattr(Transport, "read_lines", late_read)
+
+    def progress(p):
+        if p.confirmed > 12 and not late:
+            late.append(True)
+            controls.cancel()
+    with EmulatorProcess(baud=500_000, move_time_scale=0.07, planner_size=4) as emu:
+        with JobLog(db) as log:
+            first = PrintJob(str(gcode), emu.port, 500_000, log=log, config=Config(**CFG),
+                             controls=controls, on_progress=progress, progress_interval=0.02).run()
+            row1 = log.get(first.job_id)
+            transcript1 = log.transcript_path(first.job_id)
+        late.clear()
+        assert first.outcome == "cancelled", first.message
+        second, _ = start_job(db, None, emu.port, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    ex = res["executed"]
+    ran = job_moves(ex[:ex.index("M108")], moves)
+    assert ran and ran == moves[:len(ran)] and len(ran) < len(moves)
+    last_ran = 6 + len(ran)                   # its file line: 6 setup lines, then one move a line
+    assert first.last_line == row1["last_line"] == last_ran
+    notes = [ln.split(" # ", 1)[1] for ln in transcript1.read_text().splitlines() if " # " in ln]
+    # the last move's ok came in the step of the end sequence's first ok (its note comes first)
+    assert notes.index(f"confirmed {last_ran}") > notes.index("end sequence confirmed: M104 S0")
+    assert row1["lines_confirmed"] == last_ran            # one command a line
+    assert Transcript.last_confirmed(transcript1) == last_ran
+    assert second.outcome == "done", second.message
+    assert job_moves(ex, moves) == moves                  # none twice, none lost
