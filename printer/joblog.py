@@ -2,7 +2,8 @@
 
 Rows live in the ``print_jobs`` table of foamslicer's database
 (:mod:`printer.db`); every write is one transaction.  The serial transcript
-of job ``<id>`` is ``jobs/<id>.log`` next to the database: one line per line
+of job ``<id>`` is ``<database>-jobs/<id>.log`` next to the database (``foamslicer.sqlite-jobs/12.log``,
+so that two databases in one folder keep theirs apart; a row keeps the path its job wrote): one line per line
 sent (``>``) or received (``<``) and per host note (``#``), each with seconds
 since the job began.  ``# confirmed <file line>`` notes let a resume after a
 host crash find the last line the printer confirmed even when the row is a
@@ -126,7 +127,9 @@ class JobLog:
         self.close()
 
     def transcript_path(self, job_id: int) -> Path:
-        return self.path.parent / "jobs" / f"{job_id}.log"
+        """Where job ``job_id``'s transcript goes: in ``<database file name>-jobs`` beside it (as
+        SQLite's own ``-wal`` and ``-journal``), never shared by another database in the folder."""
+        return self.path.parent / f"{self.path.name}-jobs" / f"{job_id}.log"
 
     def _tx(self, sql: str, args=()) -> sqlite3.Cursor:
         self.conn.execute("BEGIN IMMEDIATE")

@@ -68,7 +68,10 @@ def test_job_rows_and_transcript(tmp_path):
     row = log.get(jid)
     assert (row["outcome"], row["message"], row["lines_confirmed"], row["last_line"],
             row["resends"], row["printer"]) == ("lost", "cable", 5, 8, 2, "P")
-    assert row["transcript"] == str(tmp_path / "jobs" / f"{jid}.log")
+    assert row["transcript"] == str(tmp_path / "f.sqlite-jobs" / f"{jid}.log")
+    other = JobLog(tmp_path / "g.sqlite")        # another database in the folder: its own job 1
+    assert other.transcript_path(jid) != log.transcript_path(jid)
+    other.close()
     with pytest.raises(UserError, match="no print job 42"):
         log.get(42)
     assert [r["id"] for r in log.recent()] == [jid]

@@ -362,7 +362,7 @@ def test_job_log_has_transcript_next_to_database(tmp_path):
     write_job(gcode, 200, heat=False)
     with EmulatorProcess(baud=500_000) as emu:
         result, row = run_job(tmp_path, emu, gcode)
-    assert row["transcript"] == str(tmp_path / "jobs" / f"{result.job_id}.log")
+    assert row["transcript"] == str(tmp_path / "db.sqlite-jobs" / f"{result.job_id}.log")
     text = open(row["transcript"]).read()
     assert "> N0 M110 N0*125" in text and "< ok" in text and "# confirmed" in text
     db = sqlite3.connect(tmp_path / "db.sqlite")
