@@ -12,16 +12,21 @@ Registered by :func:`add_commands` from ``slicer.cli.build_parser``.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
 import os
+import re
+import shutil
 import sys
+import tempfile
 
 import numpy as np
 
 from .cli import add_foam_options, checked_foam, cmd_foam_paths, foam_from_args, parse_z
 from .errors import UserError
+from .files import _mode_for
 
 SLAB_MM = 10.0          # sections: layers are computed in slabs of this height (bounded memory)
 
@@ -93,6 +98,8 @@ def cmd_foam_mesh(args) -> int:
 
 
 def cmd_foam_sections(args) -> int:
+    """``foam sections``: the layers written in a folder beside ``-o`` that replaces it at the end (all or
+    nothing: an interrupted run leaves the old folder as it was, a run of fewer layers no stale ones)."""
     import shapely
 
     from . import __version__
@@ -103,42 +110,100 @@ def cmd_foam_sections(args) -> int:
     r = _radius(args)
     if not (math.isfinite(args.px_per_mm) and 0 < args.px_per_mm <= 1000):
         raise UserError(f"--px-per-mm {args.px_per_mm:g}: pixels per mm must be in (0, 1000]")
+    folder = _sections_folder(args.out)
     foam, box3, zs = _knearest3d(args)
     model = _model(args)
-    out = args.out
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent):
-        raise UserError(f"--out {out}: folder {parent} does not exist (create it or choose another output folder)")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UserError(f"--out {out}: is a file, not a folder")
     box2 = (box3[0], box3[1], box3[3], box3[4])
     square = shapely.box(*box2)
     ts = _theta_star(args, foam)
     whole = foam.beams(box3, pad=r, trim=args.trim, theta_star=ts) if args.trim != "none" else None
-    os.makedirs(out, exist_ok=True)
     feats, slab, slab_edges = [], None, None
-    for i, z in enumerate(zs):
-        if whole is not None:
-            e = whole
-        else:
-            s0 = box3[2] + math.floor((z - box3[2]) / SLAB_MM) * SLAB_MM
-            if slab != s0:
-                slab = s0
-                slab_edges = foam.beams((box3[0], box3[1], max(s0, box3[2]), box3[3], box3[4],
-                                         min(s0 + SLAB_MM, box3[5])), pad=r)
-            e = slab_edges
-        clip = square if model is None else shapely.intersection(square, cross_section(model, z))
-        geom = sections(e.a, e.b, r, z, clip=clip)
-        section_png(os.path.join(out, f"layer_{i:04d}.png"), geom, box2, args.px_per_mm)
-        feats.append({"type": "Feature", "properties": {"layer": i, "z": z, "area_mm2": round(geom.area, 4)},
-                      "geometry": json.loads(shapely.to_geojson(shapely.set_precision(geom, 1e-4)))})
-    head = {"version": __version__, **foam.describe(), "radius": r, "box": list(box3),
-            "px_per_mm": args.px_per_mm, "trim": args.trim}
-    with atomic_output(os.path.join(out, "sections.geojson")) as fh:
-        json.dump({"type": "FeatureCollection", "foamslicer": head, "features": feats}, fh)
+    with _folder_swapped_in(folder) as stage:
+        for i, z in enumerate(zs):
+            if whole is not None:
+                e = whole
+            else:
+                s0 = box3[2] + math.floor((z - box3[2]) / SLAB_MM) * SLAB_MM
+                if slab != s0:
+                    slab = s0
+                    slab_edges = foam.beams((box3[0], box3[1], max(s0, box3[2]), box3[3], box3[4],
+                                             min(s0 + SLAB_MM, box3[5])), pad=r)
+                e = slab_edges
+            clip = square if model is None else shapely.intersection(square, cross_section(model, z))
+            geom = sections(e.a, e.b, r, z, clip=clip)
+            section_png(os.path.join(stage, f"layer_{i:04d}.png"), geom, box2, args.px_per_mm)
+            feats.append({"type": "Feature", "properties": {"layer": i, "z": z, "area_mm2": round(geom.area, 4)},
+                          "geometry": json.loads(shapely.to_geojson(shapely.set_precision(geom, 1e-4)))})
+        head = {"version": __version__, **foam.describe(), "radius": r, "box": list(box3),
+                "px_per_mm": args.px_per_mm, "trim": args.trim}
+        with atomic_output(os.path.join(stage, "sections.geojson")) as fh:
+            json.dump({"type": "FeatureCollection", "foamslicer": head, "features": feats}, fh)
     if not args.quiet:
-        print(f"wrote {out}: {len(zs)} layers (sections.geojson, layer_0000.png ..)", file=sys.stderr)
+        print(f"wrote {args.out}: {len(zs)} layers (sections.geojson, layer_0000.png ..)", file=sys.stderr)
     return 0
+
+
+# The files ``foam sections`` writes: a folder holding only these is one it may replace.
+_SECTION_FILES = re.compile(r"layer_\d{4,}\.png|sections\.geojson")
+
+
+def _sections_folder(out: str) -> str:
+    """The folder ``foam sections -o OUT`` replaces (a symbolic link followed), checked before any work: an empty
+    name, a file, a missing parent folder, or a folder holding anything but an earlier run's layers and
+    sections.geojson (the user's files, which the swap would delete) is a one-line UserError."""
+    if not out.strip():
+        raise UserError("-o/--out is empty: name the folder to write the sections in (e.g. -o foam-sections)")
+    folder = os.path.realpath(out)
+    parent = os.path.dirname(folder)
+    if not os.path.isdir(parent):
+        raise UserError(f"--out {out}: folder {parent} does not exist (create it or choose another output folder)")
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise UserError(f"--out {out}: is a file, not a folder")
+    if os.path.isdir(folder):
+        try:
+            foreign = sorted(e.name for e in os.scandir(folder)
+                             if not (_SECTION_FILES.fullmatch(e.name) and e.is_file(follow_symlinks=False)))
+        except OSError as exc:
+            raise UserError(f"--out {out}: cannot read the folder ({exc.strerror or exc}); "
+                            "choose another output folder") from None
+        if foreign:
+            more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+            raise UserError(f"--out {out}: the folder holds {foreign[0]}{more}, which foam sections did not "
+                            "write; the sections replace the whole folder: choose a new or empty folder")
+    return folder
+
+
+@contextlib.contextmanager
+def _folder_swapped_in(folder: str):
+    """A temporary folder beside ``folder`` to write into (``lab report`` stages its files the same way,
+    printer/labcli.py ``_write_all``); when the block succeeds it takes ``folder``'s place and the old one
+    is removed, else it is removed and ``folder`` is left as it was."""
+    parent = os.path.dirname(folder)
+    try:
+        stage = tempfile.mkdtemp(prefix=".foamslicer-", suffix=".part", dir=parent)
+    except OSError as exc:
+        raise UserError(f"--out {folder}: cannot write in {parent} ({exc.strerror or exc}); "
+                        "choose another output folder") from None
+    try:
+        yield stage
+        mode = _mode_for(folder)            # the old folder's; for a new one a new file's, searchable where readable
+        os.chmod(stage, mode if os.path.isdir(folder) else mode | (mode & 0o444) >> 2)
+        if not os.path.isdir(folder):
+            os.rename(stage, folder)
+            return
+        old = tempfile.mkdtemp(prefix=".foamslicer-", suffix=".old", dir=parent)
+        try:
+            os.rename(folder, old)                  # (over the empty folder mkdtemp made)
+            os.rename(stage, folder)
+        except BaseException:
+            if not os.path.lexists(folder):
+                os.rename(old, folder)              # the old folder back, as it was
+            raise
+        finally:
+            if os.path.lexists(folder):
+                shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def layer_support_warning(args, foam, zs) -> str | None:

@@ -83,14 +83,16 @@ def _grid(box, h):
     number of steps across the box on each axis, with the box's faces half-way between two grid planes
     (so the box's cut faces, where its distance is linear, are met exactly) and two planes outside."""
     blo, bhi = np.array(box[:3], dtype=np.float64), np.array(box[3:], dtype=np.float64)
-    cells = np.maximum(np.ceil((bhi - blo) / h - 1e-9).astype(np.int64), 1)
+    with np.errstate(over="ignore"):                # (a step of 1e-320 mm: inf cells, refused below)
+        cells = np.maximum(np.ceil((bhi - blo) / h - 1e-9), 1.0)
+    n = math.prod(float(c) + 6 for c in cells)      # in floats: a fine step's count would wrap in int64
+    if n > MAX_GRID_POINTS:
+        size = " x ".join(f"{c + 6:.0f}" for c in cells)
+        raise UserError(f"beams: a {size} distance grid ({n:,.0f} samples, more than {MAX_GRID_POINTS:,}) at a "
+                        f"{h:g} mm step: use a coarser --step or a smaller box")
     hv = np.where(bhi > blo, (bhi - blo) / cells, h)
     lo = blo - 2.5 * hv
-    shape = tuple(int(v) for v in cells + 6)
-    n = int(np.prod(shape, dtype=np.int64))
-    if n > MAX_GRID_POINTS:
-        raise UserError(f"beams: a {shape[0]} x {shape[1]} x {shape[2]} distance grid ({n:,} samples, more than "
-                        f"{MAX_GRID_POINTS:,}) at a {h:g} mm step: use a coarser --step or a smaller box")
+    shape = tuple(int(c) + 6 for c in cells)
     return lo, hv, shape
 
 

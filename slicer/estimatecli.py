@@ -347,8 +347,9 @@ def cmd_estimate(args) -> int:
         if len(args.gcode) > 1:
             raise UserError("--plot draws one file's layers: give one G-code file with it")
         output_named(args.plot, (".png",), "the picture is written as PNG", option="--plot")
-    printer = profiles.load_printer(args.printer) if args.printer else None
-    material = profiles.load_material(args.material) if args.material else None
+    # ``is not None``: an empty --printer '' is refused as a profile not found (as ``slice`` does), not the default
+    printer = profiles.load_printer(args.printer) if args.printer is not None else None
+    material = profiles.load_material(args.material) if args.material is not None else None
     reports = [estimate_file(g, printer, material, quiet=args.quiet or args.json) for g in args.gcode]
     if args.plot:
         render_plot(reports[0], args.plot)

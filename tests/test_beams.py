@@ -3,8 +3,11 @@ the ``foam minima|mesh|sections`` commands and the ``foam paths`` support warnin
 
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -20,6 +23,7 @@ from slicer.beams import (
     sections,
 )
 from slicer.cli import main
+from slicer.errors import UserError
 from slicer.knearest import KNearestFoam, KNearestSettings
 
 
@@ -104,6 +108,15 @@ def test_foam_beams_in_a_box_and_inside_a_model_are_watertight():
 
 # ---- cross-sections --------------------------------------------------------------
 
+@pytest.mark.parametrize("step", [1e-3, 1e-6, 1e-320])
+def test_a_grid_of_too_many_samples_is_refused_before_any_allocation(step):
+    """1e-6 mm over 5 mm is 5e6 cells an axis: 1.25e20 samples, which wrapped in int64 past the check (then
+    numpy's 'array is too big'); 1e-320, an infinite count."""
+    a, b = np.array([[1.0, 1.0, 1.0]]), np.array([[4.0, 4.0, 4.0]])
+    with pytest.raises(UserError, match="distance grid .* samples, more than 60,000,000"):
+        beams_mesh(a, b, 0.25, (0, 0, 0, 5, 5, 5), step=step)
+
+
 def test_sections_of_single_beams_have_the_analytic_areas():
     r = 0.5
     vert = sections(np.array([[5, 5, -3.0]]), np.array([[5, 5, 13.0]]), r, 4.0)
@@ -171,6 +184,57 @@ def test_foam_mesh_and_sections_commands(tmp_path, capsys):
     assert img.shape == (120, 120) and (img > 0).sum() == pytest.approx(area * 400, rel=0.05)
 
 
+SECTIONS = [sys.executable, "-m", "slicer.cli", "foam", "sections", "--foam", "knearest", "--foam-param", "dim=3",
+            "--levels", "0", "-q"]
+
+
+def _sections(out, box, z, **kw):
+    return subprocess.run([*SECTIONS, "--box", box, "--z", z, "-o", str(out)], capture_output=True, text=True,
+                          check=False, **kw)
+
+
+def test_foam_sections_replaces_an_earlier_runs_folder_whole_and_refuses_one_with_other_files(tmp_path):
+    """A run of fewer layers leaves no stale layer beside its sections.geojson (an SLA stack read from the
+    folder would print them); a folder holding files foam sections did not write is refused, untouched."""
+    out = tmp_path / "sec"
+    assert _sections(out, "0,0,5,5", "0:2:0.5").returncode == 0
+    assert len(list(out.glob("layer_*.png"))) == 5
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask             # a new folder's, not mkdtemp's 0o700
+    out.chmod(0o750)
+    p = _sections(out, "0,0,5,5", "1")
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in out.iterdir()) == ["layer_0000.png", "sections.geojson"]
+    assert len(json.loads((out / "sections.geojson").read_text())["features"]) == 1
+    assert out.stat().st_mode & 0o777 == 0o750                     # the folder it replaced had these
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["sec"]    # no temporary folder left beside it
+    (out / "notes.txt").write_text("mine")
+    p = _sections(out, "0,0,5,5", "0:2:0.5")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1
+    assert "holds notes.txt, which foam sections did not write" in p.stderr
+    assert sorted(f.name for f in out.iterdir()) == ["layer_0000.png", "notes.txt", "sections.geojson"]
+
+
+def test_an_interrupted_foam_sections_leaves_the_old_folder_as_it_was(tmp_path):
+    """SIGTERM half-way: the layers were being written in a temporary folder beside -o, which is removed; the
+    earlier run's folder is left whole (before, 46 new PNGs over it and no sections.geojson)."""
+    out = tmp_path / "secs"
+    assert _sections(out, "0,0,5,5", "0:1:0.5").returncode == 0
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    p = subprocess.Popen([*SECTIONS, "--box", "0,0,10,10", "--z", "0.1:10:0.1", "-o", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".foamslicer-*.part/layer_0003.png")) and p.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["secs"]
+
+
 def test_commands_refuse_2d_foams_and_bad_radius_in_one_line(tmp_path):
     cases = [["foam", "minima", "--foam", "knearest", "--box", "0,0,5,5", "--z", "0,5"],
              ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5",
@@ -178,7 +242,11 @@ def test_commands_refuse_2d_foams_and_bad_radius_in_one_line(tmp_path):
              ["foam", "sections", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "1",
               "--radius", "0.3", "--out", str(tmp_path / "missing" / "deeper")],
              ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5",
-              "--out", str(tmp_path / "x.obj")]]
+              "--out", str(tmp_path / "x.obj")],
+             ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5",
+              "--out", str(tmp_path / "x.stl"), "--step", "1e-6"],
+             ["foam", "sections", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "1",
+              "--out", ""]]
     for argv in cases:
         p = subprocess.run([sys.executable, "-m", "slicer.cli", *argv], capture_output=True, text=True, check=False)
         assert p.returncode == 2, argv

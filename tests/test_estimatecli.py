@@ -166,8 +166,10 @@ def test_plot_draws_a_bar_per_layer_by_feature(mk3s_gcode, tmp_path):
     assert min(top_row[c] for c in first) == min(top_row.values())
 
 
-@pytest.mark.parametrize("case", ["missing", "folder", "binary", "no moves", "jpg", "printer"])
+@pytest.mark.parametrize("case", ["missing", "folder", "binary", "no moves", "jpg", "printer", "empty printer",
+                                  "empty material"])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, case, mk3s_gcode):
+    """An empty --printer or --material is refused as ``slice`` refuses it (README), not taken for the default."""
     path, extra = tmp_path / "x.gcode", []
     if case == "folder":
         path = tmp_path
@@ -178,6 +180,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, case, mk3s_gcode):
     elif case in ("jpg", "printer"):
         path = mk3s_gcode
         extra = ["--plot", str(tmp_path / "t.jpg")] if case == "jpg" else ["--printer", "no-such-printer"]
+    elif case.startswith("empty"):
+        path, extra = mk3s_gcode, [f"--{case.split()[1]}", ""]
     r = run(str(path), *extra)
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
