@@ -62,6 +62,16 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
+def _out_folder(text: str) -> Path:
+    """The folder of ``-o OUT``, checked (:func:`_check_out_folder`); an empty name, which would be
+    the current folder, is a one-line UserError."""
+    if not text.strip():
+        raise UserError("-o/--out is empty: name the folder to write in (e.g. -o specimens)")
+    out = Path(text)
+    _check_out_folder(out)
+    return out
+
+
 def _check_out_folder(out: Path) -> None:
     """Refuse, before any work, an output folder ``-o OUT`` that is a file or lies under one."""
     if out.exists() and not out.is_dir():
@@ -141,8 +151,7 @@ def _specimens(args, threads: int) -> int:
         raise UserError(f"--name {series!r}: a series name may not be empty")
     if "/" in series:
         raise UserError(f"--name {series!r}: a series name may not contain '/'")
-    out = Path(args.out)
-    _check_out_folder(out)
+    out = _out_folder(args.out)
     printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
     material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
     settings = SliceSettings(layer_height=args.layer_height, first_layer_height=args.layer_height,
@@ -188,18 +197,21 @@ def _specimens(args, threads: int) -> int:
                    "foam": foam.describe() if foam is not None else {"foam": "none"},
                    "series_param": param, "series_value": v}
             jobs.append((m, sl, row))
-        _make_out_folder(out)
         rows = []
-        for m, sl, row in jobs:
-            base = out / _safe(f"{series}-{row['short_label']}")
-            mesh_mod.write_stl(str(base) + ".stl", m)
-            rep = sl.write(str(base) + ".gcode")
-            info = read_info(str(base) + ".gcode")
-            row.update(gcode_path=os.path.abspath(str(base) + ".gcode"), gcode_sha256=info.sha256,
-                       stl_path=os.path.abspath(str(base) + ".stl"))
-            rows.append(row)
-            if not args.quiet:
-                print(summary(rep, str(base) + ".gcode"), file=sys.stderr)
+        names = [_safe(f"{series}-{row['short_label']}") for _, _, row in jobs]
+
+        def write(stage: Path) -> None:
+            # the whole series or none of it: an interrupted one leaves no STL without its G-code
+            for (m, sl, row), name in zip(jobs, names):
+                mesh_mod.write_stl(str(stage / f"{name}.stl"), m)
+                rep = sl.write(str(stage / f"{name}.gcode"))
+                row.update(gcode_sha256=read_info(str(stage / f"{name}.gcode")).sha256,
+                           gcode_path=os.path.abspath(out / f"{name}.gcode"),
+                           stl_path=os.path.abspath(out / f"{name}.stl"))
+                rows.append(row)
+                if not args.quiet:
+                    print(summary(rep, str(out / f"{name}.gcode")), file=sys.stderr)
+        _write_all(out, [f"{n}{ext}" for n in names for ext in (".stl", ".gcode")], write)
         lines = [json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
                              "series_param": row["series_param"], "series_value": row["series_value"]})
                  for row in rows]                             # made before the commit, printed after it
@@ -279,8 +291,7 @@ def cmd_report(args) -> int:
 
     from .labplots import curves_png, ratios_png
 
-    out = Path(args.out)
-    _check_out_folder(out)
+    out = _out_folder(args.out)
     with _existing_log(args.db) as log:
         rep = log.series_report(args.series)
         curves = _report_curves(log, rep)
@@ -352,7 +363,7 @@ def _write_all(out: Path, names: list[str], write) -> None:
 
     taken = [n for n in names if (out / n).is_dir()]
     if taken:
-        raise UserError(f"-o {out}: {out / taken[0]} is a folder; the report writes a file there "
+        raise UserError(f"-o {out}: {out / taken[0]} is a folder, where a file is to be written "
                         "(remove it or choose another output folder)")
     created = _make_out_folder(out)
     try:

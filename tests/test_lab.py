@@ -497,3 +497,43 @@ def test_report_curves_are_all_stress_on_strain(fix_db, capsys, tmp_path):
     assert rc == 0, err
     tests = list(csv.DictReader((tmp_path / "rep" / "fix-tests.csv").read_text().splitlines()))
     assert [r["strain_from"] for r in tests] == froms
+
+
+@pytest.mark.parametrize("command", [["specimen", "iso527-1ba", "--no-log", "-q"], ["lab", "report", "fix"]])
+def test_an_empty_output_folder_name_is_refused(capsys, tmp_path, monkeypatch, command):
+    """``-o ''`` would be the current folder: refused in one line, nothing written there."""
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = _run(capsys, *command, "-o", "", "--db", str(tmp_path / "none.sqlite"))
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "-o/--out is empty" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_interrupted_series_leaves_no_specimen_behind(tmp_path):
+    """Ctrl-C once the first specimen's files are written, while the second is sliced: no STL without
+    its G-code, no specimen of the series at all (they are staged and moved in together), no staging
+    folder, nothing logged."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, db = tmp_path / "out", tmp_path / "lab.sqlite"
+    cmd = [sys.executable, "-m", "slicer.cli", "specimen", "iso527-1ba", "--series", "mu=0.4:0.6:3",
+           "-o", str(out), "--db", str(db), "-q", "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not list(out.glob(".foamslicer-*.part/*S1.gcode")) and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.02)
+        assert list(out.glob(".foamslicer-*.part/*S1.gcode")), "the first specimen was never written"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert not out.exists() or list(os.scandir(out)) == []
+    if db.exists():
+        assert sqlite3.connect(db).execute("SELECT COUNT(*) FROM lab_specimens").fetchone() == (0,)
