@@ -139,6 +139,8 @@ def _specimens(args, threads: int) -> int:
     from slicer import mesh as mesh_mod
     from slicer import profiles, specimens
     from slicer.cli import foam_from_args
+    from slicer.foam import with_fill
+    from slicer.shells import bead_spacing
     from slicer.slicejob import Slicer, SliceSettings, summary
 
     from .gcodeinfo import read_info
@@ -158,6 +160,7 @@ def _specimens(args, threads: int) -> int:
                              perimeters=args.perimeters, top_layers=args.top_layers,
                              bottom_layers=args.bottom_layers, skirt_loops=args.skirt_loops,
                              infill_anchor_max=args.infill_anchor_max)
+    spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
     log = None if args.no_log else LabLog(args.db)
     try:
         labels = [f"{series}/S{i + 1}" for i in range(len(values))]
@@ -174,7 +177,8 @@ def _specimens(args, threads: int) -> int:
         for i, v in enumerate(values):
             a = copy.copy(args)
             a.foam_param = list(args.foam_param) + ([f"{param}={v:g}"] if param else [])
-            foam = None if args.foam == "none" else foam_from_args(a)
+            # what the foam fills, so that a series too dense for the beads is refused (foam.check_fill)
+            foam = None if args.foam == "none" else with_fill(foam_from_args(a), spacing)
             short = f"S{i + 1}"
             engrave = None if args.no_engrave else specimens.engraving(k, short)
             if not specimens.thick_enough_to_engrave(thickness, 2 * args.layer_height):

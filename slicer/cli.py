@@ -134,18 +134,27 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     from .foam import make_foam
 
     params = {k[3:]: v for k, v in vars(args).items() if k.startswith("fp_") and v is not None}
+    extra = _key_values(args.foam_param, "--foam-param")
+    both = [k for k in extra if k in params and extra[k] != params[k]]
+    if both:
+        raise UserError(f"--{both[0].replace('_', '-')} {params[both[0]]} and --foam-param {both[0]}={extra[both[0]]} "
+                        "both set the foam's " + both[0] + ": give it once")
     ts = None                          # given either profile, the other is the default the slice uses
     if args.printer or args.material:
         ts = profiles.theta_star(profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER),
                                  profiles.load_material(args.material or profiles.DEFAULT_MATERIAL))
     defaults = {"theta_star": str(ts)} if ts is not None else {}
-    params.update(_key_values(args.foam_param, "--foam-param"))
+    params.update(extra)
     theta = default_theta(next((v for k, v in params.items() if k.replace("-", "_") == "theta_star"), ts))
     if theta is not None:
         defaults["theta"] = str(theta)
-    flds = fields_mod.load_fields(args.fields) if args.fields else {}
+    if args.fields is not None and not args.fields.strip():
+        raise UserError("--fields is empty: name a fields file (TOML), or leave the option out")
+    flds = fields_mod.load_fields(args.fields) if args.fields is not None else {}
     flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
-    if args.device:
+    if args.device is not None:
+        if not args.device.strip():
+            raise UserError("--device is empty: name a device (see foamslicer devices), or leave the option out")
         from . import runtime
 
         runtime.select_device(args.device)

@@ -32,7 +32,7 @@ from .convexclip import clip_convex, convex_ring
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
-from .foam import MAX_CELL
+from .foam import MAX_CELL, check_fill
 from .graph import euler_trails_of, gathered, split_rows
 
 TILE = 16                        # labels per tile side
@@ -129,6 +129,7 @@ class ConeFoam:
         if unknown:
             raise UserError(f"cone foam: unknown field(s) {', '.join(sorted(unknown))} "
                             f"(the cone foam reads {', '.join(FIELD_NAMES)})")
+        self.fill = None               # what it fills of a slicer's sparse region (foam.make_foam)
         self._checked = False
         self._domain = None            # the box check() was given: (lo, hi), where the fields are read
         self._sigma: dict = {}         # search-list buffers by their inputs (the same for most layers)
@@ -204,7 +205,9 @@ class ConeFoam:
         Ranges of every field over ``box`` are checked against the ranges of
         the parameters, against the families the paper allows to vary
         together, and numerically: every pair of cones at the corners of the
-        ranges is run through the bisector checks of ``slicer.fabricability``.
+        ranges is run through the bisector checks of ``slicer.fabricability``;
+        a slicer's foam that fills more than the beads hold where its density
+        field is densest (§4.3.1) is refused too (``slicer.foam.check_fill``).
         With ``domain``, the fields are read in that box from then on: a site
         beyond it takes their values at its nearest point (``_value``).
         """
@@ -247,6 +250,7 @@ class ConeFoam:
                 problems = _pair_violations(a, b, round(s.theta_star, 9))
                 if problems:
                     raise UserError(f"cone foam: not fabricable: cones {_fmt(a)} and {_fmt(b)}: {problems[0]}")
+        check_fill(self, r["density"][1])
         self._checked = True
         if domain and self.fields:
             b = np.asarray(box, dtype=np.float64)

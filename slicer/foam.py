@@ -4,7 +4,8 @@ Every foam, label foams (cone-Voronoi, seed 002) and graph foams alike,
 answers ``paths(z, region)``: deposition polylines (N, 2) in mm inside a
 shapely region at height z, deterministic for its parameters, fields and
 seed.  ``check(box)`` validates parameters and fields over the part's box
-before any slicing starts; ``describe()`` gives the header's key/values.
+before any slicing starts, and for a slicer's foam what it fills there
+(``check_fill``); ``describe()`` gives the header's key/values.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from .errors import UserError
+from .sites import level_of
 
 MAX_CELL = 1000.0      # mm: the largest cell the foams take (ConeSettings.validate, KNearestSettings.validate)
 
@@ -27,12 +29,16 @@ class Foam(Protocol):
     # regions at once (a plate of parts: ``Slicer.foam_walls``); a graph foam's beams join its nodes
     # inside the region it fills.
     pointwise: bool
+    # What the foam fills of a slicer's sparse region (``make_foam`` with an infill density; None
+    # otherwise): its ``check`` refuses a density field that asks for more there (``check_fill``).
+    fill: Fill | None
 
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines, each (N, 2) in mm, inside region, deterministic."""
 
     def check(self, box) -> None:
-        """Raise UserError when the parameters or fields leave the fabricable family over box."""
+        """Raise UserError when the parameters or fields leave the fabricable family over box, or
+        fill more than the sparse region holds (``check_fill``)."""
 
     def describe(self) -> dict:
         """Parameters as key/values for headers and logs."""
@@ -108,6 +114,78 @@ def measured_density(foam, spacing: float) -> float:
     return value
 
 
+@dataclasses.dataclass(frozen=True)
+class Fill:
+    """What a foam fills of a slicer's sparse region (``make_foam`` with an infill density).
+
+    ``fill``: the share of the region the beads cover where the sites are those of the constant
+    parameters: the infill density the cell was chosen for (``chosen``), or, for a cell given, the
+    probe's (:func:`infill_density`) scaled to it (density ~ 1 / cell); ``level``: the subdivision
+    level of those sites (seed 002 §4.3.1: ``sites.level_of`` of the constant density).
+    """
+
+    fill: float
+    level: int
+    chosen: bool
+
+
+def check_fill(foam, density_hi: float) -> None:
+    """Refuse a foam that fills more than its sparse region holds anywhere in the part (beads laid on
+    beads), ``density_hi`` the upper bound of its density over the part (the density field's
+    ``bounds``, or the constant density).  Nothing to check without ``foam.fill``.
+
+    Seed 002 §4.3.1: where the density asks for level l (``sites.level_of``), the sites' cells are
+    cell / 2**l, and the foam's wall length per area, as every length of the pattern scales with the
+    cell, is 2**(l - level) times the fill of the constant parameters' sites (``Fill``).  Refused
+    where that exceeds 100% (to the percent, as the line reports it): one line with the fill asked
+    for where the foam is densest and what fits: a lower infill density (a coarser cell), the least
+    cell, or the density field's top value.
+    """
+    fill = foam.fill
+    if fill is None:
+        return
+    s = foam.settings
+
+    def at(level):                     # the fill where the sites are at this level
+        return fill.fill * 2.0 ** (level - fill.level)
+
+    top = int(level_of(density_hi, s.levels))
+    peak = at(top)
+    if round(100.0 * peak) <= 100:
+        return
+    subject = f"the {s.cell:g} mm cell chosen for {fill.fill:.0%} infill" if fill.chosen else f"--cell {s.cell:g}"
+    if "density" in foam.fields and top > fill.level:
+        where = (f"the density field asks for {peak:.0%} fill where it is densest (density {density_hi:g} in the "
+                 f"part: cells {2 ** (top - fill.level)}x finer than at the constant density {s.density:g}, "
+                 f"with {subject})")
+    else:
+        where = f"{subject} asks for {peak:.0%} fill"
+    fixes = []
+    if fill.chosen:
+        fixes.append(f"an infill density of {math.floor(100000.0 * fill.fill / peak) / 1000.0:g}% or less")
+    fixes.append(f"--cell {math.ceil(1000.0 * s.cell * peak) / 1000.0:g} or more")
+    fits = [level for level in range(top) if round(100.0 * at(level)) <= 100]
+    if "density" in foam.fields and fits:
+        fixes.append(f"a density field below {math.floor(1000.0 * (fits[-1] + 0.5) / s.levels) / 1000.0:g}")
+    use = fixes[0] if len(fixes) == 1 else f"{', '.join(fixes[:-1])}, or {fixes[-1]}"
+    raise UserError(f"{foam.name} foam: {where}, more than the beads can hold (they would lie on each "
+                    f"other): use {use}")
+
+
+def _probe_settings(settings, fields: dict):
+    """The probe's settings (:func:`infill_density`): the foam's constant parameters, a field of one value
+    everywhere counted as that parameter (``--field density=1`` is ``--density 1``, as a constant theta
+    field is theta: ``ConeFoam.tandem``), at the settings' default cell or, for a label coarser than
+    the default cell allows, the finest cell that label allows."""
+    known = {f.name for f in dataclasses.fields(settings)}
+    probe = dataclasses.replace(settings, cell=type(settings).cell, **{
+        name: float(f(np.zeros((1, 3)))[0]) for name, f in fields.items() if name in known and f.is_constant()})
+    label = getattr(probe, "label", None)
+    if isinstance(label, float) and label > probe.cell / 4:
+        probe = dataclasses.replace(probe, cell=4.0 * label)
+    return probe
+
+
 def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | None = None,
               defaults: dict[str, str] | None = None, density: float | None = None,
               spacing: float = 0.4) -> Foam:
@@ -118,7 +196,11 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     With ``density`` (a fraction, as a slicer's infill density) and no
     ``cell`` in ``params``, the cell is chosen so that the foam fills that
     fraction of the sparse region with beads ``spacing`` mm apart
-    (:func:`infill_density`, kept from an earlier run: :func:`measured_density`).
+    (:func:`infill_density`, kept from an earlier run: :func:`measured_density`),
+    measured on the foam of the constant parameters (:func:`_probe_settings`).
+    With ``density``, chosen cell or given, the foam knows what it fills
+    (``Fill``), and its ``check`` over the part refuses a density field that
+    asks for more than the beads hold (:func:`check_fill`).
     """
     reg = _registry()
     if name not in reg:
@@ -128,28 +210,46 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     merged = {k: v for k, v in (defaults or {}).items() if k in known}
     merged.update(params or {})
     settings = settings_from(settings_cls, merged)
-    if density is not None and "cell" not in (params or {}) and "cell" in known:
-        # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell),
-        # measured on the foam of the constant parameters (its fields grade it from there; read on the
-        # probe's square they would describe another place than the part), its cell the default or,
-        # for a label coarser than the default cell allows, the finest that label allows.
-        probe = settings
-        label = getattr(settings, "label", None)
-        if isinstance(label, float) and label > settings.cell / 4:
-            probe = dataclasses.replace(settings, cell=4.0 * label)
-        foam_cls(probe, fields or {})                      # parameters and fields refused before the probe
-        got = measured_density(foam_cls(probe), spacing)
-        if got > 0:
-            cell = probe.cell * got / density
-            if f"{cell:.3f}" != f"{min(cell, MAX_CELL):.3f}":
-                # The foam's own check would say "cell = 1162.276 is out of range (mm, > 0)": say which
-                # density is too low, and the least one whose cell a foam takes.
-                least = probe.cell * got / MAX_CELL
-                scale = 10.0 ** (2 - math.floor(math.log10(least)))          # three digits, rounded up
-                least = math.ceil(least * scale) / scale
-                raise UserError(f"--infill-density {density:g} is too low for the {name} foam: its cell would be "
-                                f"{cell:.0f} mm, and a cell is at most {MAX_CELL:g} mm; the least density is "
-                                f"{least:g} (or give the cell: --cell)")
-            merged["cell"] = f"{cell:.3f}"
-            settings = settings_from(settings_cls, merged)
-    return foam_cls(settings, fields or {})
+    fields = fields or {}
+    if density is None or "cell" not in known:
+        return foam_cls(settings, fields)
+    given = "cell" in (params or {})
+    # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell),
+    # measured on the foam of the constant parameters (its fields that vary grade it from there; read
+    # on the probe's square they would describe another place than the part).
+    probe = _probe_settings(settings, fields)
+    foam_cls(settings if given else probe, fields)      # parameters and fields refused before the probe
+    if given:
+        return with_fill(foam_cls(settings, fields), spacing)
+    got = measured_density(foam_cls(probe), spacing)
+    if got <= 0:
+        return foam_cls(settings, fields)
+    cell = probe.cell * got / density
+    if f"{cell:.3f}" != f"{min(cell, MAX_CELL):.3f}":
+        # The foam's own check would say "cell = 1162.276 is out of range (mm, > 0)": say which
+        # density is too low, and the least one whose cell a foam takes.
+        least = probe.cell * got / MAX_CELL
+        scale = 10.0 ** (2 - math.floor(math.log10(least)))          # three digits, rounded up
+        least = math.ceil(least * scale) / scale
+        raise UserError(f"--infill-density {density:g} is too low for the {name} foam: its cell would be "
+                        f"{cell:.0f} mm, and a cell is at most {MAX_CELL:g} mm; the least density is "
+                        f"{least:g} (or give the cell: --cell)")
+    merged["cell"] = f"{cell:.3f}"
+    settings = settings_from(settings_cls, merged)
+    foam = foam_cls(settings, fields)
+    foam.fill = Fill(density, int(level_of(probe.density, probe.levels)), True)
+    return foam
+
+
+def with_fill(foam, spacing: float = 0.4):
+    """``foam``, its cell given, knowing what it fills of a sparse region with beads ``spacing`` mm
+    apart (``Fill``: the probe of its constant parameters, :func:`measured_density`, scaled to its
+    cell), so that its ``check`` refuses more than the beads hold (:func:`check_fill`): a slice's
+    ``--cell``, a specimen's foam.  A foam without a cell is returned as it is."""
+    if not hasattr(foam.settings, "cell"):
+        return foam
+    probe = _probe_settings(foam.settings, foam.fields)
+    got = measured_density(type(foam)(probe), spacing)
+    if got > 0:
+        foam.fill = Fill(got * probe.cell / foam.settings.cell, int(level_of(probe.density, probe.levels)), False)
+    return foam

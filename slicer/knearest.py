@@ -57,7 +57,7 @@ from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
 from .fields import constant as constant_field
-from .foam import MAX_CELL
+from .foam import MAX_CELL, check_fill
 from .graph import components, euler_trails
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
@@ -349,6 +349,7 @@ class KNearestFoam:
             if only3:
                 raise UserError(f"knearest foam: field(s) {', '.join(sorted(only3))} are for 3D foams only "
                                 "(dim = 3); a 2D foam has h_v = 1 and turns by angle alone")
+        self.fill = None        # what it fills of a slicer's sparse region (foam.make_foam)
         self._checked = set()
         self._last = None       # (sites keys, fixed, metric, query, nbr) of the last block, reused when equal
         self._last_paths = None  # (nbr of that graph, region WKB, drop, paths) of the last layer
@@ -383,7 +384,8 @@ class KNearestFoam:
         return out
 
     def check(self, box) -> None:
-        """Validate the settings and every field's range over box (x0, y0, z0, x1, y1, z1) (§4.1)."""
+        """Validate the settings and every field's range over box (x0, y0, z0, x1, y1, z1) (§4.1), and
+        what a slicer's foam fills where its density is highest (``slicer.foam.check_fill``)."""
         self.settings.validate()
         r = self._ranges(tuple(float(v) for v in box), clamp=False)
         allowed = {"density": (0.0, 1.0, "0..1"), "stretch": (1.0, MAX_STRETCH, f"h_u, 1..{MAX_STRETCH:g}"),
@@ -396,6 +398,7 @@ class KNearestFoam:
                 if lo < a - 1e-12 or hi > b + 1e-12:
                     raise UserError(f"knearest foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
                                     f"outside the valid range {text}")
+        check_fill(self, r["density"][1])
         self._checked.add(tuple(box))
 
     def _metric(self, pts):

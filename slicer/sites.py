@@ -89,6 +89,13 @@ class Sites:
         return len(self.pos)
 
 
+def level_of(density, levels: int):
+    """The level a density asks for (§4.3.1): round(density * levels), 0 for a density of 0, ``levels``
+    for 1 (a cell at level l is split while this is above l).  Also what the densest value of a
+    density field over a part asks for (``slicer.foam.check_fill``)."""
+    return np.floor(np.clip(density, 0.0, 1.0) * levels + 0.5)
+
+
 def _key(ix, iy, iz, path, level):
     """Pack coarse cell coordinates and the subdivision path into one int64 id."""
     off = 1 << 15
@@ -121,8 +128,7 @@ def generate(grid: SiteGrid, lo, hi, density=None) -> Sites:
             split = np.zeros(len(cur_cell), dtype=bool)
         else:
             center = (cur_ijk + 0.5) * size
-            rho = np.clip(np.nan_to_num(np.asarray(density(center), dtype=np.float64)), 0.0, 1.0)
-            split = np.floor(rho * grid.levels + 0.5) > level
+            split = level_of(np.nan_to_num(np.asarray(density(center), dtype=np.float64)), grid.levels) > level
         keep = ~split
         leaves.append((cur_cell[keep], cur_ijk[keep], np.full(keep.sum(), level), cur_path[keep]))
         if not split.any():

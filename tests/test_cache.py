@@ -64,16 +64,21 @@ def test_a_cache_that_cannot_be_written_is_no_error(counted, tmp_path):
 
 
 def test_a_foam_with_fields_is_measured_as_the_foam_of_its_constant_parameters(counted):
-    """The cell of a foam with fields is chosen on the foam without them (the fields read on the
-    probe's square would describe another place than the part): it shares the kept density with that
-    foam, whatever its fields, and gets the same cell."""
+    """The cell of a foam with fields that vary is chosen on the foam without them (the fields read
+    on the probe's square would describe another place than the part): it shares the kept density
+    with that foam, whatever its fields, and gets the same cell. A field of one value everywhere is
+    that parameter (``mu=0.4`` is ``--mu 0.4``): its foam's density, measured once, and cell."""
     from slicer.fields import parse_field_arg
 
     plain = foam.make_foam("cone", {"label": "0.2"}, density=0.2)
-    for spec in ("mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8", "mu=0.4"):
-        graded = foam.make_foam("cone", {"label": "0.2"}, dict([parse_field_arg(spec)]), density=0.2)
-        assert graded.settings == plain.settings and graded.fields
+    graded = foam.make_foam("cone", {"label": "0.2"},
+                            dict([parse_field_arg("mu=linear from=0,0,0 to=10,0,0 values=0.3,0.8")]), density=0.2)
+    assert graded.settings == plain.settings and graded.fields
     assert len(counted) == 1
+    const = foam.make_foam("cone", {"label": "0.2"}, dict([parse_field_arg("mu=0.4")]), density=0.2)
+    param = foam.make_foam("cone", {"label": "0.2", "mu": "0.4"}, density=0.2)
+    assert const.settings.cell == param.settings.cell != plain.settings.cell and const.fields
+    assert len(counted) == 2
 
 
 @pytest.mark.parametrize("command", [["slice", "STL", "--threads", "1", "-o", "OUT"], ["devices"]])

@@ -198,6 +198,7 @@ def test_thin_specimen_header_says_nothing_is_engraved(tmp_path, capsys):
     (["--thickness", "0"], "--thickness 0: out of range (0.4..50 mm)"),
     (["--name", ""], "--name '': a series name may not be empty"),
     (["--name", "a/b"], "may not contain '/'"),
+    (["--series", "density=0:1:3"], "--cell 2 asks for 227% fill, more than the beads can hold"),
 ])
 def test_bad_specimen_options_refused_before_writing(series, capsys, tmp_path, argv, expect):
     _, db = series

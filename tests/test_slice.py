@@ -816,6 +816,9 @@ def test_a_flexible_material_slices_with_the_default_foam(tmp_path, capsys):
     (["--min-layer-time", "900"], "--min-layer-time 900 is out of range"),
     (["--min-layer-time", "-1"], "must be a number >= 0"),
     (["--infill-anchor-max", "-2"], "--infill-anchor-max: '-2' must be a number >= 0"),
+    (["--mu", "0.7", "--foam-param", "mu=0.5"], "--mu 0.7 and --foam-param mu=0.5 both set the foam's mu"),
+    (["--fields", ""], "--fields is empty"),
+    (["--device", ""], "--device is empty"),
 ])
 def test_cli_errors_are_one_line_exit_2_and_leave_no_file(tmp_path, capsys, argv, message):
     out = tmp_path / "x.gcode"
