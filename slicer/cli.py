@@ -86,8 +86,8 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
                                                     "neighbours per node, 2..32 (default 6)")
     g.add_argument("--theta", dest="fp_theta", metavar="DEG",
                    help="cone slope theta, degrees (default 45, or theta* where that is steeper)")
-    g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in (0, 1) (default 0.6)")
-    g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1)")
+    g.add_argument("--mu", dest="fp_mu", metavar="MU", help="cone mu in [1e-9, 1) (default 0.6)")
+    g.add_argument("--sigma", dest="fp_sigma", metavar="S", help="anisotropy sigma in (0, 1] (default 1; below about 0.03 its search would not fit in memory)")
     g.add_argument("--zeta", dest="fp_zeta", metavar="DEG", help="anisotropy direction zeta, degrees (default 0)")
     g.add_argument("--density", dest="fp_density", metavar="D",
                    help="site density 0..1: 0 one site per cell, 1 the finest level (default 0)")

@@ -140,4 +140,5 @@ def lambda_max(cell, theta, mu, sigma=1.0):
     varying cones pass arrays: the largest value over all cones is returned,
     which is the lambda_max^big of §3.3.
     """
-    return float(np.max(2.0 * cell / cube_side(theta, mu, sigma)))
+    with np.errstate(divide="ignore", over="ignore"):     # inf for a cube that underflows (sigma ~ 1e-320)
+        return float(np.max(2.0 * cell / cube_side(theta, mu, sigma)))

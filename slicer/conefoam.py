@@ -19,6 +19,7 @@ and clipped to the region with shapely.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -44,6 +45,8 @@ MAXB = 8                         # candidates kept per sub-tile
 LABEL_UNITS = 1024
 THETA_MAX = 89.0      # degrees: the steepest cone; the depth of sites searched grows as 1 / cos(theta)
 MAX_LABELS = 64_000_000          # one slice's labels grid (int32): 256 MB at most
+MAX_WINDOW_CELLS = 2_000_000     # coarse cells of one slice's sites: about 2.6 GB (1.3 KB a cell, measured)
+MU_MIN = 1e-9         # the least mu: the fabricability check reads cones to 9 decimals (ConeFoam.check)
 SITE_CACHE = 1 << 16             # sites kept across slices (their windows last used): about 30 MB
 
 FIELD_NAMES = ("theta", "mu", "sigma", "zeta", "density")
@@ -83,8 +86,12 @@ class ConeSettings:
         if not self.theta <= THETA_MAX:
             bad("theta", f"{within}: a steeper cone reaches further below each slice than its sites can be "
                 "searched, 2.4 m at 89.9)")
-        if not 0.0 < self.mu < 1.0:
-            bad("mu", "is out of range (0 < mu < 1)")
+        if not MU_MIN <= self.mu < 1.0:
+            # §4.2.2: mu = alpha / l, and the apex A_z ~ mu sqrt(1 + l^2) comes down to the origin as mu -> 0,
+            # where the side facets' gauges 1 / A_z have no bound (no distance at mu = 0); the fabricability
+            # check reads the cones to 9 decimals, and the foam is that of mu -> 0 from 1e-6 down already.
+            bad("mu", f"is out of range ({MU_MIN:g} <= mu < 1: below, the cone's apex lies on its base's "
+                "centre to 9 decimals, and the foam is that of mu -> 0)")
         if not 0.0 < self.sigma <= 1.0:
             bad("sigma", "is out of range (0 < sigma <= 1)")
         if not math.isfinite(self.zeta):
@@ -99,6 +106,73 @@ class ConeSettings:
             bad("seed", "is out of range (an integer 0..2147483647)")
         if not 0.0 < self.label <= self.cell / 4:
             bad("label", f"is out of range (mm, > 0 and <= cell / 4 = {self.cell / 4:g}: a finer label or a larger cell)")
+        n = self.search_cells()
+        if not n <= MAX_WINDOW_CELLS:                # nan where lambda_max is inf (sigma ~ 1e-320)
+            # Supplemental §3.2: lambda_max = 2a / L grows as 1 / sigma (L, the cube in the shrunk cone)
+            # and the reach below, lambda_max A_z, as A_z (mu -> 1): the sites of one point lie in n cells.
+            lam, radius, apex = cone_bounds(self.cell, self.k, np.radians([self.theta] * 2), [self.mu], self.sigma)
+            bad("sigma" if self.fits(sigma=1.0) else "mu", f"is out of range: the nearest site of a point can lie "
+                f"{lam * radius:.4g} mm across and {lam * apex:.4g} mm below it (lambda_max, supplemental §3.2), "
+                f"{n:,.0f} cells of sites to search, more than {MAX_WINDOW_CELLS:,} fit in memory: {self.fit_hint()}")
+
+    def search_cells(self, extent=(0.0, 0.0)) -> float:
+        """Coarse cells whose sites the search of an extent (x, y mm) of a slice reads (``search_window``)
+        for the constant cone (for a point, the same for every cell: every reach is proportional to it)."""
+        lam, radius, apex = cone_bounds(self.cell, self.k, np.radians([self.theta] * 2), [self.mu], self.sigma)
+        box = (0.0, 0.0, 0.0, float(extent[0]), float(extent[1]))
+        lo, hi = sites.cell_span(self.cell, *search_window(lam, radius, apex, box))
+        return math.prod((hi - lo + 1).tolist())       # inf (not a warning) for the tiniest sigma
+
+
+    def fits(self, extent=(0.0, 0.0), **change) -> bool:
+        """Whether the search of an extent fits MAX_WINDOW_CELLS with these settings, changed by ``change``."""
+        return dataclasses.replace(self, **change).search_cells(extent) <= MAX_WINDOW_CELLS
+
+    def fit_hint(self, extent=(0.0, 0.0)) -> str:
+        """What fits the search of an extent (x, y mm) in MAX_WINDOW_CELLS: the least sigma at this theta
+        and mu, or, where sigma 1 does not fit, the largest mu at sigma 1 (the search grows as 1 / sigma
+        and, below a slice, as A_z: supplemental §3.2); for a part, a larger cell or a smaller part too."""
+        if self.fits(extent, sigma=1.0):
+            least = _threshold(lambda x: self.fits(extent, sigma=x), self.sigma, 1.0)
+            use = f"use sigma >= {least:g} here (at theta {self.theta:g}, mu {self.mu:g})"
+        elif self.fits(extent, sigma=1.0, mu=MU_MIN):
+            most = _threshold(lambda x: self.fits(extent, sigma=1.0, mu=x), self.mu, MU_MIN, up=False)
+            use = f"use mu <= {most:g} here (at theta {self.theta:g}, sigma 1)"
+        else:
+            use = "use a larger sigma or a smaller mu"
+        return use + (", a larger cell or a smaller part" if any(extent) else "")
+
+
+def _threshold(fits, bad: float, good: float, up: bool = True) -> float:
+    """The parameter nearest ``bad`` that ``fits`` (monotone between bad, which does not fit, and good,
+    which does), to 3 significant digits rounded towards ``good``."""
+    for _ in range(60):
+        mid = math.sqrt(bad * good) if bad > 0 else 0.5 * good     # geometric: sigma spans decades
+        if fits(mid):
+            good = mid
+        else:
+            bad = mid
+    scale = 10.0 ** (2 - math.floor(math.log10(good)))
+    return (math.ceil if up else math.floor)(good * scale) / scale
+
+
+def cone_bounds(cell: float, k: int, thetas, mus, sigma_lo: float):
+    """lambda_max^big, base radius and apex height bounding every cone of each slope of ``thetas``
+    (radians, the flattest first) with each mu of ``mus`` and a shrink sigma >= sigma_lo (supplemental §3.3)."""
+    ths, mus = np.asarray(thetas, dtype=np.float64), np.asarray(mus, dtype=np.float64)
+    lam = lambda_max(cell, ths[:, None], mus[None, :], sigma_lo)
+    apex = float(np.max(apex_of(ths[:, None], mus[None, :])))
+    radius = (1.0 / np.tan(ths[0])) / np.cos(np.pi / k)
+    return lam, radius, apex
+
+
+def search_window(lam: float, radius: float, apex: float, box):
+    """The box (lo, hi corners, mm) holding every site that can be the nearest for a point of
+    box = (z, x0, y0, x1, y1): within lambda_max^big of the big cone (supplemental §3.2-3.3), lam * radius
+    across, lam * apex below and lam above."""
+    z, x0, y0, x1, y1 = box
+    reach_xy, reach_down = lam * radius, lam * apex
+    return (x0 - reach_xy, y0 - reach_xy, z - reach_down), (x1 + reach_xy, y1 + reach_xy, z + lam)
 
 
 @dataclass
@@ -190,7 +264,7 @@ class ConeFoam:
         mu from the tandem of eq. 8 (supplemental §2) where theta varies (:meth:`tandem`)."""
         theta = self._value("theta", pts)
         sigma = self._value("sigma", pts)
-        zeta = np.radians(self._value("zeta", pts))
+        zeta = np.radians(np.fmod(self._value("zeta", pts), 360.0))   # exact, as in check
         if self.tandem():
             mu = mu_of(np.radians(theta), self._tandem_apex())
         else:
@@ -209,7 +283,9 @@ class ConeFoam:
         a slicer's foam that fills more than the beads hold where its density
         field is densest (§4.3.1) is refused too (``slicer.foam.check_fill``).
         With ``domain``, the fields are read in that box from then on: a site
-        beyond it takes their values at its nearest point (``_value``).
+        beyond it takes their values at its nearest point (``_value``).  The
+        sites a slice of the box reads are refused here too where they lie
+        beyond the site ids or hold more than MAX_WINDOW_CELLS cells (``_window``).
         """
         s = self.settings
         self._domain = None
@@ -217,7 +293,7 @@ class ConeFoam:
         for name, (lo, hi) in r.items():
             if not (math.isfinite(lo) and math.isfinite(hi)):
                 raise UserError(f"cone foam: field '{name}' has non-finite values in the box")
-        allowed = {"theta": (s.theta_star, THETA_MAX), "mu": (1e-9, 1 - 1e-9), "sigma": (1e-9, 1.0),
+        allowed = {"theta": (s.theta_star, THETA_MAX), "mu": (MU_MIN, 1 - 1e-9), "sigma": (1e-9, 1.0),
                    "density": (0.0, 1.0)}
         for name, (lo_ok, hi_ok) in allowed.items():
             lo, hi = r[name]
@@ -237,7 +313,8 @@ class ConeFoam:
         apex = self._tandem_apex() if tandem else None
         mus = [s.mu] if apex is not None else sorted({r["mu"][0], r["mu"][1]})
         sigmas = sorted({r["sigma"][0], r["sigma"][1]})
-        zetas = sorted({r["zeta"][0], 0.5 * (r["zeta"][0] + r["zeta"][1]), r["zeta"][1]})
+        # zeta is an angle (§4.2.3): reduced exactly modulo 360 (no change below), as site_params does.
+        zetas = sorted({math.fmod(z, 360.0) for z in (r["zeta"][0], 0.5 * r["zeta"][0] + 0.5 * r["zeta"][1], r["zeta"][1])})
         cones = []
         for th in thetas:
             for m in mus:
@@ -251,10 +328,14 @@ class ConeFoam:
                 if problems:
                     raise UserError(f"cone foam: not fabricable: cones {_fmt(a)} and {_fmt(b)}: {problems[0]}")
         check_fill(self, r["density"][1])
-        self._checked = True
         if domain and self.fields:
             b = np.asarray(box, dtype=np.float64)
             self._domain = (np.minimum(b[:3], b[3:]), np.maximum(b[:3], b[3:]))
+        x0, x1 = sorted((box[0], box[3]))
+        y0, y1 = sorted((box[1], box[4]))
+        for z in (box[2], box[5]):                 # the sites a slice of the box reads: refused here, before any
+            self._window(z, x0, y0, x1, y1)        # slicing, where they lie beyond the ids or fill the memory
+        self._checked = True
 
     # ---- sites and labels --------------------------------------------------
 
@@ -273,31 +354,43 @@ class ConeFoam:
         else:
             mus = np.array(r["mu"])
             ths = np.array([th_lo, th_lo])
-        lam = lambda_max(s.cell, ths[:, None], mus[None, :], r["sigma"][0])
-        apex = float(np.max(apex_of(ths[:, None], mus[None, :])))
-        radius = (1.0 / np.tan(th_lo)) / np.cos(np.pi / s.k)
+        lam, radius, apex = cone_bounds(s.cell, s.k, ths, mus, r["sigma"][0])
         if not self.fields:
             self._fixed_bounds = (lam, radius, apex)
         return lam, radius, apex
 
-    def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
-        """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
+    def _window(self, z: float, x0: float, y0: float, x1: float, y1: float):
+        """The coarse cells lo..hi (inclusive integer corners) of every site that can be the nearest for a
+        point of [x0, x1] x [y0, y1] at height z (``search_window``), and the bounds lam, radius, apex of
+        their cones; refused where the site ids do not reach (``sites.cells_of``) or where the window
+        holds more than MAX_WINDOW_CELLS coarse cells."""
         s = self.settings
-        if not self._checked:
-            self.check((x0, y0, z, x1, y1, z), domain=False)
         # The window of sites and the bounds of their cones depend on each other: grow the
         # window until the bounds over it no longer grow (fields are bounded, so this stops).
         win = (x0 - s.cell, y0 - s.cell, z - s.cell, x1 + s.cell, y1 + s.cell, z + s.cell)
         for _ in range(20):
             lam, radius, apex = self._bounds(win)
-            reach_xy, reach_down = lam * radius, lam * apex
-            need = (x0 - reach_xy, y0 - reach_xy, z - reach_down, x1 + reach_xy, y1 + reach_xy, z + lam)
-            if all(n >= w for n, w in zip(need[:3], win[:3])) and all(n <= w for n, w in zip(need[3:], win[3:])):
+            need_lo, need_hi = search_window(lam, radius, apex, (z, x0, y0, x1, y1))
+            if all(n >= w for n, w in zip(need_lo, win[:3])) and all(n <= w for n, w in zip(need_hi, win[3:])):
                 break
-            win = tuple(min(n, w) for n, w in zip(need[:3], win[:3])) + tuple(
-                max(n, w) for n, w in zip(need[3:], win[3:]))
-        lo = np.floor(np.array([x0 - reach_xy, y0 - reach_xy, z - reach_down]) / s.cell).astype(np.int64)
-        hi = np.floor(np.array([x1 + reach_xy, y1 + reach_xy, z + lam]) / s.cell).astype(np.int64)
+            win = tuple(min(n, w) for n, w in zip(need_lo, win[:3])) + tuple(
+                max(n, w) for n, w in zip(need_hi, win[3:]))
+        lo, hi = sites.cells_of(s.cell, need_lo, need_hi)
+        n = int(np.prod(hi - lo + 1))
+        if n > MAX_WINDOW_CELLS:
+            use = ("use a larger sigma, a smaller mu, a larger cell or a smaller part" if self.fields
+                   else s.fit_hint((x1 - x0, y1 - y0)))
+            raise UserError(f"cone foam: a slice of {x1 - x0:g} x {y1 - y0:g} mm needs the sites of {n:,} cells of "
+                            f"{s.cell:g} mm, more than {MAX_WINDOW_CELLS:,} fit in memory (its cones reach "
+                            f"{lam * radius:.0f} mm across and {lam * apex:.0f} mm below it: lambda_max^big, "
+                            f"supplemental §3.2-3.3): {use}")
+        return lo, hi, lam, radius, apex
+
+    def slice_sites(self, z: float, x0: float, y0: float, x1: float, y1: float) -> SliceSites:
+        """Every site that can be the nearest for a point of [x0, x1] x [y0, y1] at height z."""
+        if not self._checked:
+            self.check((x0, y0, z, x1, y1, z), domain=False)
+        lo, hi, lam, radius, apex = self._window(z, x0, y0, x1, y1)
         # The sites, their cones and the bounds depend on the window of cells and the bounds alone:
         # the layers of a cell's height (most of them: cells are mm, layers tenths) share them.
         key = (tuple(lo.tolist()), tuple(hi.tolist()), lam, radius, apex)

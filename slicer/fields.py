@@ -73,6 +73,13 @@ _EPS = float(np.finfo(np.float64).eps)
 # |to - from|^2 would underflow.
 _MIN_LENGTH = 1e-6
 
+# Farthest coordinate (mm) of a field's geometry (from, to, center, radius, an
+# image's or voxels' box and z range): 1000 km, far beyond any part (a foam's
+# sites cover far less), and squared distances of such points stay finite
+# (|to - from|^2 overflows past 1e154).
+_MAX_COORD = 1e9
+_COORD_KEYS = ("from", "to", "center", "radius", "box", "z")
+
 
 def _fmt(x: float) -> str:
     return f"{x:g}"
@@ -704,6 +711,11 @@ def _build(ctx: _Ctx, spec: Any) -> Field:
         else:
             vals[key] = _numbers(ctx, key, v, what, kind)
 
+    for key in _COORD_KEYS:
+        far = [x for x in np.atleast_1d(vals.get(key, [])) if abs(x) > _MAX_COORD]
+        if far:
+            raise ctx.error(f"{_fmt(far[0])} mm is too far: coordinates lie within "
+                            f"+/-{_fmt(_MAX_COORD)} mm", key)
     if kind == "constant":
         return Constant(vals["value"])
     if kind == "linear":

@@ -107,7 +107,10 @@ def measured_density(foam, spacing: float) -> float:
         value = float(kept) if kept is not None else math.nan
     except ValueError:
         value = math.nan
-    if math.isfinite(value) and value >= 0:
+    # A kept value no probe gives is a miss (a damaged or edited file): probe again and overwrite it.  At
+    # most 1000 times the area in beads: the densest probe, the cone foam's 4 levels at density 1 and
+    # k = 32, measures 8.4 at a 0.4 mm spacing; a foam without walls (0) is probed again too.
+    if 0 < value <= 1000:
         return value
     value = layerpool.apart(infill_density, foam, spacing)    # OpenCL kept out of this process
     cache.store("density", name, repr(value).encode())

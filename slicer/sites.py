@@ -24,6 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import UserError
+
+MAX_INDEX = (1 << 15) - 2        # |coarse cell coordinate| the ids hold (16 bits per axis: _key)
 MASK = np.uint32(0xFFFFFFFF)
 _M1 = np.uint32(0x9E3779B1)
 _M2 = np.uint32(0x85EBCA77)
@@ -97,11 +100,36 @@ def level_of(density, levels: int):
 
 
 def _key(ix, iy, iz, path, level):
-    """Pack coarse cell coordinates and the subdivision path into one int64 id."""
+    """Pack coarse cell coordinates (|i| <= MAX_INDEX: ``generate`` refuses others) and the subdivision
+    path into one int64 id."""
     off = 1 << 15
-    if np.any(np.abs(np.stack([ix, iy, iz])) >= off - 1):
-        raise ValueError("site grid coordinates beyond +/-32767 cells")
     return (((iz + off) << 48) | ((iy + off) << 32) | ((ix + off) << 16) | (path << 3) | level).astype(np.int64)
+
+
+def _check_range(cell: float, lo, hi) -> None:
+    """Refuse coarse cells lo..hi (cell units, floats or integers) beyond the +/-MAX_INDEX the ids hold,
+    in one line naming the coordinates (mm) that a grid of this cell covers."""
+    worst = float(np.max(np.abs(np.concatenate([np.ravel(lo), np.ravel(hi)]).astype(np.float64))))
+    if not worst <= MAX_INDEX:
+        span = MAX_INDEX * cell
+        raise UserError(f"site grid: the sites of cell {cell:g} mm cover coordinates -{span:g}..{span:g} mm "
+                        f"(x, y and z; their ids hold +/-{MAX_INDEX} cells), and these reach {worst * cell:g} mm: "
+                        "place the part nearer the origin, or use a larger cell")
+
+
+def cell_span(cell: float, lo_mm, hi_mm):
+    """Corners (lo, hi) of the coarse cells that hold the box lo_mm..hi_mm (mm), as float64 cell
+    coordinates (unbounded: :func:`cells_of` gives them as integers)."""
+    return (np.floor(np.asarray(lo_mm, dtype=np.float64) / cell),
+            np.floor(np.asarray(hi_mm, dtype=np.float64) / cell))
+
+
+def cells_of(cell: float, lo_mm, hi_mm):
+    """:func:`cell_span` as int64, refused beyond the coordinates the ids hold (before any integer
+    of such a box can overflow)."""
+    lo, hi = cell_span(cell, lo_mm, hi_mm)
+    _check_range(cell, lo, hi)
+    return lo.astype(np.int64), hi.astype(np.int64)
 
 
 def generate(grid: SiteGrid, lo, hi, density=None) -> Sites:
@@ -113,6 +141,7 @@ def generate(grid: SiteGrid, lo, hi, density=None) -> Sites:
         raise ValueError("site grids have 0 to 4 subdivision levels (the ids pack 3 bits per level)")
     lo = np.asarray(lo, dtype=np.int64)
     hi = np.asarray(hi, dtype=np.int64)
+    _check_range(grid.cell, lo, hi)
     shape = hi - lo + 1
     iz, iy, ix = np.meshgrid(*(np.arange(lo[a], hi[a] + 1) for a in (2, 1, 0)), indexing="ij")
     coarse = np.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=1)      # ordered (iz, iy, ix)

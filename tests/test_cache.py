@@ -46,7 +46,8 @@ def test_a_changed_slicer_does_not_read_an_old_density(counted, monkeypatch):
     assert len(counted) == 2
 
 
-@pytest.mark.parametrize("damage", [b"", b"not a number", b"nan", b"-1.0", b"inf"])
+# 0 gave a 2 mm cell (twice the print time), 1e308 an OverflowError: no probe measures those.
+@pytest.mark.parametrize("damage", [b"", b"not a number", b"nan", b"-1.0", b"inf", b"0", b"0.0", b"1e308", b"5000"])
 def test_a_damaged_density_is_measured_again(counted, tmp_path, damage):
     want = foam.make_foam("cone", {"label": "0.2"}, density=0.2).settings
     (kept,) = (tmp_path / "foamslicer" / "density").iterdir()

@@ -118,3 +118,79 @@ def test_lambda_max_is_the_largest_over_graded_cones():
     assert lam == pytest.approx(max(2 * 2.0 / cube_side(np.radians(45), m) for m in (0.3, 0.6, 0.9)))
     assert apex_of(np.radians(45), 0.6) == pytest.approx(ConeParams().apex)
     assert ell_of(np.radians(45)) == pytest.approx(1.0)
+
+
+# ---- bounds of the parameters (slicer.conefoam.ConeSettings.validate) ---------------------------
+
+from slicer.conefoam import MAX_WINDOW_CELLS, MU_MIN, ConeFoam, ConeSettings  # noqa: E402
+from slicer.errors import UserError  # noqa: E402
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.001, 1e-6, 1e-300, 5e-324])
+def test_a_sigma_whose_search_would_not_fit_in_memory_is_refused_in_one_line(sigma):
+    """lambda_max grows as 1 / sigma (supplemental §3.2): sigma 0.01 searched 37 million cells of
+    sites (24 GB, 465 s), 1e-6 and 1e-300 crashed.  Refused at once, saying which sigma fits."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(UserError) as exc:
+            ConeSettings(sigma=sigma).validate()
+    msg = str(exc.value)
+    assert "\n" not in msg and f"sigma = {sigma}" in msg and "fit in memory" in msg, msg
+    least = float(msg.split("sigma >= ")[1].split()[0])
+    assert 0.02 < least < 0.05                                  # at theta 45, mu 0.6
+    assert ConeSettings(sigma=least).search_cells() <= MAX_WINDOW_CELLS
+    assert ConeSettings(sigma=least * 0.99).search_cells() > MAX_WINDOW_CELLS
+
+
+def test_sigmas_that_worked_keep_working_and_a_part_too_wide_for_its_sigma_is_refused():
+    for sigma in (0.05, 0.1, 0.5, 1.0):
+        ConeFoam(ConeSettings(sigma=sigma)).check((0, 0, 0, 40, 30, 15))
+    with pytest.raises(UserError) as exc:                 # a point's search fits, a 400 mm part's not
+        ConeFoam(ConeSettings(sigma=0.05)).check((0, 0, 0, 400, 400, 10))
+    msg = str(exc.value)
+    assert "\n" not in msg and "a slice of 400 x 400 mm" in msg and "sigma >= " in msg, msg
+
+
+def test_a_mu_so_near_1_that_the_search_reaches_too_deep_is_refused():
+    with pytest.raises(UserError) as exc:
+        ConeSettings(mu=0.99999).validate()
+    msg = str(exc.value)
+    assert "\n" not in msg and "mu = 0.99999" in msg and "mu <= 0.999" in msg, msg
+    ConeSettings(mu=0.999).validate()
+
+
+@pytest.mark.parametrize("mu", [1e-10, 1e-20, 1e-300, 0.0])
+def test_a_mu_below_the_least_is_refused(mu):
+    """mu = 1e-300 flooded stderr with warnings and wrote a broken foam (seed 002 §4.2.2: the apex
+    A_z ~ mu sqrt(1 + l^2) meets the origin, the side facets' gauges 1 / A_z overflow)."""
+    with pytest.raises(UserError, match=r"1e-09 <= mu < 1"):
+        ConeSettings(mu=mu).validate()
+    ConeSettings(mu=MU_MIN).validate()
+
+
+def test_zeta_is_an_angle_reduced_modulo_360():
+    """zeta = 1e308 warned 'invalid value encountered in cos' (and round() of it overflowed); its foam
+    is that of zeta mod 360, computed without a warning."""
+    import math
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        far = ConeFoam(ConeSettings(zeta=1e308))
+        far.check((0, 0, 0, 4, 4, 1))
+        near = ConeFoam(ConeSettings(zeta=math.fmod(1e308, 360.0)))
+        a, _ = far.labels(1.0, 0, 0, 64, 64)
+        b, _ = near.labels(1.0, 0, 0, 64, 64)
+    assert np.array_equal(a, b)
+    assert far.site_params(np.zeros((1, 3)))[3][0] == np.radians(math.fmod(1e308, 360.0))
+
+
+def test_a_part_beyond_the_site_ids_is_refused_by_its_check():
+    with pytest.raises(UserError, match=r"-65532\.\.65532 mm"):
+        ConeFoam().check((0, 0, 1e6, 10, 10, 1e6))
+    with pytest.raises(UserError, match=r"-65532\.\.65532 mm"):
+        ConeFoam().check((1e6, 0, 1, 1e6 + 10, 10, 1))
+    with pytest.raises(UserError, match=r"-65532\.\.65532 mm"):
+        ConeFoam().check((0, 0, 1e308, 10, 10, 1e308))

@@ -85,3 +85,23 @@ def test_constant_density_setting_subdivides_every_cell():
     fine = ConeFoam(ConeSettings(levels=1, density=1.0)).slice_sites(5.0, 0.0, 0.0, 4.0, 4.0)
     assert np.array_equal(coarse.sites.shape, fine.sites.shape)
     assert len(fine.sites) == 8 * len(coarse.sites)
+
+
+def test_coordinates_beyond_the_ids_are_one_line_naming_the_range_in_mm():
+    """The ids hold +/-MAX_INDEX coarse cells (sites._key): a window beyond (a part far off, z = 1e6 ..
+    1e308) is a UserError naming the coordinates a grid of its cell covers, raised before any integer
+    of the window could overflow (it was a plain ValueError, or an OverflowError at 1e308)."""
+    import pytest
+
+    from slicer.errors import UserError
+
+    span = sites.MAX_INDEX * 2.0
+    lo, hi = sites.cells_of(2.0, (-span + 1, 0, 0), (span - 1, 0, 0))
+    assert hi[0] == sites.MAX_INDEX - 1 and lo[0] == -sites.MAX_INDEX
+    for far in (1e6, 1e18, 1e308, float("inf"), float("nan")):
+        with pytest.raises(UserError) as exc:
+            sites.cells_of(2.0, (0.0, 0.0, 0.0), (10.0, 10.0, far))
+        msg = str(exc.value)
+        assert "\n" not in msg and f"-{span:g}..{span:g} mm" in msg and "cell 2 mm" in msg, msg
+    with pytest.raises(UserError, match="cover coordinates"):
+        sites.generate(sites.SiteGrid(cell=2.0), (0, 0, 40000), (0, 0, 40000))
