@@ -26,7 +26,7 @@ import numpy as np
 
 from .cli import add_foam_options, checked_foam, cmd_foam_paths, foam_from_args, parse_z
 from .errors import UserError
-from .files import _mode_for
+from .files import replacement_mode
 
 SLAB_MM = 10.0          # sections: layers are computed in slabs of this height (bounded memory)
 
@@ -186,7 +186,7 @@ def _folder_swapped_in(folder: str):
                         "choose another output folder") from None
     try:
         yield stage
-        mode = _mode_for(folder)            # the old folder's; for a new one a new file's, searchable where readable
+        mode = replacement_mode(folder)            # the old folder's; for a new one a new file's, searchable where readable
         os.chmod(stage, mode if os.path.isdir(folder) else mode | (mode & 0o444) >> 2)
         if not os.path.isdir(folder):
             os.rename(stage, folder)

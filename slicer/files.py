@@ -148,7 +148,7 @@ def _followed(path: str | os.PathLike) -> str:
     return path
 
 
-def _mode_for(path: str) -> int:
+def replacement_mode(path: str) -> int:
     """The permissions a file written over ``path`` gets: those of the file there now (a file edited in
     place stays as private, or as executable, as it was), else what ``open`` gives a new file (0o666
     less the umask)."""
@@ -165,7 +165,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
     """Open a temporary sibling of ``path`` for writing; rename over ``path`` only if the block succeeds.
     A folder that cannot be written in, or a disk that fills up, is a one-line error. A symbolic link
     is followed (its target replaced, the link kept); a device or pipe is written directly. The new
-    file keeps the permissions of the one it replaces (:func:`_mode_for`)."""
+    file keeps the permissions of the one it replaces (:func:`replacement_mode`)."""
     path = _followed(path)
     folder = output_folder(path)
     if _stream(path):
@@ -184,7 +184,7 @@ def atomic_output(path: str | os.PathLike, mode: str = "w", **kw):
         with _disk_full_is_one_line(path):
             with os.fdopen(fd, mode, **kw) as fh:
                 yield fh
-            os.chmod(tmp, _mode_for(path))
+            os.chmod(tmp, replacement_mode(path))
             os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
