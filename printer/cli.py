@@ -30,7 +30,7 @@ from slicer.errors import UserError
 
 from .gcodeinfo import RESUME_HOME
 from .joblog import JobLog
-from .protocol import Config, Fatal, clean_command
+from .protocol import Config, Fatal, clean_command, renumbers
 from .session import ConnectFailed, Session
 from .transport import Transport, list_ports
 
@@ -270,15 +270,16 @@ def _send_commands(raw: list[str]) -> list[str]:
     """The commands of ``printer send`` as they go on the wire (``clean_command``, as ``print``
     cleans a file's lines: a ``; comment`` would cut the checksum off, Marlin reading a comment to
     the end of the line); a blank one, or one that is only a comment, or one too long for Marlin's
-    ``MAX_CMD_SIZE`` (in bytes, UTF-8), is a UserError; so is an ``M110``, which would renumber
-    the lines under the host (which numbers them itself, as ``print`` skips a file's)."""
+    ``MAX_CMD_SIZE`` (in bytes, UTF-8), is a UserError; so is an ``M110``, or a command holding
+    one (``protocol.renumbers``: ``M117 M110``), which would renumber the lines under the host
+    (which numbers them itself, as ``print`` skips a file's)."""
     from .job import refuse_long_commands
     commands = [clean_command(c) for c in raw]
     for i, (c, cmd) in enumerate(zip(raw, commands), 1):
         if not cmd:
             raise UserError(f"nothing to send: command {i} ({c!r}) is blank or only a comment"
                             if len(raw) > 1 else f"nothing to send: {c!r} is blank or only a comment")
-        if re.match(r"M0*110(?!\d)", cmd, re.IGNORECASE):
+        if re.match(r"M0*110(?!\d)", cmd, re.IGNORECASE) or renumbers(cmd):
             raise UserError(f"command {i} ({c!r}): M110 sets the line number, which the host keeps "
                             "itself (it sends N0 M110 N0 when it connects); nothing was sent")
     # M110, M115, M155, then these; print's check, which counts bytes ("M117 Düse" is 10)

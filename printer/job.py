@@ -45,12 +45,13 @@ from .protocol import (
     Temperatures,
     clean_command,
     max_command_length,
+    renumbers,
 )
 from .session import Session
 from .transport import Transport
 
 __all__ = ["END_SEQUENCE", "Controls", "JobResult", "PrintJob", "Progress", "command_bytes",
-           "refuse_long_commands"]
+           "refuse_long_commands", "refuse_renumbering"]
 
 #: what a cancel sends: heaters off, fan off, lift, park, motors off
 END_SEQUENCE = ["M104 S0", "M140 S0", "M107", "G91", "G1 Z5 F600", "G90",
@@ -80,6 +81,23 @@ def refuse_long_commands(commands, last_n: int, max_cmd_size: int = MAX_CMD_SIZE
                         f"with its line number and checksum a line for Marlin holds at most "
                         f"{max_cmd_size - 1} bytes (MAX_CMD_SIZE {max_cmd_size}), so at most {limit} "
                         "for the command: shorten it")
+
+
+def _skipped_m110(cmd: str) -> bool:
+    """A file's own ``M110``: the job skips it (the host numbers the lines itself)."""
+    return cmd.upper().startswith("M110")
+
+
+def refuse_renumbering(commands) -> None:
+    """A :class:`UserError` naming the first of ``(where, command)`` that holds ``M110`` past its
+    start (``M117 type M110 N1``): Marlin renumbers on it (:func:`printer.protocol.renumbers`),
+    which would make it run lines again, and only a command that is an ``M110`` is skipped."""
+    bad = [(where, cmd) for where, cmd in commands if renumbers(cmd) and not _skipped_m110(cmd)]
+    if bad:
+        where, cmd = bad[0]
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise UserError(f"{where}: the command {cmd[:40]!r} holds 'M110'{more}, on which Marlin "
+                        "sets its line number mid-job: reword it")
 
 
 def _path_key(path) -> tuple | None:
@@ -243,7 +261,7 @@ class Controls:
 class Progress:
     """What a progress bar shows."""
     job_id: int
-    state: str                 # connecting, printing, paused, cancelling, finished
+    state: str                 # connecting, printing, paused, waiting for user, cancelling, finished
     confirmed: int             # commands of the file confirmed (all sessions)
     total: int
     file_line: int
@@ -318,6 +336,7 @@ class PrintJob:
         self._printer: str | None = None   # MACHINE_TYPE of the printer this job talks to
         self._stop_why: str | None = None  # the job stopped itself (its file changed)
         self._end_queued = False
+        self._urgent_sent = False           # Controls.urgent wrote M112 (from another thread)
         self._db_pending: dict[str, Callable[[], None]] = {}
         self._db_failing = False
         if resume_of is not None:
@@ -360,6 +379,8 @@ class PrintJob:
             refuse_long_commands(((f"{file} line {no}", cmd) for no, cmd in
                                   iter_commands(file, after_line=self.start_line)),
                                  last_n, self.config.max_cmd_size)
+        refuse_renumbering((f"{file} line {no}", cmd) for no, cmd in
+                           iter_commands(file, after_line=self.start_line))
         self.eta = Eta.for_file(self.info, self.start_line)
         # what was read above (hash, count, resume state) is the file's as long as it is unchanged
         self._file_key = _path_key(file)
@@ -438,7 +459,11 @@ class PrintJob:
         transcript.note(f"job {job_id}: {self.file} sha256 {info.sha256} "
                         f"{info.commands} commands, start after line {self.start_line}")
         session = Session(transport, self.config, transcript=transcript, clock=self.clock)
-        self.controls.urgent = lambda: transport.write(b"M112\n")
+        def urgent():
+            transport.write(b"M112\n")
+            self._urgent_sent = True          # the job loop puts it in the transcript
+
+        self.controls.urgent = urgent
         self._set_lock_wait(self.progress_lock_wait)
         try:
             session.protocol.open(self.clock(), ask_position=self.resume_of is not None)
@@ -469,6 +494,7 @@ class PrintJob:
         self._confirmed = self.confirmed_before
         state = "connecting"
         paused = False
+        waiting = None                     # what the printer waits for the user for (a prompt)
         eof = False
         t0 = clock()
         last_progress = last_db = 0.0
@@ -480,6 +506,10 @@ class PrintJob:
             # ---- requests from the user
             for req in self.controls.take():
                 if req == "estop":
+                    if self._urgent_sent:
+                        transcript.note("M112 written to the port at once by the emergency stop")
+                        transcript.sent(b"M112\n")
+                    session.keep_lines = True       # the printer's answer may come in the next step
                     proto.emergency_stop()
                     session.flush_output()
                 elif req == "pause" and state == "printing":
@@ -510,7 +540,7 @@ class PrintJob:
                         break
                     for line_no, cmd in batch:
                         ordinal += 1
-                        if cmd.upper().startswith("M110"):
+                        if _skipped_m110(cmd):
                             transcript.note(f"skipped line {line_no}: M110 would renumber mid-job")
                             continue
                         proto.send(cmd, (ordinal, line_no, streamed))
@@ -522,6 +552,7 @@ class PrintJob:
             events = session.step(0.02 if proto.in_flight or proto.pending else 0.1)
             for ev in events:
                 if isinstance(ev, Confirmed):
+                    waiting = None                  # the printer went on
                     if isinstance(ev.tag, _End):
                         transcript.note(END_NOTE + self.end_sequence[ev.tag.i])
                     elif not first_n_saved and isinstance(ev.tag, tuple):
@@ -552,11 +583,17 @@ class PrintJob:
                     temps = ev.values
                 elif isinstance(ev, HostAction):
                     transcript.note(f"host action: {ev.name} {ev.args}")
-                    if ev.name in ("pause", "paused") and state == "printing":
+                    if ev.name == "prompt_begin":
+                        waiting = ev.args or "a prompt"
+                        self.on_message(f"the printer waits: {waiting}; press its button to go on")
+                    elif ev.name == "notification" and ev.args:
+                        self.on_message(f"printer: {ev.args}")
+                    elif ev.name in ("pause", "paused") and state == "printing":
                         paused = True
                         self.on_message("paused by the printer")
                     elif ev.name in ("resume", "resumed") and paused:
                         paused = False
+                        waiting = None
                         self.on_message("resumed by the printer")
                     elif ev.name == "cancel" and state in ("printing", "connecting"):
                         state = self._cancel(session, transcript, state, "the printer")
@@ -564,7 +601,7 @@ class PrintJob:
                     transcript.note(f"{ev.kind}: {ev.message}")
                 elif isinstance(ev, Fatal):
                     ended = None
-                    if ev.kind == "too_long":
+                    if ev.kind in ("too_long", "refused"):
                         # the printer is fine and took the lines before it: their oks come, then
                         # the end sequence (heaters off), as after a host error
                         self._drain(session)
@@ -573,6 +610,8 @@ class PrintJob:
                     self._take_confirmed(proto)
                     outcome = _FATAL_OUTCOME.get(ev.kind, "failed")
                     msg = ev.message if ended is None else f"{ev.message}; {ended}"
+                    if isinstance(ev.tag, tuple):
+                        msg = f"file line {ev.tag[1]}: {msg}"
                     if state == "connecting":
                         # nothing of the file went out: a resume has nothing to go on from
                         msg += f" (port {self.port}, {self.baud} baud); no line of the file was sent"
@@ -585,6 +624,10 @@ class PrintJob:
                         msg += "; " + self._await_halt(session)
                     transcript.note(f"fatal: {msg}")
                     return self._finish(session, job_id, outcome, msg)
+            if waiting is None and proto.busy and proto.busy_why.startswith("paused for"):
+                # Marlin's M0/M1/M600 without host prompts: ``busy: paused for user``
+                waiting = proto.busy_why
+                self.on_message(f"the printer waits: {waiting}; press its button to go on")
             # ---- confirmed progress
             self._take_confirmed(proto)
             if self._last_line != noted:
@@ -602,8 +645,9 @@ class PrintJob:
                     resends=proto.resends, errors=proto.errors, timeouts=proto.timeouts))
             if self.on_progress and now - last_progress >= self.progress_interval:
                 last_progress = now
-                self.on_progress(self._progress(job_id, state if not paused else "paused",
-                                                now - t0, temps, proto))
+                shown = ("waiting for user" if waiting and state == "printing" else
+                         "paused" if paused else state)
+                self.on_progress(self._progress(job_id, shown, now - t0, temps, proto))
             # ---- the end
             if state == "cancelled":
                 return self._finish(session, job_id, "cancelled", self._cancelled_connecting())
@@ -721,7 +765,7 @@ class PrintJob:
             return False
         line, cmd, reached = prev["start_line"], None, False
         for i, (no, c) in enumerate(c for c in self._reader.scan(prev["start_line"])
-                                    if not c[1].upper().startswith("M110")):
+                                    if not _skipped_m110(c[1])):
             line, cmd = no, c
             if i == index:
                 reached = True
@@ -746,17 +790,19 @@ class PrintJob:
         return True
 
     def _await_halt(self, session: Session, within: float = 2.0) -> str:
-        """After M112: wait briefly for the printer to say it halted."""
+        """After M112: wait briefly for the printer to say it halted (the lines kept since the
+        emergency stop was asked for, then more)."""
         session.keep_lines = True
         end = self.clock() + within
-        while self.clock() < end:
-            session.step(0.05)
+        while True:
             for line in session.received:
                 low = line.lower()
                 if "halted" in low or "kill" in low:
                     return f"the printer confirmed: {line.strip()}"
             session.received.clear()
-        return f"no confirmation from the printer within {within:g} s"
+            if self.clock() >= end:
+                return f"no confirmation from the printer within {within:g} s"
+            session.step(0.05)
 
     def _drain(self, session: Session) -> None:
         """The job stops with the printer still taking lines: wait (a response timeout at most)
@@ -782,7 +828,7 @@ class PrintJob:
 
     def _progress(self, job_id, state, elapsed, temps, proto) -> Progress:
         info = self.info
-        if state == "paused":
+        if state in ("paused", "waiting for user"):
             self.eta.hold()
         eta = self.eta.left(self.clock(), self._last_line) if state in ("connecting", "printing") else None
         return Progress(job_id=job_id, state=state, confirmed=self._confirmed, total=info.commands,

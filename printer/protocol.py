@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "checksum", "format_line", "clean_command", "parse_temperatures", "printer_stopped",
-    "is_heating_wait",
+    "is_heating_wait", "renumbers", "is_start",
     "MAX_CMD_SIZE", "wire_length", "max_command_length",
     "Config", "MarlinProtocol",
     "Connected", "Confirmed", "Temperatures", "HostAction", "Fatal", "Notice",
@@ -138,6 +138,22 @@ def printer_stopped(line: str) -> bool:
     return low.startswith("error") and any(m in low for m in _STOPPED_ERRORS)
 
 
+def renumbers(command: str) -> bool:
+    """True for a command Marlin takes as an ``M110`` (set the line number): it looks for
+    ``M110`` anywhere in the line (``strstr``), so ``M117 type M110 N1`` renumbers too."""
+    return "M110" in command
+
+
+_START = re.compile(r"[^\x20-\x7e]*start", re.IGNORECASE)
+
+
+def is_start(line: str) -> bool:
+    """True for the ``start`` a booting Marlin says, boot noise before it (bytes that are no
+    printable ASCII: ``\xfe\x00start``) or not; not for a line that only begins with it
+    (``Starting layer 2``, an ``M118`` echo)."""
+    return bool(_START.fullmatch(line.strip()))
+
+
 #: commands whose ``ok`` comes only after a heating wait, which reports temperatures meanwhile
 _HEATING_WAIT = re.compile(r"^\s*M(109|190|191|303)(?!\d)", re.IGNORECASE)
 
@@ -198,10 +214,12 @@ class HostAction:
 @dataclass(frozen=True)
 class Fatal:
     """The job cannot go on: ``kind`` is halted, reset, lost or emergency (the session is over),
-    or too_long (a line the firmware would cut: not sent, the queue held, the session still
-    ready for an end sequence)."""
+    or too_long (a line the firmware would cut: not sent) or refused (a line the printer refused
+    :attr:`Config.max_resends` times: dropped, with the lines sent after it): the queue held and
+    the session still ready for an end sequence.  ``tag``: the tag of the line at fault, if any."""
     kind: str
     message: str
+    tag: object = None
 
 
 @dataclass(frozen=True)
@@ -275,6 +293,7 @@ class MarlinProtocol:
         self.stray_oks = 0
         self.lines_sent = 0
         self.busy = False
+        self.busy_why = ""                   # what the last ``busy:`` said (``paused for user``)
         self.hold = False                    # paused: queued commands wait (resends do not)
         self._stopped = False                # the printer said it stopped (printer_stopped)
         # line bookkeeping
@@ -291,6 +310,8 @@ class MarlinProtocol:
         self._trust_ok_n = True              # Marlin 1.x numbers oks by the last line read
         self._recovering: int | None = None  # resending from this line
         self._refused: dict[int, int] = {}   # line -> resend requests for it
+        self._renumbered = 0                 # requests in a row for lines it cannot lack
+        self._job_low = 0                    # lines before it the printer took (the handshake)
         self._hold_until = 0.0
         self._wire_free = 0.0
         self._after_resend = False
@@ -443,7 +464,7 @@ class MarlinProtocol:
                 self._on_asked(int(_RESEND.match(text).group(1)), now)
             else:
                 self._on_resend(int(_RESEND.match(text).group(1)), now)
-        elif low.startswith("start"):
+        elif is_start(text):
             self._on_start(now)
         elif printer_stopped(text):
             self._progress(now)
@@ -457,6 +478,7 @@ class MarlinProtocol:
         elif low.startswith("echo:busy") or low.startswith("busy"):
             self._progress(now)
             self.busy = True
+            self.busy_why = text[low.find("busy") + 4:].lstrip(": ").strip()
         elif low == "wait":
             if (self._in_flight and now - self._last_tx >= self.config.wait_grace
                     and not self._unanswered_try(now)):
@@ -566,12 +588,16 @@ class MarlinProtocol:
     def _heating_unconfirmed(self) -> bool:
         """A heating wait (:func:`is_heating_wait`) is among the lines sent and not confirmed
         (after a probe too, which puts only the oldest of them back on the wire)."""
-        for n in range(max(self.acked_through + 1, self._next_n - 2 * self.config.max_window - 4),
-                       self._next_n):
+        for n in range(max(self.acked_through + 1, self._unsure_from()), self._next_n):
             item = self._history.get(n)
             if item is not None and is_heating_wait(item[0]):
                 return True
         return False
+
+    def _unsure_from(self) -> int:
+        """The oldest line that may still be unconfirmed: the lines in flight, and as many again
+        for oks miscounted; the printer has taken every line before it."""
+        return self._next_n - 2 * self.config.max_window - 4
 
     def _fatal(self, kind: str, message: str) -> None:
         if self.state != "halted":
@@ -590,7 +616,7 @@ class MarlinProtocol:
         self._recovering = None
         self._await_error_ok = False
         self._handshake = deque([("M110 N0", "__sync__"), ("M115", "__identify__")])
-        self._sync_sends = self._stale_oks = 0
+        self._sync_sends = self._stale_oks = self._job_low = 0
         self._last_progress = now
         self._pump(now)
 
@@ -657,7 +683,7 @@ class MarlinProtocol:
                 self._emit(Fatal("too_long", f"line {n} ({item[0][:40]!r}...) is "
                                  f"{wire_length(n, item[0])} characters with its number and "
                                  f"checksum; the firmware keeps {self.config.max_cmd_size - 1} "
-                                 f"(MAX_CMD_SIZE {self.config.max_cmd_size}): not sent"))
+                                 f"(MAX_CMD_SIZE {self.config.max_cmd_size}): not sent", item[1]))
                 return
             self._history[n] = item
             self._next_n = self._send_pos = n + 1
@@ -672,6 +698,7 @@ class MarlinProtocol:
         if n <= self.acked_through:
             return
         self.acked_through = n
+        self._renumbered = 0
         item = self._history.get(n)
         if item is None:
             return
@@ -691,6 +718,7 @@ class MarlinProtocol:
 
     def _become_ready(self) -> None:
         self.state = "ready"
+        self._job_low = self._next_n             # M115 answered: the printer has every line so far
         cfg = self.config
         # Marlin 2 puts the acknowledged line's number in ``ok N``; Marlin 1.x
         # puts the last line it read, which may still wait in its buffer:
@@ -765,15 +793,30 @@ class MarlinProtocol:
         else:
             self.stray_oks += 1
 
+    #: requests in a row for a line the printer cannot lack (:meth:`_on_resend`) that end it
+    RENUMBERED_AFTER = 2
+
     def _on_resend(self, k: int, now: float) -> None:
         self._after_resend = True
         self._resent_since = False
         self.busy = False
         low = max(0, self._next_n - self.config.history)
-        if k > self._next_n or k < low:
+        if k > self._next_n or k < max(low, self._job_low, self._unsure_from()):
+            # a line confirmed long ago (outside the lines in flight and any ok miscounted), or
+            # one never sent: the printer's numbering changed (a reset whose 'start' was lost, an
+            # M110).  Resending would run the lines again; never sent, nothing to resend.
             self.errors += 1
-            self._emit(Notice("resend", f"ignored a resend of line {k} "
-                              f"(lines {low}..{self._next_n - 1} known)"))
+            self._renumbered += 1
+            if self._renumbered >= self.RENUMBERED_AFTER:
+                # unnumbered lines run whatever the printer's numbering: heaters off
+                self._out.append(b"M104 S0\nM140 S0\n")
+                self._fatal("reset", f"the printer asked {self._renumbered} times in a row for line "
+                            f"{k}, {'never sent' if k > self._next_n else 'which it took already'} "
+                            f"(the last line sent is {self._next_n - 1}): its line numbers changed "
+                            "(a reset whose 'start' got lost, an M110); heaters off sent unnumbered")
+            else:
+                self._emit(Notice("resend", f"ignored a resend of line {k}: "
+                                  f"{'never sent' if k > self._next_n else 'confirmed already'}"))
             return
         if self._probing:
             # the printer answered a probe: it holds every line before k
@@ -784,10 +827,19 @@ class MarlinProtocol:
             return                        # an echo: a line sent after k was refused too
         times = self._refused[k] = self._refused.get(k, 0) + 1
         if times > self.config.max_resends:
-            cmd = self._history.get(k, ("?", None))[0]
-            self._fatal("refused", f"the printer refused line {k} ({cmd!r}) {times - 1} "
-                        "times: a damaged cable, a wrong baud rate, or a line too long "
-                        "for the firmware")
+            cmd, tag = self._history.get(k, ("?", None))
+            # the printer never ran line k nor any after it: drop them and hold the queue, so that
+            # the end sequence (heaters off) can still go out from line k on, as after too_long
+            for n in range(k, self._next_n):
+                self._history.pop(n, None)
+            self._next_n = self._send_pos = k
+            self._in_flight = deque(n for n in self._in_flight if n < k)
+            self._recovering = None
+            del self._refused[k]
+            self.hold = True
+            self._emit(Fatal("refused", f"the printer refused line N{k} ({cmd[:40]!r}) {times - 1} "
+                             "times: a damaged cable, a wrong baud rate, or a line too long "
+                             "for the firmware", tag))
             return
         if len(self._refused) > 64:
             for old in [n for n in self._refused if n < k - 1000]:

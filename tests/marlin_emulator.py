@@ -59,6 +59,7 @@ class Faults:
     lose_ok: float = 0.0           # an ``ok`` is never sent
     error_no_ok: float = 0.0       # a line error's closing ``ok`` is never sent
     reset_at: int | None = None    # reset (boot, ``start``) after executing line N
+    reset_says: str = "start"      # a reset board's first line: boot noise, ``\xfe\x00start``
     disconnect_at: int | None = None  # close the port after executing line N
     replug_after: float | None = None  # then, with its state kept, a new port after this
     # the disconnect waits (past line N) until the command buffer holds this many lines more, so
@@ -117,7 +118,8 @@ class MarlinEmulator:
                  move_time_scale: float = 0.0, dwell_scale: float = 1.0,
                  home_time: float = 0.0, heat_rate: float = 50.0,
                  report_interval: float = 1.0, heat_report: str = "marlin",
-                 strip_comments: bool = False):
+                 strip_comments: bool = False, max_line: int | None = None,
+                 press_after: float | None = None):
         self.baud = baud
         self.pace = pace
         self.bt = 10.0 / baud
@@ -135,6 +137,8 @@ class MarlinEmulator:
         self.report_interval = report_interval
         self.heat_report = heat_report
         self.strip_comments = strip_comments
+        self.max_line = max_line            # keep this many bytes of a line (a small MAX_CMD_SIZE)
+        self.press_after = press_after      # M0/M1: the user presses the button after this (s)
         self.refused: list[str] = []       # moves a stopped printer acknowledged, not ran
         self.rng = random.Random(self.faults.seed)
         self.master, self.slave = os.openpty()
@@ -268,12 +272,14 @@ class MarlinEmulator:
                 self._kill("Error:Printer halted. kill() called!")
                 continue
             if (self.dialect.emergency_parser and self.current is not None
-                    and self.current["wait"] == "heat"
+                    and self.current["wait"] in ("heat", "user")
                     and line.strip().split(b"*")[0].endswith(b"M108")):
                 self.current["wait"] = None     # wait_for_heatup = false; M108 still queues
                 self.stats["heat_breaks"] += 1
             if self.halted:
                 continue
+            if self.max_line is not None and len(line) > self.max_line + 1:
+                line = line[:self.max_line] + b"\n"   # Marlin drops the rest, checksum and all
             space = self.rx_size - len(self.rx)
             if len(line) > space:
                 self.stats["overruns"] += len(line) - space
@@ -413,6 +419,15 @@ class MarlinEmulator:
                 self._say(f"Cap:{cap}:{int(on)}")
         elif code == "M112":
             self._kill("Error:Printer halted. kill() called!")
+        elif code == "M118":                  # the text on the serial port, as it is
+            self._say(cmd.partition(" ")[2])
+        elif code in ("M0", "M1"):            # wait for the user (HOST_PROMPT_SUPPORT's prompt)
+            for line in ("prompt_end", "prompt_begin M0/1 Break Called", "prompt_button Continue",
+                         "prompt_show"):
+                self._say("//action:" + line)
+            job["wait"] = "user"
+            job["next_busy"] = now
+            job["until"] = now + self.press_after if self.press_after is not None else math.inf
         return job
 
     def _blocked(self, job: dict, now: float) -> bool:
@@ -437,6 +452,13 @@ class MarlinEmulator:
             return now < job["until"]
         if w == "dwell":
             return now < job["until"]
+        if w == "user":
+            if now >= job["until"]:
+                return False
+            if now >= job["next_busy"]:
+                job["next_busy"] = now + self.busy_interval
+                self._say("echo:busy: paused for user")
+            return True
         if w == "heat":
             v = self.temps[job["heater"]]
             if v[0] >= v[1] - 1.0:
@@ -589,7 +611,8 @@ class MarlinEmulator:
         if self.boot_at <= now:
             self.boot_at = math.inf
             self.rx.clear()
-            for line in ("start", "echo:Marlin 2.1.2.1 (emulator)",
+            for line in ("start" if not self.stats["resets"] else self.faults.reset_says,
+                         "echo:Marlin 2.1.2.1 (emulator)",
                          "echo: Last Updated: 2024-01-01", "echo:Free Memory: 4096"):
                 self._say(line)
         self._read_host(now)
@@ -629,7 +652,8 @@ class MarlinEmulator:
 
     def results(self) -> dict:
         return {"executed": self.executed, "executed_n": self.executed_n, "refused": self.refused,
-                "stats": dict(self.stats), "port": self.port}
+                "stats": dict(self.stats), "port": self.port,
+                "temps": {k: list(v) for k, v in self.temps.items()}}
 
 
 class EmulatorProcess:

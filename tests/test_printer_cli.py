@@ -385,7 +385,7 @@ def test_send_with_nothing_to_send_is_one_line(capsys, commands, message):
     assert res["stats"]["bytes_in"] == 0                    # the port was never written
 
 
-@pytest.mark.parametrize("command", ["M110 N5", "m110", "M0110 N9 ; renumber"])
+@pytest.mark.parametrize("command", ["M110 N5", "m110", "M0110 N9 ; renumber", "M117 type M110 N1"])
 def test_send_refuses_a_renumbering_M110(capsys, command):
     """``printer send "M110 N5"``: the printer would expect N6 next while the host sends its own
     numbers, and refuse every later line; refused before the port is written."""

@@ -19,8 +19,10 @@ from printer.protocol import (
     checksum,
     clean_command,
     format_line,
+    is_start,
     parse_temperatures,
     printer_stopped,
+    renumbers,
 )
 
 # ----------------------------------------------------------------- helpers
@@ -582,23 +584,34 @@ def test_any_interleaving_executes_every_line_once_in_order(actions, advanced, b
     assert confirmed[-1] == n_lines - 1
 
 
-def test_a_line_refused_again_and_again_ends_the_session():
+def test_a_line_refused_again_and_again_ends_the_job_but_not_the_session():
     p = ready(max_resends=5)
-    p.send("G1 X1", 0)
+    p.send("G1 X1", "tag1")
+    p.send("G1 X2", "tag2")
     t = 0.0
+    fatal = []
     for _ in range(10):
-        if p.state == "halted":
-            break
         assert [number(x) for x in sent_lines(p)] == [2]
         t += 0.1
         p.receive("Error:checksum mismatch, Last Line: 1", t)
         p.receive("Resend: 2", t)
         p.receive("ok", t)
+        fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+        if fatal:
+            break
         t += 1.1                        # the resent line is refused too: no answer for it
         p.tick(t)
-    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
     assert fatal and fatal[0].kind == "refused" and "'G1 X1'" in fatal[0].message
-    assert p.resends == 5
+    assert fatal[0].tag == "tag1" and p.resends == 5
+    # the session still sends (an end sequence), from the refused line's number on
+    assert p.state == "ready" and p.hold
+    p.discard_pending()
+    p.hold = False
+    p.send("M104 S0", "end")
+    p.tick(t + 1.0)
+    assert sent_lines(p) == [format_line(2, "M104 S0").decode().strip()]
+    p.receive("ok", t + 1.1)
+    assert [e.tag for e in p.take_events() if isinstance(e, Confirmed)] == ["end"] and p.idle
 
 
 def test_marlin_1_oks_are_counted_not_read_by_number():
@@ -668,3 +681,68 @@ def test_a_resend_takes_back_the_confirmed_tag_of_a_kind_too():
     p.receive("ok", 0.8)
     p.tick(0.9)
     assert p.confirmed_tag_where(lambda t: isinstance(t, tuple)) == (3, 12, 2)
+
+
+# ------------------------------------------- a printer whose numbering changed
+
+def test_only_a_line_that_is_start_says_the_printer_restarted():
+    assert is_start("start") and is_start("\xfe\x00start") and is_start("  start ")
+    assert not is_start("Starting layer 2") and not is_start("start of layer 3")
+    p = ready()
+    p.send("G1 X1", 0)
+    sent_lines(p)
+    p.receive("Starting layer 2", 0.1)            # an M118 echo
+    assert p.state == "ready" and not [e for e in p.take_events() if isinstance(e, Fatal)]
+    p.receive("\xfe\x00start", 0.2)               # a reboot, boot noise in front
+    assert [e.kind for e in p.take_events() if isinstance(e, Fatal)] == ["reset"]
+
+
+@pytest.mark.parametrize("advanced", [True, False])
+def test_a_resend_of_a_line_taken_long_ago_is_a_reset_never_a_resend(advanced):
+    p = ready(window=4)
+    for i in range(200):
+        p.send(f"G1 X{i}", i)
+    for _ in range(150):                       # the printer takes 150 lines
+        p.receive(f"ok N{p.acked_through + 1}" if advanced else "ok", 0.1)
+    sent_lines(p)
+    p.receive("Error:Line Number is not Last Line Number+1, Last Line: 0", 0.2)
+    p.receive("Resend: 1", 0.2)                # the board rebooted, its 'start' lost
+    p.receive("ok", 0.2)
+    p.tick(0.5)
+    assert sent_lines(p) == []                 # line 1 (M115) and on are not sent again
+    assert p.state == "ready"                  # once could be a garbled number
+    p.receive("Error:Line Number is not Last Line Number+1, Last Line: 0", 0.6)
+    p.receive("Resend: 1", 0.6)
+    fatal = [e for e in p.take_events() if isinstance(e, Fatal)]
+    assert [f.kind for f in fatal] == ["reset"] and "line 1, which it took already" in fatal[0].message
+    assert p.take_output() == b"M104 S0\nM140 S0\n"      # heaters off, unnumbered
+    assert p.state == "halted"
+
+
+def test_a_resend_outside_the_history_or_never_sent_ends_within_two_tries():
+    for k in (5, 10_000):
+        p = ready(window=2, history=50)
+        for i in range(300):
+            p.send(f"G1 X{i}", i)
+            p.receive(f"ok N{p.acked_through + 1}", 0.1)
+        sent_lines(p)
+        for t in range(2):
+            p.receive(f"Resend: {k}", 0.2 + t)
+            p.tick(0.3 + t)
+            assert not [x for x in sent_lines(p) if x.startswith("N")]   # nothing resent
+        assert [e.kind for e in p.take_events() if isinstance(e, Fatal)] == ["reset"]
+
+
+def test_renumbers_is_marlins_strstr():
+    assert renumbers("M110 N5") and renumbers("M117 type M110 N1 to reset")
+    assert not renumbers("M117 hello") and not renumbers("G1 X110")
+
+
+def test_busy_says_why():
+    p = ready()
+    p.send("M0", 0)
+    sent_lines(p)
+    p.receive("echo:busy: paused for user", 0.1)
+    assert p.busy and p.busy_why == "paused for user"
+    p.receive("busy: processing", 0.2)
+    assert p.busy_why == "processing"

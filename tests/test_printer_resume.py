@@ -55,6 +55,24 @@ def test_reset_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     assert e_set == "G92 E" + confirmed_moves[-1].split("E")[1].rstrip("0").rstrip(".")
 
 
+@pytest.mark.parametrize("says, why", [("\xfe\x00start", "restarted ('start' received)"),
+                                       ("\xfe\x00st\xffrt", "line numbers changed")])
+def test_a_reset_whose_start_is_noisy_or_lost_is_a_reset_never_a_resend_from_line_1(tmp_path, says,
+                                                                                     why):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 3000, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=1200, reset_says=says)) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        res = emu.stop()
+    assert first.outcome == "reset" and why in row1["message"], row1["message"]
+    assert f"foamslicer print --resume {first.job_id}" in row1["message"]
+    executed = res["executed"]
+    assert executed.count("G28") == 1 and executed.count("M115") == 1     # nothing ran twice
+    done = job_moves(executed, moves)
+    assert done == moves[:len(done)] and len(done) < 1200
+
+
 def test_disconnect_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     """The cable comes out; the board runs on through its buffer; plugged in
     again (a new device node), the resume asks it where it stands."""

@@ -221,6 +221,9 @@ def test_emergency_stop_reaches_the_printer_at_once(tmp_path):
         res = emu.stop()
     assert result.outcome == "emergency" and row["outcome"] == "emergency"
     assert "the printer confirmed: Error:Printer halted" in row["message"]
+    transcript = (tmp_path / "db.sqlite-jobs" / f"{result.job_id}.log").read_text()
+    assert "# M112 written to the port at once by the emergency stop" in transcript
+    assert transcript.count("> M112") == 2            # that one, then the job loop's
     assert res["stats"]["halted"] == 1
     assert "M112" not in res["executed"]            # taken by the emergency parser
     assert len(res["executed"]) < 2000
@@ -623,3 +626,66 @@ def test_a_job_log_locked_to_the_end_is_one_line_and_the_prints_exit_code(tmp_pa
     assert "Traceback" not in err
     assert len([ln for ln in err.splitlines() if "could not be written" in ln]) == 1
     assert job_moves(res["executed"], moves) == moves
+
+
+def test_a_printer_line_that_only_begins_with_start_does_not_end_the_job(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 300, heat=False)
+    text = gcode.read_text().replace("G92 E0\n", "G92 E0\nM118 Starting layer 2\n")
+    gcode.write_text(text)
+    with EmulatorProcess(baud=500_000) as emu:
+        result, row = run_job(tmp_path, emu, gcode)
+        res = emu.stop()
+    assert result.outcome == "done", result.message
+    assert job_moves(res["executed"], moves) == moves
+
+
+def test_a_command_holding_m110_is_refused_before_the_port_opens(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 50, heat=False)
+    lines = gcode.read_text().splitlines(keepends=True)
+    lines.insert(12, "M117 type M110 N1 to reset\n")
+    gcode.write_text("".join(lines))
+    with pytest.raises(UserError, match=r"line 13: the command 'M117 type M110 N1 to reset' holds 'M110'"):
+        PrintJob(str(gcode), "/dev/null", log=JobLog(tmp_path / "db.sqlite"))
+
+
+def test_a_line_refused_for_ever_names_its_file_line_and_turns_the_heaters_off(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 200, heat=True)
+    lines = gcode.read_text().splitlines(keepends=True)
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("G1 X100."))
+    lines.insert(at, "M117 a status message too long for a firmware that keeps sixty\n")
+    gcode.write_text("".join(lines))
+    # a firmware that keeps 60 bytes of a line (a small MAX_CMD_SIZE): that line is refused for ever
+    with EmulatorProcess(baud=500_000, max_line=60, heat_rate=5000.0) as emu:
+        result, row = run_job(tmp_path, emu, gcode, config=Config(connect_timeout=1.0,
+                                                                 response_timeout=0.5,
+                                                                 resend_timeout=0.1))
+        res = emu.stop()
+    assert result.outcome == "failed" and row["outcome"] == "failed"
+    assert row["message"].startswith(f"file line {at + 1}: the printer refused line N")
+    assert row["message"].endswith("; end sequence sent")
+    assert res["executed"][-8:] == END_SEQUENCE
+    assert res["temps"]["T"][1] == 0.0 and res["temps"]["B"][1] == 0.0
+    assert job_moves(res["executed"], moves) == moves[:100]
+
+
+def test_the_user_is_told_when_the_printer_waits_for_them(tmp_path):
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 300, heat=False)
+    text = gcode.read_text().replace("G92 E0\n", "G92 E0\nM0\n")
+    gcode.write_text(text)
+    text = gcode.read_text().replace("G1 X150.", "M118 //action:notification Insert filament\nG1 X150.", 1)
+    gcode.write_text(text)
+    messages, states = [], []
+    with EmulatorProcess(baud=500_000, press_after=1.0) as emu:
+        result, row = run_job(tmp_path, emu, gcode, on_message=messages.append,
+                              on_progress=lambda p: states.append(p.state), progress_interval=0.05)
+        res = emu.stop()
+    assert result.outcome == "done", result.message
+    assert job_moves(res["executed"], moves) == moves
+    assert messages.count("the printer waits: M0/1 Break Called; press its button to go on") == 1
+    assert "printer: Insert filament" in messages
+    assert states.count("waiting for user") >= 5           # shown for the second it waits
+    assert states[-1] == "printing"
