@@ -14,7 +14,9 @@ of :func:`slicer.gcodeparse.read_move_batches` through a model of Marlin 2's mot
 - The speed at a junction is the junction-deviation limit (``junction_deviation`` in mm, Marlin's
   default, with JD_HANDLE_SMALL_SEGMENTS' arc estimate for sub-millimetre segments) or, when it is
   None, the classic-jerk limit (CLASSIC_JERK: per-axis speed changes within M205 X/Y/Z/E, the
-  "safe speed" a block may start from at rest).
+  "safe speed" a block may start from at rest). With ``junction_from_file`` (the firmware's kind
+  unknown) the file's M205 lines choose, from where they stand: X/Y jerk without J, classic jerk;
+  J, junction deviation. With ``reprapfirmware``, M203 and M566 (its jerk) are read in mm/min.
 - Look-ahead: each block runs with the trapezoid planned when it starts, when the ring buffer holds
   it and the blocks behind it (BLOCK_BUFFER_SIZE − 2 in all: one slot is always free and the slot it
   freed is not yet refilled); the last block of the plan ends at MINIMUM_PLANNER_SPEED. Entry speeds
@@ -68,7 +70,7 @@ CHUNK = 16384                       # lines read at a time
 BATCH = 8192                        # blocks worked out at a time
 ARC_POINTS = 1 << 17                # arcs' chords planned at a time
 _SYNC = frozenset(("M400", "M109", "M190"))
-_SETTINGS = frozenset(("M92", "M201", "M203", "M204", "M205", "M220", "M221"))
+_SETTINGS = frozenset(("M92", "M201", "M203", "M204", "M205", "M220", "M221", "M566"))
 
 
 @dataclass
@@ -95,6 +97,14 @@ class MachineLimits:
     arc_circle_segments: int = 72            # MIN_CIRCLE_SEGMENTS: at least this many a full turn
     feedrate_percent: float = 100.0          # M220
     flow_percent: float = 100.0              # M221
+    # The firmware's kind not known (no printer profile): from an M205 that sets X or Y jerk without J
+    # (before any J) on, junctions are planned with classic jerk (junction_deviation None), as the
+    # file's writer meant (PrusaSlicer's own estimate plans so); from an M205 J on, with that junction
+    # deviation, and the file's M205 lines no longer switch it.
+    junction_from_file: bool = False
+    # RepRapFirmware's G-code: M203 and M566 (its jerk, "instantaneous speed changes") in mm/min; M205 J
+    # is left out (set junction_deviation None: RRF plans with jerk, as PrusaSlicer times it).
+    reprapfirmware: bool = False
 
 
 @dataclass(frozen=True)
@@ -331,9 +341,25 @@ class _Planner:
             max_entry2[start] = 0.0
         else:
             max_entry2 = self._classic_jerk([d * inv_secs for d in (dx, dy, dz, de)], vn2, prev_vn2, start, prm)
+        if self.lim.junction_from_file:         # the file may switch: the other kind's last block too
+            self._note_last(dx[-1], dy[-1], dz[-1], de[-1], float(length[-1]), float(inv_secs[-1]), prm)
         self.prev_vn2 = float(vn2[-1])
         self.count += n
         return length, accel, vn2, max_entry2, 2.0 * accel * length, layer, feature, has_e & ~e_only
+
+    def _note_last(self, dx, dy, dz, de, length, inv_secs, prm) -> None:
+        """What the junction kind not in use keeps of the last block (its direction, or its axes'
+        speeds and safe speed), for the block after a switch (``MachineLimits.junction_from_file``)."""
+        d = (float(dx), float(dy), float(dz), float(de))
+        if self.lim.junction_deviation is not None:
+            speed = tuple(v * inv_secs for v in d)
+            jerk = [float(j[-1]) if isinstance(j, np.ndarray) else j for j in prm[_JERK]]
+            over = max(abs(v) / j if j > 0 else (math.inf if v else 0.0) for v, j in zip(speed, jerk))
+            self.prev_speed = speed
+            self.prev_safe = length * inv_secs / over if over > 1.0 else length * inv_secs
+        else:
+            norm = math.sqrt(sum(v * v for v in d)) if d[3] != 0.0 else length
+            self.prev_unit = tuple(v / norm for v in d)
 
     def _junction_deviation(self, dx, dy, dz, de, length, accel, vn2, prev_vn2, prm):
         """Marlin's junction deviation: v² = a δ sin(θ/2) / (1 − sin(θ/2)) for the angle θ between the
@@ -467,17 +493,17 @@ def _drop_short(xs, ys, zs, es, short, steps):
 def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
     """Change ``lim`` as Marlin's M92/M201/M203/M204/M205/M220/M221 handlers do (a steps/mm, maximum
     acceleration or feedrate, an acceleration or a feedrate percentage of 0 or less, a negative jerk
-    or flow is left out: the firmware would divide by it or run backwards)."""
-    p = {k: v for k, v in cmd.params.items() if v is not None}
-    if cmd.code in ("M204", "M220"):
-        p = {k: v for k, v in p.items() if v > 0}
-    elif cmd.code in ("M205", "M221"):
-        p = {k: v for k, v in p.items() if v >= 0}
+    or flow is left out: the firmware would divide by it or run backwards); M205 switches the
+    junctions' kind as :func:`_junction_after` says; with ``reprapfirmware``, M203 and M566 (jerk) are
+    in mm/min, and M566 is otherwise ignored, as Marlin ignores it."""
+    p = _words(cmd)
 
     def axes(old, positive=True):
         return tuple(p[a] if a in p and (p[a] > 0 or not positive) else v for a, v in zip("XYZE", old))
 
     c = cmd.code
+    if lim.reprapfirmware and c in ("M203", "M566"):       # mm/min
+        p = {k: v / 60.0 for k, v in p.items()}
     if c == "M92":
         lim.steps_per_mm = axes(lim.steps_per_mm)
     elif c == "M201":
@@ -496,8 +522,13 @@ def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
         lim.min_travel_feedrate = p.get("T", lim.min_travel_feedrate)
         if "B" in p:
             lim.min_segment_time = p["B"] * 1e-6
-        if lim.junction_deviation is not None and 0.01 <= p.get("J", 0.0) <= 0.3:
-            lim.junction_deviation = p["J"]
+        jd = _junction_after(lim, cmd)
+        if lim.junction_from_file and jd is not None and jd == p.get("J"):
+            lim.junction_from_file = False             # a J taken: a junction-deviation firmware's file
+        lim.junction_deviation = jd
+    elif c == "M566":                                  # RepRapFirmware's jerk (mm/min, made mm/s above)
+        if lim.reprapfirmware:
+            lim.jerk = axes(lim.jerk, positive=False)
     elif c == "M220":
         if "B" in cmd.params:
             backup[:] = [lim.feedrate_percent]
@@ -506,6 +537,31 @@ def _apply(lim: MachineLimits, cmd: Command, backup: list[float]) -> None:
         lim.feedrate_percent = p.get("S", lim.feedrate_percent)
     elif c == "M221":
         lim.flow_percent = p.get("S", lim.flow_percent)
+
+
+def _words(cmd: Command) -> dict[str, float]:
+    """A settings command's words that its handler takes (:func:`_apply`)."""
+    p = {k: v for k, v in cmd.params.items() if v is not None}
+    if cmd.code in ("M204", "M220"):
+        p = {k: v for k, v in p.items() if v > 0}
+    elif cmd.code in ("M205", "M221", "M566"):
+        p = {k: v for k, v in p.items() if v >= 0}
+    return p
+
+
+def _junction_after(lim: MachineLimits, cmd: Command) -> float | None:
+    """The junction deviation (None: classic jerk) after the M205 ``cmd``: its J where the firmware
+    plans with junction deviation (or may: ``junction_from_file``) and J is within Marlin's 0.01 to
+    0.3 mm; classic jerk where it sets X or Y jerk without J and the firmware's kind is the file's."""
+    p = _words(cmd)
+    j = p.get("J")
+    if lim.reprapfirmware:
+        return lim.junction_deviation
+    if j is not None and 0.01 <= j <= 0.3 and (lim.junction_deviation is not None or lim.junction_from_file):
+        return j
+    if lim.junction_from_file and j is None and ("X" in p or "Y" in p):
+        return None
+    return lim.junction_deviation
 
 
 def _arc_segments(m, lim: MachineLimits) -> int:
@@ -632,6 +688,9 @@ class Estimator:
                 if m.code in _SYNC:
                     plan.sync()
                 else:
+                    if m.code == "M205" and lim.junction_from_file and (
+                            (_junction_after(lim, m) is None) != (lim.junction_deviation is None)):
+                        plan.flush(final=False)      # the points so far are planned with the old kind
                     _apply(lim, m, self.backup)
                     plan.settings_changed()
                 continue

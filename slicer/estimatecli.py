@@ -2,9 +2,13 @@
 
 Any slicer's Marlin G-code (PrusaSlicer, SuperSlicer, Orca, Cura, foamslicer, or written by hand) is
 replayed once through :mod:`slicer.estimate` (Marlin 2's planner: trapezoids, junction deviation or
-classic jerk, look-ahead), with the firmware's limits from ``--printer``'s profile (Marlin 2.1's
-defaults without one), which the file's own M201/M203/M204/M205 lines change from where they stand,
-as they do on the printer. The report: the total, what the file says of its own time, the time per
+classic jerk, look-ahead), with the firmware's limits from ``--printer``'s profile, which the file's
+own M201/M203/M204/M205 lines change from where they stand, as they do on the printer. Without one
+(and for a file that names no foamslicer profile) the firmware is the file's, as PrusaSlicer's own
+estimate takes it (:func:`_file_limits`): the machine limits of PrusaSlicer's settings block at its
+end (else Marlin 2.1's defaults), classic jerk for a file that sets jerk and no junction deviation
+or is Marlin 1's, RepRapFirmware's M203/M566 in mm/min; a given ``--printer`` says what the firmware
+is. The report: the total, what the file says of its own time, the time per
 ``;TYPE:`` feature and per layer, and the filament (length, volume, weight); ``--layers`` adds a line
 per layer, ``--json`` writes it all as one JSON object for scripts (a list of them for several
 files; strict JSON: a figure that is no finite number, which would be the estimator's bug, stops the
@@ -38,6 +42,9 @@ _VERSION = re.compile(r"^(\S+)(?:\s+(\d\S*))?")
 _PROGRESS_BYTES = 16 * 2 ** 20           # a bar on a terminal for files larger than this
 _LINES_PER_TICK = 65536
 _LIMIT_CODES = frozenset(("M201", "M203", "M204", "M205"))
+_TAIL_BYTES = 1 << 20                    # PrusaSlicer's settings block is within the file's last MiB
+# PrusaSlicer's flavors whose machine limits its own estimate uses (GCodeProcessor::apply_config)
+_LIMIT_FLAVORS = ("marlin", "marlin2", "reprapfirmware")
 
 
 @dataclass
@@ -68,7 +75,6 @@ class _Scan:
         self.generator: str | None = None
         self.stated: float | None = None
         self.sets_limits = False
-        self.sets_jerk = False
         self.keys: dict[str, str] = {}
 
     def lines(self, fh, size: int, bar):
@@ -78,8 +84,6 @@ class _Scan:
                 self._comment(line)
             elif line[:4].upper() in _LIMIT_CODES and not line[4:5].isdigit():
                 self.sets_limits = True
-                if line[3] == "5" and re.search(r"[XY]\s*\d", line.partition(";")[0][4:], re.IGNORECASE):
-                    self.sets_jerk = True
             if bar is not None and n % _LINES_PER_TICK == 0:
                 done = int(100 * fh.buffer.tell() / size)
                 while bar.done < done:
@@ -112,11 +116,72 @@ def _first_number(text: str | None) -> float | None:
     return v if math.isfinite(v) and v > 0 else None
 
 
+def _slicer_settings(path: str) -> dict[str, str]:
+    """The ``; key = value`` settings block that PrusaSlicer (SuperSlicer, Slic3r) writes at a file's
+    end, read from its last MiB (empty where there is none)."""
+    from .postprocess import PRUSA, read_config
+
+    with open_input(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        fh.seek(max(0, size - _TAIL_BYTES))
+        tail = fh.read().decode("utf-8", "replace").splitlines()
+    return read_config(tail, PRUSA)
+
+
+def _file_limits(cfg: dict[str, str]) -> tuple[MachineLimits, str, list[str]]:
+    """The limits of a file estimated without a printer profile: Marlin 2.1's defaults, or the
+    machine limits of the slicer's settings (``cfg``, PrusaSlicer's names: the first of each
+    normal,silent pair) where its own estimate uses them; the firmware's kind from its
+    ``gcode_flavor``: Marlin 1 (``marlin``) and RepRapFirmware plan with jerk, RepRapFirmware's
+    M203/M566 are in mm/min; for another, the file's jerk or junction deviation decides
+    (``MachineLimits.junction_from_file``). Also the limits in words, and notes for the report."""
+    lim, notes = MachineLimits(), []
+    flavor, usage = cfg.get("gcode_flavor", ""), cfg.get("machine_limits_usage", "")
+
+    def num(key: str, old: float, positive: bool = True) -> float:
+        try:
+            v = float(cfg.get(key, "").split(",")[0])
+        except ValueError:
+            return old
+        return v if math.isfinite(v) and (v > 0 or not positive and v >= 0) else old
+
+    def axes(what: str, old, positive: bool = True):
+        return tuple(num(f"machine_max_{what}_{a}", v, positive) for a, v in zip("xyze", old))
+
+    own = flavor in _LIMIT_FLAVORS and usage in ("emit_to_gcode", "time_estimate_only")
+    if own:
+        lim.max_feedrate = axes("feedrate", lim.max_feedrate)
+        lim.max_acceleration = axes("acceleration", lim.max_acceleration)
+        lim.jerk = axes("jerk", lim.jerk, positive=False)
+        lim.acceleration = num("machine_max_acceleration_extruding", lim.acceleration)
+        lim.retract_acceleration = num("machine_max_acceleration_retracting", lim.retract_acceleration)
+        lim.travel_acceleration = (lim.acceleration if flavor == "marlin"      # Marlin 1: no travel's own
+                                   else num("machine_max_acceleration_travel", lim.travel_acceleration))
+        if flavor != "reprapfirmware":              # (RepRapFirmware has no minimum feedrates)
+            lim.minimum_feedrate = num("machine_min_extruding_rate", 0.0, positive=False)
+            lim.min_travel_feedrate = num("machine_min_travel_rate", 0.0, positive=False)
+        lim.junction_deviation = num("machine_max_junction_deviation", 0.0) or None    # none set: jerk
+        notes.append(f"the machine limits are those of the slicer's settings at the file's end (machine_max_*, "
+                     f"machine_limits_usage = {usage}), then the file's own M201-M205 lines: give --printer "
+                     "for your printer's own")
+    if flavor == "reprapfirmware":
+        lim.reprapfirmware, lim.junction_deviation = True, None
+        notes.append("RepRapFirmware G-code (gcode_flavor = reprapfirmware): M203 and M566 (jerk) read in mm/min, "
+                     "junctions planned with jerk (M566), as RepRapFirmware and PrusaSlicer's estimate do")
+    elif flavor == "marlin":
+        lim.junction_deviation = None
+        notes.append("Marlin 1 G-code (gcode_flavor = marlin): junctions planned with classic jerk, as Marlin 1 "
+                     "and PrusaSlicer's estimate do")
+    else:
+        lim.junction_from_file = True
+    how = (f"junction deviation {lim.junction_deviation:g} mm" if lim.junction_deviation is not None
+           else "classic jerk {:g}/{:g} mm/s".format(*lim.jerk[:2]))
+    if own:
+        return lim, f"the slicer's machine limits in the file ({flavor}): {how}, {lim.acceleration:g} mm/s²", notes
+    return lim, f"Marlin 2.1's defaults: {how}, {lim.acceleration:g} mm/s²", notes
+
+
 def _limits(printer) -> tuple[MachineLimits, str]:
-    if printer is None:
-        lim = MachineLimits()
-        return lim, (f"Marlin 2.1's defaults: junction deviation {lim.junction_deviation:g} mm, "
-                     f"{lim.acceleration:g} mm/s²")
     from .gcode import planner_limits
 
     lim = planner_limits(printer)
@@ -159,7 +224,12 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     text = head.decode("utf-8", "replace")
     foam = foam_features(text)
     sliced_for = _sliced_for(text) if printer is None else None
-    lim, limits = _limits(printer or sliced_for)
+    notes, cfg = [], {}
+    if printer is None and sliced_for is None:      # the firmware's limits and kind from the file
+        cfg = _slicer_settings(path)
+        lim, limits, notes = _file_limits(cfg)
+    else:
+        lim, limits = _limits(printer or sliced_for)
     if sliced_for is not None:
         limits = limits.replace(" profile:", " profile (the file was sliced for it):", 1)
         printer = sliced_for
@@ -176,19 +246,20 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     e: Estimate = est.result()
     if e.moves == 0:
         raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
-    notes = []
     diameter = printer.filament_diameter if printer is not None else _first_number(scan.keys.get("filament_diameter"))
     if diameter is None:
         diameter = 1.75
         notes.append("the filament's diameter taken as 1.75 mm (the file does not say; --printer gives it)")
     density = material.density if material is not None else _first_number(scan.keys.get("filament_density"))
     cm3 = e.filament_mm * math.pi * diameter ** 2 / 4 / 1000
-    if printer is None and not scan.sets_limits:
+    if printer is None and not scan.sets_limits and not limits.startswith("the slicer's"):
         notes.append("the file sets no machine limits (M201/M203/M204/M205), so Marlin 2.1's defaults stand "
                      "in for them: give --printer for your printer's own limits")
-    if printer is None and scan.sets_jerk and lim.junction_deviation is not None:
-        notes.append("the file sets classic jerk (M205 X/Y), which Marlin 2 ignores unless built with "
-                     "CLASSIC_JERK: give --printer with a classic-jerk profile (e.g. prusa-mk3s) for such a printer")
+    if lim.junction_from_file and est.lim.junction_deviation is None:
+        notes.append("junctions planned with classic jerk: the file sets jerk (M205 X/Y, or its slicer's "
+                     "machine_max_jerk_*) and no junction deviation (M205 J), as for a firmware built with "
+                     "CLASSIC_JERK (Prusa's, Marlin 1; PrusaSlicer's estimate plans so too): give --printer with "
+                     "a junction-deviation profile (e.g. generic-marlin) for a Marlin 2 without it")
     kinds = {f: "foam" if f in foam else feature_class(f) for f in e.per_feature_s}
     return Report(path=path, total_s=e.total_s, per_layer_s=e.per_layer_s, per_feature_s=e.per_feature_s,
                   per_layer_feature_s=e.per_layer_feature_s, feature_kinds=kinds, filament_mm=e.filament_mm,
@@ -378,8 +449,9 @@ def add_estimate_command(sub) -> None:
     sp.add_argument("--printer", metavar="PROFILE",
                     help="printer profile (name under profiles/printers or a path) whose firmware limits, "
                          "jerk or junction deviation and arc segments the estimate uses, and whose filament "
-                         "diameter gives the volume (default: Marlin 2.1's defaults, then the file's own "
-                         "M201/M203/M204/M205)")
+                         "diameter gives the volume (default: the file's own firmware: PrusaSlicer's machine "
+                         "limits at its end or Marlin 2.1's defaults, classic jerk where it sets jerk and no "
+                         "junction deviation, then its M201/M203/M204/M205)")
     sp.add_argument("--material", metavar="PROFILE",
                     help="material profile (profiles/materials) whose density gives the filament's weight "
                          "(default: the file's filament_density, where it says)")

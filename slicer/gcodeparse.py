@@ -13,7 +13,9 @@ post-processor. It applies the modal state the way Marlin 2 documents it
 - ``G0``/``G1`` lines, ``G2``/``G3`` arcs (clockwise/counter-clockwise in the XY plane, centre from
   ``I``/``J`` offsets or from a radius ``R``, negative for the arc over 180°; start = end is a full circle;
   Z moves along as a helix), ``G4`` dwell (``P`` ms or ``S`` s, S winning), ``G28`` homing (the named
-  axes, or all, go to 0 and lose their G92 offset), ``G10``/``G11`` firmware retract/recover.
+  axes, or all, go to 0 and lose their G92 offset), ``G10``/``G11`` firmware retract/recover (a ``G10``
+  with a P, R or L word is RepRapFirmware's tool temperatures or offsets, ``G10 S200 P0``, or
+  LinuxCNC's offsets, and is read past: Marlin's G10 takes S alone).
 - ``F`` sticks (also alone on a line) and starts as Marlin's 1500 mm/min; ``T<n>`` tool changes are
   read past; ``N<n>`` line numbers and ``*<checksum>`` are stripped, comments after ``;`` and in
   ``( )`` ignored.
@@ -429,7 +431,7 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
             unit = INCH
         elif code == "G21":
             unit = 1.0
-        elif code == "G10" or code == "G11":
+        elif code == "G11" or code == "G10" and not ("P" in p or "R" in p or "L" in p):
             yield Move(no, x, y, z, e, x, y, z, e, f, code, layer, feature, 0.0, width)
         elif code == "F":
             if (p.get("F") or 0.0) > 0.0:

@@ -254,6 +254,50 @@ def test_machine_settings_from_the_file():
     assert lim.max_feedrate[0] == 300.0 and lim.travel_acceleration == 1000.0
 
 
+def test_the_files_own_m205_chooses_jerk_or_junction_deviation(tmp_path):
+    """``junction_from_file`` (no printer profile): PrusaSlicer's Marlin 2 file sets jerk (M205 X/Y) and
+    no J, and is planned with classic jerk, as if the caller had said so; an M205 J after it, with
+    junction deviation; a J once given stands (the file is a junction-deviation firmware's)."""
+    g = slice_mesh(box_mesh((15, 15, 5)), tmp_path, "cube", "--fill-density", "20%")
+    lines = g.read_text().splitlines(keepends=True)
+    auto = MachineLimits(junction_from_file=True)
+    assert any(ln.startswith("M205 X") for ln in lines) and not any(ln.startswith("M205 J") for ln in lines)
+    assert estimate(lines, auto).total_s == estimate(lines, MachineLimits(junction_deviation=None)).total_s
+    at = next(k for k, ln in enumerate(lines) if ln.startswith("M205 X")) + 1
+    with_j = lines[:at] + ["M205 J0.02\n"] + lines[at:]
+    jd = estimate(with_j, auto).total_s
+    assert jd == estimate(lines, MachineLimits(junction_deviation=0.02)).total_s
+    assert jd != estimate(lines, auto).total_s
+    later = lines[:at - 1] + ["M205 J0.02\n"] + lines[at - 1:]          # J first, then X/Y: still J
+    assert estimate(later, auto).total_s == jd
+    # A file without M205 keeps the default (junction deviation), and a known firmware's kind stands.
+    plain = [ln for ln in lines if not ln.startswith("M205")]
+    assert estimate(plain, auto).total_s == estimate(plain, MachineLimits()).total_s
+    assert estimate(lines, MachineLimits()).total_s == estimate(plain, MachineLimits()).total_s
+
+
+def test_a_g10_with_tool_words_is_no_firmware_retract():
+    """RepRapFirmware's ``G10 S200 P0`` (PrusaSlicer's ``; set temperature``) and G10 L offsets set a
+    tool, not a retraction (postprocess takes a file with G10 as firmware-retracting); Marlin's G10 and
+    G10 S1 retract."""
+    lines = ["G10 S200 P0", "G10 P0 R150 S210", "G10 L2 P1 X0 Y0", "G10", "G10 S1", "G11"]
+    assert [m.kind for m in read_moves(lines)] == ["G10", "G10", "G11"]
+    assert [m.kind for m in read_move_batches(lines)] == ["G10", "G10", "G11"]
+
+
+def test_reprapfirmware_feedrates_and_jerk_are_in_mm_per_min():
+    """RepRapFirmware's M203 and M566 are in mm/min (PrusaSlicer writes ``M203 X2400 ; mm / min``);
+    Marlin's M203 is in mm/s and Marlin ignores M566."""
+    rrf = MachineLimits(reprapfirmware=True, junction_deviation=None)
+    square = ["G1 X50 Y50 F18000", *SQUARE * 5]
+    got = estimate(["M203 X3000 Y2400 Z720", "M566 X480 Y600 E150", *square], rrf).total_s
+    marlin = estimate(["M203 X50 Y40 Z12", "M205 X8 Y10 E2.5", *square], MachineLimits(junction_deviation=None))
+    assert got == marlin.total_s
+    classic = MachineLimits(junction_deviation=None)
+    assert estimate(["M566 X60 Y60", *square], classic).total_s == estimate(square, classic).total_s
+    assert estimate(["M205 J0.2", *square], rrf).total_s == estimate(square, rrf).total_s   # no J in RRF
+
+
 
 @pytest.mark.parametrize("bad, same", [
     ("G1 X10 F0", "G1 X10"), ("G1 X10 F-100", "G1 X10"), ("G1 X10 Fnan", "G1 X10"), ("G1 X10 FINF", "G1 X10"),
@@ -453,9 +497,14 @@ class _Reference:
         else:
             accel /= max(1.0, max(abs(v) / a for v, a in zip(d, lim.max_acceleration)) * accel / length)
         start = not queued or self.prev_vn2 < 1e-12
+        # Both kinds' view of the last block kept, for a file that switches (junction_from_file).
+        n = math.sqrt(sum(v * v for v in d)) if d[3] else length
+        unit, prev_unit, self.prev_unit = [v / n for v in d], self.prev_unit, [v / n for v in d]
+        speed, vn = [v * inv for v in d], math.sqrt(vn2)
+        safe = vn / max(1.0, max(abs(v) / j for v, j in zip(speed, lim.jerk)))
+        prev, prev_safe, self.prev_speed, self.prev_safe = self.prev_speed, self.prev_safe, speed, safe
         if lim.junction_deviation is not None:
-            n = math.sqrt(sum(v * v for v in d)) if d[3] else length
-            unit, prev, self.prev_unit = [v / n for v in d], self.prev_unit, [v / n for v in d]
+            prev = prev_unit
             if start:
                 j2 = 0.0
             else:
@@ -474,9 +523,6 @@ class _Reference:
                         j2 = min(j2, length * ja / max(math.acos(-cos), 0.033))
                     j2 = min(j2, vn2, self.prev_vn2)
         else:
-            speed, vn = [v * inv for v in d], math.sqrt(vn2)
-            safe = vn / max(1.0, max(abs(v) / j for v, j in zip(speed, lim.jerk)))
-            prev, prev_safe, self.prev_speed, self.prev_safe = self.prev_speed, self.prev_safe, speed, safe
             if start:
                 j2 = safe * safe
             else:
@@ -571,8 +617,9 @@ def programs(draw):
 
 
 @pytest.mark.parametrize("limits", [limits(), limits(junction_deviation=None), MachineLimits(),
-                                    MachineLimits(junction_deviation=None, block_buffer_size=8)],
-                         ids=["jd", "classic", "marlin-jd", "classic-buffer-8"])
+                                    MachineLimits(junction_deviation=None, block_buffer_size=8),
+                                    limits(junction_from_file=True)],
+                         ids=["jd", "classic", "marlin-jd", "classic-buffer-8", "from-file"])
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(program=programs())
 def test_same_as_a_block_by_block_planner(limits, program):

@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+import shapely
 from gcode_samples import BGCODE, cura, orca
 from PIL import Image
 from prusaslicer import prusa_estimate, slice_mesh
@@ -19,7 +20,7 @@ from slicer.estimate import estimate
 from slicer.estimatecli import estimate_file, json_report
 from slicer.gcode import planner_limits
 from slicer.gcodeview import COLORS
-from slicer.mesh import box_mesh
+from slicer.mesh import box_mesh, extrude_polygon
 from slicer.profiles import load_material, load_printer
 
 
@@ -110,12 +111,16 @@ def test_prusaslicer_gcode_against_its_own_estimate(tmp_path):
 def test_a_postprocessed_files_sparse_infill_is_foam(tmp_path):
     g = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "box", "--fill-density", "20%")
     before = report(g)
+    generic_before = report(g, "--printer", "generic-marlin")["total_s"]
     assert before["feature_kinds"]["Internal infill"] == "infill"
     assert main(["postprocess", str(g), "--cell", "3", "--quiet"]) == 0
     after = report(g)
     assert after["feature_kinds"]["Internal infill"] == "foam"
-    # postprocess moved the file's own figure by what the foam added (to the second it is written in)
-    assert after["stated_s"] - before["stated_s"] == pytest.approx(after["total_s"] - before["total_s"], abs=1.0)
+    # postprocess moved the file's own figure by what the foam added (to the second it is written in),
+    # as remaining.timeline estimates it: Marlin 2.1's defaults (the generic Marlin profile's), then
+    # the file's M201-M205 (the command alone plans this file with its jerk, as PrusaSlicer does).
+    assert after["stated_s"] - before["stated_s"] == pytest.approx(
+        report(g, "--printer", "generic-marlin")["total_s"] - generic_before, abs=1.0)
 
 
 def test_cura_and_orca_statements_are_read(tmp_path):
@@ -138,12 +143,13 @@ def test_layers_lines_and_notes(mk3s_gcode, tmp_path):
     rows = [ln.split() for ln in r.stdout.splitlines() if ln[:7].strip().isdigit()]
     assert [int(x[0]) for x in rows] == list(range(len(rows))) and len(rows) > 50
     assert "the file says" in r.stdout and "this estimate is" in r.stdout
-    # A file that sets jerk, estimated as a junction-deviation Marlin: the note says so.
+    # A file that sets jerk (M205 X/Y, no J), without a profile: planned with classic jerk, and the note says so.
     plain = tmp_path / "nohead.gcode"
     plain.write_text("".join(ln for ln in mk3s_gcode.read_text().splitlines(keepends=True)
                              if not ln.startswith("; foamslicer: printer")))
     r = run(str(plain))
-    assert r.returncode == 0 and "Marlin 2.1's defaults" in r.stdout and "CLASSIC_JERK" in r.stdout
+    assert r.returncode == 0 and "Marlin 2.1's defaults" in r.stdout
+    assert "note: junctions planned with classic jerk" in r.stdout and "CLASSIC_JERK" in r.stdout
 
 
 def test_plot_draws_a_bar_per_layer_by_feature(mk3s_gcode, tmp_path):
@@ -269,3 +275,49 @@ def test_a_full_standard_output_is_one_line_and_exit_1(mk3s_gcode, options):
                            stdout=full, stderr=subprocess.PIPE, text=True, timeout=300)
     assert r.returncode == 1 and r.stderr == "foamslicer: error: cannot write the standard output: " \
         "No space left on device\n", r.stderr
+
+
+# PrusaSlicer's files estimated without --printer: the firmware's limits and kind from the file, as
+# PrusaSlicer's own estimate takes them. Its figure is within 1% on these; 3% is the bar (the tester's
+# files were 13-31% over with junction deviation, 21.6% under without the settings' limits, 14.2%
+# under with RepRapFirmware's M203 read in mm/s).
+ACCELERATION_200 = tuple(a for axis in ("x", "y", "extruding", "travel")
+                         for a in (f"--machine-max-acceleration-{axis}", "200"))
+
+
+@pytest.mark.parametrize("flavor", ["marlin2", "marlin"])
+def test_prusaslicer_jerk_file_is_planned_with_classic_jerk(tmp_path, flavor):
+    """``M205 X10 Y10`` and no J (Marlin 2), or ``gcode_flavor = marlin`` (Marlin 1: jerk only)."""
+    g = slice_mesh(extrude_polygon(shapely.Point(0, 0).buffer(12, 128), 8), tmp_path, "cyl",
+                   "--gcode-flavor", flavor, *ACCELERATION_200)
+    rep = report(g)
+    assert rep["total_s"] == pytest.approx(prusa_estimate(g), rel=0.03)
+    assert "classic jerk 10/10 mm/s, 200 mm/s²" in rep["limits"]
+    why = "junctions planned with classic jerk" if flavor == "marlin2" else "gcode_flavor = marlin"
+    assert any(why in n for n in rep["notes"]) and not any("sets no machine limits" in n for n in rep["notes"])
+    # --printer says what the firmware is: its junction deviation, then the file's M201-M205.
+    lim = planner_limits(load_printer("generic-marlin"))
+    assert report(g, "--printer", "generic-marlin")["total_s"] == pytest.approx(estimate(g.read_text().splitlines(True), lim).total_s,
+                                                                                abs=1e-3)
+
+
+def test_time_estimate_only_limits_are_the_settings_at_the_files_end(tmp_path):
+    """``--machine-limits-usage time_estimate_only``: no M201-M205 lines, the limits in the settings."""
+    g = slice_mesh(box_mesh((20, 20, 10)), tmp_path, "box", "--machine-limits-usage", "time_estimate_only",
+                   *(a.replace("200", "300") for a in ACCELERATION_200))
+    text = g.read_text()
+    assert "\nM201 " not in text and "; machine_max_acceleration_x = 300" in text
+    rep = report(g)
+    assert rep["total_s"] == pytest.approx(prusa_estimate(g), rel=0.03)
+    assert rep["limits"].startswith("the slicer's machine limits in the file (marlin2): classic jerk")
+    assert any("machine_limits_usage = time_estimate_only" in n for n in rep["notes"])
+
+
+def test_reprapfirmware_file_reads_its_units(tmp_path):
+    """RepRapFirmware's ``M203 X2400 Y2400 ; mm / min`` and ``M566`` jerk are in mm/min."""
+    g = slice_mesh(box_mesh((20, 20, 10)), tmp_path, "box", "--gcode-flavor", "reprapfirmware",
+                   "--machine-max-feedrate-x", "40", "--machine-max-feedrate-y", "40")
+    assert "\nM203 X2400 Y2400 " in g.read_text() and "\nM566 " in g.read_text()
+    rep = report(g)
+    assert rep["total_s"] == pytest.approx(prusa_estimate(g), rel=0.03)
+    assert any("M203 and M566 (jerk) read in mm/min" in n for n in rep["notes"])
