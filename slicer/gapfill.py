@@ -6,8 +6,9 @@ loop at all: without gap fill it would not be printed.  Such gaps are
 filled along their medial axis, approximated by the Voronoi diagram of
 points spaced ``step`` apart along the gap's boundary (the Voronoi edges
 inside the gap, away from the boundary), with the bead as wide as the gap
-there: twice the distance to the boundary, within [min_width, max_width]
-(a segment is printed as wide as its narrower end).
+there (twice the distance to the boundary, within [min_width, max_width]),
+measured between the flat sides of the beads around it, plus its own round
+sides (a segment is printed as wide as its narrower end).
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ def medial_axis(poly, step: float, min_half: float) -> list[tuple[np.ndarray, np
     pts = np.unique(shapely.get_coordinates(boundary), axis=0)
     if len(pts) < 3:
         return []
+    # Points spaced evenly along a rectangle's sides lie four by four on circles about its middle, and
+    # GEOS's Voronoi diagram of many such points comes out wrong (a first layer's 0.24 mm gap round a
+    # tube lost its sides' axis): moved a millionth of the step, the same way every time, none is.
+    pts = pts + np.random.default_rng(0).uniform(-1e-6, 1e-6, pts.shape) * step
     edges = shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(pts), only_edges=True))
     if not len(edges):
         return []
@@ -58,16 +63,20 @@ def medial_axis(poly, step: float, min_half: float) -> list[tuple[np.ndarray, np
     return out
 
 
-def gap_fill(gaps, width: float, step: float = 0.1) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Beads (points (N, 2), widths (N,)) filling the gaps (a (multi)polygon) of an island.
+def gap_fill(gaps, width: float, height: float, step: float = 0.1) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Beads (points (N, 2), widths (N,)) filling the gaps (a (multi)polygon) of an island of layer
+    height ``height``.
 
-    Gaps narrower than half a bead width are left empty (they would only be
-    a trace of plastic), widths are capped at two beads, and pieces shorter
-    than a bead width are dropped.
+    A gap is measured between the flat sides of the beads around it (half a bead spacing from their
+    lines): a bead as wide as the gap plus ``width - spacing`` (its round sides) fills it, touching
+    them as two loops touch. Gaps narrower than a quarter of a bead width are left empty (they would
+    only be a trace of plastic; PrusaSlicer's classic gap fill goes down to 0.12 of a width), widths
+    are capped at two beads, and pieces shorter than a bead width are dropped.
     """
-    min_w, max_w = 0.5 * width, 2.0 * width
-    from .shells import opening
+    from .shells import bead_spacing, opening
 
+    min_w, max_w = 0.25 * width, 2.0 * width
+    flat = width - bead_spacing(width, height)
     gaps = opening(gaps, min_w / 2)
     out = []
     for poly in shapely.get_parts(gaps):
@@ -76,5 +85,5 @@ def gap_fill(gaps, width: float, step: float = 0.1) -> list[tuple[np.ndarray, np
         for c, half in medial_axis(poly, step, min_w / 2):
             length = float(np.hypot(*np.diff(c, axis=0).T).sum())
             if length >= width:
-                out.append((c, np.clip(2.0 * half, min_w, max_w)))
+                out.append((c, np.clip(2.0 * half + flat, min_w + flat, max_w)))
     return out

@@ -308,9 +308,14 @@ def island_perimeters(poly: shapely.Polygon, width: float, height: float, count:
         inner = opening(inner, width)
         from .gapfill import gap_fill as fill
 
-        beads = [shapely.LineString(ring).buffer(width / 2, quad_segs=4) for _, ring in loops]
-        rest = shapely.difference(poly, shapely.union_all(beads + [inner]))
-        gaps = fill(rest, width)
+        # The gaps are measured as beads lie side by side, by their flat sides: a loop covers half a
+        # bead spacing either side of its line, the inside reaches half a spacing in from the
+        # innermost loop, the outline lies (w - s) / 2 beyond (the outer loop's round side), as
+        # PrusaSlicer's classic gap fill measures them; gap_fill widens its beads by as much.
+        flat = (width - s) / 2
+        beads = [shapely.LineString(ring).buffer(s / 2, quad_segs=4) for _, ring in loops]
+        rest = shapely.difference(inset(poly, flat), shapely.union_all(beads + [inset(inner, -flat)]))
+        gaps = fill(rest, width, height)
     return Island(outline=poly, loops=loops, inner=inner, gaps=gaps)
 
 
@@ -407,8 +412,9 @@ def split_infill(inner, solid_mask, width: float, overlap: float):
 
     Both together are the inside of the innermost perimeter, shrunk so that
     a bead on their boundary overlaps it by ``overlap`` widths.  Solid areas
-    are grown by one bead into the sparse region (so skins are anchored), and
-    sparse leftovers narrower than two beads join the solid.
+    are grown by one bead into the sparse region (so skins are anchored),
+    solid slivers narrower than a bead that border the sparse region join it,
+    and sparse leftovers narrower than two beads join the solid.
     """
     clip = inset(inner, (0.5 - overlap) * width)
     if clip.is_empty:
@@ -416,6 +422,16 @@ def split_infill(inner, solid_mask, width: float, overlap: float):
     if solid_mask.is_empty:
         return _EMPTY, clip, clip
     solid = as_multipolygon(shapely.intersection(clip, shapely.buffer(solid_mask, width, quad_segs=4)))
+    # Skin narrower than a bead (what an opening by half a bead removes: a slope's surface, which the
+    # perimeters cover, reaches the inside only by the bead it is grown) would be hatched into dabs a
+    # fraction of a bead long: where it borders the sparse region it is sparse, as PrusaSlicer opens
+    # its solid shells; a narrow skin with no sparse region beside it (a whole narrow top) stays.
+    thin = shapely.get_parts(shapely.difference(solid, opening(solid, width / 2)))
+    thin = thin[shapely.dwithin(shapely.difference(clip, solid), thin, 1e-6) & (shapely.area(thin) > 0)]
+    if len(thin):
+        solid = as_multipolygon(shapely.difference(solid, shapely.union_all(thin)))
+        if solid.is_empty:
+            return _EMPTY, clip, clip
     sparse = as_multipolygon(shapely.difference(clip, solid))
     sparse = inset(inset(sparse, width), -width)          # opening: drop slivers
     sparse = as_multipolygon(shapely.intersection(sparse, clip))

@@ -210,13 +210,15 @@ def test_the_first_layer_shrinks_against_its_squish_but_keeps_thin_islands():
     assert shells.elephant_foot(plate, 0.0).equals(plate)
 
 
-# The gap: the wall less the loops' beads, 2 x (0.45 + 0.407) (a bead, and the spacing of the second).
-@pytest.mark.parametrize("hole, loops, gap", [(6.5, 2, 1.5 - 0.9), (5.8, 4, 2.2 - 2 * 0.857), (5.0, 4, None)])
+# The gap bead: the wall less 2 n bead spacings (n loops a side): the loops' beads as they lie side by
+# side, by their flat sides, and the gap bead's round sides (w - s) beyond its own.
+@pytest.mark.parametrize("hole, loops, gap", [(6.5, 2, 1.5 - 2 * 0.4071), (5.8, 4, 2.2 - 4 * 0.4071), (5.0, 4, None)])
 def test_an_inside_narrower_than_two_beads_is_gap_fill_not_infill(hole, loops, gap):
     """Two perimeters of a tube 16 mm across. A 1.5 mm wall has room for the outer loops only: the
-    0.6 mm between their beads was the inside (infill clipped to 0.29 mm, dabs), and is now one gap
-    fill bead along the middle, as wide; a 2.2 mm wall's four loops leave 0.49 mm, the same; a
-    3 mm wall's leave 1.29 mm, wider than two beads: the inside, for infill, with no gap fill."""
+    strip between them was the inside (infill clipped to 0.29 mm, dabs), and is now one gap fill bead
+    along the middle, 0.686 mm wide (the 1.05 mm between the loops' lines less a bead spacing, plus
+    its round sides); a 2.2 mm wall's four loops leave one 0.572 mm wide, the same; a 3 mm wall's
+    leave 1.29 mm, wider than two beads: the inside, for infill, with no gap fill."""
     ring = shapely.Point(0, 0).buffer(8, 64).difference(shapely.Point(0, 0).buffer(hole, 64))
     isl = shells.island_perimeters(ring, 0.45, 0.2, 2)
     assert len(isl.loops) == loops
@@ -228,3 +230,22 @@ def test_an_inside_narrower_than_two_beads_is_gap_fill_not_infill(hole, loops, g
     (pts, widths), = isl.gaps
     assert np.allclose(pts[0], pts[-1]) and np.allclose(np.hypot(*pts.T), (8 + hole) / 2, atol=0.01)
     assert np.allclose(widths, gap, atol=0.01)
+
+
+def test_a_skin_sliver_narrower_than_a_bead_joins_the_sparse_region():
+    """A 20 mm inside whose skin mask lies outside it (a slope's surface, within the perimeters): grown
+    a bead into the inside, it leaves a 0.29 mm ring of skin round the sparse region, which hatching
+    would cut into dabs: it joins the sparse region. A mask reaching 0.5 mm in makes a 0.79 mm ring,
+    which stays skin, and a mask over the whole inside (a top) is all skin."""
+    w = 0.45
+    inner = shells.as_multipolygon(shapely.box(0, 0, 20, 20))
+    for reach, ring in ((0.0, None), (0.5, 0.5 + w - 0.35 * w)):
+        mask = shells.as_multipolygon(shapely.box(-1, -1, 21, 21).difference(shapely.box(*[reach] * 2, *[20 - reach] * 2)))
+        solid, sparse, clip = shells.split_infill(inner, mask, w, 0.15)
+        assert (solid.area + sparse.area) == pytest.approx(clip.area, rel=1e-9)
+        if ring is None:
+            assert solid.is_empty and sparse.equals(clip)
+        else:
+            assert solid.area == pytest.approx(4 * ring * (clip.bounds[2] - clip.bounds[0] - ring), rel=0.01)
+    solid, sparse, clip = shells.split_infill(inner, inner, w, 0.15)
+    assert sparse.is_empty and solid.equals(clip)

@@ -97,7 +97,9 @@ def _check_part(placed, path, rep, width=0.45):
                 d = np.hypot(*np.diff(pts, axis=0).T)
                 area = de * (math.pi * PRINTER.filament_diameter ** 2 / 4) / d / PLA.extrusion_multiplier
                 ws = (area - math.pi * h * h / 4) / h + h
-                assert np.all((ws >= 0.5 * width - 2e-3) & (ws <= 2 * width + 2e-3)), (i, ws)
+                # gaps from a quarter of a bead, each bead as wide as its gap plus its round sides
+                assert np.all((ws >= 0.25 * width + width - shells.bead_spacing(width, h) - 2e-3)
+                              & (ws <= 2 * width + 2e-3)), (i, ws)
                 beads = shapely.buffer(shapely.linestrings(np.stack([pts[:-1], pts[1:]], axis=1)), ws / 2 * 0.95,
                                        quad_segs=2)
                 assert allowed.covers(shapely.union_all(beads)), (i, feat, pts[:3])
@@ -1670,9 +1672,9 @@ def _bead_cover(path, layer, h, shrink=1.0):
 
 @pytest.mark.parametrize("inner", [6.5, 5.8])
 def test_a_wall_too_thin_for_its_loops_and_infill_is_filled_between_them(tmp_path, inner):
-    """A tube 16 mm across with a 1.5 mm wall: the second loop does not fit, and the 0.6 mm between
+    """A tube 16 mm across with a 1.5 mm wall: the second loop does not fit, and the 0.64 mm between
     the outer loops' beads got foam on sparse layers and skin dabs clipped to 0.29 mm on the others
-    (40% and 18% of the wall left bare); a 2.2 mm wall, whose two loops a side leave 0.49 mm
+    (40% and 18% of the wall left bare); a 2.2 mm wall, whose two loops a side leave 0.53 mm
     between them, got the same. Both get one bead of gap fill along the middle, as wide as what
     is left (PrusaSlicer's classic perimeters with gap fill), no infill nor skin: the wall covered
     within 1.5% on every layer, the gap fill beside the loops, not on them."""
@@ -1694,8 +1696,9 @@ def test_a_wall_too_thin_for_its_loops_and_infill_is_filled_between_them(tmp_pat
         cover = _bead_cover(out, i, h)
         assert set(cover) <= {"WALL-OUTER", "WALL-INNER", "GAP-FILL"} and "GAP-FILL" in cover, (i, set(cover))
         assert section.difference(shapely.union_all(list(cover.values()))).area < 0.015 * section.area, i
-        # Beside the loops, not on them: the beads, shrunk by 5%, do not overlap.
-        thin = _bead_cover(out, i, h, shrink=0.95)
+        # Beside the loops, not on them: the beads, shrunk by 10% (beads touch as two loops do, their
+        # round sides overlapping), do not overlap.
+        thin = _bead_cover(out, i, h, shrink=0.9)
         walls = shapely.union_all([g for f, g in thin.items() if f != "GAP-FILL"])
         assert thin["GAP-FILL"].intersection(walls).area < 0.01 * thin["GAP-FILL"].area, i
         gap = shapely.union_all([shapely.LineString(p).buffer(0.05) for f, p, _ in _runs(out)[i] if f == "GAP-FILL"])
