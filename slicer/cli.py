@@ -104,7 +104,7 @@ def add_foam_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", dest="fp_seed", metavar="N", help="random seed of the site jitter (default 0)")
     g.add_argument("--label", dest="fp_label", metavar="MM", help="label square size, mm (default 0.05)")
     g.add_argument("--foam-param", action="append", metavar="NAME=VALUE", default=[],
-                   help="any foam parameter by name (repeatable)")
+                   help="any foam parameter by name (repeatable; one also given as its own option with another value is refused)")
     g.add_argument("--fields", metavar="FILE", help="TOML file of parameter fields (docs/fields.md)")
     g.add_argument("--field", action="append", metavar="SPEC", default=[],
                    help="one field, e.g. mu=0.6 or 'mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8' (repeatable)")
