@@ -921,7 +921,7 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
 
 def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
                        smoothing: float = planner.SMOOTHING, threads: int = 1,
-                       anchor_max: float | None = None) -> Report:
+                       anchor_max: float | None = None, limits=None) -> Report:
     """Post-process the lines that ``open_lines()`` gives (a fresh iterator each call, lines without
     their ``\\n``), handing each line of the new file to ``emit``, layer by layer: only one layer's
     lines and moves are held. Reads the lines three times: the estimate before (with the time at each
@@ -931,12 +931,13 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
     layers each read ahead; the output is the same for any number; ``anchor_max``: the foam's ends
     are joined along the perimeters where the way is at most this many mm (None: as the file's own
-    infill was, :func:`infill_anchor_max`)."""
+    infill was, :func:`infill_anchor_max`); ``limits``: the firmware's ``MachineLimits`` that the
+    times are planned with (None: Marlin 2.1's defaults; :func:`file_firmware` gives the file's)."""
     from .progress import Progress
     from .remaining import timeline
 
     rep = Report()
-    rep.time_before, rep.marks_before = timeline(open_lines())
+    rep.time_before, rep.marks_before = timeline(open_lines(), limits)
     widths = feature_widths(cfg, dialect)
     box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
     firmware = False                                  # G10 in the file: where the settings do not say
@@ -1131,6 +1132,15 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
     return extra
 
 
+def file_firmware(lines: list[str]):
+    """The firmware's limits that ``foamslicer estimate`` plans a file with when no ``--printer`` is
+    given (``firmware.file_limits`` of the PrusaSlicer settings block among ``lines``: the file's
+    last MiB), so that the times written into the new file are those ``estimate`` tells of it."""
+    from .firmware import file_limits
+
+    return file_limits(read_config(lines, PRUSA))[0]
+
+
 def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA, quiet: bool = True,
                 smoothing: float = planner.SMOOTHING):
     """The new file's lines and a :class:`Report` (:func:`postprocess_stream` on lines in memory), its
@@ -1138,8 +1148,9 @@ def postprocess(lines: list[str], foam, cfg: Settings, dialect: Dialect = PRUSA,
     from .remaining import timeline
 
     out: list[str] = []
-    rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet, smoothing)
-    rep.time_after, after = timeline(out)
+    limits = file_firmware(lines)
+    rep = postprocess_stream(lambda: iter(lines), foam, cfg, dialect, out.append, quiet, smoothing, limits=limits)
+    rep.time_after, after = timeline(out, limits)
     return list(retime(out, rep, after)), rep
 
 
@@ -1353,13 +1364,14 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
         config = read_config(list(_file_lines(path)), dialect)
     cfg = Settings(config, dialect=dialect)
     foam = foam_for(args, cfg)
+    limits = file_firmware(tail or head)
     dest = args.out or path
     # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.
     with temporary_beside(dest, newline="\n", encoding="utf-8", errors=_ERRORS) as body:
         rep = postprocess_stream(lambda: _file_lines(path), foam, cfg, dialect, _joined(body), quiet=args.quiet,
                                  smoothing=args.infill_smoothing, threads=threads,
-                                 anchor_max=args.infill_anchor_max)
-        rep.time_after, after = timeline(_lines_of(body))
+                                 anchor_max=args.infill_anchor_max, limits=limits)
+        rep.time_after, after = timeline(_lines_of(body), limits)
         with atomic_output(dest, newline="", encoding="utf-8", errors=_ERRORS) as fh:
             emit = _joined(fh)
             for line in retime(_lines_of(body), rep, after):

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from prusaslicer import BASE_OPTIONS, slice_mesh
 
 from slicer import cli
+from slicer import postprocess as pp
 from slicer.gcodeparse import Move, read_moves
 from slicer.mesh import box_mesh, write_stl
 from slicer.postprocess import (
@@ -206,14 +207,16 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
     old, new = m73(a), m73(b)
     assert len(old) == len(new) > 10
     assert [sorted(w) for _, w in old] == [sorted(w) for _, w in new]
-    total = estimate(b).total_s
-    assert total > estimate(a).total_s + 60                     # the foam takes minutes longer here
+    fa, fb = pp.file_firmware(a), pp.file_firmware(b)    # as `foamslicer estimate` plans each file
+    assert fb.junction_deviation is None                       # PrusaSlicer's Marlin 2: classic jerk
+    total = estimate(b, fb).total_s
+    assert total > estimate(a, fa).total_s + 60                     # the foam takes minutes longer here
     assert new[0][1] != old[0][1]
     normal = [(i, w) for i, w in new if "R" in w]
     silent = {i: w for i, w in new if "S" in w}
     assert len(normal) > 10 and len(silent) > 10
     for i, w in normal:
-        done = estimate(b[:i]).total_s
+        done = estimate(b[:i], fb).total_s
         assert abs((total - done) / 60.0 - w["R"]) <= 0.5 + 0.02
         assert w["P"] == 100 if done >= total - 1e-6 else 0 <= 100 * done / total - w["P"] < 1.02
         q = silent.get(i + 1)                                  # PrusaSlicer writes P R, then Q S
@@ -222,10 +225,10 @@ def test_prusaslicers_remaining_times_are_retimed_for_the_foam(tmp_path):
     # S (minutes left in stealth mode) scaled by the time left on the new file over the old, each the
     # estimate less the estimate of the file cut there (not by the R's, rounded to the minute: their
     # ratio is 15% off where they are 9 or 13 minutes).
-    total_a = estimate(a).total_s
+    total_a = estimate(a, fa).total_s
     for (i, w), (j, v) in zip(old, new):
         if "S" in w and w["S"] >= 10:
-            scale = (total - estimate(b[:j]).total_s) / (total_a - estimate(a[:i]).total_s)
+            scale = (total - estimate(b[:j], fb).total_s) / (total_a - estimate(a[:i], fa).total_s)
             assert abs(v["S"] - w["S"] * scale) <= 0.5 + 0.05, (w, v, scale)
     assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
 
@@ -259,10 +262,11 @@ def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced,
     from printer.gcodeinfo import read_info
     from slicer.durations import parse_duration
     from slicer.estimate import estimate
+    from slicer.estimatecli import estimate_file
 
     src, dst = sliced["abs"]
     a, b = _lines(src), _lines(dst)
-    ea, eb = estimate(a), estimate(b)
+    ea, eb = estimate(a, pp.file_firmware(a)), estimate(b, pp.file_firmware(b))
 
     def told(lines, key):
         return next(ln.split("=", 1)[1].strip() for ln in lines if ln.startswith(f"; {key} = "))
@@ -278,12 +282,15 @@ def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced,
         old, new = (float(told(x, key)) for x in (a, b))
         assert new == pytest.approx(old * ratio, rel=2e-3, abs=0.011)
     assert read_info(str(dst)).estimate_s == normal[1]
+    # what `foamslicer estimate` (no --printer) tells of the two files differs as the header's times do
+    assert (estimate_file(str(dst)).total_s - estimate_file(str(src)).total_s
+            == pytest.approx(normal[1] - normal[0], abs=1.0))
 
     csrc, cdst = tmp_path / "c.gcode", tmp_path / "c-foam.gcode"
     csrc.write_text(gcode_samples.cura(rel=True, settings=False))
     assert cli.main(["postprocess", str(csrc), "-o", str(cdst), *FOAM, "-q"]) == 0
     ca, cb = _lines(csrc), _lines(cdst)
-    shift = estimate(cb).total_s - estimate(ca).total_s
+    shift = estimate(cb, pp.file_firmware(cb)).total_s - estimate(ca, pp.file_firmware(ca)).total_s
     time = [int(next(ln for ln in x if ln.startswith(";TIME:"))[6:]) for x in (ca, cb)]
     assert time[1] == round(time[0] + shift) and abs(shift) > 1
     last = [float([ln for ln in x if ln.startswith(";TIME_ELAPSED:")][-1].split(":")[1]) for x in (ca, cb)]
@@ -293,7 +300,7 @@ def test_the_files_summary_of_time_and_filament_is_made_true_of_the_foam(sliced,
     osrc.write_text(gcode_samples.orca(rel=True))
     assert cli.main(["postprocess", str(osrc), "-o", str(odst), *FOAM, "-q"]) == 0
     oa, ob = _lines(osrc), _lines(odst)
-    shift = estimate(ob).total_s - estimate(oa).total_s
+    shift = estimate(ob, pp.file_firmware(ob)).total_s - estimate(oa, pp.file_firmware(oa)).total_s
     times = [re.match(r"; model printing time: (.*); total estimated time: (.*)$",
                       next(ln for ln in x if ln.startswith("; model printing"))).groups() for x in (oa, ob)]
     for k in (0, 1):
@@ -881,7 +888,6 @@ def test_share_paths_islands_without_infill_go_to_the_nearest_block():
 def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
     """The edit holds about one layer: lines read minus lines written stays under the longest
     layer; a file read as head and tail (big files) gives the same output."""
-    from slicer import postprocess as pp
     from slicer.remaining import timeline
 
     src, dst = sliced["abs"]
@@ -903,8 +909,9 @@ def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
 
     cfg = Settings(read_config(lines, PRUSA), env={}, dialect=PRUSA)
     foam = pp.foam_for(cli.build_parser().parse_args(["postprocess", "x", *FOAM]), cfg)
-    rep = pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit)
-    rep.time_after, after = timeline(out)
+    fw = pp.file_firmware(lines)
+    rep = pp.postprocess_stream(lambda: (read.__setitem__(0, 0), source())[1], foam, cfg, PRUSA, emit, limits=fw)
+    rep.time_after, after = timeline(out, fw)
     assert list(pp.retime(out, rep, after)) == _lines(dst)                # as the command writes it
     assert 0 < max(lag) <= longest + 2 < len(lines) / 2
     # Two worker processes (slicer.layerpool): the same lines, read at most 2 x 2 layers further ahead.
