@@ -193,8 +193,13 @@ def _specimens(args, threads: int) -> int:
                      "test_mode": k.test_mode, "gauge_length_mm": f"{k.gauge_length:g}",
                      "gauge_width_mm": f"{width:g}", "thickness_mm": f"{thickness:g}", "area_mm2": f"{area:g}",
                      "engraved": short if engrave is not None else ""}
-            sl = Slicer(placed, printer, material, settings, foam, quiet=args.quiet,
-                        solid_regions=specimens.grip_regions(k), header_extra=extra, threads=threads)
+            try:                                         # (the foam is checked here: name the specimen)
+                sl = Slicer(placed, printer, material, settings, foam, quiet=args.quiet,
+                            solid_regions=specimens.grip_regions(k), header_extra=extra, threads=threads)
+            except UserError as exc:
+                if param is None:
+                    raise
+                raise UserError(f"specimen {labels[i]} ({param} = {v:g}): {exc}") from None
             row = {"label": labels[i], "short_label": short, "series": series, "kind": k.name,
                    "test_mode": k.test_mode, "gauge_length_mm": k.gauge_length, "width_mm": width,
                    "thickness_mm": thickness, "area_mm2": area,

@@ -161,6 +161,8 @@ def check_fill(foam, density_hi: float) -> None:
         where = (f"the density field asks for {peak:.0%} fill where it is densest (density {density_hi:g} in the "
                  f"part: cells {2 ** (top - fill.level)}x finer than at the constant density {s.density:g}, "
                  f"with {subject})")
+    elif top > 0:                      # a constant density: cells 2**top finer than one site per cell
+        where = f"{subject} at density {density_hi:g} (cells {2 ** top}x finer) asks for {peak:.0%} fill"
     else:
         where = f"{subject} asks for {peak:.0%} fill"
     fixes = []
@@ -168,8 +170,9 @@ def check_fill(foam, density_hi: float) -> None:
         fixes.append(f"an infill density of {math.floor(100000.0 * fill.fill / peak) / 1000.0:g}% or less")
     fixes.append(f"--cell {math.ceil(1000.0 * s.cell * peak) / 1000.0:g} or more")
     fits = [level for level in range(top) if round(100.0 * at(level)) <= 100]
-    if "density" in foam.fields and fits:
-        fixes.append(f"a density field below {math.floor(1000.0 * (fits[-1] + 0.5) / s.levels) / 1000.0:g}")
+    if fits:
+        below = f"{math.floor(1000.0 * (fits[-1] + 0.5) / s.levels) / 1000.0:g}"
+        fixes.append(f"a density field below {below}" if "density" in foam.fields else f"a density below {below}")
     use = fixes[0] if len(fixes) == 1 else f"{', '.join(fixes[:-1])}, or {fixes[-1]}"
     raise UserError(f"{foam.name} foam: {where}, more than the beads can hold (they would lie on each "
                     f"other): use {use}")
