@@ -174,6 +174,11 @@ class LayerOut:
     moves: list = field(default_factory=list)  # its lines written in OpenCL: (first, end character, MoveWords)
     slowed: float = 1.0              # the factor on its speeds for the material's min_layer_time
     overhang: shells.Overhang | None = None     # what it needs support for (shells.unsupported)
+    end: tuple | None = None         # where the nozzle is at the layer's end (x, y)
+    # A never-retracted material's layer change, combed where the layer below ended (Slicer._layers):
+    # (character in text where its first travel is written, its first point, the part a quarter
+    # width in from its edge)
+    entry: tuple | None = None
 
 
 FEATURE_SPEED = {"WALL-OUTER": "external_perimeter_speed", "WALL-INNER": "perimeter_speed",
@@ -709,15 +714,34 @@ class Slicer:
         buf = io.StringIO()
         wr = Writer(buf, self.printer, self.material)
         wr.moves = []                           # for the estimate: lines it need not read (_EstimatedFile)
-        wr.retracted = index > 0                # the layer below ended retracted
+        wr.retracted = index > 0 and wr.retract_len > 0     # the layer below ended retracted
         fan = self.fan(index)
         wr.layer(index, z, h, first_layer_temps=(index == 1),
                  fan=None if index > 0 and self.fan(index - 1) == fan else fan)
         out = LayerOut("", slowed=slow, moves=wr.moves)
+        if index > 0 and wr.retract_len <= 0 and items:     # its first travel strings: combed in _layers
+            out.entry = (buf.tell(), tuple(items[0].points[0]),
+                         shells.as_multipolygon(here.buffer(-self.width / 4)))
         self._write_items(wr, items, here, index, h, out, slow)
         wr.retract()
         out.text, out.filament, out.extruded, out.length = buf.getvalue(), wr.filament, wr.layer_filament, wr.layer_length
+        out.end = None if wr.x is None else (wr.x, wr.y)
         return out
+
+    def _entry(self, out: LayerOut, end) -> str:
+        """The travels that take a never-retracted material (``LayerOut.entry``) from ``end``, where
+        the layer below ended, to the layer's first point inside the part (``planner.Combing``, however
+        long the way around), as the layer's own travels go; '' where the straight way stays inside,
+        or none does (another island)."""
+        at, first, inside = out.entry
+        route = planner.Combing(inside, math.inf).route(end, first)
+        if route is None or len(route) < 2:
+            return ""
+        buf = io.StringIO()
+        wr = Writer(buf, self.printer, self.material)
+        for x, y in route[:-1]:
+            wr.travel(float(x), float(y), retract=False)
+        return buf.getvalue()
 
     def _slowed(self, index: int, here, items, out: LayerOut) -> LayerOut:
         """The layer written again slower while it takes less than the material's ``min_layer_time``,
@@ -802,9 +826,18 @@ class Slicer:
         return res.per_layer_s[index], res.per_layer_travel_s[index]
 
     def _layers(self, wr: Writer, rep: SliceReport, bar: Progress, jobs) -> None:
-        below_fill = None
+        below_fill, end = None, None
         for i, out in enumerate(layerpool.map_layers(self, jobs, self.threads)):
-            wr.fh.write(out.text, out.moves)
+            way = self._entry(out, end) if out.entry is not None and end is not None else ""
+            if way:                             # the layer change combed: its travels before the first
+                at = out.entry[0]
+                wr.fh.write(out.text[:at])
+                wr.fh.write(way)
+                wr.fh.write(out.text[at:], [(a - at, b - at, m) for a, b, m in out.moves])
+                rep.combed += 1
+            else:
+                wr.fh.write(out.text, out.moves)
+            end = out.end if out.end is not None else end
             wr.filament += out.filament
             for k, v in out.by_feature.items():
                 rep.length_by_feature[k] = rep.length_by_feature.get(k, 0.0) + v
@@ -824,7 +857,7 @@ class Slicer:
             rep.layer_filament.append(out.extruded)
             rep.layer_length.append(out.length)
             bar.step(f"z={self.heights[i][0]:.2f}")
-        wr.retracted = True                     # every layer ends retracted
+        wr.retracted = wr.retract_len > 0       # every layer ends retracted (a material that retracts)
 
     def _check_support(self, index, h, fill, below, rep: SliceReport):
         """Graph foams printed as 2D layers (seed 003 §5.4): beams of this layer farther than

@@ -1902,11 +1902,14 @@ def test_every_retracted_travel_is_lifted_by_the_z_hop_the_layer_changes_too(tmp
 
 def test_a_material_never_retracted_combs_every_travel_that_would_cross_a_hole(tmp_path):
     """NinjaFlex is never retracted: a travel across a foam-filled frame's 8 mm hole would string
-    over it, so every travel within a layer stays inside the layer's cross-section (combed however long the way
-    around: past the 20 mm after which PLA's retract instead). The layer change's travel, from where
-    the layer below ended, is the one left straight."""
+    over it, so every travel stays inside the layer's cross-section (combed however long the way
+    around: past the 20 mm after which PLA's retract instead), the layer change's too, from where the
+    layer below ended (it went straight across). Nor is it lifted: the MK3S's 0.2 mm z-hop goes with
+    a retraction (as PrusaSlicer lifts only where it retracts), and no layer starts with a
+    0-length prime (``G1 E0``)."""
     nf = profiles.load_material("ninjaflex85a")
-    printer = profiles.load_printer("generic-marlin")
+    printer = profiles.load_printer("prusa-mk3s")
+    assert printer.z_hop > 0 and nf.retract_length == 0
     frame = shapely.box(0, 0, 25, 20).difference(shapely.box(8.5, 6, 16.5, 14))
     placed = mesh.place_on_bed(mesh.extrude_polygon(frame, 8.0), printer.bed_size)
     out = tmp_path / "nf.gcode"
@@ -1914,16 +1917,23 @@ def test_a_material_never_retracted_combs_every_travel_that_would_cross_a_hole(t
     rep = Slicer(placed, printer, nf, SliceSettings(), foam, quiet=True).write(str(out))
     sections = {i: layers.cross_section(placed, z - h / 2).buffer(0.05)
                 for i, (z, h) in enumerate(rep.layer_heights)}
-    first, checked = None, 0
+    layer_z = {i: z for i, (z, _) in enumerate(rep.layer_heights)}
+    layer, changes, checked = None, 0, 0
     for mv, moved in _motions(out):
-        if mv.layer < 0 or not moved:
+        if mv.layer < 0 or mv.feature == "CUSTOM":       # the start and end templates
             continue
-        if mv.layer != first:                           # the layer's first travel: from the layer below
-            first = mv.layer
+        if moved:
+            assert mv.z == pytest.approx(layer_z[mv.layer], abs=1e-6)          # never lifted
+        else:
+            assert mv.e != mv.e0 or mv.z != mv.z0 or mv.kind not in ("G0", "G1")  # no 0-length prime
+        if not moved:
             continue
         ends = shapely.points([(mv.x0, mv.y0), (mv.x, mv.y)])
         if mv.kind == "G0" and sections[mv.layer].covers(ends).all():     # not from the skirt
             seg = shapely.LineString([(mv.x0, mv.y0), (mv.x, mv.y)])
             assert sections[mv.layer].covers(seg), (mv.layer, seg.wkt)
             checked += 1
-    assert checked > 100
+            changes += mv.layer != layer and mv.layer > 1
+        layer = mv.layer
+    assert checked > 100 and changes > 30                 # the layer changes' travels among them
+    assert rep.combed > 30
