@@ -22,6 +22,15 @@ import numpy as np
 from .estimate import MachineLimits
 from .profiles import Material, Printer
 
+_CONTROL = re.compile("[\x00-\x1f\x7f\x85\u2028\u2029]")
+
+
+def comment_text(value) -> str:
+    """``value`` as text that stays on its comment line: a line break or other control character
+    (a model file named ``"a\nM104 S300.stl"``) written as its escape (``\n``), never as a break
+    that would make the rest of it a command the printer runs."""
+    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(value))
+
 
 def filament_area(printer: Printer) -> float:
     return math.pi * printer.filament_diameter ** 2 / 4.0

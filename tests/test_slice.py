@@ -1937,3 +1937,26 @@ def test_a_material_never_retracted_combs_every_travel_that_would_cross_a_hole(t
         layer = mv.layer
     assert checked > 100 and changes > 30                 # the layer changes' travels among them
     assert rep.combed > 30
+
+
+def test_a_name_with_a_line_break_stays_a_comment(tmp_path):
+    """A model file named ``"part\\nM104 S300 ;.stl"`` (and a specimen series named likewise) wrote
+    ``M104 S300`` on a line of its own in the header: a command the printer ran before the start
+    template (300 °C). Every header value is written on its comment line, its breaks escaped; the
+    rest of the file is the same as for a plain name but for that line."""
+    name = tmp_path / "part\nM104 S300 ;.stl"
+    mesh.write_stl(str(name), mesh.box_mesh((10, 10, 1)))
+    plain = tmp_path / "plain.stl"
+    mesh.write_stl(str(plain), mesh.box_mesh((10, 10, 1)))
+    outs = []
+    for src in (name, plain):
+        out = tmp_path / f"{src.stem[:4]}.gcode"
+        assert main(["slice", str(src), "-o", str(out), "--foam", "none", "-q"]) == 0
+        outs.append(out.read_text().splitlines())
+    assert not [ln for ln in outs[0] if ln.lstrip().startswith("M104 S300")]
+    assert "; foamslicer: model = part\\nM104 S300 ;.stl" in outs[0]
+    assert [a for a, b in zip(*outs) if a != b] == ["; foamslicer: model = part\\nM104 S300 ;.stl"]
+    assert main(["specimen", "iso527-1ba", "--name", "s\rM104 S301", "--no-log", "-o", str(tmp_path / "sp"),
+                 "-q"]) == 0
+    text = next((tmp_path / "sp").glob("*.gcode")).read_text()
+    assert "M104 S301" not in text.replace("s\\rM104 S301", "") and "\r" not in text
