@@ -120,8 +120,12 @@ class ConeSettings:
         for the constant cone (for a point, the same for every cell: every reach is proportional to it)."""
         lam, radius, apex = cone_bounds(self.cell, self.k, np.radians([self.theta] * 2), [self.mu], self.sigma)
         box = (0.0, 0.0, 0.0, float(extent[0]), float(extent[1]))
-        lo, hi = sites.cell_span(self.cell, *search_window(lam, radius, apex, box))
-        return math.prod((hi - lo + 1).tolist())       # inf (not a warning) for the tiniest sigma
+        lo, hi = search_window(lam, radius, apex, box)
+        # wherever the extent lies: a span of s cells meets at most ceil(s) + 1 of them (a slice's window,
+        # ConeFoam._window, then never holds more than this promised)
+        with np.errstate(invalid="ignore"):
+            span = (np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)) / self.cell
+        return math.prod((np.ceil(span) + 1).tolist())      # inf or nan (not a warning) for the tiniest sigma
 
 
     def fits(self, extent=(0.0, 0.0), **change) -> bool:
@@ -140,7 +144,9 @@ class ConeSettings:
             use = f"use mu <= {most:g} here (at theta {self.theta:g}, sigma 1)"
         else:
             use = "use a larger sigma or a smaller mu"
-        return use + (", a larger cell or a smaller part" if any(extent) else "")
+        return use + (", a larger cell or a smaller part" if any(extent) else
+                      "; that is for a point: a part's slices search further, and a part that needs more is "
+                      "refused with what fits it")
 
 
 def _threshold(fits, bad: float, good: float, up: bool = True) -> float:

@@ -151,6 +151,23 @@ def test_sigmas_that_worked_keep_working_and_a_part_too_wide_for_its_sigma_is_re
         ConeFoam(ConeSettings(sigma=0.05)).check((0, 0, 0, 400, 400, 10))
     msg = str(exc.value)
     assert "\n" not in msg and "a slice of 400 x 400 mm" in msg and "sigma >= " in msg, msg
+    ConeFoam(ConeSettings(sigma=float(msg.split("sigma >= ")[1].split()[0]))).check((0, 0, 0, 400, 400, 10))
+
+
+def test_the_sigma_a_refusal_names_is_one_that_passes():
+    """The least sigma that the settings' refusal names (a point's search) fits a point wherever it
+    lies: it was counted for one alignment of the cells, and a 1 mm part refused it again (0.0269,
+    then 0.027); a part's refusal names one that fits that part."""
+    with pytest.raises(UserError) as exc:
+        ConeSettings(sigma=0.026).validate()
+    least = float(str(exc.value).split("sigma >= ")[1].split()[0])
+    for x in (0.0, 0.37, 1.0, 1.63, 1.99):
+        for z in (0.0, 0.9, 1.7):
+            ConeFoam(ConeSettings(sigma=least)).check((x, x, z, x + 0.01, x + 0.01, z))
+    with pytest.raises(UserError) as exc:
+        ConeFoam(ConeSettings(sigma=least)).check((0.3, 0.3, 0.0, 10.3, 10.3, 10))
+    ConeFoam(ConeSettings(sigma=float(str(exc.value).split("sigma >= ")[1].split()[0]))).check(
+        (0.3, 0.3, 0.0, 10.3, 10.3, 10))
 
 
 def test_a_mu_so_near_1_that_the_search_reaches_too_deep_is_refused():
