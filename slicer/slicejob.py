@@ -1097,12 +1097,20 @@ def summary(rep: SliceReport, out_path: str) -> str:
     out = (f"wrote {out_path}: {rep.layers} layers, estimated {format_duration(rep.estimated_s)}, "
            f"{rep.filament_mm / 1000:.2f} m of filament ({rep.filament_g:.1f} g)")
     if rep.slowed_layers:
-        out += (f"\nfoamslicer: {rep.slowed_layers} layers slowed down to cool, towards the material's "
+        n = rep.slowed_layers
+        out += (f"\nfoamslicer: {n} layer{'s' * (n > 1)} slowed down to cool, towards the material's "
                 f"min_layer_time of {rep.min_layer_time:g} s (min_print_speed the floor)")
     if rep.unsupported_layers:
         out += (f"\nfoamslicer: warning: in {len(rep.unsupported_layers)} layers (first: layer "
                 f"{rep.unsupported_layers[0]}) foam beams overhang the layer below beyond theta* "
                 f"({rep.unsupported_mm:.1f} mm in all): a field varies too fast with z")
+    empty = [i for i, f in enumerate(rep.layer_filament) if f <= 0.0]
+    if empty:                       # the part is thinner than a bead there: its sections print nothing
+        n, first = len(empty), empty[0]
+        above = any(f > 0.0 for f in rep.layer_filament[first:])
+        out += (f"\nfoamslicer: warning: {n} layer{'s' * (n > 1)} print{'s' * (n == 1)} nothing (first: layer "
+                f"{first}, z {rep.layer_heights[first][0]:.2f} mm): the part is thinner than a bead there"
+                + (", and what is above has nothing under it" if above else ""))
     if rep.overhang_layers:
         n, first = len(rep.overhang_layers), rep.overhang_layers[0]
         what = (f"first: layer {first}, z {rep.layer_heights[first][0]:.2f} mm; {rep.overhang_mm2:.0f} mm² in all, "

@@ -1960,3 +1960,29 @@ def test_a_name_with_a_line_break_stays_a_comment(tmp_path):
                  "-q"]) == 0
     text = next((tmp_path / "sp").glob("*.gcode")).read_text()
     assert "M104 S301" not in text.replace("s\\rM104 S301", "") and "\r" not in text
+
+
+def test_layers_that_print_nothing_are_told(tmp_path, capsys):
+    """A 0.1 mm fin between two slabs is thinner than any bead: its layers print nothing, and the
+    top slab starts on nothing (PrusaSlicer warns "Empty layer between ..."). Said in one warning
+    line, with the first such layer; a part without one gets no such line."""
+    def box(lo, hi):
+        b = mesh.box_mesh(tuple(h - lo_ for lo_, h in zip(lo, hi)))
+        return b.vertices + np.asarray(lo, float), b.faces
+
+    parts = [box((0, 0, 0), (10, 10, 0.6)), box((4.95, 0, 0.6), (5.05, 10, 1.5)), box((0, 0, 1.5), (10, 10, 2.1))]
+    verts, faces, base = [], [], 0
+    for v, f in parts:
+        verts.append(v)
+        faces.append(f + base)
+        base += len(v)
+    stl = tmp_path / "fin.stl"
+    mesh.write_stl(str(stl), mesh.Mesh(np.vstack(verts), np.vstack(faces)))
+    assert main(["slice", str(stl), "--layer-height", "0.3", "--foam", "none", "-o", str(tmp_path / "f.gcode")]) == 0
+    err = capsys.readouterr().err
+    warn = [ln for ln in err.splitlines() if "print nothing" in ln]
+    assert warn == ["foamslicer: warning: 3 layers print nothing (first: layer 2, z 0.90 mm): the part is thinner "
+                    "than a bead there, and what is above has nothing under it"], err
+    mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 2)))
+    assert main(["slice", str(stl), "--layer-height", "0.3", "--foam", "none", "-o", str(tmp_path / "b.gcode")]) == 0
+    assert "print nothing" not in capsys.readouterr().err
