@@ -127,7 +127,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise UserError(f"{path}: cannot be read ({exc.strerror}); check its permissions") from None
     if not data:
         raise UserError(f"{path}: the file is empty (export the mesh again)")
-    vertices, faces = _parse(path, p.suffix.lower(), data)
+    vertices, faces, notes = _parse(path, p.suffix.lower(), data)
     del data                                        # (a big STL's bytes: not held while it is repaired)
     far = ~(np.abs(vertices) <= MAX_COORD)          # NaN too
     if far.any():
@@ -141,12 +141,18 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if len(faces) == 0:
         raise UserError(f"{path}: the file holds no triangles (export the mesh again)")
     mesh = Mesh._adopt(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64),
-                       name=p.name)            # (the parsers' arrays: new, and no one else's)
+                       name=p.name, repairs=notes)     # (the parsers' arrays: new, and no one else's)
     del vertices, faces
     return repair(mesh, label=str(path))
 
 
-def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Vertices, faces and notes for the user (they lead ``Mesh.repairs``) of a mesh file's bytes.
+
+    A binary STL whose header's triangle count is wrong (0, as streaming writers leave it, or any
+    other) is read as the records its size holds when it is 84 bytes and whole 50-byte records, as
+    admesh (PrusaSlicer's stl_open) reads it, with a note; bytes past the last whole record are refused.
+    """
     if suffix == ".3mf" or data[:4] == b"PK\x03\x04":
         from .threemf import parse_3mf
 
@@ -154,13 +160,17 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     if len(data) >= 84:
         n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0])
         if len(data) == 84 + 50 * n:
-            return _parse_binary_stl(data, n)
+            return *_parse_binary_stl(data, n), ()
     text = data[3:] if data.startswith(b"\xef\xbb\xbf") else data          # a UTF-8 byte order mark
     if text.lstrip()[:5].lower() == b"solid" and b"\0" not in text:
-        return _parse_ascii_stl(path, text)
+        return *_parse_ascii_stl(path, text), ()
     obj = re.search(rb"^[ \t]*v[ \t]", data[:65536], re.MULTILINE) and b"\0" not in data[:65536]
     if suffix == ".obj" or (suffix != ".stl" and obj):
-        return _parse_obj(path, data)
+        return *_parse_obj(path, data), ()
+    records, rest = divmod(len(data) - 84, 50)
+    if records > 0 and not rest and not obj and b"\0" in data and not data.startswith(b"\x1f\x8b"):
+        return *_parse_binary_stl(data, records), (f"its binary STL header announced {n} triangles: read the "
+                                                   f"{records} that the file holds",)
     if suffix == ".stl":
         if data.startswith(b"\x1f\x8b"):
             raise UserError(f"{path}: gzip-compressed, not an STL file (decompress it first: gunzip)")

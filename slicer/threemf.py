@@ -7,7 +7,17 @@ model part (usually ``3D/3dmodel.model``) by the relationship type below; the mo
 the plate.  A transform is twelve numbers ``m00 m01 m02 m10 m11 m12 m20 m21 m22 m30 m31 m32``
 applied to row vectors, ``[x y z 1] M``.  The model's ``unit`` scales to millimetres.  Components
 may point into other model parts with the Production extension's ``p:path`` (as OrcaSlicer and
-Bambu Studio write).  PrusaSlicer's own project settings (``Metadata/*.config``) are not read.
+Bambu Studio write).  A transform that mirrors (negative determinant) reverses the faces, as the
+Core spec's 3.3 asks ("the resultant shape MUST NOT change the sign of its volume").
+
+Of the slicers' project settings (``Metadata/*.config``) only what says which triangles are plastic
+is read. PrusaSlicer writes all the volumes of an object into its one mesh and lists them in
+``Metadata/Slic3r_PE_model.config`` (``<object id><volume firstid lastid>`` with ``volume_type``,
+or ``modifier`` = 1 in older files); Bambu Studio and OrcaSlicer write each volume as a component
+and list it in ``Metadata/model_settings.config`` (``<object id><part id subtype>``, the part's id
+the component's objectid). Modifiers and support blockers and enforcers are left out (with a
+note); a negative volume is refused, as the mesh cannot subtract it. A build item marked
+``printable="0"`` (as all three write it, unprefixed; not in the Core spec) is left out too.
 
 The model parts are parsed as they unpack (expat, a MiB at a time), keeping only the objects'
 vertices and triangles (packed arrays), their components and the build's items: memory follows the
@@ -46,6 +56,12 @@ MAX_PLACED = 20_000_000         # triangles the build may place in all (instance
 MAX_INSTANCES = 100_000         # objects the build may place in all: components nested 32 deep, 2 each, are 4e9
 MAX_DEPTH = 32                  # components nested deeper than this are a cycle
 _CHUNK = 1 << 20                # bytes unpacked and parsed at a time
+CONFIGS = ("Metadata/Slic3r_PE_model.config", "Metadata/model_settings.config")     # PrusaSlicer's; Bambu's, Orca's
+# Volumes that are not plastic, by the name the slicers write (ModelVolume::type_to_string; PrusaSlicer's,
+# then Bambu's and Orca's); any other name is a model part, as they read it.
+NOT_PARTS = {"ParameterModifier": "modifier", "NegativeVolume": "negative volume", "SupportBlocker": "support blocker",
+             "SupportEnforcer": "support enforcer", "modifier_part": "modifier", "negative_part": "negative volume",
+             "support_blocker": "support blocker", "support_enforcer": "support enforcer"}
 
 
 def _transform(text: str | None, where: str) -> np.ndarray:
@@ -81,6 +97,8 @@ class _Package:
         self.models: dict[str, tuple[float, dict, list]] = {}
         self.unpacked = 0                # bytes of XML unpacked so far, in all parts
         self.placed = self.instances = 0
+        self.config: dict = {}           # the slicers' volume lists (volumes())
+        self.left_out: dict = {}         # (object id, volume number) -> kind, of the volumes not printed
 
     def _too_big(self, key: str) -> UserError:
         return UserError(f"{self.path}: /{key} unpacks to more than {MAX_MODEL_XML >> 20} MiB of XML: not a model "
@@ -221,8 +239,78 @@ class _Package:
         self.models[name] = out
         return out
 
-    def triangles(self, name: str, oid: str, m: np.ndarray, depth: int, parts: list) -> None:
-        """Append (vertices (N, 3) mm, faces) of object oid of model part name under transform m."""
+    def volumes(self) -> dict[str, list]:
+        """The slicers' volume lists (:data:`CONFIGS`) by object id: [object name, [[volume type, firstid,
+        lastid, part id], ...]], the type as the last of ``modifier`` and ``volume_type`` sets it."""
+        out: dict = {}
+        for key in CONFIGS:
+            if key not in self.names:
+                continue
+            path: list[str] = []
+            obj: list = [None]
+            vol: list = [None]
+
+            def start(tag, attrs):
+                local = tag.rsplit("}", 1)[-1]
+                path.append(local)
+                if len(path) == 2 and local == "object":
+                    obj[0] = out.setdefault(attrs.get("id"), ["", []])
+                elif len(path) == 3 and obj[0] is not None and local in ("volume", "part"):
+                    vol[0] = [attrs.get("subtype", ""), attrs.get("firstid"), attrs.get("lastid"), attrs.get("id")]
+                    obj[0][1].append(vol[0])
+                elif len(path) == 3 and obj[0] is not None and local == "metadata" and attrs.get("key") == "name":
+                    obj[0][0] = attrs.get("value", "")
+                elif len(path) == 4 and vol[0] is not None and local == "metadata":
+                    if attrs.get("key") == "modifier":
+                        vol[0][0] = "ParameterModifier" if attrs.get("value", "").strip() == "1" else ""
+                    elif attrs.get("key") == "volume_type":
+                        vol[0][0] = attrs.get("value", "")
+
+            def end(tag):
+                path.pop()
+                if len(path) == 1:
+                    obj[0] = None
+                elif len(path) == 2:
+                    vol[0] = None
+
+            try:
+                self.parse(key, start, end)
+            except expat.ExpatError as exc:
+                raise UserError(f"{self.path}: /{key} is not valid XML ({exc}); export the project again") from None
+        return out
+
+    def not_parts(self, oid: str, obj: _Object, where: str) -> tuple[np.ndarray | None, set]:
+        """Of a build item's object: which of its mesh's triangles (a mask, or None) and which of its
+        components (their object ids) are volumes that are not printed; refuses a negative volume."""
+        name, vols = self.config.get(oid, ("", []))
+        total = sum(len(c[2] or ()) // 3 for c in obj.children if c[0] == "mesh")
+        mask, skip = None, set()
+        for k, (kind, first, last, part) in enumerate(vols):
+            what = NOT_PARTS.get(kind)
+            if what is None:
+                continue
+            if what == "negative volume":
+                raise UserError(f"{self.path}: object {oid}{f' ({name!r})' if name else ''} has a negative volume "
+                                "(a shape cut out of it), which foamslicer cannot subtract: subtract it in a CAD or "
+                                "mesh tool and export the part again, or make it a part or delete it in the slicer")
+            self.left_out[oid, k] = what
+            if first is None or last is None:
+                skip.add(part)                      # Bambu's and Orca's: the part is the component of that id
+                continue
+            try:
+                lo, hi = int(first), int(last)
+            except ValueError:
+                lo = hi = -1
+            if not 0 <= lo <= hi < total:
+                raise UserError(f"{where}: the slicer's volume list gives object {oid} triangles {first} to {last}, "
+                                f"but it has {total}: export the project again")
+            mask = np.zeros(total, bool) if mask is None else mask
+            mask[lo:hi + 1] = True
+        return mask, skip
+
+    def triangles(self, name: str, oid: str, m: np.ndarray, depth: int, parts: list, item: bool = False) -> None:
+        """Append (vertices (N, 3) mm, faces) of object oid of model part name under transform m; a build
+        item's object (``item``) without the volumes the slicers' lists say are not printed."""
         where = f"{self.path}: /{name}"
         if depth > MAX_DEPTH:
             raise UserError(f"{where}: components nested more than {MAX_DEPTH} deep (a cycle?)")
@@ -234,6 +322,8 @@ class _Package:
         obj = objects.get(oid)
         if obj is None:
             raise UserError(f"{where}: the build refers to object {oid}, which the model does not define")
+        drop, skip = self.not_parts(oid, obj, where) if item else (None, set())
+        first = 0                                    # the object's triangles before this mesh
         for child in obj.children:
             if child[0] == "mesh":
                 _, verts, tris, bad = child
@@ -246,14 +336,25 @@ class _Package:
                 if len(f) and (f.min() < 0 or f.max() >= len(v)):
                     raise UserError(f"{where}: object {oid} has a triangle naming a vertex it does not have "
                                     f"(it has {len(v)})")
+                nonfinite = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))      # (x="1e400" too)
+                if nonfinite:
+                    raise UserError(f"{where}: object {oid} has {nonfinite} vertices with NaN or infinite "
+                                    "coordinates (export the mesh again)")
+                if drop is not None:
+                    used, f = np.unique(f[~drop[first:first + len(f)]], return_inverse=True)
+                    v, f = v[used], f.reshape(-1, 3)          # the left-out volumes' vertices left out too
+                first += len(tris) // 3
                 self.placed += len(f)
                 if self.placed > MAX_PLACED:
                     raise UserError(f"{self.path}: the build places more than {MAX_PLACED:,} triangles "
                                     "(instances counted): more than a printer's part has")
-                v = v * scale
-                parts.append((np.hstack([v, np.ones((len(v), 1))]) @ m, f))
+                with np.errstate(over="ignore", invalid="ignore"):      # past a float: load_mesh refuses it
+                    v = np.hstack([v * scale, np.ones((len(v), 1))]) @ m
+                parts.append((v, f[:, ::-1] if np.linalg.det(m[:3]) < 0 else f))      # a mirror: turned back out
             else:
                 for comp in child[1]:
+                    if comp.get("objectid") in skip:
+                        continue
                     target = comp.get(f"{PROD_NS}}}path")
                     target = posixpath.normpath(target).lstrip("/") if target else name
                     t = _transform(comp.get("transform"), where)
@@ -268,24 +369,37 @@ def _compose(inner: np.ndarray, outer: np.ndarray) -> np.ndarray:
     return (a @ b)[:, :3]
 
 
-def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (N, 3) in mm and faces (F, 3) of every build item of a 3MF package, placed as the
-    build places them (the items are one part: the slicer places it on the bed as a whole)."""
+def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Vertices (N, 3) in mm and faces (F, 3) of every printable build item of a 3MF package, placed
+    as the build places them (the items are one part: the slicer places it on the bed as a whole),
+    and notes on what was left out."""
     pkg = _Package(path, data)
     root = pkg.root_model()
     scale, _, items = pkg.model(root)
     if not items:
         raise UserError(f"{path}: the 3MF model has no build items (nothing to print)")
+    printed = [it for it in items if it.get("printable", "1").strip() not in ("0", "false")]
+    if not printed:
+        raise UserError(f"{path}: every build item is marked not printable (printable=\"0\"): nothing to print")
+    pkg.config = pkg.volumes()
     parts: list = []
-    for it in items:
+    for it in printed:
         m = _transform(it.get("transform"), f"{path}: /{root}")
         m[3] *= scale                             # the build's translation is in the root model's unit
         target = it.get(f"{PROD_NS}}}path")
         target = posixpath.normpath(target).lstrip("/") if target else root
-        pkg.triangles(target, it.get("objectid"), m, 0, parts)
+        pkg.triangles(target, it.get("objectid"), m, 0, parts, item=target == root)
     if not parts:
         raise UserError(f"{path}: the 3MF model holds no triangles")
     offset = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
     vertices = np.concatenate([v for v, _ in parts])
     faces = np.concatenate([f + o for (_, f), o in zip(parts, offset)])
-    return vertices, faces
+    notes = []
+    if len(printed) < len(items):
+        k = len(items) - len(printed)
+        notes.append(f"left out {k} build item{'s' * (k > 1)} marked not printable")
+    if pkg.left_out:
+        kinds = list(pkg.left_out.values())
+        counts = ", ".join(f"{kinds.count(w)} {w}{'s' * (kinds.count(w) > 1)}" for w in dict.fromkeys(kinds))
+        notes.append(f"left out the volumes that are not printed ({counts})")
+    return vertices, faces, tuple(notes)

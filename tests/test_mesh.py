@@ -247,6 +247,36 @@ def test_bad_files_are_refused(tmp_path, name, content, match):
     assert str(path) in user_error(match, load_mesh, path)
 
 
+@pytest.mark.parametrize("count", [0, 100, 10])
+def test_a_binary_stl_whose_header_count_is_wrong_is_read_by_its_size(tmp_path, capsys, count):
+    """admesh (PrusaSlicer's stl_open) counts a binary STL's facets from its size when that is 84 bytes
+    and whole 50-byte records, whatever the header says (streaming writers leave 0 there): so does
+    load_mesh, with a note; bytes past the last whole record are still refused."""
+    from slicer.cli import main
+
+    path = tmp_path / "count.stl"
+    write_stl(path, box_mesh((2, 3, 4)))
+    data = bytearray(path.read_bytes())
+    data[80:84] = np.uint32(count).tobytes()
+    path.write_bytes(bytes(data))
+    mesh = load_mesh(path)
+    note = f"its binary STL header announced {count} triangles: read the 12 that the file holds"
+    assert mesh.volume() == pytest.approx(24) and len(mesh.faces) == 12 and mesh.repairs[0] == note
+    assert main(["slice", str(path), "--foam", "none", "-o", str(tmp_path / "count.gcode")]) == 0
+    assert f"foamslicer: count.stl: repaired: {note}\n" in capsys.readouterr().err
+    path.write_bytes(bytes(data) + b"\0\0")
+    assert "truncated or corrupt binary STL" in user_error("header announces", load_mesh, path)
+
+
+def test_text_files_of_a_binary_stls_size_are_read_as_text(tmp_path):
+    """An ASCII STL or an OBJ file of 84 + 50 n bytes is not taken for a binary STL by its size."""
+    stl, obj = tmp_path / "tetra.stl", tmp_path / "cube.obj"
+    for path, text in ((stl, TETRA_ASCII), (obj, CUBE_OBJ)):
+        path.write_text(text + " " * ((84 - len(text)) % 50))
+        assert (path.stat().st_size - 84) % 50 == 0
+    assert load_mesh(stl).volume() == pytest.approx(1 / 6) and load_mesh(obj).volume() == pytest.approx(1)
+
+
 def test_missing_file_and_folder(tmp_path):
     assert "no such file" in user_error(str(tmp_path), load_mesh, tmp_path / "nope.stl")
     user_error("is a folder", load_mesh, tmp_path)

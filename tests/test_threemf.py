@@ -197,11 +197,11 @@ def test_memory_is_bounded_by_the_mesh_not_the_xml(tmp_path):
     data = path.read_bytes()
     tracemalloc.start()
     try:
-        got_v, got_f = parse_3mf(path, data)
+        got_v, got_f, notes = parse_3mf(path, data)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert np.array_equal(got_f, f) and np.allclose(got_v, v, rtol=1e-8)
+    assert np.array_equal(got_f, f) and np.allclose(got_v, v, rtol=1e-8) and notes == ()
     assert peak < 2 * len(xml), (peak, len(xml))
 
 
@@ -266,3 +266,192 @@ def test_xml_entities_are_refused(tmp_path):
     xml = ('<?xml version="1.0"?><!DOCTYPE model [<!ENTITY a "0">]>' + _box_model().split("?>", 1)[1])
     with pytest.raises(UserError, match="declares XML entities"):
         load_mesh(_package(tmp_path / "e.3mf", {"3D/3dmodel.model": xml}))
+
+
+# --------------------------------------------------------------------------
+# the slicers' volumes that are not plastic, unprintable items, mirrors, coordinates past a float
+
+
+def _prusa_package(path, second: str, origin=(2, 2, 0), size=(6, 6, 3), printable="1"):
+    """PrusaSlicer's layout: object 1's one mesh holds a 10 x 10 x 1.2 part (triangles 0-11) and a second
+    volume (12-23) that ``second`` (its <metadata> lines) types, in Metadata/Slic3r_PE_model.config."""
+    boxes = [box_mesh((10, 10, 1.2)), box_mesh(size, origin)]
+    verts = "".join(f'<vertex x="{x}" y="{y}" z="{z}"/>' for b in boxes for x, y, z in b.vertices)
+    tris = "".join(f'<triangle v1="{a + 8 * k}" v2="{b + 8 * k}" v3="{c + 8 * k}"/>'
+                   for k, box in enumerate(boxes) for a, b, c in box.faces)
+    model = (f'<?xml version="1.0"?><model unit="millimeter" xmlns="{CORE}"><resources><object id="1" type="model">'
+             f'<mesh><vertices>{verts}</vertices><triangles>{tris}</triangles></mesh></object></resources>'
+             f'<build><item objectid="1" transform="1 0 0 0 1 0 0 0 1 100 100 0" printable="{printable}"/>'
+             '</build></model>')
+    config = ('<?xml version="1.0" encoding="UTF-8"?>\n<config>\n <object id="1" instances_count="1">\n'
+              '  <metadata type="object" key="name" value="plate"/>\n  <volume firstid="0" lastid="11">\n'
+              '   <metadata type="volume" key="volume_type" value="ModelPart"/>\n  </volume>\n'
+              f'  <volume firstid="12" lastid="23">\n   {second}\n  </volume>\n </object>\n</config>\n')
+    return _package(path, {"3D/3dmodel.model": model, "Metadata/Slic3r_PE_model.config": config})
+
+
+def _meta(key, value):
+    return f'<metadata type="volume" key="{key}" value="{value}"/>'
+
+
+@pytest.mark.parametrize("second, what", [
+    (_meta("modifier", "1") + _meta("volume_type", "ParameterModifier"), "1 modifier"),     # as PrusaSlicer 2.5 writes
+    (_meta("modifier", "1"), "1 modifier"),                                               # older files: no volume_type
+    (_meta("volume_type", "SupportBlocker"), "1 support blocker"),
+    (_meta("volume_type", "SupportEnforcer"), "1 support enforcer"),
+])
+def test_prusaslicer_modifiers_and_support_volumes_are_not_printed(tmp_path, second, what):
+    """PrusaSlicer's modifiers and support blockers and enforcers set where settings or supports apply
+    (Slic3r_PE_model.config's volume_type, or modifier = 1): left out, with a note, as PrusaSlicer slices it."""
+    m = load_mesh(_prusa_package(tmp_path / "p.3mf", second))
+    assert m.volume() == pytest.approx(120) and np.allclose(m.size, [10, 10, 1.2])
+    assert m.repairs == (f"left out the volumes that are not printed ({what})",)
+
+
+def test_a_plain_second_volume_is_a_part(tmp_path):
+    m = load_mesh(_prusa_package(tmp_path / "p.3mf", _meta("volume_type", "ModelPart"), origin=(20, 0, 0)))
+    assert m.volume() == pytest.approx(120 + 108) and m.repairs == ()
+
+
+def test_a_modifier_sticking_out_slices_as_the_part_alone(tmp_path, capsys):
+    """The tester's case: a 6 x 6 x 3 modifier above a 1.2 mm part; 4 layers of 0.3 mm, as PrusaSlicer gives."""
+    from slicer.cli import main
+
+    path = _prusa_package(tmp_path / "mod.3mf", _meta("volume_type", "ParameterModifier"))
+    out = tmp_path / "mod.gcode"
+    assert main(["slice", str(path), "--layer-height", "0.3", "--foam", "none", "-o", str(out)]) == 0
+    assert out.read_text().count(";LAYER:") == 4
+    err = capsys.readouterr().err
+    assert "foamslicer: mod.3mf: repaired: left out the volumes that are not printed (1 modifier)\n" in err
+
+
+def test_a_negative_volume_is_refused_with_one_line(tmp_path, capsys):
+    """A negative volume is a hole PrusaSlicer cuts; the mesh cannot subtract it, so the package is refused,
+    naming the object and what to do, rather than printing the hole solid or leaving it out."""
+    from slicer.cli import main
+
+    path = _prusa_package(tmp_path / "neg.3mf", _meta("volume_type", "NegativeVolume"), (3, 3, -1), (4, 4, 3))
+    out = tmp_path / "neg.gcode"
+    assert main(["slice", str(path), "--foam", "none", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and not out.exists(), err
+    assert "object 1 ('plate') has a negative volume" in err and "subtract it in a CAD or mesh tool" in err
+
+
+def test_prusaslicers_own_export_of_a_modifier_and_an_unprintable_item(tmp_path):
+    """The volume list and printable="0" as PrusaSlicer itself writes them (--export-3mf of a package)."""
+    if PRUSA_SLICER is None:
+        raise PrusaSlicerMissing("prusa-slicer is not on PATH: install it (Debian: apt-get install -y prusa-slicer)")
+    src, out = tmp_path / "src.3mf", tmp_path / "out.3mf"
+    _prusa_package(src, _meta("volume_type", "ParameterModifier"))
+    run = subprocess.run([PRUSA_SLICER, "--export-3mf", "-o", str(out), str(src)], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert run.returncode == 0 and out.exists(), run.stderr[-500:]
+    with zipfile.ZipFile(out) as z:
+        assert b"ParameterModifier" in z.read("Metadata/Slic3r_PE_model.config")
+    m = load_mesh(out)
+    assert m.volume() == pytest.approx(120, rel=1e-6) and m.repairs == (
+        "left out the volumes that are not printed (1 modifier)",)
+
+
+def _bambu_package(path, subtypes: list[str]):
+    """Bambu Studio's and OrcaSlicer's layout: object 2 of the root model is components of objects 1, 3, ...
+    of 3D/Objects/object_1.model, one a volume, each a <part id subtype> in Metadata/model_settings.config."""
+    boxes = [((10, 10, 1.2), (0, 0, 0))] + [((6, 6, 3), (2, 2, 0))] * (len(subtypes) - 1)
+    ids = [2 * k + 1 for k in range(len(subtypes))]
+    objs = ""
+    for oid, (size, origin) in zip(ids, boxes):
+        b = box_mesh(size, origin)
+        objs += (f'<object id="{oid}" type="model"><mesh><vertices>'
+                 + "".join(f'<vertex x="{x}" y="{y}" z="{z}"/>' for x, y, z in b.vertices) + "</vertices><triangles>"
+                 + "".join(f'<triangle v1="{a}" v2="{c}" v3="{d}"/>' for a, c, d in b.faces)
+                 + "</triangles></mesh></object>")
+    sub = f'<?xml version="1.0"?><model unit="millimeter" xmlns="{CORE}"><resources>{objs}</resources><build/></model>'
+    comps = "".join(f'<component p:path="/3D/Objects/object_1.model" objectid="{oid}" '
+                    'transform="1 0 0 0 1 0 0 0 1 0 0 0"/>' for oid in ids)
+    root = (f'<?xml version="1.0"?><model unit="millimeter" xmlns="{CORE}" xmlns:p="{PROD}"><resources>'
+            f'<object id="2" type="model"><components>{comps}</components></object></resources>'
+            '<build><item objectid="2" transform="1 0 0 0 1 0 0 0 1 128 128 0" printable="1"/></build></model>')
+    parts = "".join(f'    <part id="{oid}" subtype="{st}">\n      <metadata key="name" value="v{oid}"/>\n    </part>\n'
+                    for oid, st in zip(ids, subtypes))
+    config = (f'<?xml version="1.0" encoding="UTF-8"?>\n<config>\n  <object id="2">\n'
+              f'    <metadata key="name" value="cube"/>\n{parts}  </object>\n  <plate>\n'
+              '    <metadata key="plater_id" value="1"/>\n  </plate>\n</config>\n')
+    return _package(path, {"3D/3dmodel.model": root, "3D/Objects/object_1.model": sub,
+                           "Metadata/model_settings.config": config})
+
+
+def test_bambu_and_orca_parts_that_are_not_printed(tmp_path):
+    """Bambu's and Orca's model_settings.config: a part's subtype, its id the component's objectid."""
+    m = load_mesh(_bambu_package(tmp_path / "b.3mf", ["normal_part", "modifier_part", "support_blocker",
+                                                      "support_enforcer"]))
+    assert m.volume() == pytest.approx(120) and np.allclose(m.size, [10, 10, 1.2])
+    assert m.repairs == ("left out the volumes that are not printed (1 modifier, 1 support blocker, "
+                         "1 support enforcer)",)
+    assert load_mesh(_bambu_package(tmp_path / "two.3mf", ["normal_part", "normal_part"])).repairs == ()
+    assert "object 2 ('cube') has a negative volume" in user_error(
+        _bambu_package(tmp_path / "n.3mf", ["normal_part", "negative_part"]))
+
+
+def user_error(path) -> str:
+    with pytest.raises(UserError) as err:
+        load_mesh(path)
+    assert "\n" not in str(err.value)
+    return str(err.value)
+
+
+def test_a_broken_volume_list_is_refused(tmp_path):
+    """The list is what tells plastic from modifiers: one that cannot be read is refused, not guessed at."""
+    path = _prusa_package(tmp_path / "p.3mf", _meta("volume_type", "SupportBlocker"))
+    with zipfile.ZipFile(path) as z:
+        parts = {n: z.read(n).decode() for n in z.namelist() if n != "_rels/.rels"}
+    bad = dict(parts, **{"Metadata/Slic3r_PE_model.config": parts["Metadata/Slic3r_PE_model.config"][:-20]})
+    assert "Slic3r_PE_model.config is not valid XML" in user_error(_package(tmp_path / "x.3mf", bad))
+    bad = dict(parts, **{"Metadata/Slic3r_PE_model.config":
+                         parts["Metadata/Slic3r_PE_model.config"].replace('lastid="23"', 'lastid="40"')})
+    assert "gives object 1 triangles 12 to 40, but it has 24" in user_error(_package(tmp_path / "r.3mf", bad))
+
+
+def test_items_marked_not_printable_are_left_out(tmp_path):
+    """printable="0" on an item (PrusaSlicer, Bambu and Orca write it): not printed, as they slice it."""
+    xml = (f'<?xml version="1.0"?><model unit="millimeter" xmlns="{CORE}"><resources>{_mesh_xml((10, 10, 1.2), 1)}'
+           + _mesh_xml((5, 5, 3), 2) + '</resources><build><item objectid="1" printable="1"/>'
+           '<item objectid="2" printable="0" transform="1 0 0 0 1 0 0 0 1 30 0 0"/></build></model>')
+    m = load_mesh(_package(tmp_path / "np.3mf", {"3D/3dmodel.model": xml}))
+    assert m.volume() == pytest.approx(120) and m.repairs == ("left out 1 build item marked not printable",)
+    assert "every build item is marked not printable" in user_error(
+        _prusa_package(tmp_path / "none.3mf", _meta("volume_type", "ModelPart"), printable="0"))
+
+
+@pytest.mark.parametrize("where", ["item", "component"])
+def test_a_mirroring_transform_keeps_the_faces_outward(tmp_path, where):
+    """Core spec 3.3: a transform of negative determinant MUST NOT change the sign of the volume: the
+    faces are reversed, so a mirrored instance (as PrusaSlicer writes one) is no repair."""
+    mirror = "-1 0 0 0 1 0 0 0 1 0 0 0"
+    if where == "item":
+        xml = _box_model().replace('<item objectid="1"/>', f'<item objectid="1" transform="{mirror}"/>')
+    else:
+        xml = (f'<?xml version="1.0"?><model xmlns="{CORE}"><resources>{_mesh_xml((10, 20, 30), 1)}'
+               f'<object id="2"><components><component objectid="1" transform="{mirror}"/></components></object>'
+               '</resources><build><item objectid="2" transform="1 0 0 0 -1 0 0 0 -1 0 0 0"/></build></model>')
+    m = load_mesh(_package(tmp_path / "m.3mf", {"3D/3dmodel.model": xml}))
+    assert m.repairs == () and m.volume() > 0
+    lo, hi = m.bounds
+    assert lo[0] == -10 and hi[0] == 0
+
+
+def test_a_coordinate_past_a_float_is_refused_without_a_warning(tmp_path, capsys):
+    """x="1e400" reads as infinity: refused with the one line, no numpy warning before it."""
+    import warnings
+
+    from slicer.cli import main
+
+    xml = _box_model().replace('<vertex x="10.0"', '<vertex x="1e400"', 1)
+    assert 'x="1e400"' in xml
+    path = _package(tmp_path / "big.3mf", {"3D/3dmodel.model": xml})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert "object 1 has 1 vertices with NaN or infinite coordinates" in user_error(path)
+        assert main(["slice", str(path), "--foam", "none", "-o", str(tmp_path / "big.gcode")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "NaN or infinite" in err, err
