@@ -73,10 +73,25 @@ def cross_section(mesh: Mesh, z: float) -> shapely.MultiPolygon:
 
 
 def cross_sections(mesh: Mesh, zs: Iterable[float]) -> Iterator[shapely.MultiPolygon]:
-    """One :func:`cross_section` per height, in order, computed as they are asked for."""
+    """One :func:`cross_section` per height, in order, computed as they are asked for; the mesh's
+    negative volumes (``Mesh.cut``: a slicer project's) cut out of each."""
     cutter = _Cutter(mesh)
+    negative = None if mesh.cut is None else _Cutter(mesh.cut)
+    last = None                                     # (section, cut, their difference) of the last height
     for z in zs:
-        yield cutter.cut(float(z))
+        section = cutter.cut(float(z))
+        if negative is None:
+            yield section
+            continue
+        cut = negative.cut(float(z))
+        if last is None or last[0] is not section or last[1] is not cut:    # (a prism's repeated sections)
+            if cut.is_empty:
+                last = (section, cut, section)
+            else:
+                polys = [g for g in shapely.get_parts(shapely.difference(section, cut))
+                         if isinstance(g, shapely.Polygon) and not g.is_empty]
+                last = (section, cut, _canonical(shapely.MultiPolygon(polys)))
+        yield last[2]
 
 
 def section_bounds(mesh: Mesh, z: float) -> tuple[float, float, float, float] | None:

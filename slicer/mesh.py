@@ -49,12 +49,15 @@ _STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", 
 
 @dataclass(frozen=True, eq=False)
 class Mesh:
-    """An indexed triangle mesh in mm; faces counter-clockwise seen from outside."""
+    """An indexed triangle mesh in mm; faces counter-clockwise seen from outside. ``cut``: the
+    negative volumes of a slicer's project (``slicer.threemf``), a closed mesh in the same frame,
+    cut out of every cross-section (``slicer.layers``); it moves with the part."""
 
     vertices: np.ndarray
     faces: np.ndarray
     name: str = ""
     repairs: tuple[str, ...] = ()
+    cut: Mesh | None = None
 
     def __post_init__(self):
         self._freeze(np.array(self.vertices, dtype=np.float64).reshape(-1, 3),
@@ -69,13 +72,15 @@ class Mesh:
         object.__setattr__(self, "faces", f)
 
     @classmethod
-    def _adopt(cls, vertices: np.ndarray, faces: np.ndarray, name: str = "", repairs: tuple[str, ...] = ()) -> Mesh:
+    def _adopt(cls, vertices: np.ndarray, faces: np.ndarray, name: str = "", repairs: tuple[str, ...] = (),
+               cut: Mesh | None = None) -> Mesh:
         """A Mesh of new float64 (N, 3) and int64 (F, 3) arrays that nothing else holds, taken as they
         are (made read-only) instead of copied: a big STL's 2 million faces are 190 MB and 0.5 s."""
         assert vertices.dtype == np.float64 and faces.dtype == np.int64 and vertices.ndim == faces.ndim == 2
         mesh = cls.__new__(cls)
         object.__setattr__(mesh, "name", name)
         object.__setattr__(mesh, "repairs", repairs)
+        object.__setattr__(mesh, "cut", cut)
         mesh._freeze(vertices, faces)
         return mesh
 
@@ -127,7 +132,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise UserError(f"{path}: cannot be read ({exc.strerror}); check its permissions") from None
     if not data:
         raise UserError(f"{path}: the file is empty (export the mesh again)")
-    vertices, faces, notes = _parse(path, p.suffix.lower(), data)
+    vertices, faces, notes, cut = _parse(path, p.suffix.lower(), data)
     del data                                        # (a big STL's bytes: not held while it is repaired)
     far = ~(np.abs(vertices) <= MAX_COORD)          # NaN too
     if far.any():
@@ -140,14 +145,17 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     del far
     if len(faces) == 0:
         raise UserError(f"{path}: the file holds no triangles (export the mesh again)")
+    if cut is not None:                             # a project's negative volumes: closed, outward
+        cut = repair(Mesh(*cut, name=f"{p.name} (its negative volumes)"), label=f"{path} (its negative volumes)")
     mesh = Mesh._adopt(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64),
-                       name=p.name, repairs=notes)     # (the parsers' arrays: new, and no one else's)
+                       name=p.name, repairs=notes, cut=cut)     # (the parsers' arrays: new, and no one else's)
     del vertices, faces
     return repair(mesh, label=str(path))
 
 
-def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """Vertices, faces and notes for the user (they lead ``Mesh.repairs``) of a mesh file's bytes.
+def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple | None]:
+    """Vertices, faces, notes for the user (they lead ``Mesh.repairs``) and a 3MF project's negative
+    volumes (vertices, faces; else None) of a mesh file's bytes.
 
     A binary STL whose header's triangle count is wrong (0, as streaming writers leave it, or any
     other) is read as the records its size holds when it is 84 bytes and whole 50-byte records, as
@@ -160,17 +168,17 @@ def _parse(path, suffix: str, data: bytes) -> tuple[np.ndarray, np.ndarray, tupl
     if len(data) >= 84:
         n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0])
         if len(data) == 84 + 50 * n:
-            return *_parse_binary_stl(data, n), ()
+            return *_parse_binary_stl(data, n), (), None
     text = data[3:] if data.startswith(b"\xef\xbb\xbf") else data          # a UTF-8 byte order mark
     if text.lstrip()[:5].lower() == b"solid" and b"\0" not in text:
-        return *_parse_ascii_stl(path, text), ()
+        return *_parse_ascii_stl(path, text), (), None
     obj = re.search(rb"^[ \t]*v[ \t]", data[:65536], re.MULTILINE) and b"\0" not in data[:65536]
     if suffix == ".obj" or (suffix != ".stl" and obj):
-        return *_parse_obj(path, data), ()
+        return *_parse_obj(path, data), (), None
     records, rest = divmod(len(data) - 84, 50)
     if records > 0 and not rest and not obj and b"\0" in data and not data.startswith(b"\x1f\x8b"):
         return *_parse_binary_stl(data, records), (f"its binary STL header announced {n} triangles: read the "
-                                                   f"{records} that the file holds",)
+                                                   f"{records} that the file holds",), None
     if suffix == ".stl":
         if data.startswith(b"\x1f\x8b"):
             raise UserError(f"{path}: gzip-compressed, not an STL file (decompress it first: gunzip)")
@@ -348,7 +356,7 @@ def repair(mesh: Mesh, *, hole_edges: int = 64, label: str | None = None) -> Mes
     if unused + orphans:
         notes.append(f"removed {unused + orphans} unused vertices")
     return Mesh._adopt(np.ascontiguousarray(v), np.ascontiguousarray(f), name=mesh.name,
-                       repairs=mesh.repairs + tuple(notes))     # (v and f are new: _merge_vertices' and np.where's)
+                       repairs=mesh.repairs + tuple(notes), cut=mesh.cut)     # (v and f are new: _merge_vertices' and np.where's)
 
 
 def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -672,7 +680,9 @@ def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
                             "a side): give a smaller factor")
     vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ (rz @ ry @ rx).T
     mirrored = np.prod(np.broadcast_to(np.sign(s), (3,))) < 0
-    return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs)
+    cut = None if mesh.cut is None else transform(mesh.cut, scale=scale, rotate=rotate)
+    return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs,
+                cut=cut)
 
 
 def _mm(v: float) -> str:
@@ -702,7 +712,8 @@ def place_on_bed(mesh: Mesh, bed_size: tuple[float, float, float], *,
         where = "" if center is None else f" centred at ({mid[0]:g}, {mid[1]:g})"
         raise UserError(f"{mesh.label()}: the part ({_mm(size[0])} x {_mm(size[1])} x {_mm(size[2])} mm) does not fit "
                         f"the bed ({bed[0]:g} x {bed[1]:g} x {bed[2]:g} mm){where}; scale or rotate it")
-    return Mesh(mesh.vertices + shift, mesh.faces, name=mesh.name, repairs=mesh.repairs)
+    cut = None if mesh.cut is None else Mesh(mesh.cut.vertices + shift, mesh.cut.faces, name=mesh.cut.name)
+    return Mesh(mesh.vertices + shift, mesh.faces, name=mesh.name, repairs=mesh.repairs, cut=cut)
 
 
 # --------------------------------------------------------------------------

@@ -16,7 +16,7 @@ is read. PrusaSlicer writes all the volumes of an object into its one mesh and l
 or ``modifier`` = 1 in older files); Bambu Studio and OrcaSlicer write each volume as a component
 and list it in ``Metadata/model_settings.config`` (``<object id><part id subtype>``, the part's id
 the component's objectid). Modifiers and support blockers and enforcers are left out (with a
-note); a negative volume is refused, as the mesh cannot subtract it. A build item marked
+note); a negative volume is cut out of the part's cross-sections (``Mesh.cut``, ``slicer.layers``). A build item marked
 ``printable="0"`` (as all three write it, unprefixed; not in the Core spec) is left out too.
 
 The model parts are parsed as they unpack (expat, a MiB at a time), keeping only the objects'
@@ -279,23 +279,23 @@ class _Package:
                 raise UserError(f"{self.path}: /{key} is not valid XML ({exc}); export the project again") from None
         return out
 
-    def not_parts(self, oid: str, obj: _Object, where: str) -> tuple[np.ndarray | None, set]:
+    def not_parts(self, oid: str, obj: _Object, where: str) -> tuple[np.ndarray | None, set, np.ndarray | None, set]:
         """Of a build item's object: which of its mesh's triangles (a mask, or None) and which of its
-        components (their object ids) are volumes that are not printed; refuses a negative volume."""
-        name, vols = self.config.get(oid, ("", []))
+        components (their object ids) are volumes that are not printed, and which are negative
+        volumes (cut out of the part: a mask, component ids)."""
+        vols = self.config.get(oid, ("", []))[1]
         total = sum(len(c[2] or ()) // 3 for c in obj.children if c[0] == "mesh")
-        mask, skip = None, set()
+        masks: dict[bool, np.ndarray | None] = {False: None, True: None}
+        skips: dict[bool, set] = {False: set(), True: set()}
         for k, (kind, first, last, part) in enumerate(vols):
             what = NOT_PARTS.get(kind)
             if what is None:
                 continue
-            if what == "negative volume":
-                raise UserError(f"{self.path}: object {oid}{f' ({name!r})' if name else ''} has a negative volume "
-                                "(a shape cut out of it), which foamslicer cannot subtract: subtract it in a CAD or "
-                                "mesh tool and export the part again, or make it a part or delete it in the slicer")
-            self.left_out[oid, k] = what
+            negative = what == "negative volume"
+            if not negative:
+                self.left_out[oid, k] = what
             if first is None or last is None:
-                skip.add(part)                      # Bambu's and Orca's: the part is the component of that id
+                skips[negative].add(part)           # Bambu's and Orca's: the part is the component of that id
                 continue
             try:
                 lo, hi = int(first), int(last)
@@ -304,13 +304,15 @@ class _Package:
             if not 0 <= lo <= hi < total:
                 raise UserError(f"{where}: the slicer's volume list gives object {oid} triangles {first} to {last}, "
                                 f"but it has {total}: export the project again")
-            mask = np.zeros(total, bool) if mask is None else mask
-            mask[lo:hi + 1] = True
-        return mask, skip
+            if masks[negative] is None:
+                masks[negative] = np.zeros(total, bool)
+            masks[negative][lo:hi + 1] = True
+        return masks[False], skips[False], masks[True], skips[True]
 
-    def triangles(self, name: str, oid: str, m: np.ndarray, depth: int, parts: list, item: bool = False) -> None:
-        """Append (vertices (N, 3) mm, faces) of object oid of model part name under transform m; a build
-        item's object (``item``) without the volumes the slicers' lists say are not printed."""
+    def triangles(self, name: str, oid: str, m: np.ndarray, depth: int, parts: list, cuts: list | None = None) -> None:
+        """Append (vertices (N, 3) mm, faces) of object oid of model part name under transform m; for a
+        build item's object (``cuts`` a list), without the volumes the slicers' lists say are not
+        printed, and its negative volumes appended to ``cuts`` instead."""
         where = f"{self.path}: /{name}"
         if depth > MAX_DEPTH:
             raise UserError(f"{where}: components nested more than {MAX_DEPTH} deep (a cycle?)")
@@ -322,7 +324,7 @@ class _Package:
         obj = objects.get(oid)
         if obj is None:
             raise UserError(f"{where}: the build refers to object {oid}, which the model does not define")
-        drop, skip = self.not_parts(oid, obj, where) if item else (None, set())
+        drop, skip, neg, negs = self.not_parts(oid, obj, where) if cuts is not None else (None, set(), None, set())
         first = 0                                    # the object's triangles before this mesh
         for child in obj.children:
             if child[0] == "mesh":
@@ -340,26 +342,40 @@ class _Package:
                 if nonfinite:
                     raise UserError(f"{where}: object {oid} has {nonfinite} vertices with NaN or infinite "
                                     "coordinates (export the mesh again)")
-                if drop is not None:
-                    used, f = np.unique(f[~drop[first:first + len(f)]], return_inverse=True)
-                    v, f = v[used], f.reshape(-1, 3)          # the left-out volumes' vertices left out too
-                first += len(tris) // 3
-                self.placed += len(f)
-                if self.placed > MAX_PLACED:
-                    raise UserError(f"{self.path}: the build places more than {MAX_PLACED:,} triangles "
-                                    "(instances counted): more than a printer's part has")
-                with np.errstate(over="ignore", invalid="ignore"):      # past a float: load_mesh refuses it
-                    v = np.hstack([v * scale, np.ones((len(v), 1))]) @ m
-                parts.append((v, f[:, ::-1] if np.linalg.det(m[:3]) < 0 else f))      # a mirror: turned back out
+                here = slice(first, first + len(f))
+                first += len(f)
+                keep = None if drop is None and neg is None else ~np.zeros(len(f), bool)
+                for mask, out in ((drop, None), (neg, cuts)):
+                    if mask is not None:
+                        keep &= ~mask[here]
+                        if out is not None:
+                            self._place(v, f[mask[here]], scale, m, out, compact=True)
+                self._place(v, f if keep is None else f[keep], scale, m, parts, compact=keep is not None)
             else:
                 for comp in child[1]:
-                    if comp.get("objectid") in skip:
+                    cid = comp.get("objectid")
+                    if cid in skip:
                         continue
                     target = comp.get(f"{PROD_NS}}}path")
                     target = posixpath.normpath(target).lstrip("/") if target else name
                     t = _transform(comp.get("transform"), where)
                     t[3] *= scale           # the translation is in the unit of the part that holds it
-                    self.triangles(target, comp.get("objectid"), _compose(t, m), depth + 1, parts)
+                    self.triangles(target, cid, _compose(t, m), depth + 1, cuts if cid in negs else parts)
+
+    def _place(self, v: np.ndarray, f: np.ndarray, scale: float, m: np.ndarray, out: list,
+               compact: bool = False) -> None:
+        """Append triangles ``f`` of vertices ``v`` (the model's unit), placed by transform ``m`` in mm,
+        to ``out``; with ``compact`` (some of the mesh's triangles left out), only the vertices they use."""
+        if compact:
+            used, f = np.unique(f, return_inverse=True)
+            v, f = v[used], f.reshape(-1, 3)
+        self.placed += len(f)
+        if self.placed > MAX_PLACED:
+            raise UserError(f"{self.path}: the build places more than {MAX_PLACED:,} triangles "
+                            "(instances counted): more than a printer's part has")
+        with np.errstate(over="ignore", invalid="ignore"):      # past a float: load_mesh refuses it
+            v = np.hstack([v * scale, np.ones((len(v), 1))]) @ m
+        out.append((v, f[:, ::-1] if np.linalg.det(m[:3]) < 0 else f))      # a mirror: turned back out
 
 
 def _compose(inner: np.ndarray, outer: np.ndarray) -> np.ndarray:
@@ -369,10 +385,11 @@ def _compose(inner: np.ndarray, outer: np.ndarray) -> np.ndarray:
     return (a @ b)[:, :3]
 
 
-def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], tuple | None]:
     """Vertices (N, 3) in mm and faces (F, 3) of every printable build item of a 3MF package, placed
     as the build places them (the items are one part: the slicer places it on the bed as a whole),
-    and notes on what was left out."""
+    notes on what was left out, and the negative volumes of the slicers' projects, placed likewise
+    (vertices, faces; None where there are none): cut out of the part (``Mesh.cut``)."""
     pkg = _Package(path, data)
     root = pkg.root_model()
     scale, _, items = pkg.model(root)
@@ -383,17 +400,15 @@ def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...
         raise UserError(f"{path}: every build item is marked not printable (printable=\"0\"): nothing to print")
     pkg.config = pkg.volumes()
     parts: list = []
+    cuts: list = []
     for it in printed:
         m = _transform(it.get("transform"), f"{path}: /{root}")
         m[3] *= scale                             # the build's translation is in the root model's unit
         target = it.get(f"{PROD_NS}}}path")
         target = posixpath.normpath(target).lstrip("/") if target else root
-        pkg.triangles(target, it.get("objectid"), m, 0, parts, item=target == root)
-    if not parts:
+        pkg.triangles(target, it.get("objectid"), m, 0, parts, cuts if target == root else None)
+    if not any(len(f) for _, f in parts):
         raise UserError(f"{path}: the 3MF model holds no triangles")
-    offset = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-    vertices = np.concatenate([v for v, _ in parts])
-    faces = np.concatenate([f + o for (_, f), o in zip(parts, offset)])
     notes = []
     if len(printed) < len(items):
         k = len(items) - len(printed)
@@ -402,4 +417,13 @@ def parse_3mf(path, data: bytes) -> tuple[np.ndarray, np.ndarray, tuple[str, ...
         kinds = list(pkg.left_out.values())
         counts = ", ".join(f"{kinds.count(w)} {w}{'s' * (kinds.count(w) > 1)}" for w in dict.fromkeys(kinds))
         notes.append(f"left out the volumes that are not printed ({counts})")
-    return vertices, faces, tuple(notes)
+    cut = _joined(cuts) if any(len(f) for _, f in cuts) else None
+    if cut is not None:
+        notes.append("cut the project's negative volumes out of the part")
+    return *_joined(parts), tuple(notes), cut
+
+
+def _joined(parts: list) -> tuple[np.ndarray, np.ndarray]:
+    """One (vertices, faces) of several."""
+    offset = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return np.concatenate([v for v, _ in parts]), np.concatenate([f + o for (_, f), o in zip(parts, offset)])

@@ -3,15 +3,18 @@ the Production extension's p:path, and broken packages refused with one line."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import zipfile
 
 import numpy as np
 import pytest
+import shapely
 from prusaslicer import PRUSA_SLICER, PrusaSlicerMissing
 
 from slicer.errors import UserError
-from slicer.mesh import box_mesh, demo_mesh, load_mesh, write_stl
+from slicer.layers import cross_section
+from slicer.mesh import box_mesh, demo_mesh, load_mesh, place_on_bed, write_stl
 
 RELS = ('<?xml version="1.0" encoding="UTF-8"?><Relationships xmlns="http://schemas.openxmlformats.org/package/'
         '2006/relationships"><Relationship Target="/3D/3dmodel.model" Id="rel0" '
@@ -197,7 +200,7 @@ def test_memory_is_bounded_by_the_mesh_not_the_xml(tmp_path):
     data = path.read_bytes()
     tracemalloc.start()
     try:
-        got_v, got_f, notes = parse_3mf(path, data)
+        got_v, got_f, notes, _ = parse_3mf(path, data)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -325,17 +328,37 @@ def test_a_modifier_sticking_out_slices_as_the_part_alone(tmp_path, capsys):
     assert "foamslicer: mod.3mf: repaired: left out the volumes that are not printed (1 modifier)\n" in err
 
 
-def test_a_negative_volume_is_refused_with_one_line(tmp_path, capsys):
-    """A negative volume is a hole PrusaSlicer cuts; the mesh cannot subtract it, so the package is refused,
-    naming the object and what to do, rather than printing the hole solid or leaving it out."""
+def test_a_negative_volume_is_cut_out_of_the_part(tmp_path, capsys):
+    """A negative volume is a hole PrusaSlicer cuts: a 4 x 4 mm box through the 10 x 10 x 1.2 mm part,
+    from 1 mm below it to 1.8 mm above. Cut out of every layer (84 mm² left of 100), the part still
+    1.2 mm tall and standing on the bed where it stood (the negative volume's bottom is not the part's),
+    every extrusion outside the hole; a note says so."""
     from slicer.cli import main
+    from slicer.gcodeparse import read_moves
 
     path = _prusa_package(tmp_path / "neg.3mf", _meta("volume_type", "NegativeVolume"), (3, 3, -1), (4, 4, 3))
+    m = load_mesh(path)
+    assert m.volume() == pytest.approx(120) and np.allclose(m.size, [10, 10, 1.2])
+    assert m.repairs == ("cut the project's negative volumes out of the part",)
+    placed = place_on_bed(m, (200, 200, 200))
+    assert placed.cut is not None and placed.bounds[0][2] == 0.0
+    for z in (0.1, 0.6, 1.1):
+        assert cross_section(placed, z).area == pytest.approx(84)
     out = tmp_path / "neg.gcode"
-    assert main(["slice", str(path), "--foam", "none", "-o", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and not out.exists(), err
-    assert "object 1 ('plate') has a negative volume" in err and "subtract it in a CAD or mesh tool" in err
+    assert main(["slice", str(path), "--layer-height", "0.3", "--foam", "none", "--printer", "generic-marlin",
+                 "-o", str(out)]) == 0
+    assert "repaired: cut the project's negative volumes out of the part" in capsys.readouterr().err
+    text = out.read_text()
+    assert text.count(";LAYER:") == 4
+    lo = [float(v) for v in re.search(r"part_origin = (\S+),(\S+)", text).groups()]
+    hole = shapely.box(lo[0] + 3, lo[1] + 3, lo[0] + 7, lo[1] + 7).buffer(-0.01)
+    with open(out) as fh:
+        segs = [shapely.LineString([(mv.x0, mv.y0), (mv.x, mv.y)]) for mv in read_moves(fh)
+                if getattr(mv, "x0", None) is not None and mv.layer >= 0 and mv.e > mv.e0 + 1e-9
+                and (mv.x, mv.y) != (mv.x0, mv.y0)]
+    assert len(segs) > 50 and not any(seg.intersects(hole) for seg in segs)
+    near = [seg for seg in segs if seg.distance(hole) < 0.5]
+    assert near                                           # the hole's own perimeters
 
 
 def test_prusaslicers_own_export_of_a_modifier_and_an_unprintable_item(tmp_path):
@@ -389,8 +412,9 @@ def test_bambu_and_orca_parts_that_are_not_printed(tmp_path):
     assert m.repairs == ("left out the volumes that are not printed (1 modifier, 1 support blocker, "
                          "1 support enforcer)",)
     assert load_mesh(_bambu_package(tmp_path / "two.3mf", ["normal_part", "normal_part"])).repairs == ()
-    assert "object 2 ('cube') has a negative volume" in user_error(
-        _bambu_package(tmp_path / "n.3mf", ["normal_part", "negative_part"]))
+    n = load_mesh(_bambu_package(tmp_path / "n.3mf", ["normal_part", "negative_part"]))
+    assert n.volume() == pytest.approx(120) and n.repairs == ("cut the project's negative volumes out of the part",)
+    assert cross_section(n, 0.6).area == pytest.approx(100 - 36)
 
 
 def user_error(path) -> str:
