@@ -60,11 +60,19 @@ def parse_z(text: str) -> list[float]:
             raise UserError(f"--z {text}: START:STOP:STEP are finite numbers, e.g. 0.2:20:0.2")
         if step <= 0 or b < a:
             raise UserError(f"--z {text}: needs STEP > 0 and STOP >= START")
-        n = int(math.floor((b - a) / step + 1e-9)) + 1
+        span = (b - a) / step               # inf where b - a is over 1e308
+        n = math.floor(span + 1e-9) + 1 if span < 1e9 else math.inf
         if n > 100000:
-            raise UserError(f"--z {text}: {n} layers is too many (at most 100000)")
+            many = n if n < math.inf else f"about {span + 1:.3g}" if math.isfinite(span) else "over 1e+308"
+            raise UserError(f"--z {text}: {many} layers is too many (at most 100000)")
         return [round(a + i * step, 6) for i in range(n)]
     return _floats(text, range(1, 100001), "--z")
+
+
+def _as_given(v: float) -> str:
+    """``v`` as short as ``:g`` writes it, or every digit where that would round it (1.0000001 is not 1)."""
+    short = f"{v:g}"
+    return short if float(short) == v else repr(v)
 
 
 def _key_values(items: list[str], what: str) -> dict[str, str]:
@@ -151,7 +159,9 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     if args.fields is not None and not args.fields.strip():
         raise UserError("--fields is empty: name a fields file (TOML), or leave the option out")
     flds = fields_mod.load_fields(args.fields) if args.fields is not None else {}
-    flds = fields_mod.merge(flds, dict(fields_mod.parse_field_arg(t) for t in args.field))
+    given = [(*fields_mod.parse_field_arg(t), t) for t in args.field]
+    flds = fields_mod.merge(flds, {name: f for name, f, _ in given})
+    _refuse_two_values(params, extra, flds, {name: t for name, _, t in given}, args.fields)
     if args.device is not None:
         if not args.device.strip():
             raise UserError("--device is empty: name a device (see foamslicer devices), or leave the option out")
@@ -159,6 +169,28 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
 
         runtime.select_device(args.device)
     return make_foam(args.foam, params, flds, defaults, density=density, spacing=spacing)
+
+
+def _refuse_two_values(params: dict, extra: dict, flds: dict, given_fields: dict, fields_file) -> None:
+    """A field of one value everywhere is that parameter (docs/fields.md): given with another value as an
+    option or a --foam-param too, the foam would take the field's and its header say the option's.  (A
+    field that varies goes with its constant parameter: the foam of the constant parameters picks the
+    cell, and theta's and mu's give the tandem's apex.)"""
+    import numpy as np
+
+    for name, f in flds.items():
+        key = next((k for k in params if k.replace("-", "_") == name), None)
+        if key is None or not f.is_constant():
+            continue
+        value = float(f(np.zeros((1, 3)))[0])
+        try:
+            same = math.isclose(float(params[key]), value, rel_tol=1e-12, abs_tol=1e-12)
+        except ValueError:
+            continue                        # not a number: make_foam says so
+        if not same:
+            option = f"--foam-param {key}={extra[key]}" if key in extra else f"--{key.replace('_', '-')} {params[key]}"
+            field = f"--field {given_fields[name]}" if name in given_fields else f"the field {name} of {fields_file}"
+            raise UserError(f"{option} and {field} ({value:g} everywhere) both set the foam's {name}: give it once")
 
 
 def _layers(foam, box, zs, quiet):
@@ -325,13 +357,13 @@ def _slice(args, threads: int) -> int:
         printer = dataclasses.replace(printer, z_hop=args.z_hop)
     if args.min_layer_time is not None:
         if args.min_layer_time > profiles.MAX_MIN_LAYER_TIME:
-            raise UserError(f"--min-layer-time {args.min_layer_time:g} is out of range "
+            raise UserError(f"--min-layer-time {_as_given(args.min_layer_time)} is out of range "
                             f"(0 to {profiles.MAX_MIN_LAYER_TIME:g} s; 0: no slowdown)")
         material = dataclasses.replace(material, min_layer_time=args.min_layer_time)
     from .shells import bead_spacing
 
     if args.infill_density > 1.0:
-        raise UserError(f"--infill-density {args.infill_density:g} is out of range (0 to 1, e.g. 0.2; 0: none)")
+        raise UserError(f"--infill-density {_as_given(args.infill_density)} is out of range (0 to 1, e.g. 0.2; 0: none)")
     settings.validate(printer.nozzle_diameter)
     spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
     hollow = args.infill_density == 0
@@ -479,7 +511,8 @@ def _add_foam_command(sub) -> None:
         add_foam_options(sp)
         sp.add_argument("--box", default="0,0,40,40", help="x0,y0,x1,y1 in mm (default 0,0,40,40)")
         sp.add_argument("--z", default="10" if name == "preview" else "0.2:20:0.2",
-                        help="height(s), mm: Z, Z1,Z2,..., or START:STOP:STEP")
+                        help="height, mm: the one layer drawn (default 10)" if name == "preview"
+                        else "height(s), mm: Z, Z1,Z2,..., or START:STOP:STEP")
         if out_default:
             sp.add_argument("--out", "-o", default=out_default, help=f"output file (default {out_default})")
         if name == "preview":

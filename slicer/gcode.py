@@ -36,13 +36,31 @@ def filament_area(printer: Printer) -> float:
     return math.pi * printer.filament_diameter ** 2 / 4.0
 
 
-def purge_line(bed: tuple[float, float, float], footprint=None, z_feed: int = 1200) -> str:
-    """The default start template's purge line (``{purge}``), 0.1 mm of filament a mm, out and back
-    0.4 mm aside, each stroke from G92 E0 (either E mode): along the bed's left edge from y = 10 mm,
-    90 mm long or to 10 mm short of the bed's far edge. Where the first layer's ``footprint`` (x0, y0,
-    x1, y1: its beads, skirt and brim) comes within 2.5 mm of that line, the line stops short of it
-    (20 mm at least), or runs along the front edge from x = 10 mm, or stays where it was when the
-    part leaves no room for either. It goes down to the line's height at ``z_feed`` mm/min."""
+PURGE_FEED = 1000               # mm/min: the purge line's strokes, as PrusaSlicer's MK3S intro line's F1000
+PURGE_LIFT = 5.0                # mm: the height it travels to its start at, as the default template lifts
+
+
+def purge_area(printer: Printer) -> float:
+    """The purge line's bead, mm^3 per mm: at a 0.4 mm nozzle the 0.2405 mm^3 of 0.1 mm of 1.75 mm
+    filament (a bead 0.86 mm wide at the line's 0.28 mm, 2.15 by 0.7 nozzle diameters: squished on,
+    to stick and to show the flow), with the nozzle's diameter squared for another. PrusaSlicer's
+    MK3S intro line lays more: 9 mm of 1.75 mm filament over 60 mm, then 12.5 mm over 40 (relative
+    E, at Z 0.2), 0.36 then 0.75 mm^3 a mm."""
+    return 0.1 * math.pi * 1.75 ** 2 / 4.0 * (printer.nozzle_diameter / 0.4) ** 2
+
+
+def purge_line(printer: Printer, material: Material, footprint=None) -> str:
+    """The default start template's purge line (``{purge}``), a bead of :func:`purge_area` through the
+    filament's area (0.1 mm of 1.75 mm filament a mm), out and back 0.4 mm aside, each stroke from
+    G92 E0 (either E mode): along the bed's left edge from y = 10 mm, 90 mm long or to 10 mm short
+    of the bed's far edge. Where the first layer's ``footprint`` (x0, y0, x1, y1: its beads, skirt
+    and brim) comes within 2.5 mm of that line, the line stops short of it (20 mm at least), or runs
+    along the front edge from x = 10 mm, or stays where it was when the part leaves no room for
+    either. It lifts to ``PURGE_LIFT`` (at most the bed's height) before its travel to the line's
+    start, whatever Z the template left (a homed Z 0), and goes down to the line's height, 0.7
+    nozzle diameters, at ``z_feedrate``; its strokes are laid at ``PURGE_FEED``, at most the
+    material's ``max_volumetric_speed`` (a flexible filament's 1.5 mm^3/s: F374)."""
+    bed = printer.bed_size
     far = min(100.0, max(20.0, bed[1] - 10.0))
     start, end, aside = (2.0, 10.0), (2.0, far), (0.4, 0.0)
     if footprint is not None:
@@ -54,18 +72,27 @@ def purge_line(bed: tuple[float, float, float], footprint=None, z_feed: int = 12
             elif y0 >= clear:
                 start, end, aside = (10.0, 2.0), (min(100.0, max(20.0, bed[0] - 10.0)), 2.0), (0.0, 0.4)
     length = abs(end[0] - start[0]) + abs(end[1] - start[1])
-    e = f"{0.1 * length:.2f}"
+    area = purge_area(printer)
+    e = f"{area / filament_area(printer) * length:.2f}"
+    f = max(1, min(PURGE_FEED, int(material.max_volumetric_speed * 60 / area)))        # mm/min, rounded down
+    z_feed = int(round(printer.z_move_speed * 60))
     back = (end[0] + aside[0], end[1] + aside[1])
-    return "\n".join([f"G1 X{start[0]:g} Y{start[1]:g} F6000", f"G1 Z0.28 F{z_feed}", "G92 E0",
-                      f"G1 X{end[0]:g} Y{end[1]:g} E{e} F1000 ; purge line", f"G1 X{back[0]:g} Y{back[1]:g} F1000",
-                      "G92 E0", f"G1 X{start[0] + aside[0]:g} Y{start[1] + aside[1]:g} E{e} F1000", "G92 E0"])
+    return "\n".join([f"G1 Z{min(PURGE_LIFT, bed[2]):g} F{z_feed}", f"G1 X{start[0]:g} Y{start[1]:g} F6000",
+                      f"G1 Z{round(0.7 * printer.nozzle_diameter, 3):g} F{z_feed}", "G92 E0",
+                      f"G1 X{end[0]:g} Y{end[1]:g} E{e} F{f} ; purge line", f"G1 X{back[0]:g} Y{back[1]:g} F{f}",
+                      "G92 E0", f"G1 X{start[0] + aside[0]:g} Y{start[1] + aside[1]:g} E{e} F{f}", "G92 E0"])
 
 
 def render_template(text: str, printer: Printer, material: Material, max_z: float, footprint=None) -> str:
     """A start/end template with its placeholders (profiles.TEMPLATE_KEYS) filled in; ``footprint``
-    (the first layer's bounds with its skirt or brim) places the purge line of ``{purge}``."""
+    (the first layer's bounds with its skirt or brim) places the purge line of ``{purge}``.
+    ``{max_z}`` is the print's top (``max_z``) + 10 mm, at most the bed's height: never under the
+    nozzle at the end, lifted by a z-hop of at most 10 mm (the profiles' and ``--z-hop``'s most)
+    that stays under the bed's height too (``Writer._hop``), so an end template's lift to it never
+    lowers the nozzle."""
     purge_y = min(100.0, max(20.0, printer.bed_size[1] - 10.0))
     z_feed = int(round(printer.z_move_speed * 60))      # mm/min: z_speed within max_feedrate z
+    purge = purge_line(printer, material, footprint)
     values = {
         "nozzle_temperature": f"{material.nozzle_temperature:g}",
         "first_layer_nozzle_temperature": f"{material.first_layer_nozzle:g}",
@@ -77,8 +104,9 @@ def render_template(text: str, printer: Printer, material: Material, max_z: floa
         "filament_diameter": f"{printer.filament_diameter:g}",
         "max_z": f"{min(printer.bed_size[2], max_z + 10):.3f}",
         "z_feedrate": f"{z_feed}",
-        "purge": purge_line(printer.bed_size, footprint, z_feed),
-        "purge_y": f"{purge_y:g}", "purge_e": f"{0.1 * (purge_y - 10.0):.2f}",
+        "purge": purge,
+        "purge_y": f"{purge_y:g}",
+        "purge_e": f"{purge_area(printer) / filament_area(printer) * (purge_y - 10.0):.2f}",
         "printer": printer.name, "material": material.name,
     }
     return text.format_map(values).strip("\n")
@@ -259,9 +287,9 @@ class Writer:
         self.z = z
         # retracted at the layer change (and so hopped, with a z-hop): the travel to the layer's
         # first point goes over the new layer's height plus the hop too, lowered as it unretracts
-        self.hopped = self.retracted and self.printer.z_hop > 0
+        self.hopped = self.retracted and self._hop() > 0
         self.accel = None
-        lift = self.printer.z_hop if self.hopped else 0.0
+        lift = self._hop() if self.hopped else 0.0
         self.line(f"G1 Z{z + lift:.3f}{self._feed(self.printer.z_move_speed)}")
         self.layer_filament = 0.0
         self.layer_length = 0.0
@@ -280,14 +308,21 @@ class Writer:
         """The part-cooling fan at ``percent`` (M106 S0..255; M107 for off)."""
         self.line(f"M106 S{int(round(percent * 255 / 100))}" if percent > 0 else "M107")
 
+    def _hop(self) -> float:
+        """The z-hop over the layer's height: the printer's, but never above the bed's height (none
+        on a layer at it), which a part may reach."""
+        return max(0.0, min(self.printer.z_hop, round(self.printer.bed_size[2] - self.z, 3)))
+
     def retract(self) -> None:
+        """Retract at ``retract_speed`` within ``max_feedrate`` e (``Printer.retract_move_speed``),
+        and lift by the z-hop (:meth:`_hop`)."""
         if self.retracted or self.retract_len <= 0:
             return
-        self.line(f"G1{self._e(-self.retract_len)}{self._feed(self.printer.retract_speed)}")
+        self.line(f"G1{self._e(-self.retract_len)}{self._feed(self.printer.retract_move_speed)}")
         self.filament -= self.retract_len
         self.retracted = True
-        if self.printer.z_hop > 0:
-            self.line(f"G1 Z{self.z + self.printer.z_hop:.3f}{self._feed(self.printer.z_move_speed)}")
+        if self._hop() > 0:
+            self.line(f"G1 Z{self.z + self._hop():.3f}{self._feed(self.printer.z_move_speed)}")
             self.hopped = True
 
     def unretract(self) -> None:
@@ -295,7 +330,7 @@ class Writer:
             self.line(f"G1 Z{self.z:.3f}{self._feed(self.printer.z_move_speed)}")
             self.hopped = False
         if self.retracted:
-            self.line(f"G1{self._e(self.retract_len)}{self._feed(self.printer.retract_speed)}")
+            self.line(f"G1{self._e(self.retract_len)}{self._feed(self.printer.retract_move_speed)}")
             self.filament += self.retract_len
             self.retracted = False
 

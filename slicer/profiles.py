@@ -4,7 +4,8 @@ A profile gives the essentials (required keys) and may override any of the
 rest, whose defaults are Marlin 2's stock values and middle-of-the-road FFF
 settings.  Every key is documented in profiles/README.md; a missing or
 unknown key, a value of the wrong type or out of range, or an unknown
-placeholder in a G-code template is a one-line error naming the file.
+placeholder in a G-code template (or one with a format spec or conversion:
+placeholders are names only) is a one-line error naming the file.
 
 The foams read ``min_wall_slope``: theta*, the lower bound on facet slopes of
 seed 002 §4 (angle constraint).  The slicer reads the rest (speeds, machine
@@ -32,7 +33,6 @@ M104 S{first_layer_nozzle_temperature} ; nozzle
 M190 S{first_layer_bed_temperature}
 M109 S{first_layer_nozzle_temperature}
 G28 ; home all axes
-G1 Z5 F{z_feedrate}
 {purge}
 """
 _END = """\
@@ -43,10 +43,6 @@ G1 Z{max_z} F{z_feedrate} ; lift
 G1 X0 Y{bed_y} F3000 ; present the print
 M84 ; motors off
 """
-
-
-def _pos(v):
-    return v > 0
 
 
 def _nonneg(v):
@@ -60,6 +56,11 @@ def _within(lo, hi, zero_ok=False):
 
 
 _SPEED = (_within(1, 1000), "a number between 1 and 1000 (mm/s)")
+# Machine limits no printer's firmware is set outside of (Marlin 2 ships 5..300 mm/s and 100..10000 mm/s^2;
+# fast printers run 1000 mm/s and 50000 mm/s^2): 1e308 wrote M203 X1e+308, a Z of 0.001 mm/s F0.
+_FEEDRATE = (_within(0.1, 10000), "four numbers [x, y, z, e] between 0.1 and 10000 (mm/s)")
+_ACCEL = (_within(1, 100000), "a number between 1 and 100000 (mm/s^2)")
+_FEATURE_ACCEL = (_within(1, 100000, zero_ok=True), "a number: 0 (print_acceleration) or between 1 and 100000 (mm/s^2)")
 
 
 # key: (kind, check, what the check means); defaults are in the dataclasses below.
@@ -71,19 +72,21 @@ _PRINTER_KEYS = {
     "filament_diameter": ("float", _within(0.5, 5), "a number between 0.5 and 5 mm (1.75, 2.85)"),
     "min_wall_slope": ("float", lambda v: 0 < v <= 89, "a number of degrees, more than 0 and at most 89"),
     # Machine limits, as M201/M203/M204/M205 write them (Marlin 2 Configuration.h defaults).
-    "max_feedrate": ("vec4", _pos, "four positive numbers [x, y, z, e] mm/s"),
-    "max_acceleration": ("vec4", _pos,
-                         "four positive numbers [x, y, z, e] mm/s^2"),
-    "print_acceleration": ("float", _pos, "a positive number"),
-    "retract_acceleration": ("float", _pos, "a positive number"),
-    "travel_acceleration": ("float", _pos, "a positive number"),
+    "max_feedrate": ("vec4", *_FEEDRATE),
+    "max_acceleration": ("vec4", _within(1, 100000),
+                         "four numbers [x, y, z, e] between 1 and 100000 (mm/s^2)"),
+    "print_acceleration": ("float", *_ACCEL),
+    "retract_acceleration": ("float", *_ACCEL),
+    "travel_acceleration": ("float", *_ACCEL),
     # Per feature, written as M204 P where the feature starts (PrusaSlicer's keys; 0: print_acceleration).
-    "perimeter_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
-    "infill_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
-    "bridge_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
-    "first_layer_acceleration": ("float", _nonneg, "a number >= 0 (0: print_acceleration)"),
-    "jerk": ("vec4", _nonneg, "four numbers >= 0 [x, y, z, e] mm/s"),
-    "junction_deviation": ("float", _nonneg, "a number >= 0 (0: classic jerk)"),
+    "perimeter_acceleration": ("float", *_FEATURE_ACCEL),
+    "infill_acceleration": ("float", *_FEATURE_ACCEL),
+    "bridge_acceleration": ("float", *_FEATURE_ACCEL),
+    "first_layer_acceleration": ("float", *_FEATURE_ACCEL),
+    "jerk": ("vec4", _within(0, 1000), "four numbers [x, y, z, e] between 0 and 1000 (mm/s)"),
+    # Marlin's M205 J takes 0.01 to 0.3 mm and answers "?J out of range" otherwise.
+    "junction_deviation": ("float", _within(0.01, 0.3, zero_ok=True),
+                           "a number: 0 (classic jerk) or between 0.01 and 0.3 mm (what Marlin's M205 J takes)"),
     # Speeds, mm/s.
     "travel_speed": ("float", *_SPEED),
     "perimeter_speed": ("float", *_SPEED),
@@ -104,9 +107,12 @@ _PRINTER_KEYS = {
     # G-code.
     "relative_e": ("bool", None, ""),
     "arc_fitting": ("bool", None, ""),
-    "arc_max_segment": ("float", _pos, "a positive number (mm)"),
-    "arc_min_segment": ("float", _nonneg, "a number >= 0 (mm; 0: none)"),
-    "arc_segments_per_circle": ("int", _nonneg, "an integer >= 0"),
+    # Marlin's ARC_SUPPORT: MAX_ARC_SEGMENT_MM 1, MIN_ARC_SEGMENT_MM 0.1, MIN_CIRCLE_SEGMENTS 72 (Prusa's 24);
+    # a finer cut only slows the estimate (1e12 segments a circle, or 0.0001 mm ones, hung it; 360 and
+    # 0.01 mm at most double a slice's time).
+    "arc_max_segment": ("float", _within(0.01, 10), "a number between 0.01 and 10 (mm)"),
+    "arc_min_segment": ("float", _within(0.01, 10, zero_ok=True), "a number: 0 (none) or between 0.01 and 10 (mm)"),
+    "arc_segments_per_circle": ("int", _within(0, 360), "an integer between 0 and 360"),
     "remaining_times": ("bool", None, ""),
     "thumbnails": ("sizes", None, ""),
     "start_gcode": ("template", None, ""),
@@ -119,9 +125,12 @@ _MATERIAL_KEYS = {
     "name": ("line", None, ""),
     "density": ("float", _within(0.1, 25), "a number between 0.1 and 25 (g/cm^3)"),
     "min_wall_slope": ("float", lambda v: 0 < v <= 89, "a number of degrees, more than 0 and at most 89"),
-    "nozzle_temperature": ("float", lambda v: 0 <= v <= 450, "between 0 and 450 degrees C"),
-    "first_layer_nozzle_temperature": ("float", lambda v: 0 <= v <= 450,
-                                       "between 0 and 450 degrees C (0: as nozzle_temperature)"),
+    # A nozzle below 150 degrees C prints none of the usual filaments, and Marlin's stock cold-extrusion
+    # guard (EXTRUDE_MINTEMP) refuses to extrude below 170: 0, "off", is a typo here (the first layer's 0 is
+    # "as nozzle_temperature").
+    "nozzle_temperature": ("float", _within(150, 450), "a number between 150 and 450 degrees C"),
+    "first_layer_nozzle_temperature": ("float", _within(150, 450, zero_ok=True),
+                                       "a number: 0 (as nozzle_temperature) or between 150 and 450 degrees C"),
     "bed_temperature": ("float", lambda v: 0 <= v <= 150, "between 0 and 150 degrees C"),
     "first_layer_bed_temperature": ("float", lambda v: 0 <= v <= 150,
                                     "between 0 and 150 degrees C (0: as bed_temperature)"),
@@ -186,6 +195,12 @@ class Printer:
         ``z_speed``, at most the firmware's ``max_feedrate`` z, which would cap it anyway."""
         return min(self.z_speed, self.max_feedrate[2])
 
+    @property
+    def retract_move_speed(self) -> float:
+        """mm/s of the slicer's retractions and primes: ``retract_speed``, at most the firmware's
+        ``max_feedrate`` e, which would cap it anyway (Marlin's stock E25 against a 35 mm/s retraction)."""
+        return min(self.retract_speed, self.max_feedrate[3])
+
 
 @dataclass(frozen=True)
 class Material:
@@ -229,7 +244,10 @@ def available(kind: str) -> list[str]:
 
 
 def _number(val) -> bool:
-    return isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
+    """A finite int or float (an int too large for a float, valid TOML, is none)."""
+    if isinstance(val, int) and not isinstance(val, bool):
+        return abs(val) <= 1e308
+    return isinstance(val, float) and math.isfinite(val)
 
 
 THUMBNAIL_PX = (16, 640)
@@ -252,7 +270,10 @@ def thumbnail_sizes(text: str) -> tuple[tuple[int, int], ...] | None:
 
 def _value(path: Path, key: str, val, kind: str, check, what: str):
     def bad(need):
-        raise UserError(f"{path}: key '{key}' = {val!r} must be {need}")
+        shown = repr(val)
+        if len(shown) > 60:                 # a 330-digit integer, say
+            shown = f"{shown[:20]}... ({len(shown)} characters)"
+        raise UserError(f"{path}: key '{key}' = {shown} must be {need}")
     if kind in ("str", "line", "template"):
         if not isinstance(val, str):
             bad("a string")
@@ -287,9 +308,15 @@ def _value(path: Path, key: str, val, kind: str, check, what: str):
 
 def _check_template(path: Path, key: str, text: str) -> None:
     try:
-        names = {name for _, name, _, _ in string.Formatter().parse(text) if name is not None}
+        parts = [(name, spec, conv) for _, name, spec, conv in string.Formatter().parse(text) if name is not None]
     except ValueError as exc:
         raise UserError(f"{path}: key '{key}': bad template ({exc}; write literal braces as {{{{ and }}}})") from None
+    for name, spec, conv in parts:          # str.format would apply them to the text of the value
+        if spec or conv:
+            raise UserError(f"{path}: key '{key}': placeholder {{{name}{'!' + conv if conv else ''}"
+                            f"{':' + spec if spec else ''}}} has a format spec or conversion; placeholders are "
+                            f"names only (write {{{name}}})")
+    names = {name for name, _, _ in parts}
     unknown = names - set(TEMPLATE_KEYS)
     if unknown:
         raise UserError(f"{path}: key '{key}': unknown placeholder(s) {', '.join('{' + n + '}' for n in sorted(unknown))}"
@@ -297,15 +324,18 @@ def _check_template(path: Path, key: str, text: str) -> None:
 
 
 def _read(kind: str, ref: str, cls, keys: dict) -> tuple[Path, dict]:
+    # A bundled name (with or without .toml), else the file at that path, whatever its name ends with.
+    bundled = available(kind)
+    name = ref[:-5] if ref.lower().endswith(".toml") else ref
     path = Path(ref)
-    if path.suffix != ".toml":
-        path = profiles_dir() / kind / f"{ref}.toml"
+    if ref in bundled or (name in bundled and not path.is_file()):
+        path = profiles_dir() / kind / f"{name}.toml"
     if not path.is_file():
-        raise UserError(f"{kind[:-1]} profile '{ref}' not found (bundled: {', '.join(available(kind))}; "
-                        "or give a path to a .toml file)")
+        raise UserError(f"{kind[:-1]} profile '{ref}' not found (bundled: {', '.join(bundled)}; "
+                        "or give the path of a TOML file)")
     try:
         data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except ValueError as exc:           # TOMLDecodeError, UnicodeDecodeError, an integer of over 4300 digits
         raise UserError(f"{path}: not valid TOML ({exc})") from None
     unknown = set(data) - set(keys)
     if unknown:

@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from slicer.cli import main, parse_z
+from slicer.errors import UserError
 
 
 def run(*argv, env=None):
@@ -261,6 +262,62 @@ def test_z_ranges():
     assert parse_z("0.2:1:0.2") == [0.2, 0.4, 0.6, 0.8, 1.0]
     assert parse_z("5") == [5.0]
     assert parse_z("1,2.5") == [1.0, 2.5]
+    assert len(parse_z("0:99999:1")) == 100000
+
+
+@pytest.mark.parametrize("text, message", [
+    ("0.2:1e308:0.2", "--z 0.2:1e308:0.2: over 1e+308 layers is too many (at most 100000)"),
+    ("-1e308:1e308:1", "over 1e+308 layers"),
+    ("0:1e308:1", "--z 0:1e308:1: about 1e+308 layers is too many"),
+    ("0:100000:1", "--z 0:100000:1: 100001 layers is too many"),
+])
+def test_a_z_range_of_too_many_layers_says_how_many_readably(text, message):
+    """A span over 1e308 gave an OverflowError traceback; 0:1e308:1 quoted a 309-digit count."""
+    with pytest.raises(UserError) as err:
+        parse_z(text)
+    assert message in str(err.value) and len(str(err.value)) < 100, str(err.value)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--infill-density", "1.0000001"], "--infill-density 1.0000001 is out of range (0 to 1"),
+    (["--min-layer-time", "600.0000001"], "--min-layer-time 600.0000001 is out of range (0 to 600 s"),
+])
+def test_a_value_just_out_of_range_is_quoted_unrounded(tmp_path, capsys, argv, message):
+    """"--infill-density 1 is out of range (0 to 1)": the value was rounded to the limit."""
+    out = tmp_path / "o.gcode"
+    assert main(["slice", "-q", "--threads", "1", "-o", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_foam_preview_help_asks_for_one_height(capsys):
+    from slicer import cli
+
+    preview = _help(cli.build_parser("foam"), ["foam", "preview", "--help"], capsys)
+    assert "START:STOP:STEP" not in preview and "the one layer drawn" in preview
+    assert "START:STOP:STEP" in _help(cli.build_parser("foam"), ["foam", "paths", "--help"], capsys)
+
+
+def test_an_option_and_a_constant_field_of_the_same_parameter_are_refused(tmp_path, capsys):
+    """``--mu 0.5 --field mu=0.6``: the foam took the field's 0.6 and its header said mu 0.5.  A field of
+    one value everywhere is the parameter (docs/fields.md), so two values are refused as an option
+    and a --foam-param are; the same value twice, and a field that varies, are not."""
+    fields = tmp_path / "f.toml"
+    fields.write_text("mu = 0.6\n")
+    for argv, message in (
+            (["--mu", "0.5", "--field", "mu=0.6"], "--mu 0.5 and --field mu=0.6 (0.6 everywhere) both set the foam's mu"),
+            (["--mu", "0.5", "--fields", str(fields)], f"--mu 0.5 and the field mu of {fields} (0.6 everywhere)"),
+            (["--foam-param", "zeta=10", "--field", "zeta=linear from=0,0,0 to=1,0,0 values=20,20"],
+             "--foam-param zeta=10 and --field zeta=linear")):
+        assert main(["foam", "check", "--z", "1", *argv]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "give it once" in err and len(err.splitlines()) == 1, err
+    for argv in (["--mu", "0.6", "--field", "mu=0.6"], ["--mu", "0.6", "--fields", str(fields)],
+                 ["--mu", "0.5", "--field", "mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8"],
+                 ["--mu", "0.5", "--fields", str(fields), "--field", "mu=0.5"]):     # the command line's wins
+        assert main(["foam", "check", "--z", "1", *argv]) == 0, capsys.readouterr().err
+        assert "fabricable" in capsys.readouterr().out
 
 
 def test_knearest_foam_through_the_cli(tmp_path):

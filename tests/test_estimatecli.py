@@ -117,10 +117,11 @@ def test_a_postprocessed_files_sparse_infill_is_foam(tmp_path):
     after = report(g)
     assert after["feature_kinds"]["Internal infill"] == "foam"
     # postprocess moved the file's own figure by what the foam added (to the second it is written in),
-    # as remaining.timeline estimates it: Marlin 2.1's defaults (the generic Marlin profile's), then
-    # the file's M201-M205 (the command alone plans this file with its jerk, as PrusaSlicer does).
-    assert after["stated_s"] - before["stated_s"] == pytest.approx(
-        report(g, "--printer", "generic-marlin")["total_s"] - generic_before, abs=1.0)
+    # planned with the firmware the file names, as this command plans it without --printer (with the
+    # file's jerk, as PrusaSlicer does): not with Marlin 2.1's defaults (the generic Marlin profile's).
+    assert after["stated_s"] - before["stated_s"] == pytest.approx(after["total_s"] - before["total_s"], abs=1.0)
+    generic_after = report(g, "--printer", "generic-marlin")["total_s"]
+    assert abs(after["stated_s"] - before["stated_s"] - (generic_after - generic_before)) > 2.0
 
 
 def test_cura_and_orca_statements_are_read(tmp_path):

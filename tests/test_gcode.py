@@ -357,3 +357,57 @@ def test_what_a_start_template_says_of_its_heating_and_where_it_leaves_the_nozzl
     assert end_position("G1 X5 Y5\nG28\nG1 Z5") is None and end_position("G28 Z\nG1 Z5") is None
     assert end_position("G1 X5 Y5\nG28 Z\nG91\nG1 X1 Y-2\nG90") == (6.0, 3.0)
     assert end_position("G28 W\nG1 Y-3.0 F1000\nG1 X60.0 E9.0\nG1 X100.0 E12.5") == (100.0, -3.0)
+
+
+def _sliced(tmp_path, printer, size=(10, 10, 1)):
+    """The moves of a box of ``size`` sliced for ``printer`` (PLA, no foam), as gcodeparse reads them."""
+    from slicer import mesh
+    from slicer.gcodeparse import read_moves
+    from slicer.slicejob import Slicer, SliceSettings
+
+    part = mesh.place_on_bed(mesh.box_mesh(size), printer.bed_size)
+    out = tmp_path / "w.gcode"
+    Slicer(part, printer, PLA, SliceSettings(), None, quiet=True).write(str(out))
+    with open(out) as fh:
+        return [mv for mv in read_moves(fh) if hasattr(mv, "x0")]
+
+
+@pytest.mark.parametrize("name", ["generic-marlin", "creality-ender3", "prusa-mk3s"])
+def test_retractions_are_no_faster_than_the_printers_max_e_feedrate(tmp_path, name):
+    """The generic printer retracts at 35 mm/s and the Ender-3 at 40, both over their own M203 E25:
+    every retraction and prime is written at most max_feedrate e (F1500 there; the MK3S's 35 mm/s
+    under its E120 stays F2100), as Z moves are held to max_feedrate z; the firmware would hold them
+    to it anyway (they were written F2100 and F2400)."""
+    printer = profiles.load_printer(name)
+    moves = _sliced(tmp_path, printer, (12, 12, 1.6))
+    feeds = {mv.f for mv in moves if mv.layer >= 0 and mv.kind == "G1" and mv.e != mv.e0
+             and (mv.x, mv.y, mv.z) == (mv.x0, mv.y0, mv.z0)}
+    assert feeds == {min(printer.retract_speed, printer.max_feedrate[3]) * 60}
+    assert max(feeds) <= printer.max_feedrate[3] * 60
+
+
+@pytest.mark.parametrize("bed_z", [4.1, 4.0])
+def test_z_hops_stay_under_the_bed_height_and_the_end_lift_never_lowers_the_nozzle(tmp_path, bed_z):
+    """A 4 mm part under a bed 4.1 mm high (or 4 mm: its top layer at the bed's height), a 0.5 mm
+    z-hop: the hops went to 4.5 mm, past the printer's height, and the end template's "lift" to
+    {max_z} (4.1) then lowered the nozzle to 0.1 mm over the part's top. Each hop now goes as high as
+    the bed allows (none on a layer at its height), and the end template's moves never go down."""
+    printer = dataclasses.replace(profiles.load_printer("generic-marlin"), bed_size=(220, 220, bed_z), z_hop=0.5,
+                                  start_gcode="G28\n{purge}")
+    moves = _sliced(tmp_path, printer, (10, 10, 4))
+    assert max(mv.z for mv in moves) <= bed_z + 1e-9
+    layer_z = {mv.layer: mv.z for mv in moves if mv.layer >= 0 and mv.e > mv.e0 and (mv.x, mv.y) != (mv.x0, mv.y0)}
+    assert max(layer_z.values()) == pytest.approx(4.0)
+    retracted, checked = False, 0
+    for mv in moves:
+        if mv.layer < 0 or mv.feature == "CUSTOM":
+            continue
+        if (mv.x, mv.y) == (mv.x0, mv.y0) and mv.e != mv.e0:
+            retracted = mv.e < mv.e0
+        elif mv.kind == "G0" and retracted:
+            assert mv.z == pytest.approx(min(layer_z[mv.layer] + 0.5, bed_z), abs=1e-6)
+            checked += 1
+    assert checked > len(layer_z)
+    end = [mv for mv in moves if mv.layer >= 0 and mv.feature == "CUSTOM"]
+    assert end and all(mv.z >= mv.z0 - 1e-9 for mv in end)
+    assert end[0].z0 == pytest.approx(min(4.5, bed_z))            # lifted by the last retraction's hop

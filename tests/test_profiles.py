@@ -1,5 +1,7 @@
 """Printer and material profiles: every bundled one loads; mistakes are one-line errors."""
 
+import re
+
 import pytest
 
 from slicer import profiles
@@ -30,7 +32,7 @@ def test_bundled_profiles_load():
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
      'min_wall_slope = 95\nextra = 1\n', "unknown key"),
     ('name = "x"\nfirmware = "marlin2"\nbed_size = [1, 2, 3]\nnozzle_diameter = 0.4\nfilament_diameter = 1.75\n'
-     'min_wall_slope = 45\nperimeter_acceleration = -800\n', r"a number >= 0 \(0: print_acceleration\)"),
+     'min_wall_slope = 45\nperimeter_acceleration = -800\n', r"a number: 0 \(print_acceleration\) or between 1 and 100000"),
     ("name = [", "not valid TOML"),
 ])
 def test_bad_printer_profiles(tmp_path, text, message):
@@ -102,3 +104,145 @@ def test_bad_cooling_keys_of_a_material(tmp_path, line, message):
     with pytest.raises(UserError, match=message) as err:
         profiles.load_material(str(path))
     assert "m.toml" in str(err.value) and "min_" in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["generic-marlin", "creality-ender3", "ultimaker2plus"])
+def test_a_profiles_m204_asks_no_more_than_its_own_m201(tmp_path, capsys, name):
+    """The Ender-3 wrote M201 X500 Y500 and then M204 T1000, a travel acceleration the firmware holds
+    to 500 anyway; its stock firmware (Marlin's Creality/Ender-3 example) and Cura's Creality profiles
+    say T500. No bundled profile's M204 asks more than its M201 X and Y, but the MK3S's, which copies
+    PrusaSlicer's 0.20mm QUALITY @MK3 (M204 P1250 T1250 over M201 1000, documented there)."""
+    import re
+
+    from slicer import mesh
+
+    stl, out = tmp_path / "c.stl", tmp_path / "c.gcode"
+    mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 1)))
+    assert main(["slice", str(stl), "--printer", name, "--foam", "none", "-q", "-o", str(out)]) == 0
+    text = out.read_text()
+    m201 = {k: float(v) for k, v in re.findall(r"([XYZE])([0-9.]+)", re.search(r"^M201 .*$", text, re.M)[0])}
+    m204 = {k: float(v) for k, v in re.findall(r"([PRT])([0-9.]+)", re.search(r"^M204 .*$", text, re.M)[0])}
+    assert max(m204["P"], m204["T"]) <= min(m201["X"], m201["Y"])
+
+
+MATERIAL = 'name = "x"\ndensity = 1.24\nmin_wall_slope = 45\n'
+
+
+@pytest.mark.parametrize("line, message", [
+    ("nozzle_temperature = 0", "'nozzle_temperature' = 0 must be a number between 150 and 450 degrees C"),
+    ("nozzle_temperature = 149", "between 150 and 450"),
+    ("nozzle_temperature = 451", "between 150 and 450"),
+    ("first_layer_nozzle_temperature = 100", "0 (as nozzle_temperature) or between 150 and 450"),
+])
+def test_a_nozzle_too_cold_to_print_is_refused(tmp_path, line, message):
+    """``nozzle_temperature = 0`` (by analogy with the first layer's 0, "as nozzle_temperature") switched
+    the heater off after the first layer: M104 S0, and the rest printed cold."""
+    path = tmp_path / "m.toml"
+    path.write_text(MATERIAL + line + "\n")
+    with pytest.raises(UserError, match=re.escape(message)) as err:
+        profiles.load_material(str(path))
+    assert "m.toml" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_printing_temperatures_at_the_ends_of_their_ranges_load(tmp_path):
+    path = tmp_path / "m.toml"
+    path.write_text(MATERIAL + "nozzle_temperature = 150\nfirst_layer_nozzle_temperature = 0\n"
+                    "bed_temperature = 0\nfirst_layer_bed_temperature = 0\n")
+    m = profiles.load_material(str(path))
+    assert (m.first_layer_nozzle, m.first_layer_bed) == (150, 0)            # 0: as the others; no heated bed
+    path.write_text(MATERIAL + "nozzle_temperature = 450\nfirst_layer_nozzle_temperature = 150\n")
+    assert profiles.load_material(str(path)).first_layer_nozzle == 150
+
+
+@pytest.mark.parametrize("line, message", [
+    ("max_feedrate = [1e308, 1e308, 1e308, 1e308]", "between 0.1 and 10000 (mm/s)"),
+    ("max_feedrate = [300, 300, 0.001, 25]", "between 0.1 and 10000 (mm/s)"),
+    ("max_acceleration = [1e-9, 1e-9, 100, 10000]", "between 1 and 100000 (mm/s^2)"),
+    ("max_acceleration = [3000, 3000, 100, 1e9]", "between 1 and 100000 (mm/s^2)"),
+    ("print_acceleration = 1e308", "'print_acceleration' = 1e+308 must be a number between 1 and 100000"),
+    ("retract_acceleration = 0", "between 1 and 100000"),
+    ("travel_acceleration = 0.5", "between 1 and 100000"),
+    ("infill_acceleration = 0.5", "0 (print_acceleration) or between 1 and 100000"),
+    ("first_layer_acceleration = 200000", "0 (print_acceleration) or between 1 and 100000"),
+    ("jerk = [10, 10, 0.3, 5000]", "between 0 and 1000 (mm/s)"),
+    ("junction_deviation = 1e308", "0 (classic jerk) or between 0.01 and 0.3 mm"),
+    ("junction_deviation = 0.005", "0 (classic jerk) or between 0.01 and 0.3 mm"),
+    ("arc_segments_per_circle = 1000000000000", "an integer between 0 and 360"),
+    ("arc_segments_per_circle = 361", "an integer between 0 and 360"),
+    ("arc_max_segment = 0.0001", "'arc_max_segment' = 0.0001 must be a number between 0.01 and 10"),
+    ("arc_max_segment = 0", "between 0.01 and 10"),
+    ("arc_min_segment = 1e-12", "0 (none) or between 0.01 and 10"),
+])
+def test_machine_limits_no_firmware_is_set_to_are_refused(tmp_path, line, message):
+    """Machine limits went to M201/M203/M204/M205 unbounded (M203 X1e+308 and an overflow warning;
+    a Z of 0.001 mm/s wrote F0 and a 6-hour estimate of a 2 mm cube), and arcs cut into 1e12
+    segments a circle hung the slice and the estimate."""
+    path = tmp_path / "p.toml"
+    path.write_text(GOOD + line + "\n")
+    with pytest.raises(UserError, match=re.escape(message)) as err:
+        profiles.load_printer(str(path))
+    assert "p.toml" in str(err.value) and line.split()[0] in str(err.value) and "\n" not in str(err.value)
+
+
+def test_machine_limits_at_the_ends_of_their_ranges_load(tmp_path):
+    path = tmp_path / "p.toml"
+    for lines in ("max_feedrate = [10000, 10000, 0.1, 0.1]\nmax_acceleration = [1, 1, 100000, 100000]\n"
+                  "print_acceleration = 1\nretract_acceleration = 100000\ntravel_acceleration = 100000\n"
+                  "perimeter_acceleration = 0\ninfill_acceleration = 1\njerk = [0, 0, 0, 1000]\n"
+                  "junction_deviation = 0.3\narc_max_segment = 0.01\narc_min_segment = 0\n"
+                  "arc_segments_per_circle = 360\n",
+                  "junction_deviation = 0.01\narc_max_segment = 10\narc_min_segment = 10\narc_segments_per_circle = 0\n",
+                  "junction_deviation = 0\narc_min_segment = 0.01\n"):
+        path.write_text(GOOD + lines)
+        profiles.load_printer(str(path))
+
+
+@pytest.mark.parametrize("template", ["G1 X{bed_x:.1f}", "G1 X{bed_x!r}", "G1 X{bed_x:{bed_y}}", "G1 X{bed_x!z}",
+                                      "G1 X{bed_x:d}"])
+def test_a_template_with_a_format_spec_is_refused_on_load(tmp_path, template):
+    """Placeholders are names only: ``{bed_x:.1f}`` passed the check and failed at slice time with a
+    traceback (the values are text), ``{bed_x!r}`` wrote G1 X'220'."""
+    path = tmp_path / "p.toml"
+    path.write_text(GOOD + f'end_gcode = "{template}"\n')
+    with pytest.raises(UserError) as err:
+        profiles.load_printer(str(path))
+    msg = str(err.value)
+    assert "p.toml" in msg and "'end_gcode'" in msg and template[4:] in msg and "names only" in msg, msg
+    path.write_text(GOOD + 'end_gcode = "G1 X{bed_x} Y{bed_y:} ; {{literal}}"\n')
+    assert profiles.load_printer(str(path)).end_gcode.startswith("G1 X{bed_x}")
+
+
+def test_a_huge_integer_is_one_short_line(tmp_path, capsys):
+    """A 330-digit integer is valid TOML: it gave an OverflowError traceback in ``_number``; one of
+    over 4300 digits, a ValueError in tomllib."""
+    path = tmp_path / "p.toml"
+    path.write_text(GOOD.replace("nozzle_diameter = 0.4", "nozzle_diameter = " + "9" * 330))
+    with pytest.raises(UserError, match="'nozzle_diameter' = 9+\\.\\.\\. .* must be a number between 0.05 and 3 mm"):
+        profiles.load_printer(str(path))
+    path.write_text(GOOD + "max_feedrate = [300, 300, 5, " + "1" * 330 + "]\n")
+    with pytest.raises(UserError, match="'max_feedrate'"):
+        profiles.load_printer(str(path))
+    mat = tmp_path / "m.toml"
+    mat.write_text(MATERIAL + "nozzle_temperature = " + "2" * 5000 + "\n")
+    with pytest.raises(UserError, match="not valid TOML"):
+        profiles.load_material(str(mat))
+    assert main(["foam", "check", "--z", "1", "--printer", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and len(err) < 300 and "Traceback" not in err, err
+
+
+def test_a_profile_that_exists_is_found_whatever_its_name_ends_with(tmp_path, monkeypatch):
+    """``--printer p/nosuffix``, ``p/UP.TOML`` and the bundled ``generic-marlin.toml`` were "not found"."""
+    monkeypatch.chdir(tmp_path)
+    text = (profiles.profiles_dir() / "printers" / "prusa-mk3s.toml").read_text()
+    (tmp_path / "nosuffix").write_text(text)
+    (tmp_path / "UP.TOML").write_text(text)
+    for ref in ("nosuffix", "UP.TOML", str(tmp_path / "nosuffix")):
+        assert profiles.load_printer(ref).name == "Prusa i3 MK3S"
+    assert profiles.load_printer("generic-marlin.toml").name == "Generic Marlin"
+    assert profiles.load_material("pla.toml") == profiles.load_material("pla")
+    (tmp_path / "pla").write_text("not a profile")          # a bundled name stays the bundled profile
+    assert profiles.load_material("pla").name == profiles.load_material("pla.toml").name
+    for ref in ("missing.toml", "missing", str(tmp_path)):
+        with pytest.raises(UserError, match="not found"):
+            profiles.load_printer(ref)
