@@ -132,8 +132,8 @@ class Block:
 
 @dataclass
 class Layer:
-    """One layer: lines ``start`` (its marker) .. ``end - 1``; its moves, the peak E after each, and
-    (last move, peak E) before its first line."""
+    """One layer: lines ``start`` (its marker) .. ``end - 1``; its moves, the peak E after each,
+    (last move, peak E) before its first line, and the tools (T<n>) that extrude in it."""
     index: int
     z: float = 0.0
     height: float = 0.0
@@ -143,6 +143,7 @@ class Layer:
     end: int = 0
     peaks: list = field(default_factory=list)
     before: tuple = (None, 0.0)
+    tools: set = field(default_factory=set)
 
 
 class _EState:
@@ -351,10 +352,41 @@ def cura_settings(lines: list[str]) -> dict[str, str]:
 
 def cura_config(lines: list[str], env=None) -> dict[str, str]:
     """Cura's settings (:func:`cura_settings`; a ``CURA_<NAME>`` environment variable wins, as the Cura
-    post-processing script passes the printer's settings) under PrusaSlicer's names and units."""
+    post-processing script passes the printer's settings) under PrusaSlicer's names and units. A value
+    may list one per extruder (``0,18``: the script passes those the extruders differ in so): each
+    column is translated on its own (:func:`_cura_column`; a shorter list's first value for the others)
+    and the results listed likewise, as PrusaSlicer lists its per-extruder settings.
+
+    Neither the filament's diameter nor the flow is given: the foam takes the E per mm of Cura's own
+    infill lines (``_foam_e_per_mm``), which is Cura's w x h over the filament's area times its flow
+    (a rectangle; ``bead_area``'s stadium is 11% less at 0.4 x 0.2 mm), for its line width and for the
+    thickness of combined infill ("Infill Layer Thickness"), which the file seldom gives (the
+    ``;SETTING_3`` block holds only the profile's changes)."""
     raw = cura_settings(lines)
     env = os.environ if env is None else env
     raw.update({k[5:].lower(): v for k, v in env.items() if k.startswith("CURA_") and len(k) > 5})
+    table = {k: _cura_items(v) for k, v in raw.items()}
+    columns = [_cura_column({k: v[n if n < len(v) else 0] for k, v in table.items()})
+               for n in range(max(map(len, table.values()), default=1))]
+    out = {}
+    for key in dict.fromkeys(k for col in columns for k in col):
+        values = [col.get(key) for col in columns]
+        values = [v if v is not None else next(u for u in values if u is not None) for v in values]
+        out[key] = values[0] if len(set(values)) == 1 else ",".join(values)
+    return out
+
+
+def _cura_items(value: str) -> list[str]:
+    """A Cura value as one per extruder: ``0,18`` (numbers or booleans) as its items, else itself."""
+    items = [v.strip() for v in value.split(",")]
+    if len(items) > 1 and all(v.lower() in ("true", "false") or math.isfinite(_num(v, math.nan)) for v in items):
+        return items
+    return [value]
+
+
+def _cura_column(raw: dict[str, str]) -> dict[str, str]:
+    """One extruder's Cura settings (name -> text) under PrusaSlicer's names and units
+    (:func:`cura_config`)."""
 
     def num(*keys):
         for k in keys:
@@ -368,13 +400,12 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
         return None
 
     out = {}
-    for ours, theirs in (("filament_diameter", ("material_diameter",)),
-                         ("retract_length", ("retraction_amount",)),
+    for ours, theirs in (("retract_length", ("retraction_amount",)),
                          ("retract_speed", ("retraction_retract_speed", "retraction_speed")),
                          ("deretract_speed", ("retraction_prime_speed", "retraction_speed")),
                          ("retract_before_travel", ("retraction_min_travel",)),
                          ("travel_speed", ("speed_travel",)),
-                         ("use_firmware_retraction", ("machine_firmware_retraction",)),
+                         ("use_firmware_retraction", ("machine_firmware_retract",)),
                          ("layer_height", ("layer_height",)), ("first_layer_height", ("layer_height_0",)),
                          ("line_width", ("line_width",)),
                          ("infill_line_width", ("infill_line_width", "line_width")),
@@ -386,19 +417,29 @@ def cura_config(lines: list[str], env=None) -> dict[str, str]:
     density = num("infill_sparse_density")   # always a percentage: 1 is 1%, not the whole
     if density is not None:
         out["fill_density"] = _fmt(density, 6) + "%"
-    flow = num("infill_material_flow", "material_flow")
-    if flow is not None:
-        out["extrusion_multiplier"] = _fmt(flow / 100.0, 6)
     if num("infill_overlap_mm") is not None:
         out["infill_overlap"] = _fmt(num("infill_overlap_mm"), 6)
     elif num("infill_overlap") is not None:
         out["infill_overlap"] = _fmt(num("infill_overlap"), 6) + "%"
     if num("zig_zaggify_infill"):              # "Connect Infill Lines": along the wall, however far
         out["infill_anchor_max"] = "1000"
+    elif num("zig_zaggify_infill") == 0.0:
+        out["infill_anchor_max"] = "0"
     if num("retraction_hop_enabled"):
         out["retract_lift"] = _fmt(num("retraction_hop") or 0.2, 6)      # Cura's default hop: 0.2 mm
     elif num("retraction_hop_enabled") == 0.0:
         out["retract_lift"] = "0"
+    # "Infill Layer Thickness": the infill printed every n layers, n layers thick (n rounded as Cura does).
+    thickness, layer = num("infill_sparse_thickness"), num("layer_height")
+    if (thickness or 0.0) > 0 and (layer or 0.0) > 0:
+        out["infill_every_layers"] = str(max(1, int(thickness / layer + 0.5)))
+    # "Offset with Extruder" (Cura's default): each tool's moves are written less its nozzle's offset.
+    dx, dy = num("machine_nozzle_offset_x"), num("machine_nozzle_offset_y")
+    if dx is not None or dy is not None:
+        on = num("machine_use_extruder_offset_to_offset_coords") != 0.0
+        out["extruder_offset"] = f"{_fmt(dx or 0.0, 6)}x{_fmt(dy or 0.0, 6)}" if on else "0x0"
+    if num("retraction_enable") == 0.0:        # "Enable Retraction" off: no retraction, nor lift, at all
+        out.update(retract_length="0", retract_lift="0", use_firmware_retraction="0")
     return out
 
 
@@ -466,6 +507,11 @@ def _num(text: str, default: float) -> float:
         return default
 
 
+def _extrudes(m: Move) -> bool:
+    """Whether a move lays down filament: it feeds and moves in XY."""
+    return m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)
+
+
 class _Stream:
     """One pass over a file's lines (an iterable of lines without their ``\\n``): the dialect's
     markers, the E state at each block's bounds, and each layer with its moves once it is complete.
@@ -474,11 +520,16 @@ class _Stream:
     and width comments are written as ``;LAYER:<index>``, ``;TYPE:`` and ``;WIDTH:`` (one line for
     one, so line numbers hold); ``widths`` gives a feature's width where the file gives none (Cura).
     With ``keep`` the raw lines are kept (in ``lines``, from line ``base``) until the caller drops them.
+    ``shift``: where tool n's moves are written, from T0's frame (:func:`extruder_shifts`); the moves
+    are given in T0's frame, so that the walls of one tool and the infill of another line up.
+    ``laid``: the filament each tool extruded (mm, moving in XY: not its retractions and primes).
     """
 
     def __init__(self, source, dialect: Dialect, widths: dict[str, float] | None = None, keep: bool = False,
-                 collect: bool = True):
+                 collect: bool = True, shift=None):
         self.source, self.d, self.widths, self.keep, self.collect = source, dialect, widths, keep, collect
+        self.shift = shift
+        self.laid: Counter = Counter()
         self.count = 0                        # layers started
         self.cur: Layer | None = None
         self.block: Block | None = None
@@ -499,6 +550,13 @@ class _Stream:
         self.want.add(i)
         self.block = None
 
+    def _restart_block(self, i: int) -> None:
+        """The block begins after line ``i`` instead (a marker before its first extrusion: Cura's
+        ``;MESH:`` after the ``;TYPE:FILL`` that begins a layer); what came before stays as it is."""
+        self.block.start = i + 1
+        self.block.moves = []
+        self.want.add(i + 1)
+
     def _view(self):
         d = self.d
         ends = d.layer_change + d.type + d.block_end
@@ -512,7 +570,11 @@ class _Stream:
             if s.startswith(";"):
                 if s.startswith(ends):
                     self.cut = None
-                    if self.block is not None:
+                    if self.block is None:
+                        pass
+                    elif s.startswith(d.block_end) and not any(map(_extrudes, self.block.moves)):
+                        self._restart_block(i)
+                    else:
                         self._close_block(i)
                 if s.startswith(d.layer_change):
                     out = f";LAYER:{self.count}"
@@ -557,13 +619,21 @@ class _Stream:
             self.cur = None
 
     def moves(self):
-        """Every move, in order (each also filed under its layer and block)."""
-        widths = self.widths
+        """Every move, in order (each also filed under its layer and block), in T0's frame."""
+        widths, shift, laid, es = self.widths, self.shift, self.laid, self.es
+        tool, dx, dy = 0, 0.0, 0.0
         for m in read_moves(self._view()):
             if widths and not m.width:
                 w = widths.get(m.feature) or widths.get("*")
                 if w:
                     m = m._replace(width=w)
+            if es.tool != tool:
+                tool = es.tool
+                dx, dy = shift(tool) if shift is not None else (0.0, 0.0)
+            if dx or dy:
+                m = m._replace(x0=m.x0 + dx, y0=m.y0 + dy, x=m.x + dx, y=m.y + dy)
+            if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0):
+                laid[tool] += m.e - m.e0
             if self.cut is not None and m.e > m.e0 and (m.x != m.x0 or m.y != m.y0):
                 raise UserError(f"line {self.cut[0] + 1}: a tool change ({self.cut[1]}) between the extrusions of a "
                                 "sparse-infill block: foam for infill printed by two tools is not supported; "
@@ -573,6 +643,8 @@ class _Stream:
             if self.collect and self.cur is not None:
                 self.cur.moves.append(m)
                 self.cur.peaks.append(self.peak)
+                if m.e > m.e0:
+                    self.cur.tools.add(tool)
                 if self.block is not None:
                     self.block.moves.append(m)
             yield m
@@ -708,6 +780,10 @@ class Machine:
     fw: bool = False         # firmware-retracted (G10)
     fed: float = 0.0         # filament fed since the file began (retracts subtract)
     tool: int = 0            # the extruder (T<n>)
+
+    def shifted(self, dx: float, dy: float) -> Machine:
+        """The same machine, its position moved by (dx, dy)."""
+        return Machine(**{**vars(self), "x": self.x + dx, "y": self.y + dy})
 
 
 class BlockWriter:
@@ -897,6 +973,9 @@ class Report:
     time_before: float = 0.0
     time_after: float = 0.0
     marks_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73, ;TIME_ELAPSED:
+    sparse_blocks: int = 0        # sparse-infill blocks that extrude, replaced or not
+    laid_before: dict = field(default_factory=dict)      # filament each tool extrudes (mm), in the file ...
+    laid_extra: Counter = field(default_factory=Counter)  # ... and what the foam adds to it
 
 
 def _machine_after(moves_before: list[Move], peak: float, st, default_xyz) -> Machine:
@@ -919,6 +998,34 @@ def feature_widths(cfg: Settings, dialect: Dialect) -> dict[str, float] | None:
     return widths
 
 
+def extruder_shifts(cfg: Settings):
+    """The offset of tool n's frame from T0's (mm, x and y): a function of n, or None where the
+    settings do not say. The slicer writes each tool's moves less its offset (PrusaSlicer's and Orca's
+    ``extruder_offset``, ``0x0,18x0``; Cura's nozzle offsets under "Offset with Extruder",
+    :func:`cura_config`), so T1 at 18x0 writes X100 where T0 writes X118: (18, 0) for n = 1."""
+    if cfg.text("extruder_offset") is None:
+        return None
+
+    def offset(tool: int) -> tuple[float, float]:
+        t = cfg.item("extruder_offset", tool) or "0x0"
+        try:
+            x, y = (float(v) for v in t.lower().split("x"))
+        except ValueError:
+            x = y = math.nan
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise cfg.refused("extruder_offset", t, "is not an offset (XxY, mm)")
+        return x, y
+
+    base, shifts = offset(0), {}
+
+    def shift(tool: int) -> tuple[float, float]:
+        if tool not in shifts:
+            x, y = offset(tool)
+            shifts[tool] = (x - base[0], y - base[1])
+        return shifts[tool]
+    return shift
+
+
 def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, quiet: bool = True,
                        smoothing: float = planner.SMOOTHING, threads: int = 1,
                        anchor_max: float | None = None, limits=None) -> Report:
@@ -932,22 +1039,33 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     layers each read ahead; the output is the same for any number; ``anchor_max``: the foam's ends
     are joined along the perimeters where the way is at most this many mm (None: as the file's own
     infill was, :func:`infill_anchor_max`); ``limits``: the firmware's ``MachineLimits`` that the
-    times are planned with (None: Marlin 2.1's defaults; :func:`file_firmware` gives the file's)."""
+    times are planned with (None: Marlin 2.1's defaults; :func:`file_firmware` gives the file's).
+
+    A file whose sparse infill is there (blocks that extrude) but none of it could be replaced is
+    refused (UserError) rather than stamped as done. Each tool's moves are read in T0's frame and
+    the foam written in its block's tool's (:func:`extruder_shifts`); where the settings do not give
+    the tools' offsets, a layer of several tools whose infill lies outside the region its walls leave
+    is refused (:func:`_check_frames`)."""
     from .progress import Progress
     from .remaining import timeline
 
     rep = Report()
     rep.time_before, rep.marks_before = timeline(open_lines(), limits)
     widths = feature_widths(cfg, dialect)
+    shift = extruder_shifts(cfg)
     box = [math.inf, math.inf, -math.inf, -math.inf, 0.0]
     firmware = False                                  # G10 in the file: where the settings do not say
-    retracts: Counter = Counter()                     # (length, feedrate) of its E-only retractions
-    first = _Stream(open_lines(), dialect, widths, collect=False)
+    retracts: Counter = Counter()                     # (length, feedrate) of its E-only retractions ...
+    pending: Counter = Counter()                      # ... once an extrusion follows (not the end code's)
+    first = _Stream(open_lines(), dialect, widths, collect=False, shift=shift)
     for m in first.moves():
         if m.kind == "G10":
             firmware = True
         elif m.e < m.e0 - 1e-6 and m.x == m.x0 and m.y == m.y0 and m.kind == "G1":
-            retracts[(round(m.e0 - m.e, 3), round(m.f))] += 1
+            pending[(round(m.e0 - m.e, 3), round(m.f))] += 1
+        elif pending and _extrudes(m):
+            retracts.update(pending)
+            pending.clear()
         if m.e > m.e0 and m.feature in dialect.walls:     # the part's box: to the walls' outer edges
             half = (m.width or 0.45) / 2.0
             box[0], box[1] = min(box[0], min(m.x0, m.x) - half), min(box[1], min(m.y0, m.y) - half)
@@ -958,10 +1076,11 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     if box[0] == math.inf:
         raise UserError("no perimeters in the file; left untouched")
     ox, oy = box[0], box[1]
-    seen = {}
+    seen = {"retract_length": 0.0}                    # a file that never retracts between its extrusions
     if retracts:
         (length, feed), _ = retracts.most_common(1)[0]
         seen = {"retract_length": length, "retract_speed": feed / 60.0}
+    rep.laid_before = dict(first.laid)
     foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
     rep.layers = first.count
     layer_h = cfg.number("layer_height", 0.0, above=0.0)
@@ -970,7 +1089,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
               + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
     at = None                                         # the header goes after the slicer's signature line
     eol = ""
-    st = _Stream(open_lines(), dialect, widths, keep=True)
+    st = _Stream(open_lines(), dialect, widths, keep=True, shift=shift)
 
     def flush(upto: int, replace: dict[int, tuple[int, list[str]]]) -> None:
         nonlocal at, eol
@@ -993,14 +1112,25 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         del st.lines[:upto - st.base]
         st.base = upto
 
-    extra, prev_z = 0.0, 0.0
+    extra, prev_z, sparse_z = 0.0, 0.0, None
+    combined = 1 if dialect.height else int(cfg.number("infill_every_layers", 1.0, least=1.0))
     waiting: deque = deque()                          # (layer, plan) of the layers read ahead, in order
 
     def jobs():
-        nonlocal prev_z
+        nonlocal prev_z, sparse_z
         for lay in st.layers():
             prev_z = _fill_z(lay, dialect, prev_z)
+            rep.sparse_blocks += sum(any(map(_extrudes, b.moves)) for b in lay.blocks)
             plan = _plan(st, lay, cfg, dialect, layer_h)
+            if plan is not None:
+                # Combined infill (Cura's "Infill Layer Thickness", ``infill_every_layers``; only where
+                # the file writes no layer heights): printed every n layers, n layers thick, down to the
+                # layer above the last with infill; the foam fills that slab.
+                if sparse_z is not None and plan.height + 1e-6 < lay.z - sparse_z <= combined * plan.height + 1e-6:
+                    plan.height = lay.z - sparse_z
+                sparse_z = lay.z
+                if shift is None and len(lay.tools) > 1:
+                    _check_frames(st, lay, plan, dialect)
             waiting.append((lay, plan))
             yield plan.job(lay.z - plan.height / 2) if plan else (0.0, None)
 
@@ -1017,6 +1147,10 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         flush(st.n, {})
     finally:
         bar.close()
+    if rep.sparse_blocks and not rep.blocks_replaced:
+        raise UserError(f"{rep.sparse_blocks} sparse-infill blocks ({dialect.type[0]}{dialect.sparse[0]}) but none replaced: "
+                        f"no layer of theirs has room for foam inside closed {dialect.outer_walls[0]} loops, "
+                        "clear of the walls and the other features; left untouched")
     rep.filament_before = st.last.e if st.last is not None else 0.0
     rep.filament_after = rep.filament_before + extra
     return rep
@@ -1038,20 +1172,52 @@ class _Plan:
         return z, self.region, [block_extrusion(b) for b in self.blocks], self.starts, self.width, self.rim
 
 
-def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: float) -> _Plan | None:
-    """What the foam must fill in this layer, or None where it has no sparse infill."""
+def _sparse_region(lay: Layer, cfg: Settings, dialect: Dialect) -> tuple | None:
+    """(blocks, first extrusion, width, region, rim) of a layer's sparse infill (:func:`layer_regions`),
+    or None where it has none, or no room for foam."""
     blocks = [b for b in lay.blocks if b.end > b.start]
     first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
-    height = lay.height if lay.height > 0 else layer_h
-    if not blocks or first_ext is None or height <= 0:
+    if not blocks or first_ext is None:
         return None
     width = first_ext.width or 0.45
     overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
     region, rim = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
-    if region.is_empty:
+    return None if region.is_empty else (blocks, first_ext, width, region, rim)
+
+
+def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: float) -> _Plan | None:
+    """What the foam must fill in this layer, or None where it has no sparse infill."""
+    height = lay.height if lay.height > 0 else layer_h
+    got = _sparse_region(lay, cfg, dialect) if height > 0 else None
+    if got is None:
         return None
+    blocks, first_ext, width, region, rim = got
     starts = [(m.x, m.y) for m in (st.state_before(lay, b.start) for b in blocks)]
     return _Plan(blocks, first_ext, width, height, region, starts, rim)
+
+
+def _check_frames(st: _Stream, lay: Layer, plan: _Plan, dialect: Dialect) -> None:
+    """A layer that several tools print, where the settings do not give their offsets: each block's
+    infill must lie in the region the layer's walls leave (nine in ten of its extrusions' ends and
+    midpoints within a width of it), else a UserError: its tool writes its moves in a frame of its
+    own (Cura's "Offset with Extruder"), which the foam could not be placed in."""
+    grown = shapely.buffer(plan.region, plan.width)
+    for b in plan.blocks:
+        seg = [m for m in b.moves if _extrudes(m)]
+        if not seg:
+            continue
+        pts = np.array([p for m in seg for p in ((m.x0, m.y0), (m.x, m.y), ((m.x0 + m.x) / 2, (m.y0 + m.y) / 2))])
+        if shapely.contains_xy(grown, pts[:, 0], pts[:, 1]).mean() >= 0.9:
+            continue
+        x0, y0, x1, y1 = plan.region.bounds
+        dx = (pts[:, 0].min() + pts[:, 0].max() - x0 - x1) / 2
+        dy = (pts[:, 1].min() + pts[:, 1].max() - y0 - y1) / 2
+        how = ("CURA_MACHINE_NOZZLE_OFFSET_X and CURA_MACHINE_NOZZLE_OFFSET_Y, a value per extruder such as 0,18 "
+               "(Cura's post-processing script passes them)" if dialect.settings == "cura"
+               else f"{dialect.env_prefix}EXTRUDER_OFFSET, such as 0x0,18x0")
+        raise UserError(f"line {seg[0].line}: the sparse infill of T{st.state_at[b.start][4]} lies outside the "
+                        f"walls around it, by about {dx:.1f}, {dy:.1f} mm (X, Y): a tool's moves written less its "
+                        f"nozzle's offset, which the settings do not give; set {how}; left untouched")
 
 
 class FoamLayers:
@@ -1079,8 +1245,9 @@ class FoamLayers:
 
 def _foam_e_per_mm(cfg: Settings, tool: int, width: float, height: float, blocks: list[Block]) -> float:
     """Filament per mm of foam for extruder ``tool``: ``bead_area(width, height)`` over the area of its
-    ``filament_diameter`` times its ``extrusion_multiplier``; without a filament diameter in the file,
-    the E per mm of the infill it replaces (the layer's ``blocks``)."""
+    ``filament_diameter`` times its ``extrusion_multiplier``; without a filament diameter in the file
+    (never for Cura: :func:`cura_config`), the E per mm of the infill it replaces (the layer's
+    ``blocks``)."""
     fil_d = cfg.number("filament_diameter", 0.0, above=0.0, index=tool)
     mult = cfg.number("extrusion_multiplier", 1.0, above=0.0, index=tool)
     area = shells.bead_area(width, height)
@@ -1098,10 +1265,16 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
     they write but not to the ``;Z:`` comment (``Layer.z``), which is where the foam's geometry is
     taken (the part's own height). The block's non-motion lines (fan, temperature, M73, ...) stay
     in order: those before its last extrusion at its start, those after it after the hand-over."""
-    blocks, first_ext, width, height, region = plan.blocks, plan.first_ext, plan.width, plan.height, plan.region
+    blocks, first_ext, width, height = plan.blocks, plan.first_ext, plan.width, plan.height
     extra = 0.0
     for b, ordered_paths in zip(blocks, shares):
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
+        region = plan.region
+        dx, dy = st.shift(start.tool) if st.shift is not None else (0.0, 0.0)
+        if dx or dy:                              # written in the frame of the block's tool
+            start, end = start.shifted(-dx, -dy), end.shifted(-dx, -dy)
+            ordered_paths = [p - (dx, dy) for p in ordered_paths]
+            region = affinity.translate(region, -dx, -dy)
         e_mm = _foam_e_per_mm(cfg, start.tool, width, height, blocks)
         w = BlockWriter(start, cfg, *retraction, first_layer=lay.index == 0)
         if dialect.width:
@@ -1127,6 +1300,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
             rep.foam_paths += len(ordered_paths)
         replace[b.start] = (b.end, w.finish(end) + kept[1])
         extra += w.s.fed - end.fed                # the block's filament, new minus original
+        rep.laid_extra[start.tool] += w.s.fed - end.fed
         rep.blocks_replaced += 1
     rep.layers_replaced += 1
     return extra
@@ -1159,7 +1333,7 @@ def retime(lines, rep: Report, after) -> Iterator[str]:
     the marks the slicer wrote (M73 progress lines, Cura's ``;TIME_ELAPSED:``) retimed
     (``remaining.retimed``: the percent and the minutes left as the new file's estimate has them
     at each), and its summary comments (``remaining.summary_line``: estimated time, filament
-    used) rewritten. ``after`` holds the seconds elapsed at each mark in the new file
+    used; Cura's Griffin header, :func:`_griffin_line`) rewritten. ``after`` holds the seconds elapsed at each mark in the new file
     (``remaining.timeline``), whose total is ``rep.time_after``. The foam keeps every mark, in
     order (those inside a replaced block go to its start or end), so the k-th of the new file is the k-th
     of the old."""
@@ -1171,12 +1345,37 @@ def retime(lines, rep: Report, after) -> Iterator[str]:
     for ln in lines:
         if ln.startswith(";"):
             new = summary_line(ln, times, filament)
+            if new is None:
+                new = _griffin_line(ln, rep)
             if new is not None:
                 ln = new
         if len(after) == len(before) and k < len(after) and is_mark(ln):
             ln = retimed(ln, (rep.time_before, float(before[k])), (rep.time_after, float(after[k])))
             k += 1
         yield ln
+
+
+_GRIFFIN_TIME = re.compile(r"^(;PRINT\.TIME:)(\d+(?:\.\d*)?)(\s*)$")
+_GRIFFIN_VOLUME = re.compile(r"^(;EXTRUDER_TRAIN\.(\d+)\.MATERIAL\.VOLUME_USED:)(\d+(?:\.\d*)?)(\s*)$")
+
+
+def _griffin_line(line: str, rep: Report) -> str | None:
+    """A line of Cura's Griffin header (Ultimaker's printers and Digital Factory plan by it; it has no
+    ``;TIME:``) for the changed file, or None for any other line: ``;PRINT.TIME:<s>`` moved by what
+    the foam adds to the estimate, as ``;TIME:`` is; ``;EXTRUDER_TRAIN.<n>.MATERIAL.VOLUME_USED:<mm3>``
+    scaled by tool n's filament, new over old."""
+    if not line.startswith((";PRINT.TIME:", ";EXTRUDER_TRAIN.")):
+        return None
+    m = _GRIFFIN_TIME.match(line)
+    if m:
+        return m.group(1) + str(int(round(max(0.0, float(m.group(2)) + rep.time_after - rep.time_before)))) + m.group(3)
+    m = _GRIFFIN_VOLUME.match(line)
+    if not m:
+        return None
+    tool, value = int(m.group(2)), m.group(3)
+    laid = rep.laid_before.get(tool, 0.0)
+    scale = (laid + rep.laid_extra.get(tool, 0.0)) / laid if laid > 0 else 1.0
+    return m.group(1) + f"{float(value) * scale:.{len(value.partition('.')[2])}f}" + m.group(4)
 
 
 def block_extrusion(b: Block) -> tuple[np.ndarray, np.ndarray]:
@@ -1300,13 +1499,40 @@ def infill_anchor_max(cfg: Settings) -> float:
     return max(0.0, cfg.number("infill_anchor_max", 0.0, of=_infill_width(cfg)))
 
 
-def foam_for(args, cfg: Settings):
+def file_density(open_lines, cfg: Settings, dialect: Dialect) -> float | None:
+    """The density of a file's own sparse infill, for where its settings do not give it (Cura's hold
+    only the profile's changes): the length of its extrusions inside each layer's foam region
+    (:func:`_sparse_region`) times their width, over the regions' area, summed over the layers that
+    have some (combined infill, printed every n layers n layers thick, as dense as one layer's); None
+    where it has none. ``open_lines()``: the file's lines."""
+    st = _Stream(open_lines(), dialect, feature_widths(cfg, dialect), shift=extruder_shifts(cfg))
+    laid = area = 0.0
+    for lay in st.layers():
+        got = _sparse_region(lay, cfg, dialect)
+        if got is None:
+            continue
+        blocks, _, width, region, _ = got
+        lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for b in blocks for m in b.moves if _extrudes(m)])
+        shapely.prepare(region)
+        laid += float(shapely.length(shapely.intersection(lines, region)).sum()) * width
+        area += region.area
+    return min(1.0, laid / area) if area > 0 and laid > 0 else None
+
+
+def foam_for(args, cfg: Settings, open_lines=None, dialect: Dialect = PRUSA):
     """The foam of the command's options, filling the sparse region as densely as the slicer's own
-    infill would have (its cell from :func:`sparse_density`, unless --cell is given)."""
+    infill would have (its cell from :func:`sparse_density`; where the settings do not say, from
+    the density of the file's own infill (:func:`file_density` of ``open_lines``); unless --cell is
+    given)."""
     from .cli import foam_from_args
 
+    density = sparse_density(cfg)
+    cell = getattr(args, "fp_cell", None) is not None or any(
+        p.partition("=")[0].strip() == "cell" for p in getattr(args, "foam_param", []))
+    if density is None and open_lines is not None and not cell:
+        density = file_density(open_lines, cfg, dialect)
     spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2, above=0.0))
-    return foam_from_args(args, density=sparse_density(cfg), spacing=spacing)
+    return foam_from_args(args, density=density, spacing=spacing)
 
 
 def cmd_postprocess(args) -> int:
@@ -1363,7 +1589,7 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     if not config and tail:                          # a config block longer than the tail: read it all
         config = read_config(list(_file_lines(path)), dialect)
     cfg = Settings(config, dialect=dialect)
-    foam = foam_for(args, cfg)
+    foam = foam_for(args, cfg, lambda: _file_lines(path), dialect)
     limits = file_firmware(tail or head)
     dest = args.out or path
     # The new file goes to a temporary body first: what it says of its time is retimed from its estimate.

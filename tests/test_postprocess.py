@@ -74,7 +74,8 @@ def _machine_at_block_ends(lines, dialect=PRUSA):
 
 
 # What a file says of its own time and filament, which postprocess makes true of the new file.
-TOLD = re.compile(r"^(M73 |;TIME_ELAPSED:|;TIME:|;Filament used:|; model printing time:"
+TOLD = re.compile(r"^(M73 |;TIME_ELAPSED:|;TIME:|;Filament used:|; model printing time:|;PRINT\.TIME:"
+                  r"|;EXTRUDER_TRAIN\.\d+\.MATERIAL\.VOLUME_USED:"
                   r"|; *(estimated printing time \((normal|silent) mode\)|(total )?filament (used \[|cost|length|weight)))")
 
 
@@ -607,7 +608,9 @@ def test_sample_machine_state_restored(samples, name):
     ma = [m for m in read_moves(a) if isinstance(m, Move)]
     mb = [m for m in read_moves(b) if isinstance(m, Move)]
     assert (mb[-1].x, mb[-1].y, mb[-1].z) == (ma[-1].x, ma[-1].y, ma[-1].z)
-    assert mb[-1].e > ma[-1].e                          # more filament: the foam is denser than 2 mm lines
+    # The samples' settings give no infill density: the foam's cell is chosen for that of their own
+    # 2 mm lines (file_density), so the print takes about the filament it did.
+    assert mb[-1].e != ma[-1].e and mb[-1].e == pytest.approx(ma[-1].e, rel=0.05)
     if "fw" in name:                                    # firmware retraction, and no E retraction added
         assert sum(ln == "G10" for ln in b) > sum(ln == "G10" for ln in a)
         assert not any(ln.startswith("G1 E-") for ln in b[:-40] if ln not in a)
@@ -685,7 +688,8 @@ def test_cura_settings_block():
     assert raw["material_diameter"] == "1.75" and raw["retraction_amount"] == "0.8"
     assert "infill_sparse_density" not in raw                 # a formula
     cfg = cura_config(lines, env={"CURA_RETRACTION_AMOUNT": "6.5", "CURA_MATERIAL_FLOW": "95"})
-    assert cfg["retract_length"] == "6.5" and cfg["extrusion_multiplier"] == "0.95"
+    assert cfg["retract_length"] == "6.5"
+    assert "extrusion_multiplier" not in cfg and "filament_diameter" not in cfg     # Cura's own lines' E per mm
     assert cfg["infill_overlap"] == "10%" and cfg["retract_lift"] == "0" and cfg["travel_speed"] == "150"
     assert cura_config(gcode_samples.cura(rel=True, settings=False).split("\n"), env={}) == {"layer_height": "0.2"}
     # "Connect Infill Lines": the lines joined all along the wall, which the foam's ends then are too.
@@ -1210,3 +1214,277 @@ def test_out_dash_is_refused_and_writes_no_file(sliced, tmp_path, capsys, monkey
     _refused_and_untouched(sliced["abs"][0], tmp_path, capsys, ("-o", "-", "-q"),
                            "-o -: standard output is not supported; give a file name")
     assert [p.name for p in tmp_path.iterdir()] == ["work.gcode"]
+
+
+# -- real CuraEngine 4.13 output (tests/data, see its README.md) ------------------------------------
+
+CURA_DATA = Path(__file__).resolve().parent / "data"
+
+
+def _sparse_rates(lines):
+    """{layer: E per mm of its sparse-infill blocks} of a Cura file."""
+    layers, _ = scan(lines, CURA)
+    return {lay.index: _e_per_mm([m for b in lay.blocks for m in b.moves]) for lay in layers
+            if any(pp._extrudes(m) for b in lay.blocks for m in b.moves)}
+
+
+def _cell(lines):
+    return float(next(ln for ln in lines if ln.startswith(HEADER)).split(" cell=")[1].split()[0])
+
+
+def test_cura_infill_before_walls_is_replaced(tmp_path):
+    """Cura's default "Infill Before Walls" writes ``;MESH:`` right after the ``;TYPE:FILL`` that
+    begins a layer. That ended the block before its first extrusion, so nothing was replaced, and
+    the file was stamped as post-processed (exit 0). Now the FILL run is the block, and the
+    ``;MESH:`` line stays where it was."""
+    src, dst = CURA_DATA / "cura-ender3-grid20.gcode", tmp_path / "foam.gcode"
+    a = _lines(src)
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    b = _lines(dst)
+    orig, _ = scan(a, CURA)
+    new, _ = scan(b, CURA)
+    blocks = [(lay.index, blk) for lay in orig for blk in lay.blocks if any(map(pp._extrudes, blk.moves))]
+    assert len(blocks) == 6
+    assert all(a[blk.start - 2].startswith(";TYPE:FILL") and a[blk.start - 1].startswith(";MESH:")
+               for _, blk in blocks)
+    for k, blk in blocks:
+        (nb,) = new[k].blocks
+        assert b[nb.start - 1] == a[blk.start - 1] and b[nb.start:nb.end] != a[blk.start:blk.end]
+        assert len([m for m in nb.moves if pp._extrudes(m)]) > 20
+    assert _outside_blocks(a, CURA) == _outside_blocks(_without_header(b), CURA)
+    ea, eb = _machine_at_block_ends(a, CURA), _machine_at_block_ends(b, CURA)
+    assert len(ea) == len(eb) == 6
+    for s, t in zip(ea, eb):
+        assert np.allclose(s[:5], t[:5], atol=1e-4) and s[5:] == t[5:]
+
+
+def test_sparse_infill_none_of_which_is_replaced_is_refused(tmp_path, capsys):
+    """A file with sparse infill that extrudes, none of which could be replaced (here its walls are
+    all inner walls: no closed outer wall, no region for the foam), is refused in one line and left
+    untouched: it was written with the header that says it is post-processed, exit 0. A file with
+    no sparse infill at all still gets the header and exit 0."""
+    src = tmp_path / "c.gcode"
+    text = gcode_samples.cura(rel=True).replace(";TYPE:WALL-OUTER", ";TYPE:WALL-INNER")
+    src.write_text(text)
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), *FOAM, "-q"]) == 2
+    assert src.read_text() == text
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "4 sparse-infill blocks (;TYPE:FILL) but none replaced" in err[0]
+    assert "WALL-OUTER" in err[0] and "left untouched" in err[0]
+    src.write_text(gcode_samples.cura(rel=True).replace(";TYPE:FILL", ";TYPE:SKIN"))
+    assert cli.main(["postprocess", str(src), *FOAM, "-q"]) == 0
+    assert _lines(src)[12].startswith(HEADER)
+
+
+def test_combined_infill_layers_get_the_foam_of_their_thickness(tmp_path, monkeypatch):
+    """Cura's "Infill Layer Thickness" of 0.4 mm on 0.2 mm layers: the infill every other layer (8,
+    10; 6 and 11, by the skins, one layer thick), 0.4 mm thick, at twice the E per mm. The foam is
+    extruded as Cura's own lines there, where it got one layer's E per mm (40% of what it needed,
+    with the filament's diameter known, as the Cura script always passes it), and it is taken at the
+    middle of its slab (0.2 mm below the layer's top, not 0.1)."""
+    src, dst = CURA_DATA / "cura-ender3-combined.gcode", tmp_path / "foam.gcode"
+    for key, value in (("MATERIAL_DIAMETER", "1.75"), ("INFILL_SPARSE_THICKNESS", "0.4"),
+                       ("INFILL_SPARSE_DENSITY", "20")):
+        monkeypatch.setenv("CURA_" + key, value)
+    taken = []
+    layer = pp.FoamLayers.layer
+
+    def recorded(self, z, region, *rest):
+        if region is not None:
+            taken.append(z)
+        return layer(self, z, region, *rest)
+
+    monkeypatch.setattr(pp.FoamLayers, "layer", recorded)
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    cura, foam = _sparse_rates(_lines(src)), _sparse_rates(_lines(dst))
+    assert sorted(cura) == sorted(foam) == [6, 8, 10, 11]
+    assert cura[8] == pytest.approx(2 * cura[6], rel=1e-3) and cura[11] == pytest.approx(cura[6], rel=1e-3)
+    for k in cura:
+        assert foam[k] == pytest.approx(cura[k], rel=2e-3), k
+    assert taken == pytest.approx([1.4, 1.7, 2.1, 2.4])
+
+
+@pytest.mark.parametrize("diameter", [None, "1.75"])
+def test_cura_foam_extrudes_as_curas_own_lines(tmp_path, monkeypatch, diameter):
+    """Cura extrudes w x h over the filament's area (x its flow): 0.4 x 0.2 mm of 1.75 mm filament,
+    0.03326 E per mm, a rectangle where ``bead_area``'s stadium is 11% less. The foam gets the E per
+    mm of Cura's own lines whether the diameter is known or not (with it, it got the stadium's)."""
+    if diameter:
+        monkeypatch.setenv("CURA_MATERIAL_DIAMETER", diameter)
+    src, dst = CURA_DATA / "cura-ender3-grid20.gcode", tmp_path / "foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    cura, foam = _sparse_rates(_lines(src)), _sparse_rates(_lines(dst))
+    assert len(cura) == 6 and sorted(foam) == sorted(cura)
+    for k in cura:
+        assert cura[k] == pytest.approx(0.4 * 0.2 / (np.pi * 1.75 ** 2 / 4), rel=1e-3)
+        assert foam[k] == pytest.approx(cura[k], rel=2e-3), k
+
+
+def test_cura_without_an_infill_density_takes_that_of_its_own_infill(tmp_path, monkeypatch):
+    """A Cura file whose settings do not give the infill density (CuraEngine's own output; Cura's
+    ``;SETTING_3`` holds the profile's changes only, so a print at the profile's density has none):
+    the foam's cell is chosen for the density of the file's own infill (a 20% grid here), not the
+    2 mm default cell, which took 2.5 times Cura's filament."""
+    src = CURA_DATA / "cura-ender3-grid20.gcode"
+    out = {}
+    for density in (None, "20"):
+        if density:
+            monkeypatch.setenv("CURA_INFILL_SPARSE_DENSITY", density)
+        dst = tmp_path / f"foam-{density}.gcode"
+        assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+        out[density] = _lines(dst)
+    assert _cell(out[None]) == pytest.approx(_cell(out["20"]), rel=0.05)
+    assert pp.file_density(lambda: iter(_lines(src)), Settings({}, env={}, dialect=CURA), CURA) == \
+        pytest.approx(0.2, abs=0.01)
+    a, b = ([m for m in read_moves(x) if isinstance(m, Move) and m.feature == "FILL"] for x in (_lines(src), out[None]))
+    laid = [sum(m.e - m.e0 for m in ms if pp._extrudes(m)) for ms in (a, b)]
+    assert laid[1] == pytest.approx(laid[0], rel=0.15)
+
+
+def test_infill_of_a_second_nozzle_is_written_in_its_own_frame(tmp_path, monkeypatch, capsys):
+    """An Ultimaker 3 with the infill on its second extruder: Cura writes T1's moves less its nozzle's
+    offset (18 mm in X, "Offset with Extruder", its default). The foam goes where T1's own infill
+    was; it was written in T0's frame, 18 mm beside the part. Where the settings do not give the
+    offsets, the file is refused in one line, with the shift it measures."""
+    src, dst = CURA_DATA / "cura-um3-t1-infill.gcode", tmp_path / "foam.gcode"
+    monkeypatch.setenv("CURA_INFILL_SPARSE_DENSITY", "20")
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the sparse infill of T1 lies outside the walls" in err[0], err
+    assert "-18.0, 0.0 mm" in err[0] and "CURA_MACHINE_NOZZLE_OFFSET_X" in err[0] and not dst.exists()
+    monkeypatch.setenv("CURA_MACHINE_NOZZLE_OFFSET_X", "0,18")
+    monkeypatch.setenv("CURA_MACHINE_NOZZLE_OFFSET_Y", "0,0")
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _lines(dst)
+    orig, _ = scan(a, CURA, _widths(a, CURA))
+    new, _ = scan(b, CURA)
+    checked = 0
+    for lo, ln in zip(orig, new):
+        cura = np.array([(m.x, m.y) for blk in lo.blocks for m in blk.moves if pp._extrudes(m)]).reshape(-1, 2)
+        segs = [m for blk in ln.blocks for m in blk.moves if pp._extrudes(m)]
+        if not len(cura):
+            continue
+        assert len(segs) > 20
+        foam = np.array([(m.x, m.y) for m in segs])
+        assert (foam.min(axis=0) > cura.min(axis=0) - 0.5).all() and (foam.max(axis=0) < cura.max(axis=0) + 0.5).all()
+        region, _ = layer_regions(lo, CURA, 0.4, 0.15)         # T0's walls, in T0's frame
+        lines = shapely.linestrings([[(m.x0 + 18, m.y0), (m.x + 18, m.y)] for m in segs])
+        assert shapely.covers(region.buffer(2e-3), lines).all()
+        checked += 1
+    assert checked == 6
+    ea, eb = _machine_at_block_ends(a, CURA), _machine_at_block_ends(b, CURA)
+    assert len(ea) == len(eb) == 6
+    for s, t in zip(ea, eb):
+        assert np.allclose(s[:5], t[:5], atol=1e-4) and s[5:] == t[5:]
+    # Cura's "Offset with Extruder" off: the moves are all in one frame.
+    cfg = cura_config([], env={"CURA_MACHINE_NOZZLE_OFFSET_X": "0,18",
+                               "CURA_MACHINE_USE_EXTRUDER_OFFSET_TO_OFFSET_COORDS": "False"})
+    assert cfg["extruder_offset"] == "0x0"
+    assert cura_config([], env={"CURA_MACHINE_NOZZLE_OFFSET_X": "0,18"})["extruder_offset"] == "0x0,18x0"
+
+
+@pytest.mark.parametrize("env", [{}, {"CURA_RETRACTION_ENABLE": "False", "CURA_RETRACTION_AMOUNT": "6.5",
+                                      "CURA_RETRACTION_HOP_ENABLED": "True", "CURA_MACHINE_FIRMWARE_RETRACT": "True"}])
+def test_curas_retraction_off_is_honoured(tmp_path, monkeypatch, env):
+    """Cura's "Enable Retraction" off (as for flexible filament): the foam neither retracts nor lifts.
+    With the Cura script's settings, which pass the retraction amount all the same (it retracted 6.5
+    mm), and with none, where the file never retracts between its extrusions (it took the end code's
+    2 mm retraction for the file's)."""
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    src, dst = CURA_DATA / "cura-ender3-noretract.gcode", tmp_path / "foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    b = _lines(dst)
+    new, _ = scan(b, CURA)
+    blocks = [(lay, blk) for lay in new for blk in lay.blocks if any(map(pp._extrudes, blk.moves))]
+    assert len(blocks) == 6
+    for lay, blk in blocks:
+        assert not [m for m in blk.moves if m.e < m.e0 or m.z != lay.z or m.kind == "G10"]
+    assert not [ln for ln in b if ln.startswith(("G10", "G11"))]
+    assert [ln for ln in b if ln.startswith("G1 E-")] == [ln for ln in _lines(src) if ln.startswith("G1 E-")]
+
+
+def test_griffin_header_time_and_material_are_made_true(tmp_path, monkeypatch):
+    """Ultimaker's printers and Digital Factory take a Griffin file's time and material from its
+    header (``;PRINT.TIME:``, ``;EXTRUDER_TRAIN.<n>.MATERIAL.VOLUME_USED:``; there is no ``;TIME:``):
+    the time is moved by what the foam adds to the estimate, each volume scaled by its tool's
+    filament, new over old (T1 prints the infill here, T0 the rest); they were left as they were.
+    CuraEngine's command line leaves them out: they are put in as Cura writes them."""
+    from slicer.estimate import estimate
+
+    text = (CURA_DATA / "cura-um3-t1-infill.gcode").read_text()
+    text = text.replace(";PRINT.GROUPS:1", ";PRINT.TIME:289\n;PRINT.GROUPS:1")
+    for n, volume in ((0, 1250), (1, 150)):
+        text = text.replace(f";EXTRUDER_TRAIN.{n}.NOZZLE.DIAMETER",
+                            f";EXTRUDER_TRAIN.{n}.MATERIAL.VOLUME_USED:{volume}\n;EXTRUDER_TRAIN.{n}.NOZZLE.DIAMETER")
+    src, dst = tmp_path / "u.gcode", tmp_path / "u-foam.gcode"
+    src.write_text(text)
+    monkeypatch.setenv("CURA_MACHINE_NOZZLE_OFFSET_X", "0,18")
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--cell", "1.5"]) == 0
+    a, b = _lines(src), _lines(dst)
+
+    def told(lines, key):
+        return int(next(ln for ln in lines if ln.startswith(key)).split(":")[1])
+
+    shift = estimate(b, pp.file_firmware(b)).total_s - estimate(a, pp.file_firmware(a)).total_s
+    assert abs(shift) > 5 and told(b, ";PRINT.TIME:") == round(289 + shift)
+    laid = []
+    for lines in (a, b):
+        st = pp._Stream(lines, CURA)
+        for _ in st.moves():
+            pass
+        laid.append(st.laid)
+    assert laid[1][0] == pytest.approx(laid[0][0]) and laid[1][1] > 1.2 * laid[0][1]
+    assert told(b, ";EXTRUDER_TRAIN.0.MATERIAL.VOLUME_USED:") == 1250
+    assert told(b, ";EXTRUDER_TRAIN.1.MATERIAL.VOLUME_USED:") == round(150 * laid[1][1] / laid[0][1])
+    assert _outside_blocks(a, CURA) == _outside_blocks(_without_header(b), CURA)
+
+
+def test_curas_firmware_retraction_setting():
+    """Cura's setting is ``machine_firmware_retract`` (fdmprinter.def.json); the one read,
+    ``machine_firmware_retraction``, is none of Cura's, so the file's or the script's value was never
+    seen."""
+    assert cura_config([], env={"CURA_MACHINE_FIRMWARE_RETRACT": "True"})["use_firmware_retraction"] == "1"
+    assert cura_config([], env={"CURA_MACHINE_FIRMWARE_RETRACT": "False"})["use_firmware_retraction"] == "0"
+    assert "use_firmware_retraction" not in cura_config([], env={"CURA_MACHINE_FIRMWARE_RETRACTION": "True"})
+
+
+def test_cura_script_passes_each_extruders_settings(cura_script, monkeypatch):
+    """The Cura script passes every extruder's value, as a list where they differ (an Ultimaker 3's
+    nozzle offsets, retraction), which the engine reads per tool; and the settings the engine reads
+    for Cura now: retraction_enable, infill_sparse_thickness, machine_firmware_retract, the offsets.
+    It passed extruder 0's values only, and machine_firmware_retraction, which Cura has not."""
+    import types
+
+    class Stack:                                   # the part of Cura's container stacks the script reads
+        def __init__(self, values, extruders=()):
+            self.values, self.extruderList = values, list(extruders)
+
+        def getProperty(self, key, prop):
+            assert prop == "value"
+            return self.values.get(key)
+
+    common = {"layer_height": 0.2, "infill_sparse_thickness": 0.4, "retraction_enable": True,
+              "machine_firmware_retract": False, "machine_use_extruder_offset_to_offset_coords": True,
+              "infill_sparse_density": 20.0, "machine_nozzle_offset_y": 0.0}
+    extruders = [Stack({**common, "machine_nozzle_offset_x": 0.0, "retraction_amount": 6.5}),
+                 Stack({**common, "machine_nozzle_offset_x": 18.0, "retraction_amount": 4.5})]
+    app = types.SimpleNamespace(getGlobalContainerStack=lambda: Stack({}, extruders))
+    pkg, mod = types.ModuleType("cura"), types.ModuleType("cura.CuraApplication")
+    pkg.__path__ = []
+    mod.CuraApplication = types.SimpleNamespace(getInstance=lambda: app)
+    monkeypatch.setitem(sys.modules, "cura", pkg)
+    monkeypatch.setitem(sys.modules, "cura.CuraApplication", mod)
+    env = cura_script._cura_environment()
+    assert env == {"CURA_LAYER_HEIGHT": "0.2", "CURA_INFILL_SPARSE_THICKNESS": "0.4", "CURA_RETRACTION_ENABLE": "True",
+                   "CURA_MACHINE_FIRMWARE_RETRACT": "False", "CURA_INFILL_SPARSE_DENSITY": "20.0",
+                   "CURA_MACHINE_USE_EXTRUDER_OFFSET_TO_OFFSET_COORDS": "True", "CURA_MACHINE_NOZZLE_OFFSET_Y": "0.0",
+                   "CURA_MACHINE_NOZZLE_OFFSET_X": "0.0,18.0", "CURA_RETRACTION_AMOUNT": "6.5,4.5"}
+    cfg = cura_config([], env)
+    assert cfg["extruder_offset"] == "0x0,18x0" and cfg["retract_length"] == "6.5,4.5"
+    assert cfg["infill_every_layers"] == "2" and cfg["use_firmware_retraction"] == "0" and cfg["fill_density"] == "20%"
+    s = Settings(cfg, env={}, dialect=CURA)
+    assert [s.number("retract_length", 0.0, index=t) for t in (0, 1)] == [6.5, 4.5]
+    assert pp.extruder_shifts(s)(1) == (18.0, 0.0)

@@ -7,10 +7,11 @@ Extensions -> Post Processing -> Modify G-Code -> Add a script -> "Foamslicer fo
 The script runs the same engine as ``foamslicer postprocess`` (docs/postprocess.md), as a
 subprocess on a temporary file: the field "foamslicer executable" is its path (default
 ``foamslicer``, found on PATH; spaces in a path are kept; it may carry arguments, e.g. ``/path/python
--m slicer.cli``, quoting a path with spaces then). Cura's own settings (layer height, line widths,
-infill density, filament diameter, flow, retraction, travel speed) are passed to it as
-``CURA_<SETTING>`` environment variables, read from the active machine when Cura is there. A cell size
-of 0 (the default) has the engine choose the foam's cell for Cura's infill density.
+-m slicer.cli``, quoting a path with spaces then). Cura's own settings (layer height, infill layer
+thickness, line widths, infill density, retraction, z-hop, travel speed, the nozzles' offsets) are
+passed to it as ``CURA_<SETTING>`` environment variables, read from the active machine when Cura is
+there; one the extruders differ in as a list, a value per extruder (``0,18``). A cell size of 0 (the
+default) has the engine choose the foam's cell for Cura's infill density.
 When foamslicer cannot edit the G-code it leaves it unchanged and the reason goes to Cura's log.
 """
 
@@ -27,12 +28,14 @@ from ..Script import Script
 HEADER = "; foamslicer postprocess:"
 LAYER = ";LAYER:"
 END = ";End of Gcode"          # CuraEngine's last line; foamslicer takes a file without it as truncated
-# Cura settings the engine reads (slicer/postprocess.py, cura_config), first extruder's values.
-CURA_KEYS = ("layer_height", "layer_height_0", "line_width", "infill_line_width", "wall_line_width_0",
-             "wall_line_width_x", "material_diameter", "material_flow", "infill_material_flow", "infill_overlap",
-             "infill_overlap_mm", "retraction_amount", "retraction_retract_speed", "retraction_prime_speed",
-             "retraction_min_travel", "retraction_hop_enabled", "retraction_hop", "speed_travel",
-             "machine_firmware_retraction", "zig_zaggify_infill", "infill_sparse_density")
+# Cura settings the engine reads (slicer/postprocess.py, cura_config); the foam extrudes as much per mm
+# as Cura's own infill lines do, so their flow and the filament's diameter are not among them.
+CURA_KEYS = ("layer_height", "layer_height_0", "infill_sparse_thickness", "line_width", "infill_line_width",
+             "wall_line_width_0", "wall_line_width_x", "infill_overlap", "infill_overlap_mm", "retraction_enable",
+             "retraction_amount", "retraction_retract_speed", "retraction_prime_speed", "retraction_min_travel",
+             "retraction_hop_enabled", "retraction_hop", "speed_travel", "machine_firmware_retract",
+             "zig_zaggify_infill", "infill_sparse_density", "machine_nozzle_offset_x", "machine_nozzle_offset_y",
+             "machine_use_extruder_offset_to_offset_coords")
 
 
 def _log(message: str) -> None:
@@ -45,20 +48,23 @@ def _log(message: str) -> None:
 
 
 def _cura_environment() -> dict[str, str]:
-    """``CURA_<KEY>`` for the active machine's settings, or nothing outside Cura."""
+    """``CURA_<KEY>`` for the active machine's settings, or nothing outside Cura: each extruder's value
+    (T0, T1, ... as Cura numbers them), as one where they agree, else as a list (``0,18``), which the
+    engine reads in the column of the tool that prints each block."""
     try:
         from cura.CuraApplication import CuraApplication
     except ImportError:
         return {}
     try:
         stack = CuraApplication.getInstance().getGlobalContainerStack()
-        extruders = stack.extruderList if stack is not None else []
-        source = extruders[0] if extruders else stack
+        sources = (stack.extruderList if stack is not None else []) or [stack]
         out = {}
         for key in CURA_KEYS:
-            value = source.getProperty(key, "value")
-            if value is not None:
-                out["CURA_" + key.upper()] = str(value)
+            values = [str(v) for v in (source.getProperty(key, "value") for source in sources) if v is not None]
+            if len(values) != len(sources):           # not every extruder's: the first one's for all
+                values = values[:1]
+            if values:
+                out["CURA_" + key.upper()] = values[0] if len(set(values)) == 1 else ",".join(values)
         return out
     except Exception as exc:  # noqa: BLE001  (a settings API change must not break the slice)
         _log(f"could not read Cura's settings ({exc}); the engine uses its defaults")
