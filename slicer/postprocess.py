@@ -36,6 +36,7 @@ from shapely import affinity
 from . import anchors, layerpool, planner, shells
 from .errors import UserError
 from .files import atomic_output, not_text_gcode, temporary_beside
+from .gcode import comment_text
 from .gcodeparse import Move, flatten_arc, read_moves
 
 __all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
@@ -1085,7 +1086,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     rep.layers = first.count
     layer_h = cfg.number("layer_height", 0.0, above=0.0)
     anchor = infill_anchor_max(cfg) if anchor_max is None else anchor_max
-    header = (HEADER + " " + " ".join(f"{k}={v}" for k, v in foam.describe().items())
+    header = (HEADER + " " + " ".join(f"{comment_text(k)}={comment_text(v)}" for k, v in foam.describe().items())
               + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
     at = None                                         # the header goes after the slicer's signature line
     eol = ""

@@ -1488,3 +1488,21 @@ def test_cura_script_passes_each_extruders_settings(cura_script, monkeypatch):
     s = Settings(cfg, env={}, dialect=CURA)
     assert [s.number("retract_length", 0.0, index=t) for t in (0, 1)] == [6.5, 4.5]
     assert pp.extruder_shifts(s)(1) == (18.0, 0.0)
+
+
+def test_a_field_file_named_with_a_line_break_stays_in_the_header_comment(sliced, tmp_path):
+    """The foam's header line names its fields, an image's file among them: a picture named
+    ``"d\\nM104 S300.png"`` wrote ``M104 S300`` as a command of its own. Its break is escaped."""
+    from PIL import Image
+
+    src, _ = sliced["abs"]
+    Image.new("L", (8, 8), 128).save(tmp_path / "d\nM104 S300.png")
+    fields = tmp_path / "fields.toml"
+    fields.write_text('[sigma]\ntype = "image"\nfile = "d\\nM104 S300.png"\nbox = [0, 0, 40, 40]\n'
+                      'range = [0.5, 1.0]\n')
+    out = tmp_path / "out.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(out), *FOAM, "-q", "--fields", str(fields)]) == 0
+    lines = _lines(out)
+    assert not [ln for ln in lines if ln.startswith("M104 S300")]
+    head = next(ln for ln in lines if ln.startswith(HEADER))
+    assert "d\\nM104 S300.png" in head
