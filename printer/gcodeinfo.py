@@ -169,6 +169,7 @@ class MachineState:
     settings: dict[str, dict[str, float]] = field(default_factory=dict)
     leveling: bool | None = None    # bed levelling the file turned on (G29, M420 S1) or off (M420 S0)
     fade: float | None = None       # its levelling fade height (M420 Z)
+    probed: bool = False            # the file probed a mesh the firmware keeps until a reset (Prusa's G80)
 
     @staticmethod
     def _target(code: str, p: dict[str, float]) -> float | None:
@@ -239,6 +240,8 @@ class MachineState:
                 (k, v) for k, v in p.items() if not (tool and k == "T"))
         elif code == "G29":
             self.leveling = True
+        elif code == "G80":
+            self.probed = True
         elif code == "M420":
             if "S" in p:
                 self.leveling = bool(p["S"])
@@ -246,6 +249,17 @@ class MachineState:
                 self.fade = p["Z"]
         elif re.fullmatch(r"T\d+", code):
             self.tool = int(code[1:])
+
+
+def resume_warnings(st: MachineState) -> list[str]:
+    """What a resume from ``st`` cannot bring back, for the user to watch: the mesh of Prusa's mesh
+    bed levelling (``G80``), which the firmware keeps only until a reset and cannot probe again over
+    the part (its probe points cover the bed at the bed's height)."""
+    if st.probed:
+        return ["the file levelled the bed with G80 (Prusa's mesh bed levelling), whose mesh a reset "
+                "loses and which cannot be probed again over the print: if the printer was reset, the "
+                "rest prints without it; watch the first layers resumed"]
+    return []
 
 
 def state_at(path: str, upto_line: int) -> MachineState:

@@ -31,6 +31,7 @@ from .gcodeinfo import (
     open_gcode,
     read_info,
     resume_preamble,
+    resume_warnings,
     state_at,
 )
 from .joblog import JobLog, Transcript
@@ -363,6 +364,8 @@ class PrintJob:
             st = state_at(file, last)
             self.preamble = (self._after_end_sequence(st, self._prev_end, home, resume_of) if self._prev_end
                              else resume_preamble(st, home))
+            for warning in resume_warnings(st):
+                self.on_message(f"warning: {warning}")
             self.confirmed_before = sum(1 for no, _ in iter_commands(file) if no <= last)
         else:
             if not file:

@@ -400,3 +400,25 @@ def test_a_cancel_logs_the_last_file_line_whose_ok_came_with_the_end_sequences(t
     assert Transcript.last_confirmed(transcript1) == last_ran
     assert second.outcome == "done", second.message
     assert job_moves(ex, moves) == moves                  # none twice, none lost
+
+
+@pytest.mark.parametrize("levelling, warned", [("G80", True), ("G29", False), ("", False)])
+def test_a_resume_says_prusas_g80_mesh_is_not_brought_back(tmp_path, levelling, warned):
+    """Prusa's mesh bed levelling (G80) keeps its mesh only until a reset, and cannot probe again
+    over the part: the resume cannot restore it (a G29 mesh is turned back on with M420 S1), so it
+    says so before it streams on; a file that levels otherwise, or not at all, is not warned of."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 3000, heat=False)
+    text = gcode.read_text()
+    gcode.write_text(text.replace("G28\n", f"G28\n{levelling}\n", 1) if levelling else text)
+    db = tmp_path / "db.sqlite"
+    told: list[str] = []
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=1500)) as emu:
+        first, _ = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "reset"
+        second, _ = start_job(db, None, emu.port, 500_000, resume_of=first.job_id, on_message=told.append)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    assert job_moves(res["executed"], moves) == moves
+    notes = [t for t in told if t.startswith("warning: the file levelled the bed with G80")]
+    assert len(notes) == (1 if warned else 0), told
