@@ -15,11 +15,13 @@ import os
 import re
 import sqlite3
 import time
+import urllib.parse
 from pathlib import Path
 
-from slicer.errors import UserError
+from slicer.errors import OutputFailed, UserError
 
-__all__ = ["LOCK_WAIT_S", "MIGRATIONS", "connect", "default_db_path", "is_locked"]
+__all__ = ["LOCK_WAIT_S", "MIGRATIONS", "Connection", "begin_write", "connect", "default_db_path", "is_locked",
+           "read_only_error", "write_error"]
 
 #: how long a write waits for another program's write lock (SQLite's busy timeout)
 LOCK_WAIT_S = 10.0
@@ -136,12 +138,27 @@ def default_db_path() -> Path:
     return Path(base) / "foamslicer" / "foamslicer.sqlite"
 
 
-def connect(path: str | os.PathLike | None = None) -> sqlite3.Connection:
-    """Open (creating if needed) the database and bring its schema up to date."""
+class Connection(sqlite3.Connection):
+    """A connection of :func:`connect`. ``read_only`` says why the database cannot be written (a
+    read-only file, folder or file system), None where it can."""
+
+    read_only: str | None = None
+
+
+def connect(path: str | os.PathLike | None = None, *, write: bool = False) -> Connection:
+    """Open (creating if needed) the database and bring its schema up to date.
+
+    A database that cannot be written (a read-only file, folder or file system, where SQLite cannot
+    make its ``-wal`` and ``-shm`` files either) is opened read-only, so that the commands that only
+    read work on it: the connection's ``read_only`` says why, and SQLite refuses a write (``attempt to
+    write a readonly database``). With ``write``, for a command that is to write, it is a one-line
+    UserError instead, before any work."""
     p = Path(path) if path is not None else default_db_path()
+    if p.is_file() and not os.access(p, os.W_OK):   # (root may write any file, but none on a read-only file system)
+        return _connect_read_only(p, write)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
-        conn = sqlite3.connect(str(p), timeout=LOCK_WAIT_S, isolation_level=None)
+        conn = sqlite3.connect(str(p), timeout=LOCK_WAIT_S, isolation_level=None, factory=Connection)
     except (OSError, sqlite3.Error) as e:
         raise UserError(f"cannot open the database {p}: {e}; pass a writable --db PATH") from None
     conn.row_factory = sqlite3.Row
@@ -163,25 +180,167 @@ def connect(path: str | os.PathLike | None = None) -> sqlite3.Connection:
             if _locked(e):
                 raise UserError(f"cannot open the database {p} ({e}): another program holds it; "
                                 "try again, or pass another --db PATH") from None
+            # a WAL database in a read-only folder or file system: SQLite cannot make its -shm file
+            # ("unable to open database file", "attempt to write a readonly database")
+            why = _why_read_only(p) if p.is_file() and _cannot_write(e) else None
+            if why is not None:
+                return _connect_read_only(p, write, why)
+            if _errorname(e).startswith("SQLITE_CANTOPEN"):
+                raise UserError(f"cannot open the database {p} ({e}); check the permissions of it and of "
+                                "its -wal and -shm files, or pass another --db PATH") from None
+            if _disk_failed(e):                     # (a full disk: SQLite cannot make its -shm file)
+                raise OutputFailed(f"cannot open the database {p} ({e}); free some space, or pass another "
+                                   "--db PATH") from None
             raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
         except sqlite3.DatabaseError as e:
             conn.close()
             raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
     if version > len(MIGRATIONS):
         conn.close()
-        raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
-                        f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
+        raise _newer(p, version)
     try:
         while version < len(MIGRATIONS):
             version = _migrate_one(conn, p)
     except sqlite3.OperationalError as e:
         conn.close()
-        raise UserError(f"cannot update the database {p} ({e}): another program holds it; "
-                        "try again, or pass another --db PATH") from None
+        raise write_error(e, p) or UserError(f"cannot update the database {p} ({e}); "
+                                             "pass another --db PATH") from None
     except BaseException:
         conn.close()
         raise
     return conn
+
+
+def _newer(p: Path, version: int) -> UserError:
+    return UserError(f"{p} has schema version {version}, newer than this foamslicer "
+                     f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
+
+
+def read_only_error(p: str | os.PathLike, why: str) -> UserError:
+    """The one line for a write to a database that cannot be written (``why``: :func:`_why_read_only`)."""
+    return UserError(f"cannot write the database {p}: {why}; make it writable, or pass another --db PATH")
+
+
+def _errorname(e: BaseException) -> str:
+    return getattr(e, "sqlite_errorname", None) or ""
+
+
+def _disk_failed(e: BaseException) -> bool:
+    """Whether SQLite failed for want of room on the disk, or the disk failed (``disk I/O error``)."""
+    name = _errorname(e)
+    return name == "SQLITE_FULL" or name.startswith("SQLITE_IOERR")
+
+
+def _cannot_write(e: BaseException) -> bool:
+    """Whether SQLite failed for want of writing the database or the files beside it."""
+    name = _errorname(e)
+    return name.startswith("SQLITE_READONLY") or name.startswith("SQLITE_CANTOPEN")
+
+
+def _why_read_only(p: Path) -> str | None:
+    """Why the database file ``p`` cannot be written, or None where it seems it can."""
+    try:
+        if os.statvfs(p).f_flag & os.ST_RDONLY:
+            return "it is on a read-only file system"
+    except (OSError, AttributeError):
+        pass
+    if not os.access(p, os.W_OK):
+        return "the file is read-only"
+    if not os.access(p.parent, os.W_OK | os.X_OK):
+        return "its folder is read-only (SQLite keeps its -wal and -shm files beside it)"
+    return None
+
+
+def _connect_read_only(p: Path, write: bool, why: str | None = None) -> Connection:
+    """Open a database that cannot be written, read-only (``mode=ro``); where SQLite cannot make its
+    ``-shm`` file either (a read-only folder or file system), as an immutable file, which needs none:
+    nothing can write it there. Not where its ``-wal`` file holds changes, which only a ``-shm`` file
+    lets SQLite read. A database whose schema is not up to date cannot be brought up to date."""
+    why = why or _why_read_only(p) or "it cannot be written"
+    if write:
+        raise read_only_error(p, why)
+    uri = "file:" + urllib.parse.quote(os.fsencode(p.absolute()))
+    wal = p.with_name(p.name + "-wal")
+    failed = None
+    for query in ("?mode=ro", "?mode=ro&immutable=1"):
+        if query.endswith("immutable=1") and wal.exists() and wal.stat().st_size > 0:
+            raise UserError(f"cannot read the database {p}: {why}, and its -wal file holds changes that SQLite "
+                            "reads only with a -shm file beside it, which it cannot make there; copy the "
+                            "database and its -wal file somewhere writable, or pass another --db PATH")
+        conn = None
+        try:
+            conn = sqlite3.connect(uri + query, uri=True, timeout=LOCK_WAIT_S, isolation_level=None,
+                                   factory=Connection)
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            break
+        except sqlite3.OperationalError as e:
+            if conn is not None:
+                conn.close()
+            if _locked(e):
+                raise UserError(f"cannot open the database {p} ({e}): another program holds it; "
+                                "try again, or pass another --db PATH") from None
+            if not _cannot_write(e):
+                raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
+            failed = e
+        except sqlite3.DatabaseError as e:
+            if conn is not None:
+                conn.close()
+            raise UserError(f"{p} is not a foamslicer database ({e}); pass another --db PATH") from None
+    else:
+        raise UserError(f"cannot open the database {p} ({failed}): {why}; pass another --db PATH")
+    if version != len(MIGRATIONS):
+        conn.close()
+        if version > len(MIGRATIONS):
+            raise _newer(p, version)
+        raise UserError(f"{p} has schema version {version}, older than this foamslicer ({len(MIGRATIONS)}), "
+                        f"and cannot be brought up to date: {why}; make it writable, or pass another --db PATH")
+    conn.row_factory = sqlite3.Row
+    conn.read_only = why
+    return conn
+
+
+def begin_write(conn: sqlite3.Connection, path: str | os.PathLike) -> None:
+    """``BEGIN IMMEDIATE``: take the write lock, waiting up to :data:`LOCK_WAIT_S` for another program
+    that holds it. SQLite waits in C, where a Ctrl-C waits for the wait's end, so it waits a fifth
+    of a second at a time. A database still held, or that cannot be written, is a one-line UserError
+    (:func:`write_error`)."""
+    if getattr(conn, "read_only", None):
+        raise read_only_error(path, conn.read_only)
+    deadline = time.monotonic() + LOCK_WAIT_S
+    conn.execute("PRAGMA busy_timeout = 200")
+    try:
+        while True:
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                return
+            except sqlite3.OperationalError as e:
+                if _locked(e) and time.monotonic() < deadline:
+                    continue
+                err = write_error(e, path)
+                if err is None:
+                    raise
+                raise err from None
+    finally:
+        conn.execute(f"PRAGMA busy_timeout = {max(0, int(LOCK_WAIT_S * 1000))}")
+
+
+def write_error(e: BaseException, path: str | os.PathLike) -> UserError | None:
+    """A write to the database ``path`` that failed for a reason of its environment, as a one-line
+    error: another program holds it (exit 2, as :func:`connect` says it), it cannot be written (a
+    read-only file, folder or file system; exit 2), the disk is full or failed (exit 1, as a full
+    disk is for any output, ``slicer.files``). None for any other error."""
+    if not isinstance(e, sqlite3.OperationalError):
+        return None
+    if _locked(e):
+        return UserError(f"cannot write the database {path} ({e}): another program holds it; "
+                         "try again, or pass another --db PATH")
+    name = _errorname(e)
+    if name.startswith("SQLITE_READONLY"):
+        return read_only_error(path, _why_read_only(Path(path)) or str(e))
+    if _disk_failed(e):
+        return OutputFailed(f"cannot write the database {path} ({e}); nothing was written (free some space, "
+                            "or pass another --db PATH)")
+    return None
 
 
 def is_locked(e: BaseException) -> bool:

@@ -29,7 +29,7 @@ from slicer.errors import UserError
 from . import db
 from .tensile import Curve, Fit, group_stats, relative_ratios
 
-__all__ = ["LabLog", "n_points"]
+__all__ = ["LabLog", "PendingSpecimens", "n_points"]
 
 _SPECIMEN_COLS = ("label", "short_label", "series", "kind", "test_mode", "gauge_length_mm", "width_mm",
                   "thickness_mm", "area_mm2", "foam", "series_param", "series_value", "gcode_path",
@@ -39,9 +39,11 @@ _SPECIMEN_COLS = ("label", "short_label", "series", "kind", "test_mode", "gauge_
 class LabLog:
     """The lab tables of one database file."""
 
-    def __init__(self, path: str | os.PathLike | None = None):
+    def __init__(self, path: str | os.PathLike | None = None, *, write: bool = False):
+        """``write``: the caller is to write, so a database that cannot be written is refused here,
+        before any work (else it opens read-only, :func:`printer.db.connect`, and a write says so)."""
         self.path = Path(path) if path is not None else db.default_db_path()
-        self.conn = db.connect(self.path)
+        self.conn = db.connect(self.path, write=write)
 
     def close(self) -> None:
         self.conn.close()
@@ -54,41 +56,73 @@ class LabLog:
 
     # -- transactions ------------------------------------------------------
     def _begin(self):
-        self.conn.execute("BEGIN IMMEDIATE")
+        """Take the write lock, waiting for another program that holds it (:data:`printer.db.LOCK_WAIT_S`);
+        one still holding it, or a database that cannot be written, is a one-line UserError."""
+        db.begin_write(self.conn, self.path)
+
+    def _commit(self):
+        try:
+            self.conn.execute("COMMIT")
+        except sqlite3.OperationalError as e:
+            self.rollback()
+            err = db.write_error(e, self.path)
+            if err is None:
+                raise
+            raise err from None
+
+    def rollback(self) -> None:
+        """Roll back the transaction in progress, if any (SQLite may have rolled it back itself after an
+        error); a rollback that fails leaves it to the close."""
+        if self.conn.in_transaction:
+            try:
+                self.conn.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
 
     def _run(self, body):
-        """Run ``body()`` in one transaction; roll back on any error."""
+        """Run ``body()`` in one transaction; roll back on any error. Another program holding the
+        database, a read-only database or a full disk is a one-line UserError (:func:`printer.db.write_error`)."""
         self._begin()
         try:
             out = body()
-            self.conn.execute("COMMIT")
-            return out
-        except BaseException:
-            self.conn.execute("ROLLBACK")
-            raise
+        except BaseException as e:
+            self.rollback()
+            err = db.write_error(e, self.path)
+            if err is None:
+                raise
+            raise err from None
+        self._commit()
+        return out
 
     # -- specimens ---------------------------------------------------------
     def add_specimens(self, rows: list[dict]) -> list[int]:
         """Register specimens (dicts with the lab_specimens columns) and their empty predictions."""
-        def body():
-            ids = []
-            now = time.time()
-            for r in rows:
-                if self.conn.execute("SELECT 1 FROM lab_specimens WHERE label=?", (r["label"],)).fetchone():
-                    raise UserError(f"specimen {r['label']} is already in the lab log {self.path}; "
-                                    "choose another --name for the series")
-                vals = [json.dumps(r[c], sort_keys=True) if c == "foam" else r.get(c) for c in _SPECIMEN_COLS]
-                cur = self.conn.execute(
-                    f"INSERT INTO lab_specimens ({', '.join(_SPECIMEN_COLS)}, created_at)"
-                    f" VALUES ({', '.join('?' * len(_SPECIMEN_COLS))}, ?)", (*vals, now))
-                sid = cur.lastrowid
-                self.conn.execute("INSERT INTO lab_predictions (specimen_id, model, modulus_mpa, note, created_at)"
-                                  " VALUES (?, NULL, NULL, ?, ?)",
-                                  (sid, f"no material model for the {json.loads(vals[9]).get('foam', '?')} foam yet",
-                                   now))
-                ids.append(sid)
-            return ids
-        return self._run(body)
+        return self._run(lambda: self._insert_specimens(rows))
+
+    def pending_specimens(self, rows: list[dict]) -> "PendingSpecimens":
+        """Specimens to register in one step with the move of their files (:class:`PendingSpecimens`)."""
+        return PendingSpecimens(self, rows)
+
+    def _insert_specimens(self, rows: list[dict]) -> list[int]:
+        """Insert specimen rows and their empty predictions, in the transaction in progress; a label already
+        there is a UserError."""
+        ids = []
+        now = time.time()
+        for r in rows:
+            if self.conn.execute("SELECT 1 FROM lab_specimens WHERE label=?", (r["label"],)).fetchone():
+                raise UserError(f"specimen {r['label']} is already in the lab log {self.path}; "
+                                "choose another --name for the series")
+            vals = [json.dumps(r[c], sort_keys=True) if c == "foam" else r.get(c) for c in _SPECIMEN_COLS]
+            cur = self.conn.execute(
+                f"INSERT INTO lab_specimens ({', '.join(_SPECIMEN_COLS)}, created_at)"
+                f" VALUES ({', '.join('?' * len(_SPECIMEN_COLS))}, ?)", (*vals, now))
+            sid = cur.lastrowid
+            self.conn.execute("INSERT INTO lab_predictions (specimen_id, model, modulus_mpa, note, created_at)"
+                              " VALUES (?, NULL, NULL, ?, ?)",
+                              (sid, f"no material model for the {json.loads(vals[9]).get('foam', '?')} foam yet",
+                               now))
+            ids.append(sid)
+        return ids
 
     def specimen(self, *, label: str | None = None, job: int | None = None, sha: str | None = None) -> dict:
         """The specimen named by its label (full 'SERIES/S3', or a short 'S3' if unique), a print
@@ -265,6 +299,46 @@ class LabLog:
         for r, q in zip(rows, relative_ratios([r["predicted"] for r in rows])):
             r["predicted_ratio"] = q
         return {"series": series, "rows": rows, "tests": tests}
+
+
+class PendingSpecimens:
+    """Specimens registered in one step with the move of their files into the output folder
+    (``labcli._write_all``), so that the folder holds them if and only if the log does:
+    :meth:`begin` takes the write lock (waiting for another program that holds it, before any file
+    is moved) and adds the rows, :meth:`commit` makes them stay once the files are in, and
+    :meth:`rollback` drops them where the move failed. After a failure, :meth:`committed` asks the
+    log whether the commit went through (a signal may come just after it)."""
+
+    def __init__(self, log: LabLog, rows: list[dict]):
+        self.log = log
+        self.rows = rows            # (filled in while the files are written: read at begin)
+
+    def begin(self) -> None:
+        log = self.log
+        log._begin()
+        try:
+            log._insert_specimens(self.rows)
+        except BaseException as e:
+            log.rollback()
+            err = db.write_error(e, log.path)
+            if err is None:
+                raise
+            raise err from None
+
+    def commit(self) -> None:
+        self.log._commit()
+
+    def rollback(self) -> None:
+        self.log.rollback()
+
+    def committed(self) -> bool:
+        if self.log.conn.in_transaction or not self.rows:
+            return False
+        try:
+            return self.log.conn.execute("SELECT 1 FROM lab_specimens WHERE label=?",
+                                         (self.rows[0]["label"],)).fetchone() is not None
+        except sqlite3.Error:
+            return False
 
 
 def n_points(curve: Curve) -> int:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import errno
 import io
 import json
 import math
@@ -48,18 +49,64 @@ def _window(text: str | None, what: str):
     return lo, hi
 
 
-def _existing_log(path):
+def _existing_log(path, write: bool = False):
+    """The lab log of ``--db``, which must exist; ``write``: the command writes it, so a read-only one is
+    refused now (a reading command reads one that cannot be written)."""
     from . import db
     from .lab import LabLog
 
     p = Path(path) if path else db.default_db_path()
     if not p.exists():
         raise UserError(f"no lab log at {p}: write specimens first ('foamslicer specimen ...') or pass --db PATH")
-    return LabLog(p)
+    return LabLog(p, write=write)
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
+
+
+#: The longest series name. Its files are named after it (``SERIES-S12.gcode``, and the report's
+#: ``SERIES-specimens.csv``, 14 characters more), and a file name has at most 255 bytes; in a file name
+#: each run of characters other than ASCII letters, digits and ``._-`` is one ``_`` (:func:`_safe`).
+SERIES_MAX = 240
+
+#: The most bytes a file name may have (NAME_MAX of Linux, macOS and the usual file systems).
+NAME_MAX = 255
+
+
+def _shown(text: str) -> str:
+    """``text`` as the bytes it came from would read: a Latin-1 ``é`` from the shell as ``\\xe9``."""
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:
+        return ascii(text)[1:-1]
+
+
+def _text(value: str | None, what: str, why: str = "give it in UTF-8") -> None:
+    """Refuse, in one line, a ``value`` of ``what`` that is no text: bytes that are not UTF-8, as the
+    shell passes a name typed in another encoding (a Latin-1 byte), which the lab log cannot keep."""
+    if value is None:
+        return
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise UserError(f"{what} {_shown(value)}: not UTF-8 text (a byte of another encoding, such as "
+                        f"Latin-1); {why}") from None
+
+
+def _series_name(series: str, given: bool) -> None:
+    """Refuse, before any work, a series name that cannot name the series' files and rows."""
+    what = "--name" if given else "the series name (from --series)"
+    fix = "choose another --name" if given else "give a --name"
+    if not series.strip():
+        raise UserError(f"--name {series!r}: a series name may not be empty")
+    if "/" in series:
+        raise UserError(f"--name {series!r}: a series name may not contain '/'")
+    _text(series, what, "a series name must be text: give it in UTF-8")
+    if len(series) > SERIES_MAX:
+        raise UserError(f"{what} {series[:20]}... has {len(series)} characters, more than the {SERIES_MAX} a series "
+                        f"name may have (its files are named after it, and a file name has at most {NAME_MAX} "
+                        f"bytes); {fix}")
 
 
 def _out_folder(text: str) -> Path:
@@ -147,13 +194,13 @@ def _specimens(args, threads: int) -> int:
     from .lab import LabLog
 
     k = specimens.kind(args.kind)
+    _text(args.series, "--series")
     param, values = specimens.series_values(args.series) if args.series else (None, [None])
     series = args.name if args.name is not None else (f"{k.name}-{param}" if param else k.name)
-    if not series.strip():
-        raise UserError(f"--name {series!r}: a series name may not be empty")
-    if "/" in series:
-        raise UserError(f"--name {series!r}: a series name may not contain '/'")
+    _series_name(series, args.name is not None)
     out = _out_folder(args.out)
+    if not args.no_log:                             # (the log keeps the files' paths as text)
+        _text(os.path.abspath(out), "-o", "choose another folder, or pass --no-log")
     printer = profiles.load_printer(args.printer or profiles.DEFAULT_PRINTER)
     material = profiles.load_material(args.material or profiles.DEFAULT_MATERIAL)
     settings = SliceSettings(layer_height=args.layer_height, first_layer_height=args.layer_height,
@@ -161,7 +208,7 @@ def _specimens(args, threads: int) -> int:
                              bottom_layers=args.bottom_layers, skirt_loops=args.skirt_loops,
                              infill_anchor_max=args.infill_anchor_max)
     spacing = bead_spacing(settings.width(printer.nozzle_diameter), settings.layer_height)
-    log = None if args.no_log else LabLog(args.db)
+    log = None if args.no_log else LabLog(args.db, write=True)
     try:
         labels = [f"{series}/S{i + 1}" for i in range(len(values))]
         if log is not None:
@@ -208,6 +255,7 @@ def _specimens(args, threads: int) -> int:
             jobs.append((m, sl, row))
         rows = []
         names = [_safe(f"{series}-{row['short_label']}") for _, _, row in jobs]
+        lines = []                                            # made before the commit, printed after it
 
         def write(stage: Path) -> None:
             # the whole series or none of it: an interrupted one leaves no STL without its G-code
@@ -220,12 +268,13 @@ def _specimens(args, threads: int) -> int:
                 rows.append(row)
                 if not args.quiet:
                     print(summary(rep, str(out / f"{name}.gcode")), file=sys.stderr)
-        _write_all(out, [f"{n}{ext}" for n in names for ext in (".stl", ".gcode")], write)
-        lines = [json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
-                             "series_param": row["series_param"], "series_value": row["series_value"]})
-                 for row in rows]                             # made before the commit, printed after it
-        if log is not None:
-            log.add_specimens(rows)
+            lines.extend(json.dumps({"label": row["label"], "gcode": row["gcode_path"], "sha256": row["gcode_sha256"],
+                                     "series_param": row["series_param"], "series_value": row["series_value"]})
+                         for row in rows)
+
+        # the rows go in with the files (one step): the log has the series if and only if -o has its files
+        _write_all(out, [f"{n}{ext}" for n in names for ext in (".stl", ".gcode")], write,
+                   log.pending_specimens(rows) if log is not None else None)
         for line in lines:
             print(line)
     finally:
@@ -244,8 +293,11 @@ def cmd_import(args) -> int:
     from .lab import n_points
     from .tensile import read_export, strain_source
 
+    _text(args.specimen, "--specimen")
+    _text(os.path.abspath(args.file), "FILE", "the lab log keeps the export's path as text: rename it (or its "
+          "folder) in UTF-8")
     curve = read_export(args.file, args.format)              # every line checked before the log opens
-    with _existing_log(args.db) as log:
+    with _existing_log(args.db, write=True) as log:
         spec = log.specimen(label=args.specimen, job=args.job, sha=args.sha)
         log.refuse_duplicate(spec, curve)                     # before the fit: its message, not a fit's
         fit = None if args.no_fit else _fit(curve, spec, args)
@@ -261,7 +313,9 @@ def cmd_import(args) -> int:
 def cmd_fit(args) -> int:
     from .tensile import strain_source
 
-    with _existing_log(args.db) as log:
+    _text(args.specimen, "--specimen")
+    _text(args.series, "--series")
+    with _existing_log(args.db, write=True) as log:
         if args.test is not None:
             t = log.conn.execute("SELECT * FROM lab_tests WHERE id=?", (args.test,)).fetchone()
             if t is None:
@@ -300,6 +354,7 @@ def cmd_report(args) -> int:
 
     from .labplots import curves_png, ratios_png
 
+    _text(args.series, "SERIES")
     out = _out_folder(args.out)
     with _existing_log(args.db) as log:
         rep = log.series_report(args.series)
@@ -361,15 +416,27 @@ def cmd_report(args) -> int:
     return 0
 
 
-def _write_all(out: Path, names: list[str], write) -> None:
+def _write_all(out: Path, names: list[str], write, pending=None) -> None:
     """Write the files ``names`` into the folder ``out`` (made if missing), all or none: ``write(stage)``
     writes them into a temporary folder inside ``out``, and only once it has written them all are
-    they moved over the old ones. A name taken by a folder, a folder that cannot be made or written
-    in, or a failure while writing (``atomic_output``'s full disk) is a one-line error that leaves
-    ``out`` as it was."""
+    they moved over the old ones (each old one kept until the end, to be put back where a later step
+    fails). A name taken by a folder or too long, a folder that cannot be made or written in, or a
+    failure while writing (``atomic_output``'s full disk, named in ``out``, not in the temporary folder) is
+    a one-line error that leaves ``out`` as it was.
+
+    ``pending`` (:class:`printer.lab.PendingSpecimens`): rows that go into the lab log in the same step.
+    Its transaction begins once the files are written (waiting for another program that holds the
+    log, before any file is moved in) and commits once they are in: a log that stays held, a move
+    or a commit that fails leaves neither the files in ``out`` nor the rows in the log."""
     import shutil
     import tempfile
 
+    from slicer.interrupts import ctrl_c_held
+
+    long = [n for n in names if len(os.fsencode(n)) > NAME_MAX]
+    if long:
+        raise UserError(f"-o {out}: the file name {long[0][:20]}... has {len(os.fsencode(long[0]))} bytes, more "
+                        f"than the {NAME_MAX} a file name may have")
     taken = [n for n in names if (out / n).is_dir()]
     if taken:
         raise UserError(f"-o {out}: {out / taken[0]} is a folder, where a file is to be written "
@@ -381,15 +448,88 @@ def _write_all(out: Path, names: list[str], write) -> None:
         _remove_folders(created)
         raise UserError(f"-o {out}: cannot write in the folder ({exc.strerror or exc}); "
                         "choose another output folder") from None
+    moved: list[tuple[str, Path | None]] = []
+    done = False
     try:
-        write(stage)                # (atomic_output gives each file the modes of any new file)
-        for n in names:
-            os.replace(stage / n, out / n)
+        try:
+            write(stage)            # (atomic_output gives each file the modes of any new file)
+        except UserError as exc:
+            raise _named_in(exc, stage, out) from None
+        if pending is not None:
+            pending.begin()         # the write lock (another program's waited for) and the rows
+        with ctrl_c_held():         # renames and a commit, moments: a Ctrl-C waits for their end
+            try:
+                _move_in(stage, out, names, moved)
+            except OSError as exc:
+                raise _move_failed(exc, out) from None
+            if pending is not None:
+                pending.commit()
+            done = True
     except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        _remove_folders(created)
+        with ctrl_c_held():         # (the clean-up, not cut short by another Ctrl-C)
+            if pending is not None:
+                pending.rollback()
+                done = pending.committed()    # (a signal may come just after the commit)
+            if not done:
+                _move_back(out, moved)
+            shutil.rmtree(stage, ignore_errors=True)
+            _remove_folders(created)
         raise
     shutil.rmtree(stage, ignore_errors=True)
+
+
+def _named_in(exc: UserError, stage: Path, out: Path) -> UserError:
+    """``exc`` with the temporary folder's path in its message as ``out``, the folder the user named."""
+    msg = str(exc)
+    for p in sorted({str(stage), os.path.abspath(stage)}, key=len, reverse=True):
+        msg = msg.replace(p, str(out))
+    if msg == str(exc):
+        return exc
+    named = copy.copy(exc)
+    named.args = (msg,)
+    return named
+
+
+def _move_in(stage: Path, out: Path, names: list[str], moved: list) -> None:
+    """Move the staged files ``names`` into ``out``, each over any old one, which is kept in the stage
+    (a hard link, or a copy where the file system has none) for :func:`_move_back`; ``moved`` gets
+    (name, the old one kept or None) as each goes in."""
+    import shutil
+
+    keep = stage / ".foamslicer-old"
+    for n in names:
+        old = None
+        if os.path.lexists(out / n):
+            keep.mkdir(exist_ok=True)
+            old = keep / n
+            try:
+                os.link(out / n, old, follow_symlinks=False)
+            except (OSError, NotImplementedError):      # (FAT, some network file systems)
+                shutil.copy2(out / n, old, follow_symlinks=False)
+        moved.append((n, old))
+        os.replace(stage / n, out / n)
+
+
+def _move_back(out: Path, moved: list) -> None:
+    """Undo :func:`_move_in`: the old files back in place, the new ones that replaced none removed."""
+    for n, old in reversed(moved):
+        try:
+            if old is not None:
+                os.replace(old, out / n)
+            else:
+                os.unlink(out / n)
+        except OSError:
+            pass
+
+
+def _move_failed(exc: OSError, out: Path) -> UserError:
+    from slicer.errors import OutputFailed
+
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return OutputFailed(f"-o {out}: {exc.strerror} while moving the files in; nothing was written (free some "
+                            "space, or choose another output folder)")
+    return UserError(f"-o {out}: cannot move the files in ({exc.strerror or exc}); nothing was written; "
+                     "choose another output folder")
 
 
 def _report_curves(log, rep: dict) -> list[dict]:
@@ -421,7 +561,7 @@ def _window_indices(strain, fit: dict | None):
 
 def cmd_delete(args) -> int:
     """Remove tests and their fits; print one JSON line per test removed (after the commit)."""
-    with _existing_log(args.db) as log:
+    with _existing_log(args.db, write=True) as log:
         removed = log.delete_tests(args.tests)
     for r in removed:
         print(json.dumps(r))
@@ -429,6 +569,7 @@ def cmd_delete(args) -> int:
 
 
 def cmd_specimens(args) -> int:
+    _text(args.series, "--series")
     with _existing_log(args.db) as log:
         specs = log.specimens() if args.series is None else log.series_specimens(args.series)
         for s in specs:

@@ -541,3 +541,280 @@ def test_an_interrupted_series_leaves_no_specimen_behind(tmp_path):
     assert not out.exists() or list(os.scandir(out)) == []
     if db.exists():
         assert sqlite3.connect(db).execute("SELECT COUNT(*) FROM lab_specimens").fetchone() == (0,)
+
+
+# --------------------------------------------------------------------------
+# a log held by another program, read-only logs, names that cannot be file names, full disks
+
+@pytest.fixture
+def held(monkeypatch):
+    """``held(db)``: another program's connection holding the write lock of ``db`` (``BEGIN
+    IMMEDIATE``) until the test ends; the wait for it is cut to 0.3 s."""
+    from printer import db as dbmod
+
+    monkeypatch.setattr(dbmod, "LOCK_WAIT_S", 0.3)
+    conns = []
+
+    def hold(db):
+        c = sqlite3.connect(db, isolation_level=None)
+        c.execute("BEGIN IMMEDIATE")
+        conns.append(c)
+        return c
+    yield hold
+    for c in conns:
+        c.close()                           # (which rolls back a transaction still open)
+
+
+def _one_line(rc, out, err, code=2):
+    assert rc == code and out == "", err
+    assert err.count("\n") == 1 and err.startswith("foamslicer: error: "), err
+
+
+def test_every_write_to_a_held_lab_log_is_one_line(fix_db, capsys, tmp_path, held):
+    """Another program holds the write lock past the wait: import, fit and delete say so in one line
+    naming the database (they ended with a 'database is locked' traceback) and store nothing."""
+    db = fix_db
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=100)
+    first = sx.bluehill(tmp_path / "run1.csv", t, ext, force)
+    rc, out, err = _run(capsys, "lab", "import", str(first), "--specimen", "fix/S1", "--db", str(db))
+    assert rc == 0, err
+    tid = json.loads(out)["test"]
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=101)
+    second = sx.bluehill(tmp_path / "run2.csv", t, ext, force)
+    counts = [_count(db, "lab_tests"), _count(db, "lab_fits")]
+    hold = held(db)
+    for argv in (["import", str(second), "--specimen", "fix/S1"], ["fit", "--series", "fix"],
+                 ["delete", str(tid)]):
+        rc, out, err = _run(capsys, "lab", *argv, "--db", str(db))
+        _one_line(rc, out, err)
+        assert f"cannot write the database {db} (database is locked): another program holds it" in err
+    hold.execute("ROLLBACK")
+    assert [_count(db, "lab_tests"), _count(db, "lab_fits")] == counts
+
+
+def _specimen_files(out):
+    return sorted(p.name for p in Path(out).rglob("*")) if Path(out).exists() else []
+
+
+def test_a_series_for_a_held_lab_log_leaves_no_files(fix_db, capsys, tmp_path, held):
+    """The log is held when the series' files are ready: nothing is moved into -o (the files came
+    in before the rows, which then failed: specimens in the folder that the log did not have), the
+    folder made for it is removed, no row is added; once the log is free the series goes in whole."""
+    db = fix_db
+    out = tmp_path / "new" / "out"
+    hold = held(db)
+    argv = ["specimen", "iso527-1ba", "--name", "held", "-o", str(out), "--db", str(db), "-q", "--threads", "1"]
+    rc, stdout, err = _run(capsys, *argv)
+    _one_line(rc, stdout, err)
+    assert f"{db} (database is locked): another program holds it" in err
+    assert not (tmp_path / "new").exists()
+    hold.execute("ROLLBACK")
+    with LabLog(db) as log:
+        assert log.specimens("held") == []
+    rc, stdout, err = _run(capsys, *argv)
+    assert rc == 0, err
+    assert _specimen_files(out) == ["held-S1.gcode", "held-S1.stl"]
+    with LabLog(db) as log:
+        assert [s["gcode_path"] for s in log.specimens("held")] == [str((out / "held-S1.gcode").absolute())]
+
+
+@pytest.mark.parametrize("case", ["move fails", "commit fails", "signal after the commit"])
+def test_a_series_goes_into_the_folder_and_the_log_together(fix_db, capsys, tmp_path, monkeypatch, case):
+    """The rows are added before the files are moved in and committed after: a move or a commit that
+    fails leaves the old files of those names as they were and no row; a signal that comes just
+    after the commit leaves both (the log's word decides what is undone)."""
+    import errno
+    import os
+
+    db, out = fix_db, tmp_path / "out"
+    assert main(["specimen", "iso527-1ba", "--name", "two", "-o", str(out), "--no-log", "-q", "--threads", "1"]) == 0
+    capsys.readouterr()
+    old = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert sorted(old) == ["two-S1.gcode", "two-S1.stl"]
+    if case == "move fails":
+        real = os.replace
+
+        def replace(src, dst, *a, **k):         # the second file into -o: an I/O error
+            if Path(src).parent.name.endswith(".part") and Path(dst).parent == out and replace.n:
+                raise OSError(errno.EIO, "Input/output error", str(dst))
+            replace.n += Path(src).parent.name.endswith(".part") and Path(dst).parent == out
+            return real(src, dst, *a, **k)
+        replace.n = 0
+        monkeypatch.setattr(os, "replace", replace)
+        expect = (2, f"-o {out}: cannot move the files in (Input/output error)")
+    elif case == "commit fails":
+        from printer.lab import PendingSpecimens
+        from slicer.errors import OutputFailed
+
+        def commit(self):
+            raise OutputFailed(f"cannot write the database {db} (database or disk is full); nothing was written")
+        monkeypatch.setattr(PendingSpecimens, "commit", commit)
+        expect = (1, "database or disk is full")
+    else:
+        from printer.lab import PendingSpecimens
+
+        real = PendingSpecimens.commit
+
+        def commit(self):
+            real(self)
+            raise KeyboardInterrupt
+        monkeypatch.setattr(PendingSpecimens, "commit", commit)
+    rc, stdout, err = _run(capsys, "specimen", "iso527-1ba", "--name", "two", "--thickness", "2.4", "-o", str(out),
+                           "--db", str(db), "-q", "--threads", "1")
+    monkeypatch.undo()
+    with LabLog(db) as log:
+        rows = log.specimens("two")
+    if case == "signal after the commit":
+        assert rc == 130 and stdout == ""
+        assert [r["label"] for r in rows] == ["two/S1"]
+        new = {p.name: p.read_bytes() for p in out.iterdir()}
+        assert sorted(new) == sorted(old) and all(new[n] != old[n] for n in old)
+        assert hashlib.sha256(new["two-S1.gcode"]).hexdigest() == rows[0]["gcode_sha256"]
+        return
+    _one_line(rc, stdout, err, code=expect[0])
+    assert expect[1] in err
+    assert rows == []
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == old        # the old ones back, no staging folder
+
+
+@pytest.mark.parametrize("name, expect", [
+    ("n" * 241, "--name nnnnnnnnnnnnnnnnnnnn... has 241 characters, more than the 240 a series name may have"),
+    ("s\udce9", "--name s\\xe9: not UTF-8 text (a byte of another encoding, such as Latin-1); a series name "
+                "must be text"),
+])
+def test_a_series_name_that_cannot_name_its_files_is_refused_first(fix_db, capsys, tmp_path, name, expect):
+    """A name whose file names would pass 255 bytes, or that is no text (a Latin-1 byte from the
+    shell): one line before any work (they failed with 'File name too long' or a UnicodeEncodeError
+    traceback after slicing)."""
+    before = _state(fix_db)
+    rc, out, err = _run(capsys, "specimen", "iso527-1ba", "--name", name, "-o", str(tmp_path / "o"), "--db",
+                        str(fix_db), "-q")
+    _one_line(rc, out, err)
+    assert expect in err
+    assert not (tmp_path / "o").exists() and _state(fix_db) == before
+
+
+def test_the_longest_series_name_makes_its_specimens_and_report(fix_db, capsys, tmp_path):
+    from printer.labcli import SERIES_MAX
+
+    name = "n" * SERIES_MAX
+    rc, _, err = _run(capsys, "specimen", "iso527-1ba", "--name", name, "-o", str(tmp_path / "o"), "--db",
+                      str(fix_db), "-q", "--threads", "1")
+    assert rc == 0, err
+    rc, _, err = _run(capsys, "lab", "report", name, "-o", str(tmp_path / "rep"), "--db", str(fix_db))
+    assert rc == 0, err
+    assert len((tmp_path / "rep" / f"{name}-specimens.csv").name) == 254
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["lab", "specimens", "--series", "s\udce9"], "--series s\\xe9: not UTF-8 text"),
+    (["lab", "report", "s\udce9", "-o", "rep"], "SERIES s\\xe9: not UTF-8 text"),
+    (["lab", "fit", "--specimen", "S\udce9"], "--specimen S\\xe9: not UTF-8 text"),
+    (["lab", "import", "run.csv", "--specimen", "S\udce9"], "--specimen S\\xe9: not UTF-8 text"),
+    (["lab", "import", "k\udce9.csv", "--specimen", "S1"], "b.csv"),
+    (["specimen", "iso527-1ba", "-o", "sp\udce9"], "sp\\xe9: not UTF-8 text"),
+])
+def test_lab_arguments_that_are_no_text_are_one_line(fix_db, capsys, tmp_path, monkeypatch, argv, expect):
+    monkeypatch.chdir(tmp_path)
+    t, ext, force = sx.curve(gauge=GAUGE, area=AREA, seed=110)
+    sx.bluehill(tmp_path / "run.csv", t, ext, force)
+    sx.bluehill(tmp_path / "k\udce9.csv", t, ext, force)
+    if expect == "b.csv":
+        expect = f"FILE {tmp_path}/k\\xe9.csv: not UTF-8 text"
+    before = _state(fix_db)
+    rc, out, err = _run(capsys, *argv, "--db", str(fix_db))
+    _one_line(rc, out, err)
+    assert expect in err
+    assert _state(fix_db) == before and sorted(p.name for p in tmp_path.iterdir()) == ["k\udce9.csv", "lab.sqlite",
+                                                                                     "run.csv"]
+
+
+def test_a_full_disk_while_writing_a_series_names_the_output_folder(capsys, tmp_path, monkeypatch):
+    """Every file write fails as on a full disk (/dev/full): the one line names the file in -o, not
+    in the temporary folder the series is staged in."""
+    import os
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("needs /dev/full")
+
+    def fdopen(fd, mode="r", *a, **k):
+        os.close(fd)
+        return open("/dev/full", mode, *a, **k)
+    out = tmp_path / "spec"
+    monkeypatch.setattr(os, "fdopen", fdopen)
+    rc, stdout, err = _run(capsys, "specimen", "iso527-1ba", "--series", "mu=0.4:0.6:2", "-o", str(out),
+                           "--no-log", "-q", "--threads", "1")
+    monkeypatch.undo()
+    _one_line(rc, stdout, err, code=1)
+    assert f"error: {out}/iso527-1ba-mu-S1.stl: No space left on device while writing" in err
+    assert ".foamslicer-" not in err and not out.exists()
+
+
+@pytest.fixture
+def read_only_db(fix_template, tmp_path):
+    """A copy of the lab log 'fix' (WAL mode, no -wal or -shm file beside it) where it cannot be
+    written: for root, who writes any file whatever its modes, on a read-only bind mount (skipped
+    where root may not mount); for another user, a read-only file in a read-only folder."""
+    import os
+    import shutil
+    import subprocess
+
+    src = tmp_path / "rw"
+    src.mkdir()
+    db = src / "lab.sqlite"
+    a, b = sqlite3.connect(fix_template), sqlite3.connect(db)
+    a.backup(b)
+    a.close()
+    assert b.execute("PRAGMA journal_mode=WAL").fetchone() == ("wal",)
+    b.close()
+    assert sorted(p.name for p in src.iterdir()) == ["lab.sqlite"]
+    if os.geteuid() != 0:
+        db.chmod(0o444)
+        src.chmod(0o555)
+        yield db
+        src.chmod(0o755)
+        return
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    if not shutil.which("mount") or subprocess.run(["mount", "--bind", str(src), str(mnt)],
+                                                   capture_output=True).returncode:
+        pytest.skip("root, but may not mount: no read-only file system to test on")
+    try:
+        if subprocess.run(["mount", "-o", "remount,ro,bind", str(mnt)], capture_output=True).returncode:
+            pytest.skip("root, but may not remount read-only")
+        yield mnt / "lab.sqlite"
+    finally:
+        subprocess.run(["umount", str(mnt)], check=True)
+
+
+def test_a_read_only_lab_log_is_read_and_refuses_writes_in_one_line(read_only_db, capsys, tmp_path):
+    """A good log that cannot be written (a read-only file system, folder or file) was 'not a foamslicer
+    database' for every command: the reading ones now read it, the writing ones say it is read-only."""
+    from printer import db as dbmod
+    from slicer.errors import UserError
+
+    db = read_only_db
+    rc, out, err = _run(capsys, "lab", "specimens", "--db", str(db))
+    assert rc == 0, err
+    assert [ln.split("\t")[0] for ln in out.splitlines()] == ["fix/S1", "fix/S2"]
+    rc, out, err = _run(capsys, "lab", "report", "fix", "-o", str(tmp_path / "rep"), "--db", str(db))
+    assert rc == 0, err
+    assert (tmp_path / "rep" / "fix-specimens.csv").exists()
+    rc, out, err = _run(capsys, "printer", "jobs", "--db", str(db))
+    assert rc == 0 and out == f"no print jobs in {db}\n", err
+    t, ext, force = sx.curve(gauge=GAUGE, area=AREA, seed=120)
+    p = sx.bluehill(tmp_path / "run.csv", t, ext, force)
+    for argv in (["lab", "import", str(p), "--specimen", "fix/S1"], ["lab", "fit", "--series", "fix"],
+                 ["lab", "delete", "1"], ["specimen", "iso527-1ba", "--name", "ro", "-o", str(tmp_path / "o"), "-q"]):
+        rc, out, err = _run(capsys, *argv, "--db", str(db))
+        _one_line(rc, out, err)
+        assert f"cannot write the database {db}: " in err and "read-only" in err
+    assert not (tmp_path / "o").exists()
+    with JobLog(db) as jobs:                     # the job log reads it; a write is SQLite's error, one line in print
+        assert jobs.recent() == []
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            jobs.start(file_path="/x/a.gcode", file_sha256="ab" * 32, port="/dev/null", baud=115200, lines_total=1,
+                       foam={})
+    with pytest.raises(UserError, match="read-only"):
+        dbmod.connect(db, write=True)
+    assert sorted(p.name for p in db.parent.iterdir()) == ["lab.sqlite"]

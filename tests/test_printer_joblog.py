@@ -160,3 +160,41 @@ def test_transcript_notes_by_prefix(tmp_path):
     t.note("end sequence confirmed: G1 Z5 F600")
     t.close()
     assert Transcript.notes(tmp_path / "t.log", "end sequence confirmed: ") == ["M104 S0", "G1 Z5 F600"]
+
+
+def test_a_write_to_a_held_database_waits_in_short_steps_then_says_so(tmp_path, monkeypatch):
+    """``begin_write`` waits for another program's write lock (it gets it once that is let go), then
+    says in one line that another program holds it; a Ctrl-C meanwhile ends the wait at once, not
+    when SQLite's busy timeout (waited out in C) ends. The connection's own timeout is kept."""
+    import os
+    import signal
+    import threading
+    import time
+
+    path = tmp_path / "f.sqlite"
+    db.connect(path).close()
+    hold = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    hold.execute("BEGIN IMMEDIATE")
+    conn = db.connect(path)
+    try:
+        monkeypatch.setattr(db, "LOCK_WAIT_S", 0.4)
+        t0 = time.monotonic()
+        with pytest.raises(UserError, match=f"cannot write the database {path} .*another program holds it"):
+            db.begin_write(conn, path)
+        assert 0.4 <= time.monotonic() - t0 < 2
+        assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 400
+        monkeypatch.setattr(db, "LOCK_WAIT_S", 5.0)
+        threading.Timer(0.3, hold.execute, ("ROLLBACK",)).start()      # let go while it waits
+        db.begin_write(conn, path)
+        conn.execute("ROLLBACK")
+        hold.execute("BEGIN IMMEDIATE")
+        if threading.current_thread() is threading.main_thread() and \
+                signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT)).start()
+            t0 = time.monotonic()
+            with pytest.raises(KeyboardInterrupt):
+                db.begin_write(conn, path)
+            assert time.monotonic() - t0 < 1.5
+    finally:
+        conn.close()
+        hold.close()
