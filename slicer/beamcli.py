@@ -25,7 +25,7 @@ import tempfile
 import numpy as np
 
 from .cli import add_foam_options, checked_foam, cmd_foam_paths, foam_from_args, parse_z
-from .errors import UserError
+from .errors import OutputFailed, UserError
 from .files import replacement_mode
 
 SLAB_MM = 10.0          # sections: layers are computed in slabs of this height (bounded memory)
@@ -118,7 +118,7 @@ def cmd_foam_sections(args) -> int:
     ts = _theta_star(args, foam)
     whole = foam.beams(box3, pad=r, trim=args.trim, theta_star=ts) if args.trim != "none" else None
     feats, slab, slab_edges = [], None, None
-    with _folder_swapped_in(folder) as stage:
+    with _folder_swapped_in(folder, args.out) as stage:
         for i, z in enumerate(zs):
             if whole is not None:
                 e = whole
@@ -174,10 +174,12 @@ def _sections_folder(out: str) -> str:
 
 
 @contextlib.contextmanager
-def _folder_swapped_in(folder: str):
+def _folder_swapped_in(folder: str, name: str | None = None):
     """A temporary folder beside ``folder`` to write into (``lab report`` stages its files the same way,
     printer/labcli.py ``_write_all``); when the block succeeds it takes ``folder``'s place and the old one
-    is removed, else it is removed and ``folder`` is left as it was."""
+    is removed, else it is removed and ``folder`` is left as it was.  A disk that fills up is one line
+    that names the file as it would be in ``name`` (the output folder as the user gave it), not in the
+    temporary folder, which is gone by then."""
     parent = os.path.dirname(folder)
     try:
         stage = tempfile.mkdtemp(prefix=".foamslicer-", suffix=".part", dir=parent)
@@ -185,7 +187,10 @@ def _folder_swapped_in(folder: str):
         raise UserError(f"--out {folder}: cannot write in {parent} ({exc.strerror or exc}); "
                         "choose another output folder") from None
     try:
-        yield stage
+        try:
+            yield stage
+        except OutputFailed as exc:                # (files.atomic_output's line names the file in the stage)
+            raise OutputFailed(str(exc).replace(stage, name or folder, 1)) from None
         mode = replacement_mode(folder)            # the old folder's; for a new one a new file's, searchable where readable
         os.chmod(stage, mode if os.path.isdir(folder) else mode | (mode & 0o444) >> 2)
         if not os.path.isdir(folder):
@@ -237,7 +242,8 @@ def cmd_foam_paths_checked(args) -> int:
     """``foam paths``, then, for a 2D k-nearest foam with fields, the layer-to-layer support check."""
     rc = cmd_foam_paths(args)
     foam = foam_from_args(args)
-    if getattr(foam, "name", "") == "knearest" and foam.settings.dim == 2 and foam.fields and not args.quiet:
+    if (getattr(foam, "name", "") == "knearest" and foam.settings.dim == 2 and foam.fields and not args.quiet
+            and os.path.isfile(args.out)):        # (the check reads the file back: not /dev/stdout, a pipe)
         line = layer_support_warning(args, foam, parse_z(args.z))
         if line:
             print(line, file=sys.stderr)

@@ -9,6 +9,8 @@ line and exits with code 2 (DESIGN.md, "Errors").
 from __future__ import annotations
 
 import argparse
+import codecs
+import contextlib
 import errno
 import json
 import math
@@ -18,7 +20,7 @@ import sys
 
 from . import __version__
 from .errors import UserError
-from .files import atomic_output, output_named, refuse_overwriting_inputs
+from .files import atomic_output, name_fits, output_named, refuse_overwriting_inputs
 
 
 class _Parser(argparse.ArgumentParser):
@@ -574,6 +576,8 @@ def main(argv=None) -> int:
     # contend with each other for the same cores.  Set before numpy is imported; a user's value wins.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
+        if argv is None:
+            _readable_names()
         words = sys.argv[1:] if argv is None else list(argv)
         args = build_parser(words[0] if words else None).parse_args(argv)
         slicing = argv is None and args.command in SLICING  # this process, not a call from Python
@@ -582,12 +586,16 @@ def main(argv=None) -> int:
 
             run_kernels_in_the_calling_thread(getattr(args, "device", None))     # as its workers do
         refuse_overwriting_inputs(args)
+        if isinstance(getattr(args, "out", None), str):
+            name_fits(args.out)         # (ENAMETOOLONG: else only once the work is done)
         if argv is None:                # a process of its own, not a call from Python
             from .interrupts import end_on_termination
 
             end_on_termination()
         rc = args.func(args)
         sys.stdout.flush()              # (a reader gone is found here, not in the interpreter's teardown)
+        if argv is None:
+            _finished()
         if slicing and sys.getprofile() is None and sys.gettrace() is None:
             _leave(rc)                  # (not under a profiler or debugger, which report at the end)
         return rc
@@ -627,6 +635,34 @@ def main(argv=None) -> int:
     print("foamslicer: interrupted", file=sys.stderr)
     _forget_the_interrupt()
     return 130
+
+
+def _name_bytes(exc: UnicodeError):
+    """The ``foamslicer-names`` codec error handler: a file name's byte that is not UTF-8, which Python reads
+    as a lone surrogate (``os.fsdecode``: ``\\udce9``), written as the byte's escape ``\\xe9``, as the
+    G-code's header writes it (``gcode.comment_text``); anything else as ``backslashreplace`` writes it."""
+    bad = exc.object[exc.start:exc.end] if isinstance(exc, UnicodeEncodeError) else ""
+    if bad and all("\udc80" <= c <= "\udcff" for c in bad):
+        return "".join(f"\\x{ord(c) - 0xdc00:02x}" for c in bad), exc.end
+    return codecs.backslashreplace_errors(exc)
+
+
+def _readable_names() -> None:
+    """Messages (on the standard error) that name a file whose name is not UTF-8 (a Latin-1 byte, from an
+    old USB stick) show its byte as ``\\xe9``, not as Python's ``\\udce9`` (:func:`_name_bytes`)."""
+    codecs.register_error("foamslicer-names", _name_bytes)
+    with contextlib.suppress(AttributeError, ValueError):
+        sys.stderr.reconfigure(errors="foamslicer-names")
+
+
+def _finished() -> None:
+    """The command's work is done and its output in place: a Ctrl-C (or SIGTERM, SIGHUP) from now on
+    is ignored, as it would only cut the interpreter's teardown, and one that came in the part of it
+    where Python's handlers are gone (``foam sections``' numpy and shapely objects, freed one by one)
+    killed the process with exit status 130 and no message, over an output that was complete."""
+    for sig in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
 
 
 def _stdout_gone() -> bool:

@@ -20,6 +20,7 @@ command quietly, as it ends ``cat`` (exit status 141).
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -30,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from .durations import format_duration
 from .errors import UserError
 from .estimate import Estimate, Estimator, MachineLimits
-from .files import not_text_gcode, open_input, output_named
+from .files import HEAD_BYTES, gcode_input, output_named
 from .firmware import file_limits
 from .gcodeparse import GcodeNumberError, feature_class
 from .remaining import stated_time
@@ -115,15 +116,15 @@ def _first_number(text: str | None) -> float | None:
     return v if math.isfinite(v) and v > 0 else None
 
 
-def _slicer_settings(path: str) -> dict[str, str]:
+def _slicer_settings(fh, size: int) -> dict[str, str]:
     """The ``; key = value`` settings block that PrusaSlicer (SuperSlicer, Slic3r) writes at a file's
-    end, read from its last MiB (empty where there is none)."""
+    end, read from the last MiB of ``fh`` (binary, ``size`` bytes; empty where there is none); fh is left
+    at its start."""
     from .postprocess import PRUSA, read_config
 
-    with open_input(path, "rb") as fh:
-        size = os.fstat(fh.fileno()).st_size
-        fh.seek(max(0, size - _TAIL_BYTES))
-        tail = fh.read().decode("utf-8", "replace").splitlines()
+    fh.seek(max(0, size - _TAIL_BYTES))
+    tail = fh.read().decode("utf-8", "replace").splitlines()
+    fh.seek(0)
     return read_config(tail, PRUSA)
 
 
@@ -161,33 +162,32 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
     from .postprocess import foam_features
     from .progress import Progress
 
-    with open_input(path, "rb") as fh:
-        head = fh.read(65536)
-    why = not_text_gcode(path, head)
-    if why:
-        raise UserError(why)
-    size = os.path.getsize(path)
-    text = head.decode("utf-8", "replace")
-    foam = foam_features(text)
-    sliced_for = _sliced_for(text) if printer is None else None
-    notes, cfg = [], {}
-    if printer is None and sliced_for is None:      # the firmware's limits and kind from the file
-        cfg = _slicer_settings(path)
-        lim, limits, notes = file_limits(cfg)
-    else:
-        lim, limits = _limits(printer or sliced_for)
-    if sliced_for is not None:
-        limits = limits.replace(" profile:", " profile (the file was sliced for it):", 1)
-        printer = sliced_for
-    scan = _Scan()
-    est = Estimator(lim)
-    bar = Progress(100, "estimate", quiet=quiet or size < _PROGRESS_BYTES)
-    with open_input(path, "r", encoding="utf-8", errors="replace", newline=None) as fh:
+    with gcode_input(path) as raw:        # (a pipe read once: files.gcode_input)
+        size = os.fstat(raw.fileno()).st_size
+        text = raw.read(HEAD_BYTES).decode("utf-8", "replace")
+        raw.seek(0)
+        foam = foam_features(text)
+        sliced_for = _sliced_for(text) if printer is None else None
+        notes, cfg = [], {}
+        if printer is None and sliced_for is None:      # the firmware's limits and kind from the file
+            cfg = _slicer_settings(raw, size)
+            lim, limits, notes = file_limits(cfg)
+        else:
+            lim, limits = _limits(printer or sliced_for)
+        if sliced_for is not None:
+            limits = limits.replace(" profile:", " profile (the file was sliced for it):", 1)
+            printer = sliced_for
+        scan = _Scan()
+        est = Estimator(lim)
+        bar = Progress(100, "estimate", quiet=quiet or size < _PROGRESS_BYTES)
+        fh = io.TextIOWrapper(raw, encoding="utf-8", errors="replace", newline=None)
         try:
             est.feed(scan.lines(fh, max(size, 1), bar if bar.enabled else None))
         except GcodeNumberError as exc:          # a damaged line: named with its file (several compared)
             bar.close()
             raise exc.with_path(path) from None
+        finally:
+            fh.detach()                          # (raw closed by gcode_input)
     bar.close()
     e: Estimate = est.result()
     if e.moves == 0:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import stat
 import tempfile
 
@@ -38,6 +39,52 @@ def not_text_gcode(path: str | os.PathLike, head: bytes) -> str | None:
     if b"\0" in head:
         return f"{path}: binary data, not G-code text: give a .gcode file"
     return None
+
+
+HEAD_BYTES = 65536                  # what not_text_gcode is given of a file's start
+
+
+def regular_input(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a regular file or names none (a pipe, ``/dev/stdin``, a named pipe or a
+    device gives its bytes once: a second open of a named pipe waits for another writer for ever)."""
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return True                     # missing, unreadable: open_input says so
+
+
+@contextlib.contextmanager
+def gcode_input(path: str | os.PathLike):
+    """A text G-code input opened once, as a binary file at its start that can be read again (seek to
+    0): the file itself, or the bytes of a pipe (``estimate <(...)``, ``cat f.gcode | ... /dev/stdin``,
+    a named pipe), which can be read only once, copied into an unnamed temporary file as they are read.
+    A missing, unreadable, binary or ``.bgcode`` input is a one-line UserError (:func:`not_text_gcode`,
+    on the first 64 KiB, before a pipe of binary data, ``/dev/zero``, is copied)."""
+    with open_input(path, "rb") as fh:
+        head = fh.read(HEAD_BYTES)
+        why = not_text_gcode(path, head)
+        if why:
+            raise UserError(why)
+        if stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            fh.seek(0)
+            yield fh
+            return
+        try:
+            copy = tempfile.TemporaryFile("w+b", prefix=".foamslicer-input-")
+        except OSError as exc:
+            raise UserError(f"{path}: a pipe, to be read once into a temporary file, but none can be made "
+                            f"({exc.strerror or exc}); give the G-code as a file, or set TMPDIR to a folder "
+                            "that can be written in") from None
+        with copy:
+            try:
+                copy.write(head)
+                shutil.copyfileobj(fh, copy)
+                copy.seek(0)
+            except OSError as exc:
+                kind = OutputFailed if exc.errno in _FULL else UserError
+                raise kind(f"{path}: a pipe, read once into a temporary file: {exc.strerror or exc} there; "
+                           "free some space, give the G-code as a file, or set TMPDIR") from None
+            yield copy
 
 
 # A command's arguments that name files it reads, and what to call them in an error.
@@ -87,20 +134,47 @@ def _field_files(args) -> list:
 
 def output_named(path: str, suffixes: tuple[str, ...], what: str, option: str = "--out") -> None:
     """Refuse, before any work, an output whose name ends in none of ``suffixes`` (any case): a
-    picture named .jpg would hold PNG data.  ``what`` says what the file holds, ``option`` the
-    command's option that named it."""
+    picture named .jpg would hold PNG data; a device or pipe (``/dev/stdout``, ``/dev/null``) is
+    written as it is, whatever its name.  ``what`` says what the file holds, ``option`` the
+    command's option that named it.  A name too long is refused too (:func:`name_fits`)."""
     stem, ext = os.path.splitext(str(path))
-    if ext.lower() not in suffixes:
+    name_fits(path)
+    if ext.lower() not in suffixes and not _stream(_followed(path)):      # (/dev/stdout, a pipe: as it is)
         raise UserError(f"{option} {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
+
+
+def name_fits(path: str | os.PathLike) -> None:
+    """A one-line UserError, before any work, where a part of ``path`` is longer than a file name may be
+    (NAME_MAX: 255 bytes on most file systems), or the whole of it longer than a path (PATH_MAX): its
+    file would otherwise fail to open (ENAMETOOLONG) only once all the work is done."""
+    path = os.fspath(path)
+    whole = os.fsencode(os.path.abspath(path))
+    at = os.path.dirname(whole)
+    while not os.path.isdir(at) and at != os.path.dirname(at):
+        at = os.path.dirname(at)                 # the nearest folder there is: its file system's limits
+    name_max, path_max = 255, 4096
+    with contextlib.suppress(OSError, ValueError):
+        name_max, path_max = os.pathconf(at, "PC_NAME_MAX"), os.pathconf(at, "PC_PATH_MAX")
+    for part in os.fsencode(path).split(b"/"):
+        if len(part) > name_max:
+            shown = os.fsdecode(part)
+            shown = shown if len(shown) <= 40 else f"{shown[:20]}...{shown[-12:]}"
+            raise UserError(f"{shown}: a name of {len(part)} bytes, more than the {name_max} a file or folder "
+                            "name may have (NAME_MAX); choose a shorter output name")
+    if len(whole) >= path_max:
+        raise UserError(f"{path[:40]}...: a path of {len(whole)} bytes, more than the {path_max - 1} a path may "
+                        "have (PATH_MAX); choose a shorter output path")
 
 
 def output_folder(path: str | os.PathLike) -> str:
     """The folder an output file goes in; a UserError where it does not exist, where ``path`` is a
-    folder itself (the rename at the end would fail on it, after all the work), or where it is ``-``,
-    which would be a file named ``-`` in the current folder to one who meant standard output."""
+    folder itself (the rename at the end would fail on it, after all the work), where it is ``-``,
+    which would be a file named ``-`` in the current folder to one who meant standard output, or
+    where its name is too long (:func:`name_fits`)."""
     path = os.fspath(path)
     if path == "-":
         raise UserError("-o -: standard output is not supported; give a file name")
+    name_fits(path)
     if os.path.isdir(path):
         raise UserError(f"{path} is a folder: give the output a file name (in that folder or elsewhere)")
     folder = os.path.dirname(os.path.abspath(path))

@@ -22,14 +22,22 @@ import numpy as np
 from .estimate import MachineLimits
 from .profiles import Material, Printer
 
-_CONTROL = re.compile("[\x00-\x1f\x7f\x85\u2028\u2029]")
+_CONTROL = re.compile("[\x00-\x1f\x7f\x85\u2028\u2029\ud800-\udfff]")
 
 
 def comment_text(value) -> str:
     """``value`` as text that stays on its comment line: a line break or other control character
     (a model file named ``"a\nM104 S300.stl"``) written as its escape (``\n``), never as a break
-    that would make the rest of it a command the printer runs."""
-    return _CONTROL.sub(lambda m: repr(m.group())[1:-1], str(value))
+    that would make the rest of it a command the printer runs; a file name's byte that is not UTF-8
+    (``k\\xe9b.stl`` in Latin-1, which Python reads as the lone surrogate ``\\udce9`` and no UTF-8
+    file can hold) as its escape ``\\xe9``."""
+    def escape(m) -> str:
+        c = m.group()
+        if "\udc80" <= c <= "\udcff":            # a byte that is not UTF-8, as os.fsdecode reads it
+            return f"\\x{ord(c) - 0xdc00:02x}"
+        return repr(c)[1:-1]
+
+    return _CONTROL.sub(escape, str(value))
 
 
 def filament_area(printer: Printer) -> float:

@@ -18,12 +18,14 @@ is refused before anything is drawn.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import sys
 from dataclasses import dataclass, field
 
 from .errors import UserError
-from .files import not_text_gcode, open_input, output_named
+from .files import HEAD_BYTES, gcode_input, output_named
 from .gcodeparse import (
     GcodeNumberError,
     Move,
@@ -78,19 +80,26 @@ class LayerPaths:
     paths: list[tuple[str, float, list[tuple[float, float]]]] = field(default_factory=list)
 
 
-def _head(path: str) -> bytes:
-    """The first 64 KiB of ``path``, refused unless it is a readable text file."""
-    with open_input(path, "rb") as fh:
-        head = fh.read(65536)
-    why = not_text_gcode(path, head)
-    if why:
-        raise UserError(why)
-    return head
+@contextlib.contextmanager
+def _opened(path: str, source=None):
+    """The G-code as a binary file at its start: ``source``, one that :func:`slicer.files.gcode_input`
+    opened (``preview`` reads it twice: a pipe copied once), or else ``path`` opened so."""
+    if source is not None:
+        source.seek(0)
+        yield source
+        return
+    with gcode_input(path) as raw:
+        yield raw
 
 
-def _open(path: str):
-    _head(path)
-    return open(path, encoding="utf-8", errors="replace")
+@contextlib.contextmanager
+def _text(raw):
+    """Binary file ``raw`` read as text, and left open at the end."""
+    fh = io.TextIOWrapper(raw, encoding="utf-8", errors="replace")
+    try:
+        yield fh
+    finally:
+        fh.detach()
 
 
 def _moves(fh, path: str):
@@ -127,22 +136,25 @@ class Survey:
     foam: frozenset[str]
 
 
-def survey(path: str) -> Survey:
-    """Read ``path`` once for its layers; raises UserError if it has no moves."""
+def survey(path: str, source=None) -> Survey:
+    """Read ``path`` (or ``source``: :func:`_opened`) once for its layers; raises UserError if it has
+    no moves."""
     from .postprocess import foam_features
 
-    foam = foam_features(_head(path).decode("utf-8", "replace"))
     marked: dict[int, float | None] = {}
     by_z: list[float] = []
     any_move = False
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for m in _moves(fh, path):
-            any_move = True
-            extrudes = m.kind in _MOTION and m.e > m.e0
-            if m.layer >= 0 and marked.get(m.layer) is None:
-                marked[m.layer] = m.z if extrudes else None
-            if extrudes and (not by_z or by_z[-1] != m.z):
-                by_z.append(m.z)
+    with _opened(path, source) as raw:
+        foam = foam_features(raw.read(HEAD_BYTES).decode("utf-8", "replace"))
+        raw.seek(0)
+        with _text(raw) as fh:
+            for m in _moves(fh, path):
+                any_move = True
+                extrudes = m.kind in _MOTION and m.e > m.e0
+                if m.layer >= 0 and marked.get(m.layer) is None:
+                    marked[m.layer] = m.z if extrudes else None
+                if extrudes and (not by_z or by_z[-1] != m.z):
+                    by_z.append(m.z)
     if not any_move:
         raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
     if marked:
@@ -193,10 +205,11 @@ def _points(m: Move) -> list[tuple[float, float]]:
     return [_at(m.x, m.y)]
 
 
-def read_layers(path: str, wanted: list[int], info: Survey, travel: bool) -> list[LayerPaths]:
-    """The paths of the ``wanted`` layers, consecutive moves of one style joined into polylines."""
+def read_layers(path: str, wanted: list[int], info: Survey, travel: bool, source=None) -> list[LayerPaths]:
+    """The paths of the ``wanted`` layers of ``path`` (or ``source``: :func:`_opened`), consecutive moves
+    of one style joined into polylines."""
     layers = {i: LayerPaths(i, info.heights[i]) for i in wanted}
-    with _open(path) as fh:
+    with _opened(path, source) as raw, _text(raw) as fh:
         for index, m in _layered(_moves(fh, path), info.marked):
             lp = layers.get(index)
             if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
@@ -292,9 +305,11 @@ def cmd_preview(args) -> int:
     output_named(args.out, (".png",), "the picture is written as PNG")
     if args.panel < 50 or args.panel > 4000:
         raise UserError(f"--panel {args.panel}: give a panel size from 50 to 4000 pixels")
-    info = survey(args.gcode)
-    wanted = parse_layers(args.layers, len(info.heights), args.gcode)
-    render(args.out, read_layers(args.gcode, wanted, info, args.travel), args.panel)
+    with gcode_input(args.gcode) as source:          # one open: a pipe is read once
+        info = survey(args.gcode, source)
+        wanted = parse_layers(args.layers, len(info.heights), args.gcode)
+        layers = read_layers(args.gcode, wanted, info, args.travel, source)
+    render(args.out, layers, args.panel)
     if not args.quiet:
         print(f"wrote {args.out}: layers {', '.join(map(str, wanted))} of {len(info.heights)}", file=sys.stderr)
     return 0

@@ -596,3 +596,120 @@ def test_a_slicing_process_under_a_profiler_ends_as_python_ends(tmp_path):
                          capture_output=True, text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr
     assert "function calls" in run.stdout and (tmp_path / "out.gcode").exists()
+
+
+_LATE_CTRL_C = """
+import os, signal, sys
+from slicer import cli
+class Late:
+    def __del__(self, kill=os.kill, pid=os.getpid(), sig=signal.SIGINT, sleep=__import__("time").sleep):
+        kill(pid, sig)              # a Ctrl-C as the interpreter tears the modules down, the output written
+        sleep(0.2)
+late = Late()
+sys.argv = ["foamslicer", *sys.argv[1:]]
+sys.exit(cli.main())
+"""
+
+
+def test_a_ctrl_c_once_the_output_is_in_place_leaves_the_exit_status_alone(tmp_path):
+    """``foam sections`` hit by SIGINT just as it finished: where the signal came once Python's own handler
+    was gone (the interpreter's teardown), the process was killed by it, exit status 130 and no message,
+    over a folder that was complete. Once a command's work is done a Ctrl-C is ignored: exit 0."""
+    out = tmp_path / "sec"
+    r = subprocess.run([sys.executable, "-c", _LATE_CTRL_C, "foam", "sections", "--foam", "knearest", "--foam-param",
+                        "dim=3", "--box", "0,0,5,5", "--z", "0:1:0.5", "-o", str(out), "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stderr == "", (r.returncode, r.stderr)
+    assert sorted(p.name for p in out.iterdir()) == ["layer_0000.png", "layer_0001.png", "layer_0002.png",
+                                                      "sections.geojson"]
+
+
+def test_foam_sections_on_a_full_disk_names_the_users_folder(tmp_path):
+    """A disk that fills up while ``foam sections`` writes: one line, exit 1, that names the file in the
+    user's ``-o`` folder (it named the temporary folder beside it, ``.foamslicer-XXXX.part``, which is
+    gone by then); nothing left, the old folder as it was."""
+    out = tmp_path / "sec"
+    argv = [sys.executable, "-m", "slicer.cli", "foam", "sections", "--foam", "knearest", "--foam-param", "dim=3",
+            "--box", "0,0,5,5", "--z", "0:1:0.5", "-o", "sec", "-q"]
+    assert subprocess.run(argv, cwd=tmp_path, capture_output=True, timeout=120).returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert len(before["sections.geojson"]) > 10000 > max(len(v) for k, v in before.items() if k.endswith(".png"))
+    r = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                       preexec_fn=_write_at_most(10000))
+    assert r.returncode == 1 and r.stderr.strip().splitlines() == [
+        "foamslicer: error: sec/sections.geojson: File too large while writing; nothing was written (free some "
+        "space, or choose another output path)"], r.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["sec"] and {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+@pytest.mark.parametrize("argv", [
+    ["foam", "preview", "--box", "0,0,10,10"],
+    ["foam", "paths", "--box", "0,0,5,5", "--z", "1,2"],
+    ["foam", "mesh", "--foam", "knearest", "--foam-param", "dim=3", "--box", "0,0,5,5", "--z", "0,5"],
+])
+def test_a_picture_geojson_or_stl_goes_to_standard_output_or_null(tmp_path, argv):
+    """``-o /dev/stdout`` (a pipe) and ``-o /dev/null`` for the outputs named for what they hold (.png,
+    .geojson, .stl): written as they are, as docs/slicing.md says of a device or a pipe (they were
+    refused: "name it .png (e.g. /dev/stdout.png)"); the pipe gets the file's bytes."""
+    ext = {"preview": ".png", "paths": ".geojson", "mesh": ".stl"}[argv[1]]
+    assert run(*argv, "-q", "-o", str(tmp_path / f"file{ext}")).returncode == 0
+    for dev in ("/dev/stdout", "/dev/null"):
+        r = subprocess.run([sys.executable, "-m", "slicer.cli", *argv, "-q", "-o", dev], capture_output=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout == ((tmp_path / f"file{ext}").read_bytes() if dev == "/dev/stdout" else b"")
+    assert [p.name for p in tmp_path.iterdir()] == [f"file{ext}"]
+
+
+@pytest.mark.parametrize("argv", [["slice"], ["postprocess", "part.gcode"], ["preview", "part.gcode"],
+                                  ["foam", "paths"], ["foam", "sections", "--foam", "knearest"]])
+def test_an_output_name_too_long_is_one_line_before_any_work(tmp_path, monkeypatch, capsys, argv):
+    """A name over NAME_MAX (255 bytes): ENAMETOOLONG was a traceback once all the work was done; one line
+    and exit 2 before any, naming the part too long and the limit, and nothing written."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "part.gcode").write_text(";LAYER_CHANGE\nG1 X1 Y1 E1\n")
+    assert main([*argv, "-o", "b" * 252 + ".png"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "foamslicer: error: bbbbbbbbbbbbbbbbbbbb...bbbbbbbb.png: a name of 256 bytes, more than the 255 a file or "
+        "folder name may have (NAME_MAX); choose a shorter output name"]
+    assert [p.name for p in tmp_path.iterdir()] == ["part.gcode"]
+
+
+def test_the_progress_bar_fits_the_terminal(monkeypatch):
+    """On a terminal of 20 columns (COLUMNS=20, or the terminal's own width) each update of the bar was a
+    line of 64 characters, which wrapped over several lines; it keeps within the width (less one: a line
+    that reaches the last column wraps on some terminals), the bar narrowed or left out."""
+    import fcntl
+    import select
+    import struct
+    import termios
+
+    from slicer.progress import Progress
+
+    def lines(width_env, cols, total=12, label="slicing"):
+        master, slave = os.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, cols, 0, 0))
+        if width_env is None:
+            monkeypatch.delenv("COLUMNS", raising=False)
+        else:
+            monkeypatch.setenv("COLUMNS", str(width_env))
+        with open(slave, "w") as tty:
+            bar = Progress(total, label, stream=tty)
+            for i in range(total):
+                bar.step(f"z={0.2 * (i + 1):g}")
+            bar.close()
+        chunks = []
+        while select.select([master], [], [], 0.5)[0]:
+            try:
+                chunks.append(os.read(master, 1 << 16))
+            except OSError:                          # (EIO: the terminal's other end is closed, all read)
+                break
+        os.close(master)
+        text = b"".join(chunks).decode()
+        return text.replace("\r\n", "\n").rstrip("\n").split("\r")[1:]
+    for env, cols, fit in ((20, 200, 19), (None, 30, 29), (None, 120, 119), (45, 80, 44)):
+        got = lines(env, cols)
+        assert len(got) == 12 and all(len(ln) == fit for ln in got), (env, cols, got)
+    assert lines(None, 120)[-1].startswith("slicing [" + "#" * 30 + "] 12/12 z=2.4 ETA")
+    assert lines(45, 80)[5].startswith("slicing [######")
+    assert lines(20, 200)[0].startswith("slicing 1/12 z=0.2")

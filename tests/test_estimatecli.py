@@ -322,3 +322,42 @@ def test_reprapfirmware_file_reads_its_units(tmp_path):
     rep = report(g)
     assert rep["total_s"] == pytest.approx(prusa_estimate(g), rel=0.03)
     assert any("M203 and M566 (jerk) read in mm/min" in n for n in rep["notes"])
+
+
+def _fed(fifo, data: bytes):
+    """A thread writing ``data`` into the named pipe ``fifo`` once a reader opens it (a reader that closes
+    it early ends it too)."""
+    import contextlib
+    import threading
+
+    def write():
+        with contextlib.suppress(BrokenPipeError), open(fifo, "wb") as fh:
+            fh.write(data)
+    t = threading.Thread(target=write, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_pipe_is_estimated_as_its_file(tmp_path):
+    """``estimate <(cat f.gcode)``, ``cat f.gcode | foamslicer estimate /dev/stdin``, a named pipe: the
+    same report as the file's (a first open that checked the head took its first 64 KiB, with the
+    file's own time, and the settings at its end were read from a second open that found nothing: the
+    estimate was of the rest, with Marlin's defaults; a named pipe's second open waited for ever)."""
+    g = slice_mesh(box_mesh((30, 30, 10)), tmp_path, "box", "--machine-limits-usage", "time_estimate_only",
+                   "--fill-density", "20%")
+    data = g.read_bytes()
+    assert len(data) > 65536
+    want = report(g)
+    assert want["stated_s"] and want["limits"].startswith("the slicer's machine limits in the file")
+    r = subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", "/dev/stdin", "--json"], input=data,
+                       capture_output=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {**want, "path": "/dev/stdin"}
+    fifo = tmp_path / "fifo.gcode"
+    os.mkfifo(fifo)
+    writer = _fed(fifo, data)
+    r = subprocess.run([sys.executable, "-m", "slicer.cli", "estimate", str(fifo), "--json"], capture_output=True,
+                       text=True, timeout=120)
+    writer.join(timeout=10)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {**want, "path": str(fifo)}

@@ -263,3 +263,39 @@ def test_a_picture_past_pillows_bomb_limit_is_refused(tmp_path, capsys):
     assert main(["preview", str(g), "--layers", "0:8", "--panel", "900", "--out", str(out), "-q"]) == 0
     w, h = PILImage.open(out).size
     assert w * h <= MAX_PICTURE_PX
+
+
+def test_a_pipe_is_drawn_as_its_file(tmp_path):
+    """``preview <(cat f.gcode)``, ``cat f.gcode | foamslicer preview /dev/stdin``, a named pipe: the same
+    picture as the file's, and a PNG written to standard output (a pipe: no .png to name) the same bytes.
+    Before, a first open that checked the head took the first 64 KiB (the first layers drawn empty,
+    z=?), and a named pipe's second open waited for ever."""
+    import contextlib
+    import os
+    import subprocess
+    import sys
+    import threading
+
+    g = slice_mesh(box_mesh((30, 30, 10)), tmp_path, "box", "--fill-density", "20%")
+    data = g.read_bytes()
+    assert len(data) > 65536
+    want = tmp_path / "file.png"
+    assert main(["preview", str(g), "-o", str(want), "-q"]) == 0
+
+    def preview(source, out, **kw):
+        return subprocess.run([sys.executable, "-m", "slicer.cli", "preview", source, "-o", out, "-q"],
+                              capture_output=True, timeout=120, **kw)
+    r = preview("/dev/stdin", "/dev/stdout", input=data)
+    assert r.returncode == 0 and r.stdout == want.read_bytes(), r.stderr
+    fifo = tmp_path / "fifo.gcode"
+    os.mkfifo(fifo)
+
+    def write():
+        with contextlib.suppress(BrokenPipeError), open(fifo, "wb") as fh:
+            fh.write(data)
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    r = preview(str(fifo), str(tmp_path / "fifo.png"))
+    writer.join(timeout=10)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "fifo.png").read_bytes() == want.read_bytes()

@@ -1986,3 +1986,34 @@ def test_layers_that_print_nothing_are_told(tmp_path, capsys):
     mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 2)))
     assert main(["slice", str(stl), "--layer-height", "0.3", "--foam", "none", "-o", str(tmp_path / "b.gcode")]) == 0
     assert "print nothing" not in capsys.readouterr().err
+
+
+def test_a_model_whose_name_is_not_utf8_is_sliced_and_named_readably(tmp_path):
+    """A model named in Latin-1 (``k\\xe9b.stl``, from an old USB stick; Python reads the byte as the
+    lone surrogate ``\\udce9``) was sliced, then the header's model line failed to be written (no UTF-8
+    for a surrogate: a traceback, no file). The header names it with the byte escaped, as messages do."""
+    import subprocess
+    import sys
+
+    stl = tmp_path / os.fsdecode(b"k\xe9b.stl")
+    mesh.write_stl(str(stl), mesh.box_mesh((10, 10, 2)))
+    out = tmp_path / os.fsdecode(b"k\xe9b.gcode")
+    assert main(["slice", str(stl), "--foam", "none", "--threads", "1", "-q", "-o", str(out)]) == 0
+    assert b"\n; foamslicer: model = k\\xe9b.stl\n" in out.read_bytes()
+    r = subprocess.run([sys.executable, "-m", "slicer.cli", "slice", str(stl), "-q", "-o",
+                        os.fsdecode(b"n\xe9/x.gcode")], capture_output=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        b"foamslicer: error: n\\xe9/x.gcode: folder " + os.fsencode(tmp_path) + b"/n\\xe9 does not exist "
+        b"(create it or choose another output path)"], r.stderr
+
+
+def test_an_output_name_too_long_is_refused_before_the_slice(tmp_path, monkeypatch, capsys):
+    """``-o`` a name over 255 bytes (NAME_MAX): one line and exit 2 before any work (it was a traceback,
+    ENAMETOOLONG, once the part was sliced), nothing written."""
+    monkeypatch.chdir(tmp_path)
+    name = "a" * 250 + ".gcode"
+    assert main(["slice", "--threads", "1", "-q", "-o", name]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "foamslicer: error: aaaaaaaaaaaaaaaaaaaa...aaaaaa.gcode: a name of 256 bytes, more than the 255 a file or "
+        "folder name may have (NAME_MAX); choose a shorter output name"]
+    assert list(tmp_path.iterdir()) == []
