@@ -35,13 +35,13 @@ from shapely import affinity
 
 from . import anchors, layerpool, planner, shells
 from .errors import UserError
-from .files import atomic_output, not_text_gcode, temporary_beside
+from .files import atomic_output, not_text_gcode, regular_input, temporary_beside
 from .gcode import comment_text
 from .gcodeparse import Move, flatten_arc, read_moves
 
-__all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "Settings", "add_postprocess_command",
-           "block_extrusion", "cura_config", "detect", "layer_regions", "postprocess", "postprocess_stream",
-           "read_config", "scan", "share_paths"]
+__all__ = ["CURA", "DIALECTS", "ORCA", "PRUSA", "Block", "Dialect", "ObjectFoams", "Settings",
+           "add_postprocess_command", "block_extrusion", "cura_config", "detect", "island_owners", "layer_regions",
+           "object_infill", "postprocess", "postprocess_stream", "read_config", "scan", "share_paths"]
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,8 @@ ORCA = Dialect(
     keys={"extrusion_multiplier": "filament_flow_ratio", "infill_overlap": "infill_wall_overlap",
           "retract_length": "retraction_length", "retract_speed": "retraction_speed",
           "deretract_speed": "deretraction_speed", "retract_lift": "z_hop",
-          "retract_before_travel": "retraction_minimum_travel"},
+          "retract_before_travel": "retraction_minimum_travel",
+          "only_retract_when_crossing_perimeters": "reduce_infill_retraction"},
 )
 # Cura (CuraEngine): ``;LAYER:n``, ``;TYPE:``; its settings (the user's changes only) in the
 # ``;SETTING_3`` lines at the end; the file may end at ``;End of Gcode`` (as Cura's post-processing
@@ -124,11 +125,14 @@ _TOOL = re.compile(r"T\d+")             # a tool change: T<extruder index>
 
 @dataclass
 class Block:
-    """One sparse-infill block: lines ``start`` .. ``end - 1`` (0-based), after its ``;TYPE:`` line."""
+    """One sparse-infill block: lines ``start`` .. ``end - 1`` (0-based), after its ``;TYPE:`` line;
+    ``height``: the dialect's height comment (``;HEIGHT:``) in force at its first extrusion, the
+    thickness of its infill (0 where the file writes none: Cura)."""
     layer: int
     start: int
     end: int
     moves: list = field(default_factory=list)
+    height: float = 0.0
 
 
 @dataclass
@@ -214,7 +218,12 @@ _PEEK = 1 << 20
 
 def _head_tail(path: str) -> tuple[list[str], list[str]]:
     """The lines of a file's first and last MiB (all of them in ``head`` for a smaller file, and
-    ``tail`` empty), checked to be text."""
+    ``tail`` empty), checked to be text.  A pipe (``<(...)``, ``/dev/stdin``, a named pipe) is refused
+    before it is opened: the file is read three times (its head and tail, the foam's density, the
+    layers), and a pipe gives its bytes once (a named pipe's second open would wait for ever)."""
+    if not regular_input(path):
+        raise UserError(f"{path}: not a regular file (a pipe or a device); postprocess reads its input "
+                        "several times: give a file, not a pipe")
     try:
         with open(path, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
@@ -439,6 +448,9 @@ def _cura_column(raw: dict[str, str]) -> dict[str, str]:
     if dx is not None or dy is not None:
         on = num("machine_use_extruder_offset_to_offset_coords") != 0.0
         out["extruder_offset"] = f"{_fmt(dx or 0.0, 6)}x{_fmt(dy or 0.0, 6)}" if on else "0x0"
+    comb = raw.get("retraction_combing", "").strip().lower()
+    if comb:                                   # Combing Mode: travels inside the part unretracted, but "off"
+        out["only_retract_when_crossing_perimeters"] = "0" if comb == "off" else "1"
     if num("retraction_enable") == 0.0:        # "Enable Retraction" off: no retraction, nor lift, at all
         out.update(retract_length="0", retract_lift="0", use_firmware_retraction="0")
     return out
@@ -544,6 +556,7 @@ class _Stream:
         self.last: Move | None = None         # the last move read, and the peak E so far
         self.peak = 0.0
         self.z_marks: list[float] = []
+        self.height = 0.0                     # the last height comment's value
         self.cut: tuple[int, str] | None = None   # (line, T<n>) of a tool change that closed the block
 
     def _close_block(self, i: int) -> None:
@@ -587,7 +600,7 @@ class _Stream:
                 elif (name := _rest(s, d.type)) is not None:
                     out = ";TYPE:" + name
                     if self.cur is not None and name in d.sparse:
-                        self.block = Block(self.cur.index, i + 1, -1)
+                        self.block = Block(self.cur.index, i + 1, -1, height=self.height)
                         self.cur.blocks.append(self.block)
                         self.want.add(i + 1)
                 elif s.startswith(";LAYER:"):
@@ -596,7 +609,9 @@ class _Stream:
                     self.cur.z = _num(t, self.cur.z)
                     self.z_marks.append(self.cur.z)
                 elif self.cur is not None and (t := _rest(s, d.height)) is not None:
-                    self.cur.height = _num(t, self.cur.height)
+                    self.cur.height = self.height = _num(t, self.cur.height)
+                    if self.block is not None and not any(map(_extrudes, self.block.moves)):
+                        self.block.height = self.height      # PrusaSlicer's after the block's ;TYPE:
                 elif (t := _rest(s, d.width)) is not None:
                     out = ";WIDTH:" + t
             elif s.lstrip().upper().startswith(_OBJECT_CODES):
@@ -736,11 +751,18 @@ def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
     The rim is the boundary of the inset before that last step (lines): where the region's boundary
     runs beside the perimeters, which ``anchors.connect`` may join the foam's ends along.
     """
+    return _layer_geometry(layer, dialect, width, overlap)[:2]
+
+
+def _layer_geometry(layer: Layer, dialect: Dialect, width: float, overlap: float):
+    """(region, rim, material) of :func:`layer_regions`, with the part's material: the even-odd
+    area of the outer perimeters' closed loops (a MultiPolygon: each polygon one wall island, an
+    object's outline with its holes)."""
     walls = _runs(layer.moves, lambda f: f in dialect.walls)
     loops = [p for p, w in _runs(layer.moves, lambda f: f in dialect.outer_walls)
              if len(p) >= 4 and math.hypot(*(p[-1] - p[0])) < 3 * w]
     if not loops:
-        return shells.as_multipolygon(None), None
+        return shells.as_multipolygon(None), None, shells.as_multipolygon(None)
     material = shapely.MultiPolygon()
     for p in loops:
         material = shapely.symmetric_difference(material, shapely.make_valid(shapely.Polygon(p)))
@@ -756,7 +778,9 @@ def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
                                    for p, w in others])
         clip = shells.as_multipolygon(shapely.difference(clip, grown))
     polys = [p for p in clip.geoms if p.area > width * width]
-    return (shapely.MultiPolygon(polys), rim) if polys else (shells.as_multipolygon(None), None)
+    if not polys:
+        return shells.as_multipolygon(None), None, shells.as_multipolygon(material)
+    return shapely.MultiPolygon(polys), rim, shells.as_multipolygon(material)
 
 
 # -- writing -------------------------------------------------------------------------------------
@@ -812,6 +836,11 @@ class BlockWriter:
         self.lift_below = cfg.number("retract_lift_below", 0.0, least=0.0, index=tool)
         self.travel_f = cfg.number("travel_speed", 130.0, above=0.0) * 60
         self.min_travel = cfg.number("retract_before_travel", 2.0, least=0.0, index=tool)
+        # PrusaSlicer's only_retract_when_crossing_perimeters (off by default), Orca's and Bambu's
+        # reduce_infill_retraction (on), Cura's combing (retraction_combing, on): no retraction for a
+        # travel that stays inside the infill's region, however long.
+        self.inside_unretracted = cfg.number("only_retract_when_crossing_perimeters",
+                                             0.0 if cfg.dialect is PRUSA else 1.0) > 0
         self.lifted = False
         self.rounding = 0.0
         self.firmware = cfg.number("use_firmware_retraction", 1.0 if firmware else 0.0) > 0
@@ -1035,6 +1064,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
     lines and moves are held. Reads the lines three times: the estimate before (with the time at each
     progress mark, ``remaining.timeline``), the part's box (the foam's frame), the edit.
     ``Report.time_after`` and :func:`retime` are left to the caller (:func:`postprocess`).
+    ``foam``: one foam for every block, or the objects' foams (:class:`ObjectFoams`, :func:`foam_for`).
     ``smoothing``: the foam's corners are rounded within this many mm (``planner.round_corners``);
     ``threads``: worker processes computing the foam's layers (``slicer.layerpool``), at most two
     layers each read ahead; the output is the same for any number; ``anchor_max``: the foam's ends
@@ -1082,12 +1112,15 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         (length, feed), _ = retracts.most_common(1)[0]
         seen = {"retract_length": length, "retract_speed": feed / 60.0}
     rep.laid_before = dict(first.laid)
-    foam.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
+    objects = foam if isinstance(foam, ObjectFoams) else ObjectFoams([foam])
+    for f in objects.foams:
+        f.check((0.0, 0.0, 0.0, box[2] - ox, box[3] - oy, max([box[4], *first.z_marks])))
+    foam = objects.foams[0]
     rep.layers = first.count
     layer_h = cfg.number("layer_height", 0.0, above=0.0)
     anchor = infill_anchor_max(cfg) if anchor_max is None else anchor_max
     header = (HEADER + " " + " ".join(f"{comment_text(k)}={comment_text(v)}" for k, v in foam.describe().items())
-              + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
+              + objects.header() + f" infill_smoothing={smoothing:g} infill_anchor_max={anchor:g}")
     at = None                                         # the header goes after the slicer's signature line
     eol = ""
     st = _Stream(open_lines(), dialect, widths, keep=True, shift=shift)
@@ -1132,17 +1165,22 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
                 sparse_z = lay.z
                 if shift is None and len(lay.tools) > 1:
                     _check_frames(st, lay, plan, dialect)
+                if (plan.owners < 0).all():          # no island holds sparse infill: the layer stays as it is
+                    plan = None
+                else:
+                    plan.foams = objects.of(plan)
             waiting.append((lay, plan))
-            yield plan.job(lay.z - plan.height / 2) if plan else (0.0, None)
+            yield plan.job(lay.z) if plan else ([],)
 
     bar = Progress(rep.layers, "foam layers", quiet)
     try:
-        for shares in layerpool.map_layers(FoamLayers(foam, (ox, oy), smoothing, anchor), jobs(), threads):
+        for shares in layerpool.map_layers(FoamLayers(objects.foams, (ox, oy), smoothing, anchor), jobs(), threads):
             lay, plan = waiting.popleft()
             bar.step(f"z={lay.z:g}")
             replace: dict[int, tuple[int, list[str]]] = {}
             if plan is not None:
-                extra += _layer(st, lay, plan, shares, cfg, dialect, (firmware, seen), rep, replace)
+                extra += _layer(st, lay, plan, [shares.get(k, []) for k in range(len(plan.blocks))], cfg, dialect,
+                                (firmware, seen), rep, replace)
             flush(lay.end, replace)
             lay.moves, lay.peaks = [], []
         flush(st.n, {})
@@ -1163,27 +1201,53 @@ class _Plan:
     blocks: list
     first_ext: Move
     width: float
-    height: float
-    region: object
+    height: float                 # the layer's sparse-infill thickness, where a block's is not known
+    region: object                # every island of the layer's foam region (layer_regions)
     starts: list                  # where the nozzle is as each block begins (x, y)
     rim: object = None            # where the region runs beside the perimeters (layer_regions)
+    owners: object = None         # the block each island of the region belongs to (island_owners; -1: none)
+    foams: list = field(default_factory=list)   # per block: its object's foam (ObjectFoams; none: 0)
+
+    def height_of(self, k: int) -> float:
+        """Block k's thickness: the height comment in force at it (PrusaSlicer's ``;HEIGHT:``: per
+        object, combined infill 2 layers thick on one object and 1 on another), else the layer's."""
+        return self.blocks[k].height or self.height
 
     def job(self, z: float) -> tuple:
-        """The work for ``FoamLayers.layer``: only arrays and the region, as a worker gets them."""
-        return z, self.region, [block_extrusion(b) for b in self.blocks], self.starts, self.width, self.rim
+        """The work for ``FoamLayers.layer`` (only arrays and regions, as a worker gets them), ``z``
+        the layer's top: for each thickness and foam of the blocks, the islands of those blocks, the
+        foam taken at the middle of their slab (``z - height / 2``)."""
+        islands = list(self.region.geoms)
+        owners = np.asarray(self.owners if self.owners is not None else np.zeros(len(islands), int))
+        groups: dict = {}
+        for i, k in enumerate(owners.tolist()):
+            if k >= 0:
+                groups.setdefault((self.height_of(k), self.foams[k] if self.foams else 0), []).append(i)
+        out = []
+        for (height, foam), mine in groups.items():
+            ks = sorted({int(owners[i]) for i in mine})
+            region = self.region if len(mine) == len(islands) else shapely.MultiPolygon([islands[i] for i in mine])
+            out.append((ks, z - height / 2, region, [block_extrusion(self.blocks[k]) for k in ks],
+                        [self.starts[k] for k in ks], self.width, self.rim, foam,
+                        [ks.index(int(owners[i])) for i in mine]))
+        return (out,)
 
 
 def _sparse_region(lay: Layer, cfg: Settings, dialect: Dialect) -> tuple | None:
-    """(blocks, first extrusion, width, region, rim) of a layer's sparse infill (:func:`layer_regions`),
-    or None where it has none, or no room for foam."""
+    """(blocks, first extrusion, width, region, rim, owners, material) of a layer's sparse infill
+    (:func:`layer_regions`; ``owners``: :func:`island_owners` of the blocks, in the wall islands
+    ``material``), or None where it has none, or no room for foam."""
     blocks = [b for b in lay.blocks if b.end > b.start]
     first_ext = next((m for b in blocks for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), None)
     if not blocks or first_ext is None:
         return None
     width = first_ext.width or 0.45
     overlap = cfg.number("infill_overlap", 0.15 * width, of=width) / width     # mm or % of width
-    region, rim = layer_regions(lay, dialect, width, min(max(overlap, 0.0), 0.5))
-    return None if region.is_empty else (blocks, first_ext, width, region, rim)
+    region, rim, material = _layer_geometry(lay, dialect, width, min(max(overlap, 0.0), 0.5))
+    if region.is_empty:
+        return None
+    owners = island_owners([block_extrusion(b) for b in blocks], region, material, width)
+    return blocks, first_ext, width, region, rim, owners, material
 
 
 def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: float) -> _Plan | None:
@@ -1192,9 +1256,9 @@ def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: flo
     got = _sparse_region(lay, cfg, dialect) if height > 0 else None
     if got is None:
         return None
-    blocks, first_ext, width, region, rim = got
+    blocks, first_ext, width, region, rim, owners, _ = got
     starts = [(m.x, m.y) for m in (st.state_before(lay, b.start) for b in blocks)]
-    return _Plan(blocks, first_ext, width, height, region, starts, rim)
+    return _Plan(blocks, first_ext, width, height, region, starts, rim, owners)
 
 
 def _check_frames(st: _Stream, lay: Layer, plan: _Plan, dialect: Dialect) -> None:
@@ -1224,31 +1288,44 @@ def _check_frames(st: _Stream, lay: Layer, plan: _Plan, dialect: Dialect) -> Non
 class FoamLayers:
     """The foam of one layer, as ``slicer.layerpool`` hands it to its workers: the paths, rounded,
     in bed coordinates, shared between the layer's blocks (``share_paths``) and ordered from where
-    each block begins (``layer(*_Plan.job(z))``; region None: no foam); with ``anchor_max``, the
-    paths' ends joined along the perimeters (``anchors.connect``, up to that many mm)."""
+    each block begins (``layer(*_Plan.job(z))``: for each group of blocks of one thickness and
+    foam, :meth:`group`); with ``anchor_max``, the paths' ends joined along the perimeters
+    (``anchors.connect``, up to that many mm). ``foam``: one foam, or a list (the objects' foams,
+    :class:`ObjectFoams`, that a group names by its index)."""
 
     def __init__(self, foam, origin, smoothing: float, anchor_max: float = 0.0):
-        self.foam, self.origin, self.smoothing = foam, np.asarray(origin, float), smoothing
+        self.foams = list(foam) if isinstance(foam, (list, tuple)) else [foam]
+        self.origin, self.smoothing = np.asarray(origin, float), smoothing
         self.anchor_max = anchor_max
 
-    def layer(self, z: float, region, extrusions=(), starts=(), width: float = 0.45,
-              rim=None) -> list[list[np.ndarray]]:
-        if region is None:
-            return []
+    def layer(self, groups=()) -> dict[int, list[np.ndarray]]:
+        """{block index: its paths, in print order} for the groups of ``_Plan.job`` (blocks with no
+        island of their own left out)."""
+        out: dict[int, list[np.ndarray]] = {}
+        for ks, *job in groups:
+            out.update(zip(ks, self.group(*job)))
+        return out
+
+    def group(self, z: float, region, extrusions=(), starts=(), width: float = 0.45, rim=None, foam: int = 0,
+              owners=None) -> list[list[np.ndarray]]:
+        """The paths of foam number ``foam`` at height ``z`` in ``region`` (the islands of the blocks
+        of ``extrusions``, each island's block given by ``owners``), per block."""
+        if region is None or region.is_empty:
+            return [[] for _ in extrusions]
         local = affinity.translate(region, -self.origin[0], -self.origin[1])
-        paths = [p + self.origin for p in self.foam.paths(z, local)]
+        paths = [p + self.origin for p in self.foams[foam].paths(z, local)]
         if rim is not None:
             paths = anchors.connect(paths, region, self.anchor_max, rim)
         paths = planner.round_corners(paths, self.smoothing)
-        return [planner.order_open(mine, pos) for mine, pos in zip(share_paths(extrusions, region, paths, width),
+        return [planner.order_open(mine, pos) for mine, pos in zip(share_paths(extrusions, region, paths, width, owners),
                                                                     starts)]
 
 
 def _foam_e_per_mm(cfg: Settings, tool: int, width: float, height: float, blocks: list[Block]) -> float:
     """Filament per mm of foam for extruder ``tool``: ``bead_area(width, height)`` over the area of its
     ``filament_diameter`` times its ``extrusion_multiplier``; without a filament diameter in the file
-    (never for Cura: :func:`cura_config`), the E per mm of the infill it replaces (the layer's
-    ``blocks``)."""
+    (never for Cura: :func:`cura_config`), the E per mm of the infill it replaces (``blocks``: the
+    block's own)."""
     fil_d = cfg.number("filament_diameter", 0.0, above=0.0, index=tool)
     mult = cfg.number("extrusion_multiplier", 1.0, above=0.0, index=tool)
     area = shells.bead_area(width, height)
@@ -1261,14 +1338,17 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
            retraction: tuple, rep: Report, replace: dict) -> float:
     """The replacement lines of one layer's blocks (into ``replace``: block start -> (end, lines)),
     each with its share of the foam in print order, printed with the block's tool; returns the
-    filament the layer's blocks gain. The foam prints at the height the file's own infill does (the
-    z of its first extrusion, ``_Plan.first_ext``): PrusaSlicer and Orca add ``z_offset`` to every Z
-    they write but not to the ``;Z:`` comment (``Layer.z``), which is where the foam's geometry is
-    taken (the part's own height). The block's non-motion lines (fan, temperature, M73, ...) stay
-    in order: those before its last extrusion at its start, those after it after the hand-over."""
-    blocks, first_ext, width, height = plan.blocks, plan.first_ext, plan.width, plan.height
+    filament the layer's blocks gain. Each block's foam prints at the height, feedrate and width the
+    block's own infill does (those of its first extrusion), extruded for the block's thickness
+    (``_Plan.height_of``): PrusaSlicer and Orca add ``z_offset`` to every Z they write but not to the
+    ``;Z:`` comment (``Layer.z``), which is where the foam's geometry is taken (the part's own
+    height). The block's non-motion lines (fan, temperature, M73, ...) stay in order: those before
+    its last extrusion at its start, those after it after the hand-over; so do its height and width
+    comments (below). Its travels retract as the slicer's would (``BlockWriter.inside_unretracted``)."""
+    blocks = plan.blocks
+    marks = dialect.height + dialect.width
     extra = 0.0
-    for b, ordered_paths in zip(blocks, shares):
+    for n, (b, ordered_paths) in enumerate(zip(blocks, shares)):
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
         region = plan.region
         dx, dy = st.shift(start.tool) if st.shift is not None else (0.0, 0.0)
@@ -1276,22 +1356,41 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
             start, end = start.shifted(-dx, -dy), end.shifted(-dx, -dy)
             ordered_paths = [p - (dx, dy) for p in ordered_paths]
             region = affinity.translate(region, -dx, -dy)
-        e_mm = _foam_e_per_mm(cfg, start.tool, width, height, blocks)
+        # Each block as its own infill was: its first extrusion's width, z and feedrate, its thickness.
+        ext = [m for m in b.moves if _extrudes(m)]
+        first_ext = ext[0] if ext else plan.first_ext
+        width = first_ext.width or plan.width
+        e_mm = _foam_e_per_mm(cfg, start.tool, width, plan.height_of(n), [b] if ext else blocks)
         w = BlockWriter(start, cfg, *retraction, first_layer=lay.index == 0)
-        if dialect.width:
-            w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
-        last = max((m.line for m in b.moves if m.e > m.e0 and (m.x != m.x0 or m.y != m.y0)), default=b.start)
-        kept: tuple[list, list] = ([], [])          # before and after the last extrusion: ``last`` is 1-based
+        first, last = (ext[0].line, max(m.line for m in ext)) if ext else (b.start, b.start)   # 1-based
+        # Kept: the non-motion commands (fan, temperature, M73, ...) before the last extrusion at the
+        # start, those after it after the hand-over; the height and width comments before the first
+        # extrusion at the start (what the foam prints at), and the last of each kind after it (what
+        # the lines after the block take as in force) after the hand-over.
+        kept: tuple[list, list] = ([], [])
+        later: dict[bool, tuple[int, str]] = {}
         for k, ln in enumerate(st.lines[b.start - st.base:b.end - st.base], start=b.start):
+            text = ln.rstrip("\r")
+            if text.startswith(marks):
+                if k + 1 < first:
+                    kept[0].append((k, text))
+                else:
+                    later[bool(dialect.height) and text.startswith(dialect.height)] = (k, text)
+                continue
             c = ln.split(";", 1)[0].strip().upper()
             if c and c.split()[0] not in _MOTION_CODES:
-                kept[k >= last].append(ln.rstrip("\r"))
-        w.lines += kept[0]
+                kept[k >= last].append((k, text))
+        if dialect.width and not any(t.startswith(dialect.width) for _, t in kept[0]):
+            w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
+        w.lines += [t for _, t in kept[0]]
         if ordered_paths:
             pos = np.array([start.x, start.y])
             starts = np.array([p[0] for p in ordered_paths])
             prev = np.array([pos] + [p[-1] for p in ordered_paths[:-1]])      # where each path is reached from
-            flags = planner.retract_flags(prev, starts, region, w.min_travel, 20.0)
+            # As the slicer retracts: a travel longer than retract_before_travel, unless
+            # only_retract_when_crossing_perimeters and it stays inside the region.
+            flags = planner.retract_flags(prev, starts, region if w.inside_unretracted else None, w.min_travel,
+                                          math.inf)
             # Runs of paths reached without retracting are written in one go.
             cuts = [0] + [k for k in range(1, len(flags)) if flags[k]] + [len(flags)]
             for i0, i1 in itertools.pairwise(cuts):
@@ -1299,7 +1398,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
                     w.travel(float(ordered_paths[i0][0][0]), float(ordered_paths[i0][0][1]), first_ext.z, retract=True)
                 w.extrude_chain(ordered_paths[i0:i1], first_ext.z, e_mm, first_ext.f)
             rep.foam_paths += len(ordered_paths)
-        replace[b.start] = (b.end, w.finish(end) + kept[1])
+        replace[b.start] = (b.end, w.finish(end) + [t for _, t in sorted(kept[1] + list(later.values()))])
         extra += w.s.fed - end.fed                # the block's filament, new minus original
         rep.laid_extra[start.tool] += w.s.fed - end.fed
         rep.blocks_replaced += 1
@@ -1386,30 +1485,63 @@ def block_extrusion(b: Block) -> tuple[np.ndarray, np.ndarray]:
     return mid, np.array([m.length for m in seg], float)
 
 
+def island_owners(extrusions: list[tuple[np.ndarray, np.ndarray]], islands, material=None,
+                  width: float = 0.45) -> np.ndarray:
+    """The block each island (polygon) of a layer's foam region belongs to (its index in
+    ``extrusions``, the ``block_extrusion`` of each; -1: none): the one with the most of its own
+    extrusion in the island (within a width); for an island with none, the one with the most in the
+    wall island (a polygon of ``material``: an outline of outer walls, with its holes) that holds it;
+    none where no block has any there either: an object with no sparse infill on that layer (0%
+    infill, or its infill combined onto another layer) gets no foam from another object's block."""
+    islands = np.array(list(shapely.get_parts(islands)) if isinstance(islands, shapely.Geometry) else list(islands),
+                       dtype=object)
+    owner = np.full(len(islands), -1)
+    if not len(islands) or not len(extrusions):
+        return owner
+
+    def weigh(polys):                                   # extrusion length per block and polygon
+        have = np.zeros((len(extrusions), len(polys)))
+        tree = shapely.STRtree(polys)
+        for n, (centres, length) in enumerate(extrusions):
+            if len(length):
+                at, poly = tree.query(shapely.points(centres), predicate="dwithin", distance=width)
+                np.add.at(have[n], poly, length[at])
+        return have
+
+    have = weigh(islands)
+    some = have.max(axis=0) > 0
+    owner[some] = have.argmax(axis=0)[some]
+    walls = np.array(list(shells.as_multipolygon(material).geoms), dtype=object) if material is not None else []
+    if len(walls) and not some.all():
+        alone = np.flatnonzero(~some)
+        home = np.argmin(shapely.distance(walls[:, None], shapely.point_on_surface(islands[alone])[None, :]), axis=0)
+        there = weigh(walls)[:, home]
+        got = there.max(axis=0) > 0
+        owner[alone[got]] = there.argmax(axis=0)[got]
+    return owner
+
+
 def share_paths(extrusions: list[tuple[np.ndarray, np.ndarray]], region, paths: list[np.ndarray],
-                width: float = 0.45) -> list[list[np.ndarray]]:
+                width: float = 0.45, owners=None, material=None) -> list[list[np.ndarray]]:
     """The foam paths of a layer split between its infill blocks (``block_extrusion`` of each): each
-    island (polygon) of the region goes to the block with the most extrusion in it (within a width; the
-    nearest block where none has any), and each path to the island it lies in (the nearest one to its
-    first segment's midpoint)."""
-    if len(extrusions) == 1 or not paths:
-        return [paths] + [[] for _ in extrusions[1:]]
+    island (polygon) of the region goes to its block (``owners``, one per island, -1 for none; by
+    default :func:`island_owners`, with the wall islands ``material``), and each path to the island
+    it lies in (the nearest one to its first segment's midpoint); the paths of an island that no
+    block owns are left out."""
+    out: list[list[np.ndarray]] = [[] for _ in extrusions]
+    if not paths or not extrusions:
+        return out
     polys = np.array(list(shells.as_multipolygon(region).geoms), dtype=object)
+    owner = np.asarray(island_owners(extrusions, polys, material, width) if owners is None else owners, int)
+    if (owner == owner[0]).all():                   # one block's (or none's): no need to place the paths
+        if owner[0] >= 0:
+            out[int(owner[0])] = list(paths)
+        return out
     mid = np.array([(p[0] + p[1]) / 2 for p in paths])
     home = np.argmin(shapely.distance(polys[:, None], shapely.points(mid)[None, :]), axis=0)
-    have = np.zeros((len(extrusions), len(polys)))          # extrusion length per block and island
-    near = np.full((len(extrusions), len(polys)), np.inf)    # distance of each block to each island
-    for n, (centres, length) in enumerate(extrusions):
-        if not len(length):
-            continue
-        d = shapely.distance(polys[:, None], shapely.points(centres)[None, :])
-        near[n] = d.min(axis=1)
-        inside = d < width
-        have[n] = (inside * length[None, :]).sum(axis=1)
-    owner = np.where(have.max(axis=0) > 0, have.argmax(axis=0), near.argmin(axis=0))
-    out: list[list[np.ndarray]] = [[] for _ in extrusions]
     for p, h in zip(paths, home):
-        out[int(owner[h])].append(p)
+        if owner[h] >= 0:
+            out[int(owner[h])].append(p)
     return out
 
 
@@ -1458,7 +1590,7 @@ def _apply_config(args) -> None:
                 v = str(value)
                 setattr(args, k, os.path.join(base, v) if k in _PATH_KEYS and not os.path.isabs(v)
                         and os.path.exists(os.path.join(base, v)) else v)
-        elif k in ("infill_smoothing", "infill_anchor_max", "threads"):
+        elif k in ("infill_smoothing", "infill_anchor_max", "infill_density", "threads"):
             if getattr(args, k) is None:
                 setattr(args, k, value)
                 args.config_source[k] = f"FOAMSLICER_POSTPROCESS_CONFIG={path}: {key} = {json.dumps(value)}"
@@ -1500,40 +1632,193 @@ def infill_anchor_max(cfg: Settings) -> float:
     return max(0.0, cfg.number("infill_anchor_max", 0.0, of=_infill_width(cfg)))
 
 
-def file_density(open_lines, cfg: Settings, dialect: Dialect) -> float | None:
-    """The density of a file's own sparse infill, for where its settings do not give it (Cura's hold
-    only the profile's changes): the length of its extrusions inside each layer's foam region
-    (:func:`_sparse_region`) times their width, over the regions' area, summed over the layers that
-    have some (combined infill, printed every n layers n layers thick, as dense as one layer's); None
-    where it has none. ``open_lines()``: the file's lines."""
+def object_infill(open_lines, cfg: Settings, dialect: Dialect) -> list[tuple]:
+    """(footprint, laid, area) of each object's sparse infill over a file (``open_lines()``: its
+    lines). An object is a connected part of the union, over the layers, of the wall islands (outer
+    walls' outlines, with their holes: :func:`_layer_geometry`) that hold a block's infill: objects
+    side by side on the bed, printed layer by layer or one after the other (the file need not label
+    them). ``area``: that of the foam region's islands its blocks own (:func:`island_owners`), summed
+    over the layers; ``laid``: the length of the blocks' lines inside them times the distance between
+    the lines of a 100% infill (PrusaSlicer's and Orca's: the bead spacing of the block's width and
+    thickness, ``shells.bead_spacing``; Cura's: the line width), so that laid / area is the density the
+    slicer was set to (PrusaSlicer 2.5's rectilinear, grid, line, cubic, stars, triangles, gyroid and
+    Hilbert curve infill within 5% on a 40 mm box; honeycomb 20% over, adaptive and support cubic 30%
+    under, lightning half: docs/postprocess.md). The footprints are in T0's frame
+    (:func:`extruder_shifts`), as the layers are read."""
     st = _Stream(open_lines(), dialect, feature_widths(cfg, dialect), shift=extruder_shifts(cfg))
-    laid = area = 0.0
+    layer_h = cfg.number("layer_height", 0.2, above=0.0)
+    found: list[list] = []                           # [footprint, laid, area, it grown 0.2 mm, its bounds]
+    prev = 0.0
     for lay in st.layers():
+        prev = _fill_z(lay, dialect, prev)
         got = _sparse_region(lay, cfg, dialect)
         if got is None:
             continue
-        blocks, _, width, region, _ = got
-        lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for b in blocks for m in b.moves if _extrudes(m)])
-        shapely.prepare(region)
-        laid += float(shapely.length(shapely.intersection(lines, region)).sum()) * width
-        area += region.area
+        blocks, _, _, region, _, owners, material = got
+        islands = np.array(list(region.geoms), dtype=object)
+        walls = np.array(list(material.geoms), dtype=object)
+        if not len(walls):
+            continue
+        home = np.argmin(shapely.distance(walls[:, None], shapely.point_on_surface(islands)[None, :]), axis=0)
+        for k, b in enumerate(blocks):
+            mine = np.flatnonzero(owners == k)
+            ext = [m for m in b.moves if _extrudes(m)]
+            if not len(mine) or not ext:
+                continue
+            own = shapely.MultiPolygon(list(islands[mine]))
+            width = ext[0].width or 0.45
+            height = b.height or lay.height or layer_h
+            pitch = width if dialect.settings == "cura" else shells.bead_spacing(width, height)
+            lines = shapely.linestrings([[(m.x0, m.y0), (m.x, m.y)] for m in ext])
+            shapely.prepare(own)
+            laid = float(shapely.length(shapely.intersection(lines, own)).sum()) * pitch
+            held = walls[np.unique(home[mine])]
+            _add_footprint(found, held[0] if len(held) == 1 else shapely.union_all(list(held)), laid, own.area)
+    return [(fp, laid, area) for fp, laid, area, _, _ in found]
+
+
+def _add_footprint(found: list[list], fp, laid: float, area: float) -> None:
+    """Add a block's wall islands ``fp`` (and its laid length and area) to the objects ``found``:
+    merged with those it touches (within 0.2 mm)."""
+    x0, y0, x1, y1 = fp.bounds
+    hit = [c for c in found if c[4][0] <= x1 and c[4][1] <= y1 and c[4][2] >= x0 and c[4][3] >= y0
+           and c[3].intersects(fp)]
+    if not hit:
+        grown = shapely.buffer(fp, 0.2, quad_segs=2)
+        shapely.prepare(grown)
+        found.append([fp, laid, area, grown, grown.bounds])
+        return
+    keep = hit[0]
+    keep[1] += laid + sum(c[1] for c in hit[1:])
+    keep[2] += area + sum(c[2] for c in hit[1:])
+    if len(hit) > 1 or not keep[3].contains(fp):
+        keep[0] = shapely.union_all([c[0] for c in hit] + [fp])
+        keep[3] = shapely.buffer(keep[0], 0.2, quad_segs=2)
+        keep[4] = keep[3].bounds
+        shapely.prepare(keep[3])
+    for c in hit[1:]:
+        found.remove(c)
+
+
+_SAME_DENSITY = 1.2        # objects whose infills measure within 20% of each other share a foam
+_NEAR_SETTING = 1.5        # a measurement within this factor of the setting may be the setting's
+
+
+def object_densities(measured: list[tuple[float, float]], setting: float | None) -> list[float | None]:
+    """The infill density of each object, from its (laid, area) (:func:`object_infill`) and the
+    settings' density (None: not given): objects whose measurements are within 20% of each other
+    (sorted, each group from its least) are one group, measured as one (laid over area, summed). With
+    one group, every object is at the setting (or, without one, the group's measurement). With
+    several (objects with their own infill density: a 3MF project's per-object settings, which the
+    file's settings do not hold), the group measuring nearest the setting (within a factor of 1.5)
+    is at the setting and the others at theirs scaled as it is (so a pattern that lays more or less
+    than its density, honeycomb or cubic, gives each object the density it was set to); where none is
+    that near, or there is no setting, each group is at its measurement. None for an object with no
+    measurement."""
+    ok = [i for i, (laid, area) in enumerate(measured) if laid > 0 and area > 0]
+    out: list[float | None] = [None] * len(measured)
+    if not ok:
+        return out
+    m = {i: measured[i][0] / measured[i][1] for i in ok}
+    groups: list[list[int]] = []
+    for i in sorted(ok, key=lambda i: (m[i], i)):
+        if groups and m[i] <= m[groups[-1][0]] * _SAME_DENSITY:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    pooled = [sum(measured[i][0] for i in g) / sum(measured[i][1] for i in g) for g in groups]
+    if setting is not None and len(groups) == 1:
+        dens = [setting]
+    elif setting is not None:
+        ref = min(range(len(groups)), key=lambda n: abs(math.log(pooled[n] / setting)))
+        near = abs(math.log(pooled[ref] / setting)) <= math.log(_NEAR_SETTING)
+        scale = setting / pooled[ref] if near else 1.0
+        dens = [setting if near and n == ref else min(1.0, pooled[n] * scale) for n in range(len(groups))]
+    else:
+        dens = [min(1.0, d) for d in pooled]
+    for g, d in zip(groups, dens):
+        for i in g:
+            out[i] = d
+    return out
+
+
+def file_density(open_lines, cfg: Settings, dialect: Dialect) -> float | None:
+    """The density of a file's own sparse infill, for where its settings do not give it (Cura's hold
+    only the profile's changes): the length of its blocks' lines inside the islands of each layer's
+    foam region they own, times the distance between the lines of a 100% infill, over the islands'
+    area, summed over the objects and layers that have some (:func:`object_infill`; combined infill,
+    printed every n layers n layers thick, is as dense as one layer's); None where it has none.
+    ``open_lines()``: the file's lines."""
+    found = object_infill(open_lines, cfg, dialect)
+    laid, area = sum(f[1] for f in found), sum(f[2] for f in found)
     return min(1.0, laid / area) if area > 0 and laid > 0 else None
+
+
+class ObjectFoams:
+    """The foams of a file's objects where their infills differ in density (:func:`foam_for`):
+    ``foams[n]``, chosen for ``densities[n]``, fills the blocks whose islands lie in a footprint of
+    ``parts`` ((footprint, n) pairs, in T0's frame: :func:`object_infill`); foam 0 the others."""
+
+    def __init__(self, foams, densities=None, parts=()):
+        self.foams = list(foams)
+        self.densities = list(densities) if densities is not None else [None] * len(self.foams)
+        self.parts = list(parts)
+        for g, _ in self.parts:
+            shapely.prepare(g)
+
+    def of(self, plan: _Plan) -> list[int]:
+        """The foam of each of a plan's blocks: that of the footprint holding its first island."""
+        if len(self.foams) == 1 or not self.parts:
+            return [0] * len(plan.blocks)
+        islands, owners = list(plan.region.geoms), list(np.asarray(plan.owners).tolist())
+        out = []
+        for k in range(len(plan.blocks)):
+            if k not in owners:
+                out.append(0)
+                continue
+            p = shapely.point_on_surface(islands[owners.index(k)])
+            out.append(next((n for g, n in self.parts if g.intersects(p)), 0))
+        return out
+
+    def header(self) -> str:
+        """The header's words for several foams (none for one): the density each was chosen for and its
+        cell, foam 0 first."""
+        if len(self.foams) < 2:
+            return ""
+        cells = [f.describe().get("cell") for f in self.foams]
+        return (" infill_densities=" + ",".join(f"{100 * d:.3g}%" for d in self.densities)
+                + " cells=" + ",".join(f"{c:.3f}" if isinstance(c, float) else str(c) for c in cells))
 
 
 def foam_for(args, cfg: Settings, open_lines=None, dialect: Dialect = PRUSA):
     """The foam of the command's options, filling the sparse region as densely as the slicer's own
-    infill would have (its cell from :func:`sparse_density`; where the settings do not say, from
-    the density of the file's own infill (:func:`file_density` of ``open_lines``); unless --cell is
-    given)."""
+    infill would have: its cell chosen for ``--infill-density``, where given, for every object; else
+    for each object's own infill density (:func:`object_densities` of :func:`object_infill` of
+    ``open_lines``, around the settings' :func:`sparse_density`): an :class:`ObjectFoams` where the
+    objects differ, else one foam; unless --cell is given (one foam, that cell)."""
     from .cli import foam_from_args
 
-    density = sparse_density(cfg)
+    given = getattr(args, "infill_density", None)
+    density = given if given is not None else sparse_density(cfg)
     cell = getattr(args, "fp_cell", None) is not None or any(
         p.partition("=")[0].strip() == "cell" for p in getattr(args, "foam_param", []))
-    if density is None and open_lines is not None and not cell:
-        density = file_density(open_lines, cfg, dialect)
     spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2, above=0.0))
-    return foam_from_args(args, density=density, spacing=spacing)
+    if cell or given is not None or open_lines is None:
+        return foam_from_args(args, density=density, spacing=spacing)
+    found = object_infill(open_lines, cfg, dialect)
+    chosen = object_densities([(laid, area) for _, laid, area in found], density)
+    area: Counter = Counter()                          # infill area per density (to 0.01%)
+    value: dict[float, float] = {}
+    for (_, _, a), d in zip(found, chosen):
+        if d is not None:
+            area[round(d, 4)] += a
+            value.setdefault(round(d, 4), d)
+    if len(area) < 2:
+        return foam_from_args(args, density=next(iter(value.values()), density), spacing=spacing)
+    order = sorted(area, key=lambda d: (-area[d], d))             # foam 0: the density of the most infill
+    foams = [foam_from_args(args, density=value[d], spacing=spacing) for d in order]
+    parts = [(fp, order.index(round(d, 4))) for (fp, _, _), d in zip(found, chosen) if d is not None]
+    return ObjectFoams(foams, [value[d] for d in order], parts)
 
 
 def cmd_postprocess(args) -> int:
@@ -1566,6 +1851,16 @@ def cmd_postprocess(args) -> int:
         if not (math.isfinite(anchor) and anchor >= 0):
             raise UserError(f"postprocess: {named('infill_anchor_max')} must be a length of 0 mm or more")
         args.infill_anchor_max = anchor
+    if getattr(args, "infill_density", None) is not None:
+        text = str(args.infill_density).strip()
+        try:
+            density = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
+        except ValueError:
+            density = math.nan
+        if not 0.0 < density <= 1.0:
+            raise UserError(f"postprocess: {named('infill_density')} is out of range (a fraction, more than 0 and at "
+                            "most 1, or a percentage: 0.2 or 20%)")
+        args.infill_density = density
     try:
         threads = layerpool.threads_option(args.threads, "postprocess")
     except UserError as exc:
@@ -1603,8 +1898,11 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
             emit = _joined(fh)
             for line in retime(_lines_of(body), rep, after):
                 emit(line)
+    per_object = (f" (each object's at its own infill's density: "
+                  f"{', '.join(f'{100 * d:.3g}%' for d in foam.densities)})"
+                  if isinstance(foam, ObjectFoams) and len(foam.foams) > 1 else "")
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
-          f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths; filament "
+          f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths{per_object}; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "
           f"{format_duration(rep.time_before)} -> {format_duration(rep.time_after)} "
           f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
@@ -1649,6 +1947,10 @@ def add_postprocess_command(sub) -> None:
     add_foam_options(sp)
     sp.add_argument("--infill-smoothing", type=float, metavar="MM",
                     help="round the foam's corners within MM so the printer slows down less (0.1; 0: exact)")
+    sp.add_argument("--infill-density", metavar="D",
+                    help="choose the foam's cell for this infill density, a fraction or a percentage (0.2, 20%%), "
+                         "for every object (default: each object's own infill's, the file's fill_density for "
+                         "those at it; --cell gives the cell itself)")
     sp.add_argument("--infill-anchor-max", metavar="MM",
                     help="join the foam's ends along the perimeters where the way between two is at most MM "
                          "(default: as the file's own infill was, its infill_anchor_max, PrusaSlicer's 50 mm; "

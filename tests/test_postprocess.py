@@ -873,8 +873,12 @@ def test_foam_split_between_the_blocks_of_a_layer(tmp_path):
     assert all(np.allclose(s[:5], t[:5], atol=1e-4) for s, t in zip(ea, eb))
 
 
-def test_share_paths_islands_without_infill_go_to_the_nearest_block():
-    from slicer.postprocess import Block, block_extrusion, share_paths
+def test_share_paths_an_island_without_infill_gets_foam_only_from_a_block_in_its_walls():
+    """An island of the foam region with none of a block's infill in it: once the nearest block's,
+    which filled an object without infill (0%, or combined onto another layer) with another object's
+    foam. It is left out, unless the wall island (outer walls' outline) around it holds a block's
+    infill: then that block's (a pocket of the same object)."""
+    from slicer.postprocess import Block, block_extrusion, island_owners, share_paths
 
     def block(x0, x1, y):
         return Block(0, 0, 0, [Move(1, x0, y, 0.2, 0.0, x1, y, 0.2, 1.0, 1800, "G1", 0, "Internal infill")])
@@ -882,11 +886,17 @@ def test_share_paths_islands_without_infill_go_to_the_nearest_block():
     region = shapely.MultiPolygon([shapely.box(0, 0, 10, 10), shapely.box(20, 0, 30, 10), shapely.box(40, 0, 45, 10)])
     paths = [np.array([[1.0, 1.0], [9.0, 9.0]]), np.array([[21.0, 5.0], [29.0, 5.0]]),
              np.array([[41.0, 2.0], [44.0, 2.0]])]
-    a, b = block(1, 9, 5), block(21, 29, 5)          # nothing of either in the third island: b is nearer
+    a, b = block(1, 9, 5), block(21, 29, 5)          # nothing of either in the third island
     got = share_paths([block_extrusion(a), block_extrusion(b)], region, paths)
-    assert [len(g) for g in got] == [1, 2]
-    assert got[0][0] is paths[0] and got[1][0] is paths[1] and got[1][1] is paths[2]
-    assert share_paths([block_extrusion(a)], region, paths) == [paths]
+    assert [len(g) for g in got] == [1, 1]
+    assert got[0][0] is paths[0] and got[1][0] is paths[1]
+    assert share_paths([block_extrusion(a)], region, paths) == [[paths[0]]]
+    # The third island inside the walls around b's (one object, its interior cut in two).
+    walls = shapely.MultiPolygon([shapely.box(-1, -1, 11, 11), shapely.box(19, -1, 46, 11)])
+    assert island_owners([block_extrusion(a), block_extrusion(b)], region, walls).tolist() == [0, 1, 1]
+    got = share_paths([block_extrusion(a), block_extrusion(b)], region, paths, material=walls)
+    assert [len(g) for g in got] == [1, 2] and got[1][1] is paths[2]
+    assert share_paths([block_extrusion(a)], region, paths, material=walls) == [[paths[0]]]
 
 
 def test_streamed_layer_by_layer(sliced, tmp_path, monkeypatch):
@@ -1288,14 +1298,14 @@ def test_combined_infill_layers_get_the_foam_of_their_thickness(tmp_path, monkey
                        ("INFILL_SPARSE_DENSITY", "20")):
         monkeypatch.setenv("CURA_" + key, value)
     taken = []
-    layer = pp.FoamLayers.layer
+    group = pp.FoamLayers.group
 
     def recorded(self, z, region, *rest):
         if region is not None:
             taken.append(z)
-        return layer(self, z, region, *rest)
+        return group(self, z, region, *rest)
 
-    monkeypatch.setattr(pp.FoamLayers, "layer", recorded)
+    monkeypatch.setattr(pp.FoamLayers, "group", recorded)
     assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
     cura, foam = _sparse_rates(_lines(src)), _sparse_rates(_lines(dst))
     assert sorted(cura) == sorted(foam) == [6, 8, 10, 11]
@@ -1506,3 +1516,295 @@ def test_a_field_file_named_with_a_line_break_stays_in_the_header_comment(sliced
     assert not [ln for ln in lines if ln.startswith("M104 S300")]
     head = next(ln for ln in lines if ln.startswith(HEADER))
     assert "d\\nM104 S300.png" in head
+
+
+def test_a_pipe_input_is_refused_in_one_line(tmp_path):
+    """postprocess reads its input three times (head and tail, the foam's density, the layers): from a pipe
+    (``<(cat f.gcode)``, ``/dev/stdin``) the later reads found nothing (``no ;LAYER_CHANGE markers``, of
+    a file that has them), and a named pipe's second open waited for ever. Refused before it is opened,
+    in one line that says why, exit 2, nothing written."""
+    import os
+
+    src = slice_mesh(box_mesh((20, 20, 4)), tmp_path, "box", "--fill-density", "20%")
+    fifo = tmp_path / "fifo.gcode"
+    os.mkfifo(fifo)
+    out = tmp_path / "out.gcode"
+    for source, data in (("/dev/stdin", src.read_bytes()), (str(fifo), None)):
+        r = subprocess.run([sys.executable, "-m", "slicer.cli", "postprocess", source, "-o", str(out), "-q"],
+                           input=data, capture_output=True, timeout=60)
+        err = r.stderr.decode().strip().splitlines()
+        assert r.returncode == 2 and err == [f"foamslicer: error: {source}: not a regular file (a pipe or a device); "
+                                             "postprocess reads its input several times: give a file, not a pipe"], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.gcode", "box.stl", "fifo.gcode"]
+
+
+# -- PrusaSlicer 3MF projects with per-object settings; the file's own retraction rule --------------
+
+def _prusa_3mf(path, objects):
+    """A PrusaSlicer project: one box per ``(size, (x, y), settings)`` of ``objects``, at (x, y) on the
+    bed, with its own settings (``{"fill_density": "60%"}``) in Metadata/Slic3r_PE_model.config, as
+    PrusaSlicer writes an object's settings there."""
+    import zipfile
+
+    core = "http://schemas.microsoft.com/3dmanufacturing/core/2015/02"
+    resources, items, config = [], [], []
+    for k, (size, (x, y), own) in enumerate(objects, start=1):
+        m = box_mesh(size)
+        verts = "".join(f'<vertex x="{a}" y="{b}" z="{c}"/>' for a, b, c in m.vertices)
+        tris = "".join(f'<triangle v1="{a}" v2="{b}" v3="{c}"/>' for a, b, c in m.faces)
+        resources.append(f'<object id="{k}" type="model"><mesh><vertices>{verts}</vertices>'
+                         f'<triangles>{tris}</triangles></mesh></object>')
+        items.append(f'<item objectid="{k}" transform="1 0 0 0 1 0 0 0 1 {x} {y} 0" printable="1"/>')
+        meta = "".join(f'  <metadata type="object" key="{a}" value="{b}"/>\n' for a, b in own.items())
+        config.append(f' <object id="{k}" instances_count="1">\n{meta}  <volume firstid="0" lastid="{len(m.faces) - 1}">\n'
+                      '   <metadata type="volume" key="volume_type" value="ModelPart"/>\n  </volume>\n </object>\n')
+    model = (f'<?xml version="1.0" encoding="UTF-8"?>\n<model unit="millimeter" xml:lang="en-US" xmlns="{core}" '
+             'xmlns:slic3rpe="http://schemas.slic3r.org/3mf/2017/06">\n'
+             ' <metadata name="slic3rpe:Version3mf">1</metadata>\n'
+             f' <resources>{"".join(resources)}</resources>\n <build>{"".join(items)}</build>\n</model>\n')
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("[Content_Types].xml", '<?xml version="1.0" encoding="UTF-8"?>\n<Types xmlns="http://schemas.'
+                   'openxmlformats.org/package/2006/content-types"><Default Extension="rels" ContentType="application/'
+                   'vnd.openxmlformats-package.relationships+xml"/><Default Extension="model" ContentType="application/'
+                   'vnd.ms-package.3dmanufacturing-3dmodel+xml"/></Types>')
+        z.writestr("_rels/.rels", '<?xml version="1.0" encoding="UTF-8"?><Relationships xmlns="http://schemas.'
+                   'openxmlformats.org/package/2006/relationships"><Relationship Target="/3D/3dmodel.model" Id="rel0" '
+                   'Type="http://schemas.microsoft.com/3dmanufacturing/2013/01/3dmodel"/></Relationships>')
+        z.writestr("3D/3dmodel.model", model)
+        z.writestr("Metadata/Slic3r_PE_model.config",
+                   '<?xml version="1.0" encoding="UTF-8"?>\n<config>\n' + "".join(config) + "</config>\n")
+    return path
+
+
+def _slice_twins(folder, name, second: dict, *options, first: dict | None = None):
+    """Two 16 x 16 x 4 mm boxes of one PrusaSlicer project, object 1 at Y < 100 and object 2 at Y > 100
+    on the bed, each with its own settings, sliced by prusa-slicer (as ``slice_mesh``)."""
+    from prusaslicer import PRUSA_SLICER, PrusaSlicerMissing
+
+    if PRUSA_SLICER is None:
+        raise PrusaSlicerMissing("prusa-slicer is not on PATH: install it (Debian: apt-get install -y prusa-slicer)")
+    project = _prusa_3mf(Path(folder) / f"{name}.3mf", [((16, 16, 4), (92, 80), first or {}),
+                                                      ((16, 16, 4), (92, 104), second)])
+    out = Path(folder) / f"{name}.gcode"
+    run = subprocess.run([PRUSA_SLICER, *BASE_OPTIONS, *options, "-o", str(out), str(project)],
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0 and out.exists(), run.stderr[-2000:]
+    return out
+
+
+def _objects_of(block):
+    """The objects (1: Y < 100, 2: Y > 100) a block's extrusions lie in."""
+    return {1 if (m.y0 + m.y) / 2 < 100 else 2 for m in block.moves if pp._extrudes(m)}
+
+
+@pytest.mark.parametrize("second, options", [
+    ({"fill_density": "0%"}, ()),
+    ({"fill_density": "0%"}, ("--gcode-label-objects",)),
+    ({"infill_every_layers": "2"}, ("--layer-height", "0.15", "--first-layer-height", "0.2")),
+])
+def test_an_object_without_infill_on_a_layer_gets_no_foam_from_another_objects_block(tmp_path, second, options):
+    """Object 2 hollow (0% infill) or with its infill combined onto every other layer: on a layer
+    where it has no sparse-infill block, its island of the foam region went to the nearest block,
+    object 1's, which filled it (4784 foam lines in the hollow box; with labels, inside object 1's
+    label; with combined infill, filled there and again by its own 0.3 mm foam on the next layer).
+    Each block's foam now stays in the objects its own infill is in."""
+    src = _slice_twins(tmp_path, "twins", second, "--fill-density", "20%", *options)
+    dst = tmp_path / "twins-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    a, b = _lines(src), _lines(dst)
+    orig, _ = scan(a, PRUSA)
+    new, _ = scan(b, PRUSA)
+    alone = 0
+    for lo, ln in zip(orig, new):
+        assert len(lo.blocks) == len(ln.blocks)
+        for bo, bn in zip(lo.blocks, ln.blocks):
+            assert _objects_of(bn) <= _objects_of(bo), lo.z
+        alone += set().union(*(_objects_of(bo) for bo in lo.blocks)) == {1}
+    assert alone >= 5
+    if second["fill_density" if "fill_density" in second else "infill_every_layers"] == "0%":
+        assert not any(2 in _objects_of(bn) for lay in new for bn in lay.blocks)
+    if "--gcode-label-objects" in options:              # each block inside its object's label
+        labels = [ln for ln in a if ln.startswith("; printing object") or ln.startswith("; stop printing object")]
+        assert labels and labels == [ln for ln in b if ln.startswith(("; printing object", "; stop printing object"))]
+    assert _outside_blocks(a) == _outside_blocks(_without_header(b))
+
+
+@pytest.mark.parametrize("combined", [1, 2])
+def test_each_block_is_extruded_and_taken_at_its_own_thickness(tmp_path, monkeypatch, combined):
+    """Object ``combined`` prints its infill every other layer, 0.3 mm thick (PrusaSlicer's per-object
+    infill_every_layers = 2), on 0.15 mm layers: a layer's two blocks, of 0.15 and 0.3 mm (each after
+    its own ``;HEIGHT:``), both got the height of the layer's last ``;HEIGHT:``, one 1.85 times the
+    filament it needed, the other half. Each is now extruded as its own infill was (E per mm), and
+    its foam is taken at the middle of its own slab."""
+    own = {"infill_every_layers": "2"}
+    src = _slice_twins(tmp_path, "every", own if combined == 2 else {}, "--fill-density", "20%", "--layer-height",
+                       "0.15", "--first-layer-height", "0.2", first=own if combined == 1 else None)
+    taken = []
+    group = pp.FoamLayers.group
+
+    def recorded(self, z, region, *rest):
+        taken.append((z, 1 if region.centroid.y < 100 else 2))
+        return group(self, z, region, *rest)
+
+    monkeypatch.setattr(pp.FoamLayers, "group", recorded)
+    dst = tmp_path / "every-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    orig, _ = scan(_lines(src), PRUSA)
+    new, _ = scan(_lines(dst), PRUSA)
+    both = 0
+    for lo, ln in zip(orig, new):
+        heights = {}
+        for bo, bn in zip(lo.blocks, ln.blocks):
+            if not any(map(pp._extrudes, bo.moves)):
+                continue
+            (obj,) = _objects_of(bo)
+            heights[obj] = bo.height
+            assert bn.height == bo.height
+            assert _e_per_mm(bn.moves) == pytest.approx(_e_per_mm(bo.moves), rel=2e-3), (lo.z, obj)
+            assert (lo.z - bo.height / 2, obj) in [(pytest.approx(z), o) for z, o in taken]
+        if len(heights) == 2:
+            assert heights[combined] == pytest.approx(0.3) and heights[3 - combined] == pytest.approx(0.15)
+            both += 1
+    assert both >= 5
+
+
+def test_each_object_gets_the_foam_of_its_own_infill_density(tmp_path, capsys):
+    """A project at 20% infill whose object 2 is set to 60%: the file's settings hold only the 20%,
+    which chose the foam of both objects: object 2 got 39% of its infill's filament. Each object's
+    foam is now chosen for its own infill's density (measured; the objects at the settings' density
+    get it exactly); ``--infill-density`` gives every object one."""
+    src = _slice_twins(tmp_path, "dens", {"fill_density": "60%"}, "--fill-density", "20%", "--fill-pattern",
+                       "rectilinear")
+
+    def laid(lines):
+        """{object: filament of its sparse-infill blocks}."""
+        out = {1: 0.0, 2: 0.0}
+        for lay in scan(lines, PRUSA)[0]:
+            for blk in lay.blocks:
+                for m in blk.moves:
+                    if pp._extrudes(m):
+                        out[1 if (m.y0 + m.y) / 2 < 100 else 2] += m.e - m.e0
+        return out
+
+    before = laid(_lines(src))
+    assert before[2] > 2.5 * before[1]
+    dst = tmp_path / "dens-foam.gcode"
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    after = laid(_lines(dst))
+    for obj in (1, 2):
+        assert after[obj] == pytest.approx(before[obj], rel=0.2), obj
+    assert re.search(r"foam paths \(each object's at its own infill's density: 20%, (59|6\d)[.\d]*%\); filament",
+                     capsys.readouterr().err)
+    head = next(ln for ln in _lines(dst) if ln.startswith(HEADER))
+    densities = head.split(" infill_densities=")[1].split()[0].split(",")
+    assert densities[0] == "20%" and float(densities[1].rstrip("%")) == pytest.approx(60, abs=3)
+    one = tmp_path / "one-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(one), *FOAM, "-q", "--infill-density", "20%"]) == 0
+    assert " infill_densities=" not in next(ln for ln in _lines(one) if ln.startswith(HEADER))
+    assert laid(_lines(one))[2] < 0.6 * before[2]
+    assert _cell(_lines(one)) == pytest.approx(_cell(_lines(dst)))
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(one), *FOAM, "-q", "--infill-density", "150%"]) == 2
+    assert "--infill-density 150% is out of range" in capsys.readouterr().err
+
+
+def test_object_densities_around_the_setting():
+    """Objects measuring alike are one group at the setting; several groups: the one nearest the
+    setting (within 1.5 times) is at it and the others scaled as it is (a pattern that lays more
+    lines than its density); none that near, or no setting: each at its measurement."""
+    from slicer.postprocess import object_densities
+
+    assert object_densities([(0.25, 1.0), (0.26, 1.0)], 0.2) == [0.2, 0.2]
+    assert object_densities([(0.25, 1.0), (0.75, 1.0), (0.0, 1.0)], 0.2) == pytest.approx([0.2, 0.6, None])
+    assert object_densities([(0.05, 1.0), (0.32, 1.0)], 0.2) == pytest.approx([0.05, 0.32])     # 0.32: 1.6 times
+    assert object_densities([(0.05, 1.0), (0.2, 2.0)], 0.8) == pytest.approx([0.05, 0.1])
+    assert object_densities([(0.21, 1.0), (0.19, 1.0)], None) == pytest.approx([0.2, 0.2])
+    assert object_densities([(2.0, 1.0), (0.2, 1.0)], 0.2) == [1.0, 0.2]
+
+
+def _unretracted_travels(lines, least: float):
+    """(travels in the sparse-infill blocks longer than ``least`` mm, those of them not retracted)."""
+    long = bare = 0
+    for lay in scan(lines, PRUSA)[0]:
+        index = {id(m): k for k, m in enumerate(lay.moves)}
+        for blk in lay.blocks:
+            for m in blk.moves:
+                k = index[id(m)]
+                if m.e == m.e0 and np.hypot(m.x - m.x0, m.y - m.y0) > least and k:
+                    long += 1
+                    bare += lay.peaks[k - 1] - m.e0 < 1e-6
+    return long, bare
+
+
+@pytest.mark.parametrize("crossing", [False, True])
+def test_foam_travels_retract_as_the_slicer_would(tmp_path, crossing):
+    """PrusaSlicer retracts a travel longer than retract_before_travel (2 mm), unless
+    only_retract_when_crossing_perimeters is set and the travel stays inside the infill's region:
+    the foam retracted only travels that left its region or were longer than 20 mm (77 of its
+    travels over 2 mm not retracted on a 20 mm box, where the file's own infill retracted all)."""
+    options = ("--only-retract-when-crossing-perimeters",) if crossing else ()
+    src = slice_mesh(box_mesh((20, 20, 5)), tmp_path, "box", "--fill-density", "20%", *options)
+    a = _lines(src)
+    assert f"; only_retract_when_crossing_perimeters = {int(crossing)}" in a
+    assert "; retract_before_travel = 2" in a
+    dst = tmp_path / "box-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    long, bare = _unretracted_travels(_lines(dst), 2.0)
+    assert long > 50
+    if crossing:
+        assert bare > long / 2                           # inside the region: as the slicer, not retracted
+    else:
+        assert bare == 0 and _unretracted_travels(a, 2.0)[1] == 0
+
+
+def test_a_blocks_height_and_width_comments_stay_with_the_foam(tmp_path):
+    """Combined infill (``--infill-every-layers 2``): PrusaSlicer writes ``;HEIGHT:0.3`` after the
+    block's ``;TYPE:Internal infill``, and the foam, extruded 0.3 mm thick, lost it (a viewer showed
+    it 0.15 mm high). The block's height and width comments before its first extrusion stay at the
+    start of the foam, and those after it after the foam, so every line outside the blocks reads the
+    same height and width in force as before."""
+    src = slice_mesh(box_mesh((20, 20, 5)), tmp_path, "every", "--fill-density", "20%", "--infill-every-layers", "2",
+                     "--layer-height", "0.15", "--first-layer-height", "0.2")
+    dst = tmp_path / "every-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    a, b = _lines(src), _without_header(_lines(dst))
+    assert sum(ln == ";HEIGHT:0.3" for ln in a) >= 10
+    assert sum(ln == ";HEIGHT:0.3" for ln in a) == sum(ln == ";HEIGHT:0.3" for ln in b)
+    new, _ = scan(b, PRUSA)
+    blocks = [blk for lay in new for blk in lay.blocks if any(map(pp._extrudes, blk.moves))]
+    assert sum(blk.height == pytest.approx(0.3) for blk in blocks) >= 10
+    for blk in blocks:
+        first = next(m.line for m in blk.moves if pp._extrudes(m))
+        assert any(ln.startswith(";WIDTH:") for ln in b[blk.start:first - 1])
+
+    def in_force(lines):
+        """The height and width comments in force at each line outside the blocks."""
+        inside = {i for lay in scan(lines, PRUSA)[0] for blk in lay.blocks for i in range(blk.start, blk.end)}
+        h = w = None
+        out = []
+        for i, ln in enumerate(lines):
+            h = ln if ln.startswith(";HEIGHT:") else h
+            w = ln if ln.startswith(";WIDTH:") else w
+            if i not in inside:
+                out.append((h, w))
+        return out
+
+    assert in_force(a) == in_force(b)
+
+
+@pytest.mark.parametrize("dialect, config, inside", [
+    (PRUSA, {}, False), (PRUSA, {"only_retract_when_crossing_perimeters": "1"}, True),
+    (ORCA, {}, True), (ORCA, {"reduce_infill_retraction": "0"}, False),
+    (CURA, {}, True), (CURA, cura_config([], env={"CURA_RETRACTION_COMBING": "off"}), False),
+    (CURA, cura_config([], env={"CURA_RETRACTION_COMBING": "noskin"}), True),
+])
+def test_which_travels_inside_the_region_stay_unretracted(dialect, config, inside):
+    """The rule of each slicer, where its settings say nothing as where they do: PrusaSlicer's
+    only_retract_when_crossing_perimeters (off by default), Orca's and Bambu Studio's
+    reduce_infill_retraction (on), Cura's combing (on, but for "off")."""
+    from slicer.postprocess import BlockWriter, Machine
+
+    start = Machine(x=5.0, y=5.0, z=0.4, e_axis=0.0, rel=False, f=1800.0, retracted=0.0)
+    w = BlockWriter(start, Settings(config, env={}, dialect=dialect))
+    assert w.inside_unretracted is inside
