@@ -1477,7 +1477,7 @@ def test_cura_script_passes_each_extruders_settings(cura_script, monkeypatch):
             return self.values.get(key)
 
     common = {"layer_height": 0.2, "infill_sparse_thickness": 0.4, "retraction_enable": True,
-              "machine_firmware_retract": False, "machine_use_extruder_offset_to_offset_coords": True,
+              "retraction_combing": "off", "machine_firmware_retract": False, "machine_use_extruder_offset_to_offset_coords": True,
               "infill_sparse_density": 20.0, "machine_nozzle_offset_y": 0.0}
     extruders = [Stack({**common, "machine_nozzle_offset_x": 0.0, "retraction_amount": 6.5}),
                  Stack({**common, "machine_nozzle_offset_x": 18.0, "retraction_amount": 4.5})]
@@ -1489,11 +1489,12 @@ def test_cura_script_passes_each_extruders_settings(cura_script, monkeypatch):
     monkeypatch.setitem(sys.modules, "cura.CuraApplication", mod)
     env = cura_script._cura_environment()
     assert env == {"CURA_LAYER_HEIGHT": "0.2", "CURA_INFILL_SPARSE_THICKNESS": "0.4", "CURA_RETRACTION_ENABLE": "True",
-                   "CURA_MACHINE_FIRMWARE_RETRACT": "False", "CURA_INFILL_SPARSE_DENSITY": "20.0",
+                   "CURA_RETRACTION_COMBING": "off", "CURA_MACHINE_FIRMWARE_RETRACT": "False", "CURA_INFILL_SPARSE_DENSITY": "20.0",
                    "CURA_MACHINE_USE_EXTRUDER_OFFSET_TO_OFFSET_COORDS": "True", "CURA_MACHINE_NOZZLE_OFFSET_Y": "0.0",
                    "CURA_MACHINE_NOZZLE_OFFSET_X": "0.0,18.0", "CURA_RETRACTION_AMOUNT": "6.5,4.5"}
     cfg = cura_config([], env)
     assert cfg["extruder_offset"] == "0x0,18x0" and cfg["retract_length"] == "6.5,4.5"
+    assert cfg["only_retract_when_crossing_perimeters"] == "0"          # combing off: every long travel retracts
     assert cfg["infill_every_layers"] == "2" and cfg["use_firmware_retraction"] == "0" and cfg["fill_density"] == "20%"
     s = Settings(cfg, env={}, dialect=CURA)
     assert [s.number("retract_length", 0.0, index=t) for t in (0, 1)] == [6.5, 4.5]

@@ -33,7 +33,7 @@ END = ";End of Gcode"          # CuraEngine's last line; foamslicer takes a file
 CURA_KEYS = ("layer_height", "layer_height_0", "infill_sparse_thickness", "line_width", "infill_line_width",
              "wall_line_width_0", "wall_line_width_x", "infill_overlap", "infill_overlap_mm", "retraction_enable",
              "retraction_amount", "retraction_retract_speed", "retraction_prime_speed", "retraction_min_travel",
-             "retraction_hop_enabled", "retraction_hop", "speed_travel", "machine_firmware_retract",
+             "retraction_hop_enabled", "retraction_hop", "retraction_combing", "speed_travel", "machine_firmware_retract",
              "zig_zaggify_infill", "infill_sparse_density", "machine_nozzle_offset_x", "machine_nozzle_offset_y",
              "machine_use_extruder_offset_to_offset_coords")
 
