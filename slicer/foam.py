@@ -24,6 +24,10 @@ MAX_CELL = 1000.0      # mm: the largest cell the foams take (ConeSettings.valid
 
 class Foam(Protocol):
     name: str
+    # ``scale_free`` (optional, True where a foam has none): every length of its printed pattern
+    # scales with the cell, so that the probe of the default cell gives the density of any cell
+    # (``make_foam``); the k-nearest foam's is False, as it merges beams closer than half a bead
+    # spacing (``with_spacing``), a length in mm.
     # True where a wall's place depends on the point alone, not on the region (a label foam: the
     # walls in any region are the slice's walls clipped to it), so that one call may fill several
     # regions at once (a plate of parts: ``Slicer.foam_walls``); a graph foam's beams join its nodes
@@ -73,7 +77,9 @@ def infill_density(foam, spacing: float) -> float:
     Measured on a probe square of 8 x 8 cells at a height of 4 cells (part
     coordinates), deterministic like the foam.  Both foams scale with their
     ``cell``: every length of the pattern is proportional to it, so the
-    density is proportional to 1 / cell.
+    density is proportional to 1 / cell; but the k-nearest foam's printed
+    beams are merged within half a bead spacing (a length in mm, not in
+    cells), so ``make_foam`` probes it again at the cell it finds.
     """
     import shapely
 
@@ -178,6 +184,24 @@ def check_fill(foam, density_hi: float) -> None:
                     f"other): use {use}")
 
 
+def warn_cell_over_part(foam, box) -> None:
+    """One line on stderr where the cell chosen for an infill density (``Fill.chosen``) is larger than
+    the part's smaller side in x and y (``box`` (x0, y0, z0, x1, y1, z1), the part's): a foam
+    whose cell does not fit in the part fills it far from the density asked for (the fill is
+    the mean over many cells: a 54.7 mm k-nearest cell in a 40 mm box gave a third of it)."""
+    import sys
+
+    fill = getattr(foam, "fill", None)
+    if fill is None or not fill.chosen:
+        return
+    sx, sy = float(box[3]) - float(box[0]), float(box[4]) - float(box[1])
+    cell = float(foam.settings.cell)
+    if cell > min(sx, sy):
+        print(f"foamslicer: warning: the {foam.name} foam cell {cell:g} mm chosen for {100.0 * fill.fill:g}% sparse "
+              f"infill is larger than the part ({sx:.4g} x {sy:.4g} mm): its fill will be far from that density "
+              "(a higher --infill-density or a --cell smaller than the part fills it evenly)", file=sys.stderr)
+
+
 def _probe_settings(settings, fields: dict):
     """The probe's settings (:func:`infill_density`): the foam's constant parameters, a field of one value
     everywhere counted as that parameter (``--field density=1`` is ``--density 1``, as a constant theta
@@ -206,7 +230,8 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     measured on the foam of the constant parameters (:func:`_probe_settings`).
     With ``density``, chosen cell or given, the foam knows what it fills
     (``Fill``), and its ``check`` over the part refuses a density field that
-    asks for more than the beads hold (:func:`check_fill`).
+    asks for more than the beads hold (:func:`check_fill`).  The foam, and its probe, are told the
+    bead spacing (:func:`with_spacing`).
     """
     reg = _registry()
     if name not in reg:
@@ -218,7 +243,7 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     settings = settings_from(settings_cls, merged)
     fields = fields or {}
     if density is None or "cell" not in known:
-        return foam_cls(settings, fields)
+        return with_spacing(foam_cls(settings, fields), spacing)
     given = "cell" in (params or {})
     # Like a slicer's infill density: the cell that gives this much sparse infill (density ~ 1/cell),
     # measured on the foam of the constant parameters (its fields that vary grade it from there; read
@@ -227,10 +252,23 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
     foam_cls(settings if given else probe, fields)      # parameters and fields refused before the probe
     if given:
         return with_fill(foam_cls(settings, fields), spacing)
-    got = measured_density(foam_cls(probe), spacing)
+    got = measured_density(with_spacing(foam_cls(probe), spacing), spacing)
     if got <= 0:
-        return foam_cls(settings, fields)
+        return with_spacing(foam_cls(settings, fields), spacing)
     cell = probe.cell * got / density
+    if not getattr(foam_cls, "scale_free", True):
+        # Its beads do not all scale with the cell (the k-nearest foam merges beams closer than half a
+        # bead spacing, a length in mm): probe again at the cell found, until it holds to 0.1%.
+        for _ in range(4):
+            if not 0 < cell <= MAX_CELL:
+                break
+            at = dataclasses.replace(probe, cell=float(f"{cell:.3f}"))
+            got = measured_density(with_spacing(foam_cls(at), spacing), spacing)
+            if got <= 0:
+                break
+            cell, was = at.cell * got / density, cell
+            if abs(cell - was) <= 1e-3 * was:
+                break
     if f"{cell:.3f}" != f"{min(cell, MAX_CELL):.3f}":
         # The foam's own check would say "cell = 1162.276 is out of range (mm, > 0)": say which
         # density is too low, and the least one whose cell a foam takes.
@@ -242,8 +280,17 @@ def make_foam(name: str, params: dict[str, str] | None = None, fields: dict | No
                         f"{least:g} (or give the cell: --cell)")
     merged["cell"] = f"{cell:.3f}"
     settings = settings_from(settings_cls, merged)
-    foam = foam_cls(settings, fields)
+    foam = with_spacing(foam_cls(settings, fields), spacing)
     foam.fill = Fill(density, int(level_of(probe.density, probe.levels)), True)
+    return foam
+
+
+def with_spacing(foam, spacing: float):
+    """``foam``, told the spacing (mm) of the beads it is printed with where it has a ``spacing``: the
+    k-nearest foam splits a beam at the nodes within half of it (``KNearestFoam.merge_tolerance``),
+    so that no stretch of line is laid twice."""
+    if hasattr(foam, "spacing"):
+        foam.spacing = float(spacing)
     return foam
 
 
@@ -252,10 +299,13 @@ def with_fill(foam, spacing: float = 0.4):
     apart (``Fill``: the probe of its constant parameters, :func:`measured_density`, scaled to its
     cell), so that its ``check`` refuses more than the beads hold (:func:`check_fill`): a slice's
     ``--cell``, a specimen's foam.  A foam without a cell is returned as it is."""
+    with_spacing(foam, spacing)
     if not hasattr(foam.settings, "cell"):
         return foam
     probe = _probe_settings(foam.settings, foam.fields)
-    got = measured_density(type(foam)(probe), spacing)
+    if not getattr(foam, "scale_free", True):           # probed at its own cell (make_foam)
+        probe = dataclasses.replace(probe, cell=foam.settings.cell)
+    got = measured_density(with_spacing(type(foam)(probe), spacing), spacing)
     if got > 0:
         foam.fill = Fill(got * probe.cell / foam.settings.cell, int(level_of(probe.density, probe.levels)), False)
     return foam

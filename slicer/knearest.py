@@ -35,9 +35,16 @@ Seed 003 ("Orthotropic k-nearest foams for additive manufacturing").
   finds beams of a layer not within layer height / tan theta* of the
   layer below.
 * §5.4 FFF printing: a 2D foam extruded vertically (each beam one filament
-  wide).  ``paths`` clips the beams of a layer to the region and chains them
-  into long polylines (Euler trails; at high-degree nodes the straightest
-  unused beam continues), each beam printed exactly once.
+  wide).  The graph's beams are printed as ``split_beams`` makes them: each
+  split at the nodes within half a bead spacing of its inside
+  (``merge_tolerance``) and pieces joining the same two nodes kept once, so
+  that an edge A-C beside A-B and B-C (B on A-C) or two near-collinear
+  neighbours do not lay one line two or three times.  ``paths`` clips those
+  beams to the region and chains them into long polylines (Euler trails; at
+  high-degree nodes the straightest unused beam continues), each stretch of
+  line printed exactly once.  3D foams (``beams``, for SLA/SLS meshes and
+  sections) keep the graph's beams: their capsules are united, so a beam
+  along another adds no material there.
 
 2D foams use one layer of coarse cells (iz = 0) and, of subdivided cells,
 only the bottom children (so one level makes 4x more sites, not 8x); the
@@ -57,10 +64,12 @@ from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
 from .fields import constant as constant_field
-from .foam import MAX_CELL, check_fill
+from .foam import MAX_CELL, check_fill, warn_cell_over_part
 from .graph import components, euler_trails
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
+BEAD_SPACING = 0.4               # mm: the bead spacing a foam assumes until told (foam.make_foam's default)
+SPLIT_ROUNDS = 4                 # rounds of splitting printed beams at nearby nodes (split_beams)
 MAX_WINDOW_CELLS = 16_000_000    # coarse cells of one block's site window
 FIELD_NAMES = ("density", "stretch", "stretch_v", "angle", "tilt", "roll")
 GRID_NAMES = ("cell", "levels", "seed")
@@ -331,6 +340,7 @@ class KNearestFoam:
 
     name = "knearest"
     pointwise = False              # its beams join the nodes of the region it fills (slicer.foam.Foam)
+    scale_free = False             # beams are merged within half a bead spacing, in mm (slicer.foam.make_foam)
 
     def __init__(self, settings: KNearestSettings | None = None, fields: dict | None = None):
         self.settings = settings or KNearestSettings()
@@ -352,11 +362,13 @@ class KNearestFoam:
         self.fill = None        # what it fills of a slicer's sparse region (foam.make_foam)
         self._checked = set()
         self._last = None       # (sites keys, fixed, metric, query, nbr) of the last block, reused when equal
-        self._last_paths = None  # (nbr of that graph, region WKB, drop, paths) of the last layer
+        self._last_paths = None  # (nbr of that graph, region WKB, drop, tolerance, paths) of the last layer
+        self._last_block = None  # ((box, settings, fields), Block) of the last block
+        self.spacing = BEAD_SPACING  # mm between the beads it is printed with (foam.with_spacing)
 
     def __getstate__(self):
         """Pickled (for ``slicer.layerpool``'s workers) without the caches of the last layer."""
-        return {**self.__dict__, "_last": None, "_last_paths": None}
+        return {**self.__dict__, "_last": None, "_last_paths": None, "_last_block": None}
 
     # ---- parameters ------------------------------------------------------
 
@@ -385,7 +397,13 @@ class KNearestFoam:
 
     def check(self, box) -> None:
         """Validate the settings and every field's range over box (x0, y0, z0, x1, y1, z1) (§4.1), and
-        what a slicer's foam fills where its density is highest (``slicer.foam.check_fill``)."""
+        what a slicer's foam fills where its density is highest (``slicer.foam.check_fill``).  The box is
+        the part's: a cell chosen for an infill density that is larger than the part is warned about
+        on stderr (``slicer.foam.warn_cell_over_part``)."""
+        self._check(box, part=True)
+
+    def _check(self, box, part: bool) -> None:
+        """:meth:`check`; ``part`` False for a block's own box (a layer's region: no warning)."""
         self.settings.validate()
         r = self._ranges(tuple(float(v) for v in box), clamp=False)
         allowed = {"density": (0.0, 1.0, "0..1"), "stretch": (1.0, MAX_STRETCH, f"h_u, 1..{MAX_STRETCH:g}"),
@@ -399,6 +417,8 @@ class KNearestFoam:
                     raise UserError(f"knearest foam: field '{name}' ranges {lo:g}..{hi:g} in the part, "
                                     f"outside the valid range {text}")
         check_fill(self, r["density"][1])
+        if part:
+            warn_cell_over_part(self, box)
         self._checked.add(tuple(box))
 
     def _metric(self, pts):
@@ -497,21 +517,28 @@ class KNearestFoam:
 
     # ---- blocks (§4.2) ---------------------------------------------------
 
-    def block(self, box) -> Block:
+    def block(self, box, grow: float = 0.0) -> Block:
         """Sites in box + 2 L_max and the k-nearest lists of the nodes in box + L_max (§4.2).
 
-        ``box`` (x0, y0, z0, x1, y1, z1) mm; for a 2D foam z0 is the layer's height.
+        ``box`` (x0, y0, z0, x1, y1, z1) mm; for a 2D foam z0 is the layer's height.  ``grow`` (mm)
+        widens the block by that much (the printed beams of a 2D layer: ``_printed_pairs``) once the
+        fields have been checked over ``box`` itself.
         """
         s = self.settings
         box = tuple(float(v) for v in box)
         if not all(box[a] <= box[a + 3] for a in range(3)):
             raise UserError(f"knearest foam: empty block {box} (give x0 <= x1, y0 <= y1, z0 <= z1)")
         if box not in self._checked:
-            self.check(box)
+            self._check(box, part=False)
         dim = s.dim
         zl = box[2]
         if dim == 2:
             box = (box[0], box[1], zl, box[3], box[4], zl)
+        if grow > 0:
+            box = _dilate(box, float(grow), dim)
+        memo = (box, self.settings, tuple((k, id(f)) for k, f in sorted(self.fields.items())))
+        if self._last_block is not None and self._last_block[0] == memo:
+            return self._last_block[1]          # the same block again (a layer's paths ask twice)
         lmax, scale = self._window(box)
         win = _dilate(box, 2 * lmax, dim)
         lo = np.floor(np.array(win[:3]) / s.cell).astype(np.int64)
@@ -550,8 +577,10 @@ class KNearestFoam:
         a = np.repeat(query.astype(np.int64), s.k)
         b = nbr.ravel().astype(np.int64)
         pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
-        return Block(box=box, reach=lmax, sites=st, pos=pos, fixed=fixed, metric=metric, wid=wid, scale=scale,
-                     query=query, nbr=nbr, pairs=pairs)
+        out = Block(box=box, reach=lmax, sites=st, pos=pos, fixed=fixed, metric=metric, wid=wid, scale=scale,
+                    query=query, nbr=nbr, pairs=pairs)
+        self._last_block = (memo, out)
+        return out
 
     def _knn(self, st, fixed, metric, wid, scale, query, shape):
         """k-nearest site indices (Q, k) of the query sites, in kernels/knearest.cl (§4.1, eqs. (4)-(5))."""
@@ -597,22 +626,62 @@ class KNearestFoam:
 
     # ---- FFF paths (§5.4) ------------------------------------------------
 
+    def merge_tolerance(self) -> float:
+        """mm: a node this close to the inside of a printed beam splits the beam there (§5.4,
+        ``split_beams``): half the bead spacing (``spacing``, which the slicer gives the foam), at
+        most a quarter of the coarse cell (so that what the splitting touches stays in a block's window)."""
+        return max(0.0, min(0.5 * float(self.spacing), 0.25 * self.settings.cell))
+
+    def _printed_pairs(self, z: float, bounds):
+        """(block, site-index pairs (P, 2)) of the printed beams of layer z (``split_beams``) whose
+        bounding boxes meet ``bounds`` (x0, y0, x1, y1).
+
+        A printed beam lies within g = SPLIT_ROUNDS x the tolerance of its graph edge, so the graph
+        edges split are those meeting the bounds grown by g, taken from the block of the bounds
+        grown by g, where every such edge is complete (both ends within L_max of it) and every node
+        within g of one is a site of the window (g <= cell < L_max): the printed beams of a place are
+        the same whatever the block (§4.2)."""
+        x0, y0, x1, y1 = (float(v) for v in bounds)
+        tol = self.merge_tolerance()
+        g = SPLIT_ROUNDS * tol
+        b = self.block((x0, y0, z, x1, y1, z), grow=g)
+        pr = b.pairs
+        pr = pr[_meets(b.pos[pr[:, 0], :2], b.pos[pr[:, 1], :2], (x0 - g, y0 - g, x1 + g, y1 + g))]
+        pr = split_beams(b.pos[:, :2], b.sites.key, pr, tol)
+        pr = pr[_meets(b.pos[pr[:, 0], :2], b.pos[pr[:, 1], :2], (x0, y0, x1, y1))]
+        return b, pr
+
+    def printed_edges(self, box) -> Edges:
+        """The beams of a 2D foam's layer as they are printed (§5.4; ``split_beams``) that meet the
+        closed box (x0, y0, z, x1, y1, z): every graph edge split at the nodes within
+        ``merge_tolerance`` of its inside, each stretch of line once.  Keyed by global site ids and
+        sorted like :meth:`edges`, and the same in any overlapping block."""
+        if self.settings.dim != 2:
+            raise UserError("knearest foam: printed beams are those of a 2D foam's layer (dim = 2)")
+        box = tuple(float(v) for v in box)
+        b, pr = self._printed_pairs(box[2], (box[0], box[1], box[3], box[4]))
+        lines = shapely.linestrings(np.stack([b.pos[pr[:, 0], :2], b.pos[pr[:, 1], :2]], axis=1))
+        pr = pr[shapely.intersects(lines, shapely.box(box[0], box[1], box[3], box[4]))]
+        keys = b.sites.key[pr]
+        flip = keys[:, 0] > keys[:, 1]
+        pr = np.where(flip[:, None], pr[:, ::-1], pr)
+        keys = b.sites.key[pr]
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        pr, keys = pr[order], keys[order]
+        return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
+
     def _pieces(self, z: float, region):
-        """Beams of layer z clipped to region (§5.4): segments (P, 2, 2) mm, vertex ids (P, 2), and per vertex:
-        on the region's boundary, its node's site key (-1 for a cut end), whether it is a graph node."""
+        """Printed beams of layer z (``_printed_pairs``) clipped to region (§5.4): segments (P, 2, 2) mm, vertex
+        ids (P, 2), and per vertex: on the region's boundary, its node's site key (-1 for a cut end), whether
+        it is a graph node."""
         if self.settings.dim != 2:
             raise UserError("knearest foam: FFF layers need a 2D foam (dim = 2, extruded vertically, seed 003 §5.4); "
                             "3D foams are not sliced into layers yet")
         if region is None or region.is_empty:
             raise UserError("knearest foam: the region to fill is empty")
-        x0, y0, x1, y1 = region.bounds
-        b = self.block((x0, y0, z, x1, y1, z))
-        pr = b.pairs
+        # The printed beams (split at the nodes on them, each stretch once) that may meet the region.
+        b, pr = self._printed_pairs(z, region.bounds)
         pa, pb = b.pos[pr[:, 0], :2], b.pos[pr[:, 1], :2]
-        # Beams entirely outside the region's box cannot meet the region.
-        out = ((np.maximum(pa[:, 0], pb[:, 0]) < x0) | (np.minimum(pa[:, 0], pb[:, 0]) > x1)
-               | (np.maximum(pa[:, 1], pb[:, 1]) < y0) | (np.minimum(pa[:, 1], pb[:, 1]) > y1))
-        pr, pa, pb = pr[~out], pa[~out], pb[~out]
         pts = np.stack([pa, pb], axis=1).reshape(-1, 2)
         ids = np.repeat(np.arange(len(pr)), 2)
         pieces = clip_polylines(pts, ids, region)
@@ -662,8 +731,9 @@ class KNearestFoam:
     def connectivity(self, z: float | None = None, region=None, box=None, drop: bool = False):
         """Components not attached to the region boundary (§4.1 "Connectivity"; per layer for 2D).
 
-        2D: ``z`` and a shapely ``region``; the beams are clipped to it and a
-        component is attached when it reaches the region's boundary.  3D:
+        2D: ``z`` and a shapely ``region``; the printed beams (``split_beams``: a
+        node on a beam joins it) are clipped to it and a component is attached
+        when it reaches the region's boundary.  3D:
         ``box`` (x0, y0, z0, x1, y1, z1); a component is attached when one of
         its edges leaves the box.  Returns a :class:`Connectivity`; with
         ``drop`` (2D) also the layer's paths without the detached components.
@@ -876,26 +946,29 @@ class KNearestFoam:
     def paths(self, z: float, region) -> list[np.ndarray]:
         """Deposition polylines (N, 2) in mm inside ``region`` at height z (Foam interface, §5.4).
 
-        The layer's beams, clipped to the region and chained into Euler trails:
-        each beam exactly once, as few extrusion starts as the odd-degree
-        vertices allow (one per pair, per component), the straightest unused
-        beam continuing at each node.  ``drop_islands`` = 1 leaves out the
+        The layer's printed beams (``split_beams``: split at the nodes within
+        ``merge_tolerance`` of them, each stretch of line once), clipped to the
+        region and chained into Euler trails: each printed beam exactly once,
+        as few extrusion starts as the odd-degree vertices allow (one per pair,
+        per component), the straightest unused beam continuing at each node.  ``drop_islands`` = 1 leaves out the
         components not attached to the region's boundary.
         """
         if self.settings.dim == 2 and region is not None and not region.is_empty:
             # The same graph (the k-nearest lists were reused) and the same region: the same paths.
             x0, y0, x1, y1 = region.bounds
-            nbr = self.block((x0, y0, z, x1, y1, z)).nbr
+            tol = self.merge_tolerance()
+            nbr = self.block((x0, y0, z, x1, y1, z), grow=SPLIT_ROUNDS * tol).nbr
             wkb = shapely.to_wkb(region)
             c = self._last_paths
-            if c is not None and c[0] is nbr and c[1] == wkb and c[2] == self.settings.drop_islands:
-                return [p.copy() for p in c[3]]
+            if (c is not None and c[0] is nbr and c[1] == wkb and c[2] == self.settings.drop_islands
+                    and c[3] == tol):
+                return [p.copy() for p in c[4]]
         if self.settings.drop_islands:
             out = self.connectivity(z, region, drop=True)[1]
         else:
             segs, vid, bnd, _, _ = self._pieces(z, region)
             out = euler_trails(list(segs), vid, len(bnd))
-        self._last_paths = (nbr, wkb, self.settings.drop_islands, [p.copy() for p in out])
+        self._last_paths = (nbr, wkb, self.settings.drop_islands, tol, [p.copy() for p in out])
         return out
 
     def describe(self) -> dict:
@@ -949,3 +1022,81 @@ def _edges_touching(b: Block, box, dim) -> Edges:
     return Edges(keys=keys, a=b.pos[pr[:, 0]], b=b.pos[pr[:, 1]])
 
 
+def _meets(pa, pb, bounds):
+    """Segments (pa, pb) (S, 2) whose bounding boxes meet the closed box (x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = bounds
+    return ~((np.maximum(pa[:, 0], pb[:, 0]) < x0) | (np.minimum(pa[:, 0], pb[:, 0]) > x1)
+             | (np.maximum(pa[:, 1], pb[:, 1]) < y0) | (np.minimum(pa[:, 1], pb[:, 1]) > y1))
+
+
+def split_beams(xy, key, pairs, tol: float, rounds: int = SPLIT_ROUNDS) -> np.ndarray:
+    """The beams ``pairs`` (E, 2) (indices into the nodes ``xy`` (N, 2) mm, global ``key`` (N,)) as
+    printed (§5.4, each beam one filament wide): (P, 2) index pairs, i < j, unique and sorted.
+
+    Every beam is split at the nodes within ``tol`` of its inside (projecting strictly between its
+    ends, and nearer to each end than the beam is long, so that every piece is shorter than its beam
+    and two beams to nodes nearer than tol to each other do not split each other in turn), in their
+    order along it; then the pieces are split again the same way, ``rounds`` times in all; pieces
+    joining the same two nodes are one.  An edge A-C beside A-B and B-C with B on A-C
+    becomes A-B and B-C once each, and a short beam leaving a node at a small angle to a longer one
+    (its far node within tol of the longer) is printed once.  The union of the beams is the same
+    lines within rounds x tol, and every node the beams joined stays joined.
+
+    Each beam's pieces depend on the beam and the nodes near it alone (the arithmetic runs from the
+    end of the smaller global key, elementwise in numpy): the same in any block that holds the beam
+    and every node within rounds x tol of it.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if not (tol > 0 and len(pairs) and rounds > 0):
+        return pairs
+    xy = np.asarray(xy, dtype=np.float64)
+    key = np.asarray(key)
+    near = rounds * tol
+    lo = np.minimum(xy[pairs[:, 0]], xy[pairs[:, 1]]).min(axis=0) - near
+    hi = np.maximum(xy[pairs[:, 0]], xy[pairs[:, 1]]).max(axis=0) + near
+    cand = np.flatnonzero(np.all((xy >= lo) & (xy <= hi), axis=1))
+    tree = shapely.STRtree(shapely.points(xy[cand]))
+    flip = key[pairs[:, 0]] > key[pairs[:, 1]]
+    todo = np.where(flip[:, None], pairs[:, ::-1], pairs)          # from the smaller key
+    done = []
+    for _ in range(rounds):
+        if not len(todo):
+            break
+        a, b = todo[:, 0], todo[:, 1]
+        lines = shapely.linestrings(np.stack([xy[a], xy[b]], axis=1))
+        ei, ni = tree.query(lines, predicate="dwithin", distance=tol * (1.0 + 1e-6) + 1e-9)
+        ni = cand[ni]
+        pa = xy[a[ei]]
+        dx, dy = xy[b[ei], 0] - pa[:, 0], xy[b[ei], 1] - pa[:, 1]
+        qx, qy = xy[ni, 0] - pa[:, 0], xy[ni, 1] - pa[:, 1]
+        dot = qx * dx + qy * dy
+        len2 = dx * dx + dy * dy
+        cross = qx * dy - qy * dx
+        rx, ry = qx - dx, qy - dy
+        hit = ((ni != a[ei]) & (ni != b[ei]) & (dot > 0) & (dot < len2) & (cross * cross <= tol * tol * len2)
+               & (qx * qx + qy * qy < len2) & (rx * rx + ry * ry < len2))
+        split = np.zeros(len(todo), bool)
+        split[ei[hit]] = True
+        done.append(todo[~split])
+        if not split.any():
+            todo = todo[:0]
+            break
+        s_idx = np.flatnonzero(split)
+        edge = np.concatenate([ei[hit], s_idx, s_idx])
+        node = np.concatenate([ni[hit], a[s_idx], b[s_idx]])
+        t = np.concatenate([dot[hit] / len2[hit], np.zeros(len(s_idx)), np.ones(len(s_idx))])
+        order = np.lexsort((key[node], t, edge))
+        edge, node = edge[order], node[order]
+        same = edge[1:] == edge[:-1]
+        sub = np.stack([node[:-1][same], node[1:][same]], axis=1)
+        sflip = key[sub[:, 0]] > key[sub[:, 1]]
+        todo = _unique_pairs(np.where(sflip[:, None], sub[:, ::-1], sub), len(xy))
+    done.append(todo)
+    out = np.concatenate(done)
+    return _unique_pairs(np.sort(out, axis=1), len(xy))
+
+
+def _unique_pairs(p, n: int) -> np.ndarray:
+    """The unique rows of (E, 2) indices below n, sorted (as ``np.unique(p, axis=0)``, by one int64 key)."""
+    code = np.unique(p[:, 0].astype(np.int64) * n + p[:, 1])
+    return np.stack([code // n, code % n], axis=1)

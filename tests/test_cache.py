@@ -33,10 +33,12 @@ def test_a_foams_density_is_measured_once_and_read_back_after(counted, tmp_path)
     (kept,) = (tmp_path / "foamslicer" / "density").iterdir()
     assert kept.suffix == ".txt" and float(kept.read_text()) > 0
     foam.make_foam("cone", {"label": "0.2", "mu": "0.4"}, density=0.2)       # another foam: measured
-    foam.make_foam("knearest", {}, density=0.2)
-    assert len(counted) == 3
+    foam.make_foam("knearest", {}, density=0.2)                # probed again at the cells it finds (not scale-free)
+    assert len(counted) == 5
     foam.make_foam("cone", {"label": "0.2"}, density=0.3)       # another density, the same probe
-    assert len(counted) == 3
+    assert len(counted) == 5
+    foam.make_foam("knearest", {}, density=0.2)                # every probe of it read back
+    assert len(counted) == 5
 
 
 def test_a_changed_slicer_does_not_read_an_old_density(counted, monkeypatch):

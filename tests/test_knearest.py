@@ -240,7 +240,7 @@ def test_uniform_density_stays_connected_up_to_stretch_80(stretch, angle):
     foam = KNearestFoam(KNearestSettings(stretch=stretch, angle=angle, levels=0, seed=int(stretch * 7)))
     region = shapely.box(0, 0, 64, 64)                     # 32 x 32 cells of 2 mm
     rep = foam.connectivity(0.0, region)
-    assert rep.ok and rep.beams > 2000
+    assert rep.ok and rep.beams > 1500                     # printed pieces: collinear beams merged (§5.4)
     e = foam.edges((0, 0, 0, 64, 64, 0))
     longest = e.lengths().max() / 64.0
     assert longest < 0.75                                  # the paper measured 0.7 at h_u = 80
@@ -324,32 +324,262 @@ def _segset(segs):
     return sorted(out)
 
 
-def test_paths_print_each_beam_once_inside_the_region():
+def brute_split(keys, where, tol, rounds=4):
+    """Independently of ``knearest.split_beams``: each edge (global keys) split at every node (``where``:
+    key -> position) within tol of its inside and nearer to both ends than the edge is long, in their
+    order along it, ``rounds`` times; the set of key pairs (smaller first)."""
+    nk = np.array(sorted(where))
+    npos = np.array([where[k][:2] for k in nk], dtype=float)
+    todo, done = {tuple(sorted((int(a), int(b)))) for a, b in keys}, set()
+    for _ in range(rounds):
+        nxt = set()
+        for ka, kb in todo:
+            a, b = np.asarray(where[ka][:2], float), np.asarray(where[kb][:2], float)
+            d = b - a
+            t = (npos - a) @ d / (d @ d)
+            off = np.abs((npos[:, 0] - a[0]) * d[1] - (npos[:, 1] - a[1]) * d[0]) / math.hypot(*d)
+            near_a, near_b = np.hypot(*(npos - a).T) < math.hypot(*d), np.hypot(*(npos - b).T) < math.hypot(*d)
+            on = (t > 0) & (t < 1) & (off <= tol) & (nk != ka) & (nk != kb) & near_a & near_b
+            if not on.any():
+                done.add((ka, kb))
+                continue
+            chain = [ka, *nk[on][np.argsort(t[on], kind="stable")].tolist(), kb]
+            nxt |= {tuple(sorted((int(x), int(y)))) for x, y in zip(chain[:-1], chain[1:])}
+        todo = nxt
+    return done | todo
+
+
+def test_paths_print_each_stretch_once_inside_the_region():
     region = shapely.Polygon([(0, 0), (40, 0), (40, 30), (20, 30), (20, 15), (0, 15)]).difference(
         shapely.Point(30, 12).buffer(5))
     foam = KNearestFoam(KNearestSettings(stretch=3.0, angle=25.0, seed=8))
+    tol = foam.merge_tolerance()
+    assert tol == 0.2                                      # half the 0.4 mm bead spacing a foam assumes
     paths = foam.paths(0.4, region)
     fat = region.buffer(1e-6)
     for p in paths:
         assert p.shape[1] == 2 and len(p) >= 2
         assert fat.covers(shapely.LineString(p))
     got = _segset([(p[i], p[i + 1]) for p in paths for i in range(len(p) - 1)])
-    # Independently: every edge that can meet the region, each clipped on its own.
+    # Independently: every edge that can meet the region split at the nodes on it (a brute force over
+    # all nodes near the region), each piece once, each clipped on its own.
     reach = foam.block((0, 0, 0.4, 40, 30, 0.4)).reach
-    e = foam.edges((-reach, -reach, 0.4, 40 + reach, 30 + reach, 0.4))
+    e = foam.edges((-reach - 1, -reach - 1, 0.4, 41 + reach, 31 + reach, 0.4))
+    where = {int(k): p for ks, pa, pb in zip(e.keys, e.a, e.b) for k, p in zip(ks, (pa, pb))}
+    near = region.buffer(reach)
+    keys = [k for k, a, b in zip(e.keys, e.a, e.b) if near.intersects(shapely.LineString([a[:2], b[:2]]))]
     want = []
-    for a, b in zip(e.a[:, :2], e.b[:, :2]):
-        cut = shapely.intersection(shapely.LineString([a, b]), region)
+    for ka, kb in brute_split(keys, where, tol):
+        cut = shapely.intersection(shapely.LineString([where[ka][:2], where[kb][:2]]), region)
         for g in shapely.get_parts(cut):
             if g.geom_type == "LineString" and g.length > 0:
                 c = np.asarray(g.coords)
                 want.extend((c[i], c[i + 1]) for i in range(len(c) - 1))
+    raw = float(shapely.length(shapely.intersection(shapely.linestrings(np.stack([e.a[:, :2], e.b[:, :2]], 1)),
+                                                    region)).sum())
     want = _segset(want)
-    assert got == want and len(got) > 500                 # every beam, exactly once
+    assert got == want and len(got) > 500                 # every stretch of beam, exactly once
+    length = sum(math.dist(a, b) for a, b in got)
+    assert length < raw - 10                              # nodes lay on beams: they were split, and merged
     # Chaining: far fewer extrusion starts than beams; never more than the odd-degree bound.
     assert len(paths) * 4 < len(want)
     again = KNearestFoam(KNearestSettings(stretch=3.0, angle=25.0, seed=8)).paths(0.4, region)
     assert len(again) == len(paths) and all(np.array_equal(a, b) for a, b in zip(paths, again))   # deterministic
+
+
+# The tester's layers (seed 003 §5.4 "each beam is exactly one filament wide"): stretch 8 with the cell
+# --infill-density 0.5 gives inside a 40 mm box, and the seed003-sheet specimen's (108 x 18 mm, --cell 4).
+LAYERS = {"box40-s8": (KNearestSettings(stretch=8.0, cell=5.103), (1.0, 1.0, 39.0, 39.0)),
+          "sheet-s8": (KNearestSettings(stretch=8.0, cell=4.0), (1.0, 1.0, 107.0, 17.0))}
+
+
+def _segments(paths):
+    return np.concatenate([np.stack([p[:-1], p[1:]], axis=1) for p in paths if len(p) > 1])
+
+
+def _clipped_edges(foam, z, region):
+    """The graph's edges that meet the region, each clipped on its own (as printed before beams were merged)."""
+    x0, y0, x1, y1 = region.bounds
+    r = foam.block((x0, y0, z, x1, y1, z)).reach
+    e = foam.edges((x0 - r, y0 - r, z, x1 + r, y1 + r, z))
+    out = []
+    for g in shapely.get_parts(shapely.intersection(shapely.linestrings(np.stack([e.a[:, :2], e.b[:, :2]], 1)),
+                                                    region)):
+        for h in shapely.get_parts(g) if g.geom_type == "MultiLineString" else [g]:
+            if h.geom_type == "LineString" and h.length > 0:
+                c = np.asarray(h.coords)
+                out.extend(np.stack([c[:-1], c[1:]], axis=1))
+    return np.array(out), e
+
+
+def _laid_twice(segs, nodes, tol):
+    """What of a layer's segments (S, 2, 2) lies on one line twice (within a hair less than tol): the length of
+    the segments between two nodes, longer than a bead (2 tol), that lie wholly within tol of another segment
+    (an edge A-C along A-B, a beam printed twice), and the (segment, node) pairs with the node within tol of
+    the segment's inside and farther than tol from its ends (A-C passing over B; a node within tol of an
+    end is at that end, bead-wise: nodes that close meet in one blob)."""
+    t = 0.999 * tol
+    lines = shapely.linestrings(segs)
+    i, j = shapely.STRtree(lines).query(lines, predicate="dwithin", distance=t)
+    i, j = i[i != j], j[i != j]
+    known = {tuple(p) for p in np.round(nodes, 9)}
+    isnode = np.array([tuple(a) in known and tuple(b) in known for a, b in np.round(segs, 9)])
+    isnode &= np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1) > 2 * tol
+    along = ((shapely.distance(shapely.points(segs[i, 0]), lines[j]) <= t)
+             & (shapely.distance(shapely.points(segs[i, 1]), lines[j]) <= t) & isnode[i])
+    twice = np.unique(i[along])
+    length = float(np.linalg.norm(segs[twice, 1] - segs[twice, 0], axis=1).sum())
+    si, ni = shapely.STRtree(shapely.points(nodes)).query(lines, predicate="dwithin", distance=t)
+    a, b, p = segs[si, 0], segs[si, 1], nodes[ni]
+    d = b - a
+    u = np.sum((p - a) * d, axis=1) / np.sum(d * d, axis=1)
+    away = (np.linalg.norm(p - a, axis=1) > tol) & (np.linalg.norm(p - b, axis=1) > tol)
+    return length, int(np.sum((u > 0) & (u < 1) & away))
+
+
+@pytest.mark.parametrize("case", sorted(LAYERS))
+def test_a_layer_lays_no_stretch_of_line_twice(case):
+    """The tester's layers: no beam lies along another and none passes over a node; before, A-C was
+    printed beside A-B and B-C (B on A-C), and near-collinear neighbours on one line, 2-3 beads deep."""
+    st, box = LAYERS[case]
+    foam, region = KNearestFoam(st), shapely.box(*box)
+    tol = foam.merge_tolerance()
+    nodes = foam.block((box[0], box[1], 0.2, box[2], box[3], 0.2)).pos[:, :2]
+    segs = _segments(foam.paths(0.2, region))
+    assert _laid_twice(segs, nodes, tol) == (0.0, 0)
+    # The graph itself does lay them: what the printed layer no longer does.
+    raw, _ = _clipped_edges(foam, 0.2, region)
+    length, over = _laid_twice(raw, nodes, tol)
+    assert length > 50 and over > 5
+    # The beads (0.45 mm) cover more of the layer per mm of filament than the graph's would.
+    w = 0.45
+
+    def cover(s):
+        area = shapely.union_all(shapely.buffer(shapely.linestrings(s), w / 2, cap_style="flat")).area
+        return area / (np.linalg.norm(s[:, 1] - s[:, 0], axis=1).sum() * w)
+    assert cover(segs) > cover(raw) + 0.02
+
+
+@pytest.mark.parametrize("case", sorted(LAYERS))
+def test_printed_beams_keep_the_lines_and_the_connectivity(case):
+    """Splitting and merging moves no line by more than SPLIT_ROUNDS x the tolerance, keeps every node
+    of the region and the same connected components, and lays less filament (each stretch once)."""
+    from slicer.graph import components
+    from slicer.knearest import SPLIT_ROUNDS
+
+    st, box = LAYERS[case]
+    foam, region = KNearestFoam(st), shapely.box(*box)
+    tol = foam.merge_tolerance()
+    segs = _segments(foam.paths(0.2, region))
+    raw, e = _clipped_edges(foam, 0.2, region)
+
+    def partition(s):
+        u, inv = np.unique(np.round(s.reshape(-1, 2), 9), axis=0, return_inverse=True)
+        lab = components(len(u), inv.reshape(-1, 2))
+        return {tuple(p): int(c) for p, c in zip(u, lab)}
+    nodes = np.unique(np.round(np.concatenate([e.a[:, :2], e.b[:, :2]]), 9), axis=0)
+    nodes = [tuple(n) for n in nodes if region.contains(shapely.Point(n))]
+    before, after = partition(raw), partition(segs)
+    assert len(nodes) > 50 and all(n in after for n in nodes)
+    pairs = {(before[n], after[n]) for n in nodes}
+    assert len(pairs) == len({a for a, _ in pairs}) == len({b for _, b in pairs})      # the same components
+    length = lambda s: float(np.linalg.norm(s[:, 1] - s[:, 0], axis=1).sum())
+    assert length(segs) < 0.97 * length(raw)
+    # The same lines within SPLIT_ROUNDS x tol (unclipped: near the boundary a line may move out of the region).
+    x0, y0, x1, y1 = box
+    pe = foam.printed_edges((x0, y0, 0.2, x1, y1, 0.2))
+    printed = shapely.union_all(shapely.linestrings(np.stack([pe.a[:, :2], pe.b[:, :2]], 1)))
+    graph = shapely.union_all(shapely.linestrings(np.stack([e.a[:, :2], e.b[:, :2]], 1)))
+    g = SPLIT_ROUNDS * tol + 1e-6
+    assert shapely.covers(graph.buffer(g), printed)
+    assert shapely.covers(printed.buffer(g), shapely.intersection(graph, region))
+
+
+def test_printed_beams_are_the_same_whatever_the_block():
+    """§4.2 / Fig. 7 for the printed beams: two overlapping boxes give the same beams in their overlap,
+    fields that change the blocks' reach included, and paths of overlapping regions agree inside both."""
+    for sts, fl in [(KNearestSettings(stretch=8.0, cell=4.0, seed=5), {}),
+                   (KNearestSettings(seed=11, stretch=4.0),
+                    {"angle": fields.Linear((0, 0, 0), (30, 30, 0), [0.0, 120.0]),
+                     "density": fields.Radial((15, 15, 0), 15.0, [1.0, 0.0], axis="z")})]:
+        a = KNearestFoam(sts, fl).printed_edges((0, 0, 0.3, 20, 17, 0.3))
+        b = KNearestFoam(sts, fl).printed_edges((7, 5, 0.3, 30, 30, 0.3))
+        ov = shapely.box(7, 5, 20, 17)
+
+        def meeting(e):
+            lines = shapely.linestrings(np.stack([e.a[:, :2], e.b[:, :2]], 1))
+            return {(int(x), int(y)) for x, y in e.keys[shapely.intersects(lines, ov)]}
+        assert meeting(a) == meeting(b) and len(meeting(a)) > 30
+        # And what is printed of two regions, inside both.
+        f = KNearestFoam(sts, fl)
+        pa, pb = f.paths(0.3, shapely.box(0, 0, 20, 17)), f.paths(0.3, shapely.box(7, 5, 30, 30))
+        inner = shapely.box(7.5, 5.5, 19.5, 16.5)
+
+        def inside(paths):
+            cut = shapely.intersection(shapely.linestrings(_segments(paths)), inner)
+            return _segset([tuple(map(tuple, np.asarray(g.coords))) for g in shapely.get_parts(cut)
+                            if g.geom_type == "LineString" and g.length > 1e-9])
+        assert inside(pa) == inside(pb)
+        nodes = f.block((0, 0, 0.3, 30, 30, 0.3)).pos[:, :2]
+        assert _laid_twice(_segments(pa), nodes, f.merge_tolerance()) == (0.0, 0)
+
+
+def test_printed_beams_are_deterministic():
+    """split_beams gives the same beams (by global key) whatever the order of the pairs and of the sites
+    (blocks number their sites differently), and a fresh foam the same paths, bit for bit."""
+    from slicer.knearest import split_beams
+
+    st, box = LAYERS["box40-s8"]
+    foam = KNearestFoam(st)
+    b = foam.block((box[0], box[1], 0.2, box[2], box[3], 0.2))
+    xy, key, pr = b.pos[:, :2], b.sites.key, b.pairs
+    one = split_beams(xy, key, pr, 0.2)
+    assert len(one) < len(pr)                              # collinear beams were merged
+    rng = np.random.default_rng(1)
+    perm = rng.permutation(len(xy))                        # site i of the other numbering is perm[i]
+    back = np.argsort(perm)
+    pr2 = back[pr][rng.permutation(len(pr))]
+    pr2[::2] = pr2[::2, ::-1]
+    two = split_beams(xy[perm], key[perm], pr2, 0.2)
+    ks = lambda p, k: {tuple(sorted((int(k[x]), int(k[y])))) for x, y in p}
+    assert ks(one, key) == ks(two, key[perm])
+    paths = foam.paths(0.2, shapely.box(*box))
+    again = KNearestFoam(st).paths(0.2, shapely.box(*box))
+    assert len(paths) == len(again) and all(np.array_equal(p, q) for p, q in zip(paths, again))
+
+
+def test_the_fill_measured_counts_each_stretch_once(tmp_path, monkeypatch):
+    """--infill-density picks the cell from the printed paths (each stretch once), probed at the cell it
+    finds (the merging tolerance is in mm): a 40 mm layer gets the fill asked for, less than the graph's
+    raw length would have given; and a cell larger than the part says so on stderr."""
+    from slicer.foam import make_foam
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    spacing = 0.407                                        # the slicer's 0.45 mm beads at 0.2 mm layers
+    foam = make_foam("knearest", {"stretch": "8"}, density=0.5, spacing=spacing)
+    assert foam.spacing == spacing and foam.merge_tolerance() == spacing / 2
+    region = shapely.box(0, 0, 60, 60)
+    fill = lambda s: float(np.linalg.norm(s[:, 1] - s[:, 0], axis=1).sum()) * spacing / region.area
+    got = fill(_segments(foam.paths(0.2, region)))
+    assert abs(got - 0.5) < 0.03
+    raw, _ = _clipped_edges(foam, 0.2, region)
+    assert fill(raw) > got + 0.02
+
+
+def test_a_cell_larger_than_the_part_is_warned_about(tmp_path, monkeypatch, capsys):
+    from slicer.foam import make_foam
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    big = make_foam("knearest", {"stretch": "8"}, density=0.05, spacing=0.407)
+    capsys.readouterr()
+    big.check((0.0, 0.0, 0.0, 40.0, 40.0, 10.0))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "larger than the part (40 x 40 mm)" in err[0]
+    assert f"cell {big.settings.cell:g} mm chosen for 5% sparse infill" in err[0]
+    big.paths(0.2, shapely.box(1, 1, 39, 39))              # a layer's own block says nothing
+    assert capsys.readouterr().err == ""
+    make_foam("knearest", {"stretch": "8"}, density=0.5, spacing=0.407).check((0.0, 0.0, 0.0, 40.0, 40.0, 10.0))
+    assert capsys.readouterr().err == ""
 
 
 def test_layers_repeat_the_graph_unless_a_field_varies_with_z():
