@@ -34,8 +34,10 @@ linear region is the linear elastic region before the maximum stress: the steepe
 line fits within a tolerance (RMS residual of the stress; by default 1.1 x the noise estimated
 from the data's second differences, at least half the data's resolution) and that carries a
 meaningful part of the load, grown into the longest window around it that still fits
-(:func:`_auto_window`).  Slack, plateaus and the data after a break are thus passed over, and a
-modulus whose line is ~flat is refused rather than stored.  ISO 527-1's fixed strain interval
+(:func:`_auto_window`; its running sums start afresh in blocks, :func:`_windows`, so that they keep
+their precision at any length or strain offset, and the seed and the window found are checked with
+a direct fit, a window it does not bear out refused).  Slack, plateaus and the data after a break
+are thus passed over, and a modulus whose line is ~flat is refused rather than stored.  ISO 527-1's fixed strain interval
 (0.05 % to 0.25 %) is not the default: crosshead strain and the toe of printed specimens often
 reach past it; give it as a strain window where an extensometer measured the strain.
 :func:`relative_ratios` gives the seeds' relative stiffness (each sample over the series mean,
@@ -396,26 +398,112 @@ def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):
     return strain, stress, ext
 
 
-def _prefix_sums(x, y):
-    """Running sums for :func:`_windows`: of 1, x, y, x², xy, y², and the count of changes of x."""
-    sums = [np.concatenate([[0.0], np.cumsum(v)]) for v in (np.ones_like(x), x, y, x * x, x * y, y * y)]
-    return sums, np.concatenate([[0], np.cumsum(np.diff(x) != 0)])
+_EPS = float(np.finfo(np.float64).eps)
+_CHUNK = 1 << 16          # samples a step of :func:`_windows` works on
+_RESOLVE = 1e3 * _EPS     # a window whose RMS spread of strain is below this share of the strain is no line
 
 
-def _windows(pre, L):
-    """Slope and RMS residual of the least-squares line over every window of L samples, from
-    :func:`_prefix_sums`; the RMS is infinite for a window whose x never changes (the sums'
-    rounding would fit a line there)."""
-    sums, moves = pre
-    n, sx, sy, sxx, sxy, syy = (c[L:] - c[:-L] for c in sums)
-    still = moves[L - 1:] == moves[:len(moves) - L + 1]
-    vx = sxx - sx * sx / n
-    cxy = sxy - sx * sy / n
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ok = (vx > 0) & ~still
-        slope = np.where(ok, cxy / vx, 0.0)
-        sse = np.where(ok, np.maximum(syy - sy * sy / n - cxy * slope, 0.0), np.inf)
-    return slope, np.sqrt(sse / L)
+def _block(L, n):
+    """The block size for windows of L samples in a curve of n: 16 to 64 times L (a power of two,
+    evened out so that the last block is nearly full), or the whole curve; a window's sums then
+    carry the rounding of at most 64³ times its own spread of x."""
+    B = 1 << max(4, math.ceil(math.log2(32 * L)))
+    return n if B >= n else -(-n // -(-n // B))
+
+
+def _moves(x):
+    """The running count of the changes of x (at sample i, up to it): a window whose count does not
+    change holds one x."""
+    return np.concatenate([[0], np.cumsum(np.diff(x) != 0)])
+
+
+def _block_sums(x, y, B, moves, buf=None):
+    """Sums for :func:`_windows`: the curve cut into blocks of B samples, each block's x and y taken
+    from its first sample (its origin) and summed from its start (running sums before each sample of
+    dx, dy, dx², dx·dy, dy²), so no sum holds more than a block's spread; with the origins and
+    ``moves`` (:func:`_moves` of x).  ``buf``, where big enough, holds the sums (one buffer for all
+    the block sizes of a fit: fresh memory is slow to fault in)."""
+    n = len(x)
+    nb, full = -(-n // B), n // B
+    size = 5 * nb * (B + 1)
+    S = (buf[:size] if buf is not None and len(buf) >= size else np.empty(size)).reshape(5, nb, B + 1)
+    S[:, :, 0] = 0.0
+    d = S[:, :, 1:]
+    for k, v in ((0, x), (1, y)):
+        if full:
+            blocks = v[:full * B].reshape(full, B)
+            np.subtract(blocks, blocks[:, :1], out=d[k, :full])
+        if full < nb:                                  # the last block, padded (no window reaches the padding)
+            rest = v[full * B:] - v[full * B]
+            d[k, full, :len(rest)], d[k, full, len(rest):] = rest, rest[-1]
+    for k, (i, j) in enumerate(((0, 0), (0, 1), (1, 1)), 2):
+        np.multiply(d[i], d[j], out=d[k])
+    for k in range(5):
+        np.cumsum(d[k], axis=1, out=d[k])
+    return S, x[::B].copy(), y[::B].copy(), n, moves, float(np.abs(x).max())
+
+
+def _windows(sums, L):
+    """Slope and RMS residual of the least-squares line over every window of L samples (every start
+    at once), from :func:`_block_sums` (blocks of at least L samples).
+
+    A window inside a block is the difference of two of its running sums; one that reaches into the
+    next block adds that block's first samples, moved onto the first block's origin.  The sums are
+    thus of the window's own scale, whatever the length of the curve or the size of its strain
+    (running sums over the whole curve are not: at 1 M samples the sum of x² reaches ~800 while a
+    10-sample window's spread of x is ~2e-13, below double precision, and thousands of windows got an
+    RMS of exactly 0).  The RMS is infinite for a window whose x never changes, whose spread of x is
+    not above its sums' worst-case rounding (8 L eps times their scale), or whose RMS spread of x is
+    within ``_RESOLVE`` of the strain's size: no line is known there."""
+    S, cx, cy, n, moves, xmax = sums
+    nb, B = S.shape[1], S.shape[2] - 1
+    w, K = n - L + 1, B - L + 1                        # windows; starts in a block whose window stays in it
+    slope, rms = np.empty(w), np.empty(w)
+    floor = L * (_RESOLVE * xmax) ** 2
+    per = max(1, _CHUNK // B)                          # a step's arrays stay in the cache:
+    steps = ([(b, min(nb, b + per), 0, B) for b in range(0, nb, per)] if B <= _CHUNK else   # whole blocks
+             [(b, b + 1, c, min(B, c + _CHUNK)) for b in range(nb) for c in range(0, B, _CHUNK)])  # or parts
+    for b0, b1, c0, c1 in steps:                       # blocks b0..b1-1, starts c0..c1-1 in them
+        a0, a1 = b0 * B + c0, min(w, (b1 - 1) * B + c1)
+        if a0 >= w:
+            break
+        Q = np.empty((5, b1 - b0, c1 - c0))            # the windows' sums of dx, dy, dx², dx·dy, dy²
+        Z = np.empty((b1 - b0, c1 - c0))               # the scale of the running sums of dx² behind each
+        kw = max(0, min(c1, K) - c0)                   # windows inside their block
+        if kw:
+            np.subtract(S[:, b0:b1, c0 + L:c0 + kw + L], S[:, b0:b1, c0:c0 + kw], out=Q[:, :, :kw])
+            Z[:, :kw] = S[2, b0:b1, c0 + L:c0 + kw + L]
+        if kw < c1 - c0:                               # windows reaching h samples into the next block
+            r0, m = c0 + kw, min(b1, nb - 1) - b0      # (m: the blocks that have a next one)
+            T = S[:, b0:b0 + m, B:] - S[:, b0:b0 + m, r0:c1]
+            H = S[:, b0 + 1:b0 + m + 1, r0 + L - B:c1 + L - B]
+            h = np.arange(r0 + L - B, c1 + L - B, dtype=np.float64)
+            ex = (cx[b0 + 1:b0 + m + 1] - cx[b0:b0 + m])[:, None]   # the next block's origin in this one's
+            ey = (cy[b0 + 1:b0 + m + 1] - cy[b0:b0 + m])[:, None]
+            q = Q[:, :m, kw:]
+            q[0] = T[0] + H[0] + h * ex
+            q[1] = T[1] + H[1] + h * ey
+            q[2] = T[2] + H[2] + ex * (2.0 * H[0] + h * ex)
+            q[3] = T[3] + H[3] + ex * (H[1] + h * ey) + ey * H[0]
+            q[4] = T[4] + H[4] + ey * (2.0 * H[1] + h * ey)
+            Z[:m, kw:] = S[2, b0:b0 + m, B:] + H[2] + h * ex * ex
+            Q[:, m:, kw:] = 0.0                        # the curve's last block: past its end
+            Z[m:, kw:] = 0.0
+        sx, sy, sxx, sxy, syy = Q.reshape(5, -1)[:, :a1 - a0]
+        u = sx / L
+        vx = sxx - sx * u                              # L times the variance of x, the covariance, of y
+        cxy = sxy - sy * u
+        vy = syy - sy * (sy / L)
+        ok = vx > np.multiply(Z.reshape(-1)[:a1 - a0], 8.0 * _EPS * L, out=u) + floor
+        ok &= moves[a0 + L - 1:a1 + L - 1] != moves[a0:a1]
+        k = slope[a0:a1]
+        np.divide(cxy, vx, out=k, where=ok)
+        k[~ok] = 0.0
+        vy -= cxy * k
+        np.maximum(vy, 0.0, out=vy)
+        vy[~ok] = np.inf
+        np.sqrt(np.divide(vy, L, out=vy), out=rms[a0:a1])
+    return slope, rms
 
 
 def noise_estimate(y: np.ndarray) -> float:
@@ -430,9 +518,13 @@ def noise_estimate(y: np.ndarray) -> float:
 
 
 def _line(x, y):
-    A = np.column_stack([x, np.ones_like(x)])
+    """(slope, intercept, RMS residual, r²) of the least-squares line, x taken about its mean (so a
+    large strain offset costs no precision)."""
+    x0 = float(x.mean())
+    A = np.column_stack([x - x0, np.ones_like(x)])
     (m, b), *_ = np.linalg.lstsq(A, y, rcond=None)
-    r = y - (m * x + b)
+    r = y - (m * (x - x0) + b)
+    b -= m * x0
     ss = float(((y - y.mean()) ** 2).sum())
     return float(m), float(b), float(np.sqrt((r * r).mean())), (1.0 - float((r * r).sum()) / ss) if ss > 0 else 1.0
 
@@ -455,11 +547,14 @@ def _auto_window(strain, stress, tol, min_points, where) -> tuple[int, int]:
     if n < min_points:
         raise UserError(f"{where}: {n} samples up to the maximum load are too few for an automatic fit "
                         f"(need {min_points}); give a window")
-    pre = _prefix_sums(x, y)
+    moves, buf = _moves(x), np.empty(5 * (n + 2 * (n // 16 + 1)))   # room for any block size's sums
     need = MIN_RISE * float(y.max() - y.min())
     seed = None                                       # (slope, first sample, length)
+    sums = None
     for L in sorted({int(min_points * 1.2 ** k) for k in range(200) if min_points * 1.2 ** k <= n}):
-        slope, rms = _windows(pre, L)
+        if sums is None or sums[0].shape[2] - 1 != _block(L, n):
+            sums = _block_sums(x, y, _block(L, n), moves, buf)
+        slope, rms = _windows(sums, L)
         rise = slope * (x[L - 1:] - x[:n - L + 1])
         score = np.where((rms <= tol) & (rise >= need), slope, -np.inf)
         k = int(np.argmax(score))
@@ -469,19 +564,33 @@ def _auto_window(strain, stress, tol, min_points, where) -> tuple[int, int]:
         raise UserError(f"{where}: no {min_points} or more consecutive samples up to the maximum load lie on a "
                         f"line within {tol:.4g} MPa and rise {MIN_RISE:.0%} of the load; give a window or a "
                         "larger --tolerance")
+    _check_window(x, y, seed[1], seed[2], seed[0], tol, where, "seed")
     _, s0, lo_len = seed
     s1 = s0 + lo_len - 1
     found, hi_len = (s0, lo_len), n
     while lo_len < hi_len:                            # the longest window holding the seed that fits
         mid = (lo_len + hi_len + 1) // 2
         first, last = max(0, s1 - mid + 1), min(s0, n - mid)      # starts of windows that hold the seed
-        rms = _windows(pre, mid)[1][first:last + 1]
+        sl = slice(first, last + mid)
+        rms = _windows(_block_sums(x[sl], y[sl], _block(mid, last + mid - first), moves[sl], buf), mid)[1]
         k = int(np.argmin(rms))
         if rms[k] <= tol:
             lo_len, found = mid, (first + k, mid)
         else:
             hi_len = mid - 1
+    _check_window(x, y, found[0], found[1], None, tol, where, "window")
     return found[0], found[0] + found[1] - 1
+
+
+def _check_window(x, y, a, L, slope, tol, where, what):
+    """Refuse (UserError) an automatic window whose direct least-squares line does not bear out
+    :func:`_windows`: a residual over ``tol`` or (given) another slope.  Nothing is stored then."""
+    m, _, rms, _ = _line(x[a:a + L], y[a:a + L])
+    span = float(y.max() - y.min())
+    if rms > 1.01 * tol + 1e-9 * span or (slope is not None and abs(m - slope) > 1e-3 * max(abs(m), abs(slope))):
+        raise UserError(f"{where}: the automatic {what} (strain {x[a]:.6g}..{x[a + L - 1]:.6g}, {L} samples) does "
+                        f"not hold on a direct fit ({m:.6g} MPa, RMS {rms:.4g} MPa against {tol:.4g}): the strain "
+                        "steps there are below the precision of the sums; give a window")
 
 
 def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window=None, ext_window=None,

@@ -35,6 +35,13 @@ knows the file prefixes with its path): a position beyond :data:`MAX_MM` (100 m,
 coordinates), an arc centre offset or radius beyond it, a move feeding more than :data:`MAX_FEED_MM`
 of filament, a dwell over a day, a feedrate under :data:`MIN_FEEDRATE`. Both readers refuse the
 same line.
+
+A line of more than :data:`MAX_LINE` characters (1 MiB; Marlin's ``MAX_CMD_SIZE`` is 96 bytes, a
+slicer's longest lines a few hundred) is no G-code a printer runs: where its command (the text
+before a ``;``) is that long, both readers refuse it (:class:`GcodeLineTooLong`, naming the line and
+its length) rather than hold it in arrays of several bytes a character; where a ``;`` comes first,
+the line is read as its first MAX_LINE characters (the rest is comment, which no printer reads: a
+thumbnail written on one line).
 """
 
 from __future__ import annotations
@@ -52,8 +59,10 @@ from .errors import UserError
 
 __all__ = [
     "FEATURE_CLASSES",
+    "MAX_LINE",
     "BatchReader",
     "Command",
+    "GcodeLineTooLong",
     "GcodeNumberError",
     "Move",
     "MoveBatch",
@@ -77,6 +86,7 @@ MAX_FEED_MM = 1e7            # mm of filament in one move
 MAX_DWELL_S = 86400.0        # s
 MIN_FEEDRATE = 1e-3          # mm/min
 _NEAR = MAX_MM * MAX_MM      # a move whose X² + Y² + Z² + dE² is at most this is within them all
+MAX_LINE = 1 << 20           # characters in a line (its newline not counted): see the module's docstring
 
 
 class GcodeNumberError(UserError):
@@ -90,6 +100,32 @@ class GcodeNumberError(UserError):
 
     def with_path(self, path) -> UserError:
         return UserError(f"{path}, {self}")
+
+
+class GcodeLineTooLong(GcodeNumberError):
+    """A line whose command (the text before any ``;``) is longer than :data:`MAX_LINE` characters:
+    ``line N: 'its start...': its length``, one line (a GcodeNumberError, so that callers name the
+    file alike)."""
+
+    def __init__(self, line: int, raw: str):
+        size = len(raw) - raw.endswith("\n")
+        super().__init__(line, raw[:80], f"a line of {size} characters, its command (the text before any ';') "
+                                         f"more than {MAX_LINE}: no G-code command is that long (a line for "
+                                         "Marlin holds at most 95 bytes); is the file damaged?")
+
+
+def _long_line(no: int, raw: str) -> str:
+    """Line ``no`` (``raw``, with its newline or not) as the readers take it when it is longer than
+    MAX_LINE characters: its first MAX_LINE where its command (the text before a ``;``) is no
+    longer (the rest is comment; the newline kept; a ``;`` right after a command of MAX_LINE kept
+    too), or it as it is when only the newline makes it so long; else GcodeLineTooLong."""
+    nl = "\n" if raw.endswith("\n") else ""
+    if len(raw) - len(nl) <= MAX_LINE:
+        return raw
+    semi = raw.find(";", 0, MAX_LINE + 1)
+    if semi < 0:
+        raise GcodeLineTooLong(no, raw)
+    return raw[:max(MAX_LINE, semi + 1)] + nl
 
 
 def _too_far(what: str, value: float) -> str:
@@ -303,6 +339,8 @@ def read_moves(lines: Iterable[str], commands: Iterable[str] = (), state: _State
     layer, layer_marks, feature, width = st.layer, st.layer_marks, st.feature, st.width
     no = st.line
     for no, raw in enumerate(lines, start=st.line + 1):
+        if len(raw) > MAX_LINE:
+            raw = _long_line(no, raw)
         semi = raw.find(";")
         if semi >= 0:
             if semi == 0 or not raw[:semi].strip():
@@ -549,6 +587,13 @@ class BatchReader:
         if len(data) != len(text):              # characters are not bytes
             known = ()
         nl = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+        last = len(data) - (int(nl.max(initial=-1)) + 1)          # the bytes of a line after the last newline
+        if last > MAX_LINE or (len(nl) and np.diff(nl, prepend=-1).max() > MAX_LINE + 1):
+            # a line longer than any G-code (in bytes: at least its characters): refused, or cut (_long_line)
+            text = "\n".join(_long_line(self.st.line + k + 1, raw) for k, raw in enumerate(text.split("\n")))
+            data = text.encode("utf-8", "surrogatepass")
+            nl = np.flatnonzero(np.frombuffer(data, np.uint8) == 10)
+            known = ()
         mark_lines = None
         if marks is not None:                   # the line each starts: newlines before it, where text is bytes
             mark_lines = (np.searchsorted(nl, np.asarray(marks, dtype=np.int64)) if given is text and len(data) == len(text)
@@ -609,11 +654,16 @@ _PAD = 24
 
 
 def _read_chunk(block, wanted, st, names, ids):
-    """The moves and commands of ``block`` (lines), from state ``st`` (left at the state after it)."""
-    for sep in ("", "\n") if block[0].endswith("\n") else ("\n",):     # lines with their newline, or not
-        data = _framed(sep.join(block).encode("utf-8", "surrogatepass"))
-        if np.count_nonzero(np.frombuffer(data, np.uint8) == 10) > len(block):
+    """The moves and commands of ``block`` (lines), from state ``st`` (left at the state after it).
+    A line longer than MAX_LINE is cut or refused (:func:`_long_line`) before its bytes are read."""
+    for cut in (False, True):
+        for sep in ("", "\n") if block[0].endswith("\n") else ("\n",):     # lines with their newline, or not
+            data = _framed(sep.join(block).encode("utf-8", "surrogatepass"))
+            if data.count(b"\n") > len(block):
+                break
+        if cut or len(data) <= MAX_LINE or max(map(len, block)) <= MAX_LINE:
             break
+        block = [_long_line(st.line + k + 1, raw) for k, raw in enumerate(block)]
     return _read_data(data, wanted, st, names, ids)
 
 

@@ -2,18 +2,23 @@
 
 import math
 
+import gcode_samples
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from slicer import cli
 from slicer.estimate import MachineLimits
 from slicer.gcodeparse import (
     MAX_DWELL_S,
     MAX_FEED_MM,
+    MAX_LINE,
     MAX_MM,
     MIN_FEEDRATE,
+    BatchReader,
     Command,
+    GcodeLineTooLong,
     GcodeNumberError,
     Move,
     MoveBatch,
@@ -250,3 +255,92 @@ def test_absolute_e_past_any_print_would_have_lost_every_later_extrusion():
     text = "M82\nG1 X1 E1\nG1 E1e300 F100\nG92 E0\nG1 X2 E0.2"
     with pytest.raises(GcodeNumberError, match="line 3: 'G1 E1e300 F100'"):
         moves(text)
+
+
+# --------------------------------------------------------------------------
+# a line longer than any G-code
+
+def _flat(read):
+    """(x, y, z, e, feature) of every move a reader yields, MoveBatch runs move by move."""
+    out = []
+    for m in read:
+        if isinstance(m, MoveBatch):
+            out += [(*v, m.features[k]) for *v, k in zip(m.x.tolist(), m.y.tolist(), m.z.tolist(), m.e.tolist(),
+                                                         m.feature.tolist())]
+        elif isinstance(m, Move):
+            out.append((m.x, m.y, m.z, m.e, m.feature))
+    return out
+
+
+def _readers(lines):
+    """Each reader over ``lines`` (without newlines): read_moves and read_move_batches, on the lines
+    and on them as a file gives them (with their newlines), and BatchReader.read_text on the text."""
+    text = "\n".join(lines) + "\n"
+    nl = [ln + "\n" for ln in lines]
+    return {"read_moves": lambda: _flat(read_moves(lines)), "read_moves, file": lambda: _flat(read_moves(nl)),
+            "batches": lambda: _flat(read_move_batches(lines)), "batches, file": lambda: _flat(read_move_batches(nl)),
+            "read_text": lambda: _flat(BatchReader().read_text(text))}
+
+
+HEAD = ["G28", "G1 X1 Y1 F600", "M83"]
+
+
+def test_a_line_longer_than_any_gcode_is_refused_with_its_line_and_length():
+    """A command line of 1.5 MB (``G1 X1.0 X1.0 ...``): the numpy reader held it in arrays of 34
+    bytes a character (3.4 GiB and 47 s for 100 MB, a MemoryError traceback where memory was short).
+    Every reader refuses it now, in one line naming the line and its length, before reading its
+    words; a command of MAX_LINE characters is still read."""
+    assert MAX_LINE == 1 << 20
+    long = "G1 " + "X1.0 " * 300_000
+    for name, read in _readers([*HEAD, long, "G1 Y2"]).items():
+        with pytest.raises(GcodeLineTooLong) as err:
+            read()
+        msg = str(err.value)
+        assert msg.startswith("line 4: 'G1 X1.0 X1.0 X1.0") and f"a line of {len(long)} characters" in msg, (name, msg)
+        assert "\n" not in msg and "damaged" in msg and isinstance(err.value, GcodeNumberError)
+        assert err.value.with_path("a.gcode").args[0] == f"a.gcode, {msg}"
+    at_limit = "G1 X5" + " " * (MAX_LINE - 5)
+    for name, read in _readers([*HEAD, at_limit, "G1 Y2"]).items():
+        assert [m[:2] for m in read()] == [(0, 0), (1, 1), (5, 1), (5, 2)], name
+    for name, read in _readers([*HEAD, at_limit + "; and a comment " * 10, "G1 Y2"]).items():
+        assert [m[:2] for m in read()] == [(0, 0), (1, 1), (5, 1), (5, 2)], name
+    for name, read in _readers([*HEAD, at_limit + "0", "G1 Y2"]).items():
+        with pytest.raises(GcodeLineTooLong, match=f"^line 4: 'G1 X5': a line of {MAX_LINE + 1} characters, its "
+                                                   f"command .* more than {MAX_LINE}: "):
+            read()
+
+
+def test_a_long_comment_is_read_as_its_first_mib():
+    """A comment of 3 MB (a thumbnail written on one line), alone or after a command: no printer
+    reads it, so it is not refused; every reader takes the line's first MAX_LINE characters, which
+    gives the moves the file gives without the comment, in every reader alike; a marker's text
+    past MAX_LINE is cut alike too."""
+    thumb = "; thumbnail " + "A" * 3_000_000
+    plain = [*HEAD, ";TYPE:Perimeter", "G1 X5 E1", "G1 Y5 E1", "G1 Y9"]
+    want = _flat(read_moves(plain))
+    assert want == [(0, 0, 0, 0, ""), (1, 1, 0, 0, ""), (5, 1, 0, 1, "Perimeter"), (5, 5, 0, 2, "Perimeter"), (5, 9, 0, 2, "Perimeter")]
+    for lines in ([*plain[:4], thumb, *plain[4:]], [*plain[:4], "G1 X5 E1 " + thumb, *plain[5:]]):
+        for name, read in _readers(lines).items():
+            assert read() == want, name
+    mark = ";TYPE:" + "B" * (MAX_LINE + 10)
+    for name, read in _readers([*HEAD, mark, *plain[4:]]).items():
+        assert {m[4] for m in read()} == {"", "B" * (MAX_LINE - 6)}, name
+
+
+@pytest.mark.parametrize("command", ["estimate", "preview", "postprocess"])
+def test_the_commands_refuse_a_long_line_in_one_line_naming_the_file(tmp_path, capsys, command):
+    """estimate, preview and postprocess of an OrcaSlicer file with a 1.5 MB command line in it:
+    exit 2 and one line naming the file, the line and its length (no traceback, no 34 bytes a
+    character); the same file with a 3 MB comment line there is read."""
+    lines = gcode_samples.orca(False).split("\n")
+    at = next(k for k, ln in enumerate(lines) if ln.startswith(";LAYER_CHANGE")) + 5
+    out = {"preview": ["-o", str(tmp_path / "p.png"), "-q"], "postprocess": ["-o", str(tmp_path / "pp.gcode"), "-q"],
+           "estimate": []}[command]
+    bad = tmp_path / "long.gcode"
+    bad.write_text("\n".join([*lines[:at], "G1 " + "X1.0 " * 300_000, *lines[at:]]))
+    assert cli.main([command, str(bad), *out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{bad}, line {at + 1}: 'G1 X1.0" in err and "a line of 1500003 characters" in err
+    fine = tmp_path / "comment.gcode"
+    fine.write_text("\n".join([*lines[:at], "; thumbnail " + "A" * 3_000_000, *lines[at:]]))
+    assert cli.main([command, str(fine), *out]) == 0, capsys.readouterr().err

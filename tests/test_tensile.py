@@ -217,6 +217,69 @@ def test_the_extensometer_strain_is_preferred_to_the_crosshead(tmp_path):
 
 
 # --------------------------------------------------------------------------
+# long exports: the window sums must keep their precision whatever the length or the strain's size
+
+@pytest.mark.parametrize("n", [300_000, 700_000, 1_000_000])
+def test_a_long_export_is_fitted_within_one_percent(n):
+    """The synthetic curve with 700 k and 1 M samples was fitted 97 MPa (the soft tail before the
+    peak; 500 k and 2 M were right): running sums over the whole curve left a 10-sample window's
+    spread of strain (~2e-13) below double precision next to the sum of x² (~800), so thousands of
+    windows got an RMS of exactly 0 and one of them seeded the automatic window."""
+    t, ext, force = sx.curve(E=E, gauge=25.0, area=10.0, n=n)
+    c = tensile.Curve(path="long", format="generic", force=force, extension=ext, time=t)
+    fit = tensile.fit_modulus(c, 25.0, 10.0)
+    assert fit.modulus_mpa == pytest.approx(E, rel=0.01)
+    assert 0.0015 < fit.strain_lo < 0.006 and 0.015 < fit.strain_hi < 0.025
+
+
+@pytest.mark.parametrize("offset_mm", [200.0, 500.0, 1000.0])
+def test_an_extension_from_the_crosshead_s_absolute_position_is_fitted(offset_mm):
+    """An extension column that starts at the crosshead's position (not zeroed): the same
+    cancellation at 20 k samples (it fitted 105-177 MPa), the strain's size costing no precision."""
+    t, ext, force = sx.curve(E=E, gauge=25.0, area=10.0, n=20_000)
+    c = tensile.Curve(path="abs", format="generic", force=force, extension=ext + offset_mm, time=t)
+    fit = tensile.fit_modulus(c, 25.0, 10.0)
+    assert fit.modulus_mpa == pytest.approx(E, rel=0.01)
+    assert 0.0015 < fit.strain_lo - offset_mm / 25.0 < 0.006 and 0.015 < fit.strain_hi - offset_mm / 25.0 < 0.025
+
+
+def test_every_window_s_line_is_the_direct_least_squares_line():
+    """Slope and RMS of every window, at window lengths from 2 samples to more than a block of work,
+    at the blocks' seams and the curve's end, as a direct least-squares fit gives them."""
+    n = 300_000
+    _, ext, force = sx.curve(E=E, gauge=25.0, area=10.0, n=n)
+    x, y = ext / 25.0 + 4.0, force / 10.0                   # a strain offset too
+    moves, rng = tensile._moves(x), np.random.default_rng(0)
+    for L in (2, 10, 333, 3000, 70_000, n):
+        sums = tensile._block_sums(x, y, tensile._block(L, n), moves)
+        slope, rms = tensile._windows(sums, L)
+        assert len(slope) == n - L + 1 and (L == 2 or (rms > 0).all())    # (two samples are a line)
+        B = sums[0].shape[2] - 1
+        starts = {0, n - L} | {int(k) for k in rng.integers(0, n - L + 1, 40)} | \
+            {k for k in (B - L, B - L + 1, B - 1, B, 2 * B - L + 1) if 0 <= k <= n - L}
+        for k in sorted(starts):
+            xs, ys = x[k:k + L] - x[k:k + L].mean(), y[k:k + L] - y[k:k + L].mean()
+            m = float((xs * ys).sum() / (xs * xs).sum())
+            r = float(np.sqrt(((ys - m * xs) ** 2).mean()))
+            assert slope[k] == pytest.approx(m, rel=1e-6, abs=1e-6 * E), (L, k)
+            assert rms[k] == pytest.approx(r, rel=1e-6, abs=1e-6), (L, k)
+
+
+def test_a_window_the_direct_fit_does_not_bear_out_is_refused():
+    """The guard behind the automatic window: a slope or residual that a direct fit of the window's
+    samples does not give is refused in one line, nothing stored (the 1 M-sample curve's seed had
+    -1.8e6 MPa and RMS 0 from the sums, 0.057 MPa directly)."""
+    _, ext, force = sx.curve(E=E, gauge=25.0, area=10.0, n=2000)
+    x, y = ext / 25.0, force / 10.0
+    m = float(np.polyfit(x[500:550], y[500:550], 1)[0])
+    tensile._check_window(x, y, 500, 50, m, 0.2, "w", "seed")          # borne out: no error
+    for slope, tol in ((-1.8e6, 0.2), (None, 1e-3)):
+        with pytest.raises(UserError) as e:
+            tensile._check_window(x, y, 500, 50, slope, tol, "w", "seed")
+        assert "direct fit" in str(e.value) and "give a window" in str(e.value) and "\n" not in str(e.value)
+
+
+# --------------------------------------------------------------------------
 # export shapes
 
 def _bluehill_lines(meta, t, ext, force):
