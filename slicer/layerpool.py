@@ -35,6 +35,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
 from .errors import UserError, WorkerLost
+from .interrupts import ctrl_c_held
 
 MAX_THREADS = 8
 INLINE_STATE = 1 << 16  # bytes: a work object up to this size travels with each layer
@@ -79,7 +80,7 @@ def run_kernels_in_the_calling_thread(device: str | None) -> None:
 def _start(cores: int, device: str | None, state: bytes | None = None) -> None:
     from .interrupts import default_termination
 
-    default_termination()               # a SIGTERM kills a worker; the command's own process cleans up
+    default_termination()               # a SIGTERM kills a worker, Ctrl-C is the command's own process's
     _die_with_the_parent()
     # The workers share the cores: PoCL's pthread driver would otherwise start a thread per core in each.
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(cores))
@@ -156,8 +157,6 @@ def _spawn_holding_ctrl_c(pool, threads: int) -> None:
     through their own exec).  Ctrl-C reaches the whole process group, and it is this process's to
     handle (one line, the pool shut down), not a traceback from each worker.  Here it is only held
     back while they start, and raised right after."""
-    from .interrupts import ctrl_c_held
-
     with ctrl_c_held():
         for _ in range(threads):           # each submit with no idle worker spawns one
             pool.submit(_ready)
@@ -208,11 +207,11 @@ def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork
     gc.freeze()
     try:
         _spawn_holding_ctrl_c(pool, threads)
+        gc.unfreeze()                   # here, collected as before
     except BaseException:               # a Ctrl-C held back while they started: none of them is kept
+        gc.unfreeze()                   # (not in a finally: a Ctrl-C there would leave the pool running)
         _stop(pool, kill=True)
         raise
-    finally:
-        gc.unfreeze()                   # here, collected as before
     return pool
 
 
@@ -277,12 +276,12 @@ def release() -> None:
 
 def _take_early(threads: int, device: str | None, state: bytes):
     """The pool :func:`warm` forked, where it suits this call (as many workers, the same device, and
-    a work object small enough to send with each layer); else None, that pool stopped."""
-    global _EARLY
+    a work object small enough to send with each layer); else None, that pool stopped.  It stays
+    :func:`release`'s until the call's ``with`` block has it (:func:`_workers`): a Ctrl-C in
+    between left it running, its manager thread waiting at exit where a worker died mid-result."""
     early = _EARLY
     if early is not None and early[0] == os.getpid() and early[1:3] == (threads, device) \
             and len(state) <= INLINE_STATE:
-        _EARLY = None
         return early[3]
     release()
     return None
@@ -300,7 +299,7 @@ def apart(fn, *args):
 
     pool = _EARLY[3]
     try:
-        return _result(pool, pool.submit(fn, *args))
+        return _result(pool, _submit(pool, fn, *args))
     except BrokenProcessPool:
         release()
         raise WorkerLost("a worker process died while measuring or loading something before the layers "
@@ -311,8 +310,6 @@ def _start_server() -> None:
     """Start multiprocessing's fork server (its preload set by :func:`_context`) with SIGINT
     blocked, which the server and every worker keep."""
     from multiprocessing import forkserver, resource_tracker
-
-    from .interrupts import ctrl_c_held
 
     # The fork server starts multiprocessing's resource tracker first, unless it runs, and
     # unblocks SIGINT once it has: the server would then start, and import, with it unblocked.
@@ -337,7 +334,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     with _workers(threads, device, None if inline else state, fork, early) as pool:
         pending: deque = deque()
         for job in jobs:
-            pending.append(pool.submit(_plan, state if inline else None, device, job))
+            pending.append(_submit(pool, _plan, state if inline else None, device, job))
             if len(pending) >= IN_FLIGHT * threads:
                 yield _result(pool, pending.popleft())
         while pending:
@@ -351,9 +348,12 @@ def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, 
     finish, an error, a Ctrl-C or work abandoned); a worker gone meanwhile is :class:`WorkerLost`."""
     from concurrent.futures.process import BrokenProcessPool
 
+    global _EARLY
     if pool is None:
         pool = _new_pool(threads, device, state, fork)
     try:
+        if _EARLY is not None and _EARLY[3] is pool:
+            _EARLY = None               # this block's now (_take_early)
         yield pool
     except BrokenProcessPool:
         _stop(pool, kill=True)
@@ -365,42 +365,79 @@ def _workers(threads: int, device: str | None, state: bytes | None, fork: bool, 
     _stop(pool, kill=False)
 
 
+def _submit(pool, fn, *args):
+    """``pool.submit(fn, *args)``, Ctrl-C, SIGTERM and SIGHUP held back (:func:`_result`)."""
+    with ctrl_c_held():
+        return pool.submit(fn, *args)
+
+
 def _result(pool, future, poll: float = 0.5):
     """The future's result, or BrokenProcessPool as soon as one of the pool's workers is gone.
 
     The pool finds out by itself when a worker dies, except when it dies while it writes a result:
     the pool's manager thread then waits for the rest of that message, the other workers for the
     result pipe's lock the dead one held, and the future would never be done.  So the wait looks at
-    the workers every ``poll`` seconds (a worker of the pool only leaves when the pool shuts down)."""
+    the workers every ``poll`` seconds (a worker of the pool only leaves when the pool shuts down).
+
+    Each wait holds Ctrl-C, SIGTERM and SIGHUP back (``interrupts.ctrl_c_held``), as
+    :func:`_submit` does: they are raised as it returns (a layer in, or ``poll`` seconds).  Raised
+    inside the future's ``with self._condition`` (or the pool's queue's, as it submits), at the start
+    of ``threading.Condition.__exit__``, which is Python, a KeyboardInterrupt left that lock held: the
+    pool's manager thread then waited for it for ever, as it handed the future its result or cancelled
+    it, and the interpreter for that thread at exit (a hang after "terminated (SIGTERM)", 1 run in
+    20 to 40 of ``timeout`` on a slice)."""
     from concurrent.futures import TimeoutError as FutureTimeout
     from concurrent.futures.process import BrokenProcessPool
 
     while True:
         try:
-            return future.result(timeout=poll)
+            with ctrl_c_held():
+                return future.result(timeout=poll)
         except FutureTimeout:
             procs = list((getattr(pool, "_processes", None) or {}).values())     # CPython's own table
             if any(p.exitcode is not None for p in procs):
                 raise BrokenProcessPool("a worker process left while a layer was in flight") from None
 
 
+STOP_S = 10.0   # seconds a pool's workers have to leave once told to (the work done), before they are killed
+REAP_S = 5.0    # seconds for a killed worker, and then for the pool's manager thread, to be gone
+
+
 def _stop(pool, kill: bool) -> None:
     """Shut the pool down without waiting on it for ever: a worker killed while it held the pool's
     result pipe (even as the pool shuts down) can leave the others blocked, so workers that have not
-    left within seconds are killed; with ``kill`` (the work abandoned: an error, Ctrl-C, a worker that
-    died) at once.  They hold nothing that needs saving."""
-    procs = list((getattr(pool, "_processes", None) or {}).values())      # CPython's own table of them
-    results = getattr(pool, "_result_queue", None)                         # (shutdown forgets all three)
-    manager = getattr(pool, "_executor_manager_thread", None)
+    left within ``STOP_S`` seconds are killed; with ``kill`` (the work abandoned: an error, Ctrl-C, a
+    worker that died) at once.  They hold nothing that needs saving.
+
+    Ctrl-C, SIGTERM and SIGHUP are held back meanwhile (``interrupts.ctrl_c_held``): a second one
+    (Ctrl-C pressed again, or ``timeout``, which signals the command and then its process group)
+    that cut this cleanup in half, in the join of a worker, left the pool's manager thread waiting
+    for ever on the result pipe this process still held open, and the interpreter waiting for that
+    thread at exit (a hang after "interrupted", or a traceback from the next Ctrl-C).  One held here
+    kills the workers at once, and is raised at the end, unless the command is ending by one already.
+    Stopping a pool again (a cleanup that did not finish) finishes it."""
+    with ctrl_c_held() as held:
+        _shut_down(pool, kill, held)
+
+
+def _shut_down(pool, kill: bool, held: list) -> None:
+    import time
+
+    parts = getattr(pool, "_layerpool_parts", None)
+    if parts is None:       # (shutdown forgets all three: kept for a second call)
+        parts = pool._layerpool_parts = (
+            list((getattr(pool, "_processes", None) or {}).values()),      # CPython's own table of them
+            getattr(pool, "_result_queue", None), getattr(pool, "_executor_manager_thread", None))
+    procs, results, manager = parts
     pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + STOP_S
     for p in procs:
-        if kill and p.is_alive():
-            p.kill()
-    for p in procs:
-        p.join(timeout=10)
+        while not kill and not held and p.is_alive() and time.monotonic() < deadline:
+            p.join(timeout=0.05)
         if p.is_alive():
             p.kill()
-            p.join(timeout=5)
+    for p in procs:
+        p.join(timeout=REAP_S)
     # A worker killed as it wrote a result leaves the pool's manager thread waiting for the rest of
     # that message, and the interpreter waits for that thread at exit (a hang after the slice had
     # ended, seen on Ctrl-C).  With every worker gone (left or killed), closing this process's copy
@@ -416,4 +453,4 @@ def _stop(pool, kill: bool) -> None:
     # exit while the thread is leaving wrote into a closed pipe (a traceback after "foamslicer:
     # interrupted", seen in CI).  Once the thread is gone, the handler sees the pipe closed.
     if manager is not None:
-        manager.join(timeout=10)
+        manager.join(timeout=REAP_S)

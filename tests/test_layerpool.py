@@ -57,6 +57,137 @@ def test_abandoned_work_lets_the_process_exit(tmp_path):
         assert run.returncode == 0 and run.stdout.strip() == "stopped", run.stderr
 
 
+# Ctrl-C pressed again while abandoned work's pool stops (its first worker's join): workers killed in
+# the middle of writing large results, so the pool's manager thread waits for the rest of one until
+# this process's end of the result pipe is closed, as the stop does last.
+_AGAIN = '''
+import multiprocessing
+import os
+import signal
+import threading
+from concurrent.futures import process
+
+from slicer import layerpool
+
+_join = multiprocessing.process.BaseProcess.join
+pressed = []
+
+
+def _join_pressed_again(proc, timeout=None):
+    if not pressed:
+        pressed.append(proc.pid)
+        os.kill(os.getpid(), signal.SIGINT)     # Python raises KeyboardInterrupt at its next check
+    return _join(proc, timeout)
+
+
+class Big:
+    def layer(self, i):
+        return str(i) * (16 << 20)
+
+
+if __name__ == "__main__":
+    it = layerpool.map_layers(Big(), ((i,) for i in range(6, 60)), 2)
+    assert next(it)[:1] == "6"
+    workers = multiprocessing.active_children()
+    multiprocessing.process.BaseProcess.join = _join_pressed_again
+    try:
+        it.close()                  # abandoned: the workers are killed, and then the Ctrl-C
+        print("not raised", end=" ")
+    except KeyboardInterrupt:
+        print("raised after the stop", end=" ")
+    multiprocessing.process.BaseProcess.join = _join
+    wakeups = list(process._threads_wakeups.items())
+    print(bool(pressed), len(workers), any(p.is_alive() for p in workers),
+          all(not t.is_alive() and w._closed for t, w in wakeups), threading.active_count(), flush=True)
+'''
+
+
+def test_ctrl_c_again_while_the_pool_stops_waits_for_the_stop(tmp_path):
+    """A second Ctrl-C (or SIGTERM) that came while the pool stopped, in the join of a worker, cut
+    the stop before it closed the result pipe: the pool's manager thread then waited for ever for the
+    rest of a result a killed worker had half written, and the interpreter for that thread at exit (a
+    hang after "interrupted").  Now the stop holds it back and finishes, workers killed and the
+    thread gone, and then raises it (here, in a program's own process: in a command's, where one
+    signal already ends it, it is ignored)."""
+    script = tmp_path / "again.py"
+    script.write_text(_AGAIN)
+    for _ in range(2):
+        proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            out, err = proc.communicate()
+            pytest.fail(f"the process still waited at its exit 30 s later: {out!r}")
+        assert proc.returncode == 0 and out.strip() == "raised after the stop True 2 False True 1", (out, err)
+
+
+# A SIGTERM that lands at the start of threading.Condition.__exit__ (Python), as the command waits for a
+# layer (the future's condition, after a wait's poll ran out) or submits one (the pool's queue of work
+# ids): a profile hook sends it there, once.  The lock stays held, and the pool's manager thread, which
+# takes it to hand the future its result, or the next work id, waited for it for ever.
+_LEAK = '''
+import os
+import signal
+import sys
+import threading
+import time
+
+from slicer import layerpool
+from slicer.interrupts import end_on_termination
+
+target = sys.argv[1]            # the function whose with-block's __exit__ the signal lands in
+fired = []
+
+
+class Slow:
+    def layer(self, i):
+        time.sleep(0.8 if i == 30 else 0.01)       # longer than a wait's poll
+        return i
+
+
+def hook(frame, event, arg):
+    if event == "call" and not fired and frame.f_code.co_name == "__exit__" and frame.f_back is not None \
+            and frame.f_back.f_code.co_name == target \
+            and getattr(frame.f_back.f_locals.get("self"), "_state", "PENDING") in ("PENDING", "RUNNING"):
+        fired.append(target)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+if __name__ == "__main__":
+    end_on_termination()                        # as a command's own process
+    try:
+        for got in layerpool.map_layers(Slow(), ((i,) for i in range(200)), 2):
+            if got == 20:
+                sys.setprofile(hook)
+        print("not interrupted", fired, flush=True)
+    except KeyboardInterrupt as exc:
+        sys.setprofile(None)
+        print(type(exc).__name__, fired, threading.active_count(), flush=True)
+'''
+
+
+@pytest.mark.parametrize("target", ["result", "put"])
+def test_a_signal_at_a_locks_exit_leaves_no_lock_held(tmp_path, target):
+    """A SIGTERM raised at the start of a ``threading.Condition.__exit__`` left its lock held: a
+    pending future's (waiting for a layer) or the pool's queue's (submitting one).  The pool's manager
+    thread then waited for that lock for ever, and the interpreter for the thread at exit: a hang after
+    "terminated (SIGTERM)", 1 ``timeout -s TERM`` of a slice in 20 to 40.  The pool's waits and
+    submits now hold the signals back until they are out of such blocks."""
+    script = tmp_path / "leak.py"
+    script.write_text(_LEAK)
+    proc = subprocess.Popen([sys.executable, str(script), target], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        pytest.fail(f"the process still waited at its exit 30 s later: {out!r}")
+    assert proc.returncode == 0 and out.strip() == f"Terminated ['{target}'] 1", (out, err)
+
+
 # A worker that dies in the middle of writing a result: it takes the result pipe's lock, writes the
 # start of a message of 1 MiB and kills itself.  The pool's manager thread then waits for the rest of
 # that message, so the pool itself never notices; the other worker waits for the lock.
