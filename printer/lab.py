@@ -79,9 +79,10 @@ class LabLog:
             except sqlite3.Error:
                 pass
 
-    def _run(self, body):
+    def _run(self, body, commit: bool = True):
         """Run ``body()`` in one transaction; roll back on any error. Another program holding the
-        database, a read-only database or a full disk is a one-line UserError (:func:`printer.db.write_error`)."""
+        database, a read-only database or a full disk is a one-line UserError (:func:`printer.db.write_error`).
+        ``commit`` False: the transaction is left open for the caller to commit (:class:`PendingSpecimens`)."""
         self._begin()
         try:
             out = body()
@@ -91,7 +92,8 @@ class LabLog:
             if err is None:
                 raise
             raise err from None
-        self._commit()
+        if commit:
+            self._commit()
         return out
 
     # -- specimens ---------------------------------------------------------
@@ -314,16 +316,7 @@ class PendingSpecimens:
         self.rows = rows            # (filled in while the files are written: read at begin)
 
     def begin(self) -> None:
-        log = self.log
-        log._begin()
-        try:
-            log._insert_specimens(self.rows)
-        except BaseException as e:
-            log.rollback()
-            err = db.write_error(e, log.path)
-            if err is None:
-                raise
-            raise err from None
+        self.log._run(lambda: self.log._insert_specimens(self.rows), commit=False)
 
     def commit(self) -> None:
         self.log._commit()

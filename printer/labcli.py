@@ -74,14 +74,6 @@ SERIES_MAX = 240
 NAME_MAX = 255
 
 
-def _shown(text: str) -> str:
-    """``text`` as the bytes it came from would read: a Latin-1 ``é`` from the shell as ``\\xe9``."""
-    try:
-        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
-    except UnicodeEncodeError:
-        return ascii(text)[1:-1]
-
-
 def _text(value: str | None, what: str, why: str = "give it in UTF-8") -> None:
     """Refuse, in one line, a ``value`` of ``what`` that is no text: bytes that are not UTF-8, as the
     shell passes a name typed in another encoding (a Latin-1 byte), which the lab log cannot keep."""
@@ -90,7 +82,9 @@ def _text(value: str | None, what: str, why: str = "give it in UTF-8") -> None:
     try:
         value.encode("utf-8")
     except UnicodeEncodeError:
-        raise UserError(f"{what} {_shown(value)}: not UTF-8 text (a byte of another encoding, such as "
+        from slicer.gcode import comment_text
+
+        raise UserError(f"{what} {comment_text(value)}: not UTF-8 text (a byte of another encoding, such as "
                         f"Latin-1); {why}") from None
 
 

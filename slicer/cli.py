@@ -643,7 +643,9 @@ def _name_bytes(exc: UnicodeError):
     G-code's header writes it (``gcode.comment_text``); anything else as ``backslashreplace`` writes it."""
     bad = exc.object[exc.start:exc.end] if isinstance(exc, UnicodeEncodeError) else ""
     if bad and all("\udc80" <= c <= "\udcff" for c in bad):
-        return "".join(f"\\x{ord(c) - 0xdc00:02x}" for c in bad), exc.end
+        from .gcode import comment_text
+
+        return comment_text(bad), exc.end
     return codecs.backslashreplace_errors(exc)
 
 

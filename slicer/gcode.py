@@ -295,9 +295,10 @@ class Writer:
         self.z = z
         # retracted at the layer change (and so hopped, with a z-hop): the travel to the layer's
         # first point goes over the new layer's height plus the hop too, lowered as it unretracts
-        self.hopped = self.retracted and self._hop() > 0
+        hop = self._hop()
+        self.hopped = self.retracted and hop > 0
         self.accel = None
-        lift = self._hop() if self.hopped else 0.0
+        lift = hop if self.hopped else 0.0
         self.line(f"G1 Z{z + lift:.3f}{self._feed(self.printer.z_move_speed)}")
         self.layer_filament = 0.0
         self.layer_length = 0.0
@@ -329,8 +330,9 @@ class Writer:
         self.line(f"G1{self._e(-self.retract_len)}{self._feed(self.printer.retract_move_speed)}")
         self.filament -= self.retract_len
         self.retracted = True
-        if self._hop() > 0:
-            self.line(f"G1 Z{self.z + self._hop():.3f}{self._feed(self.printer.z_move_speed)}")
+        hop = self._hop()
+        if hop > 0:
+            self.line(f"G1 Z{self.z + hop:.3f}{self._feed(self.printer.z_move_speed)}")
             self.hopped = True
 
     def unretract(self) -> None:

@@ -1742,18 +1742,6 @@ def object_densities(measured: list[tuple[float, float]], setting: float | None)
     return out
 
 
-def file_density(open_lines, cfg: Settings, dialect: Dialect) -> float | None:
-    """The density of a file's own sparse infill, for where its settings do not give it (Cura's hold
-    only the profile's changes): the length of its blocks' lines inside the islands of each layer's
-    foam region they own, times the distance between the lines of a 100% infill, over the islands'
-    area, summed over the objects and layers that have some (:func:`object_infill`; combined infill,
-    printed every n layers n layers thick, is as dense as one layer's); None where it has none.
-    ``open_lines()``: the file's lines."""
-    found = object_infill(open_lines, cfg, dialect)
-    laid, area = sum(f[1] for f in found), sum(f[2] for f in found)
-    return min(1.0, laid / area) if area > 0 and laid > 0 else None
-
-
 class ObjectFoams:
     """The foams of a file's objects where their infills differ in density (:func:`foam_for`):
     ``foams[n]``, chosen for ``densities[n]``, fills the blocks whose islands lie in a footprint of

@@ -609,7 +609,7 @@ def test_sample_machine_state_restored(samples, name):
     mb = [m for m in read_moves(b) if isinstance(m, Move)]
     assert (mb[-1].x, mb[-1].y, mb[-1].z) == (ma[-1].x, ma[-1].y, ma[-1].z)
     # The samples' settings give no infill density: the foam's cell is chosen for that of their own
-    # 2 mm lines (file_density), so the print takes about the filament it did.
+    # 2 mm lines (object_infill), so the print takes about the filament it did.
     assert mb[-1].e != ma[-1].e and mb[-1].e == pytest.approx(ma[-1].e, rel=0.05)
     if "fw" in name:                                    # firmware retraction, and no E retraction added
         assert sum(ln == "G10" for ln in b) > sum(ln == "G10" for ln in a)
@@ -1345,8 +1345,8 @@ def test_cura_without_an_infill_density_takes_that_of_its_own_infill(tmp_path, m
         assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
         out[density] = _lines(dst)
     assert _cell(out[None]) == pytest.approx(_cell(out["20"]), rel=0.05)
-    assert pp.file_density(lambda: iter(_lines(src)), Settings({}, env={}, dialect=CURA), CURA) == \
-        pytest.approx(0.2, abs=0.01)
+    found = pp.object_infill(lambda: iter(_lines(src)), Settings({}, env={}, dialect=CURA), CURA)
+    assert len(found) == 1 and found[0][1] / found[0][2] == pytest.approx(0.2, abs=0.01)
     a, b = ([m for m in read_moves(x) if isinstance(m, Move) and m.feature == "FILL"] for x in (_lines(src), out[None]))
     laid = [sum(m.e - m.e0 for m in ms if pp._extrudes(m)) for ms in (a, b)]
     assert laid[1] == pytest.approx(laid[0], rel=0.15)
