@@ -33,7 +33,7 @@ from .convexclip import clip_convex, convex_ring
 from .errors import UserError
 from .fabricability import check_polytopes
 from .fields import constant as constant_field
-from .foam import MAX_CELL, check_fill
+from .foam import MAX_CELL, check_fill, described
 from .graph import euler_trails_of, gathered, split_rows
 
 TILE = 16                        # labels per tile side
@@ -656,9 +656,7 @@ class ConeFoam:
         out = {"foam": self.name, "k": s.k, "theta": s.theta, "mu": s.mu, "sigma": s.sigma, "zeta": s.zeta,
                "density": s.density, "theta_star": s.theta_star, "cell": s.cell, "levels": s.levels,
                "seed": s.seed, "label": s.label}
-        for name, f in sorted(self.fields.items()):
-            out[f"field {name}"] = f.describe() if hasattr(f, "describe") else repr(f)
-        return out
+        return described(out, self.fields)
 
 
 NBIG = 9

@@ -202,6 +202,18 @@ def warn_cell_over_part(foam, box) -> None:
               "(a higher --infill-density or a --cell smaller than the part fills it evenly)", file=sys.stderr)
 
 
+def described(out: dict, fields: dict) -> dict:
+    """A foam's ``describe()``: its parameters ``out``, each with a field of one value everywhere
+    shown at that value (docs/fields.md: such a field is that parameter; the header said ``mu=0.6``
+    beside ``field mu=constant 0.5``), then a ``field <name>`` line per field."""
+    for name, f in sorted(fields.items()):
+        if name in out and f.is_constant():
+            out[name] = float(f(np.zeros((1, 3)))[0])
+    for name, f in sorted(fields.items()):
+        out[f"field {name}"] = f.describe()
+    return out
+
+
 def _probe_settings(settings, fields: dict):
     """The probe's settings (:func:`infill_density`): the foam's constant parameters, a field of one value
     everywhere counted as that parameter (``--field density=1`` is ``--density 1``, as a constant theta

@@ -64,7 +64,7 @@ from . import runtime, sites
 from .conefoam import clip_polylines
 from .errors import UserError
 from .fields import constant as constant_field
-from .foam import MAX_CELL, check_fill, warn_cell_over_part
+from .foam import MAX_CELL, check_fill, described, warn_cell_over_part
 from .graph import components, euler_trails
 
 UNITS = 1024                     # fixed-point units per coarse cell (kernels/knearest.cl)
@@ -979,9 +979,7 @@ class KNearestFoam:
                "drop_islands": s.drop_islands, "theta_star": s.theta_star}
         if s.dim == 3:
             out.update({"stretch_v": s.stretch_v, "tilt": s.tilt, "roll": s.roll})
-        for name, f in sorted(self.fields.items()):
-            out[f"field {name}"] = f.describe() if hasattr(f, "describe") else repr(f)
-        return out
+        return described(out, self.fields)
 
 
 # ---- helpers ---------------------------------------------------------------

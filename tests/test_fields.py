@@ -74,6 +74,20 @@ def test_constant_values_bounds_describe():
     assert isinstance(f, F.Field)
 
 
+def test_a_constant_field_is_shown_as_its_parameter():
+    """A field of one value everywhere is that parameter (docs/fields.md): the foam's description
+    (the G-code header, ``foam check``, the lab's specimens) gives that value for the parameter, not
+    its default beside the field; a field that varies leaves the parameter as it was."""
+    from slicer.foam import make_foam
+
+    one = make_foam("cone", {}, dict([parse_field_arg("mu=0.5")])).describe()
+    assert one["mu"] == 0.5 and one["field mu"] == "constant 0.5"
+    graded = make_foam("cone", {}, dict([parse_field_arg("mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8")]))
+    assert graded.describe()["mu"] == 0.6
+    beams = make_foam("knearest", {}, dict([parse_field_arg("stretch=2")])).describe()
+    assert beams["stretch"] == 2.0
+
+
 def test_call_shapes_and_dtype():
     f = parse_field_arg("mu=linear from=0,0,0 to=0,0,30 values=0.4,0.8")[1]
     v = f(np.zeros((5, 3), dtype=np.float32))

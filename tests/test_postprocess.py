@@ -816,6 +816,23 @@ def test_cura_script_cell_follows_curas_infill_density_and_takes_a_path_with_spa
         ["C:\\Program Files\\Py\\python.exe", "-m", "slicer.cli"]
 
 
+def test_cura_script_leaves_default_mu_and_theta_to_a_fields_file(cura_script, tmp_path):
+    """mu and theta at their defaults are not passed: a fields file's constant mu applies (it met the
+    script's --mu 0.6 and was refused as a second value, the G-code left unchanged); a mu set in
+    Cura is passed."""
+    fields = tmp_path / "f.toml"
+    fields.write_text('[mu]\ntype = "constant"\nvalue = 0.5\n')
+    script = cura_script.FoamslicerFoam()
+    script.values = {"executable": f"{sys.executable} -m slicer.cli", "fields": str(fields), "label": 0.1}
+    assert "--mu" not in script._command("a", "b") and "--theta" not in script._command("a", "b")
+    data = _cura_layer_list(gcode_samples.cura(rel=True, settings=False))
+    out = script.execute(list(data))
+    assert out is not data and "mu=0.5" in out[0]
+    script.values.update(mu=0.7, theta=50.0)
+    cmd = script._command("a", "b")
+    assert cmd[cmd.index("--mu"):][:4] == ["--mu", "0.7", "--theta", "50.0"]
+
+
 def test_cura_script_failure_leaves_data(cura_script, tmp_path):
     data = _cura_layer_list(gcode_samples.cura(rel=True, settings=False))
     script = cura_script.FoamslicerFoam()

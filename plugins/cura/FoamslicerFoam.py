@@ -169,8 +169,14 @@ class FoamslicerFoam(Script):
         if cell > 0:                                   # else the engine's choice, for the infill density
             cmd += ["--cell", str(cell)]
         if foam == "cone":
-            cmd += ["--mu", str(self.getSettingValueByKey("mu")), "--theta", str(self.getSettingValueByKey("theta")),
-                    "--label", str(self.getSettingValueByKey("label"))]
+            # mu and theta at the engine's defaults are left to it: Cura cannot say whether they were
+            # set, and a fields file's constant mu or theta would then meet a second value of it
+            # (refused: "--mu 0.6 and the field mu of f.toml (0.5 everywhere) both set the foam's mu").
+            for key, default in (("mu", 0.6), ("theta", 45.0)):
+                value = float(self.getSettingValueByKey(key))
+                if value != default:
+                    cmd += [f"--{key}", str(value)]
+            cmd += ["--label", str(self.getSettingValueByKey("label"))]
         fields = str(self.getSettingValueByKey("fields") or "").strip()
         if fields:
             cmd += ["--fields", fields]
