@@ -138,13 +138,13 @@ def _limits(printer) -> tuple[MachineLimits, str]:
 
 
 def _sliced_for(head: str):
-    """The bundled printer profile that foamslicer's header names (``; foamslicer: printer = ...``),
-    or None."""
+    """(The bundled printer profile that foamslicer's header names (``; foamslicer: printer = ...``)
+    or None, that name or None)."""
     from . import profiles
 
     m = re.search(r"^; foamslicer: printer = (.+?)\s*$", head, re.MULTILINE)
     if m is None:
-        return None
+        return None, None
     name = m.group(1)
     for ref in profiles.available("printers"):
         try:
@@ -152,8 +152,8 @@ def _sliced_for(head: str):
         except UserError:
             continue
         if p.name == name:
-            return p
-    return None
+            return p, name
+    return None, name
 
 
 def estimate_file(path: str, printer=None, material=None, quiet: bool = True) -> Report:
@@ -167,11 +167,15 @@ def estimate_file(path: str, printer=None, material=None, quiet: bool = True) ->
         text = raw.read(HEAD_BYTES).decode("utf-8", "replace")
         raw.seek(0)
         foam = foam_features(text)
-        sliced_for = _sliced_for(text) if printer is None else None
+        sliced_for, named = _sliced_for(text) if printer is None else (None, None)
         notes, cfg = [], {}
         if printer is None and sliced_for is None:      # the firmware's limits and kind from the file
             cfg = _slicer_settings(raw, size)
             lim, limits, notes = file_limits(cfg)
+            if named is not None:       # (a profile of the user's own, or one this installation lacks)
+                notes.append(f"the file was sliced for the printer '{named}', which is no bundled "
+                             "profile: the firmware planned as the file's M201-M205 set it (--printer gives its "
+                             "profile)")
         else:
             lim, limits = _limits(printer or sliced_for)
         if sliced_for is not None:

@@ -235,8 +235,11 @@ DEFAULT_PRINTER = "generic-marlin"
 
 
 def profiles_dir() -> Path:
-    """The bundled profiles: ``profiles/`` next to the package (the project is installed editable)."""
-    return Path(__file__).resolve().parent.parent / "profiles"
+    """The bundled profiles: ``slicer/bundled`` in an installed wheel (setup.cfg puts the project's
+    ``profiles/`` there), else ``profiles/`` beside the package (a source tree, an editable install)."""
+    here = Path(__file__).resolve().parent
+    installed = here / "bundled"
+    return installed if installed.is_dir() else here.parent / "profiles"
 
 
 def available(kind: str) -> list[str]:

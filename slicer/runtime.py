@@ -283,7 +283,12 @@ def import_pyopencl():
             import pyopencl.characterize  # noqa: F401
             import pyopencl.invoker  # noqa: F401
         except ImportError as exc:
-            raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
+            if exc.name in ("pyopencl", "pyopencl.characterize", "pyopencl.invoker"):
+                raise UserError(f"pyopencl is not installed ({exc}): pip install pyopencl") from exc
+            # Installed, but it does not load (pyopencl before 2024.3 under numpy 2: its extension
+            # module was built against numpy 1).
+            raise UserError(f"pyopencl is installed but does not load: {exc}; reinstall a pyopencl built for this "
+                            "numpy (pip install --upgrade pyopencl)") from exc
     return cl
 
 

@@ -65,6 +65,18 @@ def test_foamslicer_file_is_estimated_for_the_printer_it_was_sliced_for(mk3s_gco
     assert generic["total_s"] != pytest.approx(rep["total_s"], rel=0.01)
 
 
+def test_a_file_sliced_for_a_printer_without_a_bundled_profile_says_so(mk3s_gcode, tmp_path):
+    """A file whose header names a printer no bundled profile is (the user's own profile) is planned
+    with its own M201-M205, and the notes say why the figure is not that printer's."""
+    own = tmp_path / "own.gcode"
+    own.write_text(mk3s_gcode.read_text().replace("; foamslicer: printer = Prusa i3 MK3S",
+                                                  "; foamslicer: printer = My Printer", 1))
+    rep = report(own)
+    assert "sliced for it" not in rep["limits"]
+    assert any("sliced for the printer 'My Printer', which is no bundled profile" in n for n in rep["notes"])
+    assert not any("which is no bundled profile" in n for n in report(mk3s_gcode)["notes"])
+
+
 def test_the_parts_add_up_to_the_whole(mk3s_gcode):
     rep = report(mk3s_gcode)
     n = int(dict(ln[len("; foamslicer: "):].split(" = ", 1) for ln in mk3s_gcode.read_text().splitlines()[:80]

@@ -1,5 +1,6 @@
 """The OpenCL runtime: kernels' scalar argument types, programs kept as the device's binaries."""
 
+import os
 import subprocess
 import sys
 
@@ -116,3 +117,22 @@ def test_a_layer_is_the_same_after_other_layers_left_their_data_in_the_pool():
         again = foam.slice_paths(7.3, box, keys=False)[:2]
         for x, y in zip(fresh, again):
             assert np.array_equal(x, y)
+
+
+def test_a_pyopencl_that_does_not_load_is_not_called_missing(tmp_path):
+    """A pyopencl that is installed but fails to import (2024.1-2024.2.1 under numpy 2: built for
+    numpy 1) was reported as "pyopencl is not installed ... pip install pyopencl"; it is now said
+    not to load, with the reason, in one line and exit code 2."""
+    fake = tmp_path / "pyopencl"
+    fake.mkdir()
+    (fake / "__init__.py").write_text('raise ImportError("numpy.core.multiarray failed to import")\n')
+    env = cache_env(tmp_path)
+    env["PYTHONPATH"] = f"{tmp_path}{os.pathsep}{env['PYTHONPATH']}"
+    run = subprocess.run([sys.executable, "-m", "slicer.cli", "foam", "paths", "-q", "--z", "1", "--box", "0,0,5,5",
+                          "--out", str(tmp_path / "walls.geojson")], capture_output=True, text=True, env=env,
+                         cwd=tmp_path, check=False)
+    assert run.returncode == 2
+    assert run.stderr.splitlines() == ["foamslicer: error: pyopencl is installed but does not load: numpy.core."
+                                       "multiarray failed to import; reinstall a pyopencl built for this numpy "
+                                       "(pip install --upgrade pyopencl)"]
+    assert not (tmp_path / "walls.geojson").exists()
