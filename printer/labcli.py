@@ -339,6 +339,14 @@ def _num(v, nd=4):
     return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}g}"
 
 
+def _graded(spec: dict) -> str:
+    """The fields that grade a specimen's foam ('mu: linear x 0..75 mm: 0.4..0.8'; the foam's JSON
+    keeps them as ``field NAME``), '; '-joined, '' for none: its nominal parameter is no value of
+    the specimen then, whatever the swept one."""
+    foam = json.loads(spec["foam"]) if spec.get("foam") else {}
+    return "; ".join(f"{k[len('field '):]}: {v}" for k, v in sorted(foam.items()) if k.startswith("field "))
+
+
 def cmd_report(args) -> int:
     """Write a series' report (two CSV tables, Markdown, two PNG plots) into the folder ``-o``: all
     five files or none. They are written in a temporary folder inside it and moved into place once
@@ -355,12 +363,13 @@ def cmd_report(args) -> int:
         curves = _report_curves(log, rep)
     name = _safe(args.series)
     param = next((r["specimen"]["series_param"] for r in rep["rows"] if r["specimen"]["series_param"]), None)
+    graded = [_graded(r["specimen"]) for r in rep["rows"]]
     spec_cols = ["label", param or "series_value", "tests", "fitted", "modulus_mpa_mean", "modulus_mpa_sd", "ratio",
-                 "predicted_mpa", "predicted_ratio"]
+                 "predicted_mpa", "predicted_ratio"] + (["graded"] if any(graded) else [])
     spec_rows = [[r["specimen"]["label"], _num(r["specimen"]["series_value"], 6), len(r["tests"]), r["n"],
                   _num(r["mean"], 6),
                   _num(r["sd"], 4), _num(r["ratio"], 4), _num(r["predicted"], 6), _num(r["predicted_ratio"], 4)]
-                 for r in rep["rows"]]
+                 + ([g] if any(graded) else []) for r, g in zip(rep["rows"], graded)]
     test_cols = ["test", "label", "source", "format", "strain_from", "method", "strain_lo", "strain_hi", "ext_lo_mm",
                  "ext_hi_mm", "modulus_mpa", "r2"]
     test_rows = []
@@ -381,7 +390,8 @@ def cmd_report(args) -> int:
     md.write(f"# Series {args.series}\n\n")
     s0 = rep["rows"][0]["specimen"]
     md.write(f"{s0['kind']}, gauge length {s0['gauge_length_mm']:g} mm, cross-section {s0['area_mm2']:g} mm²"
-             f"{', swept ' + param if param else ''}. Ratio: each specimen's mean modulus over the series mean "
+             f"{', swept ' + param if param else ''}"
+             f"{', graded: ' + ' / '.join(dict.fromkeys(g for g in graded if g)) if any(graded) else ''}. Ratio: each specimen's mean modulus over the series mean "
              "(seed 000 Fig. 23, seed 002 Fig. 16).\n\n")
     for cols, rows in ((spec_cols, spec_rows), (test_cols, test_rows)):
         md.write("| " + " | ".join(cols) + " |\n| " + " | ".join("---" for _ in cols) + " |\n")
@@ -401,7 +411,9 @@ def cmd_report(args) -> int:
                 fh.write(text)
         curves_png(stage / f"{name}-curves.png", f"{args.series}: stress-strain", curves)
         ratios_png(stage / f"{name}-ratios.png", f"{args.series}: relative stiffness",
-                   [r["specimen"]["short_label"] for r in rep["rows"]], measured,
+                   [r["specimen"]["short_label"] + (f"\n{param}={_num(r['specimen']['series_value'], 6)}" if param
+                                                      and r["specimen"]["series_value"] is not None else "")
+                    for r in rep["rows"]], measured,
                    [r["predicted_ratio"] for r in rep["rows"]])
 
     _write_all(out, [*tables, f"{name}-curves.png", f"{name}-ratios.png"], write)
@@ -569,7 +581,8 @@ def cmd_specimens(args) -> int:
         for s in specs:
             n = len(log.tests(s["id"]))
             swept = f"{s['series_param']}={_num(s['series_value'], 6)}" if s["series_param"] else "-"
-            print(f"{s['label']}\t{s['kind']}\t{swept}\t{n} tests\t{(s['gcode_sha256'] or '')[:12]}")
+            print(f"{s['label']}\t{s['kind']}\t{swept}\t{n} tests\t{(s['gcode_sha256'] or '')[:12]}\t"
+                  f"{_graded(s) or '-'}")
     return 0
 
 

@@ -35,16 +35,21 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
+def _span(lo: float, hi: float) -> tuple[float, float, list[float]]:
+    """An axis over the data, lo to hi (1 wide where they are one), and its nice ticks inside it: not
+    widened to the ticks around it (a tension curve's noise of -0.3 MPa took the axis to -20)."""
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        lo = lo if math.isfinite(lo) else 0.0
+        hi = lo + 1.0
+    eps = 1e-9 * (hi - lo)
+    return lo, hi, [v for v in nice_ticks(lo, hi) if lo - eps <= v <= hi + eps]
+
+
 class _Axes:
-    def __init__(self, draw, xlo, xhi, ylo, yhi, xlabel, ylabel, xticks=True):
+    def __init__(self, draw, xlo, xhi, ylo, yhi, xlabel, ylabel, xticks=True, xlabel_at=28):
         self.d = draw
-        self.xt, self.yt = nice_ticks(xlo, xhi), nice_ticks(ylo, yhi)
-        self.x0, self.x1 = self.xt[0], self.xt[-1]
-        self.y0, self.y1 = self.yt[0], self.yt[-1]
-        if self.x1 <= self.x0:
-            self.x1 = self.x0 + 1
-        if self.y1 <= self.y0:
-            self.y1 = self.y0 + 1
+        self.x0, self.x1, self.xt = _span(xlo, xhi)
+        self.y0, self.y1, self.yt = _span(ylo, yhi)
         draw.rectangle([LEFT, TOP, W - RIGHT, H - BOTTOM], outline=(0, 0, 0))
         for v in (self.xt if xticks else []):
             px = self.px(v, self.y0)[0]
@@ -55,7 +60,7 @@ class _Axes:
             draw.line([LEFT - 5, py, LEFT, py], fill=(0, 0, 0))
             draw.line([LEFT, py, W - RIGHT, py], fill=(235, 235, 235))
             draw.text((LEFT - 8 - 6 * len(_fmt(v)), py - 5), _fmt(v), fill=(0, 0, 0))
-        draw.text(((LEFT + W - RIGHT) // 2 - 3 * len(xlabel), H - BOTTOM + 28), xlabel, fill=(0, 0, 0))
+        draw.text(((LEFT + W - RIGHT) // 2 - 3 * len(xlabel), H - BOTTOM + xlabel_at), xlabel, fill=(0, 0, 0))
         draw.text((8, TOP - 16), ylabel, fill=(0, 0, 0))
 
     def px(self, x, y):
@@ -98,12 +103,14 @@ def curves_png(path, title: str, curves: list[dict], xlabel="strain (mm/mm)", yl
 
 def ratios_png(path, title: str, labels: list[str], measured: list, predicted: list | None = None) -> None:
     """Bars of the measured ratio per specimen (with the spread as whiskers when given as (r, sd)),
-    and the predicted ratio beside each where there is one."""
+    and the predicted ratio beside each where there is one; a label's lines ('S1\nmu=0.4': the
+    specimen and its swept value) go under its bar, one under the other."""
     img = Image.new("RGB", (W, H), (255, 255, 255))
     d = ImageDraw.Draw(img)
     vals = [m[0] if isinstance(m, tuple) else m for m in measured]
     hi = max([v for v in vals if v is not None] + [v for v in (predicted or []) if v is not None] + [1.0]) * 1.15
-    ax = _Axes(d, 0, max(len(labels), 1), 0.0, hi, "specimen", "ratio to the series mean", xticks=False)
+    ax = _Axes(d, 0, max(len(labels), 1), 0.0, hi, "specimen", "ratio to the series mean", xticks=False,
+               xlabel_at=40)
     n = max(len(labels), 1)
     bw = (W - RIGHT - LEFT) / n
     have_pred = predicted is not None and any(p is not None for p in predicted)
@@ -121,7 +128,8 @@ def ratios_png(path, title: str, labels: list[str], measured: list, predicted: l
         if have_pred and predicted[i] is not None:
             top = ax.px(0, predicted[i])[1]
             d.rectangle([xr + 2, top, LEFT + (i + 1) * bw - bw * 0.15, H - BOTTOM], fill=PALETTE[1])
-        d.text((LEFT + i * bw + bw / 2 - 3 * len(lab), H - BOTTOM + 40), lab, fill=(0, 0, 0))
+        for k, text in enumerate(lab.split("\n")[:2]):
+            d.text((LEFT + i * bw + bw / 2 - 3 * len(text), H - BOTTOM + 8 + 13 * k), text, fill=(0, 0, 0))
     py = ax.px(0, 1.0)[1]
     d.line([LEFT, py, W - RIGHT, py], fill=(0, 0, 0))
     d.rectangle([W - RIGHT + 10, TOP, W - RIGHT + 24, TOP + 10], fill=PALETTE[0])

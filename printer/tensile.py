@@ -12,23 +12,25 @@ Readers (:func:`read_export`) take the CSV shapes that test machines write:
 
 Columns are found by name (time; extension, displacement, crosshead, position, elongation,
 deflection, travel (ZwickRoell's "Standard travel"); load, force; strain; stress) and converted to
-s, mm, N, mm/mm and MPa (from N, kN, lbf, mN; mm, in, m, cm, um; s, ms, min; %, mm/mm, in/in;
-MPa, kPa, Pa, GPa, psi, N/mm^2).  The header is the first row naming a load (or stress) and an
+s, mm, N, mm/mm and MPa (from N, kN, MN, lbf, mN; mm, in, m, cm, um; s, ms, min; %, mm/mm, in/in;
+MPa, kPa, Pa, GPa, psi, N/mm^2; case as written where it matters, :func:`_unit_factor`).  The header is the first row naming a load (or stress) and an
 extension, strain or time column that is followed by numeric data (past a units row), so a
 metadata line such as ``"Load cell","2530-5kN"`` is not taken for it; a results table (one row per
-specimen, columns such as "Maximum Load") is refused.  The text is UTF-16 where a byte-order mark
-or every other byte being NUL says so, else UTF-8, cp1252 or Latin-1.  The delimiter is a tab, a
-semicolon or a comma, whichever most data rows hold outside quotes; decimal commas (``0,125``
-with ``;`` or tab delimiters, or inside quotes) are read as decimal points, and thousands
-separators in either style (``1,018.888``, ``1.018,888``).  A forced format must fit the units
-row (in parentheses: Bluehill only; bare: MTS or generic; none: generic).  Any problem (a data
+specimen, columns such as "Maximum Load") is refused unless the raw data's table follows it, and so
+are repeated columns (several specimens side by side).  An extensometer's strain column is taken
+over one computed from the crosshead (:data:`_CROSSHEAD_STRAIN`).  The text is UTF-16 where a
+byte-order mark or every other byte being NUL says so, else UTF-8, cp1252 or Latin-1.  The delimiter is a tab, a
+semicolon or a comma, whichever most data rows hold outside quotes; the decimal mark (``0.125``
+or ``0,125``) is the whole file's, from the values that show it (:func:`_decimal_mark`), and
+thousands separators are read in either style (``1,018.888``, ``1.018,888``, ``1,042``).  A forced
+format must fit the units row (in parentheses: Bluehill only; bare: MTS or generic; none: generic).  Any problem (a data
 row with more fields than the header, too) raises a :class:`~slicer.errors.UserError` naming the
 file and the line.
 
-The fit (:func:`fit_modulus`) follows the seeds' practice: seed 003 §7 (Fig. 11) fits the
+The fit (:func:`fit_modulus`) follows the seeds' practice: seed 003 §5.4 (Fig. 11) fits the
 linear material parameters on a user-chosen displacement window (0 to 0.5 mm there); seed 000
 Fig. 23 and seed 002 Fig. 16 use the linear regime of each curve.  Strain is the export's strain
-column where there is one (an extensometer's, as ISO 527-1 measures the modulus), else extension
+column where there is one (an extensometer's where it has one, as ISO 527-1 measures the modulus), else extension
 over the specimen's gauge length; stress is load over its cross-section.  Given no window, the
 linear region is the linear elastic region before the maximum stress: the steepest window that a
 line fits within a tolerance (RMS residual of the stress; by default 1.1 x the noise estimated
@@ -71,25 +73,35 @@ __all__ = [
 
 FORMATS = ("auto", "bluehill", "mts", "generic")
 
-# role -> words that name it in a header (first match of a role wins, left to right)
+# role -> words that name it in a header: a column's role is the first whose words its name holds
+# (strain and stress first: "Tensile strain (Extension)" is a strain); the first column of a role
+# wins, left to right, but for an extensometer's strain over a crosshead strain (:func:`_crosshead_strain`)
 _ROLE_WORDS = {
+    "strain": ("strain",),
+    "stress": ("stress",),
     "time": ("time",),
     "extension": ("extension", "displacement", "crosshead", "position", "elongation", "deflection", "travel"),
     "force": ("load", "force"),
-    "strain": ("strain",),
-    "stress": ("stress",),
 }
+# what a header's brackets name when they are no unit: the source of a strain column, as Bluehill
+# writes it ("Tensile strain (Strain 1)", "Tensile strain (Extension)", "(Extensometer)")
+_SOURCE_IN_NAME = re.compile(r"extension|extensometer|crosshead|displacement|position|strain\s*\d*")
+# a strain column that the machine computes from the crosshead's travel over its own gauge length,
+# as the extension is: Bluehill's "Tensile strain (Extension)", ZwickRoell's "Nominal strain" (an
+# extensometer's is Bluehill's "(Strain 1)" or "(Extensometer)", ZwickRoell's "Strain")
+_CROSSHEAD_STRAIN = re.compile(r"\(\s*(?:extension|crosshead|displacement|position)\s*\)|^nominal\b")
 
-# unit text (lower case, spaces removed) -> factor to the base unit of the role's quantity
+# unit text (as written, spaces removed; :func:`_unit_factor` on case) -> factor to the base unit
+# of the role's quantity
 _UNITS = {
-    "force": {"n": 1.0, "newton": 1.0, "newtons": 1.0, "kn": 1000.0, "mn": 1e-3, "lbf": 4.4482216152605,
+    "force": {"N": 1.0, "newton": 1.0, "newtons": 1.0, "kN": 1000.0, "MN": 1e6, "mN": 1e-3, "lbf": 4.4482216152605,
               "lb": 4.4482216152605},
     "extension": {"mm": 1.0, "in": 25.4, "inch": 25.4, "inches": 25.4, "m": 1000.0, "cm": 10.0,
                   "um": 1e-3, "µm": 1e-3, "μm": 1e-3},
     "time": {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0, "ms": 1e-3, "min": 60.0},
     "strain": {"": 1.0, "mm/mm": 1.0, "in/in": 1.0, "m/m": 1.0, "%": 0.01, "percent": 0.01},
-    "stress": {"mpa": 1.0, "n/mm^2": 1.0, "n/mm2": 1.0, "n/mm²": 1.0, "kpa": 1e-3, "pa": 1e-6,
-               "gpa": 1000.0, "psi": 0.00689475729, "ksi": 6.89475729},
+    "stress": {"MPa": 1.0, "N/mm^2": 1.0, "N/mm2": 1.0, "N/mm²": 1.0, "kPa": 1e-3, "Pa": 1e-6,
+               "GPa": 1000.0, "psi": 0.00689475729, "ksi": 6.89475729},
 }
 _RESULT_WORDS = {"maximum", "max", "peak", "break", "yield", "modulus"}   # columns of a results table
 _BASE = {"force": "N", "extension": "mm", "time": "s", "strain": "mm/mm", "stress": "MPa"}
@@ -136,20 +148,32 @@ class Fit:
 # --------------------------------------------------------------------------
 # reading
 
-def _number(text: str, decimal_comma: bool) -> float:
-    """A number as test machines write it: '0.125'; '0,125' (a decimal comma: in a ';' or tab file,
-    or a lone comma); with thousands separators, the rightmost of ',' and '.' being the decimal mark
-    ('1,018.888' or '1.018,888', groups of three digits)."""
+# a value whose one mark may be a decimal mark or a thousands separator: '1,042' (1.042 or 1042)
+_AMBIGUOUS = re.compile(r"[+-]?[1-9]\d{0,2}[.,]\d{3}")
+
+
+def _number(text: str, point: str | None = None) -> float:
+    """A number as test machines write it: '0.125', '0,125', with thousands separators ('1,018.888',
+    '1.018,888', '1,042': groups of three digits).  ``point`` is the file's decimal mark
+    (:func:`_decimal_mark`): a value with both marks has it rightmost, and a lone mark that is not
+    it is a thousands separator ('1,042' is 1042 in a file of '.' decimals, '1.042' in one of ','
+    decimals); without one (None) a lone mark is the decimal mark."""
     s = text.strip().strip('"').strip()
-    if "," in s and "." in s:
-        point = "." if s.rfind(".") > s.rfind(",") else ","
-        sep = "," if point == "." else "."
-        whole, frac = s.rsplit(point, 1)
-        if not re.fullmatch(r"[+-]?\d{1,3}(?:" + re.escape(sep) + r"\d{3})+", whole):
+    marks = [c for c in s if c in ",."]
+    if not marks:
+        mark = None
+    elif len(set(marks)) == 2:
+        mark = marks[-1]
+        if point not in (None, mark):
             raise ValueError(text)
-        s = whole.replace(sep, "") + "." + frac
-    elif decimal_comma or "," in s:
-        s = s.replace(",", ".")
+    else:
+        mark = marks[0] if point in (None, marks[0]) else point
+    if mark is not None:
+        sep = "," if mark == "." else "."
+        whole, frac = s.rsplit(mark, 1) if mark in s else (s, None)
+        if sep in whole and not re.fullmatch(r"[+-]?\d{1,3}(?:" + re.escape(sep) + r"\d{3})+", whole):
+            raise ValueError(text)
+        s = whole.replace(sep, "") + ("" if frac is None else "." + frac)
     v = float(s)                                       # ValueError for text
     if not math.isfinite(v):
         raise ValueError(text)
@@ -158,29 +182,91 @@ def _number(text: str, decimal_comma: bool) -> float:
 
 def _is_number(text: str) -> bool:
     try:
-        _number(text, True)
+        _number(text)
         return True
     except ValueError:
         return False
 
 
+def _shown_mark(text: str) -> str | None:
+    """The decimal mark a value shows: the rightmost of ',' and '.' where it has both, the other
+    one where one of them repeats ('1,000,000'), the one it has where that cannot be a thousands
+    separator ('0,125', '18.2387'); None for a value without a mark or an ambiguous one ('1,042')."""
+    s = text.strip().strip('"').strip()
+    marks = [c for c in s if c in ",."]
+    if not marks or _AMBIGUOUS.fullmatch(s):
+        return None
+    if len(set(marks)) == 2:
+        return marks[-1]
+    return marks[0] if len(marks) == 1 else "," if marks[0] == "." else "."
+
+
+def _decimal_mark(cells, path: str) -> str | None:
+    """The decimal mark of a file's data, ``cells`` being (line, role, text): the one its values
+    show (:func:`_shown_mark`), decided for the whole file, since a value alone cannot tell '1,042'
+    (1042 among '.' decimals) from '0,125'.  Values showing both marks, and an ambiguous value in a
+    file that shows neither, are refused (UserError naming the line)."""
+    shown: dict[str, tuple[int, str, str]] = {}
+    ambiguous = other = None                           # (cells come once: a generator)
+    for cell in cells:
+        if other is not None and other not in cell[2]:
+            continue                                   # (only a value with the other mark can show it)
+        mark = _shown_mark(cell[2])
+        if mark is not None:
+            shown.setdefault(mark, cell)
+            if len(shown) == 2:
+                break
+            other = "," if mark == "." else "."
+        elif ambiguous is None and _AMBIGUOUS.fullmatch(cell[2].strip().strip('"').strip()):
+            ambiguous = cell
+    name = {".": "point", ",": "comma"}
+    if len(shown) == 2:
+        (m1, (l1, r1, t1)), (m2, (l2, r2, t2)) = sorted(shown.items(), key=lambda kv: kv[1][0])
+        raise UserError(f"{path}:{l2}: '{t2.strip()}' in the {r2} column has a decimal {name[m2]}, but "
+                        f"'{t1.strip()}' in the {r1} column (line {l1}) a decimal {name[m1]}; export the "
+                        "file with one decimal mark")
+    if shown:
+        return next(iter(shown))
+    if ambiguous is not None:
+        line, role, text = ambiguous
+        v = text.strip().strip('"').strip()
+        mark = v[-4]                                   # (a decimal mark, or a thousands separator)
+        raise UserError(f"{path}:{line}: '{v}' in the {role} column may be {_number(v, mark):g} or "
+                        f"{_number(v, '.' if mark == ',' else ','):g}: no value of the file shows its "
+                        "decimal mark; export it with decimals (or without thousands separators)")
+    return None
+
+
 def _split_name(cell: str) -> tuple[str, str | None]:
-    """'Load (kN)' -> ('load', 'kN'); 'Load' -> ('load', None)."""
+    """'Load (kN)' -> ('load', 'kN'); 'Load' -> ('load', None); brackets that name a strain's
+    source are no unit: 'Tensile strain (Extension)' -> ('tensile strain (extension)', None)."""
     c = cell.strip().strip('"').strip()
     m = _UNIT_IN_NAME.match(c)
-    if m and m.group(1):
+    if m and m.group(1) and not _SOURCE_IN_NAME.fullmatch(m.group(2).strip().lower()):
         return m.group(1).strip().lower(), m.group(2).strip()
     return c.lower(), None
 
 
+def _role(name: str) -> str | None:
+    words = re.split(r"[^a-z]+", name)
+    return next((role for role, keys in _ROLE_WORDS.items() if any(k in words or name.startswith(k) for k in keys)),
+                None)
+
+
+def _crosshead_strain(name: str) -> bool:
+    """Whether a strain column (its name as read, lower case) is computed from the crosshead."""
+    return bool(_CROSSHEAD_STRAIN.search(name))
+
+
 def _roles(names: list[str]) -> dict[str, int]:
+    """role -> column (:data:`_ROLE_WORDS`): an extensometer's strain column is taken over a crosshead
+    strain wherever they stand, as the modulus is the extensometer's (ISO 527-1)."""
     out: dict[str, int] = {}
     for i, name in enumerate(names):
-        words = re.split(r"[^a-z]+", name)
-        for role, keys in _ROLE_WORDS.items():
-            if role not in out and any(k in words or name.startswith(k) for k in keys):
-                out[role] = i
-                break
+        role = _role(name)
+        if role is not None and (role not in out or role == "strain" and _crosshead_strain(names[out[role]])
+                                 and not _crosshead_strain(name)):
+            out[role] = i
     return out
 
 
@@ -195,13 +281,24 @@ def _delimiter(lines: list[str]) -> str:
 
 
 def _unit_factor(role: str, unit: str, where: str) -> float:
-    u = unit.strip().strip("()[]").strip().lower().replace(" ", "")
+    """The factor of a unit as written ('MN' is 1e6 N, 'mN' 1e-3 N), else of the one unit it differs
+    from in case alone ('KN', 'MPA', 'Sec'), but for an 'm' that would be an 'M' or the reverse in a
+    unit of mixed case ('mPa' is no MPa: a millipascal is no stress a test machine reads); a unit
+    two could be ('mn': MN or mN) is refused (UserError), as is an unknown one."""
+    u = unit.strip().strip("()[]").strip().replace(" ", "")
     table = _UNITS[role]
-    if u not in table:
+    if u in table:
+        return table[u]
+    near = [k for k in table if k.lower() == u.lower()
+            and (u.isupper() or u.islower() or k[:1] == u[:1] or k[:1].lower() != "m")]
+    if len(near) > 1:
+        raise UserError(f"{where}: unit '{unit}' of the {role} column may be {' or '.join(near)}; "
+                        "write it in its case")
+    if not near:
         known = ", ".join(k for k in table if k) or "none"
         raise UserError(f"{where}: unit '{unit}' of the {role} column is not a unit of {role} "
                         f"(use one of: {known})")
-    return table[u]
+    return table[near[0]]
 
 
 def _decode(raw: bytes, path: str) -> str:
@@ -258,20 +355,30 @@ def _followed_by_data(rows: list[list[str]], i: int) -> bool:
     return any(any(_is_number(c) for c in r if c.strip()) for r in nxt)
 
 
+def _result_columns(row: list[str]) -> list[str]:
+    """The cells of a header row that name a specimen's results ("Maximum Load", "Modulus"): the
+    columns of a results table, one row per specimen."""
+    return [c.strip() for c in row if _RESULT_WORDS & set(re.split(r"[^a-z]+", _split_name(c)[0]))]
+
+
 def _find_header(rows: list[list[str]]) -> tuple[int | None, int | None]:
     """(the header row, a row naming some columns but not the header): the header names a load or
     stress and an extension, strain or time column, and the first such row followed by numeric data
-    (past a units row) wins, so a metadata line like "Load cell","5 kN" is passed over."""
-    first = candidate = None
+    (past a units row) wins, so a metadata line like "Load cell","5 kN" is passed over, and so is
+    a results table where the raw data follows it (Bluehill's "Results Table 1" before the curve);
+    a results table alone is returned (for :func:`parse_export` to refuse)."""
+    first = candidate = results = None
     for i, row in enumerate(rows):
         roles = _header_roles(row)
         if ("force" in roles or "stress" in roles) and roles.keys() & {"extension", "strain", "time"}:
             if _followed_by_data(rows, i):
-                return i, candidate
+                if not _result_columns(row):
+                    return i, candidate
+                results = i if results is None else results
             first = i if first is None else first
         elif roles and candidate is None:
             candidate = i
-    return first, candidate
+    return (results if results is not None else first), candidate
 
 
 def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
@@ -279,7 +386,6 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
         raise UserError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
     lines = text.splitlines()
     delim = _delimiter(lines)
-    decimal_comma = delim != ","
     rows = list(csv.reader(io.StringIO("\n".join(lines)), delimiter=delim))
     header_at, candidate = _find_header(rows)
     if header_at is None and candidate is not None:
@@ -301,11 +407,15 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
     names, units = zip(*[_split_name(c) for c in rows[header_at]]) if rows[header_at] else ((), ())
     names, units = list(names), list(units)
     roles = _roles(names)
-    results = [c.strip() for c, n in zip(rows[header_at], names) if _RESULT_WORDS & set(re.split(r"[^a-z]+", n))]
+    results = _result_columns(rows[header_at])
     if results:
         raise UserError(f"{path}:{header_at + 1}: a results table (one row per specimen: "
                         f"{', '.join(results)}), not a test's curve; export the raw data "
                         "(one row per sample: time, extension, load)")
+    repeated = [n for n in dict.fromkeys(names) if _role(n) is not None and names.count(n) > 1]
+    if repeated:
+        raise UserError(f"{path}:{header_at + 1}: the columns {', '.join(repeated)} repeat: several specimens "
+                        "side by side in one file; export one specimen per file")
     data_at = header_at + 1
     units_row = None
     if data_at < len(rows):
@@ -353,19 +463,25 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
         factors[role] = _unit_factor(role, unit, where)
         columns[role] = f"{names[col]} ({unit})" if unit else names[col]
     need = sorted(roles.values())
-    vals = {r: [] for r in roles}
+    data = []                                          # the data rows: all seen before the decimal mark
     for i in range(data_at, len(rows)):
         row = rows[i]
         if not any(c.strip() for c in row):
             continue
         if len(row) <= need[-1] or any(c.strip() for c in row[len(names):]):
             raise UserError(f"{path}:{i + 1}: {len(row)} fields, the header has {len(names)}")
-        for role, col in roles.items():
-            try:
-                vals[role].append(_number(row[col], decimal_comma))
-            except ValueError:
-                raise UserError(f"{path}:{i + 1}: '{row[col].strip()}' in the {role} column is not a number") \
-                    from None
+        data.append(i)
+
+    def cells():                                       # (line, role, text), read as they come
+        return ((i + 1, role, rows[i][col]) for i in data for role, col in roles.items())
+
+    point = _decimal_mark(cells(), path)
+    vals = {r: [] for r in roles}
+    for line, role, cell in cells():
+        try:
+            vals[role].append(_number(cell, point))
+        except ValueError:
+            raise UserError(f"{path}:{line}: '{cell.strip()}' in the {role} column is not a number") from None
     n = len(next(iter(vals.values())))
     if n < 5:
         raise UserError(f"{path}: only {n} data rows after the header (line {hline}); need at least 5")
@@ -379,20 +495,26 @@ def parse_export(text: str, path: str = "<export>", fmt: str = "auto") -> Curve:
 # fitting
 
 def strain_source(curve: Curve) -> str:
-    """Where a fit's strain comes from: ``"strain"``, the export's strain column (an extensometer's,
-    which ISO 527-1 measures the modulus with) wherever there is one, else ``"extension"``
-    (extension / gauge length)."""
-    return "strain" if curve.strain is not None else "extension"
+    """Where a fit's strain comes from: the export's strain column wherever there is one, ``"strain"``
+    for an extensometer's (which ISO 527-1 measures the modulus with, and which the reader takes
+    over a crosshead strain), ``"crosshead strain"`` for one the machine computed from the crosshead
+    over its own gauge length (:func:`_crosshead_strain`: the export has no other); else
+    ``"extension"`` (extension / gauge length)."""
+    if curve.strain is None:
+        return "extension"
+    return "crosshead strain" if _crosshead_strain(curve.columns.get("strain", "")) else "strain"
 
 
 def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):
     """(strain, stress, extension or None) of a curve: strain from :func:`strain_source`, stress =
     load / cross-section (the stress column without a load column)."""
     ext = curve.extension
-    strain = curve.strain if strain_source(curve) == "strain" else ext / gauge_mm
+    strain = curve.strain if curve.strain is not None else ext / gauge_mm
     stress = curve.force / area_mm2 if curve.force is not None else curve.stress
-    # compression tests: load and travel both negative -> flip to positive
-    if np.median(stress) < 0 and np.median(strain) < 0:
+    # a compression test: the load falls below 0 and the strain falls with it to the peak load
+    # (travel negative, or an absolute crosshead position going down) -> both turned positive
+    k = int(np.argmax(np.abs(stress)))
+    if stress[k] < 0 and strain[k] < strain[0]:
         stress, strain = -stress, -strain
         ext = -ext if ext is not None else None
     return strain, stress, ext
@@ -599,7 +721,7 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
     strain column where the export has one, :func:`strain_source`).
 
     ``strain_window`` (lo, hi, mm/mm) or ``ext_window`` (lo, hi, mm) fit a line on that window
-    (seed 003 §7 fits 0 to 0.5 mm; ``(0.0005, 0.0025)`` is ISO 527-1's strain interval).
+    (seed 003 §5.4, Fig. 11, fits 0 to 0.5 mm; ``(0.0005, 0.0025)`` is ISO 527-1's strain interval).
     Otherwise the window is the linear elastic region (:func:`_auto_window`) with ``tolerance``
     the RMS residual allowed (MPa; default 1.1 x :func:`noise_estimate`, at least 1e-4 of the
     stress range).  A curve whose strain never changes, a window of one strain, a modulus that is
@@ -654,7 +776,7 @@ def fit_modulus(curve: Curve, gauge_mm: float, area_mm2: float, *, strain_window
     if not m > 0:
         raise UserError(f"{where}: the fitted modulus is {m:.6g} MPa, not positive: the load does not grow with "
                         f"the extension over the window ({window}); check the "
-                        "signs of the columns (a compression test has load and travel both negative)")
+                        "signs of the columns (a compression test has load and travel both falling)")
     return Fit(modulus_mpa=m, intercept_mpa=b, method=method,
                strain_lo=float(strain[i0]), strain_hi=float(strain[i1]),
                ext_lo=float(ext[i0]) if ext is not None else None,

@@ -128,6 +128,14 @@ BAD = {
                       + "".join(f'"S{k}","1200","150","3"\n' for k in range(12)), ":1: a results table"),
     "never stretches": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n' + "".join(f"{i},0.5,10\n" for i in range(50)),
                         ": the extension is 0.5 mm in every row"),
+    "side by side": ('"Time","Extension","Load","Time","Extension","Load"\n"(s)","(mm)","(N)","(s)","(mm)","(N)"\n'
+                     + "".join(f"{i},{i / 10},{i},{i},{i / 10},{2 * i}\n" for i in range(50)),
+                     ":1: the columns time, extension, load repeat"),
+    "ambiguous thousands": ('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n'
+                            + "".join(f'"{i}","{i}","{i},500"\n' for i in range(1, 50)),
+                            ":3: '1,500' in the force column may be 1.5 or 1500"),
+    "stress in mPa": ('"Time","Extension","Load","Stress"\n"(s)","(mm)","(N)","(mPa)"\n0,0,0,0\n',
+                      ":2: unit 'mPa' of the stress column"),
 }
 
 
@@ -818,3 +826,40 @@ def test_a_read_only_lab_log_is_read_and_refuses_writes_in_one_line(read_only_db
     with pytest.raises(UserError, match="read-only"):
         dbmod.connect(db, write=True)
     assert sorted(p.name for p in db.parent.iterdir()) == ["lab.sqlite"]
+
+
+def test_a_graded_series_shows_its_fields_and_swept_values(capsys, tmp_path, monkeypatch):
+    """A foam graded by a field (mu from 0.4 to 0.8 along x) and swept in sigma: the report said
+    only "swept sigma" and `lab specimens` only `sigma=0.5`; the ratio bars were labelled S1, S2."""
+    from printer import labplots
+
+    db = tmp_path / "g.sqlite"
+    assert main(["specimen", "iso527-1ba", "--db", str(db), "--name", "graded", "--field",
+                 "mu=linear from=0,0,0 to=75,0,0 values=0.4,0.8", "--series", "sigma=0.5:1:2",
+                 "-o", str(tmp_path / "o"), "-q", "--threads", "1"]) == 0
+    capsys.readouterr()
+    field = "mu: linear x 0..75 mm: 0.4..0.8"
+    rc, out, _ = _run(capsys, "lab", "specimens", "--db", str(db))
+    assert rc == 0 and [ln.split("\t")[2::3] for ln in out.splitlines()] == [["sigma=0.5", field], ["sigma=1", field]]
+    labels = []
+    real = labplots.ratios_png
+    monkeypatch.setattr(labplots, "ratios_png", lambda path, title, lab, *a: (labels.extend(lab), real(path, title, lab, *a)))
+    rc, _, err = _run(capsys, "lab", "report", "graded", "-o", str(tmp_path / "rep"), "--db", str(db))
+    assert rc == 0, err
+    assert labels == ["S1\nsigma=0.5", "S2\nsigma=1"]
+    md = (tmp_path / "rep" / "graded.md").read_text()
+    assert f"swept sigma, graded: {field}." in md and f"| {field} |" in md
+    rows = list(csv.DictReader((tmp_path / "rep" / "graded-specimens.csv").read_text().splitlines()))
+    assert [r["graded"] for r in rows] == [field, field]
+
+
+def test_plot_axes_span_the_data_not_the_ticks_around_it():
+    """A tension series whose noise dips to -0.3 MPa had its stress axis start at -20 MPa."""
+    from PIL import Image, ImageDraw
+
+    from printer import labplots
+
+    ax = labplots._Axes(ImageDraw.Draw(Image.new("RGB", (labplots.W, labplots.H))), 0.0, 0.05, -0.3, 131.0, "x", "y")
+    assert (ax.y0, ax.y1, ax.x0, ax.x1) == (-0.3, 131.0, 0.0, 0.05)
+    assert ax.yt[0] == 0 and all(-0.3 <= v <= 131.0 for v in ax.yt) and len(ax.yt) >= 3
+    assert ax.xt[0] == 0 and ax.xt[-1] == pytest.approx(0.05)

@@ -342,24 +342,149 @@ def test_zwick_standard_travel_is_the_extension(tmp_path):
 
 @given(v=st.floats(-1e7, 1e7, allow_nan=False), decimals=st.integers(1, 4))
 def test_thousands_separators_in_both_styles(v, decimals):
-    """'1,018.888' and '1.018,888' are 1018.888 (in a comma, or a decimal-comma file); a lone
+    """'1,018.888' and '1.018,888' are 1018.888 (in a file of '.', or of ',' decimals); a lone
     decimal comma stays one; a grouping that is no thousands grouping is refused."""
     us = f"{v:,.{decimals}f}"
     eu = us.replace(",", "X").replace(".", ",").replace("X", ".")
     want = float(f"{v:.{decimals}f}")
-    assert tensile._number(us, False) == want and tensile._number(f'"{us}"', False) == want
-    assert tensile._number(eu, True) == want
+    assert tensile._number(us, ".") == want and tensile._number(f'"{us}"', ".") == want
+    assert tensile._number(eu, ",") == want
     if abs(v) < 1000:
-        assert tensile._number(eu, True) == tensile._number(eu, False) == want
+        assert tensile._number(eu, ",") == tensile._number(eu) == want
 
 
 @pytest.mark.parametrize("text", ["1.2.3,4", "12,34.5", "1,0000.5", "1.018,8,8"])
 def test_bad_groupings_are_not_numbers(text):
-    for dc in (True, False):
+    for point in (",", ".", None):
         with pytest.raises(ValueError):
-            tensile._number(text, dc)
+            tensile._number(text, point)
 
 
 def test_one_test_has_no_spread():
     mean, sd, n = tensile.group_stats([1200.0])
     assert (mean, n) == (1200.0, 1) and np.isnan(sd)
+
+
+# --------------------------------------------------------------------------
+# the tester's exports (/tmp/t5/lab): strain sources, signs, layouts, decimal marks, units
+
+def _rows(t, ext, force, cols, sep=",", quote='"'):
+    """Data rows of (time, extension, load) and strains: ``cols`` maps a header cell to the values."""
+    return [sep.join(f"{quote}{v}{quote}" for v in vals)
+            for vals in zip(*[[f"{x:.6f}" for x in col] for col in [t, ext, force, *cols]])]
+
+
+@pytest.mark.parametrize("head, units, crosshead_first", [
+    # Bluehill: "(Extension)" in the header's own brackets, the unit in the units row
+    ('"Time","Extension","Load","Tensile strain (Extension)","Tensile strain (Strain 1)"',
+     '"(s)","(mm)","(N)","(%)","(%)"', True),
+    ('"Time","Extension","Load","Tensile strain (Strain 1)","Tensile strain (Extension)"',
+     '"(s)","(mm)","(N)","(%)","(%)"', False),
+    ('"Time (s)","Extension (mm)","Load (N)","Tensile strain (Extension) (%)","Tensile strain (Extensometer) (%)"',
+     None, True),
+    # ZwickRoell: "Nominal strain" from the crosshead, "Strain" the extensometer's
+    ('"Test time","Standard travel","Standard force","Nominal strain","Strain"', '"s","mm","N","%","%"', True),
+])
+def test_an_extensometer_strain_wins_over_a_crosshead_strain_in_the_same_file(tmp_path, head, units, crosshead_first):
+    """A crosshead strain (over the machine's gauge length of 57.8 mm, not the specimen's 25) was
+    taken because it came first: 3462 MPa stored instead of 1497 from the extensometer beside it."""
+    t, ext, force = sx.curve(E=1500.0, gauge=25.0, area=10.0)
+    ext_strain, xh_strain = 100 * ext / 25.0, 100 * ext / 57.8
+    cols = [xh_strain, ext_strain] if crosshead_first else [ext_strain, xh_strain]
+    p = tmp_path / "two.csv"
+    p.write_text("\n".join([head] + ([units] if units else []) + _rows(t, ext, force, cols)) + "\n")
+    c = tensile.read_export(str(p))
+    np.testing.assert_allclose(c.strain, ext / 25.0, atol=1e-7)
+    assert tensile.strain_source(c) == "strain"
+    assert tensile.fit_modulus(c, 25.0, 10.0).modulus_mpa == pytest.approx(1500.0, rel=0.01)
+
+
+def test_a_crosshead_strain_alone_is_used_and_named_so(tmp_path):
+    t, ext, force = sx.curve(E=1500.0, gauge=25.0, area=10.0)
+    p = tmp_path / "xh.csv"
+    p.write_text("\n".join(['"Time","Extension","Load","Tensile strain (Extension)"', '"(s)","(mm)","(N)","(%)"']
+                           + _rows(t, ext, force, [100 * ext / 57.8])) + "\n")
+    c = tensile.read_export(str(p))
+    assert c.columns["strain"] == "tensile strain (extension) (%)"
+    assert tensile.strain_source(c) == "crosshead strain"
+    assert tensile.fit_modulus(c, 25.0, 10.0).modulus_mpa == pytest.approx(1500.0 * 57.8 / 25.0, rel=0.01)
+
+
+def test_compression_on_a_falling_absolute_position_with_negative_load():
+    """The crosshead's position falls from 50 mm and the load is negative: the medians (strain ~2,
+    stress < 0) flipped nothing and the fit stored 612 MPa from the soft tail, exit 0."""
+    _, ext, force = sx.curve(E=1500.0, gauge=25.0, area=10.0)
+    c = tensile.Curve(path="comp", format="generic", force=-force, extension=50.0 - ext)
+    assert tensile.fit_modulus(c, 25.0, 10.0).modulus_mpa == pytest.approx(1500.0, rel=0.01)
+    # a falling position with a positive load, or the reverse, stays refused: the signs disagree
+    for f, e in ((force, 50.0 - ext), (force, -ext)):
+        with pytest.raises(UserError, match="not positive"):
+            tensile.fit_modulus(tensile.Curve(path="x", format="generic", force=f, extension=e), 25.0, 10.0)
+
+
+def test_specimens_side_by_side_are_refused(tmp_path):
+    t, ext, force = sx.curve()
+    p = tmp_path / "side.csv"
+    p.write_text("\n".join(['"Time","Extension","Load","Time","Extension","Load"',
+                            '"(s)","(mm)","(N)","(s)","(mm)","(N)"'] + _rows(t, ext, force, [t, ext, 2 * force])) + "\n")
+    with pytest.raises(UserError) as e:
+        tensile.read_export(str(p))
+    msg = str(e.value)
+    assert f"{p}:1: the columns time, extension, load repeat" in msg and "one specimen per file" in msg
+    assert "\n" not in msg
+
+
+def test_a_results_table_before_the_raw_data_is_passed_over(tmp_path):
+    t, ext, force = sx.curve()
+    p = tmp_path / "rr.csv"
+    p.write_text("\n".join(['"Results Table 1"', '"","Maximum Load","Tensile strain at Maximum Load"',
+                            '"","(N)","(%)"', '"1","412.93","5.00"', "", '"Time","Extension","Load"',
+                            '"(s)","(mm)","(N)"'] + _rows(t, ext, force, [])) + "\n")
+    c = tensile.read_export(str(p))
+    assert c.format == "bluehill" and c.columns["force"] == "load (N)"
+    np.testing.assert_allclose(c.force, force, atol=1e-6)
+
+
+@pytest.mark.parametrize("fmt, sep, dec", [("{:,.0f}", ",", "."), ("{:,.0f}", ";", ",")])
+def test_whole_thousands_take_the_file_s_decimal_mark(tmp_path, fmt, sep, dec):
+    """Loads in whole newtons with thousands separators ('1,042' among '.' decimals; '1.042' among
+    ',' decimals) were read as 1.042 N, value by value."""
+    t, ext, force = sx.curve(E=1500.0, gauge=25.0, area=10.0)
+    force = force * 3
+    swap = str.maketrans(",.", ".,")
+    loads = [fmt.format(f) if dec == "." else fmt.format(f).translate(swap) for f in force]
+    rows = [sep.join([f"{a:.4f}".replace(".", dec), f"{b:.5f}".replace(".", dec), f'"{v}"'])
+            for a, b, v in zip(t, ext, loads)]
+    p = tmp_path / "ints.csv"
+    p.write_text("\n".join([sep.join(["Time (s)", "Extension (mm)", "Load (N)"])] + rows) + "\n")
+    assert any(len(v) == 5 for v in loads)                     # (some loads are over 1000 N)
+    c = tensile.read_export(str(p))
+    np.testing.assert_allclose(c.force, np.round(force), atol=1e-9)
+
+
+@pytest.mark.parametrize("rows, line, words", [
+    (["1,042", "2,000", "3,500"], 3, "'1,042' in the force column may be 1.042 or 1042"),
+    (["1.5", "2,5", "3.5"], 4, "'2,5' in the force column has a decimal comma, but '1.5'"),
+])
+def test_an_undecided_or_mixed_decimal_mark_is_refused(tmp_path, rows, line, words):
+    p = tmp_path / "m.csv"
+    p.write_text('"Time","Extension","Load"\n"(s)","(mm)","(N)"\n'
+                 + "".join(f'"{i}","{i}","{v}"\n' for i, v in enumerate(rows + ["4", "5"])))
+    with pytest.raises(UserError) as e:
+        tensile.read_export(str(p))
+    assert f"{p}:{line}: " in str(e.value) and words in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("unit, factor", [("MN", 1e6), ("mN", 1e-3), ("kN", 1e3), ("KN", 1e3), ("N", 1.0),
+                                          ("Newtons", 1.0)])
+def test_force_units_are_read_in_their_case(unit, factor):
+    """'MN' was lowercased into 'mn', millinewtons: a modulus 1e9 too small, stored."""
+    assert tensile._unit_factor("force", unit, "w") == factor
+
+
+@pytest.mark.parametrize("role, unit, words", [("force", "mn", "may be MN or mN"),
+                                               ("stress", "mPa", "is not a unit of stress")])
+def test_a_unit_that_case_leaves_open_or_no_test_reads_is_refused(role, unit, words):
+    with pytest.raises(UserError, match=words):
+        tensile._unit_factor(role, unit, "w")
+    assert tensile._unit_factor("stress", "MPA", "w") == tensile._unit_factor("stress", "mpa", "w") == 1.0
