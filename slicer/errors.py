@@ -23,3 +23,11 @@ class OutputFailed(UserError):
     code 1; one line, and no partial file."""
 
     exit_code = 1
+
+
+class EnvironmentFailed(UserError):
+    """What this machine lacks stops the command (a folder for the OpenCL driver's files, a resource
+    limit large enough for the driver or the workers): not the input's fault, so exit code 1; one
+    line that says what to change."""
+
+    exit_code = 1

@@ -34,7 +34,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
-from .errors import UserError, WorkerLost
+from .errors import EnvironmentFailed, UserError, WorkerLost
 from .interrupts import ctrl_c_held
 
 MAX_THREADS = 8
@@ -146,6 +146,25 @@ def _plan(state: bytes | None, device: str | None, job):
     return _WORK.layer(*job)
 
 
+def _sent_back(fn, *args):
+    """``fn(*args)`` in a worker, an exception it raises sent back as it is where it pickles, else as
+    ``errors.EnvironmentFailed`` with its type's name and message.  pyopencl's errors do not pickle
+    (``cannot pickle '_ErrorRecord' object``): the pool then sent back that TypeError instead, which
+    reached the user as a traceback; a driver's error in a worker (one under a small ``ulimit -v``,
+    say) is the machine's, in one line."""
+    try:
+        return fn(*args)
+    except Exception as exc:
+        try:
+            pickle.loads(pickle.dumps(exc))
+        except Exception:
+            from .runtime import address_space_hint
+
+            raise EnvironmentFailed(f"a worker process failed: {type(exc).__module__}.{type(exc).__qualname__}: "
+                                    f"{exc}{address_space_hint()}") from None
+        raise
+
+
 def _ready() -> None:
     """A first task for each worker: it makes the pool start them all at once."""
 
@@ -197,8 +216,11 @@ def _context(fork: bool = False):
 def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork: bool = False):
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(threads, mp_context=_context(fork), initializer=_start,
-                               initargs=(max(1, (os.cpu_count() or 1) // threads), device, state))
+    try:
+        pool = ProcessPoolExecutor(threads, mp_context=_context(fork), initializer=_start,
+                                   initargs=(max(1, (os.cpu_count() or 1) // threads), device, state))
+    except OSError as exc:
+        raise _out_of_files(exc, threads) from None
     _widen_results_pipe(pool)
     # The objects this process has (its modules, the model, the work object) live as long as the
     # workers do: frozen (gc.freeze) for the fork, and in each worker once it has started (_start),
@@ -208,11 +230,31 @@ def _new_pool(threads: int, device: str | None, state: bytes | None = None, fork
     try:
         _spawn_holding_ctrl_c(pool, threads)
         gc.unfreeze()                   # here, collected as before
-    except BaseException:               # a Ctrl-C held back while they started: none of them is kept
+    except BaseException as exc:        # a Ctrl-C held back while they started: none of them is kept
         gc.unfreeze()                   # (not in a finally: a Ctrl-C there would leave the pool running)
         _stop(pool, kill=True)
+        if isinstance(exc, OSError):
+            raise _out_of_files(exc, threads) from None
         raise
     return pool
+
+
+def _out_of_files(exc: OSError, threads: int) -> Exception:
+    """What to raise for ``exc``, raised as a pool of ``threads`` workers started: where this process
+    may open no more files (each worker takes a few pipes: a traceback under ``ulimit -n 16``), the
+    machine's error in one line that names the limit and what to do; else ``exc`` itself."""
+    import errno
+
+    if exc.errno != errno.EMFILE:
+        return exc
+    try:
+        import resource
+
+        limit = f" (ulimit -n {resource.getrlimit(resource.RLIMIT_NOFILE)[0]})"
+    except ImportError:
+        limit = ""
+    return EnvironmentFailed(f"too many open files for {threads} worker processes{limit}: raise the limit, "
+                             "or use --threads 1")
 
 
 def _widen_results_pipe(pool) -> None:
@@ -299,7 +341,7 @@ def apart(fn, *args):
 
     pool = _EARLY[3]
     try:
-        return _result(pool, _submit(pool, fn, *args))
+        return _result(pool, _submit(pool, _sent_back, fn, *args))
     except BrokenProcessPool:
         release()
         raise WorkerLost("a worker process died while measuring or loading something before the layers "
@@ -334,7 +376,7 @@ def map_layers(work, jobs: Iterable[tuple], threads: int) -> Iterator:
     with _workers(threads, device, None if inline else state, fork, early) as pool:
         pending: deque = deque()
         for job in jobs:
-            pending.append(_submit(pool, _plan, state if inline else None, device, job))
+            pending.append(_submit(pool, _sent_back, _plan, state if inline else None, device, job))
             if len(pending) >= IN_FLIGHT * threads:
                 yield _result(pool, pending.popleft())
         while pending:

@@ -20,10 +20,16 @@ from importlib import resources
 import numpy as np
 
 from . import cache
-from .errors import UserError
+from .errors import EnvironmentFailed, UserError
 from .interrupts import ctrl_c_held
 
 _INSTALL_HINT = "install an OpenCL driver: pip install pocl-binary-distribution (CPU) or your GPU vendor's OpenCL ICD"
+# Bytes free that the user's cache folder needs for PoCL's compiled kernels to go there
+# (:func:`_cache_writable`).  A slice writes a few MiB there (about 0.4 MiB a program, with LLVM's
+# temporary files as it links), and a write that fails in LLVM aborts the process ("LLVM ERROR: IO
+# failure on output stream: No space left on device"); 64 MiB leaves room for several commands at
+# once and for whatever else fills the disk meanwhile, and a disk with less is full for most uses.
+CACHE_ROOM = 64 << 20
 
 
 @dataclass
@@ -64,8 +70,9 @@ class Runtime:
         target and its driver), else from the source, its binary then kept there.  A PoCL build from
         source costs 35-50 ms a program even when PoCL finds it compiled in its own cache, loading the
         binary 5-15 ms; each of a slice's workers builds two (its own process too, where it measures
-        a foam's density).  A binary that cannot be read or loaded, or a cache that cannot be written,
-        is no error: the program is then built from source."""
+        a foam's density).  A binary that cannot be read or loaded, or that is not whole (``cache.load``
+        checks its length and digest: PoCL's loader crashed the process on one cut short), or a cache
+        that cannot be written, is no error: the program is then built from source."""
         import hashlib
 
         import pyopencl as cl
@@ -214,11 +221,16 @@ def _pick(spec: str):
         platforms = cl.get_platforms()
     except (cl.LogicError, cl.RuntimeError):
         platforms = []
-    pairs = [(p, d) for p in platforms for d in p.get_devices()]
+    try:
+        pairs = [(p, d) for p in platforms for d in p.get_devices()]
+    except cl.Error as exc:             # (DEVICE_NOT_AVAILABLE, seen under a small ulimit -v)
+        raise EnvironmentFailed(f"the OpenCL driver failed to list its devices: {exc}{address_space_hint()}") from None
     if not pairs:
         global platform_missing
         platform_missing = True
-        raise UserError(f"no OpenCL platform found: {_INSTALL_HINT}")
+        limit = address_space_hint()
+        raise UserError(f"no OpenCL platform found{limit}; else {_INSTALL_HINT}" if limit else
+                        f"no OpenCL platform found: {_INSTALL_HINT}")
     spec_l = spec.lower()
     if spec_l in ("", "cpu", "gpu", "default"):
         want = cl.device_type.GPU if spec_l == "gpu" else cl.device_type.CPU
@@ -245,6 +257,22 @@ def _pick(spec: str):
     raise UserError(f"{named}: no OpenCL device matches (run 'foamslicer devices' to list them)")
 
 
+def address_space_hint() -> str:
+    """``": the address-space limit (ulimit -v N) may be too small for the OpenCL driver: raise it"``
+    where this process has one (``RLIMIT_AS``), else ``""``: under a small one the driver lists no
+    platform or fails as it starts (PoCL's threads, LLVM), which would read as a driver not
+    installed, or as a bug."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    except (ImportError, OSError, ValueError):
+        return ""
+    if soft == resource.RLIM_INFINITY:
+        return ""
+    return f": the address-space limit (ulimit -v {soft // 1024}) may be too small for the OpenCL driver: raise it"
+
+
 def get() -> Runtime:
     """The process's runtime, created on first use."""
     global _RUNTIME
@@ -269,7 +297,8 @@ def import_pyopencl():
     """pyopencl, imported whole under the Ctrl-C hold with the modules its program builds and kernel
     calls load on first use (pyopencl's characterization and invoker); opens nothing (no platform,
     no driver). Missing, it is the user's error, in one line. Where the user's cache folder cannot
-    be written (``$XDG_CACHE_HOME`` read-only, or a file): pyopencl's caches are left off
+    be written (``$XDG_CACHE_HOME`` read-only, a file, or on a disk with less than ``CACHE_ROOM``
+    free: :func:`_cache_writable`): pyopencl's caches are left off
     (``PYOPENCL_NO_CACHE``; its kernel-invoker cache made its folder as it was imported, and failed
     there with a traceback), and PoCL's compiled kernels go to a temporary folder of this command's
     (``POCL_CACHE_DIR``; PoCL listed no platform without one), compiled again each run."""
@@ -294,24 +323,33 @@ def import_pyopencl():
 
 def _cache_writable(name: str) -> bool:
     """Whether the user's cache folder for ``name`` (``$XDG_CACHE_HOME/name``, ``~/.cache/name``)
-    is, or can be made, a folder this process can write in."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    folder = os.path.join(base, name)
+    is, or can be made, a folder this process can write in, with ``CACHE_ROOM`` bytes free: PoCL
+    aborted the process on a full disk (LLVM's error), where a folder apart lets the slice go on."""
+    folder = os.path.join(cache.base(), name)
     try:
         os.makedirs(folder, exist_ok=True)
+        room = os.statvfs(folder) if hasattr(os, "statvfs") else None
     except OSError:
         return False
-    return os.access(folder, os.W_OK | os.X_OK)
+    return os.access(folder, os.W_OK | os.X_OK) and (room is None or room.f_bavail * room.f_frsize >= CACHE_ROOM)
 
 
 def _pocl_cache_apart() -> None:
     """``POCL_CACHE_DIR`` a temporary folder, for this process and the workers it starts, removed
-    when it exits."""
+    when it exits.  Without one (no temporary folder can be written either) it is the machine's
+    failure, in one line: PoCL lists no device without a cache folder it can write, even with its
+    kernel cache off (``POCL_KERNEL_CACHE=0``: its compiles' files go there too)."""
     import atexit
     import shutil
     import tempfile
 
-    folder = tempfile.mkdtemp(prefix="foamslicer-pocl-")
+    try:
+        folder = tempfile.mkdtemp(prefix="foamslicer-pocl-")
+    except OSError:
+        raise EnvironmentFailed(f"no folder for the OpenCL driver's compiled kernels: the user's cache "
+                                f"({os.path.join(cache.base(), 'pocl')}) cannot be written or has under "
+                                f"{CACHE_ROOM >> 20} MiB free, and no temporary folder can be written; set TMPDIR "
+                                "or XDG_CACHE_HOME to a writable folder") from None
     os.environ["POCL_CACHE_DIR"] = folder
     owner = os.getpid()
     atexit.register(lambda: os.getpid() == owner and shutil.rmtree(folder, ignore_errors=True))

@@ -31,7 +31,7 @@ def test_a_foams_density_is_measured_once_and_read_back_after(counted, tmp_path)
     assert len(counted) == 1                                    # the second read it
     assert a.settings == b.settings
     (kept,) = (tmp_path / "foamslicer" / "density").iterdir()
-    assert kept.suffix == ".txt" and float(kept.read_text()) > 0
+    assert kept.suffix == ".txt" and float(cache.load("density", kept.name)) > 0
     foam.make_foam("cone", {"label": "0.2", "mu": "0.4"}, density=0.2)       # another foam: measured
     foam.make_foam("knearest", {}, density=0.2)                # probed again at the cells it finds (not scale-free)
     assert len(counted) == 5
@@ -48,15 +48,46 @@ def test_a_changed_slicer_does_not_read_an_old_density(counted, monkeypatch):
     assert len(counted) == 2
 
 
-# 0 gave a 2 mm cell (twice the print time), 1e308 an OverflowError: no probe measures those.
-@pytest.mark.parametrize("damage", [b"", b"not a number", b"nan", b"-1.0", b"inf", b"0", b"0.0", b"1e308", b"5000"])
+# Files that are not what cache.store wrote: an older slicer's, with no header (0 gave a 2 mm cell, twice
+# the print time, 1e308 an OverflowError); the file cut short (0.5811... read as 0.5 chose a 5 mm cell
+# instead of 5.811, silently), or its value edited under the header.
+_RAW = (b"", b"not a number", b"nan", b"-1.0", b"inf", b"0", b"0.0", b"1e308", b"5000", b"0.5")
+
+
+@pytest.mark.parametrize("damage", [
+    *(lambda _, raw=raw: raw for raw in _RAW),
+    lambda whole: whole[:-15], lambda whole: whole[:-1], lambda whole: whole[:len(whole) // 2],
+    lambda whole: whole[:-3] + b"999",
+], ids=[*(f"raw {raw!r}" for raw in _RAW), "cut to 0.5", "cut by a byte", "cut in half", "edited"])
 def test_a_damaged_density_is_measured_again(counted, tmp_path, damage):
     want = foam.make_foam("cone", {"label": "0.2"}, density=0.2).settings
     (kept,) = (tmp_path / "foamslicer" / "density").iterdir()
-    kept.write_bytes(damage)
+    kept.write_bytes(damage(kept.read_bytes()))
     assert foam.make_foam("cone", {"label": "0.2"}, density=0.2).settings == want
     assert len(counted) == 2
-    assert float(kept.read_text()) > 0                          # and kept again
+    assert float(cache.load("density", kept.name)) > 0         # and kept again, whole
+
+
+def test_a_kept_file_is_read_back_only_whole(monkeypatch, tmp_path):
+    """cache.load gives what cache.store kept, and None for the file cut at any length, a byte of it
+    changed, or one that another program wrote there; nothing half-written is left in the folder."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    data = bytes(range(256)) * 4 + b"\n\n"
+    cache.store("kernels", "x.bin", data)
+    assert cache.load("kernels", "x.bin") == data
+    (kept,) = (tmp_path / "foamslicer" / "kernels").iterdir()
+    whole = kept.read_bytes()
+    for cut in range(len(whole)):
+        kept.write_bytes(whole[:cut])
+        assert cache.load("kernels", "x.bin") is None, cut
+    for at in (0, 20, len(whole) - 1):
+        kept.write_bytes(whole[:at] + bytes([whole[at] ^ 1]) + whole[at + 1:])
+        assert cache.load("kernels", "x.bin") is None, at
+    kept.write_bytes(data)
+    assert cache.load("kernels", "x.bin") is None
+    cache.store("kernels", "x.bin", b"")
+    assert cache.load("kernels", "x.bin") == b""
+    assert [p.name for p in kept.parent.iterdir()] == ["x.bin"]
 
 
 def test_a_cache_that_cannot_be_written_is_no_error(counted, tmp_path):

@@ -639,3 +639,84 @@ def test_what_a_worker_starts_with_is_frozen_for_its_garbage_collector(tmp_path)
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["True", "0"]
+
+
+# A worker's error that does not pickle: pyopencl's (an _ErrorRecord inside) came back as the pool's
+# "TypeError: cannot pickle '_ErrorRecord' object", a traceback for the user.
+_UNPICKLABLE = '''
+from slicer import layerpool, runtime
+from slicer.errors import UserError
+
+
+def no_such_kernel():
+    import pyopencl as cl               # (here: imported before warm(), it would keep warm() from forking)
+
+    cl.Kernel(runtime.get().program("chains"), "no_such_kernel")
+
+
+class NoSuchKernel:
+    def layer(self, i):
+        no_such_kernel()
+
+
+if __name__ == "__main__":
+    layerpool.warm(2, "colorsys")
+    for call in (lambda: layerpool.apart(no_such_kernel),
+                 lambda: list(layerpool.map_layers(NoSuchKernel(), ((i,) for i in range(4)), 2))):
+        try:
+            call()
+        except UserError as exc:
+            print(exc.exit_code, exc)
+'''
+
+
+def test_a_workers_error_that_does_not_pickle_comes_back_as_one_line(tmp_path):
+    """layerpool._sent_back: a pyopencl error in a worker, before the layers or in one, reaches the
+    command as the machine's error (exit code 1) with its type and message."""
+    script = tmp_path / "unpicklable.py"
+    script.write_text(_UNPICKLABLE)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    line = "1 a worker process failed: pyopencl._cl.LogicError: clCreateKernel failed: INVALID_KERNEL_NAME"
+    assert run.stdout.splitlines() == [line, line], run.stdout
+
+
+# A process that may open only a few more files than it has open: each worker takes a few pipes.
+_NO_FILES = '''
+import os
+import resource
+
+from slicer import layerpool
+from slicer.errors import UserError
+
+
+class Square:
+    def layer(self, i):
+        return i * i
+
+
+if __name__ == "__main__":
+    hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+    soft = len(os.listdir("/proc/self/fd")) + 4
+    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    for warm in (True, False):
+        try:
+            if warm:
+                layerpool.warm(4, "colorsys")
+            else:
+                list(layerpool.map_layers(Square(), ((i,) for i in range(8)), 4))
+        except UserError as exc:
+            print(exc.exit_code, str(exc) == f"too many open files for 4 worker processes (ulimit -n {soft}): "
+                                             "raise the limit, or use --threads 1")
+    print(list(layerpool.map_layers(Square(), ((i,) for i in range(4)), 1)))
+'''
+
+
+def test_too_few_files_for_the_workers_is_one_line(tmp_path):
+    """``ulimit -n 16``: os.pipe's "Too many open files" as the workers started was a traceback; now
+    one line that names the limit and --threads 1 (which works under it), exit code 1."""
+    script = tmp_path / "nofiles.py"
+    script.write_text(_NO_FILES)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.splitlines() == ["1 True", "1 True", "[0, 1, 4, 9]"], run.stdout

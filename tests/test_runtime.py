@@ -1,14 +1,17 @@
 """The OpenCL runtime: kernels' scalar argument types, programs kept as the device's binaries."""
 
 import os
+import shlex
 import subprocess
 import sys
 
 import numpy as np
 import pyopencl.cltypes as ct
+import pytest
 from cache_env import cache_env
 
 from slicer import runtime
+from slicer.mesh import box_mesh, write_stl
 
 # Builds kernels/chains.cl in a fresh process and counts a small grid's boundary edges with it.
 _BUILD_AND_RUN = """
@@ -136,3 +139,84 @@ def test_a_pyopencl_that_does_not_load_is_not_called_missing(tmp_path):
                                        "multiarray failed to import; reinstall a pyopencl built for this numpy "
                                        "(pip install --upgrade pyopencl)"]
     assert not (tmp_path / "walls.geojson").exists()
+
+
+def test_a_binary_cut_short_is_built_again_from_source(tmp_path):
+    """A kernel binary cut to half its size (a crash before it reached the disk): PoCL's loader
+    crashed every later process on it (SIGSEGV); the cache's length and digest find it, and the
+    program is built from source and kept again."""
+    assert _run_fresh(tmp_path).returncode == 0
+    (kept,) = (tmp_path / "foamslicer" / "kernels").iterdir()
+    whole = kept.read_bytes()
+    kept.write_bytes(whole[:len(whole) // 2])
+    run = _run_fresh(tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["1", "2", "1", "0"]
+    assert kept.read_bytes() == whole                               # kept again, whole
+
+
+def _slice_argv(tmp_path):
+    stl = tmp_path / "cube.stl"
+    write_stl(str(stl), box_mesh((6.0, 6.0, 1.0)))
+    return [sys.executable, "-m", "slicer.cli", "slice", str(stl), "--threads", "1", "-q",
+            "-o", str(tmp_path / "x.gcode")]
+
+
+def test_a_slice_runs_where_the_users_cache_is_on_a_full_disk(tmp_path):
+    """$XDG_CACHE_HOME on a file system with no room (an empty 200 KiB tmpfs, mounted in a mount
+    namespace of the test's own): PoCL's compiled kernels went there and LLVM aborted the process
+    ("IO failure on output stream: No space left on device"); with under ``CACHE_ROOM`` free they go
+    to a temporary folder, and the slicer's own cache writes that fail are no error."""
+    import shutil
+
+    if shutil.which("unshare") is None or subprocess.run(["unshare", "-rm", "true"]).returncode != 0:
+        pytest.skip("no mount namespace to mount a small tmpfs in")
+    full, tmp = tmp_path / "full", tmp_path / "tmp"
+    full.mkdir()
+    tmp.mkdir()
+    env = {**cache_env(full), "TMPDIR": str(tmp)}
+    env.pop("POCL_CACHE_DIR")
+    argv = " ".join(shlex.quote(a) for a in _slice_argv(tmp_path))
+    run = subprocess.run(["unshare", "-rm", "sh", "-c", f"mount -t tmpfs -o size=200k tmpfs {full} && {argv}"],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0 and run.stderr == "", run.stderr
+    assert (tmp_path / "x.gcode").stat().st_size > 0
+    assert list(tmp.iterdir()) == []
+
+
+def test_no_writable_cache_nor_temporary_folder_is_one_line(tmp_path):
+    """$XDG_CACHE_HOME a file and no temporary folder that can be written (a read-only container):
+    a traceback from tempfile.mkdtemp; now one line that says what to set, exit code 1, no file
+    (PoCL lists no device without a folder to write in, whatever POCL_KERNEL_CACHE says)."""
+    (tmp_path / "home").write_text("a file where the cache folder would go")
+    env = cache_env(tmp_path / "home")
+    env.pop("POCL_CACHE_DIR")
+    argv = _slice_argv(tmp_path)
+    run = subprocess.run([sys.executable, "-c", "import sys, tempfile; tempfile.tempdir = sys.argv.pop(1); "
+                          "sys.argv[0] = 'foamslicer'; from slicer.cli import main; sys.exit(main())",
+                          str(tmp_path / "no such folder"), *argv[3:]], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 1
+    assert run.stderr.splitlines() == [
+        f"foamslicer: error: no folder for the OpenCL driver's compiled kernels: the user's cache "
+        f"({tmp_path / 'home' / 'pocl'}) cannot be written or has under 64 MiB free, and no temporary folder "
+        "can be written; set TMPDIR or XDG_CACHE_HOME to a writable folder"]
+    assert not (tmp_path / "x.gcode").exists()
+
+
+def test_no_platform_under_an_address_space_limit_names_the_limit(tmp_path):
+    """Under ``ulimit -v`` (150000 KiB: PoCL lists no platform), "no OpenCL platform found: install
+    an OpenCL driver" was all it said, the driver installed; where a limit is set, it is named first."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (1 << 42, resource.getrlimit(resource.RLIMIT_AS)[1]))
+
+    run = subprocess.run([sys.executable, "-m", "slicer.cli", "foam", "paths", "-q", "--z", "1", "--box", "0,0,5,5",
+                          "--out", str(tmp_path / "o.geojson")], capture_output=True, text=True, timeout=300,
+                         env={**cache_env(tmp_path), "OCL_ICD_VENDORS": str(tmp_path / "none")}, preexec_fn=limit)
+    assert run.returncode == 2
+    assert run.stderr.splitlines() == [
+        f"foamslicer: error: no OpenCL platform found: the address-space limit (ulimit -v {1 << 32}) may be too "
+        f"small for the OpenCL driver: raise it; else {runtime._INSTALL_HINT}"]
+    assert not (tmp_path / "o.geojson").exists()
