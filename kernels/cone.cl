@@ -405,82 +405,131 @@ __kernel void cone_brute(const int gi0, const int gj0, const int bw, const int b
     labels[j * bw + i] = best_s;
 }
 
-/* Per boundary edge between sites a = left[e] and b = right[e]: the facet
- * pair generating the bisector there (Proposition 1; code = fa * NF + fb, at
- * the edge's midpoint, cone_pieces), and where the bisector crosses the
- * segment joining the two label centers (cone_crossings): f = d_a - d_b is
- * linear along it while the facets stay the same, so t = f0 / (f0 - f1) (0..1
- * from the center at -1/2); cross[e] is that point in label units from the
- * block origin.  mid2: edge midpoints in half-label units from the block
- * origin; a vertical edge has an even x. */
+/* Per boundary edge between sites a = left[e] and b = right[e]: the facet pair generating the
+ * bisector there (Proposition 1; code = fa * NF + fb) and the point where the bisector crosses the
+ * segment joining the two label centers (cross[e], in label units from the block origin).  mid2:
+ * edge midpoints in half-label units from the block origin; a vertical edge has an even x.
+ *
+ * Both are taken on the bisector itself, not at the edge's midpoint: a site's own facets can
+ * change a few micrometres from the bisector (where two sites' heights differ by less than what a
+ * side facet's distance gains over half a label, the base facet of one wins on its side of the
+ * wall, its side facet on the other), and the facets at the midpoint are then those of the next
+ * piece or of none: a bend's two pieces got the same code and the wall went straight across.
+ *
+ * Along the segment, t = 0 at the center at -1/2 and 1 at the other, d_s is convex piecewise
+ * linear: the maximum of its facets' lines.  Each site keeps the lines of its facets at the two
+ * ends, i0 (the largest at t = 0) and i1 (at t = 1).  Where i0 == i1 for both (cone_pieces, nine
+ * edges in ten), f = d_a - d_b is linear and its zero exact.  Elsewhere (cone_bends, which
+ * cone_pieces leaves code -1) i0's and i1's lines meet at the site's kink; f is linear between
+ * the kinks, and the first of the intervals [0, tka, tkb, 1] (in order) where f changes sign holds
+ * the zero, with one facet per site (exact but where a third facet of a site is the largest
+ * strictly inside a label's segment: near the cone's axis).  Where f changes no sign (a tie at an
+ * end), the end where |f| is smaller.  Two kernels: PoCL runs both sides of a branch for every
+ * work-item, an early return for the edges it skips. */
 
-/* The facet of d_s's maximum at the label point c (the first of equal ones), as site_dist() works
- * each facet's value out. */
-inline int facet_at(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz)
-{
-    int4 p = pos[s];
-    float dx = (float)(cx - p.x), dy = (float)(cy - p.y), dz = (float)(cz - p.z);
-    __global const float4 *g = gauge + s * NF;
-    float best = -INFINITY;
-    int arg = 0;
-    for (int f = 0; f < NF; ++f) {
-        float4 q = g[f];
-        float v = q.x * dx + q.y * dy + q.z * dz;
-        if (v > best) { best = v; arg = f; }
-    }
-    return arg;
-}
-
-/* (d_s(c - o), d_s(c + o)) at two label points on either side of an edge's midpoint c, each facet's
- * gauge read once for the two, each value as site_dist() works it out. */
-inline float2 dists_across(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy,
-                           int cz, int ox, int oy)
+/* The lines of d_s's two end facets along the segment c - o .. c + o: (value at t = 0, at t = 1)
+ * of i0 in l0 and of i1 in l1; each value as site_dist() works it out (the same labels), the first
+ * of equal maxima as facet. */
+inline void end_lines(__global const int4 *pos, __global const float4 *gauge, int s, int cx, int cy, int cz,
+                      int ox, int oy, int *i0, int *i1, float2 *l0, float2 *l1)
 {
     int4 p = pos[s];
     float dz = (float)(cz - p.z);
     float dx0 = (float)(cx - ox - p.x), dy0 = (float)(cy - oy - p.y);
     float dx1 = (float)(cx + ox - p.x), dy1 = (float)(cy + oy - p.y);
     __global const float4 *g = gauge + s * NF;
-    float m0 = -INFINITY, m1 = -INFINITY;
+    float a0 = -INFINITY, a1 = -INFINITY, b0 = -INFINITY, b1 = -INFINITY;
+    int fa = 0, fb = 0;
     for (int f = 0; f < NF; ++f) {
         float4 q = g[f];
-        m0 = max_f(m0, q.x * dx0 + q.y * dy0 + q.z * dz);
-        m1 = max_f(m1, q.x * dx1 + q.y * dy1 + q.z * dz);
+        float v0 = q.x * dx0 + q.y * dy0 + q.z * dz, v1 = q.x * dx1 + q.y * dy1 + q.z * dz;
+        int ta = v0 > a0, tb = v1 > b1;
+        a1 = ta ? v1 : a1;
+        a0 = ta ? v0 : a0;
+        fa = ta ? f : fa;
+        b0 = tb ? v0 : b0;
+        b1 = tb ? v1 : b1;
+        fb = tb ? f : fb;
     }
-    return (float2)(m0, m1);
+    *i0 = fa;
+    *i1 = fb;
+    *l0 = (float2)(a0, a1);
+    *l1 = (float2)(b0, b1);
+}
+
+/* A site's kink, where its lines l0 (the larger at t = 0) and l1 (at t = 1) meet: at t = u / d
+ * (u, d = u + w >= 0; d = 0: none, the two lines are one, or i0 == i1).  And d times a line's value
+ * there: the sign of f at the kink without a division. */
+inline float2 kink_of(int i0, int i1, float2 l0, float2 l1)
+{
+    float u = l0.x - l1.x, d = u + (l1.y - l0.y);
+    return i0 == i1 ? (float2)(0.0f, 0.0f) : (float2)(u, d);
+}
+
+inline float scaled_at(float2 l, float2 k) { return l.x * k.y + (l.y - l.x) * k.x; }
+
+inline float f_at_kink(float2 la0, float2 la1, float2 lb0, float2 lb1, float2 k)
+{
+    return max_f(scaled_at(la0, k), scaled_at(la1, k)) - max_f(scaled_at(lb0, k), scaled_at(lb1, k));
 }
 
 __kernel void cone_pieces(const int gi0, const int gj0, const int cz, __global const int4 *pos,
                           __global const float4 *gauge, __global const int2 *mid2,
-                          __global const int *left, __global const int *right, __global int *code, const int n)
+                          __global const int *left, __global const int *right, __global int *code,
+                          __global float2 *cross, const int n)
 {
     int e = get_global_id(0);
     if (e >= n) return;
-    int2 m = mid2[e];
-    int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
-    code[e] = facet_at(pos, gauge, left[e], cx, cy, cz) * NF + facet_at(pos, gauge, right[e], cx, cy, cz);
-}
-
-/* cross[e] where the piece changes from edge e to the next one along its chain (next[e]), the only
- * edges whose crossing boundaries.extract reads (a tenth of them, where a wall's straight piece
- * ends); the others' are left as they are. */
-__kernel void cone_crossings(const int gi0, const int gj0, const int cz, __global const int4 *pos,
-                             __global const float4 *gauge, __global const int2 *mid2,
-                             __global const int *left, __global const int *right, __global const int *next,
-                             __global const int *code, __global float2 *cross, const int n)
-{
-    int e = get_global_id(0);
-    if (e >= n) return;
-    int x = next[e];
-    if (x < 0 || code[x] == code[e]) return;
     int2 m = mid2[e];
     int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
     int vertical = (m.x & 1) == 0;
     int ox = vertical ? HALF_UNITS : 0, oy = vertical ? 0 : HALF_UNITS;
-    float2 da = dists_across(pos, gauge, left[e], cx, cy, cz, ox, oy);
-    float2 db = dists_across(pos, gauge, right[e], cx, cy, cz, ox, oy);
-    float f0 = da.x - db.x, f1 = da.y - db.y;
-    float t = (f0 == f1) ? 0.5f : clamp(f0 / (f0 - f1), 0.0f, 1.0f);
+    int a0, a1, b0, b1;
+    float2 la0, la1, lb0, lb1;
+    end_lines(pos, gauge, left[e], cx, cy, cz, ox, oy, &a0, &a1, &la0, &la1);
+    end_lines(pos, gauge, right[e], cx, cy, cz, ox, oy, &b0, &b1, &lb0, &lb1);
+    float f0 = la0.x - lb0.x, f3 = la1.y - lb1.y;
+    float t = f0 == f3 ? 0.5f : min_f(max_f(f0 / (f0 - f3), 0.0f), 1.0f);
+    code[e] = a0 == a1 && b0 == b1 ? a0 * NF + b0 : -1;
+    float2 at = (float2)(0.5f * (float)m.x, 0.5f * (float)m.y);
+    if (vertical) at.x += t - 0.5f; else at.y += t - 0.5f;
+    cross[e] = at;
+}
+
+__kernel void cone_bends(const int gi0, const int gj0, const int cz, __global const int4 *pos,
+                         __global const float4 *gauge, __global const int2 *mid2,
+                         __global const int *left, __global const int *right, __global int *code,
+                         __global float2 *cross, const int n)
+{
+    int e = get_global_id(0);
+    if (e >= n || code[e] >= 0) return;
+    int2 m = mid2[e];
+    int cx = gi0 * LABEL_UNITS + m.x * HALF_UNITS, cy = gj0 * LABEL_UNITS + m.y * HALF_UNITS;
+    int vertical = (m.x & 1) == 0;
+    int ox = vertical ? HALF_UNITS : 0, oy = vertical ? 0 : HALF_UNITS;
+    int a0, a1, b0, b1;
+    float2 la0, la1, lb0, lb1;
+    end_lines(pos, gauge, left[e], cx, cy, cz, ox, oy, &a0, &a1, &la0, &la1);
+    end_lines(pos, gauge, right[e], cx, cy, cz, ox, oy, &b0, &b1, &lb0, &lb1);
+    /* One division: the signs of f at 0, at the kinks in order and at 1 tell how many kinks lie
+     * before the zero, so each site's facet there, and the zero is that facet pair's. */
+    float2 ka = kink_of(a0, a1, la0, la1), kb = kink_of(b0, b1, lb0, lb1);
+    int has_a = ka.y > 0.0f, has_b = kb.y > 0.0f;
+    int a_first = has_a && (!has_b || ka.x * kb.y <= kb.x * ka.y);     /* t_a <= t_b */
+    float f0 = la0.x - lb0.x, f3 = la1.y - lb1.y;         /* the exact values at the ends */
+    int s0 = f0 > 0.0f, s3 = f3 > 0.0f;
+    int sa = has_a ? f_at_kink(la0, la1, lb0, lb1, ka) > 0.0f : s3;  /* a site without a kink: at 1 */
+    int sb = has_b ? f_at_kink(la0, la1, lb0, lb1, kb) > 0.0f : s3;
+    int s1 = a_first ? sa : sb, s2 = a_first ? sb : sa;
+    /* Kinks passed before the first change of sign; none (a tie at an end): the end where |f| is
+     * smaller, 0 or both. */
+    int passed = s0 != s1 ? 0 : s1 != s2 ? 1 : s2 != s3 ? 2 : abs_f(f0) <= abs_f(f3) ? 0 : 2;
+    int past_a = has_a && (passed == 2 || (passed == 1 && a_first));
+    int past_b = has_b && (passed == 2 || (passed == 1 && !a_first));
+    float2 la = past_a ? la1 : la0, lb = past_b ? lb1 : lb0;
+    float g0 = la.x - lb.x, g1 = la.y - lb.y;
+    float t = g0 == g1 ? 0.5f : min_f(max_f(g0 / (g0 - g1), 0.0f), 1.0f);
+    code[e] = (past_a ? a1 : a0) * NF + (past_b ? b1 : b0);
     float2 at = (float2)(0.5f * (float)m.x, 0.5f * (float)m.y);
     if (vertical) at.x += t - 0.5f; else at.y += t - 0.5f;
     cross[e] = at;

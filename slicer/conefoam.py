@@ -587,12 +587,15 @@ class ConeFoam:
     # ---- paths -------------------------------------------------------------
 
     def facet_pieces(self, z: float, gi0: int, gj0: int, sl: SliceSites):
-        """piece_of(edges) for boundaries.extract: per edge, the facet pair generating the bisector
-        (Proposition 1) and the point where the bisector crosses between the two label centers.
+        """piece_of(edges) for boundaries.extract: per edge, the point where the bisector crosses
+        between the two label centers and the facet pair generating the bisector there
+        (Proposition 1).
 
-        Computed in kernels/cone.cl from the same float32 gauges as the labels, into device buffers
-        that stay on the device for the extraction; the crossing only where the extraction reads it,
-        at an edge whose next one along the chain has another facet pair.
+        Computed in kernels/cone.cl (``cone_pieces``, then ``cone_bends`` for the edges where a
+        site's facet changes between the two label centers) from the same float32 gauges as the
+        labels, into device buffers that stay on the device for the extraction.  The pair is the
+        one on the bisector, not at the edge's midpoint: a site's own facets can change within half
+        a label of the wall, and the midpoint's pair would then merge a bend's two pieces.
         """
         rt = runtime.get()
         unit = self.settings.label / LABEL_UNITS
@@ -605,8 +608,8 @@ class ConeFoam:
             code_b, cross_b = rt.empty(n * 4), rt.empty(n * 8)
             at = (rt.queue, (_round(n, 64),), (64,), np.int32(gi0), np.int32(gj0), np.int32(cz), pos_b, g_b,
                   edges.mid2, edges.left, edges.right)
-            rt.kernel("cone", "cone_pieces", defs)(*at, code_b, np.int32(n))
-            rt.kernel("cone", "cone_crossings", defs)(*at, edges.next, code_b, cross_b, np.int32(n))
+            rt.kernel("cone", "cone_pieces", defs)(*at, code_b, cross_b, np.int32(n))
+            rt.kernel("cone", "cone_bends", defs)(*at, code_b, cross_b, np.int32(n))
             return code_b, cross_b
         return piece_of
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -107,6 +107,51 @@ def test_cone_paths_stay_within_a_label_square_of_the_staircase():
     raw = shapely.MultiLineString([raw_pts[raw_ids == k] for k in np.unique(raw_ids)])
     simp = shapely.MultiLineString([pts[ids == k] for k in np.unique(ids)])
     assert shapely.hausdorff_distance(raw, simp) <= 1.5             # lattice units: labels
+
+
+def staircase_distance(foam, z, box):
+    """Per point of the foam's walls at z in box (sampled every half label), its distance in labels to
+    the nearest grid edge between two different labels of that layer's labels grid."""
+    h = foam.settings.label
+    gi0, gj0, nx, ny = foam.grid_window(*box)
+    lab, _ = foam.labels(z, gi0, gj0, nx, ny)
+    i, j = np.nonzero(lab[:, :-1] != lab[:, 1:])
+    vertical = np.stack([j + 1, i, j + 1, i + 1], 1)
+    i, j = np.nonzero(lab[:-1] != lab[1:])
+    horizontal = np.stack([j, i + 1, j + 1, i + 1], 1)
+    seg = (np.concatenate([vertical, horizontal]) + [gi0, gj0, gi0, gj0]) * h
+    tree = shapely.STRtree(shapely.linestrings(seg.reshape(-1, 2, 2)))
+    walls = [shapely.LineString(p) for p in foam.paths(z, shapely.box(*box))]
+    pts = np.concatenate([shapely.line_interpolate_point(w, np.arange(0.0, w.length, h / 2)) for w in walls])
+    _, dist = tree.query_nearest(pts, return_distance=True)
+    return dist / h
+
+
+def test_a_bend_of_a_wall_is_kept_where_a_site_changes_facet_next_to_it():
+    """A wall's bend between two pieces (Proposition 1) is kept where one site's own facets change
+    within half a label of the wall (two sites at nearly the same height: its base facet on its
+    side, its side facet on the other): the facet pairs taken on the bisector, not at the edges'
+    midpoints, where both pieces read (base, base) and the wall went straight across the bend,
+    18 labels (0.9 mm) off the cell boundary here (tester t5's bug 1)."""
+    foam = ConeFoam(ConeSettings(cell=5.811))
+    dist = staircase_distance(foam, 1.0, (12.0, 9.0, 20.0, 17.0))
+    assert len(dist) > 500 and dist.max() <= 1.5
+
+
+@settings(max_examples=50, deadline=None)
+@given(cell=st.sampled_from([2.0, 3.5, 5.811, 8.0]), mu=st.floats(0.3, 0.9),
+       z=st.floats(0.8, 31.0), x0=st.floats(0.0, 10.0), y0=st.floats(0.0, 10.0))
+@example(cell=5.811, mu=0.6, z=1.0, x0=10.0, y0=8.0)
+@example(cell=5.811, mu=0.3, z=1.0, x0=10.0, y0=8.0)
+@example(cell=3.5, mu=0.3, z=1.1, x0=5.0, y0=2.0)
+@example(cell=2.0, mu=0.3, z=4.4, x0=10.0, y0=10.0)
+@example(cell=2.0, mu=0.3, z=30.95, x0=8.0, y0=8.0)
+def test_cone_walls_lie_within_a_label_of_the_label_boundaries(cell, mu, z, x0, y0):
+    """Every point of a layer's walls (straightened, simplified within half a label, clipped) lies
+    within about a label of a boundary between two different labels of that layer."""
+    foam = ConeFoam(ConeSettings(cell=cell, mu=mu))
+    dist = staircase_distance(foam, z, (x0, y0, x0 + 10.0, y0 + 10.0))
+    assert dist.max() <= 1.5
 
 
 def test_clipping_keeps_paths_inside_the_region():

@@ -156,7 +156,8 @@ def test_a_slice_without_pyopencl_names_the_fix(tmp_path, argv):
     """pyopencl that cannot be imported: one line that says what to install, exit code 2, no file,
     whichever foam and however many workers (the layers' code imports it in many places)."""
     (tmp_path / "lib").mkdir()
-    (tmp_path / "lib" / "pyopencl.py").write_text('raise ImportError("No module named pyopencl")\n')
+    (tmp_path / "lib" / "pyopencl.py").write_text(          # (as Python says of a module not there)
+        'raise ModuleNotFoundError("No module named pyopencl", name="pyopencl")\n')
     out = tmp_path / "o.gcode"
     path = os.pathsep.join([str(tmp_path / "lib"), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     res = run("slice", "-q", "-o", str(out), *argv, env={"PYTHONPATH": path})

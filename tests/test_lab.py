@@ -207,8 +207,8 @@ def test_thin_specimen_header_says_nothing_is_engraved(tmp_path, capsys):
     (["--name", ""], "--name '': a series name may not be empty"),
     (["--name", "a/b"], "may not contain '/'"),
     (["--series", "density=0:1:3"], "error: specimen iso527-1ba-density/S2 (density = 0.5): cone foam: --cell 2 at "
-                                     "density 0.5 (cells 4x finer) asks for 227% fill, more than the beads can hold "
-                                     "(they would lie on each other): use --cell 4.538 or more, or a density below "
+                                     "density 0.5 (cells 4x finer) asks for 228% fill, more than the beads can hold "
+                                     "(they would lie on each other): use --cell 4.554 or more, or a density below "
                                      "0.166"),
 ])
 def test_bad_specimen_options_refused_before_writing(series, capsys, tmp_path, argv, expect):
