@@ -307,19 +307,27 @@ def cmd_send(args) -> int:
         session.received.clear()
         for raw, cmd in zip(args.commands, commands):
             session.protocol.send(cmd, ("send", raw))
-        while not session.protocol.idle:
-            for ev in session.step(0.05):
-                if isinstance(ev, Fatal):
-                    for line in session.received:
-                        print(line)
-                    print(f"printer: {ev.message}", file=sys.stderr)
-                    return 1
+        # Marlin sends a command's output, then its ok; a firmware that acknowledges first
+        # (OctoPrint's okBeforeCommandOutput) sends the last command's output after the last ok:
+        # read on until the printer has been quiet for output_grace (a response timeout at most)
+        grace, quiet_from, idle_from = session.protocol.config.output_grace, None, None
+        while True:
+            events = session.step(0.05)
             for line in session.received:
                 print(line)
+            for ev in events:
+                if isinstance(ev, Fatal):
+                    print(f"printer: {ev.message}", file=sys.stderr)
+                    return 1
+            now = session.clock()
+            if not session.protocol.idle:
+                quiet_from = idle_from = None
+            elif quiet_from is None or session.received:
+                quiet_from, idle_from = now, idle_from or now
+            elif (now - quiet_from >= grace
+                  or now - idle_from >= session.protocol.config.response_timeout):
+                return 0
             session.received.clear()
-        for line in session.received:
-            print(line)
-        return 0
     finally:
         session.close()
 

@@ -16,9 +16,10 @@ mid-job.  Recovery relies on no error's wording: errors are counted,
 ``Resend:``/``rs`` drive the resends and timeouts drive recovery.  Only
 Marlin's own words for a printer that stopped or halted itself
 (:func:`printer_stopped`: ``Printer halted``, ``Printer stopped due to
-errors``, a heater's ``MAXTEMP triggered, system stopped!``) end the session,
-as ``halted``; the ``ok``s after them confirm nothing, since a stopped
-Marlin acknowledges the moves it refuses.
+errors``, a heater's ``MAXTEMP triggered, system stopped!``) and a locked
+printer's ``Printer locked!`` (:meth:`MarlinProtocol._on_locked`) end the
+session, as ``halted``; the ``ok``s after them confirm nothing, since a
+stopped or locked Marlin acknowledges the commands it refuses.
 
 A heating wait (``M109``/``M190``/``M191``, or ``M303`` autotuning) holds its
 ``ok`` for minutes; Marlin says ``T:... W:?`` meanwhile, Prusa's firmware
@@ -248,6 +249,7 @@ class Config:
     max_resends: int = 25            # one line refused this often -> give up
     max_cmd_size: int = MAX_CMD_SIZE  # a longer line on the wire -> give up before sending it
     error_ok_wait: float = 0.2       # counting oks: wait this long for an error's ok
+    output_grace: float = 0.2        # a command's output after its ok: wait this long for it
 
 
 _OK_N = re.compile(r"\bN(\d+)")
@@ -313,6 +315,7 @@ class MarlinProtocol:
         self._renumbered = 0                 # requests in a row for lines it cannot lack
         self._job_low = 0                    # lines before it the printer took (the handshake)
         self._hold_until = 0.0
+        self._report_until: float | None = None    # M115 answered: ready then, its report came
         self._wire_free = 0.0
         self._after_resend = False
         self._resent_since = False           # the asked line went out again
@@ -366,6 +369,11 @@ class MarlinProtocol:
         self._deadline = now + self.config.response_timeout
 
     def _on_asked(self, k: int, now: float) -> None:
+        # Marlin refuses the probe with flush_and_request_resend(): ``Resend: k``, then an ``ok``
+        # at once.  Let that ok pass before the next line goes out, or it is taken for that line's
+        # and every later ok for the line before its own: M115's before FIRMWARE_NAME came, a
+        # heating wait's while it heats (a firmware that sends no such ok costs only this wait)
+        self._hold_until = max(now, self._wire_free) + self.config.drain_grace + 0.05
         if k <= 1:
             self._emit(Notice("connect", "the printer starts from line 1: it was reset"))
             self._sync(now)
@@ -379,8 +387,6 @@ class MarlinProtocol:
         self.acked_through = k - 1
         self._handshake = deque([("M115", "__identify__")])
         self._stale_oks = 0
-        # the ok that closes the refused line comes at once: let it pass
-        self._hold_until = max(now, self._wire_free) + self.config.drain_grace + 0.05
         self._last_progress = now
 
     def send(self, command: str, tag: object = None) -> None:
@@ -420,7 +426,6 @@ class MarlinProtocol:
 
     def tick(self, now: float) -> None:
         """Let time pass: connection timeouts, ok timeouts, lost printer."""
-        cfg = self.config
         self._now = now
         if self.state == "connecting":
             if now >= self._deadline:
@@ -435,11 +440,12 @@ class MarlinProtocol:
                     self._ask(now)
         elif self.state in ("syncing", "identifying", "ready"):
             waiting = bool(self._in_flight) or self._send_pos < self._next_n
-            limit = cfg.response_timeout
-            if self._recovering is not None:
-                limit = min(limit, cfg.resend_timeout)
-            if waiting and now - max(self._last_progress, self._last_tx, self._hold_until) >= limit:
+            if (waiting and now - max(self._last_progress, self._last_tx, self._hold_until)
+                    >= self._ok_timeout()):
                 self._on_timeout(now)
+            elif self._report_until is not None and now >= self._report_until:
+                self._report_until = None
+                self._become_ready()
         self._pump(now)
 
     def receive(self, line: str, now: float) -> None:
@@ -471,6 +477,8 @@ class MarlinProtocol:
             self.errors += 1
             self._stopped = True             # its oks from now on acknowledge refused lines
             self._fatal("halted", f"printer halted: {text}")
+        elif "printer locked" in low:
+            self._on_locked(text, now)
         elif low.startswith("error"):
             self._progress(now)
             self.errors += 1
@@ -483,16 +491,20 @@ class MarlinProtocol:
             if (self._in_flight and now - self._last_tx >= self.config.wait_grace
                     and not self._unanswered_try(now)):
                 self._probe(now, "printer waits with lines in flight")
-        elif text.startswith("//action:"):
-            name, _, args = text[len("//action:"):].partition(" ")
+        elif text.startswith("//") and text[2:].lstrip().startswith("action:"):
+            # Marlin says ``//action:cancel``, Prusa's firmware ``// action:cancel`` (its
+            # MSG_OCTOPRINT_CANCEL); OctoPrint takes both
+            name, _, args = text[2:].lstrip()[len("action:"):].partition(" ")
             self._emit(HostAction(name.strip().lower(), args.strip()))
         elif text.startswith("Cap:"):
             m = _CAP.match(text)
             if m:
                 self.capabilities[m.group(1)] = m.group(2) == "1"
+                self._report_came(now)
         elif "FIRMWARE_NAME:" in text:
             self.firmware = _parse_firmware(text[text.find("FIRMWARE_NAME:"):])
             self._stale_oks = 0                  # M115's answer: the ok after it is M115's
+            self._report_came(now)
         else:
             temps = parse_temperatures(text)
             if temps and ("T" in text[:4] or text.startswith(("B:", "T"))):
@@ -542,10 +554,10 @@ class MarlinProtocol:
         if self._hold_until > now:
             times.append(self._hold_until)
         if self._in_flight or self._send_pos < self._next_n:
-            limit = self.config.response_timeout
-            if self._recovering is not None:
-                limit = min(limit, self.config.resend_timeout)
-            times.append(max(self._last_progress, self._last_tx, self._hold_until) + limit)
+            times.append(max(self._last_progress, self._last_tx, self._hold_until)
+                         + self._ok_timeout())
+        if self._report_until is not None:
+            times.append(self._report_until)
         return min(times) if times else None
 
     @property
@@ -585,6 +597,12 @@ class MarlinProtocol:
         self._unanswered = 0
         self.answered = True
 
+    def _report_came(self, now: float) -> None:
+        """A line of M115's report came after M115's ok (see :meth:`_confirm`): its next line
+        may still come."""
+        if self._report_until is not None:
+            self._report_until = now + self.config.output_grace
+
     def _heating_unconfirmed(self) -> bool:
         """A heating wait (:func:`is_heating_wait`) is among the lines sent and not confirmed
         (after a probe too, which puts only the oldest of them back on the wire)."""
@@ -617,6 +635,7 @@ class MarlinProtocol:
         self._await_error_ok = False
         self._handshake = deque([("M110 N0", "__sync__"), ("M115", "__identify__")])
         self._sync_sends = self._stale_oks = self._job_low = 0
+        self._report_until = None
         self._last_progress = now
         self._pump(now)
 
@@ -709,7 +728,13 @@ class MarlinProtocol:
             # timeout) is run and answered: up to that many plain oks more, not M115's
             self._stale_oks = self._sync_sends - 1
         elif tag == "__identify__":
-            self._become_ready()
+            if self.firmware:
+                self._become_ready()
+            else:
+                # Marlin sends M115's report, then its ok; a firmware that acknowledges a command
+                # before its output (OctoPrint's okBeforeCommandOutput) sends the report after it:
+                # wait for it, while its lines keep coming (receive), before the first line goes out
+                self._report_until = self._now + self.config.output_grace
         elif tag is not None:
             self._confirmed_tag = tag
             if n > self._emitted_through:
@@ -869,6 +894,31 @@ class MarlinProtocol:
             self.resends += 1
             self._emit(Notice("resend", f"resending from line {k}"))
 
+    def _on_locked(self, text: str, now: float) -> None:
+        """``echo:Printer locked! (Unlock with M511 or LCD)``: Marlin's PASSWORD_FEATURE refuses
+        every command but ``M511`` with it, and still acknowledges each (gcode.cpp,
+        ``process_parsed_command``), so its oks confirm nothing.  During the handshake (``M115``
+        refused) the session goes on, so that ``printer send "M511 P<password>"`` can unlock it;
+        a line sent after it is refused is the end."""
+        self._progress(now)
+        if self.state != "ready":
+            self._emit(Notice("locked", text))
+            return
+        self.errors += 1
+        self._stopped = True
+        self._fatal("halted", f"the printer is locked ({text}): it runs no command until it is "
+                    "unlocked on its LCD or with M511 P<password> (foamslicer printer send "
+                    "\"M511 P<password>\")")
+
+    def _ok_timeout(self) -> float:
+        """How long lines in flight may go unanswered: :attr:`Config.response_timeout`, or the
+        shorter :attr:`Config.resend_timeout` for a resent line, which the printer takes or
+        refuses at once."""
+        cfg = self.config
+        if self._recovering is not None:
+            return min(cfg.response_timeout, cfg.resend_timeout)
+        return cfg.response_timeout
+
     def _unanswered_try(self, now: float) -> bool:
         """One more try the printer did not answer; True once that makes it
         lost (:attr:`Config.lost_after` tries in a row)."""
@@ -913,7 +963,7 @@ class MarlinProtocol:
             self._await_error_ok = False
             self._last_progress = now
             return
-        self._probe(now, f"no ok for {self.config.response_timeout:g} s")
+        self._probe(now, f"no ok for {self._ok_timeout():g} s")
 
     def _probe(self, now: float, why: str) -> None:
         """Send the oldest unconfirmed line again, alone, to learn where the

@@ -26,11 +26,16 @@ host can tell:
 - ``heat_report="prusa"``: heating waits report as Prusa's firmware does
   (``T:... E:0 W:?`` for ``M109``, ``T:... E:0 B:...`` for ``M190``: no ``W:``);
 - ``strip_comments``: Marlin's reader drops a line from ``;`` on, its
-  checksum with it.
+  checksum with it;
+- ``password``: Marlin's PASSWORD_FEATURE, locked: every command but
+  ``M511 P<password>`` is answered ``echo:Printer locked! (Unlock with M511
+  or LCD)`` and acknowledged, and not run.
 
 :class:`Dialect` words errors and resend requests differently (``rs <n>``,
 no ``ok`` after an error) to check that the host only relies on
-``Resend``/``rs`` and timeouts.
+``Resend``/``rs`` and timeouts; Prusa's host actions (``// action:cancel``);
+a firmware that sends ``M115``'s ``ok`` before its report (OctoPrint's
+virtual printer with ``okBeforeCommandOutput``).
 
 Run it alone: ``python tests/marlin_emulator.py --baud 250000`` prints the
 port to connect to.
@@ -86,6 +91,8 @@ class Dialect:
     emergency_parser: bool = True
     wait_after: float | None = None   # say ``wait`` when idle this long (NO_TIMEOUTS)
     machine: str = "Emulated Foam Printer"
+    action: str = "//action:"         # Prusa's firmware: "// action:" (MSG_OCTOPRINT_CANCEL...)
+    ok_before_output: bool = False    # M115's ok, then its report
 
 
 #: a firmware that words errors its own way and sends no ``ok`` after one
@@ -119,7 +126,7 @@ class MarlinEmulator:
                  home_time: float = 0.0, heat_rate: float = 50.0,
                  report_interval: float = 1.0, heat_report: str = "marlin",
                  strip_comments: bool = False, max_line: int | None = None,
-                 press_after: float | None = None):
+                 press_after: float | None = None, password: int | None = None):
         self.baud = baud
         self.pace = pace
         self.bt = 10.0 / baud
@@ -139,6 +146,7 @@ class MarlinEmulator:
         self.strip_comments = strip_comments
         self.max_line = max_line            # keep this many bytes of a line (a small MAX_CMD_SIZE)
         self.press_after = press_after      # M0/M1: the user presses the button after this (s)
+        self.password = password            # PASSWORD_FEATURE: locked until M511 P<password>
         self.refused: list[str] = []       # moves a stopped printer acknowledged, not ran
         self.rng = random.Random(self.faults.seed)
         self.master, self.slave = os.openpty()
@@ -369,7 +377,16 @@ class MarlinEmulator:
         code, p = self._words(cmd)
         job = {"n": n, "cmd": cmd, "code": code, "until": now, "wait": None,
                "next_busy": now + self.busy_interval, "reply": None}
-        if self.stopped and code in ("G0", "G1", "G2", "G3"):
+        if self.password is not None and code != "M511":
+            # gcode.cpp, process_parsed_command: STR_PRINTER_LOCKED, then ok_to_send()
+            self._say("echo:Printer locked! (Unlock with M511 or LCD)")
+            job["refused"] = True
+        elif code == "M511":
+            if self.password is not None and p.get("P") == self.password:
+                self.password = None            # Password::authentication_check()
+            elif self.password is not None:
+                self._say("Incorrect Password")
+        elif self.stopped and code in ("G0", "G1", "G2", "G3"):
             # Marlin 2's queue: "Movement commands give an alert when the machine is stopped"
             self._say(STR_ERR_STOPPED)
             job["refused"] = True
@@ -408,15 +425,20 @@ class MarlinEmulator:
             self.next_report = now + self.autoreport if self.autoreport else math.inf
         elif code == "M115":
             d = self.dialect
-            self._say("FIRMWARE_NAME:Marlin 2.1.2.1 (emulator) SOURCE_CODE_URL:"
+            report = ["FIRMWARE_NAME:Marlin 2.1.2.1 (emulator) SOURCE_CODE_URL:"
                       "github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
-                      f"MACHINE_TYPE:{d.machine} EXTRUDER_COUNT:1 UUID:00000000-0000")
+                      f"MACHINE_TYPE:{d.machine} EXTRUDER_COUNT:1 UUID:00000000-0000"]
             for cap, on in (("SERIAL_XON_XOFF", False), ("BINARY_FILE_TRANSFER", False),
                             ("EEPROM", True), ("AUTOREPORT_TEMP", d.autoreport_temp),
                             ("ADVANCED_OK", d.advanced_ok),
                             ("EMERGENCY_PARSER", d.emergency_parser),
                             ("HOST_ACTION_COMMANDS", True), ("PROMPT_SUPPORT", False)):
-                self._say(f"Cap:{cap}:{int(on)}")
+                report.append(f"Cap:{cap}:{int(on)}")
+            if d.ok_before_output:
+                job["after_ok"] = report
+            else:
+                for line in report:
+                    self._say(line)
         elif code == "M112":
             self._kill("Error:Printer halted. kill() called!")
         elif code == "M118":                  # the text on the serial port, as it is
@@ -424,7 +446,7 @@ class MarlinEmulator:
         elif code in ("M0", "M1"):            # wait for the user (HOST_PROMPT_SUPPORT's prompt)
             for line in ("prompt_end", "prompt_begin M0/1 Break Called", "prompt_button Continue",
                          "prompt_show"):
-                self._say("//action:" + line)
+                self._say(self.dialect.action + line)
             job["wait"] = "user"
             job["next_busy"] = now
             job["until"] = now + self.press_after if self.press_after is not None else math.inf
@@ -491,10 +513,12 @@ class MarlinEmulator:
             self._say(f"ok {nn}P{free} B{self.bufsize - len(self.queue) - 1}", "ok")
         else:
             self._say("ok", "ok")
+        for line in job.get("after_ok", ()):
+            self._say(line)
         n, f = job["n"], self.faults
         if n is not None:
             if n in f.actions:
-                self._say("//action:" + f.actions[n])
+                self._say(self.dialect.action + f.actions[n])
             if f.halt_at == n:
                 f.halt_at = None
                 self._kill("Error:Printer halted. kill() called!")

@@ -12,7 +12,7 @@ import time
 
 import pytest
 from gcode_samples import BGCODE
-from marlin_emulator import EmulatorProcess, Faults
+from marlin_emulator import Dialect, EmulatorProcess, Faults
 from test_printer_stream import job_moves, run_job, write_job
 
 from printer import cli
@@ -355,6 +355,54 @@ def test_a_printer_in_its_stopped_state_ends_the_job_halted(tmp_path, capsys):
     from printer.gcodeinfo import iter_commands
     assert res["executed"][:3] == ["M110 N0", "M115", "M155 S2"] and res["refused"]
     assert res["executed"][3:] == [c for _, c in iter_commands(str(gcode))][:out["confirmed"]]
+
+
+def test_a_firmware_that_answers_after_its_ok_is_read_by_print_and_send(tmp_path, capsys):
+    """M115's report after its ok (OctoPrint's okBeforeCommandOutput): ``print`` connected to an
+    "unknown machine" without capabilities (no ``M155``), and ``printer send M105 M115`` printed the
+    handshake's report as M105's answer and never showed its own M115's."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 50, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000, dialect=Dialect(ok_before_output=True)) as emu:
+        rc = _print(gcode, emu, db)
+        printed = capsys.readouterr()
+        rc_send = cli.main(["printer", "send", "M105", "M115", "--port", emu.port, "--baud", "250000",
+                            "--connect-timeout", "0.5", "--no-reset"])
+        sent = capsys.readouterr()
+        res = emu.stop()
+    assert rc == 0 and "connected to Marlin 2.1.2.1 (emulator) (Emulated Foam Printer)" in printed.err
+    row = JobLog(db).get(json.loads(printed.out.strip().splitlines()[-1])["job"])
+    assert row["firmware"] == "Marlin 2.1.2.1 (emulator)" and '"AUTOREPORT_TEMP": true' in row["capabilities"]
+    assert res["executed"][:3] == ["M110 N0", "M115", "M155 S2"]
+    assert job_moves(res["executed"], moves) == moves
+    assert rc_send == 0, sent.err
+    lines = sent.out.splitlines()
+    assert lines[0].startswith("ok T:"), lines           # not the handshake's report
+    assert sum("FIRMWARE_NAME:Marlin" in ln for ln in lines) == 1 and lines[-1] == "Cap:PROMPT_SUPPORT:0"
+
+
+def test_a_locked_printer_fails_the_job_and_send_can_unlock_it(tmp_path, capsys):
+    """Marlin's PASSWORD_FEATURE answers every command but M511 ``echo:Printer locked! (Unlock
+    with M511 or LCD)`` and an ok: the job ran none of the file, yet ended ``done``, exit 0.  It
+    ends halted, naming M511 and the LCD; ``printer send "M511 P<password>"`` unlocks it."""
+    gcode = tmp_path / "job.gcode"
+    write_job(gcode, 50, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=250_000, password=1234) as emu:
+        rc = _print(gcode, emu, db)
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        send = ["--port", emu.port, "--baud", "250000", "--connect-timeout", "0.5", "--no-reset"]
+        rc_locked = cli.main(["printer", "send", "M105", *send])
+        locked = capsys.readouterr()
+        rc_unlock = cli.main(["printer", "send", "M511 P1234", "M105", *send])
+        unlocked = capsys.readouterr()
+        res = emu.stop()
+    assert rc == 1 and out["outcome"] == "halted" and out["confirmed"] == 0, out
+    assert "the printer is locked" in out["message"] and "M511" in out["message"] and "LCD" in out["message"]
+    assert rc_locked == 1 and "M511" in locked.err
+    assert rc_unlock == 0, unlocked.err
+    assert "ok T:20.00" in unlocked.out and res["executed"] == ["M511 P1234", "M105"]
 
 
 def test_send_cleans_its_commands_as_print_does(capsys):

@@ -15,6 +15,7 @@ from printer.protocol import (
     Fatal,
     HostAction,
     MarlinProtocol,
+    Notice,
     Temperatures,
     checksum,
     clean_command,
@@ -359,6 +360,115 @@ def test_host_actions():
     names = [(e.name, e.args) for e in p.take_events() if isinstance(e, HostAction)]
     assert names == [("pause", ""), ("resume", ""), ("cancel", ""),
                      ("notification", "Printing foam")]
+
+
+def test_prusa_host_actions_with_a_space():
+    """Prusa's firmware writes ``// action:cancel`` (MSG_OCTOPRINT_CANCEL), ``// action:paused``,
+    ``// action:resumed``: host actions as much as Marlin's ``//action:`` (a Stop print on its LCD
+    once streamed the rest of the file on)."""
+    p = ready()
+    for line in ("// action:paused", "// action:resumed", "// action:cancel", "// a comment"):
+        p.receive(line, 0.1)
+    names = [e.name for e in p.take_events() if isinstance(e, HostAction)]
+    assert names == ["paused", "resumed", "cancel"]
+
+
+@pytest.mark.parametrize("closing_ok", [True, False])
+def test_a_reset_printer_asked_where_it_stands_lets_the_refusals_ok_pass(closing_ok):
+    """A resume asks with ``N2000000000 M105``; a reset Marlin refuses it with ``Resend: 1`` and
+    then ``ok`` (flush_and_request_resend).  That ok is no answer to ``N0 M110 N0``: taken for it,
+    every ok after it confirmed the line before its own (M115's before its report came: no
+    firmware, no capabilities).  A firmware with no ok after a resend request gets the sync line
+    all the same."""
+    p = MarlinProtocol(Config())
+    p.open(0.0, ask_position=True)
+    assert sent_lines(p) == [format_line(MarlinProtocol.ASK_N, "M105").decode().strip()]
+    p.receive("Error:Line Number is not Last Line Number+1, Last Line: 0", 0.01)
+    p.receive("Resend: 1", 0.01)
+    assert sent_lines(p) == []                 # not yet: the refusal's ok comes first
+    if closing_ok:
+        p.receive("ok", 0.011)
+    p.tick(0.1)
+    assert sent_lines(p) == [format_line(0, "M110 N0").decode().strip()]
+    p.receive("ok", 0.11)
+    assert sent_lines(p) == [format_line(1, "M115").decode().strip()]
+    p.receive("FIRMWARE_NAME:Marlin 2.1.2 MACHINE_TYPE:Foamer", 0.12)
+    p.receive("Cap:AUTOREPORT_TEMP:1", 0.12)
+    p.receive("ok", 0.12)
+    connected = [e for e in p.take_events() if isinstance(e, Connected)]
+    assert len(connected) == 1 and connected[0].firmware["FIRMWARE_NAME"] == "Marlin 2.1.2"
+    assert connected[0].capabilities == {"AUTOREPORT_TEMP": True}
+    assert sent_lines(p) == [format_line(2, "M155 S2").decode().strip()]
+
+
+def test_firmware_and_capabilities_that_follow_m115s_ok_are_read():
+    """A firmware that acknowledges a command before its output (OctoPrint's
+    okBeforeCommandOutput) sends M115's report after its ok: the host waits for it
+    (``output_grace`` after each of its lines) before it is ready, so the firmware, the
+    capabilities and ``M155`` are not lost."""
+    p = MarlinProtocol(Config())
+    p.open(0.0)
+    p.receive("start", 0.0)
+    p.receive("ok", 0.01)
+    sent_lines(p)
+    p.receive("ok", 0.02)                      # M115's, before its report
+    p.tick(0.1)
+    assert not any(isinstance(e, Connected) for e in p.take_events()) and sent_lines(p) == []
+    p.receive("FIRMWARE_NAME:Marlin 2.1.2 MACHINE_TYPE:Foamer", 0.15)
+    p.receive("Cap:AUTOREPORT_TEMP:1", 0.3)
+    p.tick(0.45)
+    assert p.state == "identifying"
+    assert p.next_deadline(0.45) == pytest.approx(0.5)
+    p.tick(0.5)
+    connected = [e for e in p.take_events() if isinstance(e, Connected)]
+    assert len(connected) == 1 and connected[0].firmware["MACHINE_TYPE"] == "Foamer"
+    assert connected[0].capabilities == {"AUTOREPORT_TEMP": True}
+    assert sent_lines(p) == [format_line(2, "M155 S2").decode().strip()]
+
+
+LOCKED = "echo:Printer locked! (Unlock with M511 or LCD)"
+
+
+def test_a_locked_printer_ends_the_session_at_the_first_line_it_refuses():
+    """Marlin's PASSWORD_FEATURE answers every command but M511 with ``Printer locked!`` and an
+    ok: the handshake's M115 refused, the session still connects (``printer send "M511 P..."``
+    must get through); a line refused after it ends the session halted, naming M511 and the LCD,
+    and its ok confirms nothing (a job once streamed the whole file and said ``done``)."""
+    p = MarlinProtocol(Config(autoreport_interval=0))
+    p.open(0.0)
+    p.receive("start", 0.0)
+    p.receive("ok", 0.01)
+    p.receive(LOCKED, 0.02)                    # M115
+    p.receive("ok", 0.02)
+    p.tick(0.3)
+    ev = p.take_events()
+    assert [e for e in ev if isinstance(e, Notice) and e.kind == "locked"]
+    assert [e for e in ev if isinstance(e, Connected)] and not [e for e in ev if isinstance(e, Fatal)]
+    p.send("G1 X0", 0)
+    sent_lines(p)
+    p.receive(LOCKED, 0.4)
+    p.receive("ok", 0.4)
+    ev = p.take_events()
+    fatal = [e for e in ev if isinstance(e, Fatal)]
+    assert [f.kind for f in fatal] == ["halted"] and "M511" in fatal[0].message
+    assert "LCD" in fatal[0].message and p.confirmed_tag is None
+    assert not [e for e in ev if isinstance(e, Confirmed)]
+
+
+def test_a_resent_lines_timeout_says_how_long_it_waited():
+    """A resent line is given ``resend_timeout``, not ``response_timeout``: the note says so."""
+    p = ready(response_timeout=5.0, resend_timeout=1.0)
+    p.send("G1 X0", 0)
+    sent_lines(p)
+    p.receive("Error:checksum mismatch, Last Line: 1", 0.1)
+    p.receive("Resend: 2", 0.1)
+    p.receive("ok", 0.1)
+    p.tick(0.2)
+    assert [number(x) for x in sent_lines(p)] == [2]
+    p.take_events()
+    p.tick(1.3)
+    notes = [e.message for e in p.take_events() if isinstance(e, Notice) and e.kind == "timeout"]
+    assert notes == ["no ok for 1 s: asking the printer where it stands"]
 
 
 def test_start_mid_job_and_halt_are_fatal():

@@ -55,6 +55,36 @@ def test_reset_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     assert e_set == "G92 E" + confirmed_moves[-1].split("E")[1].rstrip("0").rstrip(".")
 
 
+def test_resuming_a_reset_printer_that_counts_oks_takes_each_ok_for_its_own_line(tmp_path):
+    """A reset Marlin refuses the resume's ``N2000000000 M105`` with ``Error:``, ``Resend: 1``
+    and an ``ok`` (flush_and_request_resend).  Without ADVANCED_OK the host counts oks: that ok
+    was taken for ``N0 M110 N0``'s, and from then on every ok for the line before its own
+    (OctoPrint's virtual printer): M115's came before its report, so the resumed job had no
+    firmware, no capabilities and no ``M155``, and a heating wait was taken as done while it
+    heated."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 600, heat=True)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000, dialect=Dialect(advanced_ok=False),
+                         faults=Faults(reset_at=250), heat_rate=5000.0) as emu:
+        first, row1 = start_job(db, gcode, emu.port, 500_000)
+        assert first.outcome == "reset"
+        second, row2 = start_job(db, None, emu.port, 500_000, resume_of=first.job_id)
+        res = emu.stop()
+    assert second.outcome == "done", second.message
+    assert row2["firmware"] == row1["firmware"] == "Marlin 2.1.2.1 (emulator)"
+    assert row2["printer"] == "Emulated Foam Printer" and '"AUTOREPORT_TEMP": true' in row2["capabilities"]
+    after = res["executed"][res["executed"].index("M110 N0", 10):]
+    assert after[:3] == ["M110 N0", "M115", "M155 S2"]
+    assert job_moves(res["executed"], moves) == moves and res["executed"][-1] == "M400"
+    # the refusal's ok came before the sync line went out (later, the wait for a late M115 report
+    # would hide the miscount: the report's own ok then goes for nothing)
+    wire = [ln.split(" ", 1)[1] for ln in Path(row2["transcript"]).read_text().splitlines()
+            if ln.split(" ", 1)[1][:1] in "<>"]
+    i = wire.index("< Resend: 1")
+    assert wire[i + 1:i + 3] == ["< ok", "> N0 M110 N0*125"], wire[:i + 4]
+
+
 @pytest.mark.parametrize("says, why", [("\xfe\x00start", "restarted ('start' received)"),
                                        ("\xfe\x00st\xffrt", "line numbers changed")])
 def test_a_reset_whose_start_is_noisy_or_lost_is_a_reset_never_a_resend_from_line_1(tmp_path, says,

@@ -179,11 +179,14 @@ def test_long_moves_busy_heating_and_temperatures_without_timeouts(tmp_path):
     assert printing[0].printed < 0.5 < printing[-1].printed
 
 
-def test_host_actions_pause_resume_and_cancel(tmp_path):
+@pytest.mark.parametrize("action, pause", [("//action:", "pause"),
+                                           # Prusa's MSG_OCTOPRINT_PAUSED, MSG_OCTOPRINT_CANCEL
+                                           ("// action:", "paused")])
+def test_host_actions_pause_resume_and_cancel(tmp_path, action, pause):
     gcode = tmp_path / "job.gcode"
     moves = write_job(gcode, 2000, heat=False)
     # line numbers: 0 M110, 1 M115, 2 M155, then the file's commands
-    faults = Faults(actions={300: "pause", 1200: "cancel"})
+    faults = Faults(actions={300: pause, 1200: "cancel"})
     states = []
     controls = Controls()
 
@@ -192,7 +195,7 @@ def test_host_actions_pause_resume_and_cancel(tmp_path):
         if p.state == "paused" and states.count("paused") == 3:
             controls.resume()
 
-    with EmulatorProcess(baud=500_000, faults=faults) as emu:
+    with EmulatorProcess(baud=500_000, faults=faults, dialect=Dialect(action=action)) as emu:
         result, row = run_job(tmp_path, emu, gcode, controls=controls,
                               on_progress=progress, progress_interval=0.02)
         res = emu.stop()
