@@ -117,6 +117,10 @@ DIALECTS = (PRUSA, ORCA, CURA)
 HEADER = "; foamslicer postprocess:"
 _MOTION_CODES = ("G0", "G1", "G2", "G3", "G00", "G01", "G02", "G03", "G92", "G10", "G11")
 _CONFIG_LINE = re.compile(r"^; ([A-Za-z0-9_]+) = (.*)$")
+# PrusaSlicer's header comment of the infill width it resolved (``; infill extrusion width = 0.45mm``),
+# kept in the settings under its own words (no setting's name has a space): :func:`_infill_spacing`.
+_STATED_WIDTH = "infill extrusion width"
+_STATED_LINE = re.compile(r"^; infill extrusion width = ([0-9.]+)mm\s*$")
 _HEAD_LINES = 40
 # Object labels (cancel-object: Marlin M486, Bambu M624/M625, Klipper EXCLUDE_OBJECT_*) end a block too.
 _OBJECT_CODES = ("M486", "M624", "M625", "EXCLUDE_OBJECT")
@@ -125,7 +129,8 @@ _TOOL = re.compile(r"T\d+")             # a tool change: T<extruder index>
 
 @dataclass
 class Block:
-    """One sparse-infill block: lines ``start`` .. ``end - 1`` (0-based), after its ``;TYPE:`` line;
+    """One sparse-infill block: lines ``start`` .. ``end - 1`` (0-based), after its ``;TYPE:`` line,
+    or from its first extrusion where the type carries over a layer change (``_Stream._carry_block``);
     ``height``: the dialect's height comment (``;HEIGHT:``) in force at its first extrusion, the
     thickness of its infill (0 where the file writes none: Cura)."""
     layer: int
@@ -161,6 +166,10 @@ class _EState:
         self.f = 1500.0
         self.fw = False          # firmware-retracted (G10 without its G11)
         self.tool = 0            # the extruder of the last T<n> (T0 before any)
+
+    def state(self) -> tuple:
+        """(E, relative, feedrate, firmware-retracted, tool): what ``_Stream.state_at`` keeps of a line."""
+        return self.e, self.rel, self.f, self.fw, self.tool
 
     def feed(self, raw: str) -> None:
         s = raw.split(";", 1)[0].strip().upper()
@@ -295,8 +304,9 @@ def detect(lines: list[str], path: str, tail: list[str] | None = None) -> Dialec
 
 def read_config(lines: list[str], dialect: Dialect = PRUSA, env=None) -> dict[str, str]:
     """The slicer's settings in the file: the ``; key = value`` block (PrusaSlicer at the end of the
-    file; Orca at the end, Bambu Studio at the start), or Cura's ``;SETTING_3`` block translated to
-    PrusaSlicer's names (see :func:`cura_config`)."""
+    file; Orca at the end, Bambu Studio at the start), with the infill width PrusaSlicer's header
+    states (``_STATED_WIDTH``), or Cura's ``;SETTING_3`` block translated to PrusaSlicer's names (see
+    :func:`cura_config`)."""
     if dialect.settings == "cura":
         return cura_config(lines, env)
     begin = None
@@ -314,6 +324,12 @@ def read_config(lines: list[str], dialect: Dialect = PRUSA, env=None) -> dict[st
         m = _CONFIG_LINE.match(s)
         if m:
             cfg[m.group(1)] = m.group(2).strip()
+    for ln in lines[:begin]:                         # the header, before the first layer
+        if ln.startswith(dialect.layer_change):
+            break
+        if m := _STATED_LINE.match(ln):
+            cfg[_STATED_WIDTH] = m.group(1)
+            break
     return cfg
 
 
@@ -558,6 +574,8 @@ class _Stream:
         self.z_marks: list[float] = []
         self.height = 0.0                     # the last height comment's value
         self.cut: tuple[int, str] | None = None   # (line, T<n>) of a tool change that closed the block
+        self.carried = False                  # the type in force is sparse infill, no tool change since
+        self.before: tuple = ()               # the E state before the line read last, while carried
 
     def _close_block(self, i: int) -> None:
         self.block.end = i
@@ -570,6 +588,17 @@ class _Stream:
         self.block.start = i + 1
         self.block.moves = []
         self.want.add(i + 1)
+
+    def _carry_block(self, i: int) -> None:
+        """A block from line ``i``, an extrusion under the sparse-infill type still in force after a
+        layer change or an object label closed the block before. PrusaSlicer writes ``;TYPE:`` only
+        where the type changes, across ``;LAYER_CHANGE`` too (as its G-code viewer reads it): with the
+        infill on its own extruder and no wipe tower, it alternates the tools' order from layer to
+        layer, so every other layer begins with the infill of the layer before's last tool, and no
+        ``;TYPE:``. The lines before the extrusion (the layer's Z move, travel, unretraction) stay."""
+        self.block = Block(self.cur.index, i, -1, height=self.height)
+        self.cur.blocks.append(self.block)
+        self.state_at[i] = self.before
 
     def _view(self):
         d = self.d
@@ -599,7 +628,8 @@ class _Stream:
                     self.count += 1
                 elif (name := _rest(s, d.type)) is not None:
                     out = ";TYPE:" + name
-                    if self.cur is not None and name in d.sparse:
+                    self.carried = name in d.sparse
+                    if self.cur is not None and self.carried:
                         self.block = Block(self.cur.index, i + 1, -1, height=self.height)
                         self.cur.blocks.append(self.block)
                         self.want.add(i + 1)
@@ -618,17 +648,21 @@ class _Stream:
                 self.cut = None
                 if self.block is not None:
                     self._close_block(i)
-            elif self.block is not None and _TOOL.fullmatch(word := (s.split(";", 1)[0].split() or [""])[0].upper()):
-                self.cut = (i, word)                 # the next feature's tool change: the block ends here
-                self._close_block(i)
+            elif self.carried and _TOOL.fullmatch(word := (s.split(";", 1)[0].split() or [""])[0].upper()):
+                self.carried = False                 # what the tool change's own G-code extrudes is no infill
+                if self.block is not None:
+                    self.cut = (i, word)             # the next feature's tool change: the block ends here
+                    self._close_block(i)
             if i in self.want:
                 self.want.discard(i)
-                self.state_at[i] = (self.es.e, self.es.rel, self.es.f, self.es.fw, self.es.tool)
+                self.state_at[i] = self.es.state()
+            if self.carried and self.block is None:
+                self.before = self.es.state()        # the state before this line, should it begin a block
             self.es.feed(s)
             yield out
         if self.block is not None:
             self._close_block(self.n)
-        self.state_at[self.n] = (self.es.e, self.es.rel, self.es.f, self.es.fw, self.es.tool)
+        self.state_at[self.n] = self.es.state()
         if self.cur is not None:
             self.cur.end = self.n
             self.done.append(self.cur)
@@ -654,6 +688,8 @@ class _Stream:
                 raise UserError(f"line {self.cut[0] + 1}: a tool change ({self.cut[1]}) between the extrusions of a "
                                 "sparse-infill block: foam for infill printed by two tools is not supported; "
                                 "left untouched")
+            if self.block is None and self.carried and self.cur is not None and _extrudes(m):
+                self._carry_block(m.line - 1)
             self.peak = max(self.peak, m.e0, m.e)
             self.last = m
             if self.collect and self.cur is not None:
@@ -1004,6 +1040,7 @@ class Report:
     time_after: float = 0.0
     marks_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73, ;TIME_ELAPSED:
     sparse_blocks: int = 0        # sparse-infill blocks that extrude, replaced or not
+    note: str = ""                # why the file's infill is left as it is, where it is (the summary says)
     laid_before: dict = field(default_factory=dict)      # filament each tool extrudes (mm), in the file ...
     laid_extra: Counter = field(default_factory=Counter)  # ... and what the foam adds to it
 
@@ -1147,6 +1184,10 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         st.base = upto
 
     extra, prev_z, sparse_z = 0.0, 0.0, None
+    # A sparse-infill density of 100% is a solid part (PrusaSlicer 2.5 still types its infill Internal
+    # infill, solid lines at the bead spacing): it is left as it is, as a file with no sparse infill is.
+    if sparse_density(cfg) == 1.0:
+        rep.note = "a sparse-infill density of 100% is solid: left as it is"
     combined = 1 if dialect.height else int(cfg.number("infill_every_layers", 1.0, least=1.0))
     waiting: deque = deque()                          # (layer, plan) of the layers read ahead, in order
 
@@ -1155,7 +1196,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         for lay in st.layers():
             prev_z = _fill_z(lay, dialect, prev_z)
             rep.sparse_blocks += sum(any(map(_extrudes, b.moves)) for b in lay.blocks)
-            plan = _plan(st, lay, cfg, dialect, layer_h)
+            plan = None if rep.note else _plan(st, lay, cfg, dialect, layer_h)
             if plan is not None:
                 # Combined infill (Cura's "Infill Layer Thickness", ``infill_every_layers``; only where
                 # the file writes no layer heights): printed every n layers, n layers thick, down to the
@@ -1186,7 +1227,7 @@ def postprocess_stream(open_lines, foam, cfg: Settings, dialect: Dialect, emit, 
         flush(st.n, {})
     finally:
         bar.close()
-    if rep.sparse_blocks and not rep.blocks_replaced:
+    if rep.sparse_blocks and not rep.blocks_replaced and not rep.note:
         raise UserError(f"{rep.sparse_blocks} sparse-infill blocks ({dialect.type[0]}{dialect.sparse[0]}) but none replaced: "
                         f"no layer of theirs has room for foam inside closed {dialect.outer_walls[0]} loops, "
                         "clear of the walls and the other features; left untouched")
@@ -1619,17 +1660,35 @@ def sparse_density(cfg: Settings) -> float | None:
     return None
 
 
-def _infill_width(cfg: Settings) -> float:
-    """The slicer's infill extrusion width, mm (1.125 nozzles where it does not say)."""
-    nozzle = cfg.number("nozzle_diameter", 0.4, above=0.0)
-    return cfg.number("infill_extrusion_width", 1.125 * nozzle, of=nozzle, least=0.0) or 1.125 * nozzle
+def _infill_spacing(cfg: Settings) -> float:
+    """The centre distance of the slicer's sparse-infill lines at 100% (``shells.bead_spacing`` of its
+    width at ``layer_height``: PrusaSlicer's ``Flow::spacing`` of the infill's flow at the object's
+    layer height, whatever the layer's, which its infill's line distance and a percentage
+    ``infill_anchor_max`` are taken of), mm. The width is PrusaSlicer's rule (``PrintRegion::flow``,
+    ``Flow::new_from_config_width``): ``infill_extrusion_width``, or where it is 0 ``extrusion_width``,
+    in mm or N% of the layer height (``infill_extrusion_width = 250%`` at 0.2 mm: 0.5 mm, not 2.5
+    nozzles), or where both are 0 its auto width, 1.125 times the infill extruder's nozzle. Where the
+    file's header states the width PrusaSlicer resolved (``; infill extrusion width = 0.50mm``, the
+    first object's: a per-object width in a 3MF project is not in the settings block), that wins,
+    unless the rule's agrees with it to its two decimals (the rule's is exact: 0.675, not 0.68)."""
+    layer_h = cfg.number("layer_height", 0.2, above=0.0)
+    width = next((w for w in (cfg.number(k, 0.0, of=layer_h, least=0.0)
+                              for k in ("infill_extrusion_width", "extrusion_width")) if w > 0), None)
+    if width is None:
+        tool = int(cfg.number("infill_extruder", 1.0, least=1.0)) - 1
+        width = 1.125 * cfg.number("nozzle_diameter", 0.4, above=0.0, index=tool)
+    stated = cfg.number(_STATED_WIDTH, 0.0, least=0.0)
+    if stated > 0 and abs(stated - width) > 0.005 + 1e-9:
+        width = stated
+    return shells.bead_spacing(width, layer_h)
 
 
 def infill_anchor_max(cfg: Settings) -> float:
     """How far along the perimeters the slicer joined its infill's ends: PrusaSlicer's and Orca's
-    ``infill_anchor_max`` (mm, or % of the infill width), Cura's ``zig_zaggify_infill`` (all along the
-    wall: :func:`cura_config`); 0 where the file does not say."""
-    return max(0.0, cfg.number("infill_anchor_max", 0.0, of=_infill_width(cfg)))
+    ``infill_anchor_max`` (mm, or % of the infill's line spacing, :func:`_infill_spacing`, as
+    PrusaSlicer's ``group_fills`` takes it), Cura's ``zig_zaggify_infill`` (all along the wall:
+    :func:`cura_config`); 0 where the file does not say."""
+    return max(0.0, cfg.number("infill_anchor_max", 0.0, of=_infill_spacing(cfg)))
 
 
 def object_infill(open_lines, cfg: Settings, dialect: Dialect) -> list[tuple]:
@@ -1790,7 +1849,7 @@ def foam_for(args, cfg: Settings, open_lines=None, dialect: Dialect = PRUSA):
     density = given if given is not None else sparse_density(cfg)
     cell = getattr(args, "fp_cell", None) is not None or any(
         p.partition("=")[0].strip() == "cell" for p in getattr(args, "foam_param", []))
-    spacing = shells.bead_spacing(_infill_width(cfg), cfg.number("layer_height", 0.2, above=0.0))
+    spacing = _infill_spacing(cfg)
     if cell or given is not None or open_lines is None:
         return foam_from_args(args, density=density, spacing=spacing)
     found = object_infill(open_lines, cfg, dialect)
@@ -1890,7 +1949,8 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
                   f"{', '.join(f'{100 * d:.3g}%' for d in foam.densities)})"
                   if isinstance(foam, ObjectFoams) and len(foam.foams) > 1 else "")
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
-          f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths{per_object}; filament "
+          f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths{per_object}"
+          f"{f' ({rep.note})' if rep.note else ''}; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "
           f"{format_duration(rep.time_before)} -> {format_duration(rep.time_after)} "
           f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)

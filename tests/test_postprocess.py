@@ -89,6 +89,30 @@ def _outside_blocks(lines, dialect=PRUSA):
     return [ln for i, ln in enumerate(lines) if i not in inside and not TOLD.match(ln)]
 
 
+def _kept_around_blocks(a, b, dialect=PRUSA):
+    """Whether ``b`` (its header line left out) is ``a`` with each of ``a``'s blocks replaced: every run
+    of lines between them whole and in order (TOLD's lines but for their values). Unlike comparing
+    ``_outside_blocks`` of both, this holds where a block of ``a`` begins at its first extrusion (the
+    type carried over a layer change), which the foam's own travel before its first extrusion
+    does not."""
+    def mask(lines):
+        return ["<told>" if TOLD.match(ln) else ln for ln in lines]
+
+    layers, _ = scan(a, dialect)
+    runs, at = [], 0
+    for start, end in sorted((blk.start, blk.end) for lay in layers for blk in lay.blocks):
+        runs.append(mask(a[at:start]))
+        at = end
+    runs.append(mask(a[at:]))
+    rest, pos = mask(_without_header(b)), 0
+    for k, run in enumerate(runs):
+        at = next((j for j in range(pos, len(rest) - len(run) + 1) if rest[j:j + len(run)] == run), None)
+        if at is None or (k == 0 and at != 0):
+            return False
+        pos = at + len(run)
+    return pos == len(rest)
+
+
 @pytest.mark.parametrize("mode", ["abs", "rel", "lift", "fw"])
 def test_lines_outside_replaced_blocks_unchanged(sliced, mode):
     src, dst = sliced[mode]
@@ -1064,7 +1088,7 @@ def test_infill_of_its_own_extruder(tmp_path, capsys):
     blocks = [blk for lay in layers for blk in lay.blocks]
     assert any(a[blk.end] == "T0" for lay in layers_a for blk in lay.blocks)
     assert blocks and all(state_at[blk.start][4] == 1 for blk in blocks)
-    assert _outside_blocks(a) == _outside_blocks(b[:1] + b[2:])
+    assert _kept_around_blocks(a, b)
     ea, eb = _machine_at_block_ends(a), _machine_at_block_ends(b)
     assert len(ea) == len(eb) and all(np.allclose(s[:5], t[:5], atol=1e-4) and s[5:] == t[5:]
                                       for s, t in zip(ea, eb))
@@ -1079,6 +1103,106 @@ def test_infill_of_its_own_extruder(tmp_path, capsys):
     mid = tmp_path / "mid.gcode"
     mid.write_text("\n".join(a[:k] + ["T0"] + a[k:]))
     _refused_and_untouched(mid, tmp_path, capsys, [], f"line {k + 1}: a tool change (T0) between the extrusions")
+
+
+def test_infill_type_carried_over_the_layer_change_is_replaced(tmp_path):
+    """PrusaSlicer writes ``;TYPE:`` only where the type changes, across ``;LAYER_CHANGE`` too (as its
+    G-code viewer reads it). With the infill on its own extruder and no wipe tower it alternates the
+    tools' order from layer to layer, so every other layer begins with T1's infill and no
+    ``;TYPE:Internal infill``: those layers once kept PrusaSlicer's infill (13 of 24 replaced, exit 0).
+    Every layer with infill under the type in force is foam now, begun at its first extrusion: the
+    layer's Z move, travel and unretraction before it stay as they were."""
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "carried", *TWO_TOOLS)
+    a = _lines(src)
+    infill = [m for m in read_moves(a) if m.feature == "Internal infill" and m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0)]
+    firsts = {}
+    for m in read_moves(a):
+        if m.e > m.e0 and (m.x, m.y) != (m.x0, m.y0):
+            firsts.setdefault(m.layer, m)
+    carried = [n for n, m in firsts.items() if m.feature == "Internal infill"
+               and not any(ln.startswith(";TYPE:") for ln in a[_layer_start(a, n):m.line])]
+    assert len(carried) >= 5                            # layers that begin with the infill, no ;TYPE: before it
+    layers, _ = scan(a, PRUSA)
+    assert {lay.index for lay in layers if any(pp._extrudes(m) for b in lay.blocks for m in b.moves)} == \
+        {m.layer for m in infill}
+    dst = tmp_path / "carried-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    b = _lines(dst)
+    assert not {a[m.line - 1] for m in infill} & set(b)     # none of PrusaSlicer's infill lines is left
+    assert _kept_around_blocks(a, b)
+    for n in carried:                                   # the lines before the layer's first extrusion kept
+        k, kb, line = _layer_start(a, n), _layer_start(b, n), firsts[n].line - 1
+        assert [ln for ln in b[kb:kb + line - k] if not TOLD.match(ln)] == [ln for ln in a[k:line] if not TOLD.match(ln)]
+
+
+def _layer_start(lines, n):
+    """The index of layer n's ``;LAYER_CHANGE`` line (0-based layers)."""
+    return [i for i, ln in enumerate(lines) if ln == ";LAYER_CHANGE"][n]
+
+
+def _infill_filament(lines):
+    """The filament the sparse-infill blocks of a PrusaSlicer file extrude (mm)."""
+    layers, _ = scan(lines, PRUSA)
+    return sum(m.e - m.e0 for lay in layers for b in lay.blocks for m in b.moves if pp._extrudes(m))
+
+
+@pytest.mark.parametrize("options", [("--infill-extrusion-width", "250%"),
+                                     ("--extrusion-width", "0.7", "--infill-extrusion-width", "0"),
+                                     ("--infill-extrusion-width", "150%", "--extrusion-width", "0.5"),
+                                     ("--infill-extrusion-width", "0.8")],
+                         ids=["pct-of-layer", "extrusion-width", "pct-over-extrusion-width", "header"])
+def test_the_cell_is_chosen_for_prusaslicers_infill_width(tmp_path, options):
+    """The foam's cell is chosen for the width PrusaSlicer printed its infill at, so the foam uses about
+    the filament of the infill it replaces (0.92 of it at the default width). PrusaSlicer 2.5 takes
+    ``infill_extrusion_width = 250%`` of the layer height (0.5 mm at 0.2 mm), and where it is 0 takes
+    ``extrusion_width``: the cell was once chosen for 250% of the nozzle (half the filament), or for
+    its 1.125-nozzle default (1.33 times it at 0.7 mm). The header's ``; infill extrusion width =``
+    is what PrusaSlicer resolved, for the first object: it wins over a settings block that does not
+    hold it (here the block's 0.8 turned into 0, as for a 3MF project's per-object width)."""
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "w", "--fill-density", "20%", *options)
+    if options[-1] == "0.8":
+        text = src.read_text()
+        assert "; infill extrusion width = 0.80mm" in text
+        src.write_text(text.replace("; infill_extrusion_width = 0.8\n", "; infill_extrusion_width = 0\n"))
+    dst = tmp_path / "w-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    assert 0.8 < _infill_filament(_lines(dst)) / _infill_filament(_lines(src)) < 1.1
+
+
+def test_infill_spacing_and_anchor_as_prusaslicer_takes_them(tmp_path):
+    """With both widths 0, PrusaSlicer's infill is 1.125 times the infill extruder's nozzle (0.675 mm
+    for 0.6, its header rounding it to 0.68mm: the rule's exact width is kept where the header agrees
+    to its two decimals), and ``infill_anchor_max = N%`` is N% of the infill's line spacing at the
+    layer height (its ``group_fills``), not of the nozzle."""
+    from slicer import shells
+
+    src = slice_mesh(box_mesh((12, 12, 3)), tmp_path, "auto", "--fill-density", "20%", "--extrusion-width", "0",
+                     "--infill-extrusion-width", "0", "--nozzle-diameter", "0.6", "--layer-height", "0.3",
+                     "--infill-anchor-max", "200%")
+    lines = _lines(src)
+    assert "; infill extrusion width = 0.68mm" in lines and ";WIDTH:0.675" in lines
+    cfg = Settings(read_config(lines), env={})
+    spacing = shells.bead_spacing(0.675, 0.3)
+    assert pp._infill_spacing(cfg) == pytest.approx(spacing)
+    assert pp.infill_anchor_max(cfg) == pytest.approx(2 * spacing)
+
+
+def test_a_solid_infill_is_left_as_it_is(tmp_path, capsys):
+    """At ``fill_density = 100%`` PrusaSlicer 2.5 still types its infill ``Internal infill``: solid
+    lines, which foam once replaced (12,872 paths, twice the print time). A 100% sparse infill is a
+    solid part: the file gets the header and nothing else (its time and filament lines as they are
+    for the estimate), and the summary says why."""
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "solid", "--fill-density", "100%", "--fill-pattern", "rectilinear")
+    a = _lines(src)
+    assert any(ln == ";TYPE:Internal infill" for ln in a)
+    dst = tmp_path / "solid-foam.gcode"
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM]) == 0
+    b = _lines(dst)
+    assert b[1].startswith(HEADER) and [ln for ln in a if not TOLD.match(ln)] == \
+        [ln for ln in _without_header(b) if not TOLD.match(ln)]
+    err = capsys.readouterr().err
+    assert "0 infill blocks replaced" in err and "a sparse-infill density of 100% is solid" in err
 
 
 def test_commands_after_the_last_extrusion_stay_after_the_foam(sliced, tmp_path):
