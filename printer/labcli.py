@@ -168,6 +168,22 @@ def _fit(curve, spec, args):
 # --------------------------------------------------------------------------
 # specimen
 
+def _refuse_swept_field(param: str, foam) -> None:
+    """Refuse a series over a parameter that a field which varies also sets.  The swept value is the
+    foam's constant parameter, and a field that varies sets the parameter at every site
+    (docs/fields.md): the specimens would print alike and be logged under different values.  A
+    specimen's cell is not chosen for an infill density, so the constant density does not pick it
+    either.  Only the cone foam's theta still acts: with mu it sets the apex of the theta-mu tandem
+    (docs/fields.md), so a theta series moves mu.  (A field of one value everywhere with another value
+    is refused as two values: ``slicer.cli.foam_from_args``.)"""
+    name = param.replace("-", "_")
+    f = foam.fields.get(name)
+    if f is None or f.is_constant() or (name == "theta" and getattr(foam, "tandem", lambda: False)()):
+        return
+    raise UserError(f"--series sweeps {param}, which the field {name} ({f.describe()}) sets everywhere: the "
+                    f"specimens would all print alike; sweep another parameter, or leave the field out")
+
+
 def cmd_specimen(args) -> int:
     from slicer.layerpool import threads_option, warm
 
@@ -220,6 +236,8 @@ def _specimens(args, threads: int) -> int:
             a.foam_param = list(args.foam_param) + ([f"{param}={v:g}"] if param else [])
             # what the foam fills, so that a series too dense for the beads is refused (foam.check_fill)
             foam = None if args.foam == "none" else with_fill(foam_from_args(a), spacing)
+            if param is not None and foam is not None:
+                _refuse_swept_field(param, foam)
             short = f"S{i + 1}"
             engrave = None if args.no_engrave else specimens.engraving(k, short)
             if not specimens.thick_enough_to_engrave(thickness, 2 * args.layer_height):

@@ -136,9 +136,11 @@ def default_theta(theta_star) -> float | None:
     return ts if ts > ConeSettings.theta else None
 
 
-def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
+def foam_from_args(args, density: float | None = None, spacing: float = 0.4, frame=None):
     """The foam the options describe; ``density``: choose its cell for that infill fraction unless
-    --cell is given (foam.make_foam)."""
+    --cell is given (foam.make_foam); ``frame``: (matrix, offset) that takes a point of the placed
+    part's frame into the model's own, where its fields are drawn (fields.Mapped, docs/fields.md "The
+    frame"), None where the two are the same."""
     from . import fields as fields_mod
     from . import profiles
     from .foam import make_foam
@@ -164,6 +166,9 @@ def foam_from_args(args, density: float | None = None, spacing: float = 0.4):
     given = [(*fields_mod.parse_field_arg(t), t) for t in args.field]
     flds = fields_mod.merge(flds, {name: f for name, f, _ in given})
     _refuse_two_values(params, extra, flds, {name: t for name, _, t in given}, args.fields)
+    if frame is not None:
+        flds = {name: fields_mod.Mapped(f, *frame, "the model's frame before --scale/--rotate")
+                for name, f in flds.items()}
     if args.device is not None:
         if not args.device.strip():
             raise UserError("--device is empty: name a device (see foamslicer devices), or leave the option out")
@@ -341,8 +346,10 @@ def _slice(args, threads: int) -> int:
     scale = _floats(args.scale, (1, 3), "--scale")
     if any(v <= 0 for v in scale):
         raise UserError(f"--scale {args.scale}: factors must be positive")
-    m = mesh_mod.transform(m, scale=scale[0] if len(scale) == 1 else tuple(scale),
-                           rotate=tuple(_floats(args.rotate, (3,), "--rotate")))
+    rotate = tuple(_floats(args.rotate, (3,), "--rotate"))
+    model_lo = m.bounds[0]
+    m = mesh_mod.transform(m, scale=scale[0] if len(scale) == 1 else tuple(scale), rotate=rotate)
+    frame = _model_frame(mesh_mod.untransform(scale, rotate), m.bounds[0], model_lo)
     m = mesh_mod.place_on_bed(m, printer.bed_size)
     settings = SliceSettings(
         layer_height=args.layer_height, first_layer_height=args.first_layer_height or args.layer_height,
@@ -376,7 +383,8 @@ def _slice(args, threads: int) -> int:
             raise UserError(f"{', '.join(given)} describe{'s' if len(given) == 1 else ''} a foam: with --foam none "
                             f"(rectilinear infill) nothing reads {'it' if len(given) == 1 else 'them'}; leave "
                             f"{'it' if len(given) == 1 else 'them'} out, or choose --foam cone or knearest")
-    foam = None if args.foam == "none" or hollow else foam_from_args(args, density=args.infill_density, spacing=spacing)
+    foam = (None if args.foam == "none" or hollow
+            else foam_from_args(args, density=args.infill_density, spacing=spacing, frame=frame))
     cell_note = (foam is not None and args.fp_cell is None
                  and not any(kv.strip().startswith("cell=") for kv in args.foam_param))
     theta_note = (foam is not None and foam.name == "cone" and args.fp_theta is None
@@ -399,6 +407,19 @@ def _slice(args, threads: int) -> int:
                   "(the profiles' min_wall_slope or --theta-star; --theta sets it)", file=sys.stderr)
         print(summary(rep, out), file=sys.stderr)
     return 0
+
+
+def _model_frame(back, turned_lo, model_lo):
+    """(matrix, offset) from the placed part's frame (origin at its box corner, slicejob.Slicer) into
+    the model's own frame (origin at its box corner before --scale/--rotate), where a designer draws
+    its fields (docs/fields.md, "The frame"): a point p of the part is at turned_lo + p before the
+    part is moved onto the bed, and ``back`` (mesh.untransform) takes that into the model's
+    coordinates.  None where no --scale/--rotate changes the frame (the fields are read as given)."""
+    import numpy as np
+
+    if np.array_equal(back, np.eye(3)):
+        return None
+    return back, back @ turned_lo - model_lo
 
 
 def _nonneg_float(text: str) -> float:

@@ -47,6 +47,7 @@ __all__ = [
     "Radial",
     "Image",
     "Voxels",
+    "Mapped",
     "constant",
     "parse_field_arg",
     "load_fields",
@@ -313,6 +314,8 @@ class _Grid:
         self.n = np.array(data.shape)
         self.lo = np.asarray(lo, dtype=np.float64)
         self.hi = np.asarray(hi, dtype=np.float64)
+        if not np.all(self.hi - self.lo >= _MIN_LENGTH):     # (fields._check_box says so to a user)
+            raise ValueError(f"grid box sides must be at least {_fmt(_MIN_LENGTH)} mm, got {self.hi - self.lo}")
         self.scale = self.n / (self.hi - self.lo)
         self.gmin = float(data.min())
         self.gmax = float(data.max())
@@ -446,7 +449,9 @@ class Voxels(Field):
     kind = "voxels"
 
     def __init__(self, data: np.ndarray, box, range=None, name: str = "voxels"):
-        data = np.asarray(data, dtype=np.float64)
+        data = np.asarray(data)          # bool, int or float: kept, read as float64 where sampled
+        if data.dtype.kind not in "biuf":
+            raise ValueError(f"voxels field: data must be numeric, got {data.dtype}")
         if data.ndim != 3 or data.size == 0:
             raise ValueError("voxels field: data must be a non-empty 3-D array")
         self.box = tuple(float(v) for v in box)
@@ -479,6 +484,40 @@ class Voxels(Field):
         if self.range is not None:
             s += " (rescaled)"
         return s
+
+
+class Mapped(Field):
+    """``field`` read at ``matrix @ p + offset``: a field drawn in another frame than the points'.
+
+    The slicer's foam asks for values in the placed part's frame (bed axes, origin at its box
+    corner); a field drawn on the model before ``--scale``/``--rotate`` is read through the map back
+    into the model's own frame (docs/fields.md, "The frame").  Bounds are those of the field over the
+    box enclosing the box's image, widened by a few ulps for the rounding of the map.
+    """
+
+    def __init__(self, field: Field, matrix, offset, frame: str):
+        self.field = field
+        self.kind = field.kind
+        self.matrix = np.asarray(matrix, dtype=np.float64).reshape(3, 3)
+        self.offset = np.asarray(offset, dtype=np.float64).reshape(3)
+        self.frame = frame
+
+    def _eval(self, p):
+        return self.field._eval(p @ self.matrix.T + self.offset)
+
+    def bounds(self, box):
+        lo, hi = _as_box(box)
+        corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        q = corners @ self.matrix.T + self.offset
+        slack = 16 * _EPS * (np.abs(self.matrix) @ np.maximum(np.abs(lo), np.abs(hi)) + np.abs(self.offset))
+        return self.field.bounds((*(q.min(axis=0) - slack), *(q.max(axis=0) + slack)))
+
+    def is_constant(self):
+        return self.field.is_constant()
+
+    def describe(self):
+        return f"{self.field.describe()} (in {self.frame})"
 
 
 # --------------------------------------------------------------------------
@@ -563,12 +602,17 @@ def _numbers(ctx: _Ctx, key: str, v, what: str, kind: str) -> list[float]:
 
 
 def _check_box(ctx: _Ctx, box: list[float]):
+    """An image's or voxels' box: ordered, and each side at least ``_MIN_LENGTH`` (a thinner side is a
+    typo, and its pixels per mm would overflow: NaN values; docs/fields.md)."""
     d = len(box) // 2
     for a in range(d):
+        ax = "xyz"[a]
         if not box[d + a] > box[a]:
-            ax = "xyz"[a]
             raise ctx.error(f"{ax}1 must be greater than {ax}0 (got {_fmt(box[a])} and "
                             f"{_fmt(box[d + a])}); give the low corner first", "box")
+        if box[d + a] - box[a] < _MIN_LENGTH:
+            raise ctx.error(f"{ax}0..{ax}1 is {_fmt(box[d + a] - box[a])} mm, under {_fmt(_MIN_LENGTH)} mm; "
+                            "give a box at least that wide on every side", "box")
 
 
 def _check_stops(ctx: _Ctx, stops: list[float] | None, values: list[float]):
@@ -594,24 +638,47 @@ def _resolve(ctx: _Ctx, file: str, what: str) -> Path:
     return path
 
 
+# The picture modes an image field reads (docs/fields.md, image): gray, colour and palette pictures of
+# 8 bits a channel, converted to gray by Pillow (luma, transparency ignored), and 16-bit gray. Others
+# (32-bit int "I", float "F", CMYK, ...) would be clipped or reinterpreted by that conversion: refused.
+_GRAY8_MODES = ("1", "L", "LA", "P", "PA", "RGB", "RGBA")
+_GRAY16_MODES = ("I;16", "I;16L", "I;16B", "I;16N")
+
+# The most pixels an image field reads (docs/fields.md): 10000 x 10000, 0.025 mm pixels over a 250 mm
+# bed, far finer than a 0.4 mm bead; also Pillow's decompression-bomb limit while a field is read.
+MAX_IMAGE_PIXELS = 100_000_000
+
+
 def _read_image(ctx: _Ctx, file: str) -> tuple[np.ndarray, int]:
+    """Gray levels of an image file and its full scale (255 or 65535), as viewers show the picture:
+    its EXIF orientation applied.  Only the modes docs/fields.md allows are read (``_GRAY8_MODES``,
+    ``_GRAY16_MODES``), and at most ``MAX_IMAGE_PIXELS``."""
+    import warnings
+
     from PIL import Image as PILImage
+    from PIL import ImageOps
 
     path = _resolve(ctx, file, "image")
+    PILImage.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
     try:
-        with PILImage.open(path) as img:
-            img.load()
-            if img.mode.startswith("I"):  # 16-bit (I;16, I;16B, ...) or 32-bit int
-                if img.mode != "I;16":
-                    img = img.convert("I")
-                gray = np.clip(np.asarray(img, dtype=np.int64), 0, 65535).astype(np.uint16)
-                full = 65535
-            else:
-                if img.mode != "L":
-                    img = img.convert("L")
-                gray = np.asarray(img, dtype=np.uint8)
-                full = 255
-    except (OSError, ValueError, SyntaxError, PILImage.DecompressionBombError) as e:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", PILImage.DecompressionBombWarning)
+            with PILImage.open(path) as img:
+                if img.mode not in _GRAY8_MODES + _GRAY16_MODES:
+                    raise ctx.error(f"image '{file}' is of Pillow mode {img.mode}, not 8- or 16-bit gray or "
+                                    "8-bit colour (its values would be cut or misread); give an 8- or 16-bit "
+                                    "grayscale PNG", "file")
+                ImageOps.exif_transpose(img, in_place=True)
+                if img.mode in _GRAY16_MODES:
+                    gray = np.asarray(img).astype(np.uint16, copy=False)     # native byte order
+                    full = 65535
+                else:
+                    gray = np.asarray(img if img.mode == "L" else img.convert("L"))
+                    full = 255
+    except (PILImage.DecompressionBombError, PILImage.DecompressionBombWarning):
+        raise ctx.error(f"image '{file}' has more than {MAX_IMAGE_PIXELS:,} pixels, the most an image field "
+                        "reads (10000 x 10000); give a smaller picture", "file") from None
+    except (OSError, ValueError, SyntaxError) as e:
         raise ctx.error(f"cannot read image '{file}' ({e}); give an 8- or 16-bit PNG",
                         "file") from None
     if gray.ndim != 2 or gray.size == 0:
@@ -665,8 +732,8 @@ def _read_voxels(ctx: _Ctx, file: str) -> np.ndarray:
     if data.size == 0:
         raise ctx.error(f"'{file}' is empty (shape {data.shape}); give at least one voxel",
                         "file")
-    data = data.astype(np.float64)
-    bad = int(np.count_nonzero(~np.isfinite(data)))
+    # kept in its own type (Voxels reads it as float64 sample by sample): no float64 copy of the grid
+    bad = data.size - int(np.count_nonzero(np.isfinite(data))) if data.dtype.kind == "f" else 0
     if bad:
         raise ctx.error(f"'{file}' holds {bad} NaN or infinite values; every voxel must "
                         "be finite", "file")

@@ -665,10 +665,6 @@ def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
     r = np.asarray(rotate, dtype=np.float64).ravel()
     if r.size != 3 or not np.all(np.isfinite(r)):
         raise UserError(f"{mesh.label()}: rotate {rotate} must be three finite angles in degrees (x, y, z)")
-    (cx, sx), (cy, sy), (cz, sz) = (_cos_sin(a) for a in r.tolist())
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     if np.any(s != 1.0) and len(mesh.vertices):
         with np.errstate(over="ignore", invalid="ignore"):
             size = mesh.size * np.abs(np.broadcast_to(s, (3,)))
@@ -678,11 +674,26 @@ def transform(mesh: Mesh, *, scale: float | tuple[float, float, float] = 1.0,
                     if np.all(np.isfinite(size)) else "larger than a number holds")
             raise UserError(f"{mesh.label()}: scale {factors} makes the part {what} (at most {MAX_PART_MM:g} mm "
                             "a side): give a smaller factor")
-    vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ (rz @ ry @ rx).T
+    vertices = (mesh.vertices * np.broadcast_to(s, (3,))) @ rotation(r.tolist()).T
     mirrored = np.prod(np.broadcast_to(np.sign(s), (3,))) < 0
     cut = None if mesh.cut is None else transform(mesh.cut, scale=scale, rotate=rotate)
     return Mesh(vertices, mesh.faces[:, ::-1] if mirrored else mesh.faces, name=mesh.name, repairs=mesh.repairs,
                 cut=cut)
+
+
+def rotation(rotate) -> np.ndarray:
+    """The 3 x 3 rotation of :func:`transform`: by degrees about x, then y, then z."""
+    (cx, sx), (cy, sy), (cz, sz) = (_cos_sin(float(a)) for a in rotate)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def untransform(scale, rotate) -> np.ndarray:
+    """The 3 x 3 map back from :func:`transform`'s coordinates to the model's own: un-rotate (z, y, x),
+    then un-scale.  A field drawn on the model is read through it (docs/fields.md, "The frame")."""
+    return np.diag(1.0 / np.broadcast_to(np.asarray(scale, dtype=np.float64).ravel(), (3,))) @ rotation(rotate).T
 
 
 def _mm(v: float) -> str:

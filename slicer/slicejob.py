@@ -4,7 +4,9 @@ model -> placed on the bed -> cross-sections at each layer's mid-height
 (``slicer.layers``) -> per island perimeters, solid skins and the sparse
 region (``slicer.shells``) -> the foam's paths in the sparse region, in the
 part's own coordinates (origin at the corner of its bounding box, so a fields
-file describes the part wherever it sits on the bed) -> order and travel
+file describes the part wherever it sits on the bed; fields drawn on the model
+before --scale/--rotate are read through ``fields.Mapped``, docs/fields.md
+"The frame") -> order and travel
 (``slicer.planner``) -> moves (``slicer.gcode``).  Cross-sections are kept
 only for the window of layers that the skins look at: memory stays flat as
 the part grows.  Each layer is planned from its own section and skin mask

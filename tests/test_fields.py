@@ -336,6 +336,109 @@ def test_image_bounds_contain(tmp_path, box, seed):
     assert_contains(f, box, box_points(box, np.random.default_rng(seed)))
 
 
+@pytest.mark.parametrize("mode, save", [
+    ("F", lambda p: PILImage.fromarray(np.array([[0.0, 1.0]], np.float32), mode="F").save(p.with_suffix(".tif"))),
+    ("I", lambda p: PILImage.fromarray(np.array([[0, 70000]], np.int32), mode="I").save(p.with_suffix(".tif"))),
+    ("CMYK", lambda p: PILImage.new("CMYK", (2, 1)).save(p.with_suffix(".jpg"))),
+])
+def test_an_image_mode_the_docs_do_not_allow_is_refused_naming_it(tmp_path, mode, save):
+    """Float and 32-bit int pictures were cut to 8 bits (a 0..1 float map read as gray 0..1 of 255), a
+    CMYK one read as gray: docs/fields.md allows 8- or 16-bit gray and 8-bit colour only."""
+    save(tmp_path / "m")
+    path = next(tmp_path.glob("m.*"))
+    with pytest.raises(UserError) as exc:
+        parse_field_arg(f"s=image file={path} box=0,0,2,1")
+    check_error(exc, "key 'file'", f"is of Pillow mode {mode}", "give an 8- or 16-bit grayscale PNG")
+
+
+@pytest.mark.parametrize("mode", ["1", "L", "LA", "P", "RGB", "RGBA", "I;16", "I;16B"])
+def test_the_image_modes_the_docs_allow_read_black_and_white(tmp_path, mode):
+    img = PILImage.fromarray(np.array([[0, 255]], np.uint8), mode="L").convert(mode if mode != "I;16B" else "L")
+    if mode.startswith("I;16"):
+        a = np.array([[0, 65535]], ">u2" if mode == "I;16B" else "<u2")
+        img = PILImage.frombytes(mode, (2, 1), a.tobytes())
+    path = tmp_path / ("m.tif" if mode == "I;16B" else "m.png")        # (PNG keeps I;16B as I;16)
+    img.save(path)
+    assert PILImage.open(path).mode == mode
+    _, f = parse_field_arg(f"s=image file={path} box=0,0,2,1")
+    np.testing.assert_array_equal(f(pts([0.5, 0.5, 0], [1.5, 0.5, 0])), [0.0, 1.0])
+
+
+@pytest.mark.parametrize("ext", ["png", "jpg"])
+def test_an_image_is_read_as_its_exif_orientation_shows_it(tmp_path, ext):
+    """Orientation 3 (turned 180 degrees): stored black on the left, shown (and read) white on the left."""
+    a = np.zeros((8, 16), np.uint8)
+    a[:, 8:] = 255
+    exif = PILImage.Exif()
+    exif[0x0112] = 3
+    PILImage.fromarray(a).save(tmp_path / f"turned.{ext}", exif=exif)
+    _, f = parse_field_arg(f"s=image file={tmp_path / f'turned.{ext}'} box=0,0,40,20")
+    np.testing.assert_allclose(f(pts([2, 10, 0], [38, 10, 0])), [1.0, 0.0], atol=0.05)
+
+
+@pytest.mark.parametrize("side, ok", [(10, True), (11, False), (15, False)])
+def test_an_image_over_the_pixel_limit_is_refused_in_one_line(tmp_path, monkeypatch, recwarn, side, ok):
+    """Pillow warned (DecompressionBombWarning) over its own limit and refused twice that as a
+    "decompression bomb" with the advice to give an 8-bit PNG: one limit now, MAX_IMAGE_PIXELS
+    (docs/fields.md), here 100 pixels, so 11 x 11 is in Pillow's warning band, 15 x 15 past its error."""
+    monkeypatch.setattr(PILImage, "MAX_IMAGE_PIXELS", PILImage.MAX_IMAGE_PIXELS)     # put back afterwards
+    monkeypatch.setattr(F, "MAX_IMAGE_PIXELS", 100)
+    PILImage.fromarray(np.zeros((side, side), np.uint8)).save(tmp_path / "big.png")
+    text = f"s=image file={tmp_path / 'big.png'} box=0,0,1,1"
+    if ok:
+        assert parse_field_arg(text)[1].describe().startswith("image ")
+    else:
+        with pytest.raises(UserError) as exc:
+            parse_field_arg(text)
+        check_error(exc, "key 'file'", "has more than 100 pixels, the most an image field reads",
+                    "give a smaller picture")
+    assert not recwarn.list
+
+
+def test_an_image_or_voxels_is_kept_in_its_own_type(tmp_path):
+    """A 16-bit picture was read through two int64 copies and a uint8 grid through a float64 copy (and
+    its finite mask): eight times the file in memory.  The samples keep their type, the values exact."""
+    PILImage.frombytes("I;16", (2, 1), np.array([[0, 65535]], "<u2").tobytes()).save(tmp_path / "g.png")
+    _, f = parse_field_arg(f"s=image file={tmp_path / 'g.png'} box=0,0,2,1")
+    assert f.grid.data.dtype == np.uint16
+    np.save(tmp_path / "u.npy", np.arange(8, dtype=np.uint8).reshape(2, 2, 2))
+    _, g = parse_field_arg(f"t=voxels file={tmp_path / 'u.npy'} box=0,0,0,2,2,2")
+    assert g.grid.data.dtype == np.uint8
+    assert g(pts([1.5, 1.5, 1.5]))[0] == 7.0 and g.bounds((0, 0, 0, 2, 2, 2)) == (0.0, 7.0)
+    with pytest.raises(ValueError, match="numeric"):
+        F.Voxels(np.array([[["a"]]]), (0, 0, 0, 1, 1, 1))
+
+
+def test_a_grid_box_thinner_than_1e_6_mm_is_refused():
+    """Its samples per mm overflowed to inf, and (x - x0) * inf gave NaN values (docs/fields.md)."""
+    with pytest.raises(ValueError, match="at least 1e-06 mm"):
+        F.Image(np.zeros((2, 2), np.uint8), 255, (0, 0, 1e-320, 1))
+    with pytest.raises(ValueError, match="at least 1e-06 mm"):
+        F.Voxels(np.zeros((2, 2, 2)), (0, 0, 0, 1, 5e-324, 1))
+
+
+def test_a_mapped_field_is_read_through_its_map():
+    """slice reads a field drawn on the model through the map back from the placed part (docs/fields.md,
+    "The frame"): values at the mapped points, bounds over the mapped box, constancy and text kept."""
+    from slicer import mesh
+
+    inner = F.Linear((0, 0, 0), (60, 0, 0), [0.0, 1.0])
+    back = mesh.untransform((2, 1, 1), (0, 0, 30))
+    f = F.Mapped(inner, back, (5, -3, 0), "the model's frame")
+    p = np.random.default_rng(0).uniform(-50, 150, (200, 3))
+    np.testing.assert_array_equal(f(p), inner(p @ back.T + np.array([5, -3, 0])))
+    # untransform undoes transform: a model vertex scaled and turned comes back to where it was
+    m = mesh.box_mesh((60, 30, 1))
+    turned = mesh.transform(m, scale=(2, 1, 1), rotate=(0, 0, 30))
+    np.testing.assert_allclose(turned.vertices @ back.T, m.vertices, atol=1e-12)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        box = tuple(rng.uniform(-40, 0, 3)) + tuple(rng.uniform(1, 80, 3))
+        assert_contains(f, box, box_points(box, rng))
+    assert not f.is_constant() and F.Mapped(F.Constant(0.5), back, (0, 0, 0), "x").is_constant()
+    assert f.describe() == "linear x 0..60 mm: 0..1 (in the model's frame)"
+
+
 # --------------------------------------------------------------------------
 # voxels
 
@@ -696,6 +799,11 @@ TOML_ERRORS = [
      ["field 't'", "key 'box'", "needs 6 numbers"]),
     ('[t]\ntype = "voxels"\nfile = "good.npy"\nbox = [0,0,2,1,1,1]\n',
      ["field 't'", "key 'box'", "z1 must be greater than z0"]),
+    # a side under 1e-6 mm: its pixels per mm overflowed, NaN values and a slice that went on
+    ('[s]\ntype = "image"\nfile = "ok.png"\nbox = [0,0,1e-320,1]\n',
+     ["field 's'", "key 'box'", "x0..x1 is", "under 1e-06 mm"]),
+    ('[t]\ntype = "voxels"\nfile = "good.npy"\nbox = [0,0,0,1,5e-324,1]\n',
+     ["field 't'", "key 'box'", "y0..y1 is", "under 1e-06 mm"]),
 ]
 
 

@@ -210,6 +210,12 @@ def test_thin_specimen_header_says_nothing_is_engraved(tmp_path, capsys):
                                      "density 0.5 (cells 4x finer) asks for 228% fill, more than the beads can hold "
                                      "(they would lie on each other): use --cell 4.554 or more, or a density below "
                                      "0.166"),
+    # the swept value is the constant parameter, which a field that varies overrides at every site
+    (["--series", "mu=0.3:0.6:2", "--field", "mu=linear from=0,0,0 to=75,0,0 values=0.3,0.6"],
+     "error: --series sweeps mu, which the field mu (linear x 0..75 mm: 0.3..0.6) sets everywhere: the specimens "
+     "would all print alike"),
+    (["--foam", "knearest", "--series", "stretch=1:2:2", "--field", "stretch=linear from=0,0,0 to=75,0,0 values=1,2"],
+     "--series sweeps stretch, which the field stretch (linear x 0..75 mm: 1..2) sets everywhere"),
 ])
 def test_bad_specimen_options_refused_before_writing(series, capsys, tmp_path, argv, expect):
     _, db = series
@@ -217,6 +223,18 @@ def test_bad_specimen_options_refused_before_writing(series, capsys, tmp_path, a
     rc, out, err = _run(capsys, "specimen", "iso527-1ba", *argv, "-o", str(tmp_path / "o"), "--db", str(db), "-q")
     assert rc == 2 and out == "" and err.count("\n") == 1 and expect in err
     assert not (tmp_path / "o").exists() and _state(db) == before
+
+
+def test_a_theta_series_under_a_theta_field_moves_the_tandem(capsys, tmp_path):
+    """The cone foam's constant theta sets the apex of the theta-mu tandem that a theta field moves mu
+    along (docs/fields.md): a theta series still changes the print, and is not refused."""
+    rc = main(["specimen", "iso527-1ba", "--thickness", "0.6", "--top-layers", "0", "--bottom-layers", "0",
+               "--series", "theta=50:60:2", "--field", "theta=linear from=0,0,0 to=75,0,0 values=50,60",
+               "-o", str(tmp_path / "o"), "--no-log", "-q"])
+    assert rc == 0
+    moves = [[ln for ln in (tmp_path / "o" / f"iso527-1ba-theta-S{i}.gcode").read_text().splitlines()
+              if not ln.startswith(";")] for i in (1, 2)]
+    assert moves[0] != moves[1]
 
 
 def test_series_name_taken_refused_before_writing(series, capsys, tmp_path):

@@ -471,6 +471,29 @@ def test_fields_are_in_the_parts_own_coordinates(tmp_path):
     assert gap.max() < 0.003                               # G-code rounds to 0.001 mm
 
 
+def test_fields_follow_the_model_through_scale_and_rotate(tmp_path):
+    """A field is drawn on the model before --scale/--rotate (docs/fields.md, "The frame"): a density
+    step at the model's x = 30 of a 60 x 30 mm plate, scaled 2 in x and turned 180 degrees about z,
+    lands where that x went (bed x 110 of the plate's 50..170), dense on the side of the model's
+    high x (low bed x now); the foam's bead length per 4 mm window of bed x shows it."""
+    stl = tmp_path / "plate.stl"
+    mesh.write_stl(str(stl), mesh.box_mesh((60, 30, 0.6)))
+    out = tmp_path / "turned.gcode"
+    field = "density=linear from=0,0,0 to=60,0,0 values=0,0,1,1 stops=0,0.499,0.501,1"
+    assert main(["slice", str(stl), "-q", "-o", str(out), "--top-layers", "0", "--bottom-layers", "0",
+                 "--infill-density", "0.1", "--field", field, "--rotate", "0,0,180", "--scale", "2,1,1"]) == 0
+    edges = np.arange(52.0, 169.0, 4.0)
+    length = np.zeros(len(edges) - 1)
+    for layer in _runs(out, per_segment=True).values():
+        for feature, p, _ in layer:
+            if feature == "FILL":
+                length += np.histogram((p[1:, 0] + p[:-1, 0]) / 2, edges,
+                                       weights=np.hypot(*np.diff(p, axis=0).T))[0]
+    dense, sparse = length[edges[:-1] < 104], length[edges[1:] > 120]      # one coarse cell about x 110
+    assert dense.min() > 2 * sparse.max(), (dense, sparse)
+    assert "(in the model's frame before --scale/--rotate)" in out.read_text()
+
+
 def test_a_field_fabricable_in_the_part_is_read_there_only(tmp_path, capsys):
     """mu rising from 0.4 at the bottom to 1.5 (not fabricable) at z = 20 mm, in a part 6 mm tall: inside
     the part mu stays under 0.75 and the slice goes on (it once stopped with a traceback: the cones of
