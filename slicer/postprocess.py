@@ -64,6 +64,7 @@ class Dialect:
     keys: dict = field(default_factory=dict, hash=False)   # setting names (PrusaSlicer's) -> this slicer's
     env_prefix: str = "SLIC3R_"          # environment variables that override the config block ("": none)
     settings: str = "slic3r"             # the config block's syntax: "slic3r" (; key = value) or "cura"
+    mesh: tuple[str, ...] = ()           # a comment naming the mesh the moves after it belong to
 
 
 PRUSA = Dialect(
@@ -111,7 +112,7 @@ CURA = Dialect(
     complete=(";SETTING_3", ";End of Gcode"),
     config_begin=(";SETTING_3",),
     block_end=(";MESH:", ";TIME_ELAPSED:", ";End of Gcode"),
-    env_prefix="", settings="cura",
+    env_prefix="", settings="cura", mesh=(";MESH:",),
 )
 DIALECTS = (PRUSA, ORCA, CURA)
 HEADER = "; foamslicer postprocess:"
@@ -143,7 +144,9 @@ class Block:
 @dataclass
 class Layer:
     """One layer: lines ``start`` (its marker) .. ``end - 1``; its moves, the peak E after each,
-    (last move, peak E) before its first line, and the tools (T<n>) that extrude in it."""
+    (last move, peak E) before its first line, the tools (T<n>) that extrude in it, and ``meshes``:
+    (1-based line, name) where each mesh's moves begin (the dialect's mesh comment, Cura's
+    ``;MESH:``; the first, the mesh in force at the layer's start)."""
     index: int
     z: float = 0.0
     height: float = 0.0
@@ -154,6 +157,7 @@ class Layer:
     peaks: list = field(default_factory=list)
     before: tuple = (None, 0.0)
     tools: set = field(default_factory=set)
+    meshes: list = field(default_factory=list)
 
 
 class _EState:
@@ -433,6 +437,7 @@ def _cura_column(raw: dict[str, str]) -> dict[str, str]:
                          ("travel_speed", ("speed_travel",)),
                          ("use_firmware_retraction", ("machine_firmware_retract",)),
                          ("layer_height", ("layer_height",)), ("first_layer_height", ("layer_height_0",)),
+                         ("gradual_infill_steps", ("gradual_infill_steps",)),
                          ("line_width", ("line_width",)),
                          ("infill_line_width", ("infill_line_width", "line_width")),
                          ("outer_wall_line_width", ("wall_line_width_0", "wall_line_width", "line_width")),
@@ -576,6 +581,7 @@ class _Stream:
         self.cut: tuple[int, str] | None = None   # (line, T<n>) of a tool change that closed the block
         self.carried = False                  # the type in force is sparse infill, no tool change since
         self.before: tuple = ()               # the E state before the line read last, while carried
+        self.mesh = ""                        # the mesh comment in force (Cura's ;MESH:<name>)
 
     def _close_block(self, i: int) -> None:
         self.block.end = i
@@ -624,7 +630,7 @@ class _Stream:
                     if self.cur is not None:
                         self.cur.end = i
                         self.done.append(self.cur)
-                    self.cur = Layer(self.count, start=i, before=(self.last, self.peak))
+                    self.cur = Layer(self.count, start=i, before=(self.last, self.peak), meshes=[(i + 1, self.mesh)])
                     self.count += 1
                 elif (name := _rest(s, d.type)) is not None:
                     out = ";TYPE:" + name
@@ -644,6 +650,10 @@ class _Stream:
                         self.block.height = self.height      # PrusaSlicer's after the block's ;TYPE:
                 elif (t := _rest(s, d.width)) is not None:
                     out = ";WIDTH:" + t
+                elif (t := _rest(s, d.mesh)) is not None:
+                    self.mesh = t
+                    if self.cur is not None:
+                        self.cur.meshes.append((i + 1, t))
             elif s.lstrip().upper().startswith(_OBJECT_CODES):
                 self.cut = None
                 if self.block is not None:
@@ -780,8 +790,11 @@ def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
     """(the foam's clip region of a layer, its rim): inside the innermost perimeters, clear of the
     other features.
 
-    The part's material is the even-odd area of the outer perimeters' closed loops (outlines and
-    holes); minus every perimeter bead (buffered by half its width), opened to drop slivers, inset so
+    The part's material is the even-odd area of each mesh's outer perimeters' closed loops (outlines
+    and holes; the meshes as the file names them, Cura's ``;MESH:``, else all one), united: a mesh's
+    loop inside another's material is no hole of it (Cura's infill mesh, "Modify settings for infill
+    of other models", prints walls of its own inside its host's and its own infill within them,
+    which is a region of its own); minus every perimeter bead (buffered by half its width), opened to drop slivers, inset so
     that the foam overlaps the perimeters by ``overlap * width``, and minus the other extrusions of the
     layer (solid, top, bridge infill, gap fill, ...) grown by their half width plus the same margin.
     The rim is the boundary of the inset before that last step (lines): where the region's boundary
@@ -792,17 +805,20 @@ def layer_regions(layer: Layer, dialect: Dialect, width: float, overlap: float):
 
 def _layer_geometry(layer: Layer, dialect: Dialect, width: float, overlap: float):
     """(region, rim, material) of :func:`layer_regions`, with the part's material: the even-odd
-    area of the outer perimeters' closed loops (a MultiPolygon: each polygon one wall island, an
-    object's outline with its holes)."""
+    area of each mesh's outer perimeters' closed loops (a MultiPolygon: each polygon one wall island,
+    an object's outline with its holes; a mesh's inside another's overlaps it, :func:`_homes`)."""
     walls = _runs(layer.moves, lambda f: f in dialect.walls)
-    loops = [p for p, w in _runs(layer.moves, lambda f: f in dialect.outer_walls)
-             if len(p) >= 4 and math.hypot(*(p[-1] - p[0])) < 3 * w]
-    if not loops:
+    islands = []
+    for moves in _mesh_moves(layer):
+        own = shapely.MultiPolygon()
+        for p, w in _runs(moves, lambda f: f in dialect.outer_walls):
+            if len(p) >= 4 and math.hypot(*(p[-1] - p[0])) < 3 * w:
+                own = shapely.symmetric_difference(own, shapely.make_valid(shapely.Polygon(p)))
+        islands += list(shells.as_multipolygon(own).geoms)
+    if not islands:
         return shells.as_multipolygon(None), None, shells.as_multipolygon(None)
-    material = shapely.MultiPolygon()
-    for p in loops:
-        material = shapely.symmetric_difference(material, shapely.make_valid(shapely.Polygon(p)))
-    inside = shapely.difference(material, _beads(walls))
+    material = shapely.MultiPolygon(islands)
+    inside = shapely.difference(shapely.union_all(islands) if len(islands) > 1 else material, _beads(walls))
     inside = shells.inset(shells.inset(shells.as_multipolygon(inside), width), -width)     # opening
     clip = shells.inset(inside, (0.5 - overlap) * width)
     rim = shapely.boundary(clip)
@@ -815,8 +831,36 @@ def _layer_geometry(layer: Layer, dialect: Dialect, width: float, overlap: float
         clip = shells.as_multipolygon(shapely.difference(clip, grown))
     polys = [p for p in clip.geoms if p.area > width * width]
     if not polys:
-        return shells.as_multipolygon(None), None, shells.as_multipolygon(material)
-    return shapely.MultiPolygon(polys), rim, shells.as_multipolygon(material)
+        return shells.as_multipolygon(None), None, material
+    return shapely.MultiPolygon(polys), rim, material
+
+
+def _mesh_moves(layer: Layer) -> list[list[Move]]:
+    """A layer's moves by the mesh they belong to (``Layer.meshes``), each mesh's in order: one list
+    where the file names one mesh or none."""
+    if len({name for _, name in layer.meshes}) < 2:
+        return [layer.moves]
+    lines = [ln for ln, _ in layer.meshes]
+    out: dict[str, list[Move]] = {}
+    for m in layer.moves:
+        out.setdefault(layer.meshes[bisect.bisect_right(lines, m.line) - 1][1], []).append(m)
+    return list(out.values())
+
+
+def _mesh_of(layer: Layer, block: Block) -> str:
+    """The mesh (``Layer.meshes``) of a block's first extrusion ("" where the file names none)."""
+    line = next((m.line for m in block.moves if _extrudes(m)), block.start + 1)
+    k = bisect.bisect_right([ln for ln, _ in layer.meshes], line) - 1
+    return layer.meshes[k][1] if k >= 0 else ""
+
+
+def _homes(walls: np.ndarray, islands: np.ndarray) -> np.ndarray:
+    """The wall island (of ``walls``, the material's polygons) that holds each island of a foam
+    region: the nearest to a point on it, and of those as near the smallest (a Cura infill mesh's
+    walls, inside its host's: the mesh's island, not the host's)."""
+    d = shapely.distance(walls[:, None], shapely.point_on_surface(islands)[None, :])
+    near = d <= d.min(axis=0) + 1e-9
+    return np.argmin(np.where(near, shapely.area(walls)[:, None], np.inf), axis=0)
 
 
 # -- writing -------------------------------------------------------------------------------------
@@ -1040,6 +1084,7 @@ class Report:
     time_after: float = 0.0
     marks_before: np.ndarray = field(default_factory=lambda: np.zeros(0))   # s elapsed at each M73, ;TIME_ELAPSED:
     sparse_blocks: int = 0        # sparse-infill blocks that extrude, replaced or not
+    blocks_kept: int = 0          # ... of them left as the slicer wrote them: no foam region of theirs (_unfoamed)
     note: str = ""                # why the file's infill is left as it is, where it is (the summary says)
     laid_before: dict = field(default_factory=dict)      # filament each tool extrudes (mm), in the file ...
     laid_extra: Counter = field(default_factory=Counter)  # ... and what the foam adds to it
@@ -1248,6 +1293,7 @@ class _Plan:
     rim: object = None            # where the region runs beside the perimeters (layer_regions)
     owners: object = None         # the block each island of the region belongs to (island_owners; -1: none)
     foams: list = field(default_factory=list)   # per block: its object's foam (ObjectFoams; none: 0)
+    kept: set = field(default_factory=set)      # the blocks left as the slicer wrote them (_unfoamed)
 
     def height_of(self, k: int) -> float:
         """Block k's thickness: the height comment in force at it (PrusaSlicer's ``;HEIGHT:``: per
@@ -1299,7 +1345,29 @@ def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: flo
         return None
     blocks, first_ext, width, region, rim, owners, _ = got
     starts = [(m.x, m.y) for m in (st.state_before(lay, b.start) for b in blocks)]
-    return _Plan(blocks, first_ext, width, height, region, starts, rim, owners)
+    kept = _unfoamed([block_extrusion(b) for b in blocks], region, owners, width)
+    return _Plan(blocks, first_ext, width, height, region, starts, rim, owners, kept=kept)
+
+
+def _unfoamed(extrusions: list[tuple[np.ndarray, np.ndarray]], region, owners, width: float) -> set[int]:
+    """The blocks (their ``block_extrusion``) to leave as the slicer wrote them: those that own no
+    island of the foam region (``owners``, :func:`island_owners`) and lay most of their lines (by
+    length) farther than a width from every island a block owns. No foam goes where their infill
+    is: replaced, they would leave the part hollow there. A block whose lines lie in another's
+    island (two blocks' infill in one wall island) is covered by that island's foam, and replaced;
+    so is a block that does not extrude (travels only)."""
+    owners = np.asarray(owners)
+    mine = set(owners.tolist())
+    owned = [p for p, k in zip(region.geoms, owners.tolist()) if k >= 0]
+    tree = shapely.STRtree(owned)
+    out = set()
+    for k, (mid, length) in enumerate(extrusions):
+        if k in mine or not len(length):
+            continue
+        at = np.unique(tree.query(shapely.points(mid), predicate="dwithin", distance=width)[0])
+        if length[at].sum() < 0.5 * length.sum():
+            out.add(k)
+    return out
 
 
 def _check_frames(st: _Stream, lay: Layer, plan: _Plan, dialect: Dialect) -> None:
@@ -1385,11 +1453,15 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
     ``;Z:`` comment (``Layer.z``), which is where the foam's geometry is taken (the part's own
     height). The block's non-motion lines (fan, temperature, M73, ...) stay in order: those before
     its last extrusion at its start, those after it after the hand-over; so do its height and width
-    comments (below). Its travels retract as the slicer's would (``BlockWriter.inside_unretracted``)."""
+    comments (below). Its travels retract as the slicer's would (``BlockWriter.inside_unretracted``).
+    A block of ``plan.kept`` (:func:`_unfoamed`) stays as the slicer wrote it."""
     blocks = plan.blocks
     marks = dialect.height + dialect.width
     extra = 0.0
     for n, (b, ordered_paths) in enumerate(zip(blocks, shares)):
+        if n in plan.kept:
+            rep.blocks_kept += 1
+            continue
         start, end = st.state_before(lay, b.start), st.state_before(lay, b.end)
         region = plan.region
         dx, dy = st.shift(start.tool) if st.shift is not None else (0.0, 0.0)
@@ -1555,7 +1627,7 @@ def island_owners(extrusions: list[tuple[np.ndarray, np.ndarray]], islands, mate
     walls = np.array(list(shells.as_multipolygon(material).geoms), dtype=object) if material is not None else []
     if len(walls) and not some.all():
         alone = np.flatnonzero(~some)
-        home = np.argmin(shapely.distance(walls[:, None], shapely.point_on_surface(islands[alone])[None, :]), axis=0)
+        home = _homes(walls, islands[alone])
         there = weigh(walls)[:, home]
         got = there.max(axis=0) > 0
         owner[alone[got]] = there.argmax(axis=0)[got]
@@ -1706,7 +1778,7 @@ def object_infill(open_lines, cfg: Settings, dialect: Dialect) -> list[tuple]:
     (:func:`extruder_shifts`), as the layers are read."""
     st = _Stream(open_lines(), dialect, feature_widths(cfg, dialect), shift=extruder_shifts(cfg))
     layer_h = cfg.number("layer_height", 0.2, above=0.0)
-    found: list[list] = []                           # [footprint, laid, area, it grown 0.2 mm, its bounds]
+    found: list[list] = []                           # [footprint, laid, area, it grown 0.2 mm, its bounds, mesh]
     prev = 0.0
     for lay in st.layers():
         prev = _fill_z(lay, dialect, prev)
@@ -1718,7 +1790,7 @@ def object_infill(open_lines, cfg: Settings, dialect: Dialect) -> list[tuple]:
         walls = np.array(list(material.geoms), dtype=object)
         if not len(walls):
             continue
-        home = np.argmin(shapely.distance(walls[:, None], shapely.point_on_surface(islands)[None, :]), axis=0)
+        home = _homes(walls, islands)
         for k, b in enumerate(blocks):
             mine = np.flatnonzero(owners == k)
             ext = [m for m in b.moves if _extrudes(m)]
@@ -1732,20 +1804,23 @@ def object_infill(open_lines, cfg: Settings, dialect: Dialect) -> list[tuple]:
             shapely.prepare(own)
             laid = float(shapely.length(shapely.intersection(lines, own)).sum()) * pitch
             held = walls[np.unique(home[mine])]
-            _add_footprint(found, held[0] if len(held) == 1 else shapely.union_all(list(held)), laid, own.area)
-    return [(fp, laid, area) for fp, laid, area, _, _ in found]
+            _add_footprint(found, held[0] if len(held) == 1 else shapely.union_all(list(held)), laid, own.area,
+                           _mesh_of(lay, b))
+    return [(fp, laid, area) for fp, laid, area, _, _, _ in found]
 
 
-def _add_footprint(found: list[list], fp, laid: float, area: float) -> None:
+def _add_footprint(found: list[list], fp, laid: float, area: float, mesh: str = "") -> None:
     """Add a block's wall islands ``fp`` (and its laid length and area) to the objects ``found``:
-    merged with those it touches (within 0.2 mm)."""
+    merged with those of the same ``mesh`` (the file's name of it, Cura's ``;MESH:``; "" where it
+    names none) it touches (within 0.2 mm). A Cura infill mesh lies inside its host, at a density of
+    its own: an object of its own."""
     x0, y0, x1, y1 = fp.bounds
-    hit = [c for c in found if c[4][0] <= x1 and c[4][1] <= y1 and c[4][2] >= x0 and c[4][3] >= y0
-           and c[3].intersects(fp)]
+    hit = [c for c in found if c[5] == mesh and c[4][0] <= x1 and c[4][1] <= y1 and c[4][2] >= x0
+           and c[4][3] >= y0 and c[3].intersects(fp)]
     if not hit:
         grown = shapely.buffer(fp, 0.2, quad_segs=2)
         shapely.prepare(grown)
-        found.append([fp, laid, area, grown, grown.bounds])
+        found.append([fp, laid, area, grown, grown.bounds, mesh])
         return
     keep = hit[0]
     keep[1] += laid + sum(c[1] for c in hit[1:])
@@ -1804,17 +1879,19 @@ def object_densities(measured: list[tuple[float, float]], setting: float | None)
 class ObjectFoams:
     """The foams of a file's objects where their infills differ in density (:func:`foam_for`):
     ``foams[n]``, chosen for ``densities[n]``, fills the blocks whose islands lie in a footprint of
-    ``parts`` ((footprint, n) pairs, in T0's frame: :func:`object_infill`); foam 0 the others."""
+    ``parts`` ((footprint, n) pairs, in T0's frame: :func:`object_infill`; of several, the smallest:
+    a Cura infill mesh's, inside its host's); foam 0 the others."""
 
     def __init__(self, foams, densities=None, parts=()):
         self.foams = list(foams)
         self.densities = list(densities) if densities is not None else [None] * len(self.foams)
-        self.parts = list(parts)
+        self.parts = sorted(parts, key=lambda part: part[0].area)
         for g, _ in self.parts:
             shapely.prepare(g)
 
     def of(self, plan: _Plan) -> list[int]:
-        """The foam of each of a plan's blocks: that of the footprint holding its first island."""
+        """The foam of each of a plan's blocks: that of the (smallest) footprint holding its first
+        island."""
         if len(self.foams) == 1 or not self.parts:
             return [0] * len(plan.blocks)
         islands, owners = list(plan.region.geoms), list(np.asarray(plan.owners).tolist())
@@ -1932,6 +2009,13 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
     if not config and tail:                          # a config block longer than the tail: read it all
         config = read_config(list(_file_lines(path)), dialect)
     cfg = Settings(config, dialect=dialect)
+    # Cura's "Gradual Infill Steps": the infill halves in density at each step down from the top skins
+    # (each "Gradual Infill Step Height" tall, 1.5 mm by default). The foam has one density throughout.
+    steps = cfg.number("gradual_infill_steps", 0.0, least=0.0)
+    if steps >= 1:
+        print(f"foamslicer postprocess: warning: {path}: Cura's gradual infill ({steps:g} steps, denser toward "
+              "the top skins) is flattened: the foam has one density throughout (the file's infill density, "
+              "else the average its infill measures)", file=sys.stderr)
     foam = foam_for(args, cfg, lambda: _file_lines(path), dialect)
     limits = file_firmware(tail or head)
     dest = args.out or path
@@ -1950,6 +2034,7 @@ def _postprocess_file(args, path: str, head: list[str], tail: list[str], dialect
                   if isinstance(foam, ObjectFoams) and len(foam.foams) > 1 else "")
     print(f"foamslicer postprocess: {dest}: {rep.layers_replaced}/{rep.layers} layers, "
           f"{rep.blocks_replaced} infill blocks replaced by {rep.foam_paths} foam paths{per_object}"
+          f"{f', {rep.blocks_kept} left as the slicer wrote them (no foam region of theirs)' if rep.blocks_kept else ''}"
           f"{f' ({rep.note})' if rep.note else ''}; filament "
           f"{rep.filament_before / 1000:.2f} m -> {rep.filament_after / 1000:.2f} m; estimated "
           f"{format_duration(rep.time_before)} -> {format_duration(rep.time_after)} "

@@ -1950,3 +1950,77 @@ def test_which_travels_inside_the_region_stay_unretracted(dialect, config, insid
     start = Machine(x=5.0, y=5.0, z=0.4, e_axis=0.0, rel=False, f=1800.0, retracted=0.0)
     w = BlockWriter(start, Settings(config, env={}, dialect=dialect))
     assert w.inside_unretracted is inside
+
+
+def _mesh_blocks(lines):
+    """{mesh: [(layer, filament of the block, its extrusions' ends)]} of a Cura file's sparse-infill blocks."""
+    out: dict = {}
+    for lay in scan(lines, CURA)[0]:
+        for blk in lay.blocks:
+            ext = [m for m in blk.moves if pp._extrudes(m)]
+            if ext:
+                out.setdefault(pp._mesh_of(lay, blk), []).append(
+                    (lay.index, sum(m.e - m.e0 for m in ext), np.array([(m.x, m.y) for m in ext])))
+    return out
+
+
+def test_a_cura_infill_mesh_gets_foam_at_its_own_density(tmp_path, capsys):
+    """Cura's infill mesh ("Modify settings for infill of other models"), a 6 mm box at 60% with
+    walls of its own inside a 16 mm box at 20%, prints its own ``;TYPE:FILL`` under
+    ``;MESH:modc.stl``. The material was the even-odd area of all the outer walls, so the modifier's
+    inside was a hole: its blocks got no foam and were replaced by a travel (the core printed hollow,
+    exit 0). Each mesh's walls are now a region of their own, filled with foam at the mesh's own
+    infill's density, inside its walls."""
+    src, dst = CURA_DATA / "cura-ender3-infill-mesh.gcode", tmp_path / "foam.gcode"
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    assert re.search(r"own infill's density: 2\d[.\d]*%, (5[5-9]|6\d)[.\d]*%\)", capsys.readouterr().err)
+    before, after = _mesh_blocks(_lines(src)), _mesh_blocks(_lines(dst))
+    assert sorted(before) == sorted(after) == ["big.stl", "modc.stl"]
+    assert [k for k, _, _ in before["modc.stl"]] == [k for k, _, _ in after["modc.stl"]] == [8, 9, 10]
+    for mesh in before:
+        for (_, e0, _), (_, e1, ends) in zip(before[mesh], after[mesh]):
+            assert e1 == pytest.approx(e0, rel=0.3), mesh
+            inside = (np.abs(ends - 117.5) < 3).all(axis=1)       # the modifier's walls: 6 mm at the bed's centre
+            assert inside.all() if mesh == "modc.stl" else not inside.any()
+
+
+def test_a_block_that_gets_no_foam_is_left_as_the_slicer_wrote_it(tmp_path, capsys, monkeypatch):
+    """A block none of whose lines lie in the foam's region (as the infill mesh's did, with the file's
+    mesh comments not read) was replaced by a travel: the part printed hollow there, exit 0. It is
+    now left as the slicer wrote it, and the summary says so."""
+    import dataclasses
+
+    monkeypatch.setattr(pp, "DIALECTS", (PRUSA, ORCA, dataclasses.replace(CURA, mesh=())))
+    src, dst = CURA_DATA / "cura-ender3-infill-mesh.gcode", tmp_path / "foam.gcode"
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q", "--threads", "1"]) == 0
+    assert "7 infill blocks replaced by" in (err := capsys.readouterr().err)
+    assert "3 left as the slicer wrote them (no foam region of theirs)" in err
+    a, b = _lines(src), _without_header(_lines(dst))
+    (orig, _), (new, _) = scan(a, CURA), scan(b, CURA)
+    kept = [(lay.index, blk, nb) for lay, nl in zip(orig, new) for blk, nb in zip(lay.blocks, nl.blocks)
+            if pp._mesh_of(lay, blk) == "modc.stl" and any(map(pp._extrudes, blk.moves))]
+    assert [k for k, _, _ in kept] == [8, 9, 10]
+    assert all(a[blk.start:blk.end] == b[nb.start:nb.end] for _, blk, nb in kept)
+
+
+def test_curas_gradual_infill_is_flattened_with_a_warning(tmp_path, capsys, monkeypatch):
+    """Cura's "Gradual Infill Steps" (2 steps of 0.4 mm here): the infill halves in density at each
+    step down from the top skins (all ``;TYPE:FILL``), which the foam, of one density, does not
+    follow (Cura's densest layers, under the top skin, got half its filament), silently. It now
+    says so in one line, where the settings give the steps (``;SETTING_3``, or the environment as
+    the Cura script passes it)."""
+    src, dst = CURA_DATA / "cura-ender3-gradual.gcode", tmp_path / "foam.gcode"
+    rates = {lay.index: sum(m.e - m.e0 for b in lay.blocks for m in b.moves if pp._extrudes(m))
+             for lay in scan(_lines(src), CURA)[0]}
+    assert rates[11] == pytest.approx(2 * rates[9], rel=0.1) and rates[9] > 1.1 * rates[7]
+    capsys.readouterr()
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    monkeypatch.setenv("CURA_GRADUAL_INFILL_STEPS", "2")
+    assert cli.main(["postprocess", str(src), "-o", str(dst), *FOAM, "-q"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "warning" in err[0] and "Cura's gradual infill (2 steps" in err[0]
+    assert "flattened: the foam has one density throughout" in err[0]
+    assert cura_config([], env={"CURA_GRADUAL_INFILL_STEPS": "2"})["gradual_infill_steps"] == "2"

@@ -35,7 +35,7 @@ CURA_KEYS = ("layer_height", "layer_height_0", "infill_sparse_thickness", "line_
              "retraction_amount", "retraction_retract_speed", "retraction_prime_speed", "retraction_min_travel",
              "retraction_hop_enabled", "retraction_hop", "retraction_combing", "speed_travel", "machine_firmware_retract",
              "zig_zaggify_infill", "infill_sparse_density", "machine_nozzle_offset_x", "machine_nozzle_offset_y",
-             "machine_use_extruder_offset_to_offset_coords")
+             "machine_use_extruder_offset_to_offset_coords", "gradual_infill_steps")
 
 
 def _log(message: str) -> None:
