@@ -567,13 +567,23 @@ class Writer:
         off = np.round(cen[tail] - p0, 3)
         u, v = -off, p1 - (p0 + off)
         sweep = np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], (u * v).sum(axis=1))
+        # The way round is the chords': a point inside the run lies to the right of the chord from
+        # start to end where the fillet turns counter-clockwise, to its left where clockwise, however
+        # far it turns.  The ends alone cannot tell a half turn's way (a hairpin: u x v is +-0, and the
+        # sign of a rounded zero chose G2 or G3, the nozzle going round the other half, back over the
+        # legs), nor past half a turn.  A run of one chord has no such point: its ends' way stands.
+        inside = head < tail
+        c, m = p1[inside] - p0[inside], q[head[inside]] - p0[inside]
+        way = -np.sign(c[:, 0] * m[:, 1] - c[:, 1] * m[:, 0])
+        turned = sweep[inside]
+        sweep[inside] = np.where((way != 0) & (way * turned < 0), turned + 2.0 * np.pi * way, turned)
         r = np.hypot(off[:, 0], off[:, 1])
         run = np.cumsum(heads) - 1                      # the run of each point on one
         chords = np.bincount(run[on], weights=d[on], minlength=len(head))
-        # A run's chords are never longer than its arc: a run that is (two fillets about one centre
-        # making more than half a turn, whose arc would go the short way round) stays chords.
+        # A run's chords are never longer than its arc; a run past half a turn (two fillets about one
+        # centre) stays chords, as one whose chords are longer than its arc does.
         good = ((r >= 0.05) & (np.hypot(*(p1 - p0).T) >= 0.01) & (np.abs(sweep) >= math.radians(3.0))
-                & (chords <= r * np.abs(sweep) * 1.001 + 2e-3))
+                & (np.abs(sweep) <= np.pi + 1e-6) & (chords <= r * np.abs(sweep) * 1.001 + 2e-3))
         if not good.any():
             return
         inner = on & ~last & good[run]

@@ -1349,6 +1349,16 @@ def _plan(st: _Stream, lay: Layer, cfg: Settings, dialect: Dialect, layer_h: flo
     return _Plan(blocks, first_ext, width, height, region, starts, rim, owners, kept=kept)
 
 
+def _as_printed(path: np.ndarray) -> np.ndarray:
+    """A foam path at the 0.001 mm its lines are written to, a point that would print as the one before
+    it dropped: a line repeating the point before (``G1 X124.530 Y96.612 E2.28317`` after the same X
+    and Y) moves nothing and feeds filament in place, and E is counted from the points as written."""
+    q = np.round(np.asarray(path, float), 3)
+    keep = np.ones(len(q), bool)
+    keep[1:] = (q[1:] != q[:-1]).any(axis=1)
+    return q[keep]
+
+
 def _unfoamed(extrusions: list[tuple[np.ndarray, np.ndarray]], region, owners, width: float) -> set[int]:
     """The blocks (their ``block_extrusion``) to leave as the slicer wrote them: those that own no
     island of the foam region (``owners``, :func:`island_owners`) and lay most of their lines (by
@@ -1497,6 +1507,7 @@ def _layer(st: _Stream, lay: Layer, plan: _Plan, shares: list[list[np.ndarray]],
             w.lines.append(f"{dialect.width[0]}{_fmt(width)}")
         w.lines += [t for _, t in kept[0]]
         if ordered_paths:
+            ordered_paths = [_as_printed(p) for p in ordered_paths]
             pos = np.array([start.x, start.y])
             starts = np.array([p[0] for p in ordered_paths])
             prev = np.array([pos] + [p[-1] for p in ordered_paths[:-1]])      # where each path is reached from

@@ -177,6 +177,34 @@ def test_a_run_of_chords_about_one_centre_past_half_a_turn_stays_chords():
         assert (moves[-1].x, moves[-1].y) == pytest.approx(tuple(np.round(pts[-1], 3)))
 
 
+@pytest.mark.parametrize("ccw", [True, False])
+@pytest.mark.parametrize("heading", [0.0, 90.0, 180.0, 270.0, 33.0])
+def test_a_half_turn_is_written_the_way_its_chords_turn(ccw, heading):
+    """A hairpin's fillet (a half turn about one centre, as a foam wall's U makes): its ends alone
+    say nothing of its way round (the cross product of the ends' radii is +-0, and the sign of a
+    rounded zero chose G2 or G3: the nozzle went round the other half, back over the legs); it turns
+    as its chords do, its midpoint on them."""
+    from slicer.gcodeparse import arc_geometry, flatten_arc, read_moves
+
+    a = np.radians(heading) + (1 if ccw else -1) * np.radians(np.linspace(-90, 90, 9))
+    rot = np.radians(heading)
+    centre = np.array([20.0, 20.0])
+    arc = centre + 0.075 * np.stack([np.cos(a), np.sin(a)], axis=1)
+    back = np.array([-np.cos(rot), -np.sin(rot)])                  # the legs run back from the turn
+    pts = np.vstack([arc[0] + 2 * back, arc, arc[-1] + 2 * back])
+    centres = np.full_like(pts, np.nan)
+    centres[2:-1] = centre
+    wr, buf = _writer(False, tuple(pts[0]), False)
+    wr.extrude_chain([pts], 0.0333, 40.0, centres=[centres])
+    moves = list(read_moves([f"G0 X{pts[0][0]:.3f} Y{pts[0][1]:.3f}", "G92 E3.25"] + buf.getvalue().splitlines()))
+    (m,) = [m for m in moves if m.is_arc]
+    assert m.kind == ("G3" if ccw else "G2")
+    _, _, sweep, _ = arc_geometry(m)
+    assert abs(sweep) == pytest.approx(np.pi, abs=0.02)
+    mid = np.array(flatten_arc(m, 64))[31, :2]
+    assert shapely.distance(shapely.LineString(arc), shapely.Point(mid)) < 3e-3
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.one_of(st.floats(-1e6, 1e6, allow_nan=False), st.integers(-10**9, 10**9).map(lambda k: (k + 0.5) / 1000),
                           st.integers(0, 4096).map(lambda k: k / 16 + 0.0005)), min_size=1, max_size=20))

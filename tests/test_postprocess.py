@@ -2024,3 +2024,18 @@ def test_curas_gradual_infill_is_flattened_with_a_warning(tmp_path, capsys, monk
     assert len(err) == 2 and "warning" in err[0] and "Cura's gradual infill (2 steps" in err[0]
     assert "flattened: the foam has one density throughout" in err[0]
     assert cura_config([], env={"CURA_GRADUAL_INFILL_STEPS": "2"})["gradual_infill_steps"] == "2"
+
+
+def test_no_foam_line_repeats_the_point_before_it(tmp_path):
+    """The foam's points are written at 0.001 mm: two that print as one were both written, a line
+    that moved nothing and fed filament in place (``G1 X124.530 Y96.612 E2.28317`` after the same X
+    and Y at E2.28314), its E counted from the unrounded points."""
+    src = slice_mesh(box_mesh((20, 20, 6)), tmp_path, "cube", "--fill-density", "20%")
+    dst = tmp_path / "cube-foam.gcode"
+    assert cli.main(["postprocess", str(src), "-o", str(dst), "-q"]) == 0
+    moves = [m for m in read_moves(_lines(dst)) if isinstance(m, Move) and m.kind in ("G1", "G0")]
+    still = [m for m in moves if m.e > m.e0 and (m.x, m.y) == (m.x0, m.y0) and m.z == m.z0]
+    primes = {m.line for m in moves if m.e > m.e0 and (m.x, m.y) == (m.x0, m.y0)}
+    text = _lines(dst)
+    assert all("X" not in text[m.line - 1] for m in still), [text[m.line - 1] for m in still][:5]
+    assert primes                                             # (PrusaSlicer's own primes, E only)
