@@ -1,7 +1,9 @@
 """foamslicer's SQLite database: where it lives, and its schema migrations.
 
 One file holds every table foamslicer keeps: the print job log (migration
-1) and the tensile-test lab log (migration 2, :mod:`printer.lab`).  The schema is the list :data:`MIGRATIONS`:
+1) and the tensile-test lab log (migration 2, :mod:`printer.lab`; migration 3 makes its test and
+fit ids never given out again, migration 4 gives a test the print job it was imported with).  A
+migration is SQL, or a function of the connection where SQL alone cannot do it (3).  The schema is the list :data:`MIGRATIONS`:
 migration ``i`` (1-based) brings ``PRAGMA user_version`` from ``i - 1`` to
 ``i``.  To change the schema, append a migration; never edit one that has
 shipped.  :func:`connect` applies the missing ones, each in its own
@@ -16,6 +18,7 @@ import re
 import sqlite3
 import time
 import urllib.parse
+from collections.abc import Callable
 from pathlib import Path
 
 from slicer.errors import OutputFailed, UserError
@@ -26,7 +29,7 @@ __all__ = ["LOCK_WAIT_S", "MIGRATIONS", "Connection", "begin_write", "connect", 
 #: how long a write waits for another program's write lock (SQLite's busy timeout)
 LOCK_WAIT_S = 10.0
 
-MIGRATIONS: list[str] = [
+MIGRATIONS: list[str | Callable[[sqlite3.Connection], None]] = [
     # 1: the print job log
     """
     CREATE TABLE print_jobs (
@@ -126,7 +129,77 @@ MIGRATIONS: list[str] = [
         created_at      REAL NOT NULL
     );
     """,
+    # 3: a test or fit id is never given out again (_ids_never_reused)
+    lambda conn: _ids_never_reused(conn),
+    # 4: the print job a test was imported with (lab import --job); NULL for --specimen, --sha
+    """
+    ALTER TABLE lab_tests ADD COLUMN job_id INTEGER REFERENCES print_jobs(id);
+    CREATE INDEX lab_tests_job ON lab_tests(job_id);
+    """,
 ]
+
+#: Migration 3's tables, as migration 2 made them but with ``AUTOINCREMENT`` (:func:`_ids_never_reused`),
+#: each with the indexes that go with it.
+_AUTOINCREMENT_TABLES = {
+    "lab_tests": ("""
+    CREATE TABLE lab_tests__new (
+        id              INTEGER PRIMARY KEY AUTOINCREMENT,
+        specimen_id     INTEGER NOT NULL REFERENCES lab_specimens(id),
+        source_path     TEXT NOT NULL,
+        source_sha256   TEXT NOT NULL,
+        format          TEXT NOT NULL,          -- bluehill, mts, generic
+        imported_at     REAL NOT NULL,
+        columns         TEXT NOT NULL,          -- JSON: role -> header as read
+        meta            TEXT NOT NULL,          -- JSON: metadata lines of the export
+        n_points        INTEGER NOT NULL,
+        data            TEXT NOT NULL           -- JSON: arrays in s, mm, N (mm/mm, MPa)
+    )""", ["CREATE INDEX lab_tests_specimen ON lab_tests(specimen_id)"]),
+    "lab_fits": ("""
+    CREATE TABLE lab_fits__new (
+        id              INTEGER PRIMARY KEY AUTOINCREMENT,
+        test_id         INTEGER NOT NULL REFERENCES lab_tests(id),
+        method          TEXT NOT NULL,          -- auto, strain, displacement
+        modulus_mpa     REAL NOT NULL,
+        intercept_mpa   REAL NOT NULL,
+        strain_lo       REAL NOT NULL,
+        strain_hi       REAL NOT NULL,
+        ext_lo          REAL,
+        ext_hi          REAL,
+        n_points        INTEGER NOT NULL,
+        r2              REAL NOT NULL,
+        rms_mpa         REAL NOT NULL,
+        tolerance_mpa   REAL,
+        fitted_at       REAL NOT NULL
+    )""", ["CREATE INDEX lab_fits_test ON lab_fits(test_id)"]),
+}
+
+
+def _ids_never_reused(conn: sqlite3.Connection) -> None:
+    """Migration 3: ``lab_tests`` and ``lab_fits`` with ``id INTEGER PRIMARY KEY AUTOINCREMENT``.
+
+    Without AUTOINCREMENT SQLite gives a new row max(id) + 1, so once ``lab delete`` removed the
+    newest test the next import got its id again: an id in a notebook, a report's ``tests.csv`` or a
+    correction script then named another test, and running ``lab delete 7`` a second time deleted a
+    good one.  SQLite cannot add AUTOINCREMENT to a table, so each is made anew (its rows copied
+    with their ids, its indexes made again) and ``sqlite_sequence`` starts at the highest id so
+    far.  (A test deleted before this migration ran leaves no trace, so an id freed then at the top
+    may still be given once more.)  A table that has AUTOINCREMENT already is left alone, so the
+    migration applied twice does nothing more.  :func:`_migrate_one` runs it with foreign keys off
+    (dropping ``lab_tests`` would otherwise fail on the fits that refer to it) and checks them after."""
+    for table, (create, indexes) in _AUTOINCREMENT_TABLES.items():
+        row = conn.execute("SELECT sql FROM sqlite_master WHERE type='table' AND name=?", (table,)).fetchone()
+        if row is None or "AUTOINCREMENT" in row[0].upper():
+            continue
+        conn.execute(create)
+        cols = ", ".join(r[1] for r in conn.execute(f"PRAGMA table_info({table})"))
+        conn.execute(f"INSERT INTO {table}__new ({cols}) SELECT {cols} FROM {table}")
+        conn.execute(f"DROP TABLE {table}")
+        conn.execute(f"ALTER TABLE {table}__new RENAME TO {table}")
+        for stmt in indexes:
+            conn.execute(stmt)
+        conn.execute("DELETE FROM sqlite_sequence WHERE name=?", (table,))
+        conn.execute(f"INSERT INTO sqlite_sequence (name, seq) SELECT ?, max(id) FROM {table} HAVING count(*) > 0",
+                     (table,))
 
 
 def default_db_path() -> Path:
@@ -360,23 +433,55 @@ def _migrate_one(conn: sqlite3.Connection, p: Path) -> int:
     new database at once each read version 0 before any of them could write, and all but the first
     then found its tables there (``table print_jobs already exists``).  Under the lock only one of
     them applies a migration; the others see it done.  Each ``CREATE`` is also made ``IF NOT EXISTS``
-    as it runs, so a migration applied twice would do nothing more."""
-    conn.execute("BEGIN IMMEDIATE")
+    as it runs, and an ``ALTER TABLE ... ADD COLUMN`` of a column already there is skipped, so a
+    migration applied twice would do nothing more (a migration that is a function sees to that
+    itself).
+
+    A migration runs with foreign keys off, as SQLite's procedure for remaking a table asks (a
+    table that others refer to cannot be dropped and made anew otherwise: migration 3), and the
+    foreign keys are checked before it commits: one it broke rolls it back (one broken before, by
+    a hand's edit with foreign keys off, does not stop it)."""
+    conn.execute("PRAGMA foreign_keys=OFF")         # (a no-op inside a transaction: before BEGIN)
     try:
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-        if version > len(MIGRATIONS):
-            raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
-                            f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
-        if version < len(MIGRATIONS):
-            for stmt in _statements(MIGRATIONS[version]):
-                conn.execute(_if_not_exists(stmt))
-            version += 1
-            conn.execute(f"PRAGMA user_version = {version}")
-        conn.execute("COMMIT")
-    except BaseException:
-        conn.execute("ROLLBACK")
-        raise
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            version = conn.execute("PRAGMA user_version").fetchone()[0]
+            if version > len(MIGRATIONS):
+                raise UserError(f"{p} has schema version {version}, newer than this foamslicer "
+                                f"({len(MIGRATIONS)}); upgrade foamslicer or pass another --db PATH")
+            if version < len(MIGRATIONS):
+                migration = MIGRATIONS[version]
+                broken_before = {tuple(r) for r in conn.execute("PRAGMA foreign_key_check")}
+                if callable(migration):
+                    migration(conn)
+                else:
+                    for stmt in _statements(migration):
+                        if not _column_there(conn, stmt):
+                            conn.execute(_if_not_exists(stmt))
+                broken = sorted({tuple(r) for r in conn.execute("PRAGMA foreign_key_check")} - broken_before,
+                                key=repr)
+                if broken:
+                    raise sqlite3.IntegrityError(f"migration {version + 1} broke a foreign key of table "
+                                                 f"{broken[0][0]} (row {broken[0][1]})")
+                version += 1
+                conn.execute(f"PRAGMA user_version = {version}")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    finally:
+        conn.execute("PRAGMA foreign_keys=ON")
     return version
+
+
+_ADD_COLUMN = re.compile(r"^\s*ALTER\s+TABLE\s+(\w+)\s+ADD\s+(?:COLUMN\s+)?(\w+)", re.IGNORECASE)
+
+
+def _column_there(conn: sqlite3.Connection, stmt: str) -> bool:
+    """Whether ``stmt`` is an ``ALTER TABLE t ADD COLUMN c`` whose table has the column already
+    (SQLite has no ``ADD COLUMN IF NOT EXISTS``)."""
+    m = _ADD_COLUMN.match(stmt)
+    return m is not None and any(r[1] == m.group(2) for r in conn.execute(f"PRAGMA table_info({m.group(1)})"))
 
 
 _CREATE = re.compile(r"^(\s*CREATE\s+(?:UNIQUE\s+)?(?:TABLE|INDEX|VIEW|TRIGGER))\s+(?!IF\s+NOT\s+EXISTS\b)",

@@ -3,7 +3,8 @@
 Tables (migration 2 of :mod:`printer.db`): ``lab_specimens`` (one row per printed specimen
 design: kind, gauge length and cross-section, foam parameters, the series and swept value, the
 G-code's SHA-256), ``lab_prints`` (specimen <-> ``print_jobs`` row of the job log),
-``lab_tests`` (one imported test-machine export, its data in s, mm and N), ``lab_fits`` (each
+``lab_tests`` (one imported test-machine export, its data in s, mm and N, and since migration 4
+the print job it was imported with), ``lab_fits`` (each
 modulus fit of a test; the latest one counts) and ``lab_predictions`` (a foam material model's
 prediction; no foam has a model yet, so each specimen gets a row whose model and modulus are
 NULL — a later issue adds homogenization).
@@ -142,14 +143,14 @@ class LabLog:
                                 "'foamslicer lab specimens' lists them")
             return dict(rows[0])
         if job is not None:
-            j = c.execute("SELECT id, file_path, file_sha256 FROM print_jobs WHERE id=?", (job,)).fetchone()
+            j = c.execute("SELECT * FROM print_jobs WHERE id=?", (job,)).fetchone()
             if j is None:
                 raise UserError(f"no print job {job} in {self.path}; list jobs with 'foamslicer printer jobs'")
             r = c.execute("SELECT * FROM lab_specimens WHERE gcode_sha256=? ORDER BY id DESC",
                           (j["file_sha256"],)).fetchone()
             if r is None:
-                raise UserError(f"print job {job} printed {j['file_path']}, which is no specimen in the lab log "
-                                "(write specimens with 'foamslicer specimen')")
+                raise self._no_specimen_of(dict(j))
+            self._refuse_unfinished(dict(j), dict(r))
             return dict(r)
         if sha is not None:
             s = sha.strip().lower()
@@ -163,6 +164,73 @@ class LabLog:
                 raise UserError(f"--sha {sha} matches several G-codes; give more digits")
             return dict(rows[0])
         raise UserError("name the specimen: --specimen LABEL, --job ID or --sha SHA256")
+
+    def _no_specimen_of(self, j: dict) -> UserError:
+        """The error for a print job whose G-code is no specimen's. Where the file's header names a
+        specimen of the log (``; foamslicer: specimen_label``, kept in the job's ``foam``), the file
+        was edited after ``foamslicer specimen`` wrote it (a temperature changed, say): the error says
+        so, and how to import all the same, rather than that the specimen does not exist."""
+        try:
+            label = (json.loads(j["foam"] or "{}") or {}).get("specimen_label")
+        except (ValueError, AttributeError):
+            label = None
+        s = None
+        if isinstance(label, str) and label:
+            s = self.conn.execute("SELECT label, gcode_sha256 FROM lab_specimens WHERE label=?", (label,)).fetchone()
+        if s is not None:
+            return UserError(f"print job {j['id']} printed {j['file_path']}, whose header names specimen {label} of "
+                             f"the lab log {self.path}, but whose contents differ from what 'foamslicer specimen' "
+                             f"wrote (SHA-256 {j['file_sha256'][:12]} against {(s['gcode_sha256'] or '')[:12]}: "
+                             f"edited since); nothing stored (if the change does not matter, import with "
+                             f"--specimen {label}, which records no job)")
+        if isinstance(label, str) and label:
+            return UserError(f"print job {j['id']} printed {j['file_path']}, whose header names specimen {label}, "
+                             f"which is not in the lab log {self.path} (another database? pass its --db PATH)")
+        return UserError(f"print job {j['id']} printed {j['file_path']}, which is no specimen in the lab log "
+                         f"{self.path} (write specimens with 'foamslicer specimen')")
+
+    def _finished(self, j: dict) -> bool:
+        """Whether print job ``j`` printed its file whole: it is ``done``, or a chain of resumes
+        (``print --resume``) of it ended ``done``, which printed the rest of the same file on the
+        same part."""
+        seen: set[int] = set()
+        todo = [j]
+        while todo:
+            x = todo.pop()
+            if x["outcome"] == "done":
+                return True
+            if x["id"] in seen:
+                continue
+            seen.add(x["id"])
+            todo.extend(dict(r) for r in self.conn.execute("SELECT * FROM print_jobs WHERE resume_of=?", (x["id"],)))
+        return False
+
+    def _refuse_unfinished(self, j: dict, spec: dict) -> None:
+        """Refuse a test by a print job that did not print its specimen whole (cancelled, halted, reset,
+        lost, still running, or failed), unless a resume of it finished: what the lab tested is not
+        the specimen the log describes, and its modulus would go into the series' figures unmarked.
+        The message names the outcome and where the job stopped, and how to import regardless (the
+        lab tested the part knowingly): ``--specimen``, which records no job."""
+        if self._finished(j):
+            return
+        if j["lines_confirmed"] == 0:
+            where = "no line of the file was confirmed"
+        else:
+            where = (f"stopped after file line {j['last_line']}, {j['lines_confirmed']} of the file's "
+                     f"{j['lines_total']} commands confirmed")
+        raise UserError(f"print job {j['id']} in {self.path} did not finish ({j['outcome']}: {where}), and no resume "
+                        f"of it did: specimen {spec['label']} is not whole; nothing stored (if the lab tested it "
+                        f"regardless, import with --specimen {spec['label']}, which records no job)")
+
+    def whole_prints(self, spec: dict) -> list[int]:
+        """The print jobs of the log that printed ``spec``'s G-code (its SHA-256) whole, themselves
+        or by a resume (:meth:`_finished`): none means the part tested is on record as no print, for
+        an import by ``--specimen`` or ``--sha`` to note."""
+        if not spec.get("gcode_sha256"):
+            return []
+        rows = self.conn.execute("SELECT * FROM print_jobs WHERE file_sha256=? ORDER BY id",
+                                 (spec["gcode_sha256"],)).fetchall()
+        return [r["id"] for r in rows if self._finished(dict(r))]
 
     def specimens(self, series: str | None = None) -> list[dict]:
         q = "SELECT * FROM lab_specimens" + (" WHERE series=?" if series is not None else "") + \
@@ -201,16 +269,18 @@ class LabLog:
 
     def import_test(self, specimen: dict, curve: Curve, fit: Fit | None, job: int | None = None) -> int:
         """Store one export (and its fit) for a specimen, linking it to the print jobs of its G-code;
-        an export already stored (:meth:`refuse_duplicate`) is a UserError and stores nothing."""
+        an export already stored (:meth:`refuse_duplicate`) is a UserError and stores nothing. ``job``
+        (``lab import --job``) is kept with the test (``lab_tests.job_id``, migration 4): with a
+        specimen printed twice, the link per G-code (``lab_prints``) cannot say which print was tested."""
         def body():
             self.refuse_duplicate(specimen, curve)      # in the transaction: no other import in between
             now = time.time()
             cur = self.conn.execute(
                 "INSERT INTO lab_tests (specimen_id, source_path, source_sha256, format, imported_at,"
-                " columns, meta, n_points, data) VALUES (?,?,?,?,?,?,?,?,?)",
+                " columns, meta, n_points, data, job_id) VALUES (?,?,?,?,?,?,?,?,?,?)",
                 (specimen["id"], os.path.abspath(curve.path), curve.sha256, curve.format, now,
                  json.dumps(curve.columns, sort_keys=True), json.dumps(curve.meta, sort_keys=True),
-                 n_points(curve), json.dumps(curve.arrays())))
+                 n_points(curve), json.dumps(curve.arrays()), job))
             tid = cur.lastrowid
             if fit is not None:
                 self._insert_fit(tid, fit, now)
@@ -238,19 +308,21 @@ class LabLog:
 
     def delete_tests(self, test_ids: list[int]) -> list[dict]:
         """Remove tests and their fits (one transaction): each is checked first, so an unknown id
-        is a UserError that removes nothing. Returns, per test, its id, specimen label, source
-        and number of fits removed."""
+        is a UserError that removes nothing. Returns, per test, its id, specimen label, print job
+        (None for none), source and number of fits removed. An id removed is never given to
+        another test (AUTOINCREMENT, migration 3): a correction run twice finds nothing to delete."""
         def body():
             out = []
             for tid in dict.fromkeys(test_ids):
-                r = self.conn.execute("SELECT t.id, t.source_path, s.label FROM lab_tests t JOIN lab_specimens s"
-                                      " ON s.id = t.specimen_id WHERE t.id=?", (tid,)).fetchone()
+                r = self.conn.execute("SELECT t.id, t.source_path, t.job_id, s.label FROM lab_tests t"
+                                      " JOIN lab_specimens s ON s.id = t.specimen_id WHERE t.id=?", (tid,)).fetchone()
                 if r is None:
                     raise UserError(f"no test {tid} in the lab log {self.path}; nothing deleted "
                                     "('foamslicer lab report SERIES' lists the tests)")
                 fits = self.conn.execute("DELETE FROM lab_fits WHERE test_id=?", (tid,)).rowcount
                 self.conn.execute("DELETE FROM lab_tests WHERE id=?", (tid,))
-                out.append({"deleted": tid, "specimen": r["label"], "source": r["source_path"], "fits": fits})
+                out.append({"deleted": tid, "specimen": r["label"], "job": r["job_id"], "source": r["source_path"],
+                            "fits": fits})
             return out
         return self._run(body)
 
@@ -301,6 +373,40 @@ class LabLog:
         for r, q in zip(rows, relative_ratios([r["predicted"] for r in rows])):
             r["predicted_ratio"] = q
         return {"series": series, "rows": rows, "tests": tests}
+
+
+    # -- export ------------------------------------------------------------
+    def export_rows(self, series: str | None = None) -> list[dict]:
+        """One dict per test (of ``series``, else of the whole log), in test id order, for ``lab
+        export``: the test and its print job, its specimen (label, series, kind, swept parameter and
+        value, gauge length, width, thickness, area, G-code SHA-256), the foam's parameters and fields
+        as stored (``foam``, a dict), the latest fit (None-valued where there is none: a ``--no-fit``
+        import) and where the strain came from, and the export's file. Everything a paper's table
+        needs in one place, where ``lab report`` gives one series and no foam parameters."""
+        from .tensile import strain_source
+
+        specs = {s["id"]: s for s in (self.series_specimens(series) if series is not None else self.specimens())}
+        rows = []
+        for t in self.conn.execute("SELECT * FROM lab_tests ORDER BY id"):
+            t = dict(t)
+            s = specs.get(t["specimen_id"])
+            if s is None:
+                continue
+            f = self.latest_fit(t["id"]) or {}
+            rows.append({
+                "test": t["id"], "job": t["job_id"], "specimen": s["label"], "series": s["series"],
+                "kind": s["kind"], "test_mode": s["test_mode"], "series_param": s["series_param"],
+                "series_value": s["series_value"], "gauge_length_mm": s["gauge_length_mm"],
+                "width_mm": s["width_mm"], "thickness_mm": s["thickness_mm"], "area_mm2": s["area_mm2"],
+                "foam": json.loads(s["foam"]) if s["foam"] else None,
+                "modulus_mpa": f.get("modulus_mpa"), "method": f.get("method"), "strain_lo": f.get("strain_lo"),
+                "strain_hi": f.get("strain_hi"), "ext_lo_mm": f.get("ext_lo"), "ext_hi_mm": f.get("ext_hi"),
+                "r2": f.get("r2"), "fits": self.conn.execute("SELECT count(*) FROM lab_fits WHERE test_id=?",
+                                                             (t["id"],)).fetchone()[0],
+                "strain_from": strain_source(self.curve(t)), "n_points": t["n_points"], "format": t["format"],
+                "source": t["source_path"], "source_sha256": t["source_sha256"],
+                "gcode_sha256": s["gcode_sha256"], "imported_at": t["imported_at"]})
+        return rows
 
 
 class PendingSpecimens:

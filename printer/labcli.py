@@ -8,6 +8,7 @@
 - ``lab report SERIES -o DIR``: CSV, Markdown and PNG plots of a series.
 - ``lab specimens``: the specimens in the log.
 - ``lab delete TEST...``: remove tests (a file imported onto the wrong specimen) and their fits.
+- ``lab export -o FILE.csv [--json]``: every test with its job, specimen, foam and latest fit.
 
 ``slicer.cli.build_parser`` calls :func:`add_commands`.  Mistakes print one line and exit 2;
 the database is only written after the whole input has been read and checked, in one
@@ -301,7 +302,12 @@ def _specimens(args, threads: int) -> int:
 def cmd_import(args) -> int:
     """Read and check an export, name its specimen, fit it, store it (one transaction) and print one
     JSON line. Everything that can fail runs before the commit: the line is made, but for the test
-    id, beforehand, so a stored test is always reported as stored."""
+    id, beforehand, so a stored test is always reported as stored.
+
+    ``--job`` takes only a job that printed the specimen whole (``LabLog.specimen``); ``--specimen``
+    and ``--sha`` take any specimen, but where no print of its G-code finished the import says so in
+    a note on standard error (the part tested may be an edited G-code's, or printed elsewhere): the
+    test is stored, its job empty."""
     from .lab import n_points
     from .tensile import read_export, strain_source
 
@@ -313,12 +319,20 @@ def cmd_import(args) -> int:
         spec = log.specimen(label=args.specimen, job=args.job, sha=args.sha)
         log.refuse_duplicate(spec, curve)                     # before the fit: its message, not a fit's
         fit = None if args.no_fit else _fit(curve, spec, args)
-        res = {"test": None, "specimen": spec["label"], "format": curve.format, "points": n_points(curve),
-               "strain_from": strain_source(curve), "modulus_mpa": round(float(fit.modulus_mpa), 6) if fit else None,
+        res = {"test": None, "specimen": spec["label"], "job": args.job, "format": curve.format,
+               "points": n_points(curve), "strain_from": strain_source(curve),
+               "modulus_mpa": round(float(fit.modulus_mpa), 6) if fit else None,
                "window_strain": [float(fit.strain_lo), float(fit.strain_hi)] if fit else None}
         json.dumps(res)                                       # (a value JSON cannot hold fails here)
+        note = None
+        if args.job is None and spec.get("gcode_sha256") and not log.whole_prints(spec):
+            note = (f"foamslicer: note: no print of {spec['label']}'s G-code (SHA-256 {spec['gcode_sha256'][:12]}) "
+                    f"that finished is on record in {log.path}; the test is stored with no job ('foamslicer "
+                    "printer jobs' lists the prints; an edited G-code has another SHA-256)")
         res["test"] = log.import_test(spec, curve, fit, job=args.job)
     print(json.dumps(res))
+    if note is not None:
+        print(note, file=sys.stderr)
     return 0
 
 
@@ -388,12 +402,15 @@ def cmd_report(args) -> int:
                   _num(r["mean"], 6),
                   _num(r["sd"], 4), _num(r["ratio"], 4), _num(r["predicted"], 6), _num(r["predicted_ratio"], 4)]
                  + ([g] if any(graded) else []) for r, g in zip(rep["rows"], graded)]
-    test_cols = ["test", "label", "source", "format", "strain_from", "method", "strain_lo", "strain_hi", "ext_lo_mm",
-                 "ext_hi_mm", "modulus_mpa", "r2"]
+    # job: the print job the test was imported with (--job), empty for --specimen or --sha
+    test_cols = ["test", "job", "label", "source", "format", "strain_from", "method", "strain_lo", "strain_hi",
+                 "ext_lo_mm", "ext_hi_mm", "modulus_mpa", "r2"]
     test_rows = []
     for item in rep["tests"]:
         f = item["fit"] or {}
-        test_rows.append([item["test"]["id"], item["specimen"]["label"], os.path.basename(item["test"]["source_path"]),
+        job = item["test"].get("job_id")
+        test_rows.append([item["test"]["id"], "" if job is None else job, item["specimen"]["label"],
+                          os.path.basename(item["test"]["source_path"]),
                           item["test"]["format"], item["strain_from"], f.get("method", ""), _num(f.get("strain_lo")),
                           _num(f.get("strain_hi")), _num(f.get("ext_lo")), _num(f.get("ext_hi")),
                           _num(f.get("modulus_mpa"), 6), _num(f.get("r2"), 6)])
@@ -604,6 +621,62 @@ def cmd_specimens(args) -> int:
     return 0
 
 
+#: ``lab export``'s CSV columns before the foam's (``LabLog.export_rows``' keys, ``foam`` aside)
+EXPORT_COLUMNS = ("test", "job", "specimen", "series", "kind", "test_mode", "series_param", "series_value",
+                  "gauge_length_mm", "width_mm", "thickness_mm", "area_mm2", "modulus_mpa", "method", "strain_lo",
+                  "strain_hi", "ext_lo_mm", "ext_hi_mm", "r2", "fits", "strain_from", "n_points", "format", "source",
+                  "source_sha256", "gcode_sha256", "imported_at")
+
+
+def _export_value(v):
+    """A value of ``lab export``: a float NaN or infinity (which JSON cannot hold) as None."""
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _export_cell(v) -> str:
+    """A CSV cell of ``lab export``: empty for None, text as it is, a number or a flag as JSON writes it
+    (a float's shortest exact form: the figures as stored, not rounded as the report rounds them)."""
+    v = _export_value(v)
+    return "" if v is None else v if isinstance(v, str) else json.dumps(v)
+
+
+def cmd_export(args) -> int:
+    """Every test of the log (or of ``--series``), joined with its specimen, foam and latest fit, into
+    one CSV table (one row per test; the foam's parameters and fields one column each, ``foam_KEY``)
+    or with ``--json`` one JSON array (the foam as its stored object): the table a paper needs,
+    where ``lab report`` gives one series without the foam's parameters. The file is written whole
+    or not at all (``atomic_output``: a temporary file beside it, renamed once complete); its name
+    and folder are checked before the log is read."""
+    from slicer.files import atomic_output, output_folder, output_named
+
+    _text(args.series, "--series")
+    suffix = ".json" if args.json else ".csv"
+    output_named(args.out, (suffix,), "--json writes a JSON array" if args.json else
+                 "the export is a CSV table (--json for JSON)", "-o")
+    output_folder(args.out)
+    with _existing_log(args.db) as log:
+        if os.path.exists(args.out) and os.path.samefile(args.out, log.path):
+            raise UserError(f"-o {args.out} is the lab log itself: writing the export there would replace it; "
+                            "choose another output path")
+        rows = log.export_rows(args.series)
+    if args.json:
+        text = json.dumps([{k: (_export_value(v) if k != "foam" else v) for k, v in r.items()} for r in rows],
+                          indent=1, allow_nan=False) + "\n"
+    else:
+        foam_keys = sorted({k for r in rows for k in (r["foam"] or {})}, key=lambda k: (k != "foam", k))
+        fh = io.StringIO(newline="")
+        w = csv.writer(fh)
+        w.writerow([*EXPORT_COLUMNS, *("foam" if k == "foam" else f"foam_{k}" for k in foam_keys)])
+        for r in rows:
+            w.writerow([_export_cell(r[c]) for c in EXPORT_COLUMNS]
+                       + [_export_cell((r["foam"] or {}).get(k)) for k in foam_keys])
+        text = fh.getvalue()
+    with atomic_output(args.out, "w", newline="", encoding="utf-8") as out:
+        out.write(text)
+    print(json.dumps({"tests": len(rows), "out": str(args.out)}))
+    return 0
+
+
 def add_commands(sub) -> None:
     """Add ``specimen`` and ``lab`` to the main CLI's subparsers."""
     from slicer import specimens
@@ -636,7 +709,7 @@ def add_commands(sub) -> None:
     sp.set_defaults(func=cmd_specimen)
 
     lab = sub.add_parser("lab", help="tensile-test lab log: import exports, fit moduli, report series")
-    lsub = lab.add_subparsers(dest="lab_command", metavar="{import,fit,report,specimens,delete}")
+    lsub = lab.add_subparsers(dest="lab_command", metavar="{import,fit,report,specimens,delete,export}")
     lsub.required = True
     im = lsub.add_parser("import", help="import a test-machine CSV export for a specimen")
     im.add_argument("file")
@@ -677,3 +750,12 @@ def add_commands(sub) -> None:
     dl.add_argument("tests", type=int, nargs="+", metavar="TEST", help="test id (the report's tests.csv lists them)")
     dl.add_argument("--db", help=_db_help())
     dl.set_defaults(func=cmd_delete)
+
+    ex = lsub.add_parser("export", help="every test with its specimen, foam and fit: one CSV (or JSON) file",
+                         description="Write every test of the lab log, one row each, with its print job, specimen, "
+                                     "foam parameters and fields, and latest fit, for a paper's tables.")
+    ex.add_argument("-o", "--out", required=True, metavar="FILE", help="FILE.csv (with --json, FILE.json)")
+    ex.add_argument("--json", action="store_true", help="a JSON array (the foam as its stored object), not CSV")
+    ex.add_argument("--series", metavar="NAME", help="only this series' tests")
+    ex.add_argument("--db", help=_db_help())
+    ex.set_defaults(func=cmd_export)

@@ -479,6 +479,12 @@ class MarlinProtocol:
             self._fatal("halted", f"printer halted: {text}")
         elif "printer locked" in low:
             self._on_locked(text, now)
+        elif low.startswith("error") and self.state == "asking" and "line number" in low:
+            # the refusal that the resume's probe asks for (``N2000000000 M105``, :meth:`_ask`:
+            # ``Error:Line Number is not Last Line Number+1, Last Line: k``, then ``Resend``): the
+            # printer's answer, no error of it, so the job's error count stays that of the job
+            self._progress(now)
+            self._emit(Notice("connect", f"the printer refused the probe, as asked: {text}"))
         elif low.startswith("error"):
             self._progress(now)
             self.errors += 1

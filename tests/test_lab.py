@@ -70,6 +70,7 @@ def test_imports_fits_and_report(series, capsys, tmp_path):
     with JobLog(db) as jl:
         job = jl.start(file_path=s2["gcode_path"], file_sha256=s2["gcode_sha256"], port="/dev/null", baud=115200,
                        lines_total=10, foam={})
+        jl.finish(job, "done", "all lines confirmed", lines_confirmed=10, last_line=12)
     files = []
     for i, (who, fmt, label) in enumerate([(["--specimen", "S1"], "bluehill", "S1"),
                                            (["--specimen", "sweep/S1"], "mts", "S1"),
@@ -89,6 +90,9 @@ def test_imports_fits_and_report(series, capsys, tmp_path):
         res = json.loads(out)
         assert res["specimen"] == f"sweep/{label}"
         assert res["modulus_mpa"] == pytest.approx(TRUTH[label], rel=0.01)
+        assert res["job"] == (job if who[0] == "--job" else None)
+        # S1 was never printed: a note (not an error); S2's print finished
+        assert ("no print of sweep/S1's G-code" in err) == (label == "S1") and err.count("\n") == (label == "S1")
         files.append(res["test"])
     with LabLog(db) as log:
         assert log.conn.execute("SELECT specimen_id FROM lab_prints WHERE job_id=?", (job,)).fetchone()[0] == s2["id"]
@@ -113,6 +117,11 @@ def test_imports_fits_and_report(series, capsys, tmp_path):
     from PIL import Image
 
     assert Image.open(rep / "sweep-curves.png").size == (900, 600)
+    # the tests table names the print job of the test imported with --job, none for the others
+    tests = list(csv.DictReader((rep / "sweep-tests.csv").read_text().splitlines()))
+    assert [r["job"] for r in tests] == ["", "", "", str(job), ""] and [r["test"] for r in tests] == [
+        str(t) for t in files]
+    assert "| test | job | label |" in md and f"| {files[3]} | {job} | sweep/S2 |" in md
 
 
 BAD = {
@@ -257,7 +266,7 @@ def test_migration_2_applies_to_a_version_1_database(tmp_path):
     c.commit()
     c.close()
     conn = dbmod.connect(p)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == len(dbmod.MIGRATIONS)
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert {"lab_specimens", "lab_prints", "lab_tests", "lab_fits", "lab_predictions", "print_jobs"} <= tables
     conn.close()
@@ -473,11 +482,259 @@ def test_a_test_on_the_wrong_specimen_is_deleted_and_imported_again(fix_db, caps
         assert "nothing deleted" in err and _state(db) == before
     rc, out, err = _run(capsys, "lab", "delete", str(tid), "--db", str(db))
     assert rc == 0, err
-    assert json.loads(out) == {"deleted": tid, "specimen": "fix/S1", "source": str(p.resolve()), "fits": 2}
+    assert json.loads(out) == {"deleted": tid, "specimen": "fix/S1", "job": None, "source": str(p.resolve()),
+                               "fits": 2}
     assert _count(db, "lab_tests") == 0 and _count(db, "lab_fits") == 0
     rc, out, err = _run(capsys, "lab", "import", str(p), "--specimen", "fix/S2", "--db", str(db))
     assert rc == 0, err
     assert json.loads(out)["specimen"] == "fix/S2"
+    # the freed id is never given again (AUTOINCREMENT, migration 3): the correction run twice
+    # deletes nothing, where it used to delete the good test that had taken id tid
+    assert json.loads(out)["test"] == tid + 1
+    with LabLog(db) as log:
+        assert log.latest_fit(tid + 1)["id"] > 2                 # nor a fit's id (test tid had fits 1, 2)
+    before = _state(db)
+    rc, out, err = _run(capsys, "lab", "delete", str(tid), "--db", str(db))
+    assert rc == 2 and out == "" and f"no test {tid} in the lab log" in err and _state(db) == before
+
+
+def test_a_schema_2_lab_log_upgrades_in_place_keeping_its_rows_and_ids(tmp_path, capsys, monkeypatch):
+    """A lab log written by this code at schema 2 (migrations 1 and 2 alone): tests 1 and 3 (2 was
+    deleted) with fits. Migrations 3 (AUTOINCREMENT ids) and 4 (lab_tests.job_id) bring it up to date
+    in place: every row kept with its id, the foreign keys and indexes kept, the sequence at the
+    highest id, so that once test 3 is deleted the next import is test 4, not 3 again."""
+    from printer import db as dbmod
+
+    db = tmp_path / "old.sqlite"
+    monkeypatch.setattr(dbmod, "MIGRATIONS", dbmod.MIGRATIONS[:2])
+    with LabLog(db, write=True) as log:
+        log.add_specimens([{"label": "old/S1", "short_label": "S1", "series": "old", "kind": "iso527-1ba",
+                            "test_mode": "tension", "gauge_length_mm": GAUGE, "width_mm": 5.0, "thickness_mm": 2.0,
+                            "area_mm2": AREA, "foam": {"foam": "cone", "mu": 0.4}, "series_param": None,
+                            "series_value": None, "gcode_path": None, "gcode_sha256": None, "stl_path": None}])
+        assert log.conn.execute("PRAGMA user_version").fetchone()[0] == 2
+        data = json.dumps({"time": [0, 1, 2], "extension": [0, 0.1, 0.2], "force": [0, 10, 20]})
+        for i in (1, 2, 3):             # as the old import wrote them (no job_id column)
+            log.conn.execute("INSERT INTO lab_tests (specimen_id, source_path, source_sha256, format, imported_at,"
+                             " columns, meta, n_points, data) VALUES (1, ?, ?, 'generic', ?, '{}', '{}', 3, ?)",
+                             (f"/lab/r{i}.csv", f"{i}" * 64, 1000.0 + i, data))
+            for j in range(2):
+                log.conn.execute("INSERT INTO lab_fits (test_id, method, modulus_mpa, intercept_mpa, strain_lo,"
+                                 " strain_hi, n_points, r2, rms_mpa, fitted_at) VALUES (?, 'auto', ?, 0, 0, 0.01,"
+                                 " 3, 1, 0, ?)", (i, 900.0 + 10 * i + j, 2000.0 + i))
+        log.conn.execute("DELETE FROM lab_fits WHERE test_id=2")
+        log.conn.execute("DELETE FROM lab_tests WHERE id=2")
+    old = sqlite3.connect(db)
+    tests_before = old.execute("SELECT * FROM lab_tests ORDER BY id").fetchall()
+    fits_before = old.execute("SELECT * FROM lab_fits ORDER BY id").fetchall()
+    old.close()
+    assert [t[0] for t in tests_before] == [1, 3] and [f[0] for f in fits_before] == [1, 2, 5, 6]
+    monkeypatch.undo()
+
+    rc, out, err = _run(capsys, "lab", "specimens", "--db", str(db))          # opening it upgrades it
+    assert rc == 0 and "old/S1" in out and "2 tests" in out, err
+    c = sqlite3.connect(db)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(dbmod.MIGRATIONS) == 4
+    assert [t[:-1] for t in c.execute("SELECT * FROM lab_tests ORDER BY id")] == tests_before     # job_id last
+    assert [t[-1] for t in c.execute("SELECT * FROM lab_tests")] == [None, None]
+    assert c.execute("SELECT * FROM lab_fits ORDER BY id").fetchall() == fits_before
+    assert dict(c.execute("SELECT name, seq FROM sqlite_sequence")) == {"lab_tests": 3, "lab_fits": 6}
+    for table in ("lab_tests", "lab_fits"):
+        assert "AUTOINCREMENT" in c.execute("SELECT sql FROM sqlite_master WHERE name=?", (table,)).fetchone()[0]
+    assert {(r[2], r[3], r[4]) for r in c.execute("PRAGMA foreign_key_list(lab_fits)")} == {("lab_tests", "test_id",
+                                                                                              "id")}
+    assert {(r[2], r[3]) for r in c.execute("PRAGMA foreign_key_list(lab_tests)")} == {
+        ("lab_specimens", "specimen_id"), ("print_jobs", "job_id")}
+    indexes = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type='index'")}
+    assert {"lab_tests_specimen", "lab_fits_test", "lab_tests_job"} <= indexes
+    assert c.execute("PRAGMA foreign_key_check").fetchall() == []
+    c.close()
+    rc, out, err = _run(capsys, "lab", "delete", "3", "--db", str(db))
+    assert rc == 0 and json.loads(out)["deleted"] == 3, err
+    t, ext, force = sx.curve(E=1000.0, gauge=GAUGE, area=AREA, seed=77)
+    rc, out, err = _run(capsys, "lab", "import", str(sx.mts(tmp_path / "new.csv", t, ext, force)),
+                        "--specimen", "old/S1", "--db", str(db))
+    assert rc == 0 and json.loads(out)["test"] == 4, err                       # not 3 again
+    with LabLog(db) as log:
+        assert log.latest_fit(4)["id"] == 7
+
+
+@pytest.fixture(scope="module")
+def thin_template(tmp_path_factory):
+    """A lab log with the series thin (two 0.4 mm thick 1BA specimens, cell 2 and 3, their mu graded
+    along x): quick to print on the emulator."""
+    d = tmp_path_factory.mktemp("thin")
+    db = d / "lab.sqlite"
+    assert main(["specimen", "iso527-1ba", "--thickness", "0.4", "--series", "cell=2:3:2", "--name", "thin",
+                 "--field", "mu=linear from=0,0,0 to=75,0,0 values=0.4,0.8", "-o", str(d / "out"),
+                 "--db", str(db), "-q"]) == 0
+    return db
+
+
+@pytest.fixture
+def thin_db(thin_template, tmp_path):
+    """A fresh copy of thin_template's log, and of its G-code (the tests print and edit it)."""
+    db = tmp_path / "lab.sqlite"
+    src, dst = sqlite3.connect(thin_template), sqlite3.connect(db)
+    src.backup(dst)
+    src.close()
+    dst.close()
+    with LabLog(db, write=True) as log:
+        for s in log.specimens("thin"):
+            g = tmp_path / Path(s["gcode_path"]).name
+            g.write_bytes(Path(s["gcode_path"]).read_bytes())
+            log.conn.execute("UPDATE lab_specimens SET gcode_path=? WHERE id=?", (str(g), s["id"]))
+    return db
+
+
+def _print(db, gcode, emu, resume_of=None):
+    """Print ``gcode`` (or resume job ``resume_of``) on the emulator, logged in ``db``: the job's row."""
+    from printer.job import PrintJob
+    from printer.protocol import Config
+
+    with JobLog(db) as jl:
+        r = PrintJob(str(gcode) if gcode else None, emu.port, 500_000, log=jl, resume_of=resume_of,
+                     config=Config(connect_timeout=0.5, response_timeout=0.5)).run()
+        return jl.get(r.job_id)
+
+
+def _export(tmp_path, name, seed, E=1000.0):
+    t, ext, force = sx.curve(E=E, gauge=GAUGE, area=5.0 * 0.4, seed=seed)
+    return str(sx.mts(tmp_path / name, t, ext, force))
+
+
+def test_import_by_a_job_that_did_not_print_the_specimen_whole_is_refused(thin_db, capsys, tmp_path):
+    """A job reset mid-print, or cancelled before any line went out, did not print the specimen the
+    log describes: --job refuses it in one line naming the outcome and where it stopped, and how to
+    import regardless; nothing is stored. Once a resume of it finished, the part is whole and --job
+    takes the old job too; the test keeps the job given."""
+    from marlin_emulator import EmulatorProcess, Faults
+
+    db = thin_db
+    with LabLog(db) as log:
+        s1 = log.specimen(label="thin/S1")
+    with EmulatorProcess(baud=500_000, faults=Faults(reset_at=300), heat_rate=5000.0) as emu:
+        first = _print(db, s1["gcode_path"], emu)
+        assert first["outcome"] == "reset" and 0 < first["lines_confirmed"] < first["lines_total"]
+        with JobLog(db) as jl:                # as print logs a SIGTERM while connecting
+            cancelled = jl.start(file_path=s1["gcode_path"], file_sha256=s1["gcode_sha256"], port=emu.port,
+                                 baud=500_000, lines_total=first["lines_total"], foam={})
+            jl.finish(cancelled, "cancelled", "cancelled by SIGTERM while connecting: no line of the file was sent")
+        before = _state(db)
+        for job, why in ((first["id"], (f"(reset: stopped after file line {first['last_line']}, "
+                                        f"{first['lines_confirmed']} of the file's {first['lines_total']} commands "
+                                        "confirmed)")),
+                         (cancelled, "(cancelled: no line of the file was confirmed)")):
+            rc, out, err = _run(capsys, "lab", "import", _export(tmp_path, f"r{job}.csv", 90 + job), "--job", str(job),
+                                "--db", str(db))
+            assert rc == 2 and out == "" and err.count("\n") == 1, err
+            assert f"print job {job} in {db} did not finish {why}" in err
+            assert "specimen thin/S1 is not whole; nothing stored" in err and "--specimen thin/S1" in err
+            assert _state(db) == before
+        second = _print(db, None, emu, resume_of=first["id"])
+    assert second["outcome"] == "done", second["message"]
+    for i, job in enumerate((first["id"], second["id"])):      # finished by its resume: whole
+        rc, out, err = _run(capsys, "lab", "import", _export(tmp_path, f"ok{i}.csv", 95 + i), "--job", str(job),
+                            "--db", str(db))
+        assert rc == 0 and err == "", err
+        res = json.loads(out)
+        assert res["specimen"] == "thin/S1" and res["job"] == job
+        with LabLog(db) as log:
+            assert log.conn.execute("SELECT job_id FROM lab_tests WHERE id=?", (res["test"],)).fetchone()[0] == job
+    rc, out, err = _run(capsys, "lab", "import", _export(tmp_path, "r.csv", 97), "--specimen", "thin/S1",
+                        "--db", str(db))
+    assert rc == 0 and err == "" and json.loads(out)["job"] is None, err     # printed whole: no note
+
+
+def test_an_edited_specimen_printed_says_so_and_a_specimen_never_printed_is_noted(thin_db, capsys, tmp_path):
+    """S1's G-code edited after 'foamslicer specimen' (a temperature), then printed: --job names the
+    specimen its header names and says the file differs from what was written, naming the database,
+    rather than that no such specimen exists. --specimen imports it with a note that no print of the
+    registered G-code is on record."""
+    import re
+
+    from marlin_emulator import EmulatorProcess
+
+    db = thin_db
+    with LabLog(db) as log:
+        s1 = log.specimen(label="thin/S1")
+    g = Path(s1["gcode_path"])
+    text, n = re.subn(r"^M104 S(\d+)$", lambda m: f"M104 S{int(m.group(1)) - 5}", g.read_text(), count=1,
+                      flags=re.MULTILINE)
+    assert n == 1
+    g.write_text(text)                                     # edited in place, the same path
+    with EmulatorProcess(baud=500_000, heat_rate=5000.0) as emu:
+        job = _print(db, g, emu)
+    assert job["outcome"] == "done" and job["file_sha256"] != s1["gcode_sha256"]
+    before = _state(db)
+    rc, out, err = _run(capsys, "lab", "import", _export(tmp_path, "a.csv", 60), "--job", str(job["id"]),
+                        "--db", str(db))
+    assert rc == 2 and out == "" and err.count("\n") == 1 and _state(db) == before
+    assert (f"print job {job['id']} printed {g}, whose header names specimen thin/S1 of the lab log {db}, but "
+            "whose contents differ from what 'foamslicer specimen' wrote") in err
+    assert f"{job['file_sha256'][:12]} against {s1['gcode_sha256'][:12]}: edited since" in err
+    assert "--specimen thin/S1" in err and "write specimens with" not in err
+    rc, out, err = _run(capsys, "lab", "import", _export(tmp_path, "a.csv", 60), "--specimen", "thin/S1",
+                        "--db", str(db))
+    assert rc == 0 and json.loads(out)["specimen"] == "thin/S1"
+    assert err.count("\n") == 1 and err.startswith("foamslicer: note: no print of thin/S1's G-code")
+    assert f"is on record in {db}" in err
+
+
+def test_export_writes_every_test_with_its_job_specimen_foam_and_fit(thin_db, capsys, tmp_path):
+    """lab export: one row per test with its job, specimen, swept value, the foam's parameters and
+    fields as stored, gauge length, area, the latest fit's modulus and window (the figures as stored,
+    unrounded), the strain source and the source file; CSV or --json, written whole. A bad output
+    name is one line, exit 2, writing nothing."""
+    db = thin_db
+    with LabLog(db) as log:
+        _, s2 = log.specimens("thin")
+    with JobLog(db) as jl:
+        job = jl.start(file_path=s2["gcode_path"], file_sha256=s2["gcode_sha256"], port="/dev/null", baud=115200,
+                       lines_total=10, foam={})
+        jl.finish(job, "done", "all lines confirmed", lines_confirmed=10, last_line=10)
+    a, b = _export(tmp_path, "a.csv", 61), _export(tmp_path, "b.csv", 62, E=1200.0)
+    assert _run(capsys, "lab", "import", a, "--specimen", "thin/S1", "--no-fit", "--db", str(db))[0] == 0
+    assert _run(capsys, "lab", "import", b, "--job", str(job), "--db", str(db))[0] == 0
+    assert _run(capsys, "lab", "fit", "--test", "2", "--strain", "0.006:0.016", "--db", str(db))[0] == 0
+    rc, out, err = _run(capsys, "lab", "export", "-o", str(tmp_path / "all.csv"), "--db", str(db))
+    assert rc == 0 and json.loads(out) == {"tests": 2, "out": str(tmp_path / "all.csv")}, err
+    rows = list(csv.DictReader((tmp_path / "all.csv").read_text().splitlines()))
+    with LabLog(db) as log:
+        fit = log.latest_fit(2)
+    foam2 = json.loads(s2["foam"])
+    assert "field mu" in foam2 and foam2["cell"] == 3.0
+    r1, r2 = rows
+    assert (r1["test"], r1["job"], r1["specimen"], r1["modulus_mpa"], r1["fits"]) == ("1", "", "thin/S1", "", "0")
+    assert (r2["test"], r2["job"], r2["specimen"], r2["series"], r2["kind"]) == ("2", str(job), "thin/S2", "thin",
+                                                                                   "iso527-1ba")
+    assert (r2["series_param"], float(r2["series_value"]), float(r2["gauge_length_mm"]), float(r2["area_mm2"])) == (
+        "cell", 3.0, GAUGE, 2.0)
+    assert float(r2["modulus_mpa"]) == fit["modulus_mpa"] and r2["method"] == "strain" and r2["fits"] == "2"
+    assert (float(r2["strain_lo"]), float(r2["strain_hi"])) == (fit["strain_lo"], fit["strain_hi"])
+    assert r2["strain_from"] == "extension" and r2["source"] == str(Path(b).resolve())
+    assert r2["foam"] == foam2["foam"] and r2["foam_field mu"] == foam2["field mu"]
+    assert {k[len("foam_"):]: v for k, v in r2.items() if k.startswith("foam_")} == {
+        k: v if isinstance(v, str) else json.dumps(v) for k, v in foam2.items() if k != "foam"}
+    rc, out, err = _run(capsys, "lab", "export", "-o", str(tmp_path / "all.json"), "--json", "--db", str(db))
+    assert rc == 0, err
+    js = json.loads((tmp_path / "all.json").read_text())
+    assert [r["test"] for r in js] == [1, 2] and js[1]["job"] == job and js[0]["job"] is None
+    assert js[1]["foam"] == foam2 and js[1]["modulus_mpa"] == fit["modulus_mpa"] and js[0]["modulus_mpa"] is None
+    assert {k for k in js[0]} == {*__import__("printer.labcli", fromlist=["x"]).EXPORT_COLUMNS, "foam"}
+    # bad outputs: one line, exit 2, nothing written; an old export is left as it was
+    old = (tmp_path / "all.csv").read_bytes()
+    before = _state(db)
+    for argv, msg in ((["-o", str(tmp_path / "all.txt")], "name it .csv"),
+                      (["-o", str(tmp_path / "all.csv"), "--json"], "name it .json"),
+                      (["-o", str(tmp_path / "none" / "all.csv")], "does not exist"),
+                      (["-o", str(tmp_path / "all.csv"), "--series", "nope"], "no series nope")):
+        rc, out, err = _run(capsys, "lab", "export", *argv, "--db", str(db))
+        assert rc == 2 and out == "" and err.count("\n") == 1 and msg in err, err
+    assert (tmp_path / "all.csv").read_bytes() == old and _state(db) == before
+    assert not (tmp_path / "all.txt").exists() and not list(tmp_path.glob(".foamslicer-*"))
+    rc, out, err = _run(capsys, "lab", "export", "-o", str(tmp_path / "s1.csv"), "--series", "thin", "--db", str(db))
+    assert rc == 0 and json.loads(out)["tests"] == 2, err
 
 
 def test_report_counts_unfitted_tests_and_leaves_one_tests_spread_empty(fix_db, capsys, tmp_path):

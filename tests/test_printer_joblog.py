@@ -132,6 +132,31 @@ def test_a_migration_applied_twice_creates_nothing_twice(tmp_path):
     c.close()
 
 
+def test_the_lab_migrations_applied_again_keep_every_row(tmp_path):
+    """Migration 3 (a function: lab_tests and lab_fits remade with AUTOINCREMENT) and 4 (ALTER TABLE
+    ... ADD COLUMN job_id) applied to a database that has them already change nothing: the remade
+    tables are left alone (else a test's job_id would be lost) and the column that is there is not
+    added again (SQLite would refuse it: duplicate column name)."""
+    path = tmp_path / "f.sqlite"
+    c = db.connect(path)
+    with JobLog(path) as jobs:
+        jid = jobs.start(file_path="/x/a.gcode", file_sha256="ab" * 32, port="/dev/null", baud=115200,
+                         lines_total=1, foam={})
+    c.execute("INSERT INTO lab_specimens (label, short_label, series, kind, test_mode, gauge_length_mm, width_mm,"
+              " thickness_mm, area_mm2, created_at) VALUES ('s/S1', 'S1', 's', 'k', 'tension', 25, 5, 2, 10, 0)")
+    c.execute("INSERT INTO lab_tests (id, specimen_id, source_path, source_sha256, format, imported_at, columns,"
+              " meta, n_points, data, job_id) VALUES (7, 1, '/r.csv', 'cd', 'mts', 0, '{}', '{}', 0, '{}', ?)", (jid,))
+    rows = c.execute("SELECT * FROM lab_tests").fetchall()
+    c.execute("PRAGMA user_version = 2")
+    c.close()
+    c = db.connect(path)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == len(db.MIGRATIONS)
+    assert c.execute("SELECT * FROM lab_tests").fetchall() == rows and rows[0]["job_id"] == jid
+    assert c.execute("SELECT seq FROM sqlite_sequence WHERE name='lab_tests'").fetchone()[0] == 7
+    assert c.execute("PRAGMA foreign_keys").fetchone()[0] == 1         # on again after the migrations
+    c.close()
+
+
 def test_jobs_after_counts_the_jobs_on_a_port_of_that_printer(tmp_path):
     log = JobLog(tmp_path / "f.sqlite")
 

@@ -45,6 +45,7 @@ def test_reset_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     assert second.outcome == "done", second.message
     assert row2["resume_of"] == first.job_id and row2["start_line"] == row1["last_line"]
     assert row2["lines_confirmed"] == row2["lines_total"]
+    assert row2["errors"] == 0                  # the reset printer's refusal of the probe was asked for
     assert job_moves(res["executed"], moves) == moves          # none twice, none lost
     after = res["executed"][res["executed"].index("M110 N0", 10):]
     assert "M109 T0 S200" in after and "M190 S60" in after and "G28 X Y" in after
@@ -125,6 +126,11 @@ def test_disconnect_mid_job_stops_it_and_resume_completes_it_once(tmp_path):
     assert row2["start_line"] > row1["last_line"]
     assert not any(c.startswith(("G92", "G28 X Y", "M110")) for c in
                    res["executed"][res["executed"].index("M115", 10):])
+    # the printer's refusal of the probe (N2000000000 M105) was asked for: no error of the job's
+    assert row2["errors"] == 0
+    transcript = Path(row2["transcript"]).read_text()
+    assert "< Error:Line Number is not Last Line Number+1" in transcript
+    assert "the printer refused the probe, as asked" in transcript and "# error:" not in transcript
 
 
 def test_disconnect_then_a_reset_board_resumes_from_the_log(tmp_path):
