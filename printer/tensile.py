@@ -282,15 +282,16 @@ def _delimiter(lines: list[str]) -> str:
 
 def _unit_factor(role: str, unit: str, where: str) -> float:
     """The factor of a unit as written ('MN' is 1e6 N, 'mN' 1e-3 N), else of the one unit it differs
-    from in case alone ('KN', 'MPA', 'Sec'), but for an 'm' that would be an 'M' or the reverse in a
-    unit of mixed case ('mPa' is no MPa: a millipascal is no stress a test machine reads); a unit
+    from in case alone ('KN', 'MPA', 'Sec', a capitalised 'Min' or 'Mm'), but for an 'm' that would be
+    an 'M' or the reverse in a unit of mixed case ('mPa' is no MPa: a millipascal is no stress a test
+    machine reads); a unit
     two could be ('mn': MN or mN) is refused (UserError), as is an unknown one."""
     u = unit.strip().strip("()[]").strip().replace(" ", "")
     table = _UNITS[role]
     if u in table:
         return table[u]
     near = [k for k in table if k.lower() == u.lower()
-            and (u.isupper() or u.islower() or k[:1] == u[:1] or k[:1].lower() != "m")]
+            and (u.isupper() or u.islower() or u.istitle() or k[:1] == u[:1] or k[:1].lower() != "m")]
     if len(near) > 1:
         raise UserError(f"{where}: unit '{unit}' of the {role} column may be {' or '.join(near)}; "
                         "write it in its case")

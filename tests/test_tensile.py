@@ -482,6 +482,14 @@ def test_force_units_are_read_in_their_case(unit, factor):
     assert tensile._unit_factor("force", unit, "w") == factor
 
 
+@pytest.mark.parametrize("role, unit, factor", [("time", "Min", 60.0), ("extension", "Mm", 1.0),
+                                                ("stress", "Mpa", 1.0), ("time", "Sec", 1.0)])
+def test_a_capitalised_unit_is_read_as_the_word_it_capitalises(role, unit, factor):
+    """'Min' (minutes) and 'Mm' (millimetres) as a header capitalises them were refused with the
+    rule that keeps 'mPa' from being read as MPa."""
+    assert tensile._unit_factor(role, unit, "w") == factor
+
+
 @pytest.mark.parametrize("role, unit, words", [("force", "mn", "may be MN or mN"),
                                                ("stress", "mPa", "is not a unit of stress")])
 def test_a_unit_that_case_leaves_open_or_no_test_reads_is_refused(role, unit, words):
