@@ -252,13 +252,13 @@ def cmd_foam_preview(args) -> int:
     import shapely
 
     from .conefoam import clip_polylines
-    from .preview import ramp, render_layer
+    from .preview import png_output, ramp, render_layer
 
-    output_named(args.out, (".png",), "the picture is written as PNG")
+    png_output(args.out, "layer.png")
     if len(parse_z(args.z)) != 1:
         raise UserError("--z: preview draws one layer; give one height, e.g. --z 10")
     foam, box, (z,) = checked_foam(args)
-    title = f"{foam.name} z={z:g} mm"
+    title = f"{foam.name} z={z:g} mm, x {box[0]:g}..{box[2]:g} y {box[1]:g}..{box[3]:g} mm"
     if args.color_by != "none" and not hasattr(foam, "parameter"):
         raise UserError(f"--color-by {args.color_by}: the {foam.name} foam has no such parameter "
                         "(--color-by colours a graph foam's beams: --foam knearest)")
@@ -279,8 +279,12 @@ def cmd_foam_preview(args) -> int:
             vals = [foam.parameter(args.color_by, m) for m in mids] if paths else []
             lo = min((v.min() for v in vals), default=0.0)
             hi = max((v.max() for v in vals), default=1.0)
-            colors = [ramp(v, lo, hi) for v in vals]
-            title += f", {args.color_by} {lo:.3g} (blue) .. {hi:.3g} (red)"
+            if hi > lo:
+                colors = [ramp(v, lo, hi) for v in vals]
+                title += f", {args.color_by} {lo:.3g} (purple) .. {hi:.3g} (yellow)"
+            else:                       # one value: no ramp to read it on (the paths stay black)
+                colors = None
+                title += f", {args.color_by} = {lo:.3g} everywhere"
         render_layer(args.out, None, box, paths, title=title, segment_colors=colors)
     if not args.quiet:
         print(f"wrote {args.out}: {len(paths)} paths at z={z:g}", file=sys.stderr)

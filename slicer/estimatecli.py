@@ -13,7 +13,8 @@ is. The report: the total, what the file says of its own time, the time per
 per layer, ``--json`` writes it all as one JSON object for scripts (a list of them for several
 files; strict JSON: a figure that is no finite number, which would be the estimator's bug, stops the
 command with an error instead of being written as ``Infinity`` or ``NaN``), ``--plot`` draws each
-layer's time as a bar coloured by feature (the colours of ``foamslicer preview``). Several files are
+layer's time as a bar coloured by feature (the colours of ``foamslicer preview``), after one for the
+time before layer 0 (a Cura raft's layers are numbered below 0). Several files are
 each reported, then compared with the first. A reader that stops early (``| head``) ends the
 command quietly, as it ends ``cat`` (exit status 141).
 """
@@ -267,25 +268,32 @@ def text_report(rep: Report, layers: bool = False) -> str:
 
 
 def render_plot(rep: Report, out: str, width: int = 900, height: int = 420) -> None:
-    """A PNG of each layer's estimated time, a bar per layer stacked by kind of feature."""
+    """A PNG of each layer's estimated time, a bar per layer stacked by kind of feature, and first a
+    bar ``<0`` for the time before layer 0 where there is any (the start G-code, and a Cura raft's
+    layers, numbered below 0, which the estimate's layers leave out: most of a raft print's time), so
+    that the bars add up to the total in the title."""
     from PIL import Image, ImageDraw
 
     from .gcodeview import COLORS
-    from .preview import save_png
+    from .preview import nice_step, save_png
 
     n = len(rep.per_layer_s)
     if n == 0:
         raise UserError(f"--plot: {rep.path} has no layer markers (;LAYER:, ;LAYER_CHANGE) to plot by")
+    pre = 1 if rep.total_s - sum(rep.per_layer_s) >= 0.5 else 0       # (as text_report says it: 0.5 s)
     kinds: dict[str, list[float]] = {}
-    for f, secs in rep.per_layer_feature_s.items():
-        col = kinds.setdefault(rep.feature_kinds.get(f, "other"), [0.0] * n)
-        for i, s in enumerate(secs[:n]):
-            col[i] += s
+    for f, secs in rep.per_feature_s.items():
+        col = kinds.setdefault(rep.feature_kinds.get(f, "other"), [0.0] * (pre + n))
+        layered = rep.per_layer_feature_s.get(f, [])[:n]
+        for i, s in enumerate(layered):
+            col[pre + i] += s
+        if pre:
+            col[0] += secs - sum(layered)
     order = [k for k in COLORS if k in kinds]
     left, right, top, bottom = 64, 16, 28, 58
     pw, ph = width - left - right, height - top - bottom
-    peak = max(rep.per_layer_s) or 1.0
-    step = _nice_step(peak / 5)
+    peak = max(sum(col[i] for col in kinds.values()) for i in range(pre + n)) or 1.0
+    step = nice_step(peak / 5)
     ymax = step * math.ceil(peak / step)
     img = Image.new("RGB", (width, height), (255, 255, 255))
     d = ImageDraw.Draw(img)
@@ -295,8 +303,8 @@ def render_plot(rep: Report, out: str, width: int = 900, height: int = 420) -> N
         y = top + ph - ph * k * step / ymax
         d.line([(left, y), (left + pw, y)], fill=(225, 225, 225))
         d.text((4, y - 6), f"{k * step:g}", fill=(0, 0, 0))
-    bar = pw / n
-    for i in range(n):
+    bar = pw / (pre + n)
+    for i in range(pre + n):
         x0, x1 = left + i * bar, left + (i + 1) * bar - (1 if bar >= 3 else 0)
         y = top + ph
         for kind in order:
@@ -305,26 +313,19 @@ def render_plot(rep: Report, out: str, width: int = 900, height: int = 420) -> N
                 d.rectangle([x0, y - h, max(x0, x1), y], fill=COLORS[kind])
                 y -= h
     d.line([(left, top), (left, top + ph), (left + pw, top + ph)], fill=(0, 0, 0))
-    tick = max(1, int(_nice_step(n / 8)))
-    for i in range(0, n, tick):
+    tick = max(1, int(nice_step(n / 8)))
+    labels = [(pre + k, str(k)) for k in range(0, n, tick) if not pre or (k + 1) * bar >= 20]   # (clear of <0)
+    for i, label in [(0, "<0")] * pre + labels:
         x = left + (i + 0.5) * bar
         d.line([(x, top + ph), (x, top + ph + 4)], fill=(0, 0, 0))
-        d.text((x - 4 * len(str(i)), top + ph + 6), str(i), fill=(0, 0, 0))
-    d.text((left + pw // 2 - 16, top + ph + 20), "layer", fill=(0, 0, 0))
+        d.text((x - 4 * len(label), top + ph + 6), label, fill=(0, 0, 0))
+    d.text((left + pw // 2 - 16, top + ph + 20), "layer" + ("  (<0: before layer 0)" if pre else ""), fill=(0, 0, 0))
     x = left
     for kind in order:
         d.rectangle([x, height - 16, x + 12, height - 4], fill=COLORS[kind])
         d.text((x + 16, height - 15), kind, fill=(0, 0, 0))
         x += 24 + 7 * len(kind)
     save_png(img, out)
-
-
-def _nice_step(raw: float) -> float:
-    """1, 2 or 5 times a power of ten, at least raw."""
-    if raw <= 0:
-        return 1.0
-    p = 10.0 ** math.floor(math.log10(raw))
-    return next(m * p for m in (1, 2, 5, 10) if m * p >= raw)
 
 
 def _rounded(v, where: str = "the report"):

@@ -9,9 +9,11 @@ number no printer takes (a position beyond 100 m, ``X1e30``: :data:`slicer.gcode
 refused with the file and line that hold it. foamslicer
 writes its foam as Cura's ``FILL`` (which other viewers know): in a file whose header says
 ``; foamslicer: foam = ...``, FILL is drawn as foam, and so is the sparse infill of a file
-``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. One panel per
-layer, in a grid, all at one scale over the layers' common extent, each titled with its index and
-height, and a legend of every colour below. At most 64 panels, and at most 89 Mpx in all (Pillow's
+``foamslicer postprocess`` changed. Travel moves are thin grey lines on request. Layers go by the
+file's own numbers (a Cura raft's are below 0: ``;LAYER:-6``); an arc back to its start is a full
+circle, as Marlin draws it. One panel per layer, in a grid, all at one scale over the layers' common
+extent, each titled with its number and height and with a scale bar in mm, the file's name on top,
+and a legend of the kinds drawn below. At most 64 panels, and at most 89 Mpx in all (Pillow's
 decompression-bomb limit, past which viewers refuse the PNG): a bigger ``--panel`` times ``--layers``
 is refused before anything is drawn.
 """
@@ -21,20 +23,22 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 
 from .errors import UserError
-from .files import HEAD_BYTES, gcode_input, output_named
+from .files import HEAD_BYTES, gcode_input
 from .gcodeparse import (
     GcodeNumberError,
     Move,
+    _comment,
     arc_geometry,
     feature_class,
     flatten_arc,
     read_moves,
 )
-from .preview import draw_title, save_png, to_pixels
+from .preview import draw_scale, draw_title, png_output, save_png, to_pixels
 
 __all__ = [
     "COLORS",
@@ -48,17 +52,21 @@ __all__ = [
     "survey",
 ]
 
+# Okabe-Ito's colour-blind-safe colours, and Paul Tol's wine, indigo and sand for the three more
+# kinds: under protanopia and deuteranopia (Machado 2009) any two stay at least 17.9 apart in CIELAB
+# (foam/support, deuteranopia; foam/inner wall 51.6, infill/solid infill 24.8), where Tableau's had
+# foam and support the same (0.5) and the infill kinds' blues 5.7 to 12 apart.
 COLORS = {
-    "outer wall": (214, 39, 40),
-    "inner wall": (255, 158, 40),
-    "infill": (31, 119, 180),
-    "solid infill": (148, 103, 189),
-    "bridge": (140, 86, 75),
-    "top/bottom": (227, 119, 194),
-    "skirt/brim": (23, 190, 207),
-    "support": (188, 189, 34),
-    "foam": (0, 200, 0),
-    "other": (90, 90, 90),
+    "outer wall": (213, 94, 0),         # vermillion
+    "inner wall": (230, 159, 0),        # orange
+    "infill": (0, 114, 178),            # blue
+    "solid infill": (86, 180, 233),     # sky blue
+    "bridge": (136, 34, 85),            # wine
+    "top/bottom": (51, 34, 136),        # indigo
+    "skirt/brim": (221, 204, 119),      # sand
+    "support": (204, 121, 167),         # reddish purple
+    "foam": (0, 158, 115),              # bluish green
+    "other": (0, 0, 0),
 }
 TRAVEL_COLOR = (175, 175, 175)
 DEFAULT_WIDTH = 0.45            # mm, where no ;WIDTH: says (or it says no positive number)
@@ -68,7 +76,7 @@ MAX_PANELS = 64
 # a decompression bomb, and one twice as big it refuses to open, so the preview stays at most this.
 MAX_PICTURE_PX = 89_478_485
 _MOTION = frozenset(("G0", "G1", "G2", "G3"))
-_GAP, _TITLE, _LEGEND_ROW = 12, 20, 22
+_GAP, _TITLE, _SCALE, _LEGEND_ROW = 12, 20, 18, 22
 
 
 @dataclass
@@ -76,7 +84,7 @@ class LayerPaths:
     """What one layer draws: polylines in mm with their colour kind (``"travel"`` or a feature kind)
     and width, in file order."""
     index: int
-    z: float | None
+    z: float
     paths: list[tuple[str, float, list[tuple[float, float]]]] = field(default_factory=list)
 
 
@@ -102,20 +110,41 @@ def _text(raw):
         fh.detach()
 
 
-def _moves(fh, path: str):
+class _Lines:
+    """A file's lines on their way to read_moves, noting whether a ``;LAYER:n`` has gone by: a move in
+    layer -1 is one before the first marker (the parser's start: a start G-code's purge line) unless
+    one has, as Cura numbers a raft's layers below 0 (``;LAYER:-6`` .. ``;LAYER:-1``)."""
+
+    def __init__(self, fh):
+        self.fh, self.marker_seen = fh, False
+
+    def __iter__(self):
+        for line in self.fh:
+            if not self.marker_seen:
+                s = line.lstrip()
+                self.marker_seen = s[:1] == ";" and _comment(s[1:], -1, False, "", 0.0)[1]
+            yield line
+
+    def in_marked_layer(self, m: Move) -> bool:
+        """Whether ``m`` is in a layer the file marks (by ``;LAYER:n`` or ``;LAYER_CHANGE``)."""
+        return m.layer != -1 or self.marker_seen
+
+
+def _moves(lines: _Lines, path: str):
     """read_moves of an open file, a number no printer takes (``G1 X1e30``) refused with the file named."""
     try:
-        yield from read_moves(fh)
+        yield from read_moves(lines)
     except GcodeNumberError as exc:
         raise exc.with_path(path) from None
 
 
-def _layered(moves, marked: bool):
-    """``(layer, move)`` for motion moves: by the file's markers, or, when it has none, a new layer
-    at each extrusion that starts at a new height."""
+def _layered(lines: _Lines, path: str, marked: bool):
+    """``(layer, move)`` for motion moves: by the file's markers (its own numbers, a raft's below 0
+    among them), or, when it has none, a new layer at each extrusion that starts at a new height."""
+    moves = _moves(lines, path)
     if marked:
         for m in moves:
-            if m.layer >= 0:
+            if lines.in_marked_layer(m):
                 yield m.layer, m
         return
     layer, z = -1, None
@@ -128,11 +157,12 @@ def _layered(moves, marked: bool):
 
 @dataclass(frozen=True)
 class Survey:
-    """What one pass tells of a file: whether it marks its layers, each layer's height (that of its
-    first extrusion, None for a layer without one), and the feature names that are foam
+    """What one pass tells of a file: whether it marks its layers, each layer's height by its number
+    in the file, in order (that of its first extrusion, or for a layer without one the nozzle's
+    height at its end: the Z it moved to), and the feature names that are foam
     (``postprocess.foam_features``: foamslicer's FILL, or a post-processed file's sparse infill)."""
     marked: bool
-    heights: list[float | None]
+    heights: dict[int, float]
     foam: frozenset[str]
 
 
@@ -141,34 +171,51 @@ def survey(path: str, source=None) -> Survey:
     no moves."""
     from .postprocess import foam_features
 
-    marked: dict[int, float | None] = {}
+    first: dict[int, float] = {}            # a marked layer's first extrusion's height
+    last: dict[int, float] = {}             # where each marked layer leaves the nozzle
     by_z: list[float] = []
     any_move = False
     with _opened(path, source) as raw:
         foam = foam_features(raw.read(HEAD_BYTES).decode("utf-8", "replace"))
         raw.seek(0)
         with _text(raw) as fh:
-            for m in _moves(fh, path):
+            lines = _Lines(fh)
+            for m in _moves(lines, path):
                 any_move = True
                 extrudes = m.kind in _MOTION and m.e > m.e0
-                if m.layer >= 0 and marked.get(m.layer) is None:
-                    marked[m.layer] = m.z if extrudes else None
+                if lines.in_marked_layer(m):
+                    last[m.layer] = m.z
+                    if extrudes:
+                        first.setdefault(m.layer, m.z)
                 if extrudes and (not by_z or by_z[-1] != m.z):
                     by_z.append(m.z)
     if not any_move:
         raise UserError(f"{path}: no G-code moves in it; is it a G-code file?")
-    if marked:
-        return Survey(True, [marked.get(i) for i in range(max(marked) + 1)], foam)
-    return Survey(False, by_z, foam)
+    if last:
+        return Survey(True, {i: first.get(i, last[i]) for i in sorted(last)}, foam)
+    return Survey(False, dict(enumerate(by_z)), foam)
 
 
-def parse_layers(text: str | None, count: int, path: str) -> list[int]:
-    """Layer indices from ``--layers``: ``10,50``, ranges ``10:20`` (inclusive), or None for the
-    first, middle and last layer."""
-    if count == 0:
+def _runs(numbers: list[int]) -> str:
+    """Sorted layer numbers in words: ``-6..-3, 0..19`` (a Cura raft's below 0, then the part's)."""
+    runs: list[list[int]] = []
+    for i in numbers:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(f"{a}" if a == b else f"{a}..{b}" for a, b in runs)
+
+
+def parse_layers(text: str | None, numbers: list[int], path: str) -> list[int]:
+    """Layer numbers from ``--layers``, as the file numbers them (so a Cura raft's, below 0, can be
+    drawn: ``--layers=-6:-3``): ``10,50``, ranges ``10:20`` (inclusive: the file's layers in it), or
+    None for the first, middle and last of ``numbers``, the file's layers in order."""
+    if not numbers:
         raise UserError(f"{path}: no layers with extrusion to draw")
     if text is None:
-        return sorted({0, count // 2, count - 1})
+        return sorted({numbers[0], numbers[len(numbers) // 2], numbers[-1]})
+    have = set(numbers)
     out: list[int] = []
     for part in text.split(","):
         try:
@@ -178,10 +225,10 @@ def parse_layers(text: str | None, count: int, path: str) -> list[int]:
         if len(bounds) > 2 or (len(bounds) == 2 and bounds[1] < bounds[0]):
             raise UserError(f"--layers {text}: a range is FIRST:LAST with FIRST <= LAST, e.g. 10:20")
         for i in bounds:
-            if not 0 <= i < count:
-                raise UserError(f"--layers {text}: layer {i} is out of range; {path} has {count} layers "
-                                f"(0..{count - 1})")
-        out.extend(range(bounds[0], bounds[-1] + 1))
+            if i not in have:
+                raise UserError(f"--layers {text}: layer {i} is out of range; {path} has {len(numbers)} layers "
+                                f"({_runs(numbers)})")
+        out.extend(i for i in numbers if bounds[0] <= i <= bounds[-1])
     out = list(dict.fromkeys(out))
     if len(out) > MAX_PANELS:
         raise UserError(f"--layers {text}: {len(out)} layers is too many for one picture (at most {MAX_PANELS})")
@@ -210,9 +257,10 @@ def read_layers(path: str, wanted: list[int], info: Survey, travel: bool, source
     of one style joined into polylines."""
     layers = {i: LayerPaths(i, info.heights[i]) for i in wanted}
     with _opened(path, source) as raw, _text(raw) as fh:
-        for index, m in _layered(_moves(fh, path), info.marked):
+        for index, m in _layered(_Lines(fh), path, info.marked):
             lp = layers.get(index)
-            if lp is None or m.kind not in _MOTION or (m.x == m.x0 and m.y == m.y0):
+            # A line that goes nowhere in XY draws nothing; an arc back to its start is a full circle.
+            if lp is None or m.kind not in _MOTION or (not m.is_arc and m.x == m.x0 and m.y == m.y0):
                 continue
             if m.e > m.e0:
                 style = "foam" if m.feature in info.foam else feature_class(m.feature)
@@ -256,7 +304,10 @@ def _extent(layers: list[LayerPaths]) -> tuple[float, float, float, float]:
 
 
 def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = "") -> Sheet:
-    """Draw ``layers`` in a grid of panels with a legend and write the PNG to ``out``."""
+    """Draw ``layers`` in a grid of panels and write the PNG to ``out``: ``name`` (the file's) on top,
+    each panel titled with its layer and height and with a scale bar under it (every panel is
+    stretched to ``panel_px``: a 5 mm part and a 200 mm plate would look the same), and a legend of
+    the kinds drawn (a colour no line has would only ask the reader to look for it)."""
     from PIL import Image, ImageDraw
 
     box = _extent(layers)
@@ -265,26 +316,31 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
     cols = math.ceil(math.sqrt(len(layers)))
     rows = math.ceil(len(layers) / cols)
     width = max(cols * (pw + _GAP) + _GAP, 360)
-    legend = list(COLORS.items())
-    if any(style == "travel" for lp in layers for style, _, _ in lp.paths):
+    drawn = {style for lp in layers for style, _, _ in lp.paths}
+    legend = [(k, c) for k, c in COLORS.items() if k in drawn]
+    if "travel" in drawn:
         legend.append(("travel", TRAVEL_COLOR))
     per_row = max(1, (width - _GAP) // 130)
     legend_rows = math.ceil(len(legend) / per_row)
-    height = rows * (ph + _TITLE + _GAP) + _GAP + legend_rows * _LEGEND_ROW + _GAP
+    head = _GAP + _TITLE
+    height = head + rows * (ph + _TITLE + _SCALE + _GAP) + _GAP + legend_rows * _LEGEND_ROW + _GAP
     if width * height > MAX_PICTURE_PX:
         raise UserError(f"--panel {panel_px} with {len(layers)} layers makes a {width}x{height} picture "
                         f"({width * height / 1e6:.0f} Mpx), more than the {MAX_PICTURE_PX / 1e6:.0f} Mpx "
                         f"an image viewer opens: give a smaller --panel or fewer --layers")
     img = Image.new("RGB", (width, height), (255, 255, 255))
     draw = ImageDraw.Draw(img)
+    if name:
+        draw_title(draw, name, (_GAP - 5, _GAP // 2))
     panels = []
     for k, lp in enumerate(layers):
         left = _GAP + (k % cols) * (pw + _GAP)
-        top = _GAP + (k // cols) * (ph + _TITLE + _GAP) + _TITLE
+        top = head + (k // cols) * (ph + _TITLE + _SCALE + _GAP) + _TITLE
         panels.append((lp.index, left, top))
         draw.rectangle([left - 1, top - 1, left + pw, top + ph], fill=(246, 246, 246), outline=(200, 200, 200))
-        z = "?" if lp.z is None else f"{lp.z:g}"
-        draw_title(draw, f"layer {lp.index}  z={z} mm", (left - 1, top - _TITLE))
+        empty = "" if any(style != "travel" for style, _, _ in lp.paths) else "  (no extrusion)"
+        draw_title(draw, f"layer {lp.index}  z={lp.z:g} mm{empty}", (left - 1, top - _TITLE))
+        draw_scale(draw, scale, (left, top + ph + 4), pw)
         for style, w, pts in lp.paths:
             if style != "travel":
                 draw.line(to_pixels(pts, box, scale, (left, top)), fill=COLORS[style],
@@ -302,14 +358,14 @@ def render(out: str, layers: list[LayerPaths], panel_px: int = 500, name: str = 
 
 
 def cmd_preview(args) -> int:
-    output_named(args.out, (".png",), "the picture is written as PNG")
+    png_output(args.out, "preview.png")
     if args.panel < 50 or args.panel > 4000:
         raise UserError(f"--panel {args.panel}: give a panel size from 50 to 4000 pixels")
     with gcode_input(args.gcode) as source:          # one open: a pipe is read once
         info = survey(args.gcode, source)
-        wanted = parse_layers(args.layers, len(info.heights), args.gcode)
+        wanted = parse_layers(args.layers, list(info.heights), args.gcode)
         layers = read_layers(args.gcode, wanted, info, args.travel, source)
-    render(args.out, layers, args.panel)
+    render(args.out, layers, args.panel, os.path.basename(args.gcode))
     if not args.quiet:
         print(f"wrote {args.out}: layers {', '.join(map(str, wanted))} of {len(info.heights)}", file=sys.stderr)
     return 0
@@ -321,8 +377,9 @@ def add_preview_command(sub) -> None:
                         description="Draw layers of a G-code file (any slicer's) side by side, extrusions "
                                     "coloured by feature type.")
     sp.add_argument("gcode", help="the G-code file")
-    sp.add_argument("--layers", help="layer indices and ranges, e.g. 10,50 or 10:20 (default: the first, "
-                                     "middle and last layer)")
+    sp.add_argument("--layers", help="layers as the file numbers them, and ranges, e.g. 10,50 or 10:20; a Cura "
+                                     "raft's are below 0: --layers=-6:-3 (default: the first, middle and last "
+                                     "layer)")
     sp.add_argument("--travel", action="store_true", help="draw travel moves as thin grey lines")
     sp.add_argument("--panel", type=int, default=500, help="size of a layer's panel, pixels (default 500)")
     sp.add_argument("--out", "-o", default="preview.png", help="output PNG (default preview.png)")

@@ -1,11 +1,16 @@
 """Pictures of foam layers: cells colored by site, deposition paths drawn on top (PNG), and the drawing
-helpers the G-code preview (``gcodeview.py``) shares: mm to pixels, panel titles, atomic PNG output."""
+helpers the G-code preview (``gcodeview.py``) and ``estimate --plot`` share: mm to pixels, panel titles,
+scale bars, a picture's output name, atomic PNG output."""
 
 from __future__ import annotations
 
+import math
+import os
+
 import numpy as np
 
-from .files import atomic_output
+from .errors import UserError
+from .files import atomic_output, output_named
 from .sites import hash_u32
 
 
@@ -17,13 +22,24 @@ def cell_colors(keys: np.ndarray) -> np.ndarray:
     return (150 + rgb * (100 / 255)).astype(np.uint8)
 
 
+# viridis (matplotlib's) at 0, 1/4, 1/2, 3/4 and 1: dark purple to yellow, its lightness rising all
+# the way, so that it reads the same to the colour-blind (no red/green ends) and in grey.
+_VIRIDIS = np.array([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)], dtype=np.float64)
+
+
 def ramp(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """RGB (uint8) from blue (lo) through green to red (hi), for coloring paths by a parameter."""
+    """RGB (uint8) from dark purple (lo) through teal to yellow (hi), for coloring paths by a parameter."""
     t = np.clip((np.asarray(values, dtype=np.float64) - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
-    r = np.clip(2.0 * t - 0.5, 0, 1)
-    g = 1.0 - np.abs(2.0 * t - 1.0)
-    b = np.clip(1.5 - 2.0 * t, 0, 1)
-    return (np.stack([r, g, b], axis=-1) * 220).astype(np.uint8)
+    at = np.linspace(0.0, 1.0, len(_VIRIDIS))
+    return np.stack([np.interp(t, at, _VIRIDIS[:, k]) for k in range(3)], axis=-1).round().astype(np.uint8)
+
+
+def nice_step(raw: float) -> float:
+    """1, 2 or 5 times a power of ten, at least raw (an axis's step, a scale bar's length)."""
+    if raw <= 0:
+        return 1.0
+    p = 10.0 ** math.floor(math.log10(raw))
+    return next(m * p for m in (1, 2, 5, 10) if m * p >= raw)
 
 
 def to_pixels(coords, box, scale: float, origin: tuple[float, float] = (0.0, 0.0)) -> list[tuple[float, float]]:
@@ -39,6 +55,27 @@ def draw_title(draw, text: str, origin: tuple[int, int] = (0, 0)) -> None:
     x, y = origin
     draw.rectangle([x, y, x + 8 * len(text) + 8, y + 16], fill=(255, 255, 255))
     draw.text((x + 4, y + 2), text, fill=(0, 0, 0))
+
+
+def draw_scale(draw, scale: float, origin: tuple[int, int], span_px: int) -> None:
+    """A scale bar at ``origin`` (its left end, at the top of its 14 px): a round number of mm at
+    ``scale`` px/mm, from a sixth to under half of ``span_px``, so a panel tells its size."""
+    mm = nice_step(span_px / scale / 6)
+    x, y = origin
+    x1 = x + mm * scale
+    draw.line([(x, y + 6), (x1, y + 6)], fill=(0, 0, 0), width=2)
+    for end in (x, x1):
+        draw.line([(end, y + 2), (end, y + 10)], fill=(0, 0, 0))
+    draw.text((x1 + 6, y + 1), f"{mm:g} mm", fill=(0, 0, 0))
+
+
+def png_output(path: str, default: str, option: str = "--out") -> None:
+    """Refuse, before any work, a picture's name that is no .png (:func:`slicer.files.output_named`),
+    and a folder's (``--out pics/``) with a file name in it to use (``pics/preview.png``), not
+    ``pics/.png``."""
+    if path and not os.path.basename(path):
+        raise UserError(f"{option} {path}: a folder; name the picture in it, e.g. {os.path.join(path, default)}")
+    output_named(path, (".png",), "the picture is written as PNG", option=option)
 
 
 def save_png(img, path) -> None:

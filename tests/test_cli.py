@@ -714,3 +714,19 @@ def test_the_progress_bar_fits_the_terminal(monkeypatch):
     assert lines(None, 120)[-1].startswith("slicing [" + "#" * 30 + "] 12/12 z=2.4 ETA")
     assert lines(45, 80)[5].startswith("slicing [######")
     assert lines(20, 200)[0].startswith("slicing 1/12 z=0.2")
+
+
+def test_foam_preview_on_one_value_says_so_and_draws_no_ramp(tmp_path, capsys):
+    """``--color-by angle`` where the angle is 0 everywhere: one colour (the paths' black) and a title
+    that says so, not a ramp whose ends are the same; ``--out pics/``: a file name in it to use."""
+    png = tmp_path / "kn.png"
+    assert main(["foam", "preview", "--foam", "knearest", "--box", "0,0,20,20", "--z", "1", "--color-by", "angle",
+                 "--out", str(png), "-q"]) == 0
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    drawn = img[40:][img[40:].max(axis=2) < 200]                     # below the title
+    assert len(drawn) > 1000 and (drawn.max(axis=1) - drawn.min(axis=1) <= 2).all()      # all grey
+    folder = tmp_path / "pics"
+    folder.mkdir()
+    assert main(["foam", "preview", "--out", f"{folder}/"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"e.g. {folder}/layer.png" in err, err

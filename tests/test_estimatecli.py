@@ -175,10 +175,13 @@ def test_plot_draws_a_bar_per_layer_by_feature(mk3s_gcode, tmp_path):
     for kind in ("foam", "outer wall", "inner wall", "top/bottom"):
         assert COLORS[kind] in colours, kind
     assert COLORS["infill"] not in colours                              # foamslicer's FILL is foam
-    # The first layer is the tallest bar (first-layer speed): its column holds the highest coloured pixel.
+    # The first layer is the tallest bar (first-layer speed): its column holds the highest coloured pixel
+    # (of the plot's area; after the first bar, <0, the start G-code's time before layer 0).
     painted = np.zeros(img.shape[:2], bool)
     for kind in ("foam", "outer wall", "inner wall", "top/bottom", "skirt/brim"):
         painted |= (img == COLORS[kind]).all(axis=2)
+    painted[420 - 58:] = False
+    painted[:, :64 + int(836 / (1 + len(report(mk3s_gcode)["per_layer_s"]))) + 1] = False
     cols = np.flatnonzero(painted.any(axis=0))
     top_row = {c: np.flatnonzero(painted[:, c])[0] for c in cols}
     first = cols[cols < cols[0] + 5]
@@ -373,3 +376,25 @@ def test_a_pipe_is_estimated_as_its_file(tmp_path):
     writer.join(timeout=10)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout) == {**want, "path": str(fifo)}
+
+
+def test_plot_of_a_cura_raft_file_has_a_bar_for_the_time_before_layer_0(tmp_path):
+    """Cura numbers a raft's layers below 0, which the estimate's layers leave out (the text says it:
+    "11m 9s before the first"); the plot's first bar, ``<0``, holds that time, by feature (the raft is
+    support), so the bars add up to the title's total: before, they were 20% of it."""
+    from slicer.estimatecli import render_plot
+
+    g = os.path.join(os.path.dirname(__file__), "data", "cura-ender3-raft.gcode")
+    rep = estimate_file(g)
+    before = rep.total_s - sum(rep.per_layer_s)
+    assert before > 0.7 * rep.total_s                       # the raft: most of the print
+    out = tmp_path / "raft.png"
+    render_plot(rep, str(out))
+    img = np.asarray(Image.open(out).convert("RGB"))[28:420 - 58, 64:900 - 16]    # the plot's area
+    painted = np.zeros(img.shape[:2], bool)
+    for colour in COLORS.values():
+        painted |= (img == colour).all(axis=2)
+    bar = img.shape[1] / (1 + len(rep.per_layer_s))
+    heights = [painted[:, int((i + 0.5) * bar)].sum() for i in range(1 + len(rep.per_layer_s))]
+    assert heights[0] / sum(heights) == pytest.approx(before / rep.total_s, abs=0.03)
+    assert (img[:, :int(bar) - 1] == COLORS["support"]).all(axis=2).any()

@@ -1,7 +1,9 @@
 """``foamslicer preview FILE.gcode``: real G-code (PrusaSlicer's and hand-made), real PNGs, pixels
 checked where known moves lie, mistakes refused with one line and exit code 2."""
 
+import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,8 +67,8 @@ def along(x0, y0, x1, y1, ts=(0.3, 0.4, 0.5, 0.6, 0.7)):
 
 def draw(path, out, layers=None, travel=False):
     info = survey(str(path))
-    wanted = parse_layers(layers, len(info.heights), str(path))
-    sheet = render(str(out), read_layers(str(path), wanted, info, travel))
+    wanted = parse_layers(layers, list(info.heights), str(path))
+    sheet = render(str(out), read_layers(str(path), wanted, info, travel), name=path.name)
     return sheet, np.asarray(Image.open(out).convert("RGB"))
 
 
@@ -115,7 +117,7 @@ def test_file_without_layer_markers_is_layered_by_height(tmp_path):
     g = tmp_path / "plain.gcode"
     g.write_text(text)
     info = survey(str(g))
-    assert not info.marked and info.heights == [0.3, 0.6]
+    assert not info.marked and info.heights == {0: 0.3, 1: 0.6}
 
 
 def test_foamslicer_fill_is_foam(tmp_path):
@@ -269,7 +271,8 @@ def test_a_pipe_is_drawn_as_its_file(tmp_path):
     """``preview <(cat f.gcode)``, ``cat f.gcode | foamslicer preview /dev/stdin``, a named pipe: the same
     picture as the file's, and a PNG written to standard output (a pipe: no .png to name) the same bytes.
     Before, a first open that checked the head took the first 64 KiB (the first layers drawn empty,
-    z=?), and a named pipe's second open waited for ever."""
+    z=?), and a named pipe's second open waited for ever. (Each is named ``stdin``: the picture names
+    its file.)"""
     import contextlib
     import os
     import subprocess
@@ -279,15 +282,18 @@ def test_a_pipe_is_drawn_as_its_file(tmp_path):
     g = slice_mesh(box_mesh((30, 30, 10)), tmp_path, "box", "--fill-density", "20%")
     data = g.read_bytes()
     assert len(data) > 65536
+    (tmp_path / "file").mkdir()
+    (tmp_path / "file" / "stdin").write_bytes(data)
     want = tmp_path / "file.png"
-    assert main(["preview", str(g), "-o", str(want), "-q"]) == 0
+    assert main(["preview", str(tmp_path / "file" / "stdin"), "-o", str(want), "-q"]) == 0
 
     def preview(source, out, **kw):
         return subprocess.run([sys.executable, "-m", "slicer.cli", "preview", source, "-o", out, "-q"],
                               capture_output=True, timeout=120, **kw)
     r = preview("/dev/stdin", "/dev/stdout", input=data)
     assert r.returncode == 0 and r.stdout == want.read_bytes(), r.stderr
-    fifo = tmp_path / "fifo.gcode"
+    (tmp_path / "fifo").mkdir()
+    fifo = tmp_path / "fifo" / "stdin"
     os.mkfifo(fifo)
 
     def write():
@@ -299,3 +305,134 @@ def test_a_pipe_is_drawn_as_its_file(tmp_path):
     writer.join(timeout=10)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "fifo.png").read_bytes() == want.read_bytes()
+
+
+CURA_DATA = Path(__file__).resolve().parent / "data"
+
+
+def test_a_full_circle_arc_is_drawn(tmp_path):
+    """G2/G3 whose end is its start is a full circle (Marlin draws one, gcodeparse and the estimate
+    take it so); the preview left it out, as it leaves out lines that go nowhere, and worked out the
+    panel's extent without it."""
+    g = tmp_path / "circle.gcode"
+    g.write_text("G21\nG90\nM83\n;LAYER:0\nG1 Z0.2 F600\nG1 X90 Y100 F3000\n;TYPE:External perimeter\n"
+                 ";WIDTH:0.5\nG2 X90 Y100 I10 J0 E3 F1200\n;TYPE:Perimeter\nG1 X95 Y100\nG1 X105 Y100 E1\n")
+    sheet, img = draw(g, tmp_path / "c.png")
+    x0, y0, x1, y1 = sheet.box
+    assert x0 < 90 and x1 > 110 and y0 < 90 and y1 > 110                # the circle's extent
+    for a in range(0, 360, 30):
+        x, y = 100 + 10 * math.cos(math.radians(a)), 100 + 10 * math.sin(math.radians(a))
+        assert pixel(img, sheet, 0, x, y) == COLORS["outer wall"], a
+
+
+def test_cura_raft_layers_are_drawn_by_the_files_numbers(tmp_path, capsys):
+    """Cura numbers a raft's layers below 0 (``;LAYER:-6`` .. ``-3``): they are the file's layers, drawn
+    by those numbers (the first is the default's first), while the start G-code's purge line, before
+    any marker, stays out; a layer the file does not have is refused with the numbers it has."""
+    g = CURA_DATA / "cura-ender3-raft.gcode"
+    info = survey(str(g))
+    assert list(info.heights) == [-6, -5, -4, -3, *range(14)] and info.heights[-6] == 0.3
+    assert parse_layers(None, list(info.heights), str(g))[0] == -6
+    sheet, img = draw(g, tmp_path / "raft.png", layers="-6:-3")
+    assert [p[0] for p in sheet.panels] == [-6, -5, -4, -3]
+    assert sheet.box[0] > 50                          # the purge line at X0.1 is not in the raft's layer
+    for k in range(4):
+        _, left, top = sheet.panels[k]
+        panel = img[top:top + 50 * round(sheet.scale), left:left + 50 * round(sheet.scale)].reshape(-1, 3)
+        assert (panel == COLORS["support"]).all(axis=1).any(), k
+    out = tmp_path / "x.png"
+    assert main(["preview", str(g), "--layers=-2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has 18 layers (-6..-3, 0..13)" in err, err
+    assert main(["preview", str(g), "--layers=-6,0", "--out", str(out), "-q"]) == 0
+
+
+def test_a_layer_without_extrusion_has_its_height(tmp_path):
+    """A marked layer that only moves (to Z0.4, then travels) is titled with the height it moved to, not
+    ``z=?``; one with extrusion keeps its first extrusion's."""
+    g = tmp_path / "empty.gcode"
+    g.write_text(";LAYER:0\nG1 Z0.2\n;TYPE:WALL-OUTER\nG1 X10 Y10\nG1 X30 Y10 E1\n;LAYER:1\nG1 Z0.4\nG1 X20 Y20\n"
+                 ";LAYER:2\nG1 Z0.6\nG1 X10 Y10\nG1 X30 Y10 E2\n")
+    assert survey(str(g)).heights == {0: 0.2, 1: 0.4, 2: 0.6}
+
+
+def _legend_swatches(img, sheet):
+    """The colours of the legend's swatches (the rows below the last panel's scale bar)."""
+    below = img[max(top for _, _, top in sheet.panels) + round((sheet.box[3] - sheet.box[1]) * sheet.scale) + 20:]
+    return {tuple(c) for c in below.reshape(-1, 3).tolist()}
+
+
+def test_the_picture_names_its_file_and_has_a_scale_and_a_legend_of_what_is_drawn(tmp_path):
+    """Every panel is stretched to the same size, so each has a scale bar (a round number of mm, in
+    black under it); the file is named on top; the legend lists the kinds drawn, not all ten."""
+    from slicer.preview import nice_step
+
+    g = tmp_path / "hand.gcode"
+    g.write_text(HAND)
+    info = survey(str(g))
+    layers = read_layers(str(g), [0, 1], info, False)
+    sheet = render(str(tmp_path / "n.png"), layers, name="hand.gcode")
+    img = np.asarray(Image.open(tmp_path / "n.png").convert("RGB"))
+    render(str(tmp_path / "u.png"), layers)
+    assert (img[:sheet.panels[0][2] - 20] != np.asarray(Image.open(tmp_path / "u.png").convert("RGB"))[
+        :sheet.panels[0][2] - 20]).any()                                        # the name on top
+    pw = round((sheet.box[2] - sheet.box[0]) * sheet.scale)
+    ph = round((sheet.box[3] - sheet.box[1]) * sheet.scale)
+    bar = nice_step(pw / sheet.scale / 6) * sheet.scale
+    for _, left, top in sheet.panels:
+        row = (img[top + ph + 4 + 6, left:left + pw] == (0, 0, 0)).all(axis=1)
+        assert abs(int(row.sum()) - bar) <= 2 and row[:int(bar) - 1].all()
+    swatches = _legend_swatches(img, sheet)
+    for kind in ("outer wall", "inner wall", "infill"):
+        assert COLORS[kind] in swatches, kind
+    for kind in ("support", "bridge", "skirt/brim", "top/bottom", "solid infill"):
+        assert COLORS[kind] not in swatches, kind
+    assert TRAVEL_COLOR not in swatches
+
+
+def _cvd_lab(rgb, kind):
+    """CIELAB of an sRGB colour as a protanope or deuteranope sees it (Machado et al. 2009, severity 1)."""
+    m = {"normal": np.eye(3),
+         "protan": np.array([[0.152286, 1.052583, -0.204868], [0.114503, 0.786281, 0.099216],
+                             [-0.003882, -0.048116, 1.051998]]),
+         "deutan": np.array([[0.367322, 0.860646, -0.227968], [0.280085, 0.672501, 0.047413],
+                             [-0.011820, 0.042940, 0.968881]])}[kind]
+    c = np.asarray(rgb, dtype=float) / 255
+    lin = np.clip(m @ np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4), 0, 1)
+    xyz = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]) @ lin
+    f = np.cbrt(xyz / np.array([0.95047, 1.0, 1.08883]))
+    return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+
+@pytest.mark.parametrize("kind", ["normal", "protan", "deutan"])
+def test_feature_colours_stay_apart_to_the_colour_blind(kind):
+    """Any two kinds' colours, and each against the panel's background, are at least 15 apart in CIELAB
+    (well over the 2-3 one sees) under protanopia and deuteranopia: foam and support were 0.5 apart,
+    the three infill blues 6 to 12."""
+    cols = {**COLORS, "background": BACKGROUND}
+    lab = {k: _cvd_lab(c, kind) for k, c in cols.items()}
+    near = min((float(np.linalg.norm(lab[a] - lab[b])), a, b) for a, b in itertools.combinations(cols, 2))
+    assert near[0] >= 15, near
+
+
+@pytest.mark.parametrize("kind", ["normal", "protan", "deutan"])
+def test_the_foam_preview_ramp_reads_one_way_to_the_colour_blind(kind):
+    """``foam preview --color-by``'s ramp gets lighter all the way from lo to hi, as seen with either
+    red-green colour blindness too (blue-green-red had red and green ends a deuteranope cannot tell
+    apart, and a lightness that rose and fell)."""
+    from slicer.preview import ramp
+
+    lightness = [_cvd_lab(c, kind)[0] for c in ramp(np.linspace(0, 1, 41), 0.0, 1.0)]
+    assert all(b > a for a, b in itertools.pairwise(lightness))
+    assert lightness[-1] - lightness[0] > 60
+
+
+def test_a_folder_as_out_is_told_a_file_name_in_it(tmp_path, capsys):
+    g = tmp_path / "hand.gcode"
+    g.write_text(HAND)
+    folder = tmp_path / "pics"
+    folder.mkdir()
+    assert main(["preview", str(g), "--out", f"{folder}/"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"e.g. {folder}/preview.png" in err and "/.png" not in err, err
+    assert not list(folder.iterdir())
