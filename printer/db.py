@@ -138,42 +138,6 @@ MIGRATIONS: list[str | Callable[[sqlite3.Connection], None]] = [
     """,
 ]
 
-#: Migration 3's tables, as migration 2 made them but with ``AUTOINCREMENT`` (:func:`_ids_never_reused`),
-#: each with the indexes that go with it.
-_AUTOINCREMENT_TABLES = {
-    "lab_tests": ("""
-    CREATE TABLE lab_tests__new (
-        id              INTEGER PRIMARY KEY AUTOINCREMENT,
-        specimen_id     INTEGER NOT NULL REFERENCES lab_specimens(id),
-        source_path     TEXT NOT NULL,
-        source_sha256   TEXT NOT NULL,
-        format          TEXT NOT NULL,          -- bluehill, mts, generic
-        imported_at     REAL NOT NULL,
-        columns         TEXT NOT NULL,          -- JSON: role -> header as read
-        meta            TEXT NOT NULL,          -- JSON: metadata lines of the export
-        n_points        INTEGER NOT NULL,
-        data            TEXT NOT NULL           -- JSON: arrays in s, mm, N (mm/mm, MPa)
-    )""", ["CREATE INDEX lab_tests_specimen ON lab_tests(specimen_id)"]),
-    "lab_fits": ("""
-    CREATE TABLE lab_fits__new (
-        id              INTEGER PRIMARY KEY AUTOINCREMENT,
-        test_id         INTEGER NOT NULL REFERENCES lab_tests(id),
-        method          TEXT NOT NULL,          -- auto, strain, displacement
-        modulus_mpa     REAL NOT NULL,
-        intercept_mpa   REAL NOT NULL,
-        strain_lo       REAL NOT NULL,
-        strain_hi       REAL NOT NULL,
-        ext_lo          REAL,
-        ext_hi          REAL,
-        n_points        INTEGER NOT NULL,
-        r2              REAL NOT NULL,
-        rms_mpa         REAL NOT NULL,
-        tolerance_mpa   REAL,
-        fitted_at       REAL NOT NULL
-    )""", ["CREATE INDEX lab_fits_test ON lab_fits(test_id)"]),
-}
-
-
 def _ids_never_reused(conn: sqlite3.Connection) -> None:
     """Migration 3: ``lab_tests`` and ``lab_fits`` with ``id INTEGER PRIMARY KEY AUTOINCREMENT``.
 
@@ -186,10 +150,17 @@ def _ids_never_reused(conn: sqlite3.Connection) -> None:
     may still be given once more.)  A table that has AUTOINCREMENT already is left alone, so the
     migration applied twice does nothing more.  :func:`_migrate_one` runs it with foreign keys off
     (dropping ``lab_tests`` would otherwise fail on the fits that refer to it) and checks them after."""
-    for table, (create, indexes) in _AUTOINCREMENT_TABLES.items():
+    for table in ("lab_tests", "lab_fits"):
         row = conn.execute("SELECT sql FROM sqlite_master WHERE type='table' AND name=?", (table,)).fetchone()
         if row is None or "AUTOINCREMENT" in row[0].upper():
             continue
+        # The table as migration 2 made it (its SQL as SQLite keeps it), its id AUTOINCREMENT.
+        create = re.sub(r"\bid\s+INTEGER\s+PRIMARY\s+KEY\b", "id INTEGER PRIMARY KEY AUTOINCREMENT", row[0],
+                        count=1, flags=re.IGNORECASE)
+        create = re.sub(r"^\s*CREATE\s+TABLE\s+(?:IF\s+NOT\s+EXISTS\s+)?\"?\w+\"?", f"CREATE TABLE {table}__new",
+                        create, count=1, flags=re.IGNORECASE)
+        indexes = [r[0] for r in conn.execute("SELECT sql FROM sqlite_master WHERE type='index' AND tbl_name=? "
+                                              "AND sql IS NOT NULL", (table,))]
         conn.execute(create)
         cols = ", ".join(r[1] for r in conn.execute(f"PRAGMA table_info({table})"))
         conn.execute(f"INSERT INTO {table}__new ({cols}) SELECT {cols} FROM {table}")
