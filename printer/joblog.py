@@ -144,7 +144,10 @@ class JobLog:
     def start(self, *, file_path: str, file_sha256: str, port: str, baud: int,
               lines_total: int, foam: dict, start_line: int = 0,
               resume_of: int | None = None) -> int:
-        """A new row in state ``running``; returns its id."""
+        """A new row in state ``running``; returns its id.  A resume (``resume_of``)
+        takes over from the job it resumes in the same transaction: that row, and
+        the rows of the chain of resumes before it, get a final outcome where they
+        still say ``running`` (:meth:`_close_resumed`)."""
         self.conn.execute("BEGIN IMMEDIATE")
         try:
             cur = self.conn.execute(
@@ -157,11 +160,48 @@ class JobLog:
             job_id = cur.lastrowid
             self.conn.execute("UPDATE print_jobs SET transcript=? WHERE id=?",
                               (str(self.transcript_path(job_id)), job_id))
+            if resume_of is not None:
+                self._close_resumed(resume_of, job_id, start_line)
             self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
         return job_id
+
+    def _close_resumed(self, resume_of: int, by: int, start_line: int) -> None:
+        """Within :meth:`start`'s transaction: end job ``resume_of`` (then the job it
+        resumed, and so on) as ``lost``, "resumed by job <by>", where its row still says
+        ``running``.  Such a row's host stopped without writing an outcome (``kill -9``,
+        a crash, the computer going down): the log keeps no pid to tell a live host
+        from a dead one, but once a resume holds the printer's port the old job is over,
+        and its row must not claim to run for ever (``printer jobs`` would show several
+        jobs running on one printer).  Its end time is its transcript's last write, the
+        closest the log knows to when the host stopped (now, without a transcript); its
+        last line, at least the line the resume starts after.  Rows of a log written
+        before resumes did this are closed the same way by the next resume of their chain."""
+        seen = {by}
+        rid, successor, after = resume_of, by, start_line
+        while rid is not None and rid not in seen:
+            seen.add(rid)
+            row = self.conn.execute("SELECT outcome, started_at, start_line, resume_of, transcript"
+                                    " FROM print_jobs WHERE id=?", (rid,)).fetchone()
+            if row is None:
+                return
+            if row["outcome"] == "running":
+                ended = time.time()
+                try:
+                    mtime = os.stat(row["transcript"] or self.transcript_path(rid)).st_mtime
+                    if row["started_at"] <= mtime <= ended:
+                        ended = mtime
+                except OSError:
+                    pass
+                self.conn.execute(
+                    "UPDATE print_jobs SET outcome='lost', message=?, ended_at=?,"
+                    " last_line=max(last_line, ?) WHERE id=? AND outcome='running'",
+                    ((f"the host stopped without writing an outcome (killed, or its computer went "
+                      f"down); resumed by job {successor}, after file line {after} by the log "
+                      "and transcript"), ended, after, rid))
+            successor, after, rid = rid, row["start_line"], row["resume_of"]
 
     def connected(self, job_id: int, *, printer: str | None, firmware: str | None,
                   capabilities: dict) -> None:
@@ -175,9 +215,19 @@ class JobLog:
                  (lines_confirmed, last_line, resends, errors, timeouts, job_id))
 
     def restart_at(self, job_id: int, *, start_line: int, lines_confirmed: int) -> None:
-        """A resume found the printer further on than the log: start there."""
-        self._tx("UPDATE print_jobs SET start_line=?, last_line=?, lines_confirmed=? WHERE id=?",
-                 (start_line, start_line, lines_confirmed, job_id))
+        """A resume found the printer further on than the log: start there.  The job it
+        resumed had those lines confirmed by the printer (the host went before it noted
+        them), so that row's last line goes up to it too."""
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.execute("UPDATE print_jobs SET start_line=?, last_line=?, lines_confirmed=?"
+                              " WHERE id=?", (start_line, start_line, lines_confirmed, job_id))
+            self.conn.execute("UPDATE print_jobs SET last_line=max(last_line, ?) WHERE id="
+                              "(SELECT resume_of FROM print_jobs WHERE id=?)", (start_line, job_id))
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
 
     def set_first_n(self, job_id: int, first_n: int) -> None:
         self._tx("UPDATE print_jobs SET first_n=? WHERE id=?", (first_n, job_id))

@@ -10,7 +10,14 @@ decides what to write.  A vanished device (cable out, board off) raises
 from __future__ import annotations
 
 import errno
+import os
 import time
+
+try:                          # POSIX only: Windows opens a serial port for one program anyway
+    import fcntl
+    import termios
+except ImportError:           # pragma: no cover - Windows
+    fcntl = termios = None
 
 import serial
 import serial.tools.list_ports
@@ -39,12 +46,19 @@ class Transport:
         self.dtr_reset = dtr_reset
         self._ser: serial.SerialBase | None = None
         self._buf = bytearray()
+        self._tty_excl = False      # TIOCEXCL set by this transport: cleared again on close
 
     def open(self) -> None:
-        """Open the port for this program alone (an advisory lock on POSIX,
-        as every pyserial program that asks for one honours; Windows opens
-        serial ports exclusively anyway).  A port that is missing, busy or
-        refuses the baud rate is a :class:`UserError`."""
+        """Open the port for this program alone.  On POSIX that takes two locks:
+        pyserial's ``exclusive=True`` (``flock``, which only programs that ask for
+        it honour: pyserial's own default, ``exclusive=None``, asks for nothing), and
+        then the tty's ``TIOCEXCL`` (:meth:`_hold_tty`), which makes the kernel refuse
+        any later ``open()`` of the device with ``EBUSY`` whether it asks or not, so a
+        plain ``serial.Serial(port)`` or ``cat`` cannot write into the job and have its
+        ``ok`` taken for a line of the file.  Root (``CAP_SYS_ADMIN``) is not kept out
+        by ``TIOCEXCL``.  Windows opens serial ports exclusively anyway.  A port that is
+        missing, busy (``EBUSY`` from another program's ``TIOCEXCL``, or a ``flock``
+        held) or refuses the baud rate is a :class:`UserError`."""
         if self.baud <= 0:
             raise UserError(f"bad baud rate {self.baud}; use e.g. --baud 115200 or 250000")
         try:
@@ -64,8 +78,42 @@ class Transport:
             raise UserError(f"cannot open port {self.port}: {e}; check the port "
                             "('foamslicer printer ports' lists them) and that no other "
                             "program holds it") from None
+        self._hold_tty()
         if self.dtr_reset:
             self.reset_board()
+
+    def _hold_tty(self) -> None:
+        """Set ``TIOCEXCL`` on the open tty, so that the kernel refuses every later
+        ``open()`` of it by a non-root program with ``EBUSY``; the ``flock`` alone
+        only keeps out programs that ask for it.  Not a tty (``socket://``, a pipe)
+        or no such ioctl: the ``flock`` is all there is, as before."""
+        if fcntl is None or not hasattr(termios, "TIOCEXCL"):
+            return
+        fd = self.fileno()
+        if fd is None:
+            return
+        try:
+            if os.isatty(fd):
+                fcntl.ioctl(fd, termios.TIOCEXCL)
+                self._tty_excl = True
+        except OSError:
+            pass
+
+    def _release_tty(self) -> None:
+        """Clear ``TIOCEXCL`` (``TIOCNXCL``) before the port closes.  The kernel drops
+        the flag with a serial device's last close, but a pty keeps it for as long as
+        its master is open (a printer emulator, a serial-over-network bridge): left
+        set, the next non-root open (the job's own resume) would fail with ``EBUSY``."""
+        if not self._tty_excl:
+            return
+        self._tty_excl = False
+        fd = self.fileno()
+        if fd is None:
+            return
+        try:
+            fcntl.ioctl(fd, termios.TIOCNXCL)
+        except OSError:
+            pass                # the device is gone: so is the flag
 
     def reset_board(self) -> None:
         """Pulse DTR: an Arduino-style board reboots and says ``start``."""
@@ -123,6 +171,7 @@ class Transport:
 
     def close(self) -> None:
         if self._ser is not None:
+            self._release_tty()
             try:
                 self._ser.close()
             except Exception:

@@ -223,3 +223,36 @@ def test_a_write_to_a_held_database_waits_in_short_steps_then_says_so(tmp_path, 
     finally:
         conn.close()
         hold.close()
+
+
+def test_a_resume_closes_the_rows_of_its_chain_that_still_say_running(tmp_path):
+    """A host killed with ``kill -9`` writes no outcome; once a resume takes over, the rows it goes
+    on from (a chain of crashed resumes, those of a log from before included) end ``lost``, naming
+    the job that resumed each, at their transcript's last write; a row with an outcome keeps it."""
+    log = JobLog(tmp_path / "f.sqlite")
+    kw = dict(file_path="/x/a.gcode", file_sha256="ab" * 32, port="/dev/ttyACM0", baud=115200,
+              lines_total=100, foam={})
+    one = log.start(**kw)
+    log.progress(one, lines_confirmed=9, last_line=10, resends=0, errors=0, timeouts=0)
+    log.transcript_path(one).parent.mkdir(parents=True, exist_ok=True)
+    log.transcript_path(one).write_text("0.1 # confirmed 12\n")
+    two = log.start(**kw, start_line=12, resume_of=one)
+    row1 = log.get(one)
+    assert row1["outcome"] == "lost" and row1["ended_at"] is not None
+    assert f"resumed by job {two}, after file line 12" in row1["message"]
+    assert row1["last_line"] == 12
+    assert row1["started_at"] <= row1["ended_at"] <= log.get(two)["started_at"]
+    assert log.get(two)["outcome"] == "running"
+    # a log written before resumes closed rows: two rows of the chain left running
+    log.conn.execute("UPDATE print_jobs SET outcome='running', message=NULL, ended_at=NULL")
+    three = log.start(**kw, start_line=40, resume_of=two)
+    assert [log.get(j)["outcome"] for j in (one, two, three)] == ["lost", "lost", "running"]
+    assert f"resumed by job {two}, after file line 12" in log.get(one)["message"]
+    assert f"resumed by job {three}, after file line 40" in log.get(two)["message"]
+    log.finish(three, "reset", "the printer restarted")
+    four = log.start(**kw, start_line=50, resume_of=three)
+    assert log.get(three)["outcome"] == "reset"          # it has its outcome: kept
+    assert log.get(three)["message"] == "the printer restarted"
+    assert [(r["id"], r["outcome"]) for r in log.recent()] == [
+        (four, "running"), (three, "reset"), (two, "lost"), (one, "lost")]
+    log.close()

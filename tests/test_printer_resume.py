@@ -155,18 +155,21 @@ def test_disconnect_then_a_reset_board_resumes_from_the_log(tmp_path):
     assert "G28 X Y" not in res2["executed"] and "M110 N0" in res2["executed"]
 
 
-def _host_under_way(gcode, port, db, lines: int, stdout):
-    """``foamslicer print`` of ``gcode`` in a process of its own (its job log ``db``), once the log says
-    it has more than ``lines`` lines confirmed (or 30 s have gone)."""
+def _host_under_way(gcode, port, db, lines: int, stdout, resume: int | None = None):
+    """``foamslicer print`` of ``gcode`` (or ``--resume`` of job ``resume``) in a process of its own
+    (its job log ``db``), once the log says a job after ``resume`` has more than ``lines`` lines
+    confirmed (or 30 s have gone)."""
     env = dict(os.environ, FOAMSLICER_DB=str(db))
-    host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", str(gcode), "--port", port,
+    what = [str(gcode)] if resume is None else ["--resume", str(resume)]
+    host = subprocess.Popen([sys.executable, "-m", "printer.cli", "print", *what, "--port", port,
                              "--baud", "500000", "--no-progress", "--connect-timeout", "0.5"],
                             env=env, stdout=stdout, stderr=subprocess.PIPE)
     for _ in range(600):
         time.sleep(0.05)
         try:
             con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-            n = con.execute("SELECT max(lines_confirmed) FROM print_jobs").fetchone()[0]
+            n = con.execute("SELECT max(lines_confirmed) FROM print_jobs WHERE id > ?",
+                            (resume or 0,)).fetchone()[0]
             con.close()
         except sqlite3.Error:
             n = None
@@ -195,6 +198,44 @@ def test_host_crash_then_resume_loses_no_line(tmp_path):
     # the board was not reset by the reopening: the resume asked it for its
     # last line and went on from there
     assert job_moves(res["executed"], moves) == moves
+
+
+def test_a_chain_of_crashed_jobs_ends_lost_once_a_resume_takes_over(tmp_path, capsys):
+    """Job 1 killed (-9), its resume (job 2) killed too, then job 3 resumes 2 and finishes: neither
+    1 nor 2 says ``running`` any more; each ends ``lost``, naming the job that resumed it."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 12_000, heat=False)
+    db = tmp_path / "db.sqlite"
+    with EmulatorProcess(baud=500_000) as emu:
+        ids = []
+        for resume in (None, 1):
+            host = _host_under_way(gcode, emu.port, db, 2500 if resume is None else 6000,
+                                   stdout=subprocess.DEVNULL, resume=resume)
+            try:
+                host.send_signal(signal.SIGKILL)
+            finally:
+                host.wait(10)
+            with JobLog(db) as log:
+                row = log.recent(1)[0]
+            assert row["outcome"] == "running" and row["resume_of"] == resume, row
+            ids.append(row["id"])
+        assert ids == [1, 2]
+        assert main(["print", "--resume", "2", "--db", str(db), "--no-progress",
+                     "--connect-timeout", "0.5"]) == 0
+        res = emu.stop()
+    assert job_moves(res["executed"], moves) == moves
+    with JobLog(db) as log:
+        rows = {r["id"]: r for r in log.recent()}
+    assert [rows[j]["outcome"] for j in (1, 2, 3)] == ["lost", "lost", "done"]
+    for job, by in ((1, 2), (2, 3)):
+        # the line the log and transcript had; the printer may have taken a few more (the resume
+        # then starts after those, and the old row's last line goes up to them)
+        said = int(rows[job]["message"].split(f"resumed by job {by}, after file line ")[1].split()[0])
+        assert 0 < said <= rows[by]["start_line"] == rows[job]["last_line"]
+        assert rows[job]["started_at"] <= rows[job]["ended_at"] <= rows[by]["started_at"]
+    capsys.readouterr()
+    assert main(["printer", "jobs", "--db", str(db)]) == 0
+    assert "running" not in capsys.readouterr().out
 
 
 def test_resume_refuses_a_changed_file_and_an_unknown_job(tmp_path):

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
 import sqlite3
+import struct
+import termios
 import threading
 import time
 import tty
@@ -361,6 +365,103 @@ def test_a_files_bytes_reach_the_printer_as_they_are(tmp_path):
     assert result.outcome == "done", result.message
     sent = [c.encode("latin-1") for c in res["executed"][3:]]       # the emulator keeps a byte a character
     assert sent == [b"G28", "M117 Düse 1 µm".encode(), b"M117 D\xfcse", b"M84", b"M400"]
+
+
+#: ``TIOCGEXCL`` (Linux 3.8+), which Python's termios does not name: _IOR('T', 0x40, int)
+TIOCGEXCL = getattr(termios, "TIOCGEXCL", 0x80045440)
+
+def _open_as_nobody(port) -> dict:
+    """In a forked child turned ``nobody`` (root is let past TIOCEXCL; the interpreter may be where
+    nobody cannot exec it): a plain ``open()`` of the port (its errno), then the host's own open
+    (its error)."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                       # pragma: no cover - the child
+        out = {}
+        try:
+            os.close(r)
+            os.setgroups([])
+            os.setgid(65534)
+            os.setuid(65534)
+            try:
+                os.close(os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK))
+                out["plain"] = "opened"
+            except OSError as e:
+                out["plain"] = e.errno
+            t = Transport(port, 250_000, dtr_reset=False)
+            try:
+                t.open()
+                out["host"] = "opened"
+                t.close()
+            except UserError as e:
+                out["host"] = str(e)
+        except BaseException as e:
+            out["error"] = repr(e)
+        finally:
+            os.write(w, json.dumps(out).encode())
+            os._exit(0)
+    os.close(w)
+    data = b""
+    while chunk := os.read(r, 65536):
+        data += chunk
+    os.close(r)
+    os.waitpid(pid, 0)
+    return json.loads(data)
+
+
+def _tty_excl(port) -> int:
+    """The TIOCEXCL flag of a tty, read back through a fresh open (root is let in)."""
+    fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, TIOCGEXCL, b"\0" * 4))[0]
+    finally:
+        os.close(fd)
+
+
+def test_a_running_job_holds_its_tty_exclusively_against_programs_that_take_no_lock(tmp_path):
+    """pyserial's flock keeps out only programs that ask for it (its own default asks for nothing):
+    the job sets TIOCEXCL, so the kernel refuses any other non-root open with EBUSY, and the host's
+    open reports that as "in use"; the flag is cleared when the job closes the port (a pty keeps it
+    while its master is open, which would lock out the job's own resume)."""
+    gcode = tmp_path / "job.gcode"
+    moves = write_job(gcode, 400, heat=False)
+    controls = Controls()
+    streaming = threading.Event()
+
+    def progress(p):
+        if p.confirmed > 50 and not streaming.is_set():
+            controls.pause()
+            streaming.set()
+
+    with EmulatorProcess(baud=250_000) as emu:
+        assert _tty_excl(emu.port) == 0
+        out = []
+        t = threading.Thread(target=lambda: out.append(run_job(
+            tmp_path, emu, gcode, controls=controls, on_progress=progress, progress_interval=0.02)),
+            daemon=True)
+        t.start()
+        try:
+            assert streaming.wait(30), "the job did not stream"
+            held = _tty_excl(emu.port)
+            second = None
+            if os.geteuid() == 0:        # root is let past TIOCEXCL: try again as nobody
+                os.chmod(emu.port, 0o666)
+                second = _open_as_nobody(emu.port)
+        finally:
+            controls.resume()
+            t.join(60)
+        assert out, "the job did not end"
+        after = _tty_excl(emu.port)
+        res = emu.stop()
+    result, _ = out[0]
+    assert held == 1
+    if second is not None:
+        assert "error" not in second, second
+        assert second["plain"] == errno.EBUSY
+        assert f"port {emu.port} is in use by another program" in second["host"]
+    assert after == 0
+    assert result.outcome == "done", result.message
+    assert job_moves(res["executed"], moves) == moves
 
 
 def test_job_log_has_transcript_next_to_database(tmp_path):
