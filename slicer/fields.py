@@ -659,7 +659,9 @@ def _read_image(ctx: _Ctx, file: str) -> tuple[np.ndarray, int]:
     from PIL import ImageOps
 
     path = _resolve(ctx, file, "image")
-    PILImage.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
+    # Pillow's limit is its module's: ours for this read only, Pillow's own put back for the
+    # process's other pictures (``gcodeview.MAX_PICTURE_PX`` is Pillow's default).
+    saved, PILImage.MAX_IMAGE_PIXELS = PILImage.MAX_IMAGE_PIXELS, MAX_IMAGE_PIXELS
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", PILImage.DecompressionBombWarning)
@@ -681,6 +683,8 @@ def _read_image(ctx: _Ctx, file: str) -> tuple[np.ndarray, int]:
     except (OSError, ValueError, SyntaxError) as e:
         raise ctx.error(f"cannot read image '{file}' ({e}); give an 8- or 16-bit PNG",
                         "file") from None
+    finally:
+        PILImage.MAX_IMAGE_PIXELS = saved
     if gray.ndim != 2 or gray.size == 0:
         raise ctx.error(f"image '{file}' is empty; give a non-empty PNG", "file")
     return gray, full

@@ -393,6 +393,8 @@ def test_an_image_over_the_pixel_limit_is_refused_in_one_line(tmp_path, monkeypa
         check_error(exc, "key 'file'", "has more than 100 pixels, the most an image field reads",
                     "give a smaller picture")
     assert not recwarn.list
+    # Pillow's own limit is put back for the process's other pictures (it was left at the field's).
+    assert PILImage.MAX_IMAGE_PIXELS == int(1024 * 1024 * 1024 // 4 // 3)
 
 
 def test_an_image_or_voxels_is_kept_in_its_own_type(tmp_path):
