@@ -28,11 +28,12 @@ from pathlib import Path
 
 from slicer.errors import UserError
 
+from .db import db_option, row_id
 from .gcodeinfo import RESUME_HOME
 from .joblog import JobLog
 from .protocol import Config, Fatal, clean_command, renumbers
 from .session import ConnectFailed, Session
-from .transport import Transport, list_ports
+from .transport import Transport, check_url, list_ports
 
 __all__ = ["add_commands", "main"]
 
@@ -77,9 +78,9 @@ def add_commands(subparsers) -> None:
                               description="Stream a G-code file to a Marlin printer.")
     p.add_argument("file", nargs="?", help="G-code file (optional with --resume)")
     _connection_options(p, port_required=False)
-    p.add_argument("--db", help="job log database (default $FOAMSLICER_DB or "
+    p.add_argument("--db", type=db_option, help="job log database (default $FOAMSLICER_DB or "
                                "$XDG_DATA_HOME/foamslicer/foamslicer.sqlite)")
-    p.add_argument("--resume", type=_positive_int, metavar="JOB",
+    p.add_argument("--resume", type=row_id, metavar="JOB",
                    help="continue job JOB after the last line the printer confirmed")
     p.add_argument("--resume-home", choices=RESUME_HOME, default=None,
                    help="homing before a resume: none (position kept), xy (home X Y, "
@@ -99,13 +100,13 @@ def add_commands(subparsers) -> None:
     _connection_options(ss, port_required=True)
     ss.set_defaults(func=cmd_send)
     js = sub.add_parser("jobs", help="list recent print jobs")
-    js.add_argument("--db", help="job log database")
+    js.add_argument("--db", type=db_option, help="job log database")
     js.add_argument("--limit", type=_positive_int, default=20)
     js.add_argument("--json", action="store_true", help="JSON lines instead of a table")
     js.set_defaults(func=cmd_jobs)
     j1 = sub.add_parser("job", help="show one print job")
-    j1.add_argument("id", type=_positive_int)
-    j1.add_argument("--db", help="job log database")
+    j1.add_argument("id", type=row_id)
+    j1.add_argument("--db", type=db_option, help="job log database")
     j1.add_argument("--json", action="store_true", help="the row as one JSON object (times in epoch seconds)")
     j1.set_defaults(func=cmd_job)
 
@@ -175,6 +176,10 @@ class _Keys:
             termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._old)
 
 
+def _no_port() -> UserError:
+    return UserError("no printer port given; pass --port /dev/ttyACM0 ('foamslicer printer ports' lists them)")
+
+
 def cmd_print(args) -> int:
     from .job import Controls, PrintJob
     if args.file and not os.path.isfile(args.file):
@@ -184,6 +189,18 @@ def cmd_print(args) -> int:
             raise UserError(f"{args.file} is not a regular file (a pipe or a device): the host reads the file "
                             "before it streams it (its lines counted, its hash kept for a resume); save it to a file")
         raise UserError(f"G-code file not found: {args.file}; check the path")
+    # the command line is checked before the job log is opened, which creates the database: a refused
+    # command writes nothing (a resume takes its port from the log, so only one without needs --port)
+    if not args.port and args.resume is None:
+        raise _no_port()
+    if args.port:
+        check_url(args.port)
+    if args.resume is not None:
+        path, existing = _existing_log(args)
+        if existing is None:
+            raise UserError(f"no print job {args.resume} in {path} (there is no job log there); "
+                            "list jobs with 'foamslicer printer jobs'")
+        existing.close()
     log = JobLog(args.db)
     try:
         port, baud = args.port, args.baud
@@ -192,8 +209,7 @@ def cmd_print(args) -> int:
             port = port or prev["port"]
             baud = baud or prev["baud"]
         if not port:
-            raise UserError("no printer port given; pass --port /dev/ttyACM0 "
-                            "('foamslicer printer ports' lists them)")
+            raise _no_port()
         controls = Controls()
         show = not args.no_progress and sys.stderr.isatty()
         err = sys.stderr
@@ -408,6 +424,14 @@ def main(argv=None) -> int:
         return args.func(args)
     except UserError as e:
         print(f"foamslicer: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:                # a path no file can have, as slicer.cli.main maps it
+        from slicer.files import name_too_long
+
+        too_long = name_too_long(e)
+        if too_long is None:
+            raise
+        print(f"foamslicer: error: {too_long}", file=sys.stderr)
         return 2
 
 

@@ -13,6 +13,7 @@ new database at once).
 
 from __future__ import annotations
 
+import argparse
 import os
 import re
 import sqlite3
@@ -23,8 +24,35 @@ from pathlib import Path
 
 from slicer.errors import OutputFailed, UserError
 
-__all__ = ["LOCK_WAIT_S", "MIGRATIONS", "Connection", "begin_write", "connect", "default_db_path", "is_locked",
-           "read_only_error", "write_error"]
+__all__ = ["LOCK_WAIT_S", "MIGRATIONS", "Connection", "begin_write", "connect", "db_option", "default_db_path",
+           "is_locked", "read_only_error", "row_id", "write_error"]
+
+#: the largest id SQLite can hold (a signed 64-bit INTEGER): a larger one is an OverflowError of the driver
+ID_MAX = 2**63 - 1
+
+
+def row_id(text: str) -> int:
+    """An argparse type for an id of the database (a print job, a lab test): a whole number from 1 to
+    :data:`ID_MAX`, since SQLite cannot hold a larger one (the query would raise OverflowError, not
+    find nothing), and no row has an id below 1. Shared by every option and argument that takes one."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= v <= ID_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r}: an id is a whole number from 1 to {ID_MAX}")
+    return v
+
+
+def db_option(text: str) -> str:
+    """An argparse type for ``--db PATH``: an empty (or blank) path is refused, since some commands
+    would read it as "the default database" (``args.db or ...``) and others as the folder ``.``;
+    the one way to get the default is to leave ``--db`` out."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is empty: name the database file, or leave --db out "
+                                         "for the default")
+    return text
+
 
 #: how long a write waits for another program's write lock (SQLite's busy timeout)
 LOCK_WAIT_S = 10.0
@@ -198,6 +226,10 @@ def connect(path: str | os.PathLike | None = None, *, write: bool = False) -> Co
     write a readonly database``). With ``write``, for a command that is to write, it is a one-line
     UserError instead, before any work."""
     p = Path(path) if path is not None else default_db_path()
+    if p.exists() and not p.is_file() and not p.is_dir():
+        # /dev/null, a pipe: SQLite opens it, and fails only in the first migration, with a message of
+        # its own ("cannot rollback - no transaction is active") that says nothing of the mistake
+        raise UserError(f"{p} is not a foamslicer database (a device or pipe, not a file); pass another --db PATH")
     if p.is_file() and not os.access(p, os.W_OK):   # (root may write any file, but none on a read-only file system)
         return _connect_read_only(p, write)
     try:

@@ -30,6 +30,8 @@ from pathlib import Path
 
 from slicer.errors import UserError
 
+from .db import db_option, row_id
+
 __all__ = ["add_commands"]
 
 
@@ -699,7 +701,7 @@ def add_commands(sub) -> None:
                          "`foamslicer slice` does (0, the default: never; how much a join adds depends on "
                          "where the cells meet the perimeter, so it would vary along a series)")
     sp.add_argument("--no-engrave", action="store_true", help="no label on the grip")
-    sp.add_argument("--db", help=_db_help())
+    sp.add_argument("--db", type=db_option, help=_db_help())
     sp.add_argument("--no-log", action="store_true", help="do not register the specimens in the lab log")
     sp.add_argument("--threads", type=int, metavar="N",
                     help="worker processes planning each specimen's layers (default: one per core, at most 8; "
@@ -715,40 +717,40 @@ def add_commands(sub) -> None:
     im.add_argument("file")
     who = im.add_mutually_exclusive_group(required=True)
     who.add_argument("--specimen", metavar="LABEL", help="SERIES/S3, or S3 if unique")
-    who.add_argument("--job", type=int, metavar="ID", help="print job id of the job log")
+    who.add_argument("--job", type=row_id, metavar="ID", help="print job id of the job log")
     who.add_argument("--sha", metavar="SHA256", help="the specimen G-code's SHA-256 (or 8+ first digits)")
     from .tensile import FORMATS
 
     im.add_argument("--format", choices=FORMATS, default="auto")
     im.add_argument("--no-fit", action="store_true", help="store without fitting")
     _fit_args(im)
-    im.add_argument("--db", help=_db_help())
+    im.add_argument("--db", type=db_option, help=_db_help())
     im.set_defaults(func=cmd_import)
 
     ft = lsub.add_parser("fit", help="fit stored tests again")
     g = ft.add_mutually_exclusive_group(required=True)
-    g.add_argument("--test", type=int, metavar="ID")
+    g.add_argument("--test", type=row_id, metavar="ID")
     g.add_argument("--specimen", metavar="LABEL")
     g.add_argument("--series", metavar="NAME")
     _fit_args(ft)
-    ft.add_argument("--db", help=_db_help())
+    ft.add_argument("--db", type=db_option, help=_db_help())
     ft.set_defaults(func=cmd_fit)
 
     rp = lsub.add_parser("report", help="CSV, Markdown and PNG report of a series")
     rp.add_argument("series")
     rp.add_argument("-o", "--out", required=True, help="output folder")
-    rp.add_argument("--db", help=_db_help())
+    rp.add_argument("--db", type=db_option, help=_db_help())
     rp.set_defaults(func=cmd_report)
 
     ls = lsub.add_parser("specimens", help="list the specimens of the lab log")
     ls.add_argument("--series")
-    ls.add_argument("--db", help=_db_help())
+    ls.add_argument("--db", type=db_option, help=_db_help())
     ls.set_defaults(func=cmd_specimens)
 
     dl = lsub.add_parser("delete", help="remove tests (and their fits) from the lab log, e.g. one imported "
                                         "onto the wrong specimen")
-    dl.add_argument("tests", type=int, nargs="+", metavar="TEST", help="test id (the report's tests.csv lists them)")
-    dl.add_argument("--db", help=_db_help())
+    dl.add_argument("tests", type=row_id, nargs="+", metavar="TEST", help="test id (the report's tests.csv lists them)")
+    dl.add_argument("--db", type=db_option, help=_db_help())
     dl.set_defaults(func=cmd_delete)
 
     ex = lsub.add_parser("export", help="every test with its specimen, foam and fit: one CSV (or JSON) file",
@@ -757,5 +759,5 @@ def add_commands(sub) -> None:
     ex.add_argument("-o", "--out", required=True, metavar="FILE", help="FILE.csv (with --json, FILE.json)")
     ex.add_argument("--json", action="store_true", help="a JSON array (the foam as its stored object), not CSV")
     ex.add_argument("--series", metavar="NAME", help="only this series' tests")
-    ex.add_argument("--db", help=_db_help())
+    ex.add_argument("--db", type=db_option, help=_db_help())
     ex.set_defaults(func=cmd_export)

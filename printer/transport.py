@@ -37,6 +37,28 @@ def list_ports() -> list[tuple[str, str, str]]:
             for p in sorted(serial.tools.list_ports.comports(), key=lambda p: p.device)]
 
 
+#: the pyserial URL schemes that reach a printer over the network, whose URL needs ``host:port``
+_NETWORK_SCHEMES = ("socket", "rfc2217")
+
+
+def check_url(port: str) -> None:
+    """A one-line UserError where ``port`` is a network URL (``socket://``, ``rfc2217://``) without a host
+    and a port: pyserial would compare the missing port with a number and leak its ``TypeError``
+    (``'<=' not supported between 'int' and 'NoneType'``), which says nothing of the fix."""
+    import urllib.parse
+
+    parts = urllib.parse.urlsplit(port)
+    if parts.scheme.lower() not in _NETWORK_SCHEMES:
+        return
+    try:
+        number = parts.port
+    except ValueError:
+        number = None
+    if not parts.hostname or number is None:
+        raise UserError(f"--port {port}: a {parts.scheme}:// URL needs host:port "
+                        f"(e.g. {parts.scheme}://192.168.1.50:8888)")
+
+
 class Transport:
     """One open serial connection that yields lines."""
 
@@ -61,6 +83,7 @@ class Transport:
         held) or refuses the baud rate is a :class:`UserError`."""
         if self.baud <= 0:
             raise UserError(f"bad baud rate {self.baud}; use e.g. --baud 115200 or 250000")
+        check_url(self.port)
         try:
             self._ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0,
                                               write_timeout=10, exclusive=True,

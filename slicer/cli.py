@@ -20,7 +20,13 @@ import sys
 
 from . import __version__
 from .errors import UserError
-from .files import atomic_output, name_fits, output_named, refuse_overwriting_inputs
+from .files import (
+    atomic_output,
+    name_fits,
+    name_too_long,
+    output_named,
+    refuse_overwriting_inputs,
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -594,6 +600,18 @@ COMMANDS = {"foam": _add_foam_command, "slice": add_slice_command, "devices": _a
 SLICING = ("slice", "postprocess", "specimen")
 
 
+def _refused(exc: UserError, argv) -> int:
+    """Print a user's mistake in one line and give its exit code (main's one way to end on one)."""
+    print(f"foamslicer: error: {exc}", file=sys.stderr)
+    _release_workers()              # (before an os._exit below, where the finally would not run)
+    runtime = sys.modules.get(f"{__package__}.runtime")    # imported once a command needed OpenCL
+    if argv is None and getattr(runtime, "platform_missing", False):   # a real process, not a call from Python
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
+    return exc.exit_code
+
+
 def main(argv=None) -> int:
     # Parallel work here is one process per core (layerpool), so numpy's OpenBLAS needs no threads of
     # its own: with them, each process that imports numpy (this one, the workers' server) spends
@@ -630,6 +648,9 @@ def main(argv=None) -> int:
         _stdout_to_null()
         return 141                      # as cat's, killed by SIGPIPE: 128 + 13
     except OSError as exc:
+        too_long = name_too_long(exc)   # (an input or --db path no file can have: the user's mistake)
+        if too_long is not None:
+            return _refused(too_long, argv)
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or exc.filename is not None:
             raise
         _stdout_to_null()               # (what is left in its buffer would fail the same way at exit)
@@ -637,14 +658,7 @@ def main(argv=None) -> int:
         _release_workers()
         return 1
     except UserError as exc:
-        print(f"foamslicer: error: {exc}", file=sys.stderr)
-        _release_workers()              # (before an os._exit below, where the finally would not run)
-        runtime = sys.modules.get(f"{__package__}.runtime")    # imported once a command needed OpenCL
-        if argv is None and getattr(runtime, "platform_missing", False):   # a real process, not a call from Python
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(exc.exit_code)        # skip the ICD loader's crashing teardown (runtime.platform_missing)
-        return exc.exit_code
+        return _refused(exc, argv)
     except KeyboardInterrupt as exc:
         stop = exc
     except Exception as exc:

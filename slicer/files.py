@@ -143,10 +143,11 @@ def output_named(path: str, suffixes: tuple[str, ...], what: str, option: str = 
         raise UserError(f"{option} {path}: {what}; name it {' or '.join(suffixes)} (e.g. {stem}{suffixes[0]})")
 
 
-def name_fits(path: str | os.PathLike) -> None:
+def name_fits(path: str | os.PathLike, kind: str = "output") -> None:
     """A one-line UserError, before any work, where a part of ``path`` is longer than a file name may be
     (NAME_MAX: 255 bytes on most file systems), or the whole of it longer than a path (PATH_MAX): its
-    file would otherwise fail to open (ENAMETOOLONG) only once all the work is done."""
+    file would otherwise fail to open (ENAMETOOLONG) only once all the work is done. ``kind`` names
+    the path in the fix ("choose a shorter output name")."""
     path = os.fspath(path)
     whole = os.fsencode(os.path.abspath(path))
     at = os.path.dirname(whole)
@@ -160,10 +161,27 @@ def name_fits(path: str | os.PathLike) -> None:
             shown = os.fsdecode(part)
             shown = shown if len(shown) <= 40 else f"{shown[:20]}...{shown[-12:]}"
             raise UserError(f"{shown}: a name of {len(part)} bytes, more than the {name_max} a file or folder "
-                            "name may have (NAME_MAX); choose a shorter output name")
+                            f"name may have (NAME_MAX); choose a shorter {kind} name")
     if len(whole) >= path_max:
         raise UserError(f"{path[:40]}...: a path of {len(whole)} bytes, more than the {path_max - 1} a path may "
-                        "have (PATH_MAX); choose a shorter output path")
+                        f"have (PATH_MAX); choose a shorter {kind} path")
+
+
+def name_too_long(exc: OSError) -> UserError | None:
+    """The one line for an ``OSError`` ENAMETOOLONG that names its file, None for any other error.
+
+    Outputs are checked before any work (:func:`name_fits`), but an input (a model, G-code, a
+    test-machine export, ``--db``, ``--printer``...) reaches ``stat``/``open`` in a place of its own
+    in each command; a name no file can have is the user's mistake in all of them alike, so the CLI
+    maps it here, once, at the top (``slicer.cli.main``), rather than at every such place."""
+    if exc.errno != errno.ENAMETOOLONG or exc.filename is None:
+        return None
+    path = os.fsdecode(exc.filename)
+    try:
+        name_fits(path, kind="file")
+    except UserError as err:
+        return err
+    return UserError(f"{path[:40]}...: {exc.strerror} (ENAMETOOLONG); choose a shorter file name")
 
 
 def output_folder(path: str | os.PathLike) -> str:

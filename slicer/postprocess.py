@@ -1958,6 +1958,8 @@ def foam_for(args, cfg: Settings, open_lines=None, dialect: Dialect = PRUSA):
 
 def cmd_postprocess(args) -> int:
     path = args.gcode
+    if not path.strip():                # (open('') fails with a message that names no file: ": No such file")
+        raise UserError("the G-code file's path is empty: name the .gcode file to postprocess")
     head, tail = _head_tail(path)
     dialect = detect(head, path, tail) if tail else detect(head, path)
     _apply_config(args)

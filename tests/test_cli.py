@@ -730,3 +730,22 @@ def test_foam_preview_on_one_value_says_so_and_draws_no_ramp(tmp_path, capsys):
     assert main(["foam", "preview", "--out", f"{folder}/"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"e.g. {folder}/layer.png" in err, err
+
+
+def test_input_paths_over_name_max_and_an_empty_postprocess_input_are_one_line(tmp_path, capsys):
+    """An input or profile path with a part over NAME_MAX (an OSError ENAMETOOLONG where each command
+    first stats or opens it) is one line, exit 2, from slicer.cli.main; an empty postprocess input
+    says it is empty (open('') named no file)."""
+    long = str(tmp_path / ("x" * 300))
+    cube = tmp_path / "cube.stl"
+    cube.write_bytes(b"\0" * 84)
+    cases = [(["slice", long], "(NAME_MAX)"), (["estimate", long], "(NAME_MAX)"),
+             (["preview", long, "-o", str(tmp_path / "p.png")], "(NAME_MAX)"),
+             (["slice", "--printer", long, str(cube), "-o", str(tmp_path / "c.gcode")], "(NAME_MAX)"),
+             (["postprocess", ""], "the G-code file's path is empty"),
+             (["postprocess", " "], "the G-code file's path is empty")]
+    for argv, message in cases:
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and message in err, (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cube.stl"]

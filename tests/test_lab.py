@@ -1138,3 +1138,32 @@ def test_plot_axes_span_the_data_not_the_ticks_around_it():
     assert (ax.y0, ax.y1, ax.x0, ax.x1) == (-0.3, 131.0, 0.0, 0.05)
     assert ax.yt[0] == 0 and all(-0.3 <= v <= 131.0 for v in ax.yt) and len(ax.yt) >= 3
     assert ax.xt[0] == 0 and ax.xt[-1] == pytest.approx(0.05)
+
+
+def test_an_id_sqlite_cannot_hold_is_refused_in_one_line(fix_db, capsys):
+    """lab delete/fit/import take ids through one argparse type (printer.db.row_id): one above 2^63-1
+    (SQLite's largest INTEGER) is one line, exit 2, nothing changed, not an OverflowError traceback."""
+    before = _state(fix_db)
+    big = str(2**63)
+    for argv in (["lab", "delete", big], ["lab", "fit", "--test", big],
+                 ["lab", "import", "--job", big, str(fix_db.parent / "run.csv")]):
+        rc, out, err = _run(capsys, *argv, "--db", str(fix_db))
+        assert rc == 2 and out == "" and err.count("\n") == 1 and "an id is a whole number from 1 to" in err, argv
+    assert _state(fix_db) == before
+
+
+def test_lab_db_paths_that_are_no_database_are_refused_in_one_line(fix_db, tmp_path, capsys):
+    """An empty --db (which some commands took for the default database), /dev/null (SQLite's 'cannot
+    rollback') and a name over NAME_MAX (an OSError traceback) each give one line, exit 2."""
+    long = str(tmp_path / ("x" * 300))
+    cases = [(["lab", "specimens", "--db", ""], "'' is empty"),
+             (["lab", "export", "-o", str(tmp_path / "e.csv"), "--db", ""], "'' is empty"),
+             (["lab", "export", "-o", str(tmp_path / "e.csv"), "--db", "/dev/null"],
+              "/dev/null is not a foamslicer database"),
+             (["lab", "specimens", "--db", long], "(NAME_MAX)"),
+             (["lab", "delete", "1", "--db", long], "(NAME_MAX)"),
+             (["lab", "import", long, "--specimen", "fix/S1", "--db", str(fix_db)], "(NAME_MAX)")]
+    for argv, message in cases:
+        rc, out, err = _run(capsys, *argv)
+        assert rc == 2 and out == "" and err.count("\n") == 1 and message in err, (argv, err)
+    assert not (tmp_path / "e.csv").exists()

@@ -519,3 +519,37 @@ def test_a_file_with_a_number_no_printer_takes_is_refused_before_the_port(tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1, err
     assert f"{gcode}, line 3: 'G1 X1e30 Y100': X 1e+30 mm is beyond any printer" in err[0]
+
+
+def _refused(capsys, *argv):
+    """Run through the foamslicer CLI (slicer.cli.main, as the console script does): rc, stdout, stderr."""
+    from slicer.cli import main
+
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_print_and_printer_refuse_bad_arguments_in_one_line_and_create_no_database(tmp_path, capsys):
+    """An id above 2^63-1 (an OverflowError of SQLite), an empty --db, /dev/null as --db, a --db name over
+    NAME_MAX, a network URL without host:port (pyserial's TypeError) and a print without a port are each
+    one line, exit 2, and none of them leaves a job-log database behind."""
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\nG1 X1 F600\n")
+    db = tmp_path / "new.sqlite"
+    big = str(2**63)
+    cases = [(["printer", "job", big, "--db", str(db)], "an id is a whole number from 1 to"),
+             (["print", "--resume", big, "--port", "/dev/null", "--db", str(db)], "an id is a whole number from 1"),
+             (["print", "--resume", "3", "--port", "/dev/null", "--db", str(db)], "no print job 3"),
+             (["print", str(gcode), "--db", str(db)], "no printer port given"),
+             (["print", str(gcode), "--port", "socket://", "--db", str(db)], "needs host:port"),
+             (["printer", "send", "M105", "--port", "rfc2217://x"], "needs host:port"),
+             (["printer", "jobs", "--db", ""], "'' is empty"),
+             (["printer", "job", "1", "--db", ""], "'' is empty"),
+             (["printer", "job", "1", "--db", "/dev/null"], "/dev/null is not a foamslicer database"),
+             (["printer", "jobs", "--db", str(tmp_path / ("x" * 300))], "(NAME_MAX)"),
+             (["print", str(gcode), "--port", "/dev/null", "--db", str(tmp_path / ("x" * 300))], "(NAME_MAX)")]
+    for argv, message in cases:
+        rc, out, err = _refused(capsys, *argv)
+        assert rc == 2 and out == "" and err.count("\n") == 1 and message in err, (argv, err)
+        assert not db.exists(), argv
