@@ -374,7 +374,6 @@ class LabLog:
             r["predicted_ratio"] = q
         return {"series": series, "rows": rows, "tests": tests}
 
-
     # -- export ------------------------------------------------------------
     def export_rows(self, series: str | None = None) -> list[dict]:
         """One dict per test (of ``series``, else of the whole log), in test id order, for ``lab
