@@ -382,7 +382,7 @@ class LabLog:
         as stored (``foam``, a dict), the latest fit (None-valued where there is none: a ``--no-fit``
         import) and where the strain came from, and the export's file. Everything a paper's table
         needs in one place, where ``lab report`` gives one series and no foam parameters."""
-        from .tensile import strain_source
+        from .tensile import strain_source_of
 
         specs = {s["id"]: s for s in (self.series_specimens(series) if series is not None else self.specimens())}
         rows = []
@@ -402,7 +402,7 @@ class LabLog:
                 "strain_hi": f.get("strain_hi"), "ext_lo_mm": f.get("ext_lo"), "ext_hi_mm": f.get("ext_hi"),
                 "r2": f.get("r2"), "fits": self.conn.execute("SELECT count(*) FROM lab_fits WHERE test_id=?",
                                                              (t["id"],)).fetchone()[0],
-                "strain_from": strain_source(self.curve(t)), "n_points": t["n_points"], "format": t["format"],
+                "strain_from": strain_source_of(json.loads(t["columns"])), "n_points": t["n_points"], "format": t["format"],
                 "source": t["source_path"], "source_sha256": t["source_sha256"],
                 "gcode_sha256": s["gcode_sha256"], "imported_at": t["imported_at"]})
         return rows

@@ -69,6 +69,7 @@ __all__ = [
     "read_export",
     "relative_ratios",
     "strain_source",
+    "strain_source_of",
 ]
 
 FORMATS = ("auto", "bluehill", "mts", "generic")
@@ -503,7 +504,16 @@ def strain_source(curve: Curve) -> str:
     ``"extension"`` (extension / gauge length)."""
     if curve.strain is None:
         return "extension"
-    return "crosshead strain" if _crosshead_strain(curve.columns.get("strain", "")) else "strain"
+    return strain_source_of({"strain": curve.columns.get("strain", "")})
+
+
+def strain_source_of(columns: dict) -> str:
+    """:func:`strain_source` from a curve's columns alone (role -> header as read, as the lab log
+    keeps them), for a stored test whose samples need not be read: a strain column's, else
+    ``"extension"``."""
+    if "strain" not in columns:
+        return "extension"
+    return "crosshead strain" if _crosshead_strain(columns["strain"]) else "strain"
 
 
 def _strain_stress(curve: Curve, gauge_mm: float, area_mm2: float):

@@ -69,6 +69,7 @@ __all__ = [
     "arc_geometry",
     "feature_class",
     "flatten_arc",
+    "layer_number",
     "read_move_batches",
     "read_moves",
 ]
@@ -305,6 +306,17 @@ class _State:
         self.line = 0                       # lines read
 
 
+def layer_number(c: str) -> int | None:
+    """The layer that a ``;LAYER:n`` comment marks (``c``: its text after ``;``; Cura numbers a raft's
+    below 0), or None for any other comment."""
+    if not c.startswith("LAYER:"):
+        return None
+    try:
+        return int(c[6:])
+    except ValueError:
+        return None
+
+
 def _comment(c: str, layer: int, layer_marks: bool, feature: str, width: float) -> tuple[int, bool, str, float]:
     """The markers after a comment line whose text after ``;`` is ``c``."""
     if c.startswith("TYPE:"):
@@ -315,11 +327,9 @@ def _comment(c: str, layer: int, layer_marks: bool, feature: str, width: float) 
         except ValueError:
             pass
     elif c.startswith("LAYER:"):
-        try:
-            layer = int(c[6:])
-            layer_marks = True
-        except ValueError:
-            pass
+        n = layer_number(c)
+        if n is not None:
+            layer, layer_marks = n, True
     elif c.startswith("LAYER_CHANGE") and not layer_marks:
         layer += 1
     return layer, layer_marks, feature, width

@@ -32,10 +32,10 @@ from .files import HEAD_BYTES, gcode_input
 from .gcodeparse import (
     GcodeNumberError,
     Move,
-    _comment,
     arc_geometry,
     feature_class,
     flatten_arc,
+    layer_number,
     read_moves,
 )
 from .preview import draw_scale, draw_title, png_output, save_png, to_pixels
@@ -122,7 +122,7 @@ class _Lines:
         for line in self.fh:
             if not self.marker_seen:
                 s = line.lstrip()
-                self.marker_seen = s[:1] == ";" and _comment(s[1:], -1, False, "", 0.0)[1]
+                self.marker_seen = s[:1] == ";" and layer_number(s[1:]) is not None
             yield line
 
     def in_marked_layer(self, m: Move) -> bool:

@@ -408,6 +408,10 @@ def test_a_crosshead_strain_alone_is_used_and_named_so(tmp_path):
     assert c.columns["strain"] == "tensile strain (extension) (%)"
     assert tensile.strain_source(c) == "crosshead strain"
     assert tensile.fit_modulus(c, 25.0, 10.0).modulus_mpa == pytest.approx(1500.0 * 57.8 / 25.0, rel=0.01)
+    # The lab log's export says it from the stored columns alone, as from the curve.
+    assert tensile.strain_source_of(c.columns) == "crosshead strain"
+    assert tensile.strain_source_of({"strain": "tensile strain (strain 1) (%)"}) == "strain"
+    assert tensile.strain_source_of({"force": "load (N)"}) == "extension"
 
 
 def test_compression_on_a_falling_absolute_position_with_negative_load():
